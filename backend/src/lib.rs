@@ -1,0 +1,1 @@
+//! Priority Pass backend.

@@ -1,0 +1,1 @@
+//! market_sim: see README.
