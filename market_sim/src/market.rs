@@ -214,6 +214,7 @@ pub fn cents_to_usd(cents: i64) -> f64 {
 /// `floor(revenue x city_share)` plus the indivisible remainder; every non-entitled trip gets the
 /// same rebate `floor((revenue - city target) / non_entitled_trips)` cents. Invariant:
 /// `revenue_cents == city_cents + rebate_cents_per_non_entitled_trip x non_entitled_trips`.
+/// Without non-entitled trips the city keeps the whole revenue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Settlement {
     pub trips: u64,
@@ -224,10 +225,10 @@ pub struct Settlement {
     pub city_cents: i64,
     pub rebate_cents_per_non_entitled_trip: i64,
     pub rebates_total_cents: i64,
+    /// Cents that cannot be split equally among the non-entitled trips; kept by the city and
+    /// included in `city_cents`.
+    pub rounding_remainder_cents: i64,
 }
-
-/// City share resolution: parts per million.
-const PPM: i128 = 1_000_000;
 
 /// Settle a zone-hour: see [`Settlement`]. `price_usd` is converted with [`usd_to_cents_floor`]
 /// (a negative price is settled as 0).
@@ -238,12 +239,12 @@ pub fn settle(price_usd: f64, trips: u64, gamma: f64, city_share: f64) -> Result
     let passes = passes.min(trips);
     let price_cents = usd_to_cents_floor(price_usd).max(0);
     let revenue = (passes as i128) * (price_cents as i128);
-    let share_ppm = (city_share * PPM as f64).round() as i128;
-    let city_target = revenue * share_ppm / PPM;
+    let city_target = ((revenue as f64 * city_share).floor() as i128).clamp(0, revenue);
     let non = (trips - passes) as i128;
     let rebate_each = if non > 0 { (revenue - city_target) / non } else { 0 };
     let rebates_total = rebate_each * non;
     let city = revenue - rebates_total;
+    let remainder = city - city_target;
     Ok(Settlement {
         trips,
         passes_sold: passes,
@@ -253,5 +254,6 @@ pub fn settle(price_usd: f64, trips: u64, gamma: f64, city_share: f64) -> Result
         city_cents: city as i64,
         rebate_cents_per_non_entitled_trip: rebate_each as i64,
         rebates_total_cents: rebates_total as i64,
+        rounding_remainder_cents: remainder as i64,
     })
 }

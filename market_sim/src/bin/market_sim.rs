@@ -1,0 +1,560 @@
+//! `market_sim` CLI: a thin wrapper over the library. Every sub-command takes `--format json|table`.
+//! Exit code 2 on bad input (malformed files, impossible parameters).
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use market_sim::day::{self, MANHATTAN_ZONES};
+use market_sim::paper::{self, PAPER_PEAK_FLOW};
+use market_sim::{data, DelayTable, MarketError, Policy, Population, SampleOptions, Scenario};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "market_sim", version, about = "Priority Pass market model: prices, gamma, rebates, welfare")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum Format {
+    Json,
+    Table,
+}
+
+#[derive(Args, Clone)]
+struct Common {
+    /// Delay table CSV (grid_sim sweep format); default: the embedded reference sample (flows 100, 250)
+    #[arg(long, value_name = "FILE")]
+    delay_table: Option<PathBuf>,
+    /// Population CSV (salary_usd_h,route,distance_m,urgency_s1,urgency_s2,urgency_s3) instead of sampling
+    #[arg(long, value_name = "FILE")]
+    population: Option<PathBuf>,
+    /// Persons drawn before the > 15 $/h filter when sampling
+    #[arg(long, default_value_t = 10_000)]
+    n: usize,
+    /// Seed of the population sampler
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// Spread salaries uniformly inside their income bin
+    #[arg(long)]
+    salary_spread: bool,
+    /// Output format
+    #[arg(long, value_enum, default_value_t = Format::Table)]
+    format: Format,
+}
+
+#[derive(Args, Clone)]
+struct PolicyArgs {
+    /// Share of the revenue kept by the city, in [0, 1]
+    #[arg(long, default_value_t = 0.0)]
+    city_share: f64,
+    /// Constraint: cap on the non-entitled delay increase over the benchmark [%]
+    #[arg(long, value_name = "PCT")]
+    max_npp_increase_pct: Option<f64>,
+    /// Constraint: every buyer better off than under the benchmark after paying
+    #[arg(long)]
+    buyers_better_off: bool,
+    /// Non-wrapping smoothing passes used only to choose (gamma, tau)
+    #[arg(long, default_value_t = 0)]
+    smoothing_passes: u32,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Price -> share-buying curve, and clearing prices at the table's gammas, for one cell row
+    Demand {
+        #[arg(long)]
+        flow: f64,
+        #[arg(long)]
+        tau: f64,
+        #[arg(long, default_value_t = 1)]
+        scenario: u8,
+        /// Highest price of the grid [$]
+        #[arg(long, default_value_t = 0.99)]
+        price_max: f64,
+        /// Step of the price grid [$]
+        #[arg(long, default_value_t = 0.01)]
+        price_step: f64,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Best (gamma, tau) for one flow; --grid prints the whole gamma x tau benefit grid
+    Optimize {
+        #[arg(long)]
+        flow: f64,
+        #[arg(long, default_value_t = 1)]
+        scenario: u8,
+        /// Trips per hour through the zone (default 12 x flow)
+        #[arg(long)]
+        trips_per_h: Option<f64>,
+        /// Fix tau
+        #[arg(long)]
+        tau: Option<f64>,
+        /// Fix gamma (0 = sell nothing)
+        #[arg(long)]
+        gamma: Option<f64>,
+        #[arg(long)]
+        grid: bool,
+        /// The reference's procedure (mis-scaled C_r, wrap-around in-place smoothing, first argmax)
+        #[arg(long)]
+        paper_compat: bool,
+        #[command(flatten)]
+        policy: PolicyArgs,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// 24-hour schedule for one zone or Manhattan
+    Day {
+        #[arg(long, default_value_t = 1)]
+        scenario: u8,
+        #[arg(long, default_value_t = 350.0)]
+        peak_flow: f64,
+        /// Demand pattern CSV (hour,demand_index); default: the research's pattern
+        #[arg(long, value_name = "FILE")]
+        pattern: Option<PathBuf>,
+        /// Number of zones (1 = one 3x3 block)
+        #[arg(long, default_value_t = 1)]
+        zones: u32,
+        /// Manhattan: 318 zones
+        #[arg(long)]
+        manhattan: bool,
+        /// The reference's Fig. 6 price/revenue day (nearest grid flow, smoothed prices, snapshot users)
+        #[arg(long)]
+        paper_compat: bool,
+        /// Vehicles-on-road CSV for --paper-compat (default: the reference's 24-h run)
+        #[arg(long, value_name = "FILE")]
+        vehicles: Option<PathBuf>,
+        #[command(flatten)]
+        policy: PolicyArgs,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// The research's headline table (--paper-compat) beside the consistent accounting
+    PaperTable {
+        #[arg(long, value_name = "FILE")]
+        pattern: Option<PathBuf>,
+        #[arg(long, value_name = "FILE")]
+        vehicles: Option<PathBuf>,
+        #[arg(long, default_value_t = PAPER_PEAK_FLOW)]
+        peak_flow: f64,
+        #[command(flatten)]
+        policy: PolicyArgs,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Time the full optimization (3 scenarios x 11 flows x 132 cells) on one core
+    Bench {
+        /// Repetitions (the best is reported)
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+fn scenario(n: u8) -> Result<Scenario, MarketError> {
+    Scenario::from_number(n).ok_or_else(|| MarketError::InvalidParameter(format!("scenario must be 1, 2 or 3, got {n}")))
+}
+
+fn load_table(c: &Common) -> Result<DelayTable, MarketError> {
+    match &c.delay_table {
+        Some(p) => DelayTable::from_csv_path(p),
+        None => Ok(DelayTable::sample()),
+    }
+}
+
+fn load_pop(c: &Common, s: Scenario) -> Result<Population, MarketError> {
+    let p = match &c.population {
+        Some(path) => Population::from_csv_path(path, s)?,
+        None => Population::sample_with(&SampleOptions { n_drawn: c.n, seed: c.seed, salary_spread: c.salary_spread, ..SampleOptions::default() }, s),
+    };
+    p.check_nonempty()?;
+    Ok(p)
+}
+
+fn load_pattern(p: &Option<PathBuf>) -> Result<[f64; 24], MarketError> {
+    match p {
+        Some(path) => {
+            let f = market_sim::csvutil::open_file(path)?;
+            data::parse_demand_pattern(std::io::BufReader::new(f), &path.display().to_string())
+        }
+        None => Ok(day::demand_profile()),
+    }
+}
+
+fn load_vehicles(p: &Option<PathBuf>) -> Result<Vec<(f64, f64, f64)>, MarketError> {
+    match p {
+        Some(path) => {
+            let f = market_sim::csvutil::open_file(path)?;
+            data::parse_vehicles_on_road(std::io::BufReader::new(f), &path.display().to_string())
+        }
+        None => data::parse_vehicles_on_road(data::VEHICLES_ON_ROAD_CSV.as_bytes(), "daily_vehicles_on_road_300s.csv"),
+    }
+}
+
+fn policy(s: Scenario, a: &PolicyArgs) -> Policy {
+    Policy {
+        scenario: s,
+        city_share: a.city_share,
+        max_non_entitled_delay_increase_pct: a.max_npp_increase_pct,
+        buyers_better_off: a.buyers_better_off,
+        smoothing_passes: a.smoothing_passes,
+        ..Policy::default()
+    }
+}
+
+fn check_flow(flow: f64) -> Result<(), MarketError> {
+    if !(flow.is_finite() && flow > 0.0) {
+        return Err(MarketError::InvalidParameter(format!("flow must be > 0 veh/h, got {flow}")));
+    }
+    Ok(())
+}
+
+/// Render rows of JSON objects as an aligned text table with the given columns.
+fn table(rows: &[Value], cols: &[&str]) -> String {
+    let cell = |v: &Value| match v {
+        Value::Number(n) => {
+            let f = n.as_f64().unwrap_or(0.0);
+            if n.is_i64() || n.is_u64() {
+                format!("{n}")
+            } else if f.abs() >= 1000.0 {
+                format!("{f:.1}")
+            } else {
+                format!("{f:.4}")
+            }
+        }
+        Value::Null => "-".into(),
+        Value::Bool(b) => b.to_string(),
+        Value::String(s) => s.clone(),
+        other => other.to_string(),
+    };
+    let body: Vec<Vec<String>> = rows.iter().map(|r| cols.iter().map(|c| cell(&r[*c])).collect()).collect();
+    let mut w: Vec<usize> = cols.iter().map(|c| c.len()).collect();
+    for r in &body {
+        for (i, s) in r.iter().enumerate() {
+            w[i] = w[i].max(s.len());
+        }
+    }
+    let mut out = String::new();
+    let line = |cells: Vec<String>, out: &mut String| {
+        let s: Vec<String> = cells.iter().enumerate().map(|(i, c)| format!("{:>w$}", c, w = w[i])).collect();
+        out.push_str(s.join("  ").trim_end());
+        out.push('\n');
+    };
+    line(cols.iter().map(|s| s.to_string()).collect(), &mut out);
+    for r in body {
+        line(r, &mut out);
+    }
+    out
+}
+
+fn kv(v: &Value) -> String {
+    let mut out = String::new();
+    if let Value::Object(m) = v {
+        let w = m.keys().map(|k| k.len()).max().unwrap_or(0);
+        for (k, val) in m {
+            if val.is_object() || val.is_array() {
+                continue;
+            }
+            let s = match val {
+                Value::Number(n) if !(n.is_i64() || n.is_u64()) => format!("{:.6}", n.as_f64().unwrap()),
+                Value::Null => "-".into(),
+                Value::String(s) => s.clone(),
+                other => other.to_string(),
+            };
+            out.push_str(&format!("{k:<w$}  {s}\n"));
+        }
+    }
+    out
+}
+
+fn emit(format: Format, v: &Value, text: impl FnOnce() -> String) {
+    match format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(v).expect("json")),
+        Format::Table => print!("{}", text()),
+    }
+}
+
+fn run(cli: Cli) -> Result<(), MarketError> {
+    match cli.cmd {
+        Cmd::Demand { flow, tau, scenario: sn, price_max, price_step, common } => {
+            check_flow(flow)?;
+            if !(price_step > 0.0 && price_max >= 0.0) {
+                return Err(MarketError::InvalidParameter("price grid needs --price-step > 0 and --price-max >= 0".into()));
+            }
+            let s = scenario(sn)?;
+            let t = load_table(&common)?;
+            let pop = load_pop(&common, s)?;
+            let n_steps = (price_max / price_step + 1e-9).floor() as usize;
+            let prices: Vec<f64> = (0..=n_steps).map(|i| i as f64 * price_step).collect();
+            let mut clearing = Vec::new();
+            let mut curve = Value::Null;
+            let mut delays = Value::Null;
+            for &g in t.gammas() {
+                let c = t.cell(flow, g, tau).ok_or_else(|| {
+                    MarketError::MissingData(format!("no delay data at flow {flow}, gamma {g}, tau {tau} (tau must be one of {:?})", t.taus()))
+                })?;
+                let w = market_sim::market::wtps_for_cell(&pop, &c);
+                let p = market_sim::clearing_price(&w, g)?;
+                clearing.push(json!({"gamma": g, "price_usd": p, "buyers": market_sim::buyers(&w, p), "share_buying": market_sim::buyers(&w, p) as f64 / w.len() as f64,
+                    "d_pp_s_per_km": c.d_pp_s_per_km, "d_npp_s_per_km": c.d_npp_s_per_km}));
+                if curve.is_null() {
+                    delays = json!({"d_benchmark_s_per_km": c.d_benchmark_s_per_km});
+                }
+                // the demand curve depends on gamma through the delays: give one per gamma
+                let pts: Vec<Value> = market_sim::demand_curve(&w, &prices).into_iter().map(|(p, sh)| json!({"price_usd": p, "share_buying": sh})).collect();
+                if let Value::Array(ref mut a) = curve {
+                    a.push(json!({"gamma": g, "points": pts}));
+                } else {
+                    curve = json!([{"gamma": g, "points": pts}]);
+                }
+            }
+            let v = json!({"scenario": sn, "flow_veh_h": flow, "tau": tau, "persons": pop.len(), "benchmark": delays,
+                "clearing_prices": clearing, "demand_curves": curve});
+            emit(common.format, &v, || {
+                let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, {} persons\n\nclearing price per gamma:\n", pop.len());
+                s += &table(v["clearing_prices"].as_array().unwrap(), &["gamma", "price_usd", "buyers", "share_buying", "d_pp_s_per_km", "d_npp_s_per_km"]);
+                s += "\nshare buying at each price (columns: gamma of the delay cell):\n";
+                let curves = v["demand_curves"].as_array().unwrap();
+                let mut rows = Vec::new();
+                for (i, p) in prices.iter().enumerate() {
+                    let mut r = serde_json::Map::new();
+                    r.insert("price_usd".into(), json!(p));
+                    for c in curves {
+                        r.insert(format!("g={}", c["gamma"]), c["points"][i]["share_buying"].clone());
+                    }
+                    rows.push(Value::Object(r));
+                }
+                let mut cols: Vec<String> = vec!["price_usd".into()];
+                cols.extend(curves.iter().map(|c| format!("g={}", c["gamma"])));
+                let cols: Vec<&str> = cols.iter().map(String::as_str).collect();
+                s += &table(&rows, &cols);
+                s
+            });
+        }
+        Cmd::Optimize { flow, scenario: sn, trips_per_h, tau, gamma, grid, paper_compat, policy: pa, common } => {
+            check_flow(flow)?;
+            let s = scenario(sn)?;
+            let t = load_table(&common)?;
+            let pop = load_pop(&common, s)?;
+            if paper_compat {
+                let m = paper::paper_matrices(&t, &pop, flow)?;
+                let o = paper::paper_optimum_from(&m, sn);
+                let mut v = json!({"mode": "paper_compat", "optimum": o});
+                if grid {
+                    v["grid"] = json!(m);
+                }
+                emit(common.format, &v, || {
+                    let mut s = String::from("PAPER-COMPAT optimum (C_r = c_r x passages/h x 19.47768, reference \"$/h\"; smoothed values)\n");
+                    s += &kv(&v["optimum"]);
+                    if grid {
+                        s += "\nraw grid (tau rows x gamma columns):\n";
+                        let rows: Vec<Value> = (0..m.taus.len() * m.gammas.len())
+                            .map(|k| json!({"tau": m.taus[k / m.gammas.len()], "gamma": m.gammas[k % m.gammas.len()], "price_usd": m.price_usd[k],
+                                "c_r_usd_per_trip": m.c_r_usd_per_trip[k], "c_r_system_paper_usd_per_h": m.c_r_system_paper_usd_per_h[k]}))
+                            .collect();
+                        s += &table(&rows, &["tau", "gamma", "price_usd", "c_r_usd_per_trip", "c_r_system_paper_usd_per_h"]);
+                    }
+                    s
+                });
+            } else {
+                let trips = trips_per_h.unwrap_or(day::ENTRANCES_PER_ZONE * flow);
+                let mut p = policy(s, &pa);
+                p.tau = tau;
+                p.target_gamma = gamma;
+                let d = market_sim::decide(&t, &pop, flow, trips, &p)?;
+                let mut v = json!({"mode": "consistent", "decision": d});
+                if grid {
+                    v["grid"] = json!(market_sim::benefit_grid(&t, &pop, flow, trips, &p)?);
+                }
+                emit(common.format, &v, || {
+                    let mut s = String::from("consistent optimum (benefit = c_r x trips/h)\n");
+                    s += &kv(&v["decision"]);
+                    s += &kv(&v["decision"]["settlement"]);
+                    if grid {
+                        s += "\nbenefit grid:\n";
+                        s += &table(v["grid"].as_array().unwrap(), &["tau", "gamma", "price_usd", "c_r_usd_per_trip", "benefit_usd_per_h", "feasible"]);
+                    }
+                    s
+                });
+            }
+        }
+        Cmd::Day { scenario: sn, peak_flow, pattern, zones, manhattan, paper_compat, vehicles, policy: pa, common } => {
+            let s = scenario(sn)?;
+            let t = load_table(&common)?;
+            let pop = load_pop(&common, s)?;
+            let index = load_pattern(&pattern)?;
+            if paper_compat {
+                let optima = paper::paper_optima(&t, &pop)?;
+                let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
+                let (hours, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
+                let v = json!({"mode": "paper_compat", "scenario": sn, "hours": hours, "summary": head});
+                emit(common.format, &v, || {
+                    let mut s = String::from("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow)\n");
+                    s += &table(v["hours"].as_array().unwrap(), &["hour", "flow_veh_h", "grid_flow_veh_h", "tau", "gamma", "price_usd", "users", "prioritized_users", "revenue_usd"]);
+                    s += "\n";
+                    s += &kv(&v["summary"]);
+                    s
+                });
+            } else {
+                let zones = if manhattan { MANHATTAN_ZONES } else { zones };
+                let plan = day::schedule(&t, &pop, &index, peak_flow, zones, &policy(s, &pa))?;
+                let sum = day::summarize(&plan);
+                let v = json!({"mode": "consistent", "scenario": sn, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum});
+                emit(common.format, &v, || {
+                    let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance\n");
+                    s += &table(
+                        v["hours"].as_array().unwrap(),
+                        &["hour", "flow_veh_h", "table_flow_veh_h", "gamma", "tau", "price_usd", "trips", "passes_sold", "revenue_usd", "rebate_usd_per_non_entitled_trip", "welfare_usd"],
+                    );
+                    s += "\n";
+                    s += &kv(&v["summary"]);
+                    s
+                });
+            }
+        }
+        Cmd::PaperTable { pattern, vehicles, peak_flow, policy: pa, common } => {
+            let t = load_table(&common)?;
+            let index = load_pattern(&pattern)?;
+            let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
+            let mut out = Vec::new();
+            for s in Scenario::ALL {
+                let pop = load_pop(&common, s)?;
+                let optima = paper::paper_optima(&t, &pop)?;
+                let (_, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
+                let plan = day::schedule(&t, &pop, &index, peak_flow, MANHATTAN_ZONES, &policy(s, &pa))?;
+                let sum = day::summarize(&plan);
+                let cons = json!({
+                    "mean_price_usd": sum.mean_price_usd,
+                    "gamma": sum.gamma,
+                    "prioritized_users": sum.passes_sold_per_day,
+                    "revenue_usd_per_day": sum.revenue_usd_per_day,
+                    "users": sum.trips_per_day,
+                    "trips_per_day": sum.trips_per_day,
+                    "welfare_usd_per_day": sum.welfare_usd_per_day,
+                    "city_usd_per_day": sum.city_usd_per_day,
+                    "rebates_usd_per_day": sum.rebates_usd_per_day,
+                });
+                let ratio = |a: f64, b: f64| if b != 0.0 { json!(a / b) } else { Value::Null };
+                let r = json!({
+                    "mean_price_usd": ratio(sum.mean_price_usd, head.mean_price_usd),
+                    "gamma": ratio(sum.gamma, head.gamma),
+                    "prioritized_users": ratio(sum.passes_sold_per_day as f64, head.prioritized_users),
+                    "revenue_usd_per_day": ratio(sum.revenue_usd_per_day, head.revenue_usd_per_day),
+                    "users": ratio(sum.trips_per_day as f64, head.users),
+                });
+                out.push(json!({"scenario": s.number(), "paper_compat": head, "consistent": cons, "ratio_consistent_over_paper": r}));
+            }
+            let v = json!({"delay_table": t.name(), "flows_veh_h": t.flows(), "peak_flow_veh_h": peak_flow, "zones": MANHATTAN_ZONES, "scenarios": out});
+            emit(common.format, &v, || {
+                let mut s = format!(
+                    "Headline table, Manhattan (318 zones), peak {peak_flow} veh/h, delay table {} (flows {:?})\n",
+                    t.name(),
+                    t.flows()
+                );
+                let qs = [
+                    ("mean_price_usd", "mean price [$]"),
+                    ("gamma", "gamma"),
+                    ("prioritized_users", "prioritized users"),
+                    ("revenue_usd_per_day", "revenue [$/day]"),
+                    ("users", "users"),
+                ];
+                for sc in v["scenarios"].as_array().unwrap() {
+                    s += &format!("\nscenario {}\n", sc["scenario"]);
+                    let rows: Vec<Value> = qs
+                        .iter()
+                        .map(|(k, label)| json!({"quantity": label, "paper_compat": sc["paper_compat"][k], "consistent": sc["consistent"][k], "ratio": sc["ratio_consistent_over_paper"][k]}))
+                        .chain([json!({"quantity": "welfare [$/day]", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_usd_per_day"], "ratio": null})])
+                        .collect();
+                    s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
+                }
+                s += "\npaper_compat: the reference's procedure (smoothed optimum prices, unweighted hourly means, snapshot users x 318).\n";
+                s += "consistent: trips = 12 x flow x 318 per hour, passes = floor(gamma x trips), raw clearing prices in cents,\n";
+                s += "mean price = revenue / passes, gamma = passes / trips, welfare = sum over hours of c_r x trips.\n";
+                s
+            });
+        }
+        Cmd::Bench { repeat, common } => bench(repeat.max(1), &common)?,
+    }
+    Ok(())
+}
+
+/// A synthetic 11-flow table (50..550) made from the sample's flow-250 block, scaled in delay
+/// with the flow; it only serves to time the optimizer on a full-size grid.
+fn synthetic_table() -> DelayTable {
+    let s = DelayTable::sample();
+    let mut rows = Vec::new();
+    for k in 1..=11 {
+        let f = 50.0 * k as f64;
+        for r in s.rows().into_iter().filter(|r| r.flow_veh_h == 250.0) {
+            let mut r = r;
+            let scale = f / 250.0;
+            r.flow_veh_h = f;
+            r.values.pp_s_per_km *= scale;
+            r.values.npp_s_per_km *= scale;
+            r.values.all_s_per_km *= scale;
+            rows.push(r);
+        }
+    }
+    DelayTable::from_raw_rows(&rows, "synthetic 11-flow table").expect("synthetic table")
+}
+
+fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
+    let t = match &common.delay_table {
+        Some(_) => load_table(common)?,
+        None => synthetic_table(),
+    };
+    let pops: Vec<Population> = Scenario::ALL.iter().map(|&s| load_pop(common, s)).collect::<Result<_, _>>()?;
+    let flows = t.flows();
+    let cells = t.taus().len() * t.gammas().len();
+    let mut best_paper = f64::INFINITY;
+    let mut best_cons = f64::INFINITY;
+    let mut check = 0.0;
+    for _ in 0..repeat {
+        let t0 = Instant::now();
+        for p in &pops {
+            for &f in &flows {
+                check += paper::paper_optimize(&t, p, f)?.price_usd;
+            }
+        }
+        best_paper = best_paper.min(t0.elapsed().as_secs_f64());
+        let t0 = Instant::now();
+        for p in &pops {
+            for &f in &flows {
+                let pol = Policy::for_scenario(p.scenario);
+                check += market_sim::decide(&t, p, f, 12.0 * f, &pol)?.price_usd;
+            }
+        }
+        best_cons = best_cons.min(t0.elapsed().as_secs_f64());
+    }
+    let v = json!({
+        "scenarios": pops.len(), "flows": flows.len(), "cells_per_flow": cells,
+        "persons_drawn": pops[0].n_drawn, "persons_kept": pops.iter().map(|p| p.len()).collect::<Vec<_>>(),
+        "threads": 1, "repeat": repeat, "delay_table": t.name(),
+        "paper_compat_full_optimization_s": best_paper,
+        "consistent_full_optimization_s": best_cons,
+        "checksum": check,
+    });
+    emit(common.format, &v, || {
+        format!(
+            "full optimization: {} scenarios x {} flows x {} cells, {} persons drawn ({:?} kept), 1 thread, best of {repeat}\n  paper-compat (smoothing + argmax): {:.3} s\n  consistent (decide):               {:.3} s\n",
+            pops.len(),
+            flows.len(),
+            cells,
+            pops[0].n_drawn,
+            pops.iter().map(|p| p.len()).collect::<Vec<_>>(),
+            best_paper,
+            best_cons
+        )
+    });
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("market_sim: error: {e}");
+        std::process::exit(e.exit_code());
+    }
+}
