@@ -1,0 +1,1109 @@
+//! The simulation engine: demand, Krauss dynamics, lane changes, junctions, controllers, recording.
+
+use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
+use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
+use crate::network::{lane_for_turn, Network, SegKind, NONE};
+use crate::rng::Rng;
+use std::collections::VecDeque;
+
+pub const ACCEL: f64 = 2.6;
+pub const DECEL: f64 = 4.5;
+pub const SIGMA: f64 = 0.5;
+pub const TAU: f64 = 1.0;
+pub const VEH_LEN: f64 = 5.0;
+pub const MIN_GAP: f64 = 2.5;
+pub const YELLOW_S: i64 = 3;
+const HALT_SPEED: f64 = 0.1;
+
+// RNG stream ids
+const STREAM_DEMAND: u64 = 1;
+const STREAM_DYNAMICS: u64 = 2;
+const STREAM_CONTROL: u64 = 3;
+
+/// SUMO's Euler brake gap (headway 0).
+#[inline]
+fn brake_gap(v: f64) -> f64 {
+    if v <= 0.0 {
+        return 0.0;
+    }
+    let steps = (v / DECEL).floor();
+    steps * v - DECEL * steps * (steps + 1.0) * 0.5
+}
+
+/// SUMO's maximumSafeStopSpeed for the Euler update (dt = 1).
+#[inline]
+fn max_safe_stop(gap: f64, headway: f64) -> f64 {
+    let g = gap - 1e-6;
+    if g <= 0.0 {
+        return 0.0;
+    }
+    let b = DECEL;
+    let t = headway;
+    let n = (0.5 - (t + (1.0 + 4.0 * ((2.0 * g / b - t) + t * t)).sqrt() * -0.5)).floor();
+    let n = n.max(0.0);
+    let h = 0.5 * n * (n - 1.0) * b + n * b * t;
+    let r = (g - h) / (n + t);
+    (n * b + r).max(0.0)
+}
+
+/// Krauss safe following speed (leader may brake at DECEL).
+#[inline]
+fn follow_speed(gap: f64, v_leader: f64) -> f64 {
+    if gap < 0.0 {
+        return 0.0;
+    }
+    max_safe_stop(gap + brake_gap(v_leader), TAU)
+}
+
+/// Speed that stops before a point `gap` metres ahead.
+#[inline]
+fn stop_speed(gap: f64) -> f64 {
+    max_safe_stop(gap, 1.0)
+}
+
+/// SUMO's freeSpeed (Euler): highest speed that can still be reduced to `target` within `dist`.
+#[inline]
+fn free_speed(dist: f64, target: f64) -> f64 {
+    let v = target;
+    if dist < v {
+        return target;
+    }
+    let b = DECEL;
+    let y = (((((b + 2.0 * v) * (b + 2.0 * v) + 8.0 * b * dist).sqrt()) - b) * 0.5 - v) / b;
+    let y = y.max(0.0);
+    let yf = y.floor();
+    let exact = (yf * yf + yf) * 0.5 * b + yf * v + if y > yf { v } else { 0.0 };
+    (dist - exact).max(0.0) / (yf + 1.0) + yf * b + v
+}
+
+/// Free-flow time of a lone vehicle (speed factor 1, no dawdling) along a lane path, with the
+/// project clock: inserted at step 0 (front at 5 m, speed 0), returns the step at which it leaves.
+pub fn lone_vehicle_time(net: &Network, path: &[u32]) -> f64 {
+    let mut idx = 0usize;
+    let mut pos = VEH_LEN;
+    let mut v = 0.0f64;
+    let mut t = 0u32;
+    loop {
+        t += 1;
+        let sg = &net.segs[path[idx] as usize];
+        let mut vmax = sg.vlim.min(v + ACCEL);
+        if idx + 1 < path.len() {
+            let nx = &net.segs[path[idx + 1] as usize];
+            if nx.vlim < sg.vlim {
+                vmax = vmax.min(free_speed(sg.len - pos, nx.vlim));
+            }
+        }
+        v = vmax.max((v - DECEL).max(0.0).min(vmax));
+        pos += v;
+        while pos > net.segs[path[idx] as usize].len {
+            pos -= net.segs[path[idx] as usize].len;
+            idx += 1;
+            if idx == path.len() {
+                return t as f64;
+            }
+        }
+        if t > 100_000 {
+            return t as f64;
+        }
+    }
+}
+
+/// A pre-drawn spawn.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Spawn {
+    /// Second in which the vehicle is drawn (handed over at step 1 of that second).
+    pub t: u32,
+    pub entrance: u16,
+    pub route: u32,
+    /// Uniform deciding the Bernoulli entitlement (entitled iff u < gamma).
+    pub u_entitle: f64,
+    pub speed_factor: f64,
+}
+
+/// Demand of a run: for every second t < warm-up + duration and every entrance in order, one
+/// uniform decides the Bernoulli(flow/3600) arrival; a spawned vehicle then draws its route
+/// (uniform over the entrance's routes), its entitlement uniform and its speed factor. The stream
+/// depends only on the seed, the network and the flows: identical across controllers, gamma, tau.
+pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
+    let mut rng = Rng::new(cfg.seed, STREAM_DEMAND);
+    let horizon = (cfg.warmup_s + cfg.duration_s).round() as u32;
+    let n_ent = net.entrances.len();
+    let mut out = Vec::with_capacity((cfg.flow_veh_h / 3600.0 * n_ent as f64 * horizon as f64 * 1.1) as usize + 16);
+    for t in 0..horizon {
+        let flow = match &cfg.flow_profile {
+            Some(p) => p[((t / 3600) as usize).min(p.len() - 1)],
+            None => cfg.flow_veh_h,
+        };
+        let p = flow / 3600.0;
+        for e in 0..n_ent {
+            let u = rng.uniform();
+            if u < p {
+                let rs = &net.routes_of[e];
+                let ru = rng.uniform();
+                let u_ent = rng.uniform();
+                let z = rng.normal();
+                if rs.is_empty() {
+                    continue;
+                }
+                let route = rs[((ru * rs.len() as f64) as usize).min(rs.len() - 1)];
+                out.push(Spawn {
+                    t,
+                    entrance: e as u16,
+                    route,
+                    u_entitle: u_ent,
+                    speed_factor: (1.0 + 0.1 * z).clamp(0.2, 2.0),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// Entitlement labels for the spawns.
+fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
+    match &cfg.entitlement {
+        Entitlement::Bernoulli => spawns.iter().map(|s| s.u_entitle < cfg.gamma).collect(),
+        Entitlement::Exact(v) => (0..spawns.len()).map(|i| v.get(i).copied().unwrap_or(false)).collect(),
+        Entitlement::Count(k) => {
+            let w0 = cfg.warmup_s.round() as u32;
+            let mut idx: Vec<usize> = (0..spawns.len()).filter(|&i| spawns[i].t >= w0).collect();
+            idx.sort_by(|&a, &b| spawns[a].u_entitle.partial_cmp(&spawns[b].u_entitle).unwrap().then(a.cmp(&b)));
+            let mut lab = vec![false; spawns.len()];
+            for &i in idx.iter().take(*k) {
+                lab[i] = true;
+            }
+            lab
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Light {
+    G,
+    Y,
+    R,
+}
+
+/// Per-signal controller state.
+#[derive(Clone, Debug)]
+struct Ctl {
+    p: u8,
+    /// Displayed SUMO index: 2p green, 2p+1 yellow.
+    s: u8,
+    // reference machine
+    mode: u8,
+    k: i64,
+    g: i64,
+    // paper machine
+    in_yellow: bool,
+    yellow_end: i64,
+    next_p: u8,
+    green_since: i64,
+    red_since: [i64; 4],
+}
+
+const M_READY: u8 = 0;
+const M_CHANGING: u8 = 1;
+const M_MIN_GREEN: u8 = 2;
+const M_HOLD: u8 = 3;
+
+/// Links per phase (for pooling run lengths over the 12 link indices).
+const LINKS_PER_PHASE: [f64; 4] = [4.0, 2.0, 4.0, 2.0];
+
+struct Sim<'a> {
+    cfg: &'a SimConfig,
+    net: &'a Network,
+    // per segment vehicle lists, front first
+    lanes: Vec<VecDeque<u32>>,
+    // per vehicle
+    pos: Vec<f64>,
+    spd: Vec<f64>,
+    vnew: Vec<f64>,
+    sf: Vec<f64>,
+    seg: Vec<u32>,
+    route: Vec<u32>,
+    cursor: Vec<u16>,
+    ent: Vec<bool>,
+    ins_t: Vec<i32>,
+    leave_entry_t: Vec<i32>,
+    leave_t: Vec<i32>,
+    start_t: Vec<i32>,
+    seen_exit: Vec<bool>,
+    pass_sig: Vec<u32>,
+    pass_mask: Vec<u8>,
+    // insertion queues per entrance
+    waiting: Vec<VecDeque<u32>>,
+    n_waiting: usize,
+    n_in_net: usize,
+    on_approach: usize,
+    // controllers
+    ctl: Vec<Ctl>,
+    ctl_rng: Rng,
+    dyn_rng: Rng,
+    t_min: i64,
+    t_auc: i64,
+    t_f1: i64,
+    t_f2: i64,
+    // recording
+    warmup: i64,
+    horizon: i64,
+    ref_passages: u64,
+    proj_passages: u64,
+    outflow: u64,
+    queue_ref_sum: f64,
+    queue_halt_sum: f64,
+    veh_sec: f64,
+    net_veh_sum: f64,
+    state_changes: u64,
+    prev_s: Vec<u8>,
+    run_kind: Vec<Light>,
+    run_start: Vec<i64>,
+    green_sum: f64,
+    green_n: f64,
+    red_sum: f64,
+    red_n: f64,
+    red_max: f64,
+    vehicle_updates: u64,
+    lc_cand: Vec<u32>,
+    entered: Vec<u32>,
+}
+
+impl<'a> Sim<'a> {
+    #[inline]
+    fn in_window(&self, t: i64) -> bool {
+        t >= self.warmup && t <= self.horizon
+    }
+
+    #[inline]
+    fn next_turn(&self, v: u32) -> u8 {
+        let r = &self.net.routes[self.route[v as usize] as usize];
+        let c = self.cursor[v as usize] as usize;
+        if c < r.n as usize {
+            self.net.turns[r.off as usize + c]
+        } else {
+            1
+        }
+    }
+
+    #[inline]
+    fn light(&self, sig: u32, phase: u8) -> Light {
+        let s = self.ctl[sig as usize].s;
+        if s == 2 * phase {
+            Light::G
+        } else if s == 2 * phase + 1 {
+            Light::Y
+        } else {
+            Light::R
+        }
+    }
+
+    /// Vehicles (n) and entitled vehicles (e) within sensor range on the bidder lanes of a phase.
+    fn sense(&self, sig: usize, p: usize) -> (u32, u32) {
+        let (mut n, mut e) = (0u32, 0u32);
+        let range = self.cfg.sensor_range_m;
+        for &lane in self.net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let len = self.net.segs[lane as usize].len;
+            for &v in self.lanes[lane as usize].iter() {
+                if len - self.pos[v as usize] > range {
+                    break;
+                }
+                n += 1;
+                e += self.ent[v as usize] as u32;
+            }
+        }
+        (n, e)
+    }
+
+    fn bids(&self, sig: usize) -> ([f64; 4], [u32; 4]) {
+        let mut b = [0.0; 4];
+        let mut ns = [0u32; 4];
+        let tau = self.cfg.tau;
+        for p in 0..4 {
+            let (n, e) = self.sense(sig, p);
+            ns[p] = n;
+            b[p] = match self.cfg.controller {
+                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e as f64,
+                _ => n as f64,
+            };
+        }
+        (b, ns)
+    }
+
+    fn control(&mut self, t: i64) {
+        match self.cfg.controller {
+            ControllerKind::FixedCycle => {
+                let (f1, f2) = (self.t_f1, self.t_f2);
+                let cyc = 2 * f1 + 2 * f2 + 4 * YELLOW_S;
+                let d = (f1 + f2) / 2;
+                let cols = self.net.cols;
+                for (i, c) in self.ctl.iter_mut().enumerate() {
+                    let (r, cc) = (i / cols, i % cols);
+                    let off = if (r + cc) % 2 == 1 { d } else { 0 };
+                    if t < off {
+                        c.p = 0;
+                        c.s = 0;
+                        continue;
+                    }
+                    let x = (t - off) % cyc;
+                    let bounds = [f1, YELLOW_S, f2, YELLOW_S, f1, YELLOW_S, f2, YELLOW_S];
+                    let mut acc = 0;
+                    for (k, &b) in bounds.iter().enumerate() {
+                        if x < acc + b {
+                            c.s = k as u8;
+                            c.p = (k / 2) as u8;
+                            break;
+                        }
+                        acc += b;
+                    }
+                }
+            }
+            _ => match self.cfg.rules {
+                Rules::Reference => self.control_reference(),
+                Rules::Paper => self.control_paper(t),
+            },
+        }
+    }
+
+    fn control_reference(&mut self) {
+        let max_g = self.cfg.max_green_ref_s.round() as i64;
+        for i in 0..self.ctl.len() {
+            let mode = self.ctl[i].mode;
+            match mode {
+                M_READY => {
+                    self.ctl[i].g += 1;
+                    let (mut b, _) = self.bids(i);
+                    let p = self.ctl[i].p as usize;
+                    if self.ctl[i].g > max_g {
+                        b[p] = -10000.0;
+                    }
+                    let mx = b.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let mut w = [0u8; 4];
+                    let mut nw = 0;
+                    for q in 0..4 {
+                        if b[q] == mx {
+                            w[nw] = q as u8;
+                            nw += 1;
+                        }
+                    }
+                    let win = if nw == 1 { w[0] } else { w[self.ctl_rng.below(nw)] };
+                    let c = &mut self.ctl[i];
+                    if win as usize == p {
+                        c.mode = M_HOLD;
+                        c.k = self.t_auc - 1;
+                    } else {
+                        c.s = 2 * c.p + 1;
+                        c.p = win;
+                        c.mode = M_CHANGING;
+                        c.k = YELLOW_S - 1;
+                    }
+                }
+                M_CHANGING => {
+                    let c = &mut self.ctl[i];
+                    if c.k > 0 {
+                        c.k -= 1;
+                    } else {
+                        c.s = 2 * c.p;
+                        c.g = 0;
+                        c.mode = M_MIN_GREEN;
+                        c.k = self.t_min - 1;
+                    }
+                }
+                _ => {
+                    let c = &mut self.ctl[i];
+                    c.g += 1;
+                    if c.k > 0 {
+                        c.k -= 1;
+                    } else {
+                        c.mode = M_READY;
+                    }
+                }
+            }
+        }
+    }
+
+    fn control_paper(&mut self, t: i64) {
+        let max_red = self.cfg.max_red_s.round() as i64;
+        for i in 0..self.ctl.len() {
+            if self.ctl[i].in_yellow {
+                let c = &mut self.ctl[i];
+                if t >= c.yellow_end {
+                    c.in_yellow = false;
+                    c.p = c.next_p;
+                    c.s = 2 * c.p;
+                    c.green_since = t;
+                }
+                continue;
+            }
+            let el = t - self.ctl[i].green_since;
+            if el < self.t_min {
+                continue;
+            }
+            let p = self.ctl[i].p as usize;
+            let decision = (el - self.t_min) % self.t_auc == 0;
+            // max-red guarantee: any phase whose red would reach max_red by the end of a yellow
+            let mut starving_possible = false;
+            for q in 0..4 {
+                if q != p && t - self.ctl[i].red_since[q] + YELLOW_S >= max_red {
+                    starving_possible = true;
+                }
+            }
+            if !decision && !starving_possible {
+                continue;
+            }
+            let (b, ns) = self.bids(i);
+            let mut target: Option<usize> = None;
+            if starving_possible {
+                let mut best: Option<usize> = None;
+                for q in 0..4 {
+                    if q != p && ns[q] > 0 && t - self.ctl[i].red_since[q] + YELLOW_S >= max_red {
+                        match best {
+                            Some(bq) if self.ctl[i].red_since[bq] <= self.ctl[i].red_since[q] => {}
+                            _ => best = Some(q),
+                        }
+                    }
+                }
+                target = best;
+            }
+            if target.is_none() && decision {
+                // highest bid among occupied phases; ties keep current, then lowest index
+                let mut win: Option<usize> = None;
+                for q in 0..4 {
+                    if ns[q] == 0 {
+                        continue;
+                    }
+                    match win {
+                        None => win = Some(q),
+                        Some(w) => {
+                            if b[q] > b[w] || (b[q] == b[w] && q == p) {
+                                win = Some(q);
+                            }
+                        }
+                    }
+                }
+                if let Some(w) = win {
+                    if w != p {
+                        target = Some(w);
+                    }
+                }
+            }
+            if let Some(q) = target {
+                let c = &mut self.ctl[i];
+                c.red_since[p] = t;
+                c.in_yellow = true;
+                c.yellow_end = t + YELLOW_S;
+                c.next_p = q as u8;
+                c.s = 2 * c.p + 1;
+            }
+        }
+    }
+
+    #[inline]
+    fn count_passage(&mut self, v: u32, seg: u32) {
+        let k = self.net.segs[seg as usize].exit_key;
+        if k == NONE {
+            return;
+        }
+        let sig = k / 3;
+        let bit = 1u8 << (k % 3);
+        let vi = v as usize;
+        if self.pass_sig[vi] != sig {
+            self.pass_sig[vi] = sig;
+            self.pass_mask[vi] = 0;
+        }
+        if self.pass_mask[vi] & bit == 0 {
+            self.pass_mask[vi] |= bit;
+            self.ref_passages += 1;
+        }
+    }
+
+    fn record(&mut self, t: i64) {
+        if t == self.warmup {
+            // vehicles already in the network at the first recorded second
+            for s in 0..self.lanes.len() {
+                let kind = self.net.segs[s].kind;
+                for i in 0..self.lanes[s].len() {
+                    let v = self.lanes[s][i];
+                    match kind {
+                        SegKind::Entry => {
+                            if self.start_t[v as usize] < 0 {
+                                self.start_t[v as usize] = t as i32;
+                            }
+                        }
+                        SegKind::Exit => self.seen_exit[v as usize] = true,
+                        _ => {}
+                    }
+                    self.count_passage(v, s as u32);
+                }
+            }
+        }
+        self.queue_ref_sum += self.on_approach as f64;
+        self.veh_sec += (self.n_in_net + self.n_waiting) as f64;
+        self.net_veh_sum += self.n_in_net as f64;
+        // signal statistics
+        for i in 0..self.ctl.len() {
+            let s = self.ctl[i].s;
+            if t == self.warmup || s != self.prev_s[i] {
+                self.state_changes += 1;
+            }
+            self.prev_s[i] = s;
+            for p in 0..4u8 {
+                let k = self.light(i as u32, p);
+                let j = i * 4 + p as usize;
+                if t == self.warmup {
+                    self.run_kind[j] = k;
+                    self.run_start[j] = t;
+                } else if k != self.run_kind[j] {
+                    let len = (t - self.run_start[j]) as f64;
+                    let w = LINKS_PER_PHASE[p as usize];
+                    match self.run_kind[j] {
+                        Light::G => {
+                            self.green_sum += w * len;
+                            self.green_n += w;
+                        }
+                        Light::R => {
+                            self.red_sum += w * len;
+                            self.red_n += w;
+                            if len > self.red_max {
+                                self.red_max = len;
+                            }
+                        }
+                        Light::Y => {}
+                    }
+                    self.run_kind[j] = k;
+                    self.run_start[j] = t;
+                }
+            }
+        }
+    }
+
+    /// Insert `v` into lane `s` keeping the front-to-back order.
+    fn push_sorted(&mut self, s: u32, v: u32) {
+        let q = &mut self.lanes[s as usize];
+        q.push_back(v);
+        let mut i = q.len() - 1;
+        while i > 0 && self.pos[q[i - 1] as usize] < self.pos[v as usize] {
+            q.swap(i - 1, i);
+            i -= 1;
+        }
+    }
+
+    /// Step 5: vehicle dynamics for second t.
+    fn dynamics(&mut self, t: i64, rec: bool) {
+        let net = self.net;
+        self.lc_cand.clear();
+        let mut halting = 0usize;
+        // Phase A: new speeds from the previous state (synchronous update).
+        for s in 0..self.lanes.len() {
+            if self.lanes[s].is_empty() {
+                continue;
+            }
+            let sg = &net.segs[s];
+            let n = self.lanes[s].len();
+            self.vehicle_updates += n as u64;
+            for i in 0..n {
+                let v = self.lanes[s][i] as usize;
+                let x = self.pos[v];
+                let sp = self.spd[v];
+                let sfv = self.sf[v];
+                let d = sg.len - x;
+                let mut vsafe = f64::INFINITY;
+                let mut turn = 1u8;
+                let mut right_lane = true;
+                match sg.kind {
+                    SegKind::Approach => {
+                        if sp < HALT_SPEED {
+                            halting += 1;
+                        }
+                        turn = self.next_turn(v as u32);
+                        if sg.lane != lane_for_turn(turn) {
+                            right_lane = false;
+                            vsafe = stop_speed(d);
+                            self.lc_cand.push(v as u32);
+                        }
+                    }
+                    SegKind::Entry => {
+                        turn = self.next_turn(v as u32);
+                        if sg.lane != lane_for_turn(turn) {
+                            self.lc_cand.push(v as u32);
+                        }
+                    }
+                    _ => {}
+                }
+                if i > 0 {
+                    let l = self.lanes[s][i - 1] as usize;
+                    let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
+                    vsafe = vsafe.min(follow_speed(gap, self.spd[l]));
+                } else {
+                    match sg.kind {
+                        SegKind::Approach => {
+                            if right_lane {
+                                let int = sg.conn[turn as usize];
+                                let light = self.light(sg.sig, net.segs[int as usize].phase);
+                                let mut open = match light {
+                                    Light::G => true,
+                                    Light::Y => d < brake_gap(sp),
+                                    Light::R => false,
+                                };
+                                let tgt = net.segs[int as usize].next;
+                                if open {
+                                    let free = match self.lanes[tgt as usize].back() {
+                                        Some(&l) => self.pos[l as usize] - VEH_LEN,
+                                        None => net.segs[tgt as usize].len,
+                                    } - self.lanes[int as usize].len() as f64 * (VEH_LEN + MIN_GAP);
+                                    if free < VEH_LEN + MIN_GAP {
+                                        open = false;
+                                    }
+                                }
+                                if !open {
+                                    vsafe = vsafe.min(stop_speed(d));
+                                } else {
+                                    let isg = &net.segs[int as usize];
+                                    vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
+                                    if let Some(&l) = self.lanes[int as usize].back() {
+                                        let gap = d + self.pos[l as usize] - VEH_LEN - MIN_GAP;
+                                        vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
+                                    } else if let Some(&l) = self.lanes[tgt as usize].back() {
+                                        let gap = d + isg.len + self.pos[l as usize] - VEH_LEN - MIN_GAP;
+                                        vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
+                                    }
+                                }
+                            }
+                        }
+                        SegKind::Exit => {}
+                        _ => {
+                            let nx = sg.next;
+                            let nsg = &net.segs[nx as usize];
+                            if nsg.vlim < sg.vlim {
+                                vsafe = vsafe.min(free_speed(d, nsg.vlim * sfv));
+                            }
+                            if let Some(&l) = self.lanes[nx as usize].back() {
+                                let gap = d + self.pos[l as usize] - VEH_LEN - MIN_GAP;
+                                vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
+                            }
+                        }
+                    }
+                }
+                let vdes = sg.vlim * sfv;
+                let vmax = vdes.min(sp + ACCEL).min(vsafe);
+                let vmin = (sp - DECEL).max(0.0).min(vmax);
+                let u = self.dyn_rng.uniform();
+                let vd = if vmax < ACCEL { vmax - SIGMA * vmax * u } else { vmax - SIGMA * ACCEL * u };
+                self.vnew[v] = vmin.max(vd.max(0.0));
+            }
+        }
+        if rec {
+            self.queue_halt_sum += halting as f64;
+        }
+        // Phase B: positions.
+        for s in 0..self.lanes.len() {
+            for &v in self.lanes[s].iter() {
+                let v = v as usize;
+                self.spd[v] = self.vnew[v];
+                self.pos[v] += self.vnew[v];
+            }
+        }
+        // Phase C: transfers across segment ends.
+        for s in 0..self.lanes.len() {
+            loop {
+                let Some(&v) = self.lanes[s].front() else { break };
+                let len = net.segs[s].len;
+                if self.pos[v as usize] <= len {
+                    break;
+                }
+                self.lanes[s].pop_front();
+                self.advance(v, s as u32, t);
+            }
+        }
+        // Phase D: strategic lane changes (vehicles that just entered an edge may change in the
+        // same step, as in SUMO).
+        let cands = std::mem::take(&mut self.lc_cand);
+        for &v in cands.iter() {
+            self.try_lane_change(v, t);
+        }
+        self.lc_cand = cands;
+        if self.in_window(t + 1) {
+            let ent = std::mem::take(&mut self.entered);
+            for &v in ent.iter() {
+                let s = self.seg[v as usize];
+                if s != NONE && self.leave_t[v as usize] < 0 {
+                    self.count_passage(v, s);
+                }
+            }
+            self.entered = ent;
+        }
+        self.entered.clear();
+        // Phase E: insertions.
+        for e in 0..self.waiting.len() {
+            let Some(&v) = self.waiting[e].front() else { continue };
+            let lane = net.entrances[e].entry_lane;
+            let ok = match self.lanes[lane as usize].back() {
+                Some(&l) => self.pos[l as usize] - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
+                None => true,
+            };
+            if ok {
+                self.waiting[e].pop_front();
+                self.n_waiting -= 1;
+                self.n_in_net += 1;
+                let vi = v as usize;
+                self.pos[vi] = VEH_LEN;
+                self.spd[vi] = 0.0;
+                self.seg[vi] = lane;
+                self.ins_t[vi] = t as i32;
+                if self.in_window(t + 1) {
+                    self.start_t[vi] = (t + 1) as i32;
+                }
+                self.lanes[lane as usize].push_back(v);
+            }
+        }
+    }
+
+    /// Move vehicle `v` (already popped from `from`) past the end of `from`.
+    fn advance(&mut self, v: u32, from: u32, t: i64) {
+        let net = self.net;
+        let vi = v as usize;
+        let mut cur = from;
+        loop {
+            let sg = &net.segs[cur as usize];
+            self.pos[vi] -= sg.len;
+            let next = match sg.kind {
+                SegKind::Entry => {
+                    self.leave_entry_t[vi] = t as i32;
+                    sg.next
+                }
+                SegKind::Approach => {
+                    let turn = self.next_turn(v);
+                    let int = sg.conn[turn as usize];
+                    if int == NONE {
+                        // wrong lane at the stop line (should not happen): hold at the line
+                        self.pos[vi] = sg.len - 0.01;
+                        self.spd[vi] = 0.0;
+                        self.lanes[cur as usize].push_front(v);
+                        return;
+                    }
+                    self.on_approach -= 1;
+                    self.cursor[vi] += 1;
+                    if self.in_window(t + 1) {
+                        self.proj_passages += 1;
+                    }
+                    int
+                }
+                SegKind::Internal | SegKind::OutConnector => sg.next,
+                SegKind::Exit => {
+                    self.leave_t[vi] = t as i32;
+                    self.n_in_net -= 1;
+                    if self.in_window(t) {
+                        self.outflow += 1;
+                    }
+                    return;
+                }
+            };
+            let nsg = &net.segs[next as usize];
+            self.seg[vi] = next;
+            match nsg.kind {
+                SegKind::Approach => self.on_approach += 1,
+                SegKind::Exit => {
+                    if self.in_window(t + 1) {
+                        self.seen_exit[vi] = true;
+                    }
+                }
+                _ => {}
+            }
+            if nsg.exit_key != NONE {
+                self.entered.push(v);
+            }
+            if matches!(nsg.kind, SegKind::Approach) && nsg.lane != lane_for_turn(self.next_turn(v)) {
+                self.lc_cand.push(v);
+            }
+            if self.pos[vi] > nsg.len && self.lanes[next as usize].is_empty() {
+                cur = next;
+                continue;
+            }
+            self.push_sorted(next, v);
+            return;
+        }
+    }
+
+    fn try_lane_change(&mut self, v: u32, t: i64) {
+        let net = self.net;
+        let vi = v as usize;
+        let s = self.seg[vi];
+        let sg = &net.segs[s as usize];
+        if !matches!(sg.kind, SegKind::Entry | SegKind::Approach) || sg.sibling == NONE {
+            return;
+        }
+        let need = lane_for_turn(self.next_turn(v));
+        if sg.lane == need {
+            return;
+        }
+        let tgt = sg.sibling;
+        let x = self.pos[vi];
+        let sp = self.spd[vi];
+        let q = &self.lanes[tgt as usize];
+        let mut i = 0;
+        while i < q.len() && self.pos[q[i] as usize] >= x {
+            i += 1;
+        }
+        if i > 0 {
+            let l = q[i - 1] as usize;
+            let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
+            if gap < 0.0 || follow_speed(gap, self.spd[l]) < sp - DECEL {
+                return;
+            }
+        }
+        if i < q.len() {
+            let f = q[i] as usize;
+            let gap = x - VEH_LEN - MIN_GAP - self.pos[f];
+            if gap < 0.0 || follow_speed(gap, sp) < self.spd[f] - DECEL {
+                return;
+            }
+        }
+        // perform the change
+        let cq = &mut self.lanes[s as usize];
+        if let Some(j) = cq.iter().position(|&w| w == v) {
+            cq.remove(j);
+        } else {
+            return;
+        }
+        self.lanes[tgt as usize].insert(i, v);
+        self.seg[vi] = tgt;
+        if self.in_window(t + 1) {
+            self.count_passage(v, tgt);
+        }
+    }
+}
+
+/// Run one simulation on a prebuilt network (which must match `cfg.rows` x `cfg.cols`).
+pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
+    let spawns = draw_demand(cfg, net);
+    let labels = entitlement_labels(cfg, &spawns);
+    let nv = spawns.len();
+    let n_sig = net.n_signals();
+    let timing = cfg.timing();
+    let warmup = cfg.warmup_s.round() as i64;
+    let horizon = (cfg.warmup_s + cfg.duration_s).round() as i64;
+    let init_ctl = Ctl {
+        p: 0,
+        s: 0,
+        mode: M_READY,
+        k: 0,
+        g: 0,
+        in_yellow: false,
+        yellow_end: 0,
+        next_p: 0,
+        green_since: 0,
+        red_since: [0; 4],
+    };
+    let mut sim = Sim {
+        cfg,
+        net,
+        lanes: vec![VecDeque::new(); net.segs.len()],
+        pos: vec![0.0; nv],
+        spd: vec![0.0; nv],
+        vnew: vec![0.0; nv],
+        sf: spawns.iter().map(|s| s.speed_factor).collect(),
+        seg: vec![NONE; nv],
+        route: spawns.iter().map(|s| s.route).collect(),
+        cursor: vec![0; nv],
+        ent: labels,
+        ins_t: vec![-1; nv],
+        leave_entry_t: vec![-1; nv],
+        leave_t: vec![-1; nv],
+        start_t: vec![-1; nv],
+        seen_exit: vec![false; nv],
+        pass_sig: vec![NONE; nv],
+        pass_mask: vec![0; nv],
+        waiting: vec![VecDeque::new(); net.entrances.len()],
+        n_waiting: 0,
+        n_in_net: 0,
+        on_approach: 0,
+        ctl: vec![init_ctl; n_sig],
+        ctl_rng: Rng::new(cfg.seed, STREAM_CONTROL),
+        dyn_rng: Rng::new(cfg.seed, STREAM_DYNAMICS),
+        t_min: timing.t_min_s.round().max(1.0) as i64,
+        t_auc: timing.t_auc_s.round().max(1.0) as i64,
+        t_f1: timing.t_f1_s.round().max(1.0) as i64,
+        t_f2: timing.t_f2_s.round().max(1.0) as i64,
+        warmup,
+        horizon,
+        ref_passages: 0,
+        proj_passages: 0,
+        outflow: 0,
+        queue_ref_sum: 0.0,
+        queue_halt_sum: 0.0,
+        veh_sec: 0.0,
+        net_veh_sum: 0.0,
+        state_changes: 0,
+        prev_s: vec![0; n_sig],
+        run_kind: vec![Light::R; n_sig * 4],
+        run_start: vec![0; n_sig * 4],
+        green_sum: 0.0,
+        green_n: 0.0,
+        red_sum: 0.0,
+        red_n: 0.0,
+        red_max: 0.0,
+        vehicle_updates: 0,
+        lc_cand: Vec::with_capacity(1024),
+        entered: Vec::with_capacity(1024),
+    };
+    let mut next_spawn = 0usize;
+    for t in 0..=horizon {
+        // (1) hand over the vehicles drawn for t
+        while next_spawn < nv && spawns[next_spawn].t as i64 == t {
+            let e = spawns[next_spawn].entrance as usize;
+            sim.waiting[e].push_back(next_spawn as u32);
+            sim.n_waiting += 1;
+            next_spawn += 1;
+        }
+        // (3) controllers
+        sim.control(t);
+        // (4) record
+        let rec = sim.in_window(t);
+        if rec {
+            sim.record(t);
+        }
+        // (5) dynamics
+        sim.dynamics(t, rec);
+    }
+    finish(cfg, net, &spawns, sim)
+}
+
+fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResult {
+    let defs = cfg.effective_metric_defs();
+    let warmup = sim.warmup;
+    let horizon = sim.horizon;
+    let t_rec_h = (horizon - warmup) as f64 / 3600.0;
+    let t_rec_h = if t_rec_h > 0.0 { t_rec_h } else { 1.0 / 3600.0 };
+    let nv = spawns.len();
+    let mut d_all = Vec::new();
+    let mut d_ent = Vec::new();
+    let mut d_non = Vec::new();
+    let mut ttt_ref = 0.0;
+    let mut trips = Vec::new();
+    let mut spawned_in_window = 0usize;
+    for v in 0..nv {
+        let sp = &spawns[v];
+        if (sp.t as i64) >= warmup {
+            spawned_in_window += 1;
+        }
+        let ro = &net.routes[sp.route as usize];
+        let inserted = sim.ins_t[v] >= 0;
+        let mut delay_pk: Option<f64> = None;
+        let (dist, metric_delay) = match defs {
+            MetricDefs::Reference => {
+                let dist = ro.ref_distance_m.unwrap_or(ro.distance_m);
+                let min_t = ro.ref_min_time_s.unwrap_or(ro.free_flow_s + 1.0);
+                // start: first recorded second on the entry edge
+                let mut started = sim.start_t[v] >= 0;
+                if started {
+                    let le = sim.leave_entry_t[v];
+                    if le >= 0 && (le as i64) < sim.start_t[v] as i64 {
+                        started = false;
+                    }
+                }
+                let tt = if started {
+                    let last = if sim.leave_t[v] >= 0 { (sim.leave_t[v] as i64).min(horizon) } else { horizon };
+                    (last - sim.start_t[v] as i64) as f64
+                } else {
+                    -1.0
+                };
+                ttt_ref += tt;
+                let completed = started && sim.seen_exit[v] && tt >= min_t;
+                (dist, if completed { Some(tt - min_t) } else { None })
+            }
+            _ => {
+                let dist = ro.distance_m;
+                let completed = inserted && (sim.ins_t[v] as i64 + 1) >= warmup && sim.leave_t[v] >= 0;
+                let d = if completed { Some((sim.leave_t[v] - sim.ins_t[v]) as f64 - ro.free_flow_s) } else { None };
+                (dist, d)
+            }
+        };
+        if let Some(dl) = metric_delay {
+            let pk = dl / (dist / 1000.0);
+            delay_pk = Some(pk);
+            d_all.push(pk);
+            if sim.ent[v] {
+                d_ent.push(pk);
+            } else {
+                d_non.push(pk);
+            }
+        }
+        if cfg.record_trips {
+            trips.push(TripRecord {
+                vehicle: v as u32,
+                entrance: sp.entrance,
+                route: sp.route,
+                entitled: sim.ent[v],
+                depart_s: sp.t as f64,
+                arrive_s: if sim.leave_t[v] >= 0 { Some(sim.leave_t[v] as f64 + 1.0) } else { None },
+                distance_m: dist,
+                delay_s_per_km: delay_pk,
+                signals_passed: sim.cursor[v],
+                insert_s: if inserted { Some(sim.ins_t[v] as f64 + 1.0) } else { None },
+            });
+        }
+    }
+    let n_done = d_all.len();
+    let (n_e, n_n) = (d_ent.len(), d_non.len());
+    let delays = GroupDelays { all: mean_median(&mut d_all), entitled: mean_median(&mut d_ent), non_entitled: mean_median(&mut d_non) };
+    let samples = (horizon - warmup + 1) as f64;
+    let n_ent = net.entrances.len() as f64;
+    let expected = match &cfg.flow_profile {
+        None => n_ent * cfg.flow_veh_h * t_rec_h,
+        Some(p) => {
+            let mut s = 0.0;
+            for t in warmup..horizon {
+                s += p[((t / 3600) as usize).min(p.len() - 1)] / 3600.0;
+            }
+            s * n_ent
+        }
+    };
+    let m = Metrics {
+        delay_s_per_km: delays,
+        passages_per_h: match defs {
+            MetricDefs::Reference => sim.ref_passages as f64 / t_rec_h,
+            _ => sim.proj_passages as f64 / t_rec_h,
+        },
+        outflow_veh_per_h: sim.outflow as f64 / t_rec_h,
+        completion_rate: match defs {
+            MetricDefs::Reference => {
+                if expected > 0.0 {
+                    n_done as f64 / expected
+                } else {
+                    0.0
+                }
+            }
+            _ => {
+                if spawned_in_window > 0 {
+                    n_done as f64 / spawned_in_window as f64
+                } else {
+                    0.0
+                }
+            }
+        },
+        mean_queue_veh: match defs {
+            MetricDefs::Reference => sim.queue_ref_sum / samples,
+            _ => sim.queue_halt_sum / samples,
+        },
+        total_travel_time_s: match defs {
+            MetricDefs::Reference => ttt_ref,
+            _ => sim.veh_sec,
+        },
+        phase_switches_per_intersection_h: sim.state_changes as f64 / net.n_signals() as f64 / t_rec_h,
+        mean_green_s: if sim.green_n > 0.0 { sim.green_sum / sim.green_n } else { 0.0 },
+        mean_red_s: if sim.red_n > 0.0 { sim.red_sum / sim.red_n } else { 0.0 },
+        max_red_s: sim.red_max,
+        vehicles_spawned: nv as f64,
+        vehicles_completed: n_done as f64,
+        completed_entitled: n_e as f64,
+        completed_non_entitled: n_n as f64,
+        vehicles_spawned_in_window: spawned_in_window as f64,
+        vehicles_in_network_at_end: sim.n_in_net as f64,
+        vehicles_waiting_insertion_at_end: sim.n_waiting as f64,
+        vehicle_updates: sim.vehicle_updates as f64,
+        mean_vehicles_in_network: sim.net_veh_sum / samples,
+    };
+    RunResult { seed: cfg.seed, metrics: m, trips }
+}

@@ -1,0 +1,451 @@
+//! `grid_sim` CLI: `run`, `sweep`, `bench`. Bad parameters: one line on stderr, exit code 2.
+
+use clap::{Args, Parser, Subcommand};
+use grid_sim::sweep::{run_sweep, write_csv, SweepSpec};
+use grid_sim::{ControllerKind, MetricDefs, Rules, SimConfig};
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser, Debug)]
+#[command(name = "grid_sim", version, about = "Microscopic simulator of signalized Manhattan grids (fixed-cycle, Max-Pressure, Priority Pass)")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run one configuration over one or more seeds and print the metrics.
+    Run(RunArgs),
+    /// Run a (flow, gamma, tau) grid and write the delay table CSV.
+    Sweep(SweepArgs),
+    /// Print performance figures.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct Common {
+    /// Grid size ROWSxCOLS of signals.
+    #[arg(long, default_value = "3x3")]
+    grid: String,
+    /// Warm-up [s] before the recording window.
+    #[arg(long, default_value_t = 600.0)]
+    warmup: f64,
+    /// Recording window [s].
+    #[arg(long, default_value_t = 3600.0)]
+    duration: f64,
+    /// paper | reference
+    #[arg(long, default_value = "paper")]
+    rules: String,
+    /// Metric definitions: auto (follow --rules) | reference | project
+    #[arg(long, default_value = "auto")]
+    metrics: String,
+    /// Auction minimum green [s] (default: reference optimum for the flow).
+    #[arg(long = "t-min")]
+    t_min: Option<f64>,
+    /// Auction period [s] (default: reference optimum for the flow).
+    #[arg(long = "t-auc")]
+    t_auc: Option<f64>,
+    /// Fixed-cycle through/right green [s].
+    #[arg(long = "t-f1")]
+    t_f1: Option<f64>,
+    /// Fixed-cycle protected-left green [s].
+    #[arg(long = "t-f2")]
+    t_f2: Option<f64>,
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    #[command(flatten)]
+    common: Common,
+    /// fixed | max-pressure | priority-pass
+    #[arg(long, default_value = "priority-pass")]
+    controller: String,
+    /// Demand [veh/h per entrance].
+    #[arg(long, default_value_t = 250.0)]
+    flow: f64,
+    #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
+    gamma: f64,
+    #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
+    tau: f64,
+    /// Number of seeds (runs seeds 1..=N).
+    #[arg(long, conflicts_with = "seed")]
+    seeds: Option<u64>,
+    /// A single seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// json | table
+    #[arg(long, default_value = "json")]
+    format: String,
+}
+
+#[derive(Args, Debug)]
+struct SweepArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Flows: START:END:STEP (inclusive) or a comma list.
+    #[arg(long, default_value = "50:400:50")]
+    flows: String,
+    /// Gammas: START:END:STEP or a comma list.
+    #[arg(long, default_value = "0.1,0.2,0.3")]
+    gammas: String,
+    /// Taus: START:END:STEP or a comma list.
+    #[arg(long, default_value = "0.5,0.8")]
+    taus: String,
+    /// Number of seeds per cell (seeds 1..=N).
+    #[arg(long, default_value_t = 10)]
+    seeds: u64,
+    /// Output CSV path ("-" = stdout).
+    #[arg(long, default_value = "delays.csv")]
+    out: String,
+    /// Worker threads (0 = rayon default). Results do not depend on it.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// Repetitions of the 3x3 run.
+    #[arg(long, default_value_t = 10)]
+    reps: usize,
+    /// Skip the 54x53 run.
+    #[arg(long)]
+    skip_large: bool,
+    /// Large grid ROWSxCOLS.
+    #[arg(long, default_value = "54x53")]
+    large_grid: String,
+    /// Flow per entrance of the large run [veh/h].
+    #[arg(long, default_value_t = 600.0)]
+    large_flow: f64,
+    /// Simulated seconds of the large run (after a 600 s warm-up is NOT added: warm-up 0).
+    #[arg(long, default_value_t = 3600.0)]
+    large_duration: f64,
+}
+
+fn fail(msg: impl std::fmt::Display) -> ExitCode {
+    eprintln!("error: {}", msg);
+    ExitCode::from(2)
+}
+
+fn parse_grid(s: &str) -> Result<(usize, usize), String> {
+    let (a, b) = s.split_once(['x', 'X']).ok_or_else(|| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    let r = a.trim().parse::<usize>().map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    let c = b.trim().parse::<usize>().map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    Ok((r, c))
+}
+
+fn parse_list(name: &str, s: &str) -> Result<Vec<f64>, String> {
+    let bad = || format!("invalid --{} '{}': expected START:END:STEP or a comma list", name, s);
+    if s.contains(':') {
+        let p: Vec<&str> = s.split(':').collect();
+        if p.len() != 3 {
+            return Err(bad());
+        }
+        let a: f64 = p[0].trim().parse().map_err(|_| bad())?;
+        let b: f64 = p[1].trim().parse().map_err(|_| bad())?;
+        let st: f64 = p[2].trim().parse().map_err(|_| bad())?;
+        if !(st > 0.0) || b < a {
+            return Err(bad());
+        }
+        let n = ((b - a) / st + 1e-9).floor() as usize;
+        Ok((0..=n).map(|i| ((a + i as f64 * st) * 1e9).round() / 1e9).collect())
+    } else {
+        s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| bad())).collect()
+    }
+}
+
+fn base_config(c: &Common) -> Result<SimConfig, String> {
+    let (rows, cols) = parse_grid(&c.grid)?;
+    let rules = match c.rules.as_str() {
+        "paper" => Rules::Paper,
+        "reference" => Rules::Reference,
+        o => return Err(format!("invalid --rules '{}': expected paper or reference", o)),
+    };
+    let metric_defs = match c.metrics.as_str() {
+        "auto" => MetricDefs::Auto,
+        "reference" => MetricDefs::Reference,
+        "project" => MetricDefs::Project,
+        o => return Err(format!("invalid --metrics '{}': expected auto, reference or project", o)),
+    };
+    Ok(SimConfig {
+        rows,
+        cols,
+        warmup_s: c.warmup,
+        duration_s: c.duration,
+        rules,
+        metric_defs,
+        t_min_s: c.t_min,
+        t_auc_s: c.t_auc,
+        t_f1_s: c.t_f1,
+        t_f2_s: c.t_f2,
+        ..SimConfig::default()
+    })
+}
+
+fn cmd_run(a: RunArgs) -> ExitCode {
+    let mut cfg = match base_config(&a.common) {
+        Ok(c) => c,
+        Err(e) => return fail(e),
+    };
+    cfg.controller = match ControllerKind::parse(&a.controller) {
+        Some(k) => k,
+        None => return fail(format!("invalid --controller '{}': expected fixed, max-pressure or priority-pass", a.controller)),
+    };
+    cfg.flow_veh_h = a.flow;
+    cfg.gamma = a.gamma;
+    cfg.tau = a.tau;
+    if a.format != "json" && a.format != "table" {
+        return fail(format!("invalid --format '{}': expected json or table", a.format));
+    }
+    let seeds: Vec<u64> = match (a.seeds, a.seed) {
+        (Some(0), _) => return fail("invalid --seeds 0: at least one seed is needed"),
+        (Some(n), _) => (1..=n).collect(),
+        (None, Some(s)) => vec![s],
+        (None, None) => vec![1],
+    };
+    cfg.seed = seeds[0];
+    if let Err(e) = cfg.validate() {
+        return fail(cli_param_error(&e));
+    }
+    let t0 = Instant::now();
+    let sum = match grid_sim::simulate_seeds(&cfg, &seeds) {
+        Ok(s) => s,
+        Err(e) => return fail(cli_param_error(&e)),
+    };
+    let wall = t0.elapsed().as_secs_f64();
+    if a.format == "json" {
+        let timing = cfg.timing();
+        let config = serde_json::json!({
+            "grid": format!("{}x{}", cfg.rows, cfg.cols),
+            "controller": cfg.controller.name(),
+            "flow_veh_h": cfg.flow_veh_h,
+            "gamma": cfg.gamma,
+            "tau": cfg.tau,
+            "t_min_s": timing.t_min_s,
+            "t_auc_s": timing.t_auc_s,
+            "t_f1_s": timing.t_f1_s,
+            "t_f2_s": timing.t_f2_s,
+            "warmup_s": cfg.warmup_s,
+            "duration_s": cfg.duration_s,
+            "rules": match cfg.rules { Rules::Paper => "paper", Rules::Reference => "reference" },
+            "metric_defs": match cfg.effective_metric_defs() { MetricDefs::Reference => "reference", _ => "project" },
+            "seed_statistic": "mean over seeds of per-run values (median = mean of per-run medians)",
+        });
+        let out = serde_json::json!({
+            "config": config,
+            "seeds": sum.seeds,
+            "metrics": sum.metrics,
+            "per_seed": sum.per_seed,
+            "wall_s": wall,
+        });
+        println!("{}", serde_json::to_string_pretty(&out).unwrap());
+    } else {
+        let m = &sum.metrics;
+        let f = |x: Option<f64>| x.map(|v| format!("{:9.2}", v)).unwrap_or_else(|| "        -".into());
+        let t = cfg.timing();
+        println!(
+            "grid {}x{}  controller {}  flow {}  gamma {}  tau {}  t_min/t_auc {}/{}  t_f1/t_f2 {}/{}  rules {:?}  seeds {}",
+            cfg.rows, cfg.cols, cfg.controller.name(), cfg.flow_veh_h, cfg.gamma, cfg.tau, t.t_min_s, t.t_auc_s, t.t_f1_s, t.t_f2_s, cfg.rules, seeds.len()
+        );
+        println!("delay [s/km]         mean    median");
+        println!("  all           {} {}", f(m.delay_s_per_km.all.mean), f(m.delay_s_per_km.all.median));
+        println!("  entitled      {} {}", f(m.delay_s_per_km.entitled.mean), f(m.delay_s_per_km.entitled.median));
+        println!("  non-entitled  {} {}", f(m.delay_s_per_km.non_entitled.mean), f(m.delay_s_per_km.non_entitled.median));
+        println!("passages/h {:.1}  outflow/h {:.1}  completion {:.4}  mean queue {:.2}  TTT {:.0} s", m.passages_per_h, m.outflow_veh_per_h, m.completion_rate, m.mean_queue_veh, m.total_travel_time_s);
+        println!("switches/int-h {:.1}  mean green {:.2} s  mean red {:.2} s  max red {:.1} s", m.phase_switches_per_intersection_h, m.mean_green_s, m.mean_red_s, m.max_red_s);
+        println!("spawned {:.1}  completed {:.1}  wall {:.3} s", m.vehicles_spawned, m.vehicles_completed, wall);
+    }
+    ExitCode::SUCCESS
+}
+
+/// Map a library parameter name to its CLI flag.
+fn cli_param_error(e: &grid_sim::ConfigError) -> String {
+    let flag = match e.param {
+        "t_min" => "--t-min",
+        "t_auc" => "--t-auc",
+        "t_f1" => "--t-f1",
+        "t_f2" => "--t-f2",
+        "grid" => "--grid",
+        "flow" => "--flow",
+        "gamma" => "--gamma",
+        "tau" => "--tau",
+        "warmup" => "--warmup",
+        "duration" => "--duration",
+        other => other,
+    };
+    format!("invalid {}: {}", flag, e.message)
+}
+
+fn cmd_sweep(a: SweepArgs) -> ExitCode {
+    let base = match base_config(&a.common) {
+        Ok(c) => c,
+        Err(e) => return fail(e),
+    };
+    let flows = match parse_list("flows", &a.flows) {
+        Ok(v) => v,
+        Err(e) => return fail(e),
+    };
+    let gammas = match parse_list("gammas", &a.gammas) {
+        Ok(v) => v,
+        Err(e) => return fail(e),
+    };
+    let taus = match parse_list("taus", &a.taus) {
+        Ok(v) => v,
+        Err(e) => return fail(e),
+    };
+    if a.seeds == 0 {
+        return fail("invalid --seeds 0: at least one seed is needed");
+    }
+    // validate every cell up front
+    for &f in &flows {
+        for &g in &gammas {
+            for &t in &taus {
+                let c = SimConfig { flow_veh_h: f, gamma: g, tau: t, ..base.clone() };
+                if let Err(e) = c.validate() {
+                    return fail(cli_param_error(&e));
+                }
+            }
+        }
+    }
+    let spec = SweepSpec { flows, gammas, taus, seeds: (1..=a.seeds).collect(), base };
+    let t0 = Instant::now();
+    let rows = if a.threads > 0 {
+        match rayon::ThreadPoolBuilder::new().num_threads(a.threads).build() {
+            Ok(pool) => pool.install(|| run_sweep(&spec)),
+            Err(e) => return fail(format!("cannot start {} threads: {}", a.threads, e)),
+        }
+    } else {
+        run_sweep(&spec)
+    };
+    let res = if a.out == "-" {
+        write_csv(&rows, std::io::stdout().lock())
+    } else {
+        match std::fs::File::create(&a.out) {
+            Ok(f) => write_csv(&rows, std::io::BufWriter::new(f)),
+            Err(e) => return fail(format!("cannot create --out '{}': {}", a.out, e)),
+        }
+    };
+    if let Err(e) = res {
+        return fail(format!("writing --out '{}': {}", a.out, e));
+    }
+    eprintln!("{} rows, {} runs, {:.2} s", rows.len(), rows.len() * spec.seeds.len(), t0.elapsed().as_secs_f64());
+    ExitCode::SUCCESS
+}
+
+/// CPU time of the calling thread [s] (Linux), falling back to None.
+fn thread_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    for l in s.lines() {
+        if let Some(r) = l.strip_prefix("VmHWM:") {
+            let kb: f64 = r.trim().trim_end_matches("kB").trim().parse().ok()?;
+            return Some(kb / 1024.0);
+        }
+    }
+    None
+}
+
+fn cmd_bench(a: BenchArgs) -> ExitCode {
+    let cfg = SimConfig { flow_veh_h: 250.0, ..SimConfig::default() };
+    let net = grid_sim::build_network(&cfg);
+    println!("grid_sim bench (single thread; CPU time from /proc/thread-self/schedstat)");
+    for (label, controller) in [("priority-pass", ControllerKind::PriorityPass), ("max-pressure", ControllerKind::MaxPressure), ("fixed", ControllerKind::FixedCycle)] {
+        let mut walls = Vec::new();
+        let mut cpus = Vec::new();
+        let mut updates = 0.0;
+        for rep in 0..a.reps.max(1) {
+            let c = SimConfig { controller, seed: 1 + rep as u64, ..cfg.clone() };
+            let c0 = thread_cpu_s();
+            let t0 = Instant::now();
+            let r = grid_sim::simulate_on(&c, &net).expect("valid config");
+            walls.push(t0.elapsed().as_secs_f64());
+            if let (Some(a0), Some(a1)) = (c0, thread_cpu_s()) {
+                cpus.push(a1 - a0);
+            }
+            updates += r.metrics.vehicle_updates;
+        }
+        walls.sort_by(|x, y| x.partial_cmp(y).unwrap());
+        let cpu_total: f64 = if cpus.is_empty() { walls.iter().sum() } else { cpus.iter().sum() };
+        println!(
+            "3x3 70-min run, 250 veh/h/entrance, {:<13}: median {:.1} ms, min {:.1} ms wall over {} runs; {:.0} vehicle-updates/run; {:.2} M vehicle-updates per CPU-second",
+            label,
+            walls[walls.len() / 2] * 1e3,
+            walls[0] * 1e3,
+            walls.len(),
+            updates / walls.len() as f64,
+            updates / cpu_total / 1e6
+        );
+    }
+    if !a.skip_large {
+        let (rows, cols) = match parse_grid(&a.large_grid) {
+            Ok(x) => x,
+            Err(e) => return fail(e),
+        };
+        let c = SimConfig { rows, cols, controller: ControllerKind::PriorityPass, flow_veh_h: a.large_flow, warmup_s: 0.0, duration_s: a.large_duration, ..SimConfig::default() };
+        if let Err(e) = c.validate() {
+            return fail(cli_param_error(&e));
+        }
+        let t0 = Instant::now();
+        let c0 = thread_cpu_s();
+        let net = grid_sim::build_network(&c);
+        let tb = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let r = grid_sim::simulate_on(&c, &net).expect("valid config");
+        let wall = t1.elapsed().as_secs_f64();
+        let cpu = match (c0, thread_cpu_s()) {
+            (Some(a0), Some(a1)) => a1 - a0,
+            _ => tb + wall,
+        };
+        let m = &r.metrics;
+        println!(
+            "{}x{} ({} signals, {} routes), {} s at {} veh/h/entrance (priority-pass): network build {:.2} s, run {:.2} s wall, {:.2} s CPU total; {:.0} vehicles spawned, mean {:.0} / end {:.0} vehicles in network, {:.0} waiting for insertion at end; {:.2} M vehicle-updates per CPU-second; peak RSS {:.0} MiB",
+            rows,
+            cols,
+            net.n_signals(),
+            net.routes.len(),
+            a.large_duration,
+            a.large_flow,
+            tb,
+            wall,
+            cpu,
+            m.vehicles_spawned,
+            m.mean_vehicles_in_network,
+            m.vehicles_in_network_at_end,
+            m.vehicles_waiting_insertion_at_end,
+            m.vehicle_updates / cpu / 1e6,
+            peak_rss_mib().unwrap_or(f64::NAN)
+        );
+    }
+    ExitCode::SUCCESS
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            match e.kind() {
+                ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+                    let _ = e.print();
+                    return ExitCode::SUCCESS;
+                }
+                _ => {
+                    let s = e.to_string();
+                    let line = s.lines().find(|l| !l.trim().is_empty()).unwrap_or("invalid arguments");
+                    eprintln!("{}", line.trim());
+                    return ExitCode::from(2);
+                }
+            }
+        }
+    };
+    match cli.cmd {
+        Cmd::Run(a) => cmd_run(a),
+        Cmd::Sweep(a) => cmd_sweep(a),
+        Cmd::Bench(a) => cmd_bench(a),
+    }
+}
