@@ -1,1 +1,42 @@
-//! Priority Pass backend.
+//! Priority Pass backend: the web service drivers, city admins, finance and traffic controllers use.
+//!
+//! Module map (each concept lives in one place):
+//! - [`config`]: typed configuration from `PP_*` environment variables.
+//! - [`pg_cluster`]: the private PostgreSQL cluster started when `DATABASE_URL` is unset.
+//! - [`db`]: connection pool and migrations.
+//! - [`startup`]: builds the router and serves it (binds port 0 in tests).
+//! - [`error`]: the one error type, rendered as RFC 9457 problem bodies.
+//! - [`extract`]: JSON / query extractors whose rejections name the offending field.
+//! - [`domain`]: newtypes that parse once (`Plate`, `Cents`, `ZoneCode`, `SlotStart`).
+//! - [`clock`]: the service clock (real or simulated).
+//! - [`auth`]: users, password hashing, sessions, roles, CSRF, login rate limit.
+//! - [`ledger`]: the append-only double-entry ledger.
+//! - [`wallet`]: wallet balance, entries and top-ups through a [`wallet::PaymentProvider`].
+//! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
+//! - [`entitlements`]: controller devices, the entitlement feed and detections.
+//! - [`audit`]: the admin audit log.
+//! - [`openapi`]: the OpenAPI document.
+//! - [`cli`]: the `backend` command line.
+
+pub mod audit;
+pub mod auth;
+pub mod cli;
+pub mod clock;
+pub mod config;
+pub mod db;
+pub mod domain;
+pub mod entitlements;
+pub mod error;
+pub mod extract;
+pub mod ledger;
+pub mod openapi;
+pub mod passes;
+pub mod pg_cluster;
+pub mod quotes;
+pub mod startup;
+pub mod testing;
+pub mod vehicles;
+pub mod wallet;
+pub mod zones;
+
+pub use startup::{AppState, Application};

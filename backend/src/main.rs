@@ -1,1 +1,4 @@
-fn main() {}
+//! `backend` binary: a thin shell over the library (see `backend::cli`).
+fn main() -> std::process::ExitCode {
+    backend::cli::main()
+}

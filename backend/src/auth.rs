@@ -1,0 +1,442 @@
+//! Users, password hashing, sessions and bearer tokens, role extractors, CSRF and the login rate limit.
+//!
+//! * Passwords: argon2id with OWASP parameters (m = 19456 KiB, t = 2, p = 1), hashed on the
+//!   blocking pool, never on the async runtime.
+//! * Tokens: 32 random bytes, URL-safe base64, prefixed `pps_` (user sessions) or `ppd_`
+//!   (controller devices). Only SHA-256(secret || token) is stored. A new token is issued at every
+//!   login (no session fixation). The same token works as `Authorization: Bearer` and as the
+//!   `pp_session` cookie.
+//! * CSRF: state-changing requests authenticated by the cookie need `X-CSRF-Token` equal to the
+//!   session's CSRF token, or `Sec-Fetch-Site: same-origin`. Bearer requests need neither.
+
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use argon2::password_hash::{rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::{Algorithm, Argon2, Params, Version};
+use axum::extract::{ConnectInfo, FromRequestParts, State};
+use axum::http::{header, request::Parts, HeaderMap, HeaderValue, Method, StatusCode};
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use chrono::{DateTime, Duration, Utc};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use sqlx::Row;
+use uuid::Uuid;
+
+use crate::domain::Role;
+use crate::error::{is_unique_violation, AppError, AppResult};
+use crate::extract::ApiJson;
+use crate::startup::AppState;
+
+pub const SESSION_COOKIE: &str = "pp_session";
+
+fn argon2() -> Argon2<'static> {
+    Argon2::new(Algorithm::Argon2id, Version::V0x13, Params::new(19456, 2, 1, None).expect("valid params"))
+}
+
+/// Hash a password off the async runtime.
+pub async fn hash_password(password: String) -> anyhow::Result<String> {
+    tokio::task::spawn_blocking(move || {
+        let salt = SaltString::generate(&mut OsRng);
+        argon2().hash_password(password.as_bytes(), &salt).map(|h| h.to_string()).map_err(|e| anyhow::anyhow!("hashing failed: {e}"))
+    })
+    .await?
+}
+
+/// Verify a password off the async runtime.
+pub async fn verify_password(password: String, hash: String) -> anyhow::Result<bool> {
+    tokio::task::spawn_blocking(move || {
+        let parsed = PasswordHash::new(&hash).map_err(|e| anyhow::anyhow!("bad stored hash: {e}"))?;
+        Ok(argon2().verify_password(password.as_bytes(), &parsed).is_ok())
+    })
+    .await?
+}
+
+/// A fresh random token with a prefix.
+pub fn new_token(prefix: &str) -> String {
+    let bytes: [u8; 32] = rand::random();
+    format!("{prefix}{}", base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(bytes))
+}
+
+pub fn token_hash(secret: &str, token: &str) -> Vec<u8> {
+    let mut h = Sha256::new();
+    h.update(secret.as_bytes());
+    h.update([0u8]);
+    h.update(token.as_bytes());
+    h.finalize().to_vec()
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct UserView {
+    pub id: Uuid,
+    pub email: String,
+    pub name: String,
+    pub role: Role,
+    pub created_at: DateTime<Utc>,
+}
+
+/// The authenticated user of a request.
+#[derive(Debug, Clone)]
+pub struct CurrentUser {
+    pub id: Uuid,
+    pub email: String,
+    pub name: String,
+    pub role: Role,
+    pub created_at: DateTime<Utc>,
+    pub csrf_token: String,
+    pub via_cookie: bool,
+    token_hash: Vec<u8>,
+}
+
+impl CurrentUser {
+    pub fn view(&self) -> UserView {
+        UserView { id: self.id, email: self.email.clone(), name: self.name.clone(), role: self.role, created_at: self.created_at }
+    }
+}
+
+/// The token of a request: from `Authorization: Bearer` or the session cookie.
+pub fn request_token(headers: &HeaderMap) -> Option<(String, bool)> {
+    if let Some(v) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) {
+        if let Some(t) = v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")) {
+            return Some((t.trim().to_string(), false));
+        }
+    }
+    for v in headers.get_all(header::COOKIE) {
+        let Ok(s) = v.to_str() else { continue };
+        for part in s.split(';') {
+            if let Some((k, val)) = part.trim().split_once('=') {
+                if k == SESSION_COOKIE && !val.is_empty() {
+                    return Some((val.to_string(), true));
+                }
+            }
+        }
+    }
+    None
+}
+
+fn is_safe_method(m: &Method) -> bool {
+    matches!(*m, Method::GET | Method::HEAD | Method::OPTIONS)
+}
+
+/// CSRF rule for cookie-authenticated requests.
+pub fn csrf_ok(parts: &Parts, csrf_token: &str) -> bool {
+    if is_safe_method(&parts.method) {
+        return true;
+    }
+    if let Some(t) = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()) {
+        return t == csrf_token;
+    }
+    matches!(parts.headers.get("sec-fetch-site").and_then(|v| v.to_str().ok()), Some("same-origin"))
+}
+
+/// Resolve a user session token.
+pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<CurrentUser>> {
+    let hash = token_hash(&state.config.session_secret, token);
+    let row = sqlx::query(
+        "SELECT u.id, u.email, u.name, u.role, u.created_at, s.csrf_token FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_at > $2",
+    )
+    .bind(&hash)
+    .bind(state.clock.now())
+    .fetch_optional(&state.pool)
+    .await?;
+    Ok(row.map(|r| CurrentUser {
+        id: r.get("id"),
+        email: r.get("email"),
+        name: r.get("name"),
+        role: Role::parse(r.get::<&str, _>("role")).unwrap_or(Role::Driver),
+        created_at: r.get("created_at"),
+        csrf_token: r.get("csrf_token"),
+        via_cookie: false,
+        token_hash: hash,
+    }))
+}
+
+impl FromRequestParts<AppState> for CurrentUser {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+        let (token, via_cookie) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
+        if token.starts_with("ppd_") {
+            return Err(AppError::forbidden("a controller device token reaches only controller routes"));
+        }
+        let mut user = user_for_token(state, &token).await?.ok_or(AppError::Unauthorized)?;
+        user.via_cookie = via_cookie;
+        if via_cookie && !csrf_ok(parts, &user.csrf_token) {
+            return Err(AppError::forbidden("missing or wrong CSRF token (send X-CSRF-Token with cookie-authenticated requests)"));
+        }
+        Ok(user)
+    }
+}
+
+macro_rules! role_extractor {
+    ($name:ident, $doc:literal, [$($role:path),+]) => {
+        #[doc = $doc]
+        pub struct $name(pub CurrentUser);
+        impl FromRequestParts<AppState> for $name {
+            type Rejection = AppError;
+            async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+                let u = CurrentUser::from_request_parts(parts, state).await?;
+                if [$($role),+].contains(&u.role) {
+                    Ok($name(u))
+                } else {
+                    Err(AppError::forbidden(format!("this route is not open to the {} role", u.role.as_str())))
+                }
+            }
+        }
+    };
+}
+
+role_extractor!(Driver, "An authenticated driver.", [Role::Driver]);
+role_extractor!(Admin, "An authenticated city admin.", [Role::Admin]);
+role_extractor!(FinanceOrAdmin, "An authenticated finance user or admin.", [Role::Finance, Role::Admin]);
+
+// ---------------------------------------------------------------- login rate limit
+
+/// Fixed-window limit of attempts per client IP.
+pub struct RateLimiter {
+    per_minute: u32,
+    windows: Mutex<HashMap<IpAddr, (Instant, u32)>>,
+}
+
+impl RateLimiter {
+    pub fn new(per_minute: u32) -> RateLimiter {
+        RateLimiter { per_minute, windows: Mutex::new(HashMap::new()) }
+    }
+    /// Ok, or the seconds to wait.
+    pub fn check(&self, ip: IpAddr) -> Result<(), u64> {
+        let now = Instant::now();
+        let mut w = self.windows.lock().unwrap();
+        if w.len() > 100_000 {
+            w.retain(|_, (start, _)| now.duration_since(*start).as_secs() < 60);
+        }
+        let e = w.entry(ip).or_insert((now, 0));
+        if now.duration_since(e.0).as_secs() >= 60 {
+            *e = (now, 0);
+        }
+        if e.1 >= self.per_minute {
+            return Err(60 - now.duration_since(e.0).as_secs().min(59));
+        }
+        e.1 += 1;
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------- handlers
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RegisterRequest {
+    pub email: String,
+    pub password: String,
+    pub name: String,
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LoginRequest {
+    pub email: String,
+    pub password: String,
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct AuthResponse {
+    pub user: UserView,
+    pub token: String,
+    pub csrf_token: String,
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct MeResponse {
+    #[serde(flatten)]
+    pub user: UserView,
+    pub wallet_balance_cents: i64,
+}
+
+pub fn parse_email(raw: &str) -> AppResult<String> {
+    let e = raw.trim().to_ascii_lowercase();
+    let valid = e.len() <= 254
+        && e.split_once('@').is_some_and(|(l, d)| !l.is_empty() && d.contains('.') && !d.starts_with('.') && !d.ends_with('.'))
+        && !e.chars().any(|c| c.is_whitespace() || c.is_control());
+    if valid {
+        Ok(e)
+    } else {
+        Err(AppError::invalid("email", "expected an email address like name@example.org"))
+    }
+}
+
+pub fn check_password(p: &str) -> AppResult<()> {
+    let n = p.chars().count();
+    if !(8..=128).contains(&n) {
+        return Err(AppError::invalid("password", "a password has 8 to 128 characters"));
+    }
+    Ok(())
+}
+
+pub fn check_name(n: &str) -> AppResult<String> {
+    let t = n.trim();
+    if t.is_empty() || t.chars().count() > 100 || t.chars().any(|c| c.is_control()) {
+        return Err(AppError::invalid("name", "a name has 1 to 100 printable characters"));
+    }
+    Ok(t.to_string())
+}
+
+/// Create a user with a wallet (used by registration, the CLI and the demo seed).
+pub async fn create_user(state: &AppState, email: &str, password: &str, name: &str, role: Role) -> AppResult<UserView> {
+    let email = parse_email(email)?;
+    check_password(password)?;
+    let name = check_name(name)?;
+    let hash = hash_password(password.to_string()).await?;
+    let now = state.clock.now();
+    let id = Uuid::new_v4();
+    let mut tx = state.pool.begin().await?;
+    let r = sqlx::query("INSERT INTO users (id, email, name, role, password_hash, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
+        .bind(id)
+        .bind(&email)
+        .bind(&name)
+        .bind(role.as_str())
+        .bind(&hash)
+        .bind(now)
+        .execute(&mut *tx)
+        .await;
+    match r {
+        Err(e) if is_unique_violation(&e, Some("users_email_key")) => {
+            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "email-taken", detail: "an account with this email exists".into(), field: Some("email".into()) })
+        }
+        r => r?,
+    };
+    crate::ledger::open_wallet(&mut tx, id, now).await?;
+    tx.commit().await?;
+    Ok(UserView { id, email, name, role, created_at: now })
+}
+
+/// Open a session for a user: (token, csrf token).
+pub async fn open_session(state: &AppState, user_id: Uuid) -> AppResult<(String, String)> {
+    let token = new_token("pps_");
+    let csrf = new_token("");
+    let now = state.clock.now();
+    sqlx::query("INSERT INTO sessions (token_hash, user_id, csrf_token, created_at, expires_at) VALUES ($1, $2, $3, $4, $5)")
+        .bind(token_hash(&state.config.session_secret, &token))
+        .bind(user_id)
+        .bind(&csrf)
+        .bind(now)
+        .bind(now + Duration::hours(state.config.session_ttl_h))
+        .execute(&state.pool)
+        .await?;
+    Ok((token, csrf))
+}
+
+pub fn session_cookie(state: &AppState, token: &str) -> HeaderValue {
+    let secure = if state.config.bind.ip().is_loopback() { "" } else { "; Secure" };
+    let max_age = state.config.session_ttl_h * 3600;
+    HeaderValue::from_str(&format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Lax; Path=/; Max-Age={max_age}{secure}")).expect("valid cookie")
+}
+
+pub fn clear_cookie() -> HeaderValue {
+    HeaderValue::from_static("pp_session=; HttpOnly; SameSite=Lax; Path=/; Max-Age=0")
+}
+
+#[utoipa::path(post, path = "/api/v1/auth/register", request_body = RegisterRequest, tag = "auth",
+    responses((status = 201, body = AuthResponse), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)))]
+pub async fn register(State(state): State<AppState>, ApiJson(req): ApiJson<RegisterRequest>) -> AppResult<Response> {
+    let user = create_user(&state, &req.email, &req.password, &req.name, Role::Driver).await?;
+    let (token, csrf_token) = open_session(&state, user.id).await?;
+    let mut resp = (StatusCode::CREATED, axum::Json(AuthResponse { user, token: token.clone(), csrf_token })).into_response();
+    resp.headers_mut().insert(header::SET_COOKIE, session_cookie(&state, &token));
+    Ok(resp)
+}
+
+/// Check email and password; None when they do not match.
+pub async fn authenticate(state: &AppState, email: &str, password: &str) -> AppResult<Option<UserView>> {
+    let email = email.trim().to_ascii_lowercase();
+    let row = sqlx::query("SELECT id, email, name, role, password_hash, created_at FROM users WHERE email = $1").bind(&email).fetch_optional(&state.pool).await?;
+    let Some(row) = row else {
+        // Spend the same time as a real check so that timing does not reveal accounts.
+        let _ = hash_password(password.to_string()).await;
+        return Ok(None);
+    };
+    let ok = verify_password(password.to_string(), row.get("password_hash")).await?;
+    Ok(ok.then(|| UserView {
+        id: row.get("id"),
+        email: row.get("email"),
+        name: row.get("name"),
+        role: Role::parse(row.get::<&str, _>("role")).unwrap_or(Role::Driver),
+        created_at: row.get("created_at"),
+    }))
+}
+
+/// The client's IP address (loopback when the server runs without connect info, as in router tests).
+pub struct ClientIp(pub IpAddr);
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
+    type Rejection = std::convert::Infallible;
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, Self::Rejection> {
+        Ok(ClientIp(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip()).unwrap_or(IpAddr::from([127, 0, 0, 1]))))
+    }
+}
+
+#[utoipa::path(post, path = "/api/v1/auth/login", request_body = LoginRequest, tag = "auth",
+    responses((status = 200, body = AuthResponse), (status = 401, body = crate::error::Problem), (status = 429, body = crate::error::Problem)))]
+pub async fn login(
+    State(state): State<AppState>,
+    ClientIp(ip): ClientIp,
+    ApiJson(req): ApiJson<LoginRequest>,
+) -> AppResult<Response> {
+    state.login_limiter.check(ip).map_err(|s| AppError::RateLimited { retry_after_s: s })?;
+    if req.email.len() > 254 || req.password.len() > 1024 {
+        return Err(AppError::Unauthorized);
+    }
+    let user = authenticate(&state, &req.email, &req.password).await?.ok_or(AppError::Unauthorized)?;
+    let (token, csrf_token) = open_session(&state, user.id).await?;
+    let mut resp = axum::Json(AuthResponse { user, token: token.clone(), csrf_token }).into_response();
+    resp.headers_mut().insert(header::SET_COOKIE, session_cookie(&state, &token));
+    Ok(resp)
+}
+
+#[utoipa::path(post, path = "/api/v1/auth/logout", tag = "auth", responses((status = 204)), security(("bearer" = [])))]
+pub async fn logout(State(state): State<AppState>, user: CurrentUser) -> AppResult<Response> {
+    sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(&user.token_hash).execute(&state.pool).await?;
+    let mut resp = StatusCode::NO_CONTENT.into_response();
+    resp.headers_mut().insert(header::SET_COOKIE, clear_cookie());
+    Ok(resp)
+}
+
+#[utoipa::path(get, path = "/api/v1/me", tag = "auth", responses((status = 200, body = MeResponse), (status = 401, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn me(State(state): State<AppState>, user: CurrentUser) -> AppResult<axum::Json<MeResponse>> {
+    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1").bind(user.id).fetch_optional(&state.pool).await?.unwrap_or(0);
+    Ok(axum::Json(MeResponse { user: user.view(), wallet_balance_cents: balance }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_limiter_blocks_after_limit() {
+        let l = RateLimiter::new(3);
+        let ip: IpAddr = "10.0.0.1".parse().unwrap();
+        assert!(l.check(ip).is_ok());
+        assert!(l.check(ip).is_ok());
+        assert!(l.check(ip).is_ok());
+        assert!(l.check(ip).is_err());
+        assert!(l.check("10.0.0.2".parse().unwrap()).is_ok());
+    }
+
+    #[test]
+    fn emails_are_checked() {
+        assert_eq!(parse_email(" A@Example.org ").unwrap(), "a@example.org");
+        assert!(parse_email("nope").is_err());
+        assert!(parse_email("a@b").is_err());
+        assert!(parse_email("a b@c.org").is_err());
+    }
+
+    #[tokio::test]
+    async fn passwords_hash_and_verify() {
+        let h = hash_password("correct horse".into()).await.unwrap();
+        assert!(h.starts_with("$argon2id$v=19$m=19456,t=2,p=1$"));
+        assert!(verify_password("correct horse".into(), h.clone()).await.unwrap());
+        assert!(!verify_password("wrong horse".into(), h).await.unwrap());
+    }
+}

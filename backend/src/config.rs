@@ -1,0 +1,140 @@
+//! Typed configuration, read once from `PP_*` environment variables (and `DATABASE_URL`).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+#[derive(Clone)]
+pub struct Config {
+    /// `DATABASE_URL`: when unset, a private cluster is started under `data_dir`.
+    pub database_url: Option<String>,
+    /// `PP_BIND` (default 127.0.0.1:8080).
+    pub bind: SocketAddr,
+    /// `PP_DATA_DIR` (default `.data`).
+    pub data_dir: PathBuf,
+    /// `PP_SESSION_SECRET`: mixed into token hashes (default: random per data folder).
+    pub session_secret: String,
+    /// `PP_QUOTE_TTL_S` (default 120).
+    pub quote_ttl_s: i64,
+    /// `PP_SESSION_TTL_H` (default 72).
+    pub session_ttl_h: i64,
+    /// `PP_SIMULATED_CLOCK=1` enables `POST /api/v1/admin/clock`.
+    pub simulated_clock: bool,
+    /// `PP_DB_POOL` (default 16): maximum database connections.
+    pub db_pool_size: u32,
+    /// `PP_LOGIN_RATE_PER_MIN` (default 10): login attempts per IP and minute.
+    pub login_rate_per_min: u32,
+    /// `PP_WORKER=0` disables the in-process background worker.
+    pub worker: bool,
+}
+
+impl std::fmt::Debug for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Config")
+            .field("database_url", &self.database_url.as_deref().map(redact_url))
+            .field("bind", &self.bind)
+            .field("data_dir", &self.data_dir)
+            .field("session_secret", &"<redacted>")
+            .field("quote_ttl_s", &self.quote_ttl_s)
+            .field("session_ttl_h", &self.session_ttl_h)
+            .field("simulated_clock", &self.simulated_clock)
+            .field("db_pool_size", &self.db_pool_size)
+            .field("login_rate_per_min", &self.login_rate_per_min)
+            .field("worker", &self.worker)
+            .finish()
+    }
+}
+
+/// Hide the password of a database URL.
+pub fn redact_url(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let creds = &url[s + 3..at];
+            match creds.find(':') {
+                Some(c) => format!("{}{}:<redacted>{}", &url[..s + 3], &creds[..c], &url[at..]),
+                None => url.to_string(),
+            }
+        }
+        _ => url.to_string(),
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("{name}: {message}")]
+pub struct ConfigError {
+    pub name: &'static str,
+    pub message: String,
+}
+
+fn var(name: &str) -> Option<String> {
+    std::env::var(name).ok().filter(|v| !v.trim().is_empty())
+}
+
+fn parse<T: std::str::FromStr>(name: &'static str, default: T) -> Result<T, ConfigError>
+where
+    T::Err: std::fmt::Display,
+{
+    match var(name) {
+        None => Ok(default),
+        Some(v) => v.trim().parse().map_err(|e: T::Err| ConfigError { name, message: format!("cannot parse {v:?}: {e}") }),
+    }
+}
+
+fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
+    match var(name).as_deref().map(str::trim) {
+        None => Ok(default),
+        Some("1" | "true" | "yes" | "on") => Ok(true),
+        Some("0" | "false" | "no" | "off") => Ok(false),
+        Some(v) => Err(ConfigError { name, message: format!("expected 1 or 0, got {v:?}") }),
+    }
+}
+
+impl Config {
+    pub fn from_env() -> Result<Config, ConfigError> {
+        let quote_ttl_s: i64 = parse("PP_QUOTE_TTL_S", 120)?;
+        if !(1..=3600).contains(&quote_ttl_s) {
+            return Err(ConfigError { name: "PP_QUOTE_TTL_S", message: "must be 1..3600 seconds".into() });
+        }
+        let db_pool_size: u32 = parse("PP_DB_POOL", 16)?;
+        if db_pool_size == 0 {
+            return Err(ConfigError { name: "PP_DB_POOL", message: "must be at least 1".into() });
+        }
+        Ok(Config {
+            database_url: var("DATABASE_URL"),
+            bind: parse("PP_BIND", "127.0.0.1:8080".parse().unwrap())?,
+            data_dir: PathBuf::from(var("PP_DATA_DIR").unwrap_or_else(|| ".data".into())),
+            session_secret: var("PP_SESSION_SECRET").unwrap_or_default(),
+            quote_ttl_s,
+            session_ttl_h: parse("PP_SESSION_TTL_H", 72)?,
+            simulated_clock: flag("PP_SIMULATED_CLOCK", false)?,
+            db_pool_size,
+            login_rate_per_min: parse("PP_LOGIN_RATE_PER_MIN", 10)?,
+            worker: flag("PP_WORKER", true)?,
+        })
+    }
+
+    /// A configuration for tests: loopback port 0, simulated clock.
+    pub fn for_tests(database_url: String) -> Config {
+        Config {
+            database_url: Some(database_url),
+            bind: "127.0.0.1:0".parse().unwrap(),
+            data_dir: std::env::temp_dir().join("pp-test-data"),
+            session_secret: "test-secret".into(),
+            quote_ttl_s: 120,
+            session_ttl_h: 72,
+            simulated_clock: true,
+            db_pool_size: 10,
+            login_rate_per_min: 1000,
+            worker: false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn redacts_passwords() {
+        assert_eq!(redact_url("postgres://u:secret@h:5432/db"), "postgres://u:<redacted>@h:5432/db");
+        assert_eq!(redact_url("postgres://u@h/db"), "postgres://u@h/db");
+    }
+}

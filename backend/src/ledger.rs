@@ -1,0 +1,210 @@
+//! The append-only double-entry ledger (after TigerBeetle's accounts / transfers).
+//!
+//! * Every transaction is a set of signed entries that sums to zero; the code refuses an
+//!   unbalanced one and the database checks it again at commit (a deferred constraint trigger).
+//! * Entries and transactions are never updated or deleted (database triggers); a correction is a
+//!   new transaction.
+//! * A driver wallet's cached `balance` is updated in the same database transaction as its
+//!   entries and may never go negative (a CHECK): that is the overdraft guard. System accounts
+//!   (city revenue, rebate pool, payments clearing, unclaimed rebates) are not cached, so that
+//!   purchases do not queue on one hot row: their balance is the sum of their entries.
+//!
+//! Sign convention: a positive entry increases what the account holds. A top-up moves money from
+//! `payments_clearing` (which goes negative: money that came from outside) into a wallet.
+
+use chrono::{DateTime, Utc};
+use sqlx::{PgConnection, Row};
+use uuid::Uuid;
+
+use crate::error::{is_check_violation, AppError};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SystemAccount {
+    CityRevenue,
+    RebatePool,
+    PaymentsClearing,
+    UnclaimedRebates,
+}
+
+impl SystemAccount {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            SystemAccount::CityRevenue => "city_revenue",
+            SystemAccount::RebatePool => "rebate_pool",
+            SystemAccount::PaymentsClearing => "payments_clearing",
+            SystemAccount::UnclaimedRebates => "unclaimed_rebates",
+        }
+    }
+    pub const ALL: [SystemAccount; 4] = [SystemAccount::CityRevenue, SystemAccount::RebatePool, SystemAccount::PaymentsClearing, SystemAccount::UnclaimedRebates];
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TxKind {
+    TopUp,
+    Purchase,
+    Refund,
+    SettlementCity,
+    SettlementPool,
+    Rebate,
+    RebateUnclaimed,
+    RebateClaimed,
+    RebateExpired,
+}
+
+impl TxKind {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            TxKind::TopUp => "top_up",
+            TxKind::Purchase => "purchase",
+            TxKind::Refund => "refund",
+            TxKind::SettlementCity => "settlement_city",
+            TxKind::SettlementPool => "settlement_pool",
+            TxKind::Rebate => "rebate",
+            TxKind::RebateUnclaimed => "rebate_unclaimed",
+            TxKind::RebateClaimed => "rebate_claimed",
+            TxKind::RebateExpired => "rebate_expired",
+        }
+    }
+}
+
+/// An account reference inside a posting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Account {
+    Wallet(Uuid),
+    System(SystemAccount),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LedgerError {
+    #[error("insufficient wallet balance")]
+    InsufficientFunds,
+    #[error("transaction does not balance (sum {0})")]
+    Unbalanced(i64),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+}
+
+impl From<LedgerError> for AppError {
+    fn from(e: LedgerError) -> Self {
+        match e {
+            LedgerError::InsufficientFunds => AppError::with_status(axum::http::StatusCode::PAYMENT_REQUIRED, "insufficient-balance", "the wallet balance does not cover this amount; top up first"),
+            LedgerError::Unbalanced(s) => AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})")),
+            LedgerError::Db(e) => e.into(),
+        }
+    }
+}
+
+/// Create the system accounts if missing (idempotent).
+pub async fn ensure_system_accounts(conn: &mut PgConnection, now: DateTime<Utc>) -> Result<(), sqlx::Error> {
+    for a in SystemAccount::ALL {
+        sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) VALUES ($1, $2, NULL, 0, $3) ON CONFLICT DO NOTHING")
+            .bind(Uuid::new_v4())
+            .bind(a.kind())
+            .bind(now)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(())
+}
+
+/// Open the wallet of a new user.
+pub async fn open_wallet(conn: &mut PgConnection, user_id: Uuid, now: DateTime<Utc>) -> Result<Uuid, sqlx::Error> {
+    let id = Uuid::new_v4();
+    sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) VALUES ($1, 'driver_wallet', $2, 0, $3)")
+        .bind(id)
+        .bind(user_id)
+        .bind(now)
+        .execute(&mut *conn)
+        .await?;
+    Ok(id)
+}
+
+async fn account_id(conn: &mut PgConnection, a: Account) -> Result<Uuid, sqlx::Error> {
+    match a {
+        Account::Wallet(user) => sqlx::query_scalar("SELECT id FROM accounts WHERE user_id = $1").bind(user).fetch_one(&mut *conn).await,
+        Account::System(s) => {
+            let found: Option<Uuid> = sqlx::query_scalar("SELECT id FROM accounts WHERE kind = $1 AND user_id IS NULL").bind(s.kind()).fetch_optional(&mut *conn).await?;
+            match found {
+                Some(id) => Ok(id),
+                None => {
+                    ensure_system_accounts(conn, Utc::now()).await?;
+                    sqlx::query_scalar("SELECT id FROM accounts WHERE kind = $1 AND user_id IS NULL").bind(s.kind()).fetch_one(&mut *conn).await
+                }
+            }
+        }
+    }
+}
+
+/// Post one balanced transaction inside the caller's database transaction. Returns its id.
+pub async fn post(
+    conn: &mut PgConnection,
+    kind: TxKind,
+    memo: &str,
+    reference: Option<&str>,
+    now: DateTime<Utc>,
+    postings: &[(Account, i64)],
+) -> Result<Uuid, LedgerError> {
+    let sum: i64 = postings.iter().map(|(_, a)| *a).sum();
+    if sum != 0 || postings.is_empty() {
+        return Err(LedgerError::Unbalanced(sum));
+    }
+    let tx_id = Uuid::new_v4();
+    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
+        .bind(tx_id)
+        .bind(kind.as_str())
+        .bind(memo)
+        .bind(reference)
+        .bind(now)
+        .execute(&mut *conn)
+        .await?;
+    // Wallets first, in a stable order, so concurrent transactions lock rows in the same order.
+    let mut ordered: Vec<(Account, i64)> = postings.iter().filter(|(_, a)| *a != 0).copied().collect();
+    ordered.sort_by_key(|(a, _)| match a {
+        Account::Wallet(u) => (0u8, *u, ""),
+        Account::System(s) => (1u8, Uuid::nil(), s.kind()),
+    });
+    for (acct, amount) in ordered {
+        let id = account_id(conn, acct).await?;
+        sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) VALUES ($1, $2, $3)")
+            .bind(tx_id)
+            .bind(id)
+            .bind(amount)
+            .execute(&mut *conn)
+            .await?;
+        if matches!(acct, Account::Wallet(_)) {
+            let r = sqlx::query("UPDATE accounts SET balance = balance + $2 WHERE id = $1").bind(id).bind(amount).execute(&mut *conn).await;
+            match r {
+                Ok(_) => {}
+                Err(e) if is_check_violation(&e, "wallet_not_negative") => return Err(LedgerError::InsufficientFunds),
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+    Ok(tx_id)
+}
+
+/// Balance of an account: the cached wallet balance, or the sum of a system account's entries.
+pub async fn balance(conn: &mut PgConnection, a: Account) -> Result<i64, sqlx::Error> {
+    match a {
+        Account::Wallet(user) => sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1").bind(user).fetch_one(&mut *conn).await,
+        Account::System(s) => {
+            sqlx::query_scalar("SELECT COALESCE(SUM(e.amount_cents), 0)::bigint FROM ledger_entries e JOIN accounts a ON a.id = e.account_id WHERE a.kind = $1 AND a.user_id IS NULL")
+                .bind(s.kind())
+                .fetch_one(&mut *conn)
+                .await
+        }
+    }
+}
+
+/// Audit the whole ledger: (unbalanced transactions, wallets whose cached balance differs from their entries).
+pub async fn audit(conn: &mut PgConnection) -> Result<(i64, i64), sqlx::Error> {
+    let unbalanced: i64 = sqlx::query_scalar("SELECT count(*) FROM (SELECT transaction_id FROM ledger_entries GROUP BY transaction_id HAVING SUM(amount_cents) <> 0) t")
+        .fetch_one(&mut *conn)
+        .await?;
+    let row = sqlx::query(
+        "SELECT count(*) AS n FROM accounts a WHERE a.kind = 'driver_wallet' AND a.balance <> COALESCE((SELECT SUM(amount_cents) FROM ledger_entries e WHERE e.account_id = a.id), 0)",
+    )
+    .fetch_one(&mut *conn)
+    .await?;
+    Ok((unbalanced, row.get::<i64, _>("n")))
+}

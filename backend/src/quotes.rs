@@ -1,0 +1,147 @@
+//! Quotes: a price locked and one unit of a slot held for `PP_QUOTE_TTL_S` seconds.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use chrono::{DateTime, Duration, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::{PgConnection, Row};
+use uuid::Uuid;
+
+use crate::auth::Driver;
+use crate::domain::{SlotStart, ZoneCode};
+use crate::error::{AppError, AppResult};
+use crate::extract::ApiJson;
+use crate::startup::AppState;
+use crate::vehicles::parse_uuid;
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct QuoteRequest {
+    pub zone: String,
+    pub start: String,
+    pub vehicle_id: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Quote {
+    pub id: Uuid,
+    pub zone: String,
+    pub start: DateTime<Utc>,
+    pub end: DateTime<Utc>,
+    pub vehicle_id: Uuid,
+    pub plate: String,
+    pub price_cents: i64,
+    pub expires_at: DateTime<Utc>,
+}
+
+/// Expire open quotes past their time and give their held units back (one slot, or all).
+pub async fn release_expired(conn: &mut PgConnection, slot: Option<(&ZoneCode, SlotStart)>, now: DateTime<Utc>) -> AppResult<u64> {
+    let rows = match slot {
+        Some((z, s)) => {
+            sqlx::query(
+                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE zone = $1 AND start_at = $2 AND status = 'open' AND expires_at <= $3 RETURNING zone, start_at)
+                 SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at",
+            )
+            .bind(z.as_str())
+            .bind(s.at())
+            .bind(now)
+            .fetch_all(&mut *conn)
+            .await?
+        }
+        None => {
+            sqlx::query(
+                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE status = 'open' AND expires_at <= $1 RETURNING zone, start_at)
+                 SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at ORDER BY zone, start_at",
+            )
+            .bind(now)
+            .fetch_all(&mut *conn)
+            .await?
+        }
+    };
+    let mut total = 0;
+    for r in rows {
+        let n: i32 = r.get("n");
+        total += n as u64;
+        sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2").bind(r.get::<String, _>("zone")).bind(r.get::<DateTime<Utc>, _>("start_at")).bind(n).execute(&mut *conn).await?;
+    }
+    Ok(total)
+}
+
+/// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated day).
+pub async fn create_quote(state: &AppState, user_id: Uuid, zone: &str, start: &str, vehicle_id: &str) -> AppResult<Quote> {
+    let zone = ZoneCode::parse(zone).map_err(|e| AppError::invalid("zone", e))?;
+    let start = SlotStart::parse(start).map_err(|e| AppError::invalid("start", e))?;
+    let vehicle_id = parse_uuid("vehicle_id", vehicle_id)?;
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    let vehicle = sqlx::query("SELECT plate FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL").bind(vehicle_id).bind(user_id).fetch_optional(&mut *tx).await?;
+    let plate: String = match vehicle {
+        Some(r) => r.get("plate"),
+        None => return Err(AppError::Conflict { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "unknown-vehicle", detail: "no such vehicle on your account".into(), field: Some("vehicle_id".into()) }),
+    };
+    // Lock the slot row: quotes and purchases of one slot are serialized here.
+    let slot = sqlx::query("SELECT price_cents, capacity, sold, held, status, end_at FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_optional(&mut *tx)
+        .await?;
+    let Some(slot) = slot else {
+        return Err(AppError::Conflict { status: StatusCode::NOT_FOUND, kind: "not-found", detail: "no slot for this zone and hour".into(), field: Some("start".into()) });
+    };
+    if slot.get::<&str, _>("status") != "published" {
+        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "not-on-sale", detail: "this slot is not on sale".into(), field: Some("start".into()) });
+    }
+    if slot.get::<DateTime<Utc>, _>("end_at") <= now {
+        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-over", detail: "this hour is over".into(), field: Some("start".into()) });
+    }
+    let entitled: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM passes WHERE plate = $1 AND zone = $2 AND start_at = $3 AND status = 'active')")
+        .bind(&plate)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_one(&mut *tx)
+        .await?;
+    if entitled {
+        return Err(AppError::conflict("already-entitled", format!("plate {plate} already holds a pass for this zone and hour")));
+    }
+    let price: i64 = slot.get("price_cents");
+    // An open quote of this vehicle for this slot is replaced: the vehicle holds at most one unit.
+    let existing = sqlx::query("UPDATE quotes SET status = 'expired' WHERE vehicle_id = $1 AND zone = $2 AND start_at = $3 AND status = 'open' RETURNING id")
+        .bind(vehicle_id)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_optional(&mut *tx)
+        .await?;
+    if existing.is_some() {
+        sqlx::query("UPDATE slots SET held = held - 1 WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).execute(&mut *tx).await?;
+    }
+    release_expired(&mut tx, Some((&zone, start)), now).await?;
+    let held = sqlx::query("UPDATE slots SET held = held + 1 WHERE zone = $1 AND start_at = $2 AND sold + held < capacity RETURNING held")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_optional(&mut *tx)
+        .await?;
+    if held.is_none() {
+        return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
+    }
+    let id = Uuid::new_v4();
+    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
+    sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
+        .bind(id)
+        .bind(user_id)
+        .bind(vehicle_id)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .bind(price)
+        .bind(now)
+        .bind(expires_at)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(Quote { id, zone: zone.to_string(), start: start.at(), end: start.end(), vehicle_id, plate, price_cents: price, expires_at })
+}
+
+#[utoipa::path(post, path = "/api/v1/quotes", request_body = QuoteRequest, tag = "passes",
+    responses((status = 201, body = Quote), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn post_quote(State(state): State<AppState>, Driver(user): Driver, ApiJson(req): ApiJson<QuoteRequest>) -> AppResult<(StatusCode, axum::Json<Quote>)> {
+    Ok((StatusCode::CREATED, axum::Json(create_quote(&state, user.id, &req.zone, &req.start, &req.vehicle_id).await?)))
+}

@@ -1,0 +1,138 @@
+//! Building the application: state, router, middleware, and serving (port 0 in tests).
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use axum::extract::{DefaultBodyLimit, Request};
+use axum::http::{HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get, post, put};
+use axum::Router;
+use sqlx::PgPool;
+use tokio::net::TcpListener;
+use tower_http::trace::TraceLayer;
+
+use crate::auth::RateLimiter;
+use crate::clock::Clock;
+use crate::config::Config;
+use crate::error::{AppError, REQUEST_ID};
+use crate::extract::MAX_BODY_BYTES;
+use crate::wallet::{LocalTestProvider, PaymentProvider};
+
+#[derive(Clone)]
+pub struct AppState {
+    pub pool: PgPool,
+    pub config: Arc<Config>,
+    pub clock: Clock,
+    pub payments: Arc<dyn PaymentProvider>,
+    pub login_limiter: Arc<RateLimiter>,
+}
+
+impl AppState {
+    pub fn new(pool: PgPool, config: Config) -> AppState {
+        let clock = if config.simulated_clock { Clock::simulated(chrono::Utc::now()) } else { Clock::real() };
+        AppState { pool, clock, payments: Arc::new(LocalTestProvider), login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)), config: Arc::new(config) }
+    }
+}
+
+/// Give every request an id (`x-request-id`, taken from the client when sane), visible to error bodies.
+async fn request_id(req: Request, next: Next) -> Response {
+    let id = req
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .filter(|s| !s.is_empty() && s.len() <= 64 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
+        .map(str::to_string)
+        .unwrap_or_else(|| uuid::Uuid::new_v4().to_string());
+    let span = tracing::info_span!("request", request_id = %id, method = %req.method(), path = %req.uri().path());
+    let mut resp = REQUEST_ID.scope(id.clone(), async move { tracing::Instrument::instrument(next.run(req), span).await }).await;
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        resp.headers_mut().insert("x-request-id", v);
+    }
+    resp
+}
+
+async fn not_found() -> AppError {
+    AppError::not_found("route")
+}
+
+async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) -> Response {
+    match sqlx::query_scalar::<_, i32>("SELECT 1").fetch_one(&state.pool).await {
+        Ok(_) => (StatusCode::OK, axum::Json(serde_json::json!({"status": "ok", "database": "up"}))).into_response(),
+        Err(e) => AppError::from(e).into_response(),
+    }
+}
+
+/// The JSON API router.
+pub fn api_router(state: &AppState) -> Router<AppState> {
+    use crate::{audit, auth, entitlements, passes, quotes, vehicles, wallet, zones};
+    let mut r = Router::new()
+        .route("/api/v1/auth/register", post(auth::register))
+        .route("/api/v1/auth/login", post(auth::login))
+        .route("/api/v1/auth/logout", post(auth::logout))
+        .route("/api/v1/me", get(auth::me))
+        .route("/api/v1/vehicles", post(vehicles::post_vehicle).get(vehicles::get_vehicles))
+        .route("/api/v1/vehicles/{id}", delete(vehicles::delete_vehicle))
+        .route("/api/v1/zones", get(zones::get_zones))
+        .route("/api/v1/zones/{code}/slots", get(zones::get_slots))
+        .route("/api/v1/quotes", post(quotes::post_quote))
+        .route("/api/v1/passes", post(passes::post_pass).get(passes::get_passes))
+        .route("/api/v1/passes/{id}/cancel", post(passes::post_cancel))
+        .route("/api/v1/wallet", get(wallet::get_wallet))
+        .route("/api/v1/wallet/top-ups", post(wallet::post_top_up))
+        .route("/api/v1/admin/zones/{code}", put(zones::put_zone))
+        .route("/api/v1/admin/zones/{code}/slots/{start}", put(zones::put_slot))
+        .route("/api/v1/admin/devices", post(entitlements::post_device))
+        .route("/api/v1/admin/audit", get(audit::get_audit))
+        .route("/api/v1/controller/entitlements", get(entitlements::get_entitlements))
+        .route("/api/v1/controller/detections", post(entitlements::post_detections))
+        .route("/api/v1/clock", get(crate::clock::api::get_clock))
+        .route("/api/openapi.json", get(crate::openapi::openapi_json))
+        .route("/healthz", get(healthz));
+    if state.clock.is_simulated() {
+        r = r.route("/api/v1/admin/clock", post(crate::clock::api::post_clock));
+    }
+    r
+}
+
+/// The whole application with its middleware.
+pub fn router(state: AppState) -> Router {
+    api_router(&state)
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(TraceLayer::new_for_http())
+        .layer(middleware::from_fn(request_id))
+        .with_state(state)
+}
+
+pub struct Application {
+    listener: TcpListener,
+    state: AppState,
+}
+
+impl Application {
+    /// Migrate the database and bind the listener (port 0 picks a free port).
+    pub async fn build(config: Config) -> anyhow::Result<Application> {
+        let url = config.database_url.clone().ok_or_else(|| anyhow::anyhow!("no database URL"))?;
+        let pool = crate::db::pool(&url, config.db_pool_size)?;
+        crate::db::migrate(&pool).await?;
+        let listener = TcpListener::bind(config.bind).await?;
+        let state = AppState::new(pool, config);
+        Ok(Application { listener, state })
+    }
+
+    pub fn port(&self) -> u16 {
+        self.listener.local_addr().map(|a| a.port()).unwrap_or(0)
+    }
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serve until `shutdown` resolves, then finish in-flight requests.
+    pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+        let app = router(self.state.clone());
+        axum::serve(self.listener, app.into_make_service_with_connect_info::<SocketAddr>()).with_graceful_shutdown(shutdown).await
+    }
+}

@@ -1,0 +1,41 @@
+//! Test support shared by the backend's integration tests and the end-to-end suite: a database
+//! server (`DATABASE_URL`, or one private cluster per test process) and a fresh database per test.
+
+use std::sync::OnceLock;
+
+use crate::pg_cluster::PrivateCluster;
+
+static CLUSTER: OnceLock<Result<PrivateCluster, String>> = OnceLock::new();
+
+/// URL of a maintenance database on the test server: `DATABASE_URL` when set, else a private
+/// cluster started once per test process (and stopped when the process exits).
+pub fn admin_url() -> String {
+    if let Ok(u) = std::env::var("DATABASE_URL") {
+        if !u.trim().is_empty() {
+            return u;
+        }
+    }
+    let c = CLUSTER.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("pp-test-cluster-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let c = PrivateCluster::start(&dir).map_err(|e| e.to_string())?;
+        c.stop_when_process_exits(std::process::id()).map_err(|e| e.to_string())?;
+        Ok(c)
+    });
+    match c {
+        Ok(c) => c.url("postgres"),
+        Err(e) => panic!("no DATABASE_URL and the private PostgreSQL cluster could not start: {e}"),
+    }
+}
+
+/// Create a fresh, migrated database and return its URL.
+pub async fn fresh_database() -> String {
+    let admin = admin_url();
+    let name = format!("pp_test_{}", uuid::Uuid::new_v4().simple());
+    crate::db::ensure_database(&admin, &name).await.expect("create test database");
+    let url = crate::db::with_database(&admin, &name);
+    let pool = crate::db::pool(&url, 2).expect("pool");
+    crate::db::migrate(&pool).await.expect("migrate");
+    pool.close().await;
+    url
+}

@@ -1,0 +1,258 @@
+//! Zones (blocks of signalized intersections) and their hourly slots.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use chrono::{DateTime, NaiveDate, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::{PgConnection, Row};
+
+use crate::audit;
+use crate::auth::{Admin, CurrentUser};
+use crate::domain::{parse_date, SlotStart, ZoneCode};
+use crate::error::{is_check_violation, AppError, AppResult};
+use crate::extract::{ApiJson, ApiPath, ApiQuery};
+use crate::startup::AppState;
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Zone {
+    pub code: String,
+    pub name: String,
+    pub grid_row: i32,
+    pub grid_col: i32,
+    pub intersections: i32,
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ZoneUpsert {
+    pub name: String,
+    pub grid_row: i32,
+    pub grid_col: i32,
+    #[serde(default = "default_intersections")]
+    pub intersections: i32,
+}
+
+fn default_intersections() -> i32 {
+    9
+}
+
+/// Delay forecast of a slot (filled by the forecast worker).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Forecast {
+    pub entitled_s_per_km: f64,
+    pub non_entitled_s_per_km: f64,
+    pub without_pass_s_per_km: f64,
+    pub computed_at: DateTime<Utc>,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Slot {
+    pub zone: String,
+    pub start: DateTime<Utc>,
+    pub end: DateTime<Utc>,
+    pub price_cents: i64,
+    pub capacity: i32,
+    pub sold: i32,
+    pub held: i32,
+    pub available: i32,
+    pub tau: f64,
+    pub status: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub forecast: Option<Forecast>,
+}
+
+pub async fn list_zones(state: &AppState) -> AppResult<Vec<Zone>> {
+    let rows = sqlx::query("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
+    Ok(rows.into_iter().map(|r| Zone { code: r.get("code"), name: r.get("name"), grid_row: r.get("grid_row"), grid_col: r.get("grid_col"), intersections: r.get("intersections") }).collect())
+}
+
+#[utoipa::path(get, path = "/api/v1/zones", tag = "zones", responses((status = 200, body = [Zone])))]
+pub async fn get_zones(State(state): State<AppState>) -> AppResult<axum::Json<Vec<Zone>>> {
+    Ok(axum::Json(list_zones(&state).await?))
+}
+
+pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<bool> {
+    Ok(sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)").bind(code.as_str()).fetch_one(&mut *conn).await?)
+}
+
+/// Slot rows for a zone and a UTC day. `held` counts quotes that are open and not yet expired.
+pub async fn slots_for_day(state: &AppState, zone: &ZoneCode, date: NaiveDate) -> AppResult<Vec<Slot>> {
+    let from = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
+    let to = from + chrono::Duration::days(1);
+    let now = state.clock.now();
+    let rows = sqlx::query(
+        "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.sold, s.tau, s.status,
+                (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
+                f.entitled_s_per_km, f.non_entitled_s_per_km, f.without_pass_s_per_km, f.computed_at
+         FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
+         WHERE s.zone = $1 AND s.start_at >= $2 AND s.start_at < $3 ORDER BY s.start_at",
+    )
+    .bind(zone.as_str())
+    .bind(from)
+    .bind(to)
+    .bind(now)
+    .fetch_all(&state.pool)
+    .await?;
+    Ok(rows.into_iter().map(slot_from_row).collect())
+}
+
+fn slot_from_row(r: sqlx::postgres::PgRow) -> Slot {
+    let capacity: i32 = r.get("capacity");
+    let sold: i32 = r.get("sold");
+    let held: i32 = r.get("live_held");
+    let forecast = r.get::<Option<DateTime<Utc>>, _>("computed_at").map(|computed_at| Forecast {
+        entitled_s_per_km: r.get("entitled_s_per_km"),
+        non_entitled_s_per_km: r.get("non_entitled_s_per_km"),
+        without_pass_s_per_km: r.get("without_pass_s_per_km"),
+        computed_at,
+    });
+    let status: String = r.get("status");
+    Slot {
+        zone: r.get("zone"),
+        start: r.get("start_at"),
+        end: r.get("end_at"),
+        price_cents: r.get("price_cents"),
+        capacity,
+        sold,
+        held,
+        available: if status == "published" { (capacity - sold - held).max(0) } else { 0 },
+        tau: r.get("tau"),
+        status,
+        forecast,
+    }
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct SlotsQuery {
+    /// The UTC day, `YYYY-MM-DD` (default: today by the service clock).
+    pub date: Option<String>,
+}
+
+pub fn parse_zone_path(raw: &str) -> AppResult<ZoneCode> {
+    ZoneCode::parse(raw).map_err(|e| AppError::invalid("code", e))
+}
+
+#[utoipa::path(get, path = "/api/v1/zones/{code}/slots", tag = "zones", params(("code" = String, Path), SlotsQuery),
+    responses((status = 200, body = [Slot]), (status = 404, body = crate::error::Problem)))]
+pub async fn get_slots(State(state): State<AppState>, ApiPath(code): ApiPath<String>, ApiQuery(q): ApiQuery<SlotsQuery>) -> AppResult<axum::Json<Vec<Slot>>> {
+    let zone = ZoneCode::parse(&code).map_err(|_| AppError::not_found("zone"))?;
+    let date = match q.date {
+        Some(d) => parse_date(&d).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("date".into()), detail: e })?,
+        None => state.clock.now().date_naive(),
+    };
+    let mut conn = state.pool.acquire().await?;
+    if !zone_exists(&mut conn, &zone).await? {
+        return Err(AppError::not_found("zone"));
+    }
+    drop(conn);
+    Ok(axum::Json(slots_for_day(&state, &zone, date).await?))
+}
+
+pub async fn upsert_zone(state: &AppState, actor: &CurrentUser, code: &ZoneCode, req: &ZoneUpsert) -> AppResult<Zone> {
+    let name = req.name.trim();
+    if name.is_empty() || name.chars().count() > 80 {
+        return Err(AppError::invalid("name", "a zone name has 1 to 80 characters"));
+    }
+    if !(0..=1000).contains(&req.grid_row) {
+        return Err(AppError::invalid("grid_row", "grid_row is 0..1000"));
+    }
+    if !(0..=1000).contains(&req.grid_col) {
+        return Err(AppError::invalid("grid_col", "grid_col is 0..1000"));
+    }
+    if !(1..=10_000).contains(&req.intersections) {
+        return Err(AppError::invalid("intersections", "intersections is 1..10000"));
+    }
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    sqlx::query(
+        "INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $6)
+         ON CONFLICT (code) DO UPDATE SET name = EXCLUDED.name, grid_row = EXCLUDED.grid_row, grid_col = EXCLUDED.grid_col, intersections = EXCLUDED.intersections, updated_at = EXCLUDED.updated_at",
+    )
+    .bind(code.as_str())
+    .bind(name)
+    .bind(req.grid_row)
+    .bind(req.grid_col)
+    .bind(req.intersections)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    audit::record(&mut tx, actor, "zone.upsert", code.as_str(), serde_json::json!({"name": name, "grid_row": req.grid_row, "grid_col": req.grid_col, "intersections": req.intersections}), now).await?;
+    tx.commit().await?;
+    Ok(Zone { code: code.to_string(), name: name.to_string(), grid_row: req.grid_row, grid_col: req.grid_col, intersections: req.intersections })
+}
+
+#[utoipa::path(put, path = "/api/v1/admin/zones/{code}", tag = "admin", params(("code" = String, Path)), request_body = ZoneUpsert,
+    responses((status = 200, body = Zone), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn put_zone(State(state): State<AppState>, Admin(admin): Admin, ApiPath(code): ApiPath<String>, ApiJson(req): ApiJson<ZoneUpsert>) -> AppResult<axum::Json<Zone>> {
+    let code = parse_zone_path(&code)?;
+    Ok(axum::Json(upsert_zone(&state, &admin, &code, &req).await?))
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SlotUpsert {
+    pub price_cents: i64,
+    pub capacity: i32,
+    pub tau: f64,
+    pub status: String,
+}
+
+/// Validate and write one slot (admin override or a publish). Capacity below sold + held is refused.
+pub async fn write_slot(conn: &mut PgConnection, zone: &ZoneCode, start: SlotStart, req: &SlotUpsert, now: DateTime<Utc>) -> AppResult<()> {
+    if !(0..=100_000_000).contains(&req.price_cents) {
+        return Err(AppError::invalid("price_cents", "price_cents is 0..100000000"));
+    }
+    if !(0..=1_000_000).contains(&req.capacity) {
+        return Err(AppError::invalid("capacity", "capacity is 0..1000000"));
+    }
+    if !(0.0..=1.0).contains(&req.tau) || !req.tau.is_finite() {
+        return Err(AppError::invalid("tau", "tau is between 0 and 1"));
+    }
+    if !matches!(req.status.as_str(), "draft" | "published" | "closed") {
+        return Err(AppError::invalid("status", "status is draft, published or closed"));
+    }
+    let r = sqlx::query(
+        "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
+         ON CONFLICT (zone, start_at) DO UPDATE SET price_cents = EXCLUDED.price_cents, capacity = EXCLUDED.capacity, tau = EXCLUDED.tau, status = EXCLUDED.status, updated_at = EXCLUDED.updated_at",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .bind(start.end())
+    .bind(req.price_cents)
+    .bind(req.capacity)
+    .bind(req.tau)
+    .bind(&req.status)
+    .bind(now)
+    .execute(&mut *conn)
+    .await;
+    match r {
+        Err(e) if is_check_violation(&e, "slots_not_oversold") => {
+            Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "capacity-below-sold", detail: "the capacity is below the passes sold and held for this slot".into(), field: Some("capacity".into()) })
+        }
+        r => {
+            r?;
+            Ok(())
+        }
+    }
+}
+
+#[utoipa::path(put, path = "/api/v1/admin/zones/{code}/slots/{start}", tag = "admin", params(("code" = String, Path), ("start" = String, Path)), request_body = SlotUpsert,
+    responses((status = 200, body = Slot), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn put_slot(State(state): State<AppState>, Admin(admin): Admin, ApiPath((code, start)): ApiPath<(String, String)>, ApiJson(req): ApiJson<SlotUpsert>) -> AppResult<axum::Json<Slot>> {
+    let zone = parse_zone_path(&code)?;
+    let start = SlotStart::parse(&start).map_err(|e| AppError::invalid("start", e))?;
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    if !zone_exists(&mut tx, &zone).await? {
+        return Err(AppError::not_found("zone"));
+    }
+    // Expired holds no longer count against a lowered capacity.
+    crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
+    write_slot(&mut tx, &zone, start, &req, now).await?;
+    audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
+    tx.commit().await?;
+    let slots = slots_for_day(&state, &zone, start.at().date_naive()).await?;
+    let slot = slots.into_iter().find(|s| s.start == start.at()).ok_or_else(|| AppError::not_found("slot"))?;
+    Ok(axum::Json(slot))
+}

@@ -1,0 +1,8 @@
+//! Integration tests of the core service against a real PostgreSQL (a fresh database per test).
+mod helpers;
+
+mod auth_and_roles;
+mod bad_input;
+mod ledger_props;
+mod purchases;
+mod private_cluster;
