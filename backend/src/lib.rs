@@ -16,6 +16,7 @@
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
 //! - [`audit`]: the admin audit log.
 //! - [`openapi`]: the OpenAPI document.
+//! - [`web`]: the server-rendered pages.
 //! - [`cli`]: the `backend` command line.
 
 pub mod audit;
@@ -37,6 +38,7 @@ pub mod startup;
 pub mod testing;
 pub mod vehicles;
 pub mod wallet;
+pub mod web;
 pub mod zones;
 
 pub use startup::{AppState, Application};

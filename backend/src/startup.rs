@@ -100,6 +100,7 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
 /// The whole application with its middleware.
 pub fn router(state: AppState) -> Router {
     api_router(&state)
+        .merge(crate::web::router())
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(TraceLayer::new_for_http())
