@@ -82,11 +82,18 @@ pub use population::{Person, Population, SampleOptions};
 use serde::Serialize;
 
 /// Urgency scenario: geometric parameter p = 0.6 / 0.5 / 0.4 (scenario 1 is the least urgent).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+/// Serialized as its number (1, 2, 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Scenario {
     S1,
     S2,
     S3,
+}
+
+impl Serialize for Scenario {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_u8(self.number())
+    }
 }
 
 impl Scenario {

@@ -469,6 +469,11 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                         .collect();
                     s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
                 }
+                let full = [100.0, 150.0, 200.0, 250.0, 300.0, 350.0].iter().all(|&f| t.has_flow(f));
+                if !full {
+                    s += "\nnote: the research's headline values (0.8398 / 0.9982 / 1.2859 $, gamma 0.2333, 42,586.8, 875,960.7 / 1,041,162.8 /\n";
+                    s += "1,343,780.4 $/day) need the full delay grid (flows 50..550); this table lacks some of the flows 100..350 the day maps to.\n";
+                }
                 s += "\npaper_compat: the reference's procedure (smoothed optimum prices, unweighted hourly means, snapshot users x 318).\n";
                 s += "consistent: trips = 12 x flow x 318 per hour, passes = floor(gamma x trips), raw clearing prices in cents,\n";
                 s += "mean price = revenue / passes, gamma = passes / trips, welfare = sum over hours of c_r x trips.\n";
