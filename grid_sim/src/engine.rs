@@ -579,6 +579,46 @@ impl<'a> Sim<'a> {
         }
     }
 
+    /// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes): the space of the target lane
+    /// minus the gross length of its halting vehicles and of halting vehicles on the internal lane
+    /// must hold one more vehicle; moving vehicles are assumed to keep moving.
+    fn room_after(&self, int: u32, tgt: u32) -> bool {
+        let brutto = VEH_LEN + MIN_GAP;
+        let mut occ = 0.0;
+        for &v in self.lanes[tgt as usize].iter() {
+            if self.spd[v as usize] < HALT_SPEED {
+                occ += brutto;
+            }
+        }
+        for &v in self.lanes[int as usize].iter() {
+            if self.spd[v as usize] < HALT_SPEED {
+                occ += brutto;
+            }
+        }
+        self.net.segs[tgt as usize].len - occ >= brutto
+    }
+
+    fn debug_dump(&self, t: i64) {
+        eprintln!("t={} in_net={} waiting={}", t, self.n_in_net, self.n_waiting);
+        for (i, c) in self.ctl.iter().enumerate() {
+            let mut line = format!("  sig{} s={} g={} |", i, c.s, c.g);
+            for p in 0..4 {
+                let (n, _) = self.sense(i, p);
+                line += &format!(" p{}:{}", p, n);
+            }
+            eprintln!("{}", line);
+        }
+        for (s, q) in self.lanes.iter().enumerate() {
+            let sg = &self.net.segs[s];
+            if q.len() >= 8 {
+                let wrong = q.iter().filter(|&&v| matches!(sg.kind, SegKind::Approach) && lane_for_turn(self.next_turn(v)) != sg.lane).count();
+                let halt = q.iter().filter(|&&v| self.spd[v as usize] < HALT_SPEED).count();
+                let front_wrong = q.front().map(|&v| matches!(sg.kind, SegKind::Approach) && lane_for_turn(self.next_turn(v)) != sg.lane).unwrap_or(false);
+                eprintln!("  seg{} {:?} sig{} ph{} lane{} n={} halt={} wrong={} front_wrong={}", s, sg.kind, sg.sig as i64, sg.phase, sg.lane, q.len(), halt, wrong, front_wrong);
+            }
+        }
+    }
+
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         let q = &mut self.lanes[s as usize];
@@ -648,14 +688,8 @@ impl<'a> Sim<'a> {
                                     Light::R => false,
                                 };
                                 let tgt = net.segs[int as usize].next;
-                                if open {
-                                    let free = match self.lanes[tgt as usize].back() {
-                                        Some(&l) => self.pos[l as usize] - VEH_LEN,
-                                        None => net.segs[tgt as usize].len,
-                                    } - self.lanes[int as usize].len() as f64 * (VEH_LEN + MIN_GAP);
-                                    if free < VEH_LEN + MIN_GAP {
-                                        open = false;
-                                    }
+                                if open && !self.room_after(int, tgt) {
+                                    open = false;
                                 }
                                 if !open {
                                     vsafe = vsafe.min(stop_speed(d));
@@ -846,19 +880,42 @@ impl<'a> Sim<'a> {
         while i < q.len() && self.pos[q[i] as usize] >= x {
             i += 1;
         }
+        let mut blocker: Option<usize> = None;
         if i > 0 {
             let l = q[i - 1] as usize;
             let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
             if gap < 0.0 || follow_speed(gap, self.spd[l]) < sp - DECEL {
-                return;
+                blocker = Some(i - 1);
             }
         }
-        if i < q.len() {
+        if blocker.is_none() && i < q.len() {
             let f = q[i] as usize;
             let gap = x - VEH_LEN - MIN_GAP - self.pos[f];
             if gap < 0.0 || follow_speed(gap, sp) < self.spd[f] - DECEL {
-                return;
+                blocker = Some(i);
             }
+        }
+        if let Some(bi) = blocker {
+            // Swap with a nearly stopped neighbour that wants this lane (SUMO's lane changer swaps
+            // two vehicles blocking each other); otherwise stay.
+            let w = q[bi];
+            let wi = w as usize;
+            if sp < 1.0 && self.spd[wi] < 1.0 && (self.pos[wi] - x).abs() < VEH_LEN + MIN_GAP && lane_for_turn(self.next_turn(w)) == sg.lane {
+                let cq = &mut self.lanes[s as usize];
+                if let Some(j) = cq.iter().position(|&u| u == v) {
+                    cq[j] = w;
+                    self.lanes[tgt as usize][bi] = v;
+                    self.pos.swap(vi, wi);
+                    self.spd.swap(vi, wi);
+                    self.seg[vi] = tgt;
+                    self.seg[wi] = s;
+                    if self.in_window(t + 1) {
+                        self.count_passage(v, tgt);
+                        self.count_passage(w, s);
+                    }
+                }
+            }
+            return;
         }
         // perform the change
         let cq = &mut self.lanes[s as usize];
@@ -949,6 +1006,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         entered: Vec::with_capacity(1024),
     };
     let mut next_spawn = 0usize;
+    let trace: i64 = std::env::var("GRID_SIM_TRACE").ok().and_then(|x| x.parse().ok()).unwrap_or(0);
     for t in 0..=horizon {
         // (1) hand over the vehicles drawn for t
         while next_spawn < nv && spawns[next_spawn].t as i64 == t {
@@ -966,6 +1024,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         }
         // (5) dynamics
         sim.dynamics(t, rec);
+        if trace > 0 && t % trace == 0 {
+            sim.debug_dump(t);
+        }
     }
     finish(cfg, net, &spawns, sim)
 }
