@@ -97,6 +97,35 @@ pub struct RawRow {
     pub values: DelayValues,
 }
 
+/// Check one row; the error carries the 0-based index of the offending column in the standard
+/// column order (flow, gamma, tau, pp, npp, all, passages, completed).
+fn validate_row(r: &RawRow) -> std::result::Result<(), (usize, String)> {
+    let (flow, gamma, tau) = (r.flow_veh_h, r.gamma, r.tau);
+    if !(flow.is_finite() && flow > 0.0) {
+        return Err((0, format!("flow must be > 0, got {flow}")));
+    }
+    if !(0.0..1.0).contains(&gamma) {
+        return Err((1, format!("gamma must be in [0, 1), got {gamma}")));
+    }
+    if !(0.0..=1.0).contains(&tau) {
+        return Err((2, format!("tau must be in [0, 1], got {tau}")));
+    }
+    if gamma == 0.0 && tau != 0.0 {
+        return Err((2, "a gamma = 0 row is the benchmark and must have tau = 0".into()));
+    }
+    let v = &r.values;
+    if v.passages_per_h < 0.0 {
+        return Err((6, "negative count".into()));
+    }
+    if v.completed_per_h < 0.0 {
+        return Err((7, "negative count".into()));
+    }
+    if gamma == 0.0 && (v.pp_s_per_km.is_nan() || v.npp_s_per_km.is_nan()) {
+        return Err((3, "benchmark row (gamma = tau = 0) needs its delay".into()));
+    }
+    Ok(())
+}
+
 fn find(v: &[f64], x: f64) -> Option<usize> {
     v.iter().position(|&a| (a - x).abs() < EPS)
 }
@@ -131,44 +160,27 @@ impl DelayTable {
         let mut lines = Vec::with_capacity(t.rows.len());
         for (line, rec) in &t.rows {
             let line = *line;
-            let flow = t.f64(line, rec, idx[0])?;
-            if flow <= 0.0 {
-                return Err(t.err(line, idx[0], format!("flow must be > 0, got {flow}")));
+            let mut v = [0.0f64; 8];
+            for k in 0..3 {
+                v[k] = t.f64(line, rec, idx[k])?;
             }
-            let gamma = t.f64(line, rec, idx[1])?;
-            if !(0.0..1.0).contains(&gamma) {
-                return Err(t.err(line, idx[1], format!("gamma must be in [0, 1), got {gamma}")));
+            for k in 3..8 {
+                v[k] = t.f64_opt(line, rec, idx[k], true)?.unwrap_or(f64::NAN);
             }
-            let tau = t.f64(line, rec, idx[2])?;
-            if !(0.0..=1.0).contains(&tau) {
-                return Err(t.err(line, idx[2], format!("tau must be in [0, 1], got {tau}")));
-            }
-            if gamma == 0.0 && tau != 0.0 {
-                return Err(t.err(line, idx[2], "a gamma = 0 row is the benchmark and must have tau = 0"));
-            }
-            let mut vals = [0.0f64; 5];
-            for k in 0..5 {
-                let v = t.f64_opt(line, rec, idx[3 + k], true)?.unwrap_or(f64::NAN);
-                if v < 0.0 && k >= 3 {
-                    return Err(t.err(line, idx[3 + k], "negative count"));
-                }
-                vals[k] = v;
-            }
-            if gamma == 0.0 && (vals[0].is_nan() || vals[1].is_nan()) {
-                return Err(t.err(line, idx[3], "benchmark row (gamma = tau = 0) needs its delay"));
-            }
-            rows.push(RawRow {
-                flow_veh_h: flow,
-                gamma,
-                tau,
+            let row = RawRow {
+                flow_veh_h: v[0],
+                gamma: v[1],
+                tau: v[2],
                 values: DelayValues {
-                    pp_s_per_km: vals[0],
-                    npp_s_per_km: vals[1],
-                    all_s_per_km: vals[2],
-                    passages_per_h: vals[3],
-                    completed_per_h: vals[4],
+                    pp_s_per_km: v[3],
+                    npp_s_per_km: v[4],
+                    all_s_per_km: v[5],
+                    passages_per_h: v[6],
+                    completed_per_h: v[7],
                 },
-            });
+            };
+            validate_row(&row).map_err(|(k, msg)| t.err(line, idx[k], msg))?;
+            rows.push(row);
             lines.push(line);
         }
         Self::from_rows(&rows, name).map_err(|(i, msg)| MarketError::Csv {
@@ -238,14 +250,62 @@ impl DelayTable {
         Ok(DelayTable { name: name.to_string(), gammas, taus, blocks })
     }
 
-    /// Build from rows in memory (e.g. computed by a simulator).
+    /// Build from rows in memory (e.g. computed by a simulator). Rows are validated like CSV rows.
     pub fn from_raw_rows(rows: &[RawRow], name: &str) -> Result<Self> {
+        for (i, r) in rows.iter().enumerate() {
+            validate_row(r).map_err(|(_, msg)| MarketError::MissingData(format!("{name}: row {i}: {msg}")))?;
+        }
         Self::from_rows(rows, name).map_err(|(i, msg)| {
             MarketError::MissingData(match i {
                 Some(i) => format!("{name}: row {i}: {msg}"),
                 None => format!("{name}: {msg}"),
             })
         })
+    }
+
+    /// Build from the rows of a `grid_sim` sweep ([`grid_sim::sweep::run_sweep`]). Non-finite
+    /// delays are treated as missing cells; the benchmark row (gamma = tau = 0) of every flow is
+    /// required.
+    pub fn from_grid_rows(rows: &[grid_sim::sweep::DelayRow]) -> Result<Self> {
+        let nan_if = |x: f64| if x.is_finite() { x } else { f64::NAN };
+        let raw: Vec<RawRow> = rows
+            .iter()
+            .map(|r| RawRow {
+                flow_veh_h: r.flow_veh_h,
+                gamma: r.gamma,
+                tau: r.tau,
+                values: DelayValues {
+                    pp_s_per_km: nan_if(r.pp_median_delay_s_per_km),
+                    npp_s_per_km: nan_if(r.npp_median_delay_s_per_km),
+                    all_s_per_km: nan_if(r.all_median_delay_s_per_km),
+                    passages_per_h: nan_if(r.passages_per_h),
+                    completed_per_h: nan_if(r.completed_per_h),
+                },
+            })
+            .collect();
+        Self::from_raw_rows(&raw, "grid_sim sweep")
+    }
+
+    /// Write the table as CSV in the `grid_sim sweep` format (missing values as empty cells).
+    pub fn write_csv<W: std::io::Write>(&self, mut w: W) -> std::io::Result<()> {
+        writeln!(w, "flow_veh_h,gamma,tau,pp_median_delay_s_per_km,npp_median_delay_s_per_km,all_median_delay_s_per_km,passages_per_h,completed_per_h")?;
+        let f = |x: f64| if x.is_nan() { String::new() } else { format!("{x:.6}") };
+        for r in self.rows() {
+            let v = r.values;
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{},{}",
+                r.flow_veh_h,
+                r.gamma,
+                r.tau,
+                f(v.pp_s_per_km),
+                f(v.npp_s_per_km),
+                f(v.all_s_per_km),
+                f(v.passages_per_h),
+                f(v.completed_per_h)
+            )?;
+        }
+        Ok(())
     }
 
     /// Name given at construction (file path or label).

@@ -72,6 +72,7 @@ pub mod market;
 pub mod optimize;
 pub mod paper;
 pub mod population;
+pub mod sim;
 
 pub use delay::{DelayCell, DelayTable, DelayValues, RawRow};
 pub use error::{MarketError, Result};

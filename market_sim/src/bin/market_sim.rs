@@ -42,6 +42,33 @@ struct Common {
     /// Output format
     #[arg(long, value_enum, default_value_t = Format::Table)]
     format: Format,
+    /// Compute the delay table on the fly with grid_sim instead of reading a CSV
+    #[arg(long, conflicts_with = "delay_table")]
+    grid_sim: bool,
+    /// --grid-sim: flows to simulate, comma list [veh/h per entrance] (default: --flow, or 100,250)
+    #[arg(long, value_delimiter = ',')]
+    sim_flows: Vec<f64>,
+    /// --grid-sim: gammas (default: the reference's 12 values)
+    #[arg(long, value_delimiter = ',')]
+    sim_gammas: Vec<f64>,
+    /// --grid-sim: taus (default: the reference's 11 values)
+    #[arg(long, value_delimiter = ',')]
+    sim_taus: Vec<f64>,
+    /// --grid-sim: seeds per cell (1..=N)
+    #[arg(long, default_value_t = 3)]
+    sim_seeds: u64,
+    /// --grid-sim: traffic rules, paper | reference
+    #[arg(long, default_value = "paper")]
+    sim_rules: String,
+    /// --grid-sim: recording window [s] (default: grid_sim's)
+    #[arg(long)]
+    sim_duration: Option<f64>,
+    /// --grid-sim: warm-up [s] (default: grid_sim's)
+    #[arg(long)]
+    sim_warmup: Option<f64>,
+    /// Also write the delay table used to this CSV file
+    #[arg(long, value_name = "FILE")]
+    save_delay_table: Option<PathBuf>,
 }
 
 #[derive(Args, Clone)]
@@ -157,11 +184,55 @@ fn scenario(n: u8) -> Result<Scenario, MarketError> {
     Scenario::from_number(n).ok_or_else(|| MarketError::InvalidParameter(format!("scenario must be 1, 2 or 3, got {n}")))
 }
 
-fn load_table(c: &Common) -> Result<DelayTable, MarketError> {
-    match &c.delay_table {
-        Some(p) => DelayTable::from_csv_path(p),
-        None => Ok(DelayTable::sample()),
+/// The delay table: `--delay-table FILE`, `--grid-sim` (simulated now), or the embedded sample.
+/// `default_flows` are simulated when `--sim-flows` is not given.
+fn load_table(c: &Common, default_flows: &[f64]) -> Result<DelayTable, MarketError> {
+    let t = if c.grid_sim {
+        let mut o = market_sim::sim::SimTableOptions::default();
+        if !c.sim_flows.is_empty() {
+            o.flows = c.sim_flows.clone();
+        } else if !default_flows.is_empty() {
+            o.flows = default_flows.to_vec();
+        }
+        if !c.sim_gammas.is_empty() {
+            o.gammas = c.sim_gammas.clone();
+        }
+        if !c.sim_taus.is_empty() {
+            o.taus = c.sim_taus.clone();
+        }
+        o.seeds = c.sim_seeds;
+        o.base.rules = match c.sim_rules.as_str() {
+            "paper" => grid_sim::Rules::Paper,
+            "reference" => grid_sim::Rules::Reference,
+            other => return Err(MarketError::InvalidParameter(format!("--sim-rules must be paper or reference, got {other}"))),
+        };
+        if let Some(d) = c.sim_duration {
+            o.base.duration_s = d;
+        }
+        if let Some(w) = c.sim_warmup {
+            o.base.warmup_s = w;
+        }
+        let t0 = Instant::now();
+        let t = market_sim::sim::simulate_table(&o)?;
+        eprintln!(
+            "market_sim: simulated delay table with grid_sim: {} flows x {} cells x {} seeds in {:.1} s",
+            o.flows.len(),
+            o.gammas.len() * o.taus.len() + 1,
+            o.seeds,
+            t0.elapsed().as_secs_f64()
+        );
+        t
+    } else {
+        match &c.delay_table {
+            Some(p) => DelayTable::from_csv_path(p)?,
+            None => DelayTable::sample(),
+        }
+    };
+    if let Some(p) = &c.save_delay_table {
+        let f = std::fs::File::create(p).map_err(|e| MarketError::Io { file: p.display().to_string(), message: e.to_string() })?;
+        t.write_csv(std::io::BufWriter::new(f)).map_err(|e| MarketError::Io { file: p.display().to_string(), message: e.to_string() })?;
     }
+    Ok(t)
 }
 
 fn load_pop(c: &Common, s: Scenario) -> Result<Population, MarketError> {
@@ -284,7 +355,7 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 return Err(MarketError::InvalidParameter("price grid needs --price-step > 0 and --price-max >= 0".into()));
             }
             let s = scenario(sn)?;
-            let t = load_table(&common)?;
+            let t = load_table(&common, &[flow])?;
             let pop = load_pop(&common, s)?;
             let n_steps = (price_max / price_step + 1e-9).floor() as usize;
             let prices: Vec<f64> = (0..=n_steps).map(|i| i as f64 * price_step).collect();
@@ -336,7 +407,7 @@ fn run(cli: Cli) -> Result<(), MarketError> {
         Cmd::Optimize { flow, scenario: sn, trips_per_h, tau, gamma, grid, paper_compat, policy: pa, common } => {
             check_flow(flow)?;
             let s = scenario(sn)?;
-            let t = load_table(&common)?;
+            let t = load_table(&common, &[flow])?;
             let pop = load_pop(&common, s)?;
             if paper_compat {
                 let m = paper::paper_matrices(&t, &pop, flow)?;
@@ -382,7 +453,7 @@ fn run(cli: Cli) -> Result<(), MarketError> {
         }
         Cmd::Day { scenario: sn, peak_flow, pattern, zones, manhattan, paper_compat, vehicles, policy: pa, common } => {
             let s = scenario(sn)?;
-            let t = load_table(&common)?;
+            let t = load_table(&common, &[])?;
             let pop = load_pop(&common, s)?;
             let index = load_pattern(&pattern)?;
             if paper_compat {
@@ -415,7 +486,7 @@ fn run(cli: Cli) -> Result<(), MarketError> {
             }
         }
         Cmd::PaperTable { pattern, vehicles, peak_flow, policy: pa, common } => {
-            let t = load_table(&common)?;
+            let t = load_table(&common, &[])?;
             let index = load_pattern(&pattern)?;
             let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
             let mut out = Vec::new();
@@ -506,9 +577,10 @@ fn synthetic_table() -> DelayTable {
 }
 
 fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
-    let t = match &common.delay_table {
-        Some(_) => load_table(common)?,
-        None => synthetic_table(),
+    let t = if common.delay_table.is_some() || common.grid_sim {
+        load_table(common, &[])?
+    } else {
+        synthetic_table()
     };
     let pops: Vec<Population> = Scenario::ALL.iter().map(|&s| load_pop(common, s)).collect::<Result<_, _>>()?;
     let flows = t.flows();
