@@ -306,13 +306,11 @@ pub fn decide(table: &DelayTable, pop: &Population, flow_veh_h: f64, trips_per_h
         None => table.gammas().to_vec(),
     };
     let ev = evaluate_grid(table, pop, flow_veh_h, policy, taus, gammas);
-    if policy.tau.is_some() && policy.target_gamma.is_some() {
+    if let (Some(tau), Some(gamma)) = (policy.tau, policy.target_gamma) {
         return match &ev.cells[0] {
             Some((c, o, f)) => make_decision(c, o, *f, trips_per_h, policy),
             None => Err(MarketError::MissingData(format!(
-                "no delay data for flow {flow_veh_h}, gamma {}, tau {} (gamma and tau must be on the table grid)",
-                policy.target_gamma.unwrap(),
-                policy.tau.unwrap()
+                "no delay data for flow {flow_veh_h}, gamma {gamma}, tau {tau} (gamma and tau must be on the table grid)"
             ))),
         };
     }

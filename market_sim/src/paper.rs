@@ -228,13 +228,13 @@ pub fn paper_day(optima: &[PaperOptimum], index: &[f64; 24], peak_flow: f64, use
         return Err(MarketError::MissingData("no per-flow optimum".into()));
     }
     let max = index.iter().cloned().fold(f64::MIN, f64::max);
-    if !(max > 0.0) {
+    if max.is_nan() || max <= 0.0 {
         return Err(MarketError::InvalidParameter("demand index must have a positive maximum".into()));
     }
     let mut hours = Vec::with_capacity(24);
-    for h in 0..24 {
+    for (h, &ix) in index.iter().enumerate() {
         // the reference: index / 12 / (max / 12 / peak)
-        let flow = index[h] / 12.0 / (max / 12.0 / peak_flow);
+        let flow = ix / 12.0 / (max / 12.0 / peak_flow);
         let mut best = &optima[0];
         for o in optima {
             if (o.flow_veh_h - flow).abs() < (best.flow_veh_h - flow).abs() {

@@ -96,8 +96,8 @@ impl Population {
     /// Load persons from a CSV with columns
     /// `salary_usd_h,route,distance_m,urgency_s1,urgency_s2,urgency_s3` (the format of
     /// `population_reference_seed42.csv`), keep the scenario's urgency column and apply the
-    /// > 15 $/h filter. `route` is a route id (`5_9`) of the embedded route table or its 0-based
-    /// index. Errors name the file, line and column; an empty result is [`MarketError::EmptyPopulation`].
+    /// salary filter (> 15 $/h). `route` is a route id (`5_9`) of the embedded route table or its
+    /// 0-based index. Errors name the file, line and column; an empty result is [`MarketError::EmptyPopulation`].
     pub fn from_csv_reader<R: Read>(r: R, name: &str, scenario: Scenario) -> Result<Population> {
         let routes = data::routes();
         let t = Table::read(r, name)?;
