@@ -263,6 +263,8 @@ struct Sim<'a> {
     red_sum: f64,
     red_n: f64,
     red_max: f64,
+    occ_since: Vec<i64>,
+    red_occ_max: f64,
     vehicle_updates: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -426,6 +428,8 @@ impl<'a> Sim<'a> {
 
     fn control_paper(&mut self, t: i64) {
         let max_red = self.cfg.max_red_s.round() as i64;
+        // serve a starving phase early enough that one more forced minimum green + yellow still fits
+        let lead = YELLOW_S + self.t_min.min(max_red / 4);
         for i in 0..self.ctl.len() {
             if self.ctl[i].in_yellow {
                 let c = &mut self.ctl[i];
@@ -446,7 +450,7 @@ impl<'a> Sim<'a> {
             // max-red guarantee: any phase whose red would reach max_red by the end of a yellow
             let mut starving_possible = false;
             for q in 0..4 {
-                if q != p && t - self.ctl[i].red_since[q] + YELLOW_S >= max_red {
+                if q != p && t - self.ctl[i].red_since[q] + lead >= max_red {
                     starving_possible = true;
                 }
             }
@@ -458,7 +462,7 @@ impl<'a> Sim<'a> {
             if starving_possible {
                 let mut best: Option<usize> = None;
                 for q in 0..4 {
-                    if q != p && ns[q] > 0 && t - self.ctl[i].red_since[q] + YELLOW_S >= max_red {
+                    if q != p && ns[q] > 0 && t - self.ctl[i].red_since[q] + lead >= max_red {
                         match best {
                             Some(bq) if self.ctl[i].red_since[bq] <= self.ctl[i].red_since[q] => {}
                             _ => best = Some(q),
@@ -552,6 +556,24 @@ impl<'a> Sim<'a> {
             for p in 0..4u8 {
                 let k = self.light(i as u32, p);
                 let j = i * 4 + p as usize;
+                // longest wait of an occupied phase for its green (yellow counts as red)
+                if k == Light::G {
+                    if self.occ_since[j] >= 0 {
+                        let w = (t - self.occ_since[j]) as f64;
+                        if w > self.red_occ_max {
+                            self.red_occ_max = w;
+                        }
+                        self.occ_since[j] = -1;
+                    }
+                } else {
+                    let b = self.net.bidders[j];
+                    let occ = b.iter().any(|&l| l != NONE && !self.lanes[l as usize].is_empty());
+                    if !occ {
+                        self.occ_since[j] = -1;
+                    } else if self.occ_since[j] < 0 {
+                        self.occ_since[j] = t;
+                    }
+                }
                 if t == self.warmup {
                     self.run_kind[j] = k;
                     self.run_start[j] = t;
@@ -1001,6 +1023,8 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         red_sum: 0.0,
         red_n: 0.0,
         red_max: 0.0,
+        occ_since: vec![-1; n_sig * 4],
+        red_occ_max: 0.0,
         vehicle_updates: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
@@ -1156,6 +1180,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         mean_green_s: if sim.green_n > 0.0 { sim.green_sum / sim.green_n } else { 0.0 },
         mean_red_s: if sim.red_n > 0.0 { sim.red_sum / sim.red_n } else { 0.0 },
         max_red_s: sim.red_max,
+        max_red_occupied_s: sim.red_occ_max,
         vehicles_spawned: nv as f64,
         vehicles_completed: n_done as f64,
         completed_entitled: n_e as f64,

@@ -42,7 +42,13 @@ pub struct Metrics {
     /// Mean green run per link [s] (runs pooled over the 12 links of every signal, window-clipped).
     pub mean_green_s: f64,
     pub mean_red_s: f64,
+    /// Longest red run of any link (links without demand included: under the paper rules an unused
+    /// phase may stay red indefinitely).
     pub max_red_s: f64,
+    /// Longest time a phase continuously occupied (at least one vehicle on its approach lanes)
+    /// waited for its green (yellow counted as red; waits ending inside the recording window). The paper rules bound it
+    /// by about max_red (+ t_min + 3 s when two phases starve at once); the reference rules do not.
+    pub max_red_occupied_s: f64,
     /// Vehicles spawned over the whole run (warm-up included).
     pub vehicles_spawned: f64,
     /// Completed vehicles (those the delay statistics are over).
@@ -142,6 +148,7 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
         mean_green_s: avg(&|m| m.mean_green_s),
         mean_red_s: avg(&|m| m.mean_red_s),
         max_red_s: avg(&|m| m.max_red_s),
+        max_red_occupied_s: avg(&|m| m.max_red_occupied_s),
         vehicles_spawned: avg(&|m| m.vehicles_spawned),
         vehicles_completed: avg(&|m| m.vehicles_completed),
         completed_entitled: avg(&|m| m.completed_entitled),
