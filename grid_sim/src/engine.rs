@@ -20,13 +20,24 @@ const STREAM_DEMAND: u64 = 1;
 const STREAM_DYNAMICS: u64 = 2;
 const STREAM_CONTROL: u64 = 3;
 
+/// floor without a libm call (x86-64 baseline has no SSE4.1 roundsd).
+#[inline(always)]
+fn ffloor(x: f64) -> f64 {
+    let i = x as i64 as f64;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
+}
+
 /// SUMO's Euler brake gap (headway 0).
 #[inline]
 fn brake_gap(v: f64) -> f64 {
     if v <= 0.0 {
         return 0.0;
     }
-    let steps = (v / DECEL).floor();
+    let steps = ffloor(v / DECEL);
     steps * v - DECEL * steps * (steps + 1.0) * 0.5
 }
 
@@ -39,7 +50,7 @@ fn max_safe_stop(gap: f64, headway: f64) -> f64 {
     }
     let b = DECEL;
     let t = headway;
-    let n = (0.5 - (t + (1.0 + 4.0 * ((2.0 * g / b - t) + t * t)).sqrt() * -0.5)).floor();
+    let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((2.0 * g / b - t) + t * t)).sqrt() * -0.5));
     let n = n.max(0.0);
     let h = 0.5 * n * (n - 1.0) * b + n * b * t;
     let r = (g - h) / (n + t);
@@ -71,7 +82,7 @@ fn free_speed(dist: f64, target: f64) -> f64 {
     let b = DECEL;
     let y = (((((b + 2.0 * v) * (b + 2.0 * v) + 8.0 * b * dist).sqrt()) - b) * 0.5 - v) / b;
     let y = y.max(0.0);
-    let yf = y.floor();
+    let yf = ffloor(y);
     let exact = (yf * yf + yf) * 0.5 * b + yf * v + if y > yf { v } else { 0.0 };
     (dist - exact).max(0.0) / (yf + 1.0) + yf * b + v
 }
@@ -268,6 +279,10 @@ struct Sim<'a> {
     vehicle_updates: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
+    /// Bitset of segments that may hold vehicles.
+    active: Vec<u64>,
+    /// Halting vehicles per segment (speeds after the last position update).
+    halt: Vec<u16>,
 }
 
 impl<'a> Sim<'a> {
@@ -451,7 +466,10 @@ impl<'a> Sim<'a> {
             let mut starving_possible = false;
             for q in 0..4 {
                 if q != p && t - self.ctl[i].red_since[q] + lead >= max_red {
-                    starving_possible = true;
+                    let b = self.net.bidders[i * 4 + q];
+                    if b.iter().any(|&l| l != NONE && !self.lanes[l as usize].is_empty()) {
+                        starving_possible = true;
+                    }
                 }
             }
             if !decision && !starving_possible {
@@ -604,20 +622,16 @@ impl<'a> Sim<'a> {
     /// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes): the space of the target lane
     /// minus the gross length of its halting vehicles and of halting vehicles on the internal lane
     /// must hold one more vehicle; moving vehicles are assumed to keep moving.
+    #[inline]
     fn room_after(&self, int: u32, tgt: u32) -> bool {
         let brutto = VEH_LEN + MIN_GAP;
-        let mut occ = 0.0;
-        for &v in self.lanes[tgt as usize].iter() {
-            if self.spd[v as usize] < HALT_SPEED {
-                occ += brutto;
-            }
-        }
-        for &v in self.lanes[int as usize].iter() {
-            if self.spd[v as usize] < HALT_SPEED {
-                occ += brutto;
-            }
-        }
+        let occ = (self.halt[tgt as usize] as f64 + self.halt[int as usize] as f64) * brutto;
         self.net.segs[tgt as usize].len - occ >= brutto
+    }
+
+    #[inline]
+    fn mark(&mut self, s: u32) {
+        self.active[(s >> 6) as usize] |= 1u64 << (s & 63);
     }
 
     fn debug_dump(&self, t: i64) {
@@ -643,6 +657,7 @@ impl<'a> Sim<'a> {
 
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
+        self.mark(s);
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
@@ -657,11 +672,25 @@ impl<'a> Sim<'a> {
         let net = self.net;
         self.lc_cand.clear();
         let mut halting = 0usize;
-        // Phase A: new speeds from the previous state (synchronous update).
-        for s in 0..self.lanes.len() {
-            if self.lanes[s].is_empty() {
-                continue;
+        // drop empty segments from the active set
+        for wi in 0..self.active.len() {
+            let mut w = self.active[wi];
+            let mut keep = w;
+            while w != 0 {
+                let b = w.trailing_zeros();
+                w &= w - 1;
+                if self.lanes[wi * 64 + b as usize].is_empty() {
+                    keep &= !(1u64 << b);
+                }
             }
+            self.active[wi] = keep;
+        }
+        // Phase A: new speeds from the previous state (synchronous update).
+        for wi in 0..self.active.len() {
+          let mut wbits = self.active[wi];
+          while wbits != 0 {
+            let s = wi * 64 + wbits.trailing_zeros() as usize;
+            wbits &= wbits - 1;
             let sg = &net.segs[s];
             let n = self.lanes[s].len();
             self.vehicle_updates += n as u64;
@@ -749,20 +778,35 @@ impl<'a> Sim<'a> {
                 let vd = if vmax < ACCEL { vmax - SIGMA * vmax * u } else { vmax - SIGMA * ACCEL * u };
                 self.vnew[v] = vmin.max(vd.max(0.0));
             }
+          }
         }
         if rec {
             self.queue_halt_sum += halting as f64;
         }
         // Phase B: positions.
-        for s in 0..self.lanes.len() {
-            for &v in self.lanes[s].iter() {
-                let v = v as usize;
-                self.spd[v] = self.vnew[v];
-                self.pos[v] += self.vnew[v];
+        for wi in 0..self.active.len() {
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                let s = wi * 64 + wbits.trailing_zeros() as usize;
+                wbits &= wbits - 1;
+                let mut h = 0u16;
+                for &v in self.lanes[s].iter() {
+                    let v = v as usize;
+                    let nv = self.vnew[v];
+                    self.spd[v] = nv;
+                    self.pos[v] += nv;
+                    h += (nv < HALT_SPEED) as u16;
+                }
+                self.halt[s] = h;
             }
         }
-        // Phase C: transfers across segment ends.
-        for s in 0..self.lanes.len() {
+        // Phase C: transfers across segment ends (segments filled during the pass are visited
+        // if they come later in index order).
+        for wi in 0..self.active.len() {
+          let mut wbits = self.active[wi];
+          while wbits != 0 {
+            let b = wbits.trailing_zeros();
+            let s = wi * 64 + b as usize;
             loop {
                 let Some(&v) = self.lanes[s].front() else { break };
                 let len = net.segs[s].len;
@@ -772,6 +816,8 @@ impl<'a> Sim<'a> {
                 self.lanes[s].pop_front();
                 self.advance(v, s as u32, t);
             }
+            wbits = if b == 63 { 0 } else { self.active[wi] & (!0u64 << (b + 1)) };
+          }
         }
         // Phase D: strategic lane changes (vehicles that just entered an edge may change in the
         // same step, as in SUMO).
@@ -808,6 +854,8 @@ impl<'a> Sim<'a> {
                 self.spd[vi] = 0.0;
                 self.seg[vi] = lane;
                 self.ins_t[vi] = t as i32;
+                self.halt[lane as usize] += 1;
+                self.mark(lane);
                 if self.in_window(t + 1) {
                     self.start_t[vi] = (t + 1) as i32;
                 }
@@ -821,6 +869,9 @@ impl<'a> Sim<'a> {
         let net = self.net;
         let vi = v as usize;
         let mut cur = from;
+        if self.spd[vi] < HALT_SPEED {
+            self.halt[from as usize] = self.halt[from as usize].saturating_sub(1);
+        }
         loop {
             let sg = &net.segs[cur as usize];
             self.pos[vi] -= sg.len;
@@ -837,6 +888,8 @@ impl<'a> Sim<'a> {
                         self.pos[vi] = sg.len - 0.01;
                         self.spd[vi] = 0.0;
                         self.lanes[cur as usize].push_front(v);
+                        self.halt[cur as usize] += 1;
+                        self.mark(cur);
                         return;
                     }
                     self.on_approach -= 1;
@@ -876,6 +929,9 @@ impl<'a> Sim<'a> {
             if self.pos[vi] > nsg.len && self.lanes[next as usize].is_empty() {
                 cur = next;
                 continue;
+            }
+            if self.spd[vi] < HALT_SPEED {
+                self.halt[next as usize] += 1;
             }
             self.push_sorted(next, v);
             return;
@@ -947,6 +1003,11 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
+        self.mark(tgt);
+        if sp < HALT_SPEED {
+            self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
+            self.halt[tgt as usize] += 1;
+        }
         self.seg[vi] = tgt;
         if self.in_window(t + 1) {
             self.count_passage(v, tgt);
@@ -1028,6 +1089,8 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         vehicle_updates: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
+        active: vec![0; net.segs.len().div_ceil(64)],
+        halt: vec![0; net.segs.len()],
     };
     let mut next_spawn = 0usize;
     let trace: i64 = std::env::var("GRID_SIM_TRACE").ok().and_then(|x| x.parse().ok()).unwrap_or(0);
