@@ -128,33 +128,107 @@ pub struct CellOutcome {
     pub d_benchmark_s_per_km: f64,
 }
 
+struct Acc {
+    /// Sum of dist x VOT over buyers and over non-buyers.
+    k_buyers: f64,
+    k_others: f64,
+    n_gt: usize,
+    n_ge: usize,
+    /// Smallest and largest dist x VOT among buyers.
+    k_min_b: f64,
+    k_max_b: f64,
+}
+
+/// One pass over the persons for a given price: buyers (WTP > price), persons with WTP >= price,
+/// and the dist x VOT sums and extremes the welfare needs (t_i = -dist_i (d - d_0) VOT_i / 3600 is
+/// linear in dist_i x VOT_i within a group). Division-free and branch-free.
+#[inline]
+fn accumulate(a: &PopArrays, w: &[f64], price: f64) -> Acc {
+    // four independent lanes so that the loop vectorizes (k is finite, so plain compares give
+    // min/max without NaN handling)
+    const L: usize = 4;
+    let mut kb = [0.0f64; L];
+    let mut ko = [0.0f64; L];
+    let mut gt = [0u64; L];
+    let mut ge = [0u64; L];
+    let mut kmin = [f64::INFINITY; L];
+    let mut kmax = [f64::NEG_INFINITY; L];
+    let n = a.k.len().min(w.len());
+    let (k, w) = (&a.k[..n], &w[..n]);
+    let mut lane = |j: usize, k: f64, wi: f64| {
+        let buyer = wi > price;
+        kb[j] += if buyer { k } else { 0.0 };
+        ko[j] += if buyer { 0.0 } else { k };
+        gt[j] += buyer as u64;
+        ge[j] += (wi >= price) as u64;
+        let lo = if buyer { k } else { f64::INFINITY };
+        kmin[j] = if lo < kmin[j] { lo } else { kmin[j] };
+        let hi = if buyer { k } else { f64::NEG_INFINITY };
+        kmax[j] = if hi > kmax[j] { hi } else { kmax[j] };
+    };
+    let mut kc = k.chunks_exact(L);
+    let mut wc = w.chunks_exact(L);
+    for (kk, ww) in (&mut kc).zip(&mut wc) {
+        for j in 0..L {
+            lane(j, kk[j], ww[j]);
+        }
+    }
+    for (j, (&kk, &ww)) in kc.remainder().iter().zip(wc.remainder()).enumerate() {
+        lane(j, kk, ww);
+    }
+    Acc {
+        k_buyers: (kb[0] + kb[1]) + (kb[2] + kb[3]),
+        k_others: (ko[0] + ko[1]) + (ko[2] + ko[3]),
+        n_gt: gt.iter().sum::<u64>() as usize,
+        n_ge: ge.iter().sum::<u64>() as usize,
+        k_min_b: kmin.iter().cloned().fold(f64::INFINITY, f64::min),
+        k_max_b: kmax.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+    }
+}
+
 /// Evaluate one cell. `buf` is scratch space (resized as needed).
+///
+/// The clearing price is the WTP at descending rank r = floor(gamma N), i.e. the unique value v
+/// with #{WTP > v} <= r < #{WTP >= v}. Fast path: the candidate is the WTP of the person at rank r
+/// of the precomputed distance x VOT order (WTP is proportional to it within a cell); it is
+/// accepted only if it passes that exact test, otherwise an O(N) selection is used. Either way
+/// the price is bit-identical to sorting the WTPs.
 pub(crate) fn evaluate_cell(a: &PopArrays, cell: &DelayCell, city_share: f64, buf: &mut Vec<f64>) -> CellOutcome {
     let n = a.dist_km.len();
     let (d_pp, d_npp, d_0) = (cell.d_pp_s_per_km, cell.d_npp_s_per_km, cell.d_benchmark_s_per_km);
     let gamma = cell.gamma;
     buf.clear();
     buf.extend(a.dist_km.iter().zip(&a.vot).map(|(&d, &v)| wtp_ref(d, v, d_pp, d_npp, d_0)));
-    let price = if n == 0 { f64::NAN } else { select_desc(buf, clearing_rank(n, gamma)) };
-    let mut sum_t = 0.0;
-    let mut nb = 0usize;
-    let mut min_surplus = f64::INFINITY;
-    for (&d, &v) in a.dist_km.iter().zip(&a.vot) {
-        let dpp = d * (d_pp - d_0);
-        let dnpp = d * (d_npp - d_0);
-        let w = (dnpp - dpp) * v / S_PER_H;
-        if w > price {
-            nb += 1;
-            let t = -dpp * v / S_PER_H;
-            sum_t += t;
-            let s = t - price;
-            if s < min_surplus {
-                min_surplus = s;
-            }
-        } else {
-            sum_t += -dnpp * v / S_PER_H;
-        }
+    let r = clearing_rank(n, gamma).min(n.saturating_sub(1));
+    let delta = d_npp - d_pp;
+    let cand = if n == 0 {
+        f64::NAN
+    } else if delta > 0.0 {
+        buf[a.order_desc[r] as usize]
+    } else if delta < 0.0 {
+        buf[a.order_desc[n - 1 - r] as usize]
+    } else {
+        f64::NAN
+    };
+    let mut price = cand;
+    let mut acc = accumulate(a, buf, price);
+    if n > 0 && !(acc.n_gt <= r && r < acc.n_ge) {
+        let mut tmp = buf.clone();
+        price = select_desc(&mut tmp, r);
+        acc = accumulate(a, buf, price);
     }
+    let nb = acc.n_gt;
+    // time values [$]: buyers gain -(d_PP - d_0) per km, others -(d_NPP - d_0)
+    let g_b = -(d_pp - d_0) / S_PER_H;
+    let g_n = -(d_npp - d_0) / S_PER_H;
+    let sum_t = g_b * acc.k_buyers + g_n * acc.k_others;
+    let min_surplus = if nb == 0 {
+        f64::INFINITY
+    } else if g_b >= 0.0 {
+        g_b * acc.k_min_b - price
+    } else {
+        g_b * acc.k_max_b - price
+    };
     let nf = n as f64;
     let nbf = nb as f64;
     let r_paper = gamma * price / (1.0 - gamma);

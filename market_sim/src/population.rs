@@ -71,6 +71,11 @@ pub struct Population {
 pub(crate) struct PopArrays {
     pub dist_km: Vec<f64>,
     pub vot: Vec<f64>,
+    /// dist_km x VOT [km $/h].
+    pub k: Vec<f64>,
+    /// Person indices by distance x VOT, descending: the WTP order of every cell with
+    /// d_NPP > d_PP (reversed when d_NPP < d_PP), up to floating-point near-ties.
+    pub order_desc: Vec<u32>,
 }
 
 impl Population {
@@ -163,10 +168,12 @@ impl Population {
     }
 
     pub(crate) fn arrays(&self) -> PopArrays {
-        PopArrays {
-            dist_km: self.persons.iter().map(|p| p.distance_m / 1000.0).collect(),
-            vot: self.persons.iter().map(|p| p.vot_usd_h).collect(),
-        }
+        let dist_km: Vec<f64> = self.persons.iter().map(|p| p.distance_m / 1000.0).collect();
+        let vot: Vec<f64> = self.persons.iter().map(|p| p.vot_usd_h).collect();
+        let k: Vec<f64> = dist_km.iter().zip(&vot).map(|(d, v)| d * v).collect();
+        let mut order_desc: Vec<u32> = (0..self.persons.len() as u32).collect();
+        order_desc.sort_by(|&i, &j| k[j as usize].total_cmp(&k[i as usize]));
+        PopArrays { dist_km, vot, k, order_desc }
     }
 
     /// Summary statistics (means over the kept persons).

@@ -403,3 +403,47 @@ proptest! {
         prop_assert!((o.c_r_market_usd_per_trip - (o.c_r_free_usd_per_trip - nb * o.price_usd / n)).abs() < 1e-9);
     }
 }
+
+proptest! {
+    /// The fast clearing-price path and the closed-form welfare sums agree with the naive
+    /// definitions (sort all WTPs; sum per-person values), including ties and d_NPP <= d_PP.
+    #[test]
+    fn evaluate_matches_naive_definitions(
+        persons in prop::collection::vec((1u32..4, 1u32..5, 0usize..3), 1..200),
+        d_pp in 0.0f64..60.0, d_npp in 0.0f64..60.0, d_0 in 0.0f64..60.0, g in 0usize..12, share in 0.0f64..=1.0,
+    ) {
+        let dists = [555.1, 751.116835519764, 937.1];
+        let pop = Population {
+            persons: persons.iter().map(|&(s, u, r)| {
+                let sal = 15.0 + 10.0 * s as f64;
+                Person { salary_usd_h: sal, urgency: u as u8, vot_usd_h: u as f64 * sal, route: r as u32, distance_m: dists[r] }
+            }).collect(),
+            scenario: Scenario::S1,
+            n_drawn: persons.len(),
+        };
+        let gamma = [0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95][g];
+        let c = cell(gamma, d_pp, d_npp, d_0);
+        let o = evaluate(&pop, &c, share).unwrap();
+        let w = market::wtps_for_cell(&pop, &c);
+        let p = clearing_price(&w, gamma).unwrap();
+        prop_assert_eq!(o.price_usd.to_bits(), p.to_bits());
+        prop_assert_eq!(o.n_buyers, buyers(&w, p));
+        let mut v1 = 0.0;
+        let mut min_s = f64::INFINITY;
+        for (person, &wi) in pop.persons.iter().zip(&w) {
+            let dk = person.distance_m / 1000.0;
+            let a = if wi > p { dk * (d_pp - d_0) } else { dk * (d_npp - d_0) };
+            let t = -a * person.vot_usd_h / 3600.0;
+            v1 += t;
+            if wi > p { min_s = min_s.min(t - p); }
+        }
+        let n = pop.len() as f64;
+        let tol = 1e-9 * (1.0 + v1.abs());
+        prop_assert!((o.c_r_free_usd_per_trip - v1 / n).abs() < tol);
+        if o.n_buyers > 0 {
+            prop_assert!((o.min_buyer_surplus_usd - min_s).abs() < 1e-9 * (1.0 + min_s.abs()));
+        } else {
+            prop_assert!(o.min_buyer_surplus_usd.is_infinite());
+        }
+    }
+}

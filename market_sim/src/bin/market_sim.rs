@@ -576,6 +576,14 @@ fn synthetic_table() -> DelayTable {
     DelayTable::from_raw_rows(&rows, "synthetic 11-flow table").expect("synthetic table")
 }
 
+/// CPU time of the calling thread [s] from /proc/thread-self/schedstat (Linux; `None` elsewhere).
+/// The bench reports it beside wall time because the machine may be shared.
+fn thread_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns / 1e9)
+}
+
 fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
     let t = if common.delay_table.is_some() || common.grid_sim {
         load_table(common, &[])?
@@ -585,18 +593,21 @@ fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
     let pops: Vec<Population> = Scenario::ALL.iter().map(|&s| load_pop(common, s)).collect::<Result<_, _>>()?;
     let flows = t.flows();
     let cells = t.taus().len() * t.gammas().len();
-    let mut best_paper = f64::INFINITY;
-    let mut best_cons = f64::INFINITY;
+    let (mut best_paper, mut best_cons) = (f64::INFINITY, f64::INFINITY);
+    let (mut cpu_paper, mut cpu_cons) = (f64::INFINITY, f64::INFINITY);
     let mut check = 0.0;
     for _ in 0..repeat {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), thread_cpu_s());
         for p in &pops {
             for &f in &flows {
                 check += paper::paper_optimize(&t, p, f)?.price_usd;
             }
         }
         best_paper = best_paper.min(t0.elapsed().as_secs_f64());
-        let t0 = Instant::now();
+        if let (Some(a), Some(b)) = (c0, thread_cpu_s()) {
+            cpu_paper = cpu_paper.min(b - a);
+        }
+        let (t0, c0) = (Instant::now(), thread_cpu_s());
         for p in &pops {
             for &f in &flows {
                 let pol = Policy::for_scenario(p.scenario);
@@ -604,25 +615,33 @@ fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
             }
         }
         best_cons = best_cons.min(t0.elapsed().as_secs_f64());
+        if let (Some(a), Some(b)) = (c0, thread_cpu_s()) {
+            cpu_cons = cpu_cons.min(b - a);
+        }
     }
+    let opt = |x: f64| if x.is_finite() { json!(x) } else { Value::Null };
     let v = json!({
         "scenarios": pops.len(), "flows": flows.len(), "cells_per_flow": cells,
         "persons_drawn": pops[0].n_drawn, "persons_kept": pops.iter().map(|p| p.len()).collect::<Vec<_>>(),
         "threads": 1, "repeat": repeat, "delay_table": t.name(),
         "paper_compat_full_optimization_s": best_paper,
         "consistent_full_optimization_s": best_cons,
+        "paper_compat_full_optimization_cpu_s": opt(cpu_paper),
+        "consistent_full_optimization_cpu_s": opt(cpu_cons),
         "checksum": check,
     });
     emit(common.format, &v, || {
         format!(
-            "full optimization: {} scenarios x {} flows x {} cells, {} persons drawn ({:?} kept), 1 thread, best of {repeat}\n  paper-compat (smoothing + argmax): {:.3} s\n  consistent (decide):               {:.3} s\n",
+            "full optimization: {} scenarios x {} flows x {} cells, {} persons drawn ({:?} kept), 1 thread, best of {repeat}\n  paper-compat (smoothing + argmax): {:.3} s wall, {} s CPU\n  consistent (decide):               {:.3} s wall, {} s CPU\n",
             pops.len(),
             flows.len(),
             cells,
             pops[0].n_drawn,
             pops.iter().map(|p| p.len()).collect::<Vec<_>>(),
             best_paper,
-            best_cons
+            if cpu_paper.is_finite() { format!("{cpu_paper:.3}") } else { "n/a".into() },
+            best_cons,
+            if cpu_cons.is_finite() { format!("{cpu_cons:.3}") } else { "n/a".into() },
         )
     });
     Ok(())
