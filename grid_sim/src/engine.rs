@@ -37,7 +37,7 @@ fn brake_gap(v: f64) -> f64 {
     if v <= 0.0 {
         return 0.0;
     }
-    let steps = ffloor(v / DECEL);
+    let steps = ffloor(v * (1.0 / DECEL));
     steps * v - DECEL * steps * (steps + 1.0) * 0.5
 }
 
@@ -50,7 +50,7 @@ fn max_safe_stop(gap: f64, headway: f64) -> f64 {
     }
     let b = DECEL;
     let t = headway;
-    let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((2.0 * g / b - t) + t * t)).sqrt() * -0.5));
+    let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
     let n = n.max(0.0);
     let h = 0.5 * n * (n - 1.0) * b + n * b * t;
     let r = (g - h) / (n + t);
@@ -279,6 +279,7 @@ struct Sim<'a> {
     vehicle_updates: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
+    scratch: Vec<u32>,
     /// Bitset of segments that may hold vehicles.
     active: Vec<u64>,
     /// Halting vehicles per segment (speeds after the last position update).
@@ -694,12 +695,19 @@ impl<'a> Sim<'a> {
             let sg = &net.segs[s];
             let n = self.lanes[s].len();
             self.vehicle_updates += n as u64;
+            let mut ids = std::mem::take(&mut self.scratch);
+            ids.clear();
+            ids.extend(self.lanes[s].iter().copied());
             for i in 0..n {
-                let v = self.lanes[s][i] as usize;
+                let v = ids[i] as usize;
                 let x = self.pos[v];
                 let sp = self.spd[v];
                 let sfv = self.sf[v];
                 let d = sg.len - x;
+                let vdes = sg.vlim * sfv;
+                let cap = vdes.min(sp + ACCEL);
+                // beyond this distance no leader or stop point can bind this step
+                let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
                 let mut vsafe = f64::INFINITY;
                 let mut turn = 1u8;
                 let mut right_lane = true;
@@ -711,7 +719,9 @@ impl<'a> Sim<'a> {
                         turn = self.next_turn(v as u32);
                         if sg.lane != lane_for_turn(turn) {
                             right_lane = false;
-                            vsafe = stop_speed(d);
+                            if d < reach {
+                                vsafe = stop_speed(d);
+                            }
                             self.lc_cand.push(v as u32);
                         }
                     }
@@ -724,10 +734,12 @@ impl<'a> Sim<'a> {
                     _ => {}
                 }
                 if i > 0 {
-                    let l = self.lanes[s][i - 1] as usize;
+                    let l = ids[i - 1] as usize;
                     let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
-                    vsafe = vsafe.min(follow_speed(gap, self.spd[l]));
-                } else {
+                    if gap < reach {
+                        vsafe = vsafe.min(follow_speed(gap, self.spd[l]));
+                    }
+                } else if d < reach {
                     match sg.kind {
                         SegKind::Approach => {
                             if right_lane {
@@ -746,7 +758,9 @@ impl<'a> Sim<'a> {
                                     vsafe = vsafe.min(stop_speed(d));
                                 } else {
                                     let isg = &net.segs[int as usize];
-                                    vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
+                                    if isg.vlim * sfv < cap {
+                                        vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
+                                    }
                                     if let Some(&l) = self.lanes[int as usize].back() {
                                         let gap = d + self.pos[l as usize] - VEH_LEN - MIN_GAP;
                                         vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
@@ -771,13 +785,13 @@ impl<'a> Sim<'a> {
                         }
                     }
                 }
-                let vdes = sg.vlim * sfv;
-                let vmax = vdes.min(sp + ACCEL).min(vsafe);
+                let vmax = cap.min(vsafe);
                 let vmin = (sp - DECEL).max(0.0).min(vmax);
                 let u = self.dyn_rng.uniform();
                 let vd = if vmax < ACCEL { vmax - SIGMA * vmax * u } else { vmax - SIGMA * ACCEL * u };
                 self.vnew[v] = vmin.max(vd.max(0.0));
             }
+            self.scratch = ids;
           }
         }
         if rec {
@@ -1090,6 +1104,8 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
+        scratch: Vec::with_capacity(256),
+
         halt: vec![0; net.segs.len()],
     };
     let mut next_spawn = 0usize;
