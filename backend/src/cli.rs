@@ -23,6 +23,8 @@ enum Command {
     Serve,
     /// Apply the migrations and exit.
     Migrate,
+    /// Run the background worker alone (settlements, forecasts, rebate expiry) against DATABASE_URL.
+    Worker,
     /// Create a user (the password is read from standard input).
     CreateUser {
         #[arg(long)]
@@ -108,6 +110,14 @@ pub fn main() -> ExitCode {
     let code = rt.block_on(async move {
         match cli.command.unwrap_or(Command::Serve) {
             Command::Serve => serve(config, private).await,
+            Command::Worker => {
+                let pool = crate::db::pool(&db.url, 4)?;
+                crate::db::migrate(&pool).await?;
+                let state = AppState::new(pool, config);
+                println!("Priority Pass worker running (Ctrl-C or SIGTERM stops it)");
+                crate::jobs::run_worker(state, shutdown_signal()).await;
+                Ok(ExitCode::SUCCESS)
+            }
             Command::Migrate => {
                 let pool = crate::db::pool(&db.url, 2)?;
                 crate::db::migrate(&pool).await?;
@@ -156,6 +166,17 @@ async fn serve(config: Config, _private: bool) -> anyhow::Result<ExitCode> {
     crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now()).await?;
     let host = state.config.bind.ip();
     println!("Priority Pass is serving on http://{host}:{port}/");
+    let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+    let worker = if state.config.worker {
+        let s = state.clone();
+        Some(tokio::spawn(async move { crate::jobs::run_worker(s, async move { let _ = stop_rx.changed().await; }).await }))
+    } else {
+        None
+    };
     app.run_until(shutdown_signal()).await?;
+    let _ = stop_tx.send(true);
+    if let Some(w) = worker {
+        let _ = w.await;
+    }
     Ok(ExitCode::SUCCESS)
 }

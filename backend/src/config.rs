@@ -25,6 +25,8 @@ pub struct Config {
     pub login_rate_per_min: u32,
     /// `PP_WORKER=0` disables the in-process background worker.
     pub worker: bool,
+    /// `PP_SWEEP=standard|small`: the grid_sim sweep behind pricing (default standard).
+    pub sweep: crate::delay_tables::SweepParams,
 }
 
 impl std::fmt::Debug for Config {
@@ -40,6 +42,7 @@ impl std::fmt::Debug for Config {
             .field("db_pool_size", &self.db_pool_size)
             .field("login_rate_per_min", &self.login_rate_per_min)
             .field("worker", &self.worker)
+            .field("sweep", &format!("{} flows x {} gammas x {} taus x {} seeds", self.sweep.flows.len(), self.sweep.gammas.len(), self.sweep.taus.len(), self.sweep.seeds.len()))
             .finish()
     }
 }
@@ -109,6 +112,11 @@ impl Config {
             db_pool_size,
             login_rate_per_min: parse("PP_LOGIN_RATE_PER_MIN", 10)?,
             worker: flag("PP_WORKER", true)?,
+            sweep: match var("PP_SWEEP").as_deref() {
+                None | Some("standard") => crate::delay_tables::SweepParams::standard(),
+                Some("small") => crate::delay_tables::SweepParams::small(),
+                Some(v) => return Err(ConfigError { name: "PP_SWEEP", message: format!("expected standard or small, got {v:?}") }),
+            },
         })
     }
 
@@ -125,6 +133,7 @@ impl Config {
             db_pool_size: 10,
             login_rate_per_min: 1000,
             worker: false,
+            sweep: crate::delay_tables::SweepParams::small(),
         }
     }
 }

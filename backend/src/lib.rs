@@ -14,6 +14,9 @@
 //! - [`wallet`]: wallet balance, entries and top-ups through a [`wallet::PaymentProvider`].
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
+//! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
+//!   [`pricing`] (pricing runs from market_sim, publishing), [`forecasts`] (grid_sim per slot),
+//!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
 //! - [`audit`]: the admin audit log.
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
@@ -25,15 +28,22 @@ pub mod cli;
 pub mod clock;
 pub mod config;
 pub mod db;
+pub mod delay_tables;
 pub mod domain;
 pub mod entitlements;
 pub mod error;
 pub mod extract;
+pub mod forecasts;
+pub mod jobs;
 pub mod ledger;
 pub mod openapi;
 pub mod passes;
 pub mod pg_cluster;
+pub mod policy;
+pub mod pricing;
 pub mod quotes;
+pub mod reports;
+pub mod settlement;
 pub mod startup;
 pub mod testing;
 pub mod vehicles;

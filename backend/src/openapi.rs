@@ -25,6 +25,9 @@ impl Modify for Security {
         crate::wallet::get_wallet, crate::wallet::post_top_up,
         crate::entitlements::post_device, crate::entitlements::get_entitlements, crate::entitlements::post_detections,
         crate::audit::get_audit,
+        crate::policy::put_policy, crate::policy::get_policy,
+        crate::pricing::post_run, crate::pricing::get_runs, crate::pricing::get_run, crate::pricing::post_publish, crate::pricing::get_market,
+        crate::settlement::post_settlement, crate::reports::get_payouts, crate::reports::get_rebates,
         crate::clock::api::post_clock, crate::clock::api::get_clock,
     ),
     modifiers(&Security)

@@ -189,6 +189,7 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
         .execute(&mut *tx)
         .await?;
     tx.commit().await?;
+    crate::forecasts::after_sales_change(state, &zone, start).await;
     Ok(Purchase { status: StatusCode::CREATED, body, replayed: false })
 }
 
@@ -256,6 +257,7 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
         .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
+    crate::forecasts::after_sales_change(state, &zone, start).await;
     Ok(pass_from_row(&row))
 }
 

@@ -28,12 +28,13 @@ pub struct AppState {
     pub clock: Clock,
     pub payments: Arc<dyn PaymentProvider>,
     pub login_limiter: Arc<RateLimiter>,
+    pub delay_cache: crate::delay_tables::Cache,
 }
 
 impl AppState {
     pub fn new(pool: PgPool, config: Config) -> AppState {
         let clock = if config.simulated_clock { Clock::simulated(chrono::Utc::now()) } else { Clock::real() };
-        AppState { pool, clock, payments: Arc::new(LocalTestProvider), login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)), config: Arc::new(config) }
+        AppState { pool, clock, payments: Arc::new(LocalTestProvider), login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)), delay_cache: Default::default(), config: Arc::new(config) }
     }
 }
 
@@ -67,7 +68,7 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 
 /// The JSON API router.
 pub fn api_router(state: &AppState) -> Router<AppState> {
-    use crate::{audit, auth, entitlements, passes, quotes, vehicles, wallet, zones};
+    use crate::{audit, auth, entitlements, passes, policy, pricing, quotes, reports, settlement, vehicles, wallet, zones};
     let mut r = Router::new()
         .route("/api/v1/auth/register", post(auth::register))
         .route("/api/v1/auth/login", post(auth::login))
@@ -85,6 +86,14 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
         .route("/api/v1/admin/zones/{code}", put(zones::put_zone))
         .route("/api/v1/admin/zones/{code}/slots/{start}", put(zones::put_slot))
         .route("/api/v1/admin/devices", post(entitlements::post_device))
+        .route("/api/v1/admin/zones/{code}/policy", put(policy::put_policy).get(policy::get_policy))
+        .route("/api/v1/admin/zones/{code}/market", get(pricing::get_market))
+        .route("/api/v1/admin/pricing-runs", post(pricing::post_run).get(pricing::get_runs))
+        .route("/api/v1/admin/pricing-runs/{id}", get(pricing::get_run))
+        .route("/api/v1/admin/pricing-runs/{id}/publish", post(pricing::post_publish))
+        .route("/api/v1/admin/settlements", post(settlement::post_settlement))
+        .route("/api/v1/admin/reports/payouts", get(reports::get_payouts))
+        .route("/api/v1/rebates", get(reports::get_rebates))
         .route("/api/v1/admin/audit", get(audit::get_audit))
         .route("/api/v1/controller/entitlements", get(entitlements::get_entitlements))
         .route("/api/v1/controller/detections", post(entitlements::post_detections))

@@ -52,6 +52,7 @@ pub async fn add_vehicle(state: &AppState, user_id: Uuid, plate: &str, label: Op
         }
         r => r?,
     };
+    crate::settlement::claim_unclaimed(&mut tx, user_id, &plate, now).await?;
     tx.commit().await?;
     Ok(Vehicle { id, plate: plate.to_string(), label, created_at: now })
 }

@@ -4,5 +4,6 @@ mod helpers;
 mod auth_and_roles;
 mod bad_input;
 mod ledger_props;
-mod purchases;
+pub mod purchases;
+mod pricing_cycle;
 mod private_cluster;

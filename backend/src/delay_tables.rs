@@ -1,0 +1,109 @@
+//! Delay tables from `grid_sim` sweeps, computed once per set of grid parameters and cached in
+//! PostgreSQL (and in memory), never per request.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use uuid::Uuid;
+
+use crate::error::{AppError, AppResult};
+use crate::startup::AppState;
+
+/// The grid parameters of a sweep. The cache key is their canonical JSON.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepParams {
+    pub rows: usize,
+    pub cols: usize,
+    pub flows: Vec<f64>,
+    pub gammas: Vec<f64>,
+    pub taus: Vec<f64>,
+    pub seeds: Vec<u64>,
+    pub warmup_s: f64,
+    pub duration_s: f64,
+    pub rules: String,
+    pub grid_sim_version: String,
+}
+
+impl SweepParams {
+    /// The production grid: flows 50..400 veh/h, 6 gammas x 5 taus, 3 seeds (744 runs).
+    pub fn standard() -> SweepParams {
+        SweepParams {
+            rows: 3,
+            cols: 3,
+            flows: (1..=8).map(|i| 50.0 * i as f64).collect(),
+            gammas: vec![0.05, 0.1, 0.2, 0.3, 0.4, 0.5],
+            taus: vec![0.2, 0.4, 0.6, 0.8, 1.0],
+            seeds: vec![1, 2, 3],
+            warmup_s: 600.0,
+            duration_s: 3600.0,
+            rules: "paper".into(),
+            grid_sim_version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+    /// A small grid for tests and quick demos (3 flows x 3 gammas x 2 taus, 1 seed).
+    pub fn small() -> SweepParams {
+        SweepParams { flows: vec![100.0, 250.0, 400.0], gammas: vec![0.1, 0.2, 0.3], taus: vec![0.5, 0.8], seeds: vec![1], ..SweepParams::standard() }
+    }
+    pub fn key(&self) -> String {
+        serde_json::to_string(self).expect("serializable")
+    }
+    fn spec(&self) -> grid_sim::sweep::SweepSpec {
+        let base = grid_sim::SimConfig { rows: self.rows, cols: self.cols, warmup_s: self.warmup_s, duration_s: self.duration_s, ..grid_sim::SimConfig::default() };
+        grid_sim::sweep::SweepSpec { flows: self.flows.clone(), gammas: self.gammas.clone(), taus: self.taus.clone(), seeds: self.seeds.clone(), base }
+    }
+}
+
+/// A loaded delay table with its cache id.
+#[derive(Clone)]
+pub struct CachedTable {
+    pub id: Uuid,
+    pub table: Arc<market_sim::DelayTable>,
+    pub rows: Arc<Vec<grid_sim::sweep::DelayRow>>,
+    pub compute_s: f64,
+}
+
+pub type Cache = Arc<tokio::sync::Mutex<HashMap<String, CachedTable>>>;
+
+/// The delay table for `params`: from memory, else from the database, else computed with
+/// grid_sim (on the blocking pool) and stored. Concurrent callers compute it once.
+pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult<CachedTable> {
+    let key = params.key();
+    let mut cache = state.delay_cache.lock().await;
+    if let Some(t) = cache.get(&key) {
+        return Ok(t.clone());
+    }
+    let row = sqlx::query("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1").bind(&key).fetch_optional(&state.pool).await?;
+    let (id, rows, compute_s) = match row {
+        Some(r) => {
+            let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(r.get("rows")).map_err(|e| AppError::Internal(anyhow::anyhow!("stored delay table: {e}")))?;
+            (r.get::<Uuid, _>("id"), rows, r.get::<f64, _>("compute_s"))
+        }
+        None => {
+            let spec = params.spec();
+            let t0 = std::time::Instant::now();
+            let rows = tokio::task::spawn_blocking(move || grid_sim::sweep::run_sweep(&spec)).await.map_err(|e| AppError::Internal(e.into()))?;
+            let compute_s = t0.elapsed().as_secs_f64();
+            tracing::info!(runs = params.flows.len() * (1 + params.gammas.len() * params.taus.len()) * params.seeds.len(), compute_s, "computed a delay table with grid_sim");
+            let id = Uuid::new_v4();
+            let stored: Uuid = sqlx::query_scalar(
+                "INSERT INTO delay_tables (id, params_key, params, rows, compute_s, created_at) VALUES ($1, $2, $3, $4, $5, $6)
+                 ON CONFLICT (params_key) DO UPDATE SET params_key = EXCLUDED.params_key RETURNING id",
+            )
+            .bind(id)
+            .bind(&key)
+            .bind(serde_json::to_value(params).unwrap())
+            .bind(serde_json::to_value(&rows).unwrap())
+            .bind(compute_s)
+            .bind(state.clock.now())
+            .fetch_one(&state.pool)
+            .await?;
+            (stored, rows, compute_s)
+        }
+    };
+    let table = market_sim::DelayTable::from_grid_rows(&rows).map_err(|e| AppError::Internal(anyhow::anyhow!("delay table: {e}")))?;
+    let t = CachedTable { id, table: Arc::new(table), rows: Arc::new(rows), compute_s };
+    cache.insert(key, t.clone());
+    Ok(t)
+}

@@ -1,0 +1,100 @@
+//! Delay forecasts per slot from grid_sim: entitled, non-entitled and no-pass delay per km.
+//!
+//! A forecast job runs grid_sim for the zone-hour at the slot's flow, the slot's tau and the
+//! *realized* gamma (passes sold / expected trips, at least one vehicle's worth, 0.01): what a
+//! pass buys a driver now. Jobs are queued after publishing and whenever sales move the realized
+//! gamma by more than 0.02 from the last forecast; they run in the worker, never in a purchase.
+
+use chrono::{DateTime, Utc};
+use serde_json::json;
+use sqlx::Row;
+
+use crate::error::{AppError, AppResult};
+use crate::jobs;
+use crate::startup::AppState;
+
+/// Seeds of a forecast (mean over seeds of per-run medians).
+pub const SEEDS: [u64; 3] = [1, 2, 3];
+/// Change of realized gamma that triggers a new forecast.
+pub const REFORECAST_DELTA: f64 = 0.02;
+const MIN_GAMMA: f64 = 0.01;
+
+fn key(zone: &str, start: DateTime<Utc>) -> String {
+    format!("{zone}@{}", start.to_rfc3339())
+}
+
+/// Queue a forecast for one slot.
+pub async fn enqueue(conn: &mut sqlx::PgConnection, zone: &str, start: DateTime<Utc>, now: DateTime<Utc>) -> AppResult<bool> {
+    jobs::enqueue(conn, jobs::FORECAST, &key(zone, start), json!({"zone": zone, "start": start}), now, now).await
+}
+
+/// After a sale or a cancellation: queue a forecast when the realized gamma moved by > 0.02.
+/// Errors are logged, never returned: a forecast must not fail a purchase.
+pub async fn after_sales_change(state: &AppState, zone: &str, start: DateTime<Utc>) {
+    let r: AppResult<()> = async {
+        let row = sqlx::query(
+            "SELECT s.sold, s.expected_trips, f.gamma AS fgamma FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
+             WHERE s.zone = $1 AND s.start_at = $2",
+        )
+        .bind(zone)
+        .bind(start)
+        .fetch_optional(&state.pool)
+        .await?;
+        let Some(row) = row else { return Ok(()) };
+        let trips: i32 = row.get("expected_trips");
+        if trips <= 0 {
+            return Ok(());
+        }
+        let realized = (row.get::<i32, _>("sold") as f64 / trips as f64).max(MIN_GAMMA);
+        let last: Option<f64> = row.get("fgamma");
+        if last.is_none_or(|g| (g - realized).abs() > REFORECAST_DELTA) {
+            let mut conn = state.pool.acquire().await?;
+            enqueue(&mut conn, zone, start, state.clock.now()).await?;
+        }
+        Ok(())
+    }
+    .await;
+    if let Err(e) = r {
+        tracing::warn!(zone, %start, error = %e, "could not queue a forecast");
+    }
+}
+
+/// Run one forecast job.
+pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult<()> {
+    let zone = payload["zone"].as_str().ok_or_else(|| AppError::Internal(anyhow::anyhow!("forecast job without zone")))?.to_string();
+    let start: DateTime<Utc> = serde_json::from_value(payload["start"].clone()).map_err(|e| AppError::Internal(e.into()))?;
+    let row = sqlx::query("SELECT sold, expected_trips, flow_veh_h, tau FROM slots WHERE zone = $1 AND start_at = $2").bind(&zone).bind(start).fetch_optional(&state.pool).await?;
+    let Some(row) = row else { return Ok(()) };
+    let flow: f64 = row.get("flow_veh_h");
+    let trips: i32 = row.get("expected_trips");
+    if flow <= 0.0 || trips <= 0 {
+        return Ok(());
+    }
+    let gamma = (row.get::<i32, _>("sold") as f64 / trips as f64).clamp(MIN_GAMMA, 0.95);
+    let tau: f64 = row.get("tau");
+    let f = compute(flow, gamma, tau).await?;
+    sqlx::query(
+        "INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
+         ON CONFLICT (zone, start_at) DO UPDATE SET gamma = EXCLUDED.gamma, tau = EXCLUDED.tau, entitled_s_per_km = EXCLUDED.entitled_s_per_km,
+           non_entitled_s_per_km = EXCLUDED.non_entitled_s_per_km, without_pass_s_per_km = EXCLUDED.without_pass_s_per_km, computed_at = EXCLUDED.computed_at",
+    )
+    .bind(&zone)
+    .bind(start)
+    .bind(gamma)
+    .bind(tau)
+    .bind(f.entitled_s_per_km)
+    .bind(f.non_entitled_s_per_km)
+    .bind(f.without_pass_s_per_km)
+    .bind(state.clock.now())
+    .execute(&state.pool)
+    .await?;
+    Ok(())
+}
+
+/// grid_sim forecast on the blocking pool.
+pub async fn compute(flow: f64, gamma: f64, tau: f64) -> AppResult<grid_sim::Forecast> {
+    tokio::task::spawn_blocking(move || grid_sim::forecast(3, 3, flow, gamma, tau, &SEEDS))
+        .await
+        .map_err(|e| AppError::Internal(e.into()))?
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))
+}

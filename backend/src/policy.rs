@@ -1,0 +1,193 @@
+//! Zone policies: scenario, tau / gamma (or "let the optimizer choose"), city share, peak flow,
+//! an optional cap on the non-entitled delay increase, and per-hour demand overrides.
+
+use axum::extract::State;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::{PgConnection, Row};
+
+use crate::audit;
+use crate::auth::Admin;
+use crate::domain::ZoneCode;
+use crate::error::{AppError, AppResult};
+use crate::extract::{ApiJson, ApiPath};
+use crate::startup::AppState;
+use crate::zones::{parse_zone_path, zone_exists};
+
+/// Trips per hour through a 3x3 zone are 12 entrances x flow per entrance.
+pub const ENTRANCES_PER_ZONE: f64 = market_sim::day::ENTRANCES_PER_ZONE;
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ZonePolicy {
+    pub zone: String,
+    /// Urgency scenario 1, 2 or 3 (p = 0.6 / 0.5 / 0.4).
+    pub scenario: u8,
+    /// Bid weight; null lets the optimizer choose.
+    pub tau: Option<f64>,
+    /// Share of traffic sold; null lets the optimizer choose (0 sells nothing).
+    pub target_gamma: Option<f64>,
+    /// Share of the revenue the city keeps; the rest is rebated to non-entitled vehicles.
+    pub city_share: f64,
+    /// Flow per entrance at the daily peak [veh/h].
+    pub peak_flow_veh_h: f64,
+    pub max_non_entitled_delay_increase_pct: Option<f64>,
+    /// Per-hour overrides of the flow per entrance (24 entries, null = follow the profile).
+    pub hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+    pub updated_at: Option<DateTime<Utc>>,
+}
+
+impl ZonePolicy {
+    pub fn default_for(zone: &str) -> ZonePolicy {
+        ZonePolicy { zone: zone.to_string(), scenario: 1, tau: None, target_gamma: None, city_share: 0.1, peak_flow_veh_h: 300.0, max_non_entitled_delay_increase_pct: None, hourly_flow_veh_h: None, updated_at: None }
+    }
+
+    /// Flow per entrance for each hour of the day.
+    pub fn hourly_flows(&self) -> [f64; 24] {
+        let mut f = market_sim::day::hourly_flows(&market_sim::day::demand_profile(), self.peak_flow_veh_h);
+        if let Some(o) = &self.hourly_flow_veh_h {
+            for (h, v) in o.iter().enumerate().take(24) {
+                if let Some(v) = v {
+                    f[h] = *v;
+                }
+            }
+        }
+        f
+    }
+
+    pub fn market_policy(&self) -> market_sim::Policy {
+        market_sim::Policy {
+            scenario: market_sim::Scenario::from_number(self.scenario).unwrap_or(market_sim::Scenario::S1),
+            tau: self.tau,
+            target_gamma: self.target_gamma,
+            city_share: self.city_share,
+            max_non_entitled_delay_increase_pct: self.max_non_entitled_delay_increase_pct,
+            ..market_sim::Policy::default()
+        }
+    }
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyUpsert {
+    pub scenario: u8,
+    pub tau: Option<f64>,
+    pub target_gamma: Option<f64>,
+    pub city_share: f64,
+    pub peak_flow_veh_h: f64,
+    #[serde(default)]
+    pub max_non_entitled_delay_increase_pct: Option<f64>,
+    #[serde(default)]
+    pub hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+}
+
+pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
+    let unit = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+    if !(1..=3).contains(&req.scenario) {
+        return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
+    }
+    if let Some(t) = req.tau {
+        if !unit(t) {
+            return Err(AppError::invalid("tau", "tau is between 0 and 1 (or null to optimize)"));
+        }
+    }
+    if let Some(g) = req.target_gamma {
+        if !(g.is_finite() && (0.0..1.0).contains(&g)) {
+            return Err(AppError::invalid("target_gamma", "target_gamma is at least 0 and below 1 (or null to optimize)"));
+        }
+    }
+    if !unit(req.city_share) {
+        return Err(AppError::invalid("city_share", "city_share is between 0 and 1"));
+    }
+    if !(req.peak_flow_veh_h.is_finite() && req.peak_flow_veh_h > 0.0 && req.peak_flow_veh_h <= 2000.0) {
+        return Err(AppError::invalid("peak_flow_veh_h", "peak_flow_veh_h is above 0 and at most 2000 vehicles per hour and entrance"));
+    }
+    if let Some(c) = req.max_non_entitled_delay_increase_pct {
+        if !(c.is_finite() && (0.0..=1000.0).contains(&c)) {
+            return Err(AppError::invalid("max_non_entitled_delay_increase_pct", "the cap is 0 to 1000 %"));
+        }
+    }
+    if let Some(h) = &req.hourly_flow_veh_h {
+        if h.len() != 24 {
+            return Err(AppError::invalid("hourly_flow_veh_h", "give 24 hourly flows (null entries follow the profile)"));
+        }
+        for (i, v) in h.iter().enumerate() {
+            if let Some(v) = v {
+                if !(v.is_finite() && *v >= 0.0 && *v <= 2000.0) {
+                    return Err(AppError::invalid(format!("hourly_flow_veh_h[{i}]"), "a flow is 0 to 2000 vehicles per hour and entrance"));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
+    let r = sqlx::query("SELECT * FROM zone_policies WHERE zone = $1").bind(zone).fetch_optional(&mut *conn).await?;
+    Ok(match r {
+        None => ZonePolicy::default_for(zone),
+        Some(r) => ZonePolicy {
+            zone: zone.to_string(),
+            scenario: r.get::<i16, _>("scenario") as u8,
+            tau: r.get("tau"),
+            target_gamma: r.get("target_gamma"),
+            city_share: r.get("city_share"),
+            peak_flow_veh_h: r.get("peak_flow_veh_h"),
+            max_non_entitled_delay_increase_pct: r.get("max_non_entitled_delay_increase_pct"),
+            hourly_flow_veh_h: r.get::<Option<Vec<Option<f64>>>, _>("hourly_flow_veh_h"),
+            updated_at: Some(r.get("updated_at")),
+        },
+    })
+}
+
+/// Write a policy (validated) and audit it.
+pub async fn save(state: &AppState, actor: &crate::auth::CurrentUser, zone: &ZoneCode, req: &PolicyUpsert) -> AppResult<ZonePolicy> {
+    validate(req)?;
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    if !zone_exists(&mut tx, zone).await? {
+        return Err(AppError::not_found("zone"));
+    }
+    sqlx::query(
+        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)
+         ON CONFLICT (zone) DO UPDATE SET scenario = EXCLUDED.scenario, tau = EXCLUDED.tau, target_gamma = EXCLUDED.target_gamma, city_share = EXCLUDED.city_share,
+           peak_flow_veh_h = EXCLUDED.peak_flow_veh_h, max_non_entitled_delay_increase_pct = EXCLUDED.max_non_entitled_delay_increase_pct,
+           hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at",
+    )
+    .bind(zone.as_str())
+    .bind(req.scenario as i16)
+    .bind(req.tau)
+    .bind(req.target_gamma)
+    .bind(req.city_share)
+    .bind(req.peak_flow_veh_h)
+    .bind(req.max_non_entitled_delay_increase_pct)
+    .bind(&req.hourly_flow_veh_h)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    audit::record(&mut tx, actor, "policy.set", zone.as_str(), serde_json::json!({
+        "scenario": req.scenario, "tau": req.tau, "target_gamma": req.target_gamma, "city_share": req.city_share,
+        "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
+        "hourly_flow_veh_h": req.hourly_flow_veh_h}), now).await?;
+    let p = load(&mut tx, zone.as_str()).await?;
+    tx.commit().await?;
+    Ok(p)
+}
+
+#[utoipa::path(put, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)), request_body = PolicyUpsert,
+    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn put_policy(State(state): State<AppState>, Admin(admin): Admin, ApiPath(code): ApiPath<String>, ApiJson(req): ApiJson<PolicyUpsert>) -> AppResult<axum::Json<ZonePolicy>> {
+    let zone = parse_zone_path(&code)?;
+    Ok(axum::Json(save(&state, &admin, &zone, &req).await?))
+}
+
+#[utoipa::path(get, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)),
+    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn get_policy(State(state): State<AppState>, Admin(_): Admin, ApiPath(code): ApiPath<String>) -> AppResult<axum::Json<ZonePolicy>> {
+    let zone = parse_zone_path(&code)?;
+    let mut conn = state.pool.acquire().await?;
+    if !zone_exists(&mut conn, &zone).await? {
+        return Err(AppError::not_found("zone"));
+    }
+    Ok(axum::Json(load(&mut conn, zone.as_str()).await?))
+}

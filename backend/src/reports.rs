@@ -1,0 +1,228 @@
+//! Payout reports for finance (JSON and spreadsheet-safe CSV) and drivers' rebate statements.
+
+use axum::extract::State;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+
+use crate::auth::{Driver, FinanceOrAdmin};
+use crate::domain::{parse_date, parse_instant, ZoneCode};
+use crate::error::{AppError, AppResult};
+use crate::extract::ApiQuery;
+use crate::settlement::{self, Settlement};
+use crate::startup::AppState;
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct PayoutQuery {
+    /// Start (inclusive): a date `YYYY-MM-DD` or an RFC 3339 instant.
+    pub from: String,
+    /// End (exclusive): a date or an instant.
+    pub to: String,
+    pub zone: Option<String>,
+    /// `json` (default) or `csv`.
+    pub format: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct PayoutTotals {
+    pub revenue_cents: i64,
+    pub passes: i64,
+    pub city_cents: i64,
+    pub pool_cents: i64,
+    pub non_entitled_vehicles: i64,
+    pub paid_cents: i64,
+    pub unclaimed_cents: i64,
+}
+
+/// What the ledger says about the same settlements, for reconciliation.
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct LedgerCheck {
+    /// Sum of the rebate-pool transfers of these settlements.
+    pub pool_transfers_cents: i64,
+    /// Sum of wallet credits of the rebate transactions of these settlements.
+    pub wallet_rebates_cents: i64,
+    /// Sum of unclaimed-rebate credits of these settlements.
+    pub unclaimed_credits_cents: i64,
+    pub reconciles: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct PayoutReport {
+    pub from: DateTime<Utc>,
+    pub to: DateTime<Utc>,
+    pub zone: Option<String>,
+    pub rows: Vec<Settlement>,
+    pub totals: PayoutTotals,
+    pub ledger: LedgerCheck,
+}
+
+fn bound(field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
+    if let Ok(d) = parse_date(raw) {
+        return Ok(d.and_hms_opt(0, 0, 0).unwrap().and_utc());
+    }
+    parse_instant(raw).map_err(|_| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some(field.into()), detail: "expected a date YYYY-MM-DD or an RFC 3339 instant".into() })
+}
+
+pub async fn payout_report(state: &AppState, from: DateTime<Utc>, to: DateTime<Utc>, zone: Option<&str>) -> AppResult<PayoutReport> {
+    let rows = settlement::list(state, from, to, zone).await?;
+    let totals = PayoutTotals {
+        revenue_cents: rows.iter().map(|r| r.revenue_cents).sum(),
+        passes: rows.iter().map(|r| r.passes as i64).sum(),
+        city_cents: rows.iter().map(|r| r.city_cents).sum(),
+        pool_cents: rows.iter().map(|r| r.pool_cents).sum(),
+        non_entitled_vehicles: rows.iter().map(|r| r.non_entitled_vehicles as i64).sum(),
+        paid_cents: rows.iter().map(|r| r.paid_cents).sum(),
+        unclaimed_cents: rows.iter().map(|r| r.unclaimed_cents).sum(),
+    };
+    let ids: Vec<String> = rows.iter().map(|r| r.id.to_string()).collect();
+    let l = sqlx::query(
+        "SELECT
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_pool' AND a.kind = 'rebate_pool'), 0)::bigint AS pool,
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'driver_wallet'), 0)::bigint AS wallets,
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'unclaimed_rebates'), 0)::bigint AS unclaimed
+         FROM ledger_transactions t JOIN ledger_entries e ON e.transaction_id = t.id JOIN accounts a ON a.id = e.account_id
+         WHERE t.reference = ANY($1)",
+    )
+    .bind(&ids)
+    .fetch_one(&state.pool)
+    .await?;
+    let (pool, wallets, unclaimed): (i64, i64, i64) = (l.get("pool"), l.get("wallets"), l.get("unclaimed"));
+    let reconciles = pool == totals.pool_cents && wallets == totals.paid_cents && unclaimed == totals.unclaimed_cents && totals.city_cents + totals.pool_cents == totals.revenue_cents;
+    Ok(PayoutReport { from, to, zone: zone.map(str::to_string), rows, totals, ledger: LedgerCheck { pool_transfers_cents: pool, wallet_rebates_cents: wallets, unclaimed_credits_cents: unclaimed, reconciles } })
+}
+
+/// Neutralize a text cell a spreadsheet would evaluate (= + - @ tab CR at the start).
+pub fn csv_safe_text(s: &str) -> String {
+    match s.chars().next() {
+        Some('=' | '+' | '-' | '@' | '\t' | '\r') => format!("'{s}"),
+        _ => s.to_string(),
+    }
+}
+
+fn cents(c: i64) -> String {
+    let sign = if c < 0 { "-" } else { "" };
+    format!("{sign}{}.{:02}", c.unsigned_abs() / 100, c.unsigned_abs() % 100)
+}
+
+/// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
+/// numbers are written as plain numbers (dollars with two decimals, counts as integers).
+pub fn to_csv(r: &PayoutReport) -> String {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let _ = w.write_record([
+        "zone", "hour_start_utc", "revenue_usd", "passes", "city_share", "city_part_usd", "rebate_pool_usd", "non_entitled_vehicles", "rebate_per_vehicle_min_usd",
+        "rebate_per_vehicle_max_usd", "paid_usd", "unclaimed_usd", "note",
+    ]);
+    for s in &r.rows {
+        let _ = w.write_record([
+            csv_safe_text(&s.zone),
+            s.start.to_rfc3339(),
+            cents(s.revenue_cents),
+            s.passes.to_string(),
+            format!("{}", s.city_share),
+            cents(s.city_cents),
+            cents(s.pool_cents),
+            s.non_entitled_vehicles.to_string(),
+            cents(s.rebate_min_cents),
+            cents(s.rebate_max_cents),
+            cents(s.paid_cents),
+            cents(s.unclaimed_cents),
+            csv_safe_text(&s.note),
+        ]);
+    }
+    let t = &r.totals;
+    let _ = w.write_record([
+        "TOTAL".to_string(),
+        String::new(),
+        cents(t.revenue_cents),
+        t.passes.to_string(),
+        String::new(),
+        cents(t.city_cents),
+        cents(t.pool_cents),
+        t.non_entitled_vehicles.to_string(),
+        String::new(),
+        String::new(),
+        cents(t.paid_cents),
+        cents(t.unclaimed_cents),
+        if r.ledger.reconciles { "reconciles with the ledger".into() } else { "DOES NOT reconcile with the ledger".into() },
+    ]);
+    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
+}
+
+#[utoipa::path(get, path = "/api/v1/admin/reports/payouts", tag = "settlement", params(PayoutQuery),
+    responses((status = 200, body = PayoutReport), (status = 400, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn get_payouts(State(state): State<AppState>, FinanceOrAdmin(_): FinanceOrAdmin, ApiQuery(q): ApiQuery<PayoutQuery>) -> AppResult<Response> {
+    let from = bound("from", &q.from)?;
+    let to = bound("to", &q.to)?;
+    if to <= from {
+        return Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("to".into()), detail: "to must be after from".into() });
+    }
+    if to - from > chrono::Duration::days(400) {
+        return Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("to".into()), detail: "a report spans at most 400 days".into() });
+    }
+    let zone = match &q.zone {
+        Some(z) => Some(ZoneCode::parse(z).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("zone".into()), detail: e })?),
+        None => None,
+    };
+    let report = payout_report(&state, from, to, zone.as_ref().map(|z| z.as_str())).await?;
+    match q.format.as_deref().unwrap_or("json") {
+        "json" => Ok(axum::Json(report).into_response()),
+        "csv" => {
+            let mut resp = to_csv(&report).into_response();
+            resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8"));
+            let name = format!("attachment; filename=\"payouts-{}-{}.csv\"", from.format("%Y%m%d"), to.format("%Y%m%d"));
+            resp.headers_mut().insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&name).unwrap());
+            Ok(resp)
+        }
+        _ => Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("format".into()), detail: "format is json or csv".into() }),
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct RebateLine {
+    pub zone: String,
+    pub start: DateTime<Utc>,
+    pub plate: String,
+    pub amount_cents: i64,
+    pub status: String,
+}
+
+pub async fn rebates_of(state: &AppState, user_id: uuid::Uuid) -> AppResult<Vec<RebateLine>> {
+    let rows = sqlx::query("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC LIMIT 1000")
+        .bind(user_id)
+        .fetch_all(&state.pool)
+        .await?;
+    Ok(rows.iter().map(|r| RebateLine { zone: r.get("zone"), start: r.get("start_at"), plate: r.get("plate"), amount_cents: r.get("amount_cents"), status: r.get("status") }).collect())
+}
+
+#[utoipa::path(get, path = "/api/v1/rebates", tag = "wallet", responses((status = 200, body = [RebateLine])), security(("bearer" = [])))]
+pub async fn get_rebates(State(state): State<AppState>, Driver(user): Driver) -> AppResult<axum::Json<Vec<RebateLine>>> {
+    Ok(axum::Json(rebates_of(&state, user.id).await?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn formula_cells_are_neutralized_and_numbers_stay_numbers() {
+        assert_eq!(csv_safe_text("=HYPERLINK(\"x\")"), "'=HYPERLINK(\"x\")");
+        assert_eq!(csv_safe_text("+1"), "'+1");
+        assert_eq!(csv_safe_text("@SUM"), "'@SUM");
+        assert_eq!(csv_safe_text("\tx"), "'\tx");
+        assert_eq!(csv_safe_text("Z1"), "Z1");
+        assert_eq!(cents(-5), "-0.05");
+        assert_eq!(cents(123456), "1234.56");
+    }
+
+    proptest! {
+        #[test]
+        fn csv_text_cells_never_start_with_a_formula_character(s in ".{0,30}") {
+            let out = csv_safe_text(&s);
+            prop_assert!(!matches!(out.chars().next(), Some('=' | '+' | '-' | '@' | '\t' | '\r')));
+        }
+    }
+}

@@ -1,0 +1,330 @@
+//! Settlement of a zone-hour after it ends, and the rebates it pays.
+//!
+//! revenue = the prices of the active passes; city part = floor(revenue x city_share); the rest
+//! (the rebate pool) is split equally among the distinct non-entitled plates detected in the
+//! zone-hour, in integer cents by largest remainder (plates in ascending order get the extra
+//! cents), so the parts sum exactly to the revenue. Shares of registered plates are credited to
+//! their owners' wallets; shares of unregistered plates wait in `unclaimed_rebates` and are paid
+//! when the plate is registered within 90 days, after which they revert to the city. With no
+//! non-entitled detections everything stays with the city, and the settlement says why.
+//! One settlement per slot (a unique constraint): settling twice changes nothing.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use chrono::{DateTime, Duration, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::{PgConnection, Row};
+use uuid::Uuid;
+
+use crate::auth::Admin;
+use crate::domain::{Plate, SlotStart, ZoneCode};
+use crate::error::{is_unique_violation, AppError, AppResult};
+use crate::extract::ApiJson;
+use crate::ledger::{self, Account, SystemAccount, TxKind};
+use crate::startup::AppState;
+
+/// Days an unclaimed rebate waits for its plate to be registered.
+pub const UNCLAIMED_DAYS: i64 = 90;
+
+/// Split `pool` cents equally among `n` parties by largest remainder: the first `pool % n`
+/// parties (in the caller's deterministic order) get one cent more. Sums exactly to `pool`.
+pub fn split_equal(pool: i64, n: usize) -> Vec<i64> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let base = pool / n as i64;
+    let extra = (pool % n as i64) as usize;
+    (0..n).map(|i| base + if i < extra { 1 } else { 0 }).collect()
+}
+
+/// City part: floor(revenue x share), computed exactly on the share's decimal value.
+pub fn city_part(revenue: i64, share: f64) -> i64 {
+    // Shares are stored as doubles; express them in millionths to keep the product exact.
+    let ppm = (share.clamp(0.0, 1.0) * 1_000_000.0).round() as i128;
+    ((revenue as i128 * ppm) / 1_000_000) as i64
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Settlement {
+    pub id: Uuid,
+    pub zone: String,
+    pub start: DateTime<Utc>,
+    pub revenue_cents: i64,
+    pub passes: i32,
+    pub city_share: f64,
+    pub city_cents: i64,
+    pub pool_cents: i64,
+    pub non_entitled_vehicles: i32,
+    pub rebate_min_cents: i64,
+    pub rebate_max_cents: i64,
+    pub paid_cents: i64,
+    pub unclaimed_cents: i64,
+    pub note: String,
+    pub settled_by: String,
+    pub created_at: DateTime<Utc>,
+}
+
+fn from_row(r: &sqlx::postgres::PgRow) -> Settlement {
+    Settlement {
+        id: r.get("id"),
+        zone: r.get("zone"),
+        start: r.get("start_at"),
+        revenue_cents: r.get("revenue_cents"),
+        passes: r.get("passes"),
+        city_share: r.get("city_share"),
+        city_cents: r.get("city_cents"),
+        pool_cents: r.get("pool_cents"),
+        non_entitled_vehicles: r.get("non_entitled_vehicles"),
+        rebate_min_cents: r.get("rebate_min_cents"),
+        rebate_max_cents: r.get("rebate_max_cents"),
+        paid_cents: r.get("paid_cents"),
+        unclaimed_cents: r.get("unclaimed_cents"),
+        note: r.get("note"),
+        settled_by: r.get("settled_by"),
+        created_at: r.get("created_at"),
+    }
+}
+
+pub enum Outcome {
+    Settled(Settlement),
+    AlreadySettled(Settlement),
+}
+
+/// Settle one slot (it must have ended by the service clock).
+pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by: &str) -> AppResult<Outcome> {
+    let now = state.clock.now();
+    if start.end() > now {
+        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-open", detail: format!("this hour ends at {}; settle it after", start.end().to_rfc3339()), field: Some("start".into()) });
+    }
+    let mut tx = state.pool.begin().await?;
+    let slot = sqlx::query("SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await?;
+    let Some(slot) = slot else { return Err(AppError::not_found("slot")) };
+    if let Some(existing) = sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await? {
+        return Ok(Outcome::AlreadySettled(from_row(&existing)));
+    }
+    let share: f64 = slot.get("city_share");
+    let rev = sqlx::query("SELECT COALESCE(SUM(price_cents), 0)::bigint AS revenue, count(*)::int AS passes FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_one(&mut *tx)
+        .await?;
+    let revenue: i64 = rev.get("revenue");
+    let passes: i32 = rev.get("passes");
+    // Distinct plates seen in the zone-hour that held no pass, in ascending order.
+    let plates: Vec<String> = sqlx::query_scalar(
+        "SELECT DISTINCT d.plate FROM detections d WHERE d.zone = $1 AND d.slot_start = $2
+           AND NOT EXISTS (SELECT 1 FROM passes p WHERE p.plate = d.plate AND p.zone = d.zone AND p.start_at = d.slot_start AND p.status = 'active')
+         ORDER BY d.plate",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_all(&mut *tx)
+    .await?;
+    let mut city = city_part(revenue, share);
+    let mut pool = revenue - city;
+    let note;
+    if plates.is_empty() && pool > 0 {
+        note = "no non-entitled vehicles were detected in this zone-hour: the whole revenue stays with the city".to_string();
+        city = revenue;
+        pool = 0;
+    } else if revenue == 0 {
+        note = "no passes were sold for this zone-hour".to_string();
+    } else {
+        note = format!("rebate pool split equally among {} non-entitled vehicles (largest remainder, plates in ascending order)", plates.len());
+    }
+    let shares = if pool > 0 { split_equal(pool, plates.len()) } else { vec![0; plates.len()] };
+    let id = Uuid::new_v4();
+    let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
+    let mut paid = 0i64;
+    let mut unclaimed = 0i64;
+    let mut postings: Vec<(Account, i64)> = Vec::new();
+    let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
+    for (plate, amount) in plates.iter().zip(shares.iter()) {
+        let owner: Option<Uuid> = sqlx::query_scalar("SELECT user_id FROM vehicles WHERE plate = $1 AND removed_at IS NULL").bind(plate).fetch_optional(&mut *tx).await?;
+        match owner {
+            Some(u) => {
+                paid += amount;
+                if *amount > 0 {
+                    postings.push((Account::Wallet(u), *amount));
+                }
+                rebate_rows.push((plate.clone(), Some(u), *amount, "paid"));
+            }
+            None => {
+                unclaimed += amount;
+                rebate_rows.push((plate.clone(), None, *amount, "unclaimed"));
+            }
+        }
+    }
+    let r = sqlx::query(
+        "INSERT INTO settlements (id, zone, start_at, revenue_cents, passes, city_share, city_cents, pool_cents, non_entitled_vehicles, rebate_min_cents, rebate_max_cents,
+           paid_cents, unclaimed_cents, note, settled_by, created_at) VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16)",
+    )
+    .bind(id)
+    .bind(zone.as_str())
+    .bind(start.at())
+    .bind(revenue)
+    .bind(passes)
+    .bind(share)
+    .bind(city)
+    .bind(pool)
+    .bind(plates.len() as i32)
+    .bind(shares.iter().copied().min().unwrap_or(0))
+    .bind(shares.iter().copied().max().unwrap_or(0))
+    .bind(paid)
+    .bind(unclaimed)
+    .bind(&note)
+    .bind(by)
+    .bind(now)
+    .execute(&mut *tx)
+    .await;
+    if let Err(e) = r {
+        if is_unique_violation(&e, None) {
+            drop(tx);
+            let existing = sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_one(&state.pool).await?;
+            return Ok(Outcome::AlreadySettled(from_row(&existing)));
+        }
+        return Err(e.into());
+    }
+    if pool > 0 {
+        ledger::post(&mut tx, TxKind::SettlementPool, &format!("{memo}: rebate pool"), Some(&id.to_string()), now, &[(Account::System(SystemAccount::CityRevenue), -pool), (Account::System(SystemAccount::RebatePool), pool)]).await?;
+        let mut rebate_post = postings;
+        rebate_post.push((Account::System(SystemAccount::RebatePool), -pool));
+        if unclaimed > 0 {
+            rebate_post.push((Account::System(SystemAccount::UnclaimedRebates), unclaimed));
+        }
+        ledger::post(&mut tx, TxKind::Rebate, &format!("{memo}: rebates"), Some(&id.to_string()), now, &rebate_post).await?;
+    }
+    for (plate, user, amount, status) in rebate_rows {
+        sqlx::query("INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
+            .bind(Uuid::new_v4())
+            .bind(id)
+            .bind(&plate)
+            .bind(user)
+            .bind(amount)
+            .bind(status)
+            .bind(now)
+            .bind(if status == "paid" { Some(now) } else { None })
+            .execute(&mut *tx)
+            .await?;
+    }
+    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).execute(&mut *tx).await?;
+    let s = from_row(&sqlx::query("SELECT * FROM settlements WHERE id = $1").bind(id).fetch_one(&mut *tx).await?);
+    tx.commit().await?;
+    Ok(Outcome::Settled(s))
+}
+
+/// Settle every slot that has ended and is not settled yet (the worker's job).
+pub async fn settle_due(state: &AppState) -> AppResult<usize> {
+    let now = state.clock.now();
+    let due = sqlx::query("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND s.status <> 'draft' AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
+        .bind(now)
+        .fetch_all(&state.pool)
+        .await?;
+    let mut n = 0;
+    for r in due {
+        let zone = ZoneCode::parse(r.get::<&str, _>("zone")).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let start = SlotStart::from_datetime(r.get("start_at")).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        if let Outcome::Settled(_) = settle_slot(state, &zone, start, "worker").await? {
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// Pay a newly registered plate's unclaimed rebates of the last 90 days (inside the
+/// registration's transaction).
+pub async fn claim_unclaimed(conn: &mut PgConnection, user_id: Uuid, plate: &Plate, now: DateTime<Utc>) -> AppResult<i64> {
+    let rows = sqlx::query("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
+        .bind(plate.as_str())
+        .bind(now - Duration::days(UNCLAIMED_DAYS))
+        .fetch_all(&mut *conn)
+        .await?;
+    let total: i64 = rows.iter().map(|r| r.get::<i64, _>("amount_cents")).sum();
+    if rows.is_empty() {
+        return Ok(0);
+    }
+    if total > 0 {
+        ledger::post(&mut *conn, TxKind::RebateClaimed, &format!("unclaimed rebates of plate {plate}"), Some(plate.as_str()), now, &[(Account::System(SystemAccount::UnclaimedRebates), -total), (Account::Wallet(user_id), total)]).await?;
+    }
+    let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
+    sqlx::query("UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)").bind(&ids).bind(user_id).bind(now).execute(&mut *conn).await?;
+    Ok(total)
+}
+
+/// Unclaimed rebates older than 90 days revert to the city.
+pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    let rows = sqlx::query("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
+    if rows.is_empty() {
+        return Ok(0);
+    }
+    let total: i64 = rows.iter().map(|r| r.get::<i64, _>("amount_cents")).sum();
+    if total > 0 {
+        ledger::post(&mut tx, TxKind::RebateExpired, "unclaimed rebates past 90 days revert to the city", None, now, &[(Account::System(SystemAccount::UnclaimedRebates), -total), (Account::System(SystemAccount::CityRevenue), total)]).await?;
+    }
+    let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
+    sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)").bind(&ids).bind(now).execute(&mut *tx).await?;
+    tx.commit().await?;
+    Ok(total)
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SettleRequest {
+    pub zone: String,
+    pub start: String,
+}
+
+#[utoipa::path(post, path = "/api/v1/admin/settlements", tag = "settlement", request_body = SettleRequest,
+    responses((status = 201, body = Settlement), (status = 409, body = crate::error::Problem), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn post_settlement(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<SettleRequest>) -> AppResult<(StatusCode, axum::Json<Settlement>)> {
+    let zone = ZoneCode::parse(&req.zone).map_err(|e| AppError::invalid("zone", e))?;
+    let start = SlotStart::parse(&req.start).map_err(|e| AppError::invalid("start", e))?;
+    match settle_slot(&state, &zone, start, &admin.email).await? {
+        Outcome::Settled(s) => {
+            let mut conn = state.pool.acquire().await?;
+            crate::audit::record(&mut conn, &admin, "settlement.run", &format!("{zone}@{}", start.at().to_rfc3339()), serde_json::json!({"revenue_cents": s.revenue_cents, "pool_cents": s.pool_cents}), state.clock.now()).await?;
+            Ok((StatusCode::CREATED, axum::Json(s)))
+        }
+        Outcome::AlreadySettled(s) => Err(AppError::conflict("already-settled", format!("this zone-hour was settled at {} by {}", s.created_at.to_rfc3339(), s.settled_by))),
+    }
+}
+
+pub async fn list(state: &AppState, from: DateTime<Utc>, to: DateTime<Utc>, zone: Option<&str>) -> AppResult<Vec<Settlement>> {
+    let rows = sqlx::query("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?;
+    Ok(rows.iter().map(from_row).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn split_by_largest_remainder() {
+        assert_eq!(split_equal(10, 3), vec![4, 3, 3]);
+        assert_eq!(split_equal(2, 5), vec![1, 1, 0, 0, 0]);
+        assert_eq!(split_equal(0, 2), vec![0, 0]);
+        assert!(split_equal(7, 0).is_empty());
+        assert_eq!(city_part(1000, 0.1), 100);
+        assert_eq!(city_part(999, 0.1), 99);
+        assert_eq!(city_part(12345, 0.0), 0);
+        assert_eq!(city_part(12345, 1.0), 12345);
+    }
+
+    proptest! {
+        #[test]
+        fn split_sums_exactly_and_shares_differ_by_at_most_one_cent(revenue in 0i64..10_000_000_000, share in 0.0f64..=1.0, n in 1usize..5000) {
+            let city = city_part(revenue, share);
+            prop_assert!(city >= 0 && city <= revenue);
+            let pool = revenue - city;
+            let parts = split_equal(pool, n);
+            prop_assert_eq!(parts.len(), n);
+            prop_assert_eq!(parts.iter().sum::<i64>() + city, revenue);
+            let (mn, mx) = (parts.iter().min().unwrap(), parts.iter().max().unwrap());
+            prop_assert!(mx - mn <= 1);
+            prop_assert!(*mn >= 0);
+        }
+    }
+}

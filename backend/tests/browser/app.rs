@@ -1,0 +1,175 @@
+//! The app under test (real router, fresh database, port 0), its seed data, and a browser on it.
+
+use std::path::{Path, PathBuf};
+
+use backend::config::Config;
+use backend::domain::Role;
+use backend::startup::{AppState, Application};
+use chrono::{DateTime, Duration, Timelike, Utc};
+
+use crate::webdriver::{Browser, ChromeDriver};
+
+pub enum Seed {
+    /// Six zones (2 x 3 grid) with a day of published slots around the next full hour, and forecasts for C2.
+    DriverDay,
+}
+
+pub struct BrowserApp {
+    // Field order is drop order: the browser session ends before chromedriver stops.
+    pub browser: Browser,
+    _driver: ChromeDriver,
+    pub state: AppState,
+    pub base: String,
+    /// The hour the driver buys (two full hours after the service clock).
+    pub sale_hour: DateTime<Utc>,
+    shots: PathBuf,
+}
+
+/// `m:ss` -> seconds.
+pub fn clock_secs(s: &str) -> i64 {
+    let (m, sec) = s.trim().split_once(':').unwrap_or(("0", s));
+    m.parse::<i64>().unwrap_or(0) * 60 + sec.parse::<i64>().unwrap_or(0)
+}
+
+/// `<target>/screenshots`: `CARGO_TARGET_DIR`, else the target folder this test binary lives in.
+pub fn screenshot_dir() -> PathBuf {
+    if let Some(t) = std::env::var_os("CARGO_TARGET_DIR").filter(|t| !t.is_empty()) {
+        let t = PathBuf::from(t);
+        let t = if t.is_absolute() { t } else { Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(t) };
+        return t.join("screenshots");
+    }
+    // target/debug/deps/browser-<hash>
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(target) = exe.parent().and_then(Path::parent).and_then(Path::parent) {
+            return target.join("screenshots");
+        }
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/screenshots")
+}
+
+impl BrowserApp {
+    pub async fn start((chromium, chromedriver): &(PathBuf, PathBuf), seed: Seed) -> BrowserApp {
+        let url = backend::testing::fresh_database().await;
+        let app = Application::build(Config::for_tests(url)).await.expect("build app");
+        let state = app.state().clone();
+        backend::ledger::ensure_system_accounts(&mut *state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
+        let base = format!("http://127.0.0.1:{}", app.port());
+        tokio::spawn(app.run_until(std::future::pending()));
+        let now = state.clock.now();
+        let sale_hour = now.with_minute(0).unwrap().with_second(0).unwrap().with_nanosecond(0).unwrap() + Duration::hours(2);
+        match seed {
+            Seed::DriverDay => seed_driver_day(&state, sale_hour).await,
+        }
+        let driver = ChromeDriver::start(chromedriver).unwrap_or_else(|e| panic!("{e}"));
+        let browser = Browser::new(&driver, chromium).await.unwrap_or_else(|e| panic!("cannot open a Chromium session: {e}"));
+        let shots = screenshot_dir();
+        std::fs::create_dir_all(&shots).unwrap();
+        BrowserApp { browser, _driver: driver, state, base, sale_hour, shots }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    /// A full-page desktop screenshot `<target>/screenshots/<name>.png`.
+    pub async fn shot(&self, name: &str) {
+        let p = self.shots.join(format!("{name}.png"));
+        self.browser.screenshot(&p, 1280).await;
+        eprintln!("screenshot: {}", p.display());
+    }
+
+    /// A full-page phone-width screenshot.
+    pub async fn shot_mobile(&self, name: &str) {
+        let p = self.shots.join(format!("{name}.png"));
+        self.browser.screenshot(&p, 390).await;
+        eprintln!("screenshot: {}", p.display());
+    }
+
+    /// Every visible form control has a label (explicit, wrapping, or aria).
+    pub async fn check_labels(&self) {
+        let bad = self
+            .browser
+            .execute(
+                r#"var bad = [];
+                document.querySelectorAll('input, select, textarea').forEach(function (e) {
+                  if (e.type === 'hidden') return;
+                  var ok = (e.id && document.querySelector('label[for="' + e.id + '"]')) || e.closest('label') || e.getAttribute('aria-label') || e.getAttribute('aria-labelledby');
+                  if (!ok) bad.push(e.outerHTML);
+                });
+                document.querySelectorAll('button').forEach(function (b) { if (!b.textContent.trim() && !b.getAttribute('aria-label')) bad.push(b.outerHTML); });
+                document.querySelectorAll('svg[role=img]').forEach(function (s) { if (!s.querySelector('title')) bad.push('svg without title'); });
+                return bad;"#,
+                vec![],
+            )
+            .await;
+        assert_eq!(bad.as_array().map(|a| a.len()), Some(0), "unlabelled controls on {}: {bad}", self.browser.current_url().await);
+    }
+
+    pub async fn count(&self, sql: &str) -> i64 {
+        sqlx::query_scalar(sql).fetch_one(&self.state.pool).await.unwrap()
+    }
+
+    pub async fn create_user(&self, email: &str, role: &str) {
+        backend::auth::create_user(&self.state, email, "correct horse battery", "Ada Admin", Role::parse(role).unwrap()).await.unwrap();
+    }
+
+    pub async fn finish(self) {
+        let BrowserApp { browser, _driver, .. } = self;
+        browser.quit().await;
+        drop(_driver);
+    }
+}
+
+/// Zones C1..C6 on a 2 x 3 grid; every hour of the sale day published (C5 sold out at the sale hour).
+async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
+    let now = state.clock.now();
+    let names = ["Harbour", "Old Town", "Market", "University", "Stadium", "Riverside"];
+    let day = sale_hour.date_naive().and_hms_opt(0, 0, 0).unwrap().and_utc();
+    for (i, name) in names.iter().enumerate() {
+        let code = format!("C{}", i + 1);
+        sqlx::query("INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, 9, $5, $5)")
+            .bind(&code)
+            .bind(name)
+            .bind((i / 3) as i32)
+            .bind((i % 3) as i32)
+            .bind(now)
+            .execute(&state.pool)
+            .await
+            .unwrap();
+        for h in 0..24 {
+            let start = day + Duration::hours(h);
+            // A daily profile: peaks at 8 and 17.
+            let peak = (-(((h as f64) - 8.0).powi(2)) / 6.0).exp() + (-(((h as f64) - 17.0).powi(2)) / 6.0).exp();
+            let mut price = 100 + (i as i64) * 60 + (peak * 250.0).round() as i64;
+            if code == "C2" && start == sale_hour {
+                price = 350;
+            }
+            let capacity = if code == "C5" && start == sale_hour { 0 } else { 20 + (peak * 30.0) as i32 };
+            sqlx::query("INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, 0.8, 'published', $6)")
+                .bind(&code)
+                .bind(start)
+                .bind(start + Duration::hours(1))
+                .bind(price)
+                .bind(capacity)
+                .bind(now)
+                .execute(&state.pool)
+                .await
+                .unwrap();
+            if code == "C2" {
+                let (e, n, w) = if start == sale_hour { (42.0, 95.0, 80.0) } else { (30.0 + peak * 20.0, 60.0 + peak * 50.0, 55.0 + peak * 40.0) };
+                sqlx::query("INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, 0.2, 0.8, $3, $4, $5, $6)")
+                    .bind(&code)
+                    .bind(start)
+                    .bind(e)
+                    .bind(n)
+                    .bind(w)
+                    .bind(now)
+                    .execute(&state.pool)
+                    .await
+                    .unwrap();
+            }
+        }
+    }
+    // A few sales so the admin charts have something to show.
+    sqlx::query("UPDATE slots SET sold = LEAST(capacity, 5 + (EXTRACT(HOUR FROM start_at)::int % 7)) WHERE zone = 'C2' AND start_at <> $1").bind(sale_hour).execute(&state.pool).await.unwrap();
+}

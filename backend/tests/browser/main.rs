@@ -1,0 +1,185 @@
+//! Browser tests: the real app (fresh PostgreSQL database, port 0) driven by headless Chromium
+//! through chromedriver. Screenshots of every page go to `<target>/screenshots/<name>.png`.
+//!
+//! Needs the Debian packages `chromium` and `chromium-driver` (`.ci/run` installs them). Without
+//! them the tests fail, unless `PP_SKIP_BROWSER=1` is set.
+
+mod app;
+mod webdriver;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use chrono::Timelike;
+
+use app::{BrowserApp, Seed};
+
+/// `Some((chromium, chromedriver))`, `None` when skipping; panics when missing and not skipping.
+pub fn browser_binaries() -> Option<(PathBuf, PathBuf)> {
+    let chromium = webdriver::which("chromium", &["/usr/bin/chromium", "/usr/lib/chromium/chromium"]).or_else(|| webdriver::which("chromium-browser", &[]));
+    let driver = webdriver::which("chromedriver", &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"]);
+    match (chromium, driver) {
+        (Some(c), Some(d)) => Some((c, d)),
+        _ if std::env::var("PP_SKIP_BROWSER").is_ok_and(|v| v == "1") => {
+            eprintln!("note: skipping the browser test: Chromium or chromedriver is missing and PP_SKIP_BROWSER=1");
+            None
+        }
+        _ => panic!("the browser tests need headless Chromium and chromedriver: run `apt-get install chromium chromium-driver` (or set PP_SKIP_BROWSER=1 to skip them)"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn driver_signs_up_buys_a_pass_and_cancels_it() {
+    let Some(bins) = browser_binaries() else { return };
+    let app = BrowserApp::start(&bins, Seed::DriverDay).await;
+    let b = &app.browser;
+    let hour = app.sale_hour;
+    let start = hour.to_rfc3339();
+
+    // Landing page and sign up.
+    b.goto(&app.url("/")).await;
+    app.shot("home").await;
+    b.click_css("a.button[href='/signup']").await;
+    assert!(b.current_url().await.ends_with("/signup"));
+    app.check_labels().await;
+    // A wrong password shows an inline error.
+    b.type_into("#name", "Dana Driver").await;
+    b.type_into("#email", "dana@example.org").await;
+    b.type_into("#password", "short").await;
+    b.click_css("#signup-submit").await;
+    assert!(b.text_of("#form-error").await.contains("8 to 128"), "inline password error");
+    assert_eq!(b.attribute(&b.find("#password").await, "aria-invalid").await.as_deref(), Some("true"));
+    app.shot("signup-error").await;
+    b.type_into("#password", "correct horse battery").await;
+    b.click_css("#signup-submit").await;
+    assert!(b.current_url().await.contains("/vehicles"), "after sign-up: {}", b.current_url().await);
+
+    // Add a plate.
+    app.check_labels().await;
+    b.type_into("#plate", "ny-12 ab").await;
+    b.type_into("#label", "Blue hatchback").await;
+    b.click_css("#add-vehicle").await;
+    assert!(b.text_of("#vehicle-list").await.contains("NY12AB"));
+    app.shot("vehicles").await;
+
+    // Top up $20.
+    b.click_css("nav a[href='/wallet']").await;
+    app.check_labels().await;
+    b.click_css("button[name=preset][value='20']").await;
+    assert_eq!(b.text_of("#wallet-balance").await, "$20.00");
+    assert!(b.text_of(".flash").await.contains("topped up"));
+
+    // The zone map, then a zone's day.
+    b.click_css("nav a[href='/zones']").await;
+    app.check_labels().await;
+    assert_eq!(b.find_all("svg.zone-map rect.zone").await.len(), 6, "six zones on the map");
+    app.shot("zones-map").await;
+    app.shot_mobile("zones-map-mobile").await;
+    // The map of the sale hour (the next day when the test runs just before midnight).
+    b.goto(&app.url(&format!("/zones?date={}&hour={}", hour.date_naive(), hour.hour()))).await;
+    assert!(b.text_of("details table").await.is_empty(), "the table is folded in <details>");
+    b.click_css("a.zone-link[href^='/zones/C2']").await;
+    assert!(b.current_url().await.contains("/zones/C2"));
+    app.check_labels().await;
+    app.shot("zone-day").await;
+    b.click_css(&format!("input[name=start][value='{start}']")).await;
+    b.click_css("#get-quote").await;
+
+    // The quote with its countdown.
+    assert!(b.current_url().await.contains("/quotes/"), "quote page: {}", b.current_url().await);
+    assert_eq!(b.text_of("#quote-price").await, "$3.50");
+    assert!(b.text_of("#delay-with").await.contains("42 s/km"));
+    assert!(b.text_of("#delay-without").await.contains("95 s/km"));
+    let t0 = b.text_of("#countdown-value").await;
+    tokio::time::sleep(Duration::from_millis(2200)).await;
+    let t1 = b.text_of("#countdown-value").await;
+    assert!(app::clock_secs(&t1) < app::clock_secs(&t0), "the countdown runs: {t0} then {t1}");
+    assert!(app::clock_secs(&t1) > 100, "about two minutes left: {t1}");
+    app.shot("quote").await;
+    app.shot_mobile("quote-mobile").await;
+    b.click_css("#buy").await;
+
+    // The receipt.
+    assert!(b.current_url().await.contains("/passes/"), "receipt: {}", b.current_url().await);
+    assert_eq!(b.text_of("#receipt-amount").await, "$3.50");
+    assert_eq!(b.text_of("#receipt-status").await, "Paid");
+    app.shot("receipt").await;
+
+    // My passes, cancel, refund.
+    b.click_css("nav a[href='/passes']").await;
+    let list = b.text_of("#pass-list").await;
+    assert!(list.contains("C2") && list.contains("Upcoming") && list.contains("NY12AB"), "{list}");
+    app.shot("passes").await;
+    b.click_css("button.cancel").await;
+    let flash = b.text_of(".flash").await;
+    assert!(flash.contains("$3.50 was refunded"), "{flash}");
+    assert!(b.text_of("#pass-list").await.contains("Cancelled, refunded"));
+    app.shot("passes-cancelled").await;
+
+    b.click_css("nav a[href='/wallet']").await;
+    assert_eq!(b.text_of("#wallet-balance").await, "$20.00");
+    let entries = b.text_of("#wallet-entries").await;
+    assert!(entries.contains("Refund") && entries.contains("Purchase") && entries.contains("Top-up"), "{entries}");
+    app.shot("wallet").await;
+
+    // The ledger agrees.
+    assert_eq!(app.count("SELECT count(*) FROM passes WHERE status = 'cancelled'").await, 1);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 1);
+
+    // Sign out.
+    b.click_css("form.signout button").await;
+    assert!(b.current_url().await.contains("/login"));
+    assert!(b.text_of(".flash").await.contains("signed out"));
+    app.shot("login").await;
+    app.finish().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admin_sees_zones_sales_and_the_audit_log() {
+    let Some(bins) = browser_binaries() else { return };
+    let app = BrowserApp::start(&bins, Seed::DriverDay).await;
+    let b = &app.browser;
+    app.create_user("ada@city.example", "admin").await;
+    let day = app.sale_hour.date_naive();
+    b.goto(&app.url(&format!("/admin?date={day}"))).await;
+    assert!(b.current_url().await.contains("/login?next="), "admin pages need sign-in");
+    b.type_into("#email", "ada@city.example").await;
+    b.type_into("#password", "correct horse battery").await;
+    b.click_css("#login-submit").await;
+    assert!(b.current_url().await.contains("/admin?date="), "{}", b.current_url().await);
+    app.check_labels().await;
+    assert_eq!(b.find_all("svg.zone-map rect.zone").await.len(), 6);
+    assert!(b.text_of("#zones-table").await.contains("C2"));
+    app.shot("admin-dashboard").await;
+
+    // One zone's day: sales against capacity, one bar per slot.
+    b.click_css("#zones-table a[href^='/admin/zones/C2']").await;
+    let bars = b.find_all("#sales-chart rect.bar").await.len();
+    assert_eq!(bars, 24, "one bar per hour");
+    assert!(b.find_all("#forecast-chart polyline.line").await.len() == 3, "three forecast lines");
+    app.shot("admin-zone").await;
+
+    // Add a zone with a bad grid row, then correctly.
+    b.click_css("nav a[href='/admin']").await;
+    b.type_into("#code", "D1").await;
+    b.type_into("#name", "Docks").await;
+    b.type_into("#grid_row", "x").await;
+    b.type_into("#grid_col", "3").await;
+    b.click_css("form.grid-form button[type=submit]").await;
+    assert!(b.text_of("#form-error").await.contains("grid row"));
+    b.type_into("#grid_row", "0").await;
+    b.click_css("form.grid-form button[type=submit]").await;
+    assert!(b.text_of(".flash").await.contains("Zone saved"));
+    assert_eq!(b.find_all("svg.zone-map rect.zone").await.len(), 7);
+
+    b.click_css("nav a[href='/admin/audit']").await;
+    assert!(b.text_of("#audit-table").await.contains("zone.upsert"));
+    app.shot("admin-audit").await;
+
+    // A driver page refuses the admin; the finance page is open to admins.
+    b.goto(&app.url("/wallet")).await;
+    assert!(b.source().await.contains("This page is for drivers"));
+    b.goto(&app.url("/finance")).await;
+    app.shot("finance").await;
+    app.finish().await;
+}

@@ -1,0 +1,293 @@
+//! A minimal W3C WebDriver client over reqwest, and the chromedriver process that serves it.
+//!
+//! Only what the browser tests use: sessions, navigation, elements (find, click, type, text,
+//! attributes), scripts, window size and screenshots.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use base64::Engine;
+use serde_json::{json, Value};
+
+const ELEMENT_KEY: &str = "element-6066-11e4-a52e-4f735466cecf";
+
+/// Find an executable on PATH (or at one of `fallbacks`).
+pub fn which(name: &str, fallbacks: &[&str]) -> Option<PathBuf> {
+    if let Some(path) = std::env::var_os("PATH") {
+        for dir in std::env::split_paths(&path) {
+            let p = dir.join(name);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    fallbacks.iter().map(PathBuf::from).find(|p| p.is_file())
+}
+
+/// A chromedriver child process on a free loopback port; stopped on drop.
+pub struct ChromeDriver {
+    child: Child,
+    pub port: u16,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl ChromeDriver {
+    pub fn start(binary: &Path) -> Result<ChromeDriver, String> {
+        let port = free_port();
+        // A watchdog shell stops chromedriver when this test process dies without running drop.
+        let script = format!(
+            "\"$0\" --port={port} --allowed-ips=127.0.0.1 >/dev/null 2>&1 & c=$!; trap 'kill $c 2>/dev/null; exit 0' TERM INT; while kill -0 {pid} 2>/dev/null && kill -0 $c 2>/dev/null; do sleep 0.5; done; kill $c 2>/dev/null",
+            pid = std::process::id()
+        );
+        let child = Command::new("sh").arg("-c").arg(script).arg(binary).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().map_err(|e| format!("cannot start chromedriver: {e}"))?;
+        let mut d = ChromeDriver { child, port };
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            if let Ok(body) = raw_http(port, "GET", "/status") {
+                if body.contains("\"ready\":true") || body.contains("\"ready\": true") {
+                    return Ok(d);
+                }
+            }
+            if Instant::now() > deadline {
+                d.stop();
+                return Err("chromedriver did not become ready within 20 s".into());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://127.0.0.1:{}", self.port)
+    }
+
+    fn stop(&mut self) {
+        let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for ChromeDriver {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// A tiny blocking HTTP/1.1 request (used where async is not available: readiness and drop).
+fn raw_http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
+    let mut s = TcpStream::connect(("127.0.0.1", port))?;
+    s.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")?;
+    let mut out = String::new();
+    s.read_to_string(&mut out)?;
+    Ok(out)
+}
+
+/// A browser session. `quit` ends it; drop ends it too (blocking) if a test panicked.
+pub struct Browser {
+    http: reqwest::Client,
+    port: u16,
+    base: String,
+    session: String,
+    profile: PathBuf,
+    open: bool,
+}
+
+#[derive(Clone)]
+pub struct Element {
+    pub id: String,
+}
+
+impl Browser {
+    pub async fn new(driver: &ChromeDriver, chromium: &Path) -> Result<Browser, String> {
+        let profile = std::env::temp_dir().join(format!("pp-chromium-{}", uuid::Uuid::new_v4().simple()));
+        std::fs::create_dir_all(&profile).map_err(|e| e.to_string())?;
+        let args = vec![
+            "--headless=new".to_string(),
+            "--no-sandbox".into(),
+            "--disable-gpu".into(),
+            "--disable-dev-shm-usage".into(),
+            "--disable-quic".into(),
+            "--no-first-run".into(),
+            "--disable-background-networking".into(),
+            "--disable-component-update".into(),
+            "--disable-sync".into(),
+            "--disable-extensions".into(),
+            "--hide-scrollbars".into(),
+            "--force-device-scale-factor=1".into(),
+            format!("--user-data-dir={}", profile.display()),
+            "--window-size=1280,900".into(),
+        ];
+        let caps = json!({"capabilities": {"alwaysMatch": {
+            "browserName": "chrome",
+            "pageLoadStrategy": "normal",
+            "goog:chromeOptions": {"binary": chromium.to_string_lossy(), "args": args}
+        }}});
+        let http = reqwest::Client::builder().timeout(Duration::from_secs(60)).build().map_err(|e| e.to_string())?;
+        let r: Value = http.post(format!("{}/session", driver.url())).json(&caps).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+        let session = r["value"]["sessionId"].as_str().ok_or_else(|| format!("no session: {r}"))?.to_string();
+        Ok(Browser { http, port: driver.port, base: driver.url(), session, profile, open: true })
+    }
+
+    async fn cmd(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> Value {
+        let url = format!("{}/session/{}{}", self.base, self.session, path);
+        let mut req = self.http.request(method.clone(), &url);
+        if let Some(b) = body {
+            req = req.json(&b);
+        } else if method == reqwest::Method::POST {
+            req = req.json(&json!({}));
+        }
+        let resp = req.send().await.unwrap_or_else(|e| panic!("webdriver {method} {path}: {e}"));
+        let status = resp.status();
+        let v: Value = resp.json().await.unwrap_or(Value::Null);
+        if !status.is_success() {
+            panic!("webdriver {method} {path} failed ({status}): {}", v["value"]["message"].as_str().unwrap_or(&v.to_string()));
+        }
+        v["value"].clone()
+    }
+
+    async fn try_cmd(&self, method: reqwest::Method, path: &str, body: Value) -> Result<Value, String> {
+        let url = format!("{}/session/{}{}", self.base, self.session, path);
+        let resp = self.http.request(method, &url).json(&body).send().await.map_err(|e| e.to_string())?;
+        let ok = resp.status().is_success();
+        let v: Value = resp.json().await.map_err(|e| e.to_string())?;
+        if ok {
+            Ok(v["value"].clone())
+        } else {
+            Err(v["value"]["message"].as_str().unwrap_or("error").to_string())
+        }
+    }
+
+    pub async fn goto(&self, url: &str) {
+        self.cmd(reqwest::Method::POST, "/url", Some(json!({"url": url}))).await;
+    }
+
+    pub async fn current_url(&self) -> String {
+        self.cmd(reqwest::Method::GET, "/url", None).await.as_str().unwrap_or_default().to_string()
+    }
+
+    pub async fn title(&self) -> String {
+        self.cmd(reqwest::Method::GET, "/title", None).await.as_str().unwrap_or_default().to_string()
+    }
+
+    pub async fn source(&self) -> String {
+        self.cmd(reqwest::Method::GET, "/source", None).await.as_str().unwrap_or_default().to_string()
+    }
+
+    /// Find one element by CSS selector, waiting up to 5 s for it to appear.
+    pub async fn find(&self, css: &str) -> Element {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            match self.try_cmd(reqwest::Method::POST, "/element", json!({"using": "css selector", "value": css})).await {
+                Ok(v) => return Element { id: v[ELEMENT_KEY].as_str().expect("element id").to_string() },
+                Err(e) if Instant::now() > deadline => panic!("no element {css:?} on {}: {e}", self.current_url().await),
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+    }
+
+    pub async fn find_all(&self, css: &str) -> Vec<Element> {
+        let v = self.cmd(reqwest::Method::POST, "/elements", Some(json!({"using": "css selector", "value": css}))).await;
+        v.as_array().map(|a| a.iter().filter_map(|e| e[ELEMENT_KEY].as_str()).map(|id| Element { id: id.to_string() }).collect()).unwrap_or_default()
+    }
+
+    pub async fn click(&self, e: &Element) {
+        self.cmd(reqwest::Method::POST, &format!("/element/{}/click", e.id), None).await;
+    }
+
+    /// Click the element matching `css`, then wait for the next page to load.
+    pub async fn click_css(&self, css: &str) {
+        let e = self.find(css).await;
+        self.click(&e).await;
+        self.wait_ready().await;
+    }
+
+    pub async fn clear(&self, e: &Element) {
+        self.cmd(reqwest::Method::POST, &format!("/element/{}/clear", e.id), None).await;
+    }
+
+    pub async fn type_into(&self, css: &str, text: &str) {
+        let e = self.find(css).await;
+        self.clear(&e).await;
+        self.cmd(reqwest::Method::POST, &format!("/element/{}/value", e.id), Some(json!({"text": text}))).await;
+    }
+
+    pub async fn text(&self, e: &Element) -> String {
+        self.cmd(reqwest::Method::GET, &format!("/element/{}/text", e.id), None).await.as_str().unwrap_or_default().to_string()
+    }
+
+    pub async fn text_of(&self, css: &str) -> String {
+        let e = self.find(css).await;
+        self.text(&e).await
+    }
+
+    pub async fn attribute(&self, e: &Element, name: &str) -> Option<String> {
+        self.cmd(reqwest::Method::GET, &format!("/element/{}/attribute/{name}", e.id), None).await.as_str().map(str::to_string)
+    }
+
+    pub async fn execute(&self, script: &str, args: Vec<Value>) -> Value {
+        self.cmd(reqwest::Method::POST, "/execute/sync", Some(json!({"script": script, "args": args}))).await
+    }
+
+    pub async fn execute_async(&self, script: &str, args: Vec<Value>) -> Value {
+        self.cmd(reqwest::Method::POST, "/execute/async", Some(json!({"script": script, "args": args}))).await
+    }
+
+    /// Wait until the document has loaded.
+    pub async fn wait_ready(&self) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if self.execute("return document.readyState", vec![]).await.as_str() == Some("complete") {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub async fn set_window(&self, width: u32, height: u32) {
+        self.cmd(reqwest::Method::POST, "/window/rect", Some(json!({"width": width, "height": height}))).await;
+    }
+
+    /// A PNG of the whole page at `width` (the window is grown to the page height for the shot).
+    pub async fn screenshot(&self, path: &Path, width: u32) {
+        self.set_window(width, 900).await;
+        let h = self.execute("return Math.ceil(document.documentElement.scrollHeight)", vec![]).await.as_u64().unwrap_or(900) as u32;
+        self.set_window(width, h.clamp(600, 6000) + 0).await;
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        let b64 = self.cmd(reqwest::Method::GET, "/screenshot", None).await;
+        let png = base64::engine::general_purpose::STANDARD.decode(b64.as_str().unwrap_or_default()).expect("base64 png");
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).unwrap();
+        }
+        std::fs::write(path, png).unwrap();
+        self.set_window(1280, 900).await;
+    }
+
+    pub async fn quit(mut self) {
+        let _ = self.http.delete(format!("{}/session/{}", self.base, self.session)).send().await;
+        self.open = false;
+        let _ = std::fs::remove_dir_all(&self.profile);
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        if self.open {
+            let _ = raw_http(self.port, "DELETE", &format!("/session/{}", self.session));
+            let _ = std::fs::remove_dir_all(&self.profile);
+        }
+    }
+}
