@@ -27,9 +27,9 @@ pub const DELAY_TABLE_SAMPLE_CSV: &str = include_str!("../data/delay_table_sampl
 pub struct SalaryBin {
     /// Population share (probability weight, any scale).
     pub weight: f64,
-    /// Representative hourly salary [$/h].
+    /// Representative hourly salary ($/h).
     pub hour_salary_usd: f64,
-    /// Inferred annual household-income bin edges [$] (upper is `None` for the open top bin).
+    /// Inferred annual household-income bin edges ($) (upper is `None` for the open top bin).
     pub annual_lower_usd: f64,
     pub annual_upper_usd: Option<f64>,
 }
@@ -78,9 +78,9 @@ pub fn salary_bins() -> Vec<SalaryBin> {
 pub struct Route {
     /// `entrance_exit`, e.g. `5_9`.
     pub id: String,
-    /// Route distance [m] as the reference computes it (`route_distance_m_repo`).
+    /// Route distance (m) as the reference computes it (`route_distance_m_repo`).
     pub distance_m: f64,
-    /// Minimum (free-flow) travel time [s] (`min_travel_time_s_repo`).
+    /// Minimum (free-flow) travel time (s) (`min_travel_time_s_repo`).
     pub min_travel_time_s: f64,
 }
 

@@ -15,7 +15,7 @@
 //! 2. **Delays** ([`DelayTable`]): per flow (veh/h per entrance) and (gamma, tau), the median
 //!    delay per km of entitled (d_PP) and non-entitled (d_NPP) vehicles, and the Max-Pressure
 //!    benchmark d_0 (row gamma = tau = 0). Linear interpolation in flow between tabulated flows.
-//! 3. **Willingness to pay** ([`wtp_usd`]): WTP_i = dist_i[km] x (d_NPP - d_PP)[s/km] x VOT_i / 3600
+//! 3. **Willingness to pay** ([`wtp_usd`]): WTP_i = dist_i (km) x (d_NPP - d_PP) (s/km) x VOT_i / 3600
 //!    [$ per zone-trip].
 //! 4. **Clearing price** ([`clearing_price`]): the WTP at 0-based rank floor(gamma N) in
 //!    descending order; buyers have WTP > p*.
@@ -56,6 +56,21 @@
 //! cents; one hour -> (flow, gamma, tau) mapping for everything, with the delay table interpolated
 //! in flow; gamma = 0 allowed; optional constraints. `market_sim paper-table` prints both side by
 //! side.
+//!
+//! ## CLI
+//!
+//! `market_sim demand | optimize [--grid] [--paper-compat] | day [--manhattan] [--paper-compat] |
+//! paper-table | bench`, each with `--format json|table`, `--delay-table FILE` or `--grid-sim`
+//! (table simulated now by `grid_sim`, see [`sim`]), `--population FILE` or `--n/--seed`.
+//! Bad input exits with code 2 and, for CSV files, a `file:line:column: message` error.
+//!
+//! ## Performance
+//!
+//! A cell evaluation is O(N): the WTPs are computed once, the clearing price is taken from the
+//! person at the target rank of a precomputed distance x VOT order and accepted only after an
+//! exact rank check (else an O(N) selection), and the welfare sums are division-free. The full
+//! optimization (3 scenarios x 11 flows x 132 cells, N = 10,000 drawn) is timed by
+//! `market_sim bench`.
 //!
 //! ## Determinism
 //!

@@ -9,7 +9,7 @@ use crate::market;
 use crate::population::Population;
 use serde::Serialize;
 
-/// Sum of all lane lengths of the 3x3 network including internal junction lanes [km]; the
+/// Sum of all lane lengths of the 3x3 network including internal junction lanes (km); the
 /// reference multiplies c_r by passages/h and by this (flaw P2).
 pub const PAPER_LANE_KM: f64 = 19.47768;
 /// Manhattan's 2,862 signals as copies of the 9-signal grid.
@@ -116,13 +116,13 @@ pub struct PaperOptimum {
     pub flow_veh_h: f64,
     pub tau: f64,
     pub gamma: f64,
-    /// Twice-smoothed price at the optimum (what the reference reports and sells at) [$].
+    /// Twice-smoothed price at the optimum (what the reference reports and sells at) ($).
     pub price_usd: f64,
     /// Twice-smoothed c_r [$ per zone-trip].
     pub c_r_usd_per_trip: f64,
     /// Twice-smoothed C_r, the reference's "$/h" (flaw P2).
     pub c_r_system_paper_usd_per_h: f64,
-    /// Raw clearing price at that cell [$].
+    /// Raw clearing price at that cell ($).
     pub raw_price_usd: f64,
     pub raw_c_r_usd_per_trip: f64,
     pub raw_c_r_system_paper_usd_per_h: f64,
@@ -197,20 +197,20 @@ pub struct PaperHour {
     pub grid_flow_veh_h: f64,
     pub tau: f64,
     pub gamma: f64,
-    /// Smoothed optimum price [$] (the reference's "$/h/block").
+    /// Smoothed optimum price ($) (the reference's "$/h/block").
     pub price_usd: f64,
     /// n_h, snapshot users of the hour.
     pub users: f64,
     /// gamma_h x n_h.
     pub prioritized_users: f64,
-    /// price_h x gamma_h x n_h [$].
+    /// price_h x gamma_h x n_h ($).
     pub revenue_usd: f64,
 }
 
 /// The headline table of one scenario (paper-compatible).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PaperHeadline {
-    /// Unweighted mean over the 24 hours of the smoothed optimum price [$].
+    /// Unweighted mean over the 24 hours of the smoothed optimum price ($).
     pub mean_price_usd: f64,
     /// Mean over the 24 hours of gamma_h.
     pub gamma: f64,

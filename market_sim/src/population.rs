@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use std::io::Read;
 
-/// Persons at or below this hourly salary [$/h] are assumed not to drive (strict `>` filter).
+/// Persons at or below this hourly salary ($/h) are assumed not to drive (strict `>` filter).
 pub const MIN_SALARY_USD_H: f64 = 15.0;
 /// Urgency levels are truncated to `1..=MAX_URGENCY`.
 pub const MAX_URGENCY: u8 = 10;
@@ -19,20 +19,20 @@ pub const MAX_URGENCY: u8 = 10;
 /// One person of the market population (for one scenario).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Person {
-    /// Hourly income [$/h].
+    /// Hourly income ($/h).
     pub salary_usd_h: f64,
     /// Urgency level 1..=10 for the population's scenario.
     pub urgency: u8,
-    /// Value of time = urgency x salary [$/h].
+    /// Value of time = urgency x salary ($/h).
     pub vot_usd_h: f64,
     /// Index of the route in the embedded route table (`routes_manhattan3x3.csv` file order).
     pub route: u32,
-    /// Length of the trip through the 3x3 block [m].
+    /// Length of the trip through the 3x3 block (m).
     pub distance_m: f64,
 }
 
 impl Person {
-    /// Trip length [km].
+    /// Trip length (km).
     pub fn distance_km(&self) -> f64 {
         self.distance_m / 1000.0
     }
@@ -47,7 +47,7 @@ pub struct SampleOptions {
     /// Spread each salary uniformly inside its bin's inferred income range (annual edges / 1892 h)
     /// instead of using the bin's representative value. The open top bin keeps its value.
     pub salary_spread: bool,
-    /// Strict lower bound on the hourly salary of persons kept [$/h] (default 15).
+    /// Strict lower bound on the hourly salary of persons kept ($/h) (default 15).
     pub min_salary_usd_h: f64,
 }
 
