@@ -447,3 +447,26 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn no_wrap_smoother_hand_computed_and_used_only_to_choose() {
+    use market_sim::optimize::smooth_no_wrap;
+    // [[1, 2], [3, 4]]: each cell averages itself and its existing 4-neighbours
+    let s = smooth_no_wrap(&[Some(1.0), Some(2.0), Some(3.0), Some(4.0)], 2, 2);
+    let e = [2.0, 7.0 / 3.0, 8.0 / 3.0, 3.0];
+    for (a, b) in s.iter().zip(e) {
+        assert!((a.unwrap() - b).abs() < 1e-12);
+    }
+    // missing cells stay missing and are left out of their neighbours' means
+    let s = smooth_no_wrap(&[Some(1.0), None, Some(3.0), Some(5.0)], 2, 2);
+    assert_eq!(s[1], None);
+    assert!((s[0].unwrap() - 2.0).abs() < 1e-12 && (s[3].unwrap() - 4.0).abs() < 1e-12);
+    // with smoothing the chosen cell is reported with its raw values
+    let t = DelayTable::sample();
+    let pop = Population::sample(5000, 42, Scenario::S1);
+    let p = Policy { smoothing_passes: 2, ..Policy::default() };
+    let d = decide(&t, &pop, 250.0, 3000.0, &p).unwrap();
+    let raw = decide(&t, &pop, 250.0, 3000.0, &Policy { tau: Some(d.tau), target_gamma: Some(d.gamma), ..Policy::default() }).unwrap();
+    assert_eq!(d.price_usd, raw.price_usd);
+    assert_eq!(d.benefit_usd_per_h, raw.benefit_usd_per_h);
+}
