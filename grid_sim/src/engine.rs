@@ -635,27 +635,6 @@ impl<'a> Sim<'a> {
         self.active[(s >> 6) as usize] |= 1u64 << (s & 63);
     }
 
-    fn debug_dump(&self, t: i64) {
-        eprintln!("t={} in_net={} waiting={}", t, self.n_in_net, self.n_waiting);
-        for (i, c) in self.ctl.iter().enumerate() {
-            let mut line = format!("  sig{} s={} g={} |", i, c.s, c.g);
-            for p in 0..4 {
-                let (n, _) = self.sense(i, p);
-                line += &format!(" p{}:{}", p, n);
-            }
-            eprintln!("{}", line);
-        }
-        for (s, q) in self.lanes.iter().enumerate() {
-            let sg = &self.net.segs[s];
-            if q.len() >= 8 {
-                let wrong = q.iter().filter(|&&v| matches!(sg.kind, SegKind::Approach) && lane_for_turn(self.next_turn(v)) != sg.lane).count();
-                let halt = q.iter().filter(|&&v| self.spd[v as usize] < HALT_SPEED).count();
-                let front_wrong = q.front().map(|&v| matches!(sg.kind, SegKind::Approach) && lane_for_turn(self.next_turn(v)) != sg.lane).unwrap_or(false);
-                eprintln!("  seg{} {:?} sig{} ph{} lane{} n={} halt={} wrong={} front_wrong={}", s, sg.kind, sg.sig as i64, sg.phase, sg.lane, q.len(), halt, wrong, front_wrong);
-            }
-        }
-    }
-
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
@@ -1109,7 +1088,6 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         halt: vec![0; net.segs.len()],
     };
     let mut next_spawn = 0usize;
-    let trace: i64 = std::env::var("GRID_SIM_TRACE").ok().and_then(|x| x.parse().ok()).unwrap_or(0);
     for t in 0..=horizon {
         // (1) hand over the vehicles drawn for t
         while next_spawn < nv && spawns[next_spawn].t as i64 == t {
@@ -1127,9 +1105,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         }
         // (5) dynamics
         sim.dynamics(t, rec);
-        if trace > 0 && t % trace == 0 {
-            sim.debug_dump(t);
-        }
+
     }
     finish(cfg, net, &spawns, sim)
 }
