@@ -1,11 +1,65 @@
 //! Server-rendered pages (driver purchase pages, admin dashboard, finance reports).
-//! Templates and static files live in the top-level `web/` folder.
+//! Templates (askama, checked at compile time) and static files live in the top-level `web/`
+//! folder; the static files are embedded in the binary so that `cargo run` from any folder works.
+//!
+//! Every page works without JavaScript: forms post and redirect (POST-redirect-GET), charts are
+//! SVG drawn on the server ([`svg`]). `web/static/app.js` only enhances (quote countdown, live
+//! availability refresh).
 
+mod admin;
+mod driver;
+pub mod page;
+pub mod svg;
+
+use axum::extract::Path;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
 use axum::Router;
 
 use crate::startup::AppState;
 
-/// Routes of the pages and static files.
+/// The embedded static files: (name, content type, bytes).
+const STATIC: &[(&str, &str, &[u8])] = &[
+    ("app.css", "text/css; charset=utf-8", include_bytes!("../../../web/static/app.css")),
+    ("app.js", "text/javascript; charset=utf-8", include_bytes!("../../../web/static/app.js")),
+    ("favicon.svg", "image/svg+xml", include_bytes!("../../../web/static/favicon.svg")),
+];
+
+async fn static_file(Path(name): Path<String>) -> Response {
+    match STATIC.iter().find(|(n, _, _)| *n == name) {
+        Some((_, ct, body)) => (
+            [(header::CONTENT_TYPE, HeaderValue::from_static(ct)), (header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=300")), (header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"))],
+            *body,
+        )
+            .into_response(),
+        None => (StatusCode::NOT_FOUND, "not found").into_response(),
+    }
+}
+
+/// Routes of the pages and static files (none under `/api/`).
 pub fn router() -> Router<AppState> {
     Router::new()
+        .route("/", get(driver::home))
+        .route("/static/{name}", get(static_file))
+        .route("/signup", get(driver::signup_form).post(driver::signup))
+        .route("/login", get(driver::login_form).post(driver::login))
+        .route("/logout", post(driver::logout))
+        .route("/vehicles", get(driver::vehicles).post(driver::add_vehicle))
+        .route("/vehicles/{id}/remove", post(driver::remove_vehicle))
+        .route("/zones", get(driver::zone_map))
+        .route("/zones/{code}", get(driver::zone_day))
+        .route("/quotes", post(driver::post_quote))
+        .route("/quotes/{id}", get(driver::quote))
+        .route("/quotes/{id}/buy", post(driver::buy))
+        .route("/passes", get(driver::passes))
+        .route("/passes/{id}", get(driver::receipt))
+        .route("/passes/{id}/cancel", post(driver::cancel))
+        .route("/wallet", get(driver::wallet))
+        .route("/wallet/top-up", post(driver::top_up))
+        .route("/admin", get(admin::dashboard))
+        .route("/admin/zones", post(admin::save_zone))
+        .route("/admin/zones/{code}", get(admin::zone_day))
+        .route("/admin/audit", get(admin::audit))
+        .route("/finance", get(admin::finance))
 }

@@ -91,9 +91,25 @@ fn raw_http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
     let mut s = TcpStream::connect(("127.0.0.1", port))?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
     write!(s, "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")?;
-    let mut out = String::new();
-    s.read_to_string(&mut out)?;
-    Ok(out)
+    // Read the head, then exactly Content-Length bytes (chromedriver keeps connections open).
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    loop {
+        let n = s.read(&mut chunk)?;
+        if n == 0 {
+            break;
+        }
+        buf.extend_from_slice(&chunk[..n]);
+        let text = String::from_utf8_lossy(&buf).to_string();
+        if let Some(i) = text.find("\r\n\r\n") {
+            let head = text[..i].to_ascii_lowercase();
+            let len = head.lines().find_map(|l| l.strip_prefix("content-length:").map(|v| v.trim().parse::<usize>().unwrap_or(0))).unwrap_or(0);
+            if buf.len() >= i + 4 + len {
+                break;
+            }
+        }
+    }
+    Ok(String::from_utf8_lossy(&buf).to_string())
 }
 
 /// A browser session. `quit` ends it; drop ends it too (blocking) if a test panicked.
@@ -179,10 +195,6 @@ impl Browser {
         self.cmd(reqwest::Method::GET, "/url", None).await.as_str().unwrap_or_default().to_string()
     }
 
-    pub async fn title(&self) -> String {
-        self.cmd(reqwest::Method::GET, "/title", None).await.as_str().unwrap_or_default().to_string()
-    }
-
     pub async fn source(&self) -> String {
         self.cmd(reqwest::Method::GET, "/source", None).await.as_str().unwrap_or_default().to_string()
     }
@@ -240,10 +252,6 @@ impl Browser {
 
     pub async fn execute(&self, script: &str, args: Vec<Value>) -> Value {
         self.cmd(reqwest::Method::POST, "/execute/sync", Some(json!({"script": script, "args": args}))).await
-    }
-
-    pub async fn execute_async(&self, script: &str, args: Vec<Value>) -> Value {
-        self.cmd(reqwest::Method::POST, "/execute/async", Some(json!({"script": script, "args": args}))).await
     }
 
     /// Wait until the document has loaded.
