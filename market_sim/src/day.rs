@@ -62,6 +62,8 @@ pub struct HourPlan {
     pub revenue_cents: i64,
     pub city_cents: i64,
     pub rebates_total_cents: i64,
+    /// Part of `city_cents` that is the indivisible remainder of the equal per-trip rebate.
+    pub rounding_remainder_cents: i64,
 }
 
 /// Daily totals of a schedule.
@@ -82,6 +84,9 @@ pub struct DaySummary {
     pub revenue_cents_per_day: i64,
     pub city_cents_per_day: i64,
     pub rebates_cents_per_day: i64,
+    /// Part of the city's cents that is the rebate rounding remainder (< 1 cent per
+    /// non-entitled trip); the rest is the city share proper.
+    pub rounding_remainder_cents_per_day: i64,
 }
 
 fn hour_plan(h: usize, flow: f64, used: f64, zones: u32, d: &Decision) -> HourPlan {
@@ -108,6 +113,7 @@ fn hour_plan(h: usize, flow: f64, used: f64, zones: u32, d: &Decision) -> HourPl
         revenue_cents: s.revenue_cents,
         city_cents: s.city_cents,
         rebates_total_cents: s.rebates_total_cents,
+        rounding_remainder_cents: s.rounding_remainder_cents,
     }
 }
 
@@ -154,5 +160,6 @@ pub fn summarize(plan: &[HourPlan]) -> DaySummary {
         revenue_cents_per_day: rev,
         city_cents_per_day: city,
         rebates_cents_per_day: reb,
+        rounding_remainder_cents_per_day: plan.iter().map(|h| h.rounding_remainder_cents).sum(),
     }
 }

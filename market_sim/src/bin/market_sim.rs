@@ -470,17 +470,24 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 });
             } else {
                 let zones = if manhattan { MANHATTAN_ZONES } else { zones };
-                let plan = day::schedule(&t, &pop, &index, peak_flow, zones, &policy(s, &pa))?;
+                let pol = policy(s, &pa);
+                let plan = day::schedule(&t, &pop, &index, peak_flow, zones, &pol)?;
                 let sum = day::summarize(&plan);
-                let v = json!({"mode": "consistent", "scenario": sn, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum});
+                // daily totals for one zone and for Manhattan, whatever --zones says
+                let zone_sum = if zones == 1 { sum.clone() } else { day::summarize(&day::schedule(&t, &pop, &index, peak_flow, 1, &pol)?) };
+                let man_sum = if zones == MANHATTAN_ZONES { sum.clone() } else { day::summarize(&day::schedule(&t, &pop, &index, peak_flow, MANHATTAN_ZONES, &pol)?) };
+                let v = json!({"mode": "consistent", "scenario": sn, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum,
+                    "summary_one_zone": zone_sum, "summary_manhattan": man_sum});
                 emit(common.format, &v, || {
                     let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance\n");
                     s += &table(
                         v["hours"].as_array().unwrap(),
                         &["hour", "flow_veh_h", "table_flow_veh_h", "gamma", "tau", "price_usd", "trips", "passes_sold", "revenue_usd", "rebate_usd_per_non_entitled_trip", "welfare_usd"],
                     );
-                    s += "\n";
-                    s += &kv(&v["summary"]);
+                    s += "\ndaily totals (one zone | Manhattan, 318 zones):\n";
+                    let keys = ["trips_per_day", "passes_sold_per_day", "gamma", "mean_price_usd", "revenue_usd_per_day", "city_usd_per_day", "rebates_usd_per_day", "rounding_remainder_cents_per_day", "welfare_usd_per_day"];
+                    let rows: Vec<Value> = keys.iter().map(|k| json!({"quantity": k, "one_zone": v["summary_one_zone"][k], "manhattan": v["summary_manhattan"][k]})).collect();
+                    s += &table(&rows, &["quantity", "one_zone", "manhattan"]);
                     s
                 });
             }
