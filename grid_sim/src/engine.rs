@@ -229,7 +229,6 @@ struct Sim<'a> {
     // per vehicle
     pos: Vec<f64>,
     spd: Vec<f64>,
-    vnew: Vec<f64>,
     sf: Vec<f64>,
     seg: Vec<u32>,
     route: Vec<u32>,
@@ -284,6 +283,9 @@ struct Sim<'a> {
     active: Vec<u64>,
     /// Halting vehicles per segment (speeds after the last position update).
     halt: Vec<u16>,
+    halt_next: Vec<u16>,
+    back_pos: Vec<f64>,
+    back_spd: Vec<f64>,
 }
 
 impl<'a> Sim<'a> {
@@ -665,7 +667,20 @@ impl<'a> Sim<'a> {
             }
             self.active[wi] = keep;
         }
-        // Phase A: new speeds from the previous state (synchronous update).
+        // Rear vehicle of every active lane as of the previous second (leaders across segment
+        // boundaries read these, so positions can be updated in the same pass).
+        for wi in 0..self.active.len() {
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                let s = wi * 64 + wbits.trailing_zeros() as usize;
+                wbits &= wbits - 1;
+                if let Some(&b) = self.lanes[s].back() {
+                    self.back_pos[s] = self.pos[b as usize];
+                    self.back_spd[s] = self.spd[b as usize];
+                }
+            }
+        }
+        // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         for wi in 0..self.active.len() {
           let mut wbits = self.active[wi];
           while wbits != 0 {
@@ -677,6 +692,8 @@ impl<'a> Sim<'a> {
             let mut ids = std::mem::take(&mut self.scratch);
             ids.clear();
             ids.extend(self.lanes[s].iter().copied());
+            let mut h = 0u16;
+            let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
             for i in 0..n {
                 let v = ids[i] as usize;
                 let x = self.pos[v];
@@ -713,10 +730,9 @@ impl<'a> Sim<'a> {
                     _ => {}
                 }
                 if i > 0 {
-                    let l = ids[i - 1] as usize;
-                    let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
+                    let gap = prev_x - VEH_LEN - MIN_GAP - x;
                     if gap < reach {
-                        vsafe = vsafe.min(follow_speed(gap, self.spd[l]));
+                        vsafe = vsafe.min(follow_speed(gap, prev_sp));
                     }
                 } else if d < reach {
                     match sg.kind {
@@ -740,12 +756,12 @@ impl<'a> Sim<'a> {
                                     if isg.vlim * sfv < cap {
                                         vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
                                     }
-                                    if let Some(&l) = self.lanes[int as usize].back() {
-                                        let gap = d + self.pos[l as usize] - VEH_LEN - MIN_GAP;
-                                        vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
-                                    } else if let Some(&l) = self.lanes[tgt as usize].back() {
-                                        let gap = d + isg.len + self.pos[l as usize] - VEH_LEN - MIN_GAP;
-                                        vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
+                                    if !self.lanes[int as usize].is_empty() {
+                                        let gap = d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
+                                        vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
+                                    } else if !self.lanes[tgt as usize].is_empty() {
+                                        let gap = d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
+                                        vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
                                     }
                                 }
                             }
@@ -757,9 +773,9 @@ impl<'a> Sim<'a> {
                             if nsg.vlim < sg.vlim {
                                 vsafe = vsafe.min(free_speed(d, nsg.vlim * sfv));
                             }
-                            if let Some(&l) = self.lanes[nx as usize].back() {
-                                let gap = d + self.pos[l as usize] - VEH_LEN - MIN_GAP;
-                                vsafe = vsafe.min(follow_speed(gap, self.spd[l as usize]));
+                            if !self.lanes[nx as usize].is_empty() {
+                                let gap = d + self.back_pos[nx as usize] - VEH_LEN - MIN_GAP;
+                                vsafe = vsafe.min(follow_speed(gap, self.back_spd[nx as usize]));
                             }
                         }
                     }
@@ -768,29 +784,26 @@ impl<'a> Sim<'a> {
                 let vmin = (sp - DECEL).max(0.0).min(vmax);
                 let u = self.dyn_rng.uniform();
                 let vd = if vmax < ACCEL { vmax - SIGMA * vmax * u } else { vmax - SIGMA * ACCEL * u };
-                self.vnew[v] = vmin.max(vd.max(0.0));
+                let nv = vmin.max(vd.max(0.0));
+                prev_x = x;
+                prev_sp = sp;
+                self.spd[v] = nv;
+                self.pos[v] = x + nv;
+                h += (nv < HALT_SPEED) as u16;
             }
+            self.halt_next[s] = h;
             self.scratch = ids;
           }
         }
         if rec {
             self.queue_halt_sum += halting as f64;
         }
-        // Phase B: positions.
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
                 let s = wi * 64 + wbits.trailing_zeros() as usize;
                 wbits &= wbits - 1;
-                let mut h = 0u16;
-                for &v in self.lanes[s].iter() {
-                    let v = v as usize;
-                    let nv = self.vnew[v];
-                    self.spd[v] = nv;
-                    self.pos[v] += nv;
-                    h += (nv < HALT_SPEED) as u16;
-                }
-                self.halt[s] = h;
+                self.halt[s] = self.halt_next[s];
             }
         }
         // Phase C: transfers across segment ends (segments filled during the pass are visited
@@ -1035,7 +1048,6 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         lanes: vec![VecDeque::new(); net.segs.len()],
         pos: vec![0.0; nv],
         spd: vec![0.0; nv],
-        vnew: vec![0.0; nv],
         sf: spawns.iter().map(|s| s.speed_factor).collect(),
         seg: vec![NONE; nv],
         route: spawns.iter().map(|s| s.route).collect(),
@@ -1086,6 +1098,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         scratch: Vec::with_capacity(256),
 
         halt: vec![0; net.segs.len()],
+        halt_next: vec![0; net.segs.len()],
+        back_pos: vec![0.0; net.segs.len()],
+        back_spd: vec![0.0; net.segs.len()],
     };
     let mut next_spawn = 0usize;
     for t in 0..=horizon {
