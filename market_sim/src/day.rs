@@ -54,6 +54,10 @@ pub struct HourPlan {
     pub rebate_usd_per_non_entitled_trip: f64,
     /// Users' benefit of the hour (c_r x trips) [$], = the hourly rate [$ / h] x 1 h.
     pub welfare_usd: f64,
+    /// Variant 1 (free allocation to the highest WTP): c_r,free x trips ($).
+    pub welfare_free_usd: f64,
+    /// Variant 2 (market, no redistribution): c_r,market x trips ($).
+    pub welfare_market_usd: f64,
     pub c_r_usd_per_trip: f64,
     pub d_pp_s_per_km: f64,
     pub d_npp_s_per_km: f64,
@@ -81,6 +85,10 @@ pub struct DaySummary {
     pub rebates_usd_per_day: f64,
     /// Integral of the hourly users' benefit over the day [$ / day] (negative hours included).
     pub welfare_usd_per_day: f64,
+    /// Same integral for allocation variant 1 (free to the highest WTP) ($/day).
+    pub welfare_free_usd_per_day: f64,
+    /// Same integral for allocation variant 2 (market, no redistribution) ($/day).
+    pub welfare_market_usd_per_day: f64,
     pub revenue_cents_per_day: i64,
     pub city_cents_per_day: i64,
     pub rebates_cents_per_day: i64,
@@ -106,6 +114,8 @@ fn hour_plan(h: usize, flow: f64, used: f64, zones: u32, d: &Decision) -> HourPl
         city_usd: cents_to_usd(s.city_cents),
         rebate_usd_per_non_entitled_trip: cents_to_usd(s.rebate_cents_per_non_entitled_trip),
         welfare_usd: d.benefit_usd_per_h,
+        welfare_free_usd: d.c_r_free_usd_per_trip * d.trips_per_h,
+        welfare_market_usd: d.c_r_market_usd_per_trip * d.trips_per_h,
         c_r_usd_per_trip: d.c_r_usd_per_trip,
         d_pp_s_per_km: d.d_pp_s_per_km,
         d_npp_s_per_km: d.d_npp_s_per_km,
@@ -157,6 +167,8 @@ pub fn summarize(plan: &[HourPlan]) -> DaySummary {
         city_usd_per_day: cents_to_usd(city),
         rebates_usd_per_day: cents_to_usd(reb),
         welfare_usd_per_day: plan.iter().map(|h| h.welfare_usd).sum(),
+        welfare_free_usd_per_day: plan.iter().map(|h| h.welfare_free_usd).sum(),
+        welfare_market_usd_per_day: plan.iter().map(|h| h.welfare_market_usd).sum(),
         revenue_cents_per_day: rev,
         city_cents_per_day: city,
         rebates_cents_per_day: reb,

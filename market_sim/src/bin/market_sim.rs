@@ -485,7 +485,7 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                         &["hour", "flow_veh_h", "table_flow_veh_h", "gamma", "tau", "price_usd", "trips", "passes_sold", "revenue_usd", "rebate_usd_per_non_entitled_trip", "welfare_usd"],
                     );
                     s += "\ndaily totals (one zone | Manhattan, 318 zones):\n";
-                    let keys = ["trips_per_day", "passes_sold_per_day", "gamma", "mean_price_usd", "revenue_usd_per_day", "city_usd_per_day", "rebates_usd_per_day", "rounding_remainder_cents_per_day", "welfare_usd_per_day"];
+                    let keys = ["trips_per_day", "passes_sold_per_day", "gamma", "mean_price_usd", "revenue_usd_per_day", "city_usd_per_day", "rebates_usd_per_day", "rounding_remainder_cents_per_day", "welfare_usd_per_day", "welfare_free_usd_per_day", "welfare_market_usd_per_day"];
                     let rows: Vec<Value> = keys.iter().map(|k| json!({"quantity": k, "one_zone": v["summary_one_zone"][k], "manhattan": v["summary_manhattan"][k]})).collect();
                     s += &table(&rows, &["quantity", "one_zone", "manhattan"]);
                     s
@@ -511,6 +511,8 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     "users": sum.trips_per_day,
                     "trips_per_day": sum.trips_per_day,
                     "welfare_usd_per_day": sum.welfare_usd_per_day,
+                    "welfare_free_usd_per_day": sum.welfare_free_usd_per_day,
+                    "welfare_market_usd_per_day": sum.welfare_market_usd_per_day,
                     "city_usd_per_day": sum.city_usd_per_day,
                     "rebates_usd_per_day": sum.rebates_usd_per_day,
                 });
@@ -543,7 +545,12 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     let rows: Vec<Value> = qs
                         .iter()
                         .map(|(k, label)| json!({"quantity": label, "paper_compat": sc["paper_compat"][k], "consistent": sc["consistent"][k], "ratio": sc["ratio_consistent_over_paper"][k]}))
-                        .chain([json!({"quantity": "welfare [$/day]", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_usd_per_day"], "ratio": null})])
+                        .chain([
+                            json!({"quantity": "welfare [$/day]", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_usd_per_day"], "ratio": null}),
+                            json!({"quantity": "  free allocation", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_free_usd_per_day"], "ratio": null}),
+                            json!({"quantity": "  no redistribution", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_market_usd_per_day"], "ratio": null}),
+                            json!({"quantity": "trips/day", "paper_compat": "n/a", "consistent": sc["consistent"]["trips_per_day"], "ratio": null}),
+                        ])
                         .collect();
                     s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
                 }
