@@ -233,6 +233,8 @@ struct Sim<'a> {
     seg: Vec<u32>,
     route: Vec<u32>,
     cursor: Vec<u16>,
+    /// Cached turn at the next signal.
+    nturn: Vec<u8>,
     ent: Vec<bool>,
     ins_t: Vec<i32>,
     leave_entry_t: Vec<i32>,
@@ -296,6 +298,12 @@ impl<'a> Sim<'a> {
 
     #[inline]
     fn next_turn(&self, v: u32) -> u8 {
+        self.nturn[v as usize]
+    }
+
+    /// Turn at the next signal from the route and cursor (straight once past the last signal).
+    #[inline]
+    fn turn_at_cursor(&self, v: u32) -> u8 {
         let r = &self.net.routes[self.route[v as usize] as usize];
         let c = self.cursor[v as usize] as usize;
         if c < r.n as usize {
@@ -900,6 +908,7 @@ impl<'a> Sim<'a> {
                     }
                     self.on_approach -= 1;
                     self.cursor[vi] += 1;
+                    self.nturn[vi] = self.turn_at_cursor(v);
                     if self.in_window(t + 1) {
                         self.proj_passages += 1;
                     }
@@ -1052,6 +1061,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         seg: vec![NONE; nv],
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
+        nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
         ent: labels,
         ins_t: vec![-1; nv],
         leave_entry_t: vec![-1; nv],
