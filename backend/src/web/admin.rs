@@ -1,5 +1,5 @@
 //! City admin pages: the dashboard (zones, map, today's sales), one zone's day (sales against
-//! capacity, forecast delays), zone editing, and the audit log. Finance: the landing page.
+//! capacity, forecast delays, policy, settling), zone editing, and the audit log.
 
 use askama::Template;
 use axum::extract::{Path, Query, State};
@@ -8,7 +8,7 @@ use chrono::{Duration, NaiveDate, Timelike};
 use serde::Deserialize;
 
 use super::driver::{day_label, hour_range, stamp, zone_map_cells, ZoneRow};
-use super::page::{money, render, render_status, see_other, AdminPage, CsrfForm, FinancePage, FormError, Layout, PageError, PageResult};
+use super::page::{money, render, render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageError, PageResult};
 use super::svg::{self, Bar, BarChart, LineChart, Series};
 use crate::domain::{parse_date, ZoneCode};
 use crate::error::AppError;
@@ -171,11 +171,19 @@ struct ZonePage {
     forecast_svg: String,
     forecast_rows: Vec<(String, String, String, String)>,
     error: FormError,
+    policy: (u8, String, String, String, String, String, String),
+    policy_error: FormError,
+    settle_error: String,
+    ended: Vec<(String, String)>,
 }
 
 #[derive(Deserialize, Default)]
 pub struct DayQuery {
     date: Option<String>,
+    msg: Option<String>,
+    policy_error: Option<String>,
+    field: Option<String>,
+    settle_error: Option<String>,
 }
 
 fn secs_per_km(v: f64) -> String {
@@ -229,8 +237,20 @@ pub async fn zone_day(State(state): State<AppState>, AdminPage(u): AdminPage, Pa
         .collect();
     let sales_svg = if slots.is_empty() { String::new() } else { sales_chart("sales-chart", &format!("Passes sold against capacity per hour, zone {} on {}", zone.code, day_label(date)), &slots) };
     let forecast_svg = if fpoints.is_empty() { String::new() } else { forecast_chart("forecast-chart", &format!("Forecast delay per km, zone {} on {}", zone.code, day_label(date)), &fpoints) };
+    let now = state.clock.now();
+    let ended = slots.iter().filter(|s| s.end <= now).map(|s| (s.start.to_rfc3339(), format!("{} ({} sold)", hour_range(s.start), s.sold))).collect();
+    let policy = super::city::policy_values(&state, &zone.code).await?;
+    let flash = match q.msg.as_deref() {
+        Some("policy-saved") => Some("Policy saved. It applies to the next pricing run.".to_string()),
+        _ => None,
+    };
+    let policy_error = q.policy_error.clone().map(|m| FormError { message: m, field: q.field.clone().unwrap_or_default() }).unwrap_or_default();
     let page = ZonePage {
-        l: Layout::new(Some(&u), "admin"),
+        l: Layout::new(Some(&u), "admin").flash(flash),
+        policy,
+        policy_error,
+        settle_error: q.settle_error.clone().unwrap_or_default(),
+        ended,
         date: date.to_string(),
         day: day_label(date),
         prev: (date - Duration::days(1)).to_string(),
@@ -269,19 +289,4 @@ pub async fn audit(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pa
         .map(|e| AuditRow { at: stamp(e.at), actor: e.actor, action: e.action, subject: e.subject, details: serde_json::to_string(&e.details).unwrap_or_default() })
         .collect();
     render(&AuditPage { l: Layout::new(Some(&u), "audit"), entries })
-}
-
-// ---------------------------------------------------------------- finance
-
-#[derive(Template)]
-#[template(path = "finance/index.html")]
-struct FinanceIndex {
-    l: Layout,
-    from: String,
-    to: String,
-}
-
-pub async fn finance(State(state): State<AppState>, FinancePage(u): FinancePage) -> PageResult {
-    let today = state.clock.now().date_naive();
-    render(&FinanceIndex { l: Layout::new(Some(&u), "finance"), from: (today - Duration::days(7)).to_string(), to: today.to_string() })
 }

@@ -7,6 +7,7 @@
 //! availability refresh).
 
 mod admin;
+mod city;
 mod driver;
 pub mod page;
 pub mod svg;
@@ -61,5 +62,12 @@ pub fn router() -> Router<AppState> {
         .route("/admin/zones", post(admin::save_zone))
         .route("/admin/zones/{code}", get(admin::zone_day))
         .route("/admin/audit", get(admin::audit))
-        .route("/finance", get(admin::finance))
+        .route("/admin/zones/{code}/policy", post(city::save_policy))
+        .route("/admin/pricing", get(city::pricing_index).post(city::post_run))
+        .route("/admin/pricing/{id}", get(city::run_page))
+        .route("/admin/pricing/{id}/publish", post(city::publish))
+        .route("/admin/market/{code}", get(city::market))
+        .route("/admin/settlements", post(city::settle))
+        .route("/finance", get(city::finance))
+        .route("/finance/payouts.csv", get(city::payouts_csv))
 }

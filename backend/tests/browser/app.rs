@@ -113,6 +113,39 @@ impl BrowserApp {
         backend::auth::create_user(&self.state, email, "correct horse battery", "Ada Admin", Role::parse(role).unwrap()).await.unwrap();
     }
 
+    /// Sign in through the login form.
+    pub async fn sign_in(&self, email: &str) {
+        let b = &self.browser;
+        b.goto(&self.url("/login")).await;
+        b.type_into("#email", email).await;
+        b.type_into("#password", "correct horse battery").await;
+        b.click_css("#login-submit").await;
+    }
+
+    /// A driver (through the core functions) buys a pass for `zone` at `start`.
+    pub async fn driver_buys(&self, zone: &str, start: DateTime<Utc>) {
+        let s = &self.state;
+        let u = backend::auth::create_user(s, "buyer@example.org", "correct horse battery", "Buyer", Role::Driver).await.unwrap();
+        let v = backend::vehicles::add_vehicle(s, u.id, "BUY123", None).await.unwrap();
+        backend::wallet::top_up(s, u.id, 5000).await.unwrap();
+        let q = backend::quotes::create_quote(s, u.id, zone, &start.to_rfc3339(), &v.id.to_string()).await.unwrap();
+        backend::passes::purchase(s, u.id, "seed-buy", &q.id.to_string()).await.unwrap();
+    }
+
+    /// Controller detections of `plates` in a zone-hour.
+    pub async fn detect(&self, zone: &str, start: DateTime<Utc>, plates: &[&str]) {
+        for p in plates {
+            sqlx::query("INSERT INTO detections (plate, zone, slot_start, seen_at, received_at) VALUES ($1, $2, $3, $4, $4)")
+                .bind(p)
+                .bind(zone)
+                .bind(start)
+                .bind(start + Duration::minutes(10))
+                .execute(&self.state.pool)
+                .await
+                .unwrap();
+        }
+    }
+
     pub async fn finish(self) {
         let BrowserApp { browser, _driver, .. } = self;
         browser.quit().await;

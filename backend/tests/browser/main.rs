@@ -183,3 +183,95 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
     app.shot("finance").await;
     app.finish().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() {
+    let Some(bins) = browser_binaries() else { return };
+    let app = BrowserApp::start(&bins, Seed::DriverDay).await;
+    let b = &app.browser;
+    let sale = app.sale_hour;
+    // A real purchase in C2 at the sale hour, and two unregistered plates seen there.
+    app.driver_buys("C2", sale).await;
+    app.detect("C2", sale, &["AAA111", "BBB222"]).await;
+
+    app.create_user("ada@city.example", "admin").await;
+    app.sign_in("ada@city.example").await;
+
+    // A policy for C1 (a wrong value first).
+    b.goto(&app.url("/admin/zones/C1")).await;
+    app.check_labels().await;
+    b.type_into("#city_share", "1.5").await;
+    b.click_css("#save-policy").await;
+    assert!(b.text_of("#policy-error").await.to_lowercase().contains("city_share is between 0 and 1"), "policy error shown");
+    b.type_into("#city_share", "0.2").await;
+    b.type_into("#target_gamma", "0.2").await;
+    b.type_into("#tau", "0.8").await;
+    b.click_css("#save-policy").await;
+    assert!(b.text_of(".flash").await.contains("Policy saved"));
+
+    // Price the day after the sale day (its slots are untouched by the seed).
+    let day = sale.date_naive() + chrono::Duration::days(1);
+    b.click_css("nav a[href='/admin/pricing']").await;
+    app.check_labels().await;
+    let t = std::time::Instant::now();
+    b.execute("document.getElementById('run-date').value = arguments[0]", vec![serde_json::json!(day.to_string())]).await;
+    b.click_css("#run-pricing").await;
+    eprintln!("pricing run page after {:?}", t.elapsed());
+    assert!(b.current_url().await.contains("/admin/pricing/"), "run page: {}", b.current_url().await);
+    assert_eq!(b.text_of("#run-status").await, "draft");
+    assert_eq!(b.find_all("#price-chart rect.bar").await.len(), 24, "24 price bars");
+    assert_eq!(b.find_all("#run-table tbody tr").await.len(), 24);
+    assert_eq!(b.find_all("#road-chart polyline.line").await.len(), 2);
+    app.check_labels().await;
+    app.shot("admin-pricing-run").await;
+    b.click_css("#publish").await;
+    assert_eq!(b.text_of("#run-status").await, "published");
+    assert!(b.text_of(".flash").await.contains("Published"));
+    assert_eq!(app.count(&format!("SELECT count(*) FROM slots WHERE status = 'published' AND start_at::date = '{day}'")).await, 24 * 6);
+
+    // The market of C1 at 08:00: demand curve and heatmap with the chosen point.
+    b.click_css("#run-table tbody tr:nth-child(9) a.market-link").await;
+    assert!(b.current_url().await.contains("/admin/market/C1"), "{}", b.current_url().await);
+    assert_eq!(b.find_all("#demand-chart polyline.line").await.len(), 1);
+    assert_eq!(b.find_all("#demand-chart g.marker").await.len(), 1);
+    assert!(b.find_all("#benefit-heatmap rect.cell").await.len() >= 4);
+    assert_eq!(b.find_all("#benefit-heatmap rect.cell.chosen").await.len(), 1, "the chosen point is marked");
+    assert_eq!(b.text_of("#chosen-point").await, "0.20 / 0.80");
+    app.shot("admin-market").await;
+
+    // Settle the sale hour after it ended, then the payout report and its CSV.
+    app.state.clock.set(sale + chrono::Duration::hours(1) + chrono::Duration::minutes(5)).unwrap();
+    b.goto(&app.url(&format!("/admin/zones/C2?date={}", sale.date_naive()))).await;
+    b.execute("var s = document.getElementById('settle-start'); s.value = arguments[0];", vec![serde_json::json!(sale.to_rfc3339())]).await;
+    b.click_css("#settle button[type=submit]").await;
+    assert!(b.current_url().await.contains("/finance"), "{}", b.current_url().await);
+    assert!(b.text_of("#payout-table").await.contains("$3.50"), "revenue of the settled hour");
+    assert!(b.text_of("#reconcile").await.contains("Reconciles"));
+    app.check_labels().await;
+    app.shot("finance-payouts").await;
+    let csv = b
+        .execute("var x = new XMLHttpRequest(); x.open('GET', document.getElementById('csv-download').getAttribute('href'), false); x.send(); return [x.status, x.getResponseHeader('content-type'), x.getResponseHeader('content-disposition'), x.responseText];", vec![])
+        .await;
+    assert_eq!(csv[0], 200);
+    assert!(csv[1].as_str().unwrap().starts_with("text/csv"));
+    assert!(csv[2].as_str().unwrap().contains("attachment"));
+    let text = csv[3].as_str().unwrap();
+    assert!(text.starts_with("zone,hour_start_utc,revenue_usd"), "{text}");
+    assert!(text.contains("C2,") && text.contains("3.50") && text.contains("TOTAL"), "{text}");
+    std::fs::write(app::screenshot_dir().join("payouts.csv"), text).unwrap();
+
+    // The audit log has the run, the publish, the policy and the settlement.
+    b.click_css("nav a[href='/admin/audit']").await;
+    let audit = b.text_of("#audit-table").await;
+    assert!(audit.contains("pricing.run") && audit.contains("pricing.publish") && audit.contains("policy.set"), "{audit}");
+
+    // Finance sees the payout pages only.
+    b.click_css("form.signout button").await;
+    app.create_user("fin@city.example", "finance").await;
+    app.sign_in("fin@city.example").await;
+    assert!(b.current_url().await.contains("/finance"));
+    assert_eq!(b.find_all("nav a").await.len(), 1, "finance has one page");
+    b.goto(&app.url("/admin/pricing")).await;
+    assert!(b.source().await.contains("This page is for city admins"));
+    app.finish().await;
+}
