@@ -117,9 +117,15 @@ struct BenchArgs {
     /// Flow per entrance of the large run [veh/h].
     #[arg(long, default_value_t = 600.0)]
     large_flow: f64,
-    /// Simulated seconds of the large run (after a 600 s warm-up is NOT added: warm-up 0).
+    /// Simulated seconds of the large run (no warm-up).
     #[arg(long, default_value_t = 3600.0)]
     large_duration: f64,
+    /// Minimum green of the large run [s] (the table default for flows >= 450 is a gridlock artefact).
+    #[arg(long, default_value_t = 5.0)]
+    large_t_min: f64,
+    /// Auction period of the large run [s].
+    #[arg(long, default_value_t = 5.0)]
+    large_t_auc: f64,
 }
 
 fn fail(msg: impl std::fmt::Display) -> ExitCode {
@@ -386,7 +392,17 @@ fn cmd_bench(a: BenchArgs) -> ExitCode {
             Ok(x) => x,
             Err(e) => return fail(e),
         };
-        let c = SimConfig { rows, cols, controller: ControllerKind::PriorityPass, flow_veh_h: a.large_flow, warmup_s: 0.0, duration_s: a.large_duration, ..SimConfig::default() };
+        let c = SimConfig {
+            rows,
+            cols,
+            controller: ControllerKind::PriorityPass,
+            flow_veh_h: a.large_flow,
+            warmup_s: 0.0,
+            duration_s: a.large_duration,
+            t_min_s: Some(a.large_t_min),
+            t_auc_s: Some(a.large_t_auc),
+            ..SimConfig::default()
+        };
         if let Err(e) = c.validate() {
             return fail(cli_param_error(&e));
         }
@@ -403,13 +419,15 @@ fn cmd_bench(a: BenchArgs) -> ExitCode {
         };
         let m = &r.metrics;
         println!(
-            "{}x{} ({} signals, {} routes), {} s at {} veh/h/entrance (priority-pass): network build {:.2} s, run {:.2} s wall, {:.2} s CPU total; {:.0} vehicles spawned, mean {:.0} / end {:.0} vehicles in network, {:.0} waiting for insertion at end; {:.2} M vehicle-updates per CPU-second; peak RSS {:.0} MiB",
+            "{}x{} ({} signals, {} routes), {} s at {} veh/h/entrance (priority-pass, paper rules, t_min/t_auc {}/{}): network build {:.2} s, run {:.2} s wall, {:.2} s CPU total; {:.0} vehicles spawned, mean {:.0} / end {:.0} vehicles in network, {:.0} waiting for insertion at end; {:.2} M vehicle-updates per CPU-second; peak RSS {:.0} MiB",
             rows,
             cols,
             net.n_signals(),
             net.routes.len(),
             a.large_duration,
             a.large_flow,
+            a.large_t_min,
+            a.large_t_auc,
             tb,
             wall,
             cpu,
