@@ -110,6 +110,11 @@ pub struct SimConfig {
     /// [h*3600, (h+1)*3600) counted from t = 0 (warm-up included); the last value extends. Replaces
     /// `flow_veh_h` for demand; `flow_veh_h` still selects the default timing.
     pub flow_profile: Option<Vec<f64>>,
+    /// Optional OD weights: `od_weights[i][j]` is the relative weight of exit j for vehicles from
+    /// entrance i (entrances/exits numbered as in [`crate::network`]); `None` = uniform over the
+    /// entrance's routes. Rows must have one entry per exit, be >= 0 and not all 0 over the exits
+    /// the entrance has routes to.
+    pub od_weights: Option<Vec<Vec<f64>>>,
     /// Metric definitions (default: follow `rules`).
     pub metric_defs: MetricDefs,
     /// Guaranteed maximum red under `Rules::Paper` [s].
@@ -140,6 +145,7 @@ impl Default for SimConfig {
             record_trips: false,
             entitlement: Entitlement::Bernoulli,
             flow_profile: None,
+            od_weights: None,
             metric_defs: MetricDefs::Auto,
             max_red_s: 120.0,
             max_green_ref_s: 60.0,
@@ -240,6 +246,18 @@ impl SimConfig {
             }
             if let Some(f) = p.iter().find(|f| !flow_ok(**f)) {
                 return Err(err("flow_profile", format!("every flow must be in [0, 3600] veh/h, got {}", f)));
+            }
+        }
+        if let Some(w) = &self.od_weights {
+            let n = 2 * (self.rows + self.cols);
+            if w.len() != n || w.iter().any(|r| r.len() != n) {
+                return Err(err("od_weights", format!("must be a {}x{} matrix (entrances x exits)", n, n)));
+            }
+            if w.iter().flatten().any(|x| !x.is_finite() || *x < 0.0) {
+                return Err(err("od_weights", "weights must be finite and >= 0".into()));
+            }
+            if w.iter().any(|r| r.iter().sum::<f64>() <= 0.0) {
+                return Err(err("od_weights", "every entrance needs a positive weight".into()));
             }
         }
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {

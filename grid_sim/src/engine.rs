@@ -139,6 +139,21 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
     let mut rng = Rng::new(cfg.seed, STREAM_DEMAND);
     let horizon = (cfg.warmup_s + cfg.duration_s).round() as u32;
     let n_ent = net.entrances.len();
+    // cumulative route weights per entrance (OD weights by exit), if given
+    let cum: Option<Vec<Vec<f64>>> = cfg.od_weights.as_ref().map(|w| {
+        (0..n_ent)
+            .map(|e| {
+                let mut acc = 0.0;
+                net.routes_of[e]
+                    .iter()
+                    .map(|&r| {
+                        acc += w.get(e).and_then(|row| row.get(net.routes[r as usize].exit as usize)).copied().unwrap_or(0.0);
+                        acc
+                    })
+                    .collect()
+            })
+            .collect()
+    });
     let mut out = Vec::with_capacity((cfg.flow_veh_h / 3600.0 * n_ent as f64 * horizon as f64 * 1.1) as usize + 16);
     for t in 0..horizon {
         let flow = match &cfg.flow_profile {
@@ -156,7 +171,19 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
                 if rs.is_empty() {
                     continue;
                 }
-                let route = rs[((ru * rs.len() as f64) as usize).min(rs.len() - 1)];
+                let route = match &cum {
+                    None => rs[((ru * rs.len() as f64) as usize).min(rs.len() - 1)],
+                    Some(c) => {
+                        let c = &c[e];
+                        let total = *c.last().unwrap();
+                        if total <= 0.0 {
+                            continue;
+                        }
+                        let x = ru * total;
+                        let k = c.iter().position(|&a| x < a).unwrap_or(c.len() - 1);
+                        rs[k]
+                    }
+                };
                 out.push(Spawn {
                     t,
                     entrance: e as u16,

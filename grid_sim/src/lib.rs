@@ -44,7 +44,8 @@
 //!   room. Dynamics randomness and controller tie-breaks use their own streams, so for one seed
 //!   arrivals, routes, speed factors and entitlement uniforms are identical across controllers,
 //!   gamma and tau (common random numbers) and entitlement labels are nested in gamma.
-//!   [`SimConfig::flow_profile`] gives a flow per hour (e.g. a day).
+//!   [`SimConfig::flow_profile`] gives a flow per hour (e.g. a day); [`SimConfig::od_weights`]
+//!   replaces the uniform destination choice by OD weights (entrance x exit).
 //! * **Entitlement** ([`Entitlement`]): `Bernoulli` (default, probability gamma); `Exact(v)` makes
 //!   vehicle k (spawn order from t = 0) entitled iff `v[k]` (the backend's simulated day: exactly
 //!   the buyers' vehicles); `Count(k)` makes exactly k of the vehicles spawned in the recording

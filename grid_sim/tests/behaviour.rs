@@ -164,3 +164,25 @@ fn within_15_percent_of_reference_delays() {
         }
     }
 }
+
+#[test]
+fn od_weights_select_exits() {
+    let mut w = vec![vec![0.0; 12]; 12];
+    for (i, row) in w.iter_mut().enumerate() {
+        row[(i + 6) % 12] = 1.0;
+        row[(i + 3) % 12] = 3.0;
+    }
+    let c = SimConfig { od_weights: Some(w), ..SimConfig::default() };
+    let net = grid_sim::build_network(&c);
+    let d = draw_demand(&c, &net);
+    let mut n3 = 0;
+    for s in &d {
+        let x = net.routes[s.route as usize].exit as usize;
+        let e = s.entrance as usize;
+        assert!(x == (e + 6) % 12 || x == (e + 3) % 12);
+        n3 += (x == (e + 3) % 12) as usize;
+    }
+    let share = n3 as f64 / d.len() as f64;
+    assert!((share - 0.75).abs() < 0.03, "{}", share);
+    assert!(SimConfig { od_weights: Some(vec![vec![1.0; 3]; 12]), ..SimConfig::default() }.validate().is_err());
+}
