@@ -69,7 +69,12 @@ pub fn demand_chart(id: &str, title: &str, curve: &[(f64, f64)], chosen_price: f
     let s = Series { name: "share of trips buying".into(), color: "#3538cd", dashed: false, points: curve.to_vec() };
     let pct = |v: f64| format!("{:.0} %", v * 100.0);
     let marker = (chosen_price > 0.0).then(|| (chosen_price, share_at(curve, chosen_price), format!("chosen {} → {}", usd(chosen_price), pct(share_at(curve, chosen_price)))));
-    svg::line_chart(&LineChart { id, title, x_label: "price per hour (USD)", y_label: "share buying", series: vec![s], x_fmt: &usd, y_fmt: &pct, marker, x_range: None })
+    // Show the part of the curve where anything happens: up to where under 1 % still buy (and
+    // at least twice the chosen price).
+    let x_max = curve.iter().find(|p| p.1 < 0.01).map(|p| p.0).unwrap_or(f64::INFINITY).max(chosen_price * 2.0);
+    let x_range = curve.first().filter(|_| x_max.is_finite()).map(|p| (p.0, x_max));
+    let s = Series { points: s.points.into_iter().filter(|p| p.0 <= x_max + 1e-9).collect(), ..s };
+    svg::line_chart(&LineChart { id, title, x_label: "price per hour (USD)", y_label: "share buying", series: vec![s], x_fmt: &usd, y_fmt: &pct, marker, x_range })
 }
 
 fn nearest(v: &[f64], x: f64) -> Option<usize> {

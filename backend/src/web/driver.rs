@@ -282,7 +282,8 @@ pub async fn zone_map_cells(state: &AppState, zones: &[Zone], date: NaiveDate, h
     }
     let at = date.and_hms_opt(hour, 0, 0).unwrap().and_utc();
     let now = state.clock.now();
-    let prices: Vec<i64> = per_zone.iter().flat_map(|(_, s)| s.iter()).filter(|s| s.status == "published").map(|s| s.price_cents).collect();
+    // The colour scale spans the prices of the hour shown (so that the legend's ends match).
+    let prices: Vec<i64> = per_zone.iter().flat_map(|(_, s)| s.iter()).filter(|s| s.status == "published" && s.start == at && s.end > now && s.available > 0).map(|s| s.price_cents).collect();
     let lo = prices.iter().copied().min().unwrap_or(0);
     let hi = prices.iter().copied().max().unwrap_or(0);
     let mut cells = Vec::new();
@@ -334,7 +335,7 @@ pub async fn zone_map(State(state): State<AppState>, DriverPage(u): DriverPage, 
     let zones = zones::list_zones(&state).await?;
     let date_s = date.to_string();
     let (cells, rows) = zone_map_cells(&state, &zones, date, hour, &|z| format!("/zones/{}?date={}", z.code, date_s)).await?;
-    let prices: Vec<i64> = rows.iter().filter_map(|r| parse_dollars(&r.price)).collect();
+    let prices: Vec<i64> = rows.iter().filter(|r| r.state.ends_with(" left")).filter_map(|r| parse_dollars(&r.price)).collect();
     let lohi = if prices.is_empty() { None } else { Some((*prices.iter().min().unwrap(), *prices.iter().max().unwrap())) };
     let title = format!("Zones on {} at {}: price per hour or sold out", day_label(date), hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc()));
     let map_svg = svg::zone_map("zone-map", &title, &cells);
@@ -565,7 +566,7 @@ async fn render_quote(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, 
         with_pass: forecast.as_ref().map(|f| delay(f.entitled_s_per_km)).unwrap_or_default(),
         without_pass: forecast.as_ref().map(|f| delay(f.without_pass_s_per_km)).unwrap_or_default(),
         non_entitled: forecast.as_ref().map(|f| delay(f.non_entitled_s_per_km)).unwrap_or_default(),
-        saving: forecast.as_ref().map(|f| delay((f.without_pass_s_per_km - f.entitled_s_per_km).max(0.0))).unwrap_or_default(),
+        saving: forecast.as_ref().map(|f| delay((f.non_entitled_s_per_km - f.entitled_s_per_km).max(0.0))).unwrap_or_default(),
         has_forecast: forecast.is_some(),
         error,
     };
@@ -738,6 +739,7 @@ struct WalletPage {
     error: FormError,
     amount: String,
     next: String,
+    rebates: Vec<(String, String, String, String)>,
 }
 
 fn kind_label(kind: &str) -> &'static str {
@@ -775,7 +777,12 @@ async fn render_wallet(state: &AppState, u: &crate::auth::CurrentUser, flash: Op
         .iter()
         .map(|e| EntryRow { at: stamp(e.at), kind: kind_label(&e.kind).to_string(), memo: e.memo.clone(), amount: if e.amount_cents > 0 { format!("+{}", money(e.amount_cents)) } else { money(e.amount_cents) }, credit: e.amount_cents > 0 })
         .collect();
-    render_status(status, &WalletPage { l: Layout::new(Some(u), "wallet").flash(flash), balance: money(w.balance_cents), entries, totals, error, amount, next })
+    let rebates = crate::reports::rebates_of(state, u.id)
+        .await?
+        .into_iter()
+        .map(|r| (format!("{} {}", r.zone, when(r.start)), r.plate, money(r.amount_cents), r.status.replace('_', " ")))
+        .collect();
+    render_status(status, &WalletPage { l: Layout::new(Some(u), "wallet").flash(flash), balance: money(w.balance_cents), entries, totals, error, amount, next, rebates })
 }
 
 pub async fn wallet(State(state): State<AppState>, DriverPage(u): DriverPage, Query(q): Query<WalletQuery>) -> PageResult {

@@ -47,19 +47,25 @@ pub fn screenshot_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/screenshots")
 }
 
+/// The real app on a fresh database, seeded: (state, base URL, sale hour).
+pub async fn spawn_seeded(seed: Seed) -> (AppState, String, DateTime<Utc>) {
+    let url = backend::testing::fresh_database().await;
+    let app = Application::build(Config::for_tests(url)).await.expect("build app");
+    let state = app.state().clone();
+    backend::ledger::ensure_system_accounts(&mut *state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
+    let base = format!("http://127.0.0.1:{}", app.port());
+    tokio::spawn(app.run_until(std::future::pending()));
+    let now = state.clock.now();
+    let sale_hour = now.with_minute(0).unwrap().with_second(0).unwrap().with_nanosecond(0).unwrap() + Duration::hours(2);
+    match seed {
+        Seed::DriverDay => seed_driver_day(&state, sale_hour).await,
+    }
+    (state, base, sale_hour)
+}
+
 impl BrowserApp {
     pub async fn start((chromium, chromedriver): &(PathBuf, PathBuf), seed: Seed) -> BrowserApp {
-        let url = backend::testing::fresh_database().await;
-        let app = Application::build(Config::for_tests(url)).await.expect("build app");
-        let state = app.state().clone();
-        backend::ledger::ensure_system_accounts(&mut *state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
-        let base = format!("http://127.0.0.1:{}", app.port());
-        tokio::spawn(app.run_until(std::future::pending()));
-        let now = state.clock.now();
-        let sale_hour = now.with_minute(0).unwrap().with_second(0).unwrap().with_nanosecond(0).unwrap() + Duration::hours(2);
-        match seed {
-            Seed::DriverDay => seed_driver_day(&state, sale_hour).await,
-        }
+        let (state, base, sale_hour) = spawn_seeded(seed).await;
         let driver = ChromeDriver::start(chromedriver).unwrap_or_else(|e| panic!("{e}"));
         let browser = Browser::new(&driver, chromium).await.unwrap_or_else(|e| panic!("cannot open a Chromium session: {e}"));
         let shots = screenshot_dir();

@@ -5,6 +5,7 @@
 //! them the tests fail, unless `PP_SKIP_BROWSER=1` is set.
 
 mod app;
+mod nojs;
 mod webdriver;
 
 use std::path::PathBuf;

@@ -265,23 +265,23 @@ impl Browser {
         }
     }
 
-    pub async fn set_window(&self, width: u32, height: u32) {
-        self.cmd(reqwest::Method::POST, "/window/rect", Some(json!({"width": width, "height": height}))).await;
+    /// A Chrome DevTools command (chromedriver's `goog/cdp/execute`).
+    pub async fn cdp(&self, cmd: &str, params: Value) -> Value {
+        self.cmd(reqwest::Method::POST, "/goog/cdp/execute", Some(json!({"cmd": cmd, "params": params}))).await
     }
 
-    /// A PNG of the whole page at `width` (the window is grown to the page height for the shot).
+    /// A PNG of the whole page laid out `width` CSS pixels wide (phone widths use mobile emulation).
     pub async fn screenshot(&self, path: &Path, width: u32) {
-        self.set_window(width, 900).await;
-        let h = self.execute("return Math.ceil(document.documentElement.scrollHeight)", vec![]).await.as_u64().unwrap_or(900) as u32;
-        self.set_window(width, h.clamp(600, 6000) + 0).await;
-        tokio::time::sleep(Duration::from_millis(150)).await;
-        let b64 = self.cmd(reqwest::Method::GET, "/screenshot", None).await;
-        let png = base64::engine::general_purpose::STANDARD.decode(b64.as_str().unwrap_or_default()).expect("base64 png");
+        self.cdp("Emulation.setDeviceMetricsOverride", json!({"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": width < 600})).await;
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let h = self.execute("return Math.ceil(Math.max(document.documentElement.scrollHeight, document.body.scrollHeight))", vec![]).await.as_u64().unwrap_or(900).clamp(300, 8000);
+        let shot = self.cdp("Page.captureScreenshot", json!({"format": "png", "captureBeyondViewport": true, "clip": {"x": 0, "y": 0, "width": width, "height": h, "scale": 1}})).await;
+        let png = base64::engine::general_purpose::STANDARD.decode(shot["data"].as_str().unwrap_or_default()).expect("base64 png");
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).unwrap();
         }
         std::fs::write(path, png).unwrap();
-        self.set_window(1280, 900).await;
+        self.cdp("Emulation.clearDeviceMetricsOverride", json!({})).await;
     }
 
     pub async fn quit(mut self) {
