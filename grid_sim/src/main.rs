@@ -359,7 +359,8 @@ fn peak_rss_mib() -> Option<f64> {
 fn cmd_bench(a: BenchArgs) -> ExitCode {
     let cfg = SimConfig { flow_veh_h: 250.0, ..SimConfig::default() };
     let net = grid_sim::build_network(&cfg);
-    println!("grid_sim bench (single thread; CPU time from /proc/thread-self/schedstat)");
+    let load = std::fs::read_to_string("/proc/loadavg").ok().and_then(|s| s.split_whitespace().next().map(|x| x.to_string())).unwrap_or_else(|| "?".into());
+    println!("grid_sim bench (single thread; CPU time from /proc/thread-self/schedstat; 1-min load average {} on {} CPUs)", load, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     for (label, controller) in [("priority-pass", ControllerKind::PriorityPass), ("max-pressure", ControllerKind::MaxPressure), ("fixed", ControllerKind::FixedCycle)] {
         let mut walls = Vec::new();
         let mut cpus = Vec::new();
@@ -377,11 +378,16 @@ fn cmd_bench(a: BenchArgs) -> ExitCode {
         }
         walls.sort_by(|x, y| x.partial_cmp(y).unwrap());
         let cpu_total: f64 = if cpus.is_empty() { walls.iter().sum() } else { cpus.iter().sum() };
+        cpus.sort_by(|x, y| x.partial_cmp(y).unwrap());
+        let cpu_med = if cpus.is_empty() { f64::NAN } else { cpus[cpus.len() / 2] };
+        let cpu_min = if cpus.is_empty() { f64::NAN } else { cpus[0] };
         println!(
-            "3x3 70-min run, 250 veh/h/entrance, {:<13}: median {:.1} ms, min {:.1} ms wall over {} runs; {:.0} vehicle-updates/run; {:.2} M vehicle-updates per CPU-second",
+            "3x3 70-min run, 250 veh/h/entrance, {:<13}: wall median {:.1} ms / min {:.1} ms; CPU median {:.1} ms / min {:.1} ms over {} runs; {:.0} vehicle-updates/run; {:.2} M vehicle-updates per CPU-second",
             label,
             walls[walls.len() / 2] * 1e3,
             walls[0] * 1e3,
+            cpu_med * 1e3,
+            cpu_min * 1e3,
             walls.len(),
             updates / walls.len() as f64,
             updates / cpu_total / 1e6
