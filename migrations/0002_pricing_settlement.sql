@@ -119,3 +119,17 @@ CREATE TABLE rebates (
 );
 CREATE INDEX rebates_unclaimed_plate_idx ON rebates(plate) WHERE status = 'unclaimed';
 CREATE INDEX rebates_user_idx ON rebates(user_id);
+
+-- Simulated days (digital twin runs).
+CREATE TABLE sim_runs (
+    id                uuid PRIMARY KEY,
+    run_date          date NOT NULL,
+    request           jsonb NOT NULL,
+    status            text NOT NULL CHECK (status IN ('running', 'done', 'cancelled', 'failed')),
+    progress          double precision NOT NULL DEFAULT 0,
+    cancel_requested  boolean NOT NULL DEFAULT false,
+    result            jsonb,
+    error             text,
+    started_at        timestamptz NOT NULL,
+    finished_at       timestamptz
+);

@@ -13,6 +13,9 @@ use crate::startup::{AppState, Application};
 #[derive(Parser)]
 #[command(name = "backend", about = "Priority Pass service", version)]
 struct Cli {
+    /// Seed the demo city into an empty database even when DATABASE_URL names it.
+    #[arg(long, global = true)]
+    demo: bool,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -23,6 +26,23 @@ enum Command {
     Serve,
     /// Apply the migrations and exit.
     Migrate,
+    /// Run a digital twin of a day on a simulated clock and print its summary.
+    SimulateDay {
+        /// The UTC day (default: tomorrow).
+        #[arg(long)]
+        date: Option<String>,
+        /// Comma-separated zone codes (default: all).
+        #[arg(long, value_delimiter = ',')]
+        zones: Option<Vec<String>>,
+        /// Urgency scenario 1-3 of the synthetic population (default: each zone's policy).
+        #[arg(long)]
+        scenario: Option<u8>,
+        /// Hours to simulate, e.g. 7-10 (from inclusive, to exclusive; default 0-24).
+        #[arg(long)]
+        hours: Option<String>,
+        #[arg(long)]
+        seed: Option<u64>,
+    },
     /// Run the background worker alone (settlements, forecasts, rebate expiry) against DATABASE_URL.
     Worker,
     /// Create a user (the password is read from standard input).
@@ -106,10 +126,16 @@ pub fn main() -> ExitCode {
         config.session_secret = crate::auth::new_token("");
         tracing::warn!("PP_SESSION_SECRET is unset: using a random secret (sessions end at restart)");
     }
+    let demo = cli.demo || private;
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let code = rt.block_on(async move {
         match cli.command.unwrap_or(Command::Serve) {
-            Command::Serve => serve(config, private).await,
+            Command::Serve => serve(config, demo).await,
+            Command::SimulateDay { date, zones, scenario, hours, seed } => {
+                config.simulated_clock = true;
+                config.worker = false;
+                simulate_day(config, demo, date, zones, scenario, hours, seed).await
+            }
             Command::Worker => {
                 let pool = crate::db::pool(&db.url, 4)?;
                 crate::db::migrate(&pool).await?;
@@ -158,14 +184,22 @@ pub fn main() -> ExitCode {
     }
 }
 
-async fn serve(config: Config, _private: bool) -> anyhow::Result<ExitCode> {
+async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     println!("Priority Pass configuration: {config:#?}");
     let app = Application::build(config).await?;
     let state = app.state().clone();
     let port = app.port();
     crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now()).await?;
     let host = state.config.bind.ip();
-    println!("Priority Pass is serving on http://{host}:{port}/");
+    let url = format!("http://{host}:{port}/");
+    if demo {
+        let info = crate::demo::seed_if_empty(&state).await.map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
+        let has_demo: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM users WHERE email = $1)").bind(crate::demo::ADMIN_EMAIL).fetch_one(&state.pool).await?;
+        if has_demo {
+            crate::demo::print_credentials(&url, &info);
+        }
+    }
+    println!("Priority Pass is serving on {url}");
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
     let worker = if state.config.worker {
         let s = state.clone();
@@ -177,6 +211,74 @@ async fn serve(config: Config, _private: bool) -> anyhow::Result<ExitCode> {
     let _ = stop_tx.send(true);
     if let Some(w) = worker {
         let _ = w.await;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn simulate_day(config: Config, demo: bool, date: Option<String>, zones: Option<Vec<String>>, scenario: Option<u8>, hours: Option<String>, seed: Option<u64>) -> anyhow::Result<ExitCode> {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let (from_hour, to_hour) = match hours.as_deref() {
+        None => (None, None),
+        Some(h) => {
+            let (a, b) = h.split_once('-').ok_or_else(|| anyhow::anyhow!("--hours is FROM-TO, e.g. 7-10"))?;
+            (Some(a.trim().parse::<u32>()?), Some(b.trim().parse::<u32>()?))
+        }
+    };
+    let url = config.database_url.clone().unwrap();
+    crate::db::migrate(&crate::db::pool(&url, 2)?).await?;
+    let pool = crate::db::rehearsal_pool(&url, config.db_pool_size)?;
+    let state = AppState::new(pool, config);
+    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now()).await?;
+    if demo {
+        crate::demo::seed_if_empty(&state).await.map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
+    }
+    let date = date.unwrap_or_else(|| (state.clock.now() + chrono::Duration::days(1)).date_naive().to_string());
+    let req = crate::simulate::SimRequest { date: date.clone(), zones, scenario, from_hour, to_hour, seed };
+    let cancel = Arc::new(AtomicBool::new(false));
+    let c2 = cancel.clone();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        eprintln!("\ncancelling after the current zone-hour...");
+        c2.store(true, Ordering::SeqCst);
+    });
+    let t0 = std::time::Instant::now();
+    let progress = move |done: usize, total: usize| {
+        let width = 40;
+        let filled = done * width / total.max(1);
+        eprint!("\r[{}{}] {done}/{total} zone-hours  {:.1} s", "#".repeat(filled), "-".repeat(width - filled), t0.elapsed().as_secs_f64());
+        let _ = std::io::stderr().flush();
+    };
+    let c3 = cancel.clone();
+    let res = crate::simulate::run_day(&state, &req, &progress, &move || c3.load(Ordering::SeqCst)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    eprintln!();
+    let s = &res.summary;
+    println!("Simulated day {date}{}", if cancel.load(Ordering::SeqCst) { " (cancelled: partial)" } else { "" });
+    println!("  zone-hours                      {:>12}", s.zone_hours);
+    println!("  trips                           {:>12}", s.trips);
+    println!("  passes sold                     {:>12}", s.passes);
+    println!("  realized gamma                  {:>12.4}", s.gamma);
+    println!("  mean price                      {:>12.2} $", s.mean_price_usd);
+    println!("  revenue                         {:>12.2} $", s.revenue_usd);
+    println!("  rebates paid                    {:>12.2} $", s.rebates_paid_usd);
+    println!("  city part                       {:>12.2} $", s.city_usd);
+    println!("  mean delay change, entitled     {:>12.2} s/km", s.mean_delay_change_entitled_s_per_km);
+    println!("  mean delay change, non-entitled {:>12.2} s/km", s.mean_delay_change_non_entitled_s_per_km);
+    println!("  time value gained               {:>12.2} $/day", s.time_value_usd_per_day);
+    println!("  users' net (time - paid + rebates) {:>9.2} $/day", s.users_net_usd_per_day);
+    println!("  welfare (users' net + city)     {:>12.2} $/day", s.welfare_usd_per_day);
+    println!("  wall time                       {:>12.1} s", s.wall_s);
+    if !res.skipped_hours.is_empty() {
+        println!("  skipped hours: {}", res.skipped_hours.len());
+    }
+    println!("Delay change [s/km] by urgency (median, mean net $):");
+    for g in &res.by_urgency {
+        println!("  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}", g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd);
+    }
+    println!("Delay change [s/km] by income (median, mean net $):");
+    for g in &res.by_income {
+        println!("  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}", g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd);
     }
     Ok(ExitCode::SUCCESS)
 }

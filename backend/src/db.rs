@@ -22,6 +22,14 @@ pub fn pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
         .connect_lazy_with(connect_options(url)?))
 }
 
+/// A pool for rehearsals (the simulated day): `synchronous_commit = off` on its sessions, so that
+/// commits do not wait for the disk. Transactions stay atomic and consistent; a crash may lose
+/// the last fraction of a second of the rehearsal, never corrupt it.
+pub fn rehearsal_pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
+    let opts = connect_options(url)?.options([("synchronous_commit", "off")]);
+    Ok(PgPoolOptions::new().max_connections(max).min_connections(0).acquire_timeout(Duration::from_secs(10)).connect_lazy_with(opts))
+}
+
 pub async fn migrate(pool: &PgPool) -> anyhow::Result<()> {
     MIGRATOR.run(pool).await?;
     Ok(())

@@ -119,22 +119,6 @@ pub async fn open_wallet(conn: &mut PgConnection, user_id: Uuid, now: DateTime<U
     Ok(id)
 }
 
-async fn account_id(conn: &mut PgConnection, a: Account) -> Result<Uuid, sqlx::Error> {
-    match a {
-        Account::Wallet(user) => sqlx::query_scalar("SELECT id FROM accounts WHERE user_id = $1").bind(user).fetch_one(&mut *conn).await,
-        Account::System(s) => {
-            let found: Option<Uuid> = sqlx::query_scalar("SELECT id FROM accounts WHERE kind = $1 AND user_id IS NULL").bind(s.kind()).fetch_optional(&mut *conn).await?;
-            match found {
-                Some(id) => Ok(id),
-                None => {
-                    ensure_system_accounts(conn, Utc::now()).await?;
-                    sqlx::query_scalar("SELECT id FROM accounts WHERE kind = $1 AND user_id IS NULL").bind(s.kind()).fetch_one(&mut *conn).await
-                }
-            }
-        }
-    }
-}
-
 /// Post one balanced transaction inside the caller's database transaction. Returns its id.
 pub async fn post(
     conn: &mut PgConnection,
@@ -164,22 +148,65 @@ pub async fn post(
         Account::System(s) => (1u8, Uuid::nil(), s.kind()),
     });
     for (acct, amount) in ordered {
-        let id = account_id(conn, acct).await?;
-        sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) VALUES ($1, $2, $3)")
-            .bind(tx_id)
-            .bind(id)
-            .bind(amount)
-            .execute(&mut *conn)
-            .await?;
-        if matches!(acct, Account::Wallet(_)) {
-            let r = sqlx::query("UPDATE accounts SET balance = balance + $2 WHERE id = $1").bind(id).bind(amount).execute(&mut *conn).await;
-            match r {
-                Ok(_) => {}
-                Err(e) if is_check_violation(&e, "wallet_not_negative") => return Err(LedgerError::InsufficientFunds),
-                Err(e) => return Err(e.into()),
+        match acct {
+            Account::Wallet(user) => {
+                // One statement: move the cached balance (CHECK: never negative) and record the entry.
+                let r = sqlx::query(
+                    "WITH a AS (UPDATE accounts SET balance = balance + $3 WHERE user_id = $2 AND kind = 'driver_wallet' RETURNING id)
+                     INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, a.id, $3 FROM a",
+                )
+                .bind(tx_id)
+                .bind(user)
+                .bind(amount)
+                .execute(&mut *conn)
+                .await;
+                match r {
+                    Ok(r) if r.rows_affected() == 1 => {}
+                    Ok(_) => return Err(LedgerError::Db(sqlx::Error::RowNotFound)),
+                    Err(e) if is_check_violation(&e, "wallet_not_negative") => return Err(LedgerError::InsufficientFunds),
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            Account::System(sys) => {
+                let insert = "INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, id, $3 FROM accounts WHERE kind = $2 AND user_id IS NULL";
+                let r = sqlx::query(insert).bind(tx_id).bind(sys.kind()).bind(amount).execute(&mut *conn).await?;
+                if r.rows_affected() == 0 {
+                    ensure_system_accounts(conn, now).await?;
+                    sqlx::query(insert).bind(tx_id).bind(sys.kind()).bind(amount).execute(&mut *conn).await?;
+                }
             }
         }
     }
+    Ok(tx_id)
+}
+
+/// One balanced transaction crediting many wallets from one system account, set-based (used to
+/// give synthetic drivers their opening balances).
+pub async fn post_wallet_credits(conn: &mut PgConnection, kind: TxKind, memo: &str, from: SystemAccount, credits: &[(Uuid, i64)], now: DateTime<Utc>) -> Result<Uuid, LedgerError> {
+    let tx_id = Uuid::new_v4();
+    let total: i64 = credits.iter().map(|c| c.1).sum();
+    if credits.iter().any(|c| c.1 <= 0) {
+        return Err(LedgerError::Unbalanced(total));
+    }
+    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, NULL, $4)").bind(tx_id).bind(kind.as_str()).bind(memo).bind(now).execute(&mut *conn).await?;
+    let users: Vec<Uuid> = credits.iter().map(|c| c.0).collect();
+    let amounts: Vec<i64> = credits.iter().map(|c| c.1).collect();
+    sqlx::query(
+        "WITH c AS (SELECT * FROM UNNEST($2::uuid[], $3::bigint[]) AS t(u, amt)),
+              a AS (UPDATE accounts SET balance = balance + c.amt FROM c WHERE accounts.user_id = c.u AND accounts.kind = 'driver_wallet' RETURNING accounts.id, c.amt)
+         INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, a.id, a.amt FROM a",
+    )
+    .bind(tx_id)
+    .bind(&users)
+    .bind(&amounts)
+    .execute(&mut *conn)
+    .await?;
+    sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, id, $3 FROM accounts WHERE kind = $2 AND user_id IS NULL")
+        .bind(tx_id)
+        .bind(from.kind())
+        .bind(-total)
+        .execute(&mut *conn)
+        .await?;
     Ok(tx_id)
 }
 

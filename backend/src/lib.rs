@@ -17,6 +17,7 @@
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
 //!   [`pricing`] (pricing runs from market_sim, publishing), [`forecasts`] (grid_sim per slot),
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
+//! - [`simulate`]: the simulated day (digital twin), [`demo`]: the demo city seed.
 //! - [`audit`]: the admin audit log.
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
@@ -28,6 +29,7 @@ pub mod cli;
 pub mod clock;
 pub mod config;
 pub mod db;
+pub mod demo;
 pub mod delay_tables;
 pub mod domain;
 pub mod entitlements;
@@ -44,6 +46,7 @@ pub mod pricing;
 pub mod quotes;
 pub mod reports;
 pub mod settlement;
+pub mod simulate;
 pub mod startup;
 pub mod testing;
 pub mod vehicles;

@@ -128,16 +128,7 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
     let price: i64 = q.get("price_cents");
     let plate: String = q.get("plate");
     let vehicle_id: Uuid = q.get("vehicle_id");
-    let slot = sqlx::query("UPDATE slots SET sold = sold + 1, held = held - 1 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 RETURNING end_at")
-        .bind(&zone)
-        .bind(start)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await?;
-    let Some(slot) = slot else {
-        return Err(AppError::conflict("not-on-sale", "this slot is no longer on sale"));
-    };
-    let end: DateTime<Utc> = slot.get("end_at");
+    let end: DateTime<Utc> = start + chrono::Duration::hours(1);
     sqlx::query("UPDATE quotes SET status = 'used' WHERE id = $1").bind(quote_uuid).execute(&mut *tx).await?;
     let pass_id = Uuid::new_v4();
     let memo = format!("pass {zone} {} plate {plate}", start.format("%Y-%m-%d %H:00"));
@@ -178,6 +169,16 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
         }
         r => r?,
     };
+    // The held unit becomes a sold unit. Done last, so that the slot row stays locked only briefly.
+    let moved = sqlx::query("UPDATE slots SET sold = sold + 1, held = held - 1 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3")
+        .bind(&zone)
+        .bind(start)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+    if moved.rows_affected() != 1 {
+        return Err(AppError::conflict("not-on-sale", "this slot is no longer on sale"));
+    }
     let pass = pass_from_row(&row);
     let body = serde_json::to_value(&pass).map_err(anyhow::Error::from)?;
     sqlx::query("INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at) VALUES ($1, $2, $3, 201, $4, $5)")

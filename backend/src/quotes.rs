@@ -74,55 +74,55 @@ pub async fn create_quote(state: &AppState, user_id: Uuid, zone: &str, start: &s
     let vehicle_id = parse_uuid("vehicle_id", vehicle_id)?;
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let vehicle = sqlx::query("SELECT plate FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL").bind(vehicle_id).bind(user_id).fetch_optional(&mut *tx).await?;
-    let plate: String = match vehicle {
-        Some(r) => r.get("plate"),
-        None => return Err(AppError::Conflict { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "unknown-vehicle", detail: "no such vehicle on your account".into(), field: Some("vehicle_id".into()) }),
+    // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
+    let vehicle = sqlx::query(
+        "SELECT v.plate,
+                EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active') AS entitled,
+                (SELECT q.id FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_quote
+         FROM vehicles v WHERE v.id = $1 AND v.user_id = $2 AND v.removed_at IS NULL",
+    )
+    .bind(vehicle_id)
+    .bind(user_id)
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(vehicle) = vehicle else {
+        return Err(AppError::Conflict { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "unknown-vehicle", detail: "no such vehicle on your account".into(), field: Some("vehicle_id".into()) });
     };
-    // Lock the slot row: quotes and purchases of one slot are serialized here.
-    let slot = sqlx::query("SELECT price_cents, capacity, sold, held, status, end_at FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE")
-        .bind(zone.as_str())
-        .bind(start.at())
-        .fetch_optional(&mut *tx)
-        .await?;
-    let Some(slot) = slot else {
-        return Err(AppError::Conflict { status: StatusCode::NOT_FOUND, kind: "not-found", detail: "no slot for this zone and hour".into(), field: Some("start".into()) });
-    };
-    if slot.get::<&str, _>("status") != "published" {
-        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "not-on-sale", detail: "this slot is not on sale".into(), field: Some("start".into()) });
-    }
-    if slot.get::<DateTime<Utc>, _>("end_at") <= now {
-        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-over", detail: "this hour is over".into(), field: Some("start".into()) });
-    }
-    let entitled: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM passes WHERE plate = $1 AND zone = $2 AND start_at = $3 AND status = 'active')")
-        .bind(&plate)
-        .bind(zone.as_str())
-        .bind(start.at())
-        .fetch_one(&mut *tx)
-        .await?;
-    if entitled {
+    let plate: String = vehicle.get("plate");
+    if vehicle.get::<bool, _>("entitled") {
         return Err(AppError::conflict("already-entitled", format!("plate {plate} already holds a pass for this zone and hour")));
     }
-    let price: i64 = slot.get("price_cents");
-    // An open quote of this vehicle for this slot is replaced: the vehicle holds at most one unit.
-    let existing = sqlx::query("UPDATE quotes SET status = 'expired' WHERE vehicle_id = $1 AND zone = $2 AND start_at = $3 AND status = 'open' RETURNING id")
-        .bind(vehicle_id)
-        .bind(zone.as_str())
-        .bind(start.at())
-        .fetch_optional(&mut *tx)
-        .await?;
-    if existing.is_some() {
-        sqlx::query("UPDATE slots SET held = held - 1 WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).execute(&mut *tx).await?;
+    // An open quote of this vehicle for this slot is replaced: a vehicle holds at most one unit.
+    let mut released = 0i32;
+    if let Some(old) = vehicle.get::<Option<Uuid>, _>("open_quote") {
+        let r = sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'").bind(old).execute(&mut *tx).await?;
+        released = r.rows_affected() as i32;
     }
-    release_expired(&mut tx, Some((&zone, start)), now).await?;
-    let held = sqlx::query("UPDATE slots SET held = held + 1 WHERE zone = $1 AND start_at = $2 AND sold + held < capacity RETURNING held")
-        .bind(zone.as_str())
-        .bind(start.at())
-        .fetch_optional(&mut *tx)
-        .await?;
+    // Hold one unit with one conditional update (the slot row is locked only from here to commit).
+    let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity RETURNING price_cents";
+    let mut held = sqlx::query(hold).bind(zone.as_str()).bind(start.at()).bind(now).bind(released).fetch_optional(&mut *tx).await?;
     if held.is_none() {
-        return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
+        let slot = sqlx::query("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await?;
+        let Some(slot) = slot else {
+            return Err(AppError::Conflict { status: StatusCode::NOT_FOUND, kind: "not-found", detail: "no slot for this zone and hour".into(), field: Some("start".into()) });
+        };
+        if slot.get::<&str, _>("status") != "published" {
+            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "not-on-sale", detail: "this slot is not on sale".into(), field: Some("start".into()) });
+        }
+        if slot.get::<DateTime<Utc>, _>("end_at") <= now {
+            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-over", detail: "this hour is over".into(), field: Some("start".into()) });
+        }
+        // Full: give back the units of expired quotes and try once more.
+        if release_expired(&mut tx, Some((&zone, start)), now).await? > 0 {
+            held = sqlx::query(hold).bind(zone.as_str()).bind(start.at()).bind(now).bind(released).fetch_optional(&mut *tx).await?;
+        }
     }
+    let Some(held) = held else {
+        return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
+    };
+    let price: i64 = held.get("price_cents");
     let id = Uuid::new_v4();
     let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")

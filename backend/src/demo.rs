@@ -1,0 +1,102 @@
+//! The demo city: 12 zones of 3x3 intersections in a Manhattan-like 4 x 3 layout, policies,
+//! published prices for today and tomorrow from a real pricing run, demo accounts and a
+//! controller device. Seeded only into an empty database, and only in private-cluster mode or
+//! with `--demo` (never silently into a database named by `DATABASE_URL`).
+
+use crate::domain::Role;
+use crate::error::AppResult;
+use crate::startup::AppState;
+
+pub const ADMIN_EMAIL: &str = "admin@demo.priority-pass.city";
+pub const FINANCE_EMAIL: &str = "finance@demo.priority-pass.city";
+pub const DEMO_PASSWORD: &str = "demo-password";
+pub const DRIVERS: [(&str, &str, &str, i64); 3] = [
+    ("ana@demo.priority-pass.city", "Ana Driver", "NY4821", 5_000),
+    ("ben@demo.priority-pass.city", "Ben Driver", "NY7315", 3_000),
+    ("chloe@demo.priority-pass.city", "Chloe Driver", "NJ2290", 2_000),
+];
+
+/// (code, name, row, col, scenario, peak flow, city share)
+pub const ZONES: [(&str, &str, i32, i32, u8, f64, f64); 12] = [
+    ("UWS", "Upper West Side", 0, 0, 1, 250.0, 0.1),
+    ("UES", "Upper East Side", 0, 2, 1, 260.0, 0.1),
+    ("CPK", "Central Park South", 0, 1, 2, 220.0, 0.1),
+    ("MTW", "Midtown West", 1, 0, 2, 320.0, 0.1),
+    ("MTC", "Midtown Center", 1, 1, 3, 350.0, 0.1),
+    ("MTE", "Midtown East", 1, 2, 2, 330.0, 0.1),
+    ("CHE", "Chelsea", 2, 0, 1, 280.0, 0.1),
+    ("FLA", "Flatiron", 2, 1, 2, 300.0, 0.1),
+    ("GRM", "Gramercy", 2, 2, 1, 260.0, 0.1),
+    ("SOH", "SoHo", 3, 0, 1, 240.0, 0.1),
+    ("CHI", "Chinatown", 3, 1, 2, 270.0, 0.1),
+    ("FID", "Financial District", 3, 2, 3, 310.0, 0.1),
+];
+
+pub struct DemoInfo {
+    pub device_token: Option<String>,
+    pub seeded_now: bool,
+}
+
+/// Seed the demo city when the database has no zones and no users.
+pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
+    let zones: i64 = sqlx::query_scalar("SELECT count(*) FROM zones").fetch_one(&state.pool).await?;
+    let users: i64 = sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&state.pool).await?;
+    if zones > 0 || users > 0 {
+        return Ok(DemoInfo { device_token: None, seeded_now: false });
+    }
+    println!("Seeding the demo city (12 zones, accounts, prices for today and tomorrow)...");
+    let now = state.clock.now();
+    let admin = crate::auth::create_user(state, ADMIN_EMAIL, DEMO_PASSWORD, "Demo Admin", Role::Admin).await?;
+    crate::auth::create_user(state, FINANCE_EMAIL, DEMO_PASSWORD, "Demo Finance", Role::Finance).await?;
+    for (email, name, plate, cents) in DRIVERS {
+        let u = crate::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver).await?;
+        crate::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
+        crate::wallet::top_up(state, u.id, cents).await?;
+    }
+    let mut tx = state.pool.begin().await?;
+    for (code, name, row, col, scenario, peak, share) in ZONES {
+        sqlx::query("INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, 9, $5, $5)")
+            .bind(code)
+            .bind(name)
+            .bind(row)
+            .bind(col)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, updated_at) VALUES ($1, $2, NULL, NULL, $3, $4, $5)")
+            .bind(code)
+            .bind(scenario as i16)
+            .bind(share)
+            .bind(peak)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+    }
+    crate::audit::record_as(&mut tx, Some(admin.id), ADMIN_EMAIL, "demo.seed", "demo city", serde_json::json!({"zones": ZONES.len()}), now).await?;
+    tx.commit().await?;
+    let admin_user = crate::auth::user_for_token(state, &crate::auth::open_session(state, admin.id).await?.0).await?.expect("admin session");
+    let device = crate::entitlements::create_device(state, &admin_user, "demo signal controller").await?;
+    println!("Computing the delay table with grid_sim (once; cached in the database)...");
+    let t0 = std::time::Instant::now();
+    for day in 0..2 {
+        let date = (now + chrono::Duration::days(day)).date_naive().to_string();
+        let run = crate::pricing::create_run(state, Some(&admin_user), &date, None).await?;
+        crate::pricing::publish(state, Some(&admin_user), run.id).await?;
+        println!("  published prices for {date} ({} zone-hours, {:.1} s so far)", run.slots.len(), t0.elapsed().as_secs_f64());
+    }
+    Ok(DemoInfo { device_token: Some(device.token), seeded_now: true })
+}
+
+pub fn print_credentials(url: &str, info: &DemoInfo) {
+    println!();
+    println!("  Priority Pass demo city: {url}");
+    println!("    admin    {ADMIN_EMAIL} / {DEMO_PASSWORD}   ({url}admin)");
+    println!("    finance  {FINANCE_EMAIL} / {DEMO_PASSWORD}");
+    for (email, _, plate, cents) in DRIVERS {
+        println!("    driver   {email} / {DEMO_PASSWORD}   plate {plate}, wallet ${}.{:02} at seeding", cents / 100, cents % 100);
+    }
+    if let Some(t) = &info.device_token {
+        println!("    controller device token (shown once): {t}");
+    }
+    println!();
+}

@@ -1,0 +1,749 @@
+//! The simulated day: a digital twin of a day on the service clock.
+//!
+//! For each hour and zone: grid_sim draws the hour's arrivals; each arriving vehicle is a
+//! synthetic driver (a person of market_sim's population: income, urgency, value of time) who
+//! buys a pass at the published price when their willingness to pay exceeds it, through the same
+//! quote and purchase code as the API. The controller's entitlement feed then says which vehicles
+//! are favoured; grid_sim simulates the hour with exactly those vehicles (and, with the same
+//! arrivals, without Priority Pass for the baseline); the detections a controller would send are
+//! stored; after the hour the slot is settled and rebates are paid. Progress is stored and the run
+//! can be cancelled between zone-hours.
+
+use std::collections::{HashMap, HashSet};
+
+use chrono::{DateTime, NaiveDate, Utc};
+use futures::stream::{self, StreamExt};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use uuid::Uuid;
+
+use crate::domain::{SlotStart, ZoneCode};
+use crate::error::{AppError, AppResult};
+use crate::startup::AppState;
+
+/// Synthetic drivers are users `twin-NNNNNN@twin.priority-pass.invalid` with plates `TWNNNNNN`.
+const TWIN_DOMAIN: &str = "twin.priority-pass.invalid";
+const TWIN_TOPUP_CENTS: i64 = 100_000;
+const PURCHASE_CONCURRENCY: usize = 12;
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SimRequest {
+    /// The UTC day, `YYYY-MM-DD` (hours already past by the service clock are skipped).
+    pub date: String,
+    #[serde(default)]
+    pub zones: Option<Vec<String>>,
+    /// Urgency scenario of the synthetic population (default: each zone's policy scenario).
+    #[serde(default)]
+    pub scenario: Option<u8>,
+    /// First hour (inclusive, default 0) and last hour (exclusive, default 24).
+    #[serde(default)]
+    pub from_hour: Option<u32>,
+    #[serde(default)]
+    pub to_hour: Option<u32>,
+    #[serde(default)]
+    pub seed: Option<u64>,
+}
+
+/// Five-number summary for a box plot.
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct BoxStats {
+    pub n: usize,
+    pub min: f64,
+    pub q1: f64,
+    pub median: f64,
+    pub q3: f64,
+    pub max: f64,
+}
+
+pub fn box_stats(v: &mut [f64]) -> Option<BoxStats> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| {
+        let x = p * (v.len() - 1) as f64;
+        let (i, f) = (x.floor() as usize, x - x.floor());
+        if i + 1 < v.len() {
+            v[i] * (1.0 - f) + v[i + 1] * f
+        } else {
+            v[i]
+        }
+    };
+    Some(BoxStats { n: v.len(), min: v[0], q1: q(0.25), median: q(0.5), q3: q(0.75), max: v[v.len() - 1] })
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ZoneHour {
+    pub zone: String,
+    pub start: DateTime<Utc>,
+    pub trips: usize,
+    pub capacity: i32,
+    pub passes: usize,
+    pub realized_gamma: f64,
+    pub price_cents: i64,
+    pub forecast_entitled_s_per_km: Option<f64>,
+    pub forecast_non_entitled_s_per_km: Option<f64>,
+    pub sim_entitled_s_per_km: Option<f64>,
+    pub sim_non_entitled_s_per_km: Option<f64>,
+    pub sim_without_pass_s_per_km: Option<f64>,
+    pub revenue_cents: i64,
+    pub rebate_pool_cents: i64,
+    pub non_entitled_vehicles: i32,
+    pub rebate_per_vehicle_cents: i64,
+    pub time_value_usd: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct GroupStats {
+    pub group: String,
+    /// Delay change per km against the same arrivals without Priority Pass [s/km] (negative = faster).
+    pub delay_change_s_per_km: BoxStats,
+    pub mean_net_usd: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct SimSummary {
+    pub trips: usize,
+    pub passes: usize,
+    pub gamma: f64,
+    pub mean_price_usd: f64,
+    pub revenue_usd: f64,
+    pub rebates_paid_usd: f64,
+    pub city_usd: f64,
+    pub mean_delay_change_entitled_s_per_km: f64,
+    pub mean_delay_change_non_entitled_s_per_km: f64,
+    /// Users' time value gained against no Priority Pass, summed over the day [$ per day].
+    pub time_value_usd_per_day: f64,
+    /// time value - payments + rebates [$ per day].
+    pub users_net_usd_per_day: f64,
+    /// users' net + city's part [$ per day].
+    pub welfare_usd_per_day: f64,
+    pub zone_hours: usize,
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct SimResult {
+    pub summary: SimSummary,
+    pub zone_hours: Vec<ZoneHour>,
+    pub by_urgency: Vec<GroupStats>,
+    pub by_income: Vec<GroupStats>,
+    pub skipped_hours: Vec<String>,
+}
+
+/// Ensure `n` synthetic drivers exist (users, wallets with money, plates).
+async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String)>> {
+    let existing: i64 = sqlx::query_scalar("SELECT count(*) FROM users WHERE email LIKE $1").bind(format!("%@{TWIN_DOMAIN}")).fetch_one(&state.pool).await?;
+    let now = state.clock.now();
+    if (existing as usize) < n {
+        let ids: Vec<Uuid> = (existing as usize..n).map(|_| Uuid::new_v4()).collect();
+        let emails: Vec<String> = (existing as usize..n).map(|i| format!("twin-{i:06}@{TWIN_DOMAIN}")).collect();
+        let plates: Vec<String> = (existing as usize..n).map(|i| format!("TW{i:06}")).collect();
+        let mut tx = state.pool.begin().await?;
+        // '!' is not a valid password hash: synthetic drivers cannot sign in.
+        sqlx::query("INSERT INTO users (id, email, name, role, password_hash, created_at) SELECT u, e, 'Synthetic driver', 'driver', '!', $3 FROM UNNEST($1::uuid[], $2::text[]) AS t(u, e)")
+            .bind(&ids)
+            .bind(&emails)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) SELECT gen_random_uuid(), 'driver_wallet', u, 0, $2 FROM UNNEST($1::uuid[]) AS t(u)").bind(&ids).bind(now).execute(&mut *tx).await?;
+        sqlx::query("INSERT INTO vehicles (id, user_id, plate, label, created_at) SELECT gen_random_uuid(), u, p, 'synthetic', $3 FROM UNNEST($1::uuid[], $2::text[]) AS t(u, p)")
+            .bind(&ids)
+            .bind(&plates)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        // Opening balances: one balanced top-up transaction from payments clearing.
+        let credits: Vec<(Uuid, i64)> = ids.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
+        crate::ledger::post_wallet_credits(&mut tx, crate::ledger::TxKind::TopUp, "synthetic drivers' opening balances", crate::ledger::SystemAccount::PaymentsClearing, &credits, now).await?;
+        tx.commit().await?;
+    }
+    let rows = sqlx::query("SELECT u.id, v.id AS vid, u.email FROM users u JOIN vehicles v ON v.user_id = u.id AND v.removed_at IS NULL WHERE u.email LIKE $1 ORDER BY u.email LIMIT $2")
+        .bind(format!("%@{TWIN_DOMAIN}"))
+        .bind(n as i64)
+        .fetch_all(&state.pool)
+        .await?;
+    Ok(rows.iter().map(|r| (r.get::<Uuid, _>("id"), r.get::<Uuid, _>("vid").to_string())).collect())
+}
+
+fn twin_plate(i: usize) -> String {
+    format!("TW{i:06}")
+}
+
+struct SlotInfo {
+    price_cents: i64,
+    capacity: i32,
+    tau: f64,
+    flow: f64,
+    d_pp: f64,
+    d_npp: f64,
+    forecast: Option<(f64, f64)>,
+}
+
+async fn slot_info(state: &AppState, zone: &str, start: DateTime<Utc>) -> AppResult<Option<SlotInfo>> {
+    let r = sqlx::query(
+        "SELECT s.price_cents, s.capacity, s.tau, s.flow_veh_h, s.status, f.entitled_s_per_km, f.non_entitled_s_per_km, rs.d_pp_s_per_km, rs.d_npp_s_per_km
+         FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
+         LEFT JOIN pricing_run_slots rs ON rs.run_id = s.pricing_run AND rs.zone = s.zone AND rs.start_at = s.start_at
+         WHERE s.zone = $1 AND s.start_at = $2",
+    )
+    .bind(zone)
+    .bind(start)
+    .fetch_optional(&state.pool)
+    .await?;
+    let Some(r) = r else { return Ok(None) };
+    if r.get::<&str, _>("status") != "published" {
+        return Ok(None);
+    }
+    let forecast = match (r.get::<Option<f64>, _>("entitled_s_per_km"), r.get::<Option<f64>, _>("non_entitled_s_per_km")) {
+        (Some(a), Some(b)) => Some((a, b)),
+        _ => None,
+    };
+    Ok(Some(SlotInfo {
+        price_cents: r.get("price_cents"),
+        capacity: r.get("capacity"),
+        tau: r.get("tau"),
+        flow: r.get("flow_veh_h"),
+        d_pp: r.get::<Option<f64>, _>("d_pp_s_per_km").unwrap_or(0.0),
+        d_npp: r.get::<Option<f64>, _>("d_npp_s_per_km").unwrap_or(0.0),
+        forecast,
+    }))
+}
+
+/// What one zone-hour's traffic looks like before anyone buys.
+struct Arrivals {
+    cfg: grid_sim::SimConfig,
+    /// (spawn index, second in the hour, route distance m) of vehicles in the recording window.
+    window: Vec<(usize, f64, f64)>,
+    n_spawns: usize,
+}
+
+fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
+    let cfg = grid_sim::SimConfig { rows: 3, cols: 3, controller: grid_sim::ControllerKind::PriorityPass, flow_veh_h: flow.max(1.0), gamma: 0.0, tau, seed, record_trips: true, ..grid_sim::SimConfig::default() };
+    let net = grid_sim::build_network(&cfg);
+    let spawns = grid_sim::engine::draw_demand(&cfg, &net);
+    let w0 = cfg.warmup_s;
+    let w1 = cfg.warmup_s + cfg.duration_s;
+    let window = spawns
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| (s.t as f64) >= w0 && (s.t as f64) < w1)
+        .map(|(k, s)| (k, s.t as f64 - w0, net.routes[s.route as usize].distance_m))
+        .collect();
+    Arrivals { cfg, window, n_spawns: spawns.len() }
+}
+
+/// Per-vehicle outcome of one zone-hour.
+struct VehicleOutcome {
+    person: usize,
+    entitled: bool,
+    delay_pp: Option<f64>,
+    delay_mp: Option<f64>,
+    distance_km: f64,
+    paid_cents: i64,
+}
+
+fn median(v: &mut [f64]) -> Option<f64> {
+    box_stats(v).map(|b| b.median)
+}
+
+type HourZone = (String, SlotInfo, Arrivals, Vec<usize>, HashMap<usize, i64>);
+
+/// The drivers of hour `h` in every zone decide and buy (zones concurrently).
+#[allow(clippy::too_many_arguments)]
+async fn buy_hour(
+    state: &AppState,
+    zones: &[String],
+    h: u32,
+    day_start: DateTime<Utc>,
+    seed: u64,
+    twins: &[(Uuid, String)],
+    pops: &HashMap<u8, market_sim::Population>,
+    scenarios: &HashMap<String, u8>,
+) -> AppResult<Vec<HourZone>> {
+    let start = day_start + chrono::Duration::hours(h as i64);
+    let per_zone = zones.iter().enumerate().map(|(zi, zone)| async move {
+        let Some(info) = slot_info(state, zone, start).await? else { return Ok::<Option<HourZone>, AppError>(None) };
+            let zseed = seed ^ (day_start.timestamp() as u64).wrapping_mul(31) ^ ((zi as u64) << 40) ^ ((h as u64) << 32);
+        let (flow, tau) = (info.flow, info.tau);
+        let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed)).await.map_err(|e| AppError::Internal(e.into()))?;
+        // Assign synthetic drivers to the hour's vehicles.
+        let mut order: Vec<usize> = (0..twins.len()).collect();
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
+        let pop = &pops[&scenarios[zone]];
+        let (d_pp, d_npp) = info.forecast.unwrap_or((info.d_pp, info.d_npp));
+        let price_usd = info.price_cents as f64 / 100.0;
+        let mut buyers = Vec::new();
+        for (j, &(_k, _sec, dist)) in arr.window.iter().enumerate() {
+            let driver = order[j % order.len()];
+            let person = &pop.persons[driver % pop.persons.len()];
+            let wtp = dist / 1000.0 * (d_npp - d_pp) * person.vot_usd_h / 3600.0;
+            if info.capacity > 0 && info.price_cents >= 0 && wtp > price_usd {
+                buyers.push((j, driver));
+            }
+        }
+        // Purchases through the service's quote and purchase code, first come first served.
+        let zone_s = zone.clone();
+        let start_s = start.to_rfc3339();
+        let results: Vec<(usize, bool, i64)> = stream::iter(buyers.clone())
+            .map(|(j, driver)| {
+                let (uid, vid) = twins[driver].clone();
+                let zone_s = zone_s.clone();
+                let start_s = start_s.clone();
+                async move {
+                    let q = match crate::quotes::create_quote(state, uid, &zone_s, &start_s, &vid).await {
+                        Ok(q) => q,
+                        Err(_) => return (j, false, 0),
+                    };
+                    let key = format!("twin-{}-{}-{}", zone_s, start_s, driver);
+                    let mut r = crate::passes::purchase(state, uid, &key, &q.id.to_string()).await;
+                    if matches!(&r, Err(e) if e.status() == axum::http::StatusCode::PAYMENT_REQUIRED) {
+                        let _ = crate::wallet::top_up(state, uid, TWIN_TOPUP_CENTS).await;
+                        r = crate::passes::purchase(state, uid, &key, &q.id.to_string()).await;
+                    }
+                    match r {
+                        Ok(_) => (j, true, q.price_cents),
+                        Err(_) => (j, false, 0),
+                    }
+                }
+            })
+            .buffer_unordered(PURCHASE_CONCURRENCY)
+            .collect()
+            .await;
+        let paid: HashMap<usize, i64> = results.iter().filter(|r| r.1).map(|r| (r.0, r.2)).collect();
+        Ok(Some((zone.clone(), info, arr, order, paid)))
+    });
+    let all = futures::future::try_join_all(per_zone).await?;
+    Ok(all.into_iter().flatten().collect())
+}
+
+/// Run a simulated day. `progress(done, total)` is called after every zone-hour; the run stops
+/// early when `cancelled()` returns true.
+pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usize, usize) + Send + Sync), cancelled: &(dyn Fn() -> bool + Send + Sync)) -> AppResult<SimResult> {
+    let t0 = std::time::Instant::now();
+    if !state.clock.is_simulated() {
+        return Err(AppError::conflict("clock-not-simulated", "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1"));
+    }
+    let date: NaiveDate = crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    if let Some(s) = req.scenario {
+        if !(1..=3).contains(&s) {
+            return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
+        }
+    }
+    let (h0, h1) = (req.from_hour.unwrap_or(0), req.to_hour.unwrap_or(24));
+    if h0 >= h1 || h1 > 24 {
+        return Err(AppError::invalid("to_hour", "hours satisfy 0 <= from_hour < to_hour <= 24"));
+    }
+    let all: Vec<String> = sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
+    let zones: Vec<String> = match &req.zones {
+        None => all.clone(),
+        Some(z) => {
+            let mut out = Vec::new();
+            for (i, code) in z.iter().enumerate() {
+                let c = ZoneCode::parse(code).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+                if !all.contains(&c.to_string()) {
+                    return Err(AppError::invalid(format!("zones[{i}]"), format!("unknown zone {c}")));
+                }
+                out.push(c.to_string());
+            }
+            out
+        }
+    };
+    if zones.is_empty() {
+        return Err(AppError::invalid("zones", "no zones to simulate"));
+    }
+    let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
+    // Prices must be published for the day: price it now if they are not.
+    let published: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3 AND status = 'published'")
+        .bind(&zones)
+        .bind(day_start)
+        .bind(day_start + chrono::Duration::days(1))
+        .fetch_one(&state.pool)
+        .await?;
+    if published == 0 {
+        let run = crate::pricing::create_run(state, None, &req.date, Some(&zones)).await?;
+        crate::pricing::publish(state, None, run.id).await?;
+    }
+    let mut conn = state.pool.acquire().await?;
+    let mut scenarios = HashMap::new();
+    for z in &zones {
+        let p = crate::policy::load(&mut conn, z).await?;
+        scenarios.insert(z.clone(), req.scenario.unwrap_or(p.scenario));
+    }
+    drop(conn);
+    let seed = req.seed.unwrap_or(7);
+    let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
+    for s in scenarios.values() {
+        pops.entry(*s).or_insert_with(|| market_sim::Population::sample(crate::pricing::POPULATION_N, seed, market_sim::Scenario::from_number(*s).unwrap()));
+    }
+    // Enough synthetic drivers for the busiest zone-hour.
+    let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
+        .bind(&zones)
+        .bind(day_start)
+        .bind(day_start + chrono::Duration::days(1))
+        .fetch_one(&state.pool)
+        .await?;
+    let pool_n = ((max_flow * 12.0 * 1.25) as usize).max(100);
+    let twins = ensure_twins(state, pool_n).await?;
+
+    let total = zones.len() * (h1 - h0) as usize;
+    let mut done = 0usize;
+    let mut result = SimResult::default();
+    let mut outcomes_all: Vec<(u8, f64, f64, bool, f64)> = Vec::new(); // (urgency, salary, delay change s/km, entitled, net usd)
+    let mut sum_price = 0i64;
+    let mut pending: Option<Vec<HourZone>> = None;
+    for h in h0..h1 {
+        if cancelled() {
+            break;
+        }
+        let start = day_start + chrono::Duration::hours(h as i64);
+        let end = start + chrono::Duration::hours(1);
+        if pending.is_none() {
+            if state.clock.now() > start - chrono::Duration::minutes(5) {
+                result.skipped_hours.push(format!("{} (already started by the service clock)", start.to_rfc3339()));
+                done += zones.len();
+                progress(done, total);
+                continue;
+            }
+            // Before the hour: drivers decide and buy.
+            state.clock.set(start - chrono::Duration::minutes(5)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            pending = Some(buy_hour(state, &zones, h, day_start, seed, &twins, &pops, &scenarios).await?);
+        }
+        let hour_data = pending.take().unwrap();
+        if hour_data.len() < zones.len() {
+            done += zones.len() - hour_data.len();
+            progress(done, total);
+        }
+        // During the hour: the controller reads the entitlement feed; grid_sim simulates with
+        // exactly those vehicles entitled, and without Priority Pass for the baseline.
+        state.clock.set(start + chrono::Duration::minutes(1)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let mut sims = Vec::new();
+        for (zone, info, arr, order, paid) in hour_data {
+            let zc = ZoneCode::parse(&zone).unwrap();
+            let feed = crate::entitlements::entitlements(state, &zc, state.clock.now()).await?;
+            let entitled_plates: HashSet<String> = feed.plates.into_iter().collect();
+            let mut flags = vec![false; arr.n_spawns];
+            let mut persons = Vec::with_capacity(arr.window.len());
+            for (j, &(k, _, _)) in arr.window.iter().enumerate() {
+                let driver = order[j % order.len()];
+                flags[k] = entitled_plates.contains(&twin_plate(driver));
+                persons.push(driver);
+            }
+            let mut cfg = arr.cfg.clone();
+            cfg.entitlement = grid_sim::Entitlement::Exact(flags);
+            let mut base = arr.cfg.clone();
+            base.controller = grid_sim::ControllerKind::MaxPressure;
+            base.entitlement = grid_sim::Entitlement::Exact(vec![]);
+            let handle = tokio::task::spawn_blocking(move || {
+                let pp = grid_sim::simulate(&cfg);
+                let mp = grid_sim::simulate(&base);
+                (pp, mp)
+            });
+            sims.push((zone, info, arr, persons, paid, handle));
+        }
+        state.clock.set(start + chrono::Duration::minutes(55)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let mut hour_results = Vec::new();
+        for (zone, info, arr, persons, paid, handle) in sims {
+            let (pp, mp) = handle.await.map_err(|e| AppError::Internal(e.into()))?;
+            let pp = pp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
+            let mp = mp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
+            // Detections: every vehicle that entered the zone during the hour.
+            let mut dets = Vec::new();
+            let mut outcomes = Vec::new();
+            let by_id = |trips: &[grid_sim::TripRecord]| {
+                let mut v = vec![usize::MAX; arr.n_spawns];
+                for (i, t) in trips.iter().enumerate() {
+                    if (t.vehicle as usize) < v.len() {
+                        v[t.vehicle as usize] = i;
+                    }
+                }
+                v
+            };
+            let (ipp, imp) = (by_id(&pp.trips), by_id(&mp.trips));
+            for (j, &(k, sec, dist)) in arr.window.iter().enumerate() {
+                if ipp[k] == usize::MAX || imp[k] == usize::MAX {
+                    continue;
+                }
+                let t = &pp.trips[ipp[k]];
+                let b = &mp.trips[imp[k]];
+                if t.insert_s.is_some() {
+                    let seen = start + chrono::Duration::milliseconds((sec.clamp(0.0, 3599.0) * 1000.0) as i64);
+                    dets.push(crate::entitlements::Detection { plate: twin_plate(persons[j]), zone: zone.clone(), seen_at: seen.to_rfc3339() });
+                }
+                outcomes.push(VehicleOutcome { person: persons[j], entitled: t.entitled, delay_pp: t.delay_s_per_km, delay_mp: b.delay_s_per_km, distance_km: dist / 1000.0, paid_cents: paid.get(&j).copied().unwrap_or(0) });
+            }
+            for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
+                crate::entitlements::store_detections(state, None, chunk).await?;
+            }
+            hour_results.push((zone, info, outcomes));
+        }
+        // Five minutes before the next hour: its drivers decide and buy.
+        if h + 1 < h1 && !cancelled() {
+            state.clock.set(end - chrono::Duration::minutes(5)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            pending = Some(buy_hour(state, &zones, h + 1, day_start, seed, &twins, &pops, &scenarios).await?);
+        }
+        // After the hour: settle.
+        state.clock.set(end + chrono::Duration::seconds(1)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        for (zone, info, outcomes) in hour_results {
+            let zc = ZoneCode::parse(&zone).unwrap();
+            let st = SlotStart::from_datetime(start).unwrap();
+            let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
+                crate::settlement::Outcome::Settled(s) | crate::settlement::Outcome::AlreadySettled(s) => s,
+            };
+            let pop = &pops[&scenarios[&zone]];
+            let rebate_each = if s.non_entitled_vehicles > 0 { s.pool_cents as f64 / s.non_entitled_vehicles as f64 } else { 0.0 };
+            let mut ent = Vec::new();
+            let mut non = Vec::new();
+            let mut base = Vec::new();
+            let mut time_value = 0.0;
+            let passes = outcomes.iter().filter(|o| o.entitled).count();
+            for o in &outcomes {
+                if let Some(d) = o.delay_pp {
+                    if o.entitled { ent.push(d) } else { non.push(d) }
+                }
+                if let Some(d) = o.delay_mp {
+                    base.push(d);
+                }
+                let person = &pop.persons[o.person % pop.persons.len()];
+                if let (Some(a), Some(b)) = (o.delay_pp, o.delay_mp) {
+                    let change = a - b;
+                    let value = -change * o.distance_km * person.vot_usd_h / 3600.0;
+                    time_value += value;
+                    let net = value - o.paid_cents as f64 / 100.0 + if o.entitled { 0.0 } else { rebate_each / 100.0 };
+                    outcomes_all.push((person.urgency, person.salary_usd_h, change, o.entitled, net));
+                }
+            }
+            sum_price += outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
+            result.zone_hours.push(ZoneHour {
+                zone: zone.clone(),
+                start,
+                trips: outcomes.len(),
+                capacity: info.capacity,
+                passes,
+                realized_gamma: if outcomes.is_empty() { 0.0 } else { passes as f64 / outcomes.len() as f64 },
+                price_cents: info.price_cents,
+                forecast_entitled_s_per_km: info.forecast.map(|f| f.0).or(Some(info.d_pp)),
+                forecast_non_entitled_s_per_km: info.forecast.map(|f| f.1).or(Some(info.d_npp)),
+                sim_entitled_s_per_km: median(&mut ent),
+                sim_non_entitled_s_per_km: median(&mut non),
+                sim_without_pass_s_per_km: median(&mut base),
+                revenue_cents: s.revenue_cents,
+                rebate_pool_cents: s.pool_cents,
+                non_entitled_vehicles: s.non_entitled_vehicles,
+                rebate_per_vehicle_cents: s.rebate_min_cents,
+                time_value_usd: time_value,
+            });
+            done += 1;
+            progress(done, total);
+        }
+    }
+    // Summary and groups.
+    let zh = &result.zone_hours;
+    let trips: usize = zh.iter().map(|z| z.trips).sum();
+    let passes: usize = zh.iter().map(|z| z.passes).sum();
+    let revenue: i64 = zh.iter().map(|z| z.revenue_cents).sum();
+    let pool: i64 = zh.iter().map(|z| z.rebate_pool_cents).sum();
+    let time_value: f64 = zh.iter().map(|z| z.time_value_usd).sum();
+    let mean = |v: Vec<f64>| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let city = (revenue - pool) as f64 / 100.0;
+    result.summary = SimSummary {
+        trips,
+        passes,
+        gamma: if trips > 0 { passes as f64 / trips as f64 } else { 0.0 },
+        mean_price_usd: if passes > 0 { sum_price as f64 / passes as f64 / 100.0 } else { 0.0 },
+        revenue_usd: revenue as f64 / 100.0,
+        rebates_paid_usd: pool as f64 / 100.0,
+        city_usd: city,
+        mean_delay_change_entitled_s_per_km: mean(outcomes_all.iter().filter(|o| o.3).map(|o| o.2).collect()),
+        mean_delay_change_non_entitled_s_per_km: mean(outcomes_all.iter().filter(|o| !o.3).map(|o| o.2).collect()),
+        time_value_usd_per_day: time_value,
+        users_net_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0,
+        welfare_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0 + city,
+        zone_hours: zh.len(),
+        wall_s: t0.elapsed().as_secs_f64(),
+    };
+    for u in 1..=10u8 {
+        let mut v: Vec<f64> = outcomes_all.iter().filter(|o| o.0 == u).map(|o| o.2).collect();
+        let net = mean(outcomes_all.iter().filter(|o| o.0 == u).map(|o| o.4).collect());
+        if let Some(b) = box_stats(&mut v) {
+            result.by_urgency.push(GroupStats { group: format!("urgency {u}"), delay_change_s_per_km: b, mean_net_usd: net });
+        }
+    }
+    let bands = [(0.0, 25.0, "15-25 $/h"), (25.0, 40.0, "25-40 $/h"), (40.0, 60.0, "40-60 $/h"), (60.0, 100.0, "60-100 $/h"), (100.0, f64::INFINITY, "100+ $/h")];
+    for (lo, hi, label) in bands {
+        let mut v: Vec<f64> = outcomes_all.iter().filter(|o| o.1 >= lo && o.1 < hi).map(|o| o.2).collect();
+        let net = mean(outcomes_all.iter().filter(|o| o.1 >= lo && o.1 < hi).map(|o| o.4).collect());
+        if let Some(b) = box_stats(&mut v) {
+            result.by_income.push(GroupStats { group: label.to_string(), delay_change_s_per_km: b, mean_net_usd: net });
+        }
+    }
+    Ok(result)
+}
+
+/// Start a simulated day in the background of the server (the dashboard's button).
+pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
+    // Validate the cheap parts now so that a bad request is a 4xx, not a failed run.
+    crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    if !state.clock.is_simulated() {
+        return Err(AppError::conflict("clock-not-simulated", "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1"));
+    }
+    let running: i64 = sqlx::query_scalar("SELECT count(*) FROM sim_runs WHERE status = 'running'").fetch_one(&state.pool).await?;
+    if running > 0 {
+        return Err(AppError::conflict("simulation-running", "a simulated day is already running"));
+    }
+    let id = Uuid::new_v4();
+    sqlx::query("INSERT INTO sim_runs (id, run_date, request, status, started_at) VALUES ($1, $2, $3, 'running', $4)")
+        .bind(id)
+        .bind(crate::domain::parse_date(&req.date).unwrap())
+        .bind(serde_json::to_value(&req).unwrap())
+        .bind(Utc::now())
+        .execute(&state.pool)
+        .await?;
+    // The rehearsal runs on its own pool without synchronous commits (see db::rehearsal_pool),
+    // but on the service's clock, code and database.
+    let mut st = state.clone();
+    if let Some(url) = &state.config.database_url {
+        st.pool = crate::db::rehearsal_pool(url, state.config.db_pool_size).map_err(AppError::Internal)?;
+    }
+    tokio::spawn(async move {
+        let pool = st.pool.clone();
+        let cancel_flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let cf = cancel_flag.clone();
+        let p2 = pool.clone();
+        let watcher = tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+                let c: Option<bool> = sqlx::query_scalar("SELECT cancel_requested FROM sim_runs WHERE id = $1").bind(id).fetch_optional(&p2).await.ok().flatten();
+                if c == Some(true) {
+                    cf.store(true, std::sync::atomic::Ordering::SeqCst);
+                    break;
+                }
+            }
+        });
+        let p3 = pool.clone();
+        let progress = move |done: usize, total: usize| {
+            let p3 = p3.clone();
+            let frac = done as f64 / total.max(1) as f64;
+            tokio::spawn(async move {
+                let _ = sqlx::query("UPDATE sim_runs SET progress = $2 WHERE id = $1").bind(id).bind(frac).execute(&p3).await;
+            });
+        };
+        let cflag = cancel_flag.clone();
+        let r = run_day(&st, &req, &progress, &move || cflag.load(std::sync::atomic::Ordering::SeqCst)).await;
+        watcher.abort();
+        let cancelled = cancel_flag.load(std::sync::atomic::Ordering::SeqCst);
+        let _ = match r {
+            Ok(res) => {
+                sqlx::query("UPDATE sim_runs SET status = $2, result = $3, progress = CASE WHEN $2 = 'done' THEN 1 ELSE progress END, finished_at = $4 WHERE id = $1")
+                    .bind(id)
+                    .bind(if cancelled { "cancelled" } else { "done" })
+                    .bind(serde_json::to_value(&res).unwrap())
+                    .bind(Utc::now())
+                    .execute(&pool)
+                    .await
+            }
+            Err(e) => sqlx::query("UPDATE sim_runs SET status = 'failed', error = $2, finished_at = $3 WHERE id = $1").bind(id).bind(e.to_string()).bind(Utc::now()).execute(&pool).await,
+        };
+    });
+    Ok(id)
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct SimRun {
+    pub id: Uuid,
+    pub date: NaiveDate,
+    pub status: String,
+    pub progress: f64,
+    pub error: Option<String>,
+    #[schema(value_type = Object)]
+    pub request: serde_json::Value,
+    pub result: Option<SimResult>,
+    pub started_at: DateTime<Utc>,
+    pub finished_at: Option<DateTime<Utc>>,
+}
+
+pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
+    let r = sqlx::query("SELECT * FROM sim_runs WHERE id = $1").bind(id).fetch_optional(&state.pool).await?.ok_or_else(|| AppError::not_found("simulation"))?;
+    Ok(SimRun {
+        id,
+        date: r.get("run_date"),
+        status: r.get("status"),
+        progress: r.get("progress"),
+        error: r.get("error"),
+        request: r.get("request"),
+        result: r.get::<Option<serde_json::Value>, _>("result").and_then(|v| serde_json::from_value(v).ok()),
+        started_at: r.get("started_at"),
+        finished_at: r.get("finished_at"),
+    })
+}
+
+pub async fn latest(state: &AppState) -> AppResult<Option<SimRun>> {
+    let id: Option<Uuid> = sqlx::query_scalar("SELECT id FROM sim_runs ORDER BY started_at DESC LIMIT 1").fetch_optional(&state.pool).await?;
+    match id {
+        Some(id) => Ok(Some(load(state, id).await?)),
+        None => Ok(None),
+    }
+}
+
+pub async fn request_cancel(state: &AppState, id: Uuid) -> AppResult<()> {
+    let r = sqlx::query("UPDATE sim_runs SET cancel_requested = true WHERE id = $1 AND status = 'running'").bind(id).execute(&state.pool).await?;
+    if r.rows_affected() == 0 {
+        return Err(AppError::conflict("not-running", "this simulation is not running"));
+    }
+    Ok(())
+}
+
+pub mod api {
+    use axum::extract::State;
+    use axum::http::StatusCode;
+
+    use super::*;
+    use crate::auth::Admin;
+    use crate::extract::{ApiJson, ApiPath};
+
+    #[derive(Debug, Serialize, utoipa::ToSchema)]
+    pub struct Started {
+        pub id: Uuid,
+    }
+
+    #[utoipa::path(post, path = "/api/v1/admin/simulations", tag = "simulation", request_body = SimRequest,
+        responses((status = 202, body = Started), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+    pub async fn post_simulation(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<SimRequest>) -> AppResult<(StatusCode, axum::Json<Started>)> {
+        let id = start(&state, req.clone()).await?;
+        let mut conn = state.pool.acquire().await?;
+        crate::audit::record(&mut conn, &admin, "simulation.start", &id.to_string(), serde_json::to_value(&req).unwrap(), state.clock.now()).await?;
+        Ok((StatusCode::ACCEPTED, axum::Json(Started { id })))
+    }
+
+    fn parse_id(raw: &str) -> AppResult<Uuid> {
+        Uuid::parse_str(raw.trim()).map_err(|_| AppError::not_found("simulation"))
+    }
+
+    #[utoipa::path(get, path = "/api/v1/admin/simulations/{id}", tag = "simulation", params(("id" = String, Path)),
+        responses((status = 200, body = SimRun), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+    pub async fn get_simulation(State(state): State<AppState>, Admin(_): Admin, ApiPath(id): ApiPath<String>) -> AppResult<axum::Json<SimRun>> {
+        Ok(axum::Json(load(&state, parse_id(&id)?).await?))
+    }
+
+    #[utoipa::path(post, path = "/api/v1/admin/simulations/{id}/cancel", tag = "simulation", params(("id" = String, Path)),
+        responses((status = 202), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
+    pub async fn post_cancel(State(state): State<AppState>, Admin(_): Admin, ApiPath(id): ApiPath<String>) -> AppResult<StatusCode> {
+        request_cancel(&state, parse_id(&id)?).await?;
+        Ok(StatusCode::ACCEPTED)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn box_stats_of_known_values() {
+        let b = box_stats(&mut [5.0, 1.0, 3.0, 2.0, 4.0]).unwrap();
+        assert_eq!((b.n, b.min, b.q1, b.median, b.q3, b.max), (5, 1.0, 2.0, 3.0, 4.0, 5.0));
+        assert!(box_stats(&mut []).is_none());
+    }
+}
