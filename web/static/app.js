@@ -48,7 +48,7 @@
     if (!table || !window.fetch) return;
     var url = table.getAttribute("data-live-slots");
     function refresh() {
-      fetch(url, { headers: { Accept: "application/json" }, credentials: "same-origin" })
+      return fetch(url, { headers: { Accept: "application/json" }, credentials: "same-origin" })
         .then(function (r) { return r.ok ? r.json() : null; })
         .then(function (slots) {
           if (!slots) return;
@@ -76,6 +76,9 @@
         .catch(function () {});
     }
     setInterval(refresh, 20000);
+    document.addEventListener("visibilitychange", function () { if (!document.hidden) refresh(); });
+    window.PriorityPass = window.PriorityPass || {};
+    window.PriorityPass.refreshSlots = refresh;
   }
 
   document.addEventListener("DOMContentLoaded", function () {

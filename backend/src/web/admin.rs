@@ -89,7 +89,7 @@ async fn render_dashboard(state: &AppState, u: &crate::auth::CurrentUser, q: Das
         let p = super::city::policy_values(state, &z.code).await?;
         let auto = |v: &str| if v.is_empty() { "auto".to_string() } else { v.to_string() };
         let policy = format!("scenario {}, tau {}, gamma {}, city share {}", p.0, auto(&p.1), auto(&p.2), p.3);
-        out.push(AdminZoneRow { zone: row, grid: format!("row {}, column {}", z.grid_row, z.grid_col), intersections: z.intersections, sold, capacity, revenue: money(revenue), policy });
+        out.push(AdminZoneRow { zone: row, grid: format!("{}, {}", z.grid_row, z.grid_col), intersections: z.intersections, sold, capacity, revenue: money(revenue), policy });
     }
     let title = format!("Zones on {} at {}", day_label(date), hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc()));
     let flash = match q.msg.as_deref() {

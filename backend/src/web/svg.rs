@@ -434,10 +434,10 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
             s = num(size),
             f = esc(&c.fill)
         );
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="20" font-weight="700">{code}</text>"#, x = num(x + size / 2.0), y = num(y + 44.0), tc = text, code = esc(&c.code));
-        let name: String = c.name.chars().take(14).collect();
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="13">{n}</text>"#, x = num(x + size / 2.0), y = num(y + 66.0), tc = text, n = esc(&name));
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="17" font-weight="600">{l}</text>"#, x = num(x + size / 2.0), y = num(y + 96.0), tc = text, l = esc(&c.label));
+        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="24" font-weight="700">{code}</text>"#, x = num(x + size / 2.0), y = num(y + 42.0), tc = text, code = esc(&c.code));
+        let name: String = c.name.chars().take(13).collect();
+        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="15">{n}</text>"#, x = num(x + size / 2.0), y = num(y + 66.0), tc = text, n = esc(&name));
+        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="20" font-weight="700">{l}</text>"#, x = num(x + size / 2.0), y = num(y + 98.0), tc = text, l = esc(&c.label));
         if c.href.is_some() {
             o.push_str("</a>");
         }

@@ -31,6 +31,11 @@ pub fn clock_secs(s: &str) -> i64 {
     m.parse::<i64>().unwrap_or(0) * 60 + sec.parse::<i64>().unwrap_or(0)
 }
 
+/// `"12 left"` -> 12.
+pub fn left(s: &str) -> i64 {
+    s.split_whitespace().next().and_then(|n| n.parse().ok()).unwrap_or(-1)
+}
+
 /// `<target>/screenshots`: `CARGO_TARGET_DIR`, else the target folder this test binary lives in.
 pub fn screenshot_dir() -> PathBuf {
     if let Some(t) = std::env::var_os("CARGO_TARGET_DIR").filter(|t| !t.is_empty()) {

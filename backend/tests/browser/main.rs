@@ -83,6 +83,13 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     assert!(b.current_url().await.contains("/zones/C2"));
     app.check_labels().await;
     app.shot("zone-day").await;
+    // Live availability: someone else buys this hour; the page refreshes the count in place.
+    let cell = format!("tr[data-start='{start}'] .avail");
+    let before = b.text_of(&cell).await;
+    app.driver_buys("C2", hour).await;
+    b.execute("return window.PriorityPass.refreshSlots()", vec![]).await;
+    let after = b.text_of(&cell).await;
+    assert_eq!(app::left(&after), app::left(&before) - 1, "live refresh: {before} then {after}");
     b.click_css(&format!("input[name=start][value='{start}']")).await;
     b.click_css("#get-quote").await;
 
@@ -123,9 +130,26 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     assert!(entries.contains("Refund") && entries.contains("Purchase") && entries.contains("Top-up"), "{entries}");
     app.shot("wallet").await;
 
-    // The ledger agrees.
+    // The ledger agrees (one cancelled pass; the other buyer's pass stays).
     assert_eq!(app.count("SELECT count(*) FROM passes WHERE status = 'cancelled'").await, 1);
-    assert_eq!(app.count("SELECT count(*) FROM passes").await, 1);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 2);
+
+    // A quote that runs out: the countdown reaches zero, buying is disabled, a new quote is offered.
+    b.goto(&app.url(&format!("/zones/C2?date={}", hour.date_naive()))).await;
+    b.click_css(&format!("input[name=start][value='{start}']")).await;
+    b.click_css("#get-quote").await;
+    let quote_url = b.current_url().await;
+    app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(117)).unwrap();
+    b.goto(&quote_url).await;
+    assert!(app::clock_secs(&b.text_of("#countdown-value").await) <= 3);
+    tokio::time::sleep(Duration::from_millis(4500)).await;
+    assert_eq!(b.execute("return document.getElementById('buy').disabled", vec![]).await, serde_json::json!(true));
+    assert!(b.text_of("#expired").await.contains("expired"));
+    app.shot("quote-expired").await;
+    app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(5)).unwrap();
+    b.click_css("#requote").await;
+    assert_ne!(b.current_url().await, quote_url, "a new quote");
+    assert!(app::clock_secs(&b.text_of("#countdown-value").await) >= 110);
 
     // Sign out.
     b.click_css("form.signout button").await;
