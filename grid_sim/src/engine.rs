@@ -222,6 +222,13 @@ enum Light {
     R,
 }
 
+#[derive(Clone, Copy, Debug)]
+struct Hot {
+    pos: f64,
+    spd: f64,
+    sf: f64,
+}
+
 /// Per-signal controller state.
 #[derive(Clone, Debug)]
 struct Ctl {
@@ -254,9 +261,8 @@ struct Sim<'a> {
     // per segment vehicle lists, front first
     lanes: Vec<VecDeque<u32>>,
     // per vehicle
-    pos: Vec<f64>,
-    spd: Vec<f64>,
-    sf: Vec<f64>,
+    /// Hot per-vehicle state (front position on its segment, speed, speed factor).
+    hot: Vec<Hot>,
     seg: Vec<u32>,
     route: Vec<u32>,
     cursor: Vec<u16>,
@@ -362,7 +368,7 @@ impl<'a> Sim<'a> {
             }
             let len = self.net.segs[lane as usize].len;
             for &v in self.lanes[lane as usize].iter() {
-                if len - self.pos[v as usize] > range {
+                if len - self.hot[v as usize].pos > range {
                     break;
                 }
                 n += 1;
@@ -678,7 +684,7 @@ impl<'a> Sim<'a> {
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
-        while i > 0 && self.pos[q[i - 1] as usize] < self.pos[v as usize] {
+        while i > 0 && self.hot[q[i - 1] as usize].pos < self.hot[v as usize].pos {
             q.swap(i - 1, i);
             i -= 1;
         }
@@ -710,8 +716,8 @@ impl<'a> Sim<'a> {
                 let s = wi * 64 + wbits.trailing_zeros() as usize;
                 wbits &= wbits - 1;
                 if let Some(&b) = self.lanes[s].back() {
-                    self.back_pos[s] = self.pos[b as usize];
-                    self.back_spd[s] = self.spd[b as usize];
+                    self.back_pos[s] = self.hot[b as usize].pos;
+                    self.back_spd[s] = self.hot[b as usize].spd;
                 }
             }
         }
@@ -731,9 +737,9 @@ impl<'a> Sim<'a> {
             let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
             for i in 0..n {
                 let v = ids[i] as usize;
-                let x = self.pos[v];
-                let sp = self.spd[v];
-                let sfv = self.sf[v];
+                let x = self.hot[v].pos;
+                let sp = self.hot[v].spd;
+                let sfv = self.hot[v].sf;
                 let d = sg.len - x;
                 let vdes = sg.vlim * sfv;
                 let cap = vdes.min(sp + ACCEL);
@@ -822,8 +828,8 @@ impl<'a> Sim<'a> {
                 let nv = vmin.max(vd.max(0.0));
                 prev_x = x;
                 prev_sp = sp;
-                self.spd[v] = nv;
-                self.pos[v] = x + nv;
+                self.hot[v].spd = nv;
+                self.hot[v].pos = x + nv;
                 h += (nv < HALT_SPEED) as u16;
             }
             self.halt_next[s] = h;
@@ -851,7 +857,7 @@ impl<'a> Sim<'a> {
             loop {
                 let Some(&v) = self.lanes[s].front() else { break };
                 let len = net.segs[s].len;
-                if self.pos[v as usize] <= len {
+                if self.hot[v as usize].pos <= len {
                     break;
                 }
                 self.lanes[s].pop_front();
@@ -883,7 +889,7 @@ impl<'a> Sim<'a> {
             let Some(&v) = self.waiting[e].front() else { continue };
             let lane = net.entrances[e].entry_lane;
             let ok = match self.lanes[lane as usize].back() {
-                Some(&l) => self.pos[l as usize] - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
+                Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
                 None => true,
             };
             if ok {
@@ -891,8 +897,8 @@ impl<'a> Sim<'a> {
                 self.n_waiting -= 1;
                 self.n_in_net += 1;
                 let vi = v as usize;
-                self.pos[vi] = VEH_LEN;
-                self.spd[vi] = 0.0;
+                self.hot[vi].pos = VEH_LEN;
+                self.hot[vi].spd = 0.0;
                 self.seg[vi] = lane;
                 self.ins_t[vi] = t as i32;
                 self.halt[lane as usize] += 1;
@@ -910,12 +916,12 @@ impl<'a> Sim<'a> {
         let net = self.net;
         let vi = v as usize;
         let mut cur = from;
-        if self.spd[vi] < HALT_SPEED {
+        if self.hot[vi].spd < HALT_SPEED {
             self.halt[from as usize] = self.halt[from as usize].saturating_sub(1);
         }
         loop {
             let sg = &net.segs[cur as usize];
-            self.pos[vi] -= sg.len;
+            self.hot[vi].pos -= sg.len;
             let next = match sg.kind {
                 SegKind::Entry => {
                     self.leave_entry_t[vi] = t as i32;
@@ -926,8 +932,8 @@ impl<'a> Sim<'a> {
                     let int = sg.conn[turn as usize];
                     if int == NONE {
                         // wrong lane at the stop line (should not happen): hold at the line
-                        self.pos[vi] = sg.len - 0.01;
-                        self.spd[vi] = 0.0;
+                        self.hot[vi].pos = sg.len - 0.01;
+                        self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
@@ -968,11 +974,11 @@ impl<'a> Sim<'a> {
             if matches!(nsg.kind, SegKind::Approach) && nsg.lane != lane_for_turn(self.next_turn(v)) {
                 self.lc_cand.push(v);
             }
-            if self.pos[vi] > nsg.len && self.lanes[next as usize].is_empty() {
+            if self.hot[vi].pos > nsg.len && self.lanes[next as usize].is_empty() {
                 cur = next;
                 continue;
             }
-            if self.spd[vi] < HALT_SPEED {
+            if self.hot[vi].spd < HALT_SPEED {
                 self.halt[next as usize] += 1;
             }
             self.push_sorted(next, v);
@@ -993,25 +999,25 @@ impl<'a> Sim<'a> {
             return;
         }
         let tgt = sg.sibling;
-        let x = self.pos[vi];
-        let sp = self.spd[vi];
+        let x = self.hot[vi].pos;
+        let sp = self.hot[vi].spd;
         let q = &self.lanes[tgt as usize];
         let mut i = 0;
-        while i < q.len() && self.pos[q[i] as usize] >= x {
+        while i < q.len() && self.hot[q[i] as usize].pos >= x {
             i += 1;
         }
         let mut blocker: Option<usize> = None;
         if i > 0 {
             let l = q[i - 1] as usize;
-            let gap = self.pos[l] - VEH_LEN - MIN_GAP - x;
-            if gap < 0.0 || follow_speed(gap, self.spd[l]) < sp - DECEL {
+            let gap = self.hot[l].pos - VEH_LEN - MIN_GAP - x;
+            if gap < 0.0 || follow_speed(gap, self.hot[l].spd) < sp - DECEL {
                 blocker = Some(i - 1);
             }
         }
         if blocker.is_none() && i < q.len() {
             let f = q[i] as usize;
-            let gap = x - VEH_LEN - MIN_GAP - self.pos[f];
-            if gap < 0.0 || follow_speed(gap, sp) < self.spd[f] - DECEL {
+            let gap = x - VEH_LEN - MIN_GAP - self.hot[f].pos;
+            if gap < 0.0 || follow_speed(gap, sp) < self.hot[f].spd - DECEL {
                 blocker = Some(i);
             }
         }
@@ -1020,13 +1026,16 @@ impl<'a> Sim<'a> {
             // two vehicles blocking each other); otherwise stay.
             let w = q[bi];
             let wi = w as usize;
-            if sp < 1.0 && self.spd[wi] < 1.0 && (self.pos[wi] - x).abs() < VEH_LEN + MIN_GAP && lane_for_turn(self.next_turn(w)) == sg.lane {
+            if sp < 1.0 && self.hot[wi].spd < 1.0 && (self.hot[wi].pos - x).abs() < VEH_LEN + MIN_GAP && lane_for_turn(self.next_turn(w)) == sg.lane {
                 let cq = &mut self.lanes[s as usize];
                 if let Some(j) = cq.iter().position(|&u| u == v) {
                     cq[j] = w;
                     self.lanes[tgt as usize][bi] = v;
-                    self.pos.swap(vi, wi);
-                    self.spd.swap(vi, wi);
+                    let (a, b) = (self.hot[vi], self.hot[wi]);
+                    self.hot[vi].pos = b.pos;
+                    self.hot[vi].spd = b.spd;
+                    self.hot[wi].pos = a.pos;
+                    self.hot[wi].spd = a.spd;
                     self.seg[vi] = tgt;
                     self.seg[wi] = s;
                     if self.in_window(t + 1) {
@@ -1082,9 +1091,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
-        pos: vec![0.0; nv],
-        spd: vec![0.0; nv],
-        sf: spawns.iter().map(|s| s.speed_factor).collect(),
+        hot: spawns.iter().map(|s| Hot { pos: 0.0, spd: 0.0, sf: s.speed_factor }).collect(),
         seg: vec![NONE; nv],
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
