@@ -96,6 +96,15 @@
 //! a local jam from a vehicle stuck in the wrong lane at a stop line while its lane's phase keeps
 //! winning on occupancy, which inflates that run's mean delay (medians are robust).
 //!
+//! ## Performance
+//!
+//! Flat per-vehicle arrays, one vehicle list per lane (front first), a bitset of non-empty lanes,
+//! halting counters per lane for the junction check, no allocation per vehicle and step (lists
+//! only grow). `grid_sim bench` prints the 3x3 70-minute run time at 250 veh/h (wall and thread
+//! CPU time), vehicle-updates per CPU-second and a 54 x 53 one-hour run with its peak RSS;
+//! `cargo bench -p grid_sim` runs the criterion bench of the 3x3 run. Timings are never asserted
+//! in tests. Runs are single-threaded; seeds and sweep cells run in parallel.
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
