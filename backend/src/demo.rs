@@ -63,7 +63,8 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, updated_at) VALUES ($1, $2, NULL, NULL, $3, $4, $5)")
+        // The optimizer chooses gamma and tau, with the non-entitled delay increase capped at 20 %.
+        sqlx::query("INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, updated_at) VALUES ($1, $2, NULL, NULL, $3, $4, 20, $5)")
             .bind(code)
             .bind(scenario as i16)
             .bind(share)
