@@ -454,7 +454,11 @@ fn main() -> ExitCode {
         Err(e) => {
             use clap::error::ErrorKind;
             match e.kind() {
-                ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
+                ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand | ErrorKind::MissingSubcommand => {
+                    eprintln!("error: a subcommand is required: run, sweep or bench (see grid_sim --help)");
+                    return ExitCode::from(2);
+                }
+                ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
                     let _ = e.print();
                     return ExitCode::SUCCESS;
                 }

@@ -21,6 +21,10 @@ fn bad_parameters_exit_2_with_one_line() {
         &["sweep", "--gammas", "0.1,2", "--out", "-"],
         &["sweep", "--flows", "x:y", "--out", "-"],
         &["bogus"],
+        &[],
+        &["run", "--seeds", "3", "--seed", "2"],
+        &["run", "--tau", "2"],
+        &["run", "--seeds", "0"],
     ];
     for args in cases {
         let out = bin().args(*args).output().unwrap();
