@@ -242,7 +242,13 @@ pub async fn zone_day(State(state): State<AppState>, AdminPage(u): AdminPage, Pa
     let sales_svg = if slots.is_empty() { String::new() } else { sales_chart("sales-chart", &format!("Passes sold against capacity per hour, zone {} on {}", zone.code, day_label(date)), &slots) };
     let forecast_svg = if fpoints.is_empty() { String::new() } else { forecast_chart("forecast-chart", &format!("Forecast delay per km, zone {} on {}", zone.code, day_label(date)), &fpoints) };
     let now = state.clock.now();
-    let ended = slots.iter().filter(|s| s.end <= now).map(|s| (s.start.to_rfc3339(), format!("{} ({} sold)", hour_range(s.start), s.sold))).collect();
+    let day0 = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
+    let settled: Vec<_> = crate::settlement::list(&state, day0, day0 + Duration::days(1), Some(&zone.code)).await?.into_iter().map(|s| s.start).collect();
+    let ended = slots
+        .iter()
+        .filter(|s| s.end <= now)
+        .map(|s| (s.start.to_rfc3339(), format!("{} ({} sold{})", hour_range(s.start), s.sold, if settled.contains(&s.start) { ", settled" } else { "" })))
+        .collect();
     let policy = super::city::policy_values(&state, &zone.code).await?;
     let flash = match q.msg.as_deref() {
         Some("policy-saved") => Some("Policy saved. It applies to the next pricing run.".to_string()),

@@ -2,7 +2,8 @@
 //! through chromedriver. Screenshots of every page go to `<target>/screenshots/<name>.png`.
 //!
 //! Needs the Debian packages `chromium` and `chromium-driver` (`.ci/run` installs them). Without
-//! them the tests fail, unless `PP_SKIP_BROWSER=1` is set.
+//! them the tests fail, unless `PP_SKIP_BROWSER=1` is set. `PP_CHROMIUM` and `PP_CHROMEDRIVER`
+//! choose other binaries.
 
 mod app;
 mod nojs;
@@ -17,8 +18,13 @@ use app::{BrowserApp, Seed};
 
 /// `Some((chromium, chromedriver))`, `None` when skipping; panics when missing and not skipping.
 pub fn browser_binaries() -> Option<(PathBuf, PathBuf)> {
-    let chromium = webdriver::which("chromium", &["/usr/bin/chromium", "/usr/lib/chromium/chromium"]).or_else(|| webdriver::which("chromium-browser", &[]));
-    let driver = webdriver::which("chromedriver", &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"]);
+    // PP_CHROMIUM / PP_CHROMEDRIVER point at other binaries (an empty or wrong path counts as missing).
+    let pick = |var: &str, name: &str, fallbacks: &[&str]| match std::env::var_os(var) {
+        Some(p) => Some(PathBuf::from(p)).filter(|p| p.is_file()),
+        None => webdriver::which(name, fallbacks),
+    };
+    let chromium = pick("PP_CHROMIUM", "chromium", &["/usr/bin/chromium", "/usr/lib/chromium/chromium"]);
+    let driver = pick("PP_CHROMEDRIVER", "chromedriver", &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"]);
     match (chromium, driver) {
         (Some(c), Some(d)) => Some((c, d)),
         _ if std::env::var("PP_SKIP_BROWSER").is_ok_and(|v| v == "1") => {
@@ -142,8 +148,12 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(117)).unwrap();
     b.goto(&quote_url).await;
     assert!(app::clock_secs(&b.text_of("#countdown-value").await) <= 3);
-    tokio::time::sleep(Duration::from_millis(4500)).await;
-    assert_eq!(b.execute("return document.getElementById('buy').disabled", vec![]).await, serde_json::json!(true));
+    let t = std::time::Instant::now();
+    while b.execute("return document.getElementById('buy').disabled", vec![]).await != serde_json::json!(true) {
+        assert!(t.elapsed() < Duration::from_secs(15), "the countdown disables buying at zero");
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    assert!(t.elapsed() >= Duration::from_millis(1500), "not before the time is up");
     assert!(b.text_of("#expired").await.contains("expired"));
     app.shot("quote-expired").await;
     app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(5)).unwrap();
