@@ -274,9 +274,30 @@ pub fn ramp(t: f64) -> String {
     format!("#{:02x}{:02x}{:02x}", c(a.0, b.0), c(a.1, b.1), c(a.2, b.2))
 }
 
-/// True when text on `ramp(t)` should be white for contrast.
+/// WCAG relative luminance of a `#rrggbb` colour.
+pub fn luminance(hex: &str) -> f64 {
+    let h = hex.trim_start_matches('#');
+    let ch = |i: usize| {
+        let v = u8::from_str_radix(h.get(i..i + 2).unwrap_or("00"), 16).unwrap_or(0) as f64 / 255.0;
+        if v <= 0.03928 {
+            v / 12.92
+        } else {
+            ((v + 0.055) / 1.055).powf(2.4)
+        }
+    };
+    0.2126 * ch(0) + 0.7152 * ch(2) + 0.0722 * ch(4)
+}
+
+/// Contrast ratio of two colours.
+pub fn contrast(a: &str, b: &str) -> f64 {
+    let (la, lb) = (luminance(a), luminance(b));
+    (la.max(lb) + 0.05) / (la.min(lb) + 0.05)
+}
+
+/// True when white text reads better than black on `ramp(t)`.
 pub fn ramp_is_dark(t: f64) -> bool {
-    t > 0.55
+    let bg = ramp(t);
+    contrast(&bg, "#ffffff") > contrast(&bg, "#000000")
 }
 
 pub struct Heatmap<'a> {
@@ -419,7 +440,7 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
     for c in cells {
         let x = gap + (c.col - c0) as f64 * (size + gap);
         let y = gap + (c.row - r0) as f64 * (size + gap);
-        let text = if c.dark { "#ffffff" } else { "#101828" };
+        let text = if c.dark { "#ffffff" } else { "#000000" };
         if let Some(href) = &c.href {
             let _ = write!(o, r#"<a class="zone-link" href="{h}" aria-label="{a}">"#, h = esc(href), a = esc(&format!("{} {}: {}", c.code, c.name, c.label)));
         }
@@ -520,6 +541,17 @@ mod tests {
         assert_eq!(svg.matches(r#"class="cell chosen""#).count(), 1);
         assert!(svg.contains("infeasible"));
         assert!(!svg.contains("NaN"));
+    }
+
+    #[test]
+    fn map_text_has_enough_contrast_on_every_ramp_colour() {
+        for i in 0..=100 {
+            let t = i as f64 / 100.0;
+            let bg = ramp(t);
+            let text = if ramp_is_dark(t) { "#ffffff" } else { "#000000" };
+            assert!(contrast(&bg, text) >= 4.5, "t={t} bg={bg} text={text} contrast={}", contrast(&bg, text));
+        }
+        assert!((contrast("#ffffff", "#000000") - 21.0).abs() < 1e-9);
     }
 
     #[test]

@@ -96,7 +96,8 @@ impl BrowserApp {
         eprintln!("screenshot: {}", p.display());
     }
 
-    /// Every visible form control has a label (explicit, wrapping, or aria).
+    /// Every visible form control has a label (explicit, wrapping, or aria), buttons have names,
+    /// charts have titles, ids are unique, the page has a language and one heading 1.
     pub async fn check_labels(&self) {
         let bad = self
             .browser
@@ -109,6 +110,10 @@ impl BrowserApp {
                 });
                 document.querySelectorAll('button').forEach(function (b) { if (!b.textContent.trim() && !b.getAttribute('aria-label')) bad.push(b.outerHTML); });
                 document.querySelectorAll('svg[role=img]').forEach(function (s) { if (!s.querySelector('title')) bad.push('svg without title'); });
+                var ids = {};
+                document.querySelectorAll('[id]').forEach(function (e) { if (ids[e.id]) bad.push('duplicate id ' + e.id); ids[e.id] = true; });
+                if (!document.documentElement.lang) bad.push('no lang');
+                if (document.querySelectorAll('h1').length !== 1) bad.push('not one h1');
                 return bad;"#,
                 vec![],
             )

@@ -96,7 +96,7 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     b.execute("return window.PriorityPass.refreshSlots()", vec![]).await;
     let after = b.text_of(&cell).await;
     assert_eq!(app::left(&after), app::left(&before) - 1, "live refresh: {before} then {after}");
-    b.click_css(&format!("input[name=start][value='{start}']")).await;
+    b.click_here(&format!("input[name=start][value='{start}']")).await;
     b.click_css("#get-quote").await;
 
     // The quote with its countdown.
@@ -142,7 +142,7 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
 
     // A quote that runs out: the countdown reaches zero, buying is disabled, a new quote is offered.
     b.goto(&app.url(&format!("/zones/C2?date={}", hour.date_naive()))).await;
-    b.click_css(&format!("input[name=start][value='{start}']")).await;
+    b.click_here(&format!("input[name=start][value='{start}']")).await;
     b.click_css("#get-quote").await;
     let quote_url = b.current_url().await;
     app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(117)).unwrap();

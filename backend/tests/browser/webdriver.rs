@@ -220,11 +220,31 @@ impl Browser {
         self.cmd(reqwest::Method::POST, &format!("/element/{}/click", e.id), None).await;
     }
 
-    /// Click the element matching `css`, then wait for the next page to load.
+    /// Click the element matching `css` and wait until the page it leads to has loaded (the old
+    /// document is marked first, so a click that has not navigated yet is not mistaken for done).
     pub async fn click_css(&self, css: &str) {
         let e = self.find(css).await;
+        self.execute("window.__ppOldPage = true", vec![]).await;
         self.click(&e).await;
-        self.wait_ready().await;
+        let deadline = Instant::now() + Duration::from_secs(15);
+        loop {
+            let v = self.try_cmd(reqwest::Method::POST, "/execute/sync", json!({"script": "return [window.__ppOldPage === true, document.readyState]", "args": []})).await;
+            if let Ok(v) = v {
+                if v[0] == json!(false) && v[1] == json!("complete") {
+                    return;
+                }
+            }
+            if Instant::now() > deadline {
+                panic!("clicking {css:?} did not lead to a new page within 15 s (at {})", self.current_url().await);
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    /// Click without waiting for a navigation (radio buttons, JS-only controls).
+    pub async fn click_here(&self, css: &str) {
+        let e = self.find(css).await;
+        self.click(&e).await;
     }
 
     pub async fn clear(&self, e: &Element) {
@@ -252,17 +272,6 @@ impl Browser {
 
     pub async fn execute(&self, script: &str, args: Vec<Value>) -> Value {
         self.cmd(reqwest::Method::POST, "/execute/sync", Some(json!({"script": script, "args": args}))).await
-    }
-
-    /// Wait until the document has loaded.
-    pub async fn wait_ready(&self) {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            if self.execute("return document.readyState", vec![]).await.as_str() == Some("complete") {
-                return;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
     }
 
     /// A Chrome DevTools command (chromedriver's `goog/cdp/execute`).
