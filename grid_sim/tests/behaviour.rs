@@ -186,3 +186,11 @@ fn od_weights_select_exits() {
     assert!((share - 0.75).abs() < 0.03, "{}", share);
     assert!(SimConfig { od_weights: Some(vec![vec![1.0; 3]; 12]), ..SimConfig::default() }.validate().is_err());
 }
+
+#[test]
+fn forecast_orders_the_groups() {
+    let f = grid_sim::forecast(3, 3, 250.0, 0.2, 0.8, &[1, 2, 3]).unwrap();
+    assert!(f.entitled_s_per_km < f.without_pass_s_per_km, "{:?}", f);
+    assert!(f.without_pass_s_per_km < f.non_entitled_s_per_km, "{:?}", f);
+    assert!(grid_sim::forecast(3, 3, 250.0, 1.5, 0.8, &[1]).is_err());
+}
