@@ -92,7 +92,7 @@ struct ErrorPage {
 /// An error of a page handler: a redirect (e.g. to sign in) or an HTML error page.
 pub enum PageError {
     Redirect(String),
-    Page { status: StatusCode, heading: String, detail: String, user: Option<CurrentUser> },
+    Page { status: StatusCode, heading: String, detail: String, user: Option<Box<CurrentUser>> },
 }
 
 impl PageError {
@@ -104,7 +104,7 @@ impl PageError {
     }
     pub fn for_user(self, u: &CurrentUser) -> PageError {
         match self {
-            PageError::Page { status, heading, detail, .. } => PageError::Page { status, heading, detail, user: Some(u.clone()) },
+            PageError::Page { status, heading, detail, .. } => PageError::Page { status, heading, detail, user: Some(Box::new(u.clone())) },
             r => r,
         }
     }
@@ -140,7 +140,7 @@ impl IntoResponse for PageError {
         match self {
             PageError::Redirect(to) => see_other(&to),
             PageError::Page { status, heading, detail, user } => {
-                let page = ErrorPage { l: Layout::new(user.as_ref(), ""), status: status.as_u16(), heading, detail };
+                let page = ErrorPage { l: Layout::new(user.as_deref(), ""), status: status.as_u16(), heading, detail };
                 match page.render() {
                     Ok(html) => (status, html_headers(), Html(html)).into_response(),
                     Err(_) => (status, "error").into_response(),

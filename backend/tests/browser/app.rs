@@ -57,7 +57,7 @@ pub async fn spawn_seeded(seed: Seed) -> (AppState, String, DateTime<Utc>) {
     let url = backend::testing::fresh_database().await;
     let app = Application::build(Config::for_tests(url)).await.expect("build app");
     let state = app.state().clone();
-    backend::ledger::ensure_system_accounts(&mut *state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
+    backend::ledger::ensure_system_accounts(&mut state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
     let base = format!("http://127.0.0.1:{}", app.port());
     tokio::spawn(app.run_until(std::future::pending()));
     let now = state.clock.now();
