@@ -111,7 +111,19 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     assert!(app::clock_secs(&t1) > 100, "about two minutes left: {t1}");
     app.shot("quote").await;
     app.shot_mobile("quote-mobile").await;
-    b.click_css("#buy").await;
+    // Buy with the keyboard only: the first Tab reaches the skip link, more Tabs reach Buy, Enter buys.
+    b.execute("document.activeElement && document.activeElement.blur(); window.scrollTo(0, 0)", vec![]).await;
+    b.press("\u{E004}").await;
+    assert_eq!(b.execute("return document.activeElement.className", vec![]).await, serde_json::json!("skip"), "the skip link comes first");
+    let mut tabs = 1;
+    while b.execute("return document.activeElement.id", vec![]).await != serde_json::json!("buy") {
+        b.press("\u{E004}").await;
+        tabs += 1;
+        assert!(tabs < 40, "Buy is reachable with Tab");
+    }
+    b.mark_page().await;
+    b.press("\u{E007}").await;
+    b.wait_new_page("Enter on Buy").await;
 
     // The receipt.
     assert!(b.current_url().await.contains("/passes/"), "receipt: {}", b.current_url().await);

@@ -224,8 +224,24 @@ impl Browser {
     /// document is marked first, so a click that has not navigated yet is not mistaken for done).
     pub async fn click_css(&self, css: &str) {
         let e = self.find(css).await;
-        self.execute("window.__ppOldPage = true", vec![]).await;
+        self.mark_page().await;
         self.click(&e).await;
+        self.wait_new_page(&format!("clicking {css:?}")).await;
+    }
+
+    /// Press one key (a WebDriver key code such as `\u{E004}` Tab or `\u{E007}` Enter) on the focused element.
+    pub async fn press(&self, key: &str) {
+        let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}]}]});
+        self.cmd(reqwest::Method::POST, "/actions", Some(actions)).await;
+    }
+
+    /// Mark the current document so that [`Browser::wait_new_page`] can tell when it was replaced.
+    pub async fn mark_page(&self) {
+        self.execute("window.__ppOldPage = true", vec![]).await;
+    }
+
+    /// Wait until a new document (after [`Browser::mark_page`]) has loaded.
+    pub async fn wait_new_page(&self, what: &str) {
         let deadline = Instant::now() + Duration::from_secs(15);
         loop {
             let v = self.try_cmd(reqwest::Method::POST, "/execute/sync", json!({"script": "return [window.__ppOldPage === true, document.readyState]", "args": []})).await;
@@ -235,7 +251,7 @@ impl Browser {
                 }
             }
             if Instant::now() > deadline {
-                panic!("clicking {css:?} did not lead to a new page within 15 s (at {})", self.current_url().await);
+                panic!("{what} did not lead to a new page within 15 s (at {})", self.current_url().await);
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
