@@ -95,6 +95,13 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
             assert!(e < n, "entitled {e} s/km vs non-entitled {n} s/km in {z}");
         }
     }
+    // The dashboard shows the day: summary, every zone-hour, and who gained as box plots.
+    let page = s.http.get(format!("{}/admin/simulation", s.base)).header("cookie", format!("pp_session={admin}")).send().await.unwrap();
+    assert_eq!(page.status(), 200);
+    let html = page.text().await.unwrap();
+    for id in ["sim-summary", "sim-zone-hours", "box-urgency", "box-income"] {
+        assert!(html.contains(&format!("id=\"{id}\"")), "the simulation page lacks #{id}");
+    }
     let summary = &run["result"]["summary"];
     assert!(summary["mean_delay_change_entitled_s_per_km"].as_f64().unwrap() < summary["mean_delay_change_non_entitled_s_per_km"].as_f64().unwrap());
 }

@@ -10,6 +10,7 @@ mod admin;
 mod city;
 mod driver;
 pub mod page;
+mod simulation;
 pub mod svg;
 
 use axum::extract::Path;
@@ -62,6 +63,8 @@ pub fn router() -> Router<AppState> {
         .route("/admin/zones", post(admin::save_zone))
         .route("/admin/zones/{code}", get(admin::zone_day))
         .route("/admin/audit", get(admin::audit))
+        .route("/admin/simulation", get(simulation::show).post(simulation::start))
+        .route("/admin/simulation/{id}/cancel", post(simulation::cancel))
         .route("/admin/zones/{code}/policy", post(city::save_policy))
         .route("/admin/pricing", get(city::pricing_index).post(city::post_run))
         .route("/admin/pricing/{id}", get(city::run_page))
