@@ -15,7 +15,8 @@
     var end = Date.now() + left * 1000;
     function fmt(s) { return Math.floor(s / 60) + ":" + String(s % 60).padStart(2, "0"); }
     function tick() {
-      var s = Math.max(0, Math.round((end - Date.now()) / 1000));
+      var ms = end - Date.now();
+      var s = Math.max(0, Math.ceil(ms / 1000));
       if (value) value.textContent = fmt(s);
       box.setAttribute("data-remaining", String(s));
       if (s <= 0) {
@@ -24,7 +25,8 @@
         if (expired) expired.hidden = false;
         return;
       }
-      setTimeout(tick, 1000 - ((end - Date.now()) % 1000 + 1000) % 1000 || 1000);
+      // Next tick when the shown second changes.
+      setTimeout(tick, (ms % 1000 || 1000) + 15);
     }
     tick();
     // Announce only every 30 s to screen readers, not every second.

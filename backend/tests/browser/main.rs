@@ -158,14 +158,15 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     b.click_css("#get-quote").await;
     let quote_url = b.current_url().await;
     app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(117)).unwrap();
+    let t = std::time::Instant::now();
     b.goto(&quote_url).await;
     assert!(app::clock_secs(&b.text_of("#countdown-value").await) <= 3);
-    let t = std::time::Instant::now();
     while b.execute("return document.getElementById('buy').disabled", vec![]).await != serde_json::json!(true) {
         assert!(t.elapsed() < Duration::from_secs(15), "the countdown disables buying at zero");
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
-    assert!(t.elapsed() >= Duration::from_millis(1500), "not before the time is up");
+    // The page said at most 3 s were left; buying is not disabled at once.
+    assert!(t.elapsed() >= Duration::from_millis(1500), "not before the time is up: {:?}", t.elapsed());
     assert!(b.text_of("#expired").await.contains("expired"));
     app.shot("quote-expired").await;
     app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(5)).unwrap();
