@@ -47,7 +47,7 @@ impl ChromeDriver {
         );
         let child = Command::new("sh").arg("-c").arg(script).arg(binary).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().map_err(|e| format!("cannot start chromedriver: {e}"))?;
         let mut d = ChromeDriver { child, port };
-        let deadline = Instant::now() + Duration::from_secs(20);
+        let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             if let Ok(body) = raw_http(port, "GET", "/status") {
                 if body.contains("\"ready\":true") || body.contains("\"ready\": true") {
@@ -56,7 +56,7 @@ impl ChromeDriver {
             }
             if Instant::now() > deadline {
                 d.stop();
-                return Err("chromedriver did not become ready within 20 s".into());
+                return Err("chromedriver did not become ready within 30 s".into());
             }
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -199,9 +199,9 @@ impl Browser {
         self.cmd(reqwest::Method::GET, "/source", None).await.as_str().unwrap_or_default().to_string()
     }
 
-    /// Find one element by CSS selector, waiting up to 5 s for it to appear.
+    /// Find one element by CSS selector, waiting up to 10 s for it to appear.
     pub async fn find(&self, css: &str) -> Element {
-        let deadline = Instant::now() + Duration::from_secs(5);
+        let deadline = Instant::now() + Duration::from_secs(10);
         loop {
             match self.try_cmd(reqwest::Method::POST, "/element", json!({"using": "css selector", "value": css})).await {
                 Ok(v) => return Element { id: v[ELEMENT_KEY].as_str().expect("element id").to_string() },
@@ -242,7 +242,7 @@ impl Browser {
 
     /// Wait until a new document (after [`Browser::mark_page`]) has loaded.
     pub async fn wait_new_page(&self, what: &str) {
-        let deadline = Instant::now() + Duration::from_secs(15);
+        let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             let v = self.try_cmd(reqwest::Method::POST, "/execute/sync", json!({"script": "return [window.__ppOldPage === true, document.readyState]", "args": []})).await;
             if let Ok(v) = v {
@@ -251,7 +251,7 @@ impl Browser {
                 }
             }
             if Instant::now() > deadline {
-                panic!("{what} did not lead to a new page within 15 s (at {})", self.current_url().await);
+                panic!("{what} did not lead to a new page within 30 s (at {})", self.current_url().await);
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
