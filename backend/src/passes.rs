@@ -199,7 +199,9 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
     responses((status = 201, body = Pass), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
               (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
     security(("bearer" = [])))]
-pub async fn post_pass(State(state): State<AppState>, Driver(user): Driver, headers: HeaderMap, body: axum::body::Bytes) -> AppResult<Response> {
+pub async fn post_pass(State(state): State<AppState>, Driver(user): Driver, headers: HeaderMap, body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>) -> AppResult<Response> {
+    // An oversize body is a 413 problem like on every other JSON route (not axum's plain-text rejection).
+    let body = body.map_err(|e| AppError::Invalid { status: e.status(), kind: "payload-too-large", field: Some("body".into()), detail: format!("the body exceeds {} bytes", crate::extract::MAX_BODY_BYTES) })?;
     let key = check_idempotency_key(headers.get("idempotency-key").map(|v| v.to_str().unwrap_or("\u{0}")))?;
     let ct = headers.get(axum::http::header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     if !ct.to_ascii_lowercase().starts_with("application/json") {
