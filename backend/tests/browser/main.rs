@@ -227,6 +227,7 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
     // A driver page refuses the admin; the finance page is open to admins.
     b.goto(&app.url("/wallet")).await;
     assert!(b.source().await.contains("This page is for drivers"));
+    app.shot("error-403").await;
     b.goto(&app.url("/finance")).await;
     app.shot("finance").await;
     app.finish().await;
@@ -261,6 +262,7 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     let day = sale.date_naive() + chrono::Duration::days(1);
     b.click_css("nav a[href='/admin/pricing']").await;
     app.check_labels().await;
+    app.shot("admin-pricing").await;
     let t = std::time::Instant::now();
     b.execute("document.getElementById('run-date').value = arguments[0]", vec![serde_json::json!(day.to_string())]).await;
     b.click_css("#run-pricing").await;
