@@ -4,15 +4,21 @@
 #
 #   tests/reliability.sh            # full run (a few minutes of tests + the 30 s benchmark)
 #   BENCH_ARGS="--clients 16 --seconds 5 --pgbench-seconds 5" tests/reliability.sh   # quicker
+#   tests/reliability.sh --from-log saved-output.txt   # rebuild the page from saved output
 #
 # Uses DATABASE_URL when set (else private clusters), CARGO_TARGET_DIR when set.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT
-cargo test -p e2e --test crash --test abuse -- --nocapture --test-threads 1 2>&1 | tee -a "$log"
-# shellcheck disable=SC2086
-cargo run --release -q -p e2e --bin bench_load -- ${BENCH_ARGS:---clients 64 --seconds 30} 2>&1 | tee -a "$log"
+if [ "${1:-}" = "--from-log" ]; then
+  # Rebuild the page from saved output of the commands below (no run).
+  cat "${2:?--from-log FILE}" > "$log"
+else
+  cargo test -p e2e --test crash --test abuse -- --nocapture --test-threads 1 2>&1 | tee -a "$log"
+  # shellcheck disable=SC2086
+  cargo run --release -q -p e2e --bin bench_load -- ${BENCH_ARGS:---clients 64 --seconds 30} 2>&1 | tee -a "$log"
+fi
 
 figure() { grep -a "^reliability|$1|" "$log" | tail -1 | cut -d'|' -f3- | sed 's/|/\\|/g' || true; }
 bench_line() { grep -a "$1" "$log" | grep -av '^reliability|' | tail -1 | sed 's/|/\\|/g' || true; }
@@ -20,7 +26,7 @@ crash_sig=$(grep -a '^reliability|crash.sigkill' "$log" | tail -1 | cut -d'|' -f
 crash_pg=$(grep -a '^reliability|crash.pg_restart' "$log" | tail -1 | cut -d'|' -f2- | sed 's/|/: /; s/|/\\|/g' || true)
 # The hand-written analysis at the end of the page survives regeneration.
 notes=$( [ -f docs/reliability.md ] && sed -n '/^## Analysis/,$p' docs/reliability.md || true)
-host="$(nproc) cores, load average before the bench: $(grep -a '^bench_load:' "$log" | tail -1 | sed 's/.*load average //')"
+host="$(nproc) cores, load average before the bench: $(grep -a '^bench_load:' "$log" | tail -1 | sed 's/.*load average //' || true)"
 {
 cat <<MD
 # Reliability: promises, the tests that try to break them, and the figures they produced
@@ -49,7 +55,7 @@ the benchmark runs on demand:
 ## Benchmark output
 
 \`\`\`
-$(grep -a -E '^(bench_load:|setup:|purchases:|quote latency|purchase latency|errors by kind|after the run|read GET|pgbench|ratio)' "$log")
+$(grep -a -E '^(bench_load:|setup:|purchases:|quote latency|purchase latency|errors by kind|after the run|read GET|pgbench|ratio)' "$log" || true)
 \`\`\`
 MD
 if [ -n "$notes" ]; then printf "\n%s\n" "$notes"; fi
