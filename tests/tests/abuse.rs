@@ -279,7 +279,7 @@ mod fuzz {
             Just(String::new()),
             Just("FZ".to_string()),
             Just("2026-12-14T08:00:00Z".to_string()),
-            Just("2026-12-14".to_string()),
+            Just("2020-12-14".to_string()),
             Just("9999-99-99T99:99:99Z".to_string()),
             Just("-1".to_string()),
             Just("00000000-0000-0000-0000-000000000000".to_string()),
@@ -363,11 +363,27 @@ mod fuzz {
         let counts = std::cell::RefCell::new(std::collections::BTreeMap::<u16, u32>::new());
         let send = |raw: Vec<u8>| -> Result<(), TestCaseError> {
             let (st, ct, b) = rt.block_on(async {
-                let mut r = s.http.request(reqwest::Method::from_bytes(t.method.as_bytes()).unwrap(), format!("{}{}", s.base, t.path)).header("content-type", "application/json").header("Idempotency-Key", uuid::Uuid::new_v4().to_string()).body(raw);
-                if let Some(tok) = &t.token {
-                    r = r.bearer_auth(tok);
+                // One retry on a transport error: the server closes a connection after answering
+                // 413 without reading the rest of an oversize body, and a request racing onto that
+                // pooled connection sees IncompleteMessage. Twice in a row is a failure (status 0).
+                let mut resp = None;
+                for _ in 0..2 {
+                    let mut r = s.http.request(reqwest::Method::from_bytes(t.method.as_bytes()).unwrap(), format!("{}{}", s.base, t.path)).header("content-type", "application/json").header("Idempotency-Key", uuid::Uuid::new_v4().to_string()).body(raw.clone());
+                    if let Some(tok) = &t.token {
+                        r = r.bearer_auth(tok);
+                    }
+                    match r.send().await {
+                        Ok(x) => {
+                            resp = Some(x);
+                            break;
+                        }
+                        Err(e) => {
+                            eprintln!("fuzz: transport error on {} {}: {e}", t.method, t.path);
+                            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                        }
+                    }
                 }
-                let resp = r.send().await.unwrap();
+                let Some(resp) = resp else { return (0, String::new(), Value::Null) };
                 let st = resp.status().as_u16();
                 let ct = resp.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
                 let text = resp.text().await.unwrap_or_default();
