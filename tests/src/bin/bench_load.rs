@@ -120,7 +120,7 @@ fn pgbench(admin_url: &str, clients: u32, secs: u32) -> Result<(f64, String), St
     let result = (|| {
         run(&["-i", "-q", "-s", "10"])?;
         let (c, t) = (clients.to_string(), secs.to_string());
-        let text = run(&["-c", &c, "-j", "2", "-T", &t, "-P", "0"])?;
+        let text = run(&["-c", &c, "-j", "2", "-T", &t])?;
         let tps = text
             .lines()
             .find(|l| l.starts_with("tps = "))
