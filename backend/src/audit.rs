@@ -11,11 +11,35 @@ use crate::extract::ApiQuery;
 use crate::startup::AppState;
 
 /// Record one admin action inside the caller's transaction (so it commits with the action).
-pub async fn record(conn: &mut PgConnection, actor: &CurrentUser, action: &str, subject: &str, details: serde_json::Value, now: DateTime<Utc>) -> AppResult<()> {
-    record_as(conn, Some(actor.id), &actor.email, action, subject, details, now).await
+pub async fn record(
+    conn: &mut PgConnection,
+    actor: &CurrentUser,
+    action: &str,
+    subject: &str,
+    details: serde_json::Value,
+    now: DateTime<Utc>,
+) -> AppResult<()> {
+    record_as(
+        conn,
+        Some(actor.id),
+        &actor.email,
+        action,
+        subject,
+        details,
+        now,
+    )
+    .await
 }
 
-pub async fn record_as(conn: &mut PgConnection, actor_id: Option<uuid::Uuid>, actor_email: &str, action: &str, subject: &str, details: serde_json::Value, now: DateTime<Utc>) -> AppResult<()> {
+pub async fn record_as(
+    conn: &mut PgConnection,
+    actor_id: Option<uuid::Uuid>,
+    actor_email: &str,
+    action: &str,
+    subject: &str,
+    details: serde_json::Value,
+    now: DateTime<Utc>,
+) -> AppResult<()> {
     sqlx::query("INSERT INTO audit_log (actor_id, actor_email, action, subject, details, at) VALUES ($1, $2, $3, $4, $5, $6)")
         .bind(actor_id)
         .bind(actor_email)
@@ -49,15 +73,31 @@ pub async fn list(state: &AppState, limit: i64) -> AppResult<Vec<AuditEntry>> {
     let rows = sqlx::query("SELECT id, actor_email, action, subject, details, at FROM audit_log ORDER BY id DESC LIMIT $1").bind(limit).fetch_all(&state.pool).await?;
     Ok(rows
         .into_iter()
-        .map(|r| AuditEntry { id: r.get("id"), actor: r.get("actor_email"), action: r.get("action"), subject: r.get("subject"), details: r.get("details"), at: r.get("at") })
+        .map(|r| AuditEntry {
+            id: r.get("id"),
+            actor: r.get("actor_email"),
+            action: r.get("action"),
+            subject: r.get("subject"),
+            details: r.get("details"),
+            at: r.get("at"),
+        })
         .collect())
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/audit", tag = "admin", params(AuditQuery), responses((status = 200, body = [AuditEntry])), security(("bearer" = [])))]
-pub async fn get_audit(State(state): State<AppState>, Admin(_): Admin, ApiQuery(q): ApiQuery<AuditQuery>) -> AppResult<axum::Json<Vec<AuditEntry>>> {
+pub async fn get_audit(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+    ApiQuery(q): ApiQuery<AuditQuery>,
+) -> AppResult<axum::Json<Vec<AuditEntry>>> {
     let limit = q.limit.unwrap_or(200);
     if !(1..=1000).contains(&limit) {
-        return Err(crate::error::AppError::Invalid { status: axum::http::StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("limit".into()), detail: "limit is 1..1000".into() });
+        return Err(crate::error::AppError::Invalid {
+            status: axum::http::StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("limit".into()),
+            detail: "limit is 1..1000".into(),
+        });
     }
     Ok(axum::Json(list(&state, limit).await?))
 }

@@ -14,7 +14,9 @@ use std::net::{IpAddr, SocketAddr};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use argon2::password_hash::{rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::password_hash::{
+    rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString,
+};
 use argon2::{Algorithm, Argon2, Params, Version};
 use axum::extract::{ConnectInfo, FromRequestParts, State};
 use axum::http::{header, request::Parts, HeaderMap, HeaderValue, Method, StatusCode};
@@ -34,14 +36,21 @@ use crate::startup::AppState;
 pub const SESSION_COOKIE: &str = "pp_session";
 
 fn argon2() -> Argon2<'static> {
-    Argon2::new(Algorithm::Argon2id, Version::V0x13, Params::new(19456, 2, 1, None).expect("valid params"))
+    Argon2::new(
+        Algorithm::Argon2id,
+        Version::V0x13,
+        Params::new(19456, 2, 1, None).expect("valid params"),
+    )
 }
 
 /// Hash a password off the async runtime.
 pub async fn hash_password(password: String) -> anyhow::Result<String> {
     tokio::task::spawn_blocking(move || {
         let salt = SaltString::generate(&mut OsRng);
-        argon2().hash_password(password.as_bytes(), &salt).map(|h| h.to_string()).map_err(|e| anyhow::anyhow!("hashing failed: {e}"))
+        argon2()
+            .hash_password(password.as_bytes(), &salt)
+            .map(|h| h.to_string())
+            .map_err(|e| anyhow::anyhow!("hashing failed: {e}"))
     })
     .await?
 }
@@ -49,8 +58,11 @@ pub async fn hash_password(password: String) -> anyhow::Result<String> {
 /// Verify a password off the async runtime.
 pub async fn verify_password(password: String, hash: String) -> anyhow::Result<bool> {
     tokio::task::spawn_blocking(move || {
-        let parsed = PasswordHash::new(&hash).map_err(|e| anyhow::anyhow!("bad stored hash: {e}"))?;
-        Ok(argon2().verify_password(password.as_bytes(), &parsed).is_ok())
+        let parsed =
+            PasswordHash::new(&hash).map_err(|e| anyhow::anyhow!("bad stored hash: {e}"))?;
+        Ok(argon2()
+            .verify_password(password.as_bytes(), &parsed)
+            .is_ok())
     })
     .await?
 }
@@ -58,7 +70,10 @@ pub async fn verify_password(password: String, hash: String) -> anyhow::Result<b
 /// A fresh random token with a prefix.
 pub fn new_token(prefix: &str) -> String {
     let bytes: [u8; 32] = rand::random();
-    format!("{prefix}{}", base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(bytes))
+    format!(
+        "{prefix}{}",
+        base64::engine::general_purpose::URL_SAFE_NO_PAD.encode(bytes)
+    )
 }
 
 pub fn token_hash(secret: &str, token: &str) -> Vec<u8> {
@@ -93,14 +108,26 @@ pub struct CurrentUser {
 
 impl CurrentUser {
     pub fn view(&self) -> UserView {
-        UserView { id: self.id, email: self.email.clone(), name: self.name.clone(), role: self.role, created_at: self.created_at }
+        UserView {
+            id: self.id,
+            email: self.email.clone(),
+            name: self.name.clone(),
+            role: self.role,
+            created_at: self.created_at,
+        }
     }
 }
 
 /// The token of a request: from `Authorization: Bearer` or the session cookie.
 pub fn request_token(headers: &HeaderMap) -> Option<(String, bool)> {
-    if let Some(v) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) {
-        if let Some(t) = v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")) {
+    if let Some(v) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+    {
+        if let Some(t) = v
+            .strip_prefix("Bearer ")
+            .or_else(|| v.strip_prefix("bearer "))
+        {
             return Some((t.trim().to_string(), false));
         }
     }
@@ -126,10 +153,20 @@ pub fn csrf_ok(parts: &Parts, csrf_token: &str) -> bool {
     if is_safe_method(&parts.method) {
         return true;
     }
-    if let Some(t) = parts.headers.get("x-csrf-token").and_then(|v| v.to_str().ok()) {
+    if let Some(t) = parts
+        .headers
+        .get("x-csrf-token")
+        .and_then(|v| v.to_str().ok())
+    {
         return t == csrf_token;
     }
-    matches!(parts.headers.get("sec-fetch-site").and_then(|v| v.to_str().ok()), Some("same-origin"))
+    matches!(
+        parts
+            .headers
+            .get("sec-fetch-site")
+            .and_then(|v| v.to_str().ok()),
+        Some("same-origin")
+    )
 }
 
 /// Resolve a user session token.
@@ -157,12 +194,19 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
 impl FromRequestParts<AppState> for CurrentUser {
     type Rejection = AppError;
 
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
         let (token, via_cookie) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
         if token.starts_with("ppd_") {
-            return Err(AppError::forbidden("a controller device token reaches only controller routes"));
+            return Err(AppError::forbidden(
+                "a controller device token reaches only controller routes",
+            ));
         }
-        let mut user = user_for_token(state, &token).await?.ok_or(AppError::Unauthorized)?;
+        let mut user = user_for_token(state, &token)
+            .await?
+            .ok_or(AppError::Unauthorized)?;
         user.via_cookie = via_cookie;
         if via_cookie && !csrf_ok(parts, &user.csrf_token) {
             return Err(AppError::forbidden("missing or wrong CSRF token (send X-CSRF-Token with cookie-authenticated requests)"));
@@ -191,7 +235,11 @@ macro_rules! role_extractor {
 
 role_extractor!(Driver, "An authenticated driver.", [Role::Driver]);
 role_extractor!(Admin, "An authenticated city admin.", [Role::Admin]);
-role_extractor!(FinanceOrAdmin, "An authenticated finance user or admin.", [Role::Finance, Role::Admin]);
+role_extractor!(
+    FinanceOrAdmin,
+    "An authenticated finance user or admin.",
+    [Role::Finance, Role::Admin]
+);
 
 // ---------------------------------------------------------------- login rate limit
 
@@ -203,7 +251,10 @@ pub struct RateLimiter {
 
 impl RateLimiter {
     pub fn new(per_minute: u32) -> RateLimiter {
-        RateLimiter { per_minute, windows: Mutex::new(HashMap::new()) }
+        RateLimiter {
+            per_minute,
+            windows: Mutex::new(HashMap::new()),
+        }
     }
     /// Ok, or the seconds to wait.
     pub fn check(&self, ip: IpAddr) -> Result<(), u64> {
@@ -258,19 +309,27 @@ pub struct MeResponse {
 pub fn parse_email(raw: &str) -> AppResult<String> {
     let e = raw.trim().to_ascii_lowercase();
     let valid = e.len() <= 254
-        && e.split_once('@').is_some_and(|(l, d)| !l.is_empty() && d.contains('.') && !d.starts_with('.') && !d.ends_with('.'))
+        && e.split_once('@').is_some_and(|(l, d)| {
+            !l.is_empty() && d.contains('.') && !d.starts_with('.') && !d.ends_with('.')
+        })
         && !e.chars().any(|c| c.is_whitespace() || c.is_control());
     if valid {
         Ok(e)
     } else {
-        Err(AppError::invalid("email", "expected an email address like name@example.org"))
+        Err(AppError::invalid(
+            "email",
+            "expected an email address like name@example.org",
+        ))
     }
 }
 
 pub fn check_password(p: &str) -> AppResult<()> {
     let n = p.chars().count();
     if !(8..=128).contains(&n) {
-        return Err(AppError::invalid("password", "a password has 8 to 128 characters"));
+        return Err(AppError::invalid(
+            "password",
+            "a password has 8 to 128 characters",
+        ));
     }
     Ok(())
 }
@@ -278,13 +337,22 @@ pub fn check_password(p: &str) -> AppResult<()> {
 pub fn check_name(n: &str) -> AppResult<String> {
     let t = n.trim();
     if t.is_empty() || t.chars().count() > 100 || t.chars().any(|c| c.is_control()) {
-        return Err(AppError::invalid("name", "a name has 1 to 100 printable characters"));
+        return Err(AppError::invalid(
+            "name",
+            "a name has 1 to 100 printable characters",
+        ));
     }
     Ok(t.to_string())
 }
 
 /// Create a user with a wallet (used by registration, the CLI and the demo seed).
-pub async fn create_user(state: &AppState, email: &str, password: &str, name: &str, role: Role) -> AppResult<UserView> {
+pub async fn create_user(
+    state: &AppState,
+    email: &str,
+    password: &str,
+    name: &str,
+    role: Role,
+) -> AppResult<UserView> {
     let email = parse_email(email)?;
     check_password(password)?;
     let name = check_name(name)?;
@@ -303,13 +371,24 @@ pub async fn create_user(state: &AppState, email: &str, password: &str, name: &s
         .await;
     match r {
         Err(e) if is_unique_violation(&e, Some("users_email_key")) => {
-            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "email-taken", detail: "an account with this email exists".into(), field: Some("email".into()) })
+            return Err(AppError::Conflict {
+                status: StatusCode::CONFLICT,
+                kind: "email-taken",
+                detail: "an account with this email exists".into(),
+                field: Some("email".into()),
+            })
         }
         r => r?,
     };
     crate::ledger::open_wallet(&mut tx, id, now).await?;
     tx.commit().await?;
-    Ok(UserView { id, email, name, role, created_at: now })
+    Ok(UserView {
+        id,
+        email,
+        name,
+        role,
+        created_at: now,
+    })
 }
 
 /// Open a session for a user: (token, csrf token).
@@ -329,9 +408,16 @@ pub async fn open_session(state: &AppState, user_id: Uuid) -> AppResult<(String,
 }
 
 pub fn session_cookie(state: &AppState, token: &str) -> HeaderValue {
-    let secure = if state.config.bind.ip().is_loopback() { "" } else { "; Secure" };
+    let secure = if state.config.bind.ip().is_loopback() {
+        ""
+    } else {
+        "; Secure"
+    };
     let max_age = state.config.session_ttl_h * 3600;
-    HeaderValue::from_str(&format!("{SESSION_COOKIE}={token}; HttpOnly; SameSite=Lax; Path=/; Max-Age={max_age}{secure}")).expect("valid cookie")
+    HeaderValue::from_str(&format!(
+        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Lax; Path=/; Max-Age={max_age}{secure}"
+    ))
+    .expect("valid cookie")
 }
 
 pub fn clear_cookie() -> HeaderValue {
@@ -340,18 +426,39 @@ pub fn clear_cookie() -> HeaderValue {
 
 #[utoipa::path(post, path = "/api/v1/auth/register", request_body = RegisterRequest, tag = "auth",
     responses((status = 201, body = AuthResponse), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)))]
-pub async fn register(State(state): State<AppState>, ApiJson(req): ApiJson<RegisterRequest>) -> AppResult<Response> {
+pub async fn register(
+    State(state): State<AppState>,
+    ApiJson(req): ApiJson<RegisterRequest>,
+) -> AppResult<Response> {
     let user = create_user(&state, &req.email, &req.password, &req.name, Role::Driver).await?;
     let (token, csrf_token) = open_session(&state, user.id).await?;
-    let mut resp = (StatusCode::CREATED, axum::Json(AuthResponse { user, token: token.clone(), csrf_token })).into_response();
-    resp.headers_mut().insert(header::SET_COOKIE, session_cookie(&state, &token));
+    let mut resp = (
+        StatusCode::CREATED,
+        axum::Json(AuthResponse {
+            user,
+            token: token.clone(),
+            csrf_token,
+        }),
+    )
+        .into_response();
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, session_cookie(&state, &token));
     Ok(resp)
 }
 
 /// Check email and password; None when they do not match.
-pub async fn authenticate(state: &AppState, email: &str, password: &str) -> AppResult<Option<UserView>> {
+pub async fn authenticate(
+    state: &AppState,
+    email: &str,
+    password: &str,
+) -> AppResult<Option<UserView>> {
     let email = email.trim().to_ascii_lowercase();
-    let row = sqlx::query("SELECT id, email, name, role, password_hash, created_at FROM users WHERE email = $1").bind(&email).fetch_optional(&state.pool).await?;
+    let row = sqlx::query(
+        "SELECT id, email, name, role, password_hash, created_at FROM users WHERE email = $1",
+    )
+    .bind(&email)
+    .fetch_optional(&state.pool)
+    .await?;
     let Some(row) = row else {
         // Spend the same time as a real check so that timing does not reveal accounts.
         let _ = hash_password(password.to_string()).await;
@@ -373,7 +480,13 @@ pub struct ClientIp(pub IpAddr);
 impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
     type Rejection = std::convert::Infallible;
     async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, Self::Rejection> {
-        Ok(ClientIp(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip()).unwrap_or(IpAddr::from([127, 0, 0, 1]))))
+        Ok(ClientIp(
+            parts
+                .extensions
+                .get::<ConnectInfo<SocketAddr>>()
+                .map(|c| c.0.ip())
+                .unwrap_or(IpAddr::from([127, 0, 0, 1])),
+        ))
     }
 }
 
@@ -384,29 +497,54 @@ pub async fn login(
     ClientIp(ip): ClientIp,
     ApiJson(req): ApiJson<LoginRequest>,
 ) -> AppResult<Response> {
-    state.login_limiter.check(ip).map_err(|s| AppError::RateLimited { retry_after_s: s })?;
+    state
+        .login_limiter
+        .check(ip)
+        .map_err(|s| AppError::RateLimited { retry_after_s: s })?;
     if req.email.len() > 254 || req.password.len() > 1024 {
         return Err(AppError::Unauthorized);
     }
-    let user = authenticate(&state, &req.email, &req.password).await?.ok_or(AppError::Unauthorized)?;
+    let user = authenticate(&state, &req.email, &req.password)
+        .await?
+        .ok_or(AppError::Unauthorized)?;
     let (token, csrf_token) = open_session(&state, user.id).await?;
-    let mut resp = axum::Json(AuthResponse { user, token: token.clone(), csrf_token }).into_response();
-    resp.headers_mut().insert(header::SET_COOKIE, session_cookie(&state, &token));
+    let mut resp = axum::Json(AuthResponse {
+        user,
+        token: token.clone(),
+        csrf_token,
+    })
+    .into_response();
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, session_cookie(&state, &token));
     Ok(resp)
 }
 
 #[utoipa::path(post, path = "/api/v1/auth/logout", tag = "auth", responses((status = 204)), security(("bearer" = [])))]
 pub async fn logout(State(state): State<AppState>, user: CurrentUser) -> AppResult<Response> {
-    sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(&user.token_hash).execute(&state.pool).await?;
+    sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+        .bind(&user.token_hash)
+        .execute(&state.pool)
+        .await?;
     let mut resp = StatusCode::NO_CONTENT.into_response();
-    resp.headers_mut().insert(header::SET_COOKIE, clear_cookie());
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, clear_cookie());
     Ok(resp)
 }
 
 #[utoipa::path(get, path = "/api/v1/me", tag = "auth", responses((status = 200, body = MeResponse), (status = 401, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn me(State(state): State<AppState>, user: CurrentUser) -> AppResult<axum::Json<MeResponse>> {
-    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1").bind(user.id).fetch_optional(&state.pool).await?.unwrap_or(0);
-    Ok(axum::Json(MeResponse { user: user.view(), wallet_balance_cents: balance }))
+pub async fn me(
+    State(state): State<AppState>,
+    user: CurrentUser,
+) -> AppResult<axum::Json<MeResponse>> {
+    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1")
+        .bind(user.id)
+        .fetch_optional(&state.pool)
+        .await?
+        .unwrap_or(0);
+    Ok(axum::Json(MeResponse {
+        user: user.view(),
+        wallet_balance_cents: balance,
+    }))
 }
 
 #[cfg(test)]
@@ -436,7 +574,9 @@ mod tests {
     async fn passwords_hash_and_verify() {
         let h = hash_password("correct horse".into()).await.unwrap();
         assert!(h.starts_with("$argon2id$v=19$m=19456,t=2,p=1$"));
-        assert!(verify_password("correct horse".into(), h.clone()).await.unwrap());
+        assert!(verify_password("correct horse".into(), h.clone())
+            .await
+            .unwrap());
         assert!(!verify_password("wrong horse".into(), h).await.unwrap());
     }
 }

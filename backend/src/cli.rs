@@ -67,11 +67,17 @@ pub struct Database {
 
 pub fn open_database(config: &Config) -> Result<Database, ClusterError> {
     if let Some(url) = &config.database_url {
-        return Ok(Database { url: url.clone(), cluster: None });
+        return Ok(Database {
+            url: url.clone(),
+            cluster: None,
+        });
     }
     let cluster = PrivateCluster::start(&config.data_dir)?;
     tracing::info!(pgdata = %cluster.pgdata().display(), port = cluster.port(), "started the private PostgreSQL cluster");
-    Ok(Database { url: cluster.url("priority_pass"), cluster: Some(cluster) })
+    Ok(Database {
+        url: cluster.url("priority_pass"),
+        cluster: Some(cluster),
+    })
 }
 
 async fn shutdown_signal() {
@@ -91,7 +97,12 @@ async fn shutdown_signal() {
 }
 
 pub fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_env("PP_LOG").unwrap_or_else(|_| "info,sqlx=warn,tower_http=warn".into())).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("PP_LOG")
+                .unwrap_or_else(|_| "info,sqlx=warn,tower_http=warn".into()),
+        )
+        .init();
     let cli = Cli::parse();
     let mut config = match Config::from_env() {
         Ok(c) => c,
@@ -124,14 +135,22 @@ pub fn main() -> ExitCode {
     config.database_url = Some(db.url.clone());
     if config.session_secret.is_empty() {
         config.session_secret = crate::auth::new_token("");
-        tracing::warn!("PP_SESSION_SECRET is unset: using a random secret (sessions end at restart)");
+        tracing::warn!(
+            "PP_SESSION_SECRET is unset: using a random secret (sessions end at restart)"
+        );
     }
     let demo = cli.demo || private;
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let code = rt.block_on(async move {
         match cli.command.unwrap_or(Command::Serve) {
             Command::Serve => serve(config, demo).await,
-            Command::SimulateDay { date, zones, scenario, hours, seed } => {
+            Command::SimulateDay {
+                date,
+                zones,
+                scenario,
+                hours,
+                seed,
+            } => {
                 config.simulated_clock = true;
                 config.worker = false;
                 simulate_day(config, demo, date, zones, scenario, hours, seed).await
@@ -150,7 +169,12 @@ pub fn main() -> ExitCode {
                 println!("migrations applied");
                 Ok(ExitCode::SUCCESS)
             }
-            Command::CreateUser { email, role, name, password_stdin: _ } => {
+            Command::CreateUser {
+                email,
+                role,
+                name,
+                password_stdin: _,
+            } => {
                 let mut password = String::new();
                 std::io::stdin().read_to_string(&mut password)?;
                 let password = password.trim_end_matches(['\n', '\r']).to_string();
@@ -158,7 +182,11 @@ pub fn main() -> ExitCode {
                 crate::db::migrate(&pool).await?;
                 let state = AppState::new(pool, config);
                 let role = Role::parse(&role).map_err(anyhow::Error::msg)?;
-                let name = if name.is_empty() { email.split('@').next().unwrap_or("user").to_string() } else { name };
+                let name = if name.is_empty() {
+                    email.split('@').next().unwrap_or("user").to_string()
+                } else {
+                    name
+                };
                 match crate::auth::create_user(&state, &email, &password, &name, role).await {
                     Ok(u) => {
                         println!("created {} {} ({})", u.role.as_str(), u.email, u.id);
@@ -189,12 +217,19 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     let app = Application::build(config).await?;
     let state = app.state().clone();
     let port = app.port();
-    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now()).await?;
+    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now())
+        .await?;
     let host = state.config.bind.ip();
     let url = format!("http://{host}:{port}/");
     if demo {
-        let info = crate::demo::seed_if_empty(&state).await.map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
-        let has_demo: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM users WHERE email = $1)").bind(crate::demo::ADMIN_EMAIL).fetch_one(&state.pool).await?;
+        let info = crate::demo::seed_if_empty(&state)
+            .await
+            .map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
+        let has_demo: bool =
+            sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM users WHERE email = $1)")
+                .bind(crate::demo::ADMIN_EMAIL)
+                .fetch_one(&state.pool)
+                .await?;
         if has_demo {
             crate::demo::print_credentials(&url, &info);
         }
@@ -203,7 +238,12 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
     let worker = if state.config.worker {
         let s = state.clone();
-        Some(tokio::spawn(async move { crate::jobs::run_worker(s, async move { let _ = stop_rx.changed().await; }).await }))
+        Some(tokio::spawn(async move {
+            crate::jobs::run_worker(s, async move {
+                let _ = stop_rx.changed().await;
+            })
+            .await
+        }))
     } else {
         None
     };
@@ -215,27 +255,54 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-async fn simulate_day(config: Config, demo: bool, date: Option<String>, zones: Option<Vec<String>>, scenario: Option<u8>, hours: Option<String>, seed: Option<u64>) -> anyhow::Result<ExitCode> {
+async fn simulate_day(
+    config: Config,
+    demo: bool,
+    date: Option<String>,
+    zones: Option<Vec<String>>,
+    scenario: Option<u8>,
+    hours: Option<String>,
+    seed: Option<u64>,
+) -> anyhow::Result<ExitCode> {
     use std::io::Write;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     let (from_hour, to_hour) = match hours.as_deref() {
         None => (None, None),
         Some(h) => {
-            let (a, b) = h.split_once('-').ok_or_else(|| anyhow::anyhow!("--hours is FROM-TO, e.g. 7-10"))?;
-            (Some(a.trim().parse::<u32>()?), Some(b.trim().parse::<u32>()?))
+            let (a, b) = h
+                .split_once('-')
+                .ok_or_else(|| anyhow::anyhow!("--hours is FROM-TO, e.g. 7-10"))?;
+            (
+                Some(a.trim().parse::<u32>()?),
+                Some(b.trim().parse::<u32>()?),
+            )
         }
     };
     let url = config.database_url.clone().unwrap();
     crate::db::migrate(&crate::db::pool(&url, 2)?).await?;
     let pool = crate::db::rehearsal_pool(&url, config.db_pool_size)?;
     let state = AppState::new(pool, config);
-    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now()).await?;
+    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now())
+        .await?;
     if demo {
-        crate::demo::seed_if_empty(&state).await.map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
+        crate::demo::seed_if_empty(&state)
+            .await
+            .map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
     }
-    let date = date.unwrap_or_else(|| (state.clock.now() + chrono::Duration::days(1)).date_naive().to_string());
-    let req = crate::simulate::SimRequest { date: date.clone(), zones, scenario, from_hour, to_hour, seed };
+    let date = date.unwrap_or_else(|| {
+        (state.clock.now() + chrono::Duration::days(1))
+            .date_naive()
+            .to_string()
+    });
+    let req = crate::simulate::SimRequest {
+        date: date.clone(),
+        zones,
+        scenario,
+        from_hour,
+        to_hour,
+        seed,
+    };
     let cancel = Arc::new(AtomicBool::new(false));
     let c2 = cancel.clone();
     tokio::spawn(async move {
@@ -247,38 +314,82 @@ async fn simulate_day(config: Config, demo: bool, date: Option<String>, zones: O
     let progress = move |done: usize, total: usize| {
         let width = 40;
         let filled = done * width / total.max(1);
-        eprint!("\r[{}{}] {done}/{total} zone-hours  {:.1} s", "#".repeat(filled), "-".repeat(width - filled), t0.elapsed().as_secs_f64());
+        eprint!(
+            "\r[{}{}] {done}/{total} zone-hours  {:.1} s",
+            "#".repeat(filled),
+            "-".repeat(width - filled),
+            t0.elapsed().as_secs_f64()
+        );
         let _ = std::io::stderr().flush();
     };
     let c3 = cancel.clone();
-    let res = crate::simulate::run_day(&state, &req, &progress, &move || c3.load(Ordering::SeqCst)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let res = crate::simulate::run_day(&state, &req, &progress, &move || c3.load(Ordering::SeqCst))
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     eprintln!();
     let s = &res.summary;
-    println!("Simulated day {date}{}", if cancel.load(Ordering::SeqCst) { " (cancelled: partial)" } else { "" });
+    println!(
+        "Simulated day {date}{}",
+        if cancel.load(Ordering::SeqCst) {
+            " (cancelled: partial)"
+        } else {
+            ""
+        }
+    );
     println!("  zone-hours                      {:>12}", s.zone_hours);
     println!("  trips                           {:>12}", s.trips);
     println!("  passes sold                     {:>12}", s.passes);
     println!("  realized gamma                  {:>12.4}", s.gamma);
-    println!("  mean price                      {:>12.2} $", s.mean_price_usd);
-    println!("  revenue                         {:>12.2} $", s.revenue_usd);
-    println!("  rebates paid                    {:>12.2} $", s.rebates_paid_usd);
+    println!(
+        "  mean price                      {:>12.2} $",
+        s.mean_price_usd
+    );
+    println!(
+        "  revenue                         {:>12.2} $",
+        s.revenue_usd
+    );
+    println!(
+        "  rebates paid                    {:>12.2} $",
+        s.rebates_paid_usd
+    );
     println!("  city part                       {:>12.2} $", s.city_usd);
-    println!("  mean delay change, entitled     {:>12.2} s/km", s.mean_delay_change_entitled_s_per_km);
-    println!("  mean delay change, non-entitled {:>12.2} s/km", s.mean_delay_change_non_entitled_s_per_km);
-    println!("  time value gained               {:>12.2} $/day", s.time_value_usd_per_day);
-    println!("  users' net (time - paid + rebates) {:>9.2} $/day", s.users_net_usd_per_day);
-    println!("  welfare (users' net + city)     {:>12.2} $/day", s.welfare_usd_per_day);
+    println!(
+        "  mean delay change, entitled     {:>12.2} s/km",
+        s.mean_delay_change_entitled_s_per_km
+    );
+    println!(
+        "  mean delay change, non-entitled {:>12.2} s/km",
+        s.mean_delay_change_non_entitled_s_per_km
+    );
+    println!(
+        "  time value gained               {:>12.2} $/day",
+        s.time_value_usd_per_day
+    );
+    println!(
+        "  users' net (time - paid + rebates) {:>9.2} $/day",
+        s.users_net_usd_per_day
+    );
+    println!(
+        "  welfare (users' net + city)     {:>12.2} $/day",
+        s.welfare_usd_per_day
+    );
     println!("  wall time                       {:>12.1} s", s.wall_s);
     if !res.skipped_hours.is_empty() {
         println!("  skipped hours: {}", res.skipped_hours.len());
     }
     println!("Delay change [s/km] by urgency (median, mean net $):");
     for g in &res.by_urgency {
-        println!("  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}", g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd);
+        println!(
+            "  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}",
+            g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd
+        );
     }
     println!("Delay change [s/km] by income (median, mean net $):");
     for g in &res.by_income {
-        println!("  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}", g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd);
+        println!(
+            "  {:<12} n={:>6}  median {:>7.2}  net {:>7.3}",
+            g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

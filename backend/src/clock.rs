@@ -20,17 +20,24 @@ enum Inner {
 #[derive(Debug, thiserror::Error)]
 pub enum ClockError {
     #[error("the clock only moves forward (now {now}, asked {asked})")]
-    Backwards { now: DateTime<Utc>, asked: DateTime<Utc> },
+    Backwards {
+        now: DateTime<Utc>,
+        asked: DateTime<Utc>,
+    },
     #[error("the clock is not simulated")]
     NotSimulated,
 }
 
 impl Clock {
     pub fn real() -> Clock {
-        Clock { inner: Arc::new(Inner::Real) }
+        Clock {
+            inner: Arc::new(Inner::Real),
+        }
     }
     pub fn simulated(start: DateTime<Utc>) -> Clock {
-        Clock { inner: Arc::new(Inner::Simulated(Mutex::new(start))) }
+        Clock {
+            inner: Arc::new(Inner::Simulated(Mutex::new(start))),
+        }
     }
     pub fn is_simulated(&self) -> bool {
         matches!(*self.inner, Inner::Simulated(_))
@@ -99,17 +106,40 @@ pub mod api {
 
     #[utoipa::path(post, path = "/api/v1/admin/clock", tag = "admin", request_body = SetClock,
         responses((status = 200, body = ClockView), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn post_clock(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<SetClock>) -> AppResult<axum::Json<ClockView>> {
+    pub async fn post_clock(
+        State(state): State<AppState>,
+        Admin(admin): Admin,
+        ApiJson(req): ApiJson<SetClock>,
+    ) -> AppResult<axum::Json<ClockView>> {
         let to = crate::domain::parse_instant(&req.now).map_err(|e| AppError::invalid("now", e))?;
         let before = state.clock.now();
-        state.clock.set(to).map_err(|e| AppError::Conflict { status: axum::http::StatusCode::CONFLICT, kind: "clock-backwards", detail: e.to_string(), field: Some("now".into()) })?;
+        state.clock.set(to).map_err(|e| AppError::Conflict {
+            status: axum::http::StatusCode::CONFLICT,
+            kind: "clock-backwards",
+            detail: e.to_string(),
+            field: Some("now".into()),
+        })?;
         let mut conn = state.pool.acquire().await?;
-        audit::record(&mut conn, &admin, "clock.set", "clock", serde_json::json!({"from": before, "to": to}), to).await?;
-        Ok(axum::Json(ClockView { now: to, simulated: true }))
+        audit::record(
+            &mut conn,
+            &admin,
+            "clock.set",
+            "clock",
+            serde_json::json!({"from": before, "to": to}),
+            to,
+        )
+        .await?;
+        Ok(axum::Json(ClockView {
+            now: to,
+            simulated: true,
+        }))
     }
 
     #[utoipa::path(get, path = "/api/v1/clock", tag = "admin", responses((status = 200, body = ClockView)))]
     pub async fn get_clock(State(state): State<AppState>) -> axum::Json<ClockView> {
-        axum::Json(ClockView { now: state.clock.now(), simulated: state.clock.is_simulated() })
+        axum::Json(ClockView {
+            now: state.clock.now(),
+            simulated: state.clock.is_simulated(),
+        })
     }
 }

@@ -32,7 +32,10 @@ pub struct Config {
 impl std::fmt::Debug for Config {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Config")
-            .field("database_url", &self.database_url.as_deref().map(redact_url))
+            .field(
+                "database_url",
+                &self.database_url.as_deref().map(redact_url),
+            )
             .field("bind", &self.bind)
             .field("data_dir", &self.data_dir)
             .field("session_secret", &"<redacted>")
@@ -42,7 +45,16 @@ impl std::fmt::Debug for Config {
             .field("db_pool_size", &self.db_pool_size)
             .field("login_rate_per_min", &self.login_rate_per_min)
             .field("worker", &self.worker)
-            .field("sweep", &format!("{} flows x {} gammas x {} taus x {} seeds", self.sweep.flows.len(), self.sweep.gammas.len(), self.sweep.taus.len(), self.sweep.seeds.len()))
+            .field(
+                "sweep",
+                &format!(
+                    "{} flows x {} gammas x {} taus x {} seeds",
+                    self.sweep.flows.len(),
+                    self.sweep.gammas.len(),
+                    self.sweep.taus.len(),
+                    self.sweep.seeds.len()
+                ),
+            )
             .finish()
     }
 }
@@ -78,7 +90,10 @@ where
 {
     match var(name) {
         None => Ok(default),
-        Some(v) => v.trim().parse().map_err(|e: T::Err| ConfigError { name, message: format!("cannot parse {v:?}: {e}") }),
+        Some(v) => v.trim().parse().map_err(|e: T::Err| ConfigError {
+            name,
+            message: format!("cannot parse {v:?}: {e}"),
+        }),
     }
 }
 
@@ -87,7 +102,10 @@ fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
         None => Ok(default),
         Some("1" | "true" | "yes" | "on") => Ok(true),
         Some("0" | "false" | "no" | "off") => Ok(false),
-        Some(v) => Err(ConfigError { name, message: format!("expected 1 or 0, got {v:?}") }),
+        Some(v) => Err(ConfigError {
+            name,
+            message: format!("expected 1 or 0, got {v:?}"),
+        }),
     }
 }
 
@@ -95,11 +113,17 @@ impl Config {
     pub fn from_env() -> Result<Config, ConfigError> {
         let quote_ttl_s: i64 = parse("PP_QUOTE_TTL_S", 120)?;
         if !(1..=3600).contains(&quote_ttl_s) {
-            return Err(ConfigError { name: "PP_QUOTE_TTL_S", message: "must be 1..3600 seconds".into() });
+            return Err(ConfigError {
+                name: "PP_QUOTE_TTL_S",
+                message: "must be 1..3600 seconds".into(),
+            });
         }
         let db_pool_size: u32 = parse("PP_DB_POOL", 16)?;
         if db_pool_size == 0 {
-            return Err(ConfigError { name: "PP_DB_POOL", message: "must be at least 1".into() });
+            return Err(ConfigError {
+                name: "PP_DB_POOL",
+                message: "must be at least 1".into(),
+            });
         }
         Ok(Config {
             database_url: var("DATABASE_URL"),
@@ -115,7 +139,12 @@ impl Config {
             sweep: match var("PP_SWEEP").as_deref() {
                 None | Some("standard") => crate::delay_tables::SweepParams::standard(),
                 Some("small") => crate::delay_tables::SweepParams::small(),
-                Some(v) => return Err(ConfigError { name: "PP_SWEEP", message: format!("expected standard or small, got {v:?}") }),
+                Some(v) => {
+                    return Err(ConfigError {
+                        name: "PP_SWEEP",
+                        message: format!("expected standard or small, got {v:?}"),
+                    })
+                }
             },
         })
     }
@@ -143,7 +172,10 @@ mod tests {
     use super::*;
     #[test]
     fn redacts_passwords() {
-        assert_eq!(redact_url("postgres://u:secret@h:5432/db"), "postgres://u:<redacted>@h:5432/db");
+        assert_eq!(
+            redact_url("postgres://u:secret@h:5432/db"),
+            "postgres://u:<redacted>@h:5432/db"
+        );
         assert_eq!(redact_url("postgres://u@h/db"), "postgres://u@h/db");
     }
 }

@@ -9,7 +9,9 @@ use std::time::Duration;
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
 pub fn connect_options(url: &str) -> anyhow::Result<PgConnectOptions> {
-    Ok(PgConnectOptions::from_str(url)?.log_statements(tracing::log::LevelFilter::Trace).log_slow_statements(tracing::log::LevelFilter::Warn, Duration::from_millis(500)))
+    Ok(PgConnectOptions::from_str(url)?
+        .log_statements(tracing::log::LevelFilter::Trace)
+        .log_slow_statements(tracing::log::LevelFilter::Warn, Duration::from_millis(500)))
 }
 
 /// A lazily connecting pool: the service starts (and answers 503) even while the database is away.
@@ -27,7 +29,11 @@ pub fn pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
 /// the last fraction of a second of the rehearsal, never corrupt it.
 pub fn rehearsal_pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
     let opts = connect_options(url)?.options([("synchronous_commit", "off")]);
-    Ok(PgPoolOptions::new().max_connections(max).min_connections(0).acquire_timeout(Duration::from_secs(10)).connect_lazy_with(opts))
+    Ok(PgPoolOptions::new()
+        .max_connections(max)
+        .min_connections(0)
+        .acquire_timeout(Duration::from_secs(10))
+        .connect_lazy_with(opts))
 }
 
 pub async fn migrate(pool: &PgPool) -> anyhow::Result<()> {
@@ -37,11 +43,19 @@ pub async fn migrate(pool: &PgPool) -> anyhow::Result<()> {
 
 /// Create database `name` on the server of `admin_url` unless it exists.
 pub async fn ensure_database(admin_url: &str, name: &str) -> anyhow::Result<()> {
-    anyhow::ensure!(name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'), "bad database name {name:?}");
+    anyhow::ensure!(
+        name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+        "bad database name {name:?}"
+    );
     let mut conn = sqlx::PgConnection::connect_with(&connect_options(admin_url)?).await?;
-    let exists: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM pg_database WHERE datname = $1)").bind(name).fetch_one(&mut conn).await?;
+    let exists: bool =
+        sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM pg_database WHERE datname = $1)")
+            .bind(name)
+            .fetch_one(&mut conn)
+            .await?;
     if !exists {
-        conn.execute(format!("CREATE DATABASE {name}").as_str()).await?;
+        conn.execute(format!("CREATE DATABASE {name}").as_str())
+            .await?;
     }
     Ok(())
 }
@@ -68,8 +82,17 @@ pub fn with_database(url: &str, db: &str) -> String {
 mod tests {
     #[test]
     fn replaces_database() {
-        assert_eq!(super::with_database("postgres://u@h:1/postgres", "x"), "postgres://u@h:1/x");
-        assert_eq!(super::with_database("postgres://u@h:1", "x"), "postgres://u@h:1/x");
-        assert_eq!(super::with_database("postgres://u@h/a?sslmode=disable", "x"), "postgres://u@h/x?sslmode=disable");
+        assert_eq!(
+            super::with_database("postgres://u@h:1/postgres", "x"),
+            "postgres://u@h:1/x"
+        );
+        assert_eq!(
+            super::with_database("postgres://u@h:1", "x"),
+            "postgres://u@h:1/x"
+        );
+        assert_eq!(
+            super::with_database("postgres://u@h/a?sslmode=disable", "x"),
+            "postgres://u@h/x?sslmode=disable"
+        );
     }
 }

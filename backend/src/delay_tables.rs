@@ -44,14 +44,32 @@ impl SweepParams {
     }
     /// A small grid for tests and quick demos (3 flows x 3 gammas x 2 taus, 1 seed).
     pub fn small() -> SweepParams {
-        SweepParams { flows: vec![100.0, 250.0, 400.0], gammas: vec![0.1, 0.2, 0.3], taus: vec![0.5, 0.8], seeds: vec![1], ..SweepParams::standard() }
+        SweepParams {
+            flows: vec![100.0, 250.0, 400.0],
+            gammas: vec![0.1, 0.2, 0.3],
+            taus: vec![0.5, 0.8],
+            seeds: vec![1],
+            ..SweepParams::standard()
+        }
     }
     pub fn key(&self) -> String {
         serde_json::to_string(self).expect("serializable")
     }
     fn spec(&self) -> grid_sim::sweep::SweepSpec {
-        let base = grid_sim::SimConfig { rows: self.rows, cols: self.cols, warmup_s: self.warmup_s, duration_s: self.duration_s, ..grid_sim::SimConfig::default() };
-        grid_sim::sweep::SweepSpec { flows: self.flows.clone(), gammas: self.gammas.clone(), taus: self.taus.clone(), seeds: self.seeds.clone(), base }
+        let base = grid_sim::SimConfig {
+            rows: self.rows,
+            cols: self.cols,
+            warmup_s: self.warmup_s,
+            duration_s: self.duration_s,
+            ..grid_sim::SimConfig::default()
+        };
+        grid_sim::sweep::SweepSpec {
+            flows: self.flows.clone(),
+            gammas: self.gammas.clone(),
+            taus: self.taus.clone(),
+            seeds: self.seeds.clone(),
+            base,
+        }
     }
 }
 
@@ -74,18 +92,30 @@ pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult
     if let Some(t) = cache.get(&key) {
         return Ok(t.clone());
     }
-    let row = sqlx::query("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1").bind(&key).fetch_optional(&state.pool).await?;
+    let row = sqlx::query("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1")
+        .bind(&key)
+        .fetch_optional(&state.pool)
+        .await?;
     let (id, rows, compute_s) = match row {
         Some(r) => {
-            let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(r.get("rows")).map_err(|e| AppError::Internal(anyhow::anyhow!("stored delay table: {e}")))?;
+            let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(r.get("rows"))
+                .map_err(|e| AppError::Internal(anyhow::anyhow!("stored delay table: {e}")))?;
             (r.get::<Uuid, _>("id"), rows, r.get::<f64, _>("compute_s"))
         }
         None => {
             let spec = params.spec();
             let t0 = std::time::Instant::now();
-            let rows = tokio::task::spawn_blocking(move || grid_sim::sweep::run_sweep(&spec)).await.map_err(|e| AppError::Internal(e.into()))?;
+            let rows = tokio::task::spawn_blocking(move || grid_sim::sweep::run_sweep(&spec))
+                .await
+                .map_err(|e| AppError::Internal(e.into()))?;
             let compute_s = t0.elapsed().as_secs_f64();
-            tracing::info!(runs = params.flows.len() * (1 + params.gammas.len() * params.taus.len()) * params.seeds.len(), compute_s, "computed a delay table with grid_sim");
+            tracing::info!(
+                runs = params.flows.len()
+                    * (1 + params.gammas.len() * params.taus.len())
+                    * params.seeds.len(),
+                compute_s,
+                "computed a delay table with grid_sim"
+            );
             let id = Uuid::new_v4();
             let stored: Uuid = sqlx::query_scalar(
                 "INSERT INTO delay_tables (id, params_key, params, rows, compute_s, created_at) VALUES ($1, $2, $3, $4, $5, $6)
@@ -102,8 +132,14 @@ pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult
             (stored, rows, compute_s)
         }
     };
-    let table = market_sim::DelayTable::from_grid_rows(&rows).map_err(|e| AppError::Internal(anyhow::anyhow!("delay table: {e}")))?;
-    let t = CachedTable { id, table: Arc::new(table), rows: Arc::new(rows), compute_s };
+    let table = market_sim::DelayTable::from_grid_rows(&rows)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("delay table: {e}")))?;
+    let t = CachedTable {
+        id,
+        table: Arc::new(table),
+        rows: Arc::new(rows),
+        compute_s,
+    };
     cache.insert(key, t.clone());
     Ok(t)
 }

@@ -13,7 +13,12 @@ pub const DEMO_PASSWORD: &str = "demo-password";
 pub const DRIVERS: [(&str, &str, &str, i64); 3] = [
     ("ana@demo.priority-pass.city", "Ana Driver", "NY4821", 5_000),
     ("ben@demo.priority-pass.city", "Ben Driver", "NY7315", 3_000),
-    ("chloe@demo.priority-pass.city", "Chloe Driver", "NJ2290", 2_000),
+    (
+        "chloe@demo.priority-pass.city",
+        "Chloe Driver",
+        "NJ2290",
+        2_000,
+    ),
 ];
 
 /// (code, name, row, col, scenario, peak flow, city share)
@@ -39,15 +44,31 @@ pub struct DemoInfo {
 
 /// Seed the demo city when the database has no zones and no users.
 pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
-    let zones: i64 = sqlx::query_scalar("SELECT count(*) FROM zones").fetch_one(&state.pool).await?;
-    let users: i64 = sqlx::query_scalar("SELECT count(*) FROM users").fetch_one(&state.pool).await?;
+    let zones: i64 = sqlx::query_scalar("SELECT count(*) FROM zones")
+        .fetch_one(&state.pool)
+        .await?;
+    let users: i64 = sqlx::query_scalar("SELECT count(*) FROM users")
+        .fetch_one(&state.pool)
+        .await?;
     if zones > 0 || users > 0 {
-        return Ok(DemoInfo { device_token: None, seeded_now: false });
+        return Ok(DemoInfo {
+            device_token: None,
+            seeded_now: false,
+        });
     }
     println!("Seeding the demo city (12 zones, accounts, prices for today and tomorrow)...");
     let now = state.clock.now();
-    let admin = crate::auth::create_user(state, ADMIN_EMAIL, DEMO_PASSWORD, "Demo Admin", Role::Admin).await?;
-    crate::auth::create_user(state, FINANCE_EMAIL, DEMO_PASSWORD, "Demo Finance", Role::Finance).await?;
+    let admin =
+        crate::auth::create_user(state, ADMIN_EMAIL, DEMO_PASSWORD, "Demo Admin", Role::Admin)
+            .await?;
+    crate::auth::create_user(
+        state,
+        FINANCE_EMAIL,
+        DEMO_PASSWORD,
+        "Demo Finance",
+        Role::Finance,
+    )
+    .await?;
     for (email, name, plate, cents) in DRIVERS {
         let u = crate::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver).await?;
         crate::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
@@ -73,19 +94,39 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
             .execute(&mut *tx)
             .await?;
     }
-    crate::audit::record_as(&mut tx, Some(admin.id), ADMIN_EMAIL, "demo.seed", "demo city", serde_json::json!({"zones": ZONES.len()}), now).await?;
+    crate::audit::record_as(
+        &mut tx,
+        Some(admin.id),
+        ADMIN_EMAIL,
+        "demo.seed",
+        "demo city",
+        serde_json::json!({"zones": ZONES.len()}),
+        now,
+    )
+    .await?;
     tx.commit().await?;
-    let admin_user = crate::auth::user_for_token(state, &crate::auth::open_session(state, admin.id).await?.0).await?.expect("admin session");
-    let device = crate::entitlements::create_device(state, &admin_user, "demo signal controller").await?;
+    let admin_user =
+        crate::auth::user_for_token(state, &crate::auth::open_session(state, admin.id).await?.0)
+            .await?
+            .expect("admin session");
+    let device =
+        crate::entitlements::create_device(state, &admin_user, "demo signal controller").await?;
     println!("Computing the delay table with grid_sim (once; cached in the database)...");
     let t0 = std::time::Instant::now();
     for day in 0..2 {
         let date = (now + chrono::Duration::days(day)).date_naive().to_string();
         let run = crate::pricing::create_run(state, Some(&admin_user), &date, None).await?;
         crate::pricing::publish(state, Some(&admin_user), run.id).await?;
-        println!("  published prices for {date} ({} zone-hours, {:.1} s so far)", run.slots.len(), t0.elapsed().as_secs_f64());
+        println!(
+            "  published prices for {date} ({} zone-hours, {:.1} s so far)",
+            run.slots.len(),
+            t0.elapsed().as_secs_f64()
+        );
     }
-    Ok(DemoInfo { device_token: Some(device.token), seeded_now: true })
+    Ok(DemoInfo {
+        device_token: Some(device.token),
+        seeded_now: true,
+    })
 }
 
 pub fn print_credentials(url: &str, info: &DemoInfo) {
@@ -94,7 +135,11 @@ pub fn print_credentials(url: &str, info: &DemoInfo) {
     println!("    admin    {ADMIN_EMAIL} / {DEMO_PASSWORD}   ({url}admin)");
     println!("    finance  {FINANCE_EMAIL} / {DEMO_PASSWORD}");
     for (email, _, plate, cents) in DRIVERS {
-        println!("    driver   {email} / {DEMO_PASSWORD}   plate {plate}, wallet ${}.{:02} at seeding", cents / 100, cents % 100);
+        println!(
+            "    driver   {email} / {DEMO_PASSWORD}   plate {plate}, wallet ${}.{:02} at seeding",
+            cents / 100,
+            cents % 100
+        );
     }
     if let Some(t) = &info.device_token {
         println!("    controller device token (shown once): {t}");

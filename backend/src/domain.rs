@@ -13,12 +13,25 @@ impl Plate {
         if raw.len() > 64 {
             return Err("a plate has at most 10 characters".into());
         }
-        let norm: String = raw.chars().filter(|c| !matches!(c, ' ' | '-')).flat_map(|c| c.to_uppercase()).collect();
+        let norm: String = raw
+            .chars()
+            .filter(|c| !matches!(c, ' ' | '-'))
+            .flat_map(|c| c.to_uppercase())
+            .collect();
         if norm.len() < 2 || norm.len() > 10 {
-            return Err(format!("a plate has 2 to 10 letters or digits (got {})", norm.chars().count()));
+            return Err(format!(
+                "a plate has 2 to 10 letters or digits (got {})",
+                norm.chars().count()
+            ));
         }
-        if !norm.chars().all(|c| c.is_ascii_uppercase() || c.is_ascii_digit()) {
-            return Err("a plate holds only letters A-Z and digits 0-9 (spaces and dashes are ignored)".into());
+        if !norm
+            .chars()
+            .all(|c| c.is_ascii_uppercase() || c.is_ascii_digit())
+        {
+            return Err(
+                "a plate holds only letters A-Z and digits 0-9 (spaces and dashes are ignored)"
+                    .into(),
+            );
         }
         Ok(Plate(norm))
     }
@@ -34,7 +47,9 @@ impl fmt::Display for Plate {
 }
 
 /// An amount of money in integer US cents.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, Default,
+)]
 pub struct Cents(pub i64);
 
 impl fmt::Display for Cents {
@@ -54,7 +69,9 @@ impl ZoneCode {
         let up = raw.trim().to_ascii_uppercase();
         let ok = !up.is_empty()
             && up.len() <= 16
-            && up.chars().all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '-')
+            && up
+                .chars()
+                .all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '-')
             && !up.starts_with('-');
         if ok {
             Ok(ZoneCode(up))
@@ -79,7 +96,8 @@ pub struct SlotStart(DateTime<Utc>);
 
 impl SlotStart {
     pub fn parse(raw: &str) -> Result<SlotStart, String> {
-        let t = DateTime::parse_from_rfc3339(raw.trim()).map_err(|e| format!("not an RFC 3339 timestamp ({e})"))?;
+        let t = DateTime::parse_from_rfc3339(raw.trim())
+            .map_err(|e| format!("not an RFC 3339 timestamp ({e})"))?;
         Self::from_datetime(t.with_timezone(&Utc))
     }
     pub fn from_datetime(t: DateTime<Utc>) -> Result<SlotStart, String> {
@@ -103,12 +121,15 @@ impl SlotStart {
 
 /// Parse an RFC 3339 timestamp (for query and body fields).
 pub fn parse_instant(raw: &str) -> Result<DateTime<Utc>, String> {
-    DateTime::parse_from_rfc3339(raw.trim()).map(|t| t.with_timezone(&Utc)).map_err(|e| format!("not an RFC 3339 timestamp ({e})"))
+    DateTime::parse_from_rfc3339(raw.trim())
+        .map(|t| t.with_timezone(&Utc))
+        .map_err(|e| format!("not an RFC 3339 timestamp ({e})"))
 }
 
 /// Parse a calendar date `YYYY-MM-DD`.
 pub fn parse_date(raw: &str) -> Result<chrono::NaiveDate, String> {
-    chrono::NaiveDate::parse_from_str(raw.trim(), "%Y-%m-%d").map_err(|_| "expected a date YYYY-MM-DD".to_string())
+    chrono::NaiveDate::parse_from_str(raw.trim(), "%Y-%m-%d")
+        .map_err(|_| "expected a date YYYY-MM-DD".to_string())
 }
 
 /// A user's role.
@@ -160,7 +181,10 @@ mod tests {
         assert!(SlotStart::parse("2026-12-14T10:00:00+02:00").is_ok());
         assert!(SlotStart::parse("yesterday").is_err());
         let t = parse_instant("2026-12-14T08:59:59Z").unwrap();
-        assert_eq!(SlotStart::containing(t), SlotStart::parse("2026-12-14T08:00:00Z").unwrap());
+        assert_eq!(
+            SlotStart::containing(t),
+            SlotStart::parse("2026-12-14T08:00:00Z").unwrap()
+        );
     }
 
     #[test]

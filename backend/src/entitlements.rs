@@ -22,17 +22,27 @@ pub struct Device {
 
 impl FromRequestParts<AppState> for Device {
     type Rejection = AppError;
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
         let (token, _) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
         if !token.starts_with("ppd_") {
-            return Err(AppError::forbidden("controller routes need a controller device token"));
+            return Err(AppError::forbidden(
+                "controller routes need a controller device token",
+            ));
         }
-        let row = sqlx::query("SELECT id, name FROM devices WHERE token_hash = $1 AND revoked_at IS NULL")
-            .bind(token_hash(&state.config.session_secret, &token))
-            .fetch_optional(&state.pool)
-            .await?
-            .ok_or(AppError::Unauthorized)?;
-        Ok(Device { id: row.get("id"), name: row.get("name") })
+        let row = sqlx::query(
+            "SELECT id, name FROM devices WHERE token_hash = $1 AND revoked_at IS NULL",
+        )
+        .bind(token_hash(&state.config.session_secret, &token))
+        .fetch_optional(&state.pool)
+        .await?
+        .ok_or(AppError::Unauthorized)?;
+        Ok(Device {
+            id: row.get("id"),
+            name: row.get("name"),
+        })
     }
 }
 
@@ -50,25 +60,57 @@ pub struct DeviceCreated {
     pub token: String,
 }
 
-pub async fn create_device(state: &AppState, actor: &crate::auth::CurrentUser, name: &str) -> AppResult<DeviceCreated> {
+pub async fn create_device(
+    state: &AppState,
+    actor: &crate::auth::CurrentUser,
+    name: &str,
+) -> AppResult<DeviceCreated> {
     let name = name.trim();
     if name.is_empty() || name.chars().count() > 80 {
-        return Err(AppError::invalid("name", "a device name has 1 to 80 characters"));
+        return Err(AppError::invalid(
+            "name",
+            "a device name has 1 to 80 characters",
+        ));
     }
     let token = new_token("ppd_");
     let id = Uuid::new_v4();
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    sqlx::query("INSERT INTO devices (id, name, token_hash, created_at) VALUES ($1, $2, $3, $4)").bind(id).bind(name).bind(token_hash(&state.config.session_secret, &token)).bind(now).execute(&mut *tx).await?;
-    audit::record(&mut tx, actor, "device.create", &id.to_string(), serde_json::json!({"name": name}), now).await?;
+    sqlx::query("INSERT INTO devices (id, name, token_hash, created_at) VALUES ($1, $2, $3, $4)")
+        .bind(id)
+        .bind(name)
+        .bind(token_hash(&state.config.session_secret, &token))
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+    audit::record(
+        &mut tx,
+        actor,
+        "device.create",
+        &id.to_string(),
+        serde_json::json!({"name": name}),
+        now,
+    )
+    .await?;
     tx.commit().await?;
-    Ok(DeviceCreated { id, name: name.to_string(), token })
+    Ok(DeviceCreated {
+        id,
+        name: name.to_string(),
+        token,
+    })
 }
 
 #[utoipa::path(post, path = "/api/v1/admin/devices", tag = "admin", request_body = NewDevice,
     responses((status = 201, body = DeviceCreated), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_device(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<NewDevice>) -> AppResult<(StatusCode, axum::Json<DeviceCreated>)> {
-    Ok((StatusCode::CREATED, axum::Json(create_device(&state, &admin, &req.name).await?)))
+pub async fn post_device(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<NewDevice>,
+) -> AppResult<(StatusCode, axum::Json<DeviceCreated>)> {
+    Ok((
+        StatusCode::CREATED,
+        axum::Json(create_device(&state, &admin, &req.name).await?),
+    ))
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -89,20 +131,44 @@ pub struct Entitlements {
 }
 
 /// Plates holding an active pass for the zone and the hour containing `at`.
-pub async fn entitlements(state: &AppState, zone: &ZoneCode, at: DateTime<Utc>) -> AppResult<Entitlements> {
+pub async fn entitlements(
+    state: &AppState,
+    zone: &ZoneCode,
+    at: DateTime<Utc>,
+) -> AppResult<Entitlements> {
     let start = SlotStart::containing(at);
-    let tau: Option<f64> = sqlx::query_scalar("SELECT tau FROM slots WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_optional(&state.pool).await?;
+    let tau: Option<f64> =
+        sqlx::query_scalar("SELECT tau FROM slots WHERE zone = $1 AND start_at = $2")
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_optional(&state.pool)
+            .await?;
     let plates: Vec<String> = sqlx::query_scalar("SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate").bind(zone.as_str()).bind(start.at()).fetch_all(&state.pool).await?;
-    Ok(Entitlements { zone: zone.to_string(), at, slot_start: start.at(), tau: tau.unwrap_or(0.0), plates })
+    Ok(Entitlements {
+        zone: zone.to_string(),
+        at,
+        slot_start: start.at(),
+        tau: tau.unwrap_or(0.0),
+        plates,
+    })
 }
 
 fn query_err(field: &str, detail: String) -> AppError {
-    AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some(field.into()), detail }
+    AppError::Invalid {
+        status: StatusCode::BAD_REQUEST,
+        kind: "invalid-query",
+        field: Some(field.into()),
+        detail,
+    }
 }
 
 #[utoipa::path(get, path = "/api/v1/controller/entitlements", tag = "controller", params(EntitlementQuery),
     responses((status = 200, body = Entitlements), (status = 400, body = crate::error::Problem), (status = 404, body = crate::error::Problem)), security(("device" = [])))]
-pub async fn get_entitlements(State(state): State<AppState>, _device: Device, ApiQuery(q): ApiQuery<EntitlementQuery>) -> AppResult<axum::Json<Entitlements>> {
+pub async fn get_entitlements(
+    State(state): State<AppState>,
+    _device: Device,
+    ApiQuery(q): ApiQuery<EntitlementQuery>,
+) -> AppResult<axum::Json<Entitlements>> {
     let zone = ZoneCode::parse(&q.zone).map_err(|e| query_err("zone", e))?;
     let at = parse_instant(&q.at).map_err(|e| query_err("at", e))?;
     let mut conn = state.pool.acquire().await?;
@@ -142,41 +208,68 @@ pub struct DetectionReceipt {
 pub const MAX_DETECTIONS: usize = 5000;
 
 /// Store detections; each bad item is rejected with its index and reason, the rest are stored.
-pub async fn store_detections(state: &AppState, device_id: Option<Uuid>, items: &[Detection]) -> AppResult<DetectionReceipt> {
+pub async fn store_detections(
+    state: &AppState,
+    device_id: Option<Uuid>,
+    items: &[Detection],
+) -> AppResult<DetectionReceipt> {
     if items.len() > MAX_DETECTIONS {
-        return Err(AppError::invalid("detections", format!("at most {MAX_DETECTIONS} detections per request")));
+        return Err(AppError::invalid(
+            "detections",
+            format!("at most {MAX_DETECTIONS} detections per request"),
+        ));
     }
     let now = state.clock.now();
-    let zones: std::collections::HashSet<String> = sqlx::query_scalar("SELECT code FROM zones").fetch_all(&state.pool).await?.into_iter().collect();
+    let zones: std::collections::HashSet<String> = sqlx::query_scalar("SELECT code FROM zones")
+        .fetch_all(&state.pool)
+        .await?
+        .into_iter()
+        .collect();
     let mut rejected = Vec::new();
-    let (mut plates, mut zs, mut slots, mut seens) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut plates, mut zs, mut slots, mut seens) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for (index, d) in items.iter().enumerate() {
         let plate = match Plate::parse(&d.plate) {
             Ok(p) => p,
             Err(e) => {
-                rejected.push(Rejected { index, reason: format!("plate: {e}") });
+                rejected.push(Rejected {
+                    index,
+                    reason: format!("plate: {e}"),
+                });
                 continue;
             }
         };
         let zone = match ZoneCode::parse(&d.zone) {
             Ok(z) if zones.contains(z.as_str()) => z,
             Ok(_) => {
-                rejected.push(Rejected { index, reason: "zone: unknown zone".into() });
+                rejected.push(Rejected {
+                    index,
+                    reason: "zone: unknown zone".into(),
+                });
                 continue;
             }
             Err(e) => {
-                rejected.push(Rejected { index, reason: format!("zone: {e}") });
+                rejected.push(Rejected {
+                    index,
+                    reason: format!("zone: {e}"),
+                });
                 continue;
             }
         };
         let seen = match parse_instant(&d.seen_at) {
             Ok(t) if t <= now + chrono::Duration::minutes(5) => t,
             Ok(_) => {
-                rejected.push(Rejected { index, reason: "seen_at: in the future".into() });
+                rejected.push(Rejected {
+                    index,
+                    reason: "seen_at: in the future".into(),
+                });
                 continue;
             }
             Err(e) => {
-                rejected.push(Rejected { index, reason: format!("seen_at: {e}") });
+                rejected.push(Rejected {
+                    index,
+                    reason: format!("seen_at: {e}"),
+                });
                 continue;
             }
         };
@@ -199,11 +292,21 @@ pub async fn store_detections(state: &AppState, device_id: Option<Uuid>, items: 
         .execute(&state.pool)
         .await?;
     }
-    Ok(DetectionReceipt { accepted: plates.len(), rejected })
+    Ok(DetectionReceipt {
+        accepted: plates.len(),
+        rejected,
+    })
 }
 
 #[utoipa::path(post, path = "/api/v1/controller/detections", tag = "controller", request_body = DetectionBatch,
     responses((status = 202, body = DetectionReceipt), (status = 422, body = crate::error::Problem)), security(("device" = [])))]
-pub async fn post_detections(State(state): State<AppState>, device: Device, ApiJson(req): ApiJson<DetectionBatch>) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
-    Ok((StatusCode::ACCEPTED, axum::Json(store_detections(&state, Some(device.id), &req.detections).await?)))
+pub async fn post_detections(
+    State(state): State<AppState>,
+    device: Device,
+    ApiJson(req): ApiJson<DetectionBatch>,
+) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
+    Ok((
+        StatusCode::ACCEPTED,
+        axum::Json(store_detections(&state, Some(device.id), &req.detections).await?),
+    ))
 }

@@ -18,7 +18,12 @@ fn current_request_id() -> String {
 pub enum AppError {
     /// 400/413/415/422: the client sent something we cannot accept; `field` names it.
     #[error("{detail}")]
-    Invalid { status: StatusCode, kind: &'static str, field: Option<String>, detail: String },
+    Invalid {
+        status: StatusCode,
+        kind: &'static str,
+        field: Option<String>,
+        detail: String,
+    },
     #[error("authentication required")]
     Unauthorized,
     #[error("{0}")]
@@ -27,7 +32,12 @@ pub enum AppError {
     NotFound(String),
     /// 409 and friends raised by business rules: `kind` is the problem type slug.
     #[error("{detail}")]
-    Conflict { status: StatusCode, kind: &'static str, detail: String, field: Option<String> },
+    Conflict {
+        status: StatusCode,
+        kind: &'static str,
+        detail: String,
+        field: Option<String>,
+    },
     #[error("too many requests")]
     RateLimited { retry_after_s: u64 },
     #[error("the database is unavailable")]
@@ -40,16 +50,36 @@ pub type AppResult<T> = Result<T, AppError>;
 
 impl AppError {
     pub fn invalid(field: impl Into<String>, detail: impl Into<String>) -> Self {
-        AppError::Invalid { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "invalid-field", field: Some(field.into()), detail: detail.into() }
+        AppError::Invalid {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            kind: "invalid-field",
+            field: Some(field.into()),
+            detail: detail.into(),
+        }
     }
     pub fn bad_request(field: Option<String>, detail: impl Into<String>) -> Self {
-        AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "bad-request", field, detail: detail.into() }
+        AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "bad-request",
+            field,
+            detail: detail.into(),
+        }
     }
     pub fn conflict(kind: &'static str, detail: impl Into<String>) -> Self {
-        AppError::Conflict { status: StatusCode::CONFLICT, kind, detail: detail.into(), field: None }
+        AppError::Conflict {
+            status: StatusCode::CONFLICT,
+            kind,
+            detail: detail.into(),
+            field: None,
+        }
     }
     pub fn with_status(status: StatusCode, kind: &'static str, detail: impl Into<String>) -> Self {
-        AppError::Conflict { status, kind, detail: detail.into(), field: None }
+        AppError::Conflict {
+            status,
+            kind,
+            detail: detail.into(),
+            field: None,
+        }
     }
     pub fn forbidden(detail: impl Into<String>) -> Self {
         AppError::Forbidden(detail.into())
@@ -106,12 +136,20 @@ pub struct Problem {
 impl From<sqlx::Error> for AppError {
     fn from(e: sqlx::Error) -> Self {
         match &e {
-            sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) | sqlx::Error::Tls(_) => AppError::Unavailable,
+            sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_) => AppError::Unavailable,
             sqlx::Error::Database(db) => {
                 // Connection-level failures (admin shutdown, cannot connect now) mean the database is away.
                 match db.code().as_deref() {
-                    Some("57P01") | Some("57P02") | Some("57P03") | Some("08000") | Some("08003") | Some("08006") => AppError::Unavailable,
-                    Some("40001") | Some("40P01") => AppError::with_status(StatusCode::CONFLICT, "retry", "a concurrent update interfered; retry the request"),
+                    Some("57P01") | Some("57P02") | Some("57P03") | Some("08000")
+                    | Some("08003") | Some("08006") => AppError::Unavailable,
+                    Some("40001") | Some("40P01") => AppError::with_status(
+                        StatusCode::CONFLICT,
+                        "retry",
+                        "a concurrent update interfered; retry the request",
+                    ),
                     _ => AppError::Internal(e.into()),
                 }
             }
@@ -144,12 +182,17 @@ impl IntoResponse for AppError {
             request_id,
         };
         let mut resp = (status, axum::Json(body)).into_response();
-        resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        resp.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
         if let AppError::RateLimited { retry_after_s } = self {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
         }
         if status == StatusCode::SERVICE_UNAVAILABLE {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }
         resp
     }
@@ -159,7 +202,8 @@ impl IntoResponse for AppError {
 pub fn is_unique_violation(e: &sqlx::Error, constraint: Option<&str>) -> bool {
     match e {
         sqlx::Error::Database(db) => {
-            db.code().as_deref() == Some("23505") && constraint.is_none_or(|c| db.constraint() == Some(c))
+            db.code().as_deref() == Some("23505")
+                && constraint.is_none_or(|c| db.constraint() == Some(c))
         }
         _ => false,
     }
@@ -168,7 +212,9 @@ pub fn is_unique_violation(e: &sqlx::Error, constraint: Option<&str>) -> bool {
 /// True when a database error is a CHECK violation of `constraint`.
 pub fn is_check_violation(e: &sqlx::Error, constraint: &str) -> bool {
     match e {
-        sqlx::Error::Database(db) => db.code().as_deref() == Some("23514") && db.constraint() == Some(constraint),
+        sqlx::Error::Database(db) => {
+            db.code().as_deref() == Some("23514") && db.constraint() == Some(constraint)
+        }
         _ => false,
     }
 }

@@ -31,14 +31,30 @@ fn json_error(err: serde_path_to_error::Error<serde_json::Error>) -> AppError {
     };
     use serde_json::error::Category;
     match inner.classify() {
-        Category::Syntax | Category::Eof => AppError::bad_request(Some("body".into()), format!("malformed JSON: {msg}")),
+        Category::Syntax | Category::Eof => {
+            AppError::bad_request(Some("body".into()), format!("malformed JSON: {msg}"))
+        }
         Category::Io => AppError::bad_request(Some("body".into()), msg),
         Category::Data => {
-            let base = if path == "." || path.is_empty() { String::new() } else { path.clone() };
-            let join = |f: String| if base.is_empty() { f } else { format!("{base}.{f}") };
+            let base = if path == "." || path.is_empty() {
+                String::new()
+            } else {
+                path.clone()
+            };
+            let join = |f: String| {
+                if base.is_empty() {
+                    f
+                } else {
+                    format!("{base}.{f}")
+                }
+            };
             let field = if let Some(f) = named(&msg_clean, "unknown field ") {
                 // The path already ends at the unknown key.
-                if base == f || base.ends_with(&format!(".{f}")) { base.clone() } else { join(f) }
+                if base == f || base.ends_with(&format!(".{f}")) {
+                    base.clone()
+                } else {
+                    join(f)
+                }
             } else if let Some(f) = named(&msg_clean, "missing field ") {
                 join(f)
             } else if base.is_empty() {
@@ -46,7 +62,12 @@ fn json_error(err: serde_path_to_error::Error<serde_json::Error>) -> AppError {
             } else {
                 base
             };
-            AppError::Invalid { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "invalid-field", field: Some(field), detail: msg_clean }
+            AppError::Invalid {
+                status: StatusCode::UNPROCESSABLE_ENTITY,
+                kind: "invalid-field",
+                field: Some(field),
+                detail: msg_clean,
+            }
         }
     }
 }
@@ -62,8 +83,18 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     type Rejection = AppError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        let ct = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
-        let mime = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+        let ct = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string();
+        let mime = ct
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
         if !(mime == "application/json" || mime.ends_with("+json")) {
             return Err(AppError::Invalid {
                 status: StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -75,7 +106,12 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
         let bytes = Bytes::from_request(req, state).await.map_err(|e| {
             let status = e.status();
             if status == StatusCode::PAYLOAD_TOO_LARGE {
-                AppError::Invalid { status, kind: "payload-too-large", field: Some("body".into()), detail: format!("the body exceeds {MAX_BODY_BYTES} bytes") }
+                AppError::Invalid {
+                    status,
+                    kind: "payload-too-large",
+                    field: Some("body".into()),
+                    detail: format!("the body exceeds {MAX_BODY_BYTES} bytes"),
+                }
             } else {
                 AppError::bad_request(Some("body".into()), e.body_text())
             }
@@ -107,7 +143,12 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
                 } else {
                     path
                 };
-                Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some(field), detail: msg })
+                Err(AppError::Invalid {
+                    status: StatusCode::BAD_REQUEST,
+                    kind: "invalid-query",
+                    field: Some(field),
+                    detail: msg,
+                })
             }
         }
     }

@@ -24,8 +24,21 @@ fn key(zone: &str, start: DateTime<Utc>) -> String {
 }
 
 /// Queue a forecast for one slot.
-pub async fn enqueue(conn: &mut sqlx::PgConnection, zone: &str, start: DateTime<Utc>, now: DateTime<Utc>) -> AppResult<bool> {
-    jobs::enqueue(conn, jobs::FORECAST, &key(zone, start), json!({"zone": zone, "start": start}), now, now).await
+pub async fn enqueue(
+    conn: &mut sqlx::PgConnection,
+    zone: &str,
+    start: DateTime<Utc>,
+    now: DateTime<Utc>,
+) -> AppResult<bool> {
+    jobs::enqueue(
+        conn,
+        jobs::FORECAST,
+        &key(zone, start),
+        json!({"zone": zone, "start": start}),
+        now,
+        now,
+    )
+    .await
 }
 
 /// After a sale or a cancellation: queue a forecast when the realized gamma moved by > 0.02.
@@ -61,9 +74,19 @@ pub async fn after_sales_change(state: &AppState, zone: &str, start: DateTime<Ut
 
 /// Run one forecast job.
 pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult<()> {
-    let zone = payload["zone"].as_str().ok_or_else(|| AppError::Internal(anyhow::anyhow!("forecast job without zone")))?.to_string();
-    let start: DateTime<Utc> = serde_json::from_value(payload["start"].clone()).map_err(|e| AppError::Internal(e.into()))?;
-    let row = sqlx::query("SELECT sold, expected_trips, flow_veh_h, tau FROM slots WHERE zone = $1 AND start_at = $2").bind(&zone).bind(start).fetch_optional(&state.pool).await?;
+    let zone = payload["zone"]
+        .as_str()
+        .ok_or_else(|| AppError::Internal(anyhow::anyhow!("forecast job without zone")))?
+        .to_string();
+    let start: DateTime<Utc> = serde_json::from_value(payload["start"].clone())
+        .map_err(|e| AppError::Internal(e.into()))?;
+    let row = sqlx::query(
+        "SELECT sold, expected_trips, flow_veh_h, tau FROM slots WHERE zone = $1 AND start_at = $2",
+    )
+    .bind(&zone)
+    .bind(start)
+    .fetch_optional(&state.pool)
+    .await?;
     let Some(row) = row else { return Ok(()) };
     let flow: f64 = row.get("flow_veh_h");
     let trips: i32 = row.get("expected_trips");

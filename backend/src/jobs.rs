@@ -17,7 +17,14 @@ use crate::startup::AppState;
 pub const FORECAST: &str = "forecast";
 
 /// Queue a job unless one with the same kind and key is already pending.
-pub async fn enqueue(conn: &mut PgConnection, kind: &str, dedup_key: &str, payload: Value, run_after: DateTime<Utc>, now: DateTime<Utc>) -> AppResult<bool> {
+pub async fn enqueue(
+    conn: &mut PgConnection,
+    kind: &str,
+    dedup_key: &str,
+    payload: Value,
+    run_after: DateTime<Utc>,
+    now: DateTime<Utc>,
+) -> AppResult<bool> {
     let r = sqlx::query(
         "INSERT INTO jobs (kind, dedup_key, payload, status, run_after, created_at) VALUES ($1, $2, $3, 'queued', $4, $5)
          ON CONFLICT (kind, dedup_key) WHERE status IN ('queued', 'running') DO NOTHING",
@@ -54,7 +61,13 @@ pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
     .bind(state.clock.now().max(now))
     .fetch_optional(&state.pool)
     .await?;
-    Ok(row.map(|r| Job { id: r.get("id"), kind: r.get("kind"), payload: r.get("payload"), attempts: r.get("attempts"), max_attempts: r.get("max_attempts") }))
+    Ok(row.map(|r| Job {
+        id: r.get("id"),
+        kind: r.get("kind"),
+        payload: r.get("payload"),
+        attempts: r.get("attempts"),
+        max_attempts: r.get("max_attempts"),
+    }))
 }
 
 async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppResult<()> {
@@ -83,7 +96,9 @@ async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppR
 
 async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
     match job.kind.as_str() {
-        FORECAST => crate::forecasts::run_job(state, &job.payload).await.map_err(|e| e.to_string()),
+        FORECAST => crate::forecasts::run_job(state, &job.payload)
+            .await
+            .map_err(|e| e.to_string()),
         other => Err(format!("unknown job kind {other}")),
     }
 }
@@ -92,7 +107,9 @@ async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
 pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
     let mut n = 0;
     while n < max {
-        let Some(job) = claim(state).await? else { break };
+        let Some(job) = claim(state).await? else {
+            break;
+        };
         let r = execute(state, &job).await;
         finish(state, &job, r).await?;
         n += 1;

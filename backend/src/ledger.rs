@@ -35,7 +35,12 @@ impl SystemAccount {
             SystemAccount::UnclaimedRebates => "unclaimed_rebates",
         }
     }
-    pub const ALL: [SystemAccount; 4] = [SystemAccount::CityRevenue, SystemAccount::RebatePool, SystemAccount::PaymentsClearing, SystemAccount::UnclaimedRebates];
+    pub const ALL: [SystemAccount; 4] = [
+        SystemAccount::CityRevenue,
+        SystemAccount::RebatePool,
+        SystemAccount::PaymentsClearing,
+        SystemAccount::UnclaimedRebates,
+    ];
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -87,15 +92,24 @@ pub enum LedgerError {
 impl From<LedgerError> for AppError {
     fn from(e: LedgerError) -> Self {
         match e {
-            LedgerError::InsufficientFunds => AppError::with_status(axum::http::StatusCode::PAYMENT_REQUIRED, "insufficient-balance", "the wallet balance does not cover this amount; top up first"),
-            LedgerError::Unbalanced(s) => AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})")),
+            LedgerError::InsufficientFunds => AppError::with_status(
+                axum::http::StatusCode::PAYMENT_REQUIRED,
+                "insufficient-balance",
+                "the wallet balance does not cover this amount; top up first",
+            ),
+            LedgerError::Unbalanced(s) => {
+                AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})"))
+            }
             LedgerError::Db(e) => e.into(),
         }
     }
 }
 
 /// Create the system accounts if missing (idempotent).
-pub async fn ensure_system_accounts(conn: &mut PgConnection, now: DateTime<Utc>) -> Result<(), sqlx::Error> {
+pub async fn ensure_system_accounts(
+    conn: &mut PgConnection,
+    now: DateTime<Utc>,
+) -> Result<(), sqlx::Error> {
     for a in SystemAccount::ALL {
         sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) VALUES ($1, $2, NULL, 0, $3) ON CONFLICT DO NOTHING")
             .bind(Uuid::new_v4())
@@ -108,7 +122,11 @@ pub async fn ensure_system_accounts(conn: &mut PgConnection, now: DateTime<Utc>)
 }
 
 /// Open the wallet of a new user.
-pub async fn open_wallet(conn: &mut PgConnection, user_id: Uuid, now: DateTime<Utc>) -> Result<Uuid, sqlx::Error> {
+pub async fn open_wallet(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    now: DateTime<Utc>,
+) -> Result<Uuid, sqlx::Error> {
     let id = Uuid::new_v4();
     sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) VALUES ($1, 'driver_wallet', $2, 0, $3)")
         .bind(id)
@@ -142,7 +160,8 @@ pub async fn post(
         .execute(&mut *conn)
         .await?;
     // Wallets first, in a stable order, so concurrent transactions lock rows in the same order.
-    let mut ordered: Vec<(Account, i64)> = postings.iter().filter(|(_, a)| *a != 0).copied().collect();
+    let mut ordered: Vec<(Account, i64)> =
+        postings.iter().filter(|(_, a)| *a != 0).copied().collect();
     ordered.sort_by_key(|(a, _)| match a {
         Account::Wallet(u) => (0u8, *u, ""),
         Account::System(s) => (1u8, Uuid::nil(), s.kind()),
@@ -163,16 +182,28 @@ pub async fn post(
                 match r {
                     Ok(r) if r.rows_affected() == 1 => {}
                     Ok(_) => return Err(LedgerError::Db(sqlx::Error::RowNotFound)),
-                    Err(e) if is_check_violation(&e, "wallet_not_negative") => return Err(LedgerError::InsufficientFunds),
+                    Err(e) if is_check_violation(&e, "wallet_not_negative") => {
+                        return Err(LedgerError::InsufficientFunds)
+                    }
                     Err(e) => return Err(e.into()),
                 }
             }
             Account::System(sys) => {
                 let insert = "INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, id, $3 FROM accounts WHERE kind = $2 AND user_id IS NULL";
-                let r = sqlx::query(insert).bind(tx_id).bind(sys.kind()).bind(amount).execute(&mut *conn).await?;
+                let r = sqlx::query(insert)
+                    .bind(tx_id)
+                    .bind(sys.kind())
+                    .bind(amount)
+                    .execute(&mut *conn)
+                    .await?;
                 if r.rows_affected() == 0 {
                     ensure_system_accounts(conn, now).await?;
-                    sqlx::query(insert).bind(tx_id).bind(sys.kind()).bind(amount).execute(&mut *conn).await?;
+                    sqlx::query(insert)
+                        .bind(tx_id)
+                        .bind(sys.kind())
+                        .bind(amount)
+                        .execute(&mut *conn)
+                        .await?;
                 }
             }
         }
@@ -182,7 +213,14 @@ pub async fn post(
 
 /// One balanced transaction crediting many wallets from one system account, set-based (used to
 /// give synthetic drivers their opening balances).
-pub async fn post_wallet_credits(conn: &mut PgConnection, kind: TxKind, memo: &str, from: SystemAccount, credits: &[(Uuid, i64)], now: DateTime<Utc>) -> Result<Uuid, LedgerError> {
+pub async fn post_wallet_credits(
+    conn: &mut PgConnection,
+    kind: TxKind,
+    memo: &str,
+    from: SystemAccount,
+    credits: &[(Uuid, i64)],
+    now: DateTime<Utc>,
+) -> Result<Uuid, LedgerError> {
     let tx_id = Uuid::new_v4();
     let total: i64 = credits.iter().map(|c| c.1).sum();
     if credits.iter().any(|c| c.1 <= 0) {

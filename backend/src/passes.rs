@@ -64,7 +64,8 @@ fn pass_from_row(r: &sqlx::postgres::PgRow) -> Pass {
     }
 }
 
-const PASS_COLS: &str = "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at";
+const PASS_COLS: &str =
+    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at";
 
 /// The outcome of a purchase: the pass, and whether it was a replay of an earlier response.
 pub struct Purchase {
@@ -83,22 +84,36 @@ fn advisory_key(user_id: Uuid, key: &str) -> i64 {
 
 pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
     let Some(k) = key else {
-        return Err(AppError::bad_request(Some("Idempotency-Key".into()), "the Idempotency-Key header is required for purchases"));
+        return Err(AppError::bad_request(
+            Some("Idempotency-Key".into()),
+            "the Idempotency-Key header is required for purchases",
+        ));
     };
     let k = k.trim();
     if k.is_empty() || k.len() > 255 || !k.chars().all(|c| c.is_ascii_graphic()) {
-        return Err(AppError::bad_request(Some("Idempotency-Key".into()), "the Idempotency-Key is 1 to 255 printable ASCII characters"));
+        return Err(AppError::bad_request(
+            Some("Idempotency-Key".into()),
+            "the Idempotency-Key is 1 to 255 printable ASCII characters",
+        ));
     }
     Ok(k.to_string())
 }
 
 /// Buy the pass of a quote (shared by the API, the pages and the simulated day).
-pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str) -> AppResult<Purchase> {
+pub async fn purchase(
+    state: &AppState,
+    user_id: Uuid,
+    key: &str,
+    quote_id: &str,
+) -> AppResult<Purchase> {
     let quote_uuid = parse_uuid("quote_id", quote_id)?;
     let request_hash = Sha256::digest(quote_uuid.as_bytes()).to_vec();
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    sqlx::query("SELECT pg_advisory_xact_lock($1)").bind(advisory_key(user_id, key)).execute(&mut *tx).await?;
+    sqlx::query("SELECT pg_advisory_xact_lock($1)")
+        .bind(advisory_key(user_id, key))
+        .execute(&mut *tx)
+        .await?;
     if let Some(r) = sqlx::query("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2").bind(user_id).bind(key).fetch_optional(&mut *tx).await? {
         let stored: Vec<u8> = r.get("request_hash");
         if stored != request_hash {
@@ -113,14 +128,36 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
         .fetch_optional(&mut *tx)
         .await?;
     let Some(q) = q else {
-        return Err(AppError::Conflict { status: StatusCode::NOT_FOUND, kind: "not-found", detail: "no such quote".into(), field: Some("quote_id".into()) });
+        return Err(AppError::Conflict {
+            status: StatusCode::NOT_FOUND,
+            kind: "not-found",
+            detail: "no such quote".into(),
+            field: Some("quote_id".into()),
+        });
     };
     let status: String = q.get("status");
     let expires_at: DateTime<Utc> = q.get("expires_at");
     match status.as_str() {
-        "used" => return Err(AppError::conflict("quote-used", "this quote was already used for a purchase")),
-        "expired" => return Err(AppError::with_status(StatusCode::GONE, "quote-expired", "this quote has expired; ask for a new one")),
-        _ if expires_at <= now => return Err(AppError::with_status(StatusCode::GONE, "quote-expired", "this quote has expired; ask for a new one")),
+        "used" => {
+            return Err(AppError::conflict(
+                "quote-used",
+                "this quote was already used for a purchase",
+            ))
+        }
+        "expired" => {
+            return Err(AppError::with_status(
+                StatusCode::GONE,
+                "quote-expired",
+                "this quote has expired; ask for a new one",
+            ))
+        }
+        _ if expires_at <= now => {
+            return Err(AppError::with_status(
+                StatusCode::GONE,
+                "quote-expired",
+                "this quote has expired; ask for a new one",
+            ))
+        }
         _ => {}
     }
     let zone: String = q.get("zone");
@@ -129,11 +166,30 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
     let plate: String = q.get("plate");
     let vehicle_id: Uuid = q.get("vehicle_id");
     let end: DateTime<Utc> = start + chrono::Duration::hours(1);
-    sqlx::query("UPDATE quotes SET status = 'used' WHERE id = $1").bind(quote_uuid).execute(&mut *tx).await?;
+    sqlx::query("UPDATE quotes SET status = 'used' WHERE id = $1")
+        .bind(quote_uuid)
+        .execute(&mut *tx)
+        .await?;
     let pass_id = Uuid::new_v4();
-    let memo = format!("pass {zone} {} plate {plate}", start.format("%Y-%m-%d %H:00"));
+    let memo = format!(
+        "pass {zone} {} plate {plate}",
+        start.format("%Y-%m-%d %H:00")
+    );
     let txn = if price > 0 {
-        Some(ledger::post(&mut tx, TxKind::Purchase, &memo, Some(&pass_id.to_string()), now, &[(Account::Wallet(user_id), -price), (Account::System(SystemAccount::CityRevenue), price)]).await?)
+        Some(
+            ledger::post(
+                &mut tx,
+                TxKind::Purchase,
+                &memo,
+                Some(&pass_id.to_string()),
+                now,
+                &[
+                    (Account::Wallet(user_id), -price),
+                    (Account::System(SystemAccount::CityRevenue), price),
+                ],
+            )
+            .await?,
+        )
     } else {
         None
     };
@@ -165,7 +221,10 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
     .await;
     let row = match r {
         Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => {
-            return Err(AppError::conflict("already-entitled", format!("plate {plate} already holds a pass for this zone and hour")))
+            return Err(AppError::conflict(
+                "already-entitled",
+                format!("plate {plate} already holds a pass for this zone and hour"),
+            ))
         }
         r => r?,
     };
@@ -177,7 +236,10 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
         .execute(&mut *tx)
         .await?;
     if moved.rows_affected() != 1 {
-        return Err(AppError::conflict("not-on-sale", "this slot is no longer on sale"));
+        return Err(AppError::conflict(
+            "not-on-sale",
+            "this slot is no longer on sale",
+        ));
     }
     let pass = pass_from_row(&row);
     let body = serde_json::to_value(&pass).map_err(anyhow::Error::from)?;
@@ -191,7 +253,11 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
         .await?;
     tx.commit().await?;
     crate::forecasts::after_sales_change(state, &zone, start).await;
-    Ok(Purchase { status: StatusCode::CREATED, body, replayed: false })
+    Ok(Purchase {
+        status: StatusCode::CREATED,
+        body,
+        replayed: false,
+    })
 }
 
 #[utoipa::path(post, path = "/api/v1/passes", request_body = PurchaseRequest, tag = "passes",
@@ -199,19 +265,42 @@ pub async fn purchase(state: &AppState, user_id: Uuid, key: &str, quote_id: &str
     responses((status = 201, body = Pass), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
               (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
     security(("bearer" = [])))]
-pub async fn post_pass(State(state): State<AppState>, Driver(user): Driver, headers: HeaderMap, body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>) -> AppResult<Response> {
+pub async fn post_pass(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+    headers: HeaderMap,
+    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
+) -> AppResult<Response> {
     // An oversize body is a 413 problem like on every other JSON route (not axum's plain-text rejection).
-    let body = body.map_err(|e| AppError::Invalid { status: e.status(), kind: "payload-too-large", field: Some("body".into()), detail: format!("the body exceeds {} bytes", crate::extract::MAX_BODY_BYTES) })?;
-    let key = check_idempotency_key(headers.get("idempotency-key").map(|v| v.to_str().unwrap_or("\u{0}")))?;
-    let ct = headers.get(axum::http::header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+    let body = body.map_err(|e| AppError::Invalid {
+        status: e.status(),
+        kind: "payload-too-large",
+        field: Some("body".into()),
+        detail: format!("the body exceeds {} bytes", crate::extract::MAX_BODY_BYTES),
+    })?;
+    let key = check_idempotency_key(
+        headers
+            .get("idempotency-key")
+            .map(|v| v.to_str().unwrap_or("\u{0}")),
+    )?;
+    let ct = headers
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
     if !ct.to_ascii_lowercase().starts_with("application/json") {
-        return Err(AppError::Invalid { status: StatusCode::UNSUPPORTED_MEDIA_TYPE, kind: "unsupported-media-type", field: Some("content-type".into()), detail: "expected Content-Type: application/json".into() });
+        return Err(AppError::Invalid {
+            status: StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            kind: "unsupported-media-type",
+            field: Some("content-type".into()),
+            detail: "expected Content-Type: application/json".into(),
+        });
     }
     let req: PurchaseRequest = parse_json(&body)?;
     let p = purchase(&state, user.id, &key, &req.quote_id).await?;
     let mut resp = (p.status, axum::Json(p.body)).into_response();
     if p.replayed {
-        resp.headers_mut().insert("idempotent-replayed", HeaderValue::from_static("true"));
+        resp.headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
     }
     Ok(resp)
 }
@@ -222,12 +311,23 @@ pub async fn list_passes(state: &AppState, user_id: Uuid) -> AppResult<Vec<Pass>
 }
 
 pub async fn get_pass(state: &AppState, user_id: Uuid, id: Uuid) -> AppResult<Pass> {
-    let row = sqlx::query(&format!("SELECT {PASS_COLS} FROM passes WHERE id = $1 AND user_id = $2")).bind(id).bind(user_id).fetch_optional(&state.pool).await?;
-    row.as_ref().map(pass_from_row).ok_or_else(|| AppError::not_found("pass"))
+    let row = sqlx::query(&format!(
+        "SELECT {PASS_COLS} FROM passes WHERE id = $1 AND user_id = $2"
+    ))
+    .bind(id)
+    .bind(user_id)
+    .fetch_optional(&state.pool)
+    .await?;
+    row.as_ref()
+        .map(pass_from_row)
+        .ok_or_else(|| AppError::not_found("pass"))
 }
 
 #[utoipa::path(get, path = "/api/v1/passes", tag = "passes", responses((status = 200, body = [Pass])), security(("bearer" = [])))]
-pub async fn get_passes(State(state): State<AppState>, Driver(user): Driver) -> AppResult<axum::Json<Vec<Pass>>> {
+pub async fn get_passes(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+) -> AppResult<axum::Json<Vec<Pass>>> {
     Ok(axum::Json(list_passes(&state, user.id).await?))
 }
 
@@ -236,23 +336,52 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
     let row = sqlx::query("SELECT status, start_at, zone, price_cents, plate FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
-    let Some(row) = row else { return Err(AppError::not_found("pass")) };
+    let Some(row) = row else {
+        return Err(AppError::not_found("pass"));
+    };
     if row.get::<&str, _>("status") != "active" {
-        return Err(AppError::conflict("already-cancelled", "this pass is already cancelled"));
+        return Err(AppError::conflict(
+            "already-cancelled",
+            "this pass is already cancelled",
+        ));
     }
     let start: DateTime<Utc> = row.get("start_at");
     if start <= now {
-        return Err(AppError::conflict("slot-started", "a pass can be cancelled only before its hour starts"));
+        return Err(AppError::conflict(
+            "slot-started",
+            "a pass can be cancelled only before its hour starts",
+        ));
     }
     let zone: String = row.get("zone");
     let price: i64 = row.get("price_cents");
     let refund = if price > 0 {
-        let memo = format!("refund pass {zone} {} plate {}", start.format("%Y-%m-%d %H:00"), row.get::<&str, _>("plate"));
-        Some(ledger::post(&mut tx, TxKind::Refund, &memo, Some(&pass_id.to_string()), now, &[(Account::System(SystemAccount::CityRevenue), -price), (Account::Wallet(user_id), price)]).await?)
+        let memo = format!(
+            "refund pass {zone} {} plate {}",
+            start.format("%Y-%m-%d %H:00"),
+            row.get::<&str, _>("plate")
+        );
+        Some(
+            ledger::post(
+                &mut tx,
+                TxKind::Refund,
+                &memo,
+                Some(&pass_id.to_string()),
+                now,
+                &[
+                    (Account::System(SystemAccount::CityRevenue), -price),
+                    (Account::Wallet(user_id), price),
+                ],
+            )
+            .await?,
+        )
     } else {
         None
     };
-    sqlx::query("UPDATE slots SET sold = sold - 1 WHERE zone = $1 AND start_at = $2").bind(&zone).bind(start).execute(&mut *tx).await?;
+    sqlx::query("UPDATE slots SET sold = sold - 1 WHERE zone = $1 AND start_at = $2")
+        .bind(&zone)
+        .bind(start)
+        .execute(&mut *tx)
+        .await?;
     let row = sqlx::query(&format!("UPDATE passes SET status = 'cancelled', cancelled_at = $2, refund_transaction = $3 WHERE id = $1 RETURNING {PASS_COLS}"))
         .bind(pass_id)
         .bind(now)
@@ -266,7 +395,11 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
 
 #[utoipa::path(post, path = "/api/v1/passes/{id}/cancel", tag = "passes", params(("id" = String, Path)),
     responses((status = 200, body = Pass), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_cancel(State(state): State<AppState>, Driver(user): Driver, ApiPath(id): ApiPath<String>) -> AppResult<axum::Json<Pass>> {
+pub async fn post_cancel(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<axum::Json<Pass>> {
     let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("pass"))?;
     Ok(axum::Json(cancel(&state, user.id, id).await?))
 }

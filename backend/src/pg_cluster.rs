@@ -45,11 +45,18 @@ pub fn find_bindir() -> Result<PathBuf, ClusterError> {
         })
         .collect();
     versions.sort();
-    versions.pop().map(|(_, b)| b).ok_or(ClusterError::NoBinaries)
+    versions
+        .pop()
+        .map(|(_, b)| b)
+        .ok_or(ClusterError::NoBinaries)
 }
 
 fn is_root() -> bool {
-    Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
+    Command::new("id")
+        .arg("-u")
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
+        .unwrap_or(false)
 }
 
 /// (uid, gid) of the `postgres` system user.
@@ -57,7 +64,8 @@ fn postgres_user() -> Option<(u32, u32)> {
     let passwd = std::fs::read_to_string("/etc/passwd").ok()?;
     passwd.lines().find_map(|l| {
         let f: Vec<&str> = l.split(':').collect();
-        (f.len() > 3 && f[0] == "postgres").then(|| Some((f[2].parse().ok()?, f[3].parse().ok()?)))?
+        (f.len() > 3 && f[0] == "postgres")
+            .then(|| Some((f[2].parse().ok()?, f[3].parse().ok()?)))?
     })
 }
 
@@ -91,7 +99,13 @@ impl PrivateCluster {
         } else {
             Err(ClusterError::Step {
                 step: step.into(),
-                detail: format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)).trim().to_string(),
+                detail: format!(
+                    "{}{}",
+                    String::from_utf8_lossy(&out.stdout),
+                    String::from_utf8_lossy(&out.stderr)
+                )
+                .trim()
+                .to_string(),
             })
         }
     }
@@ -99,12 +113,23 @@ impl PrivateCluster {
     /// Initialize (first time) and start a cluster under `data_dir`.
     pub fn start(data_dir: &Path) -> Result<PrivateCluster, ClusterError> {
         let bindir = find_bindir()?;
-        let run_as = if is_root() { Some(postgres_user().ok_or(ClusterError::NoPostgresUser)?) } else { None };
+        let run_as = if is_root() {
+            Some(postgres_user().ok_or(ClusterError::NoPostgresUser)?)
+        } else {
+            None
+        };
         std::fs::create_dir_all(data_dir)?;
         let mut base = std::fs::canonicalize(data_dir)?;
         if let Some((uid, gid)) = run_as {
             // Can the postgres user reach this folder?
-            let reach = Command::new("test").arg("-x").arg(&base).uid(uid).gid(gid).status().map(|s| s.success()).unwrap_or(false);
+            let reach = Command::new("test")
+                .arg("-x")
+                .arg(&base)
+                .uid(uid)
+                .gid(gid)
+                .status()
+                .map(|s| s.success())
+                .unwrap_or(false);
             if !reach {
                 use std::hash::{Hash, Hasher};
                 let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -117,7 +142,13 @@ impl PrivateCluster {
         }
         let pgdata = base.join("pg");
         let port = free_port()?;
-        let me = PrivateCluster { bindir, pgdata: pgdata.clone(), run_as, port, stopped: false };
+        let me = PrivateCluster {
+            bindir,
+            pgdata: pgdata.clone(),
+            run_as,
+            port,
+            stopped: false,
+        };
         let fresh = !pgdata.join("PG_VERSION").exists();
         if fresh {
             std::fs::create_dir_all(&pgdata)?;
@@ -127,7 +158,15 @@ impl PrivateCluster {
             use std::os::unix::fs::PermissionsExt;
             std::fs::set_permissions(&pgdata, std::fs::Permissions::from_mode(0o700))?;
             let mut c = me.cmd("initdb");
-            c.arg("-D").arg(&pgdata).args(["-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-locale", "--no-sync"]);
+            c.arg("-D").arg(&pgdata).args([
+                "-U",
+                "postgres",
+                "--auth=trust",
+                "-E",
+                "UTF8",
+                "--no-locale",
+                "--no-sync",
+            ]);
             me.run("initdb", c)?;
         } else if pgdata.join("postmaster.pid").exists() {
             // A previous run did not stop it (crash): stop it before starting anew.
@@ -147,8 +186,19 @@ impl PrivateCluster {
         me.run("pg_ctl start", c).map_err(|e| match e {
             ClusterError::Step { step, detail } => {
                 let tail = std::fs::read_to_string(&log).unwrap_or_default();
-                let tail: String = tail.lines().rev().take(10).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n");
-                ClusterError::Step { step, detail: format!("{detail}\n{tail}") }
+                let tail: String = tail
+                    .lines()
+                    .rev()
+                    .take(10)
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .rev()
+                    .collect::<Vec<_>>()
+                    .join("\n");
+                ClusterError::Step {
+                    step,
+                    detail: format!("{detail}\n{tail}"),
+                }
             }
             e => e,
         })?;
@@ -178,7 +228,11 @@ impl PrivateCluster {
             self.pgdata.display()
         );
         let mut c = Command::new("sh");
-        c.arg("-c").arg(script).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
+        c.arg("-c")
+            .arg(script)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
         if let Some((uid, gid)) = self.run_as {
             c.uid(uid).gid(gid);
         }
@@ -192,7 +246,9 @@ impl PrivateCluster {
         }
         self.stopped = true;
         let mut c = self.cmd("pg_ctl");
-        c.arg("-D").arg(&self.pgdata).args(["-m", "fast", "-w", "stop"]);
+        c.arg("-D")
+            .arg(&self.pgdata)
+            .args(["-m", "fast", "-w", "stop"]);
         let _ = c.output();
     }
 

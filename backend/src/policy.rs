@@ -38,12 +38,23 @@ pub struct ZonePolicy {
 
 impl ZonePolicy {
     pub fn default_for(zone: &str) -> ZonePolicy {
-        ZonePolicy { zone: zone.to_string(), scenario: 1, tau: None, target_gamma: None, city_share: 0.1, peak_flow_veh_h: 300.0, max_non_entitled_delay_increase_pct: None, hourly_flow_veh_h: None, updated_at: None }
+        ZonePolicy {
+            zone: zone.to_string(),
+            scenario: 1,
+            tau: None,
+            target_gamma: None,
+            city_share: 0.1,
+            peak_flow_veh_h: 300.0,
+            max_non_entitled_delay_increase_pct: None,
+            hourly_flow_veh_h: None,
+            updated_at: None,
+        }
     }
 
     /// Flow per entrance for each hour of the day.
     pub fn hourly_flows(&self) -> [f64; 24] {
-        let mut f = market_sim::day::hourly_flows(&market_sim::day::demand_profile(), self.peak_flow_veh_h);
+        let mut f =
+            market_sim::day::hourly_flows(&market_sim::day::demand_profile(), self.peak_flow_veh_h);
         if let Some(o) = &self.hourly_flow_veh_h {
             for (h, v) in o.iter().enumerate().take(24) {
                 if let Some(v) = v {
@@ -56,7 +67,8 @@ impl ZonePolicy {
 
     pub fn market_policy(&self) -> market_sim::Policy {
         market_sim::Policy {
-            scenario: market_sim::Scenario::from_number(self.scenario).unwrap_or(market_sim::Scenario::S1),
+            scenario: market_sim::Scenario::from_number(self.scenario)
+                .unwrap_or(market_sim::Scenario::S1),
             tau: self.tau,
             target_gamma: self.target_gamma,
             city_share: self.city_share,
@@ -87,33 +99,57 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(t) = req.tau {
         if !unit(t) {
-            return Err(AppError::invalid("tau", "tau is between 0 and 1 (or null to optimize)"));
+            return Err(AppError::invalid(
+                "tau",
+                "tau is between 0 and 1 (or null to optimize)",
+            ));
         }
     }
     if let Some(g) = req.target_gamma {
         if !(g.is_finite() && (0.0..1.0).contains(&g)) {
-            return Err(AppError::invalid("target_gamma", "target_gamma is at least 0 and below 1 (or null to optimize)"));
+            return Err(AppError::invalid(
+                "target_gamma",
+                "target_gamma is at least 0 and below 1 (or null to optimize)",
+            ));
         }
     }
     if !unit(req.city_share) {
-        return Err(AppError::invalid("city_share", "city_share is between 0 and 1"));
+        return Err(AppError::invalid(
+            "city_share",
+            "city_share is between 0 and 1",
+        ));
     }
-    if !(req.peak_flow_veh_h.is_finite() && req.peak_flow_veh_h > 0.0 && req.peak_flow_veh_h <= 2000.0) {
-        return Err(AppError::invalid("peak_flow_veh_h", "peak_flow_veh_h is above 0 and at most 2000 vehicles per hour and entrance"));
+    if !(req.peak_flow_veh_h.is_finite()
+        && req.peak_flow_veh_h > 0.0
+        && req.peak_flow_veh_h <= 2000.0)
+    {
+        return Err(AppError::invalid(
+            "peak_flow_veh_h",
+            "peak_flow_veh_h is above 0 and at most 2000 vehicles per hour and entrance",
+        ));
     }
     if let Some(c) = req.max_non_entitled_delay_increase_pct {
         if !(c.is_finite() && (0.0..=1000.0).contains(&c)) {
-            return Err(AppError::invalid("max_non_entitled_delay_increase_pct", "the cap is 0 to 1000 %"));
+            return Err(AppError::invalid(
+                "max_non_entitled_delay_increase_pct",
+                "the cap is 0 to 1000 %",
+            ));
         }
     }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
-            return Err(AppError::invalid("hourly_flow_veh_h", "give 24 hourly flows (null entries follow the profile)"));
+            return Err(AppError::invalid(
+                "hourly_flow_veh_h",
+                "give 24 hourly flows (null entries follow the profile)",
+            ));
         }
         for (i, v) in h.iter().enumerate() {
             if let Some(v) = v {
                 if !(v.is_finite() && *v >= 0.0 && *v <= 2000.0) {
-                    return Err(AppError::invalid(format!("hourly_flow_veh_h[{i}]"), "a flow is 0 to 2000 vehicles per hour and entrance"));
+                    return Err(AppError::invalid(
+                        format!("hourly_flow_veh_h[{i}]"),
+                        "a flow is 0 to 2000 vehicles per hour and entrance",
+                    ));
                 }
             }
         }
@@ -122,7 +158,10 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
 }
 
 pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
-    let r = sqlx::query("SELECT * FROM zone_policies WHERE zone = $1").bind(zone).fetch_optional(&mut *conn).await?;
+    let r = sqlx::query("SELECT * FROM zone_policies WHERE zone = $1")
+        .bind(zone)
+        .fetch_optional(&mut *conn)
+        .await?;
     Ok(match r {
         None => ZonePolicy::default_for(zone),
         Some(r) => ZonePolicy {
@@ -140,7 +179,12 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
 }
 
 /// Write a policy (validated) and audit it.
-pub async fn save(state: &AppState, actor: &crate::auth::CurrentUser, zone: &ZoneCode, req: &PolicyUpsert) -> AppResult<ZonePolicy> {
+pub async fn save(
+    state: &AppState,
+    actor: &crate::auth::CurrentUser,
+    zone: &ZoneCode,
+    req: &PolicyUpsert,
+) -> AppResult<ZonePolicy> {
     validate(req)?;
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
@@ -176,14 +220,23 @@ pub async fn save(state: &AppState, actor: &crate::auth::CurrentUser, zone: &Zon
 
 #[utoipa::path(put, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)), request_body = PolicyUpsert,
     responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn put_policy(State(state): State<AppState>, Admin(admin): Admin, ApiPath(code): ApiPath<String>, ApiJson(req): ApiJson<PolicyUpsert>) -> AppResult<axum::Json<ZonePolicy>> {
+pub async fn put_policy(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiPath(code): ApiPath<String>,
+    ApiJson(req): ApiJson<PolicyUpsert>,
+) -> AppResult<axum::Json<ZonePolicy>> {
     let zone = parse_zone_path(&code)?;
     Ok(axum::Json(save(&state, &admin, &zone, &req).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)),
     responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn get_policy(State(state): State<AppState>, Admin(_): Admin, ApiPath(code): ApiPath<String>) -> AppResult<axum::Json<ZonePolicy>> {
+pub async fn get_policy(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+    ApiPath(code): ApiPath<String>,
+) -> AppResult<axum::Json<ZonePolicy>> {
     let zone = parse_zone_path(&code)?;
     let mut conn = state.pool.acquire().await?;
     if !zone_exists(&mut conn, &zone).await? {

@@ -84,12 +84,20 @@ fn scenario_of(p: &ZonePolicy) -> market_sim::Scenario {
 }
 
 /// Decide every (zone, hour) of a day. Pure computation (runs on the blocking pool).
-pub fn decide_day(table: &market_sim::DelayTable, policies: &[ZonePolicy], day_start: DateTime<Utc>) -> Result<Vec<RunSlot>, String> {
+pub fn decide_day(
+    table: &market_sim::DelayTable,
+    policies: &[ZonePolicy],
+    day_start: DateTime<Utc>,
+) -> Result<Vec<RunSlot>, String> {
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for p in policies {
-        pops.entry(p.scenario).or_insert_with(|| market_sim::Population::sample(POPULATION_N, POPULATION_SEED, scenario_of(p)));
+        pops.entry(p.scenario).or_insert_with(|| {
+            market_sim::Population::sample(POPULATION_N, POPULATION_SEED, scenario_of(p))
+        });
     }
-    let work: Vec<(usize, usize)> = (0..policies.len()).flat_map(|z| (0..24).map(move |h| (z, h))).collect();
+    let work: Vec<(usize, usize)> = (0..policies.len())
+        .flat_map(|z| (0..24).map(move |h| (z, h)))
+        .collect();
     let flows: Vec<[f64; 24]> = policies.iter().map(|p| p.hourly_flows()).collect();
     work.par_iter()
         .map(|&(z, h)| {
@@ -98,11 +106,35 @@ pub fn decide_day(table: &market_sim::DelayTable, policies: &[ZonePolicy], day_s
             let start = day_start + chrono::Duration::hours(h as i64);
             let trips = ENTRANCES_PER_ZONE * flow;
             if flow <= 0.0 {
-                return Ok(RunSlot { zone: p.zone.clone(), start, flow_veh_h: flow, trips_per_h: 0.0, gamma: 0.0, tau: 0.0, price_cents: 0, capacity: 0, expected_revenue_cents: 0, c_r_usd_per_trip: 0.0,
-                    welfare_usd_per_h: 0.0, rebate_cents_per_non_buyer: 0, d_pp_s_per_km: 0.0, d_npp_s_per_km: 0.0, d_benchmark_s_per_km: 0.0, feasible: true, city_share: p.city_share });
+                return Ok(RunSlot {
+                    zone: p.zone.clone(),
+                    start,
+                    flow_veh_h: flow,
+                    trips_per_h: 0.0,
+                    gamma: 0.0,
+                    tau: 0.0,
+                    price_cents: 0,
+                    capacity: 0,
+                    expected_revenue_cents: 0,
+                    c_r_usd_per_trip: 0.0,
+                    welfare_usd_per_h: 0.0,
+                    rebate_cents_per_non_buyer: 0,
+                    d_pp_s_per_km: 0.0,
+                    d_npp_s_per_km: 0.0,
+                    d_benchmark_s_per_km: 0.0,
+                    feasible: true,
+                    city_share: p.city_share,
+                });
             }
             let table_flow = table.clamp_flow(flow);
-            let d = market_sim::decide(table, &pops[&p.scenario], table_flow, trips, &p.market_policy()).map_err(|e| format!("zone {} hour {h}: {e}", p.zone))?;
+            let d = market_sim::decide(
+                table,
+                &pops[&p.scenario],
+                table_flow,
+                trips,
+                &p.market_policy(),
+            )
+            .map_err(|e| format!("zone {} hour {h}: {e}", p.zone))?;
             Ok(RunSlot {
                 zone: p.zone.clone(),
                 start,
@@ -137,7 +169,10 @@ pub fn totals(slots: &[RunSlot]) -> RunTotals {
 
 /// Zones to price: the given codes (each must exist) or all zones.
 async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<Vec<String>> {
-    let all: Vec<String> = sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
+    let all: Vec<String> =
+        sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
+            .fetch_all(&state.pool)
+            .await?;
     match zones {
         None => {
             if all.is_empty() {
@@ -147,13 +182,20 @@ async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<
         }
         Some(list) => {
             if list.is_empty() {
-                return Err(AppError::invalid("zones", "give at least one zone, or omit the field for all zones"));
+                return Err(AppError::invalid(
+                    "zones",
+                    "give at least one zone, or omit the field for all zones",
+                ));
             }
             let mut out = Vec::new();
             for (i, z) in list.iter().enumerate() {
-                let code = ZoneCode::parse(z).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+                let code =
+                    ZoneCode::parse(z).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
                 if !all.contains(&code.to_string()) {
-                    return Err(AppError::invalid(format!("zones[{i}]"), format!("unknown zone {code}")));
+                    return Err(AppError::invalid(
+                        format!("zones[{i}]"),
+                        format!("unknown zone {code}"),
+                    ));
                 }
                 if !out.contains(&code.to_string()) {
                     out.push(code.to_string());
@@ -165,11 +207,19 @@ async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<
 }
 
 /// Create a draft pricing run (shared by the API, the dashboard and the demo seed).
-pub async fn create_run(state: &AppState, actor: Option<&CurrentUser>, date: &str, zones: Option<&[String]>) -> AppResult<PricingRun> {
+pub async fn create_run(
+    state: &AppState,
+    actor: Option<&CurrentUser>,
+    date: &str,
+    zones: Option<&[String]>,
+) -> AppResult<PricingRun> {
     let date = parse_date(date).map_err(|e| AppError::invalid("date", e))?;
     let today = state.clock.now().date_naive();
     if date < today {
-        return Err(AppError::invalid("date", format!("{date} is in the past (today is {today})")));
+        return Err(AppError::invalid(
+            "date",
+            format!("{date} is in the past (today is {today})"),
+        ));
     }
     if date > today + chrono::Duration::days(366) {
         return Err(AppError::invalid("date", "a date at most a year ahead"));
@@ -241,8 +291,29 @@ pub async fn create_run(state: &AppState, actor: Option<&CurrentUser>, date: &st
         .await?;
     }
     match actor {
-        Some(a) => audit::record(&mut tx, a, "pricing.run", &id.to_string(), serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}), now).await?,
-        None => audit::record_as(&mut tx, None, "system", "pricing.run", &id.to_string(), serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}), now).await?,
+        Some(a) => {
+            audit::record(
+                &mut tx,
+                a,
+                "pricing.run",
+                &id.to_string(),
+                serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}),
+                now,
+            )
+            .await?
+        }
+        None => {
+            audit::record_as(
+                &mut tx,
+                None,
+                "system",
+                "pricing.run",
+                &id.to_string(),
+                serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}),
+                now,
+            )
+            .await?
+        }
     }
     tx.commit().await?;
     load_run(state, id).await
@@ -257,8 +328,16 @@ fn finite(v: f64) -> f64 {
 }
 
 pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
-    let r = sqlx::query("SELECT * FROM pricing_runs WHERE id = $1").bind(id).fetch_optional(&state.pool).await?.ok_or_else(|| AppError::not_found("pricing run"))?;
-    let rows = sqlx::query("SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at").bind(id).fetch_all(&state.pool).await?;
+    let r = sqlx::query("SELECT * FROM pricing_runs WHERE id = $1")
+        .bind(id)
+        .fetch_optional(&state.pool)
+        .await?
+        .ok_or_else(|| AppError::not_found("pricing run"))?;
+    let rows =
+        sqlx::query("SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at")
+            .bind(id)
+            .fetch_all(&state.pool)
+            .await?;
     let slots: Vec<RunSlot> = rows
         .iter()
         .map(|s| RunSlot {
@@ -297,26 +376,50 @@ pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
 
 /// Publish a draft run: its slots become purchasable. Slots with sales keep their sold count; a
 /// capacity below what is sold and held refuses the whole publish.
-pub async fn publish(state: &AppState, actor: Option<&CurrentUser>, id: Uuid) -> AppResult<PricingRun> {
+pub async fn publish(
+    state: &AppState,
+    actor: Option<&CurrentUser>,
+    id: Uuid,
+) -> AppResult<PricingRun> {
     let now = state.clock.now();
     let run = load_run(state, id).await?;
     let mut tx = state.pool.begin().await?;
-    let status: String = sqlx::query_scalar("SELECT status FROM pricing_runs WHERE id = $1 FOR UPDATE").bind(id).fetch_one(&mut *tx).await?;
+    let status: String =
+        sqlx::query_scalar("SELECT status FROM pricing_runs WHERE id = $1 FOR UPDATE")
+            .bind(id)
+            .fetch_one(&mut *tx)
+            .await?;
     if status != "draft" {
-        return Err(AppError::conflict("already-published", "this pricing run is already published"));
+        return Err(AppError::conflict(
+            "already-published",
+            "this pricing run is already published",
+        ));
     }
     for s in &run.slots {
         let zone = ZoneCode::parse(&s.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start = SlotStart::from_datetime(s.start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let start = SlotStart::from_datetime(s.start)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
-        let existing = sqlx::query("SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE").bind(&s.zone).bind(s.start).fetch_optional(&mut *tx).await?;
+        let existing = sqlx::query(
+            "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
+        )
+        .bind(&s.zone)
+        .bind(s.start)
+        .fetch_optional(&mut *tx)
+        .await?;
         if let Some(e) = &existing {
             let taken = e.get::<i32, _>("sold") + e.get::<i32, _>("held");
             if s.capacity < taken {
                 return Err(AppError::Conflict {
                     status: StatusCode::CONFLICT,
                     kind: "capacity-below-sold",
-                    detail: format!("zone {} at {}: the new capacity {} is below the {} passes sold or held", s.zone, s.start.to_rfc3339(), s.capacity, taken),
+                    detail: format!(
+                        "zone {} at {}: the new capacity {} is below the {} passes sold or held",
+                        s.zone,
+                        s.start.to_rfc3339(),
+                        s.capacity,
+                        taken
+                    ),
                     field: Some("capacity".into()),
                 });
             }
@@ -325,8 +428,17 @@ pub async fn publish(state: &AppState, actor: Option<&CurrentUser>, id: Uuid) ->
             // An hour that is over keeps what it had.
             continue;
         }
-        let status = if s.start + chrono::Duration::hours(1) <= now { "closed" } else { "published" };
-        let req = crate::zones::SlotUpsert { price_cents: s.price_cents, capacity: s.capacity, tau: s.tau, status: status.into() };
+        let status = if s.start + chrono::Duration::hours(1) <= now {
+            "closed"
+        } else {
+            "published"
+        };
+        let req = crate::zones::SlotUpsert {
+            price_cents: s.price_cents,
+            capacity: s.capacity,
+            tau: s.tau,
+            status: status.into(),
+        };
         crate::zones::write_slot(&mut tx, &zone, start, &req, now).await?;
         sqlx::query("UPDATE slots SET expected_trips = $3, flow_veh_h = $4, city_share = $5, pricing_run = $6 WHERE zone = $1 AND start_at = $2")
             .bind(&s.zone)
@@ -342,10 +454,24 @@ pub async fn publish(state: &AppState, actor: Option<&CurrentUser>, id: Uuid) ->
         }
     }
     sqlx::query("UPDATE pricing_runs SET status = 'published', published_at = $2, published_by = $3 WHERE id = $1").bind(id).bind(now).bind(actor.map(|a| a.id)).execute(&mut *tx).await?;
-    let details = serde_json::json!({"date": run.date, "zones": run.zones, "slots": run.slots.len()});
+    let details =
+        serde_json::json!({"date": run.date, "zones": run.zones, "slots": run.slots.len()});
     match actor {
-        Some(a) => audit::record(&mut tx, a, "pricing.publish", &id.to_string(), details, now).await?,
-        None => audit::record_as(&mut tx, None, "system", "pricing.publish", &id.to_string(), details, now).await?,
+        Some(a) => {
+            audit::record(&mut tx, a, "pricing.publish", &id.to_string(), details, now).await?
+        }
+        None => {
+            audit::record_as(
+                &mut tx,
+                None,
+                "system",
+                "pricing.publish",
+                &id.to_string(),
+                details,
+                now,
+            )
+            .await?
+        }
     }
     tx.commit().await?;
     load_run(state, id).await
@@ -353,8 +479,15 @@ pub async fn publish(state: &AppState, actor: Option<&CurrentUser>, id: Uuid) ->
 
 #[utoipa::path(post, path = "/api/v1/admin/pricing-runs", tag = "pricing", request_body = RunRequest,
     responses((status = 201, body = PricingRun), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_run(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<RunRequest>) -> AppResult<(StatusCode, axum::Json<PricingRun>)> {
-    Ok((StatusCode::CREATED, axum::Json(create_run(&state, Some(&admin), &req.date, req.zones.as_deref()).await?)))
+pub async fn post_run(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<RunRequest>,
+) -> AppResult<(StatusCode, axum::Json<PricingRun>)> {
+    Ok((
+        StatusCode::CREATED,
+        axum::Json(create_run(&state, Some(&admin), &req.date, req.zones.as_deref()).await?),
+    ))
 }
 
 fn parse_run_id(raw: &str) -> AppResult<Uuid> {
@@ -363,14 +496,24 @@ fn parse_run_id(raw: &str) -> AppResult<Uuid> {
 
 #[utoipa::path(get, path = "/api/v1/admin/pricing-runs/{id}", tag = "pricing", params(("id" = String, Path)),
     responses((status = 200, body = PricingRun), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn get_run(State(state): State<AppState>, Admin(_): Admin, ApiPath(id): ApiPath<String>) -> AppResult<axum::Json<PricingRun>> {
+pub async fn get_run(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<axum::Json<PricingRun>> {
     Ok(axum::Json(load_run(&state, parse_run_id(&id)?).await?))
 }
 
 #[utoipa::path(post, path = "/api/v1/admin/pricing-runs/{id}/publish", tag = "pricing", params(("id" = String, Path)),
     responses((status = 200, body = PricingRun), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_publish(State(state): State<AppState>, Admin(admin): Admin, ApiPath(id): ApiPath<String>) -> AppResult<axum::Json<PricingRun>> {
-    Ok(axum::Json(publish(&state, Some(&admin), parse_run_id(&id)?).await?))
+pub async fn post_publish(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<axum::Json<PricingRun>> {
+    Ok(axum::Json(
+        publish(&state, Some(&admin), parse_run_id(&id)?).await?,
+    ))
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -394,13 +537,32 @@ pub async fn list_runs(state: &AppState, date: Option<NaiveDate>) -> AppResult<V
         .bind(date)
         .fetch_all(&state.pool)
         .await?;
-    Ok(rows.iter().map(|r| RunSummary { id: r.get("id"), date: r.get("run_date"), status: r.get("status"), zones: r.get("zones"), created_at: r.get("created_at"), published_at: r.get("published_at") }).collect())
+    Ok(rows
+        .iter()
+        .map(|r| RunSummary {
+            id: r.get("id"),
+            date: r.get("run_date"),
+            status: r.get("status"),
+            zones: r.get("zones"),
+            created_at: r.get("created_at"),
+            published_at: r.get("published_at"),
+        })
+        .collect())
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/pricing-runs", tag = "pricing", params(RunsQuery), responses((status = 200, body = [RunSummary])), security(("bearer" = [])))]
-pub async fn get_runs(State(state): State<AppState>, Admin(_): Admin, ApiQuery(q): ApiQuery<RunsQuery>) -> AppResult<axum::Json<Vec<RunSummary>>> {
+pub async fn get_runs(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+    ApiQuery(q): ApiQuery<RunsQuery>,
+) -> AppResult<axum::Json<Vec<RunSummary>>> {
     let date = match q.date {
-        Some(d) => Some(parse_date(&d).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("date".into()), detail: e })?),
+        Some(d) => Some(parse_date(&d).map_err(|e| AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("date".into()),
+            detail: e,
+        })?),
         None => None,
     };
     Ok(axum::Json(list_runs(&state, date).await?))
@@ -425,7 +587,11 @@ pub struct MarketView {
     pub taus: Vec<f64>,
 }
 
-pub async fn market_view(state: &AppState, zone: &ZoneCode, start: SlotStart) -> AppResult<MarketView> {
+pub async fn market_view(
+    state: &AppState,
+    zone: &ZoneCode,
+    start: SlotStart,
+) -> AppResult<MarketView> {
     let mut conn = state.pool.acquire().await?;
     if !crate::zones::zone_exists(&mut conn, zone).await? {
         return Err(AppError::not_found("zone"));
@@ -442,10 +608,20 @@ pub async fn market_view(state: &AppState, zone: &ZoneCode, start: SlotStart) ->
         let pop = market_sim::Population::sample(POPULATION_N, POPULATION_SEED, scenario_of(&p));
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
-        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp).map_err(|e| AppError::invalid("start", e.to_string()))?;
-        let grid = market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp).map_err(|e| AppError::invalid("start", e.to_string()))?;
-        let tau_for_curve = if d.tau > 0.0 { d.tau } else { tt.taus()[tt.taus().len() / 2] };
-        let gamma_for_cell = if d.gamma > 0.0 { d.gamma } else { tt.gammas()[0] };
+        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)
+            .map_err(|e| AppError::invalid("start", e.to_string()))?;
+        let grid = market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp)
+            .map_err(|e| AppError::invalid("start", e.to_string()))?;
+        let tau_for_curve = if d.tau > 0.0 {
+            d.tau
+        } else {
+            tt.taus()[tt.taus().len() / 2]
+        };
+        let gamma_for_cell = if d.gamma > 0.0 {
+            d.gamma
+        } else {
+            tt.gammas()[0]
+        };
         let demand_curve = match tt.cell(tf, gamma_for_cell, tau_for_curve) {
             Some(cell) => {
                 let wtps = market_sim::market::wtps_for_cell(&pop, &cell);
@@ -481,8 +657,18 @@ pub struct MarketQuery {
 
 #[utoipa::path(get, path = "/api/v1/admin/zones/{code}/market", tag = "pricing", params(("code" = String, Path), MarketQuery),
     responses((status = 200, body = MarketView), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn get_market(State(state): State<AppState>, Admin(_): Admin, ApiPath(code): ApiPath<String>, ApiQuery(q): ApiQuery<MarketQuery>) -> AppResult<axum::Json<MarketView>> {
+pub async fn get_market(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+    ApiPath(code): ApiPath<String>,
+    ApiQuery(q): ApiQuery<MarketQuery>,
+) -> AppResult<axum::Json<MarketView>> {
     let zone = crate::zones::parse_zone_path(&code)?;
-    let start = SlotStart::parse(&q.start).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("start".into()), detail: e })?;
+    let start = SlotStart::parse(&q.start).map_err(|e| AppError::Invalid {
+        status: StatusCode::BAD_REQUEST,
+        kind: "invalid-query",
+        field: Some("start".into()),
+        detail: e,
+    })?;
     Ok(axum::Json(market_view(&state, &zone, start).await?))
 }

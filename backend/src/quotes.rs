@@ -35,7 +35,11 @@ pub struct Quote {
 }
 
 /// Expire open quotes past their time and give their held units back (one slot, or all).
-pub async fn release_expired(conn: &mut PgConnection, slot: Option<(&ZoneCode, SlotStart)>, now: DateTime<Utc>) -> AppResult<u64> {
+pub async fn release_expired(
+    conn: &mut PgConnection,
+    slot: Option<(&ZoneCode, SlotStart)>,
+    now: DateTime<Utc>,
+) -> AppResult<u64> {
     let rows = match slot {
         Some((z, s)) => {
             sqlx::query(
@@ -62,13 +66,24 @@ pub async fn release_expired(conn: &mut PgConnection, slot: Option<(&ZoneCode, S
     for r in rows {
         let n: i32 = r.get("n");
         total += n as u64;
-        sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2").bind(r.get::<String, _>("zone")).bind(r.get::<DateTime<Utc>, _>("start_at")).bind(n).execute(&mut *conn).await?;
+        sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2")
+            .bind(r.get::<String, _>("zone"))
+            .bind(r.get::<DateTime<Utc>, _>("start_at"))
+            .bind(n)
+            .execute(&mut *conn)
+            .await?;
     }
     Ok(total)
 }
 
 /// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated day).
-pub async fn create_quote(state: &AppState, user_id: Uuid, zone: &str, start: &str, vehicle_id: &str) -> AppResult<Quote> {
+pub async fn create_quote(
+    state: &AppState,
+    user_id: Uuid,
+    zone: &str,
+    start: &str,
+    vehicle_id: &str,
+) -> AppResult<Quote> {
     let zone = ZoneCode::parse(zone).map_err(|e| AppError::invalid("zone", e))?;
     let start = SlotStart::parse(start).map_err(|e| AppError::invalid("start", e))?;
     let vehicle_id = parse_uuid("vehicle_id", vehicle_id)?;
@@ -88,35 +103,79 @@ pub async fn create_quote(state: &AppState, user_id: Uuid, zone: &str, start: &s
     .fetch_optional(&mut *tx)
     .await?;
     let Some(vehicle) = vehicle else {
-        return Err(AppError::Conflict { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "unknown-vehicle", detail: "no such vehicle on your account".into(), field: Some("vehicle_id".into()) });
+        return Err(AppError::Conflict {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            kind: "unknown-vehicle",
+            detail: "no such vehicle on your account".into(),
+            field: Some("vehicle_id".into()),
+        });
     };
     let plate: String = vehicle.get("plate");
     if vehicle.get::<bool, _>("entitled") {
-        return Err(AppError::conflict("already-entitled", format!("plate {plate} already holds a pass for this zone and hour")));
+        return Err(AppError::conflict(
+            "already-entitled",
+            format!("plate {plate} already holds a pass for this zone and hour"),
+        ));
     }
     // An open quote of this vehicle for this slot is replaced: a vehicle holds at most one unit.
     let mut released = 0i32;
     if let Some(old) = vehicle.get::<Option<Uuid>, _>("open_quote") {
-        let r = sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'").bind(old).execute(&mut *tx).await?;
+        let r =
+            sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'")
+                .bind(old)
+                .execute(&mut *tx)
+                .await?;
         released = r.rows_affected() as i32;
     }
     // Hold one unit with one conditional update (the slot row is locked only from here to commit).
     let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity RETURNING price_cents";
-    let mut held = sqlx::query(hold).bind(zone.as_str()).bind(start.at()).bind(now).bind(released).fetch_optional(&mut *tx).await?;
+    let mut held = sqlx::query(hold)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .bind(now)
+        .bind(released)
+        .fetch_optional(&mut *tx)
+        .await?;
     if held.is_none() {
-        let slot = sqlx::query("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await?;
+        let slot =
+            sqlx::query("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
+                .bind(zone.as_str())
+                .bind(start.at())
+                .fetch_optional(&mut *tx)
+                .await?;
         let Some(slot) = slot else {
-            return Err(AppError::Conflict { status: StatusCode::NOT_FOUND, kind: "not-found", detail: "no slot for this zone and hour".into(), field: Some("start".into()) });
+            return Err(AppError::Conflict {
+                status: StatusCode::NOT_FOUND,
+                kind: "not-found",
+                detail: "no slot for this zone and hour".into(),
+                field: Some("start".into()),
+            });
         };
         if slot.get::<&str, _>("status") != "published" {
-            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "not-on-sale", detail: "this slot is not on sale".into(), field: Some("start".into()) });
+            return Err(AppError::Conflict {
+                status: StatusCode::CONFLICT,
+                kind: "not-on-sale",
+                detail: "this slot is not on sale".into(),
+                field: Some("start".into()),
+            });
         }
         if slot.get::<DateTime<Utc>, _>("end_at") <= now {
-            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-over", detail: "this hour is over".into(), field: Some("start".into()) });
+            return Err(AppError::Conflict {
+                status: StatusCode::CONFLICT,
+                kind: "slot-over",
+                detail: "this hour is over".into(),
+                field: Some("start".into()),
+            });
         }
         // Full: give back the units of expired quotes and try once more.
         if release_expired(&mut tx, Some((&zone, start)), now).await? > 0 {
-            held = sqlx::query(hold).bind(zone.as_str()).bind(start.at()).bind(now).bind(released).fetch_optional(&mut *tx).await?;
+            held = sqlx::query(hold)
+                .bind(zone.as_str())
+                .bind(start.at())
+                .bind(now)
+                .bind(released)
+                .fetch_optional(&mut *tx)
+                .await?;
         }
     }
     let Some(held) = held else {
@@ -137,11 +196,27 @@ pub async fn create_quote(state: &AppState, user_id: Uuid, zone: &str, start: &s
         .execute(&mut *tx)
         .await?;
     tx.commit().await?;
-    Ok(Quote { id, zone: zone.to_string(), start: start.at(), end: start.end(), vehicle_id, plate, price_cents: price, expires_at })
+    Ok(Quote {
+        id,
+        zone: zone.to_string(),
+        start: start.at(),
+        end: start.end(),
+        vehicle_id,
+        plate,
+        price_cents: price,
+        expires_at,
+    })
 }
 
 #[utoipa::path(post, path = "/api/v1/quotes", request_body = QuoteRequest, tag = "passes",
     responses((status = 201, body = Quote), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_quote(State(state): State<AppState>, Driver(user): Driver, ApiJson(req): ApiJson<QuoteRequest>) -> AppResult<(StatusCode, axum::Json<Quote>)> {
-    Ok((StatusCode::CREATED, axum::Json(create_quote(&state, user.id, &req.zone, &req.start, &req.vehicle_id).await?)))
+pub async fn post_quote(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+    ApiJson(req): ApiJson<QuoteRequest>,
+) -> AppResult<(StatusCode, axum::Json<Quote>)> {
+    Ok((
+        StatusCode::CREATED,
+        axum::Json(create_quote(&state, user.id, &req.zone, &req.start, &req.vehicle_id).await?),
+    ))
 }

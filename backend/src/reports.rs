@@ -63,10 +63,20 @@ fn bound(field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
     if let Ok(d) = parse_date(raw) {
         return Ok(d.and_hms_opt(0, 0, 0).unwrap().and_utc());
     }
-    parse_instant(raw).map_err(|_| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some(field.into()), detail: "expected a date YYYY-MM-DD or an RFC 3339 instant".into() })
+    parse_instant(raw).map_err(|_| AppError::Invalid {
+        status: StatusCode::BAD_REQUEST,
+        kind: "invalid-query",
+        field: Some(field.into()),
+        detail: "expected a date YYYY-MM-DD or an RFC 3339 instant".into(),
+    })
 }
 
-pub async fn payout_report(state: &AppState, from: DateTime<Utc>, to: DateTime<Utc>, zone: Option<&str>) -> AppResult<PayoutReport> {
+pub async fn payout_report(
+    state: &AppState,
+    from: DateTime<Utc>,
+    to: DateTime<Utc>,
+    zone: Option<&str>,
+) -> AppResult<PayoutReport> {
     let rows = settlement::list(state, from, to, zone).await?;
     let totals = PayoutTotals {
         revenue_cents: rows.iter().map(|r| r.revenue_cents).sum(),
@@ -89,9 +99,25 @@ pub async fn payout_report(state: &AppState, from: DateTime<Utc>, to: DateTime<U
     .bind(&ids)
     .fetch_one(&state.pool)
     .await?;
-    let (pool, wallets, unclaimed): (i64, i64, i64) = (l.get("pool"), l.get("wallets"), l.get("unclaimed"));
-    let reconciles = pool == totals.pool_cents && wallets == totals.paid_cents && unclaimed == totals.unclaimed_cents && totals.city_cents + totals.pool_cents == totals.revenue_cents;
-    Ok(PayoutReport { from, to, zone: zone.map(str::to_string), rows, totals, ledger: LedgerCheck { pool_transfers_cents: pool, wallet_rebates_cents: wallets, unclaimed_credits_cents: unclaimed, reconciles } })
+    let (pool, wallets, unclaimed): (i64, i64, i64) =
+        (l.get("pool"), l.get("wallets"), l.get("unclaimed"));
+    let reconciles = pool == totals.pool_cents
+        && wallets == totals.paid_cents
+        && unclaimed == totals.unclaimed_cents
+        && totals.city_cents + totals.pool_cents == totals.revenue_cents;
+    Ok(PayoutReport {
+        from,
+        to,
+        zone: zone.map(str::to_string),
+        rows,
+        totals,
+        ledger: LedgerCheck {
+            pool_transfers_cents: pool,
+            wallet_rebates_cents: wallets,
+            unclaimed_credits_cents: unclaimed,
+            reconciles,
+        },
+    })
 }
 
 /// Neutralize a text cell a spreadsheet would evaluate (= + - @ tab CR at the start).
@@ -104,7 +130,11 @@ pub fn csv_safe_text(s: &str) -> String {
 
 fn cents(c: i64) -> String {
     let sign = if c < 0 { "-" } else { "" };
-    format!("{sign}{}.{:02}", c.unsigned_abs() / 100, c.unsigned_abs() % 100)
+    format!(
+        "{sign}{}.{:02}",
+        c.unsigned_abs() / 100,
+        c.unsigned_abs() % 100
+    )
 }
 
 /// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
@@ -112,8 +142,19 @@ fn cents(c: i64) -> String {
 pub fn to_csv(r: &PayoutReport) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let _ = w.write_record([
-        "zone", "hour_start_utc", "revenue_usd", "passes", "city_share", "city_part_usd", "rebate_pool_usd", "non_entitled_vehicles", "rebate_per_vehicle_min_usd",
-        "rebate_per_vehicle_max_usd", "paid_usd", "unclaimed_usd", "note",
+        "zone",
+        "hour_start_utc",
+        "revenue_usd",
+        "passes",
+        "city_share",
+        "city_part_usd",
+        "rebate_pool_usd",
+        "non_entitled_vehicles",
+        "rebate_per_vehicle_min_usd",
+        "rebate_per_vehicle_max_usd",
+        "paid_usd",
+        "unclaimed_usd",
+        "note",
     ]);
     for s in &r.rows {
         let _ = w.write_record([
@@ -146,24 +187,47 @@ pub fn to_csv(r: &PayoutReport) -> String {
         String::new(),
         cents(t.paid_cents),
         cents(t.unclaimed_cents),
-        if r.ledger.reconciles { "reconciles with the ledger".into() } else { "DOES NOT reconcile with the ledger".into() },
+        if r.ledger.reconciles {
+            "reconciles with the ledger".into()
+        } else {
+            "DOES NOT reconcile with the ledger".into()
+        },
     ]);
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/reports/payouts", tag = "settlement", params(PayoutQuery),
     responses((status = 200, body = PayoutReport), (status = 400, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn get_payouts(State(state): State<AppState>, FinanceOrAdmin(_): FinanceOrAdmin, ApiQuery(q): ApiQuery<PayoutQuery>) -> AppResult<Response> {
+pub async fn get_payouts(
+    State(state): State<AppState>,
+    FinanceOrAdmin(_): FinanceOrAdmin,
+    ApiQuery(q): ApiQuery<PayoutQuery>,
+) -> AppResult<Response> {
     let from = bound("from", &q.from)?;
     let to = bound("to", &q.to)?;
     if to <= from {
-        return Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("to".into()), detail: "to must be after from".into() });
+        return Err(AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("to".into()),
+            detail: "to must be after from".into(),
+        });
     }
     if to - from > chrono::Duration::days(400) {
-        return Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("to".into()), detail: "a report spans at most 400 days".into() });
+        return Err(AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("to".into()),
+            detail: "a report spans at most 400 days".into(),
+        });
     }
     let zone = match &q.zone {
-        Some(z) => Some(ZoneCode::parse(z).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("zone".into()), detail: e })?),
+        Some(z) => Some(ZoneCode::parse(z).map_err(|e| AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("zone".into()),
+            detail: e,
+        })?),
         None => None,
     };
     let report = payout_report(&state, from, to, zone.as_ref().map(|z| z.as_str())).await?;
@@ -171,12 +235,27 @@ pub async fn get_payouts(State(state): State<AppState>, FinanceOrAdmin(_): Finan
         "json" => Ok(axum::Json(report).into_response()),
         "csv" => {
             let mut resp = to_csv(&report).into_response();
-            resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8"));
-            let name = format!("attachment; filename=\"payouts-{}-{}.csv\"", from.format("%Y%m%d"), to.format("%Y%m%d"));
-            resp.headers_mut().insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&name).unwrap());
+            resp.headers_mut().insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/csv; charset=utf-8"),
+            );
+            let name = format!(
+                "attachment; filename=\"payouts-{}-{}.csv\"",
+                from.format("%Y%m%d"),
+                to.format("%Y%m%d")
+            );
+            resp.headers_mut().insert(
+                header::CONTENT_DISPOSITION,
+                HeaderValue::from_str(&name).unwrap(),
+            );
             Ok(resp)
         }
-        _ => Err(AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("format".into()), detail: "format is json or csv".into() }),
+        _ => Err(AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("format".into()),
+            detail: "format is json or csv".into(),
+        }),
     }
 }
 
@@ -194,11 +273,23 @@ pub async fn rebates_of(state: &AppState, user_id: uuid::Uuid) -> AppResult<Vec<
         .bind(user_id)
         .fetch_all(&state.pool)
         .await?;
-    Ok(rows.iter().map(|r| RebateLine { zone: r.get("zone"), start: r.get("start_at"), plate: r.get("plate"), amount_cents: r.get("amount_cents"), status: r.get("status") }).collect())
+    Ok(rows
+        .iter()
+        .map(|r| RebateLine {
+            zone: r.get("zone"),
+            start: r.get("start_at"),
+            plate: r.get("plate"),
+            amount_cents: r.get("amount_cents"),
+            status: r.get("status"),
+        })
+        .collect())
 }
 
 #[utoipa::path(get, path = "/api/v1/rebates", tag = "wallet", responses((status = 200, body = [RebateLine])), security(("bearer" = [])))]
-pub async fn get_rebates(State(state): State<AppState>, Driver(user): Driver) -> AppResult<axum::Json<Vec<RebateLine>>> {
+pub async fn get_rebates(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+) -> AppResult<axum::Json<Vec<RebateLine>>> {
     Ok(axum::Json(rebates_of(&state, user.id).await?))
 }
 

@@ -34,7 +34,9 @@ pub fn split_equal(pool: i64, n: usize) -> Vec<i64> {
     }
     let base = pool / n as i64;
     let extra = (pool % n as i64) as usize;
-    (0..n).map(|i| base + if i < extra { 1 } else { 0 }).collect()
+    (0..n)
+        .map(|i| base + if i < extra { 1 } else { 0 })
+        .collect()
 }
 
 /// City part: floor(revenue x share), computed exactly on the share's decimal value.
@@ -91,15 +93,41 @@ pub enum Outcome {
 }
 
 /// Settle one slot (it must have ended by the service clock).
-pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by: &str) -> AppResult<Outcome> {
+pub async fn settle_slot(
+    state: &AppState,
+    zone: &ZoneCode,
+    start: SlotStart,
+    by: &str,
+) -> AppResult<Outcome> {
     let now = state.clock.now();
     if start.end() > now {
-        return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "slot-open", detail: format!("this hour ends at {}; settle it after", start.end().to_rfc3339()), field: Some("start".into()) });
+        return Err(AppError::Conflict {
+            status: StatusCode::CONFLICT,
+            kind: "slot-open",
+            detail: format!(
+                "this hour ends at {}; settle it after",
+                start.end().to_rfc3339()
+            ),
+            field: Some("start".into()),
+        });
     }
     let mut tx = state.pool.begin().await?;
-    let slot = sqlx::query("SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await?;
-    let Some(slot) = slot else { return Err(AppError::not_found("slot")) };
-    if let Some(existing) = sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_optional(&mut *tx).await? {
+    let slot =
+        sqlx::query("SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE")
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_optional(&mut *tx)
+            .await?;
+    let Some(slot) = slot else {
+        return Err(AppError::not_found("slot"));
+    };
+    if let Some(existing) =
+        sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2")
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_optional(&mut *tx)
+            .await?
+    {
         return Ok(Outcome::AlreadySettled(from_row(&existing)));
     }
     let share: f64 = slot.get("city_share");
@@ -132,7 +160,11 @@ pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by
     } else {
         note = format!("rebate pool split equally among {} non-entitled vehicles (largest remainder, plates in ascending order)", plates.len());
     }
-    let shares = if pool > 0 { split_equal(pool, plates.len()) } else { vec![0; plates.len()] };
+    let shares = if pool > 0 {
+        split_equal(pool, plates.len())
+    } else {
+        vec![0; plates.len()]
+    };
     let id = Uuid::new_v4();
     let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
     let mut paid = 0i64;
@@ -140,7 +172,12 @@ pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by
     let mut postings: Vec<(Account, i64)> = Vec::new();
     let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
     for (plate, amount) in plates.iter().zip(shares.iter()) {
-        let owner: Option<Uuid> = sqlx::query_scalar("SELECT user_id FROM vehicles WHERE plate = $1 AND removed_at IS NULL").bind(plate).fetch_optional(&mut *tx).await?;
+        let owner: Option<Uuid> = sqlx::query_scalar(
+            "SELECT user_id FROM vehicles WHERE plate = $1 AND removed_at IS NULL",
+        )
+        .bind(plate)
+        .fetch_optional(&mut *tx)
+        .await?;
         match owner {
             Some(u) => {
                 paid += amount;
@@ -180,19 +217,43 @@ pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by
     if let Err(e) = r {
         if is_unique_violation(&e, None) {
             drop(tx);
-            let existing = sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).fetch_one(&state.pool).await?;
+            let existing =
+                sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2")
+                    .bind(zone.as_str())
+                    .bind(start.at())
+                    .fetch_one(&state.pool)
+                    .await?;
             return Ok(Outcome::AlreadySettled(from_row(&existing)));
         }
         return Err(e.into());
     }
     if pool > 0 {
-        ledger::post(&mut tx, TxKind::SettlementPool, &format!("{memo}: rebate pool"), Some(&id.to_string()), now, &[(Account::System(SystemAccount::CityRevenue), -pool), (Account::System(SystemAccount::RebatePool), pool)]).await?;
+        ledger::post(
+            &mut tx,
+            TxKind::SettlementPool,
+            &format!("{memo}: rebate pool"),
+            Some(&id.to_string()),
+            now,
+            &[
+                (Account::System(SystemAccount::CityRevenue), -pool),
+                (Account::System(SystemAccount::RebatePool), pool),
+            ],
+        )
+        .await?;
         let mut rebate_post = postings;
         rebate_post.push((Account::System(SystemAccount::RebatePool), -pool));
         if unclaimed > 0 {
             rebate_post.push((Account::System(SystemAccount::UnclaimedRebates), unclaimed));
         }
-        ledger::post(&mut tx, TxKind::Rebate, &format!("{memo}: rebates"), Some(&id.to_string()), now, &rebate_post).await?;
+        ledger::post(
+            &mut tx,
+            TxKind::Rebate,
+            &format!("{memo}: rebates"),
+            Some(&id.to_string()),
+            now,
+            &rebate_post,
+        )
+        .await?;
     }
     for (plate, user, amount, status) in rebate_rows {
         sqlx::query("INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
@@ -207,8 +268,17 @@ pub async fn settle_slot(state: &AppState, zone: &ZoneCode, start: SlotStart, by
             .execute(&mut *tx)
             .await?;
     }
-    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2").bind(zone.as_str()).bind(start.at()).execute(&mut *tx).await?;
-    let s = from_row(&sqlx::query("SELECT * FROM settlements WHERE id = $1").bind(id).fetch_one(&mut *tx).await?);
+    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .execute(&mut *tx)
+        .await?;
+    let s = from_row(
+        &sqlx::query("SELECT * FROM settlements WHERE id = $1")
+            .bind(id)
+            .fetch_one(&mut *tx)
+            .await?,
+    );
     tx.commit().await?;
     Ok(Outcome::Settled(s))
 }
@@ -222,8 +292,10 @@ pub async fn settle_due(state: &AppState) -> AppResult<usize> {
         .await?;
     let mut n = 0;
     for r in due {
-        let zone = ZoneCode::parse(r.get::<&str, _>("zone")).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start = SlotStart::from_datetime(r.get("start_at")).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let zone = ZoneCode::parse(r.get::<&str, _>("zone"))
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let start = SlotStart::from_datetime(r.get("start_at"))
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         if let Outcome::Settled(_) = settle_slot(state, &zone, start, "worker").await? {
             n += 1;
         }
@@ -233,7 +305,12 @@ pub async fn settle_due(state: &AppState) -> AppResult<usize> {
 
 /// Pay a newly registered plate's unclaimed rebates of the last 90 days (inside the
 /// registration's transaction).
-pub async fn claim_unclaimed(conn: &mut PgConnection, user_id: Uuid, plate: &Plate, now: DateTime<Utc>) -> AppResult<i64> {
+pub async fn claim_unclaimed(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    plate: &Plate,
+    now: DateTime<Utc>,
+) -> AppResult<i64> {
     let rows = sqlx::query("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
         .bind(plate.as_str())
         .bind(now - Duration::days(UNCLAIMED_DAYS))
@@ -244,10 +321,28 @@ pub async fn claim_unclaimed(conn: &mut PgConnection, user_id: Uuid, plate: &Pla
         return Ok(0);
     }
     if total > 0 {
-        ledger::post(&mut *conn, TxKind::RebateClaimed, &format!("unclaimed rebates of plate {plate}"), Some(plate.as_str()), now, &[(Account::System(SystemAccount::UnclaimedRebates), -total), (Account::Wallet(user_id), total)]).await?;
+        ledger::post(
+            &mut *conn,
+            TxKind::RebateClaimed,
+            &format!("unclaimed rebates of plate {plate}"),
+            Some(plate.as_str()),
+            now,
+            &[
+                (Account::System(SystemAccount::UnclaimedRebates), -total),
+                (Account::Wallet(user_id), total),
+            ],
+        )
+        .await?;
     }
     let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
-    sqlx::query("UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)").bind(&ids).bind(user_id).bind(now).execute(&mut *conn).await?;
+    sqlx::query(
+        "UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)",
+    )
+    .bind(&ids)
+    .bind(user_id)
+    .bind(now)
+    .execute(&mut *conn)
+    .await?;
     Ok(total)
 }
 
@@ -261,10 +356,25 @@ pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
     }
     let total: i64 = rows.iter().map(|r| r.get::<i64, _>("amount_cents")).sum();
     if total > 0 {
-        ledger::post(&mut tx, TxKind::RebateExpired, "unclaimed rebates past 90 days revert to the city", None, now, &[(Account::System(SystemAccount::UnclaimedRebates), -total), (Account::System(SystemAccount::CityRevenue), total)]).await?;
+        ledger::post(
+            &mut tx,
+            TxKind::RebateExpired,
+            "unclaimed rebates past 90 days revert to the city",
+            None,
+            now,
+            &[
+                (Account::System(SystemAccount::UnclaimedRebates), -total),
+                (Account::System(SystemAccount::CityRevenue), total),
+            ],
+        )
+        .await?;
     }
     let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
-    sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)").bind(&ids).bind(now).execute(&mut *tx).await?;
+    sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)")
+        .bind(&ids)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
     tx.commit().await?;
     Ok(total)
 }
@@ -278,20 +388,44 @@ pub struct SettleRequest {
 
 #[utoipa::path(post, path = "/api/v1/admin/settlements", tag = "settlement", request_body = SettleRequest,
     responses((status = 201, body = Settlement), (status = 409, body = crate::error::Problem), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_settlement(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<SettleRequest>) -> AppResult<(StatusCode, axum::Json<Settlement>)> {
+pub async fn post_settlement(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<SettleRequest>,
+) -> AppResult<(StatusCode, axum::Json<Settlement>)> {
     let zone = ZoneCode::parse(&req.zone).map_err(|e| AppError::invalid("zone", e))?;
     let start = SlotStart::parse(&req.start).map_err(|e| AppError::invalid("start", e))?;
     match settle_slot(&state, &zone, start, &admin.email).await? {
         Outcome::Settled(s) => {
             let mut conn = state.pool.acquire().await?;
-            crate::audit::record(&mut conn, &admin, "settlement.run", &format!("{zone}@{}", start.at().to_rfc3339()), serde_json::json!({"revenue_cents": s.revenue_cents, "pool_cents": s.pool_cents}), state.clock.now()).await?;
+            crate::audit::record(
+                &mut conn,
+                &admin,
+                "settlement.run",
+                &format!("{zone}@{}", start.at().to_rfc3339()),
+                serde_json::json!({"revenue_cents": s.revenue_cents, "pool_cents": s.pool_cents}),
+                state.clock.now(),
+            )
+            .await?;
             Ok((StatusCode::CREATED, axum::Json(s)))
         }
-        Outcome::AlreadySettled(s) => Err(AppError::conflict("already-settled", format!("this zone-hour was settled at {} by {}", s.created_at.to_rfc3339(), s.settled_by))),
+        Outcome::AlreadySettled(s) => Err(AppError::conflict(
+            "already-settled",
+            format!(
+                "this zone-hour was settled at {} by {}",
+                s.created_at.to_rfc3339(),
+                s.settled_by
+            ),
+        )),
     }
 }
 
-pub async fn list(state: &AppState, from: DateTime<Utc>, to: DateTime<Utc>, zone: Option<&str>) -> AppResult<Vec<Settlement>> {
+pub async fn list(
+    state: &AppState,
+    from: DateTime<Utc>,
+    to: DateTime<Utc>,
+    zone: Option<&str>,
+) -> AppResult<Vec<Settlement>> {
     let rows = sqlx::query("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?;
     Ok(rows.iter().map(from_row).collect())
 }

@@ -72,7 +72,14 @@ pub fn box_stats(v: &mut [f64]) -> Option<BoxStats> {
             v[i]
         }
     };
-    Some(BoxStats { n: v.len(), min: v[0], q1: q(0.25), median: q(0.5), q3: q(0.75), max: v[v.len() - 1] })
+    Some(BoxStats {
+        n: v.len(),
+        min: v[0],
+        q1: q(0.25),
+        median: q(0.5),
+        q3: q(0.75),
+        max: v[v.len() - 1],
+    })
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -136,12 +143,19 @@ pub struct SimResult {
 
 /// Ensure `n` synthetic drivers exist (users, wallets with money, plates).
 async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String)>> {
-    let existing: i64 = sqlx::query_scalar("SELECT count(*) FROM users WHERE email LIKE $1").bind(format!("%@{TWIN_DOMAIN}")).fetch_one(&state.pool).await?;
+    let existing: i64 = sqlx::query_scalar("SELECT count(*) FROM users WHERE email LIKE $1")
+        .bind(format!("%@{TWIN_DOMAIN}"))
+        .fetch_one(&state.pool)
+        .await?;
     let now = state.clock.now();
     if (existing as usize) < n {
         let ids: Vec<Uuid> = (existing as usize..n).map(|_| Uuid::new_v4()).collect();
-        let emails: Vec<String> = (existing as usize..n).map(|i| format!("twin-{i:06}@{TWIN_DOMAIN}")).collect();
-        let plates: Vec<String> = (existing as usize..n).map(|i| format!("TW{i:06}")).collect();
+        let emails: Vec<String> = (existing as usize..n)
+            .map(|i| format!("twin-{i:06}@{TWIN_DOMAIN}"))
+            .collect();
+        let plates: Vec<String> = (existing as usize..n)
+            .map(|i| format!("TW{i:06}"))
+            .collect();
         let mut tx = state.pool.begin().await?;
         // '!' is not a valid password hash: synthetic drivers cannot sign in.
         sqlx::query("INSERT INTO users (id, email, name, role, password_hash, created_at) SELECT u, e, 'Synthetic driver', 'driver', '!', $3 FROM UNNEST($1::uuid[], $2::text[]) AS t(u, e)")
@@ -159,7 +173,15 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
             .await?;
         // Opening balances: one balanced top-up transaction from payments clearing.
         let credits: Vec<(Uuid, i64)> = ids.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
-        crate::ledger::post_wallet_credits(&mut tx, crate::ledger::TxKind::TopUp, "synthetic drivers' opening balances", crate::ledger::SystemAccount::PaymentsClearing, &credits, now).await?;
+        crate::ledger::post_wallet_credits(
+            &mut tx,
+            crate::ledger::TxKind::TopUp,
+            "synthetic drivers' opening balances",
+            crate::ledger::SystemAccount::PaymentsClearing,
+            &credits,
+            now,
+        )
+        .await?;
         tx.commit().await?;
     }
     let rows = sqlx::query("SELECT u.id, v.id AS vid, u.email FROM users u JOIN vehicles v ON v.user_id = u.id AND v.removed_at IS NULL WHERE u.email LIKE $1 ORDER BY u.email LIMIT $2")
@@ -167,7 +189,10 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
         .bind(n as i64)
         .fetch_all(&state.pool)
         .await?;
-    Ok(rows.iter().map(|r| (r.get::<Uuid, _>("id"), r.get::<Uuid, _>("vid").to_string())).collect())
+    Ok(rows
+        .iter()
+        .map(|r| (r.get::<Uuid, _>("id"), r.get::<Uuid, _>("vid").to_string()))
+        .collect())
 }
 
 fn twin_plate(i: usize) -> String {
@@ -184,7 +209,11 @@ struct SlotInfo {
     forecast: Option<(f64, f64)>,
 }
 
-async fn slot_info(state: &AppState, zone: &str, start: DateTime<Utc>) -> AppResult<Option<SlotInfo>> {
+async fn slot_info(
+    state: &AppState,
+    zone: &str,
+    start: DateTime<Utc>,
+) -> AppResult<Option<SlotInfo>> {
     let r = sqlx::query(
         "SELECT s.price_cents, s.capacity, s.tau, s.flow_veh_h, s.status, f.entitled_s_per_km, f.non_entitled_s_per_km, rs.d_pp_s_per_km, rs.d_npp_s_per_km
          FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
@@ -199,7 +228,10 @@ async fn slot_info(state: &AppState, zone: &str, start: DateTime<Utc>) -> AppRes
     if r.get::<&str, _>("status") != "published" {
         return Ok(None);
     }
-    let forecast = match (r.get::<Option<f64>, _>("entitled_s_per_km"), r.get::<Option<f64>, _>("non_entitled_s_per_km")) {
+    let forecast = match (
+        r.get::<Option<f64>, _>("entitled_s_per_km"),
+        r.get::<Option<f64>, _>("non_entitled_s_per_km"),
+    ) {
         (Some(a), Some(b)) => Some((a, b)),
         _ => None,
     };
@@ -223,7 +255,17 @@ struct Arrivals {
 }
 
 fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
-    let cfg = grid_sim::SimConfig { rows: 3, cols: 3, controller: grid_sim::ControllerKind::PriorityPass, flow_veh_h: flow.max(1.0), gamma: 0.0, tau, seed, record_trips: true, ..grid_sim::SimConfig::default() };
+    let cfg = grid_sim::SimConfig {
+        rows: 3,
+        cols: 3,
+        controller: grid_sim::ControllerKind::PriorityPass,
+        flow_veh_h: flow.max(1.0),
+        gamma: 0.0,
+        tau,
+        seed,
+        record_trips: true,
+        ..grid_sim::SimConfig::default()
+    };
     let net = grid_sim::build_network(&cfg);
     let spawns = grid_sim::engine::draw_demand(&cfg, &net);
     let w0 = cfg.warmup_s;
@@ -234,7 +276,11 @@ fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
         .filter(|(_, s)| (s.t as f64) >= w0 && (s.t as f64) < w1)
         .map(|(k, s)| (k, s.t as f64 - w0, net.routes[s.route as usize].distance_m))
         .collect();
-    Arrivals { cfg, window, n_spawns: spawns.len() }
+    Arrivals {
+        cfg,
+        window,
+        n_spawns: spawns.len(),
+    }
 }
 
 /// Per-vehicle outcome of one zone-hour.
@@ -323,12 +369,21 @@ async fn buy_hour(
 
 /// Run a simulated day. `progress(done, total)` is called after every zone-hour; the run stops
 /// early when `cancelled()` returns true.
-pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usize, usize) + Send + Sync), cancelled: &(dyn Fn() -> bool + Send + Sync)) -> AppResult<SimResult> {
+pub async fn run_day(
+    state: &AppState,
+    req: &SimRequest,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+    cancelled: &(dyn Fn() -> bool + Send + Sync),
+) -> AppResult<SimResult> {
     let t0 = std::time::Instant::now();
     if !state.clock.is_simulated() {
-        return Err(AppError::conflict("clock-not-simulated", "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1"));
+        return Err(AppError::conflict(
+            "clock-not-simulated",
+            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
+        ));
     }
-    let date: NaiveDate = crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    let date: NaiveDate =
+        crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
     if let Some(s) = req.scenario {
         if !(1..=3).contains(&s) {
             return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
@@ -336,17 +391,27 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
     }
     let (h0, h1) = (req.from_hour.unwrap_or(0), req.to_hour.unwrap_or(24));
     if h0 >= h1 || h1 > 24 {
-        return Err(AppError::invalid("to_hour", "hours satisfy 0 <= from_hour < to_hour <= 24"));
+        return Err(AppError::invalid(
+            "to_hour",
+            "hours satisfy 0 <= from_hour < to_hour <= 24",
+        ));
     }
-    let all: Vec<String> = sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
+    let all: Vec<String> =
+        sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
+            .fetch_all(&state.pool)
+            .await?;
     let zones: Vec<String> = match &req.zones {
         None => all.clone(),
         Some(z) => {
             let mut out = Vec::new();
             for (i, code) in z.iter().enumerate() {
-                let c = ZoneCode::parse(code).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+                let c = ZoneCode::parse(code)
+                    .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
                 if !all.contains(&c.to_string()) {
-                    return Err(AppError::invalid(format!("zones[{i}]"), format!("unknown zone {c}")));
+                    return Err(AppError::invalid(
+                        format!("zones[{i}]"),
+                        format!("unknown zone {c}"),
+                    ));
                 }
                 out.push(c.to_string());
             }
@@ -378,7 +443,13 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
     let seed = req.seed.unwrap_or(7);
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for s in scenarios.values() {
-        pops.entry(*s).or_insert_with(|| market_sim::Population::sample(crate::pricing::POPULATION_N, seed, market_sim::Scenario::from_number(*s).unwrap()));
+        pops.entry(*s).or_insert_with(|| {
+            market_sim::Population::sample(
+                crate::pricing::POPULATION_N,
+                seed,
+                market_sim::Scenario::from_number(*s).unwrap(),
+            )
+        });
     }
     // Enough synthetic drivers for the busiest zone-hour.
     let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
@@ -404,14 +475,21 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
         let end = start + chrono::Duration::hours(1);
         if pending.is_none() {
             if state.clock.now() > start - chrono::Duration::minutes(5) {
-                result.skipped_hours.push(format!("{} (already started by the service clock)", start.to_rfc3339()));
+                result.skipped_hours.push(format!(
+                    "{} (already started by the service clock)",
+                    start.to_rfc3339()
+                ));
                 done += zones.len();
                 progress(done, total);
                 continue;
             }
             // Before the hour: drivers decide and buy.
-            state.clock.set(start - chrono::Duration::minutes(5)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            pending = Some(buy_hour(state, &zones, h, day_start, seed, &twins, &pops, &scenarios).await?);
+            state
+                .clock
+                .set(start - chrono::Duration::minutes(5))
+                .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            pending =
+                Some(buy_hour(state, &zones, h, day_start, seed, &twins, &pops, &scenarios).await?);
         }
         let hour_data = pending.take().unwrap();
         if hour_data.len() < zones.len() {
@@ -420,7 +498,10 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
         }
         // During the hour: the controller reads the entitlement feed; grid_sim simulates with
         // exactly those vehicles entitled, and without Priority Pass for the baseline.
-        state.clock.set(start + chrono::Duration::minutes(1)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        state
+            .clock
+            .set(start + chrono::Duration::minutes(1))
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         let mut sims = Vec::new();
         for (zone, info, arr, order, paid) in hour_data {
             let zc = ZoneCode::parse(&zone).unwrap();
@@ -445,7 +526,10 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
             });
             sims.push((zone, info, arr, persons, paid, handle));
         }
-        state.clock.set(start + chrono::Duration::minutes(55)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        state
+            .clock
+            .set(start + chrono::Duration::minutes(55))
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         let mut hour_results = Vec::new();
         for (zone, info, arr, persons, paid, handle) in sims {
             let (pp, mp) = handle.await.map_err(|e| AppError::Internal(e.into()))?;
@@ -471,10 +555,22 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
                 let t = &pp.trips[ipp[k]];
                 let b = &mp.trips[imp[k]];
                 if t.insert_s.is_some() {
-                    let seen = start + chrono::Duration::milliseconds((sec.clamp(0.0, 3599.0) * 1000.0) as i64);
-                    dets.push(crate::entitlements::Detection { plate: twin_plate(persons[j]), zone: zone.clone(), seen_at: seen.to_rfc3339() });
+                    let seen = start
+                        + chrono::Duration::milliseconds((sec.clamp(0.0, 3599.0) * 1000.0) as i64);
+                    dets.push(crate::entitlements::Detection {
+                        plate: twin_plate(persons[j]),
+                        zone: zone.clone(),
+                        seen_at: seen.to_rfc3339(),
+                    });
                 }
-                outcomes.push(VehicleOutcome { person: persons[j], entitled: t.entitled, delay_pp: t.delay_s_per_km, delay_mp: b.delay_s_per_km, distance_km: dist / 1000.0, paid_cents: paid.get(&j).copied().unwrap_or(0) });
+                outcomes.push(VehicleOutcome {
+                    person: persons[j],
+                    entitled: t.entitled,
+                    delay_pp: t.delay_s_per_km,
+                    delay_mp: b.delay_s_per_km,
+                    distance_km: dist / 1000.0,
+                    paid_cents: paid.get(&j).copied().unwrap_or(0),
+                });
             }
             for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
                 crate::entitlements::store_detections(state, None, chunk).await?;
@@ -483,19 +579,42 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
         }
         // Five minutes before the next hour: its drivers decide and buy.
         if h + 1 < h1 && !cancelled() {
-            state.clock.set(end - chrono::Duration::minutes(5)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            pending = Some(buy_hour(state, &zones, h + 1, day_start, seed, &twins, &pops, &scenarios).await?);
+            state
+                .clock
+                .set(end - chrono::Duration::minutes(5))
+                .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            pending = Some(
+                buy_hour(
+                    state,
+                    &zones,
+                    h + 1,
+                    day_start,
+                    seed,
+                    &twins,
+                    &pops,
+                    &scenarios,
+                )
+                .await?,
+            );
         }
         // After the hour: settle.
-        state.clock.set(end + chrono::Duration::seconds(1)).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        state
+            .clock
+            .set(end + chrono::Duration::seconds(1))
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         for (zone, info, outcomes) in hour_results {
             let zc = ZoneCode::parse(&zone).unwrap();
             let st = SlotStart::from_datetime(start).unwrap();
             let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
-                crate::settlement::Outcome::Settled(s) | crate::settlement::Outcome::AlreadySettled(s) => s,
+                crate::settlement::Outcome::Settled(s)
+                | crate::settlement::Outcome::AlreadySettled(s) => s,
             };
             let pop = &pops[&scenarios[&zone]];
-            let rebate_each = if s.non_entitled_vehicles > 0 { s.pool_cents as f64 / s.non_entitled_vehicles as f64 } else { 0.0 };
+            let rebate_each = if s.non_entitled_vehicles > 0 {
+                s.pool_cents as f64 / s.non_entitled_vehicles as f64
+            } else {
+                0.0
+            };
             let mut ent = Vec::new();
             let mut non = Vec::new();
             let mut base = Vec::new();
@@ -503,7 +622,11 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
             let passes = outcomes.iter().filter(|o| o.entitled).count();
             for o in &outcomes {
                 if let Some(d) = o.delay_pp {
-                    if o.entitled { ent.push(d) } else { non.push(d) }
+                    if o.entitled {
+                        ent.push(d)
+                    } else {
+                        non.push(d)
+                    }
                 }
                 if let Some(d) = o.delay_mp {
                     base.push(d);
@@ -513,8 +636,15 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
                     let change = a - b;
                     let value = -change * o.distance_km * person.vot_usd_h / 3600.0;
                     time_value += value;
-                    let net = value - o.paid_cents as f64 / 100.0 + if o.entitled { 0.0 } else { rebate_each / 100.0 };
-                    outcomes_all.push((person.urgency, person.salary_usd_h, change, o.entitled, net));
+                    let net = value - o.paid_cents as f64 / 100.0
+                        + if o.entitled { 0.0 } else { rebate_each / 100.0 };
+                    outcomes_all.push((
+                        person.urgency,
+                        person.salary_usd_h,
+                        change,
+                        o.entitled,
+                        net,
+                    ));
                 }
             }
             sum_price += outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
@@ -524,7 +654,11 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
                 trips: outcomes.len(),
                 capacity: info.capacity,
                 passes,
-                realized_gamma: if outcomes.is_empty() { 0.0 } else { passes as f64 / outcomes.len() as f64 },
+                realized_gamma: if outcomes.is_empty() {
+                    0.0
+                } else {
+                    passes as f64 / outcomes.len() as f64
+                },
                 price_cents: info.price_cents,
                 forecast_entitled_s_per_km: info.forecast.map(|f| f.0).or(Some(info.d_pp)),
                 forecast_non_entitled_s_per_km: info.forecast.map(|f| f.1).or(Some(info.d_npp)),
@@ -548,18 +682,36 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
     let revenue: i64 = zh.iter().map(|z| z.revenue_cents).sum();
     let pool: i64 = zh.iter().map(|z| z.rebate_pool_cents).sum();
     let time_value: f64 = zh.iter().map(|z| z.time_value_usd).sum();
-    let mean = |v: Vec<f64>| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let mean = |v: Vec<f64>| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
     let city = (revenue - pool) as f64 / 100.0;
     result.summary = SimSummary {
         trips,
         passes,
-        gamma: if trips > 0 { passes as f64 / trips as f64 } else { 0.0 },
-        mean_price_usd: if passes > 0 { sum_price as f64 / passes as f64 / 100.0 } else { 0.0 },
+        gamma: if trips > 0 {
+            passes as f64 / trips as f64
+        } else {
+            0.0
+        },
+        mean_price_usd: if passes > 0 {
+            sum_price as f64 / passes as f64 / 100.0
+        } else {
+            0.0
+        },
         revenue_usd: revenue as f64 / 100.0,
         rebates_paid_usd: pool as f64 / 100.0,
         city_usd: city,
-        mean_delay_change_entitled_s_per_km: mean(outcomes_all.iter().filter(|o| o.3).map(|o| o.2).collect()),
-        mean_delay_change_non_entitled_s_per_km: mean(outcomes_all.iter().filter(|o| !o.3).map(|o| o.2).collect()),
+        mean_delay_change_entitled_s_per_km: mean(
+            outcomes_all.iter().filter(|o| o.3).map(|o| o.2).collect(),
+        ),
+        mean_delay_change_non_entitled_s_per_km: mean(
+            outcomes_all.iter().filter(|o| !o.3).map(|o| o.2).collect(),
+        ),
         time_value_usd_per_day: time_value,
         users_net_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0,
         welfare_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0 + city,
@@ -567,18 +719,52 @@ pub async fn run_day(state: &AppState, req: &SimRequest, progress: &(dyn Fn(usiz
         wall_s: t0.elapsed().as_secs_f64(),
     };
     for u in 1..=10u8 {
-        let mut v: Vec<f64> = outcomes_all.iter().filter(|o| o.0 == u).map(|o| o.2).collect();
-        let net = mean(outcomes_all.iter().filter(|o| o.0 == u).map(|o| o.4).collect());
+        let mut v: Vec<f64> = outcomes_all
+            .iter()
+            .filter(|o| o.0 == u)
+            .map(|o| o.2)
+            .collect();
+        let net = mean(
+            outcomes_all
+                .iter()
+                .filter(|o| o.0 == u)
+                .map(|o| o.4)
+                .collect(),
+        );
         if let Some(b) = box_stats(&mut v) {
-            result.by_urgency.push(GroupStats { group: format!("urgency {u}"), delay_change_s_per_km: b, mean_net_usd: net });
+            result.by_urgency.push(GroupStats {
+                group: format!("urgency {u}"),
+                delay_change_s_per_km: b,
+                mean_net_usd: net,
+            });
         }
     }
-    let bands = [(0.0, 25.0, "15-25 $/h"), (25.0, 40.0, "25-40 $/h"), (40.0, 60.0, "40-60 $/h"), (60.0, 100.0, "60-100 $/h"), (100.0, f64::INFINITY, "100+ $/h")];
+    let bands = [
+        (0.0, 25.0, "15-25 $/h"),
+        (25.0, 40.0, "25-40 $/h"),
+        (40.0, 60.0, "40-60 $/h"),
+        (60.0, 100.0, "60-100 $/h"),
+        (100.0, f64::INFINITY, "100+ $/h"),
+    ];
     for (lo, hi, label) in bands {
-        let mut v: Vec<f64> = outcomes_all.iter().filter(|o| o.1 >= lo && o.1 < hi).map(|o| o.2).collect();
-        let net = mean(outcomes_all.iter().filter(|o| o.1 >= lo && o.1 < hi).map(|o| o.4).collect());
+        let mut v: Vec<f64> = outcomes_all
+            .iter()
+            .filter(|o| o.1 >= lo && o.1 < hi)
+            .map(|o| o.2)
+            .collect();
+        let net = mean(
+            outcomes_all
+                .iter()
+                .filter(|o| o.1 >= lo && o.1 < hi)
+                .map(|o| o.4)
+                .collect(),
+        );
         if let Some(b) = box_stats(&mut v) {
-            result.by_income.push(GroupStats { group: label.to_string(), delay_change_s_per_km: b, mean_net_usd: net });
+            result.by_income.push(GroupStats {
+                group: label.to_string(),
+                delay_change_s_per_km: b,
+                mean_net_usd: net,
+            });
         }
     }
     Ok(result)
@@ -589,11 +775,19 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     // Validate the cheap parts now so that a bad request is a 4xx, not a failed run.
     crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
     if !state.clock.is_simulated() {
-        return Err(AppError::conflict("clock-not-simulated", "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1"));
+        return Err(AppError::conflict(
+            "clock-not-simulated",
+            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
+        ));
     }
-    let running: i64 = sqlx::query_scalar("SELECT count(*) FROM sim_runs WHERE status = 'running'").fetch_one(&state.pool).await?;
+    let running: i64 = sqlx::query_scalar("SELECT count(*) FROM sim_runs WHERE status = 'running'")
+        .fetch_one(&state.pool)
+        .await?;
     if running > 0 {
-        return Err(AppError::conflict("simulation-running", "a simulated day is already running"));
+        return Err(AppError::conflict(
+            "simulation-running",
+            "a simulated day is already running",
+        ));
     }
     let id = Uuid::new_v4();
     sqlx::query("INSERT INTO sim_runs (id, run_date, request, status, started_at) VALUES ($1, $2, $3, 'running', $4)")
@@ -607,7 +801,8 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     // but on the service's clock, code and database.
     let mut st = state.clone();
     if let Some(url) = &state.config.database_url {
-        st.pool = crate::db::rehearsal_pool(url, state.config.db_pool_size).map_err(AppError::Internal)?;
+        st.pool = crate::db::rehearsal_pool(url, state.config.db_pool_size)
+            .map_err(AppError::Internal)?;
     }
     tokio::spawn(async move {
         let pool = st.pool.clone();
@@ -617,7 +812,13 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
         let watcher = tokio::spawn(async move {
             loop {
                 tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-                let c: Option<bool> = sqlx::query_scalar("SELECT cancel_requested FROM sim_runs WHERE id = $1").bind(id).fetch_optional(&p2).await.ok().flatten();
+                let c: Option<bool> =
+                    sqlx::query_scalar("SELECT cancel_requested FROM sim_runs WHERE id = $1")
+                        .bind(id)
+                        .fetch_optional(&p2)
+                        .await
+                        .ok()
+                        .flatten();
                 if c == Some(true) {
                     cf.store(true, std::sync::atomic::Ordering::SeqCst);
                     break;
@@ -629,11 +830,18 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
             let p3 = p3.clone();
             let frac = done as f64 / total.max(1) as f64;
             tokio::spawn(async move {
-                let _ = sqlx::query("UPDATE sim_runs SET progress = $2 WHERE id = $1").bind(id).bind(frac).execute(&p3).await;
+                let _ = sqlx::query("UPDATE sim_runs SET progress = $2 WHERE id = $1")
+                    .bind(id)
+                    .bind(frac)
+                    .execute(&p3)
+                    .await;
             });
         };
         let cflag = cancel_flag.clone();
-        let r = run_day(&st, &req, &progress, &move || cflag.load(std::sync::atomic::Ordering::SeqCst)).await;
+        let r = run_day(&st, &req, &progress, &move || {
+            cflag.load(std::sync::atomic::Ordering::SeqCst)
+        })
+        .await;
         watcher.abort();
         let cancelled = cancel_flag.load(std::sync::atomic::Ordering::SeqCst);
         let _ = match r {
@@ -667,7 +875,11 @@ pub struct SimRun {
 }
 
 pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
-    let r = sqlx::query("SELECT * FROM sim_runs WHERE id = $1").bind(id).fetch_optional(&state.pool).await?.ok_or_else(|| AppError::not_found("simulation"))?;
+    let r = sqlx::query("SELECT * FROM sim_runs WHERE id = $1")
+        .bind(id)
+        .fetch_optional(&state.pool)
+        .await?
+        .ok_or_else(|| AppError::not_found("simulation"))?;
     Ok(SimRun {
         id,
         date: r.get("run_date"),
@@ -675,14 +887,19 @@ pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
         progress: r.get("progress"),
         error: r.get("error"),
         request: r.get("request"),
-        result: r.get::<Option<serde_json::Value>, _>("result").and_then(|v| serde_json::from_value(v).ok()),
+        result: r
+            .get::<Option<serde_json::Value>, _>("result")
+            .and_then(|v| serde_json::from_value(v).ok()),
         started_at: r.get("started_at"),
         finished_at: r.get("finished_at"),
     })
 }
 
 pub async fn latest(state: &AppState) -> AppResult<Option<SimRun>> {
-    let id: Option<Uuid> = sqlx::query_scalar("SELECT id FROM sim_runs ORDER BY started_at DESC LIMIT 1").fetch_optional(&state.pool).await?;
+    let id: Option<Uuid> =
+        sqlx::query_scalar("SELECT id FROM sim_runs ORDER BY started_at DESC LIMIT 1")
+            .fetch_optional(&state.pool)
+            .await?;
     match id {
         Some(id) => Ok(Some(load(state, id).await?)),
         None => Ok(None),
@@ -690,9 +907,17 @@ pub async fn latest(state: &AppState) -> AppResult<Option<SimRun>> {
 }
 
 pub async fn request_cancel(state: &AppState, id: Uuid) -> AppResult<()> {
-    let r = sqlx::query("UPDATE sim_runs SET cancel_requested = true WHERE id = $1 AND status = 'running'").bind(id).execute(&state.pool).await?;
+    let r = sqlx::query(
+        "UPDATE sim_runs SET cancel_requested = true WHERE id = $1 AND status = 'running'",
+    )
+    .bind(id)
+    .execute(&state.pool)
+    .await?;
     if r.rows_affected() == 0 {
-        return Err(AppError::conflict("not-running", "this simulation is not running"));
+        return Err(AppError::conflict(
+            "not-running",
+            "this simulation is not running",
+        ));
     }
     Ok(())
 }
@@ -712,10 +937,22 @@ pub mod api {
 
     #[utoipa::path(post, path = "/api/v1/admin/simulations", tag = "simulation", request_body = SimRequest,
         responses((status = 202, body = Started), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn post_simulation(State(state): State<AppState>, Admin(admin): Admin, ApiJson(req): ApiJson<SimRequest>) -> AppResult<(StatusCode, axum::Json<Started>)> {
+    pub async fn post_simulation(
+        State(state): State<AppState>,
+        Admin(admin): Admin,
+        ApiJson(req): ApiJson<SimRequest>,
+    ) -> AppResult<(StatusCode, axum::Json<Started>)> {
         let id = start(&state, req.clone()).await?;
         let mut conn = state.pool.acquire().await?;
-        crate::audit::record(&mut conn, &admin, "simulation.start", &id.to_string(), serde_json::to_value(&req).unwrap(), state.clock.now()).await?;
+        crate::audit::record(
+            &mut conn,
+            &admin,
+            "simulation.start",
+            &id.to_string(),
+            serde_json::to_value(&req).unwrap(),
+            state.clock.now(),
+        )
+        .await?;
         Ok((StatusCode::ACCEPTED, axum::Json(Started { id })))
     }
 
@@ -725,13 +962,21 @@ pub mod api {
 
     #[utoipa::path(get, path = "/api/v1/admin/simulations/{id}", tag = "simulation", params(("id" = String, Path)),
         responses((status = 200, body = SimRun), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn get_simulation(State(state): State<AppState>, Admin(_): Admin, ApiPath(id): ApiPath<String>) -> AppResult<axum::Json<SimRun>> {
+    pub async fn get_simulation(
+        State(state): State<AppState>,
+        Admin(_): Admin,
+        ApiPath(id): ApiPath<String>,
+    ) -> AppResult<axum::Json<SimRun>> {
         Ok(axum::Json(load(&state, parse_id(&id)?).await?))
     }
 
     #[utoipa::path(post, path = "/api/v1/admin/simulations/{id}/cancel", tag = "simulation", params(("id" = String, Path)),
         responses((status = 202), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn post_cancel(State(state): State<AppState>, Admin(_): Admin, ApiPath(id): ApiPath<String>) -> AppResult<StatusCode> {
+    pub async fn post_cancel(
+        State(state): State<AppState>,
+        Admin(_): Admin,
+        ApiPath(id): ApiPath<String>,
+    ) -> AppResult<StatusCode> {
         request_cancel(&state, parse_id(&id)?).await?;
         Ok(StatusCode::ACCEPTED)
     }
@@ -743,7 +988,10 @@ mod tests {
     #[test]
     fn box_stats_of_known_values() {
         let b = box_stats(&mut [5.0, 1.0, 3.0, 2.0, 4.0]).unwrap();
-        assert_eq!((b.n, b.min, b.q1, b.median, b.q3, b.max), (5, 1.0, 2.0, 3.0, 4.0, 5.0));
+        assert_eq!(
+            (b.n, b.min, b.q1, b.median, b.q3, b.max),
+            (5, 1.0, 2.0, 3.0, 4.0, 5.0)
+        );
         assert!(box_stats(&mut []).is_none());
     }
 }

@@ -33,8 +33,19 @@ pub struct AppState {
 
 impl AppState {
     pub fn new(pool: PgPool, config: Config) -> AppState {
-        let clock = if config.simulated_clock { Clock::simulated(chrono::Utc::now()) } else { Clock::real() };
-        AppState { pool, clock, payments: Arc::new(LocalTestProvider), login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)), delay_cache: Default::default(), config: Arc::new(config) }
+        let clock = if config.simulated_clock {
+            Clock::simulated(chrono::Utc::now())
+        } else {
+            Clock::real()
+        };
+        AppState {
+            pool,
+            clock,
+            payments: Arc::new(LocalTestProvider),
+            login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)),
+            delay_cache: Default::default(),
+            config: Arc::new(config),
+        }
     }
 }
 
@@ -44,11 +55,19 @@ async fn request_id(req: Request, next: Next) -> Response {
         .headers()
         .get("x-request-id")
         .and_then(|v| v.to_str().ok())
-        .filter(|s| !s.is_empty() && s.len() <= 64 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
+        .filter(|s| {
+            !s.is_empty()
+                && s.len() <= 64
+                && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
+        })
         .map(str::to_string)
         .unwrap_or_else(|| uuid::Uuid::new_v4().to_string());
     let span = tracing::info_span!("request", request_id = %id, method = %req.method(), path = %req.uri().path());
-    let mut resp = REQUEST_ID.scope(id.clone(), async move { tracing::Instrument::instrument(next.run(req), span).await }).await;
+    let mut resp = REQUEST_ID
+        .scope(id.clone(), async move {
+            tracing::Instrument::instrument(next.run(req), span).await
+        })
+        .await;
     if let Ok(v) = HeaderValue::from_str(&id) {
         resp.headers_mut().insert("x-request-id", v);
     }
@@ -60,46 +79,95 @@ async fn not_found() -> AppError {
 }
 
 async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) -> Response {
-    match sqlx::query_scalar::<_, i32>("SELECT 1").fetch_one(&state.pool).await {
-        Ok(_) => (StatusCode::OK, axum::Json(serde_json::json!({"status": "ok", "database": "up"}))).into_response(),
+    match sqlx::query_scalar::<_, i32>("SELECT 1")
+        .fetch_one(&state.pool)
+        .await
+    {
+        Ok(_) => (
+            StatusCode::OK,
+            axum::Json(serde_json::json!({"status": "ok", "database": "up"})),
+        )
+            .into_response(),
         Err(e) => AppError::from(e).into_response(),
     }
 }
 
 /// The JSON API router.
 pub fn api_router(state: &AppState) -> Router<AppState> {
-    use crate::{audit, auth, entitlements, passes, policy, pricing, quotes, reports, settlement, vehicles, wallet, zones};
+    use crate::{
+        audit, auth, entitlements, passes, policy, pricing, quotes, reports, settlement, vehicles,
+        wallet, zones,
+    };
     let mut r = Router::new()
         .route("/api/v1/auth/register", post(auth::register))
         .route("/api/v1/auth/login", post(auth::login))
         .route("/api/v1/auth/logout", post(auth::logout))
         .route("/api/v1/me", get(auth::me))
-        .route("/api/v1/vehicles", post(vehicles::post_vehicle).get(vehicles::get_vehicles))
+        .route(
+            "/api/v1/vehicles",
+            post(vehicles::post_vehicle).get(vehicles::get_vehicles),
+        )
         .route("/api/v1/vehicles/{id}", delete(vehicles::delete_vehicle))
         .route("/api/v1/zones", get(zones::get_zones))
         .route("/api/v1/zones/{code}/slots", get(zones::get_slots))
         .route("/api/v1/quotes", post(quotes::post_quote))
-        .route("/api/v1/passes", post(passes::post_pass).get(passes::get_passes))
+        .route(
+            "/api/v1/passes",
+            post(passes::post_pass).get(passes::get_passes),
+        )
         .route("/api/v1/passes/{id}/cancel", post(passes::post_cancel))
         .route("/api/v1/wallet", get(wallet::get_wallet))
         .route("/api/v1/wallet/top-ups", post(wallet::post_top_up))
         .route("/api/v1/admin/zones/{code}", put(zones::put_zone))
-        .route("/api/v1/admin/zones/{code}/slots/{start}", put(zones::put_slot))
+        .route(
+            "/api/v1/admin/zones/{code}/slots/{start}",
+            put(zones::put_slot),
+        )
         .route("/api/v1/admin/devices", post(entitlements::post_device))
-        .route("/api/v1/admin/zones/{code}/policy", put(policy::put_policy).get(policy::get_policy))
-        .route("/api/v1/admin/zones/{code}/market", get(pricing::get_market))
-        .route("/api/v1/admin/pricing-runs", post(pricing::post_run).get(pricing::get_runs))
+        .route(
+            "/api/v1/admin/zones/{code}/policy",
+            put(policy::put_policy).get(policy::get_policy),
+        )
+        .route(
+            "/api/v1/admin/zones/{code}/market",
+            get(pricing::get_market),
+        )
+        .route(
+            "/api/v1/admin/pricing-runs",
+            post(pricing::post_run).get(pricing::get_runs),
+        )
         .route("/api/v1/admin/pricing-runs/{id}", get(pricing::get_run))
-        .route("/api/v1/admin/pricing-runs/{id}/publish", post(pricing::post_publish))
-        .route("/api/v1/admin/settlements", post(settlement::post_settlement))
+        .route(
+            "/api/v1/admin/pricing-runs/{id}/publish",
+            post(pricing::post_publish),
+        )
+        .route(
+            "/api/v1/admin/settlements",
+            post(settlement::post_settlement),
+        )
         .route("/api/v1/admin/reports/payouts", get(reports::get_payouts))
         .route("/api/v1/rebates", get(reports::get_rebates))
-        .route("/api/v1/admin/simulations", post(crate::simulate::api::post_simulation))
-        .route("/api/v1/admin/simulations/{id}", get(crate::simulate::api::get_simulation))
-        .route("/api/v1/admin/simulations/{id}/cancel", post(crate::simulate::api::post_cancel))
+        .route(
+            "/api/v1/admin/simulations",
+            post(crate::simulate::api::post_simulation),
+        )
+        .route(
+            "/api/v1/admin/simulations/{id}",
+            get(crate::simulate::api::get_simulation),
+        )
+        .route(
+            "/api/v1/admin/simulations/{id}/cancel",
+            post(crate::simulate::api::post_cancel),
+        )
         .route("/api/v1/admin/audit", get(audit::get_audit))
-        .route("/api/v1/controller/entitlements", get(entitlements::get_entitlements))
-        .route("/api/v1/controller/detections", post(entitlements::post_detections))
+        .route(
+            "/api/v1/controller/entitlements",
+            get(entitlements::get_entitlements),
+        )
+        .route(
+            "/api/v1/controller/detections",
+            post(entitlements::post_detections),
+        )
         .route("/api/v1/clock", get(crate::clock::api::get_clock))
         .route("/api/openapi.json", get(crate::openapi::openapi_json))
         .route("/healthz", get(healthz));
@@ -128,7 +196,10 @@ pub struct Application {
 impl Application {
     /// Migrate the database and bind the listener (port 0 picks a free port).
     pub async fn build(config: Config) -> anyhow::Result<Application> {
-        let url = config.database_url.clone().ok_or_else(|| anyhow::anyhow!("no database URL"))?;
+        let url = config
+            .database_url
+            .clone()
+            .ok_or_else(|| anyhow::anyhow!("no database URL"))?;
         let pool = crate::db::pool(&url, config.db_pool_size)?;
         crate::db::migrate(&pool).await?;
         let listener = TcpListener::bind(config.bind).await?;
@@ -144,8 +215,16 @@ impl Application {
     }
 
     /// Serve until `shutdown` resolves, then finish in-flight requests.
-    pub async fn run_until(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+    pub async fn run_until(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
         let app = router(self.state.clone());
-        axum::serve(self.listener, app.into_make_service_with_connect_info::<SocketAddr>()).with_graceful_shutdown(shutdown).await
+        axum::serve(
+            self.listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(shutdown)
+        .await
     }
 }

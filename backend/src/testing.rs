@@ -19,7 +19,8 @@ pub fn admin_url() -> String {
         let dir = std::env::temp_dir().join(format!("pp-test-cluster-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let c = PrivateCluster::start(&dir).map_err(|e| e.to_string())?;
-        c.stop_when_process_exits(std::process::id()).map_err(|e| e.to_string())?;
+        c.stop_when_process_exits(std::process::id())
+            .map_err(|e| e.to_string())?;
         Ok(c)
     });
     match c {
@@ -32,7 +33,9 @@ pub fn admin_url() -> String {
 pub async fn fresh_database() -> String {
     let admin = admin_url();
     let name = format!("pp_test_{}", uuid::Uuid::new_v4().simple());
-    crate::db::ensure_database(&admin, &name).await.expect("create test database");
+    crate::db::ensure_database(&admin, &name)
+        .await
+        .expect("create test database");
     let url = crate::db::with_database(&admin, &name);
     let pool = crate::db::pool(&url, 2).expect("pool");
     crate::db::migrate(&pool).await.expect("migrate");

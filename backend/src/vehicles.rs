@@ -29,47 +29,87 @@ pub struct Vehicle {
     pub created_at: DateTime<Utc>,
 }
 
-pub async fn add_vehicle(state: &AppState, user_id: Uuid, plate: &str, label: Option<&str>) -> AppResult<Vehicle> {
+pub async fn add_vehicle(
+    state: &AppState,
+    user_id: Uuid,
+    plate: &str,
+    label: Option<&str>,
+) -> AppResult<Vehicle> {
     let plate = Plate::parse(plate).map_err(|e| AppError::invalid("plate", e))?;
     let label = match label.map(str::trim).filter(|l| !l.is_empty()) {
-        Some(l) if l.chars().count() > 60 || l.chars().any(|c| c.is_control()) => return Err(AppError::invalid("label", "a label has at most 60 printable characters")),
+        Some(l) if l.chars().count() > 60 || l.chars().any(|c| c.is_control()) => {
+            return Err(AppError::invalid(
+                "label",
+                "a label has at most 60 printable characters",
+            ))
+        }
         l => l.map(str::to_string),
     };
     let now = state.clock.now();
     let id = Uuid::new_v4();
     let mut tx = state.pool.begin().await?;
-    let r = sqlx::query("INSERT INTO vehicles (id, user_id, plate, label, created_at) VALUES ($1, $2, $3, $4, $5)")
-        .bind(id)
-        .bind(user_id)
-        .bind(plate.as_str())
-        .bind(&label)
-        .bind(now)
-        .execute(&mut *tx)
-        .await;
+    let r = sqlx::query(
+        "INSERT INTO vehicles (id, user_id, plate, label, created_at) VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(id)
+    .bind(user_id)
+    .bind(plate.as_str())
+    .bind(&label)
+    .bind(now)
+    .execute(&mut *tx)
+    .await;
     match r {
         Err(e) if is_unique_violation(&e, Some("vehicles_active_plate_uq")) => {
-            return Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "plate-registered", detail: format!("plate {plate} is registered to an account"), field: Some("plate".into()) })
+            return Err(AppError::Conflict {
+                status: StatusCode::CONFLICT,
+                kind: "plate-registered",
+                detail: format!("plate {plate} is registered to an account"),
+                field: Some("plate".into()),
+            })
         }
         r => r?,
     };
     crate::settlement::claim_unclaimed(&mut tx, user_id, &plate, now).await?;
     tx.commit().await?;
-    Ok(Vehicle { id, plate: plate.to_string(), label, created_at: now })
+    Ok(Vehicle {
+        id,
+        plate: plate.to_string(),
+        label,
+        created_at: now,
+    })
 }
 
 pub async fn list_vehicles(state: &AppState, user_id: Uuid) -> AppResult<Vec<Vehicle>> {
     let rows = sqlx::query("SELECT id, plate, label, created_at FROM vehicles WHERE user_id = $1 AND removed_at IS NULL ORDER BY created_at").bind(user_id).fetch_all(&state.pool).await?;
-    Ok(rows.into_iter().map(|r| Vehicle { id: r.get("id"), plate: r.get("plate"), label: r.get("label"), created_at: r.get("created_at") }).collect())
+    Ok(rows
+        .into_iter()
+        .map(|r| Vehicle {
+            id: r.get("id"),
+            plate: r.get("plate"),
+            label: r.get("label"),
+            created_at: r.get("created_at"),
+        })
+        .collect())
 }
 
 #[utoipa::path(post, path = "/api/v1/vehicles", request_body = NewVehicle, tag = "vehicles",
     responses((status = 201, body = Vehicle), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn post_vehicle(State(state): State<AppState>, Driver(user): Driver, ApiJson(req): ApiJson<NewVehicle>) -> AppResult<(StatusCode, axum::Json<Vehicle>)> {
-    Ok((StatusCode::CREATED, axum::Json(add_vehicle(&state, user.id, &req.plate, req.label.as_deref()).await?)))
+pub async fn post_vehicle(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+    ApiJson(req): ApiJson<NewVehicle>,
+) -> AppResult<(StatusCode, axum::Json<Vehicle>)> {
+    Ok((
+        StatusCode::CREATED,
+        axum::Json(add_vehicle(&state, user.id, &req.plate, req.label.as_deref()).await?),
+    ))
 }
 
 #[utoipa::path(get, path = "/api/v1/vehicles", tag = "vehicles", responses((status = 200, body = [Vehicle])), security(("bearer" = [])))]
-pub async fn get_vehicles(State(state): State<AppState>, Driver(user): Driver) -> AppResult<axum::Json<Vec<Vehicle>>> {
+pub async fn get_vehicles(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+) -> AppResult<axum::Json<Vec<Vehicle>>> {
     Ok(axum::Json(list_vehicles(&state, user.id).await?))
 }
 
@@ -79,9 +119,20 @@ pub fn parse_uuid(field: &str, raw: &str) -> AppResult<Uuid> {
 
 #[utoipa::path(delete, path = "/api/v1/vehicles/{id}", tag = "vehicles", params(("id" = String, Path)),
     responses((status = 204), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn delete_vehicle(State(state): State<AppState>, Driver(user): Driver, ApiPath(id): ApiPath<String>) -> AppResult<StatusCode> {
+pub async fn delete_vehicle(
+    State(state): State<AppState>,
+    Driver(user): Driver,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<StatusCode> {
     let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("vehicle"))?;
-    let r = sqlx::query("UPDATE vehicles SET removed_at = $3 WHERE id = $1 AND user_id = $2 AND removed_at IS NULL").bind(id).bind(user.id).bind(state.clock.now()).execute(&state.pool).await?;
+    let r = sqlx::query(
+        "UPDATE vehicles SET removed_at = $3 WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
+    )
+    .bind(id)
+    .bind(user.id)
+    .bind(state.clock.now())
+    .execute(&state.pool)
+    .await?;
     if r.rows_affected() == 0 {
         return Err(AppError::not_found("vehicle"));
     }

@@ -63,7 +63,16 @@ pub struct Slot {
 
 pub async fn list_zones(state: &AppState) -> AppResult<Vec<Zone>> {
     let rows = sqlx::query("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
-    Ok(rows.into_iter().map(|r| Zone { code: r.get("code"), name: r.get("name"), grid_row: r.get("grid_row"), grid_col: r.get("grid_col"), intersections: r.get("intersections") }).collect())
+    Ok(rows
+        .into_iter()
+        .map(|r| Zone {
+            code: r.get("code"),
+            name: r.get("name"),
+            grid_row: r.get("grid_row"),
+            grid_col: r.get("grid_col"),
+            intersections: r.get("intersections"),
+        })
+        .collect())
 }
 
 #[utoipa::path(get, path = "/api/v1/zones", tag = "zones", responses((status = 200, body = [Zone])))]
@@ -72,11 +81,20 @@ pub async fn get_zones(State(state): State<AppState>) -> AppResult<axum::Json<Ve
 }
 
 pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<bool> {
-    Ok(sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)").bind(code.as_str()).fetch_one(&mut *conn).await?)
+    Ok(
+        sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)")
+            .bind(code.as_str())
+            .fetch_one(&mut *conn)
+            .await?,
+    )
 }
 
 /// Slot rows for a zone and a UTC day. `held` counts quotes that are open and not yet expired.
-pub async fn slots_for_day(state: &AppState, zone: &ZoneCode, date: NaiveDate) -> AppResult<Vec<Slot>> {
+pub async fn slots_for_day(
+    state: &AppState,
+    zone: &ZoneCode,
+    date: NaiveDate,
+) -> AppResult<Vec<Slot>> {
     let from = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
     let to = from + chrono::Duration::days(1);
     let now = state.clock.now();
@@ -100,12 +118,14 @@ fn slot_from_row(r: sqlx::postgres::PgRow) -> Slot {
     let capacity: i32 = r.get("capacity");
     let sold: i32 = r.get("sold");
     let held: i32 = r.get("live_held");
-    let forecast = r.get::<Option<DateTime<Utc>>, _>("computed_at").map(|computed_at| Forecast {
-        entitled_s_per_km: r.get("entitled_s_per_km"),
-        non_entitled_s_per_km: r.get("non_entitled_s_per_km"),
-        without_pass_s_per_km: r.get("without_pass_s_per_km"),
-        computed_at,
-    });
+    let forecast = r
+        .get::<Option<DateTime<Utc>>, _>("computed_at")
+        .map(|computed_at| Forecast {
+            entitled_s_per_km: r.get("entitled_s_per_km"),
+            non_entitled_s_per_km: r.get("non_entitled_s_per_km"),
+            without_pass_s_per_km: r.get("without_pass_s_per_km"),
+            computed_at,
+        });
     let status: String = r.get("status");
     Slot {
         zone: r.get("zone"),
@@ -115,7 +135,11 @@ fn slot_from_row(r: sqlx::postgres::PgRow) -> Slot {
         capacity,
         sold,
         held,
-        available: if status == "published" { (capacity - sold - held).max(0) } else { 0 },
+        available: if status == "published" {
+            (capacity - sold - held).max(0)
+        } else {
+            0
+        },
         tau: r.get("tau"),
         status,
         forecast,
@@ -135,10 +159,19 @@ pub fn parse_zone_path(raw: &str) -> AppResult<ZoneCode> {
 
 #[utoipa::path(get, path = "/api/v1/zones/{code}/slots", tag = "zones", params(("code" = String, Path), SlotsQuery),
     responses((status = 200, body = [Slot]), (status = 404, body = crate::error::Problem)))]
-pub async fn get_slots(State(state): State<AppState>, ApiPath(code): ApiPath<String>, ApiQuery(q): ApiQuery<SlotsQuery>) -> AppResult<axum::Json<Vec<Slot>>> {
+pub async fn get_slots(
+    State(state): State<AppState>,
+    ApiPath(code): ApiPath<String>,
+    ApiQuery(q): ApiQuery<SlotsQuery>,
+) -> AppResult<axum::Json<Vec<Slot>>> {
     let zone = ZoneCode::parse(&code).map_err(|_| AppError::not_found("zone"))?;
     let date = match q.date {
-        Some(d) => parse_date(&d).map_err(|e| AppError::Invalid { status: StatusCode::BAD_REQUEST, kind: "invalid-query", field: Some("date".into()), detail: e })?,
+        Some(d) => parse_date(&d).map_err(|e| AppError::Invalid {
+            status: StatusCode::BAD_REQUEST,
+            kind: "invalid-query",
+            field: Some("date".into()),
+            detail: e,
+        })?,
         None => state.clock.now().date_naive(),
     };
     let mut conn = state.pool.acquire().await?;
@@ -149,10 +182,18 @@ pub async fn get_slots(State(state): State<AppState>, ApiPath(code): ApiPath<Str
     Ok(axum::Json(slots_for_day(&state, &zone, date).await?))
 }
 
-pub async fn upsert_zone(state: &AppState, actor: &CurrentUser, code: &ZoneCode, req: &ZoneUpsert) -> AppResult<Zone> {
+pub async fn upsert_zone(
+    state: &AppState,
+    actor: &CurrentUser,
+    code: &ZoneCode,
+    req: &ZoneUpsert,
+) -> AppResult<Zone> {
     let name = req.name.trim();
     if name.is_empty() || name.chars().count() > 80 {
-        return Err(AppError::invalid("name", "a zone name has 1 to 80 characters"));
+        return Err(AppError::invalid(
+            "name",
+            "a zone name has 1 to 80 characters",
+        ));
     }
     if !(0..=1000).contains(&req.grid_row) {
         return Err(AppError::invalid("grid_row", "grid_row is 0..1000"));
@@ -161,7 +202,10 @@ pub async fn upsert_zone(state: &AppState, actor: &CurrentUser, code: &ZoneCode,
         return Err(AppError::invalid("grid_col", "grid_col is 0..1000"));
     }
     if !(1..=10_000).contains(&req.intersections) {
-        return Err(AppError::invalid("intersections", "intersections is 1..10000"));
+        return Err(AppError::invalid(
+            "intersections",
+            "intersections is 1..10000",
+        ));
     }
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
@@ -179,12 +223,23 @@ pub async fn upsert_zone(state: &AppState, actor: &CurrentUser, code: &ZoneCode,
     .await?;
     audit::record(&mut tx, actor, "zone.upsert", code.as_str(), serde_json::json!({"name": name, "grid_row": req.grid_row, "grid_col": req.grid_col, "intersections": req.intersections}), now).await?;
     tx.commit().await?;
-    Ok(Zone { code: code.to_string(), name: name.to_string(), grid_row: req.grid_row, grid_col: req.grid_col, intersections: req.intersections })
+    Ok(Zone {
+        code: code.to_string(),
+        name: name.to_string(),
+        grid_row: req.grid_row,
+        grid_col: req.grid_col,
+        intersections: req.intersections,
+    })
 }
 
 #[utoipa::path(put, path = "/api/v1/admin/zones/{code}", tag = "admin", params(("code" = String, Path)), request_body = ZoneUpsert,
     responses((status = 200, body = Zone), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn put_zone(State(state): State<AppState>, Admin(admin): Admin, ApiPath(code): ApiPath<String>, ApiJson(req): ApiJson<ZoneUpsert>) -> AppResult<axum::Json<Zone>> {
+pub async fn put_zone(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiPath(code): ApiPath<String>,
+    ApiJson(req): ApiJson<ZoneUpsert>,
+) -> AppResult<axum::Json<Zone>> {
     let code = parse_zone_path(&code)?;
     Ok(axum::Json(upsert_zone(&state, &admin, &code, &req).await?))
 }
@@ -199,9 +254,18 @@ pub struct SlotUpsert {
 }
 
 /// Validate and write one slot (admin override or a publish). Capacity below sold + held is refused.
-pub async fn write_slot(conn: &mut PgConnection, zone: &ZoneCode, start: SlotStart, req: &SlotUpsert, now: DateTime<Utc>) -> AppResult<()> {
+pub async fn write_slot(
+    conn: &mut PgConnection,
+    zone: &ZoneCode,
+    start: SlotStart,
+    req: &SlotUpsert,
+    now: DateTime<Utc>,
+) -> AppResult<()> {
     if !(0..=100_000_000).contains(&req.price_cents) {
-        return Err(AppError::invalid("price_cents", "price_cents is 0..100000000"));
+        return Err(AppError::invalid(
+            "price_cents",
+            "price_cents is 0..100000000",
+        ));
     }
     if !(0..=1_000_000).contains(&req.capacity) {
         return Err(AppError::invalid("capacity", "capacity is 0..1000000"));
@@ -210,7 +274,10 @@ pub async fn write_slot(conn: &mut PgConnection, zone: &ZoneCode, start: SlotSta
         return Err(AppError::invalid("tau", "tau is between 0 and 1"));
     }
     if !matches!(req.status.as_str(), "draft" | "published" | "closed") {
-        return Err(AppError::invalid("status", "status is draft, published or closed"));
+        return Err(AppError::invalid(
+            "status",
+            "status is draft, published or closed",
+        ));
     }
     let r = sqlx::query(
         "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
@@ -227,9 +294,12 @@ pub async fn write_slot(conn: &mut PgConnection, zone: &ZoneCode, start: SlotSta
     .execute(&mut *conn)
     .await;
     match r {
-        Err(e) if is_check_violation(&e, "slots_not_oversold") => {
-            Err(AppError::Conflict { status: StatusCode::CONFLICT, kind: "capacity-below-sold", detail: "the capacity is below the passes sold and held for this slot".into(), field: Some("capacity".into()) })
-        }
+        Err(e) if is_check_violation(&e, "slots_not_oversold") => Err(AppError::Conflict {
+            status: StatusCode::CONFLICT,
+            kind: "capacity-below-sold",
+            detail: "the capacity is below the passes sold and held for this slot".into(),
+            field: Some("capacity".into()),
+        }),
         r => {
             r?;
             Ok(())
@@ -239,7 +309,12 @@ pub async fn write_slot(conn: &mut PgConnection, zone: &ZoneCode, start: SlotSta
 
 #[utoipa::path(put, path = "/api/v1/admin/zones/{code}/slots/{start}", tag = "admin", params(("code" = String, Path), ("start" = String, Path)), request_body = SlotUpsert,
     responses((status = 200, body = Slot), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
-pub async fn put_slot(State(state): State<AppState>, Admin(admin): Admin, ApiPath((code, start)): ApiPath<(String, String)>, ApiJson(req): ApiJson<SlotUpsert>) -> AppResult<axum::Json<Slot>> {
+pub async fn put_slot(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiPath((code, start)): ApiPath<(String, String)>,
+    ApiJson(req): ApiJson<SlotUpsert>,
+) -> AppResult<axum::Json<Slot>> {
     let zone = parse_zone_path(&code)?;
     let start = SlotStart::parse(&start).map_err(|e| AppError::invalid("start", e))?;
     let now = state.clock.now();
@@ -253,6 +328,9 @@ pub async fn put_slot(State(state): State<AppState>, Admin(admin): Admin, ApiPat
     audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
     tx.commit().await?;
     let slots = slots_for_day(&state, &zone, start.at().date_naive()).await?;
-    let slot = slots.into_iter().find(|s| s.start == start.at()).ok_or_else(|| AppError::not_found("slot"))?;
+    let slot = slots
+        .into_iter()
+        .find(|s| s.start == start.at())
+        .ok_or_else(|| AppError::not_found("slot"))?;
     Ok(axum::Json(slot))
 }

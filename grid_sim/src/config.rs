@@ -231,61 +231,108 @@ impl SimConfig {
 
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.rows == 0 || self.cols == 0 {
-            return Err(err("grid", format!("{}x{} has no intersections; rows and cols must be >= 1", self.rows, self.cols)));
+            return Err(err(
+                "grid",
+                format!(
+                    "{}x{} has no intersections; rows and cols must be >= 1",
+                    self.rows, self.cols
+                ),
+            ));
         }
         if self.rows > 200 || self.cols > 200 {
-            return Err(err("grid", format!("{}x{} is too large (at most 200x200)", self.rows, self.cols)));
+            return Err(err(
+                "grid",
+                format!("{}x{} is too large (at most 200x200)", self.rows, self.cols),
+            ));
         }
         let flow_ok = |f: f64| f.is_finite() && (0.0..=3600.0).contains(&f);
         if !flow_ok(self.flow_veh_h) {
-            return Err(err("flow", format!("must be in [0, 3600] veh/h per entrance, got {}", self.flow_veh_h)));
+            return Err(err(
+                "flow",
+                format!(
+                    "must be in [0, 3600] veh/h per entrance, got {}",
+                    self.flow_veh_h
+                ),
+            ));
         }
         if let Some(p) = &self.flow_profile {
             if p.is_empty() {
                 return Err(err("flow_profile", "must not be empty".into()));
             }
             if let Some(f) = p.iter().find(|f| !flow_ok(**f)) {
-                return Err(err("flow_profile", format!("every flow must be in [0, 3600] veh/h, got {}", f)));
+                return Err(err(
+                    "flow_profile",
+                    format!("every flow must be in [0, 3600] veh/h, got {}", f),
+                ));
             }
         }
         if let Some(w) = &self.od_weights {
             let n = 2 * (self.rows + self.cols);
             if w.len() != n || w.iter().any(|r| r.len() != n) {
-                return Err(err("od_weights", format!("must be a {}x{} matrix (entrances x exits)", n, n)));
+                return Err(err(
+                    "od_weights",
+                    format!("must be a {}x{} matrix (entrances x exits)", n, n),
+                ));
             }
             if w.iter().flatten().any(|x| !x.is_finite() || *x < 0.0) {
                 return Err(err("od_weights", "weights must be finite and >= 0".into()));
             }
             if w.iter().any(|r| r.iter().sum::<f64>() <= 0.0) {
-                return Err(err("od_weights", "every entrance needs a positive weight".into()));
+                return Err(err(
+                    "od_weights",
+                    "every entrance needs a positive weight".into(),
+                ));
             }
         }
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
-            return Err(err("gamma", format!("must be in [0, 1], got {}", self.gamma)));
+            return Err(err(
+                "gamma",
+                format!("must be in [0, 1], got {}", self.gamma),
+            ));
         }
         if !(self.tau.is_finite() && (0.0..=1.0).contains(&self.tau)) {
             return Err(err("tau", format!("must be in [0, 1], got {}", self.tau)));
         }
         let t = self.timing();
-        for (name, v) in [("t_min", t.t_min_s), ("t_auc", t.t_auc_s), ("t_f1", t.t_f1_s), ("t_f2", t.t_f2_s)] {
+        for (name, v) in [
+            ("t_min", t.t_min_s),
+            ("t_auc", t.t_auc_s),
+            ("t_f1", t.t_f1_s),
+            ("t_f2", t.t_f2_s),
+        ] {
             if !(v.is_finite() && (1.0..=3600.0).contains(&v)) {
                 return Err(err(name, format!("must be in [1, 3600] s, got {}", v)));
             }
         }
         if !(self.warmup_s.is_finite() && (0.0..=1.0e7).contains(&self.warmup_s)) {
-            return Err(err("warmup", format!("must be >= 0 s, got {}", self.warmup_s)));
+            return Err(err(
+                "warmup",
+                format!("must be >= 0 s, got {}", self.warmup_s),
+            ));
         }
         if !(self.duration_s.is_finite() && self.duration_s >= 1.0 && self.duration_s <= 1.0e7) {
-            return Err(err("duration", format!("must be >= 1 s, got {}", self.duration_s)));
+            return Err(err(
+                "duration",
+                format!("must be >= 1 s, got {}", self.duration_s),
+            ));
         }
         if !(self.max_red_s.is_finite() && self.max_red_s >= 4.0) {
-            return Err(err("max_red", format!("must be >= 4 s, got {}", self.max_red_s)));
+            return Err(err(
+                "max_red",
+                format!("must be >= 4 s, got {}", self.max_red_s),
+            ));
         }
         if !(self.max_green_ref_s.is_finite() && self.max_green_ref_s >= 1.0) {
-            return Err(err("max_green", format!("must be >= 1 s, got {}", self.max_green_ref_s)));
+            return Err(err(
+                "max_green",
+                format!("must be >= 1 s, got {}", self.max_green_ref_s),
+            ));
         }
         if !(self.sensor_range_m.is_finite() && self.sensor_range_m > 0.0) {
-            return Err(err("sensor_range", format!("must be > 0 m, got {}", self.sensor_range_m)));
+            return Err(err(
+                "sensor_range",
+                format!("must be > 0 m, got {}", self.sensor_range_m),
+            ));
         }
         Ok(())
     }

@@ -147,14 +147,20 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
                 net.routes_of[e]
                     .iter()
                     .map(|&r| {
-                        acc += w.get(e).and_then(|row| row.get(net.routes[r as usize].exit as usize)).copied().unwrap_or(0.0);
+                        acc += w
+                            .get(e)
+                            .and_then(|row| row.get(net.routes[r as usize].exit as usize))
+                            .copied()
+                            .unwrap_or(0.0);
                         acc
                     })
                     .collect()
             })
             .collect()
     });
-    let mut out = Vec::with_capacity((cfg.flow_veh_h / 3600.0 * n_ent as f64 * horizon as f64 * 1.1) as usize + 16);
+    let mut out = Vec::with_capacity(
+        (cfg.flow_veh_h / 3600.0 * n_ent as f64 * horizon as f64 * 1.1) as usize + 16,
+    );
     for t in 0..horizon {
         let flow = match &cfg.flow_profile {
             Some(p) => p[((t / 3600) as usize).min(p.len() - 1)],
@@ -201,11 +207,19 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
 fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
     match &cfg.entitlement {
         Entitlement::Bernoulli => spawns.iter().map(|s| s.u_entitle < cfg.gamma).collect(),
-        Entitlement::Exact(v) => (0..spawns.len()).map(|i| v.get(i).copied().unwrap_or(false)).collect(),
+        Entitlement::Exact(v) => (0..spawns.len())
+            .map(|i| v.get(i).copied().unwrap_or(false))
+            .collect(),
         Entitlement::Count(k) => {
             let w0 = cfg.warmup_s.round() as u32;
             let mut idx: Vec<usize> = (0..spawns.len()).filter(|&i| spawns[i].t >= w0).collect();
-            idx.sort_by(|&a, &b| spawns[a].u_entitle.partial_cmp(&spawns[b].u_entitle).unwrap().then(a.cmp(&b)));
+            idx.sort_by(|&a, &b| {
+                spawns[a]
+                    .u_entitle
+                    .partial_cmp(&spawns[b].u_entitle)
+                    .unwrap()
+                    .then(a.cmp(&b))
+            });
             let mut lab = vec![false; spawns.len()];
             for &i in idx.iter().take(*k) {
                 lab[i] = true;
@@ -449,7 +463,11 @@ impl<'a> Sim<'a> {
                             nw += 1;
                         }
                     }
-                    let win = if nw == 1 { w[0] } else { w[self.ctl_rng.below(nw)] };
+                    let win = if nw == 1 {
+                        w[0]
+                    } else {
+                        w[self.ctl_rng.below(nw)]
+                    };
                     let c = &mut self.ctl[i];
                     if win as usize == p {
                         c.mode = M_HOLD;
@@ -511,7 +529,9 @@ impl<'a> Sim<'a> {
             for q in 0..4 {
                 if q != p && t - self.ctl[i].red_since[q] + lead >= max_red {
                     let b = self.net.bidders[i * 4 + q];
-                    if b.iter().any(|&l| l != NONE && !self.lanes[l as usize].is_empty()) {
+                    if b.iter()
+                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
+                    {
                         starving_possible = true;
                     }
                 }
@@ -629,7 +649,9 @@ impl<'a> Sim<'a> {
                     }
                 } else {
                     let b = self.net.bidders[j];
-                    let occ = b.iter().any(|&l| l != NONE && !self.lanes[l as usize].is_empty());
+                    let occ = b
+                        .iter()
+                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty());
                     if !occ {
                         self.occ_since[j] = -1;
                     } else if self.occ_since[j] < 0 {
@@ -723,118 +745,132 @@ impl<'a> Sim<'a> {
         }
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         for wi in 0..self.active.len() {
-          let mut wbits = self.active[wi];
-          while wbits != 0 {
-            let s = wi * 64 + wbits.trailing_zeros() as usize;
-            wbits &= wbits - 1;
-            let sg = &net.segs[s];
-            let n = self.lanes[s].len();
-            self.vehicle_updates += n as u64;
-            let mut ids = std::mem::take(&mut self.scratch);
-            ids.clear();
-            ids.extend(self.lanes[s].iter().copied());
-            let mut h = 0u16;
-            let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-            for i in 0..n {
-                let v = ids[i] as usize;
-                let x = self.hot[v].pos;
-                let sp = self.hot[v].spd;
-                let sfv = self.hot[v].sf;
-                let d = sg.len - x;
-                let vdes = sg.vlim * sfv;
-                let cap = vdes.min(sp + ACCEL);
-                // beyond this distance no leader or stop point can bind this step
-                let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
-                let mut vsafe = f64::INFINITY;
-                let mut turn = 1u8;
-                let mut right_lane = true;
-                match sg.kind {
-                    SegKind::Approach => {
-                        if sp < HALT_SPEED {
-                            halting += 1;
-                        }
-                        turn = self.next_turn(v as u32);
-                        if sg.lane != lane_for_turn(turn) {
-                            right_lane = false;
-                            if d < reach {
-                                vsafe = stop_speed(d);
-                            }
-                            self.lc_cand.push(v as u32);
-                        }
-                    }
-                    SegKind::Entry => {
-                        turn = self.next_turn(v as u32);
-                        if sg.lane != lane_for_turn(turn) {
-                            self.lc_cand.push(v as u32);
-                        }
-                    }
-                    _ => {}
-                }
-                if i > 0 {
-                    let gap = prev_x - VEH_LEN - MIN_GAP - x;
-                    if gap < reach {
-                        vsafe = vsafe.min(follow_speed(gap, prev_sp));
-                    }
-                } else if d < reach {
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                let s = wi * 64 + wbits.trailing_zeros() as usize;
+                wbits &= wbits - 1;
+                let sg = &net.segs[s];
+                let n = self.lanes[s].len();
+                self.vehicle_updates += n as u64;
+                let mut ids = std::mem::take(&mut self.scratch);
+                ids.clear();
+                ids.extend(self.lanes[s].iter().copied());
+                let mut h = 0u16;
+                let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+                for i in 0..n {
+                    let v = ids[i] as usize;
+                    let x = self.hot[v].pos;
+                    let sp = self.hot[v].spd;
+                    let sfv = self.hot[v].sf;
+                    let d = sg.len - x;
+                    let vdes = sg.vlim * sfv;
+                    let cap = vdes.min(sp + ACCEL);
+                    // beyond this distance no leader or stop point can bind this step
+                    let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
+                    let mut vsafe = f64::INFINITY;
+                    let mut turn = 1u8;
+                    let mut right_lane = true;
                     match sg.kind {
                         SegKind::Approach => {
-                            if right_lane {
-                                let int = sg.conn[turn as usize];
-                                let light = self.light(sg.sig, net.segs[int as usize].phase);
-                                let mut open = match light {
-                                    Light::G => true,
-                                    Light::Y => d < brake_gap(sp),
-                                    Light::R => false,
-                                };
-                                let tgt = net.segs[int as usize].next;
-                                if open && !self.room_after(int, tgt) {
-                                    open = false;
+                            if sp < HALT_SPEED {
+                                halting += 1;
+                            }
+                            turn = self.next_turn(v as u32);
+                            if sg.lane != lane_for_turn(turn) {
+                                right_lane = false;
+                                if d < reach {
+                                    vsafe = stop_speed(d);
                                 }
-                                if !open {
-                                    vsafe = vsafe.min(stop_speed(d));
-                                } else {
-                                    let isg = &net.segs[int as usize];
-                                    if isg.vlim * sfv < cap {
-                                        vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
-                                    }
-                                    if !self.lanes[int as usize].is_empty() {
-                                        let gap = d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
-                                        vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
-                                    } else if !self.lanes[tgt as usize].is_empty() {
-                                        let gap = d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
-                                        vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
-                                    }
-                                }
+                                self.lc_cand.push(v as u32);
                             }
                         }
-                        SegKind::Exit => {}
-                        _ => {
-                            let nx = sg.next;
-                            let nsg = &net.segs[nx as usize];
-                            if nsg.vlim < sg.vlim {
-                                vsafe = vsafe.min(free_speed(d, nsg.vlim * sfv));
+                        SegKind::Entry => {
+                            turn = self.next_turn(v as u32);
+                            if sg.lane != lane_for_turn(turn) {
+                                self.lc_cand.push(v as u32);
                             }
-                            if !self.lanes[nx as usize].is_empty() {
-                                let gap = d + self.back_pos[nx as usize] - VEH_LEN - MIN_GAP;
-                                vsafe = vsafe.min(follow_speed(gap, self.back_spd[nx as usize]));
+                        }
+                        _ => {}
+                    }
+                    if i > 0 {
+                        let gap = prev_x - VEH_LEN - MIN_GAP - x;
+                        if gap < reach {
+                            vsafe = vsafe.min(follow_speed(gap, prev_sp));
+                        }
+                    } else if d < reach {
+                        match sg.kind {
+                            SegKind::Approach => {
+                                if right_lane {
+                                    let int = sg.conn[turn as usize];
+                                    let light = self.light(sg.sig, net.segs[int as usize].phase);
+                                    let mut open = match light {
+                                        Light::G => true,
+                                        Light::Y => d < brake_gap(sp),
+                                        Light::R => false,
+                                    };
+                                    let tgt = net.segs[int as usize].next;
+                                    if open && !self.room_after(int, tgt) {
+                                        open = false;
+                                    }
+                                    if !open {
+                                        vsafe = vsafe.min(stop_speed(d));
+                                    } else {
+                                        let isg = &net.segs[int as usize];
+                                        if isg.vlim * sfv < cap {
+                                            vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
+                                        }
+                                        if !self.lanes[int as usize].is_empty() {
+                                            let gap =
+                                                d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
+                                            vsafe = vsafe.min(follow_speed(
+                                                gap,
+                                                self.back_spd[int as usize],
+                                            ));
+                                        } else if !self.lanes[tgt as usize].is_empty() {
+                                            let gap = d + isg.len + self.back_pos[tgt as usize]
+                                                - VEH_LEN
+                                                - MIN_GAP;
+                                            vsafe = vsafe.min(follow_speed(
+                                                gap,
+                                                self.back_spd[tgt as usize],
+                                            ));
+                                        }
+                                    }
+                                }
+                            }
+                            SegKind::Exit => {}
+                            _ => {
+                                let nx = sg.next;
+                                let nsg = &net.segs[nx as usize];
+                                if nsg.vlim < sg.vlim {
+                                    vsafe = vsafe.min(free_speed(d, nsg.vlim * sfv));
+                                }
+                                if !self.lanes[nx as usize].is_empty() {
+                                    let gap = d + self.back_pos[nx as usize] - VEH_LEN - MIN_GAP;
+                                    vsafe =
+                                        vsafe.min(follow_speed(gap, self.back_spd[nx as usize]));
+                                }
                             }
                         }
                     }
+                    let vmax = cap.min(vsafe);
+                    let vmin = (sp - DECEL).max(0.0).min(vmax);
+                    let u = self.dyn_rng.uniform();
+                    let vd = if vmax < ACCEL {
+                        vmax - SIGMA * vmax * u
+                    } else {
+                        vmax - SIGMA * ACCEL * u
+                    };
+                    let nv = vmin.max(vd.max(0.0));
+                    prev_x = x;
+                    prev_sp = sp;
+                    self.hot[v].spd = nv;
+                    self.hot[v].pos = x + nv;
+                    h += (nv < HALT_SPEED) as u16;
                 }
-                let vmax = cap.min(vsafe);
-                let vmin = (sp - DECEL).max(0.0).min(vmax);
-                let u = self.dyn_rng.uniform();
-                let vd = if vmax < ACCEL { vmax - SIGMA * vmax * u } else { vmax - SIGMA * ACCEL * u };
-                let nv = vmin.max(vd.max(0.0));
-                prev_x = x;
-                prev_sp = sp;
-                self.hot[v].spd = nv;
-                self.hot[v].pos = x + nv;
-                h += (nv < HALT_SPEED) as u16;
+                self.halt_next[s] = h;
+                self.scratch = ids;
             }
-            self.halt_next[s] = h;
-            self.scratch = ids;
-          }
         }
         if rec {
             self.queue_halt_sum += halting as f64;
@@ -850,21 +886,27 @@ impl<'a> Sim<'a> {
         // Phase C: transfers across segment ends (segments filled during the pass are visited
         // if they come later in index order).
         for wi in 0..self.active.len() {
-          let mut wbits = self.active[wi];
-          while wbits != 0 {
-            let b = wbits.trailing_zeros();
-            let s = wi * 64 + b as usize;
-            loop {
-                let Some(&v) = self.lanes[s].front() else { break };
-                let len = net.segs[s].len;
-                if self.hot[v as usize].pos <= len {
-                    break;
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                let b = wbits.trailing_zeros();
+                let s = wi * 64 + b as usize;
+                loop {
+                    let Some(&v) = self.lanes[s].front() else {
+                        break;
+                    };
+                    let len = net.segs[s].len;
+                    if self.hot[v as usize].pos <= len {
+                        break;
+                    }
+                    self.lanes[s].pop_front();
+                    self.advance(v, s as u32, t);
                 }
-                self.lanes[s].pop_front();
-                self.advance(v, s as u32, t);
+                wbits = if b == 63 {
+                    0
+                } else {
+                    self.active[wi] & (!0u64 << (b + 1))
+                };
             }
-            wbits = if b == 63 { 0 } else { self.active[wi] & (!0u64 << (b + 1)) };
-          }
         }
         // Phase D: strategic lane changes (vehicles that just entered an edge may change in the
         // same step, as in SUMO).
@@ -886,7 +928,9 @@ impl<'a> Sim<'a> {
         self.entered.clear();
         // Phase E: insertions.
         for e in 0..self.waiting.len() {
-            let Some(&v) = self.waiting[e].front() else { continue };
+            let Some(&v) = self.waiting[e].front() else {
+                continue;
+            };
             let lane = net.entrances[e].entry_lane;
             let ok = match self.lanes[lane as usize].back() {
                 Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
@@ -971,7 +1015,8 @@ impl<'a> Sim<'a> {
             if nsg.exit_key != NONE {
                 self.entered.push(v);
             }
-            if matches!(nsg.kind, SegKind::Approach) && nsg.lane != lane_for_turn(self.next_turn(v)) {
+            if matches!(nsg.kind, SegKind::Approach) && nsg.lane != lane_for_turn(self.next_turn(v))
+            {
                 self.lc_cand.push(v);
             }
             if self.hot[vi].pos > nsg.len && self.lanes[next as usize].is_empty() {
@@ -1026,7 +1071,11 @@ impl<'a> Sim<'a> {
             // two vehicles blocking each other); otherwise stay.
             let w = q[bi];
             let wi = w as usize;
-            if sp < 1.0 && self.hot[wi].spd < 1.0 && (self.hot[wi].pos - x).abs() < VEH_LEN + MIN_GAP && lane_for_turn(self.next_turn(w)) == sg.lane {
+            if sp < 1.0
+                && self.hot[wi].spd < 1.0
+                && (self.hot[wi].pos - x).abs() < VEH_LEN + MIN_GAP
+                && lane_for_turn(self.next_turn(w)) == sg.lane
+            {
                 let cq = &mut self.lanes[s as usize];
                 if let Some(j) = cq.iter().position(|&u| u == v) {
                     cq[j] = w;
@@ -1091,7 +1140,14 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
-        hot: spawns.iter().map(|s| Hot { pos: 0.0, spd: 0.0, sf: s.speed_factor }).collect(),
+        hot: spawns
+            .iter()
+            .map(|s| Hot {
+                pos: 0.0,
+                spd: 0.0,
+                sf: s.speed_factor,
+            })
+            .collect(),
         seg: vec![NONE; nv],
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
@@ -1164,7 +1220,6 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         }
         // (5) dynamics
         sim.dynamics(t, rec);
-
     }
     finish(cfg, net, &spawns, sim)
 }
@@ -1203,7 +1258,11 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
                     }
                 }
                 let tt = if started {
-                    let last = if sim.leave_t[v] >= 0 { (sim.leave_t[v] as i64).min(horizon) } else { horizon };
+                    let last = if sim.leave_t[v] >= 0 {
+                        (sim.leave_t[v] as i64).min(horizon)
+                    } else {
+                        horizon
+                    };
                     (last - sim.start_t[v] as i64) as f64
                 } else {
                     -1.0
@@ -1214,8 +1273,13 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
             }
             _ => {
                 let dist = ro.distance_m;
-                let completed = inserted && (sim.ins_t[v] as i64 + 1) >= warmup && sim.leave_t[v] >= 0;
-                let d = if completed { Some((sim.leave_t[v] - sim.ins_t[v]) as f64 - ro.free_flow_s) } else { None };
+                let completed =
+                    inserted && (sim.ins_t[v] as i64 + 1) >= warmup && sim.leave_t[v] >= 0;
+                let d = if completed {
+                    Some((sim.leave_t[v] - sim.ins_t[v]) as f64 - ro.free_flow_s)
+                } else {
+                    None
+                };
                 (dist, d)
             }
         };
@@ -1236,17 +1300,29 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
                 route: sp.route,
                 entitled: sim.ent[v],
                 depart_s: sp.t as f64,
-                arrive_s: if sim.leave_t[v] >= 0 { Some(sim.leave_t[v] as f64 + 1.0) } else { None },
+                arrive_s: if sim.leave_t[v] >= 0 {
+                    Some(sim.leave_t[v] as f64 + 1.0)
+                } else {
+                    None
+                },
                 distance_m: dist,
                 delay_s_per_km: delay_pk,
                 signals_passed: sim.cursor[v],
-                insert_s: if inserted { Some(sim.ins_t[v] as f64 + 1.0) } else { None },
+                insert_s: if inserted {
+                    Some(sim.ins_t[v] as f64 + 1.0)
+                } else {
+                    None
+                },
             });
         }
     }
     let n_done = d_all.len();
     let (n_e, n_n) = (d_ent.len(), d_non.len());
-    let delays = GroupDelays { all: mean_median(&mut d_all), entitled: mean_median(&mut d_ent), non_entitled: mean_median(&mut d_non) };
+    let delays = GroupDelays {
+        all: mean_median(&mut d_all),
+        entitled: mean_median(&mut d_ent),
+        non_entitled: mean_median(&mut d_non),
+    };
     let samples = (horizon - warmup + 1) as f64;
     let n_ent = net.entrances.len() as f64;
     let expected = match &cfg.flow_profile {
@@ -1290,9 +1366,19 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
             MetricDefs::Reference => ttt_ref,
             _ => sim.veh_sec,
         },
-        phase_switches_per_intersection_h: sim.state_changes as f64 / net.n_signals() as f64 / t_rec_h,
-        mean_green_s: if sim.green_n > 0.0 { sim.green_sum / sim.green_n } else { 0.0 },
-        mean_red_s: if sim.red_n > 0.0 { sim.red_sum / sim.red_n } else { 0.0 },
+        phase_switches_per_intersection_h: sim.state_changes as f64
+            / net.n_signals() as f64
+            / t_rec_h,
+        mean_green_s: if sim.green_n > 0.0 {
+            sim.green_sum / sim.green_n
+        } else {
+            0.0
+        },
+        mean_red_s: if sim.red_n > 0.0 {
+            sim.red_sum / sim.red_n
+        } else {
+            0.0
+        },
         max_red_s: sim.red_max,
         max_red_occupied_s: sim.red_occ_max,
         vehicles_spawned: nv as f64,
@@ -1305,5 +1391,9 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
     };
-    RunResult { seed: cfg.seed, metrics: m, trips }
+    RunResult {
+        seed: cfg.seed,
+        metrics: m,
+        trips,
+    }
 }

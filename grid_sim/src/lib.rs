@@ -138,7 +138,9 @@ pub mod network;
 pub mod rng;
 pub mod sweep;
 
-pub use config::{default_timing, ConfigError, ControllerKind, Entitlement, MetricDefs, Rules, SimConfig, Timing};
+pub use config::{
+    default_timing, ConfigError, ControllerKind, Entitlement, MetricDefs, Rules, SimConfig, Timing,
+};
 pub use metrics::{GroupDelays, MeanMedian, Metrics, RunResult, SeedMetrics, Summary, TripRecord};
 pub use network::Network;
 
@@ -161,7 +163,13 @@ pub fn simulate(cfg: &SimConfig) -> Result<RunResult, ConfigError> {
 pub fn simulate_on(cfg: &SimConfig, net: &Network) -> Result<RunResult, ConfigError> {
     cfg.validate()?;
     if net.rows != cfg.rows || net.cols != cfg.cols {
-        return Err(ConfigError { param: "grid", message: format!("network is {}x{} but the config asks for {}x{}", net.rows, net.cols, cfg.rows, cfg.cols) });
+        return Err(ConfigError {
+            param: "grid",
+            message: format!(
+                "network is {}x{} but the config asks for {}x{}",
+                net.rows, net.cols, cfg.rows, cfg.cols
+            ),
+        });
     }
     Ok(engine::run(cfg, net))
 }
@@ -170,7 +178,10 @@ pub fn simulate_on(cfg: &SimConfig, net: &Network) -> Result<RunResult, ConfigEr
 pub fn simulate_seeds(cfg: &SimConfig, seeds: &[u64]) -> Result<Summary, ConfigError> {
     cfg.validate()?;
     if seeds.is_empty() {
-        return Err(ConfigError { param: "seeds", message: "at least one seed is needed".into() });
+        return Err(ConfigError {
+            param: "seeds",
+            message: "at least one seed is needed".into(),
+        });
     }
     let net = build_network(cfg);
     let per: Vec<SeedMetrics> = seeds
@@ -178,11 +189,18 @@ pub fn simulate_seeds(cfg: &SimConfig, seeds: &[u64]) -> Result<Summary, ConfigE
         .map(|&s| {
             let mut c = cfg.clone();
             c.seed = s;
-            SeedMetrics { seed: s, metrics: engine::run(&c, &net).metrics }
+            SeedMetrics {
+                seed: s,
+                metrics: engine::run(&c, &net).metrics,
+            }
         })
         .collect();
     let ms: Vec<Metrics> = per.iter().map(|p| p.metrics).collect();
-    Ok(Summary { seeds: seeds.to_vec(), metrics: metrics::mean_metrics(&ms), per_seed: per })
+    Ok(Summary {
+        seeds: seeds.to_vec(),
+        metrics: metrics::mean_metrics(&ms),
+        per_seed: per,
+    })
 }
 
 /// Delay forecast for one zone-hour [s/km], each the mean over seeds of per-run medians.
@@ -198,8 +216,22 @@ pub struct Forecast {
 
 /// Forecast with the default configuration (paper rules, project metrics, default timing for the
 /// flow). See [`forecast_with`].
-pub fn forecast(rows: usize, cols: usize, flow: f64, gamma: f64, tau: f64, seeds: &[u64]) -> Result<Forecast, ConfigError> {
-    let base = SimConfig { rows, cols, flow_veh_h: flow, gamma, tau, ..SimConfig::default() };
+pub fn forecast(
+    rows: usize,
+    cols: usize,
+    flow: f64,
+    gamma: f64,
+    tau: f64,
+    seeds: &[u64],
+) -> Result<Forecast, ConfigError> {
+    let base = SimConfig {
+        rows,
+        cols,
+        flow_veh_h: flow,
+        gamma,
+        tau,
+        ..SimConfig::default()
+    };
     forecast_with(&base, seeds)
 }
 

@@ -7,7 +7,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 #[derive(Parser, Debug)]
-#[command(name = "grid_sim", version, about = "Microscopic simulator of signalized Manhattan grids (fixed-cycle, Max-Pressure, Priority Pass)")]
+#[command(
+    name = "grid_sim",
+    version,
+    about = "Microscopic simulator of signalized Manhattan grids (fixed-cycle, Max-Pressure, Priority Pass)"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -134,14 +138,27 @@ fn fail(msg: impl std::fmt::Display) -> ExitCode {
 }
 
 fn parse_grid(s: &str) -> Result<(usize, usize), String> {
-    let (a, b) = s.split_once(['x', 'X']).ok_or_else(|| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
-    let r = a.trim().parse::<usize>().map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
-    let c = b.trim().parse::<usize>().map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    let (a, b) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    let r = a
+        .trim()
+        .parse::<usize>()
+        .map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
+    let c = b
+        .trim()
+        .parse::<usize>()
+        .map_err(|_| format!("invalid --grid '{}': expected ROWSxCOLS, e.g. 3x3", s))?;
     Ok((r, c))
 }
 
 fn parse_list(name: &str, s: &str) -> Result<Vec<f64>, String> {
-    let bad = || format!("invalid --{} '{}': expected START:END:STEP or a comma list", name, s);
+    let bad = || {
+        format!(
+            "invalid --{} '{}': expected START:END:STEP or a comma list",
+            name, s
+        )
+    };
     if s.contains(':') {
         let p: Vec<&str> = s.split(':').collect();
         if p.len() != 3 {
@@ -154,9 +171,13 @@ fn parse_list(name: &str, s: &str) -> Result<Vec<f64>, String> {
             return Err(bad());
         }
         let n = ((b - a) / st + 1e-9).floor() as usize;
-        Ok((0..=n).map(|i| ((a + i as f64 * st) * 1e9).round() / 1e9).collect())
+        Ok((0..=n)
+            .map(|i| ((a + i as f64 * st) * 1e9).round() / 1e9)
+            .collect())
     } else {
-        s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| bad())).collect()
+        s.split(',')
+            .map(|x| x.trim().parse::<f64>().map_err(|_| bad()))
+            .collect()
     }
 }
 
@@ -165,13 +186,23 @@ fn base_config(c: &Common) -> Result<SimConfig, String> {
     let rules = match c.rules.as_str() {
         "paper" => Rules::Paper,
         "reference" => Rules::Reference,
-        o => return Err(format!("invalid --rules '{}': expected paper or reference", o)),
+        o => {
+            return Err(format!(
+                "invalid --rules '{}': expected paper or reference",
+                o
+            ))
+        }
     };
     let metric_defs = match c.metrics.as_str() {
         "auto" => MetricDefs::Auto,
         "reference" => MetricDefs::Reference,
         "project" => MetricDefs::Project,
-        o => return Err(format!("invalid --metrics '{}': expected auto, reference or project", o)),
+        o => {
+            return Err(format!(
+                "invalid --metrics '{}': expected auto, reference or project",
+                o
+            ))
+        }
     };
     Ok(SimConfig {
         rows,
@@ -195,13 +226,21 @@ fn cmd_run(a: RunArgs) -> ExitCode {
     };
     cfg.controller = match ControllerKind::parse(&a.controller) {
         Some(k) => k,
-        None => return fail(format!("invalid --controller '{}': expected fixed, max-pressure or priority-pass", a.controller)),
+        None => {
+            return fail(format!(
+                "invalid --controller '{}': expected fixed, max-pressure or priority-pass",
+                a.controller
+            ))
+        }
     };
     cfg.flow_veh_h = a.flow;
     cfg.gamma = a.gamma;
     cfg.tau = a.tau;
     if a.format != "json" && a.format != "table" {
-        return fail(format!("invalid --format '{}': expected json or table", a.format));
+        return fail(format!(
+            "invalid --format '{}': expected json or table",
+            a.format
+        ));
     }
     let seeds: Vec<u64> = match (a.seeds, a.seed) {
         (Some(0), _) => return fail("invalid --seeds 0: at least one seed is needed"),
@@ -247,19 +286,47 @@ fn cmd_run(a: RunArgs) -> ExitCode {
         println!("{}", serde_json::to_string_pretty(&out).unwrap());
     } else {
         let m = &sum.metrics;
-        let f = |x: Option<f64>| x.map(|v| format!("{:9.2}", v)).unwrap_or_else(|| "        -".into());
+        let f = |x: Option<f64>| {
+            x.map(|v| format!("{:9.2}", v))
+                .unwrap_or_else(|| "        -".into())
+        };
         let t = cfg.timing();
         println!(
             "grid {}x{}  controller {}  flow {}  gamma {}  tau {}  t_min/t_auc {}/{}  t_f1/t_f2 {}/{}  rules {:?}  seeds {}",
             cfg.rows, cfg.cols, cfg.controller.name(), cfg.flow_veh_h, cfg.gamma, cfg.tau, t.t_min_s, t.t_auc_s, t.t_f1_s, t.t_f2_s, cfg.rules, seeds.len()
         );
         println!("delay [s/km]         mean    median");
-        println!("  all           {} {}", f(m.delay_s_per_km.all.mean), f(m.delay_s_per_km.all.median));
-        println!("  entitled      {} {}", f(m.delay_s_per_km.entitled.mean), f(m.delay_s_per_km.entitled.median));
-        println!("  non-entitled  {} {}", f(m.delay_s_per_km.non_entitled.mean), f(m.delay_s_per_km.non_entitled.median));
-        println!("passages/h {:.1}  outflow/h {:.1}  completion {:.4}  mean queue {:.2}  TTT {:.0} s", m.passages_per_h, m.outflow_veh_per_h, m.completion_rate, m.mean_queue_veh, m.total_travel_time_s);
-        println!("switches/int-h {:.1}  mean green {:.2} s  mean red {:.2} s  max red {:.1} s", m.phase_switches_per_intersection_h, m.mean_green_s, m.mean_red_s, m.max_red_s);
-        println!("spawned {:.1}  completed {:.1}  wall {:.3} s", m.vehicles_spawned, m.vehicles_completed, wall);
+        println!(
+            "  all           {} {}",
+            f(m.delay_s_per_km.all.mean),
+            f(m.delay_s_per_km.all.median)
+        );
+        println!(
+            "  entitled      {} {}",
+            f(m.delay_s_per_km.entitled.mean),
+            f(m.delay_s_per_km.entitled.median)
+        );
+        println!(
+            "  non-entitled  {} {}",
+            f(m.delay_s_per_km.non_entitled.mean),
+            f(m.delay_s_per_km.non_entitled.median)
+        );
+        println!(
+            "passages/h {:.1}  outflow/h {:.1}  completion {:.4}  mean queue {:.2}  TTT {:.0} s",
+            m.passages_per_h,
+            m.outflow_veh_per_h,
+            m.completion_rate,
+            m.mean_queue_veh,
+            m.total_travel_time_s
+        );
+        println!(
+            "switches/int-h {:.1}  mean green {:.2} s  mean red {:.2} s  max red {:.1} s",
+            m.phase_switches_per_intersection_h, m.mean_green_s, m.mean_red_s, m.max_red_s
+        );
+        println!(
+            "spawned {:.1}  completed {:.1}  wall {:.3} s",
+            m.vehicles_spawned, m.vehicles_completed, wall
+        );
     }
     ExitCode::SUCCESS
 }
@@ -306,17 +373,31 @@ fn cmd_sweep(a: SweepArgs) -> ExitCode {
     for &f in &flows {
         for &g in &gammas {
             for &t in &taus {
-                let c = SimConfig { flow_veh_h: f, gamma: g, tau: t, ..base.clone() };
+                let c = SimConfig {
+                    flow_veh_h: f,
+                    gamma: g,
+                    tau: t,
+                    ..base.clone()
+                };
                 if let Err(e) = c.validate() {
                     return fail(cli_param_error(&e));
                 }
             }
         }
     }
-    let spec = SweepSpec { flows, gammas, taus, seeds: (1..=a.seeds).collect(), base };
+    let spec = SweepSpec {
+        flows,
+        gammas,
+        taus,
+        seeds: (1..=a.seeds).collect(),
+        base,
+    };
     let t0 = Instant::now();
     let rows = if a.threads > 0 {
-        match rayon::ThreadPoolBuilder::new().num_threads(a.threads).build() {
+        match rayon::ThreadPoolBuilder::new()
+            .num_threads(a.threads)
+            .build()
+        {
             Ok(pool) => pool.install(|| run_sweep(&spec)),
             Err(e) => return fail(format!("cannot start {} threads: {}", a.threads, e)),
         }
@@ -334,7 +415,12 @@ fn cmd_sweep(a: SweepArgs) -> ExitCode {
     if let Err(e) = res {
         return fail(format!("writing --out '{}': {}", a.out, e));
     }
-    eprintln!("{} rows, {} runs, {:.2} s", rows.len(), rows.len() * spec.seeds.len(), t0.elapsed().as_secs_f64());
+    eprintln!(
+        "{} rows, {} runs, {:.2} s",
+        rows.len(),
+        rows.len() * spec.seeds.len(),
+        t0.elapsed().as_secs_f64()
+    );
     ExitCode::SUCCESS
 }
 
@@ -357,16 +443,30 @@ fn peak_rss_mib() -> Option<f64> {
 }
 
 fn cmd_bench(a: BenchArgs) -> ExitCode {
-    let cfg = SimConfig { flow_veh_h: 250.0, ..SimConfig::default() };
+    let cfg = SimConfig {
+        flow_veh_h: 250.0,
+        ..SimConfig::default()
+    };
     let net = grid_sim::build_network(&cfg);
-    let load = std::fs::read_to_string("/proc/loadavg").ok().and_then(|s| s.split_whitespace().next().map(|x| x.to_string())).unwrap_or_else(|| "?".into());
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(|x| x.to_string()))
+        .unwrap_or_else(|| "?".into());
     println!("grid_sim bench (single thread; CPU time from /proc/thread-self/schedstat; 1-min load average {} on {} CPUs)", load, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    for (label, controller) in [("priority-pass", ControllerKind::PriorityPass), ("max-pressure", ControllerKind::MaxPressure), ("fixed", ControllerKind::FixedCycle)] {
+    for (label, controller) in [
+        ("priority-pass", ControllerKind::PriorityPass),
+        ("max-pressure", ControllerKind::MaxPressure),
+        ("fixed", ControllerKind::FixedCycle),
+    ] {
         let mut walls = Vec::new();
         let mut cpus = Vec::new();
         let mut updates = 0.0;
         for rep in 0..a.reps.max(1) {
-            let c = SimConfig { controller, seed: 1 + rep as u64, ..cfg.clone() };
+            let c = SimConfig {
+                controller,
+                seed: 1 + rep as u64,
+                ..cfg.clone()
+            };
             let c0 = thread_cpu_s();
             let t0 = Instant::now();
             let r = grid_sim::simulate_on(&c, &net).expect("valid config");
@@ -377,9 +477,17 @@ fn cmd_bench(a: BenchArgs) -> ExitCode {
             updates += r.metrics.vehicle_updates;
         }
         walls.sort_by(|x, y| x.partial_cmp(y).unwrap());
-        let cpu_total: f64 = if cpus.is_empty() { walls.iter().sum() } else { cpus.iter().sum() };
+        let cpu_total: f64 = if cpus.is_empty() {
+            walls.iter().sum()
+        } else {
+            cpus.iter().sum()
+        };
         cpus.sort_by(|x, y| x.partial_cmp(y).unwrap());
-        let cpu_med = if cpus.is_empty() { f64::NAN } else { cpus[cpus.len() / 2] };
+        let cpu_med = if cpus.is_empty() {
+            f64::NAN
+        } else {
+            cpus[cpus.len() / 2]
+        };
         let cpu_min = if cpus.is_empty() { f64::NAN } else { cpus[0] };
         println!(
             "3x3 70-min run, 250 veh/h/entrance, {:<13}: wall median {:.1} ms / min {:.1} ms; CPU median {:.1} ms / min {:.1} ms over {} runs; {:.0} vehicle-updates/run; {:.2} M vehicle-updates per CPU-second",
@@ -454,7 +562,8 @@ fn main() -> ExitCode {
         Err(e) => {
             use clap::error::ErrorKind;
             match e.kind() {
-                ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand | ErrorKind::MissingSubcommand => {
+                ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+                | ErrorKind::MissingSubcommand => {
                     eprintln!("error: a subcommand is required: run, sweep or bench (see grid_sim --help)");
                     return ExitCode::from(2);
                 }
@@ -464,7 +573,10 @@ fn main() -> ExitCode {
                 }
                 _ => {
                     let s = e.to_string();
-                    let line = s.lines().find(|l| !l.trim().is_empty()).unwrap_or("invalid arguments");
+                    let line = s
+                        .lines()
+                        .find(|l| !l.trim().is_empty())
+                        .unwrap_or("invalid arguments");
                     eprintln!("{}", line.trim());
                     return ExitCode::from(2);
                 }

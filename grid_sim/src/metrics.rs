@@ -123,7 +123,10 @@ fn mean_opt(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
 }
 
 fn mean_mm(ms: &[&MeanMedian]) -> MeanMedian {
-    MeanMedian { mean: mean_opt(ms.iter().map(|m| m.mean)), median: mean_opt(ms.iter().map(|m| m.median)) }
+    MeanMedian {
+        mean: mean_opt(ms.iter().map(|m| m.mean)),
+        median: mean_opt(ms.iter().map(|m| m.median)),
+    }
 }
 
 /// Mean over runs of every metric (delay means/medians over the runs that have the group).
@@ -136,8 +139,16 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
     Metrics {
         delay_s_per_km: GroupDelays {
             all: mean_mm(&ms.iter().map(|m| &m.delay_s_per_km.all).collect::<Vec<_>>()),
-            entitled: mean_mm(&ms.iter().map(|m| &m.delay_s_per_km.entitled).collect::<Vec<_>>()),
-            non_entitled: mean_mm(&ms.iter().map(|m| &m.delay_s_per_km.non_entitled).collect::<Vec<_>>()),
+            entitled: mean_mm(
+                &ms.iter()
+                    .map(|m| &m.delay_s_per_km.entitled)
+                    .collect::<Vec<_>>(),
+            ),
+            non_entitled: mean_mm(
+                &ms.iter()
+                    .map(|m| &m.delay_s_per_km.non_entitled)
+                    .collect::<Vec<_>>(),
+            ),
         },
         passages_per_h: avg(&|m| m.passages_per_h),
         outflow_veh_per_h: avg(&|m| m.outflow_veh_per_h),
@@ -169,6 +180,13 @@ pub fn mean_median(v: &mut [f64]) -> MeanMedian {
     let mean = v.iter().sum::<f64>() / v.len() as f64;
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let n = v.len();
-    let median = if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) };
-    MeanMedian { mean: Some(mean), median: Some(median) }
+    let median = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    };
+    MeanMedian {
+        mean: Some(mean),
+        median: Some(median),
+    }
 }

@@ -278,7 +278,11 @@ impl Network {
                 segs[(outc + l) as usize].next = exit + l;
             }
             out_edge[s][h_out as usize] = outc;
-            entrances.push(Entrance { entry_lane: entry, first_sig: s as u32, heading: h_in });
+            entrances.push(Entrance {
+                entry_lane: entry,
+                first_sig: s as u32,
+                heading: h_in,
+            });
         }
         // Internal lanes, approach wiring, exit keys, bidders.
         let mut bidders = vec![[NONE; 2]; n_sig * 4];
@@ -314,7 +318,13 @@ impl Network {
                 }
                 let oe = out_edge[s][h as usize];
                 for l in 0..2u32 {
-                    let key = if l == 0 { 0 } else if h == 1 || h == 3 { 1 } else { 2 };
+                    let key = if l == 0 {
+                        0
+                    } else if h == 1 || h == 3 {
+                        1
+                    } else {
+                        2
+                    };
                     segs[(oe + l) as usize].exit_key = (s * 3 + key) as u32;
                 }
             }
@@ -340,7 +350,14 @@ impl Network {
         net
     }
 
-    fn push_route(&mut self, entrance: usize, exit: usize, turns: &[u8], rd: Option<f64>, rt: Option<f64>) {
+    fn push_route(
+        &mut self,
+        entrance: usize,
+        exit: usize,
+        turns: &[u8],
+        rd: Option<f64>,
+        rt: Option<f64>,
+    ) {
         let id = self.routes.len() as u32;
         self.routes.push(Route {
             entrance: entrance as u16,
@@ -359,7 +376,13 @@ impl Network {
 
     fn load_reference_routes(&mut self) {
         for rec in reference_routes_3x3() {
-            self.push_route(rec.entrance, rec.exit, &rec.turns, Some(rec.route_distance_m), Some(rec.min_travel_time_s));
+            self.push_route(
+                rec.entrance,
+                rec.exit,
+                &rec.turns,
+                Some(rec.route_distance_m),
+                Some(rec.min_travel_time_s),
+            );
         }
     }
 
@@ -394,7 +417,11 @@ impl Network {
                 let (r, c) = (sig / cols, sig % cols);
                 for t in [RIGHT, STRAIGHT, LEFT] {
                     let h2 = turn_heading(h, t);
-                    let nc = (cost.0 + 1, cost.1 + (t != STRAIGHT) as u32, cost.2 + (t == LEFT) as u32);
+                    let nc = (
+                        cost.0 + 1,
+                        cost.1 + (t != STRAIGHT) as u32,
+                        cost.2 + (t == LEFT) as u32,
+                    );
                     match self.neighbor(r, c, h2) {
                         Some((r2, c2)) => {
                             let s2 = (r2 * cols + c2) * 4 + h2 as usize;
@@ -454,7 +481,11 @@ impl Network {
             let int = self.segs[seg as usize].conn[t as usize];
             v.push(int);
             let target = self.segs[int as usize].next;
-            let need = if i + 1 < turns.len() { lane_for_turn(turns[i + 1]) as u32 } else { self.segs[target as usize].lane as u32 };
+            let need = if i + 1 < turns.len() {
+                lane_for_turn(turns[i + 1]) as u32
+            } else {
+                self.segs[target as usize].lane as u32
+            };
             let tgt_edge0 = target - self.segs[target as usize].lane as u32;
             seg = tgt_edge0 + need;
         }
@@ -536,5 +567,7 @@ pub fn reference_routes_3x3() -> Vec<RefRoute> {
 
 /// Reference signal ID of signal (r, c) in the 3x3.
 pub fn reference_signal_id(r: usize, c: usize) -> &'static str {
-    ["J25", "J26", "J27", "J28", "J30", "J31", "J29", "J32", "J33"][r * 3 + c]
+    [
+        "J25", "J26", "J27", "J28", "J30", "J31", "J29", "J32", "J33",
+    ][r * 3 + c]
 }

@@ -51,7 +51,9 @@ pub fn cells(spec: &SweepSpec) -> Vec<(f64, f64, f64)> {
 /// not depend on the number of threads. Cells whose configuration is invalid are skipped.
 pub fn run_sweep(spec: &SweepSpec) -> Vec<DelayRow> {
     let cells = cells(spec);
-    let jobs: Vec<(usize, u64)> = (0..cells.len()).flat_map(|c| spec.seeds.iter().map(move |&s| (c, s))).collect();
+    let jobs: Vec<(usize, u64)> = (0..cells.len())
+        .flat_map(|c| spec.seeds.iter().map(move |&s| (c, s)))
+        .collect();
     let results: Vec<Option<crate::Metrics>> = jobs
         .par_iter()
         .map(|&(c, seed)| {
@@ -69,7 +71,11 @@ pub fn run_sweep(spec: &SweepSpec) -> Vec<DelayRow> {
     let ns = spec.seeds.len();
     let mut rows = Vec::new();
     for (c, &(f, g, t)) in cells.iter().enumerate() {
-        let ms: Vec<crate::Metrics> = results[c * ns..(c + 1) * ns].iter().flatten().copied().collect();
+        let ms: Vec<crate::Metrics> = results[c * ns..(c + 1) * ns]
+            .iter()
+            .flatten()
+            .copied()
+            .collect();
         if ms.is_empty() {
             continue;
         }

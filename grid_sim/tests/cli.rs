@@ -39,7 +39,24 @@ fn bad_parameters_exit_2_with_one_line() {
 
 #[test]
 fn run_json_has_the_specified_keys() {
-    let out = bin().args(["run", "--grid", "3x3", "--controller", "max-pressure", "--flow", "100", "--seeds", "2", "--rules", "reference", "--format", "json"]).output().unwrap();
+    let out = bin()
+        .args([
+            "run",
+            "--grid",
+            "3x3",
+            "--controller",
+            "max-pressure",
+            "--flow",
+            "100",
+            "--seeds",
+            "2",
+            "--rules",
+            "reference",
+            "--format",
+            "json",
+        ])
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for k in ["config", "seeds", "metrics", "per_seed", "wall_s"] {
@@ -75,8 +92,29 @@ fn run_json_has_the_specified_keys() {
 
 #[test]
 fn sweep_writes_delay_table() {
-    let out = bin().args(["sweep", "--flows", "100", "--gammas", "0.2", "--taus", "0.8", "--seeds", "2", "--duration", "1200", "--out", "-"]).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = bin()
+        .args([
+            "sweep",
+            "--flows",
+            "100",
+            "--gammas",
+            "0.2",
+            "--taus",
+            "0.8",
+            "--seeds",
+            "2",
+            "--duration",
+            "1200",
+            "--out",
+            "-",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let s = String::from_utf8(out.stdout).unwrap();
     let lines: Vec<&str> = s.lines().collect();
     assert_eq!(lines[0], "flow_veh_h,gamma,tau,pp_median_delay_s_per_km,npp_median_delay_s_per_km,all_median_delay_s_per_km,passages_per_h,completed_per_h");

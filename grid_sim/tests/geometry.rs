@@ -1,6 +1,8 @@
 //! The generated 3x3 reproduces the reference geometry and the 144 routes of the route file.
 
-use grid_sim::network::{reference_routes_3x3, reference_signal_id, Network, SegKind, LEFT, RIGHT, STRAIGHT};
+use grid_sim::network::{
+    reference_routes_3x3, reference_signal_id, Network, SegKind, LEFT, RIGHT, STRAIGHT,
+};
 
 #[test]
 fn lane_lengths_and_counts_match_reference() {
@@ -17,7 +19,9 @@ fn lane_lengths_and_counts_match_reference() {
         match s.kind {
             SegKind::Entry | SegKind::Exit => assert!((s.len - 200.0).abs() < 1e-9),
             SegKind::OutConnector => assert!((s.len - 89.6).abs() < 1e-9),
-            SegKind::Approach => assert!((s.len - 79.2).abs() < 1e-9 || (s.len - 89.6).abs() < 1e-9),
+            SegKind::Approach => {
+                assert!((s.len - 79.2).abs() < 1e-9 || (s.len - 89.6).abs() < 1e-9)
+            }
             SegKind::Internal => {}
         }
     }
@@ -29,8 +33,16 @@ fn lane_lengths_and_counts_match_reference() {
     assert_eq!(by_kind["Internal"], 9 * 12);
     assert_eq!(net.entrances.len(), 12);
     // spec check value: edges 17,702.4 m + signal internal lanes 9 x 196.72 m + boundary 12 x 0.4 m
-    assert!((edge_sum - 17_702.4).abs() < 1e-6, "edge lane sum {}", edge_sum);
-    assert!((internal_sum - 9.0 * 196.72).abs() < 1e-6, "internal sum {}", internal_sum);
+    assert!(
+        (edge_sum - 17_702.4).abs() < 1e-6,
+        "edge lane sum {}",
+        edge_sum
+    );
+    assert!(
+        (internal_sum - 9.0 * 196.72).abs() < 1e-6,
+        "internal sum {}",
+        internal_sum
+    );
     let total = edge_sum + internal_sum + 12.0 * 0.4;
     assert!((total - 19_477.68).abs() < 1e-6, "total {}", total);
     // 8 bidder lanes per signal, 72 in all, each approach lane exactly once
@@ -57,10 +69,22 @@ fn reference_routes_walk_and_lengths() {
         assert_eq!(sigs.len(), rr.n_signals);
         for (k, &sg) in sigs.iter().enumerate() {
             let (row, col) = net.sig_rc(sg);
-            assert_eq!(reference_signal_id(row, col), rr.signals[k], "route {} signal {}", rr.route_id, k);
+            assert_eq!(
+                reference_signal_id(row, col),
+                rr.signals[k],
+                "route {} signal {}",
+                rr.route_id,
+                k
+            );
         }
         let ro = &net.routes[i];
-        assert!((ro.edge_length_m - rr.sum_edge_length_m).abs() < 1e-6, "route {}: {} vs {}", rr.route_id, ro.edge_length_m, rr.sum_edge_length_m);
+        assert!(
+            (ro.edge_length_m - rr.sum_edge_length_m).abs() < 1e-6,
+            "route {}: {} vs {}",
+            rr.route_id,
+            ro.edge_length_m,
+            rr.sum_edge_length_m
+        );
         per_n[rr.n_signals] += 1;
         for &t in &rr.turns {
             match t {
@@ -84,15 +108,25 @@ fn generated_shortest_paths_match_reference_lengths() {
     assert_eq!(net.routes.len(), 144);
     let mut identical = 0;
     for (i, ro) in net.routes.iter().enumerate() {
-        let rr = refs.iter().find(|r| r.entrance == ro.entrance as usize && r.exit == ro.exit as usize).unwrap();
-        assert_eq!(ro.n as usize, rr.n_signals, "OD {}->{}", ro.entrance, ro.exit);
+        let rr = refs
+            .iter()
+            .find(|r| r.entrance == ro.entrance as usize && r.exit == ro.exit as usize)
+            .unwrap();
+        assert_eq!(
+            ro.n as usize, rr.n_signals,
+            "OD {}->{}",
+            ro.entrance, ro.exit
+        );
         assert!((ro.edge_length_m - rr.sum_edge_length_m).abs() < 1e-6);
         if net.route_turns(i as u32) == rr.turns.as_slice() {
             identical += 1;
         }
     }
     // ties are resolved differently from the reference; most routes still coincide
-    eprintln!("{} of 144 generated routes identical to the reference file", identical);
+    eprintln!(
+        "{} of 144 generated routes identical to the reference file",
+        identical
+    );
     assert!(identical >= 72, "only {} identical routes", identical);
 }
 
@@ -104,7 +138,14 @@ fn free_flow_times_close_to_reference_min_times() {
     for ro in &net.routes {
         let rt = ro.ref_min_time_s.unwrap();
         let d = rt - ro.free_flow_s;
-        assert!((0.0..=10.0).contains(&d), "route {}->{}: ref {} ours {}", ro.entrance, ro.exit, rt, ro.free_flow_s);
+        assert!(
+            (0.0..=10.0).contains(&d),
+            "route {}->{}: ref {} ours {}",
+            ro.entrance,
+            ro.exit,
+            rt,
+            ro.free_flow_s
+        );
     }
 }
 
@@ -115,7 +156,9 @@ fn large_grid_route_set() {
     assert_eq!(net.entrances.len(), n_ent);
     assert_eq!(net.routes.len(), n_ent * n_ent);
     for (i, ro) in net.routes.iter().enumerate() {
-        let (exit, _) = net.walk(ro.entrance as usize, net.route_turns(i as u32)).unwrap();
+        let (exit, _) = net
+            .walk(ro.entrance as usize, net.route_turns(i as u32))
+            .unwrap();
         assert_eq!(exit, ro.exit as usize);
     }
 }

@@ -33,17 +33,27 @@ impl Table {
             }
             rows.push((line, rec));
         }
-        Ok(Table { name: name.to_string(), headers, rows })
+        Ok(Table {
+            name: name.to_string(),
+            headers,
+            rows,
+        })
     }
 
     /// 0-based index of a required column (error at line 1 if missing).
     pub fn col(&self, column: &str) -> Result<usize> {
-        self.headers.iter().position(|h| h == column).ok_or_else(|| MarketError::Csv {
-            file: self.name.clone(),
-            line: 1,
-            column: 0,
-            message: format!("missing column `{column}` (header has: {})", self.headers.join(",")),
-        })
+        self.headers
+            .iter()
+            .position(|h| h == column)
+            .ok_or_else(|| MarketError::Csv {
+                file: self.name.clone(),
+                line: 1,
+                column: 0,
+                message: format!(
+                    "missing column `{column}` (header has: {})",
+                    self.headers.join(",")
+                ),
+            })
     }
 
     /// Error located at a record's line and a 0-based column index.
@@ -52,12 +62,22 @@ impl Table {
             file: self.name.clone(),
             line,
             column: col + 1,
-            message: format!("column `{}`: {}", self.headers.get(col).map(String::as_str).unwrap_or("?"), message.into()),
+            message: format!(
+                "column `{}`: {}",
+                self.headers.get(col).map(String::as_str).unwrap_or("?"),
+                message.into()
+            ),
         }
     }
 
     /// A field parsed as f64; empty cells give `None` when `allow_empty`.
-    pub fn f64_opt(&self, line: u64, rec: &csv::StringRecord, col: usize, allow_empty: bool) -> Result<Option<f64>> {
+    pub fn f64_opt(
+        &self,
+        line: u64,
+        rec: &csv::StringRecord,
+        col: usize,
+        allow_empty: bool,
+    ) -> Result<Option<f64>> {
         let s = rec.get(col).unwrap_or("");
         if s.is_empty() || s.eq_ignore_ascii_case("nan") {
             if allow_empty {
@@ -87,7 +107,9 @@ fn csv_err(name: &str, e: &csv::Error) -> MarketError {
         None => (0, 0),
     };
     let message = match e.kind() {
-        csv::ErrorKind::UnequalLengths { expected_len, len, .. } => {
+        csv::ErrorKind::UnequalLengths {
+            expected_len, len, ..
+        } => {
             format!("record has {len} fields, expected {expected_len}")
         }
         csv::ErrorKind::Io(io) => format!("I/O error: {io}"),
@@ -98,10 +120,18 @@ fn csv_err(name: &str, e: &csv::Error) -> MarketError {
         csv::ErrorKind::Utf8 { err, .. } => err.field() + 1,
         _ => column,
     };
-    MarketError::Csv { file: name.to_string(), line, column, message }
+    MarketError::Csv {
+        file: name.to_string(),
+        line,
+        column,
+        message,
+    }
 }
 
 /// Open a file for one of the `from_csv_reader` functions, naming it in errors.
 pub fn open_file(path: &std::path::Path) -> Result<std::fs::File> {
-    std::fs::File::open(path).map_err(|e| MarketError::Io { file: path.display().to_string(), message: e.to_string() })
+    std::fs::File::open(path).map_err(|e| MarketError::Io {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    })
 }

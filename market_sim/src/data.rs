@@ -53,24 +53,37 @@ pub fn parse_salary_bins<R: Read>(r: R, name: &str) -> Result<Vec<SalaryBin>> {
         }
         let hour_salary_usd = t.f64(*line, rec, c_sal)?;
         let annual_lower_usd = match c_lo {
-            Some(c) => t.f64_opt(*line, rec, c, true)?.unwrap_or(hour_salary_usd * HOURS_PER_YEAR),
+            Some(c) => t
+                .f64_opt(*line, rec, c, true)?
+                .unwrap_or(hour_salary_usd * HOURS_PER_YEAR),
             None => hour_salary_usd * HOURS_PER_YEAR,
         };
         let annual_upper_usd = match c_hi {
             Some(c) => t.f64_opt(*line, rec, c, true)?,
             None => None,
         };
-        out.push(SalaryBin { weight, hour_salary_usd, annual_lower_usd, annual_upper_usd });
+        out.push(SalaryBin {
+            weight,
+            hour_salary_usd,
+            annual_lower_usd,
+            annual_upper_usd,
+        });
     }
     if out.is_empty() {
-        return Err(crate::MarketError::Csv { file: name.into(), line: 1, column: 0, message: "no salary bins".into() });
+        return Err(crate::MarketError::Csv {
+            file: name.into(),
+            line: 1,
+            column: 0,
+            message: "no salary bins".into(),
+        });
     }
     Ok(out)
 }
 
 /// The embedded salary bins.
 pub fn salary_bins() -> Vec<SalaryBin> {
-    parse_salary_bins(SALARY_CSV.as_bytes(), "salary_distribution.csv").expect("embedded salary table")
+    parse_salary_bins(SALARY_CSV.as_bytes(), "salary_distribution.csv")
+        .expect("embedded salary table")
 }
 
 /// One route of the 3x3 grid.
@@ -95,7 +108,11 @@ pub fn parse_routes<R: Read>(r: R, name: &str) -> Result<Vec<Route>> {
         if distance_m <= 0.0 {
             return Err(t.err(*line, c_d, "route distance must be > 0"));
         }
-        out.push(Route { id: t.str(rec, c_id).to_string(), distance_m, min_travel_time_s: t.f64(*line, rec, c_t)? });
+        out.push(Route {
+            id: t.str(rec, c_id).to_string(),
+            distance_m,
+            min_travel_time_s: t.f64(*line, rec, c_t)?,
+        });
     }
     Ok(out)
 }
@@ -114,7 +131,11 @@ pub fn parse_demand_pattern<R: Read>(r: R, name: &str) -> Result<[f64; 24]> {
     for (line, rec) in &t.rows {
         let h = t.f64(*line, rec, c_h)?;
         if h.fract() != 0.0 || !(0.0..24.0).contains(&h) {
-            return Err(t.err(*line, c_h, format!("hour must be an integer 0..23, got {h}")));
+            return Err(t.err(
+                *line,
+                c_h,
+                format!("hour must be an integer 0..23, got {h}"),
+            ));
         }
         let v = t.f64(*line, rec, c_i)?;
         if v < 0.0 {
@@ -126,7 +147,12 @@ pub fn parse_demand_pattern<R: Read>(r: R, name: &str) -> Result<[f64; 24]> {
         out[h as usize] = v;
     }
     if let Some(h) = out.iter().position(|v| v.is_nan()) {
-        return Err(crate::MarketError::Csv { file: name.into(), line: 0, column: c_h + 1, message: format!("hour {h} missing") });
+        return Err(crate::MarketError::Csv {
+            file: name.into(),
+            line: 0,
+            column: c_h + 1,
+            message: format!("hour {h} missing"),
+        });
     }
     Ok(out)
 }

@@ -18,7 +18,11 @@ pub const MANHATTAN_ZONES: u32 = 318;
 /// The research's hourly demand index (hours 00:00..23:00, peak 1500), from the embedded
 /// `daily_demand_pattern_hourly.csv`.
 pub fn demand_profile() -> [f64; 24] {
-    data::parse_demand_pattern(data::DEMAND_PATTERN_CSV.as_bytes(), "daily_demand_pattern_hourly.csv").expect("embedded demand pattern")
+    data::parse_demand_pattern(
+        data::DEMAND_PATTERN_CSV.as_bytes(),
+        "daily_demand_pattern_hourly.csv",
+    )
+    .expect("embedded demand pattern")
 }
 
 /// Flows per entrance [veh/h] for a profile scaled so that its maximum equals `peak_flow`.
@@ -129,9 +133,18 @@ fn hour_plan(h: usize, flow: f64, used: f64, zones: u32, d: &Decision) -> HourPl
 
 /// Plan a day: for each hour, flow = index x peak / max(index), clamped into the table's flow
 /// range for the delay lookup (flagged), trips = 12 x flow x zones, and [`decide`] with `policy`.
-pub fn schedule(table: &DelayTable, pop: &Population, index: &[f64; 24], peak_flow_veh_h: f64, zones: u32, policy: &Policy) -> Result<Vec<HourPlan>> {
+pub fn schedule(
+    table: &DelayTable,
+    pop: &Population,
+    index: &[f64; 24],
+    peak_flow_veh_h: f64,
+    zones: u32,
+    policy: &Policy,
+) -> Result<Vec<HourPlan>> {
     if !(peak_flow_veh_h.is_finite() && peak_flow_veh_h > 0.0) {
-        return Err(MarketError::InvalidParameter(format!("peak flow must be > 0 veh/h, got {peak_flow_veh_h}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "peak flow must be > 0 veh/h, got {peak_flow_veh_h}"
+        )));
     }
     if zones == 0 {
         return Err(MarketError::InvalidParameter("zones must be >= 1".into()));
@@ -140,7 +153,9 @@ pub fn schedule(table: &DelayTable, pop: &Population, index: &[f64; 24], peak_fl
     let mut out = Vec::with_capacity(24);
     for (h, &flow) in flows.iter().enumerate() {
         if flow <= 0.0 {
-            return Err(MarketError::InvalidParameter(format!("hour {h} has no demand")));
+            return Err(MarketError::InvalidParameter(format!(
+                "hour {h} has no demand"
+            )));
         }
         let used = table.clamp_flow(flow);
         let trips = ENTRANCES_PER_ZONE * flow * zones as f64;
@@ -161,8 +176,16 @@ pub fn summarize(plan: &[HourPlan]) -> DaySummary {
         zones: plan.first().map(|h| h.zones).unwrap_or(1),
         trips_per_day: trips,
         passes_sold_per_day: passes,
-        gamma: if trips > 0 { passes as f64 / trips as f64 } else { 0.0 },
-        mean_price_usd: if passes > 0 { cents_to_usd(rev) / passes as f64 } else { 0.0 },
+        gamma: if trips > 0 {
+            passes as f64 / trips as f64
+        } else {
+            0.0
+        },
+        mean_price_usd: if passes > 0 {
+            cents_to_usd(rev) / passes as f64
+        } else {
+            0.0
+        },
         revenue_usd_per_day: cents_to_usd(rev),
         city_usd_per_day: cents_to_usd(city),
         rebates_usd_per_day: cents_to_usd(reb),

@@ -111,7 +111,10 @@ fn validate_row(r: &RawRow) -> std::result::Result<(), (usize, String)> {
         return Err((2, format!("tau must be in [0, 1], got {tau}")));
     }
     if gamma == 0.0 && tau != 0.0 {
-        return Err((2, "a gamma = 0 row is the benchmark and must have tau = 0".into()));
+        return Err((
+            2,
+            "a gamma = 0 row is the benchmark and must have tau = 0".into(),
+        ));
     }
     let v = &r.values;
     if v.passages_per_h < 0.0 {
@@ -199,12 +202,18 @@ impl DelayTable {
 
     /// The reference sample table (flows 100 and 250) embedded in the library.
     pub fn sample() -> Self {
-        Self::from_csv_reader(crate::data::DELAY_TABLE_SAMPLE_CSV.as_bytes(), "delay_table_sample.csv")
-            .expect("embedded sample delay table")
+        Self::from_csv_reader(
+            crate::data::DELAY_TABLE_SAMPLE_CSV.as_bytes(),
+            "delay_table_sample.csv",
+        )
+        .expect("embedded sample delay table")
     }
 
     /// Build from rows; errors carry the index of the offending row.
-    fn from_rows(rows: &[RawRow], name: &str) -> std::result::Result<Self, (Option<usize>, String)> {
+    fn from_rows(
+        rows: &[RawRow],
+        name: &str,
+    ) -> std::result::Result<Self, (Option<usize>, String)> {
         if rows.is_empty() {
             return Err((None, "delay table has no rows".into()));
         }
@@ -221,7 +230,11 @@ impl DelayTable {
         let ng = gammas.len();
         let mut blocks: Vec<FlowBlock> = flows
             .iter()
-            .map(|&flow| FlowBlock { flow, benchmark: DelayValues::MISSING, cells: vec![DelayValues::MISSING; ng * taus.len()] })
+            .map(|&flow| FlowBlock {
+                flow,
+                benchmark: DelayValues::MISSING,
+                cells: vec![DelayValues::MISSING; ng * taus.len()],
+            })
             .collect();
         let mut seen = vec![false; flows.len() * (1 + ng * taus.len())];
         for (i, r) in rows.iter().enumerate() {
@@ -233,7 +246,13 @@ impl DelayTable {
             };
             let k = fi * (1 + ng * taus.len()) + slot;
             if seen[k] {
-                return Err((Some(i), format!("duplicate row for flow {}, gamma {}, tau {}", r.flow_veh_h, r.gamma, r.tau)));
+                return Err((
+                    Some(i),
+                    format!(
+                        "duplicate row for flow {}, gamma {}, tau {}",
+                        r.flow_veh_h, r.gamma, r.tau
+                    ),
+                ));
             }
             seen[k] = true;
             if slot == 0 {
@@ -244,16 +263,25 @@ impl DelayTable {
         }
         for b in &blocks {
             if b.benchmark.pp_s_per_km.is_nan() {
-                return Err((None, format!("flow {} has no benchmark row (gamma = tau = 0)", b.flow)));
+                return Err((
+                    None,
+                    format!("flow {} has no benchmark row (gamma = tau = 0)", b.flow),
+                ));
             }
         }
-        Ok(DelayTable { name: name.to_string(), gammas, taus, blocks })
+        Ok(DelayTable {
+            name: name.to_string(),
+            gammas,
+            taus,
+            blocks,
+        })
     }
 
     /// Build from rows in memory (e.g. computed by a simulator). Rows are validated like CSV rows.
     pub fn from_raw_rows(rows: &[RawRow], name: &str) -> Result<Self> {
         for (i, r) in rows.iter().enumerate() {
-            validate_row(r).map_err(|(_, msg)| MarketError::MissingData(format!("{name}: row {i}: {msg}")))?;
+            validate_row(r)
+                .map_err(|(_, msg)| MarketError::MissingData(format!("{name}: row {i}: {msg}")))?;
         }
         Self::from_rows(rows, name).map_err(|(i, msg)| {
             MarketError::MissingData(match i {
@@ -289,7 +317,13 @@ impl DelayTable {
     /// Write the table as CSV in the `grid_sim sweep` format (missing values as empty cells).
     pub fn write_csv<W: std::io::Write>(&self, mut w: W) -> std::io::Result<()> {
         writeln!(w, "flow_veh_h,gamma,tau,pp_median_delay_s_per_km,npp_median_delay_s_per_km,all_median_delay_s_per_km,passages_per_h,completed_per_h")?;
-        let f = |x: f64| if x.is_nan() { String::new() } else { format!("{x:.6}") };
+        let f = |x: f64| {
+            if x.is_nan() {
+                String::new()
+            } else {
+                format!("{x:.6}")
+            }
+        };
         for r in self.rows() {
             let v = r.values;
             writeln!(
@@ -400,7 +434,8 @@ impl DelayTable {
     /// the grid, outside the flow range or when the cell's delays are missing.
     pub fn cell(&self, flow: f64, gamma: f64, tau: f64) -> Option<DelayCell> {
         let c = self.cell_raw(flow, gamma, tau)?;
-        if c.d_pp_s_per_km.is_nan() || c.d_npp_s_per_km.is_nan() || c.d_benchmark_s_per_km.is_nan() {
+        if c.d_pp_s_per_km.is_nan() || c.d_npp_s_per_km.is_nan() || c.d_benchmark_s_per_km.is_nan()
+        {
             None
         } else {
             Some(c)
@@ -421,10 +456,20 @@ impl DelayTable {
     pub fn rows(&self) -> Vec<RawRow> {
         let mut out = Vec::new();
         for b in &self.blocks {
-            out.push(RawRow { flow_veh_h: b.flow, gamma: 0.0, tau: 0.0, values: b.benchmark });
+            out.push(RawRow {
+                flow_veh_h: b.flow,
+                gamma: 0.0,
+                tau: 0.0,
+                values: b.benchmark,
+            });
             for (ti, &tau) in self.taus.iter().enumerate() {
                 for (gi, &gamma) in self.gammas.iter().enumerate() {
-                    out.push(RawRow { flow_veh_h: b.flow, gamma, tau, values: b.cells[ti * self.gammas.len() + gi] });
+                    out.push(RawRow {
+                        flow_veh_h: b.flow,
+                        gamma,
+                        tau,
+                        values: b.cells[ti * self.gammas.len() + gi],
+                    });
                 }
             }
         }

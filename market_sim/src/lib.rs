@@ -91,7 +91,10 @@ pub mod sim;
 
 pub use delay::{DelayCell, DelayTable, DelayValues, RawRow};
 pub use error::{MarketError, Result};
-pub use market::{buyers, clearing_price, demand_curve, settle, usd_to_cents_floor, wtp_usd, CellOutcome, Settlement};
+pub use market::{
+    buyers, clearing_price, demand_curve, settle, usd_to_cents_floor, wtp_usd, CellOutcome,
+    Settlement,
+};
 pub use optimize::{benefit_grid, decide, Decision, GridCell, Policy};
 pub use population::{Person, Population, SampleOptions};
 

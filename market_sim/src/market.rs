@@ -31,7 +31,9 @@ pub fn clearing_rank(n: usize, gamma: f64) -> usize {
 
 fn check_gamma(gamma: f64) -> Result<()> {
     if !(0.0..1.0).contains(&gamma) {
-        return Err(MarketError::InvalidParameter(format!("gamma must be in [0, 1), got {gamma}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "gamma must be in [0, 1), got {gamma}"
+        )));
     }
     Ok(())
 }
@@ -45,7 +47,9 @@ pub fn clearing_price(wtps: &[f64], gamma: f64) -> Result<f64> {
         return Err(MarketError::EmptyPopulation);
     }
     if wtps.iter().any(|w| w.is_nan()) {
-        return Err(MarketError::InvalidParameter("NaN willingness to pay".into()));
+        return Err(MarketError::InvalidParameter(
+            "NaN willingness to pay".into(),
+        ));
     }
     let mut buf = wtps.to_vec();
     Ok(select_desc(&mut buf, clearing_rank(wtps.len(), gamma)))
@@ -71,7 +75,10 @@ pub fn default_price_grid() -> Vec<f64> {
 }
 
 /// Demand curve: for each price [$], the share of persons with WTP > price.
-pub fn demand_curve(wtps: &[f64], prices: &[f64]) -> Vec<(f64 /*price_usd*/, f64 /*share buying*/)> {
+pub fn demand_curve(
+    wtps: &[f64],
+    prices: &[f64],
+) -> Vec<(f64 /*price_usd*/, f64 /*share buying*/)> {
     let mut s: Vec<f64> = wtps.iter().copied().filter(|w| !w.is_nan()).collect();
     s.sort_by(f64::total_cmp);
     let n = wtps.len().max(1) as f64;
@@ -88,7 +95,15 @@ pub fn demand_curve(wtps: &[f64], prices: &[f64]) -> Vec<(f64 /*price_usd*/, f64
 pub fn wtps_for_cell(pop: &crate::Population, cell: &DelayCell) -> Vec<f64> {
     pop.persons
         .iter()
-        .map(|p| wtp_ref(p.distance_km(), p.vot_usd_h, cell.d_pp_s_per_km, cell.d_npp_s_per_km, cell.d_benchmark_s_per_km))
+        .map(|p| {
+            wtp_ref(
+                p.distance_km(),
+                p.vot_usd_h,
+                cell.d_pp_s_per_km,
+                cell.d_npp_s_per_km,
+                cell.d_benchmark_s_per_km,
+            )
+        })
         .collect()
 }
 
@@ -193,12 +208,26 @@ fn accumulate(a: &PopArrays, w: &[f64], price: f64) -> Acc {
 /// of the precomputed distance x VOT order (WTP is proportional to it within a cell); it is
 /// accepted only if it passes that exact test, otherwise an O(N) selection is used. Either way
 /// the price is bit-identical to sorting the WTPs.
-pub(crate) fn evaluate_cell(a: &PopArrays, cell: &DelayCell, city_share: f64, buf: &mut Vec<f64>) -> CellOutcome {
+pub(crate) fn evaluate_cell(
+    a: &PopArrays,
+    cell: &DelayCell,
+    city_share: f64,
+    buf: &mut Vec<f64>,
+) -> CellOutcome {
     let n = a.dist_km.len();
-    let (d_pp, d_npp, d_0) = (cell.d_pp_s_per_km, cell.d_npp_s_per_km, cell.d_benchmark_s_per_km);
+    let (d_pp, d_npp, d_0) = (
+        cell.d_pp_s_per_km,
+        cell.d_npp_s_per_km,
+        cell.d_benchmark_s_per_km,
+    );
     let gamma = cell.gamma;
     buf.clear();
-    buf.extend(a.dist_km.iter().zip(&a.vot).map(|(&d, &v)| wtp_ref(d, v, d_pp, d_npp, d_0)));
+    buf.extend(
+        a.dist_km
+            .iter()
+            .zip(&a.vot)
+            .map(|(&d, &v)| wtp_ref(d, v, d_pp, d_npp, d_0)),
+    );
     let r = clearing_rank(n, gamma).min(n.saturating_sub(1));
     let delta = d_npp - d_pp;
     let cand = if n == 0 {
@@ -234,8 +263,16 @@ pub(crate) fn evaluate_cell(a: &PopArrays, cell: &DelayCell, city_share: f64, bu
     let r_paper = gamma * price / (1.0 - gamma);
     let revenue = nbf * price;
     let non = nf - nbf;
-    let rebate = if non > 0.0 { (1.0 - city_share) * revenue / non } else { 0.0 };
-    let city = if non > 0.0 { city_share * revenue } else { revenue };
+    let rebate = if non > 0.0 {
+        (1.0 - city_share) * revenue / non
+    } else {
+        0.0
+    };
+    let city = if non > 0.0 {
+        city_share * revenue
+    } else {
+        revenue
+    };
     CellOutcome {
         gamma,
         tau: cell.tau,
@@ -260,12 +297,19 @@ pub fn evaluate(pop: &crate::Population, cell: &DelayCell, city_share: f64) -> R
     pop.check_nonempty()?;
     check_gamma(cell.gamma)?;
     check_share(city_share)?;
-    Ok(evaluate_cell(&pop.arrays(), cell, city_share, &mut Vec::new()))
+    Ok(evaluate_cell(
+        &pop.arrays(),
+        cell,
+        city_share,
+        &mut Vec::new(),
+    ))
 }
 
 pub(crate) fn check_share(s: f64) -> Result<()> {
     if !(0.0..=1.0).contains(&s) {
-        return Err(MarketError::InvalidParameter(format!("city share must be in [0, 1], got {s}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "city share must be in [0, 1], got {s}"
+        )));
     }
     Ok(())
 }
@@ -315,7 +359,11 @@ pub fn settle(price_usd: f64, trips: u64, gamma: f64, city_share: f64) -> Result
     let revenue = (passes as i128) * (price_cents as i128);
     let city_target = ((revenue as f64 * city_share).floor() as i128).clamp(0, revenue);
     let non = (trips - passes) as i128;
-    let rebate_each = if non > 0 { (revenue - city_target) / non } else { 0 };
+    let rebate_each = if non > 0 {
+        (revenue - city_target) / non
+    } else {
+        0
+    };
     let rebates_total = rebate_each * non;
     let city = revenue - rebates_total;
     let remainder = city - city_target;

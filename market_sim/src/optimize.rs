@@ -43,24 +43,33 @@ impl Default for Policy {
 
 impl Policy {
     pub fn for_scenario(scenario: Scenario) -> Self {
-        Policy { scenario, ..Policy::default() }
+        Policy {
+            scenario,
+            ..Policy::default()
+        }
     }
 
     fn validate(&self) -> Result<()> {
         check_share(self.city_share)?;
         if let Some(g) = self.target_gamma {
             if !(0.0..1.0).contains(&g) {
-                return Err(MarketError::InvalidParameter(format!("gamma must be in [0, 1), got {g}")));
+                return Err(MarketError::InvalidParameter(format!(
+                    "gamma must be in [0, 1), got {g}"
+                )));
             }
         }
         if let Some(t) = self.tau {
             if !(0.0..=1.0).contains(&t) {
-                return Err(MarketError::InvalidParameter(format!("tau must be in [0, 1], got {t}")));
+                return Err(MarketError::InvalidParameter(format!(
+                    "tau must be in [0, 1], got {t}"
+                )));
             }
         }
         if let Some(c) = self.max_non_entitled_delay_increase_pct {
             if c.is_nan() || c < 0.0 {
-                return Err(MarketError::InvalidParameter(format!("delay-increase cap must be >= 0 %, got {c}")));
+                return Err(MarketError::InvalidParameter(format!(
+                    "delay-increase cap must be >= 0 %, got {c}"
+                )));
             }
         }
         Ok(())
@@ -146,7 +155,13 @@ fn feasible(policy: &Policy, c: &DelayCell, o: &CellOutcome) -> bool {
     true
 }
 
-fn check_inputs(table: &DelayTable, pop: &Population, flow: f64, trips_per_h: f64, policy: &Policy) -> Result<()> {
+fn check_inputs(
+    table: &DelayTable,
+    pop: &Population,
+    flow: f64,
+    trips_per_h: f64,
+    policy: &Policy,
+) -> Result<()> {
     policy.validate()?;
     pop.check_nonempty()?;
     if pop.scenario != policy.scenario {
@@ -157,10 +172,14 @@ fn check_inputs(table: &DelayTable, pop: &Population, flow: f64, trips_per_h: f6
         )));
     }
     if !(flow.is_finite() && flow > 0.0) {
-        return Err(MarketError::InvalidParameter(format!("flow must be > 0 veh/h, got {flow}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "flow must be > 0 veh/h, got {flow}"
+        )));
     }
     if !(trips_per_h.is_finite() && trips_per_h >= 0.0) {
-        return Err(MarketError::InvalidParameter(format!("trips per hour must be >= 0, got {trips_per_h}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "trips per hour must be >= 0, got {trips_per_h}"
+        )));
     }
     if table.benchmark(flow).is_none() {
         let f = table.flows();
@@ -180,7 +199,14 @@ pub(crate) struct Evaluated {
     pub cells: Vec<Option<(DelayCell, CellOutcome, bool)>>,
 }
 
-pub(crate) fn evaluate_grid(table: &DelayTable, pop: &Population, flow: f64, policy: &Policy, taus: Vec<f64>, gammas: Vec<f64>) -> Evaluated {
+pub(crate) fn evaluate_grid(
+    table: &DelayTable,
+    pop: &Population,
+    flow: f64,
+    policy: &Policy,
+    taus: Vec<f64>,
+    gammas: Vec<f64>,
+) -> Evaluated {
     let arrays = pop.arrays();
     let mut buf = Vec::with_capacity(pop.len());
     let mut cells = Vec::with_capacity(taus.len() * gammas.len());
@@ -193,7 +219,11 @@ pub(crate) fn evaluate_grid(table: &DelayTable, pop: &Population, flow: f64, pol
             }));
         }
     }
-    Evaluated { taus, gammas, cells }
+    Evaluated {
+        taus,
+        gammas,
+        cells,
+    }
 }
 
 /// Non-wrapping, not-in-place 5-point mean (cell and its existing 4-neighbours; missing and
@@ -225,7 +255,9 @@ pub fn smooth_no_wrap(m: &[Option<f64>], rows: usize, cols: usize) -> Vec<Option
 }
 
 fn no_sale(table: &DelayTable, flow: f64, trips_per_h: f64, policy: &Policy) -> Result<Decision> {
-    let b = table.benchmark(flow).ok_or_else(|| MarketError::MissingData(format!("no benchmark at flow {flow}")))?;
+    let b = table
+        .benchmark(flow)
+        .ok_or_else(|| MarketError::MissingData(format!("no benchmark at flow {flow}")))?;
     let s = settle(0.0, trips_u64(trips_per_h), 0.0, policy.city_share)?;
     Ok(Decision {
         scenario: policy.scenario.number(),
@@ -257,8 +289,19 @@ pub fn trips_u64(trips_per_h: f64) -> u64 {
     trips_per_h.round().max(0.0) as u64
 }
 
-fn make_decision(c: &DelayCell, o: &CellOutcome, f: bool, trips_per_h: f64, policy: &Policy) -> Result<Decision> {
-    let s = settle(o.price_usd, trips_u64(trips_per_h), o.gamma, policy.city_share)?;
+fn make_decision(
+    c: &DelayCell,
+    o: &CellOutcome,
+    f: bool,
+    trips_per_h: f64,
+    policy: &Policy,
+) -> Result<Decision> {
+    let s = settle(
+        o.price_usd,
+        trips_u64(trips_per_h),
+        o.gamma,
+        policy.city_share,
+    )?;
     Ok(Decision {
         scenario: policy.scenario.number(),
         flow_veh_h: c.flow_veh_h,
@@ -277,7 +320,11 @@ fn make_decision(c: &DelayCell, o: &CellOutcome, f: bool, trips_per_h: f64, poli
         d_npp_s_per_km: c.d_npp_s_per_km,
         d_benchmark_s_per_km: c.d_benchmark_s_per_km,
         non_entitled_delay_increase_pct: increase_pct(c),
-        min_buyer_surplus_usd: if o.n_buyers > 0 { Some(o.min_buyer_surplus_usd) } else { None },
+        min_buyer_surplus_usd: if o.n_buyers > 0 {
+            Some(o.min_buyer_surplus_usd)
+        } else {
+            None
+        },
         feasible: f,
         interpolated: c.interpolated,
         settlement: s,
@@ -292,7 +339,13 @@ fn make_decision(c: &DelayCell, o: &CellOutcome, f: bool, trips_per_h: f64, poli
 ///
 /// `flow_veh_h` is per entrance; `trips_per_h` is the number of trips through the zone(s) in the
 /// hour (12 x flow for one 3x3 zone).
-pub fn decide(table: &DelayTable, pop: &Population, flow_veh_h: f64, trips_per_h: f64, policy: &Policy) -> Result<Decision> {
+pub fn decide(
+    table: &DelayTable,
+    pop: &Population,
+    flow_veh_h: f64,
+    trips_per_h: f64,
+    policy: &Policy,
+) -> Result<Decision> {
     check_inputs(table, pop, flow_veh_h, trips_per_h, policy)?;
     if policy.target_gamma == Some(0.0) {
         return no_sale(table, flow_veh_h, trips_per_h, policy);
@@ -354,10 +407,27 @@ pub fn decide(table: &DelayTable, pop: &Population, flow_veh_h: f64, trips_per_h
 
 /// The whole (tau, gamma) benefit grid of a zone-hour (tau-major), for the admin heat map.
 /// `policy.tau` / `policy.target_gamma` are ignored here.
-pub fn benefit_grid(table: &DelayTable, pop: &Population, flow_veh_h: f64, trips_per_h: f64, policy: &Policy) -> Result<Vec<GridCell>> {
-    let p = Policy { tau: None, target_gamma: None, ..policy.clone() };
+pub fn benefit_grid(
+    table: &DelayTable,
+    pop: &Population,
+    flow_veh_h: f64,
+    trips_per_h: f64,
+    policy: &Policy,
+) -> Result<Vec<GridCell>> {
+    let p = Policy {
+        tau: None,
+        target_gamma: None,
+        ..policy.clone()
+    };
     check_inputs(table, pop, flow_veh_h, trips_per_h, &p)?;
-    let ev = evaluate_grid(table, pop, flow_veh_h, &p, table.taus().to_vec(), table.gammas().to_vec());
+    let ev = evaluate_grid(
+        table,
+        pop,
+        flow_veh_h,
+        &p,
+        table.taus().to_vec(),
+        table.gammas().to_vec(),
+    );
     let mut out = Vec::with_capacity(ev.cells.len());
     for (k, e) in ev.cells.iter().enumerate() {
         let tau = ev.taus[k / ev.gammas.len()];
@@ -371,7 +441,14 @@ pub fn benefit_grid(table: &DelayTable, pop: &Population, flow_veh_h: f64, trips
                 benefit_usd_per_h: o.c_r_usd_per_trip * trips_per_h,
                 feasible: *f,
             },
-            None => GridCell { gamma, tau, price_usd: f64::NAN, c_r_usd_per_trip: f64::NAN, benefit_usd_per_h: f64::NAN, feasible: false },
+            None => GridCell {
+                gamma,
+                tau,
+                price_usd: f64::NAN,
+                c_r_usd_per_trip: f64::NAN,
+                benefit_usd_per_h: f64::NAN,
+                feasible: false,
+            },
         });
     }
     Ok(out)

@@ -33,7 +33,12 @@ pub fn smooth_paper(m: &mut [f64], rows: usize, cols: usize) {
     // 1. interior pass (visits row 0 and column 0 too, with wrap)
     for x in 0..r - 1 {
         for y in 0..c - 1 {
-            m[at(x, y)] = (m[at(up(x), y)] + m[at(x, left(y))] + m[at(x, y)] + m[at(x + 1, y)] + m[at(x, y + 1)]) / 5.0;
+            m[at(x, y)] = (m[at(up(x), y)]
+                + m[at(x, left(y))]
+                + m[at(x, y)]
+                + m[at(x + 1, y)]
+                + m[at(x, y + 1)])
+                / 5.0;
         }
     }
     // 2. row 0
@@ -48,11 +53,13 @@ pub fn smooth_paper(m: &mut [f64], rows: usize, cols: usize) {
     m[at(0, 0)] = (m[at(0, 0)] + m[at(1, 0)] + m[at(0, 1)]) / 3.0;
     // 5. last row
     for y in 0..c - 1 {
-        m[at(r - 1, y)] = (m[at(r - 1, left(y))] + m[at(r - 1, y)] + m[at(r - 2, y)] + m[at(r - 1, y + 1)]) / 4.0;
+        m[at(r - 1, y)] =
+            (m[at(r - 1, left(y))] + m[at(r - 1, y)] + m[at(r - 2, y)] + m[at(r - 1, y + 1)]) / 4.0;
     }
     // 6. last column
     for x in 0..r - 1 {
-        m[at(x, c - 1)] = (m[at(up(x), c - 1)] + m[at(x, c - 1)] + m[at(x + 1, c - 1)] + m[at(x, c - 2)]) / 4.0;
+        m[at(x, c - 1)] =
+            (m[at(up(x), c - 1)] + m[at(x, c - 1)] + m[at(x + 1, c - 1)] + m[at(x, c - 2)]) / 4.0;
     }
     // 7. corner
     m[at(r - 1, c - 1)] = (m[at(r - 1, c - 1)] + m[at(r - 2, c - 1)] + m[at(r - 1, c - 2)]) / 3.0;
@@ -90,13 +97,20 @@ pub struct PaperMatrices {
 pub fn paper_matrices(table: &DelayTable, pop: &Population, flow: f64) -> Result<PaperMatrices> {
     pop.check_nonempty()?;
     if !table.has_flow(flow) {
-        return Err(MarketError::MissingData(format!("--paper-compat needs a tabulated flow; {flow} is not in {:?}", table.flows())));
+        return Err(MarketError::MissingData(format!(
+            "--paper-compat needs a tabulated flow; {flow} is not in {:?}",
+            table.flows()
+        )));
     }
     let arrays = pop.arrays();
     let mut buf = Vec::with_capacity(pop.len());
     let (taus, gammas) = (table.taus().to_vec(), table.gammas().to_vec());
     let n = taus.len() * gammas.len();
-    let (mut p, mut c, mut s) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut p, mut c, mut s) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
     for &tau in &taus {
         for &gamma in &gammas {
             let cell = table.cell_raw(flow, gamma, tau).expect("on grid");
@@ -106,7 +120,14 @@ pub fn paper_matrices(table: &DelayTable, pop: &Population, flow: f64) -> Result
             s.push(o.c_r_paper_usd_per_trip * cell.passages_per_h * PAPER_LANE_KM);
         }
     }
-    Ok(PaperMatrices { flow_veh_h: flow, taus, gammas, price_usd: p, c_r_usd_per_trip: c, c_r_system_paper_usd_per_h: s })
+    Ok(PaperMatrices {
+        flow_veh_h: flow,
+        taus,
+        gammas,
+        price_usd: p,
+        c_r_usd_per_trip: c,
+        c_r_system_paper_usd_per_h: s,
+    })
 }
 
 /// The reference optimum of one (scenario, flow).
@@ -137,7 +158,11 @@ pub fn paper_optimize(table: &DelayTable, pop: &Population, flow: f64) -> Result
 
 pub fn paper_optimum_from(m: &PaperMatrices, scenario: u8) -> PaperOptimum {
     let (r, c) = (m.taus.len(), m.gammas.len());
-    let (mut p, mut cr, mut s) = (m.price_usd.clone(), m.c_r_usd_per_trip.clone(), m.c_r_system_paper_usd_per_h.clone());
+    let (mut p, mut cr, mut s) = (
+        m.price_usd.clone(),
+        m.c_r_usd_per_trip.clone(),
+        m.c_r_system_paper_usd_per_h.clone(),
+    );
     for _ in 0..2 {
         smooth_paper(&mut p, r, c);
         smooth_paper(&mut cr, r, c);
@@ -170,9 +195,15 @@ pub struct PaperUsers {
 
 /// Compute [`PaperUsers`] from `(time_s, running, mean_speed)` records.
 pub fn paper_users(records: &[(f64, f64, f64)]) -> Result<PaperUsers> {
-    let mut rec: Vec<(f64, f64)> = records.iter().filter(|r| r.2 != -1.0).map(|r| (r.0, r.1)).collect();
+    let mut rec: Vec<(f64, f64)> = records
+        .iter()
+        .filter(|r| r.2 != -1.0)
+        .map(|r| (r.0, r.1))
+        .collect();
     if rec.len() < 2 {
-        return Err(MarketError::MissingData("vehicles-on-road file needs at least 2 records".into()));
+        return Err(MarketError::MissingData(
+            "vehicles-on-road file needs at least 2 records".into(),
+        ));
     }
     rec[0].1 = rec[1].1;
     let mut hourly = [0.0; 24];
@@ -184,7 +215,10 @@ pub fn paper_users(records: &[(f64, f64, f64)]) -> Result<PaperUsers> {
         }
         users += (MANHATTAN_ZONES * n).min(PAPER_USERS_CAP);
     }
-    Ok(PaperUsers { hourly_users: hourly, users_per_day: users })
+    Ok(PaperUsers {
+        hourly_users: hourly,
+        users_per_day: users,
+    })
 }
 
 /// One hour of the reference's Fig. 6 price/revenue day.
@@ -223,13 +257,20 @@ pub struct PaperHeadline {
 }
 
 /// Build the Fig. 6 day from per-flow optima (must cover the table's flows).
-pub fn paper_day(optima: &[PaperOptimum], index: &[f64; 24], peak_flow: f64, users: &PaperUsers) -> Result<(Vec<PaperHour>, PaperHeadline)> {
+pub fn paper_day(
+    optima: &[PaperOptimum],
+    index: &[f64; 24],
+    peak_flow: f64,
+    users: &PaperUsers,
+) -> Result<(Vec<PaperHour>, PaperHeadline)> {
     if optima.is_empty() {
         return Err(MarketError::MissingData("no per-flow optimum".into()));
     }
     let max = index.iter().cloned().fold(f64::MIN, f64::max);
     if max.is_nan() || max <= 0.0 {
-        return Err(MarketError::InvalidParameter("demand index must have a positive maximum".into()));
+        return Err(MarketError::InvalidParameter(
+            "demand index must have a positive maximum".into(),
+        ));
     }
     let mut hours = Vec::with_capacity(24);
     for (h, &ix) in index.iter().enumerate() {
@@ -266,5 +307,9 @@ pub fn paper_day(optima: &[PaperOptimum], index: &[f64; 24], peak_flow: f64, use
 
 /// Optima of every tabulated flow, ascending.
 pub fn paper_optima(table: &DelayTable, pop: &Population) -> Result<Vec<PaperOptimum>> {
-    table.flows().into_iter().map(|f| paper_optimize(table, pop, f)).collect()
+    table
+        .flows()
+        .into_iter()
+        .map(|f| paper_optimize(table, pop, f))
+        .collect()
 }

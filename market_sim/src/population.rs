@@ -53,7 +53,12 @@ pub struct SampleOptions {
 
 impl Default for SampleOptions {
     fn default() -> Self {
-        SampleOptions { n_drawn: 10_000, seed: 42, salary_spread: false, min_salary_usd_h: MIN_SALARY_USD_H }
+        SampleOptions {
+            n_drawn: 10_000,
+            seed: 42,
+            salary_spread: false,
+            min_salary_usd_h: MIN_SALARY_USD_H,
+        }
     }
 }
 
@@ -88,7 +93,14 @@ impl Population {
     /// urgency levels are independent draws (as in the reference). Urgency: `rand_distr::Geometric(p)`
     /// failures + 1, redrawn when > 10 (= the geometric law truncated to 1..10 and renormalised).
     pub fn sample(n: usize, seed: u64, scenario: Scenario) -> Population {
-        Self::sample_with(&SampleOptions { n_drawn: n, seed, ..SampleOptions::default() }, scenario)
+        Self::sample_with(
+            &SampleOptions {
+                n_drawn: n,
+                seed,
+                ..SampleOptions::default()
+            },
+            scenario,
+        )
     }
 
     /// [`Population::sample`] with all options.
@@ -130,23 +142,41 @@ impl Population {
             }
             let u = t.f64(*line, rec, c_urg)?;
             if u.fract() != 0.0 || !(1.0..=MAX_URGENCY as f64).contains(&u) {
-                return Err(t.err(*line, c_urg, format!("urgency must be an integer 1..10, got {u}")));
+                return Err(t.err(
+                    *line,
+                    c_urg,
+                    format!("urgency must be an integer 1..10, got {u}"),
+                ));
             }
             if salary > MIN_SALARY_USD_H {
                 let urgency = u as u8;
-                persons.push(Person { salary_usd_h: salary, urgency, vot_usd_h: urgency as f64 * salary, route, distance_m });
+                persons.push(Person {
+                    salary_usd_h: salary,
+                    urgency,
+                    vot_usd_h: urgency as f64 * salary,
+                    route,
+                    distance_m,
+                });
             }
         }
         if persons.is_empty() {
             return Err(MarketError::EmptyPopulation);
         }
-        Ok(Population { persons, scenario, n_drawn: t.rows.len() })
+        Ok(Population {
+            persons,
+            scenario,
+            n_drawn: t.rows.len(),
+        })
     }
 
     /// Load from a file path (see [`Population::from_csv_reader`]).
     pub fn from_csv_path(path: &std::path::Path, scenario: Scenario) -> Result<Population> {
         let f = crate::csvutil::open_file(path)?;
-        Self::from_csv_reader(std::io::BufReader::new(f), &path.display().to_string(), scenario)
+        Self::from_csv_reader(
+            std::io::BufReader::new(f),
+            &path.display().to_string(),
+            scenario,
+        )
     }
 
     /// Number of persons in the market (after the filter).
@@ -173,7 +203,12 @@ impl Population {
         let k: Vec<f64> = dist_km.iter().zip(&vot).map(|(d, v)| d * v).collect();
         let mut order_desc: Vec<u32> = (0..self.persons.len() as u32).collect();
         order_desc.sort_by(|&i, &j| k[j as usize].total_cmp(&k[i as usize]));
-        PopArrays { dist_km, vot, k, order_desc }
+        PopArrays {
+            dist_km,
+            vot,
+            k,
+            order_desc,
+        }
     }
 
     /// Summary statistics (means over the kept persons).
@@ -225,7 +260,12 @@ pub fn draw_urgency<R: Rng + ?Sized>(rng: &mut R, p: f64) -> u8 {
     }
 }
 
-pub(crate) fn sample_from(opts: &SampleOptions, scenario: Scenario, bins: &[SalaryBin], routes: &[Route]) -> Population {
+pub(crate) fn sample_from(
+    opts: &SampleOptions,
+    scenario: Scenario,
+    bins: &[SalaryBin],
+    routes: &[Route],
+) -> Population {
     let mut rng = StdRng::seed_from_u64(opts.seed);
     let n = opts.n_drawn;
     let widx = WeightedIndex::new(bins.iter().map(|b| b.weight)).expect("salary weights");
@@ -240,7 +280,9 @@ pub(crate) fn sample_from(opts: &SampleOptions, scenario: Scenario, bins: &[Sala
             }
         })
         .collect();
-    let route_idx: Vec<u32> = (0..n).map(|_| rng.random_range(0..routes.len() as u32)).collect();
+    let route_idx: Vec<u32> = (0..n)
+        .map(|_| rng.random_range(0..routes.len() as u32))
+        .collect();
     let mut urg = Vec::new();
     for s in Scenario::ALL {
         let levels: Vec<u8> = (0..n).map(|_| draw_urgency(&mut rng, s.p())).collect();
@@ -261,5 +303,9 @@ pub(crate) fn sample_from(opts: &SampleOptions, scenario: Scenario, bins: &[Sala
             }
         })
         .collect();
-    Population { persons, scenario, n_drawn: n }
+    Population {
+        persons,
+        scenario,
+        n_drawn: n,
+    }
 }

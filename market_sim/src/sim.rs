@@ -5,7 +5,9 @@ use crate::error::{MarketError, Result};
 use grid_sim::sweep::{run_sweep, SweepSpec};
 
 /// The reference's gamma grid (12 values).
-pub const REFERENCE_GAMMAS: [f64; 12] = [0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
+pub const REFERENCE_GAMMAS: [f64; 12] = [
+    0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95,
+];
 /// The reference's tau grid (11 values).
 pub const REFERENCE_TAUS: [f64; 11] = [0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95];
 
@@ -38,16 +40,24 @@ impl Default for SimTableOptions {
 /// count) and build a [`DelayTable`] with [`DelayTable::from_grid_rows`].
 pub fn simulate_table(opts: &SimTableOptions) -> Result<DelayTable> {
     if opts.flows.is_empty() || opts.gammas.is_empty() || opts.taus.is_empty() || opts.seeds == 0 {
-        return Err(MarketError::InvalidParameter("the simulated table needs flows, gammas, taus and >= 1 seed".into()));
+        return Err(MarketError::InvalidParameter(
+            "the simulated table needs flows, gammas, taus and >= 1 seed".into(),
+        ));
     }
     if let Some(g) = opts.gammas.iter().find(|g| !(**g > 0.0 && **g < 1.0)) {
-        return Err(MarketError::InvalidParameter(format!("simulated gammas must be in (0, 1), got {g}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "simulated gammas must be in (0, 1), got {g}"
+        )));
     }
     if let Some(t) = opts.taus.iter().find(|t| !(0.0..=1.0).contains(*t)) {
-        return Err(MarketError::InvalidParameter(format!("simulated taus must be in [0, 1], got {t}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "simulated taus must be in [0, 1], got {t}"
+        )));
     }
     if let Some(f) = opts.flows.iter().find(|f| !(f.is_finite() && **f > 0.0)) {
-        return Err(MarketError::InvalidParameter(format!("simulated flows must be > 0, got {f}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "simulated flows must be > 0, got {f}"
+        )));
     }
     let spec = SweepSpec {
         flows: opts.flows.clone(),

@@ -20,17 +20,42 @@ fn tmp(name: &str, content: &str) -> String {
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let o = bin().args(args).output().unwrap();
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
 }
 
 #[test]
 fn optimize_json_has_units_in_names() {
     let pop = data("population_reference_seed42.csv");
-    let (code, out, err) = run(&["optimize", "--flow", "250", "--scenario", "1", "--population", &pop, "--format", "json", "--grid"]);
+    let (code, out, err) = run(&[
+        "optimize",
+        "--flow",
+        "250",
+        "--scenario",
+        "1",
+        "--population",
+        &pop,
+        "--format",
+        "json",
+        "--grid",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let d = &v["decision"];
-    for k in ["gamma", "tau", "price_usd", "c_r_usd_per_trip", "benefit_usd_per_h", "rebate_usd_per_non_buyer", "d_pp_s_per_km", "d_npp_s_per_km", "d_benchmark_s_per_km"] {
+    for k in [
+        "gamma",
+        "tau",
+        "price_usd",
+        "c_r_usd_per_trip",
+        "benefit_usd_per_h",
+        "rebate_usd_per_non_buyer",
+        "d_pp_s_per_km",
+        "d_npp_s_per_km",
+        "d_benchmark_s_per_km",
+    ] {
         assert!(d.get(k).is_some(), "missing {k}");
     }
     assert_eq!(v["grid"].as_array().unwrap().len(), 132);
@@ -39,37 +64,95 @@ fn optimize_json_has_units_in_names() {
 #[test]
 fn paper_compat_optimize_matches_reference() {
     let pop = data("population_reference_seed42.csv");
-    let (code, out, err) = run(&["optimize", "--flow", "250", "--scenario", "1", "--population", &pop, "--paper-compat", "--format", "json"]);
+    let (code, out, err) = run(&[
+        "optimize",
+        "--flow",
+        "250",
+        "--scenario",
+        "1",
+        "--population",
+        &pop,
+        "--paper-compat",
+        "--format",
+        "json",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let o = &v["optimum"];
-    assert_eq!((o["tau"].as_f64().unwrap(), o["gamma"].as_f64().unwrap()), (0.8, 0.2));
+    assert_eq!(
+        (o["tau"].as_f64().unwrap(), o["gamma"].as_f64().unwrap()),
+        (0.8, 0.2)
+    );
     assert!((o["price_usd"].as_f64().unwrap() - 1.0770).abs() < 5e-5);
 }
 
 #[test]
 fn demand_day_paper_table_run() {
     let pop = data("population_reference_seed42.csv");
-    let (code, out, err) = run(&["demand", "--flow", "250", "--tau", "0.5", "--scenario", "1", "--population", &pop, "--format", "json"]);
+    let (code, out, err) = run(&[
+        "demand",
+        "--flow",
+        "250",
+        "--tau",
+        "0.5",
+        "--scenario",
+        "1",
+        "--population",
+        &pop,
+        "--format",
+        "json",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let c = v["clearing_prices"].as_array().unwrap().iter().find(|c| c["gamma"] == 0.2).unwrap().clone();
+    let c = v["clearing_prices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["gamma"] == 0.2)
+        .unwrap()
+        .clone();
     assert!((c["price_usd"].as_f64().unwrap() - 0.5492).abs() < 5e-5);
-    let (code, out, err) = run(&["day", "--scenario", "1", "--peak-flow", "350", "--manhattan", "--format", "json"]);
+    let (code, out, err) = run(&[
+        "day",
+        "--scenario",
+        "1",
+        "--peak-flow",
+        "350",
+        "--manhattan",
+        "--format",
+        "json",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["hours"].as_array().unwrap().len(), 24);
     assert!(v["summary"]["revenue_usd_per_day"].is_number());
-    let (code, out, err) = run(&["paper-table", "--population", &pop, "--pattern", &data("daily_demand_pattern_hourly.csv"), "--format", "json"]);
+    let (code, out, err) = run(&[
+        "paper-table",
+        "--population",
+        &pop,
+        "--pattern",
+        &data("daily_demand_pattern_hourly.csv"),
+        "--format",
+        "json",
+    ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let s = v["scenarios"].as_array().unwrap();
     assert_eq!(s.len(), 3);
-    for k in ["mean_price_usd", "gamma", "prioritized_users", "revenue_usd_per_day", "users"] {
+    for k in [
+        "mean_price_usd",
+        "gamma",
+        "prioritized_users",
+        "revenue_usd_per_day",
+        "users",
+    ] {
         assert!(s[0]["paper_compat"][k].is_number(), "{k}");
         assert!(s[0]["consistent"][k].is_number(), "{k}");
     }
-    assert!(s[0]["consistent"]["trips_per_day"].is_number() && s[0]["consistent"]["welfare_usd_per_day"].is_number());
+    assert!(
+        s[0]["consistent"]["trips_per_day"].is_number()
+            && s[0]["consistent"]["welfare_usd_per_day"].is_number()
+    );
     assert_eq!(s[0]["paper_compat"]["users"].as_f64().unwrap(), 5_958_060.0);
     let (code, out, _) = run(&["paper-table", "--population", &pop]);
     assert_eq!(code, 0);
@@ -92,14 +175,22 @@ fn malformed_csv_names_file_line_column_exit_2() {
     let (code, _, err) = run(&["optimize", "--flow", "250", "--population", &pp]);
     assert_eq!(code, 2);
     assert!(err.contains(&format!("{pp}:3:3:")), "{err}");
-    let (code, _, err) = run(&["optimize", "--flow", "250", "--delay-table", "/nonexistent/table.csv"]);
+    let (code, _, err) = run(&[
+        "optimize",
+        "--flow",
+        "250",
+        "--delay-table",
+        "/nonexistent/table.csv",
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("/nonexistent/table.csv"), "{err}");
 }
 
 #[test]
 fn impossible_parameters_exit_2() {
-    let (code, _, err) = run(&["optimize", "--flow", "250", "--gamma", "1.0", "--tau", "0.5"]);
+    let (code, _, err) = run(&[
+        "optimize", "--flow", "250", "--gamma", "1.0", "--tau", "0.5",
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("gamma must be in [0, 1)"), "{err}");
     let (code, _, _) = run(&["optimize", "--flow", "250", "--city-share", "1.5"]);
@@ -111,7 +202,10 @@ fn impossible_parameters_exit_2() {
     let (code, _, err) = run(&["optimize", "--flow", "250", "--n", "0"]);
     assert_eq!(code, 2);
     assert!(err.contains("empty population"), "{err}");
-    let pp = tmp("poor.csv", "salary_usd_h,route,distance_m,urgency_s1,urgency_s2,urgency_s3\n15,0_1,600,1,1,1\n");
+    let pp = tmp(
+        "poor.csv",
+        "salary_usd_h,route,distance_m,urgency_s1,urgency_s2,urgency_s3\n15,0_1,600,1,1,1\n",
+    );
     let (code, _, err) = run(&["day", "--population", &pp]);
     assert_eq!(code, 2);
     assert!(err.contains("empty population"), "{err}");

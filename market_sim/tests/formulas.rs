@@ -8,7 +8,13 @@ use market_sim::*;
 use proptest::prelude::*;
 
 fn person(distance_m: f64, vot: f64) -> Person {
-    Person { salary_usd_h: vot, urgency: 1, vot_usd_h: vot, route: 0, distance_m }
+    Person {
+        salary_usd_h: vot,
+        urgency: 1,
+        vot_usd_h: vot,
+        route: 0,
+        distance_m,
+    }
 }
 
 fn cell(gamma: f64, d_pp: f64, d_npp: f64, d_0: f64) -> DelayCell {
@@ -57,10 +63,22 @@ fn clearing_price_hand_computed() {
 
 #[test]
 fn clearing_price_bad_input() {
-    assert!(matches!(clearing_price(&[1.0], 1.0), Err(MarketError::InvalidParameter(_))));
-    assert!(matches!(clearing_price(&[1.0], 1.5), Err(MarketError::InvalidParameter(_))));
-    assert!(matches!(clearing_price(&[1.0], -0.1), Err(MarketError::InvalidParameter(_))));
-    assert!(matches!(clearing_price(&[1.0], f64::NAN), Err(MarketError::InvalidParameter(_))));
+    assert!(matches!(
+        clearing_price(&[1.0], 1.0),
+        Err(MarketError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        clearing_price(&[1.0], 1.5),
+        Err(MarketError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        clearing_price(&[1.0], -0.1),
+        Err(MarketError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        clearing_price(&[1.0], f64::NAN),
+        Err(MarketError::InvalidParameter(_))
+    ));
     assert_eq!(clearing_price(&[], 0.2), Err(MarketError::EmptyPopulation));
 }
 
@@ -72,7 +90,11 @@ fn demand_curve_hand_computed() {
 
 fn two_person_pop() -> Population {
     // A: 1 km, VOT 3600 $/h (1 $/s); B: 1 km, VOT 1800 $/h (0.5 $/s)
-    Population { persons: vec![person(1000.0, 3600.0), person(1000.0, 1800.0)], scenario: Scenario::S1, n_drawn: 2 }
+    Population {
+        persons: vec![person(1000.0, 3600.0), person(1000.0, 1800.0)],
+        scenario: Scenario::S1,
+        n_drawn: 2,
+    }
 }
 
 #[test]
@@ -85,7 +107,7 @@ fn welfare_three_variants_hand_computed() {
     assert_eq!(o.n_buyers, 1);
     assert!((o.c_r_free_usd_per_trip - 2.5).abs() < 1e-12); // (6 - 1) / 2
     assert!((o.c_r_market_usd_per_trip - 0.5).abs() < 1e-12); // (6 - 4 - 1) / 2
-    // reference variant 3: R = 0.5 x 4 / 0.5 = 4 -> (2 + 3) / 2
+                                                              // reference variant 3: R = 0.5 x 4 / 0.5 = 4 -> (2 + 3) / 2
     assert!((o.c_r_paper_usd_per_trip - 2.5).abs() < 1e-12);
     // consistent variant 3 with a 25 % city share: city 1 $, rebate 3 $ -> (2 + 2) / 2
     assert!((o.rebate_usd_per_non_buyer - 3.0).abs() < 1e-12);
@@ -107,11 +129,34 @@ fn cents_helpers() {
 #[test]
 fn settlement_hand_computed() {
     let s = settle(0.718733, 3000, 0.2, 0.0).unwrap();
-    assert_eq!((s.passes_sold, s.non_entitled_trips, s.price_cents, s.revenue_cents), (600, 2400, 71, 42600));
-    assert_eq!((s.rebate_cents_per_non_entitled_trip, s.rebates_total_cents, s.city_cents, s.rounding_remainder_cents), (17, 40800, 1800, 1800));
+    assert_eq!(
+        (
+            s.passes_sold,
+            s.non_entitled_trips,
+            s.price_cents,
+            s.revenue_cents
+        ),
+        (600, 2400, 71, 42600)
+    );
+    assert_eq!(
+        (
+            s.rebate_cents_per_non_entitled_trip,
+            s.rebates_total_cents,
+            s.city_cents,
+            s.rounding_remainder_cents
+        ),
+        (17, 40800, 1800, 1800)
+    );
     let s = settle(0.71, 3000, 0.2, 0.1).unwrap();
     // target 4260, pool 38340 / 2400 = 15.975 -> 15 each = 36000, city 6600
-    assert_eq!((s.rebate_cents_per_non_entitled_trip, s.rebates_total_cents, s.city_cents), (15, 36000, 6600));
+    assert_eq!(
+        (
+            s.rebate_cents_per_non_entitled_trip,
+            s.rebates_total_cents,
+            s.city_cents
+        ),
+        (15, 36000, 6600)
+    );
     // no trips left to rebate: the city keeps everything
     let s = settle(1.0, 0, 0.5, 0.0).unwrap();
     assert_eq!((s.passes_sold, s.revenue_cents, s.city_cents), (0, 0, 0));
@@ -167,7 +212,9 @@ fn delay_table_interpolates_in_flow() {
 }
 
 fn err_of(csv: &str) -> String {
-    DelayTable::from_csv_reader(csv.as_bytes(), "bad.csv").unwrap_err().to_string()
+    DelayTable::from_csv_reader(csv.as_bytes(), "bad.csv")
+        .unwrap_err()
+        .to_string()
 }
 
 #[test]
@@ -182,13 +229,20 @@ fn delay_table_errors_name_file_line_column() {
     let e = err_of(&format!("{h}{ok0}100,1.2,0.5,10,20,19,3900,1000\n"));
     assert!(e.starts_with("bad.csv:3:2:"), "{e}");
     let e = err_of("flow_veh_h,gamma\n100,0\n");
-    assert!(e.starts_with("bad.csv:1:") && e.contains("missing column `tau`"), "{e}");
+    assert!(
+        e.starts_with("bad.csv:1:") && e.contains("missing column `tau`"),
+        "{e}"
+    );
     let e = err_of(&format!("{h}100,0.2,0.5,10,20,19,3900,1000\n"));
     assert!(e.contains("no benchmark row"), "{e}");
     let e = err_of(&format!("{h}{ok0}{ok0}"));
-    assert!(e.starts_with("bad.csv:3:") && e.contains("duplicate"), "{e}");
+    assert!(
+        e.starts_with("bad.csv:3:") && e.contains("duplicate"),
+        "{e}"
+    );
     // empty cells are missing values, not errors
-    let t = DelayTable::from_csv_reader(format!("{h}{ok0}100,0.2,0.5,,,,,\n").as_bytes(), "x").unwrap();
+    let t =
+        DelayTable::from_csv_reader(format!("{h}{ok0}100,0.2,0.5,,,,,\n").as_bytes(), "x").unwrap();
     assert!(t.cell(100.0, 0.2, 0.5).is_none());
     assert!(t.cell_raw(100.0, 0.2, 0.5).unwrap().d_pp_s_per_km.is_nan());
 }
@@ -196,17 +250,52 @@ fn delay_table_errors_name_file_line_column() {
 #[test]
 fn population_csv_errors() {
     let h = "salary_usd_h,route,distance_m,urgency_s1,urgency_s2,urgency_s3\n";
-    let e = Population::from_csv_reader(format!("{h}20,0_1,600,1,1,x\n").as_bytes(), "p.csv", Scenario::S3).unwrap_err().to_string();
+    let e = Population::from_csv_reader(
+        format!("{h}20,0_1,600,1,1,x\n").as_bytes(),
+        "p.csv",
+        Scenario::S3,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.starts_with("p.csv:2:6:"), "{e}");
-    let e = Population::from_csv_reader(format!("{h}20,9_99,600,1,1,1\n").as_bytes(), "p.csv", Scenario::S1).unwrap_err().to_string();
+    let e = Population::from_csv_reader(
+        format!("{h}20,9_99,600,1,1,1\n").as_bytes(),
+        "p.csv",
+        Scenario::S1,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.starts_with("p.csv:2:2:"), "{e}");
-    let e = Population::from_csv_reader(format!("{h}20,0_1,600,11,1,1\n").as_bytes(), "p.csv", Scenario::S1).unwrap_err().to_string();
+    let e = Population::from_csv_reader(
+        format!("{h}20,0_1,600,11,1,1\n").as_bytes(),
+        "p.csv",
+        Scenario::S1,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.starts_with("p.csv:2:4:"), "{e}");
     // everyone at or below 15 $/h: empty population
-    let e = Population::from_csv_reader(format!("{h}15,0_1,600,1,1,1\n10,0_1,600,1,1,1\n").as_bytes(), "p.csv", Scenario::S1).unwrap_err();
+    let e = Population::from_csv_reader(
+        format!("{h}15,0_1,600,1,1,1\n10,0_1,600,1,1,1\n").as_bytes(),
+        "p.csv",
+        Scenario::S1,
+    )
+    .unwrap_err();
     assert_eq!(e, MarketError::EmptyPopulation);
-    let p = Population::from_csv_reader(format!("{h}15.01,0_1,600,1,2,3\n").as_bytes(), "p.csv", Scenario::S3).unwrap();
-    assert_eq!((p.persons[0].urgency, p.persons[0].vot_usd_h, p.persons[0].route), (3, 3.0 * 15.01, 1));
+    let p = Population::from_csv_reader(
+        format!("{h}15.01,0_1,600,1,2,3\n").as_bytes(),
+        "p.csv",
+        Scenario::S3,
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            p.persons[0].urgency,
+            p.persons[0].vot_usd_h,
+            p.persons[0].route
+        ),
+        (3, 3.0 * 15.01, 1)
+    );
 }
 
 #[test]
@@ -217,24 +306,55 @@ fn sampler_is_deterministic_and_matches_the_laws() {
     let c = Population::sample(20_000, 7, Scenario::S3);
     // salary and route shared across scenarios, urgency independent
     assert_eq!(a.len(), c.len());
-    assert!(a.persons.iter().zip(&c.persons).all(|(x, y)| x.salary_usd_h == y.salary_usd_h && x.route == y.route));
-    assert!(a.persons.iter().zip(&c.persons).any(|(x, y)| x.urgency != y.urgency));
+    assert!(a
+        .persons
+        .iter()
+        .zip(&c.persons)
+        .all(|(x, y)| x.salary_usd_h == y.salary_usd_h && x.route == y.route));
+    assert!(a
+        .persons
+        .iter()
+        .zip(&c.persons)
+        .any(|(x, y)| x.urgency != y.urgency));
     // kept share: 80.65 % of the mass is above 15 $/h
     let kept = a.len() as f64 / 20_000.0;
     assert!((kept - 0.8065).abs() < 0.01, "{kept}");
-    assert!(a.persons.iter().all(|p| p.salary_usd_h > 15.0 && (1..=10).contains(&p.urgency)));
-    assert!(a.persons.iter().all(|p| p.vot_usd_h == p.urgency as f64 * p.salary_usd_h));
+    assert!(a
+        .persons
+        .iter()
+        .all(|p| p.salary_usd_h > 15.0 && (1..=10).contains(&p.urgency)));
+    assert!(a
+        .persons
+        .iter()
+        .all(|p| p.vot_usd_h == p.urgency as f64 * p.salary_usd_h));
     let routes = data::routes();
-    assert!(a.persons.iter().all(|p| p.distance_m == routes[p.route as usize].distance_m));
+    assert!(a
+        .persons
+        .iter()
+        .all(|p| p.distance_m == routes[p.route as usize].distance_m));
     // salary spread stays inside the bins and keeps the filter
-    let s = Population::sample_with(&SampleOptions { n_drawn: 5000, seed: 1, salary_spread: true, ..Default::default() }, Scenario::S1);
+    let s = Population::sample_with(
+        &SampleOptions {
+            n_drawn: 5000,
+            seed: 1,
+            salary_spread: true,
+            ..Default::default()
+        },
+        Scenario::S1,
+    );
     assert!(s.persons.iter().all(|p| p.salary_usd_h > 15.0));
-    assert!(s.persons.iter().any(|p| data::salary_bins().iter().all(|b| b.hour_salary_usd != p.salary_usd_h)));
+    assert!(s.persons.iter().any(|p| data::salary_bins()
+        .iter()
+        .all(|b| b.hour_salary_usd != p.salary_usd_h)));
 }
 
 #[test]
 fn urgency_law_matches_the_reference_file() {
-    let t = data::URGENCY_CSV.lines().skip(1).map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>()).collect::<Vec<_>>();
+    let t = data::URGENCY_CSV
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>())
+        .collect::<Vec<_>>();
     assert_eq!(t.len(), 30);
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
     for s in Scenario::ALL {
@@ -250,7 +370,11 @@ fn urgency_law_matches_the_reference_file() {
             let prob: f64 = row[4].parse().unwrap();
             assert!((prob - p * (1.0 - p).powi(l - 1) / norm).abs() < 1e-12);
             let emp = counts[l as usize] as f64 / n as f64;
-            assert!((emp - prob).abs() < 4.0 * (prob * (1.0 - prob) / n as f64).sqrt() + 1e-4, "s{} l{l}: {emp} vs {prob}", s.number());
+            assert!(
+                (emp - prob).abs() < 4.0 * (prob * (1.0 - prob) / n as f64).sqrt() + 1e-4,
+                "s{} l{l}: {emp} vs {prob}",
+                s.number()
+            );
         }
     }
 }
@@ -261,7 +385,10 @@ fn demand_profile_and_flows() {
     assert_eq!(idx[0], 400.0);
     assert_eq!(idx[17], 1500.0);
     let f = hourly_flows(&idx, 300.0);
-    let expected300 = [80., 84., 88., 86., 92., 106., 130., 184., 280., 250., 240., 224., 220., 200., 210., 240., 290., 300., 280., 264., 250., 220., 120., 100.];
+    let expected300 = [
+        80., 84., 88., 86., 92., 106., 130., 184., 280., 250., 240., 224., 220., 200., 210., 240.,
+        290., 300., 280., 264., 250., 220., 120., 100.,
+    ];
     for h in 0..24 {
         assert!((f[h] - expected300[h]).abs() < 1e-9);
     }
@@ -273,7 +400,14 @@ fn demand_profile_and_flows() {
 fn paper_headline_aggregation_with_reference_gammas() {
     // gamma* per grid flow from the spec's optimum table (scenario 1); prices set to 1 $ so that
     // revenue = sum of gamma_h n_h.
-    let gam = [(100.0, 0.4), (150.0, 0.3), (200.0, 0.3), (250.0, 0.2), (300.0, 0.1), (350.0, 0.1)];
+    let gam = [
+        (100.0, 0.4),
+        (150.0, 0.3),
+        (200.0, 0.3),
+        (250.0, 0.2),
+        (300.0, 0.1),
+        (350.0, 0.1),
+    ];
     let optima: Vec<PaperOptimum> = gam
         .iter()
         .map(|&(f, g)| PaperOptimum {
@@ -293,7 +427,17 @@ fn paper_headline_aggregation_with_reference_gammas() {
     let users = paper_users(&rec).unwrap();
     let (hours, head) = paper_day(&optima, &day::demand_profile(), 350.0, &users).unwrap();
     let count = |f: f64| hours.iter().filter(|h| h.grid_flow_veh_h == f).count();
-    assert_eq!([count(100.0), count(150.0), count(200.0), count(250.0), count(300.0), count(350.0)], [7, 2, 1, 5, 5, 4]);
+    assert_eq!(
+        [
+            count(100.0),
+            count(150.0),
+            count(200.0),
+            count(250.0),
+            count(300.0),
+            count(350.0)
+        ],
+        [7, 2, 1, 5, 5, 4]
+    );
     assert_eq!((head.gamma * 1e4).round() / 1e4, 0.2333);
     assert_eq!((head.prioritized_users * 10.0).round() / 10.0, 42_586.8);
     assert_eq!(head.users, 5_958_060.0);
@@ -305,12 +449,25 @@ fn decide_sells_nothing_when_prioritisation_does_not_pay() {
     let pop = Population::sample(2000, 1, Scenario::S1);
     let h = "flow_veh_h,gamma,tau,pp_median_delay_s_per_km,npp_median_delay_s_per_km,all_median_delay_s_per_km,passages_per_h,completed_per_h\n";
     // everyone is worse off than the benchmark with Priority Pass
-    let csv = format!("{h}100,0,0,10,10,10,1,1\n100,0.2,0.5,12,20,18,1,1\n100,0.4,0.5,12,20,18,1,1\n");
+    let csv =
+        format!("{h}100,0,0,10,10,10,1,1\n100,0.2,0.5,12,20,18,1,1\n100,0.4,0.5,12,20,18,1,1\n");
     let t = DelayTable::from_csv_reader(csv.as_bytes(), "t").unwrap();
     let d = decide(&t, &pop, 100.0, 1200.0, &Policy::default()).unwrap();
-    assert_eq!((d.gamma, d.price_usd, d.benefit_usd_per_h, d.settlement.passes_sold), (0.0, 0.0, 0.0, 0));
+    assert_eq!(
+        (
+            d.gamma,
+            d.price_usd,
+            d.benefit_usd_per_h,
+            d.settlement.passes_sold
+        ),
+        (0.0, 0.0, 0.0, 0)
+    );
     // fixed cell is returned even when it loses
-    let p = Policy { tau: Some(0.5), target_gamma: Some(0.2), ..Policy::default() };
+    let p = Policy {
+        tau: Some(0.5),
+        target_gamma: Some(0.2),
+        ..Policy::default()
+    };
     let d = decide(&t, &pop, 100.0, 1200.0, &p).unwrap();
     assert!(d.gamma == 0.2 && d.benefit_usd_per_h < 0.0 && d.settlement.passes_sold == 240);
 }
@@ -322,26 +479,57 @@ fn decide_constraints() {
     let free = decide(&t, &pop, 250.0, 3000.0, &Policy::default()).unwrap();
     assert!(free.gamma > 0.0 && free.benefit_usd_per_h > 0.0);
     // cap at 5 %: the chosen cell respects it
-    let p = Policy { max_non_entitled_delay_increase_pct: Some(5.0), ..Policy::default() };
+    let p = Policy {
+        max_non_entitled_delay_increase_pct: Some(5.0),
+        ..Policy::default()
+    };
     let d = decide(&t, &pop, 250.0, 3000.0, &p).unwrap();
     assert!(d.non_entitled_delay_increase_pct <= 5.0 && d.feasible);
     assert!(d.benefit_usd_per_h <= free.benefit_usd_per_h);
     // buyers better off
-    let p = Policy { buyers_better_off: true, ..Policy::default() };
+    let p = Policy {
+        buyers_better_off: true,
+        ..Policy::default()
+    };
     let d = decide(&t, &pop, 250.0, 3000.0, &p).unwrap();
     assert!(d.min_buyer_surplus_usd.is_none_or(|s| s >= 0.0));
     // grid: every feasible cell is no better than the optimum
     let g = benefit_grid(&t, &pop, 250.0, 3000.0, &Policy::default()).unwrap();
     assert_eq!(g.len(), 132);
-    assert!(g.iter().filter(|c| c.feasible).all(|c| c.benefit_usd_per_h <= free.benefit_usd_per_h));
+    assert!(g
+        .iter()
+        .filter(|c| c.feasible)
+        .all(|c| c.benefit_usd_per_h <= free.benefit_usd_per_h));
     // bad parameters
-    let bad = Policy { target_gamma: Some(1.0), ..Policy::default() };
-    assert!(matches!(decide(&t, &pop, 250.0, 3000.0, &bad), Err(MarketError::InvalidParameter(_))));
-    let bad = Policy { scenario: Scenario::S2, ..Policy::default() };
-    assert!(matches!(decide(&t, &pop, 250.0, 3000.0, &bad), Err(MarketError::InvalidParameter(_))));
-    let empty = Population { persons: vec![], scenario: Scenario::S1, n_drawn: 0 };
-    assert_eq!(decide(&t, &empty, 250.0, 3000.0, &Policy::default()), Err(MarketError::EmptyPopulation));
-    assert!(matches!(decide(&t, &pop, 600.0, 3000.0, &Policy::default()), Err(MarketError::MissingData(_))));
+    let bad = Policy {
+        target_gamma: Some(1.0),
+        ..Policy::default()
+    };
+    assert!(matches!(
+        decide(&t, &pop, 250.0, 3000.0, &bad),
+        Err(MarketError::InvalidParameter(_))
+    ));
+    let bad = Policy {
+        scenario: Scenario::S2,
+        ..Policy::default()
+    };
+    assert!(matches!(
+        decide(&t, &pop, 250.0, 3000.0, &bad),
+        Err(MarketError::InvalidParameter(_))
+    ));
+    let empty = Population {
+        persons: vec![],
+        scenario: Scenario::S1,
+        n_drawn: 0,
+    };
+    assert_eq!(
+        decide(&t, &empty, 250.0, 3000.0, &Policy::default()),
+        Err(MarketError::EmptyPopulation)
+    );
+    assert!(matches!(
+        decide(&t, &pop, 600.0, 3000.0, &Policy::default()),
+        Err(MarketError::MissingData(_))
+    ));
 }
 
 #[test]
@@ -349,7 +537,11 @@ fn day_schedule_conserves_money_and_scales_with_zones() {
     let t = DelayTable::sample();
     let pop = Population::sample(5000, 42, Scenario::S2);
     let idx = day::demand_profile();
-    let p = Policy { scenario: Scenario::S2, city_share: 0.1, ..Policy::default() };
+    let p = Policy {
+        scenario: Scenario::S2,
+        city_share: 0.1,
+        ..Policy::default()
+    };
     let one = day::schedule(&t, &pop, &idx, 300.0, 1, &p).unwrap();
     let man = day::schedule(&t, &pop, &idx, 300.0, day::MANHATTAN_ZONES, &p).unwrap();
     assert_eq!(one.len(), 24);
@@ -358,11 +550,16 @@ fn day_schedule_conserves_money_and_scales_with_zones() {
         assert_eq!(b.revenue_cents, b.city_cents + b.rebates_total_cents);
         assert_eq!(b.trips, (12.0 * a.flow_veh_h * 318.0).round() as u64);
         assert_eq!((a.gamma, a.tau, a.price_usd), (b.gamma, b.tau, b.price_usd));
-        assert!((b.welfare_usd - 318.0 * a.welfare_usd).abs() < 1e-6 * b.welfare_usd.abs().max(1.0));
+        assert!(
+            (b.welfare_usd - 318.0 * a.welfare_usd).abs() < 1e-6 * b.welfare_usd.abs().max(1.0)
+        );
         assert!(a.table_flow_veh_h >= 100.0 && a.table_flow_veh_h <= 250.0);
     }
     let s = day::summarize(&man);
-    assert_eq!(s.revenue_cents_per_day, s.city_cents_per_day + s.rebates_cents_per_day);
+    assert_eq!(
+        s.revenue_cents_per_day,
+        s.city_cents_per_day + s.rebates_cents_per_day
+    );
     assert!((s.welfare_usd_per_day - man.iter().map(|h| h.welfare_usd).sum::<f64>()).abs() < 1e-6);
 }
 
@@ -464,9 +661,23 @@ fn no_wrap_smoother_hand_computed_and_used_only_to_choose() {
     // with smoothing the chosen cell is reported with its raw values
     let t = DelayTable::sample();
     let pop = Population::sample(5000, 42, Scenario::S1);
-    let p = Policy { smoothing_passes: 2, ..Policy::default() };
+    let p = Policy {
+        smoothing_passes: 2,
+        ..Policy::default()
+    };
     let d = decide(&t, &pop, 250.0, 3000.0, &p).unwrap();
-    let raw = decide(&t, &pop, 250.0, 3000.0, &Policy { tau: Some(d.tau), target_gamma: Some(d.gamma), ..Policy::default() }).unwrap();
+    let raw = decide(
+        &t,
+        &pop,
+        250.0,
+        3000.0,
+        &Policy {
+            tau: Some(d.tau),
+            target_gamma: Some(d.gamma),
+            ..Policy::default()
+        },
+    )
+    .unwrap();
     assert_eq!(d.price_usd, raw.price_usd);
     assert_eq!(d.benefit_usd_per_h, raw.benefit_usd_per_h);
 }

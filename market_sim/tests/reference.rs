@@ -4,7 +4,9 @@ use market_sim::paper::{paper_optimize, paper_users};
 use market_sim::{data, DelayTable, Population, Scenario};
 
 fn data_path(f: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data").join(f)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data")
+        .join(f)
 }
 
 fn pop(s: Scenario) -> Population {
@@ -33,7 +35,9 @@ fn reference_population_kept_and_means() {
     let s2 = pop(Scenario::S2).summary();
     let s3 = pop(Scenario::S3).summary();
     assert!((s2.mean_urgency - 1.983).abs() < 0.0005 && (s3.mean_urgency - 2.451).abs() < 0.0005);
-    assert!((s2.mean_vot_usd_h - 132.89).abs() < 0.005 && (s3.mean_vot_usd_h - 164.44).abs() < 0.005);
+    assert!(
+        (s2.mean_vot_usd_h - 132.89).abs() < 0.005 && (s3.mean_vot_usd_h - 164.44).abs() < 0.005
+    );
 }
 
 #[test]
@@ -80,7 +84,11 @@ fn paper_optimum_table_sample_flows() {
         assert_eq!(r4(o.price_usd), price, "flow {flow} s{s}: {o:?}");
         assert_eq!(r4(o.c_r_usd_per_trip), cr, "flow {flow} s{s}: {o:?}");
         let digits: f64 = 10.0;
-        assert_eq!((o.c_r_system_paper_usd_per_h * digits).round() / digits, crs, "flow {flow} s{s}: {o:?}");
+        assert_eq!(
+            (o.c_r_system_paper_usd_per_h * digits).round() / digits,
+            crs,
+            "flow {flow} s{s}: {o:?}"
+        );
     }
     let o = paper_optimize(&t, &pop(Scenario::S1), 250.0).unwrap();
     assert_eq!(r4(o.raw_price_usd), 1.0539);

@@ -17,7 +17,10 @@ pub fn backend_binary() -> PathBuf {
     }
     let bin = profile_dir.join("backend");
     if !bin.exists() {
-        let release = profile_dir.file_name().map(|n| n == "release").unwrap_or(false);
+        let release = profile_dir
+            .file_name()
+            .map(|n| n == "release")
+            .unwrap_or(false);
         let mut c = Command::new(env!("CARGO"));
         c.args(["build", "-p", "backend", "--bin", "backend"]);
         if release {
@@ -30,7 +33,11 @@ pub fn backend_binary() -> PathBuf {
 }
 
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 pub struct Server {
@@ -60,7 +67,14 @@ impl Server {
             env.retain(|(ek, _)| ek != k);
             env.push((k.to_string(), v.to_string()));
         }
-        let mut s = Server { child: None, port, base: format!("http://127.0.0.1:{port}"), database_url, env, http: reqwest::Client::new() };
+        let mut s = Server {
+            child: None,
+            port,
+            base: format!("http://127.0.0.1:{port}"),
+            database_url,
+            env,
+            http: reqwest::Client::new(),
+        };
         s.spawn().await;
         s
     }
@@ -68,7 +82,13 @@ impl Server {
     /// (Re)start the process on the same database and port, and wait until it answers.
     pub async fn spawn(&mut self) {
         let mut c = Command::new(backend_binary());
-        c.arg("serve").env_clear().envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME" || k == "TMPDIR")).envs(self.env.iter().cloned()).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
+        c.arg("serve")
+            .env_clear()
+            .envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME" || k == "TMPDIR"))
+            .envs(self.env.iter().cloned())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit());
         self.child = Some(c.spawn().expect("spawn backend"));
         let t0 = Instant::now();
         loop {
@@ -77,7 +97,10 @@ impl Server {
                     return;
                 }
             }
-            assert!(t0.elapsed() < Duration::from_secs(60), "the server did not come up");
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "the server did not come up"
+            );
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
@@ -94,23 +117,66 @@ impl Server {
     pub fn cli(&self, args: &[&str], stdin: &str) -> std::process::Output {
         use std::io::Write;
         let mut c = Command::new(backend_binary());
-        c.args(args).env_clear().envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME")).envs(self.env.iter().cloned()).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped());
+        c.args(args)
+            .env_clear()
+            .envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME"))
+            .envs(self.env.iter().cloned())
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
         let mut child = c.spawn().expect("spawn backend cli");
-        child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
+        child
+            .stdin
+            .take()
+            .unwrap()
+            .write_all(stdin.as_bytes())
+            .unwrap();
         child.wait_with_output().unwrap()
     }
 
     /// Create a user with the real CLI and sign in through the API: the bearer token.
     pub async fn user(&self, email: &str, role: &str) -> String {
-        let out = self.cli(&["create-user", "--email", email, "--role", role, "--password-stdin"], "e2e password 1\n");
-        assert!(out.status.success(), "create-user: {}", String::from_utf8_lossy(&out.stderr));
-        let r = self.call("POST", "/api/v1/auth/login", None, Some(serde_json::json!({"email": email, "password": "e2e password 1"})), &[]).await;
+        let out = self.cli(
+            &[
+                "create-user",
+                "--email",
+                email,
+                "--role",
+                role,
+                "--password-stdin",
+            ],
+            "e2e password 1\n",
+        );
+        assert!(
+            out.status.success(),
+            "create-user: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r = self
+            .call(
+                "POST",
+                "/api/v1/auth/login",
+                None,
+                Some(serde_json::json!({"email": email, "password": "e2e password 1"})),
+                &[],
+            )
+            .await;
         assert_eq!(r.0, 200, "{}", r.1);
         r.1["token"].as_str().unwrap().to_string()
     }
 
-    pub async fn call(&self, method: &str, path: &str, token: Option<&str>, body: Option<Value>, headers: &[(&str, &str)]) -> (u16, Value) {
-        let mut r = self.http.request(reqwest::Method::from_bytes(method.as_bytes()).unwrap(), format!("{}{}", self.base, path));
+    pub async fn call(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<Value>,
+        headers: &[(&str, &str)],
+    ) -> (u16, Value) {
+        let mut r = self.http.request(
+            reqwest::Method::from_bytes(method.as_bytes()).unwrap(),
+            format!("{}{}", self.base, path),
+        );
         if let Some(t) = token {
             r = r.bearer_auth(t);
         }
@@ -124,7 +190,10 @@ impl Server {
             Ok(resp) => {
                 let status = resp.status().as_u16();
                 let text = resp.text().await.unwrap_or_default();
-                (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+                (
+                    status,
+                    serde_json::from_str(&text).unwrap_or(Value::String(text)),
+                )
             }
             Err(e) => (0, Value::String(e.to_string())),
         }
@@ -162,21 +231,44 @@ impl Server {
             env.retain(|(ek, _)| ek != k);
             env.push((k.to_string(), v.to_string()));
         }
-        let mut s = Server { child: None, port, base: format!("http://127.0.0.1:{port}"), database_url, env, http: reqwest::Client::new() };
+        let mut s = Server {
+            child: None,
+            port,
+            base: format!("http://127.0.0.1:{port}"),
+            database_url,
+            env,
+            http: reqwest::Client::new(),
+        };
         s.spawn().await;
         s
     }
 
     /// Create zones and published hourly slots from the second next full hour on:
     /// `(zone, slot start RFC 3339)` for each slot.
-    pub async fn market(&self, admin: &str, zones: &[&str], hours: usize, capacity: i32, price_cents: i64) -> Vec<(String, String)> {
+    pub async fn market(
+        &self,
+        admin: &str,
+        zones: &[&str],
+        hours: usize,
+        capacity: i32,
+        price_cents: i64,
+    ) -> Vec<(String, String)> {
         let first = next_full_hour() + chrono::Duration::hours(2);
         let mut slots = Vec::new();
         for (i, code) in zones.iter().enumerate() {
-            let (st, b) = self.call("PUT", &format!("/api/v1/admin/zones/{code}"), Some(admin), Some(serde_json::json!({"name": code, "grid_row": i / 4, "grid_col": i % 4})), &[]).await;
+            let (st, b) = self
+                .call(
+                    "PUT",
+                    &format!("/api/v1/admin/zones/{code}"),
+                    Some(admin),
+                    Some(serde_json::json!({"name": code, "grid_row": i / 4, "grid_col": i % 4})),
+                    &[],
+                )
+                .await;
             assert_eq!(st, 200, "{b}");
             for h in 0..hours {
-                let start = (first + chrono::Duration::hours(h as i64)).to_rfc3339_opts(chrono::SecondsFormat::Secs, true);
+                let start = (first + chrono::Duration::hours(h as i64))
+                    .to_rfc3339_opts(chrono::SecondsFormat::Secs, true);
                 let (st, b) = self
                     .call("PUT", &format!("/api/v1/admin/zones/{code}/slots/{start}"), Some(admin), Some(serde_json::json!({"price_cents": price_cents, "capacity": capacity, "tau": 0.5, "status": "published"})), &[])
                     .await;
@@ -190,25 +282,55 @@ impl Server {
     /// Register a driver through the API with `vehicles` cars and a topped-up wallet.
     pub async fn driver(&self, tag: &str, vehicles: usize, top_up_cents: i64) -> Buyer {
         let email = format!("{tag}-{}@e2e.example", uuid::Uuid::new_v4().simple());
-        let (st, b) = self.call("POST", "/api/v1/auth/register", None, Some(serde_json::json!({"email": email, "password": "e2e password 1", "name": tag})), &[]).await;
+        let (st, b) = self
+            .call(
+                "POST",
+                "/api/v1/auth/register",
+                None,
+                Some(
+                    serde_json::json!({"email": email, "password": "e2e password 1", "name": tag}),
+                ),
+                &[],
+            )
+            .await;
         assert_eq!(st, 201, "{b}");
         let token = b["token"].as_str().unwrap().to_string();
         let user_id = b["user"]["id"].as_str().unwrap().to_string();
         let mut ids = Vec::new();
         for _ in 0..vehicles {
             let plate: String = uuid::Uuid::new_v4().simple().to_string()[..8].to_ascii_uppercase();
-            let (st, b) = self.call("POST", "/api/v1/vehicles", Some(&token), Some(serde_json::json!({"plate": plate})), &[]).await;
+            let (st, b) = self
+                .call(
+                    "POST",
+                    "/api/v1/vehicles",
+                    Some(&token),
+                    Some(serde_json::json!({"plate": plate})),
+                    &[],
+                )
+                .await;
             assert_eq!(st, 201, "{b}");
             ids.push(b["id"].as_str().unwrap().to_string());
         }
         let mut left = top_up_cents;
         while left > 0 {
             let amount = left.min(100_000);
-            let (st, b) = self.call("POST", "/api/v1/wallet/top-ups", Some(&token), Some(serde_json::json!({"amount_cents": amount})), &[]).await;
+            let (st, b) = self
+                .call(
+                    "POST",
+                    "/api/v1/wallet/top-ups",
+                    Some(&token),
+                    Some(serde_json::json!({"amount_cents": amount})),
+                    &[],
+                )
+                .await;
             assert_eq!(st, 201, "{b}");
             left -= amount;
         }
-        Buyer { token, user_id, vehicles: ids }
+        Buyer {
+            token,
+            user_id,
+            vehicles: ids,
+        }
     }
 }
 
@@ -220,7 +342,11 @@ pub fn next_full_hour() -> chrono::DateTime<chrono::Utc> {
 
 /// Whether `body` is an RFC 9457 problem body for `status`.
 pub fn is_problem(status: u16, body: &Value) -> bool {
-    body["type"].is_string() && body["title"].is_string() && body["detail"].is_string() && body["request_id"].is_string() && body["status"].as_u64() == Some(status as u64)
+    body["type"].is_string()
+        && body["title"].is_string()
+        && body["detail"].is_string()
+        && body["request_id"].is_string()
+        && body["status"].as_u64() == Some(status as u64)
 }
 
 mod load {
@@ -272,10 +398,21 @@ mod load {
     }
 
     pub fn http_client(max_idle: usize) -> reqwest::Client {
-        reqwest::Client::builder().pool_max_idle_per_host(max_idle).timeout(Duration::from_secs(20)).build().unwrap()
+        reqwest::Client::builder()
+            .pool_max_idle_per_host(max_idle)
+            .timeout(Duration::from_secs(20))
+            .build()
+            .unwrap()
     }
 
-    async fn send(http: &reqwest::Client, m: reqwest::Method, url: String, token: &str, body: Value, key: Option<&str>) -> (u16, Value, Duration) {
+    async fn send(
+        http: &reqwest::Client,
+        m: reqwest::Method,
+        url: String,
+        token: &str,
+        body: Value,
+        key: Option<&str>,
+    ) -> (u16, Value, Duration) {
         let t = Instant::now();
         let mut r = http.request(m, url).bearer_auth(token).json(&body);
         if let Some(k) = key {
@@ -285,7 +422,11 @@ mod load {
             Ok(resp) => {
                 let st = resp.status().as_u16();
                 let text = resp.text().await.unwrap_or_default();
-                (st, serde_json::from_str(&text).unwrap_or(Value::String(text)), t.elapsed())
+                (
+                    st,
+                    serde_json::from_str(&text).unwrap_or(Value::String(text)),
+                    t.elapsed(),
+                )
             }
             Err(_) => (0, Value::Null, t.elapsed()),
         }
@@ -295,7 +436,15 @@ mod load {
         if (200..300).contains(&status) || status == 0 {
             None
         } else if is_problem(status, body) {
-            Some(body["type"].as_str().unwrap().rsplit('/').next().unwrap().to_string())
+            Some(
+                body["type"]
+                    .as_str()
+                    .unwrap()
+                    .rsplit('/')
+                    .next()
+                    .unwrap()
+                    .to_string(),
+            )
         } else {
             Some("not-a-problem".into())
         }
@@ -357,7 +506,12 @@ mod load {
                     })
                 })
                 .collect();
-            Load { ops, stop, t0, tasks }
+            Load {
+                ops,
+                stop,
+                t0,
+                tasks,
+            }
         }
 
         /// Stop the clients and wait for them: every op they logged.
@@ -405,10 +559,21 @@ mod load {
         let mut refused: Vec<(String, String)> = Vec::new(); // (quote id, key)
         for o in ops.iter().filter(|o| o.kind == OpKind::Purchase) {
             match o.status {
-                201 => confirmed.push((o.quote_id.clone(), o.pass_id.clone().expect("a 201 carries the pass"))),
+                201 => confirmed.push((
+                    o.quote_id.clone(),
+                    o.pass_id.clone().expect("a 201 carries the pass"),
+                )),
                 0 | 500..=599 => {
                     a.in_doubt += 1;
-                    let r = s.http.post(format!("{}/api/v1/passes", s.base)).bearer_auth(token_of(o.client)).header("Idempotency-Key", &o.key).json(&serde_json::json!({"quote_id": o.quote_id})).send().await.expect("replay");
+                    let r = s
+                        .http
+                        .post(format!("{}/api/v1/passes", s.base))
+                        .bearer_auth(token_of(o.client))
+                        .header("Idempotency-Key", &o.key)
+                        .json(&serde_json::json!({"quote_id": o.quote_id}))
+                        .send()
+                        .await
+                        .expect("replay");
                     let st = r.status().as_u16();
                     let replayed = r.headers().get("idempotent-replayed").is_some();
                     let b: Value = r.json().await.unwrap_or_default();
@@ -419,7 +584,8 @@ mod load {
                             } else {
                                 a.in_doubt_resolved_created += 1;
                             }
-                            confirmed.push((o.quote_id.clone(), b["id"].as_str().unwrap().to_string()))
+                            confirmed
+                                .push((o.quote_id.clone(), b["id"].as_str().unwrap().to_string()))
                         }
                         400..=499 => refused.push((o.quote_id.clone(), o.key.clone())),
                         _ => panic!("replay of an in-doubt purchase answered {st}: {b}"),
@@ -431,7 +597,13 @@ mod load {
         a.confirmed = confirmed.len();
         a.refused = refused.len();
         for (q, p) in &confirmed {
-            let found: Option<String> = sqlx::query_scalar("SELECT id::text FROM passes WHERE quote_id = $1::uuid AND status = 'active'").bind(q).fetch_optional(&pool).await.unwrap();
+            let found: Option<String> = sqlx::query_scalar(
+                "SELECT id::text FROM passes WHERE quote_id = $1::uuid AND status = 'active'",
+            )
+            .bind(q)
+            .fetch_optional(&pool)
+            .await
+            .unwrap();
             if found.as_deref() != Some(p.as_str()) {
                 a.missing_confirmed.push(p.clone());
             }
@@ -439,21 +611,41 @@ mod load {
         // A refused purchase left no stored response under its key, and no pass unless a later
         // purchase of the same quote (after a top-up) was confirmed.
         for (q, k) in &refused {
-            let stored: i64 = sqlx::query_scalar("SELECT count(*) FROM idempotency_keys WHERE key = $1").bind(k).fetch_one(&pool).await.unwrap();
-            let n: i64 = sqlx::query_scalar("SELECT count(*) FROM passes WHERE quote_id = $1::uuid").bind(q).fetch_one(&pool).await.unwrap();
+            let stored: i64 =
+                sqlx::query_scalar("SELECT count(*) FROM idempotency_keys WHERE key = $1")
+                    .bind(k)
+                    .fetch_one(&pool)
+                    .await
+                    .unwrap();
+            let n: i64 =
+                sqlx::query_scalar("SELECT count(*) FROM passes WHERE quote_id = $1::uuid")
+                    .bind(q)
+                    .fetch_one(&pool)
+                    .await
+                    .unwrap();
             if stored > 0 || (n > 0 && !confirmed.iter().any(|(cq, _)| cq == q)) {
                 a.refused_but_present.push(k.clone());
             }
         }
-        a.passes = sqlx::query_scalar("SELECT count(*) FROM passes WHERE status = 'active'").fetch_one(&pool).await.unwrap();
-        a.oversold_slots = sqlx::query_scalar("SELECT count(*) FROM slots WHERE sold + held > capacity OR sold > capacity").fetch_one(&pool).await.unwrap();
+        a.passes = sqlx::query_scalar("SELECT count(*) FROM passes WHERE status = 'active'")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        a.oversold_slots = sqlx::query_scalar(
+            "SELECT count(*) FROM slots WHERE sold + held > capacity OR sold > capacity",
+        )
+        .fetch_one(&pool)
+        .await
+        .unwrap();
         a.passes_without_sold = sqlx::query_scalar(
             "SELECT count(*) FROM slots s WHERE s.sold <> (SELECT count(*) FROM passes p WHERE p.zone = s.zone AND p.start_at = s.start_at AND p.status = 'active')",
         )
         .fetch_one(&pool)
         .await
         .unwrap();
-        let (u, w) = backend::ledger::audit(&mut *pool.acquire().await.unwrap()).await.unwrap();
+        let (u, w) = backend::ledger::audit(&mut *pool.acquire().await.unwrap())
+            .await
+            .unwrap();
         a.unbalanced_txns = u;
         a.wallets_off = w;
         pool.close().await;

@@ -20,12 +20,26 @@ fn summary(name: &str, ops: &[Op], a: &Audit) {
 }
 
 fn assert_audit(a: &Audit) {
-    assert!(a.missing_confirmed.is_empty(), "confirmed purchases missing after the fault: {:?}", a.missing_confirmed);
-    assert!(a.refused_but_present.is_empty(), "refused purchases present after the fault: {:?}", a.refused_but_present);
+    assert!(
+        a.missing_confirmed.is_empty(),
+        "confirmed purchases missing after the fault: {:?}",
+        a.missing_confirmed
+    );
+    assert!(
+        a.refused_but_present.is_empty(),
+        "refused purchases present after the fault: {:?}",
+        a.refused_but_present
+    );
     assert_eq!(a.oversold_slots, 0, "oversold slots");
-    assert_eq!(a.passes_without_sold, 0, "slots whose sold count differs from their active passes");
+    assert_eq!(
+        a.passes_without_sold, 0,
+        "slots whose sold count differs from their active passes"
+    );
     assert_eq!((a.unbalanced_txns, a.wallets_off), (0, 0), "ledger audit");
-    assert_eq!(a.passes as usize, a.confirmed, "every active pass is one a client saw confirmed (first answer or replay)");
+    assert_eq!(
+        a.passes as usize, a.confirmed,
+        "every active pass is one a client saw confirmed (first answer or replay)"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -44,7 +58,9 @@ async fn sigkill_under_purchase_load_loses_no_confirmed_purchase_and_oversells_n
         // Let purchases flow, then kill while they do.
         let t = Instant::now();
         let before = load.count(|o| o.kind == OpKind::Purchase && o.status == 201);
-        while load.count(|o| o.kind == OpKind::Purchase && o.status == 201) < before + 20 && t.elapsed() < Duration::from_secs(20) {
+        while load.count(|o| o.kind == OpKind::Purchase && o.status == 201) < before + 20
+            && t.elapsed() < Duration::from_secs(20)
+        {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         s.kill();
@@ -55,15 +71,31 @@ async fn sigkill_under_purchase_load_loses_no_confirmed_purchase_and_oversells_n
     tokio::time::sleep(Duration::from_millis(700)).await;
     let ops = load.finish().await;
     let unanswered = ops.iter().filter(|o| o.status == 0).count();
-    assert!(unanswered > 0, "the kills happened while clients were sending");
+    assert!(
+        unanswered > 0,
+        "the kills happened while clients were sending"
+    );
     let a = audit_after_fault(&s, &ops, &buyers).await;
-    summary(&format!("crash.sigkill kills={kills} unanswered_requests={unanswered}"), &ops, &a);
+    summary(
+        &format!("crash.sigkill kills={kills} unanswered_requests={unanswered}"),
+        &ops,
+        &a,
+    );
     assert!(a.confirmed > 40, "purchases went through around the kills");
-    assert!(a.refused > 0, "some purchases were refused (402: clients top up 3 passes at a time)");
+    assert!(
+        a.refused > 0,
+        "some purchases were refused (402: clients top up 3 passes at a time)"
+    );
     assert_audit(&a);
     // Every answer the clients got was a problem body when it was an error.
-    let bad: Vec<_> = ops.iter().filter(|o| o.problem.as_deref() == Some("not-a-problem")).collect();
-    assert!(bad.is_empty(), "error answers without a problem body: {bad:?}");
+    let bad: Vec<_> = ops
+        .iter()
+        .filter(|o| o.problem.as_deref() == Some("not-a-problem"))
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "error answers without a problem body: {bad:?}"
+    );
     // Nothing answered 500.
     assert!(ops.iter().all(|o| o.status != 500), "500 answers");
 }
@@ -78,12 +110,19 @@ fn run_as_cluster_owner(c: &mut std::process::Command, pgdata: &std::path::Path)
 }
 
 fn unsafe_is_root() -> bool {
-    std::process::Command::new("id").arg("-u").output().map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0").unwrap_or(false)
+    std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
+        .unwrap_or(false)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a_server_restart() {
-    let dir = std::env::temp_dir().join(format!("pp-e2e-pgrestart-{}", uuid::Uuid::new_v4().simple()));
+    let dir = std::env::temp_dir().join(format!(
+        "pp-e2e-pgrestart-{}",
+        uuid::Uuid::new_v4().simple()
+    ));
     let mut cluster = match backend::pg_cluster::PrivateCluster::start(&dir) {
         Ok(c) => c,
         Err(e) if std::env::var("CI").as_deref() != Ok("true") => {
@@ -102,12 +141,17 @@ async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a
     }
     let load = Load::start(&s.base, buyers.clone(), slots.clone());
     let t = Instant::now();
-    while load.count(|o| o.kind == OpKind::Purchase && o.status == 201) < 20 && t.elapsed() < Duration::from_secs(20) {
+    while load.count(|o| o.kind == OpKind::Purchase && o.status == 201) < 20
+        && t.elapsed() < Duration::from_secs(20)
+    {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     // Take the database away (fast shutdown: open transactions are rolled back, connections cut).
     let mut stop = std::process::Command::new(cluster.bindir().join("pg_ctl"));
-    stop.arg("-D").arg(cluster.pgdata()).args(["-m", "fast", "-w", "stop"]).stdout(std::process::Stdio::null());
+    stop.arg("-D")
+        .arg(cluster.pgdata())
+        .args(["-m", "fast", "-w", "stop"])
+        .stdout(std::process::Stdio::null());
     run_as_cluster_owner(&mut stop, cluster.pgdata());
     assert!(stop.status().unwrap().success(), "pg_ctl stop");
     let down_at = load.t0.elapsed();
@@ -117,17 +161,36 @@ async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a
     let http = http_client(4);
     while Instant::now() < probe_until {
         let mut handles = Vec::new();
-        for (path, method) in [("/healthz", "GET"), ("/api/v1/zones/PA/slots", "GET"), ("/api/v1/me", "GET"), ("/api/v1/passes", "POST")] {
+        for (path, method) in [
+            ("/healthz", "GET"),
+            ("/api/v1/zones/PA/slots", "GET"),
+            ("/api/v1/me", "GET"),
+            ("/api/v1/passes", "POST"),
+        ] {
             let (http, base, token) = (http.clone(), s.base.clone(), buyers[0].token.clone());
             handles.push(tokio::spawn(async move {
-                let mut r = http.request(reqwest::Method::from_bytes(method.as_bytes()).unwrap(), format!("{base}{path}")).bearer_auth(&token).header("Idempotency-Key", uuid::Uuid::new_v4().to_string());
+                let mut r = http
+                    .request(
+                        reqwest::Method::from_bytes(method.as_bytes()).unwrap(),
+                        format!("{base}{path}"),
+                    )
+                    .bearer_auth(&token)
+                    .header("Idempotency-Key", uuid::Uuid::new_v4().to_string());
                 if method == "POST" {
                     r = r.json(&serde_json::json!({"quote_id": uuid::Uuid::new_v4().to_string()}));
                 }
-                let resp = r.send().await.expect("the server answers while the database is away");
+                let resp = r
+                    .send()
+                    .await
+                    .expect("the server answers while the database is away");
                 let st = resp.status().as_u16();
                 let retry_after = resp.headers().get("retry-after").is_some();
-                let ct = resp.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+                let ct = resp
+                    .headers()
+                    .get("content-type")
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("")
+                    .to_string();
                 let body: serde_json::Value = resp.json().await.unwrap_or_default();
                 (path, st, retry_after, ct, body)
             }));
@@ -145,28 +208,51 @@ async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a
                 break;
             }
         }
-        assert!(restarted.elapsed() < Duration::from_secs(60), "the service did not recover after PostgreSQL came back");
+        assert!(
+            restarted.elapsed() < Duration::from_secs(60),
+            "the service did not recover after PostgreSQL came back"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let recovery = restarted.elapsed();
     let recovered_at = load.t0.elapsed();
     // Purchases flow again on the same server process.
     let t = Instant::now();
-    while load.count(|o| o.kind == OpKind::Purchase && o.status == 201 && o.at > recovered_at) < 10 && t.elapsed() < Duration::from_secs(30) {
+    while load.count(|o| o.kind == OpKind::Purchase && o.status == 201 && o.at > recovered_at) < 10
+        && t.elapsed() < Duration::from_secs(30)
+    {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let ops = load.finish().await;
-    assert!(s.child.as_mut().unwrap().try_wait().unwrap().is_none(), "the server process was never restarted");
-    let after = ops.iter().filter(|o| o.kind == OpKind::Purchase && o.status == 201 && o.at > recovered_at).count();
-    assert!(after >= 10, "purchases succeed again after recovery ({after})");
+    assert!(
+        s.child.as_mut().unwrap().try_wait().unwrap().is_none(),
+        "the server process was never restarted"
+    );
+    let after = ops
+        .iter()
+        .filter(|o| o.kind == OpKind::Purchase && o.status == 201 && o.at > recovered_at)
+        .count();
+    assert!(
+        after >= 10,
+        "purchases succeed again after recovery ({after})"
+    );
 
     for (path, st, retry_after, ct, body) in &probes {
         assert_eq!(*st, 503, "{path} while the database is away: {body}");
-        assert!(is_problem(503, body) && body["type"].as_str().unwrap().ends_with("/unavailable"), "{path}: {body}");
-        assert!(*retry_after && ct.starts_with("application/problem+json"), "{path}: retry-after {retry_after}, content-type {ct}");
+        assert!(
+            is_problem(503, body) && body["type"].as_str().unwrap().ends_with("/unavailable"),
+            "{path}: {body}"
+        );
+        assert!(
+            *retry_after && ct.starts_with("application/problem+json"),
+            "{path}: retry-after {retry_after}, content-type {ct}"
+        );
     }
     // Load requests sent while the database was away got 503 problems (never 500, never no answer).
-    let during: Vec<&Op> = ops.iter().filter(|o| o.at > down_at && o.at + o.latency < up_at).collect();
+    let during: Vec<&Op> = ops
+        .iter()
+        .filter(|o| o.at > down_at && o.at + o.latency < up_at)
+        .collect();
     assert!(!during.is_empty());
     for o in &during {
         assert_eq!(o.status, 503, "{o:?}");
@@ -174,12 +260,21 @@ async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a
     }
     let a = audit_after_fault(&s, &ops, &buyers).await;
     summary(
-        &format!("crash.pg_restart outage_s={:.1} probes_503={} load_503={} recovery_ms={}", (up_at - down_at).as_secs_f64(), probes.len(), ops.iter().filter(|o| o.status == 503).count(), recovery.as_millis()),
+        &format!(
+            "crash.pg_restart outage_s={:.1} probes_503={} load_503={} recovery_ms={}",
+            (up_at - down_at).as_secs_f64(),
+            probes.len(),
+            ops.iter().filter(|o| o.status == 503).count(),
+            recovery.as_millis()
+        ),
         &ops,
         &a,
     );
     assert_audit(&a);
-    assert!(ops.iter().all(|o| o.status != 500 && o.status != 0), "no 500 and no unanswered request");
+    assert!(
+        ops.iter().all(|o| o.status != 500 && o.status != 0),
+        "no 500 and no unanswered request"
+    );
     s.kill();
     drop(cluster);
     let _ = std::fs::remove_dir_all(&dir);

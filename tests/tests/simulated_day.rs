@@ -10,7 +10,15 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
     let s = Server::start(&[]).await;
     let admin = s.user("admin@e2e.example", "admin").await;
     for (code, row, col) in [("Z1", 0, 0), ("Z2", 0, 1)] {
-        let (st, b) = s.call("PUT", &format!("/api/v1/admin/zones/{code}"), Some(&admin), Some(json!({"name": code, "grid_row": row, "grid_col": col})), &[]).await;
+        let (st, b) = s
+            .call(
+                "PUT",
+                &format!("/api/v1/admin/zones/{code}"),
+                Some(&admin),
+                Some(json!({"name": code, "grid_row": row, "grid_col": col})),
+                &[],
+            )
+            .await;
         assert_eq!(st, 200, "{b}");
         let (st, b) = s
             .call("PUT", &format!("/api/v1/admin/zones/{code}/policy"), Some(&admin), Some(json!({"scenario": 2, "tau": 0.8, "target_gamma": 0.2, "city_share": 0.1, "peak_flow_veh_h": 250})), &[])
@@ -23,11 +31,22 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
     let id = b["id"].as_str().unwrap().to_string();
     let t0 = Instant::now();
     let run = loop {
-        let (_, r) = s.call("GET", &format!("/api/v1/admin/simulations/{id}"), Some(&admin), None, &[]).await;
+        let (_, r) = s
+            .call(
+                "GET",
+                &format!("/api/v1/admin/simulations/{id}"),
+                Some(&admin),
+                None,
+                &[],
+            )
+            .await;
         if r["status"] != "running" {
             break r;
         }
-        assert!(t0.elapsed() < Duration::from_secs(600), "the simulated day did not finish");
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "the simulated day did not finish"
+        );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
     assert_eq!(run["status"], "done", "{run}");
@@ -36,55 +55,133 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
 
     // Passes sold never exceed capacity.
     for zone in ["Z1", "Z2"] {
-        let (_, slots) = s.call("GET", &format!("/api/v1/zones/{zone}/slots?date={tomorrow}"), None, None, &[]).await;
+        let (_, slots) = s
+            .call(
+                "GET",
+                &format!("/api/v1/zones/{zone}/slots?date={tomorrow}"),
+                None,
+                None,
+                &[],
+            )
+            .await;
         for slot in slots.as_array().unwrap() {
-            assert!(slot["sold"].as_i64().unwrap() <= slot["capacity"].as_i64().unwrap(), "{slot}");
+            assert!(
+                slot["sold"].as_i64().unwrap() <= slot["capacity"].as_i64().unwrap(),
+                "{slot}"
+            );
         }
     }
     let pool = s.pool().await;
-    let over: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE sold + held > capacity").fetch_one(&pool).await.unwrap();
+    let over: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE sold + held > capacity")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
     assert_eq!(over, 0);
 
     // Every pass's plate is in the entitlement feed of its hour.
-    let (_, dev) = s.call("POST", "/api/v1/admin/devices", Some(&admin), Some(json!({"name": "e2e controller"})), &[]).await;
+    let (_, dev) = s
+        .call(
+            "POST",
+            "/api/v1/admin/devices",
+            Some(&admin),
+            Some(json!({"name": "e2e controller"})),
+            &[],
+        )
+        .await;
     let device = dev["token"].as_str().unwrap().to_string();
-    let passes: Vec<(String, String, chrono::DateTime<chrono::Utc>)> = sqlx::query_as("SELECT plate, zone, start_at FROM passes WHERE status = 'active'").fetch_all(&pool).await.unwrap();
-    assert!(passes.len() > 10, "synthetic drivers bought passes ({})", passes.len());
+    let passes: Vec<(String, String, chrono::DateTime<chrono::Utc>)> =
+        sqlx::query_as("SELECT plate, zone, start_at FROM passes WHERE status = 'active'")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    assert!(
+        passes.len() > 10,
+        "synthetic drivers bought passes ({})",
+        passes.len()
+    );
     let mut feeds = std::collections::HashMap::new();
     for (plate, zone, start) in &passes {
         let key = (zone.clone(), *start);
         if !feeds.contains_key(&key) {
-            let at = (*start + chrono::Duration::minutes(30)).to_rfc3339().replace('+', "%2B");
-            let (st, f) = s.call("GET", &format!("/api/v1/controller/entitlements?zone={zone}&at={at}"), Some(&device), None, &[]).await;
+            let at = (*start + chrono::Duration::minutes(30))
+                .to_rfc3339()
+                .replace('+', "%2B");
+            let (st, f) = s
+                .call(
+                    "GET",
+                    &format!("/api/v1/controller/entitlements?zone={zone}&at={at}"),
+                    Some(&device),
+                    None,
+                    &[],
+                )
+                .await;
             assert_eq!(st, 200, "{f}");
-            let set: std::collections::HashSet<String> = f["plates"].as_array().unwrap().iter().map(|p| p.as_str().unwrap().to_string()).collect();
+            let set: std::collections::HashSet<String> = f["plates"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| p.as_str().unwrap().to_string())
+                .collect();
             feeds.insert(key.clone(), set);
         }
-        assert!(feeds[&key].contains(plate), "{plate} missing from the feed of {zone} {start}");
+        assert!(
+            feeds[&key].contains(plate),
+            "{plate} missing from the feed of {zone} {start}"
+        );
     }
     // Passes per zone-hour match the simulation's count.
     for z in zh {
-        let n = passes.iter().filter(|p| p.1 == z["zone"].as_str().unwrap() && p.2.to_rfc3339() == z["start"].as_str().unwrap().replace('Z', "+00:00")).count();
+        let n = passes
+            .iter()
+            .filter(|p| {
+                p.1 == z["zone"].as_str().unwrap()
+                    && p.2.to_rfc3339() == z["start"].as_str().unwrap().replace('Z', "+00:00")
+            })
+            .count();
         assert_eq!(n as u64, z["passes"].as_u64().unwrap(), "{z}");
     }
 
     // Settlement reconciles to the cent with the ledger.
-    let (st, rep) = s.call("GET", &format!("/api/v1/admin/reports/payouts?from={tomorrow}&to={}", tomorrow + chrono::Duration::days(1)), Some(&admin), None, &[]).await;
+    let (st, rep) = s
+        .call(
+            "GET",
+            &format!(
+                "/api/v1/admin/reports/payouts?from={tomorrow}&to={}",
+                tomorrow + chrono::Duration::days(1)
+            ),
+            Some(&admin),
+            None,
+            &[],
+        )
+        .await;
     assert_eq!(st, 200, "{rep}");
     // The worker settled every ended hour of the day (00:00-09:00, two zones); the simulated
     // zone-hours are among them, each with its own revenue.
     let rows = rep["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 20, "{rep}");
     for z in zh {
-        let row = rows.iter().find(|r| r["zone"] == z["zone"] && r["start"] == z["start"]).expect("settled");
+        let row = rows
+            .iter()
+            .find(|r| r["zone"] == z["zone"] && r["start"] == z["start"])
+            .expect("settled");
         assert_eq!(row["revenue_cents"], z["revenue_cents"]);
     }
     let t = &rep["totals"];
-    let revenue: i64 = sqlx::query_scalar("SELECT COALESCE(SUM(price_cents), 0)::bigint FROM passes WHERE status = 'active'").fetch_one(&pool).await.unwrap();
+    let revenue: i64 = sqlx::query_scalar(
+        "SELECT COALESCE(SUM(price_cents), 0)::bigint FROM passes WHERE status = 'active'",
+    )
+    .fetch_one(&pool)
+    .await
+    .unwrap();
     assert_eq!(t["revenue_cents"].as_i64().unwrap(), revenue);
-    assert_eq!(t["city_cents"].as_i64().unwrap() + t["pool_cents"].as_i64().unwrap(), revenue);
+    assert_eq!(
+        t["city_cents"].as_i64().unwrap() + t["pool_cents"].as_i64().unwrap(),
+        revenue
+    );
     assert_eq!(rep["ledger"]["reconciles"], true, "{}", rep["ledger"]);
-    let (unbalanced, wallets) = backend::ledger::audit(&mut *pool.acquire().await.unwrap()).await.unwrap();
+    let (unbalanced, wallets) = backend::ledger::audit(&mut *pool.acquire().await.unwrap())
+        .await
+        .unwrap();
     assert_eq!((unbalanced, wallets), (0, 0));
 
     // Entitled vehicles were faster per km than non-entitled ones in the simulation.
@@ -96,12 +193,28 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         }
     }
     // The dashboard shows the day: summary, every zone-hour, and who gained as box plots.
-    let page = s.http.get(format!("{}/admin/simulation", s.base)).header("cookie", format!("pp_session={admin}")).send().await.unwrap();
+    let page = s
+        .http
+        .get(format!("{}/admin/simulation", s.base))
+        .header("cookie", format!("pp_session={admin}"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(page.status(), 200);
     let html = page.text().await.unwrap();
     for id in ["sim-summary", "sim-zone-hours", "box-urgency", "box-income"] {
-        assert!(html.contains(&format!("id=\"{id}\"")), "the simulation page lacks #{id}");
+        assert!(
+            html.contains(&format!("id=\"{id}\"")),
+            "the simulation page lacks #{id}"
+        );
     }
     let summary = &run["result"]["summary"];
-    assert!(summary["mean_delay_change_entitled_s_per_km"].as_f64().unwrap() < summary["mean_delay_change_non_entitled_s_per_km"].as_f64().unwrap());
+    assert!(
+        summary["mean_delay_change_entitled_s_per_km"]
+            .as_f64()
+            .unwrap()
+            < summary["mean_delay_change_non_entitled_s_per_km"]
+                .as_f64()
+                .unwrap()
+    );
 }

@@ -8,7 +8,10 @@ use chrono::{Duration, NaiveDate, Timelike};
 use serde::Deserialize;
 
 use super::driver::{day_label, hour_range, stamp, zone_map_cells, ZoneRow};
-use super::page::{money, render, render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageError, PageResult};
+use super::page::{
+    money, render, render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageError,
+    PageResult,
+};
 use super::svg::{self, Bar, BarChart, LineChart, Series};
 use crate::domain::{parse_date, ZoneCode};
 use crate::error::AppError;
@@ -65,33 +68,80 @@ pub struct DashQuery {
     msg: Option<String>,
 }
 
-async fn render_dashboard(state: &AppState, u: &crate::auth::CurrentUser, q: DashQuery, error: FormError, form: ZoneFormValues, status: StatusCode) -> PageResult {
+async fn render_dashboard(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    q: DashQuery,
+    error: FormError,
+    form: ZoneFormValues,
+    status: StatusCode,
+) -> PageResult {
     let (date, mut err) = date_or_today(state, q.date.as_deref());
     if !error.message.is_empty() {
         err = error;
     }
     let now = state.clock.now();
-    let hour = q.hour.as_deref().and_then(|h| h.parse::<u32>().ok()).filter(|h| *h < 24).unwrap_or(if date == now.date_naive() { now.hour() } else { 8 });
+    let hour = q
+        .hour
+        .as_deref()
+        .and_then(|h| h.parse::<u32>().ok())
+        .filter(|h| *h < 24)
+        .unwrap_or(if date == now.date_naive() {
+            now.hour()
+        } else {
+            8
+        });
     let zones = zones::list_zones(state).await?;
     let date_s = date.to_string();
-    let (cells, rows) = zone_map_cells(state, &zones, date, hour, &|z| format!("/admin/zones/{}?date={}", z.code, date_s)).await?;
+    let (cells, rows) = zone_map_cells(state, &zones, date, hour, &|z| {
+        format!("/admin/zones/{}?date={}", z.code, date_s)
+    })
+    .await?;
     let mut out = Vec::new();
     let (mut ts, mut tc, mut tr) = (0i64, 0i64, 0i64);
     for (z, row) in zones.iter().zip(rows) {
         let zc = ZoneCode::parse(&z.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         let slots = zones::slots_for_day(state, &zc, date).await?;
         let sold: i64 = slots.iter().map(|s| s.sold as i64).sum();
-        let capacity: i64 = slots.iter().filter(|s| s.status == "published").map(|s| s.capacity as i64).sum();
+        let capacity: i64 = slots
+            .iter()
+            .filter(|s| s.status == "published")
+            .map(|s| s.capacity as i64)
+            .sum();
         let revenue: i64 = slots.iter().map(|s| s.sold as i64 * s.price_cents).sum();
         ts += sold;
         tc += capacity;
         tr += revenue;
         let p = super::city::policy_values(state, &z.code).await?;
-        let auto = |v: &str| if v.is_empty() { "auto".to_string() } else { v.to_string() };
-        let policy = format!("scenario {}, tau {}, gamma {}, city share {}", p.0, auto(&p.1), auto(&p.2), p.3);
-        out.push(AdminZoneRow { zone: row, grid: format!("{}, {}", z.grid_row, z.grid_col), intersections: z.intersections, sold, capacity, revenue: money(revenue), policy });
+        let auto = |v: &str| {
+            if v.is_empty() {
+                "auto".to_string()
+            } else {
+                v.to_string()
+            }
+        };
+        let policy = format!(
+            "scenario {}, tau {}, gamma {}, city share {}",
+            p.0,
+            auto(&p.1),
+            auto(&p.2),
+            p.3
+        );
+        out.push(AdminZoneRow {
+            zone: row,
+            grid: format!("{}, {}", z.grid_row, z.grid_col),
+            intersections: z.intersections,
+            sold,
+            capacity,
+            revenue: money(revenue),
+            policy,
+        });
     }
-    let title = format!("Zones on {} at {}", day_label(date), hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc()));
+    let title = format!(
+        "Zones on {} at {}",
+        day_label(date),
+        hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc())
+    );
     let flash = match q.msg.as_deref() {
         Some("zone-saved") => Some("Zone saved.".to_string()),
         _ => None,
@@ -110,8 +160,23 @@ async fn render_dashboard(state: &AppState, u: &crate::auth::CurrentUser, q: Das
     render_status(status, &page)
 }
 
-pub async fn dashboard(State(state): State<AppState>, AdminPage(u): AdminPage, Query(q): Query<DashQuery>) -> PageResult {
-    render_dashboard(&state, &u, q, FormError::default(), ZoneFormValues { intersections: "9".into(), ..Default::default() }, StatusCode::OK).await
+pub async fn dashboard(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Query(q): Query<DashQuery>,
+) -> PageResult {
+    render_dashboard(
+        &state,
+        &u,
+        q,
+        FormError::default(),
+        ZoneFormValues {
+            intersections: "9".into(),
+            ..Default::default()
+        },
+        StatusCode::OK,
+    )
+    .await
 }
 
 #[derive(Deserialize)]
@@ -128,22 +193,66 @@ pub struct ZoneForm {
     intersections: String,
 }
 
-pub async fn save_zone(State(state): State<AppState>, AdminPage(u): AdminPage, CsrfForm(f): CsrfForm<ZoneForm>) -> PageResult {
-    let values = ZoneFormValues { code: f.code.clone(), name: f.name.clone(), grid_row: f.grid_row.clone(), grid_col: f.grid_col.clone(), intersections: f.intersections.clone() };
-    let fail = |e: FormError| render_dashboard(&state, &u, DashQuery::default(), e, values.clone(), StatusCode::UNPROCESSABLE_ENTITY);
+pub async fn save_zone(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    CsrfForm(f): CsrfForm<ZoneForm>,
+) -> PageResult {
+    let values = ZoneFormValues {
+        code: f.code.clone(),
+        name: f.name.clone(),
+        grid_row: f.grid_row.clone(),
+        grid_col: f.grid_col.clone(),
+        intersections: f.intersections.clone(),
+    };
+    let fail = |e: FormError| {
+        render_dashboard(
+            &state,
+            &u,
+            DashQuery::default(),
+            e,
+            values.clone(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        )
+    };
     let code = match ZoneCode::parse(&f.code) {
         Ok(c) => c,
         Err(e) => return fail(FormError::msg(super::page::capitalize(&e), "code")).await,
     };
-    let int = |s: &str, field: &str| s.trim().parse::<i32>().map_err(|_| FormError::msg(format!("{} is a whole number.", field.replace('_', " ")), field));
-    let (row, col, n) = match (int(&f.grid_row, "grid_row"), int(&f.grid_col, "grid_col"), int(if f.intersections.trim().is_empty() { "9" } else { &f.intersections }, "intersections")) {
+    let int = |s: &str, field: &str| {
+        s.trim().parse::<i32>().map_err(|_| {
+            FormError::msg(
+                format!("{} is a whole number.", field.replace('_', " ")),
+                field,
+            )
+        })
+    };
+    let (row, col, n) = match (
+        int(&f.grid_row, "grid_row"),
+        int(&f.grid_col, "grid_col"),
+        int(
+            if f.intersections.trim().is_empty() {
+                "9"
+            } else {
+                &f.intersections
+            },
+            "intersections",
+        ),
+    ) {
         (Ok(r), Ok(c), Ok(n)) => (r, c, n),
         (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return fail(e).await,
     };
-    let req = zones::ZoneUpsert { name: f.name.clone(), grid_row: row, grid_col: col, intersections: n };
+    let req = zones::ZoneUpsert {
+        name: f.name.clone(),
+        grid_row: row,
+        grid_col: col,
+        intersections: n,
+    };
     match zones::upsert_zone(&state, &u, &code, &req).await {
         Ok(_) => Ok(see_other("/admin?msg=zone-saved")),
-        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => fail(FormError::from_app(&e)).await,
+        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
+            fail(FormError::from_app(&e)).await
+        }
         Err(e) => Err(e.into()),
     }
 }
@@ -199,26 +308,75 @@ pub fn forecast_chart(id: &str, title: &str, points: &[(f64, f64, f64, f64)]) ->
     let hour_fmt = |h: f64| format!("{:02}:00", h.round() as i64);
     let y_fmt = |v: f64| svg::tick_label(v);
     let series = vec![
-        Series { name: "entitled (with pass)".into(), color: "#1849a9", dashed: false, points: points.iter().map(|p| (p.0, p.1)).collect() },
-        Series { name: "non-entitled".into(), color: "#b54708", dashed: true, points: points.iter().map(|p| (p.0, p.2)).collect() },
-        Series { name: "no pass system".into(), color: "#475467", dashed: true, points: points.iter().map(|p| (p.0, p.3)).collect() },
+        Series {
+            name: "entitled (with pass)".into(),
+            color: "#1849a9",
+            dashed: false,
+            points: points.iter().map(|p| (p.0, p.1)).collect(),
+        },
+        Series {
+            name: "non-entitled".into(),
+            color: "#b54708",
+            dashed: true,
+            points: points.iter().map(|p| (p.0, p.2)).collect(),
+        },
+        Series {
+            name: "no pass system".into(),
+            color: "#475467",
+            dashed: true,
+            points: points.iter().map(|p| (p.0, p.3)).collect(),
+        },
     ];
-    svg::line_chart(&LineChart { id, title, x_label: "hour of day (UTC)", y_label: "delay, seconds per km", series, x_fmt: &hour_fmt, y_fmt: &y_fmt, marker: None, x_range: Some((0.0, 23.0)) })
+    svg::line_chart(&LineChart {
+        id,
+        title,
+        x_label: "hour of day (UTC)",
+        y_label: "delay, seconds per km",
+        series,
+        x_fmt: &hour_fmt,
+        y_fmt: &y_fmt,
+        marker: None,
+        x_range: Some((0.0, 23.0)),
+    })
 }
 
 /// Sold (and held) against capacity for each hour of a day.
 pub fn sales_chart(id: &str, title: &str, slots: &[zones::Slot]) -> String {
     let bars = slots
         .iter()
-        .map(|s| Bar { label: s.start.format("%H").to_string(), value: s.sold as f64, back: Some(s.capacity as f64), title: format!("{}: {} sold of {}", hour_range(s.start), s.sold, s.capacity) })
+        .map(|s| Bar {
+            label: s.start.format("%H").to_string(),
+            value: s.sold as f64,
+            back: Some(s.capacity as f64),
+            title: format!("{}: {} sold of {}", hour_range(s.start), s.sold, s.capacity),
+        })
         .collect();
-    svg::bar_chart(&BarChart { id, title, y_label: "passes", x_label: "hour of day (UTC)", bars, y_fmt: &svg::tick_label, legend: Some(("sold", "capacity")) })
+    svg::bar_chart(&BarChart {
+        id,
+        title,
+        y_label: "passes",
+        x_label: "hour of day (UTC)",
+        bars,
+        y_fmt: &svg::tick_label,
+        legend: Some(("sold", "capacity")),
+    })
 }
 
-pub async fn zone_day(State(state): State<AppState>, AdminPage(u): AdminPage, Path(code): Path<String>, Query(q): Query<DayQuery>) -> PageResult {
+pub async fn zone_day(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(code): Path<String>,
+    Query(q): Query<DayQuery>,
+) -> PageResult {
     let (date, error) = date_or_today(&state, q.date.as_deref());
     let code_up = code.trim().to_ascii_uppercase();
-    let Some(zone) = zones::list_zones(&state).await?.into_iter().find(|z| z.code == code_up) else { return Err(PageError::not_found("zone").for_user(&u)) };
+    let Some(zone) = zones::list_zones(&state)
+        .await?
+        .into_iter()
+        .find(|z| z.code == code_up)
+    else {
+        return Err(PageError::not_found("zone").for_user(&u));
+    };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let slots = zones::slots_for_day(&state, &zc, date).await?;
     let rows = slots
@@ -234,27 +392,100 @@ pub async fn zone_day(State(state): State<AppState>, AdminPage(u): AdminPage, Pa
             revenue: money(s.sold as i64 * s.price_cents),
         })
         .collect();
-    let fpoints: Vec<(f64, f64, f64, f64)> = slots.iter().filter_map(|s| s.forecast.as_ref().map(|f| (s.start.hour() as f64, f.entitled_s_per_km, f.non_entitled_s_per_km, f.without_pass_s_per_km))).collect();
+    let fpoints: Vec<(f64, f64, f64, f64)> = slots
+        .iter()
+        .filter_map(|s| {
+            s.forecast.as_ref().map(|f| {
+                (
+                    s.start.hour() as f64,
+                    f.entitled_s_per_km,
+                    f.non_entitled_s_per_km,
+                    f.without_pass_s_per_km,
+                )
+            })
+        })
+        .collect();
     let forecast_rows = slots
         .iter()
-        .filter_map(|s| s.forecast.as_ref().map(|f| (hour_range(s.start), secs_per_km(f.entitled_s_per_km), secs_per_km(f.non_entitled_s_per_km), secs_per_km(f.without_pass_s_per_km))))
+        .filter_map(|s| {
+            s.forecast.as_ref().map(|f| {
+                (
+                    hour_range(s.start),
+                    secs_per_km(f.entitled_s_per_km),
+                    secs_per_km(f.non_entitled_s_per_km),
+                    secs_per_km(f.without_pass_s_per_km),
+                )
+            })
+        })
         .collect();
-    let sales_svg = if slots.is_empty() { String::new() } else { sales_chart("sales-chart", &format!("Passes sold against capacity per hour, zone {} on {}", zone.code, day_label(date)), &slots) };
-    let forecast_svg = if fpoints.is_empty() { String::new() } else { forecast_chart("forecast-chart", &format!("Forecast delay per km, zone {} on {}", zone.code, day_label(date)), &fpoints) };
+    let sales_svg = if slots.is_empty() {
+        String::new()
+    } else {
+        sales_chart(
+            "sales-chart",
+            &format!(
+                "Passes sold against capacity per hour, zone {} on {}",
+                zone.code,
+                day_label(date)
+            ),
+            &slots,
+        )
+    };
+    let forecast_svg = if fpoints.is_empty() {
+        String::new()
+    } else {
+        forecast_chart(
+            "forecast-chart",
+            &format!(
+                "Forecast delay per km, zone {} on {}",
+                zone.code,
+                day_label(date)
+            ),
+            &fpoints,
+        )
+    };
     let now = state.clock.now();
     let day0 = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    let settled: Vec<_> = crate::settlement::list(&state, day0, day0 + Duration::days(1), Some(&zone.code)).await?.into_iter().map(|s| s.start).collect();
+    let settled: Vec<_> =
+        crate::settlement::list(&state, day0, day0 + Duration::days(1), Some(&zone.code))
+            .await?
+            .into_iter()
+            .map(|s| s.start)
+            .collect();
     let ended = slots
         .iter()
         .filter(|s| s.end <= now)
-        .map(|s| (s.start.to_rfc3339(), format!("{} ({} sold{})", hour_range(s.start), s.sold, if settled.contains(&s.start) { ", settled" } else { "" })))
+        .map(|s| {
+            (
+                s.start.to_rfc3339(),
+                format!(
+                    "{} ({} sold{})",
+                    hour_range(s.start),
+                    s.sold,
+                    if settled.contains(&s.start) {
+                        ", settled"
+                    } else {
+                        ""
+                    }
+                ),
+            )
+        })
         .collect();
     let policy = super::city::policy_values(&state, &zone.code).await?;
     let flash = match q.msg.as_deref() {
-        Some("policy-saved") => Some("Policy saved. It applies to the next pricing run.".to_string()),
+        Some("policy-saved") => {
+            Some("Policy saved. It applies to the next pricing run.".to_string())
+        }
         _ => None,
     };
-    let policy_error = q.policy_error.clone().map(|m| FormError { message: m, field: q.field.clone().unwrap_or_default() }).unwrap_or_default();
+    let policy_error = q
+        .policy_error
+        .clone()
+        .map(|m| FormError {
+            message: m,
+            field: q.field.clone().unwrap_or_default(),
+        })
+        .unwrap_or_default();
     let page = ZonePage {
         l: Layout::new(Some(&u), "admin").flash(flash),
         policy,
@@ -296,7 +527,16 @@ pub async fn audit(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pa
     let entries = crate::audit::list(&state, 500)
         .await?
         .into_iter()
-        .map(|e| AuditRow { at: stamp(e.at), actor: e.actor, action: e.action, subject: e.subject, details: serde_json::to_string(&e.details).unwrap_or_default() })
+        .map(|e| AuditRow {
+            at: stamp(e.at),
+            actor: e.actor,
+            action: e.action,
+            subject: e.subject,
+            details: serde_json::to_string(&e.details).unwrap_or_default(),
+        })
         .collect();
-    render(&AuditPage { l: Layout::new(Some(&u), "audit"), entries })
+    render(&AuditPage {
+        l: Layout::new(Some(&u), "audit"),
+        entries,
+    })
 }

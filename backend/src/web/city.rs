@@ -11,7 +11,10 @@ use serde::Deserialize;
 use uuid::Uuid;
 
 use super::driver::{day_label, hour_range, stamp};
-use super::page::{capitalize, money, render, render_status, see_other, AdminPage, CsrfForm, FinancePage, FormError, Layout, PageError, PageResult};
+use super::page::{
+    capitalize, money, render, render_status, see_other, AdminPage, CsrfForm, FinancePage,
+    FormError, Layout, PageError, PageResult,
+};
 use super::svg::{self, Bar, BarChart, Heatmap, LineChart, Series};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::AppError;
@@ -32,21 +35,56 @@ pub fn price_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
             label: s.start.format("%H").to_string(),
             value: s.price_cents as f64 / 100.0,
             back: None,
-            title: format!("{}: {} (gamma {:.2}, tau {:.2}, capacity {})", hour_range(s.start), money(s.price_cents), s.gamma, s.tau, s.capacity),
+            title: format!(
+                "{}: {} (gamma {:.2}, tau {:.2}, capacity {})",
+                hour_range(s.start),
+                money(s.price_cents),
+                s.gamma,
+                s.tau,
+                s.capacity
+            ),
         })
         .collect();
-    svg::bar_chart(&BarChart { id, title, y_label: "price per hour (USD)", x_label: "hour of day (UTC)", bars, y_fmt: &usd, legend: None })
+    svg::bar_chart(&BarChart {
+        id,
+        title,
+        y_label: "price per hour (USD)",
+        x_label: "hour of day (UTC)",
+        bars,
+        y_fmt: &usd,
+        legend: None,
+    })
 }
 
 /// Vehicles expected on the road (trips per hour) and passes on sale, over the day.
 pub fn road_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
     let hour = |s: &RunSlot| (s.start.timestamp().rem_euclid(86_400) / 3600) as f64;
     let series = vec![
-        Series { name: "vehicles expected (trips/h)".into(), color: "#1849a9", dashed: false, points: slots.iter().map(|s| (hour(s), s.trips_per_h)).collect() },
-        Series { name: "passes on sale (capacity)".into(), color: "#b54708", dashed: true, points: slots.iter().map(|s| (hour(s), s.capacity as f64)).collect() },
+        Series {
+            name: "vehicles expected (trips/h)".into(),
+            color: "#1849a9",
+            dashed: false,
+            points: slots.iter().map(|s| (hour(s), s.trips_per_h)).collect(),
+        },
+        Series {
+            name: "passes on sale (capacity)".into(),
+            color: "#b54708",
+            dashed: true,
+            points: slots.iter().map(|s| (hour(s), s.capacity as f64)).collect(),
+        },
     ];
     let hf = |h: f64| format!("{:02}:00", h.round() as i64);
-    svg::line_chart(&LineChart { id, title, x_label: "hour of day (UTC)", y_label: "vehicles per hour", series, x_fmt: &hf, y_fmt: &svg::tick_label, marker: None, x_range: Some((0.0, 23.0)) })
+    svg::line_chart(&LineChart {
+        id,
+        title,
+        x_label: "hour of day (UTC)",
+        y_label: "vehicles per hour",
+        series,
+        x_fmt: &hf,
+        y_fmt: &svg::tick_label,
+        marker: None,
+        x_range: Some((0.0, 23.0)),
+    })
 }
 
 /// Share buying at `price` on a piecewise-linear demand curve (sorted by price).
@@ -66,35 +104,93 @@ pub fn share_at(curve: &[(f64, f64)], price: f64) -> f64 {
 }
 
 pub fn demand_chart(id: &str, title: &str, curve: &[(f64, f64)], chosen_price: f64) -> String {
-    let s = Series { name: "share of trips buying".into(), color: "#3538cd", dashed: false, points: curve.to_vec() };
+    let s = Series {
+        name: "share of trips buying".into(),
+        color: "#3538cd",
+        dashed: false,
+        points: curve.to_vec(),
+    };
     let pct = |v: f64| format!("{:.0} %", v * 100.0);
-    let marker = (chosen_price > 0.0).then(|| (chosen_price, share_at(curve, chosen_price), format!("chosen {} → {}", usd(chosen_price), pct(share_at(curve, chosen_price)))));
+    let marker = (chosen_price > 0.0).then(|| {
+        (
+            chosen_price,
+            share_at(curve, chosen_price),
+            format!(
+                "chosen {} → {}",
+                usd(chosen_price),
+                pct(share_at(curve, chosen_price))
+            ),
+        )
+    });
     // Show the part of the curve where anything happens: up to where under 1 % still buy (and
     // at least twice the chosen price).
-    let x_max = curve.iter().find(|p| p.1 < 0.01).map(|p| p.0).unwrap_or(f64::INFINITY).max(chosen_price * 2.0);
-    let x_range = curve.first().filter(|_| x_max.is_finite()).map(|p| (p.0, x_max));
-    let s = Series { points: s.points.into_iter().filter(|p| p.0 <= x_max + 1e-9).collect(), ..s };
-    svg::line_chart(&LineChart { id, title, x_label: "price per hour (USD)", y_label: "share buying", series: vec![s], x_fmt: &usd, y_fmt: &pct, marker, x_range })
+    let x_max = curve
+        .iter()
+        .find(|p| p.1 < 0.01)
+        .map(|p| p.0)
+        .unwrap_or(f64::INFINITY)
+        .max(chosen_price * 2.0);
+    let x_range = curve
+        .first()
+        .filter(|_| x_max.is_finite())
+        .map(|p| (p.0, x_max));
+    let s = Series {
+        points: s
+            .points
+            .into_iter()
+            .filter(|p| p.0 <= x_max + 1e-9)
+            .collect(),
+        ..s
+    };
+    svg::line_chart(&LineChart {
+        id,
+        title,
+        x_label: "price per hour (USD)",
+        y_label: "share buying",
+        series: vec![s],
+        x_fmt: &usd,
+        y_fmt: &pct,
+        marker,
+        x_range,
+    })
 }
 
 fn nearest(v: &[f64], x: f64) -> Option<usize> {
-    v.iter().enumerate().min_by(|a, b| (a.1 - x).abs().total_cmp(&(b.1 - x).abs())).map(|(i, _)| i)
+    v.iter()
+        .enumerate()
+        .min_by(|a, b| (a.1 - x).abs().total_cmp(&(b.1 - x).abs()))
+        .map(|(i, _)| i)
 }
 
 /// The benefit grid as `z[tau][gamma]` (NaN where infeasible or missing).
-pub fn benefit_matrix(gammas: &[f64], taus: &[f64], grid: &[market_sim::GridCell]) -> Vec<Vec<f64>> {
+pub fn benefit_matrix(
+    gammas: &[f64],
+    taus: &[f64],
+    grid: &[market_sim::GridCell],
+) -> Vec<Vec<f64>> {
     let mut z = vec![vec![f64::NAN; gammas.len()]; taus.len()];
     for c in grid {
         if let (Some(xi), Some(yi)) = (nearest(gammas, c.gamma), nearest(taus, c.tau)) {
             if (gammas[xi] - c.gamma).abs() < 1e-9 && (taus[yi] - c.tau).abs() < 1e-9 {
-                z[yi][xi] = if c.feasible && c.benefit_usd_per_h.is_finite() { c.benefit_usd_per_h } else { f64::NAN };
+                z[yi][xi] = if c.feasible && c.benefit_usd_per_h.is_finite() {
+                    c.benefit_usd_per_h
+                } else {
+                    f64::NAN
+                };
             }
         }
     }
     z
 }
 
-pub fn benefit_heatmap(id: &str, title: &str, gammas: &[f64], taus: &[f64], grid: &[market_sim::GridCell], chosen: (f64, f64)) -> String {
+pub fn benefit_heatmap(
+    id: &str,
+    title: &str,
+    gammas: &[f64],
+    taus: &[f64],
+    grid: &[market_sim::GridCell],
+    chosen: (f64, f64),
+) -> String {
     let z = benefit_matrix(gammas, taus, grid);
     let mark = match (nearest(gammas, chosen.0), nearest(taus, chosen.1)) {
         (Some(x), Some(y)) if chosen.0 > 0.0 => Some((x, y)),
@@ -102,7 +198,19 @@ pub fn benefit_heatmap(id: &str, title: &str, gammas: &[f64], taus: &[f64], grid
     };
     let f2 = |v: f64| format!("{v:.2}");
     let money_h = |v: f64| format!("${v:.0}/h");
-    svg::heatmap(&Heatmap { id, title, x_label: "gamma (share sold)", y_label: "tau (bid weight)", xs: gammas.to_vec(), ys: taus.to_vec(), z, mark, x_fmt: &f2, y_fmt: &f2, z_fmt: &money_h })
+    svg::heatmap(&Heatmap {
+        id,
+        title,
+        x_label: "gamma (share sold)",
+        y_label: "tau (bid weight)",
+        xs: gammas.to_vec(),
+        ys: taus.to_vec(),
+        z,
+        mark,
+        x_fmt: &f2,
+        y_fmt: &f2,
+        z_fmt: &money_h,
+    })
 }
 
 // ---------------------------------------------------------------- pricing runs
@@ -124,18 +232,45 @@ struct PricingIndex {
     error: FormError,
 }
 
-async fn render_pricing_index(state: &AppState, u: &crate::auth::CurrentUser, date: String, error: FormError, status: StatusCode) -> PageResult {
+async fn render_pricing_index(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    date: String,
+    error: FormError,
+    status: StatusCode,
+) -> PageResult {
     let runs = pricing::list_runs(state, None)
         .await?
         .into_iter()
-        .map(|r| RunRow { id: r.id.to_string(), date: r.date.to_string(), status: r.status, zones: r.zones.join(", "), created: stamp(r.created_at) })
+        .map(|r| RunRow {
+            id: r.id.to_string(),
+            date: r.date.to_string(),
+            status: r.status,
+            zones: r.zones.join(", "),
+            created: stamp(r.created_at),
+        })
         .collect();
-    render_status(status, &PricingIndex { l: Layout::new(Some(u), "pricing"), date, runs, error })
+    render_status(
+        status,
+        &PricingIndex {
+            l: Layout::new(Some(u), "pricing"),
+            date,
+            runs,
+            error,
+        },
+    )
 }
 
 pub async fn pricing_index(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
     let tomorrow = state.clock.now().date_naive() + Duration::days(1);
-    render_pricing_index(&state, &u, tomorrow.to_string(), FormError::default(), StatusCode::OK).await
+    render_pricing_index(
+        &state,
+        &u,
+        tomorrow.to_string(),
+        FormError::default(),
+        StatusCode::OK,
+    )
+    .await
 }
 
 #[derive(Deserialize)]
@@ -144,13 +279,24 @@ pub struct RunForm {
     date: String,
 }
 
-pub async fn post_run(State(state): State<AppState>, AdminPage(u): AdminPage, CsrfForm(f): CsrfForm<RunForm>) -> PageResult {
+pub async fn post_run(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    CsrfForm(f): CsrfForm<RunForm>,
+) -> PageResult {
     match pricing::create_run(&state, Some(&u), &f.date, None).await {
         Ok(run) => Ok(see_other(&format!("/admin/pricing/{}", run.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
             let mut fe = FormError::from_app(&e);
             fe.field = "date".into();
-            render_pricing_index(&state, &u, f.date.clone(), fe, StatusCode::UNPROCESSABLE_ENTITY).await
+            render_pricing_index(
+                &state,
+                &u,
+                f.date.clone(),
+                fe,
+                StatusCode::UNPROCESSABLE_ENTITY,
+            )
+            .await
         }
         Err(e) => Err(e.into()),
     }
@@ -215,23 +361,46 @@ fn run_rows(slots: &[&RunSlot]) -> Vec<RunSlotRow> {
             revenue: money(s.expected_revenue_cents),
             welfare: usd(s.welfare_usd_per_h),
             rebate: money(s.rebate_cents_per_non_buyer),
-            delays: format!("{:.0} / {:.0} / {:.0}", s.d_pp_s_per_km, s.d_npp_s_per_km, s.d_benchmark_s_per_km),
+            delays: format!(
+                "{:.0} / {:.0} / {:.0}",
+                s.d_pp_s_per_km, s.d_npp_s_per_km, s.d_benchmark_s_per_km
+            ),
             feasible: s.feasible,
         })
         .collect()
 }
 
-async fn render_run(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, zone: Option<String>, flash: Option<String>, error: FormError, status: StatusCode) -> PageResult {
+async fn render_run(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    id: Uuid,
+    zone: Option<String>,
+    flash: Option<String>,
+    error: FormError,
+    status: StatusCode,
+) -> PageResult {
     let run: PricingRun = match pricing::load_run(state, id).await {
         Ok(r) => r,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pricing run").for_user(u)),
         Err(e) => return Err(e.into()),
     };
-    let zone = zone.map(|z| z.trim().to_ascii_uppercase()).filter(|z| run.zones.contains(z)).or_else(|| run.zones.first().cloned()).unwrap_or_default();
+    let zone = zone
+        .map(|z| z.trim().to_ascii_uppercase())
+        .filter(|z| run.zones.contains(z))
+        .or_else(|| run.zones.first().cloned())
+        .unwrap_or_default();
     let slots: Vec<&RunSlot> = run.slots.iter().filter(|s| s.zone == zone).collect();
     let day = day_label(run.date);
-    let price_svg = price_chart("price-chart", &format!("Price per hour, zone {zone}, {day}"), &slots);
-    let road_svg = road_chart("road-chart", &format!("Vehicles expected on the road and passes on sale, zone {zone}, {day}"), &slots);
+    let price_svg = price_chart(
+        "price-chart",
+        &format!("Price per hour, zone {zone}, {day}"),
+        &slots,
+    );
+    let road_svg = road_chart(
+        "road-chart",
+        &format!("Vehicles expected on the road and passes on sale, zone {zone}, {day}"),
+        &slots,
+    );
     let zt = (
         money(slots.iter().map(|s| s.expected_revenue_cents).sum()),
         slots.iter().map(|s| s.capacity as i64).sum(),
@@ -251,7 +420,12 @@ async fn render_run(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, zo
         road_svg,
         rows: run_rows(&slots),
         zone_totals: zt,
-        totals: (money(t.expected_revenue_cents), t.capacity, usd(t.welfare_usd_per_day), format!("{:.0}", t.trips)),
+        totals: (
+            money(t.expected_revenue_cents),
+            t.capacity,
+            usd(t.welfare_usd_per_day),
+            format!("{:.0}", t.trips),
+        ),
         compute_ms: format!("{:.0}", run.compute_ms),
         provenance: serde_json::to_string_pretty(&run.provenance).unwrap_or_default(),
         published_at: run.published_at.map(stamp).unwrap_or_default(),
@@ -261,10 +435,25 @@ async fn render_run(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, zo
     render_status(status, &page)
 }
 
-pub async fn run_page(State(state): State<AppState>, AdminPage(u): AdminPage, Path(id): Path<String>, Query(q): Query<RunQuery>) -> PageResult {
+pub async fn run_page(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(id): Path<String>,
+    Query(q): Query<RunQuery>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pricing run").for_user(&u))?;
-    let flash = (q.msg.as_deref() == Some("published")).then(|| "Published: these prices are on sale now.".to_string());
-    render_run(&state, &u, id, q.zone, flash, FormError::default(), StatusCode::OK).await
+    let flash = (q.msg.as_deref() == Some("published"))
+        .then(|| "Published: these prices are on sale now.".to_string());
+    render_run(
+        &state,
+        &u,
+        id,
+        q.zone,
+        flash,
+        FormError::default(),
+        StatusCode::OK,
+    )
+    .await
 }
 
 #[derive(Deserialize)]
@@ -273,11 +462,30 @@ pub struct PublishForm {
     zone: String,
 }
 
-pub async fn publish(State(state): State<AppState>, AdminPage(u): AdminPage, Path(id): Path<String>, CsrfForm(f): CsrfForm<PublishForm>) -> PageResult {
+pub async fn publish(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(id): Path<String>,
+    CsrfForm(f): CsrfForm<PublishForm>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pricing run").for_user(&u))?;
     match pricing::publish(&state, Some(&u), id).await {
-        Ok(_) => Ok(see_other(&format!("/admin/pricing/{id}?zone={}&msg=published", f.zone))),
-        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => render_run(&state, &u, id, Some(f.zone), None, FormError::from_app(&e), e.status()).await,
+        Ok(_) => Ok(see_other(&format!(
+            "/admin/pricing/{id}?zone={}&msg=published",
+            f.zone
+        ))),
+        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
+            render_run(
+                &state,
+                &u,
+                id,
+                Some(f.zone),
+                None,
+                FormError::from_app(&e),
+                e.status(),
+            )
+            .await
+        }
         Err(e) => Err(e.into()),
     }
 }
@@ -307,21 +515,68 @@ pub struct MarketQuery {
     run: Option<String>,
 }
 
-pub async fn market(State(state): State<AppState>, AdminPage(u): AdminPage, Path(code): Path<String>, Query(q): Query<MarketQuery>) -> PageResult {
+pub async fn market(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(code): Path<String>,
+    Query(q): Query<MarketQuery>,
+) -> PageResult {
     let zone = ZoneCode::parse(&code).map_err(|_| PageError::not_found("zone").for_user(&u))?;
     let Some(start) = q.start.as_deref().and_then(|s| SlotStart::parse(s).ok()) else {
-        return Err(PageError::new(StatusCode::BAD_REQUEST, "Which hour?", "Open this page from a pricing run's table (it needs a zone and an hour).").for_user(&u));
+        return Err(PageError::new(
+            StatusCode::BAD_REQUEST,
+            "Which hour?",
+            "Open this page from a pricing run's table (it needs a zone and an hour).",
+        )
+        .for_user(&u));
     };
     let m = match pricing::market_view(&state, &zone, start).await {
         Ok(m) => m,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("zone").for_user(&u)),
         Err(e) => return Err(PageError::from(e).for_user(&u)),
     };
-    let when = format!("{} {}", day_label(start.at().date_naive()), hour_range(start.at()));
-    let demand_svg = demand_chart("demand-chart", &format!("Demand curve, zone {} {}", m.zone, when), &m.demand_curve, m.chosen_price_usd);
-    let heatmap_svg = benefit_heatmap("benefit-heatmap", &format!("Benefit per hour over gamma and tau, zone {} {}", m.zone, when), &m.gammas, &m.taus, &m.grid, (m.chosen_gamma, m.chosen_tau));
+    let when = format!(
+        "{} {}",
+        day_label(start.at().date_naive()),
+        hour_range(start.at())
+    );
+    let demand_svg = demand_chart(
+        "demand-chart",
+        &format!("Demand curve, zone {} {}", m.zone, when),
+        &m.demand_curve,
+        m.chosen_price_usd,
+    );
+    let heatmap_svg = benefit_heatmap(
+        "benefit-heatmap",
+        &format!(
+            "Benefit per hour over gamma and tau, zone {} {}",
+            m.zone, when
+        ),
+        &m.gammas,
+        &m.taus,
+        &m.grid,
+        (m.chosen_gamma, m.chosen_tau),
+    );
     let z = benefit_matrix(&m.gammas, &m.taus, &m.grid);
-    let matrix = m.taus.iter().zip(z.iter()).map(|(t, row)| (format!("{t:.2}"), row.iter().map(|v| if v.is_finite() { format!("{v:.0}") } else { "—".into() }).collect())).collect();
+    let matrix = m
+        .taus
+        .iter()
+        .zip(z.iter())
+        .map(|(t, row)| {
+            (
+                format!("{t:.2}"),
+                row.iter()
+                    .map(|v| {
+                        if v.is_finite() {
+                            format!("{v:.0}")
+                        } else {
+                            "—".into()
+                        }
+                    })
+                    .collect(),
+            )
+        })
+        .collect();
     let pct = |v: f64| format!("{:.1} %", v * 100.0);
     let back = match q.run.as_deref().and_then(|r| Uuid::parse_str(r).ok()) {
         Some(r) => format!("/admin/pricing/{r}?zone={}", m.zone),
@@ -333,10 +588,20 @@ pub async fn market(State(state): State<AppState>, AdminPage(u): AdminPage, Path
         when,
         demand_svg,
         heatmap_svg,
-        chosen: (format!("{:.2}", m.chosen_gamma), format!("{:.2}", m.chosen_tau), usd(m.chosen_price_usd), pct(share_at(&m.demand_curve, m.chosen_price_usd))),
+        chosen: (
+            format!("{:.2}", m.chosen_gamma),
+            format!("{:.2}", m.chosen_tau),
+            usd(m.chosen_price_usd),
+            pct(share_at(&m.demand_curve, m.chosen_price_usd)),
+        ),
         flow: format!("{:.0}", m.flow_veh_h),
         trips: format!("{:.0}", m.trips_per_h),
-        curve: m.demand_curve.iter().step_by(4).map(|(p, s)| (usd(*p), pct(*s))).collect(),
+        curve: m
+            .demand_curve
+            .iter()
+            .step_by(4)
+            .map(|(p, s)| (usd(*p), pct(*s)))
+            .collect(),
         gammas: m.gammas.iter().map(|g| format!("{g:.2}")).collect(),
         matrix,
         back,
@@ -367,49 +632,95 @@ fn opt_num(raw: &str, field: &str) -> Result<Option<f64>, FormError> {
     if t.is_empty() || t.eq_ignore_ascii_case("auto") {
         return Ok(None);
     }
-    t.parse::<f64>().map(Some).map_err(|_| FormError::msg(format!("{} is a number (or empty for automatic).", field.replace('_', " ")), field))
+    t.parse::<f64>().map(Some).map_err(|_| {
+        FormError::msg(
+            format!(
+                "{} is a number (or empty for automatic).",
+                field.replace('_', " ")
+            ),
+            field,
+        )
+    })
 }
 
 fn num(raw: &str, field: &str) -> Result<f64, FormError> {
-    raw.trim().parse::<f64>().map_err(|_| FormError::msg(format!("{} is a number.", field.replace('_', " ")), field))
+    raw.trim()
+        .parse::<f64>()
+        .map_err(|_| FormError::msg(format!("{} is a number.", field.replace('_', " ")), field))
 }
 
-pub async fn save_policy(State(state): State<AppState>, AdminPage(u): AdminPage, Path(code): Path<String>, CsrfForm(f): CsrfForm<PolicyForm>) -> PageResult {
+pub async fn save_policy(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(code): Path<String>,
+    CsrfForm(f): CsrfForm<PolicyForm>,
+) -> PageResult {
     let zone = ZoneCode::parse(&code).map_err(|_| PageError::not_found("zone").for_user(&u))?;
     let parsed = (|| -> Result<crate::policy::PolicyUpsert, FormError> {
         Ok(crate::policy::PolicyUpsert {
-            scenario: f.scenario.trim().parse::<u8>().map_err(|_| FormError::msg("Choose a scenario.", "scenario"))?,
+            scenario: f
+                .scenario
+                .trim()
+                .parse::<u8>()
+                .map_err(|_| FormError::msg("Choose a scenario.", "scenario"))?,
             tau: opt_num(&f.tau, "tau")?,
             target_gamma: opt_num(&f.target_gamma, "target_gamma")?,
             city_share: num(&f.city_share, "city_share")?,
             peak_flow_veh_h: num(&f.peak_flow_veh_h, "peak_flow_veh_h")?,
-            max_non_entitled_delay_increase_pct: opt_num(&f.max_increase, "max_non_entitled_delay_increase_pct")?,
+            max_non_entitled_delay_increase_pct: opt_num(
+                &f.max_increase,
+                "max_non_entitled_delay_increase_pct",
+            )?,
             hourly_flow_veh_h: None,
         })
     })();
     let result = match parsed {
-        Ok(req) => crate::policy::save(&state, &u, &zone, &req).await.map_err(|e| match e {
-            e @ (AppError::Invalid { .. } | AppError::Conflict { .. }) => Ok(FormError::from_app(&e)),
-            e => Err(e),
-        }),
+        Ok(req) => crate::policy::save(&state, &u, &zone, &req)
+            .await
+            .map_err(|e| match e {
+                e @ (AppError::Invalid { .. } | AppError::Conflict { .. }) => {
+                    Ok(FormError::from_app(&e))
+                }
+                e => Err(e),
+            }),
         Err(fe) => Err(Ok(fe)),
     };
     match result {
         Ok(_) => Ok(see_other(&format!("/admin/zones/{zone}?msg=policy-saved"))),
         Err(Ok(fe)) => {
-            let msg = format!("The policy was not saved: {}", fe.message.trim_end_matches('.'));
-            Ok(see_other(&format!("/admin/zones/{zone}?policy_error={}&field={}", form_urlencoded::byte_serialize(msg.as_bytes()).collect::<String>(), fe.field)))
+            let msg = format!(
+                "The policy was not saved: {}",
+                fe.message.trim_end_matches('.')
+            );
+            Ok(see_other(&format!(
+                "/admin/zones/{zone}?policy_error={}&field={}",
+                form_urlencoded::byte_serialize(msg.as_bytes()).collect::<String>(),
+                fe.field
+            )))
         }
         Err(Err(e)) => Err(e.into()),
     }
 }
 
 /// The policy form's current values: (scenario, tau, gamma, city share, peak flow, max increase, updated).
-pub async fn policy_values(state: &AppState, zone: &str) -> Result<(u8, String, String, String, String, String, String), AppError> {
+pub async fn policy_values(
+    state: &AppState,
+    zone: &str,
+) -> Result<(u8, String, String, String, String, String, String), AppError> {
     let mut conn = state.pool.acquire().await?;
     let p = crate::policy::load(&mut conn, zone).await?;
     let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
-    Ok((p.scenario, o(p.tau), o(p.target_gamma), format!("{}", p.city_share), format!("{}", p.peak_flow_veh_h), o(p.max_non_entitled_delay_increase_pct), p.updated_at.map(stamp).unwrap_or_else(|| "never (defaults)".into())))
+    Ok((
+        p.scenario,
+        o(p.tau),
+        o(p.target_gamma),
+        format!("{}", p.city_share),
+        format!("{}", p.peak_flow_veh_h),
+        o(p.max_non_entitled_delay_increase_pct),
+        p.updated_at
+            .map(stamp)
+            .unwrap_or_else(|| "never (defaults)".into()),
+    ))
 }
 
 // ---------------------------------------------------------------- settlements and payouts
@@ -422,18 +733,33 @@ pub struct SettleForm {
     start: String,
 }
 
-pub async fn settle(State(state): State<AppState>, AdminPage(u): AdminPage, CsrfForm(f): CsrfForm<SettleForm>) -> PageResult {
+pub async fn settle(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    CsrfForm(f): CsrfForm<SettleForm>,
+) -> PageResult {
     let zone = ZoneCode::parse(&f.zone).map_err(|_| PageError::not_found("zone").for_user(&u))?;
     let back_err = |msg: String| {
-        see_other(&format!("/admin/zones/{zone}?date={}&settle_error={}", f.start.get(..10).unwrap_or(""), form_urlencoded::byte_serialize(msg.as_bytes()).collect::<String>()))
+        see_other(&format!(
+            "/admin/zones/{zone}?date={}&settle_error={}",
+            f.start.get(..10).unwrap_or(""),
+            form_urlencoded::byte_serialize(msg.as_bytes()).collect::<String>()
+        ))
     };
-    let Ok(start) = SlotStart::parse(&f.start) else { return Ok(back_err("Choose an hour that has ended.".into())) };
+    let Ok(start) = SlotStart::parse(&f.start) else {
+        return Ok(back_err("Choose an hour that has ended.".into()));
+    };
     match crate::settlement::settle_slot(&state, &zone, start, &u.email).await {
         Ok(_) => {
             let d = start.at().date_naive();
-            Ok(see_other(&format!("/finance?from={d}&to={}&zone={zone}&msg=settled", d + Duration::days(1))))
+            Ok(see_other(&format!(
+                "/finance?from={d}&to={}&zone={zone}&msg=settled",
+                d + Duration::days(1)
+            )))
         }
-        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => Ok(back_err(capitalize(&FormError::from_app(&e).message))),
+        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
+            Ok(back_err(capitalize(&FormError::from_app(&e).message)))
+        }
         Err(e) => Err(e.into()),
     }
 }
@@ -483,25 +809,72 @@ struct Range {
 
 fn range(state: &AppState, q: &PayoutQuery) -> Result<Range, (Range, FormError)> {
     let today = state.clock.now().date_naive();
-    let default = Range { from: today - Duration::days(7), to: today + Duration::days(1), zone: None };
+    let default = Range {
+        from: today - Duration::days(7),
+        to: today + Duration::days(1),
+        zone: None,
+    };
     let pick = |raw: &Option<String>, d: NaiveDate, field: &str| -> Result<NaiveDate, FormError> {
         match raw.as_deref().map(str::trim).filter(|s| !s.is_empty()) {
             None => Ok(d),
             Some(s) => parse_date(s).map_err(|e| FormError::msg(capitalize(&e), field)),
         }
     };
-    let zone = q.zone.as_deref().map(str::trim).filter(|z| !z.is_empty()).map(|z| z.to_ascii_uppercase());
-    let from = pick(&q.from, default.from, "from").map_err(|e| (Range { zone: zone.clone(), ..default }, e))?;
-    let to = pick(&q.to, default.to, "to").map_err(|e| (Range { from, to: default.to, zone: zone.clone() }, e))?;
+    let zone = q
+        .zone
+        .as_deref()
+        .map(str::trim)
+        .filter(|z| !z.is_empty())
+        .map(|z| z.to_ascii_uppercase());
+    let from = pick(&q.from, default.from, "from").map_err(|e| {
+        (
+            Range {
+                zone: zone.clone(),
+                ..default
+            },
+            e,
+        )
+    })?;
+    let to = pick(&q.to, default.to, "to").map_err(|e| {
+        (
+            Range {
+                from,
+                to: default.to,
+                zone: zone.clone(),
+            },
+            e,
+        )
+    })?;
     if to <= from {
-        return Err((Range { from, to: from + Duration::days(1), zone }, FormError::msg("The end date must be after the start date.", "to")));
+        return Err((
+            Range {
+                from,
+                to: from + Duration::days(1),
+                zone,
+            },
+            FormError::msg("The end date must be after the start date.", "to"),
+        ));
     }
     if to - from > Duration::days(400) {
-        return Err((Range { from, to: from + Duration::days(1), zone }, FormError::msg("A report spans at most 400 days.", "to")));
+        return Err((
+            Range {
+                from,
+                to: from + Duration::days(1),
+                zone,
+            },
+            FormError::msg("A report spans at most 400 days.", "to"),
+        ));
     }
     if let Some(z) = &zone {
         if ZoneCode::parse(z).is_err() {
-            return Err((Range { from, to, zone: None }, FormError::msg("Unknown zone code.", "zone")));
+            return Err((
+                Range {
+                    from,
+                    to,
+                    zone: None,
+                },
+                FormError::msg("Unknown zone code.", "zone"),
+            ));
         }
     }
     Ok(Range { from, to, zone })
@@ -511,12 +884,22 @@ fn day_start(d: NaiveDate) -> DateTime<Utc> {
     d.and_hms_opt(0, 0, 0).unwrap().and_utc()
 }
 
-pub async fn finance(State(state): State<AppState>, FinancePage(u): FinancePage, Query(q): Query<PayoutQuery>) -> PageResult {
+pub async fn finance(
+    State(state): State<AppState>,
+    FinancePage(u): FinancePage,
+    Query(q): Query<PayoutQuery>,
+) -> PageResult {
     let (r, error) = match range(&state, &q) {
         Ok(r) => (r, FormError::default()),
         Err((r, e)) => (r, e),
     };
-    let report = crate::reports::payout_report(&state, day_start(r.from), day_start(r.to), r.zone.as_deref()).await?;
+    let report = crate::reports::payout_report(
+        &state,
+        day_start(r.from),
+        day_start(r.to),
+        r.zone.as_deref(),
+    )
+    .await?;
     let rows = report
         .rows
         .iter()
@@ -528,7 +911,15 @@ pub async fn finance(State(state): State<AppState>, FinancePage(u): FinancePage,
             city: money(s.city_cents),
             pool: money(s.pool_cents),
             vehicles: s.non_entitled_vehicles,
-            per_vehicle: if s.rebate_min_cents == s.rebate_max_cents { money(s.rebate_min_cents) } else { format!("{}–{}", money(s.rebate_min_cents), money(s.rebate_max_cents)) },
+            per_vehicle: if s.rebate_min_cents == s.rebate_max_cents {
+                money(s.rebate_min_cents)
+            } else {
+                format!(
+                    "{}–{}",
+                    money(s.rebate_min_cents),
+                    money(s.rebate_max_cents)
+                )
+            },
             paid: money(s.paid_cents),
             unclaimed: money(s.unclaimed_cents),
             note: s.note.clone(),
@@ -549,7 +940,8 @@ pub async fn finance(State(state): State<AppState>, FinancePage(u): FinancePage,
     if !zone_s.is_empty() {
         csv_href.push_str(&format!("&zone={zone_s}"));
     }
-    let flash = (q.msg.as_deref() == Some("settled")).then(|| "Settled. The zone-hour is in the report below.".to_string());
+    let flash = (q.msg.as_deref() == Some("settled"))
+        .then(|| "Settled. The zone-hour is in the report below.".to_string());
     let page = FinanceIndex {
         l: Layout::new(Some(&u), "finance").flash(flash),
         from: r.from.to_string(),
@@ -558,22 +950,49 @@ pub async fn finance(State(state): State<AppState>, FinancePage(u): FinancePage,
         rows,
         totals,
         reconciles: l.reconciles,
-        ledger: format!("pool transfers {}, wallet rebates {}, unclaimed credits {}", money(l.pool_transfers_cents), money(l.wallet_rebates_cents), money(l.unclaimed_credits_cents)),
+        ledger: format!(
+            "pool transfers {}, wallet rebates {}, unclaimed credits {}",
+            money(l.pool_transfers_cents),
+            money(l.wallet_rebates_cents),
+            money(l.unclaimed_credits_cents)
+        ),
         csv_href,
         error,
     };
     render(&page)
 }
 
-pub async fn payouts_csv(State(state): State<AppState>, FinancePage(u): FinancePage, Query(q): Query<PayoutQuery>) -> Result<Response, PageError> {
-    let r = range(&state, &q).map_err(|(_, e)| PageError::new(StatusCode::BAD_REQUEST, "Bad report range", e.message).for_user(&u))?;
-    let report = crate::reports::payout_report(&state, day_start(r.from), day_start(r.to), r.zone.as_deref()).await?;
+pub async fn payouts_csv(
+    State(state): State<AppState>,
+    FinancePage(u): FinancePage,
+    Query(q): Query<PayoutQuery>,
+) -> Result<Response, PageError> {
+    let r = range(&state, &q).map_err(|(_, e)| {
+        PageError::new(StatusCode::BAD_REQUEST, "Bad report range", e.message).for_user(&u)
+    })?;
+    let report = crate::reports::payout_report(
+        &state,
+        day_start(r.from),
+        day_start(r.to),
+        r.zone.as_deref(),
+    )
+    .await?;
     let body = crate::reports::to_csv(&report);
-    let name = format!("attachment; filename=\"payouts-{}-{}.csv\"", r.from.format("%Y%m%d"), r.to.format("%Y%m%d"));
+    let name = format!(
+        "attachment; filename=\"payouts-{}-{}.csv\"",
+        r.from.format("%Y%m%d"),
+        r.to.format("%Y%m%d")
+    );
     Ok((
         [
-            (header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8")),
-            (header::CONTENT_DISPOSITION, HeaderValue::from_str(&name).unwrap_or(HeaderValue::from_static("attachment"))),
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/csv; charset=utf-8"),
+            ),
+            (
+                header::CONTENT_DISPOSITION,
+                HeaderValue::from_str(&name).unwrap_or(HeaderValue::from_static("attachment")),
+            ),
             (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
         ],
         body,
@@ -588,7 +1007,8 @@ mod tests {
     fn slot(h: i64, price: i64) -> RunSlot {
         RunSlot {
             zone: "Z1".into(),
-            start: chrono::DateTime::from_timestamp(1_800_000_000 / 86_400 * 86_400 + h * 3600, 0).unwrap(),
+            start: chrono::DateTime::from_timestamp(1_800_000_000 / 86_400 * 86_400 + h * 3600, 0)
+                .unwrap(),
             flow_veh_h: 100.0,
             trips_per_h: 1200.0,
             gamma: 0.2,
@@ -631,10 +1051,22 @@ mod tests {
 
     #[test]
     fn benefit_grid_is_placed_and_marked() {
-        let cell = |g: f64, t: f64, b: f64, f: bool| market_sim::GridCell { gamma: g, tau: t, price_usd: 1.0, c_r_usd_per_trip: 0.0, benefit_usd_per_h: b, feasible: f };
+        let cell = |g: f64, t: f64, b: f64, f: bool| market_sim::GridCell {
+            gamma: g,
+            tau: t,
+            price_usd: 1.0,
+            c_r_usd_per_trip: 0.0,
+            benefit_usd_per_h: b,
+            feasible: f,
+        };
         let gammas = [0.1, 0.2];
         let taus = [0.5, 1.0];
-        let grid = vec![cell(0.1, 0.5, 1.0, true), cell(0.2, 0.5, 2.0, true), cell(0.1, 1.0, 3.0, false), cell(0.2, 1.0, 4.0, true)];
+        let grid = vec![
+            cell(0.1, 0.5, 1.0, true),
+            cell(0.2, 0.5, 2.0, true),
+            cell(0.1, 1.0, 3.0, false),
+            cell(0.2, 1.0, 4.0, true),
+        ];
         let z = benefit_matrix(&gammas, &taus, &grid);
         assert_eq!(z[0], vec![1.0, 2.0]);
         assert!(z[1][0].is_nan());

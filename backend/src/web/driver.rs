@@ -8,7 +8,10 @@ use serde::Deserialize;
 use sqlx::Row;
 use uuid::Uuid;
 
-use super::page::{home_of, money, parse_dollars, render, render_status, safe_next, see_other, CsrfForm, DriverPage, FormError, Layout, PageError, PageResult, Viewer};
+use super::page::{
+    home_of, money, parse_dollars, render, render_status, safe_next, see_other, CsrfForm,
+    DriverPage, FormError, Layout, PageError, PageResult, Viewer,
+};
 use super::svg::{self, MapCell};
 use crate::auth::{self, ClientIp};
 use crate::domain::{parse_date, Role, ZoneCode};
@@ -66,7 +69,9 @@ pub async fn home(Viewer(user): Viewer, Query(q): Query<MsgQuery>) -> PageResult
     if let Some(u) = user {
         return Ok(see_other(home_of(u.role)));
     }
-    render(&HomePage { l: Layout::new(None, "home").flash(flash_text(q.msg.as_deref())) })
+    render(&HomePage {
+        l: Layout::new(None, "home").flash(flash_text(q.msg.as_deref())),
+    })
 }
 
 #[derive(Deserialize, Default)]
@@ -97,22 +102,43 @@ pub async fn signup_form(Viewer(user): Viewer) -> PageResult {
     if let Some(u) = user {
         return Ok(see_other(home_of(u.role)));
     }
-    render(&SignupPage { l: Layout::new(None, "signup"), error: FormError::default(), email: String::new(), name: String::new() })
+    render(&SignupPage {
+        l: Layout::new(None, "signup"),
+        error: FormError::default(),
+        email: String::new(),
+        name: String::new(),
+    })
 }
 
-pub async fn signup(State(state): State<AppState>, CsrfForm(f): CsrfForm<SignupForm>) -> PageResult {
-    let again = |e: FormError| render_status(StatusCode::UNPROCESSABLE_ENTITY, &SignupPage { l: Layout::new(None, "signup"), error: e, email: f.email.clone(), name: f.name.clone() });
+pub async fn signup(
+    State(state): State<AppState>,
+    CsrfForm(f): CsrfForm<SignupForm>,
+) -> PageResult {
+    let again = |e: FormError| {
+        render_status(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            &SignupPage {
+                l: Layout::new(None, "signup"),
+                error: e,
+                email: f.email.clone(),
+                name: f.name.clone(),
+            },
+        )
+    };
     if f.email.len() > 254 || f.password.len() > 1024 {
         return again(FormError::msg("That is too long.", "email"));
     }
     let user = match auth::create_user(&state, &f.email, &f.password, &f.name, Role::Driver).await {
         Ok(u) => u,
-        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => return again(FormError::from_app(&e)),
+        Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
+            return again(FormError::from_app(&e))
+        }
         Err(e) => return Err(e.into()),
     };
     let (token, _) = auth::open_session(&state, user.id).await?;
     let mut resp = see_other("/vehicles?msg=welcome");
-    resp.headers_mut().insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
     Ok(resp)
 }
 
@@ -143,41 +169,85 @@ pub struct LoginForm {
 
 pub async fn login_form(Viewer(user): Viewer, Query(q): Query<LoginQuery>) -> PageResult {
     if let Some(u) = user {
-        return Ok(see_other(&safe_next(q.next.as_deref()).unwrap_or_else(|| home_of(u.role).to_string())));
+        return Ok(see_other(
+            &safe_next(q.next.as_deref()).unwrap_or_else(|| home_of(u.role).to_string()),
+        ));
     }
     let l = Layout::new(None, "login").flash(flash_text(q.msg.as_deref()));
-    render(&LoginPage { l, error: FormError::default(), email: String::new(), next: safe_next(q.next.as_deref()).unwrap_or_default() })
+    render(&LoginPage {
+        l,
+        error: FormError::default(),
+        email: String::new(),
+        next: safe_next(q.next.as_deref()).unwrap_or_default(),
+    })
 }
 
-pub async fn login(State(state): State<AppState>, ClientIp(ip): ClientIp, CsrfForm(f): CsrfForm<LoginForm>) -> PageResult {
-    let again = |status: StatusCode, e: FormError| render_status(status, &LoginPage { l: Layout::new(None, "login"), error: e, email: f.email.clone(), next: safe_next(Some(&f.next)).unwrap_or_default() });
+pub async fn login(
+    State(state): State<AppState>,
+    ClientIp(ip): ClientIp,
+    CsrfForm(f): CsrfForm<LoginForm>,
+) -> PageResult {
+    let again = |status: StatusCode, e: FormError| {
+        render_status(
+            status,
+            &LoginPage {
+                l: Layout::new(None, "login"),
+                error: e,
+                email: f.email.clone(),
+                next: safe_next(Some(&f.next)).unwrap_or_default(),
+            },
+        )
+    };
     if let Err(s) = state.login_limiter.check(ip) {
-        return again(StatusCode::TOO_MANY_REQUESTS, FormError::msg(format!("Too many attempts. Try again in {s} seconds."), "email"));
+        return again(
+            StatusCode::TOO_MANY_REQUESTS,
+            FormError::msg(
+                format!("Too many attempts. Try again in {s} seconds."),
+                "email",
+            ),
+        );
     }
     if f.email.len() > 254 || f.password.len() > 1024 {
-        return again(StatusCode::UNAUTHORIZED, FormError::msg("Email or password is wrong.", "password"));
+        return again(
+            StatusCode::UNAUTHORIZED,
+            FormError::msg("Email or password is wrong.", "password"),
+        );
     }
     let Some(user) = auth::authenticate(&state, &f.email, &f.password).await? else {
-        return again(StatusCode::UNAUTHORIZED, FormError::msg("Email or password is wrong.", "password"));
+        return again(
+            StatusCode::UNAUTHORIZED,
+            FormError::msg("Email or password is wrong.", "password"),
+        );
     };
     let (token, _) = auth::open_session(&state, user.id).await?;
     let to = safe_next(Some(&f.next)).unwrap_or_else(|| home_of(user.role).to_string());
     let mut resp = see_other(&to);
-    resp.headers_mut().insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
     Ok(resp)
 }
 
 #[derive(Deserialize)]
 pub struct Empty {}
 
-pub async fn logout(State(state): State<AppState>, Viewer(user): Viewer, headers: axum::http::HeaderMap, CsrfForm(_): CsrfForm<Empty>) -> PageResult {
+pub async fn logout(
+    State(state): State<AppState>,
+    Viewer(user): Viewer,
+    headers: axum::http::HeaderMap,
+    CsrfForm(_): CsrfForm<Empty>,
+) -> PageResult {
     if user.is_some() {
         if let Some((token, _)) = auth::request_token(&headers) {
-            sqlx::query("DELETE FROM sessions WHERE token_hash = $1").bind(auth::token_hash(&state.config.session_secret, &token)).execute(&state.pool).await.map_err(AppError::from)?;
+            sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+                .bind(auth::token_hash(&state.config.session_secret, &token))
+                .execute(&state.pool)
+                .await
+                .map_err(AppError::from)?;
         }
     }
     let mut resp = see_other("/login?msg=signed-out");
-    resp.headers_mut().insert(header::SET_COOKIE, auth::clear_cookie());
+    resp.headers_mut()
+        .insert(header::SET_COOKIE, auth::clear_cookie());
     Ok(resp)
 }
 
@@ -193,9 +263,19 @@ struct VehiclesPage {
     label: String,
 }
 
-pub async fn vehicles(State(state): State<AppState>, DriverPage(u): DriverPage, Query(q): Query<MsgQuery>) -> PageResult {
+pub async fn vehicles(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Query(q): Query<MsgQuery>,
+) -> PageResult {
     let vehicles = crate::vehicles::list_vehicles(&state, u.id).await?;
-    render(&VehiclesPage { l: Layout::new(Some(&u), "vehicles").flash(flash_text(q.msg.as_deref())), vehicles, error: FormError::default(), plate: String::new(), label: String::new() })
+    render(&VehiclesPage {
+        l: Layout::new(Some(&u), "vehicles").flash(flash_text(q.msg.as_deref())),
+        vehicles,
+        error: FormError::default(),
+        plate: String::new(),
+        label: String::new(),
+    })
 }
 
 #[derive(Deserialize)]
@@ -206,26 +286,46 @@ pub struct VehicleForm {
     label: String,
 }
 
-pub async fn add_vehicle(State(state): State<AppState>, DriverPage(u): DriverPage, CsrfForm(f): CsrfForm<VehicleForm>) -> PageResult {
+pub async fn add_vehicle(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    CsrfForm(f): CsrfForm<VehicleForm>,
+) -> PageResult {
     match crate::vehicles::add_vehicle(&state, u.id, &f.plate, Some(&f.label)).await {
         Ok(_) => Ok(see_other("/vehicles?msg=vehicle-added")),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
             let vehicles = crate::vehicles::list_vehicles(&state, u.id).await?;
-            render_status(StatusCode::UNPROCESSABLE_ENTITY, &VehiclesPage { l: Layout::new(Some(&u), "vehicles"), vehicles, error: FormError::from_app(&e), plate: f.plate, label: f.label })
+            render_status(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                &VehiclesPage {
+                    l: Layout::new(Some(&u), "vehicles"),
+                    vehicles,
+                    error: FormError::from_app(&e),
+                    plate: f.plate,
+                    label: f.label,
+                },
+            )
         }
         Err(e) => Err(e.into()),
     }
 }
 
-pub async fn remove_vehicle(State(state): State<AppState>, DriverPage(u): DriverPage, Path(id): Path<String>, CsrfForm(_): CsrfForm<Empty>) -> PageResult {
+pub async fn remove_vehicle(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(id): Path<String>,
+    CsrfForm(_): CsrfForm<Empty>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("vehicle").for_user(&u))?;
-    let r = sqlx::query("UPDATE vehicles SET removed_at = $3 WHERE id = $1 AND user_id = $2 AND removed_at IS NULL")
-        .bind(id)
-        .bind(u.id)
-        .bind(state.clock.now())
-        .execute(&state.pool)
-        .await
-        .map_err(AppError::from)?;
+    let r = sqlx::query(
+        "UPDATE vehicles SET removed_at = $3 WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
+    )
+    .bind(id)
+    .bind(u.id)
+    .bind(state.clock.now())
+    .execute(&state.pool)
+    .await
+    .map_err(AppError::from)?;
     if r.rows_affected() == 0 {
         return Err(PageError::not_found("vehicle").for_user(&u));
     }
@@ -265,7 +365,11 @@ pub struct ZonesQuery {
 
 /// Colour of a price on the map (light = cheap, dark = expensive), and whether text goes white.
 fn price_fill(price: i64, lo: i64, hi: i64) -> (String, bool) {
-    let t = if hi > lo { (price - lo) as f64 / (hi - lo) as f64 } else { 0.3 };
+    let t = if hi > lo {
+        (price - lo) as f64 / (hi - lo) as f64
+    } else {
+        0.3
+    };
     let t = 0.1 + 0.8 * t;
     (svg::ramp(t), svg::ramp_is_dark(t))
 }
@@ -274,7 +378,13 @@ pub const SOLD_OUT_FILL: &str = "#344054";
 pub const OFF_SALE_FILL: &str = "#eaecf0";
 
 /// The map of zones for one hour: each zone coloured by that hour's price, sold out, or not on sale.
-pub async fn zone_map_cells(state: &AppState, zones: &[Zone], date: NaiveDate, hour: u32, link: &(dyn Fn(&Zone) -> String + Sync)) -> Result<(Vec<MapCell>, Vec<ZoneRow>), AppError> {
+pub async fn zone_map_cells(
+    state: &AppState,
+    zones: &[Zone],
+    date: NaiveDate,
+    hour: u32,
+    link: &(dyn Fn(&Zone) -> String + Sync),
+) -> Result<(Vec<MapCell>, Vec<ZoneRow>), AppError> {
     let mut per_zone: Vec<(Zone, Vec<Slot>)> = Vec::new();
     for z in zones {
         let code = ZoneCode::parse(&z.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
@@ -283,31 +393,67 @@ pub async fn zone_map_cells(state: &AppState, zones: &[Zone], date: NaiveDate, h
     let at = date.and_hms_opt(hour, 0, 0).unwrap().and_utc();
     let now = state.clock.now();
     // The colour scale spans the prices of the hour shown (so that the legend's ends match).
-    let prices: Vec<i64> = per_zone.iter().flat_map(|(_, s)| s.iter()).filter(|s| s.status == "published" && s.start == at && s.end > now && s.available > 0).map(|s| s.price_cents).collect();
+    let prices: Vec<i64> = per_zone
+        .iter()
+        .flat_map(|(_, s)| s.iter())
+        .filter(|s| s.status == "published" && s.start == at && s.end > now && s.available > 0)
+        .map(|s| s.price_cents)
+        .collect();
     let lo = prices.iter().copied().min().unwrap_or(0);
     let hi = prices.iter().copied().max().unwrap_or(0);
     let mut cells = Vec::new();
     let mut rows = Vec::new();
     for (z, slots) in &per_zone {
         let slot = slots.iter().find(|s| s.start == at);
-        let min_price = slots.iter().filter(|s| s.status == "published" && s.end > now).map(|s| s.price_cents).min();
+        let min_price = slots
+            .iter()
+            .filter(|s| s.status == "published" && s.end > now)
+            .map(|s| s.price_cents)
+            .min();
         let (label, fill, dark, st) = match slot {
-            Some(s) if s.status == "published" && s.end <= now => ("Over".to_string(), OFF_SALE_FILL.to_string(), false, "This hour is over".to_string()),
-            Some(s) if s.status == "published" && s.available == 0 => ("Sold out".to_string(), SOLD_OUT_FILL.to_string(), true, "Sold out".to_string()),
+            Some(s) if s.status == "published" && s.end <= now => (
+                "Over".to_string(),
+                OFF_SALE_FILL.to_string(),
+                false,
+                "This hour is over".to_string(),
+            ),
+            Some(s) if s.status == "published" && s.available == 0 => (
+                "Sold out".to_string(),
+                SOLD_OUT_FILL.to_string(),
+                true,
+                "Sold out".to_string(),
+            ),
             Some(s) if s.status == "published" => {
                 let (f, d) = price_fill(s.price_cents, lo, hi);
                 (money(s.price_cents), f, d, format!("{} left", s.available))
             }
-            _ => ("Not on sale".to_string(), OFF_SALE_FILL.to_string(), false, "Not on sale".to_string()),
+            _ => (
+                "Not on sale".to_string(),
+                OFF_SALE_FILL.to_string(),
+                false,
+                "Not on sale".to_string(),
+            ),
         };
         rows.push(ZoneRow {
             code: z.code.clone(),
             name: z.name.clone(),
-            price: slot.filter(|s| s.status == "published").map(|s| money(s.price_cents)).unwrap_or_else(|| "—".into()),
+            price: slot
+                .filter(|s| s.status == "published")
+                .map(|s| money(s.price_cents))
+                .unwrap_or_else(|| "—".into()),
             state: st,
             min_price: min_price.map(money).unwrap_or_else(|| "—".into()),
         });
-        cells.push(MapCell { row: z.grid_row, col: z.grid_col, code: z.code.clone(), name: z.name.clone(), label, fill, dark, href: Some(link(z)) });
+        cells.push(MapCell {
+            row: z.grid_row,
+            col: z.grid_col,
+            code: z.code.clone(),
+            name: z.name.clone(),
+            label,
+            fill,
+            dark,
+            href: Some(link(z)),
+        });
     }
     Ok((cells, rows))
 }
@@ -323,23 +469,61 @@ fn legend(zones_lo_hi: Option<(i64, i64)>) -> Vec<(String, String)> {
     v
 }
 
-pub async fn zone_map(State(state): State<AppState>, DriverPage(u): DriverPage, Query(q): Query<ZonesQuery>) -> PageResult {
+pub async fn zone_map(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Query(q): Query<ZonesQuery>,
+) -> PageResult {
     let now = state.clock.now();
     let mut error = FormError::default();
     let date = date_param(&state, q.date.as_deref()).unwrap_or_else(|e| {
         error = e;
         now.date_naive()
     });
-    let default_hour = if date == now.date_naive() { now.hour() } else { 8 };
-    let hour = q.hour.as_deref().and_then(|h| h.trim().parse::<u32>().ok()).filter(|h| *h < 24).unwrap_or(default_hour);
+    let default_hour = if date == now.date_naive() {
+        now.hour()
+    } else {
+        8
+    };
+    let hour = q
+        .hour
+        .as_deref()
+        .and_then(|h| h.trim().parse::<u32>().ok())
+        .filter(|h| *h < 24)
+        .unwrap_or(default_hour);
     let zones = zones::list_zones(&state).await?;
     let date_s = date.to_string();
-    let (cells, rows) = zone_map_cells(&state, &zones, date, hour, &|z| format!("/zones/{}?date={}", z.code, date_s)).await?;
-    let prices: Vec<i64> = rows.iter().filter(|r| r.state.ends_with(" left")).filter_map(|r| parse_dollars(&r.price)).collect();
-    let lohi = if prices.is_empty() { None } else { Some((*prices.iter().min().unwrap(), *prices.iter().max().unwrap())) };
-    let title = format!("Zones on {} at {}: price per hour or sold out", day_label(date), hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc()));
+    let (cells, rows) = zone_map_cells(&state, &zones, date, hour, &|z| {
+        format!("/zones/{}?date={}", z.code, date_s)
+    })
+    .await?;
+    let prices: Vec<i64> = rows
+        .iter()
+        .filter(|r| r.state.ends_with(" left"))
+        .filter_map(|r| parse_dollars(&r.price))
+        .collect();
+    let lohi = if prices.is_empty() {
+        None
+    } else {
+        Some((*prices.iter().min().unwrap(), *prices.iter().max().unwrap()))
+    };
+    let title = format!(
+        "Zones on {} at {}: price per hour or sold out",
+        day_label(date),
+        hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc())
+    );
     let map_svg = svg::zone_map("zone-map", &title, &cells);
-    render(&ZonesPage { l: Layout::new(Some(&u), "zones"), date: date_s, day: day_label(date), hour, hours: (0..24).collect(), map_svg, rows, error, legend: legend(lohi) })
+    render(&ZonesPage {
+        l: Layout::new(Some(&u), "zones"),
+        date: date_s,
+        day: day_label(date),
+        hour,
+        hours: (0..24).collect(),
+        map_svg,
+        rows,
+        error,
+        legend: legend(lohi),
+    })
 }
 
 // ---------------------------------------------------------------- one zone, one day
@@ -400,8 +584,16 @@ pub fn slot_rows(slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow> {
                 available: s.available,
                 state,
                 buyable,
-                with_pass: s.forecast.as_ref().map(|f| delay(f.entitled_s_per_km)).unwrap_or_else(|| "—".into()),
-                without_pass: s.forecast.as_ref().map(|f| delay(f.without_pass_s_per_km)).unwrap_or_else(|| "—".into()),
+                with_pass: s
+                    .forecast
+                    .as_ref()
+                    .map(|f| delay(f.entitled_s_per_km))
+                    .unwrap_or_else(|| "—".into()),
+                without_pass: s
+                    .forecast
+                    .as_ref()
+                    .map(|f| delay(f.without_pass_s_per_km))
+                    .unwrap_or_else(|| "—".into()),
             }
         })
         .collect()
@@ -409,16 +601,36 @@ pub fn slot_rows(slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow> {
 
 async fn find_zone(state: &AppState, code: &str) -> Result<Option<Zone>, AppError> {
     let code = code.trim().to_ascii_uppercase();
-    Ok(zones::list_zones(state).await?.into_iter().find(|z| z.code == code))
+    Ok(zones::list_zones(state)
+        .await?
+        .into_iter()
+        .find(|z| z.code == code))
 }
 
-async fn render_zone_day(state: &AppState, u: &crate::auth::CurrentUser, code: &str, date: NaiveDate, error: FormError, status: StatusCode, chosen: (String, String)) -> PageResult {
-    let Some(zone) = find_zone(state, code).await? else { return Err(PageError::not_found("zone").for_user(u)) };
+async fn render_zone_day(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    code: &str,
+    date: NaiveDate,
+    error: FormError,
+    status: StatusCode,
+    chosen: (String, String),
+) -> PageResult {
+    let Some(zone) = find_zone(state, code).await? else {
+        return Err(PageError::not_found("zone").for_user(u));
+    };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let slots = zones::slots_for_day(state, &zc, date).await?;
     let vehicles = crate::vehicles::list_vehicles(state, u.id).await?;
     let rows = slot_rows(&slots, state.clock.now());
-    let chosen_vehicle = if chosen.1.is_empty() { vehicles.first().map(|v| v.id.to_string()).unwrap_or_default() } else { chosen.1 };
+    let chosen_vehicle = if chosen.1.is_empty() {
+        vehicles
+            .first()
+            .map(|v| v.id.to_string())
+            .unwrap_or_default()
+    } else {
+        chosen.1
+    };
     let page = ZoneDayPage {
         l: Layout::new(Some(u), "zones"),
         zone,
@@ -435,12 +647,26 @@ async fn render_zone_day(state: &AppState, u: &crate::auth::CurrentUser, code: &
     render_status(status, &page)
 }
 
-pub async fn zone_day(State(state): State<AppState>, DriverPage(u): DriverPage, Path(code): Path<String>, Query(q): Query<DayQuery>) -> PageResult {
+pub async fn zone_day(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(code): Path<String>,
+    Query(q): Query<DayQuery>,
+) -> PageResult {
     let (date, error) = match date_param(&state, q.date.as_deref()) {
         Ok(d) => (d, FormError::default()),
         Err(e) => (state.clock.now().date_naive(), e),
     };
-    render_zone_day(&state, &u, &code, date, error, StatusCode::OK, (String::new(), String::new())).await
+    render_zone_day(
+        &state,
+        &u,
+        &code,
+        date,
+        error,
+        StatusCode::OK,
+        (String::new(), String::new()),
+    )
+    .await
 }
 
 // ---------------------------------------------------------------- quotes and buying
@@ -455,23 +681,54 @@ pub struct QuoteForm {
     vehicle_id: String,
 }
 
-pub async fn post_quote(State(state): State<AppState>, DriverPage(u): DriverPage, CsrfForm(f): CsrfForm<QuoteForm>) -> PageResult {
+pub async fn post_quote(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    CsrfForm(f): CsrfForm<QuoteForm>,
+) -> PageResult {
     let missing = if f.start.trim().is_empty() {
         Some(FormError::msg("Choose an hour.", "start"))
     } else if f.vehicle_id.trim().is_empty() {
-        Some(FormError::msg("Choose a vehicle (add one on the Vehicles page first).", "vehicle_id"))
+        Some(FormError::msg(
+            "Choose a vehicle (add one on the Vehicles page first).",
+            "vehicle_id",
+        ))
     } else {
         None
     };
-    let date = crate::domain::parse_instant(&f.start).map(|t| t.date_naive()).unwrap_or_else(|_| state.clock.now().date_naive());
+    let date = crate::domain::parse_instant(&f.start)
+        .map(|t| t.date_naive())
+        .unwrap_or_else(|_| state.clock.now().date_naive());
     if let Some(e) = missing {
-        return render_zone_day(&state, &u, &f.zone, date, e, StatusCode::UNPROCESSABLE_ENTITY, (f.start.clone(), f.vehicle_id.clone())).await;
+        return render_zone_day(
+            &state,
+            &u,
+            &f.zone,
+            date,
+            e,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            (f.start.clone(), f.vehicle_id.clone()),
+        )
+        .await;
     }
     match crate::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id).await {
         Ok(q) => Ok(see_other(&format!("/quotes/{}", q.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
-            let status = if e.status().is_client_error() { e.status() } else { StatusCode::UNPROCESSABLE_ENTITY };
-            render_zone_day(&state, &u, &f.zone, date, FormError::from_app(&e), status, (f.start.clone(), f.vehicle_id.clone())).await
+            let status = if e.status().is_client_error() {
+                e.status()
+            } else {
+                StatusCode::UNPROCESSABLE_ENTITY
+            };
+            render_zone_day(
+                &state,
+                &u,
+                &f.zone,
+                date,
+                FormError::from_app(&e),
+                status,
+                (f.start.clone(), f.vehicle_id.clone()),
+            )
+            .await
         }
         Err(e) => Err(e.into()),
     }
@@ -488,7 +745,11 @@ struct QuoteRow {
     plate: String,
 }
 
-async fn load_quote(state: &AppState, user_id: Uuid, id: Uuid) -> Result<Option<QuoteRow>, AppError> {
+async fn load_quote(
+    state: &AppState,
+    user_id: Uuid,
+    id: Uuid,
+) -> Result<Option<QuoteRow>, AppError> {
     let r = sqlx::query("SELECT q.id, q.zone, q.start_at, q.price_cents, q.status, q.expires_at, q.vehicle_id, v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
         .bind(id)
         .bind(user_id)
@@ -535,15 +796,32 @@ struct QuotePage {
     error: FormError,
 }
 
-async fn render_quote(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, error: FormError, status: StatusCode) -> PageResult {
-    let Some(q) = load_quote(state, u.id, id).await? else { return Err(PageError::not_found("quote").for_user(u)) };
+async fn render_quote(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    id: Uuid,
+    error: FormError,
+    status: StatusCode,
+) -> PageResult {
+    let Some(q) = load_quote(state, u.id, id).await? else {
+        return Err(PageError::not_found("quote").for_user(u));
+    };
     let now = state.clock.now();
     let remaining_s = (q.expires_at - now).num_seconds().max(0);
     let open = q.status == "open" && remaining_s > 0;
     let zone = find_zone(state, &q.zone).await?;
     let zc = ZoneCode::parse(&q.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let forecast = zones::slots_for_day(state, &zc, q.start.date_naive()).await?.into_iter().find(|s| s.start == q.start).and_then(|s| s.forecast);
-    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1").bind(u.id).fetch_optional(&state.pool).await.map_err(AppError::from)?.unwrap_or(0);
+    let forecast = zones::slots_for_day(state, &zc, q.start.date_naive())
+        .await?
+        .into_iter()
+        .find(|s| s.start == q.start)
+        .and_then(|s| s.forecast);
+    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1")
+        .bind(u.id)
+        .fetch_optional(&state.pool)
+        .await
+        .map_err(AppError::from)?
+        .unwrap_or(0);
     let page = QuotePage {
         l: Layout::new(Some(u), "zones"),
         id: q.id.to_string(),
@@ -556,24 +834,44 @@ async fn render_quote(state: &AppState, u: &crate::auth::CurrentUser, id: Uuid, 
         vehicle_id: q.vehicle_id.to_string(),
         price: money(q.price_cents),
         balance: money(balance),
-        short_by: if balance < q.price_cents { money(q.price_cents - balance) } else { String::new() },
+        short_by: if balance < q.price_cents {
+            money(q.price_cents - balance)
+        } else {
+            String::new()
+        },
         expires_at: stamp(q.expires_at),
         remaining_s,
         remaining: format!("{}:{:02}", remaining_s / 60, remaining_s % 60),
         open,
         used: q.status == "used",
         idempotency_key: Uuid::new_v4().to_string(),
-        with_pass: forecast.as_ref().map(|f| delay(f.entitled_s_per_km)).unwrap_or_default(),
-        without_pass: forecast.as_ref().map(|f| delay(f.without_pass_s_per_km)).unwrap_or_default(),
-        non_entitled: forecast.as_ref().map(|f| delay(f.non_entitled_s_per_km)).unwrap_or_default(),
-        saving: forecast.as_ref().map(|f| delay((f.non_entitled_s_per_km - f.entitled_s_per_km).max(0.0))).unwrap_or_default(),
+        with_pass: forecast
+            .as_ref()
+            .map(|f| delay(f.entitled_s_per_km))
+            .unwrap_or_default(),
+        without_pass: forecast
+            .as_ref()
+            .map(|f| delay(f.without_pass_s_per_km))
+            .unwrap_or_default(),
+        non_entitled: forecast
+            .as_ref()
+            .map(|f| delay(f.non_entitled_s_per_km))
+            .unwrap_or_default(),
+        saving: forecast
+            .as_ref()
+            .map(|f| delay((f.non_entitled_s_per_km - f.entitled_s_per_km).max(0.0)))
+            .unwrap_or_default(),
         has_forecast: forecast.is_some(),
         error,
     };
     render_status(status, &page)
 }
 
-pub async fn quote(State(state): State<AppState>, DriverPage(u): DriverPage, Path(id): Path<String>) -> PageResult {
+pub async fn quote(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(id): Path<String>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("quote").for_user(&u))?;
     render_quote(&state, &u, id, FormError::default(), StatusCode::OK).await
 }
@@ -584,22 +882,42 @@ pub struct BuyForm {
     idempotency_key: String,
 }
 
-pub async fn buy(State(state): State<AppState>, DriverPage(u): DriverPage, Path(id): Path<String>, CsrfForm(f): CsrfForm<BuyForm>) -> PageResult {
+pub async fn buy(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(id): Path<String>,
+    CsrfForm(f): CsrfForm<BuyForm>,
+) -> PageResult {
     let quote_id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("quote").for_user(&u))?;
     let key = match crate::passes::check_idempotency_key(Some(&f.idempotency_key)) {
         Ok(k) => format!("web-{k}"),
-        Err(_) => return render_quote(&state, &u, quote_id, FormError::msg("The form was incomplete; please try again.", ""), StatusCode::BAD_REQUEST).await,
+        Err(_) => {
+            return render_quote(
+                &state,
+                &u,
+                quote_id,
+                FormError::msg("The form was incomplete; please try again.", ""),
+                StatusCode::BAD_REQUEST,
+            )
+            .await
+        }
     };
     match crate::passes::purchase(&state, u.id, &key, &quote_id.to_string()).await {
         Ok(p) => {
-            let pass_id = p.body.get("id").and_then(|v| v.as_str()).unwrap_or_default().to_string();
+            let pass_id = p
+                .body
+                .get("id")
+                .and_then(|v| v.as_str())
+                .unwrap_or_default()
+                .to_string();
             Ok(see_other(&format!("/passes/{pass_id}?msg=bought")))
         }
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
             let status = e.status();
             let mut fe = FormError::from_app(&e);
             if status == StatusCode::PAYMENT_REQUIRED {
-                fe.message = "Your wallet balance does not cover this pass. Top up below, then buy.".into();
+                fe.message =
+                    "Your wallet balance does not cover this pass. Top up below, then buy.".into();
             }
             render_quote(&state, &u, quote_id, fe, status).await
         }
@@ -633,7 +951,13 @@ pub struct PassesQuery {
     cancelled: Option<String>,
 }
 
-async fn render_passes(state: &AppState, u: &crate::auth::CurrentUser, flash: Option<String>, error: FormError, status: StatusCode) -> PageResult {
+async fn render_passes(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    flash: Option<String>,
+    error: FormError,
+    status: StatusCode,
+) -> PageResult {
     let now = state.clock.now();
     let passes = crate::passes::list_passes(state, u.id)
         .await?
@@ -655,26 +979,49 @@ async fn render_passes(state: &AppState, u: &crate::auth::CurrentUser, flash: Op
             },
         })
         .collect();
-    render_status(status, &PassesPage { l: Layout::new(Some(u), "passes").flash(flash), passes, error })
+    render_status(
+        status,
+        &PassesPage {
+            l: Layout::new(Some(u), "passes").flash(flash),
+            passes,
+            error,
+        },
+    )
 }
 
-pub async fn passes(State(state): State<AppState>, DriverPage(u): DriverPage, Query(q): Query<PassesQuery>) -> PageResult {
+pub async fn passes(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Query(q): Query<PassesQuery>,
+) -> PageResult {
     let mut flash = None;
     if let Some(id) = q.cancelled.as_deref().and_then(|s| Uuid::parse_str(s).ok()) {
         if let Ok(p) = crate::passes::get_pass(&state, u.id, id).await {
             if p.status == "cancelled" {
-                flash = Some(format!("Pass for zone {} on {} cancelled. {} was refunded to your wallet.", p.zone, when(p.start), money(p.price_cents)));
+                flash = Some(format!(
+                    "Pass for zone {} on {} cancelled. {} was refunded to your wallet.",
+                    p.zone,
+                    when(p.start),
+                    money(p.price_cents)
+                ));
             }
         }
     }
     render_passes(&state, &u, flash, FormError::default(), StatusCode::OK).await
 }
 
-pub async fn cancel(State(state): State<AppState>, DriverPage(u): DriverPage, Path(id): Path<String>, CsrfForm(_): CsrfForm<Empty>) -> PageResult {
+pub async fn cancel(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(id): Path<String>,
+    CsrfForm(_): CsrfForm<Empty>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
     match crate::passes::cancel(&state, u.id, id).await {
         Ok(p) => Ok(see_other(&format!("/passes?cancelled={}", p.id))),
-        Err(e @ AppError::Conflict { .. }) => render_passes(&state, &u, None, FormError::from_app(&e), e.status()).await,
+        Err(e @ AppError::Conflict { .. }) => {
+            render_passes(&state, &u, None, FormError::from_app(&e), e.status()).await
+        }
         Err(e) => Err(PageError::from(e).for_user(&u)),
     }
 }
@@ -694,16 +1041,30 @@ struct ReceiptPage {
     status: String,
 }
 
-pub async fn receipt(State(state): State<AppState>, DriverPage(u): DriverPage, Path(id): Path<String>, Query(q): Query<MsgQuery>) -> PageResult {
+pub async fn receipt(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Path(id): Path<String>,
+    Query(q): Query<MsgQuery>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
     let pass = match crate::passes::get_pass(&state, u.id, id).await {
         Ok(p) => p,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pass").for_user(&u)),
         Err(e) => return Err(e.into()),
     };
-    let refs = sqlx::query("SELECT purchase_transaction, refund_transaction FROM passes WHERE id = $1").bind(id).fetch_one(&state.pool).await.map_err(AppError::from)?;
-    let zone_name = find_zone(&state, &pass.zone).await?.map(|z| z.name).unwrap_or_default();
-    let flash = (q.msg.as_deref() == Some("bought")).then(|| "Thank you! Your pass is booked.".to_string());
+    let refs =
+        sqlx::query("SELECT purchase_transaction, refund_transaction FROM passes WHERE id = $1")
+            .bind(id)
+            .fetch_one(&state.pool)
+            .await
+            .map_err(AppError::from)?;
+    let zone_name = find_zone(&state, &pass.zone)
+        .await?
+        .map(|z| z.name)
+        .unwrap_or_default();
+    let flash =
+        (q.msg.as_deref() == Some("bought")).then(|| "Thank you! Your pass is booked.".to_string());
     let page = ReceiptPage {
         l: Layout::new(Some(&u), "passes").flash(flash),
         zone_name,
@@ -711,9 +1072,16 @@ pub async fn receipt(State(state): State<AppState>, DriverPage(u): DriverPage, P
         price: money(pass.price_cents),
         bought_at: stamp(pass.created_at),
         purchase_ref: refs.get::<Uuid, _>("purchase_transaction").to_string(),
-        refund_ref: refs.get::<Option<Uuid>, _>("refund_transaction").map(|r| r.to_string()).unwrap_or_default(),
+        refund_ref: refs
+            .get::<Option<Uuid>, _>("refund_transaction")
+            .map(|r| r.to_string())
+            .unwrap_or_default(),
         cancelled_at: pass.cancelled_at.map(stamp).unwrap_or_default(),
-        status: if pass.status == "cancelled" { "Cancelled and refunded".into() } else { "Paid".into() },
+        status: if pass.status == "cancelled" {
+            "Cancelled and refunded".into()
+        } else {
+            "Paid".into()
+        },
         pass,
     };
     render(&page)
@@ -758,11 +1126,23 @@ pub struct WalletQuery {
     next: Option<String>,
 }
 
-async fn render_wallet(state: &AppState, u: &crate::auth::CurrentUser, flash: Option<String>, error: FormError, amount: String, next: String, status: StatusCode) -> PageResult {
+async fn render_wallet(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    flash: Option<String>,
+    error: FormError,
+    amount: String,
+    next: String,
+    status: StatusCode,
+) -> PageResult {
     let w = crate::wallet::wallet_view(state, u.id).await?;
     let mut totals: Vec<(String, String, usize)> = Vec::new();
     for label in ["Top-up", "Purchase", "Refund", "Rebate"] {
-        let es: Vec<_> = w.entries.iter().filter(|e| kind_label(&e.kind) == label).collect();
+        let es: Vec<_> = w
+            .entries
+            .iter()
+            .filter(|e| kind_label(&e.kind) == label)
+            .collect();
         let sum: i64 = es.iter().map(|e| e.amount_cents).sum();
         let name = match label {
             "Top-up" => "Top-ups",
@@ -775,18 +1155,60 @@ async fn render_wallet(state: &AppState, u: &crate::auth::CurrentUser, flash: Op
     let entries = w
         .entries
         .iter()
-        .map(|e| EntryRow { at: stamp(e.at), kind: kind_label(&e.kind).to_string(), memo: e.memo.clone(), amount: if e.amount_cents > 0 { format!("+{}", money(e.amount_cents)) } else { money(e.amount_cents) }, credit: e.amount_cents > 0 })
+        .map(|e| EntryRow {
+            at: stamp(e.at),
+            kind: kind_label(&e.kind).to_string(),
+            memo: e.memo.clone(),
+            amount: if e.amount_cents > 0 {
+                format!("+{}", money(e.amount_cents))
+            } else {
+                money(e.amount_cents)
+            },
+            credit: e.amount_cents > 0,
+        })
         .collect();
     let rebates = crate::reports::rebates_of(state, u.id)
         .await?
         .into_iter()
-        .map(|r| (format!("{} {}", r.zone, when(r.start)), r.plate, money(r.amount_cents), r.status.replace('_', " ")))
+        .map(|r| {
+            (
+                format!("{} {}", r.zone, when(r.start)),
+                r.plate,
+                money(r.amount_cents),
+                r.status.replace('_', " "),
+            )
+        })
         .collect();
-    render_status(status, &WalletPage { l: Layout::new(Some(u), "wallet").flash(flash), balance: money(w.balance_cents), entries, totals, error, amount, next, rebates })
+    render_status(
+        status,
+        &WalletPage {
+            l: Layout::new(Some(u), "wallet").flash(flash),
+            balance: money(w.balance_cents),
+            entries,
+            totals,
+            error,
+            amount,
+            next,
+            rebates,
+        },
+    )
 }
 
-pub async fn wallet(State(state): State<AppState>, DriverPage(u): DriverPage, Query(q): Query<WalletQuery>) -> PageResult {
-    render_wallet(&state, &u, flash_text(q.msg.as_deref()), FormError::default(), String::new(), safe_next(q.next.as_deref()).unwrap_or_default(), StatusCode::OK).await
+pub async fn wallet(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    Query(q): Query<WalletQuery>,
+) -> PageResult {
+    render_wallet(
+        &state,
+        &u,
+        flash_text(q.msg.as_deref()),
+        FormError::default(),
+        String::new(),
+        safe_next(q.next.as_deref()).unwrap_or_default(),
+        StatusCode::OK,
+    )
+    .await
 }
 
 #[derive(Deserialize)]
@@ -799,14 +1221,35 @@ pub struct TopUpForm {
     next: String,
 }
 
-pub async fn top_up(State(state): State<AppState>, DriverPage(u): DriverPage, CsrfForm(f): CsrfForm<TopUpForm>) -> PageResult {
-    let raw = if f.preset.trim().is_empty() { f.amount.clone() } else { f.preset.clone() };
+pub async fn top_up(
+    State(state): State<AppState>,
+    DriverPage(u): DriverPage,
+    CsrfForm(f): CsrfForm<TopUpForm>,
+) -> PageResult {
+    let raw = if f.preset.trim().is_empty() {
+        f.amount.clone()
+    } else {
+        f.preset.clone()
+    };
     let next = safe_next(Some(&f.next)).unwrap_or_default();
     let Some(cents) = parse_dollars(&raw) else {
-        return render_wallet(&state, &u, None, FormError::msg("Enter an amount in dollars, like 20 or 12.50.", "amount"), raw, next, StatusCode::UNPROCESSABLE_ENTITY).await;
+        return render_wallet(
+            &state,
+            &u,
+            None,
+            FormError::msg("Enter an amount in dollars, like 20 or 12.50.", "amount"),
+            raw,
+            next,
+            StatusCode::UNPROCESSABLE_ENTITY,
+        )
+        .await;
     };
     match crate::wallet::top_up(&state, u.id, cents).await {
-        Ok(_) => Ok(see_other(if next.is_empty() { "/wallet?msg=topped-up" } else { &next })),
+        Ok(_) => Ok(see_other(if next.is_empty() {
+            "/wallet?msg=topped-up"
+        } else {
+            &next
+        })),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
             let mut fe = FormError::from_app(&e);
             fe.field = "amount".into();

@@ -23,15 +23,37 @@ use crate::startup::AppState;
 
 /// The embedded static files: (name, content type, bytes).
 const STATIC: &[(&str, &str, &[u8])] = &[
-    ("app.css", "text/css; charset=utf-8", include_bytes!("../../../web/static/app.css")),
-    ("app.js", "text/javascript; charset=utf-8", include_bytes!("../../../web/static/app.js")),
-    ("favicon.svg", "image/svg+xml", include_bytes!("../../../web/static/favicon.svg")),
+    (
+        "app.css",
+        "text/css; charset=utf-8",
+        include_bytes!("../../../web/static/app.css"),
+    ),
+    (
+        "app.js",
+        "text/javascript; charset=utf-8",
+        include_bytes!("../../../web/static/app.js"),
+    ),
+    (
+        "favicon.svg",
+        "image/svg+xml",
+        include_bytes!("../../../web/static/favicon.svg"),
+    ),
 ];
 
 async fn static_file(Path(name): Path<String>) -> Response {
     match STATIC.iter().find(|(n, _, _)| *n == name) {
         Some((_, ct, body)) => (
-            [(header::CONTENT_TYPE, HeaderValue::from_static(ct)), (header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=300")), (header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"))],
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static(ct)),
+                (
+                    header::CACHE_CONTROL,
+                    HeaderValue::from_static("public, max-age=300"),
+                ),
+                (
+                    header::X_CONTENT_TYPE_OPTIONS,
+                    HeaderValue::from_static("nosniff"),
+                ),
+            ],
             *body,
         )
             .into_response(),
@@ -63,10 +85,16 @@ pub fn router() -> Router<AppState> {
         .route("/admin/zones", post(admin::save_zone))
         .route("/admin/zones/{code}", get(admin::zone_day))
         .route("/admin/audit", get(admin::audit))
-        .route("/admin/simulation", get(simulation::show).post(simulation::start))
+        .route(
+            "/admin/simulation",
+            get(simulation::show).post(simulation::start),
+        )
         .route("/admin/simulation/{id}/cancel", post(simulation::cancel))
         .route("/admin/zones/{code}/policy", post(city::save_policy))
-        .route("/admin/pricing", get(city::pricing_index).post(city::post_run))
+        .route(
+            "/admin/pricing",
+            get(city::pricing_index).post(city::post_run),
+        )
         .route("/admin/pricing/{id}", get(city::run_page))
         .route("/admin/pricing/{id}/publish", post(city::publish))
         .route("/admin/market/{code}", get(city::market))

@@ -28,8 +28,20 @@ pub struct Layout {
 impl Layout {
     pub fn new(user: Option<&CurrentUser>, nav: &'static str) -> Layout {
         match user {
-            Some(u) => Layout { role: u.role.as_str(), name: u.name.clone(), csrf: u.csrf_token.clone(), nav, flash: None },
-            None => Layout { role: "", name: String::new(), csrf: String::new(), nav, flash: None },
+            Some(u) => Layout {
+                role: u.role.as_str(),
+                name: u.name.clone(),
+                csrf: u.csrf_token.clone(),
+                nav,
+                flash: None,
+            },
+            None => Layout {
+                role: "",
+                name: String::new(),
+                csrf: String::new(),
+                nav,
+                flash: None,
+            },
         }
     }
     pub fn flash(mut self, f: Option<String>) -> Layout {
@@ -56,19 +68,30 @@ pub struct FormError {
 impl FormError {
     pub fn from_app(e: &AppError) -> FormError {
         let field = match e {
-            AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => field.clone().unwrap_or_default(),
+            AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => {
+                field.clone().unwrap_or_default()
+            }
             _ => String::new(),
         };
         let message = match e {
-            AppError::Internal(_) => "Something went wrong on our side. Please try again.".to_string(),
-            AppError::Unavailable => "The service is busy. Please try again in a moment.".to_string(),
-            AppError::RateLimited { retry_after_s } => format!("Too many attempts. Try again in {retry_after_s} seconds."),
+            AppError::Internal(_) => {
+                "Something went wrong on our side. Please try again.".to_string()
+            }
+            AppError::Unavailable => {
+                "The service is busy. Please try again in a moment.".to_string()
+            }
+            AppError::RateLimited { retry_after_s } => {
+                format!("Too many attempts. Try again in {retry_after_s} seconds.")
+            }
             other => capitalize(&other.to_string()),
         };
         FormError { message, field }
     }
     pub fn msg(message: impl Into<String>, field: &str) -> FormError {
-        FormError { message: message.into(), field: field.to_string() }
+        FormError {
+            message: message.into(),
+            field: field.to_string(),
+        }
     }
 }
 
@@ -92,19 +115,43 @@ struct ErrorPage {
 /// An error of a page handler: a redirect (e.g. to sign in) or an HTML error page.
 pub enum PageError {
     Redirect(String),
-    Page { status: StatusCode, heading: String, detail: String, user: Option<Box<CurrentUser>> },
+    Page {
+        status: StatusCode,
+        heading: String,
+        detail: String,
+        user: Option<Box<CurrentUser>>,
+    },
 }
 
 impl PageError {
     pub fn new(status: StatusCode, heading: &str, detail: impl Into<String>) -> PageError {
-        PageError::Page { status, heading: heading.to_string(), detail: detail.into(), user: None }
+        PageError::Page {
+            status,
+            heading: heading.to_string(),
+            detail: detail.into(),
+            user: None,
+        }
     }
     pub fn not_found(what: &str) -> PageError {
-        PageError::new(StatusCode::NOT_FOUND, "Not found", format!("There is no such {what}."))
+        PageError::new(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            format!("There is no such {what}."),
+        )
     }
     pub fn for_user(self, u: &CurrentUser) -> PageError {
         match self {
-            PageError::Page { status, heading, detail, .. } => PageError::Page { status, heading, detail, user: Some(Box::new(u.clone())) },
+            PageError::Page {
+                status,
+                heading,
+                detail,
+                ..
+            } => PageError::Page {
+                status,
+                heading,
+                detail,
+                user: Some(Box::new(u.clone())),
+            },
             r => r,
         }
     }
@@ -131,7 +178,11 @@ impl From<AppError> for PageError {
 impl From<askama::Error> for PageError {
     fn from(e: askama::Error) -> Self {
         tracing::error!(error = %e, "template rendering failed");
-        PageError::new(StatusCode::INTERNAL_SERVER_ERROR, "Something went wrong", "The page could not be rendered.")
+        PageError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "Something went wrong",
+            "The page could not be rendered.",
+        )
     }
 }
 
@@ -139,8 +190,18 @@ impl IntoResponse for PageError {
     fn into_response(self) -> Response {
         match self {
             PageError::Redirect(to) => see_other(&to),
-            PageError::Page { status, heading, detail, user } => {
-                let page = ErrorPage { l: Layout::new(user.as_deref(), ""), status: status.as_u16(), heading, detail };
+            PageError::Page {
+                status,
+                heading,
+                detail,
+                user,
+            } => {
+                let page = ErrorPage {
+                    l: Layout::new(user.as_deref(), ""),
+                    status: status.as_u16(),
+                    heading,
+                    detail,
+                };
                 match page.render() {
                     Ok(html) => (status, html_headers(), Html(html)).into_response(),
                     Err(_) => (status, "error").into_response(),
@@ -182,11 +243,15 @@ async fn page_user(parts: &mut Parts, state: &AppState) -> Result<Option<Current
     if let Some(u) = parts.extensions.get::<CurrentUser>() {
         return Ok(Some(u.clone()));
     }
-    let Some((token, via_cookie)) = request_token(&parts.headers) else { return Ok(None) };
+    let Some((token, via_cookie)) = request_token(&parts.headers) else {
+        return Ok(None);
+    };
     if token.starts_with("ppd_") {
         return Ok(None);
     }
-    let user = user_for_token(state, &token).await.map_err(PageError::from)?;
+    let user = user_for_token(state, &token)
+        .await
+        .map_err(PageError::from)?;
     Ok(user.map(|mut u| {
         u.via_cookie = via_cookie;
         parts.extensions.insert(u.clone());
@@ -195,9 +260,16 @@ async fn page_user(parts: &mut Parts, state: &AppState) -> Result<Option<Current
 }
 
 fn login_redirect(parts: &Parts) -> PageError {
-    let next = parts.uri.path_and_query().map(|p| p.as_str()).unwrap_or("/");
+    let next = parts
+        .uri
+        .path_and_query()
+        .map(|p| p.as_str())
+        .unwrap_or("/");
     if parts.method == axum::http::Method::GET && next != "/" {
-        PageError::Redirect(format!("/login?next={}", form_urlencoded::byte_serialize(next.as_bytes()).collect::<String>()))
+        PageError::Redirect(format!(
+            "/login?next={}",
+            form_urlencoded::byte_serialize(next.as_bytes()).collect::<String>()
+        ))
     } else {
         PageError::Redirect("/login".into())
     }
@@ -208,7 +280,10 @@ pub struct Viewer(pub Option<CurrentUser>);
 
 impl FromRequestParts<AppState> for Viewer {
     type Rejection = PageError;
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
         Ok(Viewer(page_user(parts, state).await?))
     }
 }
@@ -218,8 +293,14 @@ pub struct SignedIn(pub CurrentUser);
 
 impl FromRequestParts<AppState> for SignedIn {
     type Rejection = PageError;
-    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
-        page_user(parts, state).await?.map(SignedIn).ok_or_else(|| login_redirect(parts))
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
+        page_user(parts, state)
+            .await?
+            .map(SignedIn)
+            .ok_or_else(|| login_redirect(parts))
     }
 }
 
@@ -242,8 +323,18 @@ macro_rules! page_role {
 }
 
 page_role!(DriverPage, "A signed-in driver.", "drivers", [Role::Driver]);
-page_role!(AdminPage, "A signed-in city admin.", "city admins", [Role::Admin]);
-page_role!(FinancePage, "A signed-in finance user or admin.", "finance and city admins", [Role::Finance, Role::Admin]);
+page_role!(
+    AdminPage,
+    "A signed-in city admin.",
+    "city admins",
+    [Role::Admin]
+);
+page_role!(
+    FinancePage,
+    "A signed-in finance user or admin.",
+    "finance and city admins",
+    [Role::Finance, Role::Admin]
+);
 
 // ---------------------------------------------------------------- forms
 
@@ -272,12 +363,24 @@ impl<T: DeserializeOwned> FromRequest<AppState> for CsrfForm<T> {
         let site = fetch_site(&parts.headers).map(str::to_string);
         let bytes = Bytes::from_request(Request::from_parts(parts, body), state)
             .await
-            .map_err(|_| PageError::new(StatusCode::PAYLOAD_TOO_LARGE, "Form too large", "The form could not be read."))?;
-        let field: CsrfField = serde_urlencoded::from_bytes(&bytes).unwrap_or(CsrfField { csrf_token: None });
-        let forbidden = || PageError::new(StatusCode::FORBIDDEN, "Form expired", "This form came from another page or expired. Go back, reload the page and try again.");
+            .map_err(|_| {
+                PageError::new(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    "Form too large",
+                    "The form could not be read.",
+                )
+            })?;
+        let field: CsrfField =
+            serde_urlencoded::from_bytes(&bytes).unwrap_or(CsrfField { csrf_token: None });
+        let forbidden = || {
+            PageError::new(StatusCode::FORBIDDEN, "Form expired", "This form came from another page or expired. Go back, reload the page and try again.")
+        };
         match &user {
             Some(u) => {
-                let token_ok = field.csrf_token.as_deref().is_some_and(|t| !t.is_empty() && t == u.csrf_token);
+                let token_ok = field
+                    .csrf_token
+                    .as_deref()
+                    .is_some_and(|t| !t.is_empty() && t == u.csrf_token);
                 if !token_ok && site.as_deref() != Some("same-origin") {
                     return Err(forbidden().for_user(u));
                 }
@@ -288,7 +391,13 @@ impl<T: DeserializeOwned> FromRequest<AppState> for CsrfForm<T> {
                 }
             }
         }
-        let value = serde_urlencoded::from_bytes::<T>(&bytes).map_err(|e| PageError::new(StatusCode::BAD_REQUEST, "Bad form", format!("The form could not be read ({e}).")))?;
+        let value = serde_urlencoded::from_bytes::<T>(&bytes).map_err(|e| {
+            PageError::new(
+                StatusCode::BAD_REQUEST,
+                "Bad form",
+                format!("The form could not be read ({e})."),
+            )
+        })?;
         Ok(CsrfForm(value))
     }
 }
@@ -305,7 +414,12 @@ pub fn home_of(role: Role) -> &'static str {
 /// A safe local redirect target (`/path`, never `//host` or a URL).
 pub fn safe_next(next: Option<&str>) -> Option<String> {
     let n = next?.trim();
-    if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') && !n.chars().any(|c| c.is_control()) && n.len() <= 512 {
+    if n.starts_with('/')
+        && !n.starts_with("//")
+        && !n.contains('\\')
+        && !n.chars().any(|c| c.is_control())
+        && n.len() <= 512
+    {
         Some(n.to_string())
     } else {
         None
@@ -327,11 +441,23 @@ pub fn parse_dollars(raw: &str) -> Option<i64> {
         Some((w, f)) => (w, f),
         None => (s.as_str(), ""),
     };
-    if whole.is_empty() && frac.is_empty() || frac.len() > 2 || !whole.chars().all(|c| c.is_ascii_digit()) || !frac.chars().all(|c| c.is_ascii_digit()) {
+    if whole.is_empty() && frac.is_empty()
+        || frac.len() > 2
+        || !whole.chars().all(|c| c.is_ascii_digit())
+        || !frac.chars().all(|c| c.is_ascii_digit())
+    {
         return None;
     }
-    let w: i64 = if whole.is_empty() { 0 } else { whole.parse().ok()? };
-    let f: i64 = if frac.is_empty() { 0 } else { format!("{frac:0<2}").parse().ok()? };
+    let w: i64 = if whole.is_empty() {
+        0
+    } else {
+        whole.parse().ok()?
+    };
+    let f: i64 = if frac.is_empty() {
+        0
+    } else {
+        format!("{frac:0<2}").parse().ok()?
+    };
     w.checked_mul(100)?.checked_add(f)
 }
 

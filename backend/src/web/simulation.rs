@@ -7,7 +7,9 @@ use axum::extract::{Path, State};
 use serde::Deserialize;
 use uuid::Uuid;
 
-use super::page::{render, see_other, AdminPage, CsrfForm, FormError, Layout, PageError, PageResult};
+use super::page::{
+    render, see_other, AdminPage, CsrfForm, FormError, Layout, PageError, PageResult,
+};
 use super::svg::esc;
 use crate::simulate::{self, GroupStats, SimRequest};
 use crate::startup::AppState;
@@ -54,8 +56,22 @@ pub fn box_plot(id: &str, title: &str, groups: &[GroupStats]) -> String {
     }
     let (w, row_h, left, right, top) = (720.0, 30.0, 120.0, 20.0, 30.0);
     let h = top + row_h * groups.len() as f64 + 40.0;
-    let lo = groups.iter().map(|g| g.delay_change_s_per_km.q1.min(g.delay_change_s_per_km.median)).fold(0.0f64, f64::min);
-    let hi = groups.iter().map(|g| g.delay_change_s_per_km.q3.max(g.delay_change_s_per_km.median)).fold(0.0f64, f64::max);
+    let lo = groups
+        .iter()
+        .map(|g| {
+            g.delay_change_s_per_km
+                .q1
+                .min(g.delay_change_s_per_km.median)
+        })
+        .fold(0.0f64, f64::min);
+    let hi = groups
+        .iter()
+        .map(|g| {
+            g.delay_change_s_per_km
+                .q3
+                .max(g.delay_change_s_per_km.median)
+        })
+        .fold(0.0f64, f64::max);
     // Whiskers are clipped to 1.5 IQR beyond the box so one jam does not flatten the plot.
     let whisk = |g: &GroupStats| {
         let b = &g.delay_change_s_per_km;
@@ -66,25 +82,60 @@ pub fn box_plot(id: &str, title: &str, groups: &[GroupStats]) -> String {
     let hi = groups.iter().map(|g| whisk(g).1).fold(hi, f64::max);
     let span = (hi - lo).max(1.0);
     let x = |v: f64| left + (v - lo) / span * (w - left - right);
-    let mut s = format!(r#"<svg id="{id}" role="img" aria-labelledby="{id}-t" viewBox="0 0 {w} {h}" width="100%" xmlns="http://www.w3.org/2000/svg"><title id="{id}-t">{}</title>"#, esc(title));
+    let mut s = format!(
+        r#"<svg id="{id}" role="img" aria-labelledby="{id}-t" viewBox="0 0 {w} {h}" width="100%" xmlns="http://www.w3.org/2000/svg"><title id="{id}-t">{}</title>"#,
+        esc(title)
+    );
     // zero line
-    s += &format!(r##"<line x1="{z:.1}" x2="{z:.1}" y1="{top}" y2="{b:.1}" stroke="#98a2b3" stroke-dasharray="4 3"/>"##, z = x(0.0), b = h - 40.0);
+    s += &format!(
+        r##"<line x1="{z:.1}" x2="{z:.1}" y1="{top}" y2="{b:.1}" stroke="#98a2b3" stroke-dasharray="4 3"/>"##,
+        z = x(0.0),
+        b = h - 40.0
+    );
     for (i, g) in groups.iter().enumerate() {
         let b = &g.delay_change_s_per_km;
         let (wl, wh) = whisk(g);
         let cy = top + row_h * i as f64 + row_h / 2.0;
         let colour = if b.median < 0.0 { "#1570ef" } else { "#d92d20" };
-        s += &format!(r##"<text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="12" fill="#344054">{label}</text>"##, tx = left - 8.0, ty = cy + 4.0, label = esc(&g.group));
-        s += &format!(r##"<line x1="{:.1}" x2="{:.1}" y1="{cy:.1}" y2="{cy:.1}" stroke="#475467"/>"##, x(wl), x(wh));
-        s += &format!(r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{colour}" fill-opacity="0.25" stroke="{colour}"/>"##, x(b.q1), cy - 9.0, (x(b.q3) - x(b.q1)).max(1.0), 18.0);
-        s += &format!(r##"<line x1="{m:.1}" x2="{m:.1}" y1="{:.1}" y2="{:.1}" stroke="{colour}" stroke-width="3"/>"##, cy - 9.0, cy + 9.0, m = x(b.median));
+        s += &format!(
+            r##"<text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="12" fill="#344054">{label}</text>"##,
+            tx = left - 8.0,
+            ty = cy + 4.0,
+            label = esc(&g.group)
+        );
+        s += &format!(
+            r##"<line x1="{:.1}" x2="{:.1}" y1="{cy:.1}" y2="{cy:.1}" stroke="#475467"/>"##,
+            x(wl),
+            x(wh)
+        );
+        s += &format!(
+            r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{colour}" fill-opacity="0.25" stroke="{colour}"/>"##,
+            x(b.q1),
+            cy - 9.0,
+            (x(b.q3) - x(b.q1)).max(1.0),
+            18.0
+        );
+        s += &format!(
+            r##"<line x1="{m:.1}" x2="{m:.1}" y1="{:.1}" y2="{:.1}" stroke="{colour}" stroke-width="3"/>"##,
+            cy - 9.0,
+            cy + 9.0,
+            m = x(b.median)
+        );
     }
     let ticks = 6;
     for k in 0..=ticks {
         let v = lo + span * k as f64 / ticks as f64;
-        s += &format!(r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="11" fill="#475467">{v:.0}</text>"##, x(v), h - 24.0);
+        s += &format!(
+            r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="11" fill="#475467">{v:.0}</text>"##,
+            x(v),
+            h - 24.0
+        );
     }
-    s += &format!(r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="12" fill="#344054">delay change per km against no Priority Pass (s/km; negative = faster)</text>"##, left + (w - left - right) / 2.0, h - 6.0);
+    s += &format!(
+        r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="12" fill="#344054">delay change per km against no Priority Pass (s/km; negative = faster)</text>"##,
+        left + (w - left - right) / 2.0,
+        h - 6.0
+    );
     s += "</svg>";
     s
 }
@@ -94,13 +145,29 @@ fn group_rows(groups: &[GroupStats]) -> Vec<Vec<String>> {
         .iter()
         .map(|g| {
             let b = &g.delay_change_s_per_km;
-            vec![g.group.clone(), b.n.to_string(), format!("{:.1}", b.q1), format!("{:.1}", b.median), format!("{:.1}", b.q3), format!("{:.3}", g.mean_net_usd)]
+            vec![
+                g.group.clone(),
+                b.n.to_string(),
+                format!("{:.1}", b.q1),
+                format!("{:.1}", b.median),
+                format!("{:.1}", b.q3),
+                format!("{:.3}", g.mean_net_usd),
+            ]
         })
         .collect()
 }
 
-async fn page(state: &AppState, u: &crate::auth::CurrentUser, run: Option<simulate::SimRun>, error: FormError) -> PageResult {
-    let zones: Vec<String> = sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await.map_err(crate::error::AppError::from)?;
+async fn page(
+    state: &AppState,
+    u: &crate::auth::CurrentUser,
+    run: Option<simulate::SimRun>,
+    error: FormError,
+) -> PageResult {
+    let zones: Vec<String> =
+        sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
+            .fetch_all(&state.pool)
+            .await
+            .map_err(crate::error::AppError::from)?;
     let run = run.map(|r| {
         let mut v = RunView {
             id: r.id.to_string(),
@@ -128,11 +195,26 @@ async fn page(state: &AppState, u: &crate::auth::CurrentUser, run: Option<simula
                 ("Revenue".into(), format!("${:.2}", s.revenue_usd)),
                 ("Rebates paid".into(), format!("${:.2}", s.rebates_paid_usd)),
                 ("City part".into(), format!("${:.2}", s.city_usd)),
-                ("Mean delay change, entitled".into(), format!("{:.2} s/km", s.mean_delay_change_entitled_s_per_km)),
-                ("Mean delay change, non-entitled".into(), format!("{:.2} s/km", s.mean_delay_change_non_entitled_s_per_km)),
-                ("Time value gained".into(), format!("${:.2} per day", s.time_value_usd_per_day)),
-                ("Users' net (time − paid + rebates)".into(), format!("${:.2} per day", s.users_net_usd_per_day)),
-                ("Welfare (users' net + city)".into(), format!("${:.2} per day", s.welfare_usd_per_day)),
+                (
+                    "Mean delay change, entitled".into(),
+                    format!("{:.2} s/km", s.mean_delay_change_entitled_s_per_km),
+                ),
+                (
+                    "Mean delay change, non-entitled".into(),
+                    format!("{:.2} s/km", s.mean_delay_change_non_entitled_s_per_km),
+                ),
+                (
+                    "Time value gained".into(),
+                    format!("${:.2} per day", s.time_value_usd_per_day),
+                ),
+                (
+                    "Users' net (time − paid + rebates)".into(),
+                    format!("${:.2} per day", s.users_net_usd_per_day),
+                ),
+                (
+                    "Welfare (users' net + city)".into(),
+                    format!("${:.2} per day", s.welfare_usd_per_day),
+                ),
                 ("Wall time".into(), format!("{:.1} s", s.wall_s)),
             ];
             v.rows = res
@@ -146,27 +228,54 @@ async fn page(state: &AppState, u: &crate::auth::CurrentUser, run: Option<simula
                         format!("{} / {}", z.passes, z.capacity),
                         format!("{:.3}", z.realized_gamma),
                         money(z.price_cents),
-                        format!("{} / {}", opt(z.forecast_entitled_s_per_km), opt(z.sim_entitled_s_per_km)),
-                        format!("{} / {}", opt(z.forecast_non_entitled_s_per_km), opt(z.sim_non_entitled_s_per_km)),
+                        format!(
+                            "{} / {}",
+                            opt(z.forecast_entitled_s_per_km),
+                            opt(z.sim_entitled_s_per_km)
+                        ),
+                        format!(
+                            "{} / {}",
+                            opt(z.forecast_non_entitled_s_per_km),
+                            opt(z.sim_non_entitled_s_per_km)
+                        ),
                         opt(z.sim_without_pass_s_per_km),
                         money(z.revenue_cents),
                         money(z.rebate_per_vehicle_cents),
                     ]
                 })
                 .collect();
-            v.urgency_svg = box_plot("box-urgency", "Delay change per km by urgency level", &res.by_urgency);
-            v.income_svg = box_plot("box-income", "Delay change per km by income group", &res.by_income);
+            v.urgency_svg = box_plot(
+                "box-urgency",
+                "Delay change per km by urgency level",
+                &res.by_urgency,
+            );
+            v.income_svg = box_plot(
+                "box-income",
+                "Delay change per km by income group",
+                &res.by_income,
+            );
             v.urgency_rows = group_rows(&res.by_urgency);
             v.income_rows = group_rows(&res.by_income);
         }
         v
     });
-    let tomorrow = (state.clock.now() + chrono::Duration::days(1)).date_naive().to_string();
-    render(&SimPage { l: Layout::new(Some(u), "simulation"), error, simulated_clock: state.clock.is_simulated(), default_date: tomorrow, zones, run })
+    let tomorrow = (state.clock.now() + chrono::Duration::days(1))
+        .date_naive()
+        .to_string();
+    render(&SimPage {
+        l: Layout::new(Some(u), "simulation"),
+        error,
+        simulated_clock: state.clock.is_simulated(),
+        default_date: tomorrow,
+        zones,
+        run,
+    })
 }
 
 pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let run = simulate::latest(&state).await.map_err(|e| PageError::from(e).for_user(&u))?;
+    let run = simulate::latest(&state)
+        .await
+        .map_err(|e| PageError::from(e).for_user(&u))?;
     page(&state, &u, run, FormError::default()).await
 }
 
@@ -184,9 +293,19 @@ pub struct StartForm {
     scenario: String,
 }
 
-pub async fn start(State(state): State<AppState>, AdminPage(u): AdminPage, CsrfForm(f): CsrfForm<StartForm>) -> PageResult {
+pub async fn start(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    CsrfForm(f): CsrfForm<StartForm>,
+) -> PageResult {
     let num = |s: &str| s.trim().parse::<u32>().ok();
-    let zones: Vec<String> = f.zones.split([',', ' ']).map(str::trim).filter(|z| !z.is_empty()).map(str::to_string).collect();
+    let zones: Vec<String> = f
+        .zones
+        .split([',', ' '])
+        .map(str::trim)
+        .filter(|z| !z.is_empty())
+        .map(str::to_string)
+        .collect();
     let req = SimRequest {
         date: f.date.trim().to_string(),
         zones: if zones.is_empty() { None } else { Some(zones) },
@@ -207,7 +326,12 @@ pub async fn start(State(state): State<AppState>, AdminPage(u): AdminPage, CsrfF
 #[derive(Deserialize)]
 pub struct Empty {}
 
-pub async fn cancel(State(state): State<AppState>, AdminPage(u): AdminPage, Path(id): Path<String>, CsrfForm(_): CsrfForm<Empty>) -> PageResult {
+pub async fn cancel(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(id): Path<String>,
+    CsrfForm(_): CsrfForm<Empty>,
+) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("simulation").for_user(&u))?;
     match simulate::request_cancel(&state, id).await {
         Ok(()) => Ok(see_other("/admin/simulation")),

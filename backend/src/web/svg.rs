@@ -94,11 +94,29 @@ fn y_axis(o: &mut String, top: f64, step: f64, y_label: &str, fmt: &dyn Fn(f64) 
     let mut v = 0.0;
     while v <= top + step * 1e-9 {
         let y = MT + plot_h - v / top * plot_h;
-        let _ = write!(o, r##"<line class="grid" x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#d0d5dd" stroke-width="1"/>"##, x1 = num(ML), x2 = num(W - MR), y = num(y));
-        let _ = write!(o, r##"<text class="tick" x="{x}" y="{y}" text-anchor="end" dominant-baseline="middle" fill="#344054">{t}</text>"##, x = num(ML - 6.0), y = num(y), t = esc(&fmt(v)));
+        let _ = write!(
+            o,
+            r##"<line class="grid" x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#d0d5dd" stroke-width="1"/>"##,
+            x1 = num(ML),
+            x2 = num(W - MR),
+            y = num(y)
+        );
+        let _ = write!(
+            o,
+            r##"<text class="tick" x="{x}" y="{y}" text-anchor="end" dominant-baseline="middle" fill="#344054">{t}</text>"##,
+            x = num(ML - 6.0),
+            y = num(y),
+            t = esc(&fmt(v))
+        );
         v += step;
     }
-    let _ = write!(o, r##"<text class="axis-label" x="{x}" y="{y}" fill="#344054">{t}</text>"##, x = num(4.0), y = num(MT - 12.0), t = esc(y_label));
+    let _ = write!(
+        o,
+        r##"<text class="axis-label" x="{x}" y="{y}" fill="#344054">{t}</text>"##,
+        x = num(4.0),
+        y = num(MT - 12.0),
+        t = esc(y_label)
+    );
 }
 
 /// One bar of a bar chart. `back` draws a lighter bar behind (e.g. capacity behind sold).
@@ -126,7 +144,11 @@ pub struct BarChart<'a> {
 pub fn bar_chart(c: &BarChart) -> String {
     let mut o = String::new();
     open_svg(&mut o, c.id, c.title, H);
-    let max = c.bars.iter().map(|b| b.value.max(b.back.unwrap_or(0.0))).fold(0.0, f64::max);
+    let max = c
+        .bars
+        .iter()
+        .map(|b| b.value.max(b.back.unwrap_or(0.0)))
+        .fold(0.0, f64::max);
     let (top, step) = axis(max, 5);
     y_axis(&mut o, top, step, c.y_label, c.y_fmt);
     let plot_w = W - ML - MR;
@@ -134,12 +156,25 @@ pub fn bar_chart(c: &BarChart) -> String {
     let n = c.bars.len().max(1);
     let slot = plot_w / n as f64;
     let bw = (slot * 0.72).max(1.0);
-    let label_every = if n > 16 { 3 } else if n > 8 { 2 } else { 1 };
+    let label_every = if n > 16 {
+        3
+    } else if n > 8 {
+        2
+    } else {
+        1
+    };
     for (i, b) in c.bars.iter().enumerate() {
         let x = ML + slot * i as f64 + (slot - bw) / 2.0;
         if let Some(back) = b.back {
             let h = (back.max(0.0) / top * plot_h).max(0.0);
-            let _ = write!(o, r##"<rect class="bar-back" x="{x}" y="{y}" width="{w}" height="{h}" fill="#c7d7fe"/>"##, x = num(x), y = num(MT + plot_h - h), w = num(bw), h = num(h));
+            let _ = write!(
+                o,
+                r##"<rect class="bar-back" x="{x}" y="{y}" width="{w}" height="{h}" fill="#c7d7fe"/>"##,
+                x = num(x),
+                y = num(MT + plot_h - h),
+                w = num(bw),
+                h = num(h)
+            );
         }
         let h = (b.value.max(0.0) / top * plot_h).max(0.0);
         let _ = write!(
@@ -154,15 +189,45 @@ pub fn bar_chart(c: &BarChart) -> String {
             t = esc(&b.title)
         );
         if i % label_every == 0 {
-            let _ = write!(o, r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(x + bw / 2.0), y = num(H - MB + 16.0), t = esc(&b.label));
+            let _ = write!(
+                o,
+                r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+                x = num(x + bw / 2.0),
+                y = num(H - MB + 16.0),
+                t = esc(&b.label)
+            );
         }
     }
-    let _ = write!(o, r##"<line x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#344054" stroke-width="1"/>"##, x1 = num(ML), x2 = num(W - MR), y = num(MT + plot_h));
-    let _ = write!(o, r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(ML + plot_w / 2.0), y = num(H - 6.0), t = esc(c.x_label));
+    let _ = write!(
+        o,
+        r##"<line x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#344054" stroke-width="1"/>"##,
+        x1 = num(ML),
+        x2 = num(W - MR),
+        y = num(MT + plot_h)
+    );
+    let _ = write!(
+        o,
+        r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+        x = num(ML + plot_w / 2.0),
+        y = num(H - 6.0),
+        t = esc(c.x_label)
+    );
     if let Some((front, back)) = c.legend {
         let lx = W - MR - 260.0;
-        let _ = write!(o, r##"<rect x="{x}" y="6" width="12" height="12" fill="#3538cd"/><text x="{tx}" y="16" fill="#344054">{t}</text>"##, x = num(lx), tx = num(lx + 16.0), t = esc(front));
-        let _ = write!(o, r##"<rect x="{x}" y="6" width="12" height="12" fill="#c7d7fe"/><text x="{tx}" y="16" fill="#344054">{t}</text>"##, x = num(lx + 120.0), tx = num(lx + 136.0), t = esc(back));
+        let _ = write!(
+            o,
+            r##"<rect x="{x}" y="6" width="12" height="12" fill="#3538cd"/><text x="{tx}" y="16" fill="#344054">{t}</text>"##,
+            x = num(lx),
+            tx = num(lx + 16.0),
+            t = esc(front)
+        );
+        let _ = write!(
+            o,
+            r##"<rect x="{x}" y="6" width="12" height="12" fill="#c7d7fe"/><text x="{tx}" y="16" fill="#344054">{t}</text>"##,
+            x = num(lx + 120.0),
+            tx = num(lx + 136.0),
+            t = esc(back)
+        );
     }
     o.push_str("</svg>");
     o
@@ -227,24 +292,75 @@ pub fn line_chart(c: &LineChart) -> String {
     let xstep = nice_step(x1 - x0, 6);
     let mut v = (x0 / xstep).ceil() * xstep;
     while v <= x1 + xstep * 1e-9 {
-        let _ = write!(o, r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(sx(v)), y = num(H - MB + 16.0), t = esc(&(c.x_fmt)(v)));
+        let _ = write!(
+            o,
+            r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+            x = num(sx(v)),
+            y = num(H - MB + 16.0),
+            t = esc(&(c.x_fmt)(v))
+        );
         v += xstep;
     }
-    let _ = write!(o, r##"<line x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#344054" stroke-width="1"/>"##, x1 = num(ML), x2 = num(W - MR), y = num(MT + plot_h));
-    let _ = write!(o, r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(ML + plot_w / 2.0), y = num(H - 6.0), t = esc(c.x_label));
+    let _ = write!(
+        o,
+        r##"<line x1="{x1}" x2="{x2}" y1="{y}" y2="{y}" stroke="#344054" stroke-width="1"/>"##,
+        x1 = num(ML),
+        x2 = num(W - MR),
+        y = num(MT + plot_h)
+    );
+    let _ = write!(
+        o,
+        r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+        x = num(ML + plot_w / 2.0),
+        y = num(H - 6.0),
+        t = esc(c.x_label)
+    );
     for (i, s) in c.series.iter().enumerate() {
-        let points: Vec<String> = s.points.iter().map(|&(x, y)| format!("{},{}", num(sx(x)), num(sy(y)))).collect();
-        let dash = if s.dashed { r#" stroke-dasharray="6 4""# } else { "" };
-        let _ = write!(o, r#"<polyline class="line" data-series="{n}" fill="none" stroke="{c}" stroke-width="2.5"{dash} points="{p}"><title>{n}</title></polyline>"#, n = esc(&s.name), c = s.color, p = points.join(" "));
+        let points: Vec<String> = s
+            .points
+            .iter()
+            .map(|&(x, y)| format!("{},{}", num(sx(x)), num(sy(y))))
+            .collect();
+        let dash = if s.dashed {
+            r#" stroke-dasharray="6 4""#
+        } else {
+            ""
+        };
+        let _ = write!(
+            o,
+            r#"<polyline class="line" data-series="{n}" fill="none" stroke="{c}" stroke-width="2.5"{dash} points="{p}"><title>{n}</title></polyline>"#,
+            n = esc(&s.name),
+            c = s.color,
+            p = points.join(" ")
+        );
         if s.points.len() <= 32 {
             for &(x, y) in &s.points {
-                let _ = write!(o, r#"<circle cx="{x}" cy="{y}" r="3" fill="{c}"><title>{n}: {xv} → {yv}</title></circle>"#, x = num(sx(x)), y = num(sy(y)), c = s.color, n = esc(&s.name), xv = esc(&(c.x_fmt)(x)), yv = esc(&(c.y_fmt)(y)));
+                let _ = write!(
+                    o,
+                    r#"<circle cx="{x}" cy="{y}" r="3" fill="{c}"><title>{n}: {xv} → {yv}</title></circle>"#,
+                    x = num(sx(x)),
+                    y = num(sy(y)),
+                    c = s.color,
+                    n = esc(&s.name),
+                    xv = esc(&(c.x_fmt)(x)),
+                    yv = esc(&(c.y_fmt)(y))
+                );
             }
         }
         // legend
         let ly = 14.0 + 16.0 * i as f64;
         let lx = W - MR - 230.0;
-        let _ = write!(o, r##"<line x1="{a}" x2="{b}" y1="{y}" y2="{y}" stroke="{c}" stroke-width="3"{dash}/><text x="{t}" y="{ty}" fill="#344054">{n}</text>"##, a = num(lx), b = num(lx + 22.0), y = num(ly), c = s.color, t = num(lx + 28.0), ty = num(ly + 4.0), n = esc(&s.name));
+        let _ = write!(
+            o,
+            r##"<line x1="{a}" x2="{b}" y1="{y}" y2="{y}" stroke="{c}" stroke-width="3"{dash}/><text x="{t}" y="{ty}" fill="#344054">{n}</text>"##,
+            a = num(lx),
+            b = num(lx + 22.0),
+            y = num(ly),
+            c = s.color,
+            t = num(lx + 28.0),
+            ty = num(ly + 4.0),
+            n = esc(&s.name)
+        );
     }
     if let Some((mx, my, label)) = &c.marker {
         let _ = write!(
@@ -263,9 +379,19 @@ pub fn line_chart(c: &LineChart) -> String {
 
 /// A colour on a perceptually ordered light-yellow -> dark-blue ramp for t in [0, 1].
 pub fn ramp(t: f64) -> String {
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     // Stops (approximately viridis reversed, light = low).
-    const STOPS: [(f64, f64, f64); 5] = [(253.0, 231.0, 37.0), (94.0, 201.0, 98.0), (33.0, 145.0, 140.0), (59.0, 82.0, 139.0), (68.0, 1.0, 84.0)];
+    const STOPS: [(f64, f64, f64); 5] = [
+        (253.0, 231.0, 37.0),
+        (94.0, 201.0, 98.0),
+        (33.0, 145.0, 140.0),
+        (59.0, 82.0, 139.0),
+        (68.0, 1.0, 84.0),
+    ];
     let f = t * (STOPS.len() - 1) as f64;
     let i = (f.floor() as usize).min(STOPS.len() - 2);
     let u = f - i as f64;
@@ -343,7 +469,11 @@ pub fn heatmap(c: &Heatmap) -> String {
             let x = ml + cw * xi as f64;
             // y grows upwards: the first y value at the bottom.
             let y = mt + ph - ch * (yi + 1) as f64;
-            let fill = if v.is_finite() { ramp((v - lo) / span) } else { "#98a2b3".to_string() };
+            let fill = if v.is_finite() {
+                ramp((v - lo) / span)
+            } else {
+                "#98a2b3".to_string()
+            };
             let chosen = c.mark == Some((xi, yi));
             let _ = write!(
                 o,
@@ -358,7 +488,11 @@ pub fn heatmap(c: &Heatmap) -> String {
                 xv = esc(&(c.x_fmt)(c.xs.get(xi).copied().unwrap_or(0.0))),
                 yl = esc(c.y_label),
                 yv = esc(&(c.y_fmt)(c.ys.get(yi).copied().unwrap_or(0.0))),
-                zv = if v.is_finite() { esc(&(c.z_fmt)(v)) } else { "infeasible".into() }
+                zv = if v.is_finite() {
+                    esc(&(c.z_fmt)(v))
+                } else {
+                    "infeasible".into()
+                }
             );
         }
     }
@@ -366,32 +500,86 @@ pub fn heatmap(c: &Heatmap) -> String {
         if xi < nx && yi < ny {
             let x = ml + cw * xi as f64;
             let y = mt + ph - ch * (yi + 1) as f64;
-            let _ = write!(o, r##"<rect class="mark" x="{x}" y="{y}" width="{w}" height="{h}" fill="none" stroke="#d92d20" stroke-width="3"/>"##, x = num(x + 1.5), y = num(y + 1.5), w = num((cw - 3.0).max(1.0)), h = num((ch - 3.0).max(1.0)));
-            let _ = write!(o, r##"<circle class="mark" cx="{x}" cy="{y}" r="4" fill="#ffffff" stroke="#d92d20" stroke-width="2"/>"##, x = num(x + cw / 2.0), y = num(y + ch / 2.0));
+            let _ = write!(
+                o,
+                r##"<rect class="mark" x="{x}" y="{y}" width="{w}" height="{h}" fill="none" stroke="#d92d20" stroke-width="3"/>"##,
+                x = num(x + 1.5),
+                y = num(y + 1.5),
+                w = num((cw - 3.0).max(1.0)),
+                h = num((ch - 3.0).max(1.0))
+            );
+            let _ = write!(
+                o,
+                r##"<circle class="mark" cx="{x}" cy="{y}" r="4" fill="#ffffff" stroke="#d92d20" stroke-width="2"/>"##,
+                x = num(x + cw / 2.0),
+                y = num(y + ch / 2.0)
+            );
         }
     }
     let xe = if nx > 12 { nx.div_ceil(8) } else { 1 };
     for (i, xv) in c.xs.iter().enumerate() {
         if i % xe == 0 || i == nx - 1 {
-            let _ = write!(o, r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(ml + cw * (i as f64 + 0.5)), y = num(h - mb + 16.0), t = esc(&(c.x_fmt)(*xv)));
+            let _ = write!(
+                o,
+                r##"<text class="tick" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+                x = num(ml + cw * (i as f64 + 0.5)),
+                y = num(h - mb + 16.0),
+                t = esc(&(c.x_fmt)(*xv))
+            );
         }
     }
     let ye = if ny > 12 { ny.div_ceil(8) } else { 1 };
     for (i, yv) in c.ys.iter().enumerate() {
         if i % ye == 0 || i == ny - 1 {
-            let _ = write!(o, r##"<text class="tick" x="{x}" y="{y}" text-anchor="end" dominant-baseline="middle" fill="#344054">{t}</text>"##, x = num(ml - 6.0), y = num(mt + ph - ch * (i as f64 + 0.5)), t = esc(&(c.y_fmt)(*yv)));
+            let _ = write!(
+                o,
+                r##"<text class="tick" x="{x}" y="{y}" text-anchor="end" dominant-baseline="middle" fill="#344054">{t}</text>"##,
+                x = num(ml - 6.0),
+                y = num(mt + ph - ch * (i as f64 + 0.5)),
+                t = esc(&(c.y_fmt)(*yv))
+            );
         }
     }
-    let _ = write!(o, r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##, x = num(ml + pw / 2.0), y = num(h - 6.0), t = esc(c.x_label));
-    let _ = write!(o, r##"<text class="axis-label" x="14" y="{y}" text-anchor="middle" fill="#344054" transform="rotate(-90 14 {y})">{t}</text>"##, y = num(mt + ph / 2.0), t = esc(c.y_label));
+    let _ = write!(
+        o,
+        r##"<text class="axis-label" x="{x}" y="{y}" text-anchor="middle" fill="#344054">{t}</text>"##,
+        x = num(ml + pw / 2.0),
+        y = num(h - 6.0),
+        t = esc(c.x_label)
+    );
+    let _ = write!(
+        o,
+        r##"<text class="axis-label" x="14" y="{y}" text-anchor="middle" fill="#344054" transform="rotate(-90 14 {y})">{t}</text>"##,
+        y = num(mt + ph / 2.0),
+        t = esc(c.y_label)
+    );
     // colour legend
     let lx = W - mr + 24.0;
     for k in 0..10 {
         let t = 1.0 - k as f64 / 9.0;
-        let _ = write!(o, r#"<rect x="{x}" y="{y}" width="18" height="{h}" fill="{f}"/>"#, x = num(lx), y = num(mt + ph * k as f64 / 10.0), h = num(ph / 10.0 + 0.5), f = ramp(t));
+        let _ = write!(
+            o,
+            r#"<rect x="{x}" y="{y}" width="18" height="{h}" fill="{f}"/>"#,
+            x = num(lx),
+            y = num(mt + ph * k as f64 / 10.0),
+            h = num(ph / 10.0 + 0.5),
+            f = ramp(t)
+        );
     }
-    let _ = write!(o, r##"<text x="{x}" y="{y}" fill="#344054" dominant-baseline="hanging">{t}</text>"##, x = num(lx + 24.0), y = num(mt), t = esc(&(c.z_fmt)(hi)));
-    let _ = write!(o, r##"<text x="{x}" y="{y}" fill="#344054">{t}</text>"##, x = num(lx + 24.0), y = num(mt + ph), t = esc(&(c.z_fmt)(lo)));
+    let _ = write!(
+        o,
+        r##"<text x="{x}" y="{y}" fill="#344054" dominant-baseline="hanging">{t}</text>"##,
+        x = num(lx + 24.0),
+        y = num(mt),
+        t = esc(&(c.z_fmt)(hi))
+    );
+    let _ = write!(
+        o,
+        r##"<text x="{x}" y="{y}" fill="#344054">{t}</text>"##,
+        x = num(lx + 24.0),
+        y = num(mt + ph),
+        t = esc(&(c.z_fmt)(lo))
+    );
     o.push_str("</svg>");
     o
 }
@@ -442,7 +630,12 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
         let y = gap + (c.row - r0) as f64 * (size + gap);
         let text = if c.dark { "#ffffff" } else { "#000000" };
         if let Some(href) = &c.href {
-            let _ = write!(o, r#"<a class="zone-link" href="{h}" aria-label="{a}">"#, h = esc(href), a = esc(&format!("{} {}: {}", c.code, c.name, c.label)));
+            let _ = write!(
+                o,
+                r#"<a class="zone-link" href="{h}" aria-label="{a}">"#,
+                h = esc(href),
+                a = esc(&format!("{} {}: {}", c.code, c.name, c.label))
+            );
         }
         let _ = write!(
             o,
@@ -455,10 +648,31 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
             s = num(size),
             f = esc(&c.fill)
         );
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="24" font-weight="700">{code}</text>"#, x = num(x + size / 2.0), y = num(y + 42.0), tc = text, code = esc(&c.code));
+        let _ = write!(
+            o,
+            r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="24" font-weight="700">{code}</text>"#,
+            x = num(x + size / 2.0),
+            y = num(y + 42.0),
+            tc = text,
+            code = esc(&c.code)
+        );
         let name: String = c.name.chars().take(13).collect();
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="15">{n}</text>"#, x = num(x + size / 2.0), y = num(y + 66.0), tc = text, n = esc(&name));
-        let _ = write!(o, r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="20" font-weight="700">{l}</text>"#, x = num(x + size / 2.0), y = num(y + 98.0), tc = text, l = esc(&c.label));
+        let _ = write!(
+            o,
+            r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="15">{n}</text>"#,
+            x = num(x + size / 2.0),
+            y = num(y + 66.0),
+            tc = text,
+            n = esc(&name)
+        );
+        let _ = write!(
+            o,
+            r#"<text x="{x}" y="{y}" text-anchor="middle" fill="{tc}" font-size="20" font-weight="700">{l}</text>"#,
+            x = num(x + size / 2.0),
+            y = num(y + 98.0),
+            tc = text,
+            l = esc(&c.label)
+        );
         if c.href.is_some() {
             o.push_str("</a>");
         }
@@ -477,7 +691,10 @@ mod tests {
 
     #[test]
     fn escapes_markup() {
-        assert_eq!(esc(r#"<a href="x">'&'</a>"#), "&lt;a href=&quot;x&quot;&gt;&#39;&amp;&#39;&lt;/a&gt;");
+        assert_eq!(
+            esc(r#"<a href="x">'&'</a>"#),
+            "&lt;a href=&quot;x&quot;&gt;&#39;&amp;&#39;&lt;/a&gt;"
+        );
     }
 
     #[test]
@@ -492,8 +709,23 @@ mod tests {
 
     #[test]
     fn bar_chart_draws_one_rect_per_bar() {
-        let bars: Vec<Bar> = (0..24).map(|h| Bar { label: format!("{h:02}"), value: h as f64 * 0.25, back: None, title: format!("{h:02}:00 <x>") }).collect();
-        let svg = bar_chart(&BarChart { id: "price", title: "Price per hour", y_label: "USD", x_label: "hour", bars, y_fmt: &dollars, legend: None });
+        let bars: Vec<Bar> = (0..24)
+            .map(|h| Bar {
+                label: format!("{h:02}"),
+                value: h as f64 * 0.25,
+                back: None,
+                title: format!("{h:02}:00 <x>"),
+            })
+            .collect();
+        let svg = bar_chart(&BarChart {
+            id: "price",
+            title: "Price per hour",
+            y_label: "USD",
+            x_label: "hour",
+            bars,
+            y_fmt: &dollars,
+            legend: None,
+        });
         assert!(svg.starts_with("<svg") && svg.ends_with("</svg>"));
         assert_eq!(svg.matches(r#"<rect class="bar" "#).count(), 24);
         assert!(svg.contains("&lt;x&gt;"), "titles are escaped");
@@ -505,16 +737,44 @@ mod tests {
 
     #[test]
     fn bar_chart_with_back_series_and_empty_data() {
-        let bars = vec![Bar { label: "08".into(), value: 3.0, back: Some(10.0), title: "3 of 10".into() }];
-        let svg = bar_chart(&BarChart { id: "s", title: "Sold", y_label: "passes", x_label: "hour", bars, y_fmt: &tick_label, legend: Some(("sold", "capacity")) });
+        let bars = vec![Bar {
+            label: "08".into(),
+            value: 3.0,
+            back: Some(10.0),
+            title: "3 of 10".into(),
+        }];
+        let svg = bar_chart(&BarChart {
+            id: "s",
+            title: "Sold",
+            y_label: "passes",
+            x_label: "hour",
+            bars,
+            y_fmt: &tick_label,
+            legend: Some(("sold", "capacity")),
+        });
         assert_eq!(svg.matches(r#"class="bar-back""#).count(), 1);
-        let empty = bar_chart(&BarChart { id: "e", title: "Empty", y_label: "", x_label: "", bars: vec![], y_fmt: &tick_label, legend: None });
+        let empty = bar_chart(&BarChart {
+            id: "e",
+            title: "Empty",
+            y_label: "",
+            x_label: "",
+            bars: vec![],
+            y_fmt: &tick_label,
+            legend: None,
+        });
         assert!(!empty.contains("NaN"));
     }
 
     #[test]
     fn line_chart_has_series_and_marker() {
-        let s = Series { name: "share buying".into(), color: "#3538cd", dashed: false, points: (0..=10).map(|i| (i as f64, 1.0 - i as f64 / 10.0)).collect() };
+        let s = Series {
+            name: "share buying".into(),
+            color: "#3538cd",
+            dashed: false,
+            points: (0..=10)
+                .map(|i| (i as f64, 1.0 - i as f64 / 10.0))
+                .collect(),
+        };
         let svg = line_chart(&LineChart {
             id: "d",
             title: "Demand",
@@ -536,7 +796,19 @@ mod tests {
         let xs = vec![0.1, 0.2, 0.3];
         let ys = vec![0.5, 1.0];
         let z = vec![vec![1.0, 2.0, f64::NAN], vec![3.0, 4.0, 5.0]];
-        let svg = heatmap(&Heatmap { id: "h", title: "Benefit", x_label: "gamma", y_label: "tau", xs, ys, z, mark: Some((1, 1)), x_fmt: &tick_label, y_fmt: &tick_label, z_fmt: &tick_label });
+        let svg = heatmap(&Heatmap {
+            id: "h",
+            title: "Benefit",
+            x_label: "gamma",
+            y_label: "tau",
+            xs,
+            ys,
+            z,
+            mark: Some((1, 1)),
+            x_fmt: &tick_label,
+            y_fmt: &tick_label,
+            z_fmt: &tick_label,
+        });
         assert_eq!(svg.matches(r#"<rect class="cell"#).count(), 6);
         assert_eq!(svg.matches(r#"class="cell chosen""#).count(), 1);
         assert!(svg.contains("infeasible"));
@@ -548,8 +820,16 @@ mod tests {
         for i in 0..=100 {
             let t = i as f64 / 100.0;
             let bg = ramp(t);
-            let text = if ramp_is_dark(t) { "#ffffff" } else { "#000000" };
-            assert!(contrast(&bg, text) >= 4.5, "t={t} bg={bg} text={text} contrast={}", contrast(&bg, text));
+            let text = if ramp_is_dark(t) {
+                "#ffffff"
+            } else {
+                "#000000"
+            };
+            assert!(
+                contrast(&bg, text) >= 4.5,
+                "t={t} bg={bg} text={text} contrast={}",
+                contrast(&bg, text)
+            );
         }
         assert!((contrast("#ffffff", "#000000") - 21.0).abs() < 1e-9);
     }
@@ -564,7 +844,16 @@ mod tests {
     #[test]
     fn zone_map_places_cells_on_the_grid() {
         let cells: Vec<MapCell> = (0..4)
-            .map(|i| MapCell { row: i / 2, col: i % 2, code: format!("Z{i}"), name: "North & co".into(), label: "$1.00".into(), fill: "#fff".into(), dark: false, href: Some(format!("/zones/Z{i}")) })
+            .map(|i| MapCell {
+                row: i / 2,
+                col: i % 2,
+                code: format!("Z{i}"),
+                name: "North & co".into(),
+                label: "$1.00".into(),
+                fill: "#fff".into(),
+                dark: false,
+                href: Some(format!("/zones/Z{i}")),
+            })
             .collect();
         let svg = zone_map("m", "Zones", &cells);
         assert_eq!(svg.matches(r#"<rect class="zone""#).count(), 4);

@@ -4,17 +4,49 @@ use serde_json::json;
 /// Row counts of every table plus the sum of wallet balances: "nothing changed" means equal snapshots.
 async fn snapshot(app: &TestApp) -> Vec<i64> {
     let mut out = Vec::new();
-    for t in ["users", "vehicles", "zones", "slots", "quotes", "passes", "ledger_transactions", "ledger_entries", "idempotency_keys", "devices", "detections"] {
+    for t in [
+        "users",
+        "vehicles",
+        "zones",
+        "slots",
+        "quotes",
+        "passes",
+        "ledger_transactions",
+        "ledger_entries",
+        "idempotency_keys",
+        "devices",
+        "detections",
+    ] {
         out.push(app.count(&format!("SELECT count(*) FROM {t}")).await);
     }
-    out.push(app.count("SELECT COALESCE(SUM(balance), 0)::bigint FROM accounts").await);
-    out.push(app.count("SELECT COALESCE(SUM(sold + held + capacity + price_cents), 0)::bigint FROM slots").await);
+    out.push(
+        app.count("SELECT COALESCE(SUM(balance), 0)::bigint FROM accounts")
+            .await,
+    );
+    out.push(
+        app.count(
+            "SELECT COALESCE(SUM(sold + held + capacity + price_cents), 0)::bigint FROM slots",
+        )
+        .await,
+    );
     out
 }
 
-async fn raw(app: &TestApp, method: &str, path: &str, token: Option<&str>, body: &str, ctype: &str, extra: &[(&str, &str)]) -> Resp {
+async fn raw(
+    app: &TestApp,
+    method: &str,
+    path: &str,
+    token: Option<&str>,
+    body: &str,
+    ctype: &str,
+    extra: &[(&str, &str)],
+) -> Resp {
     let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
-    let mut r = app.http.request(m, format!("{}{}", app.base, path)).header("content-type", ctype).body(body.to_string());
+    let mut r = app
+        .http
+        .request(m, format!("{}{}", app.base, path))
+        .header("content-type", ctype)
+        .body(body.to_string());
     if let Some(t) = token {
         r = r.bearer_auth(t);
     }
@@ -25,7 +57,11 @@ async fn raw(app: &TestApp, method: &str, path: &str, token: Option<&str>, body:
     let status = resp.status().as_u16();
     let headers = resp.headers().clone();
     let text = resp.text().await.unwrap();
-    Resp { status, body: serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)), headers }
+    Resp {
+        status,
+        body: serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)),
+        headers,
+    }
 }
 
 #[tokio::test]
@@ -87,14 +123,24 @@ async fn every_bad_input_gets_a_problem_naming_the_field_and_changes_nothing() {
             _ => None,
         };
         let before = snapshot(&app).await;
-        let extra: &[(&str, &str)] = if path == "/api/v1/passes" { &[("Idempotency-Key", "bad-1")] } else { &[] };
+        let extra: &[(&str, &str)] = if path == "/api/v1/passes" {
+            &[("Idempotency-Key", "bad-1")]
+        } else {
+            &[]
+        };
         let r = raw(&app, method, &path, token, &body, ctype, extra).await;
         assert_problem(&r, status, field);
-        assert_eq!(snapshot(&app).await, before, "{method} {path} {body:.80} changed something");
+        assert_eq!(
+            snapshot(&app).await,
+            before,
+            "{method} {path} {body:.80} changed something"
+        );
     }
 
     // Query strings.
-    let r = app.get("/api/v1/zones/Z1/slots?date=2026-13-01", None).await;
+    let r = app
+        .get("/api/v1/zones/Z1/slots?date=2026-13-01", None)
+        .await;
     assert_problem(&r, 400, Some("date"));
     let r = app.get("/api/v1/zones/Z1/slots?day=2026-12-01", None).await;
     assert_problem(&r, 400, Some("day"));

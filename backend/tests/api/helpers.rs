@@ -29,21 +29,46 @@ pub async fn spawn_app_with(f: impl FnOnce(&mut Config)) -> TestApp {
     f(&mut config);
     let app = Application::build(config).await.expect("build app");
     let state = app.state().clone();
-    backend::ledger::ensure_system_accounts(&mut *state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
+    backend::ledger::ensure_system_accounts(
+        &mut *state.pool.acquire().await.unwrap(),
+        state.clock.now(),
+    )
+    .await
+    .unwrap();
     let base = format!("http://127.0.0.1:{}", app.port());
     tokio::spawn(app.run_until(std::future::pending()));
-    TestApp { base, state, http: reqwest::Client::builder().pool_max_idle_per_host(64).build().unwrap() }
+    TestApp {
+        base,
+        state,
+        http: reqwest::Client::builder()
+            .pool_max_idle_per_host(64)
+            .build()
+            .unwrap(),
+    }
 }
 
 /// The next full hour after the service clock, plus `hours`.
 pub fn hour_from_now(app: &TestApp, hours: i64) -> DateTime<Utc> {
     let now = app.state.clock.now();
-    let h = now.with_minute(0).unwrap().with_second(0).unwrap().with_nanosecond(0).unwrap();
+    let h = now
+        .with_minute(0)
+        .unwrap()
+        .with_second(0)
+        .unwrap()
+        .with_nanosecond(0)
+        .unwrap();
     h + Duration::hours(1 + hours)
 }
 
 impl TestApp {
-    pub async fn req(&self, method: &str, path: &str, token: Option<&str>, body: Option<Value>, headers: &[(&str, &str)]) -> Resp {
+    pub async fn req(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<Value>,
+        headers: &[(&str, &str)],
+    ) -> Resp {
         let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
         let mut r = self.http.request(m, format!("{}{}", self.base, path));
         if let Some(t) = token {
@@ -60,7 +85,11 @@ impl TestApp {
         let headers = resp.headers().clone();
         let text = resp.text().await.unwrap();
         let body = serde_json::from_str(&text).unwrap_or(Value::String(text));
-        Resp { status, body, headers }
+        Resp {
+            status,
+            body,
+            headers,
+        }
     }
     pub async fn get(&self, path: &str, token: Option<&str>) -> Resp {
         self.req("GET", path, token, None, &[]).await
@@ -74,9 +103,18 @@ impl TestApp {
 
     /// A driver through the public API: (token, user id).
     pub async fn register(&self, email: &str) -> (String, Uuid) {
-        let r = self.post("/api/v1/auth/register", None, json!({"email": email, "password": "correct horse battery", "name": "Test Driver"})).await;
+        let r = self
+            .post(
+                "/api/v1/auth/register",
+                None,
+                json!({"email": email, "password": "correct horse battery", "name": "Test Driver"}),
+            )
+            .await;
         assert_eq!(r.status, 201, "{:?}", r.body);
-        (r.body["token"].as_str().unwrap().to_string(), r.body["user"]["id"].as_str().unwrap().parse().unwrap())
+        (
+            r.body["token"].as_str().unwrap().to_string(),
+            r.body["user"]["id"].as_str().unwrap().parse().unwrap(),
+        )
     }
 
     /// A user of any role created directly (skips argon2 for speed in load-style tests).
@@ -92,7 +130,9 @@ impl TestApp {
             .execute(&mut *tx)
             .await
             .unwrap();
-        backend::ledger::open_wallet(&mut tx, id, now).await.unwrap();
+        backend::ledger::open_wallet(&mut tx, id, now)
+            .await
+            .unwrap();
         tx.commit().await.unwrap();
         let (token, _) = backend::auth::open_session(&self.state, id).await.unwrap();
         (token, id)
@@ -103,47 +143,93 @@ impl TestApp {
     }
 
     pub async fn vehicle(&self, token: &str, plate: &str) -> String {
-        let r = self.post("/api/v1/vehicles", Some(token), json!({"plate": plate})).await;
+        let r = self
+            .post("/api/v1/vehicles", Some(token), json!({"plate": plate}))
+            .await;
         assert_eq!(r.status, 201, "{:?}", r.body);
         r.body["id"].as_str().unwrap().to_string()
     }
 
     pub async fn top_up(&self, token: &str, cents: i64) {
-        let r = self.post("/api/v1/wallet/top-ups", Some(token), json!({"amount_cents": cents})).await;
+        let r = self
+            .post(
+                "/api/v1/wallet/top-ups",
+                Some(token),
+                json!({"amount_cents": cents}),
+            )
+            .await;
         assert_eq!(r.status, 201, "{:?}", r.body);
     }
 
     pub async fn zone(&self, admin: &str, code: &str) {
-        let r = self.put(&format!("/api/v1/admin/zones/{code}"), Some(admin), json!({"name": format!("Zone {code}"), "grid_row": 0, "grid_col": 0})).await;
+        let r = self
+            .put(
+                &format!("/api/v1/admin/zones/{code}"),
+                Some(admin),
+                json!({"name": format!("Zone {code}"), "grid_row": 0, "grid_col": 0}),
+            )
+            .await;
         assert_eq!(r.status, 200, "{:?}", r.body);
     }
 
-    pub async fn slot(&self, admin: &str, code: &str, start: DateTime<Utc>, price: i64, capacity: i32) {
+    pub async fn slot(
+        &self,
+        admin: &str,
+        code: &str,
+        start: DateTime<Utc>,
+        price: i64,
+        capacity: i32,
+    ) {
         let r = self
             .put(&format!("/api/v1/admin/zones/{code}/slots/{}", start.to_rfc3339()), Some(admin), json!({"price_cents": price, "capacity": capacity, "tau": 0.8, "status": "published"}))
             .await;
         assert_eq!(r.status, 200, "{:?}", r.body);
     }
 
-    pub async fn quote(&self, token: &str, zone: &str, start: DateTime<Utc>, vehicle: &str) -> Resp {
-        self.post("/api/v1/quotes", Some(token), json!({"zone": zone, "start": start.to_rfc3339(), "vehicle_id": vehicle})).await
+    pub async fn quote(
+        &self,
+        token: &str,
+        zone: &str,
+        start: DateTime<Utc>,
+        vehicle: &str,
+    ) -> Resp {
+        self.post(
+            "/api/v1/quotes",
+            Some(token),
+            json!({"zone": zone, "start": start.to_rfc3339(), "vehicle_id": vehicle}),
+        )
+        .await
     }
 
     pub async fn buy(&self, token: &str, quote_id: &str, key: &str) -> Resp {
-        self.req("POST", "/api/v1/passes", Some(token), Some(json!({"quote_id": quote_id})), &[("Idempotency-Key", key)]).await
+        self.req(
+            "POST",
+            "/api/v1/passes",
+            Some(token),
+            Some(json!({"quote_id": quote_id})),
+            &[("Idempotency-Key", key)],
+        )
+        .await
     }
 
     pub async fn balance(&self, token: &str) -> i64 {
-        self.get("/api/v1/me", Some(token)).await.body["wallet_balance_cents"].as_i64().unwrap()
+        self.get("/api/v1/me", Some(token)).await.body["wallet_balance_cents"]
+            .as_i64()
+            .unwrap()
     }
 
     /// Ledger invariants: (unbalanced transactions, wallets differing from their entries).
     pub async fn ledger_audit(&self) -> (i64, i64) {
-        backend::ledger::audit(&mut *self.state.pool.acquire().await.unwrap()).await.unwrap()
+        backend::ledger::audit(&mut *self.state.pool.acquire().await.unwrap())
+            .await
+            .unwrap()
     }
 
     pub async fn count(&self, sql: &str) -> i64 {
-        sqlx::query_scalar(sql).fetch_one(&self.state.pool).await.unwrap()
+        sqlx::query_scalar(sql)
+            .fetch_one(&self.state.pool)
+            .await
+            .unwrap()
     }
 
     pub fn set_clock(&self, t: DateTime<Utc>) {
@@ -153,11 +239,20 @@ impl TestApp {
 
 pub fn assert_problem(r: &Resp, status: u16, field: Option<&str>) {
     assert_eq!(r.status, status, "body: {}", r.body);
-    assert_eq!(r.headers.get("content-type").map(|v| v.to_str().unwrap()), Some("application/problem+json"), "{}", r.body);
+    assert_eq!(
+        r.headers.get("content-type").map(|v| v.to_str().unwrap()),
+        Some("application/problem+json"),
+        "{}",
+        r.body
+    );
     assert_eq!(r.body["status"].as_u64(), Some(status as u64));
     assert!(r.body["type"].as_str().is_some_and(|t| !t.is_empty()));
     assert!(r.body["title"].as_str().is_some());
-    assert!(r.body["request_id"].as_str().is_some_and(|t| !t.is_empty()), "request id missing: {}", r.body);
+    assert!(
+        r.body["request_id"].as_str().is_some_and(|t| !t.is_empty()),
+        "request id missing: {}",
+        r.body
+    );
     if let Some(f) = field {
         assert_eq!(r.body["field"].as_str(), Some(f), "field: {}", r.body);
     }

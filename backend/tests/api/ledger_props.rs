@@ -30,7 +30,10 @@ fn ledger_balances_after_any_mix_of_operations() {
         rt.block_on(app.slot(&admin, "LP", *s, 150 + 100 * i as i64, 1000));
     }
     let counter = std::sync::atomic::AtomicUsize::new(0);
-    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig { cases: 12, ..ProptestConfig::default() });
+    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+        cases: 12,
+        ..ProptestConfig::default()
+    });
     runner
         .run(&proptest::collection::vec(op(), 1..25), |ops| {
             let case = counter.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;

@@ -4,6 +4,6 @@ mod helpers;
 mod auth_and_roles;
 mod bad_input;
 mod ledger_props;
-pub mod purchases;
 mod pricing_cycle;
 mod private_cluster;
+pub mod purchases;

@@ -14,13 +14,30 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
 
     // Policies: bad values are refused and change nothing.
     for (body, field) in [
-        (json!({"scenario": 1, "tau": 1.5, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": 300}), "tau"),
-        (json!({"scenario": 4, "tau": null, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": 300}), "scenario"),
-        (json!({"scenario": 1, "tau": null, "target_gamma": 1.0, "city_share": 0.1, "peak_flow_veh_h": 300}), "target_gamma"),
-        (json!({"scenario": 1, "tau": null, "target_gamma": null, "city_share": -0.1, "peak_flow_veh_h": 300}), "city_share"),
-        (json!({"scenario": 1, "tau": null, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": -5}), "peak_flow_veh_h"),
+        (
+            json!({"scenario": 1, "tau": 1.5, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": 300}),
+            "tau",
+        ),
+        (
+            json!({"scenario": 4, "tau": null, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": 300}),
+            "scenario",
+        ),
+        (
+            json!({"scenario": 1, "tau": null, "target_gamma": 1.0, "city_share": 0.1, "peak_flow_veh_h": 300}),
+            "target_gamma",
+        ),
+        (
+            json!({"scenario": 1, "tau": null, "target_gamma": null, "city_share": -0.1, "peak_flow_veh_h": 300}),
+            "city_share",
+        ),
+        (
+            json!({"scenario": 1, "tau": null, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": -5}),
+            "peak_flow_veh_h",
+        ),
     ] {
-        let r = app.put("/api/v1/admin/zones/Z1/policy", Some(&admin), body).await;
+        let r = app
+            .put("/api/v1/admin/zones/Z1/policy", Some(&admin), body)
+            .await;
         assert_problem(&r, 422, Some(field));
     }
     assert_eq!(app.count("SELECT count(*) FROM zone_policies").await, 0);
@@ -31,50 +48,121 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
 
     // Pricing runs: a past date is refused; tomorrow gives 24 slots per zone.
     let today = app.state.clock.now().date_naive();
-    let r = app.post("/api/v1/admin/pricing-runs", Some(&admin), json!({"date": (today - chrono::Duration::days(1)).to_string()})).await;
+    let r = app
+        .post(
+            "/api/v1/admin/pricing-runs",
+            Some(&admin),
+            json!({"date": (today - chrono::Duration::days(1)).to_string()}),
+        )
+        .await;
     assert_problem(&r, 422, Some("date"));
-    let r = app.post("/api/v1/admin/pricing-runs", Some(&admin), json!({"date": today.to_string(), "zones": ["Z1", "NOPE"]})).await;
+    let r = app
+        .post(
+            "/api/v1/admin/pricing-runs",
+            Some(&admin),
+            json!({"date": today.to_string(), "zones": ["Z1", "NOPE"]}),
+        )
+        .await;
     assert_problem(&r, 422, Some("zones[1]"));
     let tomorrow = today + chrono::Duration::days(1);
-    let run = app.post("/api/v1/admin/pricing-runs", Some(&admin), json!({"date": tomorrow.to_string()})).await;
+    let run = app
+        .post(
+            "/api/v1/admin/pricing-runs",
+            Some(&admin),
+            json!({"date": tomorrow.to_string()}),
+        )
+        .await;
     assert_eq!(run.status, 201, "{}", run.body);
     let slots = run.body["slots"].as_array().unwrap();
     assert_eq!(slots.len(), 48);
     for s in slots {
         let cap = s["capacity"].as_i64().unwrap();
-        let expected = (s["gamma"].as_f64().unwrap() * s["trips_per_h"].as_f64().unwrap() + 1e-9).floor() as i64;
+        let expected = (s["gamma"].as_f64().unwrap() * s["trips_per_h"].as_f64().unwrap() + 1e-9)
+            .floor() as i64;
         assert_eq!(cap, expected, "capacity = floor(gamma x trips): {s}");
         assert!(s["price_cents"].as_i64().unwrap() >= 0);
         if s["zone"] == "Z1" {
             assert_eq!(s["gamma"], 0.2);
             assert_eq!(s["tau"], 0.8);
-            assert!(s["price_cents"].as_i64().unwrap() > 0, "a fixed 20 % share has a positive price: {s}");
+            assert!(
+                s["price_cents"].as_i64().unwrap() > 0,
+                "a fixed 20 % share has a positive price: {s}"
+            );
         }
     }
     assert!(run.body["provenance"]["delay_table_id"].is_string());
     assert_eq!(run.body["provenance"]["population"]["seed"], 42);
     let run_id = run.body["id"].as_str().unwrap().to_string();
     // Not purchasable before publishing.
-    let before = app.get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None).await;
+    let before = app
+        .get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None)
+        .await;
     assert_eq!(before.body, json!([]));
 
     // A second run reuses the cached delay table (same id).
-    let run2 = app.post("/api/v1/admin/pricing-runs", Some(&admin), json!({"date": tomorrow.to_string(), "zones": ["Z2"]})).await;
-    assert_eq!(run2.body["provenance"]["delay_table_id"], run.body["provenance"]["delay_table_id"]);
+    let run2 = app
+        .post(
+            "/api/v1/admin/pricing-runs",
+            Some(&admin),
+            json!({"date": tomorrow.to_string(), "zones": ["Z2"]}),
+        )
+        .await;
+    assert_eq!(
+        run2.body["provenance"]["delay_table_id"],
+        run.body["provenance"]["delay_table_id"]
+    );
     assert_eq!(app.count("SELECT count(*) FROM delay_tables").await, 1);
 
-    let p = app.post(&format!("/api/v1/admin/pricing-runs/{run_id}/publish"), Some(&admin), json!({})).await;
+    let p = app
+        .post(
+            &format!("/api/v1/admin/pricing-runs/{run_id}/publish"),
+            Some(&admin),
+            json!({}),
+        )
+        .await;
     assert_eq!(p.status, 200, "{}", p.body);
-    let p2 = app.post(&format!("/api/v1/admin/pricing-runs/{run_id}/publish"), Some(&admin), json!({})).await;
+    let p2 = app
+        .post(
+            &format!("/api/v1/admin/pricing-runs/{run_id}/publish"),
+            Some(&admin),
+            json!({}),
+        )
+        .await;
     assert_problem(&p2, 409, None);
     let audit = app.get("/api/v1/admin/audit", Some(&admin)).await;
-    let actions: Vec<&str> = audit.body.as_array().unwrap().iter().map(|e| e["action"].as_str().unwrap()).collect();
-    assert!(actions.contains(&"pricing.run") && actions.contains(&"pricing.publish") && actions.contains(&"policy.set"));
+    let actions: Vec<&str> = audit
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["action"].as_str().unwrap())
+        .collect();
+    assert!(
+        actions.contains(&"pricing.run")
+            && actions.contains(&"pricing.publish")
+            && actions.contains(&"policy.set")
+    );
 
     // The 08:00 slot of Z1.
     let start = tomorrow.and_hms_opt(8, 0, 0).unwrap().and_utc();
-    let slots = app.get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None).await;
-    let slot = slots.body.as_array().unwrap().iter().find(|s| s["start"].as_str().unwrap().parse::<chrono::DateTime<chrono::Utc>>().unwrap() == start).unwrap().clone();
+    let slots = app
+        .get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None)
+        .await;
+    let slot = slots
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| {
+            s["start"]
+                .as_str()
+                .unwrap()
+                .parse::<chrono::DateTime<chrono::Utc>>()
+                .unwrap()
+                == start
+        })
+        .unwrap()
+        .clone();
     assert_eq!(slot["status"], "published");
     let price = slot["price_cents"].as_i64().unwrap();
     assert!(slot["capacity"].as_i64().unwrap() >= 3, "{slot}");
@@ -98,25 +186,75 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     // Forecasts: the worker runs the queued jobs; the slot then shows its forecast.
     let n = backend::jobs::run_ready(&app.state, 500).await.unwrap();
     assert!(n >= 1);
-    let slots = app.get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None).await;
-    let slot = slots.body.as_array().unwrap().iter().find(|s| s["start"].as_str().unwrap().parse::<chrono::DateTime<chrono::Utc>>().unwrap() == start).unwrap().clone();
+    let slots = app
+        .get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None)
+        .await;
+    let slot = slots
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| {
+            s["start"]
+                .as_str()
+                .unwrap()
+                .parse::<chrono::DateTime<chrono::Utc>>()
+                .unwrap()
+                == start
+        })
+        .unwrap()
+        .clone();
     let f = &slot["forecast"];
-    assert!(f["entitled_s_per_km"].as_f64().unwrap() < f["non_entitled_s_per_km"].as_f64().unwrap(), "{f}");
+    assert!(
+        f["entitled_s_per_km"].as_f64().unwrap() < f["non_entitled_s_per_km"].as_f64().unwrap(),
+        "{f}"
+    );
     assert!(f["without_pass_s_per_km"].as_f64().unwrap() > 0.0);
 
     // Settling an open slot is refused.
-    let r = app.post("/api/v1/admin/settlements", Some(&admin), json!({"zone": "Z1", "start": start.to_rfc3339()})).await;
+    let r = app
+        .post(
+            "/api/v1/admin/settlements",
+            Some(&admin),
+            json!({"zone": "Z1", "start": start.to_rfc3339()}),
+        )
+        .await;
     assert_problem(&r, 409, Some("start"));
 
     // During the hour, the controller detects everyone.
     app.set_clock(start + chrono::Duration::minutes(30));
-    let d = app.post("/api/v1/admin/devices", Some(&admin), json!({"name": "Z1 signals"})).await;
+    let d = app
+        .post(
+            "/api/v1/admin/devices",
+            Some(&admin),
+            json!({"name": "Z1 signals"}),
+        )
+        .await;
     let dt = d.body["token"].as_str().unwrap().to_string();
-    let feed = app.get(&format!("/api/v1/controller/entitlements?zone=Z1&at={}", urlencode(&app.state.clock.now().to_rfc3339())), Some(&dt)).await;
+    let feed = app
+        .get(
+            &format!(
+                "/api/v1/controller/entitlements?zone=Z1&at={}",
+                urlencode(&app.state.clock.now().to_rfc3339())
+            ),
+            Some(&dt),
+        )
+        .await;
     assert_eq!(feed.body["plates"], json!(["BUY0", "BUY1", "BUY2"]));
     let seen = app.state.clock.now().to_rfc3339();
-    let dets: Vec<Value> = ["BUY0", "BUY1", "BUY2", "NOBUY1", "UNREG1", "UNREG2", "NOBUY1"].iter().map(|p| json!({"plate": p, "zone": "Z1", "seen_at": seen})).collect();
-    let r = app.post("/api/v1/controller/detections", Some(&dt), json!({"detections": dets})).await;
+    let dets: Vec<Value> = [
+        "BUY0", "BUY1", "BUY2", "NOBUY1", "UNREG1", "UNREG2", "NOBUY1",
+    ]
+    .iter()
+    .map(|p| json!({"plate": p, "zone": "Z1", "seen_at": seen}))
+    .collect();
+    let r = app
+        .post(
+            "/api/v1/controller/detections",
+            Some(&dt),
+            json!({"detections": dets}),
+        )
+        .await;
     assert_eq!(r.body["accepted"], 7);
 
     // After the hour: concurrent settlement attempts settle once.
@@ -124,7 +262,14 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     let mut tasks = Vec::new();
     for _ in 0..6 {
         let (app, admin) = (app.clone(), admin.clone());
-        tasks.push(tokio::spawn(async move { app.post("/api/v1/admin/settlements", Some(&admin), json!({"zone": "Z1", "start": start.to_rfc3339()})).await }));
+        tasks.push(tokio::spawn(async move {
+            app.post(
+                "/api/v1/admin/settlements",
+                Some(&admin),
+                json!({"zone": "Z1", "start": start.to_rfc3339()}),
+            )
+            .await
+        }));
     }
     let mut created = Vec::new();
     let mut conflicts = 0;
@@ -143,10 +288,20 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     let city = revenue / 4; // floor(revenue x 0.25)
     assert_eq!(s["city_cents"].as_i64().unwrap(), city);
     assert_eq!(s["pool_cents"].as_i64().unwrap(), revenue - city);
-    assert_eq!(s["non_entitled_vehicles"], 3, "NOBUY1, UNREG1, UNREG2 (distinct)");
-    assert_eq!(s["paid_cents"].as_i64().unwrap() + s["unclaimed_cents"].as_i64().unwrap(), revenue - city);
+    assert_eq!(
+        s["non_entitled_vehicles"], 3,
+        "NOBUY1, UNREG1, UNREG2 (distinct)"
+    );
+    assert_eq!(
+        s["paid_cents"].as_i64().unwrap() + s["unclaimed_cents"].as_i64().unwrap(),
+        revenue - city
+    );
     // The worker does not settle it again.
-    assert_eq!(backend::settlement::settle_due(&app.state).await.unwrap() >= 1, true, "the other ended slots of the day get settled");
+    assert_eq!(
+        backend::settlement::settle_due(&app.state).await.unwrap() >= 1,
+        true,
+        "the other ended slots of the day get settled"
+    );
     assert_eq!(app.count("SELECT count(*) FROM settlements WHERE zone = 'Z1' AND start_at = (SELECT min(start_at) + interval '8 hours' FROM slots WHERE zone = 'Z1')").await, 1);
 
     // NOBUY1's owner got exactly one share, once. Plates in ascending order get the extra cents:
@@ -156,21 +311,51 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     assert_eq!(app.balance(&other).await, shares[0]);
     let statement = app.get("/api/v1/rebates", Some(&other)).await;
     assert_eq!(statement.body.as_array().unwrap().len(), 1);
-    assert_eq!(statement.body[0]["amount_cents"].as_i64().unwrap(), shares[0]);
+    assert_eq!(
+        statement.body[0]["amount_cents"].as_i64().unwrap(),
+        shares[0]
+    );
 
     // The report reconciles: JSON totals, the ledger, and the CSV.
     let from = tomorrow.to_string();
     let to = (tomorrow + chrono::Duration::days(1)).to_string();
     let (fin, _) = app.quick_user(Role::Finance).await;
-    let rep = app.get(&format!("/api/v1/admin/reports/payouts?from={from}&to={to}&zone=Z1"), Some(&fin)).await;
+    let rep = app
+        .get(
+            &format!("/api/v1/admin/reports/payouts?from={from}&to={to}&zone=Z1"),
+            Some(&fin),
+        )
+        .await;
     assert_eq!(rep.status, 200, "{}", rep.body);
     let t = &rep.body["totals"];
     assert_eq!(t["revenue_cents"].as_i64().unwrap(), revenue);
-    assert_eq!(t["city_cents"].as_i64().unwrap() + t["pool_cents"].as_i64().unwrap(), revenue);
-    assert_eq!(t["paid_cents"].as_i64().unwrap() + t["unclaimed_cents"].as_i64().unwrap(), t["pool_cents"].as_i64().unwrap());
-    assert_eq!(rep.body["ledger"]["reconciles"], true, "{}", rep.body["ledger"]);
-    let csv = app.http.get(format!("{}/api/v1/admin/reports/payouts?from={from}&to={to}&zone=Z1&format=csv", app.base)).bearer_auth(&fin).send().await.unwrap();
-    assert_eq!(csv.headers().get("content-type").unwrap(), "text/csv; charset=utf-8");
+    assert_eq!(
+        t["city_cents"].as_i64().unwrap() + t["pool_cents"].as_i64().unwrap(),
+        revenue
+    );
+    assert_eq!(
+        t["paid_cents"].as_i64().unwrap() + t["unclaimed_cents"].as_i64().unwrap(),
+        t["pool_cents"].as_i64().unwrap()
+    );
+    assert_eq!(
+        rep.body["ledger"]["reconciles"], true,
+        "{}",
+        rep.body["ledger"]
+    );
+    let csv = app
+        .http
+        .get(format!(
+            "{}/api/v1/admin/reports/payouts?from={from}&to={to}&zone=Z1&format=csv",
+            app.base
+        ))
+        .bearer_auth(&fin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        csv.headers().get("content-type").unwrap(),
+        "text/csv; charset=utf-8"
+    );
     let text = csv.text().await.unwrap();
     let mut rdr = csv_reader(&text);
     let total = rdr.iter().find(|r| r[0] == "TOTAL").unwrap().clone();
@@ -182,8 +367,24 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     rdr.retain(|r| r[0] != "TOTAL" && r[0] != "zone");
     assert_eq!(rdr.len(), rep.body["rows"].as_array().unwrap().len());
     // Drivers cannot read reports.
-    assert_problem(&app.get(&format!("/api/v1/admin/reports/payouts?from={from}&to={to}"), Some(&other)).await, 403, None);
-    assert_problem(&app.get(&format!("/api/v1/admin/reports/payouts?from={from}&to=nope"), Some(&fin)).await, 400, Some("to"));
+    assert_problem(
+        &app.get(
+            &format!("/api/v1/admin/reports/payouts?from={from}&to={to}"),
+            Some(&other),
+        )
+        .await,
+        403,
+        None,
+    );
+    assert_problem(
+        &app.get(
+            &format!("/api/v1/admin/reports/payouts?from={from}&to=nope"),
+            Some(&fin),
+        )
+        .await,
+        400,
+        Some("to"),
+    );
 
     // UNREG1 registers within 90 days: its unclaimed share is paid to the new owner.
     let (late, _) = app.quick_user(Role::Driver).await;
@@ -196,27 +397,35 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     }
     // After 90 days, UNREG2's share reverts to the city.
     app.set_clock(start + chrono::Duration::days(91));
-    let expired = backend::settlement::expire_unclaimed(&app.state).await.unwrap();
+    let expired = backend::settlement::expire_unclaimed(&app.state)
+        .await
+        .unwrap();
     assert_eq!(expired, shares[2]);
-    assert_eq!(app.count("SELECT count(*) FROM rebates WHERE status = 'unclaimed'").await, 0);
+    assert_eq!(
+        app.count("SELECT count(*) FROM rebates WHERE status = 'unclaimed'")
+            .await,
+        0
+    );
 
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
 
 fn csv_reader(text: &str) -> Vec<Vec<String>> {
-    text.lines().map(|l| {
-        // The report's cells hold no commas except inside the quoted note column.
-        let mut out = Vec::new();
-        let mut cur = String::new();
-        let mut quoted = false;
-        for ch in l.chars() {
-            match ch {
-                '"' => quoted = !quoted,
-                ',' if !quoted => out.push(std::mem::take(&mut cur)),
-                c => cur.push(c),
+    text.lines()
+        .map(|l| {
+            // The report's cells hold no commas except inside the quoted note column.
+            let mut out = Vec::new();
+            let mut cur = String::new();
+            let mut quoted = false;
+            for ch in l.chars() {
+                match ch {
+                    '"' => quoted = !quoted,
+                    ',' if !quoted => out.push(std::mem::take(&mut cur)),
+                    c => cur.push(c),
+                }
             }
-        }
-        out.push(cur);
-        out
-    }).collect()
+            out.push(cur);
+            out
+        })
+        .collect()
 }

@@ -27,7 +27,9 @@ async fn two_hundred_concurrent_buyers_never_oversell_a_slot_of_fifty() {
             if q.status != 201 {
                 return (q.status, q.body["type"].as_str().unwrap_or("").to_string());
             }
-            let p = app.buy(&token, q.body["id"].as_str().unwrap(), &format!("k{i}")).await;
+            let p = app
+                .buy(&token, q.body["id"].as_str().unwrap(), &format!("k{i}"))
+                .await;
             (p.status, p.body["type"].as_str().unwrap_or("").to_string())
         }));
     }
@@ -43,13 +45,29 @@ async fn two_hundred_concurrent_buyers_never_oversell_a_slot_of_fifty() {
     }
     assert_eq!(created, 50);
     assert_eq!(sold_out, 150);
-    assert_eq!(app.count("SELECT count(*) FROM passes WHERE status = 'active'").await, 50);
-    assert_eq!(app.count("SELECT (sold + held)::bigint FROM slots").await, 50);
-    assert_eq!(app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'").await, 50);
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE status = 'active'")
+            .await,
+        50
+    );
+    assert_eq!(
+        app.count("SELECT (sold + held)::bigint FROM slots").await,
+        50
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'")
+            .await,
+        50
+    );
     assert_eq!(app.ledger_audit().await, (0, 0));
     // The database refuses an oversold slot even if the code did not.
-    let r = sqlx::query("UPDATE slots SET sold = capacity + 1").execute(&app.state.pool).await;
-    assert!(r.is_err(), "the CHECK constraint must refuse sold > capacity");
+    let r = sqlx::query("UPDATE slots SET sold = capacity + 1")
+        .execute(&app.state.pool)
+        .await;
+    assert!(
+        r.is_err(),
+        "the CHECK constraint must refuse sold > capacity"
+    );
 }
 
 async fn buyer(app: &TestApp, plate: &str, money: i64) -> (String, String) {
@@ -77,7 +95,9 @@ async fn idempotency_key_replays_create_one_pass_and_one_charge() {
     let mut tasks = Vec::new();
     for _ in 0..12 {
         let (app, token, qid) = (app.clone(), token.clone(), qid.clone());
-        tasks.push(tokio::spawn(async move { app.buy(&token, &qid, "same-key").await }));
+        tasks.push(tokio::spawn(async move {
+            app.buy(&token, &qid, "same-key").await
+        }));
     }
     let mut ids = std::collections::HashSet::new();
     for t in tasks {
@@ -92,13 +112,27 @@ async fn idempotency_key_replays_create_one_pass_and_one_charge() {
     assert_eq!(again.headers.get("idempotent-replayed").unwrap(), "true");
     assert!(ids.contains(again.body["id"].as_str().unwrap()));
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 1);
-    assert_eq!(app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'").await, 1);
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'")
+            .await,
+        1
+    );
     assert_eq!(app.balance(&token).await, 700);
 
     // The same key with another body is refused; a missing key is a 400.
-    let other = app.buy(&token, &uuid::Uuid::new_v4().to_string(), "same-key").await;
+    let other = app
+        .buy(&token, &uuid::Uuid::new_v4().to_string(), "same-key")
+        .await;
     assert_problem(&other, 422, Some("Idempotency-Key"));
-    let missing = app.req("POST", "/api/v1/passes", Some(&token), Some(json!({"quote_id": qid})), &[]).await;
+    let missing = app
+        .req(
+            "POST",
+            "/api/v1/passes",
+            Some(&token),
+            Some(json!({"quote_id": qid})),
+            &[],
+        )
+        .await;
     assert_problem(&missing, 400, Some("Idempotency-Key"));
     // Using the quote again under a new key: it is spent.
     let reuse = app.buy(&token, &qid, "another-key").await;
@@ -127,8 +161,27 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
     let q = app.quote(&rich, "Z1", start, &rv).await;
     assert_eq!(q.status, 201);
     assert_eq!(q.body["price_cents"], 500);
-    let slots = app.get(&format!("/api/v1/zones/Z1/slots?date={}", start.date_naive()), None).await;
-    let slot = slots.body.as_array().unwrap().iter().find(|s| s["start"].as_str().unwrap().parse::<chrono::DateTime<chrono::Utc>>().unwrap() == start).unwrap().clone();
+    let slots = app
+        .get(
+            &format!("/api/v1/zones/Z1/slots?date={}", start.date_naive()),
+            None,
+        )
+        .await;
+    let slot = slots
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| {
+            s["start"]
+                .as_str()
+                .unwrap()
+                .parse::<chrono::DateTime<chrono::Utc>>()
+                .unwrap()
+                == start
+        })
+        .unwrap()
+        .clone();
     assert_eq!(slot["held"], 2);
     assert_eq!(slot["available"], 3);
     app.set_clock(app.state.clock.now() + chrono::Duration::seconds(121));
@@ -143,19 +196,44 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
     assert_eq!(app.balance(&rich).await, 4500);
     let again = app.quote(&rich, "Z1", start, &rv).await;
     assert_problem(&again, 409, None);
-    assert!(again.body["type"].as_str().unwrap().ends_with("already-entitled"));
+    assert!(again.body["type"]
+        .as_str()
+        .unwrap()
+        .ends_with("already-entitled"));
 
     // Controllers see the plate for any instant of that hour, and not the hour after.
-    let device = app.post("/api/v1/admin/devices", Some(&admin), json!({"name": "signal 1"})).await;
+    let device = app
+        .post(
+            "/api/v1/admin/devices",
+            Some(&admin),
+            json!({"name": "signal 1"}),
+        )
+        .await;
     assert_eq!(device.status, 201);
     let dtoken = device.body["token"].as_str().unwrap().to_string();
     let at = (start + chrono::Duration::minutes(59)).to_rfc3339();
-    let feed = app.get(&format!("/api/v1/controller/entitlements?zone=Z1&at={}", urlencode(&at)), Some(&dtoken)).await;
+    let feed = app
+        .get(
+            &format!(
+                "/api/v1/controller/entitlements?zone=Z1&at={}",
+                urlencode(&at)
+            ),
+            Some(&dtoken),
+        )
+        .await;
     assert_eq!(feed.status, 200, "{}", feed.body);
     assert_eq!(feed.body["plates"], json!(["RICH1"]));
     assert_eq!(feed.body["tau"], 0.8);
     let later = (start + chrono::Duration::minutes(61)).to_rfc3339();
-    let feed = app.get(&format!("/api/v1/controller/entitlements?zone=Z1&at={}", urlencode(&later)), Some(&dtoken)).await;
+    let feed = app
+        .get(
+            &format!(
+                "/api/v1/controller/entitlements?zone=Z1&at={}",
+                urlencode(&later)
+            ),
+            Some(&dtoken),
+        )
+        .await;
     assert_eq!(feed.body["plates"], json!([]));
 
     // Detections: good ones stored, bad ones (and future ones) rejected by index.
@@ -176,18 +254,39 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
         .await;
     assert_eq!(d.status, 202, "{}", d.body);
     assert_eq!(d.body["accepted"], 1);
-    let idx: Vec<u64> = d.body["rejected"].as_array().unwrap().iter().map(|r| r["index"].as_u64().unwrap()).collect();
+    let idx: Vec<u64> = d.body["rejected"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["index"].as_u64().unwrap())
+        .collect();
     assert_eq!(idx, vec![1, 2, 3, 4]);
-    assert_eq!(app.count("SELECT count(*) FROM detections WHERE plate = 'RICH1' AND zone = 'Z1'").await, 1);
+    assert_eq!(
+        app.count("SELECT count(*) FROM detections WHERE plate = 'RICH1' AND zone = 'Z1'")
+            .await,
+        1
+    );
     assert_eq!(app.count("SELECT count(*) FROM detections").await, 1);
 
     // Cancel before the start: refunded; cancelling again is a conflict.
     let pid = p.body["id"].as_str().unwrap();
-    let c = app.post(&format!("/api/v1/passes/{pid}/cancel"), Some(&rich), json!({})).await;
+    let c = app
+        .post(
+            &format!("/api/v1/passes/{pid}/cancel"),
+            Some(&rich),
+            json!({}),
+        )
+        .await;
     assert_eq!(c.status, 200, "{}", c.body);
     assert_eq!(c.body["status"], "cancelled");
     assert_eq!(app.balance(&rich).await, 5000);
-    let c2 = app.post(&format!("/api/v1/passes/{pid}/cancel"), Some(&rich), json!({})).await;
+    let c2 = app
+        .post(
+            &format!("/api/v1/passes/{pid}/cancel"),
+            Some(&rich),
+            json!({}),
+        )
+        .await;
     assert_problem(&c2, 409, None);
 
     // After the start a pass can no longer be cancelled.
@@ -195,7 +294,13 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
     let p = app.buy(&rich, q.body["id"].as_str().unwrap(), "r3").await;
     assert_eq!(p.status, 201);
     app.set_clock(start + chrono::Duration::minutes(1));
-    let c = app.post(&format!("/api/v1/passes/{}/cancel", p.body["id"].as_str().unwrap()), Some(&rich), json!({})).await;
+    let c = app
+        .post(
+            &format!("/api/v1/passes/{}/cancel", p.body["id"].as_str().unwrap()),
+            Some(&rich),
+            json!({}),
+        )
+        .await;
     assert_problem(&c, 409, None);
     assert_eq!(app.balance(&rich).await, 4500);
     assert_eq!(app.ledger_audit().await, (0, 0));

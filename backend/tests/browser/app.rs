@@ -33,14 +33,21 @@ pub fn clock_secs(s: &str) -> i64 {
 
 /// `"12 left"` -> 12.
 pub fn left(s: &str) -> i64 {
-    s.split_whitespace().next().and_then(|n| n.parse().ok()).unwrap_or(-1)
+    s.split_whitespace()
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(-1)
 }
 
 /// `<target>/screenshots`: `CARGO_TARGET_DIR`, else the target folder this test binary lives in.
 pub fn screenshot_dir() -> PathBuf {
     if let Some(t) = std::env::var_os("CARGO_TARGET_DIR").filter(|t| !t.is_empty()) {
         let t = PathBuf::from(t);
-        let t = if t.is_absolute() { t } else { Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(t) };
+        let t = if t.is_absolute() {
+            t
+        } else {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(t)
+        };
         return t.join("screenshots");
     }
     // target/debug/deps/browser-<hash>
@@ -55,13 +62,27 @@ pub fn screenshot_dir() -> PathBuf {
 /// The real app on a fresh database, seeded: (state, base URL, sale hour).
 pub async fn spawn_seeded(seed: Seed) -> (AppState, String, DateTime<Utc>) {
     let url = backend::testing::fresh_database().await;
-    let app = Application::build(Config::for_tests(url)).await.expect("build app");
+    let app = Application::build(Config::for_tests(url))
+        .await
+        .expect("build app");
     let state = app.state().clone();
-    backend::ledger::ensure_system_accounts(&mut state.pool.acquire().await.unwrap(), state.clock.now()).await.unwrap();
+    backend::ledger::ensure_system_accounts(
+        &mut state.pool.acquire().await.unwrap(),
+        state.clock.now(),
+    )
+    .await
+    .unwrap();
     let base = format!("http://127.0.0.1:{}", app.port());
     tokio::spawn(app.run_until(std::future::pending()));
     let now = state.clock.now();
-    let sale_hour = now.with_minute(0).unwrap().with_second(0).unwrap().with_nanosecond(0).unwrap() + Duration::hours(2);
+    let sale_hour = now
+        .with_minute(0)
+        .unwrap()
+        .with_second(0)
+        .unwrap()
+        .with_nanosecond(0)
+        .unwrap()
+        + Duration::hours(2);
     match seed {
         Seed::DriverDay => seed_driver_day(&state, sale_hour).await,
     }
@@ -72,10 +93,19 @@ impl BrowserApp {
     pub async fn start((chromium, chromedriver): &(PathBuf, PathBuf), seed: Seed) -> BrowserApp {
         let (state, base, sale_hour) = spawn_seeded(seed).await;
         let driver = ChromeDriver::start(chromedriver).unwrap_or_else(|e| panic!("{e}"));
-        let browser = Browser::new(&driver, chromium).await.unwrap_or_else(|e| panic!("cannot open a Chromium session: {e}"));
+        let browser = Browser::new(&driver, chromium)
+            .await
+            .unwrap_or_else(|e| panic!("cannot open a Chromium session: {e}"));
         let shots = screenshot_dir();
         std::fs::create_dir_all(&shots).unwrap();
-        BrowserApp { browser, _driver: driver, state, base, sale_hour, shots }
+        BrowserApp {
+            browser,
+            _driver: driver,
+            state,
+            base,
+            sale_hour,
+            shots,
+        }
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -118,15 +148,31 @@ impl BrowserApp {
                 vec![],
             )
             .await;
-        assert_eq!(bad.as_array().map(|a| a.len()), Some(0), "unlabelled controls on {}: {bad}", self.browser.current_url().await);
+        assert_eq!(
+            bad.as_array().map(|a| a.len()),
+            Some(0),
+            "unlabelled controls on {}: {bad}",
+            self.browser.current_url().await
+        );
     }
 
     pub async fn count(&self, sql: &str) -> i64 {
-        sqlx::query_scalar(sql).fetch_one(&self.state.pool).await.unwrap()
+        sqlx::query_scalar(sql)
+            .fetch_one(&self.state.pool)
+            .await
+            .unwrap()
     }
 
     pub async fn create_user(&self, email: &str, role: &str) {
-        backend::auth::create_user(&self.state, email, "correct horse battery", "Ada Admin", Role::parse(role).unwrap()).await.unwrap();
+        backend::auth::create_user(
+            &self.state,
+            email,
+            "correct horse battery",
+            "Ada Admin",
+            Role::parse(role).unwrap(),
+        )
+        .await
+        .unwrap();
     }
 
     /// Sign in through the login form.
@@ -141,11 +187,26 @@ impl BrowserApp {
     /// A driver (through the core functions) buys a pass for `zone` at `start`.
     pub async fn driver_buys(&self, zone: &str, start: DateTime<Utc>) {
         let s = &self.state;
-        let u = backend::auth::create_user(s, "buyer@example.org", "correct horse battery", "Buyer", Role::Driver).await.unwrap();
-        let v = backend::vehicles::add_vehicle(s, u.id, "BUY123", None).await.unwrap();
+        let u = backend::auth::create_user(
+            s,
+            "buyer@example.org",
+            "correct horse battery",
+            "Buyer",
+            Role::Driver,
+        )
+        .await
+        .unwrap();
+        let v = backend::vehicles::add_vehicle(s, u.id, "BUY123", None)
+            .await
+            .unwrap();
         backend::wallet::top_up(s, u.id, 5000).await.unwrap();
-        let q = backend::quotes::create_quote(s, u.id, zone, &start.to_rfc3339(), &v.id.to_string()).await.unwrap();
-        backend::passes::purchase(s, u.id, "seed-buy", &q.id.to_string()).await.unwrap();
+        let q =
+            backend::quotes::create_quote(s, u.id, zone, &start.to_rfc3339(), &v.id.to_string())
+                .await
+                .unwrap();
+        backend::passes::purchase(s, u.id, "seed-buy", &q.id.to_string())
+            .await
+            .unwrap();
     }
 
     /// Controller detections of `plates` in a zone-hour.
@@ -163,7 +224,9 @@ impl BrowserApp {
     }
 
     pub async fn finish(self) {
-        let BrowserApp { browser, _driver, .. } = self;
+        let BrowserApp {
+            browser, _driver, ..
+        } = self;
         browser.quit().await;
         drop(_driver);
     }
@@ -172,8 +235,19 @@ impl BrowserApp {
 /// Zones C1..C6 on a 2 x 3 grid; every hour of the sale day published (C5 sold out at the sale hour).
 async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
     let now = state.clock.now();
-    let names = ["Harbour", "Old Town", "Market", "University", "Stadium", "Riverside"];
-    let day = sale_hour.date_naive().and_hms_opt(0, 0, 0).unwrap().and_utc();
+    let names = [
+        "Harbour",
+        "Old Town",
+        "Market",
+        "University",
+        "Stadium",
+        "Riverside",
+    ];
+    let day = sale_hour
+        .date_naive()
+        .and_hms_opt(0, 0, 0)
+        .unwrap()
+        .and_utc();
     for (i, name) in names.iter().enumerate() {
         let code = format!("C{}", i + 1);
         sqlx::query("INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, 9, $5, $5)")
@@ -188,12 +262,17 @@ async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
         for h in 0..24 {
             let start = day + Duration::hours(h);
             // A daily profile: peaks at 8 and 17.
-            let peak = (-(((h as f64) - 8.0).powi(2)) / 6.0).exp() + (-(((h as f64) - 17.0).powi(2)) / 6.0).exp();
+            let peak = (-(((h as f64) - 8.0).powi(2)) / 6.0).exp()
+                + (-(((h as f64) - 17.0).powi(2)) / 6.0).exp();
             let mut price = 100 + (i as i64) * 60 + (peak * 250.0).round() as i64;
             if code == "C2" && start == sale_hour {
                 price = 350;
             }
-            let capacity = if code == "C5" && start == sale_hour { 0 } else { 20 + (peak * 30.0) as i32 };
+            let capacity = if code == "C5" && start == sale_hour {
+                0
+            } else {
+                20 + (peak * 30.0) as i32
+            };
             sqlx::query("INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, 0.8, 'published', $6)")
                 .bind(&code)
                 .bind(start)
@@ -205,7 +284,11 @@ async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
                 .await
                 .unwrap();
             if code == "C2" {
-                let (e, n, w) = if start == sale_hour { (42.0, 95.0, 80.0) } else { (30.0 + peak * 20.0, 60.0 + peak * 50.0, 55.0 + peak * 40.0) };
+                let (e, n, w) = if start == sale_hour {
+                    (42.0, 95.0, 80.0)
+                } else {
+                    (30.0 + peak * 20.0, 60.0 + peak * 50.0, 55.0 + peak * 40.0)
+                };
                 sqlx::query("INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, 0.2, 0.8, $3, $4, $5, $6)")
                     .bind(&code)
                     .bind(start)

@@ -23,8 +23,16 @@ pub fn browser_binaries() -> Option<(PathBuf, PathBuf)> {
         Some(p) => Some(PathBuf::from(p)).filter(|p| p.is_file()),
         None => webdriver::which(name, fallbacks),
     };
-    let chromium = pick("PP_CHROMIUM", "chromium", &["/usr/bin/chromium", "/usr/lib/chromium/chromium"]);
-    let driver = pick("PP_CHROMEDRIVER", "chromedriver", &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"]);
+    let chromium = pick(
+        "PP_CHROMIUM",
+        "chromium",
+        &["/usr/bin/chromium", "/usr/lib/chromium/chromium"],
+    );
+    let driver = pick(
+        "PP_CHROMEDRIVER",
+        "chromedriver",
+        &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"],
+    );
     match (chromium, driver) {
         (Some(c), Some(d)) => Some((c, d)),
         _ if std::env::var("PP_SKIP_BROWSER").is_ok_and(|v| v == "1") => {
@@ -37,7 +45,9 @@ pub fn browser_binaries() -> Option<(PathBuf, PathBuf)> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn driver_signs_up_buys_a_pass_and_cancels_it() {
-    let Some(bins) = browser_binaries() else { return };
+    let Some(bins) = browser_binaries() else {
+        return;
+    };
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     let hour = app.sale_hour;
@@ -54,12 +64,24 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     b.type_into("#email", "dana@example.org").await;
     b.type_into("#password", "short").await;
     b.click_css("#signup-submit").await;
-    assert!(b.text_of("#form-error").await.contains("8 to 128"), "inline password error");
-    assert_eq!(b.attribute(&b.find("#password").await, "aria-invalid").await.as_deref(), Some("true"));
+    assert!(
+        b.text_of("#form-error").await.contains("8 to 128"),
+        "inline password error"
+    );
+    assert_eq!(
+        b.attribute(&b.find("#password").await, "aria-invalid")
+            .await
+            .as_deref(),
+        Some("true")
+    );
     app.shot("signup-error").await;
     b.type_into("#password", "correct horse battery").await;
     b.click_css("#signup-submit").await;
-    assert!(b.current_url().await.contains("/vehicles"), "after sign-up: {}", b.current_url().await);
+    assert!(
+        b.current_url().await.contains("/vehicles"),
+        "after sign-up: {}",
+        b.current_url().await
+    );
 
     // Add a plate.
     app.check_labels().await;
@@ -79,12 +101,24 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     // The zone map, then a zone's day.
     b.click_css("nav a[href='/zones']").await;
     app.check_labels().await;
-    assert_eq!(b.find_all("svg.zone-map rect.zone").await.len(), 6, "six zones on the map");
+    assert_eq!(
+        b.find_all("svg.zone-map rect.zone").await.len(),
+        6,
+        "six zones on the map"
+    );
     app.shot("zones-map").await;
     app.shot_mobile("zones-map-mobile").await;
     // The map of the sale hour (the next day when the test runs just before midnight).
-    b.goto(&app.url(&format!("/zones?date={}&hour={}", hour.date_naive(), hour.hour()))).await;
-    assert!(b.text_of("details table").await.is_empty(), "the table is folded in <details>");
+    b.goto(&app.url(&format!(
+        "/zones?date={}&hour={}",
+        hour.date_naive(),
+        hour.hour()
+    )))
+    .await;
+    assert!(
+        b.text_of("details table").await.is_empty(),
+        "the table is folded in <details>"
+    );
     b.click_css("a.zone-link[href^='/zones/C2']").await;
     assert!(b.current_url().await.contains("/zones/C2"));
     app.check_labels().await;
@@ -93,28 +127,50 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     let cell = format!("tr[data-start='{start}'] .avail");
     let before = b.text_of(&cell).await;
     app.driver_buys("C2", hour).await;
-    b.execute("return window.PriorityPass.refreshSlots()", vec![]).await;
+    b.execute("return window.PriorityPass.refreshSlots()", vec![])
+        .await;
     let after = b.text_of(&cell).await;
-    assert_eq!(app::left(&after), app::left(&before) - 1, "live refresh: {before} then {after}");
-    b.click_here(&format!("input[name=start][value='{start}']")).await;
+    assert_eq!(
+        app::left(&after),
+        app::left(&before) - 1,
+        "live refresh: {before} then {after}"
+    );
+    b.click_here(&format!("input[name=start][value='{start}']"))
+        .await;
     b.click_css("#get-quote").await;
 
     // The quote with its countdown.
-    assert!(b.current_url().await.contains("/quotes/"), "quote page: {}", b.current_url().await);
+    assert!(
+        b.current_url().await.contains("/quotes/"),
+        "quote page: {}",
+        b.current_url().await
+    );
     assert_eq!(b.text_of("#quote-price").await, "$3.50");
     assert!(b.text_of("#delay-with").await.contains("42 s/km"));
     assert!(b.text_of("#delay-without").await.contains("95 s/km"));
     let t0 = b.text_of("#countdown-value").await;
     tokio::time::sleep(Duration::from_millis(2200)).await;
     let t1 = b.text_of("#countdown-value").await;
-    assert!(app::clock_secs(&t1) < app::clock_secs(&t0), "the countdown runs: {t0} then {t1}");
+    assert!(
+        app::clock_secs(&t1) < app::clock_secs(&t0),
+        "the countdown runs: {t0} then {t1}"
+    );
     assert!(app::clock_secs(&t1) > 100, "about two minutes left: {t1}");
     app.shot("quote").await;
     app.shot_mobile("quote-mobile").await;
     // Buy with the keyboard only: the first Tab reaches the skip link, more Tabs reach Buy, Enter buys.
-    b.execute("document.activeElement && document.activeElement.blur(); window.scrollTo(0, 0)", vec![]).await;
+    b.execute(
+        "document.activeElement && document.activeElement.blur(); window.scrollTo(0, 0)",
+        vec![],
+    )
+    .await;
     b.press("\u{E004}").await;
-    assert_eq!(b.execute("return document.activeElement.className", vec![]).await, serde_json::json!("skip"), "the skip link comes first");
+    assert_eq!(
+        b.execute("return document.activeElement.className", vec![])
+            .await,
+        serde_json::json!("skip"),
+        "the skip link comes first"
+    );
     let mut tabs = 1;
     while b.execute("return document.activeElement.id", vec![]).await != serde_json::json!("buy") {
         b.press("\u{E004}").await;
@@ -126,7 +182,11 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     b.wait_new_page("Enter on Buy").await;
 
     // The receipt.
-    assert!(b.current_url().await.contains("/passes/"), "receipt: {}", b.current_url().await);
+    assert!(
+        b.current_url().await.contains("/passes/"),
+        "receipt: {}",
+        b.current_url().await
+    );
     assert_eq!(b.text_of("#receipt-amount").await, "$3.50");
     assert_eq!(b.text_of("#receipt-status").await, "Paid");
     app.shot("receipt").await;
@@ -134,42 +194,74 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     // My passes, cancel, refund.
     b.click_css("nav a[href='/passes']").await;
     let list = b.text_of("#pass-list").await;
-    assert!(list.contains("C2") && list.contains("Upcoming") && list.contains("NY12AB"), "{list}");
+    assert!(
+        list.contains("C2") && list.contains("Upcoming") && list.contains("NY12AB"),
+        "{list}"
+    );
     app.shot("passes").await;
     b.click_css("button.cancel").await;
     let flash = b.text_of(".flash").await;
     assert!(flash.contains("$3.50 was refunded"), "{flash}");
-    assert!(b.text_of("#pass-list").await.contains("Cancelled, refunded"));
+    assert!(b
+        .text_of("#pass-list")
+        .await
+        .contains("Cancelled, refunded"));
     app.shot("passes-cancelled").await;
 
     b.click_css("nav a[href='/wallet']").await;
     assert_eq!(b.text_of("#wallet-balance").await, "$20.00");
     let entries = b.text_of("#wallet-entries").await;
-    assert!(entries.contains("Refund") && entries.contains("Purchase") && entries.contains("Top-up"), "{entries}");
+    assert!(
+        entries.contains("Refund") && entries.contains("Purchase") && entries.contains("Top-up"),
+        "{entries}"
+    );
     app.shot("wallet").await;
 
     // The ledger agrees (one cancelled pass; the other buyer's pass stays).
-    assert_eq!(app.count("SELECT count(*) FROM passes WHERE status = 'cancelled'").await, 1);
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE status = 'cancelled'")
+            .await,
+        1
+    );
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 2);
 
     // A quote that runs out: the countdown reaches zero, buying is disabled, a new quote is offered.
-    b.goto(&app.url(&format!("/zones/C2?date={}", hour.date_naive()))).await;
-    b.click_here(&format!("input[name=start][value='{start}']")).await;
+    b.goto(&app.url(&format!("/zones/C2?date={}", hour.date_naive())))
+        .await;
+    b.click_here(&format!("input[name=start][value='{start}']"))
+        .await;
     b.click_css("#get-quote").await;
     let quote_url = b.current_url().await;
-    app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(117)).unwrap();
+    app.state
+        .clock
+        .set(app.state.clock.now() + chrono::Duration::seconds(117))
+        .unwrap();
     let t = std::time::Instant::now();
     b.goto(&quote_url).await;
     assert!(app::clock_secs(&b.text_of("#countdown-value").await) <= 3);
-    while b.execute("return document.getElementById('buy').disabled", vec![]).await != serde_json::json!(true) {
-        assert!(t.elapsed() < Duration::from_secs(15), "the countdown disables buying at zero");
+    while b
+        .execute("return document.getElementById('buy').disabled", vec![])
+        .await
+        != serde_json::json!(true)
+    {
+        assert!(
+            t.elapsed() < Duration::from_secs(15),
+            "the countdown disables buying at zero"
+        );
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
     // The page said at most 3 s were left; buying is not disabled at once.
-    assert!(t.elapsed() >= Duration::from_millis(1500), "not before the time is up: {:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= Duration::from_millis(1500),
+        "not before the time is up: {:?}",
+        t.elapsed()
+    );
     assert!(b.text_of("#expired").await.contains("expired"));
     app.shot("quote-expired").await;
-    app.state.clock.set(app.state.clock.now() + chrono::Duration::seconds(5)).unwrap();
+    app.state
+        .clock
+        .set(app.state.clock.now() + chrono::Duration::seconds(5))
+        .unwrap();
     b.click_css("#requote").await;
     assert_ne!(b.current_url().await, quote_url, "a new quote");
     assert!(app::clock_secs(&b.text_of("#countdown-value").await) >= 110);
@@ -184,17 +276,26 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn admin_sees_zones_sales_and_the_audit_log() {
-    let Some(bins) = browser_binaries() else { return };
+    let Some(bins) = browser_binaries() else {
+        return;
+    };
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     app.create_user("ada@city.example", "admin").await;
     let day = app.sale_hour.date_naive();
     b.goto(&app.url(&format!("/admin?date={day}"))).await;
-    assert!(b.current_url().await.contains("/login?next="), "admin pages need sign-in");
+    assert!(
+        b.current_url().await.contains("/login?next="),
+        "admin pages need sign-in"
+    );
     b.type_into("#email", "ada@city.example").await;
     b.type_into("#password", "correct horse battery").await;
     b.click_css("#login-submit").await;
-    assert!(b.current_url().await.contains("/admin?date="), "{}", b.current_url().await);
+    assert!(
+        b.current_url().await.contains("/admin?date="),
+        "{}",
+        b.current_url().await
+    );
     app.check_labels().await;
     assert_eq!(b.find_all("svg.zone-map rect.zone").await.len(), 6);
     assert!(b.text_of("#zones-table").await.contains("C2"));
@@ -204,7 +305,10 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
     b.click_css("#zones-table a[href^='/admin/zones/C2']").await;
     let bars = b.find_all("#sales-chart rect.bar").await.len();
     assert_eq!(bars, 24, "one bar per hour");
-    assert!(b.find_all("#forecast-chart polyline.line").await.len() == 3, "three forecast lines");
+    assert!(
+        b.find_all("#forecast-chart polyline.line").await.len() == 3,
+        "three forecast lines"
+    );
     app.shot("admin-zone").await;
 
     // Add a zone with a bad grid row, then correctly.
@@ -235,7 +339,9 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() {
-    let Some(bins) = browser_binaries() else { return };
+    let Some(bins) = browser_binaries() else {
+        return;
+    };
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     let sale = app.sale_hour;
@@ -251,7 +357,13 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     app.check_labels().await;
     b.type_into("#city_share", "1.5").await;
     b.click_css("#save-policy").await;
-    assert!(b.text_of("#policy-error").await.to_lowercase().contains("city_share is between 0 and 1"), "policy error shown");
+    assert!(
+        b.text_of("#policy-error")
+            .await
+            .to_lowercase()
+            .contains("city_share is between 0 and 1"),
+        "policy error shown"
+    );
     b.type_into("#city_share", "0.2").await;
     b.type_into("#target_gamma", "0.2").await;
     b.type_into("#tau", "0.8").await;
@@ -264,12 +376,24 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     app.check_labels().await;
     app.shot("admin-pricing").await;
     let t = std::time::Instant::now();
-    b.execute("document.getElementById('run-date').value = arguments[0]", vec![serde_json::json!(day.to_string())]).await;
+    b.execute(
+        "document.getElementById('run-date').value = arguments[0]",
+        vec![serde_json::json!(day.to_string())],
+    )
+    .await;
     b.click_css("#run-pricing").await;
     eprintln!("pricing run page after {:?}", t.elapsed());
-    assert!(b.current_url().await.contains("/admin/pricing/"), "run page: {}", b.current_url().await);
+    assert!(
+        b.current_url().await.contains("/admin/pricing/"),
+        "run page: {}",
+        b.current_url().await
+    );
     assert_eq!(b.text_of("#run-status").await, "draft");
-    assert_eq!(b.find_all("#price-chart rect.bar").await.len(), 24, "24 price bars");
+    assert_eq!(
+        b.find_all("#price-chart rect.bar").await.len(),
+        24,
+        "24 price bars"
+    );
     assert_eq!(b.find_all("#run-table tbody tr").await.len(), 24);
     assert_eq!(b.find_all("#road-chart polyline.line").await.len(), 2);
     app.check_labels().await;
@@ -277,25 +401,55 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     b.click_css("#publish").await;
     assert_eq!(b.text_of("#run-status").await, "published");
     assert!(b.text_of(".flash").await.contains("Published"));
-    assert_eq!(app.count(&format!("SELECT count(*) FROM slots WHERE status = 'published' AND start_at::date = '{day}'")).await, 24 * 6);
+    assert_eq!(
+        app.count(&format!(
+            "SELECT count(*) FROM slots WHERE status = 'published' AND start_at::date = '{day}'"
+        ))
+        .await,
+        24 * 6
+    );
 
     // The market of C1 at 08:00: demand curve and heatmap with the chosen point.
-    b.click_css("#run-table tbody tr:nth-child(9) a.market-link").await;
-    assert!(b.current_url().await.contains("/admin/market/C1"), "{}", b.current_url().await);
+    b.click_css("#run-table tbody tr:nth-child(9) a.market-link")
+        .await;
+    assert!(
+        b.current_url().await.contains("/admin/market/C1"),
+        "{}",
+        b.current_url().await
+    );
     assert_eq!(b.find_all("#demand-chart polyline.line").await.len(), 1);
     assert_eq!(b.find_all("#demand-chart g.marker").await.len(), 1);
     assert!(b.find_all("#benefit-heatmap rect.cell").await.len() >= 4);
-    assert_eq!(b.find_all("#benefit-heatmap rect.cell.chosen").await.len(), 1, "the chosen point is marked");
+    assert_eq!(
+        b.find_all("#benefit-heatmap rect.cell.chosen").await.len(),
+        1,
+        "the chosen point is marked"
+    );
     assert_eq!(b.text_of("#chosen-point").await, "0.20 / 0.80");
     app.shot("admin-market").await;
 
     // Settle the sale hour after it ended, then the payout report and its CSV.
-    app.state.clock.set(sale + chrono::Duration::hours(1) + chrono::Duration::minutes(5)).unwrap();
-    b.goto(&app.url(&format!("/admin/zones/C2?date={}", sale.date_naive()))).await;
-    b.execute("var s = document.getElementById('settle-start'); s.value = arguments[0];", vec![serde_json::json!(sale.to_rfc3339())]).await;
+    app.state
+        .clock
+        .set(sale + chrono::Duration::hours(1) + chrono::Duration::minutes(5))
+        .unwrap();
+    b.goto(&app.url(&format!("/admin/zones/C2?date={}", sale.date_naive())))
+        .await;
+    b.execute(
+        "var s = document.getElementById('settle-start'); s.value = arguments[0];",
+        vec![serde_json::json!(sale.to_rfc3339())],
+    )
+    .await;
     b.click_css("#settle button[type=submit]").await;
-    assert!(b.current_url().await.contains("/finance"), "{}", b.current_url().await);
-    assert!(b.text_of("#payout-table").await.contains("$3.50"), "revenue of the settled hour");
+    assert!(
+        b.current_url().await.contains("/finance"),
+        "{}",
+        b.current_url().await
+    );
+    assert!(
+        b.text_of("#payout-table").await.contains("$3.50"),
+        "revenue of the settled hour"
+    );
     assert!(b.text_of("#reconcile").await.contains("Reconciles"));
     app.check_labels().await;
     app.shot("finance-payouts").await;
@@ -306,14 +460,25 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     assert!(csv[1].as_str().unwrap().starts_with("text/csv"));
     assert!(csv[2].as_str().unwrap().contains("attachment"));
     let text = csv[3].as_str().unwrap();
-    assert!(text.starts_with("zone,hour_start_utc,revenue_usd"), "{text}");
-    assert!(text.contains("C2,") && text.contains("3.50") && text.contains("TOTAL"), "{text}");
+    assert!(
+        text.starts_with("zone,hour_start_utc,revenue_usd"),
+        "{text}"
+    );
+    assert!(
+        text.contains("C2,") && text.contains("3.50") && text.contains("TOTAL"),
+        "{text}"
+    );
     std::fs::write(app::screenshot_dir().join("payouts.csv"), text).unwrap();
 
     // The audit log has the run, the publish, the policy and the settlement.
     b.click_css("nav a[href='/admin/audit']").await;
     let audit = b.text_of("#audit-table").await;
-    assert!(audit.contains("pricing.run") && audit.contains("pricing.publish") && audit.contains("policy.set"), "{audit}");
+    assert!(
+        audit.contains("pricing.run")
+            && audit.contains("pricing.publish")
+            && audit.contains("policy.set"),
+        "{audit}"
+    );
 
     // Finance sees the payout pages only.
     b.click_css("form.signout button").await;

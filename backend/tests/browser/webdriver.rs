@@ -34,7 +34,11 @@ pub struct ChromeDriver {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 impl ChromeDriver {
@@ -45,7 +49,15 @@ impl ChromeDriver {
             "\"$0\" --port={port} --allowed-ips=127.0.0.1 >/dev/null 2>&1 & c=$!; trap 'kill $c 2>/dev/null; exit 0' TERM INT; while kill -0 {pid} 2>/dev/null && kill -0 $c 2>/dev/null; do sleep 0.5; done; kill $c 2>/dev/null",
             pid = std::process::id()
         );
-        let child = Command::new("sh").arg("-c").arg(script).arg(binary).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().map_err(|e| format!("cannot start chromedriver: {e}"))?;
+        let child = Command::new("sh")
+            .arg("-c")
+            .arg(script)
+            .arg(binary)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| format!("cannot start chromedriver: {e}"))?;
         let mut d = ChromeDriver { child, port };
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
@@ -67,7 +79,10 @@ impl ChromeDriver {
     }
 
     fn stop(&mut self) {
-        let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.child.id().to_string())
+            .status();
         let deadline = Instant::now() + Duration::from_secs(5);
         while Instant::now() < deadline {
             if let Ok(Some(_)) = self.child.try_wait() {
@@ -103,7 +118,13 @@ fn raw_http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
         let text = String::from_utf8_lossy(&buf).to_string();
         if let Some(i) = text.find("\r\n\r\n") {
             let head = text[..i].to_ascii_lowercase();
-            let len = head.lines().find_map(|l| l.strip_prefix("content-length:").map(|v| v.trim().parse::<usize>().unwrap_or(0))).unwrap_or(0);
+            let len = head
+                .lines()
+                .find_map(|l| {
+                    l.strip_prefix("content-length:")
+                        .map(|v| v.trim().parse::<usize>().unwrap_or(0))
+                })
+                .unwrap_or(0);
             if buf.len() >= i + 4 + len {
                 break;
             }
@@ -129,7 +150,8 @@ pub struct Element {
 
 impl Browser {
     pub async fn new(driver: &ChromeDriver, chromium: &Path) -> Result<Browser, String> {
-        let profile = std::env::temp_dir().join(format!("pp-chromium-{}", uuid::Uuid::new_v4().simple()));
+        let profile =
+            std::env::temp_dir().join(format!("pp-chromium-{}", uuid::Uuid::new_v4().simple()));
         std::fs::create_dir_all(&profile).map_err(|e| e.to_string())?;
         let args = vec![
             "--headless=new".to_string(),
@@ -152,10 +174,31 @@ impl Browser {
             "pageLoadStrategy": "normal",
             "goog:chromeOptions": {"binary": chromium.to_string_lossy(), "args": args}
         }}});
-        let http = reqwest::Client::builder().timeout(Duration::from_secs(60)).build().map_err(|e| e.to_string())?;
-        let r: Value = http.post(format!("{}/session", driver.url())).json(&caps).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
-        let session = r["value"]["sessionId"].as_str().ok_or_else(|| format!("no session: {r}"))?.to_string();
-        Ok(Browser { http, port: driver.port, base: driver.url(), session, profile, open: true })
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(60))
+            .build()
+            .map_err(|e| e.to_string())?;
+        let r: Value = http
+            .post(format!("{}/session", driver.url()))
+            .json(&caps)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?
+            .json()
+            .await
+            .map_err(|e| e.to_string())?;
+        let session = r["value"]["sessionId"]
+            .as_str()
+            .ok_or_else(|| format!("no session: {r}"))?
+            .to_string();
+        Ok(Browser {
+            http,
+            port: driver.port,
+            base: driver.url(),
+            session,
+            profile,
+            open: true,
+        })
     }
 
     async fn cmd(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> Value {
@@ -166,58 +209,118 @@ impl Browser {
         } else if method == reqwest::Method::POST {
             req = req.json(&json!({}));
         }
-        let resp = req.send().await.unwrap_or_else(|e| panic!("webdriver {method} {path}: {e}"));
+        let resp = req
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("webdriver {method} {path}: {e}"));
         let status = resp.status();
         let v: Value = resp.json().await.unwrap_or(Value::Null);
         if !status.is_success() {
-            panic!("webdriver {method} {path} failed ({status}): {}", v["value"]["message"].as_str().unwrap_or(&v.to_string()));
+            panic!(
+                "webdriver {method} {path} failed ({status}): {}",
+                v["value"]["message"].as_str().unwrap_or(&v.to_string())
+            );
         }
         v["value"].clone()
     }
 
-    async fn try_cmd(&self, method: reqwest::Method, path: &str, body: Value) -> Result<Value, String> {
+    async fn try_cmd(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Value,
+    ) -> Result<Value, String> {
         let url = format!("{}/session/{}{}", self.base, self.session, path);
-        let resp = self.http.request(method, &url).json(&body).send().await.map_err(|e| e.to_string())?;
+        let resp = self
+            .http
+            .request(method, &url)
+            .json(&body)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
         let ok = resp.status().is_success();
         let v: Value = resp.json().await.map_err(|e| e.to_string())?;
         if ok {
             Ok(v["value"].clone())
         } else {
-            Err(v["value"]["message"].as_str().unwrap_or("error").to_string())
+            Err(v["value"]["message"]
+                .as_str()
+                .unwrap_or("error")
+                .to_string())
         }
     }
 
     pub async fn goto(&self, url: &str) {
-        self.cmd(reqwest::Method::POST, "/url", Some(json!({"url": url}))).await;
+        self.cmd(reqwest::Method::POST, "/url", Some(json!({"url": url})))
+            .await;
     }
 
     pub async fn current_url(&self) -> String {
-        self.cmd(reqwest::Method::GET, "/url", None).await.as_str().unwrap_or_default().to_string()
+        self.cmd(reqwest::Method::GET, "/url", None)
+            .await
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
     }
 
     pub async fn source(&self) -> String {
-        self.cmd(reqwest::Method::GET, "/source", None).await.as_str().unwrap_or_default().to_string()
+        self.cmd(reqwest::Method::GET, "/source", None)
+            .await
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
     }
 
     /// Find one element by CSS selector, waiting up to 10 s for it to appear.
     pub async fn find(&self, css: &str) -> Element {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
-            match self.try_cmd(reqwest::Method::POST, "/element", json!({"using": "css selector", "value": css})).await {
-                Ok(v) => return Element { id: v[ELEMENT_KEY].as_str().expect("element id").to_string() },
-                Err(e) if Instant::now() > deadline => panic!("no element {css:?} on {}: {e}", self.current_url().await),
+            match self
+                .try_cmd(
+                    reqwest::Method::POST,
+                    "/element",
+                    json!({"using": "css selector", "value": css}),
+                )
+                .await
+            {
+                Ok(v) => {
+                    return Element {
+                        id: v[ELEMENT_KEY].as_str().expect("element id").to_string(),
+                    }
+                }
+                Err(e) if Instant::now() > deadline => {
+                    panic!("no element {css:?} on {}: {e}", self.current_url().await)
+                }
                 Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
             }
         }
     }
 
     pub async fn find_all(&self, css: &str) -> Vec<Element> {
-        let v = self.cmd(reqwest::Method::POST, "/elements", Some(json!({"using": "css selector", "value": css}))).await;
-        v.as_array().map(|a| a.iter().filter_map(|e| e[ELEMENT_KEY].as_str()).map(|id| Element { id: id.to_string() }).collect()).unwrap_or_default()
+        let v = self
+            .cmd(
+                reqwest::Method::POST,
+                "/elements",
+                Some(json!({"using": "css selector", "value": css})),
+            )
+            .await;
+        v.as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|e| e[ELEMENT_KEY].as_str())
+                    .map(|id| Element { id: id.to_string() })
+                    .collect()
+            })
+            .unwrap_or_default()
     }
 
     pub async fn click(&self, e: &Element) {
-        self.cmd(reqwest::Method::POST, &format!("/element/{}/click", e.id), None).await;
+        self.cmd(
+            reqwest::Method::POST,
+            &format!("/element/{}/click", e.id),
+            None,
+        )
+        .await;
     }
 
     /// Click the element matching `css` and wait until the page it leads to has loaded (the old
@@ -232,7 +335,8 @@ impl Browser {
     /// Press one key (a WebDriver key code such as `\u{E004}` Tab or `\u{E007}` Enter) on the focused element.
     pub async fn press(&self, key: &str) {
         let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}]}]});
-        self.cmd(reqwest::Method::POST, "/actions", Some(actions)).await;
+        self.cmd(reqwest::Method::POST, "/actions", Some(actions))
+            .await;
     }
 
     /// Mark the current document so that [`Browser::wait_new_page`] can tell when it was replaced.
@@ -251,7 +355,10 @@ impl Browser {
                 }
             }
             if Instant::now() > deadline {
-                panic!("{what} did not lead to a new page within 30 s (at {})", self.current_url().await);
+                panic!(
+                    "{what} did not lead to a new page within 30 s (at {})",
+                    self.current_url().await
+                );
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
@@ -264,17 +371,35 @@ impl Browser {
     }
 
     pub async fn clear(&self, e: &Element) {
-        self.cmd(reqwest::Method::POST, &format!("/element/{}/clear", e.id), None).await;
+        self.cmd(
+            reqwest::Method::POST,
+            &format!("/element/{}/clear", e.id),
+            None,
+        )
+        .await;
     }
 
     pub async fn type_into(&self, css: &str, text: &str) {
         let e = self.find(css).await;
         self.clear(&e).await;
-        self.cmd(reqwest::Method::POST, &format!("/element/{}/value", e.id), Some(json!({"text": text}))).await;
+        self.cmd(
+            reqwest::Method::POST,
+            &format!("/element/{}/value", e.id),
+            Some(json!({"text": text})),
+        )
+        .await;
     }
 
     pub async fn text(&self, e: &Element) -> String {
-        self.cmd(reqwest::Method::GET, &format!("/element/{}/text", e.id), None).await.as_str().unwrap_or_default().to_string()
+        self.cmd(
+            reqwest::Method::GET,
+            &format!("/element/{}/text", e.id),
+            None,
+        )
+        .await
+        .as_str()
+        .unwrap_or_default()
+        .to_string()
     }
 
     pub async fn text_of(&self, css: &str) -> String {
@@ -283,34 +408,62 @@ impl Browser {
     }
 
     pub async fn attribute(&self, e: &Element, name: &str) -> Option<String> {
-        self.cmd(reqwest::Method::GET, &format!("/element/{}/attribute/{name}", e.id), None).await.as_str().map(str::to_string)
+        self.cmd(
+            reqwest::Method::GET,
+            &format!("/element/{}/attribute/{name}", e.id),
+            None,
+        )
+        .await
+        .as_str()
+        .map(str::to_string)
     }
 
     pub async fn execute(&self, script: &str, args: Vec<Value>) -> Value {
-        self.cmd(reqwest::Method::POST, "/execute/sync", Some(json!({"script": script, "args": args}))).await
+        self.cmd(
+            reqwest::Method::POST,
+            "/execute/sync",
+            Some(json!({"script": script, "args": args})),
+        )
+        .await
     }
 
     /// A Chrome DevTools command (chromedriver's `goog/cdp/execute`).
     pub async fn cdp(&self, cmd: &str, params: Value) -> Value {
-        self.cmd(reqwest::Method::POST, "/goog/cdp/execute", Some(json!({"cmd": cmd, "params": params}))).await
+        self.cmd(
+            reqwest::Method::POST,
+            "/goog/cdp/execute",
+            Some(json!({"cmd": cmd, "params": params})),
+        )
+        .await
     }
 
     /// A PNG of the whole page laid out `width` CSS pixels wide (phone widths use mobile emulation).
     pub async fn screenshot(&self, path: &Path, width: u32) {
-        self.cdp("Emulation.setDeviceMetricsOverride", json!({"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": width < 600})).await;
+        self.cdp(
+            "Emulation.setDeviceMetricsOverride",
+            json!({"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": width < 600}),
+        )
+        .await;
         tokio::time::sleep(Duration::from_millis(200)).await;
         let h = self.execute("return Math.ceil(Math.max(document.documentElement.scrollHeight, document.body.scrollHeight))", vec![]).await.as_u64().unwrap_or(900).clamp(300, 8000);
         let shot = self.cdp("Page.captureScreenshot", json!({"format": "png", "captureBeyondViewport": true, "clip": {"x": 0, "y": 0, "width": width, "height": h, "scale": 1}})).await;
-        let png = base64::engine::general_purpose::STANDARD.decode(shot["data"].as_str().unwrap_or_default()).expect("base64 png");
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(shot["data"].as_str().unwrap_or_default())
+            .expect("base64 png");
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).unwrap();
         }
         std::fs::write(path, png).unwrap();
-        self.cdp("Emulation.clearDeviceMetricsOverride", json!({})).await;
+        self.cdp("Emulation.clearDeviceMetricsOverride", json!({}))
+            .await;
     }
 
     pub async fn quit(mut self) {
-        let _ = self.http.delete(format!("{}/session/{}", self.base, self.session)).send().await;
+        let _ = self
+            .http
+            .delete(format!("{}/session/{}", self.base, self.session))
+            .send()
+            .await;
         self.open = false;
         let _ = std::fs::remove_dir_all(&self.profile);
     }

@@ -10,7 +10,11 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "market_sim", version, about = "Priority Pass market model: prices, gamma, rebates, welfare")]
+#[command(
+    name = "market_sim",
+    version,
+    about = "Priority Pass market model: prices, gamma, rebates, welfare"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -181,7 +185,9 @@ enum Cmd {
 }
 
 fn scenario(n: u8) -> Result<Scenario, MarketError> {
-    Scenario::from_number(n).ok_or_else(|| MarketError::InvalidParameter(format!("scenario must be 1, 2 or 3, got {n}")))
+    Scenario::from_number(n).ok_or_else(|| {
+        MarketError::InvalidParameter(format!("scenario must be 1, 2 or 3, got {n}"))
+    })
 }
 
 /// The delay table: `--delay-table FILE`, `--grid-sim` (simulated now), or the embedded sample.
@@ -204,7 +210,11 @@ fn load_table(c: &Common, default_flows: &[f64]) -> Result<DelayTable, MarketErr
         o.base.rules = match c.sim_rules.as_str() {
             "paper" => grid_sim::Rules::Paper,
             "reference" => grid_sim::Rules::Reference,
-            other => return Err(MarketError::InvalidParameter(format!("--sim-rules must be paper or reference, got {other}"))),
+            other => {
+                return Err(MarketError::InvalidParameter(format!(
+                    "--sim-rules must be paper or reference, got {other}"
+                )))
+            }
         };
         if let Some(d) = c.sim_duration {
             o.base.duration_s = d;
@@ -229,8 +239,15 @@ fn load_table(c: &Common, default_flows: &[f64]) -> Result<DelayTable, MarketErr
         }
     };
     if let Some(p) = &c.save_delay_table {
-        let f = std::fs::File::create(p).map_err(|e| MarketError::Io { file: p.display().to_string(), message: e.to_string() })?;
-        t.write_csv(std::io::BufWriter::new(f)).map_err(|e| MarketError::Io { file: p.display().to_string(), message: e.to_string() })?;
+        let f = std::fs::File::create(p).map_err(|e| MarketError::Io {
+            file: p.display().to_string(),
+            message: e.to_string(),
+        })?;
+        t.write_csv(std::io::BufWriter::new(f))
+            .map_err(|e| MarketError::Io {
+                file: p.display().to_string(),
+                message: e.to_string(),
+            })?;
     }
     Ok(t)
 }
@@ -238,7 +255,15 @@ fn load_table(c: &Common, default_flows: &[f64]) -> Result<DelayTable, MarketErr
 fn load_pop(c: &Common, s: Scenario) -> Result<Population, MarketError> {
     let p = match &c.population {
         Some(path) => Population::from_csv_path(path, s)?,
-        None => Population::sample_with(&SampleOptions { n_drawn: c.n, seed: c.seed, salary_spread: c.salary_spread, ..SampleOptions::default() }, s),
+        None => Population::sample_with(
+            &SampleOptions {
+                n_drawn: c.n,
+                seed: c.seed,
+                salary_spread: c.salary_spread,
+                ..SampleOptions::default()
+            },
+            s,
+        ),
     };
     p.check_nonempty()?;
     Ok(p)
@@ -260,7 +285,10 @@ fn load_vehicles(p: &Option<PathBuf>) -> Result<Vec<(f64, f64, f64)>, MarketErro
             let f = market_sim::csvutil::open_file(path)?;
             data::parse_vehicles_on_road(std::io::BufReader::new(f), &path.display().to_string())
         }
-        None => data::parse_vehicles_on_road(data::VEHICLES_ON_ROAD_CSV.as_bytes(), "daily_vehicles_on_road_300s.csv"),
+        None => data::parse_vehicles_on_road(
+            data::VEHICLES_ON_ROAD_CSV.as_bytes(),
+            "daily_vehicles_on_road_300s.csv",
+        ),
     }
 }
 
@@ -277,7 +305,9 @@ fn policy(s: Scenario, a: &PolicyArgs) -> Policy {
 
 fn check_flow(flow: f64) -> Result<(), MarketError> {
     if !(flow.is_finite() && flow > 0.0) {
-        return Err(MarketError::InvalidParameter(format!("flow must be > 0 veh/h, got {flow}")));
+        return Err(MarketError::InvalidParameter(format!(
+            "flow must be > 0 veh/h, got {flow}"
+        )));
     }
     Ok(())
 }
@@ -300,7 +330,10 @@ fn table(rows: &[Value], cols: &[&str]) -> String {
         Value::String(s) => s.clone(),
         other => other.to_string(),
     };
-    let body: Vec<Vec<String>> = rows.iter().map(|r| cols.iter().map(|c| cell(&r[*c])).collect()).collect();
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| cols.iter().map(|c| cell(&r[*c])).collect())
+        .collect();
     let mut w: Vec<usize> = cols.iter().map(|c| c.len()).collect();
     for r in &body {
         for (i, s) in r.iter().enumerate() {
@@ -309,7 +342,11 @@ fn table(rows: &[Value], cols: &[&str]) -> String {
     }
     let mut out = String::new();
     let line = |cells: Vec<String>, out: &mut String| {
-        let s: Vec<String> = cells.iter().enumerate().map(|(i, c)| format!("{:>w$}", c, w = w[i])).collect();
+        let s: Vec<String> = cells
+            .iter()
+            .enumerate()
+            .map(|(i, c)| format!("{:>w$}", c, w = w[i]))
+            .collect();
         out.push_str(s.join("  ").trim_end());
         out.push('\n');
     };
@@ -329,7 +366,9 @@ fn kv(v: &Value) -> String {
                 continue;
             }
             let s = match val {
-                Value::Number(n) if !(n.is_i64() || n.is_u64()) => format!("{:.6}", n.as_f64().unwrap()),
+                Value::Number(n) if !(n.is_i64() || n.is_u64()) => {
+                    format!("{:.6}", n.as_f64().unwrap())
+                }
                 Value::Null => "-".into(),
                 Value::String(s) => s.clone(),
                 other => other.to_string(),
@@ -349,10 +388,19 @@ fn emit(format: Format, v: &Value, text: impl FnOnce() -> String) {
 
 fn run(cli: Cli) -> Result<(), MarketError> {
     match cli.cmd {
-        Cmd::Demand { flow, tau, scenario: sn, price_max, price_step, common } => {
+        Cmd::Demand {
+            flow,
+            tau,
+            scenario: sn,
+            price_max,
+            price_step,
+            common,
+        } => {
             check_flow(flow)?;
             if !(price_step > 0.0 && price_max >= 0.0) {
-                return Err(MarketError::InvalidParameter("price grid needs --price-step > 0 and --price-max >= 0".into()));
+                return Err(MarketError::InvalidParameter(
+                    "price grid needs --price-step > 0 and --price-max >= 0".into(),
+                ));
             }
             let s = scenario(sn)?;
             let t = load_table(&common, &[flow])?;
@@ -374,7 +422,10 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     delays = json!({"d_benchmark_s_per_km": c.d_benchmark_s_per_km});
                 }
                 // the demand curve depends on gamma through the delays: give one per gamma
-                let pts: Vec<Value> = market_sim::demand_curve(&w, &prices).into_iter().map(|(p, sh)| json!({"price_usd": p, "share_buying": sh})).collect();
+                let pts: Vec<Value> = market_sim::demand_curve(&w, &prices)
+                    .into_iter()
+                    .map(|(p, sh)| json!({"price_usd": p, "share_buying": sh}))
+                    .collect();
                 if let Value::Array(ref mut a) = curve {
                     a.push(json!({"gamma": g, "points": pts}));
                 } else {
@@ -385,7 +436,17 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 "clearing_prices": clearing, "demand_curves": curve});
             emit(common.format, &v, || {
                 let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, {} persons\n\nclearing price per gamma:\n", pop.len());
-                s += &table(v["clearing_prices"].as_array().unwrap(), &["gamma", "price_usd", "buyers", "share_buying", "d_pp_s_per_km", "d_npp_s_per_km"]);
+                s += &table(
+                    v["clearing_prices"].as_array().unwrap(),
+                    &[
+                        "gamma",
+                        "price_usd",
+                        "buyers",
+                        "share_buying",
+                        "d_pp_s_per_km",
+                        "d_npp_s_per_km",
+                    ],
+                );
                 s += "\nshare buying at each price (columns: gamma of the delay cell):\n";
                 let curves = v["demand_curves"].as_array().unwrap();
                 let mut rows = Vec::new();
@@ -393,7 +454,10 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     let mut r = serde_json::Map::new();
                     r.insert("price_usd".into(), json!(p));
                     for c in curves {
-                        r.insert(format!("g={}", c["gamma"]), c["points"][i]["share_buying"].clone());
+                        r.insert(
+                            format!("g={}", c["gamma"]),
+                            c["points"][i]["share_buying"].clone(),
+                        );
                     }
                     rows.push(Value::Object(r));
                 }
@@ -404,7 +468,17 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 s
             });
         }
-        Cmd::Optimize { flow, scenario: sn, trips_per_h, tau, gamma, grid, paper_compat, policy: pa, common } => {
+        Cmd::Optimize {
+            flow,
+            scenario: sn,
+            trips_per_h,
+            tau,
+            gamma,
+            grid,
+            paper_compat,
+            policy: pa,
+            common,
+        } => {
             check_flow(flow)?;
             let s = scenario(sn)?;
             let t = load_table(&common, &[flow])?;
@@ -425,7 +499,16 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                             .map(|k| json!({"tau": m.taus[k / m.gammas.len()], "gamma": m.gammas[k % m.gammas.len()], "price_usd": m.price_usd[k],
                                 "c_r_usd_per_trip": m.c_r_usd_per_trip[k], "c_r_system_paper_usd_per_h": m.c_r_system_paper_usd_per_h[k]}))
                             .collect();
-                        s += &table(&rows, &["tau", "gamma", "price_usd", "c_r_usd_per_trip", "c_r_system_paper_usd_per_h"]);
+                        s += &table(
+                            &rows,
+                            &[
+                                "tau",
+                                "gamma",
+                                "price_usd",
+                                "c_r_usd_per_trip",
+                                "c_r_system_paper_usd_per_h",
+                            ],
+                        );
                     }
                     s
                 });
@@ -445,13 +528,33 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     s += &kv(&v["decision"]["settlement"]);
                     if grid {
                         s += "\nbenefit grid:\n";
-                        s += &table(v["grid"].as_array().unwrap(), &["tau", "gamma", "price_usd", "c_r_usd_per_trip", "benefit_usd_per_h", "feasible"]);
+                        s += &table(
+                            v["grid"].as_array().unwrap(),
+                            &[
+                                "tau",
+                                "gamma",
+                                "price_usd",
+                                "c_r_usd_per_trip",
+                                "benefit_usd_per_h",
+                                "feasible",
+                            ],
+                        );
                     }
                     s
                 });
             }
         }
-        Cmd::Day { scenario: sn, peak_flow, pattern, zones, manhattan, paper_compat, vehicles, policy: pa, common } => {
+        Cmd::Day {
+            scenario: sn,
+            peak_flow,
+            pattern,
+            zones,
+            manhattan,
+            paper_compat,
+            vehicles,
+            policy: pa,
+            common,
+        } => {
             let s = scenario(sn)?;
             let t = load_table(&common, &[])?;
             let pop = load_pop(&common, s)?;
@@ -463,7 +566,20 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 let v = json!({"mode": "paper_compat", "scenario": sn, "hours": hours, "summary": head});
                 emit(common.format, &v, || {
                     let mut s = String::from("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow)\n");
-                    s += &table(v["hours"].as_array().unwrap(), &["hour", "flow_veh_h", "grid_flow_veh_h", "tau", "gamma", "price_usd", "users", "prioritized_users", "revenue_usd"]);
+                    s += &table(
+                        v["hours"].as_array().unwrap(),
+                        &[
+                            "hour",
+                            "flow_veh_h",
+                            "grid_flow_veh_h",
+                            "tau",
+                            "gamma",
+                            "price_usd",
+                            "users",
+                            "prioritized_users",
+                            "revenue_usd",
+                        ],
+                    );
                     s += "\n";
                     s += &kv(&v["summary"]);
                     s
@@ -474,25 +590,70 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 let plan = day::schedule(&t, &pop, &index, peak_flow, zones, &pol)?;
                 let sum = day::summarize(&plan);
                 // daily totals for one zone and for Manhattan, whatever --zones says
-                let zone_sum = if zones == 1 { sum.clone() } else { day::summarize(&day::schedule(&t, &pop, &index, peak_flow, 1, &pol)?) };
-                let man_sum = if zones == MANHATTAN_ZONES { sum.clone() } else { day::summarize(&day::schedule(&t, &pop, &index, peak_flow, MANHATTAN_ZONES, &pol)?) };
+                let zone_sum = if zones == 1 {
+                    sum.clone()
+                } else {
+                    day::summarize(&day::schedule(&t, &pop, &index, peak_flow, 1, &pol)?)
+                };
+                let man_sum = if zones == MANHATTAN_ZONES {
+                    sum.clone()
+                } else {
+                    day::summarize(&day::schedule(
+                        &t,
+                        &pop,
+                        &index,
+                        peak_flow,
+                        MANHATTAN_ZONES,
+                        &pol,
+                    )?)
+                };
                 let v = json!({"mode": "consistent", "scenario": sn, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum,
                     "summary_one_zone": zone_sum, "summary_manhattan": man_sum});
                 emit(common.format, &v, || {
                     let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance\n");
                     s += &table(
                         v["hours"].as_array().unwrap(),
-                        &["hour", "flow_veh_h", "table_flow_veh_h", "gamma", "tau", "price_usd", "trips", "passes_sold", "revenue_usd", "rebate_usd_per_non_entitled_trip", "welfare_usd"],
+                        &[
+                            "hour",
+                            "flow_veh_h",
+                            "table_flow_veh_h",
+                            "gamma",
+                            "tau",
+                            "price_usd",
+                            "trips",
+                            "passes_sold",
+                            "revenue_usd",
+                            "rebate_usd_per_non_entitled_trip",
+                            "welfare_usd",
+                        ],
                     );
                     s += "\ndaily totals (one zone | Manhattan, 318 zones):\n";
-                    let keys = ["trips_per_day", "passes_sold_per_day", "gamma", "mean_price_usd", "revenue_usd_per_day", "city_usd_per_day", "rebates_usd_per_day", "rounding_remainder_cents_per_day", "welfare_usd_per_day", "welfare_free_usd_per_day", "welfare_market_usd_per_day"];
+                    let keys = [
+                        "trips_per_day",
+                        "passes_sold_per_day",
+                        "gamma",
+                        "mean_price_usd",
+                        "revenue_usd_per_day",
+                        "city_usd_per_day",
+                        "rebates_usd_per_day",
+                        "rounding_remainder_cents_per_day",
+                        "welfare_usd_per_day",
+                        "welfare_free_usd_per_day",
+                        "welfare_market_usd_per_day",
+                    ];
                     let rows: Vec<Value> = keys.iter().map(|k| json!({"quantity": k, "one_zone": v["summary_one_zone"][k], "manhattan": v["summary_manhattan"][k]})).collect();
                     s += &table(&rows, &["quantity", "one_zone", "manhattan"]);
                     s
                 });
             }
         }
-        Cmd::PaperTable { pattern, vehicles, peak_flow, policy: pa, common } => {
+        Cmd::PaperTable {
+            pattern,
+            vehicles,
+            peak_flow,
+            policy: pa,
+            common,
+        } => {
             let t = load_table(&common, &[])?;
             let index = load_pattern(&pattern)?;
             let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
@@ -501,7 +662,14 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 let pop = load_pop(&common, s)?;
                 let optima = paper::paper_optima(&t, &pop)?;
                 let (_, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
-                let plan = day::schedule(&t, &pop, &index, peak_flow, MANHATTAN_ZONES, &policy(s, &pa))?;
+                let plan = day::schedule(
+                    &t,
+                    &pop,
+                    &index,
+                    peak_flow,
+                    MANHATTAN_ZONES,
+                    &policy(s, &pa),
+                )?;
                 let sum = day::summarize(&plan);
                 let cons = json!({
                     "mean_price_usd": sum.mean_price_usd,
@@ -554,7 +722,9 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                         .collect();
                     s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
                 }
-                let full = [100.0, 150.0, 200.0, 250.0, 300.0, 350.0].iter().all(|&f| t.has_flow(f));
+                let full = [100.0, 150.0, 200.0, 250.0, 300.0, 350.0]
+                    .iter()
+                    .all(|&f| t.has_flow(f));
                 if !full {
                     s += "\nnote: the research's headline values (0.8398 / 0.9982 / 1.2859 $, gamma 0.2333, 42,586.8, 875,960.7 / 1,041,162.8 /\n";
                     s += "1,343,780.4 $/day) need the full delay grid (flows 50..550); this table lacks some of the flows 100..350 the day maps to.\n";
@@ -604,7 +774,10 @@ fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
     } else {
         synthetic_table()
     };
-    let pops: Vec<Population> = Scenario::ALL.iter().map(|&s| load_pop(common, s)).collect::<Result<_, _>>()?;
+    let pops: Vec<Population> = Scenario::ALL
+        .iter()
+        .map(|&s| load_pop(common, s))
+        .collect::<Result<_, _>>()?;
     let flows = t.flows();
     let cells = t.taus().len() * t.gammas().len();
     let (mut best_paper, mut best_cons) = (f64::INFINITY, f64::INFINITY);

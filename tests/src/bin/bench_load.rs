@@ -28,12 +28,24 @@ struct Args {
 }
 
 fn args() -> Args {
-    let mut a = Args { clients: 64, seconds: 30, read_seconds: 5, pgbench_clients: 16, pgbench_seconds: 20, pool: 16, zones: 10, hours: 48 };
+    let mut a = Args {
+        clients: 64,
+        seconds: 30,
+        read_seconds: 5,
+        pgbench_clients: 16,
+        pgbench_seconds: 20,
+        pool: 16,
+        zones: 10,
+        hours: 48,
+    };
     let v: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     while i < v.len() {
         let val = v.get(i + 1).cloned().unwrap_or_default();
-        let num = || val.parse::<u64>().unwrap_or_else(|_| panic!("{} needs a number", v[i]));
+        let num = || {
+            val.parse::<u64>()
+                .unwrap_or_else(|_| panic!("{} needs a number", v[i]))
+        };
         match v[i].as_str() {
             "--clients" => a.clients = num() as usize,
             "--seconds" => a.seconds = num(),
@@ -55,11 +67,22 @@ fn args() -> Args {
 }
 
 fn loadavg() -> String {
-    std::fs::read_to_string("/proc/loadavg").unwrap_or_default().split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Drive GET `paths` (round robin) from `clients` tasks for `secs`: (requests/s, p50 ms, p99 ms, non-200).
-async fn read_phase(base: &str, token: Option<String>, paths: Vec<String>, clients: usize, secs: u64) -> (f64, f64, f64, u64) {
+async fn read_phase(
+    base: &str,
+    token: Option<String>,
+    paths: Vec<String>,
+    clients: usize,
+    secs: u64,
+) -> (f64, f64, f64, u64) {
     let http = http_client(clients + 4);
     let stop = Arc::new(AtomicBool::new(false));
     let bad = Arc::new(AtomicU64::new(0));
@@ -67,7 +90,14 @@ async fn read_phase(base: &str, token: Option<String>, paths: Vec<String>, clien
     let t0 = Instant::now();
     let tasks: Vec<_> = (0..clients)
         .map(|c| {
-            let (http, stop, bad, paths, base, token) = (http.clone(), stop.clone(), bad.clone(), paths.clone(), base.to_string(), token.clone());
+            let (http, stop, bad, paths, base, token) = (
+                http.clone(),
+                stop.clone(),
+                bad.clone(),
+                paths.clone(),
+                base.to_string(),
+                token.clone(),
+            );
             tokio::spawn(async move {
                 let mut lat = Vec::new();
                 let mut i = c;
@@ -100,17 +130,34 @@ async fn read_phase(base: &str, token: Option<String>, paths: Vec<String>, clien
     }
     let el = t0.elapsed().as_secs_f64();
     let n = all.len() as f64;
-    (n / el, quantile_ms(&mut all, 0.5), quantile_ms(&mut all, 0.99), bad.load(Ordering::Relaxed))
+    (
+        n / el,
+        quantile_ms(&mut all, 0.5),
+        quantile_ms(&mut all, 0.99),
+        bad.load(Ordering::Relaxed),
+    )
 }
 
 fn pgbench(admin_url: &str, clients: u32, secs: u32) -> Result<(f64, String), String> {
     let name = format!("pp_bench_pgbench_{}", std::process::id());
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    rt.block_on(backend::db::ensure_database(admin_url, &name)).map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(backend::db::ensure_database(admin_url, &name))
+        .map_err(|e| e.to_string())?;
     let url = backend::db::with_database(admin_url, &name);
     let run = |args: &[&str]| -> Result<String, String> {
-        let out = std::process::Command::new("pgbench").args(args).arg(&url).output().map_err(|e| format!("pgbench: {e} (install postgresql-contrib)"))?;
-        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        let out = std::process::Command::new("pgbench")
+            .args(args)
+            .arg(&url)
+            .output()
+            .map_err(|e| format!("pgbench: {e} (install postgresql-contrib)"))?;
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
         if out.status.success() {
             Ok(text)
         } else {
@@ -127,20 +174,31 @@ fn pgbench(admin_url: &str, clients: u32, secs: u32) -> Result<(f64, String), St
             .and_then(|l| l.trim_start_matches("tps = ").split_whitespace().next())
             .and_then(|v| v.parse::<f64>().ok())
             .ok_or_else(|| format!("no tps in pgbench output:\n{text}"))?;
-        let lat = text.lines().find(|l| l.starts_with("latency average")).unwrap_or("").to_string();
+        let lat = text
+            .lines()
+            .find(|l| l.starts_with("latency average"))
+            .unwrap_or("")
+            .to_string();
         Ok((tps, lat))
     })();
     let _ = rt.block_on(async {
         use sqlx::{Connection, Executor};
-        let mut c = sqlx::PgConnection::connect_with(&backend::db::connect_options(admin_url).unwrap()).await?;
-        c.execute(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)").as_str()).await
+        let mut c =
+            sqlx::PgConnection::connect_with(&backend::db::connect_options(admin_url).unwrap())
+                .await?;
+        c.execute(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)").as_str())
+            .await
     });
     result
 }
 
 fn main() {
     let a = args();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
     let admin_url = backend::testing::admin_url();
     println!("bench_load: {} clients, {} s purchases, {} s per read path, server PP_DB_POOL={}, {} zones x {} hours; cores {}; load average {}", a.clients, a.seconds, a.read_seconds, a.pool, a.zones, a.hours, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0), loadavg());
     let summary = rt.block_on(async {
