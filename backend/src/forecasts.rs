@@ -2,8 +2,9 @@
 //!
 //! A forecast job runs grid_sim for the zone-hour at the slot's flow, the slot's tau and the
 //! *realized* gamma (passes sold / expected trips, at least one vehicle's worth, 0.01): what a
-//! pass buys a driver now. Jobs are queued after publishing and whenever sales move the realized
-//! gamma by more than 0.02 from the last forecast; they run in the worker, never in a purchase.
+//! pass buys a driver now. Jobs are queued after publishing, and by the worker's tick whenever
+//! sales have moved the realized gamma by more than 0.02 from the last forecast; they run in the
+//! worker, never in a purchase.
 
 use chrono::{DateTime, Utc};
 use serde_json::json;
@@ -41,35 +42,27 @@ pub async fn enqueue(
     .await
 }
 
-/// After a sale or a cancellation: queue a forecast when the realized gamma moved by > 0.02.
-/// Errors are logged, never returned: a forecast must not fail a purchase.
-pub async fn after_sales_change(state: &AppState, zone: &str, start: DateTime<Utc>) {
-    let r: AppResult<()> = async {
-        let row = sqlx::query(
-            "SELECT s.sold, s.expected_trips, f.gamma AS fgamma FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
-             WHERE s.zone = $1 AND s.start_at = $2",
-        )
-        .bind(zone)
-        .bind(start)
-        .fetch_optional(&state.pool)
-        .await?;
-        let Some(row) = row else { return Ok(()) };
-        let trips: i32 = row.get("expected_trips");
-        if trips <= 0 {
-            return Ok(());
-        }
-        let realized = (row.get::<i32, _>("sold") as f64 / trips as f64).max(MIN_GAMMA);
-        let last: Option<f64> = row.get("fgamma");
-        if last.is_none_or(|g| (g - realized).abs() > REFORECAST_DELTA) {
-            let mut conn = state.pool.acquire().await?;
-            enqueue(&mut conn, zone, start, state.clock.now()).await?;
-        }
-        Ok(())
-    }
-    .await;
-    if let Err(e) = r {
-        tracing::warn!(zone, %start, error = %e, "could not queue a forecast");
-    }
+/// Queue a forecast for every slot on sale whose realized gamma moved by more than 0.02 from its
+/// last forecast (the first forecast is queued when the slot is published). Run by the worker each tick, set-based, so that purchases and
+/// cancellations never wait for it. Returns how many jobs were queued.
+pub async fn enqueue_drifted(state: &AppState) -> AppResult<u64> {
+    let now = state.clock.now();
+    let r = sqlx::query(
+        "INSERT INTO jobs (kind, dedup_key, payload, status, run_after, created_at)
+         SELECT $1, s.zone || '@' || to_char(s.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"+00:00\"'),
+                jsonb_build_object('zone', s.zone, 'start', s.start_at), 'queued', $2, $2
+         FROM slots s JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
+         WHERE s.status = 'published' AND s.end_at > $2 AND s.expected_trips > 0
+           AND abs(f.gamma - greatest(s.sold::float8 / s.expected_trips, $3)) > $4
+         ON CONFLICT (kind, dedup_key) WHERE status IN ('queued', 'running') DO NOTHING",
+    )
+    .bind(jobs::FORECAST)
+    .bind(now)
+    .bind(MIN_GAMMA)
+    .bind(REFORECAST_DELTA)
+    .execute(&state.pool)
+    .await?;
+    Ok(r.rows_affected())
 }
 
 /// Run one forecast job.

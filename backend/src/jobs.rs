@@ -2,7 +2,8 @@
 //!
 //! `backend serve` runs one worker in-process (unless `PP_WORKER=0`); `backend worker` runs the
 //! same loop alone, on any machine that reaches the database. Each tick the worker settles the
-//! slots that have ended, expires unclaimed rebates past 90 days, and runs ready jobs. Failed
+//! slots that have ended, expires unclaimed rebates past 90 days, releases expired quotes, queues
+//! forecasts for slots whose sales moved, and runs ready jobs. Failed
 //! jobs are retried with exponential back-off up to `max_attempts`.
 
 use std::time::Duration;
@@ -124,6 +125,7 @@ pub async fn tick(state: &AppState) -> AppResult<()> {
     let mut conn = state.pool.acquire().await?;
     crate::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
     drop(conn);
+    crate::forecasts::enqueue_drifted(state).await?;
     run_ready(state, 50).await?;
     Ok(())
 }

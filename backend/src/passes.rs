@@ -1,17 +1,20 @@
 //! Passes: purchase from a quote (idempotent, never oversold), listing, and cancellation with refund.
 //!
-//! A purchase runs in one database transaction:
-//! 1. an advisory lock on (user, Idempotency-Key) serializes replays of one key; a stored
-//!    response for the key is replayed (same body) or refused with 422 (another body);
-//! 2. the quote row is locked; it must be open and unexpired (410 otherwise);
-//! 3. the wallet is debited in the ledger (402 when the balance does not cover it: the wallet
-//!    balance CHECK fails and the whole transaction rolls back);
-//! 4. the slot's held unit becomes a sold unit (`sold + held <= capacity` is a CHECK);
-//! 5. the pass is inserted (a unique index forbids two active passes of one plate per zone-hour)
-//!    and the response is stored under the key.
+//! A purchase is one SQL statement ([`PURCHASE_SQL`]), hence one round trip and one transaction:
+//! 1. the quote row is locked; it must be open and unexpired;
+//! 2. the slot's held unit becomes a sold unit (`sold + held <= capacity` is a CHECK);
+//! 3. the quote is marked used, and the ledger transaction is posted: the wallet's cached
+//!    balance is debited (402 when the CHECK `wallet_not_negative` fails) and city revenue
+//!    credited; the deferred trigger checks at commit that the entries sum to zero;
+//! 4. the pass is inserted (a unique index forbids two active passes of one plate per zone-hour);
+//! 5. the response is stored under (user, Idempotency-Key), the primary key of `idempotency_keys`.
 //!
-//! Only successful responses are stored: a refused purchase changes nothing, so a retry with the
-//! same key after, say, a top-up runs again.
+//! Replays of one key: a concurrent request with the same body waits on the quote's row lock and
+//! then finds the quote used and the response stored, which it replays; a request with the same
+//! key and another quote fails on the key's primary key and gets 422. When the statement
+//! returns nothing, a follow-up read says why (stored key, unknown / used / expired quote,
+//! slot off sale). Only successful responses are stored: a refused purchase changes nothing, so
+//! a retry with the same key after, say, a top-up runs again.
 
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
@@ -23,7 +26,7 @@ use sqlx::Row;
 use uuid::Uuid;
 
 use crate::auth::Driver;
-use crate::error::{is_unique_violation, AppError, AppResult};
+use crate::error::{is_check_violation, is_unique_violation, AppError, AppResult};
 use crate::extract::{parse_json, ApiPath};
 use crate::ledger::{self, Account, SystemAccount, TxKind};
 use crate::startup::AppState;
@@ -74,14 +77,6 @@ pub struct Purchase {
     pub replayed: bool,
 }
 
-fn advisory_key(user_id: Uuid, key: &str) -> i64 {
-    let mut h = Sha256::new();
-    h.update(user_id.as_bytes());
-    h.update(key.as_bytes());
-    let d = h.finalize();
-    i64::from_be_bytes(d[..8].try_into().unwrap())
-}
-
 pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
     let Some(k) = key else {
         return Err(AppError::bad_request(
@@ -99,6 +94,81 @@ pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
     Ok(k.to_string())
 }
 
+/// Purchases as one statement (one round trip, its own transaction), for one quote or many.
+/// Every step hangs off the one before it, so a purchase whose quote is not open and unexpired,
+/// or whose slot is no longer on sale, changes nothing and returns no row; a CHECK or unique
+/// violation aborts the whole statement.
+///
+/// `$1` quotes, `$2` users, `$3` Idempotency-Keys, `$4` ledger transaction ids, `$5` pass ids,
+/// `$6` request hashes, `$7` now. Returns the pass id and the response body of each purchase made.
+const PURCHASE_SQL: &str = "
+WITH r AS (
+    SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::uuid[], $5::uuid[], $6::bytea[])
+        AS r(quote_id, user_id, key, tx_id, pass_id, request_hash)
+), q AS (
+    SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, v.plate
+    FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
+           JOIN vehicles v ON v.id = q.vehicle_id
+    WHERE q.status = 'open' AND q.expires_at > $7
+    FOR UPDATE OF q
+), n AS (
+    SELECT zone, start_at, count(*)::int AS n FROM q GROUP BY zone, start_at
+), s AS (
+    -- The held units become sold units (CHECK: sold + held <= capacity).
+    UPDATE slots SET sold = sold + n.n, held = held - n.n
+    FROM n WHERE slots.zone = n.zone AND slots.start_at = n.start_at
+      AND slots.status = 'published' AND slots.end_at > $7
+    RETURNING slots.zone, slots.start_at
+), ok AS (
+    SELECT q.* FROM q JOIN s ON s.zone = q.zone AND s.start_at = q.start_at
+), used AS (
+    UPDATE quotes SET status = 'used' FROM ok WHERE quotes.id = ok.quote_id
+), t AS (
+    INSERT INTO ledger_transactions (id, kind, memo, reference, created_at)
+    SELECT ok.tx_id, 'purchase',
+           'pass ' || ok.zone || ' ' || to_char(ok.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD HH24:00') || ' plate ' || ok.plate,
+           ok.pass_id::text, $7
+    FROM ok
+), debit AS (
+    SELECT user_id, sum(price_cents) AS amount FROM ok WHERE price_cents > 0 GROUP BY user_id
+), w AS (
+    -- The wallets' cached balances (CHECK wallet_not_negative is the overdraft guard).
+    UPDATE accounts SET balance = balance - debit.amount
+    FROM debit WHERE accounts.user_id = debit.user_id AND accounts.kind = 'driver_wallet'
+    RETURNING accounts.id, accounts.user_id
+), e AS (
+    -- Two entries per purchase, summing to zero; were a wallet missing, the deferred balance
+    -- trigger would refuse the commit.
+    INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
+    SELECT ok.tx_id, w.id, -ok.price_cents FROM ok JOIN w ON w.user_id = ok.user_id WHERE ok.price_cents > 0
+    UNION ALL
+    SELECT ok.tx_id, a.id, ok.price_cents FROM ok, accounts a
+    WHERE a.kind = 'city_revenue' AND a.user_id IS NULL AND ok.price_cents > 0
+), p AS (
+    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at)
+    SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
+           ok.price_cents, 'active', ok.quote_id, ok.tx_id, $7
+    FROM ok
+    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at
+), body AS (
+    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
+                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
+                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at) AS b
+    FROM p
+), k AS (
+    INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
+    SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $7 FROM ok JOIN body ON body.id = ok.pass_id
+)
+SELECT id, b FROM body";
+
+/// One purchase request: the driver, the Idempotency-Key and the quote.
+#[derive(Debug, Clone)]
+pub struct Order {
+    pub user_id: Uuid,
+    pub key: String,
+    pub quote_id: Uuid,
+}
+
 /// Buy the pass of a quote (shared by the API, the pages and the simulated day).
 pub async fn purchase(
     state: &AppState,
@@ -106,26 +176,169 @@ pub async fn purchase(
     key: &str,
     quote_id: &str,
 ) -> AppResult<Purchase> {
-    let quote_uuid = parse_uuid("quote_id", quote_id)?;
-    let request_hash = Sha256::digest(quote_uuid.as_bytes()).to_vec();
+    let quote_id = parse_uuid("quote_id", quote_id)?;
+    let order = Order {
+        user_id,
+        key: key.to_string(),
+        quote_id,
+    };
+    purchase_one(state, &order).await
+}
+
+async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
     let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
-    sqlx::query("SELECT pg_advisory_xact_lock($1)")
-        .bind(advisory_key(user_id, key))
-        .execute(&mut *tx)
+    match run_purchases(state, std::slice::from_ref(order), now).await {
+        Ok(mut made) => match made.pop().flatten() {
+            Some(body) => Ok(Purchase {
+                status: StatusCode::CREATED,
+                body,
+                replayed: false,
+            }),
+            // Nothing happened: a replay of a stored response, or a refusal.
+            None => refused(state, order, now).await,
+        },
+        Err(e) if is_check_violation(&e, "wallet_not_negative") => {
+            Err(ledger::LedgerError::InsufficientFunds.into())
+        }
+        Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => {
+            let plate: Option<String> = sqlx::query_scalar(
+                "SELECT v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1",
+            )
+            .bind(order.quote_id)
+            .fetch_optional(&state.pool)
+            .await?;
+            Err(AppError::conflict(
+                "already-entitled",
+                format!(
+                    "plate {} already holds a pass for this zone and hour",
+                    plate.unwrap_or_default()
+                ),
+            ))
+        }
+        // A concurrent request stored this key meanwhile (with another quote: 422).
+        Err(e) if is_unique_violation(&e, Some("idempotency_keys_pkey")) => {
+            refused(state, order, now).await
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Buy many passes in one statement (the simulated day's buyers of a zone-hour). The answers
+/// are those [`purchase`] would give one by one: when the statement as a whole is refused (one
+/// wallet short, one plate already entitled, a repeated key or quote), every order is retried
+/// on its own, so each gets its own answer and the others still go through.
+pub async fn purchase_many(state: &AppState, orders: &[Order]) -> Vec<AppResult<Purchase>> {
+    let now = state.clock.now();
+    let mut quotes = std::collections::HashSet::new();
+    let mut keys = std::collections::HashSet::new();
+    let distinct = orders
+        .iter()
+        .all(|o| quotes.insert(o.quote_id) && keys.insert((o.user_id, o.key.as_str())));
+    let made = if distinct && orders.len() > 1 {
+        run_purchases(state, orders, now).await.ok()
+    } else {
+        None
+    };
+    let mut out = Vec::with_capacity(orders.len());
+    match made {
+        Some(made) => {
+            for (o, m) in orders.iter().zip(made) {
+                out.push(match m {
+                    Some(body) => Ok(Purchase {
+                        status: StatusCode::CREATED,
+                        body,
+                        replayed: false,
+                    }),
+                    None => refused(state, o, now).await,
+                });
+            }
+        }
+        None => {
+            for o in orders {
+                out.push(purchase_one(state, o).await);
+            }
+        }
+    }
+    out
+}
+
+/// Run [`PURCHASE_SQL`]; for each order, the canonical body of its new pass (or `None`).
+async fn run_purchases(
+    state: &AppState,
+    orders: &[Order],
+    now: DateTime<Utc>,
+) -> Result<Vec<Option<serde_json::Value>>, sqlx::Error> {
+    let quotes: Vec<Uuid> = orders.iter().map(|o| o.quote_id).collect();
+    let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
+    let keys: Vec<&str> = orders.iter().map(|o| o.key.as_str()).collect();
+    let txs: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
+    let passes: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
+    let hashes: Vec<Vec<u8>> = orders.iter().map(|o| request_hash(o.quote_id)).collect();
+    let rows = sqlx::query(PURCHASE_SQL)
+        .bind(&quotes)
+        .bind(&users)
+        .bind(&keys)
+        .bind(&txs)
+        .bind(&passes)
+        .bind(&hashes)
+        .bind(now)
+        .fetch_all(&state.pool)
         .await?;
-    if let Some(r) = sqlx::query("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2").bind(user_id).bind(key).fetch_optional(&mut *tx).await? {
+    let mut by_pass: std::collections::HashMap<Uuid, serde_json::Value> = rows
+        .into_iter()
+        .map(|r| (r.get::<Uuid, _>("id"), r.get::<serde_json::Value, _>("b")))
+        .collect();
+    passes
+        .iter()
+        .map(|p| match by_pass.remove(p) {
+            Some(b) => canonical_pass_body(b)
+                .map(Some)
+                .map_err(|e| sqlx::Error::Decode(e.to_string().into())),
+            None => Ok(None),
+        })
+        .collect()
+}
+
+fn request_hash(quote_id: Uuid) -> Vec<u8> {
+    Sha256::digest(quote_id.as_bytes()).to_vec()
+}
+
+/// A stored or fresh pass body, always serialized by [`Pass`], so that a replay returns the same
+/// bytes as the first response.
+fn canonical_pass_body(body: serde_json::Value) -> AppResult<serde_json::Value> {
+    let pass: Pass = serde_json::from_value(body).map_err(anyhow::Error::from)?;
+    Ok(serde_json::to_value(&pass).map_err(anyhow::Error::from)?)
+}
+
+/// The purchase statement changed nothing: a replay of a stored response, or a refusal.
+async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResult<Purchase> {
+    let (user_id, key, quote_id) = (order.user_id, order.key.as_str(), order.quote_id);
+    if let Some(r) = sqlx::query("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2")
+        .bind(user_id)
+        .bind(key)
+        .fetch_optional(&state.pool)
+        .await?
+    {
         let stored: Vec<u8> = r.get("request_hash");
-        if stored != request_hash {
-            return Err(AppError::Conflict { status: StatusCode::UNPROCESSABLE_ENTITY, kind: "idempotency-key-reused", detail: "this Idempotency-Key was used with another request body".into(), field: Some("Idempotency-Key".into()) });
+        if stored != request_hash(quote_id) {
+            return Err(AppError::Conflict {
+                status: StatusCode::UNPROCESSABLE_ENTITY,
+                kind: "idempotency-key-reused",
+                detail: "this Idempotency-Key was used with another request body".into(),
+                field: Some("Idempotency-Key".into()),
+            });
         }
         let code: i16 = r.get("status_code");
-        return Ok(Purchase { status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED), body: r.get("response_body"), replayed: true });
+        return Ok(Purchase {
+            status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED),
+            body: canonical_pass_body(r.get("response_body"))?,
+            replayed: true,
+        });
     }
-    let q = sqlx::query("SELECT q.vehicle_id, q.zone, q.start_at, q.price_cents, q.status, q.expires_at, v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2 FOR UPDATE OF q")
-        .bind(quote_uuid)
+    let q = sqlx::query("SELECT status, expires_at FROM quotes WHERE id = $1 AND user_id = $2")
+        .bind(quote_id)
         .bind(user_id)
-        .fetch_optional(&mut *tx)
+        .fetch_optional(&state.pool)
         .await?;
     let Some(q) = q else {
         return Err(AppError::Conflict {
@@ -137,126 +350,19 @@ pub async fn purchase(
     };
     let status: String = q.get("status");
     let expires_at: DateTime<Utc> = q.get("expires_at");
-    match status.as_str() {
-        "used" => {
-            return Err(AppError::conflict(
-                "quote-used",
-                "this quote was already used for a purchase",
-            ))
-        }
-        "expired" => {
-            return Err(AppError::with_status(
-                StatusCode::GONE,
-                "quote-expired",
-                "this quote has expired; ask for a new one",
-            ))
-        }
-        _ if expires_at <= now => {
-            return Err(AppError::with_status(
-                StatusCode::GONE,
-                "quote-expired",
-                "this quote has expired; ask for a new one",
-            ))
-        }
-        _ => {}
-    }
-    let zone: String = q.get("zone");
-    let start: DateTime<Utc> = q.get("start_at");
-    let price: i64 = q.get("price_cents");
-    let plate: String = q.get("plate");
-    let vehicle_id: Uuid = q.get("vehicle_id");
-    let end: DateTime<Utc> = start + chrono::Duration::hours(1);
-    sqlx::query("UPDATE quotes SET status = 'used' WHERE id = $1")
-        .bind(quote_uuid)
-        .execute(&mut *tx)
-        .await?;
-    let pass_id = Uuid::new_v4();
-    let memo = format!(
-        "pass {zone} {} plate {plate}",
-        start.format("%Y-%m-%d %H:00")
-    );
-    let txn = if price > 0 {
-        Some(
-            ledger::post(
-                &mut tx,
-                TxKind::Purchase,
-                &memo,
-                Some(&pass_id.to_string()),
-                now,
-                &[
-                    (Account::Wallet(user_id), -price),
-                    (Account::System(SystemAccount::CityRevenue), price),
-                ],
-            )
-            .await?,
-        )
-    } else {
-        None
-    };
-    let txn = match txn {
-        Some(t) => t,
-        None => {
-            // A free pass still records a (zero-sum) ledger transaction header for traceability.
-            let id = Uuid::new_v4();
-            sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, 'purchase', $2, $3, $4)").bind(id).bind(&memo).bind(pass_id.to_string()).bind(now).execute(&mut *tx).await?;
-            id
-        }
-    };
-    let r = sqlx::query(&format!(
-        "INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, 'active', $9, $10, $11) RETURNING {PASS_COLS}"
-    ))
-    .bind(pass_id)
-    .bind(user_id)
-    .bind(vehicle_id)
-    .bind(&plate)
-    .bind(&zone)
-    .bind(start)
-    .bind(end)
-    .bind(price)
-    .bind(quote_uuid)
-    .bind(txn)
-    .bind(now)
-    .fetch_one(&mut *tx)
-    .await;
-    let row = match r {
-        Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => {
-            return Err(AppError::conflict(
-                "already-entitled",
-                format!("plate {plate} already holds a pass for this zone and hour"),
-            ))
-        }
-        r => r?,
-    };
-    // The held unit becomes a sold unit. Done last, so that the slot row stays locked only briefly.
-    let moved = sqlx::query("UPDATE slots SET sold = sold + 1, held = held - 1 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3")
-        .bind(&zone)
-        .bind(start)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-    if moved.rows_affected() != 1 {
-        return Err(AppError::conflict(
-            "not-on-sale",
-            "this slot is no longer on sale",
-        ));
-    }
-    let pass = pass_from_row(&row);
-    let body = serde_json::to_value(&pass).map_err(anyhow::Error::from)?;
-    sqlx::query("INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at) VALUES ($1, $2, $3, 201, $4, $5)")
-        .bind(user_id)
-        .bind(key)
-        .bind(&request_hash)
-        .bind(&body)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    crate::forecasts::after_sales_change(state, &zone, start).await;
-    Ok(Purchase {
-        status: StatusCode::CREATED,
-        body,
-        replayed: false,
+    Err(match status.as_str() {
+        "used" => AppError::conflict("quote-used", "this quote was already used for a purchase"),
+        "expired" => AppError::with_status(
+            StatusCode::GONE,
+            "quote-expired",
+            "this quote has expired; ask for a new one",
+        ),
+        _ if expires_at <= now => AppError::with_status(
+            StatusCode::GONE,
+            "quote-expired",
+            "this quote has expired; ask for a new one",
+        ),
+        _ => AppError::conflict("not-on-sale", "this slot is no longer on sale"),
     })
 }
 
@@ -389,7 +495,6 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
         .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
-    crate::forecasts::after_sales_change(state, &zone, start).await;
     Ok(pass_from_row(&row))
 }
 

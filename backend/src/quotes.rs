@@ -9,7 +9,7 @@ use uuid::Uuid;
 
 use crate::auth::Driver;
 use crate::domain::{SlotStart, ZoneCode};
-use crate::error::{AppError, AppResult};
+use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiJson;
 use crate::startup::AppState;
 use crate::vehicles::parse_uuid;
@@ -76,6 +76,87 @@ pub async fn release_expired(
     Ok(total)
 }
 
+/// Quotes for many vehicles of one slot in one statement (one round trip). `$1` vehicles,
+/// `$2` their drivers, `$3` the new quote ids, `$4` zone, `$5` start, `$6` now, `$7` expiry.
+///
+/// A request is eligible when the vehicle is its driver's and has no active pass and no open
+/// quote for the slot. The slot row is locked, and the first eligible requests (in the order
+/// given) up to the room left are held: one unit each, one quote each, at the slot's price.
+/// Returns the position (1-based) and plate of each request that got a quote.
+///
+/// The statement commits without waiting for the WAL flush (`synchronous_commit = off` for this
+/// transaction only): a crash can lose at most the last fraction of a second of holds, and a lost
+/// hold is a quote that never existed, its held unit gone with it (same transaction). A quote that
+/// is bought is always durable: the purchase commits synchronously, which flushes the WAL up to
+/// and past the quote's commit record.
+const QUOTE_SQL: &str = "
+WITH r AS (
+    SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::uuid[]) WITH ORDINALITY AS r(vehicle_id, user_id, quote_id, ord)
+), ok AS (
+    SELECT r.ord, r.vehicle_id, r.user_id, r.quote_id, v.plate
+    FROM r JOIN vehicles v ON v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL
+    WHERE NOT EXISTS (SELECT 1 FROM passes p WHERE p.zone = $4 AND p.start_at = $5 AND p.plate = v.plate AND p.status = 'active')
+      AND NOT EXISTS (SELECT 1 FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $4 AND q.start_at = $5 AND q.status = 'open')
+), room AS (
+    SELECT greatest(capacity - sold - held, 0) AS room FROM slots
+    WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6
+    FOR UPDATE
+), pick AS (
+    SELECT ok.* FROM ok ORDER BY ok.ord LIMIT COALESCE((SELECT room FROM room), 0)
+), s AS (
+    UPDATE slots SET held = held + (SELECT count(*) FROM pick)
+    WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6
+      AND EXISTS (SELECT 1 FROM pick) AND sold + held + (SELECT count(*) FROM pick) <= capacity
+    RETURNING price_cents
+), i AS (
+    INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
+    SELECT pick.quote_id, pick.user_id, pick.vehicle_id, $4, $5, s.price_cents, 'open', $6, $7 FROM pick, s
+)
+SELECT pick.ord, pick.plate, s.price_cents, set_config('synchronous_commit', 'off', true) AS async_commit
+FROM pick, s";
+
+/// Hold one unit of a slot for each of many (driver, vehicle) requests, first come first served,
+/// in one statement (the simulated day's drivers of a zone-hour, or one driver through
+/// [`create_quote`]). Returns, for each request, its quote, or `None` when the request was not
+/// eligible (see [`QUOTE_SQL`]) or the slot had no room left for it.
+pub async fn hold_many(
+    state: &AppState,
+    zone: &ZoneCode,
+    start: SlotStart,
+    requests: &[(Uuid, Uuid)],
+) -> Result<Vec<Option<Quote>>, sqlx::Error> {
+    let now = state.clock.now();
+    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
+    let vehicles: Vec<Uuid> = requests.iter().map(|r| r.1).collect();
+    let users: Vec<Uuid> = requests.iter().map(|r| r.0).collect();
+    let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::new_v4()).collect();
+    let rows = sqlx::query(QUOTE_SQL)
+        .bind(&vehicles)
+        .bind(&users)
+        .bind(&ids)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .bind(now)
+        .bind(expires_at)
+        .fetch_all(&state.pool)
+        .await?;
+    let mut out: Vec<Option<Quote>> = vec![None; requests.len()];
+    for r in rows {
+        let i = r.get::<i64, _>("ord") as usize - 1;
+        out[i] = Some(Quote {
+            id: ids[i],
+            zone: zone.to_string(),
+            start: start.at(),
+            end: start.end(),
+            vehicle_id: vehicles[i],
+            plate: r.get("plate"),
+            price_cents: r.get("price_cents"),
+            expires_at,
+        });
+    }
+    Ok(out)
+}
+
 /// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated day).
 pub async fn create_quote(
     state: &AppState,
@@ -87,7 +168,22 @@ pub async fn create_quote(
     let zone = ZoneCode::parse(zone).map_err(|e| AppError::invalid("zone", e))?;
     let start = SlotStart::parse(start).map_err(|e| AppError::invalid("start", e))?;
     let vehicle_id = parse_uuid("vehicle_id", vehicle_id)?;
+    // The common case in one statement: the vehicle is the driver's, holds no pass and no open
+    // quote for the slot, and the slot has room. Anything else takes the careful path below,
+    // which says why, replaces an open quote, and gives back the units of expired ones.
+    match hold_many(state, &zone, start, &[(user_id, vehicle_id)]).await {
+        Ok(mut q) => {
+            if let Some(q) = q.pop().flatten() {
+                return Ok(q);
+            }
+        }
+        // A concurrent quote of the same vehicle for the same slot: the careful path replaces it.
+        Err(e) if is_unique_violation(&e, Some("quotes_one_open_per_vehicle_uq")) => {}
+        Err(e) => return Err(e.into()),
+    }
     let now = state.clock.now();
+    let id = Uuid::new_v4();
+    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     let mut tx = state.pool.begin().await?;
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
     let vehicle = sqlx::query(
@@ -182,8 +278,6 @@ pub async fn create_quote(
         return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
     };
     let price: i64 = held.get("price_cents");
-    let id = Uuid::new_v4();
-    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
         .bind(id)
         .bind(user_id)

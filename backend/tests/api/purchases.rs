@@ -309,3 +309,87 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
 pub fn urlencode(s: &str) -> String {
     s.replace('+', "%2B").replace(':', "%3A")
 }
+
+/// The batch paths of the simulated day: holds stop at the room left (first come first served),
+/// and a batch with one short wallet still sells to everyone else and refuses only that one.
+#[tokio::test]
+async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
+    use backend::domain::{SlotStart, ZoneCode};
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let start = hour_from_now(&app, 2);
+    app.slot(&admin, "Z1", start, 300, 6).await;
+    let mut drivers = Vec::new();
+    for i in 0..10 {
+        let (token, id) = app.quick_user(Role::Driver).await;
+        let vehicle: uuid::Uuid = app
+            .vehicle(&token, &format!("BT{i:04}"))
+            .await
+            .parse()
+            .unwrap();
+        // Driver 2 cannot pay.
+        app.top_up(&token, if i == 2 { 100 } else { 1000 }).await;
+        drivers.push((id, vehicle));
+    }
+    let zone = ZoneCode::parse("Z1").unwrap();
+    let slot = SlotStart::parse(&start.to_rfc3339()).unwrap();
+    let held = backend::quotes::hold_many(&app.state, &zone, slot, &drivers)
+        .await
+        .unwrap();
+    let got: Vec<bool> = held.iter().map(|q| q.is_some()).collect();
+    assert_eq!(
+        got,
+        [true, true, true, true, true, true, false, false, false, false]
+    );
+    assert_eq!(app.count("SELECT held::bigint FROM slots").await, 6);
+    // The same vehicles again get nothing: each already holds an open quote.
+    let again = backend::quotes::hold_many(&app.state, &zone, slot, &drivers[..3])
+        .await
+        .unwrap();
+    assert!(again.iter().all(|q| q.is_none()));
+
+    let orders: Vec<backend::passes::Order> = held
+        .iter()
+        .flatten()
+        .zip(&drivers)
+        .map(|(q, (user, _))| backend::passes::Order {
+            user_id: *user,
+            key: format!("batch-{}", q.id),
+            quote_id: q.id,
+        })
+        .collect();
+    let results = backend::passes::purchase_many(&app.state, &orders).await;
+    let statuses: Vec<u16> = results
+        .iter()
+        .map(|r| match r {
+            Ok(p) => p.status.as_u16(),
+            Err(e) => e.status().as_u16(),
+        })
+        .collect();
+    assert_eq!(statuses, [201, 201, 402, 201, 201, 201]);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 5);
+    assert_eq!(app.count("SELECT sold::bigint FROM slots").await, 5);
+    assert_eq!(app.count("SELECT held::bigint FROM slots").await, 1);
+    // Replaying the whole batch creates nothing new and replays the five passes.
+    let replay = backend::passes::purchase_many(&app.state, &orders).await;
+    assert_eq!(
+        replay
+            .iter()
+            .filter(|r| matches!(r, Ok(p) if p.replayed))
+            .count(),
+        5
+    );
+    for (a, b) in results.iter().zip(&replay) {
+        if let (Ok(a), Ok(b)) = (a, b) {
+            assert_eq!(a.body, b.body);
+        }
+    }
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 5);
+    assert_eq!(
+        app.count("SELECT COALESCE(sum(price_cents), 0)::bigint FROM passes")
+            .await,
+        1500
+    );
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
