@@ -12,7 +12,6 @@
 use std::collections::{HashMap, HashSet};
 
 use chrono::{DateTime, NaiveDate, Utc};
-use futures::stream::{self, StreamExt};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -26,7 +25,8 @@ use crate::startup::AppState;
 /// Synthetic drivers are users `twin-NNNNNN@twin.priority-pass.invalid` with plates `TWNNNNNN`.
 const TWIN_DOMAIN: &str = "twin.priority-pass.invalid";
 const TWIN_TOPUP_CENTS: i64 = 100_000;
-const PURCHASE_CONCURRENCY: usize = 12;
+/// Buyers of a zone-hour per quote / purchase statement.
+const BATCH: usize = 250;
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -312,13 +312,15 @@ async fn buy_hour(
     scenarios: &HashMap<String, u8>,
 ) -> AppResult<Vec<HourZone>> {
     let start = day_start + chrono::Duration::hours(h as i64);
+    let per_zone_twins = twins.len() / zones.len();
     let per_zone = zones.iter().enumerate().map(|(zi, zone)| async move {
         let Some(info) = slot_info(state, zone, start).await? else { return Ok::<Option<HourZone>, AppError>(None) };
             let zseed = seed ^ (day_start.timestamp() as u64).wrapping_mul(31) ^ ((zi as u64) << 40) ^ ((h as u64) << 32);
         let (flow, tau) = (info.flow, info.tau);
         let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed)).await.map_err(|e| AppError::Internal(e.into()))?;
-        // Assign synthetic drivers to the hour's vehicles.
-        let mut order: Vec<usize> = (0..twins.len()).collect();
+        // Assign synthetic drivers to the hour's vehicles: each zone has its own drivers (so
+        // that the zones' purchases, which run concurrently, never touch the same wallets).
+        let mut order: Vec<usize> = (zi * per_zone_twins..(zi + 1) * per_zone_twins).collect();
         order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
         let pop = &pops[&scenarios[zone]];
         let (d_pp, d_npp) = info.forecast.unwrap_or((info.d_pp, info.d_npp));
@@ -332,34 +334,62 @@ async fn buy_hour(
                 buyers.push((j, driver));
             }
         }
-        // Purchases through the service's quote and purchase code, first come first served.
-        let zone_s = zone.clone();
+        // Purchases through the service's quote and purchase code, first come first served:
+        // the zone-hour's buyers in order, in batches (one statement per batch and step).
+        let zc = ZoneCode::parse(zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         let start_s = start.to_rfc3339();
-        let results: Vec<(usize, bool, i64)> = stream::iter(buyers.clone())
-            .map(|(j, driver)| {
-                let (uid, vid) = twins[driver].clone();
-                let zone_s = zone_s.clone();
-                let start_s = start_s.clone();
-                async move {
-                    let q = match crate::quotes::create_quote(state, uid, &zone_s, &start_s, &vid).await {
-                        Ok(q) => q,
-                        Err(_) => return (j, false, 0),
-                    };
-                    let key = format!("twin-{}-{}-{}", zone_s, start_s, driver);
-                    let mut r = crate::passes::purchase(state, uid, &key, &q.id.to_string()).await;
-                    if matches!(&r, Err(e) if e.status() == axum::http::StatusCode::PAYMENT_REQUIRED) {
-                        let _ = crate::wallet::top_up(state, uid, TWIN_TOPUP_CENTS).await;
-                        r = crate::passes::purchase(state, uid, &key, &q.id.to_string()).await;
+        let mut results: Vec<(usize, bool, i64)> = Vec::new();
+        for batch in buyers.chunks(BATCH) {
+            let requests: Vec<(Uuid, Uuid)> = batch
+                .iter()
+                .map(|&(_, d)| (twins[d].0, twins[d].1.parse().expect("vehicle id")))
+                .collect();
+            let held = crate::quotes::hold_many(state, &zc, st, &requests).await?;
+            let mut orders = Vec::new();
+            let mut order_of = Vec::new();
+            for (i, q) in held.iter().enumerate() {
+                match q {
+                    Some(q) => {
+                        orders.push(crate::passes::Order {
+                            user_id: requests[i].0,
+                            key: format!("twin-{zone}-{start_s}-{}", batch[i].1),
+                            quote_id: q.id,
+                        });
+                        order_of.push((batch[i].0, q.price_cents));
                     }
-                    match r {
-                        Ok(_) => (j, true, q.price_cents),
-                        Err(_) => (j, false, 0),
-                    }
+                    None => results.push((batch[i].0, false, 0)),
                 }
-            })
-            .buffer_unordered(PURCHASE_CONCURRENCY)
-            .collect()
-            .await;
+            }
+            // Drivers short of money for this pass top up first (one balanced transaction).
+            let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
+            let short: Vec<Uuid> = sqlx::query_scalar("SELECT user_id FROM accounts WHERE user_id = ANY($1) AND kind = 'driver_wallet' AND balance < $2")
+                .bind(&users)
+                .bind(info.price_cents)
+                .fetch_all(&state.pool)
+                .await?;
+            if !short.is_empty() {
+                let credits: Vec<(Uuid, i64)> = short.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
+                let mut tx = state.pool.begin().await?;
+                crate::ledger::post_wallet_credits(
+                    &mut tx,
+                    crate::ledger::TxKind::TopUp,
+                    "synthetic drivers' top-ups",
+                    crate::ledger::SystemAccount::PaymentsClearing,
+                    &credits,
+                    state.clock.now(),
+                )
+                .await?;
+                tx.commit().await?;
+            }
+            let bought = crate::passes::purchase_many(state, &orders).await;
+            for ((j, price), r) in order_of.into_iter().zip(bought) {
+                results.push(match r {
+                    Ok(_) => (j, true, price),
+                    Err(_) => (j, false, 0),
+                });
+            }
+        }
         let paid: HashMap<usize, i64> = results.iter().filter(|r| r.1).map(|r| (r.0, r.2)).collect();
         Ok(Some((zone.clone(), info, arr, order, paid)))
     });
@@ -459,7 +489,8 @@ pub async fn run_day(
         .fetch_one(&state.pool)
         .await?;
     let pool_n = ((max_flow * 12.0 * 1.25) as usize).max(100);
-    let twins = ensure_twins(state, pool_n).await?;
+    // Each zone has its own synthetic drivers.
+    let twins = ensure_twins(state, pool_n * zones.len()).await?;
 
     let total = zones.len() * (h1 - h0) as usize;
     let mut done = 0usize;

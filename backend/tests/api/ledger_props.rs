@@ -93,3 +93,99 @@ fn ledger_balances_after_any_mix_of_operations() {
         })
         .unwrap();
 }
+
+/// The database itself refuses an unbalanced ledger transaction at commit (also when its entries
+/// are interleaved with a balanced one's), and any edit of a ledger row.
+#[tokio::test]
+async fn the_database_refuses_unbalanced_transactions_and_edits() {
+    let app = spawn_app().await;
+    let pool = &app.state.pool;
+    let (_, user) = app.quick_user(backend::domain::Role::Driver).await;
+    let wallet: uuid::Uuid = sqlx::query_scalar("SELECT id FROM accounts WHERE user_id = $1")
+        .bind(user)
+        .fetch_one(pool)
+        .await
+        .unwrap();
+    let clearing: uuid::Uuid =
+        sqlx::query_scalar("SELECT id FROM accounts WHERE kind = 'payments_clearing'")
+            .fetch_one(pool)
+            .await
+            .unwrap();
+    // Entries as (transaction, account, amount), inserted in this order in one transaction.
+    async fn post(
+        pool: &sqlx::PgPool,
+        entries: &[(uuid::Uuid, uuid::Uuid, i64)],
+    ) -> Result<(), sqlx::Error> {
+        let mut tx = pool.begin().await?;
+        let mut ids: Vec<uuid::Uuid> = entries.iter().map(|e| e.0).collect();
+        ids.dedup();
+        for id in &ids {
+            sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, created_at) VALUES ($1, 'top_up', 'test', now()) ON CONFLICT DO NOTHING")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        for (t, a, amt) in entries {
+            sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) VALUES ($1, $2, $3)")
+                .bind(t)
+                .bind(a)
+                .bind(amt)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await
+    }
+    let (a, b) = (uuid::Uuid::new_v4(), uuid::Uuid::new_v4());
+    let count = || async {
+        sqlx::query_scalar::<_, i64>("SELECT count(*) FROM ledger_entries")
+            .fetch_one(pool)
+            .await
+            .unwrap()
+    };
+    let before = count().await;
+    // Unbalanced.
+    assert!(post(pool, &[(a, clearing, -500), (a, wallet, 400)])
+        .await
+        .is_err());
+    // Balanced a, then b unbalanced, then a again (interleaved): refused as a whole.
+    assert!(post(
+        pool,
+        &[(a, clearing, -500), (b, wallet, 7), (a, wallet, 500)]
+    )
+    .await
+    .is_err());
+    // b unbalanced after a balanced run of a.
+    assert!(post(
+        pool,
+        &[(a, clearing, -500), (a, wallet, 500), (b, wallet, 7)]
+    )
+    .await
+    .is_err());
+    assert_eq!(count().await, before);
+    // Balanced runs commit.
+    post(
+        pool,
+        &[
+            (a, clearing, -500),
+            (a, wallet, 500),
+            (b, clearing, -1),
+            (b, wallet, 1),
+        ],
+    )
+    .await
+    .unwrap();
+    assert_eq!(count().await, before + 4);
+    // Append-only.
+    assert!(
+        sqlx::query("UPDATE ledger_entries SET amount_cents = 1 WHERE transaction_id = $1")
+            .bind(a)
+            .execute(pool)
+            .await
+            .is_err()
+    );
+    assert!(sqlx::query("DELETE FROM ledger_transactions WHERE id = $1")
+        .bind(b)
+        .execute(pool)
+        .await
+        .is_err());
+}
