@@ -28,7 +28,10 @@ pub fn pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
 /// commits do not wait for the disk. Transactions stay atomic and consistent; a crash may lose
 /// the last fraction of a second of the rehearsal, never corrupt it.
 pub fn rehearsal_pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
-    let opts = connect_options(url)?.options([("synchronous_commit", "off")]);
+    // A rehearsal posts thousands of purchases per statement: a second is normal there.
+    let opts = connect_options(url)?
+        .options([("synchronous_commit", "off")])
+        .log_slow_statements(log::LevelFilter::Warn, Duration::from_secs(10));
     Ok(PgPoolOptions::new()
         .max_connections(max)
         .min_connections(0)

@@ -211,25 +211,41 @@ pub async fn post(
     Ok(tx_id)
 }
 
-/// One balanced transaction crediting many wallets from one system account, set-based (used to
-/// give synthetic drivers their opening balances).
-pub async fn post_wallet_credits(
+/// One balanced transaction crediting many wallets and moving system accounts, set-based (one
+/// statement for all the wallets, whatever their number): the synthetic drivers' opening
+/// balances, the rebates of a settlement. Credits must be positive; a wallet credited twice gets
+/// one entry with the sum.
+pub async fn post_bulk(
     conn: &mut PgConnection,
     kind: TxKind,
     memo: &str,
-    from: SystemAccount,
-    credits: &[(Uuid, i64)],
+    reference: Option<&str>,
     now: DateTime<Utc>,
+    credits: &[(Uuid, i64)],
+    system: &[(SystemAccount, i64)],
 ) -> Result<Uuid, LedgerError> {
-    let tx_id = Uuid::new_v4();
-    let total: i64 = credits.iter().map(|c| c.1).sum();
-    if credits.iter().any(|c| c.1 <= 0) {
+    let total: i64 =
+        credits.iter().map(|c| c.1).sum::<i64>() + system.iter().map(|s| s.1).sum::<i64>();
+    if total != 0 || credits.iter().any(|c| c.1 <= 0) {
         return Err(LedgerError::Unbalanced(total));
     }
-    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, NULL, $4)").bind(tx_id).bind(kind.as_str()).bind(memo).bind(now).execute(&mut *conn).await?;
-    let users: Vec<Uuid> = credits.iter().map(|c| c.0).collect();
-    let amounts: Vec<i64> = credits.iter().map(|c| c.1).collect();
-    sqlx::query(
+    let tx_id = Uuid::new_v4();
+    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
+        .bind(tx_id)
+        .bind(kind.as_str())
+        .bind(memo)
+        .bind(reference)
+        .bind(now)
+        .execute(&mut *conn)
+        .await?;
+    // One entry per wallet (a driver with two detected plates gets both shares in one entry).
+    let mut per_wallet: std::collections::BTreeMap<Uuid, i64> = std::collections::BTreeMap::new();
+    for (u, amount) in credits {
+        *per_wallet.entry(*u).or_default() += amount;
+    }
+    let users: Vec<Uuid> = per_wallet.keys().copied().collect();
+    let amounts: Vec<i64> = per_wallet.values().copied().collect();
+    let r = sqlx::query(
         "WITH c AS (SELECT * FROM UNNEST($2::uuid[], $3::bigint[]) AS t(u, amt)),
               a AS (UPDATE accounts SET balance = balance + c.amt FROM c WHERE accounts.user_id = c.u AND accounts.kind = 'driver_wallet' RETURNING accounts.id, c.amt)
          INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, a.id, a.amt FROM a",
@@ -239,13 +255,34 @@ pub async fn post_wallet_credits(
     .bind(&amounts)
     .execute(&mut *conn)
     .await?;
-    sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, id, $3 FROM accounts WHERE kind = $2 AND user_id IS NULL")
-        .bind(tx_id)
-        .bind(from.kind())
-        .bind(-total)
-        .execute(&mut *conn)
-        .await?;
+    if r.rows_affected() != users.len() as u64 {
+        return Err(LedgerError::Db(sqlx::Error::RowNotFound));
+    }
+    for (acct, amount) in system.iter().filter(|s| s.1 != 0) {
+        let r = sqlx::query("INSERT INTO ledger_entries (transaction_id, account_id, amount_cents) SELECT $1, id, $3 FROM accounts WHERE kind = $2 AND user_id IS NULL")
+            .bind(tx_id)
+            .bind(acct.kind())
+            .bind(amount)
+            .execute(&mut *conn)
+            .await?;
+        if r.rows_affected() != 1 {
+            return Err(LedgerError::Db(sqlx::Error::RowNotFound));
+        }
+    }
     Ok(tx_id)
+}
+
+/// Credit many wallets from one system account in one balanced transaction (see [`post_bulk`]).
+pub async fn post_wallet_credits(
+    conn: &mut PgConnection,
+    kind: TxKind,
+    memo: &str,
+    from: SystemAccount,
+    credits: &[(Uuid, i64)],
+    now: DateTime<Utc>,
+) -> Result<Uuid, LedgerError> {
+    let total: i64 = credits.iter().map(|c| c.1).sum();
+    post_bulk(conn, kind, memo, None, now, credits, &[(from, -total)]).await
 }
 
 /// Balance of an account: the cached wallet balance, or the sum of a system account's entries.

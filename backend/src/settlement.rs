@@ -138,11 +138,13 @@ pub async fn settle_slot(
         .await?;
     let revenue: i64 = rev.get("revenue");
     let passes: i32 = rev.get("passes");
-    // Distinct plates seen in the zone-hour that held no pass, in ascending order.
+    // Distinct plates seen in the zone-hour that held no pass, in ascending order. (A set
+    // difference of two index ranges: linear whatever the planner's statistics say.)
     let plates: Vec<String> = sqlx::query_scalar(
-        "SELECT DISTINCT d.plate FROM detections d WHERE d.zone = $1 AND d.slot_start = $2
-           AND NOT EXISTS (SELECT 1 FROM passes p WHERE p.plate = d.plate AND p.zone = d.zone AND p.start_at = d.slot_start AND p.status = 'active')
-         ORDER BY d.plate",
+        "SELECT plate FROM detections WHERE zone = $1 AND slot_start = $2
+         EXCEPT
+         SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'
+         ORDER BY plate",
     )
     .bind(zone.as_str())
     .bind(start.at())
@@ -169,20 +171,23 @@ pub async fn settle_slot(
     let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
     let mut paid = 0i64;
     let mut unclaimed = 0i64;
-    let mut postings: Vec<(Account, i64)> = Vec::new();
+    let mut credits: Vec<(Uuid, i64)> = Vec::new();
     let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
+    let owners: std::collections::HashMap<String, Uuid> = sqlx::query(
+        "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL",
+    )
+    .bind(&plates)
+    .fetch_all(&mut *tx)
+    .await?
+    .iter()
+    .map(|r| (r.get::<String, _>("plate"), r.get::<Uuid, _>("user_id")))
+    .collect();
     for (plate, amount) in plates.iter().zip(shares.iter()) {
-        let owner: Option<Uuid> = sqlx::query_scalar(
-            "SELECT user_id FROM vehicles WHERE plate = $1 AND removed_at IS NULL",
-        )
-        .bind(plate)
-        .fetch_optional(&mut *tx)
-        .await?;
-        match owner {
-            Some(u) => {
+        match owners.get(plate) {
+            Some(&u) => {
                 paid += amount;
                 if *amount > 0 {
-                    postings.push((Account::Wallet(u), *amount));
+                    credits.push((u, *amount));
                 }
                 rebate_rows.push((plate.clone(), Some(u), *amount, "paid"));
             }
@@ -240,34 +245,38 @@ pub async fn settle_slot(
             ],
         )
         .await?;
-        let mut rebate_post = postings;
-        rebate_post.push((Account::System(SystemAccount::RebatePool), -pool));
-        if unclaimed > 0 {
-            rebate_post.push((Account::System(SystemAccount::UnclaimedRebates), unclaimed));
-        }
-        ledger::post(
+        // One transaction for all the rebates, set-based (a zone-hour has thousands of plates).
+        ledger::post_bulk(
             &mut tx,
             TxKind::Rebate,
             &format!("{memo}: rebates"),
             Some(&id.to_string()),
             now,
-            &rebate_post,
+            &credits,
+            &[
+                (SystemAccount::RebatePool, -pool),
+                (SystemAccount::UnclaimedRebates, unclaimed),
+            ],
         )
         .await?;
     }
-    for (plate, user, amount, status) in rebate_rows {
-        sqlx::query("INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
-            .bind(Uuid::new_v4())
-            .bind(id)
-            .bind(&plate)
-            .bind(user)
-            .bind(amount)
-            .bind(status)
-            .bind(now)
-            .bind(if status == "paid" { Some(now) } else { None })
-            .execute(&mut *tx)
-            .await?;
-    }
+    let r_plates: Vec<&str> = rebate_rows.iter().map(|r| r.0.as_str()).collect();
+    let r_users: Vec<Option<Uuid>> = rebate_rows.iter().map(|r| r.1).collect();
+    let r_amounts: Vec<i64> = rebate_rows.iter().map(|r| r.2).collect();
+    let r_status: Vec<&str> = rebate_rows.iter().map(|r| r.3).collect();
+    sqlx::query(
+        "INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
+         SELECT gen_random_uuid(), $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
+         FROM UNNEST($2::text[], $3::uuid[], $4::bigint[], $5::text[]) AS t(plate, user_id, amount, status)",
+    )
+    .bind(id)
+    .bind(&r_plates)
+    .bind(&r_users)
+    .bind(&r_amounts)
+    .bind(&r_status)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
     sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
         .bind(zone.as_str())
         .bind(start.at())

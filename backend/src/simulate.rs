@@ -183,6 +183,10 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
         )
         .await?;
         tx.commit().await?;
+        // Fresh statistics, so that the planner does not take the new tables for empty.
+        sqlx::query("ANALYZE users, vehicles, accounts")
+            .execute(&state.pool)
+            .await?;
     }
     let rows = sqlx::query("SELECT u.id, v.id AS vid, u.email FROM users u JOIN vehicles v ON v.user_id = u.id AND v.removed_at IS NULL WHERE u.email LIKE $1 ORDER BY u.email LIMIT $2")
         .bind(format!("%@{TWIN_DOMAIN}"))

@@ -182,6 +182,8 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     // A registered driver who does not buy, and two unregistered plates.
     let (other, _) = app.quick_user(Role::Driver).await;
     app.vehicle(&other, "NOBUY1").await;
+    // The same driver's second car: both shares go to one wallet.
+    app.vehicle(&other, "NOBUY2").await;
 
     // Forecasts: the worker runs the queued jobs; the slot then shows its forecast.
     let n = backend::jobs::run_ready(&app.state, 500).await.unwrap();
@@ -243,7 +245,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     assert_eq!(feed.body["plates"], json!(["BUY0", "BUY1", "BUY2"]));
     let seen = app.state.clock.now().to_rfc3339();
     let dets: Vec<Value> = [
-        "BUY0", "BUY1", "BUY2", "NOBUY1", "UNREG1", "UNREG2", "NOBUY1",
+        "BUY0", "BUY1", "BUY2", "NOBUY1", "UNREG1", "UNREG2", "NOBUY1", "NOBUY2",
     ]
     .iter()
     .map(|p| json!({"plate": p, "zone": "Z1", "seen_at": seen}))
@@ -255,7 +257,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
             json!({"detections": dets}),
         )
         .await;
-    assert_eq!(r.body["accepted"], 7);
+    assert_eq!(r.body["accepted"], 8);
 
     // After the hour: concurrent settlement attempts settle once.
     app.set_clock(start + chrono::Duration::minutes(61));
@@ -289,8 +291,8 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     assert_eq!(s["city_cents"].as_i64().unwrap(), city);
     assert_eq!(s["pool_cents"].as_i64().unwrap(), revenue - city);
     assert_eq!(
-        s["non_entitled_vehicles"], 3,
-        "NOBUY1, UNREG1, UNREG2 (distinct)"
+        s["non_entitled_vehicles"], 4,
+        "NOBUY1, NOBUY2, UNREG1, UNREG2 (distinct)"
     );
     assert_eq!(
         s["paid_cents"].as_i64().unwrap() + s["unclaimed_cents"].as_i64().unwrap(),
@@ -304,16 +306,27 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     );
     assert_eq!(app.count("SELECT count(*) FROM settlements WHERE zone = 'Z1' AND start_at = (SELECT min(start_at) + interval '8 hours' FROM slots WHERE zone = 'Z1')").await, 1);
 
-    // NOBUY1's owner got exactly one share, once. Plates in ascending order get the extra cents:
-    // NOBUY1 < UNREG1 < UNREG2.
+    // NOBUY1 and NOBUY2's owner got exactly their two shares, once, in one ledger entry. Plates
+    // in ascending order get the extra cents: NOBUY1 < NOBUY2 < UNREG1 < UNREG2.
     let pool = revenue - city;
-    let shares = backend::settlement::split_equal(pool, 3);
-    assert_eq!(app.balance(&other).await, shares[0]);
+    let shares = backend::settlement::split_equal(pool, 4);
+    assert_eq!(app.balance(&other).await, shares[0] + shares[1]);
     let statement = app.get("/api/v1/rebates", Some(&other)).await;
-    assert_eq!(statement.body.as_array().unwrap().len(), 1);
+    let mut got: Vec<i64> = statement
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["amount_cents"].as_i64().unwrap())
+        .collect();
+    got.sort();
+    let mut want = vec![shares[0], shares[1]];
+    want.sort();
+    assert_eq!(got, want);
     assert_eq!(
-        statement.body[0]["amount_cents"].as_i64().unwrap(),
-        shares[0]
+        app.count("SELECT count(*) FROM ledger_entries e JOIN accounts a ON a.id = e.account_id JOIN ledger_transactions t ON t.id = e.transaction_id WHERE t.kind = 'rebate' AND a.kind = 'driver_wallet'")
+            .await,
+        1
     );
 
     // The report reconciles: JSON totals, the ledger, and the CSV.
@@ -389,7 +402,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     // UNREG1 registers within 90 days: its unclaimed share is paid to the new owner.
     let (late, _) = app.quick_user(Role::Driver).await;
     app.vehicle(&late, "unreg-1").await;
-    assert_eq!(app.balance(&late).await, shares[1]);
+    assert_eq!(app.balance(&late).await, shares[2]);
     let st = app.get("/api/v1/rebates", Some(&late)).await;
     assert_eq!(st.body[0]["status"], "claimed");
     for b in &buyers {
@@ -400,7 +413,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     let expired = backend::settlement::expire_unclaimed(&app.state)
         .await
         .unwrap();
-    assert_eq!(expired, shares[2]);
+    assert_eq!(expired, shares[3]);
     assert_eq!(
         app.count("SELECT count(*) FROM rebates WHERE status = 'unclaimed'")
             .await,
