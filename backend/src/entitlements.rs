@@ -137,20 +137,94 @@ pub async fn entitlements(
     at: DateTime<Utc>,
 ) -> AppResult<Entitlements> {
     let start = SlotStart::containing(at);
-    let tau: Option<f64> =
-        sqlx::query_scalar("SELECT tau FROM slots WHERE zone = $1 AND start_at = $2")
+    let (tau, plates) = match state.feed_cache.get(zone, start) {
+        Some(hit) => hit,
+        None => {
+            // One statement: whether the zone exists, the slot's tau, and the entitled plates.
+            let row = sqlx::query(
+                "SELECT s.tau,
+                        ARRAY(SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS plates
+                 FROM zones z LEFT JOIN slots s ON s.zone = z.code AND s.start_at = $2
+                 WHERE z.code = $1",
+            )
             .bind(zone.as_str())
             .bind(start.at())
             .fetch_optional(&state.pool)
             .await?;
-    let plates: Vec<String> = sqlx::query_scalar("SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate").bind(zone.as_str()).bind(start.at()).fetch_all(&state.pool).await?;
+            let Some(row) = row else {
+                return Err(AppError::not_found("zone"));
+            };
+            let feed = (
+                row.get::<Option<f64>, _>("tau").unwrap_or(0.0),
+                std::sync::Arc::new(row.get::<Vec<String>, _>("plates")),
+            );
+            state.feed_cache.put(zone, start, feed.clone());
+            feed
+        }
+    };
     Ok(Entitlements {
         zone: zone.to_string(),
         at,
         slot_start: start.at(),
-        tau: tau.unwrap_or(0.0),
-        plates,
+        tau,
+        plates: plates.as_ref().clone(),
     })
+}
+
+/// The entitlement feed of recent zone-hours, kept in memory for at most [`FEED_TTL`]: every
+/// signal controller of a zone polls it every few seconds. A purchase, cancellation or slot change
+/// made through this process drops the zone-hour at once (see the callers of
+/// [`FeedCache::invalidate`]), so this process never serves a feed older than its own writes;
+/// another instance's writes show within `FEED_TTL`.
+#[derive(Default)]
+pub struct FeedCache {
+    entries: std::sync::Mutex<std::collections::HashMap<(String, DateTime<Utc>), CachedFeed>>,
+}
+
+/// (tau, entitled plates in ascending order)
+pub type Feed = (f64, std::sync::Arc<Vec<String>>);
+
+struct CachedFeed {
+    at: std::time::Instant,
+    feed: Feed,
+}
+
+pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
+
+impl FeedCache {
+    fn get(&self, zone: &ZoneCode, start: SlotStart) -> Option<Feed> {
+        let map = self.entries.lock().unwrap();
+        map.get(&(zone.to_string(), start.at()))
+            .filter(|c| c.at.elapsed() < FEED_TTL)
+            .map(|c| c.feed.clone())
+    }
+
+    fn put(&self, zone: &ZoneCode, start: SlotStart, feed: Feed) {
+        let mut map = self.entries.lock().unwrap();
+        if map.len() > 10_000 {
+            map.retain(|_, c| c.at.elapsed() < FEED_TTL);
+        }
+        map.insert(
+            (zone.to_string(), start.at()),
+            CachedFeed {
+                at: std::time::Instant::now(),
+                feed,
+            },
+        );
+    }
+
+    /// Drop every cached feed (after publishing a pricing run).
+    pub fn clear(&self) {
+        self.entries.lock().unwrap().clear();
+    }
+
+    /// Drop the feed of one zone-hour (after a purchase, a cancellation or a slot change).
+    pub fn invalidate(&self, zone: &str, start: DateTime<Utc>) {
+        self.entries
+            .lock()
+            .unwrap()
+            .remove(&(zone.to_string(), start));
+    }
 }
 
 fn query_err(field: &str, detail: String) -> AppError {
@@ -171,11 +245,6 @@ pub async fn get_entitlements(
 ) -> AppResult<axum::Json<Entitlements>> {
     let zone = ZoneCode::parse(&q.zone).map_err(|e| query_err("zone", e))?;
     let at = parse_instant(&q.at).map_err(|e| query_err("at", e))?;
-    let mut conn = state.pool.acquire().await?;
-    if !crate::zones::zone_exists(&mut conn, &zone).await? {
-        return Err(AppError::not_found("zone"));
-    }
-    drop(conn);
     Ok(axum::Json(entitlements(&state, &zone, at).await?))
 }
 

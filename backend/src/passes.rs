@@ -77,6 +77,25 @@ pub struct Purchase {
     pub replayed: bool,
 }
 
+impl Purchase {
+    /// A new pass: its zone-hour's entitlement feed changed.
+    fn made(state: &AppState, body: serde_json::Value) -> Purchase {
+        if let (Some(zone), Some(start)) = (
+            body["zone"].as_str(),
+            body["start"]
+                .as_str()
+                .and_then(|s| s.parse::<DateTime<Utc>>().ok()),
+        ) {
+            state.feed_cache.invalidate(zone, start);
+        }
+        Purchase {
+            status: StatusCode::CREATED,
+            body,
+            replayed: false,
+        }
+    }
+}
+
 pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
     let Some(k) = key else {
         return Err(AppError::bad_request(
@@ -189,11 +208,7 @@ async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
     let now = state.clock.now();
     match run_purchases(state, std::slice::from_ref(order), now).await {
         Ok(mut made) => match made.pop().flatten() {
-            Some(body) => Ok(Purchase {
-                status: StatusCode::CREATED,
-                body,
-                replayed: false,
-            }),
+            Some(body) => Ok(Purchase::made(state, body)),
             // Nothing happened: a replay of a stored response, or a refusal.
             None => refused(state, order, now).await,
         },
@@ -244,11 +259,7 @@ pub async fn purchase_many(state: &AppState, orders: &[Order]) -> Vec<AppResult<
         Some(made) => {
             for (o, m) in orders.iter().zip(made) {
                 out.push(match m {
-                    Some(body) => Ok(Purchase {
-                        status: StatusCode::CREATED,
-                        body,
-                        replayed: false,
-                    }),
+                    Some(body) => Ok(Purchase::made(state, body)),
                     None => refused(state, o, now).await,
                 });
             }
@@ -495,6 +506,7 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
         .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
+    state.feed_cache.invalidate(&zone, start);
     Ok(pass_from_row(&row))
 }
 

@@ -474,6 +474,8 @@ pub async fn publish(
         }
     }
     tx.commit().await?;
+    // Published slots may change tau: no feed of this process may outlive them.
+    state.feed_cache.clear();
     load_run(state, id).await
 }
 

@@ -29,6 +29,7 @@ pub struct AppState {
     pub payments: Arc<dyn PaymentProvider>,
     pub login_limiter: Arc<RateLimiter>,
     pub delay_cache: crate::delay_tables::Cache,
+    pub feed_cache: Arc<crate::entitlements::FeedCache>,
 }
 
 impl AppState {
@@ -44,6 +45,7 @@ impl AppState {
             payments: Arc::new(LocalTestProvider),
             login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)),
             delay_cache: Default::default(),
+            feed_cache: Default::default(),
             config: Arc::new(config),
         }
     }

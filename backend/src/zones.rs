@@ -174,12 +174,15 @@ pub async fn get_slots(
         })?,
         None => state.clock.now().date_naive(),
     };
-    let mut conn = state.pool.acquire().await?;
-    if !zone_exists(&mut conn, &zone).await? {
-        return Err(AppError::not_found("zone"));
+    let slots = slots_for_day(&state, &zone, date).await?;
+    // One round trip in the common case: the zone is looked up only when it has no slots that day.
+    if slots.is_empty() {
+        let mut conn = state.pool.acquire().await?;
+        if !zone_exists(&mut conn, &zone).await? {
+            return Err(AppError::not_found("zone"));
+        }
     }
-    drop(conn);
-    Ok(axum::Json(slots_for_day(&state, &zone, date).await?))
+    Ok(axum::Json(slots))
 }
 
 pub async fn upsert_zone(
@@ -327,6 +330,7 @@ pub async fn put_slot(
     write_slot(&mut tx, &zone, start, &req, now).await?;
     audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
     tx.commit().await?;
+    state.feed_cache.invalidate(zone.as_str(), start.at());
     let slots = slots_for_day(&state, &zone, start.at().date_naive()).await?;
     let slot = slots
         .into_iter()
