@@ -93,10 +93,12 @@ const QUOTE_SQL: &str = "
 WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::uuid[]) WITH ORDINALITY AS r(vehicle_id, user_id, quote_id, ord)
 ), ok AS (
-    SELECT r.ord, r.vehicle_id, r.user_id, r.quote_id, v.plate
+    -- A vehicle named twice counts once (its first request).
+    SELECT DISTINCT ON (r.vehicle_id) r.ord, r.vehicle_id, r.user_id, r.quote_id, v.plate
     FROM r JOIN vehicles v ON v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL
     WHERE NOT EXISTS (SELECT 1 FROM passes p WHERE p.zone = $4 AND p.start_at = $5 AND p.plate = v.plate AND p.status = 'active')
       AND NOT EXISTS (SELECT 1 FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $4 AND q.start_at = $5 AND q.status = 'open')
+    ORDER BY r.vehicle_id, r.ord
 ), room AS (
     SELECT greatest(capacity - sold - held, 0) AS room FROM slots
     WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6

@@ -141,22 +141,23 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         assert_eq!(n as u64, z["passes"].as_u64().unwrap(), "{z}");
     }
 
-    // Settlement reconciles to the cent with the ledger.
-    let (st, rep) = s
-        .call(
-            "GET",
-            &format!(
-                "/api/v1/admin/reports/payouts?from={tomorrow}&to={}",
-                tomorrow + chrono::Duration::days(1)
-            ),
-            Some(&admin),
-            None,
-            &[],
-        )
-        .await;
-    assert_eq!(st, 200, "{rep}");
-    // The worker settled every ended hour of the day (00:00-09:00, two zones); the simulated
-    // zone-hours are among them, each with its own revenue.
+    // Settlement reconciles to the cent with the ledger. The worker settles every ended hour of
+    // the day (00:00-09:00, two zones) on its own ticks, once a second: wait for it.
+    let report_path = format!(
+        "/api/v1/admin/reports/payouts?from={tomorrow}&to={}",
+        tomorrow + chrono::Duration::days(1)
+    );
+    let mut rep = serde_json::Value::Null;
+    for _ in 0..60 {
+        let (st, r) = s.call("GET", &report_path, Some(&admin), None, &[]).await;
+        assert_eq!(st, 200, "{r}");
+        rep = r;
+        if rep["rows"].as_array().is_some_and(|r| r.len() >= 20) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    }
+    // The simulated zone-hours are among them, each with its own revenue.
     let rows = rep["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 20, "{rep}");
     for z in zh {

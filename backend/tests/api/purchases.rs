@@ -342,12 +342,44 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
         got,
         [true, true, true, true, true, true, false, false, false, false]
     );
-    assert_eq!(app.count("SELECT held::bigint FROM slots").await, 6);
-    // The same vehicles again get nothing: each already holds an open quote.
-    let again = backend::quotes::hold_many(&app.state, &zone, slot, &drivers[..3])
+    assert_eq!(
+        app.count(&format!(
+            "SELECT held::bigint FROM slots WHERE start_at = '{}'",
+            start.to_rfc3339()
+        ))
+        .await,
+        6
+    );
+    // The same vehicles again get nothing: each already holds an open quote (and a vehicle
+    // named twice in one batch is one request).
+    let mut twice = drivers[..3].to_vec();
+    twice.push(drivers[0]);
+    let again = backend::quotes::hold_many(&app.state, &zone, slot, &twice)
         .await
         .unwrap();
     assert!(again.iter().all(|q| q.is_none()));
+    // In another hour, a vehicle named twice in one batch gets one quote (its first request).
+    let start2 = start + chrono::Duration::hours(1);
+    app.slot(&admin, "Z1", start2, 300, 6).await;
+    let slot2 = SlotStart::parse(&start2.to_rfc3339()).unwrap();
+    let dup = backend::quotes::hold_many(
+        &app.state,
+        &zone,
+        slot2,
+        &[drivers[7], drivers[7], drivers[8]],
+    )
+    .await
+    .unwrap();
+    let got: Vec<bool> = dup.iter().map(|q| q.is_some()).collect();
+    assert_eq!(got, [true, false, true]);
+    assert_eq!(
+        app.count(&format!(
+            "SELECT held::bigint FROM slots WHERE start_at = '{}'",
+            start2.to_rfc3339()
+        ))
+        .await,
+        2
+    );
 
     let orders: Vec<backend::passes::Order> = held
         .iter()
@@ -369,8 +401,14 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
         .collect();
     assert_eq!(statuses, [201, 201, 402, 201, 201, 201]);
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 5);
-    assert_eq!(app.count("SELECT sold::bigint FROM slots").await, 5);
-    assert_eq!(app.count("SELECT held::bigint FROM slots").await, 1);
+    let first = |col: &str| {
+        format!(
+            "SELECT {col}::bigint FROM slots WHERE start_at = '{}'",
+            start.to_rfc3339()
+        )
+    };
+    assert_eq!(app.count(&first("sold")).await, 5);
+    assert_eq!(app.count(&first("held")).await, 1);
     // Replaying the whole batch creates nothing new and replays the five passes.
     let replay = backend::passes::purchase_many(&app.state, &orders).await;
     assert_eq!(
