@@ -20,10 +20,11 @@ else
   cargo run --release -q -p e2e --bin bench_load -- ${BENCH_ARGS:---clients 64 --seconds 30} 2>&1 | tee -a "$log"
 fi
 
-figure() { grep -a "^reliability|$1|" "$log" | tail -1 | cut -d'|' -f3- | sed 's/|/\\|/g' || true; }
+# A figure line may follow the test harness's "test name ... " on the same line (--nocapture).
+figure() { grep -ao "reliability|$1|.*" "$log" | tail -1 | cut -d'|' -f3- | sed 's/|/\\|/g' || true; }
 bench_line() { grep -a "$1" "$log" | grep -av '^reliability|' | tail -1 | sed 's/|/\\|/g' || true; }
-crash_sig=$(grep -a '^reliability|crash.sigkill' "$log" | tail -1 | cut -d'|' -f2- | sed 's/|/: /; s/|/\\|/g' || true)
-crash_pg=$(grep -a '^reliability|crash.pg_restart' "$log" | tail -1 | cut -d'|' -f2- | sed 's/|/: /; s/|/\\|/g' || true)
+crash_sig=$(grep -ao 'reliability|crash.sigkill.*' "$log" | tail -1 | cut -d'|' -f2- | sed 's/|/: /; s/|/\\|/g' || true)
+crash_pg=$(grep -ao 'reliability|crash.pg_restart.*' "$log" | tail -1 | cut -d'|' -f2- | sed 's/|/: /; s/|/\\|/g' || true)
 # The hand-written analysis at the end of the page survives regeneration.
 notes=$( [ -f docs/reliability.md ] && sed -n '/^## Analysis/,$p' docs/reliability.md || true)
 host="$(nproc) cores, load average before the bench: $(grep -a '^bench_load:' "$log" | tail -1 | sed 's/.*load average //' || true)"
