@@ -137,6 +137,26 @@ pub async fn open_wallet(
     Ok(id)
 }
 
+/// The header row of a new ledger transaction; its entries follow in the same database transaction.
+async fn insert_header(
+    conn: &mut PgConnection,
+    kind: TxKind,
+    memo: &str,
+    reference: Option<&str>,
+    now: DateTime<Utc>,
+) -> Result<Uuid, sqlx::Error> {
+    let tx_id = Uuid::new_v4();
+    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
+        .bind(tx_id)
+        .bind(kind.as_str())
+        .bind(memo)
+        .bind(reference)
+        .bind(now)
+        .execute(&mut *conn)
+        .await?;
+    Ok(tx_id)
+}
+
 /// Post one balanced transaction inside the caller's database transaction. Returns its id.
 pub async fn post(
     conn: &mut PgConnection,
@@ -150,15 +170,7 @@ pub async fn post(
     if sum != 0 || postings.is_empty() {
         return Err(LedgerError::Unbalanced(sum));
     }
-    let tx_id = Uuid::new_v4();
-    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
-        .bind(tx_id)
-        .bind(kind.as_str())
-        .bind(memo)
-        .bind(reference)
-        .bind(now)
-        .execute(&mut *conn)
-        .await?;
+    let tx_id = insert_header(conn, kind, memo, reference, now).await?;
     // Wallets first, in a stable order, so concurrent transactions lock rows in the same order.
     let mut ordered: Vec<(Account, i64)> =
         postings.iter().filter(|(_, a)| *a != 0).copied().collect();
@@ -229,15 +241,7 @@ pub async fn post_bulk(
     if total != 0 || credits.iter().any(|c| c.1 <= 0) {
         return Err(LedgerError::Unbalanced(total));
     }
-    let tx_id = Uuid::new_v4();
-    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
-        .bind(tx_id)
-        .bind(kind.as_str())
-        .bind(memo)
-        .bind(reference)
-        .bind(now)
-        .execute(&mut *conn)
-        .await?;
+    let tx_id = insert_header(conn, kind, memo, reference, now).await?;
     // One entry per wallet (a driver with two detected plates gets both shares in one entry).
     let mut per_wallet: std::collections::BTreeMap<Uuid, i64> = std::collections::BTreeMap::new();
     for (u, amount) in credits {
