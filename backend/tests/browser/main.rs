@@ -490,3 +490,60 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     assert!(b.source().await.contains("This page is for city admins"));
     app.finish().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn admin_simulates_two_zone_hours_and_sees_progress_results_and_box_plots() {
+    let Some(bins) = browser_binaries() else {
+        return;
+    };
+    let app = BrowserApp::start(&bins, Seed::DriverDay).await;
+    let b = &app.browser;
+    app.create_user("ada@city.example", "admin").await;
+    app.sign_in("ada@city.example").await;
+    b.goto(&app.url("/admin/simulation")).await;
+    app.check_labels().await;
+    // The day after the seeded one: the simulation prices it first.
+    let day = app.sale_hour.date_naive() + chrono::Duration::days(1);
+    b.execute(
+        "document.getElementById('sim-date').value = arguments[0]",
+        vec![serde_json::json!(day.to_string())],
+    )
+    .await;
+    b.type_into("#sim-zones", "C1 C2").await;
+    b.type_into("#sim-from", "8").await;
+    b.type_into("#sim-to", "9").await;
+    b.click_css("#sim-form button[type=submit]").await;
+    assert!(
+        b.text_of("#sim-run h2").await.contains(&day.to_string()),
+        "the run is shown"
+    );
+    // The page refreshes itself while the run goes on; wait for the end.
+    let mut status = String::new();
+    for _ in 0..120 {
+        status = b.text_of("#sim-run h2").await;
+        if !status.ends_with("running") {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        b.goto(&b.current_url().await).await;
+    }
+    assert!(status.ends_with("done"), "{status}: {}", b.source().await);
+    let summary = b.text_of("#sim-summary").await;
+    assert!(summary.contains("Passes sold"), "{summary}");
+    assert_eq!(
+        b.find_all("#sim-zone-hours tbody tr").await.len(),
+        2,
+        "one row per zone-hour"
+    );
+    assert!(
+        b.find_all("figure svg").await.len() >= 2,
+        "box plots by urgency and by income"
+    );
+    let sold = app
+        .count("SELECT count(*) FROM passes WHERE zone IN ('C1', 'C2')")
+        .await;
+    assert!(sold > 0, "the simulated drivers bought passes");
+    app.check_labels().await;
+    app.shot("admin-simulation").await;
+    app.finish().await;
+}
