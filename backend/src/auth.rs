@@ -172,23 +172,69 @@ pub fn csrf_ok(parts: &Parts, csrf_token: &str) -> bool {
 /// Resolve a user session token.
 pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<CurrentUser>> {
     let hash = token_hash(&state.config.session_secret, token);
+    let now = state.clock.now();
+    if let Some(user) = state.sessions.get(&hash, now) {
+        return Ok(Some(user));
+    }
     let row = sqlx::query(
-        "SELECT u.id, u.email, u.name, u.role, u.created_at, s.csrf_token FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_at > $2",
+        "SELECT u.id, u.email, u.name, u.role, u.created_at, s.csrf_token, s.expires_at FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_at > $2",
     )
     .bind(&hash)
-    .bind(state.clock.now())
+    .bind(now)
     .fetch_optional(&state.pool)
     .await?;
-    Ok(row.map(|r| CurrentUser {
-        id: r.get("id"),
-        email: r.get("email"),
-        name: r.get("name"),
-        role: Role::parse(r.get::<&str, _>("role")).unwrap_or(Role::Driver),
-        created_at: r.get("created_at"),
-        csrf_token: r.get("csrf_token"),
-        via_cookie: false,
-        token_hash: hash,
+    Ok(row.map(|r| {
+        let user = CurrentUser {
+            id: r.get("id"),
+            email: r.get("email"),
+            name: r.get("name"),
+            role: Role::parse(r.get::<&str, _>("role")).unwrap_or(Role::Driver),
+            created_at: r.get("created_at"),
+            csrf_token: r.get("csrf_token"),
+            via_cookie: false,
+            token_hash: hash,
+        };
+        state.sessions.put(&user, r.get("expires_at"));
+        user
     }))
+}
+
+/// Sessions looked up in the last [`SESSION_TTL`], so that a quote and its purchase do not each
+/// read the session table. Signing out through this process forgets the session at once
+/// ([`SessionCache::forget`]); a session ended through another instance stays usable there for at
+/// most `SESSION_TTL`. A cached session never outlives its `expires_at`.
+#[derive(Default)]
+pub struct SessionCache {
+    entries: std::sync::Mutex<
+        std::collections::HashMap<Vec<u8>, (std::time::Instant, DateTime<Utc>, CurrentUser)>,
+    >,
+}
+
+pub const SESSION_TTL: std::time::Duration = std::time::Duration::from_secs(2);
+
+impl SessionCache {
+    fn get(&self, hash: &[u8], now: DateTime<Utc>) -> Option<CurrentUser> {
+        let map = self.entries.lock().unwrap();
+        map.get(hash)
+            .filter(|(at, expires, _)| at.elapsed() < SESSION_TTL && *expires > now)
+            .map(|(_, _, u)| u.clone())
+    }
+
+    fn put(&self, user: &CurrentUser, expires: DateTime<Utc>) {
+        let mut map = self.entries.lock().unwrap();
+        if map.len() > 50_000 {
+            map.retain(|_, (at, _, _)| at.elapsed() < SESSION_TTL);
+        }
+        map.insert(
+            user.token_hash.clone(),
+            (std::time::Instant::now(), expires, user.clone()),
+        );
+    }
+
+    /// Forget a session (at sign-out).
+    pub fn forget(&self, hash: &[u8]) {
+        self.entries.lock().unwrap().remove(hash);
+    }
 }
 
 impl FromRequestParts<AppState> for CurrentUser {
@@ -525,6 +571,7 @@ pub async fn logout(State(state): State<AppState>, user: CurrentUser) -> AppResu
         .bind(&user.token_hash)
         .execute(&state.pool)
         .await?;
+    state.sessions.forget(&user.token_hash);
     let mut resp = StatusCode::NO_CONTENT.into_response();
     resp.headers_mut()
         .insert(header::SET_COOKIE, clear_cookie());

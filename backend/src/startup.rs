@@ -30,6 +30,7 @@ pub struct AppState {
     pub login_limiter: Arc<RateLimiter>,
     pub delay_cache: crate::delay_tables::Cache,
     pub feed_cache: Arc<crate::entitlements::FeedCache>,
+    pub sessions: Arc<crate::auth::SessionCache>,
 }
 
 impl AppState {
@@ -46,6 +47,7 @@ impl AppState {
             login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)),
             delay_cache: Default::default(),
             feed_cache: Default::default(),
+            sessions: Default::default(),
             config: Arc::new(config),
         }
     }

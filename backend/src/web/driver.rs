@@ -238,11 +238,13 @@ pub async fn logout(
 ) -> PageResult {
     if user.is_some() {
         if let Some((token, _)) = auth::request_token(&headers) {
+            let hash = auth::token_hash(&state.config.session_secret, &token);
             sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
-                .bind(auth::token_hash(&state.config.session_secret, &token))
+                .bind(&hash)
                 .execute(&state.pool)
                 .await
                 .map_err(AppError::from)?;
+            state.sessions.forget(&hash);
         }
     }
     let mut resp = see_other("/login?msg=signed-out");
