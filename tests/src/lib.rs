@@ -52,41 +52,23 @@ pub struct Server {
 impl Server {
     /// Start the server on a fresh database with a simulated clock and the small sweep.
     pub async fn start(extra_env: &[(&str, &str)]) -> Server {
-        let database_url = backend::testing::fresh_database().await;
-        let port = free_port();
-        let mut env: Vec<(String, String)> = vec![
-            ("DATABASE_URL".into(), database_url.clone()),
-            ("PP_BIND".into(), format!("127.0.0.1:{port}")),
-            ("PP_SIMULATED_CLOCK".into(), "1".into()),
-            ("PP_SWEEP".into(), "small".into()),
-            ("PP_SESSION_SECRET".into(), "e2e-secret".into()),
-            ("PP_LOGIN_RATE_PER_MIN".into(), "1000".into()),
-            ("PP_LOG".into(), "warn".into()),
-        ];
-        for (k, v) in extra_env {
-            env.retain(|(ek, _)| ek != k);
-            env.push((k.to_string(), v.to_string()));
-        }
-        let mut s = Server {
-            child: None,
-            port,
-            base: format!("http://127.0.0.1:{port}"),
-            database_url,
-            env,
-            http: reqwest::Client::new(),
-        };
-        s.spawn().await;
-        s
+        Server::start_on(backend::testing::fresh_database().await, extra_env).await
+    }
+
+    /// The backend binary with `args` and this server's environment only (plus PATH, HOME, TMPDIR).
+    fn command(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(backend_binary());
+        c.args(args)
+            .env_clear()
+            .envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME" || k == "TMPDIR"))
+            .envs(self.env.iter().cloned());
+        c
     }
 
     /// (Re)start the process on the same database and port, and wait until it answers.
     pub async fn spawn(&mut self) {
-        let mut c = Command::new(backend_binary());
-        c.arg("serve")
-            .env_clear()
-            .envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME" || k == "TMPDIR"))
-            .envs(self.env.iter().cloned())
-            .stdin(Stdio::null())
+        let mut c = self.command(&["serve"]);
+        c.stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::inherit());
         self.child = Some(c.spawn().expect("spawn backend"));
@@ -116,12 +98,8 @@ impl Server {
     /// Run a `backend` subcommand against the same database, with `stdin` piped in.
     pub fn cli(&self, args: &[&str], stdin: &str) -> std::process::Output {
         use std::io::Write;
-        let mut c = Command::new(backend_binary());
-        c.args(args)
-            .env_clear()
-            .envs(std::env::vars().filter(|(k, _)| k == "PATH" || k == "HOME"))
-            .envs(self.env.iter().cloned())
-            .stdin(Stdio::piped())
+        let mut c = self.command(args);
+        c.stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         let mut child = c.spawn().expect("spawn backend cli");
@@ -215,7 +193,8 @@ impl Drop for Server {
 pub use load::*;
 
 impl Server {
-    /// Start the server on a given (migrated or empty) database instead of a fresh one.
+    /// Start the server on a given (migrated or empty) database, with a simulated clock and the
+    /// small sweep; `extra_env` adds or overrides variables.
     pub async fn start_on(database_url: String, extra_env: &[(&str, &str)]) -> Server {
         let port = free_port();
         let mut env: Vec<(String, String)> = vec![
