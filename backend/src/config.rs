@@ -19,7 +19,8 @@ pub struct Config {
     pub session_ttl_h: i64,
     /// `PP_SIMULATED_CLOCK=1` enables `POST /api/v1/admin/clock`.
     pub simulated_clock: bool,
-    /// `PP_DB_POOL` (default 16): maximum database connections.
+    /// `PP_DB_POOL` (default 8): maximum database connections. On 2 cores, 64 clients buying got a
+    /// lower p99 with 6-8 connections than with 16 or 32 (PostgreSQL is CPU-bound there).
     pub db_pool_size: u32,
     /// `PP_LOGIN_RATE_PER_MIN` (default 10): login attempts per IP and minute.
     pub login_rate_per_min: u32,
@@ -118,7 +119,7 @@ impl Config {
                 message: "must be 1..3600 seconds".into(),
             });
         }
-        let db_pool_size: u32 = parse("PP_DB_POOL", 16)?;
+        let db_pool_size: u32 = parse("PP_DB_POOL", 8)?;
         if db_pool_size == 0 {
             return Err(ConfigError {
                 name: "PP_DB_POOL",

@@ -8,7 +8,7 @@
 //! PostgreSQL server. It prints purchases/s, p50/p95/p99 latencies, errors by kind, read
 //! throughput and the ratio purchases/s over pgbench tps. `DATABASE_URL` selects the server
 //! (without it, a private cluster is started). Other options: --pgbench-clients 16
-//! --pgbench-seconds 20 --read-seconds 5 --pool 16 (the server's PP_DB_POOL) --zones 10 --hours 48.
+//! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 48.
 
 use e2e::*;
 use std::collections::BTreeMap;
@@ -34,7 +34,7 @@ fn args() -> Args {
         read_seconds: 5,
         pgbench_clients: 16,
         pgbench_seconds: 20,
-        pool: 16,
+        pool: 8,
         zones: 10,
         hours: 48,
     };
@@ -56,7 +56,7 @@ fn args() -> Args {
             "--zones" => a.zones = num() as usize,
             "--hours" => a.hours = num() as usize,
             "-h" | "--help" => {
-                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 16] [--zones 10] [--hours 48]");
+                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 8] [--zones 10] [--hours 48]");
                 std::process::exit(0);
             }
             other => panic!("unknown option {other}"),
