@@ -32,6 +32,7 @@ use crate::domain::Role;
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiJson;
 use crate::startup::AppState;
+use crate::ttl_cache::TtlCache;
 
 pub const SESSION_COOKIE: &str = "pp_session";
 
@@ -203,37 +204,31 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
 /// read the session table. Signing out through this process forgets the session at once
 /// ([`SessionCache::forget`]); a session ended through another instance stays usable there for at
 /// most `SESSION_TTL`. A cached session never outlives its `expires_at`.
-#[derive(Default)]
-pub struct SessionCache {
-    entries: std::sync::Mutex<
-        std::collections::HashMap<Vec<u8>, (std::time::Instant, DateTime<Utc>, CurrentUser)>,
-    >,
-}
+pub struct SessionCache(TtlCache<Vec<u8>, (DateTime<Utc>, CurrentUser)>);
 
 pub const SESSION_TTL: std::time::Duration = std::time::Duration::from_secs(2);
 
+impl Default for SessionCache {
+    fn default() -> Self {
+        SessionCache(TtlCache::new(SESSION_TTL, 50_000))
+    }
+}
+
 impl SessionCache {
     fn get(&self, hash: &[u8], now: DateTime<Utc>) -> Option<CurrentUser> {
-        let map = self.entries.lock().unwrap();
-        map.get(hash)
-            .filter(|(at, expires, _)| at.elapsed() < SESSION_TTL && *expires > now)
-            .map(|(_, _, u)| u.clone())
+        self.0
+            .get(&hash.to_vec())
+            .filter(|(expires, _)| *expires > now)
+            .map(|(_, u)| u)
     }
 
     fn put(&self, user: &CurrentUser, expires: DateTime<Utc>) {
-        let mut map = self.entries.lock().unwrap();
-        if map.len() > 50_000 {
-            map.retain(|_, (at, _, _)| at.elapsed() < SESSION_TTL);
-        }
-        map.insert(
-            user.token_hash.clone(),
-            (std::time::Instant::now(), expires, user.clone()),
-        );
+        self.0.put(user.token_hash.clone(), (expires, user.clone()));
     }
 
     /// Forget a session (at sign-out).
     pub fn forget(&self, hash: &[u8]) {
-        self.entries.lock().unwrap().remove(hash);
+        self.0.remove(&hash.to_vec());
     }
 }
 

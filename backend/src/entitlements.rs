@@ -13,6 +13,7 @@ use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, ApiQuery};
 use crate::startup::AppState;
+use crate::ttl_cache::TtlCache;
 
 /// An authenticated controller device (token `ppd_...`). Reaches only controller routes.
 pub struct Device {
@@ -176,54 +177,36 @@ pub async fn entitlements(
 /// made through this process drops the zone-hour at once (see the callers of
 /// [`FeedCache::invalidate`]), so this process never serves a feed older than its own writes;
 /// another instance's writes show within `FEED_TTL`.
-#[derive(Default)]
-pub struct FeedCache {
-    entries: std::sync::Mutex<std::collections::HashMap<(String, DateTime<Utc>), CachedFeed>>,
-}
+pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
 
 /// (tau, entitled plates in ascending order)
 pub type Feed = (f64, std::sync::Arc<Vec<String>>);
 
-struct CachedFeed {
-    at: std::time::Instant,
-    feed: Feed,
-}
-
 pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
+
+impl Default for FeedCache {
+    fn default() -> Self {
+        FeedCache(TtlCache::new(FEED_TTL, 10_000))
+    }
+}
 
 impl FeedCache {
     fn get(&self, zone: &ZoneCode, start: SlotStart) -> Option<Feed> {
-        let map = self.entries.lock().unwrap();
-        map.get(&(zone.to_string(), start.at()))
-            .filter(|c| c.at.elapsed() < FEED_TTL)
-            .map(|c| c.feed.clone())
+        self.0.get(&(zone.to_string(), start.at()))
     }
 
     fn put(&self, zone: &ZoneCode, start: SlotStart, feed: Feed) {
-        let mut map = self.entries.lock().unwrap();
-        if map.len() > 10_000 {
-            map.retain(|_, c| c.at.elapsed() < FEED_TTL);
-        }
-        map.insert(
-            (zone.to_string(), start.at()),
-            CachedFeed {
-                at: std::time::Instant::now(),
-                feed,
-            },
-        );
+        self.0.put((zone.to_string(), start.at()), feed);
     }
 
     /// Drop every cached feed (after publishing a pricing run).
     pub fn clear(&self) {
-        self.entries.lock().unwrap().clear();
+        self.0.clear();
     }
 
     /// Drop the feed of one zone-hour (after a purchase, a cancellation or a slot change).
     pub fn invalidate(&self, zone: &str, start: DateTime<Utc>) {
-        self.entries
-            .lock()
-            .unwrap()
-            .remove(&(zone.to_string(), start));
+        self.0.remove(&(zone.to_string(), start));
     }
 }
 

@@ -43,26 +43,30 @@ pub async fn enqueue(
 }
 
 /// Queue a forecast for every slot on sale whose realized gamma moved by more than 0.02 from its
-/// last forecast (the first forecast is queued when the slot is published). Run by the worker each tick, set-based, so that purchases and
-/// cancellations never wait for it. Returns how many jobs were queued.
+/// last forecast (the first forecast is queued when the slot is published). Run by the worker each
+/// tick, so that purchases and cancellations never wait for it: one query finds the drifted slots,
+/// and each is queued by [`enqueue`] (few per tick). Returns how many jobs were queued.
 pub async fn enqueue_drifted(state: &AppState) -> AppResult<u64> {
     let now = state.clock.now();
-    let r = sqlx::query(
-        "INSERT INTO jobs (kind, dedup_key, payload, status, run_after, created_at)
-         SELECT $1, s.zone || '@' || to_char(s.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS\"+00:00\"'),
-                jsonb_build_object('zone', s.zone, 'start', s.start_at), 'queued', $2, $2
+    let mut conn = state.pool.acquire().await?;
+    let drifted: Vec<(String, DateTime<Utc>)> = sqlx::query_as(
+        "SELECT s.zone, s.start_at
          FROM slots s JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
-         WHERE s.status = 'published' AND s.end_at > $2 AND s.expected_trips > 0
-           AND abs(f.gamma - greatest(s.sold::float8 / s.expected_trips, $3)) > $4
-         ON CONFLICT (kind, dedup_key) WHERE status IN ('queued', 'running') DO NOTHING",
+         WHERE s.status = 'published' AND s.end_at > $1 AND s.expected_trips > 0
+           AND abs(f.gamma - greatest(s.sold::float8 / s.expected_trips, $2)) > $3",
     )
-    .bind(jobs::FORECAST)
     .bind(now)
     .bind(MIN_GAMMA)
     .bind(REFORECAST_DELTA)
-    .execute(&state.pool)
+    .fetch_all(&mut *conn)
     .await?;
-    Ok(r.rows_affected())
+    let mut queued = 0;
+    for (zone, start) in drifted {
+        if enqueue(&mut conn, &zone, start, now).await? {
+            queued += 1;
+        }
+    }
+    Ok(queued)
 }
 
 /// Run one forecast job.

@@ -49,6 +49,7 @@ pub mod settlement;
 pub mod simulate;
 pub mod startup;
 pub mod testing;
+pub mod ttl_cache;
 pub mod vehicles;
 pub mod wallet;
 pub mod web;
