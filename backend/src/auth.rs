@@ -44,8 +44,36 @@ fn argon2() -> Argon2<'static> {
     )
 }
 
-/// Hash a password off the async runtime.
-pub async fn hash_password(password: String) -> anyhow::Result<String> {
+/// At most this many password hashes run at once (one per core): each takes argon2's 19 MiB and a
+/// core for tens of milliseconds, so a flood of sign-ups or logins cannot exhaust memory or queue
+/// without bound.
+fn hash_slots() -> &'static tokio::sync::Semaphore {
+    static SLOTS: std::sync::OnceLock<tokio::sync::Semaphore> = std::sync::OnceLock::new();
+    SLOTS.get_or_init(|| {
+        let n = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(2);
+        tokio::sync::Semaphore::new(n.clamp(1, 8))
+    })
+}
+
+/// How long a request waits for a hashing slot before it is told to come back (503).
+pub const HASH_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
+
+async fn hash_slot() -> AppResult<tokio::sync::SemaphorePermit<'static>> {
+    match tokio::time::timeout(HASH_WAIT, hash_slots().acquire()).await {
+        Ok(Ok(p)) => Ok(p),
+        _ => Err(AppError::Busy { retry_after_s: 2 }),
+    }
+}
+
+/// Hash a password off the async runtime, in one of the bounded hashing slots.
+pub async fn hash_password(password: String) -> AppResult<String> {
+    let _slot = hash_slot().await?;
+    hash_password_now(password).await.map_err(AppError::Internal)
+}
+
+async fn hash_password_now(password: String) -> anyhow::Result<String> {
     tokio::task::spawn_blocking(move || {
         let salt = SaltString::generate(&mut OsRng);
         argon2()
@@ -56,16 +84,23 @@ pub async fn hash_password(password: String) -> anyhow::Result<String> {
     .await?
 }
 
-/// Verify a password off the async runtime.
-pub async fn verify_password(password: String, hash: String) -> anyhow::Result<bool> {
+/// Verify a password off the async runtime, in one of the bounded hashing slots. An account
+/// without a usable hash (the simulated day's synthetic drivers have none) never matches.
+pub async fn verify_password(password: String, hash: String) -> AppResult<bool> {
+    let _slot = hash_slot().await?;
     tokio::task::spawn_blocking(move || {
-        let parsed =
-            PasswordHash::new(&hash).map_err(|e| anyhow::anyhow!("bad stored hash: {e}"))?;
-        Ok(argon2()
+        let Ok(parsed) = PasswordHash::new(&hash) else {
+            // Spend the same time as a real check.
+            let salt = SaltString::generate(&mut OsRng);
+            let _ = argon2().hash_password(password.as_bytes(), &salt);
+            return false;
+        };
+        argon2()
             .verify_password(password.as_bytes(), &parsed)
-            .is_ok())
+            .is_ok()
     })
-    .await?
+    .await
+    .map_err(|e| AppError::Internal(e.into()))
 }
 
 /// A fresh random token with a prefix.
@@ -449,10 +484,10 @@ pub async fn open_session(state: &AppState, user_id: Uuid) -> AppResult<(String,
 }
 
 pub fn session_cookie(state: &AppState, token: &str) -> HeaderValue {
-    let secure = if state.config.bind.ip().is_loopback() {
-        ""
-    } else {
+    let secure = if state.config.secure_cookies() {
         "; Secure"
+    } else {
+        ""
     };
     let max_age = state.config.session_ttl_h * 3600;
     HeaderValue::from_str(&format!(
@@ -466,11 +501,17 @@ pub fn clear_cookie() -> HeaderValue {
 }
 
 #[utoipa::path(post, path = "/api/v1/auth/register", request_body = RegisterRequest, tag = "auth",
-    responses((status = 201, body = AuthResponse), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)))]
+    responses((status = 201, body = AuthResponse), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem),
+              (status = 429, body = crate::error::Problem), (status = 503, body = crate::error::Problem)))]
 pub async fn register(
     State(state): State<AppState>,
+    ClientIp(ip): ClientIp,
     ApiJson(req): ApiJson<RegisterRequest>,
 ) -> AppResult<Response> {
+    state
+        .signup_limiter
+        .check(ip)
+        .map_err(|s| AppError::RateLimited { retry_after_s: s })?;
     let user = create_user(&state, &req.email, &req.password, &req.name, Role::Driver).await?;
     let (token, csrf_token) = open_session(&state, user.id).await?;
     let mut resp = (
@@ -502,7 +543,7 @@ pub async fn authenticate(
     .await?;
     let Some(row) = row else {
         // Spend the same time as a real check so that timing does not reveal accounts.
-        let _ = hash_password(password.to_string()).await;
+        hash_password(password.to_string()).await?;
         return Ok(None);
     };
     let ok = verify_password(password.to_string(), row.get("password_hash")).await?;
@@ -532,7 +573,7 @@ impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
 }
 
 #[utoipa::path(post, path = "/api/v1/auth/login", request_body = LoginRequest, tag = "auth",
-    responses((status = 200, body = AuthResponse), (status = 401, body = crate::error::Problem), (status = 429, body = crate::error::Problem)))]
+    responses((status = 200, body = AuthResponse), (status = 401, body = crate::error::Problem), (status = 429, body = crate::error::Problem), (status = 503, body = crate::error::Problem)))]
 pub async fn login(
     State(state): State<AppState>,
     ClientIp(ip): ClientIp,

@@ -134,12 +134,44 @@ pub fn main() -> ExitCode {
     }
     config.database_url = Some(db.url.clone());
     if config.session_secret.is_empty() {
-        config.session_secret = crate::auth::new_token("");
-        tracing::warn!(
-            "PP_SESSION_SECRET is unset: using a random secret (sessions end at restart)"
-        );
+        match crate::config::load_or_create_secret(&config.data_dir) {
+            Ok(s) => {
+                config.session_secret = s;
+                tracing::info!(
+                    source = %config.data_dir.join("secret").display(),
+                    "session secret: from the data folder (PP_SESSION_SECRET is unset; several instances on one database must share PP_SESSION_SECRET)"
+                );
+            }
+            Err(e) => {
+                eprintln!(
+                    "error: PP_SESSION_SECRET is unset and the secret file under {} cannot be used: {e}",
+                    config.data_dir.display()
+                );
+                return ExitCode::from(2);
+            }
+        }
+    } else {
+        tracing::info!(source = "PP_SESSION_SECRET", "session secret: from the environment");
     }
     let demo = cli.demo || private;
+    if config.payments.is_none() {
+        config.payments = Some(if demo {
+            crate::config::PaymentMode::Test
+        } else {
+            crate::config::PaymentMode::Webhook
+        });
+    }
+    match config.payment_mode() {
+        crate::config::PaymentMode::Test => tracing::warn!(
+            "payments: the built-in TEST provider credits every top-up at once (demo only; set PP_PAYMENTS=webhook for real money)"
+        ),
+        crate::config::PaymentMode::Webhook if config.payment_webhook_secret.is_none() => {
+            tracing::warn!("payments: webhook mode, but PP_PAYMENT_WEBHOOK_SECRET is unset: every webhook is refused and top-ups stay pending")
+        }
+        crate::config::PaymentMode::Webhook => {
+            tracing::info!("payments: webhook mode (top-ups are credited by the provider's signed webhook)")
+        }
+    }
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let code = rt.block_on(async move {
         match cli.command.unwrap_or(Command::Serve) {

@@ -28,6 +28,36 @@ pub struct Config {
     pub worker: bool,
     /// `PP_SWEEP=standard|small`: the grid_sim sweep behind pricing (default standard).
     pub sweep: crate::delay_tables::SweepParams,
+    /// `PP_SIGNUP_RATE_PER_MIN` (default 10): sign-ups per IP and minute (API and page).
+    pub signup_rate_per_min: u32,
+    /// `PP_PAYMENTS=test|webhook`: how top-ups are paid. None when unset: the command decides
+    /// (`test` for the demo city, `webhook` otherwise).
+    pub payments: Option<PaymentMode>,
+    /// `PP_PAYMENT_WEBHOOK_SECRET`: the HMAC key the payment provider signs its webhooks with.
+    pub payment_webhook_secret: Option<String>,
+    /// `PP_PUBLIC_URL`: the address users reach the service at (default `http://<PP_BIND>`);
+    /// session cookies are `Secure` when it is https.
+    pub public_url: String,
+    /// `PP_DETECTION_MAX_AGE_H` (default 2): detections older than this are refused.
+    pub detection_max_age_h: i64,
+}
+
+/// How wallet top-ups are paid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PaymentMode {
+    /// The built-in test provider: a top-up is credited at once (demo and tests only).
+    Test,
+    /// A real provider: a top-up is pending until the provider's signed webhook says it succeeded.
+    Webhook,
+}
+
+impl PaymentMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PaymentMode::Test => "test",
+            PaymentMode::Webhook => "webhook",
+        }
+    }
 }
 
 impl std::fmt::Debug for Config {
@@ -46,6 +76,14 @@ impl std::fmt::Debug for Config {
             .field("db_pool_size", &self.db_pool_size)
             .field("login_rate_per_min", &self.login_rate_per_min)
             .field("worker", &self.worker)
+            .field("signup_rate_per_min", &self.signup_rate_per_min)
+            .field("payments", &self.payments.map(PaymentMode::as_str))
+            .field(
+                "payment_webhook_secret",
+                &self.payment_webhook_secret.as_ref().map(|_| "<redacted>"),
+            )
+            .field("public_url", &self.public_url)
+            .field("detection_max_age_h", &self.detection_max_age_h)
             .field(
                 "sweep",
                 &format!(
@@ -111,6 +149,16 @@ fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
 }
 
 impl Config {
+    /// The payment mode in force (webhook unless test was chosen).
+    pub fn payment_mode(&self) -> PaymentMode {
+        self.payments.unwrap_or(PaymentMode::Webhook)
+    }
+
+    /// Whether session cookies carry `Secure` (the public URL is https).
+    pub fn secure_cookies(&self) -> bool {
+        self.public_url.starts_with("https://")
+    }
+
     pub fn from_env() -> Result<Config, ConfigError> {
         let quote_ttl_s: i64 = parse("PP_QUOTE_TTL_S", 120)?;
         if !(1..=3600).contains(&quote_ttl_s) {
@@ -126,9 +174,42 @@ impl Config {
                 message: "must be at least 1".into(),
             });
         }
+        let bind: SocketAddr = parse("PP_BIND", "127.0.0.1:8080".parse().unwrap())?;
+        let public_url = var("PP_PUBLIC_URL")
+            .map(|u| u.trim().trim_end_matches('/').to_string())
+            .unwrap_or_else(|| format!("http://{bind}"));
+        if !(public_url.starts_with("http://") || public_url.starts_with("https://")) {
+            return Err(ConfigError {
+                name: "PP_PUBLIC_URL",
+                message: format!("expected an http:// or https:// URL, got {public_url:?}"),
+            });
+        }
+        let detection_max_age_h: i64 = parse("PP_DETECTION_MAX_AGE_H", 2)?;
+        if !(1..=24 * 30).contains(&detection_max_age_h) {
+            return Err(ConfigError {
+                name: "PP_DETECTION_MAX_AGE_H",
+                message: "must be 1..720 hours".into(),
+            });
+        }
+        let payments = match var("PP_PAYMENTS").as_deref().map(str::trim) {
+            None => None,
+            Some("test") => Some(PaymentMode::Test),
+            Some("webhook") => Some(PaymentMode::Webhook),
+            Some(v) => {
+                return Err(ConfigError {
+                    name: "PP_PAYMENTS",
+                    message: format!("expected test or webhook, got {v:?}"),
+                })
+            }
+        };
         Ok(Config {
             database_url: var("DATABASE_URL"),
-            bind: parse("PP_BIND", "127.0.0.1:8080".parse().unwrap())?,
+            bind,
+            signup_rate_per_min: parse("PP_SIGNUP_RATE_PER_MIN", 10)?,
+            payments,
+            payment_webhook_secret: var("PP_PAYMENT_WEBHOOK_SECRET"),
+            public_url,
+            detection_max_age_h,
             data_dir: PathBuf::from(var("PP_DATA_DIR").unwrap_or_else(|| ".data".into())),
             session_secret: var("PP_SESSION_SECRET").unwrap_or_default(),
             quote_ttl_s,
@@ -164,13 +245,74 @@ impl Config {
             login_rate_per_min: 1000,
             worker: false,
             sweep: crate::delay_tables::SweepParams::small(),
+            signup_rate_per_min: 1000,
+            payments: Some(PaymentMode::Test),
+            payment_webhook_secret: Some("test-webhook-secret".into()),
+            public_url: "http://127.0.0.1".into(),
+            detection_max_age_h: 2,
         }
+    }
+}
+
+/// The session secret kept in `<data_dir>/secret` (mode 0600): read it, or create it on first start.
+/// Sessions and device tokens are hashed with it, so they survive restarts.
+pub fn load_or_create_secret(data_dir: &std::path::Path) -> std::io::Result<String> {
+    use std::io::Write;
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let path = data_dir.join("secret");
+    match std::fs::read_to_string(&path) {
+        Ok(s) if s.trim().len() >= 32 => {
+            let mode = std::fs::metadata(&path)?.permissions().mode() & 0o777;
+            if mode & 0o077 != 0 {
+                std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
+            }
+            return Ok(s.trim().to_string());
+        }
+        Ok(_) => {
+            return Err(std::io::Error::other(format!(
+                "{} is shorter than 32 characters; remove it to have a new one generated",
+                path.display()
+            )))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e),
+    }
+    std::fs::create_dir_all(data_dir)?;
+    let secret = crate::auth::new_token("");
+    // create_new: two processes starting at once never overwrite each other's secret.
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&path)
+    {
+        Ok(mut f) => {
+            f.write_all(secret.as_bytes())?;
+            f.sync_all()?;
+            Ok(secret)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => load_or_create_secret(data_dir),
+        Err(e) => Err(e),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_secret_is_created_once_with_mode_0600_and_reused() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("pp-secret-{}", uuid::Uuid::new_v4()));
+        let a = load_or_create_secret(&dir).unwrap();
+        let b = load_or_create_secret(&dir).unwrap();
+        assert_eq!(a, b);
+        assert!(a.len() >= 32);
+        let mode = std::fs::metadata(dir.join("secret")).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn redacts_passwords() {
         assert_eq!(

@@ -69,10 +69,12 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
         Role::Finance,
     )
     .await?;
+    let mut demo_vehicles = Vec::new();
     for (email, name, plate, cents) in DRIVERS {
         let u = crate::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver).await?;
-        crate::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
-        crate::wallet::top_up(state, u.id, cents).await?;
+        let v = crate::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
+        demo_vehicles.push(v.id);
+        crate::payments::test_credit(state, u.id, cents).await?;
     }
     let mut tx = state.pool.begin().await?;
     for (code, name, row, col, scenario, peak, share) in ZONES {
@@ -109,8 +111,18 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
         crate::auth::user_for_token(state, &crate::auth::open_session(state, admin.id).await?.0)
             .await?
             .expect("admin session");
-    let device =
-        crate::entitlements::create_device(state, &admin_user, "demo signal controller").await?;
+    // The demo drivers' plates are verified (as an admin would after checking the papers).
+    for v in demo_vehicles {
+        crate::vehicles::verify_vehicle(state, &admin_user, v).await?;
+    }
+    let all_zones: Vec<String> = ZONES.iter().map(|z| z.0.to_string()).collect();
+    let device = crate::entitlements::create_device(
+        state,
+        &admin_user,
+        "demo signal controller",
+        &all_zones,
+    )
+    .await?;
     println!("Computing the delay table with grid_sim (once; cached in the database)...");
     let t0 = std::time::Instant::now();
     for day in 0..2 {

@@ -110,7 +110,7 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
                     status,
                     kind: "payload-too-large",
                     field: Some("body".into()),
-                    detail: format!("the body exceeds {MAX_BODY_BYTES} bytes"),
+                    detail: "the body is larger than this route accepts".into(),
                 }
             } else {
                 AppError::bad_request(Some("body".into()), e.body_text())

@@ -11,7 +11,8 @@
 //! - [`clock`]: the service clock (real or simulated).
 //! - [`auth`]: users, password hashing, sessions, roles, CSRF, login rate limit.
 //! - [`ledger`]: the append-only double-entry ledger.
-//! - [`wallet`]: wallet balance, entries and top-ups through a [`wallet::PaymentProvider`].
+//! - [`wallet`]: wallet balance and entries.
+//! - [`payments`]: idempotent top-ups (test provider or a signed provider webhook).
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
@@ -40,6 +41,7 @@ pub mod jobs;
 pub mod ledger;
 pub mod openapi;
 pub mod passes;
+pub mod payments;
 pub mod pg_cluster;
 pub mod policy;
 pub mod pricing;

@@ -3,9 +3,10 @@
 //! revenue = the prices of the active passes; city part = floor(revenue x city_share); the rest
 //! (the rebate pool) is split equally among the distinct non-entitled plates detected in the
 //! zone-hour, in integer cents by largest remainder (plates in ascending order get the extra
-//! cents), so the parts sum exactly to the revenue. Shares of registered plates are credited to
-//! their owners' wallets; shares of unregistered plates wait in `unclaimed_rebates` and are paid
-//! when the plate is registered within 90 days, after which they revert to the city. With no
+//! cents), so the parts sum exactly to the revenue. Shares of registered and verified plates are
+//! credited to their owners' wallets; shares of other plates (unregistered, or registered but not
+//! verified) wait in `unclaimed_rebates` and are paid when an admin verifies the plate's vehicle
+//! within 90 days, after which they revert to the city. With no
 //! non-entitled detections everything stays with the city, and the settlement says why.
 //! One settlement per slot (a unique constraint): settling twice changes nothing.
 
@@ -174,7 +175,7 @@ pub async fn settle_slot(
     let mut credits: Vec<(Uuid, i64)> = Vec::new();
     let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
     let owners: std::collections::HashMap<String, Uuid> = sqlx::query(
-        "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL",
+        "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL AND verified_at IS NOT NULL",
     )
     .bind(&plates)
     .fetch_all(&mut *tx)
@@ -295,7 +296,7 @@ pub async fn settle_slot(
 /// Settle every slot that has ended and is not settled yet (the worker's job).
 pub async fn settle_due(state: &AppState) -> AppResult<usize> {
     let now = state.clock.now();
-    let due = sqlx::query("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND s.status <> 'draft' AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
+    let due = sqlx::query("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
         .bind(now)
         .fetch_all(&state.pool)
         .await?;
@@ -312,8 +313,8 @@ pub async fn settle_due(state: &AppState) -> AppResult<usize> {
     Ok(n)
 }
 
-/// Pay a newly registered plate's unclaimed rebates of the last 90 days (inside the
-/// registration's transaction).
+/// Pay a newly verified plate's held rebates of the last 90 days (inside the verification's
+/// transaction).
 pub async fn claim_unclaimed(
     conn: &mut PgConnection,
     user_id: Uuid,

@@ -165,7 +165,7 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
             .execute(&mut *tx)
             .await?;
         sqlx::query("INSERT INTO accounts (id, kind, user_id, balance, created_at) SELECT gen_random_uuid(), 'driver_wallet', u, 0, $2 FROM UNNEST($1::uuid[]) AS t(u)").bind(&ids).bind(now).execute(&mut *tx).await?;
-        sqlx::query("INSERT INTO vehicles (id, user_id, plate, label, created_at) SELECT gen_random_uuid(), u, p, 'synthetic', $3 FROM UNNEST($1::uuid[], $2::text[]) AS t(u, p)")
+        sqlx::query("INSERT INTO vehicles (id, user_id, plate, label, created_at, verified_at) SELECT gen_random_uuid(), u, p, 'synthetic', $3, $3 FROM UNNEST($1::uuid[], $2::text[]) AS t(u, p)")
             .bind(&ids)
             .bind(&plates)
             .bind(now)

@@ -19,15 +19,14 @@ use crate::clock::Clock;
 use crate::config::Config;
 use crate::error::{AppError, REQUEST_ID};
 use crate::extract::MAX_BODY_BYTES;
-use crate::wallet::{LocalTestProvider, PaymentProvider};
 
 #[derive(Clone)]
 pub struct AppState {
     pub pool: PgPool,
     pub config: Arc<Config>,
     pub clock: Clock,
-    pub payments: Arc<dyn PaymentProvider>,
     pub login_limiter: Arc<RateLimiter>,
+    pub signup_limiter: Arc<RateLimiter>,
     pub delay_cache: crate::delay_tables::Cache,
     pub feed_cache: Arc<crate::entitlements::FeedCache>,
     pub sessions: Arc<crate::auth::SessionCache>,
@@ -43,8 +42,8 @@ impl AppState {
         AppState {
             pool,
             clock,
-            payments: Arc::new(LocalTestProvider),
             login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)),
+            signup_limiter: Arc::new(RateLimiter::new(config.signup_rate_per_min)),
             delay_cache: Default::default(),
             feed_cache: Default::default(),
             sessions: Default::default(),
@@ -99,7 +98,7 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 /// The JSON API router.
 pub fn api_router(state: &AppState) -> Router<AppState> {
     use crate::{
-        audit, auth, entitlements, passes, policy, pricing, quotes, reports, settlement, vehicles,
+        audit, auth, entitlements, passes, payments, policy, pricing, quotes, reports, settlement, vehicles,
         wallet, zones,
     };
     let mut r = Router::new()
@@ -121,13 +120,26 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
         )
         .route("/api/v1/passes/{id}/cancel", post(passes::post_cancel))
         .route("/api/v1/wallet", get(wallet::get_wallet))
-        .route("/api/v1/wallet/top-ups", post(wallet::post_top_up))
+        .route("/api/v1/wallet/top-ups", post(payments::post_top_up))
+        .route("/api/v1/wallet/top-ups/{id}", get(payments::get_top_up))
+        .route("/api/v1/payments/webhook", post(payments::post_webhook))
         .route("/api/v1/admin/zones/{code}", put(zones::put_zone))
         .route(
             "/api/v1/admin/zones/{code}/slots/{start}",
             put(zones::put_slot),
         )
-        .route("/api/v1/admin/devices", post(entitlements::post_device))
+        .route(
+            "/api/v1/admin/devices",
+            post(entitlements::post_device).get(entitlements::get_devices),
+        )
+        .route(
+            "/api/v1/admin/devices/{id}",
+            delete(entitlements::delete_device),
+        )
+        .route(
+            "/api/v1/admin/vehicles/{id}/verify",
+            post(vehicles::post_verify),
+        )
         .route(
             "/api/v1/admin/zones/{code}/policy",
             put(policy::put_policy).get(policy::get_policy),
@@ -170,7 +182,9 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
         )
         .route(
             "/api/v1/controller/detections",
-            post(entitlements::post_detections),
+            post(entitlements::post_detections).layer(DefaultBodyLimit::max(
+                entitlements::DETECTIONS_BODY_BYTES,
+            )),
         )
         .route("/api/v1/clock", get(crate::clock::api::get_clock))
         .route("/api/openapi.json", get(crate::openapi::openapi_json))
@@ -181,15 +195,36 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
     r
 }
 
-/// The whole application with its middleware.
-pub fn router(state: AppState) -> Router {
-    api_router(&state)
-        .merge(crate::web::router())
-        .fallback(not_found)
-        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+/// A panicking handler answers a 500 problem body with the request id (and is logged), instead
+/// of dropping the connection.
+fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let what = err
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| err.downcast_ref::<&str>().copied())
+        .unwrap_or("(no message)");
+    AppError::Internal(anyhow::anyhow!("handler panicked: {what}")).into_response()
+}
+
+/// The middleware every route gets: body limit, panic catching, tracing and request ids
+/// (outermost, so that error bodies, including a panic's, carry the id).
+pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
+    r.layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            panic_response,
+        ))
         .layer(TraceLayer::new_for_http())
         .layer(middleware::from_fn(request_id))
-        .with_state(state)
+}
+
+/// The whole application with its middleware.
+pub fn router(state: AppState) -> Router {
+    with_middleware(
+        api_router(&state)
+            .merge(crate::web::router())
+            .fallback(not_found),
+    )
+    .with_state(state)
 }
 
 pub struct Application {

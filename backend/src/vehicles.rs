@@ -27,6 +27,10 @@ pub struct Vehicle {
     pub plate: String,
     pub label: Option<String>,
     pub created_at: DateTime<Utc>,
+    /// Whether an admin verified that the plate belongs to this driver. Rebates reach verified
+    /// plates only (an unverified plate's rebates are held, and paid at verification within 90
+    /// days); buying a pass needs no verification.
+    pub verified: bool,
 }
 
 pub async fn add_vehicle(
@@ -69,18 +73,20 @@ pub async fn add_vehicle(
         }
         r => r?,
     };
-    crate::settlement::claim_unclaimed(&mut tx, user_id, &plate, now).await?;
+    // Unclaimed rebates of the plate wait for its verification (see `verify_vehicle`): a plate
+    // registered by anyone but its owner collects nothing.
     tx.commit().await?;
     Ok(Vehicle {
         id,
         plate: plate.to_string(),
         label,
         created_at: now,
+        verified: false,
     })
 }
 
 pub async fn list_vehicles(state: &AppState, user_id: Uuid) -> AppResult<Vec<Vehicle>> {
-    let rows = sqlx::query("SELECT id, plate, label, created_at FROM vehicles WHERE user_id = $1 AND removed_at IS NULL ORDER BY created_at").bind(user_id).fetch_all(&state.pool).await?;
+    let rows = sqlx::query("SELECT id, plate, label, created_at, verified_at IS NOT NULL AS verified FROM vehicles WHERE user_id = $1 AND removed_at IS NULL ORDER BY created_at").bind(user_id).fetch_all(&state.pool).await?;
     Ok(rows
         .into_iter()
         .map(|r| Vehicle {
@@ -88,6 +94,7 @@ pub async fn list_vehicles(state: &AppState, user_id: Uuid) -> AppResult<Vec<Veh
             plate: r.get("plate"),
             label: r.get("label"),
             created_at: r.get("created_at"),
+            verified: r.get("verified"),
         })
         .collect())
 }
@@ -137,4 +144,77 @@ pub async fn delete_vehicle(
         return Err(AppError::not_found("vehicle"));
     }
     Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct VerifiedVehicle {
+    #[serde(flatten)]
+    pub vehicle: Vehicle,
+    pub user_id: Uuid,
+    /// Held rebates of the plate (last 90 days) paid to the owner's wallet by this verification.
+    pub rebates_paid_cents: i64,
+}
+
+/// Verify a vehicle (an admin checked the registration document; in production a DMV lookup
+/// plugs in here), audit-logged, and pay the plate's held rebates of the last 90 days to its
+/// owner, in one transaction. Verifying a verified vehicle changes nothing.
+pub async fn verify_vehicle(
+    state: &AppState,
+    actor: &crate::auth::CurrentUser,
+    id: Uuid,
+) -> AppResult<VerifiedVehicle> {
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    let row = sqlx::query(
+        "SELECT id, user_id, plate, label, created_at, verified_at IS NOT NULL AS verified FROM vehicles WHERE id = $1 AND removed_at IS NULL FOR UPDATE",
+    )
+    .bind(id)
+    .fetch_optional(&mut *tx)
+    .await?
+    .ok_or_else(|| AppError::not_found("vehicle"))?;
+    let user_id: Uuid = row.get("user_id");
+    let plate_s: String = row.get("plate");
+    let mut paid = 0;
+    if !row.get::<bool, _>("verified") {
+        sqlx::query("UPDATE vehicles SET verified_at = $2, verified_by = $3 WHERE id = $1")
+            .bind(id)
+            .bind(now)
+            .bind(actor.id)
+            .execute(&mut *tx)
+            .await?;
+        let plate = Plate::parse(&plate_s).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        paid = crate::settlement::claim_unclaimed(&mut tx, user_id, &plate, now).await?;
+        crate::audit::record(
+            &mut tx,
+            actor,
+            "vehicle.verify",
+            &id.to_string(),
+            serde_json::json!({"plate": plate_s, "user_id": user_id, "rebates_paid_cents": paid}),
+            now,
+        )
+        .await?;
+    }
+    tx.commit().await?;
+    Ok(VerifiedVehicle {
+        vehicle: Vehicle {
+            id,
+            plate: plate_s,
+            label: row.get("label"),
+            created_at: row.get("created_at"),
+            verified: true,
+        },
+        user_id,
+        rebates_paid_cents: paid,
+    })
+}
+
+#[utoipa::path(post, path = "/api/v1/admin/vehicles/{id}/verify", tag = "admin", params(("id" = String, Path)),
+    responses((status = 200, body = VerifiedVehicle), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn post_verify(
+    State(state): State<AppState>,
+    crate::auth::Admin(admin): crate::auth::Admin,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<axum::Json<VerifiedVehicle>> {
+    let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("vehicle"))?;
+    Ok(axum::Json(verify_vehicle(&state, &admin, id).await?))
 }

@@ -51,6 +51,7 @@ fn flash_text(msg: Option<&str>) -> Option<String> {
         "vehicle-added" => "Vehicle added.",
         "vehicle-removed" => "Vehicle removed.",
         "topped-up" => "Your wallet was topped up.",
+        "top-up-pending" => "Your top-up is waiting for the payment provider's confirmation.",
         "signed-out" => "You are signed out.",
         _ => return None,
     };
@@ -112,11 +113,12 @@ pub async fn signup_form(Viewer(user): Viewer) -> PageResult {
 
 pub async fn signup(
     State(state): State<AppState>,
+    ClientIp(ip): ClientIp,
     CsrfForm(f): CsrfForm<SignupForm>,
 ) -> PageResult {
-    let again = |e: FormError| {
+    let again_with = |status: StatusCode, e: FormError| {
         render_status(
-            StatusCode::UNPROCESSABLE_ENTITY,
+            status,
             &SignupPage {
                 l: Layout::new(None, "signup"),
                 error: e,
@@ -125,6 +127,19 @@ pub async fn signup(
             },
         )
     };
+    let again = |e: FormError| again_with(StatusCode::UNPROCESSABLE_ENTITY, e);
+    if let Err(s) = state.signup_limiter.check(ip) {
+        let mut r = again_with(
+            StatusCode::TOO_MANY_REQUESTS,
+            FormError::msg(
+                format!("Too many sign-ups from this address. Try again in {s} seconds."),
+                "email",
+            ),
+        )?;
+        r.headers_mut()
+            .insert(header::RETRY_AFTER, axum::http::HeaderValue::from(s));
+        return Ok(r);
+    }
     if f.email.len() > 254 || f.password.len() > 1024 {
         return again(FormError::msg("That is too long.", "email"));
     }
@@ -132,6 +147,20 @@ pub async fn signup(
         Ok(u) => u,
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
             return again(FormError::from_app(&e))
+        }
+        Err(AppError::Busy { retry_after_s }) => {
+            let mut r = again_with(
+                StatusCode::SERVICE_UNAVAILABLE,
+                FormError::msg(
+                    format!("We are busy right now. Try again in {retry_after_s} seconds."),
+                    "email",
+                ),
+            )?;
+            r.headers_mut().insert(
+                header::RETRY_AFTER,
+                axum::http::HeaderValue::from(retry_after_s),
+            );
+            return Ok(r);
         }
         Err(e) => return Err(e.into()),
     };
@@ -1110,6 +1139,11 @@ struct WalletPage {
     amount: String,
     next: String,
     rebates: Vec<(String, String, String, String)>,
+    /// A fresh Idempotency-Key per rendered form: submitting it twice tops up once.
+    top_up_key: String,
+    /// (when, amount) of top-ups waiting for the payment provider.
+    pending: Vec<(String, String)>,
+    test_payments: bool,
 }
 
 fn kind_label(kind: &str) -> &'static str {
@@ -1192,6 +1226,13 @@ async fn render_wallet(
             amount,
             next,
             rebates,
+            top_up_key: Uuid::new_v4().to_string(),
+            pending: crate::payments::pending(state, u.id)
+                .await?
+                .into_iter()
+                .map(|t| (stamp(t.created_at), money(t.amount_cents)))
+                .collect(),
+            test_payments: state.config.payment_mode() == crate::config::PaymentMode::Test,
         },
     )
 }
@@ -1221,6 +1262,8 @@ pub struct TopUpForm {
     preset: String,
     #[serde(default)]
     next: String,
+    #[serde(default)]
+    key: String,
 }
 
 pub async fn top_up(
@@ -1246,7 +1289,15 @@ pub async fn top_up(
         )
         .await;
     };
-    match crate::wallet::top_up(&state, u.id, cents).await {
+    // A form without its key (an old page) gets one now: it cannot be replayed anyway.
+    let key = match f.key.trim() {
+        k if !k.is_empty() && k.len() <= 255 && k.chars().all(|c| c.is_ascii_graphic()) => {
+            format!("page-{k}")
+        }
+        _ => format!("page-{}", Uuid::new_v4()),
+    };
+    match crate::payments::request_top_up(&state, u.id, &key, cents).await {
+        Ok(out) if out.top_up.status == "pending" => Ok(see_other("/wallet?msg=top-up-pending")),
         Ok(_) => Ok(see_other(if next.is_empty() {
             "/wallet?msg=topped-up"
         } else {

@@ -199,7 +199,7 @@ impl BrowserApp {
         let v = backend::vehicles::add_vehicle(s, u.id, "BUY123", None)
             .await
             .unwrap();
-        backend::wallet::top_up(s, u.id, 5000).await.unwrap();
+        backend::payments::test_credit(s, u.id, 5000).await.unwrap();
         let q =
             backend::quotes::create_quote(s, u.id, zone, &start.to_rfc3339(), &v.id.to_string())
                 .await
