@@ -39,7 +39,7 @@ impl SweepParams {
             warmup_s: 600.0,
             duration_s: 3600.0,
             rules: "paper".into(),
-            grid_sim_version: env!("CARGO_PKG_VERSION").into(),
+            grid_sim_version: grid_sim_fingerprint().into(),
         }
     }
     /// A small grid for tests and quick demos (3 flows x 3 gammas x 2 taus, 1 seed).
@@ -73,6 +73,33 @@ impl SweepParams {
     }
 }
 
+/// What identifies grid_sim's behaviour in the cache key: its crate version and a hash of the
+/// full trip records of a short Priority Pass run (3x3, 250 veh/h, 15 simulated minutes, seed 1,
+/// about 10 ms). Any change of the simulator that changes its output changes the key, so a
+/// stored table is never served for a different grid_sim, even when its version was not bumped.
+pub fn grid_sim_fingerprint() -> &'static str {
+    static FP: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    FP.get_or_init(|| {
+        use sha2::{Digest, Sha256};
+        let cfg = grid_sim::SimConfig {
+            flow_veh_h: 250.0,
+            gamma: 0.2,
+            tau: 0.8,
+            warmup_s: 300.0,
+            duration_s: 600.0,
+            seed: 1,
+            record_trips: true,
+            controller: grid_sim::ControllerKind::PriorityPass,
+            ..grid_sim::SimConfig::default()
+        };
+        let run = grid_sim::simulate(&cfg).expect("the fingerprint run is a valid configuration");
+        let bytes = serde_json::to_vec(&run).expect("serializable");
+        let h = Sha256::digest(&bytes);
+        let hex: String = h[..8].iter().map(|b| format!("{b:02x}")).collect();
+        format!("fp-{hex}")
+    })
+}
+
 /// A loaded delay table with its cache id.
 #[derive(Clone)]
 pub struct CachedTable {
@@ -82,16 +109,32 @@ pub struct CachedTable {
     pub compute_s: f64,
 }
 
-pub type Cache = Arc<tokio::sync::Mutex<HashMap<String, CachedTable>>>;
+/// One cell per sweep key: the map's lock is held only to find the cell; the cell's
+/// initialization is the single flight (callers of one key wait for one computation, callers of
+/// other keys do not wait at all; a failed computation leaves the cell empty for the next caller).
+pub type Cache = Arc<std::sync::Mutex<HashMap<String, Arc<tokio::sync::OnceCell<CachedTable>>>>>;
 
 /// The delay table for `params`: from memory, else from the database, else computed with
-/// grid_sim (on the blocking pool) and stored. Concurrent callers compute it once.
+/// grid_sim (on the blocking pool) and stored. Concurrent callers of one key compute it once.
 pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult<CachedTable> {
     let key = params.key();
-    let mut cache = state.delay_cache.lock().await;
-    if let Some(t) = cache.get(&key) {
-        return Ok(t.clone());
-    }
+    let cell = state
+        .delay_cache
+        .lock()
+        .expect("delay cache lock")
+        .entry(key.clone())
+        .or_default()
+        .clone();
+    cell.get_or_try_init(|| load_or_compute(state, params, key))
+        .await
+        .cloned()
+}
+
+async fn load_or_compute(
+    state: &AppState,
+    params: &SweepParams,
+    key: String,
+) -> AppResult<CachedTable> {
     let row = sqlx::query("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1")
         .bind(&key)
         .fetch_optional(&state.pool)
@@ -134,12 +177,10 @@ pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult
     };
     let table = market_sim::DelayTable::from_grid_rows(&rows)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("delay table: {e}")))?;
-    let t = CachedTable {
+    Ok(CachedTable {
         id,
         table: Arc::new(table),
         rows: Arc::new(rows),
         compute_s,
-    };
-    cache.insert(key, t.clone());
-    Ok(t)
+    })
 }

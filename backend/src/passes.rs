@@ -127,7 +127,7 @@ WITH r AS (
 ), q AS (
     SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, v.plate
     FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
-           JOIN vehicles v ON v.id = q.vehicle_id
+           JOIN vehicles v ON v.id = q.vehicle_id AND v.removed_at IS NULL
     WHERE q.status = 'open' AND q.expires_at > $7
     FOR UPDATE OF q
 ), n AS (
@@ -346,7 +346,7 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
             replayed: true,
         });
     }
-    let q = sqlx::query("SELECT status, expires_at FROM quotes WHERE id = $1 AND user_id = $2")
+    let q = sqlx::query("SELECT q.status, q.expires_at, v.removed_at IS NOT NULL AS vehicle_removed FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
         .bind(quote_id)
         .bind(user_id)
         .fetch_optional(&state.pool)
@@ -361,6 +361,14 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
     };
     let status: String = q.get("status");
     let expires_at: DateTime<Utc> = q.get("expires_at");
+    if status == "open" && q.get::<bool, _>("vehicle_removed") {
+        return Err(AppError::Conflict {
+            status: StatusCode::CONFLICT,
+            kind: "vehicle-removed",
+            detail: "the quote's vehicle was removed from your account; add it again and ask for a new quote".into(),
+            field: Some("quote_id".into()),
+        });
+    }
     Err(match status.as_str() {
         "used" => AppError::conflict("quote-used", "this quote was already used for a purchase"),
         "expired" => AppError::with_status(

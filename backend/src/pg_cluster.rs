@@ -3,6 +3,11 @@
 //! The binaries are found through `pg_config --bindir` or the distribution's versioned folder
 //! (`/usr/lib/postgresql/<v>/bin`). The cluster lives in `<data_dir>/pg`, listens on a free
 //! loopback port (no Unix socket) and is stopped when [`PrivateCluster`] is dropped.
+//! The cluster needs a password: `initdb` sets a random one for the `postgres` role (kept in
+//! `<data_dir>/pg/../pg_password`, mode 0600, readable only by this service's user) and
+//! `pg_hba.conf` asks for scram-sha-256 on every TCP connection, so other local users cannot
+//! reach the ledger. A cluster made by an older version (trust authentication) gets a password at
+//! its next start.
 //! PostgreSQL refuses to run as root: as root, the cluster runs as the `postgres` system user,
 //! which owns the cluster folder; when that user cannot reach the requested folder (for example
 //! under `/root`), the cluster is placed under `/var/tmp/priority-pass-<hash>` instead.
@@ -79,7 +84,36 @@ pub struct PrivateCluster {
     pgdata: PathBuf,
     run_as: Option<(u32, u32)>,
     port: u16,
+    password: String,
     stopped: bool,
+}
+
+/// The authentication rules of the private cluster: a password (scram-sha-256) for every
+/// connection; there is no Unix socket.
+const PG_HBA: &str = "# Written by Priority Pass: every connection needs the password.\n\
+local all all scram-sha-256\n\
+host all all 127.0.0.1/32 scram-sha-256\n\
+host all all ::1/128 scram-sha-256\n";
+
+fn random_password() -> String {
+    let bytes: [u8; 24] = rand::random();
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Write `content` to `path` with mode 0600 (replacing it).
+fn write_private(path: &Path, content: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let tmp = path.with_extension("tmp");
+    let _ = std::fs::remove_file(&tmp);
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&tmp)?;
+    f.write_all(content.as_bytes())?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)
 }
 
 impl PrivateCluster {
@@ -142,14 +176,22 @@ impl PrivateCluster {
         }
         let pgdata = base.join("pg");
         let port = free_port()?;
-        let me = PrivateCluster {
+        let password_file = base.join("pg_password");
+        let stored_password = std::fs::read_to_string(&password_file)
+            .ok()
+            .map(|p| p.trim().to_string())
+            .filter(|p| !p.is_empty());
+        let mut me = PrivateCluster {
             bindir,
             pgdata: pgdata.clone(),
             run_as,
             port,
+            password: stored_password.clone().unwrap_or_else(random_password),
             stopped: false,
         };
         let fresh = !pgdata.join("PG_VERSION").exists();
+        // An older cluster without a password: it gets one once it runs (below).
+        let legacy = !fresh && stored_password.is_none();
         if fresh {
             std::fs::create_dir_all(&pgdata)?;
             if let Some((uid, gid)) = run_as {
@@ -157,17 +199,27 @@ impl PrivateCluster {
             }
             use std::os::unix::fs::PermissionsExt;
             std::fs::set_permissions(&pgdata, std::fs::Permissions::from_mode(0o700))?;
+            // The password file of initdb must be readable by the cluster's user: it lives in
+            // the cluster folder (0700, owned by that user) only while initdb runs.
+            let pwfile = pgdata.join("initdb_password");
+            write_private(&pwfile, &me.password)?;
+            if let Some((uid, gid)) = run_as {
+                std::os::unix::fs::chown(&pwfile, Some(uid), Some(gid))?;
+            }
             let mut c = me.cmd("initdb");
-            c.arg("-D").arg(&pgdata).args([
+            c.arg("-D").arg(&pgdata).arg(format!("--pwfile={}", pwfile.display())).args([
                 "-U",
                 "postgres",
-                "--auth=trust",
+                "--auth=scram-sha-256",
                 "-E",
                 "UTF8",
                 "--no-locale",
                 "--no-sync",
             ]);
-            me.run("initdb", c)?;
+            let r = me.run("initdb", c);
+            let _ = std::fs::remove_file(&pwfile);
+            r?;
+            write_private(&password_file, &me.password)?;
         } else if pgdata.join("postmaster.pid").exists() {
             // A previous run did not stop it (crash): stop it before starting anew.
             let mut c = me.cmd("pg_ctl");
@@ -202,7 +254,28 @@ impl PrivateCluster {
             }
             e => e,
         })?;
+        if legacy {
+            me.set_password_on_legacy_cluster(&password_file)?;
+        }
         Ok(me)
+    }
+
+    /// A cluster made with trust authentication: set a password, keep it, require it.
+    fn set_password_on_legacy_cluster(&mut self, password_file: &Path) -> Result<(), ClusterError> {
+        let password = random_password();
+        let mut c = self.cmd("psql");
+        c.args(["-h", "127.0.0.1", "-p", &self.port.to_string(), "-U", "postgres", "-d", "postgres", "-w", "-v", "ON_ERROR_STOP=1", "-c"])
+            .arg(format!("ALTER ROLE postgres PASSWORD '{password}'"));
+        self.run("setting the cluster's password", c)?;
+        write_private(password_file, &password)?;
+        self.password = password;
+        let hba = self.pgdata.join("pg_hba.conf");
+        std::fs::write(&hba, PG_HBA)?;
+        let mut c = self.cmd("pg_ctl");
+        c.arg("-D").arg(&self.pgdata).arg("reload");
+        self.run("pg_ctl reload", c)?;
+        tracing::info!("the private cluster now requires a password (kept in the data folder)");
+        Ok(())
     }
 
     pub fn port(&self) -> u16 {
@@ -215,9 +288,12 @@ impl PrivateCluster {
         &self.bindir
     }
 
-    /// URL of database `db` in this cluster.
+    /// URL of database `db` in this cluster (with the password).
     pub fn url(&self, db: &str) -> String {
-        format!("postgres://postgres@127.0.0.1:{}/{}", self.port, db)
+        format!(
+            "postgres://postgres:{}@127.0.0.1:{}/{}",
+            self.password, self.port, db
+        )
     }
 
     /// Stop the cluster when process `pid` has gone (for test processes that never run destructors).

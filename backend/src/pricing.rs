@@ -400,6 +400,7 @@ pub async fn publish(
         let start = SlotStart::from_datetime(s.start)
             .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
+        let over = s.start + chrono::Duration::hours(1) <= now;
         let existing = sqlx::query(
             "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
         )
@@ -407,6 +408,10 @@ pub async fn publish(
         .bind(s.start)
         .fetch_optional(&mut *tx)
         .await?;
+        if existing.is_some() && over {
+            // An hour that is over keeps what it had (and is not checked against the new run).
+            continue;
+        }
         if let Some(e) = &existing {
             let taken = e.get::<i32, _>("sold") + e.get::<i32, _>("held");
             if s.capacity < taken {
@@ -423,10 +428,6 @@ pub async fn publish(
                     field: Some("capacity".into()),
                 });
             }
-        }
-        if existing.is_some() && s.start + chrono::Duration::hours(1) <= now {
-            // An hour that is over keeps what it had.
-            continue;
         }
         let status = if s.start + chrono::Duration::hours(1) <= now {
             "closed"

@@ -218,3 +218,40 @@ pub async fn post_verify(
     let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("vehicle"))?;
     Ok(axum::Json(verify_vehicle(&state, &admin, id).await?))
 }
+
+/// A vehicle waiting for (or past) verification, for the admin page.
+pub struct VehicleForReview {
+    pub id: Uuid,
+    pub plate: String,
+    pub owner_email: String,
+    pub created_at: DateTime<Utc>,
+    pub verified_at: Option<DateTime<Utc>>,
+    /// Rebates held for the plate (unclaimed, last 90 days) [cents].
+    pub held_cents: i64,
+}
+
+/// Registered vehicles, unverified first, then the most recently verified.
+pub async fn list_for_review(state: &AppState, limit: i64) -> AppResult<Vec<VehicleForReview>> {
+    let rows = sqlx::query(
+        "SELECT v.id, v.plate, u.email, v.created_at, v.verified_at,
+                COALESCE((SELECT SUM(r.amount_cents) FROM rebates r WHERE r.plate = v.plate AND r.status = 'unclaimed' AND r.created_at > $2), 0)::bigint AS held
+         FROM vehicles v JOIN users u ON u.id = v.user_id
+         WHERE v.removed_at IS NULL AND v.label IS DISTINCT FROM 'synthetic'
+         ORDER BY v.verified_at IS NOT NULL, v.verified_at DESC, v.created_at LIMIT $1",
+    )
+    .bind(limit)
+    .bind(state.clock.now() - chrono::Duration::days(crate::settlement::UNCLAIMED_DAYS))
+    .fetch_all(&state.pool)
+    .await?;
+    Ok(rows
+        .iter()
+        .map(|r| VehicleForReview {
+            id: r.get("id"),
+            plate: r.get("plate"),
+            owner_email: r.get("email"),
+            created_at: r.get("created_at"),
+            verified_at: r.get("verified_at"),
+            held_cents: r.get("held"),
+        })
+        .collect())
+}

@@ -327,7 +327,33 @@ pub async fn put_slot(
     }
     // Expired holds no longer count against a lowered capacity.
     crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
+    if req.status == "draft" {
+        // A slot with passes stays on the books: settled after its hour, its passes in the feed.
+        let taken: Option<(i32, i32)> = sqlx::query_as(
+            "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
+        )
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some((sold, held)) = taken.filter(|(s, h)| s + h > 0) {
+            return Err(AppError::Conflict {
+                status: StatusCode::CONFLICT,
+                kind: "slot-has-sales",
+                detail: format!("this hour has {sold} passes sold and {held} held: it cannot go back to draft (set status closed to stop sales)"),
+                field: Some("status".into()),
+            });
+        }
+    }
     write_slot(&mut tx, &zone, start, &req, now).await?;
+    // The city's part of this hour's revenue follows the zone policy, as for a pricing run.
+    let policy = crate::policy::load(&mut tx, zone.as_str()).await?;
+    sqlx::query("UPDATE slots SET city_share = $3 WHERE zone = $1 AND start_at = $2")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .bind(policy.city_share)
+        .execute(&mut *tx)
+        .await?;
     audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
     tx.commit().await?;
     state.feed_cache.invalidate(zone.as_str(), start.at());

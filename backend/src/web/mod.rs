@@ -8,8 +8,10 @@
 
 mod admin;
 mod city;
+mod devices;
 mod driver;
 pub mod page;
+mod plates;
 mod simulation;
 pub mod svg;
 
@@ -85,6 +87,10 @@ pub fn router() -> Router<AppState> {
         .route("/admin/zones", post(admin::save_zone))
         .route("/admin/zones/{code}", get(admin::zone_day))
         .route("/admin/audit", get(admin::audit))
+        .route("/admin/devices", get(devices::show).post(devices::create))
+        .route("/admin/devices/{id}/revoke", post(devices::revoke))
+        .route("/admin/plates", get(plates::show))
+        .route("/admin/plates/{id}/verify", post(plates::verify))
         .route(
             "/admin/simulation",
             get(simulation::show).post(simulation::start),

@@ -1,0 +1,56 @@
+//! Admin page: verify drivers' plates (after checking the registration document), which lets
+//! their rebates, and the rebates held for the plate in the last 90 days, reach them.
+
+use askama::Template;
+use axum::extract::{Path, State};
+
+use super::driver::stamp;
+use super::page::{money, render, see_other, AdminPage, CsrfForm, Layout, PageResult};
+use crate::error::AppError;
+use crate::startup::AppState;
+
+pub struct PlateRow {
+    pub id: String,
+    pub plate: String,
+    pub owner: String,
+    pub added: String,
+    pub verified: Option<String>,
+    pub held: String,
+}
+
+#[derive(Template)]
+#[template(path = "admin/plates.html")]
+struct PlatesPage {
+    l: Layout,
+    rows: Vec<PlateRow>,
+}
+
+pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
+    let rows = crate::vehicles::list_for_review(&state, 500)
+        .await?
+        .into_iter()
+        .map(|v| PlateRow {
+            id: v.id.to_string(),
+            plate: v.plate,
+            owner: v.owner_email,
+            added: stamp(v.created_at),
+            verified: v.verified_at.map(stamp),
+            held: money(v.held_cents),
+        })
+        .collect();
+    render(&PlatesPage {
+        l: Layout::new(Some(&u), "plates"),
+        rows,
+    })
+}
+
+pub async fn verify(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(id): Path<String>,
+    CsrfForm(_): CsrfForm<Vec<(String, String)>>,
+) -> PageResult {
+    let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("vehicle"))?;
+    crate::vehicles::verify_vehicle(&state, &u, id).await?;
+    Ok(see_other("/admin/plates"))
+}
