@@ -274,6 +274,7 @@ pub async fn post_top_up(
     headers: HeaderMap,
     ApiJson(req): ApiJson<TopUpRequest>,
 ) -> AppResult<Response> {
+    check_amount(req.amount_cents)?;
     let key = idempotency_key(&headers)?;
     let out = request_top_up(&state, user.id, &key, req.amount_cents).await?;
     let mut resp = (StatusCode::CREATED, axum::Json(out.top_up)).into_response();

@@ -199,9 +199,9 @@ impl PrivateCluster {
             }
             use std::os::unix::fs::PermissionsExt;
             std::fs::set_permissions(&pgdata, std::fs::Permissions::from_mode(0o700))?;
-            // The password file of initdb must be readable by the cluster's user: it lives in
-            // the cluster folder (0700, owned by that user) only while initdb runs.
-            let pwfile = pgdata.join("initdb_password");
+            // The password file of initdb must be readable by the cluster's user (it owns the
+            // file, mode 0600) and exists only while initdb runs.
+            let pwfile = base.join("initdb_password");
             write_private(&pwfile, &me.password)?;
             if let Some((uid, gid)) = run_as {
                 std::os::unix::fs::chown(&pwfile, Some(uid), Some(gid))?;

@@ -204,6 +204,9 @@ impl Server {
             ("PP_SWEEP".into(), "small".into()),
             ("PP_SESSION_SECRET".into(), "e2e-secret".into()),
             ("PP_LOGIN_RATE_PER_MIN".into(), "1000".into()),
+            ("PP_SIGNUP_RATE_PER_MIN".into(), "100000".into()),
+            ("PP_PAYMENTS".into(), "test".into()),
+            ("PP_PAYMENT_WEBHOOK_SECRET".into(), WEBHOOK_SECRET.into()),
             ("PP_LOG".into(), "warn".into()),
         ];
         for (k, v) in extra_env {
@@ -261,17 +264,24 @@ impl Server {
     /// Register a driver through the API with `vehicles` cars and a topped-up wallet.
     pub async fn driver(&self, tag: &str, vehicles: usize, top_up_cents: i64) -> Buyer {
         let email = format!("{tag}-{}@e2e.example", uuid::Uuid::new_v4().simple());
-        let (st, b) = self
-            .call(
-                "POST",
-                "/api/v1/auth/register",
-                None,
-                Some(
-                    serde_json::json!({"email": email, "password": "e2e password 1", "name": tag}),
-                ),
-                &[],
-            )
-            .await;
+        // Password hashing is bounded: a busy server says 503 with Retry-After; come back.
+        let (st, b) = loop {
+            let (st, b) = self
+                .call(
+                    "POST",
+                    "/api/v1/auth/register",
+                    None,
+                    Some(
+                        serde_json::json!({"email": email, "password": "e2e password 1", "name": tag}),
+                    ),
+                    &[],
+                )
+                .await;
+            if st != 503 {
+                break (st, b);
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
         assert_eq!(st, 201, "{b}");
         let token = b["token"].as_str().unwrap().to_string();
         let user_id = b["user"]["id"].as_str().unwrap().to_string();
@@ -293,13 +303,14 @@ impl Server {
         let mut left = top_up_cents;
         while left > 0 {
             let amount = left.min(100_000);
+            let key = uuid::Uuid::new_v4().to_string();
             let (st, b) = self
                 .call(
                     "POST",
                     "/api/v1/wallet/top-ups",
                     Some(&token),
                     Some(serde_json::json!({"amount_cents": amount})),
-                    &[],
+                    &[("Idempotency-Key", key.as_str())],
                 )
                 .await;
             assert_eq!(st, 201, "{b}");
@@ -312,6 +323,9 @@ impl Server {
         }
     }
 }
+
+/// The webhook secret of the test servers.
+pub const WEBHOOK_SECRET: &str = "e2e-webhook-secret";
 
 /// The next full hour after the wall clock (the simulated clock starts at the real time).
 pub fn next_full_hour() -> chrono::DateTime<chrono::Utc> {
@@ -471,7 +485,8 @@ mod load {
                                     log(Op { client, kind: OpKind::Purchase, status: st, latency: lat, at, quote_id: quote_id.clone(), key, pass_id: p["id"].as_str().map(str::to_string), problem: problem_of(st, &p) });
                                     if st == 402 {
                                         let at = t0.elapsed();
-                                        let (st, t, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/wallet/top-ups"), &b.token, serde_json::json!({"amount_cents": TOP_UP_ON_402}), None).await;
+                                        let top_up_key = uuid::Uuid::new_v4().to_string();
+                                        let (st, t, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/wallet/top-ups"), &b.token, serde_json::json!({"amount_cents": TOP_UP_ON_402}), Some(&top_up_key)).await;
                                         log(Op { client, kind: OpKind::TopUp, status: st, latency: lat, at, quote_id: String::new(), key: String::new(), pass_id: None, problem: problem_of(st, &t) });
                                         continue;
                                     }

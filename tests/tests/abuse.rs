@@ -35,7 +35,7 @@ fn routes(start: &str, some_id: &str) -> Vec<(&'static str, String, Option<Value
         (
             "POST",
             "/api/v1/admin/devices".into(),
-            Some(json!({"name": "rogue"})),
+            Some(json!({"name": "rogue", "zones": ["AZ"]})),
             "admin",
         ),
         (
@@ -169,7 +169,7 @@ async fn role_escalation_and_other_drivers_ids_are_refused_over_http() {
             "POST",
             "/api/v1/admin/devices",
             Some(&admin),
-            Some(json!({"name": "signal"})),
+            Some(json!({"name": "signal", "zones": ["AZ"]})),
             &[],
         )
         .await;
@@ -569,6 +569,7 @@ async fn cross_site_cookie_only_posts_are_refused_and_change_nothing() {
         .post(format!("{}/api/v1/wallet/top-ups", s.base))
         .header("cookie", &cookie)
         .header("x-csrf-token", &csrf)
+        .header("idempotency-key", "csrf-control-1")
         .json(&json!({"amount_cents": 5000}))
         .send()
         .await
@@ -861,7 +862,7 @@ fn fuzzed_json_bodies_never_get_a_server_error_and_every_refusal_is_a_problem() 
         let s = Server::start(&[("PP_WORKER", "0")]).await;
         let admin = s.user("admin@fuzz.example", "admin").await;
         let slots = s.market(&admin, &["FZ"], 3, 50, 100).await;
-        let (_, d) = s.call("POST", "/api/v1/admin/devices", Some(&admin), Some(json!({"name": "fuzz"})), &[]).await;
+        let (_, d) = s.call("POST", "/api/v1/admin/devices", Some(&admin), Some(json!({"name": "fuzz", "zones": ["FZ"]})), &[]).await;
         let device = d["token"].as_str().unwrap().to_string();
         let drv = s.driver("fuzz", 1, 100_000).await;
         let (st, q) = s.call("POST", "/api/v1/quotes", Some(&drv.token), Some(json!({"zone": "FZ", "start": slots[0].1, "vehicle_id": drv.vehicles[0]})), &[]).await;
@@ -879,7 +880,7 @@ fn fuzzed_json_bodies_never_get_a_server_error_and_every_refusal_is_a_problem() 
             T { method: "POST", path: "/api/v1/wallet/top-ups".into(), token: dr.clone(), valid: json!({"amount_cents": 100}) },
             T { method: "PUT", path: "/api/v1/admin/zones/FZ2".into(), token: a.clone(), valid: json!({"name": "Fuzz two", "grid_row": 1, "grid_col": 1, "intersections": 9}) },
             T { method: "PUT", path: format!("/api/v1/admin/zones/FZ/slots/{}", slots[2].1), token: a.clone(), valid: json!({"price_cents": 100, "capacity": 50, "tau": 0.5, "status": "published"}) },
-            T { method: "POST", path: "/api/v1/admin/devices".into(), token: a.clone(), valid: json!({"name": "fuzzed"}) },
+            T { method: "POST", path: "/api/v1/admin/devices".into(), token: a.clone(), valid: json!({"name": "fuzzed", "zones": ["FZ"]}) },
             T {
                 method: "PUT",
                 path: "/api/v1/admin/zones/FZ/policy".into(),
@@ -973,7 +974,7 @@ async fn schemathesis_finds_no_server_error_and_no_schema_violation() {
             "POST",
             "/api/v1/admin/devices",
             Some(&admin),
-            Some(json!({"name": "st"})),
+            Some(json!({"name": "st", "zones": ["ST"]})),
             &[],
         )
         .await;

@@ -79,12 +79,16 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
     assert_eq!(over, 0);
 
     // Every pass's plate is in the entitlement feed of its hour.
+    let all_zones: Vec<String> = sqlx::query_scalar("SELECT code FROM zones ORDER BY code")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
     let (_, dev) = s
         .call(
             "POST",
             "/api/v1/admin/devices",
             Some(&admin),
-            Some(json!({"name": "e2e controller"})),
+            Some(json!({"name": "e2e controller", "zones": all_zones})),
             &[],
         )
         .await;

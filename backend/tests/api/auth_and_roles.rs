@@ -80,7 +80,7 @@ async fn roles_tokens_and_ownership_are_enforced() {
         .post(
             "/api/v1/admin/devices",
             Some(&admin),
-            json!({"name": "signal"}),
+            json!({"name": "signal", "zones": ["Z1"]}),
         )
         .await;
     let dt = d.body["token"].as_str().unwrap();

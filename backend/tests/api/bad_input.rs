@@ -114,7 +114,12 @@ async fn every_bad_input_gets_a_problem_naming_the_field_and_changes_nothing() {
         ("PUT", "/api/v1/admin/zones/Z2".into(), "a", json!({"name": "Z2", "grid_row": -1, "grid_col": 0}).to_string(), "application/json", 422, Some("grid_row")),
         ("PUT", "/api/v1/admin/zones/Z2".into(), "a", json!({"name": "Z2", "grid_row": 0, "grid_col": 0, "intersections": 0}).to_string(), "application/json", 422, Some("intersections")),
         ("PUT", "/api/v1/admin/zones/bad%20code".into(), "a", json!({"name": "Z2", "grid_row": 0, "grid_col": 0}).to_string(), "application/json", 422, Some("code")),
-        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": ""}).to_string(), "application/json", 422, Some("name")),
+        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": "", "zones": ["Z1"]}).to_string(), "application/json", 422, Some("name")),
+        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": "cam"}).to_string(), "application/json", 422, Some("zones")),
+        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": "cam", "zones": []}).to_string(), "application/json", 422, Some("zones")),
+        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": "cam", "zones": ["NOPE"]}).to_string(), "application/json", 422, Some("zones[0]")),
+        ("POST", "/api/v1/admin/devices".into(), "a", json!({"name": "cam", "zones": ["Z1", "bad zone"]}).to_string(), "application/json", 422, Some("zones[1]")),
+        ("POST", "/api/v1/wallet/top-ups".into(), "t", json!({"amount_cents": 100}).to_string(), "application/json", 400, Some("Idempotency-Key")),
     ];
     for (method, path, who, body, ctype, status, field) in cases {
         let token = match who {

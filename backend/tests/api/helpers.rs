@@ -151,14 +151,30 @@ impl TestApp {
     }
 
     pub async fn top_up(&self, token: &str, cents: i64) {
+        let key = Uuid::new_v4().to_string();
         let r = self
-            .post(
+            .req(
+                "POST",
                 "/api/v1/wallet/top-ups",
                 Some(token),
-                json!({"amount_cents": cents}),
+                Some(json!({"amount_cents": cents})),
+                &[("Idempotency-Key", key.as_str())],
             )
             .await;
         assert_eq!(r.status, 201, "{:?}", r.body);
+        assert_eq!(r.body["status"], "succeeded", "{:?}", r.body);
+    }
+
+    /// Verify a vehicle as an admin (rebates reach verified plates only).
+    pub async fn verify(&self, admin: &str, vehicle_id: &str) {
+        let r = self
+            .post(
+                &format!("/api/v1/admin/vehicles/{vehicle_id}/verify"),
+                Some(admin),
+                json!({}),
+            )
+            .await;
+        assert_eq!(r.status, 200, "{:?}", r.body);
     }
 
     pub async fn zone(&self, admin: &str, code: &str) {

@@ -7,3 +7,4 @@ mod ledger_props;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
+mod trust;

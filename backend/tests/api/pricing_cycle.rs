@@ -181,9 +181,12 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     }
     // A registered driver who does not buy, and two unregistered plates.
     let (other, _) = app.quick_user(Role::Driver).await;
-    app.vehicle(&other, "NOBUY1").await;
+    let nobuy1 = app.vehicle(&other, "NOBUY1").await;
     // The same driver's second car: both shares go to one wallet.
-    app.vehicle(&other, "NOBUY2").await;
+    let nobuy2 = app.vehicle(&other, "NOBUY2").await;
+    // Rebates reach verified plates only: an admin verifies both.
+    app.verify(&admin, &nobuy1).await;
+    app.verify(&admin, &nobuy2).await;
 
     // Forecasts: the worker runs the queued jobs; the slot then shows its forecast.
     let n = backend::jobs::run_ready(&app.state, 500).await.unwrap();
@@ -229,7 +232,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
         .post(
             "/api/v1/admin/devices",
             Some(&admin),
-            json!({"name": "Z1 signals"}),
+            json!({"name": "Z1 signals", "zones": ["Z1"]}),
         )
         .await;
     let dt = d.body["token"].as_str().unwrap().to_string();
@@ -399,9 +402,15 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
         Some("to"),
     );
 
-    // UNREG1 registers within 90 days: its unclaimed share is paid to the new owner.
+    // UNREG1 registers within 90 days: registering alone pays nothing (anyone could register
+    // any plate); once an admin verifies the vehicle, its held share is paid to the owner.
     let (late, _) = app.quick_user(Role::Driver).await;
-    app.vehicle(&late, "unreg-1").await;
+    let late_car = app.vehicle(&late, "unreg-1").await;
+    assert_eq!(app.balance(&late).await, 0);
+    app.verify(&admin, &late_car).await;
+    assert_eq!(app.balance(&late).await, shares[2]);
+    // Verifying again pays nothing more.
+    app.verify(&admin, &late_car).await;
     assert_eq!(app.balance(&late).await, shares[2]);
     let st = app.get("/api/v1/rebates", Some(&late)).await;
     assert_eq!(st.body[0]["status"], "claimed");

@@ -206,7 +206,7 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
         .post(
             "/api/v1/admin/devices",
             Some(&admin),
-            json!({"name": "signal 1"}),
+            json!({"name": "signal 1", "zones": ["Z1"]}),
         )
         .await;
     assert_eq!(device.status, 201);

@@ -208,7 +208,7 @@ fn main() {
         let zones: Vec<String> = (0..a.zones).map(|i| format!("B{i:02}")).collect();
         let zrefs: Vec<&str> = zones.iter().map(String::as_str).collect();
         let slots = s.market(&admin, &zrefs, a.hours, 1_000_000, 50).await;
-        let (_, d) = s.call("POST", "/api/v1/admin/devices", Some(&admin), Some(serde_json::json!({"name": "bench"})), &[]).await;
+        let (_, d) = s.call("POST", "/api/v1/admin/devices", Some(&admin), Some(serde_json::json!({"name": "bench", "zones": zones_of(&slots)})), &[]).await;
         let device = d["token"].as_str().unwrap().to_string();
         // Registration (argon2id) of all clients, concurrently.
         let t = Instant::now();
@@ -275,4 +275,12 @@ fn main() {
         }
         Err(e) => println!("pgbench failed: {e}"),
     }
+}
+
+/// The distinct zones of a market's slots.
+fn zones_of(slots: &[(String, String)]) -> Vec<String> {
+    let mut z: Vec<String> = slots.iter().map(|(zone, _)| zone.clone()).collect();
+    z.sort();
+    z.dedup();
+    z
 }
