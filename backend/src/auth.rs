@@ -1,7 +1,8 @@
 //! Users, password hashing, sessions and bearer tokens, role extractors, CSRF and the login rate limit.
 //!
 //! * Passwords: argon2id with OWASP parameters (m = 19456 KiB, t = 2, p = 1), hashed on the
-//!   blocking pool, never on the async runtime.
+//!   a fixed set of hashing threads (one per core), at most that many at once (a request that
+//!   waits more than 3 s for a slot gets 503 with Retry-After), never on the async runtime.
 //! * Tokens: 32 random bytes, URL-safe base64, prefixed `pps_` (user sessions) or `ppd_`
 //!   (controller devices). Only SHA-256(secret || token) is stored. A new token is issued at every
 //!   login (no session fixation). The same token works as `Authorization: Bearer` and as the
@@ -67,6 +68,30 @@ async fn hash_slot() -> AppResult<tokio::sync::SemaphorePermit<'static>> {
     }
 }
 
+/// The threads that run argon2: as many as there are hashing slots, kept for the process's
+/// life. A fixed set matters for memory, not only for CPU: each hash allocates 19 MiB, and the
+/// allocator keeps a freed block for reuse by the thread (arena) that freed it; spread over the
+/// blocking pool's hundreds of short-lived threads, that was hundreds of MiB held after a flood.
+fn hash_pool() -> &'static rayon::ThreadPool {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(hash_slots().available_permits().max(1))
+            .thread_name(|i| format!("argon2-{i}"))
+            .build()
+            .expect("the hashing threads start")
+    })
+}
+
+/// Run `f` on the hashing threads and wait for it without blocking the async runtime.
+async fn on_hash_thread<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    hash_pool().spawn(move || {
+        let _ = tx.send(f());
+    });
+    rx.await.expect("the hashing thread answers")
+}
+
 /// Hash a password off the async runtime, in one of the bounded hashing slots.
 pub async fn hash_password(password: String) -> AppResult<String> {
     let _slot = hash_slot().await?;
@@ -74,21 +99,21 @@ pub async fn hash_password(password: String) -> AppResult<String> {
 }
 
 async fn hash_password_now(password: String) -> anyhow::Result<String> {
-    tokio::task::spawn_blocking(move || {
+    on_hash_thread(move || {
         let salt = SaltString::generate(&mut OsRng);
         argon2()
             .hash_password(password.as_bytes(), &salt)
             .map(|h| h.to_string())
             .map_err(|e| anyhow::anyhow!("hashing failed: {e}"))
     })
-    .await?
+    .await
 }
 
 /// Verify a password off the async runtime, in one of the bounded hashing slots. An account
 /// without a usable hash (the simulated day's synthetic drivers have none) never matches.
 pub async fn verify_password(password: String, hash: String) -> AppResult<bool> {
     let _slot = hash_slot().await?;
-    tokio::task::spawn_blocking(move || {
+    Ok(on_hash_thread(move || {
         let Ok(parsed) = PasswordHash::new(&hash) else {
             // Spend the same time as a real check.
             let salt = SaltString::generate(&mut OsRng);
@@ -99,8 +124,7 @@ pub async fn verify_password(password: String, hash: String) -> AppResult<bool> 
             .verify_password(password.as_bytes(), &parsed)
             .is_ok()
     })
-    .await
-    .map_err(|e| AppError::Internal(e.into()))
+    .await)
 }
 
 /// A fresh random token with a prefix.
