@@ -1,5 +1,7 @@
 //! Reference data embedded in the library (copied from `shared/reference/data/`, MIT licence,
-//! DerKevinRiehl/urban_priority_pass snapshot `022fcb8`), and their parsers.
+//! DerKevinRiehl/urban_priority_pass snapshot `022fcb8`), and their parsers; plus the New York
+//! wage file [`NYC_OEWS_CSV`] (copied unchanged from `shared/reference/data/nyc_wages/`; U.S.
+//! Bureau of Labor Statistics data, public domain; parsed by [`crate::wages`]).
 //!
 //! The library never reads `../shared` at run time: every file it needs is compiled in with
 //! `include_str!`.
@@ -19,6 +21,10 @@ pub const ROUTES_CSV: &str = include_str!("../data/routes_manhattan3x3.csv");
 pub const DEMAND_PATTERN_CSV: &str = include_str!("../data/daily_demand_pattern_hourly.csv");
 /// `daily_vehicles_on_road_300s.csv`: SUMO summary of the reference's 24-h run (288 records).
 pub const VEHICLES_ON_ROAD_CSV: &str = include_str!("../data/daily_vehicles_on_road_300s.csv");
+/// `bls_oews_may2025_nymetro_all_occupations.csv`: BLS OEWS May 2025, area 35620 New
+/// York-Newark-Jersey City: the all-occupations row, 22 major groups and 769 detailed occupations
+/// with jobs and hourly / annual wage percentiles (public domain). Source of [`crate::Wages::Nyc`].
+pub const NYC_OEWS_CSV: &str = include_str!("../data/bls_oews_may2025_nymetro_all_occupations.csv");
 /// `delay_table_sample.csv`: the Priority Pass delay grid for flows 100 and 250 (reference values).
 pub const DELAY_TABLE_SAMPLE_CSV: &str = include_str!("../data/delay_table_sample.csv");
 

@@ -88,6 +88,7 @@ pub mod optimize;
 pub mod paper;
 pub mod population;
 pub mod sim;
+pub mod wages;
 
 pub use delay::{DelayCell, DelayTable, DelayValues, RawRow};
 pub use error::{MarketError, Result};
@@ -96,7 +97,8 @@ pub use market::{
     Settlement,
 };
 pub use optimize::{benefit_grid, decide, Decision, GridCell, Policy};
-pub use population::{Person, Population, SampleOptions};
+pub use population::{draw_salaries, wage_report, Person, Population, SampleOptions, WageReport};
+pub use wages::{WageLaw, WageStats, Wages};
 
 use serde::Serialize;
 

@@ -3,6 +3,7 @@
 use crate::csvutil::Table;
 use crate::data::{self, Route, SalaryBin, HOURS_PER_YEAR};
 use crate::error::{MarketError, Result};
+use crate::wages::{WageLaw, WageStats, Wages};
 use crate::Scenario;
 use rand::distr::weighted::WeightedIndex;
 use rand::distr::Distribution;
@@ -44,11 +45,14 @@ pub struct SampleOptions {
     /// Persons drawn *before* the salary filter (the reference draws 10,000 and keeps ~8,028).
     pub n_drawn: usize,
     pub seed: u64,
-    /// Spread each salary uniformly inside its bin's inferred income range (annual edges / 1892 h)
-    /// instead of using the bin's representative value. The open top bin keeps its value.
+    /// [`Wages::Reference`] only: spread each salary uniformly inside its bin's inferred income
+    /// range (annual edges / 1892 h) instead of using the bin's representative value. The open top
+    /// bin keeps its value. Ignored by [`Wages::Nyc`] (a continuous law).
     pub salary_spread: bool,
     /// Strict lower bound on the hourly salary of persons kept ($/h) (default 15).
     pub min_salary_usd_h: f64,
+    /// Wage law of the salaries (default [`Wages::Nyc`]).
+    pub wages: Wages,
 }
 
 impl Default for SampleOptions {
@@ -58,6 +62,7 @@ impl Default for SampleOptions {
             seed: 42,
             salary_spread: false,
             min_salary_usd_h: MIN_SALARY_USD_H,
+            wages: Wages::Nyc,
         }
     }
 }
@@ -85,9 +90,12 @@ pub(crate) struct PopArrays {
 
 impl Population {
     /// Draw `n` persons (before the > 15 $/h filter) with `seed` for `scenario`, with the
-    /// default options (representative bin salaries).
+    /// default options: the default wage law [`Wages::Nyc`] (use [`Population::sample_wages`] or
+    /// [`SampleOptions::wages`] for the research's law).
     ///
-    /// Draw order (one `StdRng` stream): `n` salaries (categorical over the bins), `n` routes
+    /// Draw order (one `StdRng` stream): `n` salaries ([`Wages::Reference`]: one categorical draw
+    /// over the bins each, plus one uniform with `salary_spread`; [`Wages::Nyc`]: see
+    /// [`WageLaw::sample`]), `n` routes
     /// (uniform over the 144 routes), then `n` urgency levels for scenario 1, 2 and 3 in turn; so
     /// for one seed the salary and route of person i are the same in every scenario and the
     /// urgency levels are independent draws (as in the reference). Urgency: `rand_distr::Geometric(p)`
@@ -97,6 +105,19 @@ impl Population {
             &SampleOptions {
                 n_drawn: n,
                 seed,
+                ..SampleOptions::default()
+            },
+            scenario,
+        )
+    }
+
+    /// [`Population::sample`] with an explicit wage law.
+    pub fn sample_wages(n: usize, seed: u64, scenario: Scenario, wages: Wages) -> Population {
+        Self::sample_with(
+            &SampleOptions {
+                n_drawn: n,
+                seed,
+                wages,
                 ..SampleOptions::default()
             },
             scenario,
@@ -268,18 +289,7 @@ pub(crate) fn sample_from(
 ) -> Population {
     let mut rng = StdRng::seed_from_u64(opts.seed);
     let n = opts.n_drawn;
-    let widx = WeightedIndex::new(bins.iter().map(|b| b.weight)).expect("salary weights");
-    let salaries: Vec<f64> = (0..n)
-        .map(|_| {
-            let b = &bins[widx.sample(&mut rng)];
-            match (opts.salary_spread, b.annual_upper_usd) {
-                (true, Some(hi)) if hi > b.annual_lower_usd => {
-                    rng.random_range(b.annual_lower_usd..hi) / HOURS_PER_YEAR
-                }
-                _ => b.hour_salary_usd,
-            }
-        })
-        .collect();
+    let salaries = draw_salaries_rng(opts, bins, &mut rng);
     let route_idx: Vec<u32> = (0..n)
         .map(|_| rng.random_range(0..routes.len() as u32))
         .collect();
@@ -307,5 +317,62 @@ pub(crate) fn sample_from(
         persons,
         scenario,
         n_drawn: n,
+    }
+}
+
+/// The `opts.n_drawn` salaries, first part of the sampler's stream.
+fn draw_salaries_rng(opts: &SampleOptions, bins: &[SalaryBin], rng: &mut StdRng) -> Vec<f64> {
+    let n = opts.n_drawn;
+    match opts.wages {
+        Wages::Reference => {
+            let widx = WeightedIndex::new(bins.iter().map(|b| b.weight)).expect("salary weights");
+            (0..n)
+                .map(|_| {
+                    let b = &bins[widx.sample(rng)];
+                    match (opts.salary_spread, b.annual_upper_usd) {
+                        (true, Some(hi)) if hi > b.annual_lower_usd => {
+                            rng.random_range(b.annual_lower_usd..hi) / HOURS_PER_YEAR
+                        }
+                        _ => b.hour_salary_usd,
+                    }
+                })
+                .collect()
+        }
+        Wages::Nyc => {
+            let law = WageLaw::nyc();
+            (0..n).map(|_| law.sample(rng)).collect()
+        }
+    }
+}
+
+/// The hourly salaries of the `opts.n_drawn` persons [`Population::sample_with`] draws with
+/// `opts`, in draw order and *before* the salary filter (the kept persons' salaries are exactly
+/// the values above `opts.min_salary_usd_h`).
+pub fn draw_salaries(opts: &SampleOptions) -> Vec<f64> {
+    let mut rng = StdRng::seed_from_u64(opts.seed);
+    draw_salaries_rng(opts, &data::salary_bins(), &mut rng)
+}
+
+/// The wages of a sampled population before the salary filter (`market_sim population`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WageReport {
+    /// Wage law ([`Wages::name`]).
+    pub wages: Wages,
+    /// Persons drawn.
+    pub n: usize,
+    /// Mean and percentiles of the drawn salaries [$/h] ([`WageStats::of_sample`]).
+    pub wage_usd_h: WageStats,
+    /// Persons the salary filter keeps (salary > `min_salary_usd_h`, 15 $/h by default).
+    pub kept_above_min_wage: usize,
+}
+
+/// [`WageReport`] of the population drawn with `opts`.
+pub fn wage_report(opts: &SampleOptions) -> WageReport {
+    let s = draw_salaries(opts);
+    WageReport {
+        wages: opts.wages,
+        n: s.len(),
+        wage_usd_h: WageStats::of_sample(&s),
+        kept_above_min_wage: s.iter().filter(|&&w| w > opts.min_salary_usd_h).count(),
     }
 }

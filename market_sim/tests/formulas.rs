@@ -300,10 +300,12 @@ fn population_csv_errors() {
 
 #[test]
 fn sampler_is_deterministic_and_matches_the_laws() {
-    let a = Population::sample(20_000, 7, Scenario::S2);
-    let b = Population::sample(20_000, 7, Scenario::S2);
+    // the research's wage law (the default is now NYC wages, checked in tests/wages.rs)
+    let reference = market_sim::Wages::Reference;
+    let a = Population::sample_wages(20_000, 7, Scenario::S2, reference);
+    let b = Population::sample_wages(20_000, 7, Scenario::S2, reference);
     assert_eq!(a, b);
-    let c = Population::sample(20_000, 7, Scenario::S3);
+    let c = Population::sample_wages(20_000, 7, Scenario::S3, reference);
     // salary and route shared across scenarios, urgency independent
     assert_eq!(a.len(), c.len());
     assert!(a
@@ -338,6 +340,7 @@ fn sampler_is_deterministic_and_matches_the_laws() {
             n_drawn: 5000,
             seed: 1,
             salary_spread: true,
+            wages: reference,
             ..Default::default()
         },
         Scenario::S1,
