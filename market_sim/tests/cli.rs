@@ -212,3 +212,101 @@ fn impossible_parameters_exit_2() {
     let (code, _, _) = run(&["optimize", "--flow", "250", "--bogus"]);
     assert_eq!(code, 2);
 }
+
+#[test]
+fn population_json_nyc_default_fits_bls_row() {
+    let (code, out, err) = run(&["population", "--format", "json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+    keys.sort();
+    assert_eq!(keys, ["kept_above_min_wage", "n", "wage_usd_h", "wages"]);
+    assert_eq!(v["wages"], "nyc");
+    assert_eq!(v["n"], 10_000);
+    let w = &v["wage_usd_h"];
+    assert_eq!(w.as_object().unwrap().len(), 6);
+    // BLS OEWS May 2025, New York metro, all occupations
+    for (k, bls, tol) in [
+        ("mean", 41.50, 0.03),
+        ("median", 29.53, 0.03),
+        ("p10", 17.37, 0.05),
+        ("p25", 20.46, 0.05),
+        ("p75", 49.76, 0.05),
+        ("p90", 79.84, 0.05),
+    ] {
+        let x = w[k].as_f64().unwrap();
+        assert!((x / bls - 1.0).abs() <= tol, "{k}: {x} vs BLS {bls}");
+    }
+    let kept = v["kept_above_min_wage"].as_u64().unwrap();
+    assert!(kept > 9_700 && kept <= 10_000, "{kept}");
+    // the reference law, other sizes and seeds
+    let (code, out, err) = run(&[
+        "population",
+        "--format",
+        "json",
+        "--wages",
+        "reference",
+        "--n",
+        "5000",
+        "--seed",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(
+        (v["wages"].as_str(), v["n"].as_u64()),
+        (Some("reference"), Some(5000))
+    );
+    let kept = v["kept_above_min_wage"].as_f64().unwrap() / 5000.0;
+    assert!((kept - 0.8065).abs() < 0.02, "{kept}");
+    let (code, out, _) = run(&["population"]);
+    assert!(code == 0 && out.contains("wages nyc") && out.contains("p90"));
+    let (code, _, _) = run(&["population", "--wages", "paris"]);
+    assert_eq!(code, 2);
+    let (code, _, err) = run(&["population", "--salary-spread"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--wages reference"), "{err}");
+}
+
+#[test]
+fn outputs_name_their_wage_law() {
+    let wages_of = |args: &[&str]| -> String {
+        let (code, out, err) = run(args);
+        assert_eq!(code, 0, "{args:?}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["wages"].as_str().unwrap().to_string()
+    };
+    let opt = ["optimize", "--flow", "250", "--format", "json"];
+    assert_eq!(wages_of(&opt), "nyc");
+    assert_eq!(
+        wages_of(&[&opt[..], &["--wages", "reference"]].concat()),
+        "reference"
+    );
+    // the reference's own procedure samples the reference's law unless told otherwise
+    assert_eq!(
+        wages_of(&[&opt[..], &["--paper-compat"]].concat()),
+        "reference"
+    );
+    let pop = data("population_reference_seed42.csv");
+    assert_eq!(
+        wages_of(&[&opt[..], &["--population", &pop]].concat()),
+        "file"
+    );
+    assert_eq!(wages_of(&["day", "--format", "json"]), "nyc");
+    assert_eq!(
+        wages_of(&["day", "--paper-compat", "--format", "json"]),
+        "reference"
+    );
+    assert_eq!(
+        wages_of(&["demand", "--flow", "250", "--tau", "0.8", "--format", "json"]),
+        "nyc"
+    );
+    assert_eq!(wages_of(&["paper-table", "--format", "json"]), "reference");
+    // NYC and reference populations give different prices
+    let price = |w: &str| {
+        let (_, out, _) = run(&[&opt[..], &["--wages", w]].concat());
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["decision"]["price_usd"].as_f64().unwrap()
+    };
+    assert_ne!(price("nyc"), price("reference"));
+}

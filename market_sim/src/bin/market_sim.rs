@@ -4,7 +4,9 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use market_sim::day::{self, MANHATTAN_ZONES};
 use market_sim::paper::{self, PAPER_PEAK_FLOW};
-use market_sim::{data, DelayTable, MarketError, Policy, Population, SampleOptions, Scenario};
+use market_sim::{
+    data, DelayTable, MarketError, Policy, Population, SampleOptions, Scenario, WageLaw, Wages,
+};
 use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -26,6 +28,24 @@ enum Format {
     Table,
 }
 
+/// `--wages`: the wage law of a sampled population.
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum WagesArg {
+    /// New York metro wages of jobs (BLS OEWS May 2025)
+    Nyc,
+    /// The research's salary_distribution.csv (US household income / 1892 h)
+    Reference,
+}
+
+impl From<WagesArg> for Wages {
+    fn from(w: WagesArg) -> Wages {
+        match w {
+            WagesArg::Nyc => Wages::Nyc,
+            WagesArg::Reference => Wages::Reference,
+        }
+    }
+}
+
 #[derive(Args, Clone)]
 struct Common {
     /// Delay table CSV (grid_sim sweep format); default: the embedded reference sample (flows 100, 250)
@@ -40,7 +60,10 @@ struct Common {
     /// Seed of the population sampler
     #[arg(long, default_value_t = 42)]
     seed: u64,
-    /// Spread salaries uniformly inside their income bin
+    /// Wage law of the sampled population [default: nyc; reference with --paper-compat and paper-table]
+    #[arg(long, value_enum, conflicts_with = "population")]
+    wages: Option<WagesArg>,
+    /// --wages reference: spread salaries uniformly inside their income bin
     #[arg(long)]
     salary_spread: bool,
     /// Output format
@@ -174,6 +197,24 @@ enum Cmd {
         #[command(flatten)]
         common: Common,
     },
+    /// Wages of a sampled population before the > 15 $/h filter (mean, percentiles, persons kept)
+    Population {
+        /// Wage law
+        #[arg(long, value_enum, default_value_t = WagesArg::Nyc)]
+        wages: WagesArg,
+        /// Persons drawn
+        #[arg(long, default_value_t = 10_000)]
+        n: usize,
+        /// Seed of the population sampler
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        /// --wages reference: spread salaries uniformly inside their income bin
+        #[arg(long)]
+        salary_spread: bool,
+        /// Output format
+        #[arg(long, value_enum, default_value_t = Format::Table)]
+        format: Format,
+    },
     /// Time the full optimization (3 scenarios x 11 flows x 132 cells) on one core
     Bench {
         /// Repetitions (the best is reported)
@@ -252,18 +293,50 @@ fn load_table(c: &Common, default_flows: &[f64]) -> Result<DelayTable, MarketErr
     Ok(t)
 }
 
-fn load_pop(c: &Common, s: Scenario) -> Result<Population, MarketError> {
+/// The wage law of the sampled population: `--wages`, else `reference` in the reference's own
+/// procedures (`paper`: --paper-compat, paper-table) and `nyc` otherwise.
+fn wages_of(c: &Common, paper: bool) -> Wages {
+    match c.wages {
+        Some(w) => w.into(),
+        None if paper => Wages::Reference,
+        None => Wages::default(),
+    }
+}
+
+/// The `"wages"` field of the JSON outputs: the law's name, or `"file"` for `--population FILE`.
+fn wages_label(c: &Common, w: Wages) -> &'static str {
+    if c.population.is_some() {
+        "file"
+    } else {
+        w.name()
+    }
+}
+
+fn check_spread(salary_spread: bool, w: Wages) -> Result<(), MarketError> {
+    if salary_spread && w != Wages::Reference {
+        return Err(MarketError::InvalidParameter(
+            "--salary-spread spreads the research's income bins: it needs --wages reference".into(),
+        ));
+    }
+    Ok(())
+}
+
+fn load_pop(c: &Common, s: Scenario, wages: Wages) -> Result<Population, MarketError> {
     let p = match &c.population {
         Some(path) => Population::from_csv_path(path, s)?,
-        None => Population::sample_with(
-            &SampleOptions {
-                n_drawn: c.n,
-                seed: c.seed,
-                salary_spread: c.salary_spread,
-                ..SampleOptions::default()
-            },
-            s,
-        ),
+        None => {
+            check_spread(c.salary_spread, wages)?;
+            Population::sample_with(
+                &SampleOptions {
+                    n_drawn: c.n,
+                    seed: c.seed,
+                    salary_spread: c.salary_spread,
+                    wages,
+                    ..SampleOptions::default()
+                },
+                s,
+            )
+        }
     };
     p.check_nonempty()?;
     Ok(p)
@@ -404,7 +477,8 @@ fn run(cli: Cli) -> Result<(), MarketError> {
             }
             let s = scenario(sn)?;
             let t = load_table(&common, &[flow])?;
-            let pop = load_pop(&common, s)?;
+            let wages = wages_of(&common, false);
+            let pop = load_pop(&common, s, wages)?;
             let n_steps = (price_max / price_step + 1e-9).floor() as usize;
             let prices: Vec<f64> = (0..=n_steps).map(|i| i as f64 * price_step).collect();
             let mut clearing = Vec::new();
@@ -432,10 +506,11 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                     curve = json!([{"gamma": g, "points": pts}]);
                 }
             }
-            let v = json!({"scenario": sn, "flow_veh_h": flow, "tau": tau, "persons": pop.len(), "benchmark": delays,
+            let wl = wages_label(&common, wages);
+            let v = json!({"scenario": sn, "flow_veh_h": flow, "tau": tau, "wages": wl, "persons": pop.len(), "benchmark": delays,
                 "clearing_prices": clearing, "demand_curves": curve});
             emit(common.format, &v, || {
-                let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, {} persons\n\nclearing price per gamma:\n", pop.len());
+                let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, wages {wl}, {} persons\n\nclearing price per gamma:\n", pop.len());
                 s += &table(
                     v["clearing_prices"].as_array().unwrap(),
                     &[
@@ -482,16 +557,18 @@ fn run(cli: Cli) -> Result<(), MarketError> {
             check_flow(flow)?;
             let s = scenario(sn)?;
             let t = load_table(&common, &[flow])?;
-            let pop = load_pop(&common, s)?;
+            let wages = wages_of(&common, paper_compat);
+            let wl = wages_label(&common, wages);
+            let pop = load_pop(&common, s, wages)?;
             if paper_compat {
                 let m = paper::paper_matrices(&t, &pop, flow)?;
                 let o = paper::paper_optimum_from(&m, sn);
-                let mut v = json!({"mode": "paper_compat", "optimum": o});
+                let mut v = json!({"mode": "paper_compat", "wages": wl, "optimum": o});
                 if grid {
                     v["grid"] = json!(m);
                 }
                 emit(common.format, &v, || {
-                    let mut s = String::from("PAPER-COMPAT optimum (C_r = c_r x passages/h x 19.47768, reference \"$/h\"; smoothed values)\n");
+                    let mut s = format!("PAPER-COMPAT optimum (C_r = c_r x passages/h x 19.47768, reference \"$/h\"; smoothed values), wages {wl}\n");
                     s += &kv(&v["optimum"]);
                     if grid {
                         s += "\nraw grid (tau rows x gamma columns):\n";
@@ -518,12 +595,13 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 p.tau = tau;
                 p.target_gamma = gamma;
                 let d = market_sim::decide(&t, &pop, flow, trips, &p)?;
-                let mut v = json!({"mode": "consistent", "decision": d});
+                let mut v = json!({"mode": "consistent", "wages": wl, "decision": d});
                 if grid {
                     v["grid"] = json!(market_sim::benefit_grid(&t, &pop, flow, trips, &p)?);
                 }
                 emit(common.format, &v, || {
-                    let mut s = String::from("consistent optimum (benefit = c_r x trips/h)\n");
+                    let mut s =
+                        format!("consistent optimum (benefit = c_r x trips/h), wages {wl}\n");
                     s += &kv(&v["decision"]);
                     s += &kv(&v["decision"]["settlement"]);
                     if grid {
@@ -557,15 +635,17 @@ fn run(cli: Cli) -> Result<(), MarketError> {
         } => {
             let s = scenario(sn)?;
             let t = load_table(&common, &[])?;
-            let pop = load_pop(&common, s)?;
+            let wages = wages_of(&common, paper_compat);
+            let wl = wages_label(&common, wages);
+            let pop = load_pop(&common, s, wages)?;
             let index = load_pattern(&pattern)?;
             if paper_compat {
                 let optima = paper::paper_optima(&t, &pop)?;
                 let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
                 let (hours, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
-                let v = json!({"mode": "paper_compat", "scenario": sn, "hours": hours, "summary": head});
+                let v = json!({"mode": "paper_compat", "scenario": sn, "wages": wl, "hours": hours, "summary": head});
                 emit(common.format, &v, || {
-                    let mut s = String::from("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow)\n");
+                    let mut s = format!("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow), wages {wl}\n");
                     s += &table(
                         v["hours"].as_array().unwrap(),
                         &[
@@ -607,10 +687,10 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                         &pol,
                     )?)
                 };
-                let v = json!({"mode": "consistent", "scenario": sn, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum,
+                let v = json!({"mode": "consistent", "scenario": sn, "wages": wl, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum,
                     "summary_one_zone": zone_sum, "summary_manhattan": man_sum});
                 emit(common.format, &v, || {
-                    let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance\n");
+                    let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance, wages {wl}\n");
                     s += &table(
                         v["hours"].as_array().unwrap(),
                         &[
@@ -657,9 +737,11 @@ fn run(cli: Cli) -> Result<(), MarketError> {
             let t = load_table(&common, &[])?;
             let index = load_pattern(&pattern)?;
             let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
+            let wages = wages_of(&common, true);
+            let wl = wages_label(&common, wages);
             let mut out = Vec::new();
             for s in Scenario::ALL {
-                let pop = load_pop(&common, s)?;
+                let pop = load_pop(&common, s, wages)?;
                 let optima = paper::paper_optima(&t, &pop)?;
                 let (_, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
                 let plan = day::schedule(
@@ -694,10 +776,10 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 });
                 out.push(json!({"scenario": s.number(), "paper_compat": head, "consistent": cons, "ratio_consistent_over_paper": r}));
             }
-            let v = json!({"delay_table": t.name(), "flows_veh_h": t.flows(), "peak_flow_veh_h": peak_flow, "zones": MANHATTAN_ZONES, "scenarios": out});
+            let v = json!({"delay_table": t.name(), "flows_veh_h": t.flows(), "peak_flow_veh_h": peak_flow, "zones": MANHATTAN_ZONES, "wages": wl, "scenarios": out});
             emit(common.format, &v, || {
                 let mut s = format!(
-                    "Headline table, Manhattan (318 zones), peak {peak_flow} veh/h, delay table {} (flows {:?})\n",
+                    "Headline table, Manhattan (318 zones), peak {peak_flow} veh/h, delay table {} (flows {:?}), wages {wl}\n",
                     t.name(),
                     t.flows()
                 );
@@ -735,6 +817,13 @@ fn run(cli: Cli) -> Result<(), MarketError> {
                 s
             });
         }
+        Cmd::Population {
+            wages,
+            n,
+            seed,
+            salary_spread,
+            format,
+        } => population(wages.into(), n, seed, salary_spread, format)?,
         Cmd::Bench { repeat, common } => bench(repeat.max(1), &common)?,
     }
     Ok(())
@@ -768,15 +857,70 @@ fn thread_cpu_s() -> Option<f64> {
     Some(ns / 1e9)
 }
 
+/// `market_sim population`: the drawn salaries before the > 15 $/h filter.
+fn population(
+    wages: Wages,
+    n: usize,
+    seed: u64,
+    salary_spread: bool,
+    format: Format,
+) -> Result<(), MarketError> {
+    if n == 0 {
+        return Err(MarketError::InvalidParameter("--n must be >= 1".into()));
+    }
+    check_spread(salary_spread, wages)?;
+    let r = market_sim::wage_report(&SampleOptions {
+        n_drawn: n,
+        seed,
+        salary_spread,
+        wages,
+        ..SampleOptions::default()
+    });
+    match format {
+        // exactly the fields of `WageReport`, in its order
+        Format::Json => println!("{}", serde_json::to_string_pretty(&r).expect("json")),
+        Format::Table => {
+            let bls = WageLaw::nyc().published_total;
+            let rows: Vec<Value> = r
+                .wage_usd_h
+                .entries()
+                .iter()
+                .zip(bls.entries())
+                .map(|((k, v), (_, b))| {
+                    json!({"wage_usd_h": k, "sample": v, "bls_nyc_all_occupations": b, "sample_vs_bls_pct": 100.0 * (v / b - 1.0)})
+                })
+                .collect();
+            print!(
+                "wages {}, {n} persons drawn (seed {seed}), {} kept above {} $/h ({:.2} %)\n{}",
+                r.wages,
+                r.kept_above_min_wage,
+                market_sim::population::MIN_SALARY_USD_H,
+                100.0 * r.kept_above_min_wage as f64 / n as f64,
+                table(
+                    &rows,
+                    &[
+                        "wage_usd_h",
+                        "sample",
+                        "bls_nyc_all_occupations",
+                        "sample_vs_bls_pct"
+                    ]
+                )
+            );
+        }
+    }
+    Ok(())
+}
+
 fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
     let t = if common.delay_table.is_some() || common.grid_sim {
         load_table(common, &[])?
     } else {
         synthetic_table()
     };
+    let wages = wages_of(common, false);
     let pops: Vec<Population> = Scenario::ALL
         .iter()
-        .map(|&s| load_pop(common, s))
+        .map(|&s| load_pop(common, s, wages))
         .collect::<Result<_, _>>()?;
     let flows = t.flows();
     let cells = t.taus().len() * t.gammas().len();
@@ -810,7 +954,7 @@ fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
     let v = json!({
         "scenarios": pops.len(), "flows": flows.len(), "cells_per_flow": cells,
         "persons_drawn": pops[0].n_drawn, "persons_kept": pops.iter().map(|p| p.len()).collect::<Vec<_>>(),
-        "threads": 1, "repeat": repeat, "delay_table": t.name(),
+        "threads": 1, "repeat": repeat, "delay_table": t.name(), "wages": wages_label(common, wages),
         "paper_compat_full_optimization_s": best_paper,
         "consistent_full_optimization_s": best_cons,
         "paper_compat_full_optimization_cpu_s": opt(cpu_paper),
