@@ -6,12 +6,14 @@
 //!
 //! ## Model
 //!
-//! 1. **Population** ([`Population`]): N persons drawn (default 10,000) with an hourly income
-//!    from the 42 income bins of `salary_distribution.csv` (representative value; optional
-//!    uniform spread in the bin), kept only if income > 15 $/h (about 80 % are kept); an urgency
-//!    level l in 1..10 from a geometric law truncated to 1..10 (p = 0.6 / 0.5 / 0.4 for
-//!    scenarios 1 / 2 / 3); value of time VOT = l x income [$/h]; a route drawn uniformly from
-//!    the 144 routes of the 3x3 block (its length, 0.56–0.94 km).
+//! 1. **Population** ([`Population`]): N persons drawn (default 10,000) with an hourly wage from
+//!    the wage law [`Wages`] (default [`Wages::Nyc`]: New York metro wages of jobs, BLS OEWS
+//!    May 2025, see [Wages](#wages-nyc-by-default) below; [`Wages::Reference`]: the research's 42
+//!    income bins of `salary_distribution.csv`, representative value, optional uniform spread in
+//!    the bin), kept only if the wage is > 15 $/h (about 99 % of NYC draws, about 80 % of the
+//!    reference's); an urgency level l in 1..10 from a geometric law truncated to 1..10
+//!    (p = 0.6 / 0.5 / 0.4 for scenarios 1 / 2 / 3); value of time VOT = l x wage [$/h]; a route
+//!    drawn uniformly from the 144 routes of the 3x3 block (its length, 0.56–0.94 km).
 //! 2. **Delays** ([`DelayTable`]): per flow (veh/h per entrance) and (gamma, tau), the median
 //!    delay per km of entitled (d_PP) and non-entitled (d_NPP) vehicles, and the Max-Pressure
 //!    benchmark d_0 (row gamma = tau = 0). Linear interpolation in flow between tabulated flows.
@@ -57,11 +59,87 @@
 //! in flow; gamma = 0 allowed; optional constraints. `market_sim paper-table` prints both side by
 //! side.
 //!
+//! ## Wages (NYC by default)
+//!
+//! The research draws incomes from US-national *household* income bins divided by 1892 h
+//! (`salary_distribution.csv`): not New York, and not wages. [`Wages::Nyc`], the default of
+//! [`SampleOptions`] and therefore of [`Population::sample`], draws instead from the New York
+//! metro's wages of jobs: the U.S. Bureau of Labor Statistics' Occupational Employment and Wage
+//! Statistics, May 2025, area 35620 New York-Newark-Jersey City (public domain; embedded as
+//! [`data::NYC_OEWS_CSV`]). The law ([`wages`], [`WageLaw::nyc`]) is a jobs-weighted mixture
+//! of one law per occupation:
+//!
+//! * each of the 678 detailed occupations with published jobs and all five hourly percentiles
+//!   (P10, P25, median, P75, P90) is a component weighted by its jobs; its log-wage is piecewise
+//!   linear in the normal score z = Φ⁻¹(u) through the five percentiles (a log-normal segment
+//!   between two percentiles), continued below P10 with the P10–P25 slope (a log-normal tail) and
+//!   above P90 with a log-normal tail whose slope is solved so that the component's mean equals
+//!   the published hourly mean (30 occupations, mostly with tied percentiles, overshoot their
+//!   mean even with a flat top: their tail is flat, P90);
+//! * the remaining jobs of each major group (annual-only occupations, footnote 4: teachers,
+//!   pilots, flight attendants, ...; occupations with wages or jobs not released, footnote 8; jobs
+//!   not attributed to a published occupation) take the major group's law, weighted by group
+//!   jobs − the group's own-law jobs (19 components; the weights add up to the groups' 9,492,010
+//!   jobs).
+//!
+//! Drawing a wage: a component ∝ jobs, then z ~ N(0, 1), w = Q(z). With [`Wages::Reference`] the
+//! draws are exactly those of the research's sampler as before (same stream, same values).
+//!
+//! **Fit** against the BLS all-occupations row, [$/h] (`cargo test -p market_sim --test wages --
+//! --nocapture`; `market_sim population --format json [--seed S]`, wages of the N persons drawn,
+//! *before* the 15 $/h filter; sample percentiles by linear interpolation):
+//!
+//! | | BLS row | exact law ([`WageLaw::stats`]) | sample N = 10,000, seed 42 |
+//! |---|---|---|---|
+//! | mean | 41.50 | 41.26 (−0.58 %) | 40.63 (−2.09 %) |
+//! | P10 | 17.37 | 17.37 (−0.02 %) | 17.41 (+0.24 %) |
+//! | P25 | 20.46 | 20.36 (−0.47 %) | 20.23 (−1.12 %) |
+//! | median | 29.53 | 29.32 (−0.70 %) | 29.04 (−1.66 %) |
+//! | P75 | 49.76 | 49.85 (+0.17 %) | 49.12 (−1.28 %) |
+//! | P90 | 79.84 | 78.41 (−1.79 %) | 77.87 (−2.47 %) |
+//! | kept > 15 $/h | | 98.80 % | 9,886 (reference law: 8,098) |
+//!
+//! Over seeds 1..200 (N = 10,000) the sample's deviation from the BLS row is, mean ± sd: mean
+//! −0.56 ± 0.94 %, median −0.68 ± 0.91 %, P10 +0.00 ± 0.31 %, P25 −0.45 ± 0.59 %, P75
+//! +0.10 ± 1.02 %, P90 −1.83 ± 1.28 %; the worst seed is −2.92 % on the mean and −5.28 % on P90
+//! (the only one of 200 beyond 5 %). The exact law sits slightly low because the group-law
+//! remainders carry the group's average, not the (higher-paid) annual-only occupations' wages.
+//!
+//! **What it changes**: kept persons earn less (mean 40.94 $/h against 67.34 with the reference
+//! law, seed 42), more persons are kept (9,886 against 8,098), so WTPs and clearing prices are
+//! about 40 % lower. With the embedded delay sample (flows 100, 250), N = 10,000, seed 42,
+//! `market_sim optimize --flow F --scenario S [--wages reference]`, one zone, trips = 12 x flow:
+//!
+//! | flow, scenario | reference: gamma, tau, price, benefit | nyc: gamma, tau, price, benefit |
+//! |---|---|---|
+//! | 100, 1 | 0.3, 0.8, 0.2305 $, 82.2 $/h | 0.4, 0.95, 0.1122 $, 45.5 $/h |
+//! | 100, 2 | 0.3, 0.8, 0.2745 $, 105.6 $/h | 0.3, 0.8, 0.1698 $, 58.9 $/h |
+//! | 100, 3 | 0.3, 0.8, 0.3538 $, 133.4 $/h | 0.4, 0.95, 0.1610 $, 74.0 $/h |
+//! | 250, 1 | 0.2, 0.6, 0.7246 $, 432.3 $/h | 0.2, 0.6, 0.4147 $, 235.5 $/h |
+//! | 250, 2 | 0.2, 0.6, 0.8728 $, 551.9 $/h | 0.2, 0.6, 0.5012 $, 309.1 $/h |
+//! | 250, 3 | 0.4, 0.7, 0.6729 $, 698.8 $/h | 0.2, 0.6, 0.6287 $, 386.7 $/h |
+//!
+//! `market_sim day --scenario 1 --peak-flow 350` (one zone): price at 03:00 0.2317 → 0.1128 $
+//! (gamma 0.3 → 0.4), at 08:00, 12:00, 17:00, 21:00 (flow clamped to the table's 250) 0.7246 →
+//! 0.4147 $; with `--manhattan`: mean price 0.6004 → 0.3324 $, gamma 0.2167 → 0.2235, revenue
+//! 2,627,898 → 1,500,991 $/day, welfare 2,612,748 → 1,424,342 $/day. `market_sim demand --flow
+//! 250 --tau 0.8 --scenario 1`: median WTP (the clearing price at gamma 0.5) 0.3915 → 0.2530 $,
+//! p*(0.2) 1.0625 → 0.6081 $, p*(0.1) 1.5763 → 0.9143 $.
+//!
+//! `--paper-compat` and `paper-table` sample [`Wages::Reference`] unless `--wages` is given, and
+//! `--population FILE` (e.g. `population_reference_seed42.csv`) takes the file's salaries as they
+//! are, so the published table is reproduced unchanged.
+//!
 //! ## CLI
 //!
 //! `market_sim demand | optimize [--grid] [--paper-compat] | day [--manhattan] [--paper-compat] |
-//! paper-table | bench`, each with `--format json|table`, `--delay-table FILE` or `--grid-sim`
-//! (table simulated now by `grid_sim`, see [`sim`]), `--population FILE` or `--n/--seed`.
+//! paper-table | population | bench`, each with `--format json|table`, `--delay-table FILE` or
+//! `--grid-sim` (table simulated now by `grid_sim`, see [`sim`]), `--population FILE` or
+//! `--n/--seed/--wages nyc|reference`. Every JSON output carries `"wages"`: `"nyc"`,
+//! `"reference"` or `"file"` (`--population FILE`). `market_sim population --format json
+//! [--wages nyc|reference] [--n N] [--seed S]` prints [`WageReport`]: `{"wages", "n",
+//! "wage_usd_h": {"mean", "p10", "p25", "median", "p75", "p90"}, "kept_above_min_wage"}` for the
+//! N persons drawn, before the 15 $/h filter.
 //! Bad input exits with code 2 and, for CSV files, a `file:line:column: message` error.
 //!
 //! ## Performance

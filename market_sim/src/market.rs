@@ -123,7 +123,7 @@ pub struct CellOutcome {
     pub n_buyers: usize,
     /// Variant 1, free allocation to the highest WTP: mean t_i.
     pub c_r_free_usd_per_trip: f64,
-    /// Variant 2, market without redistribution: mean (t_i - p* [buyer]).
+    /// Variant 2, market without redistribution: mean (t_i - p* for a buyer, t_i otherwise).
     pub c_r_market_usd_per_trip: f64,
     /// Variant 3 as the reference computes it: transfer R = gamma p* / (1 - gamma) to every
     /// non-buyer (uses gamma N, not the number of buyers; ignores the city share).
