@@ -148,7 +148,11 @@
 //! person at the target rank of a precomputed distance x VOT order and accepted only after an
 //! exact rank check (else an O(N) selection), and the welfare sums are division-free. The full
 //! optimization (3 scenarios x 11 flows x 132 cells, N = 10,000 drawn) is timed by
-//! `market_sim bench`.
+//! `market_sim bench`. The cost is proportional to the persons kept: with the NYC wages 9,886 of
+//! 10,000 (seed 42) against 8,098 with the reference law, so `market_sim bench --repeat 3` takes
+//! 0.203 s against 0.161 s (`--wages reference`) for the consistent optimization (dev profile,
+//! market_sim at opt-level 3, shared 2-core machine). The NYC law itself is built once per process
+//! from the embedded file ([`WageLaw::nyc`], a few ms) and a draw costs two random numbers.
 //!
 //! ## Determinism
 //!

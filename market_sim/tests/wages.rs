@@ -242,3 +242,23 @@ fn oews_parser_group_fallback_and_errors() {
         (c.upper_tail_slope - sigma).abs() < 1e-12 && (c.lower_tail_slope - sigma).abs() < 1e-12
     );
 }
+
+#[test]
+fn reference_wages_reproduce_the_pre_nyc_optimum() {
+    // Figures printed by `market_sim optimize --flow 250 --scenario 1` (and --flow 100) built from
+    // the commit before the wage choice (264f9eb), when the research's law was the only one.
+    let t = market_sim::DelayTable::sample();
+    let pop = Population::sample_wages(10_000, 42, Scenario::S1, Wages::Reference);
+    assert_eq!(pop.len(), 8098);
+    let pol = market_sim::Policy::default();
+    let d = market_sim::decide(&t, &pop, 250.0, 3000.0, &pol).unwrap();
+    assert_eq!((d.gamma, d.tau), (0.2, 0.6));
+    assert_eq!(d.price_usd, 0.7245712118485031);
+    let d = market_sim::decide(&t, &pop, 100.0, 1200.0, &pol).unwrap();
+    assert_eq!((d.gamma, d.tau), (0.3, 0.8));
+    assert_eq!(d.price_usd, 0.23053267538091385);
+    // the NYC default prices lower (lower wages of the persons kept)
+    let nyc = Population::sample(10_000, 42, Scenario::S1);
+    let d = market_sim::decide(&t, &nyc, 250.0, 3000.0, &pol).unwrap();
+    assert!(d.price_usd < 0.7245712118485031, "{d:?}");
+}
