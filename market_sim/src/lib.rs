@@ -151,8 +151,9 @@
 //! `market_sim bench`. The cost is proportional to the persons kept: with the NYC wages 9,886 of
 //! 10,000 (seed 42) against 8,098 with the reference law, so `market_sim bench --repeat 3` takes
 //! 0.203 s against 0.161 s (`--wages reference`) for the consistent optimization (dev profile,
-//! market_sim at opt-level 3, shared 2-core machine). The NYC law itself is built once per process
-//! from the embedded file ([`WageLaw::nyc`], a few ms) and a draw costs two random numbers.
+//! market_sim at opt-level 3, shared 2-core machine). The NYC law itself is built once per
+//! process from the embedded file ([`WageLaw::nyc`], about 10 ms in this build) and a draw costs
+//! two random numbers.
 //!
 //! ## Determinism
 //!

@@ -19,7 +19,7 @@
 //! continuation with the P10–P25 slope; above P90, a log-normal tail whose slope
 //! (d ln w / dz) is solved (bisection in [0, 3]) so that the component's mean equals the
 //! published hourly mean `h_mean`. When even a flat top (slope 0: nobody above P90) gives a mean
-//! above `h_mean` (30 of the 697 occupations, mostly with tied percentiles), the slope is 0 and
+//! above `h_mean` (30 of the 678 own-law occupations, mostly with tied percentiles), the slope is 0 and
 //! the component's mean is the smallest this shape allows ([`WageComponent::mean_matched`] is
 //! false). Without a published mean, the P75–P90 slope is continued.
 //!
