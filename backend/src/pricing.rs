@@ -23,6 +23,9 @@ use crate::startup::AppState;
 /// Persons in the synthetic population of a pricing run, and its seed.
 pub const POPULATION_N: usize = 10_000;
 pub const POPULATION_SEED: u64 = 42;
+/// The wage law of the synthetic population: New York's (BLS OEWS May 2025), recorded in every
+/// run's provenance.
+pub const WAGES: market_sim::Wages = market_sim::Wages::Nyc;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -92,7 +95,7 @@ pub fn decide_day(
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for p in policies {
         pops.entry(p.scenario).or_insert_with(|| {
-            market_sim::Population::sample(POPULATION_N, POPULATION_SEED, scenario_of(p))
+            market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(p), WAGES)
         });
     }
     let work: Vec<(usize, usize)> = (0..policies.len())
@@ -246,7 +249,7 @@ pub async fn create_run(
     let provenance = serde_json::json!({
         "scenarios": policies.iter().map(|p| (p.zone.clone(), p.scenario)).collect::<HashMap<_, _>>(),
         "policies": policies,
-        "population": {"n": POPULATION_N, "seed": POPULATION_SEED, "source": "market_sim::Population::sample"},
+        "population": {"n": POPULATION_N, "seed": POPULATION_SEED, "source": "market_sim::Population::sample_wages", "wages": WAGES.name()},
         "delay_table_id": table.id,
         "delay_table_params": state.config.sweep,
         "code_version": {"backend": env!("CARGO_PKG_VERSION"), "git": option_env!("PP_GIT_SHA").unwrap_or("unknown")},
@@ -608,7 +611,7 @@ pub async fn market_view(
     let tt = table.table.clone();
     let zone_s = zone.to_string();
     tokio::task::spawn_blocking(move || {
-        let pop = market_sim::Population::sample(POPULATION_N, POPULATION_SEED, scenario_of(&p));
+        let pop = market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(&p), WAGES);
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
         let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)

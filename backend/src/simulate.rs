@@ -478,10 +478,11 @@ pub async fn run_day(
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for s in scenarios.values() {
         pops.entry(*s).or_insert_with(|| {
-            market_sim::Population::sample(
+            market_sim::Population::sample_wages(
                 crate::pricing::POPULATION_N,
                 seed,
                 market_sim::Scenario::from_number(*s).unwrap(),
+                crate::pricing::WAGES,
             )
         });
     }
