@@ -26,7 +26,6 @@ use base64::Engine;
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::domain::Role;
@@ -95,7 +94,9 @@ async fn on_hash_thread<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'stati
 /// Hash a password off the async runtime, in one of the bounded hashing slots.
 pub async fn hash_password(password: String) -> AppResult<String> {
     let _slot = hash_slot().await?;
-    hash_password_now(password).await.map_err(AppError::Internal)
+    hash_password_now(password)
+        .await
+        .map_err(AppError::Internal)
 }
 
 async fn hash_password_now(password: String) -> anyhow::Result<String> {
@@ -236,7 +237,17 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
     if let Some(user) = state.sessions.get(&hash, now) {
         return Ok(Some(user));
     }
-    let row = sqlx::query(
+    #[derive(sqlx::FromRow)]
+    struct SessionRow {
+        id: Uuid,
+        email: String,
+        name: String,
+        role: String,
+        created_at: DateTime<Utc>,
+        csrf_token: String,
+        expires_at: DateTime<Utc>,
+    }
+    let row = sqlx::query_as::<_, SessionRow>(
         "SELECT u.id, u.email, u.name, u.role, u.created_at, s.csrf_token, s.expires_at FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.token_hash = $1 AND s.expires_at > $2",
     )
     .bind(&hash)
@@ -245,16 +256,16 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
     .await?;
     Ok(row.map(|r| {
         let user = CurrentUser {
-            id: r.get("id"),
-            email: r.get("email"),
-            name: r.get("name"),
-            role: Role::parse(r.get::<&str, _>("role")).unwrap_or(Role::Driver),
-            created_at: r.get("created_at"),
-            csrf_token: r.get("csrf_token"),
+            id: r.id,
+            email: r.email,
+            name: r.name,
+            role: Role::parse(&r.role).unwrap_or(Role::Driver),
+            created_at: r.created_at,
+            csrf_token: r.csrf_token,
             via_cookie: false,
             token_hash: hash,
         };
-        state.sessions.put(&user, r.get("expires_at"));
+        state.sessions.put(&user, r.expires_at);
         user
     }))
 }
@@ -559,7 +570,16 @@ pub async fn authenticate(
     password: &str,
 ) -> AppResult<Option<UserView>> {
     let email = email.trim().to_ascii_lowercase();
-    let row = sqlx::query(
+    #[derive(sqlx::FromRow)]
+    struct UserRow {
+        id: Uuid,
+        email: String,
+        name: String,
+        role: String,
+        password_hash: String,
+        created_at: DateTime<Utc>,
+    }
+    let row = sqlx::query_as::<_, UserRow>(
         "SELECT id, email, name, role, password_hash, created_at FROM users WHERE email = $1",
     )
     .bind(&email)
@@ -570,13 +590,13 @@ pub async fn authenticate(
         hash_password(password.to_string()).await?;
         return Ok(None);
     };
-    let ok = verify_password(password.to_string(), row.get("password_hash")).await?;
+    let ok = verify_password(password.to_string(), row.password_hash).await?;
     Ok(ok.then(|| UserView {
-        id: row.get("id"),
-        email: row.get("email"),
-        name: row.get("name"),
-        role: Role::parse(row.get::<&str, _>("role")).unwrap_or(Role::Driver),
-        created_at: row.get("created_at"),
+        id: row.id,
+        email: row.email,
+        name: row.name,
+        role: Role::parse(&row.role).unwrap_or(Role::Driver),
+        created_at: row.created_at,
     }))
 }
 

@@ -151,7 +151,10 @@ pub fn main() -> ExitCode {
             }
         }
     } else {
-        tracing::info!(source = "PP_SESSION_SECRET", "session secret: from the environment");
+        tracing::info!(
+            source = "PP_SESSION_SECRET",
+            "session secret: from the environment"
+        );
     }
     let demo = cli.demo || private;
     if config.payments.is_none() {

@@ -308,7 +308,11 @@ mod tests {
         let b = load_or_create_secret(&dir).unwrap();
         assert_eq!(a, b);
         assert!(a.len() >= 32);
-        let mode = std::fs::metadata(dir.join("secret")).unwrap().permissions().mode() & 0o777;
+        let mode = std::fs::metadata(dir.join("secret"))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
         assert_eq!(mode, 0o600);
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -5,7 +5,6 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::error::{AppError, AppResult};
@@ -135,15 +134,16 @@ async fn load_or_compute(
     params: &SweepParams,
     key: String,
 ) -> AppResult<CachedTable> {
-    let row = sqlx::query("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1")
-        .bind(&key)
-        .fetch_optional(&state.pool)
-        .await?;
+    let row: Option<(Uuid, serde_json::Value, f64)> =
+        sqlx::query_as("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1")
+            .bind(&key)
+            .fetch_optional(&state.pool)
+            .await?;
     let (id, rows, compute_s) = match row {
-        Some(r) => {
-            let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(r.get("rows"))
+        Some((id, rows, compute_s)) => {
+            let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(rows)
                 .map_err(|e| AppError::Internal(anyhow::anyhow!("stored delay table: {e}")))?;
-            (r.get::<Uuid, _>("id"), rows, r.get::<f64, _>("compute_s"))
+            (id, rows, compute_s)
         }
         None => {
             let spec = params.spec();

@@ -4,7 +4,6 @@ use axum::extract::{FromRequestParts, State};
 use axum::http::{request::Parts, StatusCode};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::audit;
@@ -17,6 +16,7 @@ use crate::ttl_cache::TtlCache;
 
 /// An authenticated controller device (token `ppd_...`), bound to its zones. Reaches only
 /// controller routes; a revoked device's token is refused (401).
+#[derive(sqlx::FromRow)]
 pub struct Device {
     pub id: Uuid,
     pub name: String,
@@ -41,18 +41,13 @@ impl FromRequestParts<AppState> for Device {
                 "controller routes need a controller device token",
             ));
         }
-        let row = sqlx::query(
+        sqlx::query_as::<_, Device>(
             "SELECT id, name, zones FROM devices WHERE token_hash = $1 AND revoked_at IS NULL",
         )
         .bind(token_hash(&state.config.session_secret, &token))
         .fetch_optional(&state.pool)
         .await?
-        .ok_or(AppError::Unauthorized)?;
-        Ok(Device {
-            id: row.get("id"),
-            name: row.get("name"),
-            zones: row.get("zones"),
-        })
+        .ok_or(AppError::Unauthorized)
     }
 }
 
@@ -75,7 +70,7 @@ pub struct DeviceCreated {
     pub token: String,
 }
 
-#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct DeviceView {
     pub id: Uuid,
     pub name: String,
@@ -137,14 +132,16 @@ pub async fn create_device(
     let id = Uuid::new_v4();
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    sqlx::query("INSERT INTO devices (id, name, token_hash, created_at, zones) VALUES ($1, $2, $3, $4, $5)")
-        .bind(id)
-        .bind(name)
-        .bind(token_hash(&state.config.session_secret, &token))
-        .bind(now)
-        .bind(&zones)
-        .execute(&mut *tx)
-        .await?;
+    sqlx::query(
+        "INSERT INTO devices (id, name, token_hash, created_at, zones) VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(id)
+    .bind(name)
+    .bind(token_hash(&state.config.session_secret, &token))
+    .bind(now)
+    .bind(&zones)
+    .execute(&mut *tx)
+    .await?;
     audit::record(
         &mut tx,
         actor,
@@ -165,21 +162,11 @@ pub async fn create_device(
 
 /// Every device, newest first (never their tokens).
 pub async fn list_devices(state: &AppState) -> AppResult<Vec<DeviceView>> {
-    let rows = sqlx::query(
+    Ok(sqlx::query_as::<_, DeviceView>(
         "SELECT id, name, zones, created_at, revoked_at FROM devices ORDER BY created_at DESC, name LIMIT 1000",
     )
     .fetch_all(&state.pool)
-    .await?;
-    Ok(rows
-        .iter()
-        .map(|r| DeviceView {
-            id: r.get("id"),
-            name: r.get("name"),
-            zones: r.get("zones"),
-            created_at: r.get("created_at"),
-            revoked_at: r.get("revoked_at"),
-        })
-        .collect())
+    .await?)
 }
 
 /// Revoke a device: its token is refused from now on. Revoking twice changes nothing more.
@@ -190,7 +177,7 @@ pub async fn revoke_device(
 ) -> AppResult<()> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let r = sqlx::query(
+    let name: Option<String> = sqlx::query_scalar(
         "UPDATE devices SET revoked_at = $2, revoked_by = $3 WHERE id = $1 AND revoked_at IS NULL RETURNING name",
     )
     .bind(id)
@@ -198,11 +185,12 @@ pub async fn revoke_device(
     .bind(actor.id)
     .fetch_optional(&mut *tx)
     .await?;
-    let Some(r) = r else {
-        let exists: bool = sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM devices WHERE id = $1)")
-            .bind(id)
-            .fetch_one(&mut *tx)
-            .await?;
+    let Some(name) = name else {
+        let exists: bool =
+            sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM devices WHERE id = $1)")
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await?;
         return if exists {
             Ok(())
         } else {
@@ -214,7 +202,7 @@ pub async fn revoke_device(
         actor,
         "device.revoke",
         &id.to_string(),
-        serde_json::json!({"name": r.get::<String, _>("name")}),
+        serde_json::json!({ "name": name }),
         now,
     )
     .await?;
@@ -284,7 +272,7 @@ pub async fn entitlements(
         Some(hit) => hit,
         None => {
             // One statement: whether the zone exists, the slot's tau, and the entitled plates.
-            let row = sqlx::query(
+            let row: Option<(Option<f64>, Vec<String>)> = sqlx::query_as(
                 "SELECT s.tau,
                         ARRAY(SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS plates
                  FROM zones z LEFT JOIN slots s ON s.zone = z.code AND s.start_at = $2
@@ -294,13 +282,10 @@ pub async fn entitlements(
             .bind(start.at())
             .fetch_optional(&state.pool)
             .await?;
-            let Some(row) = row else {
+            let Some((tau, plates)) = row else {
                 return Err(AppError::not_found("zone"));
             };
-            let feed = (
-                row.get::<Option<f64>, _>("tau").unwrap_or(0.0),
-                std::sync::Arc::new(row.get::<Vec<String>, _>("plates")),
-            );
+            let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(plates));
             state.feed_cache.put(zone, start, feed.clone());
             feed
         }
@@ -434,142 +419,140 @@ pub async fn store_detections(
         ));
     }
     let now = state.clock.now();
-    let oldest = now - chrono::Duration::hours(state.config.detection_max_age_h);
     let zones: std::collections::HashSet<String> = sqlx::query_scalar("SELECT code FROM zones")
         .fetch_all(&state.pool)
         .await?
         .into_iter()
         .collect();
-    let mut rejected = Vec::new();
-    let mut index_of = Vec::new();
-    let (mut plates, mut zs, mut slots, mut seens) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for (index, d) in items.iter().enumerate() {
-        let reject = |reason: String| Rejected { index, reason };
-        let plate = match Plate::parse(&d.plate) {
-            Ok(p) => p,
-            Err(e) => {
-                rejected.push(reject(format!("plate: {e}")));
-                continue;
-            }
-        };
-        let zone = match ZoneCode::parse(&d.zone) {
-            Ok(z) if !zones.contains(z.as_str()) => {
-                rejected.push(reject("zone: unknown zone".into()));
-                continue;
-            }
-            Ok(z) if device.is_some_and(|dev| !dev.serves(z.as_str())) => {
-                rejected.push(reject(format!(
-                    "zone: {z} is not one of this device's zones"
-                )));
-                continue;
-            }
-            Ok(z) => z,
-            Err(e) => {
-                rejected.push(reject(format!("zone: {e}")));
-                continue;
-            }
-        };
-        let seen = match parse_instant(&d.seen_at) {
-            Ok(t) if t > now + chrono::Duration::minutes(5) => {
-                rejected.push(reject("seen_at: in the future".into()));
-                continue;
-            }
-            Ok(t) if t < oldest => {
-                rejected.push(reject(format!(
-                    "seen_at: older than {} h",
-                    state.config.detection_max_age_h
-                )));
-                continue;
-            }
-            Ok(t) => t,
-            Err(e) => {
-                rejected.push(reject(format!("seen_at: {e}")));
-                continue;
-            }
-        };
-        index_of.push(index);
-        plates.push(plate.to_string());
-        zs.push(zone.to_string());
-        slots.push(SlotStart::containing(seen).at());
-        seens.push(seen);
-    }
-    let mut duplicates = 0;
-    let mut accepted = 0;
-    if !plates.is_empty() {
-        let mut tx = state.pool.begin().await?;
-        // Lock the batch's slots against a concurrent settlement, then refuse settled hours.
-        sqlx::query(
-            "SELECT 1 FROM slots sl JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
-               ON sl.zone = k.z AND sl.start_at = k.s
-             ORDER BY sl.zone, sl.start_at FOR KEY SHARE OF sl",
-        )
-        .bind(&zs)
-        .bind(&slots)
-        .execute(&mut *tx)
-        .await?;
-        let settled: Vec<(String, DateTime<Utc>)> = sqlx::query_as(
-            "SELECT x.zone, x.start_at FROM settlements x
-               JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
-               ON x.zone = k.z AND x.start_at = k.s",
-        )
-        .bind(&zs)
-        .bind(&slots)
-        .fetch_all(&mut *tx)
-        .await?;
-        let settled: std::collections::HashSet<(String, DateTime<Utc>)> =
-            settled.into_iter().collect();
-        let keep: Vec<bool> = zs
-            .iter()
-            .zip(&slots)
-            .map(|(z, s)| !settled.contains(&(z.clone(), *s)))
-            .collect();
-        let mut k = 0;
-        for (i, ok) in keep.iter().enumerate() {
-            if !ok {
-                rejected.push(Rejected {
-                    index: index_of[i],
-                    reason: "seen_at: its zone-hour is already settled".into(),
-                });
-            }
-        }
-        fn filt<T: Clone>(v: &[T], keep: &[bool]) -> Vec<T> {
-            v.iter()
-                .zip(keep)
-                .filter(|(_, k)| **k)
-                .map(|(x, _)| x.clone())
-                .collect()
-        }
-        let (plates, zs, seens): (Vec<String>, Vec<String>, Vec<DateTime<Utc>>) =
-            (filt(&plates, &keep), filt(&zs, &keep), filt(&seens, &keep));
-        let slots: Vec<DateTime<Utc>> = filt(&slots, &keep);
-        k += plates.len();
-        if !plates.is_empty() {
-            let stored = sqlx::query(
-                "INSERT INTO detections (device_id, plate, zone, slot_start, seen_at, received_at)
-                 SELECT $1, p, z, s, t, $6 FROM UNNEST($2::text[], $3::text[], $4::timestamptz[], $5::timestamptz[]) AS u(p, z, s, t)
-                 ON CONFLICT (zone, slot_start, plate) DO NOTHING",
-            )
-            .bind(device.map(|d| d.id))
-            .bind(&plates)
-            .bind(&zs)
-            .bind(&slots)
-            .bind(&seens)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected() as usize;
-            duplicates = plates.len() - stored;
-        }
-        tx.commit().await?;
-        accepted = k;
-    }
+    let window = (
+        now - chrono::Duration::hours(state.config.detection_max_age_h),
+        now + chrono::Duration::minutes(5),
+    );
+    let (valid, mut rejected) = check_items(items, &zones, device, window);
+    let (accepted, duplicates) = if valid.is_empty() {
+        (0, 0)
+    } else {
+        insert_unsettled(state, device, valid, now, &mut rejected).await?
+    };
     rejected.sort_by_key(|r| r.index);
     Ok(DetectionReceipt {
         accepted,
         duplicates,
         rejected,
     })
+}
+
+/// A detection that passed the per-item checks.
+struct Checked {
+    index: usize,
+    plate: String,
+    zone: String,
+    slot: DateTime<Utc>,
+    seen: DateTime<Utc>,
+}
+
+/// The per-item checks (plate, zone, the device's zones, the time window); no database access.
+fn check_items(
+    items: &[Detection],
+    zones: &std::collections::HashSet<String>,
+    device: Option<&Device>,
+    (oldest, latest): (DateTime<Utc>, DateTime<Utc>),
+) -> (Vec<Checked>, Vec<Rejected>) {
+    let mut valid = Vec::new();
+    let mut rejected = Vec::new();
+    for (index, d) in items.iter().enumerate() {
+        let checked = (|| {
+            let plate = Plate::parse(&d.plate).map_err(|e| format!("plate: {e}"))?;
+            let zone = ZoneCode::parse(&d.zone).map_err(|e| format!("zone: {e}"))?;
+            if !zones.contains(zone.as_str()) {
+                return Err("zone: unknown zone".to_string());
+            }
+            if device.is_some_and(|dev| !dev.serves(zone.as_str())) {
+                return Err(format!("zone: {zone} is not one of this device's zones"));
+            }
+            let seen = parse_instant(&d.seen_at).map_err(|e| format!("seen_at: {e}"))?;
+            if seen > latest {
+                return Err("seen_at: in the future".to_string());
+            }
+            if seen < oldest {
+                let h = (latest - oldest - chrono::Duration::minutes(5)).num_hours();
+                return Err(format!("seen_at: older than {h} h"));
+            }
+            Ok(Checked {
+                index,
+                plate: plate.to_string(),
+                zone: zone.to_string(),
+                slot: SlotStart::containing(seen).at(),
+                seen,
+            })
+        })();
+        match checked {
+            Ok(c) => valid.push(c),
+            Err(reason) => rejected.push(Rejected { index, reason }),
+        }
+    }
+    (valid, rejected)
+}
+
+/// Store checked detections whose zone-hour is not settled, once per (zone, hour, plate):
+/// (accepted, duplicates). Items of settled hours are added to `rejected`.
+async fn insert_unsettled(
+    state: &AppState,
+    device: Option<&Device>,
+    valid: Vec<Checked>,
+    now: DateTime<Utc>,
+    rejected: &mut Vec<Rejected>,
+) -> AppResult<(usize, usize)> {
+    let zs: Vec<&str> = valid.iter().map(|c| c.zone.as_str()).collect();
+    let slots: Vec<DateTime<Utc>> = valid.iter().map(|c| c.slot).collect();
+    let mut tx = state.pool.begin().await?;
+    // Lock the batch's slots against a concurrent settlement, then refuse settled hours.
+    sqlx::query(
+        "SELECT 1 FROM slots sl JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
+           ON sl.zone = k.z AND sl.start_at = k.s
+         ORDER BY sl.zone, sl.start_at FOR KEY SHARE OF sl",
+    )
+    .bind(&zs)
+    .bind(&slots)
+    .execute(&mut *tx)
+    .await?;
+    let settled: std::collections::HashSet<(String, DateTime<Utc>)> = sqlx::query_as(
+        "SELECT x.zone, x.start_at FROM settlements x
+           JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
+           ON x.zone = k.z AND x.start_at = k.s",
+    )
+    .bind(&zs)
+    .bind(&slots)
+    .fetch_all(&mut *tx)
+    .await?
+    .into_iter()
+    .collect();
+    let (keep, late): (Vec<Checked>, Vec<Checked>) = valid
+        .into_iter()
+        .partition(|c| !settled.contains(&(c.zone.clone(), c.slot)));
+    rejected.extend(late.iter().map(|c| Rejected {
+        index: c.index,
+        reason: "seen_at: its zone-hour is already settled".into(),
+    }));
+    if keep.is_empty() {
+        return Ok((0, 0));
+    }
+    let stored = sqlx::query(
+        "INSERT INTO detections (device_id, plate, zone, slot_start, seen_at, received_at)
+         SELECT $1, p, z, s, t, $6 FROM UNNEST($2::text[], $3::text[], $4::timestamptz[], $5::timestamptz[]) AS u(p, z, s, t)
+         ON CONFLICT (zone, slot_start, plate) DO NOTHING",
+    )
+    .bind(device.map(|d| d.id))
+    .bind(keep.iter().map(|c| c.plate.as_str()).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.zone.as_str()).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.slot).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.seen).collect::<Vec<_>>())
+    .bind(now)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected() as usize;
+    tx.commit().await?;
+    Ok((keep.len(), keep.len() - stored))
 }
 
 #[utoipa::path(post, path = "/api/v1/controller/detections", tag = "controller", request_body = DetectionBatch,

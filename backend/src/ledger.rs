@@ -13,7 +13,7 @@
 //! `payments_clearing` (which goes negative: money that came from outside) into a wallet.
 
 use chrono::{DateTime, Utc};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::error::{is_check_violation, AppError};
@@ -307,10 +307,10 @@ pub async fn audit(conn: &mut PgConnection) -> Result<(i64, i64), sqlx::Error> {
     let unbalanced: i64 = sqlx::query_scalar("SELECT count(*) FROM (SELECT transaction_id FROM ledger_entries GROUP BY transaction_id HAVING SUM(amount_cents) <> 0) t")
         .fetch_one(&mut *conn)
         .await?;
-    let row = sqlx::query(
+    let off: i64 = sqlx::query_scalar(
         "SELECT count(*) AS n FROM accounts a WHERE a.kind = 'driver_wallet' AND a.balance <> COALESCE((SELECT SUM(amount_cents) FROM ledger_entries e WHERE e.account_id = a.id), 0)",
     )
     .fetch_one(&mut *conn)
     .await?;
-    Ok((unbalanced, row.get::<i64, _>("n")))
+    Ok((unbalanced, off))
 }

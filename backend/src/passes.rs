@@ -22,7 +22,6 @@ use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::auth::Driver;
@@ -38,33 +37,20 @@ pub struct PurchaseRequest {
     pub quote_id: String,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Pass {
     pub id: Uuid,
     pub vehicle_id: Uuid,
     pub plate: String,
     pub zone: String,
+    #[sqlx(rename = "start_at")]
     pub start: DateTime<Utc>,
+    #[sqlx(rename = "end_at")]
     pub end: DateTime<Utc>,
     pub price_cents: i64,
     pub status: String,
     pub created_at: DateTime<Utc>,
     pub cancelled_at: Option<DateTime<Utc>>,
-}
-
-fn pass_from_row(r: &sqlx::postgres::PgRow) -> Pass {
-    Pass {
-        id: r.get("id"),
-        vehicle_id: r.get("vehicle_id"),
-        plate: r.get("plate"),
-        zone: r.get("zone"),
-        start: r.get("start_at"),
-        end: r.get("end_at"),
-        price_cents: r.get("price_cents"),
-        status: r.get("status"),
-        created_at: r.get("created_at"),
-        cancelled_at: r.get("cancelled_at"),
-    }
 }
 
 const PASS_COLS: &str =
@@ -285,7 +271,7 @@ async fn run_purchases(
     let txs: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
     let passes: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
     let hashes: Vec<Vec<u8>> = orders.iter().map(|o| request_hash(o.quote_id)).collect();
-    let rows = sqlx::query(PURCHASE_SQL)
+    let rows: Vec<(Uuid, serde_json::Value)> = sqlx::query_as(PURCHASE_SQL)
         .bind(&quotes)
         .bind(&users)
         .bind(&keys)
@@ -295,10 +281,8 @@ async fn run_purchases(
         .bind(now)
         .fetch_all(&state.pool)
         .await?;
-    let mut by_pass: std::collections::HashMap<Uuid, serde_json::Value> = rows
-        .into_iter()
-        .map(|r| (r.get::<Uuid, _>("id"), r.get::<serde_json::Value, _>("b")))
-        .collect();
+    let mut by_pass: std::collections::HashMap<Uuid, serde_json::Value> =
+        rows.into_iter().collect();
     passes
         .iter()
         .map(|p| match by_pass.remove(p) {
@@ -324,13 +308,12 @@ fn canonical_pass_body(body: serde_json::Value) -> AppResult<serde_json::Value> 
 /// The purchase statement changed nothing: a replay of a stored response, or a refusal.
 async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResult<Purchase> {
     let (user_id, key, quote_id) = (order.user_id, order.key.as_str(), order.quote_id);
-    if let Some(r) = sqlx::query("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2")
+    let stored: Option<(Vec<u8>, i16, serde_json::Value)> = sqlx::query_as("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2")
         .bind(user_id)
         .bind(key)
         .fetch_optional(&state.pool)
-        .await?
-    {
-        let stored: Vec<u8> = r.get("request_hash");
+        .await?;
+    if let Some((stored, code, response_body)) = stored {
         if stored != request_hash(quote_id) {
             return Err(AppError::Conflict {
                 status: StatusCode::UNPROCESSABLE_ENTITY,
@@ -339,19 +322,18 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
                 field: Some("Idempotency-Key".into()),
             });
         }
-        let code: i16 = r.get("status_code");
         return Ok(Purchase {
             status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED),
-            body: canonical_pass_body(r.get("response_body"))?,
+            body: canonical_pass_body(response_body)?,
             replayed: true,
         });
     }
-    let q = sqlx::query("SELECT q.status, q.expires_at, v.removed_at IS NOT NULL AS vehicle_removed FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
+    let q: Option<(String, DateTime<Utc>, bool)> = sqlx::query_as("SELECT q.status, q.expires_at, v.removed_at IS NOT NULL AS vehicle_removed FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
         .bind(quote_id)
         .bind(user_id)
         .fetch_optional(&state.pool)
         .await?;
-    let Some(q) = q else {
+    let Some((status, expires_at, vehicle_removed)) = q else {
         return Err(AppError::Conflict {
             status: StatusCode::NOT_FOUND,
             kind: "not-found",
@@ -359,9 +341,7 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
             field: Some("quote_id".into()),
         });
     };
-    let status: String = q.get("status");
-    let expires_at: DateTime<Utc> = q.get("expires_at");
-    if status == "open" && q.get::<bool, _>("vehicle_removed") {
+    if status == "open" && vehicle_removed {
         return Err(AppError::Conflict {
             status: StatusCode::CONFLICT,
             kind: "vehicle-removed",
@@ -431,21 +411,18 @@ pub async fn post_pass(
 }
 
 pub async fn list_passes(state: &AppState, user_id: Uuid) -> AppResult<Vec<Pass>> {
-    let rows = sqlx::query(&format!("SELECT {PASS_COLS} FROM passes WHERE user_id = $1 ORDER BY start_at DESC, created_at DESC LIMIT 500")).bind(user_id).fetch_all(&state.pool).await?;
-    Ok(rows.iter().map(pass_from_row).collect())
+    Ok(sqlx::query_as::<_, Pass>(&format!("SELECT {PASS_COLS} FROM passes WHERE user_id = $1 ORDER BY start_at DESC, created_at DESC LIMIT 500")).bind(user_id).fetch_all(&state.pool).await?)
 }
 
 pub async fn get_pass(state: &AppState, user_id: Uuid, id: Uuid) -> AppResult<Pass> {
-    let row = sqlx::query(&format!(
+    sqlx::query_as::<_, Pass>(&format!(
         "SELECT {PASS_COLS} FROM passes WHERE id = $1 AND user_id = $2"
     ))
     .bind(id)
     .bind(user_id)
     .fetch_optional(&state.pool)
-    .await?;
-    row.as_ref()
-        .map(pass_from_row)
-        .ok_or_else(|| AppError::not_found("pass"))
+    .await?
+    .ok_or_else(|| AppError::not_found("pass"))
 }
 
 #[utoipa::path(get, path = "/api/v1/passes", tag = "passes", responses((status = 200, body = [Pass])), security(("bearer" = [])))]
@@ -460,30 +437,27 @@ pub async fn get_passes(
 pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult<Pass> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row = sqlx::query("SELECT status, start_at, zone, price_cents, plate FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
-    let Some(row) = row else {
+    let row: Option<(String, DateTime<Utc>, String, i64, String)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
+    let Some((status, start, zone, price, plate)) = row else {
         return Err(AppError::not_found("pass"));
     };
-    if row.get::<&str, _>("status") != "active" {
+    if status != "active" {
         return Err(AppError::conflict(
             "already-cancelled",
             "this pass is already cancelled",
         ));
     }
-    let start: DateTime<Utc> = row.get("start_at");
     if start <= now {
         return Err(AppError::conflict(
             "slot-started",
             "a pass can be cancelled only before its hour starts",
         ));
     }
-    let zone: String = row.get("zone");
-    let price: i64 = row.get("price_cents");
     let refund = if price > 0 {
         let memo = format!(
             "refund pass {zone} {} plate {}",
             start.format("%Y-%m-%d %H:00"),
-            row.get::<&str, _>("plate")
+            plate
         );
         Some(
             ledger::post(
@@ -507,7 +481,7 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
         .bind(start)
         .execute(&mut *tx)
         .await?;
-    let row = sqlx::query(&format!("UPDATE passes SET status = 'cancelled', cancelled_at = $2, refund_transaction = $3 WHERE id = $1 RETURNING {PASS_COLS}"))
+    let pass = sqlx::query_as::<_, Pass>(&format!("UPDATE passes SET status = 'cancelled', cancelled_at = $2, refund_transaction = $3 WHERE id = $1 RETURNING {PASS_COLS}"))
         .bind(pass_id)
         .bind(now)
         .bind(refund)
@@ -515,7 +489,7 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult
         .await?;
     tx.commit().await?;
     state.feed_cache.invalidate(&zone, start);
-    Ok(pass_from_row(&row))
+    Ok(pass)
 }
 
 #[utoipa::path(post, path = "/api/v1/passes/{id}/cancel", tag = "passes", params(("id" = String, Path)),

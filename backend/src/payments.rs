@@ -22,7 +22,7 @@ use chrono::{DateTime, Utc};
 use hmac::{Hmac, Mac};
 use serde::{Deserialize, Serialize};
 use sha2::Sha256;
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Driver;
@@ -43,13 +43,14 @@ pub struct TopUpRequest {
     pub amount_cents: i64,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct TopUp {
     pub id: Uuid,
     /// `pending`, `succeeded` or `failed`.
     pub status: String,
     pub amount_cents: i64,
     /// The wallet's balance when this answer was made.
+    #[sqlx(rename = "balance")]
     pub balance_cents: i64,
     pub created_at: DateTime<Utc>,
     pub resolved_at: Option<DateTime<Utc>>,
@@ -76,22 +77,14 @@ async fn wallet_balance(conn: &mut PgConnection, user_id: Uuid) -> AppResult<i64
 }
 
 async fn load(conn: &mut PgConnection, user_id: Uuid, id: Uuid) -> AppResult<Option<TopUp>> {
-    let row = sqlx::query(
+    Ok(sqlx::query_as::<_, TopUp>(
         "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
          FROM top_ups t JOIN accounts a ON a.user_id = t.user_id WHERE t.id = $1 AND t.user_id = $2",
     )
     .bind(id)
     .bind(user_id)
     .fetch_optional(&mut *conn)
-    .await?;
-    Ok(row.map(|r| TopUp {
-        id: r.get("id"),
-        status: r.get("status"),
-        amount_cents: r.get("amount_cents"),
-        balance_cents: r.get("balance"),
-        created_at: r.get("created_at"),
-        resolved_at: r.get("resolved_at"),
-    }))
+    .await?)
 }
 
 /// The ledger transaction of a successful top-up: money from outside (payments clearing) into
@@ -154,14 +147,14 @@ pub async fn request_top_up(
     .rows_affected()
         == 1;
     if !inserted {
-        let row = sqlx::query(
+        let (existing, stored_amount): (Uuid, i64) = sqlx::query_as(
             "SELECT id, amount_cents FROM top_ups WHERE user_id = $1 AND idempotency_key = $2",
         )
         .bind(user_id)
         .bind(key)
         .fetch_one(&mut *tx)
         .await?;
-        if row.get::<i64, _>("amount_cents") != amount_cents {
+        if stored_amount != amount_cents {
             return Err(AppError::Conflict {
                 status: StatusCode::UNPROCESSABLE_ENTITY,
                 kind: "idempotency-key-reused",
@@ -169,7 +162,6 @@ pub async fn request_top_up(
                 field: Some("Idempotency-Key".into()),
             });
         }
-        let existing: Uuid = row.get("id");
         let top_up = load(&mut tx, user_id, existing)
             .await?
             .ok_or_else(|| AppError::not_found("top-up"))?;
@@ -229,25 +221,14 @@ pub async fn test_credit(state: &AppState, user_id: Uuid, amount_cents: i64) -> 
 
 /// The driver's pending top-ups, newest first.
 pub async fn pending(state: &AppState, user_id: Uuid) -> AppResult<Vec<TopUp>> {
-    let rows = sqlx::query(
+    Ok(sqlx::query_as::<_, TopUp>(
         "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
          FROM top_ups t JOIN accounts a ON a.user_id = t.user_id
          WHERE t.user_id = $1 AND t.status = 'pending' ORDER BY t.created_at DESC LIMIT 50",
     )
     .bind(user_id)
     .fetch_all(&state.pool)
-    .await?;
-    Ok(rows
-        .iter()
-        .map(|r| TopUp {
-            id: r.get("id"),
-            status: r.get("status"),
-            amount_cents: r.get("amount_cents"),
-            balance_cents: r.get("balance"),
-            created_at: r.get("created_at"),
-            resolved_at: r.get("resolved_at"),
-        })
-        .collect())
+    .await?)
 }
 
 fn idempotency_key(headers: &HeaderMap) -> AppResult<String> {
@@ -408,17 +389,15 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
         .map_err(|_| AppError::invalid("top_up_id", "expected a UUID"))?;
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row = sqlx::query(
+    let row: Option<(Uuid, i64, String)> = sqlx::query_as(
         "SELECT user_id, amount_cents, status FROM top_ups WHERE id = $1 FOR UPDATE",
     )
     .bind(top_up_id)
     .fetch_optional(&mut *tx)
     .await?;
-    let Some(row) = row else {
+    let Some((user_id, amount, status)) = row else {
         return Err(AppError::invalid("top_up_id", "no such top-up"));
     };
-    let (user_id, amount, status): (Uuid, i64, String) =
-        (row.get("user_id"), row.get("amount_cents"), row.get("status"));
     // The event id is the key: a replay (even concurrent: the top-up row is locked) changes nothing.
     let seen: Option<String> =
         sqlx::query_scalar("SELECT outcome FROM payment_events WHERE event_id = $1")
@@ -435,7 +414,10 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
     if ev.amount_cents != amount {
         return Err(AppError::invalid(
             "amount_cents",
-            format!("the top-up is for {amount} cents, the event says {}", ev.amount_cents),
+            format!(
+                "the top-up is for {amount} cents, the event says {}",
+                ev.amount_cents
+            ),
         ));
     }
     let (outcome, new_status) = match (status.as_str(), succeeded) {
@@ -458,7 +440,14 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
             ("failed", "failed")
         }
         // A resolved top-up never changes again (a late or contradictory event is recorded only).
-        (s, _) => ("ignored", if s == "succeeded" { "succeeded" } else { "failed" }),
+        (s, _) => (
+            "ignored",
+            if s == "succeeded" {
+                "succeeded"
+            } else {
+                "failed"
+            },
+        ),
     };
     let r = sqlx::query("INSERT INTO payment_events (event_id, type, top_up_id, amount_cents, outcome, received_at) VALUES ($1, $2, $3, $4, $5, $6)")
         .bind(&ev.event_id)

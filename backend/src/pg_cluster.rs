@@ -207,15 +207,18 @@ impl PrivateCluster {
                 std::os::unix::fs::chown(&pwfile, Some(uid), Some(gid))?;
             }
             let mut c = me.cmd("initdb");
-            c.arg("-D").arg(&pgdata).arg(format!("--pwfile={}", pwfile.display())).args([
-                "-U",
-                "postgres",
-                "--auth=scram-sha-256",
-                "-E",
-                "UTF8",
-                "--no-locale",
-                "--no-sync",
-            ]);
+            c.arg("-D")
+                .arg(&pgdata)
+                .arg(format!("--pwfile={}", pwfile.display()))
+                .args([
+                    "-U",
+                    "postgres",
+                    "--auth=scram-sha-256",
+                    "-E",
+                    "UTF8",
+                    "--no-locale",
+                    "--no-sync",
+                ]);
             let r = me.run("initdb", c);
             let _ = std::fs::remove_file(&pwfile);
             r?;
@@ -264,8 +267,21 @@ impl PrivateCluster {
     fn set_password_on_legacy_cluster(&mut self, password_file: &Path) -> Result<(), ClusterError> {
         let password = random_password();
         let mut c = self.cmd("psql");
-        c.args(["-h", "127.0.0.1", "-p", &self.port.to_string(), "-U", "postgres", "-d", "postgres", "-w", "-v", "ON_ERROR_STOP=1", "-c"])
-            .arg(format!("ALTER ROLE postgres PASSWORD '{password}'"));
+        c.args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &self.port.to_string(),
+            "-U",
+            "postgres",
+            "-d",
+            "postgres",
+            "-w",
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-c",
+        ])
+        .arg(format!("ALTER ROLE postgres PASSWORD '{password}'"));
         self.run("setting the cluster's password", c)?;
         write_private(password_file, &password)?;
         self.password = password;

@@ -95,7 +95,12 @@ pub fn decide_day(
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for p in policies {
         pops.entry(p.scenario).or_insert_with(|| {
-            market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(p), WAGES)
+            market_sim::Population::sample_wages(
+                POPULATION_N,
+                POPULATION_SEED,
+                scenario_of(p),
+                WAGES,
+            )
         });
     }
     let work: Vec<(usize, usize)> = (0..policies.len())
@@ -611,7 +616,12 @@ pub async fn market_view(
     let tt = table.table.clone();
     let zone_s = zone.to_string();
     tokio::task::spawn_blocking(move || {
-        let pop = market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(&p), WAGES);
+        let pop = market_sim::Population::sample_wages(
+            POPULATION_N,
+            POPULATION_SEED,
+            scenario_of(&p),
+            WAGES,
+        );
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
         let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)

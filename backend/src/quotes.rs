@@ -4,7 +4,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Driver;
@@ -40,9 +40,9 @@ pub async fn release_expired(
     slot: Option<(&ZoneCode, SlotStart)>,
     now: DateTime<Utc>,
 ) -> AppResult<u64> {
-    let rows = match slot {
+    let rows: Vec<(String, DateTime<Utc>, i32)> = match slot {
         Some((z, s)) => {
-            sqlx::query(
+            sqlx::query_as(
                 "WITH e AS (UPDATE quotes SET status = 'expired' WHERE zone = $1 AND start_at = $2 AND status = 'open' AND expires_at <= $3 RETURNING zone, start_at)
                  SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at",
             )
@@ -53,7 +53,7 @@ pub async fn release_expired(
             .await?
         }
         None => {
-            sqlx::query(
+            sqlx::query_as(
                 "WITH e AS (UPDATE quotes SET status = 'expired' WHERE status = 'open' AND expires_at <= $1 RETURNING zone, start_at)
                  SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at ORDER BY zone, start_at",
             )
@@ -63,12 +63,11 @@ pub async fn release_expired(
         }
     };
     let mut total = 0;
-    for r in rows {
-        let n: i32 = r.get("n");
+    for (zone, start_at, n) in rows {
         total += n as u64;
         sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2")
-            .bind(r.get::<String, _>("zone"))
-            .bind(r.get::<DateTime<Utc>, _>("start_at"))
+            .bind(zone)
+            .bind(start_at)
             .bind(n)
             .execute(&mut *conn)
             .await?;
@@ -132,7 +131,7 @@ pub async fn hold_many(
     let vehicles: Vec<Uuid> = requests.iter().map(|r| r.1).collect();
     let users: Vec<Uuid> = requests.iter().map(|r| r.0).collect();
     let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::new_v4()).collect();
-    let rows = sqlx::query(QUOTE_SQL)
+    let rows: Vec<(i64, String, i64, String)> = sqlx::query_as(QUOTE_SQL)
         .bind(&vehicles)
         .bind(&users)
         .bind(&ids)
@@ -143,16 +142,16 @@ pub async fn hold_many(
         .fetch_all(&state.pool)
         .await?;
     let mut out: Vec<Option<Quote>> = vec![None; requests.len()];
-    for r in rows {
-        let i = r.get::<i64, _>("ord") as usize - 1;
+    for (ord, plate, price_cents, _async_commit) in rows {
+        let i = ord as usize - 1;
         out[i] = Some(Quote {
             id: ids[i],
             zone: zone.to_string(),
             start: start.at(),
             end: start.end(),
             vehicle_id: vehicles[i],
-            plate: r.get("plate"),
-            price_cents: r.get("price_cents"),
+            plate,
+            price_cents,
             expires_at,
         });
     }
@@ -188,7 +187,7 @@ pub async fn create_quote(
     let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     let mut tx = state.pool.begin().await?;
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
-    let vehicle = sqlx::query(
+    let vehicle: Option<(String, bool, Option<Uuid>)> = sqlx::query_as(
         "SELECT v.plate,
                 EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active') AS entitled,
                 (SELECT q.id FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_quote
@@ -200,7 +199,7 @@ pub async fn create_quote(
     .bind(start.at())
     .fetch_optional(&mut *tx)
     .await?;
-    let Some(vehicle) = vehicle else {
+    let Some((plate, entitled, open_quote)) = vehicle else {
         return Err(AppError::Conflict {
             status: StatusCode::UNPROCESSABLE_ENTITY,
             kind: "unknown-vehicle",
@@ -208,8 +207,7 @@ pub async fn create_quote(
             field: Some("vehicle_id".into()),
         });
     };
-    let plate: String = vehicle.get("plate");
-    if vehicle.get::<bool, _>("entitled") {
+    if entitled {
         return Err(AppError::conflict(
             "already-entitled",
             format!("plate {plate} already holds a pass for this zone and hour"),
@@ -217,7 +215,7 @@ pub async fn create_quote(
     }
     // An open quote of this vehicle for this slot is replaced: a vehicle holds at most one unit.
     let mut released = 0i32;
-    if let Some(old) = vehicle.get::<Option<Uuid>, _>("open_quote") {
+    if let Some(old) = open_quote {
         let r =
             sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'")
                 .bind(old)
@@ -227,7 +225,7 @@ pub async fn create_quote(
     }
     // Hold one unit with one conditional update (the slot row is locked only from here to commit).
     let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity RETURNING price_cents";
-    let mut held = sqlx::query(hold)
+    let mut held: Option<i64> = sqlx::query_scalar(hold)
         .bind(zone.as_str())
         .bind(start.at())
         .bind(now)
@@ -235,13 +233,13 @@ pub async fn create_quote(
         .fetch_optional(&mut *tx)
         .await?;
     if held.is_none() {
-        let slot =
-            sqlx::query("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
+        let slot: Option<(String, DateTime<Utc>)> =
+            sqlx::query_as("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
                 .bind(zone.as_str())
                 .bind(start.at())
                 .fetch_optional(&mut *tx)
                 .await?;
-        let Some(slot) = slot else {
+        let Some((slot_status, slot_end)) = slot else {
             return Err(AppError::Conflict {
                 status: StatusCode::NOT_FOUND,
                 kind: "not-found",
@@ -249,7 +247,7 @@ pub async fn create_quote(
                 field: Some("start".into()),
             });
         };
-        if slot.get::<&str, _>("status") != "published" {
+        if slot_status != "published" {
             return Err(AppError::Conflict {
                 status: StatusCode::CONFLICT,
                 kind: "not-on-sale",
@@ -257,7 +255,7 @@ pub async fn create_quote(
                 field: Some("start".into()),
             });
         }
-        if slot.get::<DateTime<Utc>, _>("end_at") <= now {
+        if slot_end <= now {
             return Err(AppError::Conflict {
                 status: StatusCode::CONFLICT,
                 kind: "slot-over",
@@ -267,7 +265,7 @@ pub async fn create_quote(
         }
         // Full: give back the units of expired quotes and try once more.
         if release_expired(&mut tx, Some((&zone, start)), now).await? > 0 {
-            held = sqlx::query(hold)
+            held = sqlx::query_scalar(hold)
                 .bind(zone.as_str())
                 .bind(start.at())
                 .bind(now)
@@ -276,10 +274,9 @@ pub async fn create_quote(
                 .await?;
         }
     }
-    let Some(held) = held else {
+    let Some(price) = held else {
         return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
     };
-    let price: i64 = held.get("price_cents");
     sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
         .bind(id)
         .bind(user_id)

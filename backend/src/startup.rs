@@ -98,8 +98,8 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 /// The JSON API router.
 pub fn api_router(state: &AppState) -> Router<AppState> {
     use crate::{
-        audit, auth, entitlements, passes, payments, policy, pricing, quotes, reports, settlement, vehicles,
-        wallet, zones,
+        audit, auth, entitlements, passes, payments, policy, pricing, quotes, reports, settlement,
+        vehicles, wallet, zones,
     };
     let mut r = Router::new()
         .route("/api/v1/auth/register", post(auth::register))
@@ -182,9 +182,8 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
         )
         .route(
             "/api/v1/controller/detections",
-            post(entitlements::post_detections).layer(DefaultBodyLimit::max(
-                entitlements::DETECTIONS_BODY_BYTES,
-            )),
+            post(entitlements::post_detections)
+                .layer(DefaultBodyLimit::max(entitlements::DETECTIONS_BODY_BYTES)),
         )
         .route("/api/v1/clock", get(crate::clock::api::get_clock))
         .route("/api/openapi.json", get(crate::openapi::openapi_json))

@@ -4,7 +4,6 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::auth::Driver;
@@ -21,7 +20,7 @@ pub struct NewVehicle {
     pub label: Option<String>,
 }
 
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Vehicle {
     pub id: Uuid,
     pub plate: String,
@@ -86,17 +85,7 @@ pub async fn add_vehicle(
 }
 
 pub async fn list_vehicles(state: &AppState, user_id: Uuid) -> AppResult<Vec<Vehicle>> {
-    let rows = sqlx::query("SELECT id, plate, label, created_at, verified_at IS NOT NULL AS verified FROM vehicles WHERE user_id = $1 AND removed_at IS NULL ORDER BY created_at").bind(user_id).fetch_all(&state.pool).await?;
-    Ok(rows
-        .into_iter()
-        .map(|r| Vehicle {
-            id: r.get("id"),
-            plate: r.get("plate"),
-            label: r.get("label"),
-            created_at: r.get("created_at"),
-            verified: r.get("verified"),
-        })
-        .collect())
+    Ok(sqlx::query_as::<_, Vehicle>("SELECT id, plate, label, created_at, verified_at IS NOT NULL AS verified FROM vehicles WHERE user_id = $1 AND removed_at IS NULL ORDER BY created_at").bind(user_id).fetch_all(&state.pool).await?)
 }
 
 #[utoipa::path(post, path = "/api/v1/vehicles", request_body = NewVehicle, tag = "vehicles",
@@ -165,17 +154,25 @@ pub async fn verify_vehicle(
 ) -> AppResult<VerifiedVehicle> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row = sqlx::query(
+    #[derive(sqlx::FromRow)]
+    struct Row {
+        user_id: Uuid,
+        #[sqlx(flatten)]
+        vehicle: Vehicle,
+    }
+    let Row {
+        user_id,
+        mut vehicle,
+    } = sqlx::query_as::<_, Row>(
         "SELECT id, user_id, plate, label, created_at, verified_at IS NOT NULL AS verified FROM vehicles WHERE id = $1 AND removed_at IS NULL FOR UPDATE",
     )
     .bind(id)
     .fetch_optional(&mut *tx)
     .await?
     .ok_or_else(|| AppError::not_found("vehicle"))?;
-    let user_id: Uuid = row.get("user_id");
-    let plate_s: String = row.get("plate");
+    let plate_s = vehicle.plate.clone();
     let mut paid = 0;
-    if !row.get::<bool, _>("verified") {
+    if !vehicle.verified {
         sqlx::query("UPDATE vehicles SET verified_at = $2, verified_by = $3 WHERE id = $1")
             .bind(id)
             .bind(now)
@@ -195,14 +192,9 @@ pub async fn verify_vehicle(
         .await?;
     }
     tx.commit().await?;
+    vehicle.verified = true;
     Ok(VerifiedVehicle {
-        vehicle: Vehicle {
-            id,
-            plate: plate_s,
-            label: row.get("label"),
-            created_at: row.get("created_at"),
-            verified: true,
-        },
+        vehicle,
         user_id,
         rebates_paid_cents: paid,
     })
@@ -220,6 +212,7 @@ pub async fn post_verify(
 }
 
 /// A vehicle waiting for (or past) verification, for the admin page.
+#[derive(sqlx::FromRow)]
 pub struct VehicleForReview {
     pub id: Uuid,
     pub plate: String,
@@ -232,9 +225,9 @@ pub struct VehicleForReview {
 
 /// Registered vehicles, unverified first, then the most recently verified.
 pub async fn list_for_review(state: &AppState, limit: i64) -> AppResult<Vec<VehicleForReview>> {
-    let rows = sqlx::query(
-        "SELECT v.id, v.plate, u.email, v.created_at, v.verified_at,
-                COALESCE((SELECT SUM(r.amount_cents) FROM rebates r WHERE r.plate = v.plate AND r.status = 'unclaimed' AND r.created_at > $2), 0)::bigint AS held
+    Ok(sqlx::query_as::<_, VehicleForReview>(
+        "SELECT v.id, v.plate, u.email AS owner_email, v.created_at, v.verified_at,
+                COALESCE((SELECT SUM(r.amount_cents) FROM rebates r WHERE r.plate = v.plate AND r.status = 'unclaimed' AND r.created_at > $2), 0)::bigint AS held_cents
          FROM vehicles v JOIN users u ON u.id = v.user_id
          WHERE v.removed_at IS NULL AND v.label IS DISTINCT FROM 'synthetic'
          ORDER BY v.verified_at IS NOT NULL, v.verified_at DESC, v.created_at LIMIT $1",
@@ -242,16 +235,5 @@ pub async fn list_for_review(state: &AppState, limit: i64) -> AppResult<Vec<Vehi
     .bind(limit)
     .bind(state.clock.now() - chrono::Duration::days(crate::settlement::UNCLAIMED_DAYS))
     .fetch_all(&state.pool)
-    .await?;
-    Ok(rows
-        .iter()
-        .map(|r| VehicleForReview {
-            id: r.get("id"),
-            plate: r.get("plate"),
-            owner_email: r.get("email"),
-            created_at: r.get("created_at"),
-            verified_at: r.get("verified_at"),
-            held_cents: r.get("held"),
-        })
-        .collect())
+    .await?)
 }

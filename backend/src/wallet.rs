@@ -3,14 +3,13 @@
 use axum::extract::State;
 use chrono::{DateTime, Utc};
 use serde::Serialize;
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::auth::Driver;
 use crate::error::AppResult;
 use crate::startup::AppState;
 
-#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct WalletEntry {
     pub transaction_id: Uuid,
     pub kind: String,
@@ -30,23 +29,13 @@ pub async fn wallet_view(state: &AppState, user_id: Uuid) -> AppResult<WalletVie
         .bind(user_id)
         .fetch_one(&state.pool)
         .await?;
-    let rows = sqlx::query(
-        "SELECT t.id, t.kind, t.memo, e.amount_cents, t.created_at FROM ledger_entries e JOIN accounts a ON a.id = e.account_id
+    let entries = sqlx::query_as::<_, WalletEntry>(
+        "SELECT t.id AS transaction_id, t.kind, t.memo, e.amount_cents, t.created_at AS at FROM ledger_entries e JOIN accounts a ON a.id = e.account_id
          JOIN ledger_transactions t ON t.id = e.transaction_id WHERE a.user_id = $1 ORDER BY e.id DESC LIMIT 500",
     )
     .bind(user_id)
     .fetch_all(&state.pool)
     .await?;
-    let entries = rows
-        .into_iter()
-        .map(|r| WalletEntry {
-            transaction_id: r.get("id"),
-            kind: r.get("kind"),
-            memo: r.get("memo"),
-            amount_cents: r.get("amount_cents"),
-            at: r.get("created_at"),
-        })
-        .collect();
     Ok(WalletView {
         balance_cents: balance,
         entries,

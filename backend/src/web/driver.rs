@@ -5,7 +5,6 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use chrono::{DateTime, Duration, NaiveDate, Timelike, Utc};
 use serde::Deserialize;
-use sqlx::Row;
 use uuid::Uuid;
 
 use super::page::{
@@ -765,9 +764,11 @@ pub async fn post_quote(
     }
 }
 
+#[derive(sqlx::FromRow)]
 struct QuoteRow {
     id: Uuid,
     zone: String,
+    #[sqlx(rename = "start_at")]
     start: DateTime<Utc>,
     price_cents: i64,
     status: String,
@@ -781,21 +782,11 @@ async fn load_quote(
     user_id: Uuid,
     id: Uuid,
 ) -> Result<Option<QuoteRow>, AppError> {
-    let r = sqlx::query("SELECT q.id, q.zone, q.start_at, q.price_cents, q.status, q.expires_at, q.vehicle_id, v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
+    Ok(sqlx::query_as::<_, QuoteRow>("SELECT q.id, q.zone, q.start_at, q.price_cents, q.status, q.expires_at, q.vehicle_id, v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
         .bind(id)
         .bind(user_id)
         .fetch_optional(&state.pool)
-        .await?;
-    Ok(r.map(|r| QuoteRow {
-        id: r.get("id"),
-        zone: r.get("zone"),
-        start: r.get("start_at"),
-        price_cents: r.get("price_cents"),
-        status: r.get("status"),
-        expires_at: r.get("expires_at"),
-        vehicle_id: r.get("vehicle_id"),
-        plate: r.get("plate"),
-    }))
+        .await?)
 }
 
 #[derive(Template)]
@@ -1084,8 +1075,8 @@ pub async fn receipt(
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pass").for_user(&u)),
         Err(e) => return Err(e.into()),
     };
-    let refs =
-        sqlx::query("SELECT purchase_transaction, refund_transaction FROM passes WHERE id = $1")
+    let (purchase_ref, refund_ref): (Uuid, Option<Uuid>) =
+        sqlx::query_as("SELECT purchase_transaction, refund_transaction FROM passes WHERE id = $1")
             .bind(id)
             .fetch_one(&state.pool)
             .await
@@ -1102,11 +1093,8 @@ pub async fn receipt(
         when: when(pass.start),
         price: money(pass.price_cents),
         bought_at: stamp(pass.created_at),
-        purchase_ref: refs.get::<Uuid, _>("purchase_transaction").to_string(),
-        refund_ref: refs
-            .get::<Option<Uuid>, _>("refund_transaction")
-            .map(|r| r.to_string())
-            .unwrap_or_default(),
+        purchase_ref: purchase_ref.to_string(),
+        refund_ref: refund_ref.map(|r| r.to_string()).unwrap_or_default(),
         cancelled_at: pass.cancelled_at.map(stamp).unwrap_or_default(),
         status: if pass.status == "cancelled" {
             "Cancelled and refunded".into()

@@ -24,7 +24,19 @@ async fn a_private_cluster_starts_serves_and_stops() {
     // sits in the data folder, readable by this user only.
     let psql = cluster.bindir().join("psql");
     let out = std::process::Command::new(&psql)
-        .args(["-h", "127.0.0.1", "-p", &cluster.port().to_string(), "-U", "postgres", "-w", "-d", "postgres", "-c", "SELECT 1"])
+        .args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &cluster.port().to_string(),
+            "-U",
+            "postgres",
+            "-w",
+            "-d",
+            "postgres",
+            "-c",
+            "SELECT 1",
+        ])
         .env_remove("PGPASSWORD")
         .env("PGPASSFILE", "/nonexistent")
         .output()
@@ -34,7 +46,11 @@ async fn a_private_cluster_starts_serves_and_stops() {
     assert!(err.contains("password"), "{err}");
     use std::os::unix::fs::PermissionsExt;
     let base = cluster.pgdata().parent().unwrap().to_path_buf();
-    let mode = std::fs::metadata(base.join("pg_password")).unwrap().permissions().mode() & 0o777;
+    let mode = std::fs::metadata(base.join("pg_password"))
+        .unwrap()
+        .permissions()
+        .mode()
+        & 0o777;
     assert_eq!(mode, 0o600);
     let port = cluster.port();
     tokio::task::spawn_blocking(move || cluster.stop())

@@ -86,12 +86,21 @@ async fn a_quote_whose_vehicle_was_removed_cannot_be_bought() {
     let q = app.quote(&t, "Z1", start, &v).await;
     assert_eq!(q.status, 201);
     let del = app
-        .req("DELETE", &format!("/api/v1/vehicles/{v}"), Some(&t), None, &[])
+        .req(
+            "DELETE",
+            &format!("/api/v1/vehicles/{v}"),
+            Some(&t),
+            None,
+            &[],
+        )
         .await;
     assert_eq!(del.status, 204);
     let b = app.buy(&t, q.body["id"].as_str().unwrap(), "k1").await;
     assert_problem(&b, 409, Some("quote_id"));
-    assert!(b.body["type"].as_str().unwrap().ends_with("vehicle-removed"));
+    assert!(b.body["type"]
+        .as_str()
+        .unwrap()
+        .ends_with("vehicle-removed"));
     assert_eq!(app.balance(&t).await, 1000, "nothing was charged");
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
     assert_eq!(app.ledger_audit().await, (0, 0));
@@ -191,12 +200,14 @@ async fn republishing_a_day_leaves_the_hours_that_are_over_as_they_were() {
     assert_eq!(run2.status, 201, "{}", run2.body);
     let id2 = run2.body["id"].as_str().unwrap().to_string();
     // The new run would give the past 09:00 hour less capacity than it sold.
-    sqlx::query("UPDATE pricing_run_slots SET capacity = 0 WHERE run_id = $1::uuid AND start_at = $2")
-        .bind(&id2)
-        .bind(nine)
-        .execute(&app.state.pool)
-        .await
-        .unwrap();
+    sqlx::query(
+        "UPDATE pricing_run_slots SET capacity = 0 WHERE run_id = $1::uuid AND start_at = $2",
+    )
+    .bind(&id2)
+    .bind(nine)
+    .execute(&app.state.pool)
+    .await
+    .unwrap();
     let cap_before = app
         .count(&format!(
             "SELECT capacity::bigint FROM slots WHERE zone = 'Z1' AND start_at = '{}'",
@@ -220,7 +231,11 @@ async fn republishing_a_day_leaves_the_hours_that_are_over_as_they_were() {
         cap_before,
         "an hour that is over keeps its capacity"
     );
-    assert_eq!(app.count("SELECT count(*) FROM passes WHERE status = 'active'").await, 1);
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE status = 'active'")
+            .await,
+        1
+    );
 }
 
 #[tokio::test]
@@ -292,7 +307,9 @@ async fn a_panicking_handler_answers_a_500_problem_body_with_the_request_id() {
         "application/problem+json"
     );
     assert_eq!(resp.headers().get("x-request-id").unwrap(), "req-panic-1");
-    let body = axum::body::to_bytes(resp.into_body(), 1 << 16).await.unwrap();
+    let body = axum::body::to_bytes(resp.into_body(), 1 << 16)
+        .await
+        .unwrap();
     let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
     assert_eq!(v["status"], 500);
     assert_eq!(v["request_id"], "req-panic-1");
@@ -408,9 +425,18 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
         })
         .collect();
     assert_eq!(reasons.len(), 3, "{reasons:?}");
-    assert!(reasons[0].0 == 2 && reasons[0].1.starts_with("zone:"), "{reasons:?}");
-    assert!(reasons[1].0 == 3 && reasons[1].1.starts_with("seen_at: older"), "{reasons:?}");
-    assert!(reasons[2].0 == 4 && reasons[2].1.starts_with("seen_at: in the future"), "{reasons:?}");
+    assert!(
+        reasons[0].0 == 2 && reasons[0].1.starts_with("zone:"),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons[1].0 == 3 && reasons[1].1.starts_with("seen_at: older"),
+        "{reasons:?}"
+    );
+    assert!(
+        reasons[2].0 == 4 && reasons[2].1.starts_with("seen_at: in the future"),
+        "{reasons:?}"
+    );
     assert_eq!(app.count("SELECT count(*) FROM detections").await, 1);
     // After the hour is settled, its detections are refused.
     app.set_clock(start + Duration::minutes(61));
@@ -418,7 +444,12 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
         backend::settlement::settle_due(&app.state).await.unwrap(),
         1
     );
-    let late = detect(&app, &dev, json!([{"plate": "EEE555", "zone": "Z1", "seen_at": at}])).await;
+    let late = detect(
+        &app,
+        &dev,
+        json!([{"plate": "EEE555", "zone": "Z1", "seen_at": at}]),
+    )
+    .await;
     assert_eq!(late.body["accepted"], 0, "{}", late.body);
     assert!(late.body["rejected"][0]["reason"]
         .as_str()
