@@ -1,4 +1,5 @@
-//! Users, password hashing, sessions and bearer tokens, role extractors, CSRF and the login rate limit.
+//! Users, password hashing, sessions and bearer tokens, role extractors and CSRF (the per-IP
+//! limits are in [`crate::rate_limit`], the session types in [`crate::sessions`]).
 //!
 //! * Passwords: argon2id with OWASP parameters (m = 19456 KiB, t = 2, p = 1), hashed on the
 //!   a fixed set of hashing threads (one per core), at most that many at once (a request that
@@ -10,10 +11,7 @@
 //! * CSRF: state-changing requests authenticated by the cookie need `X-CSRF-Token` equal to the
 //!   session's CSRF token, or `Sec-Fetch-Site: same-origin`. Bearer requests need neither.
 
-use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
-use std::sync::Mutex;
-use std::time::Instant;
 
 use argon2::password_hash::{
     rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString,
@@ -31,8 +29,8 @@ use uuid::Uuid;
 use crate::domain::Role;
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiJson;
-use crate::startup::AppState;
-use crate::ttl_cache::TtlCache;
+pub use crate::sessions::{CurrentUser, SessionCache, UserView, SESSION_TTL};
+use crate::state::AppState;
 
 pub const SESSION_COOKIE: &str = "pp_session";
 
@@ -145,40 +143,6 @@ pub fn token_hash(secret: &str, token: &str) -> Vec<u8> {
     h.finalize().to_vec()
 }
 
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct UserView {
-    pub id: Uuid,
-    pub email: String,
-    pub name: String,
-    pub role: Role,
-    pub created_at: DateTime<Utc>,
-}
-
-/// The authenticated user of a request.
-#[derive(Debug, Clone)]
-pub struct CurrentUser {
-    pub id: Uuid,
-    pub email: String,
-    pub name: String,
-    pub role: Role,
-    pub created_at: DateTime<Utc>,
-    pub csrf_token: String,
-    pub via_cookie: bool,
-    token_hash: Vec<u8>,
-}
-
-impl CurrentUser {
-    pub fn view(&self) -> UserView {
-        UserView {
-            id: self.id,
-            email: self.email.clone(),
-            name: self.name.clone(),
-            role: self.role,
-            created_at: self.created_at,
-        }
-    }
-}
-
 /// The token of a request: from `Authorization: Bearer` or the session cookie.
 pub fn request_token(headers: &HeaderMap) -> Option<(String, bool)> {
     if let Some(v) = headers
@@ -270,38 +234,6 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
     }))
 }
 
-/// Sessions looked up in the last [`SESSION_TTL`], so that a quote and its purchase do not each
-/// read the session table. Signing out through this process forgets the session at once
-/// ([`SessionCache::forget`]); a session ended through another instance stays usable there for at
-/// most `SESSION_TTL`. A cached session never outlives its `expires_at`.
-pub struct SessionCache(TtlCache<Vec<u8>, (DateTime<Utc>, CurrentUser)>);
-
-pub const SESSION_TTL: std::time::Duration = std::time::Duration::from_secs(2);
-
-impl Default for SessionCache {
-    fn default() -> Self {
-        SessionCache(TtlCache::new(SESSION_TTL, 50_000))
-    }
-}
-
-impl SessionCache {
-    fn get(&self, hash: &[u8], now: DateTime<Utc>) -> Option<CurrentUser> {
-        self.0
-            .get(&hash.to_vec())
-            .filter(|(expires, _)| *expires > now)
-            .map(|(_, u)| u)
-    }
-
-    fn put(&self, user: &CurrentUser, expires: DateTime<Utc>) {
-        self.0.put(user.token_hash.clone(), (expires, user.clone()));
-    }
-
-    /// Forget a session (at sign-out).
-    pub fn forget(&self, hash: &[u8]) {
-        self.0.remove(&hash.to_vec());
-    }
-}
-
 impl FromRequestParts<AppState> for CurrentUser {
     type Rejection = AppError;
 
@@ -351,40 +283,6 @@ role_extractor!(
     "An authenticated finance user or admin.",
     [Role::Finance, Role::Admin]
 );
-
-// ---------------------------------------------------------------- login rate limit
-
-/// Fixed-window limit of attempts per client IP.
-pub struct RateLimiter {
-    per_minute: u32,
-    windows: Mutex<HashMap<IpAddr, (Instant, u32)>>,
-}
-
-impl RateLimiter {
-    pub fn new(per_minute: u32) -> RateLimiter {
-        RateLimiter {
-            per_minute,
-            windows: Mutex::new(HashMap::new()),
-        }
-    }
-    /// Ok, or the seconds to wait.
-    pub fn check(&self, ip: IpAddr) -> Result<(), u64> {
-        let now = Instant::now();
-        let mut w = self.windows.lock().unwrap();
-        if w.len() > 100_000 {
-            w.retain(|_, (start, _)| now.duration_since(*start).as_secs() < 60);
-        }
-        let e = w.entry(ip).or_insert((now, 0));
-        if now.duration_since(e.0).as_secs() >= 60 {
-            *e = (now, 0);
-        }
-        if e.1 >= self.per_minute {
-            return Err(60 - now.duration_since(e.0).as_secs().min(59));
-        }
-        e.1 += 1;
-        Ok(())
-    }
-}
 
 // ---------------------------------------------------------------- handlers
 
@@ -677,17 +575,6 @@ pub async fn me(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn rate_limiter_blocks_after_limit() {
-        let l = RateLimiter::new(3);
-        let ip: IpAddr = "10.0.0.1".parse().unwrap();
-        assert!(l.check(ip).is_ok());
-        assert!(l.check(ip).is_ok());
-        assert!(l.check(ip).is_ok());
-        assert!(l.check(ip).is_err());
-        assert!(l.check("10.0.0.2".parse().unwrap()).is_ok());
-    }
 
     #[test]
     fn emails_are_checked() {

@@ -27,7 +27,7 @@ pub struct Config {
     /// `PP_WORKER=0` disables the in-process background worker.
     pub worker: bool,
     /// `PP_SWEEP=standard|small`: the grid_sim sweep behind pricing (default standard).
-    pub sweep: crate::delay_tables::SweepParams,
+    pub sweep: crate::sweeps::SweepParams,
     /// `PP_SIGNUP_RATE_PER_MIN` (default 10): sign-ups per IP and minute (API and page).
     pub signup_rate_per_min: u32,
     /// `PP_PAYMENTS=test|webhook`: how top-ups are paid. None when unset: the command decides
@@ -219,8 +219,8 @@ impl Config {
             login_rate_per_min: parse("PP_LOGIN_RATE_PER_MIN", 10)?,
             worker: flag("PP_WORKER", true)?,
             sweep: match var("PP_SWEEP").as_deref() {
-                None | Some("standard") => crate::delay_tables::SweepParams::standard(),
-                Some("small") => crate::delay_tables::SweepParams::small(),
+                None | Some("standard") => crate::sweeps::SweepParams::standard(),
+                Some("small") => crate::sweeps::SweepParams::small(),
                 Some(v) => {
                     return Err(ConfigError {
                         name: "PP_SWEEP",
@@ -244,7 +244,7 @@ impl Config {
             db_pool_size: 10,
             login_rate_per_min: 1000,
             worker: false,
-            sweep: crate::delay_tables::SweepParams::small(),
+            sweep: crate::sweeps::SweepParams::small(),
             signup_rate_per_min: 1000,
             payments: Some(PaymentMode::Test),
             payment_webhook_secret: Some("test-webhook-secret".into()),
@@ -278,7 +278,10 @@ pub fn load_or_create_secret(data_dir: &std::path::Path) -> std::io::Result<Stri
         Err(e) => return Err(e),
     }
     std::fs::create_dir_all(data_dir)?;
-    let secret = crate::auth::new_token("");
+    let secret: String = {
+        let bytes: [u8; 32] = rand::random();
+        bytes.iter().map(|b| format!("{b:02x}")).collect()
+    };
     // create_new: two processes starting at once never overwrite each other's secret.
     match std::fs::OpenOptions::new()
         .write(true)

@@ -1,117 +1,14 @@
 //! Delay tables from `grid_sim` sweeps, computed once per set of grid parameters and cached in
 //! PostgreSQL (and in memory), never per request.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
-use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
 use crate::error::{AppError, AppResult};
-use crate::startup::AppState;
+use crate::state::AppState;
 
-/// The grid parameters of a sweep. The cache key is their canonical JSON.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SweepParams {
-    pub rows: usize,
-    pub cols: usize,
-    pub flows: Vec<f64>,
-    pub gammas: Vec<f64>,
-    pub taus: Vec<f64>,
-    pub seeds: Vec<u64>,
-    pub warmup_s: f64,
-    pub duration_s: f64,
-    pub rules: String,
-    pub grid_sim_version: String,
-}
-
-impl SweepParams {
-    /// The production grid: flows 50..400 veh/h, 6 gammas x 5 taus, 3 seeds (744 runs).
-    pub fn standard() -> SweepParams {
-        SweepParams {
-            rows: 3,
-            cols: 3,
-            flows: (1..=8).map(|i| 50.0 * i as f64).collect(),
-            gammas: vec![0.05, 0.1, 0.2, 0.3, 0.4, 0.5],
-            taus: vec![0.2, 0.4, 0.6, 0.8, 1.0],
-            seeds: vec![1, 2, 3],
-            warmup_s: 600.0,
-            duration_s: 3600.0,
-            rules: "paper".into(),
-            grid_sim_version: grid_sim_fingerprint().into(),
-        }
-    }
-    /// A small grid for tests and quick demos (3 flows x 3 gammas x 2 taus, 1 seed).
-    pub fn small() -> SweepParams {
-        SweepParams {
-            flows: vec![100.0, 250.0, 400.0],
-            gammas: vec![0.1, 0.2, 0.3],
-            taus: vec![0.5, 0.8],
-            seeds: vec![1],
-            ..SweepParams::standard()
-        }
-    }
-    pub fn key(&self) -> String {
-        serde_json::to_string(self).expect("serializable")
-    }
-    fn spec(&self) -> grid_sim::sweep::SweepSpec {
-        let base = grid_sim::SimConfig {
-            rows: self.rows,
-            cols: self.cols,
-            warmup_s: self.warmup_s,
-            duration_s: self.duration_s,
-            ..grid_sim::SimConfig::default()
-        };
-        grid_sim::sweep::SweepSpec {
-            flows: self.flows.clone(),
-            gammas: self.gammas.clone(),
-            taus: self.taus.clone(),
-            seeds: self.seeds.clone(),
-            base,
-        }
-    }
-}
-
-/// What identifies grid_sim's behaviour in the cache key: its crate version and a hash of the
-/// full trip records of a short Priority Pass run (3x3, 250 veh/h, 15 simulated minutes, seed 1,
-/// about 10 ms). Any change of the simulator that changes its output changes the key, so a
-/// stored table is never served for a different grid_sim, even when its version was not bumped.
-pub fn grid_sim_fingerprint() -> &'static str {
-    static FP: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    FP.get_or_init(|| {
-        use sha2::{Digest, Sha256};
-        let cfg = grid_sim::SimConfig {
-            flow_veh_h: 250.0,
-            gamma: 0.2,
-            tau: 0.8,
-            warmup_s: 300.0,
-            duration_s: 600.0,
-            seed: 1,
-            record_trips: true,
-            controller: grid_sim::ControllerKind::PriorityPass,
-            ..grid_sim::SimConfig::default()
-        };
-        let run = grid_sim::simulate(&cfg).expect("the fingerprint run is a valid configuration");
-        let bytes = serde_json::to_vec(&run).expect("serializable");
-        let h = Sha256::digest(&bytes);
-        let hex: String = h[..8].iter().map(|b| format!("{b:02x}")).collect();
-        format!("fp-{hex}")
-    })
-}
-
-/// A loaded delay table with its cache id.
-#[derive(Clone)]
-pub struct CachedTable {
-    pub id: Uuid,
-    pub table: Arc<market_sim::DelayTable>,
-    pub rows: Arc<Vec<grid_sim::sweep::DelayRow>>,
-    pub compute_s: f64,
-}
-
-/// One cell per sweep key: the map's lock is held only to find the cell; the cell's
-/// initialization is the single flight (callers of one key wait for one computation, callers of
-/// other keys do not wait at all; a failed computation leaves the cell empty for the next caller).
-pub type Cache = Arc<std::sync::Mutex<HashMap<String, Arc<tokio::sync::OnceCell<CachedTable>>>>>;
+pub use crate::sweeps::{grid_sim_fingerprint, Cache, CachedTable, SweepParams};
 
 /// The delay table for `params`: from memory, else from the database, else computed with
 /// grid_sim (on the blocking pool) and stored. Concurrent callers of one key compute it once.

@@ -11,8 +11,7 @@ use crate::auth::{new_token, request_token, token_hash, Admin};
 use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath, ApiQuery};
-use crate::startup::AppState;
-use crate::ttl_cache::TtlCache;
+use crate::state::AppState;
 
 /// An authenticated controller device (token `ppd_...`), bound to its zones. Reaches only
 /// controller routes; a revoked device's token is refused (401).
@@ -299,43 +298,7 @@ pub async fn entitlements(
     })
 }
 
-/// The entitlement feed of recent zone-hours, kept in memory for at most [`FEED_TTL`]: every
-/// signal controller of a zone polls it every few seconds. A purchase, cancellation or slot change
-/// made through this process drops the zone-hour at once (see the callers of
-/// [`FeedCache::invalidate`]), so this process never serves a feed older than its own writes;
-/// another instance's writes show within `FEED_TTL`.
-pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
-
-/// (tau, entitled plates in ascending order)
-pub type Feed = (f64, std::sync::Arc<Vec<String>>);
-
-pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
-
-impl Default for FeedCache {
-    fn default() -> Self {
-        FeedCache(TtlCache::new(FEED_TTL, 10_000))
-    }
-}
-
-impl FeedCache {
-    fn get(&self, zone: &ZoneCode, start: SlotStart) -> Option<Feed> {
-        self.0.get(&(zone.to_string(), start.at()))
-    }
-
-    fn put(&self, zone: &ZoneCode, start: SlotStart, feed: Feed) {
-        self.0.put((zone.to_string(), start.at()), feed);
-    }
-
-    /// Drop every cached feed (after publishing a pricing run).
-    pub fn clear(&self) {
-        self.0.clear();
-    }
-
-    /// Drop the feed of one zone-hour (after a purchase, a cancellation or a slot change).
-    pub fn invalidate(&self, zone: &str, start: DateTime<Utc>) {
-        self.0.remove(&(zone.to_string(), start));
-    }
-}
+pub use crate::feed_cache::{Feed, FeedCache, FEED_TTL};
 
 fn query_err(field: &str, detail: String) -> AppError {
     AppError::Invalid {

@@ -45,7 +45,7 @@ impl Modify for Security {
         crate::pricing::post_run, crate::pricing::get_runs, crate::pricing::get_run, crate::pricing::post_publish, crate::pricing::get_market,
         crate::simulate::api::post_simulation, crate::simulate::api::get_simulation, crate::simulate::api::post_cancel,
         crate::settlement::post_settlement, crate::reports::get_payouts, crate::reports::get_rebates,
-        crate::clock::api::post_clock, crate::clock::api::get_clock,
+        crate::clock_api::post_clock, crate::clock_api::get_clock,
     ),
     modifiers(&Security)
 )]

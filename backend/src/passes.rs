@@ -28,7 +28,7 @@ use crate::auth::Driver;
 use crate::error::{is_check_violation, is_unique_violation, AppError, AppResult};
 use crate::extract::{parse_json, ApiPath};
 use crate::ledger::{self, Account, SystemAccount, TxKind};
-use crate::startup::AppState;
+use crate::state::AppState;
 use crate::vehicles::parse_uuid;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]

@@ -30,7 +30,7 @@ use crate::config::PaymentMode;
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::{parse_json, ApiJson, ApiPath};
 use crate::ledger::{self, Account, SystemAccount, TxKind};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// A webhook signed longer ago than this is refused (replay window).
 pub const SIGNATURE_TOLERANCE_S: i64 = 300;

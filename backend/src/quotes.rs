@@ -11,7 +11,7 @@ use crate::auth::Driver;
 use crate::domain::{SlotStart, ZoneCode};
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiJson;
-use crate::startup::AppState;
+use crate::state::AppState;
 use crate::vehicles::parse_uuid;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]

@@ -2,7 +2,6 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::sync::Arc;
 
 use axum::extract::{DefaultBodyLimit, Request};
 use axum::http::{HeaderValue, StatusCode};
@@ -10,47 +9,14 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post, put};
 use axum::Router;
-use sqlx::PgPool;
 use tokio::net::TcpListener;
 use tower_http::trace::TraceLayer;
 
-use crate::auth::RateLimiter;
-use crate::clock::Clock;
 use crate::config::Config;
 use crate::error::{AppError, REQUEST_ID};
 use crate::extract::MAX_BODY_BYTES;
 
-#[derive(Clone)]
-pub struct AppState {
-    pub pool: PgPool,
-    pub config: Arc<Config>,
-    pub clock: Clock,
-    pub login_limiter: Arc<RateLimiter>,
-    pub signup_limiter: Arc<RateLimiter>,
-    pub delay_cache: crate::delay_tables::Cache,
-    pub feed_cache: Arc<crate::entitlements::FeedCache>,
-    pub sessions: Arc<crate::auth::SessionCache>,
-}
-
-impl AppState {
-    pub fn new(pool: PgPool, config: Config) -> AppState {
-        let clock = if config.simulated_clock {
-            Clock::simulated(chrono::Utc::now())
-        } else {
-            Clock::real()
-        };
-        AppState {
-            pool,
-            clock,
-            login_limiter: Arc::new(RateLimiter::new(config.login_rate_per_min)),
-            signup_limiter: Arc::new(RateLimiter::new(config.signup_rate_per_min)),
-            delay_cache: Default::default(),
-            feed_cache: Default::default(),
-            sessions: Default::default(),
-            config: Arc::new(config),
-        }
-    }
-}
+pub use crate::state::AppState;
 
 /// Give every request an id (`x-request-id`, taken from the client when sane), visible to error bodies.
 async fn request_id(req: Request, next: Next) -> Response {
@@ -185,11 +151,11 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
             post(entitlements::post_detections)
                 .layer(DefaultBodyLimit::max(entitlements::DETECTIONS_BODY_BYTES)),
         )
-        .route("/api/v1/clock", get(crate::clock::api::get_clock))
+        .route("/api/v1/clock", get(crate::clock_api::get_clock))
         .route("/api/openapi.json", get(crate::openapi::openapi_json))
         .route("/healthz", get(healthz));
     if state.clock.is_simulated() {
-        r = r.route("/api/v1/admin/clock", post(crate::clock::api::post_clock));
+        r = r.route("/api/v1/admin/clock", post(crate::clock_api::post_clock));
     }
     r
 }

@@ -10,7 +10,7 @@ use crate::auth::Driver;
 use crate::domain::Plate;
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]

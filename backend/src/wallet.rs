@@ -7,7 +7,7 @@ use uuid::Uuid;
 
 use crate::auth::Driver;
 use crate::error::AppResult;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 #[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct WalletEntry {

@@ -8,7 +8,7 @@ use axum::http::StatusCode;
 use super::driver::stamp;
 use super::page::{render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageResult};
 use crate::error::AppError;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 pub struct DeviceRow {
     pub id: String,

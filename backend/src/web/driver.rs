@@ -15,7 +15,7 @@ use super::svg::{self, MapCell};
 use crate::auth::{self, ClientIp};
 use crate::domain::{parse_date, Role, ZoneCode};
 use crate::error::AppError;
-use crate::startup::AppState;
+use crate::state::AppState;
 use crate::zones::{self, Slot, Zone};
 
 // ---------------------------------------------------------------- formatting helpers

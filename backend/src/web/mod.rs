@@ -21,7 +21,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
 
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// The embedded static files: (name, content type, bytes).
 const STATIC: &[(&str, &str, &[u8])] = &[

@@ -12,7 +12,7 @@ use serde::Deserialize;
 use crate::auth::{request_token, user_for_token, CurrentUser};
 use crate::domain::Role;
 use crate::error::AppError;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// What the layout (header, navigation, flash message) needs.
 pub struct Layout {

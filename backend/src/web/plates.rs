@@ -7,7 +7,7 @@ use axum::extract::{Path, State};
 use super::driver::stamp;
 use super::page::{money, render, see_other, AdminPage, CsrfForm, Layout, PageResult};
 use crate::error::AppError;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 pub struct PlateRow {
     pub id: String,

@@ -1,0 +1,62 @@
+//! `POST /api/v1/admin/clock {"now": RFC3339}` moves the simulated clock (routed only when
+//! simulated); `GET /api/v1/clock` reads it.
+
+use axum::extract::State;
+use serde::{Deserialize, Serialize};
+
+use crate::audit;
+use crate::auth::Admin;
+use crate::error::{AppError, AppResult};
+use crate::extract::ApiJson;
+use crate::state::AppState;
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SetClock {
+    pub now: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ClockView {
+    pub now: chrono::DateTime<chrono::Utc>,
+    pub simulated: bool,
+}
+
+#[utoipa::path(post, path = "/api/v1/admin/clock", tag = "admin", request_body = SetClock,
+    responses((status = 200, body = ClockView), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
+pub async fn post_clock(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<SetClock>,
+) -> AppResult<axum::Json<ClockView>> {
+    let to = crate::domain::parse_instant(&req.now).map_err(|e| AppError::invalid("now", e))?;
+    let before = state.clock.now();
+    state.clock.set(to).map_err(|e| AppError::Conflict {
+        status: axum::http::StatusCode::CONFLICT,
+        kind: "clock-backwards",
+        detail: e.to_string(),
+        field: Some("now".into()),
+    })?;
+    let mut conn = state.pool.acquire().await?;
+    audit::record(
+        &mut conn,
+        &admin,
+        "clock.set",
+        "clock",
+        serde_json::json!({"from": before, "to": to}),
+        to,
+    )
+    .await?;
+    Ok(axum::Json(ClockView {
+        now: to,
+        simulated: true,
+    }))
+}
+
+#[utoipa::path(get, path = "/api/v1/clock", tag = "admin", responses((status = 200, body = ClockView)))]
+pub async fn get_clock(State(state): State<AppState>) -> axum::Json<ClockView> {
+    axum::Json(ClockView {
+        now: state.clock.now(),
+        simulated: state.clock.is_simulated(),
+    })
+}

@@ -1,0 +1,44 @@
+//! The in-memory cache of the controllers' entitlement feed (see [`crate::entitlements`]).
+
+use chrono::{DateTime, Utc};
+
+use crate::domain::{SlotStart, ZoneCode};
+use crate::ttl_cache::TtlCache;
+
+/// The entitlement feed of recent zone-hours, kept in memory for at most [`FEED_TTL`]: every
+/// signal controller of a zone polls it every few seconds. A purchase, cancellation or slot change
+/// made through this process drops the zone-hour at once (see the callers of
+/// [`FeedCache::invalidate`]), so this process never serves a feed older than its own writes;
+/// another instance's writes show within `FEED_TTL`.
+pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
+
+/// (tau, entitled plates in ascending order)
+pub type Feed = (f64, std::sync::Arc<Vec<String>>);
+
+pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
+
+impl Default for FeedCache {
+    fn default() -> Self {
+        FeedCache(TtlCache::new(FEED_TTL, 10_000))
+    }
+}
+
+impl FeedCache {
+    pub(crate) fn get(&self, zone: &ZoneCode, start: SlotStart) -> Option<Feed> {
+        self.0.get(&(zone.to_string(), start.at()))
+    }
+
+    pub(crate) fn put(&self, zone: &ZoneCode, start: SlotStart, feed: Feed) {
+        self.0.put((zone.to_string(), start.at()), feed);
+    }
+
+    /// Drop every cached feed (after publishing a pricing run).
+    pub fn clear(&self) {
+        self.0.clear();
+    }
+
+    /// Drop the feed of one zone-hour (after a purchase, a cancellation or a slot change).
+    pub fn invalidate(&self, zone: &str, start: DateTime<Utc>) {
+        self.0.remove(&(zone.to_string(), start));
+    }
+}
