@@ -16,7 +16,7 @@ use chrono::{DateTime, Utc};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
-use crate::error::{is_check_violation, AppError};
+use crate::error::is_check_violation;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SystemAccount {
@@ -87,22 +87,6 @@ pub enum LedgerError {
     Unbalanced(i64),
     #[error(transparent)]
     Db(#[from] sqlx::Error),
-}
-
-impl From<LedgerError> for AppError {
-    fn from(e: LedgerError) -> Self {
-        match e {
-            LedgerError::InsufficientFunds => AppError::with_status(
-                axum::http::StatusCode::PAYMENT_REQUIRED,
-                "insufficient-balance",
-                "the wallet balance does not cover this amount; top up first",
-            ),
-            LedgerError::Unbalanced(s) => {
-                AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})"))
-            }
-            LedgerError::Db(e) => e.into(),
-        }
-    }
 }
 
 /// Create the system accounts if missing (idempotent).

@@ -47,6 +47,7 @@ pub mod payments;
 pub mod pg_cluster;
 pub mod policy;
 pub mod pricing;
+pub mod problems;
 pub mod quotes;
 pub mod rate_limit;
 pub mod reports;

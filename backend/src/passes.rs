@@ -56,6 +56,52 @@ pub struct Pass {
 const PASS_COLS: &str =
     "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at";
 
+/// Why a purchase or a cancellation was refused (the HTTP mapping is in [`crate::problems`]).
+#[derive(Debug, thiserror::Error)]
+pub enum PurchaseError {
+    #[error("quote_id: expected a UUID")]
+    BadQuoteId,
+    #[error("no such quote")]
+    UnknownQuote,
+    #[error("this quote was already used for a purchase")]
+    QuoteUsed,
+    #[error("this quote has expired; ask for a new one")]
+    QuoteExpired,
+    #[error("this slot is no longer on sale")]
+    NotOnSale,
+    #[error(
+        "the quote's vehicle was removed from your account; add it again and ask for a new quote"
+    )]
+    VehicleRemoved,
+    #[error("plate {0} already holds a pass for this zone and hour")]
+    AlreadyEntitled(String),
+    #[error("this Idempotency-Key was used with another request body")]
+    KeyReused,
+    #[error("the wallet balance does not cover this amount; top up first")]
+    InsufficientFunds,
+    #[error("no such pass")]
+    UnknownPass,
+    #[error("this pass is already cancelled")]
+    AlreadyCancelled,
+    #[error("a pass can be cancelled only before its hour starts")]
+    SlotStarted,
+    #[error(transparent)]
+    Ledger(ledger::LedgerError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl From<ledger::LedgerError> for PurchaseError {
+    fn from(e: ledger::LedgerError) -> Self {
+        match e {
+            ledger::LedgerError::InsufficientFunds => PurchaseError::InsufficientFunds,
+            e => PurchaseError::Ledger(e),
+        }
+    }
+}
+
 /// The outcome of a purchase: the pass, and whether it was a replay of an earlier response.
 pub struct Purchase {
     pub status: StatusCode,
@@ -180,8 +226,8 @@ pub async fn purchase(
     user_id: Uuid,
     key: &str,
     quote_id: &str,
-) -> AppResult<Purchase> {
-    let quote_id = parse_uuid("quote_id", quote_id)?;
+) -> Result<Purchase, PurchaseError> {
+    let quote_id = Uuid::parse_str(quote_id.trim()).map_err(|_| PurchaseError::BadQuoteId)?;
     let order = Order {
         user_id,
         key: key.to_string(),
@@ -190,7 +236,7 @@ pub async fn purchase(
     purchase_one(state, &order).await
 }
 
-async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
+async fn purchase_one(state: &AppState, order: &Order) -> Result<Purchase, PurchaseError> {
     let now = state.clock.now();
     match run_purchases(state, std::slice::from_ref(order), now).await {
         Ok(mut made) => match made.pop().flatten() {
@@ -199,7 +245,7 @@ async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
             None => refused(state, order, now).await,
         },
         Err(e) if is_check_violation(&e, "wallet_not_negative") => {
-            Err(ledger::LedgerError::InsufficientFunds.into())
+            Err(PurchaseError::InsufficientFunds)
         }
         Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => {
             let plate: Option<String> = sqlx::query_scalar(
@@ -208,13 +254,7 @@ async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
             .bind(order.quote_id)
             .fetch_optional(&state.pool)
             .await?;
-            Err(AppError::conflict(
-                "already-entitled",
-                format!(
-                    "plate {} already holds a pass for this zone and hour",
-                    plate.unwrap_or_default()
-                ),
-            ))
+            Err(PurchaseError::AlreadyEntitled(plate.unwrap_or_default()))
         }
         // A concurrent request stored this key meanwhile (with another quote: 422).
         Err(e) if is_unique_violation(&e, Some("idempotency_keys_pkey")) => {
@@ -228,7 +268,10 @@ async fn purchase_one(state: &AppState, order: &Order) -> AppResult<Purchase> {
 /// are those [`purchase`] would give one by one: when the statement as a whole is refused (one
 /// wallet short, one plate already entitled, a repeated key or quote), every order is retried
 /// on its own, so each gets its own answer and the others still go through.
-pub async fn purchase_many(state: &AppState, orders: &[Order]) -> Vec<AppResult<Purchase>> {
+pub async fn purchase_many(
+    state: &AppState,
+    orders: &[Order],
+) -> Vec<Result<Purchase, PurchaseError>> {
     let now = state.clock.now();
     let mut quotes = std::collections::HashSet::new();
     let mut keys = std::collections::HashSet::new();
@@ -300,13 +343,18 @@ fn request_hash(quote_id: Uuid) -> Vec<u8> {
 
 /// A stored or fresh pass body, always serialized by [`Pass`], so that a replay returns the same
 /// bytes as the first response.
-fn canonical_pass_body(body: serde_json::Value) -> AppResult<serde_json::Value> {
-    let pass: Pass = serde_json::from_value(body).map_err(anyhow::Error::from)?;
-    Ok(serde_json::to_value(&pass).map_err(anyhow::Error::from)?)
+fn canonical_pass_body(body: serde_json::Value) -> Result<serde_json::Value, PurchaseError> {
+    let internal = |e: serde_json::Error| PurchaseError::Internal(format!("stored pass body: {e}"));
+    let pass: Pass = serde_json::from_value(body).map_err(internal)?;
+    serde_json::to_value(&pass).map_err(internal)
 }
 
 /// The purchase statement changed nothing: a replay of a stored response, or a refusal.
-async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResult<Purchase> {
+async fn refused(
+    state: &AppState,
+    order: &Order,
+    now: DateTime<Utc>,
+) -> Result<Purchase, PurchaseError> {
     let (user_id, key, quote_id) = (order.user_id, order.key.as_str(), order.quote_id);
     let stored: Option<(Vec<u8>, i16, serde_json::Value)> = sqlx::query_as("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2")
         .bind(user_id)
@@ -315,12 +363,7 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
         .await?;
     if let Some((stored, code, response_body)) = stored {
         if stored != request_hash(quote_id) {
-            return Err(AppError::Conflict {
-                status: StatusCode::UNPROCESSABLE_ENTITY,
-                kind: "idempotency-key-reused",
-                detail: "this Idempotency-Key was used with another request body".into(),
-                field: Some("Idempotency-Key".into()),
-            });
+            return Err(PurchaseError::KeyReused);
         }
         return Ok(Purchase {
             status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED),
@@ -334,34 +377,14 @@ async fn refused(state: &AppState, order: &Order, now: DateTime<Utc>) -> AppResu
         .fetch_optional(&state.pool)
         .await?;
     let Some((status, expires_at, vehicle_removed)) = q else {
-        return Err(AppError::Conflict {
-            status: StatusCode::NOT_FOUND,
-            kind: "not-found",
-            detail: "no such quote".into(),
-            field: Some("quote_id".into()),
-        });
+        return Err(PurchaseError::UnknownQuote);
     };
-    if status == "open" && vehicle_removed {
-        return Err(AppError::Conflict {
-            status: StatusCode::CONFLICT,
-            kind: "vehicle-removed",
-            detail: "the quote's vehicle was removed from your account; add it again and ask for a new quote".into(),
-            field: Some("quote_id".into()),
-        });
-    }
     Err(match status.as_str() {
-        "used" => AppError::conflict("quote-used", "this quote was already used for a purchase"),
-        "expired" => AppError::with_status(
-            StatusCode::GONE,
-            "quote-expired",
-            "this quote has expired; ask for a new one",
-        ),
-        _ if expires_at <= now => AppError::with_status(
-            StatusCode::GONE,
-            "quote-expired",
-            "this quote has expired; ask for a new one",
-        ),
-        _ => AppError::conflict("not-on-sale", "this slot is no longer on sale"),
+        "open" if vehicle_removed => PurchaseError::VehicleRemoved,
+        "used" => PurchaseError::QuoteUsed,
+        "expired" => PurchaseError::QuoteExpired,
+        _ if expires_at <= now => PurchaseError::QuoteExpired,
+        _ => PurchaseError::NotOnSale,
     })
 }
 
@@ -434,24 +457,18 @@ pub async fn get_passes(
 }
 
 /// Cancel a pass before its slot starts and refund the price to the wallet.
-pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> AppResult<Pass> {
+pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pass, PurchaseError> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
     let row: Option<(String, DateTime<Utc>, String, i64, String)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
     let Some((status, start, zone, price, plate)) = row else {
-        return Err(AppError::not_found("pass"));
+        return Err(PurchaseError::UnknownPass);
     };
     if status != "active" {
-        return Err(AppError::conflict(
-            "already-cancelled",
-            "this pass is already cancelled",
-        ));
+        return Err(PurchaseError::AlreadyCancelled);
     }
     if start <= now {
-        return Err(AppError::conflict(
-            "slot-started",
-            "a pass can be cancelled only before its hour starts",
-        ));
+        return Err(PurchaseError::SlotStarted);
     }
     let refund = if price > 0 {
         let memo = format!(

@@ -924,7 +924,10 @@ pub async fn buy(
             .await
         }
     };
-    match crate::passes::purchase(&state, u.id, &key, &quote_id.to_string()).await {
+    match crate::passes::purchase(&state, u.id, &key, &quote_id.to_string())
+        .await
+        .map_err(AppError::from)
+    {
         Ok(p) => {
             let pass_id = p
                 .body
@@ -1039,7 +1042,10 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Empty>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
-    match crate::passes::cancel(&state, u.id, id).await {
+    match crate::passes::cancel(&state, u.id, id)
+        .await
+        .map_err(AppError::from)
+    {
         Ok(p) => Ok(see_other(&format!("/passes?cancelled={}", p.id))),
         Err(e @ AppError::Conflict { .. }) => {
             render_passes(&state, &u, None, FormError::from_app(&e), e.status()).await

@@ -392,6 +392,10 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
         })
         .collect();
     let results = backend::passes::purchase_many(&app.state, &orders).await;
+    let results: Vec<Result<_, backend::error::AppError>> = results
+        .into_iter()
+        .map(|r| r.map_err(backend::error::AppError::from))
+        .collect();
     let statuses: Vec<u16> = results
         .iter()
         .map(|r| match r {

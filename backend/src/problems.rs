@@ -1,0 +1,79 @@
+//! The one place where the concepts' refusals become HTTP problems: each domain error enum
+//! (`PurchaseError`, `LedgerError`, ...) maps here to a status code, a problem type and the field
+//! it concerns. Services return their own errors and know nothing of HTTP; handlers turn them into
+//! [`AppError`] with `?`. Nothing imports this module: trait impls are visible crate-wide.
+
+use axum::http::StatusCode;
+
+use crate::error::AppError;
+use crate::ledger::LedgerError;
+use crate::passes::PurchaseError;
+
+fn problem(
+    status: StatusCode,
+    kind: &'static str,
+    field: Option<&str>,
+    detail: String,
+) -> AppError {
+    AppError::Conflict {
+        status,
+        kind,
+        detail,
+        field: field.map(str::to_string),
+    }
+}
+
+impl From<LedgerError> for AppError {
+    fn from(e: LedgerError) -> Self {
+        match e {
+            LedgerError::InsufficientFunds => problem(
+                StatusCode::PAYMENT_REQUIRED,
+                "insufficient-balance",
+                None,
+                "the wallet balance does not cover this amount; top up first".into(),
+            ),
+            LedgerError::Unbalanced(s) => {
+                AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})"))
+            }
+            LedgerError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<PurchaseError> for AppError {
+    fn from(e: PurchaseError) -> Self {
+        use PurchaseError as P;
+        let detail = e.to_string();
+        match e {
+            P::BadQuoteId => AppError::invalid("quote_id", "expected a UUID"),
+            P::UnknownQuote => {
+                problem(StatusCode::NOT_FOUND, "not-found", Some("quote_id"), detail)
+            }
+            P::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            P::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            P::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", None, detail),
+            P::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            P::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            P::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            P::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            P::UnknownPass => AppError::not_found("pass"),
+            P::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            P::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            P::Ledger(e) => e.into(),
+            P::Db(e) => e.into(),
+            P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
