@@ -8,6 +8,7 @@ use axum::http::StatusCode;
 use crate::error::AppError;
 use crate::ledger::LedgerError;
 use crate::passes::PurchaseError;
+use crate::quotes::QuoteError;
 
 fn problem(
     status: StatusCode,
@@ -74,6 +75,30 @@ impl From<PurchaseError> for AppError {
             P::Ledger(e) => e.into(),
             P::Db(e) => e.into(),
             P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
+
+impl From<QuoteError> for AppError {
+    fn from(e: QuoteError) -> Self {
+        use QuoteError as Q;
+        let detail = e.to_string();
+        match e {
+            Q::Invalid(field, why) => AppError::invalid(field, why),
+            Q::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            Q::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
+            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            Q::Db(e) => e.into(),
         }
     }
 }

@@ -9,10 +9,9 @@ use uuid::Uuid;
 
 use crate::auth::Driver;
 use crate::domain::{SlotStart, ZoneCode};
-use crate::error::{is_unique_violation, AppError, AppResult};
+use crate::error::{is_unique_violation, AppResult};
 use crate::extract::ApiJson;
 use crate::state::AppState;
-use crate::vehicles::parse_uuid;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -39,7 +38,7 @@ pub async fn release_expired(
     conn: &mut PgConnection,
     slot: Option<(&ZoneCode, SlotStart)>,
     now: DateTime<Utc>,
-) -> AppResult<u64> {
+) -> Result<u64, sqlx::Error> {
     let rows: Vec<(String, DateTime<Utc>, i32)> = match slot {
         Some((z, s)) => {
             sqlx::query_as(
@@ -158,6 +157,28 @@ pub async fn hold_many(
     Ok(out)
 }
 
+/// Why a quote was refused (the HTTP mapping is in [`crate::problems`]).
+#[derive(Debug, thiserror::Error)]
+pub enum QuoteError {
+    /// A field of the request does not parse: (field, why).
+    #[error("{0}: {1}")]
+    Invalid(&'static str, String),
+    #[error("no such vehicle on your account")]
+    UnknownVehicle,
+    #[error("plate {0} already holds a pass for this zone and hour")]
+    AlreadyEntitled(String),
+    #[error("no slot for this zone and hour")]
+    NoSlot,
+    #[error("this slot is not on sale")]
+    NotOnSale,
+    #[error("this hour is over")]
+    SlotOver,
+    #[error("this zone-hour is sold out")]
+    SoldOut,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+}
+
 /// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated day).
 pub async fn create_quote(
     state: &AppState,
@@ -165,10 +186,11 @@ pub async fn create_quote(
     zone: &str,
     start: &str,
     vehicle_id: &str,
-) -> AppResult<Quote> {
-    let zone = ZoneCode::parse(zone).map_err(|e| AppError::invalid("zone", e))?;
-    let start = SlotStart::parse(start).map_err(|e| AppError::invalid("start", e))?;
-    let vehicle_id = parse_uuid("vehicle_id", vehicle_id)?;
+) -> Result<Quote, QuoteError> {
+    let zone = ZoneCode::parse(zone).map_err(|e| QuoteError::Invalid("zone", e))?;
+    let start = SlotStart::parse(start).map_err(|e| QuoteError::Invalid("start", e))?;
+    let vehicle_id = Uuid::parse_str(vehicle_id.trim())
+        .map_err(|_| QuoteError::Invalid("vehicle_id", "expected a UUID".into()))?;
     // The common case in one statement: the vehicle is the driver's, holds no pass and no open
     // quote for the slot, and the slot has room. Anything else takes the careful path below,
     // which says why, replaces an open quote, and gives back the units of expired ones.
@@ -200,18 +222,10 @@ pub async fn create_quote(
     .fetch_optional(&mut *tx)
     .await?;
     let Some((plate, entitled, open_quote)) = vehicle else {
-        return Err(AppError::Conflict {
-            status: StatusCode::UNPROCESSABLE_ENTITY,
-            kind: "unknown-vehicle",
-            detail: "no such vehicle on your account".into(),
-            field: Some("vehicle_id".into()),
-        });
+        return Err(QuoteError::UnknownVehicle);
     };
     if entitled {
-        return Err(AppError::conflict(
-            "already-entitled",
-            format!("plate {plate} already holds a pass for this zone and hour"),
-        ));
+        return Err(QuoteError::AlreadyEntitled(plate));
     }
     // An open quote of this vehicle for this slot is replaced: a vehicle holds at most one unit.
     let mut released = 0i32;
@@ -240,28 +254,13 @@ pub async fn create_quote(
                 .fetch_optional(&mut *tx)
                 .await?;
         let Some((slot_status, slot_end)) = slot else {
-            return Err(AppError::Conflict {
-                status: StatusCode::NOT_FOUND,
-                kind: "not-found",
-                detail: "no slot for this zone and hour".into(),
-                field: Some("start".into()),
-            });
+            return Err(QuoteError::NoSlot);
         };
         if slot_status != "published" {
-            return Err(AppError::Conflict {
-                status: StatusCode::CONFLICT,
-                kind: "not-on-sale",
-                detail: "this slot is not on sale".into(),
-                field: Some("start".into()),
-            });
+            return Err(QuoteError::NotOnSale);
         }
         if slot_end <= now {
-            return Err(AppError::Conflict {
-                status: StatusCode::CONFLICT,
-                kind: "slot-over",
-                detail: "this hour is over".into(),
-                field: Some("start".into()),
-            });
+            return Err(QuoteError::SlotOver);
         }
         // Full: give back the units of expired quotes and try once more.
         if release_expired(&mut tx, Some((&zone, start)), now).await? > 0 {
@@ -275,7 +274,7 @@ pub async fn create_quote(
         }
     }
     let Some(price) = held else {
-        return Err(AppError::conflict("sold-out", "this zone-hour is sold out"));
+        return Err(QuoteError::SoldOut);
     };
     sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
         .bind(id)

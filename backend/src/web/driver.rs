@@ -741,7 +741,10 @@ pub async fn post_quote(
         )
         .await;
     }
-    match crate::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id).await {
+    match crate::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id)
+        .await
+        .map_err(AppError::from)
+    {
         Ok(q) => Ok(see_other(&format!("/quotes/{}", q.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
             let status = if e.status().is_client_error() {
