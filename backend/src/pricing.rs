@@ -8,7 +8,6 @@ use axum::http::StatusCode;
 use chrono::{DateTime, NaiveDate, Utc};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::audit;
@@ -37,9 +36,10 @@ pub struct RunRequest {
     pub zones: Option<Vec<String>>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct RunSlot {
     pub zone: String,
+    #[sqlx(rename = "start_at")]
     pub start: DateTime<Utc>,
     pub flow_veh_h: f64,
     pub trips_per_h: f64,
@@ -95,7 +95,12 @@ pub fn decide_day(
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for p in policies {
         pops.entry(p.scenario).or_insert_with(|| {
-            market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(p), WAGES)
+            market_sim::Population::sample_wages(
+                POPULATION_N,
+                POPULATION_SEED,
+                scenario_of(p),
+                WAGES,
+            )
         });
     }
     let work: Vec<(usize, usize)> = (0..policies.len())
@@ -330,48 +335,39 @@ fn finite(v: f64) -> f64 {
     }
 }
 
+/// A row of `pricing_runs`, as `load_run` reads it.
+#[derive(sqlx::FromRow)]
+struct PricingRunRow {
+    run_date: NaiveDate,
+    zones: Vec<String>,
+    status: String,
+    provenance: serde_json::Value,
+    compute_ms: f64,
+    created_at: DateTime<Utc>,
+    published_at: Option<DateTime<Utc>>,
+}
+
 pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
-    let r = sqlx::query("SELECT * FROM pricing_runs WHERE id = $1")
+    let r = sqlx::query_as::<_, PricingRunRow>("SELECT * FROM pricing_runs WHERE id = $1")
         .bind(id)
         .fetch_optional(&state.pool)
         .await?
         .ok_or_else(|| AppError::not_found("pricing run"))?;
-    let rows =
-        sqlx::query("SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at")
-            .bind(id)
-            .fetch_all(&state.pool)
-            .await?;
-    let slots: Vec<RunSlot> = rows
-        .iter()
-        .map(|s| RunSlot {
-            zone: s.get("zone"),
-            start: s.get("start_at"),
-            flow_veh_h: s.get("flow_veh_h"),
-            trips_per_h: s.get("trips_per_h"),
-            gamma: s.get("gamma"),
-            tau: s.get("tau"),
-            price_cents: s.get("price_cents"),
-            capacity: s.get("capacity"),
-            expected_revenue_cents: s.get("expected_revenue_cents"),
-            c_r_usd_per_trip: s.get("c_r_usd_per_trip"),
-            welfare_usd_per_h: s.get("welfare_usd_per_h"),
-            rebate_cents_per_non_buyer: s.get("rebate_cents_per_non_buyer"),
-            d_pp_s_per_km: s.get("d_pp_s_per_km"),
-            d_npp_s_per_km: s.get("d_npp_s_per_km"),
-            d_benchmark_s_per_km: s.get("d_benchmark_s_per_km"),
-            feasible: s.get("feasible"),
-            city_share: s.get("city_share"),
-        })
-        .collect();
+    let slots: Vec<RunSlot> = sqlx::query_as::<_, RunSlot>(
+        "SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at",
+    )
+    .bind(id)
+    .fetch_all(&state.pool)
+    .await?;
     Ok(PricingRun {
         id,
-        date: r.get("run_date"),
-        zones: r.get("zones"),
-        status: r.get("status"),
-        provenance: r.get("provenance"),
-        compute_ms: r.get("compute_ms"),
-        created_at: r.get("created_at"),
-        published_at: r.get("published_at"),
+        date: r.run_date,
+        zones: r.zones,
+        status: r.status,
+        provenance: r.provenance,
+        compute_ms: r.compute_ms,
+        created_at: r.created_at,
+        published_at: r.published_at,
         totals: totals(&slots),
         slots,
     })
@@ -404,7 +400,7 @@ pub async fn publish(
             .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
         let over = s.start + chrono::Duration::hours(1) <= now;
-        let existing = sqlx::query(
+        let existing = sqlx::query_as::<_, (i32, i32)>(
             "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
         )
         .bind(&s.zone)
@@ -415,8 +411,8 @@ pub async fn publish(
             // An hour that is over keeps what it had (and is not checked against the new run).
             continue;
         }
-        if let Some(e) = &existing {
-            let taken = e.get::<i32, _>("sold") + e.get::<i32, _>("held");
+        if let Some((sold, held)) = existing {
+            let taken = sold + held;
             if s.capacity < taken {
                 return Err(AppError::Conflict {
                     status: StatusCode::CONFLICT,
@@ -522,9 +518,10 @@ pub async fn post_publish(
     ))
 }
 
-#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct RunSummary {
     pub id: Uuid,
+    #[sqlx(rename = "run_date")]
     pub date: NaiveDate,
     pub status: String,
     pub zones: Vec<String>,
@@ -539,21 +536,10 @@ pub struct RunsQuery {
 }
 
 pub async fn list_runs(state: &AppState, date: Option<NaiveDate>) -> AppResult<Vec<RunSummary>> {
-    let rows = sqlx::query("SELECT id, run_date, status, zones, created_at, published_at FROM pricing_runs WHERE ($1::date IS NULL OR run_date = $1) ORDER BY created_at DESC LIMIT 100")
+    Ok(sqlx::query_as::<_, RunSummary>("SELECT id, run_date, status, zones, created_at, published_at FROM pricing_runs WHERE ($1::date IS NULL OR run_date = $1) ORDER BY created_at DESC LIMIT 100")
         .bind(date)
         .fetch_all(&state.pool)
-        .await?;
-    Ok(rows
-        .iter()
-        .map(|r| RunSummary {
-            id: r.get("id"),
-            date: r.get("run_date"),
-            status: r.get("status"),
-            zones: r.get("zones"),
-            created_at: r.get("created_at"),
-            published_at: r.get("published_at"),
-        })
-        .collect())
+        .await?)
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/pricing-runs", tag = "pricing", params(RunsQuery), responses((status = 200, body = [RunSummary])), security(("bearer" = [])))]
@@ -611,7 +597,12 @@ pub async fn market_view(
     let tt = table.table.clone();
     let zone_s = zone.to_string();
     tokio::task::spawn_blocking(move || {
-        let pop = market_sim::Population::sample_wages(POPULATION_N, POPULATION_SEED, scenario_of(&p), WAGES);
+        let pop = market_sim::Population::sample_wages(
+            POPULATION_N,
+            POPULATION_SEED,
+            scenario_of(&p),
+            WAGES,
+        );
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
         let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)
