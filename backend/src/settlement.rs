@@ -14,7 +14,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Admin;
@@ -47,10 +47,11 @@ pub fn city_part(revenue: i64, share: f64) -> i64 {
     ((revenue as i128 * ppm) / 1_000_000) as i64
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Settlement {
     pub id: Uuid,
     pub zone: String,
+    #[sqlx(rename = "start_at")]
     pub start: DateTime<Utc>,
     pub revenue_cents: i64,
     pub passes: i32,
@@ -65,27 +66,6 @@ pub struct Settlement {
     pub note: String,
     pub settled_by: String,
     pub created_at: DateTime<Utc>,
-}
-
-fn from_row(r: &sqlx::postgres::PgRow) -> Settlement {
-    Settlement {
-        id: r.get("id"),
-        zone: r.get("zone"),
-        start: r.get("start_at"),
-        revenue_cents: r.get("revenue_cents"),
-        passes: r.get("passes"),
-        city_share: r.get("city_share"),
-        city_cents: r.get("city_cents"),
-        pool_cents: r.get("pool_cents"),
-        non_entitled_vehicles: r.get("non_entitled_vehicles"),
-        rebate_min_cents: r.get("rebate_min_cents"),
-        rebate_max_cents: r.get("rebate_max_cents"),
-        paid_cents: r.get("paid_cents"),
-        unclaimed_cents: r.get("unclaimed_cents"),
-        note: r.get("note"),
-        settled_by: r.get("settled_by"),
-        created_at: r.get("created_at"),
-    }
 }
 
 pub enum Outcome {
@@ -113,32 +93,31 @@ pub async fn settle_slot(
         });
     }
     let mut tx = state.pool.begin().await?;
-    let slot =
-        sqlx::query("SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE")
-            .bind(zone.as_str())
-            .bind(start.at())
-            .fetch_optional(&mut *tx)
-            .await?;
-    let Some(slot) = slot else {
+    let share = sqlx::query_scalar::<_, f64>(
+        "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(share) = share else {
         return Err(AppError::not_found("slot"));
     };
-    if let Some(existing) =
-        sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2")
-            .bind(zone.as_str())
-            .bind(start.at())
-            .fetch_optional(&mut *tx)
-            .await?
+    if let Some(existing) = sqlx::query_as::<_, Settlement>(
+        "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?
     {
-        return Ok(Outcome::AlreadySettled(from_row(&existing)));
+        return Ok(Outcome::AlreadySettled(existing));
     }
-    let share: f64 = slot.get("city_share");
-    let rev = sqlx::query("SELECT COALESCE(SUM(price_cents), 0)::bigint AS revenue, count(*)::int AS passes FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
+    let (revenue, passes) = sqlx::query_as::<_, (i64, i32)>("SELECT COALESCE(SUM(price_cents), 0)::bigint AS revenue, count(*)::int AS passes FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
         .bind(zone.as_str())
         .bind(start.at())
         .fetch_one(&mut *tx)
         .await?;
-    let revenue: i64 = rev.get("revenue");
-    let passes: i32 = rev.get("passes");
     // Distinct plates seen in the zone-hour that held no pass, in ascending order. (A set
     // difference of two index ranges: linear whatever the planner's statistics say.)
     let plates: Vec<String> = sqlx::query_scalar(
@@ -174,14 +153,13 @@ pub async fn settle_slot(
     let mut unclaimed = 0i64;
     let mut credits: Vec<(Uuid, i64)> = Vec::new();
     let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
-    let owners: std::collections::HashMap<String, Uuid> = sqlx::query(
+    let owners: std::collections::HashMap<String, Uuid> = sqlx::query_as::<_, (String, Uuid)>(
         "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL AND verified_at IS NOT NULL",
     )
     .bind(&plates)
     .fetch_all(&mut *tx)
     .await?
-    .iter()
-    .map(|r| (r.get::<String, _>("plate"), r.get::<Uuid, _>("user_id")))
+    .into_iter()
     .collect();
     for (plate, amount) in plates.iter().zip(shares.iter()) {
         match owners.get(plate) {
@@ -223,13 +201,14 @@ pub async fn settle_slot(
     if let Err(e) = r {
         if is_unique_violation(&e, None) {
             drop(tx);
-            let existing =
-                sqlx::query("SELECT * FROM settlements WHERE zone = $1 AND start_at = $2")
-                    .bind(zone.as_str())
-                    .bind(start.at())
-                    .fetch_one(&state.pool)
-                    .await?;
-            return Ok(Outcome::AlreadySettled(from_row(&existing)));
+            let existing = sqlx::query_as::<_, Settlement>(
+                "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
+            )
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_one(&state.pool)
+            .await?;
+            return Ok(Outcome::AlreadySettled(existing));
         }
         return Err(e.into());
     }
@@ -283,12 +262,10 @@ pub async fn settle_slot(
         .bind(start.at())
         .execute(&mut *tx)
         .await?;
-    let s = from_row(
-        &sqlx::query("SELECT * FROM settlements WHERE id = $1")
-            .bind(id)
-            .fetch_one(&mut *tx)
-            .await?,
-    );
+    let s = sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = $1")
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
     tx.commit().await?;
     Ok(Outcome::Settled(s))
 }
@@ -296,15 +273,14 @@ pub async fn settle_slot(
 /// Settle every slot that has ended and is not settled yet (the worker's job).
 pub async fn settle_due(state: &AppState) -> AppResult<usize> {
     let now = state.clock.now();
-    let due = sqlx::query("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
+    let due = sqlx::query_as::<_, (String, DateTime<Utc>)>("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
         .bind(now)
         .fetch_all(&state.pool)
         .await?;
     let mut n = 0;
-    for r in due {
-        let zone = ZoneCode::parse(r.get::<&str, _>("zone"))
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start = SlotStart::from_datetime(r.get("start_at"))
+    for (zone, start_at) in due {
+        let zone = ZoneCode::parse(&zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let start = SlotStart::from_datetime(start_at)
             .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         if let Outcome::Settled(_) = settle_slot(state, &zone, start, "worker").await? {
             n += 1;
@@ -321,12 +297,12 @@ pub async fn claim_unclaimed(
     plate: &Plate,
     now: DateTime<Utc>,
 ) -> AppResult<i64> {
-    let rows = sqlx::query("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
+    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
         .bind(plate.as_str())
         .bind(now - Duration::days(UNCLAIMED_DAYS))
         .fetch_all(&mut *conn)
         .await?;
-    let total: i64 = rows.iter().map(|r| r.get::<i64, _>("amount_cents")).sum();
+    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
     if rows.is_empty() {
         return Ok(0);
     }
@@ -344,7 +320,7 @@ pub async fn claim_unclaimed(
         )
         .await?;
     }
-    let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
+    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
     sqlx::query(
         "UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)",
     )
@@ -360,11 +336,11 @@ pub async fn claim_unclaimed(
 pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let rows = sqlx::query("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
+    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
     if rows.is_empty() {
         return Ok(0);
     }
-    let total: i64 = rows.iter().map(|r| r.get::<i64, _>("amount_cents")).sum();
+    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
     if total > 0 {
         ledger::post(
             &mut tx,
@@ -379,7 +355,7 @@ pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
         )
         .await?;
     }
-    let ids: Vec<Uuid> = rows.iter().map(|r| r.get("id")).collect();
+    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
     sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)")
         .bind(&ids)
         .bind(now)
@@ -436,8 +412,7 @@ pub async fn list(
     to: DateTime<Utc>,
     zone: Option<&str>,
 ) -> AppResult<Vec<Settlement>> {
-    let rows = sqlx::query("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?;
-    Ok(rows.iter().map(from_row).collect())
+    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?)
 }
 
 #[cfg(test)]
