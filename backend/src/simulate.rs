@@ -15,7 +15,6 @@ use chrono::{DateTime, NaiveDate, Utc};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 use uuid::Uuid;
 
 use crate::domain::{SlotStart, ZoneCode};
@@ -188,14 +187,14 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
             .execute(&state.pool)
             .await?;
     }
-    let rows = sqlx::query("SELECT u.id, v.id AS vid, u.email FROM users u JOIN vehicles v ON v.user_id = u.id AND v.removed_at IS NULL WHERE u.email LIKE $1 ORDER BY u.email LIMIT $2")
+    let rows = sqlx::query_as::<_, (Uuid, Uuid)>("SELECT u.id, v.id AS vid FROM users u JOIN vehicles v ON v.user_id = u.id AND v.removed_at IS NULL WHERE u.email LIKE $1 ORDER BY u.email LIMIT $2")
         .bind(format!("%@{TWIN_DOMAIN}"))
         .bind(n as i64)
         .fetch_all(&state.pool)
         .await?;
     Ok(rows
-        .iter()
-        .map(|r| (r.get::<Uuid, _>("id"), r.get::<Uuid, _>("vid").to_string()))
+        .into_iter()
+        .map(|(id, vid)| (id, vid.to_string()))
         .collect())
 }
 
@@ -213,12 +212,26 @@ struct SlotInfo {
     forecast: Option<(f64, f64)>,
 }
 
+/// The published slot, its forecast and its pricing-run delays, as `slot_info` reads them.
+#[derive(sqlx::FromRow)]
+struct SlotInfoRow {
+    price_cents: i64,
+    capacity: i32,
+    tau: f64,
+    flow_veh_h: f64,
+    status: String,
+    entitled_s_per_km: Option<f64>,
+    non_entitled_s_per_km: Option<f64>,
+    d_pp_s_per_km: Option<f64>,
+    d_npp_s_per_km: Option<f64>,
+}
+
 async fn slot_info(
     state: &AppState,
     zone: &str,
     start: DateTime<Utc>,
 ) -> AppResult<Option<SlotInfo>> {
-    let r = sqlx::query(
+    let r = sqlx::query_as::<_, SlotInfoRow>(
         "SELECT s.price_cents, s.capacity, s.tau, s.flow_veh_h, s.status, f.entitled_s_per_km, f.non_entitled_s_per_km, rs.d_pp_s_per_km, rs.d_npp_s_per_km
          FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
          LEFT JOIN pricing_run_slots rs ON rs.run_id = s.pricing_run AND rs.zone = s.zone AND rs.start_at = s.start_at
@@ -229,23 +242,20 @@ async fn slot_info(
     .fetch_optional(&state.pool)
     .await?;
     let Some(r) = r else { return Ok(None) };
-    if r.get::<&str, _>("status") != "published" {
+    if r.status != "published" {
         return Ok(None);
     }
-    let forecast = match (
-        r.get::<Option<f64>, _>("entitled_s_per_km"),
-        r.get::<Option<f64>, _>("non_entitled_s_per_km"),
-    ) {
+    let forecast = match (r.entitled_s_per_km, r.non_entitled_s_per_km) {
         (Some(a), Some(b)) => Some((a, b)),
         _ => None,
     };
     Ok(Some(SlotInfo {
-        price_cents: r.get("price_cents"),
-        capacity: r.get("capacity"),
-        tau: r.get("tau"),
-        flow: r.get("flow_veh_h"),
-        d_pp: r.get::<Option<f64>, _>("d_pp_s_per_km").unwrap_or(0.0),
-        d_npp: r.get::<Option<f64>, _>("d_npp_s_per_km").unwrap_or(0.0),
+        price_cents: r.price_cents,
+        capacity: r.capacity,
+        tau: r.tau,
+        flow: r.flow_veh_h,
+        d_pp: r.d_pp_s_per_km.unwrap_or(0.0),
+        d_npp: r.d_npp_s_per_km.unwrap_or(0.0),
         forecast,
     }))
 }
@@ -910,24 +920,35 @@ pub struct SimRun {
     pub finished_at: Option<DateTime<Utc>>,
 }
 
+/// A row of `sim_runs`, as `load` reads it.
+#[derive(sqlx::FromRow)]
+struct SimRunRow {
+    run_date: NaiveDate,
+    status: String,
+    progress: f64,
+    error: Option<String>,
+    request: serde_json::Value,
+    result: Option<serde_json::Value>,
+    started_at: DateTime<Utc>,
+    finished_at: Option<DateTime<Utc>>,
+}
+
 pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
-    let r = sqlx::query("SELECT * FROM sim_runs WHERE id = $1")
+    let r = sqlx::query_as::<_, SimRunRow>("SELECT * FROM sim_runs WHERE id = $1")
         .bind(id)
         .fetch_optional(&state.pool)
         .await?
         .ok_or_else(|| AppError::not_found("simulation"))?;
     Ok(SimRun {
         id,
-        date: r.get("run_date"),
-        status: r.get("status"),
-        progress: r.get("progress"),
-        error: r.get("error"),
-        request: r.get("request"),
-        result: r
-            .get::<Option<serde_json::Value>, _>("result")
-            .and_then(|v| serde_json::from_value(v).ok()),
-        started_at: r.get("started_at"),
-        finished_at: r.get("finished_at"),
+        date: r.run_date,
+        status: r.status,
+        progress: r.progress,
+        error: r.error,
+        request: r.request,
+        result: r.result.and_then(|v| serde_json::from_value(v).ok()),
+        started_at: r.started_at,
+        finished_at: r.finished_at,
     })
 }
 
