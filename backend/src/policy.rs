@@ -4,7 +4,7 @@
 use axum::extract::State;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 
 use crate::audit;
 use crate::auth::Admin;
@@ -157,8 +157,21 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     Ok(())
 }
 
+/// A row of `zone_policies`, as `load` reads it.
+#[derive(sqlx::FromRow)]
+struct PolicyRow {
+    scenario: i16,
+    tau: Option<f64>,
+    target_gamma: Option<f64>,
+    city_share: f64,
+    peak_flow_veh_h: f64,
+    max_non_entitled_delay_increase_pct: Option<f64>,
+    hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+    updated_at: DateTime<Utc>,
+}
+
 pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
-    let r = sqlx::query("SELECT * FROM zone_policies WHERE zone = $1")
+    let r = sqlx::query_as::<_, PolicyRow>("SELECT * FROM zone_policies WHERE zone = $1")
         .bind(zone)
         .fetch_optional(&mut *conn)
         .await?;
@@ -166,14 +179,14 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
         None => ZonePolicy::default_for(zone),
         Some(r) => ZonePolicy {
             zone: zone.to_string(),
-            scenario: r.get::<i16, _>("scenario") as u8,
-            tau: r.get("tau"),
-            target_gamma: r.get("target_gamma"),
-            city_share: r.get("city_share"),
-            peak_flow_veh_h: r.get("peak_flow_veh_h"),
-            max_non_entitled_delay_increase_pct: r.get("max_non_entitled_delay_increase_pct"),
-            hourly_flow_veh_h: r.get::<Option<Vec<Option<f64>>>, _>("hourly_flow_veh_h"),
-            updated_at: Some(r.get("updated_at")),
+            scenario: r.scenario as u8,
+            tau: r.tau,
+            target_gamma: r.target_gamma,
+            city_share: r.city_share,
+            peak_flow_veh_h: r.peak_flow_veh_h,
+            max_non_entitled_delay_increase_pct: r.max_non_entitled_delay_increase_pct,
+            hourly_flow_veh_h: r.hourly_flow_veh_h,
+            updated_at: Some(r.updated_at),
         },
     })
 }

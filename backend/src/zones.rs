@@ -4,7 +4,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use chrono::{DateTime, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 
 use crate::audit;
 use crate::auth::{Admin, CurrentUser};
@@ -13,7 +13,7 @@ use crate::error::{is_check_violation, AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::startup::AppState;
 
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Zone {
     pub code: String,
     pub name: String,
@@ -62,17 +62,7 @@ pub struct Slot {
 }
 
 pub async fn list_zones(state: &AppState) -> AppResult<Vec<Zone>> {
-    let rows = sqlx::query("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?;
-    Ok(rows
-        .into_iter()
-        .map(|r| Zone {
-            code: r.get("code"),
-            name: r.get("name"),
-            grid_row: r.get("grid_row"),
-            grid_col: r.get("grid_col"),
-            intersections: r.get("intersections"),
-        })
-        .collect())
+    Ok(sqlx::query_as::<_, Zone>("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?)
 }
 
 #[utoipa::path(get, path = "/api/v1/zones", tag = "zones", responses((status = 200, body = [Zone])))]
@@ -98,7 +88,7 @@ pub async fn slots_for_day(
     let from = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
     let to = from + chrono::Duration::days(1);
     let now = state.clock.now();
-    let rows = sqlx::query(
+    let rows = sqlx::query_as::<_, SlotRow>(
         "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.sold, s.tau, s.status,
                 (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
                 f.entitled_s_per_km, f.non_entitled_s_per_km, f.without_pass_s_per_km, f.computed_at
@@ -114,24 +104,51 @@ pub async fn slots_for_day(
     Ok(rows.into_iter().map(slot_from_row).collect())
 }
 
-fn slot_from_row(r: sqlx::postgres::PgRow) -> Slot {
-    let capacity: i32 = r.get("capacity");
-    let sold: i32 = r.get("sold");
-    let held: i32 = r.get("live_held");
-    let forecast = r
-        .get::<Option<DateTime<Utc>>, _>("computed_at")
-        .map(|computed_at| Forecast {
-            entitled_s_per_km: r.get("entitled_s_per_km"),
-            non_entitled_s_per_km: r.get("non_entitled_s_per_km"),
-            without_pass_s_per_km: r.get("without_pass_s_per_km"),
-            computed_at,
-        });
-    let status: String = r.get("status");
+/// A slot joined with its forecast, as `slots_for_day` reads it. The forecast columns are all
+/// NULL when the slot has no forecast row (they are NOT NULL in `slot_forecasts`).
+#[derive(sqlx::FromRow)]
+struct SlotRow {
+    zone: String,
+    start_at: DateTime<Utc>,
+    end_at: DateTime<Utc>,
+    price_cents: i64,
+    capacity: i32,
+    sold: i32,
+    tau: f64,
+    status: String,
+    live_held: i32,
+    entitled_s_per_km: Option<f64>,
+    non_entitled_s_per_km: Option<f64>,
+    without_pass_s_per_km: Option<f64>,
+    computed_at: Option<DateTime<Utc>>,
+}
+
+fn slot_from_row(r: SlotRow) -> Slot {
+    let capacity = r.capacity;
+    let sold = r.sold;
+    let held = r.live_held;
+    let forecast = match (
+        r.computed_at,
+        r.entitled_s_per_km,
+        r.non_entitled_s_per_km,
+        r.without_pass_s_per_km,
+    ) {
+        (Some(computed_at), Some(entitled), Some(non_entitled), Some(without_pass)) => {
+            Some(Forecast {
+                entitled_s_per_km: entitled,
+                non_entitled_s_per_km: non_entitled,
+                without_pass_s_per_km: without_pass,
+                computed_at,
+            })
+        }
+        _ => None,
+    };
+    let status = r.status;
     Slot {
-        zone: r.get("zone"),
-        start: r.get("start_at"),
-        end: r.get("end_at"),
-        price_cents: r.get("price_cents"),
+        zone: r.zone,
+        start: r.start_at,
+        end: r.end_at,
+        price_cents: r.price_cents,
         capacity,
         sold,
         held,
@@ -140,7 +157,7 @@ fn slot_from_row(r: sqlx::postgres::PgRow) -> Slot {
         } else {
             0
         },
-        tau: r.get("tau"),
+        tau: r.tau,
         status,
         forecast,
     }
