@@ -3,7 +3,7 @@
 use axum::extract::State;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 
 use crate::auth::{Admin, CurrentUser};
 use crate::error::AppResult;
@@ -52,9 +52,10 @@ pub async fn record_as(
     Ok(())
 }
 
-#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct AuditEntry {
     pub id: i64,
+    #[sqlx(rename = "actor_email")]
     pub actor: String,
     pub action: String,
     pub subject: String,
@@ -70,18 +71,7 @@ pub struct AuditQuery {
 }
 
 pub async fn list(state: &AppState, limit: i64) -> AppResult<Vec<AuditEntry>> {
-    let rows = sqlx::query("SELECT id, actor_email, action, subject, details, at FROM audit_log ORDER BY id DESC LIMIT $1").bind(limit).fetch_all(&state.pool).await?;
-    Ok(rows
-        .into_iter()
-        .map(|r| AuditEntry {
-            id: r.get("id"),
-            actor: r.get("actor_email"),
-            action: r.get("action"),
-            subject: r.get("subject"),
-            details: r.get("details"),
-            at: r.get("at"),
-        })
-        .collect())
+    Ok(sqlx::query_as::<_, AuditEntry>("SELECT id, actor_email, action, subject, details, at FROM audit_log ORDER BY id DESC LIMIT $1").bind(limit).fetch_all(&state.pool).await?)
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/audit", tag = "admin", params(AuditQuery), responses((status = 200, body = [AuditEntry])), security(("bearer" = [])))]

@@ -8,7 +8,6 @@
 
 use chrono::{DateTime, Utc};
 use serde_json::json;
-use sqlx::Row;
 
 use crate::error::{AppError, AppResult};
 use crate::jobs;
@@ -69,6 +68,15 @@ pub async fn enqueue_drifted(state: &AppState) -> AppResult<u64> {
     Ok(queued)
 }
 
+/// What a forecast job reads of its slot.
+#[derive(sqlx::FromRow)]
+struct SlotDemand {
+    sold: i32,
+    expected_trips: i32,
+    flow_veh_h: f64,
+    tau: f64,
+}
+
 /// Run one forecast job.
 pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult<()> {
     let zone = payload["zone"]
@@ -77,7 +85,7 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
         .to_string();
     let start: DateTime<Utc> = serde_json::from_value(payload["start"].clone())
         .map_err(|e| AppError::Internal(e.into()))?;
-    let row = sqlx::query(
+    let row = sqlx::query_as::<_, SlotDemand>(
         "SELECT sold, expected_trips, flow_veh_h, tau FROM slots WHERE zone = $1 AND start_at = $2",
     )
     .bind(&zone)
@@ -85,13 +93,13 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     .fetch_optional(&state.pool)
     .await?;
     let Some(row) = row else { return Ok(()) };
-    let flow: f64 = row.get("flow_veh_h");
-    let trips: i32 = row.get("expected_trips");
+    let flow = row.flow_veh_h;
+    let trips = row.expected_trips;
     if flow <= 0.0 || trips <= 0 {
         return Ok(());
     }
-    let gamma = (row.get::<i32, _>("sold") as f64 / trips as f64).clamp(MIN_GAMMA, 0.95);
-    let tau: f64 = row.get("tau");
+    let gamma = (row.sold as f64 / trips as f64).clamp(MIN_GAMMA, 0.95);
+    let tau = row.tau;
     let f = compute(flow, gamma, tau).await?;
     sqlx::query(
         "INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use chrono::{DateTime, Utc};
 use serde_json::Value;
-use sqlx::{PgConnection, Row};
+use sqlx::PgConnection;
 
 use crate::error::AppResult;
 use crate::startup::AppState;
@@ -40,6 +40,7 @@ pub async fn enqueue(
     Ok(r.rows_affected() == 1)
 }
 
+#[derive(sqlx::FromRow)]
 pub struct Job {
     pub id: i64,
     pub kind: String,
@@ -53,7 +54,7 @@ pub struct Job {
 pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
     let now = Utc::now();
     sqlx::query("UPDATE jobs SET status = 'queued', locked_until = NULL WHERE status = 'running' AND locked_until < $1").bind(now).execute(&state.pool).await?;
-    let row = sqlx::query(
+    Ok(sqlx::query_as::<_, Job>(
         "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1
          WHERE id = (SELECT id FROM jobs WHERE status = 'queued' AND run_after <= $2 ORDER BY run_after, id FOR UPDATE SKIP LOCKED LIMIT 1)
          RETURNING id, kind, payload, attempts, max_attempts",
@@ -61,14 +62,7 @@ pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
     .bind(now + chrono::Duration::minutes(10))
     .bind(state.clock.now().max(now))
     .fetch_optional(&state.pool)
-    .await?;
-    Ok(row.map(|r| Job {
-        id: r.get("id"),
-        kind: r.get("kind"),
-        payload: r.get("payload"),
-        attempts: r.get("attempts"),
-        max_attempts: r.get("max_attempts"),
-    }))
+    .await?)
 }
 
 async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppResult<()> {

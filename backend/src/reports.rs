@@ -5,7 +5,6 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
 
 use crate::auth::{Driver, FinanceOrAdmin};
 use crate::domain::{parse_date, parse_instant, ZoneCode};
@@ -88,7 +87,7 @@ pub async fn payout_report(
         unclaimed_cents: rows.iter().map(|r| r.unclaimed_cents).sum(),
     };
     let ids: Vec<String> = rows.iter().map(|r| r.id.to_string()).collect();
-    let l = sqlx::query(
+    let (pool, wallets, unclaimed) = sqlx::query_as::<_, (i64, i64, i64)>(
         "SELECT
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_pool' AND a.kind = 'rebate_pool'), 0)::bigint AS pool,
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'driver_wallet'), 0)::bigint AS wallets,
@@ -99,8 +98,6 @@ pub async fn payout_report(
     .bind(&ids)
     .fetch_one(&state.pool)
     .await?;
-    let (pool, wallets, unclaimed): (i64, i64, i64) =
-        (l.get("pool"), l.get("wallets"), l.get("unclaimed"));
     let reconciles = pool == totals.pool_cents
         && wallets == totals.paid_cents
         && unclaimed == totals.unclaimed_cents
@@ -259,9 +256,10 @@ pub async fn get_payouts(
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct RebateLine {
     pub zone: String,
+    #[sqlx(rename = "start_at")]
     pub start: DateTime<Utc>,
     pub plate: String,
     pub amount_cents: i64,
@@ -269,20 +267,10 @@ pub struct RebateLine {
 }
 
 pub async fn rebates_of(state: &AppState, user_id: uuid::Uuid) -> AppResult<Vec<RebateLine>> {
-    let rows = sqlx::query("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC LIMIT 1000")
+    Ok(sqlx::query_as::<_, RebateLine>("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC LIMIT 1000")
         .bind(user_id)
         .fetch_all(&state.pool)
-        .await?;
-    Ok(rows
-        .iter()
-        .map(|r| RebateLine {
-            zone: r.get("zone"),
-            start: r.get("start_at"),
-            plate: r.get("plate"),
-            amount_cents: r.get("amount_cents"),
-            status: r.get("status"),
-        })
-        .collect())
+        .await?)
 }
 
 #[utoipa::path(get, path = "/api/v1/rebates", tag = "wallet", responses((status = 200, body = [RebateLine])), security(("bearer" = [])))]
