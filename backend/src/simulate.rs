@@ -219,7 +219,7 @@ struct SlotInfoRow {
     capacity: i32,
     tau: f64,
     flow_veh_h: f64,
-    status: String,
+    status: crate::zones::SlotStatus,
     entitled_s_per_km: Option<f64>,
     non_entitled_s_per_km: Option<f64>,
     d_pp_s_per_km: Option<f64>,
@@ -242,7 +242,7 @@ async fn slot_info(
     .fetch_optional(&state.pool)
     .await?;
     let Some(r) = r else { return Ok(None) };
-    if r.status != "published" {
+    if r.status != crate::zones::SlotStatus::Published {
         return Ok(None);
     }
     let forecast = match (r.entitled_s_per_km, r.non_entitled_s_per_km) {

@@ -104,6 +104,26 @@ pub async fn slots_for_day(
     Ok(rows.into_iter().map(slot_from_row).collect())
 }
 
+/// The `status` column of `slots` (its CHECK constraint allows exactly these). The API shows it
+/// as the same lowercase text (`Slot::status`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
+#[sqlx(type_name = "text", rename_all = "lowercase")]
+pub enum SlotStatus {
+    Draft,
+    Published,
+    Closed,
+}
+
+impl SlotStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SlotStatus::Draft => "draft",
+            SlotStatus::Published => "published",
+            SlotStatus::Closed => "closed",
+        }
+    }
+}
+
 /// A slot joined with its forecast, as `slots_for_day` reads it. The forecast columns are all
 /// NULL when the slot has no forecast row (they are NOT NULL in `slot_forecasts`).
 #[derive(sqlx::FromRow)]
@@ -115,7 +135,7 @@ struct SlotRow {
     capacity: i32,
     sold: i32,
     tau: f64,
-    status: String,
+    status: SlotStatus,
     live_held: i32,
     entitled_s_per_km: Option<f64>,
     non_entitled_s_per_km: Option<f64>,
@@ -143,7 +163,6 @@ fn slot_from_row(r: SlotRow) -> Slot {
         }
         _ => None,
     };
-    let status = r.status;
     Slot {
         zone: r.zone,
         start: r.start_at,
@@ -152,13 +171,13 @@ fn slot_from_row(r: SlotRow) -> Slot {
         capacity,
         sold,
         held,
-        available: if status == "published" {
+        available: if r.status == SlotStatus::Published {
             (capacity - sold - held).max(0)
         } else {
             0
         },
         tau: r.tau,
-        status,
+        status: r.status.as_str().to_string(),
         forecast,
     }
 }
