@@ -335,6 +335,14 @@ fn finite(v: f64) -> f64 {
     }
 }
 
+/// The `status` column of `pricing_runs` (`PricingRun::status` shows the same lowercase text).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
+#[sqlx(type_name = "text", rename_all = "lowercase")]
+enum RunStatus {
+    Draft,
+    Published,
+}
+
 /// A row of `pricing_runs`, as `load_run` reads it.
 #[derive(sqlx::FromRow)]
 struct PricingRunRow {
@@ -383,12 +391,12 @@ pub async fn publish(
     let now = state.clock.now();
     let run = load_run(state, id).await?;
     let mut tx = state.pool.begin().await?;
-    let status: String =
+    let status: RunStatus =
         sqlx::query_scalar("SELECT status FROM pricing_runs WHERE id = $1 FOR UPDATE")
             .bind(id)
             .fetch_one(&mut *tx)
             .await?;
-    if status != "draft" {
+    if status != RunStatus::Draft {
         return Err(AppError::conflict(
             "already-published",
             "this pricing run is already published",
