@@ -8,7 +8,7 @@ use sqlx::PgConnection;
 use crate::auth::{Admin, CurrentUser};
 use crate::error::AppResult;
 use crate::extract::ApiQuery;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Record one admin action inside the caller's transaction (so it commits with the action).
 pub async fn record(

@@ -8,7 +8,8 @@ use clap::{Parser, Subcommand};
 use crate::config::Config;
 use crate::domain::Role;
 use crate::pg_cluster::{ClusterError, PrivateCluster};
-use crate::startup::{AppState, Application};
+use crate::startup::Application;
+use crate::state::AppState;
 
 #[derive(Parser)]
 #[command(name = "backend", about = "Priority Pass service", version)]
@@ -195,7 +196,7 @@ pub fn main() -> ExitCode {
                 crate::db::migrate(&pool).await?;
                 let state = AppState::new(pool, config);
                 println!("Priority Pass worker running (Ctrl-C or SIGTERM stops it)");
-                crate::jobs::run_worker(state, shutdown_signal()).await;
+                crate::worker::run_worker(state, shutdown_signal()).await;
                 Ok(ExitCode::SUCCESS)
             }
             Command::Migrate => {
@@ -274,7 +275,7 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     let worker = if state.config.worker {
         let s = state.clone();
         Some(tokio::spawn(async move {
-            crate::jobs::run_worker(s, async move {
+            crate::worker::run_worker(s, async move {
                 let _ = stop_rx.changed().await;
             })
             .await

@@ -5,7 +5,7 @@
 
 use crate::domain::Role;
 use crate::error::AppResult;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 pub const ADMIN_EMAIL: &str = "admin@demo.priority-pass.city";
 pub const FINANCE_EMAIL: &str = "finance@demo.priority-pass.city";

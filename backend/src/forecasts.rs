@@ -11,7 +11,7 @@ use serde_json::json;
 
 use crate::error::{AppError, AppResult};
 use crate::jobs;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Seeds of a forecast (mean over seeds of per-run medians).
 pub const SEEDS: [u64; 3] = [1, 2, 3];

@@ -1,19 +1,13 @@
-//! A job queue in PostgreSQL (`FOR UPDATE SKIP LOCKED`) and the background worker.
-//!
-//! `backend serve` runs one worker in-process (unless `PP_WORKER=0`); `backend worker` runs the
-//! same loop alone, on any machine that reaches the database. Each tick the worker settles the
-//! slots that have ended, expires unclaimed rebates past 90 days, releases expired quotes, queues
-//! forecasts for slots whose sales moved, and runs ready jobs. Failed
-//! jobs are retried with exponential back-off up to `max_attempts`.
-
-use std::time::Duration;
+//! A job queue in PostgreSQL (`FOR UPDATE SKIP LOCKED`): enqueue (one pending job per kind and
+//! key), claim (a lease; a dead worker's job is retaken after it), finish (failed jobs are retried
+//! with exponential back-off up to `max_attempts`). What runs the jobs is [`crate::worker`].
 
 use chrono::{DateTime, Utc};
 use serde_json::Value;
 use sqlx::PgConnection;
 
 use crate::error::AppResult;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 pub const FORECAST: &str = "forecast";
 
@@ -65,7 +59,8 @@ pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
     .await?)
 }
 
-async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppResult<()> {
+/// Record a job's outcome: done, retried with exponential back-off, or failed for good.
+pub async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppResult<()> {
     let now = Utc::now();
     match result {
         Ok(()) => {
@@ -87,53 +82,4 @@ async fn finish(state: &AppState, job: &Job, result: Result<(), String>) -> AppR
         }
     }
     Ok(())
-}
-
-async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
-    match job.kind.as_str() {
-        FORECAST => crate::forecasts::run_job(state, &job.payload)
-            .await
-            .map_err(|e| e.to_string()),
-        other => Err(format!("unknown job kind {other}")),
-    }
-}
-
-/// Run ready jobs until none is left (or `max` ran). Returns how many ran.
-pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
-    let mut n = 0;
-    while n < max {
-        let Some(job) = claim(state).await? else {
-            break;
-        };
-        let r = execute(state, &job).await;
-        finish(state, &job, r).await?;
-        n += 1;
-    }
-    Ok(n)
-}
-
-/// One worker tick: settle ended slots, expire old unclaimed rebates, run ready jobs.
-pub async fn tick(state: &AppState) -> AppResult<()> {
-    crate::settlement::settle_due(state).await?;
-    crate::settlement::expire_unclaimed(state).await?;
-    let mut conn = state.pool.acquire().await?;
-    crate::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
-    drop(conn);
-    crate::forecasts::enqueue_drifted(state).await?;
-    run_ready(state, 50).await?;
-    Ok(())
-}
-
-/// The worker loop (stops when `stop` resolves).
-pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output = ()>) {
-    tokio::pin!(stop);
-    loop {
-        if let Err(e) = tick(&state).await {
-            tracing::warn!(error = %e, "worker tick failed");
-        }
-        tokio::select! {
-            _ = &mut stop => break,
-            _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
-        }
-    }
 }

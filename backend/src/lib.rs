@@ -62,6 +62,8 @@ pub mod ttl_cache;
 pub mod vehicles;
 pub mod wallet;
 pub mod web;
+pub mod worker;
 pub mod zones;
 
-pub use startup::{AppState, Application};
+pub use startup::Application;
+pub use state::AppState;

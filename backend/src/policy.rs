@@ -11,7 +11,7 @@ use crate::auth::Admin;
 use crate::domain::ZoneCode;
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath};
-use crate::startup::AppState;
+use crate::state::AppState;
 use crate::zones::{parse_zone_path, zone_exists};
 
 /// Trips per hour through a 3x3 zone are 12 entrances x flow per entrance.
@@ -43,7 +43,7 @@ impl ZonePolicy {
             scenario: 1,
             tau: None,
             target_gamma: None,
-            city_share: 0.1,
+            city_share: crate::zones::DEFAULT_CITY_SHARE,
             peak_flow_veh_h: 300.0,
             max_non_entitled_delay_increase_pct: None,
             hourly_flow_veh_h: None,

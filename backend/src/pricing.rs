@@ -17,7 +17,7 @@ use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::policy::{self, ZonePolicy, ENTRANCES_PER_ZONE};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Persons in the synthetic population of a pricing run, and its seed.
 pub const POPULATION_N: usize = 10_000;

@@ -11,7 +11,7 @@ use crate::domain::{parse_date, parse_instant, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::ApiQuery;
 use crate::settlement::{self, Settlement};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]

@@ -22,7 +22,7 @@ use crate::domain::{Plate, SlotStart, ZoneCode};
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiJson;
 use crate::ledger::{self, Account, SystemAccount, TxKind};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Days an unclaimed rebate waits for its plate to be registered.
 pub const UNCLAIMED_DAYS: i64 = 90;

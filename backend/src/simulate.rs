@@ -19,7 +19,7 @@ use uuid::Uuid;
 
 use crate::domain::{SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Synthetic drivers are users `twin-NNNNNN@twin.priority-pass.invalid` with plates `TWNNNNNN`.
 const TWIN_DOMAIN: &str = "twin.priority-pass.invalid";

@@ -15,8 +15,7 @@ use tower_http::trace::TraceLayer;
 use crate::config::Config;
 use crate::error::{AppError, REQUEST_ID};
 use crate::extract::MAX_BODY_BYTES;
-
-pub use crate::state::AppState;
+use crate::state::AppState;
 
 /// Give every request an id (`x-request-id`, taken from the client when sane), visible to error bodies.
 async fn request_id(req: Request, next: Next) -> Response {

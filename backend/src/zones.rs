@@ -11,7 +11,7 @@ use crate::auth::{Admin, CurrentUser};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::{is_check_violation, AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath, ApiQuery};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Zone {
@@ -78,6 +78,9 @@ pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<
             .await?,
     )
 }
+
+/// The city's part of a zone-hour's revenue when the zone has no policy of its own.
+pub const DEFAULT_CITY_SHARE: f64 = 0.1;
 
 /// Slot rows for a zone and a UTC day. `held` counts quotes that are open and not yet expired.
 pub async fn slots_for_day(
@@ -383,11 +386,10 @@ pub async fn put_slot(
     }
     write_slot(&mut tx, &zone, start, &req, now).await?;
     // The city's part of this hour's revenue follows the zone policy, as for a pricing run.
-    let policy = crate::policy::load(&mut tx, zone.as_str()).await?;
-    sqlx::query("UPDATE slots SET city_share = $3 WHERE zone = $1 AND start_at = $2")
+    sqlx::query("UPDATE slots SET city_share = COALESCE((SELECT city_share FROM zone_policies WHERE zone = $1), $3) WHERE zone = $1 AND start_at = $2")
         .bind(zone.as_str())
         .bind(start.at())
-        .bind(policy.city_share)
+        .bind(DEFAULT_CITY_SHARE)
         .execute(&mut *tx)
         .await?;
     audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;

@@ -15,7 +15,7 @@ use super::page::{
 use super::svg::{self, Bar, BarChart, LineChart, Series};
 use crate::domain::{parse_date, ZoneCode};
 use crate::error::AppError;
-use crate::startup::AppState;
+use crate::state::AppState;
 use crate::zones::{self, Zone};
 
 fn date_or_today(state: &AppState, raw: Option<&str>) -> (NaiveDate, FormError) {

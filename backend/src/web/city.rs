@@ -19,7 +19,7 @@ use super::svg::{self, Bar, BarChart, Heatmap, LineChart, Series};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::AppError;
 use crate::pricing::{self, PricingRun, RunSlot};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 fn usd(v: f64) -> String {
     format!("${v:.2}")

@@ -12,7 +12,7 @@ use super::page::{
 };
 use super::svg::esc;
 use crate::simulate::{self, GroupStats, SimRequest};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 #[derive(Template)]
 #[template(path = "admin/simulation.html")]

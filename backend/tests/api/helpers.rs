@@ -2,7 +2,8 @@
 
 use backend::config::Config;
 use backend::domain::Role;
-use backend::startup::{AppState, Application};
+use backend::startup::Application;
+use backend::state::AppState;
 use chrono::{DateTime, Duration, Timelike, Utc};
 use serde_json::{json, Value};
 use uuid::Uuid;

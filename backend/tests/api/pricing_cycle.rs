@@ -189,7 +189,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     app.verify(&admin, &nobuy2).await;
 
     // Forecasts: the worker runs the queued jobs; the slot then shows its forecast.
-    let n = backend::jobs::run_ready(&app.state, 500).await.unwrap();
+    let n = backend::worker::run_ready(&app.state, 500).await.unwrap();
     assert!(n >= 1);
     let slots = app
         .get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None)

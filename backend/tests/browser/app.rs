@@ -4,7 +4,8 @@ use std::path::{Path, PathBuf};
 
 use backend::config::Config;
 use backend::domain::Role;
-use backend::startup::{AppState, Application};
+use backend::startup::Application;
+use backend::state::AppState;
 use chrono::{DateTime, Duration, Timelike, Utc};
 
 use crate::webdriver::{Browser, ChromeDriver};

@@ -1,0 +1,60 @@
+//! The background worker: `backend serve` runs one in-process (unless `PP_WORKER=0`); `backend
+//! worker` runs the same loop alone, on any machine that reaches the database. Each tick it
+//! settles the slots that have ended, expires unclaimed rebates past 90 days, releases expired
+//! quotes, queues forecasts for slots whose sales moved, and runs ready jobs of the queue
+//! ([`crate::jobs`]), dispatching each by its kind.
+
+use std::time::Duration;
+
+use crate::error::AppResult;
+use crate::jobs::{self, Job, FORECAST};
+use crate::state::AppState;
+
+async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
+    match job.kind.as_str() {
+        FORECAST => crate::forecasts::run_job(state, &job.payload)
+            .await
+            .map_err(|e| e.to_string()),
+        other => Err(format!("unknown job kind {other}")),
+    }
+}
+
+/// Run ready jobs until none is left (or `max` ran). Returns how many ran.
+pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
+    let mut n = 0;
+    while n < max {
+        let Some(job) = jobs::claim(state).await? else {
+            break;
+        };
+        let r = execute(state, &job).await;
+        jobs::finish(state, &job, r).await?;
+        n += 1;
+    }
+    Ok(n)
+}
+
+/// One worker tick: settle ended slots, expire old unclaimed rebates, run ready jobs.
+pub async fn tick(state: &AppState) -> AppResult<()> {
+    crate::settlement::settle_due(state).await?;
+    crate::settlement::expire_unclaimed(state).await?;
+    let mut conn = state.pool.acquire().await?;
+    crate::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
+    drop(conn);
+    crate::forecasts::enqueue_drifted(state).await?;
+    run_ready(state, 50).await?;
+    Ok(())
+}
+
+/// The worker loop (stops when `stop` resolves).
+pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output = ()>) {
+    tokio::pin!(stop);
+    loop {
+        if let Err(e) = tick(&state).await {
+            tracing::warn!(error = %e, "worker tick failed");
+        }
+        tokio::select! {
+            _ = &mut stop => break,
+            _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
+        }
+    }
+}
