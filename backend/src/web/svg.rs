@@ -2,7 +2,8 @@
 //!
 //! Each function returns a self-contained `<svg>` element (escaped text, presentation attributes
 //! instead of `style=` so that the pages' Content-Security-Policy holds). The SVG has `role="img"`
-//! and a `<title>`; every page that shows one also shows the numbers in a table or `<details>`.
+//! (the zone map with links: `role="group"`) and a `<title>`; every page that shows one also shows
+//! the numbers in a table or `<details>`.
 
 use std::fmt::Write;
 
@@ -599,6 +600,10 @@ pub struct MapCell {
 }
 
 /// The city's zones as a grid of squares (by `grid_row` / `grid_col`), each a link when `href` is set.
+///
+/// A map with links is a `role="group"` named by its title, not `role="img"`: an image's children
+/// are presentational, so links inside one would be hidden from assistive technology and could
+/// not be reached as links (axe's `nested-interactive`). Each link keeps its own name and focus.
 pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
     let mut o = String::new();
     let (mut r0, mut r1, mut c0, mut c1) = (i32::MAX, i32::MIN, i32::MAX, i32::MIN);
@@ -619,8 +624,13 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
     let h = rows * (size + gap) + gap;
     let _ = write!(
         o,
-        r#"<svg class="zone-map" id="{id}" viewBox="0 0 {w} {h}" role="img" aria-labelledby="{id}-title" xmlns="http://www.w3.org/2000/svg" font-family="system-ui, sans-serif"><title id="{id}-title">{t}</title>"#,
+        r#"<svg class="zone-map" id="{id}" viewBox="0 0 {w} {h}" role="{role}" aria-labelledby="{id}-title" xmlns="http://www.w3.org/2000/svg" font-family="system-ui, sans-serif"><title id="{id}-title">{t}</title>"#,
         id = esc(id),
+        role = if cells.iter().any(|c| c.href.is_some()) {
+            "group"
+        } else {
+            "img"
+        },
         w = num(w),
         h = num(h),
         t = esc(title)
@@ -629,24 +639,27 @@ pub fn zone_map(id: &str, title: &str, cells: &[MapCell]) -> String {
         let x = gap + (c.col - c0) as f64 * (size + gap);
         let y = gap + (c.row - r0) as f64 * (size + gap);
         let text = if c.dark { "#ffffff" } else { "#000000" };
+        // The zone's full name and label: the link's name (its `<title>`, which also is the
+        // tooltip), else the square's tooltip. Not an `aria-label`: that would hide the visible
+        // text from the name (axe: label-content-name-mismatch).
+        let tip = format!(
+            "<title>{} {}: {}</title>",
+            esc(&c.code),
+            esc(&c.name),
+            esc(&c.label)
+        );
         if let Some(href) = &c.href {
-            let _ = write!(
-                o,
-                r#"<a class="zone-link" href="{h}" aria-label="{a}">"#,
-                h = esc(href),
-                a = esc(&format!("{} {}: {}", c.code, c.name, c.label))
-            );
+            let _ = write!(o, r#"<a class="zone-link" href="{h}">{tip}"#, h = esc(href));
         }
         let _ = write!(
             o,
-            r##"<rect class="zone" data-zone="{code}" x="{x}" y="{y}" width="{s}" height="{s}" rx="10" fill="{f}" stroke="#475467" stroke-width="1"><title>{code} {name}: {label}</title></rect>"##,
+            r##"<rect class="zone" data-zone="{code}" x="{x}" y="{y}" width="{s}" height="{s}" rx="10" fill="{f}" stroke="#475467" stroke-width="1">{t}</rect>"##,
             code = esc(&c.code),
-            name = esc(&c.name),
-            label = esc(&c.label),
             x = num(x),
             y = num(y),
             s = num(size),
-            f = esc(&c.fill)
+            f = esc(&c.fill),
+            t = if c.href.is_some() { "" } else { tip.as_str() }
         );
         let _ = write!(
             o,
@@ -860,5 +873,35 @@ mod tests {
         assert_eq!(svg.matches("<a class=\"zone-link\"").count(), 4);
         assert!(svg.contains("North &amp; co"));
         assert!(svg.contains(r#"viewBox="0 0 264 264""#), "{svg}");
+        // Links inside an image would be presentational (axe: nested-interactive): a named group.
+        assert!(
+            svg.starts_with("<svg")
+                && svg[..svg.find('>').unwrap()]
+                    .contains(r#"role="group" aria-labelledby="m-title""#),
+            "{svg}"
+        );
+        assert!(!svg.contains(r#"role="img""#), "{svg}");
+        // Each link is named by its title (code, full name, label), which contains its visible text.
+        assert!(
+            svg.contains(r#"<a class="zone-link" href="/zones/Z1"><title>Z1 North &amp; co: $1.00</title><rect"#),
+            "{svg}"
+        );
+        assert!(!svg.contains("aria-label"), "{svg}");
+        // Without links (nothing on sale) the map stays an image.
+        let plain: Vec<MapCell> = cells
+            .into_iter()
+            .map(|c| MapCell { href: None, ..c })
+            .collect();
+        let svg = zone_map("m", "Zones", &plain);
+        assert!(
+            svg.contains(r#"role="img" aria-labelledby="m-title""#),
+            "{svg}"
+        );
+        assert_eq!(
+            svg.matches("<title>Z").count(),
+            4,
+            "each square keeps its tooltip"
+        );
+        assert_eq!(svg.matches("<a ").count(), 0);
     }
 }
