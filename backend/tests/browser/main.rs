@@ -1,10 +1,12 @@
 //! Browser tests: the real app (fresh PostgreSQL database, port 0) driven by headless Chromium
 //! through chromedriver. Screenshots of every page go to `<target>/screenshots/<name>.png`.
+//! `a11y.rs` runs axe-core (vendored, no network) on every page and fails on any violation.
 //!
 //! Needs the Debian packages `chromium` and `chromium-driver` (`.ci/run` installs them). Without
 //! them the tests fail, unless `PP_SKIP_BROWSER=1` is set. `PP_CHROMIUM` and `PP_CHROMEDRIVER`
 //! choose other binaries.
 
+mod a11y;
 mod app;
 mod nojs;
 mod webdriver;

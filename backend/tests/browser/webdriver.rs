@@ -1,7 +1,7 @@
 //! A minimal W3C WebDriver client over reqwest, and the chromedriver process that serves it.
 //!
 //! Only what the browser tests use: sessions, navigation, elements (find, click, type, text,
-//! attributes), scripts, window size and screenshots.
+//! attributes), scripts (sync and async), window size and screenshots.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -422,6 +422,24 @@ impl Browser {
         self.cmd(
             reqwest::Method::POST,
             "/execute/sync",
+            Some(json!({"script": script, "args": args})),
+        )
+        .await
+    }
+
+    /// Run an asynchronous script (`execute/async`): it gets `args`, then a callback as its last
+    /// argument, and the value passed to the callback is returned. `timeout_ms` is the session's
+    /// script timeout for it.
+    pub async fn execute_async(&self, script: &str, args: Vec<Value>, timeout_ms: u64) -> Value {
+        self.cmd(
+            reqwest::Method::POST,
+            "/timeouts",
+            Some(json!({"script": timeout_ms})),
+        )
+        .await;
+        self.cmd(
+            reqwest::Method::POST,
+            "/execute/async",
             Some(json!({"script": script, "args": args})),
         )
         .await
