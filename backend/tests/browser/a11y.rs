@@ -203,6 +203,7 @@ async fn axe_finds_no_violation_on_any_page() {
         &format!("/zones?date={day}&hour={}", chrono::Timelike::hour(&sale)),
     )
     .await;
+    zone_map_works_with_the_keyboard(b).await;
     a.visit("zone day", &format!("/zones/C2?date={day}")).await;
     b.click_here(&format!("input[name=start][value='{start}']"))
         .await;
@@ -272,4 +273,83 @@ async fn axe_finds_no_violation_on_any_page() {
 
     a.assert_clean();
     app.finish().await;
+}
+
+/// The accessibility tree's (role, name) of the element matching `css` (Chromium's own computation).
+async fn ax_role_and_name(b: &Browser, css: &str) -> (String, String) {
+    let doc = b.cdp("DOM.getDocument", json!({"depth": 0})).await;
+    let node = b
+        .cdp(
+            "DOM.querySelector",
+            json!({"nodeId": doc["root"]["nodeId"], "selector": css}),
+        )
+        .await;
+    let ax = b
+        .cdp(
+            "Accessibility.getPartialAXTree",
+            json!({"nodeId": node["nodeId"], "fetchRelatives": false}),
+        )
+        .await;
+    let n = &ax["nodes"][0];
+    (
+        n["role"]["value"].as_str().unwrap_or_default().to_string(),
+        n["name"]["value"].as_str().unwrap_or_default().to_string(),
+    )
+}
+
+/// On the zone map (the current page): the map is a named group, each zone a named link that Tab
+/// reaches in order, and Enter follows the focused one.
+async fn zone_map_works_with_the_keyboard(b: &Browser) {
+    let (role, name) = ax_role_and_name(b, "svg.zone-map").await;
+    assert_eq!(role, "group", "the map: {role} {name:?}");
+    assert!(
+        name.starts_with("Zones on "),
+        "the map is named by its title: {name:?}"
+    );
+    let (role, name) = ax_role_and_name(b, "a.zone-link[href^='/zones/C2']").await;
+    assert_eq!(role, "link");
+    assert!(
+        name.starts_with("C2 Old Town: $"),
+        "the link's name: {name:?}"
+    );
+    b.execute(
+        "document.activeElement && document.activeElement.blur(); window.scrollTo(0, 0)",
+        vec![],
+    )
+    .await;
+    let focused = || async {
+        b.execute(
+            "var e = document.activeElement; return e && e.matches('a.zone-link') ? e.getAttribute('href') : null",
+            vec![],
+        )
+        .await
+    };
+    let mut tabs = 0;
+    while focused().await.is_null() {
+        b.press("\u{E004}").await;
+        tabs += 1;
+        assert!(tabs < 60, "Tab reaches the zone map's links");
+    }
+    let mut seen = vec![];
+    for i in 1..=6 {
+        let href = focused().await;
+        let href = href.as_str().unwrap_or_default();
+        assert!(
+            href.starts_with(&format!("/zones/C{i}")),
+            "Tab {i} on the map: {href}"
+        );
+        seen.push(href.to_string());
+        if i < 6 {
+            b.press("\u{E004}").await;
+        }
+    }
+    b.mark_page().await;
+    b.press("\u{E007}").await;
+    b.wait_new_page("Enter on a zone link").await;
+    assert!(
+        b.current_url().await.contains(&seen[5]),
+        "Enter follows the focused link: {} (focused {})",
+        b.current_url().await,
+        seen[5]
+    );
 }
