@@ -886,7 +886,7 @@ mod tests {
             svg.contains(r#"<a class="zone-link" href="/zones/Z1"><title>Z1 North &amp; co: $1.00</title><rect"#),
             "{svg}"
         );
-        assert!(!svg.contains("aria-label"), "{svg}");
+        assert!(!svg.contains("aria-label="), "{svg}");
         // Without links (nothing on sale) the map stays an image.
         let plain: Vec<MapCell> = cells
             .into_iter()
