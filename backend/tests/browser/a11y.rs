@@ -267,6 +267,7 @@ async fn axe_finds_no_violation_on_any_page() {
     b.click_here("#device-zones input[value='C2']").await;
     b.click_css("#create-device").await;
     a.here("devices, one created").await;
+    app.shot("admin-devices").await;
     a.visit("plates", "/admin/plates").await;
     a.visit("finance", "/finance").await;
     a.visit("a page for drivers, as an admin", "/wallet").await;
