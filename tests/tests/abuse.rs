@@ -837,7 +837,7 @@ mod fuzz {
                 Just(b"{\"a\":".to_vec()),
                 Just("[".repeat(10_000).into_bytes())
             ],
-            |raw| send(raw),
+            send,
         );
         if let Err(e) = r {
             panic!("{} {} (raw bytes): {e}", t.method, t.path);
@@ -907,7 +907,7 @@ fn fuzzed_json_bodies_never_get_a_server_error_and_every_refusal_is_a_problem() 
     }
     rt.block_on(async {
         let pool = s.pool().await;
-        let (u, w) = backend::ledger::audit(&mut *pool.acquire().await.unwrap())
+        let (u, w) = backend::ledger::audit(&mut pool.acquire().await.unwrap())
             .await
             .unwrap();
         assert_eq!((u, w), (0, 0));

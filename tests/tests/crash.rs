@@ -2,6 +2,7 @@
 //! 1. the server is SIGKILLed twice while 16 clients buy, and restarted;
 //! 2. PostgreSQL (a dedicated private cluster) is stopped and started again while clients buy:
 //!    the service answers 503 problem bodies while it is away and recovers without a restart.
+//!
 //! After each, every purchase a client saw confirmed exists, none it saw refused exists, no slot
 //! is oversold, every ledger transaction balances and every wallet equals its entries.
 

@@ -23,7 +23,7 @@ async fn count(s: &Server, sql: &str) -> i64 {
 
 async fn ledger_audit(s: &Server) -> (i64, i64) {
     let pool = s.pool().await;
-    let a = backend::ledger::audit(&mut *pool.acquire().await.unwrap())
+    let a = backend::ledger::audit(&mut pool.acquire().await.unwrap())
         .await
         .unwrap();
     pool.close().await;

@@ -31,7 +31,7 @@ pub async fn spawn_app_with(f: impl FnOnce(&mut Config)) -> TestApp {
     let app = Application::build(config).await.expect("build app");
     let state = app.state().clone();
     backend::ledger::ensure_system_accounts(
-        &mut *state.pool.acquire().await.unwrap(),
+        &mut state.pool.acquire().await.unwrap(),
         state.clock.now(),
     )
     .await
@@ -237,7 +237,7 @@ impl TestApp {
 
     /// Ledger invariants: (unbalanced transactions, wallets differing from their entries).
     pub async fn ledger_audit(&self) -> (i64, i64) {
-        backend::ledger::audit(&mut *self.state.pool.acquire().await.unwrap())
+        backend::ledger::audit(&mut self.state.pool.acquire().await.unwrap())
             .await
             .unwrap()
     }

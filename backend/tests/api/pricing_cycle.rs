@@ -302,9 +302,8 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
         revenue - city
     );
     // The worker does not settle it again.
-    assert_eq!(
+    assert!(
         backend::settlement::settle_due(&app.state).await.unwrap() >= 1,
-        true,
         "the other ended slots of the day get settled"
     );
     assert_eq!(app.count("SELECT count(*) FROM settlements WHERE zone = 'Z1' AND start_at = (SELECT min(start_at) + interval '8 hours' FROM slots WHERE zone = 'Z1')").await, 1);
