@@ -81,7 +81,8 @@ async fn a_restart_keeps_sessions_and_device_tokens_and_the_private_cluster_need
         println!("SKIPPED: no PostgreSQL server binaries");
         return;
     }
-    let dir = std::env::temp_dir().join(format!("pp-e2e-restart-{}", uuid::Uuid::new_v4().simple()));
+    let dir =
+        std::env::temp_dir().join(format!("pp-e2e-restart-{}", uuid::Uuid::new_v4().simple()));
     std::fs::create_dir_all(&dir).unwrap();
     let port = free_port();
     let mut s = Server {
@@ -138,7 +139,19 @@ async fn a_restart_keeps_sessions_and_device_tokens_and_the_private_cluster_need
     let pg_port = pid_file.lines().nth(3).unwrap().trim().to_string();
     let psql = backend::pg_cluster::find_bindir().unwrap().join("psql");
     let out = std::process::Command::new(&psql)
-        .args(["-h", "127.0.0.1", "-p", &pg_port, "-U", "postgres", "-w", "-d", "postgres", "-c", "SELECT count(*) FROM ledger_entries"])
+        .args([
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &pg_port,
+            "-U",
+            "postgres",
+            "-w",
+            "-d",
+            "postgres",
+            "-c",
+            "SELECT count(*) FROM ledger_entries",
+        ])
         .env_remove("PGPASSWORD")
         .env("PGPASSFILE", "/nonexistent")
         .stdin(Stdio::null())
@@ -187,29 +200,56 @@ async fn a_rogue_or_revoked_device_cannot_report_for_foreign_zones_or_rewrite_se
                 )
                 .await;
             assert_eq!(st, 201, "{d}");
-            (d["id"].as_str().unwrap().to_string(), d["token"].as_str().unwrap().to_string())
+            (
+                d["id"].as_str().unwrap().to_string(),
+                d["token"].as_str().unwrap().to_string(),
+            )
         }
     };
     let (ra_id, ra) = mk(json!(["RA"])).await;
     let (_, rb) = mk(json!(["RB"])).await;
     // A device without zones, or with an unknown one, is refused.
     let (st, b) = s
-        .call("POST", "/api/v1/admin/devices", Some(&admin), Some(json!({"name": "x", "zones": ["NOPE"]})), &[])
+        .call(
+            "POST",
+            "/api/v1/admin/devices",
+            Some(&admin),
+            Some(json!({"name": "x", "zones": ["NOPE"]})),
+            &[],
+        )
         .await;
     assert_problem(st, &b, 422, "unknown zone");
     assert_eq!(b["field"], "zones[0]");
     // The list never shows tokens.
-    let (_, list) = s.call("GET", "/api/v1/admin/devices", Some(&admin), None, &[]).await;
+    let (_, list) = s
+        .call("GET", "/api/v1/admin/devices", Some(&admin), None, &[])
+        .await;
     assert_eq!(list.as_array().unwrap().len(), 2);
-    assert!(list.as_array().unwrap().iter().all(|d| d.get("token").is_none()));
+    assert!(list
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|d| d.get("token").is_none()));
 
     let buyer = s.driver("buyer", 1, 1000).await;
     let (st, q) = s
-        .call("POST", "/api/v1/quotes", Some(&buyer.token), Some(json!({"zone": "RA", "start": slots[0].1, "vehicle_id": buyer.vehicles[0]})), &[])
+        .call(
+            "POST",
+            "/api/v1/quotes",
+            Some(&buyer.token),
+            Some(json!({"zone": "RA", "start": slots[0].1, "vehicle_id": buyer.vehicles[0]})),
+            &[],
+        )
         .await;
     assert_eq!(st, 201, "{q}");
     let (st, _) = s
-        .call("POST", "/api/v1/passes", Some(&buyer.token), Some(json!({"quote_id": q["id"]})), &[("Idempotency-Key", "buy-1")])
+        .call(
+            "POST",
+            "/api/v1/passes",
+            Some(&buyer.token),
+            Some(json!({"quote_id": q["id"]})),
+            &[("Idempotency-Key", "buy-1")],
+        )
         .await;
     assert_eq!(st, 201);
     set_clock(&s, &admin, start + chrono::Duration::minutes(30)).await;
@@ -221,25 +261,58 @@ async fn a_rogue_or_revoked_device_cannot_report_for_foreign_zones_or_rewrite_se
     assert_problem(st, &b, 403, "foreign zone feed");
     let before = count(&s, "SELECT count(*) FROM detections").await;
     let (st, r) = s
-        .call("POST", "/api/v1/controller/detections", Some(&rb), Some(json!({"detections": [{"plate": "ROGUE1", "zone": "RA", "seen_at": at}]})), &[])
+        .call(
+            "POST",
+            "/api/v1/controller/detections",
+            Some(&rb),
+            Some(json!({"detections": [{"plate": "ROGUE1", "zone": "RA", "seen_at": at}]})),
+            &[],
+        )
         .await;
     assert_eq!(st, 202);
     assert_eq!(r["accepted"], 0);
-    assert!(r["rejected"][0]["reason"].as_str().unwrap().starts_with("zone:"), "{r}");
+    assert!(
+        r["rejected"][0]["reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("zone:"),
+        "{r}"
+    );
     assert_eq!(count(&s, "SELECT count(*) FROM detections").await, before);
 
     // The RA camera reports one plate five times: stored once.
-    let five: Vec<Value> = (0..5).map(|_| json!({"plate": "SEEN1", "zone": "RA", "seen_at": at})).collect();
+    let five: Vec<Value> = (0..5)
+        .map(|_| json!({"plate": "SEEN1", "zone": "RA", "seen_at": at}))
+        .collect();
     let (_, r) = s
-        .call("POST", "/api/v1/controller/detections", Some(&ra), Some(json!({"detections": five})), &[])
+        .call(
+            "POST",
+            "/api/v1/controller/detections",
+            Some(&ra),
+            Some(json!({"detections": five})),
+            &[],
+        )
         .await;
-    assert_eq!((r["accepted"].as_u64(), r["duplicates"].as_u64()), (Some(5), Some(4)), "{r}");
-    assert_eq!(count(&s, "SELECT count(*) FROM detections WHERE plate = 'SEEN1'").await, 1);
+    assert_eq!(
+        (r["accepted"].as_u64(), r["duplicates"].as_u64()),
+        (Some(5), Some(4)),
+        "{r}"
+    );
+    assert_eq!(
+        count(&s, "SELECT count(*) FROM detections WHERE plate = 'SEEN1'").await,
+        1
+    );
 
     // After settlement, the hour's detections are refused: nobody rewrites who gets rebates.
     set_clock(&s, &admin, start + chrono::Duration::minutes(70)).await;
     let (st, settled) = s
-        .call("POST", "/api/v1/admin/settlements", Some(&admin), Some(json!({"zone": "RA", "start": slots[0].1})), &[])
+        .call(
+            "POST",
+            "/api/v1/admin/settlements",
+            Some(&admin),
+            Some(json!({"zone": "RA", "start": slots[0].1})),
+            &[],
+        )
         .await;
     assert_eq!(st, 201, "{settled}");
     assert_eq!(settled["non_entitled_vehicles"], 1);
@@ -250,12 +323,39 @@ async fn a_rogue_or_revoked_device_cannot_report_for_foreign_zones_or_rewrite_se
         ]})), &[])
         .await;
     assert_eq!(r["accepted"], 0, "{r}");
-    assert!(r["rejected"][0]["reason"].as_str().unwrap().contains("settled"), "{r}");
-    assert!(r["rejected"][1]["reason"].as_str().unwrap().contains("older"), "{r}");
-    assert_eq!(count(&s, "SELECT count(*) FROM detections WHERE plate IN ('LATE1', 'OLD1')").await, 0);
+    assert!(
+        r["rejected"][0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("settled"),
+        "{r}"
+    );
+    assert!(
+        r["rejected"][1]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("older"),
+        "{r}"
+    );
+    assert_eq!(
+        count(
+            &s,
+            "SELECT count(*) FROM detections WHERE plate IN ('LATE1', 'OLD1')"
+        )
+        .await,
+        0
+    );
 
     // Revoked: the token is refused (401) on both controller routes, and the revocation is audited.
-    let (st, _) = s.call("DELETE", &format!("/api/v1/admin/devices/{ra_id}"), Some(&admin), None, &[]).await;
+    let (st, _) = s
+        .call(
+            "DELETE",
+            &format!("/api/v1/admin/devices/{ra_id}"),
+            Some(&admin),
+            None,
+            &[],
+        )
+        .await;
     assert_eq!(st, 204);
     let (st, b) = s.call("GET", &feed_ra, Some(&ra), None, &[]).await;
     assert_problem(st, &b, 401, "revoked device reads the feed");
@@ -263,13 +363,23 @@ async fn a_rogue_or_revoked_device_cannot_report_for_foreign_zones_or_rewrite_se
         .call("POST", "/api/v1/controller/detections", Some(&ra), Some(json!({"detections": [{"plate": "AFTER1", "zone": "RA", "seen_at": instant(start + chrono::Duration::minutes(65))}]})), &[])
         .await;
     assert_problem(st, &b, 401, "revoked device posts");
-    assert_eq!(count(&s, "SELECT count(*) FROM audit_log WHERE action = 'device.revoke'").await, 1);
+    assert_eq!(
+        count(
+            &s,
+            "SELECT count(*) FROM audit_log WHERE action = 'device.revoke'"
+        )
+        .await,
+        1
+    );
     assert_eq!(ledger_audit(&s).await, (0, 0));
     println!("reliability|trust.devices|foreign-zone feed 403, foreign-zone and settled-hour and too-old detections refused per item, 5 reports of a plate stored once, revoked token 401; ledger audit (0, 0)");
 }
 
 fn signed(body: &str, secret: &str, t: i64) -> String {
-    format!("t={t},v1={}", backend::payments::sign(secret, t, body.as_bytes()))
+    format!(
+        "t={t},v1={}",
+        backend::payments::sign(secret, t, body.as_bytes())
+    )
 }
 
 async fn webhook(s: &Server, body: &str, signature: Option<&str>) -> (u16, Value) {
@@ -307,13 +417,25 @@ async fn forged_stale_and_replayed_webhooks_change_nothing_and_a_success_credits
     let d = s.driver("payer", 0, 0).await;
     // A top-up in webhook mode is pending and credits nothing; its key replays it.
     let (st, t1, replayed) = top_up(&s, &d.token, "tu-1", 2500).await;
-    assert_eq!((st, t1["status"].as_str(), replayed), (201, Some("pending"), false), "{t1}");
+    assert_eq!(
+        (st, t1["status"].as_str(), replayed),
+        (201, Some("pending"), false),
+        "{t1}"
+    );
     let (st, again, replayed) = top_up(&s, &d.token, "tu-1", 2500).await;
     assert_eq!((st, replayed), (201, true));
     assert_eq!(again["id"], t1["id"]);
     let (st, b, _) = top_up(&s, &d.token, "tu-1", 9999).await;
     assert_problem(st, &b, 422, "same key, other amount");
-    let (st, b) = s.call("POST", "/api/v1/wallet/top-ups", Some(&d.token), Some(json!({"amount_cents": 100})), &[]).await;
+    let (st, b) = s
+        .call(
+            "POST",
+            "/api/v1/wallet/top-ups",
+            Some(&d.token),
+            Some(json!({"amount_cents": 100})),
+            &[],
+        )
+        .await;
     assert_problem(st, &b, 400, "no Idempotency-Key");
     assert_eq!(balance(&s, &d.token).await, 0);
     assert_eq!(count(&s, "SELECT count(*) FROM top_ups").await, 1);
@@ -323,37 +445,94 @@ async fn forged_stale_and_replayed_webhooks_change_nothing_and_a_success_credits
     let good = json!({"event_id": "evt-1", "type": "top_up.succeeded", "top_up_id": id, "amount_cents": 2500}).to_string();
     let forged: Vec<(&str, String, Option<String>, u16)> = vec![
         ("no signature", good.clone(), None, 400),
-        ("another secret", good.clone(), Some(signed(&good, "not-the-secret", now)), 400),
-        ("a body changed after signing", good.replace("2500", "250000"), Some(signed(&good, WEBHOOK_SECRET, now)), 400),
-        ("a stale timestamp", good.clone(), Some(signed(&good, WEBHOOK_SECRET, now - 301)), 400),
+        (
+            "another secret",
+            good.clone(),
+            Some(signed(&good, "not-the-secret", now)),
+            400,
+        ),
+        (
+            "a body changed after signing",
+            good.replace("2500", "250000"),
+            Some(signed(&good, WEBHOOK_SECRET, now)),
+            400,
+        ),
+        (
+            "a stale timestamp",
+            good.clone(),
+            Some(signed(&good, WEBHOOK_SECRET, now - 301)),
+            400,
+        ),
         ("garbage", good.clone(), Some("t=abc,v1=zz".into()), 400),
-        ("another amount, signed", good.replace("2500", "2600"), Some(signed(&good.replace("2500", "2600"), WEBHOOK_SECRET, now)), 422),
-        ("an unknown top-up, signed", good.replace(id, &uuid::Uuid::new_v4().to_string()), None, 422),
+        (
+            "another amount, signed",
+            good.replace("2500", "2600"),
+            Some(signed(&good.replace("2500", "2600"), WEBHOOK_SECRET, now)),
+            422,
+        ),
+        (
+            "an unknown top-up, signed",
+            good.replace(id, &uuid::Uuid::new_v4().to_string()),
+            None,
+            422,
+        ),
     ];
     for (what, body, sig, want) in forged {
         let sig = sig.or_else(|| (want == 422).then(|| signed(&body, WEBHOOK_SECRET, now)));
         let (st, b) = webhook(&s, &body, sig.as_deref()).await;
         assert_problem(st, &b, want, what);
         assert_eq!(balance(&s, &d.token).await, 0, "{what} moved money");
-        assert_eq!(count(&s, "SELECT count(*) FROM payment_events").await, 0, "{what} was recorded");
+        assert_eq!(
+            count(&s, "SELECT count(*) FROM payment_events").await,
+            0,
+            "{what} was recorded"
+        );
     }
     // The real event credits once; its replays (and a contradictory late event) change nothing.
     let (st, r) = webhook(&s, &good, Some(&signed(&good, WEBHOOK_SECRET, now))).await;
     assert_eq!((st, r["outcome"].as_str()), (200, Some("credited")), "{r}");
     assert_eq!(balance(&s, &d.token).await, 2500);
     for _ in 0..3 {
-        let (st, r) = webhook(&s, &good, Some(&signed(&good, WEBHOOK_SECRET, chrono::Utc::now().timestamp()))).await;
+        let (st, r) = webhook(
+            &s,
+            &good,
+            Some(&signed(
+                &good,
+                WEBHOOK_SECRET,
+                chrono::Utc::now().timestamp(),
+            )),
+        )
+        .await;
         assert_eq!((st, r["outcome"].as_str()), (200, Some("duplicate")), "{r}");
     }
     let late = json!({"event_id": "evt-2", "type": "top_up.failed", "top_up_id": id, "amount_cents": 2500}).to_string();
     let (st, r) = webhook(&s, &late, Some(&signed(&late, WEBHOOK_SECRET, now))).await;
-    assert_eq!((st, r["outcome"].as_str(), r["top_up_status"].as_str()), (200, Some("ignored"), Some("succeeded")));
+    assert_eq!(
+        (st, r["outcome"].as_str(), r["top_up_status"].as_str()),
+        (200, Some("ignored"), Some("succeeded"))
+    );
     assert_eq!(balance(&s, &d.token).await, 2500);
-    let (_, view) = s.call("GET", &format!("/api/v1/wallet/top-ups/{id}"), Some(&d.token), None, &[]).await;
+    let (_, view) = s
+        .call(
+            "GET",
+            &format!("/api/v1/wallet/top-ups/{id}"),
+            Some(&d.token),
+            None,
+            &[],
+        )
+        .await;
     assert_eq!(view["status"], "succeeded");
     // Another driver cannot read it.
     let other = s.driver("other", 0, 0).await;
-    let (st, b) = s.call("GET", &format!("/api/v1/wallet/top-ups/{id}"), Some(&other.token), None, &[]).await;
+    let (st, b) = s
+        .call(
+            "GET",
+            &format!("/api/v1/wallet/top-ups/{id}"),
+            Some(&other.token),
+            None,
+            &[],
+        )
+        .await;
     assert_problem(st, &b, 404, "another driver's top-up");
 
     // Twenty concurrent deliveries of distinct success events for one top-up: one credit.
@@ -387,7 +566,14 @@ async fn forged_stale_and_replayed_webhooks_change_nothing_and_a_success_credits
     assert_eq!(r["outcome"], "failed");
     assert_eq!(balance(&s, &d.token).await, 3200);
     assert_eq!(ledger_audit(&s).await, (0, 0));
-    assert_eq!(count(&s, "SELECT count(*) FROM ledger_transactions WHERE kind = 'top_up'").await, 2);
+    assert_eq!(
+        count(
+            &s,
+            "SELECT count(*) FROM ledger_transactions WHERE kind = 'top_up'"
+        )
+        .await,
+        2
+    );
     println!("reliability|trust.webhooks|7 forged, tampered, stale or mismatched webhooks refused (400/422) with nothing recorded; 3 replays and 1 late contradicting event changed nothing; 20 concurrent success events credited once; ledger audit (0, 0)");
 }
 
@@ -397,22 +583,48 @@ async fn a_squatted_plate_collects_nothing_until_its_vehicle_is_verified() {
     let admin = s.user("admin@squat.example", "admin").await;
     let slots = s.market(&admin, &["SQ"], 2, 10, 1000).await;
     let (_, dev) = s
-        .call("POST", "/api/v1/admin/devices", Some(&admin), Some(json!({"name": "cam", "zones": ["SQ"]})), &[])
+        .call(
+            "POST",
+            "/api/v1/admin/devices",
+            Some(&admin),
+            Some(json!({"name": "cam", "zones": ["SQ"]})),
+            &[],
+        )
         .await;
     let device = dev["token"].as_str().unwrap().to_string();
     let buyer = s.driver("buyer", 1, 5000).await;
     // The squatter registers somebody else's plate; it is seen in two zone-hours with passes sold.
     let squatter = s.driver("squatter", 0, 0).await;
-    let (st, v) = s.call("POST", "/api/v1/vehicles", Some(&squatter.token), Some(json!({"plate": "VICTIM1"})), &[]).await;
+    let (st, v) = s
+        .call(
+            "POST",
+            "/api/v1/vehicles",
+            Some(&squatter.token),
+            Some(json!({"plate": "VICTIM1"})),
+            &[],
+        )
+        .await;
     assert_eq!(st, 201);
     assert_eq!(v["verified"], false);
     let vehicle = v["id"].as_str().unwrap().to_string();
     for (i, (zone, start)) in slots.iter().enumerate() {
         let (_, q) = s
-            .call("POST", "/api/v1/quotes", Some(&buyer.token), Some(json!({"zone": zone, "start": start, "vehicle_id": buyer.vehicles[0]})), &[])
+            .call(
+                "POST",
+                "/api/v1/quotes",
+                Some(&buyer.token),
+                Some(json!({"zone": zone, "start": start, "vehicle_id": buyer.vehicles[0]})),
+                &[],
+            )
             .await;
         let (st, _) = s
-            .call("POST", "/api/v1/passes", Some(&buyer.token), Some(json!({"quote_id": q["id"]})), &[("Idempotency-Key", &format!("b{i}"))])
+            .call(
+                "POST",
+                "/api/v1/passes",
+                Some(&buyer.token),
+                Some(json!({"quote_id": q["id"]})),
+                &[("Idempotency-Key", &format!("b{i}"))],
+            )
             .await;
         assert_eq!(st, 201);
         let t: chrono::DateTime<chrono::Utc> = start.parse().unwrap();
@@ -423,26 +635,77 @@ async fn a_squatted_plate_collects_nothing_until_its_vehicle_is_verified() {
         assert_eq!(r["accepted"], 1, "{r}");
         set_clock(&s, &admin, t + chrono::Duration::minutes(61)).await;
         let (st, st_b) = s
-            .call("POST", "/api/v1/admin/settlements", Some(&admin), Some(json!({"zone": zone, "start": start})), &[])
+            .call(
+                "POST",
+                "/api/v1/admin/settlements",
+                Some(&admin),
+                Some(json!({"zone": zone, "start": start})),
+                &[],
+            )
             .await;
         assert_eq!(st, 201, "{st_b}");
-        assert_eq!(st_b["paid_cents"], 0, "nothing paid to an unverified plate: {st_b}");
+        assert_eq!(
+            st_b["paid_cents"], 0,
+            "nothing paid to an unverified plate: {st_b}"
+        );
         assert_eq!(st_b["unclaimed_cents"], 900, "the pool is held: {st_b}");
     }
-    assert_eq!(balance(&s, &squatter.token).await, 0, "the squatter collected nothing");
-    assert_eq!(count(&s, "SELECT count(*) FROM rebates WHERE plate = 'VICTIM1' AND status = 'unclaimed'").await, 2);
+    assert_eq!(
+        balance(&s, &squatter.token).await,
+        0,
+        "the squatter collected nothing"
+    );
+    assert_eq!(
+        count(
+            &s,
+            "SELECT count(*) FROM rebates WHERE plate = 'VICTIM1' AND status = 'unclaimed'"
+        )
+        .await,
+        2
+    );
     // Drivers cannot verify their own plates.
-    let (st, b) = s.call("POST", &format!("/api/v1/admin/vehicles/{vehicle}/verify"), Some(&squatter.token), Some(json!({})), &[]).await;
+    let (st, b) = s
+        .call(
+            "POST",
+            &format!("/api/v1/admin/vehicles/{vehicle}/verify"),
+            Some(&squatter.token),
+            Some(json!({})),
+            &[],
+        )
+        .await;
     assert_problem(st, &b, 403, "a driver verifying a plate");
     assert_eq!(balance(&s, &squatter.token).await, 0);
     // The admin verifies the owner's papers: the held rebates are paid, once, audited.
-    let (st, r) = s.call("POST", &format!("/api/v1/admin/vehicles/{vehicle}/verify"), Some(&admin), Some(json!({})), &[]).await;
+    let (st, r) = s
+        .call(
+            "POST",
+            &format!("/api/v1/admin/vehicles/{vehicle}/verify"),
+            Some(&admin),
+            Some(json!({})),
+            &[],
+        )
+        .await;
     assert_eq!(st, 200, "{r}");
     assert_eq!(r["rebates_paid_cents"], 1800);
-    let (st, r) = s.call("POST", &format!("/api/v1/admin/vehicles/{vehicle}/verify"), Some(&admin), Some(json!({})), &[]).await;
+    let (st, r) = s
+        .call(
+            "POST",
+            &format!("/api/v1/admin/vehicles/{vehicle}/verify"),
+            Some(&admin),
+            Some(json!({})),
+            &[],
+        )
+        .await;
     assert_eq!((st, r["rebates_paid_cents"].as_i64()), (200, Some(0)));
     assert_eq!(balance(&s, &squatter.token).await, 1800);
-    assert_eq!(count(&s, "SELECT count(*) FROM audit_log WHERE action = 'vehicle.verify'").await, 1);
+    assert_eq!(
+        count(
+            &s,
+            "SELECT count(*) FROM audit_log WHERE action = 'vehicle.verify'"
+        )
+        .await,
+        1
+    );
     assert_eq!(ledger_audit(&s).await, (0, 0));
     println!("reliability|trust.squatting|an unverified plate seen in 2 settled zone-hours got 0 cents (1800 held); paid once at verification; ledger audit (0, 0)");
 }
@@ -475,13 +738,25 @@ async fn a_sign_up_burst_meets_429_and_a_sign_up_flood_keeps_memory_bounded() {
         }
         statuses.push(st);
     }
-    assert_eq!(statuses.iter().filter(|s| **s == 201).count(), 10, "{statuses:?}");
-    assert_eq!(statuses.iter().filter(|s| **s == 429).count(), 2, "{statuses:?}");
+    assert_eq!(
+        statuses.iter().filter(|s| **s == 201).count(),
+        10,
+        "{statuses:?}"
+    );
+    assert_eq!(
+        statuses.iter().filter(|s| **s == 429).count(),
+        2,
+        "{statuses:?}"
+    );
     let page = s
         .http
         .post(format!("{}/signup", s.base))
         .header("sec-fetch-site", "same-origin")
-        .form(&[("email", "page@e2e.example"), ("password", "e2e password 1"), ("name", "P")])
+        .form(&[
+            ("email", "page@e2e.example"),
+            ("password", "e2e password 1"),
+            ("name", "P"),
+        ])
         .send()
         .await
         .unwrap();
@@ -530,8 +805,20 @@ async fn a_sign_up_burst_meets_429_and_a_sign_up_flood_keeps_memory_bounded() {
     let by = |code: u16| all.iter().filter(|(s, _)| *s == code).count();
     let (ok, limited, busy) = (by(201), by(429), by(503));
     assert_eq!(all.len(), 400);
-    assert_eq!(ok + limited + busy, 400, "every answer is 201, 429 or 503: {:?}", all.iter().filter(|(s, _)| ![201, 429, 503].contains(s)).collect::<Vec<_>>());
-    assert!(all.iter().filter(|(s, _)| *s != 201).all(|(_, retry)| *retry), "every refusal says Retry-After");
+    assert_eq!(
+        ok + limited + busy,
+        400,
+        "every answer is 201, 429 or 503: {:?}",
+        all.iter()
+            .filter(|(s, _)| ![201, 429, 503].contains(s))
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        all.iter()
+            .filter(|(s, _)| *s != 201)
+            .all(|(_, retry)| *retry),
+        "every refusal says Retry-After"
+    );
     assert!(ok > 0);
     assert!(peak < 512 * 1024, "peak RSS {} MiB", peak / 1024);
     assert_eq!(count(&s, "SELECT count(*) FROM users").await as usize, ok);

@@ -81,7 +81,15 @@ async fn every_bad_input_gets_a_problem_naming_the_field_and_changes_nothing() {
     let slot_path = format!("/api/v1/admin/zones/Z1/slots/{s}");
 
     // (method, path, token, body, content type, expected status, expected field)
-    type Case<'a> = (&'a str, String, &'a str, String, &'a str, u16, Option<&'a str>);
+    type Case<'a> = (
+        &'a str,
+        String,
+        &'a str,
+        String,
+        &'a str,
+        u16,
+        Option<&'a str>,
+    );
     let cases: Vec<Case> = vec![
         ("POST", "/api/v1/auth/register".into(), "", "{\"email\": \"x@y.org\", \"password\": ".into(), "application/json", 400, Some("body")),
         ("POST", "/api/v1/auth/register".into(), "", "not json".into(), "application/json", 400, Some("body")),
