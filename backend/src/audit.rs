@@ -91,3 +91,9 @@ pub async fn get_audit(
     }
     Ok(axum::Json(list(&state, limit).await?))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(get_audit))
+}

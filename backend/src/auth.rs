@@ -572,6 +572,16 @@ pub async fn me(
     }))
 }
 
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(register))
+        .routes(routes!(login))
+        .routes(routes!(logout))
+        .routes(routes!(me))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -60,3 +60,9 @@ pub async fn get_clock(State(state): State<AppState>) -> axum::Json<ClockView> {
         simulated: state.clock.is_simulated(),
     })
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(get_clock))
+}

@@ -530,3 +530,17 @@ pub async fn post_detections(
         axum::Json(store_detections(&state, Some(&device), &req.detections).await?),
     ))
 }
+
+/// The routes of devices and controllers (each declared once, for the router and the OpenAPI
+/// document). The detections route accepts bodies up to [`DETECTIONS_BODY_BYTES`].
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    let detections = utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_detections))
+        .layer(axum::extract::DefaultBodyLimit::max(DETECTIONS_BODY_BYTES));
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_device, get_devices))
+        .routes(routes!(delete_device))
+        .routes(routes!(get_entitlements))
+        .merge(detections)
+}

@@ -519,3 +519,11 @@ pub async fn post_cancel(
     let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("pass"))?;
     Ok(axum::Json(cancel(&state, user.id, id).await?))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_pass, get_passes))
+        .routes(routes!(post_cancel))
+}

@@ -498,6 +498,15 @@ pub async fn post_webhook(
     Ok(axum::Json(apply_event(&state, &ev).await?))
 }
 
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_top_up))
+        .routes(routes!(get_top_up))
+        .routes(routes!(post_webhook))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

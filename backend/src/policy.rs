@@ -257,3 +257,9 @@ pub async fn get_policy(
     }
     Ok(axum::Json(load(&mut conn, zone.as_str()).await?))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(put_policy, get_policy))
+}

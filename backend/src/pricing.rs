@@ -677,3 +677,13 @@ pub async fn get_market(
     })?;
     Ok(axum::Json(market_view(&state, &zone, start).await?))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_run, get_runs))
+        .routes(routes!(get_run))
+        .routes(routes!(post_publish))
+        .routes(routes!(get_market))
+}

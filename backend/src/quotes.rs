@@ -312,3 +312,9 @@ pub async fn post_quote(
         axum::Json(create_quote(&state, user.id, &req.zone, &req.start, &req.vehicle_id).await?),
     ))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_quote))
+}

@@ -281,6 +281,14 @@ pub async fn get_rebates(
     Ok(axum::Json(rebates_of(&state, user.id).await?))
 }
 
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(get_payouts))
+        .routes(routes!(get_rebates))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

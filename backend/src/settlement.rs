@@ -415,6 +415,12 @@ pub async fn list(
     Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?)
 }
 
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_settlement))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

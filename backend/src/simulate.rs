@@ -1037,6 +1037,15 @@ pub mod api {
         request_cancel(&state, parse_id(&id)?).await?;
         Ok(StatusCode::ACCEPTED)
     }
+
+    /// The routes of the simulated day (each declared once, for the router and the OpenAPI document).
+    pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+        use utoipa_axum::routes;
+        utoipa_axum::router::OpenApiRouter::new()
+            .routes(routes!(post_simulation))
+            .routes(routes!(get_simulation))
+            .routes(routes!(post_cancel))
+    }
 }
 
 #[cfg(test)]

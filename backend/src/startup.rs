@@ -7,7 +7,7 @@ use axum::extract::{DefaultBodyLimit, Request};
 use axum::http::{HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{delete, get, post, put};
+use axum::routing::{get, post};
 use axum::Router;
 use tokio::net::TcpListener;
 use tower_http::trace::TraceLayer;
@@ -60,103 +60,50 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
     }
 }
 
-/// The JSON API router.
+/// The JSON API: every concept's routes, merged; the OpenAPI document is collected from the same
+/// declarations (`utoipa_axum`), so a route cannot be served undocumented or documented unserved.
+/// The simulated clock's `POST /api/v1/admin/clock` is documented always and routed only when the
+/// clock is simulated.
 pub fn api_router(state: &AppState) -> Router<AppState> {
-    use crate::{
-        audit, auth, entitlements, passes, payments, policy, pricing, quotes, reports, settlement,
-        vehicles, wallet, zones,
-    };
-    let mut r = Router::new()
-        .route("/api/v1/auth/register", post(auth::register))
-        .route("/api/v1/auth/login", post(auth::login))
-        .route("/api/v1/auth/logout", post(auth::logout))
-        .route("/api/v1/me", get(auth::me))
+    let (router, api) = api_routes().split_for_parts();
+    let api = std::sync::Arc::new(api);
+    let mut r = router
         .route(
-            "/api/v1/vehicles",
-            post(vehicles::post_vehicle).get(vehicles::get_vehicles),
+            "/api/openapi.json",
+            get(move || {
+                let api = api.clone();
+                async move { axum::Json(api.as_ref().clone()) }
+            }),
         )
-        .route("/api/v1/vehicles/{id}", delete(vehicles::delete_vehicle))
-        .route("/api/v1/zones", get(zones::get_zones))
-        .route("/api/v1/zones/{code}/slots", get(zones::get_slots))
-        .route("/api/v1/quotes", post(quotes::post_quote))
-        .route(
-            "/api/v1/passes",
-            post(passes::post_pass).get(passes::get_passes),
-        )
-        .route("/api/v1/passes/{id}/cancel", post(passes::post_cancel))
-        .route("/api/v1/wallet", get(wallet::get_wallet))
-        .route("/api/v1/wallet/top-ups", post(payments::post_top_up))
-        .route("/api/v1/wallet/top-ups/{id}", get(payments::get_top_up))
-        .route("/api/v1/payments/webhook", post(payments::post_webhook))
-        .route("/api/v1/admin/zones/{code}", put(zones::put_zone))
-        .route(
-            "/api/v1/admin/zones/{code}/slots/{start}",
-            put(zones::put_slot),
-        )
-        .route(
-            "/api/v1/admin/devices",
-            post(entitlements::post_device).get(entitlements::get_devices),
-        )
-        .route(
-            "/api/v1/admin/devices/{id}",
-            delete(entitlements::delete_device),
-        )
-        .route(
-            "/api/v1/admin/vehicles/{id}/verify",
-            post(vehicles::post_verify),
-        )
-        .route(
-            "/api/v1/admin/zones/{code}/policy",
-            put(policy::put_policy).get(policy::get_policy),
-        )
-        .route(
-            "/api/v1/admin/zones/{code}/market",
-            get(pricing::get_market),
-        )
-        .route(
-            "/api/v1/admin/pricing-runs",
-            post(pricing::post_run).get(pricing::get_runs),
-        )
-        .route("/api/v1/admin/pricing-runs/{id}", get(pricing::get_run))
-        .route(
-            "/api/v1/admin/pricing-runs/{id}/publish",
-            post(pricing::post_publish),
-        )
-        .route(
-            "/api/v1/admin/settlements",
-            post(settlement::post_settlement),
-        )
-        .route("/api/v1/admin/reports/payouts", get(reports::get_payouts))
-        .route("/api/v1/rebates", get(reports::get_rebates))
-        .route(
-            "/api/v1/admin/simulations",
-            post(crate::simulate::api::post_simulation),
-        )
-        .route(
-            "/api/v1/admin/simulations/{id}",
-            get(crate::simulate::api::get_simulation),
-        )
-        .route(
-            "/api/v1/admin/simulations/{id}/cancel",
-            post(crate::simulate::api::post_cancel),
-        )
-        .route("/api/v1/admin/audit", get(audit::get_audit))
-        .route(
-            "/api/v1/controller/entitlements",
-            get(entitlements::get_entitlements),
-        )
-        .route(
-            "/api/v1/controller/detections",
-            post(entitlements::post_detections)
-                .layer(DefaultBodyLimit::max(entitlements::DETECTIONS_BODY_BYTES)),
-        )
-        .route("/api/v1/clock", get(crate::clock_api::get_clock))
-        .route("/api/openapi.json", get(crate::openapi::openapi_json))
         .route("/healthz", get(healthz));
     if state.clock.is_simulated() {
         r = r.route("/api/v1/admin/clock", post(crate::clock_api::post_clock));
     }
     r
+}
+
+/// The documented routes of the API, concept by concept.
+pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use crate::{
+        audit, auth, clock_api, entitlements, passes, payments, policy, pricing, quotes, reports,
+        settlement, simulate, vehicles, wallet, zones,
+    };
+    utoipa_axum::router::OpenApiRouter::with_openapi(crate::openapi::base())
+        .merge(auth::routes())
+        .merge(vehicles::routes())
+        .merge(zones::routes())
+        .merge(quotes::routes())
+        .merge(passes::routes())
+        .merge(wallet::routes())
+        .merge(payments::routes())
+        .merge(entitlements::routes())
+        .merge(policy::routes())
+        .merge(pricing::routes())
+        .merge(settlement::routes())
+        .merge(reports::routes())
+        .merge(simulate::api::routes())
+        .merge(audit::routes())
+        .merge(clock_api::routes())
 }
 
 /// A panicking handler answers a 500 problem body with the request id (and is logged), instead

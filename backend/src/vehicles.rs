@@ -237,3 +237,12 @@ pub async fn list_for_review(state: &AppState, limit: i64) -> AppResult<Vec<Vehi
     .fetch_all(&state.pool)
     .await?)
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_vehicle, get_vehicles))
+        .routes(routes!(delete_vehicle))
+        .routes(routes!(post_verify))
+}

@@ -49,3 +49,9 @@ pub async fn get_wallet(
 ) -> AppResult<axum::Json<WalletView>> {
     Ok(axum::Json(wallet_view(&state, user.id).await?))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(get_wallet))
+}

@@ -402,3 +402,13 @@ pub async fn put_slot(
         .ok_or_else(|| AppError::not_found("slot"))?;
     Ok(axum::Json(slot))
 }
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(get_zones))
+        .routes(routes!(get_slots))
+        .routes(routes!(put_zone))
+        .routes(routes!(put_slot))
+}
