@@ -31,7 +31,8 @@ impl Modify for Security {
 }
 
 /// The document's frame: info, security schemes and the one route that is routed only with a
-/// simulated clock. Every other path comes from the routes themselves ([`crate::startup::api_routes`]).
+/// simulated clock. Every other path comes from the routes themselves (`startup::api_routes`; the whole
+/// document is `startup::openapi_document`).
 #[derive(OpenApi)]
 #[openapi(
     info(title = "Priority Pass API", version = "1", description = "Drivers buy hourly zone passes; controllers read entitlements; admins set prices."),
@@ -43,9 +44,4 @@ pub struct ApiDoc;
 /// The frame of the document, before the routes add their paths.
 pub fn base() -> utoipa::openapi::OpenApi {
     ApiDoc::openapi()
-}
-
-/// The whole document, as served at `GET /api/openapi.json`.
-pub fn document() -> utoipa::openapi::OpenApi {
-    crate::startup::api_routes().split_for_parts().1
 }

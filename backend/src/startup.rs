@@ -82,6 +82,11 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
     r
 }
 
+/// The whole OpenAPI document, as served at `GET /api/openapi.json`.
+pub fn openapi_document() -> utoipa::openapi::OpenApi {
+    api_routes().split_for_parts().1
+}
+
 /// The documented routes of the API, concept by concept.
 pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     use crate::{
