@@ -57,6 +57,7 @@ pub mod simulate;
 pub mod startup;
 pub mod state;
 pub mod sweeps;
+#[cfg(feature = "testing")]
 pub mod testing;
 pub mod ttl_cache;
 pub mod vehicles;
