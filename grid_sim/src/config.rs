@@ -123,6 +123,12 @@ pub struct SimConfig {
     pub max_green_ref_s: f64,
     /// Sensor range of the bids [m] (front of the vehicle within this distance of the stop line).
     pub sensor_range_m: f64,
+    /// A vehicle that has waited this long [s] halted at the stop line in the wrong lane for its
+    /// next movement (its lane change blocked) gives the change up: it takes a movement its lane
+    /// serves and is rerouted over the shortest path from there to its exit (its delay keeps the
+    /// original route's distance and minimum time, so the detour counts as delay). `None` = never
+    /// (the behaviour before issue 14, which let one stuck vehicle jam a lane indefinitely).
+    pub wrong_lane_timeout_s: Option<f64>,
 }
 
 impl Default for SimConfig {
@@ -150,9 +156,13 @@ impl Default for SimConfig {
             max_red_s: 120.0,
             max_green_ref_s: 60.0,
             sensor_range_m: 100.0,
+            wrong_lane_timeout_s: Some(DEFAULT_WRONG_LANE_TIMEOUT_S),
         }
     }
 }
+
+/// Default of [`SimConfig::wrong_lane_timeout_s`] [s].
+pub const DEFAULT_WRONG_LANE_TIMEOUT_S: f64 = 30.0;
 
 /// A configuration error; `Display` names the parameter.
 #[derive(Clone, Debug, PartialEq)]
@@ -327,6 +337,14 @@ impl SimConfig {
                 "max_green",
                 format!("must be >= 1 s, got {}", self.max_green_ref_s),
             ));
+        }
+        if let Some(w) = self.wrong_lane_timeout_s {
+            if !(w.is_finite() && w >= 1.0) {
+                return Err(err(
+                    "wrong_lane_timeout",
+                    format!("must be >= 1 s, got {}", w),
+                ));
+            }
         }
         if !(self.sensor_range_m.is_finite() && self.sensor_range_m > 0.0) {
             return Err(err(

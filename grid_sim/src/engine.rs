@@ -2,7 +2,7 @@
 
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
-use crate::network::{lane_for_turn, Network, SegKind, NONE};
+use crate::network::{lane_for_turn, Network, SegKind, LEFT, NONE, RIGHT, STRAIGHT};
 use crate::rng::Rng;
 use std::collections::VecDeque;
 
@@ -325,6 +325,14 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
+    /// Seconds halted at the stop line in the wrong lane (reset when that ends).
+    lc_wait: Vec<u16>,
+    /// 0 = follows its route; x + 1 = rerouted towards exit x.
+    detour: Vec<u16>,
+    /// Cost-to-go tables per exit (computed on the first reroute towards it).
+    detour_tables: Vec<Vec<((u32, u32, u32), u8)>>,
+    wrong_lane_timeout: u16,
+    reroutes: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
     scratch: Vec<u32>,
@@ -777,6 +785,16 @@ impl<'a> Sim<'a> {
                             }
                             turn = self.next_turn(v as u32);
                             if sg.lane != lane_for_turn(turn) {
+                                if i == 0 && sp < HALT_SPEED && d < 1.0 {
+                                    self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                    if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                        turn = self.reroute(v as u32, s as u32);
+                                    }
+                                } else {
+                                    self.lc_wait[v] = 0;
+                                }
+                            }
+                            if sg.lane != lane_for_turn(turn) {
                                 right_lane = false;
                                 if d < reach {
                                     vsafe = stop_speed(d);
@@ -985,7 +1003,17 @@ impl<'a> Sim<'a> {
                     }
                     self.on_approach -= 1;
                     self.cursor[vi] += 1;
-                    self.nturn[vi] = self.turn_at_cursor(v);
+                    self.nturn[vi] = if self.detour[vi] == 0 {
+                        self.turn_at_cursor(v)
+                    } else {
+                        let tg = &net.segs[net.segs[int as usize].next as usize];
+                        if matches!(tg.kind, SegKind::Approach) {
+                            let st = tg.sig as usize * 4 + tg.heading as usize;
+                            self.detour_tables[self.detour[vi] as usize - 1][st].1
+                        } else {
+                            1
+                        }
+                    };
                     if self.in_window(t + 1) {
                         self.proj_passages += 1;
                     }
@@ -1029,6 +1057,41 @@ impl<'a> Sim<'a> {
             self.push_sorted(next, v);
             return;
         }
+    }
+
+    /// Give up the lane change of `v`, halted at the stop line of approach lane `s` in the wrong
+    /// lane: take the movement of this lane with the cheapest path to the vehicle's exit and follow
+    /// shortest paths from then on. Returns the new next turn.
+    fn reroute(&mut self, v: u32, s: u32) -> u8 {
+        let net = self.net;
+        let vi = v as usize;
+        let sg = &net.segs[s as usize];
+        let x = if self.detour[vi] != 0 {
+            self.detour[vi] as usize - 1
+        } else {
+            net.routes[self.route[vi] as usize].exit as usize
+        };
+        if self.detour_tables[x].is_empty() {
+            self.detour_tables[x] = net.cost_to_exit(x);
+        }
+        let st = sg.sig as usize * 4 + sg.heading as usize;
+        let tab = &self.detour_tables[x];
+        let mut best: Option<((u32, u32, u32), u8)> = None;
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            if sg.conn[t as usize] == NONE {
+                continue;
+            }
+            let c = net.cost_via(tab, st, t, x);
+            if best.is_none_or(|b| c < b.0) {
+                best = Some((c, t));
+            }
+        }
+        let t = best.map(|b| b.1).unwrap_or(STRAIGHT);
+        self.nturn[vi] = t;
+        self.detour[vi] = x as u16 + 1;
+        self.lc_wait[vi] = 0;
+        self.reroutes += 1;
+        t
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
@@ -1192,6 +1255,14 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
+        lc_wait: vec![0; nv],
+        detour: vec![0; nv],
+        detour_tables: vec![Vec::new(); net.entrances.len()],
+        wrong_lane_timeout: cfg
+            .wrong_lane_timeout_s
+            .map(|w| w.round().clamp(1.0, u16::MAX as f64) as u16)
+            .unwrap_or(u16::MAX),
+        reroutes: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
@@ -1390,6 +1461,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         vehicles_waiting_insertion_at_end: sim.n_waiting as f64,
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
+        wrong_lane_reroutes: sim.reroutes as f64,
     };
     RunResult {
         seed: cfg.seed,

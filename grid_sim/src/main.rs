@@ -56,6 +56,10 @@ struct Common {
     /// Fixed-cycle protected-left green [s].
     #[arg(long = "t-f2")]
     t_f2: Option<f64>,
+    /// Seconds a vehicle waits at a stop line in the wrong lane before it gives the lane change up
+    /// and is rerouted, or "off" (default 30).
+    #[arg(long = "wrong-lane-timeout")]
+    wrong_lane_timeout: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -204,9 +208,20 @@ fn base_config(c: &Common) -> Result<SimConfig, String> {
             ))
         }
     };
+    let wrong_lane_timeout_s = match c.wrong_lane_timeout.as_deref() {
+        None => Some(grid_sim::config::DEFAULT_WRONG_LANE_TIMEOUT_S),
+        Some("off") | Some("none") => None,
+        Some(x) => Some(x.parse::<f64>().map_err(|_| {
+            format!(
+                "invalid --wrong-lane-timeout '{}': expected seconds or off",
+                x
+            )
+        })?),
+    };
     Ok(SimConfig {
         rows,
         cols,
+        wrong_lane_timeout_s,
         warmup_s: c.warmup,
         duration_s: c.duration,
         rules,
@@ -344,6 +359,7 @@ fn cli_param_error(e: &grid_sim::ConfigError) -> String {
         "tau" => "--tau",
         "warmup" => "--warmup",
         "duration" => "--duration",
+        "wrong_lane_timeout" => "--wrong-lane-timeout",
         other => other,
     };
     format!("invalid {}: {}", flag, e.message)

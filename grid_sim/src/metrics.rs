@@ -63,6 +63,10 @@ pub struct Metrics {
     pub vehicle_updates: f64,
     /// Time-mean number of vehicles in the network over the recording window.
     pub mean_vehicles_in_network: f64,
+    /// Vehicles that gave up a blocked lane change at a stop line and were rerouted (whole run;
+    /// see [`crate::SimConfig::wrong_lane_timeout_s`]).
+    #[serde(default)]
+    pub wrong_lane_reroutes: f64,
 }
 
 /// One spawned vehicle.
@@ -169,6 +173,7 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
         vehicles_waiting_insertion_at_end: avg(&|m| m.vehicles_waiting_insertion_at_end),
         vehicle_updates: avg(&|m| m.vehicle_updates),
         mean_vehicles_in_network: avg(&|m| m.mean_vehicles_in_network),
+        wrong_lane_reroutes: avg(&|m| m.wrong_lane_reroutes),
     }
 }
 

@@ -87,6 +87,9 @@ pub struct Seg {
     /// For lanes of edges leaving a signal: signal * 3 + key (reference throughput keys:
     /// 0 = lane 0, 1 = lane 1 of E/W-bound edges, 2 = lane 1 of N/S-bound edges); NONE otherwise.
     pub exit_key: u32,
+    /// Heading of travel (0 N, 1 E, 2 S, 3 W): for Approach lanes the heading arriving at `sig`,
+    /// for Internal lanes the heading after the movement; 0 for other kinds.
+    pub heading: u8,
 }
 
 #[derive(Clone, Debug)]
@@ -210,6 +213,7 @@ impl Network {
             sig: NONE,
             phase: 0,
             exit_key: NONE,
+            heading: 0,
         };
         // Adds a 2-lane edge, returns the id of its lane 0 (lane 1 = +1).
         let add_edge = |segs: &mut Vec<Seg>, len: f64, kind: SegKind| -> u32 {
@@ -299,12 +303,14 @@ impl Network {
                     sg.next = oe + lane as u32;
                     sg.sig = s as u32;
                     sg.phase = phase_of(h, t);
+                    sg.heading = h2;
                     segs.push(sg);
                     segs[(ie + lane as u32) as usize].conn[t as usize] = id;
                 }
                 for l in 0..2u8 {
                     let sg = &mut segs[(ie + l as u32) as usize];
                     sg.sig = s as u32;
+                    sg.heading = h;
                     sg.phase = phase_of(h, if l == 1 { LEFT } else { STRAIGHT });
                     let p = sg.phase as usize;
                     let k = (h as usize == 0 || h as usize == 2) as usize; // N/S approach (S approach first)
@@ -457,6 +463,76 @@ impl Network {
             }
         }
         out
+    }
+
+    /// Cost-to-go to exit `x` from every state `sig * 4 + heading` (a vehicle at signal `sig`
+    /// arriving with `heading`, about to choose its movement), with the cost of
+    /// [`Network::shortest_routes`] (signals passed, turns, left turns), and the best first turn
+    /// (ties: right < straight < left). Unreachable states have cost `(u32::MAX, 0, 0)`. Used to
+    /// reroute a vehicle that gave up a lane change (see `SimConfig::wrong_lane_timeout_s`).
+    pub fn cost_to_exit(&self, x: usize) -> Vec<((u32, u32, u32), u8)> {
+        let n_state = self.rows * self.cols * 4;
+        let inf = (u32::MAX, 0u32, 0u32);
+        let mut j: Vec<((u32, u32, u32), u8)> = vec![(inf, STRAIGHT); n_state];
+        // Bellman-Ford: every path has at most n_state states (no state repeats on a best path).
+        for _ in 0..=n_state {
+            let mut changed = false;
+            for st in 0..n_state {
+                let (c, _) = self.turn_cost(&j, st, x);
+                if c < j[st].0 {
+                    j[st] = (c, self.turn_cost(&j, st, x).1);
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        j
+    }
+
+    /// Best (cost, turn) from state `st` towards exit `x` given the cost-to-go table `j`.
+    fn turn_cost(&self, j: &[((u32, u32, u32), u8)], st: usize, x: usize) -> ((u32, u32, u32), u8) {
+        let mut best = ((u32::MAX, 0, 0), STRAIGHT);
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            let c = self.cost_via(j, st, t, x);
+            if c < best.0 {
+                best = (c, t);
+            }
+        }
+        best
+    }
+
+    /// Cost of taking turn `t` in state `st` and then the best path to exit `x`.
+    pub fn cost_via(
+        &self,
+        j: &[((u32, u32, u32), u8)],
+        st: usize,
+        t: u8,
+        x: usize,
+    ) -> (u32, u32, u32) {
+        let sig = st / 4;
+        let h = (st % 4) as u8;
+        let (r, c) = (sig / self.cols, sig % self.cols);
+        let h2 = turn_heading(h, t);
+        let step = (1u32, (t != STRAIGHT) as u32, (t == LEFT) as u32);
+        match self.neighbor(r, c, h2) {
+            Some((r2, c2)) => {
+                let nx = j[(r2 * self.cols + c2) * 4 + h2 as usize].0;
+                if nx.0 == u32::MAX {
+                    (u32::MAX, 0, 0)
+                } else {
+                    (nx.0 + step.0, nx.1 + step.1, nx.2 + step.2)
+                }
+            }
+            None => {
+                if self.exit_index(r, c, h2) == x {
+                    step
+                } else {
+                    (u32::MAX, 0, 0)
+                }
+            }
+        }
     }
 
     fn generate_routes(&mut self) {
