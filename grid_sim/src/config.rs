@@ -162,7 +162,7 @@ impl Default for SimConfig {
 }
 
 /// Default of [`SimConfig::wrong_lane_timeout_s`] [s].
-pub const DEFAULT_WRONG_LANE_TIMEOUT_S: f64 = 30.0;
+pub const DEFAULT_WRONG_LANE_TIMEOUT_S: f64 = 10.0;
 
 /// A configuration error; `Display` names the parameter.
 #[derive(Clone, Debug, PartialEq)]

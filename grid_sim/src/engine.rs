@@ -788,7 +788,7 @@ impl<'a> Sim<'a> {
                                 if i == 0 && sp < HALT_SPEED && d < 1.0 {
                                     self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
                                     if self.lc_wait[v] >= self.wrong_lane_timeout {
-                                        turn = self.reroute(v as u32, s as u32);
+                                        turn = self.reroute(v as u32, s as u32, false).unwrap();
                                     }
                                 } else {
                                     self.lc_wait[v] = 0;
@@ -819,16 +819,33 @@ impl<'a> Sim<'a> {
                         match sg.kind {
                             SegKind::Approach => {
                                 if right_lane {
-                                    let int = sg.conn[turn as usize];
+                                    let mut int = sg.conn[turn as usize];
                                     let light = self.light(sg.sig, net.segs[int as usize].phase);
                                     let mut open = match light {
                                         Light::G => true,
                                         Light::Y => d < brake_gap(sp),
                                         Light::R => false,
                                     };
-                                    let tgt = net.segs[int as usize].next;
+                                    let mut tgt = net.segs[int as usize].next;
                                     if open && !self.room_after(int, tgt) {
                                         open = false;
+                                        // spill-back: after waiting long enough on green at the
+                                        // line, take another movement of this lane with room
+                                        if sp < HALT_SPEED && d < 1.0 {
+                                            self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                            if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                                if let Some(t2) =
+                                                    self.reroute(v as u32, s as u32, true)
+                                                {
+                                                    turn = t2;
+                                                    int = sg.conn[turn as usize];
+                                                    tgt = net.segs[int as usize].next;
+                                                    open = true;
+                                                }
+                                            }
+                                        }
+                                    } else if open {
+                                        self.lc_wait[v] = 0;
                                     }
                                     if !open {
                                         vsafe = vsafe.min(stop_speed(d));
@@ -1002,6 +1019,7 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
+                    self.lc_wait[vi] = 0;
                     self.cursor[vi] += 1;
                     self.nturn[vi] = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
@@ -1059,10 +1077,13 @@ impl<'a> Sim<'a> {
         }
     }
 
-    /// Give up the lane change of `v`, halted at the stop line of approach lane `s` in the wrong
-    /// lane: take the movement of this lane with the cheapest path to the vehicle's exit and follow
-    /// shortest paths from then on. Returns the new next turn.
-    fn reroute(&mut self, v: u32, s: u32) -> u8 {
+    /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
+    /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
+    /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
+    /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
+    /// to the exit qualify and `None` is returned if there is none; otherwise (wrong lane) some
+    /// movement is always taken. Returns the new next turn.
+    fn reroute(&mut self, v: u32, s: u32, blocked: bool) -> Option<u8> {
         let net = self.net;
         let vi = v as usize;
         let sg = &net.segs[s as usize];
@@ -1075,23 +1096,34 @@ impl<'a> Sim<'a> {
             self.detour_tables[x] = net.cost_to_exit(x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
-        let tab = &self.detour_tables[x];
+        let cur = self.nturn[vi];
         let mut best: Option<((u32, u32, u32), u8)> = None;
         for t in [RIGHT, STRAIGHT, LEFT] {
-            if sg.conn[t as usize] == NONE {
+            let int = sg.conn[t as usize];
+            if int == NONE {
                 continue;
             }
-            let c = net.cost_via(tab, st, t, x);
+            if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
+                continue;
+            }
+            let c = net.cost_via(&self.detour_tables[x], st, t, x);
+            if blocked && c.0 == u32::MAX {
+                continue;
+            }
             if best.is_none_or(|b| c < b.0) {
                 best = Some((c, t));
             }
         }
-        let t = best.map(|b| b.1).unwrap_or(STRAIGHT);
+        let t = match best {
+            Some(b) => b.1,
+            None if blocked => return None,
+            None => STRAIGHT,
+        };
         self.nturn[vi] = t;
         self.detour[vi] = x as u16 + 1;
         self.lc_wait[vi] = 0;
         self.reroutes += 1;
-        t
+        Some(t)
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
