@@ -259,6 +259,8 @@ struct Ctl {
     next_p: u8,
     green_since: i64,
     red_since: [i64; 4],
+    /// Paper rules: second since which each phase has been non-green and occupied (-1 = not).
+    wait_since: [i64; 4],
 }
 
 const M_READY: u8 = 0;
@@ -303,6 +305,8 @@ struct Sim<'a> {
     t_auc: i64,
     t_f1: i64,
     t_f2: i64,
+    /// Paper rules' maximum red [s].
+    max_red: i64,
     // recording
     warmup: i64,
     horizon: i64,
@@ -511,10 +515,67 @@ impl<'a> Sim<'a> {
         }
     }
 
+    /// Whether phase `q` of signal `sig` has a vehicle anywhere on its bidder lanes.
+    #[inline]
+    fn occupied(&self, sig: usize, q: usize) -> bool {
+        self.net.bidders[sig * 4 + q]
+            .iter()
+            .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
+    }
+
+    /// Hard maximum red (paper rules): the red, occupied phases of signal `i` other than `first`
+    /// (earliest deadline first), and whether serving `first` at once (its green `YELLOW_S` after
+    /// `t`, or at `t` itself when `first` is the current phase held one more second) and then
+    /// the others with one yellow and one minimum green each still gives every one its green by
+    /// its deadline (wait start + max red).
+    fn plan_feasible(&self, i: usize, t: i64, first: usize, now_green: bool) -> bool {
+        let c = &self.ctl[i];
+        let max_red = self.max_red;
+        let mut dl = [i64::MAX; 4];
+        let mut n = 0;
+        for q in 0..4 {
+            if q == first || c.wait_since[q] < 0 {
+                continue;
+            }
+            dl[n] = c.wait_since[q] + max_red;
+            n += 1;
+        }
+        if first != c.p as usize && c.wait_since[first] >= 0 {
+            // `first` itself must make its own deadline
+            if t + YELLOW_S > c.wait_since[first] + max_red {
+                return false;
+            }
+        }
+        dl[..n].sort_unstable();
+        // green of `first` starts at g0; each next phase one yellow + one minimum green later
+        let g0 = if now_green { t + 1 } else { t + YELLOW_S };
+        // when holding the current phase one more second, its minimum green may already be over
+        let first_min = if now_green {
+            (self.t_min - (t + 1 - c.green_since)).max(0)
+        } else {
+            self.t_min
+        };
+        let mut g = g0 + first_min;
+        for &d in dl[..n].iter() {
+            g += YELLOW_S;
+            if g > d {
+                return false;
+            }
+            g += self.t_min;
+        }
+        true
+    }
+
+    /// The red, occupied phase of signal `i` with the earliest deadline (not `p`).
+    fn earliest_deadline(&self, i: usize) -> Option<usize> {
+        let c = &self.ctl[i];
+        let p = c.p as usize;
+        (0..4)
+            .filter(|&q| q != p && c.wait_since[q] >= 0)
+            .min_by_key(|&q| (c.wait_since[q], q))
+    }
+
     fn control_paper(&mut self, t: i64) {
-        let max_red = self.cfg.max_red_s.round() as i64;
-        // serve a starving phase early enough that one more forced minimum green + yellow still fits
-        let lead = YELLOW_S + self.t_min.min(max_red / 4);
         for i in 0..self.ctl.len() {
             if self.ctl[i].in_yellow {
                 let c = &mut self.ctl[i];
@@ -524,73 +585,76 @@ impl<'a> Sim<'a> {
                     c.s = 2 * c.p;
                     c.green_since = t;
                 }
-                continue;
+            } else {
+                self.decide_paper(i, t);
             }
-            let el = t - self.ctl[i].green_since;
-            if el < self.t_min {
-                continue;
-            }
-            let p = self.ctl[i].p as usize;
-            let decision = (el - self.t_min) % self.t_auc == 0;
-            // max-red guarantee: any phase whose red would reach max_red by the end of a yellow
-            let mut starving_possible = false;
+            // wait starts of red (or yellow), occupied phases, as `max_red_occupied_s` measures them
             for q in 0..4 {
-                if q != p && t - self.ctl[i].red_since[q] + lead >= max_red {
-                    let b = self.net.bidders[i * 4 + q];
-                    if b.iter()
-                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
-                    {
-                        starving_possible = true;
-                    }
-                }
-            }
-            if !decision && !starving_possible {
-                continue;
-            }
-            let (b, ns) = self.bids(i);
-            let mut target: Option<usize> = None;
-            if starving_possible {
-                let mut best: Option<usize> = None;
-                for q in 0..4 {
-                    if q != p && ns[q] > 0 && t - self.ctl[i].red_since[q] + lead >= max_red {
-                        match best {
-                            Some(bq) if self.ctl[i].red_since[bq] <= self.ctl[i].red_since[q] => {}
-                            _ => best = Some(q),
-                        }
-                    }
-                }
-                target = best;
-            }
-            if target.is_none() && decision {
-                // highest bid among occupied phases; ties keep current, then lowest index
-                let mut win: Option<usize> = None;
-                for q in 0..4 {
-                    if ns[q] == 0 {
-                        continue;
-                    }
-                    match win {
-                        None => win = Some(q),
-                        Some(w) => {
-                            if b[q] > b[w] || (b[q] == b[w] && q == p) {
-                                win = Some(q);
-                            }
-                        }
-                    }
-                }
-                if let Some(w) = win {
-                    if w != p {
-                        target = Some(w);
-                    }
-                }
-            }
-            if let Some(q) = target {
+                let green = !self.ctl[i].in_yellow && self.ctl[i].p as usize == q;
+                let occ = !green && self.occupied(i, q);
                 let c = &mut self.ctl[i];
-                c.red_since[p] = t;
-                c.in_yellow = true;
-                c.yellow_end = t + YELLOW_S;
-                c.next_p = q as u8;
-                c.s = 2 * c.p + 1;
+                if !occ {
+                    c.wait_since[q] = -1;
+                } else if c.wait_since[q] < 0 {
+                    c.wait_since[q] = t;
+                }
             }
+        }
+    }
+
+    fn decide_paper(&mut self, i: usize, t: i64) {
+        let el = t - self.ctl[i].green_since;
+        let p = self.ctl[i].p as usize;
+        // phases that became occupied this second have wait start t
+        for q in 0..4 {
+            if q != p && self.ctl[i].wait_since[q] < 0 && self.occupied(i, q) {
+                self.ctl[i].wait_since[q] = t;
+            }
+        }
+        let mut target: Option<usize> = None;
+        // hard maximum red: switch now (cutting the minimum green short if need be) when holding
+        // the current phase one more second would make some deadline unreachable
+        let edf = self.earliest_deadline(i);
+        if let Some(q) = edf {
+            if !self.plan_feasible(i, t, p, true) {
+                target = Some(q);
+            }
+        }
+        if target.is_none() && el >= self.t_min && (el - self.t_min) % self.t_auc == 0 {
+            let (b, ns) = self.bids(i);
+            // highest bid among occupied phases; ties keep current, then lowest index
+            let mut win: Option<usize> = None;
+            for q in 0..4 {
+                if ns[q] == 0 {
+                    continue;
+                }
+                match win {
+                    None => win = Some(q),
+                    Some(w) => {
+                        if b[q] > b[w] || (b[q] == b[w] && q == p) {
+                            win = Some(q);
+                        }
+                    }
+                }
+            }
+            if let Some(w) = win {
+                if w != p {
+                    // the winner goes first only if the deadlines of the others still hold
+                    target = if self.plan_feasible(i, t, w, false) {
+                        Some(w)
+                    } else {
+                        edf
+                    };
+                }
+            }
+        }
+        if let Some(q) = target {
+            let c = &mut self.ctl[i];
+            c.red_since[p] = t;
+            c.in_yellow = true;
+            c.yellow_end = t + YELLOW_S;
+            c.next_p = q as u8;
+            c.s = 2 * c.p + 1;
         }
     }
 
@@ -1230,6 +1294,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         next_p: 0,
         green_since: 0,
         red_since: [0; 4],
+        wait_since: [-1; 4],
     };
     let mut sim = Sim {
         cfg,
@@ -1266,6 +1331,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         t_auc: timing.t_auc_s.round().max(1.0) as i64,
         t_f1: timing.t_f1_s.round().max(1.0) as i64,
         t_f2: timing.t_f2_s.round().max(1.0) as i64,
+        max_red: cfg.max_red_s.round() as i64,
         warmup,
         horizon,
         ref_passages: 0,

@@ -46,8 +46,9 @@ pub struct Metrics {
     /// phase may stay red indefinitely).
     pub max_red_s: f64,
     /// Longest time a phase continuously occupied (at least one vehicle on its approach lanes)
-    /// waited for its green (yellow counted as red; waits ending inside the recording window). The paper rules bound it
-    /// by about max_red (+ t_min + 3 s when two phases starve at once); the reference rules do not.
+    /// waited for its green (yellow counted as red; waits ending inside the recording window). The
+    /// paper rules bound it by the maximum red (120 s) as a hard guarantee (deadline planning, see
+    /// the crate docs); the reference rules do not bound it.
     pub max_red_occupied_s: f64,
     /// Vehicles spawned over the whole run (warm-up included).
     pub vehicles_spawned: f64,

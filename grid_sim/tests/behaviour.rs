@@ -173,7 +173,7 @@ fn paper_rules_bound_the_red_of_occupied_phases() {
     let c = cfg(ControllerKind::MaxPressure, 250.0, Rules::Paper);
     let m = simulate(&c).unwrap().metrics;
     assert!(
-        m.max_red_occupied_s <= 130.0,
+        m.max_red_occupied_s <= 120.0,
         "max occupied red {}",
         m.max_red_occupied_s
     );
