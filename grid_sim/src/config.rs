@@ -72,6 +72,12 @@ pub enum Entitlement {
     /// spawn): those with the k smallest entitlement uniforms, i.e. a uniformly random k-subset
     /// that is nested in k and coupled with the Bernoulli labels. No warm-up vehicle is entitled.
     Count(usize),
+    /// Priority levels: vehicle k (spawn order as in `Exact`) has level `v[k]` (0 = not
+    /// entitled, 1 = a bought pass, 2, 3, ... higher priorities; past the end of the vector 0).
+    /// A vehicle of level >= 1 counts as entitled in the entitled / non-entitled split; its bid
+    /// weight is [`SimConfig::level_weights`]; levels >= [`SimConfig::preempt_level`] preempt.
+    /// `Levels` with only 0 and 1 and weight 1 gives exactly the results of `Exact`.
+    Levels(Vec<u8>),
 }
 
 /// Full description of one simulation run.
@@ -129,6 +135,15 @@ pub struct SimConfig {
     /// original route's distance and minimum time, so the detour counts as delay). `None` = never
     /// (the behaviour before issue 14, which let one stuck vehicle jam a lane indefinitely).
     pub wrong_lane_timeout_s: Option<f64>,
+    /// Priority Pass bid weight per entitlement level: the bid is
+    /// `(1 - tau) n_p + tau * sum_l w_l e_{p,l}` with `w_l = level_weights[l - 1]` (levels past the
+    /// end use the last weight). Default `[1.0]` (today's bid `(1 - tau) n_p + tau e_p`).
+    pub level_weights: Vec<f64>,
+    /// Vehicles of this level or higher (e.g. emergency vehicles) preempt under the auction
+    /// controllers: once one is sensed on a phase's approach lanes, that phase is served as soon
+    /// as the current minimum green allows (and held while it has one), within the hard maximum red
+    /// of the paper rules. `None` (default) = no preemption.
+    pub preempt_level: Option<u8>,
 }
 
 impl Default for SimConfig {
@@ -157,6 +172,8 @@ impl Default for SimConfig {
             max_green_ref_s: 60.0,
             sensor_range_m: 100.0,
             wrong_lane_timeout_s: Some(DEFAULT_WRONG_LANE_TIMEOUT_S),
+            level_weights: vec![1.0],
+            preempt_level: None,
         }
     }
 }
@@ -219,6 +236,15 @@ pub struct Timing {
 }
 
 impl SimConfig {
+    /// Bid weight of entitlement level `l` (0 for level 0).
+    pub fn level_weight(&self, l: u8) -> f64 {
+        if l == 0 {
+            return 0.0;
+        }
+        let k = (l as usize - 1).min(self.level_weights.len().saturating_sub(1));
+        self.level_weights.get(k).copied().unwrap_or(1.0)
+    }
+
     /// Timing parameters with unset values replaced by the reference optimum for `flow_veh_h`.
     pub fn timing(&self) -> Timing {
         let (f1, f2, mn, au) = default_timing(self.flow_veh_h);
@@ -336,6 +362,23 @@ impl SimConfig {
             return Err(err(
                 "max_green",
                 format!("must be >= 1 s, got {}", self.max_green_ref_s),
+            ));
+        }
+        if self.level_weights.is_empty()
+            || self
+                .level_weights
+                .iter()
+                .any(|w| !(w.is_finite() && *w >= 0.0))
+        {
+            return Err(err(
+                "level_weights",
+                "needs at least one weight, all finite and >= 0".into(),
+            ));
+        }
+        if self.preempt_level == Some(0) {
+            return Err(err(
+                "preempt_level",
+                "must be >= 1 (level 0 is not entitled)".into(),
             ));
         }
         if let Some(w) = self.wrong_lane_timeout_s {

@@ -2,7 +2,7 @@
 
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
-use crate::network::{lane_for_turn, Network, SegKind, LEFT, NONE, RIGHT, STRAIGHT};
+use crate::network::{lane_for_turn, CostToGo, Network, SegKind, LEFT, NONE, RIGHT, STRAIGHT};
 use crate::rng::Rng;
 use std::collections::VecDeque;
 
@@ -203,12 +203,18 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
     out
 }
 
-/// Entitlement labels for the spawns.
-fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
+/// Entitlement levels for the spawns (0 = not entitled).
+fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<u8> {
     match &cfg.entitlement {
-        Entitlement::Bernoulli => spawns.iter().map(|s| s.u_entitle < cfg.gamma).collect(),
+        Entitlement::Bernoulli => spawns
+            .iter()
+            .map(|s| (s.u_entitle < cfg.gamma) as u8)
+            .collect(),
         Entitlement::Exact(v) => (0..spawns.len())
-            .map(|i| v.get(i).copied().unwrap_or(false))
+            .map(|i| v.get(i).copied().unwrap_or(false) as u8)
+            .collect(),
+        Entitlement::Levels(v) => (0..spawns.len())
+            .map(|i| v.get(i).copied().unwrap_or(0))
             .collect(),
         Entitlement::Count(k) => {
             let w0 = cfg.warmup_s.round() as u32;
@@ -220,9 +226,9 @@ fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
                     .unwrap()
                     .then(a.cmp(&b))
             });
-            let mut lab = vec![false; spawns.len()];
+            let mut lab = vec![0u8; spawns.len()];
             for &i in idx.iter().take(*k) {
-                lab[i] = true;
+                lab[i] = 1;
             }
             lab
         }
@@ -285,6 +291,12 @@ struct Sim<'a> {
     /// Cached turn at the next signal.
     nturn: Vec<u8>,
     ent: Vec<bool>,
+    /// Entitlement level and its bid weight.
+    level: Vec<u8>,
+    ew: Vec<f64>,
+    /// Level from which vehicles preempt (256 = none) and how many are in the network.
+    preempt: u16,
+    n_preempt_in_net: usize,
     ins_t: Vec<i32>,
     leave_entry_t: Vec<i32>,
     leave_t: Vec<i32>,
@@ -334,7 +346,7 @@ struct Sim<'a> {
     /// 0 = follows its route; x + 1 = rerouted towards exit x.
     detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
-    detour_tables: Vec<Vec<((u32, u32, u32), u8)>>,
+    detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u16,
     reroutes: u64,
     lc_cand: Vec<u32>,
@@ -384,9 +396,11 @@ impl<'a> Sim<'a> {
         }
     }
 
-    /// Vehicles (n) and entitled vehicles (e) within sensor range on the bidder lanes of a phase.
-    fn sense(&self, sig: usize, p: usize) -> (u32, u32) {
-        let (mut n, mut e) = (0u32, 0u32);
+    /// Vehicles (n), the level-weighted count of entitled vehicles (e; with weights 1 the number
+    /// of entitled vehicles) and preempting vehicles within sensor range on the bidder lanes of a
+    /// phase.
+    fn sense(&self, sig: usize, p: usize) -> (u32, f64, u32) {
+        let (mut n, mut e, mut pre) = (0u32, 0.0f64, 0u32);
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
             if lane == NONE {
@@ -398,10 +412,37 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                e += self.ent[v as usize] as u32;
+                e += self.ew[v as usize];
+                pre += (self.level[v as usize] as u16 >= self.preempt) as u32;
             }
         }
-        (n, e)
+        (n, e, pre)
+    }
+
+    /// Preempting vehicles per phase of signal `sig` (all zero when there is none in the network).
+    fn preempting(&self, sig: usize) -> [u32; 4] {
+        let mut pre = [0u32; 4];
+        if self.n_preempt_in_net > 0 {
+            for (q, x) in pre.iter_mut().enumerate() {
+                *x = self.sense(sig, q).2;
+            }
+        }
+        pre
+    }
+
+    /// The phase to preempt for: the one with the most preempting vehicles (ties: lowest index),
+    /// `None` when the current phase `p` has one itself or no phase has any.
+    fn preempt_target(pre: &[u32; 4], p: usize) -> Option<usize> {
+        if pre[p] > 0 {
+            return None;
+        }
+        let mut best: Option<usize> = None;
+        for q in 0..4 {
+            if pre[q] > 0 && best.is_none_or(|b| pre[q] > pre[b]) {
+                best = Some(q);
+            }
+        }
+        best
     }
 
     fn bids(&self, sig: usize) -> ([f64; 4], [u32; 4]) {
@@ -409,10 +450,10 @@ impl<'a> Sim<'a> {
         let mut ns = [0u32; 4];
         let tau = self.cfg.tau;
         for p in 0..4 {
-            let (n, e) = self.sense(sig, p);
+            let (n, e, _) = self.sense(sig, p);
             ns[p] = n;
             b[p] = match self.cfg.controller {
-                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e as f64,
+                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e,
                 _ => n as f64,
             };
         }
@@ -469,17 +510,25 @@ impl<'a> Sim<'a> {
                     let mx = b.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                     let mut w = [0u8; 4];
                     let mut nw = 0;
-                    for q in 0..4 {
-                        if b[q] == mx {
+                    for (q, &bq) in b.iter().enumerate() {
+                        if bq == mx {
                             w[nw] = q as u8;
                             nw += 1;
                         }
                     }
-                    let win = if nw == 1 {
+                    let mut win = if nw == 1 {
                         w[0]
                     } else {
                         w[self.ctl_rng.below(nw)]
                     };
+                    if self.n_preempt_in_net > 0 {
+                        let pre = self.preempting(i);
+                        if pre[p] > 0 && self.ctl[i].g <= max_g {
+                            win = p as u8;
+                        } else if let Some(q) = Self::preempt_target(&pre, p) {
+                            win = q as u8;
+                        }
+                    }
                     let c = &mut self.ctl[i];
                     if win as usize == p {
                         c.mode = M_HOLD;
@@ -503,6 +552,19 @@ impl<'a> Sim<'a> {
                     }
                 }
                 _ => {
+                    // preemption: during a hold (minimum green over) switch at once
+                    if mode == M_HOLD && self.n_preempt_in_net > 0 {
+                        let p = self.ctl[i].p as usize;
+                        if let Some(q) = Self::preempt_target(&self.preempting(i), p) {
+                            let c = &mut self.ctl[i];
+                            c.g += 1;
+                            c.s = 2 * c.p + 1;
+                            c.p = q as u8;
+                            c.mode = M_CHANGING;
+                            c.k = YELLOW_S - 1;
+                            continue;
+                        }
+                    }
                     let c = &mut self.ctl[i];
                     c.g += 1;
                     if c.k > 0 {
@@ -620,7 +682,24 @@ impl<'a> Sim<'a> {
                 target = Some(q);
             }
         }
-        if target.is_none() && el >= self.t_min && (el - self.t_min) % self.t_auc == 0 {
+        let mut hold_for_preempt = false;
+        if target.is_none() && el >= self.t_min && self.n_preempt_in_net > 0 {
+            let pre = self.preempting(i);
+            if pre[p] > 0 {
+                hold_for_preempt = true;
+            } else if let Some(q) = Self::preempt_target(&pre, p) {
+                target = if self.plan_feasible(i, t, q, false) {
+                    Some(q)
+                } else {
+                    edf
+                };
+            }
+        }
+        if target.is_none()
+            && !hold_for_preempt
+            && el >= self.t_min
+            && (el - self.t_min) % self.t_auc == 0
+        {
             let (b, ns) = self.bids(i);
             // highest bid among occupied phases; ties keep current, then lowest index
             let mut win: Option<usize> = None;
@@ -685,10 +764,8 @@ impl<'a> Sim<'a> {
                 for i in 0..self.lanes[s].len() {
                     let v = self.lanes[s][i];
                     match kind {
-                        SegKind::Entry => {
-                            if self.start_t[v as usize] < 0 {
-                                self.start_t[v as usize] = t as i32;
-                            }
+                        SegKind::Entry if self.start_t[v as usize] < 0 => {
+                            self.start_t[v as usize] = t as i32;
                         }
                         SegKind::Exit => self.seen_exit[v as usize] = true,
                         _ => {}
@@ -829,8 +906,8 @@ impl<'a> Sim<'a> {
                 ids.extend(self.lanes[s].iter().copied());
                 let mut h = 0u16;
                 let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-                for i in 0..n {
-                    let v = ids[i] as usize;
+                for (i, &vid) in ids.iter().enumerate() {
+                    let v = vid as usize;
                     let x = self.hot[v].pos;
                     let sp = self.hot[v].spd;
                     let sfv = self.hot[v].sf;
@@ -989,10 +1066,7 @@ impl<'a> Sim<'a> {
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
-                loop {
-                    let Some(&v) = self.lanes[s].front() else {
-                        break;
-                    };
+                while let Some(&v) = self.lanes[s].front() {
                     let len = net.segs[s].len;
                     if self.hot[v as usize].pos <= len {
                         break;
@@ -1039,6 +1113,9 @@ impl<'a> Sim<'a> {
                 self.waiting[e].pop_front();
                 self.n_waiting -= 1;
                 self.n_in_net += 1;
+                if self.level[v as usize] as u16 >= self.preempt {
+                    self.n_preempt_in_net += 1;
+                }
                 let vi = v as usize;
                 self.hot[vi].pos = VEH_LEN;
                 self.hot[vi].spd = 0.0;
@@ -1105,6 +1182,9 @@ impl<'a> Sim<'a> {
                 SegKind::Exit => {
                     self.leave_t[vi] = t as i32;
                     self.n_in_net -= 1;
+                    if self.level[vi] as u16 >= self.preempt {
+                        self.n_preempt_in_net -= 1;
+                    }
                     if self.in_window(t) {
                         self.outflow += 1;
                     }
@@ -1115,10 +1195,8 @@ impl<'a> Sim<'a> {
             self.seg[vi] = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
-                SegKind::Exit => {
-                    if self.in_window(t + 1) {
-                        self.seen_exit[vi] = true;
-                    }
+                SegKind::Exit if self.in_window(t + 1) => {
+                    self.seen_exit[vi] = true;
                 }
                 _ => {}
             }
@@ -1312,7 +1390,11 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
         nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
-        ent: labels,
+        ent: labels.iter().map(|&l| l > 0).collect(),
+        ew: labels.iter().map(|&l| cfg.level_weight(l)).collect(),
+        level: labels,
+        preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
+        n_preempt_in_net: 0,
         ins_t: vec![-1; nv],
         leave_entry_t: vec![-1; nv],
         leave_t: vec![-1; nv],
@@ -1403,6 +1485,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
     let mut d_all = Vec::new();
     let mut d_ent = Vec::new();
     let mut d_non = Vec::new();
+    let mut d_lev: [Vec<f64>; 4] = Default::default();
     let mut ttt_ref = 0.0;
     let mut trips = Vec::new();
     let mut spawned_in_window = 0usize;
@@ -1461,6 +1544,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
             } else {
                 d_non.push(pk);
             }
+            d_lev[(sim.level[v] as usize).min(3)].push(pk);
         }
         if cfg.record_trips {
             trips.push(TripRecord {
@@ -1468,6 +1552,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
                 entrance: sp.entrance,
                 route: sp.route,
                 entitled: sim.ent[v],
+                level: sim.level[v],
                 depart_s: sp.t as f64,
                 arrive_s: if sim.leave_t[v] >= 0 {
                     Some(sim.leave_t[v] as f64 + 1.0)
@@ -1560,6 +1645,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
         wrong_lane_reroutes: sim.reroutes as f64,
+        delay_by_level_s_per_km: d_lev.map(|mut d| mean_median(&mut d)),
     };
     RunResult {
         seed: cfg.seed,

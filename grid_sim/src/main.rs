@@ -171,7 +171,7 @@ fn parse_list(name: &str, s: &str) -> Result<Vec<f64>, String> {
         let a: f64 = p[0].trim().parse().map_err(|_| bad())?;
         let b: f64 = p[1].trim().parse().map_err(|_| bad())?;
         let st: f64 = p[2].trim().parse().map_err(|_| bad())?;
-        if !(st > 0.0) || b < a {
+        if st.is_nan() || st <= 0.0 || b < a {
             return Err(bad());
         }
         let n = ((b - a) / st + 1e-9).floor() as usize;

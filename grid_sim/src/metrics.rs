@@ -68,6 +68,10 @@ pub struct Metrics {
     /// see [`crate::SimConfig::wrong_lane_timeout_s`]).
     #[serde(default)]
     pub wrong_lane_reroutes: f64,
+    /// Delay per km by entitlement level: index 0 = not entitled, 1, 2, and 3 = level 3 or higher
+    /// ([`crate::Entitlement::Levels`]; otherwise only 0 and 1 are filled).
+    #[serde(default)]
+    pub delay_by_level_s_per_km: [MeanMedian; 4],
 }
 
 /// One spawned vehicle.
@@ -78,6 +82,9 @@ pub struct TripRecord {
     pub entrance: u16,
     pub route: u32,
     pub entitled: bool,
+    /// Entitlement level (0 = not entitled, 1 = pass, higher = higher priority).
+    #[serde(default)]
+    pub level: u8,
     /// Spawn time [s].
     pub depart_s: f64,
     /// Time the vehicle left the network [s] (`None` if it did not).
@@ -175,6 +182,13 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
         vehicle_updates: avg(&|m| m.vehicle_updates),
         mean_vehicles_in_network: avg(&|m| m.mean_vehicles_in_network),
         wrong_lane_reroutes: avg(&|m| m.wrong_lane_reroutes),
+        delay_by_level_s_per_km: std::array::from_fn(|l| {
+            mean_mm(
+                &ms.iter()
+                    .map(|m| &m.delay_by_level_s_per_km[l])
+                    .collect::<Vec<_>>(),
+            )
+        }),
     }
 }
 

@@ -18,6 +18,10 @@ pub const INT_SPEED: [f64; 3] = [6.51, 13.89, 9.26];
 pub const BOUNDARY_INTERNAL_M: f64 = 0.1;
 pub const NONE: u32 = u32::MAX;
 
+/// Per state `sig * 4 + heading`: (cost to an exit, best first turn); see
+/// [`Network::cost_to_exit`].
+pub type CostToGo = Vec<((u32, u32, u32), u8)>;
+
 pub const RIGHT: u8 = 0;
 pub const STRAIGHT: u8 = 1;
 pub const LEFT: u8 = 2;
@@ -470,10 +474,10 @@ impl Network {
     /// [`Network::shortest_routes`] (signals passed, turns, left turns), and the best first turn
     /// (ties: right < straight < left). Unreachable states have cost `(u32::MAX, 0, 0)`. Used to
     /// reroute a vehicle that gave up a lane change (see `SimConfig::wrong_lane_timeout_s`).
-    pub fn cost_to_exit(&self, x: usize) -> Vec<((u32, u32, u32), u8)> {
+    pub fn cost_to_exit(&self, x: usize) -> CostToGo {
         let n_state = self.rows * self.cols * 4;
         let inf = (u32::MAX, 0u32, 0u32);
-        let mut j: Vec<((u32, u32, u32), u8)> = vec![(inf, STRAIGHT); n_state];
+        let mut j: CostToGo = vec![(inf, STRAIGHT); n_state];
         // Bellman-Ford: every path has at most n_state states (no state repeats on a best path).
         for _ in 0..=n_state {
             let mut changed = false;
