@@ -667,18 +667,18 @@ impl<'a> Sim<'a> {
     fn decide_paper(&mut self, i: usize, t: i64) {
         let el = t - self.ctl[i].green_since;
         let p = self.ctl[i].p as usize;
-        // phases that became occupied this second have wait start t
-        for q in 0..4 {
-            if q != p && self.ctl[i].wait_since[q] < 0 && self.occupied(i, q) {
-                self.ctl[i].wait_since[q] = t;
-            }
-        }
         let mut target: Option<usize> = None;
         // hard maximum red: switch now (cutting the minimum green short if need be) when holding
-        // the current phase one more second would make some deadline unreachable
+        // the current phase one more second would make some deadline unreachable (phases that
+        // became occupied this second have a deadline max_red away and cannot bind yet)
         let edf = self.earliest_deadline(i);
         if let Some(q) = edf {
-            if !self.plan_feasible(i, t, p, true) {
+            // the whole plan (hold 1 s, finish the minimum green, three yellows and minimum greens)
+            // fits before the earliest deadline: nothing to check
+            let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
+            if horizon >= self.ctl[i].wait_since[q] + self.max_red
+                && !self.plan_feasible(i, t, p, true)
+            {
                 target = Some(q);
             }
         }
@@ -1486,6 +1486,8 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
     let mut d_ent = Vec::new();
     let mut d_non = Vec::new();
     let mut d_lev: [Vec<f64>; 4] = Default::default();
+    // with levels 0 / 1 only, the per-level delays are the non-entitled / entitled ones
+    let multi_level = sim.level.iter().any(|&l| l > 1);
     let mut ttt_ref = 0.0;
     let mut trips = Vec::new();
     let mut spawned_in_window = 0usize;
@@ -1544,7 +1546,9 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
             } else {
                 d_non.push(pk);
             }
-            d_lev[(sim.level[v] as usize).min(3)].push(pk);
+            if multi_level {
+                d_lev[(sim.level[v] as usize).min(3)].push(pk);
+            }
         }
         if cfg.record_trips {
             trips.push(TripRecord {
@@ -1572,6 +1576,11 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
     }
     let n_done = d_all.len();
     let (n_e, n_n) = (d_ent.len(), d_non.len());
+    let by_level = if multi_level {
+        d_lev.map(|mut d| mean_median(&mut d))
+    } else {
+        Default::default()
+    };
     let delays = GroupDelays {
         all: mean_median(&mut d_all),
         entitled: mean_median(&mut d_ent),
@@ -1645,7 +1654,16 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
         wrong_lane_reroutes: sim.reroutes as f64,
-        delay_by_level_s_per_km: d_lev.map(|mut d| mean_median(&mut d)),
+        delay_by_level_s_per_km: if multi_level {
+            by_level
+        } else {
+            [
+                delays.non_entitled,
+                delays.entitled,
+                Default::default(),
+                Default::default(),
+            ]
+        },
     };
     RunResult {
         seed: cfg.seed,
