@@ -13,6 +13,11 @@ pub enum ControllerKind {
     MaxPressure,
     /// Auction with bid (1 - tau) n_p + tau e_p.
     PriorityPass,
+    /// The project's own controller (issue 14): max-pressure with the downstream queue per
+    /// movement, spill-back protection, entitled weight tau, on the paper rules' machinery (hard
+    /// maximum red) whatever `rules`; default timing per flow from [`PRESSURE_PASS_TIMING`]. See
+    /// the crate docs.
+    PressurePass,
 }
 
 impl ControllerKind {
@@ -21,6 +26,7 @@ impl ControllerKind {
             ControllerKind::FixedCycle => "fixed",
             ControllerKind::MaxPressure => "max-pressure",
             ControllerKind::PriorityPass => "priority-pass",
+            ControllerKind::PressurePass => "pressure-pass",
         }
     }
     pub fn parse(s: &str) -> Option<Self> {
@@ -28,6 +34,7 @@ impl ControllerKind {
             "fixed" | "fixed-cycle" | "fixed_cycle" => Some(ControllerKind::FixedCycle),
             "max-pressure" | "max_pressure" | "mp" => Some(ControllerKind::MaxPressure),
             "priority-pass" | "priority_pass" | "pp" => Some(ControllerKind::PriorityPass),
+            "pressure-pass" | "pressure_pass" | "ppp" => Some(ControllerKind::PressurePass),
             _ => None,
         }
     }
@@ -214,6 +221,33 @@ pub const TIMING_TABLE: [(f64, f64, f64, f64, f64); 11] = [
     (550.0, 36.0, 26.0, 2.0, 38.0),
 ];
 
+/// Shipped defaults of [`ControllerKind::PressurePass`] per flow: (flow, t_min, t_auc, tau); the
+/// row of the largest grid flow <= flow applies (flows below 100 use the 50 row).
+pub const PRESSURE_PASS_TIMING: [(f64, f64, f64, f64); 11] = [
+    (50.0, 2.0, 2.0, 0.8),
+    (100.0, 2.0, 2.0, 0.8),
+    (150.0, 2.0, 2.0, 0.8),
+    (200.0, 2.0, 2.0, 0.8),
+    (250.0, 4.0, 4.0, 0.8),
+    (300.0, 4.0, 4.0, 0.7),
+    (350.0, 4.0, 4.0, 0.8),
+    (400.0, 8.0, 9.0, 0.5),
+    (450.0, 8.0, 9.0, 0.5),
+    (500.0, 8.0, 9.0, 0.5),
+    (550.0, 8.0, 9.0, 0.5),
+];
+
+/// Shipped (t_min, t_auc, tau) of [`ControllerKind::PressurePass`] for a flow.
+pub fn pressure_pass_defaults(flow: f64) -> (f64, f64, f64) {
+    let mut row = PRESSURE_PASS_TIMING[0];
+    for r in PRESSURE_PASS_TIMING.iter() {
+        if flow >= r.0 {
+            row = *r;
+        }
+    }
+    (row.1, row.2, row.3)
+}
+
 /// Default timing (t_f1, t_f2, t_min, t_auc) for a flow: the row of the largest grid flow <= flow
 /// (flows below 100 use the 50 row), as the reference scripts do.
 pub fn default_timing(flow: f64) -> (f64, f64, f64, f64) {
@@ -247,7 +281,10 @@ impl SimConfig {
 
     /// Timing parameters with unset values replaced by the reference optimum for `flow_veh_h`.
     pub fn timing(&self) -> Timing {
-        let (f1, f2, mn, au) = default_timing(self.flow_veh_h);
+        let (f1, f2, mut mn, mut au) = default_timing(self.flow_veh_h);
+        if self.controller == ControllerKind::PressurePass {
+            (mn, au, _) = pressure_pass_defaults(self.flow_veh_h);
+        }
         Timing {
             t_f1_s: self.t_f1_s.unwrap_or(f1),
             t_f2_s: self.t_f2_s.unwrap_or(f2),

@@ -445,10 +445,68 @@ impl<'a> Sim<'a> {
         best
     }
 
+    /// Pressure-pass bid of phase `p` at signal `sig`: per movement of its bidder lanes, the
+    /// vehicles in sensor range that take it minus the vehicles on its internal and target lanes
+    /// (at least 0), and 0 when the target lane has no room (spill-back); the entitled vehicles of
+    /// movements with room, level-weighted. Returns ((1 - tau) pressure + tau entitled, vehicles in
+    /// range, vehicles in range on movements with room).
+    fn pressure_bid(&self, sig: usize, p: usize) -> (f64, u32, u32) {
+        let net = self.net;
+        let range = self.cfg.sensor_range_m;
+        let tau = self.cfg.tau;
+        let (mut n, mut movable) = (0u32, 0u32);
+        let (mut pres, mut e) = (0.0f64, 0.0f64);
+        for &lane in net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let sg = &net.segs[lane as usize];
+            let mut u = [0u32; 3];
+            let mut ue = [0.0f64; 3];
+            for &v in self.lanes[lane as usize].iter() {
+                if sg.len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n += 1;
+                let mut t = self.nturn[v as usize] as usize;
+                if sg.conn[t] == NONE {
+                    // wrong lane: it waits in this lane's through / left movement
+                    t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+                }
+                u[t] += 1;
+                ue[t] += self.ew[v as usize];
+            }
+            for t in 0..3 {
+                if u[t] == 0 {
+                    continue;
+                }
+                let int = sg.conn[t];
+                let tgt = net.segs[int as usize].next;
+                if !self.room_after(int, tgt) {
+                    continue;
+                }
+                movable += u[t];
+                // downstream queue: halting vehicles on the internal and target lanes
+                let d = (self.halt[tgt as usize] + self.halt[int as usize]) as f64;
+                pres += (u[t] as f64 - d).max(0.0);
+                e += ue[t];
+            }
+        }
+        ((1.0 - tau) * pres + tau * e, n, movable)
+    }
+
     fn bids(&self, sig: usize) -> ([f64; 4], [u32; 4]) {
         let mut b = [0.0; 4];
         let mut ns = [0u32; 4];
         let tau = self.cfg.tau;
+        if self.cfg.controller == ControllerKind::PressurePass {
+            for p in 0..4 {
+                let (x, n, _) = self.pressure_bid(sig, p);
+                b[p] = x;
+                ns[p] = n;
+            }
+            return (b, ns);
+        }
         for p in 0..4 {
             let (n, e, _) = self.sense(sig, p);
             ns[p] = n;
@@ -489,8 +547,10 @@ impl<'a> Sim<'a> {
                 }
             }
             _ => match self.cfg.rules {
-                Rules::Reference => self.control_reference(),
-                Rules::Paper => self.control_paper(t),
+                Rules::Reference if self.cfg.controller != ControllerKind::PressurePass => {
+                    self.control_reference()
+                }
+                _ => self.control_paper(t),
             },
         }
     }
@@ -700,7 +760,14 @@ impl<'a> Sim<'a> {
             && el >= self.t_min
             && (el - self.t_min) % self.t_auc == 0
         {
-            let (b, ns) = self.bids(i);
+            let (b, mut ns) = self.bids(i);
+            if self.cfg.controller == ControllerKind::PressurePass {
+                // spill-back protection: only phases with a vehicle on a movement with room
+                // compete (the maximum red still serves blocked ones)
+                for (q, nq) in ns.iter_mut().enumerate() {
+                    *nq = self.pressure_bid(i, q).2;
+                }
+            }
             // highest bid among occupied phases; ties keep current, then lowest index
             let mut win: Option<usize> = None;
             for q in 0..4 {

@@ -66,7 +66,7 @@ struct Common {
 struct RunArgs {
     #[command(flatten)]
     common: Common,
-    /// fixed | max-pressure | priority-pass
+    /// fixed | max-pressure | priority-pass | pressure-pass
     #[arg(long, default_value = "priority-pass")]
     controller: String,
     /// Demand [veh/h per entrance].
@@ -74,8 +74,9 @@ struct RunArgs {
     flow: f64,
     #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
     gamma: f64,
-    #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
-    tau: f64,
+    /// Bid weight of entitled vehicles (default 0.8; pressure-pass: its shipped value per flow).
+    #[arg(long, allow_negative_numbers = true)]
+    tau: Option<f64>,
     /// Number of seeds (runs seeds 1..=N).
     #[arg(long, conflicts_with = "seed")]
     seeds: Option<u64>,
@@ -243,14 +244,20 @@ fn cmd_run(a: RunArgs) -> ExitCode {
         Some(k) => k,
         None => {
             return fail(format!(
-                "invalid --controller '{}': expected fixed, max-pressure or priority-pass",
+                "invalid --controller '{}': expected fixed, max-pressure, priority-pass or pressure-pass",
                 a.controller
             ))
         }
     };
     cfg.flow_veh_h = a.flow;
     cfg.gamma = a.gamma;
-    cfg.tau = a.tau;
+    cfg.tau = match a.tau {
+        Some(t) => t,
+        None if cfg.controller == ControllerKind::PressurePass => {
+            grid_sim::config::pressure_pass_defaults(a.flow).2
+        }
+        None => 0.8,
+    };
     if a.format != "json" && a.format != "table" {
         return fail(format!(
             "invalid --format '{}': expected json or table",

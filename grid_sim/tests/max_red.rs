@@ -18,11 +18,11 @@ fn paper_rules_hard_maximum_red() {
     for flow in [
         50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0, 550.0,
     ] {
-        for k in 0..6 {
-            let controller = if k == 0 {
-                ControllerKind::MaxPressure
-            } else {
-                ControllerKind::PriorityPass
+        for k in 0..7 {
+            let controller = match k {
+                0 => ControllerKind::MaxPressure,
+                6 => ControllerKind::PressurePass,
+                _ => ControllerKind::PriorityPass,
             };
             let gamma = lcg(&mut x);
             let tau = lcg(&mut x);

@@ -72,6 +72,7 @@ fn every_vehicle_leaves_after_demand_stops() {
                 (ControllerKind::PriorityPass, 0.2, 0.95),
                 (ControllerKind::PriorityPass, 0.05, 0.95),
                 (ControllerKind::FixedCycle, 0.2, 0.8),
+                (ControllerKind::PressurePass, 0.2, 0.8),
             ]
             .into_iter()
             .enumerate()
@@ -80,7 +81,7 @@ fn every_vehicle_leaves_after_demand_stops() {
                     continue;
                 }
                 for s in 0..3u64 {
-                    let seed = 1 + s + 3 * (k as u64 + 5 * i as u64);
+                    let seed = 1 + s + 3 * (k as u64 + 6 * i as u64);
                     worst = worst.max(drain_time(&drain_cfg(ctl, rules, flow, g, t, seed)));
                 }
             }
