@@ -3,8 +3,8 @@
 //! A pure, deterministic library (no I/O; [`sweep::write_csv`] takes any `Write`) plus the thin
 //! `grid_sim` CLI. It implements the traffic model of the Priority Pass research
 //! (`shared/reference/traffic-model.md`): an R x C grid of signals with fixed-cycle, Max-Pressure
-//! and Priority Pass control, and reports per-group delay per km for entitled and non-entitled
-//! vehicles. One 70-minute 3x3 run takes tens of milliseconds instead of the reference stack's
+//! and Priority Pass control (plus the project's own `pressure-pass` controller), and reports
+//! per-group delay per km for entitled and non-entitled vehicles (and per priority level). One 70-minute 3x3 run takes tens of milliseconds instead of the reference stack's
 //! 25-70 CPU-seconds.
 //!
 //! ## Model
@@ -31,6 +31,21 @@
 //!   lane; a vehicle that cannot change stops at the lane end and waits; two nearly stopped
 //!   vehicles blocking each other's change swap lanes. No speed-gain or keep-right changes, no
 //!   cooperative yielding (tried: it produced more deadlocks), no teleporting.
+//! * **Giving a movement up (issue 14)**: a vehicle halted at the stop line in the wrong lane for
+//!   [`SimConfig::wrong_lane_timeout_s`] (default 10 s) takes a movement its lane serves instead
+//!   (lane 0: right or straight, lane 1: left), the one with the cheapest path to its exit
+//!   ([`Network::cost_to_exit`], same cost as the route generator), and follows shortest paths
+//!   from then on. Likewise a front vehicle held that long *on green* at the line because its
+//!   target lane has no room takes its lane's other movement if that has room and a path to its
+//!   exit (spill-back). Before this, one vehicle stuck in the wrong lane blocked its lane for the
+//!   rest of the run under the reference rules: the blocked queue kept its lane's phase winning on
+//!   occupancy, so the phase of the lane it needed never came (e.g. flow 150, gamma 0.1, tau 0.8,
+//!   seed 6: 563 vehicles in the network at the end instead of about 45). The detour counts as
+//!   delay (delay per km keeps the original route's distance and minimum time);
+//!   [`Metrics::wrong_lane_reroutes`] counts the reroutes (0-0.5 per run at 50-300 veh/h, 5-30
+//!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) restores the old
+//!   behaviour exactly. Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
+//!   250 veh/h; 10 s leaves fewest gridlocked seeds at 400 veh/h (4 of 30 against 9 and 12).
 //! * **Junctions**: green passes; yellow passes only for a vehicle that cannot stop with its
 //!   comfortable deceleration; red stops. A vehicle does not enter a junction unless the target
 //!   lane minus the gross length of its halting vehicles (and of halting vehicles on the internal
@@ -49,23 +64,57 @@
 //! * **Entitlement** ([`Entitlement`]): `Bernoulli` (default, probability gamma); `Exact(v)` makes
 //!   vehicle k (spawn order from t = 0) entitled iff `v[k]` (the backend's simulated day: exactly
 //!   the buyers' vehicles); `Count(k)` makes exactly k of the vehicles spawned in the recording
-//!   window entitled (the k smallest entitlement uniforms: a random k-subset nested in k).
+//!   window entitled (the k smallest entitlement uniforms: a random k-subset nested in k);
+//!   `Levels(v)` gives vehicle k the priority level `v[k]` (0 = not entitled, 1 = a bought pass,
+//!   2, 3, ... e.g. emergency vehicles; level >= 1 counts as entitled in the entitled /
+//!   non-entitled split).
 //! * **Controllers**: fixed-cycle p0 t_f1, yellow 3, p1 t_f2, yellow, p2 t_f1, yellow, p3 t_f2,
 //!   yellow, with signals (r + c) odd delayed by floor((t_f1 + t_f2)/2) (the reference's
-//!   chessboard offset). Max-Pressure bids n_p, Priority Pass (1 - tau) n_p + tau e_p, where n_p /
-//!   e_p count (entitled) vehicles whose front is on the phase's two bidder lanes within the
-//!   sensor range (100 m) of the stop line. [`Rules::Reference`] is the reference state machine
+//!   chessboard offset). Max-Pressure bids n_p, Priority Pass (1 - tau) n_p + tau sum_l w_l e_{p,l},
+//!   where n_p / e_{p,l} count the vehicles (of level l) whose front is on the phase's two bidder
+//!   lanes within the sensor range (100 m) of the stop line and w_l =
+//!   [`SimConfig::level_weights`]`[l - 1]` (default `[1.0]`: the paper's (1 - tau) n_p + tau e_p,
+//!   bit for bit). Vehicles of level >= [`SimConfig::preempt_level`] (default none) preempt: their
+//!   phase is served as soon as the current minimum green allows (paper rules: at any second once
+//!   the green has had t_min; reference rules: at the next auction or during a hold) and held
+//!   while it has one, within the hard maximum red. [`Rules::Reference`] is the reference state machine
 //!   exactly (spec section 8.2: effective minimum green t_min + 1, auctions every t_auc + 1,
 //!   maximum green 60 s checked at auctions, uniform random tie-break including the current and
 //!   empty phases, no maximum red). [`Rules::Paper`] (default): minimum green t_min and an auction
 //!   every t_auc taken literally; highest bid among occupied phases wins, ties keep the current
-//!   phase, then the lowest index; never switch to an empty phase; a phase that is occupied and
-//!   would otherwise reach the maximum red (120 s, yellow counted as red) is served first (longest
-//!   red first), checked every second once the current green has had t_min and early enough
-//!   (3 s yellow + t_min ahead) for a second starving phase to fit; measured
-//!   `max_red_occupied_s` stays at about 121-130 s at 250-350 veh/h. Yellow is always 3 s.
+//!   phase, then the lowest index; never switch to an empty phase. **Hard maximum red** (120 s,
+//!   yellow counted as red; [`SimConfig::max_red_s`]): every phase that is red and occupied has a
+//!   deadline (the second it became so + max red) by which it must show green. Every second the
+//!   controller checks whether holding the current green one more second (and then finishing its
+//!   minimum green) still lets it serve all those phases earliest deadline first, each with one
+//!   3-s yellow and one minimum green; if not it switches now to the earliest deadline, cutting
+//!   the minimum green short if need be. An auction winner goes first only if the plan with it
+//!   first stays feasible (else the earliest deadline goes first). Three starving phases need
+//!   9 s + 2 t_min, far below 120 s, so `max_red_occupied_s` <= 120 s always holds (measured:
+//!   120 s at every flow 100-550, tests/max_red.rs); before issue 14 it reached 121-131 s at
+//!   250-350 veh/h. Yellow is always 3 s.
 //!   Unset timing defaults to the reference total-travel-time optimum of the flow
 //!   ([`default_timing`], spec section 9).
+//! * **Pressure-pass** ([`ControllerKind::PressurePass`], issue 14): the project's controller for
+//!   the product, on the paper machinery above (minimum green, auctions every t_auc, hard maximum
+//!   red, preemption) under either `rules`. Bid of a phase = (1 - tau) P_p + tau E_p: per movement
+//!   of its bidder lanes, P_p adds the vehicles in sensor range taking it minus the *halting*
+//!   vehicles on its internal and target lanes (true max-pressure, clipped at 0), and a movement
+//!   whose target lane has no room (the junction-blocking test) adds nothing (spill-back
+//!   protection); E_p is the level-weighted count of entitled vehicles on movements with room.
+//!   Only phases with a vehicle on a movement with room compete at auctions. Shipped timing and
+//!   tau per flow ([`config::PRESSURE_PASS_TIMING`]: t_min/t_auc 2/2 up to 249 veh/h, 4/4 at
+//!   250-399, 8/9 from 400; tau 0.8, 0.7 at 300-349, 0.5 from 400), tuned on seeds 1-20 at
+//!   gamma 0.2 (the CLI's `--tau` defaults to the table for this controller; the library uses
+//!   `SimConfig::tau` as given, see [`config::pressure_pass_defaults`]). Tried and dropped: green
+//!   extension while vehicles approach the line (+10 % all-vehicle delay at 250 veh/h, +45 % at
+//!   350), a bonus for the current phase (+5-30 %), the downstream term over all (moving)
+//!   vehicles instead of halting ones (+3-12 %). Most of its gain over Max-Pressure comes from the
+//!   short minimum green (2 s; 3 s is worse, 4 s good again at >= 250 veh/h). Measured (paper
+//!   rules, gamma 0.2, seeds 1-10, `scripts/controllers.py`), against Max-Pressure at 100-350
+//!   veh/h: entitled -45 to -61 %, all vehicles -0.2 to -22 %, non-entitled -10 to +14 %; total
+//!   travel time 0.94-1.005 x. Not tuned above 350 veh/h (at 400 it gridlocks on some seeds like
+//!   the others).
 //!
 //! ## Metrics ([`Metrics`])
 //!
@@ -88,13 +137,43 @@
 //! changes); `mean_green_s` / `mean_red_s` / `max_red_s` are run lengths per link pooled over the
 //! 12 links of every signal (window-clipped at the start, the run in progress at the end
 //! dropped, yellow runs ignored); `max_red_occupied_s` is the longest wait of a continuously
-//! occupied phase. A [`Summary`] holds the mean over seeds of each per-run value: its "median"
+//! occupied phase (<= 120 s under the paper rules and pressure-pass);
+//! `delay_by_level_s_per_km` splits the delays by entitlement level (0, 1, 2, >= 3);
+//! `wrong_lane_reroutes` counts the vehicles that gave a movement up. A [`Summary`] holds the mean over seeds of each per-run value: its "median"
 //! is the mean over seeds of per-run medians (the statistic the market model consumes); the
 //! reference's benchmark rows are medians over seeds instead. Known differences from SUMO: the
-//! free-flow time without dawdling is 0-9 s shorter than the reference minimum time; at 250-350
-//! veh/h some seeds (about 1 in 10 with Max-Pressure / Priority Pass under reference rules) show
-//! a local jam from a vehicle stuck in the wrong lane at a stop line while its lane's phase keeps
-//! winning on occupancy, which inflates that run's mean delay (medians are robust).
+//! free-flow time without dawdling is 0-9 s shorter than the reference minimum time. The local
+//! jams of earlier versions (a vehicle stuck in the wrong lane while its lane's phase kept
+//! winning, about 1 seed in 10 at 150-350 veh/h) are gone (tests/no_jams.rs: no seed of a cell
+//! above 1.5 x the cell median + 5 s/km at 50-350 veh/h under both rule sets; every vehicle out
+//! within 600 s (measured: 244 s) after one hour of demand). At 400 veh/h some seeds still
+//! gridlock by spill-back (every lane around the centre full, each front waiting for room in a
+//! full lane): Priority Pass under paper rules about 4 in 30 seeds (before issue 14: 20 in 30);
+//! the reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a
+//! completion std of 0.28 over seeds).
+//!
+//! **Saturated regime (450-550 veh/h).** Every controller gridlocks within the hour, and the delay
+//! statistics are over the few vehicles that complete, so they measure *which* vehicles complete.
+//! In the reference 8-19 vehicles complete (completion 0.1-0.4 %), with median delays of 230-300
+//! s/km. Before issue 14 grid_sim completed 27-74 (Max-Pressure, reference rules, 10 seeds); at
+//! 450 its median matched (260 vs 265 s/km), at 550 the few that completed had crept through an
+//! already locked grid (1246 vs 301 s/km: the 3-4.5x gap), because a vehicle stuck in the wrong
+//! lane never gave up and the lock set in earlier. With the wrong-lane time-out the grid no longer
+//! locks solid: 490-620 vehicles complete (completion 7-12 %), throughput is 2400-2800 passages/h
+//! against the reference's 440-530, and the median over completed vehicles is 750-1010 s/km,
+//! again about 3x the reference's, because now the slow, long-delayed vehicles do finish. The gap
+//! is a selection effect of the completed-vehicle statistic in gridlock (how many and which
+//! vehicles get out depends on when and how completely the grid locks), not a calibration error
+//! of the free-flowing regime: compare total travel time, throughput or vehicles in the network
+//! there, not delays.
+//!
+//! **Fidelity** (`scripts/controllers.py`, `--rules reference`, seeds 1-10): 99.2 % of the 792
+//! Priority Pass cell-groups of `delay_table_sample.csv` (flows 100 and 250, every (gamma, tau),
+//! entitled / non-entitled / all medians) are within 15 % of the reference (median abs. diff
+//! 7.1 %; the misses are gamma 0.01 entitled medians over a handful of vehicles), and 15 of the 16
+//! benchmark optima of `controller_optima.csv` at 50-400 veh/h (all but the over-saturated
+//! fixed-cycle 400 veh/h cell, whose reference value is a hand-set override). The reference folder
+//! holds Priority Pass cells for flows 100 and 250 only; nothing was tuned to them in issue 14.
 //!
 //! ## Performance
 //!
@@ -116,10 +195,10 @@
 //! ## CLI
 //!
 //! ```text
-//! grid_sim run --grid 3x3 --controller fixed|max-pressure|priority-pass --flow 250 --gamma 0.2 --tau 0.8
+//! grid_sim run --grid 3x3 --controller fixed|max-pressure|priority-pass|pressure-pass --flow 250 --gamma 0.2 --tau 0.8
 //!              [--t-min 5 --t-auc 5 | --t-f1 12 --t-f2 7] [--seeds 10 | --seed 7]
 //!              [--warmup 600 --duration 3600] [--rules paper|reference] [--metrics auto|reference|project]
-//!              --format json|table
+//!              [--wrong-lane-timeout 10|off] --format json|table
 //! grid_sim sweep --flows 50:400:50 --gammas 0.1,0.2 --taus 0.5:1:0.1 --seeds 10 --out delays.csv [--threads N] [--rules ...]
 //! grid_sim bench [--reps 10] [--skip-large] [--large-grid 54x53 --large-flow 600 --large-duration 3600]
 //! ```
