@@ -42,7 +42,7 @@
 //!   occupancy, so the phase of the lane it needed never came (e.g. flow 150, gamma 0.1, tau 0.8,
 //!   seed 6: 563 vehicles in the network at the end instead of about 45). The detour counts as
 //!   delay (delay per km keeps the original route's distance and minimum time);
-//!   [`Metrics::wrong_lane_reroutes`] counts the reroutes (0-0.5 per run at 50-300 veh/h, 5-30
+//!   [`Metrics::wrong_lane_reroutes`] counts the reroutes (0-0.5 per run at 50-300 veh/h, 5-85
 //!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) restores the old
 //!   behaviour exactly. Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
 //!   250 veh/h; 10 s leaves fewest gridlocked seeds at 400 veh/h (4 of 30 against 9 and 12).
@@ -146,11 +146,12 @@
 //! jams of earlier versions (a vehicle stuck in the wrong lane while its lane's phase kept
 //! winning, about 1 seed in 10 at 150-350 veh/h) are gone (tests/no_jams.rs: no seed of a cell
 //! above 1.5 x the cell median + 5 s/km at 50-350 veh/h under both rule sets; every vehicle out
-//! within 600 s (measured: 244 s) after one hour of demand). At 400 veh/h some seeds still
+//! within 600 s (measured: 257 s) after one hour of demand). At 400 veh/h some seeds still
 //! gridlock by spill-back (every lane around the centre full, each front waiting for room in a
-//! full lane): Priority Pass under paper rules about 4 in 30 seeds (before issue 14: 20 in 30);
-//! the reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a
-//! completion std of 0.28 over seeds).
+//! full lane): in 30 seeds (more than 400 vehicles in the network at the end) Priority Pass 3
+//! (paper rules) / 2 (reference rules), pressure-pass 2, Max-Pressure 0; before issue 14 Priority
+//! Pass 20 / 23 and Max-Pressure 7 / 13. The reference gridlocks on some seeds at 400 too (its
+//! Max-Pressure optimum there has a completion std of 0.28 over seeds).
 //!
 //! **Saturated regime (450-550 veh/h).** Every controller gridlocks within the hour, and the delay
 //! statistics are over the few vehicles that complete, so they measure *which* vehicles complete.

@@ -53,15 +53,16 @@ fn drain_time(c: &SimConfig) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// The auction controllers at flows 50-350 under both rule sets and over a spread of (gamma,
-/// tau) and seeds (plus fixed-cycle up to 300): after one hour of demand every vehicle has left
-/// the network within DRAIN_BOUND_S = 600 s. Not covered: 400 veh/h, where some seeds gridlock by
-/// spill-back (every lane around a signal full, see the crate docs; the reference gridlocks on
-/// some seeds at 400 too), and fixed-cycle above 300 veh/h (over-saturated).
+/// The auction controllers at flows 50-350 (Max-Pressure 50-400) under both rule sets and over a
+/// spread of (gamma, tau) and seeds (plus fixed-cycle up to 300): after one hour of demand every
+/// vehicle has left the network within DRAIN_BOUND_S = 600 s. Not covered: Priority Pass and
+/// pressure-pass at 400 veh/h, where 2-3 seeds in 30 gridlock by spill-back (every lane around a
+/// signal full, see the crate docs; the reference gridlocks on some seeds at 400 too), and
+/// fixed-cycle above 300 veh/h (over-saturated).
 #[test]
 fn every_vehicle_leaves_after_demand_stops() {
     let mut worst: f64 = 0.0;
-    for (i, flow) in [50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0]
+    for (i, flow) in [50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0]
         .into_iter()
         .enumerate()
     {
@@ -77,7 +78,9 @@ fn every_vehicle_leaves_after_demand_stops() {
             .into_iter()
             .enumerate()
             {
-                if ctl == ControllerKind::FixedCycle && flow > 300.0 {
+                if (ctl == ControllerKind::FixedCycle && flow > 300.0)
+                    || (ctl != ControllerKind::MaxPressure && flow > 350.0)
+                {
                     continue;
                 }
                 for s in 0..3u64 {
