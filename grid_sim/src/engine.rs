@@ -247,6 +247,9 @@ struct Hot {
     pos: f64,
     spd: f64,
     sf: f64,
+    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
+    /// time-out; reset when that ends).
+    wait: u32,
 }
 
 /// Per-signal controller state.
@@ -319,6 +322,10 @@ struct Sim<'a> {
     t_f2: i64,
     /// Paper rules' maximum red [s].
     max_red: i64,
+    /// Occupancy of the non-green phases per signal (bit q) as computed by the paper controller
+    /// in second `occ_bits_t`.
+    occ_bits: Vec<u8>,
+    occ_bits_t: i64,
     // recording
     warmup: i64,
     horizon: i64,
@@ -341,13 +348,11 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
-    /// Seconds halted at the stop line in the wrong lane (reset when that ends).
-    lc_wait: Vec<u16>,
     /// 0 = follows its route; x + 1 = rerouted towards exit x.
     detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
     detour_tables: Vec<CostToGo>,
-    wrong_lane_timeout: u16,
+    wrong_lane_timeout: u32,
     reroutes: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -711,9 +716,16 @@ impl<'a> Sim<'a> {
                 self.decide_paper(i, t);
             }
             // wait starts of red (or yellow), occupied phases, as `max_red_occupied_s` measures them
+            // (the occupancy of the non-green phases is kept for `record` in the same second)
+            let green = if self.ctl[i].in_yellow {
+                4
+            } else {
+                self.ctl[i].p as usize
+            };
+            let mut bits = 0u8;
             for q in 0..4 {
-                let green = !self.ctl[i].in_yellow && self.ctl[i].p as usize == q;
-                let occ = !green && self.occupied(i, q);
+                let occ = q != green && self.occupied(i, q);
+                bits |= (occ as u8) << q;
                 let c = &mut self.ctl[i];
                 if !occ {
                     c.wait_since[q] = -1;
@@ -721,7 +733,9 @@ impl<'a> Sim<'a> {
                     c.wait_since[q] = t;
                 }
             }
+            self.occ_bits[i] = bits;
         }
+        self.occ_bits_t = t;
     }
 
     fn decide_paper(&mut self, i: usize, t: i64) {
@@ -864,10 +878,11 @@ impl<'a> Sim<'a> {
                         self.occ_since[j] = -1;
                     }
                 } else {
-                    let b = self.net.bidders[j];
-                    let occ = b
-                        .iter()
-                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty());
+                    let occ = if self.occ_bits_t == t {
+                        self.occ_bits[i] >> p & 1 != 0
+                    } else {
+                        self.occupied(i, p as usize)
+                    };
                     if !occ {
                         self.occ_since[j] = -1;
                     } else if self.occ_since[j] < 0 {
@@ -994,12 +1009,12 @@ impl<'a> Sim<'a> {
                             turn = self.next_turn(v as u32);
                             if sg.lane != lane_for_turn(turn) {
                                 if i == 0 && sp < HALT_SPEED && d < 1.0 {
-                                    self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                                    if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                    self.hot[v].wait = self.hot[v].wait.saturating_add(1);
+                                    if self.hot[v].wait >= self.wrong_lane_timeout {
                                         turn = self.reroute(v as u32, s as u32, false).unwrap();
                                     }
                                 } else {
-                                    self.lc_wait[v] = 0;
+                                    self.hot[v].wait = 0;
                                 }
                             }
                             if sg.lane != lane_for_turn(turn) {
@@ -1040,8 +1055,8 @@ impl<'a> Sim<'a> {
                                         // spill-back: after waiting long enough on green at the
                                         // line, take another movement of this lane with room
                                         if sp < HALT_SPEED && d < 1.0 {
-                                            self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                                            if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                            self.hot[v].wait = self.hot[v].wait.saturating_add(1);
+                                            if self.hot[v].wait >= self.wrong_lane_timeout {
                                                 if let Some(t2) =
                                                     self.reroute(v as u32, s as u32, true)
                                                 {
@@ -1053,7 +1068,7 @@ impl<'a> Sim<'a> {
                                             }
                                         }
                                     } else if open {
-                                        self.lc_wait[v] = 0;
+                                        self.hot[v].wait = 0;
                                     }
                                     if !open {
                                         vsafe = vsafe.min(stop_speed(d));
@@ -1227,7 +1242,7 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
-                    self.lc_wait[vi] = 0;
+                    self.hot[vi].wait = 0;
                     self.cursor[vi] += 1;
                     self.nturn[vi] = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
@@ -1292,6 +1307,8 @@ impl<'a> Sim<'a> {
     /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
     /// to the exit qualify and `None` is returned if there is none; otherwise (wrong lane) some
     /// movement is always taken. Returns the new next turn.
+    #[cold]
+    #[inline(never)]
     fn reroute(&mut self, v: u32, s: u32, blocked: bool) -> Option<u8> {
         let net = self.net;
         let vi = v as usize;
@@ -1330,7 +1347,7 @@ impl<'a> Sim<'a> {
         };
         self.nturn[vi] = t;
         self.detour[vi] = x as u16 + 1;
-        self.lc_wait[vi] = 0;
+        self.hot[vi].wait = 0;
         self.reroutes += 1;
         Some(t)
     }
@@ -1451,6 +1468,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
                 pos: 0.0,
                 spd: 0.0,
                 sf: s.speed_factor,
+                wait: 0,
             })
             .collect(),
         seg: vec![NONE; nv],
@@ -1481,6 +1499,8 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         t_f1: timing.t_f1_s.round().max(1.0) as i64,
         t_f2: timing.t_f2_s.round().max(1.0) as i64,
         max_red: cfg.max_red_s.round() as i64,
+        occ_bits: vec![0; n_sig],
+        occ_bits_t: -1,
         warmup,
         horizon,
         ref_passages: 0,
@@ -1502,13 +1522,12 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
-        lc_wait: vec![0; nv],
         detour: vec![0; nv],
         detour_tables: vec![Vec::new(); net.entrances.len()],
         wrong_lane_timeout: cfg
             .wrong_lane_timeout_s
-            .map(|w| w.round().clamp(1.0, u16::MAX as f64) as u16)
-            .unwrap_or(u16::MAX),
+            .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
+            .unwrap_or(u32::MAX),
         reroutes: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
