@@ -2,7 +2,9 @@
 
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
-use crate::network::{lane_for_turn, CostToGo, Network, SegKind, LEFT, NONE, RIGHT, STRAIGHT};
+use crate::network::{
+    lane_for_turn, CostToGo, Network, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
+};
 use crate::rng::Rng;
 use std::collections::VecDeque;
 
@@ -247,9 +249,6 @@ struct Hot {
     pos: f64,
     spd: f64,
     sf: f64,
-    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
-    /// time-out; reset when that ends).
-    wait: u32,
 }
 
 /// Per-signal controller state.
@@ -296,7 +295,8 @@ struct Sim<'a> {
     ent: Vec<bool>,
     /// Entitlement level and its bid weight.
     level: Vec<u8>,
-    ew: Vec<f64>,
+    /// Bid weight per level (0 for level 0).
+    lw: Box<[f64; 256]>,
     /// Level from which vehicles preempt (256 = none) and how many are in the network.
     preempt: u16,
     n_preempt_in_net: usize,
@@ -348,6 +348,9 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
+    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
+    /// time-out; reset when that ends). Kept out of `Hot` so that stays 24 bytes.
+    lc_wait: Vec<u32>,
     /// 0 = follows its route; x + 1 = rerouted towards exit x.
     detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
@@ -405,6 +408,9 @@ impl<'a> Sim<'a> {
     /// of entitled vehicles) and preempting vehicles within sensor range on the bidder lanes of a
     /// phase.
     fn sense(&self, sig: usize, p: usize) -> (u32, f64, u32) {
+        if self.cfg.controller == ControllerKind::MaxPressure && self.n_preempt_in_net == 0 {
+            return (self.count_in_range(sig, p), 0.0, 0);
+        }
         let (mut n, mut e, mut pre) = (0u32, 0.0f64, 0u32);
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
@@ -417,11 +423,31 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                e += self.ew[v as usize];
-                pre += (self.level[v as usize] as u16 >= self.preempt) as u32;
+                let l = self.level[v as usize];
+                e += self.lw[l as usize];
+                pre += (l as u16 >= self.preempt) as u32;
             }
         }
         (n, e, pre)
+    }
+
+    /// Vehicles within sensor range on the bidder lanes of a phase (no label lookups).
+    fn count_in_range(&self, sig: usize, p: usize) -> u32 {
+        let mut n = 0u32;
+        let range = self.cfg.sensor_range_m;
+        for &lane in self.net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let len = self.net.segs[lane as usize].len;
+            for &v in self.lanes[lane as usize].iter() {
+                if len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n += 1;
+            }
+        }
+        n
     }
 
     /// Preempting vehicles per phase of signal `sig` (all zero when there is none in the network).
@@ -479,7 +505,7 @@ impl<'a> Sim<'a> {
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
                 }
                 u[t] += 1;
-                ue[t] += self.ew[v as usize];
+                ue[t] += self.lw[self.level[v as usize] as usize];
             }
             for t in 0..3 {
                 if u[t] == 0 {
@@ -1009,12 +1035,12 @@ impl<'a> Sim<'a> {
                             turn = self.next_turn(v as u32);
                             if sg.lane != lane_for_turn(turn) {
                                 if i == 0 && sp < HALT_SPEED && d < 1.0 {
-                                    self.hot[v].wait = self.hot[v].wait.saturating_add(1);
-                                    if self.hot[v].wait >= self.wrong_lane_timeout {
+                                    self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                    if self.lc_wait[v] >= self.wrong_lane_timeout {
                                         turn = self.reroute(v as u32, s as u32, false).unwrap();
                                     }
                                 } else {
-                                    self.hot[v].wait = 0;
+                                    self.lc_wait[v] = 0;
                                 }
                             }
                             if sg.lane != lane_for_turn(turn) {
@@ -1055,8 +1081,8 @@ impl<'a> Sim<'a> {
                                         // spill-back: after waiting long enough on green at the
                                         // line, take another movement of this lane with room
                                         if sp < HALT_SPEED && d < 1.0 {
-                                            self.hot[v].wait = self.hot[v].wait.saturating_add(1);
-                                            if self.hot[v].wait >= self.wrong_lane_timeout {
+                                            self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                            if self.lc_wait[v] >= self.wrong_lane_timeout {
                                                 if let Some(t2) =
                                                     self.reroute(v as u32, s as u32, true)
                                                 {
@@ -1068,7 +1094,7 @@ impl<'a> Sim<'a> {
                                             }
                                         }
                                     } else if open {
-                                        self.hot[v].wait = 0;
+                                        self.lc_wait[v] = 0;
                                     }
                                     if !open {
                                         vsafe = vsafe.min(stop_speed(d));
@@ -1242,7 +1268,7 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
-                    self.hot[vi].wait = 0;
+                    self.lc_wait[vi] = 0;
                     self.cursor[vi] += 1;
                     self.nturn[vi] = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
@@ -1250,7 +1276,8 @@ impl<'a> Sim<'a> {
                         let tg = &net.segs[net.segs[int as usize].next as usize];
                         if matches!(tg.kind, SegKind::Approach) {
                             let st = tg.sig as usize * 4 + tg.heading as usize;
-                            self.detour_tables[self.detour[vi] as usize - 1][st].1
+                            let x = self.detour[vi] as usize - 1;
+                            net.best_turn(&self.detour_tables[x], st, x)
                         } else {
                             1
                         }
@@ -1323,7 +1350,7 @@ impl<'a> Sim<'a> {
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = self.nturn[vi];
-        let mut best: Option<((u32, u32, u32), u8)> = None;
+        let mut best: Option<(u32, u8)> = None;
         for t in [RIGHT, STRAIGHT, LEFT] {
             let int = sg.conn[t as usize];
             if int == NONE {
@@ -1333,7 +1360,7 @@ impl<'a> Sim<'a> {
                 continue;
             }
             let c = net.cost_via(&self.detour_tables[x], st, t, x);
-            if blocked && c.0 == u32::MAX {
+            if blocked && c == COST_INF {
                 continue;
             }
             if best.is_none_or(|b| c < b.0) {
@@ -1347,7 +1374,7 @@ impl<'a> Sim<'a> {
         };
         self.nturn[vi] = t;
         self.detour[vi] = x as u16 + 1;
-        self.hot[vi].wait = 0;
+        self.lc_wait[vi] = 0;
         self.reroutes += 1;
         Some(t)
     }
@@ -1468,7 +1495,6 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
                 pos: 0.0,
                 spd: 0.0,
                 sf: s.speed_factor,
-                wait: 0,
             })
             .collect(),
         seg: vec![NONE; nv],
@@ -1476,7 +1502,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         cursor: vec![0; nv],
         nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
         ent: labels.iter().map(|&l| l > 0).collect(),
-        ew: labels.iter().map(|&l| cfg.level_weight(l)).collect(),
+        lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
         level: labels,
         preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
         n_preempt_in_net: 0,
@@ -1522,6 +1548,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
+        lc_wait: vec![0; nv],
         detour: vec![0; nv],
         detour_tables: vec![Vec::new(); net.entrances.len()],
         wrong_lane_timeout: cfg

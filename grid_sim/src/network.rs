@@ -18,9 +18,10 @@ pub const INT_SPEED: [f64; 3] = [6.51, 13.89, 9.26];
 pub const BOUNDARY_INTERNAL_M: f64 = 0.1;
 pub const NONE: u32 = u32::MAX;
 
-/// Per state `sig * 4 + heading`: (cost to an exit, best first turn); see
-/// [`Network::cost_to_exit`].
-pub type CostToGo = Vec<((u32, u32, u32), u8)>;
+/// Per state `sig * 4 + heading`: packed cost to an exit; see [`Network::cost_to_exit`].
+pub type CostToGo = Vec<u32>;
+/// Unreachable in a [`CostToGo`].
+pub const COST_INF: u32 = u32::MAX;
 
 pub const RIGHT: u8 = 0;
 pub const STRAIGHT: u8 = 1;
@@ -469,74 +470,114 @@ impl Network {
         out
     }
 
+    /// Packed cost (signals passed, turns, left turns) of moving on with turn `t` from a state:
+    /// 12 / 10 / 10 bits, so packed costs add and compare lexicographically (paths are far shorter
+    /// than the field limits; [`COST_INF`] = unreachable).
+    #[inline]
+    pub fn turn_step(t: u8) -> u32 {
+        (1 << 20) | (((t != STRAIGHT) as u32) << 10) | (t == LEFT) as u32
+    }
+
     /// Cost-to-go to exit `x` from every state `sig * 4 + heading` (a vehicle at signal `sig`
     /// arriving with `heading`, about to choose its movement), with the cost of
-    /// [`Network::shortest_routes`] (signals passed, turns, left turns), and the best first turn
-    /// (ties: right < straight < left). Unreachable states have cost `(u32::MAX, 0, 0)`. Used to
-    /// reroute a vehicle that gave up a lane change (see `SimConfig::wrong_lane_timeout_s`).
+    /// [`Network::shortest_routes`] (signals passed, turns, left turns) packed as in
+    /// [`Network::turn_step`]; [`COST_INF`] where the exit cannot be reached (no U-turns). A
+    /// reverse breadth-first search from the exit. Used to reroute a vehicle that gave a movement up (see
+    /// `SimConfig::wrong_lane_timeout_s`).
     pub fn cost_to_exit(&self, x: usize) -> CostToGo {
-        let n_state = self.rows * self.cols * 4;
-        let inf = (u32::MAX, 0u32, 0u32);
-        let mut j: CostToGo = vec![(inf, STRAIGHT); n_state];
-        // Bellman-Ford: every path has at most n_state states (no state repeats on a best path).
-        for _ in 0..=n_state {
-            let mut changed = false;
-            for st in 0..n_state {
-                let (c, _) = self.turn_cost(&j, st, x);
-                if c < j[st].0 {
-                    j[st] = (c, self.turn_cost(&j, st, x).1);
-                    changed = true;
+        let (rows, cols) = (self.rows, self.cols);
+        let n_state = rows * cols * 4;
+        let mut j: CostToGo = vec![COST_INF; n_state];
+        // Every move adds exactly one signal, so the states settle layer by layer (breadth
+        // first); inside a layer the packed (turns, lefts) part picks the best.
+        let mut layer: Vec<u32> = Vec::new();
+        for (st, jst) in j.iter_mut().enumerate() {
+            let sig = st / 4;
+            let h = (st % 4) as u8;
+            let (r, c) = (sig / cols, sig % cols);
+            for t in [RIGHT, STRAIGHT, LEFT] {
+                let h2 = turn_heading(h, t);
+                if self.neighbor(r, c, h2).is_none() && self.exit_index(r, c, h2) == x {
+                    *jst = (*jst).min(Self::turn_step(t));
                 }
             }
-            if !changed {
-                break;
+            if *jst != COST_INF {
+                layer.push(st as u32);
             }
+        }
+        let mut next: Vec<u32> = Vec::new();
+        let mut depth = 1u32;
+        while !layer.is_empty() && depth < 4095 {
+            next.clear();
+            for &s2 in layer.iter() {
+                let cost = j[s2 as usize];
+                let sig2 = s2 as usize / 4;
+                let h2 = (s2 % 4) as u8;
+                // the signal the vehicle came from, travelling with heading h2
+                let Some((r, c)) = self.neighbor(sig2 / cols, sig2 % cols, (h2 + 2) % 4) else {
+                    continue;
+                };
+                for t in [RIGHT, STRAIGHT, LEFT] {
+                    // arrival heading h at (r, c) such that turning t gives h2
+                    let h = match t {
+                        RIGHT => (h2 + 3) % 4,
+                        STRAIGHT => h2,
+                        _ => (h2 + 1) % 4,
+                    };
+                    let st = (r * cols + c) * 4 + h as usize;
+                    let nc = cost + Self::turn_step(t);
+                    let old = j[st];
+                    if old == COST_INF {
+                        j[st] = nc;
+                        next.push(st as u32);
+                    } else if old >> 20 == depth + 1 && nc < old {
+                        j[st] = nc;
+                    }
+                }
+            }
+            std::mem::swap(&mut layer, &mut next);
+            depth += 1;
         }
         j
     }
 
-    /// Best (cost, turn) from state `st` towards exit `x` given the cost-to-go table `j`.
-    fn turn_cost(&self, j: &[((u32, u32, u32), u8)], st: usize, x: usize) -> ((u32, u32, u32), u8) {
-        let mut best = ((u32::MAX, 0, 0), STRAIGHT);
+    /// Packed cost of taking turn `t` in state `st` and then the best path to exit `x`, given its
+    /// cost-to-go table `j` ([`COST_INF`] if that leads out through another exit or nowhere).
+    pub fn cost_via(&self, j: &[u32], st: usize, t: u8, x: usize) -> u32 {
+        let sig = st / 4;
+        let h = (st % 4) as u8;
+        let (r, c) = (sig / self.cols, sig % self.cols);
+        let h2 = turn_heading(h, t);
+        match self.neighbor(r, c, h2) {
+            Some((r2, c2)) => {
+                let nx = j[(r2 * self.cols + c2) * 4 + h2 as usize];
+                if nx == COST_INF {
+                    COST_INF
+                } else {
+                    nx + Self::turn_step(t)
+                }
+            }
+            None => {
+                if self.exit_index(r, c, h2) == x {
+                    Self::turn_step(t)
+                } else {
+                    COST_INF
+                }
+            }
+        }
+    }
+
+    /// Best turn in state `st` towards exit `x` (ties: right < straight < left; straight when
+    /// the exit is unreachable).
+    pub fn best_turn(&self, j: &[u32], st: usize, x: usize) -> u8 {
+        let mut best = (COST_INF, STRAIGHT);
         for t in [RIGHT, STRAIGHT, LEFT] {
             let c = self.cost_via(j, st, t, x);
             if c < best.0 {
                 best = (c, t);
             }
         }
-        best
-    }
-
-    /// Cost of taking turn `t` in state `st` and then the best path to exit `x`.
-    pub fn cost_via(
-        &self,
-        j: &[((u32, u32, u32), u8)],
-        st: usize,
-        t: u8,
-        x: usize,
-    ) -> (u32, u32, u32) {
-        let sig = st / 4;
-        let h = (st % 4) as u8;
-        let (r, c) = (sig / self.cols, sig % self.cols);
-        let h2 = turn_heading(h, t);
-        let step = (1u32, (t != STRAIGHT) as u32, (t == LEFT) as u32);
-        match self.neighbor(r, c, h2) {
-            Some((r2, c2)) => {
-                let nx = j[(r2 * self.cols + c2) * 4 + h2 as usize].0;
-                if nx.0 == u32::MAX {
-                    (u32::MAX, 0, 0)
-                } else {
-                    (nx.0 + step.0, nx.1 + step.1, nx.2 + step.2)
-                }
-            }
-            None => {
-                if self.exit_index(r, c, h2) == x {
-                    step
-                } else {
-                    (u32::MAX, 0, 0)
-                }
-            }
-        }
+        best.1
     }
 
     fn generate_routes(&mut self) {

@@ -162,3 +162,25 @@ fn large_grid_route_set() {
         assert_eq!(exit, ro.exit as usize);
     }
 }
+
+/// The reroute cost-to-go tables agree with the generated shortest routes: from every entrance,
+/// the cost to every exit is the (signals, turns, lefts) of the generated route.
+#[test]
+fn cost_to_exit_matches_generated_routes() {
+    for (rows, cols) in [(3, 3), (2, 4), (4, 5)] {
+        let net = grid_sim::Network::build(rows, cols, false);
+        let mut tables = std::collections::HashMap::new();
+        for (e, x, turns) in net.shortest_routes() {
+            let j = tables.entry(x).or_insert_with(|| net.cost_to_exit(x));
+            let ent = &net.entrances[e];
+            let s0 = ent.first_sig as usize * 4 + ent.heading as usize;
+            let want = ((turns.len() as u32) << 20)
+                | ((turns.iter().filter(|&&t| t != 1).count() as u32) << 10)
+                | turns.iter().filter(|&&t| t == 2).count() as u32;
+            assert_eq!(j[s0], want, "{}x{} entrance {} exit {}", rows, cols, e, x);
+            // the best first turn leads along a route of the same cost
+            let t = net.best_turn(j, s0, x);
+            assert_eq!(net.cost_via(j, s0, t, x), want);
+        }
+    }
+}
