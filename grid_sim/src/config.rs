@@ -85,6 +85,11 @@ pub enum Entitlement {
     /// weight is [`SimConfig::level_weights`]; levels >= [`SimConfig::preempt_level`] preempt.
     /// `Levels` with only 0 and 1 and weight 1 gives exactly the results of `Exact`.
     Levels(Vec<u8>),
+    /// Priority levels drawn like `Bernoulli`: `shares[l - 1]` is the share of level l, nested in
+    /// the entitlement uniform u (the highest levels get the smallest u: with shares
+    /// `[0.15, 0.04, 0.01]`, u < 0.01 is level 3, u < 0.05 level 2, u < 0.20 level 1). `[gamma]`
+    /// gives exactly the `Bernoulli` labels. `gamma` is ignored.
+    Shares(Vec<f64>),
 }
 
 /// Full description of one simulation run.
@@ -411,6 +416,14 @@ impl SimConfig {
                 "level_weights",
                 "needs at least one weight, all finite and >= 0".into(),
             ));
+        }
+        if let Entitlement::Shares(v) = &self.entitlement {
+            if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || v.iter().sum::<f64>() > 1.0 {
+                return Err(err(
+                    "level_shares",
+                    "shares must be >= 0 and sum to at most 1".into(),
+                ));
+            }
         }
         if self.preempt_level == Some(0) {
             return Err(err(

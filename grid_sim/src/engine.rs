@@ -218,6 +218,24 @@ fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<u8> {
         Entitlement::Levels(v) => (0..spawns.len())
             .map(|i| v.get(i).copied().unwrap_or(0))
             .collect(),
+        Entitlement::Shares(sh) => {
+            // thresholds from the top level down: level l iff u < sum of shares l.. (highest such l)
+            let n = sh.len().min(255);
+            let mut cum = vec![0.0; n + 1];
+            for l in (0..n).rev() {
+                cum[l] = cum[l + 1] + sh[l];
+            }
+            spawns
+                .iter()
+                .map(|s| {
+                    (0..n)
+                        .rev()
+                        .find(|&l| s.u_entitle < cum[l])
+                        .map(|l| l as u8 + 1)
+                        .unwrap_or(0)
+                })
+                .collect()
+        }
         Entitlement::Count(k) => {
             let w0 = cfg.warmup_s.round() as u32;
             let mut idx: Vec<usize> = (0..spawns.len()).filter(|&i| spawns[i].t >= w0).collect();

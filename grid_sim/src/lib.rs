@@ -67,7 +67,9 @@
 //!   window entitled (the k smallest entitlement uniforms: a random k-subset nested in k);
 //!   `Levels(v)` gives vehicle k the priority level `v[k]` (0 = not entitled, 1 = a bought pass,
 //!   2, 3, ... e.g. emergency vehicles; level >= 1 counts as entitled in the entitled /
-//!   non-entitled split).
+//!   non-entitled split); `Shares(s)` draws levels like `Bernoulli`, nested in the entitlement
+//!   uniform (share `s[l - 1]` of level l, the top level on the smallest uniforms; `Shares(vec![g])`
+//!   = `Bernoulli` with gamma g).
 //! * **Controllers**: fixed-cycle p0 t_f1, yellow 3, p1 t_f2, yellow, p2 t_f1, yellow, p3 t_f2,
 //!   yellow, with signals (r + c) odd delayed by floor((t_f1 + t_f2)/2) (the reference's
 //!   chessboard offset). Max-Pressure bids n_p, Priority Pass (1 - tau) n_p + tau sum_l w_l e_{p,l},
@@ -199,7 +201,8 @@
 //! grid_sim run --grid 3x3 --controller fixed|max-pressure|priority-pass|pressure-pass --flow 250 --gamma 0.2 --tau 0.8
 //!              [--t-min 5 --t-auc 5 | --t-f1 12 --t-f2 7] [--seeds 10 | --seed 7]
 //!              [--warmup 600 --duration 3600] [--rules paper|reference] [--metrics auto|reference|project]
-//!              [--wrong-lane-timeout 10|off] --format json|table
+//!              [--wrong-lane-timeout 10|off] [--level-shares 0.15,0.04,0.01 --level-weights 1,3,10 --preempt-level 3]
+//!              --format json|table
 //! grid_sim sweep --flows 50:400:50 --gammas 0.1,0.2 --taus 0.5:1:0.1 --seeds 10 --out delays.csv [--threads N] [--rules ...]
 //! grid_sim bench [--reps 10] [--skip-large] [--large-grid 54x53 --large-flow 600 --large-duration 3600]
 //! ```

@@ -60,6 +60,16 @@ struct Common {
     /// and is rerouted, or "off" (default 30).
     #[arg(long = "wrong-lane-timeout")]
     wrong_lane_timeout: Option<String>,
+    /// Priority levels: share of level 1, 2, ... (e.g. 0.15,0.04,0.01), drawn nested like gamma;
+    /// replaces --gamma.
+    #[arg(long = "level-shares")]
+    level_shares: Option<String>,
+    /// Bid weight of level 1, 2, ... (default 1).
+    #[arg(long = "level-weights")]
+    level_weights: Option<String>,
+    /// Level from which vehicles preempt (e.g. emergency vehicles).
+    #[arg(long = "preempt-level")]
+    preempt_level: Option<u8>,
 }
 
 #[derive(Args, Debug)]
@@ -219,10 +229,34 @@ fn base_config(c: &Common) -> Result<SimConfig, String> {
             )
         })?),
     };
+    let floats = |name: &str, v: &Option<String>| -> Result<Option<Vec<f64>>, String> {
+        match v {
+            None => Ok(None),
+            Some(x) => x
+                .split(',')
+                .map(|p| p.trim().parse::<f64>())
+                .collect::<Result<Vec<f64>, _>>()
+                .map(Some)
+                .map_err(|_| {
+                    format!(
+                        "invalid --{} '{}': expected a comma list of numbers",
+                        name, x
+                    )
+                }),
+        }
+    };
+    let shares = floats("level-shares", &c.level_shares)?;
+    let weights = floats("level-weights", &c.level_weights)?;
     Ok(SimConfig {
         rows,
         cols,
         wrong_lane_timeout_s,
+        entitlement: match shares {
+            Some(v) => grid_sim::Entitlement::Shares(v),
+            None => grid_sim::Entitlement::Bernoulli,
+        },
+        level_weights: weights.unwrap_or_else(|| vec![1.0]),
+        preempt_level: c.preempt_level,
         warmup_s: c.warmup,
         duration_s: c.duration,
         rules,
@@ -345,6 +379,17 @@ fn cmd_run(a: RunArgs) -> ExitCode {
             "switches/int-h {:.1}  mean green {:.2} s  mean red {:.2} s  max red {:.1} s",
             m.phase_switches_per_intersection_h, m.mean_green_s, m.mean_red_s, m.max_red_s
         );
+        if m.delay_by_level_s_per_km[2].median.is_some() {
+            for (l, d) in m.delay_by_level_s_per_km.iter().enumerate() {
+                println!(
+                    "  level {}{}      {} {}",
+                    l,
+                    if l == 3 { "+" } else { " " },
+                    f(d.mean),
+                    f(d.median)
+                );
+            }
+        }
         println!(
             "spawned {:.1}  completed {:.1}  wall {:.3} s",
             m.vehicles_spawned, m.vehicles_completed, wall
@@ -367,6 +412,9 @@ fn cli_param_error(e: &grid_sim::ConfigError) -> String {
         "warmup" => "--warmup",
         "duration" => "--duration",
         "wrong_lane_timeout" => "--wrong-lane-timeout",
+        "level_shares" => "--level-shares",
+        "level_weights" => "--level-weights",
+        "preempt_level" => "--preempt-level",
         other => other,
     };
     format!("invalid {}: {}", flag, e.message)

@@ -129,3 +129,43 @@ fn one_emergency_vehicle_waits_less_than_an_entitled_one() {
         assert!(em < same_as_pass, "{:?}: {} vs {}", rules, em, same_as_pass);
     }
 }
+
+#[test]
+fn level_shares_are_nested_and_one_share_is_bernoulli() {
+    let c = base(Rules::Paper, 200.0, 4);
+    let today = simulate(&c).unwrap();
+    let one = simulate(&SimConfig {
+        entitlement: Entitlement::Shares(vec![0.2]),
+        gamma: 0.7, // ignored
+        ..c.clone()
+    })
+    .unwrap();
+    assert_eq!(one, today);
+    let three = simulate(&SimConfig {
+        entitlement: Entitlement::Shares(vec![0.15, 0.04, 0.01]),
+        ..c.clone()
+    })
+    .unwrap();
+    let net = build_network(&c);
+    let spawns = draw_demand(&c, &net);
+    let mut n = [0usize; 4];
+    for (t, s) in three.trips.iter().zip(&spawns) {
+        let want = if s.u_entitle < 0.01 {
+            3
+        } else if s.u_entitle < 0.05 {
+            2
+        } else {
+            (s.u_entitle < 0.2) as u8
+        };
+        assert_eq!(t.level, want);
+        n[t.level as usize] += 1;
+    }
+    let tot = spawns.len() as f64;
+    assert!((n[1] as f64 / tot - 0.15).abs() < 0.03, "{:?}", n);
+    assert!(n[3] > 0 && n[2] > n[3]);
+    assert!(simulate(&SimConfig {
+        entitlement: Entitlement::Shares(vec![0.7, 0.5]),
+        ..c
+    })
+    .is_err());
+}
