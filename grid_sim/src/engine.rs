@@ -287,6 +287,9 @@ struct Ctl {
     red_since: [i64; 4],
     /// Paper rules: second since which each phase has been non-green and occupied (-1 = not).
     wait_since: [i64; 4],
+    /// Paper rules: the smallest `wait_since` >= 0 (i64::MAX if none) and the next auction.
+    min_wait: i64,
+    next_auc: i64,
 }
 
 const M_READY: u8 = 0;
@@ -755,6 +758,7 @@ impl<'a> Sim<'a> {
                     c.p = c.next_p;
                     c.s = 2 * c.p;
                     c.green_since = t;
+                    c.next_auc = t + self.t_min;
                 }
             } else {
                 self.decide_paper(i, t);
@@ -767,16 +771,21 @@ impl<'a> Sim<'a> {
                 self.ctl[i].p as usize
             };
             let mut bits = 0u8;
+            let mut min_wait = i64::MAX;
             for q in 0..4 {
                 let occ = q != green && self.occupied(i, q);
                 bits |= (occ as u8) << q;
                 let c = &mut self.ctl[i];
                 if !occ {
                     c.wait_since[q] = -1;
-                } else if c.wait_since[q] < 0 {
-                    c.wait_since[q] = t;
+                } else {
+                    if c.wait_since[q] < 0 {
+                        c.wait_since[q] = t;
+                    }
+                    min_wait = min_wait.min(c.wait_since[q]);
                 }
             }
+            self.ctl[i].min_wait = min_wait;
             self.occ_bits[i] = bits;
         }
         self.occ_bits_t = t;
@@ -789,16 +798,13 @@ impl<'a> Sim<'a> {
         // hard maximum red: switch now (cutting the minimum green short if need be) when holding
         // the current phase one more second would make some deadline unreachable (phases that
         // became occupied this second have a deadline max_red away and cannot bind yet)
-        let edf = self.earliest_deadline(i);
-        if let Some(q) = edf {
-            // the whole plan (hold 1 s, finish the minimum green, three yellows and minimum greens)
-            // fits before the earliest deadline: nothing to check
-            let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
-            if horizon >= self.ctl[i].wait_since[q] + self.max_red
-                && !self.plan_feasible(i, t, p, true)
-            {
-                target = Some(q);
-            }
+        // (when the whole plan -- hold 1 s, finish the minimum green, three yellows and minimum
+        // greens -- fits before the earliest deadline there is nothing to check)
+        let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
+        if horizon >= self.ctl[i].min_wait.saturating_add(self.max_red)
+            && !self.plan_feasible(i, t, p, true)
+        {
+            target = self.earliest_deadline(i);
         }
         let mut hold_for_preempt = false;
         if target.is_none() && el >= self.t_min && self.n_preempt_in_net > 0 {
@@ -809,15 +815,15 @@ impl<'a> Sim<'a> {
                 target = if self.plan_feasible(i, t, q, false) {
                     Some(q)
                 } else {
-                    edf
+                    self.earliest_deadline(i)
                 };
             }
         }
-        if target.is_none()
-            && !hold_for_preempt
-            && el >= self.t_min
-            && (el - self.t_min) % self.t_auc == 0
-        {
+        let auction = t == self.ctl[i].next_auc;
+        if auction {
+            self.ctl[i].next_auc += self.t_auc;
+        }
+        if target.is_none() && !hold_for_preempt && auction {
             let (b, mut ns) = self.bids(i);
             if self.cfg.controller == ControllerKind::PressurePass {
                 // spill-back protection: only phases with a vehicle on a movement with room
@@ -847,7 +853,7 @@ impl<'a> Sim<'a> {
                     target = if self.plan_feasible(i, t, w, false) {
                         Some(w)
                     } else {
-                        edf
+                        self.earliest_deadline(i)
                     };
                 }
             }
@@ -1502,6 +1508,8 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         green_since: 0,
         red_since: [0; 4],
         wait_since: [-1; 4],
+        min_wait: i64::MAX,
+        next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
     let mut sim = Sim {
         cfg,
