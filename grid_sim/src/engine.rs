@@ -1393,7 +1393,11 @@ impl<'a> Sim<'a> {
         }
         let t = match best {
             Some(b) => b.1,
-            None if blocked => return None,
+            None if blocked => {
+                // nothing better now: try again after another time-out
+                self.lc_wait[vi] = 0;
+                return None;
+            }
             None => STRAIGHT,
         };
         self.nturn[vi] = t;
