@@ -185,7 +185,13 @@
 //! only grow). `grid_sim bench` prints the 3x3 70-minute run time at 250 veh/h (wall and thread
 //! CPU time), vehicle-updates per CPU-second and a 54 x 53 one-hour run with its peak RSS;
 //! `cargo bench -p grid_sim` runs the criterion bench of the 3x3 run. Timings are never asserted
-//! in tests. Runs are single-threaded; seeds and sweep cells run in parallel.
+//! in tests. Issue 14 cost (2 shared cores, 1-min load 2-4, `perf stat -e task-clock` over
+//! `grid_sim run --flow 250 --seeds 40`, median of 5 alternating runs): +3-4 % CPU for the 3x3
+//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53
+//! gridlock bench takes about 45 % more CPU (10.7-11.2 s against 7.1-7.6 s): it is a different
+//! simulation, not a slower one; the movement time-out keeps the jammed grid moving (outflow
+//! 30,400 instead of 18,700 veh/h over its first 1800 s at the same vehicle-update count), and
+//! with `--wrong-lane-timeout off` the same run costs +3 %. Runs are single-threaded; seeds and sweep cells run in parallel.
 //!
 //! ## No-pass figure and forecasts
 //!
