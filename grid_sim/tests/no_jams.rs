@@ -132,7 +132,8 @@ fn the_issue_seed_no_longer_jams() {
     assert!(before.vehicles_in_network_at_end > 300.0, "{:?}", before);
 }
 
-/// Per cell (flow 50-350, controller, gamma, tau; 10 seeds) no seed's median delay per km (all
+/// Per cell (flow 50-350, and 400 for Max-Pressure; controller, gamma, tau; 10 seeds) no seed's
+/// median delay per km (all
 /// vehicles, and entitled ones) exceeds 1.5 x the cell's median over seeds + 5 s/km; and the three
 /// cells of the issue are within 25 % of the reference (entitled, mean over seeds of per-run
 /// medians, reference rules).
@@ -145,10 +146,14 @@ fn no_seed_is_an_outlier_of_its_cell() {
         (ControllerKind::PriorityPass, 0.1, 0.8),
         (ControllerKind::PriorityPass, 0.2, 0.95),
         (ControllerKind::PriorityPass, 0.05, 0.95),
+        (ControllerKind::PressurePass, 0.2, 0.8),
     ];
     for rules in [Rules::Reference, Rules::Paper] {
-        for flow in [50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0] {
+        for flow in [50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0] {
             for &(ctl, g, t) in &cells {
+                if flow > 350.0 && ctl != ControllerKind::MaxPressure {
+                    continue; // spill-back gridlock on some seeds (crate docs)
+                }
                 let c = SimConfig {
                     controller: ctl,
                     rules,
