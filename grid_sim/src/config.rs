@@ -13,6 +13,11 @@ pub enum ControllerKind {
     MaxPressure,
     /// Auction with bid (1 - tau) n_p + tau e_p.
     PriorityPass,
+    /// The project's own controller (issue 14): max-pressure with the downstream queue per
+    /// movement, spill-back protection, entitled weight tau, on the paper rules' machinery (hard
+    /// maximum red) whatever `rules`; default timing per flow from [`PRESSURE_PASS_TIMING`]. See
+    /// the crate docs.
+    PressurePass,
 }
 
 impl ControllerKind {
@@ -21,6 +26,7 @@ impl ControllerKind {
             ControllerKind::FixedCycle => "fixed",
             ControllerKind::MaxPressure => "max-pressure",
             ControllerKind::PriorityPass => "priority-pass",
+            ControllerKind::PressurePass => "pressure-pass",
         }
     }
     pub fn parse(s: &str) -> Option<Self> {
@@ -28,6 +34,7 @@ impl ControllerKind {
             "fixed" | "fixed-cycle" | "fixed_cycle" => Some(ControllerKind::FixedCycle),
             "max-pressure" | "max_pressure" | "mp" => Some(ControllerKind::MaxPressure),
             "priority-pass" | "priority_pass" | "pp" => Some(ControllerKind::PriorityPass),
+            "pressure-pass" | "pressure_pass" | "ppp" => Some(ControllerKind::PressurePass),
             _ => None,
         }
     }
@@ -72,6 +79,17 @@ pub enum Entitlement {
     /// spawn): those with the k smallest entitlement uniforms, i.e. a uniformly random k-subset
     /// that is nested in k and coupled with the Bernoulli labels. No warm-up vehicle is entitled.
     Count(usize),
+    /// Priority levels: vehicle k (spawn order as in `Exact`) has level `v[k]` (0 = not
+    /// entitled, 1 = a bought pass, 2, 3, ... higher priorities; past the end of the vector 0).
+    /// A vehicle of level >= 1 counts as entitled in the entitled / non-entitled split; its bid
+    /// weight is [`SimConfig::level_weights`]; levels >= [`SimConfig::preempt_level`] preempt.
+    /// `Levels` with only 0 and 1 and weight 1 gives exactly the results of `Exact`.
+    Levels(Vec<u8>),
+    /// Priority levels drawn like `Bernoulli`: `shares[l - 1]` is the share of level l, nested in
+    /// the entitlement uniform u (the highest levels get the smallest u: with shares
+    /// `[0.15, 0.04, 0.01]`, u < 0.01 is level 3, u < 0.05 level 2, u < 0.20 level 1). `[gamma]`
+    /// gives exactly the `Bernoulli` labels. `gamma` is ignored.
+    Shares(Vec<f64>),
 }
 
 /// Full description of one simulation run.
@@ -123,6 +141,21 @@ pub struct SimConfig {
     pub max_green_ref_s: f64,
     /// Sensor range of the bids [m] (front of the vehicle within this distance of the stop line).
     pub sensor_range_m: f64,
+    /// A vehicle that has waited this long [s] halted at the stop line in the wrong lane for its
+    /// next movement (its lane change blocked) gives the change up: it takes a movement its lane
+    /// serves and is rerouted over the shortest path from there to its exit (its delay keeps the
+    /// original route's distance and minimum time, so the detour counts as delay). `None` = never
+    /// (the behaviour before issue 14, which let one stuck vehicle jam a lane indefinitely).
+    pub wrong_lane_timeout_s: Option<f64>,
+    /// Priority Pass bid weight per entitlement level: the bid is
+    /// `(1 - tau) n_p + tau * sum_l w_l e_{p,l}` with `w_l = level_weights[l - 1]` (levels past the
+    /// end use the last weight). Default `[1.0]` (today's bid `(1 - tau) n_p + tau e_p`).
+    pub level_weights: Vec<f64>,
+    /// Vehicles of this level or higher (e.g. emergency vehicles) preempt under the auction
+    /// controllers: once one is sensed on a phase's approach lanes, that phase is served as soon
+    /// as the current minimum green allows (and held while it has one), within the hard maximum red
+    /// of the paper rules. `None` (default) = no preemption.
+    pub preempt_level: Option<u8>,
 }
 
 impl Default for SimConfig {
@@ -150,9 +183,15 @@ impl Default for SimConfig {
             max_red_s: 120.0,
             max_green_ref_s: 60.0,
             sensor_range_m: 100.0,
+            wrong_lane_timeout_s: Some(DEFAULT_WRONG_LANE_TIMEOUT_S),
+            level_weights: vec![1.0],
+            preempt_level: None,
         }
     }
 }
+
+/// Default of [`SimConfig::wrong_lane_timeout_s`] [s].
+pub const DEFAULT_WRONG_LANE_TIMEOUT_S: f64 = 10.0;
 
 /// A configuration error; `Display` names the parameter.
 #[derive(Clone, Debug, PartialEq)]
@@ -187,6 +226,33 @@ pub const TIMING_TABLE: [(f64, f64, f64, f64, f64); 11] = [
     (550.0, 36.0, 26.0, 2.0, 38.0),
 ];
 
+/// Shipped defaults of [`ControllerKind::PressurePass`] per flow: (flow, t_min, t_auc, tau); the
+/// row of the largest grid flow <= flow applies (flows below 100 use the 50 row).
+pub const PRESSURE_PASS_TIMING: [(f64, f64, f64, f64); 11] = [
+    (50.0, 2.0, 2.0, 0.8),
+    (100.0, 2.0, 2.0, 0.8),
+    (150.0, 2.0, 2.0, 0.8),
+    (200.0, 2.0, 2.0, 0.8),
+    (250.0, 4.0, 4.0, 0.8),
+    (300.0, 4.0, 4.0, 0.7),
+    (350.0, 4.0, 4.0, 0.8),
+    (400.0, 8.0, 9.0, 0.5),
+    (450.0, 8.0, 9.0, 0.5),
+    (500.0, 8.0, 9.0, 0.5),
+    (550.0, 8.0, 9.0, 0.5),
+];
+
+/// Shipped (t_min, t_auc, tau) of [`ControllerKind::PressurePass`] for a flow.
+pub fn pressure_pass_defaults(flow: f64) -> (f64, f64, f64) {
+    let mut row = PRESSURE_PASS_TIMING[0];
+    for r in PRESSURE_PASS_TIMING.iter() {
+        if flow >= r.0 {
+            row = *r;
+        }
+    }
+    (row.1, row.2, row.3)
+}
+
 /// Default timing (t_f1, t_f2, t_min, t_auc) for a flow: the row of the largest grid flow <= flow
 /// (flows below 100 use the 50 row), as the reference scripts do.
 pub fn default_timing(flow: f64) -> (f64, f64, f64, f64) {
@@ -209,9 +275,21 @@ pub struct Timing {
 }
 
 impl SimConfig {
+    /// Bid weight of entitlement level `l` (0 for level 0).
+    pub fn level_weight(&self, l: u8) -> f64 {
+        if l == 0 {
+            return 0.0;
+        }
+        let k = (l as usize - 1).min(self.level_weights.len().saturating_sub(1));
+        self.level_weights.get(k).copied().unwrap_or(1.0)
+    }
+
     /// Timing parameters with unset values replaced by the reference optimum for `flow_veh_h`.
     pub fn timing(&self) -> Timing {
-        let (f1, f2, mn, au) = default_timing(self.flow_veh_h);
+        let (f1, f2, mut mn, mut au) = default_timing(self.flow_veh_h);
+        if self.controller == ControllerKind::PressurePass {
+            (mn, au, _) = pressure_pass_defaults(self.flow_veh_h);
+        }
         Timing {
             t_f1_s: self.t_f1_s.unwrap_or(f1),
             t_f2_s: self.t_f2_s.unwrap_or(f2),
@@ -327,6 +405,39 @@ impl SimConfig {
                 "max_green",
                 format!("must be >= 1 s, got {}", self.max_green_ref_s),
             ));
+        }
+        if self.level_weights.is_empty()
+            || self
+                .level_weights
+                .iter()
+                .any(|w| !(w.is_finite() && *w >= 0.0))
+        {
+            return Err(err(
+                "level_weights",
+                "needs at least one weight, all finite and >= 0".into(),
+            ));
+        }
+        if let Entitlement::Shares(v) = &self.entitlement {
+            if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || v.iter().sum::<f64>() > 1.0 {
+                return Err(err(
+                    "level_shares",
+                    "shares must be >= 0 and sum to at most 1".into(),
+                ));
+            }
+        }
+        if self.preempt_level == Some(0) {
+            return Err(err(
+                "preempt_level",
+                "must be >= 1 (level 0 is not entitled)".into(),
+            ));
+        }
+        if let Some(w) = self.wrong_lane_timeout_s {
+            if !(w.is_finite() && w >= 1.0) {
+                return Err(err(
+                    "wrong_lane_timeout",
+                    format!("must be >= 1 s, got {}", w),
+                ));
+            }
         }
         if !(self.sensor_range_m.is_finite() && self.sensor_range_m > 0.0) {
             return Err(err(

@@ -2,7 +2,9 @@
 
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
-use crate::network::{lane_for_turn, Network, SegKind, NONE};
+use crate::network::{
+    lane_for_turn, CostToGo, Network, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
+};
 use crate::rng::Rng;
 use std::collections::VecDeque;
 
@@ -203,13 +205,37 @@ pub fn draw_demand(cfg: &SimConfig, net: &Network) -> Vec<Spawn> {
     out
 }
 
-/// Entitlement labels for the spawns.
-fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
+/// Entitlement levels for the spawns (0 = not entitled).
+fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<u8> {
     match &cfg.entitlement {
-        Entitlement::Bernoulli => spawns.iter().map(|s| s.u_entitle < cfg.gamma).collect(),
-        Entitlement::Exact(v) => (0..spawns.len())
-            .map(|i| v.get(i).copied().unwrap_or(false))
+        Entitlement::Bernoulli => spawns
+            .iter()
+            .map(|s| (s.u_entitle < cfg.gamma) as u8)
             .collect(),
+        Entitlement::Exact(v) => (0..spawns.len())
+            .map(|i| v.get(i).copied().unwrap_or(false) as u8)
+            .collect(),
+        Entitlement::Levels(v) => (0..spawns.len())
+            .map(|i| v.get(i).copied().unwrap_or(0))
+            .collect(),
+        Entitlement::Shares(sh) => {
+            // thresholds from the top level down: level l iff u < sum of shares l.. (highest such l)
+            let n = sh.len().min(255);
+            let mut cum = vec![0.0; n + 1];
+            for l in (0..n).rev() {
+                cum[l] = cum[l + 1] + sh[l];
+            }
+            spawns
+                .iter()
+                .map(|s| {
+                    (0..n)
+                        .rev()
+                        .find(|&l| s.u_entitle < cum[l])
+                        .map(|l| l as u8 + 1)
+                        .unwrap_or(0)
+                })
+                .collect()
+        }
         Entitlement::Count(k) => {
             let w0 = cfg.warmup_s.round() as u32;
             let mut idx: Vec<usize> = (0..spawns.len()).filter(|&i| spawns[i].t >= w0).collect();
@@ -220,9 +246,9 @@ fn entitlement_labels(cfg: &SimConfig, spawns: &[Spawn]) -> Vec<bool> {
                     .unwrap()
                     .then(a.cmp(&b))
             });
-            let mut lab = vec![false; spawns.len()];
+            let mut lab = vec![0u8; spawns.len()];
             for &i in idx.iter().take(*k) {
-                lab[i] = true;
+                lab[i] = 1;
             }
             lab
         }
@@ -259,6 +285,11 @@ struct Ctl {
     next_p: u8,
     green_since: i64,
     red_since: [i64; 4],
+    /// Paper rules: second since which each phase has been non-green and occupied (-1 = not).
+    wait_since: [i64; 4],
+    /// Paper rules: the smallest `wait_since` >= 0 (i64::MAX if none) and the next auction.
+    min_wait: i64,
+    next_auc: i64,
 }
 
 const M_READY: u8 = 0;
@@ -283,6 +314,13 @@ struct Sim<'a> {
     /// Cached turn at the next signal.
     nturn: Vec<u8>,
     ent: Vec<bool>,
+    /// Entitlement level and its bid weight.
+    level: Vec<u8>,
+    /// Bid weight per level (0 for level 0).
+    lw: Box<[f64; 256]>,
+    /// Level from which vehicles preempt (256 = none) and how many are in the network.
+    preempt: u16,
+    n_preempt_in_net: usize,
     ins_t: Vec<i32>,
     leave_entry_t: Vec<i32>,
     leave_t: Vec<i32>,
@@ -303,6 +341,12 @@ struct Sim<'a> {
     t_auc: i64,
     t_f1: i64,
     t_f2: i64,
+    /// Paper rules' maximum red [s].
+    max_red: i64,
+    /// Occupancy of the non-green phases per signal (bit q) as computed by the paper controller
+    /// in second `occ_bits_t`.
+    occ_bits: Vec<u8>,
+    occ_bits_t: i64,
     // recording
     warmup: i64,
     horizon: i64,
@@ -325,6 +369,15 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
+    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
+    /// time-out; reset when that ends). Kept out of `Hot` so that stays 24 bytes.
+    lc_wait: Vec<u32>,
+    /// 0 = follows its route; x + 1 = rerouted towards exit x.
+    detour: Vec<u16>,
+    /// Cost-to-go tables per exit (computed on the first reroute towards it).
+    detour_tables: Vec<CostToGo>,
+    wrong_lane_timeout: u32,
+    reroutes: u64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
     scratch: Vec<u32>,
@@ -372,9 +425,14 @@ impl<'a> Sim<'a> {
         }
     }
 
-    /// Vehicles (n) and entitled vehicles (e) within sensor range on the bidder lanes of a phase.
-    fn sense(&self, sig: usize, p: usize) -> (u32, u32) {
-        let (mut n, mut e) = (0u32, 0u32);
+    /// Vehicles (n), the level-weighted count of entitled vehicles (e; with weights 1 the number
+    /// of entitled vehicles) and preempting vehicles within sensor range on the bidder lanes of a
+    /// phase.
+    fn sense(&self, sig: usize, p: usize) -> (u32, f64, u32) {
+        if self.cfg.controller == ControllerKind::MaxPressure && self.n_preempt_in_net == 0 {
+            return (self.count_in_range(sig, p), 0.0, 0);
+        }
+        let (mut n, mut e, mut pre) = (0u32, 0.0f64, 0u32);
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
             if lane == NONE {
@@ -386,21 +444,126 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                e += self.ent[v as usize] as u32;
+                let l = self.level[v as usize];
+                e += self.lw[l as usize];
+                pre += (l as u16 >= self.preempt) as u32;
             }
         }
-        (n, e)
+        (n, e, pre)
+    }
+
+    /// Vehicles within sensor range on the bidder lanes of a phase (no label lookups).
+    fn count_in_range(&self, sig: usize, p: usize) -> u32 {
+        let mut n = 0u32;
+        let range = self.cfg.sensor_range_m;
+        for &lane in self.net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let len = self.net.segs[lane as usize].len;
+            for &v in self.lanes[lane as usize].iter() {
+                if len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Preempting vehicles per phase of signal `sig` (all zero when there is none in the network).
+    fn preempting(&self, sig: usize) -> [u32; 4] {
+        let mut pre = [0u32; 4];
+        if self.n_preempt_in_net > 0 {
+            for (q, x) in pre.iter_mut().enumerate() {
+                *x = self.sense(sig, q).2;
+            }
+        }
+        pre
+    }
+
+    /// The phase to preempt for: the one with the most preempting vehicles (ties: lowest index),
+    /// `None` when the current phase `p` has one itself or no phase has any.
+    fn preempt_target(pre: &[u32; 4], p: usize) -> Option<usize> {
+        if pre[p] > 0 {
+            return None;
+        }
+        let mut best: Option<usize> = None;
+        for q in 0..4 {
+            if pre[q] > 0 && best.is_none_or(|b| pre[q] > pre[b]) {
+                best = Some(q);
+            }
+        }
+        best
+    }
+
+    /// Pressure-pass bid of phase `p` at signal `sig`: per movement of its bidder lanes, the
+    /// vehicles in sensor range that take it minus the vehicles on its internal and target lanes
+    /// (at least 0), and 0 when the target lane has no room (spill-back); the entitled vehicles of
+    /// movements with room, level-weighted. Returns ((1 - tau) pressure + tau entitled, vehicles in
+    /// range, vehicles in range on movements with room).
+    fn pressure_bid(&self, sig: usize, p: usize) -> (f64, u32, u32) {
+        let net = self.net;
+        let range = self.cfg.sensor_range_m;
+        let tau = self.cfg.tau;
+        let (mut n, mut movable) = (0u32, 0u32);
+        let (mut pres, mut e) = (0.0f64, 0.0f64);
+        for &lane in net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let sg = &net.segs[lane as usize];
+            let mut u = [0u32; 3];
+            let mut ue = [0.0f64; 3];
+            for &v in self.lanes[lane as usize].iter() {
+                if sg.len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n += 1;
+                let mut t = self.nturn[v as usize] as usize;
+                if sg.conn[t] == NONE {
+                    // wrong lane: it waits in this lane's through / left movement
+                    t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+                }
+                u[t] += 1;
+                ue[t] += self.lw[self.level[v as usize] as usize];
+            }
+            for t in 0..3 {
+                if u[t] == 0 {
+                    continue;
+                }
+                let int = sg.conn[t];
+                let tgt = net.segs[int as usize].next;
+                if !self.room_after(int, tgt) {
+                    continue;
+                }
+                movable += u[t];
+                // downstream queue: halting vehicles on the internal and target lanes
+                let d = (self.halt[tgt as usize] + self.halt[int as usize]) as f64;
+                pres += (u[t] as f64 - d).max(0.0);
+                e += ue[t];
+            }
+        }
+        ((1.0 - tau) * pres + tau * e, n, movable)
     }
 
     fn bids(&self, sig: usize) -> ([f64; 4], [u32; 4]) {
         let mut b = [0.0; 4];
         let mut ns = [0u32; 4];
         let tau = self.cfg.tau;
+        if self.cfg.controller == ControllerKind::PressurePass {
+            for p in 0..4 {
+                let (x, n, _) = self.pressure_bid(sig, p);
+                b[p] = x;
+                ns[p] = n;
+            }
+            return (b, ns);
+        }
         for p in 0..4 {
-            let (n, e) = self.sense(sig, p);
+            let (n, e, _) = self.sense(sig, p);
             ns[p] = n;
             b[p] = match self.cfg.controller {
-                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e as f64,
+                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e,
                 _ => n as f64,
             };
         }
@@ -436,8 +599,10 @@ impl<'a> Sim<'a> {
                 }
             }
             _ => match self.cfg.rules {
-                Rules::Reference => self.control_reference(),
-                Rules::Paper => self.control_paper(t),
+                Rules::Reference if self.cfg.controller != ControllerKind::PressurePass => {
+                    self.control_reference()
+                }
+                _ => self.control_paper(t),
             },
         }
     }
@@ -457,17 +622,25 @@ impl<'a> Sim<'a> {
                     let mx = b.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                     let mut w = [0u8; 4];
                     let mut nw = 0;
-                    for q in 0..4 {
-                        if b[q] == mx {
+                    for (q, &bq) in b.iter().enumerate() {
+                        if bq == mx {
                             w[nw] = q as u8;
                             nw += 1;
                         }
                     }
-                    let win = if nw == 1 {
+                    let mut win = if nw == 1 {
                         w[0]
                     } else {
                         w[self.ctl_rng.below(nw)]
                     };
+                    if self.n_preempt_in_net > 0 {
+                        let pre = self.preempting(i);
+                        if pre[p] > 0 && self.ctl[i].g <= max_g {
+                            win = p as u8;
+                        } else if let Some(q) = Self::preempt_target(&pre, p) {
+                            win = q as u8;
+                        }
+                    }
                     let c = &mut self.ctl[i];
                     if win as usize == p {
                         c.mode = M_HOLD;
@@ -491,6 +664,19 @@ impl<'a> Sim<'a> {
                     }
                 }
                 _ => {
+                    // preemption: during a hold (minimum green over) switch at once
+                    if mode == M_HOLD && self.n_preempt_in_net > 0 {
+                        let p = self.ctl[i].p as usize;
+                        if let Some(q) = Self::preempt_target(&self.preempting(i), p) {
+                            let c = &mut self.ctl[i];
+                            c.g += 1;
+                            c.s = 2 * c.p + 1;
+                            c.p = q as u8;
+                            c.mode = M_CHANGING;
+                            c.k = YELLOW_S - 1;
+                            continue;
+                        }
+                    }
                     let c = &mut self.ctl[i];
                     c.g += 1;
                     if c.k > 0 {
@@ -503,10 +689,67 @@ impl<'a> Sim<'a> {
         }
     }
 
+    /// Whether phase `q` of signal `sig` has a vehicle anywhere on its bidder lanes.
+    #[inline]
+    fn occupied(&self, sig: usize, q: usize) -> bool {
+        self.net.bidders[sig * 4 + q]
+            .iter()
+            .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
+    }
+
+    /// Hard maximum red (paper rules): the red, occupied phases of signal `i` other than `first`
+    /// (earliest deadline first), and whether serving `first` at once (its green `YELLOW_S` after
+    /// `t`, or at `t` itself when `first` is the current phase held one more second) and then
+    /// the others with one yellow and one minimum green each still gives every one its green by
+    /// its deadline (wait start + max red).
+    fn plan_feasible(&self, i: usize, t: i64, first: usize, now_green: bool) -> bool {
+        let c = &self.ctl[i];
+        let max_red = self.max_red;
+        let mut dl = [i64::MAX; 4];
+        let mut n = 0;
+        for q in 0..4 {
+            if q == first || c.wait_since[q] < 0 {
+                continue;
+            }
+            dl[n] = c.wait_since[q] + max_red;
+            n += 1;
+        }
+        if first != c.p as usize && c.wait_since[first] >= 0 {
+            // `first` itself must make its own deadline
+            if t + YELLOW_S > c.wait_since[first] + max_red {
+                return false;
+            }
+        }
+        dl[..n].sort_unstable();
+        // green of `first` starts at g0; each next phase one yellow + one minimum green later
+        let g0 = if now_green { t + 1 } else { t + YELLOW_S };
+        // when holding the current phase one more second, its minimum green may already be over
+        let first_min = if now_green {
+            (self.t_min - (t + 1 - c.green_since)).max(0)
+        } else {
+            self.t_min
+        };
+        let mut g = g0 + first_min;
+        for &d in dl[..n].iter() {
+            g += YELLOW_S;
+            if g > d {
+                return false;
+            }
+            g += self.t_min;
+        }
+        true
+    }
+
+    /// The red, occupied phase of signal `i` with the earliest deadline (not `p`).
+    fn earliest_deadline(&self, i: usize) -> Option<usize> {
+        let c = &self.ctl[i];
+        let p = c.p as usize;
+        (0..4)
+            .filter(|&q| q != p && c.wait_since[q] >= 0)
+            .min_by_key(|&q| (c.wait_since[q], q))
+    }
+
     fn control_paper(&mut self, t: i64) {
-        let max_red = self.cfg.max_red_s.round() as i64;
-        // serve a starving phase early enough that one more forced minimum green + yellow still fits
-        let lead = YELLOW_S + self.t_min.min(max_red / 4);
         for i in 0..self.ctl.len() {
             if self.ctl[i].in_yellow {
                 let c = &mut self.ctl[i];
@@ -515,74 +758,113 @@ impl<'a> Sim<'a> {
                     c.p = c.next_p;
                     c.s = 2 * c.p;
                     c.green_since = t;
+                    c.next_auc = t + self.t_min;
                 }
-                continue;
+            } else {
+                self.decide_paper(i, t);
             }
-            let el = t - self.ctl[i].green_since;
-            if el < self.t_min {
-                continue;
-            }
-            let p = self.ctl[i].p as usize;
-            let decision = (el - self.t_min) % self.t_auc == 0;
-            // max-red guarantee: any phase whose red would reach max_red by the end of a yellow
-            let mut starving_possible = false;
+            // wait starts of red (or yellow), occupied phases, as `max_red_occupied_s` measures them
+            // (the occupancy of the non-green phases is kept for `record` in the same second)
+            let green = if self.ctl[i].in_yellow {
+                4
+            } else {
+                self.ctl[i].p as usize
+            };
+            let mut bits = 0u8;
+            let mut min_wait = i64::MAX;
             for q in 0..4 {
-                if q != p && t - self.ctl[i].red_since[q] + lead >= max_red {
-                    let b = self.net.bidders[i * 4 + q];
-                    if b.iter()
-                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
-                    {
-                        starving_possible = true;
-                    }
-                }
-            }
-            if !decision && !starving_possible {
-                continue;
-            }
-            let (b, ns) = self.bids(i);
-            let mut target: Option<usize> = None;
-            if starving_possible {
-                let mut best: Option<usize> = None;
-                for q in 0..4 {
-                    if q != p && ns[q] > 0 && t - self.ctl[i].red_since[q] + lead >= max_red {
-                        match best {
-                            Some(bq) if self.ctl[i].red_since[bq] <= self.ctl[i].red_since[q] => {}
-                            _ => best = Some(q),
-                        }
-                    }
-                }
-                target = best;
-            }
-            if target.is_none() && decision {
-                // highest bid among occupied phases; ties keep current, then lowest index
-                let mut win: Option<usize> = None;
-                for q in 0..4 {
-                    if ns[q] == 0 {
-                        continue;
-                    }
-                    match win {
-                        None => win = Some(q),
-                        Some(w) => {
-                            if b[q] > b[w] || (b[q] == b[w] && q == p) {
-                                win = Some(q);
-                            }
-                        }
-                    }
-                }
-                if let Some(w) = win {
-                    if w != p {
-                        target = Some(w);
-                    }
-                }
-            }
-            if let Some(q) = target {
+                let occ = q != green && self.occupied(i, q);
+                bits |= (occ as u8) << q;
                 let c = &mut self.ctl[i];
-                c.red_since[p] = t;
-                c.in_yellow = true;
-                c.yellow_end = t + YELLOW_S;
-                c.next_p = q as u8;
-                c.s = 2 * c.p + 1;
+                if !occ {
+                    c.wait_since[q] = -1;
+                } else {
+                    if c.wait_since[q] < 0 {
+                        c.wait_since[q] = t;
+                    }
+                    min_wait = min_wait.min(c.wait_since[q]);
+                }
             }
+            self.ctl[i].min_wait = min_wait;
+            self.occ_bits[i] = bits;
+        }
+        self.occ_bits_t = t;
+    }
+
+    fn decide_paper(&mut self, i: usize, t: i64) {
+        let el = t - self.ctl[i].green_since;
+        let p = self.ctl[i].p as usize;
+        let mut target: Option<usize> = None;
+        // hard maximum red: switch now (cutting the minimum green short if need be) when holding
+        // the current phase one more second would make some deadline unreachable (phases that
+        // became occupied this second have a deadline max_red away and cannot bind yet)
+        // (when the whole plan -- hold 1 s, finish the minimum green, three yellows and minimum
+        // greens -- fits before the earliest deadline there is nothing to check)
+        let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
+        if horizon >= self.ctl[i].min_wait.saturating_add(self.max_red)
+            && !self.plan_feasible(i, t, p, true)
+        {
+            target = self.earliest_deadline(i);
+        }
+        let mut hold_for_preempt = false;
+        if target.is_none() && el >= self.t_min && self.n_preempt_in_net > 0 {
+            let pre = self.preempting(i);
+            if pre[p] > 0 {
+                hold_for_preempt = true;
+            } else if let Some(q) = Self::preempt_target(&pre, p) {
+                target = if self.plan_feasible(i, t, q, false) {
+                    Some(q)
+                } else {
+                    self.earliest_deadline(i)
+                };
+            }
+        }
+        let auction = t == self.ctl[i].next_auc;
+        if auction {
+            self.ctl[i].next_auc += self.t_auc;
+        }
+        if target.is_none() && !hold_for_preempt && auction {
+            let (b, mut ns) = self.bids(i);
+            if self.cfg.controller == ControllerKind::PressurePass {
+                // spill-back protection: only phases with a vehicle on a movement with room
+                // compete (the maximum red still serves blocked ones)
+                for (q, nq) in ns.iter_mut().enumerate() {
+                    *nq = self.pressure_bid(i, q).2;
+                }
+            }
+            // highest bid among occupied phases; ties keep current, then lowest index
+            let mut win: Option<usize> = None;
+            for q in 0..4 {
+                if ns[q] == 0 {
+                    continue;
+                }
+                match win {
+                    None => win = Some(q),
+                    Some(w) => {
+                        if b[q] > b[w] || (b[q] == b[w] && q == p) {
+                            win = Some(q);
+                        }
+                    }
+                }
+            }
+            if let Some(w) = win {
+                if w != p {
+                    // the winner goes first only if the deadlines of the others still hold
+                    target = if self.plan_feasible(i, t, w, false) {
+                        Some(w)
+                    } else {
+                        self.earliest_deadline(i)
+                    };
+                }
+            }
+        }
+        if let Some(q) = target {
+            let c = &mut self.ctl[i];
+            c.red_since[p] = t;
+            c.in_yellow = true;
+            c.yellow_end = t + YELLOW_S;
+            c.next_p = q as u8;
+            c.s = 2 * c.p + 1;
         }
     }
 
@@ -613,10 +895,8 @@ impl<'a> Sim<'a> {
                 for i in 0..self.lanes[s].len() {
                     let v = self.lanes[s][i];
                     match kind {
-                        SegKind::Entry => {
-                            if self.start_t[v as usize] < 0 {
-                                self.start_t[v as usize] = t as i32;
-                            }
+                        SegKind::Entry if self.start_t[v as usize] < 0 => {
+                            self.start_t[v as usize] = t as i32;
                         }
                         SegKind::Exit => self.seen_exit[v as usize] = true,
                         _ => {}
@@ -648,10 +928,11 @@ impl<'a> Sim<'a> {
                         self.occ_since[j] = -1;
                     }
                 } else {
-                    let b = self.net.bidders[j];
-                    let occ = b
-                        .iter()
-                        .any(|&l| l != NONE && !self.lanes[l as usize].is_empty());
+                    let occ = if self.occ_bits_t == t {
+                        self.occ_bits[i] >> p & 1 != 0
+                    } else {
+                        self.occupied(i, p as usize)
+                    };
                     if !occ {
                         self.occ_since[j] = -1;
                     } else if self.occ_since[j] < 0 {
@@ -757,8 +1038,8 @@ impl<'a> Sim<'a> {
                 ids.extend(self.lanes[s].iter().copied());
                 let mut h = 0u16;
                 let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-                for i in 0..n {
-                    let v = ids[i] as usize;
+                for (i, &vid) in ids.iter().enumerate() {
+                    let v = vid as usize;
                     let x = self.hot[v].pos;
                     let sp = self.hot[v].spd;
                     let sfv = self.hot[v].sf;
@@ -776,6 +1057,16 @@ impl<'a> Sim<'a> {
                                 halting += 1;
                             }
                             turn = self.next_turn(v as u32);
+                            if sg.lane != lane_for_turn(turn) {
+                                if i == 0 && sp < HALT_SPEED && d < 1.0 {
+                                    self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                    if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                        turn = self.reroute(v as u32, s as u32, false).unwrap();
+                                    }
+                                } else {
+                                    self.lc_wait[v] = 0;
+                                }
+                            }
                             if sg.lane != lane_for_turn(turn) {
                                 right_lane = false;
                                 if d < reach {
@@ -801,16 +1092,33 @@ impl<'a> Sim<'a> {
                         match sg.kind {
                             SegKind::Approach => {
                                 if right_lane {
-                                    let int = sg.conn[turn as usize];
+                                    let mut int = sg.conn[turn as usize];
                                     let light = self.light(sg.sig, net.segs[int as usize].phase);
                                     let mut open = match light {
                                         Light::G => true,
                                         Light::Y => d < brake_gap(sp),
                                         Light::R => false,
                                     };
-                                    let tgt = net.segs[int as usize].next;
+                                    let mut tgt = net.segs[int as usize].next;
                                     if open && !self.room_after(int, tgt) {
                                         open = false;
+                                        // spill-back: after waiting long enough on green at the
+                                        // line, take another movement of this lane with room
+                                        if sp < HALT_SPEED && d < 1.0 {
+                                            self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                                            if self.lc_wait[v] >= self.wrong_lane_timeout {
+                                                if let Some(t2) =
+                                                    self.reroute(v as u32, s as u32, true)
+                                                {
+                                                    turn = t2;
+                                                    int = sg.conn[turn as usize];
+                                                    tgt = net.segs[int as usize].next;
+                                                    open = true;
+                                                }
+                                            }
+                                        }
+                                    } else if open {
+                                        self.lc_wait[v] = 0;
                                     }
                                     if !open {
                                         vsafe = vsafe.min(stop_speed(d));
@@ -890,10 +1198,7 @@ impl<'a> Sim<'a> {
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
-                loop {
-                    let Some(&v) = self.lanes[s].front() else {
-                        break;
-                    };
+                while let Some(&v) = self.lanes[s].front() {
                     let len = net.segs[s].len;
                     if self.hot[v as usize].pos <= len {
                         break;
@@ -940,6 +1245,9 @@ impl<'a> Sim<'a> {
                 self.waiting[e].pop_front();
                 self.n_waiting -= 1;
                 self.n_in_net += 1;
+                if self.level[v as usize] as u16 >= self.preempt {
+                    self.n_preempt_in_net += 1;
+                }
                 let vi = v as usize;
                 self.hot[vi].pos = VEH_LEN;
                 self.hot[vi].spd = 0.0;
@@ -984,8 +1292,20 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
+                    self.lc_wait[vi] = 0;
                     self.cursor[vi] += 1;
-                    self.nturn[vi] = self.turn_at_cursor(v);
+                    self.nturn[vi] = if self.detour[vi] == 0 {
+                        self.turn_at_cursor(v)
+                    } else {
+                        let tg = &net.segs[net.segs[int as usize].next as usize];
+                        if matches!(tg.kind, SegKind::Approach) {
+                            let st = tg.sig as usize * 4 + tg.heading as usize;
+                            let x = self.detour[vi] as usize - 1;
+                            net.best_turn(&self.detour_tables[x], st, x)
+                        } else {
+                            1
+                        }
+                    };
                     if self.in_window(t + 1) {
                         self.proj_passages += 1;
                     }
@@ -995,6 +1315,9 @@ impl<'a> Sim<'a> {
                 SegKind::Exit => {
                     self.leave_t[vi] = t as i32;
                     self.n_in_net -= 1;
+                    if self.level[vi] as u16 >= self.preempt {
+                        self.n_preempt_in_net -= 1;
+                    }
                     if self.in_window(t) {
                         self.outflow += 1;
                     }
@@ -1005,10 +1328,8 @@ impl<'a> Sim<'a> {
             self.seg[vi] = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
-                SegKind::Exit => {
-                    if self.in_window(t + 1) {
-                        self.seen_exit[vi] = true;
-                    }
+                SegKind::Exit if self.in_window(t + 1) => {
+                    self.seen_exit[vi] = true;
                 }
                 _ => {}
             }
@@ -1029,6 +1350,61 @@ impl<'a> Sim<'a> {
             self.push_sorted(next, v);
             return;
         }
+    }
+
+    /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
+    /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
+    /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
+    /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
+    /// to the exit qualify and `None` is returned if there is none; otherwise (wrong lane) some
+    /// movement is always taken. Returns the new next turn.
+    #[cold]
+    #[inline(never)]
+    fn reroute(&mut self, v: u32, s: u32, blocked: bool) -> Option<u8> {
+        let net = self.net;
+        let vi = v as usize;
+        let sg = &net.segs[s as usize];
+        let x = if self.detour[vi] != 0 {
+            self.detour[vi] as usize - 1
+        } else {
+            net.routes[self.route[vi] as usize].exit as usize
+        };
+        if self.detour_tables[x].is_empty() {
+            self.detour_tables[x] = net.cost_to_exit(x);
+        }
+        let st = sg.sig as usize * 4 + sg.heading as usize;
+        let cur = self.nturn[vi];
+        let mut best: Option<(u32, u8)> = None;
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            let int = sg.conn[t as usize];
+            if int == NONE {
+                continue;
+            }
+            if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
+                continue;
+            }
+            let c = net.cost_via(&self.detour_tables[x], st, t, x);
+            if blocked && c == COST_INF {
+                continue;
+            }
+            if best.is_none_or(|b| c < b.0) {
+                best = Some((c, t));
+            }
+        }
+        let t = match best {
+            Some(b) => b.1,
+            None if blocked => {
+                // nothing better now: try again after another time-out
+                self.lc_wait[vi] = 0;
+                return None;
+            }
+            None => STRAIGHT,
+        };
+        self.nturn[vi] = t;
+        self.detour[vi] = x as u16 + 1;
+        self.lc_wait[vi] = 0;
+        self.reroutes += 1;
+        Some(t)
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
@@ -1135,6 +1511,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         next_p: 0,
         green_since: 0,
         red_since: [0; 4],
+        wait_since: [-1; 4],
+        min_wait: i64::MAX,
+        next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
     let mut sim = Sim {
         cfg,
@@ -1152,7 +1531,11 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
         nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
-        ent: labels,
+        ent: labels.iter().map(|&l| l > 0).collect(),
+        lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
+        level: labels,
+        preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
+        n_preempt_in_net: 0,
         ins_t: vec![-1; nv],
         leave_entry_t: vec![-1; nv],
         leave_t: vec![-1; nv],
@@ -1171,6 +1554,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         t_auc: timing.t_auc_s.round().max(1.0) as i64,
         t_f1: timing.t_f1_s.round().max(1.0) as i64,
         t_f2: timing.t_f2_s.round().max(1.0) as i64,
+        max_red: cfg.max_red_s.round() as i64,
+        occ_bits: vec![0; n_sig],
+        occ_bits_t: -1,
         warmup,
         horizon,
         ref_passages: 0,
@@ -1192,6 +1578,14 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
+        lc_wait: vec![0; nv],
+        detour: vec![0; nv],
+        detour_tables: vec![Vec::new(); net.entrances.len()],
+        wrong_lane_timeout: cfg
+            .wrong_lane_timeout_s
+            .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
+            .unwrap_or(u32::MAX),
+        reroutes: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
@@ -1234,6 +1628,9 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
     let mut d_all = Vec::new();
     let mut d_ent = Vec::new();
     let mut d_non = Vec::new();
+    let mut d_lev: [Vec<f64>; 4] = Default::default();
+    // with levels 0 / 1 only, the per-level delays are the non-entitled / entitled ones
+    let multi_level = sim.level.iter().any(|&l| l > 1);
     let mut ttt_ref = 0.0;
     let mut trips = Vec::new();
     let mut spawned_in_window = 0usize;
@@ -1292,6 +1689,9 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
             } else {
                 d_non.push(pk);
             }
+            if multi_level {
+                d_lev[(sim.level[v] as usize).min(3)].push(pk);
+            }
         }
         if cfg.record_trips {
             trips.push(TripRecord {
@@ -1299,6 +1699,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
                 entrance: sp.entrance,
                 route: sp.route,
                 entitled: sim.ent[v],
+                level: sim.level[v],
                 depart_s: sp.t as f64,
                 arrive_s: if sim.leave_t[v] >= 0 {
                     Some(sim.leave_t[v] as f64 + 1.0)
@@ -1318,6 +1719,11 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
     }
     let n_done = d_all.len();
     let (n_e, n_n) = (d_ent.len(), d_non.len());
+    let by_level = if multi_level {
+        d_lev.map(|mut d| mean_median(&mut d))
+    } else {
+        Default::default()
+    };
     let delays = GroupDelays {
         all: mean_median(&mut d_all),
         entitled: mean_median(&mut d_ent),
@@ -1390,6 +1796,17 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
         vehicles_waiting_insertion_at_end: sim.n_waiting as f64,
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
+        wrong_lane_reroutes: sim.reroutes as f64,
+        delay_by_level_s_per_km: if multi_level {
+            by_level
+        } else {
+            [
+                delays.non_entitled,
+                delays.entitled,
+                Default::default(),
+                Default::default(),
+            ]
+        },
     };
     RunResult {
         seed: cfg.seed,

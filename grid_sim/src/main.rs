@@ -56,13 +56,27 @@ struct Common {
     /// Fixed-cycle protected-left green [s].
     #[arg(long = "t-f2")]
     t_f2: Option<f64>,
+    /// Seconds a vehicle waits at a stop line in the wrong lane before it gives the lane change up
+    /// and is rerouted, or "off" (default 30).
+    #[arg(long = "wrong-lane-timeout")]
+    wrong_lane_timeout: Option<String>,
+    /// Priority levels: share of level 1, 2, ... (e.g. 0.15,0.04,0.01), drawn nested like gamma;
+    /// replaces --gamma.
+    #[arg(long = "level-shares")]
+    level_shares: Option<String>,
+    /// Bid weight of level 1, 2, ... (default 1).
+    #[arg(long = "level-weights")]
+    level_weights: Option<String>,
+    /// Level from which vehicles preempt (e.g. emergency vehicles).
+    #[arg(long = "preempt-level")]
+    preempt_level: Option<u8>,
 }
 
 #[derive(Args, Debug)]
 struct RunArgs {
     #[command(flatten)]
     common: Common,
-    /// fixed | max-pressure | priority-pass
+    /// fixed | max-pressure | priority-pass | pressure-pass
     #[arg(long, default_value = "priority-pass")]
     controller: String,
     /// Demand [veh/h per entrance].
@@ -70,8 +84,9 @@ struct RunArgs {
     flow: f64,
     #[arg(long, default_value_t = 0.2, allow_negative_numbers = true)]
     gamma: f64,
-    #[arg(long, default_value_t = 0.8, allow_negative_numbers = true)]
-    tau: f64,
+    /// Bid weight of entitled vehicles (default 0.8; pressure-pass: its shipped value per flow).
+    #[arg(long, allow_negative_numbers = true)]
+    tau: Option<f64>,
     /// Number of seeds (runs seeds 1..=N).
     #[arg(long, conflicts_with = "seed")]
     seeds: Option<u64>,
@@ -167,7 +182,7 @@ fn parse_list(name: &str, s: &str) -> Result<Vec<f64>, String> {
         let a: f64 = p[0].trim().parse().map_err(|_| bad())?;
         let b: f64 = p[1].trim().parse().map_err(|_| bad())?;
         let st: f64 = p[2].trim().parse().map_err(|_| bad())?;
-        if !(st > 0.0) || b < a {
+        if st.is_nan() || st <= 0.0 || b < a {
             return Err(bad());
         }
         let n = ((b - a) / st + 1e-9).floor() as usize;
@@ -204,9 +219,44 @@ fn base_config(c: &Common) -> Result<SimConfig, String> {
             ))
         }
     };
+    let wrong_lane_timeout_s = match c.wrong_lane_timeout.as_deref() {
+        None => Some(grid_sim::config::DEFAULT_WRONG_LANE_TIMEOUT_S),
+        Some("off") | Some("none") => None,
+        Some(x) => Some(x.parse::<f64>().map_err(|_| {
+            format!(
+                "invalid --wrong-lane-timeout '{}': expected seconds or off",
+                x
+            )
+        })?),
+    };
+    let floats = |name: &str, v: &Option<String>| -> Result<Option<Vec<f64>>, String> {
+        match v {
+            None => Ok(None),
+            Some(x) => x
+                .split(',')
+                .map(|p| p.trim().parse::<f64>())
+                .collect::<Result<Vec<f64>, _>>()
+                .map(Some)
+                .map_err(|_| {
+                    format!(
+                        "invalid --{} '{}': expected a comma list of numbers",
+                        name, x
+                    )
+                }),
+        }
+    };
+    let shares = floats("level-shares", &c.level_shares)?;
+    let weights = floats("level-weights", &c.level_weights)?;
     Ok(SimConfig {
         rows,
         cols,
+        wrong_lane_timeout_s,
+        entitlement: match shares {
+            Some(v) => grid_sim::Entitlement::Shares(v),
+            None => grid_sim::Entitlement::Bernoulli,
+        },
+        level_weights: weights.unwrap_or_else(|| vec![1.0]),
+        preempt_level: c.preempt_level,
         warmup_s: c.warmup,
         duration_s: c.duration,
         rules,
@@ -228,14 +278,20 @@ fn cmd_run(a: RunArgs) -> ExitCode {
         Some(k) => k,
         None => {
             return fail(format!(
-                "invalid --controller '{}': expected fixed, max-pressure or priority-pass",
+                "invalid --controller '{}': expected fixed, max-pressure, priority-pass or pressure-pass",
                 a.controller
             ))
         }
     };
     cfg.flow_veh_h = a.flow;
     cfg.gamma = a.gamma;
-    cfg.tau = a.tau;
+    cfg.tau = match a.tau {
+        Some(t) => t,
+        None if cfg.controller == ControllerKind::PressurePass => {
+            grid_sim::config::pressure_pass_defaults(a.flow).2
+        }
+        None => 0.8,
+    };
     if a.format != "json" && a.format != "table" {
         return fail(format!(
             "invalid --format '{}': expected json or table",
@@ -323,6 +379,17 @@ fn cmd_run(a: RunArgs) -> ExitCode {
             "switches/int-h {:.1}  mean green {:.2} s  mean red {:.2} s  max red {:.1} s",
             m.phase_switches_per_intersection_h, m.mean_green_s, m.mean_red_s, m.max_red_s
         );
+        if m.delay_by_level_s_per_km[2].median.is_some() {
+            for (l, d) in m.delay_by_level_s_per_km.iter().enumerate() {
+                println!(
+                    "  level {}{}      {} {}",
+                    l,
+                    if l == 3 { "+" } else { " " },
+                    f(d.mean),
+                    f(d.median)
+                );
+            }
+        }
         println!(
             "spawned {:.1}  completed {:.1}  wall {:.3} s",
             m.vehicles_spawned, m.vehicles_completed, wall
@@ -344,6 +411,10 @@ fn cli_param_error(e: &grid_sim::ConfigError) -> String {
         "tau" => "--tau",
         "warmup" => "--warmup",
         "duration" => "--duration",
+        "wrong_lane_timeout" => "--wrong-lane-timeout",
+        "level_shares" => "--level-shares",
+        "level_weights" => "--level-weights",
+        "preempt_level" => "--preempt-level",
         other => other,
     };
     format!("invalid {}: {}", flag, e.message)

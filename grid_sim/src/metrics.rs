@@ -46,8 +46,9 @@ pub struct Metrics {
     /// phase may stay red indefinitely).
     pub max_red_s: f64,
     /// Longest time a phase continuously occupied (at least one vehicle on its approach lanes)
-    /// waited for its green (yellow counted as red; waits ending inside the recording window). The paper rules bound it
-    /// by about max_red (+ t_min + 3 s when two phases starve at once); the reference rules do not.
+    /// waited for its green (yellow counted as red; waits ending inside the recording window). The
+    /// paper rules bound it by the maximum red (120 s) as a hard guarantee (deadline planning, see
+    /// the crate docs); the reference rules do not bound it.
     pub max_red_occupied_s: f64,
     /// Vehicles spawned over the whole run (warm-up included).
     pub vehicles_spawned: f64,
@@ -63,6 +64,14 @@ pub struct Metrics {
     pub vehicle_updates: f64,
     /// Time-mean number of vehicles in the network over the recording window.
     pub mean_vehicles_in_network: f64,
+    /// Vehicles that gave up a blocked lane change at a stop line and were rerouted (whole run;
+    /// see [`crate::SimConfig::wrong_lane_timeout_s`]).
+    #[serde(default)]
+    pub wrong_lane_reroutes: f64,
+    /// Delay per km by entitlement level: index 0 = not entitled, 1, 2, and 3 = level 3 or higher
+    /// ([`crate::Entitlement::Levels`]; otherwise only 0 and 1 are filled).
+    #[serde(default)]
+    pub delay_by_level_s_per_km: [MeanMedian; 4],
 }
 
 /// One spawned vehicle.
@@ -73,6 +82,9 @@ pub struct TripRecord {
     pub entrance: u16,
     pub route: u32,
     pub entitled: bool,
+    /// Entitlement level (0 = not entitled, 1 = pass, higher = higher priority).
+    #[serde(default)]
+    pub level: u8,
     /// Spawn time [s].
     pub depart_s: f64,
     /// Time the vehicle left the network [s] (`None` if it did not).
@@ -169,6 +181,14 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
         vehicles_waiting_insertion_at_end: avg(&|m| m.vehicles_waiting_insertion_at_end),
         vehicle_updates: avg(&|m| m.vehicle_updates),
         mean_vehicles_in_network: avg(&|m| m.mean_vehicles_in_network),
+        wrong_lane_reroutes: avg(&|m| m.wrong_lane_reroutes),
+        delay_by_level_s_per_km: std::array::from_fn(|l| {
+            mean_mm(
+                &ms.iter()
+                    .map(|m| &m.delay_by_level_s_per_km[l])
+                    .collect::<Vec<_>>(),
+            )
+        }),
     }
 }
 

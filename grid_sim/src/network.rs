@@ -18,6 +18,11 @@ pub const INT_SPEED: [f64; 3] = [6.51, 13.89, 9.26];
 pub const BOUNDARY_INTERNAL_M: f64 = 0.1;
 pub const NONE: u32 = u32::MAX;
 
+/// Per state `sig * 4 + heading`: packed cost to an exit; see [`Network::cost_to_exit`].
+pub type CostToGo = Vec<u32>;
+/// Unreachable in a [`CostToGo`].
+pub const COST_INF: u32 = u32::MAX;
+
 pub const RIGHT: u8 = 0;
 pub const STRAIGHT: u8 = 1;
 pub const LEFT: u8 = 2;
@@ -87,6 +92,9 @@ pub struct Seg {
     /// For lanes of edges leaving a signal: signal * 3 + key (reference throughput keys:
     /// 0 = lane 0, 1 = lane 1 of E/W-bound edges, 2 = lane 1 of N/S-bound edges); NONE otherwise.
     pub exit_key: u32,
+    /// Heading of travel (0 N, 1 E, 2 S, 3 W): for Approach lanes the heading arriving at `sig`,
+    /// for Internal lanes the heading after the movement; 0 for other kinds.
+    pub heading: u8,
 }
 
 #[derive(Clone, Debug)]
@@ -210,6 +218,7 @@ impl Network {
             sig: NONE,
             phase: 0,
             exit_key: NONE,
+            heading: 0,
         };
         // Adds a 2-lane edge, returns the id of its lane 0 (lane 1 = +1).
         let add_edge = |segs: &mut Vec<Seg>, len: f64, kind: SegKind| -> u32 {
@@ -299,12 +308,14 @@ impl Network {
                     sg.next = oe + lane as u32;
                     sg.sig = s as u32;
                     sg.phase = phase_of(h, t);
+                    sg.heading = h2;
                     segs.push(sg);
                     segs[(ie + lane as u32) as usize].conn[t as usize] = id;
                 }
                 for l in 0..2u8 {
                     let sg = &mut segs[(ie + l as u32) as usize];
                     sg.sig = s as u32;
+                    sg.heading = h;
                     sg.phase = phase_of(h, if l == 1 { LEFT } else { STRAIGHT });
                     let p = sg.phase as usize;
                     let k = (h as usize == 0 || h as usize == 2) as usize; // N/S approach (S approach first)
@@ -457,6 +468,116 @@ impl Network {
             }
         }
         out
+    }
+
+    /// Packed cost (signals passed, turns, left turns) of moving on with turn `t` from a state:
+    /// 12 / 10 / 10 bits, so packed costs add and compare lexicographically (paths are far shorter
+    /// than the field limits; [`COST_INF`] = unreachable).
+    #[inline]
+    pub fn turn_step(t: u8) -> u32 {
+        (1 << 20) | (((t != STRAIGHT) as u32) << 10) | (t == LEFT) as u32
+    }
+
+    /// Cost-to-go to exit `x` from every state `sig * 4 + heading` (a vehicle at signal `sig`
+    /// arriving with `heading`, about to choose its movement), with the cost of
+    /// [`Network::shortest_routes`] (signals passed, turns, left turns) packed as in
+    /// [`Network::turn_step`]; [`COST_INF`] where the exit cannot be reached (no U-turns). A
+    /// reverse breadth-first search from the exit. Used to reroute a vehicle that gave a movement up (see
+    /// `SimConfig::wrong_lane_timeout_s`).
+    pub fn cost_to_exit(&self, x: usize) -> CostToGo {
+        let (rows, cols) = (self.rows, self.cols);
+        let n_state = rows * cols * 4;
+        let mut j: CostToGo = vec![COST_INF; n_state];
+        // Every move adds exactly one signal, so the states settle layer by layer (breadth
+        // first); inside a layer the packed (turns, lefts) part picks the best.
+        let mut layer: Vec<u32> = Vec::new();
+        for (st, jst) in j.iter_mut().enumerate() {
+            let sig = st / 4;
+            let h = (st % 4) as u8;
+            let (r, c) = (sig / cols, sig % cols);
+            for t in [RIGHT, STRAIGHT, LEFT] {
+                let h2 = turn_heading(h, t);
+                if self.neighbor(r, c, h2).is_none() && self.exit_index(r, c, h2) == x {
+                    *jst = (*jst).min(Self::turn_step(t));
+                }
+            }
+            if *jst != COST_INF {
+                layer.push(st as u32);
+            }
+        }
+        let mut next: Vec<u32> = Vec::new();
+        let mut depth = 1u32;
+        while !layer.is_empty() && depth < 4095 {
+            next.clear();
+            for &s2 in layer.iter() {
+                let cost = j[s2 as usize];
+                let sig2 = s2 as usize / 4;
+                let h2 = (s2 % 4) as u8;
+                // the signal the vehicle came from, travelling with heading h2
+                let Some((r, c)) = self.neighbor(sig2 / cols, sig2 % cols, (h2 + 2) % 4) else {
+                    continue;
+                };
+                for t in [RIGHT, STRAIGHT, LEFT] {
+                    // arrival heading h at (r, c) such that turning t gives h2
+                    let h = match t {
+                        RIGHT => (h2 + 3) % 4,
+                        STRAIGHT => h2,
+                        _ => (h2 + 1) % 4,
+                    };
+                    let st = (r * cols + c) * 4 + h as usize;
+                    let nc = cost + Self::turn_step(t);
+                    let old = j[st];
+                    if old == COST_INF {
+                        j[st] = nc;
+                        next.push(st as u32);
+                    } else if old >> 20 == depth + 1 && nc < old {
+                        j[st] = nc;
+                    }
+                }
+            }
+            std::mem::swap(&mut layer, &mut next);
+            depth += 1;
+        }
+        j
+    }
+
+    /// Packed cost of taking turn `t` in state `st` and then the best path to exit `x`, given its
+    /// cost-to-go table `j` ([`COST_INF`] if that leads out through another exit or nowhere).
+    pub fn cost_via(&self, j: &[u32], st: usize, t: u8, x: usize) -> u32 {
+        let sig = st / 4;
+        let h = (st % 4) as u8;
+        let (r, c) = (sig / self.cols, sig % self.cols);
+        let h2 = turn_heading(h, t);
+        match self.neighbor(r, c, h2) {
+            Some((r2, c2)) => {
+                let nx = j[(r2 * self.cols + c2) * 4 + h2 as usize];
+                if nx == COST_INF {
+                    COST_INF
+                } else {
+                    nx + Self::turn_step(t)
+                }
+            }
+            None => {
+                if self.exit_index(r, c, h2) == x {
+                    Self::turn_step(t)
+                } else {
+                    COST_INF
+                }
+            }
+        }
+    }
+
+    /// Best turn in state `st` towards exit `x` (ties: right < straight < left; straight when
+    /// the exit is unreachable).
+    pub fn best_turn(&self, j: &[u32], st: usize, x: usize) -> u8 {
+        let mut best = (COST_INF, STRAIGHT);
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            let c = self.cost_via(j, st, t, x);
+            if c < best.0 {
+                best = (c, t);
+            }
+        }
+        best.1
     }
 
     fn generate_routes(&mut self) {
