@@ -8,12 +8,6 @@ use crate::network::{
 use crate::rng::Rng;
 use std::collections::VecDeque;
 
-pub const ACCEL: f64 = 2.6;
-pub const DECEL: f64 = 4.5;
-pub const SIGMA: f64 = 0.5;
-pub const TAU: f64 = 1.0;
-pub const VEH_LEN: f64 = 5.0;
-pub const MIN_GAP: f64 = 2.5;
 pub const YELLOW_S: i64 = 3;
 const HALT_SPEED: f64 = 0.1;
 
@@ -22,104 +16,8 @@ const STREAM_DEMAND: u64 = 1;
 const STREAM_DYNAMICS: u64 = 2;
 const STREAM_CONTROL: u64 = 3;
 
-/// floor without a libm call (x86-64 baseline has no SSE4.1 roundsd).
-#[inline(always)]
-fn ffloor(x: f64) -> f64 {
-    let i = x as i64 as f64;
-    if i > x {
-        i - 1.0
-    } else {
-        i
-    }
-}
-
-/// SUMO's Euler brake gap (headway 0).
-#[inline]
-fn brake_gap(v: f64) -> f64 {
-    if v <= 0.0 {
-        return 0.0;
-    }
-    let steps = ffloor(v * (1.0 / DECEL));
-    steps * v - DECEL * steps * (steps + 1.0) * 0.5
-}
-
-/// SUMO's maximumSafeStopSpeed for the Euler update (dt = 1).
-#[inline]
-fn max_safe_stop(gap: f64, headway: f64) -> f64 {
-    let g = gap - 1e-6;
-    if g <= 0.0 {
-        return 0.0;
-    }
-    let b = DECEL;
-    let t = headway;
-    let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
-    let n = n.max(0.0);
-    let h = 0.5 * n * (n - 1.0) * b + n * b * t;
-    let r = (g - h) / (n + t);
-    (n * b + r).max(0.0)
-}
-
-/// Krauss safe following speed (leader may brake at DECEL).
-#[inline]
-fn follow_speed(gap: f64, v_leader: f64) -> f64 {
-    if gap < 0.0 {
-        return 0.0;
-    }
-    max_safe_stop(gap + brake_gap(v_leader), TAU)
-}
-
-/// Speed that stops before a point `gap` metres ahead.
-#[inline]
-fn stop_speed(gap: f64) -> f64 {
-    max_safe_stop(gap, 1.0)
-}
-
-/// SUMO's freeSpeed (Euler): highest speed that can still be reduced to `target` within `dist`.
-#[inline]
-fn free_speed(dist: f64, target: f64) -> f64 {
-    let v = target;
-    if dist < v {
-        return target;
-    }
-    let b = DECEL;
-    let y = (((((b + 2.0 * v) * (b + 2.0 * v) + 8.0 * b * dist).sqrt()) - b) * 0.5 - v) / b;
-    let y = y.max(0.0);
-    let yf = ffloor(y);
-    let exact = (yf * yf + yf) * 0.5 * b + yf * v + if y > yf { v } else { 0.0 };
-    (dist - exact).max(0.0) / (yf + 1.0) + yf * b + v
-}
-
-/// Free-flow time of a lone vehicle (speed factor 1, no dawdling) along a lane path, with the
-/// project clock: inserted at step 0 (front at 5 m, speed 0), returns the step at which it leaves.
-pub fn lone_vehicle_time(net: &Network, path: &[u32]) -> f64 {
-    let mut idx = 0usize;
-    let mut pos = VEH_LEN;
-    let mut v = 0.0f64;
-    let mut t = 0u32;
-    loop {
-        t += 1;
-        let sg = &net.segs[path[idx] as usize];
-        let mut vmax = sg.vlim.min(v + ACCEL);
-        if idx + 1 < path.len() {
-            let nx = &net.segs[path[idx + 1] as usize];
-            if nx.vlim < sg.vlim {
-                vmax = vmax.min(free_speed(sg.len - pos, nx.vlim));
-            }
-        }
-        v = vmax.max((v - DECEL).max(0.0).min(vmax));
-        pos += v;
-        while pos > net.segs[path[idx] as usize].len {
-            pos -= net.segs[path[idx] as usize].len;
-            idx += 1;
-            if idx == path.len() {
-                return t as f64;
-            }
-        }
-        if t > 100_000 {
-            return t as f64;
-        }
-    }
-}
+use crate::krauss::{brake_gap, follow_speed, free_speed, stop_speed};
+pub use crate::krauss::{lone_vehicle_time, ACCEL, DECEL, MIN_GAP, SIGMA, TAU, VEH_LEN};
 
 /// A pre-drawn spawn.
 #[derive(Clone, Copy, Debug, PartialEq)]

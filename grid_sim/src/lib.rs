@@ -222,6 +222,7 @@
 
 pub mod config;
 pub mod engine;
+pub mod krauss;
 pub mod metrics;
 pub mod network;
 pub mod rng;

@@ -627,7 +627,11 @@ impl Network {
                     e += self.segs[s as usize].len;
                 }
             }
-            let ff = crate::engine::lone_vehicle_time(self, &segs);
+            let lanes: Vec<(f64, f64)> = segs
+                .iter()
+                .map(|&s| (self.segs[s as usize].len, self.segs[s as usize].vlim))
+                .collect();
+            let ff = crate::krauss::lone_vehicle_time(&lanes);
             let ro = &mut self.routes[r as usize];
             ro.distance_m = d;
             ro.edge_length_m = e;

@@ -1,0 +1,109 @@
+//! SUMO's Krauss car-following model with the Euler update (dt = 1 s) and SUMO's default
+//! passenger type: the kinematics every vehicle of [`crate::engine`] follows, and the free-flow
+//! time of a lone vehicle the network's routes are measured with. Pure functions, no state.
+
+pub const ACCEL: f64 = 2.6;
+pub const DECEL: f64 = 4.5;
+pub const SIGMA: f64 = 0.5;
+pub const TAU: f64 = 1.0;
+pub const VEH_LEN: f64 = 5.0;
+pub const MIN_GAP: f64 = 2.5;
+/// floor without a libm call (x86-64 baseline has no SSE4.1 roundsd).
+#[inline(always)]
+pub(crate) fn ffloor(x: f64) -> f64 {
+    let i = x as i64 as f64;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
+}
+
+/// SUMO's Euler brake gap (headway 0).
+#[inline]
+pub(crate) fn brake_gap(v: f64) -> f64 {
+    if v <= 0.0 {
+        return 0.0;
+    }
+    let steps = ffloor(v * (1.0 / DECEL));
+    steps * v - DECEL * steps * (steps + 1.0) * 0.5
+}
+
+/// SUMO's maximumSafeStopSpeed for the Euler update (dt = 1).
+#[inline]
+pub(crate) fn max_safe_stop(gap: f64, headway: f64) -> f64 {
+    let g = gap - 1e-6;
+    if g <= 0.0 {
+        return 0.0;
+    }
+    let b = DECEL;
+    let t = headway;
+    let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
+    let n = n.max(0.0);
+    let h = 0.5 * n * (n - 1.0) * b + n * b * t;
+    let r = (g - h) / (n + t);
+    (n * b + r).max(0.0)
+}
+
+/// Krauss safe following speed (leader may brake at DECEL).
+#[inline]
+pub(crate) fn follow_speed(gap: f64, v_leader: f64) -> f64 {
+    if gap < 0.0 {
+        return 0.0;
+    }
+    max_safe_stop(gap + brake_gap(v_leader), TAU)
+}
+
+/// Speed that stops before a point `gap` metres ahead.
+#[inline]
+pub(crate) fn stop_speed(gap: f64) -> f64 {
+    max_safe_stop(gap, 1.0)
+}
+
+/// SUMO's freeSpeed (Euler): highest speed that can still be reduced to `target` within `dist`.
+#[inline]
+pub(crate) fn free_speed(dist: f64, target: f64) -> f64 {
+    let v = target;
+    if dist < v {
+        return target;
+    }
+    let b = DECEL;
+    let y = (((((b + 2.0 * v) * (b + 2.0 * v) + 8.0 * b * dist).sqrt()) - b) * 0.5 - v) / b;
+    let y = y.max(0.0);
+    let yf = ffloor(y);
+    let exact = (yf * yf + yf) * 0.5 * b + yf * v + if y > yf { v } else { 0.0 };
+    (dist - exact).max(0.0) / (yf + 1.0) + yf * b + v
+}
+
+/// Free-flow time of a lone vehicle (speed factor 1, no dawdling) along a lane path given as
+/// (length m, speed limit m/s) per lane, with the project clock: inserted at step 0 (front at
+/// 5 m, speed 0), returns the step at which it leaves.
+pub fn lone_vehicle_time(path: &[(f64, f64)]) -> f64 {
+    let mut idx = 0usize;
+    let mut pos = VEH_LEN;
+    let mut v = 0.0f64;
+    let mut t = 0u32;
+    loop {
+        t += 1;
+        let (len, vlim) = path[idx];
+        let mut vmax = vlim.min(v + ACCEL);
+        if idx + 1 < path.len() {
+            let next_vlim = path[idx + 1].1;
+            if next_vlim < vlim {
+                vmax = vmax.min(free_speed(len - pos, next_vlim));
+            }
+        }
+        v = vmax.max((v - DECEL).max(0.0).min(vmax));
+        pos += v;
+        while pos > path[idx].0 {
+            pos -= path[idx].0;
+            idx += 1;
+            if idx == path.len() {
+                return t as f64;
+            }
+        }
+        if t > 100_000 {
+            return t as f64;
+        }
+    }
+}
