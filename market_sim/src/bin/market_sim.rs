@@ -5,7 +5,8 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use market_sim::day::{self, MANHATTAN_ZONES};
 use market_sim::paper::{self, PAPER_PEAK_FLOW};
 use market_sim::{
-    data, DelayTable, MarketError, Policy, Population, SampleOptions, Scenario, WageLaw, Wages,
+    data, DelayCell, DelayTable, MarketError, Policy, Population, SampleOptions, Scenario, WageLaw,
+    Wages,
 };
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -117,112 +118,132 @@ struct PolicyArgs {
 #[derive(Subcommand)]
 enum Cmd {
     /// Price -> share-buying curve, and clearing prices at the table's gammas, for one cell row
-    Demand {
-        #[arg(long)]
-        flow: f64,
-        #[arg(long)]
-        tau: f64,
-        #[arg(long, default_value_t = 1)]
-        scenario: u8,
-        /// Highest price of the grid [$]
-        #[arg(long, default_value_t = 0.99)]
-        price_max: f64,
-        /// Step of the price grid [$]
-        #[arg(long, default_value_t = 0.01)]
-        price_step: f64,
-        #[command(flatten)]
-        common: Common,
-    },
+    Demand(DemandArgs),
     /// Best (gamma, tau) for one flow; --grid prints the whole gamma x tau benefit grid
-    Optimize {
-        #[arg(long)]
-        flow: f64,
-        #[arg(long, default_value_t = 1)]
-        scenario: u8,
-        /// Trips per hour through the zone (default 12 x flow)
-        #[arg(long)]
-        trips_per_h: Option<f64>,
-        /// Fix tau
-        #[arg(long)]
-        tau: Option<f64>,
-        /// Fix gamma (0 = sell nothing)
-        #[arg(long)]
-        gamma: Option<f64>,
-        #[arg(long)]
-        grid: bool,
-        /// The reference's procedure (mis-scaled C_r, wrap-around in-place smoothing, first argmax)
-        #[arg(long)]
-        paper_compat: bool,
-        #[command(flatten)]
-        policy: PolicyArgs,
-        #[command(flatten)]
-        common: Common,
-    },
+    Optimize(OptimizeArgs),
     /// 24-hour schedule for one zone or Manhattan
-    Day {
-        #[arg(long, default_value_t = 1)]
-        scenario: u8,
-        #[arg(long, default_value_t = 350.0)]
-        peak_flow: f64,
-        /// Demand pattern CSV (hour,demand_index); default: the research's pattern
-        #[arg(long, value_name = "FILE")]
-        pattern: Option<PathBuf>,
-        /// Number of zones (1 = one 3x3 block)
-        #[arg(long, default_value_t = 1)]
-        zones: u32,
-        /// Manhattan: 318 zones
-        #[arg(long)]
-        manhattan: bool,
-        /// The reference's Fig. 6 price/revenue day (nearest grid flow, smoothed prices, snapshot users)
-        #[arg(long)]
-        paper_compat: bool,
-        /// Vehicles-on-road CSV for --paper-compat (default: the reference's 24-h run)
-        #[arg(long, value_name = "FILE")]
-        vehicles: Option<PathBuf>,
-        #[command(flatten)]
-        policy: PolicyArgs,
-        #[command(flatten)]
-        common: Common,
-    },
+    Day(DayArgs),
     /// The research's headline table (--paper-compat) beside the consistent accounting
-    PaperTable {
-        #[arg(long, value_name = "FILE")]
-        pattern: Option<PathBuf>,
-        #[arg(long, value_name = "FILE")]
-        vehicles: Option<PathBuf>,
-        #[arg(long, default_value_t = PAPER_PEAK_FLOW)]
-        peak_flow: f64,
-        #[command(flatten)]
-        policy: PolicyArgs,
-        #[command(flatten)]
-        common: Common,
-    },
+    PaperTable(PaperTableArgs),
     /// Wages of a sampled population before the > 15 $/h filter (mean, percentiles, persons kept)
-    Population {
-        /// Wage law
-        #[arg(long, value_enum, default_value_t = WagesArg::Nyc)]
-        wages: WagesArg,
-        /// Persons drawn
-        #[arg(long, default_value_t = 10_000)]
-        n: usize,
-        /// Seed of the population sampler
-        #[arg(long, default_value_t = 42)]
-        seed: u64,
-        /// --wages reference: spread salaries uniformly inside their income bin
-        #[arg(long)]
-        salary_spread: bool,
-        /// Output format
-        #[arg(long, value_enum, default_value_t = Format::Table)]
-        format: Format,
-    },
+    Population(PopulationArgs),
     /// Time the full optimization (3 scenarios x 11 flows x 132 cells) on one core
-    Bench {
-        /// Repetitions (the best is reported)
-        #[arg(long, default_value_t = 5)]
-        repeat: usize,
-        #[command(flatten)]
-        common: Common,
-    },
+    Bench(BenchArgs),
+}
+
+// The options of each sub-command (its help text is the doc comment of its `Cmd` variant).
+
+#[derive(Args)]
+struct DemandArgs {
+    #[arg(long)]
+    flow: f64,
+    #[arg(long)]
+    tau: f64,
+    #[arg(long, default_value_t = 1)]
+    scenario: u8,
+    /// Highest price of the grid [$]
+    #[arg(long, default_value_t = 0.99)]
+    price_max: f64,
+    /// Step of the price grid [$]
+    #[arg(long, default_value_t = 0.01)]
+    price_step: f64,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args)]
+struct OptimizeArgs {
+    #[arg(long)]
+    flow: f64,
+    #[arg(long, default_value_t = 1)]
+    scenario: u8,
+    /// Trips per hour through the zone (default 12 x flow)
+    #[arg(long)]
+    trips_per_h: Option<f64>,
+    /// Fix tau
+    #[arg(long)]
+    tau: Option<f64>,
+    /// Fix gamma (0 = sell nothing)
+    #[arg(long)]
+    gamma: Option<f64>,
+    #[arg(long)]
+    grid: bool,
+    /// The reference's procedure (mis-scaled C_r, wrap-around in-place smoothing, first argmax)
+    #[arg(long)]
+    paper_compat: bool,
+    #[command(flatten)]
+    policy: PolicyArgs,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args)]
+struct DayArgs {
+    #[arg(long, default_value_t = 1)]
+    scenario: u8,
+    #[arg(long, default_value_t = 350.0)]
+    peak_flow: f64,
+    /// Demand pattern CSV (hour,demand_index); default: the research's pattern
+    #[arg(long, value_name = "FILE")]
+    pattern: Option<PathBuf>,
+    /// Number of zones (1 = one 3x3 block)
+    #[arg(long, default_value_t = 1)]
+    zones: u32,
+    /// Manhattan: 318 zones
+    #[arg(long)]
+    manhattan: bool,
+    /// The reference's Fig. 6 price/revenue day (nearest grid flow, smoothed prices, snapshot users)
+    #[arg(long)]
+    paper_compat: bool,
+    /// Vehicles-on-road CSV for --paper-compat (default: the reference's 24-h run)
+    #[arg(long, value_name = "FILE")]
+    vehicles: Option<PathBuf>,
+    #[command(flatten)]
+    policy: PolicyArgs,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args)]
+struct PaperTableArgs {
+    #[arg(long, value_name = "FILE")]
+    pattern: Option<PathBuf>,
+    #[arg(long, value_name = "FILE")]
+    vehicles: Option<PathBuf>,
+    #[arg(long, default_value_t = PAPER_PEAK_FLOW)]
+    peak_flow: f64,
+    #[command(flatten)]
+    policy: PolicyArgs,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args)]
+struct PopulationArgs {
+    /// Wage law
+    #[arg(long, value_enum, default_value_t = WagesArg::Nyc)]
+    wages: WagesArg,
+    /// Persons drawn
+    #[arg(long, default_value_t = 10_000)]
+    n: usize,
+    /// Seed of the population sampler
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// --wages reference: spread salaries uniformly inside their income bin
+    #[arg(long)]
+    salary_spread: bool,
+    /// Output format
+    #[arg(long, value_enum, default_value_t = Format::Table)]
+    format: Format,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Repetitions (the best is reported)
+    #[arg(long, default_value_t = 5)]
+    repeat: usize,
+    #[command(flatten)]
+    common: Common,
 }
 
 fn scenario(n: u8) -> Result<Scenario, MarketError> {
@@ -459,374 +480,446 @@ fn emit(format: Format, v: &Value, text: impl FnOnce() -> String) {
     }
 }
 
+/// The delay table and population a model command works on (see `load_inputs`).
+struct Inputs {
+    table: DelayTable,
+    pop: Population,
+    /// The `"wages"` label of the outputs (see `wages_label`).
+    wages: &'static str,
+}
+
+/// What `demand`, `optimize` and `day` load first, in this order (so the first error reported
+/// is the same for all): scenario number `sn`, the delay table (`default_flows` as in
+/// `load_table`), the population, whose wage law is the reference's by default when `paper`.
+fn load_inputs(
+    c: &Common,
+    sn: u8,
+    default_flows: &[f64],
+    paper: bool,
+) -> Result<(Scenario, Inputs), MarketError> {
+    let s = scenario(sn)?;
+    let table = load_table(c, default_flows)?;
+    let wages = wages_of(c, paper);
+    let pop = load_pop(c, s, wages)?;
+    let wages = wages_label(c, wages);
+    Ok((s, Inputs { table, pop, wages }))
+}
+
+/// The rows of a JSON array field of `v` as an aligned text table.
+fn table_of(v: &Value, field: &str, cols: &[&str]) -> String {
+    table(v[field].as_array().unwrap(), cols)
+}
+
 fn run(cli: Cli) -> Result<(), MarketError> {
     match cli.cmd {
-        Cmd::Demand {
-            flow,
-            tau,
-            scenario: sn,
-            price_max,
-            price_step,
-            common,
-        } => {
-            check_flow(flow)?;
-            if !(price_step > 0.0 && price_max >= 0.0) {
-                return Err(MarketError::InvalidParameter(
-                    "price grid needs --price-step > 0 and --price-max >= 0".into(),
-                ));
-            }
-            let s = scenario(sn)?;
-            let t = load_table(&common, &[flow])?;
-            let wages = wages_of(&common, false);
-            let pop = load_pop(&common, s, wages)?;
-            let n_steps = (price_max / price_step + 1e-9).floor() as usize;
-            let prices: Vec<f64> = (0..=n_steps).map(|i| i as f64 * price_step).collect();
-            let mut clearing = Vec::new();
-            let mut curve = Value::Null;
-            let mut delays = Value::Null;
-            for &g in t.gammas() {
-                let c = t.cell(flow, g, tau).ok_or_else(|| {
-                    MarketError::MissingData(format!("no delay data at flow {flow}, gamma {g}, tau {tau} (tau must be one of {:?})", t.taus()))
-                })?;
-                let w = market_sim::market::wtps_for_cell(&pop, &c);
-                let p = market_sim::clearing_price(&w, g)?;
-                clearing.push(json!({"gamma": g, "price_usd": p, "buyers": market_sim::buyers(&w, p), "share_buying": market_sim::buyers(&w, p) as f64 / w.len() as f64,
-                    "d_pp_s_per_km": c.d_pp_s_per_km, "d_npp_s_per_km": c.d_npp_s_per_km}));
-                if curve.is_null() {
-                    delays = json!({"d_benchmark_s_per_km": c.d_benchmark_s_per_km});
-                }
-                // the demand curve depends on gamma through the delays: give one per gamma
-                let pts: Vec<Value> = market_sim::demand_curve(&w, &prices)
-                    .into_iter()
-                    .map(|(p, sh)| json!({"price_usd": p, "share_buying": sh}))
-                    .collect();
-                if let Value::Array(ref mut a) = curve {
-                    a.push(json!({"gamma": g, "points": pts}));
-                } else {
-                    curve = json!([{"gamma": g, "points": pts}]);
-                }
-            }
-            let wl = wages_label(&common, wages);
-            let v = json!({"scenario": sn, "flow_veh_h": flow, "tau": tau, "wages": wl, "persons": pop.len(), "benchmark": delays,
-                "clearing_prices": clearing, "demand_curves": curve});
-            emit(common.format, &v, || {
-                let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, wages {wl}, {} persons\n\nclearing price per gamma:\n", pop.len());
-                s += &table(
-                    v["clearing_prices"].as_array().unwrap(),
-                    &[
-                        "gamma",
-                        "price_usd",
-                        "buyers",
-                        "share_buying",
-                        "d_pp_s_per_km",
-                        "d_npp_s_per_km",
-                    ],
-                );
-                s += "\nshare buying at each price (columns: gamma of the delay cell):\n";
-                let curves = v["demand_curves"].as_array().unwrap();
-                let mut rows = Vec::new();
-                for (i, p) in prices.iter().enumerate() {
-                    let mut r = serde_json::Map::new();
-                    r.insert("price_usd".into(), json!(p));
-                    for c in curves {
-                        r.insert(
-                            format!("g={}", c["gamma"]),
-                            c["points"][i]["share_buying"].clone(),
-                        );
-                    }
-                    rows.push(Value::Object(r));
-                }
-                let mut cols: Vec<String> = vec!["price_usd".into()];
-                cols.extend(curves.iter().map(|c| format!("g={}", c["gamma"])));
-                let cols: Vec<&str> = cols.iter().map(String::as_str).collect();
-                s += &table(&rows, &cols);
-                s
-            });
-        }
-        Cmd::Optimize {
-            flow,
-            scenario: sn,
-            trips_per_h,
-            tau,
-            gamma,
-            grid,
-            paper_compat,
-            policy: pa,
-            common,
-        } => {
-            check_flow(flow)?;
-            let s = scenario(sn)?;
-            let t = load_table(&common, &[flow])?;
-            let wages = wages_of(&common, paper_compat);
-            let wl = wages_label(&common, wages);
-            let pop = load_pop(&common, s, wages)?;
-            if paper_compat {
-                let m = paper::paper_matrices(&t, &pop, flow)?;
-                let o = paper::paper_optimum_from(&m, sn);
-                let mut v = json!({"mode": "paper_compat", "wages": wl, "optimum": o});
-                if grid {
-                    v["grid"] = json!(m);
-                }
-                emit(common.format, &v, || {
-                    let mut s = format!("PAPER-COMPAT optimum (C_r = c_r x passages/h x 19.47768, reference \"$/h\"; smoothed values), wages {wl}\n");
-                    s += &kv(&v["optimum"]);
-                    if grid {
-                        s += "\nraw grid (tau rows x gamma columns):\n";
-                        let rows: Vec<Value> = (0..m.taus.len() * m.gammas.len())
-                            .map(|k| json!({"tau": m.taus[k / m.gammas.len()], "gamma": m.gammas[k % m.gammas.len()], "price_usd": m.price_usd[k],
-                                "c_r_usd_per_trip": m.c_r_usd_per_trip[k], "c_r_system_paper_usd_per_h": m.c_r_system_paper_usd_per_h[k]}))
-                            .collect();
-                        s += &table(
-                            &rows,
-                            &[
-                                "tau",
-                                "gamma",
-                                "price_usd",
-                                "c_r_usd_per_trip",
-                                "c_r_system_paper_usd_per_h",
-                            ],
-                        );
-                    }
-                    s
-                });
-            } else {
-                let trips = trips_per_h.unwrap_or(day::ENTRANCES_PER_ZONE * flow);
-                let mut p = policy(s, &pa);
-                p.tau = tau;
-                p.target_gamma = gamma;
-                let d = market_sim::decide(&t, &pop, flow, trips, &p)?;
-                let mut v = json!({"mode": "consistent", "wages": wl, "decision": d});
-                if grid {
-                    v["grid"] = json!(market_sim::benefit_grid(&t, &pop, flow, trips, &p)?);
-                }
-                emit(common.format, &v, || {
-                    let mut s =
-                        format!("consistent optimum (benefit = c_r x trips/h), wages {wl}\n");
-                    s += &kv(&v["decision"]);
-                    s += &kv(&v["decision"]["settlement"]);
-                    if grid {
-                        s += "\nbenefit grid:\n";
-                        s += &table(
-                            v["grid"].as_array().unwrap(),
-                            &[
-                                "tau",
-                                "gamma",
-                                "price_usd",
-                                "c_r_usd_per_trip",
-                                "benefit_usd_per_h",
-                                "feasible",
-                            ],
-                        );
-                    }
-                    s
-                });
-            }
-        }
-        Cmd::Day {
-            scenario: sn,
-            peak_flow,
-            pattern,
-            zones,
-            manhattan,
-            paper_compat,
-            vehicles,
-            policy: pa,
-            common,
-        } => {
-            let s = scenario(sn)?;
-            let t = load_table(&common, &[])?;
-            let wages = wages_of(&common, paper_compat);
-            let wl = wages_label(&common, wages);
-            let pop = load_pop(&common, s, wages)?;
-            let index = load_pattern(&pattern)?;
-            if paper_compat {
-                let optima = paper::paper_optima(&t, &pop)?;
-                let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
-                let (hours, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
-                let v = json!({"mode": "paper_compat", "scenario": sn, "wages": wl, "hours": hours, "summary": head});
-                emit(common.format, &v, || {
-                    let mut s = format!("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow), wages {wl}\n");
-                    s += &table(
-                        v["hours"].as_array().unwrap(),
-                        &[
-                            "hour",
-                            "flow_veh_h",
-                            "grid_flow_veh_h",
-                            "tau",
-                            "gamma",
-                            "price_usd",
-                            "users",
-                            "prioritized_users",
-                            "revenue_usd",
-                        ],
-                    );
-                    s += "\n";
-                    s += &kv(&v["summary"]);
-                    s
-                });
-            } else {
-                let zones = if manhattan { MANHATTAN_ZONES } else { zones };
-                let pol = policy(s, &pa);
-                let plan = day::schedule(&t, &pop, &index, peak_flow, zones, &pol)?;
-                let sum = day::summarize(&plan);
-                // daily totals for one zone and for Manhattan, whatever --zones says
-                let zone_sum = if zones == 1 {
-                    sum.clone()
-                } else {
-                    day::summarize(&day::schedule(&t, &pop, &index, peak_flow, 1, &pol)?)
-                };
-                let man_sum = if zones == MANHATTAN_ZONES {
-                    sum.clone()
-                } else {
-                    day::summarize(&day::schedule(
-                        &t,
-                        &pop,
-                        &index,
-                        peak_flow,
-                        MANHATTAN_ZONES,
-                        &pol,
-                    )?)
-                };
-                let v = json!({"mode": "consistent", "scenario": sn, "wages": wl, "zones": zones, "peak_flow_veh_h": peak_flow, "hours": plan, "summary": sum,
-                    "summary_one_zone": zone_sum, "summary_manhattan": man_sum});
-                emit(common.format, &v, || {
-                    let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance, wages {wl}\n");
-                    s += &table(
-                        v["hours"].as_array().unwrap(),
-                        &[
-                            "hour",
-                            "flow_veh_h",
-                            "table_flow_veh_h",
-                            "gamma",
-                            "tau",
-                            "price_usd",
-                            "trips",
-                            "passes_sold",
-                            "revenue_usd",
-                            "rebate_usd_per_non_entitled_trip",
-                            "welfare_usd",
-                        ],
-                    );
-                    s += "\ndaily totals (one zone | Manhattan, 318 zones):\n";
-                    let keys = [
-                        "trips_per_day",
-                        "passes_sold_per_day",
-                        "gamma",
-                        "mean_price_usd",
-                        "revenue_usd_per_day",
-                        "city_usd_per_day",
-                        "rebates_usd_per_day",
-                        "rounding_remainder_cents_per_day",
-                        "welfare_usd_per_day",
-                        "welfare_free_usd_per_day",
-                        "welfare_market_usd_per_day",
-                    ];
-                    let rows: Vec<Value> = keys.iter().map(|k| json!({"quantity": k, "one_zone": v["summary_one_zone"][k], "manhattan": v["summary_manhattan"][k]})).collect();
-                    s += &table(&rows, &["quantity", "one_zone", "manhattan"]);
-                    s
-                });
-            }
-        }
-        Cmd::PaperTable {
-            pattern,
-            vehicles,
-            peak_flow,
-            policy: pa,
-            common,
-        } => {
-            let t = load_table(&common, &[])?;
-            let index = load_pattern(&pattern)?;
-            let users = paper::paper_users(&load_vehicles(&vehicles)?)?;
-            let wages = wages_of(&common, true);
-            let wl = wages_label(&common, wages);
-            let mut out = Vec::new();
-            for s in Scenario::ALL {
-                let pop = load_pop(&common, s, wages)?;
-                let optima = paper::paper_optima(&t, &pop)?;
-                let (_, head) = paper::paper_day(&optima, &index, peak_flow, &users)?;
-                let plan = day::schedule(
-                    &t,
-                    &pop,
-                    &index,
-                    peak_flow,
-                    MANHATTAN_ZONES,
-                    &policy(s, &pa),
-                )?;
-                let sum = day::summarize(&plan);
-                let cons = json!({
-                    "mean_price_usd": sum.mean_price_usd,
-                    "gamma": sum.gamma,
-                    "prioritized_users": sum.passes_sold_per_day,
-                    "revenue_usd_per_day": sum.revenue_usd_per_day,
-                    "users": sum.trips_per_day,
-                    "trips_per_day": sum.trips_per_day,
-                    "welfare_usd_per_day": sum.welfare_usd_per_day,
-                    "welfare_free_usd_per_day": sum.welfare_free_usd_per_day,
-                    "welfare_market_usd_per_day": sum.welfare_market_usd_per_day,
-                    "city_usd_per_day": sum.city_usd_per_day,
-                    "rebates_usd_per_day": sum.rebates_usd_per_day,
-                });
-                let ratio = |a: f64, b: f64| if b != 0.0 { json!(a / b) } else { Value::Null };
-                let r = json!({
-                    "mean_price_usd": ratio(sum.mean_price_usd, head.mean_price_usd),
-                    "gamma": ratio(sum.gamma, head.gamma),
-                    "prioritized_users": ratio(sum.passes_sold_per_day as f64, head.prioritized_users),
-                    "revenue_usd_per_day": ratio(sum.revenue_usd_per_day, head.revenue_usd_per_day),
-                    "users": ratio(sum.trips_per_day as f64, head.users),
-                });
-                out.push(json!({"scenario": s.number(), "paper_compat": head, "consistent": cons, "ratio_consistent_over_paper": r}));
-            }
-            let v = json!({"delay_table": t.name(), "flows_veh_h": t.flows(), "peak_flow_veh_h": peak_flow, "zones": MANHATTAN_ZONES, "wages": wl, "scenarios": out});
-            emit(common.format, &v, || {
-                let mut s = format!(
-                    "Headline table, Manhattan (318 zones), peak {peak_flow} veh/h, delay table {} (flows {:?}), wages {wl}\n",
-                    t.name(),
-                    t.flows()
-                );
-                let qs = [
-                    ("mean_price_usd", "mean price [$]"),
-                    ("gamma", "gamma"),
-                    ("prioritized_users", "prioritized users"),
-                    ("revenue_usd_per_day", "revenue [$/day]"),
-                    ("users", "users"),
-                ];
-                for sc in v["scenarios"].as_array().unwrap() {
-                    s += &format!("\nscenario {}\n", sc["scenario"]);
-                    let rows: Vec<Value> = qs
-                        .iter()
-                        .map(|(k, label)| json!({"quantity": label, "paper_compat": sc["paper_compat"][k], "consistent": sc["consistent"][k], "ratio": sc["ratio_consistent_over_paper"][k]}))
-                        .chain([
-                            json!({"quantity": "welfare [$/day]", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_usd_per_day"], "ratio": null}),
-                            json!({"quantity": "  free allocation", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_free_usd_per_day"], "ratio": null}),
-                            json!({"quantity": "  no redistribution", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_market_usd_per_day"], "ratio": null}),
-                            json!({"quantity": "trips/day", "paper_compat": "n/a", "consistent": sc["consistent"]["trips_per_day"], "ratio": null}),
-                        ])
-                        .collect();
-                    s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
-                }
-                let full = [100.0, 150.0, 200.0, 250.0, 300.0, 350.0]
-                    .iter()
-                    .all(|&f| t.has_flow(f));
-                if !full {
-                    s += "\nnote: the research's headline values (0.8398 / 0.9982 / 1.2859 $, gamma 0.2333, 42,586.8, 875,960.7 / 1,041,162.8 /\n";
-                    s += "1,343,780.4 $/day) need the full delay grid (flows 50..550); this table lacks some of the flows 100..350 the day maps to.\n";
-                }
-                s += "\npaper_compat: the reference's procedure (smoothed optimum prices, unweighted hourly means, snapshot users x 318).\n";
-                s += "consistent: trips = 12 x flow x 318 per hour, passes = floor(gamma x trips), raw clearing prices in cents,\n";
-                s += "mean price = revenue / passes, gamma = passes / trips, welfare = sum over hours of c_r x trips.\n";
-                s
-            });
-        }
-        Cmd::Population {
-            wages,
-            n,
-            seed,
-            salary_spread,
-            format,
-        } => population(wages.into(), n, seed, salary_spread, format)?,
-        Cmd::Bench { repeat, common } => bench(repeat.max(1), &common)?,
+        Cmd::Demand(a) => demand(&a),
+        Cmd::Optimize(a) => optimize(&a),
+        Cmd::Day(a) => day_cmd(&a),
+        Cmd::PaperTable(a) => paper_table(&a),
+        Cmd::Population(a) => population(a.wages.into(), a.n, a.seed, a.salary_spread, a.format),
+        Cmd::Bench(a) => bench(a.repeat.max(1), &a.common),
     }
+}
+
+/// The `--price-max` / `--price-step` grid of `demand`: 0, step, 2 step, ... up to max.
+fn price_grid(price_max: f64, price_step: f64) -> Result<Vec<f64>, MarketError> {
+    if !(price_step > 0.0 && price_max >= 0.0) {
+        return Err(MarketError::InvalidParameter(
+            "price grid needs --price-step > 0 and --price-max >= 0".into(),
+        ));
+    }
+    let n_steps = (price_max / price_step + 1e-9).floor() as usize;
+    Ok((0..=n_steps).map(|i| i as f64 * price_step).collect())
+}
+
+/// `demand` at one gamma of the table: the clearing-price row, the demand curve, the cell.
+fn demand_at(
+    inp: &Inputs,
+    flow: f64,
+    tau: f64,
+    g: f64,
+    prices: &[f64],
+) -> Result<(Value, Value, DelayCell), MarketError> {
+    let t = &inp.table;
+    let c = t.cell(flow, g, tau).ok_or_else(|| {
+        MarketError::MissingData(format!(
+            "no delay data at flow {flow}, gamma {g}, tau {tau} (tau must be one of {:?})",
+            t.taus()
+        ))
+    })?;
+    let w = market_sim::market::wtps_for_cell(&inp.pop, &c);
+    let p = market_sim::clearing_price(&w, g)?;
+    let row = json!({"gamma": g, "price_usd": p, "buyers": market_sim::buyers(&w, p), "share_buying": market_sim::buyers(&w, p) as f64 / w.len() as f64,
+        "d_pp_s_per_km": c.d_pp_s_per_km, "d_npp_s_per_km": c.d_npp_s_per_km});
+    // the demand curve depends on gamma through the delays: give one per gamma
+    let pts: Vec<Value> = market_sim::demand_curve(&w, prices)
+        .into_iter()
+        .map(|(p, sh)| json!({"price_usd": p, "share_buying": sh}))
+        .collect();
+    Ok((row, json!({"gamma": g, "points": pts}), c))
+}
+
+/// `market_sim demand`.
+fn demand(a: &DemandArgs) -> Result<(), MarketError> {
+    check_flow(a.flow)?;
+    let prices = price_grid(a.price_max, a.price_step)?;
+    let (_, inp) = load_inputs(&a.common, a.scenario, &[a.flow], false)?;
+    let (mut clearing, mut curves) = (Vec::new(), Vec::new());
+    let mut delays = Value::Null;
+    for &g in inp.table.gammas() {
+        let (row, curve, c) = demand_at(&inp, a.flow, a.tau, g, &prices)?;
+        if curves.is_empty() {
+            delays = json!({"d_benchmark_s_per_km": c.d_benchmark_s_per_km});
+        }
+        clearing.push(row);
+        curves.push(curve);
+    }
+    let curves = if curves.is_empty() {
+        Value::Null
+    } else {
+        Value::Array(curves)
+    };
+    let v = json!({"scenario": a.scenario, "flow_veh_h": a.flow, "tau": a.tau, "wages": inp.wages, "persons": inp.pop.len(), "benchmark": delays,
+        "clearing_prices": clearing, "demand_curves": curves});
+    emit(a.common.format, &v, || demand_text(a, &inp, &v, &prices));
     Ok(())
+}
+
+fn demand_text(a: &DemandArgs, inp: &Inputs, v: &Value, prices: &[f64]) -> String {
+    let (sn, flow, tau, wl) = (a.scenario, a.flow, a.tau, inp.wages);
+    let mut s = format!("scenario {sn}, flow {flow} veh/h, tau {tau}, wages {wl}, {} persons\n\nclearing price per gamma:\n", inp.pop.len());
+    s += &table_of(
+        v,
+        "clearing_prices",
+        &[
+            "gamma",
+            "price_usd",
+            "buyers",
+            "share_buying",
+            "d_pp_s_per_km",
+            "d_npp_s_per_km",
+        ],
+    );
+    s += "\nshare buying at each price (columns: gamma of the delay cell):\n";
+    let curves = v["demand_curves"].as_array().unwrap();
+    let col = |c: &Value| format!("g={}", c["gamma"]);
+    let rows: Vec<Value> = (0..prices.len())
+        .map(|i| {
+            let mut r = serde_json::Map::new();
+            r.insert("price_usd".into(), json!(prices[i]));
+            for c in curves {
+                r.insert(col(c), c["points"][i]["share_buying"].clone());
+            }
+            Value::Object(r)
+        })
+        .collect();
+    let cols: Vec<String> = std::iter::once("price_usd".to_string())
+        .chain(curves.iter().map(col))
+        .collect();
+    let cols: Vec<&str> = cols.iter().map(String::as_str).collect();
+    s += &table(&rows, &cols);
+    s
+}
+
+/// `market_sim optimize`.
+fn optimize(a: &OptimizeArgs) -> Result<(), MarketError> {
+    check_flow(a.flow)?;
+    let (s, inp) = load_inputs(&a.common, a.scenario, &[a.flow], a.paper_compat)?;
+    if a.paper_compat {
+        optimize_paper(a, &inp)
+    } else {
+        optimize_consistent(a, s, &inp)
+    }
+}
+
+/// `optimize --paper-compat`.
+fn optimize_paper(a: &OptimizeArgs, inp: &Inputs) -> Result<(), MarketError> {
+    let m = paper::paper_matrices(&inp.table, &inp.pop, a.flow)?;
+    let o = paper::paper_optimum_from(&m, a.scenario);
+    let wl = inp.wages;
+    let mut v = json!({"mode": "paper_compat", "wages": wl, "optimum": o});
+    if a.grid {
+        v["grid"] = json!(m);
+    }
+    emit(a.common.format, &v, || {
+        let mut s = format!("PAPER-COMPAT optimum (C_r = c_r x passages/h x 19.47768, reference \"$/h\"; smoothed values), wages {wl}\n");
+        s += &kv(&v["optimum"]);
+        if a.grid {
+            s += "\nraw grid (tau rows x gamma columns):\n";
+            s += &paper_grid_text(&m);
+        }
+        s
+    });
+    Ok(())
+}
+
+/// The raw tau x gamma matrices of `optimize --paper-compat --grid` as a text table.
+fn paper_grid_text(m: &paper::PaperMatrices) -> String {
+    let rows: Vec<Value> = (0..m.taus.len() * m.gammas.len())
+        .map(|k| json!({"tau": m.taus[k / m.gammas.len()], "gamma": m.gammas[k % m.gammas.len()], "price_usd": m.price_usd[k],
+            "c_r_usd_per_trip": m.c_r_usd_per_trip[k], "c_r_system_paper_usd_per_h": m.c_r_system_paper_usd_per_h[k]}))
+        .collect();
+    table(
+        &rows,
+        &[
+            "tau",
+            "gamma",
+            "price_usd",
+            "c_r_usd_per_trip",
+            "c_r_system_paper_usd_per_h",
+        ],
+    )
+}
+
+/// `optimize` without --paper-compat.
+fn optimize_consistent(a: &OptimizeArgs, s: Scenario, inp: &Inputs) -> Result<(), MarketError> {
+    let (t, pop, flow, wl) = (&inp.table, &inp.pop, a.flow, inp.wages);
+    let trips = a.trips_per_h.unwrap_or(day::ENTRANCES_PER_ZONE * flow);
+    let mut p = policy(s, &a.policy);
+    p.tau = a.tau;
+    p.target_gamma = a.gamma;
+    let d = market_sim::decide(t, pop, flow, trips, &p)?;
+    let mut v = json!({"mode": "consistent", "wages": wl, "decision": d});
+    if a.grid {
+        v["grid"] = json!(market_sim::benefit_grid(t, pop, flow, trips, &p)?);
+    }
+    emit(a.common.format, &v, || {
+        let mut s = format!("consistent optimum (benefit = c_r x trips/h), wages {wl}\n");
+        s += &kv(&v["decision"]);
+        s += &kv(&v["decision"]["settlement"]);
+        if a.grid {
+            s += "\nbenefit grid:\n";
+            s += &table_of(
+                &v,
+                "grid",
+                &[
+                    "tau",
+                    "gamma",
+                    "price_usd",
+                    "c_r_usd_per_trip",
+                    "benefit_usd_per_h",
+                    "feasible",
+                ],
+            );
+        }
+        s
+    });
+    Ok(())
+}
+
+/// `market_sim day`.
+fn day_cmd(a: &DayArgs) -> Result<(), MarketError> {
+    let (s, inp) = load_inputs(&a.common, a.scenario, &[], a.paper_compat)?;
+    let index = load_pattern(&a.pattern)?;
+    if a.paper_compat {
+        day_paper(a, &inp, &index)
+    } else {
+        day_consistent(a, s, &inp, &index)
+    }
+}
+
+/// `day --paper-compat`.
+fn day_paper(a: &DayArgs, inp: &Inputs, index: &[f64; 24]) -> Result<(), MarketError> {
+    let optima = paper::paper_optima(&inp.table, &inp.pop)?;
+    let users = paper::paper_users(&load_vehicles(&a.vehicles)?)?;
+    let (hours, head) = paper::paper_day(&optima, index, a.peak_flow, &users)?;
+    let wl = inp.wages;
+    let v = json!({"mode": "paper_compat", "scenario": a.scenario, "wages": wl, "hours": hours, "summary": head});
+    emit(a.common.format, &v, || {
+        let mut s = format!("PAPER-COMPAT day (Manhattan, snapshot users, smoothed prices, nearest grid flow), wages {wl}\n");
+        s += &table_of(
+            &v,
+            "hours",
+            &[
+                "hour",
+                "flow_veh_h",
+                "grid_flow_veh_h",
+                "tau",
+                "gamma",
+                "price_usd",
+                "users",
+                "prioritized_users",
+                "revenue_usd",
+            ],
+        );
+        s += "\n";
+        s += &kv(&v["summary"]);
+        s
+    });
+    Ok(())
+}
+
+/// `day` without --paper-compat.
+fn day_consistent(
+    a: &DayArgs,
+    s: Scenario,
+    inp: &Inputs,
+    index: &[f64; 24],
+) -> Result<(), MarketError> {
+    let zones = if a.manhattan {
+        MANHATTAN_ZONES
+    } else {
+        a.zones
+    };
+    let pol = policy(s, &a.policy);
+    let plan_for = |z: u32| day::schedule(&inp.table, &inp.pop, index, a.peak_flow, z, &pol);
+    let plan = plan_for(zones)?;
+    let sum = day::summarize(&plan);
+    // daily totals for one zone and for Manhattan, whatever --zones says
+    let sum_for = |z: u32| -> Result<day::DaySummary, MarketError> {
+        if z == zones {
+            Ok(sum.clone())
+        } else {
+            Ok(day::summarize(&plan_for(z)?))
+        }
+    };
+    let zone_sum = sum_for(1)?;
+    let man_sum = sum_for(MANHATTAN_ZONES)?;
+    let v = json!({"mode": "consistent", "scenario": a.scenario, "wages": inp.wages, "zones": zones, "peak_flow_veh_h": a.peak_flow, "hours": plan, "summary": sum,
+        "summary_one_zone": zone_sum, "summary_manhattan": man_sum});
+    emit(a.common.format, &v, || {
+        day_consistent_text(a, zones, inp.wages, &v)
+    });
+    Ok(())
+}
+
+fn day_consistent_text(a: &DayArgs, zones: u32, wl: &str, v: &Value) -> String {
+    let (sn, peak_flow) = (a.scenario, a.peak_flow);
+    let mut s = format!("consistent day, scenario {sn}, {zones} zone(s), peak {peak_flow} veh/h per entrance, wages {wl}\n");
+    s += &table_of(
+        v,
+        "hours",
+        &[
+            "hour",
+            "flow_veh_h",
+            "table_flow_veh_h",
+            "gamma",
+            "tau",
+            "price_usd",
+            "trips",
+            "passes_sold",
+            "revenue_usd",
+            "rebate_usd_per_non_entitled_trip",
+            "welfare_usd",
+        ],
+    );
+    s += "\ndaily totals (one zone | Manhattan, 318 zones):\n";
+    let keys = [
+        "trips_per_day",
+        "passes_sold_per_day",
+        "gamma",
+        "mean_price_usd",
+        "revenue_usd_per_day",
+        "city_usd_per_day",
+        "rebates_usd_per_day",
+        "rounding_remainder_cents_per_day",
+        "welfare_usd_per_day",
+        "welfare_free_usd_per_day",
+        "welfare_market_usd_per_day",
+    ];
+    let rows: Vec<Value> = keys.iter().map(|k| json!({"quantity": k, "one_zone": v["summary_one_zone"][k], "manhattan": v["summary_manhattan"][k]})).collect();
+    s += &table(&rows, &["quantity", "one_zone", "manhattan"]);
+    s
+}
+
+/// `market_sim paper-table`.
+fn paper_table(a: &PaperTableArgs) -> Result<(), MarketError> {
+    let t = load_table(&a.common, &[])?;
+    let index = load_pattern(&a.pattern)?;
+    let users = paper::paper_users(&load_vehicles(&a.vehicles)?)?;
+    let wages = wages_of(&a.common, true);
+    let wl = wages_label(&a.common, wages);
+    let mut out = Vec::new();
+    for s in Scenario::ALL {
+        let pop = load_pop(&a.common, s, wages)?;
+        out.push(paper_table_scenario(a, s, &t, &pop, &index, &users)?);
+    }
+    let peak_flow = a.peak_flow;
+    let v = json!({"delay_table": t.name(), "flows_veh_h": t.flows(), "peak_flow_veh_h": peak_flow, "zones": MANHATTAN_ZONES, "wages": wl, "scenarios": out});
+    emit(a.common.format, &v, || {
+        paper_table_text(&v, &t, peak_flow, wl)
+    });
+    Ok(())
+}
+
+/// One scenario of `paper-table`: the reference's headline, the consistent day, their ratios.
+fn paper_table_scenario(
+    a: &PaperTableArgs,
+    s: Scenario,
+    t: &DelayTable,
+    pop: &Population,
+    index: &[f64; 24],
+    users: &paper::PaperUsers,
+) -> Result<Value, MarketError> {
+    let optima = paper::paper_optima(t, pop)?;
+    let (_, head) = paper::paper_day(&optima, index, a.peak_flow, users)?;
+    let pol = policy(s, &a.policy);
+    let plan = day::schedule(t, pop, index, a.peak_flow, MANHATTAN_ZONES, &pol)?;
+    let sum = day::summarize(&plan);
+    let cons = json!({
+        "mean_price_usd": sum.mean_price_usd,
+        "gamma": sum.gamma,
+        "prioritized_users": sum.passes_sold_per_day,
+        "revenue_usd_per_day": sum.revenue_usd_per_day,
+        "users": sum.trips_per_day,
+        "trips_per_day": sum.trips_per_day,
+        "welfare_usd_per_day": sum.welfare_usd_per_day,
+        "welfare_free_usd_per_day": sum.welfare_free_usd_per_day,
+        "welfare_market_usd_per_day": sum.welfare_market_usd_per_day,
+        "city_usd_per_day": sum.city_usd_per_day,
+        "rebates_usd_per_day": sum.rebates_usd_per_day,
+    });
+    let ratio = |a: f64, b: f64| if b != 0.0 { json!(a / b) } else { Value::Null };
+    let r = json!({
+        "mean_price_usd": ratio(sum.mean_price_usd, head.mean_price_usd),
+        "gamma": ratio(sum.gamma, head.gamma),
+        "prioritized_users": ratio(sum.passes_sold_per_day as f64, head.prioritized_users),
+        "revenue_usd_per_day": ratio(sum.revenue_usd_per_day, head.revenue_usd_per_day),
+        "users": ratio(sum.trips_per_day as f64, head.users),
+    });
+    Ok(
+        json!({"scenario": s.number(), "paper_compat": head, "consistent": cons, "ratio_consistent_over_paper": r}),
+    )
+}
+
+fn paper_table_text(v: &Value, t: &DelayTable, peak_flow: f64, wl: &str) -> String {
+    let mut s = format!(
+        "Headline table, Manhattan (318 zones), peak {peak_flow} veh/h, delay table {} (flows {:?}), wages {wl}\n",
+        t.name(),
+        t.flows()
+    );
+    let qs = [
+        ("mean_price_usd", "mean price [$]"),
+        ("gamma", "gamma"),
+        ("prioritized_users", "prioritized users"),
+        ("revenue_usd_per_day", "revenue [$/day]"),
+        ("users", "users"),
+    ];
+    for sc in v["scenarios"].as_array().unwrap() {
+        s += &format!("\nscenario {}\n", sc["scenario"]);
+        let rows: Vec<Value> = qs
+            .iter()
+            .map(|(k, label)| json!({"quantity": label, "paper_compat": sc["paper_compat"][k], "consistent": sc["consistent"][k], "ratio": sc["ratio_consistent_over_paper"][k]}))
+            .chain([
+                json!({"quantity": "welfare [$/day]", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_usd_per_day"], "ratio": null}),
+                json!({"quantity": "  free allocation", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_free_usd_per_day"], "ratio": null}),
+                json!({"quantity": "  no redistribution", "paper_compat": "n/a", "consistent": sc["consistent"]["welfare_market_usd_per_day"], "ratio": null}),
+                json!({"quantity": "trips/day", "paper_compat": "n/a", "consistent": sc["consistent"]["trips_per_day"], "ratio": null}),
+            ])
+            .collect();
+        s += &table(&rows, &["quantity", "paper_compat", "consistent", "ratio"]);
+    }
+    let full = [100.0, 150.0, 200.0, 250.0, 300.0, 350.0]
+        .iter()
+        .all(|&f| t.has_flow(f));
+    if !full {
+        s += "\nnote: the research's headline values (0.8398 / 0.9982 / 1.2859 $, gamma 0.2333, 42,586.8, 875,960.7 / 1,041,162.8 /\n";
+        s += "1,343,780.4 $/day) need the full delay grid (flows 50..550); this table lacks some of the flows 100..350 the day maps to.\n";
+    }
+    s += "\npaper_compat: the reference's procedure (smoothed optimum prices, unweighted hourly means, snapshot users x 318).\n";
+    s += "consistent: trips = 12 x flow x 318 per hour, passes = floor(gamma x trips), raw clearing prices in cents,\n";
+    s += "mean price = revenue / passes, gamma = passes / trips, welfare = sum over hours of c_r x trips.\n";
+    s
 }
 
 /// A synthetic 11-flow table (50..550) made from the sample's flow-250 block, scaled in delay
