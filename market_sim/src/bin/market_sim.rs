@@ -516,8 +516,8 @@ fn run(cli: Cli) -> Result<(), MarketError> {
         Cmd::Optimize(a) => optimize(&a),
         Cmd::Day(a) => day_cmd(&a),
         Cmd::PaperTable(a) => paper_table(&a),
-        Cmd::Population(a) => population(a.wages.into(), a.n, a.seed, a.salary_spread, a.format),
-        Cmd::Bench(a) => bench(a.repeat.max(1), &a.common),
+        Cmd::Population(a) => population(&a),
+        Cmd::Bench(a) => bench(&a),
     }
 }
 
@@ -951,13 +951,8 @@ fn thread_cpu_s() -> Option<f64> {
 }
 
 /// `market_sim population`: the drawn salaries before the > 15 $/h filter.
-fn population(
-    wages: Wages,
-    n: usize,
-    seed: u64,
-    salary_spread: bool,
-    format: Format,
-) -> Result<(), MarketError> {
+fn population(a: &PopulationArgs) -> Result<(), MarketError> {
+    let (wages, n, seed, salary_spread) = (a.wages.into(), a.n, a.seed, a.salary_spread);
     if n == 0 {
         return Err(MarketError::InvalidParameter("--n must be >= 1".into()));
     }
@@ -969,7 +964,7 @@ fn population(
         wages,
         ..SampleOptions::default()
     });
-    match format {
+    match a.format {
         // exactly the fields of `WageReport`, in its order
         Format::Json => println!("{}", serde_json::to_string_pretty(&r).expect("json")),
         Format::Table => {
@@ -1004,7 +999,9 @@ fn population(
     Ok(())
 }
 
-fn bench(repeat: usize, common: &Common) -> Result<(), MarketError> {
+/// `market_sim bench`.
+fn bench(a: &BenchArgs) -> Result<(), MarketError> {
+    let (repeat, common) = (a.repeat.max(1), &a.common);
     let t = if common.delay_table.is_some() || common.grid_sim {
         load_table(common, &[])?
     } else {
