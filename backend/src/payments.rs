@@ -113,6 +113,25 @@ async fn credit(
     .await?)
 }
 
+/// A pending top-up succeeds: the wallet is credited and the top-up marked, in the caller's
+/// transaction (the CHECK on `top_ups` ties `succeeded` to its ledger transaction).
+async fn succeed(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    top_up_id: Uuid,
+    amount_cents: i64,
+    now: DateTime<Utc>,
+) -> AppResult<()> {
+    let txn = credit(conn, user_id, top_up_id, amount_cents, now).await?;
+    sqlx::query("UPDATE top_ups SET status = 'succeeded', ledger_transaction = $2, resolved_at = $3 WHERE id = $1")
+        .bind(top_up_id)
+        .bind(txn)
+        .bind(now)
+        .execute(&mut *conn)
+        .await?;
+    Ok(())
+}
+
 /// The answer to a top-up request, and whether it replays an earlier one.
 pub struct TopUpOutcome {
     pub top_up: TopUp,
@@ -171,13 +190,7 @@ pub async fn request_top_up(
         });
     }
     if mode == PaymentMode::Test {
-        let txn = credit(&mut tx, user_id, id, amount_cents, now).await?;
-        sqlx::query("UPDATE top_ups SET status = 'succeeded', ledger_transaction = $2, resolved_at = $3 WHERE id = $1")
-            .bind(id)
-            .bind(txn)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+        succeed(&mut tx, user_id, id, amount_cents, now).await?;
     }
     let top_up = load(&mut tx, user_id, id)
         .await?
@@ -207,13 +220,7 @@ pub async fn test_credit(state: &AppState, user_id: Uuid, amount_cents: i64) -> 
     .bind(now)
     .execute(&mut *tx)
     .await?;
-    let txn = credit(&mut tx, user_id, id, amount_cents, now).await?;
-    sqlx::query("UPDATE top_ups SET status = 'succeeded', ledger_transaction = $2, resolved_at = $3 WHERE id = $1")
-        .bind(id)
-        .bind(txn)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
+    succeed(&mut tx, user_id, id, amount_cents, now).await?;
     let balance = wallet_balance(&mut tx, user_id).await?;
     tx.commit().await?;
     Ok(balance)
@@ -422,13 +429,7 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
     }
     let (outcome, new_status) = match (status.as_str(), succeeded) {
         ("pending", true) => {
-            let txn = credit(&mut tx, user_id, top_up_id, amount, now).await?;
-            sqlx::query("UPDATE top_ups SET status = 'succeeded', ledger_transaction = $2, resolved_at = $3 WHERE id = $1")
-                .bind(top_up_id)
-                .bind(txn)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?;
+            succeed(&mut tx, user_id, top_up_id, amount, now).await?;
             ("credited", "succeeded")
         }
         ("pending", false) => {

@@ -336,6 +336,8 @@ struct RunPage {
     totals: (String, i64, String, String),
     compute_ms: String,
     provenance: String,
+    /// The population's wage law, as recorded by the run.
+    wages: String,
     published_at: String,
     error: FormError,
 }
@@ -428,6 +430,12 @@ async fn render_run(
         ),
         compute_ms: format!("{:.0}", run.compute_ms),
         provenance: serde_json::to_string_pretty(&run.provenance).unwrap_or_default(),
+        wages: match run.provenance["population"]["wages"].as_str() {
+            Some("nyc") => "New York wages (BLS OEWS May 2025)".into(),
+            Some("reference") => "the research's US household incomes".into(),
+            Some(other) => other.to_string(),
+            None => "the research's US household incomes (runs before the NYC wage law)".into(),
+        },
         published_at: run.published_at.map(stamp).unwrap_or_default(),
         zone,
         error,
