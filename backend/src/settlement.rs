@@ -12,6 +12,8 @@
 
 use axum::extract::State;
 use axum::http::StatusCode;
+use std::collections::HashMap;
+
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
@@ -81,6 +83,58 @@ pub async fn settle_slot(
     by: &str,
 ) -> AppResult<Outcome> {
     let now = state.clock.now();
+    ensure_ended(start, now)?;
+    let mut tx = state.pool.begin().await?;
+    let sales = match load_zone_hour(&mut tx, zone, start).await? {
+        ZoneHourState::Open(sales) => sales,
+        ZoneHourState::Settled(existing) => return Ok(Outcome::AlreadySettled(existing)),
+    };
+    let split = split_revenue(sales.revenue, sales.share, sales.plates.len());
+    let owners = verified_owners(&mut tx, &sales.plates).await?;
+    let rebates = assign_rebates(&sales.plates, &split.shares, &owners);
+    let id = Uuid::new_v4();
+    let row = SettlementRow {
+        id,
+        zone,
+        start,
+        sales: &sales,
+        split: &split,
+        rebates: &rebates,
+        by,
+        now,
+    };
+    if let Err(e) = insert_settlement(&mut tx, &row).await {
+        if is_unique_violation(&e, None) {
+            drop(tx);
+            let existing = sqlx::query_as::<_, Settlement>(
+                "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
+            )
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_one(&state.pool)
+            .await?;
+            return Ok(Outcome::AlreadySettled(existing));
+        }
+        return Err(e.into());
+    }
+    let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
+    post_settlement_ledger(&mut tx, id, &memo, now, split.pool, &rebates).await?;
+    insert_rebates(&mut tx, id, &rebates.rows, now).await?;
+    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .execute(&mut *tx)
+        .await?;
+    let s = sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = $1")
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(Outcome::Settled(s))
+}
+
+/// A slot is settled only after it ends by the service clock.
+fn ensure_ended(start: SlotStart, now: DateTime<Utc>) -> AppResult<()> {
     if start.end() > now {
         return Err(AppError::Conflict {
             status: StatusCode::CONFLICT,
@@ -92,7 +146,33 @@ pub async fn settle_slot(
             field: Some("start".into()),
         });
     }
-    let mut tx = state.pool.begin().await?;
+    Ok(())
+}
+
+/// What settling a zone-hour starts from: the slot's city share, its sales and the plates that
+/// share the rebate pool.
+struct ZoneHourSales {
+    /// The slot's city share, a fraction in [0, 1].
+    share: f64,
+    /// Sum of the prices of the active passes [cents].
+    revenue: i64,
+    /// Active passes.
+    passes: i32,
+    /// Distinct plates seen in the zone-hour that held no pass, in ascending order.
+    plates: Vec<String>,
+}
+
+enum ZoneHourState {
+    Open(ZoneHourSales),
+    Settled(Settlement),
+}
+
+/// Lock the slot and read what its settlement needs (or the settlement it already has).
+async fn load_zone_hour(
+    tx: &mut PgConnection,
+    zone: &ZoneCode,
+    start: SlotStart,
+) -> AppResult<ZoneHourState> {
     let share = sqlx::query_scalar::<_, f64>(
         "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
     )
@@ -111,7 +191,7 @@ pub async fn settle_slot(
     .fetch_optional(&mut *tx)
     .await?
     {
-        return Ok(Outcome::AlreadySettled(existing));
+        return Ok(ZoneHourState::Settled(existing));
     }
     let (revenue, passes) = sqlx::query_as::<_, (i64, i32)>("SELECT COALESCE(SUM(price_cents), 0)::bigint AS revenue, count(*)::int AS passes FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
         .bind(zone.as_str())
@@ -130,126 +210,224 @@ pub async fn settle_slot(
     .bind(start.at())
     .fetch_all(&mut *tx)
     .await?;
+    Ok(ZoneHourState::Open(ZoneHourSales {
+        share,
+        revenue,
+        passes,
+        plates,
+    }))
+}
+
+/// How a zone-hour's revenue is divided [cents]: city + pool = revenue, and the shares (one per
+/// non-entitled plate, in the plates' order) sum to the pool.
+#[derive(Debug, Clone, PartialEq)]
+struct RevenueSplit {
+    city: i64,
+    pool: i64,
+    note: String,
+    shares: Vec<i64>,
+}
+
+/// Divide `revenue` cents between the city (`share` of it) and `n_plates` non-entitled plates
+/// (pure).
+fn split_revenue(revenue: i64, share: f64, n_plates: usize) -> RevenueSplit {
     let mut city = city_part(revenue, share);
     let mut pool = revenue - city;
     let note;
-    if plates.is_empty() && pool > 0 {
+    if n_plates == 0 && pool > 0 {
         note = "no non-entitled vehicles were detected in this zone-hour: the whole revenue stays with the city".to_string();
         city = revenue;
         pool = 0;
     } else if revenue == 0 {
         note = "no passes were sold for this zone-hour".to_string();
     } else {
-        note = format!("rebate pool split equally among {} non-entitled vehicles (largest remainder, plates in ascending order)", plates.len());
+        note = format!("rebate pool split equally among {} non-entitled vehicles (largest remainder, plates in ascending order)", n_plates);
     }
     let shares = if pool > 0 {
-        split_equal(pool, plates.len())
+        split_equal(pool, n_plates)
     } else {
-        vec![0; plates.len()]
+        vec![0; n_plates]
     };
-    let id = Uuid::new_v4();
-    let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
-    let mut paid = 0i64;
-    let mut unclaimed = 0i64;
-    let mut credits: Vec<(Uuid, i64)> = Vec::new();
-    let mut rebate_rows: Vec<(String, Option<Uuid>, i64, &'static str)> = Vec::new();
-    let owners: std::collections::HashMap<String, Uuid> = sqlx::query_as::<_, (String, Uuid)>(
+    RevenueSplit {
+        city,
+        pool,
+        note,
+        shares,
+    }
+}
+
+/// The owners of the registered and verified plates among `plates`.
+async fn verified_owners(
+    tx: &mut PgConnection,
+    plates: &[String],
+) -> AppResult<HashMap<String, Uuid>> {
+    Ok(sqlx::query_as::<_, (String, Uuid)>(
         "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL AND verified_at IS NOT NULL",
     )
-    .bind(&plates)
+    .bind(plates)
     .fetch_all(&mut *tx)
     .await?
     .into_iter()
-    .collect();
+    .collect())
+}
+
+/// One row of `rebates`.
+#[derive(Debug, Clone, PartialEq)]
+struct RebateRow {
+    plate: String,
+    user_id: Option<Uuid>,
+    amount_cents: i64,
+    /// `paid` (credited to the owner's wallet) or `unclaimed` (waits for the plate).
+    status: &'static str,
+}
+
+/// Where the rebate pool goes [cents]: paid + unclaimed = pool.
+#[derive(Debug, Clone, PartialEq)]
+struct Rebates {
+    paid: i64,
+    unclaimed: i64,
+    /// Wallet credits of the verified owners (non-zero amounts only).
+    credits: Vec<(Uuid, i64)>,
+    rows: Vec<RebateRow>,
+}
+
+/// Shares of verified plates are paid to their owners; the others wait unclaimed (pure).
+fn assign_rebates(plates: &[String], shares: &[i64], owners: &HashMap<String, Uuid>) -> Rebates {
+    let mut r = Rebates {
+        paid: 0,
+        unclaimed: 0,
+        credits: Vec::new(),
+        rows: Vec::new(),
+    };
     for (plate, amount) in plates.iter().zip(shares.iter()) {
         match owners.get(plate) {
             Some(&u) => {
-                paid += amount;
+                r.paid += amount;
                 if *amount > 0 {
-                    credits.push((u, *amount));
+                    r.credits.push((u, *amount));
                 }
-                rebate_rows.push((plate.clone(), Some(u), *amount, "paid"));
+                r.rows.push(RebateRow {
+                    plate: plate.clone(),
+                    user_id: Some(u),
+                    amount_cents: *amount,
+                    status: "paid",
+                });
             }
             None => {
-                unclaimed += amount;
-                rebate_rows.push((plate.clone(), None, *amount, "unclaimed"));
+                r.unclaimed += amount;
+                r.rows.push(RebateRow {
+                    plate: plate.clone(),
+                    user_id: None,
+                    amount_cents: *amount,
+                    status: "unclaimed",
+                });
             }
         }
     }
-    let r = sqlx::query(
+    r
+}
+
+/// Everything the `settlements` row is made of.
+struct SettlementRow<'a> {
+    id: Uuid,
+    zone: &'a ZoneCode,
+    start: SlotStart,
+    sales: &'a ZoneHourSales,
+    split: &'a RevenueSplit,
+    rebates: &'a Rebates,
+    by: &'a str,
+    now: DateTime<Utc>,
+}
+
+/// Insert the settlement (a unique violation means another settler came first).
+async fn insert_settlement(
+    tx: &mut PgConnection,
+    s: &SettlementRow<'_>,
+) -> Result<(), sqlx::Error> {
+    let shares = &s.split.shares;
+    sqlx::query(
         "INSERT INTO settlements (id, zone, start_at, revenue_cents, passes, city_share, city_cents, pool_cents, non_entitled_vehicles, rebate_min_cents, rebate_max_cents,
            paid_cents, unclaimed_cents, note, settled_by, created_at) VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16)",
     )
-    .bind(id)
-    .bind(zone.as_str())
-    .bind(start.at())
-    .bind(revenue)
-    .bind(passes)
-    .bind(share)
-    .bind(city)
-    .bind(pool)
-    .bind(plates.len() as i32)
+    .bind(s.id)
+    .bind(s.zone.as_str())
+    .bind(s.start.at())
+    .bind(s.sales.revenue)
+    .bind(s.sales.passes)
+    .bind(s.sales.share)
+    .bind(s.split.city)
+    .bind(s.split.pool)
+    .bind(s.sales.plates.len() as i32)
     .bind(shares.iter().copied().min().unwrap_or(0))
     .bind(shares.iter().copied().max().unwrap_or(0))
-    .bind(paid)
-    .bind(unclaimed)
-    .bind(&note)
-    .bind(by)
-    .bind(now)
+    .bind(s.rebates.paid)
+    .bind(s.rebates.unclaimed)
+    .bind(&s.split.note)
+    .bind(s.by)
+    .bind(s.now)
     .execute(&mut *tx)
-    .await;
-    if let Err(e) = r {
-        if is_unique_violation(&e, None) {
-            drop(tx);
-            let existing = sqlx::query_as::<_, Settlement>(
-                "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
-            )
-            .bind(zone.as_str())
-            .bind(start.at())
-            .fetch_one(&state.pool)
-            .await?;
-            return Ok(Outcome::AlreadySettled(existing));
-        }
-        return Err(e.into());
+    .await?;
+    Ok(())
+}
+
+/// Post the pool (city revenue -> rebate pool) and the rebates (pool -> wallets and unclaimed).
+async fn post_settlement_ledger(
+    tx: &mut PgConnection,
+    id: Uuid,
+    memo: &str,
+    now: DateTime<Utc>,
+    pool: i64,
+    rebates: &Rebates,
+) -> AppResult<()> {
+    if pool <= 0 {
+        return Ok(());
     }
-    if pool > 0 {
-        ledger::post(
-            &mut tx,
-            TxKind::SettlementPool,
-            &format!("{memo}: rebate pool"),
-            Some(&id.to_string()),
-            now,
-            &[
-                (Account::System(SystemAccount::CityRevenue), -pool),
-                (Account::System(SystemAccount::RebatePool), pool),
-            ],
-        )
-        .await?;
-        // One transaction for all the rebates, set-based (a zone-hour has thousands of plates).
-        ledger::post_bulk(
-            &mut tx,
-            TxKind::Rebate,
-            &format!("{memo}: rebates"),
-            Some(&id.to_string()),
-            now,
-            &credits,
-            &[
-                (SystemAccount::RebatePool, -pool),
-                (SystemAccount::UnclaimedRebates, unclaimed),
-            ],
-        )
-        .await?;
-    }
-    let r_plates: Vec<&str> = rebate_rows.iter().map(|r| r.0.as_str()).collect();
-    let r_users: Vec<Option<Uuid>> = rebate_rows.iter().map(|r| r.1).collect();
-    let r_amounts: Vec<i64> = rebate_rows.iter().map(|r| r.2).collect();
-    let r_status: Vec<&str> = rebate_rows.iter().map(|r| r.3).collect();
+    ledger::post(
+        &mut *tx,
+        TxKind::SettlementPool,
+        &format!("{memo}: rebate pool"),
+        Some(&id.to_string()),
+        now,
+        &[
+            (Account::System(SystemAccount::CityRevenue), -pool),
+            (Account::System(SystemAccount::RebatePool), pool),
+        ],
+    )
+    .await?;
+    // One transaction for all the rebates, set-based (a zone-hour has thousands of plates).
+    ledger::post_bulk(
+        &mut *tx,
+        TxKind::Rebate,
+        &format!("{memo}: rebates"),
+        Some(&id.to_string()),
+        now,
+        &rebates.credits,
+        &[
+            (SystemAccount::RebatePool, -pool),
+            (SystemAccount::UnclaimedRebates, rebates.unclaimed),
+        ],
+    )
+    .await?;
+    Ok(())
+}
+
+/// Insert the settlement's rebate rows (one set-based statement).
+async fn insert_rebates(
+    tx: &mut PgConnection,
+    settlement_id: Uuid,
+    rows: &[RebateRow],
+    now: DateTime<Utc>,
+) -> AppResult<()> {
+    let r_plates: Vec<&str> = rows.iter().map(|r| r.plate.as_str()).collect();
+    let r_users: Vec<Option<Uuid>> = rows.iter().map(|r| r.user_id).collect();
+    let r_amounts: Vec<i64> = rows.iter().map(|r| r.amount_cents).collect();
+    let r_status: Vec<&str> = rows.iter().map(|r| r.status).collect();
     sqlx::query(
         "INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
          SELECT gen_random_uuid(), $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
          FROM UNNEST($2::text[], $3::uuid[], $4::bigint[], $5::text[]) AS t(plate, user_id, amount, status)",
     )
-    .bind(id)
+    .bind(settlement_id)
     .bind(&r_plates)
     .bind(&r_users)
     .bind(&r_amounts)
@@ -257,17 +435,7 @@ pub async fn settle_slot(
     .bind(now)
     .execute(&mut *tx)
     .await?;
-    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
-        .bind(zone.as_str())
-        .bind(start.at())
-        .execute(&mut *tx)
-        .await?;
-    let s = sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = $1")
-        .bind(id)
-        .fetch_one(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(Outcome::Settled(s))
+    Ok(())
 }
 
 /// Settle every slot that has ended and is not settled yet (the worker's job).
@@ -436,6 +604,33 @@ mod tests {
         assert_eq!(city_part(999, 0.1), 99);
         assert_eq!(city_part(12345, 0.0), 0);
         assert_eq!(city_part(12345, 1.0), 12345);
+    }
+
+    #[test]
+    fn revenue_split_notes_and_shares() {
+        let s = split_revenue(1000, 0.1, 3);
+        assert_eq!((s.city, s.pool, s.shares), (100, 900, vec![300, 300, 300]));
+        let s = split_revenue(1000, 0.1, 0);
+        assert_eq!((s.city, s.pool, s.shares.len()), (1000, 0, 0));
+        assert!(s.note.starts_with("no non-entitled vehicles"));
+        let s = split_revenue(0, 0.1, 2);
+        assert_eq!((s.city, s.pool, s.shares), (0, 0, vec![0, 0]));
+        assert_eq!(s.note, "no passes were sold for this zone-hour");
+    }
+
+    #[test]
+    fn rebates_of_verified_plates_are_paid_others_wait() {
+        let u = Uuid::new_v4();
+        let plates = vec!["AAA1".to_string(), "BBB2".to_string(), "CCC3".to_string()];
+        let owners = HashMap::from([("BBB2".to_string(), u), ("CCC3".to_string(), u)]);
+        let r = assign_rebates(&plates, &[2, 1, 0], &owners);
+        assert_eq!((r.paid, r.unclaimed), (1, 2));
+        assert_eq!(r.credits, vec![(u, 1)]);
+        let status: Vec<_> = r.rows.iter().map(|r| (r.user_id, r.status)).collect();
+        assert_eq!(
+            status,
+            vec![(None, "unclaimed"), (Some(u), "paid"), (Some(u), "paid")]
+        );
     }
 
     proptest! {
