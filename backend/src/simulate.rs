@@ -140,8 +140,15 @@ pub struct SimResult {
     pub skipped_hours: Vec<String>,
 }
 
+/// A synthetic driver: a user and their verified vehicle.
+#[derive(Debug, Clone, Copy)]
+struct Twin {
+    user_id: Uuid,
+    vehicle_id: Uuid,
+}
+
 /// Ensure `n` synthetic drivers exist (users, wallets with money, plates).
-async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String)>> {
+async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<Twin>> {
     let existing: i64 = sqlx::query_scalar("SELECT count(*) FROM users WHERE email LIKE $1")
         .bind(format!("%@{TWIN_DOMAIN}"))
         .fetch_one(&state.pool)
@@ -194,7 +201,10 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<(Uuid, String
         .await?;
     Ok(rows
         .into_iter()
-        .map(|(id, vid)| (id, vid.to_string()))
+        .map(|(user_id, vehicle_id)| Twin {
+            user_id,
+            vehicle_id,
+        })
         .collect())
 }
 
@@ -202,14 +212,35 @@ fn twin_plate(i: usize) -> String {
     format!("TW{i:06}")
 }
 
+/// The published price, capacity and demand of a slot, and the delays drivers expect.
 struct SlotInfo {
     price_cents: i64,
     capacity: i32,
     tau: f64,
+    /// Demand [veh/h].
     flow: f64,
+    /// The pricing run's delays with and without a pass [s/km].
     d_pp: f64,
     d_npp: f64,
-    forecast: Option<(f64, f64)>,
+    forecast: Option<Forecast>,
+}
+
+/// A slot's published delay forecast [s/km].
+#[derive(Debug, Clone, Copy)]
+struct Forecast {
+    entitled_s_per_km: f64,
+    non_entitled_s_per_km: f64,
+}
+
+impl SlotInfo {
+    /// The delays [s/km] drivers decide on, with and without a pass: the published forecast,
+    /// else the pricing run's.
+    fn expected_delays(&self) -> (f64, f64) {
+        match self.forecast {
+            Some(f) => (f.entitled_s_per_km, f.non_entitled_s_per_km),
+            None => (self.d_pp, self.d_npp),
+        }
+    }
 }
 
 /// The published slot, its forecast and its pricing-run delays, as `slot_info` reads them.
@@ -246,7 +277,10 @@ async fn slot_info(
         return Ok(None);
     }
     let forecast = match (r.entitled_s_per_km, r.non_entitled_s_per_km) {
-        (Some(a), Some(b)) => Some((a, b)),
+        (Some(a), Some(b)) => Some(Forecast {
+            entitled_s_per_km: a,
+            non_entitled_s_per_km: b,
+        }),
         _ => None,
     };
     Ok(Some(SlotInfo {
@@ -260,11 +294,22 @@ async fn slot_info(
     }))
 }
 
+/// A vehicle that enters during the recording window.
+#[derive(Debug, Clone, Copy)]
+struct WindowVehicle {
+    /// Index in grid_sim's spawn list.
+    spawn: usize,
+    /// Second in the hour [s].
+    second: f64,
+    /// Route distance [m].
+    distance_m: f64,
+}
+
 /// What one zone-hour's traffic looks like before anyone buys.
 struct Arrivals {
     cfg: grid_sim::SimConfig,
-    /// (spawn index, second in the hour, route distance m) of vehicles in the recording window.
-    window: Vec<(usize, f64, f64)>,
+    /// The vehicles in the recording window, in spawn order.
+    window: Vec<WindowVehicle>,
     n_spawns: usize,
 }
 
@@ -288,7 +333,11 @@ fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
         .iter()
         .enumerate()
         .filter(|(_, s)| (s.t as f64) >= w0 && (s.t as f64) < w1)
-        .map(|(k, s)| (k, s.t as f64 - w0, net.routes[s.route as usize].distance_m))
+        .map(|(k, s)| WindowVehicle {
+            spawn: k,
+            second: s.t as f64 - w0,
+            distance_m: net.routes[s.route as usize].distance_m,
+        })
         .collect();
     Arrivals {
         cfg,
@@ -301,114 +350,223 @@ fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
 struct VehicleOutcome {
     person: usize,
     entitled: bool,
+    /// Delay with Priority Pass and without (max-pressure baseline) [s/km].
     delay_pp: Option<f64>,
     delay_mp: Option<f64>,
     distance_km: f64,
     paid_cents: i64,
 }
 
+/// A synthetic driver's outcome of the day, for the groups by urgency and income.
+#[derive(Debug, Clone, Copy)]
+struct DriverOutcome {
+    urgency: u8,
+    salary_usd_h: f64,
+    /// With Priority Pass minus without [s/km] (negative = faster).
+    delay_change_s_per_km: f64,
+    entitled: bool,
+    /// Time value - payment + rebate [$].
+    net_usd: f64,
+}
+
 fn median(v: &mut [f64]) -> Option<f64> {
     box_stats(v).map(|b| b.median)
 }
 
-type HourZone = (String, SlotInfo, Arrivals, Vec<usize>, HashMap<usize, i64>);
+/// Everything a simulated day needs before its first hour: the validated request, the day's
+/// prices published, the synthetic population and drivers.
+struct DayPlan {
+    day_start: DateTime<Utc>,
+    zones: Vec<String>,
+    /// First hour (inclusive) and last hour (exclusive).
+    h0: u32,
+    h1: u32,
+    seed: u64,
+    /// Urgency scenario of each zone.
+    scenarios: HashMap<String, u8>,
+    /// Synthetic population of each scenario.
+    pops: HashMap<u8, market_sim::Population>,
+    twins: Vec<Twin>,
+}
+
+impl DayPlan {
+    fn hour_start(&self, h: u32) -> DateTime<Utc> {
+        self.day_start + chrono::Duration::hours(h as i64)
+    }
+
+    fn population(&self, zone: &str) -> &market_sim::Population {
+        &self.pops[&self.scenarios[zone]]
+    }
+}
+
+/// One zone's hour after its drivers decided and bought.
+struct ZoneBuys {
+    zone: String,
+    info: SlotInfo,
+    arr: Arrivals,
+    /// Synthetic driver of the window's `j`-th vehicle: `order[j % order.len()]`.
+    order: Vec<usize>,
+    /// Price paid [cents] by window vehicle index, for the vehicles that bought a pass.
+    paid: HashMap<usize, i64>,
+}
+
+/// A would-be buyer: the window's `vehicle`-th vehicle, driven by synthetic driver `driver`.
+#[derive(Debug, Clone, Copy)]
+struct Buyer {
+    vehicle: usize,
+    driver: usize,
+}
+
+fn set_clock(state: &AppState, t: DateTime<Utc>) -> AppResult<()> {
+    state
+        .clock
+        .set(t)
+        .map(|_| ())
+        .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))
+}
 
 /// The drivers of hour `h` in every zone decide and buy (zones concurrently).
-#[allow(clippy::too_many_arguments)]
-async fn buy_hour(
-    state: &AppState,
-    zones: &[String],
-    h: u32,
-    day_start: DateTime<Utc>,
-    seed: u64,
-    twins: &[(Uuid, String)],
-    pops: &HashMap<u8, market_sim::Population>,
-    scenarios: &HashMap<String, u8>,
-) -> AppResult<Vec<HourZone>> {
-    let start = day_start + chrono::Duration::hours(h as i64);
-    let per_zone_twins = twins.len() / zones.len();
-    let per_zone = zones.iter().enumerate().map(|(zi, zone)| async move {
-        let Some(info) = slot_info(state, zone, start).await? else { return Ok::<Option<HourZone>, AppError>(None) };
-            let zseed = seed ^ (day_start.timestamp() as u64).wrapping_mul(31) ^ ((zi as u64) << 40) ^ ((h as u64) << 32);
-        let (flow, tau) = (info.flow, info.tau);
-        let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed)).await.map_err(|e| AppError::Internal(e.into()))?;
-        // Assign synthetic drivers to the hour's vehicles: each zone has its own drivers (so
-        // that the zones' purchases, which run concurrently, never touch the same wallets).
-        let mut order: Vec<usize> = (zi * per_zone_twins..(zi + 1) * per_zone_twins).collect();
-        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
-        let pop = &pops[&scenarios[zone]];
-        let (d_pp, d_npp) = info.forecast.unwrap_or((info.d_pp, info.d_npp));
-        let price_usd = info.price_cents as f64 / 100.0;
-        let mut buyers = Vec::new();
-        for (j, &(_k, _sec, dist)) in arr.window.iter().enumerate() {
-            let driver = order[j % order.len()];
-            let person = &pop.persons[driver % pop.persons.len()];
-            let wtp = dist / 1000.0 * (d_npp - d_pp) * person.vot_usd_h / 3600.0;
-            if info.capacity > 0 && info.price_cents >= 0 && wtp > price_usd {
-                buyers.push((j, driver));
-            }
-        }
-        // Purchases through the service's quote and purchase code, first come first served:
-        // the zone-hour's buyers in order, in batches (one statement per batch and step).
-        let zc = ZoneCode::parse(zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start_s = start.to_rfc3339();
-        let mut results: Vec<(usize, bool, i64)> = Vec::new();
-        for batch in buyers.chunks(BATCH) {
-            let requests: Vec<(Uuid, Uuid)> = batch
-                .iter()
-                .map(|&(_, d)| (twins[d].0, twins[d].1.parse().expect("vehicle id")))
-                .collect();
-            let held = crate::quotes::hold_many(state, &zc, st, &requests).await?;
-            let mut orders = Vec::new();
-            let mut order_of = Vec::new();
-            for (i, q) in held.iter().enumerate() {
-                match q {
-                    Some(q) => {
-                        orders.push(crate::passes::Order {
-                            user_id: requests[i].0,
-                            key: format!("twin-{zone}-{start_s}-{}", batch[i].1),
-                            quote_id: q.id,
-                        });
-                        order_of.push((batch[i].0, q.price_cents));
-                    }
-                    None => results.push((batch[i].0, false, 0)),
-                }
-            }
-            // Drivers short of money for this pass top up first (one balanced transaction).
-            let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
-            let short: Vec<Uuid> = sqlx::query_scalar("SELECT user_id FROM accounts WHERE user_id = ANY($1) AND kind = 'driver_wallet' AND balance < $2")
-                .bind(&users)
-                .bind(info.price_cents)
-                .fetch_all(&state.pool)
-                .await?;
-            if !short.is_empty() {
-                let credits: Vec<(Uuid, i64)> = short.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
-                let mut tx = state.pool.begin().await?;
-                crate::ledger::post_wallet_credits(
-                    &mut tx,
-                    crate::ledger::TxKind::TopUp,
-                    "synthetic drivers' top-ups",
-                    crate::ledger::SystemAccount::PaymentsClearing,
-                    &credits,
-                    state.clock.now(),
-                )
-                .await?;
-                tx.commit().await?;
-            }
-            let bought = crate::passes::purchase_many(state, &orders).await;
-            for ((j, price), r) in order_of.into_iter().zip(bought) {
-                results.push(match r {
-                    Ok(_) => (j, true, price),
-                    Err(_) => (j, false, 0),
-                });
-            }
-        }
-        let paid: HashMap<usize, i64> = results.iter().filter(|r| r.1).map(|r| (r.0, r.2)).collect();
-        Ok(Some((zone.clone(), info, arr, order, paid)))
-    });
+async fn buy_hour(state: &AppState, plan: &DayPlan, h: u32) -> AppResult<Vec<ZoneBuys>> {
+    let per_zone = plan
+        .zones
+        .iter()
+        .enumerate()
+        .map(|(zi, zone)| buy_zone_hour(state, plan, h, zi, zone));
     let all = futures::future::try_join_all(per_zone).await?;
     Ok(all.into_iter().flatten().collect())
+}
+
+/// The drivers of hour `h` in zone `zone` (the `zi`-th) decide and buy.
+async fn buy_zone_hour(
+    state: &AppState,
+    plan: &DayPlan,
+    h: u32,
+    zi: usize,
+    zone: &str,
+) -> AppResult<Option<ZoneBuys>> {
+    let (day_start, seed) = (plan.day_start, plan.seed);
+    let start = plan.hour_start(h);
+    let per_zone_twins = plan.twins.len() / plan.zones.len();
+    let Some(info) = slot_info(state, zone, start).await? else {
+        return Ok(None);
+    };
+    let zseed = seed
+        ^ (day_start.timestamp() as u64).wrapping_mul(31)
+        ^ ((zi as u64) << 40)
+        ^ ((h as u64) << 32);
+    let (flow, tau) = (info.flow, info.tau);
+    let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed))
+        .await
+        .map_err(|e| AppError::Internal(e.into()))?;
+    // Assign synthetic drivers to the hour's vehicles: each zone has its own drivers (so
+    // that the zones' purchases, which run concurrently, never touch the same wallets).
+    let mut order: Vec<usize> = (zi * per_zone_twins..(zi + 1) * per_zone_twins).collect();
+    order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
+    let buyers = choose_buyers(&info, &arr, &order, plan.population(zone));
+    let paid = purchase(state, plan, zone, start, info.price_cents, &buyers).await?;
+    Ok(Some(ZoneBuys {
+        zone: zone.to_string(),
+        info,
+        arr,
+        order,
+        paid,
+    }))
+}
+
+/// The window's vehicles whose driver's willingness to pay exceeds the price (pure).
+fn choose_buyers(
+    info: &SlotInfo,
+    arr: &Arrivals,
+    order: &[usize],
+    pop: &market_sim::Population,
+) -> Vec<Buyer> {
+    let (d_pp, d_npp) = info.expected_delays();
+    let price_usd = info.price_cents as f64 / 100.0;
+    let mut buyers = Vec::new();
+    for (j, v) in arr.window.iter().enumerate() {
+        let driver = order[j % order.len()];
+        let person = &pop.persons[driver % pop.persons.len()];
+        let wtp = v.distance_m / 1000.0 * (d_npp - d_pp) * person.vot_usd_h / 3600.0;
+        if info.capacity > 0 && info.price_cents >= 0 && wtp > price_usd {
+            buyers.push(Buyer { vehicle: j, driver });
+        }
+    }
+    buyers
+}
+
+/// Purchases through the service's quote and purchase code, first come first served: the
+/// zone-hour's buyers in order, in batches (one statement per batch and step). Returns the price
+/// paid [cents] by window vehicle index.
+async fn purchase(
+    state: &AppState,
+    plan: &DayPlan,
+    zone: &str,
+    start: DateTime<Utc>,
+    price_cents: i64,
+    buyers: &[Buyer],
+) -> AppResult<HashMap<usize, i64>> {
+    let zc = ZoneCode::parse(zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+    let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+    let start_s = start.to_rfc3339();
+    let mut paid = HashMap::new();
+    for batch in buyers.chunks(BATCH) {
+        let requests: Vec<(Uuid, Uuid)> = batch
+            .iter()
+            .map(|b| {
+                (
+                    plan.twins[b.driver].user_id,
+                    plan.twins[b.driver].vehicle_id,
+                )
+            })
+            .collect();
+        let held = crate::quotes::hold_many(state, &zc, st, &requests).await?;
+        let mut orders = Vec::new();
+        let mut order_of = Vec::new();
+        for (i, q) in held.iter().enumerate() {
+            if let Some(q) = q {
+                orders.push(crate::passes::Order {
+                    user_id: requests[i].0,
+                    key: format!("twin-{zone}-{start_s}-{}", batch[i].driver),
+                    quote_id: q.id,
+                });
+                order_of.push((batch[i].vehicle, q.price_cents));
+            }
+        }
+        let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
+        top_up_short(state, &users, price_cents).await?;
+        let bought = crate::passes::purchase_many(state, &orders).await;
+        for ((j, price), r) in order_of.into_iter().zip(bought) {
+            if r.is_ok() {
+                paid.insert(j, price);
+            }
+        }
+    }
+    Ok(paid)
+}
+
+/// Drivers short of money for this pass top up first (one balanced transaction).
+async fn top_up_short(state: &AppState, users: &[Uuid], price_cents: i64) -> AppResult<()> {
+    let short: Vec<Uuid> = sqlx::query_scalar("SELECT user_id FROM accounts WHERE user_id = ANY($1) AND kind = 'driver_wallet' AND balance < $2")
+        .bind(users)
+        .bind(price_cents)
+        .fetch_all(&state.pool)
+        .await?;
+    if short.is_empty() {
+        return Ok(());
+    }
+    let credits: Vec<(Uuid, i64)> = short.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
+    let mut tx = state.pool.begin().await?;
+    crate::ledger::post_wallet_credits(
+        &mut tx,
+        crate::ledger::TxKind::TopUp,
+        "synthetic drivers' top-ups",
+        crate::ledger::SystemAccount::PaymentsClearing,
+        &credits,
+        state.clock.now(),
+    )
+    .await?;
+    tx.commit().await?;
+    Ok(())
 }
 
 /// Run a simulated day. `progress(done, total)` is called after every zone-hour; the run stops
@@ -420,6 +578,50 @@ pub async fn run_day(
     cancelled: &(dyn Fn() -> bool + Send + Sync),
 ) -> AppResult<SimResult> {
     let t0 = std::time::Instant::now();
+    let plan = plan_day(state, req).await?;
+    let mut tally = DayTally {
+        total: plan.zones.len() * (plan.h1 - plan.h0) as usize,
+        ..DayTally::default()
+    };
+    let mut pending: Option<Vec<ZoneBuys>> = None;
+    for h in plan.h0..plan.h1 {
+        if cancelled() {
+            break;
+        }
+        let start = plan.hour_start(h);
+        let end = start + chrono::Duration::hours(1);
+        let hour_data = match pending.take() {
+            Some(p) => p,
+            None => {
+                if state.clock.now() > start - chrono::Duration::minutes(5) {
+                    tally.result.skipped_hours.push(format!(
+                        "{} (already started by the service clock)",
+                        start.to_rfc3339()
+                    ));
+                    tally.advance(plan.zones.len(), progress);
+                    continue;
+                }
+                // Before the hour: drivers decide and buy.
+                set_clock(state, start - chrono::Duration::minutes(5))?;
+                buy_hour(state, &plan, h).await?
+            }
+        };
+        if hour_data.len() < plan.zones.len() {
+            tally.advance(plan.zones.len() - hour_data.len(), progress);
+        }
+        let hour_results = simulate_hour(state, start, hour_data).await?;
+        // Five minutes before the next hour: its drivers decide and buy.
+        if h + 1 < plan.h1 && !cancelled() {
+            set_clock(state, end - chrono::Duration::minutes(5))?;
+            pending = Some(buy_hour(state, &plan, h + 1).await?);
+        }
+        settle_hour(state, &plan, start, hour_results, &mut tally, progress).await?;
+    }
+    Ok(summarize(tally, t0.elapsed().as_secs_f64()))
+}
+
+/// Validate the request and prepare the day: zones, published prices, populations, drivers.
+async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     if !state.clock.is_simulated() {
         return Err(AppError::conflict(
             "clock-not-simulated",
@@ -440,11 +642,38 @@ pub async fn run_day(
             "hours satisfy 0 <= from_hour < to_hour <= 24",
         ));
     }
+    let zones = resolve_zones(state, req.zones.as_deref()).await?;
+    let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
+    ensure_published(state, &req.date, &zones, day_start).await?;
+    let mut conn = state.pool.acquire().await?;
+    let mut scenarios = HashMap::new();
+    for z in &zones {
+        let p = crate::policy::load(&mut conn, z).await?;
+        scenarios.insert(z.clone(), req.scenario.unwrap_or(p.scenario));
+    }
+    drop(conn);
+    let seed = req.seed.unwrap_or(7);
+    let pops = populations(&scenarios, seed);
+    let twins = day_twins(state, &zones, day_start).await?;
+    Ok(DayPlan {
+        day_start,
+        zones,
+        h0,
+        h1,
+        seed,
+        scenarios,
+        pops,
+        twins,
+    })
+}
+
+/// The requested zones, validated (default: every zone, in grid order).
+async fn resolve_zones(state: &AppState, requested: Option<&[String]>) -> AppResult<Vec<String>> {
     let all: Vec<String> =
         sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
             .fetch_all(&state.pool)
             .await?;
-    let zones: Vec<String> = match &req.zones {
+    let zones: Vec<String> = match requested {
         None => all.clone(),
         Some(z) => {
             let mut out = Vec::new();
@@ -465,26 +694,31 @@ pub async fn run_day(
     if zones.is_empty() {
         return Err(AppError::invalid("zones", "no zones to simulate"));
     }
-    let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    // Prices must be published for the day: price it now if they are not.
+    Ok(zones)
+}
+
+/// Prices must be published for the day: price it now if they are not.
+async fn ensure_published(
+    state: &AppState,
+    date: &str,
+    zones: &[String],
+    day_start: DateTime<Utc>,
+) -> AppResult<()> {
     let published: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3 AND status = 'published'")
-        .bind(&zones)
+        .bind(zones)
         .bind(day_start)
         .bind(day_start + chrono::Duration::days(1))
         .fetch_one(&state.pool)
         .await?;
     if published == 0 {
-        let run = crate::pricing::create_run(state, None, &req.date, Some(&zones)).await?;
+        let run = crate::pricing::create_run(state, None, date, Some(zones)).await?;
         crate::pricing::publish(state, None, run.id).await?;
     }
-    let mut conn = state.pool.acquire().await?;
-    let mut scenarios = HashMap::new();
-    for z in &zones {
-        let p = crate::policy::load(&mut conn, z).await?;
-        scenarios.insert(z.clone(), req.scenario.unwrap_or(p.scenario));
-    }
-    drop(conn);
-    let seed = req.seed.unwrap_or(7);
+    Ok(())
+}
+
+/// One synthetic population per urgency scenario in use.
+fn populations(scenarios: &HashMap<String, u8>, seed: u64) -> HashMap<u8, market_sim::Population> {
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for s in scenarios.values() {
         pops.entry(*s).or_insert_with(|| {
@@ -496,247 +730,355 @@ pub async fn run_day(
             )
         });
     }
-    // Enough synthetic drivers for the busiest zone-hour.
+    pops
+}
+
+/// Enough synthetic drivers for the busiest zone-hour, in every zone.
+async fn day_twins(
+    state: &AppState,
+    zones: &[String],
+    day_start: DateTime<Utc>,
+) -> AppResult<Vec<Twin>> {
     let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
-        .bind(&zones)
+        .bind(zones)
         .bind(day_start)
         .bind(day_start + chrono::Duration::days(1))
         .fetch_one(&state.pool)
         .await?;
     let pool_n = ((max_flow * 12.0 * 1.25) as usize).max(100);
     // Each zone has its own synthetic drivers.
-    let twins = ensure_twins(state, pool_n * zones.len()).await?;
+    ensure_twins(state, pool_n * zones.len()).await
+}
 
-    let total = zones.len() * (h1 - h0) as usize;
-    let mut done = 0usize;
-    let mut result = SimResult::default();
-    let mut outcomes_all: Vec<(u8, f64, f64, bool, f64)> = Vec::new(); // (urgency, salary, delay change s/km, entitled, net usd)
-    let mut sum_price = 0i64;
-    let mut pending: Option<Vec<HourZone>> = None;
-    for h in h0..h1 {
-        if cancelled() {
-            break;
-        }
-        let start = day_start + chrono::Duration::hours(h as i64);
-        let end = start + chrono::Duration::hours(1);
-        if pending.is_none() {
-            if state.clock.now() > start - chrono::Duration::minutes(5) {
-                result.skipped_hours.push(format!(
-                    "{} (already started by the service clock)",
-                    start.to_rfc3339()
-                ));
-                done += zones.len();
-                progress(done, total);
-                continue;
+type SimOutcome = Result<grid_sim::RunResult, grid_sim::ConfigError>;
+
+/// A zone-hour's vehicles and their drivers, as simulated.
+struct ZoneVehicles {
+    zone: String,
+    info: SlotInfo,
+    arr: Arrivals,
+    /// Synthetic driver of each window vehicle.
+    persons: Vec<usize>,
+    /// Price paid [cents] by window vehicle index.
+    paid: HashMap<usize, i64>,
+}
+
+/// A zone's simulation of the hour, running in the blocking pool.
+struct RunningSim {
+    vehicles: ZoneVehicles,
+    /// (with Priority Pass, max-pressure baseline)
+    handle: tokio::task::JoinHandle<(SimOutcome, SimOutcome)>,
+}
+
+/// A zone-hour simulated: its vehicles' outcomes, to settle and tally.
+struct SimulatedZoneHour {
+    zone: String,
+    info: SlotInfo,
+    outcomes: Vec<VehicleOutcome>,
+}
+
+/// During the hour: the controller reads the entitlement feed; grid_sim simulates with exactly
+/// those vehicles entitled, and without Priority Pass for the baseline; the detections are stored.
+async fn simulate_hour(
+    state: &AppState,
+    start: DateTime<Utc>,
+    hour_data: Vec<ZoneBuys>,
+) -> AppResult<Vec<SimulatedZoneHour>> {
+    set_clock(state, start + chrono::Duration::minutes(1))?;
+    let mut sims = Vec::new();
+    for zb in hour_data {
+        sims.push(start_zone_sim(state, zb).await?);
+    }
+    set_clock(state, start + chrono::Duration::minutes(55))?;
+    let mut hour_results = Vec::new();
+    for sim in sims {
+        hour_results.push(finish_zone_sim(state, start, sim).await?);
+    }
+    Ok(hour_results)
+}
+
+/// Read the zone's entitlement feed and start grid_sim with and without Priority Pass.
+async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim> {
+    let ZoneBuys {
+        zone,
+        info,
+        arr,
+        order,
+        paid,
+    } = zb;
+    let zc = ZoneCode::parse(&zone).unwrap();
+    let feed = crate::entitlements::entitlements(state, &zc, state.clock.now()).await?;
+    let entitled_plates: HashSet<String> = feed.plates.into_iter().collect();
+    let mut flags = vec![false; arr.n_spawns];
+    let mut persons = Vec::with_capacity(arr.window.len());
+    for (j, v) in arr.window.iter().enumerate() {
+        let driver = order[j % order.len()];
+        flags[v.spawn] = entitled_plates.contains(&twin_plate(driver));
+        persons.push(driver);
+    }
+    let mut cfg = arr.cfg.clone();
+    cfg.entitlement = grid_sim::Entitlement::Exact(flags);
+    let mut base = arr.cfg.clone();
+    base.controller = grid_sim::ControllerKind::MaxPressure;
+    base.entitlement = grid_sim::Entitlement::Exact(vec![]);
+    let handle = tokio::task::spawn_blocking(move || {
+        let pp = grid_sim::simulate(&cfg);
+        let mp = grid_sim::simulate(&base);
+        (pp, mp)
+    });
+    Ok(RunningSim {
+        vehicles: ZoneVehicles {
+            zone,
+            info,
+            arr,
+            persons,
+            paid,
+        },
+        handle,
+    })
+}
+
+/// Wait for a zone's simulations; store the detections; return the vehicles' outcomes.
+async fn finish_zone_sim(
+    state: &AppState,
+    start: DateTime<Utc>,
+    sim: RunningSim,
+) -> AppResult<SimulatedZoneHour> {
+    let RunningSim {
+        vehicles: sim,
+        handle,
+    } = sim;
+    let (pp, mp) = handle.await.map_err(|e| AppError::Internal(e.into()))?;
+    let pp = pp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
+    let mp = mp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
+    let (dets, outcomes) = vehicle_outcomes(&sim, start, &pp.trips, &mp.trips);
+    for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
+        crate::entitlements::store_detections(state, None, chunk).await?;
+    }
+    Ok(SimulatedZoneHour {
+        zone: sim.zone,
+        info: sim.info,
+        outcomes,
+    })
+}
+
+/// The detections a controller would send (every vehicle that entered the zone during the hour)
+/// and the outcome of every window vehicle that made its trip in both simulations (pure).
+fn vehicle_outcomes(
+    sim: &ZoneVehicles,
+    start: DateTime<Utc>,
+    pp: &[grid_sim::TripRecord],
+    mp: &[grid_sim::TripRecord],
+) -> (Vec<crate::entitlements::Detection>, Vec<VehicleOutcome>) {
+    let arr = &sim.arr;
+    let mut dets = Vec::new();
+    let mut outcomes = Vec::new();
+    let by_id = |trips: &[grid_sim::TripRecord]| {
+        let mut v = vec![usize::MAX; arr.n_spawns];
+        for (i, t) in trips.iter().enumerate() {
+            if (t.vehicle as usize) < v.len() {
+                v[t.vehicle as usize] = i;
             }
-            // Before the hour: drivers decide and buy.
-            state
-                .clock
-                .set(start - chrono::Duration::minutes(5))
-                .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            pending =
-                Some(buy_hour(state, &zones, h, day_start, seed, &twins, &pops, &scenarios).await?);
         }
-        let hour_data = pending.take().unwrap();
-        if hour_data.len() < zones.len() {
-            done += zones.len() - hour_data.len();
-            progress(done, total);
+        v
+    };
+    let (ipp, imp) = (by_id(pp), by_id(mp));
+    for (j, v) in arr.window.iter().enumerate() {
+        let k = v.spawn;
+        if ipp[k] == usize::MAX || imp[k] == usize::MAX {
+            continue;
         }
-        // During the hour: the controller reads the entitlement feed; grid_sim simulates with
-        // exactly those vehicles entitled, and without Priority Pass for the baseline.
-        state
-            .clock
-            .set(start + chrono::Duration::minutes(1))
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let mut sims = Vec::new();
-        for (zone, info, arr, order, paid) in hour_data {
-            let zc = ZoneCode::parse(&zone).unwrap();
-            let feed = crate::entitlements::entitlements(state, &zc, state.clock.now()).await?;
-            let entitled_plates: HashSet<String> = feed.plates.into_iter().collect();
-            let mut flags = vec![false; arr.n_spawns];
-            let mut persons = Vec::with_capacity(arr.window.len());
-            for (j, &(k, _, _)) in arr.window.iter().enumerate() {
-                let driver = order[j % order.len()];
-                flags[k] = entitled_plates.contains(&twin_plate(driver));
-                persons.push(driver);
-            }
-            let mut cfg = arr.cfg.clone();
-            cfg.entitlement = grid_sim::Entitlement::Exact(flags);
-            let mut base = arr.cfg.clone();
-            base.controller = grid_sim::ControllerKind::MaxPressure;
-            base.entitlement = grid_sim::Entitlement::Exact(vec![]);
-            let handle = tokio::task::spawn_blocking(move || {
-                let pp = grid_sim::simulate(&cfg);
-                let mp = grid_sim::simulate(&base);
-                (pp, mp)
+        let t = &pp[ipp[k]];
+        let b = &mp[imp[k]];
+        if t.insert_s.is_some() {
+            let seen = start
+                + chrono::Duration::milliseconds((v.second.clamp(0.0, 3599.0) * 1000.0) as i64);
+            dets.push(crate::entitlements::Detection {
+                plate: twin_plate(sim.persons[j]),
+                zone: sim.zone.clone(),
+                seen_at: seen.to_rfc3339(),
             });
-            sims.push((zone, info, arr, persons, paid, handle));
         }
-        state
-            .clock
-            .set(start + chrono::Duration::minutes(55))
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let mut hour_results = Vec::new();
-        for (zone, info, arr, persons, paid, handle) in sims {
-            let (pp, mp) = handle.await.map_err(|e| AppError::Internal(e.into()))?;
-            let pp = pp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
-            let mp = mp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
-            // Detections: every vehicle that entered the zone during the hour.
-            let mut dets = Vec::new();
-            let mut outcomes = Vec::new();
-            let by_id = |trips: &[grid_sim::TripRecord]| {
-                let mut v = vec![usize::MAX; arr.n_spawns];
-                for (i, t) in trips.iter().enumerate() {
-                    if (t.vehicle as usize) < v.len() {
-                        v[t.vehicle as usize] = i;
-                    }
-                }
-                v
-            };
-            let (ipp, imp) = (by_id(&pp.trips), by_id(&mp.trips));
-            for (j, &(k, sec, dist)) in arr.window.iter().enumerate() {
-                if ipp[k] == usize::MAX || imp[k] == usize::MAX {
-                    continue;
-                }
-                let t = &pp.trips[ipp[k]];
-                let b = &mp.trips[imp[k]];
-                if t.insert_s.is_some() {
-                    let seen = start
-                        + chrono::Duration::milliseconds((sec.clamp(0.0, 3599.0) * 1000.0) as i64);
-                    dets.push(crate::entitlements::Detection {
-                        plate: twin_plate(persons[j]),
-                        zone: zone.clone(),
-                        seen_at: seen.to_rfc3339(),
-                    });
-                }
-                outcomes.push(VehicleOutcome {
-                    person: persons[j],
-                    entitled: t.entitled,
-                    delay_pp: t.delay_s_per_km,
-                    delay_mp: b.delay_s_per_km,
-                    distance_km: dist / 1000.0,
-                    paid_cents: paid.get(&j).copied().unwrap_or(0),
-                });
-            }
-            for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
-                crate::entitlements::store_detections(state, None, chunk).await?;
-            }
-            hour_results.push((zone, info, outcomes));
-        }
-        // Five minutes before the next hour: its drivers decide and buy.
-        if h + 1 < h1 && !cancelled() {
-            state
-                .clock
-                .set(end - chrono::Duration::minutes(5))
-                .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            pending = Some(
-                buy_hour(
-                    state,
-                    &zones,
-                    h + 1,
-                    day_start,
-                    seed,
-                    &twins,
-                    &pops,
-                    &scenarios,
-                )
-                .await?,
-            );
-        }
-        // After the hour: settle.
-        state
-            .clock
-            .set(end + chrono::Duration::seconds(1))
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        for (zone, info, outcomes) in hour_results {
-            let zc = ZoneCode::parse(&zone).unwrap();
-            let st = SlotStart::from_datetime(start).unwrap();
-            let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
-                crate::settlement::Outcome::Settled(s)
-                | crate::settlement::Outcome::AlreadySettled(s) => s,
-            };
-            let pop = &pops[&scenarios[&zone]];
-            let rebate_each = if s.non_entitled_vehicles > 0 {
-                s.pool_cents as f64 / s.non_entitled_vehicles as f64
+        outcomes.push(VehicleOutcome {
+            person: sim.persons[j],
+            entitled: t.entitled,
+            delay_pp: t.delay_s_per_km,
+            delay_mp: b.delay_s_per_km,
+            distance_km: v.distance_m / 1000.0,
+            paid_cents: sim.paid.get(&j).copied().unwrap_or(0),
+        });
+    }
+    (dets, outcomes)
+}
+
+/// The day so far: zone-hours done, their results, and every driver's outcome.
+#[derive(Default)]
+struct DayTally {
+    done: usize,
+    total: usize,
+    result: SimResult,
+    drivers: Vec<DriverOutcome>,
+    /// Sum of the prices paid [cents].
+    sum_price: i64,
+}
+
+impl DayTally {
+    fn advance(&mut self, n: usize, progress: &(dyn Fn(usize, usize) + Send + Sync)) {
+        self.done += n;
+        progress(self.done, self.total);
+    }
+}
+
+/// After the hour: settle each zone-hour and tally it.
+async fn settle_hour(
+    state: &AppState,
+    plan: &DayPlan,
+    start: DateTime<Utc>,
+    hour_results: Vec<SimulatedZoneHour>,
+    tally: &mut DayTally,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+) -> AppResult<()> {
+    set_clock(
+        state,
+        start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
+    )?;
+    for zh in hour_results {
+        let zc = ZoneCode::parse(&zh.zone).unwrap();
+        let st = SlotStart::from_datetime(start).unwrap();
+        let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
+            crate::settlement::Outcome::Settled(s)
+            | crate::settlement::Outcome::AlreadySettled(s) => s,
+        };
+        let pop = plan.population(&zh.zone);
+        tally.sum_price += zh.outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
+        let row = zone_hour_result(&zh, start, &s, pop, &mut tally.drivers);
+        tally.result.zone_hours.push(row);
+        tally.advance(1, progress);
+    }
+    Ok(())
+}
+
+/// A settled zone-hour's figures; its drivers' outcomes are appended to `drivers` (pure).
+fn zone_hour_result(
+    zh: &SimulatedZoneHour,
+    start: DateTime<Utc>,
+    s: &crate::settlement::Settlement,
+    pop: &market_sim::Population,
+    drivers: &mut Vec<DriverOutcome>,
+) -> ZoneHour {
+    let (info, outcomes) = (&zh.info, &zh.outcomes);
+    let rebate_each = if s.non_entitled_vehicles > 0 {
+        s.pool_cents as f64 / s.non_entitled_vehicles as f64
+    } else {
+        0.0
+    };
+    let mut ent = Vec::new();
+    let mut non = Vec::new();
+    let mut base = Vec::new();
+    let mut time_value = 0.0;
+    let passes = outcomes.iter().filter(|o| o.entitled).count();
+    for o in outcomes {
+        if let Some(d) = o.delay_pp {
+            if o.entitled {
+                ent.push(d)
             } else {
-                0.0
-            };
-            let mut ent = Vec::new();
-            let mut non = Vec::new();
-            let mut base = Vec::new();
-            let mut time_value = 0.0;
-            let passes = outcomes.iter().filter(|o| o.entitled).count();
-            for o in &outcomes {
-                if let Some(d) = o.delay_pp {
-                    if o.entitled {
-                        ent.push(d)
-                    } else {
-                        non.push(d)
-                    }
-                }
-                if let Some(d) = o.delay_mp {
-                    base.push(d);
-                }
-                let person = &pop.persons[o.person % pop.persons.len()];
-                if let (Some(a), Some(b)) = (o.delay_pp, o.delay_mp) {
-                    let change = a - b;
-                    let value = -change * o.distance_km * person.vot_usd_h / 3600.0;
-                    time_value += value;
-                    let net = value - o.paid_cents as f64 / 100.0
-                        + if o.entitled { 0.0 } else { rebate_each / 100.0 };
-                    outcomes_all.push((
-                        person.urgency,
-                        person.salary_usd_h,
-                        change,
-                        o.entitled,
-                        net,
-                    ));
-                }
+                non.push(d)
             }
-            sum_price += outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
-            result.zone_hours.push(ZoneHour {
-                zone: zone.clone(),
-                start,
-                trips: outcomes.len(),
-                capacity: info.capacity,
-                passes,
-                realized_gamma: if outcomes.is_empty() {
-                    0.0
-                } else {
-                    passes as f64 / outcomes.len() as f64
-                },
-                price_cents: info.price_cents,
-                forecast_entitled_s_per_km: info.forecast.map(|f| f.0).or(Some(info.d_pp)),
-                forecast_non_entitled_s_per_km: info.forecast.map(|f| f.1).or(Some(info.d_npp)),
-                sim_entitled_s_per_km: median(&mut ent),
-                sim_non_entitled_s_per_km: median(&mut non),
-                sim_without_pass_s_per_km: median(&mut base),
-                revenue_cents: s.revenue_cents,
-                rebate_pool_cents: s.pool_cents,
-                non_entitled_vehicles: s.non_entitled_vehicles,
-                rebate_per_vehicle_cents: s.rebate_min_cents,
-                time_value_usd: time_value,
+        }
+        if let Some(d) = o.delay_mp {
+            base.push(d);
+        }
+        let person = &pop.persons[o.person % pop.persons.len()];
+        if let (Some(a), Some(b)) = (o.delay_pp, o.delay_mp) {
+            let change = a - b;
+            let value = -change * o.distance_km * person.vot_usd_h / 3600.0;
+            time_value += value;
+            let net = value - o.paid_cents as f64 / 100.0
+                + if o.entitled { 0.0 } else { rebate_each / 100.0 };
+            drivers.push(DriverOutcome {
+                urgency: person.urgency,
+                salary_usd_h: person.salary_usd_h,
+                delay_change_s_per_km: change,
+                entitled: o.entitled,
+                net_usd: net,
             });
-            done += 1;
-            progress(done, total);
         }
     }
-    // Summary and groups.
-    let zh = &result.zone_hours;
+    ZoneHour {
+        zone: zh.zone.clone(),
+        start,
+        trips: outcomes.len(),
+        capacity: info.capacity,
+        passes,
+        realized_gamma: if outcomes.is_empty() {
+            0.0
+        } else {
+            passes as f64 / outcomes.len() as f64
+        },
+        price_cents: info.price_cents,
+        forecast_entitled_s_per_km: info
+            .forecast
+            .map(|f| f.entitled_s_per_km)
+            .or(Some(info.d_pp)),
+        forecast_non_entitled_s_per_km: info
+            .forecast
+            .map(|f| f.non_entitled_s_per_km)
+            .or(Some(info.d_npp)),
+        sim_entitled_s_per_km: median(&mut ent),
+        sim_non_entitled_s_per_km: median(&mut non),
+        sim_without_pass_s_per_km: median(&mut base),
+        revenue_cents: s.revenue_cents,
+        rebate_pool_cents: s.pool_cents,
+        non_entitled_vehicles: s.non_entitled_vehicles,
+        rebate_per_vehicle_cents: s.rebate_min_cents,
+        time_value_usd: time_value,
+    }
+}
+
+fn mean(v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+/// The day's summary and its groups by urgency and by income.
+fn summarize(tally: DayTally, wall_s: f64) -> SimResult {
+    let DayTally {
+        mut result,
+        drivers,
+        sum_price,
+        ..
+    } = tally;
+    result.summary = day_summary(&result.zone_hours, &drivers, sum_price, wall_s);
+    result.by_urgency = by_urgency(&drivers);
+    result.by_income = by_income(&drivers);
+    result
+}
+
+fn day_summary(
+    zh: &[ZoneHour],
+    drivers: &[DriverOutcome],
+    sum_price: i64,
+    wall_s: f64,
+) -> SimSummary {
     let trips: usize = zh.iter().map(|z| z.trips).sum();
     let passes: usize = zh.iter().map(|z| z.passes).sum();
     let revenue: i64 = zh.iter().map(|z| z.revenue_cents).sum();
     let pool: i64 = zh.iter().map(|z| z.rebate_pool_cents).sum();
     let time_value: f64 = zh.iter().map(|z| z.time_value_usd).sum();
-    let mean = |v: Vec<f64>| {
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
     let city = (revenue - pool) as f64 / 100.0;
-    result.summary = SimSummary {
+    let mean_change = |entitled: bool| {
+        mean(
+            drivers
+                .iter()
+                .filter(|o| o.entitled == entitled)
+                .map(|o| o.delay_change_s_per_km)
+                .collect(),
+        )
+    };
+    SimSummary {
         trips,
         passes,
         gamma: if trips > 0 {
@@ -752,39 +1094,48 @@ pub async fn run_day(
         revenue_usd: revenue as f64 / 100.0,
         rebates_paid_usd: pool as f64 / 100.0,
         city_usd: city,
-        mean_delay_change_entitled_s_per_km: mean(
-            outcomes_all.iter().filter(|o| o.3).map(|o| o.2).collect(),
-        ),
-        mean_delay_change_non_entitled_s_per_km: mean(
-            outcomes_all.iter().filter(|o| !o.3).map(|o| o.2).collect(),
-        ),
+        mean_delay_change_entitled_s_per_km: mean_change(true),
+        mean_delay_change_non_entitled_s_per_km: mean_change(false),
         time_value_usd_per_day: time_value,
         users_net_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0,
         welfare_usd_per_day: time_value - revenue as f64 / 100.0 + pool as f64 / 100.0 + city,
         zone_hours: zh.len(),
-        wall_s: t0.elapsed().as_secs_f64(),
-    };
-    for u in 1..=10u8 {
-        let mut v: Vec<f64> = outcomes_all
-            .iter()
-            .filter(|o| o.0 == u)
-            .map(|o| o.2)
-            .collect();
-        let net = mean(
-            outcomes_all
-                .iter()
-                .filter(|o| o.0 == u)
-                .map(|o| o.4)
-                .collect(),
-        );
-        if let Some(b) = box_stats(&mut v) {
-            result.by_urgency.push(GroupStats {
-                group: format!("urgency {u}"),
-                delay_change_s_per_km: b,
-                mean_net_usd: net,
-            });
-        }
+        wall_s,
     }
+}
+
+/// The delay changes and mean net of the drivers `member` selects (None when there are none).
+fn group_stats(
+    drivers: &[DriverOutcome],
+    group: String,
+    member: impl Fn(&DriverOutcome) -> bool,
+) -> Option<GroupStats> {
+    let mut v: Vec<f64> = drivers
+        .iter()
+        .filter(|o| member(o))
+        .map(|o| o.delay_change_s_per_km)
+        .collect();
+    let net = mean(
+        drivers
+            .iter()
+            .filter(|o| member(o))
+            .map(|o| o.net_usd)
+            .collect(),
+    );
+    box_stats(&mut v).map(|b| GroupStats {
+        group,
+        delay_change_s_per_km: b,
+        mean_net_usd: net,
+    })
+}
+
+fn by_urgency(drivers: &[DriverOutcome]) -> Vec<GroupStats> {
+    (1..=10u8)
+        .filter_map(|u| group_stats(drivers, format!("urgency {u}"), |o| o.urgency == u))
+        .collect()
+}
+
+fn by_income(drivers: &[DriverOutcome]) -> Vec<GroupStats> {
     let bands = [
         (0.0, 25.0, "15-25 $/h"),
         (25.0, 40.0, "25-40 $/h"),
@@ -792,28 +1143,14 @@ pub async fn run_day(
         (60.0, 100.0, "60-100 $/h"),
         (100.0, f64::INFINITY, "100+ $/h"),
     ];
-    for (lo, hi, label) in bands {
-        let mut v: Vec<f64> = outcomes_all
-            .iter()
-            .filter(|o| o.1 >= lo && o.1 < hi)
-            .map(|o| o.2)
-            .collect();
-        let net = mean(
-            outcomes_all
-                .iter()
-                .filter(|o| o.1 >= lo && o.1 < hi)
-                .map(|o| o.4)
-                .collect(),
-        );
-        if let Some(b) = box_stats(&mut v) {
-            result.by_income.push(GroupStats {
-                group: label.to_string(),
-                delay_change_s_per_km: b,
-                mean_net_usd: net,
-            });
-        }
-    }
-    Ok(result)
+    bands
+        .into_iter()
+        .filter_map(|(lo, hi, label)| {
+            group_stats(drivers, label.to_string(), |o| {
+                o.salary_usd_h >= lo && o.salary_usd_h < hi
+            })
+        })
+        .collect()
 }
 
 /// Start a simulated day in the background of the server (the dashboard's button).
@@ -850,60 +1187,74 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
         st.pool = crate::db::rehearsal_pool(url, state.config.db_pool_size)
             .map_err(AppError::Internal)?;
     }
-    tokio::spawn(async move {
-        let pool = st.pool.clone();
-        let cancel_flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let cf = cancel_flag.clone();
-        let p2 = pool.clone();
-        let watcher = tokio::spawn(async move {
-            loop {
-                tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-                let c: Option<bool> =
-                    sqlx::query_scalar("SELECT cancel_requested FROM sim_runs WHERE id = $1")
-                        .bind(id)
-                        .fetch_optional(&p2)
-                        .await
-                        .ok()
-                        .flatten();
-                if c == Some(true) {
-                    cf.store(true, std::sync::atomic::Ordering::SeqCst);
-                    break;
-                }
-            }
-        });
-        let p3 = pool.clone();
-        let progress = move |done: usize, total: usize| {
-            let p3 = p3.clone();
-            let frac = done as f64 / total.max(1) as f64;
-            tokio::spawn(async move {
-                let _ = sqlx::query("UPDATE sim_runs SET progress = $2 WHERE id = $1")
-                    .bind(id)
-                    .bind(frac)
-                    .execute(&p3)
-                    .await;
-            });
-        };
-        let cflag = cancel_flag.clone();
-        let r = run_day(&st, &req, &progress, &move || {
-            cflag.load(std::sync::atomic::Ordering::SeqCst)
-        })
-        .await;
-        watcher.abort();
-        let cancelled = cancel_flag.load(std::sync::atomic::Ordering::SeqCst);
-        let _ = match r {
-            Ok(res) => {
-                sqlx::query("UPDATE sim_runs SET status = $2, result = $3, progress = CASE WHEN $2 = 'done' THEN 1 ELSE progress END, finished_at = $4 WHERE id = $1")
-                    .bind(id)
-                    .bind(if cancelled { "cancelled" } else { "done" })
-                    .bind(serde_json::to_value(&res).unwrap())
-                    .bind(Utc::now())
-                    .execute(&pool)
-                    .await
-            }
-            Err(e) => sqlx::query("UPDATE sim_runs SET status = 'failed', error = $2, finished_at = $3 WHERE id = $1").bind(id).bind(e.to_string()).bind(Utc::now()).execute(&pool).await,
-        };
-    });
+    tokio::spawn(run_recorded(st, id, req));
     Ok(id)
+}
+
+/// Run the day, recording its progress, cancellation and result in `sim_runs` row `id`.
+async fn run_recorded(st: AppState, id: Uuid, req: SimRequest) {
+    let pool = st.pool.clone();
+    let cancel_flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let watcher = watch_cancel(pool.clone(), id, cancel_flag.clone());
+    let progress = record_progress(pool.clone(), id);
+    let cflag = cancel_flag.clone();
+    let r = run_day(&st, &req, &progress, &move || {
+        cflag.load(std::sync::atomic::Ordering::SeqCst)
+    })
+    .await;
+    watcher.abort();
+    let cancelled = cancel_flag.load(std::sync::atomic::Ordering::SeqCst);
+    let _ = match r {
+        Ok(res) => {
+            sqlx::query("UPDATE sim_runs SET status = $2, result = $3, progress = CASE WHEN $2 = 'done' THEN 1 ELSE progress END, finished_at = $4 WHERE id = $1")
+                .bind(id)
+                .bind(if cancelled { "cancelled" } else { "done" })
+                .bind(serde_json::to_value(&res).unwrap())
+                .bind(Utc::now())
+                .execute(&pool)
+                .await
+        }
+        Err(e) => sqlx::query("UPDATE sim_runs SET status = 'failed', error = $2, finished_at = $3 WHERE id = $1").bind(id).bind(e.to_string()).bind(Utc::now()).execute(&pool).await,
+    };
+}
+
+/// Poll `sim_runs` row `id` every 500 ms and raise `flag` once a cancel is requested.
+fn watch_cancel(
+    pool: sqlx::PgPool,
+    id: Uuid,
+    flag: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+            let c: Option<bool> =
+                sqlx::query_scalar("SELECT cancel_requested FROM sim_runs WHERE id = $1")
+                    .bind(id)
+                    .fetch_optional(&pool)
+                    .await
+                    .ok()
+                    .flatten();
+            if c == Some(true) {
+                flag.store(true, std::sync::atomic::Ordering::SeqCst);
+                break;
+            }
+        }
+    })
+}
+
+/// A progress callback that stores the fraction done in `sim_runs` row `id` (in the background).
+fn record_progress(pool: sqlx::PgPool, id: Uuid) -> impl Fn(usize, usize) + Send + Sync {
+    move |done: usize, total: usize| {
+        let pool = pool.clone();
+        let frac = done as f64 / total.max(1) as f64;
+        tokio::spawn(async move {
+            let _ = sqlx::query("UPDATE sim_runs SET progress = $2 WHERE id = $1")
+                .bind(id)
+                .bind(frac)
+                .execute(&pool)
+                .await;
+        });
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
