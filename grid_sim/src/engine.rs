@@ -3,7 +3,7 @@
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
 use crate::network::{
-    lane_for_turn, CostToGo, Network, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
+    lane_for_turn, CostToGo, Network, Seg, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
 };
 use crate::rng::Rng;
 use std::collections::VecDeque;
@@ -165,6 +165,21 @@ struct Hot {
     pos: f64,
     spd: f64,
     sf: f64,
+}
+
+/// One vehicle during the speed update of its lane (phase A), with its previous-second state.
+struct Ego<'n> {
+    /// Its lane and that lane's index.
+    sg: &'n Seg,
+    s: usize,
+    v: usize,
+    /// Speed and speed factor.
+    sp: f64,
+    sf: f64,
+    /// Distance to the end of the lane.
+    d: f64,
+    /// Desired speed capped by the acceleration.
+    cap: f64,
 }
 
 /// Per-signal controller state.
@@ -891,12 +906,28 @@ impl<'a> Sim<'a> {
         }
     }
 
-    /// Step 5: vehicle dynamics for second t.
+    /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
-        let net = self.net;
         self.lc_cand.clear();
-        let mut halting = 0usize;
-        // drop empty segments from the active set
+        self.prune_active();
+        self.snapshot_lane_backs();
+        // Phase A+B: new speeds from the previous state (synchronous update), then positions.
+        let halting = self.move_vehicles();
+        if rec {
+            self.queue_halt_sum += halting as f64;
+        }
+        self.commit_halts();
+        // Phase C: transfers across segment ends.
+        self.transfer_lane_ends(t);
+        // Phase D: strategic lane changes, then passages of the vehicles that entered a lane.
+        self.strategic_lane_changes(t);
+        self.count_entered(t);
+        // Phase E: insertions.
+        self.insert_waiting(t);
+    }
+
+    /// Drop empty segments from the active set.
+    fn prune_active(&mut self) {
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
             let mut keep = w;
@@ -909,8 +940,11 @@ impl<'a> Sim<'a> {
             }
             self.active[wi] = keep;
         }
-        // Rear vehicle of every active lane as of the previous second (leaders across segment
-        // boundaries read these, so positions can be updated in the same pass).
+    }
+
+    /// Rear vehicle of every active lane as of the previous second (leaders across segment
+    /// boundaries read these, so positions can be updated in the same pass).
+    fn snapshot_lane_backs(&mut self) {
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
@@ -922,165 +956,217 @@ impl<'a> Sim<'a> {
                 }
             }
         }
-        // Phase A+B: new speeds from the previous state (synchronous update), then positions.
+    }
+
+    /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
+    /// the previous second).
+    fn move_vehicles(&mut self) -> usize {
+        let mut halting = 0usize;
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
                 let s = wi * 64 + wbits.trailing_zeros() as usize;
                 wbits &= wbits - 1;
-                let sg = &net.segs[s];
-                let n = self.lanes[s].len();
-                self.vehicle_updates += n as u64;
-                let mut ids = std::mem::take(&mut self.scratch);
-                ids.clear();
-                ids.extend(self.lanes[s].iter().copied());
-                let mut h = 0u16;
-                let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-                for (i, &vid) in ids.iter().enumerate() {
-                    let v = vid as usize;
-                    let x = self.hot[v].pos;
-                    let sp = self.hot[v].spd;
-                    let sfv = self.hot[v].sf;
-                    let d = sg.len - x;
-                    let vdes = sg.vlim * sfv;
-                    let cap = vdes.min(sp + ACCEL);
-                    // beyond this distance no leader or stop point can bind this step
-                    let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
-                    let mut vsafe = f64::INFINITY;
-                    let mut turn = 1u8;
-                    let mut right_lane = true;
-                    match sg.kind {
-                        SegKind::Approach => {
-                            if sp < HALT_SPEED {
-                                halting += 1;
-                            }
-                            turn = self.next_turn(v as u32);
-                            if sg.lane != lane_for_turn(turn) {
-                                if i == 0 && sp < HALT_SPEED && d < 1.0 {
-                                    self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                                    if self.lc_wait[v] >= self.wrong_lane_timeout {
-                                        turn = self.reroute(v as u32, s as u32, false).unwrap();
-                                    }
-                                } else {
-                                    self.lc_wait[v] = 0;
-                                }
-                            }
-                            if sg.lane != lane_for_turn(turn) {
-                                right_lane = false;
-                                if d < reach {
-                                    vsafe = stop_speed(d);
-                                }
-                                self.lc_cand.push(v as u32);
-                            }
-                        }
-                        SegKind::Entry => {
-                            turn = self.next_turn(v as u32);
-                            if sg.lane != lane_for_turn(turn) {
-                                self.lc_cand.push(v as u32);
-                            }
-                        }
-                        _ => {}
-                    }
-                    if i > 0 {
-                        let gap = prev_x - VEH_LEN - MIN_GAP - x;
-                        if gap < reach {
-                            vsafe = vsafe.min(follow_speed(gap, prev_sp));
-                        }
-                    } else if d < reach {
-                        match sg.kind {
-                            SegKind::Approach => {
-                                if right_lane {
-                                    let mut int = sg.conn[turn as usize];
-                                    let light = self.light(sg.sig, net.segs[int as usize].phase);
-                                    let mut open = match light {
-                                        Light::G => true,
-                                        Light::Y => d < brake_gap(sp),
-                                        Light::R => false,
-                                    };
-                                    let mut tgt = net.segs[int as usize].next;
-                                    if open && !self.room_after(int, tgt) {
-                                        open = false;
-                                        // spill-back: after waiting long enough on green at the
-                                        // line, take another movement of this lane with room
-                                        if sp < HALT_SPEED && d < 1.0 {
-                                            self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                                            if self.lc_wait[v] >= self.wrong_lane_timeout {
-                                                if let Some(t2) =
-                                                    self.reroute(v as u32, s as u32, true)
-                                                {
-                                                    turn = t2;
-                                                    int = sg.conn[turn as usize];
-                                                    tgt = net.segs[int as usize].next;
-                                                    open = true;
-                                                }
-                                            }
-                                        }
-                                    } else if open {
-                                        self.lc_wait[v] = 0;
-                                    }
-                                    if !open {
-                                        vsafe = vsafe.min(stop_speed(d));
-                                    } else {
-                                        let isg = &net.segs[int as usize];
-                                        if isg.vlim * sfv < cap {
-                                            vsafe = vsafe.min(free_speed(d, isg.vlim * sfv));
-                                        }
-                                        if !self.lanes[int as usize].is_empty() {
-                                            let gap =
-                                                d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
-                                            vsafe = vsafe.min(follow_speed(
-                                                gap,
-                                                self.back_spd[int as usize],
-                                            ));
-                                        } else if !self.lanes[tgt as usize].is_empty() {
-                                            let gap = d + isg.len + self.back_pos[tgt as usize]
-                                                - VEH_LEN
-                                                - MIN_GAP;
-                                            vsafe = vsafe.min(follow_speed(
-                                                gap,
-                                                self.back_spd[tgt as usize],
-                                            ));
-                                        }
-                                    }
-                                }
-                            }
-                            SegKind::Exit => {}
-                            _ => {
-                                let nx = sg.next;
-                                let nsg = &net.segs[nx as usize];
-                                if nsg.vlim < sg.vlim {
-                                    vsafe = vsafe.min(free_speed(d, nsg.vlim * sfv));
-                                }
-                                if !self.lanes[nx as usize].is_empty() {
-                                    let gap = d + self.back_pos[nx as usize] - VEH_LEN - MIN_GAP;
-                                    vsafe =
-                                        vsafe.min(follow_speed(gap, self.back_spd[nx as usize]));
-                                }
-                            }
-                        }
-                    }
-                    let vmax = cap.min(vsafe);
-                    let vmin = (sp - DECEL).max(0.0).min(vmax);
-                    let u = self.dyn_rng.uniform();
-                    let vd = if vmax < ACCEL {
-                        vmax - SIGMA * vmax * u
-                    } else {
-                        vmax - SIGMA * ACCEL * u
-                    };
-                    let nv = vmin.max(vd.max(0.0));
-                    prev_x = x;
-                    prev_sp = sp;
-                    self.hot[v].spd = nv;
-                    self.hot[v].pos = x + nv;
-                    h += (nv < HALT_SPEED) as u16;
-                }
-                self.halt_next[s] = h;
-                self.scratch = ids;
+                halting += self.move_lane(s);
             }
         }
-        if rec {
-            self.queue_halt_sum += halting as f64;
+        halting
+    }
+
+    /// Phase A+B on lane `s`, front to back: each vehicle's new speed from the previous state of
+    /// its leader (the vehicle ahead, read before it moved; for the first vehicle the stop line
+    /// or the rear of the next lane), then its position. Fills `halt_next[s]`; returns the
+    /// vehicles halting on `s` before the update if it is an approach lane.
+    #[inline]
+    fn move_lane(&mut self, s: usize) -> usize {
+        let net = self.net;
+        let sg = &net.segs[s];
+        self.vehicle_updates += self.lanes[s].len() as u64;
+        let mut ids = std::mem::take(&mut self.scratch);
+        ids.clear();
+        ids.extend(self.lanes[s].iter().copied());
+        let mut halting = 0usize;
+        let mut h = 0u16;
+        let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+        for (i, &vid) in ids.iter().enumerate() {
+            let v = vid as usize;
+            let Hot {
+                pos: x,
+                spd: sp,
+                sf,
+            } = self.hot[v];
+            let d = sg.len - x;
+            let cap = (sg.vlim * sf).min(sp + ACCEL);
+            let e = Ego {
+                sg,
+                s,
+                v,
+                sp,
+                sf,
+                d,
+                cap,
+            };
+            // beyond this distance no leader or stop point can bind this step
+            let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
+            if sg.kind == SegKind::Approach && sp < HALT_SPEED {
+                halting += 1;
+            }
+            let (turn, right_lane) = self.turn_intent(&e, i == 0);
+            let mut vsafe = f64::INFINITY;
+            if !right_lane && d < reach {
+                vsafe = stop_speed(d);
+            }
+            if i > 0 {
+                let gap = prev_x - VEH_LEN - MIN_GAP - x;
+                if gap < reach {
+                    vsafe = vsafe.min(follow_speed(gap, prev_sp));
+                }
+            } else if d < reach {
+                vsafe = match sg.kind {
+                    SegKind::Approach if right_lane => self.junction_bound(&e, turn, vsafe),
+                    SegKind::Approach | SegKind::Exit => vsafe,
+                    _ => self.next_lane_bound(&e, vsafe),
+                };
+            }
+            let nv = self.krauss_speed(sp, cap.min(vsafe));
+            prev_x = x;
+            prev_sp = sp;
+            self.hot[v].spd = nv;
+            self.hot[v].pos = x + nv;
+            h += (nv < HALT_SPEED) as u16;
         }
+        self.halt_next[s] = h;
+        self.scratch = ids;
+        halting
+    }
+
+    /// Phase A, lane choice: the turn vehicle `e.v` takes at its next junction and whether its
+    /// lane serves it (always true off approach lanes). Vehicles in the wrong lane of an approach
+    /// or entry lane become lane-change candidates; the first vehicle of an approach lane halted
+    /// at the line in the wrong lane is rerouted after the wrong-lane time-out.
+    #[inline]
+    fn turn_intent(&mut self, e: &Ego, first: bool) -> (u8, bool) {
+        let v = e.v;
+        let mut turn = 1u8;
+        match e.sg.kind {
+            SegKind::Approach => {
+                turn = self.next_turn(v as u32);
+                if e.sg.lane != lane_for_turn(turn) {
+                    if first && e.sp < HALT_SPEED && e.d < 1.0 {
+                        self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                        if self.lc_wait[v] >= self.wrong_lane_timeout {
+                            turn = self.reroute(v as u32, e.s as u32, false).unwrap();
+                        }
+                    } else {
+                        self.lc_wait[v] = 0;
+                    }
+                }
+                if e.sg.lane != lane_for_turn(turn) {
+                    self.lc_cand.push(v as u32);
+                    return (turn, false);
+                }
+            }
+            SegKind::Entry => {
+                turn = self.next_turn(v as u32);
+                if e.sg.lane != lane_for_turn(turn) {
+                    self.lc_cand.push(v as u32);
+                }
+            }
+            _ => {}
+        }
+        (turn, true)
+    }
+
+    /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
+    /// the stop line if its movement is closed, else by the movement's speed limit and the rear
+    /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    #[inline]
+    fn junction_bound(&mut self, e: &Ego, turn: u8, mut vsafe: f64) -> f64 {
+        let Some((int, tgt)) = self.movement_open(e, turn) else {
+            return vsafe.min(stop_speed(e.d));
+        };
+        let isg = &self.net.segs[int as usize];
+        if isg.vlim * e.sf < e.cap {
+            vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
+        }
+        if !self.lanes[int as usize].is_empty() {
+            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
+        } else if !self.lanes[tgt as usize].is_empty() {
+            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
+        }
+        vsafe
+    }
+
+    /// Phase A, junction entry: the (internal, target) lanes of the movement the first vehicle of
+    /// an approach lane may enter, or `None` if it must stop at the line (red, yellow it can stop
+    /// for, or no room after the junction). After waiting long enough halted at the line on green
+    /// in front of a full target lane it takes another movement of its lane with room.
+    #[inline]
+    fn movement_open(&mut self, e: &Ego, turn: u8) -> Option<(u32, u32)> {
+        let net = self.net;
+        let mut int = e.sg.conn[turn as usize];
+        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let mut open = match light {
+            Light::G => true,
+            Light::Y => e.d < brake_gap(e.sp),
+            Light::R => false,
+        };
+        let mut tgt = net.segs[int as usize].next;
+        if open && !self.room_after(int, tgt) {
+            open = false;
+            // spill-back: after waiting long enough on green at the line, take another movement
+            // of this lane with room
+            if e.sp < HALT_SPEED && e.d < 1.0 {
+                let v = e.v;
+                self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                if self.lc_wait[v] >= self.wrong_lane_timeout {
+                    if let Some(t2) = self.reroute(v as u32, e.s as u32, true) {
+                        int = e.sg.conn[t2 as usize];
+                        tgt = net.segs[int as usize].next;
+                        open = true;
+                    }
+                }
+            }
+        } else if open {
+            self.lc_wait[e.v] = 0;
+        }
+        open.then_some((int, tgt))
+    }
+
+    /// Phase A, first vehicle of a lane other than an approach or exit lane: `vsafe` bounded by a
+    /// lower speed limit and the rear vehicle of the next lane.
+    #[inline]
+    fn next_lane_bound(&self, e: &Ego, mut vsafe: f64) -> f64 {
+        let nx = e.sg.next as usize;
+        let nsg = &self.net.segs[nx];
+        if nsg.vlim < e.sg.vlim {
+            vsafe = vsafe.min(free_speed(e.d, nsg.vlim * e.sf));
+        }
+        if !self.lanes[nx].is_empty() {
+            let gap = e.d + self.back_pos[nx] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[nx]));
+        }
+        vsafe
+    }
+
+    /// Phase A, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
+    /// `sp` (one draw of the dynamics stream per vehicle).
+    #[inline]
+    fn krauss_speed(&mut self, sp: f64, vmax: f64) -> f64 {
+        let vmin = (sp - DECEL).max(0.0).min(vmax);
+        let u = self.dyn_rng.uniform();
+        let vd = if vmax < ACCEL {
+            vmax - SIGMA * vmax * u
+        } else {
+            vmax - SIGMA * ACCEL * u
+        };
+        vmin.max(vd.max(0.0))
+    }
+
+    /// After phase B: the halting counts of the updated speeds become current.
+    fn commit_halts(&mut self) {
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
@@ -1089,8 +1175,12 @@ impl<'a> Sim<'a> {
                 self.halt[s] = self.halt_next[s];
             }
         }
-        // Phase C: transfers across segment ends (segments filled during the pass are visited
-        // if they come later in index order).
+    }
+
+    /// Phase C: transfers across segment ends (segments filled during the pass are visited if
+    /// they come later in index order).
+    fn transfer_lane_ends(&mut self, t: i64) {
+        let net = self.net;
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
@@ -1111,13 +1201,21 @@ impl<'a> Sim<'a> {
                 };
             }
         }
-        // Phase D: strategic lane changes (vehicles that just entered an edge may change in the
-        // same step, as in SUMO).
+    }
+
+    /// Phase D: strategic lane changes (vehicles that just entered an edge may change in the
+    /// same step, as in SUMO).
+    fn strategic_lane_changes(&mut self, t: i64) {
         let cands = std::mem::take(&mut self.lc_cand);
         for &v in cands.iter() {
             self.try_lane_change(v, t);
         }
         self.lc_cand = cands;
+    }
+
+    /// Passages of the vehicles that entered a lane this step (counted after their lane changes,
+    /// if second t + 1 is recorded); clears the list.
+    fn count_entered(&mut self, t: i64) {
         if self.in_window(t + 1) {
             let ent = std::mem::take(&mut self.entered);
             for &v in ent.iter() {
@@ -1129,7 +1227,12 @@ impl<'a> Sim<'a> {
             self.entered = ent;
         }
         self.entered.clear();
-        // Phase E: insertions.
+    }
+
+    /// Phase E: the first waiting vehicle of each entrance is inserted, at rest, if its entry
+    /// lane has room behind the last vehicle.
+    fn insert_waiting(&mut self, t: i64) {
+        let net = self.net;
         for e in 0..self.waiting.len() {
             let Some(&v) = self.waiting[e].front() else {
                 continue;
@@ -1141,24 +1244,29 @@ impl<'a> Sim<'a> {
             };
             if ok {
                 self.waiting[e].pop_front();
-                self.n_waiting -= 1;
-                self.n_in_net += 1;
-                if self.level[v as usize] as u16 >= self.preempt {
-                    self.n_preempt_in_net += 1;
-                }
-                let vi = v as usize;
-                self.hot[vi].pos = VEH_LEN;
-                self.hot[vi].spd = 0.0;
-                self.seg[vi] = lane;
-                self.ins_t[vi] = t as i32;
-                self.halt[lane as usize] += 1;
-                self.mark(lane);
-                if self.in_window(t + 1) {
-                    self.start_t[vi] = (t + 1) as i32;
-                }
-                self.lanes[lane as usize].push_back(v);
+                self.insert(v, lane, t);
             }
         }
+    }
+
+    /// Put waiting vehicle `v` (already popped from its entrance queue) on entry lane `lane`.
+    fn insert(&mut self, v: u32, lane: u32, t: i64) {
+        self.n_waiting -= 1;
+        self.n_in_net += 1;
+        if self.level[v as usize] as u16 >= self.preempt {
+            self.n_preempt_in_net += 1;
+        }
+        let vi = v as usize;
+        self.hot[vi].pos = VEH_LEN;
+        self.hot[vi].spd = 0.0;
+        self.seg[vi] = lane;
+        self.ins_t[vi] = t as i32;
+        self.halt[lane as usize] += 1;
+        self.mark(lane);
+        if self.in_window(t + 1) {
+            self.start_t[vi] = (t + 1) as i32;
+        }
+        self.lanes[lane as usize].push_back(v);
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
