@@ -3,7 +3,7 @@
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
 use crate::network::{
-    lane_for_turn, CostToGo, Network, Seg, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
+    lane_for_turn, CostToGo, Network, Route, Seg, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
 };
 use crate::rng::Rng;
 use std::collections::VecDeque;
@@ -1624,199 +1624,245 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
     finish(cfg, net, &spawns, sim)
 }
 
+/// Per-vehicle outcomes gathered by [`finish`]: delay samples [s/km] per group, the reference
+/// total travel time, spawns inside the window and the trip records.
+#[derive(Default)]
+struct Tally {
+    all: Vec<f64>,
+    ent: Vec<f64>,
+    non: Vec<f64>,
+    lev: [Vec<f64>; 4],
+    /// Any level above 1 (with levels 0 / 1 only, the per-level delays are the non-entitled /
+    /// entitled ones).
+    multi_level: bool,
+    ttt_ref: f64,
+    spawned_in_window: usize,
+    trips: Vec<TripRecord>,
+}
+
+/// Metrics assembly after the last second: per-vehicle delays, then the figures.
 fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResult {
+    let mut tally = tally_vehicles(cfg, net, spawns, &sim);
+    let metrics = assemble_metrics(cfg, net, &sim, spawns.len(), &mut tally);
+    RunResult {
+        seed: cfg.seed,
+        metrics,
+        trips: tally.trips,
+    }
+}
+
+/// Delay sample (and trip record) of every spawned vehicle under the metric definitions.
+fn tally_vehicles(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: &Sim) -> Tally {
     let defs = cfg.effective_metric_defs();
-    let warmup = sim.warmup;
-    let horizon = sim.horizon;
-    let t_rec_h = (horizon - warmup) as f64 / 3600.0;
-    let t_rec_h = if t_rec_h > 0.0 { t_rec_h } else { 1.0 / 3600.0 };
-    let nv = spawns.len();
-    let mut d_all = Vec::new();
-    let mut d_ent = Vec::new();
-    let mut d_non = Vec::new();
-    let mut d_lev: [Vec<f64>; 4] = Default::default();
-    // with levels 0 / 1 only, the per-level delays are the non-entitled / entitled ones
-    let multi_level = sim.level.iter().any(|&l| l > 1);
-    let mut ttt_ref = 0.0;
-    let mut trips = Vec::new();
-    let mut spawned_in_window = 0usize;
-    for v in 0..nv {
-        let sp = &spawns[v];
-        if (sp.t as i64) >= warmup {
-            spawned_in_window += 1;
+    let mut ty = Tally {
+        multi_level: sim.level.iter().any(|&l| l > 1),
+        ..Default::default()
+    };
+    for (v, sp) in spawns.iter().enumerate() {
+        if (sp.t as i64) >= sim.warmup {
+            ty.spawned_in_window += 1;
         }
         let ro = &net.routes[sp.route as usize];
-        let inserted = sim.ins_t[v] >= 0;
-        let mut delay_pk: Option<f64> = None;
         let (dist, metric_delay) = match defs {
             MetricDefs::Reference => {
-                let dist = ro.ref_distance_m.unwrap_or(ro.distance_m);
-                let min_t = ro.ref_min_time_s.unwrap_or(ro.free_flow_s + 1.0);
-                // start: first recorded second on the entry edge
-                let mut started = sim.start_t[v] >= 0;
-                if started {
-                    let le = sim.leave_entry_t[v];
-                    if le >= 0 && (le as i64) < sim.start_t[v] as i64 {
-                        started = false;
-                    }
-                }
-                let tt = if started {
-                    let last = if sim.leave_t[v] >= 0 {
-                        (sim.leave_t[v] as i64).min(horizon)
-                    } else {
-                        horizon
-                    };
-                    (last - sim.start_t[v] as i64) as f64
-                } else {
-                    -1.0
-                };
-                ttt_ref += tt;
-                let completed = started && sim.seen_exit[v] && tt >= min_t;
-                (dist, if completed { Some(tt - min_t) } else { None })
+                let (dist, tt, delay) = reference_trip(sim, ro, v);
+                ty.ttt_ref += tt;
+                (dist, delay)
             }
-            _ => {
-                let dist = ro.distance_m;
-                let completed =
-                    inserted && (sim.ins_t[v] as i64 + 1) >= warmup && sim.leave_t[v] >= 0;
-                let d = if completed {
-                    Some((sim.leave_t[v] - sim.ins_t[v]) as f64 - ro.free_flow_s)
-                } else {
-                    None
-                };
-                (dist, d)
-            }
+            _ => project_trip(sim, ro, v),
         };
+        let mut delay_pk: Option<f64> = None;
         if let Some(dl) = metric_delay {
             let pk = dl / (dist / 1000.0);
             delay_pk = Some(pk);
-            d_all.push(pk);
+            ty.all.push(pk);
             if sim.ent[v] {
-                d_ent.push(pk);
+                ty.ent.push(pk);
             } else {
-                d_non.push(pk);
+                ty.non.push(pk);
             }
-            if multi_level {
-                d_lev[(sim.level[v] as usize).min(3)].push(pk);
+            if ty.multi_level {
+                ty.lev[(sim.level[v] as usize).min(3)].push(pk);
             }
         }
         if cfg.record_trips {
-            trips.push(TripRecord {
-                vehicle: v as u32,
-                entrance: sp.entrance,
-                route: sp.route,
-                entitled: sim.ent[v],
-                level: sim.level[v],
-                depart_s: sp.t as f64,
-                arrive_s: if sim.leave_t[v] >= 0 {
-                    Some(sim.leave_t[v] as f64 + 1.0)
-                } else {
-                    None
-                },
-                distance_m: dist,
-                delay_s_per_km: delay_pk,
-                signals_passed: sim.cursor[v],
-                insert_s: if inserted {
-                    Some(sim.ins_t[v] as f64 + 1.0)
-                } else {
-                    None
-                },
-            });
+            ty.trips.push(trip_record(sim, sp, v, dist, delay_pk));
         }
     }
-    let n_done = d_all.len();
-    let (n_e, n_n) = (d_ent.len(), d_non.len());
-    let by_level = if multi_level {
-        d_lev.map(|mut d| mean_median(&mut d))
+    ty
+}
+
+/// Reference definitions for vehicle `v`: (distance, travel time or -1 if not started, delay if
+/// completed). The trip starts in its first recorded second on the entry edge.
+fn reference_trip(sim: &Sim, ro: &Route, v: usize) -> (f64, f64, Option<f64>) {
+    let dist = ro.ref_distance_m.unwrap_or(ro.distance_m);
+    let min_t = ro.ref_min_time_s.unwrap_or(ro.free_flow_s + 1.0);
+    let mut started = sim.start_t[v] >= 0;
+    if started {
+        let le = sim.leave_entry_t[v];
+        if le >= 0 && (le as i64) < sim.start_t[v] as i64 {
+            started = false;
+        }
+    }
+    let tt = if started {
+        let last = if sim.leave_t[v] >= 0 {
+            (sim.leave_t[v] as i64).min(sim.horizon)
+        } else {
+            sim.horizon
+        };
+        (last - sim.start_t[v] as i64) as f64
     } else {
-        Default::default()
+        -1.0
     };
-    let delays = GroupDelays {
-        all: mean_median(&mut d_all),
-        entitled: mean_median(&mut d_ent),
-        non_entitled: mean_median(&mut d_non),
+    let completed = started && sim.seen_exit[v] && tt >= min_t;
+    (dist, tt, if completed { Some(tt - min_t) } else { None })
+}
+
+/// Project definitions for vehicle `v`: (distance, delay if inserted in the window and finished).
+fn project_trip(sim: &Sim, ro: &Route, v: usize) -> (f64, Option<f64>) {
+    let inserted = sim.ins_t[v] >= 0;
+    let completed = inserted && (sim.ins_t[v] as i64 + 1) >= sim.warmup && sim.leave_t[v] >= 0;
+    let d = if completed {
+        Some((sim.leave_t[v] - sim.ins_t[v]) as f64 - ro.free_flow_s)
+    } else {
+        None
     };
-    let samples = (horizon - warmup + 1) as f64;
+    (ro.distance_m, d)
+}
+
+fn trip_record(sim: &Sim, sp: &Spawn, v: usize, dist: f64, delay_pk: Option<f64>) -> TripRecord {
+    TripRecord {
+        vehicle: v as u32,
+        entrance: sp.entrance,
+        route: sp.route,
+        entitled: sim.ent[v],
+        level: sim.level[v],
+        depart_s: sp.t as f64,
+        arrive_s: if sim.leave_t[v] >= 0 {
+            Some(sim.leave_t[v] as f64 + 1.0)
+        } else {
+            None
+        },
+        distance_m: dist,
+        delay_s_per_km: delay_pk,
+        signals_passed: sim.cursor[v],
+        insert_s: if sim.ins_t[v] >= 0 {
+            Some(sim.ins_t[v] as f64 + 1.0)
+        } else {
+            None
+        },
+    }
+}
+
+/// `num / den`, 0 when `den` is not positive.
+#[inline]
+fn ratio(num: f64, den: f64) -> f64 {
+    if den > 0.0 {
+        num / den
+    } else {
+        0.0
+    }
+}
+
+/// Length of the recording window [h] (one second if empty).
+fn window_hours(sim: &Sim) -> f64 {
+    let t_rec_h = (sim.horizon - sim.warmup) as f64 / 3600.0;
+    if t_rec_h > 0.0 {
+        t_rec_h
+    } else {
+        1.0 / 3600.0
+    }
+}
+
+/// Expected spawns in the recording window (the reference completion rate's denominator).
+fn expected_spawns(cfg: &SimConfig, net: &Network, sim: &Sim, t_rec_h: f64) -> f64 {
     let n_ent = net.entrances.len() as f64;
-    let expected = match &cfg.flow_profile {
+    match &cfg.flow_profile {
         None => n_ent * cfg.flow_veh_h * t_rec_h,
         Some(p) => {
             let mut s = 0.0;
-            for t in warmup..horizon {
+            for t in sim.warmup..sim.horizon {
                 s += p[((t / 3600) as usize).min(p.len() - 1)] / 3600.0;
             }
             s * n_ent
         }
+    }
+}
+
+/// The figures whose definition follows the metric definitions: passages per hour, completion
+/// rate, mean queue and total travel time.
+fn defined_figures(cfg: &SimConfig, net: &Network, sim: &Sim, ty: &Tally) -> [f64; 4] {
+    let t_rec_h = window_hours(sim);
+    let samples = (sim.horizon - sim.warmup + 1) as f64;
+    let n_done = ty.all.len() as f64;
+    match cfg.effective_metric_defs() {
+        MetricDefs::Reference => [
+            sim.ref_passages as f64 / t_rec_h,
+            ratio(n_done, expected_spawns(cfg, net, sim, t_rec_h)),
+            sim.queue_ref_sum / samples,
+            ty.ttt_ref,
+        ],
+        _ => [
+            sim.proj_passages as f64 / t_rec_h,
+            ratio(n_done, ty.spawned_in_window as f64),
+            sim.queue_halt_sum / samples,
+            sim.veh_sec,
+        ],
+    }
+}
+
+/// All metrics from the recorded sums and the per-vehicle tally (whose samples get sorted).
+fn assemble_metrics(
+    cfg: &SimConfig,
+    net: &Network,
+    sim: &Sim,
+    nv: usize,
+    ty: &mut Tally,
+) -> Metrics {
+    let t_rec_h = window_hours(sim);
+    let samples = (sim.horizon - sim.warmup + 1) as f64;
+    let [passages_per_h, completion_rate, mean_queue_veh, total_travel_time_s] =
+        defined_figures(cfg, net, sim, ty);
+    let (n_done, n_e, n_n) = (ty.all.len(), ty.ent.len(), ty.non.len());
+    let delays = GroupDelays {
+        all: mean_median(&mut ty.all),
+        entitled: mean_median(&mut ty.ent),
+        non_entitled: mean_median(&mut ty.non),
     };
-    let m = Metrics {
+    let delay_by_level_s_per_km = if ty.multi_level {
+        ty.lev.each_mut().map(|d| mean_median(d))
+    } else {
+        [
+            delays.non_entitled,
+            delays.entitled,
+            Default::default(),
+            Default::default(),
+        ]
+    };
+    Metrics {
         delay_s_per_km: delays,
-        passages_per_h: match defs {
-            MetricDefs::Reference => sim.ref_passages as f64 / t_rec_h,
-            _ => sim.proj_passages as f64 / t_rec_h,
-        },
+        passages_per_h,
         outflow_veh_per_h: sim.outflow as f64 / t_rec_h,
-        completion_rate: match defs {
-            MetricDefs::Reference => {
-                if expected > 0.0 {
-                    n_done as f64 / expected
-                } else {
-                    0.0
-                }
-            }
-            _ => {
-                if spawned_in_window > 0 {
-                    n_done as f64 / spawned_in_window as f64
-                } else {
-                    0.0
-                }
-            }
-        },
-        mean_queue_veh: match defs {
-            MetricDefs::Reference => sim.queue_ref_sum / samples,
-            _ => sim.queue_halt_sum / samples,
-        },
-        total_travel_time_s: match defs {
-            MetricDefs::Reference => ttt_ref,
-            _ => sim.veh_sec,
-        },
+        completion_rate,
+        mean_queue_veh,
+        total_travel_time_s,
         phase_switches_per_intersection_h: sim.state_changes as f64
             / net.n_signals() as f64
             / t_rec_h,
-        mean_green_s: if sim.green_n > 0.0 {
-            sim.green_sum / sim.green_n
-        } else {
-            0.0
-        },
-        mean_red_s: if sim.red_n > 0.0 {
-            sim.red_sum / sim.red_n
-        } else {
-            0.0
-        },
+        mean_green_s: ratio(sim.green_sum, sim.green_n),
+        mean_red_s: ratio(sim.red_sum, sim.red_n),
         max_red_s: sim.red_max,
         max_red_occupied_s: sim.red_occ_max,
         vehicles_spawned: nv as f64,
         vehicles_completed: n_done as f64,
         completed_entitled: n_e as f64,
         completed_non_entitled: n_n as f64,
-        vehicles_spawned_in_window: spawned_in_window as f64,
+        vehicles_spawned_in_window: ty.spawned_in_window as f64,
         vehicles_in_network_at_end: sim.n_in_net as f64,
         vehicles_waiting_insertion_at_end: sim.n_waiting as f64,
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
         wrong_lane_reroutes: sim.reroutes as f64,
-        delay_by_level_s_per_km: if multi_level {
-            by_level
-        } else {
-            [
-                delays.non_entitled,
-                delays.entitled,
-                Default::default(),
-                Default::default(),
-            ]
-        },
-    };
-    RunResult {
-        seed: cfg.seed,
-        metrics: m,
-        trips,
+        delay_by_level_s_per_km,
     }
 }
