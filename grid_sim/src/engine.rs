@@ -182,6 +182,22 @@ struct Ego<'n> {
     cap: f64,
 }
 
+impl<'n> Ego<'n> {
+    /// Vehicle `v` with state `h` on lane `s` (`sg`).
+    #[inline]
+    fn new(sg: &'n Seg, s: usize, v: usize, h: Hot) -> Self {
+        Ego {
+            sg,
+            s,
+            v,
+            sp: h.spd,
+            sf: h.sf,
+            d: sg.len - h.pos,
+            cap: (sg.vlim * h.sf).min(h.spd + ACCEL),
+        }
+    }
+}
+
 /// Per-signal controller state.
 #[derive(Clone, Debug)]
 struct Ctl {
@@ -990,22 +1006,9 @@ impl<'a> Sim<'a> {
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
         for (i, &vid) in ids.iter().enumerate() {
             let v = vid as usize;
-            let Hot {
-                pos: x,
-                spd: sp,
-                sf,
-            } = self.hot[v];
-            let d = sg.len - x;
-            let cap = (sg.vlim * sf).min(sp + ACCEL);
-            let e = Ego {
-                sg,
-                s,
-                v,
-                sp,
-                sf,
-                d,
-                cap,
-            };
+            let x = self.hot[v].pos;
+            let e = Ego::new(sg, s, v, self.hot[v]);
+            let (sp, d, cap) = (e.sp, e.d, e.cap);
             // beyond this distance no leader or stop point can bind this step
             let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
             if sg.kind == SegKind::Approach && sp < HALT_SPEED {
