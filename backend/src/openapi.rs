@@ -45,3 +45,85 @@ pub struct ApiDoc;
 pub fn base() -> utoipa::openapi::OpenApi {
     ApiDoc::openapi()
 }
+
+/// The refusals every operation can answer, added to the document where its declaration leaves
+/// them out, so that clients (and schemathesis) see every status the service sends: problem bodies
+/// are `application/problem+json`; an operation with a security requirement can answer 401 (no or
+/// a bad token) and 403 (the wrong role, a device on a user route, a missing CSRF token); one with
+/// a body 400 (malformed), 413 (too large), 415 (not JSON) and 422 (a field refused); sign-up and
+/// sign-in 429 (the per-IP limit); every operation 503 (the database or the password hashing is
+/// saturated, with `Retry-After`).
+pub fn complete(doc: &mut serde_json::Value) {
+    const PROBLEM: &str = "#/components/schemas/Problem";
+    let refusal = |why: &str| {
+        serde_json::json!({
+            "description": why,
+            "content": {"application/problem+json": {"schema": {"$ref": PROBLEM}}}
+        })
+    };
+    let Some(paths) = doc.get_mut("paths").and_then(|p| p.as_object_mut()) else {
+        return;
+    };
+    for (path, item) in paths.iter_mut() {
+        let Some(item) = item.as_object_mut() else {
+            continue;
+        };
+        for (method, op) in item.iter_mut() {
+            if !matches!(method.as_str(), "get" | "put" | "post" | "delete" | "patch") {
+                continue;
+            }
+            let secured = op
+                .get("security")
+                .and_then(|s| s.as_array())
+                .is_some_and(|s| !s.is_empty());
+            let has_body = op.get("requestBody").is_some();
+            let Some(responses) = op.get_mut("responses").and_then(|r| r.as_object_mut()) else {
+                continue;
+            };
+            for resp in responses.values_mut() {
+                if let Some(content) = resp.get_mut("content").and_then(|c| c.as_object_mut()) {
+                    let is_problem = content
+                        .get("application/json")
+                        .and_then(|c| c["schema"]["$ref"].as_str())
+                        == Some(PROBLEM);
+                    if is_problem {
+                        if let Some(c) = content.remove("application/json") {
+                            content.insert("application/problem+json".into(), c);
+                        }
+                    }
+                }
+            }
+            let mut add = |code: &str, why: &str| {
+                responses
+                    .entry(code.to_string())
+                    .or_insert_with(|| refusal(why));
+            };
+            if secured {
+                add(
+                    "401",
+                    "no session or device token, or an unknown, expired or revoked one",
+                );
+                add("403", "the token's role (or device) may not use this operation, or a cookie request lacks its CSRF token");
+            }
+            if has_body {
+                add(
+                    "400",
+                    "the body is not well-formed JSON, or a required header is missing",
+                );
+                add("413", "the body is larger than this operation accepts");
+                add("415", "the body is not application/json");
+                add("422", "a field is refused; `field` names it");
+            }
+            if path == "/api/v1/auth/login" || path == "/api/v1/auth/register" {
+                add(
+                    "429",
+                    "too many attempts from this address; see Retry-After",
+                );
+            }
+            add(
+                "503",
+                "the service is saturated or its database unavailable; see Retry-After",
+            );
+        }
+    }
+}

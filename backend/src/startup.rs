@@ -66,6 +66,8 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 /// clock is simulated.
 pub fn api_router(state: &AppState) -> Router<AppState> {
     let (router, api) = api_routes().split_for_parts();
+    let mut api = serde_json::to_value(&api).expect("the OpenAPI document serializes");
+    crate::openapi::complete(&mut api);
     let api = std::sync::Arc::new(api);
     let mut r = router
         .route(
@@ -83,8 +85,11 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
 }
 
 /// The whole OpenAPI document, as served at `GET /api/openapi.json`.
-pub fn openapi_document() -> utoipa::openapi::OpenApi {
-    api_routes().split_for_parts().1
+pub fn openapi_document() -> serde_json::Value {
+    let mut api = serde_json::to_value(api_routes().split_for_parts().1)
+        .expect("the OpenAPI document serializes");
+    crate::openapi::complete(&mut api);
+    api
 }
 
 /// The documented routes of the API, concept by concept.

@@ -468,3 +468,42 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
         backend::entitlements::MAX_DETECTIONS
     );
 }
+
+#[tokio::test]
+async fn the_openapi_document_names_every_refusal_with_the_problem_content_type() {
+    let app = spawn_app().await;
+    let doc = app.get("/api/openapi.json", None).await.body;
+    let mut ops = 0;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            ops += 1;
+            let responses = op["responses"].as_object().unwrap();
+            let secured = op["security"].as_array().is_some_and(|s| !s.is_empty());
+            if secured {
+                for code in ["401", "403"] {
+                    assert!(responses.contains_key(code), "{method} {path} {code}");
+                }
+            }
+            if op.get("requestBody").is_some() {
+                for code in ["400", "413", "415", "422"] {
+                    assert!(responses.contains_key(code), "{method} {path} {code}");
+                }
+            }
+            assert!(responses.contains_key("503"), "{method} {path}");
+            for (code, r) in responses {
+                if let Some(c) = r["content"].as_object() {
+                    assert!(
+                        c.get("application/json").is_none_or(|j| {
+                            j["schema"]["$ref"] != "#/components/schemas/Problem"
+                        }),
+                        "{method} {path} {code}: a problem documented as application/json"
+                    );
+                }
+            }
+        }
+    }
+    assert!(ops >= 41, "{ops} operations");
+    // The server answers what the document says: a driver route without a token.
+    let r = app.get("/api/v1/vehicles", None).await;
+    assert_problem(&r, 401, None);
+}
