@@ -72,6 +72,20 @@ pub fn complete(doc: &mut serde_json::Value) {
             if !matches!(method.as_str(), "get" | "put" | "post" | "delete" | "patch") {
                 continue;
             }
+            // The headers' own rules, as the server checks them.
+            if let Some(params) = op.get_mut("parameters").and_then(|p| p.as_array_mut()) {
+                for p in params.iter_mut() {
+                    let rule = match p["name"].as_str() {
+                        Some("Idempotency-Key") => Some("^[!-~]{1,255}$"),
+                        Some("PP-Signature") => Some("^t=[0-9]{1,12},v1=[0-9a-f]{64}$"),
+                        _ => None,
+                    };
+                    if let Some(rule) = rule {
+                        p["required"] = serde_json::json!(true);
+                        p["schema"] = serde_json::json!({"type": "string", "pattern": rule});
+                    }
+                }
+            }
             let secured = op
                 .get("security")
                 .and_then(|s| s.as_array())

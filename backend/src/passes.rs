@@ -34,6 +34,7 @@ use crate::vehicles::parse_uuid;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PurchaseRequest {
+    #[schema(format = Uuid)]
     pub quote_id: String,
 }
 

@@ -16,8 +16,14 @@ use crate::state::AppState;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct QuoteRequest {
+    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
     pub zone: String,
+    /// The start of an hour, RFC 3339 (e.g. 2026-12-16T08:00:00Z).
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
     pub start: String,
+    #[schema(format = Uuid)]
     pub vehicle_id: String,
 }
 
@@ -301,7 +307,7 @@ pub async fn create_quote(
 }
 
 #[utoipa::path(post, path = "/api/v1/quotes", request_body = QuoteRequest, tag = "passes",
-    responses((status = 201, body = Quote), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 201, body = Quote), (status = 404, body = crate::error::Problem, description = "no slot for this zone and hour"), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
 pub async fn post_quote(
     State(state): State<AppState>,
     Driver(user): Driver,

@@ -15,8 +15,12 @@ use crate::state::AppState;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewVehicle {
+    /// 2 to 10 letters or digits (spaces and dashes are dropped, letters upper-cased).
+    #[schema(pattern = r"^[A-Za-z0-9]{2,10}$")]
     pub plate: String,
+    /// At most 60 printable characters.
     #[serde(default)]
+    #[schema(max_length = 60, pattern = r"^[^\x00-\x1f\x7f-\x9f]*$")]
     pub label: Option<String>,
 }
 
