@@ -507,3 +507,151 @@ async fn the_openapi_document_names_every_refusal_with_the_problem_content_type(
     let r = app.get("/api/v1/vehicles", None).await;
     assert_problem(&r, 401, None);
 }
+
+/// A page request as a signed-in user (bearer token; same-origin, as a browser's form post is).
+async fn page(
+    app: &TestApp,
+    token: &str,
+    method: &str,
+    path: &str,
+    form: &[(&str, &str)],
+) -> (u16, String) {
+    let http = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let url = format!("{}{}", app.base, path);
+    let r = if method == "POST" {
+        http.post(url).form(form)
+    } else {
+        http.get(url)
+    };
+    let r = r
+        .bearer_auth(token)
+        .header("sec-fetch-site", "same-origin")
+        .send()
+        .await
+        .unwrap();
+    let st = r.status().as_u16();
+    let loc = r
+        .headers()
+        .get("location")
+        .map(|l| l.to_str().unwrap().to_string());
+    (
+        st,
+        loc.unwrap_or_else(String::new) + &r.text().await.unwrap(),
+    )
+}
+
+#[tokio::test]
+async fn in_webhook_mode_the_wallet_page_tops_up_pending_and_shows_it() {
+    let app = spawn_app_with(|c| c.payments = Some(backend::config::PaymentMode::Webhook)).await;
+    let (t, _) = app.quick_user(Role::Driver).await;
+    let (st, to) = page(
+        &app,
+        &t,
+        "POST",
+        "/wallet/top-up",
+        &[("amount", "12.50"), ("key", "form-1")],
+    )
+    .await;
+    assert_eq!(st, 303, "{to}");
+    assert!(to.starts_with("/wallet?msg=top-up-pending"), "{to}");
+    // The same form submitted twice is one top-up.
+    page(
+        &app,
+        &t,
+        "POST",
+        "/wallet/top-up",
+        &[("amount", "12.50"), ("key", "form-1")],
+    )
+    .await;
+    assert_eq!(
+        app.count("SELECT count(*) FROM top_ups WHERE status = 'pending'")
+            .await,
+        1
+    );
+    assert_eq!(
+        app.balance(&t).await,
+        0,
+        "nothing is credited before the provider confirms"
+    );
+    let (st, html) = page(&app, &t, "GET", "/wallet?msg=top-up-pending", &[]).await;
+    assert_eq!(st, 200);
+    assert!(
+        html.contains("Pending top-ups") && html.contains("$12.50"),
+        "{html}"
+    );
+    assert!(html.contains("credited when it confirms"));
+}
+
+#[tokio::test]
+async fn the_admin_creates_a_device_on_its_page_sees_its_token_once_and_revokes_it() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    app.zone(&admin, "Z2").await;
+    let (st, html) = page(
+        &app,
+        &admin,
+        "POST",
+        "/admin/devices",
+        &[("name", "North cams"), ("zones", "Z1"), ("zones", "Z2")],
+    )
+    .await;
+    assert_eq!(st, 201, "{html}");
+    let token = html
+        .split("<code id=\"device-token\">")
+        .nth(1)
+        .and_then(|s| s.split('<').next())
+        .unwrap()
+        .to_string();
+    assert!(token.starts_with("ppd_"));
+    let at = crate::purchases::urlencode(&rfc(app.state.clock.now()));
+    for z in ["Z1", "Z2"] {
+        let f = app
+            .get(
+                &format!("/api/v1/controller/entitlements?zone={z}&at={at}"),
+                Some(&token),
+            )
+            .await;
+        assert_eq!(f.status, 200, "{z}: {}", f.body);
+    }
+    // The list shows it without its token; a form without zones is refused and creates nothing.
+    let (_, list) = page(&app, &admin, "GET", "/admin/devices", &[]).await;
+    assert!(list.contains("North cams") && list.contains("Z1, Z2") && !list.contains(&token));
+    let (st, _) = page(
+        &app,
+        &admin,
+        "POST",
+        "/admin/devices",
+        &[("name", "No zones")],
+    )
+    .await;
+    assert_eq!(st, 422);
+    assert_eq!(app.count("SELECT count(*) FROM devices").await, 1);
+    let id: uuid::Uuid = sqlx::query_scalar("SELECT id FROM devices")
+        .fetch_one(&app.state.pool)
+        .await
+        .unwrap();
+    let (st, to) = page(
+        &app,
+        &admin,
+        "POST",
+        &format!("/admin/devices/{id}/revoke"),
+        &[],
+    )
+    .await;
+    assert_eq!((st, to.starts_with("/admin/devices")), (303, true), "{to}");
+    let f = app
+        .get(
+            &format!("/api/v1/controller/entitlements?zone=Z1&at={at}"),
+            Some(&token),
+        )
+        .await;
+    assert_problem(&f, 401, None);
+    // A driver cannot reach the page.
+    let (t, _) = app.quick_user(Role::Driver).await;
+    let (st, _) = page(&app, &t, "GET", "/admin/devices", &[]).await;
+    assert_eq!(st, 403);
+}
