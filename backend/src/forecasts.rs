@@ -100,7 +100,11 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     }
     let gamma = (row.sold as f64 / trips as f64).clamp(MIN_GAMMA, 0.95);
     let tau = row.tau;
-    let f = compute(flow, gamma, tau).await?;
+    let controller = {
+        let mut conn = state.pool.acquire().await?;
+        crate::policy::load(&mut conn, &zone).await?.controller
+    };
+    let f = compute(flow, gamma, tau, &controller).await?;
     sqlx::query(
         "INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
          ON CONFLICT (zone, start_at) DO UPDATE SET gamma = EXCLUDED.gamma, tau = EXCLUDED.tau, entitled_s_per_km = EXCLUDED.entitled_s_per_km,
@@ -119,9 +123,24 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     Ok(())
 }
 
-/// grid_sim forecast on the blocking pool.
-pub async fn compute(flow: f64, gamma: f64, tau: f64) -> AppResult<grid_sim::Forecast> {
-    tokio::task::spawn_blocking(move || grid_sim::forecast(3, 3, flow, gamma, tau, &SEEDS))
+/// grid_sim forecast on the blocking pool, under the zone's controller (`priority-pass` or
+/// `pressure-pass`); the figure without pass is Max-Pressure's.
+pub async fn compute(
+    flow: f64,
+    gamma: f64,
+    tau: f64,
+    controller: &str,
+) -> AppResult<grid_sim::Forecast> {
+    let base = grid_sim::SimConfig {
+        rows: 3,
+        cols: 3,
+        flow_veh_h: flow,
+        gamma,
+        tau,
+        controller: crate::sweeps::controller_kind(controller),
+        ..grid_sim::SimConfig::default()
+    };
+    tokio::task::spawn_blocking(move || grid_sim::forecast_with(&base, &SEEDS))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))

@@ -33,8 +33,17 @@ pub struct ZonePolicy {
     pub max_non_entitled_delay_increase_pct: Option<f64>,
     /// Per-hour overrides of the flow per entrance (24 entries, null = follow the profile).
     pub hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+    /// The zone's signal controller: `pressure-pass` (default) or `priority-pass`. Delay tables,
+    /// forecasts, pricing runs and the simulated day follow it.
+    #[schema(pattern = "^(priority-pass|pressure-pass)$")]
+    pub controller: String,
     pub updated_at: Option<DateTime<Utc>>,
 }
+
+/// The controller of zones without a choice of their own.
+pub const DEFAULT_CONTROLLER: &str = "pressure-pass";
+
+pub use crate::sweeps::controller_kind;
 
 impl ZonePolicy {
     pub fn default_for(zone: &str) -> ZonePolicy {
@@ -47,6 +56,7 @@ impl ZonePolicy {
             peak_flow_veh_h: 300.0,
             max_non_entitled_delay_increase_pct: None,
             hourly_flow_veh_h: None,
+            controller: DEFAULT_CONTROLLER.into(),
             updated_at: None,
         }
     }
@@ -90,6 +100,10 @@ pub struct PolicyUpsert {
     pub max_non_entitled_delay_increase_pct: Option<f64>,
     #[serde(default)]
     pub hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+    /// `pressure-pass` or `priority-pass`; omitted: unchanged (new policies: pressure-pass).
+    #[serde(default)]
+    #[schema(pattern = "^(priority-pass|pressure-pass)$")]
+    pub controller: Option<String>,
 }
 
 pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
@@ -136,6 +150,14 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
             ));
         }
     }
+    if let Some(c) = &req.controller {
+        if !matches!(c.as_str(), "priority-pass" | "pressure-pass") {
+            return Err(AppError::invalid(
+                "controller",
+                "controller is pressure-pass or priority-pass",
+            ));
+        }
+    }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
             return Err(AppError::invalid(
@@ -167,6 +189,7 @@ struct PolicyRow {
     peak_flow_veh_h: f64,
     max_non_entitled_delay_increase_pct: Option<f64>,
     hourly_flow_veh_h: Option<Vec<Option<f64>>>,
+    controller: String,
     updated_at: DateTime<Utc>,
 }
 
@@ -186,6 +209,7 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
             peak_flow_veh_h: r.peak_flow_veh_h,
             max_non_entitled_delay_increase_pct: r.max_non_entitled_delay_increase_pct,
             hourly_flow_veh_h: r.hourly_flow_veh_h,
+            controller: r.controller,
             updated_at: Some(r.updated_at),
         },
     })
@@ -205,11 +229,12 @@ pub async fn save(
         return Err(AppError::not_found("zone"));
     }
     sqlx::query(
-        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)
+        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'))
          ON CONFLICT (zone) DO UPDATE SET scenario = EXCLUDED.scenario, tau = EXCLUDED.tau, target_gamma = EXCLUDED.target_gamma, city_share = EXCLUDED.city_share,
            peak_flow_veh_h = EXCLUDED.peak_flow_veh_h, max_non_entitled_delay_increase_pct = EXCLUDED.max_non_entitled_delay_increase_pct,
-           hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at",
+           hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at,
+           controller = COALESCE($10, zone_policies.controller)",
     )
     .bind(zone.as_str())
     .bind(req.scenario as i16)
@@ -220,12 +245,13 @@ pub async fn save(
     .bind(req.max_non_entitled_delay_increase_pct)
     .bind(&req.hourly_flow_veh_h)
     .bind(now)
+    .bind(&req.controller)
     .execute(&mut *tx)
     .await?;
     audit::record(&mut tx, actor, "policy.set", zone.as_str(), serde_json::json!({
         "scenario": req.scenario, "tau": req.tau, "target_gamma": req.target_gamma, "city_share": req.city_share,
         "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
-        "hourly_flow_veh_h": req.hourly_flow_veh_h}), now).await?;
+        "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller}), now).await?;
     let p = load(&mut tx, zone.as_str()).await?;
     tx.commit().await?;
     Ok(p)

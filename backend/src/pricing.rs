@@ -88,7 +88,7 @@ fn scenario_of(p: &ZonePolicy) -> market_sim::Scenario {
 
 /// Decide every (zone, hour) of a day. Pure computation (runs on the blocking pool).
 pub fn decide_day(
-    table: &market_sim::DelayTable,
+    tables: &[std::sync::Arc<market_sim::DelayTable>],
     policies: &[ZonePolicy],
     day_start: DateTime<Utc>,
 ) -> Result<Vec<RunSlot>, String> {
@@ -134,6 +134,8 @@ pub fn decide_day(
                     city_share: p.city_share,
                 });
             }
+            // Each zone's delays come from its own controller's table.
+            let table = tables[z].as_ref();
             let table_flow = table.clamp_flow(flow);
             let d = market_sim::decide(
                 table,
@@ -239,12 +241,28 @@ pub async fn create_run(
         policies.push(policy::load(&mut conn, z).await?);
     }
     drop(conn);
-    let table: CachedTable = delay_tables::get_or_compute(state, &state.config.sweep).await?;
+    // One delay table per controller in use (computed once, cached).
+    let mut by_controller: std::collections::BTreeMap<String, CachedTable> = Default::default();
+    for p in &policies {
+        if !by_controller.contains_key(&p.controller) {
+            let params = state.config.sweep.for_controller(&p.controller);
+            let t = delay_tables::get_or_compute(state, &params).await?;
+            by_controller.insert(p.controller.clone(), t);
+        }
+    }
+    let table = by_controller
+        .values()
+        .next()
+        .cloned()
+        .ok_or_else(|| AppError::invalid("zones", "no zone to price"))?;
+    let tables: Vec<_> = policies
+        .iter()
+        .map(|p| by_controller[&p.controller].table.clone())
+        .collect();
     let t0 = std::time::Instant::now();
     let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    let tt = table.table.clone();
     let pol = policies.clone();
-    let slots = tokio::task::spawn_blocking(move || decide_day(&tt, &pol, day_start))
+    let slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, day_start))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
@@ -256,7 +274,9 @@ pub async fn create_run(
         "policies": policies,
         "population": {"n": POPULATION_N, "seed": POPULATION_SEED, "source": "market_sim::Population::sample_wages", "wages": WAGES.name()},
         "delay_table_id": table.id,
-        "delay_table_params": state.config.sweep,
+        "delay_tables": by_controller.iter().map(|(c, t)| (c.clone(), t.id)).collect::<HashMap<_, _>>(),
+        "controllers": policies.iter().map(|p| (p.zone.clone(), p.controller.clone())).collect::<HashMap<_, _>>(),
+        "delay_table_params": state.config.sweep.for_controller(&policies[0].controller),
         "code_version": {"backend": env!("CARGO_PKG_VERSION"), "git": option_env!("PP_GIT_SHA").unwrap_or("unknown")},
         "optimizer": "market_sim::decide (consistent accounting: benefit = c_r x trips per hour)",
     });
@@ -598,7 +618,9 @@ pub async fn market_view(
     }
     let p = policy::load(&mut conn, zone.as_str()).await?;
     drop(conn);
-    let table = delay_tables::get_or_compute(state, &state.config.sweep).await?;
+    let table =
+        delay_tables::get_or_compute(state, &state.config.sweep.for_controller(&p.controller))
+            .await?;
     let hour = (start.at().timestamp().rem_euclid(86_400) / 3600) as usize;
     let flow = p.hourly_flows()[hour];
     let trips = ENTRANCES_PER_ZONE * flow;

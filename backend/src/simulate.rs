@@ -313,11 +313,11 @@ struct Arrivals {
     n_spawns: usize,
 }
 
-fn arrivals(flow: f64, tau: f64, seed: u64) -> Arrivals {
+fn arrivals(flow: f64, tau: f64, seed: u64, controller: grid_sim::ControllerKind) -> Arrivals {
     let cfg = grid_sim::SimConfig {
         rows: 3,
         cols: 3,
-        controller: grid_sim::ControllerKind::PriorityPass,
+        controller,
         flow_veh_h: flow.max(1.0),
         gamma: 0.0,
         tau,
@@ -384,6 +384,8 @@ struct DayPlan {
     seed: u64,
     /// Urgency scenario of each zone.
     scenarios: HashMap<String, u8>,
+    /// Signal controller of each zone (its policy's `controller`).
+    controllers: HashMap<String, grid_sim::ControllerKind>,
     /// Synthetic population of each scenario.
     pops: HashMap<u8, market_sim::Population>,
     twins: Vec<Twin>,
@@ -455,7 +457,8 @@ async fn buy_zone_hour(
         ^ ((zi as u64) << 40)
         ^ ((h as u64) << 32);
     let (flow, tau) = (info.flow, info.tau);
-    let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed))
+    let controller = plan.controllers[zone];
+    let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed, controller))
         .await
         .map_err(|e| AppError::Internal(e.into()))?;
     // Assign synthetic drivers to the hour's vehicles: each zone has its own drivers (so
@@ -647,9 +650,11 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     ensure_published(state, &req.date, &zones, day_start).await?;
     let mut conn = state.pool.acquire().await?;
     let mut scenarios = HashMap::new();
+    let mut controllers = HashMap::new();
     for z in &zones {
         let p = crate::policy::load(&mut conn, z).await?;
         scenarios.insert(z.clone(), req.scenario.unwrap_or(p.scenario));
+        controllers.insert(z.clone(), crate::policy::controller_kind(&p.controller));
     }
     drop(conn);
     let seed = req.seed.unwrap_or(7);
@@ -662,6 +667,7 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
         h1,
         seed,
         scenarios,
+        controllers,
         pops,
         twins,
     })

@@ -21,6 +21,22 @@ pub struct SweepParams {
     pub duration_s: f64,
     pub rules: String,
     pub grid_sim_version: String,
+    /// The controller of the pass system: `priority-pass` or `pressure-pass` (a zone policy's
+    /// `controller`). The rows with gamma = tau = 0 are the same controller without entitled vehicles.
+    #[serde(default = "priority_pass")]
+    pub controller: String,
+}
+
+fn priority_pass() -> String {
+    "priority-pass".into()
+}
+
+/// The grid_sim controller of a controller name (`priority-pass`, else `pressure-pass`).
+pub fn controller_kind(name: &str) -> grid_sim::ControllerKind {
+    match name {
+        "priority-pass" => grid_sim::ControllerKind::PriorityPass,
+        _ => grid_sim::ControllerKind::PressurePass,
+    }
 }
 
 impl SweepParams {
@@ -37,6 +53,15 @@ impl SweepParams {
             duration_s: 3600.0,
             rules: "paper".into(),
             grid_sim_version: grid_sim_fingerprint().into(),
+            controller: priority_pass(),
+        }
+    }
+
+    /// The same sweep for another controller (a zone policy's `controller`).
+    pub fn for_controller(&self, controller: &str) -> SweepParams {
+        SweepParams {
+            controller: controller.to_string(),
+            ..self.clone()
         }
     }
     /// A small grid for tests and quick demos (3 flows x 3 gammas x 2 taus, 1 seed).
@@ -58,6 +83,7 @@ impl SweepParams {
             cols: self.cols,
             warmup_s: self.warmup_s,
             duration_s: self.duration_s,
+            controller: controller_kind(&self.controller),
             ..grid_sim::SimConfig::default()
         };
         grid_sim::sweep::SweepSpec {
@@ -71,7 +97,7 @@ impl SweepParams {
 }
 
 /// What identifies grid_sim's behaviour in the cache key: its crate version and a hash of the
-/// full trip records of a short Priority Pass run (3x3, 250 veh/h, 15 simulated minutes, seed 1,
+/// full trip records of a short Priority Pass run and a short Pressure-Pass run (3x3, 250 veh/h, 15 simulated minutes, seed 1,
 /// about 10 ms). Any change of the simulator that changes its output changes the key, so a
 /// stored table is never served for a different grid_sim, even when its version was not bumped.
 pub fn grid_sim_fingerprint() -> &'static str {
@@ -90,7 +116,13 @@ pub fn grid_sim_fingerprint() -> &'static str {
             ..grid_sim::SimConfig::default()
         };
         let run = grid_sim::simulate(&cfg).expect("the fingerprint run is a valid configuration");
-        let bytes = serde_json::to_vec(&run).expect("serializable");
+        let mut bytes = serde_json::to_vec(&run).expect("serializable");
+        let ppp = grid_sim::SimConfig {
+            controller: grid_sim::ControllerKind::PressurePass,
+            ..cfg
+        };
+        let run = grid_sim::simulate(&ppp).expect("the fingerprint run is a valid configuration");
+        bytes.extend(serde_json::to_vec(&run).expect("serializable"));
         let h = Sha256::digest(&bytes);
         let hex: String = h[..8].iter().map(|b| format!("{b:02x}")).collect();
         format!("fp-{hex}")

@@ -325,12 +325,14 @@ pub fn forecast(
     forecast_with(&base, seeds)
 }
 
-/// Forecast from a base configuration: Priority Pass with `base.gamma`/`base.tau` for the two
-/// groups, and Max-Pressure (same seeds, hence the same arrivals and routes) for the figure
+/// Forecast from a base configuration: the pass system (Pressure-Pass when `base.controller` is
+/// Pressure-Pass, else Priority Pass) with `base.gamma`/`base.tau` for the two groups, and Max-Pressure (same seeds, hence the same arrivals and routes) for the figure
 /// without pass. A group with no completed vehicle falls back to the all-vehicles median.
 pub fn forecast_with(base: &SimConfig, seeds: &[u64]) -> Result<Forecast, ConfigError> {
     let mut pp = base.clone();
-    pp.controller = ControllerKind::PriorityPass;
+    if pp.controller != ControllerKind::PressurePass {
+        pp.controller = ControllerKind::PriorityPass;
+    }
     let mut mp = base.clone();
     mp.controller = ControllerKind::MaxPressure;
     let a = simulate_seeds(&pp, seeds)?;

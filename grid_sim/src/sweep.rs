@@ -63,7 +63,12 @@ pub fn run_sweep(spec: &SweepSpec) -> Vec<DelayRow> {
             cfg.gamma = g;
             cfg.tau = t;
             cfg.seed = seed;
-            cfg.controller = ControllerKind::PriorityPass;
+            // The pass system's controller: Pressure-Pass when the base asks for it, else the
+            // research's Priority Pass.
+            cfg.controller = match spec.base.controller {
+                ControllerKind::PressurePass => ControllerKind::PressurePass,
+                _ => ControllerKind::PriorityPass,
+            };
             cfg.record_trips = false;
             crate::simulate(&cfg).ok().map(|r| r.metrics)
         })

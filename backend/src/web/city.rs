@@ -338,6 +338,8 @@ struct RunPage {
     provenance: String,
     /// The population's wage law, as recorded by the run.
     wages: String,
+    /// The signal controller of the shown zone, as recorded by the run.
+    controller: String,
     published_at: String,
     error: FormError,
 }
@@ -364,8 +366,12 @@ fn run_rows(slots: &[&RunSlot]) -> Vec<RunSlotRow> {
             welfare: usd(s.welfare_usd_per_h),
             rebate: money(s.rebate_cents_per_non_buyer),
             delays: format!(
-                "{:.0} / {:.0} / {:.0}",
-                s.d_pp_s_per_km, s.d_npp_s_per_km, s.d_benchmark_s_per_km
+                "{:.0} / {:.0} / {:.0}; all vehicles {:.0} vs {:.0}",
+                s.d_pp_s_per_km,
+                s.d_npp_s_per_km,
+                s.d_benchmark_s_per_km,
+                s.gamma * s.d_pp_s_per_km + (1.0 - s.gamma) * s.d_npp_s_per_km,
+                s.d_benchmark_s_per_km
             ),
             feasible: s.feasible,
         })
@@ -430,6 +436,11 @@ async fn render_run(
         ),
         compute_ms: format!("{:.0}", run.compute_ms),
         provenance: serde_json::to_string_pretty(&run.provenance).unwrap_or_default(),
+        controller: match run.provenance["controllers"][&zone].as_str() {
+            Some("pressure-pass") => "Pressure-Pass".into(),
+            Some("priority-pass") | None => "Priority Pass".into(),
+            Some(other) => other.to_string(),
+        },
         wages: match run.provenance["population"]["wages"].as_str() {
             Some("nyc") => "New York wages (BLS OEWS May 2025)".into(),
             Some("reference") => "the research's US household incomes".into(),
@@ -633,6 +644,8 @@ pub struct PolicyForm {
     peak_flow_veh_h: String,
     #[serde(default)]
     max_increase: String,
+    #[serde(default)]
+    controller: String,
 }
 
 fn opt_num(raw: &str, field: &str) -> Result<Option<f64>, FormError> {
@@ -680,6 +693,9 @@ pub async fn save_policy(
                 "max_non_entitled_delay_increase_pct",
             )?,
             hourly_flow_veh_h: None,
+            controller: Some(f.controller.trim())
+                .filter(|c| !c.is_empty())
+                .map(str::to_string),
         })
     })();
     let result = match parsed {
@@ -714,7 +730,7 @@ pub async fn save_policy(
 pub async fn policy_values(
     state: &AppState,
     zone: &str,
-) -> Result<(u8, String, String, String, String, String, String), AppError> {
+) -> Result<(u8, String, String, String, String, String, String, String), AppError> {
     let mut conn = state.pool.acquire().await?;
     let p = crate::policy::load(&mut conn, zone).await?;
     let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
@@ -728,6 +744,7 @@ pub async fn policy_values(
         p.updated_at
             .map(stamp)
             .unwrap_or_else(|| "never (defaults)".into()),
+        p.controller,
     ))
 }
 
