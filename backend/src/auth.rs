@@ -45,14 +45,16 @@ fn argon2() -> Argon2<'static> {
 /// At most this many password hashes run at once (one per core): each takes argon2's 19 MiB and a
 /// core for tens of milliseconds, so a flood of sign-ups or logins cannot exhaust memory or queue
 /// without bound.
+fn hash_slot_count() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+        .clamp(1, 8)
+}
+
 fn hash_slots() -> &'static tokio::sync::Semaphore {
     static SLOTS: std::sync::OnceLock<tokio::sync::Semaphore> = std::sync::OnceLock::new();
-    SLOTS.get_or_init(|| {
-        let n = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(2);
-        tokio::sync::Semaphore::new(n.clamp(1, 8))
-    })
+    SLOTS.get_or_init(|| tokio::sync::Semaphore::new(hash_slot_count()))
 }
 
 /// How long a request waits for a hashing slot before it is told to come back (503).
@@ -73,7 +75,7 @@ fn hash_pool() -> &'static rayon::ThreadPool {
     static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
     POOL.get_or_init(|| {
         rayon::ThreadPoolBuilder::new()
-            .num_threads(hash_slots().available_permits().max(1))
+            .num_threads(hash_slot_count())
             .thread_name(|i| format!("argon2-{i}"))
             .build()
             .expect("the hashing threads start")

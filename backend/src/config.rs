@@ -280,7 +280,7 @@ pub fn load_or_create_secret(data_dir: &std::path::Path) -> std::io::Result<Stri
     std::fs::create_dir_all(data_dir)?;
     let secret: String = {
         let bytes: [u8; 32] = rand::random();
-        bytes.iter().map(|b| format!("{b:02x}")).collect()
+        crate::domain::hex(&bytes)
     };
     // create_new: two processes starting at once never overwrite each other's secret.
     match std::fs::OpenOptions::new()

@@ -120,6 +120,11 @@ impl SlotStart {
 }
 
 /// Parse an RFC 3339 timestamp (for query and body fields).
+/// Lower-case hexadecimal of bytes (secrets, signatures, fingerprints).
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 pub fn parse_instant(raw: &str) -> Result<DateTime<Utc>, String> {
     DateTime::parse_from_rfc3339(raw.trim())
         .map(|t| t.with_timezone(&Utc))

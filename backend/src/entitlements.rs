@@ -89,27 +89,28 @@ async fn known_zones(state: &AppState, raw: &[String]) -> AppResult<Vec<String>>
     if raw.len() > 1000 {
         return Err(AppError::invalid("zones", "at most 1000 zones per device"));
     }
-    let mut zones = Vec::new();
-    for (i, z) in raw.iter().enumerate() {
-        let code = ZoneCode::parse(z).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
-        zones.push(code.to_string());
-    }
-    zones.sort();
-    zones.dedup();
-    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
-        .bind(&zones)
-        .fetch_all(&state.pool)
-        .await?;
-    if let Some((i, z)) = raw
+    let codes = raw
         .iter()
         .enumerate()
-        .find(|(_, z)| ZoneCode::parse(z).is_ok_and(|c| !known.iter().any(|k| k == c.as_str())))
-    {
+        .map(|(i, z)| {
+            ZoneCode::parse(z)
+                .map(|c| c.to_string())
+                .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))
+        })
+        .collect::<AppResult<Vec<String>>>()?;
+    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
+        .bind(&codes)
+        .fetch_all(&state.pool)
+        .await?;
+    if let Some(i) = codes.iter().position(|c| !known.contains(c)) {
         return Err(AppError::invalid(
             format!("zones[{i}]"),
-            format!("unknown zone {z:?}"),
+            format!("unknown zone {:?}", raw[i]),
         ));
     }
+    let mut zones = codes;
+    zones.sort();
+    zones.dedup();
     Ok(zones)
 }
 
@@ -387,11 +388,8 @@ pub async fn store_detections(
         .await?
         .into_iter()
         .collect();
-    let window = (
-        now - chrono::Duration::hours(state.config.detection_max_age_h),
-        now + chrono::Duration::minutes(5),
-    );
-    let (valid, mut rejected) = check_items(items, &zones, device, window);
+    let (valid, mut rejected) =
+        check_items(items, &zones, device, now, state.config.detection_max_age_h);
     let (accepted, duplicates) = if valid.is_empty() {
         (0, 0)
     } else {
@@ -419,8 +417,11 @@ fn check_items(
     items: &[Detection],
     zones: &std::collections::HashSet<String>,
     device: Option<&Device>,
-    (oldest, latest): (DateTime<Utc>, DateTime<Utc>),
+    now: DateTime<Utc>,
+    max_age_h: i64,
 ) -> (Vec<Checked>, Vec<Rejected>) {
+    let latest = now + chrono::Duration::minutes(5);
+    let oldest = now - chrono::Duration::hours(max_age_h);
     let mut valid = Vec::new();
     let mut rejected = Vec::new();
     for (index, d) in items.iter().enumerate() {
@@ -438,8 +439,7 @@ fn check_items(
                 return Err("seen_at: in the future".to_string());
             }
             if seen < oldest {
-                let h = (latest - oldest - chrono::Duration::minutes(5)).num_hours();
-                return Err(format!("seen_at: older than {h} h"));
+                return Err(format!("seen_at: older than {max_age_h} h"));
             }
             Ok(Checked {
                 index,

@@ -66,25 +66,19 @@ fn check_amount(amount_cents: i64) -> AppResult<()> {
     Ok(())
 }
 
-async fn wallet_balance(conn: &mut PgConnection, user_id: Uuid) -> AppResult<i64> {
-    Ok(
-        sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1")
-            .bind(user_id)
-            .fetch_optional(&mut *conn)
-            .await?
-            .unwrap_or(0),
-    )
-}
+/// A top-up with its driver's balance (`WHERE` and `ORDER BY` are the caller's).
+const TOP_UP_VIEW: &str =
+    "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
+     FROM top_ups t JOIN accounts a ON a.user_id = t.user_id";
 
 async fn load(conn: &mut PgConnection, user_id: Uuid, id: Uuid) -> AppResult<Option<TopUp>> {
-    Ok(sqlx::query_as::<_, TopUp>(
-        "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
-         FROM top_ups t JOIN accounts a ON a.user_id = t.user_id WHERE t.id = $1 AND t.user_id = $2",
+    Ok(
+        sqlx::query_as::<_, TopUp>(&format!("{TOP_UP_VIEW} WHERE t.id = $1 AND t.user_id = $2"))
+            .bind(id)
+            .bind(user_id)
+            .fetch_optional(&mut *conn)
+            .await?,
     )
-    .bind(id)
-    .bind(user_id)
-    .fetch_optional(&mut *conn)
-    .await?)
 }
 
 /// The ledger transaction of a successful top-up: money from outside (payments clearing) into
@@ -221,18 +215,16 @@ pub async fn test_credit(state: &AppState, user_id: Uuid, amount_cents: i64) -> 
     .execute(&mut *tx)
     .await?;
     succeed(&mut tx, user_id, id, amount_cents, now).await?;
-    let balance = wallet_balance(&mut tx, user_id).await?;
+    let balance = ledger::balance(&mut tx, Account::Wallet(user_id)).await?;
     tx.commit().await?;
     Ok(balance)
 }
 
 /// The driver's pending top-ups, newest first.
 pub async fn pending(state: &AppState, user_id: Uuid) -> AppResult<Vec<TopUp>> {
-    Ok(sqlx::query_as::<_, TopUp>(
-        "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
-         FROM top_ups t JOIN accounts a ON a.user_id = t.user_id
-         WHERE t.user_id = $1 AND t.status = 'pending' ORDER BY t.created_at DESC LIMIT 50",
-    )
+    Ok(sqlx::query_as::<_, TopUp>(&format!(
+        "{TOP_UP_VIEW} WHERE t.user_id = $1 AND t.status = 'pending' ORDER BY t.created_at DESC LIMIT 50"
+    ))
     .bind(user_id)
     .fetch_all(&state.pool)
     .await?)
@@ -316,11 +308,7 @@ pub fn sign(secret: &str, t: i64, body: &[u8]) -> String {
     mac.update(t.to_string().as_bytes());
     mac.update(b".");
     mac.update(body);
-    mac.finalize()
-        .into_bytes()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    crate::domain::hex(&mac.finalize().into_bytes())
 }
 
 fn unhex(s: &str) -> Option<Vec<u8>> {

@@ -124,8 +124,7 @@ pub fn grid_sim_fingerprint() -> &'static str {
         let run = grid_sim::simulate(&ppp).expect("the fingerprint run is a valid configuration");
         bytes.extend(serde_json::to_vec(&run).expect("serializable"));
         let h = Sha256::digest(&bytes);
-        let hex: String = h[..8].iter().map(|b| format!("{b:02x}")).collect();
-        format!("fp-{hex}")
+        format!("fp-{}", crate::domain::hex(&h[..8]))
     })
 }
 

@@ -144,6 +144,25 @@ fn routes(start: &str, some_id: &str) -> Vec<(&'static str, String, Option<Value
         ),
         (
             "GET",
+            format!("/api/v1/wallet/top-ups/{some_id}"),
+            None,
+            "driver",
+        ),
+        ("GET", "/api/v1/admin/devices".into(), None, "admin"),
+        (
+            "DELETE",
+            format!("/api/v1/admin/devices/{some_id}"),
+            None,
+            "admin",
+        ),
+        (
+            "POST",
+            format!("/api/v1/admin/vehicles/{some_id}/verify"),
+            Some(json!({})),
+            "admin",
+        ),
+        (
+            "GET",
             "/api/v1/controller/entitlements?zone=AZ&at=2026-01-01T00:00:00Z".into(),
             None,
             "device",
