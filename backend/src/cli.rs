@@ -195,8 +195,25 @@ pub fn main() -> ExitCode {
                 let pool = crate::db::pool(&db.url, 4)?;
                 crate::db::migrate(&pool).await?;
                 let state = AppState::new(pool, config);
+                // With PP_METRICS_TOKEN set, a worker serves its own `GET /metrics` on PP_BIND.
+                let metrics = if state.config.metrics_token.is_some() {
+                    let listener = tokio::net::TcpListener::bind(state.config.bind).await?;
+                    println!(
+                        "worker metrics on http://{}/metrics",
+                        listener.local_addr()?
+                    );
+                    let app = crate::monitoring::router(state.clone());
+                    Some(tokio::spawn(async move {
+                        let _ = axum::serve(listener, app).await;
+                    }))
+                } else {
+                    None
+                };
                 println!("Priority Pass worker running (Ctrl-C or SIGTERM stops it)");
                 crate::worker::run_worker(state, shutdown_signal()).await;
+                if let Some(m) = metrics {
+                    m.abort();
+                }
                 Ok(ExitCode::SUCCESS)
             }
             Command::Migrate => {

@@ -40,6 +40,8 @@ pub struct Config {
     pub public_url: String,
     /// `PP_DETECTION_MAX_AGE_H` (default 2): detections older than this are refused.
     pub detection_max_age_h: i64,
+    /// `PP_METRICS_TOKEN`: the bearer token of `GET /metrics` (unset: the route is absent).
+    pub metrics_token: Option<String>,
 }
 
 /// How wallet top-ups are paid.
@@ -84,6 +86,10 @@ impl std::fmt::Debug for Config {
             )
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
+            .field(
+                "metrics_token",
+                &self.metrics_token.as_ref().map(|_| "<redacted>"),
+            )
             .field(
                 "sweep",
                 &format!(
@@ -202,7 +208,15 @@ impl Config {
                 })
             }
         };
+        let metrics_token = var("PP_METRICS_TOKEN").map(|t| t.trim().to_string());
+        if metrics_token.as_ref().is_some_and(|t| t.len() < 16) {
+            return Err(ConfigError {
+                name: "PP_METRICS_TOKEN",
+                message: "must be at least 16 characters".into(),
+            });
+        }
         Ok(Config {
+            metrics_token,
             database_url: var("DATABASE_URL"),
             bind,
             signup_rate_per_min: parse("PP_SIGNUP_RATE_PER_MIN", 10)?,
@@ -250,6 +264,7 @@ impl Config {
             payment_webhook_secret: Some("test-webhook-secret".into()),
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
+            metrics_token: Some("test-metrics-token".into()),
         }
     }
 }

@@ -525,10 +525,13 @@ pub async fn post_detections(
     device: Device,
     ApiJson(req): ApiJson<DetectionBatch>,
 ) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
-    Ok((
-        StatusCode::ACCEPTED,
-        axum::Json(store_detections(&state, Some(&device), &req.detections).await?),
-    ))
+    let receipt = store_detections(&state, Some(&device), &req.detections).await?;
+    crate::telemetry::detections(
+        &device.name,
+        receipt.accepted,
+        receipt.rejected.iter().map(|r| r.reason.as_str()),
+    );
+    Ok((StatusCode::ACCEPTED, axum::Json(receipt)))
 }
 
 /// The routes of devices and controllers (each declared once, for the router and the OpenAPI

@@ -20,6 +20,8 @@
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
 //! - [`simulate`]: the simulated day (digital twin), [`demo`]: the demo city seed.
 //! - [`audit`]: the admin audit log.
+//! - [`telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
+//!   (`GET /metrics` for Prometheus, with the database's gauges).
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
 //! - [`cli`]: the `backend` command line.
@@ -41,6 +43,7 @@ pub mod feed_cache;
 pub mod forecasts;
 pub mod jobs;
 pub mod ledger;
+pub mod monitoring;
 pub mod openapi;
 pub mod passes;
 pub mod payments;
@@ -57,6 +60,7 @@ pub mod simulate;
 pub mod startup;
 pub mod state;
 pub mod sweeps;
+pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
 pub mod ttl_cache;

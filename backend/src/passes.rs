@@ -94,6 +94,28 @@ pub enum PurchaseError {
     Internal(String),
 }
 
+impl PurchaseError {
+    /// A short fixed name of the refusal (the metrics' `reason` label).
+    pub fn reason(&self) -> &'static str {
+        use PurchaseError as P;
+        match self {
+            P::BadQuoteId => "bad_quote_id",
+            P::UnknownQuote => "unknown_quote",
+            P::QuoteUsed => "quote_used",
+            P::QuoteExpired => "quote_expired",
+            P::NotOnSale => "not_on_sale",
+            P::VehicleRemoved => "vehicle_removed",
+            P::AlreadyEntitled(_) => "already_entitled",
+            P::KeyReused => "key_reused",
+            P::InsufficientFunds => "insufficient_funds",
+            P::UnknownPass => "unknown_pass",
+            P::AlreadyCancelled => "already_cancelled",
+            P::SlotStarted => "slot_started",
+            P::Ledger(_) | P::Db(_) | P::Internal(_) => "error",
+        }
+    }
+}
+
 impl From<ledger::LedgerError> for PurchaseError {
     fn from(e: ledger::LedgerError) -> Self {
         match e {
@@ -425,7 +447,13 @@ pub async fn post_pass(
         });
     }
     let req: PurchaseRequest = parse_json(&body)?;
-    let p = purchase(&state, user.id, &key, &req.quote_id).await?;
+    let p = purchase(&state, user.id, &key, &req.quote_id).await;
+    crate::telemetry::purchase(match &p {
+        Ok(p) if p.replayed => "replayed",
+        Ok(_) => "purchased",
+        Err(e) => e.reason(),
+    });
+    let p = p?;
     let mut resp = (p.status, axum::Json(p.body)).into_response();
     if p.replayed {
         resp.headers_mut()

@@ -130,6 +130,8 @@ pub async fn settle_slot(
         .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
+    let end = start.at() + Duration::hours(1);
+    crate::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
     Ok(Outcome::Settled(s))
 }
 

@@ -828,6 +828,7 @@ async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim>
     base.controller = grid_sim::ControllerKind::MaxPressure;
     base.entitlement = grid_sim::Entitlement::Exact(vec![]);
     let handle = tokio::task::spawn_blocking(move || {
+        let _busy = crate::telemetry::zone_hour_started();
         let pp = grid_sim::simulate(&cfg);
         let mp = grid_sim::simulate(&base);
         (pp, mp)

@@ -77,7 +77,8 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
                 async move { axum::Json(api.as_ref().clone()) }
             }),
         )
-        .route("/healthz", get(healthz));
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(crate::monitoring::get_metrics));
     if state.clock.is_simulated() {
         r = r.route("/api/v1/admin/clock", post(crate::clock_api::post_clock));
     }
@@ -135,6 +136,7 @@ pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
             panic_response,
         ))
         .layer(TraceLayer::new_for_http())
+        .layer(middleware::from_fn(crate::telemetry::track))
         .layer(middleware::from_fn(request_id))
 }
 
