@@ -427,6 +427,9 @@ async fn simulate_day(
         s.welfare_usd_per_day
     );
     println!("  wall time                       {:>12.1} s", s.wall_s);
+    for (worker, n) in &res.workers {
+        println!("  zone-hours by {worker:<20} {n:>9}");
+    }
     if !res.skipped_hours.is_empty() {
         println!("  skipped hours: {}", res.skipped_hours.len());
     }

@@ -42,6 +42,9 @@ pub struct Config {
     pub detection_max_age_h: i64,
     /// `PP_METRICS_TOKEN`: the bearer token of `GET /metrics` (unset: the route is absent).
     pub metrics_token: Option<String>,
+    /// `PP_ZONE_HOUR_LEASE_S` (default 60): a simulated zone-hour claimed by a process that does
+    /// not finish it in this time is retaken by another.
+    pub zone_hour_lease_s: i32,
 }
 
 /// How wallet top-ups are paid.
@@ -86,6 +89,7 @@ impl std::fmt::Debug for Config {
             )
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
+            .field("zone_hour_lease_s", &self.zone_hour_lease_s)
             .field(
                 "metrics_token",
                 &self.metrics_token.as_ref().map(|_| "<redacted>"),
@@ -215,7 +219,15 @@ impl Config {
                 message: "must be at least 16 characters".into(),
             });
         }
+        let zone_hour_lease_s: i32 = parse("PP_ZONE_HOUR_LEASE_S", 60)?;
+        if !(1..=3600).contains(&zone_hour_lease_s) {
+            return Err(ConfigError {
+                name: "PP_ZONE_HOUR_LEASE_S",
+                message: "must be 1..3600 seconds".into(),
+            });
+        }
         Ok(Config {
+            zone_hour_lease_s,
             metrics_token,
             database_url: var("DATABASE_URL"),
             bind,
@@ -265,6 +277,7 @@ impl Config {
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
             metrics_token: Some("test-metrics-token".into()),
+            zone_hour_lease_s: 60,
         }
     }
 }

@@ -11,6 +11,9 @@ use crate::state::AppState;
 
 pub const FORECAST: &str = "forecast";
 
+/// The lease of a claimed job unless its kind says otherwise [s].
+pub const DEFAULT_LEASE_S: i32 = 600;
+
 /// Queue a job unless one with the same kind and key is already pending.
 pub async fn enqueue(
     conn: &mut PgConnection,
@@ -20,8 +23,30 @@ pub async fn enqueue(
     run_after: DateTime<Utc>,
     now: DateTime<Utc>,
 ) -> AppResult<bool> {
+    enqueue_leased(
+        conn,
+        kind,
+        dedup_key,
+        payload,
+        run_after,
+        now,
+        DEFAULT_LEASE_S,
+    )
+    .await
+}
+
+/// [`enqueue`] with the job's lease: a claim not finished within `lease_s` seconds is retaken.
+pub async fn enqueue_leased(
+    conn: &mut PgConnection,
+    kind: &str,
+    dedup_key: &str,
+    payload: Value,
+    run_after: DateTime<Utc>,
+    now: DateTime<Utc>,
+    lease_s: i32,
+) -> AppResult<bool> {
     let r = sqlx::query(
-        "INSERT INTO jobs (kind, dedup_key, payload, status, run_after, created_at) VALUES ($1, $2, $3, 'queued', $4, $5)
+        "INSERT INTO jobs (kind, dedup_key, payload, status, run_after, created_at, lease_s) VALUES ($1, $2, $3, 'queued', $4, $5, $6)
          ON CONFLICT (kind, dedup_key) WHERE status IN ('queued', 'running') DO NOTHING",
     )
     .bind(kind)
@@ -29,6 +54,7 @@ pub async fn enqueue(
     .bind(payload)
     .bind(run_after)
     .bind(now)
+    .bind(lease_s.max(1))
     .execute(&mut *conn)
     .await?;
     Ok(r.rows_affected() == 1)
@@ -43,18 +69,25 @@ pub struct Job {
     pub max_attempts: i32,
 }
 
-/// Claim the next ready job (skipping rows other workers hold). Jobs whose worker died are retaken
-/// after their lease.
+/// Claim the next ready job of any kind (skipping rows other workers hold). Jobs whose worker
+/// died are retaken after their lease (the job's `lease_s`, real time).
 pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
+    claim_of(state, None).await
+}
+
+/// Claim the next ready job, of the given kind only when `kind` is set.
+pub async fn claim_of(state: &AppState, kind: Option<&str>) -> AppResult<Option<Job>> {
     let now = Utc::now();
     sqlx::query("UPDATE jobs SET status = 'queued', locked_until = NULL WHERE status = 'running' AND locked_until < $1").bind(now).execute(&state.pool).await?;
     Ok(sqlx::query_as::<_, Job>(
-        "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1
-         WHERE id = (SELECT id FROM jobs WHERE status = 'queued' AND run_after <= $2 ORDER BY run_after, id FOR UPDATE SKIP LOCKED LIMIT 1)
+        "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1 + make_interval(secs => lease_s)
+         WHERE id = (SELECT id FROM jobs WHERE status = 'queued' AND run_after <= $2 AND ($3::text IS NULL OR kind = $3)
+                     ORDER BY run_after, id FOR UPDATE SKIP LOCKED LIMIT 1)
          RETURNING id, kind, payload, attempts, max_attempts",
     )
-    .bind(now + chrono::Duration::minutes(10))
+    .bind(now)
     .bind(state.clock.now().max(now))
+    .bind(kind)
     .fetch_optional(&state.pool)
     .await?)
 }

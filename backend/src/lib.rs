@@ -18,7 +18,8 @@
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
 //!   [`pricing`] (pricing runs from market_sim, publishing), [`forecasts`] (grid_sim per slot),
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
-//! - [`simulate`]: the simulated day (digital twin), [`demo`]: the demo city seed.
+//! - [`simulate`]: the simulated day (digital twin); [`zone_hours`]: its zone-hours as queue jobs
+//!   that any `backend worker` runs; [`demo`]: the demo city seed.
 //! - [`audit`]: the admin audit log.
 //! - [`telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
 //!   (`GET /metrics` for Prometheus, with the database's gauges).
@@ -68,6 +69,7 @@ pub mod vehicles;
 pub mod wallet;
 pub mod web;
 pub mod worker;
+pub mod zone_hours;
 pub mod zones;
 
 pub use startup::Application;

@@ -138,6 +138,9 @@ pub struct SimResult {
     pub by_urgency: Vec<GroupStats>,
     pub by_income: Vec<GroupStats>,
     pub skipped_hours: Vec<String>,
+    /// Zone-hours simulated per process (`host:pid`): the day's own and each `backend worker`.
+    #[serde(default)]
+    pub workers: std::collections::BTreeMap<String, i64>,
 }
 
 /// A synthetic driver: a user and their verified vehicle.
@@ -580,6 +583,18 @@ pub async fn run_day(
     progress: &(dyn Fn(usize, usize) + Send + Sync),
     cancelled: &(dyn Fn() -> bool + Send + Sync),
 ) -> AppResult<SimResult> {
+    run_day_as(state, Uuid::new_v4(), req, progress, cancelled).await
+}
+
+/// [`run_day`] as run `run` (its zone-hours' jobs and results carry the id; the dashboard's runs
+/// use their `sim_runs` id).
+pub async fn run_day_as(
+    state: &AppState,
+    run: Uuid,
+    req: &SimRequest,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+    cancelled: &(dyn Fn() -> bool + Send + Sync),
+) -> AppResult<SimResult> {
     let t0 = std::time::Instant::now();
     let plan = plan_day(state, req).await?;
     let mut tally = DayTally {
@@ -612,7 +627,7 @@ pub async fn run_day(
         if hour_data.len() < plan.zones.len() {
             tally.advance(plan.zones.len() - hour_data.len(), progress);
         }
-        let hour_results = simulate_hour(state, start, hour_data).await?;
+        let hour_results = simulate_hour(state, run, start, hour_data).await?;
         // Five minutes before the next hour: its drivers decide and buy.
         if h + 1 < plan.h1 && !cancelled() {
             set_clock(state, end - chrono::Duration::minutes(5))?;
@@ -620,7 +635,9 @@ pub async fn run_day(
         }
         settle_hour(state, &plan, start, hour_results, &mut tally, progress).await?;
     }
-    Ok(summarize(tally, t0.elapsed().as_secs_f64()))
+    let mut result = summarize(tally, t0.elapsed().as_secs_f64());
+    result.workers = crate::zone_hours::by_worker(state, run).await?;
+    Ok(result)
 }
 
 /// Validate the request and prepare the day: zones, published prices, populations, drivers.
@@ -756,8 +773,6 @@ async fn day_twins(
     ensure_twins(state, pool_n * zones.len()).await
 }
 
-type SimOutcome = Result<grid_sim::RunResult, grid_sim::ConfigError>;
-
 /// A zone-hour's vehicles and their drivers, as simulated.
 struct ZoneVehicles {
     zone: String,
@@ -769,13 +784,6 @@ struct ZoneVehicles {
     paid: HashMap<usize, i64>,
 }
 
-/// A zone's simulation of the hour, running in the blocking pool.
-struct RunningSim {
-    vehicles: ZoneVehicles,
-    /// (with Priority Pass, max-pressure baseline)
-    handle: tokio::task::JoinHandle<(SimOutcome, SimOutcome)>,
-}
-
 /// A zone-hour simulated: its vehicles' outcomes, to settle and tally.
 struct SimulatedZoneHour {
     zone: String,
@@ -785,26 +793,47 @@ struct SimulatedZoneHour {
 
 /// During the hour: the controller reads the entitlement feed; grid_sim simulates with exactly
 /// those vehicles entitled, and without Priority Pass for the baseline; the detections are stored.
+/// The zone-hours' simulations are jobs of the queue ([`crate::zone_hours`]): this process and
+/// any `backend worker` on the same database run them.
 async fn simulate_hour(
     state: &AppState,
+    run: Uuid,
     start: DateTime<Utc>,
     hour_data: Vec<ZoneBuys>,
 ) -> AppResult<Vec<SimulatedZoneHour>> {
     set_clock(state, start + chrono::Duration::minutes(1))?;
-    let mut sims = Vec::new();
+    let mut jobs = Vec::new();
+    let mut vehicles = Vec::new();
     for zb in hour_data {
-        sims.push(start_zone_sim(state, zb).await?);
+        let (job, v) = prepare_zone_sim(state, run, start, zb).await?;
+        jobs.push(job);
+        vehicles.push(v);
     }
+    let keys: Vec<(String, DateTime<Utc>)> = jobs.iter().map(|j| (j.zone.clone(), start)).collect();
+    crate::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
+    drop(jobs);
+    let mut trips = crate::zone_hours::collect(state, run, &keys).await?;
     set_clock(state, start + chrono::Duration::minutes(55))?;
     let mut hour_results = Vec::new();
-    for sim in sims {
-        hour_results.push(finish_zone_sim(state, start, sim).await?);
+    for v in vehicles {
+        let t = trips.remove(&(v.zone.clone(), start)).ok_or_else(|| {
+            AppError::Internal(anyhow::anyhow!(
+                "no simulation result for {} {start}",
+                v.zone
+            ))
+        })?;
+        hour_results.push(finish_zone_sim(state, start, v, t).await?);
     }
     Ok(hour_results)
 }
 
-/// Read the zone's entitlement feed and start grid_sim with and without Priority Pass.
-async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim> {
+/// Read the zone's entitlement feed and prepare grid_sim's runs with and without Priority Pass.
+async fn prepare_zone_sim(
+    state: &AppState,
+    run: Uuid,
+    start: DateTime<Utc>,
+    zb: ZoneBuys,
+) -> AppResult<(crate::zone_hours::ZoneHourJob, ZoneVehicles)> {
     let ZoneBuys {
         zone,
         info,
@@ -827,38 +856,33 @@ async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim>
     let mut base = arr.cfg.clone();
     base.controller = grid_sim::ControllerKind::MaxPressure;
     base.entitlement = grid_sim::Entitlement::Exact(vec![]);
-    let handle = tokio::task::spawn_blocking(move || {
-        let _busy = crate::telemetry::zone_hour_started();
-        let pp = grid_sim::simulate(&cfg);
-        let mp = grid_sim::simulate(&base);
-        (pp, mp)
-    });
-    Ok(RunningSim {
-        vehicles: ZoneVehicles {
+    let job = crate::zone_hours::ZoneHourJob {
+        run,
+        zone: zone.clone(),
+        start,
+        pp: cfg,
+        mp: base,
+    };
+    Ok((
+        job,
+        ZoneVehicles {
             zone,
             info,
             arr,
             persons,
             paid,
         },
-        handle,
-    })
+    ))
 }
 
-/// Wait for a zone's simulations; store the detections; return the vehicles' outcomes.
+/// A zone's simulations done: store the detections; return the vehicles' outcomes.
 async fn finish_zone_sim(
     state: &AppState,
     start: DateTime<Utc>,
-    sim: RunningSim,
+    sim: ZoneVehicles,
+    trips: crate::zone_hours::ZoneHourTrips,
 ) -> AppResult<SimulatedZoneHour> {
-    let RunningSim {
-        vehicles: sim,
-        handle,
-    } = sim;
-    let (pp, mp) = handle.await.map_err(|e| AppError::Internal(e.into()))?;
-    let pp = pp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
-    let mp = mp.map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))?;
-    let (dets, outcomes) = vehicle_outcomes(&sim, start, &pp.trips, &mp.trips);
+    let (dets, outcomes) = vehicle_outcomes(&sim, start, &trips.pp, &trips.mp);
     for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
         crate::entitlements::store_detections(state, None, chunk).await?;
     }
@@ -874,17 +898,17 @@ async fn finish_zone_sim(
 fn vehicle_outcomes(
     sim: &ZoneVehicles,
     start: DateTime<Utc>,
-    pp: &[grid_sim::TripRecord],
-    mp: &[grid_sim::TripRecord],
+    pp: &[crate::zone_hours::Trip],
+    mp: &[crate::zone_hours::Trip],
 ) -> (Vec<crate::entitlements::Detection>, Vec<VehicleOutcome>) {
     let arr = &sim.arr;
     let mut dets = Vec::new();
     let mut outcomes = Vec::new();
-    let by_id = |trips: &[grid_sim::TripRecord]| {
+    let by_id = |trips: &[crate::zone_hours::Trip]| {
         let mut v = vec![usize::MAX; arr.n_spawns];
         for (i, t) in trips.iter().enumerate() {
-            if (t.vehicle as usize) < v.len() {
-                v[t.vehicle as usize] = i;
+            if (t.0 as usize) < v.len() {
+                v[t.0 as usize] = i;
             }
         }
         v
@@ -897,7 +921,7 @@ fn vehicle_outcomes(
         }
         let t = &pp[ipp[k]];
         let b = &mp[imp[k]];
-        if t.insert_s.is_some() {
+        if t.3 {
             let seen = start
                 + chrono::Duration::milliseconds((v.second.clamp(0.0, 3599.0) * 1000.0) as i64);
             dets.push(crate::entitlements::Detection {
@@ -908,9 +932,9 @@ fn vehicle_outcomes(
         }
         outcomes.push(VehicleOutcome {
             person: sim.persons[j],
-            entitled: t.entitled,
-            delay_pp: t.delay_s_per_km,
-            delay_mp: b.delay_s_per_km,
+            entitled: t.1,
+            delay_pp: t.2,
+            delay_mp: b.2,
             distance_km: v.distance_m / 1000.0,
             paid_cents: sim.paid.get(&j).copied().unwrap_or(0),
         });
@@ -1205,7 +1229,7 @@ async fn run_recorded(st: AppState, id: Uuid, req: SimRequest) {
     let watcher = watch_cancel(pool.clone(), id, cancel_flag.clone());
     let progress = record_progress(pool.clone(), id);
     let cflag = cancel_flag.clone();
-    let r = run_day(&st, &req, &progress, &move || {
+    let r = run_day_as(&st, id, &req, &progress, &move || {
         cflag.load(std::sync::atomic::Ordering::SeqCst)
     })
     .await;

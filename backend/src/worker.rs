@@ -15,6 +15,7 @@ async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
         FORECAST => crate::forecasts::run_job(state, &job.payload)
             .await
             .map_err(|e| e.to_string()),
+        crate::zone_hours::ZONE_HOUR => crate::zone_hours::run_job(state, &job.payload).await,
         other => Err(format!("unknown job kind {other}")),
     }
 }
@@ -45,16 +46,51 @@ pub async fn tick(state: &AppState) -> AppResult<()> {
     Ok(())
 }
 
-/// The worker loop (stops when `stop` resolves).
+/// The worker loop (stops when `stop` resolves): a tick every second and, beside it, the
+/// simulated days' zone-hours ([`crate::zone_hours`]), polled every 100 ms and run as many at a
+/// time as the machine has cores (a tick busy with forecasts does not hold them up).
 pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output = ()>) {
-    tokio::pin!(stop);
-    loop {
-        if let Err(e) = tick(&state).await {
-            tracing::warn!(error = %e, "worker tick failed");
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let ticks = {
+        let state = state.clone();
+        let mut stop_rx = stop_rx.clone();
+        async move {
+            loop {
+                if let Err(e) = tick(&state).await {
+                    tracing::warn!(error = %e, "worker tick failed");
+                }
+                tokio::select! {
+                    _ = stop_rx.changed() => break,
+                    _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
+                }
+            }
         }
-        tokio::select! {
-            _ = &mut stop => break,
-            _ = tokio::time::sleep(Duration::from_millis(1000)) => {}
+    };
+    let zone_hours = {
+        let mut stop_rx = stop_rx;
+        async move {
+            let parallel = std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1);
+            loop {
+                let ran = match crate::zone_hours::run_ready(&state, parallel).await {
+                    Ok(n) => n,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "zone-hour jobs failed");
+                        0
+                    }
+                };
+                let pause = if ran > 0 { 0 } else { 100 };
+                tokio::select! {
+                    _ = stop_rx.changed() => break,
+                    _ = tokio::time::sleep(Duration::from_millis(pause)) => {}
+                }
+            }
         }
-    }
+    };
+    let stopper = async move {
+        stop.await;
+        let _ = stop_tx.send(true);
+    };
+    tokio::join!(ticks, zone_hours, stopper);
 }

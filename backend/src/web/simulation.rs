@@ -32,6 +32,8 @@ struct RunView {
     running: bool,
     percent: String,
     progress: String,
+    /// Zone-hours done per process so far.
+    workers: Vec<(String, i64)>,
     error: String,
     summary: Vec<(String, String)>,
     rows: Vec<Vec<String>>,
@@ -168,8 +170,16 @@ async fn page(
             .fetch_all(&state.pool)
             .await
             .map_err(crate::error::AppError::from)?;
+    let workers = match &run {
+        Some(r) => crate::zone_hours::by_worker(state, r.id)
+            .await?
+            .into_iter()
+            .collect(),
+        None => Vec::new(),
+    };
     let run = run.map(|r| {
         let mut v = RunView {
+            workers,
             id: r.id.to_string(),
             date: r.date.to_string(),
             status: r.status.clone(),
