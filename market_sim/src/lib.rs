@@ -171,6 +171,7 @@ pub mod optimize;
 pub mod paper;
 pub mod population;
 pub mod sim;
+pub mod tiers;
 pub mod wages;
 
 pub use delay::{DelayCell, DelayTable, DelayValues, RawRow};
