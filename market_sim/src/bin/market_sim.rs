@@ -171,6 +171,16 @@ struct OptimizeArgs {
     /// The reference's procedure (mis-scaled C_r, wrap-around in-place smoothing, first argmax)
     #[arg(long)]
     paper_compat: bool,
+    /// Sell an express tier (level 2) of this share of the trips beside the standard share gamma:
+    /// both tiers are priced together from a grid_sim run with both levels (see `tiers`)
+    #[arg(long, value_name = "SHARE")]
+    express_share: Option<f64>,
+    /// Bid weight of the express tier's vehicles (the standard tier's is 1)
+    #[arg(long, default_value_t = 2.0, value_name = "W")]
+    express_weight: f64,
+    /// Seeds 1..=N of the grid_sim runs behind the express tier's delays
+    #[arg(long, default_value_t = 3)]
+    express_seeds: u64,
     #[command(flatten)]
     policy: PolicyArgs,
     #[command(flatten)]
@@ -683,10 +693,33 @@ fn optimize_consistent(a: &OptimizeArgs, s: Scenario, inp: &Inputs) -> Result<()
     if a.grid {
         v["grid"] = json!(market_sim::benefit_grid(t, pop, flow, trips, &p)?);
     }
+    if let Some(share) = a.express_share {
+        v["tiers"] = express_tiers(a, share, pop, flow, trips, d.gamma, d.tau)?;
+    }
     emit(a.common.format, &v, || {
         let mut s = format!("consistent optimum (benefit = c_r x trips/h), wages {wl}\n");
         s += &kv(&v["decision"]);
         s += &kv(&v["decision"]["settlement"]);
+        if v.get("tiers").is_some() {
+            s += "\ntiers (priced together; delays from grid_sim with both levels):\n";
+            s += &table_of(
+                &v,
+                "tiers",
+                &[
+                    "level",
+                    "name",
+                    "share",
+                    "weight",
+                    "delay_s_per_km",
+                    "saving_s_per_km",
+                    "price_usd",
+                    "price_cents",
+                    "capacity",
+                    "simulated_buyers",
+                    "target_buyers",
+                ],
+            );
+        }
         if a.grid {
             s += "\nbenefit grid:\n";
             s += &table_of(
@@ -705,6 +738,54 @@ fn optimize_consistent(a: &OptimizeArgs, s: Scenario, inp: &Inputs) -> Result<()
         s
     });
     Ok(())
+}
+
+/// The two tiers of `optimize --express-share`: grid_sim simulates the chosen (flow, gamma, tau)
+/// with the express share and weight on top (seeds 1..=express_seeds), and both tiers are priced
+/// together ([`market_sim::tiers::price_two_tiers`]).
+fn express_tiers(
+    a: &OptimizeArgs,
+    share: f64,
+    pop: &market_sim::Population,
+    flow: f64,
+    trips: f64,
+    gamma: f64,
+    tau: f64,
+) -> Result<Value, MarketError> {
+    use market_sim::tiers;
+    if a.paper_compat {
+        return Err(MarketError::InvalidParameter(
+            "--express-share is not part of --paper-compat".into(),
+        ));
+    }
+    if gamma <= 0.0 {
+        return Err(MarketError::InvalidParameter(
+            "the optimum sells nothing (gamma 0): no tier to add express to".into(),
+        ));
+    }
+    let seeds: Vec<u64> = (1..=a.express_seeds.max(1)).collect();
+    let base = grid_sim::SimConfig::default();
+    let row =
+        tiers::simulate_tier_cell(&base, flow, gamma, tau, share, a.express_weight, &seeds)?;
+    let cell = tiers::TierCell {
+        d_npp_s_per_km: row.npp_median_delay_s_per_km,
+        d_standard_s_per_km: row.standard_median_delay_s_per_km,
+        d_express_s_per_km: row.express_median_delay_s_per_km,
+    };
+    let k = tiers::values_per_s_per_km(pop);
+    let t = tiers::price_two_tiers(&k, &cell, gamma, share)?;
+    let cap = |g: f64| ((g * trips) + 1e-9).floor() as u64;
+    Ok(json!([
+        {"level": 1, "name": "standard", "share": gamma, "weight": 1.0, "delay_s_per_km": cell.d_standard_s_per_km,
+         "saving_s_per_km": t.standard_saving_s_per_km, "price_usd": t.standard_price_usd,
+         "price_cents": market_sim::usd_to_cents_floor(t.standard_price_usd), "capacity": cap(gamma),
+         "simulated_buyers": t.standard_buyers, "target_buyers": t.standard_target},
+        {"level": 2, "name": "express", "share": share, "weight": a.express_weight, "delay_s_per_km": cell.d_express_s_per_km,
+         "saving_s_per_km": t.express_saving_s_per_km, "price_usd": t.express_price_usd,
+         "price_cents": market_sim::usd_to_cents_floor(t.express_price_usd), "capacity": cap(share),
+         "simulated_buyers": t.express_buyers, "target_buyers": t.express_target,
+         "non_entitled_delay_s_per_km": cell.d_npp_s_per_km},
+    ]))
 }
 
 /// `market_sim day`.
