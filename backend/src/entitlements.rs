@@ -259,6 +259,9 @@ pub struct Entitlements {
     pub slot_start: DateTime<Utc>,
     pub tau: f64,
     pub plates: Vec<String>,
+    /// The level of each plate, in the same order (1 = standard, 2 = express: bid weight
+    /// `express_weight` of the zone policy).
+    pub levels: Vec<i16>,
 }
 
 /// Plates holding an active pass for the zone and the hour containing `at`.
@@ -268,13 +271,14 @@ pub async fn entitlements(
     at: DateTime<Utc>,
 ) -> AppResult<Entitlements> {
     let start = SlotStart::containing(at);
-    let (tau, plates) = match state.feed_cache.get(zone, start) {
+    let (tau, plates, levels) = match state.feed_cache.get(zone, start) {
         Some(hit) => hit,
         None => {
             // One statement: whether the zone exists, the slot's tau, and the entitled plates.
-            let row: Option<(Option<f64>, Vec<String>)> = sqlx::query_as(
+            let row: Option<(Option<f64>, Vec<String>, Vec<i16>)> = sqlx::query_as(
                 "SELECT s.tau,
-                        ARRAY(SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS plates
+                        ARRAY(SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS plates,
+                        ARRAY(SELECT level FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS levels
                  FROM zones z LEFT JOIN slots s ON s.zone = z.code AND s.start_at = $2
                  WHERE z.code = $1",
             )
@@ -282,10 +286,14 @@ pub async fn entitlements(
             .bind(start.at())
             .fetch_optional(&state.pool)
             .await?;
-            let Some((tau, plates)) = row else {
+            let Some((tau, plates, levels)) = row else {
                 return Err(AppError::not_found("zone"));
             };
-            let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(plates));
+            let feed = (
+                tau.unwrap_or(0.0),
+                std::sync::Arc::new(plates),
+                std::sync::Arc::new(levels),
+            );
             state.feed_cache.put(zone, start, feed.clone());
             feed
         }
@@ -296,6 +304,7 @@ pub async fn entitlements(
         slot_start: start.at(),
         tau,
         plates: plates.as_ref().clone(),
+        levels: levels.as_ref().clone(),
     })
 }
 

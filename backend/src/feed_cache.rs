@@ -12,8 +12,8 @@ use crate::ttl_cache::TtlCache;
 /// another instance's writes show within `FEED_TTL`.
 pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
 
-/// (tau, entitled plates in ascending order)
-pub type Feed = (f64, std::sync::Arc<Vec<String>>);
+/// (tau, entitled plates in ascending order, their levels in the same order)
+pub type Feed = (f64, std::sync::Arc<Vec<String>>, std::sync::Arc<Vec<i16>>);
 
 pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
 

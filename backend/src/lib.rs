@@ -57,6 +57,7 @@ pub mod simulate;
 pub mod startup;
 pub mod state;
 pub mod sweeps;
+pub mod tiers;
 #[cfg(feature = "testing")]
 pub mod testing;
 pub mod ttl_cache;

@@ -52,10 +52,17 @@ pub struct Pass {
     pub status: String,
     pub created_at: DateTime<Utc>,
     pub cancelled_at: Option<DateTime<Utc>>,
+    /// 1 = standard, 2 = express (a response stored before levels existed reads as 1).
+    #[serde(default = "standard_level")]
+    pub level: i16,
+}
+
+fn standard_level() -> i16 {
+    1
 }
 
 const PASS_COLS: &str =
-    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at";
+    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level";
 
 /// Why a purchase or a cancellation was refused (the HTTP mapping is in [`crate::problems`]).
 #[derive(Debug, thiserror::Error)]
@@ -158,13 +165,14 @@ WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::uuid[], $5::uuid[], $6::bytea[])
         AS r(quote_id, user_id, key, tx_id, pass_id, request_hash)
 ), q AS (
-    SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, v.plate
+    SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, v.plate
     FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
            JOIN vehicles v ON v.id = q.vehicle_id AND v.removed_at IS NULL
     WHERE q.status = 'open' AND q.expires_at > $7
     FOR UPDATE OF q
 ), n AS (
-    SELECT zone, start_at, count(*)::int AS n FROM q GROUP BY zone, start_at
+    -- Level-1 units are the slot's own; other levels' units are their tier's (lv below).
+    SELECT zone, start_at, (count(*) FILTER (WHERE level = 1))::int AS n FROM q GROUP BY zone, start_at
 ), s AS (
     -- The held units become sold units (CHECK: sold + held <= capacity).
     UPDATE slots SET sold = sold + n.n, held = held - n.n
@@ -173,6 +181,11 @@ WITH r AS (
     RETURNING slots.zone, slots.start_at
 ), ok AS (
     SELECT q.* FROM q JOIN s ON s.zone = q.zone AND s.start_at = q.start_at
+), lv AS (
+    -- CHECK slot_tiers_not_oversold, like the slot's own.
+    UPDATE slot_tiers t SET sold = t.sold + m.n, held = t.held - m.n
+    FROM (SELECT zone, start_at, level, count(*)::int AS n FROM ok WHERE level > 1 GROUP BY zone, start_at, level) m
+    WHERE t.zone = m.zone AND t.start_at = m.start_at AND t.level = m.level
 ), used AS (
     UPDATE quotes SET status = 'used' FROM ok WHERE quotes.id = ok.quote_id
 ), t AS (
@@ -197,15 +210,16 @@ WITH r AS (
     SELECT ok.tx_id, a.id, ok.price_cents FROM ok, accounts a
     WHERE a.kind = 'city_revenue' AND a.user_id IS NULL AND ok.price_cents > 0
 ), p AS (
-    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at)
+    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at, level)
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
-           ok.price_cents, 'active', ok.quote_id, ok.tx_id, $7
+           ok.price_cents, 'active', ok.quote_id, ok.tx_id, $7, ok.level
     FROM ok
-    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at
+    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level
 ), body AS (
     SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
                                     'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
-                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at) AS b
+                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
+                                    'level', p.level) AS b
     FROM p
 ), k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
@@ -461,8 +475,8 @@ pub async fn get_passes(
 pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pass, PurchaseError> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row: Option<(String, DateTime<Utc>, String, i64, String)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
-    let Some((status, start, zone, price, plate)) = row else {
+    let row: Option<(String, DateTime<Utc>, String, i64, String, i16)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate, level FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
+    let Some((status, start, zone, price, plate, level)) = row else {
         return Err(PurchaseError::UnknownPass);
     };
     if status != "active" {
@@ -494,11 +508,15 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pa
     } else {
         None
     };
-    sqlx::query("UPDATE slots SET sold = sold - 1 WHERE zone = $1 AND start_at = $2")
-        .bind(&zone)
-        .bind(start)
-        .execute(&mut *tx)
-        .await?;
+    if level > 1 {
+        crate::tiers::unsell(&mut tx, &zone, start, level).await?;
+    } else {
+        sqlx::query("UPDATE slots SET sold = sold - 1 WHERE zone = $1 AND start_at = $2")
+            .bind(&zone)
+            .bind(start)
+            .execute(&mut *tx)
+            .await?;
+    }
     let pass = sqlx::query_as::<_, Pass>(&format!("UPDATE passes SET status = 'cancelled', cancelled_at = $2, refund_transaction = $3 WHERE id = $1 RETURNING {PASS_COLS}"))
         .bind(pass_id)
         .bind(now)

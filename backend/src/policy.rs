@@ -37,8 +37,16 @@ pub struct ZonePolicy {
     /// forecasts, pricing runs and the simulated day follow it.
     #[schema(pattern = "^(priority-pass|pressure-pass)$")]
     pub controller: String,
+    /// Share of the trips sold as the express tier (level 2) beside the standard share; 0 = no
+    /// express tier (the default).
+    pub express_share: f64,
+    /// Bid weight of the express tier's vehicles (the standard tier's is 1).
+    pub express_weight: f64,
     pub updated_at: Option<DateTime<Utc>>,
 }
+
+/// The express tier's bid weight when a policy does not give one.
+pub const DEFAULT_EXPRESS_WEIGHT: f64 = 2.0;
 
 /// The controller of zones without a choice of their own.
 pub const DEFAULT_CONTROLLER: &str = "pressure-pass";
@@ -57,6 +65,8 @@ impl ZonePolicy {
             max_non_entitled_delay_increase_pct: None,
             hourly_flow_veh_h: None,
             controller: DEFAULT_CONTROLLER.into(),
+            express_share: 0.0,
+            express_weight: DEFAULT_EXPRESS_WEIGHT,
             updated_at: None,
         }
     }
@@ -104,6 +114,12 @@ pub struct PolicyUpsert {
     #[serde(default)]
     #[schema(pattern = "^(priority-pass|pressure-pass)$")]
     pub controller: Option<String>,
+    /// Express tier (level 2) share, 0 to 0.4 (0 = none); omitted: unchanged (new policies: 0).
+    #[serde(default)]
+    pub express_share: Option<f64>,
+    /// Express tier bid weight, 1 to 10; omitted: unchanged (new policies: 2).
+    #[serde(default)]
+    pub express_weight: Option<f64>,
 }
 
 pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
@@ -158,6 +174,28 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
             ));
         }
     }
+    if let Some(x) = req.express_share {
+        if !(x.is_finite() && (0.0..=0.4).contains(&x)) {
+            return Err(AppError::invalid(
+                "express_share",
+                "express_share is 0 (no express tier) to 0.4",
+            ));
+        }
+        if x > 0.0 && req.target_gamma.is_some_and(|g| g + x >= 0.95) {
+            return Err(AppError::invalid(
+                "express_share",
+                "target_gamma + express_share must stay below 0.95",
+            ));
+        }
+    }
+    if let Some(w) = req.express_weight {
+        if !(w.is_finite() && (1.0..=10.0).contains(&w)) {
+            return Err(AppError::invalid(
+                "express_weight",
+                "express_weight is 1 to 10 (the standard tier's is 1)",
+            ));
+        }
+    }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
             return Err(AppError::invalid(
@@ -190,6 +228,8 @@ struct PolicyRow {
     max_non_entitled_delay_increase_pct: Option<f64>,
     hourly_flow_veh_h: Option<Vec<Option<f64>>>,
     controller: String,
+    express_share: f64,
+    express_weight: f64,
     updated_at: DateTime<Utc>,
 }
 
@@ -210,6 +250,8 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
             max_non_entitled_delay_increase_pct: r.max_non_entitled_delay_increase_pct,
             hourly_flow_veh_h: r.hourly_flow_veh_h,
             controller: r.controller,
+            express_share: r.express_share,
+            express_weight: r.express_weight,
             updated_at: Some(r.updated_at),
         },
     })
@@ -229,12 +271,13 @@ pub async fn save(
         return Err(AppError::not_found("zone"));
     }
     sqlx::query(
-        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'))
+        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller, express_share, express_weight)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'), COALESCE($11, 0), COALESCE($12, 2))
          ON CONFLICT (zone) DO UPDATE SET scenario = EXCLUDED.scenario, tau = EXCLUDED.tau, target_gamma = EXCLUDED.target_gamma, city_share = EXCLUDED.city_share,
            peak_flow_veh_h = EXCLUDED.peak_flow_veh_h, max_non_entitled_delay_increase_pct = EXCLUDED.max_non_entitled_delay_increase_pct,
            hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at,
-           controller = COALESCE($10, zone_policies.controller)",
+           controller = COALESCE($10, zone_policies.controller),
+           express_share = COALESCE($11, zone_policies.express_share), express_weight = COALESCE($12, zone_policies.express_weight)",
     )
     .bind(zone.as_str())
     .bind(req.scenario as i16)
@@ -246,12 +289,15 @@ pub async fn save(
     .bind(&req.hourly_flow_veh_h)
     .bind(now)
     .bind(&req.controller)
+    .bind(req.express_share)
+    .bind(req.express_weight)
     .execute(&mut *tx)
     .await?;
     audit::record(&mut tx, actor, "policy.set", zone.as_str(), serde_json::json!({
         "scenario": req.scenario, "tau": req.tau, "target_gamma": req.target_gamma, "city_share": req.city_share,
         "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
-        "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller}), now).await?;
+        "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller,
+        "express_share": req.express_share, "express_weight": req.express_weight}), now).await?;
     let p = load(&mut tx, zone.as_str()).await?;
     tx.commit().await?;
     Ok(p)

@@ -56,6 +56,11 @@ pub struct RunSlot {
     pub d_benchmark_s_per_km: f64,
     pub feasible: bool,
     pub city_share: f64,
+    /// The levels on sale: level 1 (standard, the slot's own price and capacity) and, when the
+    /// zone policy has an express tier, level 2 (see `tiers`).
+    #[sqlx(skip)]
+    #[serde(default)]
+    pub tiers: Vec<crate::tiers::RunTier>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -132,6 +137,7 @@ pub fn decide_day(
                     d_benchmark_s_per_km: 0.0,
                     feasible: true,
                     city_share: p.city_share,
+                    tiers: Vec::new(),
                 });
             }
             // Each zone's delays come from its own controller's table.
@@ -163,6 +169,7 @@ pub fn decide_day(
                 d_benchmark_s_per_km: d.d_benchmark_s_per_km,
                 feasible: d.feasible,
                 city_share: p.city_share,
+                tiers: Vec::new(),
             })
         })
         .collect()
@@ -262,10 +269,11 @@ pub async fn create_run(
     let t0 = std::time::Instant::now();
     let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
     let pol = policies.clone();
-    let slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, day_start))
+    let mut slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, day_start))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+    price_tiers(state, &policies, &mut slots).await?;
     let compute_ms = t0.elapsed().as_secs_f64() * 1000.0;
     let now = state.clock.now();
     let id = Uuid::new_v4();
@@ -317,6 +325,7 @@ pub async fn create_run(
         .bind(s.city_share)
         .execute(&mut *tx)
         .await?;
+        crate::tiers::store_run_tiers(&mut tx, id, &s.zone, s.start, &s.tiers).await?;
     }
     match actor {
         Some(a) => {
@@ -345,6 +354,54 @@ pub async fn create_run(
     }
     tx.commit().await?;
     load_run(state, id).await
+}
+
+/// Zones with an express tier: both tiers of each decided hour priced together (the slot keeps
+/// level 1's price and capacity; see `tiers`).
+async fn price_tiers(
+    state: &AppState,
+    policies: &[ZonePolicy],
+    slots: &mut [RunSlot],
+) -> AppResult<()> {
+    let zones: Vec<_> = policies
+        .iter()
+        .map(|p| {
+            (p.express_share > 0.0).then(|| crate::tiers::ZoneTier {
+                controller: p.controller.clone(),
+                scenario: p.scenario,
+                share: p.express_share,
+                weight: p.express_weight,
+            })
+        })
+        .collect();
+    let index: HashMap<&str, usize> = policies
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (p.zone.as_str(), i))
+        .collect();
+    let hours: Vec<_> = slots
+        .iter()
+        .map(|s| crate::tiers::DecidedHour {
+            zone: index[s.zone.as_str()],
+            flow_veh_h: s.flow_veh_h,
+            trips_per_h: s.trips_per_h,
+            gamma: s.gamma,
+            tau: s.tau,
+            capacity: s.capacity,
+            city_share: s.city_share,
+        })
+        .collect();
+    let population = (POPULATION_N, POPULATION_SEED, WAGES);
+    let priced = crate::tiers::price_express(state, population, &zones, &hours).await?;
+    for (s, t) in slots.iter_mut().zip(priced) {
+        if let Some(t) = t {
+            s.price_cents = t.tiers[0].price_cents;
+            s.expected_revenue_cents = t.expected_revenue_cents;
+            s.rebate_cents_per_non_buyer = t.rebate_cents_per_non_buyer;
+            s.tiers = t.tiers;
+        }
+    }
+    Ok(())
 }
 
 fn finite(v: f64) -> f64 {
@@ -381,12 +438,23 @@ pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
         .fetch_optional(&state.pool)
         .await?
         .ok_or_else(|| AppError::not_found("pricing run"))?;
-    let slots: Vec<RunSlot> = sqlx::query_as::<_, RunSlot>(
+    let mut slots: Vec<RunSlot> = sqlx::query_as::<_, RunSlot>(
         "SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at",
     )
     .bind(id)
     .fetch_all(&state.pool)
     .await?;
+    let mut tiers = crate::tiers::load_run_tiers(&state.pool, id).await?;
+    for s in &mut slots {
+        s.tiers = tiers.remove(&(s.zone.clone(), s.start)).unwrap_or_else(|| {
+            vec![crate::tiers::standard_run_tier(
+                s.gamma,
+                s.price_cents,
+                s.capacity,
+                s.d_pp_s_per_km,
+            )]
+        });
+    }
     Ok(PricingRun {
         id,
         date: r.run_date,
@@ -477,6 +545,7 @@ pub async fn publish(
             .bind(id)
             .execute(&mut *tx)
             .await?;
+        crate::tiers::publish_tiers(&mut tx, &zone, start, &s.tiers, now).await?;
         if status == "published" && s.capacity > 0 {
             crate::forecasts::enqueue(&mut tx, &s.zone, s.start, now).await?;
         }

@@ -25,6 +25,10 @@ pub struct QuoteRequest {
     pub start: String,
     #[schema(format = Uuid)]
     pub vehicle_id: String,
+    /// 1 = standard (default), 2 = express where the zone-hour sells it (see `tiers`).
+    #[serde(default)]
+    #[schema(minimum = 1, maximum = 2)]
+    pub level: Option<i64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -37,6 +41,8 @@ pub struct Quote {
     pub plate: String,
     pub price_cents: i64,
     pub expires_at: DateTime<Utc>,
+    /// 1 = standard, 2 = express.
+    pub level: u8,
 }
 
 /// Expire open quotes past their time and give their held units back (one slot, or all).
@@ -45,11 +51,11 @@ pub async fn release_expired(
     slot: Option<(&ZoneCode, SlotStart)>,
     now: DateTime<Utc>,
 ) -> Result<u64, sqlx::Error> {
-    let rows: Vec<(String, DateTime<Utc>, i32)> = match slot {
+    let rows: Vec<(String, DateTime<Utc>, i32, i16)> = match slot {
         Some((z, s)) => {
             sqlx::query_as(
-                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE zone = $1 AND start_at = $2 AND status = 'open' AND expires_at <= $3 RETURNING zone, start_at)
-                 SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at",
+                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE zone = $1 AND start_at = $2 AND status = 'open' AND expires_at <= $3 RETURNING zone, start_at, level)
+                 SELECT zone, start_at, count(*)::int AS n, level FROM e GROUP BY zone, start_at, level",
             )
             .bind(z.as_str())
             .bind(s.at())
@@ -59,8 +65,8 @@ pub async fn release_expired(
         }
         None => {
             sqlx::query_as(
-                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE status = 'open' AND expires_at <= $1 RETURNING zone, start_at)
-                 SELECT zone, start_at, count(*)::int AS n FROM e GROUP BY zone, start_at ORDER BY zone, start_at",
+                "WITH e AS (UPDATE quotes SET status = 'expired' WHERE status = 'open' AND expires_at <= $1 RETURNING zone, start_at, level)
+                 SELECT zone, start_at, count(*)::int AS n, level FROM e GROUP BY zone, start_at, level ORDER BY zone, start_at, level",
             )
             .bind(now)
             .fetch_all(&mut *conn)
@@ -68,8 +74,12 @@ pub async fn release_expired(
         }
     };
     let mut total = 0;
-    for (zone, start_at, n) in rows {
+    for (zone, start_at, n, level) in rows {
         total += n as u64;
+        if level > 1 {
+            crate::tiers::release_held(conn, &zone, start_at, level, n).await?;
+            continue;
+        }
         sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2")
             .bind(zone)
             .bind(start_at)
@@ -158,6 +168,7 @@ pub async fn hold_many(
             plate,
             price_cents,
             expires_at,
+            level: 1,
         });
     }
     Ok(out)
@@ -193,10 +204,27 @@ pub async fn create_quote(
     start: &str,
     vehicle_id: &str,
 ) -> Result<Quote, QuoteError> {
+    create_quote_at_level(state, user_id, zone, start, vehicle_id, None).await
+}
+
+/// [`create_quote`] for a level: `None` or 1 standard, 2 express (see `tiers`); any other level,
+/// or one the zone-hour does not sell, is refused naming `level`.
+pub async fn create_quote_at_level(
+    state: &AppState,
+    user_id: Uuid,
+    zone: &str,
+    start: &str,
+    vehicle_id: &str,
+    level: Option<i64>,
+) -> Result<Quote, QuoteError> {
     let zone = ZoneCode::parse(zone).map_err(|e| QuoteError::Invalid("zone", e))?;
     let start = SlotStart::parse(start).map_err(|e| QuoteError::Invalid("start", e))?;
     let vehicle_id = Uuid::parse_str(vehicle_id.trim())
         .map_err(|_| QuoteError::Invalid("vehicle_id", "expected a UUID".into()))?;
+    let level = crate::tiers::parse_level(level).map_err(|e| QuoteError::Invalid("level", e))?;
+    if level > 1 {
+        return create_level_quote(state, user_id, zone, start, vehicle_id, level).await;
+    }
     // The common case in one statement: the vehicle is the driver's, holds no pass and no open
     // quote for the slot, and the slot has room. Anything else takes the careful path below,
     // which says why, replaces an open quote, and gives back the units of expired ones.
@@ -215,34 +243,8 @@ pub async fn create_quote(
     let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     let mut tx = state.pool.begin().await?;
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
-    let vehicle: Option<(String, bool, Option<Uuid>)> = sqlx::query_as(
-        "SELECT v.plate,
-                EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active') AS entitled,
-                (SELECT q.id FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_quote
-         FROM vehicles v WHERE v.id = $1 AND v.user_id = $2 AND v.removed_at IS NULL",
-    )
-    .bind(vehicle_id)
-    .bind(user_id)
-    .bind(zone.as_str())
-    .bind(start.at())
-    .fetch_optional(&mut *tx)
-    .await?;
-    let Some((plate, entitled, open_quote)) = vehicle else {
-        return Err(QuoteError::UnknownVehicle);
-    };
-    if entitled {
-        return Err(QuoteError::AlreadyEntitled(plate));
-    }
-    // An open quote of this vehicle for this slot is replaced: a vehicle holds at most one unit.
-    let mut released = 0i32;
-    if let Some(old) = open_quote {
-        let r =
-            sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'")
-                .bind(old)
-                .execute(&mut *tx)
-                .await?;
-        released = r.rows_affected() as i32;
-    }
+    let (plate, released) =
+        vehicle_and_replaced_quote(&mut tx, user_id, vehicle_id, &zone, start).await?;
     // Hold one unit with one conditional update (the slot row is locked only from here to commit).
     let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity RETURNING price_cents";
     let mut held: Option<i64> = sqlx::query_scalar(hold)
@@ -303,6 +305,133 @@ pub async fn create_quote(
         plate,
         price_cents: price,
         expires_at,
+        level: 1,
+    })
+}
+
+/// The vehicle's plate (it must be the driver's and hold no pass for the slot), after replacing
+/// its open quote for the slot (a vehicle holds at most one unit): the number of level-1 units
+/// that replacement released (0 or 1; a unit of another level goes back to its tier at once).
+async fn vehicle_and_replaced_quote(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    vehicle_id: Uuid,
+    zone: &ZoneCode,
+    start: SlotStart,
+) -> Result<(String, i32), QuoteError> {
+    let vehicle: Option<(String, bool, Option<Uuid>, Option<i16>)> = sqlx::query_as(
+        "SELECT v.plate,
+                EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active') AS entitled,
+                (SELECT q.id FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_quote,
+                (SELECT q.level FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_level
+         FROM vehicles v WHERE v.id = $1 AND v.user_id = $2 AND v.removed_at IS NULL",
+    )
+    .bind(vehicle_id)
+    .bind(user_id)
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some((plate, entitled, open_quote, open_level)) = vehicle else {
+        return Err(QuoteError::UnknownVehicle);
+    };
+    if entitled {
+        return Err(QuoteError::AlreadyEntitled(plate));
+    }
+    let mut released = 0i32;
+    if let Some(old) = open_quote {
+        let r =
+            sqlx::query("UPDATE quotes SET status = 'expired' WHERE id = $1 AND status = 'open'")
+                .bind(old)
+                .execute(&mut *tx)
+                .await?;
+        released = r.rows_affected() as i32;
+        let level = open_level.unwrap_or(1);
+        if released > 0 && level > 1 {
+            crate::tiers::release_held(tx, zone.as_str(), start.at(), level, released).await?;
+            released = 0;
+        }
+    }
+    Ok((plate, released))
+}
+
+/// A quote of a level above 1 (express): held against that level's capacity only, at its price.
+/// A zone-hour that does not sell the level is a 422 naming `level`.
+async fn create_level_quote(
+    state: &AppState,
+    user_id: Uuid,
+    zone: ZoneCode,
+    start: SlotStart,
+    vehicle_id: Uuid,
+    level: u8,
+) -> Result<Quote, QuoteError> {
+    let now = state.clock.now();
+    let id = Uuid::new_v4();
+    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
+    let mut tx = state.pool.begin().await?;
+    let (plate, released) =
+        vehicle_and_replaced_quote(&mut tx, user_id, vehicle_id, &zone, start).await?;
+    if released > 0 {
+        sqlx::query("UPDATE slots SET held = held - $3 WHERE zone = $1 AND start_at = $2")
+            .bind(zone.as_str())
+            .bind(start.at())
+            .bind(released)
+            .execute(&mut *tx)
+            .await?;
+    }
+    let mut held = crate::tiers::hold_unit(&mut tx, &zone, start, level, now).await?;
+    if held.is_none() {
+        let slot: Option<(String, DateTime<Utc>)> =
+            sqlx::query_as("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
+                .bind(zone.as_str())
+                .bind(start.at())
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((slot_status, slot_end)) = slot else {
+            return Err(QuoteError::NoSlot);
+        };
+        if !crate::tiers::sells_level(&mut tx, &zone, start, level).await? {
+            return Err(QuoteError::Invalid(
+                "level",
+                format!("this zone-hour does not sell level {level} (express)"),
+            ));
+        }
+        if slot_status != "published" {
+            return Err(QuoteError::NotOnSale);
+        }
+        if slot_end <= now {
+            return Err(QuoteError::SlotOver);
+        }
+        if release_expired(&mut tx, Some((&zone, start)), now).await? > 0 {
+            held = crate::tiers::hold_unit(&mut tx, &zone, start, level, now).await?;
+        }
+    }
+    let Some(price) = held else {
+        return Err(QuoteError::SoldOut);
+    };
+    sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at, level) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8, $9)")
+        .bind(id)
+        .bind(user_id)
+        .bind(vehicle_id)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .bind(price)
+        .bind(now)
+        .bind(expires_at)
+        .bind(level as i16)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(Quote {
+        id,
+        zone: zone.to_string(),
+        start: start.at(),
+        end: start.end(),
+        vehicle_id,
+        plate,
+        price_cents: price,
+        expires_at,
+        level,
     })
 }
 
@@ -315,7 +444,17 @@ pub async fn post_quote(
 ) -> AppResult<(StatusCode, axum::Json<Quote>)> {
     Ok((
         StatusCode::CREATED,
-        axum::Json(create_quote(&state, user.id, &req.zone, &req.start, &req.vehicle_id).await?),
+        axum::Json(
+            create_quote_at_level(
+                &state,
+                user.id,
+                &req.zone,
+                &req.start,
+                &req.vehicle_id,
+                req.level,
+            )
+            .await?,
+        ),
     ))
 }
 

@@ -56,6 +56,8 @@ pub struct PayoutReport {
     pub rows: Vec<Settlement>,
     pub totals: PayoutTotals,
     pub ledger: LedgerCheck,
+    /// Passes and revenue of the rows' zone-hours per level (1 = standard, 2 = express).
+    pub levels: Vec<crate::tiers::LevelLine>,
 }
 
 fn bound(field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
@@ -98,6 +100,7 @@ pub async fn payout_report(
     .bind(&ids)
     .fetch_one(&state.pool)
     .await?;
+    let levels = crate::tiers::passes_by_level(&state.pool, &ids).await?;
     let reconciles = pool == totals.pool_cents
         && wallets == totals.paid_cents
         && unclaimed == totals.unclaimed_cents
@@ -114,6 +117,7 @@ pub async fn payout_report(
             unclaimed_credits_cents: unclaimed,
             reconciles,
         },
+        levels,
     })
 }
 

@@ -59,6 +59,9 @@ pub struct Slot {
     pub status: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub forecast: Option<Forecast>,
+    /// The levels on sale: level 1 (standard: the slot's own price and capacity) and, where the
+    /// zone policy adds one, level 2 (express). A quote names its level.
+    pub tiers: Vec<crate::tiers::Tier>,
 }
 
 pub async fn list_zones(state: &AppState) -> AppResult<Vec<Zone>> {
@@ -93,7 +96,7 @@ pub async fn slots_for_day(
     let now = state.clock.now();
     let rows = sqlx::query_as::<_, SlotRow>(
         "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.sold, s.tau, s.status,
-                (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
+                (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.level = 1 AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
                 f.entitled_s_per_km, f.non_entitled_s_per_km, f.without_pass_s_per_km, f.computed_at
          FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
          WHERE s.zone = $1 AND s.start_at >= $2 AND s.start_at < $3 ORDER BY s.start_at",
@@ -104,7 +107,12 @@ pub async fn slots_for_day(
     .bind(now)
     .fetch_all(&state.pool)
     .await?;
-    Ok(rows.into_iter().map(slot_from_row).collect())
+    let mut tiers = crate::tiers::slot_tiers(&state.pool, zone, from, to, now).await?;
+    let mut slots: Vec<Slot> = rows.into_iter().map(slot_from_row).collect();
+    for s in &mut slots {
+        s.tiers.extend(tiers.remove(&s.start).unwrap_or_default());
+    }
+    Ok(slots)
 }
 
 /// The `status` column of `slots` (its CHECK constraint allows exactly these). The API shows it
@@ -166,6 +174,11 @@ fn slot_from_row(r: SlotRow) -> Slot {
         }
         _ => None,
     };
+    let available = if r.status == SlotStatus::Published {
+        (capacity - sold - held).max(0)
+    } else {
+        0
+    };
     Slot {
         zone: r.zone,
         start: r.start_at,
@@ -174,14 +187,16 @@ fn slot_from_row(r: SlotRow) -> Slot {
         capacity,
         sold,
         held,
-        available: if r.status == SlotStatus::Published {
-            (capacity - sold - held).max(0)
-        } else {
-            0
-        },
+        available,
         tau: r.tau,
         status: r.status.as_str().to_string(),
         forecast,
+        tiers: vec![crate::tiers::standard_tier(
+            r.price_cents,
+            capacity,
+            sold,
+            available,
+        )],
     }
 }
 

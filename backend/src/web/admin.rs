@@ -284,7 +284,7 @@ struct ZonePage {
     forecast_svg: String,
     forecast_rows: Vec<(String, String, String, String)>,
     error: FormError,
-    policy: (u8, String, String, String, String, String, String, String),
+    policy: crate::web::city::PolicyValues,
     policy_error: FormError,
     settle_error: String,
     ended: Vec<(String, String)>,

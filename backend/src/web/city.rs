@@ -646,6 +646,10 @@ pub struct PolicyForm {
     max_increase: String,
     #[serde(default)]
     controller: String,
+    #[serde(default)]
+    express_share: String,
+    #[serde(default)]
+    express_weight: String,
 }
 
 fn opt_num(raw: &str, field: &str) -> Result<Option<f64>, FormError> {
@@ -696,6 +700,8 @@ pub async fn save_policy(
             controller: Some(f.controller.trim())
                 .filter(|c| !c.is_empty())
                 .map(str::to_string),
+            express_share: opt_num(&f.express_share, "express_share")?,
+            express_weight: opt_num(&f.express_weight, "express_weight")?,
         })
     })();
     let result = match parsed {
@@ -726,11 +732,26 @@ pub async fn save_policy(
     }
 }
 
-/// The policy form's current values: (scenario, tau, gamma, city share, peak flow, max increase, updated).
+/// The policy form's current values: (scenario, tau, gamma, city share, peak flow, max increase,
+/// updated, controller, express share, express weight).
+pub type PolicyValues = (
+    u8,
+    String,
+    String,
+    String,
+    String,
+    String,
+    String,
+    String,
+    String,
+    String,
+);
+
+/// The policy form's current values (see [`PolicyValues`]).
 pub async fn policy_values(
     state: &AppState,
     zone: &str,
-) -> Result<(u8, String, String, String, String, String, String, String), AppError> {
+) -> Result<PolicyValues, AppError> {
     let mut conn = state.pool.acquire().await?;
     let p = crate::policy::load(&mut conn, zone).await?;
     let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
@@ -745,6 +766,8 @@ pub async fn policy_values(
             .map(stamp)
             .unwrap_or_else(|| "never (defaults)".into()),
         p.controller,
+        format!("{}", p.express_share),
+        format!("{}", p.express_weight),
     ))
 }
 
@@ -1049,6 +1072,7 @@ mod tests {
             d_benchmark_s_per_km: 50.0,
             feasible: true,
             city_share: 0.1,
+            tiers: Vec::new(),
         }
     }
 
