@@ -8,4 +8,5 @@ mod ledger_props;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
+mod tiers;
 mod trust;
