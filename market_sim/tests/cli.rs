@@ -310,3 +310,33 @@ fn outputs_name_their_wage_law() {
     };
     assert_ne!(price("nyc"), price("reference"));
 }
+
+/// `optimize --express-share --express-weight`: two tiers priced together whose simulated buyers
+/// match both shares; without the flags the output has no `tiers` and the decision is unchanged.
+#[test]
+fn optimize_with_an_express_tier_prices_two_tiers_that_clear() {
+    let base = ["optimize", "--flow", "250", "--format", "json"];
+    let (code, out, err) = run(&base);
+    assert_eq!(code, 0, "{err}");
+    let one: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(one.get("tiers").is_none());
+    let mut args = base.to_vec();
+    args.extend(["--express-share", "0.05", "--express-weight", "3", "--express-seeds", "2"]);
+    let (code, out, err) = run(&args);
+    assert_eq!(code, 0, "{err}");
+    let two: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(two["decision"], one["decision"]);
+    let t = two["tiers"].as_array().unwrap();
+    assert_eq!(t.len(), 2);
+    assert_eq!((t[0]["level"].as_i64(), t[1]["level"].as_i64()), (Some(1), Some(2)));
+    assert_eq!(t[1]["weight"], 3.0);
+    for x in t {
+        assert_eq!(x["simulated_buyers"], x["target_buyers"], "{x}");
+    }
+    assert!(t[1]["price_usd"].as_f64().unwrap() > t[0]["price_usd"].as_f64().unwrap());
+    assert!(t[1]["delay_s_per_km"].as_f64().unwrap() < t[0]["delay_s_per_km"].as_f64().unwrap());
+    // Bad input exits 2.
+    let mut bad = base.to_vec();
+    bad.extend(["--express-share", "1.5"]);
+    assert_eq!(run(&bad).0, 2);
+}
