@@ -57,9 +57,9 @@ pub mod simulate;
 pub mod startup;
 pub mod state;
 pub mod sweeps;
-pub mod tiers;
 #[cfg(feature = "testing")]
 pub mod testing;
+pub mod tiers;
 pub mod ttl_cache;
 pub mod vehicles;
 pub mod wallet;

@@ -332,11 +332,7 @@ pub fn price_two_tiers(
     sorted.sort_by(|a, b| b.total_cmp(a));
     let at = |r: usize| sorted[r.min(n - 1)];
     let p1 = at(n1 + n2) * s1;
-    let p2 = if s2 > s1 {
-        p1 + at(n2) * (s2 - s1)
-    } else {
-        p1
-    };
+    let p2 = if s2 > s1 { p1 + at(n2) * (s2 - s1) } else { p1 };
     let (mut b1, mut b2) = (0, 0);
     for &v in k {
         match best_option(v, s1, s2, p1, p2) {
@@ -480,7 +476,13 @@ mod tests {
             ..grid_sim::SimConfig::default()
         };
         let r = simulate_tier_cell(&base, 250.0, 0.2, 0.8, 0.1, 3.0, &[1, 2]).unwrap();
-        assert!(r.express_median_delay_s_per_km < r.standard_median_delay_s_per_km, "{r:?}");
-        assert!(r.standard_median_delay_s_per_km < r.npp_median_delay_s_per_km, "{r:?}");
+        assert!(
+            r.express_median_delay_s_per_km < r.standard_median_delay_s_per_km,
+            "{r:?}"
+        );
+        assert!(
+            r.standard_median_delay_s_per_km < r.npp_median_delay_s_per_km,
+            "{r:?}"
+        );
     }
 }

@@ -321,14 +321,24 @@ fn optimize_with_an_express_tier_prices_two_tiers_that_clear() {
     let one: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!(one.get("tiers").is_none());
     let mut args = base.to_vec();
-    args.extend(["--express-share", "0.05", "--express-weight", "3", "--express-seeds", "2"]);
+    args.extend([
+        "--express-share",
+        "0.05",
+        "--express-weight",
+        "3",
+        "--express-seeds",
+        "2",
+    ]);
     let (code, out, err) = run(&args);
     assert_eq!(code, 0, "{err}");
     let two: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(two["decision"], one["decision"]);
     let t = two["tiers"].as_array().unwrap();
     assert_eq!(t.len(), 2);
-    assert_eq!((t[0]["level"].as_i64(), t[1]["level"].as_i64()), (Some(1), Some(2)));
+    assert_eq!(
+        (t[0]["level"].as_i64(), t[1]["level"].as_i64()),
+        (Some(1), Some(2))
+    );
     assert_eq!(t[1]["weight"], 3.0);
     for x in t {
         assert_eq!(x["simulated_buyers"], x["target_buyers"], "{x}");

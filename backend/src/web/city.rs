@@ -748,10 +748,7 @@ pub type PolicyValues = (
 );
 
 /// The policy form's current values (see [`PolicyValues`]).
-pub async fn policy_values(
-    state: &AppState,
-    zone: &str,
-) -> Result<PolicyValues, AppError> {
+pub async fn policy_values(state: &AppState, zone: &str) -> Result<PolicyValues, AppError> {
     let mut conn = state.pool.acquire().await?;
     let p = crate::policy::load(&mut conn, zone).await?;
     let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();

@@ -13,7 +13,14 @@ fn slot_at(slots: &Value, start: DateTime<Utc>) -> Value {
         .as_array()
         .unwrap()
         .iter()
-        .find(|s| s["start"].as_str().unwrap().parse::<DateTime<Utc>>().unwrap() == start)
+        .find(|s| {
+            s["start"]
+                .as_str()
+                .unwrap()
+                .parse::<DateTime<Utc>>()
+                .unwrap()
+                == start
+        })
         .unwrap()
         .clone()
 }
@@ -71,20 +78,36 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         assert_eq!(tiers.len(), 2, "{s}");
         two_tier_hours += 1;
         let (std, exp) = (&tiers[0], &tiers[1]);
-        assert_eq!((std["level"].as_i64(), exp["level"].as_i64()), (Some(1), Some(2)));
+        assert_eq!(
+            (std["level"].as_i64(), exp["level"].as_i64()),
+            (Some(1), Some(2))
+        );
         assert_eq!(exp["name"], "express");
-        assert_eq!(std["price_cents"], s["price_cents"], "the slot's price is level 1's");
-        assert_eq!(std["capacity"], s["capacity"], "the slot's capacity is level 1's");
+        assert_eq!(
+            std["price_cents"], s["price_cents"],
+            "the slot's price is level 1's"
+        );
+        assert_eq!(
+            std["capacity"], s["capacity"],
+            "the slot's capacity is level 1's"
+        );
         let trips = s["trips_per_h"].as_f64().unwrap();
         assert_eq!(
             exp["capacity"].as_i64().unwrap(),
             (0.05 * trips + 1e-9).floor() as i64
         );
-        assert!(exp["price_cents"].as_i64().unwrap() > std["price_cents"].as_i64().unwrap(), "{s}");
-        assert!(exp["d_s_per_km"].as_f64().unwrap() < std["d_s_per_km"].as_f64().unwrap(), "{s}");
+        assert!(
+            exp["price_cents"].as_i64().unwrap() > std["price_cents"].as_i64().unwrap(),
+            "{s}"
+        );
+        assert!(
+            exp["d_s_per_km"].as_f64().unwrap() < std["d_s_per_km"].as_f64().unwrap(),
+            "{s}"
+        );
         assert_eq!(
             s["expected_revenue_cents"].as_i64().unwrap(),
-            std["expected_revenue_cents"].as_i64().unwrap() + exp["expected_revenue_cents"].as_i64().unwrap()
+            std["expected_revenue_cents"].as_i64().unwrap()
+                + exp["expected_revenue_cents"].as_i64().unwrap()
         );
     }
     assert!(two_tier_hours >= 20, "{two_tier_hours}");
@@ -111,7 +134,14 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     assert_eq!(tiers.len(), 2, "{slot}");
     for t in &tiers {
         let keys: Vec<&str> = t.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-        for k in ["level", "name", "price_cents", "capacity", "sold", "available"] {
+        for k in [
+            "level",
+            "name",
+            "price_cents",
+            "capacity",
+            "sold",
+            "available",
+        ] {
             assert!(keys.contains(&k), "{t}");
         }
     }
@@ -127,9 +157,7 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     let (driver, _) = app.quick_user(Role::Driver).await;
     let v = app.vehicle(&driver, "EXP1").await;
     app.top_up(&driver, 50_000).await;
-    let quote = |zone: &str, level: Value| {
-        json!({"zone": zone, "start": start.to_rfc3339(), "vehicle_id": v, "level": level})
-    };
+    let quote = |zone: &str, level: Value| json!({"zone": zone, "start": start.to_rfc3339(), "vehicle_id": v, "level": level});
     let r = app
         .post("/api/v1/quotes", Some(&driver), quote("Z1", json!(3)))
         .await;
@@ -166,7 +194,14 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     // The receipt carries the level.
     let pass_id = b.body["id"].as_str().unwrap();
     let passes = app.get("/api/v1/passes", Some(&driver)).await;
-    let mine = passes.body.as_array().unwrap().iter().find(|p| p["id"] == pass_id).unwrap().clone();
+    let mine = passes
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["id"] == pass_id)
+        .unwrap()
+        .clone();
     assert_eq!(mine["level"], 2);
 
     // A standard buyer beside it, and an express pass bought then cancelled (its unit returns).
@@ -174,9 +209,16 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     let sv = app.vehicle(&std_driver, "STD1").await;
     app.top_up(&std_driver, 50_000).await;
     let q = app.quote(&std_driver, "Z1", start, &sv).await;
-    assert_eq!((q.status, q.body["level"].as_i64()), (201, Some(1)), "{}", q.body);
+    assert_eq!(
+        (q.status, q.body["level"].as_i64()),
+        (201, Some(1)),
+        "{}",
+        q.body
+    );
     assert_eq!(q.body["price_cents"].as_i64().unwrap(), standard_price);
-    let b = app.buy(&std_driver, q.body["id"].as_str().unwrap(), "std-1").await;
+    let b = app
+        .buy(&std_driver, q.body["id"].as_str().unwrap(), "std-1")
+        .await;
     assert_eq!(b.status, 201, "{}", b.body);
     let (c_driver, _) = app.quick_user(Role::Driver).await;
     let cv = app.vehicle(&c_driver, "EXP2").await;
@@ -188,7 +230,9 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
             json!({"zone": "Z1", "start": start.to_rfc3339(), "vehicle_id": cv, "level": 2}),
         )
         .await;
-    let b = app.buy(&c_driver, q.body["id"].as_str().unwrap(), "exp-2").await;
+    let b = app
+        .buy(&c_driver, q.body["id"].as_str().unwrap(), "exp-2")
+        .await;
     assert_eq!(b.status, 201, "{}", b.body);
     let r = app
         .post(
@@ -254,7 +298,14 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .as_array()
         .unwrap()
         .iter()
-        .filter(|l| l["start"].as_str().unwrap().parse::<DateTime<Utc>>().unwrap() == start)
+        .filter(|l| {
+            l["start"]
+                .as_str()
+                .unwrap()
+                .parse::<DateTime<Utc>>()
+                .unwrap()
+                == start
+        })
         .map(|l| {
             (
                 l["level"].as_i64().unwrap(),

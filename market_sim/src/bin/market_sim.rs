@@ -765,8 +765,7 @@ fn express_tiers(
     }
     let seeds: Vec<u64> = (1..=a.express_seeds.max(1)).collect();
     let base = grid_sim::SimConfig::default();
-    let row =
-        tiers::simulate_tier_cell(&base, flow, gamma, tau, share, a.express_weight, &seeds)?;
+    let row = tiers::simulate_tier_cell(&base, flow, gamma, tau, share, a.express_weight, &seeds)?;
     let cell = tiers::TierCell {
         d_npp_s_per_km: row.npp_median_delay_s_per_km,
         d_standard_s_per_km: row.standard_median_delay_s_per_km,
