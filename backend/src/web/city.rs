@@ -360,7 +360,15 @@ fn run_rows(slots: &[&RunSlot]) -> Vec<RunSlotRow> {
             trips: format!("{:.0}", s.trips_per_h),
             gamma: format!("{:.2}", s.gamma),
             tau: format!("{:.2}", s.tau),
-            price: money(s.price_cents),
+            price: match s.tiers.iter().find(|t| t.level == crate::tiers::EXPRESS) {
+                Some(x) => format!(
+                    "{} · express {} × {}",
+                    money(s.price_cents),
+                    money(x.price_cents),
+                    x.capacity
+                ),
+                None => money(s.price_cents),
+            },
             capacity: s.capacity,
             revenue: money(s.expected_revenue_cents),
             welfare: usd(s.welfare_usd_per_h),

@@ -369,8 +369,15 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     b.type_into("#city_share", "0.2").await;
     b.type_into("#target_gamma", "0.2").await;
     b.type_into("#tau", "0.8").await;
+    // An express tier for C1: 5 % of the trips at bid weight 3.
+    b.type_into("#express_share", "0.05").await;
+    b.type_into("#express_weight", "3").await;
     b.click_css("#save-policy").await;
     assert!(b.text_of(".flash").await.contains("Policy saved"));
+    assert_eq!(
+        app.count("SELECT count(*) FROM zone_policies WHERE zone = 'C1' AND express_share = 0.05 AND express_weight = 3").await,
+        1
+    );
 
     // Price the day after the sale day (its slots are untouched by the seed).
     let day = sale.date_naive() + chrono::Duration::days(1);
@@ -397,6 +404,11 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
         "24 price bars"
     );
     assert_eq!(b.find_all("#run-table tbody tr").await.len(), 24);
+    let at8 = b.text_of("#run-table tbody tr:nth-child(9)").await;
+    assert!(
+        at8.contains("express"),
+        "C1's 08:00 sells an express tier: {at8}"
+    );
     assert_eq!(b.find_all("#road-chart polyline.line").await.len(), 2);
     app.check_labels().await;
     app.shot("admin-pricing-run").await;
