@@ -156,8 +156,21 @@ pub fn to_csv(r: &PayoutReport) -> String {
         "paid_usd",
         "unclaimed_usd",
         "note",
+        "express_passes",
+        "express_revenue_usd",
     ]);
+    // The express tier (level 2) of each zone-hour, from the report's `levels`.
+    let express = |zone: &str, start: DateTime<Utc>| {
+        r.levels
+            .iter()
+            .filter(|l| l.level == 2 && l.zone == zone && l.start == start)
+            .fold((0, 0), |(n, c), l| (n + l.passes, c + l.revenue_cents))
+    };
+    let (mut express_passes, mut express_cents) = (0, 0);
     for s in &r.rows {
+        let (xp, xc) = express(&s.zone, s.start);
+        express_passes += xp;
+        express_cents += xc;
         let _ = w.write_record([
             csv_safe_text(&s.zone),
             s.start.to_rfc3339(),
@@ -172,6 +185,8 @@ pub fn to_csv(r: &PayoutReport) -> String {
             cents(s.paid_cents),
             cents(s.unclaimed_cents),
             csv_safe_text(&s.note),
+            xp.to_string(),
+            cents(xc),
         ]);
     }
     let t = &r.totals;
@@ -193,6 +208,8 @@ pub fn to_csv(r: &PayoutReport) -> String {
         } else {
             "DOES NOT reconcile with the ledger".into()
         },
+        express_passes.to_string(),
+        cents(express_cents),
     ]);
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }

@@ -316,5 +316,33 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .collect();
     assert_eq!(levels, vec![(1, 1, standard_price), (2, 1, express_price)]);
     assert_eq!(rep.body["ledger"]["reconciles"], true);
+    // The CSV carries the express passes and revenue of each zone-hour (two last columns).
+    let csv = app
+        .http
+        .get(format!(
+            "{}/api/v1/admin/reports/payouts?from={tomorrow}&to={}&zone=Z1&format=csv",
+            app.base,
+            tomorrow + chrono::Duration::days(1)
+        ))
+        .bearer_auth(&admin)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let mut lines = csv.lines();
+    assert!(lines
+        .next()
+        .unwrap()
+        .ends_with(",note,express_passes,express_revenue_usd"));
+    let dollars = |c: i64| format!("{}.{:02}", c / 100, c % 100);
+    let row = lines
+        .find(|l| l.contains(&start.to_rfc3339()))
+        .unwrap_or_else(|| panic!("{csv}"));
+    assert!(
+        row.ends_with(&format!(",1,{}", dollars(express_price))),
+        "{row}"
+    );
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
