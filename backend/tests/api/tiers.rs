@@ -346,3 +346,99 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     );
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
+
+/// The express capacity is its own: once its one unit is sold, a second express quote is sold
+/// out (409) while the standard tier still sells; the standard tier's sales leave express alone.
+#[tokio::test]
+async fn a_sold_out_express_tier_leaves_the_standard_tier_on_sale() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    // 08:00 has 2 veh/h per entrance: 24 trips, 4 standard passes, 1 express pass.
+    let mut flows = vec![Value::Null; 24];
+    flows[8] = json!(2.0);
+    let r = app
+        .put(
+            "/api/v1/admin/zones/Z1/policy",
+            Some(&admin),
+            json!({"scenario": 1, "tau": 0.8, "target_gamma": 0.2, "city_share": 0.1, "peak_flow_veh_h": 300,
+                   "hourly_flow_veh_h": flows, "express_share": 0.05, "express_weight": 2}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let tomorrow = app.state.clock.now().date_naive() + chrono::Duration::days(1);
+    let run = app
+        .post(
+            "/api/v1/admin/pricing-runs",
+            Some(&admin),
+            json!({"date": tomorrow.to_string(), "zones": ["Z1"]}),
+        )
+        .await;
+    assert_eq!(run.status, 201, "{}", run.body);
+    let run_id = run.body["id"].as_str().unwrap();
+    let p = app
+        .post(
+            &format!("/api/v1/admin/pricing-runs/{run_id}/publish"),
+            Some(&admin),
+            json!({}),
+        )
+        .await;
+    assert_eq!(p.status, 200, "{}", p.body);
+    let start = tomorrow.and_hms_opt(8, 0, 0).unwrap().and_utc();
+    let slots_path = format!("/api/v1/zones/Z1/slots?date={tomorrow}");
+    let slot = slot_at(&app.get(&slots_path, None).await.body, start);
+    assert_eq!(slot["capacity"], 4, "{slot}");
+    assert_eq!(slot["tiers"][1]["capacity"], 1, "{slot}");
+
+    let mut drivers = Vec::new();
+    for i in 0..3 {
+        let (t, _) = app.quick_user(Role::Driver).await;
+        let v = app.vehicle(&t, &format!("CAR{i}")).await;
+        app.top_up(&t, 50_000).await;
+        drivers.push((t, v));
+    }
+    let express = |i: usize| json!({"zone": "Z1", "start": start.to_rfc3339(), "vehicle_id": drivers[i].1, "level": 2});
+    let q = app
+        .post("/api/v1/quotes", Some(&drivers[0].0), express(0))
+        .await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let b = app
+        .buy(&drivers[0].0, q.body["id"].as_str().unwrap(), "x0")
+        .await;
+    assert_eq!(b.status, 201, "{}", b.body);
+    let r = app
+        .post("/api/v1/quotes", Some(&drivers[1].0), express(1))
+        .await;
+    assert_problem(&r, 409, None);
+    assert_eq!(
+        r.body["type"].as_str().unwrap().rsplit('/').next(),
+        Some("sold-out")
+    );
+    // The standard tier still sells, at its own price.
+    for (i, key) in [(1, "s1"), (2, "s2")] {
+        let q = app.quote(&drivers[i].0, "Z1", start, &drivers[i].1).await;
+        assert_eq!(q.status, 201, "{}", q.body);
+        assert_eq!(q.body["price_cents"], slot["price_cents"]);
+        let b = app
+            .buy(&drivers[i].0, q.body["id"].as_str().unwrap(), key)
+            .await;
+        assert_eq!(b.status, 201, "{}", b.body);
+    }
+    let slot = slot_at(&app.get(&slots_path, None).await.body, start);
+    assert_eq!(
+        (slot["sold"].as_i64(), slot["available"].as_i64()),
+        (Some(2), Some(2))
+    );
+    assert_eq!(
+        (
+            slot["tiers"][1]["sold"].as_i64(),
+            slot["tiers"][1]["available"].as_i64()
+        ),
+        (Some(1), Some(0))
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE level = 2")
+            .await,
+        1
+    );
+}
