@@ -64,6 +64,7 @@ pub mod sweeps;
 pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
+pub mod tiers;
 pub mod ttl_cache;
 pub mod vehicles;
 pub mod wallet;
