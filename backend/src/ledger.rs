@@ -24,6 +24,8 @@ pub enum SystemAccount {
     RebatePool,
     PaymentsClearing,
     UnclaimedRebates,
+    /// The city's low-income discount expense: it funds the discounts at settlement (negative).
+    LowIncomeDiscounts,
 }
 
 impl SystemAccount {
@@ -33,13 +35,15 @@ impl SystemAccount {
             SystemAccount::RebatePool => "rebate_pool",
             SystemAccount::PaymentsClearing => "payments_clearing",
             SystemAccount::UnclaimedRebates => "unclaimed_rebates",
+            SystemAccount::LowIncomeDiscounts => "low_income_discounts",
         }
     }
-    pub const ALL: [SystemAccount; 4] = [
+    pub const ALL: [SystemAccount; 5] = [
         SystemAccount::CityRevenue,
         SystemAccount::RebatePool,
         SystemAccount::PaymentsClearing,
         SystemAccount::UnclaimedRebates,
+        SystemAccount::LowIncomeDiscounts,
     ];
 }
 
@@ -50,6 +54,7 @@ pub enum TxKind {
     Refund,
     SettlementCity,
     SettlementPool,
+    SettlementDiscount,
     Rebate,
     RebateUnclaimed,
     RebateClaimed,
@@ -64,6 +69,7 @@ impl TxKind {
             TxKind::Refund => "refund",
             TxKind::SettlementCity => "settlement_city",
             TxKind::SettlementPool => "settlement_pool",
+            TxKind::SettlementDiscount => "settlement_discount",
             TxKind::Rebate => "rebate",
             TxKind::RebateUnclaimed => "rebate_unclaimed",
             TxKind::RebateClaimed => "rebate_claimed",

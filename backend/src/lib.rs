@@ -19,6 +19,7 @@
 //!   [`pricing`] (pricing runs from market_sim, publishing), [`forecasts`] (grid_sim per slot),
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
 //! - [`simulate`]: the simulated day (digital twin), [`demo`]: the demo city seed.
+//! - [`low_income`]: low-income verification (the discount), [`statements`]: monthly wallet statements.
 //! - [`audit`]: the admin audit log.
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
@@ -41,6 +42,7 @@ pub mod feed_cache;
 pub mod forecasts;
 pub mod jobs;
 pub mod ledger;
+pub mod low_income;
 pub mod openapi;
 pub mod passes;
 pub mod payments;
@@ -56,6 +58,7 @@ pub mod settlement;
 pub mod simulate;
 pub mod startup;
 pub mod state;
+pub mod statements;
 pub mod sweeps;
 #[cfg(feature = "testing")]
 pub mod testing;

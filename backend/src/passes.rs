@@ -48,14 +48,18 @@ pub struct Pass {
     pub start: DateTime<Utc>,
     #[sqlx(rename = "end_at")]
     pub end: DateTime<Utc>,
+    /// What the driver paid (a refund gives back exactly this).
     pub price_cents: i64,
     pub status: String,
     pub created_at: DateTime<Utc>,
     pub cancelled_at: Option<DateTime<Utc>>,
+    /// The low-income discount on the slot's price, funded by the city's part at settlement.
+    #[serde(default)]
+    pub discount_cents: i64,
 }
 
 const PASS_COLS: &str =
-    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at";
+    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, discount_cents";
 
 /// Why a purchase or a cancellation was refused (the HTTP mapping is in [`crate::problems`]).
 #[derive(Debug, thiserror::Error)]
@@ -158,7 +162,7 @@ WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::uuid[], $5::uuid[], $6::bytea[])
         AS r(quote_id, user_id, key, tx_id, pass_id, request_hash)
 ), q AS (
-    SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, v.plate
+    SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, q.discount_cents, v.plate
     FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
            JOIN vehicles v ON v.id = q.vehicle_id AND v.removed_at IS NULL
     WHERE q.status = 'open' AND q.expires_at > $7
@@ -178,7 +182,8 @@ WITH r AS (
 ), t AS (
     INSERT INTO ledger_transactions (id, kind, memo, reference, created_at)
     SELECT ok.tx_id, 'purchase',
-           'pass ' || ok.zone || ' ' || to_char(ok.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD HH24:00') || ' plate ' || ok.plate,
+           'pass ' || ok.zone || ' ' || to_char(ok.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD HH24:00') || ' plate ' || ok.plate
+             || CASE WHEN ok.discount_cents > 0 THEN ' (low-income discount ' || ok.discount_cents || ' cents)' ELSE '' END,
            ok.pass_id::text, $7
     FROM ok
 ), debit AS (
@@ -197,15 +202,16 @@ WITH r AS (
     SELECT ok.tx_id, a.id, ok.price_cents FROM ok, accounts a
     WHERE a.kind = 'city_revenue' AND a.user_id IS NULL AND ok.price_cents > 0
 ), p AS (
-    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at)
+    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, quote_id, purchase_transaction, created_at)
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
-           ok.price_cents, 'active', ok.quote_id, ok.tx_id, $7
+           ok.price_cents, ok.discount_cents, 'active', ok.quote_id, ok.tx_id, $7
     FROM ok
-    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at
+    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, created_at, cancelled_at
 ), body AS (
     SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
                                     'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
-                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at) AS b
+                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
+                                    'discount_cents', p.discount_cents) AS b
     FROM p
 ), k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)

@@ -38,6 +38,17 @@ pub struct ZonePolicy {
     #[schema(pattern = "^(priority-pass|pressure-pass)$")]
     pub controller: String,
     pub updated_at: Option<DateTime<Utc>>,
+    /// Percent of the price a verified low-income driver pays less (0 to 100, default 50),
+    /// funded by the city's part at settlement.
+    #[serde(default = "default_low_income_discount_pct")]
+    pub low_income_discount_pct: i16,
+}
+
+/// The low-income discount of zones without a policy [%].
+pub const DEFAULT_LOW_INCOME_DISCOUNT_PCT: i16 = 50;
+
+fn default_low_income_discount_pct() -> i16 {
+    DEFAULT_LOW_INCOME_DISCOUNT_PCT
 }
 
 /// The controller of zones without a choice of their own.
@@ -58,6 +69,7 @@ impl ZonePolicy {
             hourly_flow_veh_h: None,
             controller: DEFAULT_CONTROLLER.into(),
             updated_at: None,
+            low_income_discount_pct: DEFAULT_LOW_INCOME_DISCOUNT_PCT,
         }
     }
 
@@ -104,6 +116,10 @@ pub struct PolicyUpsert {
     #[serde(default)]
     #[schema(pattern = "^(priority-pass|pressure-pass)$")]
     pub controller: Option<String>,
+    /// 0 to 100; omitted: unchanged (new policies: 50).
+    #[serde(default)]
+    #[schema(minimum = 0, maximum = 100)]
+    pub low_income_discount_pct: Option<i16>,
 }
 
 pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
@@ -158,6 +174,14 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
             ));
         }
     }
+    if let Some(p) = req.low_income_discount_pct {
+        if !(0..=100).contains(&p) {
+            return Err(AppError::invalid(
+                "low_income_discount_pct",
+                "low_income_discount_pct is 0 to 100",
+            ));
+        }
+    }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
             return Err(AppError::invalid(
@@ -191,6 +215,7 @@ struct PolicyRow {
     hourly_flow_veh_h: Option<Vec<Option<f64>>>,
     controller: String,
     updated_at: DateTime<Utc>,
+    low_income_discount_pct: i16,
 }
 
 pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
@@ -211,6 +236,7 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
             hourly_flow_veh_h: r.hourly_flow_veh_h,
             controller: r.controller,
             updated_at: Some(r.updated_at),
+            low_income_discount_pct: r.low_income_discount_pct,
         },
     })
 }
@@ -229,12 +255,13 @@ pub async fn save(
         return Err(AppError::not_found("zone"));
     }
     sqlx::query(
-        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'))
+        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller, low_income_discount_pct)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'), COALESCE($11, 50))
          ON CONFLICT (zone) DO UPDATE SET scenario = EXCLUDED.scenario, tau = EXCLUDED.tau, target_gamma = EXCLUDED.target_gamma, city_share = EXCLUDED.city_share,
            peak_flow_veh_h = EXCLUDED.peak_flow_veh_h, max_non_entitled_delay_increase_pct = EXCLUDED.max_non_entitled_delay_increase_pct,
            hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at,
-           controller = COALESCE($10, zone_policies.controller)",
+           controller = COALESCE($10, zone_policies.controller),
+           low_income_discount_pct = COALESCE($11, zone_policies.low_income_discount_pct)",
     )
     .bind(zone.as_str())
     .bind(req.scenario as i16)
@@ -246,12 +273,14 @@ pub async fn save(
     .bind(&req.hourly_flow_veh_h)
     .bind(now)
     .bind(&req.controller)
+    .bind(req.low_income_discount_pct)
     .execute(&mut *tx)
     .await?;
     audit::record(&mut tx, actor, "policy.set", zone.as_str(), serde_json::json!({
         "scenario": req.scenario, "tau": req.tau, "target_gamma": req.target_gamma, "city_share": req.city_share,
         "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
-        "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller}), now).await?;
+        "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller,
+        "low_income_discount_pct": req.low_income_discount_pct}), now).await?;
     let p = load(&mut tx, zone.as_str()).await?;
     tx.commit().await?;
     Ok(p)

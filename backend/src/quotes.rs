@@ -35,7 +35,11 @@ pub struct Quote {
     pub end: DateTime<Utc>,
     pub vehicle_id: Uuid,
     pub plate: String,
+    /// What the driver pays (the slot's price less a low-income discount).
     pub price_cents: i64,
+    /// The low-income discount on the slot's price (0 for most drivers; see `low_income`).
+    #[serde(default)]
+    pub discount_cents: i64,
     pub expires_at: DateTime<Utc>,
 }
 
@@ -115,10 +119,12 @@ WITH r AS (
       AND EXISTS (SELECT 1 FROM pick) AND sold + held + (SELECT count(*) FROM pick) <= capacity
     RETURNING price_cents
 ), i AS (
-    INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
-    SELECT pick.quote_id, pick.user_id, pick.vehicle_id, $4, $5, s.price_cents, 'open', $6, $7 FROM pick, s
+    INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at)
+    SELECT pick.quote_id, pick.user_id, pick.vehicle_id, $4, $5, s.price_cents - d.cents, d.cents, 'open', $6, $7
+    FROM pick, s, LATERAL (SELECT low_income_discount_cents(pick.user_id, $4, s.price_cents) AS cents) d
 )
-SELECT pick.ord, pick.plate, s.price_cents, set_config('synchronous_commit', 'off', true) AS async_commit
+SELECT pick.ord, pick.plate, s.price_cents, low_income_discount_cents(pick.user_id, $4, s.price_cents) AS discount_cents,
+       set_config('synchronous_commit', 'off', true) AS async_commit
 FROM pick, s";
 
 /// Hold one unit of a slot for each of many (driver, vehicle) requests, first come first served,
@@ -136,7 +142,7 @@ pub async fn hold_many(
     let vehicles: Vec<Uuid> = requests.iter().map(|r| r.1).collect();
     let users: Vec<Uuid> = requests.iter().map(|r| r.0).collect();
     let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::new_v4()).collect();
-    let rows: Vec<(i64, String, i64, String)> = sqlx::query_as(QUOTE_SQL)
+    let rows: Vec<(i64, String, i64, i64, String)> = sqlx::query_as(QUOTE_SQL)
         .bind(&vehicles)
         .bind(&users)
         .bind(&ids)
@@ -147,7 +153,7 @@ pub async fn hold_many(
         .fetch_all(&state.pool)
         .await?;
     let mut out: Vec<Option<Quote>> = vec![None; requests.len()];
-    for (ord, plate, price_cents, _async_commit) in rows {
+    for (ord, plate, list_price, discount_cents, _async_commit) in rows {
         let i = ord as usize - 1;
         out[i] = Some(Quote {
             id: ids[i],
@@ -156,7 +162,8 @@ pub async fn hold_many(
             end: start.end(),
             vehicle_id: vehicles[i],
             plate,
-            price_cents,
+            price_cents: list_price - discount_cents,
+            discount_cents,
             expires_at,
         });
     }
@@ -279,19 +286,20 @@ pub async fn create_quote(
                 .await?;
         }
     }
-    let Some(price) = held else {
+    let Some(list_price) = held else {
         return Err(QuoteError::SoldOut);
     };
-    sqlx::query("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
+    let (price, discount): (i64, i64) = sqlx::query_as("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at)
+         SELECT $1, $2, $3, $4, $5, $6 - d, d, 'open', $7, $8 FROM low_income_discount_cents($2, $4, $6) AS d RETURNING price_cents, discount_cents")
         .bind(id)
         .bind(user_id)
         .bind(vehicle_id)
         .bind(zone.as_str())
         .bind(start.at())
-        .bind(price)
+        .bind(list_price)
         .bind(now)
         .bind(expires_at)
-        .execute(&mut *tx)
+        .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
     Ok(Quote {
@@ -302,6 +310,7 @@ pub async fn create_quote(
         vehicle_id,
         plate,
         price_cents: price,
+        discount_cents: discount,
         expires_at,
     })
 }

@@ -34,6 +34,11 @@ pub struct PayoutTotals {
     pub non_entitled_vehicles: i64,
     pub paid_cents: i64,
     pub unclaimed_cents: i64,
+    /// Low-income discounts funded by the city's part.
+    pub discount_cents: i64,
+    pub discounted_passes: i64,
+    /// The city's part less the discounts it funded (negative when the discounts exceed it).
+    pub city_net_cents: i64,
 }
 
 /// What the ledger says about the same settlements, for reconciliation.
@@ -45,6 +50,8 @@ pub struct LedgerCheck {
     pub wallet_rebates_cents: i64,
     /// Sum of unclaimed-rebate credits of these settlements.
     pub unclaimed_credits_cents: i64,
+    /// Sum of the city's discount-funding transfers of these settlements.
+    pub discount_transfers_cents: i64,
     pub reconciles: bool,
 }
 
@@ -85,13 +92,17 @@ pub async fn payout_report(
         non_entitled_vehicles: rows.iter().map(|r| r.non_entitled_vehicles as i64).sum(),
         paid_cents: rows.iter().map(|r| r.paid_cents).sum(),
         unclaimed_cents: rows.iter().map(|r| r.unclaimed_cents).sum(),
+        discount_cents: rows.iter().map(|r| r.discount_cents).sum(),
+        discounted_passes: rows.iter().map(|r| r.discounted_passes as i64).sum(),
+        city_net_cents: rows.iter().map(|r| r.city_cents - r.discount_cents).sum(),
     };
     let ids: Vec<String> = rows.iter().map(|r| r.id.to_string()).collect();
-    let (pool, wallets, unclaimed) = sqlx::query_as::<_, (i64, i64, i64)>(
+    let (pool, wallets, unclaimed, discounts) = sqlx::query_as::<_, (i64, i64, i64, i64)>(
         "SELECT
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_pool' AND a.kind = 'rebate_pool'), 0)::bigint AS pool,
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'driver_wallet'), 0)::bigint AS wallets,
-           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'unclaimed_rebates'), 0)::bigint AS unclaimed
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'unclaimed_rebates'), 0)::bigint AS unclaimed,
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_discount' AND a.kind = 'city_revenue'), 0)::bigint AS discounts
          FROM ledger_transactions t JOIN ledger_entries e ON e.transaction_id = t.id JOIN accounts a ON a.id = e.account_id
          WHERE t.reference = ANY($1)",
     )
@@ -101,6 +112,7 @@ pub async fn payout_report(
     let reconciles = pool == totals.pool_cents
         && wallets == totals.paid_cents
         && unclaimed == totals.unclaimed_cents
+        && discounts == totals.discount_cents
         && totals.city_cents + totals.pool_cents == totals.revenue_cents;
     Ok(PayoutReport {
         from,
@@ -112,6 +124,7 @@ pub async fn payout_report(
             pool_transfers_cents: pool,
             wallet_rebates_cents: wallets,
             unclaimed_credits_cents: unclaimed,
+            discount_transfers_cents: discounts,
             reconciles,
         },
     })
@@ -135,7 +148,8 @@ fn cents(c: i64) -> String {
 }
 
 /// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
-/// numbers are written as plain numbers (dollars with two decimals, counts as integers).
+/// numbers are written as plain numbers (dollars with two decimals, counts as integers). The
+/// low-income columns come after the note, so that the earlier columns keep their positions.
 pub fn to_csv(r: &PayoutReport) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let _ = w.write_record([
@@ -152,6 +166,9 @@ pub fn to_csv(r: &PayoutReport) -> String {
         "paid_usd",
         "unclaimed_usd",
         "note",
+        "low_income_discount_usd",
+        "discounted_passes",
+        "city_net_usd",
     ]);
     for s in &r.rows {
         let _ = w.write_record([
@@ -168,6 +185,9 @@ pub fn to_csv(r: &PayoutReport) -> String {
             cents(s.paid_cents),
             cents(s.unclaimed_cents),
             csv_safe_text(&s.note),
+            cents(s.discount_cents),
+            s.discounted_passes.to_string(),
+            cents(s.city_cents - s.discount_cents),
         ]);
     }
     let t = &r.totals;
@@ -189,6 +209,9 @@ pub fn to_csv(r: &PayoutReport) -> String {
         } else {
             "DOES NOT reconcile with the ledger".into()
         },
+        cents(t.discount_cents),
+        t.discounted_passes.to_string(),
+        cents(t.city_net_cents),
     ]);
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
@@ -256,6 +279,8 @@ pub async fn get_payouts(
     }
 }
 
+/// One rebate of a driver, with the figures of its zone-hour that prove it: revenue x (1 -
+/// city share) = pool, split by the rule among the non-entitled vehicles.
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct RebateLine {
     pub zone: String,
@@ -264,10 +289,23 @@ pub struct RebateLine {
     pub plate: String,
     pub amount_cents: i64,
     pub status: String,
+    pub settlement_id: uuid::Uuid,
+    /// The zone-hour's revenue at list price [cents].
+    pub revenue_cents: i64,
+    pub city_share: f64,
+    pub city_cents: i64,
+    /// Low-income discounts of the zone-hour, funded by the city's part (not by the pool).
+    pub discount_cents: i64,
+    pub pool_cents: i64,
+    pub non_entitled_vehicles: i32,
+    /// How the pool was split (the settlement's note).
+    pub split_rule: String,
 }
 
 pub async fn rebates_of(state: &AppState, user_id: uuid::Uuid) -> AppResult<Vec<RebateLine>> {
-    Ok(sqlx::query_as::<_, RebateLine>("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC LIMIT 1000")
+    Ok(sqlx::query_as::<_, RebateLine>("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status, s.id AS settlement_id, s.revenue_cents, s.city_share, s.city_cents,
+              s.discount_cents, s.pool_cents, s.non_entitled_vehicles, s.note AS split_rule
+         FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC, r.plate LIMIT 1000")
         .bind(user_id)
         .fetch_all(&state.pool)
         .await?)

@@ -9,6 +9,12 @@
 //! within 90 days, after which they revert to the city. With no
 //! non-entitled detections everything stays with the city, and the settlement says why.
 //! One settlement per slot (a unique constraint): settling twice changes nothing.
+//!
+//! Low-income discounts: the revenue is the passes' list price (what was paid + the discounts),
+//! so the pool and every rebate are those of the full price; the city's part funds the
+//! discounts with one `settlement_discount` transfer (`low_income_discounts` -> `city_revenue`).
+//! When the discounts exceed the city's part, the city's net for the zone-hour is negative (it
+//! funds the difference from its other revenue) and the note says so; the pool never shrinks.
 
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -68,6 +74,10 @@ pub struct Settlement {
     pub note: String,
     pub settled_by: String,
     pub created_at: DateTime<Utc>,
+    /// Low-income discounts of the zone-hour's passes, funded by the city's part [cents].
+    pub discount_cents: i64,
+    /// Passes bought at a low-income discount.
+    pub discounted_passes: i32,
 }
 
 pub enum Outcome {
@@ -89,7 +99,10 @@ pub async fn settle_slot(
         ZoneHourState::Open(sales) => sales,
         ZoneHourState::Settled(existing) => return Ok(Outcome::AlreadySettled(existing)),
     };
-    let split = split_revenue(sales.revenue, sales.share, sales.plates.len());
+    let mut split = split_revenue(sales.revenue, sales.share, sales.plates.len());
+    if let Some(n) = discount_note(split.city, sales.discount) {
+        split.note = format!("{}; {n}", split.note);
+    }
     let owners = verified_owners(&mut tx, &sales.plates).await?;
     let rebates = assign_rebates(&sales.plates, &split.shares, &owners);
     let id = Uuid::new_v4();
@@ -118,6 +131,7 @@ pub async fn settle_slot(
         return Err(e.into());
     }
     let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
+    post_discount_funding(&mut tx, id, &memo, now, sales.discount).await?;
     post_settlement_ledger(&mut tx, id, &memo, now, split.pool, &rebates).await?;
     insert_rebates(&mut tx, id, &rebates.rows, now).await?;
     sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
@@ -154,10 +168,13 @@ fn ensure_ended(start: SlotStart, now: DateTime<Utc>) -> AppResult<()> {
 struct ZoneHourSales {
     /// The slot's city share, a fraction in [0, 1].
     share: f64,
-    /// Sum of the prices of the active passes [cents].
+    /// Sum of the list prices of the active passes (paid + low-income discount) [cents].
     revenue: i64,
     /// Active passes.
     passes: i32,
+    /// Low-income discounts of the active passes [cents], and how many passes had one.
+    discount: i64,
+    discounted: i32,
     /// Distinct plates seen in the zone-hour that held no pass, in ascending order.
     plates: Vec<String>,
 }
@@ -193,7 +210,9 @@ async fn load_zone_hour(
     {
         return Ok(ZoneHourState::Settled(existing));
     }
-    let (revenue, passes) = sqlx::query_as::<_, (i64, i32)>("SELECT COALESCE(SUM(price_cents), 0)::bigint AS revenue, count(*)::int AS passes FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
+    let (revenue, passes, discount, discounted) = sqlx::query_as::<_, (i64, i32, i64, i32)>("SELECT COALESCE(SUM(price_cents + discount_cents), 0)::bigint AS revenue, count(*)::int AS passes,
+           COALESCE(SUM(discount_cents), 0)::bigint AS discount, count(*) FILTER (WHERE discount_cents > 0)::int AS discounted
+         FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
         .bind(zone.as_str())
         .bind(start.at())
         .fetch_one(&mut *tx)
@@ -214,6 +233,8 @@ async fn load_zone_hour(
         share,
         revenue,
         passes,
+        discount,
+        discounted,
         plates,
     }))
 }
@@ -254,6 +275,41 @@ fn split_revenue(revenue: i64, share: f64, n_plates: usize) -> RevenueSplit {
         note,
         shares,
     }
+}
+
+/// What the note adds when the low-income discounts exceed the city's part (pure).
+fn discount_note(city: i64, discount: i64) -> Option<String> {
+    (discount > city).then(|| format!(
+        "the low-income discounts ({discount} cents) exceed the city's part ({city} cents): the city funds the difference from its other revenue, the rebate pool is that of the full price"
+    ))
+}
+
+/// The city funds the zone-hour's low-income discounts: `low_income_discounts` (the city's
+/// discount expense) -> `city_revenue`, so that city revenue holds the full price of the passes
+/// before the pool is transferred out of it.
+async fn post_discount_funding(
+    tx: &mut PgConnection,
+    id: Uuid,
+    memo: &str,
+    now: DateTime<Utc>,
+    discount: i64,
+) -> AppResult<()> {
+    if discount <= 0 {
+        return Ok(());
+    }
+    ledger::post(
+        &mut *tx,
+        TxKind::SettlementDiscount,
+        &format!("{memo}: low-income discounts funded by the city"),
+        Some(&id.to_string()),
+        now,
+        &[
+            (Account::System(SystemAccount::LowIncomeDiscounts), -discount),
+            (Account::System(SystemAccount::CityRevenue), discount),
+        ],
+    )
+    .await?;
+    Ok(())
 }
 
 /// The owners of the registered and verified plates among `plates`.
@@ -347,7 +403,7 @@ async fn insert_settlement(
     let shares = &s.split.shares;
     sqlx::query(
         "INSERT INTO settlements (id, zone, start_at, revenue_cents, passes, city_share, city_cents, pool_cents, non_entitled_vehicles, rebate_min_cents, rebate_max_cents,
-           paid_cents, unclaimed_cents, note, settled_by, created_at) VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16)",
+           paid_cents, unclaimed_cents, note, settled_by, created_at, discount_cents, discounted_passes) VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16,$17,$18)",
     )
     .bind(s.id)
     .bind(s.zone.as_str())
@@ -365,6 +421,8 @@ async fn insert_settlement(
     .bind(&s.split.note)
     .bind(s.by)
     .bind(s.now)
+    .bind(s.sales.discount)
+    .bind(s.sales.discounted)
     .execute(&mut *tx)
     .await?;
     Ok(())
@@ -616,6 +674,14 @@ mod tests {
         let s = split_revenue(0, 0.1, 2);
         assert_eq!((s.city, s.pool, s.shares), (0, 0, vec![0, 0]));
         assert_eq!(s.note, "no passes were sold for this zone-hour");
+    }
+
+    #[test]
+    fn a_note_says_when_the_discounts_exceed_the_city_part() {
+        assert_eq!(discount_note(100, 100), None);
+        assert_eq!(discount_note(100, 0), None);
+        let n = discount_note(0, 250).unwrap();
+        assert!(n.contains("(250 cents) exceed the city's part (0 cents)"), "{n}");
     }
 
     #[test]

@@ -111,6 +111,8 @@ pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(pricing::routes())
         .merge(settlement::routes())
         .merge(reports::routes())
+        .merge(crate::low_income::routes())
+        .merge(crate::statements::routes())
         .merge(simulate::api::routes())
         .merge(audit::routes())
         .merge(clock_api::routes())

@@ -696,6 +696,7 @@ pub async fn save_policy(
             controller: Some(f.controller.trim())
                 .filter(|c| !c.is_empty())
                 .map(str::to_string),
+            low_income_discount_pct: None,
         })
     })();
     let result = match parsed {
@@ -801,6 +802,8 @@ pub struct PayoutRow {
     pub paid: String,
     pub unclaimed: String,
     pub note: String,
+    /// Low-income discounts funded by the city's part.
+    pub discount: String,
 }
 
 #[derive(Template)]
@@ -948,6 +951,7 @@ pub async fn finance(
             paid: money(s.paid_cents),
             unclaimed: money(s.unclaimed_cents),
             note: s.note.clone(),
+            discount: money(s.discount_cents),
         })
         .collect();
     let t = &report.totals;
@@ -955,6 +959,8 @@ pub async fn finance(
         ("Revenue".to_string(), money(t.revenue_cents)),
         ("Passes".to_string(), t.passes.to_string()),
         ("City part".to_string(), money(t.city_cents)),
+        ("Low-income discounts".to_string(), money(t.discount_cents)),
+        ("City net".to_string(), money(t.city_net_cents)),
         ("Rebate pool".to_string(), money(t.pool_cents)),
         ("Rebates paid".to_string(), money(t.paid_cents)),
         ("Unclaimed".to_string(), money(t.unclaimed_cents)),
@@ -976,10 +982,11 @@ pub async fn finance(
         totals,
         reconciles: l.reconciles,
         ledger: format!(
-            "pool transfers {}, wallet rebates {}, unclaimed credits {}",
+            "pool transfers {}, wallet rebates {}, unclaimed credits {}, discount funding {}",
             money(l.pool_transfers_cents),
             money(l.wallet_rebates_cents),
-            money(l.unclaimed_credits_cents)
+            money(l.unclaimed_credits_cents),
+            money(l.discount_transfers_cents)
         ),
         csv_href,
         error,

@@ -1065,6 +1065,9 @@ struct ReceiptPage {
     zone_name: String,
     when: String,
     price: String,
+    /// The low-income discount and the list price ("" without a discount).
+    discount: String,
+    list_price: String,
     bought_at: String,
     purchase_ref: String,
     refund_ref: String,
@@ -1101,6 +1104,10 @@ pub async fn receipt(
         zone_name,
         when: when(pass.start),
         price: money(pass.price_cents),
+        discount: (pass.discount_cents > 0)
+            .then(|| money(pass.discount_cents))
+            .unwrap_or_default(),
+        list_price: money(pass.price_cents + pass.discount_cents),
         bought_at: stamp(pass.created_at),
         purchase_ref: purchase_ref.to_string(),
         refund_ref: refund_ref.map(|r| r.to_string()).unwrap_or_default(),
@@ -1135,7 +1142,9 @@ struct WalletPage {
     error: FormError,
     amount: String,
     next: String,
-    rebates: Vec<(String, String, String, String)>,
+    rebates: Vec<super::statements::RebateRow>,
+    /// Months with a statement (newest first).
+    statements: Vec<String>,
     /// A fresh Idempotency-Key per rendered form: submitting it twice tops up once.
     top_up_key: String,
     /// (when, amount) of top-ups waiting for the payment provider.
@@ -1200,18 +1209,9 @@ async fn render_wallet(
             credit: e.amount_cents > 0,
         })
         .collect();
-    let rebates = crate::reports::rebates_of(state, u.id)
-        .await?
-        .into_iter()
-        .map(|r| {
-            (
-                format!("{} {}", r.zone, when(r.start)),
-                r.plate,
-                money(r.amount_cents),
-                r.status.replace('_', " "),
-            )
-        })
-        .collect();
+    let rebates = super::statements::rebate_rows(crate::reports::rebates_of(state, u.id).await?);
+    let statements =
+        super::statements::statement_months(state.clock.now(), w.entries.iter().map(|e| e.at));
     render_status(
         status,
         &WalletPage {
@@ -1223,6 +1223,7 @@ async fn render_wallet(
             amount,
             next,
             rebates,
+            statements,
             top_up_key: Uuid::new_v4().to_string(),
             pending: crate::payments::pending(state, u.id)
                 .await?

@@ -13,6 +13,7 @@ mod driver;
 pub mod page;
 mod plates;
 mod simulation;
+mod statements;
 pub mod svg;
 
 use axum::extract::Path;
@@ -83,6 +84,7 @@ pub fn router() -> Router<AppState> {
         .route("/passes/{id}/cancel", post(driver::cancel))
         .route("/wallet", get(driver::wallet))
         .route("/wallet/top-up", post(driver::top_up))
+        .route("/wallet/statements/{month}", get(statements::show))
         .route("/admin", get(admin::dashboard))
         .route("/admin/zones", post(admin::save_zone))
         .route("/admin/zones/{code}", get(admin::zone_day))
@@ -91,6 +93,7 @@ pub fn router() -> Router<AppState> {
         .route("/admin/devices/{id}/revoke", post(devices::revoke))
         .route("/admin/plates", get(plates::show))
         .route("/admin/plates/{id}/verify", post(plates::verify))
+        .route("/admin/users/{id}/low-income", post(plates::low_income))
         .route(
             "/admin/simulation",
             get(simulation::show).post(simulation::start),

@@ -18,11 +18,20 @@ pub struct PlateRow {
     pub held: String,
 }
 
+/// A driver and their low-income verification.
+pub struct DriverRow {
+    pub id: String,
+    pub email: String,
+    pub name: String,
+    pub verified: Option<String>,
+}
+
 #[derive(Template)]
 #[template(path = "admin/plates.html")]
 struct PlatesPage {
     l: Layout,
     rows: Vec<PlateRow>,
+    drivers: Vec<DriverRow>,
 }
 
 pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
@@ -38,9 +47,20 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             held: money(v.held_cents),
         })
         .collect();
+    let drivers = crate::low_income::list_drivers(&state, 500)
+        .await?
+        .into_iter()
+        .map(|d| DriverRow {
+            id: d.user_id.to_string(),
+            email: d.email,
+            name: d.name,
+            verified: d.verified_at.map(stamp),
+        })
+        .collect();
     render(&PlatesPage {
         l: Layout::new(Some(&u), "plates"),
         rows,
+        drivers,
     })
 }
 
@@ -53,4 +73,17 @@ pub async fn verify(
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("vehicle"))?;
     crate::vehicles::verify_vehicle(&state, &u, id).await?;
     Ok(see_other("/admin/plates"))
+}
+
+/// Verify (`verified=true`) or revoke (`verified=false`) a driver's low-income status.
+pub async fn low_income(
+    State(state): State<AppState>,
+    AdminPage(u): AdminPage,
+    Path(id): Path<String>,
+    CsrfForm(f): CsrfForm<Vec<(String, String)>>,
+) -> PageResult {
+    let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("user"))?;
+    let verified = f.iter().any(|(k, v)| k == "verified" && v == "true");
+    crate::low_income::set_low_income(&state, &u, id, verified).await?;
+    Ok(see_other("/admin/plates#low-income"))
 }
