@@ -304,7 +304,10 @@ async fn post_discount_funding(
         Some(&id.to_string()),
         now,
         &[
-            (Account::System(SystemAccount::LowIncomeDiscounts), -discount),
+            (
+                Account::System(SystemAccount::LowIncomeDiscounts),
+                -discount,
+            ),
             (Account::System(SystemAccount::CityRevenue), discount),
         ],
     )
@@ -681,7 +684,10 @@ mod tests {
         assert_eq!(discount_note(100, 100), None);
         assert_eq!(discount_note(100, 0), None);
         let n = discount_note(0, 250).unwrap();
-        assert!(n.contains("(250 cents) exceed the city's part (0 cents)"), "{n}");
+        assert!(
+            n.contains("(250 cents) exceed the city's part (0 cents)"),
+            "{n}"
+        );
     }
 
     #[test]

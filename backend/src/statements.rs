@@ -333,11 +333,7 @@ pub fn to_csv(s: &Statement) -> String {
         ("rebates", s.rebates_cents, Some(s.rebates)),
         ("other", s.other_cents, None),
         ("closing_balance", s.closing_balance_cents, None),
-        (
-            "reconciles",
-            i64::from(s.records.reconciles),
-            None::<i64>,
-        ),
+        ("reconciles", i64::from(s.records.reconciles), None::<i64>),
         ("lines", s.lines.len() as i64, None),
     ];
     for (name, amount, n) in totals {
@@ -419,7 +415,17 @@ mod tests {
 
     #[test]
     fn months_parse_strictly_and_bound_calendar_months() {
-        for bad in ["2026-13", "2026-00", "26-12", "2026-1", "2026/12", "2026-12-01", "", "abcd-ef", "2026-+1"] {
+        for bad in [
+            "2026-13",
+            "2026-00",
+            "26-12",
+            "2026-1",
+            "2026/12",
+            "2026-12-01",
+            "",
+            "abcd-ef",
+            "2026-+1",
+        ] {
             assert!(Month::parse(bad).is_err(), "{bad}");
         }
         let m = Month::parse("2026-12").unwrap();
@@ -429,7 +435,10 @@ mod tests {
         assert_eq!(to.to_rfc3339(), "2027-01-01T00:00:00+00:00");
         let (from, to) = month_bounds(Month::parse("2028-02").unwrap());
         assert_eq!((to - from).num_days(), 29);
-        assert_eq!(Month::of(to - chrono::Duration::seconds(1)).to_string(), "2028-02");
+        assert_eq!(
+            Month::of(to - chrono::Duration::seconds(1)).to_string(),
+            "2028-02"
+        );
         assert_eq!(Month::of(to).to_string(), "2028-03");
         assert_eq!(m.prev().to_string(), "2026-11");
         assert_eq!(Month::parse("2027-01").unwrap().prev(), m);

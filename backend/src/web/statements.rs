@@ -33,11 +33,7 @@ pub fn rebate_rows(lines: Vec<RebateLine>) -> Vec<RebateRow> {
             amount: money(r.amount_cents),
             status: r.status.replace('_', " "),
             revenue: money(r.revenue_cents),
-            city: format!(
-                "{} ({:.0} %)",
-                money(r.city_cents),
-                r.city_share * 100.0
-            ),
+            city: format!("{} ({:.0} %)", money(r.city_cents), r.city_share * 100.0),
             discount: money(r.discount_cents),
             pool: money(r.pool_cents),
             vehicles: r.non_entitled_vehicles,
@@ -87,19 +83,39 @@ pub async fn show(
     DriverPage(u): DriverPage,
     Path(month): Path<String>,
 ) -> PageResult {
-    let m = Month::parse(month.trim())
-        .map_err(|_| PageError::not_found("statement").for_user(&u))?;
+    let m =
+        Month::parse(month.trim()).map_err(|_| PageError::not_found("statement").for_user(&u))?;
     let s = statements::statement(&state, u.id, m).await?;
     let n = |k: i64| format!("{k}");
     let totals = vec![
-        ("Opening balance".into(), money(s.opening_balance_cents), String::new()),
+        (
+            "Opening balance".into(),
+            money(s.opening_balance_cents),
+            String::new(),
+        ),
         ("Top-ups".into(), money(s.top_ups_cents), n(s.top_ups)),
-        ("Passes at list price".into(), money(s.passes_list_price_cents), n(s.passes_bought)),
-        ("Low-income discounts".into(), money(s.discounts_cents), String::new()),
-        ("Passes paid".into(), money(-s.passes_paid_cents), n(s.passes_bought)),
+        (
+            "Passes at list price".into(),
+            money(s.passes_list_price_cents),
+            n(s.passes_bought),
+        ),
+        (
+            "Low-income discounts".into(),
+            money(s.discounts_cents),
+            String::new(),
+        ),
+        (
+            "Passes paid".into(),
+            money(-s.passes_paid_cents),
+            n(s.passes_bought),
+        ),
         ("Refunds".into(), money(s.refunds_cents), n(s.refunds)),
         ("Rebates".into(), money(s.rebates_cents), n(s.rebates)),
-        ("Closing balance".into(), money(s.closing_balance_cents), String::new()),
+        (
+            "Closing balance".into(),
+            money(s.closing_balance_cents),
+            String::new(),
+        ),
     ];
     let lines = s
         .lines

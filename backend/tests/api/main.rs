@@ -5,6 +5,7 @@ mod auth_and_roles;
 mod bad_input;
 mod controllers;
 mod ledger_props;
+mod low_income_and_statements;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
