@@ -215,6 +215,11 @@ async fn axe_finds_no_violation_on_any_page() {
     a.here("receipt").await;
     a.visit("passes", "/passes").await;
     a.visit("wallet", "/wallet").await;
+    a.visit(
+        "statement",
+        &format!("/wallet/statements/{}", day.format("%Y-%m")),
+    )
+    .await;
     a.visit("not found", "/quotes/not-a-uuid").await;
     a.visit("a page for admins, as a driver", "/admin").await;
     b.click_css("form.signout button").await;
