@@ -1104,9 +1104,11 @@ pub async fn receipt(
         zone_name,
         when: when(pass.start),
         price: money(pass.price_cents),
-        discount: (pass.discount_cents > 0)
-            .then(|| money(pass.discount_cents))
-            .unwrap_or_default(),
+        discount: if pass.discount_cents > 0 {
+            money(pass.discount_cents)
+        } else {
+            String::new()
+        },
         list_price: money(pass.price_cents + pass.discount_cents),
         bought_at: stamp(pass.created_at),
         purchase_ref: purchase_ref.to_string(),

@@ -345,8 +345,10 @@ async fn the_low_income_discount_is_paid_from_the_city_part_and_the_ledger_stays
         system_balance(&app, "city_revenue").await - city_before,
         900 - (revenue - city) - 2000
     );
-    // City revenue holds exactly the city parts, as if the full prices had been paid.
-    assert_eq!(system_balance(&app, "city_revenue").await, city + 0);
+    // City revenue holds exactly the city parts (Z1's, and Z2's 0), as if the full prices had
+    // been paid.
+    let z2_city = s2["city_cents"].as_i64().unwrap();
+    assert_eq!(system_balance(&app, "city_revenue").await, city + z2_city);
     assert_eq!(system_balance(&app, "low_income_discounts").await, -900);
     assert_eq!(
         system_balance(&app, "city_revenue").await
