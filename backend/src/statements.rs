@@ -47,11 +47,20 @@ impl Month {
         Ok(Month { year, month })
     }
 
-    /// The month of an instant (the same convention as [`month_bounds`]).
+    /// The month whose [`month_bounds`] contain an instant (so that a time zone put into
+    /// `month_bounds` is followed here too).
     pub fn of(t: DateTime<Utc>) -> Month {
-        Month {
+        let m = Month {
             year: t.year(),
             month: t.month(),
+        };
+        let (from, to) = month_bounds(m);
+        if t < from {
+            m.prev()
+        } else if t >= to {
+            m.next()
+        } else {
+            m
         }
     }
 
