@@ -21,6 +21,8 @@
 //! - [`simulate`]: the simulated day (digital twin), [`demo`]: the demo city seed.
 //! - [`low_income`]: low-income verification (the discount), [`statements`]: monthly wallet statements.
 //! - [`audit`]: the admin audit log.
+//! - [`telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
+//!   (`GET /metrics` for Prometheus, with the database's gauges).
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
 //! - [`cli`]: the `backend` command line.
@@ -43,6 +45,7 @@ pub mod forecasts;
 pub mod jobs;
 pub mod ledger;
 pub mod low_income;
+pub mod monitoring;
 pub mod openapi;
 pub mod passes;
 pub mod payments;
@@ -60,6 +63,7 @@ pub mod startup;
 pub mod state;
 pub mod statements;
 pub mod sweeps;
+pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
 pub mod ttl_cache;
