@@ -20,6 +20,7 @@
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
 //! - [`simulate`]: the simulated day (digital twin); [`zone_hours`]: its zone-hours as queue jobs
 //!   that any `backend worker` runs; [`demo`]: the demo city seed.
+//! - [`low_income`]: low-income verification (the discount), [`statements`]: monthly wallet statements.
 //! - [`audit`]: the admin audit log.
 //! - [`telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
 //!   (`GET /metrics` for Prometheus, with the database's gauges).
@@ -44,6 +45,7 @@ pub mod feed_cache;
 pub mod forecasts;
 pub mod jobs;
 pub mod ledger;
+pub mod low_income;
 pub mod monitoring;
 pub mod openapi;
 pub mod passes;
@@ -60,6 +62,7 @@ pub mod settlement;
 pub mod simulate;
 pub mod startup;
 pub mod state;
+pub mod statements;
 pub mod sweeps;
 pub mod telemetry;
 #[cfg(feature = "testing")]

@@ -43,6 +43,17 @@ pub struct ZonePolicy {
     /// Bid weight of the express tier's vehicles (the standard tier's is 1).
     pub express_weight: f64,
     pub updated_at: Option<DateTime<Utc>>,
+    /// Percent of the price a verified low-income driver pays less (0 to 100, default 50),
+    /// funded by the city's part at settlement.
+    #[serde(default = "default_low_income_discount_pct")]
+    pub low_income_discount_pct: i16,
+}
+
+/// The low-income discount of zones without a policy [%].
+pub const DEFAULT_LOW_INCOME_DISCOUNT_PCT: i16 = 50;
+
+fn default_low_income_discount_pct() -> i16 {
+    DEFAULT_LOW_INCOME_DISCOUNT_PCT
 }
 
 /// The express tier's bid weight when a policy does not give one.
@@ -68,6 +79,7 @@ impl ZonePolicy {
             express_share: 0.0,
             express_weight: DEFAULT_EXPRESS_WEIGHT,
             updated_at: None,
+            low_income_discount_pct: DEFAULT_LOW_INCOME_DISCOUNT_PCT,
         }
     }
 
@@ -120,6 +132,10 @@ pub struct PolicyUpsert {
     /// Express tier bid weight, 1 to 10; omitted: unchanged (new policies: 2).
     #[serde(default)]
     pub express_weight: Option<f64>,
+    /// 0 to 100; omitted: unchanged (new policies: 50).
+    #[serde(default)]
+    #[schema(minimum = 0, maximum = 100)]
+    pub low_income_discount_pct: Option<i16>,
 }
 
 pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
@@ -196,6 +212,14 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
             ));
         }
     }
+    if let Some(p) = req.low_income_discount_pct {
+        if !(0..=100).contains(&p) {
+            return Err(AppError::invalid(
+                "low_income_discount_pct",
+                "low_income_discount_pct is 0 to 100",
+            ));
+        }
+    }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
             return Err(AppError::invalid(
@@ -231,6 +255,7 @@ struct PolicyRow {
     express_share: f64,
     express_weight: f64,
     updated_at: DateTime<Utc>,
+    low_income_discount_pct: i16,
 }
 
 pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
@@ -253,6 +278,7 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
             express_share: r.express_share,
             express_weight: r.express_weight,
             updated_at: Some(r.updated_at),
+            low_income_discount_pct: r.low_income_discount_pct,
         },
     })
 }
@@ -271,13 +297,14 @@ pub async fn save(
         return Err(AppError::not_found("zone"));
     }
     sqlx::query(
-        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller, express_share, express_weight)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'), COALESCE($11, 0), COALESCE($12, 2))
+        "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller, express_share, express_weight, low_income_discount_pct)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, COALESCE($10, 'pressure-pass'), COALESCE($11, 0), COALESCE($12, 2), COALESCE($13, 50))
          ON CONFLICT (zone) DO UPDATE SET scenario = EXCLUDED.scenario, tau = EXCLUDED.tau, target_gamma = EXCLUDED.target_gamma, city_share = EXCLUDED.city_share,
            peak_flow_veh_h = EXCLUDED.peak_flow_veh_h, max_non_entitled_delay_increase_pct = EXCLUDED.max_non_entitled_delay_increase_pct,
            hourly_flow_veh_h = EXCLUDED.hourly_flow_veh_h, updated_at = EXCLUDED.updated_at,
            controller = COALESCE($10, zone_policies.controller),
-           express_share = COALESCE($11, zone_policies.express_share), express_weight = COALESCE($12, zone_policies.express_weight)",
+           express_share = COALESCE($11, zone_policies.express_share), express_weight = COALESCE($12, zone_policies.express_weight),
+           low_income_discount_pct = COALESCE($13, zone_policies.low_income_discount_pct)",
     )
     .bind(zone.as_str())
     .bind(req.scenario as i16)
@@ -291,13 +318,15 @@ pub async fn save(
     .bind(&req.controller)
     .bind(req.express_share)
     .bind(req.express_weight)
+    .bind(req.low_income_discount_pct)
     .execute(&mut *tx)
     .await?;
     audit::record(&mut tx, actor, "policy.set", zone.as_str(), serde_json::json!({
         "scenario": req.scenario, "tau": req.tau, "target_gamma": req.target_gamma, "city_share": req.city_share,
         "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
         "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller,
-        "express_share": req.express_share, "express_weight": req.express_weight}), now).await?;
+        "express_share": req.express_share, "express_weight": req.express_weight,
+        "low_income_discount_pct": req.low_income_discount_pct}), now).await?;
     let p = load(&mut tx, zone.as_str()).await?;
     tx.commit().await?;
     Ok(p)
