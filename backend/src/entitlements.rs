@@ -258,17 +258,21 @@ pub struct Entitlements {
     pub at: DateTime<Utc>,
     pub slot_start: DateTime<Utc>,
     pub tau: f64,
+    /// Every entitled plate (passes and authority grants), ascending.
     pub plates: Vec<String>,
+    /// One per entitled plate, in the order of `plates`: its source and level.
+    #[serde(default)]
+    pub entries: Vec<FeedEntry>,
 }
 
-/// Plates holding an active pass for the zone and the hour containing `at`.
+/// Plates holding an active pass or an authority grant for the zone and the hour containing `at`.
 pub async fn entitlements(
     state: &AppState,
     zone: &ZoneCode,
     at: DateTime<Utc>,
 ) -> AppResult<Entitlements> {
     let start = SlotStart::containing(at);
-    let (tau, plates) = match state.feed_cache.get(zone, start) {
+    let (tau, entries) = match state.feed_cache.get(zone, start) {
         Some(hit) => hit,
         None => {
             // One statement: whether the zone exists, the slot's tau, and the entitled plates.
@@ -285,7 +289,8 @@ pub async fn entitlements(
             let Some((tau, plates)) = row else {
                 return Err(AppError::not_found("zone"));
             };
-            let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(plates));
+            let entries = crate::grants::feed_entries(&state.pool, zone, start, plates).await?;
+            let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(entries));
             state.feed_cache.put(zone, start, feed.clone());
             feed
         }
@@ -295,11 +300,12 @@ pub async fn entitlements(
         at,
         slot_start: start.at(),
         tau,
-        plates: plates.as_ref().clone(),
+        plates: entries.iter().map(|e| e.plate.clone()).collect(),
+        entries: entries.as_ref().clone(),
     })
 }
 
-pub use crate::feed_cache::{Feed, FeedCache, FEED_TTL};
+pub use crate::feed_cache::{Feed, FeedCache, FeedEntry, FEED_TTL};
 
 fn query_err(field: &str, detail: String) -> AppError {
     AppError::Invalid {

@@ -12,8 +12,22 @@ use crate::ttl_cache::TtlCache;
 /// another instance's writes show within `FEED_TTL`.
 pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
 
-/// (tau, entitled plates in ascending order)
-pub type Feed = (f64, std::sync::Arc<Vec<String>>);
+/// (tau, one entry per entitled plate in ascending plate order)
+pub type Feed = (f64, std::sync::Arc<Vec<FeedEntry>>);
+
+/// An entitled plate of a zone-hour and why: a bought pass (level 1) or an authority grant (its
+/// kind and level, `crate::grants`). One per plate: the highest level wins.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct FeedEntry {
+    pub plate: String,
+    /// `pass` or `grant`.
+    pub source: String,
+    /// The grant's kind (`transit`, `emergency`, `delivery`, `cyclist`, `low_income`, `other`);
+    /// null for a pass.
+    pub kind: Option<String>,
+    /// Priority level: 1 for a pass, the grant's level (1-3) for a grant.
+    pub level: u8,
+}
 
 pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
 

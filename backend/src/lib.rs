@@ -15,6 +15,7 @@
 //! - [`payments`]: idempotent top-ups (test provider or a signed provider webhook).
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
+//! - [`grants`]: authority grants (plates the city entitles without a pass, at a priority level).
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
 //!   [`pricing`] (pricing runs from market_sim, publishing), [`forecasts`] (grid_sim per slot),
 //!   [`jobs`] (the PostgreSQL job queue and worker), [`settlement`] (rebates), [`reports`] (payouts).
@@ -39,6 +40,7 @@ pub mod error;
 pub mod extract;
 pub mod feed_cache;
 pub mod forecasts;
+pub mod grants;
 pub mod jobs;
 pub mod ledger;
 pub mod openapi;

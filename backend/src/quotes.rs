@@ -83,8 +83,8 @@ pub async fn release_expired(
 /// Quotes for many vehicles of one slot in one statement (one round trip). `$1` vehicles,
 /// `$2` their drivers, `$3` the new quote ids, `$4` zone, `$5` start, `$6` now, `$7` expiry.
 ///
-/// A request is eligible when the vehicle is its driver's and has no active pass and no open
-/// quote for the slot. The slot row is locked, and the first eligible requests (in the order
+/// A request is eligible when the vehicle is its driver's and has no active pass, no authority
+/// grant and no open quote for the slot; the room is `capacity - granted - sold - held`. The slot row is locked, and the first eligible requests (in the order
 /// given) up to the room left are held: one unit each, one quote each, at the slot's price.
 /// Returns the position (1-based) and plate of each request that got a quote.
 ///
@@ -102,9 +102,11 @@ WITH r AS (
     FROM r JOIN vehicles v ON v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL
     WHERE NOT EXISTS (SELECT 1 FROM passes p WHERE p.zone = $4 AND p.start_at = $5 AND p.plate = v.plate AND p.status = 'active')
       AND NOT EXISTS (SELECT 1 FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $4 AND q.start_at = $5 AND q.status = 'open')
+      -- A granted plate is already entitled (crate::grants).
+      AND NOT EXISTS (SELECT 1 FROM granted_levels($4, $5) g WHERE g.plate = v.plate)
     ORDER BY r.vehicle_id, r.ord
 ), room AS (
-    SELECT greatest(capacity - sold - held, 0) AS room FROM slots
+    SELECT greatest(capacity - granted - sold - held, 0) AS room FROM slots
     WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6
     FOR UPDATE
 ), pick AS (
@@ -112,7 +114,7 @@ WITH r AS (
 ), s AS (
     UPDATE slots SET held = held + (SELECT count(*) FROM pick)
     WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6
-      AND EXISTS (SELECT 1 FROM pick) AND sold + held + (SELECT count(*) FROM pick) <= capacity
+      AND EXISTS (SELECT 1 FROM pick) AND sold + held + (SELECT count(*) FROM pick) <= capacity - granted
     RETURNING price_cents
 ), i AS (
     INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
@@ -171,7 +173,7 @@ pub enum QuoteError {
     Invalid(&'static str, String),
     #[error("no such vehicle on your account")]
     UnknownVehicle,
-    #[error("plate {0} already holds a pass for this zone and hour")]
+    #[error("plate {0} is already entitled for this zone and hour (a pass or an authority grant)")]
     AlreadyEntitled(String),
     #[error("no slot for this zone and hour")]
     NoSlot,
@@ -217,7 +219,8 @@ pub async fn create_quote(
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
     let vehicle: Option<(String, bool, Option<Uuid>)> = sqlx::query_as(
         "SELECT v.plate,
-                EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active') AS entitled,
+                (EXISTS (SELECT 1 FROM passes p WHERE p.plate = v.plate AND p.zone = $3 AND p.start_at = $4 AND p.status = 'active')
+                 OR EXISTS (SELECT 1 FROM granted_levels($3, $4) g WHERE g.plate = v.plate)) AS entitled,
                 (SELECT q.id FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $3 AND q.start_at = $4 AND q.status = 'open') AS open_quote
          FROM vehicles v WHERE v.id = $1 AND v.user_id = $2 AND v.removed_at IS NULL",
     )
@@ -244,7 +247,7 @@ pub async fn create_quote(
         released = r.rows_affected() as i32;
     }
     // Hold one unit with one conditional update (the slot row is locked only from here to commit).
-    let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity RETURNING price_cents";
+    let hold = "UPDATE slots SET held = held + 1 - $4 WHERE zone = $1 AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held - $4 < capacity - granted RETURNING price_cents";
     let mut held: Option<i64> = sqlx::query_scalar(hold)
         .bind(zone.as_str())
         .bind(start.at())

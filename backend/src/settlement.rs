@@ -158,7 +158,7 @@ struct ZoneHourSales {
     revenue: i64,
     /// Active passes.
     passes: i32,
-    /// Distinct plates seen in the zone-hour that held no pass, in ascending order.
+    /// Distinct plates seen in the zone-hour that held no pass and no grant, in ascending order.
     plates: Vec<String>,
 }
 
@@ -198,12 +198,15 @@ async fn load_zone_hour(
         .bind(start.at())
         .fetch_one(&mut *tx)
         .await?;
-    // Distinct plates seen in the zone-hour that held no pass, in ascending order. (A set
+    // Distinct plates seen in the zone-hour that held no pass and no authority grant (both are
+    // entitled, `crate::grants`), in ascending order. (A set
     // difference of two index ranges: linear whatever the planner's statistics say.)
     let plates: Vec<String> = sqlx::query_scalar(
         "SELECT plate FROM detections WHERE zone = $1 AND slot_start = $2
          EXCEPT
          SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'
+         EXCEPT
+         SELECT plate FROM granted_levels($1, $2)
          ORDER BY plate",
     )
     .bind(zone.as_str())

@@ -95,7 +95,7 @@ pub fn openapi_document() -> serde_json::Value {
 /// The documented routes of the API, concept by concept.
 pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     use crate::{
-        audit, auth, clock_api, entitlements, passes, payments, policy, pricing, quotes, reports,
+        audit, auth, clock_api, entitlements, grants, passes, payments, policy, pricing, quotes, reports,
         settlement, simulate, vehicles, wallet, zones,
     };
     utoipa_axum::router::OpenApiRouter::with_openapi(crate::openapi::base())
@@ -107,6 +107,7 @@ pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(wallet::routes())
         .merge(payments::routes())
         .merge(entitlements::routes())
+        .merge(grants::routes())
         .merge(policy::routes())
         .merge(pricing::routes())
         .merge(settlement::routes())

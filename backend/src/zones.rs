@@ -52,6 +52,9 @@ pub struct Slot {
     pub end: DateTime<Utc>,
     pub price_cents: i64,
     pub capacity: i32,
+    /// The expected granted vehicles of the hour (authority grants, `crate::grants`): the slot
+    /// sells at most `capacity - granted`.
+    pub granted: i32,
     pub sold: i32,
     pub held: i32,
     pub available: i32,
@@ -92,7 +95,7 @@ pub async fn slots_for_day(
     let to = from + chrono::Duration::days(1);
     let now = state.clock.now();
     let rows = sqlx::query_as::<_, SlotRow>(
-        "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.sold, s.tau, s.status,
+        "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.granted, s.sold, s.tau, s.status,
                 (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
                 f.entitled_s_per_km, f.non_entitled_s_per_km, f.without_pass_s_per_km, f.computed_at
          FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
@@ -136,6 +139,7 @@ struct SlotRow {
     end_at: DateTime<Utc>,
     price_cents: i64,
     capacity: i32,
+    granted: i32,
     sold: i32,
     tau: f64,
     status: SlotStatus,
@@ -172,10 +176,11 @@ fn slot_from_row(r: SlotRow) -> Slot {
         end: r.end_at,
         price_cents: r.price_cents,
         capacity,
+        granted: r.granted,
         sold,
         held,
         available: if r.status == SlotStatus::Published {
-            (capacity - sold - held).max(0)
+            (capacity - r.granted - sold - held).max(0)
         } else {
             0
         },
