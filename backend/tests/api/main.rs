@@ -4,6 +4,7 @@ mod helpers;
 mod auth_and_roles;
 mod bad_input;
 mod controllers;
+mod grants;
 mod ledger_props;
 mod pricing_cycle;
 mod private_cluster;
