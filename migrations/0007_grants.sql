@@ -68,3 +68,6 @@ CREATE TRIGGER slots_not_oversold_granted BEFORE UPDATE ON slots
     FOR EACH ROW
     WHEN (NEW.sold + NEW.held > OLD.sold + OLD.held AND NEW.sold + NEW.held > NEW.capacity - NEW.granted)
     EXECUTE FUNCTION slots_refuse_sale_into_grants();
+
+-- The granted vehicles a forecast was computed with: the worker re-forecasts a slot whose count changed.
+ALTER TABLE slot_forecasts ADD COLUMN granted integer NOT NULL DEFAULT 0;

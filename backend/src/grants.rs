@@ -242,7 +242,8 @@ async fn lock_slots(conn: &mut PgConnection) -> AppResult<()> {
 }
 
 /// Recompute `granted` of the slots that have not ended, in `zones` (None: every zone) and
-/// overlapping `[from, until)`; queue a forecast for the published ones that changed.
+/// overlapping `[from, until)`. (The worker's next tick re-forecasts the published ones whose
+/// count changed, `crate::forecasts::enqueue_drifted`.)
 async fn recount(
     conn: &mut PgConnection,
     zones: Option<&[String]>,
@@ -250,7 +251,7 @@ async fn recount(
     until: Option<DateTime<Utc>>,
     now: DateTime<Utc>,
 ) -> AppResult<u64> {
-    let changed: Vec<(String, DateTime<Utc>, String)> = sqlx::query_as(
+    let changed = sqlx::query(
         "WITH n AS (
              SELECT s.zone, s.start_at, (SELECT count(*) FROM granted_levels(s.zone, s.start_at))::int AS granted
              FROM slots s
@@ -258,21 +259,15 @@ async fn recount(
                AND ($3::timestamptz IS NULL OR s.start_at < $3)
          )
          UPDATE slots s SET granted = n.granted FROM n
-         WHERE s.zone = n.zone AND s.start_at = n.start_at AND s.granted <> n.granted
-         RETURNING s.zone, s.start_at, s.status",
+         WHERE s.zone = n.zone AND s.start_at = n.start_at AND s.granted <> n.granted",
     )
     .bind(zones)
     .bind(from)
     .bind(until)
     .bind(now)
-    .fetch_all(&mut *conn)
+    .execute(&mut *conn)
     .await?;
-    for (zone, start, status) in &changed {
-        if status == "published" {
-            crate::forecasts::enqueue(conn, zone, *start, now).await?;
-        }
-    }
-    Ok(changed.len() as u64)
+    Ok(changed.rows_affected())
 }
 
 /// Create a grant: checked, stored, the affected slots' `granted` recomputed, audit-logged, in
@@ -433,6 +428,25 @@ pub async fn feed_entries(
         }
     }
     Ok(by_plate.into_values().collect())
+}
+
+/// Whether a grant of `plate` for exactly `zone` and `[from, to)` exists and is not ended.
+pub async fn exists(
+    state: &AppState,
+    plate: &str,
+    zone: &str,
+    from: DateTime<Utc>,
+    to: DateTime<Utc>,
+) -> AppResult<bool> {
+    Ok(sqlx::query_scalar(
+        "SELECT EXISTS (SELECT 1 FROM grants WHERE plate = $1 AND zones = ARRAY[$2] AND from_at = $3 AND to_at = $4 AND ended_at IS NULL)",
+    )
+    .bind(plate)
+    .bind(zone)
+    .bind(from)
+    .bind(to)
+    .fetch_one(&state.pool)
+    .await?)
 }
 
 /// The granted plates of each hour of a zone's day with their level (`hours[h]` for the hour

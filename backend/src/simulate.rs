@@ -88,6 +88,9 @@ pub struct ZoneHour {
     pub trips: usize,
     pub capacity: i32,
     pub passes: usize,
+    /// Vehicles entitled by an authority grant (not counted in `passes`).
+    #[serde(default)]
+    pub granted: usize,
     pub realized_gamma: f64,
     pub price_cents: i64,
     pub forecast_entitled_s_per_km: Option<f64>,
@@ -350,6 +353,8 @@ fn arrivals(flow: f64, tau: f64, seed: u64, controller: grid_sim::ControllerKind
 struct VehicleOutcome {
     person: usize,
     entitled: bool,
+    /// Entitled by an authority grant (no pass).
+    granted: bool,
     /// Delay with Priority Pass and without (max-pressure baseline) [s/km].
     delay_pp: Option<f64>,
     delay_mp: Option<f64>,
@@ -389,6 +394,9 @@ struct DayPlan {
     /// Synthetic population of each scenario.
     pops: HashMap<u8, market_sim::Population>,
     twins: Vec<Twin>,
+    /// The synthetic drivers holding an authority grant in each zone's hours (`[h]`): they drive
+    /// in their zone every hour they are granted.
+    granted_twins: HashMap<String, Vec<Vec<usize>>>,
 }
 
 impl DayPlan {
@@ -465,6 +473,12 @@ async fn buy_zone_hour(
     // that the zones' purchases, which run concurrently, never touch the same wallets).
     let mut order: Vec<usize> = (zi * per_zone_twins..(zi + 1) * per_zone_twins).collect();
     order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
+    // The zone's granted drivers (its buses, its ambulance) drive every hour they are granted.
+    let granted = &plan.granted_twins[zone][h as usize];
+    order.retain(|d| !granted.contains(d));
+    for (k, d) in granted.iter().enumerate() {
+        order.insert(k.min(order.len()), *d);
+    }
     let buyers = choose_buyers(&info, &arr, &order, plan.population(zone));
     let paid = purchase(state, plan, zone, start, info.price_cents, &buyers).await?;
     Ok(Some(ZoneBuys {
@@ -660,6 +674,7 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     let seed = req.seed.unwrap_or(7);
     let pops = populations(&scenarios, seed);
     let twins = day_twins(state, &zones, day_start).await?;
+    let granted_twins = day_grants(state, &zones, twins.len(), day_start, (h0, h1)).await?;
     Ok(DayPlan {
         day_start,
         zones,
@@ -669,6 +684,7 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
         scenarios,
         controllers,
         pops,
+        granted_twins,
         twins,
     })
 }
@@ -739,6 +755,59 @@ fn populations(scenarios: &HashMap<String, u8>, seed: u64) -> HashMap<u8, market
     pops
 }
 
+/// The simulated day's authority grants: in every zone its first synthetic driver drives a bus
+/// (transit, level 2) and, in every third zone (the first, the fourth, ...), its second an
+/// ambulance (emergency, level 3), for the simulated hours. Created once (a rerun of the day finds
+/// them), through the same service as the admins' grants. Returns each zone's granted drivers per
+/// hour (any grant of a synthetic driver of the zone counts, also an admin's).
+async fn day_grants(
+    state: &AppState,
+    zones: &[String],
+    n_twins: usize,
+    day_start: DateTime<Utc>,
+    (h0, h1): (u32, u32),
+) -> AppResult<HashMap<String, Vec<Vec<usize>>>> {
+    let per_zone = n_twins / zones.len();
+    let from = day_start + chrono::Duration::hours(h0 as i64);
+    let to = day_start + chrono::Duration::hours(h1 as i64);
+    let mut out = HashMap::new();
+    for (zi, zone) in zones.iter().enumerate() {
+        let first = zi * per_zone;
+        let mut wanted = vec![(first, "transit")];
+        if zi % 3 == 0 && per_zone > 1 {
+            wanted.push((first + 1, "emergency"));
+        }
+        for (twin, kind) in wanted {
+            let plate = twin_plate(twin);
+            if to > state.clock.now() && !crate::grants::exists(state, &plate, zone, from, to).await? {
+                let req = crate::grants::NewGrant {
+                    plate,
+                    kind: kind.into(),
+                    zones: Some(vec![zone.clone()]),
+                    from: Some(from.to_rfc3339()),
+                    to: Some(to.to_rfc3339()),
+                    level: None,
+                    note: Some("simulated day".into()),
+                };
+                crate::grants::create_grant(state, crate::grants::Actor::System("simulated day"), &req)
+                    .await?;
+            }
+        }
+        let hours = crate::grants::granted_by_hour(state, zone, day_start).await?;
+        let twins_of = |h: &Vec<(String, u8)>| -> Vec<usize> {
+            h.iter()
+                .filter_map(|(p, _)| {
+                    let i = p.strip_prefix("TW")?.parse::<usize>().ok()?;
+                    (twin_plate(i) == *p).then_some(i)
+                })
+                .filter(|i| (first..first + per_zone).contains(i))
+                .collect()
+        };
+        out.insert(zone.clone(), hours.iter().map(twins_of).collect());
+    }
+    Ok(out)
+}
+
 /// Enough synthetic drivers for the busiest zone-hour, in every zone.
 async fn day_twins(
     state: &AppState,
@@ -767,6 +836,8 @@ struct ZoneVehicles {
     persons: Vec<usize>,
     /// Price paid [cents] by window vehicle index.
     paid: HashMap<usize, i64>,
+    /// Window vehicles entitled by an authority grant.
+    granted: HashSet<usize>,
 }
 
 /// A zone's simulation of the hour, running in the blocking pool.
@@ -814,16 +885,29 @@ async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim>
     } = zb;
     let zc = ZoneCode::parse(&zone).unwrap();
     let feed = crate::entitlements::entitlements(state, &zc, state.clock.now()).await?;
-    let entitled_plates: HashSet<String> = feed.plates.into_iter().collect();
-    let mut flags = vec![false; arr.n_spawns];
+    // Each entitled plate at its level: 1 for a pass, a grant's level (transit 2, emergency 3).
+    let entitled: HashMap<String, (u8, bool)> = feed
+        .entries
+        .into_iter()
+        .map(|e| (e.plate, (e.level, e.source == "grant")))
+        .collect();
+    let mut levels = vec![0u8; arr.n_spawns];
     let mut persons = Vec::with_capacity(arr.window.len());
+    let mut granted = HashSet::new();
     for (j, v) in arr.window.iter().enumerate() {
         let driver = order[j % order.len()];
-        flags[v.spawn] = entitled_plates.contains(&twin_plate(driver));
+        if let Some(&(level, by_grant)) = entitled.get(&twin_plate(driver)) {
+            levels[v.spawn] = level;
+            if by_grant {
+                granted.insert(j);
+            }
+        }
         persons.push(driver);
     }
     let mut cfg = arr.cfg.clone();
-    cfg.entitlement = grid_sim::Entitlement::Exact(flags);
+    cfg.entitlement = grid_sim::Entitlement::Levels(levels);
+    cfg.level_weights = crate::grants::LEVEL_WEIGHTS.to_vec();
+    cfg.preempt_level = Some(crate::grants::PREEMPT_LEVEL);
     let mut base = arr.cfg.clone();
     base.controller = grid_sim::ControllerKind::MaxPressure;
     base.entitlement = grid_sim::Entitlement::Exact(vec![]);
@@ -839,6 +923,7 @@ async fn start_zone_sim(state: &AppState, zb: ZoneBuys) -> AppResult<RunningSim>
             arr,
             persons,
             paid,
+            granted,
         },
         handle,
     })
@@ -908,6 +993,7 @@ fn vehicle_outcomes(
         outcomes.push(VehicleOutcome {
             person: sim.persons[j],
             entitled: t.entitled,
+            granted: sim.granted.contains(&j),
             delay_pp: t.delay_s_per_km,
             delay_mp: b.delay_s_per_km,
             distance_km: v.distance_m / 1000.0,
@@ -982,7 +1068,8 @@ fn zone_hour_result(
     let mut non = Vec::new();
     let mut base = Vec::new();
     let mut time_value = 0.0;
-    let passes = outcomes.iter().filter(|o| o.entitled).count();
+    let passes = outcomes.iter().filter(|o| o.entitled && !o.granted).count();
+    let granted = outcomes.iter().filter(|o| o.granted).count();
     for o in outcomes {
         if let Some(d) = o.delay_pp {
             if o.entitled {
@@ -1016,6 +1103,7 @@ fn zone_hour_result(
         trips: outcomes.len(),
         capacity: info.capacity,
         passes,
+        granted,
         realized_gamma: if outcomes.is_empty() {
             0.0
         } else {

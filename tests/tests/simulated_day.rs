@@ -145,6 +145,73 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         assert_eq!(n as u64, z["passes"].as_u64().unwrap(), "{z}");
     }
 
+    // The simulated day's authority grants: a bus (transit, level 2) in each zone and an
+    // ambulance (emergency, level 3) in Z1. They are in the feed at their levels, drive in
+    // grid_sim, count against the hour's share and get no rebate.
+    for (zone, want) in [
+        ("Z1", vec![("emergency", 3), ("transit", 2)]),
+        ("Z2", vec![("transit", 2)]),
+    ] {
+        for h in [8, 9] {
+            let start = tomorrow.and_hms_opt(h, 0, 0).unwrap().and_utc();
+            let at = (start + chrono::Duration::minutes(30))
+                .to_rfc3339()
+                .replace('+', "%2B");
+            let (st, f) = s
+                .call(
+                    "GET",
+                    &format!("/api/v1/controller/entitlements?zone={zone}&at={at}"),
+                    Some(&device),
+                    None,
+                    &[],
+                )
+                .await;
+            assert_eq!(st, 200, "{f}");
+            let granted: Vec<&serde_json::Value> = f["entries"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| e["source"] == "grant")
+                .collect();
+            let mut got: Vec<(String, u64)> = granted
+                .iter()
+                .map(|e| (e["kind"].as_str().unwrap().to_string(), e["level"].as_u64().unwrap()))
+                .collect();
+            got.sort();
+            let want_owned: Vec<(String, u64)> =
+                want.iter().map(|(k, l)| (k.to_string(), *l)).collect();
+            assert_eq!(got, want_owned, "{zone} {start}: {f}");
+            let (capacity, n_granted, sold): (i32, i32, i32) = sqlx::query_as(
+                "SELECT capacity, granted, sold FROM slots WHERE zone = $1 AND start_at = $2",
+            )
+            .bind(zone)
+            .bind(start)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+            assert_eq!(n_granted as usize, want.len());
+            assert!(sold <= capacity - n_granted, "{zone} {start}: sold {sold}, capacity {capacity}, granted {n_granted}");
+            let z = zh
+                .iter()
+                .find(|z| {
+                    z["zone"] == zone
+                        && z["start"].as_str().unwrap().replace('Z', "+00:00") == start.to_rfc3339()
+                })
+                .unwrap();
+            assert_eq!(z["granted"].as_u64().unwrap() as usize, want.len(), "granted vehicles drove in grid_sim: {z}");
+            let plates: Vec<String> = granted
+                .iter()
+                .map(|e| e["plate"].as_str().unwrap().to_string())
+                .collect();
+            let rebated: i64 = sqlx::query_scalar("SELECT count(*) FROM rebates r JOIN settlements x ON x.id = r.settlement_id WHERE r.plate = ANY($1)")
+                .bind(&plates)
+                .fetch_one(&pool)
+                .await
+                .unwrap();
+            assert_eq!(rebated, 0, "granted plates get no rebate");
+        }
+    }
+
     // Settlement reconciles to the cent with the ledger. The worker settles every ended hour of
     // the day (00:00-09:00, two zones) on its own ticks, once a second: wait for it.
     let report_path = format!(

@@ -9,6 +9,7 @@
 mod admin;
 mod city;
 mod devices;
+mod grants;
 mod driver;
 pub mod page;
 mod plates;
@@ -89,6 +90,8 @@ pub fn router() -> Router<AppState> {
         .route("/admin/audit", get(admin::audit))
         .route("/admin/devices", get(devices::show).post(devices::create))
         .route("/admin/devices/{id}/revoke", post(devices::revoke))
+        .route("/admin/grants", get(grants::show).post(grants::create))
+        .route("/admin/grants/{id}/end", post(grants::end))
         .route("/admin/plates", get(plates::show))
         .route("/admin/plates/{id}/verify", post(plates::verify))
         .route(
