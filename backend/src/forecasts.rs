@@ -116,8 +116,8 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
         let mut conn = state.pool.acquire().await?;
         crate::policy::load(&mut conn, &zone).await?.controller
     };
-    let granted = [row.granted_1, row.granted_2, row.granted_3]
-        .map(|n| n.max(0) as f64 / trips as f64);
+    let granted =
+        [row.granted_1, row.granted_2, row.granted_3].map(|n| n.max(0) as f64 / trips as f64);
     let f = compute(flow, gamma, tau, &controller, granted).await?;
     sqlx::query(
         "INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at, granted) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)

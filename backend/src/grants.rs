@@ -315,13 +315,12 @@ pub async fn create_grant(state: &AppState, actor: Actor<'_>, req: &NewGrant) ->
 pub async fn end_grant(state: &AppState, actor: &CurrentUser, id: Uuid) -> AppResult<Grant> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let before = sqlx::query_as::<_, Grant>(&format!(
-        "SELECT {GRANT_COLUMNS} FROM grants WHERE id = $1"
-    ))
-    .bind(id)
-    .fetch_optional(&mut *tx)
-    .await?
-    .ok_or_else(|| AppError::not_found("grant"))?;
+    let before =
+        sqlx::query_as::<_, Grant>(&format!("SELECT {GRANT_COLUMNS} FROM grants WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or_else(|| AppError::not_found("grant"))?;
     if before.ended_at.is_some() {
         return Ok(before);
     }

@@ -779,7 +779,9 @@ async fn day_grants(
         }
         for (twin, kind) in wanted {
             let plate = twin_plate(twin);
-            if to > state.clock.now() && !crate::grants::exists(state, &plate, zone, from, to).await? {
+            if to > state.clock.now()
+                && !crate::grants::exists(state, &plate, zone, from, to).await?
+            {
                 let req = crate::grants::NewGrant {
                     plate,
                     kind: kind.into(),
@@ -789,8 +791,12 @@ async fn day_grants(
                     level: None,
                     note: Some("simulated day".into()),
                 };
-                crate::grants::create_grant(state, crate::grants::Actor::System("simulated day"), &req)
-                    .await?;
+                crate::grants::create_grant(
+                    state,
+                    crate::grants::Actor::System("simulated day"),
+                    &req,
+                )
+                .await?;
             }
         }
         let hours = crate::grants::granted_by_hour(state, zone, day_start).await?;

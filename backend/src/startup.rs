@@ -95,8 +95,8 @@ pub fn openapi_document() -> serde_json::Value {
 /// The documented routes of the API, concept by concept.
 pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     use crate::{
-        audit, auth, clock_api, entitlements, grants, passes, payments, policy, pricing, quotes, reports,
-        settlement, simulate, vehicles, wallet, zones,
+        audit, auth, clock_api, entitlements, grants, passes, payments, policy, pricing, quotes,
+        reports, settlement, simulate, vehicles, wallet, zones,
     };
     utoipa_axum::router::OpenApiRouter::with_openapi(crate::openapi::base())
         .merge(auth::routes())

@@ -175,7 +175,12 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
                 .collect();
             let mut got: Vec<(String, u64)> = granted
                 .iter()
-                .map(|e| (e["kind"].as_str().unwrap().to_string(), e["level"].as_u64().unwrap()))
+                .map(|e| {
+                    (
+                        e["kind"].as_str().unwrap().to_string(),
+                        e["level"].as_u64().unwrap(),
+                    )
+                })
                 .collect();
             got.sort();
             let want_owned: Vec<(String, u64)> =
@@ -190,7 +195,10 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
             .await
             .unwrap();
             assert_eq!(n_granted as usize, want.len());
-            assert!(sold <= capacity - n_granted, "{zone} {start}: sold {sold}, capacity {capacity}, granted {n_granted}");
+            assert!(
+                sold <= capacity - n_granted,
+                "{zone} {start}: sold {sold}, capacity {capacity}, granted {n_granted}"
+            );
             let z = zh
                 .iter()
                 .find(|z| {
@@ -198,7 +206,11 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
                         && z["start"].as_str().unwrap().replace('Z', "+00:00") == start.to_rfc3339()
                 })
                 .unwrap();
-            assert_eq!(z["granted"].as_u64().unwrap() as usize, want.len(), "granted vehicles drove in grid_sim: {z}");
+            assert_eq!(
+                z["granted"].as_u64().unwrap() as usize,
+                want.len(),
+                "granted vehicles drove in grid_sim: {z}"
+            );
             let plates: Vec<String> = granted
                 .iter()
                 .map(|e| e["plate"].as_str().unwrap().to_string())

@@ -189,10 +189,7 @@ pub async fn create(
     };
     match crate::grants::create_grant(&state, crate::grants::Actor::Admin(&u), &req).await {
         Ok(g) => {
-            let msg = format!(
-                "{} granted ({}, level {})",
-                g.plate, g.kind, g.level
-            );
+            let msg = format!("{} granted ({}, level {})", g.plate, g.kind, g.level);
             page(
                 &state,
                 &u,

@@ -9,8 +9,8 @@
 mod admin;
 mod city;
 mod devices;
-mod grants;
 mod driver;
+mod grants;
 pub mod page;
 mod plates;
 mod simulation;
