@@ -268,6 +268,20 @@ async fn axe_finds_no_violation_on_any_page() {
     b.click_css("#create-device").await;
     a.here("devices, one created").await;
     app.shot("admin-devices").await;
+    a.visit("grants", "/admin/grants").await;
+    b.type_into("#grant-plate", "M15BUS").await;
+    b.click_css("#create-grant").await;
+    a.here("grants, a form with an error").await;
+    b.execute(
+        "document.getElementById('grant-kind').value = 'transit'",
+        vec![],
+    )
+    .await;
+    b.click_here("#grant-zones input[value='C2']").await;
+    b.click_css("#create-grant").await;
+    assert!(b.text_of("#grant-created").await.contains("M15BUS"));
+    a.here("grants, one created").await;
+    app.shot("admin-grants").await;
     a.visit("plates", "/admin/plates").await;
     a.visit("finance", "/finance").await;
     a.visit("a page for drivers, as an admin", "/wallet").await;
