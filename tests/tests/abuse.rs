@@ -150,6 +150,19 @@ fn routes(start: &str, some_id: &str) -> Vec<(&'static str, String, Option<Value
         ),
         ("GET", "/api/v1/admin/devices".into(), None, "admin"),
         (
+            "POST",
+            "/api/v1/admin/grants".into(),
+            Some(json!({"plate": "EVIL1", "kind": "emergency"})),
+            "admin",
+        ),
+        ("GET", "/api/v1/admin/grants".into(), None, "admin"),
+        (
+            "DELETE",
+            format!("/api/v1/admin/grants/{some_id}"),
+            None,
+            "admin",
+        ),
+        (
             "DELETE",
             format!("/api/v1/admin/devices/{some_id}"),
             None,
@@ -259,6 +272,7 @@ async fn role_escalation_and_other_drivers_ids_are_refused_over_http() {
         count(&s, "SELECT count(*) FROM vehicles WHERE plate = 'ROGUE1'").await,
         0
     );
+    assert_eq!(count(&s, "SELECT count(*) FROM grants").await, 0);
 
     // One driver's ids in another's requests.
     let (st, aq) = s
