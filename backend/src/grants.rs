@@ -376,7 +376,7 @@ pub async fn list_grants(
     at: Option<DateTime<Utc>>,
 ) -> AppResult<Vec<Grant>> {
     Ok(sqlx::query_as::<_, Grant>(&format!(
-        "SELECT {GRANT_COLUMNS} FROM grants_in_zone_hour($1, $2) ORDER BY created_at DESC, id LIMIT 1000"
+        "SELECT {GRANT_COLUMNS} FROM grants_in_zone_hour($1, $2) ORDER BY created_at DESC, plate, id LIMIT 1000"
     ))
     .bind(zone.map(|z| z.as_str()))
     .bind(at.map(|t| SlotStart::containing(t).at()))

@@ -281,7 +281,7 @@ async fn granted_plates_are_in_the_feed_at_their_level_and_get_no_rebate() {
             {"plate": "PASS2", "source": "pass", "kind": null, "level": 1}
         ])
     );
-    // The listing: Z1's grants of that hour, newest first.
+    // The listing: Z1's grants of that hour (the service clock stands still: same creation time).
     let r = app
         .get(
             &format!("/api/v1/admin/grants?zone=Z1&at={}", urlencode(&rfc(start))),
@@ -289,13 +289,14 @@ async fn granted_plates_are_in_the_feed_at_their_level_and_get_no_rebate() {
         )
         .await;
     assert_eq!(r.status, 200, "{}", r.body);
-    let plates: Vec<&str> = r
+    let mut plates: Vec<&str> = r
         .body
         .as_array()
         .unwrap()
         .iter()
         .map(|g| g["plate"].as_str().unwrap())
         .collect();
+    plates.sort();
     assert_eq!(plates, ["AMB1", "AMB1", "BUS1", "PASS1"]);
     let all = app.get("/api/v1/admin/grants", Some(&admin)).await;
     assert_eq!(all.body.as_array().unwrap().len(), 6);
