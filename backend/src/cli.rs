@@ -375,6 +375,7 @@ async fn simulate_day(
     println!("  zone-hours                      {:>12}", s.zone_hours);
     println!("  trips                           {:>12}", s.trips);
     println!("  passes sold                     {:>12}", s.passes);
+    println!("  granted vehicles' trips         {:>12}", s.granted);
     println!("  realized gamma                  {:>12.4}", s.gamma);
     println!(
         "  mean price                      {:>12.2} $",

@@ -117,6 +117,9 @@ pub struct GroupStats {
 pub struct SimSummary {
     pub trips: usize,
     pub passes: usize,
+    /// Trips of vehicles entitled by an authority grant (not in `passes`; in the entitled means).
+    #[serde(default)]
+    pub granted: usize,
     pub gamma: f64,
     pub mean_price_usd: f64,
     pub revenue_usd: f64,
@@ -1181,6 +1184,7 @@ fn day_summary(
     SimSummary {
         trips,
         passes,
+        granted: zh.iter().map(|z| z.granted).sum(),
         gamma: if trips > 0 {
             passes as f64 / trips as f64
         } else {
