@@ -10,6 +10,7 @@ mod admin;
 mod city;
 mod devices;
 mod driver;
+mod grants;
 pub mod page;
 mod plates;
 mod simulation;
@@ -91,6 +92,8 @@ pub fn router() -> Router<AppState> {
         .route("/admin/audit", get(admin::audit))
         .route("/admin/devices", get(devices::show).post(devices::create))
         .route("/admin/devices/{id}/revoke", post(devices::revoke))
+        .route("/admin/grants", get(grants::show).post(grants::create))
+        .route("/admin/grants/{id}/end", post(grants::end))
         .route("/admin/plates", get(plates::show))
         .route("/admin/plates/{id}/verify", post(plates::verify))
         .route("/admin/users/{id}/low-income", post(plates::low_income))

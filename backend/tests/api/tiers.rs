@@ -268,7 +268,27 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .await;
     assert_eq!(feed.status, 200, "{}", feed.body);
     assert_eq!(feed.body["plates"], json!(["EXP1", "STD1"]));
-    assert_eq!(feed.body["levels"], json!([2, 1]));
+    let levels: Vec<(String, String, u64)> = feed.body["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            (
+                e["plate"].as_str().unwrap().to_string(),
+                e["source"].as_str().unwrap().to_string(),
+                e["level"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        levels,
+        vec![
+            ("EXP1".to_string(), "pass".to_string(), 2),
+            ("STD1".to_string(), "pass".to_string(), 1)
+        ],
+        "{}",
+        feed.body
+    );
 
     // Settled: the payout report's levels.
     app.set_clock(start + chrono::Duration::minutes(61));
