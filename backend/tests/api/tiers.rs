@@ -352,17 +352,24 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .await
         .unwrap();
     let mut lines = csv.lines();
-    assert!(lines
-        .next()
-        .unwrap()
-        .ends_with(",note,express_passes,express_revenue_usd"));
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("no column {name}: {header:?}"))
+    };
     let dollars = |c: i64| format!("{}.{:02}", c / 100, c % 100);
-    let row = lines
+    let row: Vec<&str> = lines
         .find(|l| l.contains(&start.to_rfc3339()))
-        .unwrap_or_else(|| panic!("{csv}"));
-    assert!(
-        row.ends_with(&format!(",1,{}", dollars(express_price))),
-        "{row}"
+        .unwrap_or_else(|| panic!("{csv}"))
+        .split(',')
+        .collect();
+    assert_eq!(row[col("express_passes")], "1", "{row:?}");
+    assert_eq!(
+        row[col("express_revenue_usd")],
+        dollars(express_price),
+        "{row:?}"
     );
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
