@@ -29,7 +29,7 @@ enum Command {
     Migrate,
     /// Run a digital twin of a day on a simulated clock and print its summary.
     SimulateDay {
-        /// The UTC day (default: tomorrow).
+        /// The city's local day, YYYY-MM-DD (default: tomorrow in the city, PP_CITY_TZ).
         #[arg(long)]
         date: Option<String>,
         /// Comma-separated zone codes (default: all).
@@ -38,7 +38,7 @@ enum Command {
         /// Urgency scenario 1-3 of the synthetic population (default: each zone's policy).
         #[arg(long)]
         scenario: Option<u8>,
-        /// Hours to simulate, e.g. 7-10 (from inclusive, to exclusive; default 0-24).
+        /// Local hours to simulate, e.g. 7-10 (from inclusive, to exclusive; default 0-24).
         #[arg(long)]
         hours: Option<String>,
         #[arg(long)]
@@ -326,10 +326,9 @@ async fn simulate_day(
             .await
             .map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
     }
+    // Tomorrow in the city (a local day).
     let date = date.unwrap_or_else(|| {
-        (state.clock.now() + chrono::Duration::days(1))
-            .date_naive()
-            .to_string()
+        (state.config.city_tz.date_of(state.clock.now()) + chrono::Duration::days(1)).to_string()
     });
     let req = crate::simulate::SimRequest {
         date: date.clone(),
@@ -365,7 +364,8 @@ async fn simulate_day(
     eprintln!();
     let s = &res.summary;
     println!(
-        "Simulated day {date}{}",
+        "Simulated day {date} ({}){}",
+        state.config.city_tz.name(),
         if cancel.load(Ordering::SeqCst) {
             " (cancelled: partial)"
         } else {

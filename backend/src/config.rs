@@ -40,6 +40,9 @@ pub struct Config {
     pub public_url: String,
     /// `PP_DETECTION_MAX_AGE_H` (default 2): detections older than this are refused.
     pub detection_max_age_h: i64,
+    /// `PP_CITY_TZ` (default `America/New_York`): the city's time zone. Pricing days, the demand
+    /// profile's hours, `?date=` and every time shown are local; storage and the API are UTC.
+    pub city_tz: crate::city_clock::CityTz,
 }
 
 /// How wallet top-ups are paid.
@@ -84,6 +87,7 @@ impl std::fmt::Debug for Config {
             )
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
+            .field("city_tz", &self.city_tz.name())
             .field(
                 "sweep",
                 &format!(
@@ -202,7 +206,15 @@ impl Config {
                 })
             }
         };
+        let city_tz = match var("PP_CITY_TZ") {
+            None => crate::city_clock::CityTz::default(),
+            Some(v) => crate::city_clock::CityTz::parse(&v).map_err(|message| ConfigError {
+                name: "PP_CITY_TZ",
+                message,
+            })?,
+        };
         Ok(Config {
+            city_tz,
             database_url: var("DATABASE_URL"),
             bind,
             signup_rate_per_min: parse("PP_SIGNUP_RATE_PER_MIN", 10)?,
@@ -250,6 +262,7 @@ impl Config {
             payment_webhook_secret: Some("test-webhook-secret".into()),
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
+            city_tz: crate::city_clock::CityTz::default(),
         }
     }
 }

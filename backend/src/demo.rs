@@ -126,7 +126,9 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     println!("Computing the delay table with grid_sim (once; cached in the database)...");
     let t0 = std::time::Instant::now();
     for day in 0..2 {
-        let date = (now + chrono::Duration::days(day)).date_naive().to_string();
+        // The city's today and tomorrow (local days).
+        let today = state.config.city_tz.date_of(now);
+        let date = (today + chrono::Duration::days(day)).to_string();
         let run = crate::pricing::create_run(state, Some(&admin_user), &date, None).await?;
         crate::pricing::publish(state, Some(&admin_user), run.id).await?;
         println!(

@@ -8,7 +8,8 @@
 //! - [`error`]: the one error type, rendered as RFC 9457 problem bodies.
 //! - [`extract`]: JSON / query extractors whose rejections name the offending field.
 //! - [`domain`]: newtypes that parse once (`Plate`, `Cents`, `ZoneCode`, `SlotStart`).
-//! - [`clock`]: the service clock (real or simulated).
+//! - [`clock`]: the service clock (real or simulated); [`city_clock`]: the city's time zone
+//!   (local days and hours, the one display formatter of times).
 //! - [`auth`]: users, password hashing, sessions, roles, CSRF, login rate limit.
 //! - [`ledger`]: the append-only double-entry ledger.
 //! - [`wallet`]: wallet balance and entries.
@@ -26,6 +27,7 @@
 
 pub mod audit;
 pub mod auth;
+pub mod city_clock;
 pub mod cli;
 pub mod clock;
 pub mod clock_api;

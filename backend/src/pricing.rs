@@ -12,6 +12,7 @@ use uuid::Uuid;
 
 use crate::audit;
 use crate::auth::{Admin, CurrentUser};
+use crate::city_clock::LocalHour;
 use crate::delay_tables::{self, CachedTable};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
@@ -29,7 +30,8 @@ pub const WAGES: market_sim::Wages = market_sim::Wages::Nyc;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunRequest {
-    /// The UTC day to price, `YYYY-MM-DD` (today or later).
+    /// The city's local day to price, `YYYY-MM-DD` (today or later by the city's clock; 23 or
+    /// 25 hours when daylight saving starts or ends).
     pub date: String,
     /// Zone codes (default: all zones).
     #[serde(default)]
@@ -86,11 +88,12 @@ fn scenario_of(p: &ZonePolicy) -> market_sim::Scenario {
     market_sim::Scenario::from_number(p.scenario).unwrap_or(market_sim::Scenario::S1)
 }
 
-/// Decide every (zone, hour) of a day. Pure computation (runs on the blocking pool).
+/// Decide every (zone, hour) of a day: `hours` are the local day's slots, each priced with the
+/// demand profile's flow of its local hour. Pure computation (runs on the blocking pool).
 pub fn decide_day(
     tables: &[std::sync::Arc<market_sim::DelayTable>],
     policies: &[ZonePolicy],
-    day_start: DateTime<Utc>,
+    hours: &[LocalHour],
 ) -> Result<Vec<RunSlot>, String> {
     let mut pops: HashMap<u8, market_sim::Population> = HashMap::new();
     for p in policies {
@@ -104,14 +107,14 @@ pub fn decide_day(
         });
     }
     let work: Vec<(usize, usize)> = (0..policies.len())
-        .flat_map(|z| (0..24).map(move |h| (z, h)))
+        .flat_map(|z| (0..hours.len()).map(move |i| (z, i)))
         .collect();
     let flows: Vec<[f64; 24]> = policies.iter().map(|p| p.hourly_flows()).collect();
     work.par_iter()
-        .map(|&(z, h)| {
+        .map(|&(z, i)| {
             let p = &policies[z];
+            let (start, h) = (hours[i].start, hours[i].hour as usize);
             let flow = flows[z][h];
-            let start = day_start + chrono::Duration::hours(h as i64);
             let trips = ENTRANCES_PER_ZONE * flow;
             if flow <= 0.0 {
                 return Ok(RunSlot {
@@ -224,7 +227,7 @@ pub async fn create_run(
     zones: Option<&[String]>,
 ) -> AppResult<PricingRun> {
     let date = parse_date(date).map_err(|e| AppError::invalid("date", e))?;
-    let today = state.clock.now().date_naive();
+    let today = state.config.city_tz.date_of(state.clock.now());
     if date < today {
         return Err(AppError::invalid(
             "date",
@@ -260,9 +263,9 @@ pub async fn create_run(
         .map(|p| by_controller[&p.controller].table.clone())
         .collect();
     let t0 = std::time::Instant::now();
-    let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
+    let hours = state.config.city_tz.day_hours(date);
     let pol = policies.clone();
-    let slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, day_start))
+    let slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, &hours))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
@@ -278,6 +281,7 @@ pub async fn create_run(
         "controllers": policies.iter().map(|p| (p.zone.clone(), p.controller.clone())).collect::<HashMap<_, _>>(),
         "delay_table_params": state.config.sweep.for_controller(&policies[0].controller),
         "code_version": {"backend": env!("CARGO_PKG_VERSION"), "git": option_env!("PP_GIT_SHA").unwrap_or("unknown")},
+        "time_zone": state.config.city_tz.name(),
         "optimizer": "market_sim::decide (consistent accounting: benefit = c_r x trips per hour)",
     });
     let mut tx = state.pool.begin().await?;
@@ -621,7 +625,7 @@ pub async fn market_view(
     let table =
         delay_tables::get_or_compute(state, &state.config.sweep.for_controller(&p.controller))
             .await?;
-    let hour = (start.at().timestamp().rem_euclid(86_400) / 3600) as usize;
+    let hour = state.config.city_tz.hour_of(start.at()) as usize;
     let flow = p.hourly_flows()[hour];
     let trips = ENTRANCES_PER_ZONE * flow;
     let tt = table.table.clone();

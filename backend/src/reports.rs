@@ -7,6 +7,7 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
 use crate::auth::{Driver, FinanceOrAdmin};
+use crate::city_clock::CityTz;
 use crate::domain::{parse_date, parse_instant, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::ApiQuery;
@@ -16,9 +17,10 @@ use crate::state::AppState;
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct PayoutQuery {
-    /// Start (inclusive): a date `YYYY-MM-DD` or an RFC 3339 instant.
+    /// Start (inclusive): a local date `YYYY-MM-DD` of the city (its first instant) or an
+    /// RFC 3339 instant.
     pub from: String,
-    /// End (exclusive): a date or an instant.
+    /// End (exclusive): a local date or an instant.
     pub to: String,
     pub zone: Option<String>,
     /// `json` (default) or `csv`.
@@ -58,9 +60,9 @@ pub struct PayoutReport {
     pub ledger: LedgerCheck,
 }
 
-fn bound(field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
+fn bound(tz: &CityTz, field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
     if let Ok(d) = parse_date(raw) {
-        return Ok(d.and_hms_opt(0, 0, 0).unwrap().and_utc());
+        return Ok(tz.day_start(d));
     }
     parse_instant(raw).map_err(|_| AppError::Invalid {
         status: StatusCode::BAD_REQUEST,
@@ -135,12 +137,14 @@ fn cents(c: i64) -> String {
 }
 
 /// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
-/// numbers are written as plain numbers (dollars with two decimals, counts as integers).
-pub fn to_csv(r: &PayoutReport) -> String {
+/// numbers are written as plain numbers (dollars with two decimals, counts as integers). Each
+/// hour is given as its UTC instant and as the city's local time with the zone's abbreviation.
+pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let _ = w.write_record([
         "zone",
         "hour_start_utc",
+        "hour_start_local",
         "revenue_usd",
         "passes",
         "city_share",
@@ -157,6 +161,7 @@ pub fn to_csv(r: &PayoutReport) -> String {
         let _ = w.write_record([
             csv_safe_text(&s.zone),
             s.start.to_rfc3339(),
+            tz.minute(s.start),
             cents(s.revenue_cents),
             s.passes.to_string(),
             format!("{}", s.city_share),
@@ -173,6 +178,7 @@ pub fn to_csv(r: &PayoutReport) -> String {
     let t = &r.totals;
     let _ = w.write_record([
         "TOTAL".to_string(),
+        String::new(),
         String::new(),
         cents(t.revenue_cents),
         t.passes.to_string(),
@@ -200,8 +206,9 @@ pub async fn get_payouts(
     FinanceOrAdmin(_): FinanceOrAdmin,
     ApiQuery(q): ApiQuery<PayoutQuery>,
 ) -> AppResult<Response> {
-    let from = bound("from", &q.from)?;
-    let to = bound("to", &q.to)?;
+    let tz = state.config.city_tz;
+    let from = bound(&tz, "from", &q.from)?;
+    let to = bound(&tz, "to", &q.to)?;
     if to <= from {
         return Err(AppError::Invalid {
             status: StatusCode::BAD_REQUEST,
@@ -231,15 +238,15 @@ pub async fn get_payouts(
     match q.format.as_deref().unwrap_or("json") {
         "json" => Ok(axum::Json(report).into_response()),
         "csv" => {
-            let mut resp = to_csv(&report).into_response();
+            let mut resp = to_csv(&report, &tz).into_response();
             resp.headers_mut().insert(
                 header::CONTENT_TYPE,
                 HeaderValue::from_static("text/csv; charset=utf-8"),
             );
             let name = format!(
                 "attachment; filename=\"payouts-{}-{}.csv\"",
-                from.format("%Y%m%d"),
-                to.format("%Y%m%d")
+                tz.date_of(from).format("%Y%m%d"),
+                tz.date_of(to).format("%Y%m%d")
             );
             resp.headers_mut().insert(
                 header::CONTENT_DISPOSITION,

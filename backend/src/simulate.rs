@@ -30,14 +30,15 @@ const BATCH: usize = 250;
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SimRequest {
-    /// The UTC day, `YYYY-MM-DD` (hours already past by the service clock are skipped).
+    /// The city's local day, `YYYY-MM-DD` (hours already past by the service clock are skipped).
     pub date: String,
     #[serde(default)]
     pub zones: Option<Vec<String>>,
     /// Urgency scenario of the synthetic population (default: each zone's policy scenario).
     #[serde(default)]
     pub scenario: Option<u8>,
-    /// First hour (inclusive, default 0) and last hour (exclusive, default 24).
+    /// First local hour (inclusive, default 0) and last local hour (exclusive, default 24); on
+    /// the day the clocks go back, both slots of the repeated hour are simulated.
     #[serde(default)]
     pub from_hour: Option<u32>,
     #[serde(default)]
@@ -378,9 +379,10 @@ fn median(v: &mut [f64]) -> Option<f64> {
 struct DayPlan {
     day_start: DateTime<Utc>,
     zones: Vec<String>,
-    /// First hour (inclusive) and last hour (exclusive).
-    h0: u32,
-    h1: u32,
+    /// The slots of the city's local day (23, 24 or 25), and the indices of those to simulate
+    /// (local hours from `from_hour` to `to_hour`), in order.
+    hours: Vec<DateTime<Utc>>,
+    run: Vec<u32>,
     seed: u64,
     /// Urgency scenario of each zone.
     scenarios: HashMap<String, u8>,
@@ -393,7 +395,7 @@ struct DayPlan {
 
 impl DayPlan {
     fn hour_start(&self, h: u32) -> DateTime<Utc> {
-        self.day_start + chrono::Duration::hours(h as i64)
+        self.hours[h as usize]
     }
 
     fn population(&self, zone: &str) -> &market_sim::Population {
@@ -583,11 +585,11 @@ pub async fn run_day(
     let t0 = std::time::Instant::now();
     let plan = plan_day(state, req).await?;
     let mut tally = DayTally {
-        total: plan.zones.len() * (plan.h1 - plan.h0) as usize,
+        total: plan.zones.len() * plan.run.len(),
         ..DayTally::default()
     };
     let mut pending: Option<Vec<ZoneBuys>> = None;
-    for h in plan.h0..plan.h1 {
+    for (k, &h) in plan.run.iter().enumerate() {
         if cancelled() {
             break;
         }
@@ -614,9 +616,9 @@ pub async fn run_day(
         }
         let hour_results = simulate_hour(state, start, hour_data).await?;
         // Five minutes before the next hour: its drivers decide and buy.
-        if h + 1 < plan.h1 && !cancelled() {
+        if let (Some(&next), false) = (plan.run.get(k + 1), cancelled()) {
             set_clock(state, end - chrono::Duration::minutes(5))?;
-            pending = Some(buy_hour(state, &plan, h + 1).await?);
+            pending = Some(buy_hour(state, &plan, next).await?);
         }
         settle_hour(state, &plan, start, hour_results, &mut tally, progress).await?;
     }
@@ -646,8 +648,15 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
         ));
     }
     let zones = resolve_zones(state, req.zones.as_deref()).await?;
-    let day_start = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    ensure_published(state, &req.date, &zones, day_start).await?;
+    // The city's local day: its slots, and those whose local hour is in [h0, h1).
+    let tz = state.config.city_tz;
+    let (day_start, day_end) = tz.day_range(date);
+    let day = tz.day_hours(date);
+    let hours: Vec<DateTime<Utc>> = day.iter().map(|l| l.start).collect();
+    let run: Vec<u32> = (0..day.len() as u32)
+        .filter(|&i| (h0..h1).contains(&day[i as usize].hour))
+        .collect();
+    ensure_published(state, &req.date, &zones, (day_start, day_end)).await?;
     let mut conn = state.pool.acquire().await?;
     let mut scenarios = HashMap::new();
     let mut controllers = HashMap::new();
@@ -659,12 +668,12 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     drop(conn);
     let seed = req.seed.unwrap_or(7);
     let pops = populations(&scenarios, seed);
-    let twins = day_twins(state, &zones, day_start).await?;
+    let twins = day_twins(state, &zones, (day_start, day_end)).await?;
     Ok(DayPlan {
         day_start,
         zones,
-        h0,
-        h1,
+        hours,
+        run,
         seed,
         scenarios,
         controllers,
@@ -708,12 +717,12 @@ async fn ensure_published(
     state: &AppState,
     date: &str,
     zones: &[String],
-    day_start: DateTime<Utc>,
+    (day_start, day_end): (DateTime<Utc>, DateTime<Utc>),
 ) -> AppResult<()> {
     let published: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3 AND status = 'published'")
         .bind(zones)
         .bind(day_start)
-        .bind(day_start + chrono::Duration::days(1))
+        .bind(day_end)
         .fetch_one(&state.pool)
         .await?;
     if published == 0 {
@@ -743,12 +752,12 @@ fn populations(scenarios: &HashMap<String, u8>, seed: u64) -> HashMap<u8, market
 async fn day_twins(
     state: &AppState,
     zones: &[String],
-    day_start: DateTime<Utc>,
+    (day_start, day_end): (DateTime<Utc>, DateTime<Utc>),
 ) -> AppResult<Vec<Twin>> {
     let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
         .bind(zones)
         .bind(day_start)
-        .bind(day_start + chrono::Duration::days(1))
+        .bind(day_end)
         .fetch_one(&state.pool)
         .await?;
     let pool_n = ((max_flow * 12.0 * 1.25) as usize).max(100);

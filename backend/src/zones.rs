@@ -82,14 +82,14 @@ pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<
 /// The city's part of a zone-hour's revenue when the zone has no policy of its own.
 pub const DEFAULT_CITY_SHARE: f64 = 0.1;
 
-/// Slot rows for a zone and a UTC day. `held` counts quotes that are open and not yet expired.
+/// Slot rows for a zone and a local day of the city (23, 24 or 25 hours). `held` counts quotes
+/// that are open and not yet expired.
 pub async fn slots_for_day(
     state: &AppState,
     zone: &ZoneCode,
     date: NaiveDate,
 ) -> AppResult<Vec<Slot>> {
-    let from = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    let to = from + chrono::Duration::days(1);
+    let (from, to) = state.config.city_tz.day_range(date);
     let now = state.clock.now();
     let rows = sqlx::query_as::<_, SlotRow>(
         "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.sold, s.tau, s.status,
@@ -188,7 +188,7 @@ fn slot_from_row(r: SlotRow) -> Slot {
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct SlotsQuery {
-    /// The UTC day, `YYYY-MM-DD` (default: today by the service clock).
+    /// The city's local day, `YYYY-MM-DD` (default: today by the service clock, in the city).
     pub date: Option<String>,
 }
 
@@ -211,7 +211,7 @@ pub async fn get_slots(
             field: Some("date".into()),
             detail: e,
         })?,
-        None => state.clock.now().date_naive(),
+        None => state.config.city_tz.date_of(state.clock.now()),
     };
     let slots = slots_for_day(&state, &zone, date).await?;
     // One round trip in the common case: the zone is looked up only when it has no slots that day.
@@ -395,7 +395,7 @@ pub async fn put_slot(
     audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
     tx.commit().await?;
     state.feed_cache.invalidate(zone.as_str(), start.at());
-    let slots = slots_for_day(&state, &zone, start.at().date_naive()).await?;
+    let slots = slots_for_day(&state, &zone, state.config.city_tz.date_of(start.at())).await?;
     let slot = slots
         .into_iter()
         .find(|s| s.start == start.at())

@@ -4,15 +4,18 @@
 use askama::Template;
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
-use chrono::{Duration, NaiveDate, Timelike};
+use chrono::{Duration, NaiveDate};
 use serde::Deserialize;
 
-use super::driver::{day_label, hour_range, stamp, zone_map_cells, ZoneRow};
+use super::driver::{
+    day_label, hour_range, local_hour_label, stamp, today, zone_map_cells, ZoneRow,
+};
 use super::page::{
     money, render, render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageError,
     PageResult,
 };
 use super::svg::{self, Bar, BarChart, LineChart, Series};
+use crate::city_clock::CityTz;
 use crate::domain::{parse_date, ZoneCode};
 use crate::error::AppError;
 use crate::state::AppState;
@@ -20,10 +23,10 @@ use crate::zones::{self, Zone};
 
 fn date_or_today(state: &AppState, raw: Option<&str>) -> (NaiveDate, FormError) {
     match raw.map(str::trim).filter(|s| !s.is_empty()) {
-        None => (state.clock.now().date_naive(), FormError::default()),
+        None => (today(state), FormError::default()),
         Some(d) => match parse_date(d) {
             Ok(d) => (d, FormError::default()),
-            Err(e) => (state.clock.now().date_naive(), FormError::msg(e, "date")),
+            Err(e) => (today(state), FormError::msg(e, "date")),
         },
     }
 }
@@ -45,6 +48,8 @@ struct Dashboard {
     date: String,
     day: String,
     hour: u32,
+    /// The chosen local hour with the zone's abbreviation.
+    hour_label: String,
     map_svg: String,
     zones: Vec<AdminZoneRow>,
     totals: (i64, i64, String),
@@ -86,8 +91,8 @@ async fn render_dashboard(
         .as_deref()
         .and_then(|h| h.parse::<u32>().ok())
         .filter(|h| *h < 24)
-        .unwrap_or(if date == now.date_naive() {
-            now.hour()
+        .unwrap_or(if date == today(state) {
+            state.config.city_tz.hour_of(now)
         } else {
             8
         });
@@ -137,11 +142,8 @@ async fn render_dashboard(
             policy,
         });
     }
-    let title = format!(
-        "Zones on {} at {}",
-        day_label(date),
-        hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc())
-    );
+    let hour_label = local_hour_label(&state.config.city_tz, date, hour);
+    let title = format!("Zones on {} at {}", day_label(date), hour_label);
     let flash = match q.msg.as_deref() {
         Some("zone-saved") => Some("Zone saved.".to_string()),
         _ => None,
@@ -151,6 +153,7 @@ async fn render_dashboard(
         date: date_s,
         day: day_label(date),
         hour,
+        hour_label,
         map_svg: svg::zone_map("zone-map", &title, &cells),
         zones: out,
         totals: (ts, tc, money(tr)),
@@ -330,7 +333,7 @@ pub fn forecast_chart(id: &str, title: &str, points: &[(f64, f64, f64, f64)]) ->
     svg::line_chart(&LineChart {
         id,
         title,
-        x_label: "hour of day (UTC)",
+        x_label: "local hour of day",
         y_label: "delay, seconds per km",
         series,
         x_fmt: &hour_fmt,
@@ -341,21 +344,26 @@ pub fn forecast_chart(id: &str, title: &str, points: &[(f64, f64, f64, f64)]) ->
 }
 
 /// Sold (and held) against capacity for each hour of a day.
-pub fn sales_chart(id: &str, title: &str, slots: &[zones::Slot]) -> String {
+pub fn sales_chart(tz: &CityTz, id: &str, title: &str, slots: &[zones::Slot]) -> String {
     let bars = slots
         .iter()
         .map(|s| Bar {
-            label: s.start.format("%H").to_string(),
+            label: tz.hour_label(s.start),
             value: s.sold as f64,
             back: Some(s.capacity as f64),
-            title: format!("{}: {} sold of {}", hour_range(s.start), s.sold, s.capacity),
+            title: format!(
+                "{}: {} sold of {}",
+                hour_range(tz, s.start),
+                s.sold,
+                s.capacity
+            ),
         })
         .collect();
     svg::bar_chart(&BarChart {
         id,
         title,
         y_label: "passes",
-        x_label: "hour of day (UTC)",
+        x_label: &super::city::local_hours_label(tz),
         bars,
         y_fmt: &svg::tick_label,
         legend: Some(("sold", "capacity")),
@@ -382,7 +390,7 @@ pub async fn zone_day(
     let rows = slots
         .iter()
         .map(|s| AdminSlotRow {
-            hours: hour_range(s.start),
+            hours: hour_range(&state.config.city_tz, s.start),
             status: s.status.clone(),
             price: money(s.price_cents),
             tau: format!("{:.2}", s.tau),
@@ -397,7 +405,7 @@ pub async fn zone_day(
         .filter_map(|s| {
             s.forecast.as_ref().map(|f| {
                 (
-                    s.start.hour() as f64,
+                    state.config.city_tz.hour_of(s.start) as f64,
                     f.entitled_s_per_km,
                     f.non_entitled_s_per_km,
                     f.without_pass_s_per_km,
@@ -410,7 +418,7 @@ pub async fn zone_day(
         .filter_map(|s| {
             s.forecast.as_ref().map(|f| {
                 (
-                    hour_range(s.start),
+                    hour_range(&state.config.city_tz, s.start),
                     secs_per_km(f.entitled_s_per_km),
                     secs_per_km(f.non_entitled_s_per_km),
                     secs_per_km(f.without_pass_s_per_km),
@@ -422,6 +430,7 @@ pub async fn zone_day(
         String::new()
     } else {
         sales_chart(
+            &state.config.city_tz,
             "sales-chart",
             &format!(
                 "Passes sold against capacity per hour, zone {} on {}",
@@ -445,13 +454,12 @@ pub async fn zone_day(
         )
     };
     let now = state.clock.now();
-    let day0 = date.and_hms_opt(0, 0, 0).unwrap().and_utc();
-    let settled: Vec<_> =
-        crate::settlement::list(&state, day0, day0 + Duration::days(1), Some(&zone.code))
-            .await?
-            .into_iter()
-            .map(|s| s.start)
-            .collect();
+    let (day0, day1) = state.config.city_tz.day_range(date);
+    let settled: Vec<_> = crate::settlement::list(&state, day0, day1, Some(&zone.code))
+        .await?
+        .into_iter()
+        .map(|s| s.start)
+        .collect();
     let ended = slots
         .iter()
         .filter(|s| s.end <= now)
@@ -460,7 +468,7 @@ pub async fn zone_day(
                 s.start.to_rfc3339(),
                 format!(
                     "{} ({} sold{})",
-                    hour_range(s.start),
+                    hour_range(&state.config.city_tz, s.start),
                     s.sold,
                     if settled.contains(&s.start) {
                         ", settled"
@@ -528,7 +536,7 @@ pub async fn audit(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pa
         .await?
         .into_iter()
         .map(|e| AuditRow {
-            at: stamp(e.at),
+            at: stamp(&state.config.city_tz, e.at),
             actor: e.actor,
             action: e.action,
             subject: e.subject,

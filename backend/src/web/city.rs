@@ -16,6 +16,7 @@ use super::page::{
     FormError, Layout, PageError, PageResult,
 };
 use super::svg::{self, Bar, BarChart, Heatmap, LineChart, Series};
+use crate::city_clock::CityTz;
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::AppError;
 use crate::pricing::{self, PricingRun, RunSlot};
@@ -28,16 +29,16 @@ fn usd(v: f64) -> String {
 // ---------------------------------------------------------------- charts (pure, unit-tested)
 
 /// Price per hour of one zone of a run: one bar per hour (24 for a full day).
-pub fn price_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
+pub fn price_chart(tz: &CityTz, id: &str, title: &str, slots: &[&RunSlot]) -> String {
     let bars = slots
         .iter()
         .map(|s| Bar {
-            label: s.start.format("%H").to_string(),
+            label: tz.hour_label(s.start),
             value: s.price_cents as f64 / 100.0,
             back: None,
             title: format!(
                 "{}: {} (gamma {:.2}, tau {:.2}, capacity {})",
-                hour_range(s.start),
+                hour_range(tz, s.start),
                 money(s.price_cents),
                 s.gamma,
                 s.tau,
@@ -49,7 +50,7 @@ pub fn price_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
         id,
         title,
         y_label: "price per hour (USD)",
-        x_label: "hour of day (UTC)",
+        x_label: &local_hours_label(tz),
         bars,
         y_fmt: &usd,
         legend: None,
@@ -57,8 +58,21 @@ pub fn price_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
 }
 
 /// Vehicles expected on the road (trips per hour) and passes on sale, over the day.
-pub fn road_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
-    let hour = |s: &RunSlot| (s.start.timestamp().rem_euclid(86_400) / 3600) as f64;
+/// The x axis of the charts over a day: the city's local hours.
+pub fn local_hours_label(tz: &CityTz) -> String {
+    format!("local hour of day ({})", tz.name())
+}
+
+pub fn road_chart(tz: &CityTz, id: &str, title: &str, slots: &[&RunSlot]) -> String {
+    // x is the slot's place in the local day (a day has 23, 24 or 25 hours), labelled with
+    // its local hour.
+    let labels: Vec<String> = slots.iter().map(|s| tz.clock_time(s.start)).collect();
+    let index: std::collections::HashMap<_, _> = slots
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.start, i as f64))
+        .collect();
+    let hour = |s: &RunSlot| index[&s.start];
     let series = vec![
         Series {
             name: "vehicles expected (trips/h)".into(),
@@ -73,17 +87,22 @@ pub fn road_chart(id: &str, title: &str, slots: &[&RunSlot]) -> String {
             points: slots.iter().map(|s| (hour(s), s.capacity as f64)).collect(),
         },
     ];
-    let hf = |h: f64| format!("{:02}:00", h.round() as i64);
+    let hf = |h: f64| {
+        labels
+            .get(h.round().max(0.0) as usize)
+            .cloned()
+            .unwrap_or_default()
+    };
     svg::line_chart(&LineChart {
         id,
         title,
-        x_label: "hour of day (UTC)",
+        x_label: &local_hours_label(tz),
         y_label: "vehicles per hour",
         series,
         x_fmt: &hf,
         y_fmt: &svg::tick_label,
         marker: None,
-        x_range: Some((0.0, 23.0)),
+        x_range: Some((0.0, (slots.len().max(2) - 1) as f64)),
     })
 }
 
@@ -247,7 +266,7 @@ async fn render_pricing_index(
             date: r.date.to_string(),
             status: r.status,
             zones: r.zones.join(", "),
-            created: stamp(r.created_at),
+            created: stamp(&state.config.city_tz, r.created_at),
         })
         .collect();
     render_status(
@@ -262,7 +281,7 @@ async fn render_pricing_index(
 }
 
 pub async fn pricing_index(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let tomorrow = state.clock.now().date_naive() + Duration::days(1);
+    let tomorrow = super::driver::today(&state) + Duration::days(1);
     render_pricing_index(
         &state,
         &u,
@@ -350,11 +369,11 @@ pub struct RunQuery {
     msg: Option<String>,
 }
 
-fn run_rows(slots: &[&RunSlot]) -> Vec<RunSlotRow> {
+fn run_rows(tz: &CityTz, slots: &[&RunSlot]) -> Vec<RunSlotRow> {
     slots
         .iter()
         .map(|s| RunSlotRow {
-            hours: hour_range(s.start),
+            hours: hour_range(tz, s.start),
             start: s.start.format("%Y-%m-%dT%H:%M:%SZ").to_string(),
             flow: format!("{:.0}", s.flow_veh_h),
             trips: format!("{:.0}", s.trips_per_h),
@@ -399,12 +418,15 @@ async fn render_run(
         .unwrap_or_default();
     let slots: Vec<&RunSlot> = run.slots.iter().filter(|s| s.zone == zone).collect();
     let day = day_label(run.date);
+    let tz = state.config.city_tz;
     let price_svg = price_chart(
+        &tz,
         "price-chart",
         &format!("Price per hour, zone {zone}, {day}"),
         &slots,
     );
     let road_svg = road_chart(
+        &tz,
         "road-chart",
         &format!("Vehicles expected on the road and passes on sale, zone {zone}, {day}"),
         &slots,
@@ -426,7 +448,7 @@ async fn render_run(
         zones: run.zones.clone(),
         price_svg,
         road_svg,
-        rows: run_rows(&slots),
+        rows: run_rows(&tz, &slots),
         zone_totals: zt,
         totals: (
             money(t.expected_revenue_cents),
@@ -447,7 +469,10 @@ async fn render_run(
             Some(other) => other.to_string(),
             None => "the research's US household incomes (runs before the NYC wage law)".into(),
         },
-        published_at: run.published_at.map(stamp).unwrap_or_default(),
+        published_at: run
+            .published_at
+            .map(|t| stamp(&state.config.city_tz, t))
+            .unwrap_or_default(),
         zone,
         error,
     };
@@ -554,11 +579,7 @@ pub async fn market(
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("zone").for_user(&u)),
         Err(e) => return Err(PageError::from(e).for_user(&u)),
     };
-    let when = format!(
-        "{} {}",
-        day_label(start.at().date_naive()),
-        hour_range(start.at())
-    );
+    let when = state.config.city_tz.when(start.at());
     let demand_svg = demand_chart(
         "demand-chart",
         &format!("Demand curve, zone {} {}", m.zone, when),
@@ -742,7 +763,7 @@ pub async fn policy_values(
         format!("{}", p.peak_flow_veh_h),
         o(p.max_non_entitled_delay_increase_pct),
         p.updated_at
-            .map(stamp)
+            .map(|t| stamp(&state.config.city_tz, t))
             .unwrap_or_else(|| "never (defaults)".into()),
         p.controller,
     ))
@@ -776,7 +797,7 @@ pub async fn settle(
     };
     match crate::settlement::settle_slot(&state, &zone, start, &u.email).await {
         Ok(_) => {
-            let d = start.at().date_naive();
+            let d = state.config.city_tz.date_of(start.at());
             Ok(see_other(&format!(
                 "/finance?from={d}&to={}&zone={zone}&msg=settled",
                 d + Duration::days(1)
@@ -833,7 +854,7 @@ struct Range {
 }
 
 fn range(state: &AppState, q: &PayoutQuery) -> Result<Range, (Range, FormError)> {
-    let today = state.clock.now().date_naive();
+    let today = super::driver::today(state);
     let default = Range {
         from: today - Duration::days(7),
         to: today + Duration::days(1),
@@ -905,8 +926,9 @@ fn range(state: &AppState, q: &PayoutQuery) -> Result<Range, (Range, FormError)>
     Ok(Range { from, to, zone })
 }
 
-fn day_start(d: NaiveDate) -> DateTime<Utc> {
-    d.and_hms_opt(0, 0, 0).unwrap().and_utc()
+/// The first instant of the city's local day `d`.
+fn day_start(state: &AppState, d: NaiveDate) -> DateTime<Utc> {
+    state.config.city_tz.day_start(d)
 }
 
 pub async fn finance(
@@ -920,8 +942,8 @@ pub async fn finance(
     };
     let report = crate::reports::payout_report(
         &state,
-        day_start(r.from),
-        day_start(r.to),
+        day_start(&state, r.from),
+        day_start(&state, r.to),
         r.zone.as_deref(),
     )
     .await?;
@@ -930,7 +952,11 @@ pub async fn finance(
         .iter()
         .map(|s| PayoutRow {
             zone: s.zone.clone(),
-            hours: format!("{} {}", s.start.format("%Y-%m-%d"), hour_range(s.start)),
+            hours: format!(
+                "{} {}",
+                state.config.city_tz.date_of(s.start),
+                hour_range(&state.config.city_tz, s.start)
+            ),
             revenue: money(s.revenue_cents),
             passes: s.passes,
             city: money(s.city_cents),
@@ -997,12 +1023,12 @@ pub async fn payouts_csv(
     })?;
     let report = crate::reports::payout_report(
         &state,
-        day_start(r.from),
-        day_start(r.to),
+        day_start(&state, r.from),
+        day_start(&state, r.to),
         r.zone.as_deref(),
     )
     .await?;
-    let body = crate::reports::to_csv(&report);
+    let body = crate::reports::to_csv(&report, &state.config.city_tz);
     let name = format!(
         "attachment; filename=\"payouts-{}-{}.csv\"",
         r.from.format("%Y%m%d"),
@@ -1056,10 +1082,10 @@ mod tests {
     fn a_day_of_prices_has_24_bars() {
         let slots: Vec<RunSlot> = (0..24).map(|h| slot(h, 100 + h * 10)).collect();
         let refs: Vec<&RunSlot> = slots.iter().collect();
-        let svg = price_chart("p", "Price", &refs);
+        let svg = price_chart(&CityTz::default(), "p", "Price", &refs);
         assert_eq!(svg.matches(r#"<rect class="bar" "#).count(), 24);
         assert!(svg.contains(r#"data-label="23""#));
-        let road = road_chart("r", "Road", &refs);
+        let road = road_chart(&CityTz::default(), "r", "Road", &refs);
         assert_eq!(road.matches(r#"<polyline class="line""#).count(), 2);
     }
 

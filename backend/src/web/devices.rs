@@ -46,8 +46,8 @@ async fn page(
             id: d.id.to_string(),
             name: d.name,
             zones: d.zones.join(", "),
-            created: stamp(d.created_at),
-            revoked: d.revoked_at.map(stamp),
+            created: stamp(&state.config.city_tz, d.created_at),
+            revoked: d.revoked_at.map(|t| stamp(&state.config.city_tz, t)),
         })
         .collect();
     let zones = crate::zones::list_zones(state)

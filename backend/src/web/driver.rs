@@ -3,7 +3,7 @@
 use askama::Template;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
-use chrono::{DateTime, Duration, NaiveDate, Timelike, Utc};
+use chrono::{DateTime, Duration, NaiveDate, Utc};
 use serde::Deserialize;
 use uuid::Uuid;
 
@@ -13,6 +13,7 @@ use super::page::{
 };
 use super::svg::{self, MapCell};
 use crate::auth::{self, ClientIp};
+use crate::city_clock::CityTz;
 use crate::domain::{parse_date, Role, ZoneCode};
 use crate::error::AppError;
 use crate::state::AppState;
@@ -20,26 +21,36 @@ use crate::zones::{self, Slot, Zone};
 
 // ---------------------------------------------------------------- formatting helpers
 
-pub fn hour_range(start: DateTime<Utc>) -> String {
-    let end = start + Duration::hours(1);
-    format!("{}–{} UTC", start.format("%H:%M"), end.format("%H:%M"))
+// Every time a page shows is local, with the zone's abbreviation: these call the one formatter,
+// `city_clock::CityTz` (the city's zone is `state.config.city_tz`).
+
+/// A slot's local hours: `08:00–09:00 EDT`.
+pub fn hour_range(tz: &CityTz, start: DateTime<Utc>) -> String {
+    tz.hour_range(start)
 }
 
 pub fn day_label(d: NaiveDate) -> String {
-    d.format("%a %-d %b %Y").to_string()
+    CityTz::day_label(d)
 }
 
-pub fn when(start: DateTime<Utc>) -> String {
-    format!("{} {}", day_label(start.date_naive()), hour_range(start))
+/// A slot's local day and hours: `Sun 8 Mar 2026 08:00–09:00 EDT`.
+pub fn when(tz: &CityTz, start: DateTime<Utc>) -> String {
+    tz.when(start)
 }
 
-pub fn stamp(t: DateTime<Utc>) -> String {
-    t.format("%Y-%m-%d %H:%M:%S UTC").to_string()
+/// A local instant: `2026-03-08 03:00:00 EDT`.
+pub fn stamp(tz: &CityTz, t: DateTime<Utc>) -> String {
+    tz.stamp(t)
+}
+
+/// The city's today (a local date).
+pub fn today(state: &AppState) -> NaiveDate {
+    state.config.city_tz.date_of(state.clock.now())
 }
 
 fn date_param(state: &AppState, raw: Option<&str>) -> Result<NaiveDate, FormError> {
     match raw.map(str::trim).filter(|s| !s.is_empty()) {
-        None => Ok(state.clock.now().date_naive()),
+        None => Ok(today(state)),
         Some(d) => parse_date(d).map_err(|e| FormError::msg(e, "date")),
     }
 }
@@ -380,6 +391,8 @@ struct ZonesPage {
     date: String,
     day: String,
     hour: u32,
+    /// The chosen local hour with the zone's abbreviation (`08:00–09:00 EDT`).
+    hour_label: String,
     hours: Vec<u32>,
     map_svg: String,
     rows: Vec<ZoneRow>,
@@ -420,13 +433,16 @@ pub async fn zone_map_cells(
         let code = ZoneCode::parse(&z.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
         per_zone.push((z.clone(), zones::slots_for_day(state, &code, date).await?));
     }
-    let at = date.and_hms_opt(hour, 0, 0).unwrap().and_utc();
+    // The slot at that local hour (none when the clocks skip it; the first of a repeated hour).
+    let at = state.config.city_tz.slot_at(date, hour);
     let now = state.clock.now();
     // The colour scale spans the prices of the hour shown (so that the legend's ends match).
     let prices: Vec<i64> = per_zone
         .iter()
         .flat_map(|(_, s)| s.iter())
-        .filter(|s| s.status == "published" && s.start == at && s.end > now && s.available > 0)
+        .filter(|s| {
+            s.status == "published" && Some(s.start) == at && s.end > now && s.available > 0
+        })
         .map(|s| s.price_cents)
         .collect();
     let lo = prices.iter().copied().min().unwrap_or(0);
@@ -434,7 +450,7 @@ pub async fn zone_map_cells(
     let mut cells = Vec::new();
     let mut rows = Vec::new();
     for (z, slots) in &per_zone {
-        let slot = slots.iter().find(|s| s.start == at);
+        let slot = slots.iter().find(|s| Some(s.start) == at);
         let min_price = slots
             .iter()
             .filter(|s| s.status == "published" && s.end > now)
@@ -506,12 +522,13 @@ pub async fn zone_map(
 ) -> PageResult {
     let now = state.clock.now();
     let mut error = FormError::default();
+    let tz = state.config.city_tz;
     let date = date_param(&state, q.date.as_deref()).unwrap_or_else(|e| {
         error = e;
-        now.date_naive()
+        tz.date_of(now)
     });
-    let default_hour = if date == now.date_naive() {
-        now.hour()
+    let default_hour = if date == tz.date_of(now) {
+        tz.hour_of(now)
     } else {
         8
     };
@@ -537,10 +554,11 @@ pub async fn zone_map(
     } else {
         Some((*prices.iter().min().unwrap(), *prices.iter().max().unwrap()))
     };
+    let hour_label = local_hour_label(&tz, date, hour);
     let title = format!(
         "Zones on {} at {}: price per hour or sold out",
         day_label(date),
-        hour_range(date.and_hms_opt(hour, 0, 0).unwrap().and_utc())
+        hour_label
     );
     let map_svg = svg::zone_map("zone-map", &title, &cells);
     render(&ZonesPage {
@@ -548,6 +566,7 @@ pub async fn zone_map(
         date: date_s,
         day: day_label(date),
         hour,
+        hour_label,
         hours: (0..24).collect(),
         map_svg,
         rows,
@@ -594,7 +613,16 @@ fn delay(v: f64) -> String {
     format!("{v:.0} s/km")
 }
 
-pub fn slot_rows(slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow> {
+/// A local hour of a day as the hour pickers show it: `08:00–09:00 EDT`, or a note when the
+/// clocks skip it.
+pub fn local_hour_label(tz: &CityTz, date: NaiveDate, hour: u32) -> String {
+    match tz.slot_at(date, hour) {
+        Some(at) => tz.hour_range(at),
+        None => format!("{hour:02}:00 (skipped: the clocks go forward)"),
+    }
+}
+
+pub fn slot_rows(tz: &CityTz, slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow> {
     slots
         .iter()
         .map(|s| {
@@ -609,7 +637,7 @@ pub fn slot_rows(slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow> {
             };
             SlotRow {
                 start: s.start.to_rfc3339(),
-                hours: hour_range(s.start),
+                hours: hour_range(tz, s.start),
                 price: money(s.price_cents),
                 available: s.available,
                 state,
@@ -652,7 +680,7 @@ async fn render_zone_day(
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let slots = zones::slots_for_day(state, &zc, date).await?;
     let vehicles = crate::vehicles::list_vehicles(state, u.id).await?;
-    let rows = slot_rows(&slots, state.clock.now());
+    let rows = slot_rows(&state.config.city_tz, &slots, state.clock.now());
     let chosen_vehicle = if chosen.1.is_empty() {
         vehicles
             .first()
@@ -685,7 +713,7 @@ pub async fn zone_day(
 ) -> PageResult {
     let (date, error) = match date_param(&state, q.date.as_deref()) {
         Ok(d) => (d, FormError::default()),
-        Err(e) => (state.clock.now().date_naive(), e),
+        Err(e) => (today(&state), e),
     };
     render_zone_day(
         &state,
@@ -727,8 +755,8 @@ pub async fn post_quote(
         None
     };
     let date = crate::domain::parse_instant(&f.start)
-        .map(|t| t.date_naive())
-        .unwrap_or_else(|_| state.clock.now().date_naive());
+        .map(|t| state.config.city_tz.date_of(t))
+        .unwrap_or_else(|_| today(&state));
     if let Some(e) = missing {
         return render_zone_day(
             &state,
@@ -836,7 +864,7 @@ async fn render_quote(
     let open = q.status == "open" && remaining_s > 0;
     let zone = find_zone(state, &q.zone).await?;
     let zc = ZoneCode::parse(&q.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let forecast = zones::slots_for_day(state, &zc, q.start.date_naive())
+    let forecast = zones::slots_for_day(state, &zc, state.config.city_tz.date_of(q.start))
         .await?
         .into_iter()
         .find(|s| s.start == q.start)
@@ -852,9 +880,9 @@ async fn render_quote(
         id: q.id.to_string(),
         zone: q.zone.clone(),
         zone_name: zone.map(|z| z.name).unwrap_or_default(),
-        when: when(q.start),
+        when: when(&state.config.city_tz, q.start),
         start: q.start.to_rfc3339(),
-        date: q.start.date_naive().to_string(),
+        date: state.config.city_tz.date_of(q.start).to_string(),
         plate: q.plate,
         vehicle_id: q.vehicle_id.to_string(),
         price: money(q.price_cents),
@@ -864,7 +892,7 @@ async fn render_quote(
         } else {
             String::new()
         },
-        expires_at: stamp(q.expires_at),
+        expires_at: stamp(&state.config.city_tz, q.expires_at),
         remaining_s,
         remaining: format!("{}:{:02}", remaining_s / 60, remaining_s % 60),
         open,
@@ -993,7 +1021,7 @@ async fn render_passes(
         .map(|p| PassRow {
             id: p.id.to_string(),
             zone: p.zone.clone(),
-            when: when(p.start),
+            when: when(&state.config.city_tz, p.start),
             plate: p.plate.clone(),
             price: money(p.price_cents),
             cancellable: p.status == "active" && p.start > now,
@@ -1029,7 +1057,7 @@ pub async fn passes(
                 flash = Some(format!(
                     "Pass for zone {} on {} cancelled. {} was refunded to your wallet.",
                     p.zone,
-                    when(p.start),
+                    when(&state.config.city_tz, p.start),
                     money(p.price_cents)
                 ));
             }
@@ -1099,12 +1127,15 @@ pub async fn receipt(
     let page = ReceiptPage {
         l: Layout::new(Some(&u), "passes").flash(flash),
         zone_name,
-        when: when(pass.start),
+        when: when(&state.config.city_tz, pass.start),
         price: money(pass.price_cents),
-        bought_at: stamp(pass.created_at),
+        bought_at: stamp(&state.config.city_tz, pass.created_at),
         purchase_ref: purchase_ref.to_string(),
         refund_ref: refund_ref.map(|r| r.to_string()).unwrap_or_default(),
-        cancelled_at: pass.cancelled_at.map(stamp).unwrap_or_default(),
+        cancelled_at: pass
+            .cancelled_at
+            .map(|t| stamp(&state.config.city_tz, t))
+            .unwrap_or_default(),
         status: if pass.status == "cancelled" {
             "Cancelled and refunded".into()
         } else {
@@ -1189,7 +1220,7 @@ async fn render_wallet(
         .entries
         .iter()
         .map(|e| EntryRow {
-            at: stamp(e.at),
+            at: stamp(&state.config.city_tz, e.at),
             kind: kind_label(&e.kind).to_string(),
             memo: e.memo.clone(),
             amount: if e.amount_cents > 0 {
@@ -1205,7 +1236,7 @@ async fn render_wallet(
         .into_iter()
         .map(|r| {
             (
-                format!("{} {}", r.zone, when(r.start)),
+                format!("{} {}", r.zone, when(&state.config.city_tz, r.start)),
                 r.plate,
                 money(r.amount_cents),
                 r.status.replace('_', " "),
@@ -1227,7 +1258,12 @@ async fn render_wallet(
             pending: crate::payments::pending(state, u.id)
                 .await?
                 .into_iter()
-                .map(|t| (stamp(t.created_at), money(t.amount_cents)))
+                .map(|t| {
+                    (
+                        stamp(&state.config.city_tz, t.created_at),
+                        money(t.amount_cents),
+                    )
+                })
                 .collect(),
             test_payments: state.config.payment_mode() == crate::config::PaymentMode::Test,
         },

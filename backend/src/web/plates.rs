@@ -33,8 +33,8 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             id: v.id.to_string(),
             plate: v.plate,
             owner: v.owner_email,
-            added: stamp(v.created_at),
-            verified: v.verified_at.map(stamp),
+            added: stamp(&state.config.city_tz, v.created_at),
+            verified: v.verified_at.map(|t| stamp(&state.config.city_tz, t)),
             held: money(v.held_cents),
         })
         .collect();

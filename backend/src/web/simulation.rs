@@ -223,7 +223,7 @@ async fn page(
                 .map(|z| {
                     vec![
                         z.zone.clone(),
-                        z.start.format("%H:%M").to_string(),
+                        state.config.city_tz.hour_range(z.start),
                         z.trips.to_string(),
                         format!("{} / {}", z.passes, z.capacity),
                         format!("{:.3}", z.realized_gamma),
@@ -259,9 +259,7 @@ async fn page(
         }
         v
     });
-    let tomorrow = (state.clock.now() + chrono::Duration::days(1))
-        .date_naive()
-        .to_string();
+    let tomorrow = (super::driver::today(state) + chrono::Duration::days(1)).to_string();
     render(&SimPage {
         l: Layout::new(Some(u), "simulation"),
         error,

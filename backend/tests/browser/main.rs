@@ -463,7 +463,7 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     assert!(csv[2].as_str().unwrap().contains("attachment"));
     let text = csv[3].as_str().unwrap();
     assert!(
-        text.starts_with("zone,hour_start_utc,revenue_usd"),
+        text.starts_with("zone,hour_start_utc,hour_start_local,revenue_usd"),
         "{text}"
     );
     assert!(
