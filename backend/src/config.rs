@@ -152,6 +152,17 @@ fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
     }
 }
 
+/// `PP_CITY_TZ`: an IANA zone name (unset: America/New_York).
+fn city_tz(raw: Option<&str>) -> Result<crate::city_clock::CityTz, ConfigError> {
+    match raw {
+        None => Ok(crate::city_clock::CityTz::default()),
+        Some(v) => crate::city_clock::CityTz::parse(v).map_err(|message| ConfigError {
+            name: "PP_CITY_TZ",
+            message,
+        }),
+    }
+}
+
 impl Config {
     /// The payment mode in force (webhook unless test was chosen).
     pub fn payment_mode(&self) -> PaymentMode {
@@ -206,13 +217,7 @@ impl Config {
                 })
             }
         };
-        let city_tz = match var("PP_CITY_TZ") {
-            None => crate::city_clock::CityTz::default(),
-            Some(v) => crate::city_clock::CityTz::parse(&v).map_err(|message| ConfigError {
-                name: "PP_CITY_TZ",
-                message,
-            })?,
-        };
+        let city_tz = city_tz(var("PP_CITY_TZ").as_deref())?;
         Ok(Config {
             city_tz,
             database_url: var("DATABASE_URL"),
@@ -331,6 +336,21 @@ mod tests {
             & 0o777;
         assert_eq!(mode, 0o600);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_city_time_zone_defaults_to_new_york_and_a_bad_one_is_refused_by_name() {
+        assert_eq!(city_tz(None).unwrap().name(), "America/New_York");
+        assert_eq!(
+            city_tz(Some(" Europe/Paris ")).unwrap().name(),
+            "Europe/Paris"
+        );
+        let e = city_tz(Some("New York")).unwrap_err();
+        assert_eq!(e.name, "PP_CITY_TZ");
+        assert_eq!(
+            e.to_string(),
+            "PP_CITY_TZ: unknown time zone \"New York\": give an IANA zone name such as America/New_York or Europe/Paris"
+        );
     }
 
     #[test]

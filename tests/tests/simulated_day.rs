@@ -25,7 +25,10 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
             .await;
         assert_eq!(st, 200, "{b}");
     }
-    let tomorrow = (chrono::Utc::now() + chrono::Duration::days(1)).date_naive();
+    // Tomorrow in the city (the server's PP_CITY_TZ is the default, America/New_York): the
+    // simulated day and its hours are local.
+    let tz = backend::city_clock::CityTz::default();
+    let tomorrow = tz.date_of(chrono::Utc::now()) + chrono::Duration::days(1);
     let (st, b) = s.call("POST", "/api/v1/admin/simulations", Some(&admin), Some(json!({"date": tomorrow.to_string(), "zones": ["Z1", "Z2"], "from_hour": 8, "to_hour": 10})), &[]).await;
     assert_eq!(st, 202, "{b}");
     let id = b["id"].as_str().unwrap().to_string();
@@ -52,6 +55,20 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
     assert_eq!(run["status"], "done", "{run}");
     let zh = run["result"]["zone_hours"].as_array().unwrap();
     assert_eq!(zh.len(), 4, "2 zones x 2 hours");
+    for z in zh {
+        let start: chrono::DateTime<chrono::Utc> = z["start"].as_str().unwrap().parse().unwrap();
+        assert!(
+            [8, 9].contains(&tz.hour_of(start)) && tz.date_of(start) == tomorrow,
+            "simulated at local hours 8 and 9 of {tomorrow}: {z}"
+        );
+    }
+    // Every hour of the local day up to 10:00 (10 on most days, 9 when the clocks go forward).
+    let ended = tz
+        .day_hours(tomorrow)
+        .iter()
+        .filter(|h| h.hour < 10)
+        .count()
+        * 2;
 
     // Passes sold never exceed capacity.
     for zone in ["Z1", "Z2"] {
@@ -156,14 +173,14 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         let (st, r) = s.call("GET", &report_path, Some(&admin), None, &[]).await;
         assert_eq!(st, 200, "{r}");
         rep = r;
-        if rep["rows"].as_array().is_some_and(|r| r.len() >= 20) {
+        if rep["rows"].as_array().is_some_and(|r| r.len() >= ended) {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(500)).await;
     }
     // The simulated zone-hours are among them, each with its own revenue.
     let rows = rep["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 20, "{rep}");
+    assert_eq!(rows.len(), ended, "{rep}");
     for z in zh {
         let row = rows
             .iter()
@@ -207,6 +224,11 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         .unwrap();
     assert_eq!(page.status(), 200);
     let html = page.text().await.unwrap();
+    let abbr = tz.abbreviation(tz.day_start(tomorrow));
+    assert!(
+        html.contains(&format!("08:00–09:00 {abbr}")),
+        "the zone-hours are shown in local time"
+    );
     for id in ["sim-summary", "sim-zone-hours", "box-urgency", "box-income"] {
         assert!(
             html.contains(&format!("id=\"{id}\"")),

@@ -45,7 +45,7 @@ async fn a_zone_policy_names_its_controller_and_pricing_uses_that_controllers_de
         .await;
     assert_eq!(r.body["controller"], "priority-pass");
 
-    let tomorrow = app.state.clock.now().date_naive() + chrono::Duration::days(1);
+    let tomorrow = app.today() + chrono::Duration::days(1);
     let run = app
         .post(
             "/api/v1/admin/pricing-runs",

@@ -62,6 +62,16 @@ pub fn hour_from_now(app: &TestApp, hours: i64) -> DateTime<Utc> {
 }
 
 impl TestApp {
+    /// The city's time zone (`PP_CITY_TZ`; America/New_York in tests unless set).
+    pub fn tz(&self) -> backend::city_clock::CityTz {
+        self.state.config.city_tz
+    }
+
+    /// The city's today by the service clock (a local date).
+    pub fn today(&self) -> chrono::NaiveDate {
+        self.tz().date_of(self.state.clock.now())
+    }
+
     pub async fn req(
         &self,
         method: &str,

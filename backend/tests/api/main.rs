@@ -3,6 +3,7 @@ mod helpers;
 
 mod auth_and_roles;
 mod bad_input;
+mod city_clock;
 mod controllers;
 mod ledger_props;
 mod pricing_cycle;

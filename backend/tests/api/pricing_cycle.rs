@@ -46,8 +46,9 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     let r = app.put("/api/v1/admin/zones/Z2/policy", Some(&admin), json!({"scenario": 1, "tau": null, "target_gamma": null, "city_share": 0.1, "peak_flow_veh_h": 250})).await;
     assert_eq!(r.status, 200, "{}", r.body);
 
-    // Pricing runs: a past date is refused; tomorrow gives 24 slots per zone.
-    let today = app.state.clock.now().date_naive();
+    // Pricing runs: a past date is refused; tomorrow gives one slot per hour of the city's local
+    // day in each zone (24, or 23 / 25 when daylight saving starts / ends).
+    let today = app.today();
     let r = app
         .post(
             "/api/v1/admin/pricing-runs",
@@ -74,7 +75,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
         .await;
     assert_eq!(run.status, 201, "{}", run.body);
     let slots = run.body["slots"].as_array().unwrap();
-    assert_eq!(slots.len(), 48);
+    assert_eq!(slots.len(), 2 * app.tz().day_hours(tomorrow).len());
     for s in slots {
         let cap = s["capacity"].as_i64().unwrap();
         let expected = (s["gamma"].as_f64().unwrap() * s["trips_per_h"].as_f64().unwrap() + 1e-9)
@@ -143,8 +144,8 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
             && actions.contains(&"policy.set")
     );
 
-    // The 08:00 slot of Z1.
-    let start = tomorrow.and_hms_opt(8, 0, 0).unwrap().and_utc();
+    // The 08:00 (local) slot of Z1.
+    let start = app.tz().slot_at(tomorrow, 8).unwrap();
     let slots = app
         .get(&format!("/api/v1/zones/Z1/slots?date={tomorrow}"), None)
         .await;

@@ -163,7 +163,7 @@ async fn purchase_rules_balance_expiry_entitlement_and_cancellation() {
     assert_eq!(q.body["price_cents"], 500);
     let slots = app
         .get(
-            &format!("/api/v1/zones/Z1/slots?date={}", start.date_naive()),
+            &format!("/api/v1/zones/Z1/slots?date={}", app.tz().date_of(start)),
             None,
         )
         .await;

@@ -157,7 +157,7 @@ async fn republishing_a_day_leaves_the_hours_that_are_over_as_they_were() {
     app.zone(&admin, "Z1").await;
     let r = app.put("/api/v1/admin/zones/Z1/policy", Some(&admin), json!({"scenario": 2, "tau": 0.8, "target_gamma": 0.2, "city_share": 0.1, "peak_flow_veh_h": 300})).await;
     assert_eq!(r.status, 200);
-    let tomorrow = app.state.clock.now().date_naive() + Duration::days(1);
+    let tomorrow = app.today() + Duration::days(1);
     let run = app
         .post(
             "/api/v1/admin/pricing-runs",
@@ -176,7 +176,7 @@ async fn republishing_a_day_leaves_the_hours_that_are_over_as_they_were() {
         .await;
     assert_eq!(p.status, 200, "{}", p.body);
     // A pass for 09:00, bought at 08:50; then the day goes on to 10:30.
-    let nine = tomorrow.and_hms_opt(9, 0, 0).unwrap().and_utc();
+    let nine = app.tz().slot_at(tomorrow, 9).unwrap();
     app.set_clock(nine - Duration::minutes(10));
     let (t, _) = app.quick_user(Role::Driver).await;
     let v = app.vehicle(&t, "EARLY1").await;

@@ -161,7 +161,7 @@ async fn axe_finds_no_violation_on_any_page() {
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     let sale = app.sale_hour;
-    let day = sale.date_naive();
+    let day = app.tz().date_of(sale);
     let start = sale.to_rfc3339();
     let mut a = Auditor {
         app: &app,

@@ -109,6 +109,11 @@ impl BrowserApp {
         }
     }
 
+    /// The city's time zone (America/New_York in tests).
+    pub fn tz(&self) -> backend::city_clock::CityTz {
+        self.state.config.city_tz
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{}", self.base, path)
     }
@@ -244,11 +249,9 @@ async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
         "Stadium",
         "Riverside",
     ];
-    let day = sale_hour
-        .date_naive()
-        .and_hms_opt(0, 0, 0)
-        .unwrap()
-        .and_utc();
+    // Every slot of the sale hour's local day (the city's clock, America/New_York).
+    let tz = state.config.city_tz;
+    let day = tz.day_hours(tz.date_of(sale_hour));
     for (i, name) in names.iter().enumerate() {
         let code = format!("C{}", i + 1);
         sqlx::query("INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, 9, $5, $5)")
@@ -260,9 +263,9 @@ async fn seed_driver_day(state: &AppState, sale_hour: DateTime<Utc>) {
             .execute(&state.pool)
             .await
             .unwrap();
-        for h in 0..24 {
-            let start = day + Duration::hours(h);
-            // A daily profile: peaks at 8 and 17.
+        for lh in &day {
+            let (start, h) = (lh.start, lh.hour);
+            // A daily profile: peaks at 8 and 17 (local).
             let peak = (-(((h as f64) - 8.0).powi(2)) / 6.0).exp()
                 + (-(((h as f64) - 17.0).powi(2)) / 6.0).exp();
             let mut price = 100 + (i as i64) * 60 + (peak * 250.0).round() as i64;

@@ -14,7 +14,6 @@ mod webdriver;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use chrono::Timelike;
 
 use app::{BrowserApp, Seed};
 
@@ -113,8 +112,8 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     // The map of the sale hour (the next day when the test runs just before midnight).
     b.goto(&app.url(&format!(
         "/zones?date={}&hour={}",
-        hour.date_naive(),
-        hour.hour()
+        app.tz().date_of(hour),
+        app.tz().hour_of(hour)
     )))
     .await;
     assert!(
@@ -228,7 +227,7 @@ async fn driver_signs_up_buys_a_pass_and_cancels_it() {
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 2);
 
     // A quote that runs out: the countdown reaches zero, buying is disabled, a new quote is offered.
-    b.goto(&app.url(&format!("/zones/C2?date={}", hour.date_naive())))
+    b.goto(&app.url(&format!("/zones/C2?date={}", app.tz().date_of(hour))))
         .await;
     b.click_here(&format!("input[name=start][value='{start}']"))
         .await;
@@ -284,7 +283,7 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     app.create_user("ada@city.example", "admin").await;
-    let day = app.sale_hour.date_naive();
+    let day = app.tz().date_of(app.sale_hour);
     b.goto(&app.url(&format!("/admin?date={day}"))).await;
     assert!(
         b.current_url().await.contains("/login?next="),
@@ -306,7 +305,7 @@ async fn admin_sees_zones_sales_and_the_audit_log() {
     // One zone's day: sales against capacity, one bar per slot.
     b.click_css("#zones-table a[href^='/admin/zones/C2']").await;
     let bars = b.find_all("#sales-chart rect.bar").await.len();
-    assert_eq!(bars, 24, "one bar per hour");
+    assert_eq!(bars, app.tz().day_hours(day).len(), "one bar per hour");
     assert!(
         b.find_all("#forecast-chart polyline.line").await.len() == 3,
         "three forecast lines"
@@ -373,7 +372,7 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     assert!(b.text_of(".flash").await.contains("Policy saved"));
 
     // Price the day after the sale day (its slots are untouched by the seed).
-    let day = sale.date_naive() + chrono::Duration::days(1);
+    let day = app.tz().date_of(sale) + chrono::Duration::days(1);
     b.click_css("nav a[href='/admin/pricing']").await;
     app.check_labels().await;
     app.shot("admin-pricing").await;
@@ -391,24 +390,29 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
         b.current_url().await
     );
     assert_eq!(b.text_of("#run-status").await, "draft");
+    // One per hour of the local day (24, or 23 / 25 when the clocks change).
+    let n = app.tz().day_hours(day).len();
     assert_eq!(
         b.find_all("#price-chart rect.bar").await.len(),
-        24,
-        "24 price bars"
+        n,
+        "a price bar per hour"
     );
-    assert_eq!(b.find_all("#run-table tbody tr").await.len(), 24);
+    assert_eq!(b.find_all("#run-table tbody tr").await.len(), n);
     assert_eq!(b.find_all("#road-chart polyline.line").await.len(), 2);
     app.check_labels().await;
     app.shot("admin-pricing-run").await;
     b.click_css("#publish").await;
     assert_eq!(b.text_of("#run-status").await, "published");
     assert!(b.text_of(".flash").await.contains("Published"));
+    let (from, to) = app.tz().day_range(day);
     assert_eq!(
         app.count(&format!(
-            "SELECT count(*) FROM slots WHERE status = 'published' AND start_at::date = '{day}'"
+            "SELECT count(*) FROM slots WHERE status = 'published' AND start_at >= '{}' AND start_at < '{}'",
+            from.to_rfc3339(),
+            to.to_rfc3339()
         ))
         .await,
-        24 * 6
+        n as i64 * 6
     );
 
     // The market of C1 at 08:00: demand curve and heatmap with the chosen point.
@@ -435,7 +439,7 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
         .clock
         .set(sale + chrono::Duration::hours(1) + chrono::Duration::minutes(5))
         .unwrap();
-    b.goto(&app.url(&format!("/admin/zones/C2?date={}", sale.date_naive())))
+    b.goto(&app.url(&format!("/admin/zones/C2?date={}", app.tz().date_of(sale))))
         .await;
     b.execute(
         "var s = document.getElementById('settle-start'); s.value = arguments[0];",
@@ -505,7 +509,7 @@ async fn admin_simulates_two_zone_hours_and_sees_progress_results_and_box_plots(
     b.goto(&app.url("/admin/simulation")).await;
     app.check_labels().await;
     // The day after the seeded one: the simulation prices it first.
-    let day = app.sale_hour.date_naive() + chrono::Duration::days(1);
+    let day = app.tz().date_of(app.sale_hour) + chrono::Duration::days(1);
     b.execute(
         "document.getElementById('sim-date').value = arguments[0]",
         vec![serde_json::json!(day.to_string())],
