@@ -144,7 +144,6 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
     let _ = w.write_record([
         "zone",
         "hour_start_utc",
-        "hour_start_local",
         "revenue_usd",
         "passes",
         "city_share",
@@ -156,12 +155,13 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
         "paid_usd",
         "unclaimed_usd",
         "note",
+        // Added last, so that the columns before keep their places.
+        "hour_start_local",
     ]);
     for s in &r.rows {
         let _ = w.write_record([
             csv_safe_text(&s.zone),
             s.start.to_rfc3339(),
-            tz.minute(s.start),
             cents(s.revenue_cents),
             s.passes.to_string(),
             format!("{}", s.city_share),
@@ -173,12 +173,12 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
             cents(s.paid_cents),
             cents(s.unclaimed_cents),
             csv_safe_text(&s.note),
+            tz.minute(s.start),
         ]);
     }
     let t = &r.totals;
     let _ = w.write_record([
         "TOTAL".to_string(),
-        String::new(),
         String::new(),
         cents(t.revenue_cents),
         t.passes.to_string(),
@@ -195,6 +195,7 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
         } else {
             "DOES NOT reconcile with the ledger".into()
         },
+        String::new(),
     ]);
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }

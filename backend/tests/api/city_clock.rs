@@ -153,18 +153,15 @@ async fn local_days_across_daylight_saving_changes_price_23_and_25_local_hours()
     assert_eq!(csv.status, 200);
     let text = csv.body.as_str().unwrap().to_string();
     let lines: Vec<&str> = text.lines().collect();
-    assert!(
-        lines[0].starts_with("zone,hour_start_utc,hour_start_local,"),
-        "{text}"
-    );
-    assert!(
-        lines[1].starts_with(&format!("Z1,{},{fall} 01:00 EDT,", ones[0].to_rfc3339())),
-        "{text}"
-    );
-    assert!(
-        lines[2].starts_with(&format!("Z1,{},{fall} 01:00 EST,", ones[1].to_rfc3339())),
-        "{text}"
-    );
+    assert!(lines[0].starts_with("zone,hour_start_utc,"), "{text}");
+    assert!(lines[0].ends_with(",note,hour_start_local"), "{text}");
+    for (line, (start, abbr)) in lines[1..3].iter().zip(ones.iter().zip(["EDT", "EST"])) {
+        assert!(
+            line.starts_with(&format!("Z1,{},", start.to_rfc3339())),
+            "{text}"
+        );
+        assert!(line.ends_with(&format!(",{fall} 01:00 {abbr}")), "{text}");
+    }
     let disposition = csv.headers["content-disposition"].to_str().unwrap();
     assert!(
         disposition.contains(&format!("payouts-{}-", fall.format("%Y%m%d"))),

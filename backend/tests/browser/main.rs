@@ -14,7 +14,6 @@ mod webdriver;
 use std::path::PathBuf;
 use std::time::Duration;
 
-
 use app::{BrowserApp, Seed};
 
 /// `Some((chromium, chromedriver))`, `None` when skipping; panics when missing and not skipping.
@@ -467,7 +466,7 @@ async fn admin_prices_a_day_publishes_opens_the_heatmap_and_downloads_payouts() 
     assert!(csv[2].as_str().unwrap().contains("attachment"));
     let text = csv[3].as_str().unwrap();
     assert!(
-        text.starts_with("zone,hour_start_utc,hour_start_local,revenue_usd"),
+        text.starts_with("zone,hour_start_utc,revenue_usd"),
         "{text}"
     );
     assert!(
