@@ -244,3 +244,40 @@ async fn after_the_demo_seed_the_highest_capacity_hours_are_local_rush_hours() {
         assert!(at(3) < best["capacity"].as_i64().unwrap(), "{code}");
     }
 }
+
+#[tokio::test]
+async fn the_simulated_day_is_a_local_day_and_its_hours_are_local_hours() {
+    let app = spawn_app().await;
+    let tz = app.tz();
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let r = app.put("/api/v1/admin/zones/Z1/policy", Some(&admin), json!({"scenario": 2, "tau": 0.8, "target_gamma": 0.2, "city_share": 0.1, "peak_flow_veh_h": 250})).await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    // The day the clocks go back: local 01:00 comes twice (EDT, then EST).
+    let fall = next_day_with(&tz, app.today() + Duration::days(1), 25);
+    let req = backend::simulate::SimRequest {
+        date: fall.to_string(),
+        zones: Some(vec!["Z1".into()]),
+        scenario: None,
+        from_hour: Some(1),
+        to_hour: Some(2),
+        seed: None,
+    };
+    let res = backend::simulate::run_day(&app.state, &req, &|_, _| {}, &|| false)
+        .await
+        .unwrap();
+    let starts: Vec<DateTime<Utc>> = res.zone_hours.iter().map(|z| z.start).collect();
+    let ones: Vec<DateTime<Utc>> = tz
+        .day_hours(fall)
+        .iter()
+        .filter(|h| h.hour == 1)
+        .map(|h| h.start)
+        .collect();
+    assert_eq!(starts, ones, "both local 01:00 hours, nothing else");
+    assert!(res.skipped_hours.is_empty(), "{:?}", res.skipped_hours);
+    // The day it priced first is the local day: 25 slots.
+    let day = app
+        .get(&format!("/api/v1/zones/Z1/slots?date={fall}"), None)
+        .await;
+    assert_eq!(day.body.as_array().unwrap().len(), 25);
+}
