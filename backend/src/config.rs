@@ -43,6 +43,8 @@ pub struct Config {
     /// `PP_CITY_TZ` (default `America/New_York`): the city's time zone. Pricing days, the demand
     /// profile's hours, `?date=` and every time shown are local; storage and the API are UTC.
     pub city_tz: crate::city_clock::CityTz,
+    /// `PP_METRICS_TOKEN`: the bearer token of `GET /metrics` (unset: the route is absent).
+    pub metrics_token: Option<String>,
 }
 
 /// How wallet top-ups are paid.
@@ -88,6 +90,10 @@ impl std::fmt::Debug for Config {
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
             .field("city_tz", &self.city_tz.name())
+            .field(
+                "metrics_token",
+                &self.metrics_token.as_ref().map(|_| "<redacted>"),
+            )
             .field(
                 "sweep",
                 &format!(
@@ -218,8 +224,16 @@ impl Config {
             }
         };
         let city_tz = city_tz(var("PP_CITY_TZ").as_deref())?;
+        let metrics_token = var("PP_METRICS_TOKEN").map(|t| t.trim().to_string());
+        if metrics_token.as_ref().is_some_and(|t| t.len() < 16) {
+            return Err(ConfigError {
+                name: "PP_METRICS_TOKEN",
+                message: "must be at least 16 characters".into(),
+            });
+        }
         Ok(Config {
             city_tz,
+            metrics_token,
             database_url: var("DATABASE_URL"),
             bind,
             signup_rate_per_min: parse("PP_SIGNUP_RATE_PER_MIN", 10)?,
@@ -268,6 +282,7 @@ impl Config {
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
             city_tz: crate::city_clock::CityTz::default(),
+            metrics_token: Some("test-metrics-token".into()),
         }
     }
 }
