@@ -200,7 +200,7 @@ async fn axe_finds_no_violation_on_any_page() {
     a.visit("zone map", "/zones").await;
     a.visit(
         "zone map of the sale hour",
-        &format!("/zones?date={day}&hour={}", chrono::Timelike::hour(&sale)),
+        &format!("/zones?date={day}&hour={}", app.tz().hour_of(sale)),
     )
     .await;
     zone_map_works_with_the_keyboard(b).await;
