@@ -40,6 +40,9 @@ pub struct Config {
     pub public_url: String,
     /// `PP_DETECTION_MAX_AGE_H` (default 2): detections older than this are refused.
     pub detection_max_age_h: i64,
+    /// `PP_CITY_TZ` (default `America/New_York`): the city's time zone. Pricing days, the demand
+    /// profile's hours, `?date=` and every time shown are local; storage and the API are UTC.
+    pub city_tz: crate::city_clock::CityTz,
     /// `PP_METRICS_TOKEN`: the bearer token of `GET /metrics` (unset: the route is absent).
     pub metrics_token: Option<String>,
     /// `PP_ZONE_HOUR_LEASE_S` (default 60): a simulated zone-hour claimed by a process that does
@@ -90,6 +93,7 @@ impl std::fmt::Debug for Config {
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
             .field("zone_hour_lease_s", &self.zone_hour_lease_s)
+            .field("city_tz", &self.city_tz.name())
             .field(
                 "metrics_token",
                 &self.metrics_token.as_ref().map(|_| "<redacted>"),
@@ -158,6 +162,17 @@ fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
     }
 }
 
+/// `PP_CITY_TZ`: an IANA zone name (unset: America/New_York).
+fn city_tz(raw: Option<&str>) -> Result<crate::city_clock::CityTz, ConfigError> {
+    match raw {
+        None => Ok(crate::city_clock::CityTz::default()),
+        Some(v) => crate::city_clock::CityTz::parse(v).map_err(|message| ConfigError {
+            name: "PP_CITY_TZ",
+            message,
+        }),
+    }
+}
+
 impl Config {
     /// The payment mode in force (webhook unless test was chosen).
     pub fn payment_mode(&self) -> PaymentMode {
@@ -212,6 +227,7 @@ impl Config {
                 })
             }
         };
+        let city_tz = city_tz(var("PP_CITY_TZ").as_deref())?;
         let metrics_token = var("PP_METRICS_TOKEN").map(|t| t.trim().to_string());
         if metrics_token.as_ref().is_some_and(|t| t.len() < 16) {
             return Err(ConfigError {
@@ -228,6 +244,7 @@ impl Config {
         }
         Ok(Config {
             zone_hour_lease_s,
+            city_tz,
             metrics_token,
             database_url: var("DATABASE_URL"),
             bind,
@@ -276,6 +293,7 @@ impl Config {
             payment_webhook_secret: Some("test-webhook-secret".into()),
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
+            city_tz: crate::city_clock::CityTz::default(),
             metrics_token: Some("test-metrics-token".into()),
             zone_hour_lease_s: 60,
         }
@@ -346,6 +364,21 @@ mod tests {
             & 0o777;
         assert_eq!(mode, 0o600);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_city_time_zone_defaults_to_new_york_and_a_bad_one_is_refused_by_name() {
+        assert_eq!(city_tz(None).unwrap().name(), "America/New_York");
+        assert_eq!(
+            city_tz(Some(" Europe/Paris ")).unwrap().name(),
+            "Europe/Paris"
+        );
+        let e = city_tz(Some("New York")).unwrap_err();
+        assert_eq!(e.name, "PP_CITY_TZ");
+        assert_eq!(
+            e.to_string(),
+            "PP_CITY_TZ: unknown time zone \"New York\": give an IANA zone name such as America/New_York or Europe/Paris"
+        );
     }
 
     #[test]

@@ -290,7 +290,13 @@ pub async fn entitlements(
             let Some((tau, plates, levels)) = row else {
                 return Err(AppError::not_found("zone"));
             };
-            let entries = crate::grants::feed_entries(&state.pool, zone, start, plates.into_iter().zip(levels).collect()).await?;
+            let entries = crate::grants::feed_entries(
+                &state.pool,
+                zone,
+                start,
+                plates.into_iter().zip(levels).collect(),
+            )
+            .await?;
             let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(entries));
             state.feed_cache.put(zone, start, feed.clone());
             feed

@@ -449,21 +449,23 @@ pub async fn exists(
 }
 
 /// The granted plates of each hour of a zone's day with their level (`hours[h]` for the hour
-/// starting `day_start + h`), for the simulated day.
+/// starting `day_start + h`, `n_hours` of them: 23 to 25 in a local day), for the simulated day.
 pub async fn granted_by_hour(
     state: &AppState,
     zone: &str,
     day_start: DateTime<Utc>,
+    n_hours: usize,
 ) -> AppResult<Vec<Vec<(String, u8)>>> {
     let rows: Vec<(i32, String, i16)> = sqlx::query_as(
-        "SELECT h, g.plate, g.level FROM generate_series(0, 23) AS h,
+        "SELECT h, g.plate, g.level FROM generate_series(0, $3 - 1) AS h,
                 LATERAL granted_levels($1, $2 + h * interval '1 hour') g ORDER BY h, g.plate",
     )
     .bind(zone)
     .bind(day_start)
+    .bind(n_hours as i32)
     .fetch_all(&state.pool)
     .await?;
-    let mut hours = vec![Vec::new(); 24];
+    let mut hours = vec![Vec::new(); n_hours];
     for (h, plate, level) in rows {
         hours[h as usize].push((plate, level.clamp(1, MAX_LEVEL as i16) as u8));
     }

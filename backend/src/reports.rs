@@ -7,6 +7,7 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
 use crate::auth::{Driver, FinanceOrAdmin};
+use crate::city_clock::CityTz;
 use crate::domain::{parse_date, parse_instant, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::ApiQuery;
@@ -16,9 +17,10 @@ use crate::state::AppState;
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct PayoutQuery {
-    /// Start (inclusive): a date `YYYY-MM-DD` or an RFC 3339 instant.
+    /// Start (inclusive): a local date `YYYY-MM-DD` of the city (its first instant) or an
+    /// RFC 3339 instant.
     pub from: String,
-    /// End (exclusive): a date or an instant.
+    /// End (exclusive): a local date or an instant.
     pub to: String,
     pub zone: Option<String>,
     /// `json` (default) or `csv`.
@@ -67,9 +69,9 @@ pub struct PayoutReport {
     pub levels: Vec<crate::tiers::LevelLine>,
 }
 
-fn bound(field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
+fn bound(tz: &CityTz, field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
     if let Ok(d) = parse_date(raw) {
-        return Ok(d.and_hms_opt(0, 0, 0).unwrap().and_utc());
+        return Ok(tz.day_start(d));
     }
     parse_instant(raw).map_err(|_| AppError::Invalid {
         status: StatusCode::BAD_REQUEST,
@@ -153,8 +155,10 @@ fn cents(c: i64) -> String {
 
 /// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
 /// numbers are written as plain numbers (dollars with two decimals, counts as integers). The
-/// low-income columns come after the note, so that the earlier columns keep their positions.
-pub fn to_csv(r: &PayoutReport) -> String {
+/// express, low-income and local-time columns come after the note, so that the earlier columns
+/// keep their positions. Each hour is given as its UTC instant and as the city's local time with
+/// the zone's abbreviation.
+pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
     let _ = w.write_record([
         "zone",
@@ -175,6 +179,8 @@ pub fn to_csv(r: &PayoutReport) -> String {
         "low_income_discount_usd",
         "discounted_passes",
         "city_net_usd",
+        // Added last, so that the columns before keep their places.
+        "hour_start_local",
     ]);
     // The express tier (level 2) of each zone-hour, from the report's `levels`.
     let express = |zone: &str, start: DateTime<Utc>| {
@@ -207,6 +213,7 @@ pub fn to_csv(r: &PayoutReport) -> String {
             cents(s.discount_cents),
             s.discounted_passes.to_string(),
             cents(s.city_cents - s.discount_cents),
+            tz.minute(s.start),
         ]);
     }
     let t = &r.totals;
@@ -233,6 +240,7 @@ pub fn to_csv(r: &PayoutReport) -> String {
         cents(t.discount_cents),
         t.discounted_passes.to_string(),
         cents(t.city_net_cents),
+        String::new(),
     ]);
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
@@ -244,8 +252,9 @@ pub async fn get_payouts(
     FinanceOrAdmin(_): FinanceOrAdmin,
     ApiQuery(q): ApiQuery<PayoutQuery>,
 ) -> AppResult<Response> {
-    let from = bound("from", &q.from)?;
-    let to = bound("to", &q.to)?;
+    let tz = state.config.city_tz;
+    let from = bound(&tz, "from", &q.from)?;
+    let to = bound(&tz, "to", &q.to)?;
     if to <= from {
         return Err(AppError::Invalid {
             status: StatusCode::BAD_REQUEST,
@@ -275,15 +284,15 @@ pub async fn get_payouts(
     match q.format.as_deref().unwrap_or("json") {
         "json" => Ok(axum::Json(report).into_response()),
         "csv" => {
-            let mut resp = to_csv(&report).into_response();
+            let mut resp = to_csv(&report, &tz).into_response();
             resp.headers_mut().insert(
                 header::CONTENT_TYPE,
                 HeaderValue::from_static("text/csv; charset=utf-8"),
             );
             let name = format!(
                 "attachment; filename=\"payouts-{}-{}.csv\"",
-                from.format("%Y%m%d"),
-                to.format("%Y%m%d")
+                tz.date_of(from).format("%Y%m%d"),
+                tz.date_of(to).format("%Y%m%d")
             );
             resp.headers_mut().insert(
                 header::CONTENT_DISPOSITION,

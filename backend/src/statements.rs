@@ -1,7 +1,7 @@
 //! Monthly statements of a driver's wallet (JSON, CSV and the page `/wallet/statements/{month}`).
 //!
-//! A statement covers one calendar month ([`month_bounds`], the only place that says where a
-//! month begins and ends; UTC for now). It lists every wallet entry of the month with the
+//! A statement covers one calendar month of the city ([`month_bounds`], the only place that says
+//! where a month begins and ends: local midnights of `PP_CITY_TZ`). It lists every wallet entry of the month with the
 //! running balance, and totals them by kind: top-ups, passes bought (list price, low-income
 //! discounts, paid), refunds, rebates, other. It proves itself twice: opening + the month's
 //! entries = closing, where opening and closing are sums of the wallet's ledger entries before
@@ -13,6 +13,8 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Datelike, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
+
+use crate::city_clock::CityTz;
 use sqlx::PgConnection;
 use uuid::Uuid;
 
@@ -49,12 +51,12 @@ impl Month {
 
     /// The month whose [`month_bounds`] contain an instant (so that a time zone put into
     /// `month_bounds` is followed here too).
-    pub fn of(t: DateTime<Utc>) -> Month {
+    pub fn of(tz: &CityTz, t: DateTime<Utc>) -> Month {
         let m = Month {
             year: t.year(),
             month: t.month(),
         };
-        let (from, to) = month_bounds(m);
+        let (from, to) = month_bounds(tz, m);
         if t < from {
             m.prev()
         } else if t >= to {
@@ -99,15 +101,13 @@ impl std::fmt::Display for Month {
     }
 }
 
-/// Where a month begins (inclusive) and ends (exclusive). The one function that decides it:
-/// UTC midnights today; the city's time zone (`PP_CITY_TZ`) plugs in here.
-pub fn month_bounds(m: Month) -> (DateTime<Utc>, DateTime<Utc>) {
+/// Where a month begins (inclusive) and ends (exclusive): the city's local midnights
+/// (`PP_CITY_TZ`) of its first day and of the next month's. The one function that decides it.
+pub fn month_bounds(tz: &CityTz, m: Month) -> (DateTime<Utc>, DateTime<Utc>) {
     let first = |m: Month| {
-        NaiveDate::from_ymd_opt(m.year, m.month, 1)
-            .expect("a parsed month has a first day")
-            .and_hms_opt(0, 0, 0)
-            .expect("midnight exists")
-            .and_utc()
+        tz.day_start(
+            NaiveDate::from_ymd_opt(m.year, m.month, 1).expect("a parsed month has a first day"),
+        )
     };
     (first(m), first(m.next()))
 }
@@ -199,7 +199,7 @@ struct Bought {
 
 /// The statement of one driver's month (read in one repeatable-read snapshot).
 pub async fn statement(state: &AppState, user_id: Uuid, month: Month) -> AppResult<Statement> {
-    let (from, to) = month_bounds(month);
+    let (from, to) = month_bounds(&state.config.city_tz, month);
     let mut tx = state.pool.begin().await?;
     sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY")
         .execute(&mut *tx)
@@ -439,16 +439,26 @@ mod tests {
         }
         let m = Month::parse("2026-12").unwrap();
         assert_eq!(m.to_string(), "2026-12");
-        let (from, to) = month_bounds(m);
+        let utc = CityTz::parse("UTC").unwrap();
+        let (from, to) = month_bounds(&utc, m);
         assert_eq!(from.to_rfc3339(), "2026-12-01T00:00:00+00:00");
         assert_eq!(to.to_rfc3339(), "2027-01-01T00:00:00+00:00");
-        let (from, to) = month_bounds(Month::parse("2028-02").unwrap());
+        let (from, to) = month_bounds(&utc, Month::parse("2028-02").unwrap());
         assert_eq!((to - from).num_days(), 29);
         assert_eq!(
-            Month::of(to - chrono::Duration::seconds(1)).to_string(),
+            Month::of(&utc, to - chrono::Duration::seconds(1)).to_string(),
             "2028-02"
         );
-        assert_eq!(Month::of(to).to_string(), "2028-03");
+        assert_eq!(Month::of(&utc, to).to_string(), "2028-03");
+        // New York: local midnights (EST in winter, EDT from March's second Sunday).
+        let ny = CityTz::parse("America/New_York").unwrap();
+        let (from, to) = month_bounds(&ny, Month::parse("2027-03").unwrap());
+        assert_eq!(from.to_rfc3339(), "2027-03-01T05:00:00+00:00");
+        assert_eq!(to.to_rfc3339(), "2027-04-01T04:00:00+00:00");
+        assert_eq!(
+            Month::of(&ny, to - chrono::Duration::seconds(1)).to_string(),
+            "2027-03"
+        );
         assert_eq!(m.prev().to_string(), "2026-11");
         assert_eq!(Month::parse("2027-01").unwrap().prev(), m);
     }

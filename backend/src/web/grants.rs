@@ -52,9 +52,13 @@ struct GrantsPage {
     created: Option<String>,
 }
 
-fn row(g: crate::grants::Grant, now: chrono::DateTime<chrono::Utc>) -> GrantRow {
+fn row(
+    tz: &crate::city_clock::CityTz,
+    g: crate::grants::Grant,
+    now: chrono::DateTime<chrono::Utc>,
+) -> GrantRow {
     let status = match (g.ended_at, g.active_until) {
-        (Some(at), _) => format!("ended {}", stamp(at)),
+        (Some(at), _) => format!("ended {}", stamp(tz, at)),
         (None, Some(until)) if until <= now => "over".to_string(),
         _ if g.from > now => "upcoming".to_string(),
         _ => "active".to_string(),
@@ -68,8 +72,11 @@ fn row(g: crate::grants::Grant, now: chrono::DateTime<chrono::Utc>) -> GrantRow 
             .zones
             .map(|z| z.join(", "))
             .unwrap_or_else(|| "every zone".into()),
-        from: stamp(g.from),
-        to: g.to.map(stamp).unwrap_or_else(|| "open-ended".into()),
+        from: stamp(tz, g.from),
+        to: g
+            .to
+            .map(|t| stamp(tz, t))
+            .unwrap_or_else(|| "open-ended".into()),
         granted_by: g.granted_by,
         note: g.note,
         can_end: g.ended_at.is_none() && g.active_until.is_none_or(|u| u > now),
@@ -89,7 +96,7 @@ async fn page(
     let grants = crate::grants::list_grants(state, None, None)
         .await?
         .into_iter()
-        .map(|g| row(g, now))
+        .map(|g| row(&state.config.city_tz, g, now))
         .collect();
     let zones = crate::zones::list_zones(state)
         .await?
@@ -129,15 +136,19 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
     .await
 }
 
-/// A form instant: RFC 3339, or a browser's `datetime-local` value (`YYYY-MM-DDTHH:MM`, taken as
-/// UTC); empty: None.
-fn instant(raw: &str) -> Option<String> {
+/// A form instant: RFC 3339, or a browser's `datetime-local` value (`YYYY-MM-DDTHH:MM`, the
+/// city's local time); empty: None.
+fn instant(tz: &crate::city_clock::CityTz, raw: &str) -> Option<String> {
     let raw = raw.trim();
     if raw.is_empty() {
         return None;
     }
-    if raw.len() == 16 && chrono::NaiveDateTime::parse_from_str(raw, "%Y-%m-%dT%H:%M").is_ok() {
-        return Some(format!("{raw}:00Z"));
+    if raw.len() == 16 {
+        if let Ok(t) = chrono::NaiveDateTime::parse_from_str(raw, "%Y-%m-%dT%H:%M") {
+            if let Some(at) = tz.from_local(t) {
+                return Some(at.to_rfc3339());
+            }
+        }
     }
     Some(raw.to_string())
 }
@@ -182,8 +193,8 @@ pub async fn create(
         plate: f.plate.clone(),
         kind: f.kind.clone(),
         zones: (!f.zones.is_empty()).then(|| f.zones.clone()),
-        from: instant(&f.from),
-        to: instant(&f.to),
+        from: instant(&state.config.city_tz, &f.from),
+        to: instant(&state.config.city_tz, &f.to),
         level,
         note: Some(f.note.clone()),
     };

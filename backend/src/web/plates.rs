@@ -42,8 +42,8 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             id: v.id.to_string(),
             plate: v.plate,
             owner: v.owner_email,
-            added: stamp(v.created_at),
-            verified: v.verified_at.map(stamp),
+            added: stamp(&state.config.city_tz, v.created_at),
+            verified: v.verified_at.map(|t| stamp(&state.config.city_tz, t)),
             held: money(v.held_cents),
         })
         .collect();
@@ -54,7 +54,7 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             id: d.user_id.to_string(),
             email: d.email,
             name: d.name,
-            verified: d.verified_at.map(stamp),
+            verified: d.verified_at.map(|t| stamp(&state.config.city_tz, t)),
         })
         .collect();
     render(&PlatesPage {

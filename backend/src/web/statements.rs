@@ -24,11 +24,11 @@ pub struct RebateRow {
     pub rule: String,
 }
 
-pub fn rebate_rows(lines: Vec<RebateLine>) -> Vec<RebateRow> {
+pub fn rebate_rows(tz: &crate::city_clock::CityTz, lines: Vec<RebateLine>) -> Vec<RebateRow> {
     lines
         .into_iter()
         .map(|r| RebateRow {
-            zone_hour: format!("{} {}", r.zone, when(r.start)),
+            zone_hour: format!("{} {}", r.zone, when(tz, r.start)),
             plate: r.plate,
             amount: money(r.amount_cents),
             status: r.status.replace('_', " "),
@@ -45,11 +45,12 @@ pub fn rebate_rows(lines: Vec<RebateLine>) -> Vec<RebateRow> {
 /// Statement links of the wallet page: this month and the months of the given entries, newest
 /// first, as (month, label).
 pub fn statement_months(
+    tz: &crate::city_clock::CityTz,
     now: chrono::DateTime<chrono::Utc>,
     entries: impl Iterator<Item = chrono::DateTime<chrono::Utc>>,
 ) -> Vec<String> {
-    let mut months: Vec<Month> = entries.map(Month::of).collect();
-    months.push(Month::of(now));
+    let mut months: Vec<Month> = entries.map(|t| Month::of(tz, t)).collect();
+    months.push(Month::of(tz, now));
     months.sort();
     months.dedup();
     months.reverse();
@@ -121,7 +122,7 @@ pub async fn show(
         .lines
         .iter()
         .map(|l| LineRow {
-            at: stamp(l.at),
+            at: stamp(&state.config.city_tz, l.at),
             kind: l.kind.replace('_', " "),
             memo: l.memo.clone(),
             amount: if l.amount_cents > 0 {

@@ -511,7 +511,8 @@ async fn a_monthly_statement_equals_the_ledger_to_the_cent_and_its_csv_has_the_s
     let rebate = s["pool_cents"].as_i64().unwrap();
     assert_eq!(rebate, 1000 - city_part(1000, 0.1));
     // March: a top-up that is not February's.
-    app.set_clock(Utc.with_ymd_and_hms(2031, 3, 1, 0, 0, 0).unwrap());
+    // (1 March 00:00 in New York, EST, the city's time zone in the tests.)
+    app.set_clock(Utc.with_ymd_and_hms(2031, 3, 1, 5, 0, 0).unwrap());
     app.top_up(&me, 700).await;
 
     let st = app.get("/api/v1/statements/2031-02", Some(&me)).await;
@@ -522,8 +523,8 @@ async fn a_monthly_statement_equals_the_ledger_to_the_cent_and_its_csv_has_the_s
         let app = &app;
         async move { app.count(&q).await }
     };
-    let month = ledger_sum("2031-02-01T00:00:00Z", "2031-03-01T00:00:00Z").await;
-    let before = ledger_sum("1970-01-01T00:00:00Z", "2031-02-01T00:00:00Z").await;
+    let month = ledger_sum("2031-02-01T05:00:00Z", "2031-03-01T05:00:00Z").await;
+    let before = ledger_sum("1970-01-01T00:00:00Z", "2031-02-01T05:00:00Z").await;
     let cents = |k: &str| b[k].as_i64().unwrap_or_else(|| panic!("{k} in {b}"));
     assert_eq!(cents("opening_balance_cents"), 5000);
     assert_eq!(cents("opening_balance_cents"), before);

@@ -161,7 +161,7 @@ async fn axe_finds_no_violation_on_any_page() {
     let app = BrowserApp::start(&bins, Seed::DriverDay).await;
     let b = &app.browser;
     let sale = app.sale_hour;
-    let day = sale.date_naive();
+    let day = app.tz().date_of(sale);
     let start = sale.to_rfc3339();
     let mut a = Auditor {
         app: &app,
@@ -200,7 +200,7 @@ async fn axe_finds_no_violation_on_any_page() {
     a.visit("zone map", "/zones").await;
     a.visit(
         "zone map of the sale hour",
-        &format!("/zones?date={day}&hour={}", chrono::Timelike::hour(&sale)),
+        &format!("/zones?date={day}&hour={}", app.tz().hour_of(sale)),
     )
     .await;
     zone_map_works_with_the_keyboard(b).await;
