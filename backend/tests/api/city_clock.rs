@@ -154,7 +154,7 @@ async fn local_days_across_daylight_saving_changes_price_23_and_25_local_hours()
     let text = csv.body.as_str().unwrap().to_string();
     let lines: Vec<&str> = text.lines().collect();
     assert!(lines[0].starts_with("zone,hour_start_utc,"), "{text}");
-    assert!(lines[0].ends_with(",note,hour_start_local"), "{text}");
+    assert!(lines[0].ends_with(",hour_start_local"), "{text}");
     for (line, (start, abbr)) in lines[1..3].iter().zip(ones.iter().zip(["EDT", "EST"])) {
         assert!(
             line.starts_with(&format!("Z1,{},", start.to_rfc3339())),

@@ -45,7 +45,10 @@ async fn feed(app: &TestApp, device: &str, zone: &str, at: DateTime<Utc>) -> Val
 async fn slot_of(app: &TestApp, zone: &str, start: DateTime<Utc>) -> Value {
     let r = app
         .get(
-            &format!("/api/v1/zones/{zone}/slots?date={}", start.date_naive()),
+            &format!(
+                "/api/v1/zones/{zone}/slots?date={}",
+                app.state.config.city_tz.date_of(start)
+            ),
             None,
         )
         .await;
@@ -536,10 +539,11 @@ async fn the_admin_grants_on_the_grants_page_and_ends_the_grant_there() {
         (g.0.as_str(), g.1, g.2),
         ("M15BUS", Some(vec!["Z2".to_string()]), 2)
     );
+    let tz = app.state.config.city_tz;
     assert_eq!(
-        g.3.map(|t| t.format("%Y-%m-%dT%H:%M").to_string()),
-        Some(to.clone()),
-        "a datetime-local value is UTC"
+        g.3,
+        tz.from_local(chrono::NaiveDateTime::parse_from_str(&to, "%Y-%m-%dT%H:%M").unwrap()),
+        "a datetime-local value is the city's local time"
     );
     // Refused forms say which field and create nothing.
     for (form, field) in [

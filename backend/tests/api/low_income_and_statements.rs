@@ -359,7 +359,7 @@ async fn the_low_income_discount_is_paid_from_the_city_part_and_the_ledger_stays
     assert_eq!(app.ledger_audit().await, (0, 0));
 
     // The payout report: the discount column and total, reconciled with the ledger.
-    let day = start.date_naive();
+    let day = app.state.config.city_tz.date_of(start);
     let (from, to) = (day.to_string(), (day + Duration::days(1)).to_string());
     let rep = app
         .get(

@@ -60,7 +60,8 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
     assert_eq!(r.body["express_weight"], 3.0);
 
     // The pricing run: every selling hour of Z1 has two tiers, priced together.
-    let tomorrow = app.state.clock.now().date_naive() + chrono::Duration::days(1);
+    let tz = app.state.config.city_tz;
+    let tomorrow = tz.date_of(app.state.clock.now()) + chrono::Duration::days(1);
     let run = app
         .post(
             "/api/v1/admin/pricing-runs",
@@ -127,7 +128,8 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .await;
     assert_eq!(p.status, 200, "{}", p.body);
 
-    let start = tomorrow.and_hms_opt(8, 0, 0).unwrap().and_utc();
+    // 08:00 in the city's local time (its hourly flows are local hours).
+    let start = tz.slot_at(tomorrow, 8).unwrap();
     let slots_path = format!("/api/v1/zones/Z1/slots?date={tomorrow}");
     let slot = slot_at(&app.get(&slots_path, None).await.body, start);
     let tiers = slot["tiers"].as_array().unwrap().clone();
@@ -393,7 +395,8 @@ async fn a_sold_out_express_tier_leaves_the_standard_tier_on_sale() {
         )
         .await;
     assert_eq!(r.status, 200, "{}", r.body);
-    let tomorrow = app.state.clock.now().date_naive() + chrono::Duration::days(1);
+    let tz = app.state.config.city_tz;
+    let tomorrow = tz.date_of(app.state.clock.now()) + chrono::Duration::days(1);
     let run = app
         .post(
             "/api/v1/admin/pricing-runs",
@@ -411,7 +414,8 @@ async fn a_sold_out_express_tier_leaves_the_standard_tier_on_sale() {
         )
         .await;
     assert_eq!(p.status, 200, "{}", p.body);
-    let start = tomorrow.and_hms_opt(8, 0, 0).unwrap().and_utc();
+    // 08:00 in the city's local time (its hourly flows are local hours).
+    let start = tz.slot_at(tomorrow, 8).unwrap();
     let slots_path = format!("/api/v1/zones/Z1/slots?date={tomorrow}");
     let slot = slot_at(&app.get(&slots_path, None).await.body, start);
     assert_eq!(slot["capacity"], 4, "{slot}");
