@@ -10,6 +10,10 @@ use std::collections::VecDeque;
 
 pub const YELLOW_S: i64 = 3;
 const HALT_SPEED: f64 = 0.1;
+/// Queue override: a bidder lane with fewer free vehicle places than this has spilled back.
+const SPILL_SLOTS: f64 = 3.0;
+/// Queue override: added to a phase's bid per spilled-back lane whose front can leave.
+const SPILL_OVERRIDE: f64 = 1000.0;
 
 // RNG stream ids
 const STREAM_DEMAND: u64 = 1;
@@ -483,7 +487,7 @@ impl<'a> Sim<'a> {
         if self.cfg.controller == ControllerKind::PressurePass {
             for p in 0..4 {
                 let (x, n, _) = self.pressure_bid(sig, p);
-                b[p] = x;
+                b[p] = x + SPILL_OVERRIDE * self.spilled_back(sig, p) as f64;
                 ns[p] = n;
             }
             return (b, ns);
@@ -492,11 +496,47 @@ impl<'a> Sim<'a> {
             let (n, e, _) = self.sense(sig, p);
             ns[p] = n;
             b[p] = match self.cfg.controller {
-                ControllerKind::PriorityPass => (1.0 - tau) * n as f64 + tau * e,
+                ControllerKind::PriorityPass => {
+                    (1.0 - tau) * n as f64
+                        + tau * e
+                        + SPILL_OVERRIDE * self.spilled_back(sig, p) as f64
+                }
                 _ => n as f64,
             };
         }
         (b, ns)
+    }
+
+    /// Queue override (Priority Pass and pressure-pass; issue 14): the bidder lanes of phase `p`
+    /// at `sig` whose queue has spilled back to the lane start (fewer than [`SPILL_SLOTS`] free
+    /// vehicle places after the halting vehicles, so the junction upstream is about to be
+    /// blocked) and whose front vehicle can leave (its movement has room). Each adds
+    /// [`SPILL_OVERRIDE`] to the phase's bid, as an upstream queue detector overrides the normal
+    /// phase choice in real adaptive controllers.
+    fn spilled_back(&self, sig: usize, p: usize) -> u32 {
+        let net = self.net;
+        let brutto = VEH_LEN + MIN_GAP;
+        let mut k = 0;
+        for &lane in net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let sg = &net.segs[lane as usize];
+            if sg.len - self.halt[lane as usize] as f64 * brutto >= brutto * SPILL_SLOTS {
+                continue;
+            }
+            let Some(&f) = self.lanes[lane as usize].front() else {
+                continue;
+            };
+            let mut t = self.nturn[f as usize] as usize;
+            if sg.conn[t] == NONE {
+                // wrong lane: it waits in this lane's through / left movement
+                t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+            }
+            let int = sg.conn[t];
+            k += self.room_after(int, net.segs[int as usize].next) as u32;
+        }
+        k
     }
 
     fn control(&mut self, t: i64) {
@@ -720,6 +760,14 @@ impl<'a> Sim<'a> {
         self.occ_bits_t = t;
     }
 
+    /// Whether the green of phase `p` at signal `i` is of no use: it has vehicles in sensor range
+    /// but none whose movement has room after the junction, while another phase has one that can
+    /// go.
+    fn green_unusable(&self, i: usize, p: usize) -> bool {
+        let (_, n, movable) = self.pressure_bid(i, p);
+        n > 0 && movable == 0 && (0..4).any(|q| q != p && self.pressure_bid(i, q).2 > 0)
+    }
+
     fn decide_paper(&mut self, i: usize, t: i64) {
         let el = t - self.ctl[i].green_since;
         let p = self.ctl[i].p as usize;
@@ -748,9 +796,19 @@ impl<'a> Sim<'a> {
                 };
             }
         }
-        let auction = t == self.ctl[i].next_auc;
+        let mut auction = t == self.ctl[i].next_auc;
         if auction {
             self.ctl[i].next_auc += self.t_auc;
+        } else if target.is_none()
+            && !hold_for_preempt
+            && el >= 1
+            && self.cfg.controller != ControllerKind::MaxPressure
+            && self.green_unusable(i, p)
+        {
+            // a green no vehicle can use (every vehicle of the phase in sensor range faces a full
+            // exit lane, e.g. a phase served for its maximum-red deadline): auction now instead
+            // of after the minimum green (issue 14)
+            auction = true;
         }
         if target.is_none() && !hold_for_preempt && auction {
             let (b, mut ns) = self.bids(i);

@@ -43,13 +43,21 @@
 //!   seed 6: 563 vehicles in the network at the end instead of about 45). The detour counts as
 //!   delay (delay per km keeps the original route's distance and minimum time);
 //!   [`Metrics::wrong_lane_reroutes`] counts the reroutes (0-0.5 per run at 50-300 veh/h, 5-85
-//!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) restores the old
-//!   behaviour exactly. Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
+//!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) turns the time-out
+//!   off (before the queue override below this restored the behaviour before issue 14 exactly). Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
 //!   250 veh/h; 10 s leaves fewest gridlocked seeds at 400 veh/h (4 of 30 against 9 and 12).
 //! * **Junctions**: green passes; yellow passes only for a vehicle that cannot stop with its
 //!   comfortable deceleration; red stops. A vehicle does not enter a junction unless the target
 //!   lane minus the gross length of its halting vehicles (and of halting vehicles on the internal
-//!   lane) holds one more vehicle (SUMO's junction-blocking avoidance). Conflicts between
+//!   lane) holds one more vehicle (SUMO's junction-blocking avoidance). **Queue override**
+//!   (Priority Pass and pressure-pass, issue 14): an approach lane with fewer than 3 free vehicle
+//!   places after its halting vehicles has spilled back to the junction upstream; if its front
+//!   vehicle's movement has room, the lane adds 1000 to its phase's bid, as an upstream queue
+//!   detector overrides the phase choice of a real adaptive controller. Under the paper machinery
+//!   a green whose vehicles in sensor range all face a full exit lane (typically a phase served
+//!   for its maximum-red deadline) holds an auction at once instead of after the minimum green,
+//!   if another phase has a vehicle that can go. Max-Pressure and fixed-cycle are unchanged.
+//!   Conflicts between
 //!   movements are not modelled (every phase is protected; only vehicles clearing during yellow
 //!   could conflict).
 //! * **Demand**: for every second t < warm-up + duration and every entrance in order one uniform
@@ -148,12 +156,24 @@
 //! jams of earlier versions (a vehicle stuck in the wrong lane while its lane's phase kept
 //! winning, about 1 seed in 10 at 150-350 veh/h) are gone (tests/no_jams.rs: no seed of a cell
 //! above 1.5 x the cell median + 5 s/km at 50-350 veh/h under both rule sets; every vehicle out
-//! within 600 s (measured: 257 s) after one hour of demand). At 400 veh/h some seeds still
-//! gridlock by spill-back (every lane around the centre full, each front waiting for room in a
-//! full lane): in 30 seeds (more than 400 vehicles in the network at the end) Priority Pass 3
-//! (paper rules) / 2 (reference rules), pressure-pass 2, Max-Pressure 0; before issue 14 Priority
-//! Pass 20 / 23 and Max-Pressure 7 / 13. The reference gridlocks on some seeds at 400 too (its
-//! Max-Pressure optimum there has a completion std of 0.28 over seeds).
+//! within 600 s after one hour of demand). **Gridlock at 400 veh/h.** The mechanism (state dump of
+//! Priority Pass, paper rules, gamma 0.2, tau 0.8, seed 16, 600 s after demand stopped, 721
+//! vehicles left): a ring of six full lane-0 approach lanes around the blocks next to the centre
+//! (right turns and straights: 0 -> 4 -> 10 -> 32 -> 26 -> 14 -> 0 by segment), each front
+//! waiting for room in the next, and the controllers kept giving green to those full,
+//! blocked queues (their counts are the highest) while movements with room (even into exit
+//! connectors) waited for the maximum red. Junction rules do not break it (tried: counting
+//! moving vehicles and every internal lane feeding the target in the entry test, gating vehicles
+//! at their first signal by reserved places: equal or more gridlocks); the queue override does:
+//! drain runs (one hour of demand, then 600 s without) over seeds 1-30 at 400 veh/h, gridlocked
+//! (cell, seed) pairs before -> after: Priority Pass at (gamma, tau) (0.2, 0.8), (0.1, 0.8),
+//! (0.2, 0.95), (0.05, 0.95) reference rules 2+1+18+5 = 26 of 120 -> 0, paper rules 3+2+14+4 =
+//! 23 of 120 -> 5 (seeds 28; 10, 12, 21; 21); pressure-pass (gamma 0.2) with its shipped tau 0.5
+//! 1 of 30 -> 0, with tau 0.8 6 -> 1; Max-Pressure (unchanged) 0. tests/no_jams.rs covers 400
+//! veh/h for every controller except Priority Pass under the paper rules (the 5 above); the
+//! slowest vehicle of the covered runs left 553 s after demand stopped (bound 600 s). The
+//! reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a completion
+//! std of 0.28 over seeds).
 //!
 //! **Saturated regime (450-550 veh/h).** Every controller gridlocks within the hour, and the delay
 //! statistics are over the few vehicles that complete, so they measure *which* vehicles complete.
