@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
-"""Issue 14 tables. Usage: scripts/controllers.py [path/to/grid_sim] [--seeds N] [--skip-fidelity]
+"""Issue 14 tables. Usage: scripts/controllers.py [path/to/grid_sim] [--seeds N] [--first-seed K] [--skip-fidelity]
 
 1. Controller table: fixed-cycle, max-pressure, priority-pass (tau 0.8) and pressure-pass (its
    shipped timing and tau) at flows 100-350, gamma 0.2, paper rules (project metrics), seeds 1..N
    (default 10); delays are means over seeds of per-run medians [s/km], TTT / throughput /
-   outflow / max occupied red means over seeds. The goal columns compare pressure-pass with
+   outflow / max occupied red means over seeds. --first-seed K runs seeds K..K+N-1 instead
+   (e.g. 101 for seeds the shipped timing was not tuned on; the fidelity part always uses 1..N). The goal columns compare pressure-pass with
    max-pressure: entitled <= -40 %, all <= 0 %, non-entitled <= +15 %.
 2. Fidelity table (--rules reference, reference metric definitions): every Priority Pass cell of
    shared/reference/data/delay_table_sample.csv (flows 100 and 250, the only flows the reference
@@ -21,15 +22,20 @@ if "--seeds" in args:
     i = args.index("--seeds")
     seeds = int(args[i + 1])
     del args[i:i + 2]
+first = 1
+if "--first-seed" in args:
+    i = args.index("--first-seed")
+    first = int(args[i + 1])
+    del args[i:i + 2]
 skip_fid = "--skip-fidelity" in args
 args = [a for a in args if a != "--skip-fidelity"]
 B = args[0] if args else "target/release/grid_sim"
 REF = os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../../shared/reference/data")
 
 
-def run(ctl, flow, rules="paper", extra=()):
+def run(ctl, flow, rules="paper", extra=(), first_seed=None):
     cmd = [B, "run", "--controller", ctl, "--flow", str(flow), "--gamma", "0.2", "--rules", rules,
-           "--seeds", str(seeds)] + list(extra)
+           "--seeds", str(seeds), "--first-seed", str(first if first_seed is None else first_seed)] + list(extra)
     return json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
 
 
@@ -37,7 +43,7 @@ def pct(a, b):
     return 100.0 * (a / b - 1.0)
 
 
-print(f"### Controllers (paper rules, gamma 0.2, seeds 1-{seeds}, means over seeds)\n")
+print(f"### Controllers (paper rules, gamma 0.2, seeds {first}-{first + seeds - 1}, means over seeds)\n")
 print("| flow | controller | t_min/t_auc or t_f1/t_f2 | tau | all | entitled | non-ent. | entitled vs MP | all vs MP | non-ent. vs MP | TTT [s] | passages/h | outflow/h | max occupied red [s] | goals |")
 print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 all_ok = True
@@ -106,7 +112,7 @@ for r in csv.DictReader(open(os.path.join(REF, "controller_optima.csv"))):
     if f > 400:
         continue
     c = {"fixed_cycle": "fixed", "max_pressure": "max-pressure"}[r["controller"]]
-    d = run(c, f, rules="reference")
+    d = run(c, f, rules="reference", first_seed=1)
     med = statistics.median(p["metrics"]["delay_s_per_km"]["all"]["median"] for p in d["per_seed"])
     comp = statistics.median(p["metrics"]["completion_rate"] for p in d["per_seed"])
     rmed = float(r["delay_all_median_spkm"])

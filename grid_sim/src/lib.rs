@@ -123,7 +123,21 @@
 //!   short minimum green (2 s; 3 s is worse, 4 s good again at >= 250 veh/h). Measured (paper
 //!   rules, gamma 0.2, seeds 1-10, `scripts/controllers.py`), against Max-Pressure at 100-350
 //!   veh/h: entitled -45 to -61 %, all vehicles -0.2 to -22 %, non-entitled -10 to +14 %; total
-//!   travel time 0.94-1.005 x. Not tuned above 350 veh/h (at 400 it gridlocks on some seeds like
+//!   travel time 0.94-1.005 x. **Held out** (seeds 101-110, not used for tuning;
+//!   `scripts/controllers.py target/release/grid_sim --first-seed 101 --skip-fidelity`, with the
+//!   queue override), entitled / non-entitled / all in s/km against Max-Pressure's all-vehicle
+//!   delay, total travel time [s], passages/h:
+//!
+//!   | flow | Max-Pressure all, TTT, passages/h | Priority Pass (tau 0.8) ent. / non-ent. / all, TTT | pressure-pass ent. / non-ent. / all, TTT |
+//!   |---|---|---|---|
+//!   | 100 | 15.00, 95,814, 3,926 | 9.10 / 16.92 / 14.81, 95,779 | 7.08 (-53 %) / 13.19 (-12 %) / 11.70 (-22 %), 91,592 |
+//!   | 150 | 22.30, 158,268, 5,916 | 12.55 / 26.92 / 22.78, 159,915 | 8.70 (-61 %) / 20.55 (-8 %) / 17.34 (-22 %), 149,099 |
+//!   | 200 | 28.92, 229,115, 7,864 | 13.74 / 37.03 / 30.59, 234,452 | 11.40 (-61 %) / 30.05 (+4 %) / 25.02 (-14 %), 218,045 |
+//!   | 250 | 38.81, 311,211, 9,834 | 21.60 / 50.14 / 42.92, 324,480 | 18.13 (-53 %) / 42.93 (+11 %) / 36.60 (-6 %), 305,540 |
+//!   | 300 | 47.71, 402,538, 11,860 | 29.77 / 61.08 / 53.27, 422,891 | 26.31 (-45 %) / 54.04 (+13 %) / 47.20 (-1.1 %), 401,717 |
+//!   | 350 | 65.89, 535,925, 13,862 | 48.27 / 81.91 / 73.75, 566,565 | 36.41 (-45 %) / 74.54 (+13 %) / 65.50 (-0.6 %), 539,978 |
+//!
+//!   The goal holds at every flow on the held-out seeds; margins are thin at 300-350 veh/h. Not tuned above 350 veh/h (at 400 it gridlocks on some seeds like
 //!   the others).
 //!
 //! ## Metrics ([`Metrics`])

@@ -87,9 +87,12 @@ struct RunArgs {
     /// Bid weight of entitled vehicles (default 0.8; pressure-pass: its shipped value per flow).
     #[arg(long, allow_negative_numbers = true)]
     tau: Option<f64>,
-    /// Number of seeds (runs seeds 1..=N).
+    /// Number of seeds (runs seeds 1..=N, or K..K+N-1 with --first-seed K).
     #[arg(long, conflicts_with = "seed")]
     seeds: Option<u64>,
+    /// First seed of --seeds (default 1; e.g. 101 for held-out seeds 101..).
+    #[arg(long = "first-seed", default_value_t = 1)]
+    first_seed: u64,
     /// A single seed.
     #[arg(long)]
     seed: Option<u64>,
@@ -300,7 +303,7 @@ fn cmd_run(a: RunArgs) -> ExitCode {
     }
     let seeds: Vec<u64> = match (a.seeds, a.seed) {
         (Some(0), _) => return fail("invalid --seeds 0: at least one seed is needed"),
-        (Some(n), _) => (1..=n).collect(),
+        (Some(n), _) => (a.first_seed..a.first_seed.saturating_add(n)).collect(),
         (None, Some(s)) => vec![s],
         (None, None) => vec![1],
     };
