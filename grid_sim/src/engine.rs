@@ -764,6 +764,28 @@ impl<'a> Sim<'a> {
     /// but none whose movement has room after the junction, while another phase has one that can
     /// go.
     fn green_unusable(&self, i: usize, p: usize) -> bool {
+        // fast path (every second at every signal): a front vehicle whose movement has room makes
+        // the green usable (approach lanes are shorter than the sensor range, so this is exact)
+        let net = self.net;
+        for &lane in net.bidders[i * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let Some(&f) = self.lanes[lane as usize].front() else {
+                continue;
+            };
+            let sg = &net.segs[lane as usize];
+            let mut t = self.nturn[f as usize] as usize;
+            if sg.conn[t] == NONE {
+                t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+            }
+            let int = sg.conn[t];
+            if sg.len - self.hot[f as usize].pos <= self.cfg.sensor_range_m
+                && self.room_after(int, net.segs[int as usize].next)
+            {
+                return false;
+            }
+        }
         let (_, n, movable) = self.pressure_bid(i, p);
         n > 0 && movable == 0 && (0..4).any(|q| q != p && self.pressure_bid(i, q).2 > 0)
     }
