@@ -221,11 +221,14 @@
 //! `cargo bench -p grid_sim` runs the criterion bench of the 3x3 run. Timings are never asserted
 //! in tests. Issue 14 cost (2 shared cores, 1-min load 2-4, `perf stat -e task-clock` over
 //! `grid_sim run --flow 250 --seeds 40`, median of 5 alternating runs): +3-4 % CPU for the 3x3
-//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53
-//! gridlock bench takes about 45 % more CPU (10.7-11.2 s against 7.1-7.6 s): it is a different
-//! simulation, not a slower one; the movement time-out keeps the jammed grid moving (outflow
-//! 30,400 instead of 18,700 veh/h over its first 1800 s at the same vehicle-update count), and
-//! with `--wrong-lane-timeout off` the same run costs +3 %. Runs are single-threaded; seeds and sweep cells run in parallel.
+//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53 bench is **not** within 10 % (measured this session, `nice -n 19 grid_sim bench`, 1-min load 4.9-7.8
+//! on 2 CPUs, builds alternated): 324cd64 (before issue 14) 9.47-9.58 s CPU, 9.8-9.9 M
+//! vehicle-updates per CPU-second; f7bfa63 19.0-21.1 s, 4.7-5.2 M; with the queue override
+//! 20.4-21.8 s, 4.5-4.8 M. The runs do about the same work (vehicle-updates = CPU x rate: 93-94 M
+//! before, 98 M after, +5 %), so the per-update rate of the large grid halved; the earlier
+//! reading "a different simulation, not a slower one" does not hold. The 3x3 rates are within
+//! the noise of the load (17.3 / 15.4 / 19.9 M per CPU-second for priority-pass / max-pressure /
+//! fixed against 14.8-18.1 / 12.3-18.0 / 17.1-21.1 M for 324cd64). Runs are single-threaded; seeds and sweep cells run in parallel.
 //!
 //! ## No-pass figure and forecasts
 //!
