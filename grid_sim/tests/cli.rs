@@ -122,3 +122,39 @@ fn sweep_writes_delay_table() {
     assert!(lines[1].starts_with("100,0,0,"));
     assert!(lines[2].starts_with("100,0.2,0.8,"));
 }
+
+/// `--first-seed K --seeds N` runs seeds K..K+N-1 (held-out evaluation), each the same run as
+/// `--seed` alone.
+#[test]
+fn first_seed_runs_held_out_seeds() {
+    let run = |args: &[&str]| -> serde_json::Value {
+        let out = bin()
+            .args([
+                "run",
+                "--flow",
+                "100",
+                "--duration",
+                "600",
+                "--warmup",
+                "60",
+            ])
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{:?}", args);
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let many = run(&["--seeds", "2", "--first-seed", "101"]);
+    let seeds: Vec<u64> = many["per_seed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["seed"].as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds, vec![101, 102]);
+    let one = run(&["--seed", "102"]);
+    assert_eq!(
+        many["per_seed"][1]["metrics"],
+        one["per_seed"][0]["metrics"]
+    );
+}
