@@ -43,13 +43,21 @@
 //!   seed 6: 563 vehicles in the network at the end instead of about 45). The detour counts as
 //!   delay (delay per km keeps the original route's distance and minimum time);
 //!   [`Metrics::wrong_lane_reroutes`] counts the reroutes (0-0.5 per run at 50-300 veh/h, 5-85
-//!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) restores the old
-//!   behaviour exactly. Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
+//!   at 400). `wrong_lane_timeout_s: None` (CLI `--wrong-lane-timeout off`) turns the time-out
+//!   off (before the queue override below this restored the behaviour before issue 14 exactly). Time-outs of 10, 20 and 30 s give the same delays within 1 % at 100 and
 //!   250 veh/h; 10 s leaves fewest gridlocked seeds at 400 veh/h (4 of 30 against 9 and 12).
 //! * **Junctions**: green passes; yellow passes only for a vehicle that cannot stop with its
 //!   comfortable deceleration; red stops. A vehicle does not enter a junction unless the target
 //!   lane minus the gross length of its halting vehicles (and of halting vehicles on the internal
-//!   lane) holds one more vehicle (SUMO's junction-blocking avoidance). Conflicts between
+//!   lane) holds one more vehicle (SUMO's junction-blocking avoidance). **Queue override**
+//!   (Priority Pass and pressure-pass, issue 14): an approach lane with fewer than 3 free vehicle
+//!   places after its halting vehicles has spilled back to the junction upstream; if its front
+//!   vehicle's movement has room, the lane adds 1000 to its phase's bid, as an upstream queue
+//!   detector overrides the phase choice of a real adaptive controller. Under the paper machinery
+//!   a green whose vehicles in sensor range all face a full exit lane (typically a phase served
+//!   for its maximum-red deadline) holds an auction at once instead of after the minimum green,
+//!   if another phase has a vehicle that can go. Max-Pressure and fixed-cycle are unchanged.
+//!   Conflicts between
 //!   movements are not modelled (every phase is protected; only vehicles clearing during yellow
 //!   could conflict).
 //! * **Demand**: for every second t < warm-up + duration and every entrance in order one uniform
@@ -115,7 +123,21 @@
 //!   short minimum green (2 s; 3 s is worse, 4 s good again at >= 250 veh/h). Measured (paper
 //!   rules, gamma 0.2, seeds 1-10, `scripts/controllers.py`), against Max-Pressure at 100-350
 //!   veh/h: entitled -45 to -61 %, all vehicles -0.2 to -22 %, non-entitled -10 to +14 %; total
-//!   travel time 0.94-1.005 x. Not tuned above 350 veh/h (at 400 it gridlocks on some seeds like
+//!   travel time 0.94-1.005 x. **Held out** (seeds 101-110, not used for tuning;
+//!   `scripts/controllers.py target/release/grid_sim --first-seed 101 --skip-fidelity`, with the
+//!   queue override), entitled / non-entitled / all in s/km against Max-Pressure's all-vehicle
+//!   delay, total travel time [s], passages/h:
+//!
+//!   | flow | Max-Pressure all, TTT, passages/h | Priority Pass (tau 0.8) ent. / non-ent. / all, TTT | pressure-pass ent. / non-ent. / all, TTT |
+//!   |---|---|---|---|
+//!   | 100 | 15.00, 95,814, 3,926 | 9.10 / 16.92 / 14.81, 95,779 | 7.08 (-53 %) / 13.19 (-12 %) / 11.70 (-22 %), 91,592 |
+//!   | 150 | 22.30, 158,268, 5,916 | 12.55 / 26.92 / 22.78, 159,915 | 8.70 (-61 %) / 20.55 (-8 %) / 17.34 (-22 %), 149,099 |
+//!   | 200 | 28.92, 229,115, 7,864 | 13.74 / 37.03 / 30.59, 234,452 | 11.40 (-61 %) / 30.05 (+4 %) / 25.02 (-14 %), 218,045 |
+//!   | 250 | 38.81, 311,211, 9,834 | 21.60 / 50.14 / 42.92, 324,480 | 18.13 (-53 %) / 42.93 (+11 %) / 36.60 (-6 %), 305,540 |
+//!   | 300 | 47.71, 402,538, 11,860 | 29.77 / 61.08 / 53.27, 422,891 | 26.31 (-45 %) / 54.04 (+13 %) / 47.20 (-1.1 %), 401,717 |
+//!   | 350 | 65.89, 535,925, 13,862 | 48.27 / 81.91 / 73.75, 566,565 | 36.41 (-45 %) / 74.54 (+13 %) / 65.50 (-0.6 %), 539,978 |
+//!
+//!   The goal holds at every flow on the held-out seeds; margins are thin at 300-350 veh/h. Not tuned above 350 veh/h (at 400 it gridlocks on some seeds like
 //!   the others).
 //!
 //! ## Metrics ([`Metrics`])
@@ -148,12 +170,24 @@
 //! jams of earlier versions (a vehicle stuck in the wrong lane while its lane's phase kept
 //! winning, about 1 seed in 10 at 150-350 veh/h) are gone (tests/no_jams.rs: no seed of a cell
 //! above 1.5 x the cell median + 5 s/km at 50-350 veh/h under both rule sets; every vehicle out
-//! within 600 s (measured: 257 s) after one hour of demand). At 400 veh/h some seeds still
-//! gridlock by spill-back (every lane around the centre full, each front waiting for room in a
-//! full lane): in 30 seeds (more than 400 vehicles in the network at the end) Priority Pass 3
-//! (paper rules) / 2 (reference rules), pressure-pass 2, Max-Pressure 0; before issue 14 Priority
-//! Pass 20 / 23 and Max-Pressure 7 / 13. The reference gridlocks on some seeds at 400 too (its
-//! Max-Pressure optimum there has a completion std of 0.28 over seeds).
+//! within 600 s after one hour of demand). **Gridlock at 400 veh/h.** The mechanism (state dump of
+//! Priority Pass, paper rules, gamma 0.2, tau 0.8, seed 16, 600 s after demand stopped, 721
+//! vehicles left): a ring of six full lane-0 approach lanes around the blocks next to the centre
+//! (right turns and straights: 0 -> 4 -> 10 -> 32 -> 26 -> 14 -> 0 by segment), each front
+//! waiting for room in the next, and the controllers kept giving green to those full,
+//! blocked queues (their counts are the highest) while movements with room (even into exit
+//! connectors) waited for the maximum red. Junction rules do not break it (tried: counting
+//! moving vehicles and every internal lane feeding the target in the entry test, gating vehicles
+//! at their first signal by reserved places: equal or more gridlocks); the queue override does:
+//! drain runs (one hour of demand, then 600 s without) over seeds 1-30 at 400 veh/h, gridlocked
+//! (cell, seed) pairs before -> after: Priority Pass at (gamma, tau) (0.2, 0.8), (0.1, 0.8),
+//! (0.2, 0.95), (0.05, 0.95) reference rules 2+1+18+5 = 26 of 120 -> 0, paper rules 3+2+14+4 =
+//! 23 of 120 -> 5 (seeds 28; 10, 12, 21; 21); pressure-pass (gamma 0.2) with its shipped tau 0.5
+//! 1 of 30 -> 0, with tau 0.8 6 -> 1; Max-Pressure (unchanged) 0. tests/no_jams.rs covers 400
+//! veh/h for every controller except Priority Pass under the paper rules (the 5 above); the
+//! slowest vehicle of the covered runs left 553 s after demand stopped (bound 600 s). The
+//! reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a completion
+//! std of 0.28 over seeds).
 //!
 //! **Saturated regime (450-550 veh/h).** Every controller gridlocks within the hour, and the delay
 //! statistics are over the few vehicles that complete, so they measure *which* vehicles complete.
@@ -187,11 +221,14 @@
 //! `cargo bench -p grid_sim` runs the criterion bench of the 3x3 run. Timings are never asserted
 //! in tests. Issue 14 cost (2 shared cores, 1-min load 2-4, `perf stat -e task-clock` over
 //! `grid_sim run --flow 250 --seeds 40`, median of 5 alternating runs): +3-4 % CPU for the 3x3
-//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53
-//! gridlock bench takes about 45 % more CPU (10.7-11.2 s against 7.1-7.6 s): it is a different
-//! simulation, not a slower one; the movement time-out keeps the jammed grid moving (outflow
-//! 30,400 instead of 18,700 veh/h over its first 1800 s at the same vehicle-update count), and
-//! with `--wrong-lane-timeout off` the same run costs +3 %. Runs are single-threaded; seeds and sweep cells run in parallel.
+//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53 bench is **not** within 10 % (measured this session, `nice -n 19 grid_sim bench`, 1-min load 4.9-7.8
+//! on 2 CPUs, builds alternated): 324cd64 (before issue 14) 9.47-9.58 s CPU, 9.8-9.9 M
+//! vehicle-updates per CPU-second; f7bfa63 19.0-21.1 s, 4.7-5.2 M; with the queue override
+//! 20.4-21.8 s, 4.5-4.8 M. The runs do about the same work (vehicle-updates = CPU x rate: 93-94 M
+//! before, 98 M after, +5 %), so the per-update rate of the large grid halved; the earlier
+//! reading "a different simulation, not a slower one" does not hold. The 3x3 rates are within
+//! the noise of the load (17.3 / 15.4 / 19.9 M per CPU-second for priority-pass / max-pressure /
+//! fixed against 14.8-18.1 / 12.3-18.0 / 17.1-21.1 M for 324cd64). Runs are single-threaded; seeds and sweep cells run in parallel.
 //!
 //! ## No-pass figure and forecasts
 //!
