@@ -78,42 +78,6 @@ pub struct DeviceView {
     pub revoked_at: Option<DateTime<Utc>>,
 }
 
-/// Parse and check a device's zones: at least one, each a known zone; sorted, without repeats.
-async fn known_zones(state: &AppState, raw: &[String]) -> AppResult<Vec<String>> {
-    if raw.is_empty() {
-        return Err(AppError::invalid(
-            "zones",
-            "a device serves at least one zone",
-        ));
-    }
-    if raw.len() > 1000 {
-        return Err(AppError::invalid("zones", "at most 1000 zones per device"));
-    }
-    let codes = raw
-        .iter()
-        .enumerate()
-        .map(|(i, z)| {
-            ZoneCode::parse(z)
-                .map(|c| c.to_string())
-                .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))
-        })
-        .collect::<AppResult<Vec<String>>>()?;
-    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
-        .bind(&codes)
-        .fetch_all(&state.pool)
-        .await?;
-    if let Some(i) = codes.iter().position(|c| !known.contains(c)) {
-        return Err(AppError::invalid(
-            format!("zones[{i}]"),
-            format!("unknown zone {:?}", raw[i]),
-        ));
-    }
-    let mut zones = codes;
-    zones.sort();
-    zones.dedup();
-    Ok(zones)
-}
-
 pub async fn create_device(
     state: &AppState,
     actor: &crate::auth::CurrentUser,
@@ -127,7 +91,12 @@ pub async fn create_device(
             "a device name has 1 to 80 printable characters",
         ));
     }
-    let zones = known_zones(state, zones).await?;
+    let zones = crate::zones::known_codes(
+        &mut *state.pool.acquire().await?,
+        zones,
+        "a device serves at least one zone",
+    )
+    .await?;
     let token = new_token("ppd_");
     let id = Uuid::new_v4();
     let now = state.clock.now();

@@ -131,7 +131,14 @@ async fn check(conn: &mut PgConnection, req: &NewGrant, now: DateTime<Utc>) -> A
     };
     let zones = match &req.zones {
         None => None,
-        Some(z) => Some(known_zones(conn, z).await?),
+        Some(z) => Some(
+            crate::zones::known_codes(
+                conn,
+                z,
+                "give at least one zone, or omit the field for every zone",
+            )
+            .await?,
+        ),
     };
     let from = match &req.from {
         None => now,
@@ -173,42 +180,6 @@ async fn check(conn: &mut PgConnection, req: &NewGrant, now: DateTime<Utc>) -> A
         level: level as i16,
         note,
     })
-}
-
-/// At least one zone, each known; sorted, without repeats.
-async fn known_zones(conn: &mut PgConnection, raw: &[String]) -> AppResult<Vec<String>> {
-    if raw.is_empty() {
-        return Err(AppError::invalid(
-            "zones",
-            "give at least one zone, or omit the field for every zone",
-        ));
-    }
-    if raw.len() > 1000 {
-        return Err(AppError::invalid("zones", "at most 1000 zones per grant"));
-    }
-    let codes = raw
-        .iter()
-        .enumerate()
-        .map(|(i, z)| {
-            ZoneCode::parse(z)
-                .map(|c| c.to_string())
-                .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))
-        })
-        .collect::<AppResult<Vec<String>>>()?;
-    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
-        .bind(&codes)
-        .fetch_all(&mut *conn)
-        .await?;
-    if let Some(i) = codes.iter().position(|c| !known.contains(c)) {
-        return Err(AppError::invalid(
-            format!("zones[{i}]"),
-            format!("unknown zone {:?}", raw[i]),
-        ));
-    }
-    let mut zones = codes;
-    zones.sort();
-    zones.dedup();
-    Ok(zones)
 }
 
 /// Who acts: an admin, or the service itself (the simulated day).

@@ -293,31 +293,21 @@ pub async fn create_quote_at_level(
     let Some(list_price) = held else {
         return Err(QuoteError::SoldOut);
     };
-    let (price, discount): (i64, i64) = sqlx::query_as("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at)
-         SELECT $1, $2, $3, $4, $5, $6 - d, d, 'open', $7, $8 FROM low_income_discount_cents($2, $4, $6) AS d RETURNING price_cents, discount_cents")
-        .bind(id)
-        .bind(user_id)
-        .bind(vehicle_id)
-        .bind(zone.as_str())
-        .bind(start.at())
-        .bind(list_price)
-        .bind(now)
-        .bind(expires_at)
-        .fetch_one(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(Quote {
+    let q = NewQuote {
         id,
-        zone: zone.to_string(),
-        start: start.at(),
-        end: start.end(),
+        user_id,
         vehicle_id,
+        zone: &zone,
+        start,
         plate,
-        price_cents: price,
-        discount_cents: discount,
+        list_price,
+        now,
         expires_at,
         level: 1,
-    })
+    };
+    let quote = insert_quote(&mut tx, q).await?;
+    tx.commit().await?;
+    Ok(quote)
 }
 
 /// The vehicle's plate (it must be the driver's and hold no pass for the slot), after replacing
@@ -421,32 +411,63 @@ async fn create_level_quote(
     let Some(list_price) = held else {
         return Err(QuoteError::SoldOut);
     };
-    // A low-income driver's discount applies to every level (the same rule as level 1).
-    let (price, discount): (i64, i64) = sqlx::query_as("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level)
-         SELECT $1, $2, $3, $4, $5, $6 - d, d, 'open', $7, $8, $9 FROM low_income_discount_cents($2, $4, $6) AS d RETURNING price_cents, discount_cents")
-        .bind(id)
-        .bind(user_id)
-        .bind(vehicle_id)
-        .bind(zone.as_str())
-        .bind(start.at())
-        .bind(list_price)
-        .bind(now)
-        .bind(expires_at)
-        .bind(level as i16)
-        .fetch_one(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(Quote {
+    let q = NewQuote {
         id,
-        zone: zone.to_string(),
-        start: start.at(),
-        end: start.end(),
+        user_id,
         vehicle_id,
+        zone: &zone,
+        start,
         plate,
-        price_cents: price,
-        discount_cents: discount,
+        list_price,
+        now,
         expires_at,
         level,
+    };
+    let quote = insert_quote(&mut tx, q).await?;
+    tx.commit().await?;
+    Ok(quote)
+}
+
+/// A quote to store: its unit is held; the price paid is the list price less the driver's
+/// low-income discount (the one rule, `low_income_discount_cents`, for every level).
+struct NewQuote<'a> {
+    id: Uuid,
+    user_id: Uuid,
+    vehicle_id: Uuid,
+    zone: &'a ZoneCode,
+    start: SlotStart,
+    plate: String,
+    list_price: i64,
+    now: DateTime<Utc>,
+    expires_at: DateTime<Utc>,
+    level: u8,
+}
+
+async fn insert_quote(tx: &mut PgConnection, q: NewQuote<'_>) -> Result<Quote, QuoteError> {
+    let (price, discount): (i64, i64) = sqlx::query_as("INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level)
+         SELECT $1, $2, $3, $4, $5, $6 - d, d, 'open', $7, $8, $9 FROM low_income_discount_cents($2, $4, $6) AS d RETURNING price_cents, discount_cents")
+        .bind(q.id)
+        .bind(q.user_id)
+        .bind(q.vehicle_id)
+        .bind(q.zone.as_str())
+        .bind(q.start.at())
+        .bind(q.list_price)
+        .bind(q.now)
+        .bind(q.expires_at)
+        .bind(q.level as i16)
+        .fetch_one(&mut *tx)
+        .await?;
+    Ok(Quote {
+        id: q.id,
+        zone: q.zone.to_string(),
+        start: q.start.at(),
+        end: q.start.end(),
+        vehicle_id: q.vehicle_id,
+        plate: q.plate,
+        price_cents: price,
+        discount_cents: discount,
+        expires_at: q.expires_at,
+        level: q.level,
     })
 }
 

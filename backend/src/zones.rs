@@ -432,3 +432,42 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .routes(routes!(put_zone))
         .routes(routes!(put_slot))
 }
+
+/// A request's list of zones (`zones`): at least one (`empty` says what to do otherwise), at most
+/// 1000, each a valid and known zone code (`zones[i]` names a bad one); sorted, without repeats.
+/// Devices and grants take their zones through it.
+pub async fn known_codes(
+    conn: &mut sqlx::PgConnection,
+    raw: &[String],
+    empty: &str,
+) -> AppResult<Vec<String>> {
+    if raw.is_empty() {
+        return Err(AppError::invalid("zones", empty));
+    }
+    if raw.len() > 1000 {
+        return Err(AppError::invalid("zones", "at most 1000 zones"));
+    }
+    let codes = raw
+        .iter()
+        .enumerate()
+        .map(|(i, z)| {
+            ZoneCode::parse(z)
+                .map(|c| c.to_string())
+                .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))
+        })
+        .collect::<AppResult<Vec<String>>>()?;
+    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
+        .bind(&codes)
+        .fetch_all(&mut *conn)
+        .await?;
+    if let Some(i) = codes.iter().position(|c| !known.contains(c)) {
+        return Err(AppError::invalid(
+            format!("zones[{i}]"),
+            format!("unknown zone {:?}", raw[i]),
+        ));
+    }
+    let mut zones = codes;
+    zones.sort();
+    zones.dedup();
+    Ok(zones)
+}
