@@ -170,7 +170,7 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         ("Z2", vec![("transit", 2)]),
     ] {
         for h in [8, 9] {
-            let start = tomorrow.and_hms_opt(h, 0, 0).unwrap().and_utc();
+            let start = tz.slot_at(tomorrow, h).unwrap();
             let at = (start + chrono::Duration::minutes(30))
                 .to_rfc3339()
                 .replace('+', "%2B");
