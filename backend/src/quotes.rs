@@ -116,7 +116,7 @@ WITH r AS (
     FROM r JOIN vehicles v ON v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL
     WHERE NOT EXISTS (SELECT 1 FROM passes p WHERE p.zone = $4 AND p.start_at = $5 AND p.plate = v.plate AND p.status = 'active')
       AND NOT EXISTS (SELECT 1 FROM quotes q WHERE q.vehicle_id = v.id AND q.zone = $4 AND q.start_at = $5 AND q.status = 'open')
-      -- A granted plate is already entitled (crate::grants).
+      -- A granted plate is already entitled (an authority grant, see the grants module).
       AND NOT EXISTS (SELECT 1 FROM granted_levels($4, $5) g WHERE g.plate = v.plate)
     ORDER BY r.vehicle_id, r.ord
 ), room AS (
