@@ -679,6 +679,8 @@ pub struct PolicyForm {
     express_share: String,
     #[serde(default)]
     express_weight: String,
+    #[serde(default)]
+    low_income_discount_pct: String,
 }
 
 fn opt_num(raw: &str, field: &str) -> Result<Option<f64>, FormError> {
@@ -731,7 +733,15 @@ pub async fn save_policy(
                 .map(str::to_string),
             express_share: opt_num(&f.express_share, "express_share")?,
             express_weight: opt_num(&f.express_weight, "express_weight")?,
-            low_income_discount_pct: None,
+            low_income_discount_pct: match f.low_income_discount_pct.trim() {
+                "" => None,
+                t => Some(t.parse::<i16>().map_err(|_| {
+                    FormError::msg(
+                        "The low-income discount is a whole percent, 0 to 100.",
+                        "low_income_discount_pct",
+                    )
+                })?),
+            },
         })
     })();
     let result = match parsed {
@@ -775,6 +785,7 @@ pub type PolicyValues = (
     String,
     String,
     String,
+    String,
 );
 
 /// The policy form's current values (see [`PolicyValues`]).
@@ -795,6 +806,7 @@ pub async fn policy_values(state: &AppState, zone: &str) -> Result<PolicyValues,
         p.controller,
         format!("{}", p.express_share),
         format!("{}", p.express_weight),
+        format!("{}", p.low_income_discount_pct),
     ))
 }
 

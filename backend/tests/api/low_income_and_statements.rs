@@ -677,3 +677,87 @@ async fn a_monthly_statement_equals_the_ledger_to_the_cent_and_its_csv_has_the_s
     );
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
+
+/// The zone page sets the policy's low-income discount; a bad percent is refused naming the field
+/// and changes nothing.
+#[tokio::test]
+async fn the_zone_page_sets_the_low_income_discount_and_refuses_a_bad_percent() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let post = |pct: &'static str| {
+        let app = &app;
+        let admin = admin.clone();
+        async move {
+            reqwest::Client::builder()
+                .redirect(reqwest::redirect::Policy::none())
+                .build()
+                .unwrap()
+                .post(format!("{}/admin/zones/Z1/policy", app.base))
+                .bearer_auth(&admin)
+                .header("sec-fetch-site", "same-origin")
+                .form(&[
+                    ("scenario", "1"),
+                    ("tau", ""),
+                    ("target_gamma", "0.2"),
+                    ("city_share", "0.1"),
+                    ("peak_flow_veh_h", "250"),
+                    ("max_increase", ""),
+                    ("controller", "pressure-pass"),
+                    ("express_share", "0"),
+                    ("express_weight", "2"),
+                    ("low_income_discount_pct", pct),
+                ])
+                .send()
+                .await
+                .unwrap()
+        }
+    };
+    let pct = || async {
+        sqlx::query_scalar::<_, i16>(
+            "SELECT low_income_discount_pct FROM zone_policies WHERE zone = 'Z1'",
+        )
+        .fetch_optional(&app.state.pool)
+        .await
+        .unwrap()
+    };
+    let r = post("30").await;
+    assert_eq!(r.status().as_u16(), 303, "{}", r.text().await.unwrap());
+    assert_eq!(pct().await, Some(30));
+    let page = app.get("/admin/zones/Z1", Some(&admin)).await;
+    let html = page.body.as_str().unwrap();
+    assert!(html.contains("id=\"low_income_discount_pct\""), "{html}");
+    assert!(
+        html.contains(
+            "name=\"low_income_discount_pct\" type=\"text\" inputmode=\"numeric\" value=\"30\""
+        ),
+        "{html}"
+    );
+    // A refusal goes back to the zone page (the page's convention) with the message and the
+    // field marked invalid.
+    for bad in ["120", "half"] {
+        let r = post(bad).await;
+        assert_eq!(r.status().as_u16(), 303, "{bad}");
+        let to = r.headers()["location"].to_str().unwrap().to_string();
+        assert!(
+            to.contains("policy_error=") && to.contains("field=low_income_discount_pct"),
+            "{bad}: {to}"
+        );
+        let html = app
+            .get(&to, Some(&admin))
+            .await
+            .body
+            .as_str()
+            .unwrap()
+            .to_string();
+        assert!(
+            html.contains("id=\"low_income_discount_pct\" name=\"low_income_discount_pct\" type=\"text\" inputmode=\"numeric\" value=\"30\" aria-invalid=\"true\""),
+            "{html}"
+        );
+        assert_eq!(pct().await, Some(30), "{bad} changed nothing");
+    }
+    // Empty keeps the stored percent.
+    let r = post("").await;
+    assert_eq!(r.status().as_u16(), 303);
+    assert_eq!(pct().await, Some(30));
+}
