@@ -63,11 +63,10 @@ async fn record_gauges(state: &AppState) -> Result<(), sqlx::Error> {
         gauge!("jobs_oldest_age_seconds", "kind" => kind)
             .set((now - t).num_milliseconds().max(0) as f64 / 1000.0);
     }
-    let (unsettled, oldest_end) = sqlx::query_as::<_, (i64, Option<DateTime<Utc>>)>(
-        "SELECT count(*), min(s.end_at) FROM slots s WHERE s.end_at <= $1
-           AND (s.status <> 'draft' OR s.sold > 0)
-           AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at)",
-    )
+    let (unsettled, oldest_end) = sqlx::query_as::<_, (i64, Option<DateTime<Utc>>)>(&format!(
+        "SELECT count(*), min(s.end_at) FROM slots s WHERE {}",
+        crate::settlement::DUE_SQL
+    ))
     .bind(now)
     .fetch_one(&state.pool)
     .await?;

@@ -505,12 +505,18 @@ async fn insert_rebates(
 }
 
 /// Settle every slot that has ended and is not settled yet (the worker's job).
+/// The zone-hours due for settlement at `$1` (slots `s`): ended, on sale or with sales, and not
+/// settled yet. The worker settles them; `/metrics` reports how many wait and for how long.
+pub const DUE_SQL: &str = "s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at)";
+
 pub async fn settle_due(state: &AppState) -> AppResult<usize> {
     let now = state.clock.now();
-    let due = sqlx::query_as::<_, (String, DateTime<Utc>)>("SELECT s.zone, s.start_at FROM slots s WHERE s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at) ORDER BY s.start_at LIMIT 500")
-        .bind(now)
-        .fetch_all(&state.pool)
-        .await?;
+    let due = sqlx::query_as::<_, (String, DateTime<Utc>)>(&format!(
+        "SELECT s.zone, s.start_at FROM slots s WHERE {DUE_SQL} ORDER BY s.start_at LIMIT 500"
+    ))
+    .bind(now)
+    .fetch_all(&state.pool)
+    .await?;
     let mut n = 0;
     for (zone, start_at) in due {
         let zone = ZoneCode::parse(&zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;

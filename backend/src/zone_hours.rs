@@ -74,8 +74,13 @@ pub async fn submit(state: &AppState, jobs_: &[ZoneHourJob], lease_s: i32) -> Ap
 
 /// Run a claimed zone-hour job (on the blocking pool) and store its result once.
 pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<(), String> {
-    let job: ZoneHourJob = serde_json::from_value(payload.clone()).map_err(|e| e.to_string())?;
-    let (pp, mp) = (job.pp.clone(), job.mp.clone());
+    let ZoneHourJob {
+        run,
+        zone,
+        start,
+        pp,
+        mp,
+    } = ZoneHourJob::deserialize(payload).map_err(|e| e.to_string())?;
     let (pp, mp) = tokio::task::spawn_blocking(move || {
         let _busy = crate::telemetry::zone_hour_started();
         (grid_sim::simulate(&pp), grid_sim::simulate(&mp))
@@ -92,9 +97,9 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<()
         "INSERT INTO zone_hour_results (run_id, zone, start_at, worker, pp, mp, created_at)
          VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT DO NOTHING",
     )
-    .bind(job.run)
-    .bind(&job.zone)
-    .bind(job.start)
+    .bind(run)
+    .bind(&zone)
+    .bind(start)
     .bind(crate::telemetry::worker_name())
     .bind(json(&pp)?)
     .bind(json(&mp)?)

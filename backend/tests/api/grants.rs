@@ -465,38 +465,6 @@ async fn a_slot_with_grants_sells_at_most_capacity_minus_granted() {
     assert_eq!(f["plates"], json!(["AMB1", "CAR0", "CAR1", "VAN1"]));
 }
 
-/// A page request as a signed-in user (bearer token, same-origin): (status, location + body).
-async fn page(
-    app: &TestApp,
-    token: &str,
-    method: &str,
-    path: &str,
-    form: &[(&str, &str)],
-) -> (u16, String) {
-    let http = reqwest::Client::builder()
-        .redirect(reqwest::redirect::Policy::none())
-        .build()
-        .unwrap();
-    let url = format!("{}{}", app.base, path);
-    let r = if method == "POST" {
-        http.post(url).form(form)
-    } else {
-        http.get(url)
-    };
-    let r = r
-        .bearer_auth(token)
-        .header("sec-fetch-site", "same-origin")
-        .send()
-        .await
-        .unwrap();
-    let st = r.status().as_u16();
-    let loc = r
-        .headers()
-        .get("location")
-        .map(|l| l.to_str().unwrap().to_string());
-    (st, loc.unwrap_or_default() + &r.text().await.unwrap())
-}
-
 #[tokio::test]
 async fn the_admin_grants_on_the_grants_page_and_ends_the_grant_there() {
     let app = spawn_app().await;

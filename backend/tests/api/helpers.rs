@@ -284,3 +284,36 @@ pub fn assert_problem(r: &Resp, status: u16, field: Option<&str>) {
         assert_eq!(r.body["field"].as_str(), Some(f), "field: {}", r.body);
     }
 }
+
+/// A page request as a signed-in user (bearer token; same-origin, as a browser's form post is),
+/// redirects not followed: (status, location + body).
+pub async fn page(
+    app: &TestApp,
+    token: &str,
+    method: &str,
+    path: &str,
+    form: &[(&str, &str)],
+) -> (u16, String) {
+    let http = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let url = format!("{}{}", app.base, path);
+    let r = if method == "POST" {
+        http.post(url).form(form)
+    } else {
+        http.get(url)
+    };
+    let r = r
+        .bearer_auth(token)
+        .header("sec-fetch-site", "same-origin")
+        .send()
+        .await
+        .unwrap();
+    let st = r.status().as_u16();
+    let loc = r
+        .headers()
+        .get("location")
+        .map(|l| l.to_str().unwrap().to_string());
+    (st, loc.unwrap_or_default() + &r.text().await.unwrap())
+}

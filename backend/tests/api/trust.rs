@@ -508,41 +508,6 @@ async fn the_openapi_document_names_every_refusal_with_the_problem_content_type(
     assert_problem(&r, 401, None);
 }
 
-/// A page request as a signed-in user (bearer token; same-origin, as a browser's form post is).
-async fn page(
-    app: &TestApp,
-    token: &str,
-    method: &str,
-    path: &str,
-    form: &[(&str, &str)],
-) -> (u16, String) {
-    let http = reqwest::Client::builder()
-        .redirect(reqwest::redirect::Policy::none())
-        .build()
-        .unwrap();
-    let url = format!("{}{}", app.base, path);
-    let r = if method == "POST" {
-        http.post(url).form(form)
-    } else {
-        http.get(url)
-    };
-    let r = r
-        .bearer_auth(token)
-        .header("sec-fetch-site", "same-origin")
-        .send()
-        .await
-        .unwrap();
-    let st = r.status().as_u16();
-    let loc = r
-        .headers()
-        .get("location")
-        .map(|l| l.to_str().unwrap().to_string());
-    (
-        st,
-        loc.unwrap_or_else(String::new) + &r.text().await.unwrap(),
-    )
-}
-
 #[tokio::test]
 async fn in_webhook_mode_the_wallet_page_tops_up_pending_and_shows_it() {
     let app = spawn_app_with(|c| c.payments = Some(backend::config::PaymentMode::Webhook)).await;
