@@ -48,6 +48,11 @@ pub struct Config {
     /// `PP_ZONE_HOUR_LEASE_S` (default 60): a simulated zone-hour claimed by a process that does
     /// not finish it in this time is retaken by another.
     pub zone_hour_lease_s: i32,
+    /// `PP_GROUP_COMMIT_LANES` (default 2): one-step purchases run in at most this many concurrent
+    /// batches (transactions); requests arriving while all lanes are busy join the next batch.
+    pub group_commit_lanes: usize,
+    /// `PP_GROUP_COMMIT_MAX` (default 64): the largest batch of one-step purchases.
+    pub group_commit_max: usize,
 }
 
 /// How wallet top-ups are paid.
@@ -93,6 +98,8 @@ impl std::fmt::Debug for Config {
             .field("public_url", &self.public_url)
             .field("detection_max_age_h", &self.detection_max_age_h)
             .field("zone_hour_lease_s", &self.zone_hour_lease_s)
+            .field("group_commit_lanes", &self.group_commit_lanes)
+            .field("group_commit_max", &self.group_commit_max)
             .field("city_tz", &self.city_tz.name())
             .field(
                 "metrics_token",
@@ -242,8 +249,24 @@ impl Config {
                 message: "must be 1..3600 seconds".into(),
             });
         }
+        let group_commit_lanes: usize = parse("PP_GROUP_COMMIT_LANES", 2)?;
+        if !(1..=64).contains(&group_commit_lanes) {
+            return Err(ConfigError {
+                name: "PP_GROUP_COMMIT_LANES",
+                message: "must be 1..64".into(),
+            });
+        }
+        let group_commit_max: usize = parse("PP_GROUP_COMMIT_MAX", 64)?;
+        if !(1..=1000).contains(&group_commit_max) {
+            return Err(ConfigError {
+                name: "PP_GROUP_COMMIT_MAX",
+                message: "must be 1..1000".into(),
+            });
+        }
         Ok(Config {
             zone_hour_lease_s,
+            group_commit_lanes,
+            group_commit_max,
             city_tz,
             metrics_token,
             database_url: var("DATABASE_URL"),
@@ -296,6 +319,8 @@ impl Config {
             city_tz: crate::city_clock::CityTz::default(),
             metrics_token: Some("test-metrics-token".into()),
             zone_hour_lease_s: 60,
+            group_commit_lanes: 2,
+            group_commit_max: 64,
         }
     }
 }

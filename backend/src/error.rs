@@ -38,6 +38,13 @@ pub enum AppError {
         detail: String,
         field: Option<String>,
     },
+    /// 409: a one-step purchase's current price is above the buyer's maximum; the problem body
+    /// carries the current `price_cents` so the client can decide.
+    #[error("the price is now {price_cents} cents, above max_price_cents {max_price_cents}")]
+    PriceAboveMax {
+        price_cents: i64,
+        max_price_cents: i64,
+    },
     #[error("too many requests")]
     RateLimited { retry_after_s: u64 },
     #[error("the database is unavailable")]
@@ -94,6 +101,7 @@ impl AppError {
     pub fn status(&self) -> StatusCode {
         match self {
             AppError::Invalid { status, .. } | AppError::Conflict { status, .. } => *status,
+            AppError::PriceAboveMax { .. } => StatusCode::CONFLICT,
             AppError::Unauthorized => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -106,6 +114,7 @@ impl AppError {
     fn kind(&self) -> &'static str {
         match self {
             AppError::Invalid { kind, .. } | AppError::Conflict { kind, .. } => kind,
+            AppError::PriceAboveMax { .. } => "price-above-max",
             AppError::Unauthorized => "unauthorized",
             AppError::Forbidden(_) => "forbidden",
             AppError::NotFound(_) => "not-found",
@@ -119,6 +128,7 @@ impl AppError {
     fn field(&self) -> Option<&str> {
         match self {
             AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => field.as_deref(),
+            AppError::PriceAboveMax { .. } => Some("max_price_cents"),
             _ => None,
         }
     }
@@ -134,6 +144,9 @@ pub struct Problem {
     pub detail: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub field: Option<String>,
+    /// The current price, when a one-step purchase was refused for its `max_price_cents`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub price_cents: Option<i64>,
     pub request_id: String,
 }
 
@@ -183,6 +196,10 @@ impl IntoResponse for AppError {
             status: status.as_u16(),
             detail,
             field: self.field().map(str::to_string),
+            price_cents: match &self {
+                AppError::PriceAboveMax { price_cents, .. } => Some(*price_cents),
+                _ => None,
+            },
             request_id,
         };
         let mut resp = (status, axum::Json(body)).into_response();

@@ -15,6 +15,8 @@
 //! - [`wallet`]: wallet balance and entries.
 //! - [`payments`]: idempotent top-ups (test provider or a signed provider webhook).
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
+//! - [`one_step`]: the one-step purchase at the published price (no quote), written in group
+//!   commits by [`group_commit`] (concurrent requests in one transaction, each its own answer).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
 //! - [`grants`]: authority grants (plates the city entitles without a pass, at a priority level).
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
@@ -47,10 +49,12 @@ pub mod extract;
 pub mod feed_cache;
 pub mod forecasts;
 pub mod grants;
+pub mod group_commit;
 pub mod jobs;
 pub mod ledger;
 pub mod low_income;
 pub mod monitoring;
+pub mod one_step;
 pub mod openapi;
 pub mod passes;
 pub mod payments;

@@ -31,12 +31,43 @@ use crate::ledger::{self, Account, SystemAccount, TxKind};
 use crate::state::AppState;
 use crate::vehicles::parse_uuid;
 
+/// A purchase from a held quote.
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PurchaseRequest {
     #[schema(format = Uuid)]
     pub quote_id: String,
 }
+
+/// A one-step purchase at the slot's published price (no quote; see [`crate::one_step`]).
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BuyRequest {
+    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
+    pub zone: String,
+    /// The start of an hour, RFC 3339 (e.g. 2026-12-16T08:00:00Z).
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
+    pub start: String,
+    #[schema(format = Uuid)]
+    pub vehicle_id: String,
+    /// The most the driver pays (cents); a higher current price is refused with 409 and the
+    /// current `price_cents`.
+    #[schema(minimum = 0, maximum = 100000000)]
+    pub max_price_cents: i64,
+}
+
+/// The body of `POST /api/v1/passes`: a quote to buy, or a one-step purchase.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum PassRequest {
+    Quote(PurchaseRequest),
+    OneStep(BuyRequest),
+}
+
+/// The largest `max_price_cents` accepted (1,000,000 dollars).
+const MAX_PRICE_CENTS: i64 = 100_000_000;
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Pass {
@@ -87,6 +118,22 @@ pub enum PurchaseError {
     VehicleRemoved,
     #[error("plate {0} already holds a pass for this zone and hour")]
     AlreadyEntitled(String),
+    /// A field of a one-step purchase does not parse: (field, why).
+    #[error("{0}: {1}")]
+    Invalid(&'static str, String),
+    #[error("no such vehicle on your account")]
+    UnknownVehicle,
+    #[error("no slot for this zone and hour")]
+    NoSlot,
+    #[error("this hour is over")]
+    SlotOver,
+    #[error("this zone-hour is sold out")]
+    SoldOut,
+    #[error("the price is now {price_cents} cents, above max_price_cents {max_price_cents}")]
+    PriceAboveMax {
+        price_cents: i64,
+        max_price_cents: i64,
+    },
     #[error("this Idempotency-Key was used with another request body")]
     KeyReused,
     #[error("the wallet balance does not cover this amount; top up first")]
@@ -117,6 +164,12 @@ impl PurchaseError {
             P::NotOnSale => "not_on_sale",
             P::VehicleRemoved => "vehicle_removed",
             P::AlreadyEntitled(_) => "already_entitled",
+            P::Invalid(..) => "invalid",
+            P::UnknownVehicle => "unknown_vehicle",
+            P::NoSlot => "no_slot",
+            P::SlotOver => "slot_over",
+            P::SoldOut => "sold_out",
+            P::PriceAboveMax { .. } => "price_above_max",
             P::KeyReused => "key_reused",
             P::InsufficientFunds => "insufficient_funds",
             P::UnknownPass => "unknown_pass",
@@ -430,7 +483,77 @@ async fn refused(
     })
 }
 
-#[utoipa::path(post, path = "/api/v1/passes", request_body = PurchaseRequest, tag = "passes",
+/// Buy a pass in one step at the slot's current price, if it is at most `max_price_cents` (the
+/// API's one-step purchase). Concurrent calls are written together in group commits
+/// ([`crate::one_step`]); the answer is the one this request would get alone.
+pub async fn buy(
+    state: &AppState,
+    user_id: Uuid,
+    key: &str,
+    req: &BuyRequest,
+) -> Result<Purchase, PurchaseError> {
+    use crate::one_step::{Buy, Outcome, Refusal};
+    let zone =
+        crate::domain::ZoneCode::parse(&req.zone).map_err(|e| PurchaseError::Invalid("zone", e))?;
+    let start = crate::domain::SlotStart::parse(&req.start)
+        .map_err(|e| PurchaseError::Invalid("start", e))?;
+    let vehicle_id = Uuid::parse_str(req.vehicle_id.trim())
+        .map_err(|_| PurchaseError::Invalid("vehicle_id", "expected a UUID".into()))?;
+    if !(0..=MAX_PRICE_CENTS).contains(&req.max_price_cents) {
+        return Err(PurchaseError::Invalid(
+            "max_price_cents",
+            format!("expected 0 to {MAX_PRICE_CENTS} cents"),
+        ));
+    }
+    let order = Buy {
+        user_id,
+        key: key.to_string(),
+        vehicle_id,
+        zone,
+        start,
+        max_price_cents: req.max_price_cents,
+    };
+    let lost = |_| PurchaseError::Internal("the purchase batch failed".into());
+    let mut outcome = state.buys.submit(order.clone()).await.map_err(lost)??;
+    if matches!(outcome, Outcome::Refused(Refusal::SoldOut)) {
+        // Full: give back the units of the slot's expired quotes and try once more.
+        let mut conn = state.pool.acquire().await?;
+        let released = crate::quotes::release_expired(
+            &mut conn,
+            Some((&order.zone, order.start)),
+            state.clock.now(),
+        )
+        .await?;
+        drop(conn);
+        if released > 0 {
+            outcome = state.buys.submit(order).await.map_err(lost)??;
+        }
+    }
+    match outcome {
+        Outcome::Made(body) => Ok(Purchase::made(state, canonical_pass_body(body)?)),
+        Outcome::Replayed(code, body) => Ok(Purchase {
+            status: StatusCode::from_u16(code).unwrap_or(StatusCode::CREATED),
+            body: canonical_pass_body(body)?,
+            replayed: true,
+        }),
+        Outcome::Refused(r) => Err(match r {
+            Refusal::UnknownVehicle => PurchaseError::UnknownVehicle,
+            Refusal::NoSlot => PurchaseError::NoSlot,
+            Refusal::NotOnSale => PurchaseError::NotOnSale,
+            Refusal::SlotOver => PurchaseError::SlotOver,
+            Refusal::AlreadyEntitled(plate) => PurchaseError::AlreadyEntitled(plate),
+            Refusal::PriceAboveMax { price_cents } => PurchaseError::PriceAboveMax {
+                price_cents,
+                max_price_cents: req.max_price_cents,
+            },
+            Refusal::InsufficientFunds => PurchaseError::InsufficientFunds,
+            Refusal::SoldOut => PurchaseError::SoldOut,
+            Refusal::KeyReused => PurchaseError::KeyReused,
+        }),
+    }
+}
+
+#[utoipa::path(post, path = "/api/v1/passes", request_body = PassRequest, tag = "passes",
     params(("Idempotency-Key" = String, Header, description = "required; replays return the first response")),
     responses((status = 201, body = Pass), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
               (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
@@ -465,13 +588,31 @@ pub async fn post_pass(
             detail: "expected Content-Type: application/json".into(),
         });
     }
-    let req: PurchaseRequest = parse_json(&body)?;
-    let p = purchase(&state, user.id, &key, &req.quote_id).await;
-    crate::telemetry::purchase(match &p {
-        Ok(p) if p.replayed => "replayed",
-        Ok(_) => "purchased",
-        Err(e) => e.reason(),
-    });
+    // A body naming `quote_id` buys that quote; any other object is a one-step purchase (so a
+    // mistake in either form is reported against that form's fields).
+    let with_quote = match serde_json::from_slice::<serde_json::Value>(&body) {
+        Ok(serde_json::Value::Object(m)) => m.contains_key("quote_id"),
+        // Not an object: the quote form's parser says what is wrong.
+        _ => true,
+    };
+    let (p, kind) = if with_quote {
+        let req: PurchaseRequest = parse_json(&body)?;
+        (
+            purchase(&state, user.id, &key, &req.quote_id).await,
+            "quote",
+        )
+    } else {
+        let req: BuyRequest = parse_json(&body)?;
+        (buy(&state, user.id, &key, &req).await, "one_step")
+    };
+    crate::telemetry::purchase(
+        kind,
+        match &p {
+            Ok(p) if p.replayed => "replayed",
+            Ok(_) => "purchased",
+            Err(e) => e.reason(),
+        },
+    );
     let p = p?;
     let mut resp = (p.status, axum::Json(p.body)).into_response();
     if p.replayed {

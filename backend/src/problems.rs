@@ -62,6 +62,23 @@ impl From<PurchaseError> for AppError {
             P::AlreadyEntitled(_) => {
                 problem(StatusCode::CONFLICT, "already-entitled", None, detail)
             }
+            P::Invalid(field, why) => AppError::invalid(field, why),
+            P::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            P::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            P::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            P::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            P::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            } => AppError::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            },
             P::KeyReused => problem(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "idempotency-key-reused",

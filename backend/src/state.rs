@@ -1,6 +1,7 @@
 //! The application state every handler and service receives: the database pool, the clock, the
 //! configuration and the process's short-lived caches and limits. It sits at the bottom of the
-//! backend: it imports only leaf modules (configuration, clock, caches, limits), never a concept
+//! backend: it imports only leaf modules (configuration, clock, caches, limits, the group commit of
+//! one-step purchases and their statement), never a concept
 //! or a route, so every concept can take it without an import cycle.
 
 use std::sync::Arc;
@@ -20,6 +21,29 @@ pub struct AppState {
     pub delay_cache: crate::sweeps::Cache,
     pub feed_cache: Arc<crate::feed_cache::FeedCache>,
     pub sessions: Arc<crate::sessions::SessionCache>,
+    /// One-step purchases gathered into group commits (one batch per driver at a time).
+    pub buys: Buys,
+}
+
+/// The batcher of one-step purchases (see [`crate::one_step`] and [`crate::group_commit`]).
+pub type Buys = crate::group_commit::GroupCommit<
+    crate::one_step::Buy,
+    Result<crate::one_step::Outcome, sqlx::Error>,
+    uuid::Uuid,
+>;
+
+fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
+    let (pool, clock) = (pool.clone(), clock.clone());
+    crate::group_commit::GroupCommit::new(
+        config.group_commit_max,
+        config.group_commit_lanes,
+        |b: &crate::one_step::Buy| b.user_id,
+        crate::telemetry::purchase_batch,
+        Arc::new(move |batch: Vec<crate::one_step::Buy>| {
+            let (pool, clock) = (pool.clone(), clock.clone());
+            Box::pin(async move { crate::one_step::execute(&pool, &batch, clock.now()).await })
+        }),
+    )
 }
 
 impl AppState {
@@ -30,6 +54,7 @@ impl AppState {
             Clock::real()
         };
         AppState {
+            buys: buys(&pool, &clock, &config),
             pool,
             clock,
             login_limiter: Arc::new(crate::rate_limit::RateLimiter::new(

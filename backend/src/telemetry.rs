@@ -26,6 +26,22 @@ const LAG_BUCKETS: &[f64] = &[
     10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0, 86400.0,
 ];
 
+/// Group-commit batch sizes: every size from 1 to 64 (so a p99 read off the buckets is exact
+/// there), then coarser up to the largest allowed batch.
+const BATCH_BUCKETS: [f64; 68] = {
+    let mut b = [0.0; 68];
+    let mut i = 0;
+    while i < 64 {
+        b[i] = (i + 1) as f64;
+        i += 1;
+    }
+    b[64] = 128.0;
+    b[65] = 256.0;
+    b[66] = 512.0;
+    b[67] = 1000.0;
+    b
+};
+
 /// The process's recorder, installed on first use (also by tests, which build many apps in one
 /// process: they share it).
 pub fn handle() -> &'static PrometheusHandle {
@@ -36,6 +52,12 @@ pub fn handle() -> &'static PrometheusHandle {
                 b.set_buckets_for_metric(
                     metrics_exporter_prometheus::Matcher::Full("settlement_lag_seconds".into()),
                     LAG_BUCKETS,
+                )
+            })
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    metrics_exporter_prometheus::Matcher::Full("purchase_batch_size".into()),
+                    &BATCH_BUCKETS,
                 )
             })
             .expect("the buckets are not empty")
@@ -53,6 +75,10 @@ fn describe() {
     describe_counter!(
         "http_requests_total",
         "HTTP requests by method, route and status"
+    );
+    describe_histogram!(
+        "purchase_batch_size",
+        "One-step purchases written per group commit (one transaction)"
     );
     describe_histogram!(
         "http_request_duration_seconds",
@@ -107,8 +133,13 @@ pub async fn track(req: Request, next: Next) -> Response {
 }
 
 /// A purchase request's outcome: `purchased`, `replayed` or the refusal's reason.
-pub fn purchase(outcome: &'static str) {
-    counter!("purchases_total", "outcome" => outcome).increment(1);
+pub fn purchase(kind: &'static str, outcome: &'static str) {
+    counter!("purchases_total", "kind" => kind, "outcome" => outcome).increment(1);
+}
+
+/// A group commit of one-step purchases of `n` requests.
+pub fn purchase_batch(n: usize) {
+    histogram!("purchase_batch_size").record(n as f64);
 }
 
 /// A device's detection batch: `accepted` stored, and the refused items by reason.

@@ -8,6 +8,7 @@ mod controllers;
 mod grants;
 mod ledger_props;
 mod low_income_and_statements;
+mod one_step;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
