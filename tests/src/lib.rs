@@ -376,6 +376,8 @@ mod load {
         pub key: String,
         /// The pass id of a 201 purchase.
         pub pass_id: Option<String>,
+        /// The request body of a purchase (a quote id, or a one-step purchase), for replays.
+        pub body: Value,
         /// The problem type of an error answer, or "not-a-problem" when the body is not one.
         pub problem: Option<String>,
     }
@@ -447,6 +449,17 @@ mod load {
         /// Start one task per buyer: each walks the slots (from its own offset) with each of its
         /// vehicles, quotes and buys, and tops up on 402, until `stop` or all combinations are tried.
         pub fn start(base: &str, buyers: Vec<Buyer>, slots: Vec<(String, String)>) -> Load {
+            Load::start_with(base, buyers, slots, 0.0)
+        }
+
+        /// [`Load::start`] where a share `one_step` (0 to 1) of the purchases are one-step
+        /// (`zone`, `start`, `vehicle_id`, `max_price_cents`, no quote), chosen by a fixed rule.
+        pub fn start_with(
+            base: &str,
+            buyers: Vec<Buyer>,
+            slots: Vec<(String, String)>,
+            one_step: f64,
+        ) -> Load {
             let ops = Arc::new(Mutex::new(Vec::new()));
             let stop = Arc::new(AtomicBool::new(false));
             let t0 = Instant::now();
@@ -464,14 +477,36 @@ mod load {
                         let log = |op: Op| ops.lock().unwrap().push(op);
                         'outer: for i in 0..ns {
                             let (zone, start) = &slots[(offset + i) % ns];
-                            for v in &b.vehicles {
+                            for (vi, v) in b.vehicles.iter().enumerate() {
                                 if stop.load(Ordering::Relaxed) {
                                     break 'outer;
                                 }
                                 let at = t0.elapsed();
+                                // A fixed spread of one-step purchases over clients and slots.
+                                if (((client * 7919 + i * 31 + vi * 17) % 1000) as f64) < one_step * 1000.0 {
+                                    let body = serde_json::json!({"zone": zone, "start": start, "vehicle_id": v, "max_price_cents": 1_000_000});
+                                    for _attempt in 0..2 {
+                                        let key = uuid::Uuid::new_v4().to_string();
+                                        let at = t0.elapsed();
+                                        let (st, p, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/passes"), &b.token, body.clone(), Some(&key)).await;
+                                        log(Op { client, kind: OpKind::Purchase, status: st, latency: lat, at, quote_id: String::new(), key, pass_id: p["id"].as_str().map(str::to_string), problem: problem_of(st, &p), body: body.clone() });
+                                        if st == 402 {
+                                            let at = t0.elapsed();
+                                            let top_up_key = uuid::Uuid::new_v4().to_string();
+                                            let (st, t, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/wallet/top-ups"), &b.token, serde_json::json!({"amount_cents": TOP_UP_ON_402}), Some(&top_up_key)).await;
+                                            log(Op { client, kind: OpKind::TopUp, status: st, latency: lat, at, quote_id: String::new(), key: String::new(), pass_id: None, problem: problem_of(st, &t), body: Value::Null });
+                                            continue;
+                                        }
+                                        if st == 0 || st >= 500 {
+                                            tokio::time::sleep(Duration::from_millis(50)).await;
+                                        }
+                                        break;
+                                    }
+                                    continue;
+                                }
                                 let (st, q, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/quotes"), &b.token, serde_json::json!({"zone": zone, "start": start, "vehicle_id": v}), None).await;
                                 let quote_id = q["id"].as_str().unwrap_or("").to_string();
-                                log(Op { client, kind: OpKind::Quote, status: st, latency: lat, at, quote_id: quote_id.clone(), key: String::new(), pass_id: None, problem: problem_of(st, &q) });
+                                log(Op { client, kind: OpKind::Quote, status: st, latency: lat, at, quote_id: quote_id.clone(), key: String::new(), pass_id: None, problem: problem_of(st, &q), body: Value::Null });
                                 if st != 201 {
                                     if st == 0 || st >= 500 {
                                         tokio::time::sleep(Duration::from_millis(50)).await;
@@ -481,13 +516,14 @@ mod load {
                                 for _attempt in 0..2 {
                                     let key = uuid::Uuid::new_v4().to_string();
                                     let at = t0.elapsed();
-                                    let (st, p, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/passes"), &b.token, serde_json::json!({"quote_id": quote_id}), Some(&key)).await;
-                                    log(Op { client, kind: OpKind::Purchase, status: st, latency: lat, at, quote_id: quote_id.clone(), key, pass_id: p["id"].as_str().map(str::to_string), problem: problem_of(st, &p) });
+                                    let body = serde_json::json!({"quote_id": quote_id});
+                                    let (st, p, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/passes"), &b.token, body.clone(), Some(&key)).await;
+                                    log(Op { client, kind: OpKind::Purchase, status: st, latency: lat, at, quote_id: quote_id.clone(), key, pass_id: p["id"].as_str().map(str::to_string), problem: problem_of(st, &p), body });
                                     if st == 402 {
                                         let at = t0.elapsed();
                                         let top_up_key = uuid::Uuid::new_v4().to_string();
                                         let (st, t, lat) = send(&http, reqwest::Method::POST, format!("{base}/api/v1/wallet/top-ups"), &b.token, serde_json::json!({"amount_cents": TOP_UP_ON_402}), Some(&top_up_key)).await;
-                                        log(Op { client, kind: OpKind::TopUp, status: st, latency: lat, at, quote_id: String::new(), key: String::new(), pass_id: None, problem: problem_of(st, &t) });
+                                        log(Op { client, kind: OpKind::TopUp, status: st, latency: lat, at, quote_id: String::new(), key: String::new(), pass_id: None, problem: problem_of(st, &t), body: Value::Null });
                                         continue;
                                     }
                                     if st == 0 || st >= 500 {
@@ -564,7 +600,7 @@ mod load {
                         .post(format!("{}/api/v1/passes", s.base))
                         .bearer_auth(token_of(o.client))
                         .header("Idempotency-Key", &o.key)
-                        .json(&serde_json::json!({"quote_id": o.quote_id}))
+                        .json(&o.body)
                         .send()
                         .await
                         .expect("replay");
@@ -591,9 +627,11 @@ mod load {
         a.confirmed = confirmed.len();
         a.refused = refused.len();
         for (q, p) in &confirmed {
+            // The answered pass exists and is active (and is its quote's, for a quote purchase).
             let found: Option<String> = sqlx::query_scalar(
-                "SELECT id::text FROM passes WHERE quote_id = $1::uuid AND status = 'active'",
+                "SELECT id::text FROM passes WHERE id = $1::uuid AND status = 'active' AND ($2 = '' OR quote_id::text = $2)",
             )
+            .bind(p)
             .bind(q)
             .fetch_optional(&pool)
             .await
@@ -611,12 +649,16 @@ mod load {
                     .fetch_one(&pool)
                     .await
                     .unwrap();
-            let n: i64 =
+            // (A refused one-step purchase has no quote: its stored key is the whole check.)
+            let n: i64 = if q.is_empty() {
+                0
+            } else {
                 sqlx::query_scalar("SELECT count(*) FROM passes WHERE quote_id = $1::uuid")
                     .bind(q)
                     .fetch_one(&pool)
                     .await
-                    .unwrap();
+                    .unwrap()
+            };
             if stored > 0 || (n > 0 && !confirmed.iter().any(|(cq, _)| cq == q)) {
                 a.refused_but_present.push(k.clone());
             }

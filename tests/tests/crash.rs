@@ -1,5 +1,7 @@
 //! Faults under purchase load against the real binary:
-//! 1. the server is SIGKILLed twice while 16 clients buy, and restarted;
+//! 1. the server is SIGKILLed twice while 16 clients buy (half the purchases one-step, written
+//!    in group commits: a kill between a batch's commit and its answers loses no 201), and
+//!    restarted;
 //! 2. PostgreSQL (a dedicated private cluster) is stopped and started again while clients buy:
 //!    the service answers 503 problem bodies while it is away and recovers without a restart.
 //!
@@ -53,7 +55,7 @@ async fn sigkill_under_purchase_load_loses_no_confirmed_purchase_and_oversells_n
     for i in 0..CLIENTS {
         buyers.push(s.driver(&format!("crash{i}"), 2, 450).await);
     }
-    let load = Load::start(&s.base, buyers.clone(), slots.clone());
+    let load = Load::start_with(&s.base, buyers.clone(), slots.clone(), 0.5);
     let mut kills = 0;
     for _round in 0..2 {
         // Let purchases flow, then kill while they do.
@@ -83,6 +85,14 @@ async fn sigkill_under_purchase_load_loses_no_confirmed_purchase_and_oversells_n
         &a,
     );
     assert!(a.confirmed > 40, "purchases went through around the kills");
+    let one_step_confirmed = ops
+        .iter()
+        .filter(|o| o.kind == OpKind::Purchase && o.status == 201 && o.quote_id.is_empty())
+        .count();
+    assert!(
+        one_step_confirmed > 0,
+        "one-step purchases went through around the kills"
+    );
     assert!(
         a.refused > 0,
         "some purchases were refused (402: clients top up 3 passes at a time)"

@@ -8,7 +8,9 @@
 //! PostgreSQL server. It prints purchases/s, p50/p95/p99 latencies, errors by kind, read
 //! throughput and the ratio purchases/s over pgbench tps. `DATABASE_URL` selects the server
 //! (without it, a private cluster is started). Other options: --pgbench-clients 16
-//! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 48.
+//! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 48
+//! --one-step 1.0 (the share of purchases made in one step, without a quote; the rest quote
+//! first). The group commits' batch sizes (mean, p99) are read from the server's `/metrics`.
 
 use e2e::*;
 use std::collections::BTreeMap;
@@ -25,6 +27,7 @@ struct Args {
     pool: u32,
     zones: usize,
     hours: usize,
+    one_step: f64,
 }
 
 fn args() -> Args {
@@ -37,6 +40,7 @@ fn args() -> Args {
         pool: 8,
         zones: 10,
         hours: 48,
+        one_step: 1.0,
     };
     let v: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -55,8 +59,15 @@ fn args() -> Args {
             "--pool" => a.pool = num() as u32,
             "--zones" => a.zones = num() as usize,
             "--hours" => a.hours = num() as usize,
+            "--one-step" => {
+                a.one_step = val
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|x| (0.0..=1.0).contains(x))
+                    .unwrap_or_else(|| panic!("--one-step needs a share from 0 to 1"))
+            }
             "-h" | "--help" => {
-                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 8] [--zones 10] [--hours 48]");
+                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 8] [--zones 10] [--hours 48] [--one-step 1.0]");
                 std::process::exit(0);
             }
             other => panic!("unknown option {other}"),
@@ -203,7 +214,7 @@ fn main() {
     println!("bench_load: {} clients, {} s purchases, {} s per read path, server PP_DB_POOL={}, {} zones x {} hours; cores {}; load average {}", a.clients, a.seconds, a.read_seconds, a.pool, a.zones, a.hours, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0), loadavg());
     let summary = rt.block_on(async {
         let pool = a.pool.to_string();
-        let s = Server::start(&[("PP_WORKER", "0"), ("PP_LOG", "error"), ("PP_DB_POOL", pool.as_str()), ("PP_QUOTE_TTL_S", "600")]).await;
+        let s = Server::start(&[("PP_WORKER", "0"), ("PP_LOG", "error"), ("PP_DB_POOL", pool.as_str()), ("PP_QUOTE_TTL_S", "600"), ("PP_METRICS_TOKEN", METRICS_TOKEN)]).await;
         let admin = s.user("admin@bench.example", "admin").await;
         let zones: Vec<String> = (0..a.zones).map(|i| format!("B{i:02}")).collect();
         let zrefs: Vec<&str> = zones.iter().map(String::as_str).collect();
@@ -224,7 +235,8 @@ fn main() {
         let reg_s = t.elapsed().as_secs_f64();
         println!("setup: {} slots, {} drivers registered with 3 vehicles and 2 top-ups each in {:.1} s ({:.1} registrations/s, argon2id on the login path)", slots.len(), a.clients, reg_s, a.clients as f64 / reg_s);
 
-        let load = Load::start(&s.base, buyers.clone(), slots.clone());
+        let batches_before = batch_histogram(&s.base).await;
+        let load = Load::start_with(&s.base, buyers.clone(), slots.clone(), a.one_step);
         tokio::time::sleep(Duration::from_secs(a.seconds)).await;
         let el = load.t0.elapsed().as_secs_f64();
         let ops = load.finish().await;
@@ -232,6 +244,9 @@ fn main() {
         let mut p: Vec<Duration> = ops.iter().filter(|o| o.kind == OpKind::Purchase && o.status == 201).map(|o| o.latency).collect();
         let purchases = p.len();
         let pps = purchases as f64 / el;
+        let one_step_share = ops.iter().filter(|o| o.kind == OpKind::Purchase && o.status == 201 && o.quote_id.is_empty()).count() as f64 / purchases.max(1) as f64;
+        let batches = batch_histogram(&s.base).await.minus(&batches_before);
+        let (batch_mean, batch_p99) = (batches.mean(), batches.quantile(0.99));
         let mut errors: BTreeMap<String, usize> = BTreeMap::new();
         for o in ops.iter().filter(|o| !(200..300).contains(&o.status)) {
             *errors.entry(format!("{:?} {} {}", o.kind, o.status, o.problem.as_deref().unwrap_or("no answer"))).or_default() += 1;
@@ -241,6 +256,7 @@ fn main() {
         println!("purchase latency p50 {:.1} ms  p95 {:.1} ms  p99 {:.1} ms", quantile_ms(&mut p, 0.5), quantile_ms(&mut p, 0.95), quantile_ms(&mut p, 0.99));
         let p99_purchase = quantile_ms(&mut p, 0.99);
         let p99_quote = quantile_ms(&mut q, 0.99);
+        println!("one-step purchases: {:.0} % of the confirmed; group commits: {} batches, size mean {batch_mean:.1}, p99 {batch_p99}", one_step_share * 100.0, batches.count);
         println!("errors by kind: {}", if errors.is_empty() { "none".to_string() } else { format!("{errors:?}") });
         let total_passes: i64 = {
             let pool = s.pool().await;
@@ -259,18 +275,28 @@ fn main() {
         let (feed_rps, f50, f99, fbad) = read_phase(&s.base, Some(device), feed_paths, a.clients, a.read_seconds).await;
         println!("read GET /controller/entitlements: {feed_rps:.1} req/s (p50 {f50:.1} ms, p99 {f99:.1} ms, {fbad} non-200) = {:.1}x the purchase rate", feed_rps / pps);
         drop(s);
-        (pps, p99_quote, p99_purchase, slots_rps, feed_rps, purchases, errors.values().sum::<usize>())
+        (pps, p99_quote, p99_purchase, slots_rps, feed_rps, purchases, errors.values().sum::<usize>(), (one_step_share, batch_mean, batch_p99))
     });
-    let (pps, p99q, p99p, slots_rps, feed_rps, purchases, nerr) = summary;
+    let (
+        pps,
+        p99q,
+        p99p,
+        slots_rps,
+        feed_rps,
+        purchases,
+        nerr,
+        (one_step_share, batch_mean, batch_p99),
+    ) = summary;
     println!("pgbench: -i -s 10, then -c {} -j 2 -T {} (TPC-B) in a scratch database on the same server ...", a.pgbench_clients, a.pgbench_seconds);
     match pgbench(&admin_url, a.pgbench_clients, a.pgbench_seconds) {
         Ok((tps, lat)) => {
             println!("pgbench tps: {tps:.1} ({lat})");
             println!("ratio purchases/s over pgbench tps: {:.2}", pps / tps);
             println!(
-                "reliability|bench|clients={} purchases={purchases} purchases_per_s={pps:.1} p99_quote_ms={p99q:.1} p99_purchase_ms={p99p:.1} errors={nerr} slots_rps={slots_rps:.0} feed_rps={feed_rps:.0} pgbench_tps={tps:.1} ratio={:.2}",
+                "reliability|bench|clients={} purchases={purchases} purchases_per_s={pps:.1} p99_quote_ms={p99q:.1} p99_purchase_ms={p99p:.1} errors={nerr} slots_rps={slots_rps:.0} feed_rps={feed_rps:.0} pgbench_tps={tps:.1} ratio={:.2} one_step_share={one_step_share:.2} batch_mean={batch_mean:.1} batch_p99={batch_p99} load_avg={}",
                 a.clients,
-                pps / tps
+                pps / tps,
+                loadavg().replace(' ', "/")
             );
         }
         Err(e) => println!("pgbench failed: {e}"),
@@ -283,4 +309,77 @@ fn zones_of(slots: &[(String, String)]) -> Vec<String> {
     z.sort();
     z.dedup();
     z
+}
+
+const METRICS_TOKEN: &str = "bench-metrics-token-0123456789";
+
+/// The server's `purchase_batch_size` histogram (cumulative buckets by upper bound).
+#[derive(Default)]
+struct Histogram {
+    buckets: Vec<(f64, u64)>,
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn minus(&self, before: &Histogram) -> Histogram {
+        Histogram {
+            buckets: self
+                .buckets
+                .iter()
+                .map(|(le, n)| {
+                    let b = before
+                        .buckets
+                        .iter()
+                        .find(|(l, _)| l == le)
+                        .map_or(0, |x| x.1);
+                    (*le, n - b.min(*n))
+                })
+                .collect(),
+            sum: self.sum - before.sum,
+            count: self.count - before.count.min(self.count),
+        }
+    }
+    fn mean(&self) -> f64 {
+        if self.count == 0 {
+            f64::NAN
+        } else {
+            self.sum / self.count as f64
+        }
+    }
+    /// The smallest bucket bound holding the q-quantile (exact for sizes 1 to 64).
+    fn quantile(&self, q: f64) -> f64 {
+        let want = (self.count as f64 * q).ceil() as u64;
+        self.buckets
+            .iter()
+            .find(|(_, n)| *n >= want.max(1))
+            .map_or(f64::NAN, |(le, _)| *le)
+    }
+}
+
+async fn batch_histogram(base: &str) -> Histogram {
+    let text = reqwest::Client::new()
+        .get(format!("{base}/metrics"))
+        .bearer_auth(METRICS_TOKEN)
+        .send()
+        .await
+        .and_then(|r| r.error_for_status())
+        .expect("GET /metrics")
+        .text()
+        .await
+        .unwrap_or_default();
+    let mut h = Histogram::default();
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("purchase_batch_size_bucket{le=\"") {
+            let (le, n) = rest.split_once("\"} ").unwrap_or(("", ""));
+            if let (Ok(le), Ok(n)) = (le.parse::<f64>(), n.trim().parse::<u64>()) {
+                h.buckets.push((le, n));
+            }
+        } else if let Some(v) = line.strip_prefix("purchase_batch_size_sum ") {
+            h.sum = v.trim().parse().unwrap_or(0.0);
+        } else if let Some(v) = line.strip_prefix("purchase_batch_size_count ") {
+            h.count = v.trim().parse().unwrap_or(0);
+        }
+    }
+    h
 }
