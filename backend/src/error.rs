@@ -38,6 +38,15 @@ pub enum AppError {
         detail: String,
         field: Option<String>,
     },
+    /// 404/409/422 refusing some zones of a route (`route_passes`): like `Conflict`, with
+    /// `"field": "zones"` and the zones named in the body's `zones`.
+    #[error("{detail}")]
+    Zones {
+        status: StatusCode,
+        kind: &'static str,
+        detail: String,
+        zones: Vec<String>,
+    },
     #[error("too many requests")]
     RateLimited { retry_after_s: u64 },
     #[error("the database is unavailable")]
@@ -93,7 +102,9 @@ impl AppError {
 
     pub fn status(&self) -> StatusCode {
         match self {
-            AppError::Invalid { status, .. } | AppError::Conflict { status, .. } => *status,
+            AppError::Invalid { status, .. }
+            | AppError::Conflict { status, .. }
+            | AppError::Zones { status, .. } => *status,
             AppError::Unauthorized => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -105,7 +116,9 @@ impl AppError {
 
     fn kind(&self) -> &'static str {
         match self {
-            AppError::Invalid { kind, .. } | AppError::Conflict { kind, .. } => kind,
+            AppError::Invalid { kind, .. }
+            | AppError::Conflict { kind, .. }
+            | AppError::Zones { kind, .. } => kind,
             AppError::Unauthorized => "unauthorized",
             AppError::Forbidden(_) => "forbidden",
             AppError::NotFound(_) => "not-found",
@@ -119,6 +132,7 @@ impl AppError {
     fn field(&self) -> Option<&str> {
         match self {
             AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => field.as_deref(),
+            AppError::Zones { .. } => Some("zones"),
             _ => None,
         }
     }
@@ -134,6 +148,9 @@ pub struct Problem {
     pub detail: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub field: Option<String>,
+    /// The zones of a route that refused it (a route quote or purchase, see `route_passes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zones: Option<Vec<String>>,
     pub request_id: String,
 }
 
@@ -183,6 +200,10 @@ impl IntoResponse for AppError {
             status: status.as_u16(),
             detail,
             field: self.field().map(str::to_string),
+            zones: match &self {
+                AppError::Zones { zones, .. } => Some(zones.clone()),
+                _ => None,
+            },
             request_id,
         };
         let mut resp = (status, axum::Json(body)).into_response();

@@ -14,7 +14,8 @@
 //! - [`ledger`]: the append-only double-entry ledger.
 //! - [`wallet`]: wallet balance and entries.
 //! - [`payments`]: idempotent top-ups (test provider or a signed provider webhook).
-//! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
+//! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel),
+//!   [`route_passes`] (one quote, purchase and refund for the zones of a trip).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
 //! - [`grants`]: authority grants (plates the city entitles without a pass, at a priority level).
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
@@ -61,6 +62,7 @@ pub mod problems;
 pub mod quotes;
 pub mod rate_limit;
 pub mod reports;
+pub mod route_passes;
 pub mod sessions;
 pub mod settlement;
 pub mod simulate;

@@ -97,6 +97,9 @@ pub enum PurchaseError {
     AlreadyCancelled,
     #[error("a pass can be cancelled only before its hour starts")]
     SlotStarted,
+    /// A route's purchase or cancellation refused (see `route_passes`).
+    #[error(transparent)]
+    Route(crate::route_passes::RouteError),
     #[error(transparent)]
     Ledger(ledger::LedgerError),
     #[error(transparent)]
@@ -122,8 +125,15 @@ impl PurchaseError {
             P::UnknownPass => "unknown_pass",
             P::AlreadyCancelled => "already_cancelled",
             P::SlotStarted => "slot_started",
+            P::Route(e) => e.reason(),
             P::Ledger(_) | P::Db(_) | P::Internal(_) => "error",
         }
+    }
+}
+
+impl From<crate::route_passes::RouteError> for PurchaseError {
+    fn from(e: crate::route_passes::RouteError) -> Self {
+        PurchaseError::Route(e)
     }
 }
 
@@ -160,6 +170,15 @@ impl Purchase {
             replayed: false,
         }
     }
+}
+
+/// The answer to a purchase, as documented: a pass, or a route's receipt (`route_passes`).
+#[derive(Serialize, utoipa::ToSchema)]
+#[allow(dead_code)]
+#[serde(untagged)]
+enum PurchaseAnswer {
+    Pass(Pass),
+    Route(crate::route_passes::RouteReceipt),
 }
 
 pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
@@ -407,9 +426,15 @@ async fn refused(
         if stored != request_hash(quote_id) {
             return Err(PurchaseError::KeyReused);
         }
+        // A route's stored receipt (see route_passes) or a pass.
+        let body = if crate::route_passes::is_receipt(&response_body) {
+            crate::route_passes::canonical_receipt(response_body)?
+        } else {
+            canonical_pass_body(response_body)?
+        };
         return Ok(Purchase {
             status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED),
-            body: canonical_pass_body(response_body)?,
+            body,
             replayed: true,
         });
     }
@@ -419,7 +444,15 @@ async fn refused(
         .fetch_optional(&state.pool)
         .await?;
     let Some((status, expires_at, vehicle_removed)) = q else {
-        return Err(PurchaseError::UnknownQuote);
+        // Not a quote of one zone: maybe a route's, bought whole (see route_passes).
+        return match crate::route_passes::purchase(state, user_id, key, quote_id).await? {
+            Some((body, replayed)) => Ok(Purchase {
+                status: StatusCode::CREATED,
+                body,
+                replayed,
+            }),
+            None => Err(PurchaseError::UnknownQuote),
+        };
     };
     Err(match status.as_str() {
         "open" if vehicle_removed => PurchaseError::VehicleRemoved,
@@ -432,7 +465,7 @@ async fn refused(
 
 #[utoipa::path(post, path = "/api/v1/passes", request_body = PurchaseRequest, tag = "passes",
     params(("Idempotency-Key" = String, Header, description = "required; replays return the first response")),
-    responses((status = 201, body = Pass), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
+    responses((status = 201, body = PurchaseAnswer), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
               (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
     security(("bearer" = [])))]
 pub async fn post_pass(
@@ -506,6 +539,15 @@ pub async fn get_passes(
 
 /// Cancel a pass before its slot starts and refund the price to the wallet.
 pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pass, PurchaseError> {
+    // A pass of a route: the whole route is cancelled and refunded (see route_passes).
+    if crate::route_passes::cancel_route_of_pass(state, user_id, pass_id).await? {
+        return Ok(sqlx::query_as::<_, Pass>(&format!(
+            "SELECT {PASS_COLS} FROM passes WHERE id = $1"
+        ))
+        .bind(pass_id)
+        .fetch_one(&state.pool)
+        .await?);
+    }
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
     let row: Option<(String, DateTime<Utc>, String, i64, String, i16)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate, level FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;

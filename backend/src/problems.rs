@@ -9,6 +9,7 @@ use crate::error::AppError;
 use crate::ledger::LedgerError;
 use crate::passes::PurchaseError;
 use crate::quotes::QuoteError;
+use crate::route_passes::RouteError;
 
 fn problem(
     status: StatusCode,
@@ -72,9 +73,59 @@ impl From<PurchaseError> for AppError {
             P::UnknownPass => AppError::not_found("pass"),
             P::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
             P::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            P::Route(e) => e.into(),
             P::Ledger(e) => e.into(),
             P::Db(e) => e.into(),
             P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
+
+impl From<RouteError> for AppError {
+    fn from(e: RouteError) -> Self {
+        use RouteError as R;
+        let detail = e.to_string();
+        match e {
+            R::Invalid(field, why) => AppError::invalid(field, why),
+            R::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            R::Zones {
+                status,
+                kind,
+                zones,
+                detail,
+            } => AppError::Zones {
+                status,
+                kind,
+                detail,
+                zones,
+            },
+            R::UnknownRoute => AppError::not_found("route"),
+            R::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            R::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            R::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            R::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            R::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            R::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            R::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            R::Concurrent => problem(StatusCode::CONFLICT, "retry", None, detail),
+            R::Ledger(e) => e.into(),
+            R::Db(e) => e.into(),
+            R::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
         }
     }
 }

@@ -16,8 +16,14 @@ use crate::state::AppState;
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct QuoteRequest {
+    /// The zone of a single quote (exactly one of `zone` and `zones`).
+    #[serde(default)]
     #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
-    pub zone: String,
+    pub zone: Option<String>,
+    /// A route: 2 to 12 distinct zones of one hour, held and bought all or none (`route_passes`).
+    #[serde(default)]
+    #[schema(min_items = 2, max_items = 12)]
+    pub zones: Option<Vec<String>>,
     /// The start of an hour, RFC 3339 (e.g. 2026-12-16T08:00:00Z).
     #[schema(
         pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
@@ -29,6 +35,14 @@ pub struct QuoteRequest {
     #[serde(default)]
     #[schema(minimum = 1, maximum = 2)]
     pub level: Option<i64>,
+}
+
+/// The answer to a quote request: one zone's quote, or a route's (`zones`).
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum QuoteAnswer {
+    Zone(Quote),
+    Route(crate::route_passes::RouteQuote),
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -472,25 +486,50 @@ async fn insert_quote(tx: &mut PgConnection, q: NewQuote<'_>) -> Result<Quote, Q
 }
 
 #[utoipa::path(post, path = "/api/v1/quotes", request_body = QuoteRequest, tag = "passes",
-    responses((status = 201, body = Quote), (status = 404, body = crate::error::Problem, description = "no slot for this zone and hour"), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 201, body = QuoteAnswer), (status = 404, body = crate::error::Problem, description = "no slot for this zone and hour"), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
 pub async fn post_quote(
     State(state): State<AppState>,
     Driver(user): Driver,
     ApiJson(req): ApiJson<QuoteRequest>,
-) -> AppResult<(StatusCode, axum::Json<Quote>)> {
+) -> AppResult<(StatusCode, axum::Json<QuoteAnswer>)> {
+    // A route (see route_passes): exactly one of `zone` and `zones`.
+    if let Some(zones) = &req.zones {
+        if req.zone.is_some() {
+            return Err(crate::error::AppError::invalid(
+                "zones",
+                "give either zone (one zone) or zones (a route), not both",
+            ));
+        }
+        let q = crate::route_passes::create_route_quote(
+            &state,
+            user.id,
+            zones,
+            &req.start,
+            &req.vehicle_id,
+            req.level,
+        )
+        .await?;
+        return Ok((StatusCode::CREATED, axum::Json(QuoteAnswer::Route(q))));
+    }
+    let Some(zone) = req.zone.as_deref() else {
+        return Err(crate::error::AppError::invalid(
+            "zone",
+            "zone is required (or zones, for a route)",
+        ));
+    };
     Ok((
         StatusCode::CREATED,
-        axum::Json(
+        axum::Json(QuoteAnswer::Zone(
             create_quote_at_level(
                 &state,
                 user.id,
-                &req.zone,
+                zone,
                 &req.start,
                 &req.vehicle_id,
                 req.level,
             )
             .await?,
-        ),
+        )),
     ))
 }
 

@@ -105,6 +105,7 @@ pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(zones::routes())
         .merge(quotes::routes())
         .merge(passes::routes())
+        .merge(crate::route_passes::routes())
         .merge(wallet::routes())
         .merge(payments::routes())
         .merge(entitlements::routes())

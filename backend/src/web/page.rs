@@ -71,6 +71,7 @@ impl FormError {
             AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => {
                 field.clone().unwrap_or_default()
             }
+            AppError::Zones { .. } => "zones".to_string(),
             _ => String::new(),
         };
         let message = match e {
