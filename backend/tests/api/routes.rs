@@ -1,0 +1,599 @@
+//! Route passes (issue 16, item 2): one quote for the zones of a trip, held all or none; one
+//! purchase in one ledger transaction; one refund for the whole route.
+
+use crate::helpers::*;
+use backend::domain::Role;
+use chrono::{DateTime, Duration, Utc};
+use serde_json::{json, Value};
+
+const ZONES: [&str; 3] = ["UWS", "MTW", "MTC"];
+
+/// Three zones with a slot each at `start` (prices 300, 400, 500 cents; the given capacity).
+async fn city(app: &TestApp, start: DateTime<Utc>, capacity: i32) -> String {
+    let admin = app.admin().await;
+    for (i, z) in ZONES.iter().enumerate() {
+        app.zone(&admin, z).await;
+        app.slot(&admin, z, start, 300 + 100 * i as i64, capacity)
+            .await;
+    }
+    admin
+}
+
+async fn driver(app: &TestApp, plate: &str, money: i64) -> (String, String, uuid::Uuid) {
+    let (token, id) = app.quick_user(Role::Driver).await;
+    let v = app.vehicle(&token, plate).await;
+    if money > 0 {
+        app.top_up(&token, money).await;
+    }
+    (token, v, id)
+}
+
+async fn route_quote(
+    app: &TestApp,
+    token: &str,
+    zones: &[&str],
+    start: DateTime<Utc>,
+    vehicle: &str,
+) -> Resp {
+    app.post(
+        "/api/v1/quotes",
+        Some(token),
+        json!({"zones": zones, "start": start.to_rfc3339(), "vehicle_id": vehicle}),
+    )
+    .await
+}
+
+/// (sold, held) of each of the three zones at `start`.
+async fn counters(app: &TestApp, start: DateTime<Utc>) -> Vec<(i32, i32)> {
+    let mut out = Vec::new();
+    for z in ZONES {
+        let r: (i32, i32) =
+            sqlx::query_as("SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2")
+                .bind(z)
+                .bind(start)
+                .fetch_one(&app.state.pool)
+                .await
+                .unwrap();
+        out.push(r);
+    }
+    out
+}
+
+/// The raw bytes of a purchase's answer (for byte-for-byte replays).
+async fn buy_raw(app: &TestApp, token: &str, body: &Value, key: &str) -> (u16, String) {
+    let r = app
+        .http
+        .post(format!("{}/api/v1/passes", app.base))
+        .bearer_auth(token)
+        .header("Idempotency-Key", key)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    (r.status().as_u16(), r.text().await.unwrap())
+}
+
+#[tokio::test]
+async fn a_route_with_one_sold_out_zone_holds_and_buys_nothing_and_names_the_zone() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    let admin = city(&app, start, 5).await;
+    // MTC sold out: capacity 1, bought by someone else.
+    app.slot(&admin, "MTC", start, 500, 1).await;
+    let (other, ov, _) = driver(&app, "OTHER1", 1000).await;
+    let q = app.quote(&other, "MTC", start, &ov).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let p = app
+        .buy(&other, q.body["id"].as_str().unwrap(), "other-1")
+        .await;
+    assert_eq!(p.status, 201, "{}", p.body);
+
+    let (token, v, _) = driver(&app, "ROUTE1", 5000).await;
+    let before = counters(&app, start).await;
+    let r = route_quote(&app, &token, &ZONES, start, &v).await;
+    assert_problem(&r, 409, Some("zones"));
+    assert!(r.body["type"].as_str().unwrap().ends_with("/sold-out"));
+    assert_eq!(r.body["zones"], json!(["MTC"]), "{}", r.body);
+    let detail = r.body["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("MTC") && !detail.contains("UWS:"),
+        "{detail}"
+    );
+    // Nothing held anywhere, no quote, no money moved.
+    assert_eq!(counters(&app, start).await, before);
+    assert_eq!(
+        app.count("SELECT count(*) FROM route_quotes").await,
+        0,
+        "no route quote"
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM quotes WHERE route_quote_id IS NOT NULL")
+            .await,
+        0
+    );
+    assert_eq!(app.balance(&token).await, 5000);
+
+    // Two refusing zones are both named (not on sale and sold out).
+    let tomorrow = start + Duration::hours(1);
+    for z in ["UWS", "MTW"] {
+        app.slot(&admin, z, tomorrow, 300, 5).await;
+    }
+    let r = app
+        .put(
+            &format!("/api/v1/admin/zones/MTW/slots/{}", tomorrow.to_rfc3339()),
+            Some(&admin),
+            json!({"price_cents": 300, "capacity": 5, "tau": 0.8, "status": "draft"}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let r = route_quote(&app, &token, &["UWS", "MTW"], tomorrow, &v).await;
+    assert_problem(&r, 409, Some("zones"));
+    assert_eq!(r.body["zones"], json!(["MTW"]), "{}", r.body);
+    assert!(r.body["type"].as_str().unwrap().ends_with("/not-on-sale"));
+    // A zone without a slot that hour: 404 naming it.
+    let later = start + Duration::hours(5);
+    app.slot(&admin, "UWS", later, 300, 5).await;
+    let r = route_quote(&app, &token, &["UWS", "MTC"], later, &v).await;
+    assert_problem(&r, 404, Some("zones"));
+    assert_eq!(r.body["zones"], json!(["MTC"]), "{}", r.body);
+    assert_eq!(app.count("SELECT count(*) FROM route_quotes").await, 0);
+}
+
+#[tokio::test]
+async fn buying_a_route_buys_every_zone_in_one_ledger_transaction_and_replays_byte_for_byte() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    city(&app, start, 5).await;
+    let (token, v, user) = driver(&app, "ROUTE2", 2000).await;
+    let q = route_quote(&app, &token, &ZONES, start, &v).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let b = &q.body;
+    assert_eq!(b["total_cents"], 1200);
+    assert_eq!(b["zones"], json!(ZONES));
+    assert_eq!(b["plate"], "ROUTE2");
+    assert_eq!(b["vehicle_id"], v.as_str());
+    let items = b["items"].as_array().unwrap();
+    assert_eq!(items.len(), 3);
+    for (i, z) in ZONES.iter().enumerate() {
+        assert_eq!(items[i]["zone"], *z);
+        assert_eq!(items[i]["price_cents"], 300 + 100 * i as i64);
+        assert_eq!(items[i]["held"], true);
+    }
+    assert_eq!(counters(&app, start).await, vec![(0, 1); 3]);
+    let qid = b["id"].as_str().unwrap().to_string();
+
+    let txs_before = app.count("SELECT count(*) FROM ledger_transactions").await;
+    let body = json!({"quote_id": qid});
+    let (st, first) = buy_raw(&app, &token, &body, "route-key").await;
+    assert_eq!(st, 201, "{first}");
+    let r: Value = serde_json::from_str(&first).unwrap();
+    assert_eq!(r["route_id"], qid.as_str());
+    assert_eq!(r["total_cents"], 1200);
+    let passes = r["passes"].as_array().unwrap();
+    assert_eq!(passes.len(), 3);
+    for (i, z) in ZONES.iter().enumerate() {
+        assert_eq!(passes[i]["zone"], *z);
+        assert_eq!(passes[i]["status"], "active");
+        assert_eq!(passes[i]["plate"], "ROUTE2");
+        assert_eq!(passes[i]["route_id"], qid.as_str());
+    }
+    // One ledger transaction, balanced, for the whole route; the wallet paid the total.
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions").await,
+        txs_before + 1
+    );
+    assert_eq!(
+        app.count("SELECT count(DISTINCT purchase_transaction) FROM passes")
+            .await,
+        1
+    );
+    let tx_sum = app
+        .count("SELECT COALESCE(SUM(e.amount_cents), 0)::bigint FROM ledger_entries e JOIN passes p ON p.purchase_transaction = e.transaction_id WHERE p.zone = 'MTC'")
+        .await;
+    assert_eq!(tx_sum, 0);
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_entries e JOIN passes p ON p.purchase_transaction = e.transaction_id WHERE p.zone = 'MTC'")
+            .await,
+        2
+    );
+    assert_eq!(app.balance(&token).await, 2000 - 1200);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+    assert_eq!(counters(&app, start).await, vec![(1, 0); 3]);
+
+    // Replays: the same bytes, nothing more bought.
+    let (st, again) = buy_raw(&app, &token, &body, "route-key").await;
+    assert_eq!((st, again.as_str()), (201, first.as_str()));
+    let h = app.buy(&token, &qid, "route-key").await;
+    assert_eq!(h.headers.get("idempotent-replayed").unwrap(), "true");
+    // The same key with another body: 422; a new key on a used quote: 409.
+    let r = app
+        .buy(&token, &uuid::Uuid::new_v4().to_string(), "route-key")
+        .await;
+    assert_problem(&r, 422, Some("Idempotency-Key"));
+    let r = app.buy(&token, &qid, "another-key").await;
+    assert_problem(&r, 409, None);
+    assert!(r.body["type"].as_str().unwrap().ends_with("/quote-used"));
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 3);
+    assert_eq!(app.balance(&token).await, 800);
+
+    // The route is readable; another driver's id is a 404.
+    let g = app
+        .get(&format!("/api/v1/routes/{qid}"), Some(&token))
+        .await;
+    assert_eq!(g.status, 200, "{}", g.body);
+    assert_eq!(g.body, serde_json::from_str::<Value>(&first).unwrap());
+    let (stranger, _, _) = driver(&app, "STRANGE1", 0).await;
+    let g = app
+        .get(&format!("/api/v1/routes/{qid}"), Some(&stranger))
+        .await;
+    assert_problem(&g, 404, None);
+
+    // The entitlement feed's source and the statement see three ordinary passes.
+    assert_eq!(
+        app.count(&format!("SELECT count(*) FROM passes WHERE user_id = '{user}' AND status = 'active' AND plate = 'ROUTE2'"))
+            .await,
+        3
+    );
+    let month = app
+        .state
+        .config
+        .city_tz
+        .date_of(app.state.clock.now())
+        .format("%Y-%m")
+        .to_string();
+    let s = app
+        .get(&format!("/api/v1/statements/{month}"), Some(&token))
+        .await;
+    assert_eq!(s.status, 200, "{}", s.body);
+    assert_eq!(s.body["passes_bought"], 3, "{}", s.body);
+    assert_eq!(s.body["passes_paid_cents"], 1200, "{}", s.body);
+    assert_eq!(s.body["records"]["reconciles"], true, "{}", s.body);
+}
+
+#[tokio::test]
+async fn forged_late_and_short_route_purchases_change_nothing() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    city(&app, start, 5).await;
+    let (token, v, _) = driver(&app, "SHORT1", 1000).await;
+    let q = route_quote(&app, &token, &ZONES, start, &v).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let qid = q.body["id"].as_str().unwrap().to_string();
+    let txs = app.count("SELECT count(*) FROM ledger_transactions").await;
+
+    // A short wallet: 402, nothing bought, the units stay held for the quote.
+    let r = app.buy(&token, &qid, "short-1").await;
+    assert_problem(&r, 402, None);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
+    assert_eq!(counters(&app, start).await, vec![(0, 1); 3]);
+    assert_eq!(app.balance(&token).await, 1000);
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions").await,
+        txs
+    );
+    assert_eq!(app.count("SELECT count(*) FROM idempotency_keys").await, 0);
+
+    // Another driver's route quote id: 404, nothing changes.
+    let (thief, _, _) = driver(&app, "THIEF1", 5000).await;
+    let r = app.buy(&thief, &qid, "thief-1").await;
+    assert_problem(&r, 404, Some("quote_id"));
+    assert_eq!(app.balance(&thief).await, 5000);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
+
+    // After a top-up the same key buys it.
+    app.top_up(&token, 500).await;
+    let r = app.buy(&token, &qid, "short-1").await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    assert_eq!(app.balance(&token).await, 300);
+
+    // An expired route quote: 410, nothing held or bought; the expiry sweep frees its units.
+    let (late, lv, _) = driver(&app, "LATE1", 5000).await;
+    let q = route_quote(&app, &late, &["UWS", "MTC"], start, &lv).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    assert_eq!(counters(&app, start).await, vec![(1, 1), (1, 0), (1, 1)]);
+    app.set_clock(app.state.clock.now() + Duration::seconds(app.state.config.quote_ttl_s + 1));
+    let r = app
+        .buy(&late, q.body["id"].as_str().unwrap(), "late-1")
+        .await;
+    assert_problem(&r, 410, None);
+    assert_eq!(app.balance(&late).await, 5000);
+    let mut conn = app.state.pool.acquire().await.unwrap();
+    backend::quotes::release_expired(&mut conn, None, app.state.clock.now())
+        .await
+        .unwrap();
+    assert_eq!(counters(&app, start).await, vec![(1, 0); 3]);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
+
+#[tokio::test]
+async fn cancelling_a_route_before_its_hour_refunds_it_whole_and_frees_every_zone() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    city(&app, start, 5).await;
+    let (token, v, _) = driver(&app, "CANCEL1", 3000).await;
+    let q = route_quote(&app, &token, &ZONES, start, &v).await;
+    let qid = q.body["id"].as_str().unwrap().to_string();
+    let r = app.buy(&token, &qid, "c-1").await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    assert_eq!(app.balance(&token).await, 1800);
+    let one_pass = r.body["passes"][1]["id"].as_str().unwrap().to_string();
+    let txs = app.count("SELECT count(*) FROM ledger_transactions").await;
+
+    // Cancelling any one pass of the route cancels the route: one refund of the total.
+    let c = app
+        .post(
+            &format!("/api/v1/passes/{one_pass}/cancel"),
+            Some(&token),
+            json!({}),
+        )
+        .await;
+    assert_eq!(c.status, 200, "{}", c.body);
+    assert_eq!(c.body["id"], one_pass.as_str());
+    assert_eq!(c.body["status"], "cancelled");
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE status = 'cancelled'")
+            .await,
+        3
+    );
+    assert_eq!(
+        app.count("SELECT count(DISTINCT refund_transaction) FROM passes")
+            .await,
+        1
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions").await,
+        txs + 1
+    );
+    assert_eq!(app.balance(&token).await, 3000);
+    assert_eq!(counters(&app, start).await, vec![(0, 0); 3]);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+    // Again: already cancelled, nothing refunded twice.
+    let again = app
+        .post(
+            &format!("/api/v1/routes/{qid}/cancel"),
+            Some(&token),
+            json!({}),
+        )
+        .await;
+    assert_problem(&again, 409, None);
+    assert_eq!(app.balance(&token).await, 3000);
+
+    // A second route, cancelled after its start: refused, nothing changes.
+    let q = route_quote(&app, &token, &["MTW", "MTC"], start, &v).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let qid2 = q.body["id"].as_str().unwrap().to_string();
+    let r = app.buy(&token, &qid2, "c-2").await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    assert_eq!(app.balance(&token).await, 2100);
+    // Another driver cannot cancel it.
+    let (stranger, _, _) = driver(&app, "STRANGE2", 0).await;
+    let s = app
+        .post(
+            &format!("/api/v1/routes/{qid2}/cancel"),
+            Some(&stranger),
+            json!({}),
+        )
+        .await;
+    assert_problem(&s, 404, None);
+    app.set_clock(start + Duration::minutes(5));
+    let late = app
+        .post(
+            &format!("/api/v1/routes/{qid2}/cancel"),
+            Some(&token),
+            json!({}),
+        )
+        .await;
+    assert_problem(&late, 409, None);
+    assert!(late.body["type"]
+        .as_str()
+        .unwrap()
+        .ends_with("/slot-started"));
+    let p = r.body["passes"][0]["id"].as_str().unwrap();
+    let late = app
+        .post(
+            &format!("/api/v1/passes/{p}/cancel"),
+            Some(&token),
+            json!({}),
+        )
+        .await;
+    assert_problem(&late, 409, None);
+    assert_eq!(app.balance(&token).await, 2100);
+    assert_eq!(counters(&app, start).await, vec![(0, 0), (1, 0), (1, 0)]);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
+
+#[tokio::test]
+async fn bad_route_bodies_are_422_naming_zones_and_change_nothing() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    city(&app, start, 5).await;
+    let (token, v, _) = driver(&app, "BAD1", 1000).await;
+    let s = start.to_rfc3339();
+    let many: Vec<String> = (0..13).map(|i| format!("Z{i}")).collect();
+    let cases = [
+        json!({"zone": "UWS", "zones": ["UWS", "MTC"], "start": s, "vehicle_id": v}),
+        json!({"zones": [], "start": s, "vehicle_id": v}),
+        json!({"zones": ["UWS"], "start": s, "vehicle_id": v}),
+        json!({"zones": ["UWS", "NOPE"], "start": s, "vehicle_id": v}),
+        json!({"zones": ["UWS", "MTC", "uws"], "start": s, "vehicle_id": v}),
+        json!({"zones": many, "start": s, "vehicle_id": v}),
+        json!({"zones": ["UWS", "bad code!"], "start": s, "vehicle_id": v}),
+        json!({"zones": "UWS", "start": s, "vehicle_id": v}),
+    ];
+    for body in cases {
+        let r = app.post("/api/v1/quotes", Some(&token), body.clone()).await;
+        assert_problem(&r, 422, Some("zones"));
+        assert!(!r.body["detail"].as_str().unwrap().is_empty(), "{body}");
+    }
+    let r = route_quote(&app, &token, &["UWS", "NOPE"], start, &v).await;
+    assert_eq!(r.body["zones"], json!(["NOPE"]), "{}", r.body);
+    let r = app
+        .post(
+            "/api/v1/quotes",
+            Some(&token),
+            json!({"zones": ["UWS", 7], "start": s, "vehicle_id": v}),
+        )
+        .await;
+    assert_eq!(r.status, 422, "{}", r.body);
+    assert!(
+        r.body["field"].as_str().unwrap().starts_with("zones"),
+        "{}",
+        r.body
+    );
+    // Neither zone nor zones: 422 naming zone. A level above 1: 422 naming level.
+    let r = app
+        .post(
+            "/api/v1/quotes",
+            Some(&token),
+            json!({"start": s, "vehicle_id": v}),
+        )
+        .await;
+    assert_problem(&r, 422, Some("zone"));
+    let r = app
+        .post(
+            "/api/v1/quotes",
+            Some(&token),
+            json!({"zones": ["UWS", "MTC"], "start": s, "vehicle_id": v, "level": 2}),
+        )
+        .await;
+    assert_problem(&r, 422, Some("level"));
+    // Another driver's vehicle: 422 naming vehicle_id.
+    let (other, ov, _) = driver(&app, "BAD2", 0).await;
+    let _ = other;
+    let r = route_quote(&app, &token, &["UWS", "MTC"], start, &ov).await;
+    assert_problem(&r, 422, Some("vehicle_id"));
+    assert_eq!(counters(&app, start).await, vec![(0, 0); 3]);
+    assert_eq!(app.count("SELECT count(*) FROM quotes").await, 0);
+
+    // A new route quote replaces the vehicle's open one (its units go back).
+    let a = route_quote(&app, &token, &ZONES, start, &v).await;
+    assert_eq!(a.status, 201, "{}", a.body);
+    let b = route_quote(&app, &token, &["UWS", "MTW"], start, &v).await;
+    assert_eq!(b.status, 201, "{}", b.body);
+    assert_eq!(counters(&app, start).await, vec![(0, 1), (0, 1), (0, 0)]);
+    let r = app.buy(&token, a.body["id"].as_str().unwrap(), "k-a").await;
+    assert_problem(&r, 410, None);
+    // A single quote of one of the route's zones is refused no more than before: it replaces
+    // that zone's unit, and the route can no longer be bought whole.
+    let single = app.quote(&token, "MTW", start, &v).await;
+    assert_eq!(single.status, 201, "{}", single.body);
+    let r = app.buy(&token, b.body["id"].as_str().unwrap(), "k-b").await;
+    assert_problem(&r, 410, None);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
+    assert_eq!(app.balance(&token).await, 1000);
+}
+
+#[tokio::test]
+async fn two_hundred_concurrent_route_buyers_never_oversell_any_zone() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    let admin = city(&app, start, 50).await;
+    // One granted plate in MTW: that slot sells at most 49.
+    let g = app
+        .post(
+            "/api/v1/admin/grants",
+            Some(&admin),
+            json!({"plate": "BUS1", "kind": "transit", "zones": ["MTW"], "from": start.to_rfc3339(), "to": (start + Duration::hours(1)).to_rfc3339(), "level": 1}),
+        )
+        .await;
+    assert_eq!(g.status, 201, "{}", g.body);
+    let routes: [&[&str]; 4] = [
+        &["UWS", "MTW", "MTC"],
+        &["UWS", "MTW"],
+        &["MTW", "MTC"],
+        &["MTC", "UWS"],
+    ];
+    let mut buyers = Vec::new();
+    for i in 0..200 {
+        let (token, _) = app.quick_user(Role::Driver).await;
+        let vehicle = app.vehicle(&token, &format!("RT{i:04}")).await;
+        app.top_up(&token, 5000).await;
+        buyers.push((token, vehicle, routes[i % routes.len()]));
+    }
+    let app = std::sync::Arc::new(app);
+    let mut tasks = Vec::new();
+    for (i, (token, vehicle, zones)) in buyers.into_iter().enumerate() {
+        let app = app.clone();
+        tasks.push(tokio::spawn(async move {
+            let q = route_quote(&app, &token, zones, start, &vehicle).await;
+            if q.status != 201 {
+                return (q.status, q.body, zones);
+            }
+            let p = app
+                .buy(&token, q.body["id"].as_str().unwrap(), &format!("rk{i}"))
+                .await;
+            (p.status, p.body, zones)
+        }));
+    }
+    let mut bought = std::collections::HashMap::<&str, i64>::new();
+    let mut created = 0;
+    let mut refused = 0;
+    for t in tasks {
+        let (status, body, zones) = t.await.unwrap();
+        match status {
+            201 => {
+                created += 1;
+                let passes = body["passes"].as_array().unwrap();
+                assert_eq!(passes.len(), zones.len(), "{body}");
+                for (p, z) in passes.iter().zip(zones) {
+                    assert_eq!(p["zone"], *z);
+                    *bought.entry(z).or_default() += 1;
+                }
+            }
+            409 => {
+                refused += 1;
+                assert!(
+                    body["type"].as_str().unwrap().ends_with("/sold-out"),
+                    "{body}"
+                );
+                assert!(!body["zones"].as_array().unwrap().is_empty(), "{body}");
+            }
+            other => panic!("unexpected answer {other} {body}"),
+        }
+    }
+    assert!(
+        created > 0 && refused > 0,
+        "{created} bought, {refused} refused"
+    );
+    let mut full = 0;
+    let rows: Vec<(String, i32, i32, i32, i32)> =
+        sqlx::query_as("SELECT zone, capacity, granted, sold, held FROM slots WHERE start_at = $1")
+            .bind(start)
+            .fetch_all(&app.state.pool)
+            .await
+            .unwrap();
+    for (zone, capacity, granted, sold, held) in rows {
+        assert!(
+            sold + held <= capacity - granted,
+            "{zone}: sold {sold} + held {held} > {capacity} - {granted}"
+        );
+        assert_eq!(held, 0, "{zone}");
+        if sold == capacity - granted {
+            full += 1;
+        }
+        assert_eq!(
+            sold as i64,
+            *bought.get(zone.as_str()).unwrap_or(&0),
+            "{zone}"
+        );
+        let active = app
+            .count(&format!(
+                "SELECT count(*) FROM passes WHERE zone = '{zone}' AND status = 'active'"
+            ))
+            .await;
+        assert_eq!(active, sold as i64, "{zone}");
+    }
+    assert!(full > 0, "some zone sells out");
+    // Every route bought is whole.
+    assert_eq!(
+        app.count("SELECT count(*) FROM (SELECT route_id FROM passes GROUP BY route_id HAVING count(*) <> (SELECT cardinality(zones) FROM route_quotes r WHERE r.id = route_id)) t")
+            .await,
+        0
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'")
+            .await,
+        created
+    );
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
