@@ -13,6 +13,7 @@ mod driver;
 mod grants;
 pub mod page;
 mod plates;
+mod route_passes;
 mod simulation;
 mod statements;
 pub mod svg;
@@ -80,6 +81,11 @@ pub fn router() -> Router<AppState> {
         .route("/quotes", post(driver::post_quote))
         .route("/quotes/{id}", get(driver::quote))
         .route("/quotes/{id}/buy", post(driver::buy))
+        .route("/routes", get(route_passes::show))
+        .route("/routes/quote", post(route_passes::post_quote))
+        .route("/routes/quotes/{id}", get(route_passes::quote))
+        .route("/routes/quotes/{id}/buy", post(route_passes::buy))
+        .route("/routes/{id}/cancel", post(route_passes::cancel))
         .route("/passes", get(driver::passes))
         .route("/passes/{id}", get(driver::receipt))
         .route("/passes/{id}/cancel", post(driver::cancel))

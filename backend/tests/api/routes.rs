@@ -597,3 +597,150 @@ async fn two_hundred_concurrent_route_buyers_never_oversell_any_zone() {
     );
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
+
+/// The value of a hidden form field in a page.
+fn hidden(html: &str, name: &str) -> String {
+    let at = html
+        .find(&format!("name=\"{name}\" value=\""))
+        .unwrap_or_else(|| panic!("{name} in {html}"));
+    let rest = &html[at + name.len() + 15..];
+    rest[..rest.find('"').unwrap()].to_string()
+}
+
+#[tokio::test]
+async fn a_driver_buys_a_three_zone_route_from_the_page_and_sees_one_total() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 2);
+    let admin = city(&app, start, 5).await;
+    // Forecast savings of 100, 50 and 20 s/km: over 0.3 km each, 30 + 15 + 6 = 51 s.
+    for (z, saving) in [("UWS", 100.0), ("MTW", 50.0), ("MTC", 20.0)] {
+        sqlx::query("INSERT INTO slot_forecasts (zone, start_at, gamma, tau, entitled_s_per_km, non_entitled_s_per_km, without_pass_s_per_km, computed_at) VALUES ($1, $2, 0.1, 0.8, 60, 60 + $3, 80, now())")
+            .bind(z)
+            .bind(start)
+            .bind(saving)
+            .execute(&app.state.pool)
+            .await
+            .unwrap();
+    }
+    let (token, v, _) = driver(&app, "PAGE1", 2000).await;
+    let tz = app.tz();
+    let (date, hour) = (tz.date_of(start), tz.hour_of(start));
+
+    // The picker: a labelled checkbox per zone, keyboard-reachable.
+    let (st, html) = page(
+        &app,
+        &token,
+        "GET",
+        &format!("/routes?date={date}&hour={hour}"),
+        &[],
+    )
+    .await;
+    assert_eq!(st, 200, "{html}");
+    for z in ZONES {
+        assert!(
+            html.contains(&format!(
+                "<input type=\"checkbox\" name=\"zones\" value=\"{z}\" id=\"zone-{z}\""
+            )),
+            "{z}: {html}"
+        );
+        assert!(
+            html.contains(&format!("<label class=\"route-cell\" for=\"zone-{z}\">")),
+            "{html}"
+        );
+    }
+    let start_s = hidden(&html, "start");
+    assert_eq!(start_s.parse::<DateTime<Utc>>().unwrap(), start);
+
+    let form = [
+        ("zones", "UWS"),
+        ("zones", "MTW"),
+        ("zones", "MTC"),
+        ("start", start_s.as_str()),
+        ("vehicle_id", v.as_str()),
+    ];
+    let (st, loc) = page(&app, &token, "POST", "/routes/quote", &form).await;
+    assert_eq!(st, 303, "{loc}");
+    assert!(loc.starts_with("/routes/quotes/"), "{loc}");
+    let quote_path = loc.split_whitespace().next().unwrap().to_string();
+    let quote_path = &quote_path[..quote_path.find('<').unwrap_or(quote_path.len())];
+    let (st, html) = page(&app, &token, "GET", quote_path, &[]).await;
+    assert_eq!(st, 200, "{html}");
+    assert!(html.contains("id=\"route-total\">$12.00<"), "{html}");
+    assert!(html.contains("id=\"route-saved\">about 51 s<"), "{html}");
+    assert!(html.contains("Buy the route for $12.00"), "{html}");
+    let key = hidden(&html, "idempotency_key");
+
+    let (st, loc) = page(
+        &app,
+        &token,
+        "POST",
+        &format!("{quote_path}/buy"),
+        &[("idempotency_key", key.as_str())],
+    )
+    .await;
+    assert_eq!(st, 303, "{loc}");
+    let (st, html) = page(&app, &token, "GET", quote_path, &[]).await;
+    assert_eq!(st, 200, "{html}");
+    assert!(html.contains("Bought: 3 passes for $12.00."), "{html}");
+    assert_eq!(app.balance(&token).await, 800);
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE status = 'active'")
+            .await,
+        3
+    );
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_transactions WHERE kind = 'purchase'")
+            .await,
+        1
+    );
+    // A double submit of the same form buys once.
+    let (st, _) = page(
+        &app,
+        &token,
+        "POST",
+        &format!("{quote_path}/buy"),
+        &[("idempotency_key", key.as_str())],
+    )
+    .await;
+    assert_eq!(st, 303);
+    assert_eq!(app.balance(&token).await, 800);
+
+    // A sold-out zone is named in the refusal on the page, and nothing is held.
+    app.slot(&admin, "MTW", start, 400, 1).await;
+    let (other, ov, _) = driver(&app, "PAGE2", 2000).await;
+    let form = [
+        ("zones", "UWS"),
+        ("zones", "MTW"),
+        ("start", start_s.as_str()),
+        ("vehicle_id", ov.as_str()),
+    ];
+    let (st, html) = page(&app, &other, "POST", "/routes/quote", &form).await;
+    assert_eq!(st, 409, "{html}");
+    assert!(html.contains("role=\"alert\" id=\"form-error\""), "{html}");
+    assert!(html.contains("zone(s) MTW"), "{html}");
+    // The picked zones stay picked.
+    assert!(
+        html.contains("value=\"UWS\" id=\"zone-UWS\" checked"),
+        "{html}"
+    );
+    assert_eq!(counters(&app, start).await, vec![(1, 0); 3]);
+
+    // Cancelling from the page refunds the whole route.
+    let route_id = quote_path.trim_start_matches("/routes/quotes/");
+    let (st, _) = page(
+        &app,
+        &token,
+        "POST",
+        &format!("/routes/{route_id}/cancel"),
+        &[],
+    )
+    .await;
+    assert_eq!(st, 303);
+    let (_, html) = page(&app, &token, "GET", quote_path, &[]).await;
+    assert!(
+        html.contains("This route was cancelled and $12.00 refunded"),
+        "{html}"
+    );
+    assert_eq!(app.balance(&token).await, 2000);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
