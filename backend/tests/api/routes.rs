@@ -744,3 +744,81 @@ async fn a_driver_buys_a_three_zone_route_from_the_page_and_sees_one_total() {
     assert_eq!(app.balance(&token).await, 2000);
     assert_eq!(app.ledger_audit().await, (0, 0));
 }
+
+#[tokio::test]
+async fn the_openapi_document_declares_route_quotes_purchases_and_refusals() {
+    let app = spawn_app().await;
+    let doc = app.get("/api/openapi.json", None).await.body;
+    if let Ok(dir) = std::env::var("PP_DUMP_OPENAPI") {
+        // The document and one answer of each kind, for checking them against it by hand.
+        std::fs::write(format!("{dir}/openapi.json"), doc.to_string()).unwrap();
+        let start = hour_from_now(&app, 2);
+        let admin = city(&app, start, 1).await;
+        let (token, v, _) = driver(&app, "DOC1", 5000).await;
+        let q = route_quote(&app, &token, &ZONES, start, &v).await;
+        let p = app
+            .buy(&token, q.body["id"].as_str().unwrap(), "doc-1")
+            .await;
+        let (t2, v2, _) = driver(&app, "DOC2", 5000).await;
+        let refused = route_quote(&app, &t2, &ZONES, start, &v2).await;
+        let single = app.quote(&t2, "UWS", start + Duration::hours(1), &v2).await;
+        app.slot(&admin, "UWS", start + Duration::hours(1), 100, 3)
+            .await;
+        let single2 = app.quote(&t2, "UWS", start + Duration::hours(1), &v2).await;
+        let bought = app
+            .buy(&t2, single2.body["id"].as_str().unwrap(), "doc-2")
+            .await;
+        let c = app
+            .post(
+                &format!("/api/v1/routes/{}/cancel", q.body["id"].as_str().unwrap()),
+                Some(&token),
+                json!({}),
+            )
+            .await;
+        let all = json!({"QuoteAnswer": [q.body, single2.body], "PurchaseAnswer": [p.body, bought.body],
+                         "Problem": [refused.body, single.body], "RouteReceipt": [c.body]});
+        std::fs::write(format!("{dir}/answers.json"), all.to_string()).unwrap();
+    }
+    let schemas = &doc["components"]["schemas"];
+    let one_of = |name: &str| -> Vec<String> {
+        schemas[name]["oneOf"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{name}: {}", schemas[name]))
+            .iter()
+            .map(|s| s["$ref"].as_str().unwrap_or("").to_string())
+            .collect()
+    };
+    assert_eq!(
+        one_of("QuoteAnswer"),
+        [
+            "#/components/schemas/Quote",
+            "#/components/schemas/RouteQuote"
+        ]
+    );
+    assert_eq!(
+        one_of("PurchaseAnswer"),
+        [
+            "#/components/schemas/Pass",
+            "#/components/schemas/RouteReceipt"
+        ]
+    );
+    let quote_201 = &doc["paths"]["/api/v1/quotes"]["post"]["responses"]["201"];
+    assert_eq!(
+        quote_201["content"]["application/json"]["schema"]["$ref"],
+        "#/components/schemas/QuoteAnswer"
+    );
+    let req = &schemas["QuoteRequest"];
+    assert!(req["properties"]["zones"].is_object(), "{req}");
+    assert!(
+        !req["required"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f == "zone"),
+        "{req}"
+    );
+    assert!(schemas["Problem"]["properties"]["zones"].is_object());
+    for p in ["/api/v1/routes/{id}", "/api/v1/routes/{id}/cancel"] {
+        assert!(doc["paths"][p].is_object(), "{p}");
+    }
+}
