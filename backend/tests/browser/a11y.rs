@@ -220,6 +220,27 @@ async fn axe_finds_no_violation_on_any_page() {
         &format!("/wallet/statements/{}", day.format("%Y-%m")),
     )
     .await;
+    // A route: zones picked with the checkboxes of the map's grid; a refusal naming the sold-out
+    // zone (C5), then a quote of two zones, bought.
+    let hour = app.tz().hour_of(sale);
+    a.visit("route picker", &format!("/routes?date={day}&hour={hour}"))
+        .await;
+    b.click_here("#zone-C1").await;
+    b.click_here("#zone-C5").await;
+    b.click_css("#get-route-quote").await;
+    assert!(b.text_of("#form-error").await.contains("C5"));
+    a.here("route picker, a zone sold out").await;
+    b.click_here("#zone-C5").await;
+    b.click_here("#zone-C3").await;
+    b.click_css("#get-route-quote").await;
+    assert!(b.current_url().await.contains("/routes/quotes/"));
+    a.here("route quote").await;
+    b.click_css("#buy").await;
+    assert!(b
+        .text_of("#route-status")
+        .await
+        .starts_with("Bought: 2 passes"));
+    a.here("route, bought").await;
     a.visit("not found", "/quotes/not-a-uuid").await;
     a.visit("a page for admins, as a driver", "/admin").await;
     b.click_css("form.signout button").await;
