@@ -45,6 +45,15 @@ pub enum AppError {
         price_cents: i64,
         max_price_cents: i64,
     },
+    /// 404/409/422 refusing some zones of a route (`route_passes`): like `Conflict`, with
+    /// `"field": "zones"` and the zones named in the body's `zones`.
+    #[error("{detail}")]
+    Zones {
+        status: StatusCode,
+        kind: &'static str,
+        detail: String,
+        zones: Vec<String>,
+    },
     #[error("too many requests")]
     RateLimited { retry_after_s: u64 },
     #[error("the database is unavailable")]
@@ -100,7 +109,9 @@ impl AppError {
 
     pub fn status(&self) -> StatusCode {
         match self {
-            AppError::Invalid { status, .. } | AppError::Conflict { status, .. } => *status,
+            AppError::Invalid { status, .. }
+            | AppError::Conflict { status, .. }
+            | AppError::Zones { status, .. } => *status,
             AppError::PriceAboveMax { .. } => StatusCode::CONFLICT,
             AppError::Unauthorized => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
@@ -113,7 +124,9 @@ impl AppError {
 
     fn kind(&self) -> &'static str {
         match self {
-            AppError::Invalid { kind, .. } | AppError::Conflict { kind, .. } => kind,
+            AppError::Invalid { kind, .. }
+            | AppError::Conflict { kind, .. }
+            | AppError::Zones { kind, .. } => kind,
             AppError::PriceAboveMax { .. } => "price-above-max",
             AppError::Unauthorized => "unauthorized",
             AppError::Forbidden(_) => "forbidden",
@@ -129,6 +142,7 @@ impl AppError {
         match self {
             AppError::Invalid { field, .. } | AppError::Conflict { field, .. } => field.as_deref(),
             AppError::PriceAboveMax { .. } => Some("max_price_cents"),
+            AppError::Zones { .. } => Some("zones"),
             _ => None,
         }
     }
@@ -147,6 +161,9 @@ pub struct Problem {
     /// The current price, when a one-step purchase was refused for its `max_price_cents`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub price_cents: Option<i64>,
+    /// The zones of a route that refused it (a route quote or purchase, see `route_passes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zones: Option<Vec<String>>,
     pub request_id: String,
 }
 
@@ -198,6 +215,10 @@ impl IntoResponse for AppError {
             field: self.field().map(str::to_string),
             price_cents: match &self {
                 AppError::PriceAboveMax { price_cents, .. } => Some(*price_cents),
+                _ => None,
+            },
+            zones: match &self {
+                AppError::Zones { zones, .. } => Some(zones.clone()),
                 _ => None,
             },
             request_id,

@@ -17,6 +17,8 @@
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
 //! - [`one_step`]: the one-step purchase at the published price (no quote), written in group
 //!   commits by [`group_commit`] (concurrent requests in one transaction, each its own answer).
+//! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel),
+//!   [`route_passes`] (one quote, purchase and refund for the zones of a trip).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
 //! - [`grants`]: authority grants (plates the city entitles without a pass, at a priority level).
 //! - [`policy`] (zone policies), [`delay_tables`] (grid_sim sweeps cached in PostgreSQL),
@@ -65,6 +67,7 @@ pub mod problems;
 pub mod quotes;
 pub mod rate_limit;
 pub mod reports;
+pub mod route_passes;
 pub mod sessions;
 pub mod settlement;
 pub mod simulate;

@@ -12,5 +12,6 @@ mod one_step;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
+mod routes;
 mod tiers;
 mod trust;
