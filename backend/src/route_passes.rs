@@ -29,9 +29,12 @@
 //! Each zone of a route is an ordinary quote row (`quotes.route_quote_id`) and, bought, an
 //! ordinary pass row (`passes.route_id`): the slots' counters, the expiry sweep
 //! (`release_expired`), the entitlement feed, settlement and statements treat them as any other.
-//! Locks are taken in zone order (slot rows `ORDER BY zone FOR UPDATE`), so that overlapping
-//! routes bought at once never deadlock on each other; a slot's room is checked under its lock,
-//! so no zone is ever oversold.
+//! Slot rows are locked in zone order (`ORDER BY zone FOR NO KEY UPDATE`, which does not block
+//! the foreign-key checks of quote and pass inserts), so that overlapping routes bought at once
+//! never deadlock on each other; a slot's room is checked under its lock, so no zone is ever
+//! oversold. The locks are held briefly: a route quote holds every unit in one statement, and a
+//! purchase turns the held units into sold ones in its last statement, after the ledger
+//! transaction and the passes.
 
 use std::collections::HashSet;
 
@@ -401,6 +404,41 @@ fn refusal_of(o: &ZoneOffer, now: DateTime<Utc>) -> Option<ZoneRefusal> {
     }
 }
 
+/// Lock the route's slot rows in zone order and, when every one is on sale, not over, has room
+/// and does not already entitle the plate, hold one unit in each (one statement). True when held.
+async fn hold_all(
+    conn: &mut PgConnection,
+    zones: &[String],
+    start: DateTime<Utc>,
+    now: DateTime<Utc>,
+    plate: &str,
+) -> Result<bool, sqlx::Error> {
+    // FOR NO KEY UPDATE: it queues overlapping routes (and the single-zone statements, which
+    // lock with FOR UPDATE) on the slot rows, but not the foreign-key checks of the quote and
+    // pass inserts (FOR KEY SHARE), which lock in no particular order.
+    let r = sqlx::query(
+        "WITH l AS (
+             SELECT zone, start_at,
+                    (status = 'published' AND end_at > $3 AND sold + held < capacity - granted
+                     AND NOT EXISTS (SELECT 1 FROM passes p WHERE p.zone = slots.zone AND p.start_at = $2 AND p.plate = $4 AND p.status = 'active')
+                     AND NOT EXISTS (SELECT 1 FROM granted_levels(slots.zone, $2) g WHERE g.plate = $4)) AS ok
+             FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR NO KEY UPDATE
+         ), go AS (
+             SELECT count(*) FILTER (WHERE ok) = $5 AS all_ok FROM l
+         )
+         UPDATE slots s SET held = s.held + 1 FROM l, go
+         WHERE go.all_ok AND s.zone = l.zone AND s.start_at = l.start_at",
+    )
+    .bind(zones)
+    .bind(start)
+    .bind(now)
+    .bind(plate)
+    .bind(zones.len() as i64)
+    .execute(&mut *conn)
+    .await?;
+    Ok(r.rows_affected() == zones.len() as u64)
+}
+
 /// Hold one unit in every zone of a route for one of the driver's vehicles, or none.
 pub async fn create_route_quote(
     state: &AppState,
@@ -426,14 +464,16 @@ pub async fn create_route_quote(
     let now = state.clock.now();
     let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
     let mut tx = state.pool.begin().await?;
-    let plate: Option<String> = sqlx::query_scalar(
-        "SELECT plate FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
+    // A hold commits without waiting for the WAL flush, as single quotes do (`QUOTE_SQL`): a hold
+    // lost in a crash is a quote that never existed, its units gone with it.
+    let plate: Option<(String, String)> = sqlx::query_as(
+        "SELECT plate, set_config('synchronous_commit', 'off', true) FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
     )
     .bind(vehicle_id)
     .bind(user_id)
     .fetch_optional(&mut *tx)
     .await?;
-    let Some(plate) = plate else {
+    let Some((plate, _)) = plate else {
         return Err(RouteError::UnknownVehicle);
     };
     let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
@@ -453,39 +493,32 @@ pub async fn create_route_quote(
             zones: unknown,
         });
     }
-    // The slot rows, locked in zone order (overlapping routes never wait on each other in a cycle).
-    sqlx::query(
-        "SELECT 1 FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR UPDATE",
-    )
-    .bind(&sorted)
-    .bind(start.at())
-    .execute(&mut *tx)
-    .await?;
     replace_open_quotes(&mut tx, vehicle_id, &sorted, start.at()).await?;
-    release_expired_in(&mut tx, &sorted, start.at(), now).await?;
+    // The common case in one statement: every slot locked (in zone order) and, when all have
+    // room, one unit held in each. Otherwise say why, after giving back expired quotes' units.
+    let mut held = hold_all(&mut tx, &sorted, start.at(), now, &plate).await?;
+    if !held {
+        let offered = offers(&mut tx, &codes, start.at(), &plate, user_id).await?;
+        let only_full = offered
+            .iter()
+            .all(|o| matches!(refusal_of(o, now), None | Some(ZoneRefusal::SoldOut)));
+        if only_full {
+            release_expired_in(&mut tx, &sorted, start.at(), now).await?;
+            held = hold_all(&mut tx, &sorted, start.at(), now, &plate).await?;
+        }
+    }
+    // The prices (and discounts) of the held units: the slot rows are locked by this transaction.
     let offered = offers(&mut tx, &codes, start.at(), &plate, user_id).await?;
-    let refused: Vec<(String, ZoneRefusal)> = offered
-        .iter()
-        .filter_map(|o| refusal_of(o, now).map(|r| (o.zone.clone(), r)))
-        .collect();
-    if !refused.is_empty() {
+    if !held {
+        let refused: Vec<(String, ZoneRefusal)> = offered
+            .iter()
+            .filter_map(|o| refusal_of(o, now).map(|r| (o.zone.clone(), r)))
+            .collect();
+        if refused.is_empty() {
+            return Err(RouteError::Concurrent);
+        }
         // Dropping the transaction rolls back the replaced quotes too: a refusal changes nothing.
         return Err(zones_refusal("the route cannot be held", &refused));
-    }
-    let held = sqlx::query(
-        "UPDATE slots SET held = held + 1 WHERE zone = ANY($1) AND start_at = $2 AND status = 'published' AND end_at > $3 AND sold + held < capacity - granted",
-    )
-    .bind(&sorted)
-    .bind(start.at())
-    .bind(now)
-    .execute(&mut *tx)
-    .await?;
-    if held.rows_affected() != codes.len() as u64 {
-        return Err(RouteError::Internal(format!(
-            "held {} of {} zones under lock",
-            held.rows_affected(),
-            codes.len()
-        )));
     }
     let items: Vec<RouteQuoteItem> = offered
         .iter()
@@ -503,24 +536,17 @@ pub async fn create_route_quote(
     let total: i64 = items.iter().map(|i| i.price_cents).sum();
     let discount: i64 = items.iter().map(|i| i.discount_cents).sum();
     let id = Uuid::new_v4();
-    sqlx::query("INSERT INTO route_quotes (id, user_id, vehicle_id, start_at, zones, total_cents, status, created_at, expires_at) VALUES ($1, $2, $3, $4, $5, $6, 'open', $7, $8)")
-        .bind(id)
-        .bind(user_id)
-        .bind(vehicle_id)
-        .bind(start.at())
-        .bind(&codes)
-        .bind(total)
-        .bind(now)
-        .bind(expires_at)
-        .execute(&mut *tx)
-        .await?;
     let ids: Vec<Uuid> = items.iter().map(|_| Uuid::new_v4()).collect();
     let prices: Vec<i64> = items.iter().map(|i| i.price_cents).collect();
     let discounts: Vec<i64> = items.iter().map(|i| i.discount_cents).collect();
     let r = sqlx::query(
-        "INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level, route_quote_id)
-         SELECT i.id, $1, $2, i.zone, $3, i.price, i.discount, 'open', $4, $5, 1, $6
-         FROM unnest($7::uuid[], $8::text[], $9::bigint[], $10::bigint[]) AS i(id, zone, price, discount)",
+        "WITH rq AS (
+             INSERT INTO route_quotes (id, user_id, vehicle_id, start_at, zones, total_cents, status, created_at, expires_at)
+             VALUES ($6, $1, $2, $3, $8, $11, 'open', $4, $5) RETURNING id
+         )
+         INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level, route_quote_id)
+         SELECT i.id, $1, $2, i.zone, $3, i.price, i.discount, 'open', $4, $5, 1, rq.id
+         FROM unnest($7::uuid[], $8::text[], $9::bigint[], $10::bigint[]) AS i(id, zone, price, discount), rq",
     )
     .bind(user_id)
     .bind(vehicle_id)
@@ -532,6 +558,7 @@ pub async fn create_route_quote(
     .bind(&codes)
     .bind(&prices)
     .bind(&discounts)
+    .bind(total)
     .execute(&mut *tx)
     .await;
     match r {
@@ -641,44 +668,13 @@ pub async fn purchase(
     if items.len() != rq.zones.len() || items.iter().any(|i| i.2 != "open") {
         return Err(RouteError::QuoteExpired);
     }
-    let mut sorted = rq.zones.clone();
-    sorted.sort();
-    let slots: Vec<(String, String, DateTime<Utc>)> = sqlx::query_as(
-        "SELECT zone, status, end_at FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR UPDATE",
-    )
-    .bind(&sorted)
-    .bind(rq.start_at)
-    .fetch_all(&mut *tx)
-    .await?;
-    let off: Vec<(String, ZoneRefusal)> = rq
-        .zones
-        .iter()
-        .filter_map(|z| match slots.iter().find(|s| &s.0 == z) {
-            Some((_, st, _)) if st != "published" => Some((z.clone(), ZoneRefusal::NotOnSale)),
-            Some((_, _, end)) if *end <= now => Some((z.clone(), ZoneRefusal::Over)),
-            Some(_) => None,
-            None => Some((z.clone(), ZoneRefusal::NotOnSale)),
-        })
-        .collect();
-    if !off.is_empty() {
-        return Err(zones_refusal("the route is no longer on sale", &off));
-    }
-    // The held units become sold units (CHECK: sold + held <= capacity).
     sqlx::query(
-        "UPDATE slots SET sold = sold + 1, held = held - 1 WHERE zone = ANY($1) AND start_at = $2",
+        "WITH q AS (UPDATE quotes SET status = 'used' WHERE route_quote_id = $1)
+         UPDATE route_quotes SET status = 'used' WHERE id = $1",
     )
-    .bind(&sorted)
-    .bind(rq.start_at)
+    .bind(quote_id)
     .execute(&mut *tx)
     .await?;
-    sqlx::query("UPDATE quotes SET status = 'used' WHERE route_quote_id = $1")
-        .bind(quote_id)
-        .execute(&mut *tx)
-        .await?;
-    sqlx::query("UPDATE route_quotes SET status = 'used' WHERE id = $1")
-        .bind(quote_id)
-        .execute(&mut *tx)
-        .await?;
     let memo = format!(
         "route {} {} plate {}",
         rq.zones.join("+"),
@@ -768,6 +764,43 @@ pub async fn purchase(
             return Err(RouteError::KeyReused)
         }
         Err(e) => return Err(e.into()),
+    }
+    // Last, so that the slot rows stay locked for one statement and the commit: the held units
+    // become sold units in every zone still on sale, in zone order, or in none.
+    let mut sorted = rq.zones.clone();
+    sorted.sort();
+    let sold = sqlx::query(
+        "WITH l AS (
+             SELECT zone, start_at, (status = 'published' AND end_at > $3) AS ok
+             FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR NO KEY UPDATE
+         ), go AS (
+             SELECT count(*) FILTER (WHERE ok) = $4 AS all_ok FROM l
+         )
+         UPDATE slots s SET sold = s.sold + 1, held = s.held - 1 FROM l, go
+         WHERE go.all_ok AND s.zone = l.zone AND s.start_at = l.start_at",
+    )
+    .bind(&sorted)
+    .bind(rq.start_at)
+    .bind(now)
+    .bind(sorted.len() as i64)
+    .execute(&mut *tx)
+    .await?;
+    if sold.rows_affected() != sorted.len() as u64 {
+        let on_sale: Vec<String> = sqlx::query_scalar(
+            "SELECT zone FROM slots WHERE zone = ANY($1) AND start_at = $2 AND status = 'published' AND end_at > $3",
+        )
+        .bind(&sorted)
+        .bind(rq.start_at)
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        let off: Vec<(String, ZoneRefusal)> = rq
+            .zones
+            .iter()
+            .filter(|z| !on_sale.contains(z))
+            .map(|z| (z.clone(), ZoneRefusal::NotOnSale))
+            .collect();
+        return Err(zones_refusal("the route is no longer on sale", &off));
     }
     tx.commit().await?;
     for z in &rq.zones {
@@ -883,7 +916,7 @@ pub async fn cancel_route(
         None
     };
     sqlx::query(
-        "SELECT 1 FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR UPDATE",
+        "SELECT 1 FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR NO KEY UPDATE",
     )
     .bind(&zones)
     .bind(start)
