@@ -515,13 +515,28 @@ async fn two_hundred_concurrent_route_buyers_never_oversell_any_zone() {
     for (i, (token, vehicle, zones)) in buyers.into_iter().enumerate() {
         let app = app.clone();
         tasks.push(tokio::spawn(async move {
-            let q = route_quote(&app, &token, zones, start, &vehicle).await;
+            // A 503 (the pool saturated on a loaded machine; it changes nothing and says
+            // `Retry-After: 1`) is retried as a client does: the purchase with the same key.
+            let mut q = route_quote(&app, &token, zones, start, &vehicle).await;
+            for _ in 0..30 {
+                if q.status != 503 {
+                    break;
+                }
+                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                q = route_quote(&app, &token, zones, start, &vehicle).await;
+            }
             if q.status != 201 {
                 return (q.status, q.body, zones);
             }
-            let p = app
-                .buy(&token, q.body["id"].as_str().unwrap(), &format!("rk{i}"))
-                .await;
+            let qid = q.body["id"].as_str().unwrap().to_string();
+            let mut p = app.buy(&token, &qid, &format!("rk{i}")).await;
+            for _ in 0..30 {
+                if p.status != 503 {
+                    break;
+                }
+                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                p = app.buy(&token, &qid, &format!("rk{i}")).await;
+            }
             (p.status, p.body, zones)
         }));
     }
