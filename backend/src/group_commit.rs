@@ -111,39 +111,57 @@ where
 }
 
 /// One lane: take a batch, run it, answer it; again while requests wait.
-async fn lane<O, R, K>(inner: Arc<Inner<O, R, K>>)
+fn lane<O, R, K>(inner: Arc<Inner<O, R, K>>) -> Pin<Box<dyn Future<Output = ()> + Send>>
 where
     O: Send + 'static,
     R: Send + 'static,
-    K: Hash + Eq,
+    K: Hash + Eq + Send + 'static,
+{
+    Box::pin(lane_loop(inner))
+}
+
+async fn lane_loop<O, R, K>(inner: Arc<Inner<O, R, K>>)
+where
+    O: Send + 'static,
+    R: Send + 'static,
+    K: Hash + Eq + Send + 'static,
 {
     // Gives the lane and its batch's keys back even if a batch panics (its requests then see
-    // `Lost`).
-    struct Release<'a, O, R, K: Hash + Eq> {
-        queue: &'a Mutex<Queue<O, R, K>>,
+    // `Lost`); a lane that ends that way starts a new one when requests still wait.
+    struct Release<O: Send + 'static, R: Send + 'static, K: Hash + Eq + Send + 'static> {
+        inner: Arc<Inner<O, R, K>>,
         keys: Vec<K>,
         running: bool,
     }
-    impl<O, R, K: Hash + Eq> Drop for Release<'_, O, R, K> {
+    impl<O: Send + 'static, R: Send + 'static, K: Hash + Eq + Send + 'static> Drop
+        for Release<O, R, K>
+    {
         fn drop(&mut self) {
-            if let Ok(mut q) = self.queue.lock() {
-                for k in self.keys.drain(..) {
-                    q.busy.remove(&k);
-                }
-                if self.running {
-                    q.running -= 1;
+            let Ok(mut q) = self.inner.queue.lock() else {
+                return;
+            };
+            for k in self.keys.drain(..) {
+                q.busy.remove(&k);
+            }
+            if self.running {
+                match tokio::runtime::Handle::try_current() {
+                    // The lane goes on in a new task (`running` stays counted).
+                    Ok(rt) if !q.waiting.is_empty() => {
+                        rt.spawn(lane(self.inner.clone()));
+                    }
+                    _ => q.running -= 1,
                 }
             }
         }
     }
     let mut release = Release {
-        queue: &inner.queue,
+        inner: inner.clone(),
         keys: Vec::new(),
         running: true,
     };
     loop {
         let batch = {
-            let mut q = inner.queue.lock().expect("group commit queue");
+            let mut q = release.inner.queue.lock().expect("group commit queue");
             for k in release.keys.drain(..) {
                 q.busy.remove(&k);
             }

@@ -13,8 +13,8 @@
 //! slot's room, in queue order. A refused request changes nothing, as alone.
 //!
 //! When the statement fails as a whole (a concurrent transaction took the same plate's pass or
-//! Idempotency-Key between our snapshot and our insert), every request of the batch runs again
-//! alone, so each gets its own answer. (A request refused for room is retried by the caller once
+//! Idempotency-Key between our snapshot and our insert), each half of the batch runs again (and
+//! so on down to single requests), so each gets its own answer. (A request refused for room is retried by the caller once
 //! after the slot's expired quotes gave their units back: see `passes::buy`.)
 //!
 //! This module sits below [`crate::state`] (it needs only a pool and an instant), so the state can
@@ -88,8 +88,9 @@ pub enum Outcome {
 /// `$10` now. One row per request: its position, outcome, plate, price, the new pass's body, and
 /// the stored response of a used key.
 ///
-/// The slots and the wallets of the batch are locked first, each in one order (so concurrent
-/// batches cannot deadlock), and read at their latest committed state; the checks run against
+/// The wallets and then the slots of the batch are locked first (`FOR NO KEY UPDATE`, which
+/// foreign-key checks do not wait for), each in one order (so concurrent batches, cancellations
+/// and route purchases cannot deadlock with them), and read at their latest committed state; the checks run against
 /// those rows; the passing requests take the slot's room in queue order. The balance CHECK
 /// (`wallet_not_negative`), the oversell CHECK (`slots_not_oversold`), the deferred balanced-ledger
 /// trigger and the one-active-pass-per-plate index stay the last word.
@@ -97,17 +98,20 @@ const BUY_SQL: &str = "
 WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::timestamptz[], $5::bigint[], $6::text[], $7::uuid[], $8::uuid[], $9::bytea[])
         WITH ORDINALITY AS r(user_id, vehicle_id, zone, start_at, max_price, key, tx_id, pass_id, request_hash, ord)
-), sl AS (
-    SELECT s.zone, s.start_at, s.status, s.end_at, s.price_cents,
-           greatest(s.capacity - s.granted - s.sold - s.held, 0) AS room
-    FROM slots s WHERE (s.zone, s.start_at) IN (SELECT zone, start_at FROM r)
-    ORDER BY s.zone, s.start_at
-    FOR UPDATE OF s
 ), wl AS (
     SELECT a.id, a.user_id, a.balance FROM accounts a
     WHERE a.kind = 'driver_wallet' AND a.user_id IN (SELECT user_id FROM r)
     ORDER BY a.id
-    FOR UPDATE OF a
+    FOR NO KEY UPDATE OF a
+), sl AS (
+    -- Locked after the wallets (the condition on wl makes it so): wallets before slots, as a
+    -- cancellation and a route purchase lock them.
+    SELECT s.zone, s.start_at, s.status, s.end_at, s.price_cents,
+           greatest(s.capacity - s.granted - s.sold - s.held, 0) AS room
+    FROM slots s WHERE (s.zone, s.start_at) IN (SELECT zone, start_at FROM r)
+      AND (SELECT count(*) FROM wl) >= 0
+    ORDER BY s.zone, s.start_at
+    FOR NO KEY UPDATE OF s
 ), c AS (
     SELECT r.*, v.plate, sl.room, wl.id AS wallet_id,
            coalesce(d.cents, 0) AS discount_cents, sl.price_cents - coalesce(d.cents, 0) AS price_cents,
@@ -195,31 +199,45 @@ pub async fn execute(
     now: DateTime<Utc>,
 ) -> Vec<Result<Outcome, sqlx::Error>> {
     let mut users = std::collections::HashSet::new();
-    let distinct = batch.iter().all(|b| users.insert(b.user_id));
-    if distinct {
+    if batch.iter().all(|b| users.insert(b.user_id)) {
+        split_on_failure(pool, batch, now).await
+    } else {
+        // Never the case through the batcher; alone, each request is its own batch.
+        let mut out = Vec::with_capacity(batch.len());
+        for b in batch {
+            out.extend(split_on_failure(pool, std::slice::from_ref(b), now).await);
+        }
+        out
+    }
+}
+
+type Answers<'a> = std::pin::Pin<
+    Box<dyn std::future::Future<Output = Vec<Result<Outcome, sqlx::Error>>> + Send + 'a>,
+>;
+
+/// Run the batch; when the statement fails as a whole, run each half (and so on), so one
+/// request that collides with a concurrent transaction costs a few statements, not one per
+/// request of its batch.
+fn split_on_failure<'a>(pool: &'a PgPool, batch: &'a [Buy], now: DateTime<Utc>) -> Answers<'a> {
+    Box::pin(async move {
         match run(pool, batch, now).await {
-            Ok(out) => return out.into_iter().map(Ok).collect(),
-            // A concurrent quote purchase took the key or the plate's pass meanwhile: once more,
-            // to answer with the replay or the refusal.
+            Ok(out) => out.into_iter().map(Ok).collect(),
+            // A concurrent quote purchase took the key or the plate's pass meanwhile: once
+            // more, to answer with the replay or the refusal.
             Err(e) if batch.len() == 1 && is_unique_violation(&e, None) => {
-                return vec![run(pool, batch, now)
+                vec![run(pool, batch, now)
                     .await
                     .map(|mut o| o.pop().expect("one row"))]
             }
-            Err(e) if batch.len() == 1 => return vec![Err(e)],
-            // The batch as a whole was refused: each request alone below.
-            Err(_) => {}
+            Err(e) if batch.len() == 1 => vec![Err(e)],
+            Err(_) => {
+                let (a, b) = batch.split_at(batch.len() / 2);
+                let mut out = split_on_failure(pool, a, now).await;
+                out.extend(split_on_failure(pool, b, now).await);
+                out
+            }
         }
-    }
-    let mut out = Vec::with_capacity(batch.len());
-    for b in batch {
-        out.push(
-            run(pool, std::slice::from_ref(b), now)
-                .await
-                .map(|mut o| o.pop().expect("one row per request")),
-        );
-    }
-    out
+    })
 }
 
 async fn run(

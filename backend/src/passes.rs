@@ -266,7 +266,8 @@ WITH r AS (
     SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents, v.plate
     FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
            JOIN vehicles v ON v.id = q.vehicle_id AND v.removed_at IS NULL
-    WHERE q.status = 'open' AND q.expires_at > $7
+    -- A zone of a route is bought only with its route (see route_passes).
+    WHERE q.status = 'open' AND q.expires_at > $7 AND q.route_quote_id IS NULL
     FOR UPDATE OF q
 ), n AS (
     -- Level-1 units are the slot's own; other levels' units are their tier's (lv below).
@@ -549,15 +550,16 @@ pub async fn buy(
     let lost = |_| PurchaseError::Internal("the purchase batch failed".into());
     let mut outcome = state.buys.submit(order.clone()).await.map_err(lost)??;
     if matches!(outcome, Outcome::Refused(Refusal::SoldOut)) {
-        // Full: give back the units of the slot's expired quotes and try once more.
-        let mut conn = state.pool.acquire().await?;
+        // Full: give back the units of the slot's expired quotes (in one transaction, so a
+        // crash cannot leave expired quotes whose units stay held) and try once more.
+        let mut tx = state.pool.begin().await?;
         let released = crate::quotes::release_expired(
-            &mut conn,
+            &mut tx,
             Some((&order.zone, order.start)),
             state.clock.now(),
         )
         .await?;
-        drop(conn);
+        tx.commit().await?;
         if released > 0 {
             outcome = state.buys.submit(order).await.map_err(lost)??;
         }
