@@ -43,6 +43,10 @@ enum Command {
         hours: Option<String>,
         #[arg(long)]
         seed: Option<u64>,
+        /// A built-in city: `demo` (the demo's 12 zones) or `manhattan` (318 zones, seeded if
+        /// missing); --zones then picks among its zones (default: every zone of the database).
+        #[arg(long)]
+        city: Option<String>,
     },
     /// Run the background worker alone (settlements, forecasts, rebate expiry) against DATABASE_URL.
     Worker,
@@ -186,10 +190,19 @@ pub fn main() -> ExitCode {
                 scenario,
                 hours,
                 seed,
+                city,
             } => {
                 config.simulated_clock = true;
                 config.worker = false;
-                simulate_day(config, demo, date, zones, scenario, hours, seed).await
+                let day = DayArgs {
+                    date,
+                    zones,
+                    scenario,
+                    hours,
+                    seed,
+                    city,
+                };
+                simulate_day(config, demo, day).await
             }
             Command::Worker => {
                 let pool = crate::db::pool(&db.url, 4)?;
@@ -308,15 +321,25 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-async fn simulate_day(
-    config: Config,
-    demo: bool,
+/// The options of `backend simulate-day`.
+struct DayArgs {
     date: Option<String>,
     zones: Option<Vec<String>>,
     scenario: Option<u8>,
     hours: Option<String>,
     seed: Option<u64>,
-) -> anyhow::Result<ExitCode> {
+    city: Option<String>,
+}
+
+async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Result<ExitCode> {
+    let DayArgs {
+        date,
+        zones,
+        scenario,
+        hours,
+        seed,
+        city,
+    } = day;
     use std::io::Write;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
@@ -354,6 +377,7 @@ async fn simulate_day(
         from_hour,
         to_hour,
         seed,
+        city,
     };
     let cancel = Arc::new(AtomicBool::new(false));
     let c2 = cancel.clone();
@@ -430,6 +454,19 @@ async fn simulate_day(
     println!("  wall time                       {:>12.1} s", s.wall_s);
     for (worker, n) in &res.workers {
         println!("  zone-hours by {worker:<20} {n:>9}");
+    }
+    let p = &res.phases;
+    println!("Time by phase [s] (settling and buying run beside the simulations):");
+    for (name, v) in [
+        ("plan (zones, prices, drivers, grants)", p.plan_s),
+        ("buy (arrivals, decisions, quotes, purchases)", p.buy_s),
+        ("feeds and queueing", p.feeds_s),
+        ("simulate (grid_sim, all processes)", p.simulate_s),
+        ("detections", p.detections_s),
+        ("settle", p.settle_s),
+        ("simulating beside settling and buying", p.overlap_s),
+    ] {
+        println!("  phase {name:<46} {v:>8.1}");
     }
     if !res.skipped_hours.is_empty() {
         println!("  skipped hours: {}", res.skipped_hours.len());

@@ -21,21 +21,8 @@ pub const DRIVERS: [(&str, &str, &str, i64); 3] = [
     ),
 ];
 
-/// (code, name, row, col, scenario, peak flow, city share)
-pub const ZONES: [(&str, &str, i32, i32, u8, f64, f64); 12] = [
-    ("UWS", "Upper West Side", 0, 0, 1, 250.0, 0.1),
-    ("UES", "Upper East Side", 0, 2, 1, 260.0, 0.1),
-    ("CPK", "Central Park South", 0, 1, 2, 220.0, 0.1),
-    ("MTW", "Midtown West", 1, 0, 2, 320.0, 0.1),
-    ("MTC", "Midtown Center", 1, 1, 3, 350.0, 0.1),
-    ("MTE", "Midtown East", 1, 2, 2, 330.0, 0.1),
-    ("CHE", "Chelsea", 2, 0, 1, 280.0, 0.1),
-    ("FLA", "Flatiron", 2, 1, 2, 300.0, 0.1),
-    ("GRM", "Gramercy", 2, 2, 1, 260.0, 0.1),
-    ("SOH", "SoHo", 3, 0, 1, 240.0, 0.1),
-    ("CHI", "Chinatown", 3, 1, 2, 270.0, 0.1),
-    ("FID", "Financial District", 3, 2, 3, 310.0, 0.1),
-];
+/// The demo city's zones (see [`crate::cities`]).
+pub use crate::cities::DEMO_ZONES as ZONES;
 
 pub struct DemoInfo {
     pub device_token: Option<String>,
@@ -77,25 +64,7 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
         crate::payments::test_credit(state, u.id, cents).await?;
     }
     let mut tx = state.pool.begin().await?;
-    for (code, name, row, col, scenario, peak, share) in ZONES {
-        sqlx::query("INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, 9, $5, $5)")
-            .bind(code)
-            .bind(name)
-            .bind(row)
-            .bind(col)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-        // The optimizer chooses gamma and tau, with the non-entitled delay increase capped at 20 %.
-        sqlx::query("INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, updated_at) VALUES ($1, $2, NULL, NULL, $3, $4, 20, $5)")
-            .bind(code)
-            .bind(scenario as i16)
-            .bind(share)
-            .bind(peak)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-    }
+    crate::cities::ensure_zones(&mut tx, &crate::cities::demo_zones(), now).await?;
     crate::audit::record_as(
         &mut tx,
         Some(admin.id),

@@ -32,6 +32,7 @@
 
 pub mod audit;
 pub mod auth;
+pub mod cities;
 pub mod city_clock;
 pub mod cli;
 pub mod clock;

@@ -45,6 +45,10 @@ pub struct SimRequest {
     pub to_hour: Option<u32>,
     #[serde(default)]
     pub seed: Option<u64>,
+    /// A built-in city (`demo`: the demo's 12 zones, `manhattan`: the research's 318 zones,
+    /// seeded if missing); `zones` then picks among its zones. Default: every zone of the database.
+    #[serde(default)]
+    pub city: Option<String>,
 }
 
 /// Five-number summary for a box plot.
@@ -148,6 +152,30 @@ pub struct SimResult {
     /// Zone-hours simulated per process (`host:pid`): the day's own and each `backend worker`.
     #[serde(default)]
     pub workers: std::collections::BTreeMap<String, i64>,
+    /// Where the day's wall time went.
+    #[serde(default)]
+    pub phases: PhaseTimes,
+}
+
+/// Wall time of the day's phases [s]. Settling an hour and buying the next run beside that hour's
+/// simulations (`overlap_s`: the time both ran), so the phases sum to more than the day.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct PhaseTimes {
+    /// Zones, prices (a pricing run when the day has none), synthetic drivers, grants.
+    pub plan_s: f64,
+    /// Arrivals drawn, drivers' decisions, quotes and purchases.
+    pub buy_s: f64,
+    /// Entitlement feeds read and the zone-hours queued.
+    pub feeds_s: f64,
+    /// From queueing an hour's zone-hours to having all their results (grid_sim, here and in
+    /// the workers).
+    pub simulate_s: f64,
+    /// Detections stored.
+    pub detections_s: f64,
+    /// Settlements (revenue split, rebates, ledger).
+    pub settle_s: f64,
+    /// Time during which simulations ran beside settling and buying.
+    pub overlap_s: f64,
 }
 
 /// A synthetic driver: a user and their verified vehicle.
@@ -405,6 +433,21 @@ struct DayPlan {
     /// The synthetic drivers holding an authority grant in each zone's hours (`[h]`): they drive
     /// in their zone every hour they are granted.
     granted_twins: HashMap<String, Vec<Vec<usize>>>,
+    /// Driver groups: zone `zi` draws its drivers from group `zi % groups` (see [`driver_groups`]).
+    groups: usize,
+}
+
+/// The most driver groups a day uses. Zones of one group share its synthetic drivers (a driver
+/// may drive in several zones in one hour) and are bought and settled one after the other, in
+/// zone order; groups share no wallet and run concurrently. So a wallet's history (purchases,
+/// top-ups, rebates) follows one fixed order whatever runs concurrently: the day's outcome does
+/// not depend on timing, nor on the number of workers.
+const MAX_DRIVER_GROUPS: usize = 12;
+
+/// The number of driver groups of a day of `zones` zones: one per zone up to
+/// [`MAX_DRIVER_GROUPS`] (the 12-zone demo: every zone its own drivers).
+fn driver_groups(zones: usize) -> usize {
+    zones.clamp(1, MAX_DRIVER_GROUPS)
 }
 
 impl DayPlan {
@@ -415,10 +458,25 @@ impl DayPlan {
     fn population(&self, zone: &str) -> &market_sim::Population {
         &self.pops[&self.scenarios[zone]]
     }
+
+    /// The synthetic drivers of zone `zi`'s group.
+    fn drivers_of(&self, zi: usize) -> std::ops::Range<usize> {
+        let per = self.twins.len() / self.groups;
+        let g = zi % self.groups;
+        g * per..(g + 1) * per
+    }
+
+    /// The zones (indices) of each driver group, in zone order.
+    fn chains(&self) -> Vec<Vec<usize>> {
+        (0..self.groups)
+            .map(|g| (g..self.zones.len()).step_by(self.groups).collect())
+            .collect()
+    }
 }
 
 /// One zone's hour after its drivers decided and bought.
 struct ZoneBuys {
+    zi: usize,
     zone: String,
     info: SlotInfo,
     arr: Arrivals,
@@ -443,15 +501,23 @@ fn set_clock(state: &AppState, t: DateTime<Utc>) -> AppResult<()> {
         .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))
 }
 
-/// The drivers of hour `h` in every zone decide and buy (zones concurrently).
+/// The drivers of hour `h` in every zone decide and buy: the driver groups concurrently, the
+/// zones of one group in zone order. Returns the zones' buys in zone order.
 async fn buy_hour(state: &AppState, plan: &DayPlan, h: u32) -> AppResult<Vec<ZoneBuys>> {
-    let per_zone = plan
-        .zones
-        .iter()
-        .enumerate()
-        .map(|(zi, zone)| buy_zone_hour(state, plan, h, zi, zone));
-    let all = futures::future::try_join_all(per_zone).await?;
-    Ok(all.into_iter().flatten().collect())
+    let chains = plan.chains().into_iter().map(|chain| async move {
+        let mut out = Vec::new();
+        for zi in chain {
+            out.extend(buy_zone_hour(state, plan, h, zi, &plan.zones[zi]).await?);
+        }
+        AppResult::Ok(out)
+    });
+    let mut all: Vec<ZoneBuys> = futures::future::try_join_all(chains)
+        .await?
+        .into_iter()
+        .flatten()
+        .collect();
+    all.sort_by_key(|b| b.zi);
+    Ok(all)
 }
 
 /// The drivers of hour `h` in zone `zone` (the `zi`-th) decide and buy.
@@ -464,7 +530,6 @@ async fn buy_zone_hour(
 ) -> AppResult<Option<ZoneBuys>> {
     let (day_start, seed) = (plan.day_start, plan.seed);
     let start = plan.hour_start(h);
-    let per_zone_twins = plan.twins.len() / plan.zones.len();
     let Some(info) = slot_info(state, zone, start).await? else {
         return Ok(None);
     };
@@ -477,9 +542,9 @@ async fn buy_zone_hour(
     let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed, controller))
         .await
         .map_err(|e| AppError::Internal(e.into()))?;
-    // Assign synthetic drivers to the hour's vehicles: each zone has its own drivers (so
-    // that the zones' purchases, which run concurrently, never touch the same wallets).
-    let mut order: Vec<usize> = (zi * per_zone_twins..(zi + 1) * per_zone_twins).collect();
+    // Assign synthetic drivers to the hour's vehicles: the zone's group's drivers (groups run
+    // concurrently and never touch the same wallets; a group's zones run in order).
+    let mut order: Vec<usize> = plan.drivers_of(zi).collect();
     order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(zseed));
     // The zone's granted drivers (its buses, its ambulance) drive every hour they are granted.
     let granted = &plan.granted_twins[zone][h as usize];
@@ -490,6 +555,7 @@ async fn buy_zone_hour(
     let buyers = choose_buyers(&info, &arr, &order, plan.population(zone));
     let paid = purchase(state, plan, zone, start, info.price_cents, &buyers).await?;
     Ok(Some(ZoneBuys {
+        zi,
         zone: zone.to_string(),
         info,
         arr,
@@ -616,17 +682,25 @@ pub async fn run_day_as(
 ) -> AppResult<SimResult> {
     let t0 = std::time::Instant::now();
     let plan = plan_day(state, req).await?;
+    let mut phases = PhaseTimes {
+        plan_s: t0.elapsed().as_secs_f64(),
+        ..PhaseTimes::default()
+    };
     let mut tally = DayTally {
         total: plan.zones.len() * plan.run.len(),
         ..DayTally::default()
     };
+    // The pipeline of hour h: its zone-hours are simulated (by this process and any worker)
+    // while the previous hour is settled and the next hour's drivers buy; then its detections
+    // are stored. A wallet sees, as in a day done hour by hour: the purchases of h + 1, then
+    // the rebates of h - 1 ... in one fixed order (see [`MAX_DRIVER_GROUPS`]).
     let mut pending: Option<Vec<ZoneBuys>> = None;
+    let mut unsettled: Option<(DateTime<Utc>, Vec<SimulatedZoneHour>)> = None;
     for (k, &h) in plan.run.iter().enumerate() {
         if cancelled() {
             break;
         }
         let start = plan.hour_start(h);
-        let end = start + chrono::Duration::hours(1);
         let hour_data = match pending.take() {
             Some(p) => p,
             None => {
@@ -640,22 +714,77 @@ pub async fn run_day_as(
                 }
                 // Before the hour: drivers decide and buy.
                 set_clock(state, start - chrono::Duration::minutes(5))?;
-                buy_hour(state, &plan, h).await?
+                let t = std::time::Instant::now();
+                let b = buy_hour(state, &plan, h).await?;
+                phases.buy_s += t.elapsed().as_secs_f64();
+                b
             }
         };
         if hour_data.len() < plan.zones.len() {
             tally.advance(plan.zones.len() - hour_data.len(), progress);
         }
-        let hour_results = simulate_hour(state, run, start, hour_data).await?;
-        // Five minutes before the next hour: its drivers decide and buy.
-        if let (Some(&next), false) = (plan.run.get(k + 1), cancelled()) {
-            set_clock(state, end - chrono::Duration::minutes(5))?;
-            pending = Some(buy_hour(state, &plan, next).await?);
+        // During the hour: the controllers read the feed; the zone-hours are queued.
+        set_clock(state, start + chrono::Duration::minutes(1))?;
+        let t = std::time::Instant::now();
+        let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
+        let keys: Vec<(String, DateTime<Utc>)> =
+            jobs.iter().map(|j| (j.zone.clone(), start)).collect();
+        crate::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
+        drop(jobs);
+        phases.feeds_s += t.elapsed().as_secs_f64();
+        // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
+        // let the next hour's drivers decide and buy.
+        set_clock(state, start + chrono::Duration::minutes(55))?;
+        let next = plan.run.get(k + 1).copied().filter(|_| !cancelled());
+        let prev = unsettled.take();
+        let t = std::time::Instant::now();
+        let simulate = async {
+            let r = crate::zone_hours::collect(state, run, &keys).await;
+            (r, t.elapsed().as_secs_f64())
+        };
+        let beside = async {
+            let t = std::time::Instant::now();
+            let settled = match prev {
+                Some((s, hour)) => Some(settle_hour(state, &plan, s, hour).await?),
+                None => None,
+            };
+            let settle_s = t.elapsed().as_secs_f64();
+            let t = std::time::Instant::now();
+            let bought = match next {
+                Some(n) => Some(buy_hour(state, &plan, n).await?),
+                None => None,
+            };
+            AppResult::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
+        };
+        let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
+        let (settled, bought, settle_s, buy_s) = beside?;
+        let trips = trips?;
+        phases.simulate_s += simulate_s;
+        phases.settle_s += settle_s;
+        phases.buy_s += buy_s;
+        phases.overlap_s += simulate_s.min(settle_s + buy_s);
+        if let Some(settled) = settled {
+            tally.add(&plan, settled, progress);
         }
-        settle_hour(state, &plan, start, hour_results, &mut tally, progress).await?;
+        pending = bought;
+        let t = std::time::Instant::now();
+        let hour = finish_hour(state, start, vehicles, trips).await?;
+        phases.detections_s += t.elapsed().as_secs_f64();
+        unsettled = Some((start, hour));
+    }
+    if let Some((start, hour)) = unsettled.take() {
+        set_clock(
+            state,
+            start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
+        )?;
+        let t = std::time::Instant::now();
+        let settled = settle_hour(state, &plan, start, hour).await?;
+        phases.settle_s += t.elapsed().as_secs_f64();
+        tally.add(&plan, settled, progress);
     }
     let mut result = summarize(tally, t0.elapsed().as_secs_f64());
     result.workers = crate::zone_hours::by_worker(state, run).await?;
+    result.phases = phases;
     Ok(result)
 }
 
@@ -681,7 +810,7 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
             "hours satisfy 0 <= from_hour < to_hour <= 24",
         ));
     }
-    let zones = resolve_zones(state, req.zones.as_deref()).await?;
+    let zones = resolve_zones(state, req.city.as_deref(), req.zones.as_deref()).await?;
     // The city's local day: its slots, and those whose local hour is in [h0, h1).
     let tz = state.config.city_tz;
     let (day_start, day_end) = tz.day_range(date);
@@ -702,8 +831,9 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     drop(conn);
     let seed = req.seed.unwrap_or(7);
     let pops = populations(&scenarios, seed);
-    let twins = day_twins(state, &zones, (day_start, day_end)).await?;
-    let granted_twins = day_grants(state, &zones, twins.len(), &hours, &run).await?;
+    let groups = driver_groups(zones.len());
+    let twins = day_twins(state, &zones, groups, (day_start, day_end)).await?;
+    let granted_twins = day_grants(state, &zones, twins.len(), groups, &hours, &run).await?;
     Ok(DayPlan {
         day_start,
         zones,
@@ -715,15 +845,30 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
         pops,
         granted_twins,
         twins,
+        groups,
     })
 }
 
-/// The requested zones, validated (default: every zone, in grid order).
-async fn resolve_zones(state: &AppState, requested: Option<&[String]>) -> AppResult<Vec<String>> {
-    let all: Vec<String> =
-        sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
-            .fetch_all(&state.pool)
-            .await?;
+/// The requested zones, validated (default: every zone of the city, in grid order; without a
+/// city, every zone of the database). A built-in city's missing zones are seeded first.
+async fn resolve_zones(
+    state: &AppState,
+    city: Option<&str>,
+    requested: Option<&[String]>,
+) -> AppResult<Vec<String>> {
+    let all: Vec<String> = match city {
+        Some(c) => {
+            let seeds = crate::cities::zones_of(c)?;
+            let mut conn = state.pool.acquire().await?;
+            crate::cities::ensure_zones(&mut conn, &seeds, state.clock.now()).await?;
+            seeds.into_iter().map(|z| z.code).collect()
+        }
+        None => {
+            sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
+                .fetch_all(&state.pool)
+                .await?
+        }
+    };
     let zones: Vec<String> = match requested {
         None => all.clone(),
         Some(z) => {
@@ -784,19 +929,21 @@ fn populations(scenarios: &HashMap<String, u8>, seed: u64) -> HashMap<u8, market
     pops
 }
 
-/// The simulated day's authority grants: in every zone its first synthetic driver drives a bus
-/// (transit, level 2) and, in every third zone (the first, the fourth, ...), its second an
-/// ambulance (emergency, level 3), for the simulated hours. Created once (a rerun of the day finds
+/// The simulated day's authority grants: in every zone a synthetic driver of its group drives a
+/// bus (transit, level 2) and, in every third zone (the first, the fourth, ...), another an
+/// ambulance (emergency, level 3), for the simulated hours (the `k`-th zone of a group: the
+/// group's drivers `2k` and `2k + 1`; with one zone per group, its first two). Created once (a rerun of the day finds
 /// them), through the same service as the admins' grants. Returns each zone's granted drivers per
 /// hour (any grant of a synthetic driver of the zone counts, also an admin's).
 async fn day_grants(
     state: &AppState,
     zones: &[String],
     n_twins: usize,
+    groups: usize,
     hours: &[DateTime<Utc>],
     run: &[u32],
 ) -> AppResult<HashMap<String, Vec<Vec<usize>>>> {
-    let per_zone = n_twins / zones.len();
+    let per_group = n_twins / groups;
     let day_start = hours[0];
     // The grants cover the simulated hours (slot indices `run` of the local day).
     let (Some(&first_h), Some(&last_h)) = (run.first(), run.last()) else {
@@ -809,10 +956,11 @@ async fn day_grants(
     let to = hours[last_h as usize] + chrono::Duration::hours(1);
     let mut out = HashMap::new();
     for (zi, zone) in zones.iter().enumerate() {
-        let first = zi * per_zone;
-        let mut wanted = vec![(first, "transit")];
-        if zi % 3 == 0 && per_zone > 1 {
-            wanted.push((first + 1, "emergency"));
+        let first = (zi % groups) * per_group;
+        let own = first + 2 * (zi / groups);
+        let mut wanted = vec![(own, "transit")];
+        if zi % 3 == 0 && per_group > own - first + 1 {
+            wanted.push((own + 1, "emergency"));
         }
         for (twin, kind) in wanted {
             let plate = twin_plate(twin);
@@ -843,7 +991,7 @@ async fn day_grants(
                     let i = p.strip_prefix("TW")?.parse::<usize>().ok()?;
                     (twin_plate(i) == *p).then_some(i)
                 })
-                .filter(|i| (first..first + per_zone).contains(i))
+                .filter(|i| (first..first + per_group).contains(i))
                 .collect()
         };
         out.insert(zone.clone(), by_hour.iter().map(twins_of).collect());
@@ -851,10 +999,11 @@ async fn day_grants(
     Ok(out)
 }
 
-/// Enough synthetic drivers for the busiest zone-hour, in every zone.
+/// Enough synthetic drivers for the busiest zone-hour, in every driver group.
 async fn day_twins(
     state: &AppState,
     zones: &[String],
+    groups: usize,
     (day_start, day_end): (DateTime<Utc>, DateTime<Utc>),
 ) -> AppResult<Vec<Twin>> {
     let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
@@ -864,12 +1013,13 @@ async fn day_twins(
         .fetch_one(&state.pool)
         .await?;
     let pool_n = ((max_flow * 12.0 * 1.25) as usize).max(100);
-    // Each zone has its own synthetic drivers.
-    ensure_twins(state, pool_n * zones.len()).await
+    // Each driver group has its own synthetic drivers.
+    ensure_twins(state, pool_n * groups).await
 }
 
 /// A zone-hour's vehicles and their drivers, as simulated.
 struct ZoneVehicles {
+    zi: usize,
     zone: String,
     info: SlotInfo,
     arr: Arrivals,
@@ -883,35 +1033,44 @@ struct ZoneVehicles {
 
 /// A zone-hour simulated: its vehicles' outcomes, to settle and tally.
 struct SimulatedZoneHour {
+    zi: usize,
     zone: String,
     info: SlotInfo,
     outcomes: Vec<VehicleOutcome>,
 }
 
-/// During the hour: the controller reads the entitlement feed; grid_sim simulates with exactly
-/// those vehicles entitled, and without Priority Pass for the baseline; the detections are stored.
-/// The zone-hours' simulations are jobs of the queue ([`crate::zone_hours`]): this process and
-/// any `backend worker` on the same database run them.
-async fn simulate_hour(
+/// Zones whose database work (feeds, detections) runs at a time.
+const ZONES_AT_ONCE: usize = 8;
+
+/// During the hour: each zone's controller reads the entitlement feed (zones concurrently), and
+/// grid_sim's runs of each zone-hour are prepared with exactly those vehicles entitled (and
+/// without Priority Pass for the baseline): the jobs of the queue ([`crate::zone_hours`]) that
+/// this process and any `backend worker` on the same database run.
+async fn prepare_hour(
     state: &AppState,
     run: Uuid,
     start: DateTime<Utc>,
     hour_data: Vec<ZoneBuys>,
+) -> AppResult<(Vec<crate::zone_hours::ZoneHourJob>, Vec<ZoneVehicles>)> {
+    use futures::{StreamExt, TryStreamExt};
+    let prepared: Vec<_> = futures::stream::iter(hour_data)
+        .map(|zb| prepare_zone_sim(state, run, start, zb))
+        .buffered(ZONES_AT_ONCE)
+        .try_collect()
+        .await?;
+    Ok(prepared.into_iter().unzip())
+}
+
+/// The hour's simulations done: store each zone's detections (zones concurrently) and return the
+/// vehicles' outcomes, in zone order.
+async fn finish_hour(
+    state: &AppState,
+    start: DateTime<Utc>,
+    vehicles: Vec<ZoneVehicles>,
+    mut trips: HashMap<(String, DateTime<Utc>), crate::zone_hours::ZoneHourTrips>,
 ) -> AppResult<Vec<SimulatedZoneHour>> {
-    set_clock(state, start + chrono::Duration::minutes(1))?;
-    let mut jobs = Vec::new();
-    let mut vehicles = Vec::new();
-    for zb in hour_data {
-        let (job, v) = prepare_zone_sim(state, run, start, zb).await?;
-        jobs.push(job);
-        vehicles.push(v);
-    }
-    let keys: Vec<(String, DateTime<Utc>)> = jobs.iter().map(|j| (j.zone.clone(), start)).collect();
-    crate::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
-    drop(jobs);
-    let mut trips = crate::zone_hours::collect(state, run, &keys).await?;
-    set_clock(state, start + chrono::Duration::minutes(55))?;
-    let mut hour_results = Vec::new();
+    use futures::{StreamExt, TryStreamExt};
+    let mut with_trips = Vec::with_capacity(vehicles.len());
     for v in vehicles {
         let t = trips.remove(&(v.zone.clone(), start)).ok_or_else(|| {
             AppError::Internal(anyhow::anyhow!(
@@ -919,9 +1078,13 @@ async fn simulate_hour(
                 v.zone
             ))
         })?;
-        hour_results.push(finish_zone_sim(state, start, v, t).await?);
+        with_trips.push((v, t));
     }
-    Ok(hour_results)
+    futures::stream::iter(with_trips)
+        .map(|(v, t)| finish_zone_sim(state, start, v, t))
+        .buffered(ZONES_AT_ONCE)
+        .try_collect()
+        .await
 }
 
 /// Read the zone's entitlement feed and prepare grid_sim's runs with and without Priority Pass.
@@ -932,6 +1095,7 @@ async fn prepare_zone_sim(
     zb: ZoneBuys,
 ) -> AppResult<(crate::zone_hours::ZoneHourJob, ZoneVehicles)> {
     let ZoneBuys {
+        zi,
         zone,
         info,
         arr,
@@ -976,6 +1140,7 @@ async fn prepare_zone_sim(
     Ok((
         job,
         ZoneVehicles {
+            zi,
             zone,
             info,
             arr,
@@ -998,6 +1163,7 @@ async fn finish_zone_sim(
         crate::entitlements::store_detections(state, None, chunk).await?;
     }
     Ok(SimulatedZoneHour {
+        zi: sim.zi,
         zone: sim.zone,
         info: sim.info,
         outcomes,
@@ -1072,33 +1238,56 @@ impl DayTally {
     }
 }
 
-/// After the hour: settle each zone-hour and tally it.
+impl DayTally {
+    /// Tally an hour's settled zone-hours (in zone order).
+    fn add(
+        &mut self,
+        plan: &DayPlan,
+        settled: Vec<(SimulatedZoneHour, crate::settlement::Settlement)>,
+        progress: &(dyn Fn(usize, usize) + Send + Sync),
+    ) {
+        for (zh, s) in settled {
+            let pop = plan.population(&zh.zone);
+            self.sum_price += zh.outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
+            let row = zone_hour_result(&zh, s.start, &s, pop, &mut self.drivers);
+            self.result.zone_hours.push(row);
+            self.advance(1, progress);
+        }
+    }
+}
+
+/// After the hour: settle each zone-hour (the driver groups concurrently, the zones of a group in
+/// zone order: a group's settlements credit its drivers' wallets). Returns them in zone order.
 async fn settle_hour(
     state: &AppState,
     plan: &DayPlan,
     start: DateTime<Utc>,
-    hour_results: Vec<SimulatedZoneHour>,
-    tally: &mut DayTally,
-    progress: &(dyn Fn(usize, usize) + Send + Sync),
-) -> AppResult<()> {
-    set_clock(
-        state,
-        start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
-    )?;
-    for zh in hour_results {
-        let zc = ZoneCode::parse(&zh.zone).unwrap();
-        let st = SlotStart::from_datetime(start).unwrap();
-        let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
-            crate::settlement::Outcome::Settled(s)
-            | crate::settlement::Outcome::AlreadySettled(s) => s,
-        };
-        let pop = plan.population(&zh.zone);
-        tally.sum_price += zh.outcomes.iter().map(|o| o.paid_cents).sum::<i64>();
-        let row = zone_hour_result(&zh, start, &s, pop, &mut tally.drivers);
-        tally.result.zone_hours.push(row);
-        tally.advance(1, progress);
+    hour: Vec<SimulatedZoneHour>,
+) -> AppResult<Vec<(SimulatedZoneHour, crate::settlement::Settlement)>> {
+    let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+    let mut chains: Vec<Vec<SimulatedZoneHour>> = (0..plan.groups).map(|_| Vec::new()).collect();
+    for zh in hour {
+        chains[zh.zi % plan.groups].push(zh);
     }
-    Ok(())
+    let chains = chains.into_iter().map(|chain| async move {
+        let mut out = Vec::with_capacity(chain.len());
+        for zh in chain {
+            let zc = ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
+                crate::settlement::Outcome::Settled(s)
+                | crate::settlement::Outcome::AlreadySettled(s) => s,
+            };
+            out.push((zh, s));
+        }
+        AppResult::Ok(out)
+    });
+    let mut all: Vec<_> = futures::future::try_join_all(chains)
+        .await?
+        .into_iter()
+        .flatten()
+        .collect();
+    all.sort_by_key(|(zh, _)| zh.zi);
+    Ok(all)
 }
 
 /// A settled zone-hour's figures; its drivers' outcomes are appended to `drivers` (pure).

@@ -299,6 +299,8 @@ pub struct StartForm {
     to_hour: String,
     #[serde(default)]
     scenario: String,
+    #[serde(default)]
+    city: String,
 }
 
 pub async fn start(
@@ -321,6 +323,10 @@ pub async fn start(
         from_hour: num(&f.from_hour),
         to_hour: num(&f.to_hour),
         seed: None,
+        city: match f.city.trim() {
+            "" => None,
+            c => Some(c.to_string()),
+        },
     };
     match simulate::start(&state, req).await {
         Ok(_) => Ok(see_other("/admin/simulation")),
