@@ -70,7 +70,8 @@ pub struct Job {
 }
 
 /// Claim the next ready job of any kind (skipping rows other workers hold). Jobs whose worker
-/// died are retaken after their lease (the job's `lease_s`, real time).
+/// died are retaken after their lease (the job's `lease_s`, real time). The claim records the
+/// process (`claimed_by`, `host:pid`).
 pub async fn claim(state: &AppState) -> AppResult<Option<Job>> {
     claim_of(state, None).await
 }
@@ -80,7 +81,7 @@ pub async fn claim_of(state: &AppState, kind: Option<&str>) -> AppResult<Option<
     let now = Utc::now();
     sqlx::query("UPDATE jobs SET status = 'queued', locked_until = NULL WHERE status = 'running' AND locked_until < $1").bind(now).execute(&state.pool).await?;
     Ok(sqlx::query_as::<_, Job>(
-        "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1 + make_interval(secs => lease_s)
+        "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1 + make_interval(secs => lease_s), claimed_by = $4
          WHERE id = (SELECT id FROM jobs WHERE status = 'queued' AND run_after <= $2 AND ($3::text IS NULL OR kind = $3)
                      ORDER BY run_after, id FOR UPDATE SKIP LOCKED LIMIT 1)
          RETURNING id, kind, payload, attempts, max_attempts",
@@ -88,6 +89,7 @@ pub async fn claim_of(state: &AppState, kind: Option<&str>) -> AppResult<Option<
     .bind(now)
     .bind(state.clock.now().max(now))
     .bind(kind)
+    .bind(crate::telemetry::worker_name())
     .fetch_optional(&state.pool)
     .await?)
 }

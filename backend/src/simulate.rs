@@ -271,13 +271,12 @@ struct Forecast {
 }
 
 impl SlotInfo {
-    /// The delays [s/km] drivers decide on, with and without a pass: the published forecast,
-    /// else the pricing run's.
+    /// The delays [s/km] drivers decide on, with and without a pass: the pricing run's, the
+    /// basis of the published price. (Not the slot's forecast: workers compute forecasts while
+    /// the day runs, so deciding on them would make the day depend on timing and on the
+    /// number of workers.)
     fn expected_delays(&self) -> (f64, f64) {
-        match self.forecast {
-            Some(f) => (f.entitled_s_per_km, f.non_entitled_s_per_km),
-            None => (self.d_pp, self.d_npp),
-        }
+        (self.d_pp, self.d_npp)
     }
 }
 
@@ -1272,7 +1271,8 @@ async fn settle_hour(
     let chains = chains.into_iter().map(|chain| async move {
         let mut out = Vec::with_capacity(chain.len());
         for zh in chain {
-            let zc = ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            let zc =
+                ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
             let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
                 crate::settlement::Outcome::Settled(s)
                 | crate::settlement::Outcome::AlreadySettled(s) => s,
@@ -1492,6 +1492,9 @@ fn by_income(drivers: &[DriverOutcome]) -> Vec<GroupStats> {
 pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     // Validate the cheap parts now so that a bad request is a 4xx, not a failed run.
     crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    if let Some(c) = &req.city {
+        crate::cities::zones_of(c)?;
+    }
     if !state.clock.is_simulated() {
         return Err(AppError::conflict(
             "clock-not-simulated",

@@ -221,3 +221,50 @@ pub async fn by_worker(state: &AppState, run: Uuid) -> AppResult<BTreeMap<String
     .await?;
     Ok(rows.into_iter().collect())
 }
+
+/// A simulated day's zone-hours: done and in progress per worker (`host:pid`), and queued.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Progress {
+    /// (worker, done, in progress), by worker.
+    pub workers: Vec<(String, i64, i64)>,
+    pub queued: i64,
+}
+
+/// The zone-hours of `run`: done per worker (their results), in progress per worker (claimed
+/// jobs whose lease runs), queued.
+pub async fn progress(state: &AppState, run: Uuid) -> AppResult<Progress> {
+    let done = by_worker(state, run).await?;
+    let prefix = format!("{run}/%");
+    let pending = sqlx::query_as::<_, (String, Option<String>, i64)>(
+        "SELECT status, claimed_by, count(*) FROM jobs
+          WHERE kind = $1 AND status IN ('queued', 'running') AND dedup_key LIKE $2
+          GROUP BY status, claimed_by",
+    )
+    .bind(ZONE_HOUR)
+    .bind(&prefix)
+    .fetch_all(&state.pool)
+    .await?;
+    let mut running: BTreeMap<String, i64> = BTreeMap::new();
+    let mut queued = 0;
+    for (status, worker, n) in pending {
+        if status == "queued" {
+            queued += n;
+        } else {
+            *running
+                .entry(worker.unwrap_or_else(|| "?".into()))
+                .or_default() += n;
+        }
+    }
+    let mut names: Vec<String> = done.keys().chain(running.keys()).cloned().collect();
+    names.sort();
+    names.dedup();
+    let workers = names
+        .into_iter()
+        .map(|w| {
+            let d = done.get(&w).copied().unwrap_or(0);
+            let r = running.get(&w).copied().unwrap_or(0);
+            (w, d, r)
+        })
+        .collect();
+    Ok(Progress { workers, queued })
+}

@@ -1,7 +1,10 @@
 //! A simulated day shared by many processes: `backend simulate-day` queues each zone-hour as a
 //! job; `backend worker` processes on the same database claim them (`FOR UPDATE SKIP LOCKED`).
 //! One worker is killed mid-way and one claim is abandoned on purpose (a crashed worker): the day
-//! still finishes, each zone-hour is done once, and the summary is the one-process day's.
+//! still finishes, each zone-hour is done once, and the summary is the one-process day's. The day
+//! is a slice of the city-size one (`--city manhattan`): 14 of its zones, more than its 12 driver
+//! groups, so that zones share drivers (bought and settled in order), over two hours (the first
+//! hour settled while the second is simulated).
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -33,16 +36,20 @@ fn command(env: &[(String, String)], args: &[&str]) -> Command {
 const DAY: &[&str] = &[
     "simulate-day",
     "--demo",
+    "--city",
+    "manhattan",
     "--zones",
-    "UWS,MTW,MTC",
+    "M08-01,M08-02,M08-03,M08-04,M08-05,M08-06,M08-07,M08-08,M08-09,M08-10,M08-11,M08-12,M08-13,M08-14",
     "--hours",
-    "7-10",
+    "8-10",
     "--seed",
     "5",
 ];
+/// 14 zones x 2 hours.
+const ZONE_HOURS: i64 = 28;
 
 /// The summary lines of the day's output, without what depends on who ran it (wall time, the
-/// processes' names).
+/// processes' names, the time by phase).
 fn summary(stdout: &str) -> Vec<String> {
     stdout
         .lines()
@@ -51,6 +58,7 @@ fn summary(stdout: &str) -> Vec<String> {
                 && !l.contains("wall time")
                 && !l.contains("zone-hours by")
                 && !l.contains(" so far)")
+                && !l.starts_with("  phase ")
         })
         .map(str::to_string)
         .collect()
@@ -94,7 +102,10 @@ async fn a_day_on_two_workers_with_one_killed_and_one_claim_abandoned_equals_the
     let alone = String::from_utf8(out.stdout).unwrap();
     let alone_workers = workers_of(&alone);
     assert_eq!(alone_workers.len(), 1, "{alone}");
-    assert_eq!(alone_workers[0].1, 9, "3 zones x 3 hours: {alone}");
+    assert_eq!(
+        alone_workers[0].1, ZONE_HOURS,
+        "14 zones x 2 hours: {alone}"
+    );
 
     // The same day with two workers beside it.
     let url = backend::testing::fresh_database().await;
@@ -149,7 +160,7 @@ async fn a_day_on_two_workers_with_one_killed_and_one_claim_abandoned_equals_the
             .fetch_one(&pool)
             .await
             .unwrap();
-        if n > 0 || total >= 6 {
+        if n > 0 || total >= ZONE_HOURS / 2 {
             break;
         }
         assert!(
@@ -176,13 +187,24 @@ async fn a_day_on_two_workers_with_one_killed_and_one_claim_abandoned_equals_the
     assert!(summary(&alone).len() >= 10, "{alone}");
     // Each zone-hour once; more than one process took part.
     let by: Vec<(String, i64)> = workers_of(&shared);
-    assert_eq!(by.iter().map(|w| w.1).sum::<i64>(), 9, "{shared}");
+    assert_eq!(by.iter().map(|w| w.1).sum::<i64>(), ZONE_HOURS, "{shared}");
     assert!(by.len() >= 2, "only one process simulated: {shared}");
     let results: i64 = sqlx::query_scalar("SELECT count(*) FROM zone_hour_results")
         .fetch_one(&pool)
         .await
         .unwrap();
-    assert_eq!(results, 9);
+    assert_eq!(results, ZONE_HOURS);
+    // Each zone-hour settled once, and the ledger balances.
+    let settled: i64 =
+        sqlx::query_scalar("SELECT count(*) FROM settlements WHERE zone LIKE 'M08-%'")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+    assert_eq!(settled, ZONE_HOURS);
+    let (unbalanced, off) = backend::ledger::audit(&mut *pool.acquire().await.unwrap())
+        .await
+        .unwrap();
+    assert_eq!((unbalanced, off), (0, 0));
     // The abandoned claim was retaken after its lease and finished.
     let (status, attempts): (String, i32) =
         sqlx::query_as("SELECT status, attempts FROM jobs WHERE id = $1")

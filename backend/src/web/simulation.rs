@@ -22,6 +22,8 @@ struct SimPage {
     simulated_clock: bool,
     default_date: String,
     zones: Vec<String>,
+    /// The built-in cities a day can run on.
+    cities: Vec<(&'static str, String)>,
     run: Option<RunView>,
 }
 
@@ -32,8 +34,10 @@ struct RunView {
     running: bool,
     percent: String,
     progress: String,
-    /// Zone-hours done per process so far.
-    workers: Vec<(String, i64)>,
+    /// Zone-hours per process so far: (process, done, in progress).
+    workers: Vec<(String, i64, i64)>,
+    /// Zone-hours queued, not claimed yet.
+    queued: i64,
     error: String,
     summary: Vec<(String, String)>,
     rows: Vec<Vec<String>>,
@@ -170,16 +174,14 @@ async fn page(
             .fetch_all(&state.pool)
             .await
             .map_err(crate::error::AppError::from)?;
-    let workers = match &run {
-        Some(r) => crate::zone_hours::by_worker(state, r.id)
-            .await?
-            .into_iter()
-            .collect(),
-        None => Vec::new(),
+    let progress = match &run {
+        Some(r) => crate::zone_hours::progress(state, r.id).await?,
+        None => crate::zone_hours::Progress::default(),
     };
     let run = run.map(|r| {
         let mut v = RunView {
-            workers,
+            workers: progress.workers,
+            queued: progress.queued,
             id: r.id.to_string(),
             date: r.date.to_string(),
             status: r.status.clone(),
@@ -276,6 +278,13 @@ async fn page(
         simulated_clock: state.clock.is_simulated(),
         default_date: tomorrow,
         zones,
+        cities: crate::cities::CITIES
+            .iter()
+            .map(|c| {
+                let n = crate::cities::zones_of(c).map(|z| z.len()).unwrap_or(0);
+                (*c, format!("{c} ({n} zones)"))
+            })
+            .collect(),
         run,
     })
 }
