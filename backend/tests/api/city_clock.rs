@@ -262,6 +262,7 @@ async fn the_simulated_day_is_a_local_day_and_its_hours_are_local_hours() {
         from_hour: Some(1),
         to_hour: Some(2),
         seed: None,
+        city: None,
     };
     let res = backend::simulate::run_day(&app.state, &req, &|_, _| {}, &|| false)
         .await

@@ -11,5 +11,6 @@ mod low_income_and_statements;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
+mod simulation_page;
 mod tiers;
 mod trust;
