@@ -176,7 +176,8 @@ mod tests {
         assert_eq!(codes.len(), 318);
         for s in &z {
             crate::domain::ZoneCode::parse(&s.code).unwrap();
-            assert!((100.0..=360.0).contains(&s.peak_flow_veh_h), "{s:?}");
+            // Within the delay tables' flows (50-400 veh/h).
+            assert!((100.0..=400.0).contains(&s.peak_flow_veh_h), "{s:?}");
         }
         let peak = |code: &str| z.iter().find(|s| s.code == code).unwrap().peak_flow_veh_h;
         assert!(peak("M08-10") > peak("M01-01") + 100.0);
