@@ -13,5 +13,6 @@ mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
 mod routes;
+mod simulation_page;
 mod tiers;
 mod trust;
