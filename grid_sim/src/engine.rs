@@ -280,6 +280,15 @@ struct Sim<'a> {
     /// in second `occ_bits_t`.
     occ_bits: Vec<u8>,
     occ_bits_t: i64,
+    /// Vehicles on the bidder lanes of each phase (`sig * 4 + p`), kept up to date whenever a
+    /// vehicle enters or leaves an approach lane (occupancy without scanning lanes).
+    phase_n: Vec<u32>,
+    /// Movements (internal lane, target lane) of each phase's bidder lanes (`sig * 4 + p`;
+    /// unused entries `NONE`): a phase whose movements all have room has a usable green.
+    phase_moves: Vec<[(u32, u32); 4]>,
+    /// Per lane: the most halting vehicles (on it and on the internal lane feeding it) that still
+    /// leave room for one more ([`Sim::room_after`]).
+    room_halts: Vec<i32>,
     // recording
     warmup: i64,
     horizon: i64,
@@ -661,9 +670,17 @@ impl<'a> Sim<'a> {
     /// Whether phase `q` of signal `sig` has a vehicle anywhere on its bidder lanes.
     #[inline]
     fn occupied(&self, sig: usize, q: usize) -> bool {
-        self.net.bidders[sig * 4 + q]
-            .iter()
-            .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
+        self.phase_n[sig * 4 + q] > 0
+    }
+
+    /// A vehicle entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`].
+    #[inline]
+    fn lane_count(&mut self, s: u32, d: i32) {
+        let sg = &self.net.segs[s as usize];
+        if sg.kind == SegKind::Approach {
+            let k = sg.sig as usize * 4 + sg.phase as usize;
+            self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
+        }
     }
 
     /// Hard maximum red (paper rules): the red, occupied phases of signal `i` other than `first`
@@ -764,6 +781,14 @@ impl<'a> Sim<'a> {
     /// but none whose movement has room after the junction, while another phase has one that can
     /// go.
     fn green_unusable(&self, i: usize, p: usize) -> bool {
+        // no vehicle on the phase, or every movement of its lanes has room: usable (or unused)
+        if self.phase_n[i * 4 + p] == 0
+            || self.phase_moves[i * 4 + p]
+                .iter()
+                .all(|&(int, tgt)| int == NONE || self.room_after(int, tgt))
+        {
+            return false;
+        }
         // fast path (every second at every signal): a front vehicle whose movement has room makes
         // the green usable (approach lanes are shorter than the sensor range, so this is exact)
         let net = self.net;
@@ -786,8 +811,46 @@ impl<'a> Sim<'a> {
                 return false;
             }
         }
-        let (_, n, movable) = self.pressure_bid(i, p);
-        n > 0 && movable == 0 && (0..4).any(|q| q != p && self.pressure_bid(i, q).2 > 0)
+        let (n, movable) = self.sensed_movable(i, p);
+        n && !movable && (0..4).any(|q| q != p && self.sensed_movable(i, q).1)
+    }
+
+    /// Whether phase `p` of signal `sig` has a vehicle in sensor range, and whether one of those
+    /// is on a movement with room (as `pressure_bid`'s vehicles in range > 0 and movable > 0;
+    /// stops at the first movable vehicle).
+    fn sensed_movable(&self, sig: usize, p: usize) -> (bool, bool) {
+        if self.phase_n[sig * 4 + p] == 0 {
+            return (false, false);
+        }
+        let net = self.net;
+        let range = self.cfg.sensor_range_m;
+        let mut n = false;
+        for &lane in net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let sg = &net.segs[lane as usize];
+            // room per movement of this lane, looked up once
+            let mut room: [Option<bool>; 3] = [None; 3];
+            for &v in self.lanes[lane as usize].iter() {
+                if sg.len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n = true;
+                let mut t = self.nturn[v as usize] as usize;
+                if sg.conn[t] == NONE {
+                    t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+                }
+                let r = *room[t].get_or_insert_with(|| {
+                    let int = sg.conn[t];
+                    self.room_after(int, net.segs[int as usize].next)
+                });
+                if r {
+                    return (true, true);
+                }
+            }
+        }
+        (n, false)
     }
 
     fn decide_paper(&mut self, i: usize, t: i64) {
@@ -980,9 +1043,8 @@ impl<'a> Sim<'a> {
     /// must hold one more vehicle; moving vehicles are assumed to keep moving.
     #[inline]
     fn room_after(&self, int: u32, tgt: u32) -> bool {
-        let brutto = VEH_LEN + MIN_GAP;
-        let occ = (self.halt[tgt as usize] as f64 + self.halt[int as usize] as f64) * brutto;
-        self.net.segs[tgt as usize].len - occ >= brutto
+        self.halt[tgt as usize] as i32 + self.halt[int as usize] as i32
+            <= self.room_halts[tgt as usize]
     }
 
     #[inline]
@@ -993,6 +1055,7 @@ impl<'a> Sim<'a> {
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
+        self.lane_count(s, 1);
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
@@ -1275,6 +1338,7 @@ impl<'a> Sim<'a> {
                         break;
                     }
                     self.lanes[s].pop_front();
+                    self.lane_count(s as u32, -1);
                     self.advance(v, s as u32, t);
                 }
                 wbits = if b == 63 {
@@ -1350,6 +1414,7 @@ impl<'a> Sim<'a> {
             self.start_t[vi] = (t + 1) as i32;
         }
         self.lanes[lane as usize].push_back(v);
+        self.lane_count(lane, 1);
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
@@ -1376,6 +1441,7 @@ impl<'a> Sim<'a> {
                         self.hot[vi].pos = sg.len - 0.01;
                         self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
+                        self.lane_count(cur, 1);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
                         return;
@@ -1568,6 +1634,8 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
+        self.lane_count(s, -1);
+        self.lane_count(tgt, 1);
         self.mark(tgt);
         if sp < HALT_SPEED {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
@@ -1578,6 +1646,38 @@ impl<'a> Sim<'a> {
             self.count_passage(v, tgt);
         }
     }
+}
+
+/// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes) for a target lane of length `len`:
+/// the largest number h of halting vehicles (on the target and the internal lane before it) with
+/// `len - h * (VEH_LEN + MIN_GAP) >= VEH_LEN + MIN_GAP`, i.e. room for one more vehicle; moving
+/// vehicles are assumed to keep moving. (The test in floating point, once per lane.)
+fn room_halts(len: f64) -> i32 {
+    let brutto = VEH_LEN + MIN_GAP;
+    let fits = |h: i32| len - h as f64 * brutto >= brutto;
+    let mut h = -1;
+    while fits(h + 1) {
+        h += 1;
+    }
+    h
+}
+
+/// Movements (internal lane, target lane) of the bidder lanes of every phase (`sig * 4 + p`).
+fn phase_moves(net: &Network) -> Vec<[(u32, u32); 4]> {
+    net.bidders
+        .iter()
+        .map(|b| {
+            let mut m = [(NONE, NONE); 4];
+            let mut k = 0;
+            for &lane in b.iter().filter(|&&l| l != NONE) {
+                for &int in net.segs[lane as usize].conn.iter().filter(|&&i| i != NONE) {
+                    m[k] = (int, net.segs[int as usize].next);
+                    k += 1;
+                }
+            }
+            m
+        })
+        .collect()
 }
 
 /// Run one simulation on a prebuilt network (which must match `cfg.rows` x `cfg.cols`).
@@ -1646,6 +1746,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         max_red: cfg.max_red_s.round() as i64,
         occ_bits: vec![0; n_sig],
         occ_bits_t: -1,
+        phase_n: vec![0; n_sig * 4],
+        phase_moves: phase_moves(net),
+        room_halts: net.segs.iter().map(|sg| room_halts(sg.len)).collect(),
         warmup,
         horizon,
         ref_passages: 0,
