@@ -320,6 +320,19 @@ struct Sim<'a> {
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
+    /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
+    /// also lane 0 of approach edges inside the grid).
+    origin_lane: Vec<u32>,
+    /// Per vehicle: the signal on arriving at which it leaves the road (`NONE` = it leaves by an
+    /// exit link).
+    park: Vec<u32>,
+    /// Dawdling uniforms from a hash of (seed, vehicle, second) instead of the sequential
+    /// dynamics stream, so they do not depend on the order of the lane updates.
+    hash_dyn: bool,
+    dyn_key: u64,
+    /// Update the signals' controllers in parallel (paper rules; same result).
+    par_signals: bool,
+    t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
     scratch: Vec<u32>,
@@ -688,8 +701,7 @@ impl<'a> Sim<'a> {
     /// `t`, or at `t` itself when `first` is the current phase held one more second) and then
     /// the others with one yellow and one minimum green each still gives every one its green by
     /// its deadline (wait start + max red).
-    fn plan_feasible(&self, i: usize, t: i64, first: usize, now_green: bool) -> bool {
-        let c = &self.ctl[i];
+    fn plan_feasible(&self, c: &Ctl, t: i64, first: usize, now_green: bool) -> bool {
         let max_red = self.max_red;
         let mut dl = [i64::MAX; 4];
         let mut n = 0;
@@ -727,8 +739,7 @@ impl<'a> Sim<'a> {
     }
 
     /// The red, occupied phase of signal `i` with the earliest deadline (not `p`).
-    fn earliest_deadline(&self, i: usize) -> Option<usize> {
-        let c = &self.ctl[i];
+    fn earliest_deadline(c: &Ctl) -> Option<usize> {
         let p = c.p as usize;
         (0..4)
             .filter(|&q| q != p && c.wait_since[q] >= 0)
@@ -736,45 +747,65 @@ impl<'a> Sim<'a> {
     }
 
     fn control_paper(&mut self, t: i64) {
-        for i in 0..self.ctl.len() {
-            if self.ctl[i].in_yellow {
-                let c = &mut self.ctl[i];
-                if t >= c.yellow_end {
-                    c.in_yellow = false;
-                    c.p = c.next_p;
-                    c.s = 2 * c.p;
-                    c.green_since = t;
-                    c.next_auc = t + self.t_min;
-                }
-            } else {
-                self.decide_paper(i, t);
-            }
-            // wait starts of red (or yellow), occupied phases, as `max_red_occupied_s` measures them
-            // (the occupancy of the non-green phases is kept for `record` in the same second)
-            let green = if self.ctl[i].in_yellow {
-                4
-            } else {
-                self.ctl[i].p as usize
-            };
-            let mut bits = 0u8;
-            let mut min_wait = i64::MAX;
-            for q in 0..4 {
-                let occ = q != green && self.occupied(i, q);
-                bits |= (occ as u8) << q;
-                let c = &mut self.ctl[i];
-                if !occ {
-                    c.wait_since[q] = -1;
-                } else {
-                    if c.wait_since[q] < 0 {
-                        c.wait_since[q] = t;
+        // every signal reads only lane state and its own controller: signals are independent, so
+        // large grids update them in parallel (same result as in order)
+        let mut ctl = std::mem::take(&mut self.ctl);
+        let mut occ = std::mem::take(&mut self.occ_bits);
+        let me: &Sim = self;
+        if me.par_signals {
+            use rayon::prelude::*;
+            const CH: usize = 64;
+            ctl.par_chunks_mut(CH)
+                .zip(occ.par_chunks_mut(CH))
+                .enumerate()
+                .for_each(|(k, (cs, os))| {
+                    for (j, (c, o)) in cs.iter_mut().zip(os.iter_mut()).enumerate() {
+                        *o = me.paper_signal(c, k * CH + j, t);
                     }
-                    min_wait = min_wait.min(c.wait_since[q]);
-                }
+                });
+        } else {
+            for (i, (c, o)) in ctl.iter_mut().zip(occ.iter_mut()).enumerate() {
+                *o = me.paper_signal(c, i, t);
             }
-            self.ctl[i].min_wait = min_wait;
-            self.occ_bits[i] = bits;
         }
+        self.ctl = ctl;
+        self.occ_bits = occ;
         self.occ_bits_t = t;
+    }
+
+    /// Paper rules at signal `i` in second `t` (controller `c`, taken out of `self.ctl`): end of
+    /// yellow or the decision, then the wait starts of the red (or yellow), occupied phases as
+    /// `max_red_occupied_s` measures them. Returns the occupancy bits of the non-green phases
+    /// (kept for `record` in the same second).
+    fn paper_signal(&self, c: &mut Ctl, i: usize, t: i64) -> u8 {
+        if c.in_yellow {
+            if t >= c.yellow_end {
+                c.in_yellow = false;
+                c.p = c.next_p;
+                c.s = 2 * c.p;
+                c.green_since = t;
+                c.next_auc = t + self.t_min;
+            }
+        } else {
+            self.decide_paper(c, i, t);
+        }
+        let green = if c.in_yellow { 4 } else { c.p as usize };
+        let mut bits = 0u8;
+        let mut min_wait = i64::MAX;
+        for q in 0..4 {
+            let occ = q != green && self.occupied(i, q);
+            bits |= (occ as u8) << q;
+            if !occ {
+                c.wait_since[q] = -1;
+            } else {
+                if c.wait_since[q] < 0 {
+                    c.wait_since[q] = t;
+                }
+                min_wait = min_wait.min(c.wait_since[q]);
+            }
+        }
+        c.min_wait = min_wait;
+        bits
     }
 
     /// Whether the green of phase `p` at signal `i` is of no use: it has vehicles in sensor range
@@ -853,9 +884,9 @@ impl<'a> Sim<'a> {
         (n, false)
     }
 
-    fn decide_paper(&mut self, i: usize, t: i64) {
-        let el = t - self.ctl[i].green_since;
-        let p = self.ctl[i].p as usize;
+    fn decide_paper(&self, c: &mut Ctl, i: usize, t: i64) {
+        let el = t - c.green_since;
+        let p = c.p as usize;
         let mut target: Option<usize> = None;
         // hard maximum red: switch now (cutting the minimum green short if need be) when holding
         // the current phase one more second would make some deadline unreachable (phases that
@@ -863,10 +894,9 @@ impl<'a> Sim<'a> {
         // (when the whole plan -- hold 1 s, finish the minimum green, three yellows and minimum
         // greens -- fits before the earliest deadline there is nothing to check)
         let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
-        if horizon >= self.ctl[i].min_wait.saturating_add(self.max_red)
-            && !self.plan_feasible(i, t, p, true)
+        if horizon >= c.min_wait.saturating_add(self.max_red) && !self.plan_feasible(c, t, p, true)
         {
-            target = self.earliest_deadline(i);
+            target = Self::earliest_deadline(c);
         }
         let mut hold_for_preempt = false;
         if target.is_none() && el >= self.t_min && self.n_preempt_in_net > 0 {
@@ -874,16 +904,16 @@ impl<'a> Sim<'a> {
             if pre[p] > 0 {
                 hold_for_preempt = true;
             } else if let Some(q) = Self::preempt_target(&pre, p) {
-                target = if self.plan_feasible(i, t, q, false) {
+                target = if self.plan_feasible(c, t, q, false) {
                     Some(q)
                 } else {
-                    self.earliest_deadline(i)
+                    Self::earliest_deadline(c)
                 };
             }
         }
-        let mut auction = t == self.ctl[i].next_auc;
+        let mut auction = t == c.next_auc;
         if auction {
-            self.ctl[i].next_auc += self.t_auc;
+            c.next_auc += self.t_auc;
         } else if target.is_none()
             && !hold_for_preempt
             && el >= 1
@@ -922,16 +952,15 @@ impl<'a> Sim<'a> {
             if let Some(w) = win {
                 if w != p {
                     // the winner goes first only if the deadlines of the others still hold
-                    target = if self.plan_feasible(i, t, w, false) {
+                    target = if self.plan_feasible(c, t, w, false) {
                         Some(w)
                     } else {
-                        self.earliest_deadline(i)
+                        Self::earliest_deadline(c)
                     };
                 }
             }
         }
         if let Some(q) = target {
-            let c = &mut self.ctl[i];
             c.red_since[p] = t;
             c.in_yellow = true;
             c.yellow_end = t + YELLOW_S;
@@ -1174,7 +1203,7 @@ impl<'a> Sim<'a> {
                     _ => self.next_lane_bound(&e, vsafe),
                 };
             }
-            let nv = self.krauss_speed(sp, cap.min(vsafe));
+            let nv = self.krauss_speed(v, sp, cap.min(vsafe));
             prev_x = x;
             prev_sp = sp;
             self.hot[v].spd = nv;
@@ -1300,9 +1329,13 @@ impl<'a> Sim<'a> {
     /// Phase A, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
     /// `sp` (one draw of the dynamics stream per vehicle).
     #[inline]
-    fn krauss_speed(&mut self, sp: f64, vmax: f64) -> f64 {
+    fn krauss_speed(&mut self, v: usize, sp: f64, vmax: f64) -> f64 {
         let vmin = (sp - DECEL).max(0.0).min(vmax);
-        let u = self.dyn_rng.uniform();
+        let u = if self.hash_dyn {
+            crate::rng::hash_uniform(self.dyn_key, v as u64, self.t_now as u64)
+        } else {
+            self.dyn_rng.uniform()
+        };
         let vd = if vmax < ACCEL {
             vmax - SIGMA * vmax * u
         } else {
@@ -1379,12 +1412,11 @@ impl<'a> Sim<'a> {
     /// Phase E: the first waiting vehicle of each entrance is inserted, at rest, if its entry
     /// lane has room behind the last vehicle.
     fn insert_waiting(&mut self, t: i64) {
-        let net = self.net;
         for e in 0..self.waiting.len() {
             let Some(&v) = self.waiting[e].front() else {
                 continue;
             };
-            let lane = net.entrances[e].entry_lane;
+            let lane = self.origin_lane[e];
             let ok = match self.lanes[lane as usize].back() {
                 Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
                 None => true,
@@ -1410,6 +1442,9 @@ impl<'a> Sim<'a> {
         self.ins_t[vi] = t as i32;
         self.halt[lane as usize] += 1;
         self.mark(lane);
+        if self.net.segs[lane as usize].kind == SegKind::Approach {
+            self.on_approach += 1;
+        }
         if self.in_window(t + 1) {
             self.start_t[vi] = (t + 1) as i32;
         }
@@ -1468,18 +1503,16 @@ impl<'a> Sim<'a> {
                 }
                 SegKind::Internal | SegKind::OutConnector => sg.next,
                 SegKind::Exit => {
-                    self.leave_t[vi] = t as i32;
-                    self.n_in_net -= 1;
-                    if self.level[vi] as u16 >= self.preempt {
-                        self.n_preempt_in_net -= 1;
-                    }
-                    if self.in_window(t) {
-                        self.outflow += 1;
-                    }
+                    self.leave(vi, t);
                     return;
                 }
             };
             let nsg = &net.segs[next as usize];
+            if nsg.kind == SegKind::Approach && nsg.sig == self.park[vi] {
+                // arrived: leaves the road at the start of the block before its destination
+                self.leave(vi, t);
+                return;
+            }
             self.seg[vi] = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
@@ -1507,6 +1540,18 @@ impl<'a> Sim<'a> {
         }
     }
 
+    /// Vehicle `vi` (already off its lane) leaves the network in second `t`.
+    fn leave(&mut self, vi: usize, t: i64) {
+        self.leave_t[vi] = t as i32;
+        self.n_in_net -= 1;
+        if self.level[vi] as u16 >= self.preempt {
+            self.n_preempt_in_net -= 1;
+        }
+        if self.in_window(t) {
+            self.outflow += 1;
+        }
+    }
+
     /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
     /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
     /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
@@ -1525,7 +1570,7 @@ impl<'a> Sim<'a> {
             net.routes[self.route[vi] as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
-            self.detour_tables[x] = net.cost_to_exit(x);
+            self.detour_tables[x] = dest_table(net, x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = self.nturn[vi];
@@ -1684,6 +1729,117 @@ fn phase_moves(net: &Network) -> Vec<[(u32, u32); 4]> {
 pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
     let spawns = draw_demand(cfg, net);
     let labels = entitlement_labels(cfg, &spawns);
+    let mut sim = new_sim(cfg, net, &spawns, labels);
+    let queue: Vec<u32> = spawns.iter().map(|s| s.entrance as u32).collect();
+    sim.run_loop(&spawns, &queue, 0, &mut Vec::new());
+    finish(cfg, net, &spawns, sim)
+}
+
+/// Trips with explicit origins and destinations (the day mode, see `crate::day`).
+#[derive(Clone, Debug, Default)]
+pub struct TripPlan {
+    /// Spawns in time order (`entrance` and `route` are not used: see `origin` and `dest`).
+    pub spawns: Vec<Spawn>,
+    /// Insertion queue of each spawn, an index into `origin_lanes`.
+    pub origin: Vec<u32>,
+    /// Destination of each spawn: exit x (x < number of entrances) or number of entrances +
+    /// signal (the trip ends on arriving at that signal).
+    pub dest: Vec<u32>,
+    /// Insertion lane of each queue: an entry lane or lane 0 of an approach edge.
+    pub origin_lanes: Vec<u32>,
+    /// Sample the vehicles on the road every this many seconds (0 = never).
+    pub sample_every_s: i64,
+}
+
+/// One sample of a [`TripPlan`] run: second, vehicles on the road, vehicles waiting to enter.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct RoadSample {
+    pub t_s: i64,
+    pub vehicles: u32,
+    pub waiting: u32,
+}
+
+/// Outcome of a [`TripPlan`] run.
+#[derive(Clone, Debug)]
+pub struct PlanOutcome {
+    /// The usual metrics (route-based figures such as delay per km are not meaningful here).
+    pub result: RunResult,
+    /// Per vehicle: second of insertion and of leaving the road (-1 = not yet).
+    pub insert_s: Vec<i32>,
+    pub leave_s: Vec<i32>,
+    pub on_road: Vec<RoadSample>,
+}
+
+/// Cost-to-go table towards destination `x` (an exit, or number of entrances + signal).
+pub fn dest_table(net: &Network, x: usize) -> CostToGo {
+    let n_ent = net.entrances.len();
+    if x < n_ent {
+        net.cost_to_exit(x)
+    } else {
+        net.cost_to_node(x - n_ent)
+    }
+}
+
+/// State (signal * 4 + heading) of a vehicle on lane `lane` about to choose its next movement.
+fn lane_state(net: &Network, lane: u32) -> usize {
+    let mut sg = &net.segs[lane as usize];
+    if sg.kind == SegKind::Entry {
+        sg = &net.segs[sg.next as usize];
+    }
+    sg.sig as usize * 4 + sg.heading as usize
+}
+
+/// Run a [`TripPlan`]: vehicles follow shortest paths to their destinations (the cost-to-go
+/// tables of the rerouting), dawdling uniforms come from a hash of (seed, vehicle, second).
+pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome {
+    use rayon::prelude::*;
+    let spawns = &plan.spawns;
+    let labels = entitlement_labels(cfg, spawns);
+    let mut sim = new_sim(cfg, net, spawns, labels);
+    let n_ent = net.entrances.len();
+    let n_dest = n_ent + net.n_signals();
+    let mut used = vec![false; n_dest];
+    for &d in plan.dest.iter() {
+        used[d as usize] = true;
+    }
+    sim.detour_tables = (0..n_dest)
+        .into_par_iter()
+        .map(|x| {
+            if used[x] {
+                dest_table(net, x)
+            } else {
+                Vec::new()
+            }
+        })
+        .collect();
+    sim.origin_lane = plan.origin_lanes.clone();
+    sim.waiting = vec![VecDeque::new(); plan.origin_lanes.len()];
+    sim.hash_dyn = true;
+    sim.par_signals = rayon::current_num_threads() > 1 && net.n_signals() >= 256;
+    for v in 0..spawns.len() {
+        let x = plan.dest[v] as usize;
+        let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
+        sim.detour[v] = x as u16 + 1;
+        sim.nturn[v] = net.best_turn(&sim.detour_tables[x], st, x);
+        if x >= n_ent {
+            sim.park[v] = (x - n_ent) as u32;
+        }
+    }
+    let mut on_road = Vec::new();
+    sim.run_loop(spawns, &plan.origin, plan.sample_every_s, &mut on_road);
+    let insert_s = sim.ins_t.clone();
+    let leave_s = sim.leave_t.clone();
+    let result = finish(cfg, net, spawns, sim);
+    PlanOutcome {
+        result,
+        insert_s,
+        leave_s,
+        on_road,
+    }
+}
+
+/// A simulation state before its first second.
+fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: Vec<u8>) -> Sim<'a> {
     let nv = spawns.len();
     let n_sig = net.n_signals();
     let timing = cfg.timing();
@@ -1704,7 +1860,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         min_wait: i64::MAX,
         next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
-    let mut sim = Sim {
+    Sim {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
@@ -1778,6 +1934,12 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
+        origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
+        park: vec![NONE; nv],
+        hash_dyn: false,
+        par_signals: false,
+        dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
+        t_now: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
@@ -1787,27 +1949,42 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         halt_next: vec![0; net.segs.len()],
         back_pos: vec![0.0; net.segs.len()],
         back_spd: vec![0.0; net.segs.len()],
-    };
-    let mut next_spawn = 0usize;
-    for t in 0..=horizon {
-        // (1) hand over the vehicles drawn for t
-        while next_spawn < nv && spawns[next_spawn].t as i64 == t {
-            let e = spawns[next_spawn].entrance as usize;
-            sim.waiting[e].push_back(next_spawn as u32);
-            sim.n_waiting += 1;
-            next_spawn += 1;
-        }
-        // (3) controllers
-        sim.control(t);
-        // (4) record
-        let rec = sim.in_window(t);
-        if rec {
-            sim.record(t);
-        }
-        // (5) dynamics
-        sim.dynamics(t, rec);
     }
-    finish(cfg, net, &spawns, sim)
+}
+
+impl Sim<'_> {
+    /// Every second from 0 to the horizon: hand over the spawns (to waiting queue `queue[k]`),
+    /// controllers, record, dynamics; a sample of the vehicles on the road every `every` s.
+    fn run_loop(&mut self, spawns: &[Spawn], queue: &[u32], every: i64, out: &mut Vec<RoadSample>) {
+        let nv = spawns.len();
+        let mut next_spawn = 0usize;
+        for t in 0..=self.horizon {
+            self.t_now = t;
+            // (1) hand over the vehicles drawn for t
+            while next_spawn < nv && spawns[next_spawn].t as i64 == t {
+                let e = queue[next_spawn] as usize;
+                self.waiting[e].push_back(next_spawn as u32);
+                self.n_waiting += 1;
+                next_spawn += 1;
+            }
+            // (3) controllers
+            self.control(t);
+            // (4) record
+            let rec = self.in_window(t);
+            if rec {
+                self.record(t);
+            }
+            // (5) dynamics
+            self.dynamics(t, rec);
+            if every > 0 && t % every == 0 {
+                out.push(RoadSample {
+                    t_s: t,
+                    vehicles: self.n_in_net as u32,
+                    waiting: self.n_waiting as u32,
+                });
+            }
+        }
+    }
 }
 
 /// Per-vehicle outcomes gathered by [`finish`]: delay samples [s/km] per group, the reference

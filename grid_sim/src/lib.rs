@@ -258,6 +258,7 @@
 //! stderr and exit with code 2.
 
 pub mod config;
+pub mod day;
 pub mod engine;
 pub mod krauss;
 pub mod metrics;

@@ -99,6 +99,22 @@ struct RunArgs {
     /// json | table
     #[arg(long, default_value = "json")]
     format: String,
+    /// A whole day (issue 17): trips inside the grid and at its boundary, demand following the
+    /// research's 24-h curve of vehicles on the road (see the `day` module docs).
+    #[arg(long)]
+    day: bool,
+    /// With --day: simulated hours from midnight (default 24).
+    #[arg(long, default_value_t = 24.0)]
+    hours: f64,
+    /// With --day: factor on the target curve of vehicles on the road.
+    #[arg(long = "demand-scale", default_value_t = 1.0)]
+    demand_scale: f64,
+    /// With --day: mean trip duration T [s] of the departure rate (calibration).
+    #[arg(long = "mean-trip")]
+    mean_trip: Option<f64>,
+    /// With --day: worker threads (default: all cores). Results do not depend on it.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
 }
 
 #[derive(Args, Debug)]
@@ -311,6 +327,9 @@ fn cmd_run(a: RunArgs) -> ExitCode {
     if let Err(e) = cfg.validate() {
         return fail(cli_param_error(&e));
     }
+    if a.day {
+        return cmd_day(&a, cfg);
+    }
     let t0 = Instant::now();
     let sum = match grid_sim::simulate_seeds(&cfg, &seeds) {
         Ok(s) => s,
@@ -401,6 +420,68 @@ fn cmd_run(a: RunArgs) -> ExitCode {
     ExitCode::SUCCESS
 }
 
+/// `run --day`: one seed of a whole day, JSON with the on-road curve beside the reference's.
+fn cmd_day(a: &RunArgs, cfg: SimConfig) -> ExitCode {
+    let mut dc = grid_sim::day::DayConfig {
+        hours: a.hours,
+        demand_scale: a.demand_scale,
+        ..Default::default()
+    };
+    dc.mean_trip_s = a.mean_trip;
+    let threads = if a.threads > 0 {
+        a.threads
+    } else {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    };
+    let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(p) => p,
+        Err(e) => return fail(format!("cannot start {} threads: {}", threads, e)),
+    };
+    let t0 = Instant::now();
+    let res = match pool.install(|| grid_sim::day::simulate_day(&cfg, &dc)) {
+        Ok(r) => r,
+        Err(e) => return fail(cli_param_error(&e)),
+    };
+    let wall = t0.elapsed().as_secs_f64();
+    let rss = peak_rss_mib();
+    if a.format == "json" {
+        let timing = cfg.timing();
+        let out = serde_json::json!({
+            "config": {
+                "grid": format!("{}x{}", cfg.rows, cfg.cols),
+                "controller": cfg.controller.name(),
+                "gamma": cfg.gamma,
+                "tau": cfg.tau,
+                "t_min_s": timing.t_min_s,
+                "t_auc_s": timing.t_auc_s,
+                "rules": match cfg.rules { Rules::Paper => "paper", Rules::Reference => "reference" },
+                "day": dc,
+            },
+            "seed": cfg.seed,
+            "threads": threads,
+            "mean_trip_model_s": res.mean_trip_model_s,
+            "metrics": res.metrics,
+            "fit": res.fit,
+            "on_road_300s": res.on_road_300s,
+            "wall_s": wall,
+            "peak_rss_mib": rss,
+        });
+        println!("{}", serde_json::to_string_pretty(&out).unwrap());
+    } else {
+        let m = &res.metrics;
+        let f = &res.fit;
+        println!(
+            "day {}x{} {} h, {} threads: {:.0} vehicles spawned ({:.0} inside, {:.0} at the boundary), {:.0} completed (mean trip {:.0} s); on-road peak {:.0} at {:.1} h (reference {:.0} at {:.1} h), mean abs. rel. error {:.3}; wall {:.2} s, peak RSS {:.0} MiB",
+            cfg.rows, cfg.cols, dc.hours, threads, m.vehicles_spawned, m.spawned_inside, m.spawned_at_boundary,
+            m.vehicles_completed, m.mean_trip_s, f.peak, f.peak_t_s as f64 / 3600.0, f.reference_peak,
+            f.reference_peak_t_s as f64 / 3600.0, f.mean_abs_rel_error, wall, rss.unwrap_or(f64::NAN)
+        );
+    }
+    ExitCode::SUCCESS
+}
+
 /// Map a library parameter name to its CLI flag.
 fn cli_param_error(e: &grid_sim::ConfigError) -> String {
     let flag = match e.param {
@@ -418,6 +499,9 @@ fn cli_param_error(e: &grid_sim::ConfigError) -> String {
         "level_shares" => "--level-shares",
         "level_weights" => "--level-weights",
         "preempt_level" => "--preempt-level",
+        "hours" => "--hours",
+        "demand_scale" => "--demand-scale",
+        "mean_trip" => "--mean-trip",
         other => other,
     };
     format!("invalid {}: {}", flag, e.message)

@@ -505,8 +505,28 @@ impl Network {
                 layer.push(st as u32);
             }
         }
+        self.settle_costs(&mut j, layer, 1);
+        j
+    }
+
+    /// Cost-to-go to signal `d` from every state `sig * 4 + heading` (as [`Network::cost_to_exit`]):
+    /// the trip ends on arriving at `d` (entering one of its approach lanes), so the four states
+    /// of `d` cost 0 and a state one movement away costs that movement's [`Network::turn_step`].
+    pub fn cost_to_node(&self, d: usize) -> CostToGo {
+        let mut j: CostToGo = vec![COST_INF; self.rows * self.cols * 4];
+        let layer: Vec<u32> = (0..4).map(|h| (d * 4 + h) as u32).collect();
+        for &st in layer.iter() {
+            j[st as usize] = 0;
+        }
+        self.settle_costs(&mut j, layer, 0);
+        j
+    }
+
+    /// Backward breadth-first search of [`Network::cost_to_exit`] / [`Network::cost_to_node`]
+    /// from the states of `layer` (costs set in `j`, `depth` signals from the target).
+    fn settle_costs(&self, j: &mut CostToGo, mut layer: Vec<u32>, mut depth: u32) {
+        let cols = self.cols;
         let mut next: Vec<u32> = Vec::new();
-        let mut depth = 1u32;
         while !layer.is_empty() && depth < 4095 {
             next.clear();
             for &s2 in layer.iter() {
@@ -538,7 +558,6 @@ impl Network {
             std::mem::swap(&mut layer, &mut next);
             depth += 1;
         }
-        j
     }
 
     /// Packed cost of taking turn `t` in state `st` and then the best path to exit `x`, given its

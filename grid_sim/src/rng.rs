@@ -56,3 +56,14 @@ impl Rng {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 }
+
+/// Uniform in [0, 1) from a hash of (key, a, b): a counter-based draw that does not depend on
+/// the order in which draws are made (SplitMix64 finalizer over the mixed inputs).
+#[inline]
+pub fn hash_uniform(key: u64, a: u64, b: u64) -> f64 {
+    let mut x = key
+        ^ a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ b.wrapping_mul(0xC2B2_AE3D_27D4_EB4F).rotate_left(29);
+    let z = splitmix(&mut x);
+    (z >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
