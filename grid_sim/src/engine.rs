@@ -176,7 +176,6 @@ struct Ego<'n> {
     /// Its lane and that lane's index.
     sg: &'n Seg,
     s: usize,
-    v: usize,
     /// Speed and speed factor.
     sp: f64,
     sf: f64,
@@ -187,19 +186,36 @@ struct Ego<'n> {
 }
 
 impl<'n> Ego<'n> {
-    /// Vehicle `v` with state `h` on lane `s` (`sg`).
+    /// A vehicle with state `h` on lane `s` (`sg`).
     #[inline]
-    fn new(sg: &'n Seg, s: usize, v: usize, h: Hot) -> Self {
+    fn new(sg: &'n Seg, s: usize, h: Hot) -> Self {
         Ego {
             sg,
             s,
-            v,
             sp: h.spd,
             sf: h.sf,
             d: sg.len - h.pos,
             cap: (sg.vlim * h.sf).min(h.spd + ACCEL),
         }
     }
+}
+
+/// Phase A result for one vehicle (from the previous second's state only), applied in phase B.
+#[derive(Clone, Copy, Debug)]
+struct Step {
+    v: u32,
+    /// Previous position and speed.
+    x: f64,
+    sp: f64,
+    /// Speed bound before dawdling.
+    vmax: f64,
+    /// New movement time-out counter, next turn and destination (`detour`), whether it was
+    /// rerouted in this step, whether it is a lane-change candidate.
+    lc_wait: u32,
+    turn: u8,
+    detour: u16,
+    rerouted: bool,
+    lc_cand: bool,
 }
 
 /// Per-signal controller state.
@@ -332,6 +348,9 @@ struct Sim<'a> {
     dyn_key: u64,
     /// Update the signals' controllers in parallel (paper rules; same result).
     par_signals: bool,
+    /// Plan the vehicles' speeds of all lanes in parallel (needs `hash_dyn`; same result).
+    par_lanes: bool,
+    par_lane_ids: Vec<u32>,
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -1147,9 +1166,14 @@ impl<'a> Sim<'a> {
     }
 
     /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
-    /// the previous second).
+    /// the previous second). With `par_lanes` the speeds of all lanes are planned in parallel
+    /// from the previous state (phase A reads nothing phase A writes), then applied in lane
+    /// order (dawdling, positions, lane-change candidates), so the result is the same.
     fn move_vehicles(&mut self) -> usize {
         let mut halting = 0usize;
+        if self.par_lanes {
+            return self.move_vehicles_par();
+        }
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
@@ -1159,6 +1183,75 @@ impl<'a> Sim<'a> {
             }
         }
         halting
+    }
+
+    /// [`Sim::move_vehicles`] with phase A in parallel over chunks of active lanes.
+    fn move_vehicles_par(&mut self) -> usize {
+        use rayon::prelude::*;
+        let mut lanes = std::mem::take(&mut self.par_lane_ids);
+        lanes.clear();
+        for wi in 0..self.active.len() {
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                lanes.push((wi * 64 + wbits.trailing_zeros() as usize) as u32);
+                wbits &= wbits - 1;
+            }
+        }
+        const CH: usize = 256;
+        let me: &Sim = self;
+        let planned: Vec<(Vec<Step>, Vec<u32>, usize)> = lanes
+            .par_chunks(CH)
+            .map(|ch| {
+                let mut steps = Vec::with_capacity(ch.len() * 4);
+                let mut ends = Vec::with_capacity(ch.len());
+                let mut halting = 0usize;
+                for &s in ch {
+                    halting += me.plan_lane(s as usize, &mut steps);
+                    ends.push(steps.len() as u32);
+                }
+                (steps, ends, halting)
+            })
+            .collect();
+        let mut halting = 0usize;
+        for (ch, (steps, ends, h)) in lanes.chunks(CH).zip(planned.iter()) {
+            halting += h;
+            let mut a = 0usize;
+            for (&s, &e) in ch.iter().zip(ends.iter()) {
+                self.apply_lane(s as usize, &steps[a..e as usize]);
+                a = e as usize;
+            }
+        }
+        self.par_lane_ids = lanes;
+        halting
+    }
+
+    /// Phase A on lane `s` (previous state only): one [`Step`] per vehicle, front to back,
+    /// appended to `out`; returns the vehicles halting on `s` before the update if it is an
+    /// approach lane.
+    fn plan_lane(&self, s: usize, out: &mut Vec<Step>) -> usize {
+        let sg = &self.net.segs[s];
+        let mut halting = 0usize;
+        let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+        for (i, &vid) in self.lanes[s].iter().enumerate() {
+            let st = self.plan_vehicle(sg, s, i, vid as usize, prev_x, prev_sp);
+            if sg.kind == SegKind::Approach && st.sp < HALT_SPEED {
+                halting += 1;
+            }
+            prev_x = st.x;
+            prev_sp = st.sp;
+            out.push(st);
+        }
+        halting
+    }
+
+    /// Phase B on lane `s` for the steps planned by [`Sim::plan_lane`].
+    fn apply_lane(&mut self, s: usize, steps: &[Step]) {
+        self.vehicle_updates += steps.len() as u64;
+        let mut h = 0u16;
+        for st in steps {
+            h += (self.apply_vehicle(st) < HALT_SPEED) as u16;
+        }
+        self.halt_next[s] = h;
     }
 
     /// Phase A+B on lane `s`, front to back: each vehicle's new speed from the previous state of
@@ -1177,42 +1270,92 @@ impl<'a> Sim<'a> {
         let mut h = 0u16;
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
         for (i, &vid) in ids.iter().enumerate() {
-            let v = vid as usize;
-            let x = self.hot[v].pos;
-            let e = Ego::new(sg, s, v, self.hot[v]);
-            let (sp, d, cap) = (e.sp, e.d, e.cap);
-            // beyond this distance no leader or stop point can bind this step
-            let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
-            if sg.kind == SegKind::Approach && sp < HALT_SPEED {
+            let st = self.plan_vehicle(sg, s, i, vid as usize, prev_x, prev_sp);
+            if sg.kind == SegKind::Approach && st.sp < HALT_SPEED {
                 halting += 1;
             }
-            let (turn, right_lane) = self.turn_intent(&e, i == 0);
-            let mut vsafe = f64::INFINITY;
-            if !right_lane && d < reach {
-                vsafe = stop_speed(d);
-            }
-            if i > 0 {
-                let gap = prev_x - VEH_LEN - MIN_GAP - x;
-                if gap < reach {
-                    vsafe = vsafe.min(follow_speed(gap, prev_sp));
-                }
-            } else if d < reach {
-                vsafe = match sg.kind {
-                    SegKind::Approach if right_lane => self.junction_bound(&e, turn, vsafe),
-                    SegKind::Approach | SegKind::Exit => vsafe,
-                    _ => self.next_lane_bound(&e, vsafe),
-                };
-            }
-            let nv = self.krauss_speed(v, sp, cap.min(vsafe));
-            prev_x = x;
-            prev_sp = sp;
-            self.hot[v].spd = nv;
-            self.hot[v].pos = x + nv;
-            h += (nv < HALT_SPEED) as u16;
+            prev_x = st.x;
+            prev_sp = st.sp;
+            h += (self.apply_vehicle(&st) < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
         self.scratch = ids;
         halting
+    }
+
+    /// Phase A for vehicle `v`, the `i`-th of lane `s` (`sg`), whose leader on the lane was at
+    /// `prev_x` with speed `prev_sp` (previous second): its speed bound before dawdling and its
+    /// lane-choice and movement time-out state.
+    #[inline]
+    fn plan_vehicle(
+        &self,
+        sg: &Seg,
+        s: usize,
+        i: usize,
+        v: usize,
+        prev_x: f64,
+        prev_sp: f64,
+    ) -> Step {
+        let x = self.hot[v].pos;
+        let e = Ego::new(sg, s, self.hot[v]);
+        let (sp, d, cap) = (e.sp, e.d, e.cap);
+        let mut st = Step {
+            v: v as u32,
+            x,
+            sp,
+            vmax: 0.0,
+            lc_wait: self.lc_wait[v],
+            turn: self.nturn[v],
+            detour: self.detour[v],
+            rerouted: false,
+            lc_cand: false,
+        };
+        // beyond this distance no leader or stop point can bind this step
+        let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
+        let (turn, right_lane) = self.turn_intent(&e, i == 0, &mut st);
+        let mut vsafe = f64::INFINITY;
+        if !right_lane && d < reach {
+            vsafe = stop_speed(d);
+        }
+        if i > 0 {
+            let gap = prev_x - VEH_LEN - MIN_GAP - x;
+            if gap < reach {
+                vsafe = vsafe.min(follow_speed(gap, prev_sp));
+            }
+        } else if d < reach {
+            vsafe = match sg.kind {
+                SegKind::Approach if right_lane => self.junction_bound(&e, turn, vsafe, &mut st),
+                SegKind::Approach | SegKind::Exit => vsafe,
+                _ => self.next_lane_bound(&e, vsafe),
+            };
+        }
+        st.vmax = cap.min(vsafe);
+        st
+    }
+
+    /// Phase B for one planned step: the dawdled speed (one draw of the dynamics stream, or the
+    /// hash of (seed, vehicle, second)), the new position and the vehicle's lane-choice state;
+    /// returns the new speed.
+    #[inline]
+    fn apply_vehicle(&mut self, st: &Step) -> f64 {
+        let v = st.v as usize;
+        let nv = self.krauss_speed(v, st.sp, st.vmax);
+        self.hot[v].spd = nv;
+        self.hot[v].pos = st.x + nv;
+        self.lc_wait[v] = st.lc_wait;
+        if st.rerouted {
+            self.nturn[v] = st.turn;
+            self.detour[v] = st.detour;
+            self.reroutes += 1;
+            let x = st.detour as usize - 1;
+            if self.detour_tables[x].is_empty() {
+                self.detour_tables[x] = dest_table(self.net, x);
+            }
+        }
+        if st.lc_cand {
+            self.lc_cand.push(st.v);
+        }
+        nv
     }
 
     /// Phase A, lane choice: the turn vehicle `e.v` takes at its next junction and whether its
@@ -1220,31 +1363,30 @@ impl<'a> Sim<'a> {
     /// or entry lane become lane-change candidates; the first vehicle of an approach lane halted
     /// at the line in the wrong lane is rerouted after the wrong-lane time-out.
     #[inline]
-    fn turn_intent(&mut self, e: &Ego, first: bool) -> (u8, bool) {
-        let v = e.v;
+    fn turn_intent(&self, e: &Ego, first: bool, st: &mut Step) -> (u8, bool) {
         let mut turn = 1u8;
         match e.sg.kind {
             SegKind::Approach => {
-                turn = self.next_turn(v as u32);
+                turn = st.turn;
                 if e.sg.lane != lane_for_turn(turn) {
                     if first && e.sp < HALT_SPEED && e.d < 1.0 {
-                        self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                        if self.lc_wait[v] >= self.wrong_lane_timeout {
-                            turn = self.reroute(v as u32, e.s as u32, false).unwrap();
+                        st.lc_wait = st.lc_wait.saturating_add(1);
+                        if st.lc_wait >= self.wrong_lane_timeout {
+                            turn = self.reroute(e.s as u32, false, st).unwrap();
                         }
                     } else {
-                        self.lc_wait[v] = 0;
+                        st.lc_wait = 0;
                     }
                 }
                 if e.sg.lane != lane_for_turn(turn) {
-                    self.lc_cand.push(v as u32);
+                    st.lc_cand = true;
                     return (turn, false);
                 }
             }
             SegKind::Entry => {
-                turn = self.next_turn(v as u32);
+                turn = st.turn;
                 if e.sg.lane != lane_for_turn(turn) {
-                    self.lc_cand.push(v as u32);
+                    st.lc_cand = true;
                 }
             }
             _ => {}
@@ -1256,8 +1398,8 @@ impl<'a> Sim<'a> {
     /// the stop line if its movement is closed, else by the movement's speed limit and the rear
     /// vehicle of the internal lane (or, if that is empty, of the target lane).
     #[inline]
-    fn junction_bound(&mut self, e: &Ego, turn: u8, mut vsafe: f64) -> f64 {
-        let Some((int, tgt)) = self.movement_open(e, turn) else {
+    fn junction_bound(&self, e: &Ego, turn: u8, mut vsafe: f64, st: &mut Step) -> f64 {
+        let Some((int, tgt)) = self.movement_open(e, turn, st) else {
             return vsafe.min(stop_speed(e.d));
         };
         let isg = &self.net.segs[int as usize];
@@ -1279,7 +1421,7 @@ impl<'a> Sim<'a> {
     /// for, or no room after the junction). After waiting long enough halted at the line on green
     /// in front of a full target lane it takes another movement of its lane with room.
     #[inline]
-    fn movement_open(&mut self, e: &Ego, turn: u8) -> Option<(u32, u32)> {
+    fn movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
         let light = self.light(e.sg.sig, net.segs[int as usize].phase);
@@ -1294,10 +1436,9 @@ impl<'a> Sim<'a> {
             // spill-back: after waiting long enough on green at the line, take another movement
             // of this lane with room
             if e.sp < HALT_SPEED && e.d < 1.0 {
-                let v = e.v;
-                self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                if self.lc_wait[v] >= self.wrong_lane_timeout {
-                    if let Some(t2) = self.reroute(v as u32, e.s as u32, true) {
+                st.lc_wait = st.lc_wait.saturating_add(1);
+                if st.lc_wait >= self.wrong_lane_timeout {
+                    if let Some(t2) = self.reroute(e.s as u32, true, st) {
                         int = e.sg.conn[t2 as usize];
                         tgt = net.segs[int as usize].next;
                         open = true;
@@ -1305,7 +1446,7 @@ impl<'a> Sim<'a> {
                 }
             }
         } else if open {
-            self.lc_wait[e.v] = 0;
+            st.lc_wait = 0;
         }
         open.then_some((int, tgt))
     }
@@ -1326,8 +1467,8 @@ impl<'a> Sim<'a> {
         vsafe
     }
 
-    /// Phase A, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
-    /// `sp` (one draw of the dynamics stream per vehicle).
+    /// Phase B, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
+    /// `sp` (one draw of the dynamics stream per vehicle, or the hash of (seed, vehicle, second)).
     #[inline]
     fn krauss_speed(&mut self, v: usize, sp: f64, vmax: f64) -> f64 {
         let vmin = (sp - DECEL).max(0.0).min(vmax);
@@ -1552,7 +1693,8 @@ impl<'a> Sim<'a> {
         }
     }
 
-    /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
+    /// Phase A: give up the next movement of vehicle `stp.v`, halted at the stop line of approach
+    /// lane `s` (its state in `stp`, applied in phase B): take
     /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
     /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
     /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
@@ -1560,20 +1702,24 @@ impl<'a> Sim<'a> {
     /// movement is always taken. Returns the new next turn.
     #[cold]
     #[inline(never)]
-    fn reroute(&mut self, v: u32, s: u32, blocked: bool) -> Option<u8> {
+    fn reroute(&self, s: u32, blocked: bool, stp: &mut Step) -> Option<u8> {
         let net = self.net;
-        let vi = v as usize;
         let sg = &net.segs[s as usize];
-        let x = if self.detour[vi] != 0 {
-            self.detour[vi] as usize - 1
+        let x = if stp.detour != 0 {
+            stp.detour as usize - 1
         } else {
-            net.routes[self.route[vi] as usize].exit as usize
+            net.routes[self.route[stp.v as usize] as usize].exit as usize
         };
-        if self.detour_tables[x].is_empty() {
-            self.detour_tables[x] = dest_table(net, x);
-        }
+        // the table is computed here if no vehicle needed it before (rare; kept in phase B)
+        let own;
+        let table: &CostToGo = if self.detour_tables[x].is_empty() {
+            own = dest_table(net, x);
+            &own
+        } else {
+            &self.detour_tables[x]
+        };
         let st = sg.sig as usize * 4 + sg.heading as usize;
-        let cur = self.nturn[vi];
+        let cur = stp.turn;
         let mut best: Option<(u32, u8)> = None;
         for t in [RIGHT, STRAIGHT, LEFT] {
             let int = sg.conn[t as usize];
@@ -1583,7 +1729,7 @@ impl<'a> Sim<'a> {
             if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
                 continue;
             }
-            let c = net.cost_via(&self.detour_tables[x], st, t, x);
+            let c = net.cost_via(table, st, t, x);
             if blocked && c == COST_INF {
                 continue;
             }
@@ -1595,15 +1741,15 @@ impl<'a> Sim<'a> {
             Some(b) => b.1,
             None if blocked => {
                 // nothing better now: try again after another time-out
-                self.lc_wait[vi] = 0;
+                stp.lc_wait = 0;
                 return None;
             }
             None => STRAIGHT,
         };
-        self.nturn[vi] = t;
-        self.detour[vi] = x as u16 + 1;
-        self.lc_wait[vi] = 0;
-        self.reroutes += 1;
+        stp.turn = t;
+        stp.detour = x as u16 + 1;
+        stp.lc_wait = 0;
+        stp.rerouted = true;
         Some(t)
     }
 
@@ -1816,6 +1962,7 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
     sim.waiting = vec![VecDeque::new(); plan.origin_lanes.len()];
     sim.hash_dyn = true;
     sim.par_signals = rayon::current_num_threads() > 1 && net.n_signals() >= 256;
+    sim.par_lanes = sim.par_signals;
     for v in 0..spawns.len() {
         let x = plan.dest[v] as usize;
         let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
@@ -1938,6 +2085,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         park: vec![NONE; nv],
         hash_dyn: false,
         par_signals: false,
+        par_lanes: false,
+        par_lane_ids: Vec::new(),
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
