@@ -176,6 +176,7 @@ struct Ego<'n> {
     /// Its lane and that lane's index.
     sg: &'n Seg,
     s: usize,
+    v: usize,
     /// Speed and speed factor.
     sp: f64,
     sf: f64,
@@ -186,12 +187,13 @@ struct Ego<'n> {
 }
 
 impl<'n> Ego<'n> {
-    /// A vehicle with state `h` on lane `s` (`sg`).
+    /// Vehicle `v` with state `h` on lane `s` (`sg`).
     #[inline]
-    fn new(sg: &'n Seg, s: usize, h: Hot) -> Self {
+    fn new(sg: &'n Seg, s: usize, v: usize, h: Hot) -> Self {
         Ego {
             sg,
             s,
+            v,
             sp: h.spd,
             sf: h.sf,
             d: sg.len - h.pos,
@@ -214,6 +216,8 @@ struct Step {
     lc_wait: u32,
     turn: u8,
     detour: u16,
+    /// On an approach lane (the only lanes whose `lc_wait` phase A reads and writes).
+    approach: bool,
     rerouted: bool,
     lc_cand: bool,
 }
@@ -348,7 +352,8 @@ struct Sim<'a> {
     dyn_key: u64,
     /// Update the signals' controllers in parallel (paper rules; same result).
     par_signals: bool,
-    /// Plan the vehicles' speeds of all lanes in parallel (needs `hash_dyn`; same result).
+    /// Plan the vehicles' speeds of all lanes in parallel, then apply them in lane order (needs
+    /// `hash_dyn`; the result does not depend on the number of threads).
     par_lanes: bool,
     par_lane_ids: Vec<u32>,
     t_now: i64,
@@ -1254,39 +1259,10 @@ impl<'a> Sim<'a> {
         self.halt_next[s] = h;
     }
 
-    /// Phase A+B on lane `s`, front to back: each vehicle's new speed from the previous state of
-    /// its leader (the vehicle ahead, read before it moved; for the first vehicle the stop line
-    /// or the rear of the next lane), then its position. Fills `halt_next[s]`; returns the
-    /// vehicles halting on `s` before the update if it is an approach lane.
-    #[inline]
-    fn move_lane(&mut self, s: usize) -> usize {
-        let net = self.net;
-        let sg = &net.segs[s];
-        self.vehicle_updates += self.lanes[s].len() as u64;
-        let mut ids = std::mem::take(&mut self.scratch);
-        ids.clear();
-        ids.extend(self.lanes[s].iter().copied());
-        let mut halting = 0usize;
-        let mut h = 0u16;
-        let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-        for (i, &vid) in ids.iter().enumerate() {
-            let st = self.plan_vehicle(sg, s, i, vid as usize, prev_x, prev_sp);
-            if sg.kind == SegKind::Approach && st.sp < HALT_SPEED {
-                halting += 1;
-            }
-            prev_x = st.x;
-            prev_sp = st.sp;
-            h += (self.apply_vehicle(&st) < HALT_SPEED) as u16;
-        }
-        self.halt_next[s] = h;
-        self.scratch = ids;
-        halting
-    }
-
     /// Phase A for vehicle `v`, the `i`-th of lane `s` (`sg`), whose leader on the lane was at
     /// `prev_x` with speed `prev_sp` (previous second): its speed bound before dawdling and its
     /// lane-choice and movement time-out state.
-    #[inline]
+    #[inline(always)]
     fn plan_vehicle(
         &self,
         sg: &Seg,
@@ -1297,22 +1273,29 @@ impl<'a> Sim<'a> {
         prev_sp: f64,
     ) -> Step {
         let x = self.hot[v].pos;
-        let e = Ego::new(sg, s, self.hot[v]);
+        let e = Ego::new(sg, s, v, self.hot[v]);
         let (sp, d, cap) = (e.sp, e.d, e.cap);
+        // the lane-choice state is read only where it is used (approach and entry lanes)
+        let approach = sg.kind == SegKind::Approach;
         let mut st = Step {
             v: v as u32,
             x,
             sp,
             vmax: 0.0,
-            lc_wait: self.lc_wait[v],
-            turn: self.nturn[v],
-            detour: self.detour[v],
+            lc_wait: if approach { self.lc_wait[v] } else { 0 },
+            turn: if approach || sg.kind == SegKind::Entry {
+                self.nturn[v]
+            } else {
+                1
+            },
+            detour: 0,
+            approach,
             rerouted: false,
             lc_cand: false,
         };
         // beyond this distance no leader or stop point can bind this step
         let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
-        let (turn, right_lane) = self.turn_intent(&e, i == 0, &mut st);
+        let (turn, right_lane) = self.plan_turn_intent(&e, i == 0, &mut st);
         let mut vsafe = f64::INFINITY;
         if !right_lane && d < reach {
             vsafe = stop_speed(d);
@@ -1324,7 +1307,9 @@ impl<'a> Sim<'a> {
             }
         } else if d < reach {
             vsafe = match sg.kind {
-                SegKind::Approach if right_lane => self.junction_bound(&e, turn, vsafe, &mut st),
+                SegKind::Approach if right_lane => {
+                    self.plan_junction_bound(&e, turn, vsafe, &mut st)
+                }
                 SegKind::Approach | SegKind::Exit => vsafe,
                 _ => self.next_lane_bound(&e, vsafe),
             };
@@ -1336,13 +1321,15 @@ impl<'a> Sim<'a> {
     /// Phase B for one planned step: the dawdled speed (one draw of the dynamics stream, or the
     /// hash of (seed, vehicle, second)), the new position and the vehicle's lane-choice state;
     /// returns the new speed.
-    #[inline]
+    #[inline(always)]
     fn apply_vehicle(&mut self, st: &Step) -> f64 {
         let v = st.v as usize;
         let nv = self.krauss_speed(v, st.sp, st.vmax);
         self.hot[v].spd = nv;
         self.hot[v].pos = st.x + nv;
-        self.lc_wait[v] = st.lc_wait;
+        if st.approach {
+            self.lc_wait[v] = st.lc_wait;
+        }
         if st.rerouted {
             self.nturn[v] = st.turn;
             self.detour[v] = st.detour;
@@ -1362,8 +1349,8 @@ impl<'a> Sim<'a> {
     /// lane serves it (always true off approach lanes). Vehicles in the wrong lane of an approach
     /// or entry lane become lane-change candidates; the first vehicle of an approach lane halted
     /// at the line in the wrong lane is rerouted after the wrong-lane time-out.
-    #[inline]
-    fn turn_intent(&self, e: &Ego, first: bool, st: &mut Step) -> (u8, bool) {
+    #[inline(always)]
+    fn plan_turn_intent(&self, e: &Ego, first: bool, st: &mut Step) -> (u8, bool) {
         let mut turn = 1u8;
         match e.sg.kind {
             SegKind::Approach => {
@@ -1372,7 +1359,7 @@ impl<'a> Sim<'a> {
                     if first && e.sp < HALT_SPEED && e.d < 1.0 {
                         st.lc_wait = st.lc_wait.saturating_add(1);
                         if st.lc_wait >= self.wrong_lane_timeout {
-                            turn = self.reroute(e.s as u32, false, st).unwrap();
+                            turn = self.plan_reroute(e.s as u32, false, st).unwrap();
                         }
                     } else {
                         st.lc_wait = 0;
@@ -1397,9 +1384,157 @@ impl<'a> Sim<'a> {
     /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
     /// the stop line if its movement is closed, else by the movement's speed limit and the rear
     /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    #[inline(always)]
+    fn plan_junction_bound(&self, e: &Ego, turn: u8, mut vsafe: f64, st: &mut Step) -> f64 {
+        let Some((int, tgt)) = self.plan_movement_open(e, turn, st) else {
+            return vsafe.min(stop_speed(e.d));
+        };
+        let isg = &self.net.segs[int as usize];
+        if isg.vlim * e.sf < e.cap {
+            vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
+        }
+        if !self.lanes[int as usize].is_empty() {
+            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
+        } else if !self.lanes[tgt as usize].is_empty() {
+            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
+        }
+        vsafe
+    }
+
+    /// Phase A, junction entry: the (internal, target) lanes of the movement the first vehicle of
+    /// an approach lane may enter, or `None` if it must stop at the line (red, yellow it can stop
+    /// for, or no room after the junction). After waiting long enough halted at the line on green
+    /// in front of a full target lane it takes another movement of its lane with room.
+    #[inline(always)]
+    fn plan_movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
+        let net = self.net;
+        let mut int = e.sg.conn[turn as usize];
+        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let mut open = match light {
+            Light::G => true,
+            Light::Y => e.d < brake_gap(e.sp),
+            Light::R => false,
+        };
+        let mut tgt = net.segs[int as usize].next;
+        if open && !self.room_after(int, tgt) {
+            open = false;
+            // spill-back: after waiting long enough on green at the line, take another movement
+            // of this lane with room
+            if e.sp < HALT_SPEED && e.d < 1.0 {
+                st.lc_wait = st.lc_wait.saturating_add(1);
+                if st.lc_wait >= self.wrong_lane_timeout {
+                    if let Some(t2) = self.plan_reroute(e.s as u32, true, st) {
+                        int = e.sg.conn[t2 as usize];
+                        tgt = net.segs[int as usize].next;
+                        open = true;
+                    }
+                }
+            }
+        } else if open {
+            st.lc_wait = 0;
+        }
+        open.then_some((int, tgt))
+    }
+
+    /// Phase A+B on lane `s`, front to back: each vehicle's new speed from the previous state of
+    /// its leader (the vehicle ahead, read before it moved; for the first vehicle the stop line
+    /// or the rear of the next lane), then its position. Fills `halt_next[s]`; returns the
+    /// vehicles halting on `s` before the update if it is an approach lane.
     #[inline]
-    fn junction_bound(&self, e: &Ego, turn: u8, mut vsafe: f64, st: &mut Step) -> f64 {
-        let Some((int, tgt)) = self.movement_open(e, turn, st) else {
+    fn move_lane(&mut self, s: usize) -> usize {
+        let net = self.net;
+        let sg = &net.segs[s];
+        self.vehicle_updates += self.lanes[s].len() as u64;
+        let mut ids = std::mem::take(&mut self.scratch);
+        ids.clear();
+        ids.extend(self.lanes[s].iter().copied());
+        let mut halting = 0usize;
+        let mut h = 0u16;
+        let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+        for (i, &vid) in ids.iter().enumerate() {
+            let v = vid as usize;
+            let x = self.hot[v].pos;
+            let e = Ego::new(sg, s, v, self.hot[v]);
+            let (sp, d, cap) = (e.sp, e.d, e.cap);
+            // beyond this distance no leader or stop point can bind this step
+            let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
+            if sg.kind == SegKind::Approach && sp < HALT_SPEED {
+                halting += 1;
+            }
+            let (turn, right_lane) = self.turn_intent(&e, i == 0);
+            let mut vsafe = f64::INFINITY;
+            if !right_lane && d < reach {
+                vsafe = stop_speed(d);
+            }
+            if i > 0 {
+                let gap = prev_x - VEH_LEN - MIN_GAP - x;
+                if gap < reach {
+                    vsafe = vsafe.min(follow_speed(gap, prev_sp));
+                }
+            } else if d < reach {
+                vsafe = match sg.kind {
+                    SegKind::Approach if right_lane => self.junction_bound(&e, turn, vsafe),
+                    SegKind::Approach | SegKind::Exit => vsafe,
+                    _ => self.next_lane_bound(&e, vsafe),
+                };
+            }
+            let nv = self.krauss_speed(v, sp, cap.min(vsafe));
+            prev_x = x;
+            prev_sp = sp;
+            self.hot[v].spd = nv;
+            self.hot[v].pos = x + nv;
+            h += (nv < HALT_SPEED) as u16;
+        }
+        self.halt_next[s] = h;
+        self.scratch = ids;
+        halting
+    }
+
+    /// Phase A, lane choice: the turn vehicle `e.v` takes at its next junction and whether its
+    /// lane serves it (always true off approach lanes). Vehicles in the wrong lane of an approach
+    /// or entry lane become lane-change candidates; the first vehicle of an approach lane halted
+    /// at the line in the wrong lane is rerouted after the wrong-lane time-out.
+    #[inline]
+    fn turn_intent(&mut self, e: &Ego, first: bool) -> (u8, bool) {
+        let v = e.v;
+        let mut turn = 1u8;
+        match e.sg.kind {
+            SegKind::Approach => {
+                turn = self.next_turn(v as u32);
+                if e.sg.lane != lane_for_turn(turn) {
+                    if first && e.sp < HALT_SPEED && e.d < 1.0 {
+                        self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                        if self.lc_wait[v] >= self.wrong_lane_timeout {
+                            turn = self.reroute(v as u32, e.s as u32, false).unwrap();
+                        }
+                    } else {
+                        self.lc_wait[v] = 0;
+                    }
+                }
+                if e.sg.lane != lane_for_turn(turn) {
+                    self.lc_cand.push(v as u32);
+                    return (turn, false);
+                }
+            }
+            SegKind::Entry => {
+                turn = self.next_turn(v as u32);
+                if e.sg.lane != lane_for_turn(turn) {
+                    self.lc_cand.push(v as u32);
+                }
+            }
+            _ => {}
+        }
+        (turn, true)
+    }
+
+    /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
+    /// the stop line if its movement is closed, else by the movement's speed limit and the rear
+    /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    #[inline]
+    fn junction_bound(&mut self, e: &Ego, turn: u8, mut vsafe: f64) -> f64 {
+        let Some((int, tgt)) = self.movement_open(e, turn) else {
             return vsafe.min(stop_speed(e.d));
         };
         let isg = &self.net.segs[int as usize];
@@ -1421,7 +1556,7 @@ impl<'a> Sim<'a> {
     /// for, or no room after the junction). After waiting long enough halted at the line on green
     /// in front of a full target lane it takes another movement of its lane with room.
     #[inline]
-    fn movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
+    fn movement_open(&mut self, e: &Ego, turn: u8) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
         let light = self.light(e.sg.sig, net.segs[int as usize].phase);
@@ -1436,9 +1571,10 @@ impl<'a> Sim<'a> {
             // spill-back: after waiting long enough on green at the line, take another movement
             // of this lane with room
             if e.sp < HALT_SPEED && e.d < 1.0 {
-                st.lc_wait = st.lc_wait.saturating_add(1);
-                if st.lc_wait >= self.wrong_lane_timeout {
-                    if let Some(t2) = self.reroute(e.s as u32, true, st) {
+                let v = e.v;
+                self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
+                if self.lc_wait[v] >= self.wrong_lane_timeout {
+                    if let Some(t2) = self.reroute(v as u32, e.s as u32, true) {
                         int = e.sg.conn[t2 as usize];
                         tgt = net.segs[int as usize].next;
                         open = true;
@@ -1446,7 +1582,7 @@ impl<'a> Sim<'a> {
                 }
             }
         } else if open {
-            st.lc_wait = 0;
+            self.lc_wait[e.v] = 0;
         }
         open.then_some((int, tgt))
     }
@@ -1469,7 +1605,7 @@ impl<'a> Sim<'a> {
 
     /// Phase B, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
     /// `sp` (one draw of the dynamics stream per vehicle, or the hash of (seed, vehicle, second)).
-    #[inline]
+    #[inline(always)]
     fn krauss_speed(&mut self, v: usize, sp: f64, vmax: f64) -> f64 {
         let vmin = (sp - DECEL).max(0.0).min(vmax);
         let u = if self.hash_dyn {
@@ -1702,11 +1838,16 @@ impl<'a> Sim<'a> {
     /// movement is always taken. Returns the new next turn.
     #[cold]
     #[inline(never)]
-    fn reroute(&self, s: u32, blocked: bool, stp: &mut Step) -> Option<u8> {
+    fn plan_reroute(&self, s: u32, blocked: bool, stp: &mut Step) -> Option<u8> {
         let net = self.net;
         let sg = &net.segs[s as usize];
-        let x = if stp.detour != 0 {
-            stp.detour as usize - 1
+        let detour = if stp.rerouted {
+            stp.detour
+        } else {
+            self.detour[stp.v as usize]
+        };
+        let x = if detour != 0 {
+            detour as usize - 1
         } else {
             net.routes[self.route[stp.v as usize] as usize].exit as usize
         };
@@ -1750,6 +1891,61 @@ impl<'a> Sim<'a> {
         stp.detour = x as u16 + 1;
         stp.lc_wait = 0;
         stp.rerouted = true;
+        Some(t)
+    }
+
+    /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
+    /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
+    /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
+    /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
+    /// to the exit qualify and `None` is returned if there is none; otherwise (wrong lane) some
+    /// movement is always taken. Returns the new next turn.
+    #[cold]
+    #[inline(never)]
+    fn reroute(&mut self, v: u32, s: u32, blocked: bool) -> Option<u8> {
+        let net = self.net;
+        let vi = v as usize;
+        let sg = &net.segs[s as usize];
+        let x = if self.detour[vi] != 0 {
+            self.detour[vi] as usize - 1
+        } else {
+            net.routes[self.route[vi] as usize].exit as usize
+        };
+        if self.detour_tables[x].is_empty() {
+            self.detour_tables[x] = dest_table(net, x);
+        }
+        let st = sg.sig as usize * 4 + sg.heading as usize;
+        let cur = self.nturn[vi];
+        let mut best: Option<(u32, u8)> = None;
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            let int = sg.conn[t as usize];
+            if int == NONE {
+                continue;
+            }
+            if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
+                continue;
+            }
+            let c = net.cost_via(&self.detour_tables[x], st, t, x);
+            if blocked && c == COST_INF {
+                continue;
+            }
+            if best.is_none_or(|b| c < b.0) {
+                best = Some((c, t));
+            }
+        }
+        let t = match best {
+            Some(b) => b.1,
+            None if blocked => {
+                // nothing better now: try again after another time-out
+                self.lc_wait[vi] = 0;
+                return None;
+            }
+            None => STRAIGHT,
+        };
+        self.nturn[vi] = t;
+        self.detour[vi] = x as u16 + 1;
+        self.lc_wait[vi] = 0;
+        self.reroutes += 1;
         Some(t)
     }
 
@@ -1961,8 +2157,9 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
     sim.origin_lane = plan.origin_lanes.clone();
     sim.waiting = vec![VecDeque::new(); plan.origin_lanes.len()];
     sim.hash_dyn = true;
-    sim.par_signals = rayon::current_num_threads() > 1 && net.n_signals() >= 256;
-    sim.par_lanes = sim.par_signals;
+    // the same code path whatever the number of threads (rayon runs it in order on one)
+    sim.par_signals = true;
+    sim.par_lanes = true;
     for v in 0..spawns.len() {
         let x = plan.dest[v] as usize;
         let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);

@@ -25,7 +25,7 @@ fn day(rows: usize, cols: usize, hours: f64, scale: f64, threads: usize) -> DayR
 
 #[test]
 fn day_results_do_not_depend_on_threads() {
-    // 16x16 (256 signals: the controllers run in parallel from there), the first 2 hours
+    // 16x16, the first 2 hours
     let runs: Vec<String> = [1, 2, 3]
         .iter()
         .map(|&n| {
