@@ -228,7 +228,41 @@
 //! before, 98 M after, +5 %), so the per-update rate of the large grid halved; the earlier
 //! reading "a different simulation, not a slower one" does not hold. The 3x3 rates are within
 //! the noise of the load (17.3 / 15.4 / 19.9 M per CPU-second for priority-pass / max-pressure /
-//! fixed against 14.8-18.1 / 12.3-18.0 / 17.1-21.1 M for 324cd64). Runs are single-threaded; seeds and sweep cells run in parallel.
+//! fixed against 14.8-18.1 / 12.3-18.0 / 17.1-21.1 M for 324cd64). **Why (issue 14 follow-up, thread CPU of
+//! the controllers / recording / dynamics per run, timers around the three steps):** at free flow (54 x 53, 200 veh/h,
+//! 30 min, the same vehicles) the dynamics cost the same before and after issue 14 (1.26 vs 1.28 s) and only the
+//! controllers' per-second pass over all signals grew (0.18 -> 0.45 s: the maximum-red bookkeeping, the occupancy scan
+//! of every phase and the unusable-green test every second). In the bench's gridlocked hour the two versions simulate
+//! different traffic: after issue 14 the reroutes keep the grid moving, 72,319 vehicles get in instead of 43,048
+//! (56,424 vs 85,695 waiting at the end), and the dynamics cost 8.5-9.6 s instead of 5.2-6.3 s for +5 % updates (more
+//! moving vehicles and lane-end transfers per update); the controllers 1.2-1.6 s instead of 0.5-0.7 s. Since then the
+//! occupancy comes from per-phase vehicle counters kept when vehicles enter or leave approach lanes, the unusable-green
+//! test first checks whether every movement of the green phase has room (counters only) and stops at the first movable
+//! vehicle, and the junction room test compares halting counts with a per-lane limit; the results are unchanged (run JSON
+//! equal on 7 configurations and the bench run). That takes about a quarter off the controllers' time; the bench stays
+//! about 1.5 x the CPU of 324cd64 because of the different traffic (figures: README). Normal runs are single-threaded;
+//! seeds and sweep cells run in parallel; the day mode also uses threads inside one run (above).
+//!
+//! ## A whole day ([`day`], issue 17 item 1)
+//!
+//! `grid_sim run --grid 54x53 --day --controller priority-pass --gamma 0.2 --tau 0.8 --seed 1
+//! --format json [--hours 24] [--threads N] [--demand-scale 1] [--mean-trip T]` runs 24 hours
+//! (or the first `--hours`) with trips that start at the boundary or at the start of a block
+//! inside the grid and end at a boundary exit or on arriving at a signal inside, with departures
+//! computed from the research's 24-h on-road curve so that the vehicles on the road follow it
+//! (the demand model is described in the [`day`] module). The JSON has `metrics`
+//! (`vehicles_spawned`, inside / boundary origins and destinations, completed trips, mean trip
+//! time, on-road peak, ...), `fit` (peak and mean absolute relative error against the
+//! reference), `on_road_300s` (`t_s`, `vehicles`, `waiting` to enter, `reference`), `wall_s` and
+//! `peak_rss_mib` (VmHWM). Vehicles follow shortest paths to their destinations from one
+//! cost-to-go table per destination (141 MB for the 54 x 53 grid). The dawdling uniforms come
+//! from a hash of (seed, vehicle, second) and the demand is drawn up front, so the result does
+//! not depend on the number of threads (`tests/day.rs`: 16 x 16, 2 h, 1 / 2 / 3 threads give the
+//! same JSON). Threads: the signals' controllers are updated in parallel (each reads only lane
+//! state and its own controller) and the speed update (phase A, which reads only the previous
+//! second's state) is planned in parallel over chunks of lanes and applied in lane order;
+//! transfers across lane ends, lane changes and insertions stay sequential. Normal runs keep the
+//! fused sequential loop and their results.
 //!
 //! ## No-pass figure and forecasts
 //!
@@ -248,6 +282,7 @@
 //!              --format json|table
 //! grid_sim sweep --flows 50:400:50 --gammas 0.1,0.2 --taus 0.5:1:0.1 --seeds 10 --out delays.csv [--threads N] [--rules ...]
 //! grid_sim bench [--reps 10] [--skip-large] [--large-grid 54x53 --large-flow 600 --large-duration 3600]
+//! grid_sim run --grid 54x53 --day [--hours 24 --threads N --demand-scale 1 --mean-trip T] --format json|table
 //! ```
 //!
 //! `run` prints JSON with `config`, `seeds`, `metrics`, `per_seed`, `wall_s`. `sweep` writes one
