@@ -202,6 +202,26 @@ impl<'n> Ego<'n> {
     }
 }
 
+/// Phase A result for one vehicle (from the previous second's state only), applied in phase B.
+#[derive(Clone, Copy, Debug)]
+struct Step {
+    v: u32,
+    /// Previous position and speed.
+    x: f64,
+    sp: f64,
+    /// Speed bound before dawdling.
+    vmax: f64,
+    /// New movement time-out counter, next turn and destination (`detour`), whether it was
+    /// rerouted in this step, whether it is a lane-change candidate.
+    lc_wait: u32,
+    turn: u8,
+    detour: u16,
+    /// On an approach lane (the only lanes whose `lc_wait` phase A reads and writes).
+    approach: bool,
+    rerouted: bool,
+    lc_cand: bool,
+}
+
 /// Per-signal controller state.
 #[derive(Clone, Debug)]
 struct Ctl {
@@ -280,6 +300,15 @@ struct Sim<'a> {
     /// in second `occ_bits_t`.
     occ_bits: Vec<u8>,
     occ_bits_t: i64,
+    /// Vehicles on the bidder lanes of each phase (`sig * 4 + p`), kept up to date whenever a
+    /// vehicle enters or leaves an approach lane (occupancy without scanning lanes).
+    phase_n: Vec<u32>,
+    /// Movements (internal lane, target lane) of each phase's bidder lanes (`sig * 4 + p`;
+    /// unused entries `NONE`): a phase whose movements all have room has a usable green.
+    phase_moves: Vec<[(u32, u32); 4]>,
+    /// Per lane: the most halting vehicles (on it and on the internal lane feeding it) that still
+    /// leave room for one more ([`Sim::room_after`]).
+    room_halts: Vec<i32>,
     // recording
     warmup: i64,
     horizon: i64,
@@ -311,6 +340,23 @@ struct Sim<'a> {
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
+    /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
+    /// also lane 0 of approach edges inside the grid).
+    origin_lane: Vec<u32>,
+    /// Per vehicle: the signal on arriving at which it leaves the road (`NONE` = it leaves by an
+    /// exit link).
+    park: Vec<u32>,
+    /// Dawdling uniforms from a hash of (seed, vehicle, second) instead of the sequential
+    /// dynamics stream, so they do not depend on the order of the lane updates.
+    hash_dyn: bool,
+    dyn_key: u64,
+    /// Update the signals' controllers in parallel (paper rules; same result).
+    par_signals: bool,
+    /// Plan the vehicles' speeds of all lanes in parallel, then apply them in lane order (needs
+    /// `hash_dyn`; the result does not depend on the number of threads).
+    par_lanes: bool,
+    par_lane_ids: Vec<u32>,
+    t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
     scratch: Vec<u32>,
@@ -661,9 +707,17 @@ impl<'a> Sim<'a> {
     /// Whether phase `q` of signal `sig` has a vehicle anywhere on its bidder lanes.
     #[inline]
     fn occupied(&self, sig: usize, q: usize) -> bool {
-        self.net.bidders[sig * 4 + q]
-            .iter()
-            .any(|&l| l != NONE && !self.lanes[l as usize].is_empty())
+        self.phase_n[sig * 4 + q] > 0
+    }
+
+    /// A vehicle entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`].
+    #[inline]
+    fn lane_count(&mut self, s: u32, d: i32) {
+        let sg = &self.net.segs[s as usize];
+        if sg.kind == SegKind::Approach {
+            let k = sg.sig as usize * 4 + sg.phase as usize;
+            self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
+        }
     }
 
     /// Hard maximum red (paper rules): the red, occupied phases of signal `i` other than `first`
@@ -671,8 +725,7 @@ impl<'a> Sim<'a> {
     /// `t`, or at `t` itself when `first` is the current phase held one more second) and then
     /// the others with one yellow and one minimum green each still gives every one its green by
     /// its deadline (wait start + max red).
-    fn plan_feasible(&self, i: usize, t: i64, first: usize, now_green: bool) -> bool {
-        let c = &self.ctl[i];
+    fn plan_feasible(&self, c: &Ctl, t: i64, first: usize, now_green: bool) -> bool {
         let max_red = self.max_red;
         let mut dl = [i64::MAX; 4];
         let mut n = 0;
@@ -710,8 +763,7 @@ impl<'a> Sim<'a> {
     }
 
     /// The red, occupied phase of signal `i` with the earliest deadline (not `p`).
-    fn earliest_deadline(&self, i: usize) -> Option<usize> {
-        let c = &self.ctl[i];
+    fn earliest_deadline(c: &Ctl) -> Option<usize> {
         let p = c.p as usize;
         (0..4)
             .filter(|&q| q != p && c.wait_since[q] >= 0)
@@ -719,51 +771,79 @@ impl<'a> Sim<'a> {
     }
 
     fn control_paper(&mut self, t: i64) {
-        for i in 0..self.ctl.len() {
-            if self.ctl[i].in_yellow {
-                let c = &mut self.ctl[i];
-                if t >= c.yellow_end {
-                    c.in_yellow = false;
-                    c.p = c.next_p;
-                    c.s = 2 * c.p;
-                    c.green_since = t;
-                    c.next_auc = t + self.t_min;
-                }
-            } else {
-                self.decide_paper(i, t);
-            }
-            // wait starts of red (or yellow), occupied phases, as `max_red_occupied_s` measures them
-            // (the occupancy of the non-green phases is kept for `record` in the same second)
-            let green = if self.ctl[i].in_yellow {
-                4
-            } else {
-                self.ctl[i].p as usize
-            };
-            let mut bits = 0u8;
-            let mut min_wait = i64::MAX;
-            for q in 0..4 {
-                let occ = q != green && self.occupied(i, q);
-                bits |= (occ as u8) << q;
-                let c = &mut self.ctl[i];
-                if !occ {
-                    c.wait_since[q] = -1;
-                } else {
-                    if c.wait_since[q] < 0 {
-                        c.wait_since[q] = t;
+        // every signal reads only lane state and its own controller: signals are independent, so
+        // large grids update them in parallel (same result as in order)
+        let mut ctl = std::mem::take(&mut self.ctl);
+        let mut occ = std::mem::take(&mut self.occ_bits);
+        let me: &Sim = self;
+        if me.par_signals {
+            use rayon::prelude::*;
+            const CH: usize = 64;
+            ctl.par_chunks_mut(CH)
+                .zip(occ.par_chunks_mut(CH))
+                .enumerate()
+                .for_each(|(k, (cs, os))| {
+                    for (j, (c, o)) in cs.iter_mut().zip(os.iter_mut()).enumerate() {
+                        *o = me.paper_signal(c, k * CH + j, t);
                     }
-                    min_wait = min_wait.min(c.wait_since[q]);
-                }
+                });
+        } else {
+            for (i, (c, o)) in ctl.iter_mut().zip(occ.iter_mut()).enumerate() {
+                *o = me.paper_signal(c, i, t);
             }
-            self.ctl[i].min_wait = min_wait;
-            self.occ_bits[i] = bits;
         }
+        self.ctl = ctl;
+        self.occ_bits = occ;
         self.occ_bits_t = t;
+    }
+
+    /// Paper rules at signal `i` in second `t` (controller `c`, taken out of `self.ctl`): end of
+    /// yellow or the decision, then the wait starts of the red (or yellow), occupied phases as
+    /// `max_red_occupied_s` measures them. Returns the occupancy bits of the non-green phases
+    /// (kept for `record` in the same second).
+    fn paper_signal(&self, c: &mut Ctl, i: usize, t: i64) -> u8 {
+        if c.in_yellow {
+            if t >= c.yellow_end {
+                c.in_yellow = false;
+                c.p = c.next_p;
+                c.s = 2 * c.p;
+                c.green_since = t;
+                c.next_auc = t + self.t_min;
+            }
+        } else {
+            self.decide_paper(c, i, t);
+        }
+        let green = if c.in_yellow { 4 } else { c.p as usize };
+        let mut bits = 0u8;
+        let mut min_wait = i64::MAX;
+        for q in 0..4 {
+            let occ = q != green && self.occupied(i, q);
+            bits |= (occ as u8) << q;
+            if !occ {
+                c.wait_since[q] = -1;
+            } else {
+                if c.wait_since[q] < 0 {
+                    c.wait_since[q] = t;
+                }
+                min_wait = min_wait.min(c.wait_since[q]);
+            }
+        }
+        c.min_wait = min_wait;
+        bits
     }
 
     /// Whether the green of phase `p` at signal `i` is of no use: it has vehicles in sensor range
     /// but none whose movement has room after the junction, while another phase has one that can
     /// go.
     fn green_unusable(&self, i: usize, p: usize) -> bool {
+        // no vehicle on the phase, or every movement of its lanes has room: usable (or unused)
+        if self.phase_n[i * 4 + p] == 0
+            || self.phase_moves[i * 4 + p]
+                .iter()
+                .all(|&(int, tgt)| int == NONE || self.room_after(int, tgt))
+        {
+            return false;
+        }
         // fast path (every second at every signal): a front vehicle whose movement has room makes
         // the green usable (approach lanes are shorter than the sensor range, so this is exact)
         let net = self.net;
@@ -786,13 +866,51 @@ impl<'a> Sim<'a> {
                 return false;
             }
         }
-        let (_, n, movable) = self.pressure_bid(i, p);
-        n > 0 && movable == 0 && (0..4).any(|q| q != p && self.pressure_bid(i, q).2 > 0)
+        let (n, movable) = self.sensed_movable(i, p);
+        n && !movable && (0..4).any(|q| q != p && self.sensed_movable(i, q).1)
     }
 
-    fn decide_paper(&mut self, i: usize, t: i64) {
-        let el = t - self.ctl[i].green_since;
-        let p = self.ctl[i].p as usize;
+    /// Whether phase `p` of signal `sig` has a vehicle in sensor range, and whether one of those
+    /// is on a movement with room (as `pressure_bid`'s vehicles in range > 0 and movable > 0;
+    /// stops at the first movable vehicle).
+    fn sensed_movable(&self, sig: usize, p: usize) -> (bool, bool) {
+        if self.phase_n[sig * 4 + p] == 0 {
+            return (false, false);
+        }
+        let net = self.net;
+        let range = self.cfg.sensor_range_m;
+        let mut n = false;
+        for &lane in net.bidders[sig * 4 + p].iter() {
+            if lane == NONE {
+                continue;
+            }
+            let sg = &net.segs[lane as usize];
+            // room per movement of this lane, looked up once
+            let mut room: [Option<bool>; 3] = [None; 3];
+            for &v in self.lanes[lane as usize].iter() {
+                if sg.len - self.hot[v as usize].pos > range {
+                    break;
+                }
+                n = true;
+                let mut t = self.nturn[v as usize] as usize;
+                if sg.conn[t] == NONE {
+                    t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
+                }
+                let r = *room[t].get_or_insert_with(|| {
+                    let int = sg.conn[t];
+                    self.room_after(int, net.segs[int as usize].next)
+                });
+                if r {
+                    return (true, true);
+                }
+            }
+        }
+        (n, false)
+    }
+
+    fn decide_paper(&self, c: &mut Ctl, i: usize, t: i64) {
+        let el = t - c.green_since;
+        let p = c.p as usize;
         let mut target: Option<usize> = None;
         // hard maximum red: switch now (cutting the minimum green short if need be) when holding
         // the current phase one more second would make some deadline unreachable (phases that
@@ -800,10 +918,9 @@ impl<'a> Sim<'a> {
         // (when the whole plan -- hold 1 s, finish the minimum green, three yellows and minimum
         // greens -- fits before the earliest deadline there is nothing to check)
         let horizon = t + 1 + self.t_min + 3 * (YELLOW_S + self.t_min);
-        if horizon >= self.ctl[i].min_wait.saturating_add(self.max_red)
-            && !self.plan_feasible(i, t, p, true)
+        if horizon >= c.min_wait.saturating_add(self.max_red) && !self.plan_feasible(c, t, p, true)
         {
-            target = self.earliest_deadline(i);
+            target = Self::earliest_deadline(c);
         }
         let mut hold_for_preempt = false;
         if target.is_none() && el >= self.t_min && self.n_preempt_in_net > 0 {
@@ -811,16 +928,16 @@ impl<'a> Sim<'a> {
             if pre[p] > 0 {
                 hold_for_preempt = true;
             } else if let Some(q) = Self::preempt_target(&pre, p) {
-                target = if self.plan_feasible(i, t, q, false) {
+                target = if self.plan_feasible(c, t, q, false) {
                     Some(q)
                 } else {
-                    self.earliest_deadline(i)
+                    Self::earliest_deadline(c)
                 };
             }
         }
-        let mut auction = t == self.ctl[i].next_auc;
+        let mut auction = t == c.next_auc;
         if auction {
-            self.ctl[i].next_auc += self.t_auc;
+            c.next_auc += self.t_auc;
         } else if target.is_none()
             && !hold_for_preempt
             && el >= 1
@@ -859,16 +976,15 @@ impl<'a> Sim<'a> {
             if let Some(w) = win {
                 if w != p {
                     // the winner goes first only if the deadlines of the others still hold
-                    target = if self.plan_feasible(i, t, w, false) {
+                    target = if self.plan_feasible(c, t, w, false) {
                         Some(w)
                     } else {
-                        self.earliest_deadline(i)
+                        Self::earliest_deadline(c)
                     };
                 }
             }
         }
         if let Some(q) = target {
-            let c = &mut self.ctl[i];
             c.red_since[p] = t;
             c.in_yellow = true;
             c.yellow_end = t + YELLOW_S;
@@ -980,9 +1096,8 @@ impl<'a> Sim<'a> {
     /// must hold one more vehicle; moving vehicles are assumed to keep moving.
     #[inline]
     fn room_after(&self, int: u32, tgt: u32) -> bool {
-        let brutto = VEH_LEN + MIN_GAP;
-        let occ = (self.halt[tgt as usize] as f64 + self.halt[int as usize] as f64) * brutto;
-        self.net.segs[tgt as usize].len - occ >= brutto
+        self.halt[tgt as usize] as i32 + self.halt[int as usize] as i32
+            <= self.room_halts[tgt as usize]
     }
 
     #[inline]
@@ -993,6 +1108,7 @@ impl<'a> Sim<'a> {
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
+        self.lane_count(s, 1);
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
@@ -1055,9 +1171,14 @@ impl<'a> Sim<'a> {
     }
 
     /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
-    /// the previous second).
+    /// the previous second). With `par_lanes` the speeds of all lanes are planned in parallel
+    /// from the previous state (phase A reads nothing phase A writes), then applied in lane
+    /// order (dawdling, positions, lane-change candidates), so the result is the same.
     fn move_vehicles(&mut self) -> usize {
         let mut halting = 0usize;
+        if self.par_lanes {
+            return self.move_vehicles_par();
+        }
         for wi in 0..self.active.len() {
             let mut wbits = self.active[wi];
             while wbits != 0 {
@@ -1067,6 +1188,254 @@ impl<'a> Sim<'a> {
             }
         }
         halting
+    }
+
+    /// [`Sim::move_vehicles`] with phase A in parallel over chunks of active lanes.
+    fn move_vehicles_par(&mut self) -> usize {
+        use rayon::prelude::*;
+        let mut lanes = std::mem::take(&mut self.par_lane_ids);
+        lanes.clear();
+        for wi in 0..self.active.len() {
+            let mut wbits = self.active[wi];
+            while wbits != 0 {
+                lanes.push((wi * 64 + wbits.trailing_zeros() as usize) as u32);
+                wbits &= wbits - 1;
+            }
+        }
+        const CH: usize = 256;
+        let me: &Sim = self;
+        let planned: Vec<(Vec<Step>, Vec<u32>, usize)> = lanes
+            .par_chunks(CH)
+            .map(|ch| {
+                let mut steps = Vec::with_capacity(ch.len() * 4);
+                let mut ends = Vec::with_capacity(ch.len());
+                let mut halting = 0usize;
+                for &s in ch {
+                    halting += me.plan_lane(s as usize, &mut steps);
+                    ends.push(steps.len() as u32);
+                }
+                (steps, ends, halting)
+            })
+            .collect();
+        let mut halting = 0usize;
+        for (ch, (steps, ends, h)) in lanes.chunks(CH).zip(planned.iter()) {
+            halting += h;
+            let mut a = 0usize;
+            for (&s, &e) in ch.iter().zip(ends.iter()) {
+                self.apply_lane(s as usize, &steps[a..e as usize]);
+                a = e as usize;
+            }
+        }
+        self.par_lane_ids = lanes;
+        halting
+    }
+
+    /// Phase A on lane `s` (previous state only): one [`Step`] per vehicle, front to back,
+    /// appended to `out`; returns the vehicles halting on `s` before the update if it is an
+    /// approach lane.
+    fn plan_lane(&self, s: usize, out: &mut Vec<Step>) -> usize {
+        let sg = &self.net.segs[s];
+        let mut halting = 0usize;
+        let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+        for (i, &vid) in self.lanes[s].iter().enumerate() {
+            let st = self.plan_vehicle(sg, s, i, vid as usize, prev_x, prev_sp);
+            if sg.kind == SegKind::Approach && st.sp < HALT_SPEED {
+                halting += 1;
+            }
+            prev_x = st.x;
+            prev_sp = st.sp;
+            out.push(st);
+        }
+        halting
+    }
+
+    /// Phase B on lane `s` for the steps planned by [`Sim::plan_lane`].
+    fn apply_lane(&mut self, s: usize, steps: &[Step]) {
+        self.vehicle_updates += steps.len() as u64;
+        let mut h = 0u16;
+        for st in steps {
+            h += (self.apply_vehicle(st) < HALT_SPEED) as u16;
+        }
+        self.halt_next[s] = h;
+    }
+
+    /// Phase A for vehicle `v`, the `i`-th of lane `s` (`sg`), whose leader on the lane was at
+    /// `prev_x` with speed `prev_sp` (previous second): its speed bound before dawdling and its
+    /// lane-choice and movement time-out state.
+    #[inline(always)]
+    fn plan_vehicle(
+        &self,
+        sg: &Seg,
+        s: usize,
+        i: usize,
+        v: usize,
+        prev_x: f64,
+        prev_sp: f64,
+    ) -> Step {
+        let x = self.hot[v].pos;
+        let e = Ego::new(sg, s, v, self.hot[v]);
+        let (sp, d, cap) = (e.sp, e.d, e.cap);
+        // the lane-choice state is read only where it is used (approach and entry lanes)
+        let approach = sg.kind == SegKind::Approach;
+        let mut st = Step {
+            v: v as u32,
+            x,
+            sp,
+            vmax: 0.0,
+            lc_wait: if approach { self.lc_wait[v] } else { 0 },
+            turn: if approach || sg.kind == SegKind::Entry {
+                self.nturn[v]
+            } else {
+                1
+            },
+            detour: 0,
+            approach,
+            rerouted: false,
+            lc_cand: false,
+        };
+        // beyond this distance no leader or stop point can bind this step
+        let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
+        let (turn, right_lane) = self.plan_turn_intent(&e, i == 0, &mut st);
+        let mut vsafe = f64::INFINITY;
+        if !right_lane && d < reach {
+            vsafe = stop_speed(d);
+        }
+        if i > 0 {
+            let gap = prev_x - VEH_LEN - MIN_GAP - x;
+            if gap < reach {
+                vsafe = vsafe.min(follow_speed(gap, prev_sp));
+            }
+        } else if d < reach {
+            vsafe = match sg.kind {
+                SegKind::Approach if right_lane => {
+                    self.plan_junction_bound(&e, turn, vsafe, &mut st)
+                }
+                SegKind::Approach | SegKind::Exit => vsafe,
+                _ => self.next_lane_bound(&e, vsafe),
+            };
+        }
+        st.vmax = cap.min(vsafe);
+        st
+    }
+
+    /// Phase B for one planned step: the dawdled speed (one draw of the dynamics stream, or the
+    /// hash of (seed, vehicle, second)), the new position and the vehicle's lane-choice state;
+    /// returns the new speed.
+    #[inline(always)]
+    fn apply_vehicle(&mut self, st: &Step) -> f64 {
+        let v = st.v as usize;
+        let nv = self.krauss_speed(v, st.sp, st.vmax);
+        self.hot[v].spd = nv;
+        self.hot[v].pos = st.x + nv;
+        if st.approach {
+            self.lc_wait[v] = st.lc_wait;
+        }
+        if st.rerouted {
+            self.nturn[v] = st.turn;
+            self.detour[v] = st.detour;
+            self.reroutes += 1;
+            let x = st.detour as usize - 1;
+            if self.detour_tables[x].is_empty() {
+                self.detour_tables[x] = dest_table(self.net, x);
+            }
+        }
+        if st.lc_cand {
+            self.lc_cand.push(st.v);
+        }
+        nv
+    }
+
+    /// Phase A, lane choice: the turn vehicle `e.v` takes at its next junction and whether its
+    /// lane serves it (always true off approach lanes). Vehicles in the wrong lane of an approach
+    /// or entry lane become lane-change candidates; the first vehicle of an approach lane halted
+    /// at the line in the wrong lane is rerouted after the wrong-lane time-out.
+    #[inline(always)]
+    fn plan_turn_intent(&self, e: &Ego, first: bool, st: &mut Step) -> (u8, bool) {
+        let mut turn = 1u8;
+        match e.sg.kind {
+            SegKind::Approach => {
+                turn = st.turn;
+                if e.sg.lane != lane_for_turn(turn) {
+                    if first && e.sp < HALT_SPEED && e.d < 1.0 {
+                        st.lc_wait = st.lc_wait.saturating_add(1);
+                        if st.lc_wait >= self.wrong_lane_timeout {
+                            turn = self.plan_reroute(e.s as u32, false, st).unwrap();
+                        }
+                    } else {
+                        st.lc_wait = 0;
+                    }
+                }
+                if e.sg.lane != lane_for_turn(turn) {
+                    st.lc_cand = true;
+                    return (turn, false);
+                }
+            }
+            SegKind::Entry => {
+                turn = st.turn;
+                if e.sg.lane != lane_for_turn(turn) {
+                    st.lc_cand = true;
+                }
+            }
+            _ => {}
+        }
+        (turn, true)
+    }
+
+    /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
+    /// the stop line if its movement is closed, else by the movement's speed limit and the rear
+    /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    #[inline(always)]
+    fn plan_junction_bound(&self, e: &Ego, turn: u8, mut vsafe: f64, st: &mut Step) -> f64 {
+        let Some((int, tgt)) = self.plan_movement_open(e, turn, st) else {
+            return vsafe.min(stop_speed(e.d));
+        };
+        let isg = &self.net.segs[int as usize];
+        if isg.vlim * e.sf < e.cap {
+            vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
+        }
+        if !self.lanes[int as usize].is_empty() {
+            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
+        } else if !self.lanes[tgt as usize].is_empty() {
+            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
+        }
+        vsafe
+    }
+
+    /// Phase A, junction entry: the (internal, target) lanes of the movement the first vehicle of
+    /// an approach lane may enter, or `None` if it must stop at the line (red, yellow it can stop
+    /// for, or no room after the junction). After waiting long enough halted at the line on green
+    /// in front of a full target lane it takes another movement of its lane with room.
+    #[inline(always)]
+    fn plan_movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
+        let net = self.net;
+        let mut int = e.sg.conn[turn as usize];
+        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let mut open = match light {
+            Light::G => true,
+            Light::Y => e.d < brake_gap(e.sp),
+            Light::R => false,
+        };
+        let mut tgt = net.segs[int as usize].next;
+        if open && !self.room_after(int, tgt) {
+            open = false;
+            // spill-back: after waiting long enough on green at the line, take another movement
+            // of this lane with room
+            if e.sp < HALT_SPEED && e.d < 1.0 {
+                st.lc_wait = st.lc_wait.saturating_add(1);
+                if st.lc_wait >= self.wrong_lane_timeout {
+                    if let Some(t2) = self.plan_reroute(e.s as u32, true, st) {
+                        int = e.sg.conn[t2 as usize];
+                        tgt = net.segs[int as usize].next;
+                        open = true;
+                    }
+                }
+            }
+        } else if open {
+            st.lc_wait = 0;
+        }
+        open.then_some((int, tgt))
     }
 
     /// Phase A+B on lane `s`, front to back: each vehicle's new speed from the previous state of
@@ -1111,7 +1480,7 @@ impl<'a> Sim<'a> {
                     _ => self.next_lane_bound(&e, vsafe),
                 };
             }
-            let nv = self.krauss_speed(sp, cap.min(vsafe));
+            let nv = self.krauss_speed(v, sp, cap.min(vsafe));
             prev_x = x;
             prev_sp = sp;
             self.hot[v].spd = nv;
@@ -1234,12 +1603,16 @@ impl<'a> Sim<'a> {
         vsafe
     }
 
-    /// Phase A, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
-    /// `sp` (one draw of the dynamics stream per vehicle).
-    #[inline]
-    fn krauss_speed(&mut self, sp: f64, vmax: f64) -> f64 {
+    /// Phase B, Krauss speed: a random dawdle below `vmax`, no lower than the braking limit from
+    /// `sp` (one draw of the dynamics stream per vehicle, or the hash of (seed, vehicle, second)).
+    #[inline(always)]
+    fn krauss_speed(&mut self, v: usize, sp: f64, vmax: f64) -> f64 {
         let vmin = (sp - DECEL).max(0.0).min(vmax);
-        let u = self.dyn_rng.uniform();
+        let u = if self.hash_dyn {
+            crate::rng::hash_uniform(self.dyn_key, v as u64, self.t_now as u64)
+        } else {
+            self.dyn_rng.uniform()
+        };
         let vd = if vmax < ACCEL {
             vmax - SIGMA * vmax * u
         } else {
@@ -1275,6 +1648,7 @@ impl<'a> Sim<'a> {
                         break;
                     }
                     self.lanes[s].pop_front();
+                    self.lane_count(s as u32, -1);
                     self.advance(v, s as u32, t);
                 }
                 wbits = if b == 63 {
@@ -1315,12 +1689,11 @@ impl<'a> Sim<'a> {
     /// Phase E: the first waiting vehicle of each entrance is inserted, at rest, if its entry
     /// lane has room behind the last vehicle.
     fn insert_waiting(&mut self, t: i64) {
-        let net = self.net;
         for e in 0..self.waiting.len() {
             let Some(&v) = self.waiting[e].front() else {
                 continue;
             };
-            let lane = net.entrances[e].entry_lane;
+            let lane = self.origin_lane[e];
             let ok = match self.lanes[lane as usize].back() {
                 Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
                 None => true,
@@ -1346,10 +1719,14 @@ impl<'a> Sim<'a> {
         self.ins_t[vi] = t as i32;
         self.halt[lane as usize] += 1;
         self.mark(lane);
+        if self.net.segs[lane as usize].kind == SegKind::Approach {
+            self.on_approach += 1;
+        }
         if self.in_window(t + 1) {
             self.start_t[vi] = (t + 1) as i32;
         }
         self.lanes[lane as usize].push_back(v);
+        self.lane_count(lane, 1);
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
@@ -1376,6 +1753,7 @@ impl<'a> Sim<'a> {
                         self.hot[vi].pos = sg.len - 0.01;
                         self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
+                        self.lane_count(cur, 1);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
                         return;
@@ -1402,18 +1780,16 @@ impl<'a> Sim<'a> {
                 }
                 SegKind::Internal | SegKind::OutConnector => sg.next,
                 SegKind::Exit => {
-                    self.leave_t[vi] = t as i32;
-                    self.n_in_net -= 1;
-                    if self.level[vi] as u16 >= self.preempt {
-                        self.n_preempt_in_net -= 1;
-                    }
-                    if self.in_window(t) {
-                        self.outflow += 1;
-                    }
+                    self.leave(vi, t);
                     return;
                 }
             };
             let nsg = &net.segs[next as usize];
+            if nsg.kind == SegKind::Approach && nsg.sig == self.park[vi] {
+                // arrived: leaves the road at the start of the block before its destination
+                self.leave(vi, t);
+                return;
+            }
             self.seg[vi] = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
@@ -1441,6 +1817,83 @@ impl<'a> Sim<'a> {
         }
     }
 
+    /// Vehicle `vi` (already off its lane) leaves the network in second `t`.
+    fn leave(&mut self, vi: usize, t: i64) {
+        self.leave_t[vi] = t as i32;
+        self.n_in_net -= 1;
+        if self.level[vi] as u16 >= self.preempt {
+            self.n_preempt_in_net -= 1;
+        }
+        if self.in_window(t) {
+            self.outflow += 1;
+        }
+    }
+
+    /// Phase A: give up the next movement of vehicle `stp.v`, halted at the stop line of approach
+    /// lane `s` (its state in `stp`, applied in phase B): take
+    /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
+    /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
+    /// shortest paths from then on. When `blocked`, only movements with room downstream and a path
+    /// to the exit qualify and `None` is returned if there is none; otherwise (wrong lane) some
+    /// movement is always taken. Returns the new next turn.
+    #[cold]
+    #[inline(never)]
+    fn plan_reroute(&self, s: u32, blocked: bool, stp: &mut Step) -> Option<u8> {
+        let net = self.net;
+        let sg = &net.segs[s as usize];
+        let detour = if stp.rerouted {
+            stp.detour
+        } else {
+            self.detour[stp.v as usize]
+        };
+        let x = if detour != 0 {
+            detour as usize - 1
+        } else {
+            net.routes[self.route[stp.v as usize] as usize].exit as usize
+        };
+        // the table is computed here if no vehicle needed it before (rare; kept in phase B)
+        let own;
+        let table: &CostToGo = if self.detour_tables[x].is_empty() {
+            own = dest_table(net, x);
+            &own
+        } else {
+            &self.detour_tables[x]
+        };
+        let st = sg.sig as usize * 4 + sg.heading as usize;
+        let cur = stp.turn;
+        let mut best: Option<(u32, u8)> = None;
+        for t in [RIGHT, STRAIGHT, LEFT] {
+            let int = sg.conn[t as usize];
+            if int == NONE {
+                continue;
+            }
+            if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
+                continue;
+            }
+            let c = net.cost_via(table, st, t, x);
+            if blocked && c == COST_INF {
+                continue;
+            }
+            if best.is_none_or(|b| c < b.0) {
+                best = Some((c, t));
+            }
+        }
+        let t = match best {
+            Some(b) => b.1,
+            None if blocked => {
+                // nothing better now: try again after another time-out
+                stp.lc_wait = 0;
+                return None;
+            }
+            None => STRAIGHT,
+        };
+        stp.turn = t;
+        stp.detour = x as u16 + 1;
+        stp.lc_wait = 0;
+        stp.rerouted = true;
+        Some(t)
+    }
+
     /// Give up the next movement of `v`, halted at the stop line of approach lane `s`: take
     /// the movement of this lane (other than the current one when `blocked`, i.e. when the current
     /// one has had no room downstream) with the cheapest path to the vehicle's exit, and follow
@@ -1459,7 +1912,7 @@ impl<'a> Sim<'a> {
             net.routes[self.route[vi] as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
-            self.detour_tables[x] = net.cost_to_exit(x);
+            self.detour_tables[x] = dest_table(net, x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = self.nturn[vi];
@@ -1568,6 +2021,8 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
+        self.lane_count(s, -1);
+        self.lane_count(tgt, 1);
         self.mark(tgt);
         if sp < HALT_SPEED {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
@@ -1580,10 +2035,155 @@ impl<'a> Sim<'a> {
     }
 }
 
+/// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes) for a target lane of length `len`:
+/// the largest number h of halting vehicles (on the target and the internal lane before it) with
+/// `len - h * (VEH_LEN + MIN_GAP) >= VEH_LEN + MIN_GAP`, i.e. room for one more vehicle; moving
+/// vehicles are assumed to keep moving. (The test in floating point, once per lane.)
+fn room_halts(len: f64) -> i32 {
+    let brutto = VEH_LEN + MIN_GAP;
+    let fits = |h: i32| len - h as f64 * brutto >= brutto;
+    let mut h = -1;
+    while fits(h + 1) {
+        h += 1;
+    }
+    h
+}
+
+/// Movements (internal lane, target lane) of the bidder lanes of every phase (`sig * 4 + p`).
+fn phase_moves(net: &Network) -> Vec<[(u32, u32); 4]> {
+    net.bidders
+        .iter()
+        .map(|b| {
+            let mut m = [(NONE, NONE); 4];
+            let mut k = 0;
+            for &lane in b.iter().filter(|&&l| l != NONE) {
+                for &int in net.segs[lane as usize].conn.iter().filter(|&&i| i != NONE) {
+                    m[k] = (int, net.segs[int as usize].next);
+                    k += 1;
+                }
+            }
+            m
+        })
+        .collect()
+}
+
 /// Run one simulation on a prebuilt network (which must match `cfg.rows` x `cfg.cols`).
 pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
     let spawns = draw_demand(cfg, net);
     let labels = entitlement_labels(cfg, &spawns);
+    let mut sim = new_sim(cfg, net, &spawns, labels);
+    let queue: Vec<u32> = spawns.iter().map(|s| s.entrance as u32).collect();
+    sim.run_loop(&spawns, &queue, 0, &mut Vec::new());
+    finish(cfg, net, &spawns, sim)
+}
+
+/// Trips with explicit origins and destinations (the day mode, see `crate::day`).
+#[derive(Clone, Debug, Default)]
+pub struct TripPlan {
+    /// Spawns in time order (`entrance` and `route` are not used: see `origin` and `dest`).
+    pub spawns: Vec<Spawn>,
+    /// Insertion queue of each spawn, an index into `origin_lanes`.
+    pub origin: Vec<u32>,
+    /// Destination of each spawn: exit x (x < number of entrances) or number of entrances +
+    /// signal (the trip ends on arriving at that signal).
+    pub dest: Vec<u32>,
+    /// Insertion lane of each queue: an entry lane or lane 0 of an approach edge.
+    pub origin_lanes: Vec<u32>,
+    /// Sample the vehicles on the road every this many seconds (0 = never).
+    pub sample_every_s: i64,
+}
+
+/// One sample of a [`TripPlan`] run: second, vehicles on the road, vehicles waiting to enter.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct RoadSample {
+    pub t_s: i64,
+    pub vehicles: u32,
+    pub waiting: u32,
+}
+
+/// Outcome of a [`TripPlan`] run.
+#[derive(Clone, Debug)]
+pub struct PlanOutcome {
+    /// The usual metrics (route-based figures such as delay per km are not meaningful here).
+    pub result: RunResult,
+    /// Per vehicle: second of insertion and of leaving the road (-1 = not yet).
+    pub insert_s: Vec<i32>,
+    pub leave_s: Vec<i32>,
+    pub on_road: Vec<RoadSample>,
+}
+
+/// Cost-to-go table towards destination `x` (an exit, or number of entrances + signal).
+pub fn dest_table(net: &Network, x: usize) -> CostToGo {
+    let n_ent = net.entrances.len();
+    if x < n_ent {
+        net.cost_to_exit(x)
+    } else {
+        net.cost_to_node(x - n_ent)
+    }
+}
+
+/// State (signal * 4 + heading) of a vehicle on lane `lane` about to choose its next movement.
+fn lane_state(net: &Network, lane: u32) -> usize {
+    let mut sg = &net.segs[lane as usize];
+    if sg.kind == SegKind::Entry {
+        sg = &net.segs[sg.next as usize];
+    }
+    sg.sig as usize * 4 + sg.heading as usize
+}
+
+/// Run a [`TripPlan`]: vehicles follow shortest paths to their destinations (the cost-to-go
+/// tables of the rerouting), dawdling uniforms come from a hash of (seed, vehicle, second).
+pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome {
+    use rayon::prelude::*;
+    let spawns = &plan.spawns;
+    let labels = entitlement_labels(cfg, spawns);
+    let mut sim = new_sim(cfg, net, spawns, labels);
+    let n_ent = net.entrances.len();
+    let n_dest = n_ent + net.n_signals();
+    let mut used = vec![false; n_dest];
+    for &d in plan.dest.iter() {
+        used[d as usize] = true;
+    }
+    sim.detour_tables = (0..n_dest)
+        .into_par_iter()
+        .map(|x| {
+            if used[x] {
+                dest_table(net, x)
+            } else {
+                Vec::new()
+            }
+        })
+        .collect();
+    sim.origin_lane = plan.origin_lanes.clone();
+    sim.waiting = vec![VecDeque::new(); plan.origin_lanes.len()];
+    sim.hash_dyn = true;
+    // the same code path whatever the number of threads (rayon runs it in order on one)
+    sim.par_signals = true;
+    sim.par_lanes = true;
+    for v in 0..spawns.len() {
+        let x = plan.dest[v] as usize;
+        let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
+        sim.detour[v] = x as u16 + 1;
+        sim.nturn[v] = net.best_turn(&sim.detour_tables[x], st, x);
+        if x >= n_ent {
+            sim.park[v] = (x - n_ent) as u32;
+        }
+    }
+    let mut on_road = Vec::new();
+    sim.run_loop(spawns, &plan.origin, plan.sample_every_s, &mut on_road);
+    let insert_s = sim.ins_t.clone();
+    let leave_s = sim.leave_t.clone();
+    let result = finish(cfg, net, spawns, sim);
+    PlanOutcome {
+        result,
+        insert_s,
+        leave_s,
+        on_road,
+    }
+}
+
+/// A simulation state before its first second.
+fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: Vec<u8>) -> Sim<'a> {
     let nv = spawns.len();
     let n_sig = net.n_signals();
     let timing = cfg.timing();
@@ -1604,7 +2204,7 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         min_wait: i64::MAX,
         next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
-    let mut sim = Sim {
+    Sim {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
@@ -1646,6 +2246,9 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         max_red: cfg.max_red_s.round() as i64,
         occ_bits: vec![0; n_sig],
         occ_bits_t: -1,
+        phase_n: vec![0; n_sig * 4],
+        phase_moves: phase_moves(net),
+        room_halts: net.segs.iter().map(|sg| room_halts(sg.len)).collect(),
         warmup,
         horizon,
         ref_passages: 0,
@@ -1675,6 +2278,14 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
+        origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
+        park: vec![NONE; nv],
+        hash_dyn: false,
+        par_signals: false,
+        par_lanes: false,
+        par_lane_ids: Vec::new(),
+        dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
+        t_now: 0,
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
@@ -1684,27 +2295,42 @@ pub fn run(cfg: &SimConfig, net: &Network) -> RunResult {
         halt_next: vec![0; net.segs.len()],
         back_pos: vec![0.0; net.segs.len()],
         back_spd: vec![0.0; net.segs.len()],
-    };
-    let mut next_spawn = 0usize;
-    for t in 0..=horizon {
-        // (1) hand over the vehicles drawn for t
-        while next_spawn < nv && spawns[next_spawn].t as i64 == t {
-            let e = spawns[next_spawn].entrance as usize;
-            sim.waiting[e].push_back(next_spawn as u32);
-            sim.n_waiting += 1;
-            next_spawn += 1;
-        }
-        // (3) controllers
-        sim.control(t);
-        // (4) record
-        let rec = sim.in_window(t);
-        if rec {
-            sim.record(t);
-        }
-        // (5) dynamics
-        sim.dynamics(t, rec);
     }
-    finish(cfg, net, &spawns, sim)
+}
+
+impl Sim<'_> {
+    /// Every second from 0 to the horizon: hand over the spawns (to waiting queue `queue[k]`),
+    /// controllers, record, dynamics; a sample of the vehicles on the road every `every` s.
+    fn run_loop(&mut self, spawns: &[Spawn], queue: &[u32], every: i64, out: &mut Vec<RoadSample>) {
+        let nv = spawns.len();
+        let mut next_spawn = 0usize;
+        for t in 0..=self.horizon {
+            self.t_now = t;
+            // (1) hand over the vehicles drawn for t
+            while next_spawn < nv && spawns[next_spawn].t as i64 == t {
+                let e = queue[next_spawn] as usize;
+                self.waiting[e].push_back(next_spawn as u32);
+                self.n_waiting += 1;
+                next_spawn += 1;
+            }
+            // (3) controllers
+            self.control(t);
+            // (4) record
+            let rec = self.in_window(t);
+            if rec {
+                self.record(t);
+            }
+            // (5) dynamics
+            self.dynamics(t, rec);
+            if every > 0 && t % every == 0 {
+                out.push(RoadSample {
+                    t_s: t,
+                    vehicles: self.n_in_net as u32,
+                    waiting: self.n_waiting as u32,
+                });
+            }
+        }
+    }
 }
 
 /// Per-vehicle outcomes gathered by [`finish`]: delay samples [s/km] per group, the reference
