@@ -20,7 +20,7 @@ async fn scrape(app: &TestApp, token: Option<&str>) -> (u16, String) {
 }
 
 /// The value of the sample named exactly `prefix` with its labels in the order they are recorded
-/// (e.g. `purchases_total{outcome="purchased"}`), 0 when absent.
+/// (e.g. `purchases_total{kind="quote",outcome="purchased"}`), 0 when absent.
 fn sample(text: &str, prefix: &str) -> f64 {
     text.lines()
         .filter(|l| !l.starts_with('#'))
@@ -144,13 +144,16 @@ async fn metrics_need_the_token_and_count_requests_purchases_detections_jobs_and
     );
     assert!(!mid.contains("/no/such/route"));
     assert_eq!(
-        delta(r#"purchases_total{outcome="purchased"}"#),
+        delta(r#"purchases_total{kind="quote",outcome="purchased"}"#),
         1.0,
         "{mid}"
     );
-    assert_eq!(delta(r#"purchases_total{outcome="replayed"}"#), 1.0);
     assert_eq!(
-        delta(r#"purchases_total{outcome="insufficient_funds"}"#),
+        delta(r#"purchases_total{kind="quote",outcome="replayed"}"#),
+        1.0
+    );
+    assert_eq!(
+        delta(r#"purchases_total{kind="quote",outcome="insufficient_funds"}"#),
         1.0
     );
     assert_eq!(
