@@ -362,6 +362,10 @@ async fn vehicle_and_replaced_quote(
                 .execute(&mut *tx)
                 .await?;
         released = r.rows_affected() as i32;
+        if released > 0 {
+            // Were it one zone of a route quote, the rest of the route goes too.
+            crate::route_passes::expire_rest_of_route(tx, old, start.at()).await?;
+        }
         let level = open_level.unwrap_or(1);
         if released > 0 && level > 1 {
             crate::tiers::release_held(tx, zone.as_str(), start.at(), level, released).await?;

@@ -326,6 +326,32 @@ async fn release_units(
     Ok(())
 }
 
+/// A single quote replaced `quote_id`, one zone of a route quote: the route can no longer be
+/// bought whole, so it expires and its other zones' units go back at once (not at its expiry).
+pub async fn expire_rest_of_route(
+    conn: &mut PgConnection,
+    quote_id: Uuid,
+    start: DateTime<Utc>,
+) -> Result<(), sqlx::Error> {
+    let rows: Vec<(String, i16, i32)> = sqlx::query_as(
+        "WITH q AS (
+             SELECT route_quote_id FROM quotes WHERE id = $1 AND route_quote_id IS NOT NULL
+         ), r AS (
+             UPDATE route_quotes SET status = 'expired'
+             WHERE id IN (SELECT route_quote_id FROM q) AND status = 'open'
+         ), e AS (
+             UPDATE quotes SET status = 'expired'
+             WHERE status = 'open' AND id <> $1 AND route_quote_id IN (SELECT route_quote_id FROM q)
+             RETURNING zone, level
+         )
+         SELECT zone, level, count(*)::int FROM e GROUP BY zone, level ORDER BY zone, level",
+    )
+    .bind(quote_id)
+    .fetch_all(&mut *conn)
+    .await?;
+    release_units(conn, start, &rows).await
+}
+
 /// A new quote replaces the vehicle's open quotes for the route's zone-hours: single quotes,
 /// and route quotes as a whole (all their zones' units go back).
 async fn replace_open_quotes(

@@ -837,3 +837,32 @@ async fn the_openapi_document_declares_route_quotes_purchases_and_refusals() {
         assert!(doc["paths"][p].is_object(), "{p}");
     }
 }
+
+/// A single quote for one zone of a held route ends the route: its other zones' units go back
+/// at once, and the route can no longer be bought.
+#[tokio::test]
+async fn a_single_quote_on_one_zone_of_a_route_releases_the_whole_route() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 1);
+    city(&app, start, 10).await;
+    let (token, v, _) = driver(&app, "RQ1", 10_000).await;
+    let q = route_quote(&app, &token, &[ZONES[0], ZONES[1]], start, &v).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    assert_eq!(app.count("SELECT sum(held)::bigint FROM slots").await, 2);
+    let single = app.quote(&token, ZONES[0], start, &v).await;
+    assert_eq!(single.status, 201, "{}", single.body);
+    // Only the single quote's unit is held now.
+    assert_eq!(app.count("SELECT sum(held)::bigint FROM slots").await, 1);
+    let held_other: i64 = sqlx::query_scalar("SELECT held::bigint FROM slots WHERE zone = $1")
+        .bind(ZONES[1])
+        .fetch_one(&app.state.pool)
+        .await
+        .unwrap();
+    assert_eq!(held_other, 0, "the route's other zone is given back");
+    let buy = app
+        .buy(&token, q.body["id"].as_str().unwrap(), "rq-1")
+        .await;
+    assert!(matches!(buy.status, 409 | 410), "{}", buy.body);
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
+    assert_eq!(app.balance(&token).await, 10_000);
+}
