@@ -266,6 +266,28 @@ pub async fn post_bulk(
     Ok(tx_id)
 }
 
+/// Give a purchase's price back: city revenue to the driver's wallet, one `refund` transaction
+/// (none for a free pass). Returns the transaction's id, if one was posted.
+pub async fn refund_purchase(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    cents: i64,
+    memo: &str,
+    reference: &str,
+    now: DateTime<Utc>,
+) -> Result<Option<Uuid>, LedgerError> {
+    if cents <= 0 {
+        return Ok(None);
+    }
+    let postings = [
+        (Account::System(SystemAccount::CityRevenue), -cents),
+        (Account::Wallet(user_id), cents),
+    ];
+    post(conn, TxKind::Refund, memo, Some(reference), now, &postings)
+        .await
+        .map(Some)
+}
+
 /// Credit many wallets from one system account in one balanced transaction (see [`post_bulk`]).
 pub async fn post_wallet_credits(
     conn: &mut PgConnection,

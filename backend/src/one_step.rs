@@ -26,7 +26,7 @@ use sqlx::PgPool;
 use uuid::Uuid;
 
 use crate::domain::{SlotStart, ZoneCode};
-use crate::error::{is_check_violation, is_unique_violation};
+use crate::error::is_unique_violation;
 
 /// One one-step purchase, parsed.
 #[derive(Debug, Clone)]
@@ -266,22 +266,13 @@ async fn run(
         .bind(&hashes)
         .bind(now)
         .fetch_all(pool)
-        .await
-        .map_err(|e| {
-            // A short wallet or a full slot cannot reach the CHECKs (the statement checks first);
-            // were they to, the requests run alone and get their own answers.
-            if is_check_violation(&e, "wallet_not_negative") || is_unique_violation(&e, None) {
-                tracing::debug!(error = %e, "one-step batch refused as a whole; each request alone");
-            }
-            e
-        })?;
+        .await?;
     Ok(rows
         .into_iter()
-        .zip(batch)
         .zip(hashes)
         .map(
             |(
-                ((_ord, outcome, plate, price, body, stored_hash, stored_status, stored_body), _b),
+                (_ord, outcome, plate, price, body, stored_hash, stored_status, stored_body),
                 hash,
             )| {
                 match outcome.as_str() {

@@ -27,7 +27,7 @@ use uuid::Uuid;
 use crate::auth::Driver;
 use crate::error::{is_check_violation, is_unique_violation, AppError, AppResult};
 use crate::extract::{parse_json, ApiPath};
-use crate::ledger::{self, Account, SystemAccount, TxKind};
+use crate::ledger;
 use crate::state::AppState;
 use crate::vehicles::parse_uuid;
 
@@ -703,29 +703,13 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pa
     if start <= now {
         return Err(PurchaseError::SlotStarted);
     }
-    let refund = if price > 0 {
-        let memo = format!(
-            "refund pass {zone} {} plate {}",
-            start.format("%Y-%m-%d %H:00"),
-            plate
-        );
-        Some(
-            ledger::post(
-                &mut tx,
-                TxKind::Refund,
-                &memo,
-                Some(&pass_id.to_string()),
-                now,
-                &[
-                    (Account::System(SystemAccount::CityRevenue), -price),
-                    (Account::Wallet(user_id), price),
-                ],
-            )
-            .await?,
-        )
-    } else {
-        None
-    };
+    let memo = format!(
+        "refund pass {zone} {} plate {}",
+        start.format("%Y-%m-%d %H:00"),
+        plate
+    );
+    let refund =
+        ledger::refund_purchase(&mut tx, user_id, price, &memo, &pass_id.to_string(), now).await?;
     if level > 1 {
         crate::tiers::unsell(&mut tx, &zone, start, level).await?;
     } else {

@@ -917,30 +917,14 @@ pub async fn cancel_route(
     }
     let zones: Vec<String> = active.iter().map(|p| p.0.clone()).collect();
     let total: i64 = active.iter().map(|p| p.3).sum();
-    let refund = if total > 0 {
-        let memo = format!(
-            "refund route {} {} plate {}",
-            zones.join("+"),
-            start.format("%Y-%m-%d %H:00"),
-            first.4
-        );
-        Some(
-            ledger::post(
-                &mut tx,
-                TxKind::Refund,
-                &memo,
-                Some(&route_id.to_string()),
-                now,
-                &[
-                    (Account::System(SystemAccount::CityRevenue), -total),
-                    (Account::Wallet(user_id), total),
-                ],
-            )
-            .await?,
-        )
-    } else {
-        None
-    };
+    let memo = format!(
+        "refund route {} {} plate {}",
+        zones.join("+"),
+        start.format("%Y-%m-%d %H:00"),
+        first.4
+    );
+    let refund =
+        ledger::refund_purchase(&mut tx, user_id, total, &memo, &route_id.to_string(), now).await?;
     sqlx::query(
         "SELECT 1 FROM slots WHERE zone = ANY($1) AND start_at = $2 ORDER BY zone FOR NO KEY UPDATE",
     )
