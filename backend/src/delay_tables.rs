@@ -14,16 +14,11 @@ pub use crate::sweeps::{grid_sim_fingerprint, Cache, CachedTable, SweepParams};
 /// grid_sim (on the blocking pool) and stored. Concurrent callers of one key compute it once.
 pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult<CachedTable> {
     let key = params.key();
-    let cell = state
+    state
         .delay_cache
-        .lock()
-        .expect("delay cache lock")
-        .entry(key.clone())
-        .or_default()
-        .clone();
-    cell.get_or_try_init(|| load_or_compute(state, params, key))
+        .try_get_with(key.clone(), load_or_compute(state, params, key))
         .await
-        .cloned()
+        .map_err(|e| e.shared())
 }
 
 async fn load_or_compute(

@@ -68,6 +68,22 @@ pub enum AppError {
 pub type AppResult<T> = Result<T, AppError>;
 
 impl AppError {
+    /// The error of a computation several callers waited for (a cache's single flight): the
+    /// last holder gets it whole; the others an error of the same kind where it matters to the
+    /// client (the database down, the service busy), else an internal error with its message.
+    pub fn shared(self: std::sync::Arc<Self>) -> AppError {
+        match std::sync::Arc::try_unwrap(self) {
+            Ok(e) => e,
+            Err(e) => match &*e {
+                AppError::Unavailable => AppError::Unavailable,
+                AppError::Busy { retry_after_s } => AppError::Busy {
+                    retry_after_s: *retry_after_s,
+                },
+                other => AppError::Internal(anyhow::anyhow!("{other}")),
+            },
+        }
+    }
+
     pub fn invalid(field: impl Into<String>, detail: impl Into<String>) -> Self {
         AppError::Invalid {
             status: StatusCode::UNPROCESSABLE_ENTITY,

@@ -3,14 +3,13 @@
 use chrono::{DateTime, Utc};
 
 use crate::domain::{SlotStart, ZoneCode};
-use crate::ttl_cache::TtlCache;
 
 /// The entitlement feed of recent zone-hours, kept in memory for at most [`FEED_TTL`]: every
 /// signal controller of a zone polls it every few seconds. A purchase, cancellation or slot change
 /// made through this process drops the zone-hour at once (see the callers of
 /// [`FeedCache::invalidate`]), so this process never serves a feed older than its own writes;
 /// another instance's writes show within `FEED_TTL`.
-pub struct FeedCache(TtlCache<(String, DateTime<Utc>), Feed>);
+pub struct FeedCache(moka::sync::Cache<(String, DateTime<Utc>), Feed>);
 
 /// (tau, one entry per entitled plate in ascending plate order)
 pub type Feed = (f64, std::sync::Arc<Vec<FeedEntry>>);
@@ -33,7 +32,12 @@ pub const FEED_TTL: std::time::Duration = std::time::Duration::from_secs(1);
 
 impl Default for FeedCache {
     fn default() -> Self {
-        FeedCache(TtlCache::new(FEED_TTL, 10_000))
+        FeedCache(
+            moka::sync::Cache::builder()
+                .max_capacity(10_000)
+                .time_to_live(FEED_TTL)
+                .build(),
+        )
     }
 }
 
@@ -43,16 +47,16 @@ impl FeedCache {
     }
 
     pub(crate) fn put(&self, zone: &ZoneCode, start: SlotStart, feed: Feed) {
-        self.0.put((zone.to_string(), start.at()), feed);
+        self.0.insert((zone.to_string(), start.at()), feed);
     }
 
     /// Drop every cached feed (after publishing a pricing run).
     pub fn clear(&self) {
-        self.0.clear();
+        self.0.invalidate_all();
     }
 
     /// Drop the feed of one zone-hour (after a purchase, a cancellation or a slot change).
     pub fn invalidate(&self, zone: &str, start: DateTime<Utc>) {
-        self.0.remove(&(zone.to_string(), start));
+        self.0.invalidate(&(zone.to_string(), start));
     }
 }

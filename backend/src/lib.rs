@@ -80,7 +80,6 @@ pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
 pub mod tiers;
-pub mod ttl_cache;
 pub mod vehicles;
 pub mod wallet;
 pub mod web;

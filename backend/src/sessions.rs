@@ -6,7 +6,6 @@ use serde::Serialize;
 use uuid::Uuid;
 
 use crate::domain::Role;
-use crate::ttl_cache::TtlCache;
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct UserView {
@@ -46,30 +45,36 @@ impl CurrentUser {
 /// read the session table. Signing out through this process forgets the session at once
 /// ([`SessionCache::forget`]); a session ended through another instance stays usable there for at
 /// most `SESSION_TTL`. A cached session never outlives its `expires_at`.
-pub struct SessionCache(TtlCache<Vec<u8>, (DateTime<Utc>, CurrentUser)>);
+pub struct SessionCache(moka::sync::Cache<Vec<u8>, (DateTime<Utc>, CurrentUser)>);
 
 pub const SESSION_TTL: std::time::Duration = std::time::Duration::from_secs(2);
 
 impl Default for SessionCache {
     fn default() -> Self {
-        SessionCache(TtlCache::new(SESSION_TTL, 50_000))
+        SessionCache(
+            moka::sync::Cache::builder()
+                .max_capacity(50_000)
+                .time_to_live(SESSION_TTL)
+                .build(),
+        )
     }
 }
 
 impl SessionCache {
     pub(crate) fn get(&self, hash: &[u8], now: DateTime<Utc>) -> Option<CurrentUser> {
         self.0
-            .get(&hash.to_vec())
+            .get(hash)
             .filter(|(expires, _)| *expires > now)
             .map(|(_, u)| u)
     }
 
     pub(crate) fn put(&self, user: &CurrentUser, expires: DateTime<Utc>) {
-        self.0.put(user.token_hash.clone(), (expires, user.clone()));
+        self.0
+            .insert(user.token_hash.clone(), (expires, user.clone()));
     }
 
     /// Forget a session (at sign-out).
     pub fn forget(&self, hash: &[u8]) {
-        self.0.remove(&hash.to_vec());
+        self.0.invalidate(hash);
     }
 }

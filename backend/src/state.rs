@@ -63,7 +63,7 @@ impl AppState {
             signup_limiter: Arc::new(crate::rate_limit::RateLimiter::new(
                 config.signup_rate_per_min,
             )),
-            delay_cache: Default::default(),
+            delay_cache: crate::sweeps::Cache::new(64),
             feed_cache: Default::default(),
             sessions: Default::default(),
             config: Arc::new(config),

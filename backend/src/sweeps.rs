@@ -2,7 +2,6 @@
 //! grid_sim's behaviour in that key, and the cached table type. Computing and storing a table is
 //! [`crate::delay_tables`].
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
@@ -137,7 +136,7 @@ pub struct CachedTable {
     pub compute_s: f64,
 }
 
-/// One cell per sweep key: the map's lock is held only to find the cell; the cell's
-/// initialization is the single flight (callers of one key wait for one computation, callers of
-/// other keys do not wait at all; a failed computation leaves the cell empty for the next caller).
-pub type Cache = Arc<std::sync::Mutex<HashMap<String, Arc<tokio::sync::OnceCell<CachedTable>>>>>;
+/// The delay tables loaded by this process, one per sweep key. `moka`'s `try_get_with` is the
+/// single flight: callers of one key wait for one computation, callers of other keys do not wait
+/// at all, and a failed computation is not cached (the next caller tries again).
+pub type Cache = moka::future::Cache<String, CachedTable>;
