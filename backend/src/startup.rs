@@ -4,42 +4,56 @@ use std::future::Future;
 use std::net::SocketAddr;
 
 use axum::extract::{DefaultBodyLimit, Request};
-use axum::http::{HeaderValue, StatusCode};
+use axum::http::StatusCode;
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
 use tokio::net::TcpListener;
+use tower_http::request_id::{
+    MakeRequestUuid, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
 use tower_http::trace::TraceLayer;
+
+static X_REQUEST_ID: axum::http::HeaderName = axum::http::HeaderName::from_static("x-request-id");
 
 use crate::config::Config;
 use crate::error::{AppError, REQUEST_ID};
 use crate::extract::MAX_BODY_BYTES;
 use crate::state::AppState;
 
-/// Give every request an id (`x-request-id`, taken from the client when sane), visible to error bodies.
-async fn request_id(req: Request, next: Next) -> Response {
-    let id = req
+/// A client's `x-request-id` is kept only when sane (1-64 letters, digits or dashes); otherwise
+/// it is dropped here and [`SetRequestIdLayer`] gives the request a new UUID.
+async fn drop_insane_request_id(mut req: Request, next: Next) -> Response {
+    let sane = req
         .headers()
-        .get("x-request-id")
+        .get(&X_REQUEST_ID)
         .and_then(|v| v.to_str().ok())
-        .filter(|s| {
+        .is_some_and(|s| {
             !s.is_empty()
                 && s.len() <= 64
                 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
-        })
-        .map(str::to_string)
-        .unwrap_or_else(|| uuid::Uuid::new_v4().to_string());
+        });
+    if !sane {
+        req.headers_mut().remove(&X_REQUEST_ID);
+    }
+    next.run(req).await
+}
+
+/// Run the request inside its id's scope (task-local, read by error bodies) and span.
+async fn scope_request_id(req: Request, next: Next) -> Response {
+    let id = req
+        .extensions()
+        .get::<RequestId>()
+        .and_then(|r| r.header_value().to_str().ok())
+        .unwrap_or_default()
+        .to_string();
     let span = tracing::info_span!("request", request_id = %id, method = %req.method(), path = %req.uri().path());
-    let mut resp = REQUEST_ID
-        .scope(id.clone(), async move {
+    REQUEST_ID
+        .scope(id, async move {
             tracing::Instrument::instrument(next.run(req), span).await
         })
-        .await;
-    if let Ok(v) = HeaderValue::from_str(&id) {
-        resp.headers_mut().insert("x-request-id", v);
-    }
-    resp
+        .await
 }
 
 async fn not_found() -> AppError {
@@ -133,7 +147,8 @@ fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response {
 }
 
 /// The middleware every route gets: body limit, panic catching, tracing and request ids
-/// (outermost, so that error bodies, including a panic's, carry the id).
+/// (outermost, tower-http's set and propagate layers, so that error bodies, including a panic's,
+/// carry the id and every response names it).
 pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
     r.layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
@@ -141,7 +156,13 @@ pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
         ))
         .layer(TraceLayer::new_for_http())
         .layer(middleware::from_fn(crate::telemetry::track))
-        .layer(middleware::from_fn(request_id))
+        .layer(middleware::from_fn(scope_request_id))
+        .layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
+        .layer(SetRequestIdLayer::new(
+            X_REQUEST_ID.clone(),
+            MakeRequestUuid,
+        ))
+        .layer(middleware::from_fn(drop_insane_request_id))
 }
 
 /// The whole application with its middleware.

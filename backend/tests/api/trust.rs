@@ -320,6 +320,38 @@ async fn a_panicking_handler_answers_a_500_problem_body_with_the_request_id() {
 }
 
 #[tokio::test]
+async fn a_request_without_a_sane_id_gets_a_new_uuid_in_its_header_and_problem_body() {
+    use tower::ServiceExt;
+    let app = spawn_app().await;
+    let router = backend::startup::router(app.state.clone());
+    for sent in [None, Some("not sane!"), Some(&*"x".repeat(65))] {
+        let mut req = axum::http::Request::get("/api/v1/no-such-route");
+        if let Some(id) = sent {
+            req = req.header("x-request-id", id);
+        }
+        let resp = router
+            .clone()
+            .oneshot(req.body(axum::body::Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 404);
+        let id = resp
+            .headers()
+            .get("x-request-id")
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        assert!(uuid::Uuid::parse_str(&id).is_ok(), "{sent:?} -> {id}");
+        let body = axum::body::to_bytes(resp.into_body(), 1 << 16)
+            .await
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(v["request_id"], id.as_str(), "{sent:?}");
+    }
+}
+
+#[tokio::test]
 async fn delay_tables_are_keyed_by_grid_sims_behaviour_and_computed_once_per_key() {
     let app = spawn_app().await;
     let fp = backend::delay_tables::grid_sim_fingerprint();
