@@ -56,7 +56,7 @@ pub struct Config {
 }
 
 /// How wallet top-ups are paid.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PaymentMode {
     /// The built-in test provider: a top-up is credited at once (demo and tests only).
     Test,
@@ -136,48 +136,160 @@ pub fn redact_url(url: &str) -> String {
 #[derive(Debug, thiserror::Error)]
 #[error("{name}: {message}")]
 pub struct ConfigError {
-    pub name: &'static str,
+    pub name: String,
     pub message: String,
 }
 
-fn var(name: &str) -> Option<String> {
-    std::env::var(name).ok().filter(|v| !v.trim().is_empty())
+/// The environment as clap reads it (`env` on every argument, no flags: the `backend` command's
+/// own flags are in [`crate::cli`]). Secrets never show in clap's messages
+/// (`hide_env_values`); an empty or blank variable counts as unset.
+#[derive(clap::Parser, Debug)]
+#[command(
+    name = "backend",
+    no_binary_name = true,
+    disable_help_flag = true,
+    disable_version_flag = true
+)]
+struct Env {
+    #[arg(
+        long,
+        env = "DATABASE_URL",
+        value_name = "DATABASE_URL",
+        hide_env_values = true
+    )]
+    database_url: Option<String>,
+    #[arg(
+        long,
+        env = "PP_BIND",
+        value_name = "PP_BIND",
+        default_value = "127.0.0.1:8080"
+    )]
+    bind: SocketAddr,
+    #[arg(
+        long,
+        env = "PP_DATA_DIR",
+        value_name = "PP_DATA_DIR",
+        default_value = ".data"
+    )]
+    data_dir: PathBuf,
+    #[arg(
+        long,
+        env = "PP_SESSION_SECRET",
+        value_name = "PP_SESSION_SECRET",
+        hide_env_values = true
+    )]
+    session_secret: Option<String>,
+    #[arg(long, env = "PP_QUOTE_TTL_S", value_name = "PP_QUOTE_TTL_S", default_value_t = 120,
+          value_parser = clap::value_parser!(i64).range(1..=3600))]
+    quote_ttl_s: i64,
+    #[arg(long, env = "PP_SESSION_TTL_H", value_name = "PP_SESSION_TTL_H", default_value_t = 72,
+          value_parser = clap::value_parser!(i64).range(1..=24 * 365))]
+    session_ttl_h: i64,
+    #[arg(long, env = "PP_SIMULATED_CLOCK", value_name = "PP_SIMULATED_CLOCK", default_value = "0", value_parser = flag, action = clap::ArgAction::Set)]
+    simulated_clock: bool,
+    #[arg(long, env = "PP_DB_POOL", value_name = "PP_DB_POOL", default_value_t = 8,
+          value_parser = clap::value_parser!(u32).range(1..=1000))]
+    db_pool: u32,
+    #[arg(long, env = "PP_LOGIN_RATE_PER_MIN", value_name = "PP_LOGIN_RATE_PER_MIN", default_value_t = 10,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    login_rate_per_min: u32,
+    #[arg(long, env = "PP_WORKER", value_name = "PP_WORKER", default_value = "1", value_parser = flag, action = clap::ArgAction::Set)]
+    worker: bool,
+    #[arg(
+        long,
+        env = "PP_SWEEP",
+        value_name = "PP_SWEEP",
+        default_value = "standard",
+        value_enum
+    )]
+    sweep: SweepChoice,
+    #[arg(long, env = "PP_SIGNUP_RATE_PER_MIN", value_name = "PP_SIGNUP_RATE_PER_MIN", default_value_t = 10,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    signup_rate_per_min: u32,
+    #[arg(long, env = "PP_PAYMENTS", value_name = "PP_PAYMENTS", value_enum)]
+    payments: Option<PaymentMode>,
+    #[arg(
+        long,
+        env = "PP_PAYMENT_WEBHOOK_SECRET",
+        value_name = "PP_PAYMENT_WEBHOOK_SECRET",
+        hide_env_values = true
+    )]
+    payment_webhook_secret: Option<String>,
+    #[arg(long, env = "PP_PUBLIC_URL", value_name = "PP_PUBLIC_URL", value_parser = public_url)]
+    public_url: Option<String>,
+    #[arg(long, env = "PP_DETECTION_MAX_AGE_H", value_name = "PP_DETECTION_MAX_AGE_H", default_value_t = 2,
+          value_parser = clap::value_parser!(i64).range(1..=24 * 30))]
+    detection_max_age_h: i64,
+    #[arg(long, env = "PP_CITY_TZ", value_name = "PP_CITY_TZ", value_parser = crate::city_clock::CityTz::parse)]
+    city_tz: Option<crate::city_clock::CityTz>,
+    #[arg(long, env = "PP_METRICS_TOKEN", value_name = "PP_METRICS_TOKEN", hide_env_values = true, value_parser = metrics_token)]
+    metrics_token: Option<String>,
+    #[arg(long, env = "PP_ZONE_HOUR_LEASE_S", value_name = "PP_ZONE_HOUR_LEASE_S", default_value_t = 60,
+          value_parser = clap::value_parser!(i32).range(1..=3600))]
+    zone_hour_lease_s: i32,
+    #[arg(long, env = "PP_GROUP_COMMIT_LANES", value_name = "PP_GROUP_COMMIT_LANES", default_value_t = 2,
+          value_parser = clap::value_parser!(u16).range(1..=64))]
+    group_commit_lanes: u16,
+    #[arg(long, env = "PP_GROUP_COMMIT_MAX", value_name = "PP_GROUP_COMMIT_MAX", default_value_t = 64,
+          value_parser = clap::value_parser!(u16).range(1..=1000))]
+    group_commit_max: u16,
 }
 
-fn parse<T: std::str::FromStr>(name: &'static str, default: T) -> Result<T, ConfigError>
-where
-    T::Err: std::fmt::Display,
-{
-    match var(name) {
-        None => Ok(default),
-        Some(v) => v.trim().parse().map_err(|e: T::Err| ConfigError {
-            name,
-            message: format!("cannot parse {v:?}: {e}"),
-        }),
+/// `PP_SWEEP`: the grid_sim sweep behind pricing.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SweepChoice {
+    Standard,
+    Small,
+}
+
+fn flag(v: &str) -> Result<bool, String> {
+    match v.trim() {
+        "1" | "true" | "yes" | "on" => Ok(true),
+        "0" | "false" | "no" | "off" => Ok(false),
+        v => Err(format!("expected 1 or 0, got {v:?}")),
     }
 }
 
-fn flag(name: &'static str, default: bool) -> Result<bool, ConfigError> {
-    match var(name).as_deref().map(str::trim) {
-        None => Ok(default),
-        Some("1" | "true" | "yes" | "on") => Ok(true),
-        Some("0" | "false" | "no" | "off") => Ok(false),
-        Some(v) => Err(ConfigError {
-            name,
-            message: format!("expected 1 or 0, got {v:?}"),
-        }),
+fn public_url(v: &str) -> Result<String, String> {
+    let u = v.trim().trim_end_matches('/');
+    if u.starts_with("http://") || u.starts_with("https://") {
+        Ok(u.to_string())
+    } else {
+        Err(format!("expected an http:// or https:// URL, got {u:?}"))
     }
 }
 
-/// `PP_CITY_TZ`: an IANA zone name (unset: America/New_York).
-fn city_tz(raw: Option<&str>) -> Result<crate::city_clock::CityTz, ConfigError> {
-    match raw {
-        None => Ok(crate::city_clock::CityTz::default()),
-        Some(v) => crate::city_clock::CityTz::parse(v).map_err(|message| ConfigError {
-            name: "PP_CITY_TZ",
-            message,
-        }),
+fn metrics_token(v: &str) -> Result<String, String> {
+    match v.trim() {
+        t if t.len() >= 16 => Ok(t.to_string()),
+        _ => Err("must be at least 16 characters".into()),
     }
+}
+
+/// A clap error as `NAME: what is wrong` (the variable's name, never its value when secret).
+fn config_error(e: clap::Error) -> ConfigError {
+    use clap::error::{ContextKind, ContextValue};
+    let arg = match e.get(ContextKind::InvalidArg) {
+        Some(ContextValue::String(a)) => a.clone(),
+        _ => String::new(),
+    };
+    // clap names the argument `--flag <VALUE_NAME>`, and every value name is its variable's.
+    let name = arg
+        .split_once('<')
+        .and_then(|(_, rest)| rest.strip_suffix('>'))
+        .unwrap_or("environment")
+        .to_string();
+    let message = match std::error::Error::source(&e) {
+        Some(cause) => cause.to_string(),
+        None => e
+            .to_string()
+            .lines()
+            .next()
+            .unwrap_or_default()
+            .trim_start_matches("error: ")
+            .to_string(),
+    };
+    ConfigError { name, message }
 }
 
 impl Config {
@@ -191,109 +303,52 @@ impl Config {
         self.public_url.starts_with("https://")
     }
 
+    /// Read the configuration from the environment (`DATABASE_URL` and `PP_*`).
     pub fn from_env() -> Result<Config, ConfigError> {
-        let quote_ttl_s: i64 = parse("PP_QUOTE_TTL_S", 120)?;
-        if !(1..=3600).contains(&quote_ttl_s) {
-            return Err(ConfigError {
-                name: "PP_QUOTE_TTL_S",
-                message: "must be 1..3600 seconds".into(),
-            });
-        }
-        let db_pool_size: u32 = parse("PP_DB_POOL", 8)?;
-        if db_pool_size == 0 {
-            return Err(ConfigError {
-                name: "PP_DB_POOL",
-                message: "must be at least 1".into(),
-            });
-        }
-        let bind: SocketAddr = parse("PP_BIND", "127.0.0.1:8080".parse().unwrap())?;
-        let public_url = var("PP_PUBLIC_URL")
-            .map(|u| u.trim().trim_end_matches('/').to_string())
-            .unwrap_or_else(|| format!("http://{bind}"));
-        if !(public_url.starts_with("http://") || public_url.starts_with("https://")) {
-            return Err(ConfigError {
-                name: "PP_PUBLIC_URL",
-                message: format!("expected an http:// or https:// URL, got {public_url:?}"),
-            });
-        }
-        let detection_max_age_h: i64 = parse("PP_DETECTION_MAX_AGE_H", 2)?;
-        if !(1..=24 * 30).contains(&detection_max_age_h) {
-            return Err(ConfigError {
-                name: "PP_DETECTION_MAX_AGE_H",
-                message: "must be 1..720 hours".into(),
-            });
-        }
-        let payments = match var("PP_PAYMENTS").as_deref().map(str::trim) {
-            None => None,
-            Some("test") => Some(PaymentMode::Test),
-            Some("webhook") => Some(PaymentMode::Webhook),
-            Some(v) => {
-                return Err(ConfigError {
-                    name: "PP_PAYMENTS",
-                    message: format!("expected test or webhook, got {v:?}"),
-                })
+        // A blank variable counts as unset: clap reads each variable when the command is built,
+        // so an argument whose variable is blank forgets it (and takes its default).
+        let cmd = <Env as clap::CommandFactory>::command().mut_args(|a| {
+            let blank = a
+                .get_env()
+                .and_then(std::env::var_os)
+                .is_some_and(|v| v.to_string_lossy().trim().is_empty());
+            if blank {
+                a.env(None::<&'static str>)
+            } else {
+                a
             }
-        };
-        let city_tz = city_tz(var("PP_CITY_TZ").as_deref())?;
-        let metrics_token = var("PP_METRICS_TOKEN").map(|t| t.trim().to_string());
-        if metrics_token.as_ref().is_some_and(|t| t.len() < 16) {
-            return Err(ConfigError {
-                name: "PP_METRICS_TOKEN",
-                message: "must be at least 16 characters".into(),
-            });
-        }
-        let zone_hour_lease_s: i32 = parse("PP_ZONE_HOUR_LEASE_S", 60)?;
-        if !(1..=3600).contains(&zone_hour_lease_s) {
-            return Err(ConfigError {
-                name: "PP_ZONE_HOUR_LEASE_S",
-                message: "must be 1..3600 seconds".into(),
-            });
-        }
-        let group_commit_lanes: usize = parse("PP_GROUP_COMMIT_LANES", 2)?;
-        if !(1..=64).contains(&group_commit_lanes) {
-            return Err(ConfigError {
-                name: "PP_GROUP_COMMIT_LANES",
-                message: "must be 1..64".into(),
-            });
-        }
-        let group_commit_max: usize = parse("PP_GROUP_COMMIT_MAX", 64)?;
-        if !(1..=1000).contains(&group_commit_max) {
-            return Err(ConfigError {
-                name: "PP_GROUP_COMMIT_MAX",
-                message: "must be 1..1000".into(),
-            });
-        }
+        });
+        let parsed = cmd
+            .try_get_matches_from(Vec::<String>::new())
+            .and_then(|m| <Env as clap::FromArgMatches>::from_arg_matches(&m));
+        let env = parsed.map_err(config_error)?;
         Ok(Config {
-            zone_hour_lease_s,
-            group_commit_lanes,
-            group_commit_max,
-            city_tz,
-            metrics_token,
-            database_url: var("DATABASE_URL"),
-            bind,
-            signup_rate_per_min: parse("PP_SIGNUP_RATE_PER_MIN", 10)?,
-            payments,
-            payment_webhook_secret: var("PP_PAYMENT_WEBHOOK_SECRET"),
-            public_url,
-            detection_max_age_h,
-            data_dir: PathBuf::from(var("PP_DATA_DIR").unwrap_or_else(|| ".data".into())),
-            session_secret: var("PP_SESSION_SECRET").unwrap_or_default(),
-            quote_ttl_s,
-            session_ttl_h: parse("PP_SESSION_TTL_H", 72)?,
-            simulated_clock: flag("PP_SIMULATED_CLOCK", false)?,
-            db_pool_size,
-            login_rate_per_min: parse("PP_LOGIN_RATE_PER_MIN", 10)?,
-            worker: flag("PP_WORKER", true)?,
-            sweep: match var("PP_SWEEP").as_deref() {
-                None | Some("standard") => crate::sweeps::SweepParams::standard(),
-                Some("small") => crate::sweeps::SweepParams::small(),
-                Some(v) => {
-                    return Err(ConfigError {
-                        name: "PP_SWEEP",
-                        message: format!("expected standard or small, got {v:?}"),
-                    })
-                }
+            database_url: env.database_url,
+            bind: env.bind,
+            data_dir: env.data_dir,
+            session_secret: env.session_secret.unwrap_or_default(),
+            quote_ttl_s: env.quote_ttl_s,
+            session_ttl_h: env.session_ttl_h,
+            simulated_clock: env.simulated_clock,
+            db_pool_size: env.db_pool,
+            login_rate_per_min: env.login_rate_per_min,
+            worker: env.worker,
+            sweep: match env.sweep {
+                SweepChoice::Standard => crate::sweeps::SweepParams::standard(),
+                SweepChoice::Small => crate::sweeps::SweepParams::small(),
             },
+            signup_rate_per_min: env.signup_rate_per_min,
+            payments: env.payments,
+            payment_webhook_secret: env.payment_webhook_secret,
+            public_url: env
+                .public_url
+                .unwrap_or_else(|| format!("http://{}", env.bind)),
+            detection_max_age_h: env.detection_max_age_h,
+            city_tz: env.city_tz.unwrap_or_default(),
+            metrics_token: env.metrics_token,
+            zone_hour_lease_s: env.zone_hour_lease_s,
+            group_commit_lanes: usize::from(env.group_commit_lanes),
+            group_commit_max: usize::from(env.group_commit_max),
         })
     }
 
@@ -391,19 +446,45 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// Parse as from the environment, with the arguments given as flags instead (the
+    /// environment of a test process is shared by its threads).
+    fn parse(args: &[&str]) -> Result<Env, ConfigError> {
+        <Env as clap::Parser>::try_parse_from(args).map_err(config_error)
+    }
+
     #[test]
-    fn the_city_time_zone_defaults_to_new_york_and_a_bad_one_is_refused_by_name() {
-        assert_eq!(city_tz(None).unwrap().name(), "America/New_York");
-        assert_eq!(
-            city_tz(Some(" Europe/Paris ")).unwrap().name(),
-            "Europe/Paris"
-        );
-        let e = city_tz(Some("New York")).unwrap_err();
-        assert_eq!(e.name, "PP_CITY_TZ");
+    fn a_bad_value_is_refused_by_its_variables_name() {
+        let e = parse(&["--city-tz", "New York"]).unwrap_err();
         assert_eq!(
             e.to_string(),
             "PP_CITY_TZ: unknown time zone \"New York\": give an IANA zone name such as America/New_York or Europe/Paris"
         );
+        assert_eq!(
+            parse(&["--city-tz", " Europe/Paris "])
+                .unwrap()
+                .city_tz
+                .unwrap()
+                .name(),
+            "Europe/Paris"
+        );
+        let e = parse(&["--quote-ttl-s", "3601"]).unwrap_err();
+        assert_eq!(e.name, "PP_QUOTE_TTL_S", "{e}");
+        assert!(e.message.contains("1..=3600"), "{e}");
+        let e = parse(&["--metrics-token", "short"]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "PP_METRICS_TOKEN: must be at least 16 characters"
+        );
+        let e = parse(&["--payments", "cash"]).unwrap_err();
+        assert_eq!(e.name, "PP_PAYMENTS", "{e}");
+        let e = parse(&["--worker", "maybe"]).unwrap_err();
+        assert_eq!(e.to_string(), "PP_WORKER: expected 1 or 0, got \"maybe\"");
+    }
+
+    #[test]
+    fn secrets_never_show_in_a_refusal() {
+        let e = parse(&["--metrics-token", "s3cr"]).unwrap_err();
+        assert!(!e.to_string().contains("s3cr"), "{e}");
     }
 
     #[test]
