@@ -1,4 +1,5 @@
-//! Domain newtypes that parse once at the edge: `Plate`, `Cents`, `ZoneCode`, `SlotStart`, `Role`.
+//! Domain newtypes that parse once at the edge: `Plate`, `Cents`, `ZoneCode`, `SlotStart`, `Role`;
+//! and the status enums of the tables' `status` columns (`SlotStatus`, `PassStatus`, ...).
 
 use chrono::{DateTime, Duration, Timelike, Utc};
 use serde::{Deserialize, Serialize};
@@ -163,6 +164,68 @@ impl Role {
         }
     }
 }
+
+/// A `status` column's values as a Rust enum: stored as the column's text (each table's CHECK
+/// constraint allows exactly these values), shown in the API as the same lowercase text.
+macro_rules! status_enum {
+    ($(#[$doc:meta])* $name:ident { $($variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema)]
+        #[sqlx(type_name = "text", rename_all = "lowercase")]
+        #[serde(rename_all = "lowercase")]
+        pub enum $name {
+            $($variant),+
+        }
+
+        impl $name {
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    };
+}
+
+status_enum!(
+    /// `slots.status`: priced but not on sale, on sale, or withdrawn.
+    SlotStatus { Draft => "draft", Published => "published", Closed => "closed" }
+);
+status_enum!(
+    /// `quotes.status` and `route_quotes.status`: held, bought, or given back.
+    QuoteStatus { Open => "open", Used => "used", Expired => "expired" }
+);
+status_enum!(
+    /// `passes.status`.
+    PassStatus { Active => "active", Cancelled => "cancelled" }
+);
+status_enum!(
+    /// `pricing_runs.status`.
+    RunStatus { Draft => "draft", Published => "published" }
+);
+status_enum!(
+    /// `jobs.status`: the queue's states.
+    JobStatus { Queued => "queued", Running => "running", Done => "done", Failed => "failed" }
+);
+status_enum!(
+    /// `rebates.status`: paid to a verified plate's wallet, held for an unverified plate, paid
+    /// later on verification, or lapsed.
+    RebateStatus { Paid => "paid", Unclaimed => "unclaimed", Claimed => "claimed", Expired => "expired" }
+);
+status_enum!(
+    /// `sim_runs.status`: a simulated day.
+    SimRunStatus { Running => "running", Done => "done", Cancelled => "cancelled", Failed => "failed" }
+);
+status_enum!(
+    /// `top_ups.status`.
+    TopUpStatus { Pending => "pending", Succeeded => "succeeded", Failed => "failed" }
+);
 
 #[cfg(test)]
 mod tests {

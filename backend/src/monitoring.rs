@@ -30,7 +30,7 @@ fn authorized(headers: &HeaderMap, token: &str) -> bool {
 #[derive(sqlx::FromRow)]
 struct QueueRow {
     kind: String,
-    status: String,
+    status: crate::domain::JobStatus,
     n: i64,
     oldest: Option<DateTime<Utc>>,
 }
@@ -53,7 +53,8 @@ async fn record_gauges(state: &AppState) -> Result<(), sqlx::Error> {
     }
     let mut oldest: std::collections::HashMap<String, DateTime<Utc>> = Default::default();
     for r in rows {
-        gauge!("jobs_depth", "kind" => r.kind.clone(), "status" => r.status).set(r.n as f64);
+        gauge!("jobs_depth", "kind" => r.kind.clone(), "status" => r.status.as_str())
+            .set(r.n as f64);
         if let Some(t) = r.oldest {
             let e = oldest.entry(r.kind).or_insert(t);
             *e = (*e).min(t);

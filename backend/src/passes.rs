@@ -81,7 +81,7 @@ pub struct Pass {
     pub end: DateTime<Utc>,
     /// What the driver paid (a refund gives back exactly this).
     pub price_cents: i64,
-    pub status: String,
+    pub status: crate::domain::PassStatus,
     pub created_at: DateTime<Utc>,
     pub cancelled_at: Option<DateTime<Utc>>,
     /// 1 = standard, 2 = express (a response stored before levels existed reads as 1).
@@ -693,11 +693,11 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pa
     }
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row: Option<(String, DateTime<Utc>, String, i64, String, i16)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate, level FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
+    let row: Option<(crate::domain::PassStatus, DateTime<Utc>, String, i64, String, i16)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate, level FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
     let Some((status, start, zone, price, plate, level)) = row else {
         return Err(PurchaseError::UnknownPass);
     };
-    if status != "active" {
+    if status != crate::domain::PassStatus::Active {
         return Err(PurchaseError::AlreadyCancelled);
     }
     if start <= now {

@@ -14,6 +14,7 @@
 //!   is keyed by it, inserted in the same transaction); an amount other than the top-up's is a
 //!   422; `top_up.succeeded` credits the wallet once, in the transaction that marks the top-up.
 
+use crate::domain::TopUpStatus;
 use axum::body::Bytes;
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode};
@@ -46,8 +47,7 @@ pub struct TopUpRequest {
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct TopUp {
     pub id: Uuid,
-    /// `pending`, `succeeded` or `failed`.
-    pub status: String,
+    pub status: crate::domain::TopUpStatus,
     pub amount_cents: i64,
     /// The wallet's balance when this answer was made.
     #[sqlx(rename = "balance")]
@@ -299,7 +299,7 @@ pub struct WebhookReceipt {
     pub event_id: String,
     /// `credited`, `failed`, `duplicate` (event id seen before) or `ignored` (top-up already resolved).
     pub outcome: String,
-    pub top_up_status: String,
+    pub top_up_status: crate::domain::TopUpStatus,
 }
 
 /// `hex(HMAC-SHA256(secret, "<t>.<body>"))`.
@@ -384,7 +384,7 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
         .map_err(|_| AppError::invalid("top_up_id", "expected a UUID"))?;
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let row: Option<(Uuid, i64, String)> = sqlx::query_as(
+    let row: Option<(Uuid, i64, TopUpStatus)> = sqlx::query_as(
         "SELECT user_id, amount_cents, status FROM top_ups WHERE id = $1 FOR UPDATE",
     )
     .bind(top_up_id)
@@ -415,28 +415,21 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
             ),
         ));
     }
-    let (outcome, new_status) = match (status.as_str(), succeeded) {
-        ("pending", true) => {
+    let (outcome, new_status) = match (status, succeeded) {
+        (TopUpStatus::Pending, true) => {
             succeed(&mut tx, user_id, top_up_id, amount, now).await?;
-            ("credited", "succeeded")
+            ("credited", TopUpStatus::Succeeded)
         }
-        ("pending", false) => {
+        (TopUpStatus::Pending, false) => {
             sqlx::query("UPDATE top_ups SET status = 'failed', resolved_at = $2 WHERE id = $1")
                 .bind(top_up_id)
                 .bind(now)
                 .execute(&mut *tx)
                 .await?;
-            ("failed", "failed")
+            ("failed", TopUpStatus::Failed)
         }
         // A resolved top-up never changes again (a late or contradictory event is recorded only).
-        (s, _) => (
-            "ignored",
-            if s == "succeeded" {
-                "succeeded"
-            } else {
-                "failed"
-            },
-        ),
+        (s, _) => ("ignored", s),
     };
     let r = sqlx::query("INSERT INTO payment_events (event_id, type, top_up_id, amount_cents, outcome, received_at) VALUES ($1, $2, $3, $4, $5, $6)")
         .bind(&ev.event_id)
@@ -465,7 +458,7 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
     Ok(WebhookReceipt {
         event_id: ev.event_id.clone(),
         outcome: outcome.into(),
-        top_up_status: new_status.into(),
+        top_up_status: new_status,
     })
 }
 

@@ -79,7 +79,7 @@ pub struct PricingRun {
     pub id: Uuid,
     pub date: NaiveDate,
     pub zones: Vec<String>,
-    pub status: String,
+    pub status: RunStatus,
     #[schema(value_type = Object)]
     pub provenance: serde_json::Value,
     pub compute_ms: f64,
@@ -416,20 +416,14 @@ fn finite(v: f64) -> f64 {
     }
 }
 
-/// The `status` column of `pricing_runs` (`PricingRun::status` shows the same lowercase text).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
-#[sqlx(type_name = "text", rename_all = "lowercase")]
-enum RunStatus {
-    Draft,
-    Published,
-}
+use crate::domain::RunStatus;
 
 /// A row of `pricing_runs`, as `load_run` reads it.
 #[derive(sqlx::FromRow)]
 struct PricingRunRow {
     run_date: NaiveDate,
     zones: Vec<String>,
-    status: String,
+    status: RunStatus,
     provenance: serde_json::Value,
     compute_ms: f64,
     created_at: DateTime<Utc>,
@@ -529,15 +523,15 @@ pub async fn publish(
             }
         }
         let status = if s.start + chrono::Duration::hours(1) <= now {
-            "closed"
+            crate::domain::SlotStatus::Closed
         } else {
-            "published"
+            crate::domain::SlotStatus::Published
         };
         let req = crate::zones::SlotUpsert {
             price_cents: s.price_cents,
             capacity: s.capacity,
             tau: s.tau,
-            status: status.into(),
+            status,
         };
         crate::zones::write_slot(&mut tx, &zone, start, &req, now).await?;
         sqlx::query("UPDATE slots SET expected_trips = $3, flow_veh_h = $4, city_share = $5, pricing_run = $6 WHERE zone = $1 AND start_at = $2")
@@ -550,7 +544,7 @@ pub async fn publish(
             .execute(&mut *tx)
             .await?;
         crate::tiers::publish_tiers(&mut tx, &zone, start, &s.tiers, now).await?;
-        if status == "published" && s.capacity > 0 {
+        if status == crate::domain::SlotStatus::Published && s.capacity > 0 {
             crate::forecasts::enqueue(&mut tx, &s.zone, s.start, now).await?;
         }
     }
@@ -624,7 +618,7 @@ pub struct RunSummary {
     pub id: Uuid,
     #[sqlx(rename = "run_date")]
     pub date: NaiveDate,
-    pub status: String,
+    pub status: RunStatus,
     pub zones: Vec<String>,
     pub created_at: DateTime<Utc>,
     pub published_at: Option<DateTime<Utc>>,

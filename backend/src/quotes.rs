@@ -8,7 +8,7 @@ use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Driver;
-use crate::domain::{SlotStart, ZoneCode};
+use crate::domain::{SlotStart, SlotStatus, ZoneCode};
 use crate::error::{is_unique_violation, AppResult};
 use crate::extract::ApiJson;
 use crate::state::AppState;
@@ -278,7 +278,7 @@ pub async fn create_quote_at_level(
         .fetch_optional(&mut *tx)
         .await?;
     if held.is_none() {
-        let slot: Option<(String, DateTime<Utc>)> =
+        let slot: Option<(SlotStatus, DateTime<Utc>)> =
             sqlx::query_as("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
                 .bind(zone.as_str())
                 .bind(start.at())
@@ -287,7 +287,7 @@ pub async fn create_quote_at_level(
         let Some((slot_status, slot_end)) = slot else {
             return Err(QuoteError::NoSlot);
         };
-        if slot_status != "published" {
+        if slot_status != SlotStatus::Published {
             return Err(QuoteError::NotOnSale);
         }
         if slot_end <= now {
@@ -401,7 +401,7 @@ async fn create_level_quote(
     }
     let mut held = crate::tiers::hold_unit(&mut tx, &zone, start, level, now).await?;
     if held.is_none() {
-        let slot: Option<(String, DateTime<Utc>)> =
+        let slot: Option<(SlotStatus, DateTime<Utc>)> =
             sqlx::query_as("SELECT status, end_at FROM slots WHERE zone = $1 AND start_at = $2")
                 .bind(zone.as_str())
                 .bind(start.at())
@@ -416,7 +416,7 @@ async fn create_level_quote(
                 format!("this zone-hour does not sell level {level} (express)"),
             ));
         }
-        if slot_status != "published" {
+        if slot_status != SlotStatus::Published {
             return Err(QuoteError::NotOnSale);
         }
         if slot_end <= now {

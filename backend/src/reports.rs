@@ -318,7 +318,7 @@ pub struct RebateLine {
     pub start: DateTime<Utc>,
     pub plate: String,
     pub amount_cents: i64,
-    pub status: String,
+    pub status: crate::domain::RebateStatus,
     pub settlement_id: uuid::Uuid,
     /// The zone-hour's revenue at list price [cents].
     pub revenue_cents: i64,

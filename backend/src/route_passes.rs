@@ -47,7 +47,7 @@ use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Driver;
-use crate::domain::{SlotStart, ZoneCode};
+use crate::domain::{PassStatus, QuoteStatus, SlotStart, ZoneCode};
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::ApiPath;
 use crate::ledger::{self, Account, LedgerError, SystemAccount, TxKind};
@@ -98,7 +98,7 @@ pub struct RoutePass {
     #[sqlx(rename = "end_at")]
     pub end: DateTime<Utc>,
     pub price_cents: i64,
-    pub status: String,
+    pub status: crate::domain::PassStatus,
     pub created_at: DateTime<Utc>,
     pub cancelled_at: Option<DateTime<Utc>>,
     pub level: i16,
@@ -387,7 +387,7 @@ async fn replace_open_quotes(
 #[derive(sqlx::FromRow)]
 struct ZoneOffer {
     zone: String,
-    status: Option<String>,
+    status: Option<crate::domain::SlotStatus>,
     end_at: Option<DateTime<Utc>>,
     room: Option<i32>,
     price_cents: Option<i64>,
@@ -422,7 +422,9 @@ async fn offers(
 fn refusal_of(o: &ZoneOffer, now: DateTime<Utc>) -> Option<ZoneRefusal> {
     match (&o.status, o.end_at, o.room) {
         (None, _, _) => Some(ZoneRefusal::NoSlot),
-        (Some(s), _, _) if s != "published" => Some(ZoneRefusal::NotOnSale),
+        (Some(s), _, _) if *s != crate::domain::SlotStatus::Published => {
+            Some(ZoneRefusal::NotOnSale)
+        }
         (_, Some(end), _) if end <= now => Some(ZoneRefusal::Over),
         _ if o.entitled => Some(ZoneRefusal::Entitled),
         (_, _, Some(room)) if room < 1 => Some(ZoneRefusal::SoldOut),
@@ -634,7 +636,7 @@ struct RouteQuoteRow {
     start_at: DateTime<Utc>,
     zones: Vec<String>,
     total_cents: i64,
-    status: String,
+    status: crate::domain::QuoteStatus,
     expires_at: DateTime<Utc>,
     plate: String,
     vehicle_removed: bool,
@@ -677,21 +679,21 @@ pub async fn purchase(
         }
         return Ok(Some((canonical_receipt(body)?, true)));
     }
-    match rq.status.as_str() {
-        "used" => return Err(RouteError::QuoteUsed),
-        "expired" => return Err(RouteError::QuoteExpired),
+    match rq.status {
+        QuoteStatus::Used => return Err(RouteError::QuoteUsed),
+        QuoteStatus::Expired => return Err(RouteError::QuoteExpired),
         _ if rq.expires_at <= now => return Err(RouteError::QuoteExpired),
         _ if rq.vehicle_removed => return Err(RouteError::VehicleRemoved),
         _ => {}
     }
-    let items: Vec<(Uuid, String, String)> = sqlx::query_as(
+    let items: Vec<(Uuid, String, QuoteStatus)> = sqlx::query_as(
         "SELECT id, zone, status FROM quotes WHERE route_quote_id = $1 ORDER BY zone FOR UPDATE",
     )
     .bind(quote_id)
     .fetch_all(&mut *tx)
     .await?;
     // A zone's quote replaced by a newer quote of the vehicle (or swept): the route is gone.
-    if items.len() != rq.zones.len() || items.iter().any(|i| i.2 != "open") {
+    if items.len() != rq.zones.len() || items.iter().any(|i| i.2 != QuoteStatus::Open) {
         return Err(RouteError::QuoteExpired);
     }
     sqlx::query(
@@ -896,15 +898,17 @@ pub async fn cancel_route(
 ) -> Result<RouteReceipt, RouteError> {
     let now = state.clock.now();
     let mut tx = state.pool.begin().await?;
-    let passes: Vec<(String, DateTime<Utc>, String, i64, String)> = sqlx::query_as(
+    let passes: Vec<(String, DateTime<Utc>, PassStatus, i64, String)> = sqlx::query_as(
         "SELECT zone, start_at, status, price_cents, plate FROM passes WHERE route_id = $1 AND user_id = $2 ORDER BY zone FOR UPDATE",
     )
     .bind(route_id)
     .bind(user_id)
     .fetch_all(&mut *tx)
     .await?;
-    let active: Vec<&(String, DateTime<Utc>, String, i64, String)> =
-        passes.iter().filter(|p| p.2 == "active").collect();
+    let active: Vec<&(String, DateTime<Utc>, PassStatus, i64, String)> = passes
+        .iter()
+        .filter(|p| p.2 == PassStatus::Active)
+        .collect();
     let Some(first) = passes.first() else {
         return Err(RouteError::UnknownRoute);
     };

@@ -341,8 +341,8 @@ struct RebateRow {
     plate: String,
     user_id: Option<Uuid>,
     amount_cents: i64,
-    /// `paid` (credited to the owner's wallet) or `unclaimed` (waits for the plate).
-    status: &'static str,
+    /// `Paid` (credited to the owner's wallet) or `Unclaimed` (waits for the plate).
+    status: crate::domain::RebateStatus,
 }
 
 /// Where the rebate pool goes [cents]: paid + unclaimed = pool.
@@ -374,7 +374,7 @@ fn assign_rebates(plates: &[String], shares: &[i64], owners: &HashMap<String, Uu
                     plate: plate.clone(),
                     user_id: Some(u),
                     amount_cents: *amount,
-                    status: "paid",
+                    status: crate::domain::RebateStatus::Paid,
                 });
             }
             None => {
@@ -383,7 +383,7 @@ fn assign_rebates(plates: &[String], shares: &[i64], owners: &HashMap<String, Uu
                     plate: plate.clone(),
                     user_id: None,
                     amount_cents: *amount,
-                    status: "unclaimed",
+                    status: crate::domain::RebateStatus::Unclaimed,
                 });
             }
         }
@@ -487,7 +487,7 @@ async fn insert_rebates(
     let r_plates: Vec<&str> = rows.iter().map(|r| r.plate.as_str()).collect();
     let r_users: Vec<Option<Uuid>> = rows.iter().map(|r| r.user_id).collect();
     let r_amounts: Vec<i64> = rows.iter().map(|r| r.amount_cents).collect();
-    let r_status: Vec<&str> = rows.iter().map(|r| r.status).collect();
+    let r_status: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
     sqlx::query(
         "INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
          SELECT gen_random_uuid(), $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
@@ -664,6 +664,7 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::RebateStatus;
     use proptest::prelude::*;
 
     #[test]
@@ -712,7 +713,11 @@ mod tests {
         let status: Vec<_> = r.rows.iter().map(|r| (r.user_id, r.status)).collect();
         assert_eq!(
             status,
-            vec![(None, "unclaimed"), (Some(u), "paid"), (Some(u), "paid")]
+            vec![
+                (None, RebateStatus::Unclaimed),
+                (Some(u), RebateStatus::Paid),
+                (Some(u), RebateStatus::Paid)
+            ]
         );
     }
 

@@ -1599,7 +1599,7 @@ fn record_progress(pool: sqlx::PgPool, id: Uuid) -> impl Fn(usize, usize) + Send
 pub struct SimRun {
     pub id: Uuid,
     pub date: NaiveDate,
-    pub status: String,
+    pub status: crate::domain::SimRunStatus,
     pub progress: f64,
     pub error: Option<String>,
     #[schema(value_type = Object)]
@@ -1613,7 +1613,7 @@ pub struct SimRun {
 #[derive(sqlx::FromRow)]
 struct SimRunRow {
     run_date: NaiveDate,
-    status: String,
+    status: crate::domain::SimRunStatus,
     progress: f64,
     error: Option<String>,
     request: serde_json::Value,

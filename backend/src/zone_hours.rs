@@ -235,7 +235,7 @@ pub struct Progress {
 pub async fn progress(state: &AppState, run: Uuid) -> AppResult<Progress> {
     let done = by_worker(state, run).await?;
     let prefix = format!("{run}/%");
-    let pending = sqlx::query_as::<_, (String, Option<String>, i64)>(
+    let pending = sqlx::query_as::<_, (crate::domain::JobStatus, Option<String>, i64)>(
         "SELECT status, claimed_by, count(*) FROM jobs
           WHERE kind = $1 AND status IN ('queued', 'running') AND dedup_key LIKE $2
           GROUP BY status, claimed_by",
@@ -247,7 +247,7 @@ pub async fn progress(state: &AppState, run: Uuid) -> AppResult<Progress> {
     let mut running: BTreeMap<String, i64> = BTreeMap::new();
     let mut queued = 0;
     for (status, worker, n) in pending {
-        if status == "queued" {
+        if status == crate::domain::JobStatus::Queued {
             queued += n;
         } else {
             *running

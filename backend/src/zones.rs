@@ -59,7 +59,7 @@ pub struct Slot {
     pub held: i32,
     pub available: i32,
     pub tau: f64,
-    pub status: String,
+    pub status: SlotStatus,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub forecast: Option<Forecast>,
     /// The levels on sale: level 1 (standard: the slot's own price and capacity) and, where the
@@ -118,25 +118,7 @@ pub async fn slots_for_day(
     Ok(slots)
 }
 
-/// The `status` column of `slots` (its CHECK constraint allows exactly these). The API shows it
-/// as the same lowercase text (`Slot::status`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
-#[sqlx(type_name = "text", rename_all = "lowercase")]
-pub enum SlotStatus {
-    Draft,
-    Published,
-    Closed,
-}
-
-impl SlotStatus {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            SlotStatus::Draft => "draft",
-            SlotStatus::Published => "published",
-            SlotStatus::Closed => "closed",
-        }
-    }
-}
+pub use crate::domain::SlotStatus;
 
 /// A slot joined with its forecast, as `slots_for_day` reads it. The forecast columns are all
 /// NULL when the slot has no forecast row (they are NOT NULL in `slot_forecasts`).
@@ -194,7 +176,7 @@ fn slot_from_row(r: SlotRow) -> Slot {
         held,
         available,
         tau: r.tau,
-        status: r.status.as_str().to_string(),
+        status: r.status,
         forecast,
         tiers: vec![crate::tiers::standard_tier(
             r.price_cents,
@@ -312,7 +294,7 @@ pub struct SlotUpsert {
     pub price_cents: i64,
     pub capacity: i32,
     pub tau: f64,
-    pub status: String,
+    pub status: SlotStatus,
 }
 
 /// Validate and write one slot (admin override or a publish). Capacity below sold + held is refused.
@@ -334,12 +316,6 @@ pub async fn write_slot(
     }
     if !(0.0..=1.0).contains(&req.tau) || !req.tau.is_finite() {
         return Err(AppError::invalid("tau", "tau is between 0 and 1"));
-    }
-    if !matches!(req.status.as_str(), "draft" | "published" | "closed") {
-        return Err(AppError::invalid(
-            "status",
-            "status is draft, published or closed",
-        ));
     }
     let r = sqlx::query(
         "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
@@ -386,7 +362,7 @@ pub async fn put_slot(
     }
     // Expired holds no longer count against a lowered capacity.
     crate::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
-    if req.status == "draft" {
+    if req.status == SlotStatus::Draft {
         // A slot with passes stays on the books: settled after its hour, its passes in the feed.
         let taken: Option<(i32, i32)> = sqlx::query_as(
             "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",

@@ -110,7 +110,7 @@ async fn render_dashboard(
         let sold: i64 = slots.iter().map(|s| s.sold as i64).sum();
         let capacity: i64 = slots
             .iter()
-            .filter(|s| s.status == "published")
+            .filter(|s| s.status == crate::domain::SlotStatus::Published)
             .map(|s| s.capacity as i64)
             .sum();
         let revenue: i64 = slots.iter().map(|s| s.sold as i64 * s.price_cents).sum();
@@ -391,7 +391,7 @@ pub async fn zone_day(
         .iter()
         .map(|s| AdminSlotRow {
             hours: hour_range(&state.config.city_tz, s.start),
-            status: s.status.clone(),
+            status: s.status.to_string(),
             price: money(s.price_cents),
             tau: format!("{:.2}", s.tau),
             sold: s.sold,

@@ -264,7 +264,7 @@ async fn render_pricing_index(
         .map(|r| RunRow {
             id: r.id.to_string(),
             date: r.date.to_string(),
-            status: r.status,
+            status: r.status.to_string(),
             zones: r.zones.join(", "),
             created: stamp(&state.config.city_tz, r.created_at),
         })
@@ -451,8 +451,8 @@ async fn render_run(
         run_id: run.id.to_string(),
         date: run.date.to_string(),
         day,
-        status: run.status.clone(),
-        draft: run.status == "draft",
+        status: run.status.to_string(),
+        draft: run.status == crate::domain::RunStatus::Draft,
         zones: run.zones.clone(),
         price_svg,
         road_svg,

@@ -14,7 +14,7 @@ use super::page::{
 use super::svg::{self, MapCell};
 use crate::auth::{self, ClientIp};
 use crate::city_clock::CityTz;
-use crate::domain::{parse_date, Role, ZoneCode};
+use crate::domain::{parse_date, PassStatus, QuoteStatus, Role, SlotStatus, ZoneCode};
 use crate::error::AppError;
 use crate::state::AppState;
 use crate::zones::{self, Slot, Zone};
@@ -441,7 +441,10 @@ pub async fn zone_map_cells(
         .iter()
         .flat_map(|(_, s)| s.iter())
         .filter(|s| {
-            s.status == "published" && Some(s.start) == at && s.end > now && s.available > 0
+            s.status == SlotStatus::Published
+                && Some(s.start) == at
+                && s.end > now
+                && s.available > 0
         })
         .map(|s| s.price_cents)
         .collect();
@@ -453,23 +456,23 @@ pub async fn zone_map_cells(
         let slot = slots.iter().find(|s| Some(s.start) == at);
         let min_price = slots
             .iter()
-            .filter(|s| s.status == "published" && s.end > now)
+            .filter(|s| s.status == SlotStatus::Published && s.end > now)
             .map(|s| s.price_cents)
             .min();
         let (label, fill, dark, st) = match slot {
-            Some(s) if s.status == "published" && s.end <= now => (
+            Some(s) if s.status == SlotStatus::Published && s.end <= now => (
                 "Over".to_string(),
                 OFF_SALE_FILL.to_string(),
                 false,
                 "This hour is over".to_string(),
             ),
-            Some(s) if s.status == "published" && s.available == 0 => (
+            Some(s) if s.status == SlotStatus::Published && s.available == 0 => (
                 "Sold out".to_string(),
                 SOLD_OUT_FILL.to_string(),
                 true,
                 "Sold out".to_string(),
             ),
-            Some(s) if s.status == "published" => {
+            Some(s) if s.status == SlotStatus::Published => {
                 let (f, d) = price_fill(s.price_cents, lo, hi);
                 (money(s.price_cents), f, d, format!("{} left", s.available))
             }
@@ -484,7 +487,7 @@ pub async fn zone_map_cells(
             code: z.code.clone(),
             name: z.name.clone(),
             price: slot
-                .filter(|s| s.status == "published")
+                .filter(|s| s.status == SlotStatus::Published)
                 .map(|s| money(s.price_cents))
                 .unwrap_or_else(|| "—".into()),
             state: st,
@@ -626,7 +629,7 @@ pub fn slot_rows(tz: &CityTz, slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow
     slots
         .iter()
         .map(|s| {
-            let (state, buyable) = if s.status != "published" {
+            let (state, buyable) = if s.status != SlotStatus::Published {
                 ("Not on sale".to_string(), false)
             } else if s.end <= now {
                 ("Over".to_string(), false)
@@ -802,7 +805,7 @@ struct QuoteRow {
     #[sqlx(rename = "start_at")]
     start: DateTime<Utc>,
     price_cents: i64,
-    status: String,
+    status: crate::domain::QuoteStatus,
     expires_at: DateTime<Utc>,
     vehicle_id: Uuid,
     plate: String,
@@ -861,7 +864,7 @@ async fn render_quote(
     };
     let now = state.clock.now();
     let remaining_s = (q.expires_at - now).num_seconds().max(0);
-    let open = q.status == "open" && remaining_s > 0;
+    let open = q.status == QuoteStatus::Open && remaining_s > 0;
     let zone = find_zone(state, &q.zone).await?;
     let zc = ZoneCode::parse(&q.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let forecast = zones::slots_for_day(state, &zc, state.config.city_tz.date_of(q.start))
@@ -896,7 +899,7 @@ async fn render_quote(
         remaining_s,
         remaining: format!("{}:{:02}", remaining_s / 60, remaining_s % 60),
         open,
-        used: q.status == "used",
+        used: q.status == QuoteStatus::Used,
         idempotency_key: Uuid::new_v4().to_string(),
         with_pass: forecast
             .as_ref()
@@ -1024,14 +1027,13 @@ async fn render_passes(
             when: when(&state.config.city_tz, p.start),
             plate: p.plate.clone(),
             price: money(p.price_cents),
-            cancellable: p.status == "active" && p.start > now,
+            cancellable: p.status == PassStatus::Active && p.start > now,
             upcoming: p.end > now,
-            status: match p.status.as_str() {
-                "active" if p.end <= now => "Used".to_string(),
-                "active" if p.start <= now => "Active now".to_string(),
-                "active" => "Upcoming".to_string(),
-                "cancelled" => "Cancelled, refunded".to_string(),
-                s => s.to_string(),
+            status: match p.status {
+                PassStatus::Active if p.end <= now => "Used".to_string(),
+                PassStatus::Active if p.start <= now => "Active now".to_string(),
+                PassStatus::Active => "Upcoming".to_string(),
+                PassStatus::Cancelled => "Cancelled, refunded".to_string(),
             },
         })
         .collect();
@@ -1053,7 +1055,7 @@ pub async fn passes(
     let mut flash = None;
     if let Some(id) = q.cancelled.as_deref().and_then(|s| Uuid::parse_str(s).ok()) {
         if let Ok(p) = crate::passes::get_pass(&state, u.id, id).await {
-            if p.status == "cancelled" {
+            if p.status == PassStatus::Cancelled {
                 flash = Some(format!(
                     "Pass for zone {} on {} cancelled. {} was refunded to your wallet.",
                     p.zone,
@@ -1145,7 +1147,7 @@ pub async fn receipt(
             .cancelled_at
             .map(|t| stamp(&state.config.city_tz, t))
             .unwrap_or_default(),
-        status: if pass.status == "cancelled" {
+        status: if pass.status == PassStatus::Cancelled {
             "Cancelled and refunded".into()
         } else {
             "Paid".into()
@@ -1339,7 +1341,9 @@ pub async fn top_up(
         _ => format!("page-{}", Uuid::new_v4()),
     };
     match crate::payments::request_top_up(&state, u.id, &key, cents).await {
-        Ok(out) if out.top_up.status == "pending" => Ok(see_other("/wallet?msg=top-up-pending")),
+        Ok(out) if out.top_up.status == crate::domain::TopUpStatus::Pending => {
+            Ok(see_other("/wallet?msg=top-up-pending"))
+        }
         Ok(_) => Ok(see_other(if next.is_empty() {
             "/wallet?msg=topped-up"
         } else {

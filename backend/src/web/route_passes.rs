@@ -303,7 +303,7 @@ struct RouteQuotePage {
 struct RouteRow {
     zones: Vec<String>,
     start_at: DateTime<Utc>,
-    status: String,
+    status: crate::domain::QuoteStatus,
     expires_at: DateTime<Utc>,
     total_cents: i64,
     plate: String,
@@ -390,7 +390,7 @@ async fn render_quote(
         .await
         .map_err(AppError::from)?
         .unwrap_or(0);
-    let passes: Vec<(Uuid, String, String)> = sqlx::query_as(
+    let passes: Vec<(Uuid, String, crate::domain::PassStatus)> = sqlx::query_as(
         "SELECT id, zone, status FROM passes WHERE route_id = $1 AND user_id = $2 ORDER BY array_position($3::text[], zone)",
     )
     .bind(id)
@@ -399,7 +399,9 @@ async fn render_quote(
     .fetch_all(&state.pool)
     .await
     .map_err(AppError::from)?;
-    let cancelled = passes.iter().any(|p| p.2 == "cancelled");
+    let cancelled = passes
+        .iter()
+        .any(|p| p.2 == crate::domain::PassStatus::Cancelled);
     let now = state.clock.now();
     let remaining_s = (r.expires_at - now).num_seconds().max(0);
     let page = RouteQuotePage {
@@ -425,8 +427,8 @@ async fn render_quote(
         remaining_s,
         remaining: format!("{}:{:02}", remaining_s / 60, remaining_s % 60),
         expires_at: stamp(&tz, r.expires_at),
-        open: r.status == "open" && remaining_s > 0,
-        used: r.status == "used",
+        open: r.status == crate::domain::QuoteStatus::Open && remaining_s > 0,
+        used: r.status == crate::domain::QuoteStatus::Used,
         cancelled,
         cancellable: !passes.is_empty() && !cancelled && r.start_at > now,
         passes: passes.into_iter().map(|p| (p.0.to_string(), p.1)).collect(),

@@ -31,7 +31,7 @@ pub fn rebate_rows(tz: &crate::city_clock::CityTz, lines: Vec<RebateLine>) -> Ve
             zone_hour: format!("{} {}", r.zone, when(tz, r.start)),
             plate: r.plate,
             amount: money(r.amount_cents),
-            status: r.status.replace('_', " "),
+            status: r.status.to_string(),
             revenue: money(r.revenue_cents),
             city: format!("{} ({:.0} %)", money(r.city_cents), r.city_share * 100.0),
             discount: money(r.discount_cents),
