@@ -1,7 +1,6 @@
-//! A minimal W3C WebDriver client over reqwest, and the chromedriver process that serves it.
-//!
-//! Only what the browser tests use: sessions, navigation, elements (find, click, type, text,
-//! attributes), scripts (sync and async), window size and screenshots.
+//! The browser tests' WebDriver session on `fantoccini`, and the chromedriver process that
+//! serves it. [`Browser`] adds what the tests need on top: waiting for elements and for a new
+//! page after a click, keys, scripts, Chrome DevTools commands and full-page screenshots.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -10,9 +9,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine;
+use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+use fantoccini::wd::{TimeoutConfiguration, WebDriverCompatibleCommand};
+use fantoccini::{Client, Locator};
 use serde_json::{json, Value};
 
-const ELEMENT_KEY: &str = "element-6066-11e4-a52e-4f735466cecf";
+pub use fantoccini::elements::Element;
 
 /// Find an executable on PATH (or at one of `fallbacks`).
 pub fn which(name: &str, fallbacks: &[&str]) -> Option<PathBuf> {
@@ -135,17 +137,41 @@ fn raw_http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
 
 /// A browser session. `quit` ends it; drop ends it too (blocking) if a test panicked.
 pub struct Browser {
-    http: reqwest::Client,
+    client: Client,
     port: u16,
-    base: String,
     session: String,
     profile: PathBuf,
     open: bool,
 }
 
-#[derive(Clone)]
-pub struct Element {
-    pub id: String,
+/// A Chrome DevTools command, sent through chromedriver's `goog/cdp/execute` (not in the W3C
+/// protocol, so fantoccini has no method for it).
+#[derive(Debug)]
+struct Cdp {
+    cmd: String,
+    params: Value,
+}
+
+impl WebDriverCompatibleCommand for Cdp {
+    fn endpoint(
+        &self,
+        base: &url::Url,
+        session: Option<&str>,
+    ) -> Result<url::Url, url::ParseError> {
+        base.join(&format!(
+            "session/{}/goog/cdp/execute",
+            session.unwrap_or_default()
+        ))
+    }
+
+    fn method_and_body(&self, _: &url::Url) -> (axum::http::Method, Option<String>) {
+        let body = json!({"cmd": self.cmd, "params": self.params});
+        (axum::http::Method::POST, Some(body.to_string()))
+    }
+}
+
+fn css(selector: &str) -> Locator<'_> {
+    Locator::Css(selector)
 }
 
 impl Browser {
@@ -169,174 +195,102 @@ impl Browser {
             format!("--user-data-dir={}", profile.display()),
             "--window-size=1280,900".into(),
         ];
-        let caps = json!({"capabilities": {"alwaysMatch": {
+        let caps = json!({
             "browserName": "chrome",
             "pageLoadStrategy": "normal",
             "goog:chromeOptions": {"binary": chromium.to_string_lossy(), "args": args}
-        }}});
-        let http = reqwest::Client::builder()
-            .timeout(Duration::from_secs(60))
-            .build()
-            .map_err(|e| e.to_string())?;
-        let r: Value = http
-            .post(format!("{}/session", driver.url()))
-            .json(&caps)
-            .send()
+        });
+        let Value::Object(caps) = caps else {
+            unreachable!()
+        };
+        let client = fantoccini::ClientBuilder::new(
+            hyper_util::client::legacy::connect::HttpConnector::new(),
+        )
+        .capabilities(caps)
+        .connect(&driver.url())
+        .await
+        .map_err(|e| format!("no session: {e}"))?;
+        let session = client
+            .session_id()
             .await
             .map_err(|e| e.to_string())?
-            .json()
-            .await
-            .map_err(|e| e.to_string())?;
-        let session = r["value"]["sessionId"]
-            .as_str()
-            .ok_or_else(|| format!("no session: {r}"))?
-            .to_string();
+            .ok_or("no session id")?;
         Ok(Browser {
-            http,
+            client,
             port: driver.port,
-            base: driver.url(),
             session,
             profile,
             open: true,
         })
     }
 
-    async fn cmd(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> Value {
-        let url = format!("{}/session/{}{}", self.base, self.session, path);
-        let mut req = self.http.request(method.clone(), &url);
-        if let Some(b) = body {
-            req = req.json(&b);
-        } else if method == reqwest::Method::POST {
-            req = req.json(&json!({}));
-        }
-        let resp = req
-            .send()
-            .await
-            .unwrap_or_else(|e| panic!("webdriver {method} {path}: {e}"));
-        let status = resp.status();
-        let v: Value = resp.json().await.unwrap_or(Value::Null);
-        if !status.is_success() {
-            panic!(
-                "webdriver {method} {path} failed ({status}): {}",
-                v["value"]["message"].as_str().unwrap_or(&v.to_string())
-            );
-        }
-        v["value"].clone()
-    }
-
-    async fn try_cmd(
-        &self,
-        method: reqwest::Method,
-        path: &str,
-        body: Value,
-    ) -> Result<Value, String> {
-        let url = format!("{}/session/{}{}", self.base, self.session, path);
-        let resp = self
-            .http
-            .request(method, &url)
-            .json(&body)
-            .send()
-            .await
-            .map_err(|e| e.to_string())?;
-        let ok = resp.status().is_success();
-        let v: Value = resp.json().await.map_err(|e| e.to_string())?;
-        if ok {
-            Ok(v["value"].clone())
-        } else {
-            Err(v["value"]["message"]
-                .as_str()
-                .unwrap_or("error")
-                .to_string())
-        }
-    }
-
     pub async fn goto(&self, url: &str) {
-        self.cmd(reqwest::Method::POST, "/url", Some(json!({"url": url})))
-            .await;
+        self.client
+            .goto(url)
+            .await
+            .unwrap_or_else(|e| panic!("goto {url}: {e}"));
     }
 
     pub async fn current_url(&self) -> String {
-        self.cmd(reqwest::Method::GET, "/url", None)
+        self.client
+            .current_url()
             .await
-            .as_str()
+            .map(|u| u.to_string())
             .unwrap_or_default()
-            .to_string()
     }
 
     pub async fn source(&self) -> String {
-        self.cmd(reqwest::Method::GET, "/source", None)
-            .await
-            .as_str()
-            .unwrap_or_default()
-            .to_string()
+        self.client.source().await.expect("page source")
     }
 
     /// Find one element by CSS selector, waiting up to 10 s for it to appear.
-    pub async fn find(&self, css: &str) -> Element {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        loop {
-            match self
-                .try_cmd(
-                    reqwest::Method::POST,
-                    "/element",
-                    json!({"using": "css selector", "value": css}),
-                )
-                .await
-            {
-                Ok(v) => {
-                    return Element {
-                        id: v[ELEMENT_KEY].as_str().expect("element id").to_string(),
-                    }
-                }
-                Err(e) if Instant::now() > deadline => {
-                    panic!("no element {css:?} on {}: {e}", self.current_url().await)
-                }
-                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-            }
+    pub async fn find(&self, selector: &str) -> Element {
+        match self
+            .client
+            .wait()
+            .at_most(Duration::from_secs(10))
+            .every(Duration::from_millis(100))
+            .for_element(css(selector))
+            .await
+        {
+            Ok(e) => e,
+            Err(e) => panic!(
+                "no element {selector:?} on {}: {e}",
+                self.current_url().await
+            ),
         }
     }
 
-    pub async fn find_all(&self, css: &str) -> Vec<Element> {
-        let v = self
-            .cmd(
-                reqwest::Method::POST,
-                "/elements",
-                Some(json!({"using": "css selector", "value": css})),
-            )
-            .await;
-        v.as_array()
-            .map(|a| {
-                a.iter()
-                    .filter_map(|e| e[ELEMENT_KEY].as_str())
-                    .map(|id| Element { id: id.to_string() })
-                    .collect()
-            })
-            .unwrap_or_default()
+    pub async fn find_all(&self, selector: &str) -> Vec<Element> {
+        self.client
+            .find_all(css(selector))
+            .await
+            .unwrap_or_else(|e| panic!("find_all {selector:?}: {e}"))
     }
 
     pub async fn click(&self, e: &Element) {
-        self.cmd(
-            reqwest::Method::POST,
-            &format!("/element/{}/click", e.id),
-            None,
-        )
-        .await;
+        e.click().await.unwrap_or_else(|err| panic!("click: {err}"));
     }
 
     /// Click the element matching `css` and wait until the page it leads to has loaded (the old
     /// document is marked first, so a click that has not navigated yet is not mistaken for done).
-    pub async fn click_css(&self, css: &str) {
-        let e = self.find(css).await;
+    pub async fn click_css(&self, selector: &str) {
+        let e = self.find(selector).await;
         self.mark_page().await;
         self.click(&e).await;
-        self.wait_new_page(&format!("clicking {css:?}")).await;
+        self.wait_new_page(&format!("clicking {selector:?}")).await;
     }
 
     /// Press one key (a WebDriver key code such as `\u{E004}` Tab or `\u{E007}` Enter) on the focused element.
     pub async fn press(&self, key: &str) {
-        let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}]}]});
-        self.cmd(reqwest::Method::POST, "/actions", Some(actions))
-            .await;
+        let value = key.chars().next().expect("a key");
+        let keys = KeyActions::new("keyboard".into())
+            .then(KeyAction::Down { value })
+            .then(KeyAction::Up { value });
+        self.client
+            .perform_actions(keys)
+            .await
+            .unwrap_or_else(|e| panic!("press {key:?}: {e}"));
     }
 
     /// Mark the current document so that [`Browser::wait_new_page`] can tell when it was replaced.
@@ -348,7 +302,13 @@ impl Browser {
     pub async fn wait_new_page(&self, what: &str) {
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
-            let v = self.try_cmd(reqwest::Method::POST, "/execute/sync", json!({"script": "return [window.__ppOldPage === true, document.readyState]", "args": []})).await;
+            let v = self
+                .client
+                .execute(
+                    "return [window.__ppOldPage === true, document.readyState]",
+                    vec![],
+                )
+                .await;
             if let Ok(v) = v {
                 if v[0] == json!(false) && v[1] == json!("complete") {
                     return;
@@ -365,94 +325,72 @@ impl Browser {
     }
 
     /// Click without waiting for a navigation (radio buttons, JS-only controls).
-    pub async fn click_here(&self, css: &str) {
-        let e = self.find(css).await;
+    pub async fn click_here(&self, selector: &str) {
+        let e = self.find(selector).await;
         self.click(&e).await;
     }
 
     pub async fn clear(&self, e: &Element) {
-        self.cmd(
-            reqwest::Method::POST,
-            &format!("/element/{}/clear", e.id),
-            None,
-        )
-        .await;
+        e.clear().await.unwrap_or_else(|err| panic!("clear: {err}"));
     }
 
-    pub async fn type_into(&self, css: &str, text: &str) {
-        let e = self.find(css).await;
+    pub async fn type_into(&self, selector: &str, text: &str) {
+        let e = self.find(selector).await;
         self.clear(&e).await;
-        self.cmd(
-            reqwest::Method::POST,
-            &format!("/element/{}/value", e.id),
-            Some(json!({"text": text})),
-        )
-        .await;
+        e.send_keys(text)
+            .await
+            .unwrap_or_else(|err| panic!("type into {selector:?}: {err}"));
     }
 
     pub async fn text(&self, e: &Element) -> String {
-        self.cmd(
-            reqwest::Method::GET,
-            &format!("/element/{}/text", e.id),
-            None,
-        )
-        .await
-        .as_str()
-        .unwrap_or_default()
-        .to_string()
+        e.text().await.unwrap_or_else(|err| panic!("text: {err}"))
     }
 
-    pub async fn text_of(&self, css: &str) -> String {
-        let e = self.find(css).await;
+    pub async fn text_of(&self, selector: &str) -> String {
+        let e = self.find(selector).await;
         self.text(&e).await
     }
 
     pub async fn attribute(&self, e: &Element, name: &str) -> Option<String> {
-        self.cmd(
-            reqwest::Method::GET,
-            &format!("/element/{}/attribute/{name}", e.id),
-            None,
-        )
-        .await
-        .as_str()
-        .map(str::to_string)
+        e.attr(name)
+            .await
+            .unwrap_or_else(|err| panic!("attribute {name}: {err}"))
     }
 
     pub async fn execute(&self, script: &str, args: Vec<Value>) -> Value {
-        self.cmd(
-            reqwest::Method::POST,
-            "/execute/sync",
-            Some(json!({"script": script, "args": args})),
-        )
-        .await
+        self.client
+            .execute(script, args)
+            .await
+            .unwrap_or_else(|e| panic!("script failed: {e}"))
     }
 
     /// Run an asynchronous script (`execute/async`): it gets `args`, then a callback as its last
     /// argument, and the value passed to the callback is returned. `timeout_ms` is the session's
     /// script timeout for it.
     pub async fn execute_async(&self, script: &str, args: Vec<Value>, timeout_ms: u64) -> Value {
-        self.cmd(
-            reqwest::Method::POST,
-            "/timeouts",
-            Some(json!({"script": timeout_ms})),
-        )
-        .await;
-        self.cmd(
-            reqwest::Method::POST,
-            "/execute/async",
-            Some(json!({"script": script, "args": args})),
-        )
-        .await
+        self.client
+            .update_timeouts(TimeoutConfiguration::new(
+                Some(Duration::from_millis(timeout_ms)),
+                None,
+                None,
+            ))
+            .await
+            .expect("script timeout");
+        self.client
+            .execute_async(script, args)
+            .await
+            .unwrap_or_else(|e| panic!("async script failed: {e}"))
     }
 
     /// A Chrome DevTools command (chromedriver's `goog/cdp/execute`).
     pub async fn cdp(&self, cmd: &str, params: Value) -> Value {
-        self.cmd(
-            reqwest::Method::POST,
-            "/goog/cdp/execute",
-            Some(json!({"cmd": cmd, "params": params})),
-        )
-        .await
+        self.client
+            .issue_cmd(Cdp {
+                cmd: cmd.to_string(),
+                params,
+            })
+            .await
+            .unwrap_or_else(|e| panic!("cdp {cmd}: {e}"))
     }
 
     /// A PNG of the whole page laid out `width` CSS pixels wide (phone widths use mobile emulation).
@@ -477,12 +415,8 @@ impl Browser {
     }
 
     pub async fn quit(mut self) {
-        let _ = self
-            .http
-            .delete(format!("{}/session/{}", self.base, self.session))
-            .send()
-            .await;
         self.open = false;
+        let _ = self.client.clone().close().await;
         let _ = std::fs::remove_dir_all(&self.profile);
     }
 }
@@ -490,6 +424,7 @@ impl Browser {
 impl Drop for Browser {
     fn drop(&mut self) {
         if self.open {
+            // A test panicked: end the session without the async runtime.
             let _ = raw_http(self.port, "DELETE", &format!("/session/{}", self.session));
             let _ = std::fs::remove_dir_all(&self.profile);
         }
