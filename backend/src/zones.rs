@@ -327,7 +327,7 @@ pub async fn write_slot(
     .bind(req.price_cents)
     .bind(req.capacity)
     .bind(req.tau)
-    .bind(&req.status)
+    .bind(req.status)
     .bind(now)
     .execute(&mut *conn)
     .await;
