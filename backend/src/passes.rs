@@ -90,6 +90,10 @@ pub struct Pass {
     /// The low-income discount on the slot's price, funded by the city's part at settlement.
     #[serde(default)]
     pub discount_cents: i64,
+    /// The route this pass is one zone of (`GET /api/v1/routes/{id}`; cancelling any of its
+    /// passes cancels the route whole); absent for a pass bought alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub route_id: Option<Uuid>,
 }
 
 fn standard_level() -> i16 {
@@ -97,7 +101,7 @@ fn standard_level() -> i16 {
 }
 
 const PASS_COLS: &str =
-    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents";
+    "id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents, route_id";
 
 /// Why a purchase or a cancellation was refused (the HTTP mapping is in [`crate::problems`]).
 #[derive(Debug, thiserror::Error)]

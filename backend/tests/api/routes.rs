@@ -228,6 +228,17 @@ async fn buying_a_route_buys_every_zone_in_one_ledger_transaction_and_replays_by
         .await;
     assert_problem(&g, 404, None);
 
+    // The driver's pass list names the route of each of its passes.
+    let list = app.get("/api/v1/passes", Some(&token)).await;
+    assert_eq!(list.status, 200, "{}", list.body);
+    let listed = list.body.as_array().unwrap();
+    assert_eq!(listed.len(), 3);
+    assert!(
+        listed.iter().all(|p| p["route_id"] == qid.as_str()),
+        "{}",
+        list.body
+    );
+
     // The entitlement feed's source and the statement see three ordinary passes.
     assert_eq!(
         app.count(&format!("SELECT count(*) FROM passes WHERE user_id = '{user}' AND status = 'active' AND plate = 'ROUTE2'"))

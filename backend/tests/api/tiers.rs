@@ -205,6 +205,8 @@ async fn an_express_tier_is_priced_published_sold_fed_and_reported_by_level() {
         .unwrap()
         .clone();
     assert_eq!(mine["level"], 2);
+    // A pass bought alone names no route.
+    assert!(mine.get("route_id").is_none(), "{mine}");
 
     // A standard buyer beside it, and an express pass bought then cancelled (its unit returns).
     let (std_driver, _) = app.quick_user(Role::Driver).await;
