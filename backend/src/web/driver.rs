@@ -1055,13 +1055,28 @@ pub async fn passes(
     let mut flash = None;
     if let Some(id) = q.cancelled.as_deref().and_then(|s| Uuid::parse_str(s).ok()) {
         if let Ok(p) = crate::passes::get_pass(&state, u.id, id).await {
+            let route = match p.route_id {
+                Some(r) => crate::route_passes::get_route(&state, u.id, r).await.ok(),
+                None => None,
+            };
             if p.status == PassStatus::Cancelled {
-                flash = Some(format!(
-                    "Pass for zone {} on {} cancelled. {} was refunded to your wallet.",
-                    p.zone,
-                    when(&state.config.city_tz, p.start),
-                    money(p.price_cents)
-                ));
+                let when = when(&state.config.city_tz, p.start);
+                flash =
+                    Some(match route {
+                        // Cancelling one pass of a route cancels the route whole.
+                        Some(r) => {
+                            format!(
+                        "Route through {} on {when} cancelled. {} was refunded to your wallet.",
+                        r.passes.iter().map(|p| p.zone.as_str()).collect::<Vec<_>>().join(", "),
+                        money(r.total_cents)
+                    )
+                        }
+                        None => format!(
+                            "Pass for zone {} on {when} cancelled. {} was refunded to your wallet.",
+                            p.zone,
+                            money(p.price_cents)
+                        ),
+                    });
             }
         }
     }

@@ -769,6 +769,24 @@ async fn a_driver_buys_a_three_zone_route_from_the_page_and_sees_one_total() {
     );
     assert_eq!(app.balance(&token).await, 2000);
     assert_eq!(app.ledger_audit().await, (0, 0));
+    // The passes page names the whole route when one of its passes was cancelled.
+    let pass_id = app.get("/api/v1/passes", Some(&token)).await.body[0]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (st, html) = page(
+        &app,
+        &token,
+        "GET",
+        &format!("/passes?cancelled={pass_id}"),
+        &[],
+    )
+    .await;
+    assert_eq!(st, 200);
+    assert!(
+        html.contains("Route through UWS, MTW, MTC on") && html.contains("$12.00 was refunded"),
+        "{html}"
+    );
 }
 
 #[tokio::test]
