@@ -1,5 +1,5 @@
 //! Users, password hashing, sessions and bearer tokens, role extractors and CSRF (the per-IP
-//! limits are in [`crate::rate_limit`], the session types in [`crate::sessions`]).
+//! limits are in [`crate::infra::rate_limit`], the session types in [`crate::sessions`]).
 //!
 //! * Passwords: argon2id with OWASP parameters (m = 19456 KiB, t = 2, p = 1), hashed on the
 //!   a fixed set of hashing threads (one per core), at most that many at once (a request that

@@ -5,9 +5,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::config::Config;
 use crate::domain::Role;
-use crate::pg_cluster::{ClusterError, PrivateCluster};
+use crate::infra::config::Config;
+use crate::infra::pg_cluster::{ClusterError, PrivateCluster};
 use crate::startup::Application;
 use crate::state::AppState;
 
@@ -132,14 +132,14 @@ pub fn main() -> ExitCode {
         // The private cluster's database is created on first start.
         let admin = db.cluster.as_ref().unwrap().url("postgres");
         let rt = tokio::runtime::Runtime::new().expect("runtime");
-        if let Err(e) = rt.block_on(crate::db::ensure_database(&admin, "priority_pass")) {
+        if let Err(e) = rt.block_on(crate::infra::db::ensure_database(&admin, "priority_pass")) {
             eprintln!("error: {e:#}");
             return ExitCode::from(1);
         }
     }
     config.database_url = Some(db.url.clone());
     if config.session_secret.is_empty() {
-        match crate::config::load_or_create_secret(&config.data_dir) {
+        match crate::infra::config::load_or_create_secret(&config.data_dir) {
             Ok(s) => {
                 config.session_secret = s;
                 tracing::info!(
@@ -164,19 +164,19 @@ pub fn main() -> ExitCode {
     let demo = cli.demo || private;
     if config.payments.is_none() {
         config.payments = Some(if demo {
-            crate::config::PaymentMode::Test
+            crate::infra::config::PaymentMode::Test
         } else {
-            crate::config::PaymentMode::Webhook
+            crate::infra::config::PaymentMode::Webhook
         });
     }
     match config.payment_mode() {
-        crate::config::PaymentMode::Test => tracing::warn!(
+        crate::infra::config::PaymentMode::Test => tracing::warn!(
             "payments: the built-in TEST provider credits every top-up at once (demo only; set PP_PAYMENTS=webhook for real money)"
         ),
-        crate::config::PaymentMode::Webhook if config.payment_webhook_secret.is_none() => {
+        crate::infra::config::PaymentMode::Webhook if config.payment_webhook_secret.is_none() => {
             tracing::warn!("payments: webhook mode, but PP_PAYMENT_WEBHOOK_SECRET is unset: every webhook is refused and top-ups stay pending")
         }
-        crate::config::PaymentMode::Webhook => {
+        crate::infra::config::PaymentMode::Webhook => {
             tracing::info!("payments: webhook mode (top-ups are credited by the provider's signed webhook)")
         }
     }
@@ -205,8 +205,8 @@ pub fn main() -> ExitCode {
                 simulate_day(config, demo, day).await
             }
             Command::Worker => {
-                let pool = crate::db::pool(&db.url, 4)?;
-                crate::db::migrate(&pool).await?;
+                let pool = crate::infra::db::pool(&db.url, 4)?;
+                crate::infra::db::migrate(&pool).await?;
                 let state = AppState::new(pool, config);
                 // With PP_METRICS_TOKEN set, a worker serves its own `GET /metrics` on PP_BIND.
                 let metrics = if state.config.metrics_token.is_some() {
@@ -230,8 +230,8 @@ pub fn main() -> ExitCode {
                 Ok(ExitCode::SUCCESS)
             }
             Command::Migrate => {
-                let pool = crate::db::pool(&db.url, 2)?;
-                crate::db::migrate(&pool).await?;
+                let pool = crate::infra::db::pool(&db.url, 2)?;
+                crate::infra::db::migrate(&pool).await?;
                 println!("migrations applied");
                 Ok(ExitCode::SUCCESS)
             }
@@ -244,8 +244,8 @@ pub fn main() -> ExitCode {
                 let mut password = String::new();
                 std::io::stdin().read_to_string(&mut password)?;
                 let password = password.trim_end_matches(['\n', '\r']).to_string();
-                let pool = crate::db::pool(&db.url, 2)?;
-                crate::db::migrate(&pool).await?;
+                let pool = crate::infra::db::pool(&db.url, 2)?;
+                crate::infra::db::migrate(&pool).await?;
                 let state = AppState::new(pool, config);
                 let role = Role::parse(&role).map_err(anyhow::Error::msg)?;
                 let name = if name.is_empty() {
@@ -356,8 +356,8 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
         }
     };
     let url = config.database_url.clone().unwrap();
-    crate::db::migrate(&crate::db::pool(&url, 2)?).await?;
-    let pool = crate::db::rehearsal_pool(&url, config.db_pool_size)?;
+    crate::infra::db::migrate(&crate::infra::db::pool(&url, 2)?).await?;
+    let pool = crate::infra::db::rehearsal_pool(&url, config.db_pool_size)?;
     let state = AppState::new(pool, config);
     crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now())
         .await?;

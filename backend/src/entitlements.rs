@@ -508,7 +508,7 @@ pub async fn post_detections(
     ApiJson(req): ApiJson<DetectionBatch>,
 ) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
     let receipt = store_detections(&state, Some(&device), &req.detections).await?;
-    crate::telemetry::detections(
+    crate::infra::telemetry::detections(
         &device.name,
         receipt.accepted,
         receipt.rejected.iter().map(|r| r.reason.as_str()),

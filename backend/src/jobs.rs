@@ -89,7 +89,7 @@ pub async fn claim_of(state: &AppState, kind: Option<&str>) -> AppResult<Option<
     .bind(now)
     .bind(state.clock.now().max(now))
     .bind(kind)
-    .bind(crate::telemetry::worker_name())
+    .bind(crate::infra::telemetry::worker_name())
     .fetch_optional(&state.pool)
     .await?)
 }

@@ -1,22 +1,19 @@
 //! Priority Pass backend: the web service drivers, city admins, finance and traffic controllers use.
 //!
 //! Module map (each concept lives in one place):
-//! - [`config`]: typed configuration from `PP_*` environment variables.
-//! - [`pg_cluster`]: the private PostgreSQL cluster started when `DATABASE_URL` is unset.
-//! - [`db`]: connection pool and migrations.
+//! - [`infra`] (at the bottom): configuration, the database pool and private cluster, the
+//!   clocks, the metrics recorder, group commit, rate limits.
 //! - [`startup`]: builds the router and serves it (binds port 0 in tests).
 //! - [`error`]: the one error type, rendered as RFC 9457 problem bodies.
 //! - [`extract`]: JSON / query extractors whose rejections name the offending field.
 //! - [`domain`]: newtypes that parse once (`Plate`, `Cents`, `ZoneCode`, `SlotStart`).
-//! - [`clock`]: the service clock (real or simulated); [`city_clock`]: the city's time zone
-//!   (local days and hours, the one display formatter of times).
 //! - [`auth`]: users, password hashing, sessions, roles, CSRF, login rate limit.
 //! - [`ledger`]: the append-only double-entry ledger.
 //! - [`wallet`]: wallet balance and entries.
 //! - [`payments`]: idempotent top-ups (test provider or a signed provider webhook).
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel).
 //! - [`one_step`]: the one-step purchase at the published price (no quote), written in group
-//!   commits by [`group_commit`] (concurrent requests in one transaction, each its own answer).
+//!   commits by [`infra::group_commit`] (concurrent requests in one transaction, each its own answer).
 //! - [`vehicles`], [`zones`] (zones and hourly slots), [`quotes`], [`passes`] (purchase, cancel),
 //!   [`route_passes`] (one quote, purchase and refund for the zones of a trip).
 //! - [`entitlements`]: controller devices, the entitlement feed and detections.
@@ -28,7 +25,7 @@
 //!   that any `backend worker` runs; [`demo`]: the demo city seed.
 //! - [`low_income`]: low-income verification (the discount), [`statements`]: monthly wallet statements.
 //! - [`audit`]: the admin audit log.
-//! - [`telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
+//! - [`infra::telemetry`] (counters and histograms, one recorder per process), [`monitoring`]
 //!   (`GET /metrics` for Prometheus, with the database's gauges).
 //! - [`openapi`]: the OpenAPI document.
 //! - [`web`]: the server-rendered pages.
@@ -37,12 +34,8 @@
 pub mod audit;
 pub mod auth;
 pub mod cities;
-pub mod city_clock;
 pub mod cli;
-pub mod clock;
 pub mod clock_api;
-pub mod config;
-pub mod db;
 pub mod delay_tables;
 pub mod demo;
 pub mod domain;
@@ -52,7 +45,7 @@ pub mod extract;
 pub mod feed_cache;
 pub mod forecasts;
 pub mod grants;
-pub mod group_commit;
+pub mod infra;
 pub mod jobs;
 pub mod ledger;
 pub mod low_income;
@@ -61,12 +54,10 @@ pub mod one_step;
 pub mod openapi;
 pub mod passes;
 pub mod payments;
-pub mod pg_cluster;
 pub mod policy;
 pub mod pricing;
 pub mod problems;
 pub mod quotes;
-pub mod rate_limit;
 pub mod reports;
 pub mod route_passes;
 pub mod sessions;
@@ -76,7 +67,6 @@ pub mod startup;
 pub mod state;
 pub mod statements;
 pub mod sweeps;
-pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
 pub mod tiers;

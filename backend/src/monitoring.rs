@@ -2,7 +2,7 @@
 //!
 //! Not public: it answers only with `Authorization: Bearer <PP_METRICS_TOKEN>` (401 otherwise)
 //! and is absent (404) when no token is configured. Besides the counters and histograms the
-//! concepts record ([`crate::telemetry`]), each scrape reads gauges from the database, so that any
+//! concepts record ([`crate::infra::telemetry`]), each scrape reads gauges from the database, so that any
 //! process gives the same view of the shared state: the job queue's depth and oldest job age per
 //! kind, the oldest unsettled ended zone-hour, and this process's connection pool.
 
@@ -107,7 +107,7 @@ pub async fn get_metrics(State(state): State<AppState>, headers: HeaderMap) -> R
             header::CONTENT_TYPE,
             "text/plain; version=0.0.4; charset=utf-8",
         )],
-        crate::telemetry::render(),
+        crate::infra::telemetry::render(),
     )
         .into_response()
 }

@@ -2,7 +2,7 @@
 //! (`POST /api/v1/passes` with `zone`, `start`, `vehicle_id` and `max_price_cents`; the quote flow
 //! stays for the pages and for clients that want a held price).
 //!
-//! Concurrent one-step purchases are written together: [`crate::group_commit`] gathers them and
+//! Concurrent one-step purchases are written together: [`crate::infra::group_commit`] gathers them and
 //! [`execute`] runs a batch as **one statement** ([`BUY_SQL`], one transaction, one commit with
 //! `synchronous_commit` on, so every 201 is durable before it is sent). A batch holds at most one
 //! request per driver, so its requests are independent except for the units of a slot, which go

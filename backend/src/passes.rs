@@ -644,7 +644,7 @@ pub async fn post_pass(
         let req: BuyRequest = parse_json(&body)?;
         (buy(&state, user.id, &key, &req).await, "one_step")
     };
-    crate::telemetry::purchase(
+    crate::infra::telemetry::purchase(
         kind,
         match &p {
             Ok(p) if p.replayed => "replayed",

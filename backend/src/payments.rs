@@ -27,9 +27,9 @@ use sqlx::PgConnection;
 use uuid::Uuid;
 
 use crate::auth::Driver;
-use crate::config::PaymentMode;
 use crate::error::{is_unique_violation, AppError, AppResult};
 use crate::extract::{parse_json, ApiJson, ApiPath};
+use crate::infra::config::PaymentMode;
 use crate::ledger::{self, Account, SystemAccount, TxKind};
 use crate::state::AppState;
 

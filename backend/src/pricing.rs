@@ -12,11 +12,11 @@ use uuid::Uuid;
 
 use crate::audit;
 use crate::auth::{Admin, CurrentUser};
-use crate::city_clock::LocalHour;
 use crate::delay_tables::{self, CachedTable};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, ApiPath, ApiQuery};
+use crate::infra::city_clock::LocalHour;
 use crate::policy::{self, ZonePolicy, ENTRANCES_PER_ZONE};
 use crate::state::AppState;
 
@@ -255,7 +255,8 @@ pub async fn create_run(
     let mut by_controller: std::collections::BTreeMap<String, CachedTable> = Default::default();
     for p in &policies {
         if !by_controller.contains_key(&p.controller) {
-            let params = state.config.sweep.for_controller(&p.controller);
+            let params = crate::sweeps::SweepParams::chosen(state.config.sweep)
+                .for_controller(&p.controller);
             let t = delay_tables::get_or_compute(state, &params).await?;
             by_controller.insert(p.controller.clone(), t);
         }
@@ -287,7 +288,7 @@ pub async fn create_run(
         "delay_table_id": table.id,
         "delay_tables": by_controller.iter().map(|(c, t)| (c.clone(), t.id)).collect::<HashMap<_, _>>(),
         "controllers": policies.iter().map(|p| (p.zone.clone(), p.controller.clone())).collect::<HashMap<_, _>>(),
-        "delay_table_params": state.config.sweep.for_controller(&policies[0].controller),
+        "delay_table_params": crate::sweeps::SweepParams::chosen(state.config.sweep).for_controller(&policies[0].controller),
         "code_version": {"backend": env!("CARGO_PKG_VERSION"), "git": option_env!("PP_GIT_SHA").unwrap_or("unknown")},
         "time_zone": state.config.city_tz.name(),
         "optimizer": "market_sim::decide (consistent accounting: benefit = c_r x trips per hour)",
@@ -685,9 +686,11 @@ pub async fn market_view(
     }
     let p = policy::load(&mut conn, zone.as_str()).await?;
     drop(conn);
-    let table =
-        delay_tables::get_or_compute(state, &state.config.sweep.for_controller(&p.controller))
-            .await?;
+    let table = delay_tables::get_or_compute(
+        state,
+        &crate::sweeps::SweepParams::chosen(state.config.sweep).for_controller(&p.controller),
+    )
+    .await?;
     let hour = state.config.city_tz.hour_of(start.at()) as usize;
     let flow = p.hourly_flows()[hour];
     let trips = ENTRANCES_PER_ZONE * flow;

@@ -7,10 +7,10 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
 use crate::auth::{Driver, FinanceOrAdmin};
-use crate::city_clock::CityTz;
 use crate::domain::{parse_date, parse_instant, ZoneCode};
 use crate::error::{AppError, AppResult};
 use crate::extract::ApiQuery;
+use crate::infra::city_clock::CityTz;
 use crate::settlement::{self, Settlement};
 use crate::state::AppState;
 

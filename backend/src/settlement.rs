@@ -145,7 +145,7 @@ pub async fn settle_slot(
         .await?;
     tx.commit().await?;
     let end = start.at() + Duration::hours(1);
-    crate::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
+    crate::infra::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
     Ok(Outcome::Settled(s))
 }
 

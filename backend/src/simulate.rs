@@ -1522,7 +1522,7 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     // but on the service's clock, code and database.
     let mut st = state.clone();
     if let Some(url) = &state.config.database_url {
-        st.pool = crate::db::rehearsal_pool(url, state.config.db_pool_size)
+        st.pool = crate::infra::db::rehearsal_pool(url, state.config.db_pool_size)
             .map_err(AppError::Internal)?;
     }
     tokio::spawn(run_recorded(st, id, req));

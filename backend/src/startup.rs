@@ -17,9 +17,9 @@ use tower_http::trace::TraceLayer;
 
 static X_REQUEST_ID: axum::http::HeaderName = axum::http::HeaderName::from_static("x-request-id");
 
-use crate::config::Config;
 use crate::error::{AppError, REQUEST_ID};
 use crate::extract::MAX_BODY_BYTES;
+use crate::infra::config::Config;
 use crate::state::AppState;
 
 /// A client's `x-request-id` is kept only when sane (1-64 letters, digits or dashes); otherwise
@@ -155,7 +155,7 @@ pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
             panic_response,
         ))
         .layer(TraceLayer::new_for_http())
-        .layer(middleware::from_fn(crate::telemetry::track))
+        .layer(middleware::from_fn(crate::infra::telemetry::track))
         .layer(middleware::from_fn(scope_request_id))
         .layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(SetRequestIdLayer::new(
@@ -187,8 +187,8 @@ impl Application {
             .database_url
             .clone()
             .ok_or_else(|| anyhow::anyhow!("no database URL"))?;
-        let pool = crate::db::pool(&url, config.db_pool_size)?;
-        crate::db::migrate(&pool).await?;
+        let pool = crate::infra::db::pool(&url, config.db_pool_size)?;
+        crate::infra::db::migrate(&pool).await?;
         let listener = TcpListener::bind(config.bind).await?;
         let state = AppState::new(pool, config);
         Ok(Application { listener, state })

@@ -8,16 +8,16 @@ use std::sync::Arc;
 
 use sqlx::PgPool;
 
-use crate::clock::Clock;
-use crate::config::Config;
+use crate::infra::clock::Clock;
+use crate::infra::config::Config;
 
 #[derive(Clone)]
 pub struct AppState {
     pub pool: PgPool,
     pub config: Arc<Config>,
     pub clock: Clock,
-    pub login_limiter: Arc<crate::rate_limit::RateLimiter>,
-    pub signup_limiter: Arc<crate::rate_limit::RateLimiter>,
+    pub login_limiter: Arc<crate::infra::rate_limit::RateLimiter>,
+    pub signup_limiter: Arc<crate::infra::rate_limit::RateLimiter>,
     pub delay_cache: crate::sweeps::Cache,
     pub feed_cache: Arc<crate::feed_cache::FeedCache>,
     pub sessions: Arc<crate::sessions::SessionCache>,
@@ -25,8 +25,8 @@ pub struct AppState {
     pub buys: Buys,
 }
 
-/// The batcher of one-step purchases (see [`crate::one_step`] and [`crate::group_commit`]).
-pub type Buys = crate::group_commit::GroupCommit<
+/// The batcher of one-step purchases (see [`crate::one_step`] and [`crate::infra::group_commit`]).
+pub type Buys = crate::infra::group_commit::GroupCommit<
     crate::one_step::Buy,
     Result<crate::one_step::Outcome, sqlx::Error>,
     uuid::Uuid,
@@ -34,11 +34,11 @@ pub type Buys = crate::group_commit::GroupCommit<
 
 fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
     let (pool, clock) = (pool.clone(), clock.clone());
-    crate::group_commit::GroupCommit::new(
+    crate::infra::group_commit::GroupCommit::new(
         config.group_commit_max,
         config.group_commit_lanes,
         |b: &crate::one_step::Buy| b.user_id,
-        crate::telemetry::purchase_batch,
+        crate::infra::telemetry::purchase_batch,
         Arc::new(move |batch: Vec<crate::one_step::Buy>| {
             let (pool, clock) = (pool.clone(), clock.clone());
             Box::pin(async move { crate::one_step::execute(&pool, &batch, clock.now()).await })
@@ -57,10 +57,10 @@ impl AppState {
             buys: buys(&pool, &clock, &config),
             pool,
             clock,
-            login_limiter: Arc::new(crate::rate_limit::RateLimiter::new(
+            login_limiter: Arc::new(crate::infra::rate_limit::RateLimiter::new(
                 config.login_rate_per_min,
             )),
-            signup_limiter: Arc::new(crate::rate_limit::RateLimiter::new(
+            signup_limiter: Arc::new(crate::infra::rate_limit::RateLimiter::new(
                 config.signup_rate_per_min,
             )),
             delay_cache: crate::sweeps::Cache::new(64),

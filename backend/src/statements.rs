@@ -14,7 +14,7 @@ use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Datelike, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
 
-use crate::city_clock::CityTz;
+use crate::infra::city_clock::CityTz;
 use sqlx::PgConnection;
 use uuid::Uuid;
 

@@ -57,6 +57,14 @@ impl SweepParams {
     }
 
     /// The same sweep for another controller (a zone policy's `controller`).
+    /// The sweep `PP_SWEEP` chose.
+    pub fn chosen(choice: crate::infra::config::SweepChoice) -> SweepParams {
+        match choice {
+            crate::infra::config::SweepChoice::Standard => SweepParams::standard(),
+            crate::infra::config::SweepChoice::Small => SweepParams::small(),
+        }
+    }
+
     pub fn for_controller(&self, controller: &str) -> SweepParams {
         SweepParams {
             controller: controller.to_string(),

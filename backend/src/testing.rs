@@ -3,7 +3,7 @@
 
 use std::sync::OnceLock;
 
-use crate::pg_cluster::PrivateCluster;
+use crate::infra::pg_cluster::PrivateCluster;
 
 static CLUSTER: OnceLock<Result<PrivateCluster, String>> = OnceLock::new();
 
@@ -33,12 +33,12 @@ pub fn admin_url() -> String {
 pub async fn fresh_database() -> String {
     let admin = admin_url();
     let name = format!("pp_test_{}", uuid::Uuid::new_v4().simple());
-    crate::db::ensure_database(&admin, &name)
+    crate::infra::db::ensure_database(&admin, &name)
         .await
         .expect("create test database");
-    let url = crate::db::with_database(&admin, &name);
-    let pool = crate::db::pool(&url, 2).expect("pool");
-    crate::db::migrate(&pool).await.expect("migrate");
+    let url = crate::infra::db::with_database(&admin, &name);
+    let pool = crate::infra::db::pool(&url, 2).expect("pool");
+    crate::infra::db::migrate(&pool).await.expect("migrate");
     pool.close().await;
     url
 }

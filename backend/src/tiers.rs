@@ -115,7 +115,7 @@ pub async fn tier_table(
     share: f64,
     weight: f64,
 ) -> AppResult<Arc<TierTable>> {
-    let sweep = state.config.sweep.for_controller(controller);
+    let sweep = crate::sweeps::SweepParams::chosen(state.config.sweep).for_controller(controller);
     let params = TierParams {
         kind: "tiers",
         sweep: &sweep,

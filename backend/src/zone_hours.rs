@@ -82,7 +82,7 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<()
         mp,
     } = ZoneHourJob::deserialize(payload).map_err(|e| e.to_string())?;
     let (pp, mp) = tokio::task::spawn_blocking(move || {
-        let _busy = crate::telemetry::zone_hour_started();
+        let _busy = crate::infra::telemetry::zone_hour_started();
         (grid_sim::simulate(&pp), grid_sim::simulate(&mp))
     })
     .await
@@ -100,7 +100,7 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<()
     .bind(run)
     .bind(&zone)
     .bind(start)
-    .bind(crate::telemetry::worker_name())
+    .bind(crate::infra::telemetry::worker_name())
     .bind(json(&pp)?)
     .bind(json(&mp)?)
     .bind(Utc::now())

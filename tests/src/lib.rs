@@ -178,7 +178,7 @@ impl Server {
     }
 
     pub async fn pool(&self) -> sqlx::PgPool {
-        backend::db::pool(&self.database_url, 4).unwrap()
+        backend::infra::db::pool(&self.database_url, 4).unwrap()
     }
 }
 

@@ -134,7 +134,7 @@ async fn postgres_restart_under_load_answers_503_problems_and_recovers_without_a
         "pp-e2e-pgrestart-{}",
         uuid::Uuid::new_v4().simple()
     ));
-    let mut cluster = match backend::pg_cluster::PrivateCluster::start(&dir) {
+    let mut cluster = match backend::infra::pg_cluster::PrivateCluster::start(&dir) {
         Ok(c) => c,
         Err(e) if std::env::var("CI").as_deref() != Ok("true") => {
             println!("SKIPPED postgres restart test: no private PostgreSQL cluster ({e})");

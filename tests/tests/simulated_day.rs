@@ -27,7 +27,7 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
     }
     // Tomorrow in the city (the server's PP_CITY_TZ is the default, America/New_York): the
     // simulated day and its hours are local.
-    let tz = backend::city_clock::CityTz::default();
+    let tz = backend::infra::city_clock::CityTz::default();
     let tomorrow = tz.date_of(chrono::Utc::now()) + chrono::Duration::days(1);
     let (st, b) = s.call("POST", "/api/v1/admin/simulations", Some(&admin), Some(json!({"date": tomorrow.to_string(), "zones": ["Z1", "Z2"], "from_hour": 8, "to_hour": 10})), &[]).await;
     assert_eq!(st, 202, "{b}");

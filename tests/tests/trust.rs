@@ -77,7 +77,9 @@ fn terminate(s: &mut Server) {
 #[tokio::test]
 async fn a_restart_keeps_sessions_and_device_tokens_and_the_private_cluster_needs_a_password() {
     // The README's way: no DATABASE_URL, no PP_SESSION_SECRET; the service starts its own cluster.
-    if backend::pg_cluster::find_bindir().is_err() && std::env::var("CI").as_deref() != Ok("true") {
+    if backend::infra::pg_cluster::find_bindir().is_err()
+        && std::env::var("CI").as_deref() != Ok("true")
+    {
         println!("SKIPPED: no PostgreSQL server binaries");
         return;
     }
@@ -137,7 +139,9 @@ async fn a_restart_keeps_sessions_and_device_tokens_and_the_private_cluster_need
     assert_eq!(mode(pgdata.parent().unwrap().join("pg_password")), 0o600);
     let pid_file = std::fs::read_to_string(pgdata.join("postmaster.pid")).unwrap();
     let pg_port = pid_file.lines().nth(3).unwrap().trim().to_string();
-    let psql = backend::pg_cluster::find_bindir().unwrap().join("psql");
+    let psql = backend::infra::pg_cluster::find_bindir()
+        .unwrap()
+        .join("psql");
     let out = std::process::Command::new(&psql)
         .args([
             "-h",

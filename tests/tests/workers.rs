@@ -126,7 +126,7 @@ async fn a_day_on_two_workers_with_one_killed_and_one_claim_abandoned_equals_the
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let pool = backend::db::pool(&url, 2).unwrap();
+    let pool = backend::infra::db::pool(&url, 2).unwrap();
     // A crashed worker: claim the first queued zone-hour and never finish it.
     let t0 = Instant::now();
     let abandoned: i64 = loop {

@@ -15,9 +15,9 @@ use super::page::{
     PageResult,
 };
 use super::svg::{self, Bar, BarChart, LineChart, Series};
-use crate::city_clock::CityTz;
 use crate::domain::{parse_date, ZoneCode};
 use crate::error::AppError;
+use crate::infra::city_clock::CityTz;
 use crate::state::AppState;
 use crate::zones::{self, Zone};
 

@@ -16,9 +16,9 @@ use super::page::{
     FormError, Layout, PageError, PageResult,
 };
 use super::svg::{self, Bar, BarChart, Heatmap, LineChart, Series};
-use crate::city_clock::CityTz;
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::error::AppError;
+use crate::infra::city_clock::CityTz;
 use crate::pricing::{self, PricingRun, RunSlot};
 use crate::state::AppState;
 

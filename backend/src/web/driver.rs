@@ -13,9 +13,9 @@ use super::page::{
 };
 use super::svg::{self, MapCell};
 use crate::auth::{self, ClientIp};
-use crate::city_clock::CityTz;
 use crate::domain::{parse_date, PassStatus, QuoteStatus, Role, SlotStatus, ZoneCode};
 use crate::error::AppError;
+use crate::infra::city_clock::CityTz;
 use crate::state::AppState;
 use crate::zones::{self, Slot, Zone};
 
@@ -1291,7 +1291,7 @@ async fn render_wallet(
                     )
                 })
                 .collect(),
-            test_payments: state.config.payment_mode() == crate::config::PaymentMode::Test,
+            test_payments: state.config.payment_mode() == crate::infra::config::PaymentMode::Test,
         },
     )
 }

@@ -53,7 +53,7 @@ struct GrantsPage {
 }
 
 fn row(
-    tz: &crate::city_clock::CityTz,
+    tz: &crate::infra::city_clock::CityTz,
     g: crate::grants::Grant,
     now: chrono::DateTime<chrono::Utc>,
 ) -> GrantRow {
@@ -138,7 +138,7 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
 
 /// A form instant: RFC 3339, or a browser's `datetime-local` value (`YYYY-MM-DDTHH:MM`, the
 /// city's local time); empty: None.
-fn instant(tz: &crate::city_clock::CityTz, raw: &str) -> Option<String> {
+fn instant(tz: &crate::infra::city_clock::CityTz, raw: &str) -> Option<String> {
     let raw = raw.trim();
     if raw.is_empty() {
         return None;

@@ -24,7 +24,10 @@ pub struct RebateRow {
     pub rule: String,
 }
 
-pub fn rebate_rows(tz: &crate::city_clock::CityTz, lines: Vec<RebateLine>) -> Vec<RebateRow> {
+pub fn rebate_rows(
+    tz: &crate::infra::city_clock::CityTz,
+    lines: Vec<RebateLine>,
+) -> Vec<RebateRow> {
     lines
         .into_iter()
         .map(|r| RebateRow {
@@ -45,7 +48,7 @@ pub fn rebate_rows(tz: &crate::city_clock::CityTz, lines: Vec<RebateLine>) -> Ve
 /// Statement links of the wallet page: this month and the months of the given entries, newest
 /// first, as (month, label).
 pub fn statement_months(
-    tz: &crate::city_clock::CityTz,
+    tz: &crate::infra::city_clock::CityTz,
     now: chrono::DateTime<chrono::Utc>,
     entries: impl Iterator<Item = chrono::DateTime<chrono::Utc>>,
 ) -> Vec<String> {

@@ -3,8 +3,8 @@
 //! hour, `?date=` selects local days, reports and CSVs show local times with the zone's
 //! abbreviation, the API's instants stay UTC, and the demo's busiest hours are local rush hours.
 use crate::helpers::*;
-use backend::city_clock::CityTz;
 use backend::domain::{Role, SlotStart, ZoneCode};
+use backend::infra::city_clock::CityTz;
 use chrono::{DateTime, Duration, NaiveDate, Utc};
 use serde_json::{json, Value};
 
@@ -206,7 +206,7 @@ async fn pages_show_local_times_with_the_zones_abbreviation() {
 async fn after_the_demo_seed_the_highest_capacity_hours_are_local_rush_hours() {
     // The demo's own sweep (PP_SWEEP's default), not the tests' small one: computing its delay
     // table takes most of this test's time.
-    let app = spawn_app_with(|c| c.sweep = backend::sweeps::SweepParams::standard()).await;
+    let app = spawn_app_with(|c| c.sweep = backend::infra::config::SweepChoice::Standard).await;
     let tz = app.tz();
     backend::demo::seed_if_empty(&app.state).await.unwrap();
     // The research's morning and evening peaks (demand index 920..1500 at 07:00-09:00 and

@@ -1,7 +1,7 @@
 //! Test application: the real router on a loopback port 0, over a fresh PostgreSQL database.
 
-use backend::config::Config;
 use backend::domain::Role;
+use backend::infra::config::Config;
 use backend::startup::Application;
 use backend::state::AppState;
 use chrono::{DateTime, Duration, Timelike, Utc};
@@ -63,7 +63,7 @@ pub fn hour_from_now(app: &TestApp, hours: i64) -> DateTime<Utc> {
 
 impl TestApp {
     /// The city's time zone (`PP_CITY_TZ`; America/New_York in tests unless set).
-    pub fn tz(&self) -> backend::city_clock::CityTz {
+    pub fn tz(&self) -> backend::infra::city_clock::CityTz {
         self.state.config.city_tz
     }
 

@@ -5,15 +5,17 @@ async fn a_private_cluster_starts_serves_and_stops() {
     let dir = std::env::temp_dir().join(format!("pp-private-{}", uuid::Uuid::new_v4().simple()));
     let mut cluster = tokio::task::spawn_blocking({
         let dir = dir.clone();
-        move || backend::pg_cluster::PrivateCluster::start(&dir).expect("start private cluster")
+        move || {
+            backend::infra::pg_cluster::PrivateCluster::start(&dir).expect("start private cluster")
+        }
     })
     .await
     .unwrap();
-    backend::db::ensure_database(&cluster.url("postgres"), "priority_pass")
+    backend::infra::db::ensure_database(&cluster.url("postgres"), "priority_pass")
         .await
         .unwrap();
-    let pool = backend::db::pool(&cluster.url("priority_pass"), 2).unwrap();
-    backend::db::migrate(&pool).await.unwrap();
+    let pool = backend::infra::db::pool(&cluster.url("priority_pass"), 2).unwrap();
+    backend::infra::db::migrate(&pool).await.unwrap();
     let n: i64 = sqlx::query_scalar("SELECT count(*) FROM users")
         .fetch_one(&pool)
         .await

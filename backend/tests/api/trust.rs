@@ -542,7 +542,8 @@ async fn the_openapi_document_names_every_refusal_with_the_problem_content_type(
 
 #[tokio::test]
 async fn in_webhook_mode_the_wallet_page_tops_up_pending_and_shows_it() {
-    let app = spawn_app_with(|c| c.payments = Some(backend::config::PaymentMode::Webhook)).await;
+    let app =
+        spawn_app_with(|c| c.payments = Some(backend::infra::config::PaymentMode::Webhook)).await;
     let (t, _) = app.quick_user(Role::Driver).await;
     let (st, to) = page(
         &app,

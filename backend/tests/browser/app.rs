@@ -2,8 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
-use backend::config::Config;
 use backend::domain::Role;
+use backend::infra::config::Config;
 use backend::startup::Application;
 use backend::state::AppState;
 use chrono::{DateTime, Duration, Timelike, Utc};
@@ -110,7 +110,7 @@ impl BrowserApp {
     }
 
     /// The city's time zone (America/New_York in tests).
-    pub fn tz(&self) -> backend::city_clock::CityTz {
+    pub fn tz(&self) -> backend::infra::city_clock::CityTz {
         self.state.config.city_tz
     }
 

@@ -155,9 +155,9 @@ fn pgbench(admin_url: &str, clients: u32, secs: u32) -> Result<(f64, String), St
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(backend::db::ensure_database(admin_url, &name))
+    rt.block_on(backend::infra::db::ensure_database(admin_url, &name))
         .map_err(|e| e.to_string())?;
-    let url = backend::db::with_database(admin_url, &name);
+    let url = backend::infra::db::with_database(admin_url, &name);
     let run = |args: &[&str]| -> Result<String, String> {
         let out = std::process::Command::new("pgbench")
             .args(args)
@@ -194,9 +194,10 @@ fn pgbench(admin_url: &str, clients: u32, secs: u32) -> Result<(f64, String), St
     })();
     let _ = rt.block_on(async {
         use sqlx::{Connection, Executor};
-        let mut c =
-            sqlx::PgConnection::connect_with(&backend::db::connect_options(admin_url).unwrap())
-                .await?;
+        let mut c = sqlx::PgConnection::connect_with(
+            &backend::infra::db::connect_options(admin_url).unwrap(),
+        )
+        .await?;
         c.execute(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)").as_str())
             .await
     });

@@ -27,7 +27,7 @@ pub struct Config {
     /// `PP_WORKER=0` disables the in-process background worker.
     pub worker: bool,
     /// `PP_SWEEP=standard|small`: the grid_sim sweep behind pricing (default standard).
-    pub sweep: crate::sweeps::SweepParams,
+    pub sweep: SweepChoice,
     /// `PP_SIGNUP_RATE_PER_MIN` (default 10): sign-ups per IP and minute (API and page).
     pub signup_rate_per_min: u32,
     /// `PP_PAYMENTS=test|webhook`: how top-ups are paid. None when unset: the command decides
@@ -42,7 +42,7 @@ pub struct Config {
     pub detection_max_age_h: i64,
     /// `PP_CITY_TZ` (default `America/New_York`): the city's time zone. Pricing days, the demand
     /// profile's hours, `?date=` and every time shown are local; storage and the API are UTC.
-    pub city_tz: crate::city_clock::CityTz,
+    pub city_tz: crate::infra::city_clock::CityTz,
     /// `PP_METRICS_TOKEN`: the bearer token of `GET /metrics` (unset: the route is absent).
     pub metrics_token: Option<String>,
     /// `PP_ZONE_HOUR_LEASE_S` (default 60): a simulated zone-hour claimed by a process that does
@@ -105,16 +105,7 @@ impl std::fmt::Debug for Config {
                 "metrics_token",
                 &self.metrics_token.as_ref().map(|_| "<redacted>"),
             )
-            .field(
-                "sweep",
-                &format!(
-                    "{} flows x {} gammas x {} taus x {} seeds",
-                    self.sweep.flows.len(),
-                    self.sweep.gammas.len(),
-                    self.sweep.taus.len(),
-                    self.sweep.seeds.len()
-                ),
-            )
+            .field("sweep", &self.sweep)
             .finish()
     }
 }
@@ -220,8 +211,8 @@ struct Env {
     #[arg(long, env = "PP_DETECTION_MAX_AGE_H", value_name = "PP_DETECTION_MAX_AGE_H", default_value_t = 2,
           value_parser = clap::value_parser!(i64).range(1..=24 * 30))]
     detection_max_age_h: i64,
-    #[arg(long, env = "PP_CITY_TZ", value_name = "PP_CITY_TZ", value_parser = crate::city_clock::CityTz::parse)]
-    city_tz: Option<crate::city_clock::CityTz>,
+    #[arg(long, env = "PP_CITY_TZ", value_name = "PP_CITY_TZ", value_parser = crate::infra::city_clock::CityTz::parse)]
+    city_tz: Option<crate::infra::city_clock::CityTz>,
     #[arg(long, env = "PP_METRICS_TOKEN", value_name = "PP_METRICS_TOKEN", hide_env_values = true, value_parser = metrics_token)]
     metrics_token: Option<String>,
     #[arg(long, env = "PP_ZONE_HOUR_LEASE_S", value_name = "PP_ZONE_HOUR_LEASE_S", default_value_t = 60,
@@ -235,9 +226,10 @@ struct Env {
     group_commit_max: u16,
 }
 
-/// `PP_SWEEP`: the grid_sim sweep behind pricing.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum SweepChoice {
+/// `PP_SWEEP`: the grid_sim sweep behind pricing (`crate::sweeps::SweepParams::chosen` gives its
+/// parameters).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SweepChoice {
     Standard,
     Small,
 }
@@ -333,10 +325,7 @@ impl Config {
             db_pool_size: env.db_pool,
             login_rate_per_min: env.login_rate_per_min,
             worker: env.worker,
-            sweep: match env.sweep {
-                SweepChoice::Standard => crate::sweeps::SweepParams::standard(),
-                SweepChoice::Small => crate::sweeps::SweepParams::small(),
-            },
+            sweep: env.sweep,
             signup_rate_per_min: env.signup_rate_per_min,
             payments: env.payments,
             payment_webhook_secret: env.payment_webhook_secret,
@@ -365,13 +354,13 @@ impl Config {
             db_pool_size: 10,
             login_rate_per_min: 1000,
             worker: false,
-            sweep: crate::sweeps::SweepParams::small(),
+            sweep: SweepChoice::Small,
             signup_rate_per_min: 1000,
             payments: Some(PaymentMode::Test),
             payment_webhook_secret: Some("test-webhook-secret".into()),
             public_url: "http://127.0.0.1".into(),
             detection_max_age_h: 2,
-            city_tz: crate::city_clock::CityTz::default(),
+            city_tz: crate::infra::city_clock::CityTz::default(),
             metrics_token: Some("test-metrics-token".into()),
             zone_hour_lease_s: 60,
             group_commit_lanes: 2,
