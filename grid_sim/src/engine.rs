@@ -14,6 +14,10 @@ const HALT_SPEED: f64 = 0.1;
 const SPILL_SLOTS: f64 = 3.0;
 /// Queue override: added to a phase's bid per spilled-back lane whose front can leave.
 const SPILL_OVERRIDE: f64 = 1000.0;
+/// Gridlock breaker: a front vehicle held at the line on green in front of a full lane, whose
+/// lane has no other movement with room towards its destination, leaves the grid by a movement
+/// with room that leaves it (another exit) at its this-many-th movement time-out in a row.
+pub const GIVE_UP_TIMEOUTS: u8 = 1;
 
 // RNG stream ids
 const STREAM_DEMAND: u64 = 1;
@@ -220,6 +224,10 @@ struct Step {
     approach: bool,
     rerouted: bool,
     lc_cand: bool,
+    /// Failed spill-back reroutes in a row (see [`GIVE_UP_TIMEOUTS`]) and whether the reroute
+    /// leaves the grid by another exit.
+    stuck: u8,
+    early_exit: bool,
 }
 
 /// Per-signal controller state.
@@ -340,6 +348,11 @@ struct Sim<'a> {
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
+    /// Per vehicle: spill-back time-outs in a row without a movement towards its destination
+    /// ([`GIVE_UP_TIMEOUTS`]; reset on crossing a stop line), and how many vehicles left the grid
+    /// by another exit.
+    stuck: Vec<u8>,
+    early_exits: u64,
     /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
     /// also lane 0 of approach edges inside the grid).
     origin_lane: Vec<u32>,
@@ -1292,6 +1305,8 @@ impl<'a> Sim<'a> {
             approach,
             rerouted: false,
             lc_cand: false,
+            stuck: if approach { self.stuck[v] } else { 0 },
+            early_exit: false,
         };
         // beyond this distance no leader or stop point can bind this step
         let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
@@ -1329,11 +1344,13 @@ impl<'a> Sim<'a> {
         self.hot[v].pos = st.x + nv;
         if st.approach {
             self.lc_wait[v] = st.lc_wait;
+            self.stuck[v] = st.stuck;
         }
         if st.rerouted {
             self.nturn[v] = st.turn;
             self.detour[v] = st.detour;
             self.reroutes += 1;
+            self.early_exits += st.early_exit as u64;
             let x = st.detour as usize - 1;
             if self.detour_tables[x].is_empty() {
                 self.detour_tables[x] = dest_table(self.net, x);
@@ -1760,6 +1777,7 @@ impl<'a> Sim<'a> {
                     }
                     self.on_approach -= 1;
                     self.lc_wait[vi] = 0;
+                    self.stuck[vi] = 0;
                     self.cursor[vi] += 1;
                     self.nturn[vi] = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
@@ -1878,14 +1896,23 @@ impl<'a> Sim<'a> {
                 best = Some((c, t));
             }
         }
-        let t = match best {
-            Some(b) => b.1,
+        let (t, x) = match best {
+            Some(b) => (b.1, x),
             None if blocked => {
-                // nothing better now: try again after another time-out
-                stp.lc_wait = 0;
-                return None;
+                stp.stuck = stp.stuck.saturating_add(1);
+                match self.exit_move(sg, st, cur, stp.stuck) {
+                    Some(tx) => {
+                        stp.early_exit = true;
+                        tx
+                    }
+                    None => {
+                        // nothing better now: try again after another time-out
+                        stp.lc_wait = 0;
+                        return None;
+                    }
+                }
             }
-            None => STRAIGHT,
+            None => (STRAIGHT, x),
         };
         stp.turn = t;
         stp.detour = x as u16 + 1;
@@ -1933,20 +1960,49 @@ impl<'a> Sim<'a> {
                 best = Some((c, t));
             }
         }
-        let t = match best {
-            Some(b) => b.1,
+        let (t, x) = match best {
+            Some(b) => (b.1, x),
             None if blocked => {
-                // nothing better now: try again after another time-out
-                self.lc_wait[vi] = 0;
-                return None;
+                self.stuck[vi] = self.stuck[vi].saturating_add(1);
+                match self.exit_move(sg, st, cur, self.stuck[vi]) {
+                    Some(tx) => {
+                        self.early_exits += 1;
+                        tx
+                    }
+                    None => {
+                        // nothing better now: try again after another time-out
+                        self.lc_wait[vi] = 0;
+                        return None;
+                    }
+                }
             }
-            None => STRAIGHT,
+            None => (STRAIGHT, x),
         };
         self.nturn[vi] = t;
         self.detour[vi] = x as u16 + 1;
         self.lc_wait[vi] = 0;
         self.reroutes += 1;
         Some(t)
+    }
+
+    /// Gridlock breaker: for a vehicle held on green at the line of lane `sg` (state `st`, next
+    /// turn `cur`) whose lane has no movement with room towards its destination, at its
+    /// [`GIVE_UP_TIMEOUTS`]-th time-out in a row (`stuck`): a movement of the lane with room that
+    /// leaves the grid (turn, exit), if any. In a ring of full lanes every front waits for the
+    /// next; a vehicle leaving it by another exit frees a place (traffic model: it leaves the zone
+    /// and finds its way outside).
+    fn exit_move(&self, sg: &Seg, st: usize, cur: u8, stuck: u8) -> Option<(u8, usize)> {
+        if stuck < GIVE_UP_TIMEOUTS {
+            return None;
+        }
+        let net = self.net;
+        [RIGHT, STRAIGHT, LEFT].into_iter().find_map(|t| {
+            let int = sg.conn[t as usize];
+            if int == NONE || t == cur || !self.room_after(int, net.segs[int as usize].next) {
+                return None;
+            }
+            net.exit_via(st, t).map(|x| (t, x))
+        })
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
@@ -2278,6 +2334,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
+        stuck: vec![0; nv],
+        early_exits: 0,
         origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
         park: vec![NONE; nv],
         hash_dyn: false,
@@ -2572,6 +2630,7 @@ fn assemble_metrics(
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
         wrong_lane_reroutes: sim.reroutes as f64,
+        early_exits: sim.early_exits as f64,
         delay_by_level_s_per_km,
     }
 }

@@ -37,7 +37,12 @@
 //!   ([`Network::cost_to_exit`], same cost as the route generator), and follows shortest paths
 //!   from then on. Likewise a front vehicle held that long *on green* at the line because its
 //!   target lane has no room takes its lane's other movement if that has room and a path to its
-//!   exit (spill-back). Before this, one vehicle stuck in the wrong lane blocked its lane for the
+//!   exit (spill-back). **Gridlock breaker** (issue 14 follow-up): a front vehicle held on green
+//!   in front of a full lane whose lane has no other movement with room towards its exit, at its
+//!   [`engine::GIVE_UP_TIMEOUTS`]-th (= 1st) such time-out in a row, takes a movement of its lane
+//!   with room that leaves the grid by another exit (it leaves the zone and finds its way
+//!   outside; the trip keeps its route's distance and minimum time; [`Metrics::early_exits`]
+//!   counts them, included in `wrong_lane_reroutes`). Before this, one vehicle stuck in the wrong lane blocked its lane for the
 //!   rest of the run under the reference rules: the blocked queue kept its lane's phase winning on
 //!   occupancy, so the phase of the lane it needed never came (e.g. flow 150, gamma 0.1, tau 0.8,
 //!   seed 6: 563 vehicles in the network at the end instead of about 45). The detour counts as
@@ -163,7 +168,8 @@
 //! dropped, yellow runs ignored); `max_red_occupied_s` is the longest wait of a continuously
 //! occupied phase (<= 120 s under the paper rules and pressure-pass);
 //! `delay_by_level_s_per_km` splits the delays by entitlement level (0, 1, 2, >= 3);
-//! `wrong_lane_reroutes` counts the vehicles that gave a movement up. A [`Summary`] holds the mean over seeds of each per-run value: its "median"
+//! `wrong_lane_reroutes` counts the vehicles that gave a movement up, `early_exits` those of them
+//! that left the grid by another exit (the gridlock breaker). A [`Summary`] holds the mean over seeds of each per-run value: its "median"
 //! is the mean over seeds of per-run medians (the statistic the market model consumes); the
 //! reference's benchmark rows are medians over seeds instead. Known differences from SUMO: the
 //! free-flow time without dawdling is 0-9 s shorter than the reference minimum time. The local
@@ -183,10 +189,27 @@
 //! (cell, seed) pairs before -> after: Priority Pass at (gamma, tau) (0.2, 0.8), (0.1, 0.8),
 //! (0.2, 0.95), (0.05, 0.95) reference rules 2+1+18+5 = 26 of 120 -> 0, paper rules 3+2+14+4 =
 //! 23 of 120 -> 5 (seeds 28; 10, 12, 21; 21); pressure-pass (gamma 0.2) with its shipped tau 0.5
-//! 1 of 30 -> 0, with tau 0.8 6 -> 1; Max-Pressure (unchanged) 0. tests/no_jams.rs covers 400
-//! veh/h for every controller except Priority Pass under the paper rules (the 5 above); the
-//! slowest vehicle of the covered runs left 553 s after demand stopped (bound 600 s). The
-//! reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a completion
+//! 1 of 30 -> 0, with tau 0.8 6 -> 1; Max-Pressure (unchanged) 0. **The 5 left** (Priority Pass,
+//! paper rules; state dumps of seeds 10 and 21 at (0.2, 0.95)): the same ring, now of the lane-0
+//! approach lanes of the eight outer signals (clockwise, right turns at the corners, straights
+//! between), each front waiting for room in the next, with full feeder lanes and vehicles halted
+//! inside four junctions; the fronts' other movement either led into another full lane or out of
+//! the grid by another exit, which the spill-back reroute refused (no path to the vehicle's own
+//! exit), so the ring stayed locked for good (seed 10: 294 vehicles still in the network after
+//! 9000 s). The gridlock breaker (above) lets such a front leave by that exit, which frees a
+//! place in the ring. Drain runs over seeds 1-100 of the four cells at 400 veh/h (400 runs per
+//! row, horizon 3600 s after demand stopped; `cargo run --release -p grid_sim --example drain_scan
+//! -- paper 400 100 pp 7200`): Priority Pass paper rules 0 gridlocked, slowest
+//! drain 961 s (3 runs above 600 s, all at tau 0.95, where this controller is over capacity:
+//! up to 150 vehicles still wait to enter when demand stops); reference rules 0, slowest 351 s;
+//! pressure-pass with these (gamma, tau) 0, slowest 1093 s (tau 0.95). With the breaker after 2
+//! or 3 time-outs instead of 1, 4-5 of 120 runs (seeds 1-30) still had not drained 600 s after
+//! demand stopped; raising the queue override's `SPILL_SLOTS` to 4 or 5 did not help. The fidelity table and
+//! the auction controllers' rows of the controller table are unchanged to the last digit
+//! (`scripts/controllers.py --seeds 10`); fixed-cycle moves by up to 3.3 % at 250-400 veh/h. tests/no_jams.rs covers
+//! every auction controller at 50-400 veh/h under both rule sets (bound 1200 s after demand
+//! stops; the slowest of its runs left after 268 s) plus the 5 former gridlocks and seeds 1-30 of
+//! (0.2, 0.95). The reference gridlocks on some seeds at 400 too (its Max-Pressure optimum there has a completion
 //! std of 0.28 over seeds).
 //!
 //! **Saturated regime (450-550 veh/h).** Every controller gridlocks within the hour, and the delay

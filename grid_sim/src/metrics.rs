@@ -68,6 +68,11 @@ pub struct Metrics {
     /// see [`crate::SimConfig::wrong_lane_timeout_s`]).
     #[serde(default)]
     pub wrong_lane_reroutes: f64,
+    /// Of those, vehicles that left the grid by another exit than their own (held at the line on
+    /// green in front of a full lane with no movement towards their destination that has room,
+    /// for [`crate::engine::GIVE_UP_TIMEOUTS`] time-outs; the gridlock breaker).
+    #[serde(default)]
+    pub early_exits: f64,
     /// Delay per km by entitlement level: index 0 = not entitled, 1, 2, and 3 = level 3 or higher
     /// ([`crate::Entitlement::Levels`]; otherwise only 0 and 1 are filled).
     #[serde(default)]
@@ -182,6 +187,7 @@ pub fn mean_metrics(ms: &[Metrics]) -> Metrics {
         vehicle_updates: avg(&|m| m.vehicle_updates),
         mean_vehicles_in_network: avg(&|m| m.mean_vehicles_in_network),
         wrong_lane_reroutes: avg(&|m| m.wrong_lane_reroutes),
+        early_exits: avg(&|m| m.early_exits),
         delay_by_level_s_per_km: std::array::from_fn(|l| {
             mean_mm(
                 &ms.iter()

@@ -586,6 +586,18 @@ impl Network {
         }
     }
 
+    /// The exit reached by taking turn `t` in state `st` (`sig * 4 + heading`) if that movement
+    /// leaves the grid, else `None`.
+    pub fn exit_via(&self, st: usize, t: u8) -> Option<usize> {
+        let sig = st / 4;
+        let (r, c) = (sig / self.cols, sig % self.cols);
+        let h2 = turn_heading((st % 4) as u8, t);
+        match self.neighbor(r, c, h2) {
+            Some(_) => None,
+            None => Some(self.exit_index(r, c, h2)),
+        }
+    }
+
     /// Best turn in state `st` towards exit `x` (ties: right < straight < left; straight when
     /// the exit is unreachable).
     pub fn best_turn(&self, j: &[u32], st: usize, x: usize) -> u8 {

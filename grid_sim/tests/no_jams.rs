@@ -17,7 +17,11 @@ fn cell_tau(ctl: ControllerKind, flow: f64, tau: f64) -> f64 {
 }
 
 /// Demand for one hour, then none: every vehicle must have left this long after demand stops.
-const DRAIN_BOUND_S: f64 = 600.0;
+/// The slowest drains are Priority Pass under the paper rules at 400 veh/h with tau 0.95, which
+/// is over capacity there (up to 150 vehicles still wait to enter when demand stops): over seeds
+/// 1-100 of its four (gamma, tau) cells the slowest took 961 s (crate docs); every other
+/// controller and rule set drained within 600 s.
+const DRAIN_BOUND_S: f64 = 1200.0;
 
 fn drain_cfg(
     controller: ControllerKind,
@@ -66,19 +70,13 @@ fn drain_time(c: &SimConfig) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Cells left out at 400 veh/h: Priority Pass under the paper rules, which still gridlocks on 5
-/// of 120 (cell, seed) pairs at 400 veh/h (23 before the queue override; crate docs).
-fn left_out(ctl: ControllerKind, rules: Rules, flow: f64) -> bool {
-    ctl == ControllerKind::PriorityPass && rules == Rules::Paper && flow > 350.0
-}
-
 /// The auction controllers at flows 50-400 under both rule sets and over a spread of (gamma, tau)
 /// and seeds (plus fixed-cycle up to 300): after one hour of demand every vehicle has left the
-/// network within DRAIN_BOUND_S = 600 s. Before the queue override (crate docs), Priority Pass
+/// network within DRAIN_BOUND_S = 1200 s. Before the queue override (crate docs), Priority Pass
 /// and pressure-pass gridlocked at 400 veh/h on 2-3 seeds in 30 (a ring of full lanes, each
-/// front waiting for room in the next), so 400 was left out for them. Not covered: Priority Pass
-/// under the paper rules at 400 veh/h ([`left_out`]) and fixed-cycle above 300 veh/h
-/// (over-saturated).
+/// front waiting for room in the next); Priority Pass under the paper rules still did on 5 of
+/// 120 until the gridlock breaker (`engine::GIVE_UP_TIMEOUTS`). Not covered: fixed-cycle above
+/// 300 veh/h (over-saturated).
 #[test]
 fn every_vehicle_leaves_after_demand_stops() {
     let mut worst: f64 = 0.0;
@@ -98,8 +96,7 @@ fn every_vehicle_leaves_after_demand_stops() {
             .into_iter()
             .enumerate()
             {
-                if (ctl == ControllerKind::FixedCycle && flow > 300.0) || left_out(ctl, rules, flow)
-                {
+                if ctl == ControllerKind::FixedCycle && flow > 300.0 {
                     continue;
                 }
                 let t = cell_tau(ctl, flow, t);
@@ -114,6 +111,30 @@ fn every_vehicle_leaves_after_demand_stops() {
         "longest time a vehicle needed to leave after demand stopped: {} s",
         worst
     );
+}
+
+/// The (cell, seed) pairs of Priority Pass under the paper rules at 400 veh/h that gridlocked
+/// before the gridlock breaker (a ring of full lane-0 approach lanes around the 3x3's outer
+/// signals, every front waiting for room in the next: seeds 28 at (0.1, 0.8); 10, 12, 21 at
+/// (0.2, 0.95); 21 at (0.05, 0.95); 5 of 120 over seeds 1-30), and seeds 1-30 of the slowest
+/// cell (0.2, 0.95): every vehicle leaves within DRAIN_BOUND_S, and some leave the grid by
+/// another exit.
+#[test]
+fn the_paper_rules_gridlocks_at_400_drain() {
+    let mut early = 0.0;
+    let mut worst: f64 = 0.0;
+    let runs = [(0.1, 0.8, 28), (0.05, 0.95, 21)]
+        .into_iter()
+        .chain((1..=30).map(|s| (0.2, 0.95, s)));
+    for (g, t, s) in runs {
+        let c = drain_cfg(ControllerKind::PriorityPass, Rules::Paper, 400.0, g, t, s);
+        worst = worst.max(drain_time(&c));
+        if s == 21 && t == 0.95 {
+            early += simulate(&c).unwrap().metrics.early_exits;
+        }
+    }
+    assert!(early > 0.0, "the breaker never fired on the gridlock seeds");
+    eprintln!("slowest drain: {} s", worst);
 }
 
 /// Before issue 14 a vehicle stuck at a stop line in the wrong lane could block its lane for the
@@ -156,7 +177,7 @@ fn the_issue_seed_no_longer_jams() {
     assert!(before.max_red_occupied_s > 1200.0, "{:?}", before);
 }
 
-/// Per cell (flow 50-400 except [`left_out`]; controller, gamma, tau; 10 seeds) no seed's
+/// Per cell (flow 50-400; controller, gamma, tau; 10 seeds) no seed's
 /// median delay per km (all
 /// vehicles, and entitled ones) exceeds 1.5 x the cell's median over seeds + 5 s/km; and the three
 /// cells of the issue are within 25 % of the reference (entitled, mean over seeds of per-run
@@ -175,9 +196,6 @@ fn no_seed_is_an_outlier_of_its_cell() {
     for rules in [Rules::Reference, Rules::Paper] {
         for flow in [50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0] {
             for &(ctl, g, t) in &cells {
-                if left_out(ctl, rules, flow) {
-                    continue;
-                }
                 let c = SimConfig {
                     controller: ctl,
                     rules,
