@@ -311,6 +311,18 @@ struct Sim<'a> {
     /// Vehicles on the bidder lanes of each phase (`sig * 4 + p`), kept up to date whenever a
     /// vehicle enters or leaves an approach lane (occupancy without scanning lanes).
     phase_n: Vec<u32>,
+    /// Level-weighted entitled vehicles and preempting vehicles on the bidder lanes of each phase,
+    /// kept like [`Sim::phase_n`]; [`Sim::sense`] reads them instead of scanning lanes when
+    /// `sense_counters` (every approach lane within sensor range and integer level weights, so
+    /// the sums are exact in any order and equal the scan's bit for bit).
+    phase_e: Vec<f64>,
+    phase_pre: Vec<u32>,
+    sense_counters: bool,
+    /// Every approach lane lies within sensor range: the vehicles in range are all of them.
+    all_in_range: bool,
+    /// Lanes whose front vehicle ended the position update past the lane end (the only lanes
+    /// phase C has work on).
+    pending: Vec<u64>,
     /// Movements (internal lane, target lane) of each phase's bidder lanes (`sig * 4 + p`;
     /// unused entries `NONE`): a phase whose movements all have room has a usable green.
     phase_moves: Vec<[(u32, u32); 4]>,
@@ -372,7 +384,6 @@ struct Sim<'a> {
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
-    scratch: Vec<u32>,
     /// Bitset of segments that may hold vehicles.
     active: Vec<u64>,
     /// Halting vehicles per segment (speeds after the last position update).
@@ -424,6 +435,10 @@ impl<'a> Sim<'a> {
         if self.cfg.controller == ControllerKind::MaxPressure && self.n_preempt_in_net == 0 {
             return (self.count_in_range(sig, p), 0.0, 0);
         }
+        if self.sense_counters {
+            let k = sig * 4 + p;
+            return (self.phase_n[k], self.phase_e[k], self.phase_pre[k]);
+        }
         let (mut n, mut e, mut pre) = (0u32, 0.0f64, 0u32);
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
@@ -446,6 +461,9 @@ impl<'a> Sim<'a> {
 
     /// Vehicles within sensor range on the bidder lanes of a phase (no label lookups).
     fn count_in_range(&self, sig: usize, p: usize) -> u32 {
+        if self.all_in_range {
+            return self.phase_n[sig * 4 + p];
+        }
         let mut n = 0u32;
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
@@ -723,13 +741,21 @@ impl<'a> Sim<'a> {
         self.phase_n[sig * 4 + q] > 0
     }
 
-    /// A vehicle entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`].
+    /// Vehicle `v` entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`],
+    /// [`Sim::phase_e`] and [`Sim::phase_pre`].
     #[inline]
-    fn lane_count(&mut self, s: u32, d: i32) {
+    fn lane_count(&mut self, s: u32, v: u32, d: i32) {
         let sg = &self.net.segs[s as usize];
         if sg.kind == SegKind::Approach {
             let k = sg.sig as usize * 4 + sg.phase as usize;
             self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
+            let l = self.level[v as usize];
+            if l > 0 {
+                self.phase_e[k] += d as f64 * self.lw[l as usize];
+                if l as u16 >= self.preempt {
+                    self.phase_pre[k] = self.phase_pre[k].wrapping_add_signed(d);
+                }
+            }
         }
     }
 
@@ -1047,11 +1073,32 @@ impl<'a> Sim<'a> {
         self.veh_sec += (self.n_in_net + self.n_waiting) as f64;
         self.net_veh_sum += self.n_in_net as f64;
         // signal statistics
+        let paper_bits = self.occ_bits_t == t;
         for i in 0..self.ctl.len() {
             let s = self.ctl[i].s;
-            if t == self.warmup || s != self.prev_s[i] {
-                self.state_changes += 1;
+            if t != self.warmup && s == self.prev_s[i] {
+                // same signal state as in the last recorded second: no run ends, and the green
+                // phase's wait was closed then; only the waits of the other phases move on
+                let green = if s & 1 == 0 { (s / 2) as usize } else { 4 };
+                for p in 0..4usize {
+                    if p == green {
+                        continue;
+                    }
+                    let occ = if paper_bits {
+                        self.occ_bits[i] >> p & 1 != 0
+                    } else {
+                        self.occupied(i, p)
+                    };
+                    let j = i * 4 + p;
+                    if !occ {
+                        self.occ_since[j] = -1;
+                    } else if self.occ_since[j] < 0 {
+                        self.occ_since[j] = t;
+                    }
+                }
+                continue;
             }
+            self.state_changes += 1;
             self.prev_s[i] = s;
             for p in 0..4u8 {
                 let k = self.light(i as u32, p);
@@ -1121,7 +1168,7 @@ impl<'a> Sim<'a> {
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
-        self.lane_count(s, 1);
+        self.lane_count(s, v, 1);
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
@@ -1134,8 +1181,7 @@ impl<'a> Sim<'a> {
     /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
-        self.prune_active();
-        self.snapshot_lane_backs();
+        self.prune_and_snapshot();
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         let halting = self.move_vehicles();
         if rec {
@@ -1151,35 +1197,27 @@ impl<'a> Sim<'a> {
         self.insert_waiting(t);
     }
 
-    /// Drop empty segments from the active set.
-    fn prune_active(&mut self) {
+    /// Drop empty segments from the active set, and note the rear vehicle of every other one as
+    /// of the previous second (leaders across segment boundaries read these, so positions can be
+    /// updated in the same pass).
+    fn prune_and_snapshot(&mut self) {
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
             let mut keep = w;
             while w != 0 {
                 let b = w.trailing_zeros();
                 w &= w - 1;
-                if self.lanes[wi * 64 + b as usize].is_empty() {
-                    keep &= !(1u64 << b);
+                let s = wi * 64 + b as usize;
+                match self.lanes[s].back() {
+                    None => keep &= !(1u64 << b),
+                    Some(&v) => {
+                        let h = self.hot[v as usize];
+                        self.back_pos[s] = h.pos;
+                        self.back_spd[s] = h.spd;
+                    }
                 }
             }
             self.active[wi] = keep;
-        }
-    }
-
-    /// Rear vehicle of every active lane as of the previous second (leaders across segment
-    /// boundaries read these, so positions can be updated in the same pass).
-    fn snapshot_lane_backs(&mut self) {
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                if let Some(&b) = self.lanes[s].back() {
-                    self.back_pos[s] = self.hot[b as usize].pos;
-                    self.back_spd[s] = self.hot[b as usize].spd;
-                }
-            }
         }
     }
 
@@ -1270,6 +1308,17 @@ impl<'a> Sim<'a> {
             h += (self.apply_vehicle(st) < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
+        self.note_pending(s);
+    }
+
+    /// Phase C will have work on lane `s` if its front vehicle is past the lane end.
+    #[inline]
+    fn note_pending(&mut self, s: usize) {
+        if let Some(&f) = self.lanes[s].front() {
+            if self.hot[f as usize].pos > self.net.segs[s].len {
+                self.pending[s >> 6] |= 1u64 << (s & 63);
+            }
+        }
     }
 
     /// Phase A for vehicle `v`, the `i`-th of lane `s` (`sg`), whose leader on the lane was at
@@ -1463,14 +1512,13 @@ impl<'a> Sim<'a> {
     fn move_lane(&mut self, s: usize) -> usize {
         let net = self.net;
         let sg = &net.segs[s];
-        self.vehicle_updates += self.lanes[s].len() as u64;
-        let mut ids = std::mem::take(&mut self.scratch);
-        ids.clear();
-        ids.extend(self.lanes[s].iter().copied());
+        // the lane is taken out for its own update (nothing below reads lane `s` itself)
+        let q = std::mem::take(&mut self.lanes[s]);
+        self.vehicle_updates += q.len() as u64;
         let mut halting = 0usize;
         let mut h = 0u16;
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-        for (i, &vid) in ids.iter().enumerate() {
+        for (i, &vid) in q.iter().enumerate() {
             let v = vid as usize;
             let x = self.hot[v].pos;
             let e = Ego::new(sg, s, v, self.hot[v]);
@@ -1505,7 +1553,12 @@ impl<'a> Sim<'a> {
             h += (nv < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
-        self.scratch = ids;
+        if q.front()
+            .is_some_and(|&f| self.hot[f as usize].pos > sg.len)
+        {
+            self.pending[s >> 6] |= 1u64 << (s & 63);
+        }
+        self.lanes[s] = q;
         halting
     }
 
@@ -1654,8 +1707,11 @@ impl<'a> Sim<'a> {
     /// they come later in index order).
     fn transfer_lane_ends(&mut self, t: i64) {
         let net = self.net;
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
+        // only lanes whose front is past the end (`pending`, a subset of the active lanes) have
+        // work; lanes that get such a front during the pass are visited if they come later in
+        // index order, as before
+        for wi in 0..self.pending.len() {
+            let mut wbits = self.pending[wi];
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
@@ -1665,15 +1721,16 @@ impl<'a> Sim<'a> {
                         break;
                     }
                     self.lanes[s].pop_front();
-                    self.lane_count(s as u32, -1);
+                    self.lane_count(s as u32, v, -1);
                     self.advance(v, s as u32, t);
                 }
                 wbits = if b == 63 {
                     0
                 } else {
-                    self.active[wi] & (!0u64 << (b + 1))
+                    self.pending[wi] & (!0u64 << (b + 1))
                 };
             }
+            self.pending[wi] = 0;
         }
     }
 
@@ -1743,7 +1800,7 @@ impl<'a> Sim<'a> {
             self.start_t[vi] = (t + 1) as i32;
         }
         self.lanes[lane as usize].push_back(v);
-        self.lane_count(lane, 1);
+        self.lane_count(lane, v, 1);
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
@@ -1770,7 +1827,7 @@ impl<'a> Sim<'a> {
                         self.hot[vi].pos = sg.len - 0.01;
                         self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
-                        self.lane_count(cur, 1);
+                        self.lane_count(cur, v, 1);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
                         return;
@@ -1831,6 +1888,7 @@ impl<'a> Sim<'a> {
                 self.halt[next as usize] += 1;
             }
             self.push_sorted(next, v);
+            self.note_pending(next as usize);
             return;
         }
     }
@@ -2061,6 +2119,10 @@ impl<'a> Sim<'a> {
                     self.hot[wi].spd = a.spd;
                     self.seg[vi] = tgt;
                     self.seg[wi] = s;
+                    self.lane_count(s, v, -1);
+                    self.lane_count(tgt, v, 1);
+                    self.lane_count(tgt, w, -1);
+                    self.lane_count(s, w, 1);
                     if self.in_window(t + 1) {
                         self.count_passage(v, tgt);
                         self.count_passage(w, s);
@@ -2077,8 +2139,8 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
-        self.lane_count(s, -1);
-        self.lane_count(tgt, 1);
+        self.lane_count(s, v, -1);
+        self.lane_count(tgt, v, 1);
         self.mark(tgt);
         if sp < HALT_SPEED {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
@@ -2260,7 +2322,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         min_wait: i64::MAX,
         next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
-    Sim {
+    let mut sim = Sim {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
@@ -2303,6 +2365,11 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_bits: vec![0; n_sig],
         occ_bits_t: -1,
         phase_n: vec![0; n_sig * 4],
+        phase_e: vec![0.0; n_sig * 4],
+        phase_pre: vec![0; n_sig * 4],
+        sense_counters: false,
+        all_in_range: false,
+        pending: vec![0; net.segs.len().div_ceil(64)],
         phase_moves: phase_moves(net),
         room_halts: net.segs.iter().map(|sg| room_halts(sg.len)).collect(),
         warmup,
@@ -2347,13 +2414,25 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
-        scratch: Vec::with_capacity(256),
 
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
         back_pos: vec![0.0; net.segs.len()],
         back_spd: vec![0.0; net.segs.len()],
-    }
+    };
+    // sensing from the per-phase counters: every approach lane within sensor range (positions
+    // are >= 0), and integer level weights (exact sums in any order)
+    sim.all_in_range = net
+        .segs
+        .iter()
+        .filter(|sg| sg.kind == SegKind::Approach)
+        .all(|sg| sg.len <= cfg.sensor_range_m);
+    sim.sense_counters = sim.all_in_range
+        && sim
+            .lw
+            .iter()
+            .all(|&w| w.is_finite() && w.fract() == 0.0 && w.abs() < 1e12);
+    sim
 }
 
 impl Sim<'_> {
