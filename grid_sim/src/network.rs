@@ -3,8 +3,6 @@
 //! Headings: 0 = N (row - 1), 1 = E (col + 1), 2 = S (row + 1), 3 = W (col - 1). A vehicle with
 //! heading h arrives on the approach named after side (h + 2) % 4.
 
-use std::collections::BinaryHeap;
-
 pub const BLOCK_M: f64 = 100.0;
 pub const SETBACK_M: f64 = 10.4;
 pub const BOUNDARY_OFFSET_M: f64 = 100.0;
@@ -415,42 +413,50 @@ impl Network {
             let ent = &self.entrances[e];
             let s0 = ent.first_sig as usize * 4 + ent.heading as usize;
             best[s0] = (1, 0, 0);
-            let mut heap = BinaryHeap::new();
-            heap.push(std::cmp::Reverse(((1u32, 0u32, 0u32), s0 as u32)));
             // best exit per exit index: (cost, state, turn)
             let mut exit_best: Vec<(Cost, u32, u8)> = vec![((u32::MAX, 0, 0), NONE, 0); n_ent];
-            while let Some(std::cmp::Reverse((cost, st))) = heap.pop() {
-                if cost > best[st as usize] {
-                    continue;
-                }
-                let sig = st as usize / 4;
-                let h = (st % 4) as u8;
-                let (r, c) = (sig / cols, sig % cols);
-                for t in [RIGHT, STRAIGHT, LEFT] {
-                    let h2 = turn_heading(h, t);
-                    let nc = (
-                        cost.0 + 1,
-                        cost.1 + (t != STRAIGHT) as u32,
-                        cost.2 + (t == LEFT) as u32,
-                    );
-                    match self.neighbor(r, c, h2) {
-                        Some((r2, c2)) => {
-                            let s2 = (r2 * cols + c2) * 4 + h2 as usize;
-                            if nc < best[s2] {
-                                best[s2] = nc;
-                                pred[s2] = (st, t);
-                                heap.push(std::cmp::Reverse((nc, s2 as u32)));
+            // Every move passes one more signal, so the states settle layer by layer; inside a
+            // layer they are expanded in (cost, state) order, the order in which Dijkstra's
+            // heap pops them, so ties resolve as a heap-based Dijkstra resolves them.
+            let mut layer: Vec<u32> = vec![s0 as u32];
+            let mut next: Vec<u32> = Vec::new();
+            while !layer.is_empty() {
+                layer.sort_unstable_by_key(|&st| (best[st as usize], st));
+                next.clear();
+                for &st in layer.iter() {
+                    let cost = best[st as usize];
+                    let sig = st as usize / 4;
+                    let h = (st % 4) as u8;
+                    let (r, c) = (sig / cols, sig % cols);
+                    for t in [RIGHT, STRAIGHT, LEFT] {
+                        let h2 = turn_heading(h, t);
+                        let nc = (
+                            cost.0 + 1,
+                            cost.1 + (t != STRAIGHT) as u32,
+                            cost.2 + (t == LEFT) as u32,
+                        );
+                        match self.neighbor(r, c, h2) {
+                            Some((r2, c2)) => {
+                                let s2 = (r2 * cols + c2) * 4 + h2 as usize;
+                                if nc < best[s2] {
+                                    if best[s2].0 == u32::MAX {
+                                        next.push(s2 as u32);
+                                    }
+                                    best[s2] = nc;
+                                    pred[s2] = (st, t);
+                                }
                             }
-                        }
-                        None => {
-                            let x = self.exit_index(r, c, h2);
-                            let ec = (nc.0 - 1, nc.1, nc.2);
-                            if ec < exit_best[x].0 {
-                                exit_best[x] = (ec, st, t);
+                            None => {
+                                let x = self.exit_index(r, c, h2);
+                                let ec = (nc.0 - 1, nc.1, nc.2);
+                                if ec < exit_best[x].0 {
+                                    exit_best[x] = (ec, st, t);
+                                }
                             }
                         }
                     }
                 }
+                std::mem::swap(&mut layer, &mut next);
             }
             for (x, &(_, st, t)) in exit_best.iter().enumerate() {
                 if st == NONE {
@@ -622,7 +628,7 @@ impl Network {
     pub fn route_segments(&self, r: u32) -> Vec<u32> {
         let ro = &self.routes[r as usize];
         let turns = self.route_turns(r);
-        let mut v = Vec::new();
+        let mut v = Vec::with_capacity(2 * turns.len() + 3);
         let first_lane = lane_for_turn(turns[0]) as u32;
         let entry = self.entrances[ro.entrance as usize].entry_lane + first_lane;
         v.push(entry);
@@ -648,6 +654,13 @@ impl Network {
     }
 
     fn compute_route_lengths(&mut self) {
+        // many routes share a lane path's (length, speed limit) sequence: the free-flow time is a
+        // pure function of it, computed once per distinct sequence (bit-exact keys)
+        let mut ff_memo: std::collections::HashMap<
+            Vec<u64>,
+            f64,
+            std::hash::BuildHasherDefault<FxHasher>,
+        > = Default::default();
         for r in 0..self.routes.len() as u32 {
             let segs = self.route_segments(r);
             let mut d = 2.0 * BOUNDARY_INTERNAL_M;
@@ -662,12 +675,44 @@ impl Network {
                 .iter()
                 .map(|&s| (self.segs[s as usize].len, self.segs[s as usize].vlim))
                 .collect();
-            let ff = crate::krauss::lone_vehicle_time(&lanes);
+            let key: Vec<u64> = lanes
+                .iter()
+                .flat_map(|&(l, v)| [l.to_bits(), v.to_bits()])
+                .collect();
+            let ff = *ff_memo
+                .entry(key)
+                .or_insert_with(|| crate::krauss::lone_vehicle_time(&lanes));
             let ro = &mut self.routes[r as usize];
             ro.distance_m = d;
             ro.edge_length_m = e;
             ro.free_flow_s = ff;
         }
+    }
+}
+
+/// A small fast hasher (FxHash's multiply-rotate) for the network build's memo keys.
+#[derive(Default)]
+struct FxHasher(u64);
+
+impl std::hash::Hasher for FxHasher {
+    #[inline]
+    fn write(&mut self, bytes: &[u8]) {
+        for c in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..c.len()].copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(b));
+        }
+    }
+    #[inline]
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    #[inline]
+    fn write_usize(&mut self, x: usize) {
+        self.write_u64(x as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
     }
 }
 
