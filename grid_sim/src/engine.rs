@@ -1579,7 +1579,7 @@ impl<'a> Sim<'a> {
                         if self.lc_wait[v] >= self.wrong_lane_timeout {
                             turn = self.reroute(v as u32, e.s as u32, false).unwrap();
                         }
-                    } else {
+                    } else if self.lc_wait[v] != 0 {
                         self.lc_wait[v] = 0;
                     }
                 }

@@ -497,7 +497,10 @@ impl Network {
         // Every move adds exactly one signal, so the states settle layer by layer (breadth
         // first); inside a layer the packed (turns, lefts) part picks the best.
         let mut layer: Vec<u32> = Vec::new();
-        for (st, jst) in j.iter_mut().enumerate() {
+        // only the states of the one boundary signal exit x leaves from can leave by it
+        let (xr, xc) = self.exit_signal(x);
+        let first = (xr * cols + xc) * 4;
+        for (st, jst) in j.iter_mut().enumerate().skip(first).take(4) {
             let sig = st / 4;
             let h = (st % 4) as u8;
             let (r, c) = (sig / cols, sig % cols);
@@ -513,6 +516,21 @@ impl Network {
         }
         self.settle_costs(&mut j, layer, 1);
         j
+    }
+
+    /// The boundary signal (row, column) exit `x` leaves the grid from (inverse of
+    /// [`Network::exit_index`] up to the heading).
+    fn exit_signal(&self, x: usize) -> (usize, usize) {
+        let (rr, cc) = (self.rows, self.cols);
+        if x < rr {
+            (x, 0)
+        } else if x < rr + cc {
+            (0, x - rr)
+        } else if x < 2 * rr + cc {
+            (x - rr - cc, cc - 1)
+        } else {
+            (rr - 1, x - 2 * rr - cc)
+        }
     }
 
     /// Cost-to-go to signal `d` from every state `sig * 4 + heading` (as [`Network::cost_to_exit`]):
@@ -697,9 +715,14 @@ struct FxHasher(u64);
 impl std::hash::Hasher for FxHasher {
     #[inline]
     fn write(&mut self, bytes: &[u8]) {
-        for c in bytes.chunks(8) {
+        let mut it = bytes.chunks_exact(8);
+        for c in &mut it {
+            self.write_u64(u64::from_le_bytes(c.try_into().unwrap()));
+        }
+        let r = it.remainder();
+        if !r.is_empty() {
             let mut b = [0u8; 8];
-            b[..c.len()].copy_from_slice(c);
+            b[..r.len()].copy_from_slice(r);
             self.write_u64(u64::from_le_bytes(b));
         }
     }
