@@ -1209,7 +1209,12 @@ impl<'a> Sim<'a> {
                 w &= w - 1;
                 let s = wi * 64 + b as usize;
                 match self.lanes[s].back() {
-                    None => keep &= !(1u64 << b),
+                    None => {
+                        keep &= !(1u64 << b);
+                        // inactive from now on: both halting buffers hold its count (see
+                        // `commit_halts`)
+                        self.halt_next[s] = self.halt[s];
+                    }
                     Some(&v) => {
                         let h = self.hot[v as usize];
                         self.back_pos[s] = h.pos;
@@ -1691,16 +1696,12 @@ impl<'a> Sim<'a> {
         vmin.max(vd.max(0.0))
     }
 
-    /// After phase B: the halting counts of the updated speeds become current.
+    /// After phase B: the halting counts of the updated speeds become current. `halt_next` holds
+    /// them for every lane updated this second, and for every other (empty, inactive) lane the
+    /// same value as `halt` (made equal when the lane left the active set), so swapping the two
+    /// buffers commits them all without visiting the lanes.
     fn commit_halts(&mut self) {
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                self.halt[s] = self.halt_next[s];
-            }
-        }
+        std::mem::swap(&mut self.halt, &mut self.halt_next);
     }
 
     /// Phase C: transfers across segment ends (segments filled during the pass are visited if
