@@ -329,6 +329,9 @@ struct Sim<'a> {
     /// Per lane: the most halting vehicles (on it and on the internal lane feeding it) that still
     /// leave room for one more ([`Sim::room_after`]).
     room_halts: Vec<i32>,
+    /// Per lane: the most halting vehicles that still leave [`SPILL_SLOTS`] free places (more
+    /// means spilled back; the queue override's test in floating point, once per lane).
+    spill_halts: Vec<i32>,
     // recording
     warmup: i64,
     horizon: i64,
@@ -592,14 +595,13 @@ impl<'a> Sim<'a> {
     /// phase choice in real adaptive controllers.
     fn spilled_back(&self, sig: usize, p: usize) -> u32 {
         let net = self.net;
-        let brutto = VEH_LEN + MIN_GAP;
         let mut k = 0;
         for &lane in net.bidders[sig * 4 + p].iter() {
             if lane == NONE {
                 continue;
             }
             let sg = &net.segs[lane as usize];
-            if sg.len - self.halt[lane as usize] as f64 * brutto >= brutto * SPILL_SLOTS {
+            if self.halt[lane as usize] as i32 <= self.spill_halts[lane as usize] {
                 continue;
             }
             let Some(&f) = self.lanes[lane as usize].front() else {
@@ -2168,6 +2170,19 @@ fn room_halts(len: f64) -> i32 {
     h
 }
 
+/// Queue override: the largest number h of halting vehicles on a lane of length `len` with
+/// `len - h * (VEH_LEN + MIN_GAP) >= (VEH_LEN + MIN_GAP) * SPILL_SLOTS` (-1 if none), so a lane
+/// has spilled back iff its halting count exceeds it (the test in floating point, once per lane).
+fn spill_halts(len: f64) -> i32 {
+    let brutto = VEH_LEN + MIN_GAP;
+    let free = |h: i32| len - h as f64 * brutto >= brutto * SPILL_SLOTS;
+    let mut h = -1;
+    while free(h + 1) {
+        h += 1;
+    }
+    h
+}
+
 /// Movements (internal lane, target lane) of the bidder lanes of every phase (`sig * 4 + p`).
 fn phase_moves(net: &Network) -> Vec<[(u32, u32); 4]> {
     net.bidders
@@ -2373,6 +2388,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         pending: vec![0; net.segs.len().div_ceil(64)],
         phase_moves: phase_moves(net),
         room_halts: net.segs.iter().map(|sg| room_halts(sg.len)).collect(),
+        spill_halts: net.segs.iter().map(|sg| spill_halts(sg.len)).collect(),
         warmup,
         horizon,
         ref_passages: 0,

@@ -420,10 +420,18 @@ impl Network {
             // heap pops them, so ties resolve as a heap-based Dijkstra resolves them.
             let mut layer: Vec<u32> = vec![s0 as u32];
             let mut next: Vec<u32> = Vec::new();
+            let mut keyed: Vec<u128> = Vec::new();
             while !layer.is_empty() {
-                layer.sort_unstable_by_key(|&st| (best[st as usize], st));
+                // a layer's states share the signals passed: order by (turns, lefts, state)
+                keyed.clear();
+                keyed.extend(layer.iter().map(|&st| {
+                    let c = best[st as usize];
+                    ((c.1 as u128) << 64) | ((c.2 as u128) << 32) | st as u128
+                }));
+                keyed.sort_unstable();
                 next.clear();
-                for &st in layer.iter() {
+                for &k in keyed.iter() {
+                    let st = k as u32;
                     let cost = best[st as usize];
                     let sig = st as usize / 4;
                     let h = (st % 4) as u8;
