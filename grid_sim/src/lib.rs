@@ -175,8 +175,8 @@
 //! free-flow time without dawdling is 0-9 s shorter than the reference minimum time. The local
 //! jams of earlier versions (a vehicle stuck in the wrong lane while its lane's phase kept
 //! winning, about 1 seed in 10 at 150-350 veh/h) are gone (tests/no_jams.rs: no seed of a cell
-//! above 1.5 x the cell median + 5 s/km at 50-350 veh/h under both rule sets; every vehicle out
-//! within 600 s after one hour of demand). **Gridlock at 400 veh/h.** The mechanism (state dump of
+//! above 1.5 x the cell median + 5 s/km at 50-400 veh/h under both rule sets; every vehicle out
+//! within 1200 s after one hour of demand). **Gridlock at 400 veh/h.** The mechanism (state dump of
 //! Priority Pass, paper rules, gamma 0.2, tau 0.8, seed 16, 600 s after demand stopped, 721
 //! vehicles left): a ring of six full lane-0 approach lanes around the blocks next to the centre
 //! (right turns and straights: 0 -> 4 -> 10 -> 32 -> 26 -> 14 -> 0 by segment), each front
@@ -244,26 +244,38 @@
 //! `cargo bench -p grid_sim` runs the criterion bench of the 3x3 run. Timings are never asserted
 //! in tests. Issue 14 cost (2 shared cores, 1-min load 2-4, `perf stat -e task-clock` over
 //! `grid_sim run --flow 250 --seeds 40`, median of 5 alternating runs): +3-4 % CPU for the 3x3
-//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). The 54 x 53 bench is **not** within 10 % (measured this session, `nice -n 19 grid_sim bench`, 1-min load 4.9-7.8
-//! on 2 CPUs, builds alternated): 324cd64 (before issue 14) 9.47-9.58 s CPU, 9.8-9.9 M
-//! vehicle-updates per CPU-second; f7bfa63 19.0-21.1 s, 4.7-5.2 M; with the queue override
-//! 20.4-21.8 s, 4.5-4.8 M. The runs do about the same work (vehicle-updates = CPU x rate: 93-94 M
-//! before, 98 M after, +5 %), so the per-update rate of the large grid halved; the earlier
-//! reading "a different simulation, not a slower one" does not hold. The 3x3 rates are within
-//! the noise of the load (17.3 / 15.4 / 19.9 M per CPU-second for priority-pass / max-pressure /
-//! fixed against 14.8-18.1 / 12.3-18.0 / 17.1-21.1 M for 324cd64). **Why (issue 14 follow-up, thread CPU of
-//! the controllers / recording / dynamics per run, timers around the three steps):** at free flow (54 x 53, 200 veh/h,
-//! 30 min, the same vehicles) the dynamics cost the same before and after issue 14 (1.26 vs 1.28 s) and only the
-//! controllers' per-second pass over all signals grew (0.18 -> 0.45 s: the maximum-red bookkeeping, the occupancy scan
-//! of every phase and the unusable-green test every second). In the bench's gridlocked hour the two versions simulate
-//! different traffic: after issue 14 the reroutes keep the grid moving, 72,319 vehicles get in instead of 43,048
-//! (56,424 vs 85,695 waiting at the end), and the dynamics cost 8.5-9.6 s instead of 5.2-6.3 s for +5 % updates (more
-//! moving vehicles and lane-end transfers per update); the controllers 1.2-1.6 s instead of 0.5-0.7 s. Since then the
-//! occupancy comes from per-phase vehicle counters kept when vehicles enter or leave approach lanes, the unusable-green
-//! test first checks whether every movement of the green phase has room (counters only) and stops at the first movable
-//! vehicle, and the junction room test compares halting counts with a per-lane limit; the results are unchanged (run JSON
-//! equal on 7 configurations and the bench run). That takes about a quarter off the controllers' time; the bench stays
-//! about 1.5 x the CPU of 324cd64 because of the different traffic (figures: README). Normal runs are single-threaded;
+//! (priority-pass 809 vs 775 ms, max-pressure 789 vs 763, fixed 836 vs 809). **The 54 x 53 bench hour** (priority-pass, paper rules, 600
+//! veh/h, gridlocked): since issue 14 it is other traffic (the reroutes and the gridlock breaker
+//! keep it moving: 79,720 vehicles get in instead of 43,048, 49,023 instead of 85,695 wait at the
+//! end, peak RSS 44 instead of 30 MiB with the reroutes' cost-to-go tables), for about the same
+//! vehicle-updates (93 M against 94 M), so it is compared by the work of the whole command.
+//! Instructions (`valgrind --tool=callgrind grid_sim bench --reps 1`, whole process, the three
+//! 3x3 runs included, independent of the load): 324cd64 (before issue 14) 34.28 G; ef2b807 (issue
+//! 14 and the gridlock breaker, before this speed work) 43.73 G = 1.28 x; ad827d0 38.27 G =
+//! 1.12 x; d691a02 37.92 G = 1.106 x; 9213236 37.55 G = **1.095 x**. What made it cheaper, all with results identical to ef2b807 (run JSON equal on
+//! 17 configurations: the 3x3 under every controller and both rule sets, levels, 1x5 to 54 x 53
+//! grids, the day mode): phase C (transfers across lane ends) visits only lanes whose front
+//! passed the lane end, noted during the position update; sensing reads per-phase counters
+//! (vehicles, level-weighted entitled vehicles, preempting vehicles, kept when vehicles enter
+//! or leave approach lanes; used when every approach lane is within sensor range and the level
+//! weights are integers, so the sums are exact in any order); a lane's update no longer copies
+//! its vehicle list; one pass prunes empty lanes and notes lane rears; halting counts are
+//! committed by swapping two buffers; recording skips signals whose state did not change; the
+//! network build expands shortest routes layer by layer in Dijkstra's pop order without a heap,
+//! memoizes free-flow times per distinct lane path (6,179 for the 45,940 routes of the bench's two networks) and seeds the
+//! reroutes' cost-to-go tables from the exit's own signal (build 2.56 G -> 1.60 G instructions at d691a02).
+//! **Thread CPU time does not follow**: the last three alternated pairs (`grid_sim bench --reps
+//! 1`, 1-min load 7.2-8.2 on 2 CPUs shared with other builds) took 324cd64 6.61 / 6.63 / 7.48 s
+//! and 9213236 9.47 / 9.77 / 11.35 s, 1.43-1.52 x, so the issue's CPU goal (1.1 x) is not met.
+//! With 1.095 x the instructions, the rest is the memory side of the other traffic (our reading,
+//! not measured with cache counters, which this VM does not expose): 1.85 times as many
+//! vehicles entering the grid, spread over more lanes (random reads of per-vehicle state), the reroutes'
+//! cost-to-go tables (214 exits x 11,448 states x 4 B = 9.8 MB) read at every crossing of a
+//! rerouted vehicle, and a peak RSS of 44 instead of 30 MiB; earlier pairs in the same session
+//! with intermediate commits ranged from 1.19 x (load 9-11) to 1.9 x (load 6-7, beside a
+//! callgrind run).
+//! Reaching 1.1 x in CPU would need a denser memory layout (vehicles stored by lane rather than
+//! by id), not attempted. Normal runs are single-threaded;
 //! seeds and sweep cells run in parallel; the day mode also uses threads inside one run (above).
 //!
 //! ## A whole day ([`day`], issue 17 item 1)
