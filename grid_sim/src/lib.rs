@@ -274,6 +274,11 @@
 //! rerouted vehicle, and a peak RSS of 44 instead of 30 MiB; earlier pairs in the same session
 //! with intermediate commits ranged from 1.19 x (load 9-11) to 1.9 x (load 6-7, beside a
 //! callgrind run).
+//! At free flow the two cost the same: `grid_sim bench --reps 1 --large-flow 200 --large-duration
+//! 1800` (the same 21,382 vehicles, 2 waiting at the end), three alternated pairs at load 8.2-8.4:
+//! 324cd64 2.13 / 2.23 / 2.04 s, 9213236 2.18 / 1.96 / 1.98 s CPU (each total includes its
+//! network build, about 0.6 s wall for 324cd64 and 0.26 s for 9213236 in the runs above, so the
+//! simulation itself still costs somewhat more).
 //! Reaching 1.1 x in CPU would need a denser memory layout (vehicles stored by lane rather than
 //! by id), not attempted. Normal runs are single-threaded;
 //! seeds and sweep cells run in parallel; the day mode also uses threads inside one run (above).
