@@ -14,6 +14,10 @@ const HALT_SPEED: f64 = 0.1;
 const SPILL_SLOTS: f64 = 3.0;
 /// Queue override: added to a phase's bid per spilled-back lane whose front can leave.
 const SPILL_OVERRIDE: f64 = 1000.0;
+/// Gridlock breaker: a front vehicle held at the line on green in front of a full lane, whose
+/// lane has no other movement with room towards its destination, leaves the grid by a movement
+/// with room that leaves it (another exit) at its this-many-th movement time-out in a row.
+pub const GIVE_UP_TIMEOUTS: u8 = 1;
 
 // RNG stream ids
 const STREAM_DEMAND: u64 = 1;
@@ -220,6 +224,10 @@ struct Step {
     approach: bool,
     rerouted: bool,
     lc_cand: bool,
+    /// Failed spill-back reroutes in a row (see [`GIVE_UP_TIMEOUTS`]) and whether the reroute
+    /// leaves the grid by another exit.
+    stuck: u8,
+    early_exit: bool,
 }
 
 /// Per-signal controller state.
@@ -303,12 +311,27 @@ struct Sim<'a> {
     /// Vehicles on the bidder lanes of each phase (`sig * 4 + p`), kept up to date whenever a
     /// vehicle enters or leaves an approach lane (occupancy without scanning lanes).
     phase_n: Vec<u32>,
+    /// Level-weighted entitled vehicles and preempting vehicles on the bidder lanes of each phase,
+    /// kept like [`Sim::phase_n`]; [`Sim::sense`] reads them instead of scanning lanes when
+    /// `sense_counters` (every approach lane within sensor range and integer level weights, so
+    /// the sums are exact in any order and equal the scan's bit for bit).
+    phase_e: Vec<f64>,
+    phase_pre: Vec<u32>,
+    sense_counters: bool,
+    /// Every approach lane lies within sensor range: the vehicles in range are all of them.
+    all_in_range: bool,
+    /// Lanes whose front vehicle ended the position update past the lane end (the only lanes
+    /// phase C has work on).
+    pending: Vec<u64>,
     /// Movements (internal lane, target lane) of each phase's bidder lanes (`sig * 4 + p`;
     /// unused entries `NONE`): a phase whose movements all have room has a usable green.
     phase_moves: Vec<[(u32, u32); 4]>,
     /// Per lane: the most halting vehicles (on it and on the internal lane feeding it) that still
     /// leave room for one more ([`Sim::room_after`]).
     room_halts: Vec<i32>,
+    /// Per lane: the most halting vehicles that still leave [`SPILL_SLOTS`] free places (more
+    /// means spilled back; the queue override's test in floating point, once per lane).
+    spill_halts: Vec<i32>,
     // recording
     warmup: i64,
     horizon: i64,
@@ -340,6 +363,11 @@ struct Sim<'a> {
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
+    /// Per vehicle: spill-back time-outs in a row without a movement towards its destination
+    /// ([`GIVE_UP_TIMEOUTS`]; reset on crossing a stop line), and how many vehicles left the grid
+    /// by another exit.
+    stuck: Vec<u8>,
+    early_exits: u64,
     /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
     /// also lane 0 of approach edges inside the grid).
     origin_lane: Vec<u32>,
@@ -359,7 +387,6 @@ struct Sim<'a> {
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
-    scratch: Vec<u32>,
     /// Bitset of segments that may hold vehicles.
     active: Vec<u64>,
     /// Halting vehicles per segment (speeds after the last position update).
@@ -411,6 +438,10 @@ impl<'a> Sim<'a> {
         if self.cfg.controller == ControllerKind::MaxPressure && self.n_preempt_in_net == 0 {
             return (self.count_in_range(sig, p), 0.0, 0);
         }
+        if self.sense_counters {
+            let k = sig * 4 + p;
+            return (self.phase_n[k], self.phase_e[k], self.phase_pre[k]);
+        }
         let (mut n, mut e, mut pre) = (0u32, 0.0f64, 0u32);
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
@@ -433,6 +464,9 @@ impl<'a> Sim<'a> {
 
     /// Vehicles within sensor range on the bidder lanes of a phase (no label lookups).
     fn count_in_range(&self, sig: usize, p: usize) -> u32 {
+        if self.all_in_range {
+            return self.phase_n[sig * 4 + p];
+        }
         let mut n = 0u32;
         let range = self.cfg.sensor_range_m;
         for &lane in self.net.bidders[sig * 4 + p].iter() {
@@ -561,14 +595,13 @@ impl<'a> Sim<'a> {
     /// phase choice in real adaptive controllers.
     fn spilled_back(&self, sig: usize, p: usize) -> u32 {
         let net = self.net;
-        let brutto = VEH_LEN + MIN_GAP;
         let mut k = 0;
         for &lane in net.bidders[sig * 4 + p].iter() {
             if lane == NONE {
                 continue;
             }
             let sg = &net.segs[lane as usize];
-            if sg.len - self.halt[lane as usize] as f64 * brutto >= brutto * SPILL_SLOTS {
+            if self.halt[lane as usize] as i32 <= self.spill_halts[lane as usize] {
                 continue;
             }
             let Some(&f) = self.lanes[lane as usize].front() else {
@@ -710,13 +743,21 @@ impl<'a> Sim<'a> {
         self.phase_n[sig * 4 + q] > 0
     }
 
-    /// A vehicle entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`].
+    /// Vehicle `v` entered (`d` = 1) or left (`d` = -1) lane `s`: keeps [`Sim::phase_n`],
+    /// [`Sim::phase_e`] and [`Sim::phase_pre`].
     #[inline]
-    fn lane_count(&mut self, s: u32, d: i32) {
+    fn lane_count(&mut self, s: u32, v: u32, d: i32) {
         let sg = &self.net.segs[s as usize];
         if sg.kind == SegKind::Approach {
             let k = sg.sig as usize * 4 + sg.phase as usize;
             self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
+            let l = self.level[v as usize];
+            if l > 0 {
+                self.phase_e[k] += d as f64 * self.lw[l as usize];
+                if l as u16 >= self.preempt {
+                    self.phase_pre[k] = self.phase_pre[k].wrapping_add_signed(d);
+                }
+            }
         }
     }
 
@@ -1034,11 +1075,32 @@ impl<'a> Sim<'a> {
         self.veh_sec += (self.n_in_net + self.n_waiting) as f64;
         self.net_veh_sum += self.n_in_net as f64;
         // signal statistics
+        let paper_bits = self.occ_bits_t == t;
         for i in 0..self.ctl.len() {
             let s = self.ctl[i].s;
-            if t == self.warmup || s != self.prev_s[i] {
-                self.state_changes += 1;
+            if t != self.warmup && s == self.prev_s[i] {
+                // same signal state as in the last recorded second: no run ends, and the green
+                // phase's wait was closed then; only the waits of the other phases move on
+                let green = if s & 1 == 0 { (s / 2) as usize } else { 4 };
+                for p in 0..4usize {
+                    if p == green {
+                        continue;
+                    }
+                    let occ = if paper_bits {
+                        self.occ_bits[i] >> p & 1 != 0
+                    } else {
+                        self.occupied(i, p)
+                    };
+                    let j = i * 4 + p;
+                    if !occ {
+                        self.occ_since[j] = -1;
+                    } else if self.occ_since[j] < 0 {
+                        self.occ_since[j] = t;
+                    }
+                }
+                continue;
             }
+            self.state_changes += 1;
             self.prev_s[i] = s;
             for p in 0..4u8 {
                 let k = self.light(i as u32, p);
@@ -1108,7 +1170,7 @@ impl<'a> Sim<'a> {
     /// Insert `v` into lane `s` keeping the front-to-back order.
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
-        self.lane_count(s, 1);
+        self.lane_count(s, v, 1);
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
@@ -1121,8 +1183,7 @@ impl<'a> Sim<'a> {
     /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
-        self.prune_active();
-        self.snapshot_lane_backs();
+        self.prune_and_snapshot();
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         let halting = self.move_vehicles();
         if rec {
@@ -1138,35 +1199,32 @@ impl<'a> Sim<'a> {
         self.insert_waiting(t);
     }
 
-    /// Drop empty segments from the active set.
-    fn prune_active(&mut self) {
+    /// Drop empty segments from the active set, and note the rear vehicle of every other one as
+    /// of the previous second (leaders across segment boundaries read these, so positions can be
+    /// updated in the same pass).
+    fn prune_and_snapshot(&mut self) {
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
             let mut keep = w;
             while w != 0 {
                 let b = w.trailing_zeros();
                 w &= w - 1;
-                if self.lanes[wi * 64 + b as usize].is_empty() {
-                    keep &= !(1u64 << b);
+                let s = wi * 64 + b as usize;
+                match self.lanes[s].back() {
+                    None => {
+                        keep &= !(1u64 << b);
+                        // inactive from now on: both halting buffers hold its count (see
+                        // `commit_halts`)
+                        self.halt_next[s] = self.halt[s];
+                    }
+                    Some(&v) => {
+                        let h = self.hot[v as usize];
+                        self.back_pos[s] = h.pos;
+                        self.back_spd[s] = h.spd;
+                    }
                 }
             }
             self.active[wi] = keep;
-        }
-    }
-
-    /// Rear vehicle of every active lane as of the previous second (leaders across segment
-    /// boundaries read these, so positions can be updated in the same pass).
-    fn snapshot_lane_backs(&mut self) {
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                if let Some(&b) = self.lanes[s].back() {
-                    self.back_pos[s] = self.hot[b as usize].pos;
-                    self.back_spd[s] = self.hot[b as usize].spd;
-                }
-            }
         }
     }
 
@@ -1257,6 +1315,17 @@ impl<'a> Sim<'a> {
             h += (self.apply_vehicle(st) < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
+        self.note_pending(s);
+    }
+
+    /// Phase C will have work on lane `s` if its front vehicle is past the lane end.
+    #[inline]
+    fn note_pending(&mut self, s: usize) {
+        if let Some(&f) = self.lanes[s].front() {
+            if self.hot[f as usize].pos > self.net.segs[s].len {
+                self.pending[s >> 6] |= 1u64 << (s & 63);
+            }
+        }
     }
 
     /// Phase A for vehicle `v`, the `i`-th of lane `s` (`sg`), whose leader on the lane was at
@@ -1292,6 +1361,8 @@ impl<'a> Sim<'a> {
             approach,
             rerouted: false,
             lc_cand: false,
+            stuck: if approach { self.stuck[v] } else { 0 },
+            early_exit: false,
         };
         // beyond this distance no leader or stop point can bind this step
         let reach = cap * (TAU + 1.0) + cap * cap * (0.5 / DECEL) + 1.0;
@@ -1329,11 +1400,13 @@ impl<'a> Sim<'a> {
         self.hot[v].pos = st.x + nv;
         if st.approach {
             self.lc_wait[v] = st.lc_wait;
+            self.stuck[v] = st.stuck;
         }
         if st.rerouted {
             self.nturn[v] = st.turn;
             self.detour[v] = st.detour;
             self.reroutes += 1;
+            self.early_exits += st.early_exit as u64;
             let x = st.detour as usize - 1;
             if self.detour_tables[x].is_empty() {
                 self.detour_tables[x] = dest_table(self.net, x);
@@ -1446,14 +1519,13 @@ impl<'a> Sim<'a> {
     fn move_lane(&mut self, s: usize) -> usize {
         let net = self.net;
         let sg = &net.segs[s];
-        self.vehicle_updates += self.lanes[s].len() as u64;
-        let mut ids = std::mem::take(&mut self.scratch);
-        ids.clear();
-        ids.extend(self.lanes[s].iter().copied());
+        // the lane is taken out for its own update (nothing below reads lane `s` itself)
+        let q = std::mem::take(&mut self.lanes[s]);
+        self.vehicle_updates += q.len() as u64;
         let mut halting = 0usize;
         let mut h = 0u16;
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-        for (i, &vid) in ids.iter().enumerate() {
+        for (i, &vid) in q.iter().enumerate() {
             let v = vid as usize;
             let x = self.hot[v].pos;
             let e = Ego::new(sg, s, v, self.hot[v]);
@@ -1488,7 +1560,12 @@ impl<'a> Sim<'a> {
             h += (nv < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
-        self.scratch = ids;
+        if q.front()
+            .is_some_and(|&f| self.hot[f as usize].pos > sg.len)
+        {
+            self.pending[s >> 6] |= 1u64 << (s & 63);
+        }
+        self.lanes[s] = q;
         halting
     }
 
@@ -1509,7 +1586,7 @@ impl<'a> Sim<'a> {
                         if self.lc_wait[v] >= self.wrong_lane_timeout {
                             turn = self.reroute(v as u32, e.s as u32, false).unwrap();
                         }
-                    } else {
+                    } else if self.lc_wait[v] != 0 {
                         self.lc_wait[v] = 0;
                     }
                 }
@@ -1621,24 +1698,23 @@ impl<'a> Sim<'a> {
         vmin.max(vd.max(0.0))
     }
 
-    /// After phase B: the halting counts of the updated speeds become current.
+    /// After phase B: the halting counts of the updated speeds become current. `halt_next` holds
+    /// them for every lane updated this second, and for every other (empty, inactive) lane the
+    /// same value as `halt` (made equal when the lane left the active set), so swapping the two
+    /// buffers commits them all without visiting the lanes.
     fn commit_halts(&mut self) {
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                self.halt[s] = self.halt_next[s];
-            }
-        }
+        std::mem::swap(&mut self.halt, &mut self.halt_next);
     }
 
     /// Phase C: transfers across segment ends (segments filled during the pass are visited if
     /// they come later in index order).
     fn transfer_lane_ends(&mut self, t: i64) {
         let net = self.net;
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
+        // only lanes whose front is past the end (`pending`, a subset of the active lanes) have
+        // work; lanes that get such a front during the pass are visited if they come later in
+        // index order, as before
+        for wi in 0..self.pending.len() {
+            let mut wbits = self.pending[wi];
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
@@ -1648,15 +1724,16 @@ impl<'a> Sim<'a> {
                         break;
                     }
                     self.lanes[s].pop_front();
-                    self.lane_count(s as u32, -1);
+                    self.lane_count(s as u32, v, -1);
                     self.advance(v, s as u32, t);
                 }
                 wbits = if b == 63 {
                     0
                 } else {
-                    self.active[wi] & (!0u64 << (b + 1))
+                    self.pending[wi] & (!0u64 << (b + 1))
                 };
             }
+            self.pending[wi] = 0;
         }
     }
 
@@ -1726,7 +1803,7 @@ impl<'a> Sim<'a> {
             self.start_t[vi] = (t + 1) as i32;
         }
         self.lanes[lane as usize].push_back(v);
-        self.lane_count(lane, 1);
+        self.lane_count(lane, v, 1);
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
@@ -1753,13 +1830,14 @@ impl<'a> Sim<'a> {
                         self.hot[vi].pos = sg.len - 0.01;
                         self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
-                        self.lane_count(cur, 1);
+                        self.lane_count(cur, v, 1);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
                         return;
                     }
                     self.on_approach -= 1;
                     self.lc_wait[vi] = 0;
+                    self.stuck[vi] = 0;
                     self.cursor[vi] += 1;
                     self.nturn[vi] = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
@@ -1813,6 +1891,7 @@ impl<'a> Sim<'a> {
                 self.halt[next as usize] += 1;
             }
             self.push_sorted(next, v);
+            self.note_pending(next as usize);
             return;
         }
     }
@@ -1878,14 +1957,23 @@ impl<'a> Sim<'a> {
                 best = Some((c, t));
             }
         }
-        let t = match best {
-            Some(b) => b.1,
+        let (t, x) = match best {
+            Some(b) => (b.1, x),
             None if blocked => {
-                // nothing better now: try again after another time-out
-                stp.lc_wait = 0;
-                return None;
+                stp.stuck = stp.stuck.saturating_add(1);
+                match self.exit_move(sg, st, cur, stp.stuck) {
+                    Some(tx) => {
+                        stp.early_exit = true;
+                        tx
+                    }
+                    None => {
+                        // nothing better now: try again after another time-out
+                        stp.lc_wait = 0;
+                        return None;
+                    }
+                }
             }
-            None => STRAIGHT,
+            None => (STRAIGHT, x),
         };
         stp.turn = t;
         stp.detour = x as u16 + 1;
@@ -1933,20 +2021,49 @@ impl<'a> Sim<'a> {
                 best = Some((c, t));
             }
         }
-        let t = match best {
-            Some(b) => b.1,
+        let (t, x) = match best {
+            Some(b) => (b.1, x),
             None if blocked => {
-                // nothing better now: try again after another time-out
-                self.lc_wait[vi] = 0;
-                return None;
+                self.stuck[vi] = self.stuck[vi].saturating_add(1);
+                match self.exit_move(sg, st, cur, self.stuck[vi]) {
+                    Some(tx) => {
+                        self.early_exits += 1;
+                        tx
+                    }
+                    None => {
+                        // nothing better now: try again after another time-out
+                        self.lc_wait[vi] = 0;
+                        return None;
+                    }
+                }
             }
-            None => STRAIGHT,
+            None => (STRAIGHT, x),
         };
         self.nturn[vi] = t;
         self.detour[vi] = x as u16 + 1;
         self.lc_wait[vi] = 0;
         self.reroutes += 1;
         Some(t)
+    }
+
+    /// Gridlock breaker: for a vehicle held on green at the line of lane `sg` (state `st`, next
+    /// turn `cur`) whose lane has no movement with room towards its destination, at its
+    /// [`GIVE_UP_TIMEOUTS`]-th time-out in a row (`stuck`): a movement of the lane with room that
+    /// leaves the grid (turn, exit), if any. In a ring of full lanes every front waits for the
+    /// next; a vehicle leaving it by another exit frees a place (traffic model: it leaves the zone
+    /// and finds its way outside).
+    fn exit_move(&self, sg: &Seg, st: usize, cur: u8, stuck: u8) -> Option<(u8, usize)> {
+        if stuck < GIVE_UP_TIMEOUTS {
+            return None;
+        }
+        let net = self.net;
+        [RIGHT, STRAIGHT, LEFT].into_iter().find_map(|t| {
+            let int = sg.conn[t as usize];
+            if int == NONE || t == cur || !self.room_after(int, net.segs[int as usize].next) {
+                return None;
+            }
+            net.exit_via(st, t).map(|x| (t, x))
+        })
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
@@ -2005,6 +2122,10 @@ impl<'a> Sim<'a> {
                     self.hot[wi].spd = a.spd;
                     self.seg[vi] = tgt;
                     self.seg[wi] = s;
+                    self.lane_count(s, v, -1);
+                    self.lane_count(tgt, v, 1);
+                    self.lane_count(tgt, w, -1);
+                    self.lane_count(s, w, 1);
                     if self.in_window(t + 1) {
                         self.count_passage(v, tgt);
                         self.count_passage(w, s);
@@ -2021,8 +2142,8 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
-        self.lane_count(s, -1);
-        self.lane_count(tgt, 1);
+        self.lane_count(s, v, -1);
+        self.lane_count(tgt, v, 1);
         self.mark(tgt);
         if sp < HALT_SPEED {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
@@ -2044,6 +2165,19 @@ fn room_halts(len: f64) -> i32 {
     let fits = |h: i32| len - h as f64 * brutto >= brutto;
     let mut h = -1;
     while fits(h + 1) {
+        h += 1;
+    }
+    h
+}
+
+/// Queue override: the largest number h of halting vehicles on a lane of length `len` with
+/// `len - h * (VEH_LEN + MIN_GAP) >= (VEH_LEN + MIN_GAP) * SPILL_SLOTS` (-1 if none), so a lane
+/// has spilled back iff its halting count exceeds it (the test in floating point, once per lane).
+fn spill_halts(len: f64) -> i32 {
+    let brutto = VEH_LEN + MIN_GAP;
+    let free = |h: i32| len - h as f64 * brutto >= brutto * SPILL_SLOTS;
+    let mut h = -1;
+    while free(h + 1) {
         h += 1;
     }
     h
@@ -2204,7 +2338,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         min_wait: i64::MAX,
         next_auc: timing.t_min_s.round().max(1.0) as i64,
     };
-    Sim {
+    let mut sim = Sim {
         cfg,
         net,
         lanes: vec![VecDeque::new(); net.segs.len()],
@@ -2247,8 +2381,14 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_bits: vec![0; n_sig],
         occ_bits_t: -1,
         phase_n: vec![0; n_sig * 4],
+        phase_e: vec![0.0; n_sig * 4],
+        phase_pre: vec![0; n_sig * 4],
+        sense_counters: false,
+        all_in_range: false,
+        pending: vec![0; net.segs.len().div_ceil(64)],
         phase_moves: phase_moves(net),
         room_halts: net.segs.iter().map(|sg| room_halts(sg.len)).collect(),
+        spill_halts: net.segs.iter().map(|sg| spill_halts(sg.len)).collect(),
         warmup,
         horizon,
         ref_passages: 0,
@@ -2278,6 +2418,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
+        stuck: vec![0; nv],
+        early_exits: 0,
         origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
         park: vec![NONE; nv],
         hash_dyn: false,
@@ -2289,13 +2431,25 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         lc_cand: Vec::with_capacity(1024),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
-        scratch: Vec::with_capacity(256),
 
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
         back_pos: vec![0.0; net.segs.len()],
         back_spd: vec![0.0; net.segs.len()],
-    }
+    };
+    // sensing from the per-phase counters: every approach lane within sensor range (positions
+    // are >= 0), and integer level weights (exact sums in any order)
+    sim.all_in_range = net
+        .segs
+        .iter()
+        .filter(|sg| sg.kind == SegKind::Approach)
+        .all(|sg| sg.len <= cfg.sensor_range_m);
+    sim.sense_counters = sim.all_in_range
+        && sim
+            .lw
+            .iter()
+            .all(|&w| w.is_finite() && w.fract() == 0.0 && w.abs() < 1e12);
+    sim
 }
 
 impl Sim<'_> {
@@ -2572,6 +2726,7 @@ fn assemble_metrics(
         vehicle_updates: sim.vehicle_updates as f64,
         mean_vehicles_in_network: sim.net_veh_sum / samples,
         wrong_lane_reroutes: sim.reroutes as f64,
+        early_exits: sim.early_exits as f64,
         delay_by_level_s_per_km,
     }
 }
