@@ -12,6 +12,12 @@
 //! independent of each other and of the other running batch (one wallet debited once per batch)
 //! and one driver's answers are those of a serial execution in queue order.
 //!
+//! A request may also name a shared resource ([`GroupCommit::with_place`]: for a purchase, its
+//! slot). Many requests of one batch may share it, but two running batches never do: a request
+//! whose resource is in a running batch waits for a later batch. So concurrent batches never
+//! wait for each other's row locks (one batch holding a slot's row until its commit is flushed
+//! while another batch waits for it would serialize the lanes).
+//!
 //! Batches run in spawned tasks, never inside a request's future: a client that hangs up cannot
 //! cancel a batch that carries other clients' requests.
 
@@ -44,6 +50,8 @@ struct Inner<O, R, K> {
     max_batch: usize,
     lanes: usize,
     key: fn(&O) -> K,
+    /// The shared resource of a request (a hash: a collision only makes a request wait longer).
+    place: Option<fn(&O) -> u64>,
     exec: Executor<O, R>,
     /// Called with each batch's size (metrics).
     observe: fn(usize),
@@ -54,6 +62,8 @@ struct Queue<O, R, K> {
     running: usize,
     /// The keys of the requests in running batches.
     busy: HashSet<K>,
+    /// The places of the requests in running batches.
+    busy_places: HashSet<u64>,
 }
 
 /// The request's batch ended without answering it (its task panicked).
@@ -80,14 +90,25 @@ where
                     waiting: VecDeque::new(),
                     running: 0,
                     busy: HashSet::new(),
+                    busy_places: HashSet::new(),
                 }),
                 max_batch: max_batch.max(1),
                 lanes: lanes.max(1),
                 key,
+                place: None,
                 exec,
                 observe,
             }),
         }
+    }
+
+    /// Requests with the same `place` may share a batch but never run in two batches at once.
+    /// (Call before the first request.)
+    pub fn with_place(mut self, place: fn(&O) -> u64) -> Self {
+        Arc::get_mut(&mut self.inner)
+            .expect("with_place before the batcher is shared")
+            .place = Some(place);
+        self
     }
 
     /// Queue one request and wait for its answer.
@@ -131,6 +152,7 @@ where
     struct Release<O: Send + 'static, R: Send + 'static, K: Hash + Eq + Send + 'static> {
         inner: Arc<Inner<O, R, K>>,
         keys: Vec<K>,
+        places: Vec<u64>,
         running: bool,
     }
     impl<O: Send + 'static, R: Send + 'static, K: Hash + Eq + Send + 'static> Drop
@@ -142,6 +164,9 @@ where
             };
             for k in self.keys.drain(..) {
                 q.busy.remove(&k);
+            }
+            for p in self.places.drain(..) {
+                q.busy_places.remove(&p);
             }
             if self.running {
                 match tokio::runtime::Handle::try_current() {
@@ -157,6 +182,7 @@ where
     let mut release = Release {
         inner: inner.clone(),
         keys: Vec::new(),
+        places: Vec::new(),
         running: true,
     };
     loop {
@@ -165,8 +191,23 @@ where
             for k in release.keys.drain(..) {
                 q.busy.remove(&k);
             }
-            let Queue { waiting, busy, .. } = &mut *q;
-            let batch = take_batch(waiting, busy, inner.max_batch, inner.key);
+            for p in release.places.drain(..) {
+                q.busy_places.remove(&p);
+            }
+            let Queue {
+                waiting,
+                busy,
+                busy_places,
+                ..
+            } = &mut *q;
+            let batch = take_batch(
+                waiting,
+                busy,
+                busy_places,
+                inner.max_batch,
+                inner.key,
+                inner.place,
+            );
             if batch.is_empty() {
                 // What still waits belongs to a running batch's drivers: that lane takes it.
                 q.running -= 1;
@@ -176,6 +217,11 @@ where
             release.keys = batch.iter().map(|(o, _)| (inner.key)(o)).collect();
             for o in &batch {
                 q.busy.insert((inner.key)(&o.0));
+            }
+            if let Some(place) = inner.place {
+                let places: HashSet<u64> = batch.iter().map(|(o, _)| place(o)).collect();
+                q.busy_places.extend(places.iter().copied());
+                release.places = places.into_iter().collect();
             }
             batch
         };
@@ -189,20 +235,23 @@ where
     }
 }
 
-/// Up to `max` queued requests in queue order, at most one per key and none whose key is
-/// `busy` (in a running batch); the others stay queued in their order.
+/// Up to `max` queued requests in queue order, at most one per key, none whose key is `busy`
+/// and none whose place is busy (in a running batch); the others stay queued in their order.
 fn take_batch<O, S, K: Hash + Eq>(
     waiting: &mut VecDeque<(O, S)>,
     busy: &HashSet<K>,
+    busy_places: &HashSet<u64>,
     max: usize,
     key: fn(&O) -> K,
+    place: Option<fn(&O) -> u64>,
 ) -> Vec<(O, S)> {
     let mut keys = HashSet::new();
     let mut batch = Vec::new();
     let mut kept = VecDeque::new();
     while let Some(item) = waiting.pop_front() {
         let k = key(&item.0);
-        if batch.len() < max && !busy.contains(&k) && keys.insert(k) {
+        let free = place.is_none_or(|p| !busy_places.contains(&p(&item.0)));
+        if batch.len() < max && free && !busy.contains(&k) && keys.insert(k) {
             batch.push(item);
         } else {
             kept.push_back(item);
@@ -229,7 +278,7 @@ mod tests {
             .map(|o| (o, ()))
             .collect();
         let none = HashSet::new();
-        let b: Vec<u32> = take_batch(&mut q, &none, 3, |o| o.0)
+        let b: Vec<u32> = take_batch(&mut q, &none, &HashSet::new(), 3, |o| o.0, None)
             .into_iter()
             .map(|x| x.0 .1)
             .collect();
@@ -237,17 +286,75 @@ mod tests {
         let rest: Vec<u32> = q.iter().map(|x| x.0 .1).collect();
         assert_eq!(rest, vec![2, 4, 5], "the skipped keep their order");
         let busy: HashSet<u32> = [2].into_iter().collect();
-        let b: Vec<u32> = take_batch(&mut q, &busy, 10, |o| o.0)
+        let b: Vec<u32> = take_batch(&mut q, &busy, &HashSet::new(), 10, |o| o.0, None)
             .into_iter()
             .map(|x| x.0 .1)
             .collect();
         assert_eq!(b, vec![2, 5], "a key in a running batch waits");
-        let b: Vec<u32> = take_batch(&mut q, &none, 10, |o| o.0)
+        let b: Vec<u32> = take_batch(&mut q, &none, &HashSet::new(), 10, |o| o.0, None)
             .into_iter()
             .map(|x| x.0 .1)
             .collect();
         assert_eq!(b, vec![4]);
         assert!(q.is_empty());
+    }
+
+    #[test]
+    fn requests_of_one_place_share_a_batch_but_a_busy_place_waits() {
+        // (key, place, id)
+        let mut q: VecDeque<((u32, u64, u32), ())> = [(1, 7, 0), (2, 7, 1), (3, 8, 2), (4, 9, 3)]
+            .into_iter()
+            .map(|o| (o, ()))
+            .collect();
+        let busy_places: HashSet<u64> = [8].into_iter().collect();
+        let b: Vec<u32> = take_batch(
+            &mut q,
+            &HashSet::new(),
+            &busy_places,
+            10,
+            |o| o.0,
+            Some(|o: &(u32, u64, u32)| o.1),
+        )
+        .into_iter()
+        .map(|x| x.0 .2)
+        .collect();
+        assert_eq!(b, vec![0, 1, 3], "one place twice in a batch is fine");
+        let rest: Vec<u32> = q.iter().map(|x| x.0 .2).collect();
+        assert_eq!(rest, vec![2], "a place of a running batch waits");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn two_running_batches_never_share_a_place() {
+        static RUNNING: Mutex<Vec<u64>> = Mutex::new(Vec::new());
+        static OVERLAPS: AtomicUsize = AtomicUsize::new(0);
+        let exec: Executor<(u32, u64), u32> = Arc::new(|orders: Vec<(u32, u64)>| {
+            Box::pin(async move {
+                let places: HashSet<u64> = orders.iter().map(|o| o.1).collect();
+                {
+                    let mut r = RUNNING.lock().unwrap();
+                    if r.iter().any(|p| places.contains(p)) {
+                        OVERLAPS.fetch_add(1, Ordering::Relaxed);
+                    }
+                    r.extend(places.iter().copied());
+                }
+                tokio::time::sleep(Duration::from_millis(3)).await;
+                RUNNING.lock().unwrap().retain(|p| !places.contains(p));
+                orders.iter().map(|o| o.0).collect()
+            })
+        });
+        let gc = GroupCommit::new(16, 3, |o: &(u32, u64)| o.0, |_| {}, exec)
+            .with_place(|o: &(u32, u64)| o.1);
+        let tasks: Vec<_> = (0..300u32)
+            .map(|i| {
+                let gc = gc.clone();
+                tokio::spawn(async move { (i, gc.submit((i, u64::from(i % 5))).await.unwrap()) })
+            })
+            .collect();
+        for t in tasks {
+            let (i, r) = t.await.unwrap();
+            assert_eq!(r, i);
+        }
+        assert_eq!(OVERLAPS.load(Ordering::Relaxed), 0, "a place ran in two batches at once");
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -40,6 +40,15 @@ pub struct Buy {
 }
 
 impl Buy {
+    /// The slot the request buys in, hashed (the batcher's place: see [`crate::group_commit`]).
+    pub fn slot_hash(&self) -> u64 {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        self.zone.as_str().hash(&mut h);
+        self.start.at().timestamp().hash(&mut h);
+        h.finish()
+    }
+
     /// What identifies the request body under its Idempotency-Key (another body with the same
     /// key is refused; a quote purchase hashes its quote id, a different domain).
     pub fn request_hash(&self) -> Vec<u8> {

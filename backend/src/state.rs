@@ -44,6 +44,8 @@ fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
             Box::pin(async move { crate::one_step::execute(&pool, &batch, clock.now()).await })
         }),
     )
+    // A batch locks its slots' rows until its commit is flushed: two lanes never take one slot.
+    .with_place(crate::one_step::Buy::slot_hash)
 }
 
 impl AppState {
