@@ -100,7 +100,11 @@ pub enum Outcome {
 /// The wallets and then the slots of the batch are locked first (`FOR NO KEY UPDATE`, which
 /// foreign-key checks do not wait for), each in one order (so concurrent batches, cancellations
 /// and route purchases cannot deadlock with them), and read at their latest committed state; the checks run against
-/// those rows; the passing requests take the slot's room in queue order. The balance CHECK
+/// those rows; the passing requests take the slot's room in queue order. Every request's key,
+/// vehicle, slot, wallet and discount is looked up once (`j`), so the statement's work grows with
+/// the batch, not with its square (a generic plan once evaluated the discount for every pair of
+/// a batch's requests and slots). Each ledger transaction's two entries are inserted side by side,
+/// so the deferred balance check sums each transaction once. The balance CHECK
 /// (`wallet_not_negative`), the oversell CHECK (`slots_not_oversold`), the deferred balanced-ledger
 /// trigger and the one-active-pass-per-plate index stay the last word.
 const BUY_SQL: &str = "
@@ -121,27 +125,36 @@ WITH r AS (
       AND (SELECT count(*) FROM wl) >= 0
     ORDER BY s.zone, s.start_at
     FOR NO KEY UPDATE OF s
-), c AS (
-    SELECT r.*, v.plate, sl.room, wl.id AS wallet_id,
-           coalesce(d.cents, 0) AS discount_cents, sl.price_cents - coalesce(d.cents, 0) AS price_cents,
-           k.request_hash AS stored_hash, k.status_code AS stored_status, k.response_body AS stored_body,
-           CASE
-             WHEN k.user_id IS NOT NULL THEN 'replay'
-             WHEN v.id IS NULL THEN 'unknown_vehicle'
-             WHEN sl.zone IS NULL THEN 'no_slot'
-             WHEN sl.status <> 'published' THEN 'not_on_sale'
-             WHEN sl.end_at <= $10 THEN 'slot_over'
-             WHEN EXISTS (SELECT 1 FROM passes p WHERE p.zone = r.zone AND p.start_at = r.start_at AND p.plate = v.plate AND p.status = 'active')
-               OR EXISTS (SELECT 1 FROM granted_levels(r.zone, r.start_at) g WHERE g.plate = v.plate) THEN 'already_entitled'
-             WHEN sl.price_cents - d.cents > r.max_price THEN 'price_above_max'
-             WHEN sl.price_cents - d.cents > 0 AND coalesce(wl.balance, 0) < sl.price_cents - d.cents THEN 'insufficient_funds'
-           END AS refusal
+), j AS (
+    -- One row per request, each looked up by its key (linear in the batch).
+    SELECT r.*, v.id AS v_id, v.plate, sl.zone AS sl_zone, sl.status, sl.end_at, sl.price_cents AS list_price, sl.room,
+           wl.id AS wallet_id, wl.balance,
+           k.user_id AS k_user, k.request_hash AS stored_hash, k.status_code AS stored_status, k.response_body AS stored_body,
+           CASE WHEN sl.zone IS NOT NULL THEN low_income_discount_cents(r.user_id, r.zone, sl.price_cents) END AS d_cents
     FROM r
-    LEFT JOIN idempotency_keys k ON k.user_id = r.user_id AND k.key = r.key
-    LEFT JOIN vehicles v ON v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL
+    LEFT JOIN LATERAL (SELECT k.user_id, k.request_hash, k.status_code, k.response_body FROM idempotency_keys k
+                       WHERE k.user_id = r.user_id AND k.key = r.key) k ON true
+    LEFT JOIN LATERAL (SELECT v.id, v.plate FROM vehicles v
+                       WHERE v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL) v ON true
     LEFT JOIN sl ON sl.zone = r.zone AND sl.start_at = r.start_at
     LEFT JOIN wl ON wl.user_id = r.user_id
-    LEFT JOIN LATERAL (SELECT low_income_discount_cents(r.user_id, r.zone, sl.price_cents) AS cents) d ON sl.zone IS NOT NULL
+), c AS (
+    SELECT j.user_id, j.vehicle_id, j.zone, j.start_at, j.max_price, j.key, j.tx_id, j.pass_id, j.request_hash, j.ord,
+           j.plate, j.room, j.wallet_id,
+           coalesce(j.d_cents, 0) AS discount_cents, j.list_price - coalesce(j.d_cents, 0) AS price_cents,
+           j.stored_hash, j.stored_status, j.stored_body,
+           CASE
+             WHEN j.k_user IS NOT NULL THEN 'replay'
+             WHEN j.v_id IS NULL THEN 'unknown_vehicle'
+             WHEN j.sl_zone IS NULL THEN 'no_slot'
+             WHEN j.status <> 'published' THEN 'not_on_sale'
+             WHEN j.end_at <= $10 THEN 'slot_over'
+             WHEN EXISTS (SELECT 1 FROM passes p WHERE p.zone = j.zone AND p.start_at = j.start_at AND p.plate = j.plate AND p.status = 'active')
+               OR EXISTS (SELECT 1 FROM granted_levels(j.zone, j.start_at) g WHERE g.plate = j.plate) THEN 'already_entitled'
+             WHEN j.list_price - j.d_cents > j.max_price THEN 'price_above_max'
+             WHEN j.list_price - j.d_cents > 0 AND coalesce(j.balance, 0) < j.list_price - j.d_cents THEN 'insufficient_funds'
+           END AS refusal
+    FROM j
 ), ok AS (
     SELECT * FROM (
         SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at ORDER BY c.ord) AS rank
@@ -163,11 +176,13 @@ WITH r AS (
 ), w AS (
     UPDATE accounts SET balance = balance - debit.amount FROM debit WHERE accounts.id = debit.wallet_id
 ), e AS (
+    -- Each transaction's two entries side by side (the deferred balance check then sums each
+    -- transaction once).
     INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
-    SELECT ok.tx_id, ok.wallet_id, -ok.price_cents FROM ok WHERE ok.price_cents > 0
-    UNION ALL
-    SELECT ok.tx_id, a.id, ok.price_cents FROM ok, accounts a
-    WHERE a.kind = 'city_revenue' AND a.user_id IS NULL AND ok.price_cents > 0
+    SELECT ok.tx_id, x.account_id, x.amount FROM ok
+    CROSS JOIN LATERAL (VALUES (1, ok.wallet_id, -ok.price_cents), (2, (SELECT a.id FROM accounts a WHERE a.kind = 'city_revenue' AND a.user_id IS NULL), ok.price_cents)) x(n, account_id, amount)
+    WHERE ok.price_cents > 0
+    ORDER BY ok.ord, x.n
 ), p AS (
     INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, quote_id, purchase_transaction, created_at, level)
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
