@@ -130,8 +130,13 @@ WITH r AS (
     SELECT r.*, v.id AS v_id, v.plate, sl.zone AS sl_zone, sl.status, sl.end_at, sl.price_cents AS list_price, sl.room,
            wl.id AS wallet_id, wl.balance,
            k.user_id AS k_user, k.request_hash AS stored_hash, k.status_code AS stored_status, k.response_body AS stored_body,
-           CASE WHEN sl.zone IS NOT NULL THEN low_income_discount_cents(r.user_id, r.zone, sl.price_cents) END AS d_cents
+           -- The discount's rule is the function's; a driver not verified low-income has none
+           -- (the function's own first test), so most requests skip the call.
+           CASE WHEN sl.zone IS NULL THEN NULL
+                WHEN u.low_income_verified_at IS NULL THEN 0
+                ELSE low_income_discount_cents(r.user_id, r.zone, sl.price_cents) END AS d_cents
     FROM r
+    LEFT JOIN users u ON u.id = r.user_id
     LEFT JOIN LATERAL (SELECT k.user_id, k.request_hash, k.status_code, k.response_body FROM idempotency_keys k
                        WHERE k.user_id = r.user_id AND k.key = r.key) k ON true
     LEFT JOIN LATERAL (SELECT v.id, v.plate FROM vehicles v
@@ -149,12 +154,20 @@ WITH r AS (
              WHEN j.sl_zone IS NULL THEN 'no_slot'
              WHEN j.status <> 'published' THEN 'not_on_sale'
              WHEN j.end_at <= $10 THEN 'slot_over'
-             WHEN EXISTS (SELECT 1 FROM passes p WHERE p.zone = j.zone AND p.start_at = j.start_at AND p.plate = j.plate AND p.status = 'active')
-               OR EXISTS (SELECT 1 FROM granted_levels(j.zone, j.start_at) g WHERE g.plate = j.plate) THEN 'already_entitled'
+             WHEN ent.plate IS NOT NULL THEN 'already_entitled'
              WHEN j.list_price - j.d_cents > j.max_price THEN 'price_above_max'
              WHEN j.list_price - j.d_cents > 0 AND coalesce(j.balance, 0) < j.list_price - j.d_cents THEN 'insufficient_funds'
            END AS refusal
     FROM j
+    -- The plate's active pass or grant for the zone-hour, looked up per request (as EXISTS in
+    -- the CASE, a generic plan could hash every active pass of the table for each batch).
+    LEFT JOIN LATERAL (
+        SELECT p.plate FROM passes p
+        WHERE p.zone = j.zone AND p.start_at = j.start_at AND p.plate = j.plate AND p.status = 'active'
+        UNION ALL
+        SELECT g.plate FROM granted_levels(j.zone, j.start_at) g WHERE g.plate = j.plate
+        LIMIT 1
+    ) ent ON true
 ), ok AS (
     SELECT * FROM (
         SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at ORDER BY c.ord) AS rank
