@@ -351,3 +351,57 @@ async fn concurrent_replays_of_one_key_buy_one_pass() {
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 1);
     assert_eq!(app.balance(&token).await, 700);
 }
+
+/// Fewer index entries and foreign-key checks per pass (migration 0015), the same rules: a pass's
+/// driver owns its vehicle, one quote buys at most one pass, and passes without a quote coexist.
+#[tokio::test]
+async fn the_database_keeps_the_rules_of_a_pass_with_fewer_indexes() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z9").await;
+    let (h1, h2) = (hour_from_now(&app, 1), hour_from_now(&app, 2));
+    app.slot(&admin, "Z9", h1, 100, 10).await;
+    app.slot(&admin, "Z9", h2, 100, 10).await;
+    let (t1, v1) = driver(&app, "RULE1", 1000).await;
+    let (t2, v2) = driver(&app, "RULE2", 1000).await;
+    let a = buy_now(&app, &t1, body("Z9", h1, &v1, 100), "r1").await;
+    let b = buy_now(&app, &t2, body("Z9", h1, &v2, 100), "r2").await;
+    assert_eq!((a.status, b.status), (201, 201), "{} {}", a.body, b.body);
+    let id = |r: &Resp| uuid::Uuid::parse_str(r.body["id"].as_str().unwrap()).unwrap();
+    let pool = &app.state.pool;
+    let code = |e: sqlx::Error| {
+        e.as_database_error()
+            .and_then(|d| d.code())
+            .map(|c| c.to_string())
+    };
+
+    // Another driver's vehicle on a pass: refused by the database.
+    let e = sqlx::query("UPDATE passes SET vehicle_id = $1 WHERE id = $2")
+        .bind(uuid::Uuid::parse_str(&v2).unwrap())
+        .bind(id(&a))
+        .execute(pool)
+        .await
+        .unwrap_err();
+    assert_eq!(code(e).as_deref(), Some("23503"), "foreign key violation");
+
+    // One quote, two passes: refused by the database.
+    let q = app.quote(&t1, "Z9", h2, &v1).await;
+    assert_eq!(q.status, 201, "{}", q.body);
+    let quote = q.body["id"].as_str().unwrap();
+    let p = app.buy(&t1, quote, "r3").await;
+    assert_eq!(p.status, 201, "{}", p.body);
+    let e = sqlx::query("UPDATE passes SET quote_id = $1 WHERE id = $2")
+        .bind(uuid::Uuid::parse_str(quote).unwrap())
+        .bind(id(&b))
+        .execute(pool)
+        .await
+        .unwrap_err();
+    assert_eq!(code(e).as_deref(), Some("23505"), "unique violation");
+    assert_eq!(
+        app.count("SELECT count(*) FROM passes WHERE quote_id IS NULL")
+            .await,
+        2,
+        "passes without a quote coexist"
+    );
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
