@@ -354,7 +354,11 @@ mod tests {
             let (i, r) = t.await.unwrap();
             assert_eq!(r, i);
         }
-        assert_eq!(OVERLAPS.load(Ordering::Relaxed), 0, "a place ran in two batches at once");
+        assert_eq!(
+            OVERLAPS.load(Ordering::Relaxed),
+            0,
+            "a place ran in two batches at once"
+        );
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

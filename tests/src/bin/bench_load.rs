@@ -11,6 +11,7 @@
 //! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 48
 //! --one-step 1.0 (the share of purchases made in one step, without a quote; the rest quote
 //! first). The group commits' batch sizes (mean, p99) are read from the server's `/metrics`.
+//! `PP_GROUP_COMMIT_LANES` and `PP_GROUP_COMMIT_MAX`, when set, are passed on to the server.
 
 use e2e::*;
 use std::collections::BTreeMap;
@@ -214,7 +215,15 @@ fn main() {
     println!("bench_load: {} clients, {} s purchases, {} s per read path, server PP_DB_POOL={}, {} zones x {} hours; cores {}; load average {}", a.clients, a.seconds, a.read_seconds, a.pool, a.zones, a.hours, std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0), loadavg());
     let summary = rt.block_on(async {
         let pool = a.pool.to_string();
-        let s = Server::start(&[("PP_WORKER", "0"), ("PP_LOG", "error"), ("PP_DB_POOL", pool.as_str()), ("PP_QUOTE_TTL_S", "600"), ("PP_METRICS_TOKEN", METRICS_TOKEN)]).await;
+        let mut env = vec![("PP_WORKER", "0".to_string()), ("PP_LOG", "error".to_string()), ("PP_DB_POOL", pool.clone()), ("PP_QUOTE_TTL_S", "600".to_string()), ("PP_METRICS_TOKEN", METRICS_TOKEN.to_string())];
+        // The group commit's settings reach the server from this command's environment.
+        for k in ["PP_GROUP_COMMIT_LANES", "PP_GROUP_COMMIT_MAX"] {
+            if let Ok(v) = std::env::var(k) {
+                env.push((k, v));
+            }
+        }
+        let env: Vec<(&str, &str)> = env.iter().map(|(k, v)| (*k, v.as_str())).collect();
+        let s = Server::start(&env).await;
         let admin = s.user("admin@bench.example", "admin").await;
         let zones: Vec<String> = (0..a.zones).map(|i| format!("B{i:02}")).collect();
         let zrefs: Vec<&str> = zones.iter().map(String::as_str).collect();
