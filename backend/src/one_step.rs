@@ -40,7 +40,7 @@ pub struct Buy {
 }
 
 impl Buy {
-    /// The slot the request buys in, hashed (the batcher's place: see [`crate::group_commit`]).
+    /// The slot the request buys in, hashed (the batcher's place: see [`crate::infra::group_commit`]).
     pub fn slot_hash(&self) -> u64 {
         use std::hash::{Hash, Hasher};
         let mut h = std::collections::hash_map::DefaultHasher::new();
