@@ -482,6 +482,12 @@ pub async fn authenticate(
     password: &str,
 ) -> AppResult<Option<UserView>> {
     let email = email.trim().to_ascii_lowercase();
+    // No account's email holds a NUL (sign-up refuses control characters), and PostgreSQL's text
+    // cannot even be asked for one: such an email is unknown, as any other.
+    if email.contains('\0') {
+        hash_password(password.to_string()).await?;
+        return Ok(None);
+    }
     #[derive(sqlx::FromRow)]
     struct UserRow {
         id: Uuid,

@@ -73,10 +73,50 @@ fn json_error(err: serde_path_to_error::Error<serde_json::Error>) -> AppError {
 }
 
 /// Parse a JSON document into `T`, naming the field on failure.
+///
+/// JSON has one kind of number: `2.0` is the integer 2 (JSON Schema's `integer` admits it), so a
+/// document refused only because an integer field holds a whole number written with a fraction
+/// is read again with such numbers as integers. `2.5` stays refused.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, AppError> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize(de).map_err(json_error)?;
-    Ok(value)
+    match serde_path_to_error::deserialize(de) {
+        Ok(value) => Ok(value),
+        Err(e)
+            if e.inner()
+                .to_string()
+                .starts_with("invalid type: floating point") =>
+        {
+            let Ok(mut doc) = serde_json::from_slice::<serde_json::Value>(bytes) else {
+                return Err(json_error(e));
+            };
+            if !whole_floats_as_integers(&mut doc) {
+                return Err(json_error(e));
+            }
+            serde_path_to_error::deserialize(doc).map_err(json_error)
+        }
+        Err(e) => Err(json_error(e)),
+    }
+}
+
+/// Rewrite every whole number written as a float (`46.0`, within 2^53) as an integer; whether any was.
+fn whole_floats_as_integers(v: &mut serde_json::Value) -> bool {
+    use serde_json::Value;
+    match v {
+        Value::Number(n) => match n.as_f64() {
+            Some(f) if n.is_f64() && f.fract() == 0.0 && f.abs() <= 9_007_199_254_740_992.0 => {
+                *v = Value::from(f as i64);
+                true
+            }
+            _ => false,
+        },
+        Value::Array(items) => items
+            .iter_mut()
+            .fold(false, |any, i| whole_floats_as_integers(i) | any),
+        Value::Object(fields) => fields
+            .values_mut()
+            .fold(false, |any, f| whole_floats_as_integers(f) | any),
+        _ => false,
+    }
 }
 
 impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {

@@ -374,10 +374,13 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
             ))
         }
     };
-    if ev.event_id.trim().is_empty() || ev.event_id.len() > 255 {
+    if ev.event_id.trim().is_empty()
+        || ev.event_id.len() > 255
+        || ev.event_id.chars().any(char::is_control)
+    {
         return Err(AppError::invalid(
             "event_id",
-            "event_id has 1 to 255 characters",
+            "event_id has 1 to 255 printable characters",
         ));
     }
     let top_up_id = Uuid::parse_str(ev.top_up_id.trim())

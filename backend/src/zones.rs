@@ -251,10 +251,11 @@ pub async fn upsert_zone(
     req: &ZoneUpsert,
 ) -> AppResult<Zone> {
     let name = req.name.trim();
-    if name.is_empty() || name.chars().count() > 80 {
+    // Control characters are refused too (PostgreSQL's text cannot even hold a NUL).
+    if name.is_empty() || name.chars().count() > 80 || name.chars().any(char::is_control) {
         return Err(AppError::invalid(
             "name",
-            "a zone name has 1 to 80 characters",
+            "a zone name has 1 to 80 printable characters",
         ));
     }
     if !(0..=1000).contains(&req.grid_row) {
