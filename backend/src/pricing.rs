@@ -226,6 +226,16 @@ async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<
     }
 }
 
+/// A zone's policy that the market cannot price with its delay table (a `target_gamma` no cell of
+/// the table reaches at the hour's flow, say): a conflict between the stored policy and the
+/// table, 409 rather than a refusal of the request's fields or a server error.
+fn infeasible(e: impl std::fmt::Display) -> AppError {
+    AppError::conflict(
+        "policy-infeasible",
+        format!("the zone's policy cannot be priced with its delay table: {e}"),
+    )
+}
+
 /// Create a draft pricing run (shared by the API, the dashboard and the demo seed).
 pub async fn create_run(
     state: &AppState,
@@ -275,7 +285,7 @@ pub async fn create_run(
     let mut slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, &hours))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
-        .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        .map_err(infeasible)?;
     price_tiers(state, &policies, &mut slots).await?;
     let compute_ms = t0.elapsed().as_secs_f64() * 1000.0;
     let now = state.clock.now();
@@ -581,7 +591,9 @@ pub async fn publish(
 }
 
 #[utoipa::path(post, path = "/api/v1/admin/pricing-runs", tag = "pricing", request_body = RunRequest,
-    responses((status = 201, body = PricingRun), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 201, body = PricingRun),
+              (status = 409, body = crate::error::Problem, description = "`policy-infeasible`: a zone's policy cannot be priced with its delay table"),
+              (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it (also a date in the past or more than a year ahead, and unknown zones)")), security(("bearer" = [])))]
 pub async fn post_run(
     State(state): State<AppState>,
     Admin(admin): Admin,
@@ -708,10 +720,9 @@ pub async fn market_view(
         );
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
-        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)
-            .map_err(|e| AppError::invalid("start", e.to_string()))?;
-        let grid = market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp)
-            .map_err(|e| AppError::invalid("start", e.to_string()))?;
+        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp).map_err(infeasible)?;
+        let grid =
+            market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp).map_err(infeasible)?;
         let tau_for_curve = if d.tau > 0.0 {
             d.tau
         } else {
