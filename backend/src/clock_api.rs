@@ -1,5 +1,5 @@
-//! `POST /api/v1/admin/clock {"now": RFC3339}` moves the simulated clock (routed only when
-//! simulated); `GET /api/v1/clock` reads it.
+//! `POST /api/v1/admin/clock {"now": RFC3339}` moves the simulated clock (an admin's request on a
+//! real clock is 404: there is no simulated clock to move); `GET /api/v1/clock` reads it.
 
 use axum::extract::State;
 use serde::{Deserialize, Serialize};
@@ -23,12 +23,16 @@ pub struct ClockView {
 }
 
 #[utoipa::path(post, path = "/api/v1/admin/clock", tag = "admin", request_body = SetClock,
-    responses((status = 200, body = ClockView), (status = 404, body = crate::error::Problem), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 200, body = ClockView), (status = 404, body = crate::error::Problem, description = "the service clock is real (PP_SIMULATED_CLOCK is not set)"),
+              (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
 pub async fn post_clock(
     State(state): State<AppState>,
     Admin(admin): Admin,
     ApiJson(req): ApiJson<SetClock>,
 ) -> AppResult<axum::Json<ClockView>> {
+    if !state.clock.is_simulated() {
+        return Err(AppError::not_found("simulated clock"));
+    }
     let to = crate::domain::parse_instant(&req.now).map_err(|e| AppError::invalid("now", e))?;
     let before = state.clock.now();
     state.clock.set(to).map_err(|e| AppError::Conflict {

@@ -62,14 +62,14 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 
 /// The JSON API: every concept's routes, merged; the OpenAPI document is collected from the same
 /// declarations (`utoipa_axum`), so a route cannot be served undocumented or documented unserved.
-/// The simulated clock's `POST /api/v1/admin/clock` is documented always and routed only when the
-/// clock is simulated.
-pub fn api_router(state: &AppState) -> Router<AppState> {
+/// The simulated clock's `POST /api/v1/admin/clock` is documented and routed always (on a real
+/// clock it answers an admin 404, and others 401/403 as every admin route does).
+pub fn api_router() -> Router<AppState> {
     let (router, api) = api_routes().split_for_parts();
     let mut api = serde_json::to_value(&api).expect("the OpenAPI document serializes");
     crate::openapi::complete(&mut api);
     let api = std::sync::Arc::new(api);
-    let mut r = router
+    router
         .route(
             "/api/openapi.json",
             get(move || {
@@ -78,11 +78,8 @@ pub fn api_router(state: &AppState) -> Router<AppState> {
             }),
         )
         .route("/healthz", get(healthz))
-        .route("/metrics", get(crate::monitoring::get_metrics));
-    if state.clock.is_simulated() {
-        r = r.route("/api/v1/admin/clock", post(crate::clock_api::post_clock));
-    }
-    r
+        .route("/metrics", get(crate::monitoring::get_metrics))
+        .route("/api/v1/admin/clock", post(crate::clock_api::post_clock))
 }
 
 /// The whole OpenAPI document, as served at `GET /api/openapi.json`.
@@ -146,12 +143,7 @@ pub fn with_middleware(r: Router<AppState>) -> Router<AppState> {
 
 /// The whole application with its middleware.
 pub fn router(state: AppState) -> Router {
-    with_middleware(
-        api_router(&state)
-            .merge(crate::web::router())
-            .fallback(not_found),
-    )
-    .with_state(state)
+    with_middleware(api_router().merge(crate::web::router()).fallback(not_found)).with_state(state)
 }
 
 pub struct Application {
