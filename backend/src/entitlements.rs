@@ -53,10 +53,15 @@ impl FromRequestParts<AppState> for Device {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewDevice {
-    #[schema(min_length = 1, max_length = 80)]
+    /// 1 to 80 printable characters, not only spaces.
+    #[schema(
+        min_length = 1,
+        max_length = 80,
+        pattern = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
+    )]
     pub name: String,
     /// The zones whose feed the device reads and for which it reports detections (known zone codes, at least one).
-    #[schema(min_items = 1)]
+    #[schema(min_items = 1, max_items = 1000)]
     pub zones: Vec<String>,
 }
 
@@ -214,10 +219,15 @@ pub async fn delete_device(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct EntitlementQuery {
+    #[param(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
     pub zone: String,
     /// An RFC 3339 instant; the feed is for the hour containing it.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
+    )]
     pub at: String,
 }
 
@@ -312,8 +322,14 @@ pub async fn get_entitlements(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Detection {
+    #[schema(pattern = r"^[A-Za-z0-9]{2,10}$")]
     pub plate: String,
+    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
     pub zone: String,
+    /// An RFC 3339 instant, not in the future and at most `PP_DETECTION_MAX_AGE_H` old.
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
+    )]
     pub seen_at: String,
 }
 

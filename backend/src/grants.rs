@@ -60,23 +60,34 @@ pub fn default_level(kind: &str) -> Option<u8> {
 #[serde(deny_unknown_fields)]
 pub struct NewGrant {
     /// 2-10 letters or digits (spaces and dashes are ignored, letters upper-cased).
+    #[schema(pattern = r"^[A-Za-z0-9]{2,10}$")]
     pub plate: String,
     /// `transit`, `emergency`, `delivery`, `cyclist`, `low_income` or `other`.
+    #[schema(pattern = "^(transit|emergency|delivery|cyclist|low_income|other)$")]
     pub kind: String,
     /// Zone codes (omitted or null: every zone, also zones created later).
     #[serde(default)]
+    #[schema(min_items = 1, max_items = 1000)]
     pub zones: Option<Vec<String>>,
     /// RFC 3339 instant (omitted: now).
     #[serde(default)]
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
+    )]
     pub from: Option<String>,
     /// RFC 3339 instant after `from` and after now (omitted: open-ended).
     #[serde(default)]
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
+    )]
     pub to: Option<String>,
     /// 1-3 (omitted: by kind, emergency 3, transit 2, others 1).
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 3)]
     pub level: Option<i64>,
-    /// Up to 500 characters.
+    /// Up to 500 characters (line breaks allowed, no other control characters).
     #[serde(default)]
+    #[schema(max_length = 500, pattern = r"^[^\x00-\x09\x0b-\x1f\x7f-\x9f]*$")]
     pub note: Option<String>,
 }
 
@@ -457,11 +468,16 @@ pub async fn post_grant(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct GrantQuery {
-    /// A zone code: the grants covering it.
+    /// A zone code: the grants covering it (empty: any zone).
+    #[param(pattern = r"^([A-Za-z0-9][A-Za-z0-9-]{0,15})?$")]
     pub zone: Option<String>,
-    /// An RFC 3339 instant: the grants granted in the hour containing it.
+    /// An RFC 3339 instant: the grants granted in the hour containing it (empty: any time).
+    #[param(
+        pattern = r"^(20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
+    )]
     pub at: Option<String>,
 }
 

@@ -54,6 +54,7 @@ pub fn base() -> utoipa::openapi::OpenApi {
 /// sign-in 429 (the per-IP limit); every operation 503 (the database or the password hashing is
 /// saturated, with `Retry-After`).
 pub fn complete(doc: &mut serde_json::Value) {
+    request_rules(doc);
     const PROBLEM: &str = "#/components/schemas/Problem";
     let refusal = |why: &str| {
         serde_json::json!({
@@ -86,6 +87,12 @@ pub fn complete(doc: &mut serde_json::Value) {
                     }
                 }
             }
+            // A path or query parameter the server cannot read (bad percent-encoding, a wrong
+            // type, an unknown query parameter) is a 400 problem naming it.
+            let has_params = op
+                .get("parameters")
+                .and_then(|p| p.as_array())
+                .is_some_and(|p| p.iter().any(|p| p["in"] == "path" || p["in"] == "query"));
             let secured = op
                 .get("security")
                 .and_then(|s| s.as_array())
@@ -119,6 +126,12 @@ pub fn complete(doc: &mut serde_json::Value) {
                 );
                 add("403", "the token's role (or device) may not use this operation, or a cookie request lacks its CSRF token");
             }
+            if has_params {
+                add(
+                    "400",
+                    "a path or query parameter is malformed or unknown; `field` names it",
+                );
+            }
             if has_body {
                 add(
                     "400",
@@ -139,5 +152,90 @@ pub fn complete(doc: &mut serde_json::Value) {
                 "the service is saturated or its database unavailable; see Retry-After",
             );
         }
+    }
+}
+
+/// A zone code as `ZoneCode::parse` reads it (letters are upper-cased).
+const ZONE: &str = "^[A-Za-z0-9][A-Za-z0-9-]{0,15}$";
+/// The start of an hour, as `SlotStart::parse` reads it (days 1-28 keep every value a real date).
+const HOUR: &str =
+    "^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$";
+/// A month, as `statements::Month::parse` reads it.
+const MONTH: &str = "^2[0-9]{3}-(0[1-9]|1[0-2])$";
+
+/// The server's rules that the types' annotations cannot say, put into the document: path
+/// parameters by name (`code` a zone code, `id` a UUID, `start` an hour, `month` a month), query
+/// parameters are never null, the items of every `zones` list are zone codes, the hourly flows of
+/// a policy, the size of a detection batch, and a quote request's two forms (one zone, or a route
+/// of distinct zones at level 1).
+fn request_rules(doc: &mut serde_json::Value) {
+    use serde_json::json;
+    if let Some(paths) = doc.get_mut("paths").and_then(|p| p.as_object_mut()) {
+        for op in paths
+            .values_mut()
+            .filter_map(|i| i.as_object_mut())
+            .flat_map(|i| i.values_mut())
+        {
+            let Some(params) = op.get_mut("parameters").and_then(|p| p.as_array_mut()) else {
+                continue;
+            };
+            for p in params.iter_mut() {
+                match (p["in"].as_str(), p["name"].as_str()) {
+                    (Some("path"), Some("code")) => {
+                        p["schema"] = json!({"type": "string", "pattern": ZONE})
+                    }
+                    (Some("path"), Some("id")) => {
+                        p["schema"] = json!({"type": "string", "format": "uuid"})
+                    }
+                    (Some("path"), Some("start")) => {
+                        p["schema"] = json!({"type": "string", "pattern": HOUR})
+                    }
+                    (Some("path"), Some("month")) => {
+                        p["schema"] = json!({"type": "string", "pattern": MONTH})
+                    }
+                    (Some("query"), _) => {
+                        // `Option` fields are nullable in a body; a query parameter is absent instead.
+                        if let Some(t) = p["schema"]["type"].as_array().cloned() {
+                            let t: Vec<_> = t.into_iter().filter(|t| t != "null").collect();
+                            p["schema"]["type"] =
+                                if t.len() == 1 { t[0].clone() } else { json!(t) };
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    let Some(schemas) = doc
+        .pointer_mut("/components/schemas")
+        .and_then(|s| s.as_object_mut())
+    else {
+        return;
+    };
+    for schema in schemas.values_mut() {
+        if let Some(zones) = schema.pointer_mut("/properties/zones") {
+            zones["items"] = json!({"type": "string", "pattern": ZONE});
+        }
+    }
+    if let Some(h) = schemas
+        .get_mut("PolicyUpsert")
+        .and_then(|s| s.pointer_mut("/properties/hourly_flow_veh_h"))
+    {
+        h["items"] = json!({"type": ["number", "null"], "minimum": 0, "maximum": 2000});
+    }
+    if let Some(d) = schemas
+        .get_mut("DetectionBatch")
+        .and_then(|s| s.pointer_mut("/properties/detections"))
+    {
+        d["maxItems"] = json!(crate::entitlements::MAX_DETECTIONS);
+    }
+    if let Some(q) = schemas.get_mut("QuoteRequest") {
+        q["properties"]["zones"]["uniqueItems"] = json!(true);
+        q["oneOf"] = json!([
+            {"description": "one zone", "required": ["zone"],
+             "properties": {"zone": {"type": "string"}, "zones": {"type": "null"}}},
+            {"description": "a route: 2 to 12 distinct zones, at level 1", "required": ["zones"],
+             "properties": {"zones": {"type": "array"}, "zone": {"type": "null"}, "level": {"enum": [1, null]}}}
+        ]);
     }
 }

@@ -591,7 +591,9 @@ pub async fn buy(
 #[utoipa::path(post, path = "/api/v1/passes", request_body = PassRequest, tag = "passes",
     params(("Idempotency-Key" = String, Header, description = "required; replays return the first response")),
     responses((status = 201, body = PurchaseAnswer), (status = 400, body = crate::error::Problem), (status = 402, body = crate::error::Problem),
-              (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
+              (status = 404, body = crate::error::Problem, description = "no such quote (`quote_id`), or no slot for the zone and hour (`start`)"),
+              (status = 409, body = crate::error::Problem), (status = 410, body = crate::error::Problem),
+              (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it: among others `unknown-vehicle` (`vehicle_id` is not one of the caller's vehicles) and `idempotency-key-reused` (the key was used with another body)")),
     security(("bearer" = [])))]
 pub async fn post_pass(
     State(state): State<AppState>,

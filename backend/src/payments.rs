@@ -247,7 +247,8 @@ fn idempotency_key(headers: &HeaderMap) -> AppResult<String> {
 #[utoipa::path(post, path = "/api/v1/wallet/top-ups", request_body = TopUpRequest, tag = "wallet",
     params(("Idempotency-Key" = String, Header, description = "required; the same key returns the same top-up")),
     responses((status = 201, body = TopUp, description = "created (succeeded at once in test mode, pending in webhook mode); a replay of the key answers the same top-up with header idempotent-replayed"),
-              (status = 400, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+              (status = 400, body = crate::error::Problem),
+              (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it; `idempotency-key-reused`: the key was used for a top-up of another amount")), security(("bearer" = [])))]
 pub async fn post_top_up(
     State(state): State<AppState>,
     Driver(user): Driver,
@@ -285,11 +286,14 @@ pub async fn get_top_up(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WebhookEvent {
+    /// The provider's event id: 1 to 255 characters, not only spaces.
+    #[schema(min_length = 1, max_length = 255, pattern = r"^[ -~]*[!-~][ -~]*$")]
     pub event_id: String,
     /// `top_up.succeeded` or `top_up.failed`.
     #[serde(rename = "type")]
     #[schema(pattern = "^top_up\\.(succeeded|failed)$")]
     pub type_: String,
+    #[schema(format = Uuid)]
     pub top_up_id: String,
     pub amount_cents: i64,
 }
@@ -474,7 +478,9 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
 
 #[utoipa::path(post, path = "/api/v1/payments/webhook", tag = "wallet", request_body = WebhookEvent,
     params(("PP-Signature" = String, Header, description = "t=<unix seconds>,v1=<hex HMAC-SHA256(secret, \"<t>.<raw body>\")>")),
-    responses((status = 200, body = WebhookReceipt), (status = 400, body = crate::error::Problem), (status = 422, body = crate::error::Problem)))]
+    responses((status = 200, body = WebhookReceipt),
+              (status = 400, body = crate::error::Problem, description = "`PP-Signature` is missing, stale or does not sign the body with the provider's secret (always so while `PP_PAYMENT_WEBHOOK_SECRET` is unset)"),
+              (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it (also an unknown `top_up_id` or an `amount_cents` other than the top-up's)")))]
 pub async fn post_webhook(
     State(state): State<AppState>,
     headers: HeaderMap,

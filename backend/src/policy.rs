@@ -113,14 +113,28 @@ impl ZonePolicy {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyUpsert {
+    /// 1, 2 or 3.
+    #[schema(minimum = 1, maximum = 3)]
     pub scenario: u8,
+    /// 0 to 1, or null to optimize.
+    #[schema(minimum = 0, maximum = 1)]
     pub tau: Option<f64>,
+    /// At least 0 and below 1, or null to optimize; with an express tier, `target_gamma +
+    /// express_share` stays below 0.95.
+    #[schema(minimum = 0, exclusive_maximum = 1)]
     pub target_gamma: Option<f64>,
+    #[schema(minimum = 0, maximum = 1)]
     pub city_share: f64,
+    /// Above 0, at most 2000 vehicles per hour and entrance.
+    #[schema(exclusive_minimum = 0, maximum = 2000)]
     pub peak_flow_veh_h: f64,
+    /// 0 to 1000 %.
     #[serde(default)]
+    #[schema(minimum = 0, maximum = 1000)]
     pub max_non_entitled_delay_increase_pct: Option<f64>,
+    /// 24 hourly flows, each 0 to 2000 (null entries follow the profile).
     #[serde(default)]
+    #[schema(min_items = 24, max_items = 24)]
     pub hourly_flow_veh_h: Option<Vec<Option<f64>>>,
     /// `pressure-pass` or `priority-pass`; omitted: unchanged (new policies: pressure-pass).
     #[serde(default)]
@@ -128,9 +142,11 @@ pub struct PolicyUpsert {
     pub controller: Option<String>,
     /// Express tier (level 2) share, 0 to 0.4 (0 = none); omitted: unchanged (new policies: 0).
     #[serde(default)]
+    #[schema(minimum = 0, maximum = 0.4)]
     pub express_share: Option<f64>,
     /// Express tier bid weight, 1 to 10; omitted: unchanged (new policies: 2).
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 10)]
     pub express_weight: Option<f64>,
     /// 0 to 100; omitted: unchanged (new policies: 50).
     #[serde(default)]
@@ -345,7 +361,7 @@ pub async fn put_policy(
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)),
-    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::error::Problem), (status = 422, body = crate::error::Problem, description = "`code` is not a zone code")), security(("bearer" = [])))]
 pub async fn get_policy(
     State(state): State<AppState>,
     Admin(_): Admin,

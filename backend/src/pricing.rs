@@ -32,9 +32,11 @@ pub const WAGES: market_sim::Wages = market_sim::Wages::Nyc;
 pub struct RunRequest {
     /// The city's local day to price, `YYYY-MM-DD` (today or later by the city's clock; 23 or
     /// 25 hours when daylight saving starts or ends).
+    #[schema(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: String,
     /// Zone codes (default: all zones).
     #[serde(default)]
+    #[schema(min_items = 1, max_items = 1000)]
     pub zones: Option<Vec<String>>,
 }
 
@@ -643,8 +645,11 @@ pub struct RunSummary {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct RunsQuery {
+    /// A local day of the city, `YYYY-MM-DD`: the runs pricing it.
+    #[param(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: Option<String>,
 }
 
@@ -681,7 +686,8 @@ pub struct MarketView {
     pub start: DateTime<Utc>,
     pub flow_veh_h: f64,
     pub trips_per_h: f64,
-    /// (price_usd, share buying) at the chosen tau.
+    /// (price_usd, share buying) at the chosen tau: pairs of two numbers.
+    #[schema(value_type = Vec<Vec<f64>>)]
     pub demand_curve: Vec<(f64, f64)>,
     #[schema(value_type = Vec<Object>)]
     pub grid: Vec<market_sim::GridCell>,
@@ -761,13 +767,21 @@ pub async fn market_view(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct MarketQuery {
+    /// The start of the zone-hour, RFC 3339 on the full hour.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
     pub start: String,
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/zones/{code}/market", tag = "pricing", params(("code" = String, Path), MarketQuery),
-    responses((status = 200, body = MarketView), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 200, body = MarketView), (status = 400, body = crate::error::Problem, description = "`start` is missing or not the start of an hour"),
+              (status = 404, body = crate::error::Problem),
+              (status = 409, body = crate::error::Problem, description = "`policy-infeasible`: the zone's policy cannot be priced with its delay table"),
+              (status = 422, body = crate::error::Problem, description = "`code` is not a zone code")), security(("bearer" = [])))]
 pub async fn get_market(
     State(state): State<AppState>,
     Admin(_): Admin,

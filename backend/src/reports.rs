@@ -15,15 +15,24 @@ use crate::settlement::{self, Settlement};
 use crate::state::AppState;
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct PayoutQuery {
     /// Start (inclusive): a local date `YYYY-MM-DD` of the city (its first instant) or an
     /// RFC 3339 instant.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])(T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
+    )]
     pub from: String,
-    /// End (exclusive): a local date or an instant.
+    /// End (exclusive): a local date or an instant, after `from` and at most 400 days later.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])(T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
+    )]
     pub to: String,
+    #[param(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
     pub zone: Option<String>,
     /// `json` (default) or `csv`.
+    #[param(pattern = "^(json|csv)$")]
     pub format: Option<String>,
 }
 
@@ -246,7 +255,8 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/reports/payouts", tag = "settlement", params(PayoutQuery),
-    responses((status = 200, body = PayoutReport), (status = 400, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 200, description = "the report (format=csv: text/csv)", content((PayoutReport = "application/json"), (String = "text/csv"))),
+              (status = 400, body = crate::error::Problem, description = "a parameter is malformed, `to` is not after `from`, or the span is over 400 days")), security(("bearer" = [])))]
 pub async fn get_payouts(
     State(state): State<AppState>,
     FinanceOrAdmin(_): FinanceOrAdmin,

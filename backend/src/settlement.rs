@@ -608,7 +608,12 @@ pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SettleRequest {
+    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
     pub zone: String,
+    /// The start of the zone-hour to settle, RFC 3339 on the full hour.
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
     pub start: String,
 }
 

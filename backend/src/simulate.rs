@@ -31,23 +31,29 @@ const BATCH: usize = 250;
 #[serde(deny_unknown_fields)]
 pub struct SimRequest {
     /// The city's local day, `YYYY-MM-DD` (hours already past by the service clock are skipped).
+    #[schema(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: String,
     #[serde(default)]
+    #[schema(min_items = 1)]
     pub zones: Option<Vec<String>>,
     /// Urgency scenario of the synthetic population (default: each zone's policy scenario).
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 3)]
     pub scenario: Option<u8>,
     /// First local hour (inclusive, default 0) and last local hour (exclusive, default 24); on
     /// the day the clocks go back, both slots of the repeated hour are simulated.
     #[serde(default)]
+    #[schema(minimum = 0, maximum = 23)]
     pub from_hour: Option<u32>,
     #[serde(default)]
+    #[schema(minimum = 1, maximum = 24)]
     pub to_hour: Option<u32>,
     #[serde(default)]
     pub seed: Option<u64>,
     /// A built-in city (`demo`: the demo's 12 zones, `manhattan`: the research's 318 zones,
     /// seeded if missing); `zones` then picks among its zones. Default: every zone of the database.
     #[serde(default)]
+    #[schema(pattern = "^(demo|manhattan)$")]
     pub city: Option<String>,
 }
 
@@ -1717,7 +1723,7 @@ pub mod api {
     }
 
     #[utoipa::path(post, path = "/api/v1/admin/simulations/{id}/cancel", tag = "simulation", params(("id" = String, Path)),
-        responses((status = 202), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
+        responses((status = 202), (status = 404, body = crate::error::Problem, description = "no such simulation"), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
     pub async fn post_cancel(
         State(state): State<AppState>,
         Admin(_): Admin,

@@ -365,9 +365,11 @@ pub fn to_csv(s: &Statement) -> String {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct StatementQuery {
     /// `json` (default) or `csv`.
+    #[param(pattern = "^(json|csv)$")]
     pub format: Option<String>,
 }
 
@@ -378,7 +380,7 @@ pub fn parse_month_path(raw: &str) -> AppResult<Month> {
 
 #[utoipa::path(get, path = "/api/v1/statements/{month}", tag = "wallet",
     params(("month" = String, Path, description = "a calendar month, YYYY-MM"), StatementQuery),
-    responses((status = 200, body = Statement, description = "the caller's statement (format=csv: text/csv)"), (status = 400, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
+    responses((status = 200, description = "the caller's statement (format=csv: text/csv)", content((Statement = "application/json"), (String = "text/csv"))), (status = 400, body = crate::error::Problem), (status = 422, body = crate::error::Problem)),
     security(("bearer" = [])))]
 pub async fn get_statement(
     State(state): State<AppState>,

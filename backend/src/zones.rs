@@ -25,10 +25,20 @@ pub struct Zone {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ZoneUpsert {
+    /// 1 to 80 printable characters, not only spaces (trimmed).
+    #[schema(
+        min_length = 1,
+        max_length = 80,
+        pattern = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
+    )]
     pub name: String,
+    #[schema(minimum = 0, maximum = 1000)]
     pub grid_row: i32,
+    #[schema(minimum = 0, maximum = 1000)]
     pub grid_col: i32,
+    /// Default 9.
     #[serde(default = "default_intersections")]
+    #[schema(minimum = 1, maximum = 10000)]
     pub intersections: i32,
 }
 
@@ -206,9 +216,11 @@ fn slot_from_row(r: SlotRow) -> Slot {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct SlotsQuery {
     /// The city's local day, `YYYY-MM-DD` (default: today by the service clock, in the city).
+    #[param(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: Option<String>,
 }
 
@@ -310,9 +322,14 @@ pub async fn put_zone(
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SlotUpsert {
+    #[schema(minimum = 0, maximum = 100000000)]
     pub price_cents: i64,
+    #[schema(minimum = 0, maximum = 1000000)]
     pub capacity: i32,
+    #[schema(minimum = 0, maximum = 1)]
     pub tau: f64,
+    /// `draft`, `published` or `closed`.
+    #[schema(pattern = "^(draft|published|closed)$")]
     pub status: String,
 }
 
