@@ -509,6 +509,67 @@ async fn the_openapi_document_names_every_refusal_with_the_problem_content_type(
 }
 
 #[tokio::test]
+async fn the_openapi_document_puts_each_parameter_where_it_goes_and_bodies_keep_to_it() {
+    let app = spawn_app().await;
+    let doc = app.get("/api/openapi.json", None).await.body;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            for p in op["parameters"].as_array().into_iter().flatten() {
+                let name = p["name"].as_str().unwrap();
+                let ty = &p["schema"]["type"];
+                match p["in"].as_str().unwrap() {
+                    "path" => assert!(
+                        path.contains(&format!("{{{name}}}")),
+                        "{method} {path}: {name} is documented in the path"
+                    ),
+                    "query" => assert!(
+                        ty != "null" && !ty.as_array().is_some_and(|t| t.contains(&json!("null"))),
+                        "{method} {path}: query parameter {name} is nullable"
+                    ),
+                    _ => {}
+                }
+            }
+        }
+    }
+    let admin = app.admin().await;
+    // JSON Schema's integer admits 46.0: so does the server.
+    let r = app
+        .put(
+            "/api/v1/admin/zones/WF",
+            Some(&admin),
+            json!({"name": "Whole", "grid_row": 2.0, "grid_col": 3, "intersections": 9.0}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert_eq!(r.body["grid_row"], 2);
+    let r = app
+        .put(
+            "/api/v1/admin/zones/WF",
+            Some(&admin),
+            json!({"name": "Whole", "grid_row": 2.5, "grid_col": 3}),
+        )
+        .await;
+    assert_problem(&r, 422, Some("grid_row"));
+    // A NUL that PostgreSQL's text cannot hold is refused before it gets there.
+    let r = app
+        .put(
+            "/api/v1/admin/zones/WF",
+            Some(&admin),
+            json!({"name": "a\u{0}b", "grid_row": 2, "grid_col": 3}),
+        )
+        .await;
+    assert_problem(&r, 422, Some("name"));
+    let r = app
+        .post(
+            "/api/v1/auth/login",
+            None,
+            json!({"email": "a\u{0}@example.org", "password": "long enough"}),
+        )
+        .await;
+    assert_problem(&r, 401, None);
+}
+
+#[tokio::test]
 async fn in_webhook_mode_the_wallet_page_tops_up_pending_and_shows_it() {
     let app = spawn_app_with(|c| c.payments = Some(backend::config::PaymentMode::Webhook)).await;
     let (t, _) = app.quick_user(Role::Driver).await;
