@@ -321,15 +321,16 @@ pub async fn get_entitlements(
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
+/// One detection. Its fields are checked one item at a time: an item whose plate or zone does
+/// not parse, whose zone is not the device's, or whose `seen_at` is out of range is rejected in
+/// the receipt (`rejected`, with its index and a reason), and the batch is still accepted.
 pub struct Detection {
-    #[schema(pattern = r"^[A-Za-z0-9]{2,10}$")]
+    /// 2-10 letters or digits once spaces and dashes are dropped.
     pub plate: String,
-    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
+    /// One of the device's zones.
     pub zone: String,
-    /// An RFC 3339 instant, not in the future and at most `PP_DETECTION_MAX_AGE_H` old.
-    #[schema(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
-    )]
+    /// An RFC 3339 instant, at most 5 min ahead of the service clock and at most
+    /// `PP_DETECTION_MAX_AGE_H` old.
     pub seen_at: String,
 }
 

@@ -793,16 +793,17 @@ pub async fn run_day_as(
     Ok(result)
 }
 
-/// Validate the request and prepare the day: zones, published prices, populations, drivers.
-async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
-    if !state.clock.is_simulated() {
-        return Err(AppError::conflict(
-            "clock-not-simulated",
-            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
-        ));
+/// What a request says without the database: its zone codes (if given: at least one, each a
+/// zone code), its scenario (1-3, if given) and its local hours `[from_hour, to_hour)`.
+fn check_request(req: &SimRequest) -> AppResult<(u32, u32)> {
+    if let Some(zones) = &req.zones {
+        if zones.is_empty() {
+            return Err(AppError::invalid("zones", "no zones to simulate"));
+        }
+        for (i, code) in zones.iter().enumerate() {
+            ZoneCode::parse(code).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+        }
     }
-    let date: NaiveDate =
-        crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
     if let Some(s) = req.scenario {
         if !(1..=3).contains(&s) {
             return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
@@ -815,6 +816,20 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
             "hours satisfy 0 <= from_hour < to_hour <= 24",
         ));
     }
+    Ok((h0, h1))
+}
+
+/// Validate the request and prepare the day: zones, published prices, populations, drivers.
+async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
+    if !state.clock.is_simulated() {
+        return Err(AppError::conflict(
+            "clock-not-simulated",
+            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
+        ));
+    }
+    let date: NaiveDate =
+        crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    let (h0, h1) = check_request(req)?;
     let zones = resolve_zones(state, req.city.as_deref(), req.zones.as_deref()).await?;
     // The city's local day: its slots, and those whose local hour is in [h0, h1).
     let tz = state.config.city_tz;
@@ -1501,6 +1516,7 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     if let Some(c) = &req.city {
         crate::cities::zones_of(c)?;
     }
+    check_request(&req)?;
     if !state.clock.is_simulated() {
         return Err(AppError::conflict(
             "clock-not-simulated",
@@ -1688,7 +1704,9 @@ pub mod api {
     }
 
     #[utoipa::path(post, path = "/api/v1/admin/simulations", tag = "simulation", request_body = SimRequest,
-        responses((status = 202, body = Started), (status = 409, body = crate::error::Problem), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+        responses((status = 202, body = Started, description = "started; whether the zones exist is checked by the run itself"),
+                  (status = 409, body = crate::error::Problem, description = "the clock is not simulated, or a simulated day is already running"),
+                  (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it (also `to_hour`: hours satisfy from_hour < to_hour)")), security(("bearer" = [])))]
     pub async fn post_simulation(
         State(state): State<AppState>,
         Admin(admin): Admin,
