@@ -50,7 +50,7 @@ the benchmark runs on demand:
 | Login brute force is slowed by the per-IP rate limit | \`abuse.rs\` login_brute_force_is_slowed_by_the_rate_limit | $(figure abuse.brute_force) |
 | No JSON body, however malformed, gets a server error; every refusal is a problem body | \`abuse.rs\` fuzzed_json_bodies_never_get_a_server_error_and_every_refusal_is_a_problem (proptest) | $(figure abuse.fuzz) |
 | The plate parser never panics and normalizes to a fixed point | \`abuse.rs\` plate_parser_fuzz_never_panics_and_normalizes_to_a_fixed_point (proptest) | $(figure abuse.plate_fuzz) |
-| Every operation of /api/openapi.json: no server error, every response matches its schema | \`abuse.rs\` schemathesis_finds_no_server_error_and_no_schema_violation (\`tests/abuse/schemathesis.sh\`) | $(figure abuse.schemathesis) |
+| Every operation of /api/openapi.json: every schemathesis check over every phase, no failure | \`abuse.rs\` schemathesis_finds_no_failure_with_every_check (\`tests/abuse/schemathesis.sh\`) | $(figure abuse.schemathesis) |
 | Load: purchases/s vs PostgreSQL's own TPC-B tps (goal ratio >= 0.8), p99 < 100 ms at 64 clients, read paths >= 10x the purchase rate | \`tests/src/bin/bench_load.rs\` | $(figure bench) |
 
 ## Benchmark output

@@ -982,8 +982,11 @@ fn plate_parser_fuzz_never_panics_and_normalizes_to_a_fixed_point() {
     println!("reliability|abuse.plate_fuzz|2000 arbitrary plate strings: no panic, accepted plates are 2-10 of A-Z0-9 and re-parse to themselves");
 }
 
+/// schemathesis with every check over every phase, as each credential (and anonymous); the two
+/// operations that end a session (logout, and moving the simulated clock) last, with spare tokens.
+/// Bounded for CI by PP_ST_MAX_EXAMPLES (default 5) and PP_ST_MAX_TIME (default 40 s per credential).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn schemathesis_finds_no_server_error_and_no_schema_violation() {
+async fn schemathesis_finds_no_failure_with_every_check() {
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("abuse/schemathesis.sh");
     let have = std::process::Command::new("schemathesis")
         .arg("--version")
@@ -1001,6 +1004,7 @@ async fn schemathesis_finds_no_server_error_and_no_schema_violation() {
     }
     let s = Server::start(&[("PP_WORKER", "0")]).await;
     let admin = s.user("admin@st.example", "admin").await;
+    let spare_admin = s.user("admin2@st.example", "admin").await;
     s.market(&admin, &["ST"], 2, 50, 100).await;
     let (_, d) = s
         .call(
@@ -1012,20 +1016,24 @@ async fn schemathesis_finds_no_server_error_and_no_schema_violation() {
         )
         .await;
     let drv = s.driver("st", 1, 10_000).await;
+    let spare_driver = s.driver("st-logout", 0, 0).await;
+    let t0 = std::time::Instant::now();
     let out = tokio::process::Command::new("bash")
         .arg(&script)
         .arg(&s.base)
         .env("PP_ST_ADMIN", &admin)
         .env("PP_ST_DRIVER", &drv.token)
         .env("PP_ST_DEVICE", d["token"].as_str().unwrap())
+        .env("PP_ST_SPARE_ADMIN", &spare_admin)
+        .env("PP_ST_SPARE_DRIVER", &spare_driver.token)
         .env(
             "PP_ST_MAX_EXAMPLES",
-            std::env::var("PP_ST_MAX_EXAMPLES").unwrap_or_else(|_| "10".into()),
+            std::env::var("PP_ST_MAX_EXAMPLES").unwrap_or_else(|_| "5".into()),
         )
-        // Bounded for CI: at most 25 s per credential (4 credentials).
+        // Bounded for CI: at most 40 s per credential (4 credentials, plus two short runs).
         .env(
             "PP_ST_MAX_TIME",
-            std::env::var("PP_ST_MAX_TIME").unwrap_or_else(|_| "25".into()),
+            std::env::var("PP_ST_MAX_TIME").unwrap_or_else(|_| "40".into()),
         )
         .output()
         .await
@@ -1039,7 +1047,8 @@ async fn schemathesis_finds_no_server_error_and_no_schema_violation() {
     println!("{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "schemathesis found failures:\n{tail}");
     println!(
-        "reliability|abuse.schemathesis|{}",
-        tail.replace('\n', "; ")
+        "reliability|abuse.schemathesis|{} ({} s)",
+        tail.replace('\n', "; "),
+        t0.elapsed().as_secs()
     );
 }
