@@ -166,7 +166,7 @@ const MONTH: &str = "^2[0-9]{3}-(0[1-9]|1[0-2])$";
 /// The server's rules that the types' annotations cannot say, put into the document: path
 /// parameters by name (`code` a zone code, `id` a UUID, `start` an hour, `month` a month), query
 /// parameters are never null, the items of every `zones` list are zone codes, the hourly flows of
-/// a policy, the size of a detection batch, and a quote request's two forms (one zone, or a route
+/// a policy, the size of a detection batch, a simulation's u64 seed, and a quote request's two forms (one zone, or a route
 /// of distinct zones at level 1).
 fn request_rules(doc: &mut serde_json::Value) {
     use serde_json::json;
@@ -228,6 +228,13 @@ fn request_rules(doc: &mut serde_json::Value) {
         .and_then(|s| s.pointer_mut("/properties/detections"))
     {
         d["maxItems"] = json!(crate::entitlements::MAX_DETECTIONS);
+    }
+    // A u64: utoipa says int64, whose range stops at 2^63 - 1.
+    if let Some(seed) = schemas
+        .get_mut("SimRequest")
+        .and_then(|s| s.pointer_mut("/properties/seed"))
+    {
+        *seed = json!({"type": ["integer", "null"], "format": "uint64", "minimum": 0, "maximum": u64::MAX});
     }
     if let Some(q) = schemas.get_mut("QuoteRequest") {
         q["properties"]["zones"]["uniqueItems"] = json!(true);
