@@ -32,9 +32,11 @@ pub const WAGES: market_sim::Wages = market_sim::Wages::Nyc;
 pub struct RunRequest {
     /// The city's local day to price, `YYYY-MM-DD` (today or later by the city's clock; 23 or
     /// 25 hours when daylight saving starts or ends).
+    #[schema(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: String,
     /// Zone codes (default: all zones).
     #[serde(default)]
+    #[schema(min_items = 1, max_items = 1000)]
     pub zones: Option<Vec<String>>,
 }
 
@@ -226,6 +228,16 @@ async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<
     }
 }
 
+/// A zone's policy that the market cannot price with its delay table (a `target_gamma` no cell of
+/// the table reaches at the hour's flow, say): a conflict between the stored policy and the
+/// table, 409 rather than a refusal of the request's fields or a server error.
+fn infeasible(e: impl std::fmt::Display) -> AppError {
+    AppError::conflict(
+        "policy-infeasible",
+        format!("the zone's policy cannot be priced with its delay table: {e}"),
+    )
+}
+
 /// Create a draft pricing run (shared by the API, the dashboard and the demo seed).
 pub async fn create_run(
     state: &AppState,
@@ -276,7 +288,7 @@ pub async fn create_run(
     let mut slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, &hours))
         .await
         .map_err(|e| AppError::Internal(e.into()))?
-        .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        .map_err(infeasible)?;
     price_tiers(state, &policies, &mut slots).await?;
     let compute_ms = t0.elapsed().as_secs_f64() * 1000.0;
     let now = state.clock.now();
@@ -576,7 +588,9 @@ pub async fn publish(
 }
 
 #[utoipa::path(post, path = "/api/v1/admin/pricing-runs", tag = "pricing", request_body = RunRequest,
-    responses((status = 201, body = PricingRun), (status = 422, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 201, body = PricingRun),
+              (status = 409, body = crate::error::Problem, description = "`policy-infeasible`: a zone's policy cannot be priced with its delay table"),
+              (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it (also a date in the past or more than a year ahead, and unknown zones)")), security(("bearer" = [])))]
 pub async fn post_run(
     State(state): State<AppState>,
     Admin(admin): Admin,
@@ -626,8 +640,11 @@ pub struct RunSummary {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct RunsQuery {
+    /// A local day of the city, `YYYY-MM-DD`: the runs pricing it.
+    #[param(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
     pub date: Option<String>,
 }
 
@@ -664,7 +681,8 @@ pub struct MarketView {
     pub start: DateTime<Utc>,
     pub flow_veh_h: f64,
     pub trips_per_h: f64,
-    /// (price_usd, share buying) at the chosen tau.
+    /// (price_usd, share buying) at the chosen tau: pairs of two numbers.
+    #[schema(value_type = Vec<Vec<f64>>)]
     pub demand_curve: Vec<(f64, f64)>,
     #[schema(value_type = Vec<Object>)]
     pub grid: Vec<market_sim::GridCell>,
@@ -705,10 +723,9 @@ pub async fn market_view(
         );
         let mp = p.market_policy();
         let tf = tt.clamp_flow(flow.max(1.0));
-        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp)
-            .map_err(|e| AppError::invalid("start", e.to_string()))?;
-        let grid = market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp)
-            .map_err(|e| AppError::invalid("start", e.to_string()))?;
+        let d = market_sim::decide(&tt, &pop, tf, trips.max(1.0), &mp).map_err(infeasible)?;
+        let grid =
+            market_sim::benefit_grid(&tt, &pop, tf, trips.max(1.0), &mp).map_err(infeasible)?;
         let tau_for_curve = if d.tau > 0.0 {
             d.tau
         } else {
@@ -747,13 +764,21 @@ pub async fn market_view(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct MarketQuery {
+    /// The start of the zone-hour, RFC 3339 on the full hour.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
     pub start: String,
 }
 
 #[utoipa::path(get, path = "/api/v1/admin/zones/{code}/market", tag = "pricing", params(("code" = String, Path), MarketQuery),
-    responses((status = 200, body = MarketView), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
+    responses((status = 200, body = MarketView), (status = 400, body = crate::error::Problem, description = "`start` is missing or not the start of an hour"),
+              (status = 404, body = crate::error::Problem),
+              (status = 409, body = crate::error::Problem, description = "`policy-infeasible`: the zone's policy cannot be priced with its delay table"),
+              (status = 422, body = crate::error::Problem, description = "`code` is not a zone code")), security(("bearer" = [])))]
 pub async fn get_market(
     State(state): State<AppState>,
     Admin(_): Admin,
