@@ -268,4 +268,11 @@ async fn the_simulated_clock_moves_forward_only_and_is_absent_otherwise() {
         )
         .await;
     assert_problem(&r, 404, None);
+    // The route exists for everyone, as documented: no token 401, a driver 403.
+    let body = json!({"now": later.to_rfc3339()});
+    let r = real.post("/api/v1/admin/clock", None, body.clone()).await;
+    assert_problem(&r, 401, None);
+    let (driver, _) = real.quick_user(Role::Driver).await;
+    let r = real.post("/api/v1/admin/clock", Some(&driver), body).await;
+    assert_problem(&r, 403, None);
 }
