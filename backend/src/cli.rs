@@ -28,26 +28,7 @@ enum Command {
     /// Apply the migrations and exit.
     Migrate,
     /// Run a digital twin of a day on a simulated clock and print its summary.
-    SimulateDay {
-        /// The city's local day, YYYY-MM-DD (default: tomorrow in the city, PP_CITY_TZ).
-        #[arg(long)]
-        date: Option<String>,
-        /// Comma-separated zone codes (default: all).
-        #[arg(long, value_delimiter = ',')]
-        zones: Option<Vec<String>>,
-        /// Urgency scenario 1-3 of the synthetic population (default: each zone's policy).
-        #[arg(long)]
-        scenario: Option<u8>,
-        /// Local hours to simulate, e.g. 7-10 (from inclusive, to exclusive; default 0-24).
-        #[arg(long)]
-        hours: Option<String>,
-        #[arg(long)]
-        seed: Option<u64>,
-        /// A built-in city: `demo` (the demo's 12 zones) or `manhattan` (318 zones, seeded if
-        /// missing); --zones then picks among its zones (default: every zone of the database).
-        #[arg(long)]
-        city: Option<String>,
-    },
+    SimulateDay(DayArgs),
     /// Run the background worker alone (settlements, forecasts, rebate expiry) against DATABASE_URL.
     Worker,
     /// Create a user (the password is read from standard input).
@@ -184,24 +165,9 @@ pub fn main() -> ExitCode {
     let code = rt.block_on(async move {
         match cli.command.unwrap_or(Command::Serve) {
             Command::Serve => serve(config, demo).await,
-            Command::SimulateDay {
-                date,
-                zones,
-                scenario,
-                hours,
-                seed,
-                city,
-            } => {
+            Command::SimulateDay(day) => {
                 config.simulated_clock = true;
                 config.worker = false;
-                let day = DayArgs {
-                    date,
-                    zones,
-                    scenario,
-                    hours,
-                    seed,
-                    city,
-                };
                 simulate_day(config, demo, day).await
             }
             Command::Worker => {
@@ -322,12 +288,25 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
 }
 
 /// The options of `backend simulate-day`.
+#[derive(clap::Args)]
 struct DayArgs {
+    /// The city's local day, YYYY-MM-DD (default: tomorrow in the city, PP_CITY_TZ).
+    #[arg(long)]
     date: Option<String>,
+    /// Comma-separated zone codes (default: all).
+    #[arg(long, value_delimiter = ',')]
     zones: Option<Vec<String>>,
+    /// Urgency scenario 1-3 of the synthetic population (default: each zone's policy).
+    #[arg(long)]
     scenario: Option<u8>,
+    /// Local hours to simulate, e.g. 7-10 (from inclusive, to exclusive; default 0-24).
+    #[arg(long)]
     hours: Option<String>,
+    #[arg(long)]
     seed: Option<u64>,
+    /// A built-in city: `demo` (the demo's 12 zones) or `manhattan` (318 zones, seeded if
+    /// missing); --zones then picks among its zones (default: every zone of the database).
+    #[arg(long)]
     city: Option<String>,
 }
 

@@ -92,6 +92,22 @@ pub enum Outcome {
     Refused(Refusal),
 }
 
+/// The stored response body of each pass a purchase statement made: the CTE `body` over the
+/// inserted rows `p` (the fields [`crate::passes::Pass`] serializes). One text for the one-step
+/// statement here and the quote purchase's (`passes`), so both store the same receipt.
+macro_rules! pass_body_cte {
+    () => {
+        "body AS (
+    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
+                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
+                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
+                                    'level', p.level, 'discount_cents', p.discount_cents) AS b
+    FROM p
+)"
+    };
+}
+pub(crate) use pass_body_cte;
+
 /// The statement of a batch. `$1` users, `$2` vehicles, `$3` zones, `$4` starts, `$5` maximum
 /// prices, `$6` Idempotency-Keys, `$7` ledger transaction ids, `$8` pass ids, `$9` request hashes,
 /// `$10` now. One row per request: its position, outcome, plate, price, the new pass's body, and
@@ -107,7 +123,7 @@ pub enum Outcome {
 /// so the deferred balance check sums each transaction once. The balance CHECK
 /// (`wallet_not_negative`), the oversell CHECK (`slots_not_oversold`), the deferred balanced-ledger
 /// trigger and the one-active-pass-per-plate index stay the last word.
-const BUY_SQL: &str = "
+const BUY_SQL: &str = concat!("
 WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::timestamptz[], $5::bigint[], $6::text[], $7::uuid[], $8::uuid[], $9::bytea[])
         WITH ORDINALITY AS r(user_id, vehicle_id, zone, start_at, max_price, key, tx_id, pass_id, request_hash, ord)
@@ -202,20 +218,16 @@ WITH r AS (
            ok.price_cents, ok.discount_cents, 'active', NULL, ok.tx_id, $10, 1
     FROM ok
     RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents
-), body AS (
-    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
-                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
-                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
-                                    'level', p.level, 'discount_cents', p.discount_cents) AS b
-    FROM p
-), k AS (
+),
+", pass_body_cte!(), ",
+ k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
     SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $10 FROM ok JOIN body ON body.id = ok.pass_id
 )
 SELECT c.ord, coalesce(CASE WHEN body.b IS NOT NULL THEN 'made' END, c.refusal, 'sold_out') AS outcome,
        c.plate, c.price_cents, body.b, c.stored_hash, c.stored_status, c.stored_body
 FROM c LEFT JOIN body ON body.id = c.pass_id
-ORDER BY c.ord";
+ORDER BY c.ord");
 
 type Row = (
     i64,

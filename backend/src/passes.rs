@@ -262,7 +262,7 @@ pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
 ///
 /// `$1` quotes, `$2` users, `$3` Idempotency-Keys, `$4` ledger transaction ids, `$5` pass ids,
 /// `$6` request hashes, `$7` now. Returns the pass id and the response body of each purchase made.
-const PURCHASE_SQL: &str = "
+const PURCHASE_SQL: &str = concat!("
 WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::uuid[], $5::uuid[], $6::bytea[])
         AS r(quote_id, user_id, key, tx_id, pass_id, request_hash)
@@ -319,17 +319,13 @@ WITH r AS (
            ok.price_cents, ok.discount_cents, 'active', ok.quote_id, ok.tx_id, $7, ok.level
     FROM ok
     RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents
-), body AS (
-    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
-                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
-                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
-                                    'level', p.level, 'discount_cents', p.discount_cents) AS b
-    FROM p
-), k AS (
+),
+", crate::one_step::pass_body_cte!(), ",
+ k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
     SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $7 FROM ok JOIN body ON body.id = ok.pass_id
 )
-SELECT id, b FROM body";
+SELECT id, b FROM body");
 
 /// One purchase request: the driver, the Idempotency-Key and the quote.
 #[derive(Debug, Clone)]

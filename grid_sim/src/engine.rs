@@ -1454,14 +1454,11 @@ impl<'a> Sim<'a> {
         (turn, true)
     }
 
-    /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
-    /// the stop line if its movement is closed, else by the movement's speed limit and the rear
-    /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    /// The bound of an open movement (internal lane `int`, then target lane `tgt`) on a first
+    /// vehicle's `vsafe`: the movement's speed limit and the rear vehicle of the internal lane
+    /// (or, if that is empty, of the target lane). Shared by the fused loop and the day mode.
     #[inline(always)]
-    fn plan_junction_bound(&self, e: &Ego, turn: u8, mut vsafe: f64, st: &mut Step) -> f64 {
-        let Some((int, tgt)) = self.plan_movement_open(e, turn, st) else {
-            return vsafe.min(stop_speed(e.d));
-        };
+    fn bound_by_movement(&self, e: &Ego, int: u32, tgt: u32, mut vsafe: f64) -> f64 {
         let isg = &self.net.segs[int as usize];
         if isg.vlim * e.sf < e.cap {
             vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
@@ -1474,6 +1471,17 @@ impl<'a> Sim<'a> {
             vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
         }
         vsafe
+    }
+
+    /// Phase A, first vehicle of an approach lane in the right lane for `turn`: `vsafe` bounded by
+    /// the stop line if its movement is closed, else by the movement's speed limit and the rear
+    /// vehicle of the internal lane (or, if that is empty, of the target lane).
+    #[inline(always)]
+    fn plan_junction_bound(&self, e: &Ego, turn: u8, vsafe: f64, st: &mut Step) -> f64 {
+        let Some((int, tgt)) = self.plan_movement_open(e, turn, st) else {
+            return vsafe.min(stop_speed(e.d));
+        };
+        self.bound_by_movement(e, int, tgt, vsafe)
     }
 
     /// Phase A, junction entry: the (internal, target) lanes of the movement the first vehicle of
@@ -1610,22 +1618,11 @@ impl<'a> Sim<'a> {
     /// the stop line if its movement is closed, else by the movement's speed limit and the rear
     /// vehicle of the internal lane (or, if that is empty, of the target lane).
     #[inline]
-    fn junction_bound(&mut self, e: &Ego, turn: u8, mut vsafe: f64) -> f64 {
+    fn junction_bound(&mut self, e: &Ego, turn: u8, vsafe: f64) -> f64 {
         let Some((int, tgt)) = self.movement_open(e, turn) else {
             return vsafe.min(stop_speed(e.d));
         };
-        let isg = &self.net.segs[int as usize];
-        if isg.vlim * e.sf < e.cap {
-            vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
-        }
-        if !self.lanes[int as usize].is_empty() {
-            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
-        } else if !self.lanes[tgt as usize].is_empty() {
-            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
-        }
-        vsafe
+        self.bound_by_movement(e, int, tgt, vsafe)
     }
 
     /// Phase A, junction entry: the (internal, target) lanes of the movement the first vehicle of
