@@ -181,7 +181,7 @@ pub fn main() -> ExitCode {
                         "worker metrics on http://{}/metrics",
                         listener.local_addr()?
                     );
-                    let app = crate::monitoring::router(state.clone());
+                    let app = crate::domain::monitoring::router(state.clone());
                     Some(tokio::spawn(async move {
                         let _ = axum::serve(listener, app).await;
                     }))
@@ -219,7 +219,8 @@ pub fn main() -> ExitCode {
                 } else {
                     name
                 };
-                match crate::auth::create_user(&state, &email, &password, &name, role).await {
+                match crate::domain::auth::create_user(&state, &email, &password, &name, role).await
+                {
                     Ok(u) => {
                         println!("created {} {} ({})", u.role.as_str(), u.email, u.id);
                         Ok(ExitCode::SUCCESS)
@@ -249,8 +250,11 @@ async fn serve(config: Config, demo: bool) -> anyhow::Result<ExitCode> {
     let app = Application::build(config).await?;
     let state = app.state().clone();
     let port = app.port();
-    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now())
-        .await?;
+    crate::domain::ledger::ensure_system_accounts(
+        &mut *state.pool.acquire().await?,
+        state.clock.now(),
+    )
+    .await?;
     let host = state.config.bind.ip();
     let url = format!("http://{host}:{port}/");
     if demo {
@@ -338,8 +342,11 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
     crate::infra::db::migrate(&crate::infra::db::pool(&url, 2)?).await?;
     let pool = crate::infra::db::rehearsal_pool(&url, config.db_pool_size)?;
     let state = AppState::new(pool, config);
-    crate::ledger::ensure_system_accounts(&mut *state.pool.acquire().await?, state.clock.now())
-        .await?;
+    crate::domain::ledger::ensure_system_accounts(
+        &mut *state.pool.acquire().await?,
+        state.clock.now(),
+    )
+    .await?;
     if demo {
         crate::demo::seed_if_empty(&state)
             .await

@@ -3,8 +3,8 @@
 //! controller device. Seeded only into an empty database, and only in private-cluster mode or
 //! with `--demo` (never silently into a database named by `DATABASE_URL`).
 
+use crate::api::error::AppResult;
 use crate::domain::Role;
-use crate::error::AppResult;
 use crate::state::AppState;
 
 pub const ADMIN_EMAIL: &str = "admin@demo.priority-pass.city";
@@ -21,8 +21,8 @@ pub const DRIVERS: [(&str, &str, &str, i64); 3] = [
     ),
 ];
 
-/// The demo city's zones (see [`crate::cities`]).
-pub use crate::cities::DEMO_ZONES as ZONES;
+/// The demo city's zones (see [`crate::domain::cities`]).
+pub use crate::domain::cities::DEMO_ZONES as ZONES;
 
 pub struct DemoInfo {
     pub device_token: Option<String>,
@@ -45,10 +45,15 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     }
     println!("Seeding the demo city (12 zones, accounts, prices for today and tomorrow)...");
     let now = state.clock.now();
-    let admin =
-        crate::auth::create_user(state, ADMIN_EMAIL, DEMO_PASSWORD, "Demo Admin", Role::Admin)
-            .await?;
-    crate::auth::create_user(
+    let admin = crate::domain::auth::create_user(
+        state,
+        ADMIN_EMAIL,
+        DEMO_PASSWORD,
+        "Demo Admin",
+        Role::Admin,
+    )
+    .await?;
+    crate::domain::auth::create_user(
         state,
         FINANCE_EMAIL,
         DEMO_PASSWORD,
@@ -58,14 +63,15 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     .await?;
     let mut demo_vehicles = Vec::new();
     for (email, name, plate, cents) in DRIVERS {
-        let u = crate::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver).await?;
-        let v = crate::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
+        let u = crate::domain::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver)
+            .await?;
+        let v = crate::domain::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
         demo_vehicles.push(v.id);
-        crate::payments::test_credit(state, u.id, cents).await?;
+        crate::domain::payments::test_credit(state, u.id, cents).await?;
     }
     let mut tx = state.pool.begin().await?;
-    crate::cities::ensure_zones(&mut tx, &crate::cities::demo_zones(), now).await?;
-    crate::audit::record_as(
+    crate::domain::cities::ensure_zones(&mut tx, &crate::domain::cities::demo_zones(), now).await?;
+    crate::domain::audit::record_as(
         &mut tx,
         Some(admin.id),
         ADMIN_EMAIL,
@@ -76,16 +82,18 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     )
     .await?;
     tx.commit().await?;
-    let admin_user =
-        crate::auth::user_for_token(state, &crate::auth::open_session(state, admin.id).await?.0)
-            .await?
-            .expect("admin session");
+    let admin_user = crate::domain::auth::user_for_token(
+        state,
+        &crate::domain::auth::open_session(state, admin.id).await?.0,
+    )
+    .await?
+    .expect("admin session");
     // The demo drivers' plates are verified (as an admin would after checking the papers).
     for v in demo_vehicles {
-        crate::vehicles::verify_vehicle(state, &admin_user, v).await?;
+        crate::domain::vehicles::verify_vehicle(state, &admin_user, v).await?;
     }
     let all_zones: Vec<String> = ZONES.iter().map(|z| z.0.to_string()).collect();
-    let device = crate::entitlements::create_device(
+    let device = crate::domain::entitlements::create_device(
         state,
         &admin_user,
         "demo signal controller",
@@ -98,8 +106,8 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
         // The city's today and tomorrow (local days).
         let today = state.config.city_tz.date_of(now);
         let date = (today + chrono::Duration::days(day)).to_string();
-        let run = crate::pricing::create_run(state, Some(&admin_user), &date, None).await?;
-        crate::pricing::publish(state, Some(&admin_user), run.id).await?;
+        let run = crate::domain::pricing::create_run(state, Some(&admin_user), &date, None).await?;
+        crate::domain::pricing::publish(state, Some(&admin_user), run.id).await?;
         println!(
             "  published prices for {date} ({} zone-hours, {:.1} s so far)",
             run.slots.len(),

@@ -17,8 +17,8 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
+use crate::api::error::{AppError, AppResult};
 use crate::domain::{SlotStart, ZoneCode};
-use crate::error::{AppError, AppResult};
 use crate::state::AppState;
 
 /// Synthetic drivers are users `twin-NNNNNN@twin.priority-pass.invalid` with plates `TWNNNNNN`.
@@ -223,11 +223,11 @@ async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<Twin>> {
             .await?;
         // Opening balances: one balanced top-up transaction from payments clearing.
         let credits: Vec<(Uuid, i64)> = ids.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
-        crate::ledger::post_wallet_credits(
+        crate::domain::ledger::post_wallet_credits(
             &mut tx,
-            crate::ledger::TxKind::TopUp,
+            crate::domain::ledger::TxKind::TopUp,
             "synthetic drivers' opening balances",
-            crate::ledger::SystemAccount::PaymentsClearing,
+            crate::domain::ledger::SystemAccount::PaymentsClearing,
             &credits,
             now,
         )
@@ -293,7 +293,7 @@ struct SlotInfoRow {
     capacity: i32,
     tau: f64,
     flow_veh_h: f64,
-    status: crate::zones::SlotStatus,
+    status: crate::domain::zones::SlotStatus,
     entitled_s_per_km: Option<f64>,
     non_entitled_s_per_km: Option<f64>,
     d_pp_s_per_km: Option<f64>,
@@ -316,7 +316,7 @@ async fn slot_info(
     .fetch_optional(&state.pool)
     .await?;
     let Some(r) = r else { return Ok(None) };
-    if r.status != crate::zones::SlotStatus::Published {
+    if r.status != crate::domain::zones::SlotStatus::Published {
         return Ok(None);
     }
     let forecast = match (r.entitled_s_per_km, r.non_entitled_s_per_km) {
@@ -615,12 +615,12 @@ async fn purchase(
                 )
             })
             .collect();
-        let held = crate::quotes::hold_many(state, &zc, st, &requests).await?;
+        let held = crate::domain::quotes::hold_many(state, &zc, st, &requests).await?;
         let mut orders = Vec::new();
         let mut order_of = Vec::new();
         for (i, q) in held.iter().enumerate() {
             if let Some(q) = q {
-                orders.push(crate::passes::Order {
+                orders.push(crate::domain::passes::Order {
                     user_id: requests[i].0,
                     key: format!("twin-{zone}-{start_s}-{}", batch[i].driver),
                     quote_id: q.id,
@@ -630,7 +630,7 @@ async fn purchase(
         }
         let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
         top_up_short(state, &users, price_cents).await?;
-        let bought = crate::passes::purchase_many(state, &orders).await;
+        let bought = crate::domain::passes::purchase_many(state, &orders).await;
         for ((j, price), r) in order_of.into_iter().zip(bought) {
             if r.is_ok() {
                 paid.insert(j, price);
@@ -652,11 +652,11 @@ async fn top_up_short(state: &AppState, users: &[Uuid], price_cents: i64) -> App
     }
     let credits: Vec<(Uuid, i64)> = short.iter().map(|u| (*u, TWIN_TOPUP_CENTS)).collect();
     let mut tx = state.pool.begin().await?;
-    crate::ledger::post_wallet_credits(
+    crate::domain::ledger::post_wallet_credits(
         &mut tx,
-        crate::ledger::TxKind::TopUp,
+        crate::domain::ledger::TxKind::TopUp,
         "synthetic drivers' top-ups",
-        crate::ledger::SystemAccount::PaymentsClearing,
+        crate::domain::ledger::SystemAccount::PaymentsClearing,
         &credits,
         state.clock.now(),
     )
@@ -734,7 +734,7 @@ pub async fn run_day_as(
         let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
         let keys: Vec<(String, DateTime<Utc>)> =
             jobs.iter().map(|j| (j.zone.clone(), start)).collect();
-        crate::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
+        crate::domain::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
         drop(jobs);
         phases.feeds_s += t.elapsed().as_secs_f64();
         // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
@@ -744,7 +744,7 @@ pub async fn run_day_as(
         let prev = unsettled.take();
         let t = std::time::Instant::now();
         let simulate = async {
-            let r = crate::zone_hours::collect(state, run, &keys).await;
+            let r = crate::domain::zone_hours::collect(state, run, &keys).await;
             (r, t.elapsed().as_secs_f64())
         };
         let beside = async {
@@ -788,7 +788,7 @@ pub async fn run_day_as(
         tally.add(&plan, settled, progress);
     }
     let mut result = summarize(tally, t0.elapsed().as_secs_f64());
-    result.workers = crate::zone_hours::by_worker(state, run).await?;
+    result.workers = crate::domain::zone_hours::by_worker(state, run).await?;
     result.phases = phases;
     Ok(result)
 }
@@ -844,9 +844,12 @@ async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
     let mut scenarios = HashMap::new();
     let mut controllers = HashMap::new();
     for z in &zones {
-        let p = crate::policy::load(&mut conn, z).await?;
+        let p = crate::domain::policy::load(&mut conn, z).await?;
         scenarios.insert(z.clone(), req.scenario.unwrap_or(p.scenario));
-        controllers.insert(z.clone(), crate::policy::controller_kind(&p.controller));
+        controllers.insert(
+            z.clone(),
+            crate::domain::policy::controller_kind(&p.controller),
+        );
     }
     drop(conn);
     let seed = req.seed.unwrap_or(7);
@@ -878,9 +881,9 @@ async fn resolve_zones(
 ) -> AppResult<Vec<String>> {
     let all: Vec<String> = match city {
         Some(c) => {
-            let seeds = crate::cities::zones_of(c)?;
+            let seeds = crate::domain::cities::zones_of(c)?;
             let mut conn = state.pool.acquire().await?;
-            crate::cities::ensure_zones(&mut conn, &seeds, state.clock.now()).await?;
+            crate::domain::cities::ensure_zones(&mut conn, &seeds, state.clock.now()).await?;
             seeds.into_iter().map(|z| z.code).collect()
         }
         None => {
@@ -927,8 +930,8 @@ async fn ensure_published(
         .fetch_one(&state.pool)
         .await?;
     if published == 0 {
-        let run = crate::pricing::create_run(state, None, date, Some(zones)).await?;
-        crate::pricing::publish(state, None, run.id).await?;
+        let run = crate::domain::pricing::create_run(state, None, date, Some(zones)).await?;
+        crate::domain::pricing::publish(state, None, run.id).await?;
     }
     Ok(())
 }
@@ -939,10 +942,10 @@ fn populations(scenarios: &HashMap<String, u8>, seed: u64) -> HashMap<u8, market
     for s in scenarios.values() {
         pops.entry(*s).or_insert_with(|| {
             market_sim::Population::sample_wages(
-                crate::pricing::POPULATION_N,
+                crate::domain::pricing::POPULATION_N,
                 seed,
                 market_sim::Scenario::from_number(*s).unwrap(),
-                crate::pricing::WAGES,
+                crate::domain::pricing::WAGES,
             )
         });
     }
@@ -985,9 +988,9 @@ async fn day_grants(
         for (twin, kind) in wanted {
             let plate = twin_plate(twin);
             if to > state.clock.now()
-                && !crate::grants::exists(state, &plate, zone, from, to).await?
+                && !crate::domain::grants::exists(state, &plate, zone, from, to).await?
             {
-                let req = crate::grants::NewGrant {
+                let req = crate::domain::grants::NewGrant {
                     plate,
                     kind: kind.into(),
                     zones: Some(vec![zone.clone()]),
@@ -996,15 +999,16 @@ async fn day_grants(
                     level: None,
                     note: Some("simulated day".into()),
                 };
-                crate::grants::create_grant(
+                crate::domain::grants::create_grant(
                     state,
-                    crate::grants::Actor::System("simulated day"),
+                    crate::domain::grants::Actor::System("simulated day"),
                     &req,
                 )
                 .await?;
             }
         }
-        let by_hour = crate::grants::granted_by_hour(state, zone, day_start, hours.len()).await?;
+        let by_hour =
+            crate::domain::grants::granted_by_hour(state, zone, day_start, hours.len()).await?;
         let twins_of = |h: &Vec<(String, u8)>| -> Vec<usize> {
             h.iter()
                 .filter_map(|(p, _)| {
@@ -1064,14 +1068,17 @@ const ZONES_AT_ONCE: usize = 8;
 
 /// During the hour: each zone's controller reads the entitlement feed (zones concurrently), and
 /// grid_sim's runs of each zone-hour are prepared with exactly those vehicles entitled (and
-/// without Priority Pass for the baseline): the jobs of the queue ([`crate::zone_hours`]) that
+/// without Priority Pass for the baseline): the jobs of the queue ([`crate::domain::zone_hours`]) that
 /// this process and any `backend worker` on the same database run.
 async fn prepare_hour(
     state: &AppState,
     run: Uuid,
     start: DateTime<Utc>,
     hour_data: Vec<ZoneBuys>,
-) -> AppResult<(Vec<crate::zone_hours::ZoneHourJob>, Vec<ZoneVehicles>)> {
+) -> AppResult<(
+    Vec<crate::domain::zone_hours::ZoneHourJob>,
+    Vec<ZoneVehicles>,
+)> {
     use futures::{StreamExt, TryStreamExt};
     let prepared: Vec<_> = futures::stream::iter(hour_data)
         .map(|zb| prepare_zone_sim(state, run, start, zb))
@@ -1087,7 +1094,7 @@ async fn finish_hour(
     state: &AppState,
     start: DateTime<Utc>,
     vehicles: Vec<ZoneVehicles>,
-    mut trips: HashMap<(String, DateTime<Utc>), crate::zone_hours::ZoneHourTrips>,
+    mut trips: HashMap<(String, DateTime<Utc>), crate::domain::zone_hours::ZoneHourTrips>,
 ) -> AppResult<Vec<SimulatedZoneHour>> {
     use futures::{StreamExt, TryStreamExt};
     let mut with_trips = Vec::with_capacity(vehicles.len());
@@ -1113,7 +1120,7 @@ async fn prepare_zone_sim(
     run: Uuid,
     start: DateTime<Utc>,
     zb: ZoneBuys,
-) -> AppResult<(crate::zone_hours::ZoneHourJob, ZoneVehicles)> {
+) -> AppResult<(crate::domain::zone_hours::ZoneHourJob, ZoneVehicles)> {
     let ZoneBuys {
         zi,
         zone,
@@ -1123,7 +1130,7 @@ async fn prepare_zone_sim(
         paid,
     } = zb;
     let zc = ZoneCode::parse(&zone).unwrap();
-    let feed = crate::entitlements::entitlements(state, &zc, state.clock.now()).await?;
+    let feed = crate::domain::entitlements::entitlements(state, &zc, state.clock.now()).await?;
     // Each entitled plate at its level: 1 for a pass, a grant's level (transit 2, emergency 3).
     let entitled: HashMap<String, (u8, bool)> = feed
         .entries
@@ -1145,12 +1152,12 @@ async fn prepare_zone_sim(
     }
     let mut cfg = arr.cfg.clone();
     cfg.entitlement = grid_sim::Entitlement::Levels(levels);
-    cfg.level_weights = crate::grants::LEVEL_WEIGHTS.to_vec();
-    cfg.preempt_level = Some(crate::grants::PREEMPT_LEVEL);
+    cfg.level_weights = crate::domain::grants::LEVEL_WEIGHTS.to_vec();
+    cfg.preempt_level = Some(crate::domain::grants::PREEMPT_LEVEL);
     let mut base = arr.cfg.clone();
     base.controller = grid_sim::ControllerKind::MaxPressure;
     base.entitlement = grid_sim::Entitlement::Exact(vec![]);
-    let job = crate::zone_hours::ZoneHourJob {
+    let job = crate::domain::zone_hours::ZoneHourJob {
         run,
         zone: zone.clone(),
         start,
@@ -1176,11 +1183,11 @@ async fn finish_zone_sim(
     state: &AppState,
     start: DateTime<Utc>,
     sim: ZoneVehicles,
-    trips: crate::zone_hours::ZoneHourTrips,
+    trips: crate::domain::zone_hours::ZoneHourTrips,
 ) -> AppResult<SimulatedZoneHour> {
     let (dets, outcomes) = vehicle_outcomes(&sim, start, &trips.pp, &trips.mp);
-    for chunk in dets.chunks(crate::entitlements::MAX_DETECTIONS) {
-        crate::entitlements::store_detections(state, None, chunk).await?;
+    for chunk in dets.chunks(crate::domain::entitlements::MAX_DETECTIONS) {
+        crate::domain::entitlements::store_detections(state, None, chunk).await?;
     }
     Ok(SimulatedZoneHour {
         zi: sim.zi,
@@ -1195,13 +1202,16 @@ async fn finish_zone_sim(
 fn vehicle_outcomes(
     sim: &ZoneVehicles,
     start: DateTime<Utc>,
-    pp: &[crate::zone_hours::Trip],
-    mp: &[crate::zone_hours::Trip],
-) -> (Vec<crate::entitlements::Detection>, Vec<VehicleOutcome>) {
+    pp: &[crate::domain::zone_hours::Trip],
+    mp: &[crate::domain::zone_hours::Trip],
+) -> (
+    Vec<crate::domain::entitlements::Detection>,
+    Vec<VehicleOutcome>,
+) {
     let arr = &sim.arr;
     let mut dets = Vec::new();
     let mut outcomes = Vec::new();
-    let by_id = |trips: &[crate::zone_hours::Trip]| {
+    let by_id = |trips: &[crate::domain::zone_hours::Trip]| {
         let mut v = vec![usize::MAX; arr.n_spawns];
         for (i, t) in trips.iter().enumerate() {
             if (t.0 as usize) < v.len() {
@@ -1221,7 +1231,7 @@ fn vehicle_outcomes(
         if t.3 {
             let seen = start
                 + chrono::Duration::milliseconds((v.second.clamp(0.0, 3599.0) * 1000.0) as i64);
-            dets.push(crate::entitlements::Detection {
+            dets.push(crate::domain::entitlements::Detection {
                 plate: twin_plate(sim.persons[j]),
                 zone: sim.zone.clone(),
                 seen_at: seen.to_rfc3339(),
@@ -1263,7 +1273,7 @@ impl DayTally {
     fn add(
         &mut self,
         plan: &DayPlan,
-        settled: Vec<(SimulatedZoneHour, crate::settlement::Settlement)>,
+        settled: Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>,
         progress: &(dyn Fn(usize, usize) + Send + Sync),
     ) {
         for (zh, s) in settled {
@@ -1283,7 +1293,7 @@ async fn settle_hour(
     plan: &DayPlan,
     start: DateTime<Utc>,
     hour: Vec<SimulatedZoneHour>,
-) -> AppResult<Vec<(SimulatedZoneHour, crate::settlement::Settlement)>> {
+) -> AppResult<Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>> {
     let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let mut chains: Vec<Vec<SimulatedZoneHour>> = (0..plan.groups).map(|_| Vec::new()).collect();
     for zh in hour {
@@ -1294,9 +1304,11 @@ async fn settle_hour(
         for zh in chain {
             let zc =
                 ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            let s = match crate::settlement::settle_slot(state, &zc, st, "simulated day").await? {
-                crate::settlement::Outcome::Settled(s)
-                | crate::settlement::Outcome::AlreadySettled(s) => s,
+            let s = match crate::domain::settlement::settle_slot(state, &zc, st, "simulated day")
+                .await?
+            {
+                crate::domain::settlement::Outcome::Settled(s)
+                | crate::domain::settlement::Outcome::AlreadySettled(s) => s,
             };
             out.push((zh, s));
         }
@@ -1315,7 +1327,7 @@ async fn settle_hour(
 fn zone_hour_result(
     zh: &SimulatedZoneHour,
     start: DateTime<Utc>,
-    s: &crate::settlement::Settlement,
+    s: &crate::domain::settlement::Settlement,
     pop: &market_sim::Population,
     drivers: &mut Vec<DriverOutcome>,
 ) -> ZoneHour {
@@ -1514,7 +1526,7 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     // Validate the cheap parts now so that a bad request is a 4xx, not a failed run.
     crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
     if let Some(c) = &req.city {
-        crate::cities::zones_of(c)?;
+        crate::domain::cities::zones_of(c)?;
     }
     check_request(&req)?;
     if !state.clock.is_simulated() {
@@ -1688,77 +1700,6 @@ pub async fn request_cancel(state: &AppState, id: Uuid) -> AppResult<()> {
         ));
     }
     Ok(())
-}
-
-pub mod api {
-    use axum::extract::State;
-    use axum::http::StatusCode;
-
-    use super::*;
-    use crate::auth::Admin;
-    use crate::extract::{ApiJson, ApiPath};
-
-    #[derive(Debug, Serialize, utoipa::ToSchema)]
-    pub struct Started {
-        pub id: Uuid,
-    }
-
-    #[utoipa::path(post, path = "/api/v1/admin/simulations", tag = "simulation", request_body = SimRequest,
-        responses((status = 202, body = Started, description = "started; whether the zones exist is checked by the run itself"),
-                  (status = 409, body = crate::error::Problem, description = "the clock is not simulated, or a simulated day is already running"),
-                  (status = 422, body = crate::error::Problem, description = "a field is refused, `field` names it (also `to_hour`: hours satisfy from_hour < to_hour)")), security(("bearer" = [])))]
-    pub async fn post_simulation(
-        State(state): State<AppState>,
-        Admin(admin): Admin,
-        ApiJson(req): ApiJson<SimRequest>,
-    ) -> AppResult<(StatusCode, axum::Json<Started>)> {
-        let id = start(&state, req.clone()).await?;
-        let mut conn = state.pool.acquire().await?;
-        crate::audit::record(
-            &mut conn,
-            &admin,
-            "simulation.start",
-            &id.to_string(),
-            serde_json::to_value(&req).unwrap(),
-            state.clock.now(),
-        )
-        .await?;
-        Ok((StatusCode::ACCEPTED, axum::Json(Started { id })))
-    }
-
-    fn parse_id(raw: &str) -> AppResult<Uuid> {
-        Uuid::parse_str(raw.trim()).map_err(|_| AppError::not_found("simulation"))
-    }
-
-    #[utoipa::path(get, path = "/api/v1/admin/simulations/{id}", tag = "simulation", params(("id" = String, Path)),
-        responses((status = 200, body = SimRun), (status = 404, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn get_simulation(
-        State(state): State<AppState>,
-        Admin(_): Admin,
-        ApiPath(id): ApiPath<String>,
-    ) -> AppResult<axum::Json<SimRun>> {
-        Ok(axum::Json(load(&state, parse_id(&id)?).await?))
-    }
-
-    #[utoipa::path(post, path = "/api/v1/admin/simulations/{id}/cancel", tag = "simulation", params(("id" = String, Path)),
-        responses((status = 202), (status = 404, body = crate::error::Problem, description = "no such simulation"), (status = 409, body = crate::error::Problem)), security(("bearer" = [])))]
-    pub async fn post_cancel(
-        State(state): State<AppState>,
-        Admin(_): Admin,
-        ApiPath(id): ApiPath<String>,
-    ) -> AppResult<StatusCode> {
-        request_cancel(&state, parse_id(&id)?).await?;
-        Ok(StatusCode::ACCEPTED)
-    }
-
-    /// The routes of the simulated day (each declared once, for the router and the OpenAPI document).
-    pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-        use utoipa_axum::routes;
-        utoipa_axum::router::OpenApiRouter::new()
-            .routes(routes!(post_simulation))
-            .routes(routes!(get_simulation))
-            .routes(routes!(post_cancel))
-    }
 }
 
 #[cfg(test)]

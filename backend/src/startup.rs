@@ -17,8 +17,8 @@ use tower_http::trace::TraceLayer;
 
 static X_REQUEST_ID: axum::http::HeaderName = axum::http::HeaderName::from_static("x-request-id");
 
-use crate::error::{AppError, REQUEST_ID};
-use crate::extract::MAX_BODY_BYTES;
+use crate::api::error::{AppError, REQUEST_ID};
+use crate::api::extract::MAX_BODY_BYTES;
 use crate::infra::config::Config;
 use crate::state::AppState;
 
@@ -81,7 +81,7 @@ async fn healthz(axum::extract::State(state): axum::extract::State<AppState>) ->
 pub fn api_router() -> Router<AppState> {
     let (router, api) = api_routes().split_for_parts();
     let mut api = serde_json::to_value(&api).expect("the OpenAPI document serializes");
-    crate::openapi::complete(&mut api);
+    crate::api::openapi::complete(&mut api);
     let api = std::sync::Arc::new(api);
     router
         .route(
@@ -92,44 +92,21 @@ pub fn api_router() -> Router<AppState> {
             }),
         )
         .route("/healthz", get(healthz))
-        .route("/metrics", get(crate::monitoring::get_metrics))
-        .route("/api/v1/admin/clock", post(crate::clock_api::post_clock))
+        .route("/metrics", get(crate::domain::monitoring::get_metrics))
+        .route("/api/v1/admin/clock", post(crate::api::clock::post_clock))
 }
 
 /// The whole OpenAPI document, as served at `GET /api/openapi.json`.
 pub fn openapi_document() -> serde_json::Value {
     let mut api = serde_json::to_value(api_routes().split_for_parts().1)
         .expect("the OpenAPI document serializes");
-    crate::openapi::complete(&mut api);
+    crate::api::openapi::complete(&mut api);
     api
 }
 
-/// The documented routes of the API, concept by concept.
+/// The documented routes of the API (see [`crate::api::routes`]).
 pub fn api_routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use crate::{
-        audit, auth, clock_api, entitlements, grants, passes, payments, policy, pricing, quotes,
-        reports, settlement, simulate, vehicles, wallet, zones,
-    };
-    utoipa_axum::router::OpenApiRouter::with_openapi(crate::openapi::base())
-        .merge(auth::routes())
-        .merge(vehicles::routes())
-        .merge(zones::routes())
-        .merge(quotes::routes())
-        .merge(passes::routes())
-        .merge(crate::route_passes::routes())
-        .merge(wallet::routes())
-        .merge(payments::routes())
-        .merge(entitlements::routes())
-        .merge(grants::routes())
-        .merge(policy::routes())
-        .merge(pricing::routes())
-        .merge(settlement::routes())
-        .merge(reports::routes())
-        .merge(crate::low_income::routes())
-        .merge(crate::statements::routes())
-        .merge(simulate::api::routes())
-        .merge(audit::routes())
-        .merge(clock_api::routes())
+    crate::api::routes()
 }
 
 /// A panicking handler answers a 500 problem body with the request id (and is logged), instead

@@ -18,17 +18,17 @@ pub struct AppState {
     pub clock: Clock,
     pub login_limiter: Arc<crate::infra::rate_limit::RateLimiter>,
     pub signup_limiter: Arc<crate::infra::rate_limit::RateLimiter>,
-    pub delay_cache: crate::sweeps::Cache,
-    pub feed_cache: Arc<crate::feed_cache::FeedCache>,
-    pub sessions: Arc<crate::sessions::SessionCache>,
+    pub delay_cache: crate::domain::sweeps::Cache,
+    pub feed_cache: Arc<crate::domain::feed_cache::FeedCache>,
+    pub sessions: Arc<crate::domain::sessions::SessionCache>,
     /// One-step purchases gathered into group commits (one batch per driver at a time).
     pub buys: Buys,
 }
 
-/// The batcher of one-step purchases (see [`crate::one_step`] and [`crate::infra::group_commit`]).
+/// The batcher of one-step purchases (see [`crate::domain::one_step`] and [`crate::infra::group_commit`]).
 pub type Buys = crate::infra::group_commit::GroupCommit<
-    crate::one_step::Buy,
-    Result<crate::one_step::Outcome, sqlx::Error>,
+    crate::domain::one_step::Buy,
+    Result<crate::domain::one_step::Outcome, sqlx::Error>,
     uuid::Uuid,
 >;
 
@@ -37,15 +37,17 @@ fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
     crate::infra::group_commit::GroupCommit::new(
         config.group_commit_max,
         config.group_commit_lanes,
-        |b: &crate::one_step::Buy| b.user_id,
+        |b: &crate::domain::one_step::Buy| b.user_id,
         crate::infra::telemetry::purchase_batch,
-        Arc::new(move |batch: Vec<crate::one_step::Buy>| {
+        Arc::new(move |batch: Vec<crate::domain::one_step::Buy>| {
             let (pool, clock) = (pool.clone(), clock.clone());
-            Box::pin(async move { crate::one_step::execute(&pool, &batch, clock.now()).await })
+            Box::pin(
+                async move { crate::domain::one_step::execute(&pool, &batch, clock.now()).await },
+            )
         }),
     )
     // A batch locks its slots' rows until its commit is flushed: two lanes never take one slot.
-    .with_place(crate::one_step::Buy::slot_hash)
+    .with_place(crate::domain::one_step::Buy::slot_hash)
 }
 
 impl AppState {
@@ -65,7 +67,7 @@ impl AppState {
             signup_limiter: Arc::new(crate::infra::rate_limit::RateLimiter::new(
                 config.signup_rate_per_min,
             )),
-            delay_cache: crate::sweeps::Cache::new(64),
+            delay_cache: crate::domain::sweeps::Cache::new(64),
             feed_cache: Default::default(),
             sessions: Default::default(),
             config: Arc::new(config),

@@ -2,20 +2,22 @@
 //! worker` runs the same loop alone, on any machine that reaches the database. Each tick it
 //! settles the slots that have ended, expires unclaimed rebates past 90 days, releases expired
 //! quotes, queues forecasts for slots whose sales moved, and runs ready jobs of the queue
-//! ([`crate::jobs`]), dispatching each by its kind.
+//! ([`crate::domain::jobs`]), dispatching each by its kind.
 
 use std::time::Duration;
 
-use crate::error::AppResult;
-use crate::jobs::{self, Job, FORECAST};
+use crate::api::error::AppResult;
+use crate::domain::jobs::{self, Job, FORECAST};
 use crate::state::AppState;
 
 async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
     match job.kind.as_str() {
-        FORECAST => crate::forecasts::run_job(state, &job.payload)
+        FORECAST => crate::domain::forecasts::run_job(state, &job.payload)
             .await
             .map_err(|e| e.to_string()),
-        crate::zone_hours::ZONE_HOUR => crate::zone_hours::run_job(state, &job.payload).await,
+        crate::domain::zone_hours::ZONE_HOUR => {
+            crate::domain::zone_hours::run_job(state, &job.payload).await
+        }
         other => Err(format!("unknown job kind {other}")),
     }
 }
@@ -36,18 +38,18 @@ pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
 
 /// One worker tick: settle ended slots, expire old unclaimed rebates, run ready jobs.
 pub async fn tick(state: &AppState) -> AppResult<()> {
-    crate::settlement::settle_due(state).await?;
-    crate::settlement::expire_unclaimed(state).await?;
+    crate::domain::settlement::settle_due(state).await?;
+    crate::domain::settlement::expire_unclaimed(state).await?;
     let mut conn = state.pool.acquire().await?;
-    crate::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
+    crate::domain::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
     drop(conn);
-    crate::forecasts::enqueue_drifted(state).await?;
+    crate::domain::forecasts::enqueue_drifted(state).await?;
     run_ready(state, 50).await?;
     Ok(())
 }
 
 /// The worker loop (stops when `stop` resolves): a tick every second and, beside it, the
-/// simulated days' zone-hours ([`crate::zone_hours`]), polled every 100 ms and run as many at a
+/// simulated days' zone-hours ([`crate::domain::zone_hours`]), polled every 100 ms and run as many at a
 /// time as the machine has cores (a tick busy with forecasts does not hold them up).
 pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output = ()>) {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -73,7 +75,7 @@ pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output =
                 .map(|n| n.get())
                 .unwrap_or(1);
             loop {
-                let ran = match crate::zone_hours::run_ready(&state, parallel).await {
+                let ran = match crate::domain::zone_hours::run_ready(&state, parallel).await {
                     Ok(n) => n,
                     Err(e) => {
                         tracing::warn!(error = %e, "zone-hour jobs failed");

@@ -115,9 +115,9 @@ async fn metrics_need_the_token_and_count_requests_purchases_detections_jobs_and
 
     // A queued job, and an ended zone-hour waiting for settlement.
     let mut conn = app.state.pool.acquire().await.unwrap();
-    backend::jobs::enqueue(
+    backend::domain::jobs::enqueue(
         &mut conn,
-        backend::jobs::FORECAST,
+        backend::domain::jobs::FORECAST,
         "metrics-test",
         json!({}),
         Utc::now() + Duration::days(30),

@@ -679,7 +679,7 @@ mod load {
         .fetch_one(&pool)
         .await
         .unwrap();
-        let (u, w) = backend::ledger::audit(&mut pool.acquire().await.unwrap())
+        let (u, w) = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap())
             .await
             .unwrap();
         a.unbalanced_txns = u;

@@ -940,7 +940,7 @@ fn fuzzed_json_bodies_never_get_a_server_error_and_every_refusal_is_a_problem() 
     }
     rt.block_on(async {
         let pool = s.pool().await;
-        let (u, w) = backend::ledger::audit(&mut pool.acquire().await.unwrap())
+        let (u, w) = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap())
             .await
             .unwrap();
         assert_eq!((u, w), (0, 0));

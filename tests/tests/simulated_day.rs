@@ -280,7 +280,7 @@ async fn a_short_simulated_day_sells_within_capacity_entitles_buyers_and_reconci
         revenue
     );
     assert_eq!(rep["ledger"]["reconciles"], true, "{}", rep["ledger"]);
-    let (unbalanced, wallets) = backend::ledger::audit(&mut pool.acquire().await.unwrap())
+    let (unbalanced, wallets) = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap())
         .await
         .unwrap();
     assert_eq!((unbalanced, wallets), (0, 0));

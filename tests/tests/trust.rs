@@ -23,7 +23,7 @@ async fn count(s: &Server, sql: &str) -> i64 {
 
 async fn ledger_audit(s: &Server) -> (i64, i64) {
     let pool = s.pool().await;
-    let a = backend::ledger::audit(&mut pool.acquire().await.unwrap())
+    let a = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap())
         .await
         .unwrap();
     pool.close().await;
@@ -382,7 +382,7 @@ async fn a_rogue_or_revoked_device_cannot_report_for_foreign_zones_or_rewrite_se
 fn signed(body: &str, secret: &str, t: i64) -> String {
     format!(
         "t={t},v1={}",
-        backend::payments::sign(secret, t, body.as_bytes())
+        backend::domain::payments::sign(secret, t, body.as_bytes())
     )
 }
 

@@ -201,7 +201,7 @@ async fn a_day_on_two_workers_with_one_killed_and_one_claim_abandoned_equals_the
             .await
             .unwrap();
     assert_eq!(settled, ZONE_HOURS);
-    let (unbalanced, off) = backend::ledger::audit(&mut pool.acquire().await.unwrap())
+    let (unbalanced, off) = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap())
         .await
         .unwrap();
     assert_eq!((unbalanced, off), (0, 0));

@@ -226,7 +226,7 @@ struct Env {
     group_commit_max: u16,
 }
 
-/// `PP_SWEEP`: the grid_sim sweep behind pricing (`crate::sweeps::SweepParams::chosen` gives its
+/// `PP_SWEEP`: the grid_sim sweep behind pricing (`crate::domain::sweeps::SweepParams::chosen` gives its
 /// parameters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum SweepChoice {
@@ -395,7 +395,7 @@ pub fn load_or_create_secret(data_dir: &std::path::Path) -> std::io::Result<Stri
     std::fs::create_dir_all(data_dir)?;
     let secret: String = {
         let bytes: [u8; 32] = rand::random();
-        crate::domain::hex(&bytes)
+        crate::infra::hex(&bytes)
     };
     // create_new: two processes starting at once never overwrite each other's secret.
     match std::fs::OpenOptions::new()

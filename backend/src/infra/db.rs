@@ -99,3 +99,24 @@ mod tests {
         );
     }
 }
+
+/// True when a database error is a unique-constraint violation of `constraint` (any, if None).
+pub fn is_unique_violation(e: &sqlx::Error, constraint: Option<&str>) -> bool {
+    match e {
+        sqlx::Error::Database(db) => {
+            db.code().as_deref() == Some("23505")
+                && constraint.is_none_or(|c| db.constraint() == Some(c))
+        }
+        _ => false,
+    }
+}
+
+/// True when a database error is a CHECK violation of `constraint`.
+pub fn is_check_violation(e: &sqlx::Error, constraint: &str) -> bool {
+    match e {
+        sqlx::Error::Database(db) => {
+            db.code().as_deref() == Some("23514") && db.constraint() == Some(constraint)
+        }
+        _ => false,
+    }
+}

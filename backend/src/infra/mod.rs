@@ -1,6 +1,5 @@
 //! Infrastructure, at the bottom of the backend: what every concept runs on and none of them is
-//! about. It imports nothing of the service above it but the parse-once types of
-//! [`crate::domain`].
+//! about. It imports nothing of the service above it.
 //!
 //! - [`config`]: typed configuration from `PP_*` environment variables (clap's `env`).
 //! - [`db`]: the connection pool and migrations; [`pg_cluster`]: the private PostgreSQL cluster
@@ -19,3 +18,8 @@ pub mod group_commit;
 pub mod pg_cluster;
 pub mod rate_limit;
 pub mod telemetry;
+
+/// Lower-case hexadecimal of bytes (secrets, signatures, fingerprints).
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}

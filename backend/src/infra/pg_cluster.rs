@@ -97,7 +97,7 @@ host all all ::1/128 scram-sha-256\n";
 
 fn random_password() -> String {
     let bytes: [u8; 24] = rand::random();
-    crate::domain::hex(&bytes)
+    crate::infra::hex(&bytes)
 }
 
 /// Write `content` to `path` with mode 0600 (replacing it).

@@ -1,5 +1,5 @@
 //! Operational metrics: what an operator's Prometheus scrapes from `GET /metrics` (the route and
-//! its database gauges are in [`crate::monitoring`]). One process-wide recorder (the `metrics`
+//! its database gauges are in [`crate::domain::monitoring`]). One process-wide recorder (the `metrics`
 //! facade with the Prometheus exporter's recorder); the concepts call the small functions below,
 //! so every metric's name and labels are written in one place.
 //!

@@ -15,11 +15,11 @@ use super::page::{
     PageResult,
 };
 use super::svg::{self, Bar, BarChart, LineChart, Series};
+use crate::api::error::AppError;
+use crate::domain::zones::{self, Zone};
 use crate::domain::{parse_date, ZoneCode};
-use crate::error::AppError;
 use crate::infra::city_clock::CityTz;
 use crate::state::AppState;
-use crate::zones::{self, Zone};
 
 fn date_or_today(state: &AppState, raw: Option<&str>) -> (NaiveDate, FormError) {
     match raw.map(str::trim).filter(|s| !s.is_empty()) {
@@ -75,7 +75,7 @@ pub struct DashQuery {
 
 async fn render_dashboard(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     q: DashQuery,
     error: FormError,
     form: ZoneFormValues,
@@ -455,7 +455,7 @@ pub async fn zone_day(
     };
     let now = state.clock.now();
     let (day0, day1) = state.config.city_tz.day_range(date);
-    let settled: Vec<_> = crate::settlement::list(&state, day0, day1, Some(&zone.code))
+    let settled: Vec<_> = crate::domain::settlement::list(&state, day0, day1, Some(&zone.code))
         .await?
         .into_iter()
         .map(|s| s.start)
@@ -532,7 +532,7 @@ struct AuditPage {
 }
 
 pub async fn audit(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let entries = crate::audit::list(&state, 500)
+    let entries = crate::domain::audit::list(&state, 500)
         .await?
         .into_iter()
         .map(|e| AuditRow {

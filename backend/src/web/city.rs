@@ -16,10 +16,10 @@ use super::page::{
     FormError, Layout, PageError, PageResult,
 };
 use super::svg::{self, Bar, BarChart, Heatmap, LineChart, Series};
+use crate::api::error::AppError;
+use crate::domain::pricing::{self, PricingRun, RunSlot};
 use crate::domain::{parse_date, SlotStart, ZoneCode};
-use crate::error::AppError;
 use crate::infra::city_clock::CityTz;
-use crate::pricing::{self, PricingRun, RunSlot};
 use crate::state::AppState;
 
 fn usd(v: f64) -> String {
@@ -253,7 +253,7 @@ struct PricingIndex {
 
 async fn render_pricing_index(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     date: String,
     error: FormError,
     status: StatusCode,
@@ -379,7 +379,11 @@ fn run_rows(tz: &CityTz, slots: &[&RunSlot]) -> Vec<RunSlotRow> {
             trips: format!("{:.0}", s.trips_per_h),
             gamma: format!("{:.2}", s.gamma),
             tau: format!("{:.2}", s.tau),
-            price: match s.tiers.iter().find(|t| t.level == crate::tiers::EXPRESS) {
+            price: match s
+                .tiers
+                .iter()
+                .find(|t| t.level == crate::domain::tiers::EXPRESS)
+            {
                 Some(x) => format!(
                     "{} · express {} × {}",
                     money(s.price_cents),
@@ -407,7 +411,7 @@ fn run_rows(tz: &CityTz, slots: &[&RunSlot]) -> Vec<RunSlotRow> {
 
 async fn render_run(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     id: Uuid,
     zone: Option<String>,
     flash: Option<String>,
@@ -712,8 +716,8 @@ pub async fn save_policy(
     CsrfForm(f): CsrfForm<PolicyForm>,
 ) -> PageResult {
     let zone = ZoneCode::parse(&code).map_err(|_| PageError::not_found("zone").for_user(&u))?;
-    let parsed = (|| -> Result<crate::policy::PolicyUpsert, FormError> {
-        Ok(crate::policy::PolicyUpsert {
+    let parsed = (|| -> Result<crate::domain::policy::PolicyUpsert, FormError> {
+        Ok(crate::domain::policy::PolicyUpsert {
             scenario: f
                 .scenario
                 .trim()
@@ -745,7 +749,7 @@ pub async fn save_policy(
         })
     })();
     let result = match parsed {
-        Ok(req) => crate::policy::save(&state, &u, &zone, &req)
+        Ok(req) => crate::domain::policy::save(&state, &u, &zone, &req)
             .await
             .map_err(|e| match e {
                 e @ (AppError::Invalid { .. } | AppError::Conflict { .. }) => {
@@ -791,7 +795,7 @@ pub type PolicyValues = (
 /// The policy form's current values (see [`PolicyValues`]).
 pub async fn policy_values(state: &AppState, zone: &str) -> Result<PolicyValues, AppError> {
     let mut conn = state.pool.acquire().await?;
-    let p = crate::policy::load(&mut conn, zone).await?;
+    let p = crate::domain::policy::load(&mut conn, zone).await?;
     let o = |v: Option<f64>| v.map(|x| format!("{x}")).unwrap_or_default();
     Ok((
         p.scenario,
@@ -836,7 +840,7 @@ pub async fn settle(
     let Ok(start) = SlotStart::parse(&f.start) else {
         return Ok(back_err("Choose an hour that has ended.".into()));
     };
-    match crate::settlement::settle_slot(&state, &zone, start, &u.email).await {
+    match crate::domain::settlement::settle_slot(&state, &zone, start, &u.email).await {
         Ok(_) => {
             let d = state.config.city_tz.date_of(start.at());
             Ok(see_other(&format!(
@@ -983,7 +987,7 @@ pub async fn finance(
         Ok(r) => (r, FormError::default()),
         Err((r, e)) => (r, e),
     };
-    let report = crate::reports::payout_report(
+    let report = crate::domain::reports::payout_report(
         &state,
         day_start(&state, r.from),
         day_start(&state, r.to),
@@ -1068,14 +1072,14 @@ pub async fn payouts_csv(
     let r = range(&state, &q).map_err(|(_, e)| {
         PageError::new(StatusCode::BAD_REQUEST, "Bad report range", e.message).for_user(&u)
     })?;
-    let report = crate::reports::payout_report(
+    let report = crate::domain::reports::payout_report(
         &state,
         day_start(&state, r.from),
         day_start(&state, r.to),
         r.zone.as_deref(),
     )
     .await?;
-    let body = crate::reports::to_csv(&report, &state.config.city_tz);
+    let body = crate::domain::reports::to_csv(&report, &state.config.city_tz);
     let name = format!(
         "attachment; filename=\"payouts-{}-{}.csv\"",
         r.from.format("%Y%m%d"),

@@ -7,7 +7,7 @@ use axum::http::StatusCode;
 
 use super::driver::stamp;
 use super::page::{render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageResult};
-use crate::error::AppError;
+use crate::api::error::AppError;
 use crate::state::AppState;
 
 pub struct DeviceRow {
@@ -32,14 +32,14 @@ struct DevicesPage {
 
 async fn page(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     status: StatusCode,
     error: FormError,
     name: String,
     picked: &[String],
     created: Option<(String, String)>,
 ) -> PageResult {
-    let devices = crate::entitlements::list_devices(state)
+    let devices = crate::domain::entitlements::list_devices(state)
         .await?
         .into_iter()
         .map(|d| DeviceRow {
@@ -50,7 +50,7 @@ async fn page(
             revoked: d.revoked_at.map(|t| stamp(&state.config.city_tz, t)),
         })
         .collect();
-    let zones = crate::zones::list_zones(state)
+    let zones = crate::domain::zones::list_zones(state)
         .await?
         .into_iter()
         .map(|z| {
@@ -100,7 +100,7 @@ pub async fn create(
         .filter(|(k, _)| k == "zones")
         .map(|(_, v)| v.clone())
         .collect();
-    match crate::entitlements::create_device(&state, &u, &name, &zones).await {
+    match crate::domain::entitlements::create_device(&state, &u, &name, &zones).await {
         Ok(d) => {
             page(
                 &state,
@@ -131,6 +131,6 @@ pub async fn revoke(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("device"))?;
-    crate::entitlements::revoke_device(&state, &u, id).await?;
+    crate::domain::entitlements::revoke_device(&state, &u, id).await?;
     Ok(see_other("/admin/devices"))
 }

@@ -12,12 +12,12 @@ use super::page::{
     DriverPage, FormError, Layout, PageError, PageResult, Viewer,
 };
 use super::svg::{self, MapCell};
-use crate::auth::{self, ClientIp};
+use crate::api::error::AppError;
+use crate::domain::auth::{self, ClientIp};
+use crate::domain::zones::{self, Slot, Zone};
 use crate::domain::{parse_date, PassStatus, QuoteStatus, Role, SlotStatus, ZoneCode};
-use crate::error::AppError;
 use crate::infra::city_clock::CityTz;
 use crate::state::AppState;
-use crate::zones::{self, Slot, Zone};
 
 // ---------------------------------------------------------------- formatting helpers
 
@@ -298,7 +298,7 @@ pub async fn logout(
 #[template(path = "vehicles.html")]
 struct VehiclesPage {
     l: Layout,
-    vehicles: Vec<crate::vehicles::Vehicle>,
+    vehicles: Vec<crate::domain::vehicles::Vehicle>,
     error: FormError,
     plate: String,
     label: String,
@@ -309,7 +309,7 @@ pub async fn vehicles(
     DriverPage(u): DriverPage,
     Query(q): Query<MsgQuery>,
 ) -> PageResult {
-    let vehicles = crate::vehicles::list_vehicles(&state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(&state, u.id).await?;
     render(&VehiclesPage {
         l: Layout::new(Some(&u), "vehicles").flash(flash_text(q.msg.as_deref())),
         vehicles,
@@ -332,10 +332,10 @@ pub async fn add_vehicle(
     DriverPage(u): DriverPage,
     CsrfForm(f): CsrfForm<VehicleForm>,
 ) -> PageResult {
-    match crate::vehicles::add_vehicle(&state, u.id, &f.plate, Some(&f.label)).await {
+    match crate::domain::vehicles::add_vehicle(&state, u.id, &f.plate, Some(&f.label)).await {
         Ok(_) => Ok(see_other("/vehicles?msg=vehicle-added")),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
-            let vehicles = crate::vehicles::list_vehicles(&state, u.id).await?;
+            let vehicles = crate::domain::vehicles::list_vehicles(&state, u.id).await?;
             render_status(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 &VehiclesPage {
@@ -601,7 +601,7 @@ struct ZoneDayPage {
     prev: String,
     next: String,
     slots: Vec<SlotRow>,
-    vehicles: Vec<crate::vehicles::Vehicle>,
+    vehicles: Vec<crate::domain::vehicles::Vehicle>,
     error: FormError,
     chosen_start: String,
     chosen_vehicle: String,
@@ -670,7 +670,7 @@ async fn find_zone(state: &AppState, code: &str) -> Result<Option<Zone>, AppErro
 
 async fn render_zone_day(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     code: &str,
     date: NaiveDate,
     error: FormError,
@@ -682,7 +682,7 @@ async fn render_zone_day(
     };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let slots = zones::slots_for_day(state, &zc, date).await?;
-    let vehicles = crate::vehicles::list_vehicles(state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(state, u.id).await?;
     let rows = slot_rows(&state.config.city_tz, &slots, state.clock.now());
     let chosen_vehicle = if chosen.1.is_empty() {
         vehicles
@@ -772,7 +772,7 @@ pub async fn post_quote(
         )
         .await;
     }
-    match crate::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id)
+    match crate::domain::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id)
         .await
         .map_err(AppError::from)
     {
@@ -854,7 +854,7 @@ struct QuotePage {
 
 async fn render_quote(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     id: Uuid,
     error: FormError,
     status: StatusCode,
@@ -945,7 +945,7 @@ pub async fn buy(
     CsrfForm(f): CsrfForm<BuyForm>,
 ) -> PageResult {
     let quote_id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("quote").for_user(&u))?;
-    let key = match crate::passes::check_idempotency_key(Some(&f.idempotency_key)) {
+    let key = match crate::domain::passes::check_idempotency_key(Some(&f.idempotency_key)) {
         Ok(k) => format!("web-{k}"),
         Err(_) => {
             return render_quote(
@@ -958,7 +958,7 @@ pub async fn buy(
             .await
         }
     };
-    match crate::passes::purchase(&state, u.id, &key, &quote_id.to_string())
+    match crate::domain::passes::purchase(&state, u.id, &key, &quote_id.to_string())
         .await
         .map_err(AppError::from)
     {
@@ -1012,13 +1012,13 @@ pub struct PassesQuery {
 
 async fn render_passes(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     flash: Option<String>,
     error: FormError,
     status: StatusCode,
 ) -> PageResult {
     let now = state.clock.now();
-    let passes = crate::passes::list_passes(state, u.id)
+    let passes = crate::domain::passes::list_passes(state, u.id)
         .await?
         .into_iter()
         .map(|p| PassRow {
@@ -1054,9 +1054,11 @@ pub async fn passes(
 ) -> PageResult {
     let mut flash = None;
     if let Some(id) = q.cancelled.as_deref().and_then(|s| Uuid::parse_str(s).ok()) {
-        if let Ok(p) = crate::passes::get_pass(&state, u.id, id).await {
+        if let Ok(p) = crate::domain::passes::get_pass(&state, u.id, id).await {
             let route = match p.route_id {
-                Some(r) => crate::route_passes::get_route(&state, u.id, r).await.ok(),
+                Some(r) => crate::domain::route_passes::get_route(&state, u.id, r)
+                    .await
+                    .ok(),
                 None => None,
             };
             if p.status == PassStatus::Cancelled {
@@ -1090,7 +1092,7 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Empty>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
-    match crate::passes::cancel(&state, u.id, id)
+    match crate::domain::passes::cancel(&state, u.id, id)
         .await
         .map_err(AppError::from)
     {
@@ -1106,7 +1108,7 @@ pub async fn cancel(
 #[template(path = "receipt.html")]
 struct ReceiptPage {
     l: Layout,
-    pass: crate::passes::Pass,
+    pass: crate::domain::passes::Pass,
     zone_name: String,
     when: String,
     price: String,
@@ -1127,7 +1129,7 @@ pub async fn receipt(
     Query(q): Query<MsgQuery>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
-    let pass = match crate::passes::get_pass(&state, u.id, id).await {
+    let pass = match crate::domain::passes::get_pass(&state, u.id, id).await {
         Ok(p) => p,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pass").for_user(&u)),
         Err(e) => return Err(e.into()),
@@ -1220,14 +1222,14 @@ pub struct WalletQuery {
 
 async fn render_wallet(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     flash: Option<String>,
     error: FormError,
     amount: String,
     next: String,
     status: StatusCode,
 ) -> PageResult {
-    let w = crate::wallet::wallet_view(state, u.id).await?;
+    let w = crate::domain::wallet::wallet_view(state, u.id).await?;
     let mut totals: Vec<(String, String, usize)> = Vec::new();
     for label in ["Top-up", "Purchase", "Refund", "Rebate"] {
         let es: Vec<_> = w
@@ -1261,7 +1263,7 @@ async fn render_wallet(
         .collect();
     let rebates = super::statements::rebate_rows(
         &state.config.city_tz,
-        crate::reports::rebates_of(state, u.id).await?,
+        crate::domain::reports::rebates_of(state, u.id).await?,
     );
     let statements = super::statements::statement_months(
         &state.config.city_tz,
@@ -1281,7 +1283,7 @@ async fn render_wallet(
             rebates,
             statements,
             top_up_key: Uuid::new_v4().to_string(),
-            pending: crate::payments::pending(state, u.id)
+            pending: crate::domain::payments::pending(state, u.id)
                 .await?
                 .into_iter()
                 .map(|t| {
@@ -1355,7 +1357,7 @@ pub async fn top_up(
         }
         _ => format!("page-{}", Uuid::new_v4()),
     };
-    match crate::payments::request_top_up(&state, u.id, &key, cents).await {
+    match crate::domain::payments::request_top_up(&state, u.id, &key, cents).await {
         Ok(out) if out.top_up.status == crate::domain::TopUpStatus::Pending => {
             Ok(see_other("/wallet?msg=top-up-pending"))
         }

@@ -7,8 +7,8 @@ use axum::http::StatusCode;
 
 use super::driver::stamp;
 use super::page::{render_status, see_other, AdminPage, CsrfForm, FormError, Layout, PageResult};
-use crate::error::AppError;
-use crate::grants::{NewGrant, KINDS};
+use crate::api::error::AppError;
+use crate::domain::grants::{NewGrant, KINDS};
 use crate::state::AppState;
 
 pub struct GrantRow {
@@ -54,7 +54,7 @@ struct GrantsPage {
 
 fn row(
     tz: &crate::infra::city_clock::CityTz,
-    g: crate::grants::Grant,
+    g: crate::domain::grants::Grant,
     now: chrono::DateTime<chrono::Utc>,
 ) -> GrantRow {
     let status = match (g.ended_at, g.active_until) {
@@ -86,19 +86,19 @@ fn row(
 
 async fn page(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     status: StatusCode,
     error: FormError,
     f: Filled,
     created: Option<String>,
 ) -> PageResult {
     let now = state.clock.now();
-    let grants = crate::grants::list_grants(state, None, None)
+    let grants = crate::domain::grants::list_grants(state, None, None)
         .await?
         .into_iter()
         .map(|g| row(&state.config.city_tz, g, now))
         .collect();
-    let zones = crate::zones::list_zones(state)
+    let zones = crate::domain::zones::list_zones(state)
         .await?
         .into_iter()
         .map(|z| {
@@ -198,7 +198,9 @@ pub async fn create(
         level,
         note: Some(f.note.clone()),
     };
-    match crate::grants::create_grant(&state, crate::grants::Actor::Admin(&u), &req).await {
+    match crate::domain::grants::create_grant(&state, crate::domain::grants::Actor::Admin(&u), &req)
+        .await
+    {
         Ok(g) => {
             let msg = format!("{} granted ({}, level {})", g.plate, g.kind, g.level);
             page(
@@ -229,6 +231,6 @@ pub async fn end(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("grant"))?;
-    crate::grants::end_grant(&state, &u, id).await?;
+    crate::domain::grants::end_grant(&state, &u, id).await?;
     Ok(see_other("/admin/grants"))
 }

@@ -9,9 +9,9 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
-use crate::auth::{request_token, user_for_token, CurrentUser};
+use crate::api::error::AppError;
+use crate::domain::auth::{request_token, user_for_token, CurrentUser};
 use crate::domain::Role;
-use crate::error::AppError;
 use crate::state::AppState;
 
 /// What the layout (header, navigation, flash message) needs.

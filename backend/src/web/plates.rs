@@ -6,7 +6,7 @@ use axum::extract::{Path, State};
 
 use super::driver::stamp;
 use super::page::{money, render, see_other, AdminPage, CsrfForm, Layout, PageResult};
-use crate::error::AppError;
+use crate::api::error::AppError;
 use crate::state::AppState;
 
 pub struct PlateRow {
@@ -35,7 +35,7 @@ struct PlatesPage {
 }
 
 pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let rows = crate::vehicles::list_for_review(&state, 500)
+    let rows = crate::domain::vehicles::list_for_review(&state, 500)
         .await?
         .into_iter()
         .map(|v| PlateRow {
@@ -47,7 +47,7 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             held: money(v.held_cents),
         })
         .collect();
-    let drivers = crate::low_income::list_drivers(&state, 500)
+    let drivers = crate::domain::low_income::list_drivers(&state, 500)
         .await?
         .into_iter()
         .map(|d| DriverRow {
@@ -71,7 +71,7 @@ pub async fn verify(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("vehicle"))?;
-    crate::vehicles::verify_vehicle(&state, &u, id).await?;
+    crate::domain::vehicles::verify_vehicle(&state, &u, id).await?;
     Ok(see_other("/admin/plates"))
 }
 
@@ -84,6 +84,6 @@ pub async fn low_income(
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("user"))?;
     let verified = f.iter().any(|(k, v)| k == "verified" && v == "true");
-    crate::low_income::set_low_income(&state, &u, id, verified).await?;
+    crate::domain::low_income::set_low_income(&state, &u, id, verified).await?;
     Ok(see_other("/admin/plates#low-income"))
 }

@@ -1,4 +1,4 @@
-//! The driver's route pages (`crate::route_passes`): pick the zones of a trip on the map (a
+//! The driver's route pages (`crate::domain::route_passes`): pick the zones of a trip on the map (a
 //! checkbox per zone, laid out as the map's grid, so the keyboard reaches every one), one hour and
 //! one vehicle; see one price and the expected time saved over the route; buy it.
 
@@ -14,10 +14,10 @@ use super::page::{
     money, render_status, see_other, CsrfForm, DriverPage, FormError, Layout, PageError, PageResult,
 };
 use super::svg;
+use crate::api::error::AppError;
+use crate::domain::zones;
 use crate::domain::{parse_date, ZoneCode};
-use crate::error::AppError;
 use crate::state::AppState;
-use crate::zones;
 
 /// How far a trip drives through one zone: three blocks between signals 100 m apart (grid_sim's
 /// network), 0.3 km. The time saved in a zone is its forecast saving per km times this.
@@ -49,7 +49,7 @@ struct RoutePage {
     start: String,
     map_svg: String,
     grid: Vec<PickRow>,
-    vehicles: Vec<crate::vehicles::Vehicle>,
+    vehicles: Vec<crate::domain::vehicles::Vehicle>,
     chosen_vehicle: String,
     error: FormError,
 }
@@ -69,7 +69,7 @@ struct Picked<'a> {
 
 async fn render_route(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     p: Picked<'_>,
     error: FormError,
     status: StatusCode,
@@ -119,7 +119,7 @@ async fn render_route(
             grid.push(PickRow { cells });
         }
     }
-    let vehicles = crate::vehicles::list_vehicles(state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(state, u.id).await?;
     let chosen_vehicle = if p.vehicle.is_empty() {
         vehicles
             .first()
@@ -245,9 +245,11 @@ pub async fn post_quote(
         )
         .await;
     }
-    match crate::route_passes::create_route_quote(&state, u.id, &picked, &start, &vehicle, None)
-        .await
-        .map_err(AppError::from)
+    match crate::domain::route_passes::create_route_quote(
+        &state, u.id, &picked, &start, &vehicle, None,
+    )
+    .await
+    .map_err(AppError::from)
     {
         Ok(q) => Ok(see_other(&format!("/routes/quotes/{}", q.id))),
         Err(
@@ -321,7 +323,7 @@ fn seconds(s: f64) -> String {
 
 async fn render_quote(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     id: Uuid,
     error: FormError,
     status: StatusCode,
@@ -463,7 +465,7 @@ pub async fn buy(
     CsrfForm(f): CsrfForm<BuyForm>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("route quote").for_user(&u))?;
-    let Ok(key) = crate::passes::check_idempotency_key(Some(&f.idempotency_key)) else {
+    let Ok(key) = crate::domain::passes::check_idempotency_key(Some(&f.idempotency_key)) else {
         return render_quote(
             &state,
             &u,
@@ -473,7 +475,7 @@ pub async fn buy(
         )
         .await;
     };
-    match crate::passes::purchase(&state, u.id, &format!("web-{key}"), &id.to_string())
+    match crate::domain::passes::purchase(&state, u.id, &format!("web-{key}"), &id.to_string())
         .await
         .map_err(AppError::from)
     {
@@ -504,7 +506,7 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("route").for_user(&u))?;
-    match crate::route_passes::cancel_route(&state, u.id, id)
+    match crate::domain::route_passes::cancel_route(&state, u.id, id)
         .await
         .map_err(AppError::from)
     {

@@ -165,7 +165,7 @@ fn group_rows(groups: &[GroupStats]) -> Vec<Vec<String>> {
 
 async fn page(
     state: &AppState,
-    u: &crate::auth::CurrentUser,
+    u: &crate::domain::auth::CurrentUser,
     run: Option<simulate::SimRun>,
     error: FormError,
 ) -> PageResult {
@@ -173,10 +173,10 @@ async fn page(
         sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
             .fetch_all(&state.pool)
             .await
-            .map_err(crate::error::AppError::from)?;
+            .map_err(crate::api::error::AppError::from)?;
     let progress = match &run {
-        Some(r) => crate::zone_hours::progress(state, r.id).await?,
-        None => crate::zone_hours::Progress::default(),
+        Some(r) => crate::domain::zone_hours::progress(state, r.id).await?,
+        None => crate::domain::zone_hours::Progress::default(),
     };
     let run = run.map(|r| {
         let mut v = RunView {
@@ -278,10 +278,12 @@ async fn page(
         simulated_clock: state.clock.is_simulated(),
         default_date: tomorrow,
         zones,
-        cities: crate::cities::CITIES
+        cities: crate::domain::cities::CITIES
             .iter()
             .map(|c| {
-                let n = crate::cities::zones_of(c).map(|z| z.len()).unwrap_or(0);
+                let n = crate::domain::cities::zones_of(c)
+                    .map(|z| z.len())
+                    .unwrap_or(0);
                 (*c, format!("{c} ({n} zones)"))
             })
             .collect(),

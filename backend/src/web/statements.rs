@@ -6,9 +6,9 @@ use axum::extract::{Path, State};
 
 use super::driver::{stamp, when};
 use super::page::{money, render, DriverPage, Layout, PageError, PageResult};
-use crate::reports::RebateLine;
+use crate::domain::reports::RebateLine;
+use crate::domain::statements::{self, Month};
 use crate::state::AppState;
-use crate::statements::{self, Month};
 
 /// A rebate line of the wallet page: the share and the zone-hour's figures behind it.
 pub struct RebateRow {

@@ -121,7 +121,7 @@ async fn local_days_across_daylight_saving_changes_price_23_and_25_local_hours()
     app.set_clock(tz.day_range(fall).1 + Duration::hours(1));
     let z1 = ZoneCode::parse("Z1").unwrap();
     for s in &ones {
-        backend::settlement::settle_slot(
+        backend::domain::settlement::settle_slot(
             &app.state,
             &z1,
             SlotStart::from_datetime(*s).unwrap(),

@@ -401,7 +401,7 @@ async fn a_slot_with_grants_sells_at_most_capacity_minus_granted() {
             .bind(start)
             .execute(&app.state.pool)
             .await;
-    assert!(backend::error::is_check_violation(
+    assert!(backend::infra::db::is_check_violation(
         &direct.unwrap_err(),
         "slots_not_oversold_granted"
     ));

@@ -30,7 +30,7 @@ pub async fn spawn_app_with(f: impl FnOnce(&mut Config)) -> TestApp {
     f(&mut config);
     let app = Application::build(config).await.expect("build app");
     let state = app.state().clone();
-    backend::ledger::ensure_system_accounts(
+    backend::domain::ledger::ensure_system_accounts(
         &mut state.pool.acquire().await.unwrap(),
         state.clock.now(),
     )
@@ -141,11 +141,13 @@ impl TestApp {
             .execute(&mut *tx)
             .await
             .unwrap();
-        backend::ledger::open_wallet(&mut tx, id, now)
+        backend::domain::ledger::open_wallet(&mut tx, id, now)
             .await
             .unwrap();
         tx.commit().await.unwrap();
-        let (token, _) = backend::auth::open_session(&self.state, id).await.unwrap();
+        let (token, _) = backend::domain::auth::open_session(&self.state, id)
+            .await
+            .unwrap();
         (token, id)
     }
 
@@ -247,7 +249,7 @@ impl TestApp {
 
     /// Ledger invariants: (unbalanced transactions, wallets differing from their entries).
     pub async fn ledger_audit(&self) -> (i64, i64) {
-        backend::ledger::audit(&mut self.state.pool.acquire().await.unwrap())
+        backend::domain::ledger::audit(&mut self.state.pool.acquire().await.unwrap())
             .await
             .unwrap()
     }

@@ -2,8 +2,8 @@
 //! the other drivers' rebates are those of the full price, the ledger audit stays (0, 0)), and a
 //! driver's monthly statement reconciles with the ledger to the cent (JSON, CSV and page).
 use crate::helpers::*;
+use backend::domain::settlement::{city_part, split_equal};
 use backend::domain::Role;
-use backend::settlement::{city_part, split_equal};
 use chrono::{DateTime, Duration, TimeZone, Utc};
 use serde_json::{json, Value};
 

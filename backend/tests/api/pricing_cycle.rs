@@ -304,7 +304,10 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     );
     // The worker does not settle it again.
     assert!(
-        backend::settlement::settle_due(&app.state).await.unwrap() >= 1,
+        backend::domain::settlement::settle_due(&app.state)
+            .await
+            .unwrap()
+            >= 1,
         "the other ended slots of the day get settled"
     );
     assert_eq!(app.count("SELECT count(*) FROM settlements WHERE zone = 'Z1' AND start_at = (SELECT min(start_at) + interval '8 hours' FROM slots WHERE zone = 'Z1')").await, 1);
@@ -312,7 +315,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     // NOBUY1 and NOBUY2's owner got exactly their two shares, once, in one ledger entry. Plates
     // in ascending order get the extra cents: NOBUY1 < NOBUY2 < UNREG1 < UNREG2.
     let pool = revenue - city;
-    let shares = backend::settlement::split_equal(pool, 4);
+    let shares = backend::domain::settlement::split_equal(pool, 4);
     assert_eq!(app.balance(&other).await, shares[0] + shares[1]);
     let statement = app.get("/api/v1/rebates", Some(&other)).await;
     let mut got: Vec<i64> = statement
@@ -419,7 +422,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     }
     // After 90 days, UNREG2's share reverts to the city.
     app.set_clock(start + chrono::Duration::days(91));
-    let expired = backend::settlement::expire_unclaimed(&app.state)
+    let expired = backend::domain::settlement::expire_unclaimed(&app.state)
         .await
         .unwrap();
     assert_eq!(expired, shares[3]);

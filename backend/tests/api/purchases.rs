@@ -334,7 +334,7 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     }
     let zone = ZoneCode::parse("Z1").unwrap();
     let slot = SlotStart::parse(&start.to_rfc3339()).unwrap();
-    let held = backend::quotes::hold_many(&app.state, &zone, slot, &drivers)
+    let held = backend::domain::quotes::hold_many(&app.state, &zone, slot, &drivers)
         .await
         .unwrap();
     let got: Vec<bool> = held.iter().map(|q| q.is_some()).collect();
@@ -354,7 +354,7 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     // named twice in one batch is one request).
     let mut twice = drivers[..3].to_vec();
     twice.push(drivers[0]);
-    let again = backend::quotes::hold_many(&app.state, &zone, slot, &twice)
+    let again = backend::domain::quotes::hold_many(&app.state, &zone, slot, &twice)
         .await
         .unwrap();
     assert!(again.iter().all(|q| q.is_none()));
@@ -362,7 +362,7 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     let start2 = start + chrono::Duration::hours(1);
     app.slot(&admin, "Z1", start2, 300, 6).await;
     let slot2 = SlotStart::parse(&start2.to_rfc3339()).unwrap();
-    let dup = backend::quotes::hold_many(
+    let dup = backend::domain::quotes::hold_many(
         &app.state,
         &zone,
         slot2,
@@ -381,20 +381,20 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
         2
     );
 
-    let orders: Vec<backend::passes::Order> = held
+    let orders: Vec<backend::domain::passes::Order> = held
         .iter()
         .flatten()
         .zip(&drivers)
-        .map(|(q, (user, _))| backend::passes::Order {
+        .map(|(q, (user, _))| backend::domain::passes::Order {
             user_id: *user,
             key: format!("batch-{}", q.id),
             quote_id: q.id,
         })
         .collect();
-    let results = backend::passes::purchase_many(&app.state, &orders).await;
-    let results: Vec<Result<_, backend::error::AppError>> = results
+    let results = backend::domain::passes::purchase_many(&app.state, &orders).await;
+    let results: Vec<Result<_, backend::api::error::AppError>> = results
         .into_iter()
-        .map(|r| r.map_err(backend::error::AppError::from))
+        .map(|r| r.map_err(backend::api::error::AppError::from))
         .collect();
     let statuses: Vec<u16> = results
         .iter()
@@ -414,7 +414,7 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     assert_eq!(app.count(&first("sold")).await, 5);
     assert_eq!(app.count(&first("held")).await, 1);
     // Replaying the whole batch creates nothing new and replays the five passes.
-    let replay = backend::passes::purchase_many(&app.state, &orders).await;
+    let replay = backend::domain::passes::purchase_many(&app.state, &orders).await;
     assert_eq!(
         replay
             .iter()

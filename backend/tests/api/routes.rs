@@ -309,7 +309,7 @@ async fn forged_late_and_short_route_purchases_change_nothing() {
     assert_problem(&r, 410, None);
     assert_eq!(app.balance(&late).await, 5000);
     let mut conn = app.state.pool.acquire().await.unwrap();
-    backend::quotes::release_expired(&mut conn, None, app.state.clock.now())
+    backend::domain::quotes::release_expired(&mut conn, None, app.state.clock.now())
         .await
         .unwrap();
     assert_eq!(counters(&app, start).await, vec![(1, 0); 3]);

@@ -143,7 +143,9 @@ async fn a_slot_with_sales_cannot_go_back_to_draft_and_is_settled_whatever_its_s
         .unwrap();
     app.set_clock(start + Duration::minutes(61));
     assert_eq!(
-        backend::settlement::settle_due(&app.state).await.unwrap(),
+        backend::domain::settlement::settle_due(&app.state)
+            .await
+            .unwrap(),
         1
     );
     assert_eq!(app.count("SELECT count(*) FROM settlements").await, 1);
@@ -354,26 +356,26 @@ async fn a_request_without_a_sane_id_gets_a_new_uuid_in_its_header_and_problem_b
 #[tokio::test]
 async fn delay_tables_are_keyed_by_grid_sims_behaviour_and_computed_once_per_key() {
     let app = spawn_app().await;
-    let fp = backend::delay_tables::grid_sim_fingerprint();
+    let fp = backend::domain::delay_tables::grid_sim_fingerprint();
     assert!(fp.starts_with("fp-") && fp.len() == 19, "{fp}");
-    assert_eq!(fp, backend::delay_tables::grid_sim_fingerprint());
-    let small = backend::delay_tables::SweepParams::small();
+    assert_eq!(fp, backend::domain::delay_tables::grid_sim_fingerprint());
+    let small = backend::domain::delay_tables::SweepParams::small();
     assert!(small.key().contains(fp), "{}", small.key());
     // One tiny sweep requested four times at once: one computation, one stored table.
-    let tiny = backend::delay_tables::SweepParams {
+    let tiny = backend::domain::delay_tables::SweepParams {
         flows: vec![100.0],
         gammas: vec![0.2],
         taus: vec![0.8],
         duration_s: 600.0,
         warmup_s: 60.0,
-        ..backend::delay_tables::SweepParams::small()
+        ..backend::domain::delay_tables::SweepParams::small()
     };
     let state = std::sync::Arc::new(app.state.clone());
     let tasks: Vec<_> = (0..4)
         .map(|_| {
             let (s, p) = (state.clone(), tiny.clone());
             tokio::spawn(async move {
-                backend::delay_tables::get_or_compute(&s, &p)
+                backend::domain::delay_tables::get_or_compute(&s, &p)
                     .await
                     .unwrap()
                     .id
@@ -388,15 +390,16 @@ async fn delay_tables_are_keyed_by_grid_sims_behaviour_and_computed_once_per_key
     assert_eq!(app.count("SELECT count(*) FROM delay_tables").await, 1);
     // A long computation of one key does not hold up another key: the tiny table is served
     // (from memory) while a larger one is still being computed.
-    let big = backend::delay_tables::SweepParams {
+    let big = backend::domain::delay_tables::SweepParams {
         flows: vec![100.0, 200.0, 300.0],
         seeds: vec![1, 2],
-        ..backend::delay_tables::SweepParams::small()
+        ..backend::domain::delay_tables::SweepParams::small()
     };
     let (s2, b2) = (state.clone(), big.clone());
-    let long = tokio::spawn(async move { backend::delay_tables::get_or_compute(&s2, &b2).await });
+    let long =
+        tokio::spawn(async move { backend::domain::delay_tables::get_or_compute(&s2, &b2).await });
     tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    let again = backend::delay_tables::get_or_compute(&state, &tiny)
+    let again = backend::domain::delay_tables::get_or_compute(&state, &tiny)
         .await
         .unwrap();
     assert_eq!(again.id, ids[0]);
@@ -473,7 +476,9 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
     // After the hour is settled, its detections are refused.
     app.set_clock(start + Duration::minutes(61));
     assert_eq!(
-        backend::settlement::settle_due(&app.state).await.unwrap(),
+        backend::domain::settlement::settle_due(&app.state)
+            .await
+            .unwrap(),
         1
     );
     let late = detect(
@@ -490,14 +495,14 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
     assert_eq!(app.count("SELECT count(*) FROM detections").await, 1);
     // MAX_DETECTIONS items fit in one request.
     let now = app.state.clock.now();
-    let many: Vec<serde_json::Value> = (0..backend::entitlements::MAX_DETECTIONS)
+    let many: Vec<serde_json::Value> = (0..backend::domain::entitlements::MAX_DETECTIONS)
         .map(|i| json!({"plate": format!("P{i:07}"), "zone": "Z1", "seen_at": now.to_rfc3339_opts(chrono::SecondsFormat::Nanos, false)}))
         .collect();
     let big = detect(&app, &dev, json!(many)).await;
     assert_eq!(big.status, 202, "{}", big.body);
     assert_eq!(
         big.body["accepted"].as_u64().unwrap() as usize,
-        backend::entitlements::MAX_DETECTIONS
+        backend::domain::entitlements::MAX_DETECTIONS
     );
 }
 

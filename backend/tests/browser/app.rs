@@ -67,7 +67,7 @@ pub async fn spawn_seeded(seed: Seed) -> (AppState, String, DateTime<Utc>) {
         .await
         .expect("build app");
     let state = app.state().clone();
-    backend::ledger::ensure_system_accounts(
+    backend::domain::ledger::ensure_system_accounts(
         &mut state.pool.acquire().await.unwrap(),
         state.clock.now(),
     )
@@ -170,7 +170,7 @@ impl BrowserApp {
     }
 
     pub async fn create_user(&self, email: &str, role: &str) {
-        backend::auth::create_user(
+        backend::domain::auth::create_user(
             &self.state,
             email,
             "correct horse battery",
@@ -193,7 +193,7 @@ impl BrowserApp {
     /// A driver (through the core functions) buys a pass for `zone` at `start`.
     pub async fn driver_buys(&self, zone: &str, start: DateTime<Utc>) {
         let s = &self.state;
-        let u = backend::auth::create_user(
+        let u = backend::domain::auth::create_user(
             s,
             "buyer@example.org",
             "correct horse battery",
@@ -202,15 +202,22 @@ impl BrowserApp {
         )
         .await
         .unwrap();
-        let v = backend::vehicles::add_vehicle(s, u.id, "BUY123", None)
+        let v = backend::domain::vehicles::add_vehicle(s, u.id, "BUY123", None)
             .await
             .unwrap();
-        backend::payments::test_credit(s, u.id, 5000).await.unwrap();
-        let q =
-            backend::quotes::create_quote(s, u.id, zone, &start.to_rfc3339(), &v.id.to_string())
-                .await
-                .unwrap();
-        backend::passes::purchase(s, u.id, "seed-buy", &q.id.to_string())
+        backend::domain::payments::test_credit(s, u.id, 5000)
+            .await
+            .unwrap();
+        let q = backend::domain::quotes::create_quote(
+            s,
+            u.id,
+            zone,
+            &start.to_rfc3339(),
+            &v.id.to_string(),
+        )
+        .await
+        .unwrap();
+        backend::domain::passes::purchase(s, u.id, "seed-buy", &q.id.to_string())
             .await
             .unwrap();
     }

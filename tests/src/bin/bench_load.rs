@@ -271,7 +271,7 @@ fn main() {
         let total_passes: i64 = {
             let pool = s.pool().await;
             let n = sqlx::query_scalar("SELECT count(*) FROM passes WHERE status = 'active'").fetch_one(&pool).await.unwrap();
-            let (u, w) = backend::ledger::audit(&mut pool.acquire().await.unwrap()).await.unwrap();
+            let (u, w) = backend::domain::ledger::audit(&mut pool.acquire().await.unwrap()).await.unwrap();
             println!("after the run: {n} active passes in the database, ledger audit: {u} unbalanced transactions, {w} wallets off");
             n
         };

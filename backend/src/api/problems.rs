@@ -1,0 +1,199 @@
+//! The one place where the concepts' refusals become HTTP problems: each domain error enum
+//! (`PurchaseError`, `LedgerError`, ...) maps here to a status code, a problem type and the field
+//! it concerns. Services return their own errors and know nothing of HTTP; handlers turn them into
+//! [`AppError`] with `?`. Nothing imports this module: trait impls are visible crate-wide.
+
+use axum::http::StatusCode;
+
+use crate::api::error::AppError;
+use crate::domain::ledger::LedgerError;
+use crate::domain::passes::PurchaseError;
+use crate::domain::quotes::QuoteError;
+use crate::domain::route_passes::RouteError;
+use crate::domain::FieldError;
+
+fn problem(
+    status: StatusCode,
+    kind: &'static str,
+    field: Option<&str>,
+    detail: String,
+) -> AppError {
+    AppError::Conflict {
+        status,
+        kind,
+        detail,
+        field: field.map(str::to_string),
+    }
+}
+
+impl From<LedgerError> for AppError {
+    fn from(e: LedgerError) -> Self {
+        match e {
+            LedgerError::InsufficientFunds => problem(
+                StatusCode::PAYMENT_REQUIRED,
+                "insufficient-balance",
+                None,
+                "the wallet balance does not cover this amount; top up first".into(),
+            ),
+            LedgerError::Unbalanced(s) => {
+                AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})"))
+            }
+            LedgerError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<PurchaseError> for AppError {
+    fn from(e: PurchaseError) -> Self {
+        use PurchaseError as P;
+        let detail = e.to_string();
+        match e {
+            P::BadQuoteId => AppError::invalid("quote_id", "expected a UUID"),
+            P::UnknownQuote => {
+                problem(StatusCode::NOT_FOUND, "not-found", Some("quote_id"), detail)
+            }
+            P::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            P::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            P::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", None, detail),
+            P::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            P::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            P::Invalid(field, why) => AppError::invalid(field, why),
+            P::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            P::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            P::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            P::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            P::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            } => AppError::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            },
+            P::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            P::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            P::UnknownPass => AppError::not_found("pass"),
+            P::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            P::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            P::Route(e) => e.into(),
+            P::Ledger(e) => e.into(),
+            P::Db(e) => e.into(),
+            P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
+
+impl From<RouteError> for AppError {
+    fn from(e: RouteError) -> Self {
+        use RouteError as R;
+        let detail = e.to_string();
+        match e {
+            R::Invalid(field, why) => AppError::invalid(field, why),
+            R::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            R::Zones {
+                status,
+                kind,
+                zones,
+                detail,
+            } => AppError::Zones {
+                status,
+                kind,
+                detail,
+                zones,
+            },
+            R::UnknownRoute => AppError::not_found("route"),
+            R::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            R::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            R::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            R::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            R::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            R::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            R::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            R::Concurrent => problem(StatusCode::CONFLICT, "retry", None, detail),
+            R::Ledger(e) => e.into(),
+            R::Db(e) => e.into(),
+            R::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
+
+impl From<QuoteError> for AppError {
+    fn from(e: QuoteError) -> Self {
+        use QuoteError as Q;
+        let detail = e.to_string();
+        match e {
+            Q::Invalid(field, why) => AppError::invalid(field, why),
+            Q::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            Q::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
+            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            Q::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<FieldError> for AppError {
+    fn from(e: FieldError) -> Self {
+        AppError::invalid(e.field, e.detail)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Accounts and money: auth, sessions, audit, wallet, vehicles, low income, payments, statements,
+// reports.
+// ---------------------------------------------------------------------------------------------
+
+// (end of accounts and money)
+
+// ---------------------------------------------------------------------------------------------
+// Buying: zones, cities, tiers, quotes, passes, one-step purchases, route passes.
+// ---------------------------------------------------------------------------------------------
+
+// (end of buying)
+
+// ---------------------------------------------------------------------------------------------
+// Controllers, pricing and settlement: entitlements, grants, policy, pricing, forecasts, sweeps,
+// delay tables, jobs, zone-hours, settlement, monitoring.
+// ---------------------------------------------------------------------------------------------
+
+// (end of controllers, pricing and settlement)

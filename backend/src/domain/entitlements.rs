@@ -1,0 +1,548 @@
+//! Traffic controllers: device tokens, the entitlement feed and vehicle detections.
+
+use axum::extract::{FromRequestParts, State};
+use axum::http::{request::Parts, StatusCode};
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+use crate::api::error::{AppError, AppResult};
+use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
+use crate::domain::audit;
+use crate::domain::auth::{new_token, request_token, token_hash, Admin};
+use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
+use crate::state::AppState;
+
+/// An authenticated controller device (token `ppd_...`), bound to its zones. Reaches only
+/// controller routes; a revoked device's token is refused (401).
+#[derive(sqlx::FromRow)]
+pub struct Device {
+    pub id: Uuid,
+    pub name: String,
+    pub zones: Vec<String>,
+}
+
+impl Device {
+    pub fn serves(&self, zone: &str) -> bool {
+        self.zones.iter().any(|z| z == zone)
+    }
+}
+
+impl FromRequestParts<AppState> for Device {
+    type Rejection = AppError;
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, Self::Rejection> {
+        let (token, _) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
+        if !token.starts_with("ppd_") {
+            return Err(AppError::forbidden(
+                "controller routes need a controller device token",
+            ));
+        }
+        sqlx::query_as::<_, Device>(
+            "SELECT id, name, zones FROM devices WHERE token_hash = $1 AND revoked_at IS NULL",
+        )
+        .bind(token_hash(&state.config.session_secret, &token))
+        .fetch_optional(&state.pool)
+        .await?
+        .ok_or(AppError::Unauthorized)
+    }
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewDevice {
+    /// 1 to 80 printable characters, not only spaces.
+    #[schema(
+        min_length = 1,
+        max_length = 80,
+        pattern = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
+    )]
+    pub name: String,
+    /// The zones whose feed the device reads and for which it reports detections (known zone codes, at least one).
+    #[schema(min_items = 1, max_items = 1000)]
+    pub zones: Vec<String>,
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct DeviceCreated {
+    pub id: Uuid,
+    pub name: String,
+    pub zones: Vec<String>,
+    /// Shown once; only its hash is stored.
+    pub token: String,
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
+pub struct DeviceView {
+    pub id: Uuid,
+    pub name: String,
+    pub zones: Vec<String>,
+    pub created_at: DateTime<Utc>,
+    pub revoked_at: Option<DateTime<Utc>>,
+}
+
+pub async fn create_device(
+    state: &AppState,
+    actor: &crate::domain::auth::CurrentUser,
+    name: &str,
+    zones: &[String],
+) -> AppResult<DeviceCreated> {
+    let name = name.trim();
+    if name.is_empty() || name.chars().count() > 80 || name.chars().any(|c| c.is_control()) {
+        return Err(AppError::invalid(
+            "name",
+            "a device name has 1 to 80 printable characters",
+        ));
+    }
+    let zones = crate::domain::zones::known_codes(
+        &mut *state.pool.acquire().await?,
+        zones,
+        "a device serves at least one zone",
+    )
+    .await?;
+    let token = new_token("ppd_");
+    let id = Uuid::new_v4();
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    sqlx::query(
+        "INSERT INTO devices (id, name, token_hash, created_at, zones) VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(id)
+    .bind(name)
+    .bind(token_hash(&state.config.session_secret, &token))
+    .bind(now)
+    .bind(&zones)
+    .execute(&mut *tx)
+    .await?;
+    audit::record(
+        &mut tx,
+        actor,
+        "device.create",
+        &id.to_string(),
+        serde_json::json!({"name": name, "zones": zones}),
+        now,
+    )
+    .await?;
+    tx.commit().await?;
+    Ok(DeviceCreated {
+        id,
+        name: name.to_string(),
+        zones,
+        token,
+    })
+}
+
+/// Every device, newest first (never their tokens).
+pub async fn list_devices(state: &AppState) -> AppResult<Vec<DeviceView>> {
+    Ok(sqlx::query_as::<_, DeviceView>(
+        "SELECT id, name, zones, created_at, revoked_at FROM devices ORDER BY created_at DESC, name LIMIT 1000",
+    )
+    .fetch_all(&state.pool)
+    .await?)
+}
+
+/// Revoke a device: its token is refused from now on. Revoking twice changes nothing more.
+pub async fn revoke_device(
+    state: &AppState,
+    actor: &crate::domain::auth::CurrentUser,
+    id: Uuid,
+) -> AppResult<()> {
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    let name: Option<String> = sqlx::query_scalar(
+        "UPDATE devices SET revoked_at = $2, revoked_by = $3 WHERE id = $1 AND revoked_at IS NULL RETURNING name",
+    )
+    .bind(id)
+    .bind(now)
+    .bind(actor.id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(name) = name else {
+        let exists: bool =
+            sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM devices WHERE id = $1)")
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await?;
+        return if exists {
+            Ok(())
+        } else {
+            Err(AppError::not_found("device"))
+        };
+    };
+    audit::record(
+        &mut tx,
+        actor,
+        "device.revoke",
+        &id.to_string(),
+        serde_json::json!({ "name": name }),
+        now,
+    )
+    .await?;
+    tx.commit().await?;
+    Ok(())
+}
+
+#[utoipa::path(post, path = "/api/v1/admin/devices", tag = "admin", request_body = NewDevice,
+    responses((status = 201, body = DeviceCreated), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
+pub async fn post_device(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<NewDevice>,
+) -> AppResult<(StatusCode, axum::Json<DeviceCreated>)> {
+    Ok((
+        StatusCode::CREATED,
+        axum::Json(create_device(&state, &admin, &req.name, &req.zones).await?),
+    ))
+}
+
+#[utoipa::path(get, path = "/api/v1/admin/devices", tag = "admin",
+    responses((status = 200, body = [DeviceView])), security(("bearer" = [])))]
+pub async fn get_devices(
+    State(state): State<AppState>,
+    Admin(_): Admin,
+) -> AppResult<axum::Json<Vec<DeviceView>>> {
+    Ok(axum::Json(list_devices(&state).await?))
+}
+
+#[utoipa::path(delete, path = "/api/v1/admin/devices/{id}", tag = "admin", params(("id" = String, Path)),
+    responses((status = 204), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
+pub async fn delete_device(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiPath(id): ApiPath<String>,
+) -> AppResult<StatusCode> {
+    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("device"))?;
+    revoke_device(&state, &admin, id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct EntitlementQuery {
+    #[param(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
+    pub zone: String,
+    /// An RFC 3339 instant; the feed is for the hour containing it.
+    #[param(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
+    )]
+    pub at: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Entitlements {
+    pub zone: String,
+    pub at: DateTime<Utc>,
+    pub slot_start: DateTime<Utc>,
+    pub tau: f64,
+    /// Every entitled plate (passes and authority grants), ascending.
+    pub plates: Vec<String>,
+    /// One per entitled plate, in the order of `plates`: its source and level.
+    #[serde(default)]
+    pub entries: Vec<FeedEntry>,
+}
+
+/// Plates holding an active pass or an authority grant for the zone and the hour containing `at`.
+pub async fn entitlements(
+    state: &AppState,
+    zone: &ZoneCode,
+    at: DateTime<Utc>,
+) -> AppResult<Entitlements> {
+    let start = SlotStart::containing(at);
+    let (tau, entries) = match state.feed_cache.get(zone, start) {
+        Some(hit) => hit,
+        None => {
+            // One statement: whether the zone exists, the slot's tau, and the entitled plates.
+            let row: Option<(Option<f64>, Vec<String>, Vec<i16>)> = sqlx::query_as(
+                "SELECT s.tau,
+                        ARRAY(SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS plates,
+                        ARRAY(SELECT level FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active' ORDER BY plate) AS levels
+                 FROM zones z LEFT JOIN slots s ON s.zone = z.code AND s.start_at = $2
+                 WHERE z.code = $1",
+            )
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_optional(&state.pool)
+            .await?;
+            let Some((tau, plates, levels)) = row else {
+                return Err(AppError::not_found("zone"));
+            };
+            let entries = crate::domain::grants::feed_entries(
+                &state.pool,
+                zone,
+                start,
+                plates.into_iter().zip(levels).collect(),
+            )
+            .await?;
+            let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(entries));
+            state.feed_cache.put(zone, start, feed.clone());
+            feed
+        }
+    };
+    Ok(Entitlements {
+        zone: zone.to_string(),
+        at,
+        slot_start: start.at(),
+        tau,
+        plates: entries.iter().map(|e| e.plate.clone()).collect(),
+        entries: entries.as_ref().clone(),
+    })
+}
+
+pub use crate::domain::feed_cache::{Feed, FeedCache, FeedEntry, FEED_TTL};
+
+fn query_err(field: &str, detail: String) -> AppError {
+    AppError::Invalid {
+        status: StatusCode::BAD_REQUEST,
+        kind: "invalid-query",
+        field: Some(field.into()),
+        detail,
+    }
+}
+
+#[utoipa::path(get, path = "/api/v1/controller/entitlements", tag = "controller", params(EntitlementQuery),
+    responses((status = 200, body = Entitlements), (status = 400, body = crate::api::error::Problem), (status = 401, body = crate::api::error::Problem), (status = 403, body = crate::api::error::Problem), (status = 404, body = crate::api::error::Problem)), security(("device" = [])))]
+pub async fn get_entitlements(
+    State(state): State<AppState>,
+    device: Device,
+    ApiQuery(q): ApiQuery<EntitlementQuery>,
+) -> AppResult<axum::Json<Entitlements>> {
+    let zone = ZoneCode::parse(&q.zone).map_err(|e| query_err("zone", e))?;
+    let at = parse_instant(&q.at).map_err(|e| query_err("at", e))?;
+    if !device.serves(zone.as_str()) {
+        return Err(AppError::forbidden(format!(
+            "zone {zone} is not one of this device's zones"
+        )));
+    }
+    Ok(axum::Json(entitlements(&state, &zone, at).await?))
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+/// One detection. Its fields are checked one item at a time: an item whose plate or zone does
+/// not parse, whose zone is not the device's, or whose `seen_at` is out of range is rejected in
+/// the receipt (`rejected`, with its index and a reason), and the batch is still accepted.
+pub struct Detection {
+    /// 2-10 letters or digits once spaces and dashes are dropped.
+    pub plate: String,
+    /// One of the device's zones.
+    pub zone: String,
+    /// An RFC 3339 instant, at most 5 min ahead of the service clock and at most
+    /// `PP_DETECTION_MAX_AGE_H` old.
+    pub seen_at: String,
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DetectionBatch {
+    pub detections: Vec<Detection>,
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Rejected {
+    pub index: usize,
+    pub reason: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct DetectionReceipt {
+    /// Items that passed every check (including those already stored for their zone-hour).
+    pub accepted: usize,
+    /// Accepted items whose (zone, hour, plate) was already stored: a plate counts once per zone-hour.
+    #[serde(default)]
+    pub duplicates: usize,
+    pub rejected: Vec<Rejected>,
+}
+
+pub const MAX_DETECTIONS: usize = 5000;
+
+/// The body limit of the detections route: room for [`MAX_DETECTIONS`] items of the largest
+/// valid size (a 10-character plate, a 16-character zone, an RFC 3339 instant with offset and
+/// fraction, about 110 bytes as JSON) with room to spare.
+pub const DETECTIONS_BODY_BYTES: usize = 1024 * 1024;
+
+/// Store detections; each bad item is rejected with its index and a reason that starts with the
+/// field (`plate:`, `zone:`, `seen_at:`), the rest are stored. An item is accepted when its plate
+/// and zone parse, the zone exists and is one of the device's (`device` None: the service's own
+/// simulated day), `seen_at` is at most 5 min ahead of the service clock and at most
+/// `PP_DETECTION_MAX_AGE_H` old, and its zone-hour is not settled yet. The settlement check holds:
+/// the batch takes a key-share lock on its slots, which the settlement's `FOR UPDATE` waits for
+/// (and vice versa), so a detection is either counted by its hour's settlement or refused.
+pub async fn store_detections(
+    state: &AppState,
+    device: Option<&Device>,
+    items: &[Detection],
+) -> AppResult<DetectionReceipt> {
+    if items.len() > MAX_DETECTIONS {
+        return Err(AppError::invalid(
+            "detections",
+            format!("at most {MAX_DETECTIONS} detections per request"),
+        ));
+    }
+    let now = state.clock.now();
+    let zones: std::collections::HashSet<String> = sqlx::query_scalar("SELECT code FROM zones")
+        .fetch_all(&state.pool)
+        .await?
+        .into_iter()
+        .collect();
+    let (valid, mut rejected) =
+        check_items(items, &zones, device, now, state.config.detection_max_age_h);
+    let (accepted, duplicates) = if valid.is_empty() {
+        (0, 0)
+    } else {
+        insert_unsettled(state, device, valid, now, &mut rejected).await?
+    };
+    rejected.sort_by_key(|r| r.index);
+    Ok(DetectionReceipt {
+        accepted,
+        duplicates,
+        rejected,
+    })
+}
+
+/// A detection that passed the per-item checks.
+struct Checked {
+    index: usize,
+    plate: String,
+    zone: String,
+    slot: DateTime<Utc>,
+    seen: DateTime<Utc>,
+}
+
+/// The per-item checks (plate, zone, the device's zones, the time window); no database access.
+fn check_items(
+    items: &[Detection],
+    zones: &std::collections::HashSet<String>,
+    device: Option<&Device>,
+    now: DateTime<Utc>,
+    max_age_h: i64,
+) -> (Vec<Checked>, Vec<Rejected>) {
+    let latest = now + chrono::Duration::minutes(5);
+    let oldest = now - chrono::Duration::hours(max_age_h);
+    let mut valid = Vec::new();
+    let mut rejected = Vec::new();
+    for (index, d) in items.iter().enumerate() {
+        let checked = (|| {
+            let plate = Plate::parse(&d.plate).map_err(|e| format!("plate: {e}"))?;
+            let zone = ZoneCode::parse(&d.zone).map_err(|e| format!("zone: {e}"))?;
+            if !zones.contains(zone.as_str()) {
+                return Err("zone: unknown zone".to_string());
+            }
+            if device.is_some_and(|dev| !dev.serves(zone.as_str())) {
+                return Err(format!("zone: {zone} is not one of this device's zones"));
+            }
+            let seen = parse_instant(&d.seen_at).map_err(|e| format!("seen_at: {e}"))?;
+            if seen > latest {
+                return Err("seen_at: in the future".to_string());
+            }
+            if seen < oldest {
+                return Err(format!("seen_at: older than {max_age_h} h"));
+            }
+            Ok(Checked {
+                index,
+                plate: plate.to_string(),
+                zone: zone.to_string(),
+                slot: SlotStart::containing(seen).at(),
+                seen,
+            })
+        })();
+        match checked {
+            Ok(c) => valid.push(c),
+            Err(reason) => rejected.push(Rejected { index, reason }),
+        }
+    }
+    (valid, rejected)
+}
+
+/// Store checked detections whose zone-hour is not settled, once per (zone, hour, plate):
+/// (accepted, duplicates). Items of settled hours are added to `rejected`.
+async fn insert_unsettled(
+    state: &AppState,
+    device: Option<&Device>,
+    valid: Vec<Checked>,
+    now: DateTime<Utc>,
+    rejected: &mut Vec<Rejected>,
+) -> AppResult<(usize, usize)> {
+    let zs: Vec<&str> = valid.iter().map(|c| c.zone.as_str()).collect();
+    let slots: Vec<DateTime<Utc>> = valid.iter().map(|c| c.slot).collect();
+    let mut tx = state.pool.begin().await?;
+    // Lock the batch's slots against a concurrent settlement, then refuse settled hours.
+    sqlx::query(
+        "SELECT 1 FROM slots sl JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
+           ON sl.zone = k.z AND sl.start_at = k.s
+         ORDER BY sl.zone, sl.start_at FOR KEY SHARE OF sl",
+    )
+    .bind(&zs)
+    .bind(&slots)
+    .execute(&mut *tx)
+    .await?;
+    let settled: std::collections::HashSet<(String, DateTime<Utc>)> = sqlx::query_as(
+        "SELECT x.zone, x.start_at FROM settlements x
+           JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
+           ON x.zone = k.z AND x.start_at = k.s",
+    )
+    .bind(&zs)
+    .bind(&slots)
+    .fetch_all(&mut *tx)
+    .await?
+    .into_iter()
+    .collect();
+    let (keep, late): (Vec<Checked>, Vec<Checked>) = valid
+        .into_iter()
+        .partition(|c| !settled.contains(&(c.zone.clone(), c.slot)));
+    rejected.extend(late.iter().map(|c| Rejected {
+        index: c.index,
+        reason: "seen_at: its zone-hour is already settled".into(),
+    }));
+    if keep.is_empty() {
+        return Ok((0, 0));
+    }
+    let stored = sqlx::query(
+        "INSERT INTO detections (device_id, plate, zone, slot_start, seen_at, received_at)
+         SELECT $1, p, z, s, t, $6 FROM UNNEST($2::text[], $3::text[], $4::timestamptz[], $5::timestamptz[]) AS u(p, z, s, t)
+         ON CONFLICT (zone, slot_start, plate) DO NOTHING",
+    )
+    .bind(device.map(|d| d.id))
+    .bind(keep.iter().map(|c| c.plate.as_str()).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.zone.as_str()).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.slot).collect::<Vec<_>>())
+    .bind(keep.iter().map(|c| c.seen).collect::<Vec<_>>())
+    .bind(now)
+    .execute(&mut *tx)
+    .await?
+    .rows_affected() as usize;
+    tx.commit().await?;
+    Ok((keep.len(), keep.len() - stored))
+}
+
+#[utoipa::path(post, path = "/api/v1/controller/detections", tag = "controller", request_body = DetectionBatch,
+    responses((status = 202, body = DetectionReceipt), (status = 401, body = crate::api::error::Problem), (status = 403, body = crate::api::error::Problem), (status = 413, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)), security(("device" = [])))]
+pub async fn post_detections(
+    State(state): State<AppState>,
+    device: Device,
+    ApiJson(req): ApiJson<DetectionBatch>,
+) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
+    let receipt = store_detections(&state, Some(&device), &req.detections).await?;
+    crate::infra::telemetry::detections(
+        &device.name,
+        receipt.accepted,
+        receipt.rejected.iter().map(|r| r.reason.as_str()),
+    );
+    Ok((StatusCode::ACCEPTED, axum::Json(receipt)))
+}
+
+/// The routes of devices and controllers (each declared once, for the router and the OpenAPI
+/// document). The detections route accepts bodies up to [`DETECTIONS_BODY_BYTES`].
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    let detections = utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_detections))
+        .layer(axum::extract::DefaultBodyLimit::max(DETECTIONS_BODY_BYTES));
+    utoipa_axum::router::OpenApiRouter::new()
+        .routes(routes!(post_device, get_devices))
+        .routes(routes!(delete_device))
+        .routes(routes!(get_entitlements))
+        .merge(detections)
+}

@@ -1,0 +1,355 @@
+//! One-step purchases: a pass at the slot's published price, without a quote, for API clients
+//! (`POST /api/v1/passes` with `zone`, `start`, `vehicle_id` and `max_price_cents`; the quote flow
+//! stays for the pages and for clients that want a held price).
+//!
+//! Concurrent one-step purchases are written together: [`crate::infra::group_commit`] gathers them and
+//! [`execute`] runs a batch as **one statement** ([`BUY_SQL`], one transaction, one commit with
+//! `synchronous_commit` on, so every 201 is durable before it is sent). A batch holds at most one
+//! request per driver, so its requests are independent except for the units of a slot, which go
+//! to the requests in queue order. The statement answers every request: the pass it made, the
+//! stored response of a replayed Idempotency-Key, or the first check it failed, in this order:
+//! key already used, vehicle not the driver's, no slot, slot not on sale, hour over, plate already
+//! entitled (a pass or an authority grant), price above `max_price_cents`, wallet short; then the
+//! slot's room, in queue order. A refused request changes nothing, as alone.
+//!
+//! When the statement fails as a whole (a concurrent transaction took the same plate's pass or
+//! Idempotency-Key between our snapshot and our insert), each half of the batch runs again (and
+//! so on down to single requests), so each gets its own answer. (A request refused for room is retried by the caller once
+//! after the slot's expired quotes gave their units back: see `passes::buy`.)
+//!
+//! This module sits below [`crate::state`] (it needs only a pool and an instant), so the state can
+//! own the batcher.
+
+use chrono::{DateTime, Utc};
+use sha2::{Digest, Sha256};
+use sqlx::PgPool;
+use uuid::Uuid;
+
+use crate::domain::{SlotStart, ZoneCode};
+use crate::infra::db::is_unique_violation;
+
+/// One one-step purchase, parsed.
+#[derive(Debug, Clone)]
+pub struct Buy {
+    pub user_id: Uuid,
+    pub key: String,
+    pub vehicle_id: Uuid,
+    pub zone: ZoneCode,
+    pub start: SlotStart,
+    pub max_price_cents: i64,
+}
+
+impl Buy {
+    /// The slot the request buys in, hashed (the batcher's place: see [`crate::infra::group_commit`]).
+    pub fn slot_hash(&self) -> u64 {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        self.zone.as_str().hash(&mut h);
+        self.start.at().timestamp().hash(&mut h);
+        h.finish()
+    }
+
+    /// What identifies the request body under its Idempotency-Key (another body with the same
+    /// key is refused; a quote purchase hashes its quote id, a different domain).
+    pub fn request_hash(&self) -> Vec<u8> {
+        let mut h = Sha256::new();
+        h.update(b"one-step\0");
+        h.update(self.zone.as_str().as_bytes());
+        h.update(b"\0");
+        h.update(self.start.at().timestamp().to_be_bytes());
+        h.update(self.vehicle_id.as_bytes());
+        h.update(self.max_price_cents.to_be_bytes());
+        h.finalize().to_vec()
+    }
+}
+
+/// Why a one-step purchase was refused (mapped to problems in [`crate::api::problems`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Refusal {
+    UnknownVehicle,
+    NoSlot,
+    NotOnSale,
+    SlotOver,
+    /// The plate already holds a pass or an authority grant for the zone-hour.
+    AlreadyEntitled(String),
+    /// The price the driver would pay now is above their maximum.
+    PriceAboveMax {
+        price_cents: i64,
+    },
+    InsufficientFunds,
+    SoldOut,
+    /// The Idempotency-Key was used with another request body.
+    KeyReused,
+}
+
+/// The answer to one one-step purchase.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    /// A new pass: its response body (the stored one).
+    Made(serde_json::Value),
+    /// The key's stored response (status code and body).
+    Replayed(u16, serde_json::Value),
+    Refused(Refusal),
+}
+
+/// The stored response body of each pass a purchase statement made: the CTE `body` over the
+/// inserted rows `p` (the fields [`crate::domain::passes::Pass`] serializes). One text for the one-step
+/// statement here and the quote purchase's (`passes`), so both store the same receipt.
+macro_rules! pass_body_cte {
+    () => {
+        "body AS (
+    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
+                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
+                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
+                                    'level', p.level, 'discount_cents', p.discount_cents) AS b
+    FROM p
+)"
+    };
+}
+pub(crate) use pass_body_cte;
+
+/// The statement of a batch. `$1` users, `$2` vehicles, `$3` zones, `$4` starts, `$5` maximum
+/// prices, `$6` Idempotency-Keys, `$7` ledger transaction ids, `$8` pass ids, `$9` request hashes,
+/// `$10` now. One row per request: its position, outcome, plate, price, the new pass's body, and
+/// the stored response of a used key.
+///
+/// The wallets and then the slots of the batch are locked first (`FOR NO KEY UPDATE`, which
+/// foreign-key checks do not wait for), each in one order (so concurrent batches, cancellations
+/// and route purchases cannot deadlock with them), and read at their latest committed state; the checks run against
+/// those rows; the passing requests take the slot's room in queue order. Every request's key,
+/// vehicle, slot, wallet and discount is looked up once (`j`), so the statement's work grows with
+/// the batch, not with its square (a generic plan once evaluated the discount for every pair of
+/// a batch's requests and slots). Each ledger transaction's two entries are inserted side by side,
+/// so the deferred balance check sums each transaction once. The balance CHECK
+/// (`wallet_not_negative`), the oversell CHECK (`slots_not_oversold`), the deferred balanced-ledger
+/// trigger and the one-active-pass-per-plate index stay the last word.
+const BUY_SQL: &str = concat!("
+WITH r AS (
+    SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::timestamptz[], $5::bigint[], $6::text[], $7::uuid[], $8::uuid[], $9::bytea[])
+        WITH ORDINALITY AS r(user_id, vehicle_id, zone, start_at, max_price, key, tx_id, pass_id, request_hash, ord)
+), wl AS (
+    SELECT a.id, a.user_id, a.balance FROM accounts a
+    WHERE a.kind = 'driver_wallet' AND a.user_id IN (SELECT user_id FROM r)
+    ORDER BY a.id
+    FOR NO KEY UPDATE OF a
+), sl AS (
+    -- Locked after the wallets (the condition on wl makes it so): wallets before slots, as a
+    -- cancellation and a route purchase lock them.
+    SELECT s.zone, s.start_at, s.status, s.end_at, s.price_cents,
+           greatest(s.capacity - s.granted - s.sold - s.held, 0) AS room
+    FROM slots s WHERE (s.zone, s.start_at) IN (SELECT zone, start_at FROM r)
+      AND (SELECT count(*) FROM wl) >= 0
+    ORDER BY s.zone, s.start_at
+    FOR NO KEY UPDATE OF s
+), j AS (
+    -- One row per request, each looked up by its key (linear in the batch).
+    SELECT r.*, v.id AS v_id, v.plate, sl.zone AS sl_zone, sl.status, sl.end_at, sl.price_cents AS list_price, sl.room,
+           wl.id AS wallet_id, wl.balance,
+           k.user_id AS k_user, k.request_hash AS stored_hash, k.status_code AS stored_status, k.response_body AS stored_body,
+           -- The discount's rule is the function's; a driver not verified low-income has none
+           -- (the function's own first test), so most requests skip the call.
+           CASE WHEN sl.zone IS NULL THEN NULL
+                WHEN u.low_income_verified_at IS NULL THEN 0
+                ELSE low_income_discount_cents(r.user_id, r.zone, sl.price_cents) END AS d_cents
+    FROM r
+    LEFT JOIN users u ON u.id = r.user_id
+    LEFT JOIN LATERAL (SELECT k.user_id, k.request_hash, k.status_code, k.response_body FROM idempotency_keys k
+                       WHERE k.user_id = r.user_id AND k.key = r.key) k ON true
+    LEFT JOIN LATERAL (SELECT v.id, v.plate FROM vehicles v
+                       WHERE v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL) v ON true
+    LEFT JOIN sl ON sl.zone = r.zone AND sl.start_at = r.start_at
+    LEFT JOIN wl ON wl.user_id = r.user_id
+), c AS (
+    SELECT j.user_id, j.vehicle_id, j.zone, j.start_at, j.max_price, j.key, j.tx_id, j.pass_id, j.request_hash, j.ord,
+           j.plate, j.room, j.wallet_id,
+           coalesce(j.d_cents, 0) AS discount_cents, j.list_price - coalesce(j.d_cents, 0) AS price_cents,
+           j.stored_hash, j.stored_status, j.stored_body,
+           CASE
+             WHEN j.k_user IS NOT NULL THEN 'replay'
+             WHEN j.v_id IS NULL THEN 'unknown_vehicle'
+             WHEN j.sl_zone IS NULL THEN 'no_slot'
+             WHEN j.status <> 'published' THEN 'not_on_sale'
+             WHEN j.end_at <= $10 THEN 'slot_over'
+             WHEN ent.plate IS NOT NULL THEN 'already_entitled'
+             WHEN j.list_price - j.d_cents > j.max_price THEN 'price_above_max'
+             WHEN j.list_price - j.d_cents > 0 AND coalesce(j.balance, 0) < j.list_price - j.d_cents THEN 'insufficient_funds'
+           END AS refusal
+    FROM j
+    -- The plate's active pass or grant for the zone-hour, looked up per request (as EXISTS in
+    -- the CASE, a generic plan could hash every active pass of the table for each batch).
+    LEFT JOIN LATERAL (
+        SELECT p.plate FROM passes p
+        WHERE p.zone = j.zone AND p.start_at = j.start_at AND p.plate = j.plate AND p.status = 'active'
+        UNION ALL
+        SELECT g.plate FROM granted_levels(j.zone, j.start_at) g WHERE g.plate = j.plate
+        LIMIT 1
+    ) ent ON true
+), ok AS (
+    SELECT * FROM (
+        SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at ORDER BY c.ord) AS rank
+        FROM c WHERE c.refusal IS NULL
+    ) ranked WHERE rank <= room
+), n AS (
+    SELECT zone, start_at, count(*)::int AS n FROM ok GROUP BY zone, start_at
+), s AS (
+    UPDATE slots SET sold = sold + n.n FROM n WHERE slots.zone = n.zone AND slots.start_at = n.start_at
+), t AS (
+    INSERT INTO ledger_transactions (id, kind, memo, reference, created_at)
+    SELECT ok.tx_id, 'purchase',
+           'pass ' || ok.zone || ' ' || to_char(ok.start_at AT TIME ZONE 'UTC', 'YYYY-MM-DD HH24:00') || ' plate ' || ok.plate
+             || CASE WHEN ok.discount_cents > 0 THEN ' (low-income discount ' || ok.discount_cents || ' cents)' ELSE '' END,
+           ok.pass_id::text, $10
+    FROM ok
+), debit AS (
+    SELECT wallet_id, sum(price_cents) AS amount FROM ok WHERE price_cents > 0 GROUP BY wallet_id
+), w AS (
+    UPDATE accounts SET balance = balance - debit.amount FROM debit WHERE accounts.id = debit.wallet_id
+), e AS (
+    -- Each transaction's two entries side by side (the deferred balance check then sums each
+    -- transaction once).
+    INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
+    SELECT ok.tx_id, x.account_id, x.amount FROM ok
+    CROSS JOIN LATERAL (VALUES (1, ok.wallet_id, -ok.price_cents), (2, (SELECT a.id FROM accounts a WHERE a.kind = 'city_revenue' AND a.user_id IS NULL), ok.price_cents)) x(n, account_id, amount)
+    WHERE ok.price_cents > 0
+    ORDER BY ok.ord, x.n
+), p AS (
+    INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, quote_id, purchase_transaction, created_at, level)
+    SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
+           ok.price_cents, ok.discount_cents, 'active', NULL, ok.tx_id, $10, 1
+    FROM ok
+    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents
+),
+", pass_body_cte!(), ",
+ k AS (
+    INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
+    SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $10 FROM ok JOIN body ON body.id = ok.pass_id
+)
+SELECT c.ord, coalesce(CASE WHEN body.b IS NOT NULL THEN 'made' END, c.refusal, 'sold_out') AS outcome,
+       c.plate, c.price_cents, body.b, c.stored_hash, c.stored_status, c.stored_body
+FROM c LEFT JOIN body ON body.id = c.pass_id
+ORDER BY c.ord");
+
+type Row = (
+    i64,
+    String,
+    Option<String>,
+    Option<i64>,
+    Option<serde_json::Value>,
+    Option<Vec<u8>>,
+    Option<i16>,
+    Option<serde_json::Value>,
+);
+
+/// Run a batch (at most one request per driver): one outcome per request, in order. See the
+/// module documentation for what happens when the statement fails as a whole.
+pub async fn execute(
+    pool: &PgPool,
+    batch: &[Buy],
+    now: DateTime<Utc>,
+) -> Vec<Result<Outcome, sqlx::Error>> {
+    let mut users = std::collections::HashSet::new();
+    if batch.iter().all(|b| users.insert(b.user_id)) {
+        split_on_failure(pool, batch, now).await
+    } else {
+        // Never the case through the batcher; alone, each request is its own batch.
+        let mut out = Vec::with_capacity(batch.len());
+        for b in batch {
+            out.extend(split_on_failure(pool, std::slice::from_ref(b), now).await);
+        }
+        out
+    }
+}
+
+type Answers<'a> = std::pin::Pin<
+    Box<dyn std::future::Future<Output = Vec<Result<Outcome, sqlx::Error>>> + Send + 'a>,
+>;
+
+/// Run the batch; when the statement fails as a whole, run each half (and so on), so one
+/// request that collides with a concurrent transaction costs a few statements, not one per
+/// request of its batch.
+fn split_on_failure<'a>(pool: &'a PgPool, batch: &'a [Buy], now: DateTime<Utc>) -> Answers<'a> {
+    Box::pin(async move {
+        match run(pool, batch, now).await {
+            Ok(out) => out.into_iter().map(Ok).collect(),
+            // A concurrent quote purchase took the key or the plate's pass meanwhile: once
+            // more, to answer with the replay or the refusal.
+            Err(e) if batch.len() == 1 && is_unique_violation(&e, None) => {
+                vec![run(pool, batch, now)
+                    .await
+                    .map(|mut o| o.pop().expect("one row"))]
+            }
+            Err(e) if batch.len() == 1 => vec![Err(e)],
+            Err(_) => {
+                let (a, b) = batch.split_at(batch.len() / 2);
+                let mut out = split_on_failure(pool, a, now).await;
+                out.extend(split_on_failure(pool, b, now).await);
+                out
+            }
+        }
+    })
+}
+
+async fn run(
+    pool: &PgPool,
+    batch: &[Buy],
+    now: DateTime<Utc>,
+) -> Result<Vec<Outcome>, sqlx::Error> {
+    let users: Vec<Uuid> = batch.iter().map(|b| b.user_id).collect();
+    let vehicles: Vec<Uuid> = batch.iter().map(|b| b.vehicle_id).collect();
+    let zones: Vec<&str> = batch.iter().map(|b| b.zone.as_str()).collect();
+    let starts: Vec<DateTime<Utc>> = batch.iter().map(|b| b.start.at()).collect();
+    let maxes: Vec<i64> = batch.iter().map(|b| b.max_price_cents).collect();
+    let keys: Vec<&str> = batch.iter().map(|b| b.key.as_str()).collect();
+    let txs: Vec<Uuid> = batch.iter().map(|_| Uuid::new_v4()).collect();
+    let passes: Vec<Uuid> = batch.iter().map(|_| Uuid::new_v4()).collect();
+    let hashes: Vec<Vec<u8>> = batch.iter().map(Buy::request_hash).collect();
+    let rows: Vec<Row> = sqlx::query_as(BUY_SQL)
+        .bind(&users)
+        .bind(&vehicles)
+        .bind(&zones)
+        .bind(&starts)
+        .bind(&maxes)
+        .bind(&keys)
+        .bind(&txs)
+        .bind(&passes)
+        .bind(&hashes)
+        .bind(now)
+        .fetch_all(pool)
+        .await?;
+    Ok(rows
+        .into_iter()
+        .zip(hashes)
+        .map(
+            |(
+                (_ord, outcome, plate, price, body, stored_hash, stored_status, stored_body),
+                hash,
+            )| {
+                match outcome.as_str() {
+                    "made" => Outcome::Made(body.unwrap_or_default()),
+                    "replay" => {
+                        if stored_hash.as_deref() != Some(hash.as_slice()) {
+                            Outcome::Refused(Refusal::KeyReused)
+                        } else {
+                            Outcome::Replayed(
+                                stored_status.unwrap_or(201) as u16,
+                                stored_body.unwrap_or_default(),
+                            )
+                        }
+                    }
+                    "unknown_vehicle" => Outcome::Refused(Refusal::UnknownVehicle),
+                    "no_slot" => Outcome::Refused(Refusal::NoSlot),
+                    "not_on_sale" => Outcome::Refused(Refusal::NotOnSale),
+                    "slot_over" => Outcome::Refused(Refusal::SlotOver),
+                    "already_entitled" => {
+                        Outcome::Refused(Refusal::AlreadyEntitled(plate.unwrap_or_default()))
+                    }
+                    "price_above_max" => Outcome::Refused(Refusal::PriceAboveMax {
+                        price_cents: price.unwrap_or_default(),
+                    }),
+                    "insufficient_funds" => Outcome::Refused(Refusal::InsufficientFunds),
+                    _ => Outcome::Refused(Refusal::SoldOut),
+                }
+            },
+        )
+        .collect())
+}

@@ -1,0 +1,744 @@
+//! Settlement of a zone-hour after it ends, and the rebates it pays.
+//!
+//! revenue = the prices of the active passes; city part = floor(revenue x city_share); the rest
+//! (the rebate pool) is split equally among the distinct non-entitled plates detected in the
+//! zone-hour, in integer cents by largest remainder (plates in ascending order get the extra
+//! cents), so the parts sum exactly to the revenue. Shares of registered and verified plates are
+//! credited to their owners' wallets; shares of other plates (unregistered, or registered but not
+//! verified) wait in `unclaimed_rebates` and are paid when an admin verifies the plate's vehicle
+//! within 90 days, after which they revert to the city. With no
+//! non-entitled detections everything stays with the city, and the settlement says why.
+//! One settlement per slot (a unique constraint): settling twice changes nothing.
+//!
+//! Low-income discounts: the revenue is the passes' list price (what was paid + the discounts),
+//! so the pool and every rebate are those of the full price; the city's part funds the
+//! discounts with one `settlement_discount` transfer (`low_income_discounts` -> `city_revenue`).
+//! When the discounts exceed the city's part, the city's net for the zone-hour is negative (it
+//! funds the difference from its other revenue) and the note says so; the pool never shrinks.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use std::collections::HashMap;
+
+use chrono::{DateTime, Duration, Utc};
+use serde::{Deserialize, Serialize};
+use sqlx::PgConnection;
+use uuid::Uuid;
+
+use crate::api::error::{AppError, AppResult};
+use crate::api::extract::ApiJson;
+use crate::domain::auth::Admin;
+use crate::domain::ledger::{self, Account, SystemAccount, TxKind};
+use crate::domain::{Plate, SlotStart, ZoneCode};
+use crate::infra::db::is_unique_violation;
+use crate::state::AppState;
+
+/// Days an unclaimed rebate waits for its plate to be registered.
+pub const UNCLAIMED_DAYS: i64 = 90;
+
+/// Split `pool` cents equally among `n` parties by largest remainder: the first `pool % n`
+/// parties (in the caller's deterministic order) get one cent more. Sums exactly to `pool`.
+pub fn split_equal(pool: i64, n: usize) -> Vec<i64> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let base = pool / n as i64;
+    let extra = (pool % n as i64) as usize;
+    (0..n)
+        .map(|i| base + if i < extra { 1 } else { 0 })
+        .collect()
+}
+
+/// City part: floor(revenue x share), computed exactly on the share's decimal value.
+pub fn city_part(revenue: i64, share: f64) -> i64 {
+    // Shares are stored as doubles; express them in millionths to keep the product exact.
+    let ppm = (share.clamp(0.0, 1.0) * 1_000_000.0).round() as i128;
+    ((revenue as i128 * ppm) / 1_000_000) as i64
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
+pub struct Settlement {
+    pub id: Uuid,
+    pub zone: String,
+    #[sqlx(rename = "start_at")]
+    pub start: DateTime<Utc>,
+    pub revenue_cents: i64,
+    pub passes: i32,
+    pub city_share: f64,
+    pub city_cents: i64,
+    pub pool_cents: i64,
+    pub non_entitled_vehicles: i32,
+    pub rebate_min_cents: i64,
+    pub rebate_max_cents: i64,
+    pub paid_cents: i64,
+    pub unclaimed_cents: i64,
+    pub note: String,
+    pub settled_by: String,
+    pub created_at: DateTime<Utc>,
+    /// Low-income discounts of the zone-hour's passes, funded by the city's part [cents].
+    pub discount_cents: i64,
+    /// Passes bought at a low-income discount.
+    pub discounted_passes: i32,
+}
+
+pub enum Outcome {
+    Settled(Settlement),
+    AlreadySettled(Settlement),
+}
+
+/// Settle one slot (it must have ended by the service clock).
+pub async fn settle_slot(
+    state: &AppState,
+    zone: &ZoneCode,
+    start: SlotStart,
+    by: &str,
+) -> AppResult<Outcome> {
+    let now = state.clock.now();
+    ensure_ended(start, now)?;
+    let mut tx = state.pool.begin().await?;
+    let sales = match load_zone_hour(&mut tx, zone, start).await? {
+        ZoneHourState::Open(sales) => sales,
+        ZoneHourState::Settled(existing) => return Ok(Outcome::AlreadySettled(existing)),
+    };
+    let mut split = split_revenue(sales.revenue, sales.share, sales.plates.len());
+    if let Some(n) = discount_note(split.city, sales.discount) {
+        split.note = format!("{}; {n}", split.note);
+    }
+    let owners = verified_owners(&mut tx, &sales.plates).await?;
+    let rebates = assign_rebates(&sales.plates, &split.shares, &owners);
+    let id = Uuid::new_v4();
+    let row = SettlementRow {
+        id,
+        zone,
+        start,
+        sales: &sales,
+        split: &split,
+        rebates: &rebates,
+        by,
+        now,
+    };
+    if let Err(e) = insert_settlement(&mut tx, &row).await {
+        if is_unique_violation(&e, None) {
+            drop(tx);
+            let existing = sqlx::query_as::<_, Settlement>(
+                "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
+            )
+            .bind(zone.as_str())
+            .bind(start.at())
+            .fetch_one(&state.pool)
+            .await?;
+            return Ok(Outcome::AlreadySettled(existing));
+        }
+        return Err(e.into());
+    }
+    let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
+    post_discount_funding(&mut tx, id, &memo, now, sales.discount).await?;
+    post_settlement_ledger(&mut tx, id, &memo, now, split.pool, &rebates).await?;
+    insert_rebates(&mut tx, id, &rebates.rows, now).await?;
+    sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .execute(&mut *tx)
+        .await?;
+    let s = sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = $1")
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    let end = start.at() + Duration::hours(1);
+    crate::infra::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
+    Ok(Outcome::Settled(s))
+}
+
+/// A slot is settled only after it ends by the service clock.
+fn ensure_ended(start: SlotStart, now: DateTime<Utc>) -> AppResult<()> {
+    if start.end() > now {
+        return Err(AppError::Conflict {
+            status: StatusCode::CONFLICT,
+            kind: "slot-open",
+            detail: format!(
+                "this hour ends at {}; settle it after",
+                start.end().to_rfc3339()
+            ),
+            field: Some("start".into()),
+        });
+    }
+    Ok(())
+}
+
+/// What settling a zone-hour starts from: the slot's city share, its sales and the plates that
+/// share the rebate pool.
+struct ZoneHourSales {
+    /// The slot's city share, a fraction in [0, 1].
+    share: f64,
+    /// Sum of the list prices of the active passes (paid + low-income discount) [cents].
+    revenue: i64,
+    /// Active passes.
+    passes: i32,
+    /// Low-income discounts of the active passes [cents], and how many passes had one.
+    discount: i64,
+    discounted: i32,
+    /// Distinct plates seen in the zone-hour that held no pass and no grant, in ascending order.
+    plates: Vec<String>,
+}
+
+enum ZoneHourState {
+    Open(ZoneHourSales),
+    Settled(Settlement),
+}
+
+/// Lock the slot and read what its settlement needs (or the settlement it already has).
+async fn load_zone_hour(
+    tx: &mut PgConnection,
+    zone: &ZoneCode,
+    start: SlotStart,
+) -> AppResult<ZoneHourState> {
+    let share = sqlx::query_scalar::<_, f64>(
+        "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some(share) = share else {
+        return Err(AppError::not_found("slot"));
+    };
+    if let Some(existing) = sqlx::query_as::<_, Settlement>(
+        "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_optional(&mut *tx)
+    .await?
+    {
+        return Ok(ZoneHourState::Settled(existing));
+    }
+    let (revenue, passes, discount, discounted) = sqlx::query_as::<_, (i64, i32, i64, i32)>("SELECT COALESCE(SUM(price_cents + discount_cents), 0)::bigint AS revenue, count(*)::int AS passes,
+           COALESCE(SUM(discount_cents), 0)::bigint AS discount, count(*) FILTER (WHERE discount_cents > 0)::int AS discounted
+         FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'")
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_one(&mut *tx)
+        .await?;
+    // Distinct plates seen in the zone-hour that held no pass and no authority grant (both are
+    // entitled, `crate::domain::grants`), in ascending order. (A set
+    // difference of two index ranges: linear whatever the planner's statistics say.)
+    let plates: Vec<String> = sqlx::query_scalar(
+        "SELECT plate FROM detections WHERE zone = $1 AND slot_start = $2
+         EXCEPT
+         SELECT plate FROM passes WHERE zone = $1 AND start_at = $2 AND status = 'active'
+         EXCEPT
+         SELECT plate FROM granted_levels($1, $2)
+         ORDER BY plate",
+    )
+    .bind(zone.as_str())
+    .bind(start.at())
+    .fetch_all(&mut *tx)
+    .await?;
+    Ok(ZoneHourState::Open(ZoneHourSales {
+        share,
+        revenue,
+        passes,
+        discount,
+        discounted,
+        plates,
+    }))
+}
+
+/// How a zone-hour's revenue is divided [cents]: city + pool = revenue, and the shares (one per
+/// non-entitled plate, in the plates' order) sum to the pool.
+#[derive(Debug, Clone, PartialEq)]
+struct RevenueSplit {
+    city: i64,
+    pool: i64,
+    note: String,
+    shares: Vec<i64>,
+}
+
+/// Divide `revenue` cents between the city (`share` of it) and `n_plates` non-entitled plates
+/// (pure).
+fn split_revenue(revenue: i64, share: f64, n_plates: usize) -> RevenueSplit {
+    let mut city = city_part(revenue, share);
+    let mut pool = revenue - city;
+    let note;
+    if n_plates == 0 && pool > 0 {
+        note = "no non-entitled vehicles were detected in this zone-hour: the whole revenue stays with the city".to_string();
+        city = revenue;
+        pool = 0;
+    } else if revenue == 0 {
+        note = "no passes were sold for this zone-hour".to_string();
+    } else {
+        note = format!("rebate pool split equally among {} non-entitled vehicles (largest remainder, plates in ascending order)", n_plates);
+    }
+    let shares = if pool > 0 {
+        split_equal(pool, n_plates)
+    } else {
+        vec![0; n_plates]
+    };
+    RevenueSplit {
+        city,
+        pool,
+        note,
+        shares,
+    }
+}
+
+/// What the note adds when the low-income discounts exceed the city's part (pure).
+fn discount_note(city: i64, discount: i64) -> Option<String> {
+    (discount > city).then(|| format!(
+        "the low-income discounts ({discount} cents) exceed the city's part ({city} cents): the city funds the difference from its other revenue, the rebate pool is that of the full price"
+    ))
+}
+
+/// The city funds the zone-hour's low-income discounts: `low_income_discounts` (the city's
+/// discount expense) -> `city_revenue`, so that city revenue holds the full price of the passes
+/// before the pool is transferred out of it.
+async fn post_discount_funding(
+    tx: &mut PgConnection,
+    id: Uuid,
+    memo: &str,
+    now: DateTime<Utc>,
+    discount: i64,
+) -> AppResult<()> {
+    if discount <= 0 {
+        return Ok(());
+    }
+    ledger::post(
+        &mut *tx,
+        TxKind::SettlementDiscount,
+        &format!("{memo}: low-income discounts funded by the city"),
+        Some(&id.to_string()),
+        now,
+        &[
+            (
+                Account::System(SystemAccount::LowIncomeDiscounts),
+                -discount,
+            ),
+            (Account::System(SystemAccount::CityRevenue), discount),
+        ],
+    )
+    .await?;
+    Ok(())
+}
+
+/// The owners of the registered and verified plates among `plates`.
+async fn verified_owners(
+    tx: &mut PgConnection,
+    plates: &[String],
+) -> AppResult<HashMap<String, Uuid>> {
+    Ok(sqlx::query_as::<_, (String, Uuid)>(
+        "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL AND verified_at IS NOT NULL",
+    )
+    .bind(plates)
+    .fetch_all(&mut *tx)
+    .await?
+    .into_iter()
+    .collect())
+}
+
+/// One row of `rebates`.
+#[derive(Debug, Clone, PartialEq)]
+struct RebateRow {
+    plate: String,
+    user_id: Option<Uuid>,
+    amount_cents: i64,
+    /// `Paid` (credited to the owner's wallet) or `Unclaimed` (waits for the plate).
+    status: crate::domain::RebateStatus,
+}
+
+/// Where the rebate pool goes [cents]: paid + unclaimed = pool.
+#[derive(Debug, Clone, PartialEq)]
+struct Rebates {
+    paid: i64,
+    unclaimed: i64,
+    /// Wallet credits of the verified owners (non-zero amounts only).
+    credits: Vec<(Uuid, i64)>,
+    rows: Vec<RebateRow>,
+}
+
+/// Shares of verified plates are paid to their owners; the others wait unclaimed (pure).
+fn assign_rebates(plates: &[String], shares: &[i64], owners: &HashMap<String, Uuid>) -> Rebates {
+    let mut r = Rebates {
+        paid: 0,
+        unclaimed: 0,
+        credits: Vec::new(),
+        rows: Vec::new(),
+    };
+    for (plate, amount) in plates.iter().zip(shares.iter()) {
+        match owners.get(plate) {
+            Some(&u) => {
+                r.paid += amount;
+                if *amount > 0 {
+                    r.credits.push((u, *amount));
+                }
+                r.rows.push(RebateRow {
+                    plate: plate.clone(),
+                    user_id: Some(u),
+                    amount_cents: *amount,
+                    status: crate::domain::RebateStatus::Paid,
+                });
+            }
+            None => {
+                r.unclaimed += amount;
+                r.rows.push(RebateRow {
+                    plate: plate.clone(),
+                    user_id: None,
+                    amount_cents: *amount,
+                    status: crate::domain::RebateStatus::Unclaimed,
+                });
+            }
+        }
+    }
+    r
+}
+
+/// Everything the `settlements` row is made of.
+struct SettlementRow<'a> {
+    id: Uuid,
+    zone: &'a ZoneCode,
+    start: SlotStart,
+    sales: &'a ZoneHourSales,
+    split: &'a RevenueSplit,
+    rebates: &'a Rebates,
+    by: &'a str,
+    now: DateTime<Utc>,
+}
+
+/// Insert the settlement (a unique violation means another settler came first).
+async fn insert_settlement(
+    tx: &mut PgConnection,
+    s: &SettlementRow<'_>,
+) -> Result<(), sqlx::Error> {
+    let shares = &s.split.shares;
+    sqlx::query(
+        "INSERT INTO settlements (id, zone, start_at, revenue_cents, passes, city_share, city_cents, pool_cents, non_entitled_vehicles, rebate_min_cents, rebate_max_cents,
+           paid_cents, unclaimed_cents, note, settled_by, created_at, discount_cents, discounted_passes) VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16,$17,$18)",
+    )
+    .bind(s.id)
+    .bind(s.zone.as_str())
+    .bind(s.start.at())
+    .bind(s.sales.revenue)
+    .bind(s.sales.passes)
+    .bind(s.sales.share)
+    .bind(s.split.city)
+    .bind(s.split.pool)
+    .bind(s.sales.plates.len() as i32)
+    .bind(shares.iter().copied().min().unwrap_or(0))
+    .bind(shares.iter().copied().max().unwrap_or(0))
+    .bind(s.rebates.paid)
+    .bind(s.rebates.unclaimed)
+    .bind(&s.split.note)
+    .bind(s.by)
+    .bind(s.now)
+    .bind(s.sales.discount)
+    .bind(s.sales.discounted)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// Post the pool (city revenue -> rebate pool) and the rebates (pool -> wallets and unclaimed).
+async fn post_settlement_ledger(
+    tx: &mut PgConnection,
+    id: Uuid,
+    memo: &str,
+    now: DateTime<Utc>,
+    pool: i64,
+    rebates: &Rebates,
+) -> AppResult<()> {
+    if pool <= 0 {
+        return Ok(());
+    }
+    ledger::post(
+        &mut *tx,
+        TxKind::SettlementPool,
+        &format!("{memo}: rebate pool"),
+        Some(&id.to_string()),
+        now,
+        &[
+            (Account::System(SystemAccount::CityRevenue), -pool),
+            (Account::System(SystemAccount::RebatePool), pool),
+        ],
+    )
+    .await?;
+    // One transaction for all the rebates, set-based (a zone-hour has thousands of plates).
+    ledger::post_bulk(
+        &mut *tx,
+        TxKind::Rebate,
+        &format!("{memo}: rebates"),
+        Some(&id.to_string()),
+        now,
+        &rebates.credits,
+        &[
+            (SystemAccount::RebatePool, -pool),
+            (SystemAccount::UnclaimedRebates, rebates.unclaimed),
+        ],
+    )
+    .await?;
+    Ok(())
+}
+
+/// Insert the settlement's rebate rows (one set-based statement).
+async fn insert_rebates(
+    tx: &mut PgConnection,
+    settlement_id: Uuid,
+    rows: &[RebateRow],
+    now: DateTime<Utc>,
+) -> AppResult<()> {
+    let r_plates: Vec<&str> = rows.iter().map(|r| r.plate.as_str()).collect();
+    let r_users: Vec<Option<Uuid>> = rows.iter().map(|r| r.user_id).collect();
+    let r_amounts: Vec<i64> = rows.iter().map(|r| r.amount_cents).collect();
+    let r_status: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
+    sqlx::query(
+        "INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
+         SELECT gen_random_uuid(), $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
+         FROM UNNEST($2::text[], $3::uuid[], $4::bigint[], $5::text[]) AS t(plate, user_id, amount, status)",
+    )
+    .bind(settlement_id)
+    .bind(&r_plates)
+    .bind(&r_users)
+    .bind(&r_amounts)
+    .bind(&r_status)
+    .bind(now)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
+}
+
+/// Settle every slot that has ended and is not settled yet (the worker's job).
+/// The zone-hours due for settlement at `$1` (slots `s`): ended, on sale or with sales, and not
+/// settled yet. The worker settles them; `/metrics` reports how many wait and for how long.
+pub const DUE_SQL: &str = "s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at)";
+
+pub async fn settle_due(state: &AppState) -> AppResult<usize> {
+    let now = state.clock.now();
+    let due = sqlx::query_as::<_, (String, DateTime<Utc>)>(&format!(
+        "SELECT s.zone, s.start_at FROM slots s WHERE {DUE_SQL} ORDER BY s.start_at LIMIT 500"
+    ))
+    .bind(now)
+    .fetch_all(&state.pool)
+    .await?;
+    let mut n = 0;
+    for (zone, start_at) in due {
+        let zone = ZoneCode::parse(&zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let start = SlotStart::from_datetime(start_at)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        if let Outcome::Settled(_) = settle_slot(state, &zone, start, "worker").await? {
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// Pay a newly verified plate's held rebates of the last 90 days (inside the verification's
+/// transaction).
+pub async fn claim_unclaimed(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    plate: &Plate,
+    now: DateTime<Utc>,
+) -> AppResult<i64> {
+    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
+        .bind(plate.as_str())
+        .bind(now - Duration::days(UNCLAIMED_DAYS))
+        .fetch_all(&mut *conn)
+        .await?;
+    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
+    if rows.is_empty() {
+        return Ok(0);
+    }
+    if total > 0 {
+        ledger::post(
+            &mut *conn,
+            TxKind::RebateClaimed,
+            &format!("unclaimed rebates of plate {plate}"),
+            Some(plate.as_str()),
+            now,
+            &[
+                (Account::System(SystemAccount::UnclaimedRebates), -total),
+                (Account::Wallet(user_id), total),
+            ],
+        )
+        .await?;
+    }
+    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
+    sqlx::query(
+        "UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)",
+    )
+    .bind(&ids)
+    .bind(user_id)
+    .bind(now)
+    .execute(&mut *conn)
+    .await?;
+    Ok(total)
+}
+
+/// Unclaimed rebates older than 90 days revert to the city.
+pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
+    let now = state.clock.now();
+    let mut tx = state.pool.begin().await?;
+    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
+    if rows.is_empty() {
+        return Ok(0);
+    }
+    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
+    if total > 0 {
+        ledger::post(
+            &mut tx,
+            TxKind::RebateExpired,
+            "unclaimed rebates past 90 days revert to the city",
+            None,
+            now,
+            &[
+                (Account::System(SystemAccount::UnclaimedRebates), -total),
+                (Account::System(SystemAccount::CityRevenue), total),
+            ],
+        )
+        .await?;
+    }
+    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
+    sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)")
+        .bind(&ids)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(total)
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SettleRequest {
+    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
+    pub zone: String,
+    /// The start of the zone-hour to settle, RFC 3339 on the full hour.
+    #[schema(
+        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
+    )]
+    pub start: String,
+}
+
+#[utoipa::path(post, path = "/api/v1/admin/settlements", tag = "settlement", request_body = SettleRequest,
+    responses((status = 201, body = Settlement), (status = 409, body = crate::api::error::Problem), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
+pub async fn post_settlement(
+    State(state): State<AppState>,
+    Admin(admin): Admin,
+    ApiJson(req): ApiJson<SettleRequest>,
+) -> AppResult<(StatusCode, axum::Json<Settlement>)> {
+    let zone = ZoneCode::parse(&req.zone).map_err(|e| AppError::invalid("zone", e))?;
+    let start = SlotStart::parse(&req.start).map_err(|e| AppError::invalid("start", e))?;
+    match settle_slot(&state, &zone, start, &admin.email).await? {
+        Outcome::Settled(s) => {
+            let mut conn = state.pool.acquire().await?;
+            crate::domain::audit::record(
+                &mut conn,
+                &admin,
+                "settlement.run",
+                &format!("{zone}@{}", start.at().to_rfc3339()),
+                serde_json::json!({"revenue_cents": s.revenue_cents, "pool_cents": s.pool_cents}),
+                state.clock.now(),
+            )
+            .await?;
+            Ok((StatusCode::CREATED, axum::Json(s)))
+        }
+        Outcome::AlreadySettled(s) => Err(AppError::conflict(
+            "already-settled",
+            format!(
+                "this zone-hour was settled at {} by {}",
+                s.created_at.to_rfc3339(),
+                s.settled_by
+            ),
+        )),
+    }
+}
+
+pub async fn list(
+    state: &AppState,
+    from: DateTime<Utc>,
+    to: DateTime<Utc>,
+    zone: Option<&str>,
+) -> AppResult<Vec<Settlement>> {
+    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?)
+}
+
+/// The routes of this concept (each declared once, for the router and the OpenAPI document).
+pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa_axum::routes;
+    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_settlement))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::RebateStatus;
+    use proptest::prelude::*;
+
+    #[test]
+    fn split_by_largest_remainder() {
+        assert_eq!(split_equal(10, 3), vec![4, 3, 3]);
+        assert_eq!(split_equal(2, 5), vec![1, 1, 0, 0, 0]);
+        assert_eq!(split_equal(0, 2), vec![0, 0]);
+        assert!(split_equal(7, 0).is_empty());
+        assert_eq!(city_part(1000, 0.1), 100);
+        assert_eq!(city_part(999, 0.1), 99);
+        assert_eq!(city_part(12345, 0.0), 0);
+        assert_eq!(city_part(12345, 1.0), 12345);
+    }
+
+    #[test]
+    fn revenue_split_notes_and_shares() {
+        let s = split_revenue(1000, 0.1, 3);
+        assert_eq!((s.city, s.pool, s.shares), (100, 900, vec![300, 300, 300]));
+        let s = split_revenue(1000, 0.1, 0);
+        assert_eq!((s.city, s.pool, s.shares.len()), (1000, 0, 0));
+        assert!(s.note.starts_with("no non-entitled vehicles"));
+        let s = split_revenue(0, 0.1, 2);
+        assert_eq!((s.city, s.pool, s.shares), (0, 0, vec![0, 0]));
+        assert_eq!(s.note, "no passes were sold for this zone-hour");
+    }
+
+    #[test]
+    fn a_note_says_when_the_discounts_exceed_the_city_part() {
+        assert_eq!(discount_note(100, 100), None);
+        assert_eq!(discount_note(100, 0), None);
+        let n = discount_note(0, 250).unwrap();
+        assert!(
+            n.contains("(250 cents) exceed the city's part (0 cents)"),
+            "{n}"
+        );
+    }
+
+    #[test]
+    fn rebates_of_verified_plates_are_paid_others_wait() {
+        let u = Uuid::new_v4();
+        let plates = vec!["AAA1".to_string(), "BBB2".to_string(), "CCC3".to_string()];
+        let owners = HashMap::from([("BBB2".to_string(), u), ("CCC3".to_string(), u)]);
+        let r = assign_rebates(&plates, &[2, 1, 0], &owners);
+        assert_eq!((r.paid, r.unclaimed), (1, 2));
+        assert_eq!(r.credits, vec![(u, 1)]);
+        let status: Vec<_> = r.rows.iter().map(|r| (r.user_id, r.status)).collect();
+        assert_eq!(
+            status,
+            vec![
+                (None, RebateStatus::Unclaimed),
+                (Some(u), RebateStatus::Paid),
+                (Some(u), RebateStatus::Paid)
+            ]
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn split_sums_exactly_and_shares_differ_by_at_most_one_cent(revenue in 0i64..10_000_000_000, share in 0.0f64..=1.0, n in 1usize..5000) {
+            let city = city_part(revenue, share);
+            prop_assert!(city >= 0 && city <= revenue);
+            let pool = revenue - city;
+            let parts = split_equal(pool, n);
+            prop_assert_eq!(parts.len(), n);
+            prop_assert_eq!(parts.iter().sum::<i64>() + city, revenue);
+            let (mn, mx) = (parts.iter().min().unwrap(), parts.iter().max().unwrap());
+            prop_assert!(mx - mn <= 1);
+            prop_assert!(*mn >= 0);
+        }
+    }
+}
