@@ -82,157 +82,36 @@ async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
-pub fn main() -> ExitCode {
+fn init_tracing() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("PP_LOG")
                 .unwrap_or_else(|_| "info,sqlx=warn,tower_http=warn".into()),
         )
         .init();
+}
+
+/// A start-up failure: its message and exit code (2: the operator's configuration, 1: other).
+struct Fatal(u8, String);
+
+pub fn main() -> ExitCode {
+    init_tracing();
     let cli = Cli::parse();
-    let mut config = match Config::from_env() {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("configuration error: {e}");
-            return ExitCode::from(2);
+    let (config, mut db) = match prepare(cli.demo) {
+        Ok(p) => p,
+        Err(Fatal(code, msg)) => {
+            eprintln!("{msg}");
+            return ExitCode::from(code);
         }
     };
-    let mut db = match open_database(&config) {
-        Ok(d) => d,
-        Err(e @ (ClusterError::NoBinaries | ClusterError::NoPostgresUser)) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(2);
-        }
-        Err(e) => {
-            eprintln!("error: could not start the private PostgreSQL cluster: {e}");
-            return ExitCode::from(1);
-        }
-    };
-    let private = db.cluster.is_some();
-    if private {
-        // The private cluster's database is created on first start.
-        let admin = db.cluster.as_ref().unwrap().url("postgres");
-        let rt = tokio::runtime::Runtime::new().expect("runtime");
-        if let Err(e) = rt.block_on(crate::infra::db::ensure_database(&admin, "priority_pass")) {
-            eprintln!("error: {e:#}");
-            return ExitCode::from(1);
-        }
-    }
-    config.database_url = Some(db.url.clone());
-    if config.session_secret.is_empty() {
-        match crate::infra::config::load_or_create_secret(&config.data_dir) {
-            Ok(s) => {
-                config.session_secret = s;
-                tracing::info!(
-                    source = %config.data_dir.join("secret").display(),
-                    "session secret: from the data folder (PP_SESSION_SECRET is unset; several instances on one database must share PP_SESSION_SECRET)"
-                );
-            }
-            Err(e) => {
-                eprintln!(
-                    "error: PP_SESSION_SECRET is unset and the secret file under {} cannot be used: {e}",
-                    config.data_dir.display()
-                );
-                return ExitCode::from(2);
-            }
-        }
-    } else {
-        tracing::info!(
-            source = "PP_SESSION_SECRET",
-            "session secret: from the environment"
-        );
-    }
-    let demo = cli.demo || private;
-    if config.payments.is_none() {
-        config.payments = Some(if demo {
-            crate::infra::config::PaymentMode::Test
-        } else {
-            crate::infra::config::PaymentMode::Webhook
-        });
-    }
-    match config.payment_mode() {
-        crate::infra::config::PaymentMode::Test => tracing::warn!(
-            "payments: the built-in TEST provider credits every top-up at once (demo only; set PP_PAYMENTS=webhook for real money)"
-        ),
-        crate::infra::config::PaymentMode::Webhook if config.payment_webhook_secret.is_none() => {
-            tracing::warn!("payments: webhook mode, but PP_PAYMENT_WEBHOOK_SECRET is unset: every webhook is refused and top-ups stay pending")
-        }
-        crate::infra::config::PaymentMode::Webhook => {
-            tracing::info!("payments: webhook mode (top-ups are credited by the provider's signed webhook)")
-        }
-    }
+    let demo = cli.demo || db.cluster.is_some();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
-    let code = rt.block_on(async move {
-        match cli.command.unwrap_or(Command::Serve) {
-            Command::Serve => serve(config, demo).await,
-            Command::SimulateDay(day) => {
-                config.simulated_clock = true;
-                config.worker = false;
-                simulate_day(config, demo, day).await
-            }
-            Command::Worker => {
-                let pool = crate::infra::db::pool(&db.url, 4)?;
-                crate::infra::db::migrate(&pool).await?;
-                let state = AppState::new(pool, config);
-                // With PP_METRICS_TOKEN set, a worker serves its own `GET /metrics` on PP_BIND.
-                let metrics = if state.config.metrics_token.is_some() {
-                    let listener = tokio::net::TcpListener::bind(state.config.bind).await?;
-                    println!(
-                        "worker metrics on http://{}/metrics",
-                        listener.local_addr()?
-                    );
-                    let app = crate::domain::monitoring::router(state.clone());
-                    Some(tokio::spawn(async move {
-                        let _ = axum::serve(listener, app).await;
-                    }))
-                } else {
-                    None
-                };
-                println!("Priority Pass worker running (Ctrl-C or SIGTERM stops it)");
-                crate::worker::run_worker(state, shutdown_signal()).await;
-                if let Some(m) = metrics {
-                    m.abort();
-                }
-                Ok(ExitCode::SUCCESS)
-            }
-            Command::Migrate => {
-                let pool = crate::infra::db::pool(&db.url, 2)?;
-                crate::infra::db::migrate(&pool).await?;
-                println!("migrations applied");
-                Ok(ExitCode::SUCCESS)
-            }
-            Command::CreateUser {
-                email,
-                role,
-                name,
-                password_stdin: _,
-            } => {
-                let mut password = String::new();
-                std::io::stdin().read_to_string(&mut password)?;
-                let password = password.trim_end_matches(['\n', '\r']).to_string();
-                let pool = crate::infra::db::pool(&db.url, 2)?;
-                crate::infra::db::migrate(&pool).await?;
-                let state = AppState::new(pool, config);
-                let role = Role::parse(&role).map_err(anyhow::Error::msg)?;
-                let name = if name.is_empty() {
-                    email.split('@').next().unwrap_or("user").to_string()
-                } else {
-                    name
-                };
-                match crate::domain::auth::create_user(&state, &email, &password, &name, role).await
-                {
-                    Ok(u) => {
-                        println!("created {} {} ({})", u.role.as_str(), u.email, u.id);
-                        Ok(ExitCode::SUCCESS)
-                    }
-                    Err(e) => {
-                        eprintln!("error: {e}");
-                        Ok(ExitCode::from(2))
-                    }
-                }
-            }
-        }
-    });
+    let code = rt.block_on(run(
+        cli.command.unwrap_or(Command::Serve),
+        config,
+        demo,
+        &db.url,
+    ));
     if let Some(c) = db.cluster.as_mut() {
         c.stop();
     }
@@ -241,6 +120,177 @@ pub fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::from(1)
+        }
+    }
+}
+
+/// The configuration (environment, database, session secret, payment mode) and the database,
+/// started as a private cluster when `DATABASE_URL` is unset.
+fn prepare(demo_flag: bool) -> Result<(Config, Database), Fatal> {
+    let mut config =
+        Config::from_env().map_err(|e| Fatal(2, format!("configuration error: {e}")))?;
+    let db = match open_database(&config) {
+        Ok(d) => d,
+        Err(e @ (ClusterError::NoBinaries | ClusterError::NoPostgresUser)) => {
+            return Err(Fatal(2, format!("error: {e}")))
+        }
+        Err(e) => {
+            return Err(Fatal(
+                1,
+                format!("error: could not start the private PostgreSQL cluster: {e}"),
+            ))
+        }
+    };
+    if let Some(cluster) = &db.cluster {
+        // The private cluster's database is created on first start.
+        let admin = cluster.url("postgres");
+        let rt = tokio::runtime::Runtime::new().expect("runtime");
+        rt.block_on(crate::infra::db::ensure_database(&admin, "priority_pass"))
+            .map_err(|e| Fatal(1, format!("error: {e:#}")))?;
+    }
+    config.database_url = Some(db.url.clone());
+    resolve_session_secret(&mut config)?;
+    choose_payments(&mut config, demo_flag || db.cluster.is_some());
+    Ok((config, db))
+}
+
+/// `PP_SESSION_SECRET`, else the data folder's secret file (created on first start).
+fn resolve_session_secret(config: &mut Config) -> Result<(), Fatal> {
+    if !config.session_secret.is_empty() {
+        tracing::info!(
+            source = "PP_SESSION_SECRET",
+            "session secret: from the environment"
+        );
+        return Ok(());
+    }
+    match crate::infra::config::load_or_create_secret(&config.data_dir) {
+        Ok(s) => {
+            config.session_secret = s;
+            tracing::info!(
+                source = %config.data_dir.join("secret").display(),
+                "session secret: from the data folder (PP_SESSION_SECRET is unset; several instances on one database must share PP_SESSION_SECRET)"
+            );
+            Ok(())
+        }
+        Err(e) => Err(Fatal(
+            2,
+            format!(
+                "error: PP_SESSION_SECRET is unset and the secret file under {} cannot be used: {e}",
+                config.data_dir.display()
+            ),
+        )),
+    }
+}
+
+/// The payment mode: `PP_PAYMENTS`, else the test provider for a demo and the webhook otherwise;
+/// the log says which, and warns about the test provider and a webhook without its secret.
+fn choose_payments(config: &mut Config, demo: bool) {
+    use crate::infra::config::PaymentMode;
+    if config.payments.is_none() {
+        config.payments = Some(if demo {
+            PaymentMode::Test
+        } else {
+            PaymentMode::Webhook
+        });
+    }
+    match config.payment_mode() {
+        PaymentMode::Test => tracing::warn!(
+            "payments: the built-in TEST provider credits every top-up at once (demo only; set PP_PAYMENTS=webhook for real money)"
+        ),
+        PaymentMode::Webhook if config.payment_webhook_secret.is_none() => {
+            tracing::warn!("payments: webhook mode, but PP_PAYMENT_WEBHOOK_SECRET is unset: every webhook is refused and top-ups stay pending")
+        }
+        PaymentMode::Webhook => {
+            tracing::info!("payments: webhook mode (top-ups are credited by the provider's signed webhook)")
+        }
+    }
+}
+
+/// Run one command against the database at `url`.
+async fn run(
+    command: Command,
+    mut config: Config,
+    demo: bool,
+    url: &str,
+) -> anyhow::Result<ExitCode> {
+    match command {
+        Command::Serve => serve(config, demo).await,
+        Command::SimulateDay(day) => {
+            config.simulated_clock = true;
+            config.worker = false;
+            simulate_day(config, demo, day).await
+        }
+        Command::Worker => worker(config, url).await,
+        Command::Migrate => {
+            let pool = crate::infra::db::pool(url, 2)?;
+            crate::infra::db::migrate(&pool).await?;
+            println!("migrations applied");
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::CreateUser {
+            email,
+            role,
+            name,
+            password_stdin: _,
+        } => create_user(config, url, email, role, name).await,
+    }
+}
+
+/// `backend worker`: the job worker alone; with `PP_METRICS_TOKEN` set it serves its own
+/// `GET /metrics` on `PP_BIND`.
+async fn worker(config: Config, url: &str) -> anyhow::Result<ExitCode> {
+    let pool = crate::infra::db::pool(url, 4)?;
+    crate::infra::db::migrate(&pool).await?;
+    let state = AppState::new(pool, config);
+    let metrics = if state.config.metrics_token.is_some() {
+        let listener = tokio::net::TcpListener::bind(state.config.bind).await?;
+        println!(
+            "worker metrics on http://{}/metrics",
+            listener.local_addr()?
+        );
+        let app = crate::domain::monitoring::router(state.clone());
+        Some(tokio::spawn(async move {
+            let _ = axum::serve(listener, app).await;
+        }))
+    } else {
+        None
+    };
+    println!("Priority Pass worker running (Ctrl-C or SIGTERM stops it)");
+    crate::worker::run_worker(state, shutdown_signal()).await;
+    if let Some(m) = metrics {
+        m.abort();
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `backend create-user`: the password is read from standard input.
+async fn create_user(
+    config: Config,
+    url: &str,
+    email: String,
+    role: String,
+    name: String,
+) -> anyhow::Result<ExitCode> {
+    let mut password = String::new();
+    std::io::stdin().read_to_string(&mut password)?;
+    let password = password.trim_end_matches(['\n', '\r']).to_string();
+    let pool = crate::infra::db::pool(url, 2)?;
+    crate::infra::db::migrate(&pool).await?;
+    let state = AppState::new(pool, config);
+    let role = Role::parse(&role).map_err(anyhow::Error::msg)?;
+    let name = if name.is_empty() {
+        email.split('@').next().unwrap_or("user").to_string()
+    } else {
+        name
+    };
+    match crate::domain::auth::create_user(&state, &email, &password, &name, role).await {
+        Ok(u) => {
+            println!("created {} {} ({})", u.role.as_str(), u.email, u.id);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            Ok(ExitCode::from(2))
         }
     }
 }
@@ -314,30 +364,23 @@ struct DayArgs {
     city: Option<String>,
 }
 
-async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Result<ExitCode> {
-    let DayArgs {
-        date,
-        zones,
-        scenario,
-        hours,
-        seed,
-        city,
-    } = day;
-    use std::io::Write;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
-    let (from_hour, to_hour) = match hours.as_deref() {
-        None => (None, None),
-        Some(h) => {
-            let (a, b) = h
-                .split_once('-')
-                .ok_or_else(|| anyhow::anyhow!("--hours is FROM-TO, e.g. 7-10"))?;
-            (
-                Some(a.trim().parse::<u32>()?),
-                Some(b.trim().parse::<u32>()?),
-            )
-        }
+/// `--hours FROM-TO` as (from, to) local hours.
+fn parse_hours(hours: Option<&str>) -> anyhow::Result<(Option<u32>, Option<u32>)> {
+    let Some(h) = hours else {
+        return Ok((None, None));
     };
+    let (a, b) = h
+        .split_once('-')
+        .ok_or_else(|| anyhow::anyhow!("--hours is FROM-TO, e.g. 7-10"))?;
+    Ok((
+        Some(a.trim().parse::<u32>()?),
+        Some(b.trim().parse::<u32>()?),
+    ))
+}
+
+/// The state of a rehearsal: migrated database, a pool without synchronous commits, the system
+/// accounts, and the demo city when asked.
+async fn rehearsal_state(config: Config, demo: bool) -> anyhow::Result<AppState> {
     let url = config.database_url.clone().unwrap();
     crate::infra::db::migrate(&crate::infra::db::pool(&url, 2)?).await?;
     let pool = crate::infra::db::rehearsal_pool(&url, config.db_pool_size)?;
@@ -352,28 +395,14 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
             .await
             .map_err(|e| anyhow::anyhow!("demo seed: {e}"))?;
     }
-    // Tomorrow in the city (a local day).
-    let date = date.unwrap_or_else(|| {
-        (state.config.city_tz.date_of(state.clock.now()) + chrono::Duration::days(1)).to_string()
-    });
-    let req = crate::simulate::SimRequest {
-        date: date.clone(),
-        zones,
-        scenario,
-        from_hour,
-        to_hour,
-        seed,
-        city,
-    };
-    let cancel = Arc::new(AtomicBool::new(false));
-    let c2 = cancel.clone();
-    tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        eprintln!("\ncancelling after the current zone-hour...");
-        c2.store(true, Ordering::SeqCst);
-    });
+    Ok(state)
+}
+
+/// A progress bar of zone-hours on standard error.
+fn progress_bar() -> impl Fn(usize, usize) + Send + Sync {
+    use std::io::Write;
     let t0 = std::time::Instant::now();
-    let progress = move |done: usize, total: usize| {
+    move |done: usize, total: usize| {
         let width = 40;
         let filled = done * width / total.max(1);
         eprint!(
@@ -383,13 +412,41 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
             t0.elapsed().as_secs_f64()
         );
         let _ = std::io::stderr().flush();
+    }
+}
+
+async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Result<ExitCode> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let (from_hour, to_hour) = parse_hours(day.hours.as_deref())?;
+    let state = rehearsal_state(config, demo).await?;
+    // Tomorrow in the city (a local day).
+    let date = day.date.unwrap_or_else(|| {
+        (state.config.city_tz.date_of(state.clock.now()) + chrono::Duration::days(1)).to_string()
+    });
+    let req = crate::simulate::SimRequest {
+        date: date.clone(),
+        zones: day.zones,
+        scenario: day.scenario,
+        from_hour,
+        to_hour,
+        seed: day.seed,
+        city: day.city,
     };
+    let cancel = Arc::new(AtomicBool::new(false));
+    let c2 = cancel.clone();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        eprintln!("\ncancelling after the current zone-hour...");
+        c2.store(true, Ordering::SeqCst);
+    });
     let c3 = cancel.clone();
-    let res = crate::simulate::run_day(&state, &req, &progress, &move || c3.load(Ordering::SeqCst))
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let res = crate::simulate::run_day(&state, &req, &progress_bar(), &move || {
+        c3.load(Ordering::SeqCst)
+    })
+    .await
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
     eprintln!();
-    let s = &res.summary;
     println!(
         "Simulated day {date} ({}){}",
         state.config.city_tz.name(),
@@ -399,6 +456,13 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
             ""
         }
     );
+    print_summary(&res);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The simulated day's summary, phases and groups, as `simulate-day` prints them.
+fn print_summary(res: &crate::simulate::SimResult) {
+    let s = &res.summary;
     println!("  zone-hours                      {:>12}", s.zone_hours);
     println!("  trips                           {:>12}", s.trips);
     println!("  passes sold                     {:>12}", s.passes);
@@ -471,5 +535,4 @@ async fn simulate_day(config: Config, demo: bool, day: DayArgs) -> anyhow::Resul
             g.group, g.delay_change_s_per_km.n, g.delay_change_s_per_km.median, g.mean_net_usd
         );
     }
-    Ok(ExitCode::SUCCESS)
 }
