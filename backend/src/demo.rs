@@ -3,7 +3,6 @@
 //! controller device. Seeded only into an empty database, and only in private-cluster mode or
 //! with `--demo` (never silently into a database named by `DATABASE_URL`).
 
-use crate::api::error::AppResult;
 use crate::domain::Role;
 use crate::state::AppState;
 
@@ -30,7 +29,7 @@ pub struct DemoInfo {
 }
 
 /// Seed the demo city when the database has no zones and no users.
-pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
+pub async fn seed_if_empty(state: &AppState) -> anyhow::Result<DemoInfo> {
     let zones: i64 = sqlx::query_scalar("SELECT count(*) FROM zones")
         .fetch_one(&state.pool)
         .await?;

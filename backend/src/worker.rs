@@ -6,7 +6,6 @@
 
 use std::time::Duration;
 
-use crate::api::error::AppResult;
 use crate::domain::jobs::{self, Job, FORECAST};
 use crate::state::AppState;
 
@@ -23,7 +22,7 @@ async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
 }
 
 /// Run ready jobs until none is left (or `max` ran). Returns how many ran.
-pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
+pub async fn run_ready(state: &AppState, max: usize) -> anyhow::Result<usize> {
     let mut n = 0;
     while n < max {
         let Some(job) = jobs::claim(state).await? else {
@@ -37,7 +36,7 @@ pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
 }
 
 /// One worker tick: settle ended slots, expire old unclaimed rebates, run ready jobs.
-pub async fn tick(state: &AppState) -> AppResult<()> {
+pub async fn tick(state: &AppState) -> anyhow::Result<()> {
     crate::domain::settlement::settle_due(state).await?;
     crate::domain::settlement::expire_unclaimed(state).await?;
     let mut conn = state.pool.acquire().await?;
