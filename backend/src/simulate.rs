@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
+use crate::domain::FieldError;
 use crate::domain::{SlotStart, ZoneCode};
 use crate::state::AppState;
 
@@ -26,6 +26,41 @@ const TWIN_DOMAIN: &str = "twin.priority-pass.invalid";
 const TWIN_TOPUP_CENTS: i64 = 100_000;
 /// Buyers of a zone-hour per quote / purchase statement.
 const BATCH: usize = 250;
+
+/// A simulated day's refusals (a bad request, a clock that is not simulated, a run already going)
+/// and its failures. The steps of a day return `anyhow::Result` (any service's error, with `?`);
+/// a refusal raised inside them comes back out as itself (see `From<anyhow::Error>`).
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error(
+        "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1"
+    )]
+    ClockNotSimulated,
+    #[error("a simulated day is already running")]
+    AlreadyRunning,
+    #[error("this simulation is not running")]
+    NotRunning,
+    #[error("simulation not found")]
+    NotFound,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Failed(anyhow::Error),
+}
+
+impl From<anyhow::Error> for SimError {
+    fn from(e: anyhow::Error) -> Self {
+        match e.downcast::<SimError>() {
+            Ok(s) => s,
+            Err(e) => match e.downcast::<FieldError>() {
+                Ok(f) => SimError::Invalid(f),
+                Err(e) => SimError::Failed(e),
+            },
+        }
+    }
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -192,7 +227,7 @@ struct Twin {
 }
 
 /// Ensure `n` synthetic drivers exist (users, wallets with money, plates).
-async fn ensure_twins(state: &AppState, n: usize) -> AppResult<Vec<Twin>> {
+async fn ensure_twins(state: &AppState, n: usize) -> anyhow::Result<Vec<Twin>> {
     let existing: i64 = sqlx::query_scalar("SELECT count(*) FROM users WHERE email LIKE $1")
         .bind(format!("%@{TWIN_DOMAIN}"))
         .fetch_one(&state.pool)
@@ -304,7 +339,7 @@ async fn slot_info(
     state: &AppState,
     zone: &str,
     start: DateTime<Utc>,
-) -> AppResult<Option<SlotInfo>> {
+) -> anyhow::Result<Option<SlotInfo>> {
     let r = sqlx::query_as::<_, SlotInfoRow>(
         "SELECT s.price_cents, s.capacity, s.tau, s.flow_veh_h, s.status, f.entitled_s_per_km, f.non_entitled_s_per_km, rs.d_pp_s_per_km, rs.d_npp_s_per_km
          FROM slots s LEFT JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
@@ -498,23 +533,23 @@ struct Buyer {
     driver: usize,
 }
 
-fn set_clock(state: &AppState, t: DateTime<Utc>) -> AppResult<()> {
+fn set_clock(state: &AppState, t: DateTime<Utc>) -> anyhow::Result<()> {
     state
         .clock
         .set(t)
         .map(|_| ())
-        .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))
+        .map_err(|e| anyhow::anyhow!(e))
 }
 
 /// The drivers of hour `h` in every zone decide and buy: the driver groups concurrently, the
 /// zones of one group in zone order. Returns the zones' buys in zone order.
-async fn buy_hour(state: &AppState, plan: &DayPlan, h: u32) -> AppResult<Vec<ZoneBuys>> {
+async fn buy_hour(state: &AppState, plan: &DayPlan, h: u32) -> anyhow::Result<Vec<ZoneBuys>> {
     let chains = plan.chains().into_iter().map(|chain| async move {
         let mut out = Vec::new();
         for zi in chain {
             out.extend(buy_zone_hour(state, plan, h, zi, &plan.zones[zi]).await?);
         }
-        AppResult::Ok(out)
+        anyhow::Ok(out)
     });
     let mut all: Vec<ZoneBuys> = futures::future::try_join_all(chains)
         .await?
@@ -532,7 +567,7 @@ async fn buy_zone_hour(
     h: u32,
     zi: usize,
     zone: &str,
-) -> AppResult<Option<ZoneBuys>> {
+) -> anyhow::Result<Option<ZoneBuys>> {
     let (day_start, seed) = (plan.day_start, plan.seed);
     let start = plan.hour_start(h);
     let Some(info) = slot_info(state, zone, start).await? else {
@@ -546,7 +581,7 @@ async fn buy_zone_hour(
     let controller = plan.controllers[zone];
     let arr = tokio::task::spawn_blocking(move || arrivals(flow, tau, zseed, controller))
         .await
-        .map_err(|e| AppError::Internal(e.into()))?;
+        .map_err(anyhow::Error::from)?;
     // Assign synthetic drivers to the hour's vehicles: the zone's group's drivers (groups run
     // concurrently and never touch the same wallets; a group's zones run in order).
     let mut order: Vec<usize> = plan.drivers_of(zi).collect();
@@ -600,9 +635,9 @@ async fn purchase(
     start: DateTime<Utc>,
     price_cents: i64,
     buyers: &[Buyer],
-) -> AppResult<HashMap<usize, i64>> {
-    let zc = ZoneCode::parse(zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+) -> anyhow::Result<HashMap<usize, i64>> {
+    let zc = ZoneCode::parse(zone).map_err(|e| anyhow::anyhow!(e))?;
+    let st = SlotStart::from_datetime(start).map_err(|e| anyhow::anyhow!(e))?;
     let start_s = start.to_rfc3339();
     let mut paid = HashMap::new();
     for batch in buyers.chunks(BATCH) {
@@ -641,7 +676,7 @@ async fn purchase(
 }
 
 /// Drivers short of money for this pass top up first (one balanced transaction).
-async fn top_up_short(state: &AppState, users: &[Uuid], price_cents: i64) -> AppResult<()> {
+async fn top_up_short(state: &AppState, users: &[Uuid], price_cents: i64) -> anyhow::Result<()> {
     let short: Vec<Uuid> = sqlx::query_scalar("SELECT user_id FROM accounts WHERE user_id = ANY($1) AND kind = 'driver_wallet' AND balance < $2")
         .bind(users)
         .bind(price_cents)
@@ -672,7 +707,7 @@ pub async fn run_day(
     req: &SimRequest,
     progress: &(dyn Fn(usize, usize) + Send + Sync),
     cancelled: &(dyn Fn() -> bool + Send + Sync),
-) -> AppResult<SimResult> {
+) -> Result<SimResult, SimError> {
     run_day_as(state, Uuid::new_v4(), req, progress, cancelled).await
 }
 
@@ -684,7 +719,17 @@ pub async fn run_day_as(
     req: &SimRequest,
     progress: &(dyn Fn(usize, usize) + Send + Sync),
     cancelled: &(dyn Fn() -> bool + Send + Sync),
-) -> AppResult<SimResult> {
+) -> Result<SimResult, SimError> {
+    Ok(day(state, run, req, progress, cancelled).await?)
+}
+
+async fn day(
+    state: &AppState,
+    run: Uuid,
+    req: &SimRequest,
+    progress: &(dyn Fn(usize, usize) + Send + Sync),
+    cancelled: &(dyn Fn() -> bool + Send + Sync),
+) -> anyhow::Result<SimResult> {
     let t0 = std::time::Instant::now();
     let plan = plan_day(state, req).await?;
     let mut phases = PhaseTimes {
@@ -759,7 +804,7 @@ pub async fn run_day_as(
                 Some(n) => Some(buy_hour(state, &plan, n).await?),
                 None => None,
             };
-            AppResult::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
+            anyhow::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
         };
         let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
         let (settled, bought, settle_s, buy_s) = beside?;
@@ -795,23 +840,23 @@ pub async fn run_day_as(
 
 /// What a request says without the database: its zone codes (if given: at least one, each a
 /// zone code), its scenario (1-3, if given) and its local hours `[from_hour, to_hour)`.
-fn check_request(req: &SimRequest) -> AppResult<(u32, u32)> {
+fn check_request(req: &SimRequest) -> Result<(u32, u32), FieldError> {
     if let Some(zones) = &req.zones {
         if zones.is_empty() {
-            return Err(AppError::invalid("zones", "no zones to simulate"));
+            return Err(FieldError::new("zones", "no zones to simulate"));
         }
         for (i, code) in zones.iter().enumerate() {
-            ZoneCode::parse(code).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+            ZoneCode::parse(code).map_err(|e| FieldError::new(format!("zones[{i}]"), e))?;
         }
     }
     if let Some(s) = req.scenario {
         if !(1..=3).contains(&s) {
-            return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
+            return Err(FieldError::new("scenario", "scenario is 1, 2 or 3"));
         }
     }
     let (h0, h1) = (req.from_hour.unwrap_or(0), req.to_hour.unwrap_or(24));
     if h0 >= h1 || h1 > 24 {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "to_hour",
             "hours satisfy 0 <= from_hour < to_hour <= 24",
         ));
@@ -820,15 +865,12 @@ fn check_request(req: &SimRequest) -> AppResult<(u32, u32)> {
 }
 
 /// Validate the request and prepare the day: zones, published prices, populations, drivers.
-async fn plan_day(state: &AppState, req: &SimRequest) -> AppResult<DayPlan> {
+async fn plan_day(state: &AppState, req: &SimRequest) -> anyhow::Result<DayPlan> {
     if !state.clock.is_simulated() {
-        return Err(AppError::conflict(
-            "clock-not-simulated",
-            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
-        ));
+        return Err(SimError::ClockNotSimulated.into());
     }
     let date: NaiveDate =
-        crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+        crate::domain::parse_date(&req.date).map_err(|e| FieldError::new("date", e))?;
     let (h0, h1) = check_request(req)?;
     let zones = resolve_zones(state, req.city.as_deref(), req.zones.as_deref()).await?;
     // The city's local day: its slots, and those whose local hour is in [h0, h1).
@@ -878,7 +920,7 @@ async fn resolve_zones(
     state: &AppState,
     city: Option<&str>,
     requested: Option<&[String]>,
-) -> AppResult<Vec<String>> {
+) -> anyhow::Result<Vec<String>> {
     let all: Vec<String> = match city {
         Some(c) => {
             let seeds = crate::domain::cities::zones_of(c)?;
@@ -897,13 +939,14 @@ async fn resolve_zones(
         Some(z) => {
             let mut out = Vec::new();
             for (i, code) in z.iter().enumerate() {
-                let c = ZoneCode::parse(code)
-                    .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+                let c =
+                    ZoneCode::parse(code).map_err(|e| FieldError::new(format!("zones[{i}]"), e))?;
                 if !all.contains(&c.to_string()) {
-                    return Err(AppError::invalid(
+                    return Err(FieldError::new(
                         format!("zones[{i}]"),
                         format!("unknown zone {c}"),
-                    ));
+                    )
+                    .into());
                 }
                 out.push(c.to_string());
             }
@@ -911,7 +954,7 @@ async fn resolve_zones(
         }
     };
     if zones.is_empty() {
-        return Err(AppError::invalid("zones", "no zones to simulate"));
+        return Err(FieldError::new("zones", "no zones to simulate").into());
     }
     Ok(zones)
 }
@@ -922,7 +965,7 @@ async fn ensure_published(
     date: &str,
     zones: &[String],
     (day_start, day_end): (DateTime<Utc>, DateTime<Utc>),
-) -> AppResult<()> {
+) -> anyhow::Result<()> {
     let published: i64 = sqlx::query_scalar("SELECT count(*) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3 AND status = 'published'")
         .bind(zones)
         .bind(day_start)
@@ -965,7 +1008,7 @@ async fn day_grants(
     groups: usize,
     hours: &[DateTime<Utc>],
     run: &[u32],
-) -> AppResult<HashMap<String, Vec<Vec<usize>>>> {
+) -> anyhow::Result<HashMap<String, Vec<Vec<usize>>>> {
     let per_group = n_twins / groups;
     let day_start = hours[0];
     // The grants cover the simulated hours (slot indices `run` of the local day).
@@ -1029,7 +1072,7 @@ async fn day_twins(
     zones: &[String],
     groups: usize,
     (day_start, day_end): (DateTime<Utc>, DateTime<Utc>),
-) -> AppResult<Vec<Twin>> {
+) -> anyhow::Result<Vec<Twin>> {
     let max_flow = sqlx::query_scalar::<_, f64>("SELECT COALESCE(max(flow_veh_h), 0) FROM slots WHERE zone = ANY($1) AND start_at >= $2 AND start_at < $3")
         .bind(zones)
         .bind(day_start)
@@ -1075,7 +1118,7 @@ async fn prepare_hour(
     run: Uuid,
     start: DateTime<Utc>,
     hour_data: Vec<ZoneBuys>,
-) -> AppResult<(
+) -> anyhow::Result<(
     Vec<crate::domain::zone_hours::ZoneHourJob>,
     Vec<ZoneVehicles>,
 )> {
@@ -1095,16 +1138,13 @@ async fn finish_hour(
     start: DateTime<Utc>,
     vehicles: Vec<ZoneVehicles>,
     mut trips: HashMap<(String, DateTime<Utc>), crate::domain::zone_hours::ZoneHourTrips>,
-) -> AppResult<Vec<SimulatedZoneHour>> {
+) -> anyhow::Result<Vec<SimulatedZoneHour>> {
     use futures::{StreamExt, TryStreamExt};
     let mut with_trips = Vec::with_capacity(vehicles.len());
     for v in vehicles {
-        let t = trips.remove(&(v.zone.clone(), start)).ok_or_else(|| {
-            AppError::Internal(anyhow::anyhow!(
-                "no simulation result for {} {start}",
-                v.zone
-            ))
-        })?;
+        let t = trips
+            .remove(&(v.zone.clone(), start))
+            .ok_or_else(|| anyhow::anyhow!("no simulation result for {} {start}", v.zone))?;
         with_trips.push((v, t));
     }
     futures::stream::iter(with_trips)
@@ -1120,7 +1160,7 @@ async fn prepare_zone_sim(
     run: Uuid,
     start: DateTime<Utc>,
     zb: ZoneBuys,
-) -> AppResult<(crate::domain::zone_hours::ZoneHourJob, ZoneVehicles)> {
+) -> anyhow::Result<(crate::domain::zone_hours::ZoneHourJob, ZoneVehicles)> {
     let ZoneBuys {
         zi,
         zone,
@@ -1184,7 +1224,7 @@ async fn finish_zone_sim(
     start: DateTime<Utc>,
     sim: ZoneVehicles,
     trips: crate::domain::zone_hours::ZoneHourTrips,
-) -> AppResult<SimulatedZoneHour> {
+) -> anyhow::Result<SimulatedZoneHour> {
     let (dets, outcomes) = vehicle_outcomes(&sim, start, &trips.pp, &trips.mp);
     for chunk in dets.chunks(crate::domain::entitlements::MAX_DETECTIONS) {
         crate::domain::entitlements::store_detections(state, None, chunk).await?;
@@ -1293,8 +1333,8 @@ async fn settle_hour(
     plan: &DayPlan,
     start: DateTime<Utc>,
     hour: Vec<SimulatedZoneHour>,
-) -> AppResult<Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>> {
-    let st = SlotStart::from_datetime(start).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+) -> anyhow::Result<Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>> {
+    let st = SlotStart::from_datetime(start).map_err(|e| anyhow::anyhow!(e))?;
     let mut chains: Vec<Vec<SimulatedZoneHour>> = (0..plan.groups).map(|_| Vec::new()).collect();
     for zh in hour {
         chains[zh.zi % plan.groups].push(zh);
@@ -1302,8 +1342,7 @@ async fn settle_hour(
     let chains = chains.into_iter().map(|chain| async move {
         let mut out = Vec::with_capacity(chain.len());
         for zh in chain {
-            let zc =
-                ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+            let zc = ZoneCode::parse(&zh.zone).map_err(|e| anyhow::anyhow!(e))?;
             let s = match crate::domain::settlement::settle_slot(state, &zc, st, "simulated day")
                 .await?
             {
@@ -1312,7 +1351,7 @@ async fn settle_hour(
             };
             out.push((zh, s));
         }
-        AppResult::Ok(out)
+        anyhow::Ok(out)
     });
     let mut all: Vec<_> = futures::future::try_join_all(chains)
         .await?
@@ -1522,27 +1561,21 @@ fn by_income(drivers: &[DriverOutcome]) -> Vec<GroupStats> {
 }
 
 /// Start a simulated day in the background of the server (the dashboard's button).
-pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
+pub async fn start(state: &AppState, req: SimRequest) -> Result<Uuid, SimError> {
     // Validate the cheap parts now so that a bad request is a 4xx, not a failed run.
-    crate::domain::parse_date(&req.date).map_err(|e| AppError::invalid("date", e))?;
+    crate::domain::parse_date(&req.date).map_err(|e| FieldError::new("date", e))?;
     if let Some(c) = &req.city {
-        crate::domain::cities::zones_of(c)?;
+        crate::domain::cities::zones_of(c).map_err(|e| FieldError::new("city", e.to_string()))?;
     }
     check_request(&req)?;
     if !state.clock.is_simulated() {
-        return Err(AppError::conflict(
-            "clock-not-simulated",
-            "a simulated day moves the service clock: start the service with PP_SIMULATED_CLOCK=1",
-        ));
+        return Err(SimError::ClockNotSimulated.into());
     }
     let running: i64 = sqlx::query_scalar("SELECT count(*) FROM sim_runs WHERE status = 'running'")
         .fetch_one(&state.pool)
         .await?;
     if running > 0 {
-        return Err(AppError::conflict(
-            "simulation-running",
-            "a simulated day is already running",
-        ));
+        return Err(SimError::AlreadyRunning);
     }
     let id = Uuid::new_v4();
     sqlx::query("INSERT INTO sim_runs (id, run_date, request, status, started_at) VALUES ($1, $2, $3, 'running', $4)")
@@ -1557,7 +1590,7 @@ pub async fn start(state: &AppState, req: SimRequest) -> AppResult<Uuid> {
     let mut st = state.clone();
     if let Some(url) = &state.config.database_url {
         st.pool = crate::infra::db::rehearsal_pool(url, state.config.db_pool_size)
-            .map_err(AppError::Internal)?;
+            .map_err(SimError::Failed)?;
     }
     tokio::spawn(run_recorded(st, id, req));
     Ok(id)
@@ -1656,12 +1689,12 @@ struct SimRunRow {
     finished_at: Option<DateTime<Utc>>,
 }
 
-pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
+pub async fn load(state: &AppState, id: Uuid) -> Result<SimRun, SimError> {
     let r = sqlx::query_as::<_, SimRunRow>("SELECT * FROM sim_runs WHERE id = $1")
         .bind(id)
         .fetch_optional(&state.pool)
         .await?
-        .ok_or_else(|| AppError::not_found("simulation"))?;
+        .ok_or(SimError::NotFound)?;
     Ok(SimRun {
         id,
         date: r.run_date,
@@ -1675,7 +1708,7 @@ pub async fn load(state: &AppState, id: Uuid) -> AppResult<SimRun> {
     })
 }
 
-pub async fn latest(state: &AppState) -> AppResult<Option<SimRun>> {
+pub async fn latest(state: &AppState) -> Result<Option<SimRun>, SimError> {
     let id: Option<Uuid> =
         sqlx::query_scalar("SELECT id FROM sim_runs ORDER BY started_at DESC LIMIT 1")
             .fetch_optional(&state.pool)
@@ -1686,7 +1719,7 @@ pub async fn latest(state: &AppState) -> AppResult<Option<SimRun>> {
     }
 }
 
-pub async fn request_cancel(state: &AppState, id: Uuid) -> AppResult<()> {
+pub async fn request_cancel(state: &AppState, id: Uuid) -> Result<(), SimError> {
     let r = sqlx::query(
         "UPDATE sim_runs SET cancel_requested = true WHERE id = $1 AND status = 'running'",
     )
@@ -1694,10 +1727,7 @@ pub async fn request_cancel(state: &AppState, id: Uuid) -> AppResult<()> {
     .execute(&state.pool)
     .await?;
     if r.rows_affected() == 0 {
-        return Err(AppError::conflict(
-            "not-running",
-            "this simulation is not running",
-        ));
+        return Err(SimError::NotRunning);
     }
     Ok(())
 }

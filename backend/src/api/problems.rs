@@ -11,6 +11,7 @@ use crate::domain::passes::PurchaseError;
 use crate::domain::quotes::QuoteError;
 use crate::domain::route_passes::RouteError;
 use crate::domain::FieldError;
+use crate::simulate::SimError;
 
 fn problem(
     status: StatusCode,
@@ -175,6 +176,21 @@ impl From<QuoteError> for AppError {
 impl From<FieldError> for AppError {
     fn from(e: FieldError) -> Self {
         AppError::invalid(e.field, e.detail)
+    }
+}
+
+impl From<SimError> for AppError {
+    fn from(e: SimError) -> Self {
+        let detail = e.to_string();
+        match e {
+            SimError::Invalid(f) => f.into(),
+            SimError::ClockNotSimulated => AppError::conflict("clock-not-simulated", detail),
+            SimError::AlreadyRunning => AppError::conflict("simulation-running", detail),
+            SimError::NotRunning => AppError::conflict("not-running", detail),
+            SimError::NotFound => AppError::not_found("simulation"),
+            SimError::Db(e) => e.into(),
+            SimError::Failed(e) => AppError::Internal(e),
+        }
     }
 }
 

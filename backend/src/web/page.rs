@@ -158,6 +158,12 @@ impl PageError {
     }
 }
 
+impl From<crate::simulate::SimError> for PageError {
+    fn from(e: crate::simulate::SimError) -> Self {
+        AppError::from(e).into()
+    }
+}
+
 impl From<AppError> for PageError {
     fn from(e: AppError) -> Self {
         if matches!(e, AppError::Unauthorized) {

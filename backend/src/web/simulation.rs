@@ -339,7 +339,10 @@ pub async fn start(
             c => Some(c.to_string()),
         },
     };
-    match simulate::start(&state, req).await {
+    match simulate::start(&state, req)
+        .await
+        .map_err(crate::api::error::AppError::from)
+    {
         Ok(_) => Ok(see_other("/admin/simulation")),
         Err(e) => {
             let run = simulate::latest(&state).await.ok().flatten();
@@ -358,7 +361,10 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Empty>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("simulation").for_user(&u))?;
-    match simulate::request_cancel(&state, id).await {
+    match simulate::request_cancel(&state, id)
+        .await
+        .map_err(crate::api::error::AppError::from)
+    {
         Ok(()) => Ok(see_other("/admin/simulation")),
         Err(e) => {
             let run = simulate::latest(&state).await.ok().flatten();
