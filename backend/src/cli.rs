@@ -219,8 +219,16 @@ pub fn main() -> ExitCode {
                 } else {
                     name
                 };
-                match crate::domain::auth::create_user(&state, &email, &password, &name, role).await
-                {
+                let made = crate::domain::auth::create_user(
+                    &state.pool,
+                    &email,
+                    &password,
+                    &name,
+                    role,
+                    state.clock.now(),
+                )
+                .await;
+                match made.map_err(crate::api::error::AppError::from) {
                     Ok(u) => {
                         println!("created {} {} ({})", u.role.as_str(), u.email, u.id);
                         Ok(ExitCode::SUCCESS)

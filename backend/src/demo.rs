@@ -46,28 +46,44 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     println!("Seeding the demo city (12 zones, accounts, prices for today and tomorrow)...");
     let now = state.clock.now();
     let admin = crate::domain::auth::create_user(
-        state,
+        &state.pool,
         ADMIN_EMAIL,
         DEMO_PASSWORD,
         "Demo Admin",
         Role::Admin,
+        state.clock.now(),
     )
     .await?;
     crate::domain::auth::create_user(
-        state,
+        &state.pool,
         FINANCE_EMAIL,
         DEMO_PASSWORD,
         "Demo Finance",
         Role::Finance,
+        state.clock.now(),
     )
     .await?;
     let mut demo_vehicles = Vec::new();
     for (email, name, plate, cents) in DRIVERS {
-        let u = crate::domain::auth::create_user(state, email, DEMO_PASSWORD, name, Role::Driver)
-            .await?;
-        let v = crate::domain::vehicles::add_vehicle(state, u.id, plate, Some("my car")).await?;
+        let u = crate::domain::auth::create_user(
+            &state.pool,
+            email,
+            DEMO_PASSWORD,
+            name,
+            Role::Driver,
+            state.clock.now(),
+        )
+        .await?;
+        let v = crate::domain::vehicles::add_vehicle(
+            &state.pool,
+            u.id,
+            plate,
+            Some("my car"),
+            state.clock.now(),
+        )
+        .await?;
         demo_vehicles.push(v.id);
-        crate::domain::payments::test_credit(state, u.id, cents).await?;
+        crate::domain::payments::test_credit(&state.pool, u.id, cents, state.clock.now()).await?;
     }
     let mut tx = state.pool.begin().await?;
     crate::domain::cities::ensure_zones(&mut tx, &crate::domain::cities::demo_zones(), now).await?;
@@ -82,15 +98,16 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     )
     .await?;
     tx.commit().await?;
-    let admin_user = crate::domain::auth::user_for_token(
+    let admin_user = crate::api::auth::user_for_token(
         state,
-        &crate::domain::auth::open_session(state, admin.id).await?.0,
+        &crate::api::auth::open_session(state, admin.id).await?.0,
     )
     .await?
     .expect("admin session");
     // The demo drivers' plates are verified (as an admin would after checking the papers).
     for v in demo_vehicles {
-        crate::domain::vehicles::verify_vehicle(state, &admin_user, v).await?;
+        crate::domain::vehicles::verify_vehicle(&state.pool, &admin_user, v, state.clock.now())
+            .await?;
     }
     let all_zones: Vec<String> = ZONES.iter().map(|z| z.0.to_string()).collect();
     let device = crate::domain::entitlements::create_device(

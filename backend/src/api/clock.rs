@@ -4,10 +4,10 @@
 use axum::extract::State;
 use serde::{Deserialize, Serialize};
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::ApiJson;
 use crate::domain::audit;
-use crate::domain::auth::Admin;
 use crate::state::AppState;
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]

@@ -7,12 +7,20 @@
 //! - [`openapi`]: the OpenAPI document's base and completion.
 //! - one module per concept with its handlers and `routes()`.
 
+pub mod audit;
+pub mod auth;
 pub mod clock;
 pub mod error;
 pub mod extract;
+pub mod low_income;
 pub mod openapi;
+pub mod payments;
 pub mod problems;
+pub mod reports;
 pub mod simulate;
+pub mod statements;
+pub mod vehicles;
+pub mod wallet;
 
 use crate::state::AppState;
 
@@ -21,23 +29,23 @@ use crate::state::AppState;
 pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     use crate::domain;
     utoipa_axum::router::OpenApiRouter::with_openapi(openapi::base())
-        .merge(domain::auth::routes())
-        .merge(domain::vehicles::routes())
+        .merge(auth::routes())
+        .merge(vehicles::routes())
         .merge(domain::zones::routes())
         .merge(domain::quotes::routes())
         .merge(domain::passes::routes())
         .merge(domain::route_passes::routes())
-        .merge(domain::wallet::routes())
-        .merge(domain::payments::routes())
+        .merge(wallet::routes())
+        .merge(payments::routes())
         .merge(domain::entitlements::routes())
         .merge(domain::grants::routes())
         .merge(domain::policy::routes())
         .merge(domain::pricing::routes())
         .merge(domain::settlement::routes())
-        .merge(domain::reports::routes())
-        .merge(domain::low_income::routes())
-        .merge(domain::statements::routes())
+        .merge(reports::routes())
+        .merge(low_income::routes())
+        .merge(statements::routes())
         .merge(simulate::routes())
-        .merge(domain::audit::routes())
+        .merge(audit::routes())
         .merge(clock::routes())
 }

@@ -183,6 +183,100 @@ impl From<FieldError> for AppError {
 // reports.
 // ---------------------------------------------------------------------------------------------
 
+use crate::domain::auth::AuthError;
+use crate::domain::low_income::LowIncomeError;
+use crate::domain::payments::PaymentError;
+use crate::domain::reports::ReportError;
+use crate::domain::vehicles::VehicleError;
+
+/// An error a service carried from a step of another concept: the problem that step's error
+/// makes (an [`AppError`] already, or a database error), else an internal error.
+fn carried(e: anyhow::Error) -> AppError {
+    match e.downcast::<AppError>() {
+        Ok(e) => e,
+        Err(e) => match e.downcast::<sqlx::Error>() {
+            Ok(e) => e.into(),
+            Err(e) => AppError::Internal(e),
+        },
+    }
+}
+
+impl From<AuthError> for AppError {
+    fn from(e: AuthError) -> Self {
+        let detail = e.to_string();
+        match e {
+            AuthError::Invalid(e) => e.into(),
+            AuthError::EmailTaken => {
+                problem(StatusCode::CONFLICT, "email-taken", Some("email"), detail)
+            }
+            AuthError::Busy => AppError::Busy { retry_after_s: 2 },
+            AuthError::Db(e) => e.into(),
+            AuthError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+impl From<VehicleError> for AppError {
+    fn from(e: VehicleError) -> Self {
+        let detail = e.to_string();
+        match e {
+            VehicleError::Invalid(e) => e.into(),
+            VehicleError::PlateRegistered(_) => problem(
+                StatusCode::CONFLICT,
+                "plate-registered",
+                Some("plate"),
+                detail,
+            ),
+            VehicleError::NotFound => AppError::not_found("vehicle"),
+            VehicleError::Db(e) => e.into(),
+            VehicleError::Internal(e) => carried(e),
+        }
+    }
+}
+
+impl From<LowIncomeError> for AppError {
+    fn from(e: LowIncomeError) -> Self {
+        let detail = e.to_string();
+        match e {
+            LowIncomeError::UnknownUser => AppError::not_found("user"),
+            LowIncomeError::NotADriver(_) => {
+                problem(StatusCode::CONFLICT, "not-a-driver", Some("id"), detail)
+            }
+            LowIncomeError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<PaymentError> for AppError {
+    fn from(e: PaymentError) -> Self {
+        let detail = e.to_string();
+        match e {
+            PaymentError::Invalid(e) => e.into(),
+            PaymentError::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            PaymentError::UnknownTopUp => AppError::not_found("top-up"),
+            PaymentError::BadSignature(why) => {
+                AppError::bad_request(Some("PP-Signature".into()), why)
+            }
+            PaymentError::Ledger(e) => e.into(),
+            PaymentError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<ReportError> for AppError {
+    fn from(e: ReportError) -> Self {
+        match e {
+            ReportError::Db(e) => e.into(),
+            ReportError::Internal(e) => carried(e),
+        }
+    }
+}
+
 // (end of accounts and money)
 
 // ---------------------------------------------------------------------------------------------

@@ -6,9 +6,9 @@ use axum::http::StatusCode;
 use serde::Serialize;
 use uuid::Uuid;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath};
-use crate::domain::auth::Admin;
 use crate::simulate::{load, request_cancel, start, SimRequest, SimRun};
 use crate::state::AppState;
 

@@ -1,5 +1,6 @@
-//! Users, password hashing, sessions and bearer tokens, role extractors and CSRF (the per-IP
-//! limits are in [`crate::infra::rate_limit`], the session types in [`crate::domain::sessions`]).
+//! Users, password hashing, sessions and bearer tokens (the HTTP side, extractors, cookies and
+//! CSRF, is in [`crate::api::auth`]; the per-IP limits are in [`crate::infra::rate_limit`], the
+//! session types in [`crate::domain::sessions`]).
 //!
 //! * Passwords: argon2id with OWASP parameters (m = 19456 KiB, t = 2, p = 1), hashed on the
 //!   a fixed set of hashing threads (one per core), at most that many at once (a request that
@@ -11,29 +12,36 @@
 //! * CSRF: state-changing requests authenticated by the cookie need `X-CSRF-Token` equal to the
 //!   session's CSRF token, or `Sec-Fetch-Site: same-origin`. Bearer requests need neither.
 
-use std::net::{IpAddr, SocketAddr};
-
 use argon2::password_hash::{
     rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString,
 };
 use argon2::{Algorithm, Argon2, Params, Version};
-use axum::extract::{ConnectInfo, FromRequestParts, State};
-use axum::http::{header, request::Parts, HeaderMap, HeaderValue, Method, StatusCode};
-use axum::response::{IntoResponse, Response};
 use base64::Engine;
 use chrono::{DateTime, Duration, Utc};
-use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::ApiJson;
 pub use crate::domain::sessions::{CurrentUser, SessionCache, UserView, SESSION_TTL};
-use crate::domain::Role;
+use crate::domain::{FieldError, Role};
 use crate::infra::db::is_unique_violation;
-use crate::state::AppState;
 
-pub const SESSION_COOKIE: &str = "pp_session";
+/// The refusals of accounts and sessions.
+#[derive(Debug, thiserror::Error)]
+pub enum AuthError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    /// Sign-up with an email an account already has.
+    #[error("an account with this email exists")]
+    EmailTaken,
+    /// Every hashing slot stayed taken for [`HASH_WAIT`]: come back later.
+    #[error("the service is busy")]
+    Busy,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 fn argon2() -> Argon2<'static> {
     Argon2::new(
@@ -61,10 +69,10 @@ fn hash_slots() -> &'static tokio::sync::Semaphore {
 /// How long a request waits for a hashing slot before it is told to come back (503).
 pub const HASH_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
 
-async fn hash_slot() -> AppResult<tokio::sync::SemaphorePermit<'static>> {
+async fn hash_slot() -> Result<tokio::sync::SemaphorePermit<'static>, AuthError> {
     match tokio::time::timeout(HASH_WAIT, hash_slots().acquire()).await {
         Ok(Ok(p)) => Ok(p),
-        _ => Err(AppError::Busy { retry_after_s: 2 }),
+        _ => Err(AuthError::Busy),
     }
 }
 
@@ -93,11 +101,9 @@ async fn on_hash_thread<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'stati
 }
 
 /// Hash a password off the async runtime, in one of the bounded hashing slots.
-pub async fn hash_password(password: String) -> AppResult<String> {
+pub async fn hash_password(password: String) -> Result<String, AuthError> {
     let _slot = hash_slot().await?;
-    hash_password_now(password)
-        .await
-        .map_err(AppError::Internal)
+    Ok(hash_password_now(password).await?)
 }
 
 async fn hash_password_now(password: String) -> anyhow::Result<String> {
@@ -113,7 +119,7 @@ async fn hash_password_now(password: String) -> anyhow::Result<String> {
 
 /// Verify a password off the async runtime, in one of the bounded hashing slots. An account
 /// without a usable hash (the simulated day's synthetic drivers have none) never matches.
-pub async fn verify_password(password: String, hash: String) -> AppResult<bool> {
+pub async fn verify_password(password: String, hash: String) -> Result<bool, AuthError> {
     let _slot = hash_slot().await?;
     Ok(on_hash_thread(move || {
         let Ok(parsed) = PasswordHash::new(&hash) else {
@@ -146,62 +152,17 @@ pub fn token_hash(secret: &str, token: &str) -> Vec<u8> {
     h.finalize().to_vec()
 }
 
-/// The token of a request: from `Authorization: Bearer` or the session cookie.
-pub fn request_token(headers: &HeaderMap) -> Option<(String, bool)> {
-    if let Some(v) = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-    {
-        if let Some(t) = v
-            .strip_prefix("Bearer ")
-            .or_else(|| v.strip_prefix("bearer "))
-        {
-            return Some((t.trim().to_string(), false));
-        }
-    }
-    for v in headers.get_all(header::COOKIE) {
-        let Ok(s) = v.to_str() else { continue };
-        for part in s.split(';') {
-            if let Some((k, val)) = part.trim().split_once('=') {
-                if k == SESSION_COOKIE && !val.is_empty() {
-                    return Some((val.to_string(), true));
-                }
-            }
-        }
-    }
-    None
-}
-
-fn is_safe_method(m: &Method) -> bool {
-    matches!(*m, Method::GET | Method::HEAD | Method::OPTIONS)
-}
-
-/// CSRF rule for cookie-authenticated requests.
-pub fn csrf_ok(parts: &Parts, csrf_token: &str) -> bool {
-    if is_safe_method(&parts.method) {
-        return true;
-    }
-    if let Some(t) = parts
-        .headers
-        .get("x-csrf-token")
-        .and_then(|v| v.to_str().ok())
-    {
-        return t == csrf_token;
-    }
-    matches!(
-        parts
-            .headers
-            .get("sec-fetch-site")
-            .and_then(|v| v.to_str().ok()),
-        Some("same-origin")
-    )
-}
-
-/// Resolve a user session token.
-pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<CurrentUser>> {
-    let hash = token_hash(&state.config.session_secret, token);
-    let now = state.clock.now();
-    if let Some(user) = state.sessions.get(&hash, now) {
+/// Resolve a user session token (`secret` is the configured session secret; the cache spares a
+/// read of the session table for [`SESSION_TTL`]).
+pub async fn user_for_token(
+    pool: &PgPool,
+    sessions: &SessionCache,
+    secret: &str,
+    token: &str,
+    now: DateTime<Utc>,
+) -> Result<Option<CurrentUser>, AuthError> {
+    let hash = token_hash(secret, token);
+    if let Some(user) = sessions.get(&hash, now) {
         return Ok(Some(user));
     }
     #[derive(sqlx::FromRow)]
@@ -219,7 +180,7 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
     )
     .bind(&hash)
     .bind(now)
-    .fetch_optional(&state.pool)
+    .fetch_optional(pool)
     .await?;
     Ok(row.map(|r| {
         let user = CurrentUser {
@@ -232,105 +193,12 @@ pub async fn user_for_token(state: &AppState, token: &str) -> AppResult<Option<C
             via_cookie: false,
             token_hash: hash,
         };
-        state.sessions.put(&user, r.expires_at);
+        sessions.put(&user, r.expires_at);
         user
     }))
 }
 
-impl FromRequestParts<AppState> for CurrentUser {
-    type Rejection = AppError;
-
-    async fn from_request_parts(
-        parts: &mut Parts,
-        state: &AppState,
-    ) -> Result<Self, Self::Rejection> {
-        let (token, via_cookie) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
-        if token.starts_with("ppd_") {
-            return Err(AppError::forbidden(
-                "a controller device token reaches only controller routes",
-            ));
-        }
-        let mut user = user_for_token(state, &token)
-            .await?
-            .ok_or(AppError::Unauthorized)?;
-        user.via_cookie = via_cookie;
-        if via_cookie && !csrf_ok(parts, &user.csrf_token) {
-            return Err(AppError::forbidden("missing or wrong CSRF token (send X-CSRF-Token with cookie-authenticated requests)"));
-        }
-        Ok(user)
-    }
-}
-
-macro_rules! role_extractor {
-    ($name:ident, $doc:literal, [$($role:path),+]) => {
-        #[doc = $doc]
-        pub struct $name(pub CurrentUser);
-        impl FromRequestParts<AppState> for $name {
-            type Rejection = AppError;
-            async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
-                let u = CurrentUser::from_request_parts(parts, state).await?;
-                if [$($role),+].contains(&u.role) {
-                    Ok($name(u))
-                } else {
-                    Err(AppError::forbidden(format!("this route is not open to the {} role", u.role.as_str())))
-                }
-            }
-        }
-    };
-}
-
-role_extractor!(Driver, "An authenticated driver.", [Role::Driver]);
-role_extractor!(Admin, "An authenticated city admin.", [Role::Admin]);
-role_extractor!(
-    FinanceOrAdmin,
-    "An authenticated finance user or admin.",
-    [Role::Finance, Role::Admin]
-);
-
-// ---------------------------------------------------------------- handlers
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct RegisterRequest {
-    /// An email address with a dotted domain (compared case-insensitively).
-    #[schema(
-        max_length = 254,
-        pattern = r"^[^@\s\x00-\x1f\x7f-\x9f]+@[^@\s.\x00-\x1f\x7f-\x9f]+(\.[^@\s.\x00-\x1f\x7f-\x9f]+)+$"
-    )]
-    pub email: String,
-    #[schema(min_length = 8, max_length = 128)]
-    pub password: String,
-    /// 1 to 100 printable characters, not only spaces.
-    #[schema(
-        min_length = 1,
-        max_length = 100,
-        pattern = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
-    )]
-    pub name: String,
-}
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct LoginRequest {
-    pub email: String,
-    pub password: String,
-}
-
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct AuthResponse {
-    pub user: UserView,
-    pub token: String,
-    pub csrf_token: String,
-}
-
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct MeResponse {
-    #[serde(flatten)]
-    pub user: UserView,
-    pub wallet_balance_cents: i64,
-}
-
-pub fn parse_email(raw: &str) -> AppResult<String> {
+pub fn parse_email(raw: &str) -> Result<String, FieldError> {
     let e = raw.trim().to_ascii_lowercase();
     let valid = e.len() <= 254
         && e.split_once('@').is_some_and(|(l, d)| {
@@ -340,17 +208,17 @@ pub fn parse_email(raw: &str) -> AppResult<String> {
     if valid {
         Ok(e)
     } else {
-        Err(AppError::invalid(
+        Err(FieldError::new(
             "email",
             "expected an email address like name@example.org",
         ))
     }
 }
 
-pub fn check_password(p: &str) -> AppResult<()> {
+pub fn check_password(p: &str) -> Result<(), FieldError> {
     let n = p.chars().count();
     if !(8..=128).contains(&n) {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "password",
             "a password has 8 to 128 characters",
         ));
@@ -358,10 +226,10 @@ pub fn check_password(p: &str) -> AppResult<()> {
     Ok(())
 }
 
-pub fn check_name(n: &str) -> AppResult<String> {
+pub fn check_name(n: &str) -> Result<String, FieldError> {
     let t = n.trim();
     if t.is_empty() || t.chars().count() > 100 || t.chars().any(|c| c.is_control()) {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "name",
             "a name has 1 to 100 printable characters",
         ));
@@ -371,19 +239,19 @@ pub fn check_name(n: &str) -> AppResult<String> {
 
 /// Create a user with a wallet (used by registration, the CLI and the demo seed).
 pub async fn create_user(
-    state: &AppState,
+    pool: &PgPool,
     email: &str,
     password: &str,
     name: &str,
     role: Role,
-) -> AppResult<UserView> {
+    now: DateTime<Utc>,
+) -> Result<UserView, AuthError> {
     let email = parse_email(email)?;
     check_password(password)?;
     let name = check_name(name)?;
     let hash = hash_password(password.to_string()).await?;
-    let now = state.clock.now();
     let id = Uuid::new_v4();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let r = sqlx::query("INSERT INTO users (id, email, name, role, password_hash, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
         .bind(id)
         .bind(&email)
@@ -395,12 +263,7 @@ pub async fn create_user(
         .await;
     match r {
         Err(e) if is_unique_violation(&e, Some("users_email_key")) => {
-            return Err(AppError::Conflict {
-                status: StatusCode::CONFLICT,
-                kind: "email-taken",
-                detail: "an account with this email exists".into(),
-                field: Some("email".into()),
-            })
+            return Err(AuthError::EmailTaken)
         }
         r => r?,
     };
@@ -415,73 +278,47 @@ pub async fn create_user(
     })
 }
 
-/// Open a session for a user: (token, csrf token).
-pub async fn open_session(state: &AppState, user_id: Uuid) -> AppResult<(String, String)> {
+/// Open a session for a user, valid `ttl_h` hours: (token, csrf token).
+pub async fn open_session(
+    pool: &PgPool,
+    secret: &str,
+    ttl_h: i64,
+    user_id: Uuid,
+    now: DateTime<Utc>,
+) -> Result<(String, String), AuthError> {
     let token = new_token("pps_");
     let csrf = new_token("");
-    let now = state.clock.now();
     sqlx::query("INSERT INTO sessions (token_hash, user_id, csrf_token, created_at, expires_at) VALUES ($1, $2, $3, $4, $5)")
-        .bind(token_hash(&state.config.session_secret, &token))
+        .bind(token_hash(secret, &token))
         .bind(user_id)
         .bind(&csrf)
         .bind(now)
-        .bind(now + Duration::hours(state.config.session_ttl_h))
-        .execute(&state.pool)
+        .bind(now + Duration::hours(ttl_h))
+        .execute(pool)
         .await?;
     Ok((token, csrf))
 }
 
-pub fn session_cookie(state: &AppState, token: &str) -> HeaderValue {
-    let secure = if state.config.secure_cookies() {
-        "; Secure"
-    } else {
-        ""
-    };
-    let max_age = state.config.session_ttl_h * 3600;
-    HeaderValue::from_str(&format!(
-        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Lax; Path=/; Max-Age={max_age}{secure}"
-    ))
-    .expect("valid cookie")
-}
-
-pub fn clear_cookie() -> HeaderValue {
-    HeaderValue::from_static("pp_session=; HttpOnly; SameSite=Lax; Path=/; Max-Age=0")
-}
-
-#[utoipa::path(post, path = "/api/v1/auth/register", request_body = RegisterRequest, tag = "auth",
-    responses((status = 201, body = AuthResponse), (status = 409, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem),
-              (status = 429, body = crate::api::error::Problem), (status = 503, body = crate::api::error::Problem)))]
-pub async fn register(
-    State(state): State<AppState>,
-    ClientIp(ip): ClientIp,
-    ApiJson(req): ApiJson<RegisterRequest>,
-) -> AppResult<Response> {
-    state
-        .signup_limiter
-        .check(ip)
-        .map_err(|s| AppError::RateLimited { retry_after_s: s })?;
-    let user = create_user(&state, &req.email, &req.password, &req.name, Role::Driver).await?;
-    let (token, csrf_token) = open_session(&state, user.id).await?;
-    let mut resp = (
-        StatusCode::CREATED,
-        axum::Json(AuthResponse {
-            user,
-            token: token.clone(),
-            csrf_token,
-        }),
-    )
-        .into_response();
-    resp.headers_mut()
-        .insert(header::SET_COOKIE, session_cookie(&state, &token));
-    Ok(resp)
+/// End a session (sign-out): its row is deleted and this process's cache forgets it.
+pub async fn end_session(
+    pool: &PgPool,
+    sessions: &SessionCache,
+    token_hash: &[u8],
+) -> Result<(), AuthError> {
+    sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+        .bind(token_hash)
+        .execute(pool)
+        .await?;
+    sessions.forget(token_hash);
+    Ok(())
 }
 
 /// Check email and password; None when they do not match.
 pub async fn authenticate(
-    state: &AppState,
+    pool: &PgPool,
     email: &str,
     password: &str,
-) -> AppResult<Option<UserView>> {
+) -> Result<Option<UserView>, AuthError> {
     let email = email.trim().to_ascii_lowercase();
     // No account's email holds a NUL (sign-up refuses control characters), and PostgreSQL's text
     // cannot even be asked for one: such an email is unknown, as any other.
@@ -502,7 +339,7 @@ pub async fn authenticate(
         "SELECT id, email, name, role, password_hash, created_at FROM users WHERE email = $1",
     )
     .bind(&email)
-    .fetch_optional(&state.pool)
+    .fetch_optional(pool)
     .await?;
     let Some(row) = row else {
         // Spend the same time as a real check so that timing does not reveal accounts.
@@ -519,88 +356,15 @@ pub async fn authenticate(
     }))
 }
 
-/// The client's IP address (loopback when the server runs without connect info, as in router tests).
-pub struct ClientIp(pub IpAddr);
-
-impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
-    type Rejection = std::convert::Infallible;
-    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Self, Self::Rejection> {
-        Ok(ClientIp(
-            parts
-                .extensions
-                .get::<ConnectInfo<SocketAddr>>()
-                .map(|c| c.0.ip())
-                .unwrap_or(IpAddr::from([127, 0, 0, 1])),
-        ))
-    }
-}
-
-#[utoipa::path(post, path = "/api/v1/auth/login", request_body = LoginRequest, tag = "auth",
-    responses((status = 200, body = AuthResponse), (status = 401, body = crate::api::error::Problem), (status = 429, body = crate::api::error::Problem), (status = 503, body = crate::api::error::Problem)))]
-pub async fn login(
-    State(state): State<AppState>,
-    ClientIp(ip): ClientIp,
-    ApiJson(req): ApiJson<LoginRequest>,
-) -> AppResult<Response> {
-    state
-        .login_limiter
-        .check(ip)
-        .map_err(|s| AppError::RateLimited { retry_after_s: s })?;
-    if req.email.len() > 254 || req.password.len() > 1024 {
-        return Err(AppError::Unauthorized);
-    }
-    let user = authenticate(&state, &req.email, &req.password)
-        .await?
-        .ok_or(AppError::Unauthorized)?;
-    let (token, csrf_token) = open_session(&state, user.id).await?;
-    let mut resp = axum::Json(AuthResponse {
-        user,
-        token: token.clone(),
-        csrf_token,
-    })
-    .into_response();
-    resp.headers_mut()
-        .insert(header::SET_COOKIE, session_cookie(&state, &token));
-    Ok(resp)
-}
-
-#[utoipa::path(post, path = "/api/v1/auth/logout", tag = "auth", responses((status = 204)), security(("bearer" = [])))]
-pub async fn logout(State(state): State<AppState>, user: CurrentUser) -> AppResult<Response> {
-    sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
-        .bind(&user.token_hash)
-        .execute(&state.pool)
-        .await?;
-    state.sessions.forget(&user.token_hash);
-    let mut resp = StatusCode::NO_CONTENT.into_response();
-    resp.headers_mut()
-        .insert(header::SET_COOKIE, clear_cookie());
-    Ok(resp)
-}
-
-#[utoipa::path(get, path = "/api/v1/me", tag = "auth", responses((status = 200, body = MeResponse), (status = 401, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn me(
-    State(state): State<AppState>,
-    user: CurrentUser,
-) -> AppResult<axum::Json<MeResponse>> {
-    let balance: i64 = sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1")
-        .bind(user.id)
-        .fetch_optional(&state.pool)
-        .await?
-        .unwrap_or(0);
-    Ok(axum::Json(MeResponse {
-        user: user.view(),
-        wallet_balance_cents: balance,
-    }))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(register))
-        .routes(routes!(login))
-        .routes(routes!(logout))
-        .routes(routes!(me))
+/// A user's wallet balance (0 for a user without a wallet) [cents].
+pub async fn wallet_balance(pool: &PgPool, user_id: Uuid) -> Result<i64, AuthError> {
+    Ok(
+        sqlx::query_scalar("SELECT balance FROM accounts WHERE user_id = $1")
+            .bind(user_id)
+            .fetch_optional(pool)
+            .await?
+            .unwrap_or(0),
+    )
 }
 
 #[cfg(test)]

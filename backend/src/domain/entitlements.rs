@@ -6,10 +6,11 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
+use crate::api::auth::{request_token, Admin};
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{new_token, request_token, token_hash, Admin};
+use crate::domain::auth::{new_token, token_hash};
 use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
 use crate::state::AppState;
 

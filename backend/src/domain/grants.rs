@@ -23,10 +23,11 @@ use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
+use crate::domain::auth::CurrentUser;
 use crate::domain::feed_cache::FeedEntry;
 use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
 use crate::state::AppState;

@@ -5,21 +5,23 @@
 //! city's part funds the discounts at settlement (see `settlement`). A change applies to quotes
 //! made after it: an open quote keeps the price it locked.
 
-use axum::extract::State;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath};
-use crate::domain::auth::{Admin, CurrentUser};
-use crate::state::AppState;
+use crate::domain::auth::CurrentUser;
 
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct LowIncomeRequest {
-    /// true: verified low-income; false: the verification is revoked.
-    pub verified: bool,
+/// The refusals of a low-income verification.
+#[derive(Debug, thiserror::Error)]
+pub enum LowIncomeError {
+    #[error("user not found")]
+    UnknownUser,
+    /// Only drivers get the discount; the user has this role.
+    #[error("only drivers get the low-income discount (this user is {0})")]
+    NotADriver(String),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
@@ -38,13 +40,13 @@ const STATUS_COLS: &str = "id AS user_id, email, name, low_income_verified_at IS
 /// Set a driver's low-income verification, audit-logged in the same transaction. Setting the
 /// status it already has changes nothing (and logs nothing).
 pub async fn set_low_income(
-    state: &AppState,
+    pool: &PgPool,
     actor: &CurrentUser,
     user_id: Uuid,
     verified: bool,
-) -> AppResult<LowIncomeStatus> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+    now: DateTime<Utc>,
+) -> Result<LowIncomeStatus, LowIncomeError> {
+    let mut tx = pool.begin().await?;
     let row: Option<(String, bool)> = sqlx::query_as(
         "SELECT role, low_income_verified_at IS NOT NULL FROM users WHERE id = $1 FOR UPDATE",
     )
@@ -52,15 +54,10 @@ pub async fn set_low_income(
     .fetch_optional(&mut *tx)
     .await?;
     let Some((role, was)) = row else {
-        return Err(AppError::not_found("user"));
+        return Err(LowIncomeError::UnknownUser);
     };
     if role != "driver" {
-        return Err(AppError::Conflict {
-            status: axum::http::StatusCode::CONFLICT,
-            kind: "not-a-driver",
-            detail: format!("only drivers get the low-income discount (this user is {role})"),
-            field: Some("id".into()),
-        });
+        return Err(LowIncomeError::NotADriver(role));
     }
     if was != verified {
         sqlx::query("UPDATE users SET low_income_verified_at = $2, low_income_verified_by = $3 WHERE id = $1")
@@ -95,35 +92,16 @@ pub async fn set_low_income(
 
 /// The drivers (not the simulated day's synthetic ones), verified low-income first, for the
 /// admin page.
-pub async fn list_drivers(state: &AppState, limit: i64) -> AppResult<Vec<LowIncomeStatus>> {
+pub async fn list_drivers(
+    pool: &PgPool,
+    limit: i64,
+) -> Result<Vec<LowIncomeStatus>, LowIncomeError> {
     Ok(sqlx::query_as::<_, LowIncomeStatus>(&format!(
         "SELECT {STATUS_COLS} FROM users u WHERE role = 'driver'
            AND NOT EXISTS (SELECT 1 FROM vehicles v WHERE v.user_id = u.id AND v.label = 'synthetic')
          ORDER BY low_income_verified_at IS NULL, email LIMIT $1"
     ))
     .bind(limit)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?)
-}
-
-#[utoipa::path(post, path = "/api/v1/admin/users/{id}/low-income", tag = "admin", params(("id" = String, Path)),
-    request_body = LowIncomeRequest,
-    responses((status = 200, body = LowIncomeStatus), (status = 404, body = crate::api::error::Problem), (status = 409, body = crate::api::error::Problem)),
-    security(("bearer" = [])))]
-pub async fn post_low_income(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(id): ApiPath<String>,
-    ApiJson(req): ApiJson<LowIncomeRequest>,
-) -> AppResult<axum::Json<LowIncomeStatus>> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("user"))?;
-    Ok(axum::Json(
-        set_low_income(&state, &admin, id, req.verified).await?,
-    ))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_low_income))
 }

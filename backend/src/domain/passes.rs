@@ -24,9 +24,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use uuid::Uuid;
 
+use crate::api::auth::Driver;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{parse_json, ApiPath};
-use crate::domain::auth::Driver;
 use crate::domain::ledger;
 use crate::domain::vehicles::parse_uuid;
 use crate::infra::db::{is_check_violation, is_unique_violation};

@@ -14,35 +14,38 @@
 //!   is keyed by it, inserted in the same transaction); an amount other than the top-up's is a
 //!   422; `top_up.succeeded` credits the wallet once, in the transaction that marks the top-up.
 
-use crate::domain::TopUpStatus;
-use axum::body::Bytes;
-use axum::extract::State;
-use axum::http::{HeaderMap, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use hmac::{Hmac, Mac};
 use serde::{Deserialize, Serialize};
 use sha2::Sha256;
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{parse_json, ApiJson, ApiPath};
-use crate::domain::auth::Driver;
-use crate::domain::ledger::{self, Account, SystemAccount, TxKind};
+use crate::domain::ledger::{self, Account, LedgerError, SystemAccount, TxKind};
+use crate::domain::{FieldError, TopUpStatus};
 use crate::infra::config::PaymentMode;
 use crate::infra::db::is_unique_violation;
-use crate::state::AppState;
 
 /// A webhook signed longer ago than this is refused (replay window).
 pub const SIGNATURE_TOLERANCE_S: i64 = 300;
 
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct TopUpRequest {
-    /// 1 to 100000 cents.
-    #[schema(minimum = 1, maximum = 100000)]
-    pub amount_cents: i64,
+/// The refusals of top-ups and of the provider's events.
+#[derive(Debug, thiserror::Error)]
+pub enum PaymentError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    /// The driver's `Idempotency-Key` already made a top-up of another amount.
+    #[error("this Idempotency-Key was used for a top-up of another amount")]
+    KeyReused,
+    #[error("top-up not found")]
+    UnknownTopUp,
+    /// The webhook's `PP-Signature` is missing, stale or wrong (or no secret is configured).
+    #[error("{0}")]
+    BadSignature(String),
+    #[error(transparent)]
+    Ledger(#[from] LedgerError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
@@ -57,9 +60,9 @@ pub struct TopUp {
     pub resolved_at: Option<DateTime<Utc>>,
 }
 
-fn check_amount(amount_cents: i64) -> AppResult<()> {
+pub fn check_amount(amount_cents: i64) -> Result<(), FieldError> {
     if !(1..=100_000).contains(&amount_cents) {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "amount_cents",
             "a top-up is 1 to 100000 cents",
         ));
@@ -72,14 +75,24 @@ const TOP_UP_VIEW: &str =
     "SELECT t.id, t.status, t.amount_cents, t.created_at, t.resolved_at, a.balance
      FROM top_ups t JOIN accounts a ON a.user_id = t.user_id";
 
-async fn load(conn: &mut PgConnection, user_id: Uuid, id: Uuid) -> AppResult<Option<TopUp>> {
-    Ok(
-        sqlx::query_as::<_, TopUp>(&format!("{TOP_UP_VIEW} WHERE t.id = $1 AND t.user_id = $2"))
-            .bind(id)
-            .bind(user_id)
-            .fetch_optional(&mut *conn)
-            .await?,
-    )
+async fn load(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    id: Uuid,
+) -> Result<Option<TopUp>, sqlx::Error> {
+    sqlx::query_as::<_, TopUp>(&format!("{TOP_UP_VIEW} WHERE t.id = $1 AND t.user_id = $2"))
+        .bind(id)
+        .bind(user_id)
+        .fetch_optional(&mut *conn)
+        .await
+}
+
+/// One of the driver's top-ups.
+pub async fn top_up(pool: &PgPool, user_id: Uuid, id: Uuid) -> Result<TopUp, PaymentError> {
+    let mut conn = pool.acquire().await?;
+    load(&mut conn, user_id, id)
+        .await?
+        .ok_or(PaymentError::UnknownTopUp)
 }
 
 /// The ledger transaction of a successful top-up: money from outside (payments clearing) into
@@ -90,8 +103,8 @@ async fn credit(
     top_up_id: Uuid,
     amount_cents: i64,
     now: DateTime<Utc>,
-) -> AppResult<Uuid> {
-    Ok(ledger::post(
+) -> Result<Uuid, LedgerError> {
+    ledger::post(
         conn,
         TxKind::TopUp,
         "wallet top-up",
@@ -105,7 +118,7 @@ async fn credit(
             (Account::Wallet(user_id), amount_cents),
         ],
     )
-    .await?)
+    .await
 }
 
 /// A pending top-up succeeds: the wallet is credited and the top-up marked, in the caller's
@@ -116,7 +129,7 @@ async fn succeed(
     top_up_id: Uuid,
     amount_cents: i64,
     now: DateTime<Utc>,
-) -> AppResult<()> {
+) -> Result<(), PaymentError> {
     let txn = credit(conn, user_id, top_up_id, amount_cents, now).await?;
     sqlx::query("UPDATE top_ups SET status = 'succeeded', ledger_transaction = $2, resolved_at = $3 WHERE id = $1")
         .bind(top_up_id)
@@ -136,15 +149,15 @@ pub struct TopUpOutcome {
 /// Create a top-up under (driver, key), or return the one the key already made. In test mode it
 /// succeeds at once (credited in the same transaction); in webhook mode it waits for the provider.
 pub async fn request_top_up(
-    state: &AppState,
+    pool: &PgPool,
+    mode: PaymentMode,
     user_id: Uuid,
     key: &str,
     amount_cents: i64,
-) -> AppResult<TopUpOutcome> {
+    now: DateTime<Utc>,
+) -> Result<TopUpOutcome, PaymentError> {
     check_amount(amount_cents)?;
-    let now = state.clock.now();
-    let mode = state.config.payment_mode();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let id = Uuid::new_v4();
     let inserted = sqlx::query(
         "INSERT INTO top_ups (id, user_id, idempotency_key, amount_cents, status, provider, created_at)
@@ -169,16 +182,11 @@ pub async fn request_top_up(
         .fetch_one(&mut *tx)
         .await?;
         if stored_amount != amount_cents {
-            return Err(AppError::Conflict {
-                status: StatusCode::UNPROCESSABLE_ENTITY,
-                kind: "idempotency-key-reused",
-                detail: "this Idempotency-Key was used for a top-up of another amount".into(),
-                field: Some("Idempotency-Key".into()),
-            });
+            return Err(PaymentError::KeyReused);
         }
         let top_up = load(&mut tx, user_id, existing)
             .await?
-            .ok_or_else(|| AppError::not_found("top-up"))?;
+            .ok_or(PaymentError::UnknownTopUp)?;
         return Ok(TopUpOutcome {
             top_up,
             replayed: true,
@@ -189,7 +197,7 @@ pub async fn request_top_up(
     }
     let top_up = load(&mut tx, user_id, id)
         .await?
-        .ok_or_else(|| AppError::not_found("top-up"))?;
+        .ok_or(PaymentError::UnknownTopUp)?;
     tx.commit().await?;
     Ok(TopUpOutcome {
         top_up,
@@ -199,11 +207,15 @@ pub async fn request_top_up(
 
 /// Credit a wallet at once, as the test provider does (the demo seed and tests), under a fresh
 /// key. Returns the new balance.
-pub async fn test_credit(state: &AppState, user_id: Uuid, amount_cents: i64) -> AppResult<i64> {
+pub async fn test_credit(
+    pool: &PgPool,
+    user_id: Uuid,
+    amount_cents: i64,
+    now: DateTime<Utc>,
+) -> Result<i64, PaymentError> {
     check_amount(amount_cents)?;
-    let now = state.clock.now();
     let id = Uuid::new_v4();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     sqlx::query(
         "INSERT INTO top_ups (id, user_id, idempotency_key, amount_cents, status, provider, created_at)
          VALUES ($1, $2, $3, $4, 'pending', 'test', $5)",
@@ -222,68 +234,18 @@ pub async fn test_credit(state: &AppState, user_id: Uuid, amount_cents: i64) -> 
 }
 
 /// The driver's pending top-ups, newest first.
-pub async fn pending(state: &AppState, user_id: Uuid) -> AppResult<Vec<TopUp>> {
+pub async fn pending(pool: &PgPool, user_id: Uuid) -> Result<Vec<TopUp>, PaymentError> {
     Ok(sqlx::query_as::<_, TopUp>(&format!(
         "{TOP_UP_VIEW} WHERE t.user_id = $1 AND t.status = 'pending' ORDER BY t.created_at DESC LIMIT 50"
     ))
     .bind(user_id)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?)
-}
-
-fn idempotency_key(headers: &HeaderMap) -> AppResult<String> {
-    crate::domain::passes::check_idempotency_key(
-        headers
-            .get("idempotency-key")
-            .map(|v| v.to_str().unwrap_or("\u{0}")),
-    )
-    .map_err(|_| {
-        AppError::bad_request(
-            Some("Idempotency-Key".into()),
-            "a top-up needs an Idempotency-Key header of 1 to 255 printable ASCII characters",
-        )
-    })
-}
-
-#[utoipa::path(post, path = "/api/v1/wallet/top-ups", request_body = TopUpRequest, tag = "wallet",
-    params(("Idempotency-Key" = String, Header, description = "required; the same key returns the same top-up")),
-    responses((status = 201, body = TopUp, description = "created (succeeded at once in test mode, pending in webhook mode); a replay of the key answers the same top-up with header idempotent-replayed"),
-              (status = 400, body = crate::api::error::Problem),
-              (status = 422, body = crate::api::error::Problem, description = "a field is refused, `field` names it; `idempotency-key-reused`: the key was used for a top-up of another amount")), security(("bearer" = [])))]
-pub async fn post_top_up(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    headers: HeaderMap,
-    ApiJson(req): ApiJson<TopUpRequest>,
-) -> AppResult<Response> {
-    check_amount(req.amount_cents)?;
-    let key = idempotency_key(&headers)?;
-    let out = request_top_up(&state, user.id, &key, req.amount_cents).await?;
-    let mut resp = (StatusCode::CREATED, axum::Json(out.top_up)).into_response();
-    if out.replayed {
-        resp.headers_mut()
-            .insert("idempotent-replayed", HeaderValue::from_static("true"));
-    }
-    Ok(resp)
-}
-
-#[utoipa::path(get, path = "/api/v1/wallet/top-ups/{id}", tag = "wallet", params(("id" = String, Path)),
-    responses((status = 200, body = TopUp), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn get_top_up(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<TopUp>> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("top-up"))?;
-    let mut conn = state.pool.acquire().await?;
-    load(&mut conn, user.id, id)
-        .await?
-        .map(axum::Json)
-        .ok_or_else(|| AppError::not_found("top-up"))
 }
 
 // ---------------------------------------------------------------- the provider's webhook
 
+/// An event of the payment provider (the webhook's body).
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WebhookEvent {
@@ -306,7 +268,6 @@ pub struct WebhookReceipt {
     pub outcome: String,
     pub top_up_status: crate::domain::TopUpStatus,
 }
-
 /// `hex(HMAC-SHA256(secret, "<t>.<body>"))`.
 pub fn sign(secret: &str, t: i64, body: &[u8]) -> String {
     let mut mac = Hmac::<Sha256>::new_from_slice(secret.as_bytes()).expect("any key length");
@@ -332,8 +293,8 @@ pub fn verify_signature(
     header: Option<&str>,
     body: &[u8],
     now: DateTime<Utc>,
-) -> AppResult<()> {
-    let bad = |d: &str| AppError::bad_request(Some("PP-Signature".into()), d.to_string());
+) -> Result<(), PaymentError> {
+    let bad = |d: &str| PaymentError::BadSignature(d.to_string());
     let Some(secret) = secret else {
         return Err(bad(
             "webhooks are not accepted: PP_PAYMENT_WEBHOOK_SECRET is not configured",
@@ -367,13 +328,13 @@ pub fn verify_signature(
     Err(bad("the signature does not match the body"))
 }
 
-/// Apply one verified provider event (see the module docs).
-pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<WebhookReceipt> {
+/// The fields of an event, checked: whether it reports a success, and its top-up's id.
+fn check_event(ev: &WebhookEvent) -> Result<(bool, Uuid), FieldError> {
     let succeeded = match ev.type_.as_str() {
         "top_up.succeeded" => true,
         "top_up.failed" => false,
         _ => {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "type",
                 "type is top_up.succeeded or top_up.failed",
             ))
@@ -383,15 +344,32 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
         || ev.event_id.len() > 255
         || ev.event_id.chars().any(char::is_control)
     {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "event_id",
             "event_id has 1 to 255 printable characters",
         ));
     }
     let top_up_id = Uuid::parse_str(ev.top_up_id.trim())
-        .map_err(|_| AppError::invalid("top_up_id", "expected a UUID"))?;
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+        .map_err(|_| FieldError::new("top_up_id", "expected a UUID"))?;
+    Ok((succeeded, top_up_id))
+}
+
+fn receipt(ev: &WebhookEvent, outcome: &str, top_up_status: TopUpStatus) -> WebhookReceipt {
+    WebhookReceipt {
+        event_id: ev.event_id.clone(),
+        outcome: outcome.into(),
+        top_up_status,
+    }
+}
+
+/// Apply one verified provider event (see the module docs).
+pub async fn apply_event(
+    pool: &PgPool,
+    ev: &WebhookEvent,
+    now: DateTime<Utc>,
+) -> Result<WebhookReceipt, PaymentError> {
+    let (succeeded, top_up_id) = check_event(ev)?;
+    let mut tx = pool.begin().await?;
     let row: Option<(Uuid, i64, TopUpStatus)> = sqlx::query_as(
         "SELECT user_id, amount_cents, status FROM top_ups WHERE id = $1 FOR UPDATE",
     )
@@ -399,7 +377,7 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
     .fetch_optional(&mut *tx)
     .await?;
     let Some((user_id, amount, status)) = row else {
-        return Err(AppError::invalid("top_up_id", "no such top-up"));
+        return Err(FieldError::new("top_up_id", "no such top-up").into());
     };
     // The event id is the key: a replay (even concurrent: the top-up row is locked) changes nothing.
     let seen: Option<String> =
@@ -408,20 +386,17 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
             .fetch_optional(&mut *tx)
             .await?;
     if seen.is_some() {
-        return Ok(WebhookReceipt {
-            event_id: ev.event_id.clone(),
-            outcome: "duplicate".into(),
-            top_up_status: status,
-        });
+        return Ok(receipt(ev, "duplicate", status));
     }
     if ev.amount_cents != amount {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "amount_cents",
             format!(
                 "the top-up is for {amount} cents, the event says {}",
                 ev.amount_cents
             ),
-        ));
+        )
+        .into());
     }
     let (outcome, new_status) = match (status, succeeded) {
         (TopUpStatus::Pending, true) => {
@@ -439,6 +414,26 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
         // A resolved top-up never changes again (a late or contradictory event is recorded only).
         (s, _) => ("ignored", s),
     };
+    if !record_event(&mut tx, ev, top_up_id, outcome, now).await? {
+        // The same event id for another top-up, processed concurrently: nothing changes.
+        return Ok(receipt(ev, "duplicate", status));
+    }
+    tx.commit().await?;
+    if outcome == "credited" {
+        tracing::info!(top_up = %top_up_id, amount, "top-up credited by the provider");
+    }
+    Ok(receipt(ev, outcome, new_status))
+}
+
+/// Record an event under its id, in the caller's transaction; false when the id was taken
+/// meanwhile (the caller then changes nothing).
+async fn record_event(
+    conn: &mut PgConnection,
+    ev: &WebhookEvent,
+    top_up_id: Uuid,
+    outcome: &str,
+    now: DateTime<Utc>,
+) -> Result<bool, sqlx::Error> {
     let r = sqlx::query("INSERT INTO payment_events (event_id, type, top_up_id, amount_cents, outcome, received_at) VALUES ($1, $2, $3, $4, $5, $6)")
         .bind(&ev.event_id)
         .bind(&ev.type_)
@@ -446,59 +441,13 @@ pub async fn apply_event(state: &AppState, ev: &WebhookEvent) -> AppResult<Webho
         .bind(ev.amount_cents)
         .bind(outcome)
         .bind(now)
-        .execute(&mut *tx)
+        .execute(&mut *conn)
         .await;
     match r {
-        Err(e) if is_unique_violation(&e, Some("payment_events_pkey")) => {
-            // The same event id for another top-up, processed concurrently: nothing changes.
-            return Ok(WebhookReceipt {
-                event_id: ev.event_id.clone(),
-                outcome: "duplicate".into(),
-                top_up_status: status,
-            });
-        }
-        r => r?,
-    };
-    tx.commit().await?;
-    if outcome == "credited" {
-        tracing::info!(top_up = %top_up_id, amount, "top-up credited by the provider");
+        Err(e) if is_unique_violation(&e, Some("payment_events_pkey")) => Ok(false),
+        r => r.map(|_| true),
     }
-    Ok(WebhookReceipt {
-        event_id: ev.event_id.clone(),
-        outcome: outcome.into(),
-        top_up_status: new_status,
-    })
 }
-
-#[utoipa::path(post, path = "/api/v1/payments/webhook", tag = "wallet", request_body = WebhookEvent,
-    params(("PP-Signature" = String, Header, description = "t=<unix seconds>,v1=<hex HMAC-SHA256(secret, \"<t>.<raw body>\")>")),
-    responses((status = 200, body = WebhookReceipt),
-              (status = 400, body = crate::api::error::Problem, description = "`PP-Signature` is missing, stale or does not sign the body with the provider's secret (always so while `PP_PAYMENT_WEBHOOK_SECRET` is unset)"),
-              (status = 422, body = crate::api::error::Problem, description = "a field is refused, `field` names it (also an unknown `top_up_id` or an `amount_cents` other than the top-up's)")))]
-pub async fn post_webhook(
-    State(state): State<AppState>,
-    headers: HeaderMap,
-    body: Bytes,
-) -> AppResult<axum::Json<WebhookReceipt>> {
-    verify_signature(
-        state.config.payment_webhook_secret.as_deref(),
-        headers.get("pp-signature").and_then(|v| v.to_str().ok()),
-        &body,
-        Utc::now(),
-    )?;
-    let ev: WebhookEvent = parse_json(&body)?;
-    Ok(axum::Json(apply_event(&state, &ev).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_top_up))
-        .routes(routes!(get_top_up))
-        .routes(routes!(post_webhook))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

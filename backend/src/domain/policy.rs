@@ -6,10 +6,10 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath};
 use crate::domain::audit;
-use crate::domain::auth::Admin;
 use crate::domain::zones::{parse_zone_path, zone_exists};
 use crate::domain::ZoneCode;
 use crate::state::AppState;

@@ -10,10 +10,11 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
+use crate::domain::auth::CurrentUser;
 use crate::domain::delay_tables::{self, CachedTable};
 use crate::domain::policy::{self, ZonePolicy, ENTRANCES_PER_ZONE};
 use crate::domain::{parse_date, SlotStart, ZoneCode};

@@ -7,9 +7,9 @@ use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
+use crate::api::auth::Driver;
 use crate::api::error::AppResult;
 use crate::api::extract::ApiJson;
-use crate::domain::auth::Driver;
 use crate::domain::{SlotStart, SlotStatus, ZoneCode};
 use crate::infra::db::is_unique_violation;
 use crate::state::AppState;

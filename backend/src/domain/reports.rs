@@ -1,39 +1,20 @@
 //! Payout reports for finance (JSON and spreadsheet-safe CSV) and drivers' rebate statements.
 
-use axum::extract::State;
-use axum::http::{header, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
+use sqlx::PgPool;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::ApiQuery;
-use crate::domain::auth::{Driver, FinanceOrAdmin};
 use crate::domain::settlement::{self, Settlement};
-use crate::domain::{parse_date, parse_instant, ZoneCode};
 use crate::infra::city_clock::CityTz;
-use crate::state::AppState;
 
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct PayoutQuery {
-    /// Start (inclusive): a local date `YYYY-MM-DD` of the city (its first instant) or an
-    /// RFC 3339 instant.
-    #[param(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])(T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
-    )]
-    pub from: String,
-    /// End (exclusive): a local date or an instant, after `from` and at most 400 days later.
-    #[param(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])(T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
-    )]
-    pub to: String,
-    #[param(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
-    pub zone: Option<String>,
-    /// `json` (default) or `csv`.
-    #[param(pattern = "^(json|csv)$")]
-    pub format: Option<String>,
+/// The failures of a report: no refusal of its own, only the database's or a step of another
+/// concept's (carried whole).
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
@@ -78,25 +59,17 @@ pub struct PayoutReport {
     pub levels: Vec<crate::domain::tiers::LevelLine>,
 }
 
-fn bound(tz: &CityTz, field: &str, raw: &str) -> AppResult<DateTime<Utc>> {
-    if let Ok(d) = parse_date(raw) {
-        return Ok(tz.day_start(d));
-    }
-    parse_instant(raw).map_err(|_| AppError::Invalid {
-        status: StatusCode::BAD_REQUEST,
-        kind: "invalid-query",
-        field: Some(field.into()),
-        detail: "expected a date YYYY-MM-DD or an RFC 3339 instant".into(),
-    })
-}
-
+/// The settlements of `[from, to)` (of one zone, if given) with their totals, the ledger's view of
+/// them, and their passes per level.
 pub async fn payout_report(
-    state: &AppState,
+    db: &PgPool,
     from: DateTime<Utc>,
     to: DateTime<Utc>,
     zone: Option<&str>,
-) -> AppResult<PayoutReport> {
-    let rows = settlement::list(state, from, to, zone).await?;
+) -> Result<PayoutReport, ReportError> {
+    let rows = settlement::list(db, from, to, zone)
+        .await
+        .map_err(anyhow::Error::from)?;
     let totals = PayoutTotals {
         revenue_cents: rows.iter().map(|r| r.revenue_cents).sum(),
         passes: rows.iter().map(|r| r.passes as i64).sum(),
@@ -120,9 +93,11 @@ pub async fn payout_report(
          WHERE t.reference = ANY($1)",
     )
     .bind(&ids)
-    .fetch_one(&state.pool)
+    .fetch_one(db)
     .await?;
-    let levels = crate::domain::tiers::passes_by_level(&state.pool, &ids).await?;
+    let levels = crate::domain::tiers::passes_by_level(db, &ids)
+        .await
+        .map_err(anyhow::Error::from)?;
     let reconciles = pool == totals.pool_cents
         && wallets == totals.paid_cents
         && unclaimed == totals.unclaimed_cents
@@ -254,71 +229,6 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
 
-#[utoipa::path(get, path = "/api/v1/admin/reports/payouts", tag = "settlement", params(PayoutQuery),
-    responses((status = 200, description = "the report (format=csv: text/csv)", content((PayoutReport = "application/json"), (String = "text/csv"))),
-              (status = 400, body = crate::api::error::Problem, description = "a parameter is malformed, `to` is not after `from`, or the span is over 400 days")), security(("bearer" = [])))]
-pub async fn get_payouts(
-    State(state): State<AppState>,
-    FinanceOrAdmin(_): FinanceOrAdmin,
-    ApiQuery(q): ApiQuery<PayoutQuery>,
-) -> AppResult<Response> {
-    let tz = state.config.city_tz;
-    let from = bound(&tz, "from", &q.from)?;
-    let to = bound(&tz, "to", &q.to)?;
-    if to <= from {
-        return Err(AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("to".into()),
-            detail: "to must be after from".into(),
-        });
-    }
-    if to - from > chrono::Duration::days(400) {
-        return Err(AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("to".into()),
-            detail: "a report spans at most 400 days".into(),
-        });
-    }
-    let zone = match &q.zone {
-        Some(z) => Some(ZoneCode::parse(z).map_err(|e| AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("zone".into()),
-            detail: e,
-        })?),
-        None => None,
-    };
-    let report = payout_report(&state, from, to, zone.as_ref().map(|z| z.as_str())).await?;
-    match q.format.as_deref().unwrap_or("json") {
-        "json" => Ok(axum::Json(report).into_response()),
-        "csv" => {
-            let mut resp = to_csv(&report, &tz).into_response();
-            resp.headers_mut().insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("text/csv; charset=utf-8"),
-            );
-            let name = format!(
-                "attachment; filename=\"payouts-{}-{}.csv\"",
-                tz.date_of(from).format("%Y%m%d"),
-                tz.date_of(to).format("%Y%m%d")
-            );
-            resp.headers_mut().insert(
-                header::CONTENT_DISPOSITION,
-                HeaderValue::from_str(&name).unwrap(),
-            );
-            Ok(resp)
-        }
-        _ => Err(AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("format".into()),
-            detail: "format is json or csv".into(),
-        }),
-    }
-}
-
 /// One rebate of a driver, with the figures of its zone-hour that prove it: revenue x (1 -
 /// city share) = pool, split by the rule among the non-entitled vehicles.
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
@@ -342,29 +252,17 @@ pub struct RebateLine {
     pub split_rule: String,
 }
 
-pub async fn rebates_of(state: &AppState, user_id: uuid::Uuid) -> AppResult<Vec<RebateLine>> {
-    Ok(sqlx::query_as::<_, RebateLine>("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status, s.id AS settlement_id, s.revenue_cents, s.city_share, s.city_cents,
+/// A driver's rebates, newest first (its only failure is the database's).
+pub async fn rebates_of(
+    pool: &PgPool,
+    user_id: uuid::Uuid,
+) -> Result<Vec<RebateLine>, sqlx::Error> {
+    sqlx::query_as::<_, RebateLine>("SELECT s.zone, s.start_at, r.plate, r.amount_cents, r.status, s.id AS settlement_id, s.revenue_cents, s.city_share, s.city_cents,
               s.discount_cents, s.pool_cents, s.non_entitled_vehicles, s.note AS split_rule
          FROM rebates r JOIN settlements s ON s.id = r.settlement_id WHERE r.user_id = $1 ORDER BY s.start_at DESC, r.plate LIMIT 1000")
         .bind(user_id)
-        .fetch_all(&state.pool)
-        .await?)
-}
-
-#[utoipa::path(get, path = "/api/v1/rebates", tag = "wallet", responses((status = 200, body = [RebateLine])), security(("bearer" = [])))]
-pub async fn get_rebates(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-) -> AppResult<axum::Json<Vec<RebateLine>>> {
-    Ok(axum::Json(rebates_of(&state, user.id).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(get_payouts))
-        .routes(routes!(get_rebates))
+        .fetch_all(pool)
+        .await
 }
 
 #[cfg(test)]

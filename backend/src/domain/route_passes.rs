@@ -46,9 +46,9 @@ use sha2::{Digest, Sha256};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
+use crate::api::auth::Driver;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::ApiPath;
-use crate::domain::auth::Driver;
 use crate::domain::ledger::{self, Account, LedgerError, SystemAccount, TxKind};
 use crate::domain::{PassStatus, QuoteStatus, SlotStart, ZoneCode};
 use crate::infra::db::is_unique_violation;

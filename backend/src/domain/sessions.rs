@@ -1,5 +1,6 @@
 //! Who a request is: the authenticated user of a session, and the short-lived session cache.
-//! (Authentication itself, tokens and extractors, is in [`crate::domain::auth`].)
+//! (Authentication itself, passwords and tokens, is in [`crate::domain::auth`]; the extractors
+//! are in [`crate::api::auth`].)
 
 use chrono::{DateTime, Utc};
 use serde::Serialize;

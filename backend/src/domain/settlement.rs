@@ -25,9 +25,9 @@ use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::ApiJson;
-use crate::domain::auth::Admin;
 use crate::domain::ledger::{self, Account, SystemAccount, TxKind};
 use crate::domain::{Plate, SlotStart, ZoneCode};
 use crate::infra::db::is_unique_violation;
@@ -653,12 +653,12 @@ pub async fn post_settlement(
 }
 
 pub async fn list(
-    state: &AppState,
+    pool: &sqlx::PgPool,
     from: DateTime<Utc>,
     to: DateTime<Utc>,
     zone: Option<&str>,
 ) -> AppResult<Vec<Settlement>> {
-    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?)
+    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(pool).await?)
 }
 
 /// The routes of this concept (each declared once, for the router and the OpenAPI document).

@@ -8,21 +8,14 @@
 //! the month's bounds; and the pass, refund and rebate records of the month (passes, rebates)
 //! agree with the ledger entries they justify, to the cent.
 
-use axum::extract::State;
-use axum::http::{header, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Datelike, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
-
-use crate::infra::city_clock::CityTz;
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiPath, ApiQuery};
-use crate::domain::auth::Driver;
 use crate::domain::reports::csv_safe_text;
-use crate::state::AppState;
+use crate::domain::FieldError;
+use crate::infra::city_clock::CityTz;
 
 /// A calendar month, `YYYY-MM`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -197,15 +190,13 @@ struct Bought {
     paid: i64,
 }
 
-/// The statement of one driver's month (read in one repeatable-read snapshot).
-pub async fn statement(state: &AppState, user_id: Uuid, month: Month) -> AppResult<Statement> {
-    let (from, to) = month_bounds(&state.config.city_tz, month);
-    let mut tx = state.pool.begin().await?;
-    sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY")
-        .execute(&mut *tx)
-        .await?;
-    let opening = balance_before(&mut tx, user_id, from).await?;
-    let closing_ledger = balance_before(&mut tx, user_id, to).await?;
+/// The month's wallet entries in order, each with the running balance from `opening`.
+async fn lines_of(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    (from, to): (DateTime<Utc>, DateTime<Utc>),
+    opening: i64,
+) -> Result<Vec<StatementLine>, sqlx::Error> {
     let mut lines = sqlx::query_as::<_, StatementLine>(
         "SELECT t.created_at AS at, t.id AS transaction_id, t.kind, t.memo, e.amount_cents
          FROM ledger_entries e JOIN accounts a ON a.id = e.account_id JOIN ledger_transactions t ON t.id = e.transaction_id
@@ -215,13 +206,72 @@ pub async fn statement(state: &AppState, user_id: Uuid, month: Month) -> AppResu
     .bind(user_id)
     .bind(from)
     .bind(to)
-    .fetch_all(&mut *tx)
+    .fetch_all(&mut *conn)
     .await?;
     let mut running = opening;
     for l in &mut lines {
         running += l.amount_cents;
         l.balance_cents = running;
     }
+    Ok(lines)
+}
+
+/// What the month's records say: passes bought, refunded [cents], rebates paid or claimed [cents].
+async fn records_of(
+    conn: &mut PgConnection,
+    user_id: Uuid,
+    (from, to): (DateTime<Utc>, DateTime<Utc>),
+) -> Result<(Bought, i64, i64), sqlx::Error> {
+    let bought = sqlx::query_as::<_, Bought>(
+        "SELECT count(*)::bigint AS n, COALESCE(SUM(p.price_cents + p.discount_cents), 0)::bigint AS list,
+                COALESCE(SUM(p.discount_cents), 0)::bigint AS discount, COALESCE(SUM(p.price_cents), 0)::bigint AS paid
+         FROM passes p JOIN ledger_transactions t ON t.id = p.purchase_transaction
+         WHERE p.user_id = $1 AND t.created_at >= $2 AND t.created_at < $3",
+    )
+    .bind(user_id)
+    .bind(from)
+    .bind(to)
+    .fetch_one(&mut *conn)
+    .await?;
+    let refunded: i64 = sqlx::query_scalar(
+        "SELECT COALESCE(SUM(p.price_cents), 0)::bigint FROM passes p JOIN ledger_transactions t ON t.id = p.refund_transaction
+         WHERE p.user_id = $1 AND t.created_at >= $2 AND t.created_at < $3",
+    )
+    .bind(user_id)
+    .bind(from)
+    .bind(to)
+    .fetch_one(&mut *conn)
+    .await?;
+    let rebated: i64 = sqlx::query_scalar(
+        "SELECT COALESCE(SUM(amount_cents), 0)::bigint FROM rebates
+         WHERE user_id = $1 AND status IN ('paid', 'claimed') AND resolved_at >= $2 AND resolved_at < $3",
+    )
+    .bind(user_id)
+    .bind(from)
+    .bind(to)
+    .fetch_one(&mut *conn)
+    .await?;
+    Ok((bought, refunded, rebated))
+}
+
+/// The statement of one driver's month (read in one repeatable-read snapshot), the month's
+/// bounds in the city's time zone `tz`. Its only failure is the database's.
+pub async fn statement(
+    pool: &PgPool,
+    tz: &CityTz,
+    user_id: Uuid,
+    month: Month,
+) -> Result<Statement, sqlx::Error> {
+    let (from, to) = month_bounds(tz, month);
+    let mut tx = pool.begin().await?;
+    sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY")
+        .execute(&mut *tx)
+        .await?;
+    let opening = balance_before(&mut tx, user_id, from).await?;
+    let closing_ledger = balance_before(&mut tx, user_id, to).await?;
+    let lines = lines_of(&mut tx, user_id, (from, to), opening).await?;
+    let (bought, refunded, rebated) = records_of(&mut tx, user_id, (from, to)).await?;
+    tx.commit().await?;
     let sum_of = |pred: &dyn Fn(&str) -> bool| -> (i64, i64) {
         let ls: Vec<&StatementLine> = lines.iter().filter(|l| pred(&l.kind)).collect();
         (ls.iter().map(|l| l.amount_cents).sum(), ls.len() as i64)
@@ -232,36 +282,6 @@ pub async fn statement(state: &AppState, user_id: Uuid, month: Month) -> AppResu
     let (rebates_cents, rebates) = sum_of(&|k| is_rebate(k));
     let (other_cents, _) =
         sum_of(&|k| !matches!(k, "top_up" | "purchase" | "refund") && !is_rebate(k));
-    let bought = sqlx::query_as::<_, Bought>(
-        "SELECT count(*)::bigint AS n, COALESCE(SUM(p.price_cents + p.discount_cents), 0)::bigint AS list,
-                COALESCE(SUM(p.discount_cents), 0)::bigint AS discount, COALESCE(SUM(p.price_cents), 0)::bigint AS paid
-         FROM passes p JOIN ledger_transactions t ON t.id = p.purchase_transaction
-         WHERE p.user_id = $1 AND t.created_at >= $2 AND t.created_at < $3",
-    )
-    .bind(user_id)
-    .bind(from)
-    .bind(to)
-    .fetch_one(&mut *tx)
-    .await?;
-    let refunded: i64 = sqlx::query_scalar(
-        "SELECT COALESCE(SUM(p.price_cents), 0)::bigint FROM passes p JOIN ledger_transactions t ON t.id = p.refund_transaction
-         WHERE p.user_id = $1 AND t.created_at >= $2 AND t.created_at < $3",
-    )
-    .bind(user_id)
-    .bind(from)
-    .bind(to)
-    .fetch_one(&mut *tx)
-    .await?;
-    let rebated: i64 = sqlx::query_scalar(
-        "SELECT COALESCE(SUM(amount_cents), 0)::bigint FROM rebates
-         WHERE user_id = $1 AND status IN ('paid', 'claimed') AND resolved_at >= $2 AND resolved_at < $3",
-    )
-    .bind(user_id)
-    .bind(from)
-    .bind(to)
-    .fetch_one(&mut *tx)
-    .await?;
-    tx.commit().await?;
     let closing = opening + lines.iter().map(|l| l.amount_cents).sum::<i64>();
     let reconciles = closing == closing_ledger
         && bought.paid == -purchases_cents
@@ -364,60 +384,9 @@ pub fn to_csv(s: &Statement) -> String {
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
 
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct StatementQuery {
-    /// `json` (default) or `csv`.
-    #[param(pattern = "^(json|csv)$")]
-    pub format: Option<String>,
-}
-
 /// Parse the month of a path (a 404 names what is wrong: there is no such statement).
-pub fn parse_month_path(raw: &str) -> AppResult<Month> {
-    Month::parse(raw.trim()).map_err(|e| AppError::invalid("month", e))
-}
-
-#[utoipa::path(get, path = "/api/v1/statements/{month}", tag = "wallet",
-    params(("month" = String, Path, description = "a calendar month, YYYY-MM"), StatementQuery),
-    responses((status = 200, description = "the caller's statement (format=csv: text/csv)", content((Statement = "application/json"), (String = "text/csv"))), (status = 400, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)),
-    security(("bearer" = [])))]
-pub async fn get_statement(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiPath(month): ApiPath<String>,
-    ApiQuery(q): ApiQuery<StatementQuery>,
-) -> AppResult<Response> {
-    let month = parse_month_path(&month)?;
-    let format = q.format.as_deref().unwrap_or("json");
-    if !matches!(format, "json" | "csv") {
-        return Err(AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("format".into()),
-            detail: "format is json or csv".into(),
-        });
-    }
-    let s = statement(&state, user.id, month).await?;
-    if format == "json" {
-        return Ok(axum::Json(s).into_response());
-    }
-    let mut resp = to_csv(&s).into_response();
-    resp.headers_mut().insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("text/csv; charset=utf-8"),
-    );
-    let name = format!("attachment; filename=\"statement-{month}.csv\"");
-    if let Ok(v) = HeaderValue::from_str(&name) {
-        resp.headers_mut().insert(header::CONTENT_DISPOSITION, v);
-    }
-    Ok(resp)
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new().routes(routes!(get_statement))
+pub fn parse_month_path(raw: &str) -> Result<Month, FieldError> {
+    Month::parse(raw.trim()).map_err(|e| FieldError::new("month", e))
 }
 
 #[cfg(test)]

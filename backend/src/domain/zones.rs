@@ -6,10 +6,11 @@ use chrono::{DateTime, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 
+use crate::api::auth::Admin;
 use crate::api::error::{AppError, AppResult};
 use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
+use crate::domain::auth::CurrentUser;
 use crate::domain::{parse_date, SlotStart, ZoneCode};
 use crate::infra::db::is_check_violation;
 use crate::state::AppState;

@@ -455,11 +455,12 @@ pub async fn zone_day(
     };
     let now = state.clock.now();
     let (day0, day1) = state.config.city_tz.day_range(date);
-    let settled: Vec<_> = crate::domain::settlement::list(&state, day0, day1, Some(&zone.code))
-        .await?
-        .into_iter()
-        .map(|s| s.start)
-        .collect();
+    let settled: Vec<_> =
+        crate::domain::settlement::list(&state.pool, day0, day1, Some(&zone.code))
+            .await?
+            .into_iter()
+            .map(|s| s.start)
+            .collect();
     let ended = slots
         .iter()
         .filter(|s| s.end <= now)
@@ -532,8 +533,9 @@ struct AuditPage {
 }
 
 pub async fn audit(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let entries = crate::domain::audit::list(&state, 500)
-        .await?
+    let entries = crate::domain::audit::list(&state.pool, 500)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|e| AuditRow {
             at: stamp(&state.config.city_tz, e.at),

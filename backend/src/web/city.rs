@@ -988,12 +988,13 @@ pub async fn finance(
         Err((r, e)) => (r, e),
     };
     let report = crate::domain::reports::payout_report(
-        &state,
+        &state.pool,
         day_start(&state, r.from),
         day_start(&state, r.to),
         r.zone.as_deref(),
     )
-    .await?;
+    .await
+    .map_err(AppError::from)?;
     let rows = report
         .rows
         .iter()
@@ -1073,12 +1074,13 @@ pub async fn payouts_csv(
         PageError::new(StatusCode::BAD_REQUEST, "Bad report range", e.message).for_user(&u)
     })?;
     let report = crate::domain::reports::payout_report(
-        &state,
+        &state.pool,
         day_start(&state, r.from),
         day_start(&state, r.to),
         r.zone.as_deref(),
     )
-    .await?;
+    .await
+    .map_err(AppError::from)?;
     let body = crate::domain::reports::to_csv(&report, &state.config.city_tz);
     let name = format!(
         "attachment; filename=\"payouts-{}-{}.csv\"",

@@ -12,8 +12,9 @@ use super::page::{
     DriverPage, FormError, Layout, PageError, PageResult, Viewer,
 };
 use super::svg::{self, MapCell};
+use crate::api::auth::{self as web_auth, ClientIp};
 use crate::api::error::AppError;
-use crate::domain::auth::{self, ClientIp};
+use crate::domain::auth;
 use crate::domain::zones::{self, Slot, Zone};
 use crate::domain::{parse_date, PassStatus, QuoteStatus, Role, SlotStatus, ZoneCode};
 use crate::infra::city_clock::CityTz;
@@ -153,7 +154,16 @@ pub async fn signup(
     if f.email.len() > 254 || f.password.len() > 1024 {
         return again(FormError::msg("That is too long.", "email"));
     }
-    let user = match auth::create_user(&state, &f.email, &f.password, &f.name, Role::Driver).await {
+    let made = auth::create_user(
+        &state.pool,
+        &f.email,
+        &f.password,
+        &f.name,
+        Role::Driver,
+        state.clock.now(),
+    )
+    .await;
+    let user = match made.map_err(AppError::from) {
         Ok(u) => u,
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
             return again(FormError::from_app(&e))
@@ -174,10 +184,10 @@ pub async fn signup(
         }
         Err(e) => return Err(e.into()),
     };
-    let (token, _) = auth::open_session(&state, user.id).await?;
+    let (token, _) = web_auth::open_session(&state, user.id).await?;
     let mut resp = see_other("/vehicles?msg=welcome");
     resp.headers_mut()
-        .insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
+        .insert(header::SET_COOKIE, web_auth::session_cookie(&state, &token));
     Ok(resp)
 }
 
@@ -252,17 +262,20 @@ pub async fn login(
             FormError::msg("Email or password is wrong.", "password"),
         );
     }
-    let Some(user) = auth::authenticate(&state, &f.email, &f.password).await? else {
+    let Some(user) = auth::authenticate(&state.pool, &f.email, &f.password)
+        .await
+        .map_err(AppError::from)?
+    else {
         return again(
             StatusCode::UNAUTHORIZED,
             FormError::msg("Email or password is wrong.", "password"),
         );
     };
-    let (token, _) = auth::open_session(&state, user.id).await?;
+    let (token, _) = web_auth::open_session(&state, user.id).await?;
     let to = safe_next(Some(&f.next)).unwrap_or_else(|| home_of(user.role).to_string());
     let mut resp = see_other(&to);
     resp.headers_mut()
-        .insert(header::SET_COOKIE, auth::session_cookie(&state, &token));
+        .insert(header::SET_COOKIE, web_auth::session_cookie(&state, &token));
     Ok(resp)
 }
 
@@ -276,19 +289,16 @@ pub async fn logout(
     CsrfForm(_): CsrfForm<Empty>,
 ) -> PageResult {
     if user.is_some() {
-        if let Some((token, _)) = auth::request_token(&headers) {
+        if let Some((token, _)) = web_auth::request_token(&headers) {
             let hash = auth::token_hash(&state.config.session_secret, &token);
-            sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
-                .bind(&hash)
-                .execute(&state.pool)
+            auth::end_session(&state.pool, &state.sessions, &hash)
                 .await
                 .map_err(AppError::from)?;
-            state.sessions.forget(&hash);
         }
     }
     let mut resp = see_other("/login?msg=signed-out");
     resp.headers_mut()
-        .insert(header::SET_COOKIE, auth::clear_cookie());
+        .insert(header::SET_COOKIE, web_auth::clear_cookie());
     Ok(resp)
 }
 
@@ -309,7 +319,9 @@ pub async fn vehicles(
     DriverPage(u): DriverPage,
     Query(q): Query<MsgQuery>,
 ) -> PageResult {
-    let vehicles = crate::domain::vehicles::list_vehicles(&state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(&state.pool, u.id)
+        .await
+        .map_err(AppError::from)?;
     render(&VehiclesPage {
         l: Layout::new(Some(&u), "vehicles").flash(flash_text(q.msg.as_deref())),
         vehicles,
@@ -332,10 +344,20 @@ pub async fn add_vehicle(
     DriverPage(u): DriverPage,
     CsrfForm(f): CsrfForm<VehicleForm>,
 ) -> PageResult {
-    match crate::domain::vehicles::add_vehicle(&state, u.id, &f.plate, Some(&f.label)).await {
+    let added = crate::domain::vehicles::add_vehicle(
+        &state.pool,
+        u.id,
+        &f.plate,
+        Some(&f.label),
+        state.clock.now(),
+    )
+    .await;
+    match added.map_err(AppError::from) {
         Ok(_) => Ok(see_other("/vehicles?msg=vehicle-added")),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
-            let vehicles = crate::domain::vehicles::list_vehicles(&state, u.id).await?;
+            let vehicles = crate::domain::vehicles::list_vehicles(&state.pool, u.id)
+                .await
+                .map_err(AppError::from)?;
             render_status(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 &VehiclesPage {
@@ -682,7 +704,9 @@ async fn render_zone_day(
     };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
     let slots = zones::slots_for_day(state, &zc, date).await?;
-    let vehicles = crate::domain::vehicles::list_vehicles(state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(&state.pool, u.id)
+        .await
+        .map_err(AppError::from)?;
     let rows = slot_rows(&state.config.city_tz, &slots, state.clock.now());
     let chosen_vehicle = if chosen.1.is_empty() {
         vehicles
@@ -1229,7 +1253,9 @@ async fn render_wallet(
     next: String,
     status: StatusCode,
 ) -> PageResult {
-    let w = crate::domain::wallet::wallet_view(state, u.id).await?;
+    let w = crate::domain::wallet::wallet_view(&state.pool, u.id)
+        .await
+        .map_err(AppError::from)?;
     let mut totals: Vec<(String, String, usize)> = Vec::new();
     for label in ["Top-up", "Purchase", "Refund", "Rebate"] {
         let es: Vec<_> = w
@@ -1263,7 +1289,9 @@ async fn render_wallet(
         .collect();
     let rebates = super::statements::rebate_rows(
         &state.config.city_tz,
-        crate::domain::reports::rebates_of(state, u.id).await?,
+        crate::domain::reports::rebates_of(&state.pool, u.id)
+            .await
+            .map_err(AppError::from)?,
     );
     let statements = super::statements::statement_months(
         &state.config.city_tz,
@@ -1283,8 +1311,9 @@ async fn render_wallet(
             rebates,
             statements,
             top_up_key: Uuid::new_v4().to_string(),
-            pending: crate::domain::payments::pending(state, u.id)
-                .await?
+            pending: crate::domain::payments::pending(&state.pool, u.id)
+                .await
+                .map_err(AppError::from)?
                 .into_iter()
                 .map(|t| {
                     (
@@ -1357,7 +1386,16 @@ pub async fn top_up(
         }
         _ => format!("page-{}", Uuid::new_v4()),
     };
-    match crate::domain::payments::request_top_up(&state, u.id, &key, cents).await {
+    let requested = crate::domain::payments::request_top_up(
+        &state.pool,
+        state.config.payment_mode(),
+        u.id,
+        &key,
+        cents,
+        state.clock.now(),
+    )
+    .await;
+    match requested.map_err(AppError::from) {
         Ok(out) if out.top_up.status == crate::domain::TopUpStatus::Pending => {
             Ok(see_other("/wallet?msg=top-up-pending"))
         }

@@ -9,8 +9,9 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
+use crate::api::auth::{request_token, user_for_token};
 use crate::api::error::AppError;
-use crate::domain::auth::{request_token, user_for_token, CurrentUser};
+use crate::domain::auth::CurrentUser;
 use crate::domain::Role;
 use crate::state::AppState;
 

@@ -35,8 +35,9 @@ struct PlatesPage {
 }
 
 pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> PageResult {
-    let rows = crate::domain::vehicles::list_for_review(&state, 500)
-        .await?
+    let rows = crate::domain::vehicles::list_for_review(&state.pool, 500, state.clock.now())
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|v| PlateRow {
             id: v.id.to_string(),
@@ -47,8 +48,9 @@ pub async fn show(State(state): State<AppState>, AdminPage(u): AdminPage) -> Pag
             held: money(v.held_cents),
         })
         .collect();
-    let drivers = crate::domain::low_income::list_drivers(&state, 500)
-        .await?
+    let drivers = crate::domain::low_income::list_drivers(&state.pool, 500)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|d| DriverRow {
             id: d.user_id.to_string(),
@@ -71,7 +73,9 @@ pub async fn verify(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("vehicle"))?;
-    crate::domain::vehicles::verify_vehicle(&state, &u, id).await?;
+    crate::domain::vehicles::verify_vehicle(&state.pool, &u, id, state.clock.now())
+        .await
+        .map_err(AppError::from)?;
     Ok(see_other("/admin/plates"))
 }
 
@@ -84,6 +88,8 @@ pub async fn low_income(
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("user"))?;
     let verified = f.iter().any(|(k, v)| k == "verified" && v == "true");
-    crate::domain::low_income::set_low_income(&state, &u, id, verified).await?;
+    crate::domain::low_income::set_low_income(&state.pool, &u, id, verified, state.clock.now())
+        .await
+        .map_err(AppError::from)?;
     Ok(see_other("/admin/plates#low-income"))
 }

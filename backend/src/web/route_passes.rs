@@ -119,7 +119,9 @@ async fn render_route(
             grid.push(PickRow { cells });
         }
     }
-    let vehicles = crate::domain::vehicles::list_vehicles(state, u.id).await?;
+    let vehicles = crate::domain::vehicles::list_vehicles(&state.pool, u.id)
+        .await
+        .map_err(AppError::from)?;
     let chosen_vehicle = if p.vehicle.is_empty() {
         vehicles
             .first()

@@ -6,6 +6,7 @@ use axum::extract::{Path, State};
 
 use super::driver::{stamp, when};
 use super::page::{money, render, DriverPage, Layout, PageError, PageResult};
+use crate::api::error::AppError;
 use crate::domain::reports::RebateLine;
 use crate::domain::statements::{self, Month};
 use crate::state::AppState;
@@ -89,7 +90,9 @@ pub async fn show(
 ) -> PageResult {
     let m =
         Month::parse(month.trim()).map_err(|_| PageError::not_found("statement").for_user(&u))?;
-    let s = statements::statement(&state, u.id, m).await?;
+    let s = statements::statement(&state.pool, &state.config.city_tz, u.id, m)
+        .await
+        .map_err(AppError::from)?;
     let n = |k: i64| format!("{k}");
     let totals = vec![
         (

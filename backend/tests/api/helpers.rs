@@ -145,7 +145,7 @@ impl TestApp {
             .await
             .unwrap();
         tx.commit().await.unwrap();
-        let (token, _) = backend::domain::auth::open_session(&self.state, id)
+        let (token, _) = backend::api::auth::open_session(&self.state, id)
             .await
             .unwrap();
         (token, id)

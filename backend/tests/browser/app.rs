@@ -171,11 +171,12 @@ impl BrowserApp {
 
     pub async fn create_user(&self, email: &str, role: &str) {
         backend::domain::auth::create_user(
-            &self.state,
+            &self.state.pool,
             email,
             "correct horse battery",
             "Ada Admin",
             Role::parse(role).unwrap(),
+            self.state.clock.now(),
         )
         .await
         .unwrap();
@@ -194,18 +195,20 @@ impl BrowserApp {
     pub async fn driver_buys(&self, zone: &str, start: DateTime<Utc>) {
         let s = &self.state;
         let u = backend::domain::auth::create_user(
-            s,
+            &s.pool,
             "buyer@example.org",
             "correct horse battery",
             "Buyer",
             Role::Driver,
+            s.clock.now(),
         )
         .await
         .unwrap();
-        let v = backend::domain::vehicles::add_vehicle(s, u.id, "BUY123", None)
-            .await
-            .unwrap();
-        backend::domain::payments::test_credit(s, u.id, 5000)
+        let v =
+            backend::domain::vehicles::add_vehicle(&s.pool, u.id, "BUY123", None, s.clock.now())
+                .await
+                .unwrap();
+        backend::domain::payments::test_credit(&s.pool, u.id, 5000, s.clock.now())
             .await
             .unwrap();
         let q = backend::domain::quotes::create_quote(
