@@ -2,6 +2,9 @@
 //! CSRF rule, the `CurrentUser` and role extractors, the client's IP, the session cookie, and the
 //! sign-up / sign-in / sign-out / me routes. Users, passwords and sessions are in
 //! [`crate::domain::auth`].
+//!
+//! * CSRF: state-changing requests authenticated by the cookie need `X-CSRF-Token` equal to the
+//!   session's CSRF token, or `Sec-Fetch-Site: same-origin`. Bearer requests need neither.
 
 use std::net::{IpAddr, SocketAddr};
 

@@ -9,8 +9,7 @@
 //!   (controller devices). Only SHA-256(secret || token) is stored. A new token is issued at every
 //!   login (no session fixation). The same token works as `Authorization: Bearer` and as the
 //!   `pp_session` cookie.
-//! * CSRF: state-changing requests authenticated by the cookie need `X-CSRF-Token` equal to the
-//!   session's CSRF token, or `Sec-Fetch-Site: same-origin`. Bearer requests need neither.
+//! * CSRF: each session has a CSRF token (the rule that checks it is in [`crate::api::auth`]).
 
 use argon2::password_hash::{
     rand_core::OsRng, PasswordHash, PasswordHasher, PasswordVerifier, SaltString,

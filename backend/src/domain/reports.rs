@@ -137,6 +137,30 @@ fn cents(c: i64) -> String {
     )
 }
 
+/// The payout CSV's columns (see [`to_csv`]).
+const PAYOUT_COLUMNS: [&str; 19] = [
+    "zone",
+    "hour_start_utc",
+    "revenue_usd",
+    "passes",
+    "city_share",
+    "city_part_usd",
+    "rebate_pool_usd",
+    "non_entitled_vehicles",
+    "rebate_per_vehicle_min_usd",
+    "rebate_per_vehicle_max_usd",
+    "paid_usd",
+    "unclaimed_usd",
+    "note",
+    "express_passes",
+    "express_revenue_usd",
+    "low_income_discount_usd",
+    "discounted_passes",
+    "city_net_usd",
+    // Added last, so that the columns before keep their places.
+    "hour_start_local",
+];
+
 /// The report as CSV: one row per zone-hour and a TOTAL row. Text cells are neutralized;
 /// numbers are written as plain numbers (dollars with two decimals, counts as integers). The
 /// express, low-income and local-time columns come after the note, so that the earlier columns
@@ -144,28 +168,7 @@ fn cents(c: i64) -> String {
 /// the zone's abbreviation.
 pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
     let mut w = csv::Writer::from_writer(Vec::new());
-    let _ = w.write_record([
-        "zone",
-        "hour_start_utc",
-        "revenue_usd",
-        "passes",
-        "city_share",
-        "city_part_usd",
-        "rebate_pool_usd",
-        "non_entitled_vehicles",
-        "rebate_per_vehicle_min_usd",
-        "rebate_per_vehicle_max_usd",
-        "paid_usd",
-        "unclaimed_usd",
-        "note",
-        "express_passes",
-        "express_revenue_usd",
-        "low_income_discount_usd",
-        "discounted_passes",
-        "city_net_usd",
-        // Added last, so that the columns before keep their places.
-        "hour_start_local",
-    ]);
+    let _ = w.write_record(PAYOUT_COLUMNS);
     // The express tier (level 2) of each zone-hour, from the report's `levels`.
     let express = |zone: &str, start: DateTime<Utc>| {
         r.levels
@@ -200,8 +203,14 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
             tz.minute(s.start),
         ]);
     }
+    let _ = w.write_record(total_row(r, express_passes, express_cents));
+    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
+}
+
+/// The CSV's TOTAL row, with the express passes and revenue [cents] summed over the rows.
+fn total_row(r: &PayoutReport, express_passes: i64, express_cents: i64) -> [String; 19] {
     let t = &r.totals;
-    let _ = w.write_record([
+    [
         "TOTAL".to_string(),
         String::new(),
         cents(t.revenue_cents),
@@ -225,8 +234,7 @@ pub fn to_csv(r: &PayoutReport, tz: &CityTz) -> String {
         t.discounted_passes.to_string(),
         cents(t.city_net_cents),
         String::new(),
-    ]);
-    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
+    ]
 }
 
 /// One rebate of a driver, with the figures of its zone-hour that prove it: revenue x (1 -
