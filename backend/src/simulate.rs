@@ -615,7 +615,9 @@ async fn purchase(
                 )
             })
             .collect();
-        let held = crate::domain::quotes::hold_many(state, &zc, st, &requests).await?;
+        let (now, ttl_s) = (state.clock.now(), state.config.quote_ttl_s);
+        let held =
+            crate::domain::quotes::hold_many(&state.pool, &zc, st, &requests, now, ttl_s).await?;
         let mut orders = Vec::new();
         let mut order_of = Vec::new();
         for (i, q) in held.iter().enumerate() {
@@ -630,7 +632,10 @@ async fn purchase(
         }
         let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
         top_up_short(state, &users, price_cents).await?;
-        let bought = crate::domain::passes::purchase_many(state, &orders).await;
+        let (pool, feed_cache) = (&state.pool, &state.feed_cache);
+        let bought =
+            crate::domain::passes::purchase_many(pool, feed_cache, state.clock.now(), &orders)
+                .await;
         for ((j, price), r) in order_of.into_iter().zip(bought) {
             if r.is_ok() {
                 paid.insert(j, price);

@@ -26,11 +26,7 @@ pub struct AppState {
 }
 
 /// The batcher of one-step purchases (see [`crate::domain::one_step`] and [`crate::infra::group_commit`]).
-pub type Buys = crate::infra::group_commit::GroupCommit<
-    crate::domain::one_step::Buy,
-    Result<crate::domain::one_step::Outcome, sqlx::Error>,
-    uuid::Uuid,
->;
+pub type Buys = crate::domain::one_step::Buys;
 
 fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
     let (pool, clock) = (pool.clone(), clock.clone());

@@ -11,8 +11,12 @@ pub mod clock;
 pub mod error;
 pub mod extract;
 pub mod openapi;
+pub mod passes;
 pub mod problems;
+pub mod quotes;
+pub mod route_passes;
 pub mod simulate;
+pub mod zones;
 
 use crate::state::AppState;
 
@@ -23,10 +27,10 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     utoipa_axum::router::OpenApiRouter::with_openapi(openapi::base())
         .merge(domain::auth::routes())
         .merge(domain::vehicles::routes())
-        .merge(domain::zones::routes())
-        .merge(domain::quotes::routes())
-        .merge(domain::passes::routes())
-        .merge(domain::route_passes::routes())
+        .merge(zones::routes())
+        .merge(quotes::routes())
+        .merge(passes::routes())
+        .merge(route_passes::routes())
         .merge(domain::wallet::routes())
         .merge(domain::payments::routes())
         .merge(domain::entitlements::routes())

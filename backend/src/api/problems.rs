@@ -7,9 +7,6 @@ use axum::http::StatusCode;
 
 use crate::api::error::AppError;
 use crate::domain::ledger::LedgerError;
-use crate::domain::passes::PurchaseError;
-use crate::domain::quotes::QuoteError;
-use crate::domain::route_passes::RouteError;
 use crate::domain::FieldError;
 
 fn problem(
@@ -43,6 +40,117 @@ impl From<LedgerError> for AppError {
     }
 }
 
+impl From<FieldError> for AppError {
+    fn from(e: FieldError) -> Self {
+        AppError::invalid(e.field, e.detail)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Accounts and money: auth, sessions, audit, wallet, vehicles, low income, payments, statements,
+// reports.
+// ---------------------------------------------------------------------------------------------
+
+// (end of accounts and money)
+
+// ---------------------------------------------------------------------------------------------
+// Buying: zones, cities, tiers, quotes, passes, one-step purchases, route passes.
+// ---------------------------------------------------------------------------------------------
+
+use crate::domain::cities::CityError;
+use crate::domain::passes::PurchaseError;
+use crate::domain::quotes::QuoteError;
+use crate::domain::route_passes::{RouteError, ZoneRefusal};
+use crate::domain::tiers::TierError;
+use crate::domain::zones::ZoneError;
+
+/// An internal error of a buying service: the error it carries, when it is one with its own
+/// answer (an [`AppError`] of a service below, or a database error), else a 500.
+fn carried(e: anyhow::Error) -> AppError {
+    match e.downcast::<AppError>() {
+        Ok(app) => app,
+        Err(e) => match e.downcast::<sqlx::Error>() {
+            Ok(db) => db.into(),
+            Err(e) => AppError::Internal(e),
+        },
+    }
+}
+
+impl From<ZoneError> for AppError {
+    fn from(e: ZoneError) -> Self {
+        use ZoneError as Z;
+        let detail = e.to_string();
+        match e {
+            Z::UnknownZone => AppError::not_found("zone"),
+            Z::UnknownSlot => AppError::not_found("slot"),
+            Z::CapacityBelowSold => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("capacity"),
+                detail,
+            ),
+            Z::SlotHasSales { .. } => problem(
+                StatusCode::CONFLICT,
+                "slot-has-sales",
+                Some("status"),
+                detail,
+            ),
+            Z::Invalid(e) => e.into(),
+            Z::Tier(e) => e.into(),
+            Z::Db(e) => e.into(),
+            Z::Internal(e) => carried(e),
+        }
+    }
+}
+
+impl From<CityError> for AppError {
+    fn from(e: CityError) -> Self {
+        match e {
+            CityError::Invalid(e) => e.into(),
+            CityError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<TierError> for AppError {
+    fn from(e: TierError) -> Self {
+        match e {
+            TierError::CapacityBelowSold(detail) => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("tiers"),
+                detail,
+            ),
+            TierError::Db(e) => e.into(),
+            TierError::Internal(e) => carried(e),
+        }
+    }
+}
+
+impl From<QuoteError> for AppError {
+    fn from(e: QuoteError) -> Self {
+        use QuoteError as Q;
+        let detail = e.to_string();
+        match e {
+            Q::Invalid(e) => e.into(),
+            Q::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            Q::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
+            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            Q::Db(e) => e.into(),
+        }
+    }
+}
+
 impl From<PurchaseError> for AppError {
     fn from(e: PurchaseError) -> Self {
         use PurchaseError as P;
@@ -64,7 +172,8 @@ impl From<PurchaseError> for AppError {
             P::AlreadyEntitled(_) => {
                 problem(StatusCode::CONFLICT, "already-entitled", None, detail)
             }
-            P::Invalid(field, why) => AppError::invalid(field, why),
+            P::Invalid(e) => e.into(),
+            P::BadIdempotencyKey(why) => AppError::bad_request(Some("Idempotency-Key".into()), why),
             P::UnknownVehicle => problem(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "unknown-vehicle",
@@ -99,12 +208,24 @@ impl From<PurchaseError> for AppError {
     }
 }
 
+/// The status and problem type of a route refused for some of its zones.
+fn zone_refusal_problem(r: ZoneRefusal) -> (StatusCode, &'static str) {
+    match r {
+        ZoneRefusal::Unknown => (StatusCode::UNPROCESSABLE_ENTITY, "invalid-field"),
+        ZoneRefusal::NoSlot => (StatusCode::NOT_FOUND, "not-found"),
+        ZoneRefusal::NotOnSale => (StatusCode::CONFLICT, "not-on-sale"),
+        ZoneRefusal::Over => (StatusCode::CONFLICT, "slot-over"),
+        ZoneRefusal::Entitled => (StatusCode::CONFLICT, "already-entitled"),
+        ZoneRefusal::SoldOut => (StatusCode::CONFLICT, "sold-out"),
+    }
+}
+
 impl From<RouteError> for AppError {
     fn from(e: RouteError) -> Self {
         use RouteError as R;
         let detail = e.to_string();
         match e {
-            R::Invalid(field, why) => AppError::invalid(field, why),
+            R::Invalid(e) => e.into(),
             R::UnknownVehicle => problem(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "unknown-vehicle",
@@ -112,16 +233,18 @@ impl From<RouteError> for AppError {
                 detail,
             ),
             R::Zones {
-                status,
-                kind,
+                refusal,
                 zones,
                 detail,
-            } => AppError::Zones {
-                status,
-                kind,
-                detail,
-                zones,
-            },
+            } => {
+                let (status, kind) = zone_refusal_problem(refusal);
+                AppError::Zones {
+                    status,
+                    kind,
+                    detail,
+                    zones,
+                }
+            }
             R::UnknownRoute => AppError::not_found("route"),
             R::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
             R::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
@@ -147,47 +270,6 @@ impl From<RouteError> for AppError {
         }
     }
 }
-
-impl From<QuoteError> for AppError {
-    fn from(e: QuoteError) -> Self {
-        use QuoteError as Q;
-        let detail = e.to_string();
-        match e {
-            Q::Invalid(field, why) => AppError::invalid(field, why),
-            Q::UnknownVehicle => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "unknown-vehicle",
-                Some("vehicle_id"),
-                detail,
-            ),
-            Q::AlreadyEntitled(_) => {
-                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
-            }
-            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
-            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
-            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
-            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
-            Q::Db(e) => e.into(),
-        }
-    }
-}
-
-impl From<FieldError> for AppError {
-    fn from(e: FieldError) -> Self {
-        AppError::invalid(e.field, e.detail)
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Accounts and money: auth, sessions, audit, wallet, vehicles, low income, payments, statements,
-// reports.
-// ---------------------------------------------------------------------------------------------
-
-// (end of accounts and money)
-
-// ---------------------------------------------------------------------------------------------
-// Buying: zones, cities, tiers, quotes, passes, one-step purchases, route passes.
-// ---------------------------------------------------------------------------------------------
 
 // (end of buying)
 

@@ -9,7 +9,7 @@
 use chrono::{DateTime, Utc};
 use sqlx::PgConnection;
 
-use crate::api::error::{AppError, AppResult};
+use crate::domain::FieldError;
 
 pub const DEMO: &str = "demo";
 pub const MANHATTAN: &str = "manhattan";
@@ -110,15 +110,26 @@ pub fn manhattan_zones() -> Vec<ZoneSeed> {
     out
 }
 
+/// Why a city's zones cannot be given or seeded (the HTTP mapping is in [`crate::api::problems`]).
+#[derive(Debug, thiserror::Error)]
+pub enum CityError {
+    /// An unknown city name (names `city`).
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+}
+
 /// The zones of a built-in city (an unknown name is a 422 naming `city`).
-pub fn zones_of(city: &str) -> AppResult<Vec<ZoneSeed>> {
+pub fn zones_of(city: &str) -> Result<Vec<ZoneSeed>, CityError> {
     match city {
         DEMO => Ok(demo_zones()),
         MANHATTAN => Ok(manhattan_zones()),
-        other => Err(AppError::invalid(
+        other => Err(FieldError::new(
             "city",
             format!("unknown city {other:?} (one of: {})", CITIES.join(", ")),
-        )),
+        )
+        .into()),
     }
 }
 
@@ -128,7 +139,7 @@ pub async fn ensure_zones(
     conn: &mut PgConnection,
     zones: &[ZoneSeed],
     now: DateTime<Utc>,
-) -> AppResult<u64> {
+) -> Result<u64, CityError> {
     let codes: Vec<&str> = zones.iter().map(|z| z.code.as_str()).collect();
     let names: Vec<&str> = zones.iter().map(|z| z.name.as_str()).collect();
     let rows: Vec<i32> = zones.iter().map(|z| z.row).collect();

@@ -28,6 +28,10 @@ use uuid::Uuid;
 use crate::domain::{SlotStart, ZoneCode};
 use crate::infra::db::is_unique_violation;
 
+/// The batcher of one-step purchases: [`crate::infra::group_commit`] gathering [`Buy`]s into
+/// batches that [`execute`] runs (one batch per driver at a time; the state owns it).
+pub type Buys = crate::infra::group_commit::GroupCommit<Buy, Result<Outcome, sqlx::Error>, Uuid>;
+
 /// One one-step purchase, parsed.
 #[derive(Debug, Clone)]
 pub struct Buy {

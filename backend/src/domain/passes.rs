@@ -16,29 +16,17 @@
 //! slot off sale). Only successful responses are stored: a refused purchase changes nothing, so
 //! a retry with the same key after, say, a top-up runs again.
 
-use axum::extract::State;
-use axum::http::{HeaderMap, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{parse_json, ApiPath};
-use crate::domain::auth::Driver;
+use crate::domain::feed_cache::FeedCache;
 use crate::domain::ledger;
-use crate::domain::vehicles::parse_uuid;
+use crate::domain::one_step::{Buys, Refusal};
+use crate::domain::FieldError;
 use crate::infra::db::{is_check_violation, is_unique_violation};
-use crate::state::AppState;
-
-/// A purchase from a held quote.
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct PurchaseRequest {
-    #[schema(format = Uuid)]
-    pub quote_id: String,
-}
 
 /// A one-step purchase at the slot's published price (no quote; see [`crate::domain::one_step`]).
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -57,14 +45,6 @@ pub struct BuyRequest {
     /// current `price_cents`.
     #[schema(minimum = 0, maximum = 100000000)]
     pub max_price_cents: i64,
-}
-
-/// The body of `POST /api/v1/passes`: a quote to buy, or a one-step purchase.
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(untagged)]
-pub enum PassRequest {
-    Quote(PurchaseRequest),
-    OneStep(BuyRequest),
 }
 
 /// The largest `max_price_cents` accepted (1,000,000 dollars).
@@ -123,9 +103,12 @@ pub enum PurchaseError {
     VehicleRemoved,
     #[error("plate {0} already holds a pass for this zone and hour")]
     AlreadyEntitled(String),
-    /// A field of a one-step purchase does not parse: (field, why).
-    #[error("{0}: {1}")]
-    Invalid(&'static str, String),
+    /// A field of a one-step purchase does not parse (names the field).
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    /// The Idempotency-Key header is missing or malformed (a 400 naming `Idempotency-Key`).
+    #[error("{0}")]
+    BadIdempotencyKey(&'static str),
     #[error("no such vehicle on your account")]
     UnknownVehicle,
     #[error("no slot for this zone and hour")]
@@ -173,6 +156,7 @@ impl PurchaseError {
             P::VehicleRemoved => "vehicle_removed",
             P::AlreadyEntitled(_) => "already_entitled",
             P::Invalid(..) => "invalid",
+            P::BadIdempotencyKey(_) => "bad_idempotency_key",
             P::UnknownVehicle => "unknown_vehicle",
             P::NoSlot => "no_slot",
             P::SlotOver => "slot_over",
@@ -206,50 +190,53 @@ impl From<ledger::LedgerError> for PurchaseError {
 
 /// The outcome of a purchase: the pass, and whether it was a replay of an earlier response.
 pub struct Purchase {
-    pub status: StatusCode,
+    /// The HTTP status of the response (201, or a replayed response's stored one).
+    pub status: u16,
     pub body: serde_json::Value,
     pub replayed: bool,
 }
 
+/// 201 Created: a new pass (and a stored status that is not one).
+const CREATED: u16 = 201;
+
+/// A stored status code, 201 unless it is a valid one.
+fn stored_status(code: u16) -> u16 {
+    if (100..1000).contains(&code) {
+        code
+    } else {
+        CREATED
+    }
+}
+
 impl Purchase {
     /// A new pass: its zone-hour's entitlement feed changed.
-    fn made(state: &AppState, body: serde_json::Value) -> Purchase {
+    fn made(feed_cache: &FeedCache, body: serde_json::Value) -> Purchase {
         if let (Some(zone), Some(start)) = (
             body["zone"].as_str(),
             body["start"]
                 .as_str()
                 .and_then(|s| s.parse::<DateTime<Utc>>().ok()),
         ) {
-            state.feed_cache.invalidate(zone, start);
+            feed_cache.invalidate(zone, start);
         }
         Purchase {
-            status: StatusCode::CREATED,
+            status: CREATED,
             body,
             replayed: false,
         }
     }
 }
 
-/// The answer to a purchase, as documented: a pass, or a route's receipt (`route_passes`).
-#[derive(Serialize, utoipa::ToSchema)]
-#[allow(dead_code)]
-#[serde(untagged)]
-enum PurchaseAnswer {
-    Pass(Pass),
-    Route(crate::domain::route_passes::RouteReceipt),
-}
-
-pub fn check_idempotency_key(key: Option<&str>) -> AppResult<String> {
+/// The Idempotency-Key of a purchase: required, 1 to 255 printable ASCII characters (trimmed).
+pub fn check_idempotency_key(key: Option<&str>) -> Result<String, PurchaseError> {
     let Some(k) = key else {
-        return Err(AppError::bad_request(
-            Some("Idempotency-Key".into()),
+        return Err(PurchaseError::BadIdempotencyKey(
             "the Idempotency-Key header is required for purchases",
         ));
     };
     let k = k.trim();
     if k.is_empty() || k.len() > 255 || !k.chars().all(|c| c.is_ascii_graphic()) {
-        return Err(AppError::bad_request(
-            Some("Idempotency-Key".into()),
+        return Err(PurchaseError::BadIdempotencyKey(
             "the Idempotency-Key is 1 to 255 printable ASCII characters",
         ));
     }
@@ -336,9 +323,11 @@ pub struct Order {
     pub quote_id: Uuid,
 }
 
-/// Buy the pass of a quote (shared by the API, the pages and the simulated day).
+/// Buy the pass of a quote at `now` (shared by the API, the pages and the simulated day).
 pub async fn purchase(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     user_id: Uuid,
     key: &str,
     quote_id: &str,
@@ -349,16 +338,20 @@ pub async fn purchase(
         key: key.to_string(),
         quote_id,
     };
-    purchase_one(state, &order).await
+    purchase_one(pool, feed_cache, &order, now).await
 }
 
-async fn purchase_one(state: &AppState, order: &Order) -> Result<Purchase, PurchaseError> {
-    let now = state.clock.now();
-    match run_purchases(state, std::slice::from_ref(order), now).await {
+async fn purchase_one(
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    order: &Order,
+    now: DateTime<Utc>,
+) -> Result<Purchase, PurchaseError> {
+    match run_purchases(pool, std::slice::from_ref(order), now).await {
         Ok(mut made) => match made.pop().flatten() {
-            Some(body) => Ok(Purchase::made(state, body)),
+            Some(body) => Ok(Purchase::made(feed_cache, body)),
             // Nothing happened: a replay of a stored response, or a refusal.
-            None => refused(state, order, now).await,
+            None => refused(pool, feed_cache, order, now).await,
         },
         Err(e) if is_check_violation(&e, "wallet_not_negative") => {
             Err(PurchaseError::InsufficientFunds)
@@ -368,13 +361,13 @@ async fn purchase_one(state: &AppState, order: &Order) -> Result<Purchase, Purch
                 "SELECT v.plate FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1",
             )
             .bind(order.quote_id)
-            .fetch_optional(&state.pool)
+            .fetch_optional(pool)
             .await?;
             Err(PurchaseError::AlreadyEntitled(plate.unwrap_or_default()))
         }
         // A concurrent request stored this key meanwhile (with another quote: 422).
         Err(e) if is_unique_violation(&e, Some("idempotency_keys_pkey")) => {
-            refused(state, order, now).await
+            refused(pool, feed_cache, order, now).await
         }
         Err(e) => Err(e.into()),
     }
@@ -385,17 +378,18 @@ async fn purchase_one(state: &AppState, order: &Order) -> Result<Purchase, Purch
 /// wallet short, one plate already entitled, a repeated key or quote), every order is retried
 /// on its own, so each gets its own answer and the others still go through.
 pub async fn purchase_many(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     orders: &[Order],
 ) -> Vec<Result<Purchase, PurchaseError>> {
-    let now = state.clock.now();
     let mut quotes = std::collections::HashSet::new();
     let mut keys = std::collections::HashSet::new();
     let distinct = orders
         .iter()
         .all(|o| quotes.insert(o.quote_id) && keys.insert((o.user_id, o.key.as_str())));
     let made = if distinct && orders.len() > 1 {
-        run_purchases(state, orders, now).await.ok()
+        run_purchases(pool, orders, now).await.ok()
     } else {
         None
     };
@@ -404,14 +398,14 @@ pub async fn purchase_many(
         Some(made) => {
             for (o, m) in orders.iter().zip(made) {
                 out.push(match m {
-                    Some(body) => Ok(Purchase::made(state, body)),
-                    None => refused(state, o, now).await,
+                    Some(body) => Ok(Purchase::made(feed_cache, body)),
+                    None => refused(pool, feed_cache, o, now).await,
                 });
             }
         }
         None => {
             for o in orders {
-                out.push(purchase_one(state, o).await);
+                out.push(purchase_one(pool, feed_cache, o, now).await);
             }
         }
     }
@@ -420,7 +414,7 @@ pub async fn purchase_many(
 
 /// Run [`PURCHASE_SQL`]; for each order, the canonical body of its new pass (or `None`).
 async fn run_purchases(
-    state: &AppState,
+    pool: &PgPool,
     orders: &[Order],
     now: DateTime<Utc>,
 ) -> Result<Vec<Option<serde_json::Value>>, sqlx::Error> {
@@ -438,7 +432,7 @@ async fn run_purchases(
         .bind(&passes)
         .bind(&hashes)
         .bind(now)
-        .fetch_all(&state.pool)
+        .fetch_all(pool)
         .await?;
     let mut by_pass: std::collections::HashMap<Uuid, serde_json::Value> =
         rows.into_iter().collect();
@@ -467,7 +461,8 @@ fn canonical_pass_body(body: serde_json::Value) -> Result<serde_json::Value, Pur
 
 /// The purchase statement changed nothing: a replay of a stored response, or a refusal.
 async fn refused(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
     order: &Order,
     now: DateTime<Utc>,
 ) -> Result<Purchase, PurchaseError> {
@@ -475,7 +470,7 @@ async fn refused(
     let stored: Option<(Vec<u8>, i16, serde_json::Value)> = sqlx::query_as("SELECT request_hash, status_code, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2")
         .bind(user_id)
         .bind(key)
-        .fetch_optional(&state.pool)
+        .fetch_optional(pool)
         .await?;
     if let Some((stored, code, response_body)) = stored {
         if stored != request_hash(quote_id) {
@@ -488,7 +483,7 @@ async fn refused(
             canonical_pass_body(response_body)?
         };
         return Ok(Purchase {
-            status: StatusCode::from_u16(code as u16).unwrap_or(StatusCode::CREATED),
+            status: stored_status(code as u16),
             body,
             replayed: true,
         });
@@ -496,13 +491,15 @@ async fn refused(
     let q: Option<(String, DateTime<Utc>, bool)> = sqlx::query_as("SELECT q.status, q.expires_at, v.removed_at IS NOT NULL AS vehicle_removed FROM quotes q JOIN vehicles v ON v.id = q.vehicle_id WHERE q.id = $1 AND q.user_id = $2")
         .bind(quote_id)
         .bind(user_id)
-        .fetch_optional(&state.pool)
+        .fetch_optional(pool)
         .await?;
     let Some((status, expires_at, vehicle_removed)) = q else {
         // Not a quote of one zone: maybe a route's, bought whole (see route_passes).
-        return match crate::domain::route_passes::purchase(state, user_id, key, quote_id).await? {
+        let route =
+            crate::domain::route_passes::purchase(pool, feed_cache, now, user_id, key, quote_id);
+        return match route.await? {
             Some((body, replayed)) => Ok(Purchase {
-                status: StatusCode::CREATED,
+                status: CREATED,
                 body,
                 replayed,
             }),
@@ -520,25 +517,29 @@ async fn refused(
 
 /// Buy a pass in one step at the slot's current price, if it is at most `max_price_cents` (the
 /// API's one-step purchase). Concurrent calls are written together in group commits
-/// ([`crate::domain::one_step`]); the answer is the one this request would get alone.
+/// ([`crate::domain::one_step`], through the batcher `buys`); the answer is the one this request
+/// would get alone.
 pub async fn buy(
-    state: &AppState,
+    pool: &PgPool,
+    buys: &Buys,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     user_id: Uuid,
     key: &str,
     req: &BuyRequest,
 ) -> Result<Purchase, PurchaseError> {
-    use crate::domain::one_step::{Buy, Outcome, Refusal};
-    let zone =
-        crate::domain::ZoneCode::parse(&req.zone).map_err(|e| PurchaseError::Invalid("zone", e))?;
-    let start = crate::domain::SlotStart::parse(&req.start)
-        .map_err(|e| PurchaseError::Invalid("start", e))?;
+    use crate::domain::one_step::{Buy, Outcome};
+    let zone = crate::domain::ZoneCode::parse(&req.zone).map_err(|e| FieldError::new("zone", e))?;
+    let start =
+        crate::domain::SlotStart::parse(&req.start).map_err(|e| FieldError::new("start", e))?;
     let vehicle_id = Uuid::parse_str(req.vehicle_id.trim())
-        .map_err(|_| PurchaseError::Invalid("vehicle_id", "expected a UUID".into()))?;
+        .map_err(|_| FieldError::new("vehicle_id", "expected a UUID"))?;
     if !(0..=MAX_PRICE_CENTS).contains(&req.max_price_cents) {
-        return Err(PurchaseError::Invalid(
+        return Err(FieldError::new(
             "max_price_cents",
             format!("expected 0 to {MAX_PRICE_CENTS} cents"),
-        ));
+        )
+        .into());
     }
     let order = Buy {
         user_id,
@@ -549,156 +550,85 @@ pub async fn buy(
         max_price_cents: req.max_price_cents,
     };
     let lost = |_| PurchaseError::Internal("the purchase batch failed".into());
-    let mut outcome = state.buys.submit(order.clone()).await.map_err(lost)??;
+    let mut outcome = buys.submit(order.clone()).await.map_err(lost)??;
     if matches!(outcome, Outcome::Refused(Refusal::SoldOut)) {
         // Full: give back the units of the slot's expired quotes (in one transaction, so a
         // crash cannot leave expired quotes whose units stay held) and try once more.
-        let mut tx = state.pool.begin().await?;
-        let released = crate::domain::quotes::release_expired(
-            &mut tx,
-            Some((&order.zone, order.start)),
-            state.clock.now(),
-        )
-        .await?;
+        let mut tx = pool.begin().await?;
+        let released =
+            crate::domain::quotes::release_expired(&mut tx, Some((&order.zone, order.start)), now)
+                .await?;
         tx.commit().await?;
         if released > 0 {
-            outcome = state.buys.submit(order).await.map_err(lost)??;
+            outcome = buys.submit(order).await.map_err(lost)??;
         }
     }
     match outcome {
-        Outcome::Made(body) => Ok(Purchase::made(state, canonical_pass_body(body)?)),
+        Outcome::Made(body) => Ok(Purchase::made(feed_cache, canonical_pass_body(body)?)),
         Outcome::Replayed(code, body) => Ok(Purchase {
-            status: StatusCode::from_u16(code).unwrap_or(StatusCode::CREATED),
+            status: stored_status(code),
             body: canonical_pass_body(body)?,
             replayed: true,
         }),
-        Outcome::Refused(r) => Err(match r {
-            Refusal::UnknownVehicle => PurchaseError::UnknownVehicle,
-            Refusal::NoSlot => PurchaseError::NoSlot,
-            Refusal::NotOnSale => PurchaseError::NotOnSale,
-            Refusal::SlotOver => PurchaseError::SlotOver,
-            Refusal::AlreadyEntitled(plate) => PurchaseError::AlreadyEntitled(plate),
-            Refusal::PriceAboveMax { price_cents } => PurchaseError::PriceAboveMax {
-                price_cents,
-                max_price_cents: req.max_price_cents,
-            },
-            Refusal::InsufficientFunds => PurchaseError::InsufficientFunds,
-            Refusal::SoldOut => PurchaseError::SoldOut,
-            Refusal::KeyReused => PurchaseError::KeyReused,
-        }),
+        Outcome::Refused(r) => Err(refusal_error(r, req.max_price_cents)),
     }
 }
 
-#[utoipa::path(post, path = "/api/v1/passes", request_body = PassRequest, tag = "passes",
-    params(("Idempotency-Key" = String, Header, description = "required; replays return the first response")),
-    responses((status = 201, body = PurchaseAnswer), (status = 400, body = crate::api::error::Problem), (status = 402, body = crate::api::error::Problem),
-              (status = 404, body = crate::api::error::Problem, description = "no such quote (`quote_id`), or no slot for the zone and hour (`start`)"),
-              (status = 409, body = crate::api::error::Problem), (status = 410, body = crate::api::error::Problem),
-              (status = 422, body = crate::api::error::Problem, description = "a field is refused, `field` names it: among others `unknown-vehicle` (`vehicle_id` is not one of the caller's vehicles) and `idempotency-key-reused` (the key was used with another body)")),
-    security(("bearer" = [])))]
-pub async fn post_pass(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    headers: HeaderMap,
-    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
-) -> AppResult<Response> {
-    // An oversize body is a 413 problem like on every other JSON route (not axum's plain-text rejection).
-    let body = body.map_err(|e| AppError::Invalid {
-        status: e.status(),
-        kind: "payload-too-large",
-        field: Some("body".into()),
-        detail: format!(
-            "the body exceeds {} bytes",
-            crate::api::extract::MAX_BODY_BYTES
-        ),
-    })?;
-    let key = check_idempotency_key(
-        headers
-            .get("idempotency-key")
-            .map(|v| v.to_str().unwrap_or("\u{0}")),
-    )?;
-    let ct = headers
-        .get(axum::http::header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    if !ct.to_ascii_lowercase().starts_with("application/json") {
-        return Err(AppError::Invalid {
-            status: StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            kind: "unsupported-media-type",
-            field: Some("content-type".into()),
-            detail: "expected Content-Type: application/json".into(),
-        });
-    }
-    // A body naming `quote_id` buys that quote; any other object is a one-step purchase (so a
-    // mistake in either form is reported against that form's fields).
-    let with_quote = match serde_json::from_slice::<serde_json::Value>(&body) {
-        Ok(serde_json::Value::Object(m)) => m.contains_key("quote_id"),
-        // Not an object: the quote form's parser says what is wrong.
-        _ => true,
-    };
-    let (p, kind) = if with_quote {
-        let req: PurchaseRequest = parse_json(&body)?;
-        (
-            purchase(&state, user.id, &key, &req.quote_id).await,
-            "quote",
-        )
-    } else {
-        let req: BuyRequest = parse_json(&body)?;
-        (buy(&state, user.id, &key, &req).await, "one_step")
-    };
-    crate::infra::telemetry::purchase(
-        kind,
-        match &p {
-            Ok(p) if p.replayed => "replayed",
-            Ok(_) => "purchased",
-            Err(e) => e.reason(),
+/// The error of a one-step purchase's refusal (`max_price_cents` is the buyer's maximum).
+fn refusal_error(r: Refusal, max_price_cents: i64) -> PurchaseError {
+    match r {
+        Refusal::UnknownVehicle => PurchaseError::UnknownVehicle,
+        Refusal::NoSlot => PurchaseError::NoSlot,
+        Refusal::NotOnSale => PurchaseError::NotOnSale,
+        Refusal::SlotOver => PurchaseError::SlotOver,
+        Refusal::AlreadyEntitled(plate) => PurchaseError::AlreadyEntitled(plate),
+        Refusal::PriceAboveMax { price_cents } => PurchaseError::PriceAboveMax {
+            price_cents,
+            max_price_cents,
         },
-    );
-    let p = p?;
-    let mut resp = (p.status, axum::Json(p.body)).into_response();
-    if p.replayed {
-        resp.headers_mut()
-            .insert("idempotent-replayed", HeaderValue::from_static("true"));
+        Refusal::InsufficientFunds => PurchaseError::InsufficientFunds,
+        Refusal::SoldOut => PurchaseError::SoldOut,
+        Refusal::KeyReused => PurchaseError::KeyReused,
     }
-    Ok(resp)
 }
 
-pub async fn list_passes(state: &AppState, user_id: Uuid) -> AppResult<Vec<Pass>> {
-    Ok(sqlx::query_as::<_, Pass>(&format!("SELECT {PASS_COLS} FROM passes WHERE user_id = $1 ORDER BY start_at DESC, created_at DESC LIMIT 500")).bind(user_id).fetch_all(&state.pool).await?)
+/// The driver's passes, newest hour first (at most 500).
+pub async fn list_passes(pool: &PgPool, user_id: Uuid) -> Result<Vec<Pass>, PurchaseError> {
+    Ok(sqlx::query_as::<_, Pass>(&format!("SELECT {PASS_COLS} FROM passes WHERE user_id = $1 ORDER BY start_at DESC, created_at DESC LIMIT 500")).bind(user_id).fetch_all(pool).await?)
 }
 
-pub async fn get_pass(state: &AppState, user_id: Uuid, id: Uuid) -> AppResult<Pass> {
+/// One of the driver's passes.
+pub async fn get_pass(pool: &PgPool, user_id: Uuid, id: Uuid) -> Result<Pass, PurchaseError> {
     sqlx::query_as::<_, Pass>(&format!(
         "SELECT {PASS_COLS} FROM passes WHERE id = $1 AND user_id = $2"
     ))
     .bind(id)
     .bind(user_id)
-    .fetch_optional(&state.pool)
+    .fetch_optional(pool)
     .await?
-    .ok_or_else(|| AppError::not_found("pass"))
+    .ok_or(PurchaseError::UnknownPass)
 }
 
-#[utoipa::path(get, path = "/api/v1/passes", tag = "passes", responses((status = 200, body = [Pass])), security(("bearer" = [])))]
-pub async fn get_passes(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-) -> AppResult<axum::Json<Vec<Pass>>> {
-    Ok(axum::Json(list_passes(&state, user.id).await?))
-}
-
-/// Cancel a pass before its slot starts and refund the price to the wallet.
-pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pass, PurchaseError> {
+/// Cancel a pass before its slot starts (`now`) and refund the price to the wallet.
+pub async fn cancel(
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
+    user_id: Uuid,
+    pass_id: Uuid,
+) -> Result<Pass, PurchaseError> {
     // A pass of a route: the whole route is cancelled and refunded (see route_passes).
-    if crate::domain::route_passes::cancel_route_of_pass(state, user_id, pass_id).await? {
+    let route =
+        crate::domain::route_passes::cancel_route_of_pass(pool, feed_cache, now, user_id, pass_id);
+    if route.await? {
         return Ok(sqlx::query_as::<_, Pass>(&format!(
             "SELECT {PASS_COLS} FROM passes WHERE id = $1"
         ))
         .bind(pass_id)
-        .fetch_one(&state.pool)
+        .fetch_one(pool)
         .await?);
     }
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let row: Option<(crate::domain::PassStatus, DateTime<Utc>, String, i64, String, i16)> = sqlx::query_as("SELECT status, start_at, zone, price_cents, plate, level FROM passes WHERE id = $1 AND user_id = $2 FOR UPDATE").bind(pass_id).bind(user_id).fetch_optional(&mut *tx).await?;
     let Some((status, start, zone, price, plate, level)) = row else {
         return Err(PurchaseError::UnknownPass);
@@ -732,25 +662,6 @@ pub async fn cancel(state: &AppState, user_id: Uuid, pass_id: Uuid) -> Result<Pa
         .fetch_one(&mut *tx)
         .await?;
     tx.commit().await?;
-    state.feed_cache.invalidate(&zone, start);
+    feed_cache.invalidate(&zone, start);
     Ok(pass)
-}
-
-#[utoipa::path(post, path = "/api/v1/passes/{id}/cancel", tag = "passes", params(("id" = String, Path)),
-    responses((status = 200, body = Pass), (status = 404, body = crate::api::error::Problem), (status = 409, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_cancel(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<Pass>> {
-    let id = parse_uuid("id", &id).map_err(|_| AppError::not_found("pass"))?;
-    Ok(axum::Json(cancel(&state, user.id, id).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_pass, get_passes))
-        .routes(routes!(post_cancel))
 }

@@ -409,7 +409,10 @@ async fn price_tiers(
         })
         .collect();
     let population = (POPULATION_N, POPULATION_SEED, WAGES);
-    let priced = crate::domain::tiers::price_express(state, population, &zones, &hours).await?;
+    let (sweep, now) = (state.config.sweep, state.clock.now());
+    let priced =
+        crate::domain::tiers::price_express(&state.pool, sweep, now, population, &zones, &hours)
+            .await?;
     for (s, t) in slots.iter_mut().zip(priced) {
         if let Some(t) = t {
             s.price_cents = t.tiers[0].price_cents;

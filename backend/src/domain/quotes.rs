@@ -1,50 +1,12 @@
 //! Quotes: a price locked and one unit of a slot held for `PP_QUOTE_TTL_S` seconds.
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::AppResult;
-use crate::api::extract::ApiJson;
-use crate::domain::auth::Driver;
-use crate::domain::{SlotStart, SlotStatus, ZoneCode};
+use crate::domain::{FieldError, SlotStart, SlotStatus, ZoneCode};
 use crate::infra::db::is_unique_violation;
-use crate::state::AppState;
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct QuoteRequest {
-    /// The zone of a single quote (exactly one of `zone` and `zones`).
-    #[serde(default)]
-    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
-    pub zone: Option<String>,
-    /// A route: 2 to 12 distinct zones of one hour, held and bought all or none (`route_passes`).
-    #[serde(default)]
-    #[schema(min_items = 2, max_items = 12)]
-    pub zones: Option<Vec<String>>,
-    /// The start of an hour, RFC 3339 (e.g. 2026-12-16T08:00:00Z).
-    #[schema(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
-    )]
-    pub start: String,
-    #[schema(format = Uuid)]
-    pub vehicle_id: String,
-    /// 1 = standard (default), 2 = express where the zone-hour sells it (see `tiers`).
-    #[serde(default)]
-    #[schema(minimum = 1, maximum = 2)]
-    pub level: Option<i64>,
-}
-
-/// The answer to a quote request: one zone's quote, or a route's (`zones`).
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-#[serde(untagged)]
-pub enum QuoteAnswer {
-    Zone(Quote),
-    Route(crate::domain::route_passes::RouteQuote),
-}
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Quote {
@@ -157,15 +119,17 @@ FROM pick, s";
 /// Hold one unit of a slot for each of many (driver, vehicle) requests, first come first served,
 /// in one statement (the simulated day's drivers of a zone-hour, or one driver through
 /// [`create_quote`]). Returns, for each request, its quote, or `None` when the request was not
-/// eligible (see [`QUOTE_SQL`]) or the slot had no room left for it.
+/// eligible (see [`QUOTE_SQL`]) or the slot had no room left for it. The quotes expire
+/// `ttl_s` seconds after `now` (`PP_QUOTE_TTL_S`).
 pub async fn hold_many(
-    state: &AppState,
+    pool: &PgPool,
     zone: &ZoneCode,
     start: SlotStart,
     requests: &[(Uuid, Uuid)],
+    now: DateTime<Utc>,
+    ttl_s: i64,
 ) -> Result<Vec<Option<Quote>>, sqlx::Error> {
-    let now = state.clock.now();
-    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
+    let expires_at = now + Duration::seconds(ttl_s);
     let vehicles: Vec<Uuid> = requests.iter().map(|r| r.1).collect();
     let users: Vec<Uuid> = requests.iter().map(|r| r.0).collect();
     let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::new_v4()).collect();
@@ -177,7 +141,7 @@ pub async fn hold_many(
         .bind(start.at())
         .bind(now)
         .bind(expires_at)
-        .fetch_all(&state.pool)
+        .fetch_all(pool)
         .await?;
     let mut out: Vec<Option<Quote>> = vec![None; requests.len()];
     for (ord, plate, list_price, discount_cents, _async_commit) in rows {
@@ -201,9 +165,9 @@ pub async fn hold_many(
 /// Why a quote was refused (the HTTP mapping is in [`crate::api::problems`]).
 #[derive(Debug, thiserror::Error)]
 pub enum QuoteError {
-    /// A field of the request does not parse: (field, why).
-    #[error("{0}: {1}")]
-    Invalid(&'static str, String),
+    /// A field of the request does not parse, or a level not sold (names the field).
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
     #[error("no such vehicle on your account")]
     UnknownVehicle,
     #[error("plate {0} is already entitled for this zone and hour (a pass or an authority grant)")]
@@ -220,40 +184,69 @@ pub enum QuoteError {
     Db(#[from] sqlx::Error),
 }
 
-/// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated day).
+/// Create a quote for one of the driver's vehicles (shared by the API, the pages and the simulated
+/// day), at `now`, expiring `ttl_s` seconds later.
 pub async fn create_quote(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    ttl_s: i64,
     user_id: Uuid,
     zone: &str,
     start: &str,
     vehicle_id: &str,
 ) -> Result<Quote, QuoteError> {
-    create_quote_at_level(state, user_id, zone, start, vehicle_id, None).await
+    let ask = QuoteAsk {
+        user_id,
+        zone,
+        start,
+        vehicle_id,
+        level: None,
+    };
+    create_quote_at_level(pool, now, ttl_s, &ask).await
+}
+
+/// A driver's quote request, as sent (parsed by [`create_quote_at_level`]).
+#[derive(Debug, Clone, Copy)]
+pub struct QuoteAsk<'a> {
+    pub user_id: Uuid,
+    pub zone: &'a str,
+    pub start: &'a str,
+    pub vehicle_id: &'a str,
+    /// `None` or 1 standard, 2 express.
+    pub level: Option<i64>,
 }
 
 /// [`create_quote`] for a level: `None` or 1 standard, 2 express (see `tiers`); any other level,
 /// or one the zone-hour does not sell, is refused naming `level`.
 pub async fn create_quote_at_level(
-    state: &AppState,
-    user_id: Uuid,
-    zone: &str,
-    start: &str,
-    vehicle_id: &str,
-    level: Option<i64>,
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    ttl_s: i64,
+    ask: &QuoteAsk<'_>,
 ) -> Result<Quote, QuoteError> {
-    let zone = ZoneCode::parse(zone).map_err(|e| QuoteError::Invalid("zone", e))?;
-    let start = SlotStart::parse(start).map_err(|e| QuoteError::Invalid("start", e))?;
-    let vehicle_id = Uuid::parse_str(vehicle_id.trim())
-        .map_err(|_| QuoteError::Invalid("vehicle_id", "expected a UUID".into()))?;
+    let user_id = ask.user_id;
+    let zone = ZoneCode::parse(ask.zone).map_err(|e| FieldError::new("zone", e))?;
+    let start = SlotStart::parse(ask.start).map_err(|e| FieldError::new("start", e))?;
+    let vehicle_id = Uuid::parse_str(ask.vehicle_id.trim())
+        .map_err(|_| FieldError::new("vehicle_id", "expected a UUID"))?;
     let level =
-        crate::domain::tiers::parse_level(level).map_err(|e| QuoteError::Invalid("level", e))?;
+        crate::domain::tiers::parse_level(ask.level).map_err(|e| FieldError::new("level", e))?;
+    let expires_at = now + Duration::seconds(ttl_s);
     if level > 1 {
-        return create_level_quote(state, user_id, zone, start, vehicle_id, level).await;
+        let held = Held {
+            user_id,
+            vehicle_id,
+            zone,
+            start,
+            now,
+            expires_at,
+        };
+        return create_level_quote(pool, held, level).await;
     }
     // The common case in one statement: the vehicle is the driver's, holds no pass and no open
     // quote for the slot, and the slot has room. Anything else takes the careful path below,
     // which says why, replaces an open quote, and gives back the units of expired ones.
-    match hold_many(state, &zone, start, &[(user_id, vehicle_id)]).await {
+    match hold_many(pool, &zone, start, &[(user_id, vehicle_id)], now, ttl_s).await {
         Ok(mut q) => {
             if let Some(q) = q.pop().flatten() {
                 return Ok(q);
@@ -263,10 +256,40 @@ pub async fn create_quote_at_level(
         Err(e) if is_unique_violation(&e, Some("quotes_one_open_per_vehicle_uq")) => {}
         Err(e) => return Err(e.into()),
     }
-    let now = state.clock.now();
+    let held = Held {
+        user_id,
+        vehicle_id,
+        zone,
+        start,
+        now,
+        expires_at,
+    };
+    create_standard_quote(pool, held).await
+}
+
+/// A quote being made: whose, for what slot, when and until when.
+struct Held {
+    user_id: Uuid,
+    vehicle_id: Uuid,
+    zone: ZoneCode,
+    start: SlotStart,
+    now: DateTime<Utc>,
+    expires_at: DateTime<Utc>,
+}
+
+/// The careful path of a level-1 quote: replace the vehicle's open quote, hold one unit (after
+/// giving back expired quotes' units when full), or say why not.
+async fn create_standard_quote(pool: &PgPool, h: Held) -> Result<Quote, QuoteError> {
+    let Held {
+        user_id,
+        vehicle_id,
+        zone,
+        start,
+        now,
+        expires_at,
+    } = h;
     let id = Uuid::new_v4();
-    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
     let (plate, released) =
         vehicle_and_replaced_quote(&mut tx, user_id, vehicle_id, &zone, start).await?;
@@ -380,18 +403,17 @@ async fn vehicle_and_replaced_quote(
 
 /// A quote of a level above 1 (express): held against that level's capacity only, at its price.
 /// A zone-hour that does not sell the level is a 422 naming `level`.
-async fn create_level_quote(
-    state: &AppState,
-    user_id: Uuid,
-    zone: ZoneCode,
-    start: SlotStart,
-    vehicle_id: Uuid,
-    level: u8,
-) -> Result<Quote, QuoteError> {
-    let now = state.clock.now();
+async fn create_level_quote(pool: &PgPool, h: Held, level: u8) -> Result<Quote, QuoteError> {
+    let Held {
+        user_id,
+        vehicle_id,
+        zone,
+        start,
+        now,
+        expires_at,
+    } = h;
     let id = Uuid::new_v4();
-    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let (plate, released) =
         vehicle_and_replaced_quote(&mut tx, user_id, vehicle_id, &zone, start).await?;
     if released > 0 {
@@ -414,10 +436,11 @@ async fn create_level_quote(
             return Err(QuoteError::NoSlot);
         };
         if !crate::domain::tiers::sells_level(&mut tx, &zone, start, level).await? {
-            return Err(QuoteError::Invalid(
+            return Err(FieldError::new(
                 "level",
                 format!("this zone-hour does not sell level {level} (express)"),
-            ));
+            )
+            .into());
         }
         if slot_status != SlotStatus::Published {
             return Err(QuoteError::NotOnSale);
@@ -490,58 +513,4 @@ async fn insert_quote(tx: &mut PgConnection, q: NewQuote<'_>) -> Result<Quote, Q
         expires_at: q.expires_at,
         level: q.level,
     })
-}
-
-#[utoipa::path(post, path = "/api/v1/quotes", request_body = QuoteRequest, tag = "passes",
-    responses((status = 201, body = QuoteAnswer), (status = 404, body = crate::api::error::Problem, description = "no slot for this zone and hour"), (status = 409, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_quote(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiJson(req): ApiJson<QuoteRequest>,
-) -> AppResult<(StatusCode, axum::Json<QuoteAnswer>)> {
-    // A route (see route_passes): exactly one of `zone` and `zones`.
-    if let Some(zones) = &req.zones {
-        if req.zone.is_some() {
-            return Err(crate::api::error::AppError::invalid(
-                "zones",
-                "give either zone (one zone) or zones (a route), not both",
-            ));
-        }
-        let q = crate::domain::route_passes::create_route_quote(
-            &state,
-            user.id,
-            zones,
-            &req.start,
-            &req.vehicle_id,
-            req.level,
-        )
-        .await?;
-        return Ok((StatusCode::CREATED, axum::Json(QuoteAnswer::Route(q))));
-    }
-    let Some(zone) = req.zone.as_deref() else {
-        return Err(crate::api::error::AppError::invalid(
-            "zone",
-            "zone is required (or zones, for a route)",
-        ));
-    };
-    Ok((
-        StatusCode::CREATED,
-        axum::Json(QuoteAnswer::Zone(
-            create_quote_at_level(
-                &state,
-                user.id,
-                zone,
-                &req.start,
-                &req.vehicle_id,
-                req.level,
-            )
-            .await?,
-        )),
-    ))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_quote))
 }

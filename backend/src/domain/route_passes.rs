@@ -38,21 +38,16 @@
 
 use std::collections::HashSet;
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::ApiPath;
-use crate::domain::auth::Driver;
+use crate::domain::feed_cache::FeedCache;
 use crate::domain::ledger::{self, Account, LedgerError, SystemAccount, TxKind};
-use crate::domain::{PassStatus, QuoteStatus, SlotStart, ZoneCode};
+use crate::domain::{FieldError, PassStatus, QuoteStatus, SlotStart, ZoneCode};
 use crate::infra::db::is_unique_violation;
-use crate::state::AppState;
 
 /// The most zones one route quote may name.
 pub const MAX_ZONES: usize = 12;
@@ -127,16 +122,16 @@ pub struct RouteReceipt {
 /// Why a route quote, purchase or cancellation was refused (HTTP mapping in `problems`).
 #[derive(Debug, thiserror::Error)]
 pub enum RouteError {
-    /// A field of the request does not parse: (field, why).
-    #[error("{0}: {1}")]
-    Invalid(&'static str, String),
+    /// A field of the request does not parse (names the field).
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
     #[error("no such vehicle on your account")]
     UnknownVehicle,
-    /// Some zones of the route refuse it (the problem body names them).
+    /// Some zones of the route refuse it (the problem body names them); `refusal` is the first
+    /// kind of refusal found, which names the problem.
     #[error("{detail}")]
     Zones {
-        status: StatusCode,
-        kind: &'static str,
+        refusal: ZoneRefusal,
         zones: Vec<String>,
         detail: String,
     },
@@ -202,23 +197,21 @@ impl From<LedgerError> for RouteError {
 /// The route's zones: 2 to [`MAX_ZONES`] valid, distinct codes, in the driver's order.
 pub fn parse_zones(raw: &[String]) -> Result<Vec<ZoneCode>, RouteError> {
     if raw.len() < 2 || raw.len() > MAX_ZONES {
-        return Err(RouteError::Invalid(
+        return Err(FieldError::new(
             "zones",
             format!(
                 "a route names 2 to {MAX_ZONES} distinct zones (got {})",
                 raw.len()
             ),
-        ));
+        )
+        .into());
     }
     let mut seen = HashSet::new();
     let mut out = Vec::with_capacity(raw.len());
     for z in raw {
-        let code = ZoneCode::parse(z).map_err(|e| RouteError::Invalid("zones", e))?;
+        let code = ZoneCode::parse(z).map_err(|e| FieldError::new("zones", e))?;
         if !seen.insert(code.to_string()) {
-            return Err(RouteError::Invalid(
-                "zones",
-                format!("zone {code} is named twice"),
-            ));
+            return Err(FieldError::new("zones", format!("zone {code} is named twice")).into());
         }
         out.push(code);
     }
@@ -230,9 +223,11 @@ fn list(zones: &[String]) -> String {
 }
 
 /// Why one zone of a route cannot be held, in order of precedence (the first kind found names
-/// the problem; every refused zone is named).
+/// the problem; every refused zone is named). `Unknown` (no such zone) is never mixed with the
+/// others: it is checked first, alone.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-enum ZoneRefusal {
+pub enum ZoneRefusal {
+    Unknown,
     NoSlot,
     NotOnSale,
     Over,
@@ -241,17 +236,9 @@ enum ZoneRefusal {
 }
 
 impl ZoneRefusal {
-    fn status_kind(self) -> (StatusCode, &'static str) {
-        match self {
-            ZoneRefusal::NoSlot => (StatusCode::NOT_FOUND, "not-found"),
-            ZoneRefusal::NotOnSale => (StatusCode::CONFLICT, "not-on-sale"),
-            ZoneRefusal::Over => (StatusCode::CONFLICT, "slot-over"),
-            ZoneRefusal::Entitled => (StatusCode::CONFLICT, "already-entitled"),
-            ZoneRefusal::SoldOut => (StatusCode::CONFLICT, "sold-out"),
-        }
-    }
     fn says(self) -> &'static str {
         match self {
+            ZoneRefusal::Unknown => "no such zone",
             ZoneRefusal::NoSlot => "no slot for this hour",
             ZoneRefusal::NotOnSale => "not on sale",
             ZoneRefusal::Over => "this hour is over",
@@ -268,15 +255,13 @@ fn zones_refusal(what: &str, refused: &[(String, ZoneRefusal)]) -> RouteError {
         .map(|r| r.1)
         .min()
         .unwrap_or(ZoneRefusal::SoldOut);
-    let (status, kind) = first.status_kind();
     let zones: Vec<String> = refused.iter().map(|r| r.0.clone()).collect();
     let reasons: Vec<String> = refused
         .iter()
         .map(|(z, r)| format!("{z}: {}", r.says()))
         .collect();
     RouteError::Zones {
-        status,
-        kind,
+        refusal: first,
         detail: format!(
             "{what} in zone(s) {} ({}); nothing was held or bought",
             list(&zones),
@@ -468,135 +453,55 @@ async fn hold_all(
     Ok(r.rows_affected() == zones.len() as u64)
 }
 
-/// Hold one unit in every zone of a route for one of the driver's vehicles, or none.
+/// A driver's route quote request, as sent (parsed by [`create_route_quote`]).
+#[derive(Debug, Clone, Copy)]
+pub struct RouteAsk<'a> {
+    pub user_id: Uuid,
+    pub zones: &'a [String],
+    pub start: &'a str,
+    pub vehicle_id: &'a str,
+    /// Only `None` or 1: a route is sold at level 1.
+    pub level: Option<i64>,
+}
+
+/// Hold one unit in every zone of a route for one of the driver's vehicles, or none, at `now`;
+/// the quote expires `ttl_s` seconds later.
 pub async fn create_route_quote(
-    state: &AppState,
-    user_id: Uuid,
-    zones: &[String],
-    start: &str,
-    vehicle_id: &str,
-    level: Option<i64>,
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    ttl_s: i64,
+    ask: &RouteAsk<'_>,
 ) -> Result<RouteQuote, RouteError> {
-    let zones = parse_zones(zones)?;
-    let start = SlotStart::parse(start).map_err(|e| RouteError::Invalid("start", e))?;
-    let vehicle_id = Uuid::parse_str(vehicle_id.trim())
-        .map_err(|_| RouteError::Invalid("vehicle_id", "expected a UUID".into()))?;
-    if level.is_some_and(|l| l != 1) {
-        return Err(RouteError::Invalid(
-            "level",
-            "a route is sold at level 1 (standard) only".into(),
-        ));
+    let user_id = ask.user_id;
+    let zones = parse_zones(ask.zones)?;
+    let start = SlotStart::parse(ask.start).map_err(|e| FieldError::new("start", e))?;
+    let vehicle_id = Uuid::parse_str(ask.vehicle_id.trim())
+        .map_err(|_| FieldError::new("vehicle_id", "expected a UUID"))?;
+    if ask.level.is_some_and(|l| l != 1) {
+        return Err(FieldError::new("level", "a route is sold at level 1 (standard) only").into());
     }
     let codes: Vec<String> = zones.iter().map(|z| z.to_string()).collect();
     let mut sorted = codes.clone();
     sorted.sort();
-    let now = state.clock.now();
-    let expires_at = now + Duration::seconds(state.config.quote_ttl_s);
-    let mut tx = state.pool.begin().await?;
-    // A hold commits without waiting for the WAL flush, as single quotes do (`QUOTE_SQL`): a hold
-    // lost in a crash is a quote that never existed, its units gone with it.
-    let plate: Option<(String, String)> = sqlx::query_as(
-        "SELECT plate, set_config('synchronous_commit', 'off', true) FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
-    )
-    .bind(vehicle_id)
-    .bind(user_id)
-    .fetch_optional(&mut *tx)
-    .await?;
-    let Some((plate, _)) = plate else {
-        return Err(RouteError::UnknownVehicle);
-    };
-    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
-        .bind(&codes)
-        .fetch_all(&mut *tx)
-        .await?;
-    let unknown: Vec<String> = codes
-        .iter()
-        .filter(|c| !known.contains(c))
-        .cloned()
-        .collect();
-    if !unknown.is_empty() {
-        return Err(RouteError::Zones {
-            status: StatusCode::UNPROCESSABLE_ENTITY,
-            kind: "invalid-field",
-            detail: format!("zones: no such zone(s): {}", list(&unknown)),
-            zones: unknown,
-        });
-    }
+    let expires_at = now + Duration::seconds(ttl_s);
+    let mut tx = pool.begin().await?;
+    let plate = route_vehicle_plate(&mut tx, user_id, vehicle_id).await?;
+    check_known_zones(&mut tx, &codes).await?;
     replace_open_quotes(&mut tx, vehicle_id, &sorted, start.at()).await?;
-    // The common case in one statement: every slot locked (in zone order) and, when all have
-    // room, one unit held in each. Otherwise say why, after giving back expired quotes' units.
-    let mut held = hold_all(&mut tx, &sorted, start.at(), now, &plate).await?;
-    if !held {
-        let offered = offers(&mut tx, &codes, start.at(), &plate, user_id).await?;
-        let only_full = offered
-            .iter()
-            .all(|o| matches!(refusal_of(o, now), None | Some(ZoneRefusal::SoldOut)));
-        if only_full {
-            release_expired_in(&mut tx, &sorted, start.at(), now).await?;
-            held = hold_all(&mut tx, &sorted, start.at(), now, &plate).await?;
-        }
-    }
-    // The prices (and discounts) of the held units: the slot rows are locked by this transaction.
-    let offered = offers(&mut tx, &codes, start.at(), &plate, user_id).await?;
-    if !held {
-        let refused: Vec<(String, ZoneRefusal)> = offered
-            .iter()
-            .filter_map(|o| refusal_of(o, now).map(|r| (o.zone.clone(), r)))
-            .collect();
-        if refused.is_empty() {
-            return Err(RouteError::Concurrent);
-        }
-        // Dropping the transaction rolls back the replaced quotes too: a refusal changes nothing.
-        return Err(zones_refusal("the route cannot be held", &refused));
-    }
-    let items: Vec<RouteQuoteItem> = offered
-        .iter()
-        .map(|o| {
-            let list = o.price_cents.unwrap_or(0);
-            let discount = o.discount_cents.unwrap_or(0);
-            RouteQuoteItem {
-                zone: o.zone.clone(),
-                price_cents: list - discount,
-                discount_cents: discount,
-                held: true,
-            }
-        })
-        .collect();
+    let route = HeldRoute {
+        codes: &codes,
+        sorted: &sorted,
+        start: start.at(),
+        now,
+        plate: &plate,
+        user_id,
+    };
+    let offered = hold_route(&mut tx, &route).await?;
+    let items = quote_items(&offered);
     let total: i64 = items.iter().map(|i| i.price_cents).sum();
     let discount: i64 = items.iter().map(|i| i.discount_cents).sum();
     let id = Uuid::new_v4();
-    let ids: Vec<Uuid> = items.iter().map(|_| Uuid::new_v4()).collect();
-    let prices: Vec<i64> = items.iter().map(|i| i.price_cents).collect();
-    let discounts: Vec<i64> = items.iter().map(|i| i.discount_cents).collect();
-    let r = sqlx::query(
-        "WITH rq AS (
-             INSERT INTO route_quotes (id, user_id, vehicle_id, start_at, zones, total_cents, status, created_at, expires_at)
-             VALUES ($6, $1, $2, $3, $8, $11, 'open', $4, $5) RETURNING id
-         )
-         INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level, route_quote_id)
-         SELECT i.id, $1, $2, i.zone, $3, i.price, i.discount, 'open', $4, $5, 1, rq.id
-         FROM unnest($7::uuid[], $8::text[], $9::bigint[], $10::bigint[]) AS i(id, zone, price, discount), rq",
-    )
-    .bind(user_id)
-    .bind(vehicle_id)
-    .bind(start.at())
-    .bind(now)
-    .bind(expires_at)
-    .bind(id)
-    .bind(&ids)
-    .bind(&codes)
-    .bind(&prices)
-    .bind(&discounts)
-    .bind(total)
-    .execute(&mut *tx)
-    .await;
-    match r {
-        Ok(_) => {}
-        Err(e) if is_unique_violation(&e, Some("quotes_one_open_per_vehicle_uq")) => {
-            return Err(RouteError::Concurrent)
-        }
-        Err(e) => return Err(e.into()),
-    }
+    insert_route_quote(&mut tx, &route, id, vehicle_id, expires_at, &items, total).await?;
     tx.commit().await?;
     Ok(RouteQuote {
         id,
@@ -610,6 +515,156 @@ pub async fn create_route_quote(
         discount_cents: discount,
         expires_at,
     })
+}
+
+/// The plate of the driver's vehicle (else `UnknownVehicle`).
+async fn route_vehicle_plate(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    vehicle_id: Uuid,
+) -> Result<String, RouteError> {
+    // A hold commits without waiting for the WAL flush, as single quotes do (`QUOTE_SQL`): a hold
+    // lost in a crash is a quote that never existed, its units gone with it.
+    let plate: Option<(String, String)> = sqlx::query_as(
+        "SELECT plate, set_config('synchronous_commit', 'off', true) FROM vehicles WHERE id = $1 AND user_id = $2 AND removed_at IS NULL",
+    )
+    .bind(vehicle_id)
+    .bind(user_id)
+    .fetch_optional(&mut *tx)
+    .await?;
+    let Some((plate, _)) = plate else {
+        return Err(RouteError::UnknownVehicle);
+    };
+    Ok(plate)
+}
+
+/// Every zone of the route exists (else a refusal naming the unknown ones).
+async fn check_known_zones(tx: &mut PgConnection, codes: &[String]) -> Result<(), RouteError> {
+    let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
+        .bind(codes)
+        .fetch_all(&mut *tx)
+        .await?;
+    let unknown: Vec<String> = codes
+        .iter()
+        .filter(|c| !known.contains(c))
+        .cloned()
+        .collect();
+    if !unknown.is_empty() {
+        return Err(RouteError::Zones {
+            refusal: ZoneRefusal::Unknown,
+            detail: format!("zones: no such zone(s): {}", list(&unknown)),
+            zones: unknown,
+        });
+    }
+    Ok(())
+}
+
+/// The route being held: its zones in the driver's order and sorted, its hour, the instant, the
+/// plate and the driver.
+struct HeldRoute<'a> {
+    codes: &'a [String],
+    sorted: &'a [String],
+    start: DateTime<Utc>,
+    now: DateTime<Utc>,
+    plate: &'a str,
+    user_id: Uuid,
+}
+
+/// Hold one unit in every zone (after giving back expired quotes' units when only room is
+/// missing), and read the offers of the held units; else the refusal naming the zones.
+async fn hold_route(
+    tx: &mut PgConnection,
+    r: &HeldRoute<'_>,
+) -> Result<Vec<ZoneOffer>, RouteError> {
+    let (start, now) = (r.start, r.now);
+    // The common case in one statement: every slot locked (in zone order) and, when all have
+    // room, one unit held in each. Otherwise say why, after giving back expired quotes' units.
+    let mut held = hold_all(tx, r.sorted, start, now, r.plate).await?;
+    if !held {
+        let offered = offers(tx, r.codes, start, r.plate, r.user_id).await?;
+        let only_full = offered
+            .iter()
+            .all(|o| matches!(refusal_of(o, now), None | Some(ZoneRefusal::SoldOut)));
+        if only_full {
+            release_expired_in(tx, r.sorted, start, now).await?;
+            held = hold_all(tx, r.sorted, start, now, r.plate).await?;
+        }
+    }
+    // The prices (and discounts) of the held units: the slot rows are locked by this transaction.
+    let offered = offers(tx, r.codes, start, r.plate, r.user_id).await?;
+    if !held {
+        let refused: Vec<(String, ZoneRefusal)> = offered
+            .iter()
+            .filter_map(|o| refusal_of(o, now).map(|z| (o.zone.clone(), z)))
+            .collect();
+        if refused.is_empty() {
+            return Err(RouteError::Concurrent);
+        }
+        // Dropping the transaction rolls back the replaced quotes too: a refusal changes nothing.
+        return Err(zones_refusal("the route cannot be held", &refused));
+    }
+    Ok(offered)
+}
+
+/// The items of a held route, from its offers.
+fn quote_items(offered: &[ZoneOffer]) -> Vec<RouteQuoteItem> {
+    offered
+        .iter()
+        .map(|o| {
+            let list = o.price_cents.unwrap_or(0);
+            let discount = o.discount_cents.unwrap_or(0);
+            RouteQuoteItem {
+                zone: o.zone.clone(),
+                price_cents: list - discount,
+                discount_cents: discount,
+                held: true,
+            }
+        })
+        .collect()
+}
+
+/// Store the route quote and its zones' quotes (a concurrent quote of the vehicle: `Concurrent`).
+async fn insert_route_quote(
+    tx: &mut PgConnection,
+    route: &HeldRoute<'_>,
+    id: Uuid,
+    vehicle_id: Uuid,
+    expires_at: DateTime<Utc>,
+    items: &[RouteQuoteItem],
+    total: i64,
+) -> Result<(), RouteError> {
+    let ids: Vec<Uuid> = items.iter().map(|_| Uuid::new_v4()).collect();
+    let prices: Vec<i64> = items.iter().map(|i| i.price_cents).collect();
+    let discounts: Vec<i64> = items.iter().map(|i| i.discount_cents).collect();
+    let r = sqlx::query(
+        "WITH rq AS (
+             INSERT INTO route_quotes (id, user_id, vehicle_id, start_at, zones, total_cents, status, created_at, expires_at)
+             VALUES ($6, $1, $2, $3, $8, $11, 'open', $4, $5) RETURNING id
+         )
+         INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at, level, route_quote_id)
+         SELECT i.id, $1, $2, i.zone, $3, i.price, i.discount, 'open', $4, $5, 1, rq.id
+         FROM unnest($7::uuid[], $8::text[], $9::bigint[], $10::bigint[]) AS i(id, zone, price, discount), rq",
+    )
+    .bind(route.user_id)
+    .bind(vehicle_id)
+    .bind(route.start)
+    .bind(route.now)
+    .bind(expires_at)
+    .bind(id)
+    .bind(&ids)
+    .bind(route.codes)
+    .bind(&prices)
+    .bind(&discounts)
+    .bind(total)
+    .execute(&mut *tx)
+    .await;
+    match r {
+        Ok(_) => Ok(()),
+        Err(e) if is_unique_violation(&e, Some("quotes_one_open_per_vehicle_uq")) => {
+            Err(RouteError::Concurrent)
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 /// The Idempotency-Key's request hash of a purchase (the same as a single purchase's: the quote id).
@@ -647,14 +702,52 @@ struct RouteQuoteRow {
 /// response stored under the Idempotency-Key. `Ok(None)`: no route quote of this driver has
 /// this id (the caller answers 404). `Ok(Some((body, replayed)))`: the receipt.
 pub async fn purchase(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     user_id: Uuid,
     key: &str,
     quote_id: Uuid,
 ) -> Result<Option<(serde_json::Value, bool)>, RouteError> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
-    let rq: Option<RouteQuoteRow> = sqlx::query_as(
+    let mut tx = pool.begin().await?;
+    let Some(rq) = lock_route_quote(&mut tx, user_id, quote_id).await? else {
+        return Ok(None);
+    };
+    if let Some(body) = stored_receipt(&mut tx, user_id, key, quote_id).await? {
+        return Ok(Some((body, true)));
+    }
+    check_buyable(&rq, now)?;
+    let quote_ids = use_zone_quotes(&mut tx, quote_id, &rq).await?;
+    let tx_id = post_route_payment(&mut tx, user_id, quote_id, &rq, now).await?;
+    let bought = RouteBuy {
+        user_id,
+        quote_id,
+        tx_id,
+        now,
+    };
+    let Some(passes) = insert_route_passes(&mut tx, &bought, &rq, &quote_ids).await? else {
+        drop(tx);
+        return Err(entitled_refusal(pool, &rq).await?);
+    };
+    let receipt = receipt_of(quote_id, &rq.zones, passes)?;
+    let body = serde_json::to_value(&receipt)
+        .map_err(|e| RouteError::Internal(format!("route body: {e}")))?;
+    store_receipt(&mut tx, user_id, key, quote_id, &body, now).await?;
+    sell_held_units(&mut tx, &rq, now).await?;
+    tx.commit().await?;
+    for z in &rq.zones {
+        feed_cache.invalidate(z, rq.start_at);
+    }
+    Ok(Some((canonical_receipt(body)?, false)))
+}
+
+/// The driver's route quote, locked (`None`: no route quote of this driver has this id).
+async fn lock_route_quote(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    quote_id: Uuid,
+) -> Result<Option<RouteQuoteRow>, sqlx::Error> {
+    sqlx::query_as(
         "SELECT r.vehicle_id, r.start_at, r.zones, r.total_cents, r.status, r.expires_at, v.plate, v.removed_at IS NOT NULL AS vehicle_removed
          FROM route_quotes r JOIN vehicles v ON v.id = r.vehicle_id
          WHERE r.id = $1 AND r.user_id = $2 FOR UPDATE OF r",
@@ -662,10 +755,16 @@ pub async fn purchase(
     .bind(quote_id)
     .bind(user_id)
     .fetch_optional(&mut *tx)
-    .await?;
-    let Some(rq) = rq else {
-        return Ok(None);
-    };
+    .await
+}
+
+/// The receipt stored under the key, to replay (another request's under this key: `KeyReused`).
+async fn stored_receipt(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    key: &str,
+    quote_id: Uuid,
+) -> Result<Option<serde_json::Value>, RouteError> {
     // A concurrent request with this key may have bought it while this one waited on the lock.
     let stored: Option<(Vec<u8>, serde_json::Value)> = sqlx::query_as(
         "SELECT request_hash, response_body FROM idempotency_keys WHERE user_id = $1 AND key = $2",
@@ -674,19 +773,35 @@ pub async fn purchase(
     .bind(key)
     .fetch_optional(&mut *tx)
     .await?;
-    if let Some((hash, body)) = stored {
-        if hash != request_hash(quote_id) || !is_receipt(&body) {
-            return Err(RouteError::KeyReused);
+    match stored {
+        Some((hash, body)) => {
+            if hash != request_hash(quote_id) || !is_receipt(&body) {
+                return Err(RouteError::KeyReused);
+            }
+            Ok(Some(canonical_receipt(body)?))
         }
-        return Ok(Some((canonical_receipt(body)?, true)));
+        None => Ok(None),
     }
+}
+
+/// The route quote is open, unexpired, and its vehicle still the driver's.
+fn check_buyable(rq: &RouteQuoteRow, now: DateTime<Utc>) -> Result<(), RouteError> {
     match rq.status {
-        QuoteStatus::Used => return Err(RouteError::QuoteUsed),
-        QuoteStatus::Expired => return Err(RouteError::QuoteExpired),
-        _ if rq.expires_at <= now => return Err(RouteError::QuoteExpired),
-        _ if rq.vehicle_removed => return Err(RouteError::VehicleRemoved),
-        _ => {}
+        QuoteStatus::Used => Err(RouteError::QuoteUsed),
+        QuoteStatus::Expired => Err(RouteError::QuoteExpired),
+        _ if rq.expires_at <= now => Err(RouteError::QuoteExpired),
+        _ if rq.vehicle_removed => Err(RouteError::VehicleRemoved),
+        _ => Ok(()),
     }
+}
+
+/// Lock the route's zone quotes (all still open, else the route is gone) and mark them and the
+/// route quote used: the zone quotes' ids, in zone order.
+async fn use_zone_quotes(
+    tx: &mut PgConnection,
+    quote_id: Uuid,
+    rq: &RouteQuoteRow,
+) -> Result<Vec<Uuid>, RouteError> {
     let items: Vec<(Uuid, String, QuoteStatus)> = sqlx::query_as(
         "SELECT id, zone, status FROM quotes WHERE route_quote_id = $1 ORDER BY zone FOR UPDATE",
     )
@@ -704,6 +819,18 @@ pub async fn purchase(
     .bind(quote_id)
     .execute(&mut *tx)
     .await?;
+    Ok(items.into_iter().map(|i| i.0).collect())
+}
+
+/// The route's one ledger transaction (kind `purchase`, the reference the route id): the wallet
+/// debited the total and city revenue credited, or no entries for free passes.
+async fn post_route_payment(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    quote_id: Uuid,
+    rq: &RouteQuoteRow,
+    now: DateTime<Utc>,
+) -> Result<Uuid, RouteError> {
     let memo = format!(
         "route {} {} plate {}",
         rq.zones.join("+"),
@@ -711,9 +838,9 @@ pub async fn purchase(
         rq.plate
     );
     let reference = quote_id.to_string();
-    let tx_id = if rq.total_cents > 0 {
-        ledger::post(
-            &mut tx,
+    if rq.total_cents > 0 {
+        return Ok(ledger::post(
+            tx,
             TxKind::Purchase,
             &memo,
             Some(&reference),
@@ -723,79 +850,115 @@ pub async fn purchase(
                 (Account::System(SystemAccount::CityRevenue), rq.total_cents),
             ],
         )
-        .await?
-    } else {
-        // Free passes: a transaction without entries, as a single free purchase records.
-        let id = Uuid::new_v4();
-        sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, 'purchase', $2, $3, $4)")
-            .bind(id)
-            .bind(&memo)
-            .bind(&reference)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-        id
-    };
-    let pass_ids: Vec<Uuid> = items.iter().map(|_| Uuid::new_v4()).collect();
-    let quote_ids: Vec<Uuid> = items.iter().map(|i| i.0).collect();
+        .await?);
+    }
+    // Free passes: a transaction without entries, as a single free purchase records.
+    let id = Uuid::new_v4();
+    sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, 'purchase', $2, $3, $4)")
+        .bind(id)
+        .bind(&memo)
+        .bind(&reference)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+    Ok(id)
+}
+
+/// A route purchase in progress: the driver, the route (its quote's id), its ledger transaction
+/// and the instant.
+struct RouteBuy {
+    user_id: Uuid,
+    quote_id: Uuid,
+    tx_id: Uuid,
+    now: DateTime<Utc>,
+}
+
+/// Insert the route's passes, one per zone quote; `None` when the plate already holds a pass
+/// of one of the zone-hours (the one-active-pass-per-plate index).
+async fn insert_route_passes(
+    tx: &mut PgConnection,
+    b: &RouteBuy,
+    rq: &RouteQuoteRow,
+    quote_ids: &[Uuid],
+) -> Result<Option<Vec<RoutePass>>, sqlx::Error> {
+    let pass_ids: Vec<Uuid> = quote_ids.iter().map(|_| Uuid::new_v4()).collect();
     let inserted = sqlx::query_as::<_, RoutePass>(&format!(
         "INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, quote_id, purchase_transaction, created_at, level, route_id)
          SELECT i.pass_id, $1, $2, $3, q.zone, q.start_at, q.start_at + interval '1 hour', q.price_cents, q.discount_cents, 'active', q.id, $4, $5, 1, $6
          FROM unnest($7::uuid[], $8::uuid[]) AS i(pass_id, quote_id) JOIN quotes q ON q.id = i.quote_id
          RETURNING {ROUTE_PASS_COLS}"
     ))
-    .bind(user_id)
+    .bind(b.user_id)
     .bind(rq.vehicle_id)
     .bind(&rq.plate)
-    .bind(tx_id)
-    .bind(now)
-    .bind(quote_id)
+    .bind(b.tx_id)
+    .bind(b.now)
+    .bind(b.quote_id)
     .bind(&pass_ids)
-    .bind(&quote_ids)
+    .bind(quote_ids)
     .fetch_all(&mut *tx)
     .await;
-    let passes = match inserted {
-        Ok(p) => p,
-        Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => {
-            drop(tx);
-            let zones: Vec<String> = sqlx::query_scalar(
-                "SELECT zone FROM passes WHERE plate = $1 AND start_at = $2 AND zone = ANY($3) AND status = 'active' ORDER BY zone",
-            )
-            .bind(&rq.plate)
-            .bind(rq.start_at)
-            .bind(&rq.zones)
-            .fetch_all(&state.pool)
-            .await?;
-            let refused: Vec<(String, ZoneRefusal)> = zones
-                .into_iter()
-                .map(|z| (z, ZoneRefusal::Entitled))
-                .collect();
-            return Err(zones_refusal("the route cannot be bought", &refused));
-        }
-        Err(e) => return Err(e.into()),
-    };
-    let receipt = receipt_of(quote_id, &rq.zones, passes)?;
-    let body = serde_json::to_value(&receipt)
-        .map_err(|e| RouteError::Internal(format!("route body: {e}")))?;
+    match inserted {
+        Ok(p) => Ok(Some(p)),
+        Err(e) if is_unique_violation(&e, Some("passes_one_active_per_plate_uq")) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
+/// The refusal of a route whose plate already holds passes of some of its zone-hours (read
+/// after the purchase's transaction was rolled back), naming those zones.
+async fn entitled_refusal(pool: &PgPool, rq: &RouteQuoteRow) -> Result<RouteError, sqlx::Error> {
+    let zones: Vec<String> = sqlx::query_scalar(
+        "SELECT zone FROM passes WHERE plate = $1 AND start_at = $2 AND zone = ANY($3) AND status = 'active' ORDER BY zone",
+    )
+    .bind(&rq.plate)
+    .bind(rq.start_at)
+    .bind(&rq.zones)
+    .fetch_all(pool)
+    .await?;
+    let refused: Vec<(String, ZoneRefusal)> = zones
+        .into_iter()
+        .map(|z| (z, ZoneRefusal::Entitled))
+        .collect();
+    Ok(zones_refusal("the route cannot be bought", &refused))
+}
+
+/// Store the receipt under the Idempotency-Key.
+async fn store_receipt(
+    tx: &mut PgConnection,
+    user_id: Uuid,
+    key: &str,
+    quote_id: Uuid,
+    body: &serde_json::Value,
+    now: DateTime<Utc>,
+) -> Result<(), RouteError> {
     let r = sqlx::query("INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at) VALUES ($1, $2, $3, 201, $4, $5)")
         .bind(user_id)
         .bind(key)
         .bind(request_hash(quote_id))
-        .bind(&body)
+        .bind(body)
         .bind(now)
         .execute(&mut *tx)
         .await;
     match r {
-        Ok(_) => {}
+        Ok(_) => Ok(()),
         // The key was stored meanwhile with another request (with this one, the lock above
         // would have made this request wait and replay).
         Err(e) if is_unique_violation(&e, Some("idempotency_keys_pkey")) => {
-            return Err(RouteError::KeyReused)
+            Err(RouteError::KeyReused)
         }
-        Err(e) => return Err(e.into()),
+        Err(e) => Err(e.into()),
     }
-    // Last, so that the slot rows stay locked for one statement and the commit: the held units
-    // become sold units in every zone still on sale, in zone order, or in none.
+}
+
+/// Last, so that the slot rows stay locked for one statement and the commit: the held units
+/// become sold units in every zone still on sale, in zone order, or in none (a refusal naming
+/// the zones no longer on sale).
+async fn sell_held_units(
+    tx: &mut PgConnection,
+    rq: &RouteQuoteRow,
+    now: DateTime<Utc>,
+) -> Result<(), RouteError> {
     let mut sorted = rq.zones.clone();
     sorted.sort();
     let sold = sqlx::query(
@@ -814,28 +977,24 @@ pub async fn purchase(
     .bind(sorted.len() as i64)
     .execute(&mut *tx)
     .await?;
-    if sold.rows_affected() != sorted.len() as u64 {
-        let on_sale: Vec<String> = sqlx::query_scalar(
-            "SELECT zone FROM slots WHERE zone = ANY($1) AND start_at = $2 AND status = 'published' AND end_at > $3",
-        )
-        .bind(&sorted)
-        .bind(rq.start_at)
-        .bind(now)
-        .fetch_all(&mut *tx)
-        .await?;
-        let off: Vec<(String, ZoneRefusal)> = rq
-            .zones
-            .iter()
-            .filter(|z| !on_sale.contains(z))
-            .map(|z| (z.clone(), ZoneRefusal::NotOnSale))
-            .collect();
-        return Err(zones_refusal("the route is no longer on sale", &off));
+    if sold.rows_affected() == sorted.len() as u64 {
+        return Ok(());
     }
-    tx.commit().await?;
-    for z in &rq.zones {
-        state.feed_cache.invalidate(z, rq.start_at);
-    }
-    Ok(Some((canonical_receipt(body)?, false)))
+    let on_sale: Vec<String> = sqlx::query_scalar(
+        "SELECT zone FROM slots WHERE zone = ANY($1) AND start_at = $2 AND status = 'published' AND end_at > $3",
+    )
+    .bind(&sorted)
+    .bind(rq.start_at)
+    .bind(now)
+    .fetch_all(&mut *tx)
+    .await?;
+    let off: Vec<(String, ZoneRefusal)> = rq
+        .zones
+        .iter()
+        .filter(|z| !on_sale.contains(z))
+        .map(|z| (z.clone(), ZoneRefusal::NotOnSale))
+        .collect();
+    Err(zones_refusal("the route is no longer on sale", &off))
 }
 
 /// The receipt of a route from its pass rows, in the route's zone order.
@@ -867,7 +1026,7 @@ fn receipt_of(
 
 /// The driver's route: its passes (404 for another driver's or an unknown id).
 pub async fn get_route(
-    state: &AppState,
+    pool: &PgPool,
     user_id: Uuid,
     route_id: Uuid,
 ) -> Result<RouteReceipt, RouteError> {
@@ -875,7 +1034,7 @@ pub async fn get_route(
         sqlx::query_scalar("SELECT zones FROM route_quotes WHERE id = $1 AND user_id = $2")
             .bind(route_id)
             .bind(user_id)
-            .fetch_optional(&state.pool)
+            .fetch_optional(pool)
             .await?;
     let zones = zones.ok_or(RouteError::UnknownRoute)?;
     let passes = sqlx::query_as::<_, RoutePass>(&format!(
@@ -883,7 +1042,7 @@ pub async fn get_route(
     ))
     .bind(route_id)
     .bind(user_id)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
     if passes.is_empty() {
         return Err(RouteError::UnknownRoute);
@@ -891,14 +1050,16 @@ pub async fn get_route(
     receipt_of(route_id, &zones, passes)
 }
 
-/// Cancel every pass of a route before its hour and refund the total in one ledger transaction.
+/// Cancel every pass of a route before its hour (`now`) and refund the total in one ledger
+/// transaction.
 pub async fn cancel_route(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     user_id: Uuid,
     route_id: Uuid,
 ) -> Result<RouteReceipt, RouteError> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let passes: Vec<(String, DateTime<Utc>, PassStatus, i64, String)> = sqlx::query_as(
         "SELECT zone, start_at, status, price_cents, plate FROM passes WHERE route_id = $1 AND user_id = $2 ORDER BY zone FOR UPDATE",
     )
@@ -950,15 +1111,17 @@ pub async fn cancel_route(
         .await?;
     tx.commit().await?;
     for z in &zones {
-        state.feed_cache.invalidate(z, start);
+        feed_cache.invalidate(z, start);
     }
-    get_route(state, user_id, route_id).await
+    get_route(pool, user_id, route_id).await
 }
 
 /// When a pass belongs to a route, cancel the whole route (`passes::cancel` calls this first):
 /// `Ok(false)` for a pass of one zone (or no pass of this driver), which the caller cancels.
 pub async fn cancel_route_of_pass(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     user_id: Uuid,
     pass_id: Uuid,
 ) -> Result<bool, RouteError> {
@@ -966,43 +1129,13 @@ pub async fn cancel_route_of_pass(
         sqlx::query_scalar("SELECT route_id FROM passes WHERE id = $1 AND user_id = $2")
             .bind(pass_id)
             .bind(user_id)
-            .fetch_optional(&state.pool)
+            .fetch_optional(pool)
             .await?;
     match route.flatten() {
         Some(route_id) => {
-            cancel_route(state, user_id, route_id).await?;
+            cancel_route(pool, feed_cache, now, user_id, route_id).await?;
             Ok(true)
         }
         None => Ok(false),
     }
-}
-
-#[utoipa::path(get, path = "/api/v1/routes/{id}", tag = "passes", params(("id" = String, Path, description = "the route id (its quote's id)")),
-    responses((status = 200, body = RouteReceipt), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn get_route_api(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<RouteReceipt>> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("route"))?;
-    Ok(axum::Json(get_route(&state, user.id, id).await?))
-}
-
-#[utoipa::path(post, path = "/api/v1/routes/{id}/cancel", tag = "passes", params(("id" = String, Path, description = "the route id (its quote's id)")),
-    responses((status = 200, body = RouteReceipt), (status = 404, body = crate::api::error::Problem), (status = 409, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_cancel_route(
-    State(state): State<AppState>,
-    Driver(user): Driver,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<RouteReceipt>> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("route"))?;
-    Ok(axum::Json(cancel_route(&state, user.id, id).await?))
-}
-
-/// The routes of this concept (the quote and the purchase are `quotes`' and `passes`' routes).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(get_route_api))
-        .routes(routes!(post_cancel_route))
 }

@@ -21,11 +21,26 @@ use serde::{Deserialize, Serialize};
 use sqlx::PgConnection;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
+use sqlx::PgPool;
+
 use crate::domain::sweeps::SweepParams;
 use crate::domain::{SlotStart, ZoneCode};
-use crate::state::AppState;
+use crate::infra::config::SweepChoice;
 use market_sim::tiers::{TierRow, TierTable};
+
+/// Why a level's table, prices or publication failed (the HTTP mapping is in
+/// [`crate::api::problems`]).
+#[derive(Debug, thiserror::Error)]
+pub enum TierError {
+    /// A publish would set the express capacity below the express passes sold or held (names
+    /// `tiers`).
+    #[error("{0}")]
+    CapacityBelowSold(String),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 /// The express tier's level.
 pub const EXPRESS: u8 = market_sim::tiers::EXPRESS;
@@ -109,14 +124,16 @@ struct TierParams<'a> {
 
 /// The two-tier delay table of a controller's sweep with this express share and weight: from
 /// memory, else from `delay_tables`, else simulated with grid_sim (on the blocking pool) and stored.
+/// `now` stamps a stored table.
 pub async fn tier_table(
-    state: &AppState,
+    pool: &PgPool,
+    sweep: SweepChoice,
+    now: DateTime<Utc>,
     controller: &str,
     share: f64,
     weight: f64,
-) -> AppResult<Arc<TierTable>> {
-    let sweep =
-        crate::domain::sweeps::SweepParams::chosen(state.config.sweep).for_controller(controller);
+) -> Result<Arc<TierTable>, TierError> {
+    let sweep = crate::domain::sweeps::SweepParams::chosen(sweep).for_controller(controller);
     let params = TierParams {
         kind: "tiers",
         sweep: &sweep,
@@ -134,11 +151,11 @@ pub async fn tier_table(
         let stored: Option<serde_json::Value> =
             sqlx::query_scalar("SELECT rows FROM delay_tables WHERE params_key = $1")
                 .bind(&key)
-                .fetch_optional(&state.pool)
+                .fetch_optional(pool)
                 .await?;
         if let Some(rows) = stored {
             let rows: Vec<TierRow> = serde_json::from_value(rows)
-                .map_err(|e| AppError::Internal(anyhow::anyhow!("stored tier table: {e}")))?;
+                .map_err(|e| TierError::Internal(anyhow::anyhow!("stored tier table: {e}")))?;
             return Ok(Arc::new(TierTable { rows }));
         }
         let spec = sweep.spec();
@@ -155,8 +172,8 @@ pub async fn tier_table(
         let rows =
             tokio::task::spawn_blocking(move || market_sim::tiers::simulate_tier_rows(&tsweep))
                 .await
-                .map_err(|e| AppError::Internal(e.into()))?
-                .map_err(|e| AppError::Internal(anyhow::anyhow!("tier table: {e}")))?;
+                .map_err(|e| TierError::Internal(e.into()))?
+                .map_err(|e| TierError::Internal(anyhow::anyhow!("tier table: {e}")))?;
         let compute_s = t0.elapsed().as_secs_f64();
         tracing::info!(
             rows = rows.len(),
@@ -171,8 +188,8 @@ pub async fn tier_table(
             .bind(serde_json::to_value(&params).expect("serializable"))
             .bind(serde_json::to_value(&rows).expect("serializable"))
             .bind(compute_s)
-            .bind(state.clock.now())
-            .execute(&state.pool)
+            .bind(now)
+            .execute(pool)
             .await?;
         Ok(Arc::new(TierTable { rows }))
     })
@@ -182,17 +199,20 @@ pub async fn tier_table(
 
 /// Price both tiers of every decided hour of a zone with an express tier (`None` where the zone
 /// has none, the hour sells nothing, or a standard pass saves no delay at these settings).
+/// `sweep` and `now` are [`tier_table`]'s.
 pub async fn price_express(
-    state: &AppState,
+    pool: &PgPool,
+    sweep: SweepChoice,
+    now: DateTime<Utc>,
     population: (usize, u64, market_sim::Wages),
     zones: &[Option<ZoneTier>],
     hours: &[DecidedHour],
-) -> AppResult<Vec<Option<PricedTiers>>> {
+) -> Result<Vec<Option<PricedTiers>>, TierError> {
     let mut tables: Vec<Option<Arc<TierTable>>> = Vec::new();
     for z in zones {
         tables.push(match z {
             Some(z) if z.share > 0.0 => {
-                Some(tier_table(state, &z.controller, z.share, z.weight).await?)
+                Some(tier_table(pool, sweep, now, &z.controller, z.share, z.weight).await?)
             }
             _ => None,
         });
@@ -263,7 +283,7 @@ pub async fn price_express(
             .collect()
     })
     .await
-    .map_err(|e| AppError::Internal(e.into()))
+    .map_err(|e| TierError::Internal(e.into()))
 }
 
 /// Store a run slot's tiers.
@@ -273,7 +293,7 @@ pub async fn store_run_tiers(
     zone: &str,
     start: DateTime<Utc>,
     tiers: &[RunTier],
-) -> AppResult<()> {
+) -> Result<(), TierError> {
     if !tiers.iter().any(|t| t.level > 1) {
         return Ok(());
     }
@@ -307,7 +327,7 @@ struct RunTierRow {
 pub async fn load_run_tiers(
     pool: &sqlx::PgPool,
     run_id: Uuid,
-) -> AppResult<HashMap<(String, DateTime<Utc>), Vec<RunTier>>> {
+) -> Result<HashMap<(String, DateTime<Utc>), Vec<RunTier>>, TierError> {
     let rows = sqlx::query_as::<_, RunTierRow>("SELECT zone, start_at, level, share, weight, price_cents, capacity, expected_revenue_cents, d_s_per_km FROM pricing_run_tiers WHERE run_id = $1 ORDER BY zone, start_at, level")
         .bind(run_id)
         .fetch_all(pool)
@@ -347,7 +367,7 @@ pub async fn publish_tiers(
     start: SlotStart,
     tiers: &[RunTier],
     now: DateTime<Utc>,
-) -> AppResult<()> {
+) -> Result<(), TierError> {
     let express = tiers.iter().find(|t| t.level == EXPRESS);
     let r = match express {
         Some(t) => {
@@ -376,15 +396,10 @@ pub async fn publish_tiers(
     match r {
         Ok(_) => Ok(()),
         Err(e) if crate::infra::db::is_check_violation(&e, "slot_tiers_not_oversold") => {
-            Err(AppError::Conflict {
-                status: axum::http::StatusCode::CONFLICT,
-                kind: "capacity-below-sold",
-                detail: format!(
-                    "zone {zone} at {}: the new express capacity is below the express passes sold or held",
-                    start.at().to_rfc3339()
-                ),
-                field: Some("tiers".into()),
-            })
+            Err(TierError::CapacityBelowSold(format!(
+                "zone {zone} at {}: the new express capacity is below the express passes sold or held",
+                start.at().to_rfc3339()
+            )))
         }
         Err(e) => Err(e.into()),
     }
@@ -409,7 +424,7 @@ pub async fn slot_tiers(
     from: DateTime<Utc>,
     to: DateTime<Utc>,
     now: DateTime<Utc>,
-) -> AppResult<HashMap<DateTime<Utc>, Vec<Tier>>> {
+) -> Result<HashMap<DateTime<Utc>, Vec<Tier>>, TierError> {
     let rows = sqlx::query_as::<_, SlotTierRow>(
         "SELECT t.start_at, t.level, t.price_cents, t.capacity, t.sold,
                 (SELECT count(*) FROM quotes q WHERE q.zone = t.zone AND q.start_at = t.start_at AND q.level = t.level AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
@@ -554,7 +569,7 @@ pub struct LevelLine {
 pub async fn passes_by_level(
     pool: &sqlx::PgPool,
     settlement_ids: &[String],
-) -> AppResult<Vec<LevelLine>> {
+) -> Result<Vec<LevelLine>, TierError> {
     Ok(sqlx::query_as::<_, LevelLine>(
         "SELECT p.zone, p.start_at, p.level, count(*)::bigint AS passes, COALESCE(SUM(p.price_cents), 0)::bigint AS revenue_cents
          FROM passes p JOIN settlements s ON s.zone = p.zone AND s.start_at = p.start_at

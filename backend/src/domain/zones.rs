@@ -1,18 +1,40 @@
 //! Zones (blocks of signalized intersections) and their hourly slots.
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use chrono::{DateTime, NaiveDate, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
-use crate::domain::{parse_date, SlotStart, ZoneCode};
+use crate::domain::feed_cache::FeedCache;
+use crate::domain::sessions::CurrentUser;
+use crate::domain::tiers::TierError;
+use crate::domain::{FieldError, SlotStart, ZoneCode};
+use crate::infra::city_clock::CityTz;
 use crate::infra::db::is_check_violation;
-use crate::state::AppState;
+
+/// Why a zone or slot request was refused (the HTTP mapping is in [`crate::api::problems`]).
+#[derive(Debug, thiserror::Error)]
+pub enum ZoneError {
+    #[error("zone not found")]
+    UnknownZone,
+    #[error("slot not found")]
+    UnknownSlot,
+    /// A slot's new capacity is below what it sold and holds (names `capacity`).
+    #[error("the capacity is below the passes sold and held for this slot")]
+    CapacityBelowSold,
+    /// A slot with passes sold or held cannot go back to draft (names `status`).
+    #[error("this hour has {sold} passes sold and {held} held: it cannot go back to draft (set status closed to stop sales)")]
+    SlotHasSales { sold: i32, held: i32 },
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error(transparent)]
+    Tier(#[from] TierError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// The audit record failed (its own error, carried whole).
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct Zone {
@@ -78,16 +100,11 @@ pub struct Slot {
     pub tiers: Vec<crate::domain::tiers::Tier>,
 }
 
-pub async fn list_zones(state: &AppState) -> AppResult<Vec<Zone>> {
-    Ok(sqlx::query_as::<_, Zone>("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(&state.pool).await?)
+pub async fn list_zones(pool: &PgPool) -> Result<Vec<Zone>, ZoneError> {
+    Ok(sqlx::query_as::<_, Zone>("SELECT code, name, grid_row, grid_col, intersections FROM zones ORDER BY grid_row, grid_col, code").fetch_all(pool).await?)
 }
 
-#[utoipa::path(get, path = "/api/v1/zones", tag = "zones", responses((status = 200, body = [Zone])))]
-pub async fn get_zones(State(state): State<AppState>) -> AppResult<axum::Json<Vec<Zone>>> {
-    Ok(axum::Json(list_zones(&state).await?))
-}
-
-pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<bool> {
+pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> Result<bool, sqlx::Error> {
     Ok(
         sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)")
             .bind(code.as_str())
@@ -100,14 +117,15 @@ pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> AppResult<
 pub const DEFAULT_CITY_SHARE: f64 = 0.1;
 
 /// Slot rows for a zone and a local day of the city (23, 24 or 25 hours). `held` counts quotes
-/// that are open and not yet expired.
+/// that are open and not yet expired at `now`.
 pub async fn slots_for_day(
-    state: &AppState,
+    pool: &PgPool,
+    tz: &CityTz,
     zone: &ZoneCode,
     date: NaiveDate,
-) -> AppResult<Vec<Slot>> {
-    let (from, to) = state.config.city_tz.day_range(date);
-    let now = state.clock.now();
+    now: DateTime<Utc>,
+) -> Result<Vec<Slot>, ZoneError> {
+    let (from, to) = tz.day_range(date);
     let rows = sqlx::query_as::<_, SlotRow>(
         "SELECT s.zone, s.start_at, s.end_at, s.price_cents, s.capacity, s.granted, s.sold, s.tau, s.status,
                 (SELECT count(*) FROM quotes q WHERE q.zone = s.zone AND q.start_at = s.start_at AND q.level = 1 AND q.status = 'open' AND q.expires_at > $4)::int AS live_held,
@@ -119,9 +137,9 @@ pub async fn slots_for_day(
     .bind(from)
     .bind(to)
     .bind(now)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
-    let mut tiers = crate::domain::tiers::slot_tiers(&state.pool, zone, from, to, now).await?;
+    let mut tiers = crate::domain::tiers::slot_tiers(pool, zone, from, to, now).await?;
     let mut slots: Vec<Slot> = rows.into_iter().map(slot_from_row).collect();
     for s in &mut slots {
         s.tiers.extend(tiers.remove(&s.start).unwrap_or_default());
@@ -198,75 +216,53 @@ fn slot_from_row(r: SlotRow) -> Slot {
     }
 }
 
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct SlotsQuery {
-    /// The city's local day, `YYYY-MM-DD` (default: today by the service clock, in the city).
-    #[param(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
-    pub date: Option<String>,
+/// A zone code in a path (`code`): a malformed one is refused naming `code`.
+pub fn parse_zone_path(raw: &str) -> Result<ZoneCode, FieldError> {
+    ZoneCode::parse(raw).map_err(|e| FieldError::new("code", e))
 }
 
-pub fn parse_zone_path(raw: &str) -> AppResult<ZoneCode> {
-    ZoneCode::parse(raw).map_err(|e| AppError::invalid("code", e))
-}
-
-#[utoipa::path(get, path = "/api/v1/zones/{code}/slots", tag = "zones", params(("code" = String, Path), SlotsQuery),
-    responses((status = 200, body = [Slot]), (status = 404, body = crate::api::error::Problem)))]
-pub async fn get_slots(
-    State(state): State<AppState>,
-    ApiPath(code): ApiPath<String>,
-    ApiQuery(q): ApiQuery<SlotsQuery>,
-) -> AppResult<axum::Json<Vec<Slot>>> {
-    let zone = ZoneCode::parse(&code).map_err(|_| AppError::not_found("zone"))?;
-    let date = match q.date {
-        Some(d) => parse_date(&d).map_err(|e| AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("date".into()),
-            detail: e,
-        })?,
-        None => state.config.city_tz.date_of(state.clock.now()),
-    };
-    let slots = slots_for_day(&state, &zone, date).await?;
+/// A zone's slots of a local day (see [`slots_for_day`]); an unknown zone is refused.
+pub async fn zone_slots(
+    pool: &PgPool,
+    tz: &CityTz,
+    zone: &ZoneCode,
+    date: NaiveDate,
+    now: DateTime<Utc>,
+) -> Result<Vec<Slot>, ZoneError> {
+    let slots = slots_for_day(pool, tz, zone, date, now).await?;
     // One round trip in the common case: the zone is looked up only when it has no slots that day.
     if slots.is_empty() {
-        let mut conn = state.pool.acquire().await?;
-        if !zone_exists(&mut conn, &zone).await? {
-            return Err(AppError::not_found("zone"));
+        let mut conn = pool.acquire().await?;
+        if !zone_exists(&mut conn, zone).await? {
+            return Err(ZoneError::UnknownZone);
         }
     }
-    Ok(axum::Json(slots))
+    Ok(slots)
 }
 
+/// Create or update a zone (admin), audited.
 pub async fn upsert_zone(
-    state: &AppState,
+    pool: &PgPool,
     actor: &CurrentUser,
     code: &ZoneCode,
     req: &ZoneUpsert,
-) -> AppResult<Zone> {
+    now: DateTime<Utc>,
+) -> Result<Zone, ZoneError> {
     let name = req.name.trim();
     // Control characters are refused too (PostgreSQL's text cannot even hold a NUL).
     if name.is_empty() || name.chars().count() > 80 || name.chars().any(char::is_control) {
-        return Err(AppError::invalid(
-            "name",
-            "a zone name has 1 to 80 printable characters",
-        ));
+        return Err(FieldError::new("name", "a zone name has 1 to 80 printable characters").into());
     }
     if !(0..=1000).contains(&req.grid_row) {
-        return Err(AppError::invalid("grid_row", "grid_row is 0..1000"));
+        return Err(FieldError::new("grid_row", "grid_row is 0..1000").into());
     }
     if !(0..=1000).contains(&req.grid_col) {
-        return Err(AppError::invalid("grid_col", "grid_col is 0..1000"));
+        return Err(FieldError::new("grid_col", "grid_col is 0..1000").into());
     }
     if !(1..=10_000).contains(&req.intersections) {
-        return Err(AppError::invalid(
-            "intersections",
-            "intersections is 1..10000",
-        ));
+        return Err(FieldError::new("intersections", "intersections is 1..10000").into());
     }
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     sqlx::query(
         "INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $6)
          ON CONFLICT (code) DO UPDATE SET name = EXCLUDED.name, grid_row = EXCLUDED.grid_row, grid_col = EXCLUDED.grid_col, intersections = EXCLUDED.intersections, updated_at = EXCLUDED.updated_at",
@@ -279,7 +275,7 @@ pub async fn upsert_zone(
     .bind(now)
     .execute(&mut *tx)
     .await?;
-    audit::record(&mut tx, actor, "zone.upsert", code.as_str(), serde_json::json!({"name": name, "grid_row": req.grid_row, "grid_col": req.grid_col, "intersections": req.intersections}), now).await?;
+    audit::record(&mut tx, actor, "zone.upsert", code.as_str(), serde_json::json!({"name": name, "grid_row": req.grid_row, "grid_col": req.grid_col, "intersections": req.intersections}), now).await.map_err(anyhow::Error::from)?;
     tx.commit().await?;
     Ok(Zone {
         code: code.to_string(),
@@ -288,18 +284,6 @@ pub async fn upsert_zone(
         grid_col: req.grid_col,
         intersections: req.intersections,
     })
-}
-
-#[utoipa::path(put, path = "/api/v1/admin/zones/{code}", tag = "admin", params(("code" = String, Path)), request_body = ZoneUpsert,
-    responses((status = 200, body = Zone), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn put_zone(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(code): ApiPath<String>,
-    ApiJson(req): ApiJson<ZoneUpsert>,
-) -> AppResult<axum::Json<Zone>> {
-    let code = parse_zone_path(&code)?;
-    Ok(axum::Json(upsert_zone(&state, &admin, &code, &req).await?))
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -321,18 +305,15 @@ pub async fn write_slot(
     start: SlotStart,
     req: &SlotUpsert,
     now: DateTime<Utc>,
-) -> AppResult<()> {
+) -> Result<(), ZoneError> {
     if !(0..=100_000_000).contains(&req.price_cents) {
-        return Err(AppError::invalid(
-            "price_cents",
-            "price_cents is 0..100000000",
-        ));
+        return Err(FieldError::new("price_cents", "price_cents is 0..100000000").into());
     }
     if !(0..=1_000_000).contains(&req.capacity) {
-        return Err(AppError::invalid("capacity", "capacity is 0..1000000"));
+        return Err(FieldError::new("capacity", "capacity is 0..1000000").into());
     }
     if !(0.0..=1.0).contains(&req.tau) || !req.tau.is_finite() {
-        return Err(AppError::invalid("tau", "tau is between 0 and 1"));
+        return Err(FieldError::new("tau", "tau is between 0 and 1").into());
     }
     let r = sqlx::query(
         "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, tau, status, updated_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
@@ -349,12 +330,7 @@ pub async fn write_slot(
     .execute(&mut *conn)
     .await;
     match r {
-        Err(e) if is_check_violation(&e, "slots_not_oversold") => Err(AppError::Conflict {
-            status: StatusCode::CONFLICT,
-            kind: "capacity-below-sold",
-            detail: "the capacity is below the passes sold and held for this slot".into(),
-            field: Some("capacity".into()),
-        }),
+        Err(e) if is_check_violation(&e, "slots_not_oversold") => Err(ZoneError::CapacityBelowSold),
         r => {
             r?;
             Ok(())
@@ -362,20 +338,23 @@ pub async fn write_slot(
     }
 }
 
-#[utoipa::path(put, path = "/api/v1/admin/zones/{code}/slots/{start}", tag = "admin", params(("code" = String, Path), ("start" = String, Path)), request_body = SlotUpsert,
-    responses((status = 200, body = Slot), (status = 404, body = crate::api::error::Problem), (status = 409, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn put_slot(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath((code, start)): ApiPath<(String, String)>,
-    ApiJson(req): ApiJson<SlotUpsert>,
-) -> AppResult<axum::Json<Slot>> {
-    let zone = parse_zone_path(&code)?;
-    let start = SlotStart::parse(&start).map_err(|e| AppError::invalid("start", e))?;
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+/// Set one slot (admin): refused for an unknown zone, and back to draft once it has sales; the
+/// city's share follows the zone policy; audited. Returns the slot as listed.
+#[allow(clippy::too_many_arguments)]
+pub async fn set_slot(
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    tz: &CityTz,
+    admin: &CurrentUser,
+    zone: &ZoneCode,
+    start: SlotStart,
+    req: &SlotUpsert,
+    now: DateTime<Utc>,
+) -> Result<Slot, ZoneError> {
+    let zone = zone.clone();
+    let mut tx = pool.begin().await?;
     if !zone_exists(&mut tx, &zone).await? {
-        return Err(AppError::not_found("zone"));
+        return Err(ZoneError::UnknownZone);
     }
     // Expired holds no longer count against a lowered capacity.
     crate::domain::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
@@ -389,15 +368,10 @@ pub async fn put_slot(
         .fetch_optional(&mut *tx)
         .await?;
         if let Some((sold, held)) = taken.filter(|(s, h)| s + h > 0) {
-            return Err(AppError::Conflict {
-                status: StatusCode::CONFLICT,
-                kind: "slot-has-sales",
-                detail: format!("this hour has {sold} passes sold and {held} held: it cannot go back to draft (set status closed to stop sales)"),
-                field: Some("status".into()),
-            });
+            return Err(ZoneError::SlotHasSales { sold, held });
         }
     }
-    write_slot(&mut tx, &zone, start, &req, now).await?;
+    write_slot(&mut tx, &zone, start, req, now).await?;
     // The city's part of this hour's revenue follows the zone policy, as for a pricing run.
     sqlx::query("UPDATE slots SET city_share = COALESCE((SELECT city_share FROM zone_policies WHERE zone = $1), $3) WHERE zone = $1 AND start_at = $2")
         .bind(zone.as_str())
@@ -405,25 +379,14 @@ pub async fn put_slot(
         .bind(DEFAULT_CITY_SHARE)
         .execute(&mut *tx)
         .await?;
-    audit::record(&mut tx, &admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await?;
+    audit::record(&mut tx, admin, "slot.set", &format!("{}@{}", zone, start.at().to_rfc3339()), serde_json::json!({"price_cents": req.price_cents, "capacity": req.capacity, "tau": req.tau, "status": req.status}), now).await.map_err(anyhow::Error::from)?;
     tx.commit().await?;
-    state.feed_cache.invalidate(zone.as_str(), start.at());
-    let slots = slots_for_day(&state, &zone, state.config.city_tz.date_of(start.at())).await?;
-    let slot = slots
+    feed_cache.invalidate(zone.as_str(), start.at());
+    let slots = slots_for_day(pool, tz, &zone, tz.date_of(start.at()), now).await?;
+    slots
         .into_iter()
         .find(|s| s.start == start.at())
-        .ok_or_else(|| AppError::not_found("slot"))?;
-    Ok(axum::Json(slot))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(get_zones))
-        .routes(routes!(get_slots))
-        .routes(routes!(put_zone))
-        .routes(routes!(put_slot))
+        .ok_or(ZoneError::UnknownSlot)
 }
 
 /// A request's list of zones (`zones`): at least one (`empty` says what to do otherwise), at most
@@ -433,12 +396,12 @@ pub async fn known_codes(
     conn: &mut sqlx::PgConnection,
     raw: &[String],
     empty: &str,
-) -> AppResult<Vec<String>> {
+) -> Result<Vec<String>, ZoneError> {
     if raw.is_empty() {
-        return Err(AppError::invalid("zones", empty));
+        return Err(FieldError::new("zones", empty).into());
     }
     if raw.len() > 1000 {
-        return Err(AppError::invalid("zones", "at most 1000 zones"));
+        return Err(FieldError::new("zones", "at most 1000 zones").into());
     }
     let codes = raw
         .iter()
@@ -446,18 +409,17 @@ pub async fn known_codes(
         .map(|(i, z)| {
             ZoneCode::parse(z)
                 .map(|c| c.to_string())
-                .map_err(|e| AppError::invalid(format!("zones[{i}]"), e))
+                .map_err(|e| FieldError::new(format!("zones[{i}]"), e))
         })
-        .collect::<AppResult<Vec<String>>>()?;
+        .collect::<Result<Vec<String>, FieldError>>()?;
     let known: Vec<String> = sqlx::query_scalar("SELECT code FROM zones WHERE code = ANY($1)")
         .bind(&codes)
         .fetch_all(&mut *conn)
         .await?;
     if let Some(i) = codes.iter().position(|c| !known.contains(c)) {
-        return Err(AppError::invalid(
-            format!("zones[{i}]"),
-            format!("unknown zone {:?}", raw[i]),
-        ));
+        return Err(
+            FieldError::new(format!("zones[{i}]"), format!("unknown zone {:?}", raw[i])).into(),
+        );
     }
     let mut zones = codes;
     zones.sort();

@@ -96,7 +96,9 @@ async fn render_dashboard(
         } else {
             8
         });
-    let zones = zones::list_zones(state).await?;
+    let zones = zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?;
     let date_s = date.to_string();
     let (cells, rows) = zone_map_cells(state, &zones, date, hour, &|z| {
         format!("/admin/zones/{}?date={}", z.code, date_s)
@@ -106,7 +108,9 @@ async fn render_dashboard(
     let (mut ts, mut tc, mut tr) = (0i64, 0i64, 0i64);
     for (z, row) in zones.iter().zip(rows) {
         let zc = ZoneCode::parse(&z.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let slots = zones::slots_for_day(state, &zc, date).await?;
+        let slots = zones::slots_for_day(&state.pool, &state.config.city_tz, &zc, date, now)
+            .await
+            .map_err(AppError::from)?;
         let sold: i64 = slots.iter().map(|s| s.sold as i64).sum();
         let capacity: i64 = slots
             .iter()
@@ -251,7 +255,10 @@ pub async fn save_zone(
         grid_col: col,
         intersections: n,
     };
-    match zones::upsert_zone(&state, &u, &code, &req).await {
+    match zones::upsert_zone(&state.pool, &u, &code, &req, state.clock.now())
+        .await
+        .map_err(AppError::from)
+    {
         Ok(_) => Ok(see_other("/admin?msg=zone-saved")),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. })) => {
             fail(FormError::from_app(&e)).await
@@ -378,15 +385,19 @@ pub async fn zone_day(
 ) -> PageResult {
     let (date, error) = date_or_today(&state, q.date.as_deref());
     let code_up = code.trim().to_ascii_uppercase();
-    let Some(zone) = zones::list_zones(&state)
-        .await?
+    let Some(zone) = zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .find(|z| z.code == code_up)
     else {
         return Err(PageError::not_found("zone").for_user(&u));
     };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let slots = zones::slots_for_day(&state, &zc, date).await?;
+    let now = state.clock.now();
+    let slots = zones::slots_for_day(&state.pool, &state.config.city_tz, &zc, date, now)
+        .await
+        .map_err(AppError::from)?;
     let rows = slots
         .iter()
         .map(|s| AdminSlotRow {

@@ -50,8 +50,9 @@ async fn page(
             revoked: d.revoked_at.map(|t| stamp(&state.config.city_tz, t)),
         })
         .collect();
-    let zones = crate::domain::zones::list_zones(state)
-        .await?
+    let zones = crate::domain::zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|z| {
             let on = picked.iter().any(|p| p == &z.code);

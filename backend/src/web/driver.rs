@@ -428,10 +428,13 @@ pub async fn zone_map_cells(
     hour: u32,
     link: &(dyn Fn(&Zone) -> String + Sync),
 ) -> Result<(Vec<MapCell>, Vec<ZoneRow>), AppError> {
+    let now = state.clock.now();
     let mut per_zone: Vec<(Zone, Vec<Slot>)> = Vec::new();
     for z in zones {
         let code = ZoneCode::parse(&z.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        per_zone.push((z.clone(), zones::slots_for_day(state, &code, date).await?));
+        let slots =
+            zones::slots_for_day(&state.pool, &state.config.city_tz, &code, date, now).await?;
+        per_zone.push((z.clone(), slots));
     }
     // The slot at that local hour (none when the clocks skip it; the first of a repeated hour).
     let at = state.config.city_tz.slot_at(date, hour);
@@ -541,7 +544,9 @@ pub async fn zone_map(
         .and_then(|h| h.trim().parse::<u32>().ok())
         .filter(|h| *h < 24)
         .unwrap_or(default_hour);
-    let zones = zones::list_zones(&state).await?;
+    let zones = zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?;
     let date_s = date.to_string();
     let (cells, rows) = zone_map_cells(&state, &zones, date, hour, &|z| {
         format!("/zones/{}?date={}", z.code, date_s)
@@ -662,7 +667,7 @@ pub fn slot_rows(tz: &CityTz, slots: &[Slot], now: DateTime<Utc>) -> Vec<SlotRow
 
 async fn find_zone(state: &AppState, code: &str) -> Result<Option<Zone>, AppError> {
     let code = code.trim().to_ascii_uppercase();
-    Ok(zones::list_zones(state)
+    Ok(zones::list_zones(&state.pool)
         .await?
         .into_iter()
         .find(|z| z.code == code))
@@ -681,7 +686,15 @@ async fn render_zone_day(
         return Err(PageError::not_found("zone").for_user(u));
     };
     let zc = ZoneCode::parse(&zone.code).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let slots = zones::slots_for_day(state, &zc, date).await?;
+    let slots = zones::slots_for_day(
+        &state.pool,
+        &state.config.city_tz,
+        &zc,
+        date,
+        state.clock.now(),
+    )
+    .await
+    .map_err(AppError::from)?;
     let vehicles = crate::domain::vehicles::list_vehicles(state, u.id).await?;
     let rows = slot_rows(&state.config.city_tz, &slots, state.clock.now());
     let chosen_vehicle = if chosen.1.is_empty() {
@@ -772,9 +785,18 @@ pub async fn post_quote(
         )
         .await;
     }
-    match crate::domain::quotes::create_quote(&state, u.id, &f.zone, &f.start, &f.vehicle_id)
-        .await
-        .map_err(AppError::from)
+    let (now, ttl_s) = (state.clock.now(), state.config.quote_ttl_s);
+    match crate::domain::quotes::create_quote(
+        &state.pool,
+        now,
+        ttl_s,
+        u.id,
+        &f.zone,
+        &f.start,
+        &f.vehicle_id,
+    )
+    .await
+    .map_err(AppError::from)
     {
         Ok(q) => Ok(see_other(&format!("/quotes/{}", q.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
@@ -867,8 +889,10 @@ async fn render_quote(
     let open = q.status == QuoteStatus::Open && remaining_s > 0;
     let zone = find_zone(state, &q.zone).await?;
     let zc = ZoneCode::parse(&q.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-    let forecast = zones::slots_for_day(state, &zc, state.config.city_tz.date_of(q.start))
-        .await?
+    let tz = &state.config.city_tz;
+    let forecast = zones::slots_for_day(&state.pool, tz, &zc, tz.date_of(q.start), now)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .find(|s| s.start == q.start)
         .and_then(|s| s.forecast);
@@ -958,9 +982,17 @@ pub async fn buy(
             .await
         }
     };
-    match crate::domain::passes::purchase(&state, u.id, &key, &quote_id.to_string())
-        .await
-        .map_err(AppError::from)
+    let now = state.clock.now();
+    match crate::domain::passes::purchase(
+        &state.pool,
+        &state.feed_cache,
+        now,
+        u.id,
+        &key,
+        &quote_id.to_string(),
+    )
+    .await
+    .map_err(AppError::from)
     {
         Ok(p) => {
             let pass_id = p
@@ -1018,8 +1050,9 @@ async fn render_passes(
     status: StatusCode,
 ) -> PageResult {
     let now = state.clock.now();
-    let passes = crate::domain::passes::list_passes(state, u.id)
-        .await?
+    let passes = crate::domain::passes::list_passes(&state.pool, u.id)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|p| PassRow {
             id: p.id.to_string(),
@@ -1054,9 +1087,9 @@ pub async fn passes(
 ) -> PageResult {
     let mut flash = None;
     if let Some(id) = q.cancelled.as_deref().and_then(|s| Uuid::parse_str(s).ok()) {
-        if let Ok(p) = crate::domain::passes::get_pass(&state, u.id, id).await {
+        if let Ok(p) = crate::domain::passes::get_pass(&state.pool, u.id, id).await {
             let route = match p.route_id {
-                Some(r) => crate::domain::route_passes::get_route(&state, u.id, r)
+                Some(r) => crate::domain::route_passes::get_route(&state.pool, u.id, r)
                     .await
                     .ok(),
                 None => None,
@@ -1092,7 +1125,8 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Empty>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
-    match crate::domain::passes::cancel(&state, u.id, id)
+    let now = state.clock.now();
+    match crate::domain::passes::cancel(&state.pool, &state.feed_cache, now, u.id, id)
         .await
         .map_err(AppError::from)
     {
@@ -1129,10 +1163,12 @@ pub async fn receipt(
     Query(q): Query<MsgQuery>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pass").for_user(&u))?;
-    let pass = match crate::domain::passes::get_pass(&state, u.id, id).await {
+    let pass = match crate::domain::passes::get_pass(&state.pool, u.id, id).await {
         Ok(p) => p,
-        Err(AppError::NotFound(_)) => return Err(PageError::not_found("pass").for_user(&u)),
-        Err(e) => return Err(e.into()),
+        Err(crate::domain::passes::PurchaseError::UnknownPass) => {
+            return Err(PageError::not_found("pass").for_user(&u))
+        }
+        Err(e) => return Err(AppError::from(e).into()),
     };
     let (purchase_ref, refund_ref): (Uuid, Option<Uuid>) =
         sqlx::query_as("SELECT purchase_transaction, refund_transaction FROM passes WHERE id = $1")

@@ -98,8 +98,9 @@ async fn page(
         .into_iter()
         .map(|g| row(&state.config.city_tz, g, now))
         .collect();
-    let zones = crate::domain::zones::list_zones(state)
-        .await?
+    let zones = crate::domain::zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|z| {
             let on = f.zones.iter().any(|p| p == &z.code);

@@ -75,7 +75,9 @@ async fn render_route(
     status: StatusCode,
 ) -> PageResult {
     let tz = state.config.city_tz;
-    let all = zones::list_zones(state).await?;
+    let all = zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?;
     let date_s = p.date.to_string();
     let (cells, rows) = zone_map_cells(state, &all, p.date, p.hour, &|z| {
         format!("/zones/{}?date={}", z.code, date_s)
@@ -245,11 +247,17 @@ pub async fn post_quote(
         )
         .await;
     }
-    match crate::domain::route_passes::create_route_quote(
-        &state, u.id, &picked, &start, &vehicle, None,
-    )
-    .await
-    .map_err(AppError::from)
+    let ask = crate::domain::route_passes::RouteAsk {
+        user_id: u.id,
+        zones: &picked,
+        start: &start,
+        vehicle_id: &vehicle,
+        level: None,
+    };
+    let (now, ttl_s) = (state.clock.now(), state.config.quote_ttl_s);
+    match crate::domain::route_passes::create_route_quote(&state.pool, now, ttl_s, &ask)
+        .await
+        .map_err(AppError::from)
     {
         Ok(q) => Ok(see_other(&format!("/routes/quotes/{}", q.id))),
         Err(
@@ -348,15 +356,18 @@ async fn render_quote(
     .fetch_all(&state.pool)
     .await
     .map_err(AppError::from)?;
-    let names = zones::list_zones(state).await?;
+    let names = zones::list_zones(&state.pool)
+        .await
+        .map_err(AppError::from)?;
     let date = tz.date_of(r.start_at);
     let mut items = Vec::new();
     let mut saved = 0.0;
     let mut has_forecast = false;
     for z in &r.zones {
         let code = ZoneCode::parse(z).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let forecast = zones::slots_for_day(state, &code, date)
-            .await?
+        let forecast = zones::slots_for_day(&state.pool, &tz, &code, date, state.clock.now())
+            .await
+            .map_err(AppError::from)?
             .into_iter()
             .find(|s| s.start == r.start_at)
             .and_then(|s| s.forecast);
@@ -475,7 +486,9 @@ pub async fn buy(
         )
         .await;
     };
-    match crate::domain::passes::purchase(&state, u.id, &format!("web-{key}"), &id.to_string())
+    let (pool, feed_cache, now) = (&state.pool, &state.feed_cache, state.clock.now());
+    let key = format!("web-{key}");
+    match crate::domain::passes::purchase(pool, feed_cache, now, u.id, &key, &id.to_string())
         .await
         .map_err(AppError::from)
     {
@@ -506,7 +519,8 @@ pub async fn cancel(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("route").for_user(&u))?;
-    match crate::domain::route_passes::cancel_route(&state, u.id, id)
+    let now = state.clock.now();
+    match crate::domain::route_passes::cancel_route(&state.pool, &state.feed_cache, now, u.id, id)
         .await
         .map_err(AppError::from)
     {

@@ -334,9 +334,16 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     }
     let zone = ZoneCode::parse("Z1").unwrap();
     let slot = SlotStart::parse(&start.to_rfc3339()).unwrap();
-    let held = backend::domain::quotes::hold_many(&app.state, &zone, slot, &drivers)
-        .await
-        .unwrap();
+    let held = backend::domain::quotes::hold_many(
+        &app.state.pool,
+        &zone,
+        slot,
+        &drivers,
+        app.state.clock.now(),
+        app.state.config.quote_ttl_s,
+    )
+    .await
+    .unwrap();
     let got: Vec<bool> = held.iter().map(|q| q.is_some()).collect();
     assert_eq!(
         got,
@@ -354,19 +361,28 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     // named twice in one batch is one request).
     let mut twice = drivers[..3].to_vec();
     twice.push(drivers[0]);
-    let again = backend::domain::quotes::hold_many(&app.state, &zone, slot, &twice)
-        .await
-        .unwrap();
+    let again = backend::domain::quotes::hold_many(
+        &app.state.pool,
+        &zone,
+        slot,
+        &twice,
+        app.state.clock.now(),
+        app.state.config.quote_ttl_s,
+    )
+    .await
+    .unwrap();
     assert!(again.iter().all(|q| q.is_none()));
     // In another hour, a vehicle named twice in one batch gets one quote (its first request).
     let start2 = start + chrono::Duration::hours(1);
     app.slot(&admin, "Z1", start2, 300, 6).await;
     let slot2 = SlotStart::parse(&start2.to_rfc3339()).unwrap();
     let dup = backend::domain::quotes::hold_many(
-        &app.state,
+        &app.state.pool,
         &zone,
         slot2,
         &[drivers[7], drivers[7], drivers[8]],
+        app.state.clock.now(),
+        app.state.config.quote_ttl_s,
     )
     .await
     .unwrap();
@@ -391,7 +407,13 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
             quote_id: q.id,
         })
         .collect();
-    let results = backend::domain::passes::purchase_many(&app.state, &orders).await;
+    let results = backend::domain::passes::purchase_many(
+        &app.state.pool,
+        &app.state.feed_cache,
+        app.state.clock.now(),
+        &orders,
+    )
+    .await;
     let results: Vec<Result<_, backend::api::error::AppError>> = results
         .into_iter()
         .map(|r| r.map_err(backend::api::error::AppError::from))
@@ -399,7 +421,7 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     let statuses: Vec<u16> = results
         .iter()
         .map(|r| match r {
-            Ok(p) => p.status.as_u16(),
+            Ok(p) => p.status,
             Err(e) => e.status().as_u16(),
         })
         .collect();
@@ -414,7 +436,13 @@ async fn batch_holds_stop_at_capacity_and_a_short_wallet_fails_alone() {
     assert_eq!(app.count(&first("sold")).await, 5);
     assert_eq!(app.count(&first("held")).await, 1);
     // Replaying the whole batch creates nothing new and replays the five passes.
-    let replay = backend::domain::passes::purchase_many(&app.state, &orders).await;
+    let replay = backend::domain::passes::purchase_many(
+        &app.state.pool,
+        &app.state.feed_cache,
+        app.state.clock.now(),
+        &orders,
+    )
+    .await;
     assert_eq!(
         replay
             .iter()

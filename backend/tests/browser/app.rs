@@ -209,7 +209,9 @@ impl BrowserApp {
             .await
             .unwrap();
         let q = backend::domain::quotes::create_quote(
-            s,
+            &s.pool,
+            s.clock.now(),
+            s.config.quote_ttl_s,
             u.id,
             zone,
             &start.to_rfc3339(),
@@ -217,9 +219,17 @@ impl BrowserApp {
         )
         .await
         .unwrap();
-        backend::domain::passes::purchase(s, u.id, "seed-buy", &q.id.to_string())
-            .await
-            .unwrap();
+        let now = s.clock.now();
+        backend::domain::passes::purchase(
+            &s.pool,
+            &s.feed_cache,
+            now,
+            u.id,
+            "seed-buy",
+            &q.id.to_string(),
+        )
+        .await
+        .unwrap();
     }
 
     /// Controller detections of `plates` in a zone-hour.
