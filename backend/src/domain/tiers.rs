@@ -243,47 +243,53 @@ pub async fn price_express(
                     );
                     market_sim::tiers::values_per_s_per_km(&pop)
                 });
-                let cell = t.cell(h.flow_veh_h, h.gamma, h.tau)?;
-                let p = market_sim::tiers::price_two_tiers(k, &cell, h.gamma, z.share).ok()?;
-                let p1 = market_sim::usd_to_cents_floor(p.standard_price_usd).max(0);
-                let p2 = market_sim::usd_to_cents_floor(p.express_price_usd).max(p1);
-                let cap2 = ((z.share * h.trips_per_h) + 1e-9).floor() as i32;
-                let (r1, r2) = (p1 * h.capacity as i64, p2 * cap2 as i64);
-                let revenue = r1 + r2;
-                let non = (h.trips_per_h.floor() as i64 - h.capacity as i64 - cap2 as i64).max(0);
-                let city = (revenue as f64 * h.city_share).floor() as i64;
-                let rebate = if non > 0 { (revenue - city) / non } else { 0 };
-                Some(PricedTiers {
-                    tiers: vec![
-                        RunTier {
-                            level: 1,
-                            name: "standard".into(),
-                            share: h.gamma,
-                            weight: 1.0,
-                            price_cents: p1,
-                            capacity: h.capacity,
-                            expected_revenue_cents: r1,
-                            d_s_per_km: cell.d_standard_s_per_km,
-                        },
-                        RunTier {
-                            level: EXPRESS,
-                            name: "express".into(),
-                            share: z.share,
-                            weight: z.weight,
-                            price_cents: p2,
-                            capacity: cap2,
-                            expected_revenue_cents: r2,
-                            d_s_per_km: cell.d_express_s_per_km,
-                        },
-                    ],
-                    expected_revenue_cents: revenue,
-                    rebate_cents_per_non_buyer: rebate,
-                })
+                price_hour(h, z, t, k)
             })
             .collect()
     })
     .await
     .map_err(|e| TierError::Internal(e.into()))
+}
+
+/// Both tiers of one decided hour of a zone with an express tier, from its two-tier delay table
+/// and its population's values of time `k` (`None` when a standard pass saves no delay here).
+fn price_hour(h: &DecidedHour, z: &ZoneTier, t: &TierTable, k: &[f64]) -> Option<PricedTiers> {
+    let cell = t.cell(h.flow_veh_h, h.gamma, h.tau)?;
+    let p = market_sim::tiers::price_two_tiers(k, &cell, h.gamma, z.share).ok()?;
+    let p1 = market_sim::usd_to_cents_floor(p.standard_price_usd).max(0);
+    let p2 = market_sim::usd_to_cents_floor(p.express_price_usd).max(p1);
+    let cap2 = ((z.share * h.trips_per_h) + 1e-9).floor() as i32;
+    let (r1, r2) = (p1 * h.capacity as i64, p2 * cap2 as i64);
+    let revenue = r1 + r2;
+    let non = (h.trips_per_h.floor() as i64 - h.capacity as i64 - cap2 as i64).max(0);
+    let city = (revenue as f64 * h.city_share).floor() as i64;
+    let rebate = if non > 0 { (revenue - city) / non } else { 0 };
+    Some(PricedTiers {
+        tiers: vec![
+            RunTier {
+                level: 1,
+                name: "standard".into(),
+                share: h.gamma,
+                weight: 1.0,
+                price_cents: p1,
+                capacity: h.capacity,
+                expected_revenue_cents: r1,
+                d_s_per_km: cell.d_standard_s_per_km,
+            },
+            RunTier {
+                level: EXPRESS,
+                name: "express".into(),
+                share: z.share,
+                weight: z.weight,
+                price_cents: p2,
+                capacity: cap2,
+                expected_revenue_cents: r2,
+                d_s_per_km: cell.d_express_s_per_km,
+            },
+        ],
+        expected_revenue_cents: revenue,
+        rebate_cents_per_non_buyer: rebate,
+    })
 }
 
 /// Store a run slot's tiers.

@@ -105,12 +105,10 @@ pub async fn list_zones(pool: &PgPool) -> Result<Vec<Zone>, ZoneError> {
 }
 
 pub async fn zone_exists(conn: &mut PgConnection, code: &ZoneCode) -> Result<bool, sqlx::Error> {
-    Ok(
-        sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)")
-            .bind(code.as_str())
-            .fetch_one(&mut *conn)
-            .await?,
-    )
+    sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM zones WHERE code = $1)")
+        .bind(code.as_str())
+        .fetch_one(&mut *conn)
+        .await
 }
 
 /// The city's part of a zone-hour's revenue when the zone has no policy of its own.
