@@ -14,13 +14,17 @@ pub mod error;
 pub mod extract;
 pub mod low_income;
 pub mod openapi;
+pub mod passes;
 pub mod payments;
 pub mod problems;
+pub mod quotes;
 pub mod reports;
+pub mod route_passes;
 pub mod simulate;
 pub mod statements;
 pub mod vehicles;
 pub mod wallet;
+pub mod zones;
 
 use crate::state::AppState;
 
@@ -31,10 +35,10 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
     utoipa_axum::router::OpenApiRouter::with_openapi(openapi::base())
         .merge(auth::routes())
         .merge(vehicles::routes())
-        .merge(domain::zones::routes())
-        .merge(domain::quotes::routes())
-        .merge(domain::passes::routes())
-        .merge(domain::route_passes::routes())
+        .merge(zones::routes())
+        .merge(quotes::routes())
+        .merge(passes::routes())
+        .merge(route_passes::routes())
         .merge(wallet::routes())
         .merge(payments::routes())
         .merge(domain::entitlements::routes())

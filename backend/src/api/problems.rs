@@ -7,9 +7,6 @@ use axum::http::StatusCode;
 
 use crate::api::error::AppError;
 use crate::domain::ledger::LedgerError;
-use crate::domain::passes::PurchaseError;
-use crate::domain::quotes::QuoteError;
-use crate::domain::route_passes::RouteError;
 use crate::domain::FieldError;
 use crate::simulate::SimError;
 
@@ -27,6 +24,18 @@ fn problem(
     }
 }
 
+/// An internal error of a service: the error it carries, when it is one with its own answer
+/// (an [`AppError`] of a service below, or a database error), else a 500.
+fn carried(e: anyhow::Error) -> AppError {
+    match e.downcast::<AppError>() {
+        Ok(e) => e,
+        Err(e) => match e.downcast::<sqlx::Error>() {
+            Ok(e) => e.into(),
+            Err(e) => AppError::Internal(e),
+        },
+    }
+}
+
 impl From<LedgerError> for AppError {
     fn from(e: LedgerError) -> Self {
         match e {
@@ -40,135 +49,6 @@ impl From<LedgerError> for AppError {
                 AppError::Internal(anyhow::anyhow!("unbalanced ledger transaction (sum {s})"))
             }
             LedgerError::Db(e) => e.into(),
-        }
-    }
-}
-
-impl From<PurchaseError> for AppError {
-    fn from(e: PurchaseError) -> Self {
-        use PurchaseError as P;
-        let detail = e.to_string();
-        match e {
-            P::BadQuoteId => AppError::invalid("quote_id", "expected a UUID"),
-            P::UnknownQuote => {
-                problem(StatusCode::NOT_FOUND, "not-found", Some("quote_id"), detail)
-            }
-            P::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
-            P::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
-            P::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", None, detail),
-            P::VehicleRemoved => problem(
-                StatusCode::CONFLICT,
-                "vehicle-removed",
-                Some("quote_id"),
-                detail,
-            ),
-            P::AlreadyEntitled(_) => {
-                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
-            }
-            P::Invalid(field, why) => AppError::invalid(field, why),
-            P::UnknownVehicle => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "unknown-vehicle",
-                Some("vehicle_id"),
-                detail,
-            ),
-            P::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
-            P::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
-            P::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
-            P::PriceAboveMax {
-                price_cents,
-                max_price_cents,
-            } => AppError::PriceAboveMax {
-                price_cents,
-                max_price_cents,
-            },
-            P::KeyReused => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "idempotency-key-reused",
-                Some("Idempotency-Key"),
-                detail,
-            ),
-            P::InsufficientFunds => LedgerError::InsufficientFunds.into(),
-            P::UnknownPass => AppError::not_found("pass"),
-            P::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
-            P::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
-            P::Route(e) => e.into(),
-            P::Ledger(e) => e.into(),
-            P::Db(e) => e.into(),
-            P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
-        }
-    }
-}
-
-impl From<RouteError> for AppError {
-    fn from(e: RouteError) -> Self {
-        use RouteError as R;
-        let detail = e.to_string();
-        match e {
-            R::Invalid(field, why) => AppError::invalid(field, why),
-            R::UnknownVehicle => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "unknown-vehicle",
-                Some("vehicle_id"),
-                detail,
-            ),
-            R::Zones {
-                status,
-                kind,
-                zones,
-                detail,
-            } => AppError::Zones {
-                status,
-                kind,
-                detail,
-                zones,
-            },
-            R::UnknownRoute => AppError::not_found("route"),
-            R::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
-            R::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
-            R::VehicleRemoved => problem(
-                StatusCode::CONFLICT,
-                "vehicle-removed",
-                Some("quote_id"),
-                detail,
-            ),
-            R::KeyReused => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "idempotency-key-reused",
-                Some("Idempotency-Key"),
-                detail,
-            ),
-            R::InsufficientFunds => LedgerError::InsufficientFunds.into(),
-            R::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
-            R::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
-            R::Concurrent => problem(StatusCode::CONFLICT, "retry", None, detail),
-            R::Ledger(e) => e.into(),
-            R::Db(e) => e.into(),
-            R::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
-        }
-    }
-}
-
-impl From<QuoteError> for AppError {
-    fn from(e: QuoteError) -> Self {
-        use QuoteError as Q;
-        let detail = e.to_string();
-        match e {
-            Q::Invalid(field, why) => AppError::invalid(field, why),
-            Q::UnknownVehicle => problem(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "unknown-vehicle",
-                Some("vehicle_id"),
-                detail,
-            ),
-            Q::AlreadyEntitled(_) => {
-                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
-            }
-            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
-            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
-            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
-            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
-            Q::Db(e) => e.into(),
         }
     }
 }
@@ -204,18 +84,6 @@ use crate::domain::low_income::LowIncomeError;
 use crate::domain::payments::PaymentError;
 use crate::domain::reports::ReportError;
 use crate::domain::vehicles::VehicleError;
-
-/// An error a service carried from a step of another concept: the problem that step's error
-/// makes (an [`AppError`] already, or a database error), else an internal error.
-fn carried(e: anyhow::Error) -> AppError {
-    match e.downcast::<AppError>() {
-        Ok(e) => e,
-        Err(e) => match e.downcast::<sqlx::Error>() {
-            Ok(e) => e.into(),
-            Err(e) => AppError::Internal(e),
-        },
-    }
-}
 
 impl From<AuthError> for AppError {
     fn from(e: AuthError) -> Self {
@@ -298,6 +166,208 @@ impl From<ReportError> for AppError {
 // ---------------------------------------------------------------------------------------------
 // Buying: zones, cities, tiers, quotes, passes, one-step purchases, route passes.
 // ---------------------------------------------------------------------------------------------
+
+use crate::domain::cities::CityError;
+use crate::domain::passes::PurchaseError;
+use crate::domain::quotes::QuoteError;
+use crate::domain::route_passes::{RouteError, ZoneRefusal};
+use crate::domain::tiers::TierError;
+use crate::domain::zones::ZoneError;
+
+impl From<ZoneError> for AppError {
+    fn from(e: ZoneError) -> Self {
+        use ZoneError as Z;
+        let detail = e.to_string();
+        match e {
+            Z::UnknownZone => AppError::not_found("zone"),
+            Z::UnknownSlot => AppError::not_found("slot"),
+            Z::CapacityBelowSold => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("capacity"),
+                detail,
+            ),
+            Z::SlotHasSales { .. } => problem(
+                StatusCode::CONFLICT,
+                "slot-has-sales",
+                Some("status"),
+                detail,
+            ),
+            Z::Invalid(e) => e.into(),
+            Z::Tier(e) => e.into(),
+            Z::Db(e) => e.into(),
+            Z::Internal(e) => carried(e),
+        }
+    }
+}
+
+impl From<CityError> for AppError {
+    fn from(e: CityError) -> Self {
+        match e {
+            CityError::Invalid(e) => e.into(),
+            CityError::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<TierError> for AppError {
+    fn from(e: TierError) -> Self {
+        match e {
+            TierError::CapacityBelowSold(detail) => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("tiers"),
+                detail,
+            ),
+            TierError::Db(e) => e.into(),
+            TierError::Internal(e) => carried(e),
+        }
+    }
+}
+
+impl From<QuoteError> for AppError {
+    fn from(e: QuoteError) -> Self {
+        use QuoteError as Q;
+        let detail = e.to_string();
+        match e {
+            Q::Invalid(e) => e.into(),
+            Q::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            Q::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            Q::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            Q::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", Some("start"), detail),
+            Q::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            Q::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            Q::Db(e) => e.into(),
+        }
+    }
+}
+
+impl From<PurchaseError> for AppError {
+    fn from(e: PurchaseError) -> Self {
+        use PurchaseError as P;
+        let detail = e.to_string();
+        match e {
+            P::BadQuoteId => AppError::invalid("quote_id", "expected a UUID"),
+            P::UnknownQuote => {
+                problem(StatusCode::NOT_FOUND, "not-found", Some("quote_id"), detail)
+            }
+            P::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            P::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            P::NotOnSale => problem(StatusCode::CONFLICT, "not-on-sale", None, detail),
+            P::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            P::AlreadyEntitled(_) => {
+                problem(StatusCode::CONFLICT, "already-entitled", None, detail)
+            }
+            P::Invalid(e) => e.into(),
+            P::BadIdempotencyKey(why) => AppError::bad_request(Some("Idempotency-Key".into()), why),
+            P::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            P::NoSlot => problem(StatusCode::NOT_FOUND, "not-found", Some("start"), detail),
+            P::SlotOver => problem(StatusCode::CONFLICT, "slot-over", Some("start"), detail),
+            P::SoldOut => problem(StatusCode::CONFLICT, "sold-out", None, detail),
+            P::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            } => AppError::PriceAboveMax {
+                price_cents,
+                max_price_cents,
+            },
+            P::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            P::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            P::UnknownPass => AppError::not_found("pass"),
+            P::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            P::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            P::Route(e) => e.into(),
+            P::Ledger(e) => e.into(),
+            P::Db(e) => e.into(),
+            P::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
+
+/// The status and problem type of a route refused for some of its zones.
+fn zone_refusal_problem(r: ZoneRefusal) -> (StatusCode, &'static str) {
+    match r {
+        ZoneRefusal::Unknown => (StatusCode::UNPROCESSABLE_ENTITY, "invalid-field"),
+        ZoneRefusal::NoSlot => (StatusCode::NOT_FOUND, "not-found"),
+        ZoneRefusal::NotOnSale => (StatusCode::CONFLICT, "not-on-sale"),
+        ZoneRefusal::Over => (StatusCode::CONFLICT, "slot-over"),
+        ZoneRefusal::Entitled => (StatusCode::CONFLICT, "already-entitled"),
+        ZoneRefusal::SoldOut => (StatusCode::CONFLICT, "sold-out"),
+    }
+}
+
+impl From<RouteError> for AppError {
+    fn from(e: RouteError) -> Self {
+        use RouteError as R;
+        let detail = e.to_string();
+        match e {
+            R::Invalid(e) => e.into(),
+            R::UnknownVehicle => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unknown-vehicle",
+                Some("vehicle_id"),
+                detail,
+            ),
+            R::Zones {
+                refusal,
+                zones,
+                detail,
+            } => {
+                let (status, kind) = zone_refusal_problem(refusal);
+                AppError::Zones {
+                    status,
+                    kind,
+                    detail,
+                    zones,
+                }
+            }
+            R::UnknownRoute => AppError::not_found("route"),
+            R::QuoteUsed => problem(StatusCode::CONFLICT, "quote-used", None, detail),
+            R::QuoteExpired => problem(StatusCode::GONE, "quote-expired", None, detail),
+            R::VehicleRemoved => problem(
+                StatusCode::CONFLICT,
+                "vehicle-removed",
+                Some("quote_id"),
+                detail,
+            ),
+            R::KeyReused => problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency-key-reused",
+                Some("Idempotency-Key"),
+                detail,
+            ),
+            R::InsufficientFunds => LedgerError::InsufficientFunds.into(),
+            R::AlreadyCancelled => problem(StatusCode::CONFLICT, "already-cancelled", None, detail),
+            R::SlotStarted => problem(StatusCode::CONFLICT, "slot-started", None, detail),
+            R::Concurrent => problem(StatusCode::CONFLICT, "retry", None, detail),
+            R::Ledger(e) => e.into(),
+            R::Db(e) => e.into(),
+            R::Internal(what) => AppError::Internal(anyhow::anyhow!(what)),
+        }
+    }
+}
 
 // (end of buying)
 
