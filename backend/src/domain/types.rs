@@ -121,7 +121,6 @@ impl SlotStart {
 }
 
 /// Parse an RFC 3339 timestamp (for query and body fields).
-
 pub fn parse_instant(raw: &str) -> Result<DateTime<Utc>, String> {
     DateTime::parse_from_rfc3339(raw.trim())
         .map(|t| t.with_timezone(&Utc))
