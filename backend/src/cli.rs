@@ -181,7 +181,7 @@ pub fn main() -> ExitCode {
                         "worker metrics on http://{}/metrics",
                         listener.local_addr()?
                     );
-                    let app = crate::domain::monitoring::router(state.clone());
+                    let app = crate::api::monitoring::router(state.clone());
                     Some(tokio::spawn(async move {
                         let _ = axum::serve(listener, app).await;
                     }))

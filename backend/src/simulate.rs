@@ -734,7 +734,8 @@ pub async fn run_day_as(
         let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
         let keys: Vec<(String, DateTime<Utc>)> =
             jobs.iter().map(|j| (j.zone.clone(), start)).collect();
-        crate::domain::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
+        crate::domain::zone_hours::submit(&state.pool, &jobs, state.config.zone_hour_lease_s)
+            .await?;
         drop(jobs);
         phases.feeds_s += t.elapsed().as_secs_f64();
         // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
@@ -744,7 +745,7 @@ pub async fn run_day_as(
         let prev = unsettled.take();
         let t = std::time::Instant::now();
         let simulate = async {
-            let r = crate::domain::zone_hours::collect(state, run, &keys).await;
+            let r = crate::domain::zone_hours::collect(&state.pool, &state.clock, run, &keys).await;
             (r, t.elapsed().as_secs_f64())
         };
         let beside = async {
@@ -788,7 +789,7 @@ pub async fn run_day_as(
         tally.add(&plan, settled, progress);
     }
     let mut result = summarize(tally, t0.elapsed().as_secs_f64());
-    result.workers = crate::domain::zone_hours::by_worker(state, run).await?;
+    result.workers = crate::domain::zone_hours::by_worker(&state.pool, run).await?;
     result.phases = phases;
     Ok(result)
 }
@@ -1304,8 +1305,14 @@ async fn settle_hour(
         for zh in chain {
             let zc =
                 ZoneCode::parse(&zh.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-            let s = match crate::domain::settlement::settle_slot(state, &zc, st, "simulated day")
-                .await?
+            let s = match crate::domain::settlement::settle_slot(
+                &state.pool,
+                state.clock.now(),
+                &zc,
+                st,
+                "simulated day",
+            )
+            .await?
             {
                 crate::domain::settlement::Outcome::Settled(s)
                 | crate::domain::settlement::Outcome::AlreadySettled(s) => s,

@@ -92,7 +92,7 @@ pub fn api_router() -> Router<AppState> {
             }),
         )
         .route("/healthz", get(healthz))
-        .route("/metrics", get(crate::domain::monitoring::get_metrics))
+        .route("/metrics", get(crate::api::monitoring::get_metrics))
         .route("/api/v1/admin/clock", post(crate::api::clock::post_clock))
 }
 

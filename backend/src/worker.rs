@@ -12,11 +12,11 @@ use crate::state::AppState;
 
 async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
     match job.kind.as_str() {
-        FORECAST => crate::domain::forecasts::run_job(state, &job.payload)
+        FORECAST => crate::domain::forecasts::run_job(&state.pool, state.clock.now(), &job.payload)
             .await
             .map_err(|e| e.to_string()),
         crate::domain::zone_hours::ZONE_HOUR => {
-            crate::domain::zone_hours::run_job(state, &job.payload).await
+            crate::domain::zone_hours::run_job(&state.pool, &job.payload).await
         }
         other => Err(format!("unknown job kind {other}")),
     }
@@ -26,11 +26,11 @@ async fn execute(state: &AppState, job: &Job) -> Result<(), String> {
 pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
     let mut n = 0;
     while n < max {
-        let Some(job) = jobs::claim(state).await? else {
+        let Some(job) = jobs::claim(&state.pool, state.clock.now()).await? else {
             break;
         };
         let r = execute(state, &job).await;
-        jobs::finish(state, &job, r).await?;
+        jobs::finish(&state.pool, state.clock.now(), &job, r).await?;
         n += 1;
     }
     Ok(n)
@@ -38,12 +38,12 @@ pub async fn run_ready(state: &AppState, max: usize) -> AppResult<usize> {
 
 /// One worker tick: settle ended slots, expire old unclaimed rebates, run ready jobs.
 pub async fn tick(state: &AppState) -> AppResult<()> {
-    crate::domain::settlement::settle_due(state).await?;
-    crate::domain::settlement::expire_unclaimed(state).await?;
+    crate::domain::settlement::settle_due(&state.pool, state.clock.now()).await?;
+    crate::domain::settlement::expire_unclaimed(&state.pool, state.clock.now()).await?;
     let mut conn = state.pool.acquire().await?;
     crate::domain::quotes::release_expired(&mut conn, None, state.clock.now()).await?;
     drop(conn);
-    crate::domain::forecasts::enqueue_drifted(state).await?;
+    crate::domain::forecasts::enqueue_drifted(&state.pool, state.clock.now()).await?;
     run_ready(state, 50).await?;
     Ok(())
 }
@@ -75,13 +75,16 @@ pub async fn run_worker(state: AppState, stop: impl std::future::Future<Output =
                 .map(|n| n.get())
                 .unwrap_or(1);
             loop {
-                let ran = match crate::domain::zone_hours::run_ready(&state, parallel).await {
-                    Ok(n) => n,
-                    Err(e) => {
-                        tracing::warn!(error = %e, "zone-hour jobs failed");
-                        0
-                    }
-                };
+                let ran =
+                    match crate::domain::zone_hours::run_ready(&state.pool, &state.clock, parallel)
+                        .await
+                    {
+                        Ok(n) => n,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "zone-hour jobs failed");
+                            0
+                        }
+                    };
                 let pause = if ran > 0 { 0 } else { 100 };
                 tokio::select! {
                     _ = stop_rx.changed() => break,

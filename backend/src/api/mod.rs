@@ -10,8 +10,11 @@
 pub mod clock;
 pub mod error;
 pub mod extract;
+pub mod monitoring;
 pub mod openapi;
+pub mod policy;
 pub mod problems;
+pub mod settlement;
 pub mod simulate;
 
 use crate::state::AppState;
@@ -31,9 +34,9 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(domain::payments::routes())
         .merge(domain::entitlements::routes())
         .merge(domain::grants::routes())
-        .merge(domain::policy::routes())
+        .merge(policy::routes())
         .merge(domain::pricing::routes())
-        .merge(domain::settlement::routes())
+        .merge(settlement::routes())
         .merge(domain::reports::routes())
         .merge(domain::low_income::routes())
         .merge(domain::statements::routes())

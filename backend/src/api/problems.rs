@@ -196,4 +196,116 @@ impl From<FieldError> for AppError {
 // delay tables, jobs, zone-hours, settlement, monitoring.
 // ---------------------------------------------------------------------------------------------
 
+use crate::domain::delay_tables::DelayTableError;
+use crate::domain::forecasts::ForecastError;
+use crate::domain::settlement::SettlementError;
+use crate::domain::zone_hours::ZoneHourError;
+
+impl From<DelayTableError> for AppError {
+    fn from(e: DelayTableError) -> Self {
+        match e {
+            DelayTableError::Db(e) => e.into(),
+            DelayTableError::Internal(e) => AppError::Internal(e),
+            DelayTableError::Shared(e) => shared_delay_table_error(e),
+        }
+    }
+}
+
+/// The error of a delay table's single flight: the last holder gets it whole; the others the
+/// database's unavailability where it is one, else an internal error with its message.
+fn shared_delay_table_error(e: std::sync::Arc<DelayTableError>) -> AppError {
+    match std::sync::Arc::try_unwrap(e) {
+        Ok(e) => e.into(),
+        Err(e) => match &*e {
+            DelayTableError::Db(db) if db_unavailable(db) => AppError::Unavailable,
+            DelayTableError::Shared(inner) => shared_delay_table_error(inner.clone()),
+            other => AppError::Internal(anyhow::anyhow!("{other}")),
+        },
+    }
+}
+
+/// Whether a database error means the database is away (as `From<sqlx::Error> for AppError`
+/// decides: `AppError::Unavailable`).
+fn db_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_) => true,
+        sqlx::Error::Database(db) => matches!(
+            db.code().as_deref(),
+            Some("57P01" | "57P02" | "57P03" | "08000" | "08003" | "08006")
+        ),
+        _ => false,
+    }
+}
+
+impl From<ForecastError> for AppError {
+    fn from(e: ForecastError) -> Self {
+        match e {
+            ForecastError::Db(e) => e.into(),
+            ForecastError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+impl From<ZoneHourError> for AppError {
+    fn from(e: ZoneHourError) -> Self {
+        match e {
+            ZoneHourError::Db(e) => e.into(),
+            ZoneHourError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+impl From<SettlementError> for AppError {
+    fn from(e: SettlementError) -> Self {
+        let detail = e.to_string();
+        match e {
+            SettlementError::SlotOpen { .. } => {
+                problem(StatusCode::CONFLICT, "slot-open", Some("start"), detail)
+            }
+            SettlementError::UnknownSlot => AppError::not_found("slot"),
+            SettlementError::Ledger(e) => e.into(),
+            SettlementError::Db(e) => e.into(),
+            SettlementError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+use crate::domain::policy::PolicyError;
+
+/// Another concept's error carried whole through one of these concepts' services (`Upstream`):
+/// it keeps its own mapping (an `AppError` as it is, a database error or a refused field as
+/// always); anything else is internal.
+fn upstream(e: anyhow::Error) -> AppError {
+    let e = match e.downcast::<AppError>() {
+        Ok(e) => return e,
+        Err(e) => e,
+    };
+    let e = match e.downcast::<sqlx::Error>() {
+        Ok(e) => return e.into(),
+        Err(e) => e,
+    };
+    let e = match e.downcast::<FieldError>() {
+        Ok(e) => return e.into(),
+        Err(e) => e,
+    };
+    match e.downcast::<LedgerError>() {
+        Ok(e) => e.into(),
+        Err(e) => AppError::Internal(e),
+    }
+}
+
+impl From<PolicyError> for AppError {
+    fn from(e: PolicyError) -> Self {
+        match e {
+            PolicyError::Invalid(e) => e.into(),
+            PolicyError::UnknownZone => AppError::not_found("zone"),
+            PolicyError::Db(e) => e.into(),
+            PolicyError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
 // (end of controllers, pricing and settlement)

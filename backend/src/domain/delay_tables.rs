@@ -3,38 +3,66 @@
 
 use std::sync::Arc;
 
+use chrono::{DateTime, Utc};
+use sqlx::PgPool;
 use uuid::Uuid;
-
-use crate::api::error::{AppError, AppResult};
-use crate::state::AppState;
 
 pub use crate::domain::sweeps::{grid_sim_fingerprint, Cache, CachedTable, SweepParams};
 
-/// The delay table for `params`: from memory, else from the database, else computed with
-/// grid_sim (on the blocking pool) and stored. Concurrent callers of one key compute it once.
-pub async fn get_or_compute(state: &AppState, params: &SweepParams) -> AppResult<CachedTable> {
+/// Why a delay table could not be had.
+#[derive(Debug, thiserror::Error)]
+pub enum DelayTableError {
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+    /// The error of a computation several callers waited for (the cache's single flight), as
+    /// seen by a caller that is not its last holder.
+    #[error("{0}")]
+    Shared(Arc<DelayTableError>),
+}
+
+impl DelayTableError {
+    /// The error of a single flight: the last holder gets it whole, the others [`Self::Shared`].
+    pub fn shared(e: Arc<Self>) -> Self {
+        match Arc::try_unwrap(e) {
+            Ok(e) => e,
+            Err(e) => DelayTableError::Shared(e),
+        }
+    }
+}
+
+/// The delay table for `params`: from memory (`cache`), else from the database, else computed
+/// with grid_sim (on the blocking pool) and stored (created at `now`). Concurrent callers of one
+/// key compute it once.
+pub async fn get_or_compute(
+    pool: &PgPool,
+    cache: &Cache,
+    now: DateTime<Utc>,
+    params: &SweepParams,
+) -> Result<CachedTable, DelayTableError> {
     let key = params.key();
-    state
-        .delay_cache
-        .try_get_with(key.clone(), load_or_compute(state, params, key))
+    cache
+        .try_get_with(key.clone(), load_or_compute(pool, now, params, key))
         .await
-        .map_err(|e| e.shared())
+        .map_err(DelayTableError::shared)
 }
 
 async fn load_or_compute(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
     params: &SweepParams,
     key: String,
-) -> AppResult<CachedTable> {
+) -> Result<CachedTable, DelayTableError> {
     let row: Option<(Uuid, serde_json::Value, f64)> =
         sqlx::query_as("SELECT id, rows, compute_s FROM delay_tables WHERE params_key = $1")
             .bind(&key)
-            .fetch_optional(&state.pool)
+            .fetch_optional(pool)
             .await?;
     let (id, rows, compute_s) = match row {
         Some((id, rows, compute_s)) => {
             let rows: Vec<grid_sim::sweep::DelayRow> = serde_json::from_value(rows)
-                .map_err(|e| AppError::Internal(anyhow::anyhow!("stored delay table: {e}")))?;
+                .map_err(|e| anyhow::anyhow!("stored delay table: {e}"))?;
             (id, rows, compute_s)
         }
         None => {
@@ -42,7 +70,7 @@ async fn load_or_compute(
             let t0 = std::time::Instant::now();
             let rows = tokio::task::spawn_blocking(move || grid_sim::sweep::run_sweep(&spec))
                 .await
-                .map_err(|e| AppError::Internal(e.into()))?;
+                .map_err(anyhow::Error::from)?;
             let compute_s = t0.elapsed().as_secs_f64();
             tracing::info!(
                 runs = params.flows.len()
@@ -61,14 +89,14 @@ async fn load_or_compute(
             .bind(serde_json::to_value(params).unwrap())
             .bind(serde_json::to_value(&rows).unwrap())
             .bind(compute_s)
-            .bind(state.clock.now())
-            .fetch_one(&state.pool)
+            .bind(now)
+            .fetch_one(pool)
             .await?;
             (stored, rows, compute_s)
         }
     };
     let table = market_sim::DelayTable::from_grid_rows(&rows)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("delay table: {e}")))?;
+        .map_err(|e| anyhow::anyhow!("delay table: {e}"))?;
     Ok(CachedTable {
         id,
         table: Arc::new(table),

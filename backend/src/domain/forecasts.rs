@@ -12,9 +12,19 @@
 use chrono::{DateTime, Utc};
 use serde_json::json;
 
-use crate::api::error::{AppError, AppResult};
+use sqlx::PgPool;
+
 use crate::domain::jobs;
-use crate::state::AppState;
+
+/// Why a forecast could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ForecastError {
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// A malformed job, a failed grid_sim run or a panicked blocking task.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 /// Seeds of a forecast (mean over seeds of per-run medians).
 pub const SEEDS: [u64; 3] = [1, 2, 3];
@@ -32,7 +42,7 @@ pub async fn enqueue(
     zone: &str,
     start: DateTime<Utc>,
     now: DateTime<Utc>,
-) -> AppResult<bool> {
+) -> Result<bool, sqlx::Error> {
     jobs::enqueue(
         conn,
         jobs::FORECAST,
@@ -48,9 +58,8 @@ pub async fn enqueue(
 /// last forecast, or whose granted vehicles changed (the first forecast is queued when the slot is published). Run by the worker each
 /// tick, so that purchases and cancellations never wait for it: one query finds the drifted slots,
 /// and each is queued by [`enqueue`] (few per tick). Returns how many jobs were queued.
-pub async fn enqueue_drifted(state: &AppState) -> AppResult<u64> {
-    let now = state.clock.now();
-    let mut conn = state.pool.acquire().await?;
+pub async fn enqueue_drifted(pool: &PgPool, now: DateTime<Utc>) -> Result<u64, sqlx::Error> {
+    let mut conn = pool.acquire().await?;
     let drifted: Vec<(String, DateTime<Utc>)> = sqlx::query_as(
         "SELECT s.zone, s.start_at
          FROM slots s JOIN slot_forecasts f ON f.zone = s.zone AND f.start_at = s.start_at
@@ -85,14 +94,18 @@ struct SlotDemand {
     granted_3: i32,
 }
 
-/// Run one forecast job.
-pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult<()> {
+/// Run one forecast job (the forecast is stamped `now`).
+pub async fn run_job(
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    payload: &serde_json::Value,
+) -> Result<(), ForecastError> {
     let zone = payload["zone"]
         .as_str()
-        .ok_or_else(|| AppError::Internal(anyhow::anyhow!("forecast job without zone")))?
+        .ok_or_else(|| anyhow::anyhow!("forecast job without zone"))?
         .to_string();
-    let start: DateTime<Utc> = serde_json::from_value(payload["start"].clone())
-        .map_err(|e| AppError::Internal(e.into()))?;
+    let start: DateTime<Utc> =
+        serde_json::from_value(payload["start"].clone()).map_err(anyhow::Error::from)?;
     let row = sqlx::query_as::<_, SlotDemand>(
         "SELECT sold, granted, expected_trips, flow_veh_h, tau,
                 (SELECT count(*) FILTER (WHERE level = 1) FROM granted_levels($1, $2))::int AS granted_1,
@@ -102,7 +115,7 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     )
     .bind(&zone)
     .bind(start)
-    .fetch_optional(&state.pool)
+    .fetch_optional(pool)
     .await?;
     let Some(row) = row else { return Ok(()) };
     let flow = row.flow_veh_h;
@@ -113,7 +126,7 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     let gamma = (row.sold as f64 / trips as f64).clamp(MIN_GAMMA, 0.95);
     let tau = row.tau;
     let controller = {
-        let mut conn = state.pool.acquire().await?;
+        let mut conn = pool.acquire().await?;
         crate::domain::policy::load(&mut conn, &zone)
             .await?
             .controller
@@ -133,9 +146,9 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> AppResult
     .bind(f.entitled_s_per_km)
     .bind(f.non_entitled_s_per_km)
     .bind(f.without_pass_s_per_km)
-    .bind(state.clock.now())
+    .bind(now)
     .bind(row.granted)
-    .execute(&state.pool)
+    .execute(pool)
     .await?;
     Ok(())
 }
@@ -149,7 +162,7 @@ pub async fn compute(
     tau: f64,
     controller: &str,
     granted: [f64; 3],
-) -> AppResult<grid_sim::Forecast> {
+) -> Result<grid_sim::Forecast, ForecastError> {
     let base = grid_sim::SimConfig {
         rows: 3,
         cols: 3,
@@ -162,13 +175,13 @@ pub async fn compute(
     if granted.iter().any(|g| *g > 0.0) {
         return tokio::task::spawn_blocking(move || with_grants(base, granted))
             .await
-            .map_err(|e| AppError::Internal(e.into()))?
-            .map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")));
+            .map_err(anyhow::Error::from)?
+            .map_err(|e| anyhow::anyhow!("grid_sim: {e}").into());
     }
     tokio::task::spawn_blocking(move || grid_sim::forecast_with(&base, &SEEDS))
         .await
-        .map_err(|e| AppError::Internal(e.into()))?
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("grid_sim: {e}")))
+        .map_err(anyhow::Error::from)?
+        .map_err(|e| anyhow::anyhow!("grid_sim: {e}").into())
 }
 
 /// The forecast with granted vehicles at their levels: passes (`base.gamma`) and level-1 grants

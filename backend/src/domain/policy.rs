@@ -1,18 +1,34 @@
 //! Zone policies: scenario, tau / gamma (or "let the optimizer choose"), city share, peak flow,
 //! an optional cap on the non-entitled delay increase, and per-hour demand overrides.
 
-use axum::extract::State;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath};
 use crate::domain::audit;
-use crate::domain::auth::Admin;
-use crate::domain::zones::{parse_zone_path, zone_exists};
-use crate::domain::ZoneCode;
-use crate::state::AppState;
+use crate::domain::zones::zone_exists;
+use crate::domain::{FieldError, ZoneCode};
+
+/// Why a zone policy was not read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error("zone not found")]
+    UnknownZone,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// The error of another concept's service (the audit log, zones), kept whole for its own
+    /// mapping (`crate::api::problems`).
+    #[error(transparent)]
+    Upstream(anyhow::Error),
+}
+
+impl PolicyError {
+    pub(crate) fn upstream(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        PolicyError::Upstream(anyhow::Error::new(e))
+    }
+}
 
 /// Trips per hour through a 3x3 zone are 12 entrances x flow per entrance.
 pub const ENTRANCES_PER_ZONE: f64 = market_sim::day::ENTRANCES_PER_ZONE;
@@ -154,14 +170,14 @@ pub struct PolicyUpsert {
     pub low_income_discount_pct: Option<i16>,
 }
 
-pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
+pub fn validate(req: &PolicyUpsert) -> Result<(), FieldError> {
     let unit = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
     if !(1..=3).contains(&req.scenario) {
-        return Err(AppError::invalid("scenario", "scenario is 1, 2 or 3"));
+        return Err(FieldError::new("scenario", "scenario is 1, 2 or 3"));
     }
     if let Some(t) = req.tau {
         if !unit(t) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "tau",
                 "tau is between 0 and 1 (or null to optimize)",
             ));
@@ -169,14 +185,14 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(g) = req.target_gamma {
         if !(g.is_finite() && (0.0..1.0).contains(&g)) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "target_gamma",
                 "target_gamma is at least 0 and below 1 (or null to optimize)",
             ));
         }
     }
     if !unit(req.city_share) {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "city_share",
             "city_share is between 0 and 1",
         ));
@@ -185,14 +201,14 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
         && req.peak_flow_veh_h > 0.0
         && req.peak_flow_veh_h <= 2000.0)
     {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "peak_flow_veh_h",
             "peak_flow_veh_h is above 0 and at most 2000 vehicles per hour and entrance",
         ));
     }
     if let Some(c) = req.max_non_entitled_delay_increase_pct {
         if !(c.is_finite() && (0.0..=1000.0).contains(&c)) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "max_non_entitled_delay_increase_pct",
                 "the cap is 0 to 1000 %",
             ));
@@ -200,7 +216,7 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(c) = &req.controller {
         if !matches!(c.as_str(), "priority-pass" | "pressure-pass") {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "controller",
                 "controller is pressure-pass or priority-pass",
             ));
@@ -208,13 +224,13 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(x) = req.express_share {
         if !(x.is_finite() && (0.0..=0.4).contains(&x)) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "express_share",
                 "express_share is 0 (no express tier) to 0.4",
             ));
         }
         if x > 0.0 && req.target_gamma.is_some_and(|g| g + x >= 0.95) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "express_share",
                 "target_gamma + express_share must stay below 0.95",
             ));
@@ -222,7 +238,7 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(w) = req.express_weight {
         if !(w.is_finite() && (1.0..=10.0).contains(&w)) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "express_weight",
                 "express_weight is 1 to 10 (the standard tier's is 1)",
             ));
@@ -230,7 +246,7 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(p) = req.low_income_discount_pct {
         if !(0..=100).contains(&p) {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "low_income_discount_pct",
                 "low_income_discount_pct is 0 to 100",
             ));
@@ -238,7 +254,7 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
     }
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "hourly_flow_veh_h",
                 "give 24 hourly flows (null entries follow the profile)",
             ));
@@ -246,7 +262,7 @@ pub fn validate(req: &PolicyUpsert) -> AppResult<()> {
         for (i, v) in h.iter().enumerate() {
             if let Some(v) = v {
                 if !(v.is_finite() && *v >= 0.0 && *v <= 2000.0) {
-                    return Err(AppError::invalid(
+                    return Err(FieldError::new(
                         format!("hourly_flow_veh_h[{i}]"),
                         "a flow is 0 to 2000 vehicles per hour and entrance",
                     ));
@@ -274,7 +290,8 @@ struct PolicyRow {
     low_income_discount_pct: i16,
 }
 
-pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> {
+/// The policy of `zone` (its defaults when it has none).
+pub async fn load(conn: &mut PgConnection, zone: &str) -> Result<ZonePolicy, sqlx::Error> {
     let r = sqlx::query_as::<_, PolicyRow>("SELECT * FROM zone_policies WHERE zone = $1")
         .bind(zone)
         .fetch_optional(&mut *conn)
@@ -299,18 +316,33 @@ pub async fn load(conn: &mut PgConnection, zone: &str) -> AppResult<ZonePolicy> 
     })
 }
 
-/// Write a policy (validated) and audit it.
+/// The policy of a known zone.
+pub async fn get(pool: &PgPool, zone: &ZoneCode) -> Result<ZonePolicy, PolicyError> {
+    let mut conn = pool.acquire().await?;
+    if !zone_exists(&mut conn, zone)
+        .await
+        .map_err(PolicyError::upstream)?
+    {
+        return Err(PolicyError::UnknownZone);
+    }
+    Ok(load(&mut conn, zone.as_str()).await?)
+}
+
+/// Write a policy (validated) and audit it (at `now`).
 pub async fn save(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
     actor: &crate::domain::auth::CurrentUser,
     zone: &ZoneCode,
     req: &PolicyUpsert,
-) -> AppResult<ZonePolicy> {
+) -> Result<ZonePolicy, PolicyError> {
     validate(req)?;
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
-    if !zone_exists(&mut tx, zone).await? {
-        return Err(AppError::not_found("zone"));
+    let mut tx = pool.begin().await?;
+    if !zone_exists(&mut tx, zone)
+        .await
+        .map_err(PolicyError::upstream)?
+    {
+        return Err(PolicyError::UnknownZone);
     }
     sqlx::query(
         "INSERT INTO zone_policies (zone, scenario, tau, target_gamma, city_share, peak_flow_veh_h, max_non_entitled_delay_increase_pct, hourly_flow_veh_h, updated_at, controller, express_share, express_weight, low_income_discount_pct)
@@ -342,41 +374,8 @@ pub async fn save(
         "peak_flow_veh_h": req.peak_flow_veh_h, "max_non_entitled_delay_increase_pct": req.max_non_entitled_delay_increase_pct,
         "hourly_flow_veh_h": req.hourly_flow_veh_h, "controller": req.controller,
         "express_share": req.express_share, "express_weight": req.express_weight,
-        "low_income_discount_pct": req.low_income_discount_pct}), now).await?;
+        "low_income_discount_pct": req.low_income_discount_pct}), now).await.map_err(PolicyError::upstream)?;
     let p = load(&mut tx, zone.as_str()).await?;
     tx.commit().await?;
     Ok(p)
-}
-
-#[utoipa::path(put, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)), request_body = PolicyUpsert,
-    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn put_policy(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(code): ApiPath<String>,
-    ApiJson(req): ApiJson<PolicyUpsert>,
-) -> AppResult<axum::Json<ZonePolicy>> {
-    let zone = parse_zone_path(&code)?;
-    Ok(axum::Json(save(&state, &admin, &zone, &req).await?))
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/zones/{code}/policy", tag = "admin", params(("code" = String, Path)),
-    responses((status = 200, body = ZonePolicy), (status = 404, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem, description = "`code` is not a zone code")), security(("bearer" = [])))]
-pub async fn get_policy(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-    ApiPath(code): ApiPath<String>,
-) -> AppResult<axum::Json<ZonePolicy>> {
-    let zone = parse_zone_path(&code)?;
-    let mut conn = state.pool.acquire().await?;
-    if !zone_exists(&mut conn, &zone).await? {
-        return Err(AppError::not_found("zone"));
-    }
-    Ok(axum::Json(load(&mut conn, zone.as_str()).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new().routes(routes!(put_policy, get_policy))
 }

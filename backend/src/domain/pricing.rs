@@ -269,7 +269,13 @@ pub async fn create_run(
         if !by_controller.contains_key(&p.controller) {
             let params = crate::domain::sweeps::SweepParams::chosen(state.config.sweep)
                 .for_controller(&p.controller);
-            let t = delay_tables::get_or_compute(state, &params).await?;
+            let t = delay_tables::get_or_compute(
+                &state.pool,
+                &state.delay_cache,
+                state.clock.now(),
+                &params,
+            )
+            .await?;
             by_controller.insert(p.controller.clone(), t);
         }
     }
@@ -705,7 +711,9 @@ pub async fn market_view(
     let p = policy::load(&mut conn, zone.as_str()).await?;
     drop(conn);
     let table = delay_tables::get_or_compute(
-        state,
+        &state.pool,
+        &state.delay_cache,
+        state.clock.now(),
         &crate::domain::sweeps::SweepParams::chosen(state.config.sweep)
             .for_controller(&p.controller),
     )

@@ -96,7 +96,7 @@ pub async fn payout_report(
     to: DateTime<Utc>,
     zone: Option<&str>,
 ) -> AppResult<PayoutReport> {
-    let rows = settlement::list(state, from, to, zone).await?;
+    let rows = settlement::list(&state.pool, from, to, zone).await?;
     let totals = PayoutTotals {
         revenue_cents: rows.iter().map(|r| r.revenue_cents).sum(),
         passes: rows.iter().map(|r| r.passes as i64).sum(),

@@ -16,22 +16,34 @@
 //! When the discounts exceed the city's part, the city's net for the zone-hour is negative (it
 //! funds the difference from its other revenue) and the note says so; the pool never shrinks.
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use std::collections::HashMap;
 
 use chrono::{DateTime, Duration, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::ApiJson;
-use crate::domain::auth::Admin;
-use crate::domain::ledger::{self, Account, SystemAccount, TxKind};
+use crate::domain::ledger::{self, Account, LedgerError, SystemAccount, TxKind};
 use crate::domain::{Plate, SlotStart, ZoneCode};
 use crate::infra::db::is_unique_violation;
-use crate::state::AppState;
+
+/// Why a zone-hour was not settled.
+#[derive(Debug, thiserror::Error)]
+pub enum SettlementError {
+    /// The hour has not ended by the service clock; `end` is when it does.
+    #[error("this hour ends at {}; settle it after", .end.to_rfc3339())]
+    SlotOpen { end: DateTime<Utc> },
+    /// No such slot.
+    #[error("slot not found")]
+    UnknownSlot,
+    #[error(transparent)]
+    Ledger(#[from] LedgerError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// A stored zone or hour that does not parse.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 /// Days an unclaimed rebate waits for its plate to be registered.
 pub const UNCLAIMED_DAYS: i64 = 90;
@@ -86,16 +98,16 @@ pub enum Outcome {
     AlreadySettled(Settlement),
 }
 
-/// Settle one slot (it must have ended by the service clock).
+/// Settle one slot (it must have ended by the service clock, `now`).
 pub async fn settle_slot(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
     zone: &ZoneCode,
     start: SlotStart,
     by: &str,
-) -> AppResult<Outcome> {
-    let now = state.clock.now();
+) -> Result<Outcome, SettlementError> {
     ensure_ended(start, now)?;
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let sales = match load_zone_hour(&mut tx, zone, start).await? {
         ZoneHourState::Open(sales) => sales,
         ZoneHourState::Settled(existing) => return Ok(Outcome::AlreadySettled(existing)),
@@ -125,7 +137,7 @@ pub async fn settle_slot(
             )
             .bind(zone.as_str())
             .bind(start.at())
-            .fetch_one(&state.pool)
+            .fetch_one(pool)
             .await?;
             return Ok(Outcome::AlreadySettled(existing));
         }
@@ -151,17 +163,9 @@ pub async fn settle_slot(
 }
 
 /// A slot is settled only after it ends by the service clock.
-fn ensure_ended(start: SlotStart, now: DateTime<Utc>) -> AppResult<()> {
+fn ensure_ended(start: SlotStart, now: DateTime<Utc>) -> Result<(), SettlementError> {
     if start.end() > now {
-        return Err(AppError::Conflict {
-            status: StatusCode::CONFLICT,
-            kind: "slot-open",
-            detail: format!(
-                "this hour ends at {}; settle it after",
-                start.end().to_rfc3339()
-            ),
-            field: Some("start".into()),
-        });
+        return Err(SettlementError::SlotOpen { end: start.end() });
     }
     Ok(())
 }
@@ -192,7 +196,7 @@ async fn load_zone_hour(
     tx: &mut PgConnection,
     zone: &ZoneCode,
     start: SlotStart,
-) -> AppResult<ZoneHourState> {
+) -> Result<ZoneHourState, SettlementError> {
     let share = sqlx::query_scalar::<_, f64>(
         "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
     )
@@ -201,7 +205,7 @@ async fn load_zone_hour(
     .fetch_optional(&mut *tx)
     .await?;
     let Some(share) = share else {
-        return Err(AppError::not_found("slot"));
+        return Err(SettlementError::UnknownSlot);
     };
     if let Some(existing) = sqlx::query_as::<_, Settlement>(
         "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
@@ -299,7 +303,7 @@ async fn post_discount_funding(
     memo: &str,
     now: DateTime<Utc>,
     discount: i64,
-) -> AppResult<()> {
+) -> Result<(), LedgerError> {
     if discount <= 0 {
         return Ok(());
     }
@@ -325,7 +329,7 @@ async fn post_discount_funding(
 async fn verified_owners(
     tx: &mut PgConnection,
     plates: &[String],
-) -> AppResult<HashMap<String, Uuid>> {
+) -> Result<HashMap<String, Uuid>, sqlx::Error> {
     Ok(sqlx::query_as::<_, (String, Uuid)>(
         "SELECT plate, user_id FROM vehicles WHERE plate = ANY($1) AND removed_at IS NULL AND verified_at IS NOT NULL",
     )
@@ -445,7 +449,7 @@ async fn post_settlement_ledger(
     now: DateTime<Utc>,
     pool: i64,
     rebates: &Rebates,
-) -> AppResult<()> {
+) -> Result<(), LedgerError> {
     if pool <= 0 {
         return Ok(());
     }
@@ -484,7 +488,7 @@ async fn insert_rebates(
     settlement_id: Uuid,
     rows: &[RebateRow],
     now: DateTime<Utc>,
-) -> AppResult<()> {
+) -> Result<(), sqlx::Error> {
     let r_plates: Vec<&str> = rows.iter().map(|r| r.plate.as_str()).collect();
     let r_users: Vec<Option<Uuid>> = rows.iter().map(|r| r.user_id).collect();
     let r_amounts: Vec<i64> = rows.iter().map(|r| r.amount_cents).collect();
@@ -505,25 +509,23 @@ async fn insert_rebates(
     Ok(())
 }
 
-/// Settle every slot that has ended and is not settled yet (the worker's job).
 /// The zone-hours due for settlement at `$1` (slots `s`): ended, on sale or with sales, and not
 /// settled yet. The worker settles them; `/metrics` reports how many wait and for how long.
 pub const DUE_SQL: &str = "s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at)";
 
-pub async fn settle_due(state: &AppState) -> AppResult<usize> {
-    let now = state.clock.now();
+/// Settle every slot that has ended and is not settled yet (the worker's job).
+pub async fn settle_due(pool: &PgPool, now: DateTime<Utc>) -> Result<usize, SettlementError> {
     let due = sqlx::query_as::<_, (String, DateTime<Utc>)>(&format!(
         "SELECT s.zone, s.start_at FROM slots s WHERE {DUE_SQL} ORDER BY s.start_at LIMIT 500"
     ))
     .bind(now)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
     let mut n = 0;
     for (zone, start_at) in due {
-        let zone = ZoneCode::parse(&zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start = SlotStart::from_datetime(start_at)
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        if let Outcome::Settled(_) = settle_slot(state, &zone, start, "worker").await? {
+        let zone = ZoneCode::parse(&zone).map_err(|e| anyhow::anyhow!(e))?;
+        let start = SlotStart::from_datetime(start_at).map_err(|e| anyhow::anyhow!(e))?;
+        if let Outcome::Settled(_) = settle_slot(pool, now, &zone, start, "worker").await? {
             n += 1;
         }
     }
@@ -537,7 +539,7 @@ pub async fn claim_unclaimed(
     user_id: Uuid,
     plate: &Plate,
     now: DateTime<Utc>,
-) -> AppResult<i64> {
+) -> Result<i64, LedgerError> {
     let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
         .bind(plate.as_str())
         .bind(now - Duration::days(UNCLAIMED_DAYS))
@@ -573,10 +575,9 @@ pub async fn claim_unclaimed(
     Ok(total)
 }
 
-/// Unclaimed rebates older than 90 days revert to the city.
-pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+/// Unclaimed rebates older than 90 days (at `now`) revert to the city.
+pub async fn expire_unclaimed(pool: &PgPool, now: DateTime<Utc>) -> Result<i64, LedgerError> {
+    let mut tx = pool.begin().await?;
     let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
     if rows.is_empty() {
         return Ok(0);
@@ -606,65 +607,14 @@ pub async fn expire_unclaimed(state: &AppState) -> AppResult<i64> {
     Ok(total)
 }
 
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct SettleRequest {
-    #[schema(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
-    pub zone: String,
-    /// The start of the zone-hour to settle, RFC 3339 on the full hour.
-    #[schema(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
-    )]
-    pub start: String,
-}
-
-#[utoipa::path(post, path = "/api/v1/admin/settlements", tag = "settlement", request_body = SettleRequest,
-    responses((status = 201, body = Settlement), (status = 409, body = crate::api::error::Problem), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_settlement(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiJson(req): ApiJson<SettleRequest>,
-) -> AppResult<(StatusCode, axum::Json<Settlement>)> {
-    let zone = ZoneCode::parse(&req.zone).map_err(|e| AppError::invalid("zone", e))?;
-    let start = SlotStart::parse(&req.start).map_err(|e| AppError::invalid("start", e))?;
-    match settle_slot(&state, &zone, start, &admin.email).await? {
-        Outcome::Settled(s) => {
-            let mut conn = state.pool.acquire().await?;
-            crate::domain::audit::record(
-                &mut conn,
-                &admin,
-                "settlement.run",
-                &format!("{zone}@{}", start.at().to_rfc3339()),
-                serde_json::json!({"revenue_cents": s.revenue_cents, "pool_cents": s.pool_cents}),
-                state.clock.now(),
-            )
-            .await?;
-            Ok((StatusCode::CREATED, axum::Json(s)))
-        }
-        Outcome::AlreadySettled(s) => Err(AppError::conflict(
-            "already-settled",
-            format!(
-                "this zone-hour was settled at {} by {}",
-                s.created_at.to_rfc3339(),
-                s.settled_by
-            ),
-        )),
-    }
-}
-
+/// The settlements of the zone-hours starting in `[from, to)`, of `zone` (None: every zone).
 pub async fn list(
-    state: &AppState,
+    pool: &PgPool,
     from: DateTime<Utc>,
     to: DateTime<Utc>,
     zone: Option<&str>,
-) -> AppResult<Vec<Settlement>> {
-    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(&state.pool).await?)
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new().routes(routes!(post_settlement))
+) -> Result<Vec<Settlement>, sqlx::Error> {
+    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(pool).await?)
 }
 
 #[cfg(test)]

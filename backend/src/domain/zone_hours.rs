@@ -14,11 +14,21 @@ use std::time::Duration;
 
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
 use crate::domain::jobs::{self, Job};
-use crate::state::AppState;
+use crate::infra::clock::Clock;
+
+/// Why the zone-hours of a simulated day could not be queued, run or read.
+#[derive(Debug, thiserror::Error)]
+pub enum ZoneHourError {
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// A result that does not parse, or a panicked task.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
 
 /// The job kind.
 pub const ZONE_HOUR: &str = "zone_hour";
@@ -59,13 +69,16 @@ pub struct ZoneHourTrips {
 
 /// Queue the zone-hours of one hour (one transaction). `lease_s`: a claim not finished in that
 /// time is retaken by another process.
-pub async fn submit(state: &AppState, jobs_: &[ZoneHourJob], lease_s: i32) -> AppResult<()> {
+pub async fn submit(
+    pool: &PgPool,
+    jobs_: &[ZoneHourJob],
+    lease_s: i32,
+) -> Result<(), ZoneHourError> {
     let now = Utc::now();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     for j in jobs_ {
         let key = format!("{}/{}/{}", j.run, j.zone, j.start.to_rfc3339());
-        let payload =
-            serde_json::to_value(j).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        let payload = serde_json::to_value(j).map_err(|e| anyhow::anyhow!(e))?;
         jobs::enqueue_leased(&mut tx, ZONE_HOUR, &key, payload, now, now, lease_s).await?;
     }
     tx.commit().await?;
@@ -73,7 +86,7 @@ pub async fn submit(state: &AppState, jobs_: &[ZoneHourJob], lease_s: i32) -> Ap
 }
 
 /// Run a claimed zone-hour job (on the blocking pool) and store its result once.
-pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<(), String> {
+pub async fn run_job(pool: &PgPool, payload: &serde_json::Value) -> Result<(), String> {
     let ZoneHourJob {
         run,
         zone,
@@ -104,34 +117,38 @@ pub async fn run_job(state: &AppState, payload: &serde_json::Value) -> Result<()
     .bind(json(&pp)?)
     .bind(json(&mp)?)
     .bind(Utc::now())
-    .execute(&state.pool)
+    .execute(pool)
     .await
     .map_err(|e| e.to_string())?;
     Ok(())
 }
 
-async fn run_claimed(state: AppState, job: Job) -> AppResult<()> {
-    let r = run_job(&state, &job.payload).await;
-    jobs::finish(&state, &job, r).await
+async fn run_claimed(pool: PgPool, clock: Clock, job: Job) -> Result<(), sqlx::Error> {
+    let r = run_job(&pool, &job.payload).await;
+    jobs::finish(&pool, clock.now(), &job, r).await
 }
 
 /// Claim and run zone-hour jobs until none is ready; at most `parallel` at a time. Returns how
 /// many ran. Used by `backend worker` and by the day's own process.
-pub async fn run_ready(state: &AppState, parallel: usize) -> AppResult<usize> {
+pub async fn run_ready(
+    pool: &PgPool,
+    clock: &Clock,
+    parallel: usize,
+) -> Result<usize, ZoneHourError> {
     let mut n = 0;
     let mut running = tokio::task::JoinSet::new();
     loop {
         while running.len() < parallel.max(1) {
-            match jobs::claim_of(state, Some(ZONE_HOUR)).await? {
+            match jobs::claim_of(pool, clock.now(), Some(ZONE_HOUR)).await? {
                 Some(job) => {
-                    running.spawn(run_claimed(state.clone(), job));
+                    running.spawn(run_claimed(pool.clone(), clock.clone(), job));
                     n += 1;
                 }
                 None => break,
             }
         }
         match running.join_next().await {
-            Some(r) => r.map_err(|e| AppError::Internal(e.into()))??,
+            Some(r) => r.map_err(anyhow::Error::from)??,
             None => return Ok(n),
         }
     }
@@ -140,10 +157,11 @@ pub async fn run_ready(state: &AppState, parallel: usize) -> AppResult<usize> {
 /// Work on the queue until every zone-hour of `keys` (zone, hour start) of `run` has a result,
 /// then read them (and clear their bulk: the rows stay as the record of who did each).
 pub async fn collect(
-    state: &AppState,
+    pool: &PgPool,
+    clock: &Clock,
     run: Uuid,
     keys: &[(String, DateTime<Utc>)],
-) -> AppResult<HashMap<(String, DateTime<Utc>), ZoneHourTrips>> {
+) -> Result<HashMap<(String, DateTime<Utc>), ZoneHourTrips>, ZoneHourError> {
     let parallel = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -157,13 +175,13 @@ pub async fn collect(
         .bind(run)
         .bind(&zones)
         .bind(&starts)
-        .fetch_one(&state.pool)
+        .fetch_one(pool)
         .await?;
         if done as usize >= keys.len() {
             break;
         }
         // Help with the queue; when nothing is claimable, other processes hold the rest.
-        if run_ready(state, parallel).await? == 0 {
+        if run_ready(pool, clock, parallel).await? == 0 {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
@@ -174,7 +192,7 @@ pub async fn collect(
         pp: serde_json::Value,
         mp: serde_json::Value,
     }
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     let rows = sqlx::query_as::<_, Row>(
         "SELECT r.zone, r.start_at, r.pp, r.mp FROM zone_hour_results r
            JOIN UNNEST($2::text[], $3::timestamptz[]) AS k(zone, start_at) ON r.zone = k.zone AND r.start_at = k.start_at
@@ -196,7 +214,7 @@ pub async fn collect(
     .await?;
     tx.commit().await?;
     let parse = |v: serde_json::Value| {
-        serde_json::from_value::<Vec<Trip>>(v).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))
+        serde_json::from_value::<Vec<Trip>>(v).map_err(|e| ZoneHourError::from(anyhow::anyhow!(e)))
     };
     let mut out = HashMap::new();
     for r in rows {
@@ -212,12 +230,12 @@ pub async fn collect(
 }
 
 /// Zone-hours done per worker (`host:pid`) in `run`.
-pub async fn by_worker(state: &AppState, run: Uuid) -> AppResult<BTreeMap<String, i64>> {
+pub async fn by_worker(pool: &PgPool, run: Uuid) -> Result<BTreeMap<String, i64>, sqlx::Error> {
     let rows = sqlx::query_as::<_, (String, i64)>(
         "SELECT worker, count(*) FROM zone_hour_results WHERE run_id = $1 GROUP BY worker ORDER BY worker",
     )
     .bind(run)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
     Ok(rows.into_iter().collect())
 }
@@ -232,8 +250,8 @@ pub struct Progress {
 
 /// The zone-hours of `run`: done per worker (their results), in progress per worker (claimed
 /// jobs whose lease runs), queued.
-pub async fn progress(state: &AppState, run: Uuid) -> AppResult<Progress> {
-    let done = by_worker(state, run).await?;
+pub async fn progress(pool: &PgPool, run: Uuid) -> Result<Progress, sqlx::Error> {
+    let done = by_worker(pool, run).await?;
     let prefix = format!("{run}/%");
     let pending = sqlx::query_as::<_, (crate::domain::JobStatus, Option<String>, i64)>(
         "SELECT status, claimed_by, count(*) FROM jobs
@@ -242,7 +260,7 @@ pub async fn progress(state: &AppState, run: Uuid) -> AppResult<Progress> {
     )
     .bind(ZONE_HOUR)
     .bind(&prefix)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
     let mut running: BTreeMap<String, i64> = BTreeMap::new();
     let mut queued = 0;

@@ -455,11 +455,13 @@ pub async fn zone_day(
     };
     let now = state.clock.now();
     let (day0, day1) = state.config.city_tz.day_range(date);
-    let settled: Vec<_> = crate::domain::settlement::list(&state, day0, day1, Some(&zone.code))
-        .await?
-        .into_iter()
-        .map(|s| s.start)
-        .collect();
+    let settled: Vec<_> =
+        crate::domain::settlement::list(&state.pool, day0, day1, Some(&zone.code))
+            .await
+            .map_err(crate::api::error::AppError::from)?
+            .into_iter()
+            .map(|s| s.start)
+            .collect();
     let ended = slots
         .iter()
         .filter(|s| s.end <= now)

@@ -749,8 +749,9 @@ pub async fn save_policy(
         })
     })();
     let result = match parsed {
-        Ok(req) => crate::domain::policy::save(&state, &u, &zone, &req)
+        Ok(req) => crate::domain::policy::save(&state.pool, state.clock.now(), &u, &zone, &req)
             .await
+            .map_err(AppError::from)
             .map_err(|e| match e {
                 e @ (AppError::Invalid { .. } | AppError::Conflict { .. }) => {
                     Ok(FormError::from_app(&e))
@@ -840,7 +841,16 @@ pub async fn settle(
     let Ok(start) = SlotStart::parse(&f.start) else {
         return Ok(back_err("Choose an hour that has ended.".into()));
     };
-    match crate::domain::settlement::settle_slot(&state, &zone, start, &u.email).await {
+    match crate::domain::settlement::settle_slot(
+        &state.pool,
+        state.clock.now(),
+        &zone,
+        start,
+        &u.email,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(_) => {
             let d = state.config.city_tz.date_of(start.at());
             Ok(see_other(&format!(

@@ -175,7 +175,9 @@ async fn page(
             .await
             .map_err(crate::api::error::AppError::from)?;
     let progress = match &run {
-        Some(r) => crate::domain::zone_hours::progress(state, r.id).await?,
+        Some(r) => crate::domain::zone_hours::progress(&state.pool, r.id)
+            .await
+            .map_err(crate::api::error::AppError::from)?,
         None => crate::domain::zone_hours::Progress::default(),
     };
     let run = run.map(|r| {

@@ -122,7 +122,8 @@ async fn local_days_across_daylight_saving_changes_price_23_and_25_local_hours()
     let z1 = ZoneCode::parse("Z1").unwrap();
     for s in &ones {
         backend::domain::settlement::settle_slot(
-            &app.state,
+            &app.state.pool,
+            app.state.clock.now(),
             &z1,
             SlotStart::from_datetime(*s).unwrap(),
             "test",

@@ -304,7 +304,7 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     );
     // The worker does not settle it again.
     assert!(
-        backend::domain::settlement::settle_due(&app.state)
+        backend::domain::settlement::settle_due(&app.state.pool, app.state.clock.now())
             .await
             .unwrap()
             >= 1,
@@ -422,9 +422,10 @@ async fn policy_pricing_publish_buy_detect_settle_report_reconciles_to_the_cent(
     }
     // After 90 days, UNREG2's share reverts to the city.
     app.set_clock(start + chrono::Duration::days(91));
-    let expired = backend::domain::settlement::expire_unclaimed(&app.state)
-        .await
-        .unwrap();
+    let expired =
+        backend::domain::settlement::expire_unclaimed(&app.state.pool, app.state.clock.now())
+            .await
+            .unwrap();
     assert_eq!(expired, shares[3]);
     assert_eq!(
         app.count("SELECT count(*) FROM rebates WHERE status = 'unclaimed'")

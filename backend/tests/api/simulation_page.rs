@@ -48,7 +48,7 @@ async fn the_simulation_page_offers_the_cities_and_shows_each_workers_zone_hours
             .await
             .unwrap();
     }
-    let p = backend::domain::zone_hours::progress(&app.state, run)
+    let p = backend::domain::zone_hours::progress(&app.state.pool, run)
         .await
         .unwrap();
     assert_eq!(

@@ -143,7 +143,7 @@ async fn a_slot_with_sales_cannot_go_back_to_draft_and_is_settled_whatever_its_s
         .unwrap();
     app.set_clock(start + Duration::minutes(61));
     assert_eq!(
-        backend::domain::settlement::settle_due(&app.state)
+        backend::domain::settlement::settle_due(&app.state.pool, app.state.clock.now())
             .await
             .unwrap(),
         1
@@ -375,10 +375,15 @@ async fn delay_tables_are_keyed_by_grid_sims_behaviour_and_computed_once_per_key
         .map(|_| {
             let (s, p) = (state.clone(), tiny.clone());
             tokio::spawn(async move {
-                backend::domain::delay_tables::get_or_compute(&s, &p)
-                    .await
-                    .unwrap()
-                    .id
+                backend::domain::delay_tables::get_or_compute(
+                    &s.pool,
+                    &s.delay_cache,
+                    s.clock.now(),
+                    &p,
+                )
+                .await
+                .unwrap()
+                .id
             })
         })
         .collect();
@@ -396,12 +401,24 @@ async fn delay_tables_are_keyed_by_grid_sims_behaviour_and_computed_once_per_key
         ..backend::domain::delay_tables::SweepParams::small()
     };
     let (s2, b2) = (state.clone(), big.clone());
-    let long =
-        tokio::spawn(async move { backend::domain::delay_tables::get_or_compute(&s2, &b2).await });
-    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    let again = backend::domain::delay_tables::get_or_compute(&state, &tiny)
+    let long = tokio::spawn(async move {
+        backend::domain::delay_tables::get_or_compute(
+            &s2.pool,
+            &s2.delay_cache,
+            s2.clock.now(),
+            &b2,
+        )
         .await
-        .unwrap();
+    });
+    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    let again = backend::domain::delay_tables::get_or_compute(
+        &state.pool,
+        &state.delay_cache,
+        state.clock.now(),
+        &tiny,
+    )
+    .await
+    .unwrap();
     assert_eq!(again.id, ids[0]);
     assert!(
         !long.is_finished(),
@@ -476,7 +493,7 @@ async fn detections_are_refused_for_foreign_zones_settled_hours_and_old_times_an
     // After the hour is settled, its detections are refused.
     app.set_clock(start + Duration::minutes(61));
     assert_eq!(
-        backend::domain::settlement::settle_due(&app.state)
+        backend::domain::settlement::settle_due(&app.state.pool, app.state.clock.now())
             .await
             .unwrap(),
         1
