@@ -989,7 +989,7 @@ async fn day_grants(
         for (twin, kind) in wanted {
             let plate = twin_plate(twin);
             if to > state.clock.now()
-                && !crate::domain::grants::exists(state, &plate, zone, from, to).await?
+                && !crate::domain::grants::exists(&state.pool, &plate, zone, from, to).await?
             {
                 let req = crate::domain::grants::NewGrant {
                     plate,
@@ -1001,7 +1001,9 @@ async fn day_grants(
                     note: Some("simulated day".into()),
                 };
                 crate::domain::grants::create_grant(
-                    state,
+                    &state.pool,
+                    &state.feed_cache,
+                    state.clock.now(),
                     crate::domain::grants::Actor::System("simulated day"),
                     &req,
                 )
@@ -1009,7 +1011,8 @@ async fn day_grants(
             }
         }
         let by_hour =
-            crate::domain::grants::granted_by_hour(state, zone, day_start, hours.len()).await?;
+            crate::domain::grants::granted_by_hour(&state.pool, zone, day_start, hours.len())
+                .await?;
         let twins_of = |h: &Vec<(String, u8)>| -> Vec<usize> {
             h.iter()
                 .filter_map(|(p, _)| {

@@ -10,6 +10,7 @@
 pub mod clock;
 pub mod error;
 pub mod extract;
+pub mod grants;
 pub mod monitoring;
 pub mod openapi;
 pub mod policy;
@@ -33,7 +34,7 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(domain::wallet::routes())
         .merge(domain::payments::routes())
         .merge(domain::entitlements::routes())
-        .merge(domain::grants::routes())
+        .merge(grants::routes())
         .merge(policy::routes())
         .merge(domain::pricing::routes())
         .merge(settlement::routes())

@@ -308,4 +308,17 @@ impl From<PolicyError> for AppError {
     }
 }
 
+use crate::domain::grants::GrantError;
+
+impl From<GrantError> for AppError {
+    fn from(e: GrantError) -> Self {
+        match e {
+            GrantError::Invalid(e) => e.into(),
+            GrantError::UnknownGrant => AppError::not_found("grant"),
+            GrantError::Db(e) => e.into(),
+            GrantError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
 // (end of controllers, pricing and settlement)

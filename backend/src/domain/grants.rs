@@ -16,20 +16,36 @@
 //! - Ending a grant (DELETE) sets `ended_at` to now: the current hour keeps it (entitlement is per
 //!   zone-hour), later hours are freed. Creating and ending are audit-logged.
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
-use sqlx::PgConnection;
+use sqlx::{PgConnection, PgPool};
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
-use crate::domain::feed_cache::FeedEntry;
-use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
-use crate::state::AppState;
+use crate::domain::auth::CurrentUser;
+use crate::domain::feed_cache::{FeedCache, FeedEntry};
+use crate::domain::{parse_instant, FieldError, Plate, SlotStart, ZoneCode};
+
+/// Why a grant was not created, ended or found.
+#[derive(Debug, thiserror::Error)]
+pub enum GrantError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error("grant not found")]
+    UnknownGrant,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// The error of another concept's service (the audit log, zones), kept whole for its own
+    /// mapping (`crate::api::problems`).
+    #[error(transparent)]
+    Upstream(anyhow::Error),
+}
+
+impl GrantError {
+    pub(crate) fn upstream(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        GrantError::Upstream(anyhow::Error::new(e))
+    }
+}
 
 /// The kinds of grant and their default level.
 pub const KINDS: [(&str, u8); 6] = [
@@ -131,14 +147,19 @@ struct Checked {
 }
 
 /// Check every field; the first bad one is a 422 naming it.
-async fn check(conn: &mut PgConnection, req: &NewGrant, now: DateTime<Utc>) -> AppResult<Checked> {
-    let plate = Plate::parse(&req.plate).map_err(|e| AppError::invalid("plate", e))?;
+async fn check(
+    conn: &mut PgConnection,
+    req: &NewGrant,
+    now: DateTime<Utc>,
+) -> Result<Checked, GrantError> {
+    let plate = Plate::parse(&req.plate).map_err(|e| FieldError::new("plate", e))?;
     let kind = req.kind.trim();
     let Some(default) = default_level(kind) else {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "kind",
             "kind is transit, emergency, delivery, cyclist, low_income or other",
-        ));
+        )
+        .into());
     };
     let zones = match &req.zones {
         None => None,
@@ -148,39 +169,38 @@ async fn check(conn: &mut PgConnection, req: &NewGrant, now: DateTime<Utc>) -> A
                 z,
                 "give at least one zone, or omit the field for every zone",
             )
-            .await?,
+            .await
+            .map_err(GrantError::upstream)?,
         ),
     };
     let from = match &req.from {
         None => now,
-        Some(f) => parse_instant(f).map_err(|e| AppError::invalid("from", e))?,
+        Some(f) => parse_instant(f).map_err(|e| FieldError::new("from", e))?,
     };
     let to = match &req.to {
         None => None,
-        Some(t) => Some(parse_instant(t).map_err(|e| AppError::invalid("to", e))?),
+        Some(t) => Some(parse_instant(t).map_err(|e| FieldError::new("to", e))?),
     };
     if let Some(t) = to {
         if t <= from {
-            return Err(AppError::invalid("to", "to is after from"));
+            return Err(FieldError::new("to", "to is after from").into());
         }
         if t <= now {
-            return Err(AppError::invalid(
+            return Err(FieldError::new(
                 "to",
                 "to is in the past: the grant would already be over",
-            ));
+            )
+            .into());
         }
     }
     let level = match req.level {
         None => default,
         Some(l) if (1..=MAX_LEVEL as i64).contains(&l) => l as u8,
-        Some(_) => return Err(AppError::invalid("level", "level is 1, 2 or 3")),
+        Some(_) => return Err(FieldError::new("level", "level is 1, 2 or 3").into()),
     };
     let note = req.note.as_deref().unwrap_or("").trim().to_string();
     if note.chars().count() > 500 || note.chars().any(|c| c.is_control() && c != '\n') {
-        return Err(AppError::invalid(
-            "note",
-            "a note has at most 500 printable characters",
-        ));
+        return Err(FieldError::new("note", "a note has at most 500 printable characters").into());
     }
     Ok(Checked {
         plate: plate.to_string(),
@@ -216,7 +236,7 @@ impl Actor<'_> {
 
 /// Take the lock under which `slots.granted` is recomputed: holds and purchases of every slot
 /// wait until the grant's transaction commits (reads do not). Taken first, so it cannot deadlock.
-async fn lock_slots(conn: &mut PgConnection) -> AppResult<()> {
+async fn lock_slots(conn: &mut PgConnection) -> Result<(), sqlx::Error> {
     sqlx::query("LOCK TABLE slots IN EXCLUSIVE MODE")
         .execute(&mut *conn)
         .await?;
@@ -232,7 +252,7 @@ async fn recount(
     from: DateTime<Utc>,
     until: Option<DateTime<Utc>>,
     now: DateTime<Utc>,
-) -> AppResult<u64> {
+) -> Result<u64, sqlx::Error> {
     let changed = sqlx::query(
         "WITH n AS (
              SELECT s.zone, s.start_at, (SELECT count(*) FROM granted_levels(s.zone, s.start_at))::int AS granted
@@ -253,10 +273,15 @@ async fn recount(
 }
 
 /// Create a grant: checked, stored, the affected slots' `granted` recomputed, audit-logged, in
-/// one transaction.
-pub async fn create_grant(state: &AppState, actor: Actor<'_>, req: &NewGrant) -> AppResult<Grant> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+/// one transaction; then this process's cached feeds are dropped.
+pub async fn create_grant(
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
+    actor: Actor<'_>,
+    req: &NewGrant,
+) -> Result<Grant, GrantError> {
+    let mut tx = pool.begin().await?;
     let c = check(&mut tx, req, now).await?;
     lock_slots(&mut tx).await?;
     let id = Uuid::new_v4();
@@ -287,22 +312,28 @@ pub async fn create_grant(state: &AppState, actor: Actor<'_>, req: &NewGrant) ->
         serde_json::json!({"plate": c.plate, "kind": c.kind, "zones": c.zones, "from": c.from, "to": c.to, "level": c.level, "note": c.note, "slots_recounted": slots}),
         now,
     )
-    .await?;
+    .await
+    .map_err(GrantError::upstream)?;
     tx.commit().await?;
-    state.feed_cache.clear();
+    feed_cache.clear();
     Ok(grant)
 }
 
 /// End a grant now. Ending an ended grant changes nothing and answers it as it is.
-pub async fn end_grant(state: &AppState, actor: &CurrentUser, id: Uuid) -> AppResult<Grant> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+pub async fn end_grant(
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
+    actor: &CurrentUser,
+    id: Uuid,
+) -> Result<Grant, GrantError> {
+    let mut tx = pool.begin().await?;
     let before =
         sqlx::query_as::<_, Grant>(&format!("SELECT {GRANT_COLUMNS} FROM grants WHERE id = $1"))
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?
-            .ok_or_else(|| AppError::not_found("grant"))?;
+            .ok_or(GrantError::UnknownGrant)?;
     if before.ended_at.is_some() {
         return Ok(before);
     }
@@ -318,7 +349,7 @@ pub async fn end_grant(state: &AppState, actor: &CurrentUser, id: Uuid) -> AppRe
     let Some(after) = after else {
         // Ended concurrently.
         drop(tx);
-        return get_grant(state, id).await;
+        return get_grant(pool, id).await;
     };
     let slots = recount(
         &mut tx,
@@ -336,33 +367,34 @@ pub async fn end_grant(state: &AppState, actor: &CurrentUser, id: Uuid) -> AppRe
         serde_json::json!({"plate": after.plate, "kind": after.kind, "ended_at": now, "slots_recounted": slots}),
         now,
     )
-    .await?;
+    .await
+    .map_err(GrantError::upstream)?;
     tx.commit().await?;
-    state.feed_cache.clear();
+    feed_cache.clear();
     Ok(after)
 }
 
-pub async fn get_grant(state: &AppState, id: Uuid) -> AppResult<Grant> {
+pub async fn get_grant(pool: &PgPool, id: Uuid) -> Result<Grant, GrantError> {
     sqlx::query_as::<_, Grant>(&format!("SELECT {GRANT_COLUMNS} FROM grants WHERE id = $1"))
         .bind(id)
-        .fetch_optional(&state.pool)
+        .fetch_optional(pool)
         .await?
-        .ok_or_else(|| AppError::not_found("grant"))
+        .ok_or(GrantError::UnknownGrant)
 }
 
 /// Grants, newest first (at most 1000): those covering `zone` (None: any) and granted in the
 /// hour containing `at` (None: any time, ended ones included).
 pub async fn list_grants(
-    state: &AppState,
+    pool: &PgPool,
     zone: Option<&ZoneCode>,
     at: Option<DateTime<Utc>>,
-) -> AppResult<Vec<Grant>> {
+) -> Result<Vec<Grant>, sqlx::Error> {
     Ok(sqlx::query_as::<_, Grant>(&format!(
         "SELECT {GRANT_COLUMNS} FROM grants_in_zone_hour($1, $2) ORDER BY created_at DESC, plate, id LIMIT 1000"
     ))
     .bind(zone.map(|z| z.as_str()))
     .bind(at.map(|t| SlotStart::containing(t).at()))
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?)
 }
 
@@ -374,7 +406,7 @@ pub async fn feed_entries(
     zone: &ZoneCode,
     start: SlotStart,
     pass_plates: Vec<(String, i16)>,
-) -> AppResult<Vec<FeedEntry>> {
+) -> Result<Vec<FeedEntry>, sqlx::Error> {
     let granted: Vec<(String, i16, String)> =
         sqlx::query_as("SELECT plate, level, kind FROM granted_levels($1, $2)")
             .bind(zone.as_str())
@@ -413,12 +445,12 @@ pub async fn feed_entries(
 
 /// Whether a grant of `plate` for exactly `zone` and `[from, to)` exists and is not ended.
 pub async fn exists(
-    state: &AppState,
+    pool: &PgPool,
     plate: &str,
     zone: &str,
     from: DateTime<Utc>,
     to: DateTime<Utc>,
-) -> AppResult<bool> {
+) -> Result<bool, sqlx::Error> {
     Ok(sqlx::query_scalar(
         "SELECT EXISTS (SELECT 1 FROM grants WHERE plate = $1 AND zones = ARRAY[$2] AND from_at = $3 AND to_at = $4 AND ended_at IS NULL)",
     )
@@ -426,18 +458,18 @@ pub async fn exists(
     .bind(zone)
     .bind(from)
     .bind(to)
-    .fetch_one(&state.pool)
+    .fetch_one(pool)
     .await?)
 }
 
 /// The granted plates of each hour of a zone's day with their level (`hours[h]` for the hour
 /// starting `day_start + h`, `n_hours` of them: 23 to 25 in a local day), for the simulated day.
 pub async fn granted_by_hour(
-    state: &AppState,
+    pool: &PgPool,
     zone: &str,
     day_start: DateTime<Utc>,
     n_hours: usize,
-) -> AppResult<Vec<Vec<(String, u8)>>> {
+) -> Result<Vec<Vec<(String, u8)>>, sqlx::Error> {
     let rows: Vec<(i32, String, i16)> = sqlx::query_as(
         "SELECT h, g.plate, g.level FROM generate_series(0, $3 - 1) AS h,
                 LATERAL granted_levels($1, $2 + h * interval '1 hour') g ORDER BY h, g.plate",
@@ -445,86 +477,13 @@ pub async fn granted_by_hour(
     .bind(zone)
     .bind(day_start)
     .bind(n_hours as i32)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
     let mut hours = vec![Vec::new(); n_hours];
     for (h, plate, level) in rows {
         hours[h as usize].push((plate, level.clamp(1, MAX_LEVEL as i16) as u8));
     }
     Ok(hours)
-}
-
-#[utoipa::path(post, path = "/api/v1/admin/grants", tag = "admin", request_body = NewGrant,
-    responses((status = 201, body = Grant), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_grant(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiJson(req): ApiJson<NewGrant>,
-) -> AppResult<(StatusCode, axum::Json<Grant>)> {
-    Ok((
-        StatusCode::CREATED,
-        axum::Json(create_grant(&state, Actor::Admin(&admin), &req).await?),
-    ))
-}
-
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct GrantQuery {
-    /// A zone code: the grants covering it (empty: any zone).
-    #[param(pattern = r"^([A-Za-z0-9][A-Za-z0-9-]{0,15})?$")]
-    pub zone: Option<String>,
-    /// An RFC 3339 instant: the grants granted in the hour containing it (empty: any time).
-    #[param(
-        pattern = r"^(20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9]))?$"
-    )]
-    pub at: Option<String>,
-}
-
-fn query_err(field: &str, detail: String) -> AppError {
-    AppError::Invalid {
-        status: StatusCode::BAD_REQUEST,
-        kind: "invalid-query",
-        field: Some(field.into()),
-        detail,
-    }
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/grants", tag = "admin", params(GrantQuery),
-    responses((status = 200, body = [Grant]), (status = 400, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn get_grants(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-    ApiQuery(q): ApiQuery<GrantQuery>,
-) -> AppResult<axum::Json<Vec<Grant>>> {
-    let zone = match q.zone.as_deref().filter(|z| !z.is_empty()) {
-        None => None,
-        Some(z) => Some(ZoneCode::parse(z).map_err(|e| query_err("zone", e))?),
-    };
-    let at = match q.at.as_deref().filter(|a| !a.is_empty()) {
-        None => None,
-        Some(a) => Some(parse_instant(a).map_err(|e| query_err("at", e))?),
-    };
-    Ok(axum::Json(list_grants(&state, zone.as_ref(), at).await?))
-}
-
-#[utoipa::path(delete, path = "/api/v1/admin/grants/{id}", tag = "admin", params(("id" = String, Path)),
-    responses((status = 200, body = Grant), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn delete_grant(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<Grant>> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("grant"))?;
-    Ok(axum::Json(end_grant(&state, &admin, id).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_grant, get_grants))
-        .routes(routes!(delete_grant))
 }
 
 #[cfg(test)]

@@ -93,8 +93,9 @@ async fn page(
     created: Option<String>,
 ) -> PageResult {
     let now = state.clock.now();
-    let grants = crate::domain::grants::list_grants(state, None, None)
-        .await?
+    let grants = crate::domain::grants::list_grants(&state.pool, None, None)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|g| row(&state.config.city_tz, g, now))
         .collect();
@@ -198,8 +199,15 @@ pub async fn create(
         level,
         note: Some(f.note.clone()),
     };
-    match crate::domain::grants::create_grant(&state, crate::domain::grants::Actor::Admin(&u), &req)
-        .await
+    match crate::domain::grants::create_grant(
+        &state.pool,
+        &state.feed_cache,
+        state.clock.now(),
+        crate::domain::grants::Actor::Admin(&u),
+        &req,
+    )
+    .await
+    .map_err(AppError::from)
     {
         Ok(g) => {
             let msg = format!("{} granted ({}, level {})", g.plate, g.kind, g.level);
@@ -231,6 +239,8 @@ pub async fn end(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("grant"))?;
-    crate::domain::grants::end_grant(&state, &u, id).await?;
+    crate::domain::grants::end_grant(&state.pool, &state.feed_cache, state.clock.now(), &u, id)
+        .await
+        .map_err(AppError::from)?;
     Ok(see_other("/admin/grants"))
 }
