@@ -94,7 +94,9 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
     }
     let all_zones: Vec<String> = ZONES.iter().map(|z| z.0.to_string()).collect();
     let device = crate::domain::entitlements::create_device(
-        state,
+        &state.pool,
+        state.clock.now(),
+        &state.config.session_secret,
         &admin_user,
         "demo signal controller",
         &all_zones,

@@ -1134,7 +1134,13 @@ async fn prepare_zone_sim(
         paid,
     } = zb;
     let zc = ZoneCode::parse(&zone).unwrap();
-    let feed = crate::domain::entitlements::entitlements(state, &zc, state.clock.now()).await?;
+    let feed = crate::domain::entitlements::entitlements(
+        &state.pool,
+        &state.feed_cache,
+        &zc,
+        state.clock.now(),
+    )
+    .await?;
     // Each entitled plate at its level: 1 for a pass, a grant's level (transit 2, emergency 3).
     let entitled: HashMap<String, (u8, bool)> = feed
         .entries
@@ -1191,7 +1197,14 @@ async fn finish_zone_sim(
 ) -> AppResult<SimulatedZoneHour> {
     let (dets, outcomes) = vehicle_outcomes(&sim, start, &trips.pp, &trips.mp);
     for chunk in dets.chunks(crate::domain::entitlements::MAX_DETECTIONS) {
-        crate::domain::entitlements::store_detections(state, None, chunk).await?;
+        crate::domain::entitlements::store_detections(
+            &state.pool,
+            state.clock.now(),
+            state.config.detection_max_age_h,
+            None,
+            chunk,
+        )
+        .await?;
     }
     Ok(SimulatedZoneHour {
         zi: sim.zi,

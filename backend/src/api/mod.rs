@@ -8,6 +8,7 @@
 //! - one module per concept with its handlers and `routes()`.
 
 pub mod clock;
+pub mod entitlements;
 pub mod error;
 pub mod extract;
 pub mod grants;
@@ -33,7 +34,7 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(domain::route_passes::routes())
         .merge(domain::wallet::routes())
         .merge(domain::payments::routes())
-        .merge(domain::entitlements::routes())
+        .merge(entitlements::routes())
         .merge(grants::routes())
         .merge(policy::routes())
         .merge(domain::pricing::routes())

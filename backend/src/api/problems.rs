@@ -321,4 +321,18 @@ impl From<GrantError> for AppError {
     }
 }
 
+use crate::domain::entitlements::EntitlementError;
+
+impl From<EntitlementError> for AppError {
+    fn from(e: EntitlementError) -> Self {
+        match e {
+            EntitlementError::Invalid(e) => e.into(),
+            EntitlementError::UnknownZone => AppError::not_found("zone"),
+            EntitlementError::UnknownDevice => AppError::not_found("device"),
+            EntitlementError::Db(e) => e.into(),
+            EntitlementError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
 // (end of controllers, pricing and settlement)

@@ -1,17 +1,36 @@
 //! Traffic controllers: device tokens, the entitlement feed and vehicle detections.
 
-use axum::extract::{FromRequestParts, State};
-use axum::http::{request::Parts, StatusCode};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{new_token, request_token, token_hash, Admin};
-use crate::domain::{parse_instant, Plate, SlotStart, ZoneCode};
-use crate::state::AppState;
+use crate::domain::auth::{new_token, token_hash};
+use crate::domain::{parse_instant, FieldError, Plate, SlotStart, ZoneCode};
+
+/// Why a device was not created or revoked, a feed not read or detections not stored.
+#[derive(Debug, thiserror::Error)]
+pub enum EntitlementError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    #[error("zone not found")]
+    UnknownZone,
+    #[error("device not found")]
+    UnknownDevice,
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    /// The error of another concept's service (the audit log, zones), kept whole for its own
+    /// mapping (`crate::api::problems`).
+    #[error(transparent)]
+    Upstream(anyhow::Error),
+}
+
+impl EntitlementError {
+    pub(crate) fn upstream(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        EntitlementError::Upstream(anyhow::Error::new(e))
+    }
+}
 
 /// An authenticated controller device (token `ppd_...`), bound to its zones. Reaches only
 /// controller routes; a revoked device's token is refused (401).
@@ -28,41 +47,18 @@ impl Device {
     }
 }
 
-impl FromRequestParts<AppState> for Device {
-    type Rejection = AppError;
-    async fn from_request_parts(
-        parts: &mut Parts,
-        state: &AppState,
-    ) -> Result<Self, Self::Rejection> {
-        let (token, _) = request_token(&parts.headers).ok_or(AppError::Unauthorized)?;
-        if !token.starts_with("ppd_") {
-            return Err(AppError::forbidden(
-                "controller routes need a controller device token",
-            ));
-        }
-        sqlx::query_as::<_, Device>(
-            "SELECT id, name, zones FROM devices WHERE token_hash = $1 AND revoked_at IS NULL",
-        )
-        .bind(token_hash(&state.config.session_secret, &token))
-        .fetch_optional(&state.pool)
-        .await?
-        .ok_or(AppError::Unauthorized)
-    }
-}
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct NewDevice {
-    /// 1 to 80 printable characters, not only spaces.
-    #[schema(
-        min_length = 1,
-        max_length = 80,
-        pattern = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
-    )]
-    pub name: String,
-    /// The zones whose feed the device reads and for which it reports detections (known zone codes, at least one).
-    #[schema(min_items = 1, max_items = 1000)]
-    pub zones: Vec<String>,
+/// The device of a token (`ppd_...`) that is not revoked, by its hash under `secret`.
+pub async fn device_of_token(
+    pool: &PgPool,
+    secret: &str,
+    token: &str,
+) -> Result<Option<Device>, sqlx::Error> {
+    sqlx::query_as::<_, Device>(
+        "SELECT id, name, zones FROM devices WHERE token_hash = $1 AND revoked_at IS NULL",
+    )
+    .bind(token_hash(secret, token))
+    .fetch_optional(pool)
+    .await
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -83,35 +79,37 @@ pub struct DeviceView {
     pub revoked_at: Option<DateTime<Utc>>,
 }
 
+/// Create a device serving `zones` (at `now`; its token hashed under `secret`), audit-logged.
 pub async fn create_device(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    secret: &str,
     actor: &crate::domain::auth::CurrentUser,
     name: &str,
     zones: &[String],
-) -> AppResult<DeviceCreated> {
+) -> Result<DeviceCreated, EntitlementError> {
     let name = name.trim();
     if name.is_empty() || name.chars().count() > 80 || name.chars().any(|c| c.is_control()) {
-        return Err(AppError::invalid(
-            "name",
-            "a device name has 1 to 80 printable characters",
-        ));
+        return Err(
+            FieldError::new("name", "a device name has 1 to 80 printable characters").into(),
+        );
     }
     let zones = crate::domain::zones::known_codes(
-        &mut *state.pool.acquire().await?,
+        &mut *pool.acquire().await?,
         zones,
         "a device serves at least one zone",
     )
-    .await?;
+    .await
+    .map_err(EntitlementError::upstream)?;
     let token = new_token("ppd_");
     let id = Uuid::new_v4();
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     sqlx::query(
         "INSERT INTO devices (id, name, token_hash, created_at, zones) VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(id)
     .bind(name)
-    .bind(token_hash(&state.config.session_secret, &token))
+    .bind(token_hash(secret, &token))
     .bind(now)
     .bind(&zones)
     .execute(&mut *tx)
@@ -124,7 +122,8 @@ pub async fn create_device(
         serde_json::json!({"name": name, "zones": zones}),
         now,
     )
-    .await?;
+    .await
+    .map_err(EntitlementError::upstream)?;
     tx.commit().await?;
     Ok(DeviceCreated {
         id,
@@ -135,22 +134,22 @@ pub async fn create_device(
 }
 
 /// Every device, newest first (never their tokens).
-pub async fn list_devices(state: &AppState) -> AppResult<Vec<DeviceView>> {
-    Ok(sqlx::query_as::<_, DeviceView>(
+pub async fn list_devices(pool: &PgPool) -> Result<Vec<DeviceView>, sqlx::Error> {
+    sqlx::query_as::<_, DeviceView>(
         "SELECT id, name, zones, created_at, revoked_at FROM devices ORDER BY created_at DESC, name LIMIT 1000",
     )
-    .fetch_all(&state.pool)
-    .await?)
+    .fetch_all(pool)
+    .await
 }
 
 /// Revoke a device: its token is refused from now on. Revoking twice changes nothing more.
 pub async fn revoke_device(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
     actor: &crate::domain::auth::CurrentUser,
     id: Uuid,
-) -> AppResult<()> {
-    let now = state.clock.now();
-    let mut tx = state.pool.begin().await?;
+) -> Result<(), EntitlementError> {
+    let mut tx = pool.begin().await?;
     let name: Option<String> = sqlx::query_scalar(
         "UPDATE devices SET revoked_at = $2, revoked_by = $3 WHERE id = $1 AND revoked_at IS NULL RETURNING name",
     )
@@ -168,7 +167,7 @@ pub async fn revoke_device(
         return if exists {
             Ok(())
         } else {
-            Err(AppError::not_found("device"))
+            Err(EntitlementError::UnknownDevice)
         };
     };
     audit::record(
@@ -179,56 +178,10 @@ pub async fn revoke_device(
         serde_json::json!({ "name": name }),
         now,
     )
-    .await?;
+    .await
+    .map_err(EntitlementError::upstream)?;
     tx.commit().await?;
     Ok(())
-}
-
-#[utoipa::path(post, path = "/api/v1/admin/devices", tag = "admin", request_body = NewDevice,
-    responses((status = 201, body = DeviceCreated), (status = 422, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_device(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiJson(req): ApiJson<NewDevice>,
-) -> AppResult<(StatusCode, axum::Json<DeviceCreated>)> {
-    Ok((
-        StatusCode::CREATED,
-        axum::Json(create_device(&state, &admin, &req.name, &req.zones).await?),
-    ))
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/devices", tag = "admin",
-    responses((status = 200, body = [DeviceView])), security(("bearer" = [])))]
-pub async fn get_devices(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-) -> AppResult<axum::Json<Vec<DeviceView>>> {
-    Ok(axum::Json(list_devices(&state).await?))
-}
-
-#[utoipa::path(delete, path = "/api/v1/admin/devices/{id}", tag = "admin", params(("id" = String, Path)),
-    responses((status = 204), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn delete_device(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<StatusCode> {
-    let id = Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("device"))?;
-    revoke_device(&state, &admin, id).await?;
-    Ok(StatusCode::NO_CONTENT)
-}
-
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct EntitlementQuery {
-    #[param(pattern = r"^[A-Za-z0-9][A-Za-z0-9-]{0,15}$")]
-    pub zone: String,
-    /// An RFC 3339 instant; the feed is for the hour containing it.
-    #[param(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-](0[0-9]|1[0-4]):[0-5][0-9])$"
-    )]
-    pub at: String,
 }
 
 #[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
@@ -245,13 +198,16 @@ pub struct Entitlements {
 }
 
 /// Plates holding an active pass or an authority grant for the zone and the hour containing `at`.
+/// The feed is served from `feed_cache` when this process read it within
+/// [`crate::domain::feed_cache::FEED_TTL`].
 pub async fn entitlements(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
     zone: &ZoneCode,
     at: DateTime<Utc>,
-) -> AppResult<Entitlements> {
+) -> Result<Entitlements, EntitlementError> {
     let start = SlotStart::containing(at);
-    let (tau, entries) = match state.feed_cache.get(zone, start) {
+    let (tau, entries) = match feed_cache.get(zone, start) {
         Some(hit) => hit,
         None => {
             // One statement: whether the zone exists, the slot's tau, and the entitled plates.
@@ -264,20 +220,20 @@ pub async fn entitlements(
             )
             .bind(zone.as_str())
             .bind(start.at())
-            .fetch_optional(&state.pool)
+            .fetch_optional(pool)
             .await?;
             let Some((tau, plates, levels)) = row else {
-                return Err(AppError::not_found("zone"));
+                return Err(EntitlementError::UnknownZone);
             };
             let entries = crate::domain::grants::feed_entries(
-                &state.pool,
+                pool,
                 zone,
                 start,
                 plates.into_iter().zip(levels).collect(),
             )
             .await?;
             let feed = (tau.unwrap_or(0.0), std::sync::Arc::new(entries));
-            state.feed_cache.put(zone, start, feed.clone());
+            feed_cache.put(zone, start, feed.clone());
             feed
         }
     };
@@ -293,32 +249,6 @@ pub async fn entitlements(
 
 pub use crate::domain::feed_cache::{Feed, FeedCache, FeedEntry, FEED_TTL};
 
-fn query_err(field: &str, detail: String) -> AppError {
-    AppError::Invalid {
-        status: StatusCode::BAD_REQUEST,
-        kind: "invalid-query",
-        field: Some(field.into()),
-        detail,
-    }
-}
-
-#[utoipa::path(get, path = "/api/v1/controller/entitlements", tag = "controller", params(EntitlementQuery),
-    responses((status = 200, body = Entitlements), (status = 400, body = crate::api::error::Problem), (status = 401, body = crate::api::error::Problem), (status = 403, body = crate::api::error::Problem), (status = 404, body = crate::api::error::Problem)), security(("device" = [])))]
-pub async fn get_entitlements(
-    State(state): State<AppState>,
-    device: Device,
-    ApiQuery(q): ApiQuery<EntitlementQuery>,
-) -> AppResult<axum::Json<Entitlements>> {
-    let zone = ZoneCode::parse(&q.zone).map_err(|e| query_err("zone", e))?;
-    let at = parse_instant(&q.at).map_err(|e| query_err("at", e))?;
-    if !device.serves(zone.as_str()) {
-        return Err(AppError::forbidden(format!(
-            "zone {zone} is not one of this device's zones"
-        )));
-    }
-    Ok(axum::Json(entitlements(&state, &zone, at).await?))
-}
-
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 /// One detection. Its fields are checked one item at a time: an item whose plate or zone does
@@ -332,12 +262,6 @@ pub struct Detection {
     /// An RFC 3339 instant, at most 5 min ahead of the service clock and at most
     /// `PP_DETECTION_MAX_AGE_H` old.
     pub seen_at: String,
-}
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct DetectionBatch {
-    pub detections: Vec<Detection>,
 }
 
 #[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
@@ -370,29 +294,31 @@ pub const DETECTIONS_BODY_BYTES: usize = 1024 * 1024;
 /// `PP_DETECTION_MAX_AGE_H` old, and its zone-hour is not settled yet. The settlement check holds:
 /// the batch takes a key-share lock on its slots, which the settlement's `FOR UPDATE` waits for
 /// (and vice versa), so a detection is either counted by its hour's settlement or refused.
+/// `now` is the service clock, `max_age_h` the configured `PP_DETECTION_MAX_AGE_H`.
 pub async fn store_detections(
-    state: &AppState,
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    max_age_h: i64,
     device: Option<&Device>,
     items: &[Detection],
-) -> AppResult<DetectionReceipt> {
+) -> Result<DetectionReceipt, EntitlementError> {
     if items.len() > MAX_DETECTIONS {
-        return Err(AppError::invalid(
+        return Err(FieldError::new(
             "detections",
             format!("at most {MAX_DETECTIONS} detections per request"),
-        ));
+        )
+        .into());
     }
-    let now = state.clock.now();
     let zones: std::collections::HashSet<String> = sqlx::query_scalar("SELECT code FROM zones")
-        .fetch_all(&state.pool)
+        .fetch_all(pool)
         .await?
         .into_iter()
         .collect();
-    let (valid, mut rejected) =
-        check_items(items, &zones, device, now, state.config.detection_max_age_h);
+    let (valid, mut rejected) = check_items(items, &zones, device, now, max_age_h);
     let (accepted, duplicates) = if valid.is_empty() {
         (0, 0)
     } else {
-        insert_unsettled(state, device, valid, now, &mut rejected).await?
+        insert_unsettled(pool, device, valid, now, &mut rejected).await?
     };
     rejected.sort_by_key(|r| r.index);
     Ok(DetectionReceipt {
@@ -459,15 +385,15 @@ fn check_items(
 /// Store checked detections whose zone-hour is not settled, once per (zone, hour, plate):
 /// (accepted, duplicates). Items of settled hours are added to `rejected`.
 async fn insert_unsettled(
-    state: &AppState,
+    pool: &PgPool,
     device: Option<&Device>,
     valid: Vec<Checked>,
     now: DateTime<Utc>,
     rejected: &mut Vec<Rejected>,
-) -> AppResult<(usize, usize)> {
+) -> Result<(usize, usize), sqlx::Error> {
     let zs: Vec<&str> = valid.iter().map(|c| c.zone.as_str()).collect();
     let slots: Vec<DateTime<Utc>> = valid.iter().map(|c| c.slot).collect();
-    let mut tx = state.pool.begin().await?;
+    let mut tx = pool.begin().await?;
     // Lock the batch's slots against a concurrent settlement, then refuse settled hours.
     sqlx::query(
         "SELECT 1 FROM slots sl JOIN (SELECT DISTINCT z, s FROM UNNEST($1::text[], $2::timestamptz[]) AS u(z, s)) k
@@ -515,34 +441,4 @@ async fn insert_unsettled(
     .rows_affected() as usize;
     tx.commit().await?;
     Ok((keep.len(), keep.len() - stored))
-}
-
-#[utoipa::path(post, path = "/api/v1/controller/detections", tag = "controller", request_body = DetectionBatch,
-    responses((status = 202, body = DetectionReceipt), (status = 401, body = crate::api::error::Problem), (status = 403, body = crate::api::error::Problem), (status = 413, body = crate::api::error::Problem), (status = 422, body = crate::api::error::Problem)), security(("device" = [])))]
-pub async fn post_detections(
-    State(state): State<AppState>,
-    device: Device,
-    ApiJson(req): ApiJson<DetectionBatch>,
-) -> AppResult<(StatusCode, axum::Json<DetectionReceipt>)> {
-    let receipt = store_detections(&state, Some(&device), &req.detections).await?;
-    crate::infra::telemetry::detections(
-        &device.name,
-        receipt.accepted,
-        receipt.rejected.iter().map(|r| r.reason.as_str()),
-    );
-    Ok((StatusCode::ACCEPTED, axum::Json(receipt)))
-}
-
-/// The routes of devices and controllers (each declared once, for the router and the OpenAPI
-/// document). The detections route accepts bodies up to [`DETECTIONS_BODY_BYTES`].
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    let detections = utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_detections))
-        .layer(axum::extract::DefaultBodyLimit::max(DETECTIONS_BODY_BYTES));
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_device, get_devices))
-        .routes(routes!(delete_device))
-        .routes(routes!(get_entitlements))
-        .merge(detections)
 }

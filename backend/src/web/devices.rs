@@ -39,8 +39,9 @@ async fn page(
     picked: &[String],
     created: Option<(String, String)>,
 ) -> PageResult {
-    let devices = crate::domain::entitlements::list_devices(state)
-        .await?
+    let devices = crate::domain::entitlements::list_devices(&state.pool)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|d| DeviceRow {
             id: d.id.to_string(),
@@ -100,7 +101,17 @@ pub async fn create(
         .filter(|(k, _)| k == "zones")
         .map(|(_, v)| v.clone())
         .collect();
-    match crate::domain::entitlements::create_device(&state, &u, &name, &zones).await {
+    match crate::domain::entitlements::create_device(
+        &state.pool,
+        state.clock.now(),
+        &state.config.session_secret,
+        &u,
+        &name,
+        &zones,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(d) => {
             page(
                 &state,
@@ -131,6 +142,8 @@ pub async fn revoke(
     CsrfForm(_): CsrfForm<Vec<(String, String)>>,
 ) -> PageResult {
     let id = uuid::Uuid::parse_str(id.trim()).map_err(|_| AppError::not_found("device"))?;
-    crate::domain::entitlements::revoke_device(&state, &u, id).await?;
+    crate::domain::entitlements::revoke_device(&state.pool, state.clock.now(), &u, id)
+        .await
+        .map_err(AppError::from)?;
     Ok(see_other("/admin/devices"))
 }
