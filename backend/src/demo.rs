@@ -108,8 +108,8 @@ pub async fn seed_if_empty(state: &AppState) -> AppResult<DemoInfo> {
         // The city's today and tomorrow (local days).
         let today = state.config.city_tz.date_of(now);
         let date = (today + chrono::Duration::days(day)).to_string();
-        let run = crate::domain::pricing::create_run(state, Some(&admin_user), &date, None).await?;
-        crate::domain::pricing::publish(state, Some(&admin_user), run.id).await?;
+        let run = crate::api::pricing::create_run(state, Some(&admin_user), &date, None).await?;
+        crate::api::pricing::publish(state, Some(&admin_user), run.id).await?;
         println!(
             "  published prices for {date} ({} zone-hours, {:.1} s so far)",
             run.slots.len(),

@@ -931,8 +931,8 @@ async fn ensure_published(
         .fetch_one(&state.pool)
         .await?;
     if published == 0 {
-        let run = crate::domain::pricing::create_run(state, None, date, Some(zones)).await?;
-        crate::domain::pricing::publish(state, None, run.id).await?;
+        let run = crate::api::pricing::create_run(state, None, date, Some(zones)).await?;
+        crate::api::pricing::publish(state, None, run.id).await?;
     }
     Ok(())
 }

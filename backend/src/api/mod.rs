@@ -15,6 +15,7 @@ pub mod grants;
 pub mod monitoring;
 pub mod openapi;
 pub mod policy;
+pub mod pricing;
 pub mod problems;
 pub mod settlement;
 pub mod simulate;
@@ -37,7 +38,7 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(entitlements::routes())
         .merge(grants::routes())
         .merge(policy::routes())
-        .merge(domain::pricing::routes())
+        .merge(pricing::routes())
         .merge(settlement::routes())
         .merge(domain::reports::routes())
         .merge(domain::low_income::routes())

@@ -335,4 +335,30 @@ impl From<EntitlementError> for AppError {
     }
 }
 
+use crate::domain::pricing::PricingError;
+
+impl From<PricingError> for AppError {
+    fn from(e: PricingError) -> Self {
+        use PricingError as P;
+        let detail = e.to_string();
+        match e {
+            P::Invalid(e) => e.into(),
+            P::Infeasible(_) => problem(StatusCode::CONFLICT, "policy-infeasible", None, detail),
+            P::UnknownRun => AppError::not_found("pricing run"),
+            P::UnknownZone => AppError::not_found("zone"),
+            P::AlreadyPublished => problem(StatusCode::CONFLICT, "already-published", None, detail),
+            P::CapacityBelowSold { .. } => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("capacity"),
+                detail,
+            ),
+            P::DelayTable(e) => e.into(),
+            P::Db(e) => e.into(),
+            P::Internal(e) => AppError::Internal(e),
+            P::Upstream(e) => upstream(e),
+        }
+    }
+}
+
 // (end of controllers, pricing and settlement)

@@ -3,22 +3,62 @@
 
 use std::collections::HashMap;
 
-use axum::extract::State;
-use axum::http::StatusCode;
 use chrono::{DateTime, NaiveDate, Utc};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use sqlx::PgPool;
 use uuid::Uuid;
 
-use crate::api::error::{AppError, AppResult};
-use crate::api::extract::{ApiJson, ApiPath, ApiQuery};
 use crate::domain::audit;
-use crate::domain::auth::{Admin, CurrentUser};
-use crate::domain::delay_tables::{self, CachedTable};
+use crate::domain::auth::CurrentUser;
+use crate::domain::delay_tables::{self, CachedTable, DelayTableError};
+use crate::domain::feed_cache::FeedCache;
 use crate::domain::policy::{self, ZonePolicy, ENTRANCES_PER_ZONE};
-use crate::domain::{parse_date, SlotStart, ZoneCode};
+use crate::domain::{parse_date, FieldError, SlotStart, ZoneCode};
 use crate::infra::city_clock::LocalHour;
-use crate::state::AppState;
+use crate::infra::config::Config;
+
+/// Why a pricing run was not made, published or shown, or a market view not computed.
+#[derive(Debug, thiserror::Error)]
+pub enum PricingError {
+    #[error(transparent)]
+    Invalid(#[from] FieldError),
+    /// A zone's policy that the market cannot price with its delay table (a `target_gamma` no
+    /// cell of the table reaches at the hour's flow, say): a conflict between the stored policy
+    /// and the table, rather than a refusal of the request's fields or a server error.
+    #[error("the zone's policy cannot be priced with its delay table: {0}")]
+    Infeasible(String),
+    #[error("pricing run not found")]
+    UnknownRun,
+    #[error("zone not found")]
+    UnknownZone,
+    #[error("this pricing run is already published")]
+    AlreadyPublished,
+    /// Publishing would set a slot's capacity below what it has sold and held.
+    #[error("zone {zone} at {}: the new capacity {capacity} is below the {taken} passes sold or held", .start.to_rfc3339())]
+    CapacityBelowSold {
+        zone: String,
+        start: DateTime<Utc>,
+        capacity: i32,
+        taken: i32,
+    },
+    #[error(transparent)]
+    DelayTable(#[from] DelayTableError),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+    /// The error of another concept's service (the audit log, zones, tiers), kept whole for its
+    /// own mapping (`crate::api::problems`).
+    #[error(transparent)]
+    Upstream(anyhow::Error),
+}
+
+impl PricingError {
+    pub fn upstream(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        PricingError::Upstream(anyhow::Error::new(e))
+    }
+}
 
 /// Persons in the synthetic population of a pricing run, and its seed.
 pub const POPULATION_N: usize = 10_000;
@@ -26,19 +66,6 @@ pub const POPULATION_SEED: u64 = 42;
 /// The wage law of the synthetic population: New York's (BLS OEWS May 2025), recorded in every
 /// run's provenance.
 pub const WAGES: market_sim::Wages = market_sim::Wages::Nyc;
-
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct RunRequest {
-    /// The city's local day to price, `YYYY-MM-DD` (today or later by the city's clock; 23 or
-    /// 25 hours when daylight saving starts or ends).
-    #[schema(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
-    pub date: String,
-    /// Zone codes (default: all zones).
-    #[serde(default)]
-    #[schema(min_items = 1, max_items = 1000)]
-    pub zones: Option<Vec<String>>,
-}
 
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema, sqlx::FromRow)]
 pub struct RunSlot {
@@ -190,34 +217,39 @@ pub fn totals(slots: &[RunSlot]) -> RunTotals {
 }
 
 /// Zones to price: the given codes (each must exist) or all zones.
-async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<Vec<String>> {
+async fn resolve_zones(
+    pool: &PgPool,
+    zones: Option<&[String]>,
+) -> Result<Vec<String>, PricingError> {
     let all: Vec<String> =
         sqlx::query_scalar("SELECT code FROM zones ORDER BY grid_row, grid_col, code")
-            .fetch_all(&state.pool)
+            .fetch_all(pool)
             .await?;
     match zones {
         None => {
             if all.is_empty() {
-                return Err(AppError::invalid("zones", "there are no zones to price"));
+                return Err(FieldError::new("zones", "there are no zones to price").into());
             }
             Ok(all)
         }
         Some(list) => {
             if list.is_empty() {
-                return Err(AppError::invalid(
+                return Err(FieldError::new(
                     "zones",
                     "give at least one zone, or omit the field for all zones",
-                ));
+                )
+                .into());
             }
             let mut out = Vec::new();
             for (i, z) in list.iter().enumerate() {
                 let code =
-                    ZoneCode::parse(z).map_err(|e| AppError::invalid(format!("zones[{i}]"), e))?;
+                    ZoneCode::parse(z).map_err(|e| FieldError::new(format!("zones[{i}]"), e))?;
                 if !all.contains(&code.to_string()) {
-                    return Err(AppError::invalid(
+                    return Err(FieldError::new(
                         format!("zones[{i}]"),
                         format!("unknown zone {code}"),
-                    ));
+                    )
+                    .into());
                 }
                 if !out.contains(&code.to_string()) {
                     out.push(code.to_string());
@@ -228,36 +260,47 @@ async fn resolve_zones(state: &AppState, zones: Option<&[String]>) -> AppResult<
     }
 }
 
-/// A zone's policy that the market cannot price with its delay table (a `target_gamma` no cell of
-/// the table reaches at the hour's flow, say): a conflict between the stored policy and the
-/// table, 409 rather than a refusal of the request's fields or a server error.
-fn infeasible(e: impl std::fmt::Display) -> AppError {
-    AppError::conflict(
-        "policy-infeasible",
-        format!("the zone's policy cannot be priced with its delay table: {e}"),
-    )
+/// A zone's policy that the market cannot price with its delay table ([`PricingError::Infeasible`]).
+fn infeasible(e: impl std::fmt::Display) -> PricingError {
+    PricingError::Infeasible(e.to_string())
 }
 
-/// Create a draft pricing run (shared by the API, the dashboard and the demo seed).
-pub async fn create_run(
-    state: &AppState,
-    actor: Option<&CurrentUser>,
+/// A pricing run decided but not stored yet: what [`prepare_run`] decided, before the express
+/// tiers are priced ([`tier_inputs`], [`apply_tiers`]) and the run stored ([`store_run`]).
+pub struct PreparedRun {
+    pub date: NaiveDate,
+    pub zones: Vec<String>,
+    pub policies: Vec<ZonePolicy>,
+    /// One delay table per controller in use.
+    pub by_controller: std::collections::BTreeMap<String, CachedTable>,
+    pub slots: Vec<RunSlot>,
+    /// When the computation started (the run's `compute_ms` is measured from it).
+    pub started: std::time::Instant,
+}
+
+/// Check the date (today or later by the city's clock at `now`, at most a year ahead) and the
+/// zones, load the policies and their delay tables (from `cache`, computed once), and decide
+/// every zone-hour of the day. The first step of a pricing run.
+pub async fn prepare_run(
+    pool: &PgPool,
+    cache: &delay_tables::Cache,
+    now: DateTime<Utc>,
+    config: &Config,
     date: &str,
     zones: Option<&[String]>,
-) -> AppResult<PricingRun> {
-    let date = parse_date(date).map_err(|e| AppError::invalid("date", e))?;
-    let today = state.config.city_tz.date_of(state.clock.now());
+) -> Result<PreparedRun, PricingError> {
+    let date = parse_date(date).map_err(|e| FieldError::new("date", e))?;
+    let today = config.city_tz.date_of(now);
     if date < today {
-        return Err(AppError::invalid(
-            "date",
-            format!("{date} is in the past (today is {today})"),
-        ));
+        return Err(
+            FieldError::new("date", format!("{date} is in the past (today is {today})")).into(),
+        );
     }
     if date > today + chrono::Duration::days(366) {
-        return Err(AppError::invalid("date", "a date at most a year ahead"));
+        return Err(FieldError::new("date", "a date at most a year ahead").into());
     }
-    let zones = resolve_zones(state, zones).await?;
-    let mut conn = state.pool.acquire().await?;
+    let zones = resolve_zones(pool, zones).await?;
+    let mut conn = pool.acquire().await?;
     let mut policies = Vec::new();
     for z in &zones {
         policies.push(policy::load(&mut conn, z).await?);
@@ -267,101 +310,88 @@ pub async fn create_run(
     let mut by_controller: std::collections::BTreeMap<String, CachedTable> = Default::default();
     for p in &policies {
         if !by_controller.contains_key(&p.controller) {
-            let params = crate::domain::sweeps::SweepParams::chosen(state.config.sweep)
+            let params = crate::domain::sweeps::SweepParams::chosen(config.sweep)
                 .for_controller(&p.controller);
-            let t = delay_tables::get_or_compute(
-                &state.pool,
-                &state.delay_cache,
-                state.clock.now(),
-                &params,
-            )
-            .await?;
+            let t = delay_tables::get_or_compute(pool, cache, now, &params).await?;
             by_controller.insert(p.controller.clone(), t);
         }
     }
-    let table = by_controller
-        .values()
-        .next()
-        .cloned()
-        .ok_or_else(|| AppError::invalid("zones", "no zone to price"))?;
+    if by_controller.is_empty() {
+        return Err(FieldError::new("zones", "no zone to price").into());
+    }
     let tables: Vec<_> = policies
         .iter()
         .map(|p| by_controller[&p.controller].table.clone())
         .collect();
-    let t0 = std::time::Instant::now();
-    let hours = state.config.city_tz.day_hours(date);
+    let started = std::time::Instant::now();
+    let hours = config.city_tz.day_hours(date);
     let pol = policies.clone();
-    let mut slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, &hours))
+    let slots = tokio::task::spawn_blocking(move || decide_day(&tables, &pol, &hours))
         .await
-        .map_err(|e| AppError::Internal(e.into()))?
-        .map_err(infeasible)?;
-    price_tiers(state, &policies, &mut slots).await?;
-    let compute_ms = t0.elapsed().as_secs_f64() * 1000.0;
-    let now = state.clock.now();
-    let id = Uuid::new_v4();
-    let provenance = serde_json::json!({
+        .map_err(anyhow::Error::from)?
+        .map_err(PricingError::Infeasible)?;
+    Ok(PreparedRun {
+        date,
+        zones,
+        policies,
+        by_controller,
+        slots,
+        started,
+    })
+}
+
+/// The run's provenance: scenarios, policies, population, delay tables, code and time zone.
+fn provenance(run: &PreparedRun, config: &Config) -> serde_json::Value {
+    let policies = &run.policies;
+    let by_controller = &run.by_controller;
+    let table = by_controller
+        .values()
+        .next()
+        .expect("a prepared run has a delay table");
+    serde_json::json!({
         "scenarios": policies.iter().map(|p| (p.zone.clone(), p.scenario)).collect::<HashMap<_, _>>(),
         "policies": policies,
         "population": {"n": POPULATION_N, "seed": POPULATION_SEED, "source": "market_sim::Population::sample_wages", "wages": WAGES.name()},
         "delay_table_id": table.id,
         "delay_tables": by_controller.iter().map(|(c, t)| (c.clone(), t.id)).collect::<HashMap<_, _>>(),
         "controllers": policies.iter().map(|p| (p.zone.clone(), p.controller.clone())).collect::<HashMap<_, _>>(),
-        "delay_table_params": crate::domain::sweeps::SweepParams::chosen(state.config.sweep).for_controller(&policies[0].controller),
+        "delay_table_params": crate::domain::sweeps::SweepParams::chosen(config.sweep).for_controller(&policies[0].controller),
         "code_version": {"backend": env!("CARGO_PKG_VERSION"), "git": option_env!("PP_GIT_SHA").unwrap_or("unknown")},
-        "time_zone": state.config.city_tz.name(),
+        "time_zone": config.city_tz.name(),
         "optimizer": "market_sim::decide (consistent accounting: benefit = c_r x trips per hour)",
-    });
-    let mut tx = state.pool.begin().await?;
+    })
+}
+
+/// Store a prepared run as a draft (at `now`, by `actor` or the system), audit-logged, and read
+/// it back. The last step of a pricing run.
+pub async fn store_run(
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    config: &Config,
+    actor: Option<&CurrentUser>,
+    run: PreparedRun,
+) -> Result<PricingRun, PricingError> {
+    let compute_ms = run.started.elapsed().as_secs_f64() * 1000.0;
+    let id = Uuid::new_v4();
+    let provenance = provenance(&run, config);
+    let (date, zones) = (run.date, &run.zones);
+    let mut tx = pool.begin().await?;
     sqlx::query("INSERT INTO pricing_runs (id, run_date, zones, status, provenance, compute_ms, created_by, created_at) VALUES ($1, $2, $3, 'draft', $4, $5, $6, $7)")
         .bind(id)
         .bind(date)
-        .bind(&zones)
+        .bind(zones)
         .bind(&provenance)
         .bind(compute_ms)
         .bind(actor.map(|a| a.id))
         .bind(now)
         .execute(&mut *tx)
         .await?;
-    for s in &slots {
-        sqlx::query(
-            "INSERT INTO pricing_run_slots (run_id, zone, start_at, flow_veh_h, trips_per_h, gamma, tau, price_cents, capacity, expected_revenue_cents, c_r_usd_per_trip,
-               welfare_usd_per_h, rebate_cents_per_non_buyer, d_pp_s_per_km, d_npp_s_per_km, d_benchmark_s_per_km, feasible, city_share)
-             VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16,$17,$18)",
-        )
-        .bind(id)
-        .bind(&s.zone)
-        .bind(s.start)
-        .bind(s.flow_veh_h)
-        .bind(s.trips_per_h)
-        .bind(s.gamma)
-        .bind(s.tau)
-        .bind(s.price_cents)
-        .bind(s.capacity)
-        .bind(s.expected_revenue_cents)
-        .bind(finite(s.c_r_usd_per_trip))
-        .bind(finite(s.welfare_usd_per_h))
-        .bind(s.rebate_cents_per_non_buyer)
-        .bind(finite(s.d_pp_s_per_km))
-        .bind(finite(s.d_npp_s_per_km))
-        .bind(finite(s.d_benchmark_s_per_km))
-        .bind(s.feasible)
-        .bind(s.city_share)
-        .execute(&mut *tx)
-        .await?;
-        crate::domain::tiers::store_run_tiers(&mut tx, id, &s.zone, s.start, &s.tiers).await?;
+    for s in &run.slots {
+        insert_run_slot(&mut tx, id, s).await?;
     }
+    let details = serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms});
     match actor {
-        Some(a) => {
-            audit::record(
-                &mut tx,
-                a,
-                "pricing.run",
-                &id.to_string(),
-                serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}),
-                now,
-            )
-            .await?
-        }
+        Some(a) => audit::record(&mut tx, a, "pricing.run", &id.to_string(), details, now).await,
         None => {
             audit::record_as(
                 &mut tx,
@@ -369,23 +399,66 @@ pub async fn create_run(
                 "system",
                 "pricing.run",
                 &id.to_string(),
-                serde_json::json!({"date": date, "zones": zones, "compute_ms": compute_ms}),
+                details,
                 now,
             )
-            .await?
+            .await
         }
     }
+    .map_err(PricingError::upstream)?;
     tx.commit().await?;
-    load_run(state, id).await
+    load_run(pool, id).await
 }
 
-/// Zones with an express tier: both tiers of each decided hour priced together (the slot keeps
-/// level 1's price and capacity; see `tiers`).
-async fn price_tiers(
-    state: &AppState,
-    policies: &[ZonePolicy],
-    slots: &mut [RunSlot],
-) -> AppResult<()> {
+/// Store one slot of a run, with its tiers.
+async fn insert_run_slot(
+    tx: &mut sqlx::PgConnection,
+    id: Uuid,
+    s: &RunSlot,
+) -> Result<(), PricingError> {
+    sqlx::query(
+        "INSERT INTO pricing_run_slots (run_id, zone, start_at, flow_veh_h, trips_per_h, gamma, tau, price_cents, capacity, expected_revenue_cents, c_r_usd_per_trip,
+           welfare_usd_per_h, rebate_cents_per_non_buyer, d_pp_s_per_km, d_npp_s_per_km, d_benchmark_s_per_km, feasible, city_share)
+         VALUES ($1,$2,$3,$4,$5,$6,$7,$8,$9,$10,$11,$12,$13,$14,$15,$16,$17,$18)",
+    )
+    .bind(id)
+    .bind(&s.zone)
+    .bind(s.start)
+    .bind(s.flow_veh_h)
+    .bind(s.trips_per_h)
+    .bind(s.gamma)
+    .bind(s.tau)
+    .bind(s.price_cents)
+    .bind(s.capacity)
+    .bind(s.expected_revenue_cents)
+    .bind(finite(s.c_r_usd_per_trip))
+    .bind(finite(s.welfare_usd_per_h))
+    .bind(s.rebate_cents_per_non_buyer)
+    .bind(finite(s.d_pp_s_per_km))
+    .bind(finite(s.d_npp_s_per_km))
+    .bind(finite(s.d_benchmark_s_per_km))
+    .bind(s.feasible)
+    .bind(s.city_share)
+    .execute(&mut *tx)
+    .await?;
+    crate::domain::tiers::store_run_tiers(tx, id, &s.zone, s.start, &s.tiers)
+        .await
+        .map_err(PricingError::upstream)?;
+    Ok(())
+}
+
+/// The population of every pricing run: (n, seed, wage law).
+pub const POPULATION: (usize, u64, market_sim::Wages) = (POPULATION_N, POPULATION_SEED, WAGES);
+
+/// What the express tiers are priced from ([`crate::domain::tiers::price_express`], with
+/// [`POPULATION`]): zones with an express tier, and the decided hours.
+pub fn tier_inputs(
+    run: &PreparedRun,
+) -> (
+    Vec<Option<crate::domain::tiers::ZoneTier>>,
+    Vec<crate::domain::tiers::DecidedHour>,
+) {
+    let policies = &run.policies;
     let zones: Vec<_> = policies
         .iter()
         .map(|p| {
@@ -402,7 +475,8 @@ async fn price_tiers(
         .enumerate()
         .map(|(i, p)| (p.zone.as_str(), i))
         .collect();
-    let hours: Vec<_> = slots
+    let hours: Vec<_> = run
+        .slots
         .iter()
         .map(|s| crate::domain::tiers::DecidedHour {
             zone: index[s.zone.as_str()],
@@ -414,9 +488,13 @@ async fn price_tiers(
             city_share: s.city_share,
         })
         .collect();
-    let population = (POPULATION_N, POPULATION_SEED, WAGES);
-    let priced = crate::domain::tiers::price_express(state, population, &zones, &hours).await?;
-    for (s, t) in slots.iter_mut().zip(priced) {
+    (zones, hours)
+}
+
+/// Zones with an express tier: both tiers of each decided hour priced together (the slot keeps
+/// level 1's price and capacity; see `tiers`).
+pub fn apply_tiers(run: &mut PreparedRun, priced: Vec<Option<crate::domain::tiers::PricedTiers>>) {
+    for (s, t) in run.slots.iter_mut().zip(priced) {
         if let Some(t) = t {
             s.price_cents = t.tiers[0].price_cents;
             s.expected_revenue_cents = t.expected_revenue_cents;
@@ -424,7 +502,6 @@ async fn price_tiers(
             s.tiers = t.tiers;
         }
     }
-    Ok(())
 }
 
 fn finite(v: f64) -> f64 {
@@ -449,19 +526,21 @@ struct PricingRunRow {
     published_at: Option<DateTime<Utc>>,
 }
 
-pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
+pub async fn load_run(pool: &PgPool, id: Uuid) -> Result<PricingRun, PricingError> {
     let r = sqlx::query_as::<_, PricingRunRow>("SELECT * FROM pricing_runs WHERE id = $1")
         .bind(id)
-        .fetch_optional(&state.pool)
+        .fetch_optional(pool)
         .await?
-        .ok_or_else(|| AppError::not_found("pricing run"))?;
+        .ok_or(PricingError::UnknownRun)?;
     let mut slots: Vec<RunSlot> = sqlx::query_as::<_, RunSlot>(
         "SELECT * FROM pricing_run_slots WHERE run_id = $1 ORDER BY zone, start_at",
     )
     .bind(id)
-    .fetch_all(&state.pool)
+    .fetch_all(pool)
     .await?;
-    let mut tiers = crate::domain::tiers::load_run_tiers(&state.pool, id).await?;
+    let mut tiers = crate::domain::tiers::load_run_tiers(pool, id)
+        .await
+        .map_err(PricingError::upstream)?;
     for s in &mut slots {
         s.tiers = tiers.remove(&(s.zone.clone(), s.start)).unwrap_or_else(|| {
             vec![crate::domain::tiers::standard_run_tier(
@@ -486,93 +565,35 @@ pub async fn load_run(state: &AppState, id: Uuid) -> AppResult<PricingRun> {
     })
 }
 
-/// Publish a draft run: its slots become purchasable. Slots with sales keep their sold count; a
-/// capacity below what is sold and held refuses the whole publish.
+/// Publish a draft run (at `now`): its slots become purchasable. Slots with sales keep their
+/// sold count; a capacity below what is sold and held refuses the whole publish. This
+/// process's cached feeds are dropped (`feed_cache`).
 pub async fn publish(
-    state: &AppState,
+    pool: &PgPool,
+    feed_cache: &FeedCache,
+    now: DateTime<Utc>,
     actor: Option<&CurrentUser>,
     id: Uuid,
-) -> AppResult<PricingRun> {
-    let now = state.clock.now();
-    let run = load_run(state, id).await?;
-    let mut tx = state.pool.begin().await?;
+) -> Result<PricingRun, PricingError> {
+    let run = load_run(pool, id).await?;
+    let mut tx = pool.begin().await?;
     let status: RunStatus =
         sqlx::query_scalar("SELECT status FROM pricing_runs WHERE id = $1 FOR UPDATE")
             .bind(id)
             .fetch_one(&mut *tx)
             .await?;
     if status != RunStatus::Draft {
-        return Err(AppError::conflict(
-            "already-published",
-            "this pricing run is already published",
-        ));
+        return Err(PricingError::AlreadyPublished);
     }
     for s in &run.slots {
-        let zone = ZoneCode::parse(&s.zone).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let start = SlotStart::from_datetime(s.start)
-            .map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        crate::domain::quotes::release_expired(&mut tx, Some((&zone, start)), now).await?;
-        let over = s.start + chrono::Duration::hours(1) <= now;
-        let existing = sqlx::query_as::<_, (i32, i32)>(
-            "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
-        )
-        .bind(&s.zone)
-        .bind(s.start)
-        .fetch_optional(&mut *tx)
-        .await?;
-        if existing.is_some() && over {
-            // An hour that is over keeps what it had (and is not checked against the new run).
-            continue;
-        }
-        if let Some((sold, held)) = existing {
-            let taken = sold + held;
-            if s.capacity < taken {
-                return Err(AppError::Conflict {
-                    status: StatusCode::CONFLICT,
-                    kind: "capacity-below-sold",
-                    detail: format!(
-                        "zone {} at {}: the new capacity {} is below the {} passes sold or held",
-                        s.zone,
-                        s.start.to_rfc3339(),
-                        s.capacity,
-                        taken
-                    ),
-                    field: Some("capacity".into()),
-                });
-            }
-        }
-        let status = if s.start + chrono::Duration::hours(1) <= now {
-            crate::domain::SlotStatus::Closed
-        } else {
-            crate::domain::SlotStatus::Published
-        };
-        let req = crate::domain::zones::SlotUpsert {
-            price_cents: s.price_cents,
-            capacity: s.capacity,
-            tau: s.tau,
-            status,
-        };
-        crate::domain::zones::write_slot(&mut tx, &zone, start, &req, now).await?;
-        sqlx::query("UPDATE slots SET expected_trips = $3, flow_veh_h = $4, city_share = $5, pricing_run = $6 WHERE zone = $1 AND start_at = $2")
-            .bind(&s.zone)
-            .bind(s.start)
-            .bind(s.trips_per_h.floor().max(0.0) as i32)
-            .bind(s.flow_veh_h)
-            .bind(s.city_share)
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        crate::domain::tiers::publish_tiers(&mut tx, &zone, start, &s.tiers, now).await?;
-        if status == crate::domain::SlotStatus::Published && s.capacity > 0 {
-            crate::domain::forecasts::enqueue(&mut tx, &s.zone, s.start, now).await?;
-        }
+        publish_slot(&mut tx, id, s, now).await?;
     }
     sqlx::query("UPDATE pricing_runs SET status = 'published', published_at = $2, published_by = $3 WHERE id = $1").bind(id).bind(now).bind(actor.map(|a| a.id)).execute(&mut *tx).await?;
     let details =
         serde_json::json!({"date": run.date, "zones": run.zones, "slots": run.slots.len()});
     match actor {
         Some(a) => {
-            audit::record(&mut tx, a, "pricing.publish", &id.to_string(), details, now).await?
+            audit::record(&mut tx, a, "pricing.publish", &id.to_string(), details, now).await
         }
         None => {
             audit::record_as(
@@ -584,54 +605,79 @@ pub async fn publish(
                 details,
                 now,
             )
-            .await?
+            .await
         }
     }
+    .map_err(PricingError::upstream)?;
     tx.commit().await?;
     // Published slots may change tau: no feed of this process may outlive them.
-    state.feed_cache.clear();
-    load_run(state, id).await
+    feed_cache.clear();
+    load_run(pool, id).await
 }
 
-#[utoipa::path(post, path = "/api/v1/admin/pricing-runs", tag = "pricing", request_body = RunRequest,
-    responses((status = 201, body = PricingRun),
-              (status = 409, body = crate::api::error::Problem, description = "`policy-infeasible`: a zone's policy cannot be priced with its delay table"),
-              (status = 422, body = crate::api::error::Problem, description = "a field is refused, `field` names it (also a date in the past or more than a year ahead, and unknown zones)")), security(("bearer" = [])))]
-pub async fn post_run(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiJson(req): ApiJson<RunRequest>,
-) -> AppResult<(StatusCode, axum::Json<PricingRun>)> {
-    Ok((
-        StatusCode::CREATED,
-        axum::Json(create_run(&state, Some(&admin), &req.date, req.zones.as_deref()).await?),
-    ))
-}
-
-fn parse_run_id(raw: &str) -> AppResult<Uuid> {
-    Uuid::parse_str(raw.trim()).map_err(|_| AppError::not_found("pricing run"))
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/pricing-runs/{id}", tag = "pricing", params(("id" = String, Path)),
-    responses((status = 200, body = PricingRun), (status = 404, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn get_run(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<PricingRun>> {
-    Ok(axum::Json(load_run(&state, parse_run_id(&id)?).await?))
-}
-
-#[utoipa::path(post, path = "/api/v1/admin/pricing-runs/{id}/publish", tag = "pricing", params(("id" = String, Path)),
-    responses((status = 200, body = PricingRun), (status = 404, body = crate::api::error::Problem), (status = 409, body = crate::api::error::Problem)), security(("bearer" = [])))]
-pub async fn post_publish(
-    State(state): State<AppState>,
-    Admin(admin): Admin,
-    ApiPath(id): ApiPath<String>,
-) -> AppResult<axum::Json<PricingRun>> {
-    Ok(axum::Json(
-        publish(&state, Some(&admin), parse_run_id(&id)?).await?,
-    ))
+/// Publish one slot of run `id` inside the publish transaction (a step of [`publish`]).
+async fn publish_slot(
+    tx: &mut sqlx::PgConnection,
+    id: Uuid,
+    s: &RunSlot,
+    now: DateTime<Utc>,
+) -> Result<(), PricingError> {
+    let zone = ZoneCode::parse(&s.zone).map_err(|e| anyhow::anyhow!(e))?;
+    let start = SlotStart::from_datetime(s.start).map_err(|e| anyhow::anyhow!(e))?;
+    crate::domain::quotes::release_expired(&mut *tx, Some((&zone, start)), now).await?;
+    let over = s.start + chrono::Duration::hours(1) <= now;
+    let existing = sqlx::query_as::<_, (i32, i32)>(
+        "SELECT sold, held FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
+    )
+    .bind(&s.zone)
+    .bind(s.start)
+    .fetch_optional(&mut *tx)
+    .await?;
+    if existing.is_some() && over {
+        // An hour that is over keeps what it had (and is not checked against the new run).
+        return Ok(());
+    }
+    if let Some((sold, held)) = existing {
+        let taken = sold + held;
+        if s.capacity < taken {
+            return Err(PricingError::CapacityBelowSold {
+                zone: s.zone.clone(),
+                start: s.start,
+                capacity: s.capacity,
+                taken,
+            });
+        }
+    }
+    let status = if s.start + chrono::Duration::hours(1) <= now {
+        crate::domain::SlotStatus::Closed
+    } else {
+        crate::domain::SlotStatus::Published
+    };
+    let req = crate::domain::zones::SlotUpsert {
+        price_cents: s.price_cents,
+        capacity: s.capacity,
+        tau: s.tau,
+        status,
+    };
+    crate::domain::zones::write_slot(&mut *tx, &zone, start, &req, now)
+        .await
+        .map_err(PricingError::upstream)?;
+    sqlx::query("UPDATE slots SET expected_trips = $3, flow_veh_h = $4, city_share = $5, pricing_run = $6 WHERE zone = $1 AND start_at = $2")
+        .bind(&s.zone)
+        .bind(s.start)
+        .bind(s.trips_per_h.floor().max(0.0) as i32)
+        .bind(s.flow_veh_h)
+        .bind(s.city_share)
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    crate::domain::tiers::publish_tiers(&mut *tx, &zone, start, &s.tiers, now)
+        .await
+        .map_err(PricingError::upstream)?;
+    if status == crate::domain::SlotStatus::Published && s.capacity > 0 {
+        crate::domain::forecasts::enqueue(&mut *tx, &s.zone, s.start, now).await?;
+    }
+    Ok(())
 }
 
 #[derive(Debug, Serialize, utoipa::ToSchema, sqlx::FromRow)]
@@ -645,38 +691,15 @@ pub struct RunSummary {
     pub published_at: Option<DateTime<Utc>>,
 }
 
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct RunsQuery {
-    /// A local day of the city, `YYYY-MM-DD`: the runs pricing it.
-    #[param(pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])$")]
-    pub date: Option<String>,
-}
-
-pub async fn list_runs(state: &AppState, date: Option<NaiveDate>) -> AppResult<Vec<RunSummary>> {
-    Ok(sqlx::query_as::<_, RunSummary>("SELECT id, run_date, status, zones, created_at, published_at FROM pricing_runs WHERE ($1::date IS NULL OR run_date = $1) ORDER BY created_at DESC LIMIT 100")
+/// The runs of a local day (None: every day), newest first (at most 100).
+pub async fn list_runs(
+    pool: &PgPool,
+    date: Option<NaiveDate>,
+) -> Result<Vec<RunSummary>, sqlx::Error> {
+    sqlx::query_as::<_, RunSummary>("SELECT id, run_date, status, zones, created_at, published_at FROM pricing_runs WHERE ($1::date IS NULL OR run_date = $1) ORDER BY created_at DESC LIMIT 100")
         .bind(date)
-        .fetch_all(&state.pool)
-        .await?)
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/pricing-runs", tag = "pricing", params(RunsQuery), responses((status = 200, body = [RunSummary])), security(("bearer" = [])))]
-pub async fn get_runs(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-    ApiQuery(q): ApiQuery<RunsQuery>,
-) -> AppResult<axum::Json<Vec<RunSummary>>> {
-    let date = match q.date {
-        Some(d) => Some(parse_date(&d).map_err(|e| AppError::Invalid {
-            status: StatusCode::BAD_REQUEST,
-            kind: "invalid-query",
-            field: Some("date".into()),
-            detail: e,
-        })?),
-        None => None,
-    };
-    Ok(axum::Json(list_runs(&state, date).await?))
+        .fetch_all(pool)
+        .await
 }
 
 /// The market behind one zone-hour: the demand curve and the gamma x tau benefit grid, with the
@@ -699,26 +722,32 @@ pub struct MarketView {
     pub taus: Vec<f64>,
 }
 
+/// The market view of a zone-hour (its delay table from `cache`, computed at `now` if need be).
 pub async fn market_view(
-    state: &AppState,
+    pool: &PgPool,
+    cache: &delay_tables::Cache,
+    now: DateTime<Utc>,
+    config: &Config,
     zone: &ZoneCode,
     start: SlotStart,
-) -> AppResult<MarketView> {
-    let mut conn = state.pool.acquire().await?;
-    if !crate::domain::zones::zone_exists(&mut conn, zone).await? {
-        return Err(AppError::not_found("zone"));
+) -> Result<MarketView, PricingError> {
+    let mut conn = pool.acquire().await?;
+    if !crate::domain::zones::zone_exists(&mut conn, zone)
+        .await
+        .map_err(PricingError::upstream)?
+    {
+        return Err(PricingError::UnknownZone);
     }
     let p = policy::load(&mut conn, zone.as_str()).await?;
     drop(conn);
     let table = delay_tables::get_or_compute(
-        &state.pool,
-        &state.delay_cache,
-        state.clock.now(),
-        &crate::domain::sweeps::SweepParams::chosen(state.config.sweep)
-            .for_controller(&p.controller),
+        pool,
+        cache,
+        now,
+        &crate::domain::sweeps::SweepParams::chosen(config.sweep).for_controller(&p.controller),
     )
     .await?;
-    let hour = state.config.city_tz.hour_of(start.at()) as usize;
+    let hour = config.city_tz.hour_of(start.at()) as usize;
     let flow = p.hourly_flows()[hour];
     let trips = ENTRANCES_PER_ZONE * flow;
     let tt = table.table.clone();
@@ -769,47 +798,5 @@ pub async fn market_view(
         })
     })
     .await
-    .map_err(|e| AppError::Internal(e.into()))?
-}
-
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct MarketQuery {
-    /// The start of the zone-hour, RFC 3339 on the full hour.
-    #[param(
-        pattern = r"^20[2-9][0-9]-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):00:00Z$"
-    )]
-    pub start: String,
-}
-
-#[utoipa::path(get, path = "/api/v1/admin/zones/{code}/market", tag = "pricing", params(("code" = String, Path), MarketQuery),
-    responses((status = 200, body = MarketView), (status = 400, body = crate::api::error::Problem, description = "`start` is missing or not the start of an hour"),
-              (status = 404, body = crate::api::error::Problem),
-              (status = 409, body = crate::api::error::Problem, description = "`policy-infeasible`: the zone's policy cannot be priced with its delay table"),
-              (status = 422, body = crate::api::error::Problem, description = "`code` is not a zone code")), security(("bearer" = [])))]
-pub async fn get_market(
-    State(state): State<AppState>,
-    Admin(_): Admin,
-    ApiPath(code): ApiPath<String>,
-    ApiQuery(q): ApiQuery<MarketQuery>,
-) -> AppResult<axum::Json<MarketView>> {
-    let zone = crate::domain::zones::parse_zone_path(&code)?;
-    let start = SlotStart::parse(&q.start).map_err(|e| AppError::Invalid {
-        status: StatusCode::BAD_REQUEST,
-        kind: "invalid-query",
-        field: Some("start".into()),
-        detail: e,
-    })?;
-    Ok(axum::Json(market_view(&state, &zone, start).await?))
-}
-
-/// The routes of this concept (each declared once, for the router and the OpenAPI document).
-pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use utoipa_axum::routes;
-    utoipa_axum::router::OpenApiRouter::new()
-        .routes(routes!(post_run, get_runs))
-        .routes(routes!(get_run))
-        .routes(routes!(post_publish))
-        .routes(routes!(get_market))
+    .map_err(anyhow::Error::from)?
 }

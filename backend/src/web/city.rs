@@ -258,8 +258,9 @@ async fn render_pricing_index(
     error: FormError,
     status: StatusCode,
 ) -> PageResult {
-    let runs = pricing::list_runs(state, None)
-        .await?
+    let runs = pricing::list_runs(&state.pool, None)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|r| RunRow {
             id: r.id.to_string(),
@@ -303,7 +304,7 @@ pub async fn post_run(
     AdminPage(u): AdminPage,
     CsrfForm(f): CsrfForm<RunForm>,
 ) -> PageResult {
-    match pricing::create_run(&state, Some(&u), &f.date, None).await {
+    match crate::api::pricing::create_run(&state, Some(&u), &f.date, None).await {
         Ok(run) => Ok(see_other(&format!("/admin/pricing/{}", run.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
             let mut fe = FormError::from_app(&e);
@@ -418,7 +419,10 @@ async fn render_run(
     error: FormError,
     status: StatusCode,
 ) -> PageResult {
-    let run: PricingRun = match pricing::load_run(state, id).await {
+    let run: PricingRun = match pricing::load_run(&state.pool, id)
+        .await
+        .map_err(AppError::from)
+    {
         Ok(r) => r,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pricing run").for_user(u)),
         Err(e) => return Err(e.into()),
@@ -525,7 +529,7 @@ pub async fn publish(
     CsrfForm(f): CsrfForm<PublishForm>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pricing run").for_user(&u))?;
-    match pricing::publish(&state, Some(&u), id).await {
+    match crate::api::pricing::publish(&state, Some(&u), id).await {
         Ok(_) => Ok(see_other(&format!(
             "/admin/pricing/{id}?zone={}&msg=published",
             f.zone
@@ -586,7 +590,17 @@ pub async fn market(
         )
         .for_user(&u));
     };
-    let m = match pricing::market_view(&state, &zone, start).await {
+    let m = match pricing::market_view(
+        &state.pool,
+        &state.delay_cache,
+        state.clock.now(),
+        &state.config,
+        &zone,
+        start,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(m) => m,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("zone").for_user(&u)),
         Err(e) => return Err(PageError::from(e).for_user(&u)),
