@@ -170,7 +170,15 @@ pub struct PolicyUpsert {
     pub low_income_discount_pct: Option<i16>,
 }
 
+/// Check every field of a policy; the first bad one (in the order of the fields) is refused.
 pub fn validate(req: &PolicyUpsert) -> Result<(), FieldError> {
+    validate_market(req)?;
+    validate_tiers(req)?;
+    validate_hourly(req)
+}
+
+/// The market's fields: scenario, tau, target gamma, city share, peak flow and the delay cap.
+fn validate_market(req: &PolicyUpsert) -> Result<(), FieldError> {
     let unit = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
     if !(1..=3).contains(&req.scenario) {
         return Err(FieldError::new("scenario", "scenario is 1, 2 or 3"));
@@ -214,6 +222,11 @@ pub fn validate(req: &PolicyUpsert) -> Result<(), FieldError> {
             ));
         }
     }
+    Ok(())
+}
+
+/// The controller, the express tier and the low-income discount.
+fn validate_tiers(req: &PolicyUpsert) -> Result<(), FieldError> {
     if let Some(c) = &req.controller {
         if !matches!(c.as_str(), "priority-pass" | "pressure-pass") {
             return Err(FieldError::new(
@@ -252,6 +265,11 @@ pub fn validate(req: &PolicyUpsert) -> Result<(), FieldError> {
             ));
         }
     }
+    Ok(())
+}
+
+/// The 24 hourly flow overrides.
+fn validate_hourly(req: &PolicyUpsert) -> Result<(), FieldError> {
     if let Some(h) = &req.hourly_flow_veh_h {
         if h.len() != 24 {
             return Err(FieldError::new(

@@ -151,26 +151,7 @@ pub fn decide_day(
             let flow = flows[z][h];
             let trips = ENTRANCES_PER_ZONE * flow;
             if flow <= 0.0 {
-                return Ok(RunSlot {
-                    zone: p.zone.clone(),
-                    start,
-                    flow_veh_h: flow,
-                    trips_per_h: 0.0,
-                    gamma: 0.0,
-                    tau: 0.0,
-                    price_cents: 0,
-                    capacity: 0,
-                    expected_revenue_cents: 0,
-                    c_r_usd_per_trip: 0.0,
-                    welfare_usd_per_h: 0.0,
-                    rebate_cents_per_non_buyer: 0,
-                    d_pp_s_per_km: 0.0,
-                    d_npp_s_per_km: 0.0,
-                    d_benchmark_s_per_km: 0.0,
-                    feasible: true,
-                    city_share: p.city_share,
-                    tiers: Vec::new(),
-                });
+                return Ok(idle_slot(p, start, flow));
             }
             // Each zone's delays come from its own controller's table.
             let table = tables[z].as_ref();
@@ -205,6 +186,30 @@ pub fn decide_day(
             })
         })
         .collect()
+}
+
+/// A zone-hour without traffic: nothing on sale.
+fn idle_slot(p: &ZonePolicy, start: DateTime<Utc>, flow: f64) -> RunSlot {
+    RunSlot {
+        zone: p.zone.clone(),
+        start,
+        flow_veh_h: flow,
+        trips_per_h: 0.0,
+        gamma: 0.0,
+        tau: 0.0,
+        price_cents: 0,
+        capacity: 0,
+        expected_revenue_cents: 0,
+        c_r_usd_per_trip: 0.0,
+        welfare_usd_per_h: 0.0,
+        rebate_cents_per_non_buyer: 0,
+        d_pp_s_per_km: 0.0,
+        d_npp_s_per_km: 0.0,
+        d_benchmark_s_per_km: 0.0,
+        feasible: true,
+        city_share: p.city_share,
+        tiers: Vec::new(),
+    }
 }
 
 pub fn totals(slots: &[RunSlot]) -> RunTotals {
