@@ -389,13 +389,13 @@ pub async fn list_grants(
     zone: Option<&ZoneCode>,
     at: Option<DateTime<Utc>>,
 ) -> Result<Vec<Grant>, sqlx::Error> {
-    Ok(sqlx::query_as::<_, Grant>(&format!(
+    sqlx::query_as::<_, Grant>(&format!(
         "SELECT {GRANT_COLUMNS} FROM grants_in_zone_hour($1, $2) ORDER BY created_at DESC, plate, id LIMIT 1000"
     ))
     .bind(zone.map(|z| z.as_str()))
     .bind(at.map(|t| SlotStart::containing(t).at()))
     .fetch_all(pool)
-    .await?)
+    .await
 }
 
 /// The feed's entries of a zone-hour: the granted plates at their level and kind, and the pass
@@ -451,7 +451,7 @@ pub async fn exists(
     from: DateTime<Utc>,
     to: DateTime<Utc>,
 ) -> Result<bool, sqlx::Error> {
-    Ok(sqlx::query_scalar(
+    sqlx::query_scalar(
         "SELECT EXISTS (SELECT 1 FROM grants WHERE plate = $1 AND zones = ARRAY[$2] AND from_at = $3 AND to_at = $4 AND ended_at IS NULL)",
     )
     .bind(plate)
@@ -459,7 +459,7 @@ pub async fn exists(
     .bind(from)
     .bind(to)
     .fetch_one(pool)
-    .await?)
+    .await
 }
 
 /// The granted plates of each hour of a zone's day with their level (`hours[h]` for the hour

@@ -85,7 +85,7 @@ pub async fn claim_of(
 ) -> Result<Option<Job>, sqlx::Error> {
     let now = Utc::now();
     sqlx::query("UPDATE jobs SET status = 'queued', locked_until = NULL WHERE status = 'running' AND locked_until < $1").bind(now).execute(pool).await?;
-    Ok(sqlx::query_as::<_, Job>(
+    sqlx::query_as::<_, Job>(
         "UPDATE jobs SET status = 'running', attempts = attempts + 1, locked_until = $1 + make_interval(secs => lease_s), claimed_by = $4
          WHERE id = (SELECT id FROM jobs WHERE status = 'queued' AND run_after <= $2 AND ($3::text IS NULL OR kind = $3)
                      ORDER BY run_after, id FOR UPDATE SKIP LOCKED LIMIT 1)
@@ -96,7 +96,7 @@ pub async fn claim_of(
     .bind(kind)
     .bind(crate::infra::telemetry::worker_name())
     .fetch_optional(pool)
-    .await?)
+    .await
 }
 
 /// Record a job's outcome: done, retried with exponential back-off, or failed for good.

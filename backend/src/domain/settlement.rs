@@ -614,7 +614,7 @@ pub async fn list(
     to: DateTime<Utc>,
     zone: Option<&str>,
 ) -> Result<Vec<Settlement>, sqlx::Error> {
-    Ok(sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(pool).await?)
+    sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE start_at >= $1 AND start_at < $2 AND ($3::text IS NULL OR zone = $3) ORDER BY start_at, zone").bind(from).bind(to).bind(zone).fetch_all(pool).await
 }
 
 #[cfg(test)]
