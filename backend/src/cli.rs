@@ -248,7 +248,7 @@ async fn worker(config: Config, url: &str) -> anyhow::Result<ExitCode> {
             "worker metrics on http://{}/metrics",
             listener.local_addr()?
         );
-        let app = crate::domain::monitoring::router(state.clone());
+        let app = crate::api::monitoring::router(state.clone());
         Some(tokio::spawn(async move {
             let _ = axum::serve(listener, app).await;
         }))

@@ -110,7 +110,9 @@ pub async fn seed_if_empty(state: &AppState) -> anyhow::Result<DemoInfo> {
     }
     let all_zones: Vec<String> = ZONES.iter().map(|z| z.0.to_string()).collect();
     let device = crate::domain::entitlements::create_device(
-        state,
+        &state.pool,
+        state.clock.now(),
+        &state.config.session_secret,
         &admin_user,
         "demo signal controller",
         &all_zones,
@@ -122,8 +124,24 @@ pub async fn seed_if_empty(state: &AppState) -> anyhow::Result<DemoInfo> {
         // The city's today and tomorrow (local days).
         let today = state.config.city_tz.date_of(now);
         let date = (today + chrono::Duration::days(day)).to_string();
-        let run = crate::domain::pricing::create_run(state, Some(&admin_user), &date, None).await?;
-        crate::domain::pricing::publish(state, Some(&admin_user), run.id).await?;
+        let run = crate::domain::pricing::create_run(
+            &state.pool,
+            &state.delay_cache,
+            state.clock.now(),
+            &state.config,
+            Some(&admin_user),
+            &date,
+            None,
+        )
+        .await?;
+        crate::domain::pricing::publish(
+            &state.pool,
+            &state.feed_cache,
+            state.clock.now(),
+            Some(&admin_user),
+            run.id,
+        )
+        .await?;
         println!(
             "  published prices for {date} ({} zone-hours, {:.1} s so far)",
             run.slots.len(),

@@ -784,7 +784,8 @@ async fn day(
         let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
         let keys: Vec<(String, DateTime<Utc>)> =
             jobs.iter().map(|j| (j.zone.clone(), start)).collect();
-        crate::domain::zone_hours::submit(state, &jobs, state.config.zone_hour_lease_s).await?;
+        crate::domain::zone_hours::submit(&state.pool, &jobs, state.config.zone_hour_lease_s)
+            .await?;
         drop(jobs);
         phases.feeds_s += t.elapsed().as_secs_f64();
         // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
@@ -794,7 +795,7 @@ async fn day(
         let prev = unsettled.take();
         let t = std::time::Instant::now();
         let simulate = async {
-            let r = crate::domain::zone_hours::collect(state, run, &keys).await;
+            let r = crate::domain::zone_hours::collect(&state.pool, &state.clock, run, &keys).await;
             (r, t.elapsed().as_secs_f64())
         };
         let beside = async {
@@ -838,7 +839,7 @@ async fn day(
         tally.add(&plan, settled, progress);
     }
     let mut result = summarize(tally, t0.elapsed().as_secs_f64());
-    result.workers = crate::domain::zone_hours::by_worker(state, run).await?;
+    result.workers = crate::domain::zone_hours::by_worker(&state.pool, run).await?;
     result.phases = phases;
     Ok(result)
 }
@@ -978,8 +979,24 @@ async fn ensure_published(
         .fetch_one(&state.pool)
         .await?;
     if published == 0 {
-        let run = crate::domain::pricing::create_run(state, None, date, Some(zones)).await?;
-        crate::domain::pricing::publish(state, None, run.id).await?;
+        let run = crate::domain::pricing::create_run(
+            &state.pool,
+            &state.delay_cache,
+            state.clock.now(),
+            &state.config,
+            None,
+            date,
+            Some(zones),
+        )
+        .await?;
+        crate::domain::pricing::publish(
+            &state.pool,
+            &state.feed_cache,
+            state.clock.now(),
+            None,
+            run.id,
+        )
+        .await?;
     }
     Ok(())
 }
@@ -1036,7 +1053,7 @@ async fn day_grants(
         for (twin, kind) in wanted {
             let plate = twin_plate(twin);
             if to > state.clock.now()
-                && !crate::domain::grants::exists(state, &plate, zone, from, to).await?
+                && !crate::domain::grants::exists(&state.pool, &plate, zone, from, to).await?
             {
                 let req = crate::domain::grants::NewGrant {
                     plate,
@@ -1048,7 +1065,9 @@ async fn day_grants(
                     note: Some("simulated day".into()),
                 };
                 crate::domain::grants::create_grant(
-                    state,
+                    &state.pool,
+                    &state.feed_cache,
+                    state.clock.now(),
                     crate::domain::grants::Actor::System("simulated day"),
                     &req,
                 )
@@ -1056,7 +1075,8 @@ async fn day_grants(
             }
         }
         let by_hour =
-            crate::domain::grants::granted_by_hour(state, zone, day_start, hours.len()).await?;
+            crate::domain::grants::granted_by_hour(&state.pool, zone, day_start, hours.len())
+                .await?;
         let twins_of = |h: &Vec<(String, u8)>| -> Vec<usize> {
             h.iter()
                 .filter_map(|(p, _)| {
@@ -1175,7 +1195,13 @@ async fn prepare_zone_sim(
         paid,
     } = zb;
     let zc = ZoneCode::parse(&zone).unwrap();
-    let feed = crate::domain::entitlements::entitlements(state, &zc, state.clock.now()).await?;
+    let feed = crate::domain::entitlements::entitlements(
+        &state.pool,
+        &state.feed_cache,
+        &zc,
+        state.clock.now(),
+    )
+    .await?;
     // Each entitled plate at its level: 1 for a pass, a grant's level (transit 2, emergency 3).
     let entitled: HashMap<String, (u8, bool)> = feed
         .entries
@@ -1232,7 +1258,14 @@ async fn finish_zone_sim(
 ) -> anyhow::Result<SimulatedZoneHour> {
     let (dets, outcomes) = vehicle_outcomes(&sim, start, &trips.pp, &trips.mp);
     for chunk in dets.chunks(crate::domain::entitlements::MAX_DETECTIONS) {
-        crate::domain::entitlements::store_detections(state, None, chunk).await?;
+        crate::domain::entitlements::store_detections(
+            &state.pool,
+            state.clock.now(),
+            state.config.detection_max_age_h,
+            None,
+            chunk,
+        )
+        .await?;
     }
     Ok(SimulatedZoneHour {
         zi: sim.zi,
@@ -1348,8 +1381,14 @@ async fn settle_hour(
         let mut out = Vec::with_capacity(chain.len());
         for zh in chain {
             let zc = ZoneCode::parse(&zh.zone).map_err(|e| anyhow::anyhow!(e))?;
-            let s = match crate::domain::settlement::settle_slot(state, &zc, st, "simulated day")
-                .await?
+            let s = match crate::domain::settlement::settle_slot(
+                &state.pool,
+                state.clock.now(),
+                &zc,
+                st,
+                "simulated day",
+            )
+            .await?
             {
                 crate::domain::settlement::Outcome::Settled(s)
                 | crate::domain::settlement::Outcome::AlreadySettled(s) => s,

@@ -10,16 +10,22 @@
 pub mod audit;
 pub mod auth;
 pub mod clock;
+pub mod entitlements;
 pub mod error;
 pub mod extract;
+pub mod grants;
 pub mod low_income;
+pub mod monitoring;
 pub mod openapi;
 pub mod passes;
 pub mod payments;
+pub mod policy;
+pub mod pricing;
 pub mod problems;
 pub mod quotes;
 pub mod reports;
 pub mod route_passes;
+pub mod settlement;
 pub mod simulate;
 pub mod statements;
 pub mod vehicles;
@@ -31,7 +37,6 @@ use crate::state::AppState;
 /// The documented routes of the API, concept by concept; the OpenAPI document is collected from
 /// the same declarations (`utoipa_axum`).
 pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
-    use crate::domain;
     utoipa_axum::router::OpenApiRouter::with_openapi(openapi::base())
         .merge(auth::routes())
         .merge(vehicles::routes())
@@ -41,11 +46,11 @@ pub fn routes() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(route_passes::routes())
         .merge(wallet::routes())
         .merge(payments::routes())
-        .merge(domain::entitlements::routes())
-        .merge(domain::grants::routes())
-        .merge(domain::policy::routes())
-        .merge(domain::pricing::routes())
-        .merge(domain::settlement::routes())
+        .merge(entitlements::routes())
+        .merge(grants::routes())
+        .merge(policy::routes())
+        .merge(pricing::routes())
+        .merge(settlement::routes())
         .merge(reports::routes())
         .merge(low_income::routes())
         .merge(statements::routes())

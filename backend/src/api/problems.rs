@@ -376,4 +376,170 @@ impl From<RouteError> for AppError {
 // delay tables, jobs, zone-hours, settlement, monitoring.
 // ---------------------------------------------------------------------------------------------
 
+use crate::domain::delay_tables::DelayTableError;
+use crate::domain::forecasts::ForecastError;
+use crate::domain::settlement::SettlementError;
+use crate::domain::zone_hours::ZoneHourError;
+
+impl From<DelayTableError> for AppError {
+    fn from(e: DelayTableError) -> Self {
+        match e {
+            DelayTableError::Db(e) => e.into(),
+            DelayTableError::Internal(e) => AppError::Internal(e),
+            DelayTableError::Shared(e) => shared_delay_table_error(e),
+        }
+    }
+}
+
+/// The error of a delay table's single flight: the last holder gets it whole; the others the
+/// database's unavailability where it is one, else an internal error with its message.
+fn shared_delay_table_error(e: std::sync::Arc<DelayTableError>) -> AppError {
+    match std::sync::Arc::try_unwrap(e) {
+        Ok(e) => e.into(),
+        Err(e) => match &*e {
+            DelayTableError::Db(db) if db_unavailable(db) => AppError::Unavailable,
+            DelayTableError::Shared(inner) => shared_delay_table_error(inner.clone()),
+            other => AppError::Internal(anyhow::anyhow!("{other}")),
+        },
+    }
+}
+
+/// Whether a database error means the database is away (as `From<sqlx::Error> for AppError`
+/// decides: `AppError::Unavailable`).
+fn db_unavailable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_) => true,
+        sqlx::Error::Database(db) => matches!(
+            db.code().as_deref(),
+            Some("57P01" | "57P02" | "57P03" | "08000" | "08003" | "08006")
+        ),
+        _ => false,
+    }
+}
+
+impl From<ForecastError> for AppError {
+    fn from(e: ForecastError) -> Self {
+        match e {
+            ForecastError::Db(e) => e.into(),
+            ForecastError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+impl From<ZoneHourError> for AppError {
+    fn from(e: ZoneHourError) -> Self {
+        match e {
+            ZoneHourError::Db(e) => e.into(),
+            ZoneHourError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+impl From<SettlementError> for AppError {
+    fn from(e: SettlementError) -> Self {
+        let detail = e.to_string();
+        match e {
+            SettlementError::SlotOpen { .. } => {
+                problem(StatusCode::CONFLICT, "slot-open", Some("start"), detail)
+            }
+            SettlementError::UnknownSlot => AppError::not_found("slot"),
+            SettlementError::Ledger(e) => e.into(),
+            SettlementError::Db(e) => e.into(),
+            SettlementError::Internal(e) => AppError::Internal(e),
+        }
+    }
+}
+
+use crate::domain::policy::PolicyError;
+
+/// Another concept's error carried whole through one of these concepts' services (`Upstream`):
+/// it keeps its own mapping (an `AppError` as it is, a database error or a refused field as
+/// always); anything else is internal.
+fn upstream(e: anyhow::Error) -> AppError {
+    let e = match e.downcast::<AppError>() {
+        Ok(e) => return e,
+        Err(e) => e,
+    };
+    let e = match e.downcast::<sqlx::Error>() {
+        Ok(e) => return e.into(),
+        Err(e) => e,
+    };
+    let e = match e.downcast::<FieldError>() {
+        Ok(e) => return e.into(),
+        Err(e) => e,
+    };
+    match e.downcast::<LedgerError>() {
+        Ok(e) => e.into(),
+        Err(e) => AppError::Internal(e),
+    }
+}
+
+impl From<PolicyError> for AppError {
+    fn from(e: PolicyError) -> Self {
+        match e {
+            PolicyError::Invalid(e) => e.into(),
+            PolicyError::UnknownZone => AppError::not_found("zone"),
+            PolicyError::Db(e) => e.into(),
+            PolicyError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
+use crate::domain::grants::GrantError;
+
+impl From<GrantError> for AppError {
+    fn from(e: GrantError) -> Self {
+        match e {
+            GrantError::Invalid(e) => e.into(),
+            GrantError::UnknownGrant => AppError::not_found("grant"),
+            GrantError::Db(e) => e.into(),
+            GrantError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
+use crate::domain::entitlements::EntitlementError;
+
+impl From<EntitlementError> for AppError {
+    fn from(e: EntitlementError) -> Self {
+        match e {
+            EntitlementError::Invalid(e) => e.into(),
+            EntitlementError::UnknownZone => AppError::not_found("zone"),
+            EntitlementError::UnknownDevice => AppError::not_found("device"),
+            EntitlementError::Db(e) => e.into(),
+            EntitlementError::Upstream(e) => upstream(e),
+        }
+    }
+}
+
+use crate::domain::pricing::PricingError;
+
+impl From<PricingError> for AppError {
+    fn from(e: PricingError) -> Self {
+        use PricingError as P;
+        let detail = e.to_string();
+        match e {
+            P::Invalid(e) => e.into(),
+            P::Infeasible(_) => problem(StatusCode::CONFLICT, "policy-infeasible", None, detail),
+            P::UnknownRun => AppError::not_found("pricing run"),
+            P::UnknownZone => AppError::not_found("zone"),
+            P::AlreadyPublished => problem(StatusCode::CONFLICT, "already-published", None, detail),
+            P::CapacityBelowSold { .. } => problem(
+                StatusCode::CONFLICT,
+                "capacity-below-sold",
+                Some("capacity"),
+                detail,
+            ),
+            P::DelayTable(e) => e.into(),
+            P::Tier(e) => e.into(),
+            P::Db(e) => e.into(),
+            P::Internal(e) => AppError::Internal(e),
+            P::Upstream(e) => upstream(e),
+        }
+    }
+}
+
 // (end of controllers, pricing and settlement)

@@ -67,9 +67,7 @@ pub async fn payout_report(
     to: DateTime<Utc>,
     zone: Option<&str>,
 ) -> Result<PayoutReport, ReportError> {
-    let rows = settlement::list(db, from, to, zone)
-        .await
-        .map_err(anyhow::Error::from)?;
+    let rows = settlement::list(db, from, to, zone).await?;
     let totals = PayoutTotals {
         revenue_cents: rows.iter().map(|r| r.revenue_cents).sum(),
         passes: rows.iter().map(|r| r.passes as i64).sum(),

@@ -468,7 +468,8 @@ pub async fn zone_day(
     let (day0, day1) = state.config.city_tz.day_range(date);
     let settled: Vec<_> =
         crate::domain::settlement::list(&state.pool, day0, day1, Some(&zone.code))
-            .await?
+            .await
+            .map_err(crate::api::error::AppError::from)?
             .into_iter()
             .map(|s| s.start)
             .collect();

@@ -258,8 +258,9 @@ async fn render_pricing_index(
     error: FormError,
     status: StatusCode,
 ) -> PageResult {
-    let runs = pricing::list_runs(state, None)
-        .await?
+    let runs = pricing::list_runs(&state.pool, None)
+        .await
+        .map_err(AppError::from)?
         .into_iter()
         .map(|r| RunRow {
             id: r.id.to_string(),
@@ -303,7 +304,18 @@ pub async fn post_run(
     AdminPage(u): AdminPage,
     CsrfForm(f): CsrfForm<RunForm>,
 ) -> PageResult {
-    match pricing::create_run(&state, Some(&u), &f.date, None).await {
+    match crate::domain::pricing::create_run(
+        &state.pool,
+        &state.delay_cache,
+        state.clock.now(),
+        &state.config,
+        Some(&u),
+        &f.date,
+        None,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(run) => Ok(see_other(&format!("/admin/pricing/{}", run.id))),
         Err(e @ (AppError::Invalid { .. } | AppError::Conflict { .. } | AppError::NotFound(_))) => {
             let mut fe = FormError::from_app(&e);
@@ -418,7 +430,10 @@ async fn render_run(
     error: FormError,
     status: StatusCode,
 ) -> PageResult {
-    let run: PricingRun = match pricing::load_run(state, id).await {
+    let run: PricingRun = match pricing::load_run(&state.pool, id)
+        .await
+        .map_err(AppError::from)
+    {
         Ok(r) => r,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("pricing run").for_user(u)),
         Err(e) => return Err(e.into()),
@@ -525,7 +540,16 @@ pub async fn publish(
     CsrfForm(f): CsrfForm<PublishForm>,
 ) -> PageResult {
     let id = Uuid::parse_str(&id).map_err(|_| PageError::not_found("pricing run").for_user(&u))?;
-    match pricing::publish(&state, Some(&u), id).await {
+    match crate::domain::pricing::publish(
+        &state.pool,
+        &state.feed_cache,
+        state.clock.now(),
+        Some(&u),
+        id,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(_) => Ok(see_other(&format!(
             "/admin/pricing/{id}?zone={}&msg=published",
             f.zone
@@ -586,7 +610,17 @@ pub async fn market(
         )
         .for_user(&u));
     };
-    let m = match pricing::market_view(&state, &zone, start).await {
+    let m = match pricing::market_view(
+        &state.pool,
+        &state.delay_cache,
+        state.clock.now(),
+        &state.config,
+        &zone,
+        start,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(m) => m,
         Err(AppError::NotFound(_)) => return Err(PageError::not_found("zone").for_user(&u)),
         Err(e) => return Err(PageError::from(e).for_user(&u)),
@@ -749,8 +783,9 @@ pub async fn save_policy(
         })
     })();
     let result = match parsed {
-        Ok(req) => crate::domain::policy::save(&state, &u, &zone, &req)
+        Ok(req) => crate::domain::policy::save(&state.pool, state.clock.now(), &u, &zone, &req)
             .await
+            .map_err(AppError::from)
             .map_err(|e| match e {
                 e @ (AppError::Invalid { .. } | AppError::Conflict { .. }) => {
                     Ok(FormError::from_app(&e))
@@ -840,7 +875,16 @@ pub async fn settle(
     let Ok(start) = SlotStart::parse(&f.start) else {
         return Ok(back_err("Choose an hour that has ended.".into()));
     };
-    match crate::domain::settlement::settle_slot(&state, &zone, start, &u.email).await {
+    match crate::domain::settlement::settle_slot(
+        &state.pool,
+        state.clock.now(),
+        &zone,
+        start,
+        &u.email,
+    )
+    .await
+    .map_err(AppError::from)
+    {
         Ok(_) => {
             let d = state.config.city_tz.date_of(start.at());
             Ok(see_other(&format!(
