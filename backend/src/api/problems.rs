@@ -24,16 +24,50 @@ fn problem(
     }
 }
 
-/// An internal error of a service: the error it carries, when it is one with its own answer
-/// (an [`AppError`] of a service below, or a database error), else a 500.
+/// Another concept's error carried whole (as `anyhow::Error`) through a service (the
+/// `Upstream` / `Internal` variants): it keeps its own mapping (an `AppError` as it is, a
+/// database error, a refused field, every concept's error enum); anything else is a 500.
 fn carried(e: anyhow::Error) -> AppError {
-    match e.downcast::<AppError>() {
-        Ok(e) => e,
-        Err(e) => match e.downcast::<sqlx::Error>() {
-            Ok(e) => e.into(),
-            Err(e) => AppError::Internal(e),
-        },
+    macro_rules! try_as {
+        ($e:ident, $($t:ty),+) => {{
+            $(let $e = match $e.downcast::<$t>() {
+                Ok(x) => return x.into(),
+                Err(e) => e,
+            };)+
+            $e
+        }};
     }
+    let e = match e.downcast::<AppError>() {
+        Ok(e) => return e,
+        Err(e) => e,
+    };
+    use crate::domain::*;
+    let e = try_as!(
+        e,
+        sqlx::Error,
+        FieldError,
+        LedgerError,
+        auth::AuthError,
+        vehicles::VehicleError,
+        low_income::LowIncomeError,
+        payments::PaymentError,
+        reports::ReportError,
+        cities::CityError,
+        zones::ZoneError,
+        tiers::TierError,
+        quotes::QuoteError,
+        passes::PurchaseError,
+        route_passes::RouteError,
+        delay_tables::DelayTableError,
+        forecasts::ForecastError,
+        zone_hours::ZoneHourError,
+        settlement::SettlementError,
+        policy::PolicyError,
+        grants::GrantError,
+        entitlements::EntitlementError,
+        pricing::PricingError
+    );
+    AppError::Internal(e)
 }
 
 impl From<LedgerError> for AppError {
@@ -455,35 +489,13 @@ impl From<SettlementError> for AppError {
 
 use crate::domain::policy::PolicyError;
 
-/// Another concept's error carried whole through one of these concepts' services (`Upstream`):
-/// it keeps its own mapping (an `AppError` as it is, a database error or a refused field as
-/// always); anything else is internal.
-fn upstream(e: anyhow::Error) -> AppError {
-    let e = match e.downcast::<AppError>() {
-        Ok(e) => return e,
-        Err(e) => e,
-    };
-    let e = match e.downcast::<sqlx::Error>() {
-        Ok(e) => return e.into(),
-        Err(e) => e,
-    };
-    let e = match e.downcast::<FieldError>() {
-        Ok(e) => return e.into(),
-        Err(e) => e,
-    };
-    match e.downcast::<LedgerError>() {
-        Ok(e) => e.into(),
-        Err(e) => AppError::Internal(e),
-    }
-}
-
 impl From<PolicyError> for AppError {
     fn from(e: PolicyError) -> Self {
         match e {
             PolicyError::Invalid(e) => e.into(),
             PolicyError::UnknownZone => AppError::not_found("zone"),
             PolicyError::Db(e) => e.into(),
-            PolicyError::Upstream(e) => upstream(e),
+            PolicyError::Upstream(e) => carried(e),
         }
     }
 }
@@ -496,7 +508,7 @@ impl From<GrantError> for AppError {
             GrantError::Invalid(e) => e.into(),
             GrantError::UnknownGrant => AppError::not_found("grant"),
             GrantError::Db(e) => e.into(),
-            GrantError::Upstream(e) => upstream(e),
+            GrantError::Upstream(e) => carried(e),
         }
     }
 }
@@ -510,7 +522,7 @@ impl From<EntitlementError> for AppError {
             EntitlementError::UnknownZone => AppError::not_found("zone"),
             EntitlementError::UnknownDevice => AppError::not_found("device"),
             EntitlementError::Db(e) => e.into(),
-            EntitlementError::Upstream(e) => upstream(e),
+            EntitlementError::Upstream(e) => carried(e),
         }
     }
 }
@@ -537,7 +549,7 @@ impl From<PricingError> for AppError {
             P::Tier(e) => e.into(),
             P::Db(e) => e.into(),
             P::Internal(e) => AppError::Internal(e),
-            P::Upstream(e) => upstream(e),
+            P::Upstream(e) => carried(e),
         }
     }
 }
