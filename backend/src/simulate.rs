@@ -1613,7 +1613,7 @@ pub async fn start(state: &AppState, req: SimRequest) -> Result<Uuid, SimError> 
     }
     check_request(&req)?;
     if !state.clock.is_simulated() {
-        return Err(SimError::ClockNotSimulated.into());
+        return Err(SimError::ClockNotSimulated);
     }
     let running: i64 = sqlx::query_scalar("SELECT count(*) FROM sim_runs WHERE status = 'running'")
         .fetch_one(&state.pool)
