@@ -258,6 +258,27 @@ const M_CHANGING: u8 = 1;
 const M_MIN_GREEN: u8 = 2;
 const M_HOLD: u8 = 3;
 
+/// Prefetch distances in active lanes (see [`Sim::prune_and_snapshot`]): a lane's deque header
+/// `PF_FAR` lanes ahead, its front (or rear) vehicle id `PF_MID` ahead, the state of its first
+/// `PF_VEH` vehicles `PF_NEAR` ahead.
+const PF_FAR: usize = 12;
+const PF_MID: usize = 6;
+const PF_NEAR: usize = 3;
+const PF_VEH: usize = 8;
+
+/// A hint to load the cache line of `p` (no effect on results; a no-op off x86_64).
+#[inline(always)]
+fn prefetch<T>(p: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and `sse` is part of the x86_64 baseline.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p as *const T as *const i8);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
 /// Links per phase (for pooling run lengths over the 12 link indices).
 const LINKS_PER_PHASE: [f64; 4] = [4.0, 2.0, 4.0, 2.0];
 
@@ -384,6 +405,8 @@ struct Sim<'a> {
     /// `hash_dyn`; the result does not depend on the number of threads).
     par_lanes: bool,
     par_lane_ids: Vec<u32>,
+    /// The active lanes of this second (after `prune_and_snapshot`), in index order.
+    act_ids: Vec<u32>,
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -392,8 +415,24 @@ struct Sim<'a> {
     /// Halting vehicles per segment (speeds after the last position update).
     halt: Vec<u16>,
     halt_next: Vec<u16>,
-    back_pos: Vec<f64>,
-    back_spd: Vec<f64>,
+    /// Position and speed of each active lane's rear vehicle as of the previous second (one pair
+    /// per lane: a leader across a lane end costs one cache line).
+    back: Vec<[f64; 2]>,
+    /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
+    /// junction tests of the position update instead of a `Ctl` each.
+    sig_s: Vec<u8>,
+}
+
+/// The light of `phase` under the displayed state `s` (2p green, 2p+1 yellow).
+#[inline]
+fn light_of(s: u8, phase: u8) -> Light {
+    if s == 2 * phase {
+        Light::G
+    } else if s == 2 * phase + 1 {
+        Light::Y
+    } else {
+        Light::R
+    }
 }
 
 impl<'a> Sim<'a> {
@@ -421,14 +460,22 @@ impl<'a> Sim<'a> {
 
     #[inline]
     fn light(&self, sig: u32, phase: u8) -> Light {
-        let s = self.ctl[sig as usize].s;
-        if s == 2 * phase {
-            Light::G
-        } else if s == 2 * phase + 1 {
-            Light::Y
-        } else {
-            Light::R
-        }
+        light_of(self.ctl[sig as usize].s, phase)
+    }
+
+    /// [`Sim::light`] during the dynamics (from `sig_s`).
+    #[inline]
+    fn light_dyn(&self, sig: u32, phase: u8) -> Light {
+        light_of(self.sig_s[sig as usize], phase)
+    }
+
+    /// During the position update (after `prune_and_snapshot`): whether lane `s` holds vehicles
+    /// (the active set is then exactly the non-empty lanes; one bit instead of a deque header).
+    #[inline]
+    fn lane_active(&self, s: u32) -> bool {
+        let a = self.active[(s >> 6) as usize] >> (s & 63) & 1 != 0;
+        debug_assert_eq!(a, !self.lanes[s as usize].is_empty());
+        a
     }
 
     /// Vehicles (n), the level-weighted count of entitled vehicles (e; with weights 1 the number
@@ -1183,6 +1230,9 @@ impl<'a> Sim<'a> {
     /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
+        for (d, c) in self.sig_s.iter_mut().zip(self.ctl.iter()) {
+            *d = c.s;
+        }
         self.prune_and_snapshot();
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         let halting = self.move_vehicles();
@@ -1203,29 +1253,52 @@ impl<'a> Sim<'a> {
     /// of the previous second (leaders across segment boundaries read these, so positions can be
     /// updated in the same pass).
     fn prune_and_snapshot(&mut self) {
+        // the active lanes in index order, then a pass over them that loads each lane's deque
+        // header, its rear vehicle's id and that vehicle's state a few lanes ahead (prefetches:
+        // the three loads depend on each other and mostly miss the caches on a large grid)
+        let mut ids = std::mem::take(&mut self.act_ids);
+        ids.clear();
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
-            let mut keep = w;
             while w != 0 {
-                let b = w.trailing_zeros();
+                ids.push((wi * 64 + w.trailing_zeros() as usize) as u32);
                 w &= w - 1;
-                let s = wi * 64 + b as usize;
-                match self.lanes[s].back() {
-                    None => {
-                        keep &= !(1u64 << b);
-                        // inactive from now on: both halting buffers hold its count (see
-                        // `commit_halts`)
-                        self.halt_next[s] = self.halt[s];
-                    }
-                    Some(&v) => {
-                        let h = self.hot[v as usize];
-                        self.back_pos[s] = h.pos;
-                        self.back_spd[s] = h.spd;
-                    }
+            }
+        }
+        let n = ids.len();
+        let mut kept = 0usize;
+        for k in 0..n {
+            if k + PF_FAR < n {
+                prefetch(&self.lanes[ids[k + PF_FAR] as usize]);
+            }
+            if k + PF_MID < n {
+                if let Some(b) = self.lanes[ids[k + PF_MID] as usize].back() {
+                    prefetch(b);
                 }
             }
-            self.active[wi] = keep;
+            if k + PF_NEAR < n {
+                if let Some(&v) = self.lanes[ids[k + PF_NEAR] as usize].back() {
+                    prefetch(&self.hot[v as usize]);
+                }
+            }
+            let s = ids[k] as usize;
+            match self.lanes[s].back() {
+                None => {
+                    self.active[s >> 6] &= !(1u64 << (s & 63));
+                    // inactive from now on: both halting buffers hold its count (see
+                    // `commit_halts`)
+                    self.halt_next[s] = self.halt[s];
+                }
+                Some(&v) => {
+                    let h = self.hot[v as usize];
+                    self.back[s] = [h.pos, h.spd];
+                    ids[kept] = s as u32;
+                    kept += 1;
+                }
+            }
         }
+        ids.truncate(kept);
+        self.act_ids = ids;
     }
 
     /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
@@ -1237,14 +1310,44 @@ impl<'a> Sim<'a> {
         if self.par_lanes {
             return self.move_vehicles_par();
         }
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                halting += self.move_lane(s);
+        // the lanes left active by `prune_and_snapshot`, in index order, with the same
+        // prefetch pipeline (lane header, then its front vehicles' ids, then their states)
+        let ids = std::mem::take(&mut self.act_ids);
+        let n = ids.len();
+        for k in 0..n {
+            if k + PF_FAR < n {
+                let s = ids[k + PF_FAR] as usize;
+                prefetch(&self.lanes[s]);
+                prefetch(&self.net.segs[s]);
             }
+            if k + PF_MID < n {
+                let s = ids[k + PF_MID] as usize;
+                if let Some(f) = self.lanes[s].front() {
+                    prefetch(f);
+                }
+                // what the lane's first vehicle reads beyond its lane: the movements' internal
+                // lanes (approach lanes) or the next lane, and their rear vehicles
+                let sg = &self.net.segs[s];
+                if sg.kind == SegKind::Approach {
+                    for &c in &sg.conn {
+                        if c != NONE {
+                            prefetch(&self.net.segs[c as usize]);
+                            prefetch(&self.back[c as usize]);
+                        }
+                    }
+                } else if sg.next != NONE {
+                    prefetch(&self.net.segs[sg.next as usize]);
+                    prefetch(&self.back[sg.next as usize]);
+                }
+            }
+            if k + PF_NEAR < n {
+                for &v in self.lanes[ids[k + PF_NEAR] as usize].iter().take(PF_VEH) {
+                    prefetch(&self.hot[v as usize]);
+                }
+            }
+            halting += self.move_lane(ids[k] as usize);
         }
+        self.act_ids = ids;
         halting
     }
 
@@ -1463,12 +1566,14 @@ impl<'a> Sim<'a> {
         if isg.vlim * e.sf < e.cap {
             vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
         }
-        if !self.lanes[int as usize].is_empty() {
-            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
-        } else if !self.lanes[tgt as usize].is_empty() {
-            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
+        if self.lane_active(int) {
+            let [bp, bs] = self.back[int as usize];
+            let gap = e.d + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
+        } else if self.lane_active(tgt) {
+            let [bp, bs] = self.back[tgt as usize];
+            let gap = e.d + isg.len + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
         }
         vsafe
     }
@@ -1492,7 +1597,7 @@ impl<'a> Sim<'a> {
     fn plan_movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
-        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let light = self.light_dyn(e.sg.sig, net.segs[int as usize].phase);
         let mut open = match light {
             Light::G => true,
             Light::Y => e.d < brake_gap(e.sp),
@@ -1633,7 +1738,7 @@ impl<'a> Sim<'a> {
     fn movement_open(&mut self, e: &Ego, turn: u8) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
-        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let light = self.light_dyn(e.sg.sig, net.segs[int as usize].phase);
         let mut open = match light {
             Light::G => true,
             Light::Y => e.d < brake_gap(e.sp),
@@ -1670,9 +1775,10 @@ impl<'a> Sim<'a> {
         if nsg.vlim < e.sg.vlim {
             vsafe = vsafe.min(free_speed(e.d, nsg.vlim * e.sf));
         }
-        if !self.lanes[nx].is_empty() {
-            let gap = e.d + self.back_pos[nx] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[nx]));
+        if self.lane_active(nx as u32) {
+            let [bp, bs] = self.back[nx];
+            let gap = e.d + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
         }
         vsafe
     }
@@ -2423,6 +2529,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         par_signals: false,
         par_lanes: false,
         par_lane_ids: Vec::new(),
+        act_ids: Vec::new(),
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
@@ -2431,8 +2538,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
 
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
-        back_pos: vec![0.0; net.segs.len()],
-        back_spd: vec![0.0; net.segs.len()],
+        back: vec![[0.0; 2]; net.segs.len()],
+        sig_s: vec![0; net.n_signals()],
     };
     // sensing from the per-phase counters: every approach lane within sensor range (positions
     // are >= 0), and integer level weights (exact sums in any order)
