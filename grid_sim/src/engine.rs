@@ -168,11 +168,20 @@ enum Light {
     R,
 }
 
+/// A vehicle's state read by the position update: front position on its segment, speed, speed
+/// factor, the movement time-out counter (seconds held at the stop line in the wrong lane or by a
+/// full target lane; reset when that ends), the cached turn at the next signal, and the spill-back
+/// time-outs in a row without a movement towards its destination ([`GIVE_UP_TIMEOUTS`]; reset on
+/// crossing a stop line). 32 bytes, aligned: one vehicle never straddles two cache lines.
 #[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
 struct Hot {
     pos: f64,
     spd: f64,
     sf: f64,
+    lc_wait: u32,
+    nturn: u8,
+    stuck: u8,
 }
 
 /// One vehicle during the speed update of its lane (phase A), with its previous-second state.
@@ -293,8 +302,6 @@ struct Sim<'a> {
     seg: Vec<u32>,
     route: Vec<u32>,
     cursor: Vec<u16>,
-    /// Cached turn at the next signal.
-    nturn: Vec<u8>,
     ent: Vec<bool>,
     /// Entitlement level and its bid weight.
     level: Vec<u8>,
@@ -375,19 +382,14 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
-    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
-    /// time-out; reset when that ends). Kept out of `Hot` so that stays 24 bytes.
-    lc_wait: Vec<u32>,
     /// 0 = follows its route; x + 1 = rerouted towards exit x.
     detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
-    /// Per vehicle: spill-back time-outs in a row without a movement towards its destination
-    /// ([`GIVE_UP_TIMEOUTS`]; reset on crossing a stop line), and how many vehicles left the grid
-    /// by another exit.
-    stuck: Vec<u8>,
+    /// How many vehicles left the grid by another exit (the spill-back time-outs in a row are
+    /// [`Hot::stuck`]).
     early_exits: u64,
     /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
     /// also lane 0 of approach edges inside the grid).
@@ -443,7 +445,7 @@ impl<'a> Sim<'a> {
 
     #[inline]
     fn next_turn(&self, v: u32) -> u8 {
-        self.nturn[v as usize]
+        self.hot[v as usize].nturn
     }
 
     /// Turn at the next signal from the route and cursor (straight once past the last signal).
@@ -580,7 +582,7 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                let mut t = self.nturn[v as usize] as usize;
+                let mut t = self.hot[v as usize].nturn as usize;
                 if sg.conn[t] == NONE {
                     // wrong lane: it waits in this lane's through / left movement
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
@@ -654,7 +656,7 @@ impl<'a> Sim<'a> {
             let Some(&f) = self.lanes[lane as usize].front() else {
                 continue;
             };
-            let mut t = self.nturn[f as usize] as usize;
+            let mut t = self.hot[f as usize].nturn as usize;
             if sg.conn[t] == NONE {
                 // wrong lane: it waits in this lane's through / left movement
                 t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
@@ -943,7 +945,7 @@ impl<'a> Sim<'a> {
                 continue;
             };
             let sg = &net.segs[lane as usize];
-            let mut t = self.nturn[f as usize] as usize;
+            let mut t = self.hot[f as usize].nturn as usize;
             if sg.conn[t] == NONE {
                 t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
             }
@@ -980,7 +982,7 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n = true;
-                let mut t = self.nturn[v as usize] as usize;
+                let mut t = self.hot[v as usize].nturn as usize;
                 if sg.conn[t] == NONE {
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
                 }
@@ -1454,9 +1456,9 @@ impl<'a> Sim<'a> {
             x,
             sp,
             vmax: 0.0,
-            lc_wait: if approach { self.lc_wait[v] } else { 0 },
+            lc_wait: if approach { self.hot[v].lc_wait } else { 0 },
             turn: if approach || sg.kind == SegKind::Entry {
-                self.nturn[v]
+                self.hot[v].nturn
             } else {
                 1
             },
@@ -1464,7 +1466,7 @@ impl<'a> Sim<'a> {
             approach,
             rerouted: false,
             lc_cand: false,
-            stuck: if approach { self.stuck[v] } else { 0 },
+            stuck: if approach { self.hot[v].stuck } else { 0 },
             early_exit: false,
         };
         // beyond this distance no leader or stop point can bind this step
@@ -1502,11 +1504,11 @@ impl<'a> Sim<'a> {
         self.hot[v].spd = nv;
         self.hot[v].pos = st.x + nv;
         if st.approach {
-            self.lc_wait[v] = st.lc_wait;
-            self.stuck[v] = st.stuck;
+            self.hot[v].lc_wait = st.lc_wait;
+            self.hot[v].stuck = st.stuck;
         }
         if st.rerouted {
-            self.nturn[v] = st.turn;
+            self.hot[v].nturn = st.turn;
             self.detour[v] = st.detour;
             self.reroutes += 1;
             self.early_exits += st.early_exit as u64;
@@ -1695,12 +1697,12 @@ impl<'a> Sim<'a> {
                 turn = self.next_turn(v as u32);
                 if e.sg.lane != lane_for_turn(turn) {
                     if first && e.sp < HALT_SPEED && e.d < 1.0 {
-                        self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                        if self.lc_wait[v] >= self.wrong_lane_timeout {
+                        self.hot[v].lc_wait = self.hot[v].lc_wait.saturating_add(1);
+                        if self.hot[v].lc_wait >= self.wrong_lane_timeout {
                             turn = self.reroute(v as u32, e.s as u32, false).unwrap();
                         }
-                    } else if self.lc_wait[v] != 0 {
-                        self.lc_wait[v] = 0;
+                    } else if self.hot[v].lc_wait != 0 {
+                        self.hot[v].lc_wait = 0;
                     }
                 }
                 if e.sg.lane != lane_for_turn(turn) {
@@ -1751,8 +1753,8 @@ impl<'a> Sim<'a> {
             // of this lane with room
             if e.sp < HALT_SPEED && e.d < 1.0 {
                 let v = e.v;
-                self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                if self.lc_wait[v] >= self.wrong_lane_timeout {
+                self.hot[v].lc_wait = self.hot[v].lc_wait.saturating_add(1);
+                if self.hot[v].lc_wait >= self.wrong_lane_timeout {
                     if let Some(t2) = self.reroute(v as u32, e.s as u32, true) {
                         int = e.sg.conn[t2 as usize];
                         tgt = net.segs[int as usize].next;
@@ -1761,7 +1763,7 @@ impl<'a> Sim<'a> {
                 }
             }
         } else if open {
-            self.lc_wait[e.v] = 0;
+            self.hot[e.v].lc_wait = 0;
         }
         open.then_some((int, tgt))
     }
@@ -1939,10 +1941,10 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
-                    self.lc_wait[vi] = 0;
-                    self.stuck[vi] = 0;
+                    self.hot[vi].lc_wait = 0;
+                    self.hot[vi].stuck = 0;
                     self.cursor[vi] += 1;
-                    self.nturn[vi] = if self.detour[vi] == 0 {
+                    self.hot[vi].nturn = if self.detour[vi] == 0 {
                         self.turn_at_cursor(v)
                     } else {
                         let tg = &net.segs[net.segs[int as usize].next as usize];
@@ -2106,7 +2108,7 @@ impl<'a> Sim<'a> {
             self.detour_tables[x] = dest_table(net, x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
-        let cur = self.nturn[vi];
+        let cur = self.hot[vi].nturn;
         let mut best: Option<(u32, u8)> = None;
         for t in [RIGHT, STRAIGHT, LEFT] {
             let int = sg.conn[t as usize];
@@ -2127,24 +2129,24 @@ impl<'a> Sim<'a> {
         let (t, x) = match best {
             Some(b) => (b.1, x),
             None if blocked => {
-                self.stuck[vi] = self.stuck[vi].saturating_add(1);
-                match self.exit_move(sg, st, cur, self.stuck[vi]) {
+                self.hot[vi].stuck = self.hot[vi].stuck.saturating_add(1);
+                match self.exit_move(sg, st, cur, self.hot[vi].stuck) {
                     Some(tx) => {
                         self.early_exits += 1;
                         tx
                     }
                     None => {
                         // nothing better now: try again after another time-out
-                        self.lc_wait[vi] = 0;
+                        self.hot[vi].lc_wait = 0;
                         return None;
                     }
                 }
             }
             None => (STRAIGHT, x),
         };
-        self.nturn[vi] = t;
+        self.hot[vi].nturn = t;
         self.detour[vi] = x as u16 + 1;
-        self.lc_wait[vi] = 0;
+        self.hot[vi].lc_wait = 0;
         self.reroutes += 1;
         Some(t)
     }
@@ -2401,7 +2403,7 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
         let x = plan.dest[v] as usize;
         let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
         sim.detour[v] = x as u16 + 1;
-        sim.nturn[v] = net.best_turn(&sim.detour_tables[x], st, x);
+        sim.hot[v].nturn = net.best_turn(&sim.detour_tables[x], st, x);
         if x >= n_ent {
             sim.park[v] = (x - n_ent) as u32;
         }
@@ -2451,12 +2453,14 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
                 pos: 0.0,
                 spd: 0.0,
                 sf: s.speed_factor,
+                lc_wait: 0,
+                nturn: net.route_turns(s.route)[0],
+                stuck: 0,
             })
             .collect(),
         seg: vec![NONE; nv],
         route: spawns.iter().map(|s| s.route).collect(),
         cursor: vec![0; nv],
-        nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
         ent: labels.iter().map(|&l| l > 0).collect(),
         lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
         level: labels,
@@ -2513,7 +2517,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
-        lc_wait: vec![0; nv],
         detour: vec![0; nv],
         detour_tables: vec![Vec::new(); net.entrances.len()],
         wrong_lane_timeout: cfg
@@ -2521,7 +2524,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
-        stuck: vec![0; nv],
         early_exits: 0,
         origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
         park: vec![NONE; nv],
