@@ -184,6 +184,30 @@ struct Hot {
     stuck: u8,
 }
 
+/// A vehicle's state read when it crosses a lane end, enters a lane or is counted on one, kept
+/// together (one cache line per vehicle instead of one per field).
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+struct Trip {
+    /// Current segment.
+    seg: u32,
+    /// Route index, and its turns in `Network::turns` (offset and count, copied from the route).
+    route: u32,
+    turns_off: u32,
+    /// The signal on arriving at which it leaves the road (`NONE` = it leaves by an exit link).
+    park: u32,
+    /// Reference passages: the signal last counted and its exit-lane keys seen (bits).
+    pass_sig: u32,
+    turns_n: u16,
+    /// Signals passed (index of the next turn on its route).
+    cursor: u16,
+    /// 0 = follows its route; x + 1 = rerouted towards exit x.
+    detour: u16,
+    /// Entitlement level (its bid weight is `Sim::lw[level]`).
+    level: u8,
+    pass_mask: u8,
+}
+
 /// One vehicle during the speed update of its lane (phase A), with its previous-second state.
 struct Ego<'n> {
     /// Its lane and that lane's index.
@@ -299,12 +323,9 @@ struct Sim<'a> {
     // per vehicle
     /// Hot per-vehicle state (front position on its segment, speed, speed factor).
     hot: Vec<Hot>,
-    seg: Vec<u32>,
-    route: Vec<u32>,
-    cursor: Vec<u16>,
+    /// Per-vehicle state read when it crosses a lane end or enters a lane ([`Trip`]).
+    trip: Vec<Trip>,
     ent: Vec<bool>,
-    /// Entitlement level and its bid weight.
-    level: Vec<u8>,
     /// Bid weight per level (0 for level 0).
     lw: Box<[f64; 256]>,
     /// Level from which vehicles preempt (256 = none) and how many are in the network.
@@ -315,8 +336,6 @@ struct Sim<'a> {
     leave_t: Vec<i32>,
     start_t: Vec<i32>,
     seen_exit: Vec<bool>,
-    pass_sig: Vec<u32>,
-    pass_mask: Vec<u8>,
     // insertion queues per entrance
     waiting: Vec<VecDeque<u32>>,
     n_waiting: usize,
@@ -382,8 +401,6 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
-    /// 0 = follows its route; x + 1 = rerouted towards exit x.
-    detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
@@ -394,9 +411,6 @@ struct Sim<'a> {
     /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
     /// also lane 0 of approach edges inside the grid).
     origin_lane: Vec<u32>,
-    /// Per vehicle: the signal on arriving at which it leaves the road (`NONE` = it leaves by an
-    /// exit link).
-    park: Vec<u32>,
     /// Dawdling uniforms from a hash of (seed, vehicle, second) instead of the sequential
     /// dynamics stream, so they do not depend on the order of the lane updates.
     hash_dyn: bool,
@@ -451,10 +465,10 @@ impl<'a> Sim<'a> {
     /// Turn at the next signal from the route and cursor (straight once past the last signal).
     #[inline]
     fn turn_at_cursor(&self, v: u32) -> u8 {
-        let r = &self.net.routes[self.route[v as usize] as usize];
-        let c = self.cursor[v as usize] as usize;
-        if c < r.n as usize {
-            self.net.turns[r.off as usize + c]
+        let tr = &self.trip[v as usize];
+        let c = tr.cursor as usize;
+        if c < tr.turns_n as usize {
+            self.net.turns[tr.turns_off as usize + c]
         } else {
             1
         }
@@ -503,7 +517,7 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                let l = self.level[v as usize];
+                let l = self.trip[v as usize].level;
                 e += self.lw[l as usize];
                 pre += (l as u16 >= self.preempt) as u32;
             }
@@ -588,7 +602,7 @@ impl<'a> Sim<'a> {
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
                 }
                 u[t] += 1;
-                ue[t] += self.lw[self.level[v as usize] as usize];
+                ue[t] += self.lw[self.trip[v as usize].level as usize];
             }
             for t in 0..3 {
                 if u[t] == 0 {
@@ -800,7 +814,7 @@ impl<'a> Sim<'a> {
         if sg.kind == SegKind::Approach {
             let k = sg.sig as usize * 4 + sg.phase as usize;
             self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
-            let l = self.level[v as usize];
+            let l = self.trip[v as usize].level;
             if l > 0 {
                 self.phase_e[k] += d as f64 * self.lw[l as usize];
                 if l as u16 >= self.preempt {
@@ -1092,12 +1106,12 @@ impl<'a> Sim<'a> {
         let sig = k / 3;
         let bit = 1u8 << (k % 3);
         let vi = v as usize;
-        if self.pass_sig[vi] != sig {
-            self.pass_sig[vi] = sig;
-            self.pass_mask[vi] = 0;
+        if self.trip[vi].pass_sig != sig {
+            self.trip[vi].pass_sig = sig;
+            self.trip[vi].pass_mask = 0;
         }
-        if self.pass_mask[vi] & bit == 0 {
-            self.pass_mask[vi] |= bit;
+        if self.trip[vi].pass_mask & bit == 0 {
+            self.trip[vi].pass_mask |= bit;
             self.ref_passages += 1;
         }
     }
@@ -1509,7 +1523,7 @@ impl<'a> Sim<'a> {
         }
         if st.rerouted {
             self.hot[v].nturn = st.turn;
-            self.detour[v] = st.detour;
+            self.trip[v].detour = st.detour;
             self.reroutes += 1;
             self.early_exits += st.early_exit as u64;
             let x = st.detour as usize - 1;
@@ -1818,11 +1832,27 @@ impl<'a> Sim<'a> {
         // only lanes whose front is past the end (`pending`, a subset of the active lanes) have
         // work; lanes that get such a front during the pass are visited if they come later in
         // index order, as before
+        // prefetches for the lanes pending at the start, a few lanes ahead (hints only: lanes
+        // that become pending during the pass are handled all the same)
+        let mut ahead = std::mem::take(&mut self.act_ids);
+        ahead.clear();
+        for wi in 0..self.pending.len() {
+            let mut w = self.pending[wi];
+            while w != 0 {
+                ahead.push((wi * 64 + w.trailing_zeros() as usize) as u32);
+                w &= w - 1;
+            }
+        }
+        let mut j = 0usize;
         for wi in 0..self.pending.len() {
             let mut wbits = self.pending[wi];
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
+                while j < ahead.len() && ahead[j] as usize <= s {
+                    j += 1;
+                }
+                self.prefetch_transfer(&ahead, j);
                 while let Some(&v) = self.lanes[s].front() {
                     let len = net.segs[s].len;
                     if self.hot[v as usize].pos <= len {
@@ -1839,6 +1869,51 @@ impl<'a> Sim<'a> {
                 };
             }
             self.pending[wi] = 0;
+        }
+        self.act_ids = ahead;
+    }
+
+    /// Prefetches for phase C: of the pending lanes `ahead[j..]`, the deque header and lane of
+    /// the `PF_FAR`-th, the front vehicle's id of the `PF_MID`-th, that vehicle's state of the
+    /// `PF_NEAR`-th, and its next turn and next lane of the one after.
+    #[inline(always)]
+    fn prefetch_transfer(&self, ahead: &[u32], j: usize) {
+        if let Some(&s) = ahead.get(j + PF_FAR) {
+            prefetch(&self.lanes[s as usize]);
+            prefetch(&self.net.segs[s as usize]);
+        }
+        if let Some(&s) = ahead.get(j + PF_MID) {
+            if let Some(f) = self.lanes[s as usize].front() {
+                prefetch(f);
+            }
+        }
+        if let Some(&s) = ahead.get(j + PF_NEAR) {
+            if let Some(&v) = self.lanes[s as usize].front() {
+                prefetch(&self.hot[v as usize]);
+                prefetch(&self.trip[v as usize]);
+            }
+        }
+        if let Some(&s) = ahead.get(j + 1) {
+            if let Some(&v) = self.lanes[s as usize].front() {
+                let tr = &self.trip[v as usize];
+                if let Some(t) = self
+                    .net
+                    .turns
+                    .get(tr.turns_off as usize + tr.cursor as usize + 1)
+                {
+                    prefetch(t);
+                }
+                let sg = &self.net.segs[s as usize];
+                let nx = if sg.kind == SegKind::Approach {
+                    sg.conn[self.hot[v as usize].nturn as usize]
+                } else {
+                    sg.next
+                };
+                if nx != NONE {
+                    prefetch(&self.lanes[nx as usize]);
+                    prefetch(&self.net.segs[nx as usize]);
+                }
+            }
         }
     }
 
@@ -1858,7 +1933,7 @@ impl<'a> Sim<'a> {
         if self.in_window(t + 1) {
             let ent = std::mem::take(&mut self.entered);
             for &v in ent.iter() {
-                let s = self.seg[v as usize];
+                let s = self.trip[v as usize].seg;
                 if s != NONE && self.leave_t[v as usize] < 0 {
                     self.count_passage(v, s);
                 }
@@ -1891,13 +1966,13 @@ impl<'a> Sim<'a> {
     fn insert(&mut self, v: u32, lane: u32, t: i64) {
         self.n_waiting -= 1;
         self.n_in_net += 1;
-        if self.level[v as usize] as u16 >= self.preempt {
+        if self.trip[v as usize].level as u16 >= self.preempt {
             self.n_preempt_in_net += 1;
         }
         let vi = v as usize;
         self.hot[vi].pos = VEH_LEN;
         self.hot[vi].spd = 0.0;
-        self.seg[vi] = lane;
+        self.trip[vi].seg = lane;
         self.ins_t[vi] = t as i32;
         self.halt[lane as usize] += 1;
         self.mark(lane);
@@ -1943,14 +2018,14 @@ impl<'a> Sim<'a> {
                     self.on_approach -= 1;
                     self.hot[vi].lc_wait = 0;
                     self.hot[vi].stuck = 0;
-                    self.cursor[vi] += 1;
-                    self.hot[vi].nturn = if self.detour[vi] == 0 {
+                    self.trip[vi].cursor += 1;
+                    self.hot[vi].nturn = if self.trip[vi].detour == 0 {
                         self.turn_at_cursor(v)
                     } else {
                         let tg = &net.segs[net.segs[int as usize].next as usize];
                         if matches!(tg.kind, SegKind::Approach) {
                             let st = tg.sig as usize * 4 + tg.heading as usize;
-                            let x = self.detour[vi] as usize - 1;
+                            let x = self.trip[vi].detour as usize - 1;
                             net.best_turn(&self.detour_tables[x], st, x)
                         } else {
                             1
@@ -1968,12 +2043,12 @@ impl<'a> Sim<'a> {
                 }
             };
             let nsg = &net.segs[next as usize];
-            if nsg.kind == SegKind::Approach && nsg.sig == self.park[vi] {
+            if nsg.kind == SegKind::Approach && nsg.sig == self.trip[vi].park {
                 // arrived: leaves the road at the start of the block before its destination
                 self.leave(vi, t);
                 return;
             }
-            self.seg[vi] = next;
+            self.trip[vi].seg = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
                 SegKind::Exit if self.in_window(t + 1) => {
@@ -2005,7 +2080,7 @@ impl<'a> Sim<'a> {
     fn leave(&mut self, vi: usize, t: i64) {
         self.leave_t[vi] = t as i32;
         self.n_in_net -= 1;
-        if self.level[vi] as u16 >= self.preempt {
+        if self.trip[vi].level as u16 >= self.preempt {
             self.n_preempt_in_net -= 1;
         }
         if self.in_window(t) {
@@ -2028,12 +2103,12 @@ impl<'a> Sim<'a> {
         let detour = if stp.rerouted {
             stp.detour
         } else {
-            self.detour[stp.v as usize]
+            self.trip[stp.v as usize].detour
         };
         let x = if detour != 0 {
             detour as usize - 1
         } else {
-            net.routes[self.route[stp.v as usize] as usize].exit as usize
+            net.routes[self.trip[stp.v as usize].route as usize].exit as usize
         };
         // the table is computed here if no vehicle needed it before (rare; kept in phase B)
         let own;
@@ -2099,10 +2174,10 @@ impl<'a> Sim<'a> {
         let net = self.net;
         let vi = v as usize;
         let sg = &net.segs[s as usize];
-        let x = if self.detour[vi] != 0 {
-            self.detour[vi] as usize - 1
+        let x = if self.trip[vi].detour != 0 {
+            self.trip[vi].detour as usize - 1
         } else {
-            net.routes[self.route[vi] as usize].exit as usize
+            net.routes[self.trip[vi].route as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
             self.detour_tables[x] = dest_table(net, x);
@@ -2145,7 +2220,7 @@ impl<'a> Sim<'a> {
             None => (STRAIGHT, x),
         };
         self.hot[vi].nturn = t;
-        self.detour[vi] = x as u16 + 1;
+        self.trip[vi].detour = x as u16 + 1;
         self.hot[vi].lc_wait = 0;
         self.reroutes += 1;
         Some(t)
@@ -2174,7 +2249,7 @@ impl<'a> Sim<'a> {
     fn try_lane_change(&mut self, v: u32, t: i64) {
         let net = self.net;
         let vi = v as usize;
-        let s = self.seg[vi];
+        let s = self.trip[vi].seg;
         let sg = &net.segs[s as usize];
         if !matches!(sg.kind, SegKind::Entry | SegKind::Approach) || sg.sibling == NONE {
             return;
@@ -2225,8 +2300,8 @@ impl<'a> Sim<'a> {
                     self.hot[vi].spd = b.spd;
                     self.hot[wi].pos = a.pos;
                     self.hot[wi].spd = a.spd;
-                    self.seg[vi] = tgt;
-                    self.seg[wi] = s;
+                    self.trip[vi].seg = tgt;
+                    self.trip[wi].seg = s;
                     self.lane_count(s, v, -1);
                     self.lane_count(tgt, v, 1);
                     self.lane_count(tgt, w, -1);
@@ -2254,7 +2329,7 @@ impl<'a> Sim<'a> {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
             self.halt[tgt as usize] += 1;
         }
-        self.seg[vi] = tgt;
+        self.trip[vi].seg = tgt;
         if self.in_window(t + 1) {
             self.count_passage(v, tgt);
         }
@@ -2402,10 +2477,10 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
     for v in 0..spawns.len() {
         let x = plan.dest[v] as usize;
         let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
-        sim.detour[v] = x as u16 + 1;
+        sim.trip[v].detour = x as u16 + 1;
         sim.hot[v].nturn = net.best_turn(&sim.detour_tables[x], st, x);
         if x >= n_ent {
-            sim.park[v] = (x - n_ent) as u32;
+            sim.trip[v].park = (x - n_ent) as u32;
         }
     }
     let mut on_road = Vec::new();
@@ -2458,12 +2533,27 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
                 stuck: 0,
             })
             .collect(),
-        seg: vec![NONE; nv],
-        route: spawns.iter().map(|s| s.route).collect(),
-        cursor: vec![0; nv],
+        trip: spawns
+            .iter()
+            .zip(labels.iter())
+            .map(|(s, &l)| {
+                let r = &net.routes[s.route as usize];
+                Trip {
+                    seg: NONE,
+                    route: s.route,
+                    turns_off: r.off,
+                    park: NONE,
+                    pass_sig: NONE,
+                    turns_n: r.n,
+                    cursor: 0,
+                    detour: 0,
+                    level: l,
+                    pass_mask: 0,
+                }
+            })
+            .collect(),
         ent: labels.iter().map(|&l| l > 0).collect(),
         lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
-        level: labels,
         preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
         n_preempt_in_net: 0,
         ins_t: vec![-1; nv],
@@ -2471,8 +2561,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         leave_t: vec![-1; nv],
         start_t: vec![-1; nv],
         seen_exit: vec![false; nv],
-        pass_sig: vec![NONE; nv],
-        pass_mask: vec![0; nv],
         waiting: vec![VecDeque::new(); net.entrances.len()],
         n_waiting: 0,
         n_in_net: 0,
@@ -2517,7 +2605,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
-        detour: vec![0; nv],
         detour_tables: vec![Vec::new(); net.entrances.len()],
         wrong_lane_timeout: cfg
             .wrong_lane_timeout_s
@@ -2526,7 +2613,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         reroutes: 0,
         early_exits: 0,
         origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
-        park: vec![NONE; nv],
         hash_dyn: false,
         par_signals: false,
         par_lanes: false,
@@ -2624,7 +2710,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
 fn tally_vehicles(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: &Sim) -> Tally {
     let defs = cfg.effective_metric_defs();
     let mut ty = Tally {
-        multi_level: sim.level.iter().any(|&l| l > 1),
+        multi_level: sim.trip.iter().any(|t| t.level > 1),
         ..Default::default()
     };
     for (v, sp) in spawns.iter().enumerate() {
@@ -2651,7 +2737,7 @@ fn tally_vehicles(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: &Sim) -
                 ty.non.push(pk);
             }
             if ty.multi_level {
-                ty.lev[(sim.level[v] as usize).min(3)].push(pk);
+                ty.lev[(sim.trip[v].level as usize).min(3)].push(pk);
             }
         }
         if cfg.record_trips {
@@ -2705,7 +2791,7 @@ fn trip_record(sim: &Sim, sp: &Spawn, v: usize, dist: f64, delay_pk: Option<f64>
         entrance: sp.entrance,
         route: sp.route,
         entitled: sim.ent[v],
-        level: sim.level[v],
+        level: sim.trip[v].level,
         depart_s: sp.t as f64,
         arrive_s: if sim.leave_t[v] >= 0 {
             Some(sim.leave_t[v] as f64 + 1.0)
@@ -2714,7 +2800,7 @@ fn trip_record(sim: &Sim, sp: &Spawn, v: usize, dist: f64, delay_pk: Option<f64>
         },
         distance_m: dist,
         delay_s_per_km: delay_pk,
-        signals_passed: sim.cursor[v],
+        signals_passed: sim.trip[v].cursor,
         insert_s: if sim.ins_t[v] >= 0 {
             Some(sim.ins_t[v] as f64 + 1.0)
         } else {
