@@ -2521,7 +2521,14 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
     let mut sim = Sim {
         cfg,
         net,
-        lanes: vec![VecDeque::new(); net.segs.len()],
+        // every lane's list allocated up front, in lane order, for the vehicles a jam holds: the
+        // lists of neighbouring lanes lie side by side (and rarely grow) instead of wherever the
+        // first vehicle's arrival found room
+        lanes: net
+            .segs
+            .iter()
+            .map(|sg| VecDeque::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
+            .collect(),
         hot: spawns
             .iter()
             .map(|s| Hot {
