@@ -297,7 +297,7 @@ const M_HOLD: u8 = 3;
 const PF_FAR: usize = 12;
 const PF_MID: usize = 6;
 const PF_NEAR: usize = 3;
-const PF_VEH: usize = 8;
+const PF_VEH: usize = 16;
 
 /// A hint to load the cache line of `p` (no effect on results; a no-op off x86_64).
 #[inline(always)]
