@@ -312,6 +312,13 @@ fn prefetch<T>(p: &T) {
     let _ = p;
 }
 
+/// [`prefetch`] of both ends of a lane's record (48 bytes: it may straddle two cache lines).
+#[inline(always)]
+fn prefetch_seg(sg: &Seg) {
+    prefetch(&sg.len);
+    prefetch(&sg.heading);
+}
+
 /// Links per phase (for pooling run lengths over the 12 link indices).
 const LINKS_PER_PHASE: [f64; 4] = [4.0, 2.0, 4.0, 2.0];
 
@@ -1334,7 +1341,7 @@ impl<'a> Sim<'a> {
             if k + PF_FAR < n {
                 let s = ids[k + PF_FAR] as usize;
                 prefetch(&self.lanes[s]);
-                prefetch(&self.net.segs[s]);
+                prefetch_seg(&self.net.segs[s]);
             }
             if k + PF_MID < n {
                 let s = ids[k + PF_MID] as usize;
@@ -1347,12 +1354,12 @@ impl<'a> Sim<'a> {
                 if sg.kind == SegKind::Approach {
                     for &c in &sg.conn {
                         if c != NONE {
-                            prefetch(&self.net.segs[c as usize]);
+                            prefetch_seg(&self.net.segs[c as usize]);
                             prefetch(&self.back[c as usize]);
                         }
                     }
                 } else if sg.next != NONE {
-                    prefetch(&self.net.segs[sg.next as usize]);
+                    prefetch_seg(&self.net.segs[sg.next as usize]);
                     prefetch(&self.back[sg.next as usize]);
                 }
             }
@@ -1880,7 +1887,7 @@ impl<'a> Sim<'a> {
     fn prefetch_transfer(&self, ahead: &[u32], j: usize) {
         if let Some(&s) = ahead.get(j + PF_FAR) {
             prefetch(&self.lanes[s as usize]);
-            prefetch(&self.net.segs[s as usize]);
+            prefetch_seg(&self.net.segs[s as usize]);
         }
         if let Some(&s) = ahead.get(j + PF_MID) {
             if let Some(f) = self.lanes[s as usize].front() {
@@ -1911,7 +1918,7 @@ impl<'a> Sim<'a> {
                 };
                 if nx != NONE {
                     prefetch(&self.lanes[nx as usize]);
-                    prefetch(&self.net.segs[nx as usize]);
+                    prefetch_seg(&self.net.segs[nx as usize]);
                 }
             }
         }
