@@ -264,24 +264,53 @@
 //! network build expands shortest routes layer by layer in Dijkstra's pop order without a heap,
 //! memoizes free-flow times per distinct lane path (6,179 for the 45,940 routes of the bench's two networks) and seeds the
 //! reroutes' cost-to-go tables from the exit's own signal (build 2.56 G -> 1.60 G instructions at d691a02).
-//! **Thread CPU time does not follow**: the last three alternated pairs (`grid_sim bench --reps
+//! **Thread CPU time did not follow** at 9213236: three alternated pairs (`grid_sim bench --reps
 //! 1`, 1-min load 7.2-8.2 on 2 CPUs shared with other builds) took 324cd64 6.61 / 6.63 / 7.48 s
-//! and 9213236 9.47 / 9.77 / 11.35 s, 1.43-1.52 x, so the issue's CPU goal (1.1 x) is not met.
-//! With 1.095 x the instructions, the rest is the memory side of the other traffic (our reading,
-//! not measured with cache counters, which this VM does not expose): 1.85 times as many
-//! vehicles entering the grid, spread over more lanes (random reads of per-vehicle state), the reroutes'
-//! cost-to-go tables (214 exits x 11,448 states x 4 B = 9.8 MB) read at every crossing of a
-//! rerouted vehicle, and a peak RSS of 44 instead of 30 MiB; earlier pairs in the same session
-//! with intermediate commits ranged from 1.19 x (load 9-11) to 1.9 x (load 6-7, beside a
-//! callgrind run).
-//! At free flow the two cost the same: `grid_sim bench --reps 1 --large-flow 200 --large-duration
-//! 1800` (the same 21,382 vehicles, 2 waiting at the end), three alternated pairs at load 8.2-8.4:
-//! 324cd64 2.13 / 2.23 / 2.04 s, 9213236 2.18 / 1.96 / 1.98 s CPU (each total includes its
-//! network build, about 0.6 s wall for 324cd64 and 0.26 s for 9213236 in the runs above, so the
-//! simulation itself still costs somewhat more).
-//! Reaching 1.1 x in CPU would need a denser memory layout (vehicles stored by lane rather than
-//! by id), not attempted. Normal runs are single-threaded;
-//! seeds and sweep cells run in parallel; the day mode also uses threads inside one run (above).
+//! and 9213236 9.47 / 9.77 / 11.35 s, 1.43-1.52 x. **The gap was memory, not instructions**
+//! (h-grid3): this VM exposes no hardware counters (`perf stat -e instructions` says "not
+//! supported"), but timer sampling (`perf record -e cpu-clock`) put most of the samples of the
+//! saturated bench hour on dependent cache misses in the position update: per active lane its
+//! deque header, then its vehicle-id buffer, then each vehicle's state (indexed by vehicle id, so
+//! scattered), then for the lane's first vehicle the record of its internal or next lane and its
+//! signal's `Ctl` (120 bytes per signal for one byte of state); cachegrind with a 1 MiB last
+//! level (`valgrind --tool=cachegrind --cache-sim=yes --LL=1048576,16,64 grid_sim bench --reps 1
+//! --large-duration 1200`, at bdf3400; it does not model prefetches) put 61 % of the last-level
+//! read misses in `Sim::dynamics` and another 15 % in its `VecDeque` accesses. The other traffic since issue 14 (more vehicles moving, over
+//! more lanes, more lane-end crossings, each reading half a dozen per-vehicle arrays) makes more
+//! of them. What changed, all with the run JSON identical (`scripts/identity.sh <grid_sim> DIR`
+//! before and after, `diff -r`: 26 configurations, every controller under both rule sets on the
+//! 3x3 at 250 and 400 veh/h, levels with preemption, the time-out off, 12 x 12, 10 x 11 and
+//! 24 x 24 grids up to 600 veh/h, the day mode with 1 and 2 threads; wall-time and RSS fields
+//! removed): (1) a prefetch pipeline over the active lanes in the prune pass, the position
+//! update and phase C (lane header 12 lanes ahead, the vehicle ids 6 ahead, the first 16
+//! vehicles' states 3 ahead, and the first vehicle's internal or next lanes and their rears), a
+//! hint that changes no result; (2) a vehicle's movement time-out, cached next turn and
+//! spill-back count live in its `Hot` state, 32 bytes aligned (one cache line per vehicle
+//! instead of up to four); (3) the fields read at a lane-end crossing or lane entry (segment,
+//! route with its turns offset and count, cursor, detour, park signal, level, passage keys) in
+//! one 32-byte `Trip` record instead of eight arrays and the `Route`; (4) a lane's rear snapshot
+//! as one (position, speed) pair, lane occupancy during the update read from the active bitset
+//! instead of the lane's deque, the signals' states copied to one byte per signal for the
+//! update; (5) every lane's vehicle list allocated up front in lane order with room for a jam.
+//! Peak RSS 46 MiB (vehicle records 64 instead of 52 bytes, lists allocated up front).
+//! **Measured at 441eccb** against 324cd64 built in its own worktree, `grid_sim bench --reps 1`
+//! under `/usr/bin/time -v`, "CPU total" of the 54 x 53 line (thread CPU, network build
+//! included), alternated, three pairs at 1-min load 4.4-5.2 on 2 CPUs shared with other builds:
+//! 324cd64 27.75 / 20.48 / 26.33 s, 441eccb 18.94 / 23.38 / 20.40 s (sums 74.6 and 62.7 s:
+//! **0.84 x**; pairs 0.68 / 1.14 / 0.77); 3.98-4.92 M vehicle-updates per CPU-second against
+//! 3.38-4.58 M; user+sys 19.1-23.6 s against 20.7-28.0 s; max RSS 46.5 against 29.7 MiB. Both
+//! at once, each pinned to one CPU (`taskset`, so they share whatever else runs): 441eccb
+//! 24.27 / 25.55 s, 324cd64 31.09 / 29.42 s (0.78 / 0.87 x, load 4.8-8.3). An earlier session
+//! (e324260, before (5) and two prefetch refinements, load 2.9-3.2): 21.40 / 22.09 / 22.36 s
+//! against 19.52 / 25.74 / 25.84 s (1.10 / 0.86 / 0.87 x). At free flow (`--large-flow 200
+//! --large-duration 1800`, 21,382 vehicles, load 5.3-5.7) 441eccb 4.53 / 4.58 s, 324cd64
+//! 5.80 / 8.14 s. The swings between runs of one binary (up to 1.4 x in one session) come from the other
+//! core's jobs sharing the last-level cache and memory; single pairs range 0.68-1.14 x, their
+//! sums stay below 1.0 x. Not done: vehicles stored by lane (struct of arrays per lane, no id
+//! indirection) would remove the scattered state reads the prefetches only hide.
+//!
+//! Normal runs are single-threaded; seeds and sweep cells run in parallel; the day mode also uses
+//! threads inside one run (above).
 //!
 //! ## A whole day ([`day`], issue 17 item 1)
 //!
