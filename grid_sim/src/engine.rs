@@ -298,6 +298,9 @@ const PF_FAR: usize = 12;
 const PF_MID: usize = 6;
 const PF_NEAR: usize = 3;
 const PF_VEH: usize = 16;
+/// Networks with fewer lanes fit the caches: no prefetches (they would only cost instructions,
+/// e.g. on the 3x3).
+const PF_MIN_SEGS: usize = 4096;
 
 /// A hint to load the cache line of `p` (no effect on results; a no-op off x86_64).
 #[inline(always)]
@@ -430,6 +433,8 @@ struct Sim<'a> {
     par_lane_ids: Vec<u32>,
     /// The active lanes of this second (after `prune_and_snapshot`), in index order.
     act_ids: Vec<u32>,
+    /// Prefetch along the lanes ([`PF_MIN_SEGS`]).
+    pf: bool,
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -1290,16 +1295,17 @@ impl<'a> Sim<'a> {
         }
         let n = ids.len();
         let mut kept = 0usize;
+        let pf = self.pf;
         for k in 0..n {
-            if k + PF_FAR < n {
+            if pf && k + PF_FAR < n {
                 prefetch(&self.lanes[ids[k + PF_FAR] as usize]);
             }
-            if k + PF_MID < n {
+            if pf && k + PF_MID < n {
                 if let Some(b) = self.lanes[ids[k + PF_MID] as usize].back() {
                     prefetch(b);
                 }
             }
-            if k + PF_NEAR < n {
+            if pf && k + PF_NEAR < n {
                 if let Some(&v) = self.lanes[ids[k + PF_NEAR] as usize].back() {
                     prefetch(&self.hot[v as usize]);
                 }
@@ -1336,8 +1342,8 @@ impl<'a> Sim<'a> {
         // the lanes left active by `prune_and_snapshot`, in index order, with the same
         // prefetch pipeline (lane header, then its front vehicles' ids, then their states)
         let ids = std::mem::take(&mut self.act_ids);
-        let n = ids.len();
-        for k in 0..n {
+        let n = if self.pf { ids.len() } else { 0 };
+        for k in 0..ids.len() {
             if k + PF_FAR < n {
                 let s = ids[k + PF_FAR] as usize;
                 prefetch(&self.lanes[s]);
@@ -1843,7 +1849,7 @@ impl<'a> Sim<'a> {
         // that become pending during the pass are handled all the same)
         let mut ahead = std::mem::take(&mut self.act_ids);
         ahead.clear();
-        for wi in 0..self.pending.len() {
+        for wi in 0..if self.pf { self.pending.len() } else { 0 } {
             let mut w = self.pending[wi];
             while w != 0 {
                 ahead.push((wi * 64 + w.trailing_zeros() as usize) as u32);
@@ -1859,7 +1865,9 @@ impl<'a> Sim<'a> {
                 while j < ahead.len() && ahead[j] as usize <= s {
                     j += 1;
                 }
-                self.prefetch_transfer(&ahead, j);
+                if self.pf {
+                    self.prefetch_transfer(&ahead, j);
+                }
                 while let Some(&v) = self.lanes[s].front() {
                     let len = net.segs[s].len;
                     if self.hot[v as usize].pos <= len {
@@ -2632,6 +2640,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         par_lanes: false,
         par_lane_ids: Vec::new(),
         act_ids: Vec::new(),
+        pf: net.segs.len() >= PF_MIN_SEGS,
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
