@@ -292,6 +292,11 @@
 //! as one (position, speed) pair, lane occupancy during the update read from the active bitset
 //! instead of the lane's deque, the signals' states copied to one byte per signal for the
 //! update; (5) every lane's vehicle list allocated up front in lane order with room for a jam.
+//! The prefetches are off on networks under 4,096 lanes (1ea00f4): they fit the caches, and on
+//! the 3x3 the prefetches cost 10-30 % CPU (`grid_sim bench --reps 20 --skip-large`, three
+//! alternated rounds at load 2.1-2.3: main a44dd21 6.3-8.0, 441eccb 4.2-6.3, 1ea00f4 5.0-7.8,
+//! 324cd64 5.6-8.5 M vehicle-updates per CPU-second over the three controllers; this clock's
+//! 4 ms steps make single 3x3 runs coarse).
 //! Peak RSS 46 MiB (vehicle records 64 instead of 52 bytes, lists allocated up front).
 //! **Measured at 441eccb** against 324cd64 built in its own worktree, `grid_sim bench --reps 1`
 //! under `/usr/bin/time -v`, "CPU total" of the 54 x 53 line (thread CPU, network build
@@ -300,7 +305,9 @@
 //! **0.84 x**; pairs 0.68 / 1.14 / 0.77); 3.98-4.92 M vehicle-updates per CPU-second against
 //! 3.38-4.58 M; user+sys 19.1-23.6 s against 20.7-28.0 s; max RSS 46.5 against 29.7 MiB. Both
 //! at once, each pinned to one CPU (`taskset`, so they share whatever else runs): 441eccb
-//! 24.27 / 25.55 s, 324cd64 31.09 / 29.42 s (0.78 / 0.87 x, load 4.8-8.3). An earlier session
+//! 24.27 / 25.55 s, 324cd64 31.09 / 29.42 s (0.78 / 0.87 x, load 4.8-8.3). Three more
+//! alternated pairs (`--reps 5`, load 2.8-7.5): 25.70 / 25.28 / 22.83 s against 30.15 / 29.43 /
+//! 29.77 s (0.85 / 0.86 / 0.77 x). An earlier session
 //! (e324260, before (5) and two prefetch refinements, load 2.9-3.2): 21.40 / 22.09 / 22.36 s
 //! against 19.52 / 25.74 / 25.84 s (1.10 / 0.86 / 0.87 x). At free flow (`--large-flow 200
 //! --large-duration 1800`, 21,382 vehicles, load 5.3-5.7) 441eccb 4.53 / 4.58 s, 324cd64
