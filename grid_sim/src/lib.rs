@@ -307,7 +307,8 @@
 //! at once, each pinned to one CPU (`taskset`, so they share whatever else runs): 441eccb
 //! 24.27 / 25.55 s, 324cd64 31.09 / 29.42 s (0.78 / 0.87 x, load 4.8-8.3). Three more
 //! alternated pairs (`--reps 5`, load 2.8-7.5): 25.70 / 25.28 / 22.83 s against 30.15 / 29.43 /
-//! 29.77 s (0.85 / 0.86 / 0.77 x). An earlier session
+//! 29.77 s (0.85 / 0.86 / 0.77 x). 1ea00f4 (the gate below) side by side, pinned, load 1.3-3.1:
+//! 24.02 / 23.94 s against 31.03 / 27.12 s (0.77 / 0.88 x). An earlier session
 //! (e324260, before (5) and two prefetch refinements, load 2.9-3.2): 21.40 / 22.09 / 22.36 s
 //! against 19.52 / 25.74 / 25.84 s (1.10 / 0.86 / 0.87 x). At free flow (`--large-flow 200
 //! --large-duration 1800`, 21,382 vehicles, load 5.3-5.7) 441eccb 4.53 / 4.58 s, 324cd64
