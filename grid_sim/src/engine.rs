@@ -168,11 +168,44 @@ enum Light {
     R,
 }
 
+/// A vehicle's state read by the position update: front position on its segment, speed, speed
+/// factor, the movement time-out counter (seconds held at the stop line in the wrong lane or by a
+/// full target lane; reset when that ends), the cached turn at the next signal, and the spill-back
+/// time-outs in a row without a movement towards its destination ([`GIVE_UP_TIMEOUTS`]; reset on
+/// crossing a stop line). 32 bytes, aligned: one vehicle never straddles two cache lines.
 #[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
 struct Hot {
     pos: f64,
     spd: f64,
     sf: f64,
+    lc_wait: u32,
+    nturn: u8,
+    stuck: u8,
+}
+
+/// A vehicle's state read when it crosses a lane end, enters a lane or is counted on one, kept
+/// together (one cache line per vehicle instead of one per field).
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+struct Trip {
+    /// Current segment.
+    seg: u32,
+    /// Route index, and its turns in `Network::turns` (offset and count, copied from the route).
+    route: u32,
+    turns_off: u32,
+    /// The signal on arriving at which it leaves the road (`NONE` = it leaves by an exit link).
+    park: u32,
+    /// Reference passages: the signal last counted and its exit-lane keys seen (bits).
+    pass_sig: u32,
+    turns_n: u16,
+    /// Signals passed (index of the next turn on its route).
+    cursor: u16,
+    /// 0 = follows its route; x + 1 = rerouted towards exit x.
+    detour: u16,
+    /// Entitlement level (its bid weight is `Sim::lw[level]`).
+    level: u8,
+    pass_mask: u8,
 }
 
 /// One vehicle during the speed update of its lane (phase A), with its previous-second state.
@@ -258,6 +291,37 @@ const M_CHANGING: u8 = 1;
 const M_MIN_GREEN: u8 = 2;
 const M_HOLD: u8 = 3;
 
+/// Prefetch distances in active lanes (see [`Sim::prune_and_snapshot`]): a lane's deque header
+/// `PF_FAR` lanes ahead, its front (or rear) vehicle id `PF_MID` ahead, the state of its first
+/// `PF_VEH` vehicles `PF_NEAR` ahead.
+const PF_FAR: usize = 12;
+const PF_MID: usize = 6;
+const PF_NEAR: usize = 3;
+const PF_VEH: usize = 16;
+/// Networks with fewer lanes fit the caches: no prefetches (they would only cost instructions,
+/// e.g. on the 3x3).
+const PF_MIN_SEGS: usize = 4096;
+
+/// A hint to load the cache line of `p` (no effect on results; a no-op off x86_64).
+#[inline(always)]
+fn prefetch<T>(p: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and `sse` is part of the x86_64 baseline.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p as *const T as *const i8);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// [`prefetch`] of both ends of a lane's record (48 bytes: it may straddle two cache lines).
+#[inline(always)]
+fn prefetch_seg(sg: &Seg) {
+    prefetch(&sg.len);
+    prefetch(&sg.heading);
+}
+
 /// Links per phase (for pooling run lengths over the 12 link indices).
 const LINKS_PER_PHASE: [f64; 4] = [4.0, 2.0, 4.0, 2.0];
 
@@ -269,14 +333,9 @@ struct Sim<'a> {
     // per vehicle
     /// Hot per-vehicle state (front position on its segment, speed, speed factor).
     hot: Vec<Hot>,
-    seg: Vec<u32>,
-    route: Vec<u32>,
-    cursor: Vec<u16>,
-    /// Cached turn at the next signal.
-    nturn: Vec<u8>,
+    /// Per-vehicle state read when it crosses a lane end or enters a lane ([`Trip`]).
+    trip: Vec<Trip>,
     ent: Vec<bool>,
-    /// Entitlement level and its bid weight.
-    level: Vec<u8>,
     /// Bid weight per level (0 for level 0).
     lw: Box<[f64; 256]>,
     /// Level from which vehicles preempt (256 = none) and how many are in the network.
@@ -287,8 +346,6 @@ struct Sim<'a> {
     leave_t: Vec<i32>,
     start_t: Vec<i32>,
     seen_exit: Vec<bool>,
-    pass_sig: Vec<u32>,
-    pass_mask: Vec<u8>,
     // insertion queues per entrance
     waiting: Vec<VecDeque<u32>>,
     n_waiting: usize,
@@ -354,26 +411,16 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
-    /// Seconds held at the stop line in the wrong lane or by a full target lane (the movement
-    /// time-out; reset when that ends). Kept out of `Hot` so that stays 24 bytes.
-    lc_wait: Vec<u32>,
-    /// 0 = follows its route; x + 1 = rerouted towards exit x.
-    detour: Vec<u16>,
     /// Cost-to-go tables per exit (computed on the first reroute towards it).
     detour_tables: Vec<CostToGo>,
     wrong_lane_timeout: u32,
     reroutes: u64,
-    /// Per vehicle: spill-back time-outs in a row without a movement towards its destination
-    /// ([`GIVE_UP_TIMEOUTS`]; reset on crossing a stop line), and how many vehicles left the grid
-    /// by another exit.
-    stuck: Vec<u8>,
+    /// How many vehicles left the grid by another exit (the spill-back time-outs in a row are
+    /// [`Hot::stuck`]).
     early_exits: u64,
     /// Insertion lane of each waiting queue (the entrances' entry lanes; with a [`TripPlan`]
     /// also lane 0 of approach edges inside the grid).
     origin_lane: Vec<u32>,
-    /// Per vehicle: the signal on arriving at which it leaves the road (`NONE` = it leaves by an
-    /// exit link).
-    park: Vec<u32>,
     /// Dawdling uniforms from a hash of (seed, vehicle, second) instead of the sequential
     /// dynamics stream, so they do not depend on the order of the lane updates.
     hash_dyn: bool,
@@ -384,6 +431,10 @@ struct Sim<'a> {
     /// `hash_dyn`; the result does not depend on the number of threads).
     par_lanes: bool,
     par_lane_ids: Vec<u32>,
+    /// The active lanes of this second (after `prune_and_snapshot`), in index order.
+    act_ids: Vec<u32>,
+    /// Prefetch along the lanes ([`PF_MIN_SEGS`]).
+    pf: bool,
     t_now: i64,
     lc_cand: Vec<u32>,
     entered: Vec<u32>,
@@ -392,8 +443,24 @@ struct Sim<'a> {
     /// Halting vehicles per segment (speeds after the last position update).
     halt: Vec<u16>,
     halt_next: Vec<u16>,
-    back_pos: Vec<f64>,
-    back_spd: Vec<f64>,
+    /// Position and speed of each active lane's rear vehicle as of the previous second (one pair
+    /// per lane: a leader across a lane end costs one cache line).
+    back: Vec<[f64; 2]>,
+    /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
+    /// junction tests of the position update instead of a `Ctl` each.
+    sig_s: Vec<u8>,
+}
+
+/// The light of `phase` under the displayed state `s` (2p green, 2p+1 yellow).
+#[inline]
+fn light_of(s: u8, phase: u8) -> Light {
+    if s == 2 * phase {
+        Light::G
+    } else if s == 2 * phase + 1 {
+        Light::Y
+    } else {
+        Light::R
+    }
 }
 
 impl<'a> Sim<'a> {
@@ -404,16 +471,16 @@ impl<'a> Sim<'a> {
 
     #[inline]
     fn next_turn(&self, v: u32) -> u8 {
-        self.nturn[v as usize]
+        self.hot[v as usize].nturn
     }
 
     /// Turn at the next signal from the route and cursor (straight once past the last signal).
     #[inline]
     fn turn_at_cursor(&self, v: u32) -> u8 {
-        let r = &self.net.routes[self.route[v as usize] as usize];
-        let c = self.cursor[v as usize] as usize;
-        if c < r.n as usize {
-            self.net.turns[r.off as usize + c]
+        let tr = &self.trip[v as usize];
+        let c = tr.cursor as usize;
+        if c < tr.turns_n as usize {
+            self.net.turns[tr.turns_off as usize + c]
         } else {
             1
         }
@@ -421,14 +488,22 @@ impl<'a> Sim<'a> {
 
     #[inline]
     fn light(&self, sig: u32, phase: u8) -> Light {
-        let s = self.ctl[sig as usize].s;
-        if s == 2 * phase {
-            Light::G
-        } else if s == 2 * phase + 1 {
-            Light::Y
-        } else {
-            Light::R
-        }
+        light_of(self.ctl[sig as usize].s, phase)
+    }
+
+    /// [`Sim::light`] during the dynamics (from `sig_s`).
+    #[inline]
+    fn light_dyn(&self, sig: u32, phase: u8) -> Light {
+        light_of(self.sig_s[sig as usize], phase)
+    }
+
+    /// During the position update (after `prune_and_snapshot`): whether lane `s` holds vehicles
+    /// (the active set is then exactly the non-empty lanes; one bit instead of a deque header).
+    #[inline]
+    fn lane_active(&self, s: u32) -> bool {
+        let a = self.active[(s >> 6) as usize] >> (s & 63) & 1 != 0;
+        debug_assert_eq!(a, !self.lanes[s as usize].is_empty());
+        a
     }
 
     /// Vehicles (n), the level-weighted count of entitled vehicles (e; with weights 1 the number
@@ -454,7 +529,7 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                let l = self.level[v as usize];
+                let l = self.trip[v as usize].level;
                 e += self.lw[l as usize];
                 pre += (l as u16 >= self.preempt) as u32;
             }
@@ -533,13 +608,13 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n += 1;
-                let mut t = self.nturn[v as usize] as usize;
+                let mut t = self.hot[v as usize].nturn as usize;
                 if sg.conn[t] == NONE {
                     // wrong lane: it waits in this lane's through / left movement
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
                 }
                 u[t] += 1;
-                ue[t] += self.lw[self.level[v as usize] as usize];
+                ue[t] += self.lw[self.trip[v as usize].level as usize];
             }
             for t in 0..3 {
                 if u[t] == 0 {
@@ -607,7 +682,7 @@ impl<'a> Sim<'a> {
             let Some(&f) = self.lanes[lane as usize].front() else {
                 continue;
             };
-            let mut t = self.nturn[f as usize] as usize;
+            let mut t = self.hot[f as usize].nturn as usize;
             if sg.conn[t] == NONE {
                 // wrong lane: it waits in this lane's through / left movement
                 t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
@@ -751,7 +826,7 @@ impl<'a> Sim<'a> {
         if sg.kind == SegKind::Approach {
             let k = sg.sig as usize * 4 + sg.phase as usize;
             self.phase_n[k] = self.phase_n[k].wrapping_add_signed(d);
-            let l = self.level[v as usize];
+            let l = self.trip[v as usize].level;
             if l > 0 {
                 self.phase_e[k] += d as f64 * self.lw[l as usize];
                 if l as u16 >= self.preempt {
@@ -896,7 +971,7 @@ impl<'a> Sim<'a> {
                 continue;
             };
             let sg = &net.segs[lane as usize];
-            let mut t = self.nturn[f as usize] as usize;
+            let mut t = self.hot[f as usize].nturn as usize;
             if sg.conn[t] == NONE {
                 t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
             }
@@ -933,7 +1008,7 @@ impl<'a> Sim<'a> {
                     break;
                 }
                 n = true;
-                let mut t = self.nturn[v as usize] as usize;
+                let mut t = self.hot[v as usize].nturn as usize;
                 if sg.conn[t] == NONE {
                     t = if sg.lane == 1 { LEFT } else { STRAIGHT } as usize;
                 }
@@ -1043,12 +1118,12 @@ impl<'a> Sim<'a> {
         let sig = k / 3;
         let bit = 1u8 << (k % 3);
         let vi = v as usize;
-        if self.pass_sig[vi] != sig {
-            self.pass_sig[vi] = sig;
-            self.pass_mask[vi] = 0;
+        if self.trip[vi].pass_sig != sig {
+            self.trip[vi].pass_sig = sig;
+            self.trip[vi].pass_mask = 0;
         }
-        if self.pass_mask[vi] & bit == 0 {
-            self.pass_mask[vi] |= bit;
+        if self.trip[vi].pass_mask & bit == 0 {
+            self.trip[vi].pass_mask |= bit;
             self.ref_passages += 1;
         }
     }
@@ -1183,6 +1258,9 @@ impl<'a> Sim<'a> {
     /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
+        for (d, c) in self.sig_s.iter_mut().zip(self.ctl.iter()) {
+            *d = c.s;
+        }
         self.prune_and_snapshot();
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
         let halting = self.move_vehicles();
@@ -1203,29 +1281,53 @@ impl<'a> Sim<'a> {
     /// of the previous second (leaders across segment boundaries read these, so positions can be
     /// updated in the same pass).
     fn prune_and_snapshot(&mut self) {
+        // the active lanes in index order, then a pass over them that loads each lane's deque
+        // header, its rear vehicle's id and that vehicle's state a few lanes ahead (prefetches:
+        // the three loads depend on each other and mostly miss the caches on a large grid)
+        let mut ids = std::mem::take(&mut self.act_ids);
+        ids.clear();
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
-            let mut keep = w;
             while w != 0 {
-                let b = w.trailing_zeros();
+                ids.push((wi * 64 + w.trailing_zeros() as usize) as u32);
                 w &= w - 1;
-                let s = wi * 64 + b as usize;
-                match self.lanes[s].back() {
-                    None => {
-                        keep &= !(1u64 << b);
-                        // inactive from now on: both halting buffers hold its count (see
-                        // `commit_halts`)
-                        self.halt_next[s] = self.halt[s];
-                    }
-                    Some(&v) => {
-                        let h = self.hot[v as usize];
-                        self.back_pos[s] = h.pos;
-                        self.back_spd[s] = h.spd;
-                    }
+            }
+        }
+        let n = ids.len();
+        let mut kept = 0usize;
+        let pf = self.pf;
+        for k in 0..n {
+            if pf && k + PF_FAR < n {
+                prefetch(&self.lanes[ids[k + PF_FAR] as usize]);
+            }
+            if pf && k + PF_MID < n {
+                if let Some(b) = self.lanes[ids[k + PF_MID] as usize].back() {
+                    prefetch(b);
                 }
             }
-            self.active[wi] = keep;
+            if pf && k + PF_NEAR < n {
+                if let Some(&v) = self.lanes[ids[k + PF_NEAR] as usize].back() {
+                    prefetch(&self.hot[v as usize]);
+                }
+            }
+            let s = ids[k] as usize;
+            match self.lanes[s].back() {
+                None => {
+                    self.active[s >> 6] &= !(1u64 << (s & 63));
+                    // inactive from now on: both halting buffers hold its count (see
+                    // `commit_halts`)
+                    self.halt_next[s] = self.halt[s];
+                }
+                Some(&v) => {
+                    let h = self.hot[v as usize];
+                    self.back[s] = [h.pos, h.spd];
+                    ids[kept] = s as u32;
+                    kept += 1;
+                }
+            }
         }
+        ids.truncate(kept);
+        self.act_ids = ids;
     }
 
     /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
@@ -1237,14 +1339,44 @@ impl<'a> Sim<'a> {
         if self.par_lanes {
             return self.move_vehicles_par();
         }
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                let s = wi * 64 + wbits.trailing_zeros() as usize;
-                wbits &= wbits - 1;
-                halting += self.move_lane(s);
+        // the lanes left active by `prune_and_snapshot`, in index order, with the same
+        // prefetch pipeline (lane header, then its front vehicles' ids, then their states)
+        let ids = std::mem::take(&mut self.act_ids);
+        let n = if self.pf { ids.len() } else { 0 };
+        for k in 0..ids.len() {
+            if k + PF_FAR < n {
+                let s = ids[k + PF_FAR] as usize;
+                prefetch(&self.lanes[s]);
+                prefetch_seg(&self.net.segs[s]);
             }
+            if k + PF_MID < n {
+                let s = ids[k + PF_MID] as usize;
+                if let Some(f) = self.lanes[s].front() {
+                    prefetch(f);
+                }
+                // what the lane's first vehicle reads beyond its lane: the movements' internal
+                // lanes (approach lanes) or the next lane, and their rear vehicles
+                let sg = &self.net.segs[s];
+                if sg.kind == SegKind::Approach {
+                    for &c in &sg.conn {
+                        if c != NONE {
+                            prefetch_seg(&self.net.segs[c as usize]);
+                            prefetch(&self.back[c as usize]);
+                        }
+                    }
+                } else if sg.next != NONE {
+                    prefetch_seg(&self.net.segs[sg.next as usize]);
+                    prefetch(&self.back[sg.next as usize]);
+                }
+            }
+            if k + PF_NEAR < n {
+                for &v in self.lanes[ids[k + PF_NEAR] as usize].iter().take(PF_VEH) {
+                    prefetch(&self.hot[v as usize]);
+                }
+            }
+            halting += self.move_lane(ids[k] as usize);
         }
+        self.act_ids = ids;
         halting
     }
 
@@ -1351,9 +1483,9 @@ impl<'a> Sim<'a> {
             x,
             sp,
             vmax: 0.0,
-            lc_wait: if approach { self.lc_wait[v] } else { 0 },
+            lc_wait: if approach { self.hot[v].lc_wait } else { 0 },
             turn: if approach || sg.kind == SegKind::Entry {
-                self.nturn[v]
+                self.hot[v].nturn
             } else {
                 1
             },
@@ -1361,7 +1493,7 @@ impl<'a> Sim<'a> {
             approach,
             rerouted: false,
             lc_cand: false,
-            stuck: if approach { self.stuck[v] } else { 0 },
+            stuck: if approach { self.hot[v].stuck } else { 0 },
             early_exit: false,
         };
         // beyond this distance no leader or stop point can bind this step
@@ -1399,12 +1531,12 @@ impl<'a> Sim<'a> {
         self.hot[v].spd = nv;
         self.hot[v].pos = st.x + nv;
         if st.approach {
-            self.lc_wait[v] = st.lc_wait;
-            self.stuck[v] = st.stuck;
+            self.hot[v].lc_wait = st.lc_wait;
+            self.hot[v].stuck = st.stuck;
         }
         if st.rerouted {
-            self.nturn[v] = st.turn;
-            self.detour[v] = st.detour;
+            self.hot[v].nturn = st.turn;
+            self.trip[v].detour = st.detour;
             self.reroutes += 1;
             self.early_exits += st.early_exit as u64;
             let x = st.detour as usize - 1;
@@ -1463,12 +1595,14 @@ impl<'a> Sim<'a> {
         if isg.vlim * e.sf < e.cap {
             vsafe = vsafe.min(free_speed(e.d, isg.vlim * e.sf));
         }
-        if !self.lanes[int as usize].is_empty() {
-            let gap = e.d + self.back_pos[int as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[int as usize]));
-        } else if !self.lanes[tgt as usize].is_empty() {
-            let gap = e.d + isg.len + self.back_pos[tgt as usize] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[tgt as usize]));
+        if self.lane_active(int) {
+            let [bp, bs] = self.back[int as usize];
+            let gap = e.d + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
+        } else if self.lane_active(tgt) {
+            let [bp, bs] = self.back[tgt as usize];
+            let gap = e.d + isg.len + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
         }
         vsafe
     }
@@ -1492,7 +1626,7 @@ impl<'a> Sim<'a> {
     fn plan_movement_open(&self, e: &Ego, turn: u8, st: &mut Step) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
-        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let light = self.light_dyn(e.sg.sig, net.segs[int as usize].phase);
         let mut open = match light {
             Light::G => true,
             Light::Y => e.d < brake_gap(e.sp),
@@ -1590,12 +1724,12 @@ impl<'a> Sim<'a> {
                 turn = self.next_turn(v as u32);
                 if e.sg.lane != lane_for_turn(turn) {
                     if first && e.sp < HALT_SPEED && e.d < 1.0 {
-                        self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                        if self.lc_wait[v] >= self.wrong_lane_timeout {
+                        self.hot[v].lc_wait = self.hot[v].lc_wait.saturating_add(1);
+                        if self.hot[v].lc_wait >= self.wrong_lane_timeout {
                             turn = self.reroute(v as u32, e.s as u32, false).unwrap();
                         }
-                    } else if self.lc_wait[v] != 0 {
-                        self.lc_wait[v] = 0;
+                    } else if self.hot[v].lc_wait != 0 {
+                        self.hot[v].lc_wait = 0;
                     }
                 }
                 if e.sg.lane != lane_for_turn(turn) {
@@ -1633,7 +1767,7 @@ impl<'a> Sim<'a> {
     fn movement_open(&mut self, e: &Ego, turn: u8) -> Option<(u32, u32)> {
         let net = self.net;
         let mut int = e.sg.conn[turn as usize];
-        let light = self.light(e.sg.sig, net.segs[int as usize].phase);
+        let light = self.light_dyn(e.sg.sig, net.segs[int as usize].phase);
         let mut open = match light {
             Light::G => true,
             Light::Y => e.d < brake_gap(e.sp),
@@ -1646,8 +1780,8 @@ impl<'a> Sim<'a> {
             // of this lane with room
             if e.sp < HALT_SPEED && e.d < 1.0 {
                 let v = e.v;
-                self.lc_wait[v] = self.lc_wait[v].saturating_add(1);
-                if self.lc_wait[v] >= self.wrong_lane_timeout {
+                self.hot[v].lc_wait = self.hot[v].lc_wait.saturating_add(1);
+                if self.hot[v].lc_wait >= self.wrong_lane_timeout {
                     if let Some(t2) = self.reroute(v as u32, e.s as u32, true) {
                         int = e.sg.conn[t2 as usize];
                         tgt = net.segs[int as usize].next;
@@ -1656,7 +1790,7 @@ impl<'a> Sim<'a> {
                 }
             }
         } else if open {
-            self.lc_wait[e.v] = 0;
+            self.hot[e.v].lc_wait = 0;
         }
         open.then_some((int, tgt))
     }
@@ -1670,9 +1804,10 @@ impl<'a> Sim<'a> {
         if nsg.vlim < e.sg.vlim {
             vsafe = vsafe.min(free_speed(e.d, nsg.vlim * e.sf));
         }
-        if !self.lanes[nx].is_empty() {
-            let gap = e.d + self.back_pos[nx] - VEH_LEN - MIN_GAP;
-            vsafe = vsafe.min(follow_speed(gap, self.back_spd[nx]));
+        if self.lane_active(nx as u32) {
+            let [bp, bs] = self.back[nx];
+            let gap = e.d + bp - VEH_LEN - MIN_GAP;
+            vsafe = vsafe.min(follow_speed(gap, bs));
         }
         vsafe
     }
@@ -1710,11 +1845,29 @@ impl<'a> Sim<'a> {
         // only lanes whose front is past the end (`pending`, a subset of the active lanes) have
         // work; lanes that get such a front during the pass are visited if they come later in
         // index order, as before
+        // prefetches for the lanes pending at the start, a few lanes ahead (hints only: lanes
+        // that become pending during the pass are handled all the same)
+        let mut ahead = std::mem::take(&mut self.act_ids);
+        ahead.clear();
+        for wi in 0..if self.pf { self.pending.len() } else { 0 } {
+            let mut w = self.pending[wi];
+            while w != 0 {
+                ahead.push((wi * 64 + w.trailing_zeros() as usize) as u32);
+                w &= w - 1;
+            }
+        }
+        let mut j = 0usize;
         for wi in 0..self.pending.len() {
             let mut wbits = self.pending[wi];
             while wbits != 0 {
                 let b = wbits.trailing_zeros();
                 let s = wi * 64 + b as usize;
+                while j < ahead.len() && ahead[j] as usize <= s {
+                    j += 1;
+                }
+                if self.pf {
+                    self.prefetch_transfer(&ahead, j);
+                }
                 while let Some(&v) = self.lanes[s].front() {
                     let len = net.segs[s].len;
                     if self.hot[v as usize].pos <= len {
@@ -1731,6 +1884,51 @@ impl<'a> Sim<'a> {
                 };
             }
             self.pending[wi] = 0;
+        }
+        self.act_ids = ahead;
+    }
+
+    /// Prefetches for phase C: of the pending lanes `ahead[j..]`, the deque header and lane of
+    /// the `PF_FAR`-th, the front vehicle's id of the `PF_MID`-th, that vehicle's state of the
+    /// `PF_NEAR`-th, and its next turn and next lane of the one after.
+    #[inline(always)]
+    fn prefetch_transfer(&self, ahead: &[u32], j: usize) {
+        if let Some(&s) = ahead.get(j + PF_FAR) {
+            prefetch(&self.lanes[s as usize]);
+            prefetch_seg(&self.net.segs[s as usize]);
+        }
+        if let Some(&s) = ahead.get(j + PF_MID) {
+            if let Some(f) = self.lanes[s as usize].front() {
+                prefetch(f);
+            }
+        }
+        if let Some(&s) = ahead.get(j + PF_NEAR) {
+            if let Some(&v) = self.lanes[s as usize].front() {
+                prefetch(&self.hot[v as usize]);
+                prefetch(&self.trip[v as usize]);
+            }
+        }
+        if let Some(&s) = ahead.get(j + 1) {
+            if let Some(&v) = self.lanes[s as usize].front() {
+                let tr = &self.trip[v as usize];
+                if let Some(t) = self
+                    .net
+                    .turns
+                    .get(tr.turns_off as usize + tr.cursor as usize + 1)
+                {
+                    prefetch(t);
+                }
+                let sg = &self.net.segs[s as usize];
+                let nx = if sg.kind == SegKind::Approach {
+                    sg.conn[self.hot[v as usize].nturn as usize]
+                } else {
+                    sg.next
+                };
+                if nx != NONE {
+                    prefetch(&self.lanes[nx as usize]);
+                    prefetch_seg(&self.net.segs[nx as usize]);
+                }
+            }
         }
     }
 
@@ -1750,7 +1948,7 @@ impl<'a> Sim<'a> {
         if self.in_window(t + 1) {
             let ent = std::mem::take(&mut self.entered);
             for &v in ent.iter() {
-                let s = self.seg[v as usize];
+                let s = self.trip[v as usize].seg;
                 if s != NONE && self.leave_t[v as usize] < 0 {
                     self.count_passage(v, s);
                 }
@@ -1783,13 +1981,13 @@ impl<'a> Sim<'a> {
     fn insert(&mut self, v: u32, lane: u32, t: i64) {
         self.n_waiting -= 1;
         self.n_in_net += 1;
-        if self.level[v as usize] as u16 >= self.preempt {
+        if self.trip[v as usize].level as u16 >= self.preempt {
             self.n_preempt_in_net += 1;
         }
         let vi = v as usize;
         self.hot[vi].pos = VEH_LEN;
         self.hot[vi].spd = 0.0;
-        self.seg[vi] = lane;
+        self.trip[vi].seg = lane;
         self.ins_t[vi] = t as i32;
         self.halt[lane as usize] += 1;
         self.mark(lane);
@@ -1833,16 +2031,16 @@ impl<'a> Sim<'a> {
                         return;
                     }
                     self.on_approach -= 1;
-                    self.lc_wait[vi] = 0;
-                    self.stuck[vi] = 0;
-                    self.cursor[vi] += 1;
-                    self.nturn[vi] = if self.detour[vi] == 0 {
+                    self.hot[vi].lc_wait = 0;
+                    self.hot[vi].stuck = 0;
+                    self.trip[vi].cursor += 1;
+                    self.hot[vi].nturn = if self.trip[vi].detour == 0 {
                         self.turn_at_cursor(v)
                     } else {
                         let tg = &net.segs[net.segs[int as usize].next as usize];
                         if matches!(tg.kind, SegKind::Approach) {
                             let st = tg.sig as usize * 4 + tg.heading as usize;
-                            let x = self.detour[vi] as usize - 1;
+                            let x = self.trip[vi].detour as usize - 1;
                             net.best_turn(&self.detour_tables[x], st, x)
                         } else {
                             1
@@ -1860,12 +2058,12 @@ impl<'a> Sim<'a> {
                 }
             };
             let nsg = &net.segs[next as usize];
-            if nsg.kind == SegKind::Approach && nsg.sig == self.park[vi] {
+            if nsg.kind == SegKind::Approach && nsg.sig == self.trip[vi].park {
                 // arrived: leaves the road at the start of the block before its destination
                 self.leave(vi, t);
                 return;
             }
-            self.seg[vi] = next;
+            self.trip[vi].seg = next;
             match nsg.kind {
                 SegKind::Approach => self.on_approach += 1,
                 SegKind::Exit if self.in_window(t + 1) => {
@@ -1897,7 +2095,7 @@ impl<'a> Sim<'a> {
     fn leave(&mut self, vi: usize, t: i64) {
         self.leave_t[vi] = t as i32;
         self.n_in_net -= 1;
-        if self.level[vi] as u16 >= self.preempt {
+        if self.trip[vi].level as u16 >= self.preempt {
             self.n_preempt_in_net -= 1;
         }
         if self.in_window(t) {
@@ -1920,12 +2118,12 @@ impl<'a> Sim<'a> {
         let detour = if stp.rerouted {
             stp.detour
         } else {
-            self.detour[stp.v as usize]
+            self.trip[stp.v as usize].detour
         };
         let x = if detour != 0 {
             detour as usize - 1
         } else {
-            net.routes[self.route[stp.v as usize] as usize].exit as usize
+            net.routes[self.trip[stp.v as usize].route as usize].exit as usize
         };
         // the table is computed here if no vehicle needed it before (rare; kept in phase B)
         let own;
@@ -1991,16 +2189,16 @@ impl<'a> Sim<'a> {
         let net = self.net;
         let vi = v as usize;
         let sg = &net.segs[s as usize];
-        let x = if self.detour[vi] != 0 {
-            self.detour[vi] as usize - 1
+        let x = if self.trip[vi].detour != 0 {
+            self.trip[vi].detour as usize - 1
         } else {
-            net.routes[self.route[vi] as usize].exit as usize
+            net.routes[self.trip[vi].route as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
             self.detour_tables[x] = dest_table(net, x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
-        let cur = self.nturn[vi];
+        let cur = self.hot[vi].nturn;
         let mut best: Option<(u32, u8)> = None;
         for t in [RIGHT, STRAIGHT, LEFT] {
             let int = sg.conn[t as usize];
@@ -2021,24 +2219,24 @@ impl<'a> Sim<'a> {
         let (t, x) = match best {
             Some(b) => (b.1, x),
             None if blocked => {
-                self.stuck[vi] = self.stuck[vi].saturating_add(1);
-                match self.exit_move(sg, st, cur, self.stuck[vi]) {
+                self.hot[vi].stuck = self.hot[vi].stuck.saturating_add(1);
+                match self.exit_move(sg, st, cur, self.hot[vi].stuck) {
                     Some(tx) => {
                         self.early_exits += 1;
                         tx
                     }
                     None => {
                         // nothing better now: try again after another time-out
-                        self.lc_wait[vi] = 0;
+                        self.hot[vi].lc_wait = 0;
                         return None;
                     }
                 }
             }
             None => (STRAIGHT, x),
         };
-        self.nturn[vi] = t;
-        self.detour[vi] = x as u16 + 1;
-        self.lc_wait[vi] = 0;
+        self.hot[vi].nturn = t;
+        self.trip[vi].detour = x as u16 + 1;
+        self.hot[vi].lc_wait = 0;
         self.reroutes += 1;
         Some(t)
     }
@@ -2066,7 +2264,7 @@ impl<'a> Sim<'a> {
     fn try_lane_change(&mut self, v: u32, t: i64) {
         let net = self.net;
         let vi = v as usize;
-        let s = self.seg[vi];
+        let s = self.trip[vi].seg;
         let sg = &net.segs[s as usize];
         if !matches!(sg.kind, SegKind::Entry | SegKind::Approach) || sg.sibling == NONE {
             return;
@@ -2117,8 +2315,8 @@ impl<'a> Sim<'a> {
                     self.hot[vi].spd = b.spd;
                     self.hot[wi].pos = a.pos;
                     self.hot[wi].spd = a.spd;
-                    self.seg[vi] = tgt;
-                    self.seg[wi] = s;
+                    self.trip[vi].seg = tgt;
+                    self.trip[wi].seg = s;
                     self.lane_count(s, v, -1);
                     self.lane_count(tgt, v, 1);
                     self.lane_count(tgt, w, -1);
@@ -2146,7 +2344,7 @@ impl<'a> Sim<'a> {
             self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
             self.halt[tgt as usize] += 1;
         }
-        self.seg[vi] = tgt;
+        self.trip[vi].seg = tgt;
         if self.in_window(t + 1) {
             self.count_passage(v, tgt);
         }
@@ -2294,10 +2492,10 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
     for v in 0..spawns.len() {
         let x = plan.dest[v] as usize;
         let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
-        sim.detour[v] = x as u16 + 1;
-        sim.nturn[v] = net.best_turn(&sim.detour_tables[x], st, x);
+        sim.trip[v].detour = x as u16 + 1;
+        sim.hot[v].nturn = net.best_turn(&sim.detour_tables[x], st, x);
         if x >= n_ent {
-            sim.park[v] = (x - n_ent) as u32;
+            sim.trip[v].park = (x - n_ent) as u32;
         }
     }
     let mut on_road = Vec::new();
@@ -2338,22 +2536,46 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
     let mut sim = Sim {
         cfg,
         net,
-        lanes: vec![VecDeque::new(); net.segs.len()],
+        // every lane's list allocated up front, in lane order, for the vehicles a jam holds: the
+        // lists of neighbouring lanes lie side by side (and rarely grow) instead of wherever the
+        // first vehicle's arrival found room
+        lanes: net
+            .segs
+            .iter()
+            .map(|sg| VecDeque::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
+            .collect(),
         hot: spawns
             .iter()
             .map(|s| Hot {
                 pos: 0.0,
                 spd: 0.0,
                 sf: s.speed_factor,
+                lc_wait: 0,
+                nturn: net.route_turns(s.route)[0],
+                stuck: 0,
             })
             .collect(),
-        seg: vec![NONE; nv],
-        route: spawns.iter().map(|s| s.route).collect(),
-        cursor: vec![0; nv],
-        nturn: spawns.iter().map(|s| net.route_turns(s.route)[0]).collect(),
+        trip: spawns
+            .iter()
+            .zip(labels.iter())
+            .map(|(s, &l)| {
+                let r = &net.routes[s.route as usize];
+                Trip {
+                    seg: NONE,
+                    route: s.route,
+                    turns_off: r.off,
+                    park: NONE,
+                    pass_sig: NONE,
+                    turns_n: r.n,
+                    cursor: 0,
+                    detour: 0,
+                    level: l,
+                    pass_mask: 0,
+                }
+            })
+            .collect(),
         ent: labels.iter().map(|&l| l > 0).collect(),
         lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
-        level: labels,
         preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
         n_preempt_in_net: 0,
         ins_t: vec![-1; nv],
@@ -2361,8 +2583,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         leave_t: vec![-1; nv],
         start_t: vec![-1; nv],
         seen_exit: vec![false; nv],
-        pass_sig: vec![NONE; nv],
-        pass_mask: vec![0; nv],
         waiting: vec![VecDeque::new(); net.entrances.len()],
         n_waiting: 0,
         n_in_net: 0,
@@ -2407,22 +2627,20 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
-        lc_wait: vec![0; nv],
-        detour: vec![0; nv],
         detour_tables: vec![Vec::new(); net.entrances.len()],
         wrong_lane_timeout: cfg
             .wrong_lane_timeout_s
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
             .unwrap_or(u32::MAX),
         reroutes: 0,
-        stuck: vec![0; nv],
         early_exits: 0,
         origin_lane: net.entrances.iter().map(|e| e.entry_lane).collect(),
-        park: vec![NONE; nv],
         hash_dyn: false,
         par_signals: false,
         par_lanes: false,
         par_lane_ids: Vec::new(),
+        act_ids: Vec::new(),
+        pf: net.segs.len() >= PF_MIN_SEGS,
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
@@ -2431,8 +2649,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
 
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
-        back_pos: vec![0.0; net.segs.len()],
-        back_spd: vec![0.0; net.segs.len()],
+        back: vec![[0.0; 2]; net.segs.len()],
+        sig_s: vec![0; net.n_signals()],
     };
     // sensing from the per-phase counters: every approach lane within sensor range (positions
     // are >= 0), and integer level weights (exact sums in any order)
@@ -2515,7 +2733,7 @@ fn finish(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: Sim) -> RunResu
 fn tally_vehicles(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: &Sim) -> Tally {
     let defs = cfg.effective_metric_defs();
     let mut ty = Tally {
-        multi_level: sim.level.iter().any(|&l| l > 1),
+        multi_level: sim.trip.iter().any(|t| t.level > 1),
         ..Default::default()
     };
     for (v, sp) in spawns.iter().enumerate() {
@@ -2542,7 +2760,7 @@ fn tally_vehicles(cfg: &SimConfig, net: &Network, spawns: &[Spawn], sim: &Sim) -
                 ty.non.push(pk);
             }
             if ty.multi_level {
-                ty.lev[(sim.level[v] as usize).min(3)].push(pk);
+                ty.lev[(sim.trip[v].level as usize).min(3)].push(pk);
             }
         }
         if cfg.record_trips {
@@ -2596,7 +2814,7 @@ fn trip_record(sim: &Sim, sp: &Spawn, v: usize, dist: f64, delay_pk: Option<f64>
         entrance: sp.entrance,
         route: sp.route,
         entitled: sim.ent[v],
-        level: sim.level[v],
+        level: sim.trip[v].level,
         depart_s: sp.t as f64,
         arrive_s: if sim.leave_t[v] >= 0 {
             Some(sim.leave_t[v] as f64 + 1.0)
@@ -2605,7 +2823,7 @@ fn trip_record(sim: &Sim, sp: &Spawn, v: usize, dist: f64, delay_pk: Option<f64>
         },
         distance_m: dist,
         delay_s_per_km: delay_pk,
-        signals_passed: sim.cursor[v],
+        signals_passed: sim.trip[v].cursor,
         insert_s: if sim.ins_t[v] >= 0 {
             Some(sim.ins_t[v] as f64 + 1.0)
         } else {
