@@ -758,8 +758,9 @@ async fn day(
         let start = plan.hour_start(h);
         let hour_data = match pending.take() {
             Some(p) => p,
-            None => {
-                if state.clock.now() > start - chrono::Duration::minutes(5) {
+            None => match buy_before(state, &plan, h, &mut phases).await? {
+                Some(b) => b,
+                None => {
                     tally.result.skipped_hours.push(format!(
                         "{} (already started by the service clock)",
                         start.to_rfc3339()
@@ -767,66 +768,25 @@ async fn day(
                     tally.advance(plan.zones.len(), progress);
                     continue;
                 }
-                // Before the hour: drivers decide and buy.
-                set_clock(state, start - chrono::Duration::minutes(5))?;
-                let t = std::time::Instant::now();
-                let b = buy_hour(state, &plan, h).await?;
-                phases.buy_s += t.elapsed().as_secs_f64();
-                b
-            }
+            },
         };
         if hour_data.len() < plan.zones.len() {
             tally.advance(plan.zones.len() - hour_data.len(), progress);
         }
-        // During the hour: the controllers read the feed; the zone-hours are queued.
-        set_clock(state, start + chrono::Duration::minutes(1))?;
-        let t = std::time::Instant::now();
-        let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
-        let keys: Vec<(String, DateTime<Utc>)> =
-            jobs.iter().map(|j| (j.zone.clone(), start)).collect();
-        crate::domain::zone_hours::submit(&state.pool, &jobs, state.config.zone_hour_lease_s)
-            .await?;
-        drop(jobs);
-        phases.feeds_s += t.elapsed().as_secs_f64();
-        // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
-        // let the next hour's drivers decide and buy.
-        set_clock(state, start + chrono::Duration::minutes(55))?;
         let next = plan.run.get(k + 1).copied().filter(|_| !cancelled());
-        let prev = unsettled.take();
-        let t = std::time::Instant::now();
-        let simulate = async {
-            let r = crate::domain::zone_hours::collect(&state.pool, &state.clock, run, &keys).await;
-            (r, t.elapsed().as_secs_f64())
+        let step = HourStep {
+            run,
+            start,
+            hour_data,
+            prev: unsettled.take(),
+            next,
         };
-        let beside = async {
-            let t = std::time::Instant::now();
-            let settled = match prev {
-                Some((s, hour)) => Some(settle_hour(state, &plan, s, hour).await?),
-                None => None,
-            };
-            let settle_s = t.elapsed().as_secs_f64();
-            let t = std::time::Instant::now();
-            let bought = match next {
-                Some(n) => Some(buy_hour(state, &plan, n).await?),
-                None => None,
-            };
-            anyhow::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
-        };
-        let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
-        let (settled, bought, settle_s, buy_s) = beside?;
-        let trips = trips?;
-        phases.simulate_s += simulate_s;
-        phases.settle_s += settle_s;
-        phases.buy_s += buy_s;
-        phases.overlap_s += simulate_s.min(settle_s + buy_s);
-        if let Some(settled) = settled {
+        let done = run_hour(state, &plan, step, &mut phases).await?;
+        if let Some(settled) = done.settled {
             tally.add(&plan, settled, progress);
         }
-        pending = bought;
-        let t = std::time::Instant::now();
-        let hour = finish_hour(state, start, vehicles, trips).await?;
-        phases.detections_s += t.elapsed().as_secs_f64();
-        unsettled = Some((start, hour));
+        pending = done.bought;
+        unsettled = Some((start, done.hour));
     }
     if let Some((start, hour)) = unsettled.take() {
         set_clock(
@@ -842,6 +802,107 @@ async fn day(
     result.workers = crate::domain::zone_hours::by_worker(&state.pool, run).await?;
     result.phases = phases;
     Ok(result)
+}
+
+/// Before hour `h`: its drivers decide and buy, five minutes before it starts; `None` when the
+/// service clock is already past that (the hour is skipped).
+async fn buy_before(
+    state: &AppState,
+    plan: &DayPlan,
+    h: u32,
+    phases: &mut PhaseTimes,
+) -> anyhow::Result<Option<Vec<ZoneBuys>>> {
+    let start = plan.hour_start(h);
+    if state.clock.now() > start - chrono::Duration::minutes(5) {
+        return Ok(None);
+    }
+    set_clock(state, start - chrono::Duration::minutes(5))?;
+    let t = std::time::Instant::now();
+    let b = buy_hour(state, plan, h).await?;
+    phases.buy_s += t.elapsed().as_secs_f64();
+    Ok(Some(b))
+}
+
+/// One hour of the pipeline: what it starts with.
+struct HourStep {
+    run: Uuid,
+    start: DateTime<Utc>,
+    /// This hour's buys (made during the previous hour, or just before this one).
+    hour_data: Vec<ZoneBuys>,
+    /// The previous hour, simulated and waiting to be settled.
+    prev: Option<(DateTime<Utc>, Vec<SimulatedZoneHour>)>,
+    /// The next hour to buy for, if any.
+    next: Option<u32>,
+}
+
+/// One hour of the pipeline: what it hands on.
+struct HourDone {
+    settled: Option<Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>>,
+    bought: Option<Vec<ZoneBuys>>,
+    hour: Vec<SimulatedZoneHour>,
+}
+
+/// Run one hour: queue its zone-hours (the controllers read the feed); while grid_sim runs them
+/// (here and in any worker), settle the previous hour and let the next hour's drivers buy; then
+/// store this hour's detections.
+async fn run_hour(
+    state: &AppState,
+    plan: &DayPlan,
+    step: HourStep,
+    phases: &mut PhaseTimes,
+) -> anyhow::Result<HourDone> {
+    let HourStep {
+        run,
+        start,
+        hour_data,
+        prev,
+        next,
+    } = step;
+    // During the hour: the controllers read the feed; the zone-hours are queued.
+    set_clock(state, start + chrono::Duration::minutes(1))?;
+    let t = std::time::Instant::now();
+    let (jobs, vehicles) = prepare_hour(state, run, start, hour_data).await?;
+    let keys: Vec<(String, DateTime<Utc>)> = jobs.iter().map(|j| (j.zone.clone(), start)).collect();
+    crate::domain::zone_hours::submit(&state.pool, &jobs, state.config.zone_hour_lease_s).await?;
+    drop(jobs);
+    phases.feeds_s += t.elapsed().as_secs_f64();
+    // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
+    // let the next hour's drivers decide and buy.
+    set_clock(state, start + chrono::Duration::minutes(55))?;
+    let t = std::time::Instant::now();
+    let simulate = async {
+        let r = crate::domain::zone_hours::collect(&state.pool, &state.clock, run, &keys).await;
+        (r, t.elapsed().as_secs_f64())
+    };
+    let beside = async {
+        let t = std::time::Instant::now();
+        let settled = match prev {
+            Some((s, hour)) => Some(settle_hour(state, plan, s, hour).await?),
+            None => None,
+        };
+        let settle_s = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let bought = match next {
+            Some(n) => Some(buy_hour(state, plan, n).await?),
+            None => None,
+        };
+        anyhow::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
+    };
+    let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
+    let (settled, bought, settle_s, buy_s) = beside?;
+    let trips = trips?;
+    phases.simulate_s += simulate_s;
+    phases.settle_s += settle_s;
+    phases.buy_s += buy_s;
+    phases.overlap_s += simulate_s.min(settle_s + buy_s);
+    let t = std::time::Instant::now();
+    let hour = finish_hour(state, start, vehicles, trips).await?;
+    phases.detections_s += t.elapsed().as_secs_f64();
+    Ok(HourDone {
+        settled,
+        bought,
+        hour,
+    })
 }
 
 /// What a request says without the database: its zone codes (if given: at least one, each a
