@@ -40,7 +40,9 @@
 //! `SimConfig::flow_veh_h` as for every run.
 
 use crate::config::{ConfigError, SimConfig};
-use crate::engine::{run_plan, PlanOutcome, RoadSample, Spawn, TripPlan};
+use crate::engine::{
+    run_online, run_plan, PlanOutcome, RoadSample, RoadState, Spawn, TripChunk, TripPlan,
+};
 use crate::network::{Network, SegKind};
 use crate::rng::Rng;
 use serde::Serialize;
@@ -75,6 +77,9 @@ pub struct DayConfig {
     pub boundary_share: f64,
     /// Destination offset range R [blocks]; `None` = half the longer grid side, within [2, 30].
     pub radius_blocks: Option<i64>,
+    /// Time constant [s] of the feedback that keeps the vehicles on the road on the target
+    /// (see the module docs); 0 = open loop, departures from the estimated trip duration alone.
+    pub feedback_s: f64,
 }
 
 impl Default for DayConfig {
@@ -88,6 +93,7 @@ impl Default for DayConfig {
             smooth_s: 1800.0,
             boundary_share: 0.2,
             radius_blocks: None,
+            feedback_s: 300.0,
         }
     }
 }
@@ -124,15 +130,9 @@ fn at(curve: &[f64], t: f64) -> f64 {
     curve[i] * (1.0 - f) + curve[i + 1] * f
 }
 
-/// Departure rate [veh/s] for every second of the day with mean trip duration `mean_trip_s`
-/// (see the module docs).
-pub fn departure_rates(
-    dc: &DayConfig,
-    curve: &[f64],
-    horizon: usize,
-    mean_trip_s: f64,
-) -> Vec<f64> {
-    // target per second, then a centred moving average
+/// The target curve (times `demand_scale`) for every second from 0 to `horizon + 1`, smoothed
+/// by a centred moving average over [`DayConfig::smooth_s`].
+pub fn smoothed_target(dc: &DayConfig, curve: &[f64], horizon: usize) -> Vec<f64> {
     let raw: Vec<f64> = (0..=horizon + 1)
         .map(|t| at(curve, t as f64) * dc.demand_scale)
         .collect();
@@ -142,17 +142,83 @@ pub fn departure_rates(
         pre[i + 1] = pre[i] + x;
     }
     let n = raw.len() as i64;
-    let smooth: Vec<f64> = (0..n)
+    (0..n)
         .map(|i| {
             let a = (i - w).max(0);
             let b = (i + w).min(n - 1);
             (pre[b as usize + 1] - pre[a as usize]) / (b - a + 1) as f64
         })
-        .collect();
+        .collect()
+}
+
+/// Open-loop departure rate [veh/s] for every second of the day with mean trip duration
+/// `mean_trip_s` (see the module docs).
+pub fn departure_rates(
+    dc: &DayConfig,
+    curve: &[f64],
+    horizon: usize,
+    mean_trip_s: f64,
+) -> Vec<f64> {
+    let smooth = smoothed_target(dc, curve, horizon);
     (0..horizon)
         .map(|t| (smooth[t] / mean_trip_s + (smooth[t + 1] - smooth[t])).max(0.0))
         .collect()
 }
+
+/// Seconds between two decisions of the feedback demand.
+pub const FEEDBACK_WINDOW_S: i64 = 60;
+
+/// The feedback demand's departure rate for one window (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Feedback {
+    /// Smoothed target per second.
+    target: Vec<f64>,
+    tau_s: f64,
+    /// Estimated rate of trips leaving the road [veh/s] (moving average) and the trips ended
+    /// at the last decision.
+    out_rate: f64,
+    ended: u64,
+}
+
+impl Feedback {
+    pub fn new(target: Vec<f64>, tau_s: f64, mean_trip_s: f64) -> Self {
+        let out_rate = target.first().copied().unwrap_or(0.0) / mean_trip_s.max(1.0);
+        Feedback {
+            target,
+            tau_s,
+            out_rate,
+            ended: 0,
+        }
+    }
+
+    /// Departure rate [veh/s] for the window `[st.t_s, st.t_s + window_s)`: the trips leaving
+    /// the road, plus the target's slope, plus the gap to the target over the time constant.
+    pub fn rate(&mut self, st: &RoadState, window_s: i64) -> f64 {
+        let w = window_s.max(1) as f64;
+        if st.t_s > 0 {
+            let out_w = (st.ended - self.ended) as f64 / w;
+            let alpha = (w / OUT_AVERAGE_S).min(1.0);
+            self.out_rate += alpha * (out_w - self.out_rate);
+        }
+        self.ended = st.ended;
+        let at = |t: i64| {
+            let i = (t.max(0) as usize).min(self.target.len().saturating_sub(1));
+            self.target.get(i).copied().unwrap_or(0.0)
+        };
+        let (t0, t1) = (st.t_s, st.t_s + window_s);
+        let slope = (at(t1) - at(t0)) / w;
+        let n = st.on_road as f64;
+        let gap = at(t0 + window_s / 2) - n;
+        (self.out_rate + slope + gap / self.tau_s).max(0.0)
+    }
+}
+
+/// A vehicle halted at the front of its lane at this many feedback decisions in a row (over
+/// five minutes) is taken off the road: the jam time-out of [`run_online`].
+pub const JAM_CHECKS: u32 = 6;
+
+/// Averaging time [s] of the rate of trips leaving the road.
+const OUT_AVERAGE_S: f64 = 300.0;
 
 /// Poisson(m) draw by inversion (m is at most a few hundred per second; for large m the
 /// normal approximation, rounded).
@@ -283,39 +349,93 @@ pub fn mean_trip_s(dc: &DayConfig, net: &Network, seed: u64) -> f64 {
     dc.trip_base_s + dc.s_per_block * b / n.max(1) as f64
 }
 
-/// The day's trips for a configuration and a network (deterministic for the seed).
-pub fn day_plan(cfg: &SimConfig, dc: &DayConfig, net: &Network) -> TripPlan {
-    let horizon = (dc.hours * 3600.0).round() as usize;
-    let curve = reference_curve(net.rows, net.cols);
-    let rates = departure_rates(dc, &curve, horizon, mean_trip_s(dc, net, cfg.seed));
-    let mut rng = Rng::new(cfg.seed, STREAM_DAY_DEMAND);
-    let mut plan = TripPlan {
-        origin_lanes: origin_lanes(net),
-        sample_every_s: SAMPLE_S,
-        ..Default::default()
-    };
-    let r = radius(dc, net);
-    for (t, &m) in rates.iter().enumerate() {
-        for _ in 0..poisson(&mut rng, m) {
-            let Some((o, dest, _)) =
-                draw_trip(&mut rng, net, &plan.origin_lanes, dc.boundary_share, r)
-            else {
+/// Draw the departures of seconds `t0..t1` at rate `rate(t)` into `chunk`.
+#[allow(clippy::too_many_arguments)]
+fn draw_window(
+    rng: &mut Rng,
+    net: &Network,
+    dc: &DayConfig,
+    origins: &[u32],
+    r: i64,
+    (t0, t1): (usize, usize),
+    rate: impl Fn(usize) -> f64,
+    chunk: &mut TripChunk,
+) {
+    for t in t0..t1 {
+        for _ in 0..poisson(rng, rate(t)) {
+            let Some((o, dest, _)) = draw_trip(rng, net, origins, dc.boundary_share, r) else {
                 continue;
             };
             let u_ent = rng.uniform();
             let z = rng.normal();
-            plan.spawns.push(Spawn {
+            chunk.spawns.push(Spawn {
                 t: t as u32,
                 entrance: 0,
                 route: 0,
                 u_entitle: u_ent,
                 speed_factor: (1.0 + 0.1 * z).clamp(0.2, 2.0),
             });
-            plan.origin.push(o as u32);
-            plan.dest.push(dest as u32);
+            chunk.origin.push(o as u32);
+            chunk.dest.push(dest as u32);
         }
     }
-    plan
+}
+
+/// The day's trips drawn up front, open loop (deterministic for the seed).
+pub fn day_plan(cfg: &SimConfig, dc: &DayConfig, net: &Network) -> TripPlan {
+    let horizon = (dc.hours * 3600.0).round() as usize;
+    let curve = reference_curve(net.rows, net.cols);
+    let rates = departure_rates(dc, &curve, horizon, mean_trip_s(dc, net, cfg.seed));
+    let mut rng = Rng::new(cfg.seed, STREAM_DAY_DEMAND);
+    let origin_lanes = origin_lanes(net);
+    let mut chunk = TripChunk::default();
+    let r = radius(dc, net);
+    draw_window(
+        &mut rng,
+        net,
+        dc,
+        &origin_lanes,
+        r,
+        (0, horizon),
+        |t| rates[t],
+        &mut chunk,
+    );
+    TripPlan {
+        spawns: chunk.spawns,
+        origin: chunk.origin,
+        dest: chunk.dest,
+        origin_lanes,
+        sample_every_s: SAMPLE_S,
+    }
+}
+
+/// Run the day with the feedback demand: every [`FEEDBACK_WINDOW_S`] the departures of the
+/// next window are drawn at [`Feedback::rate`].
+fn run_feedback(cfg: &SimConfig, dc: &DayConfig, net: &Network) -> (TripPlan, PlanOutcome) {
+    let horizon = (dc.hours * 3600.0).round() as usize;
+    let curve = reference_curve(net.rows, net.cols);
+    let target = smoothed_target(dc, &curve, horizon);
+    let mut fb = Feedback::new(target, dc.feedback_s, mean_trip_s(dc, net, cfg.seed));
+    let mut rng = Rng::new(cfg.seed, STREAM_DAY_DEMAND);
+    let origins = origin_lanes(net);
+    let r = radius(dc, net);
+    run_online(
+        cfg,
+        net,
+        origins.clone(),
+        SAMPLE_S,
+        (FEEDBACK_WINDOW_S, JAM_CHECKS),
+        |st: &RoadState| {
+            let mut chunk = TripChunk::default();
+            let t0 = st.t_s as usize;
+            let t1 = (t0 + FEEDBACK_WINDOW_S as usize).min(horizon);
+            if t0 < t1 {
+                let m = fb.rate(st, FEEDBACK_WINDOW_S);
+                draw_window(&mut rng, net, dc, &origins, r, (t0, t1), |_| m, &mut chunk);
+            }
+            chunk
+        },
+    )
 }
 
 /// Figures of a day run.
@@ -328,8 +448,10 @@ pub struct DayMetrics {
     /// Trips ending at a boundary exit / on arriving at a signal inside the grid (planned).
     pub destined_to_boundary: f64,
     pub destined_inside: f64,
-    /// Trips that ended during the day (left the road).
+    /// Trips that ended during the day (left the road at their destination).
     pub vehicles_completed: f64,
+    /// Vehicles taken off the road by the jam time-out (see [`JAM_CHECKS`]); not completed.
+    pub jam_removals: f64,
     /// Of those, trips that started and ended inside the grid.
     pub completed_inside_to_inside: f64,
     /// Mean time on the road of the completed trips [s].
@@ -409,9 +531,28 @@ pub fn simulate_day(cfg: &SimConfig, dc: &DayConfig) -> Result<DayResult, Config
     c.flow_profile = None;
     c.od_weights = None;
     c.validate()?;
+    if !(dc.feedback_s.is_finite() && dc.feedback_s >= 0.0) {
+        return bad("feedback", "must be >= 0 s (0 = open loop)");
+    }
+    if dc.feedback_s > 0.0
+        && !matches!(
+            c.entitlement,
+            crate::config::Entitlement::Bernoulli | crate::config::Entitlement::Shares(_)
+        )
+    {
+        return bad(
+            "feedback",
+            "the feedback demand draws entitlements per vehicle (gamma or level shares)",
+        );
+    }
     let net = crate::build_network(&c);
-    let plan = day_plan(&c, dc, &net);
-    let out = run_plan(&c, &net, &plan);
+    let (plan, out) = if dc.feedback_s > 0.0 {
+        run_feedback(&c, dc, &net)
+    } else {
+        let plan = day_plan(&c, dc, &net);
+        let out = run_plan(&c, &net, &plan);
+        (plan, out)
+    };
     let mut res = summarize(&net, dc, &plan, &out);
     res.mean_trip_model_s = mean_trip_s(dc, &net, c.seed);
     Ok(res)
@@ -423,12 +564,16 @@ fn summarize(net: &Network, dc: &DayConfig, plan: &TripPlan, out: &PlanOutcome) 
     let m = &out.result.metrics;
     let (mut ob, mut db) = (0usize, 0usize);
     let (mut done, mut ii, mut tsum) = (0usize, 0usize, 0.0f64);
+    let mut removed = vec![false; nv];
+    for &v in &out.jam_removed {
+        removed[v as usize] = true;
+    }
     for v in 0..nv {
         let ob_v = (plan.origin[v] as usize) < n_ent;
         let db_v = (plan.dest[v] as usize) < n_ent;
         ob += ob_v as usize;
         db += db_v as usize;
-        if out.leave_s[v] >= 0 && out.insert_s[v] >= 0 {
+        if out.leave_s[v] >= 0 && out.insert_s[v] >= 0 && !removed[v] {
             done += 1;
             ii += (!ob_v && !db_v) as usize;
             tsum += (out.leave_s[v] - out.insert_s[v]) as f64;
@@ -461,6 +606,7 @@ fn summarize(net: &Network, dc: &DayConfig, plan: &TripPlan, out: &PlanOutcome) 
             destined_to_boundary: db as f64,
             destined_inside: (nv - db) as f64,
             vehicles_completed: done as f64,
+            jam_removals: out.jam_removed.len() as f64,
             completed_inside_to_inside: ii as f64,
             mean_trip_s: if done > 0 { tsum / done as f64 } else { 0.0 },
             vehicles_on_road_peak: fit.peak,

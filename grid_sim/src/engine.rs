@@ -350,6 +350,9 @@ struct Sim<'a> {
     waiting: Vec<VecDeque<u32>>,
     n_waiting: usize,
     n_in_net: usize,
+    /// Vehicles that left the road and the sum of their times on it [s].
+    ended: u64,
+    ended_trip_s: u64,
     on_approach: usize,
     // controllers
     ctl: Vec<Ctl>,
@@ -2095,6 +2098,8 @@ impl<'a> Sim<'a> {
     fn leave(&mut self, vi: usize, t: i64) {
         self.leave_t[vi] = t as i32;
         self.n_in_net -= 1;
+        self.ended += 1;
+        self.ended_trip_s += (t - self.ins_t[vi] as i64).max(0) as u64;
         if self.trip[vi].level as u16 >= self.preempt {
             self.n_preempt_in_net -= 1;
         }
@@ -2439,6 +2444,8 @@ pub struct PlanOutcome {
     pub insert_s: Vec<i32>,
     pub leave_s: Vec<i32>,
     pub on_road: Vec<RoadSample>,
+    /// Vehicles taken off the road at the front of a locked lane ([`run_online`]), in order.
+    pub jam_removed: Vec<u32>,
 }
 
 /// Cost-to-go table towards destination `x` (an exit, or number of entrances + signal).
@@ -2463,43 +2470,143 @@ fn lane_state(net: &Network, lane: u32) -> usize {
 /// Run a [`TripPlan`]: vehicles follow shortest paths to their destinations (the cost-to-go
 /// tables of the rerouting), dawdling uniforms come from a hash of (seed, vehicle, second).
 pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome {
-    use rayon::prelude::*;
     let spawns = &plan.spawns;
     let labels = entitlement_labels(cfg, spawns);
-    let mut sim = new_sim(cfg, net, spawns, labels);
-    let n_ent = net.entrances.len();
-    let n_dest = n_ent + net.n_signals();
-    let mut used = vec![false; n_dest];
-    for &d in plan.dest.iter() {
-        used[d as usize] = true;
+    let mut sim = plan_sim(cfg, net, spawns, labels, &plan.origin_lanes);
+    sim.add_tables(&plan.dest);
+    for v in 0..spawns.len() {
+        sim.aim(v, plan.dest[v] as usize, plan.origin_lanes[plan.origin[v] as usize]);
     }
-    sim.detour_tables = (0..n_dest)
-        .into_par_iter()
-        .map(|x| {
-            if used[x] {
-                dest_table(net, x)
-            } else {
-                Vec::new()
+    let mut on_road = Vec::new();
+    sim.run_loop(spawns, &plan.origin, plan.sample_every_s, &mut on_road);
+    plan_outcome(cfg, net, spawns, sim, on_road)
+}
+
+/// What a demand sees of the road at the start of a window of [`run_online`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RoadState {
+    /// First second of the window.
+    pub t_s: i64,
+    /// Vehicles on the road and waiting at their origin to enter it.
+    pub on_road: usize,
+    pub waiting: usize,
+    /// Trips ended so far and the sum of their times on the road [s] (insertion to leaving).
+    pub ended: u64,
+    pub ended_trip_s: u64,
+}
+
+/// The trips of one window of [`run_online`], in time order within the window, with the same
+/// meaning as the fields of a [`TripPlan`].
+#[derive(Clone, Debug, Default)]
+pub struct TripChunk {
+    pub spawns: Vec<Spawn>,
+    pub origin: Vec<u32>,
+    pub dest: Vec<u32>,
+}
+
+/// A [`TripPlan`] run whose trips are drawn while it runs: every `window_s` seconds `demand`
+/// sees the [`RoadState`] and returns the trips departing in the next window (seconds in
+/// `[t_s, t_s + window_s)`). The state at a window's start does not depend on the number of
+/// threads, so neither does the run when `demand` is deterministic. Entitlements are drawn per
+/// vehicle from its uniform (Bernoulli or level shares).
+///
+/// **Jams.** A grid can lock: a ring of full lanes whose front vehicles each wait for room on
+/// the next. With `jam_checks > 0`, at every window's start a vehicle found halted at the front
+/// of the same lane at `jam_checks` window starts in a row leaves the road there (as SUMO's
+/// time-to-teleport removes a vehicle stuck for 300 s), freeing the ring; these are counted in
+/// [`PlanOutcome::jam_removed`].
+///
+/// Returns the plan of every trip drawn (`origin_lanes` and `sample_every_s` as given) and the
+/// outcome.
+pub fn run_online(
+    cfg: &SimConfig,
+    net: &Network,
+    origin_lanes: Vec<u32>,
+    sample_every_s: i64,
+    (window_s, jam_checks): (i64, u32),
+    mut demand: impl FnMut(&RoadState) -> TripChunk,
+) -> (TripPlan, PlanOutcome) {
+    let mut plan = TripPlan {
+        origin_lanes,
+        sample_every_s,
+        ..Default::default()
+    };
+    let mut sim = plan_sim(cfg, net, &[], Vec::new(), &plan.origin_lanes);
+    let window = window_s.max(1);
+    let mut on_road = Vec::new();
+    let mut next_spawn = 0usize;
+    // per lane: the halted front vehicle seen at the last checks and in how many in a row
+    let mut front_seen: Vec<(u32, u32)> = vec![(NONE, 0); net.segs.len()];
+    let mut jam_removed: Vec<u32> = Vec::new();
+    for t in 0..=sim.horizon {
+        if t % window == 0 {
+            if jam_checks > 0 {
+                sim.clear_jams(t, &mut front_seen, jam_checks, &mut jam_removed);
             }
-        })
-        .collect();
-    sim.origin_lane = plan.origin_lanes.clone();
-    sim.waiting = vec![VecDeque::new(); plan.origin_lanes.len()];
+            let chunk = demand(&RoadState {
+                t_s: t,
+                on_road: sim.n_in_net,
+                waiting: sim.n_waiting,
+                ended: sim.ended,
+                ended_trip_s: sim.ended_trip_s,
+            });
+            let v0 = plan.spawns.len();
+            debug_assert!(chunk.spawns.iter().all(|s| {
+                let st = s.t as i64;
+                st >= t && st < t + window
+            }));
+            let labels = entitlement_labels(cfg, &chunk.spawns);
+            sim.push_vehicles(&chunk.spawns, &labels);
+            sim.add_tables(&chunk.dest);
+            for (k, &x) in chunk.dest.iter().enumerate() {
+                let o = plan.origin_lanes[chunk.origin[k] as usize];
+                sim.aim(v0 + k, x as usize, o);
+            }
+            plan.spawns.extend_from_slice(&chunk.spawns);
+            plan.origin.extend_from_slice(&chunk.origin);
+            plan.dest.extend_from_slice(&chunk.dest);
+        }
+        sim.second(
+            t,
+            &plan.spawns,
+            &plan.origin,
+            &mut next_spawn,
+            sample_every_s,
+            &mut on_road,
+        );
+    }
+    let mut out = plan_outcome(cfg, net, &plan.spawns, sim, on_road);
+    out.jam_removed = jam_removed;
+    (plan, out)
+}
+
+/// A simulation state for trips to destinations (a [`TripPlan`]'s way of running).
+fn plan_sim<'a>(
+    cfg: &'a SimConfig,
+    net: &'a Network,
+    spawns: &[Spawn],
+    labels: Vec<u8>,
+    origin_lanes: &[u32],
+) -> Sim<'a> {
+    let mut sim = new_sim(cfg, net, spawns, labels);
+    let n_dest = net.entrances.len() + net.n_signals();
+    sim.detour_tables = vec![Vec::new(); n_dest];
+    sim.origin_lane = origin_lanes.to_vec();
+    sim.waiting = vec![VecDeque::new(); origin_lanes.len()];
     sim.hash_dyn = true;
     // the same code path whatever the number of threads (rayon runs it in order on one)
     sim.par_signals = true;
     sim.par_lanes = true;
-    for v in 0..spawns.len() {
-        let x = plan.dest[v] as usize;
-        let st = lane_state(net, plan.origin_lanes[plan.origin[v] as usize]);
-        sim.trip[v].detour = x as u16 + 1;
-        sim.hot[v].nturn = net.best_turn(&sim.detour_tables[x], st, x);
-        if x >= n_ent {
-            sim.trip[v].park = (x - n_ent) as u32;
-        }
-    }
-    let mut on_road = Vec::new();
-    sim.run_loop(spawns, &plan.origin, plan.sample_every_s, &mut on_road);
+    sim
+}
+
+fn plan_outcome(
+    cfg: &SimConfig,
+    net: &Network,
+    spawns: &[Spawn],
+    sim: Sim,
+    on_road: Vec<RoadSample>,
+) -> PlanOutcome {
     let insert_s = sim.ins_t.clone();
     let leave_s = sim.leave_t.clone();
     let result = finish(cfg, net, spawns, sim);
@@ -2508,6 +2615,7 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
         insert_s,
         leave_s,
         on_road,
+        jam_removed: Vec::new(),
     }
 }
 
@@ -2586,6 +2694,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         waiting: vec![VecDeque::new(); net.entrances.len()],
         n_waiting: 0,
         n_in_net: 0,
+        ended: 0,
+        ended_trip_s: 0,
         on_approach: 0,
         ctl: vec![init_ctl; n_sig],
         ctl_rng: Rng::new(cfg.seed, STREAM_CONTROL),
@@ -2671,33 +2781,137 @@ impl Sim<'_> {
     /// Every second from 0 to the horizon: hand over the spawns (to waiting queue `queue[k]`),
     /// controllers, record, dynamics; a sample of the vehicles on the road every `every` s.
     fn run_loop(&mut self, spawns: &[Spawn], queue: &[u32], every: i64, out: &mut Vec<RoadSample>) {
-        let nv = spawns.len();
         let mut next_spawn = 0usize;
         for t in 0..=self.horizon {
-            self.t_now = t;
-            // (1) hand over the vehicles drawn for t
-            while next_spawn < nv && spawns[next_spawn].t as i64 == t {
-                let e = queue[next_spawn] as usize;
-                self.waiting[e].push_back(next_spawn as u32);
-                self.n_waiting += 1;
-                next_spawn += 1;
+            self.second(t, spawns, queue, &mut next_spawn, every, out);
+        }
+    }
+
+    /// Second `t` of [`Sim::run_loop`].
+    fn second(
+        &mut self,
+        t: i64,
+        spawns: &[Spawn],
+        queue: &[u32],
+        next_spawn: &mut usize,
+        every: i64,
+        out: &mut Vec<RoadSample>,
+    ) {
+        self.t_now = t;
+        // (1) hand over the vehicles drawn for t
+        while *next_spawn < spawns.len() && spawns[*next_spawn].t as i64 == t {
+            let e = queue[*next_spawn] as usize;
+            self.waiting[e].push_back(*next_spawn as u32);
+            self.n_waiting += 1;
+            *next_spawn += 1;
+        }
+        // (3) controllers
+        self.control(t);
+        // (4) record
+        let rec = self.in_window(t);
+        if rec {
+            self.record(t);
+        }
+        // (5) dynamics
+        self.dynamics(t, rec);
+        if every > 0 && t % every == 0 {
+            out.push(RoadSample {
+                t_s: t,
+                vehicles: self.n_in_net as u32,
+                waiting: self.n_waiting as u32,
+            });
+        }
+    }
+
+    /// Append vehicles (a [`TripChunk`]'s spawns, before they are handed over) with their
+    /// entitlement levels.
+    fn push_vehicles(&mut self, spawns: &[Spawn], labels: &[u8]) {
+        let net = self.net;
+        for (s, &l) in spawns.iter().zip(labels) {
+            self.hot.push(Hot {
+                pos: 0.0,
+                spd: 0.0,
+                sf: s.speed_factor,
+                lc_wait: 0,
+                nturn: net.route_turns(s.route)[0],
+                stuck: 0,
+            });
+            let r = &net.routes[s.route as usize];
+            self.trip.push(Trip {
+                seg: NONE,
+                route: s.route,
+                turns_off: r.off,
+                park: NONE,
+                pass_sig: NONE,
+                turns_n: r.n,
+                cursor: 0,
+                detour: 0,
+                level: l,
+                pass_mask: 0,
+            });
+            self.ent.push(l > 0);
+            self.ins_t.push(-1);
+            self.leave_entry_t.push(-1);
+            self.leave_t.push(-1);
+            self.start_t.push(-1);
+            self.seen_exit.push(false);
+        }
+    }
+
+    /// The jam time-out of [`run_online`] at second `t`: every non-empty lane whose front
+    /// vehicle is halted is compared with the last check; a vehicle seen there `checks` times
+    /// in a row leaves the road and is appended to `removed`. Lanes are visited in index order.
+    fn clear_jams(&mut self, t: i64, seen: &mut [(u32, u32)], checks: u32, removed: &mut Vec<u32>) {
+        for s in 0..self.lanes.len() {
+            let front = match self.lanes[s].front() {
+                Some(&v) if self.hot[v as usize].spd < HALT_SPEED => v,
+                _ => {
+                    seen[s] = (NONE, 0);
+                    continue;
+                }
+            };
+            let n = if seen[s].0 == front { seen[s].1 + 1 } else { 1 };
+            if n < checks {
+                seen[s] = (front, n);
+                continue;
             }
-            // (3) controllers
-            self.control(t);
-            // (4) record
-            let rec = self.in_window(t);
-            if rec {
-                self.record(t);
+            seen[s] = (NONE, 0);
+            self.lanes[s].pop_front();
+            self.lane_count(s as u32, front, -1);
+            self.halt[s] = self.halt[s].saturating_sub(1);
+            if self.net.segs[s].kind == SegKind::Approach {
+                self.on_approach -= 1;
             }
-            // (5) dynamics
-            self.dynamics(t, rec);
-            if every > 0 && t % every == 0 {
-                out.push(RoadSample {
-                    t_s: t,
-                    vehicles: self.n_in_net as u32,
-                    waiting: self.n_waiting as u32,
-                });
-            }
+            self.leave(front as usize, t);
+            removed.push(front);
+        }
+    }
+
+    /// Cost-to-go tables of the destinations in `dest` not yet computed (in parallel).
+    fn add_tables(&mut self, dest: &[u32]) {
+        use rayon::prelude::*;
+        let mut new: Vec<usize> = dest
+            .iter()
+            .map(|&d| d as usize)
+            .filter(|&x| self.detour_tables[x].is_empty())
+            .collect();
+        new.sort_unstable();
+        new.dedup();
+        let net = self.net;
+        let tables: Vec<CostToGo> = new.par_iter().map(|&x| dest_table(net, x)).collect();
+        for (x, tb) in new.into_iter().zip(tables) {
+            self.detour_tables[x] = tb;
+        }
+    }
+
+    /// Vehicle `v` drives to destination `x` from origin lane `origin` (its table computed).
+    fn aim(&mut self, v: usize, x: usize, origin: u32) {
+        let n_ent = self.net.entrances.len();
+        let st = lane_state(self.net, origin);
+        self.trip[v].detour = x as u16 + 1;
+        self.hot[v].nturn = self.net.best_turn(&self.detour_tables[x], st, x);
+        if x >= n_ent {
+            self.trip[v].park = (x - n_ent) as u32;
         }
     }
 }

@@ -112,6 +112,10 @@ struct RunArgs {
     /// With --day: mean trip duration T [s] of the departure rate (calibration).
     #[arg(long = "mean-trip")]
     mean_trip: Option<f64>,
+    /// With --day: time constant [s] of the feedback that keeps the vehicles on the road on
+    /// the reference curve (0 = open loop: departures from --mean-trip alone).
+    #[arg(long, default_value_t = 300.0)]
+    feedback: f64,
     /// With --day: worker threads (default: all cores). Results do not depend on it.
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -428,6 +432,7 @@ fn cmd_day(a: &RunArgs, cfg: SimConfig) -> ExitCode {
         ..Default::default()
     };
     dc.mean_trip_s = a.mean_trip;
+    dc.feedback_s = a.feedback;
     let threads = if a.threads > 0 {
         a.threads
     } else {
@@ -500,6 +505,7 @@ fn cli_param_error(e: &grid_sim::ConfigError) -> String {
         "level_weights" => "--level-weights",
         "preempt_level" => "--preempt-level",
         "hours" => "--hours",
+        "feedback" => "--feedback",
         "demand_scale" => "--demand-scale",
         "mean_trip" => "--mean-trip",
         other => other,
