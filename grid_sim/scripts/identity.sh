@@ -34,6 +34,7 @@ run 12x12-press-ref --grid 12x12 --controller pressure-pass --rules reference --
 run 10x11-mp-ref --grid 10x11 --controller max-pressure --rules reference --flow 500 --warmup 300 --duration 900 --seed 3
 run 10x11-fixed --grid 10x11 --controller fixed --flow 300 --warmup 300 --duration 900 --seed 4
 run 24x24-pp-600 --grid 24x24 --controller priority-pass --flow 600 --warmup 0 --duration 1500 --t-min 5 --t-auc 5 --seed 1
-run 6x6-day --grid 6x6 --day --hours 2 --controller priority-pass --seed 1 --threads 1
-run 6x6-day-2t --grid 6x6 --day --hours 2 --controller pressure-pass --seed 2 --threads 2
+run 6x6-day --grid 6x6 --day --hours 2 --controller priority-pass --seed 1 --threads 1 --feedback 0
+run 6x6-day-2t --grid 6x6 --day --hours 2 --controller pressure-pass --seed 2 --threads 2 --feedback 0
+run 8x8-day-feedback --grid 8x8 --day --hours 10 --controller priority-pass --seed 1 --threads 2
 echo "$(ls "$OUT" | wc -l) runs in $OUT"

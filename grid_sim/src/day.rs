@@ -10,12 +10,26 @@
 //!   at the research's Manhattan peak scaled the same way (`45,000 * R * C / 2,862`; for the
 //!   54 x 53 grid exactly the column `running_scaled_capped_45000`), times
 //!   [`DayConfig::demand_scale`]. Between samples the curve is linear.
-//! * **Departures.** Vehicles on the road N(t) obey dN/dt = lambda(t) - N(t) / T when trips
-//!   last T seconds on average (Little's law in its dynamic form). The departure rate is
-//!   therefore lambda(t) = N*(t) / T + dN*/dt (at least 0), with N* the target curve smoothed
-//!   over [`DayConfig::smooth_s`] (the 300-s counts of a 3x3 scaled by 318 jump by hundreds of
-//!   vehicles) and T = [`DayConfig::mean_trip_s`], calibrated on the 54 x 53 day. Every second
-//!   the number of departures is Poisson(lambda(t)).
+//! * **Departures.** Vehicles on the road N(t) obey dN/dt = lambda(t) - out(t), with out(t)
+//!   the rate of trips leaving the road. The target N*(t) is the curve smoothed over
+//!   [`DayConfig::smooth_s`] (the 300-s counts of a 3x3 scaled by 318 jump by hundreds of
+//!   vehicles). The departure rate is decided every [`FEEDBACK_WINDOW_S`] seconds while the day
+//!   runs ([`Feedback::rate`]): lambda = out~ + dN*/dt + (N* - N) / tau, at least 0, with out~
+//!   the trips that left the road averaged over five minutes, N the vehicles on the road now
+//!   and tau = [`DayConfig::feedback_s`]. The error N - N* then decays with time constant tau
+//!   whatever the trips' durations: they grow tenfold from night to the congested peak, which
+//!   no fixed estimate follows. Within a window the departures are Poisson(lambda) per second.
+//!   * With `feedback_s = 0` the day is open loop, drawn up front: lambda(t) = N*(t) / T +
+//!     dN*/dt with T = [`DayConfig::mean_trip_s`] (Little's law in its dynamic form). T is a
+//!     free-flow estimate, so once the morning ramp slows the trips the open loop keeps
+//!     drawing departures the grid cannot carry and locks it (54 x 53: 1.3 M vehicles waiting
+//!     to enter by the evening).
+//!   * Vehicles waiting at their origin to enter a full lane are not on the road; the curve
+//!     reports them beside it (`waiting`).
+//! * **Jams.** A vehicle halted at the front of the same lane at [`JAM_CHECKS`] decisions in a
+//!   row (over five minutes) leaves the road there (`jam_removals`; SUMO's time-to-teleport
+//!   does the same after 300 s): it breaks the rings of full lanes, each waiting for room on
+//!   the next, that otherwise lock part of a grid for the rest of the day.
 //! * **Origins.** A departure enters at a boundary entrance with probability
 //!   [`DayConfig::boundary_share`] (uniform over the entrances); otherwise it leaves the curb at
 //!   the start of a block: lane 0 of an approach edge drawn uniformly over all approach edges
@@ -32,7 +46,8 @@
 //!   from a cost-to-go table per destination (the tables of the rerouting); a vehicle that gives
 //!   a movement up (wrong lane, spill-back) continues on the shortest path from where it is.
 //! * **Randomness.** The demand (departure times, origins, destinations, speed factors,
-//!   entitlement uniforms) is drawn up front from the seed's demand stream; the dawdling of the
+//!   entitlement uniforms) is drawn from the seed's demand stream, window by window from the
+//!   state at the window's start, which does not depend on the number of threads; the dawdling of the
 //!   Krauss model uses a hash of (seed, vehicle, second) instead of a sequential stream. Nothing
 //!   random depends on the order in which lanes are updated or on the number of threads.
 //!

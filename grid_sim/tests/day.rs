@@ -66,3 +66,103 @@ fn trips_start_and_end_inside_and_follow_the_daily_profile() {
     assert_eq!(r.on_road_300s.len(), 121);
     assert!(r.on_road_300s.iter().all(|p| p.t_s % 300 == 0));
 }
+
+fn day_fb(rows: usize, cols: usize, hours: f64, feedback_s: f64) -> DayResult {
+    let cfg = SimConfig {
+        rows,
+        cols,
+        seed: 3,
+        ..SimConfig::default()
+    };
+    let dc = DayConfig {
+        hours,
+        feedback_s,
+        ..DayConfig::default()
+    };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap()
+        .install(|| simulate_day(&cfg, &dc).unwrap())
+}
+
+#[test]
+fn the_feedback_demand_keeps_the_road_on_the_reference_curve_where_the_open_loop_locks() {
+    // the open loop's trip duration estimate holds only in free flow: past the morning ramp the
+    // grid fills, trips slow down, and the departures it keeps drawing lock the grid
+    let open = day_fb(10, 10, 10.0, 0.0);
+    assert!(
+        open.fit.mean_abs_rel_error > 1.0,
+        "open loop {:?}",
+        open.fit
+    );
+    let fb = day_fb(10, 10, 10.0, 300.0);
+    let (f, m) = (&fb.fit, &fb.metrics);
+    assert!(f.mean_abs_rel_error < 0.25, "{:?}", f);
+    assert!(
+        (f.mean_vehicles / f.reference_mean_vehicles - 1.0).abs() < 0.1,
+        "{:?}",
+        f
+    );
+    assert!(f.peak < 1.2 * f.reference_peak, "{:?}", f);
+    // the trips flow: nearly all of them end, few wait at their origin at the end
+    assert!(
+        m.vehicles_completed + m.jam_removals + m.vehicles_in_network_at_end
+            + m.vehicles_waiting_insertion_at_end
+            == m.vehicles_spawned,
+        "{:?}",
+        m
+    );
+    assert!(m.vehicles_completed > 0.97 * m.vehicles_spawned, "{:?}", m);
+    assert!(m.jam_removals < 0.01 * m.vehicles_spawned, "{:?}", m);
+}
+
+#[test]
+fn the_jam_time_out_frees_a_locked_grid() {
+    use grid_sim::engine::{run_online, TripChunk};
+    // an overloaded open-loop morning on 8x8 locks rings of lanes; replayed through run_online
+    // without and with the time-out, then four quiet hours to drain
+    let cfg = SimConfig {
+        rows: 8,
+        cols: 8,
+        seed: 5,
+        warmup_s: 0.0,
+        duration_s: 10.0 * 3600.0,
+        ..SimConfig::default()
+    };
+    let dc = DayConfig {
+        hours: 10.0,
+        feedback_s: 0.0,
+        demand_scale: 2.0,
+        ..DayConfig::default()
+    };
+    let net = grid_sim::build_network(&cfg);
+    let mut plan = grid_sim::day::day_plan(&cfg, &dc, &net);
+    let keep = plan.spawns.iter().take_while(|s| s.t < 6 * 3600).count();
+    plan.spawns.truncate(keep);
+    plan.origin.truncate(keep);
+    plan.dest.truncate(keep);
+    let run = |checks: u32| {
+        let mut k = 0usize;
+        run_online(&cfg, &net, plan.origin_lanes.clone(), 300, (60, checks), |st| {
+            let mut c = TripChunk::default();
+            while k < plan.spawns.len() && (plan.spawns[k].t as i64) < st.t_s + 60 {
+                c.spawns.push(plan.spawns[k]);
+                c.origin.push(plan.origin[k]);
+                c.dest.push(plan.dest[k]);
+                k += 1;
+            }
+            c
+        })
+        .1
+    };
+    let locked = run(0);
+    let freed = run(6);
+    let end = |o: &grid_sim::engine::PlanOutcome| o.on_road.last().unwrap().vehicles;
+    assert!(locked.jam_removed.is_empty());
+    assert!(end(&locked) > 100, "still on the road without the time-out: {}", end(&locked));
+    assert!(end(&freed) < 20, "still on the road with it: {}", end(&freed));
+    assert!(!freed.jam_removed.is_empty());
+    let done = |o: &grid_sim::engine::PlanOutcome| o.leave_s.iter().filter(|&&l| l >= 0).count();
+    assert!(done(&freed) > done(&locked));
+}
