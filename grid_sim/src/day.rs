@@ -22,8 +22,8 @@
 //!   * With `feedback_s = 0` the day is open loop, drawn up front: lambda(t) = N*(t) / T +
 //!     dN*/dt with T = [`DayConfig::mean_trip_s`] (Little's law in its dynamic form). T is a
 //!     free-flow estimate, so once the morning ramp slows the trips the open loop keeps
-//!     drawing departures the grid cannot carry and locks it (54 x 53: 1.3 M vehicles waiting
-//!     to enter by the evening).
+//!     drawing departures the grid cannot carry and locks it (18 x 18, seed 1: 1.27 M vehicles
+//!     waiting to enter at midnight, 390 k of 1.69 M trips ended).
 //!   * Vehicles waiting at their origin to enter a full lane are not on the road; the curve
 //!     reports them beside it (`waiting`).
 //! * **Jams.** A vehicle halted at the front of the same lane at [`JAM_CHECKS`] decisions in a
@@ -47,9 +47,9 @@
 //!   a movement up (wrong lane, spill-back) continues on the shortest path from where it is.
 //! * **Randomness.** The demand (departure times, origins, destinations, speed factors,
 //!   entitlement uniforms) is drawn from the seed's demand stream, window by window from the
-//!   state at the window's start, which does not depend on the number of threads; the dawdling of the
-//!   Krauss model uses a hash of (seed, vehicle, second) instead of a sequential stream. Nothing
-//!   random depends on the order in which lanes are updated or on the number of threads.
+//!   state at the window's start, which does not depend on the number of threads; the dawdling
+//!   of the Krauss model uses a hash of (seed, vehicle, second) instead of a sequential stream.
+//!   Nothing random depends on the order in which lanes are updated or on the number of threads.
 //!
 //! The signals run the configured controller and rules; timing defaults follow
 //! `SimConfig::flow_veh_h` as for every run.
@@ -77,7 +77,8 @@ pub struct DayConfig {
     pub hours: f64,
     /// Factor on the target curve (1 = the research's curve).
     pub demand_scale: f64,
-    /// Mean trip duration T [s] of the departure rate lambda = N/T + dN/dt; `None` = from the
+    /// Mean trip duration T [s] of the open loop's departure rate lambda = N/T + dN/dt (with
+    /// the feedback, only the first window's estimate of the trips leaving); `None` = from the
     /// trip lengths: [`DayConfig::trip_base_s`] + [`DayConfig::s_per_block`] x the mean number
     /// of blocks of the OD model on this grid.
     pub mean_trip_s: Option<f64>,

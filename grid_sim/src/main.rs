@@ -109,7 +109,8 @@ struct RunArgs {
     /// With --day: factor on the target curve of vehicles on the road.
     #[arg(long = "demand-scale", default_value_t = 1.0)]
     demand_scale: f64,
-    /// With --day: mean trip duration T [s] of the departure rate (calibration).
+    /// With --day: mean trip duration T [s] of the open loop's departure rate (with the feedback,
+    /// only its first window).
     #[arg(long = "mean-trip")]
     mean_trip: Option<f64>,
     /// With --day: time constant [s] of the feedback that keeps the vehicles on the road on
