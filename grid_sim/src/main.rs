@@ -117,8 +117,7 @@ struct RunArgs {
     /// the reference curve (0 = open loop: departures from --mean-trip alone).
     #[arg(long, default_value_t = 300.0)]
     feedback: f64,
-    /// With --day: worker threads (default 1: more are slower today, see `cmd_day`). Results do
-    /// not depend on it.
+    /// With --day: worker threads (default: all cores). Results do not depend on it.
     #[arg(long, default_value_t = 0)]
     threads: usize,
 }
@@ -435,10 +434,13 @@ fn cmd_day(a: &RunArgs, cfg: SimConfig) -> ExitCode {
     };
     dc.mean_trip_s = a.mean_trip;
     dc.feedback_s = a.feedback;
-    // one thread unless asked: the day's parallel sections are short (a few per simulated
-    // second), and waking the pool's workers for each costs more than they save (54 x 53, first
-    // 8 h: 59.7 s wall with one thread, 68.7 s with two)
-    let threads = a.threads.max(1);
+    let threads = if a.threads > 0 {
+        a.threads
+    } else {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    };
     let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
         Ok(p) => p,
         Err(e) => return fail(format!("cannot start {} threads: {}", threads, e)),
