@@ -584,12 +584,12 @@ fn summarize(net: &Network, dc: &DayConfig, plan: &TripPlan, out: &PlanOutcome) 
     for &v in &out.jam_removed {
         removed[v as usize] = true;
     }
-    for v in 0..nv {
+    for (v, &gone) in removed.iter().enumerate() {
         let ob_v = (plan.origin[v] as usize) < n_ent;
         let db_v = (plan.dest[v] as usize) < n_ent;
         ob += ob_v as usize;
         db += db_v as usize;
-        if out.leave_s[v] >= 0 && out.insert_s[v] >= 0 && !removed[v] {
+        if out.leave_s[v] >= 0 && out.insert_s[v] >= 0 && !gone {
             done += 1;
             ii += (!ob_v && !db_v) as usize;
             tsum += (out.leave_s[v] - out.insert_s[v]) as f64;

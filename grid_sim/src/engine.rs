@@ -2475,7 +2475,11 @@ pub fn run_plan(cfg: &SimConfig, net: &Network, plan: &TripPlan) -> PlanOutcome 
     let mut sim = plan_sim(cfg, net, spawns, labels, &plan.origin_lanes);
     sim.add_tables(&plan.dest);
     for v in 0..spawns.len() {
-        sim.aim(v, plan.dest[v] as usize, plan.origin_lanes[plan.origin[v] as usize]);
+        sim.aim(
+            v,
+            plan.dest[v] as usize,
+            plan.origin_lanes[plan.origin[v] as usize],
+        );
     }
     let mut on_road = Vec::new();
     sim.run_loop(spawns, &plan.origin, plan.sample_every_s, &mut on_road);
@@ -2862,20 +2866,20 @@ impl Sim<'_> {
     /// vehicle is halted is compared with the last check; a vehicle seen there `checks` times
     /// in a row leaves the road and is appended to `removed`. Lanes are visited in index order.
     fn clear_jams(&mut self, t: i64, seen: &mut [(u32, u32)], checks: u32, removed: &mut Vec<u32>) {
-        for s in 0..self.lanes.len() {
+        for (s, seen) in seen.iter_mut().enumerate() {
             let front = match self.lanes[s].front() {
                 Some(&v) if self.hot[v as usize].spd < HALT_SPEED => v,
                 _ => {
-                    seen[s] = (NONE, 0);
+                    *seen = (NONE, 0);
                     continue;
                 }
             };
-            let n = if seen[s].0 == front { seen[s].1 + 1 } else { 1 };
+            let n = if seen.0 == front { seen.1 + 1 } else { 1 };
             if n < checks {
-                seen[s] = (front, n);
+                *seen = (front, n);
                 continue;
             }
-            seen[s] = (NONE, 0);
+            *seen = (NONE, 0);
             self.lanes[s].pop_front();
             self.lane_count(s as u32, front, -1);
             self.halt[s] = self.halt[s].saturating_sub(1);

@@ -107,7 +107,9 @@ fn the_feedback_demand_keeps_the_road_on_the_reference_curve_where_the_open_loop
     assert!(f.peak < 1.2 * f.reference_peak, "{:?}", f);
     // the trips flow: nearly all of them end, few wait at their origin at the end
     assert!(
-        m.vehicles_completed + m.jam_removals + m.vehicles_in_network_at_end
+        m.vehicles_completed
+            + m.jam_removals
+            + m.vehicles_in_network_at_end
             + m.vehicles_waiting_insertion_at_end
             == m.vehicles_spawned,
         "{:?}",
@@ -144,24 +146,39 @@ fn the_jam_time_out_frees_a_locked_grid() {
     plan.dest.truncate(keep);
     let run = |checks: u32| {
         let mut k = 0usize;
-        run_online(&cfg, &net, plan.origin_lanes.clone(), 300, (60, checks), |st| {
-            let mut c = TripChunk::default();
-            while k < plan.spawns.len() && (plan.spawns[k].t as i64) < st.t_s + 60 {
-                c.spawns.push(plan.spawns[k]);
-                c.origin.push(plan.origin[k]);
-                c.dest.push(plan.dest[k]);
-                k += 1;
-            }
-            c
-        })
+        run_online(
+            &cfg,
+            &net,
+            plan.origin_lanes.clone(),
+            300,
+            (60, checks),
+            |st| {
+                let mut c = TripChunk::default();
+                while k < plan.spawns.len() && (plan.spawns[k].t as i64) < st.t_s + 60 {
+                    c.spawns.push(plan.spawns[k]);
+                    c.origin.push(plan.origin[k]);
+                    c.dest.push(plan.dest[k]);
+                    k += 1;
+                }
+                c
+            },
+        )
         .1
     };
     let locked = run(0);
     let freed = run(6);
     let end = |o: &grid_sim::engine::PlanOutcome| o.on_road.last().unwrap().vehicles;
     assert!(locked.jam_removed.is_empty());
-    assert!(end(&locked) > 100, "still on the road without the time-out: {}", end(&locked));
-    assert!(end(&freed) < 20, "still on the road with it: {}", end(&freed));
+    assert!(
+        end(&locked) > 100,
+        "still on the road without the time-out: {}",
+        end(&locked)
+    );
+    assert!(
+        end(&freed) < 20,
+        "still on the road with it: {}",
+        end(&freed)
+    );
     assert!(!freed.jam_removed.is_empty());
     let done = |o: &grid_sim::engine::PlanOutcome| o.leave_s.iter().filter(|&&l| l >= 0).count();
     assert!(done(&freed) > done(&locked));
