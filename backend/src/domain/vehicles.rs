@@ -39,14 +39,20 @@ pub struct Vehicle {
     pub verified: bool,
 }
 
-/// A vehicle's label: at most 60 printable characters, blank is none.
+/// A vehicle's label: at most 60 printable characters as sent (the API schema's `maxLength`
+/// and `pattern`), stored without its surrounding spaces; blank is none.
 fn check_label(label: Option<&str>) -> Result<Option<String>, FieldError> {
-    match label.map(str::trim).filter(|l| !l.is_empty()) {
-        Some(l) if l.chars().count() > 60 || l.chars().any(|c| c.is_control()) => Err(
-            FieldError::new("label", "a label has at most 60 printable characters"),
-        ),
-        l => Ok(l.map(str::to_string)),
+    let Some(raw) = label else {
+        return Ok(None);
+    };
+    if raw.chars().count() > 60 || raw.chars().any(char::is_control) {
+        return Err(FieldError::new(
+            "label",
+            "a label has at most 60 printable characters",
+        ));
     }
+    let l = raw.trim();
+    Ok((!l.is_empty()).then(|| l.to_string()))
 }
 
 pub async fn add_vehicle(

@@ -103,6 +103,10 @@ async fn every_bad_input_gets_a_problem_naming_the_field_and_changes_nothing() {
         ("POST", "/api/v1/vehicles".into(), "t", json!({"plate": "A"}).to_string(), "application/json", 422, Some("plate")),
         ("POST", "/api/v1/vehicles".into(), "t", json!({"plate": "AB_12"}).to_string(), "application/json", 422, Some("plate")),
         ("POST", "/api/v1/vehicles".into(), "t", json!({"plate": ["AB12"]}).to_string(), "application/json", 422, Some("plate")),
+        // a control character anywhere in the label, even where trimming would have removed it
+        // (schemathesis found "\rq\u{e8}" accepted), and more than 60 characters before trimming
+        ("POST", "/api/v1/vehicles".into(), "t", json!({"plate": "AB13", "label": "\rq\u{e8}"}).to_string(), "application/json", 422, Some("label")),
+        ("POST", "/api/v1/vehicles".into(), "t", json!({"plate": "AB13", "label": format!(" {} ", "x".repeat(60))}).to_string(), "application/json", 422, Some("label")),
         ("POST", "/api/v1/vehicles".into(), "t", big, "application/json", 413, Some("body")),
         ("POST", "/api/v1/wallet/top-ups".into(), "t", json!({"amount_cents": 0}).to_string(), "application/json", 422, Some("amount_cents")),
         ("POST", "/api/v1/wallet/top-ups".into(), "t", json!({"amount_cents": 100001}).to_string(), "application/json", 422, Some("amount_cents")),
