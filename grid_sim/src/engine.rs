@@ -350,9 +350,8 @@ struct Sim<'a> {
     waiting: Vec<VecDeque<u32>>,
     n_waiting: usize,
     n_in_net: usize,
-    /// Vehicles that left the road and the sum of their times on it [s].
+    /// Vehicles that left the road.
     ended: u64,
-    ended_trip_s: u64,
     on_approach: usize,
     // controllers
     ctl: Vec<Ctl>,
@@ -2099,7 +2098,6 @@ impl<'a> Sim<'a> {
         self.leave_t[vi] = t as i32;
         self.n_in_net -= 1;
         self.ended += 1;
-        self.ended_trip_s += (t - self.ins_t[vi] as i64).max(0) as u64;
         if self.trip[vi].level as u16 >= self.preempt {
             self.n_preempt_in_net -= 1;
         }
@@ -2494,9 +2492,8 @@ pub struct RoadState {
     /// Vehicles on the road and waiting at their origin to enter it.
     pub on_road: usize,
     pub waiting: usize,
-    /// Trips ended so far and the sum of their times on the road [s] (insertion to leaving).
+    /// Trips ended so far (left the road).
     pub ended: u64,
-    pub ended_trip_s: u64,
 }
 
 /// The trips of one window of [`run_online`], in time order within the window, with the same
@@ -2552,7 +2549,6 @@ pub fn run_online(
                 on_road: sim.n_in_net,
                 waiting: sim.n_waiting,
                 ended: sim.ended,
-                ended_trip_s: sim.ended_trip_s,
             });
             let v0 = plan.spawns.len();
             debug_assert!(chunk.spawns.iter().all(|s| {
@@ -2656,50 +2652,22 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             .iter()
             .map(|sg| VecDeque::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
             .collect(),
-        hot: spawns
-            .iter()
-            .map(|s| Hot {
-                pos: 0.0,
-                spd: 0.0,
-                sf: s.speed_factor,
-                lc_wait: 0,
-                nturn: net.route_turns(s.route)[0],
-                stuck: 0,
-            })
-            .collect(),
-        trip: spawns
-            .iter()
-            .zip(labels.iter())
-            .map(|(s, &l)| {
-                let r = &net.routes[s.route as usize];
-                Trip {
-                    seg: NONE,
-                    route: s.route,
-                    turns_off: r.off,
-                    park: NONE,
-                    pass_sig: NONE,
-                    turns_n: r.n,
-                    cursor: 0,
-                    detour: 0,
-                    level: l,
-                    pass_mask: 0,
-                }
-            })
-            .collect(),
-        ent: labels.iter().map(|&l| l > 0).collect(),
+        // per vehicle: filled by `push_vehicles` below
+        hot: Vec::with_capacity(nv),
+        trip: Vec::with_capacity(nv),
+        ent: Vec::with_capacity(nv),
         lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
         preempt: cfg.preempt_level.map(|l| l as u16).unwrap_or(256),
         n_preempt_in_net: 0,
-        ins_t: vec![-1; nv],
-        leave_entry_t: vec![-1; nv],
-        leave_t: vec![-1; nv],
-        start_t: vec![-1; nv],
-        seen_exit: vec![false; nv],
+        ins_t: Vec::with_capacity(nv),
+        leave_entry_t: Vec::with_capacity(nv),
+        leave_t: Vec::with_capacity(nv),
+        start_t: Vec::with_capacity(nv),
+        seen_exit: Vec::with_capacity(nv),
         waiting: vec![VecDeque::new(); net.entrances.len()],
         n_waiting: 0,
         n_in_net: 0,
         ended: 0,
-        ended_trip_s: 0,
         on_approach: 0,
         ctl: vec![init_ctl; n_sig],
         ctl_rng: Rng::new(cfg.seed, STREAM_CONTROL),
@@ -2766,6 +2734,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         back: vec![[0.0; 2]; net.segs.len()],
         sig_s: vec![0; net.n_signals()],
     };
+    sim.push_vehicles(spawns, &labels);
     // sensing from the per-phase counters: every approach lane within sensor range (positions
     // are >= 0), and integer level weights (exact sums in any order)
     sim.all_in_range = net
@@ -2827,8 +2796,8 @@ impl Sim<'_> {
         }
     }
 
-    /// Append vehicles (a [`TripChunk`]'s spawns, before they are handed over) with their
-    /// entitlement levels.
+    /// Append vehicles (the run's spawns, or a [`TripChunk`]'s before they are handed over) with
+    /// their entitlement levels.
     fn push_vehicles(&mut self, spawns: &[Spawn], labels: &[u8]) {
         let net = self.net;
         for (s, &l) in spawns.iter().zip(labels) {
