@@ -29,7 +29,9 @@ pub struct AppState {
 pub type Buys = crate::domain::one_step::Buys;
 
 fn buys(pool: &PgPool, clock: &Clock, config: &Config) -> Buys {
-    let (pool, clock) = (pool.clone(), clock.clone());
+    // The batches run on connections of their own, planned without sequential scans.
+    let pool = crate::infra::db::keyed_pool(pool, config.group_commit_lanes);
+    let clock = clock.clone();
     crate::infra::group_commit::GroupCommit::new(
         config.group_commit_max,
         config.group_commit_lanes,

@@ -553,6 +553,11 @@ mod load {
             std::mem::take(&mut *self.ops.lock().unwrap())
         }
 
+        /// Every client has ended (it bought through all the slots).
+        pub fn all_done(&self) -> bool {
+            self.tasks.iter().all(|t| t.is_finished())
+        }
+
         pub fn count(&self, f: impl Fn(&Op) -> bool) -> usize {
             self.ops.lock().unwrap().iter().filter(|o| f(o)).count()
         }

@@ -132,21 +132,27 @@ WITH r AS (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::timestamptz[], $5::bigint[], $6::text[], $7::uuid[], $8::uuid[], $9::bytea[])
         WITH ORDINALITY AS r(user_id, vehicle_id, zone, start_at, max_price, key, tx_id, pass_id, request_hash, ord)
 ), wl AS (
+    -- The batch's users as an array (`= ANY`: probes of the unique index on user_id in a large
+    -- table, never a hash of the request rows).
     SELECT a.id, a.user_id, a.balance FROM accounts a
-    WHERE a.kind = 'driver_wallet' AND a.user_id IN (SELECT user_id FROM r)
+    WHERE a.kind = 'driver_wallet' AND a.user_id = ANY($1::uuid[])
     ORDER BY a.id
     FOR NO KEY UPDATE OF a
 ), sl AS (
     -- Locked after the wallets (the condition on wl makes it so): wallets before slots, as a
-    -- cancellation and a route purchase lock them.
+    -- cancellation and a route purchase lock them; one slot after the other in (zone, start)
+    -- order (the nested loop over the sorted keys), each found by its primary key.
     SELECT s.zone, s.start_at, s.status, s.end_at, s.price_cents,
            greatest(s.capacity - s.granted - s.sold - s.held, 0) AS room
-    FROM slots s WHERE (s.zone, s.start_at) IN (SELECT zone, start_at FROM r)
-      AND (SELECT count(*) FROM wl) >= 0
-    ORDER BY s.zone, s.start_at
-    FOR NO KEY UPDATE OF s
+    FROM (SELECT DISTINCT zone, start_at FROM r WHERE (SELECT count(*) FROM wl) >= 0 ORDER BY zone, start_at) want
+    CROSS JOIN LATERAL (SELECT s.* FROM slots s WHERE s.zone = want.zone AND s.start_at = want.start_at
+                        LIMIT 1 FOR NO KEY UPDATE) s
 ), j AS (
-    -- One row per request, each looked up by its key (linear in the batch).
+    -- One row per request, each looked up by its key (linear in the batch). Each lookup is a
+    -- LATERAL subquery with LIMIT 1 (at most one row matches), which the planner cannot turn
+    -- into a join: an index probe per request whatever the plan. (As plain joins, a connection's
+    -- generic plan made while a table was small hashed the whole table for every batch: all the
+    -- Idempotency-Keys, all the active vehicles, all the users.)
     SELECT r.*, v.id AS v_id, v.plate, sl.zone AS sl_zone, sl.status, sl.end_at, sl.price_cents AS list_price, sl.room,
            wl.id AS wallet_id, wl.balance,
            k.user_id AS k_user, k.request_hash AS stored_hash, k.status_code AS stored_status, k.response_body AS stored_body,
@@ -156,11 +162,11 @@ WITH r AS (
                 WHEN u.low_income_verified_at IS NULL THEN 0
                 ELSE low_income_discount_cents(r.user_id, r.zone, sl.price_cents) END AS d_cents
     FROM r
-    LEFT JOIN users u ON u.id = r.user_id
+    LEFT JOIN LATERAL (SELECT u.low_income_verified_at FROM users u WHERE u.id = r.user_id LIMIT 1) u ON true
     LEFT JOIN LATERAL (SELECT k.user_id, k.request_hash, k.status_code, k.response_body FROM idempotency_keys k
-                       WHERE k.user_id = r.user_id AND k.key = r.key) k ON true
+                       WHERE k.user_id = r.user_id AND k.key = r.key LIMIT 1) k ON true
     LEFT JOIN LATERAL (SELECT v.id, v.plate FROM vehicles v
-                       WHERE v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL) v ON true
+                       WHERE v.id = r.vehicle_id AND v.user_id = r.user_id AND v.removed_at IS NULL LIMIT 1) v ON true
     LEFT JOIN sl ON sl.zone = r.zone AND sl.start_at = r.start_at
     LEFT JOIN wl ON wl.user_id = r.user_id
 ), c AS (

@@ -39,6 +39,24 @@ pub fn rehearsal_pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
         .connect_lazy_with(opts))
 }
 
+/// The connections of the one-step purchase batches (one per group-commit lane), opened with the
+/// options of `pool` and `enable_seqscan = off`. Every table the batch statement reads is reached
+/// by a key, and its plan is kept per connection (generic from the sixth execution): made while a
+/// table is small, as in a fresh database, a plan with sequential scans would then read the whole
+/// grown table (every Idempotency-Key) for each batch, until the connection closes. Without
+/// sequential scans the plan probes the indexes whatever the tables' sizes when it was made.
+pub fn keyed_pool(pool: &PgPool, lanes: usize) -> PgPool {
+    let opts = (*pool.connect_options())
+        .clone()
+        .options([("enable_seqscan", "off")]);
+    PgPoolOptions::new()
+        .max_connections(lanes.max(1) as u32)
+        .min_connections(0)
+        .acquire_timeout(Duration::from_secs(3))
+        .test_before_acquire(true)
+        .connect_lazy_with(opts)
+}
+
 pub async fn migrate(pool: &PgPool) -> anyhow::Result<()> {
     MIGRATOR.run(pool).await?;
     Ok(())

@@ -8,7 +8,7 @@
 //! PostgreSQL server. It prints purchases/s, p50/p95/p99 latencies, errors by kind, read
 //! throughput and the ratio purchases/s over pgbench tps. `DATABASE_URL` selects the server
 //! (without it, a private cluster is started). Other options: --pgbench-clients 16
-//! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 48
+//! --pgbench-seconds 20 --read-seconds 5 --pool 8 (the server's PP_DB_POOL) --zones 10 --hours 168
 //! --one-step 1.0 (the share of purchases made in one step, without a quote; the rest quote
 //! first). The group commits' batch sizes (mean, p99) are read from the server's `/metrics`.
 //! `PP_GROUP_COMMIT_LANES` and `PP_GROUP_COMMIT_MAX`, when set, are passed on to the server.
@@ -40,7 +40,7 @@ fn args() -> Args {
         pgbench_seconds: 20,
         pool: 8,
         zones: 10,
-        hours: 48,
+        hours: 168,
         one_step: 1.0,
     };
     let v: Vec<String> = std::env::args().skip(1).collect();
@@ -68,7 +68,7 @@ fn args() -> Args {
                     .unwrap_or_else(|| panic!("--one-step needs a share from 0 to 1"))
             }
             "-h" | "--help" => {
-                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 8] [--zones 10] [--hours 48] [--one-step 1.0]");
+                println!("bench_load [--clients 64] [--seconds 30] [--read-seconds 5] [--pgbench-clients 16] [--pgbench-seconds 20] [--pool 8] [--zones 10] [--hours 168] [--one-step 1.0]");
                 std::process::exit(0);
             }
             other => panic!("unknown option {other}"),
@@ -247,8 +247,21 @@ fn main() {
 
         let batches_before = batch_histogram(&s.base).await;
         let load = Load::start_with(&s.base, buyers.clone(), slots.clone(), a.one_step);
-        tokio::time::sleep(Duration::from_secs(a.seconds)).await;
+        // The run lasts --seconds, or until every client has bought every slot for each of its
+        // vehicles (then the rate is over the time the purchases took, and the supply is named).
+        let exhausted = loop {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            if load.t0.elapsed() >= Duration::from_secs(a.seconds) {
+                break false;
+            }
+            if load.all_done() {
+                break true;
+            }
+        };
         let el = load.t0.elapsed().as_secs_f64();
+        if exhausted {
+            println!("supply exhausted: every client bought every slot for each of its vehicles after {el:.1} s (raise --hours or --zones)");
+        }
         let ops = load.finish().await;
         let mut q: Vec<Duration> = ops.iter().filter(|o| o.kind == OpKind::Quote && o.status == 201).map(|o| o.latency).collect();
         let mut p: Vec<Duration> = ops.iter().filter(|o| o.kind == OpKind::Purchase && o.status == 201).map(|o| o.latency).collect();
@@ -285,7 +298,7 @@ fn main() {
         let (feed_rps, f50, f99, fbad) = read_phase(&s.base, Some(device), feed_paths, a.clients, a.read_seconds).await;
         println!("read GET /controller/entitlements: {feed_rps:.1} req/s (p50 {f50:.1} ms, p99 {f99:.1} ms, {fbad} non-200) = {:.1}x the purchase rate", feed_rps / pps);
         drop(s);
-        (pps, p99_quote, p99_purchase, slots_rps, feed_rps, purchases, errors.values().sum::<usize>(), (one_step_share, batch_mean, batch_p99))
+        (pps, p99_quote, p99_purchase, slots_rps, feed_rps, purchases, errors.values().sum::<usize>(), (one_step_share, batch_mean, batch_p99, exhausted))
     });
     let (
         pps,
@@ -295,7 +308,7 @@ fn main() {
         feed_rps,
         purchases,
         nerr,
-        (one_step_share, batch_mean, batch_p99),
+        (one_step_share, batch_mean, batch_p99, exhausted),
     ) = summary;
     println!("pgbench: -i -s 10, then -c {} -j 2 -T {} (TPC-B) in a scratch database on the same server ...", a.pgbench_clients, a.pgbench_seconds);
     match pgbench(&admin_url, a.pgbench_clients, a.pgbench_seconds) {
@@ -303,7 +316,7 @@ fn main() {
             println!("pgbench tps: {tps:.1} ({lat})");
             println!("ratio purchases/s over pgbench tps: {:.2}", pps / tps);
             println!(
-                "reliability|bench|clients={} purchases={purchases} purchases_per_s={pps:.1} p99_quote_ms={p99q:.1} p99_purchase_ms={p99p:.1} errors={nerr} slots_rps={slots_rps:.0} feed_rps={feed_rps:.0} pgbench_tps={tps:.1} ratio={:.2} one_step_share={one_step_share:.2} batch_mean={batch_mean:.1} batch_p99={batch_p99} load_avg={}",
+                "reliability|bench|clients={} purchases={purchases} purchases_per_s={pps:.1} p99_quote_ms={p99q:.1} p99_purchase_ms={p99p:.1} errors={nerr} slots_rps={slots_rps:.0} feed_rps={feed_rps:.0} pgbench_tps={tps:.1} ratio={:.2} one_step_share={one_step_share:.2} batch_mean={batch_mean:.1} batch_p99={batch_p99} supply_exhausted={exhausted} load_avg={}",
                 a.clients,
                 pps / tps,
                 loadavg().replace(' ', "/")
