@@ -363,3 +363,61 @@ async fn run(
         )
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use sqlx::Executor;
+
+    /// The plan of the batch statement that `pool`'s connection caches (generic), made while the
+    /// tables are small: 64 drivers with three vehicles each, analyzed, as early in a bench run.
+    async fn generic_plan(pool: &sqlx::PgPool) -> String {
+        let mut c = pool.acquire().await.unwrap();
+        c.execute("SET plan_cache_mode = force_generic_plan")
+            .await
+            .unwrap();
+        c.execute(
+            format!(
+                "PREPARE buy(uuid[], uuid[], text[], timestamptz[], bigint[], text[], uuid[], uuid[], bytea[], timestamptz) AS {}",
+                super::BUY_SQL
+            )
+            .as_str(),
+        )
+        .await
+        .unwrap();
+        let plan: Vec<String> = sqlx::query_scalar(
+            "EXPLAIN EXECUTE buy('{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', now())",
+        )
+        .fetch_all(&mut *c)
+        .await
+        .unwrap();
+        c.execute("DEALLOCATE buy").await.unwrap();
+        plan.join("\n")
+    }
+
+    /// On the batches' own connections the cached plan reads no table whole: each lookup probes
+    /// an index, so the plan stays right when the tables have grown. On a plain connection the
+    /// same plan, made on small tables, scans the users and vehicles once per request (and earlier
+    /// forms of the statement hashed every Idempotency-Key for each batch).
+    #[tokio::test]
+    async fn the_batch_plan_made_on_small_tables_reads_no_table_whole() {
+        let url = crate::testing::fresh_database().await;
+        let pool = crate::infra::db::pool(&url, 2).unwrap();
+        sqlx::query(
+            "WITH u AS (INSERT INTO users (id, email, name, role, password_hash, created_at)
+                        SELECT gen_random_uuid(), 'd' || i || '@plan.example', 'd', 'driver', 'x', now()
+                        FROM generate_series(1, 64) i RETURNING id)
+             INSERT INTO vehicles (id, user_id, plate, created_at)
+             SELECT gen_random_uuid(), u.id, upper('P' || n || substr(md5(u.id::text), 1, 6)), now()
+             FROM u CROSS JOIN generate_series(1, 3) n",
+        )
+        .execute(&pool)
+        .await
+        .unwrap();
+        sqlx::query("ANALYZE").execute(&pool).await.unwrap();
+        let keyed = generic_plan(&crate::infra::db::keyed_pool(&pool, 1)).await;
+        assert!(keyed.contains("idempotency_keys_pkey"), "{keyed}");
+        assert!(!keyed.contains("Seq Scan"), "{keyed}");
+        let plain = generic_plan(&pool).await;
+        assert!(plain.contains("Seq Scan on vehicles"), "{plain}");
+    }
+}
