@@ -251,16 +251,23 @@ pub fn check_idempotency_key(key: Option<&str>) -> Result<String, PurchaseError>
 /// `$1` quotes, `$2` users, `$3` Idempotency-Keys, `$4` ledger transaction ids, `$5` pass ids,
 /// `$6` request hashes, `$7` now. Returns the pass id and the response body of each purchase made.
 const PURCHASE_SQL: &str = concat!("
-WITH r AS (
+WITH r AS MATERIALIZED (
     SELECT * FROM unnest($1::uuid[], $2::uuid[], $3::text[], $4::uuid[], $5::uuid[], $6::bytea[])
         AS r(quote_id, user_id, key, tx_id, pass_id, request_hash)
 ), q AS (
+    -- Each order's quote by its key, locked, then its vehicle: LATERAL lookups with LIMIT 1,
+    -- which the planner cannot turn into joins (as a join, a cached plan read every open quote
+    -- and unpacked the order arrays again for each of them: 0.5 s for a batch of 178).
     SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents, v.plate
-    FROM r JOIN quotes q ON q.id = r.quote_id AND q.user_id = r.user_id
-           JOIN vehicles v ON v.id = q.vehicle_id AND v.removed_at IS NULL
-    -- A zone of a route is bought only with its route (see route_passes).
-    WHERE q.status = 'open' AND q.expires_at > $7 AND q.route_quote_id IS NULL
-    FOR UPDATE OF q
+    FROM r
+    CROSS JOIN LATERAL (
+        SELECT q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents FROM quotes q
+        WHERE q.id = r.quote_id AND q.user_id = r.user_id
+          -- A zone of a route is bought only with its route (see route_passes).
+          AND q.status = 'open' AND q.expires_at > $7 AND q.route_quote_id IS NULL
+        LIMIT 1 FOR UPDATE
+    ) q
+    CROSS JOIN LATERAL (SELECT v.plate FROM vehicles v WHERE v.id = q.vehicle_id AND v.removed_at IS NULL LIMIT 1) v
 ), n AS (
     -- Level-1 units are the slot's own; other levels' units are their tier's (lv below).
     SELECT zone, start_at, (count(*) FILTER (WHERE level = 1))::int AS n FROM q GROUP BY zone, start_at
