@@ -45,15 +45,15 @@ pub fn rehearsal_pool(url: &str, max: u32) -> anyhow::Result<PgPool> {
 /// table is small, as in a fresh database, a plan with sequential scans would then read the whole
 /// grown table (every Idempotency-Key) for each batch, until the connection closes. Without
 /// sequential scans the plan probes the indexes whatever the tables' sizes when it was made.
+/// Everything else (time-outs, connection tests, session options) is `pool`'s.
 pub fn keyed_pool(pool: &PgPool, lanes: usize) -> PgPool {
     let opts = (*pool.connect_options())
         .clone()
         .options([("enable_seqscan", "off")]);
-    PgPoolOptions::new()
+    pool.options()
+        .clone()
         .max_connections(lanes.max(1) as u32)
         .min_connections(0)
-        .acquire_timeout(Duration::from_secs(3))
-        .test_before_acquire(true)
         .connect_lazy_with(opts)
 }
 
