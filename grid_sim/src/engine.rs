@@ -413,8 +413,8 @@ struct Sim<'a> {
     occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
-    /// Cost-to-go tables per exit (computed on the first reroute towards it).
-    detour_tables: Vec<CostToGo>,
+    /// Routing tables per destination (computed on the first reroute towards it).
+    detour_tables: Vec<DestTable>,
     wrong_lane_timeout: u32,
     reroutes: u64,
     /// How many vehicles left the grid by another exit (the spill-back time-outs in a row are
@@ -1543,7 +1543,7 @@ impl<'a> Sim<'a> {
             self.early_exits += st.early_exit as u64;
             let x = st.detour as usize - 1;
             if self.detour_tables[x].is_empty() {
-                self.detour_tables[x] = dest_table(self.net, x);
+                self.detour_tables[x] = DestTable::new(self.net, x);
             }
         }
         if st.lc_cand {
@@ -2043,7 +2043,7 @@ impl<'a> Sim<'a> {
                         if matches!(tg.kind, SegKind::Approach) {
                             let st = tg.sig as usize * 4 + tg.heading as usize;
                             let x = self.trip[vi].detour as usize - 1;
-                            net.best_turn(&self.detour_tables[x], st, x)
+                            self.detour_tables[x].best[st]
                         } else {
                             1
                         }
@@ -2134,7 +2134,7 @@ impl<'a> Sim<'a> {
             own = dest_table(net, x);
             &own
         } else {
-            &self.detour_tables[x]
+            &self.detour_tables[x].cost
         };
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = stp.turn;
@@ -2198,7 +2198,7 @@ impl<'a> Sim<'a> {
             net.routes[self.trip[vi].route as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
-            self.detour_tables[x] = dest_table(net, x);
+            self.detour_tables[x] = DestTable::new(net, x);
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = self.hot[vi].nturn;
@@ -2211,7 +2211,7 @@ impl<'a> Sim<'a> {
             if blocked && (t == cur || !self.room_after(int, net.segs[int as usize].next)) {
                 continue;
             }
-            let c = net.cost_via(&self.detour_tables[x], st, t, x);
+            let c = net.cost_via(&self.detour_tables[x].cost, st, t, x);
             if blocked && c == COST_INF {
                 continue;
             }
@@ -2456,6 +2456,30 @@ pub fn dest_table(net: &Network, x: usize) -> CostToGo {
     }
 }
 
+/// The routing towards one destination: its cost-to-go table and, per state (`sig * 4 +
+/// heading`), the turn [`Network::best_turn`] chooses from it. A vehicle crossing a junction reads
+/// one byte of `best` instead of the costs of three neighbouring states (three cache lines of a
+/// table of 46 KB on Manhattan's grid, one table per destination).
+#[derive(Clone, Default)]
+struct DestTable {
+    cost: CostToGo,
+    best: Vec<u8>,
+}
+
+impl DestTable {
+    fn new(net: &Network, x: usize) -> Self {
+        let cost = dest_table(net, x);
+        let best = (0..cost.len())
+            .map(|st| net.best_turn(&cost, st, x))
+            .collect();
+        DestTable { cost, best }
+    }
+
+    fn is_empty(&self) -> bool {
+        self.cost.is_empty()
+    }
+}
+
 /// State (signal * 4 + heading) of a vehicle on lane `lane` about to choose its next movement.
 fn lane_state(net: &Network, lane: u32) -> usize {
     let mut sg = &net.segs[lane as usize];
@@ -2590,7 +2614,7 @@ fn plan_sim<'a>(
 ) -> Sim<'a> {
     let mut sim = new_sim(cfg, net, spawns, labels);
     let n_dest = net.entrances.len() + net.n_signals();
-    sim.detour_tables = vec![Vec::new(); n_dest];
+    sim.detour_tables = vec![DestTable::default(); n_dest];
     sim.origin_lane = origin_lanes.to_vec();
     sim.waiting = vec![VecDeque::new(); origin_lanes.len()];
     sim.hash_dyn = true;
@@ -2709,7 +2733,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
-        detour_tables: vec![Vec::new(); net.entrances.len()],
+        detour_tables: vec![DestTable::default(); net.entrances.len()],
         wrong_lane_timeout: cfg
             .wrong_lane_timeout_s
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
@@ -2871,7 +2895,7 @@ impl Sim<'_> {
         new.sort_unstable();
         new.dedup();
         let net = self.net;
-        let tables: Vec<CostToGo> = new.par_iter().map(|&x| dest_table(net, x)).collect();
+        let tables: Vec<DestTable> = new.par_iter().map(|&x| DestTable::new(net, x)).collect();
         for (x, tb) in new.into_iter().zip(tables) {
             self.detour_tables[x] = tb;
         }
@@ -2882,7 +2906,7 @@ impl Sim<'_> {
         let n_ent = self.net.entrances.len();
         let st = lane_state(self.net, origin);
         self.trip[v].detour = x as u16 + 1;
-        self.hot[v].nturn = self.net.best_turn(&self.detour_tables[x], st, x);
+        self.hot[v].nturn = self.detour_tables[x].best[st];
         if x >= n_ent {
             self.trip[v].park = (x - n_ent) as u32;
         }
