@@ -6,6 +6,7 @@ use crate::network::{
     lane_for_turn, CostToGo, Network, Route, Seg, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
 };
 use crate::rng::Rng;
+use crate::team::Team;
 use std::collections::VecDeque;
 
 pub const YELLOW_S: i64 = 3;
@@ -332,7 +333,7 @@ struct Sim<'a> {
     lanes: Vec<VecDeque<u32>>,
     // per vehicle
     /// Hot per-vehicle state (front position on its segment, speed, speed factor).
-    hot: Vec<Hot>,
+    hot: HotCells,
     /// Per-vehicle state read when it crosses a lane end or enters a lane ([`Trip`]).
     trip: Vec<Trip>,
     ent: Vec<bool>,
@@ -432,7 +433,8 @@ struct Sim<'a> {
     /// Plan the vehicles' speeds of all lanes in parallel, then apply them in lane order (needs
     /// `hash_dyn`; the result does not depend on the number of threads).
     par_lanes: bool,
-    par_lane_ids: Vec<u32>,
+    /// The threads of `par_signals` and `par_lanes` (see [`crate::team`]).
+    team: Option<Team>,
     /// The active lanes of this second (after `prune_and_snapshot`), in index order.
     act_ids: Vec<u32>,
     /// Prefetch along the lanes ([`PF_MIN_SEGS`]).
@@ -894,17 +896,18 @@ impl<'a> Sim<'a> {
         let mut ctl = std::mem::take(&mut self.ctl);
         let mut occ = std::mem::take(&mut self.occ_bits);
         let me: &Sim = self;
-        if me.par_signals {
-            use rayon::prelude::*;
+        if let Some(team) = me.team.as_ref().filter(|_| me.par_signals) {
             const CH: usize = 64;
-            ctl.par_chunks_mut(CH)
-                .zip(occ.par_chunks_mut(CH))
-                .enumerate()
-                .for_each(|(k, (cs, os))| {
-                    for (j, (c, o)) in cs.iter_mut().zip(os.iter_mut()).enumerate() {
-                        *o = me.paper_signal(c, k * CH + j, t);
-                    }
-                });
+            let bits = team.map_chunks_mut(&mut ctl, CH, |k, cs| {
+                let mut bits = [0u8; CH];
+                for (j, c) in cs.iter_mut().enumerate() {
+                    bits[j] = me.paper_signal(c, k * CH + j, t);
+                }
+                bits
+            });
+            for (o, b) in occ.iter_mut().zip(bits.iter().flatten()) {
+                *o = *b;
+            }
         } else {
             for (i, (c, o)) in ctl.iter_mut().zip(occ.iter_mut()).enumerate() {
                 *o = me.paper_signal(c, i, t);
@@ -1382,43 +1385,50 @@ impl<'a> Sim<'a> {
         halting
     }
 
-    /// [`Sim::move_vehicles`] with phase A in parallel over chunks of active lanes.
+    /// [`Sim::move_vehicles`] with phases A and B in parallel over chunks of active lanes. Each
+    /// lane is planned from the previous state (its own vehicles, and the snapshots of other
+    /// lanes' rear vehicles, signals and halting counts that no lane writes in this pass), then
+    /// its vehicles' speeds and positions are written at once ([`HotCells::write_shared`]: a
+    /// vehicle is on one lane, so each is written by one thread). What crosses lanes (halting
+    /// counts, pending lanes, lane-change candidates, reroutes) comes back per chunk and is
+    /// applied in lane order, so the result is the same whatever the number of threads.
     fn move_vehicles_par(&mut self) -> usize {
-        use rayon::prelude::*;
-        let mut lanes = std::mem::take(&mut self.par_lane_ids);
-        lanes.clear();
-        for wi in 0..self.active.len() {
-            let mut wbits = self.active[wi];
-            while wbits != 0 {
-                lanes.push((wi * 64 + wbits.trailing_zeros() as usize) as u32);
-                wbits &= wbits - 1;
-            }
-        }
         const CH: usize = 256;
+        let lanes = std::mem::take(&mut self.act_ids);
         let me: &Sim = self;
-        let planned: Vec<(Vec<Step>, Vec<u32>, usize)> = lanes
-            .par_chunks(CH)
-            .map(|ch| {
-                let mut steps = Vec::with_capacity(ch.len() * 4);
-                let mut ends = Vec::with_capacity(ch.len());
-                let mut halting = 0usize;
-                for &s in ch {
-                    halting += me.plan_lane(s as usize, &mut steps);
-                    ends.push(steps.len() as u32);
-                }
-                (steps, ends, halting)
-            })
-            .collect();
+        let team = me.team.as_ref().expect("a team for the parallel dynamics");
+        let done = team.map_chunks(&lanes, CH, |_, ch| {
+            let mut out = ChunkMoves::default();
+            let mut steps = Vec::with_capacity(16);
+            for &s in ch {
+                steps.clear();
+                out.halting += me.plan_lane(s as usize, &mut steps);
+                me.apply_lane_shared(s as usize, &steps, &mut out);
+            }
+            out
+        });
         let mut halting = 0usize;
-        for (ch, (steps, ends, h)) in lanes.chunks(CH).zip(planned.iter()) {
-            halting += h;
-            let mut a = 0usize;
-            for (&s, &e) in ch.iter().zip(ends.iter()) {
-                self.apply_lane(s as usize, &steps[a..e as usize]);
-                a = e as usize;
+        for (ch, out) in lanes.chunks(CH).zip(done) {
+            halting += out.halting;
+            self.vehicle_updates += out.updates;
+            for (&s, &h) in ch.iter().zip(&out.halts) {
+                self.halt_next[s as usize] = h;
+            }
+            for &s in &out.pending {
+                self.pending[(s >> 6) as usize] |= 1u64 << (s & 63);
+            }
+            self.lc_cand.extend_from_slice(&out.lc_cand);
+            for &(v, detour, early_exit) in &out.reroutes {
+                self.trip[v as usize].detour = detour;
+                self.reroutes += 1;
+                self.early_exits += early_exit as u64;
+                let x = detour as usize - 1;
+                if self.detour_tables[x].is_empty() {
+                    self.detour_tables[x] = DestTable::new(self.net, x);
+                }
             }
         }
-        self.par_lane_ids = lanes;
+        self.act_ids = lanes;
         halting
     }
 
@@ -1441,15 +1451,43 @@ impl<'a> Sim<'a> {
         halting
     }
 
-    /// Phase B on lane `s` for the steps planned by [`Sim::plan_lane`].
-    fn apply_lane(&mut self, s: usize, steps: &[Step]) {
-        self.vehicle_updates += steps.len() as u64;
+    /// Phase B on lane `s` for the steps planned by [`Sim::plan_lane`], from a shared borrow:
+    /// the dawdled speed (the hash of (seed, vehicle, second)), the new position and lane-choice
+    /// state are written to the lane's own vehicles; the rest is noted in `out`.
+    fn apply_lane_shared(&self, s: usize, steps: &[Step], out: &mut ChunkMoves) {
+        debug_assert!(self.hash_dyn);
+        out.updates += steps.len() as u64;
         let mut h = 0u16;
         for st in steps {
-            h += (self.apply_vehicle(st) < HALT_SPEED) as u16;
+            let v = st.v as usize;
+            let u = crate::rng::hash_uniform(self.dyn_key, v as u64, self.t_now as u64);
+            let nv = krauss(u, st.sp, st.vmax);
+            let mut hv = self.hot[v];
+            hv.spd = nv;
+            hv.pos = st.x + nv;
+            if st.approach {
+                hv.lc_wait = st.lc_wait;
+                hv.stuck = st.stuck;
+            }
+            if st.rerouted {
+                hv.nturn = st.turn;
+                out.reroutes.push((st.v, st.detour, st.early_exit));
+            }
+            // SAFETY: vehicle `v` is on lane `s` only, and this pass visits each lane once
+            // (`act_ids` holds distinct lanes), so no other thread reads or writes it; this
+            // thread holds no reference into it (plan and this loop copy the state).
+            unsafe { self.hot.write_shared(v, hv) };
+            h += (nv < HALT_SPEED) as u16;
+            if st.lc_cand {
+                out.lc_cand.push(st.v);
+            }
         }
-        self.halt_next[s] = h;
-        self.note_pending(s);
+        out.halts.push(h);
+        if let Some(f) = steps.first() {
+            if self.hot[f.v as usize].pos > self.net.segs[s].len {
+                out.pending.push(s as u32);
+            }
+        }
     }
 
     /// Phase C will have work on lane `s` if its front vehicle is past the lane end.
@@ -1521,35 +1559,6 @@ impl<'a> Sim<'a> {
         }
         st.vmax = cap.min(vsafe);
         st
-    }
-
-    /// Phase B for one planned step: the dawdled speed (one draw of the dynamics stream, or the
-    /// hash of (seed, vehicle, second)), the new position and the vehicle's lane-choice state;
-    /// returns the new speed.
-    #[inline(always)]
-    fn apply_vehicle(&mut self, st: &Step) -> f64 {
-        let v = st.v as usize;
-        let nv = self.krauss_speed(v, st.sp, st.vmax);
-        self.hot[v].spd = nv;
-        self.hot[v].pos = st.x + nv;
-        if st.approach {
-            self.hot[v].lc_wait = st.lc_wait;
-            self.hot[v].stuck = st.stuck;
-        }
-        if st.rerouted {
-            self.hot[v].nturn = st.turn;
-            self.trip[v].detour = st.detour;
-            self.reroutes += 1;
-            self.early_exits += st.early_exit as u64;
-            let x = st.detour as usize - 1;
-            if self.detour_tables[x].is_empty() {
-                self.detour_tables[x] = DestTable::new(self.net, x);
-            }
-        }
-        if st.lc_cand {
-            self.lc_cand.push(st.v);
-        }
-        nv
     }
 
     /// Phase A, lane choice: the turn vehicle `e.v` takes at its next junction and whether its
@@ -1818,18 +1827,12 @@ impl<'a> Sim<'a> {
     /// `sp` (one draw of the dynamics stream per vehicle, or the hash of (seed, vehicle, second)).
     #[inline(always)]
     fn krauss_speed(&mut self, v: usize, sp: f64, vmax: f64) -> f64 {
-        let vmin = (sp - DECEL).max(0.0).min(vmax);
         let u = if self.hash_dyn {
             crate::rng::hash_uniform(self.dyn_key, v as u64, self.t_now as u64)
         } else {
             self.dyn_rng.uniform()
         };
-        let vd = if vmax < ACCEL {
-            vmax - SIGMA * vmax * u
-        } else {
-            vmax - SIGMA * ACCEL * u
-        };
-        vmin.max(vd.max(0.0))
+        krauss(u, sp, vmax)
     }
 
     /// After phase B: the halting counts of the updated speeds become current. `halt_next` holds
@@ -2358,6 +2361,79 @@ impl<'a> Sim<'a> {
 /// the largest number h of halting vehicles (on the target and the internal lane before it) with
 /// `len - h * (VEH_LEN + MIN_GAP) >= VEH_LEN + MIN_GAP`, i.e. room for one more vehicle; moving
 /// vehicles are assumed to keep moving. (The test in floating point, once per lane.)
+/// Krauss speed for the dawdling uniform `u`: below `vmax`, no lower than the braking limit from
+/// `sp`.
+#[inline(always)]
+fn krauss(u: f64, sp: f64, vmax: f64) -> f64 {
+    let vmin = (sp - DECEL).max(0.0).min(vmax);
+    let vd = if vmax < ACCEL {
+        vmax - SIGMA * vmax * u
+    } else {
+        vmax - SIGMA * ACCEL * u
+    };
+    vmin.max(vd.max(0.0))
+}
+
+/// What one chunk of [`Sim::move_vehicles_par`] hands back, in lane order.
+#[derive(Default)]
+struct ChunkMoves {
+    halting: usize,
+    updates: u64,
+    /// Halting vehicles after the update, one per lane of the chunk.
+    halts: Vec<u16>,
+    /// Lanes whose front vehicle ended past the lane end.
+    pending: Vec<u32>,
+    lc_cand: Vec<u32>,
+    /// (vehicle, detour, early exit) of the vehicles rerouted.
+    reroutes: Vec<(u32, u16, bool)>,
+}
+
+/// The vehicles' [`Hot`] states, indexed by vehicle. Reads and writes through `&mut` are plain;
+/// [`HotCells::write_shared`] lets the parallel pass of the dynamics write the vehicles of the
+/// lanes it owns through a shared borrow.
+struct HotCells(Vec<std::cell::UnsafeCell<Hot>>);
+
+// SAFETY: shared access only reads, except `write_shared`, whose callers write disjoint vehicles
+// no other thread reads meanwhile (see its contract).
+unsafe impl Sync for HotCells {}
+
+impl HotCells {
+    fn with_capacity(n: usize) -> Self {
+        HotCells(Vec::with_capacity(n))
+    }
+
+    fn push(&mut self, h: Hot) {
+        self.0.push(std::cell::UnsafeCell::new(h));
+    }
+
+    /// Write vehicle `v`'s state through a shared borrow.
+    ///
+    /// # Safety
+    /// While any thread may call this, no other thread may read or write vehicle `v`, and the
+    /// calling thread may hold no reference into it.
+    #[inline(always)]
+    unsafe fn write_shared(&self, v: usize, h: Hot) {
+        *self.0[v].get() = h;
+    }
+}
+
+impl std::ops::Index<usize> for HotCells {
+    type Output = Hot;
+    #[inline(always)]
+    fn index(&self, v: usize) -> &Hot {
+        // SAFETY: writes through a shared borrow follow `write_shared`'s contract, so none
+        // happens to `v` while this reference may be used.
+        unsafe { &*self.0[v].get() }
+    }
+}
+
+impl std::ops::IndexMut<usize> for HotCells {
+    #[inline(always)]
+    fn index_mut(&mut self, v: usize) -> &mut Hot {
+        self.0[v].get_mut()
+    }
+}
+
 fn room_halts(len: f64) -> i32 {
     let brutto = VEH_LEN + MIN_GAP;
     let fits = |h: i32| len - h as f64 * brutto >= brutto;
@@ -2618,9 +2694,10 @@ fn plan_sim<'a>(
     sim.origin_lane = origin_lanes.to_vec();
     sim.waiting = vec![VecDeque::new(); origin_lanes.len()];
     sim.hash_dyn = true;
-    // the same code path whatever the number of threads (rayon runs it in order on one)
+    // the same code path whatever the number of threads (a team of one runs it in order)
     sim.par_signals = true;
     sim.par_lanes = true;
+    sim.team = Some(Team::new(rayon::current_num_threads()));
     sim
 }
 
@@ -2677,7 +2754,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             .map(|sg| VecDeque::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
             .collect(),
         // per vehicle: filled by `push_vehicles` below
-        hot: Vec::with_capacity(nv),
+        hot: HotCells::with_capacity(nv),
         trip: Vec::with_capacity(nv),
         ent: Vec::with_capacity(nv),
         lw: Box::new(std::array::from_fn(|l| cfg.level_weight(l as u8))),
@@ -2744,7 +2821,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         hash_dyn: false,
         par_signals: false,
         par_lanes: false,
-        par_lane_ids: Vec::new(),
+        team: None,
         act_ids: Vec::new(),
         pf: net.segs.len() >= PF_MIN_SEGS,
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),

@@ -377,6 +377,7 @@ pub mod metrics;
 pub mod network;
 pub mod rng;
 pub mod sweep;
+pub mod team;
 
 pub use config::{
     default_timing, ConfigError, ControllerKind, Entitlement, MetricDefs, Rules, SimConfig, Timing,
