@@ -1298,6 +1298,39 @@ impl<'a> Sim<'a> {
                 w &= w - 1;
             }
         }
+        if let Some(team) = self.team.as_ref().filter(|_| self.par_lanes) {
+            // the rear vehicles read in parallel (the loads miss the caches), applied in order
+            const CH: usize = 512;
+            let me: &Sim = self;
+            let rears = team.map_chunks(&ids, CH, |_, ch| {
+                ch.iter()
+                    .map(|&s| {
+                        me.lanes[s as usize].back().map(|&v| {
+                            let h = me.hot[v as usize];
+                            [h.pos, h.spd]
+                        })
+                    })
+                    .collect::<Vec<_>>()
+            });
+            let mut kept = 0usize;
+            for (k, rear) in rears.into_iter().flatten().enumerate() {
+                let s = ids[k] as usize;
+                match rear {
+                    None => {
+                        self.active[s >> 6] &= !(1u64 << (s & 63));
+                        self.halt_next[s] = self.halt[s];
+                    }
+                    Some(b) => {
+                        self.back[s] = b;
+                        ids[kept] = s as u32;
+                        kept += 1;
+                    }
+                }
+            }
+            ids.truncate(kept);
+            self.act_ids = ids;
+            return;
+        }
         let n = ids.len();
         let mut kept = 0usize;
         let pf = self.pf;
