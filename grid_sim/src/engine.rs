@@ -2390,10 +2390,6 @@ impl<'a> Sim<'a> {
     }
 }
 
-/// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes) for a target lane of length `len`:
-/// the largest number h of halting vehicles (on the target and the internal lane before it) with
-/// `len - h * (VEH_LEN + MIN_GAP) >= VEH_LEN + MIN_GAP`, i.e. room for one more vehicle; moving
-/// vehicles are assumed to keep moving. (The test in floating point, once per lane.)
 /// Krauss speed for the dawdling uniform `u`: below `vmax`, no lower than the braking limit from
 /// `sp`.
 #[inline(always)]
@@ -2467,6 +2463,10 @@ impl std::ops::IndexMut<usize> for HotCells {
     }
 }
 
+/// Junction-blocking avoidance (as SUMO's checkRewindLinkLanes) for a target lane of length `len`:
+/// the largest number h of halting vehicles (on the target and the internal lane before it) with
+/// `len - h * (VEH_LEN + MIN_GAP) >= VEH_LEN + MIN_GAP`, i.e. room for one more vehicle; moving
+/// vehicles are assumed to keep moving. (The test in floating point, once per lane.)
 fn room_halts(len: f64) -> i32 {
     let brutto = VEH_LEN + MIN_GAP;
     let fits = |h: i32| len - h as f64 * brutto >= brutto;

@@ -332,14 +332,27 @@
 //! time, on-road peak, ...), `fit` (peak and mean absolute relative error against the
 //! reference), `on_road_300s` (`t_s`, `vehicles`, `waiting` to enter, `reference`), `wall_s` and
 //! `peak_rss_mib` (VmHWM). Vehicles follow shortest paths to their destinations from one
-//! cost-to-go table per destination (141 MB for the 54 x 53 grid). The dawdling uniforms come
-//! from a hash of (seed, vehicle, second) and the demand is drawn up front, so the result does
-//! not depend on the number of threads (`tests/day.rs`: 16 x 16, 2 h, 1 / 2 / 3 threads give the
-//! same JSON). Threads: the signals' controllers are updated in parallel (each reads only lane
-//! state and its own controller) and the speed update (phase A, which reads only the previous
-//! second's state) is planned in parallel over chunks of lanes and applied in lane order;
-//! transfers across lane ends, lane changes and insertions stay sequential. Normal runs keep the
-//! fused sequential loop and their results.
+//! cost-to-go table per destination (141 MB for the 54 x 53 grid), with each state's best turn
+//! beside it (one byte read at a junction). The dawdling uniforms come from a hash of (seed,
+//! vehicle, second) and the demand is drawn up front, so the result does not depend on the
+//! number of threads (`tests/day.rs`: 16 x 16, 2 h, 1 / 2 / 3 threads give the same JSON).
+//! Threads ([`team`]: helpers that spin between the phases of a second instead of sleeping, as
+//! rayon's workers do after a few microseconds; work claimed by chunks, results handed back in
+//! chunk order): the signals' controllers are updated in parallel (each reads only lane state
+//! and its own controller); the speed and position update runs in parallel over chunks of
+//! lanes, each lane planned from the previous second's state and its own vehicles written by
+//! the thread that owns the lane, with what crosses lanes (halting counts, lane-change
+//! candidates, reroutes) applied in lane order; the lanes' rear vehicles are read in parallel.
+//! Transfers across lane ends, lane changes and insertions stay sequential (their lane order
+//! decides ties). Normal runs keep the fused sequential loop and their results.
+//!
+//! Measured (idle 2-core machine, `/usr/bin/time -v grid_sim run --grid 54x53 --day
+//! --controller priority-pass --gamma 0.2 --tau 0.8 --seed 1 --format json [--threads 1]`): the
+//! 24 h in **175.3 s with 2 threads** (user 293 s) and 224.8 s with 1, against 334.5 / 394.0 s
+//! with rayon before; the same JSON for 1 and 2 threads, the same figures as before (the first
+//! 9 h give the JSON of the code before, and `scripts/identity.sh` its 27 runs). The 60-s goal
+//! is not met: the sequential transfers and lane changes are about a quarter of the time, and
+//! the parallel pass scales 1.6x on two cores (its state reads miss the caches).
 //!
 //! ## No-pass figure and forecasts
 //!
