@@ -1946,8 +1946,14 @@ impl<'a> Sim<'a> {
                 prefetch(&self.trip[v as usize]);
             }
         }
+        if let Some(&s) = ahead.get(j + 2) {
+            if let Some((_, nx)) = self.front_next(s) {
+                prefetch(&self.lanes[nx as usize]);
+                prefetch_seg(&self.net.segs[nx as usize]);
+            }
+        }
         if let Some(&s) = ahead.get(j + 1) {
-            if let Some(&v) = self.lanes[s as usize].front() {
+            if let Some((v, nx)) = self.front_next(s) {
                 let tr = &self.trip[v as usize];
                 if let Some(t) = self
                     .net
@@ -1956,18 +1962,33 @@ impl<'a> Sim<'a> {
                 {
                     prefetch(t);
                 }
-                let sg = &self.net.segs[s as usize];
-                let nx = if sg.kind == SegKind::Approach {
-                    sg.conn[self.hot[v as usize].nturn as usize]
-                } else {
-                    sg.next
-                };
-                if nx != NONE {
-                    prefetch(&self.lanes[nx as usize]);
-                    prefetch_seg(&self.net.segs[nx as usize]);
+                // a vehicle crossing a junction on a detour reads its best turn at the next
+                // signal (the most missed load of this phase)
+                let net = self.net;
+                if tr.detour != 0 && net.segs[s as usize].kind == SegKind::Approach {
+                    let tg = &net.segs[net.segs[nx as usize].next as usize];
+                    if tg.kind == SegKind::Approach {
+                        let st = tg.sig as usize * 4 + tg.heading as usize;
+                        if let Some(b) = self.detour_tables[tr.detour as usize - 1].best.get(st) {
+                            prefetch(b);
+                        }
+                    }
                 }
             }
         }
+    }
+
+    /// The front vehicle of lane `s` and the lane it moves to when it crosses the lane end.
+    #[inline(always)]
+    fn front_next(&self, s: u32) -> Option<(u32, u32)> {
+        let &v = self.lanes[s as usize].front()?;
+        let sg = &self.net.segs[s as usize];
+        let nx = if sg.kind == SegKind::Approach {
+            sg.conn[self.hot[v as usize].nturn as usize]
+        } else {
+            sg.next
+        };
+        (nx != NONE).then_some((v, nx))
     }
 
     /// Phase D: strategic lane changes (vehicles that just entered an edge may change in the
