@@ -1380,42 +1380,52 @@ impl<'a> Sim<'a> {
         // the lanes left active by `prune_and_snapshot`, in index order, with the same
         // prefetch pipeline (lane header, then its front vehicles' ids, then their states)
         let ids = std::mem::take(&mut self.act_ids);
-        let n = if self.pf { ids.len() } else { 0 };
         for k in 0..ids.len() {
-            if k + PF_FAR < n {
-                let s = ids[k + PF_FAR] as usize;
-                prefetch(&self.lanes[s]);
-                prefetch_seg(&self.net.segs[s]);
-            }
-            if k + PF_MID < n {
-                let s = ids[k + PF_MID] as usize;
-                if let Some(f) = self.lanes[s].front() {
-                    prefetch(f);
-                }
-                // what the lane's first vehicle reads beyond its lane: the movements' internal
-                // lanes (approach lanes) or the next lane, and their rear vehicles
-                let sg = &self.net.segs[s];
-                if sg.kind == SegKind::Approach {
-                    for &c in &sg.conn {
-                        if c != NONE {
-                            prefetch_seg(&self.net.segs[c as usize]);
-                            prefetch(&self.back[c as usize]);
-                        }
-                    }
-                } else if sg.next != NONE {
-                    prefetch_seg(&self.net.segs[sg.next as usize]);
-                    prefetch(&self.back[sg.next as usize]);
-                }
-            }
-            if k + PF_NEAR < n {
-                for &v in self.lanes[ids[k + PF_NEAR] as usize].iter().take(PF_VEH) {
-                    prefetch(&self.hot[v as usize]);
-                }
+            if self.pf {
+                self.prefetch_move(&ids, k);
             }
             halting += self.move_lane(ids[k] as usize);
         }
         self.act_ids = ids;
         halting
+    }
+
+    /// Prefetches for the update of lanes `ids[k..]`: the deque header and lane of the
+    /// `PF_FAR`-th, the front vehicle's id and what it reads beyond its lane of the `PF_MID`-th,
+    /// the vehicles' states of the `PF_NEAR`-th.
+    #[inline(always)]
+    fn prefetch_move(&self, ids: &[u32], k: usize) {
+        let n = ids.len();
+        if k + PF_FAR < n {
+            let s = ids[k + PF_FAR] as usize;
+            prefetch(&self.lanes[s]);
+            prefetch_seg(&self.net.segs[s]);
+        }
+        if k + PF_MID < n {
+            let s = ids[k + PF_MID] as usize;
+            if let Some(f) = self.lanes[s].front() {
+                prefetch(f);
+            }
+            // what the lane's first vehicle reads beyond its lane: the movements' internal
+            // lanes (approach lanes) or the next lane, and their rear vehicles
+            let sg = &self.net.segs[s];
+            if sg.kind == SegKind::Approach {
+                for &c in &sg.conn {
+                    if c != NONE {
+                        prefetch_seg(&self.net.segs[c as usize]);
+                        prefetch(&self.back[c as usize]);
+                    }
+                }
+            } else if sg.next != NONE {
+                prefetch_seg(&self.net.segs[sg.next as usize]);
+                prefetch(&self.back[sg.next as usize]);
+            }
+        }
+        if k + PF_NEAR < n {
+            for &v in self.lanes[ids[k + PF_NEAR] as usize].iter().take(PF_VEH) {
+                prefetch(&self.hot[v as usize]);
+            }
+        }
     }
 
     /// [`Sim::move_vehicles`] with phases A and B in parallel over chunks of active lanes. Each
@@ -1433,7 +1443,10 @@ impl<'a> Sim<'a> {
         let done = team.map_chunks(&lanes, CH, |_, ch| {
             let mut out = ChunkMoves::default();
             let mut steps = Vec::with_capacity(16);
-            for &s in ch {
+            for (k, &s) in ch.iter().enumerate() {
+                if me.pf {
+                    me.prefetch_move(ch, k);
+                }
                 steps.clear();
                 out.halting += me.plan_lane(s as usize, &mut steps);
                 me.apply_lane_shared(s as usize, &steps, &mut out);
