@@ -348,11 +348,15 @@
 //!
 //! Measured (idle 2-core machine, `/usr/bin/time -v grid_sim run --grid 54x53 --day
 //! --controller priority-pass --gamma 0.2 --tau 0.8 --seed 1 --format json [--threads 1]`): the
-//! 24 h in **175.3 s with 2 threads** (user 293 s) and 224.8 s with 1, against 334.5 / 394.0 s
+//! 24 h in **131.4 s with 2 threads** (user 210 s) and 165.4 s with 1, against 334.5 / 394.0 s
 //! with rayon before; the same JSON for 1 and 2 threads, the same figures as before (the first
-//! 9 h give the JSON of the code before, and `scripts/identity.sh` its 27 runs). The 60-s goal
-//! is not met: the sequential transfers and lane changes are about a quarter of the time, and
-//! the parallel pass scales 1.6x on two cores (its state reads miss the caches).
+//! 9 h give the JSON of the code before, and `scripts/identity.sh` its 27 runs). The parallel
+//! pass prefetches along its chunk's lanes as the sequential loop does, and the transfers
+//! prefetch a crossing vehicle's best turn one lane ahead. The 60-s goal is not met. Of the
+//! first 9 h on 2 threads (36.3 s), timed per phase: the parallel pass 15.5 s, the sequential
+//! transfers 6.0-6.7 s, the rear snapshots 3.5-4.1 s, signals 3.0-3.3 s, recording 2.0 s, lane
+//! changes 2.2 s, insertions 0.8 s. Tried and dropped: the rear snapshots written by the team
+//! through shared cells (slower: 5.0 s, and the pass after it too).
 //!
 //! ## No-pass figure and forecasts
 //!
