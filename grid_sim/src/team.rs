@@ -17,7 +17,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// How long a helper spins for the next phase before it sleeps.
+/// How long a helper waits for the next phase (spinning, then yielding) before it sleeps.
 pub const SPIN: Duration = Duration::from_millis(2);
 
 type Job = *const (dyn Fn() + Sync);
