@@ -403,15 +403,13 @@ struct Sim<'a> {
     veh_sec: f64,
     net_veh_sum: f64,
     state_changes: u64,
-    prev_s: Vec<u8>,
-    run_kind: Vec<Light>,
-    run_start: Vec<i64>,
+    /// Per-signal recording state ([`SigRec`]).
+    sig_rec: Vec<SigRec>,
     green_sum: f64,
     green_n: f64,
     red_sum: f64,
     red_n: f64,
     red_max: f64,
-    occ_since: Vec<i64>,
     red_occ_max: f64,
     vehicle_updates: u64,
     /// Routing tables per destination (computed on the first reroute towards it).
@@ -1154,81 +1152,115 @@ impl<'a> Sim<'a> {
         self.queue_ref_sum += self.on_approach as f64;
         self.veh_sec += (self.n_in_net + self.n_waiting) as f64;
         self.net_veh_sum += self.n_in_net as f64;
-        // signal statistics
+        // signal statistics: each signal's own state, then sums that are exact in any order
+        // (integer-valued), so the team's chunks give the sequential result
         let paper_bits = self.occ_bits_t == t;
-        for i in 0..self.ctl.len() {
-            let s = self.ctl[i].s;
-            if t != self.warmup && s == self.prev_s[i] {
-                // same signal state as in the last recorded second: no run ends, and the green
-                // phase's wait was closed then; only the waits of the other phases move on
-                let green = if s & 1 == 0 { (s / 2) as usize } else { 4 };
-                for p in 0..4usize {
-                    if p == green {
-                        continue;
+        let mut recs = std::mem::take(&mut self.sig_rec);
+        let me: &Sim = self;
+        let tally = match me.team.as_ref().filter(|_| me.par_signals) {
+            Some(team) => {
+                const CH: usize = 64;
+                team.map_chunks_mut(&mut recs, CH, |k, rs| {
+                    let mut ty = SigTally::default();
+                    for (j, r) in rs.iter_mut().enumerate() {
+                        me.record_signal(r, k * CH + j, t, paper_bits, &mut ty);
                     }
-                    let occ = if paper_bits {
-                        self.occ_bits[i] >> p & 1 != 0
-                    } else {
-                        self.occupied(i, p)
-                    };
-                    let j = i * 4 + p;
-                    if !occ {
-                        self.occ_since[j] = -1;
-                    } else if self.occ_since[j] < 0 {
-                        self.occ_since[j] = t;
-                    }
-                }
-                continue;
+                    ty
+                })
+                .into_iter()
+                .fold(SigTally::default(), SigTally::add)
             }
-            self.state_changes += 1;
-            self.prev_s[i] = s;
-            for p in 0..4u8 {
-                let k = self.light(i as u32, p);
-                let j = i * 4 + p as usize;
-                // longest wait of an occupied phase for its green (yellow counts as red)
-                if k == Light::G {
-                    if self.occ_since[j] >= 0 {
-                        let w = (t - self.occ_since[j]) as f64;
-                        if w > self.red_occ_max {
-                            self.red_occ_max = w;
-                        }
-                        self.occ_since[j] = -1;
-                    }
+            None => {
+                let mut ty = SigTally::default();
+                for (i, r) in recs.iter_mut().enumerate() {
+                    me.record_signal(r, i, t, paper_bits, &mut ty);
+                }
+                ty
+            }
+        };
+        self.sig_rec = recs;
+        self.state_changes += tally.state_changes;
+        self.green_sum += tally.green_sum;
+        self.green_n += tally.green_n;
+        self.red_sum += tally.red_sum;
+        self.red_n += tally.red_n;
+        self.red_max = self.red_max.max(tally.red_max);
+        self.red_occ_max = self.red_occ_max.max(tally.red_occ_max);
+    }
+
+    /// Signal `i`'s statistics in recorded second `t` (its recording state `r`, taken out of
+    /// `self.sig_rec`), added to `ty`.
+    fn record_signal(&self, r: &mut SigRec, i: usize, t: i64, paper_bits: bool, ty: &mut SigTally) {
+        let s = self.ctl[i].s;
+        if t != self.warmup && s == r.prev_s {
+            // same signal state as in the last recorded second: no run ends, and the green
+            // phase's wait was closed then; only the waits of the other phases move on
+            let green = if s & 1 == 0 { (s / 2) as usize } else { 4 };
+            for p in 0..4usize {
+                if p == green {
+                    continue;
+                }
+                let occ = if paper_bits {
+                    self.occ_bits[i] >> p & 1 != 0
                 } else {
-                    let occ = if self.occ_bits_t == t {
-                        self.occ_bits[i] >> p & 1 != 0
-                    } else {
-                        self.occupied(i, p as usize)
-                    };
-                    if !occ {
-                        self.occ_since[j] = -1;
-                    } else if self.occ_since[j] < 0 {
-                        self.occ_since[j] = t;
-                    }
+                    self.occupied(i, p)
+                };
+                if !occ {
+                    r.occ_since[p] = -1;
+                } else if r.occ_since[p] < 0 {
+                    r.occ_since[p] = t;
                 }
-                if t == self.warmup {
-                    self.run_kind[j] = k;
-                    self.run_start[j] = t;
-                } else if k != self.run_kind[j] {
-                    let len = (t - self.run_start[j]) as f64;
-                    let w = LINKS_PER_PHASE[p as usize];
-                    match self.run_kind[j] {
-                        Light::G => {
-                            self.green_sum += w * len;
-                            self.green_n += w;
-                        }
-                        Light::R => {
-                            self.red_sum += w * len;
-                            self.red_n += w;
-                            if len > self.red_max {
-                                self.red_max = len;
-                            }
-                        }
-                        Light::Y => {}
+            }
+            return;
+        }
+        ty.state_changes += 1;
+        r.prev_s = s;
+        for p in 0..4u8 {
+            let k = self.light(i as u32, p);
+            let j = p as usize;
+            // longest wait of an occupied phase for its green (yellow counts as red)
+            if k == Light::G {
+                if r.occ_since[j] >= 0 {
+                    let w = (t - r.occ_since[j]) as f64;
+                    if w > ty.red_occ_max {
+                        ty.red_occ_max = w;
                     }
-                    self.run_kind[j] = k;
-                    self.run_start[j] = t;
+                    r.occ_since[j] = -1;
                 }
+            } else {
+                let occ = if paper_bits {
+                    self.occ_bits[i] >> p & 1 != 0
+                } else {
+                    self.occupied(i, p as usize)
+                };
+                if !occ {
+                    r.occ_since[j] = -1;
+                } else if r.occ_since[j] < 0 {
+                    r.occ_since[j] = t;
+                }
+            }
+            if t == self.warmup {
+                r.run_kind[j] = k;
+                r.run_start[j] = t;
+            } else if k != r.run_kind[j] {
+                let len = (t - r.run_start[j]) as f64;
+                let w = LINKS_PER_PHASE[p as usize];
+                match r.run_kind[j] {
+                    Light::G => {
+                        ty.green_sum += w * len;
+                        ty.green_n += w;
+                    }
+                    Light::R => {
+                        ty.red_sum += w * len;
+                        ty.red_n += w;
+                        if len > ty.red_max {
+                            ty.red_max = len;
+                        }
+                    }
+                    Light::Y => {}
+                }
+                r.run_kind[j] = k;
+                r.run_start[j] = t;
             }
         }
     }
@@ -2437,6 +2469,44 @@ fn krauss(u: f64, sp: f64, vmax: f64) -> f64 {
     vmin.max(vd.max(0.0))
 }
 
+/// A signal's recording state: its displayed state in the last recorded second, and per phase the
+/// kind and start of the current run of one light and since when the phase has been occupied
+/// without green (-1: not).
+#[derive(Clone)]
+struct SigRec {
+    prev_s: u8,
+    run_kind: [Light; 4],
+    run_start: [i64; 4],
+    occ_since: [i64; 4],
+}
+
+/// Sums and maxima of the signals' statistics over some signals in one second (the sums are of
+/// integers: link weights times whole seconds).
+#[derive(Default)]
+struct SigTally {
+    state_changes: u64,
+    green_sum: f64,
+    green_n: f64,
+    red_sum: f64,
+    red_n: f64,
+    red_max: f64,
+    red_occ_max: f64,
+}
+
+impl SigTally {
+    fn add(self, o: SigTally) -> SigTally {
+        SigTally {
+            state_changes: self.state_changes + o.state_changes,
+            green_sum: self.green_sum + o.green_sum,
+            green_n: self.green_n + o.green_n,
+            red_sum: self.red_sum + o.red_sum,
+            red_n: self.red_n + o.red_n,
+            red_max: self.red_max.max(o.red_max),
+            red_occ_max: self.red_occ_max.max(o.red_occ_max),
+        }
+    }
+}
+
 /// What one chunk of [`Sim::move_vehicles_par`] hands back, in lane order.
 #[derive(Default)]
 struct ChunkMoves {
@@ -2866,15 +2936,20 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         veh_sec: 0.0,
         net_veh_sum: 0.0,
         state_changes: 0,
-        prev_s: vec![0; n_sig],
-        run_kind: vec![Light::R; n_sig * 4],
-        run_start: vec![0; n_sig * 4],
+        sig_rec: vec![
+            SigRec {
+                prev_s: 0,
+                run_kind: [Light::R; 4],
+                run_start: [0; 4],
+                occ_since: [-1; 4],
+            };
+            n_sig
+        ],
         green_sum: 0.0,
         green_n: 0.0,
         red_sum: 0.0,
         red_n: 0.0,
         red_max: 0.0,
-        occ_since: vec![-1; n_sig * 4],
         red_occ_max: 0.0,
         vehicle_updates: 0,
         detour_tables: vec![DestTable::default(); net.entrances.len()],
