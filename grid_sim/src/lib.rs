@@ -348,14 +348,16 @@
 //!
 //! Measured (idle 2-core machine, `/usr/bin/time -v grid_sim run --grid 54x53 --day
 //! --controller priority-pass --gamma 0.2 --tau 0.8 --seed 1 --format json [--threads 1]`): the
-//! 24 h in **131.4 s with 2 threads** (user 210 s) and 165.4 s with 1, against 334.5 / 394.0 s
-//! with rayon before; the same JSON for 1 and 2 threads, the same figures as before (the first
+//! 24 h in **139.1-144.9 s with 2 threads** (user 223-231 s) and 188.3 s with 1 at fe8c605,
+//! against 334.5 / 394.0 s with rayon before (the machine drifts by the hour: ee9f8eb took
+//! 131.4 / 165.4 s at one hour and 146.4 s on 2 threads beside the fe8c605 runs); the same JSON for 1 and 2 threads, the same figures as before (the first
 //! 9 h give the JSON of the code before, and `scripts/identity.sh` its 27 runs). The parallel
 //! pass prefetches along its chunk's lanes as the sequential loop does, and the transfers
 //! prefetch a crossing vehicle's best turn one lane ahead. The 60-s goal is not met. Of the
-//! first 9 h on 2 threads (36.3 s), timed per phase: the parallel pass 15.5 s, the sequential
-//! transfers 6.0-6.7 s, the rear snapshots 3.5-4.1 s, signals 3.0-3.3 s, recording 2.0 s, lane
-//! changes 2.2 s, insertions 0.8 s. Tried and dropped: the rear snapshots written by the team
+//! first 9 h on 2 threads (36.3-36.9 s), timed per phase: the parallel pass 15.5-16.4 s, the
+//! sequential transfers 6.0-7.5 s, the rear snapshots 3.5-4.2 s, signals 3.0-3.4 s, recording
+//! 1.3 s (the signals' statistics per chunk on the team: integer-valued sums, the same in any
+//! order), lane changes 2.2-2.4 s, insertions 0.8 s. Tried and dropped: the rear snapshots written by the team
 //! through shared cells (slower: 5.0 s, and the pass after it too).
 //!
 //! ## No-pass figure and forecasts
