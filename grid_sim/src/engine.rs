@@ -402,15 +402,9 @@ struct Sim<'a> {
     queue_halt_sum: f64,
     veh_sec: f64,
     net_veh_sum: f64,
-    state_changes: u64,
-    /// Per-signal recording state ([`SigRec`]).
+    /// Per-signal recording state ([`SigRec`]) and the signals' statistics so far.
     sig_rec: Vec<SigRec>,
-    green_sum: f64,
-    green_n: f64,
-    red_sum: f64,
-    red_n: f64,
-    red_max: f64,
-    red_occ_max: f64,
+    sig_tally: SigTally,
     vehicle_updates: u64,
     /// Routing tables per destination (computed on the first reroute towards it).
     detour_tables: Vec<DestTable>,
@@ -1179,13 +1173,7 @@ impl<'a> Sim<'a> {
             }
         };
         self.sig_rec = recs;
-        self.state_changes += tally.state_changes;
-        self.green_sum += tally.green_sum;
-        self.green_n += tally.green_n;
-        self.red_sum += tally.red_sum;
-        self.red_n += tally.red_n;
-        self.red_max = self.red_max.max(tally.red_max);
-        self.red_occ_max = self.red_occ_max.max(tally.red_occ_max);
+        self.sig_tally = std::mem::take(&mut self.sig_tally).add(tally);
     }
 
     /// Signal `i`'s statistics in recorded second `t` (its recording state `r`, taken out of
@@ -2480,8 +2468,8 @@ struct SigRec {
     occ_since: [i64; 4],
 }
 
-/// Sums and maxima of the signals' statistics over some signals in one second (the sums are of
-/// integers: link weights times whole seconds).
+/// Sums and maxima of the signals' statistics, over some signals in one second or over the run so
+/// far (the sums are of integers: link weights times whole seconds).
 #[derive(Default)]
 struct SigTally {
     state_changes: u64,
@@ -2935,7 +2923,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         queue_halt_sum: 0.0,
         veh_sec: 0.0,
         net_veh_sum: 0.0,
-        state_changes: 0,
         sig_rec: vec![
             SigRec {
                 prev_s: 0,
@@ -2945,12 +2932,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
             };
             n_sig
         ],
-        green_sum: 0.0,
-        green_n: 0.0,
-        red_sum: 0.0,
-        red_n: 0.0,
-        red_max: 0.0,
-        red_occ_max: 0.0,
+        sig_tally: SigTally::default(),
         vehicle_updates: 0,
         detour_tables: vec![DestTable::default(); net.entrances.len()],
         wrong_lane_timeout: cfg
@@ -3354,13 +3336,13 @@ fn assemble_metrics(
         completion_rate,
         mean_queue_veh,
         total_travel_time_s,
-        phase_switches_per_intersection_h: sim.state_changes as f64
+        phase_switches_per_intersection_h: sim.sig_tally.state_changes as f64
             / net.n_signals() as f64
             / t_rec_h,
-        mean_green_s: ratio(sim.green_sum, sim.green_n),
-        mean_red_s: ratio(sim.red_sum, sim.red_n),
-        max_red_s: sim.red_max,
-        max_red_occupied_s: sim.red_occ_max,
+        mean_green_s: ratio(sim.sig_tally.green_sum, sim.sig_tally.green_n),
+        mean_red_s: ratio(sim.sig_tally.red_sum, sim.sig_tally.red_n),
+        max_red_s: sim.sig_tally.red_max,
+        max_red_occupied_s: sim.sig_tally.red_occ_max,
         vehicles_spawned: nv as f64,
         vehicles_completed: n_done as f64,
         completed_entitled: n_e as f64,

@@ -82,10 +82,6 @@ impl Team {
         }
     }
 
-    pub fn threads(&self) -> usize {
-        self.threads
-    }
-
     /// Run `f` on the caller and on every helper that joins before the caller's own call
     /// returns, then wait for the helpers inside it. `f` must claim its work (a shared counter),
     /// so that the caller alone does it all if no helper comes (a busy machine: the caller never
