@@ -135,7 +135,7 @@ async fn insert_header(
     reference: Option<&str>,
     now: DateTime<Utc>,
 ) -> Result<Uuid, sqlx::Error> {
-    let tx_id = Uuid::new_v4();
+    let tx_id = Uuid::now_v7();
     sqlx::query("INSERT INTO ledger_transactions (id, kind, memo, reference, created_at) VALUES ($1, $2, $3, $4, $5)")
         .bind(tx_id)
         .bind(kind.as_str())

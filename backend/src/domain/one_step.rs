@@ -310,8 +310,8 @@ async fn run(
     let starts: Vec<DateTime<Utc>> = batch.iter().map(|b| b.start.at()).collect();
     let maxes: Vec<i64> = batch.iter().map(|b| b.max_price_cents).collect();
     let keys: Vec<&str> = batch.iter().map(|b| b.key.as_str()).collect();
-    let txs: Vec<Uuid> = batch.iter().map(|_| Uuid::new_v4()).collect();
-    let passes: Vec<Uuid> = batch.iter().map(|_| Uuid::new_v4()).collect();
+    let txs: Vec<Uuid> = batch.iter().map(|_| Uuid::now_v7()).collect();
+    let passes: Vec<Uuid> = batch.iter().map(|_| Uuid::now_v7()).collect();
     let hashes: Vec<Vec<u8>> = batch.iter().map(Buy::request_hash).collect();
     let rows: Vec<Row> = sqlx::query_as(BUY_SQL)
         .bind(&users)

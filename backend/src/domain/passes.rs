@@ -301,13 +301,14 @@ WITH r AS MATERIALIZED (
     FROM debit WHERE accounts.user_id = debit.user_id AND accounts.kind = 'driver_wallet'
     RETURNING accounts.id, accounts.user_id
 ), e AS (
-    -- Two entries per purchase, summing to zero; were a wallet missing, the deferred balance
-    -- trigger would refuse the commit.
+    -- Two entries per purchase, summing to zero, side by side (the deferred balance check then
+    -- sums each transaction once). Were a wallet missing, its entry's account would be NULL and
+    -- the statement refused (NOT NULL).
     INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
-    SELECT ok.tx_id, w.id, -ok.price_cents FROM ok JOIN w ON w.user_id = ok.user_id WHERE ok.price_cents > 0
-    UNION ALL
-    SELECT ok.tx_id, a.id, ok.price_cents FROM ok, accounts a
-    WHERE a.kind = 'city_revenue' AND a.user_id IS NULL AND ok.price_cents > 0
+    SELECT ok.tx_id, x.account_id, x.amount FROM ok LEFT JOIN w ON w.user_id = ok.user_id
+    CROSS JOIN LATERAL (VALUES (1, w.id, -ok.price_cents), (2, (SELECT a.id FROM accounts a WHERE a.kind = 'city_revenue' AND a.user_id IS NULL), ok.price_cents)) x(n, account_id, amount)
+    WHERE ok.price_cents > 0
+    ORDER BY ok.tx_id, x.n
 ), p AS (
     INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, discount_cents, status, quote_id, purchase_transaction, created_at, level)
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
@@ -428,8 +429,8 @@ async fn run_purchases(
     let quotes: Vec<Uuid> = orders.iter().map(|o| o.quote_id).collect();
     let users: Vec<Uuid> = orders.iter().map(|o| o.user_id).collect();
     let keys: Vec<&str> = orders.iter().map(|o| o.key.as_str()).collect();
-    let txs: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
-    let passes: Vec<Uuid> = orders.iter().map(|_| Uuid::new_v4()).collect();
+    let txs: Vec<Uuid> = orders.iter().map(|_| Uuid::now_v7()).collect();
+    let passes: Vec<Uuid> = orders.iter().map(|_| Uuid::now_v7()).collect();
     let hashes: Vec<Vec<u8>> = orders.iter().map(|o| request_hash(o.quote_id)).collect();
     let rows: Vec<(Uuid, serde_json::Value)> = sqlx::query_as(PURCHASE_SQL)
         .bind(&quotes)

@@ -132,7 +132,7 @@ pub async fn hold_many(
     let expires_at = now + Duration::seconds(ttl_s);
     let vehicles: Vec<Uuid> = requests.iter().map(|r| r.1).collect();
     let users: Vec<Uuid> = requests.iter().map(|r| r.0).collect();
-    let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::new_v4()).collect();
+    let ids: Vec<Uuid> = requests.iter().map(|_| Uuid::now_v7()).collect();
     let rows: Vec<(i64, String, i64, i64, String)> = sqlx::query_as(QUOTE_SQL)
         .bind(&vehicles)
         .bind(&users)
@@ -288,7 +288,7 @@ async fn create_standard_quote(pool: &PgPool, h: Held) -> Result<Quote, QuoteErr
         now,
         expires_at,
     } = h;
-    let id = Uuid::new_v4();
+    let id = Uuid::now_v7();
     let mut tx = pool.begin().await?;
     // The vehicle, whether its plate already holds a pass for the slot, and its open quote.
     let (plate, released) =
@@ -412,7 +412,7 @@ async fn create_level_quote(pool: &PgPool, h: Held, level: u8) -> Result<Quote, 
         now,
         expires_at,
     } = h;
-    let id = Uuid::new_v4();
+    let id = Uuid::now_v7();
     let mut tx = pool.begin().await?;
     let (plate, released) =
         vehicle_and_replaced_quote(&mut tx, user_id, vehicle_id, &zone, start).await?;

@@ -118,7 +118,7 @@ pub async fn settle_slot(
     }
     let owners = verified_owners(&mut tx, &sales.plates).await?;
     let rebates = assign_rebates(&sales.plates, &split.shares, &owners);
-    let id = Uuid::new_v4();
+    let id = Uuid::now_v7();
     let row = SettlementRow {
         id,
         zone,
@@ -494,8 +494,8 @@ async fn insert_rebates(
     let r_amounts: Vec<i64> = rows.iter().map(|r| r.amount_cents).collect();
     let r_status: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
     sqlx::query(
-        "INSERT INTO rebates (id, settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
-         SELECT gen_random_uuid(), $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
+        "INSERT INTO rebates (settlement_id, plate, user_id, amount_cents, status, created_at, resolved_at)
+         SELECT $1, t.plate, t.user_id, t.amount, t.status, $6, CASE WHEN t.status = 'paid' THEN $6 END
          FROM UNNEST($2::text[], $3::uuid[], $4::bigint[], $5::text[]) AS t(plate, user_id, amount, status)",
     )
     .bind(settlement_id)
@@ -532,6 +532,12 @@ pub async fn settle_due(pool: &PgPool, now: DateTime<Utc>) -> Result<usize, Sett
     Ok(n)
 }
 
+/// The keys (settlement, plate) of locked rebate rows `(settlement_id, plate, amount)`, as two
+/// arrays for `UNNEST`.
+fn rebate_keys(rows: &[(Uuid, String, i64)]) -> (Vec<Uuid>, Vec<&str>) {
+    rows.iter().map(|r| (r.0, r.1.as_str())).unzip()
+}
+
 /// Pay a newly verified plate's held rebates of the last 90 days (inside the verification's
 /// transaction).
 pub async fn claim_unclaimed(
@@ -540,12 +546,12 @@ pub async fn claim_unclaimed(
     plate: &Plate,
     now: DateTime<Utc>,
 ) -> Result<i64, LedgerError> {
-    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
+    let rows = sqlx::query_as::<_, (Uuid, String, i64)>("SELECT settlement_id, plate, amount_cents FROM rebates WHERE plate = $1 AND status = 'unclaimed' AND created_at > $2 FOR UPDATE")
         .bind(plate.as_str())
         .bind(now - Duration::days(UNCLAIMED_DAYS))
         .fetch_all(&mut *conn)
         .await?;
-    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
+    let total: i64 = rows.iter().map(|r| r.2).sum();
     if rows.is_empty() {
         return Ok(0);
     }
@@ -563,11 +569,13 @@ pub async fn claim_unclaimed(
         )
         .await?;
     }
-    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
+    let (settlements, plates) = rebate_keys(&rows);
     sqlx::query(
-        "UPDATE rebates SET status = 'claimed', user_id = $2, resolved_at = $3 WHERE id = ANY($1)",
+        "UPDATE rebates SET status = 'claimed', user_id = $3, resolved_at = $4
+         FROM UNNEST($1::uuid[], $2::text[]) AS k(s, p) WHERE rebates.settlement_id = k.s AND rebates.plate = k.p",
     )
-    .bind(&ids)
+    .bind(&settlements)
+    .bind(&plates)
     .bind(user_id)
     .bind(now)
     .execute(&mut *conn)
@@ -578,11 +586,11 @@ pub async fn claim_unclaimed(
 /// Unclaimed rebates older than 90 days (at `now`) revert to the city.
 pub async fn expire_unclaimed(pool: &PgPool, now: DateTime<Utc>) -> Result<i64, LedgerError> {
     let mut tx = pool.begin().await?;
-    let rows = sqlx::query_as::<_, (Uuid, i64)>("SELECT id, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
+    let rows = sqlx::query_as::<_, (Uuid, String, i64)>("SELECT settlement_id, plate, amount_cents FROM rebates WHERE status = 'unclaimed' AND created_at <= $1 FOR UPDATE SKIP LOCKED").bind(now - Duration::days(UNCLAIMED_DAYS)).fetch_all(&mut *tx).await?;
     if rows.is_empty() {
         return Ok(0);
     }
-    let total: i64 = rows.iter().map(|&(_, amount)| amount).sum();
+    let total: i64 = rows.iter().map(|r| r.2).sum();
     if total > 0 {
         ledger::post(
             &mut tx,
@@ -597,10 +605,14 @@ pub async fn expire_unclaimed(pool: &PgPool, now: DateTime<Utc>) -> Result<i64, 
         )
         .await?;
     }
-    let ids: Vec<Uuid> = rows.iter().map(|&(id, _)| id).collect();
-    sqlx::query("UPDATE rebates SET status = 'expired', resolved_at = $2 WHERE id = ANY($1)")
-        .bind(&ids)
-        .bind(now)
+    let (settlements, plates) = rebate_keys(&rows);
+    sqlx::query(
+        "UPDATE rebates SET status = 'expired', resolved_at = $3
+         FROM UNNEST($1::uuid[], $2::text[]) AS k(s, p) WHERE rebates.settlement_id = k.s AND rebates.plate = k.p",
+    )
+    .bind(&settlements)
+    .bind(&plates)
+    .bind(now)
         .execute(&mut *tx)
         .await?;
     tx.commit().await?;
