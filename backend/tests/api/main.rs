@@ -14,5 +14,6 @@ mod private_cluster;
 pub mod purchases;
 mod routes;
 mod simulation_page;
+mod statement_checks;
 mod tiers;
 mod trust;

@@ -1,0 +1,210 @@
+//! The foreign keys that the database checks once per statement (migrations 0016 and 0017:
+//! detections -> zones, ledger entries -> transactions and accounts, rebates -> settlements and
+//! users). Whatever code writes, the database refuses what the per-row foreign keys refused,
+//! with their SQLSTATE (23503) and constraint names, and a refused statement leaves nothing.
+
+use crate::helpers::*;
+use backend::domain::Role;
+use uuid::Uuid;
+
+/// The SQLSTATE and constraint name of a refused statement.
+fn refusal(r: Result<sqlx::postgres::PgQueryResult, sqlx::Error>) -> (String, Option<String>) {
+    let err = r.expect_err("the statement should be refused");
+    let db = err.as_database_error().expect("a database error");
+    (
+        db.code().unwrap().to_string(),
+        db.constraint().map(str::to_string),
+    )
+}
+
+fn fk(name: &str) -> (String, Option<String>) {
+    ("23503".to_string(), Some(name.to_string()))
+}
+
+#[tokio::test]
+async fn detections_name_existing_zones() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let insert = "INSERT INTO detections (plate, zone, slot_start, seen_at, received_at)
+                  SELECT p, z, date_trunc('hour', now()), now(), now()
+                  FROM UNNEST($1::text[], $2::text[]) AS u(p, z)";
+    let pool = &app.state.pool;
+    // One row of an unknown zone refuses the whole statement.
+    let r = sqlx::query(insert)
+        .bind(vec!["AAA111", "BBB222"])
+        .bind(vec!["Z1", "Z9"])
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("detections_zone_fkey"));
+    assert_eq!(app.count("SELECT count(*) FROM detections").await, 0);
+    sqlx::query(insert)
+        .bind(vec!["AAA111", "BBB222"])
+        .bind(vec!["Z1", "Z1"])
+        .execute(pool)
+        .await
+        .unwrap();
+    assert_eq!(app.count("SELECT count(*) FROM detections").await, 2);
+    // A zone with detections can be neither deleted nor renamed.
+    for sql in [
+        "DELETE FROM zones WHERE code = 'Z1'",
+        "UPDATE zones SET code = 'Z7' WHERE code = 'Z1'",
+    ] {
+        let r = sqlx::query(sql).execute(pool).await;
+        assert_eq!(refusal(r), fk("detections_zone_fkey"), "{sql}");
+    }
+    assert_eq!(
+        app.count("SELECT count(*) FROM zones WHERE code = 'Z1'")
+            .await,
+        1
+    );
+}
+
+#[tokio::test]
+async fn ledger_entries_name_existing_transactions_and_accounts_and_accounts_stay() {
+    let app = spawn_app().await;
+    let (_, user) = app.quick_user(Role::Driver).await;
+    let pool = &app.state.pool;
+    let wallet: Uuid = sqlx::query_scalar("SELECT id FROM accounts WHERE user_id = $1")
+        .bind(user)
+        .fetch_one(pool)
+        .await
+        .unwrap();
+    let header = "INSERT INTO ledger_transactions (id, kind, memo, created_at) VALUES ($1, 'top_up', 'test', now())";
+    let entries = "INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
+                   SELECT $1, a, x FROM UNNEST($2::uuid[], $3::bigint[]) AS u(a, x)";
+    let before = app.count("SELECT count(*) FROM ledger_entries").await;
+    // An entry of a transaction that does not exist.
+    let r = sqlx::query(entries)
+        .bind(Uuid::now_v7())
+        .bind(vec![wallet, wallet])
+        .bind(vec![5i64, -5])
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("ledger_entries_transaction_id_fkey"));
+    // An entry of an account that does not exist, beside one that does: nothing is written.
+    let mut tx = pool.begin().await.unwrap();
+    let t = Uuid::now_v7();
+    sqlx::query(header).bind(t).execute(&mut *tx).await.unwrap();
+    let r = sqlx::query(entries)
+        .bind(t)
+        .bind(vec![wallet, Uuid::now_v7()])
+        .bind(vec![5i64, -5])
+        .execute(&mut *tx)
+        .await;
+    assert_eq!(refusal(r), fk("ledger_entries_account_id_fkey"));
+    drop(tx);
+    assert_eq!(
+        app.count("SELECT count(*) FROM ledger_entries").await,
+        before
+    );
+    // Accounts are never deleted nor re-keyed, with or without entries.
+    for sql in [
+        "DELETE FROM accounts WHERE id = $1",
+        "UPDATE accounts SET id = gen_random_uuid() WHERE id = $1",
+    ] {
+        let r = sqlx::query(sql).bind(wallet).execute(pool).await;
+        assert_eq!(refusal(r), fk("ledger_entries_account_id_fkey"), "{sql}");
+    }
+    // Nor truncated (a foreign key refused that too): the wallet is still there.
+    let r = sqlx::query("TRUNCATE accounts").execute(pool).await;
+    assert_eq!(refusal(r).0, "23503");
+    // With the ledger (which passes still reference by a foreign key: 0A000).
+    let r = sqlx::query("TRUNCATE ledger_transactions, ledger_entries, accounts")
+        .execute(pool)
+        .await;
+    assert!(r.is_err(), "the ledger should not be truncated");
+    assert_eq!(
+        app.count(&format!(
+            "SELECT count(*) FROM accounts WHERE id = '{wallet}'"
+        ))
+        .await,
+        1
+    );
+    let (audit_unbalanced, audit_off) = app.ledger_audit().await;
+    assert_eq!((audit_unbalanced, audit_off), (0, 0));
+}
+
+#[tokio::test]
+async fn rebates_name_existing_settlements_and_users() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let start = hour_from_now(&app, 1);
+    app.slot(&admin, "Z1", start, 100, 10).await;
+    let (_, user) = app.quick_user(Role::Driver).await;
+    let pool = &app.state.pool;
+    let settlement = Uuid::now_v7();
+    sqlx::query(
+        "INSERT INTO settlements (id, zone, start_at, revenue_cents, passes, city_share, city_cents, pool_cents,
+             non_entitled_vehicles, rebate_min_cents, rebate_max_cents, paid_cents, unclaimed_cents, note, settled_by, created_at)
+         VALUES ($1, 'Z1', $2, 0, 0, 0.1, 0, 0, 0, 0, 0, 0, 0, '', 'test', now())",
+    )
+    .bind(settlement)
+    .bind(start)
+    .execute(pool)
+    .await
+    .unwrap();
+    let insert =
+        "INSERT INTO rebates (settlement_id, plate, user_id, amount_cents, status, created_at)
+                  SELECT s, p, u, 1, CASE WHEN u IS NULL THEN 'unclaimed' ELSE 'paid' END, now()
+                  FROM UNNEST($1::uuid[], $2::text[], $3::uuid[]) AS t(s, p, u)";
+    // A settlement that does not exist; a user that does not exist; both beside good rows.
+    let r = sqlx::query(insert)
+        .bind(vec![settlement, Uuid::now_v7()])
+        .bind(vec!["AAA111", "BBB222"])
+        .bind(vec![Some(user), None])
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("rebates_settlement_id_fkey"));
+    let r = sqlx::query(insert)
+        .bind(vec![settlement, settlement])
+        .bind(vec!["AAA111", "BBB222"])
+        .bind(vec![Some(user), Some(Uuid::now_v7())])
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
+    assert_eq!(app.count("SELECT count(*) FROM rebates").await, 0);
+    // Good rows go in, an unclaimed one (no user) among them.
+    sqlx::query(insert)
+        .bind(vec![settlement, settlement])
+        .bind(vec!["AAA111", "BBB222"])
+        .bind(vec![Some(user), None])
+        .execute(pool)
+        .await
+        .unwrap();
+    assert_eq!(app.count("SELECT count(*) FROM rebates").await, 2);
+    // Claimed later: by a user who exists, never by one who does not.
+    let claim = "UPDATE rebates SET user_id = $1, status = 'claimed' WHERE plate = 'BBB222'";
+    let r = sqlx::query(claim).bind(Uuid::now_v7()).execute(pool).await;
+    assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
+    sqlx::query(claim).bind(user).execute(pool).await.unwrap();
+    // Parents with rebates can be neither deleted nor re-keyed.
+    for (sql, name) in [
+        (
+            "DELETE FROM settlements WHERE id = $1",
+            "rebates_settlement_id_fkey",
+        ),
+        (
+            "UPDATE settlements SET id = gen_random_uuid() WHERE id = $1",
+            "rebates_settlement_id_fkey",
+        ),
+    ] {
+        let r = sqlx::query(sql).bind(settlement).execute(pool).await;
+        assert_eq!(refusal(r), fk(name), "{sql}");
+    }
+    for sql in [
+        "DELETE FROM users WHERE id = $1",
+        "UPDATE users SET id = gen_random_uuid() WHERE id = $1",
+    ] {
+        let r = sqlx::query(sql).bind(user).execute(pool).await;
+        assert_eq!(refusal(r), fk("rebates_user_id_fkey"), "{sql}");
+    }
+    let r = sqlx::query("TRUNCATE settlements").execute(pool).await;
+    assert_eq!(refusal(r).0, "23503");
+    assert_eq!(
+        app.count("SELECT count(*) FROM rebates WHERE user_id IS NOT NULL")
+            .await,
+        2
+    );
+}
