@@ -96,21 +96,30 @@ pub enum Outcome {
     Refused(Refusal),
 }
 
-/// The stored response body of each pass a purchase statement made: the CTE `body` over the
-/// inserted rows `p` (the fields [`crate::domain::passes::Pass`] serializes). One text for the one-step
-/// statement here and the quote purchase's (`passes`), so both store the same receipt.
-macro_rules! pass_body_cte {
-    () => {
-        "body AS (
-    SELECT p.id, jsonb_build_object('id', p.id, 'vehicle_id', p.vehicle_id, 'plate', p.plate, 'zone', p.zone,
-                                    'start', p.start_at, 'end', p.end_at, 'price_cents', p.price_cents,
-                                    'status', p.status, 'created_at', p.created_at, 'cancelled_at', p.cancelled_at,
-                                    'level', p.level, 'discount_cents', p.discount_cents) AS b
-    FROM p
-)"
+/// The stored response body of a pass a purchase statement makes, built from the values its
+/// `INSERT INTO passes` writes (the CTE row `ok`: `pass_id`, `vehicle_id`, `plate`, `zone`,
+/// `start_at`, `price_cents`, `discount_cents`; `$now` the statement's time, `$level` the pass's
+/// level), with the
+/// fields [`crate::domain::passes::Pass`] serializes. One text for the one-step statement here and
+/// the quote purchase's (`passes`), so both store the same receipt. Built from the row being
+/// inserted, not joined back from the insert's `RETURNING`: a join of two CTEs is planned for one
+/// row each, as a nested loop, which made every batch quadratic (47,000 comparisons for a batch
+/// of 217 purchases).
+macro_rules! pass_body {
+    ($now:literal, $level:literal) => {
+        concat!(
+            "jsonb_build_object('id', ok.pass_id, 'vehicle_id', ok.vehicle_id, 'plate', ok.plate, 'zone', ok.zone,
+                   'start', ok.start_at, 'end', ok.start_at + interval '1 hour', 'price_cents', ok.price_cents,
+                   'status', 'active'::text, 'created_at', ",
+            $now,
+            "::timestamptz, 'cancelled_at', NULL::timestamptz,
+                   'level', ",
+            $level,
+            "::smallint, 'discount_cents', ok.discount_cents)"
+        )
     };
 }
-pub(crate) use pass_body_cte;
+pub(crate) use pass_body;
 
 /// The statement of a batch. `$1` users, `$2` vehicles, `$3` zones, `$4` starts, `$5` maximum
 /// prices, `$6` Idempotency-Keys, `$7` ledger transaction ids, `$8` pass ids, `$9` request hashes,
@@ -194,11 +203,14 @@ WITH r AS (
         SELECT g.plate FROM granted_levels(j.zone, j.start_at) g WHERE g.plate = j.plate
         LIMIT 1
     ) ent ON true
+), ranked AS (
+    -- Each request marked made or not: the first `room` requests of a slot without a refusal.
+    SELECT c.*, (c.refusal IS NULL AND c.rank <= c.room) AS made FROM (
+        SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at, c.refusal IS NULL ORDER BY c.ord) AS rank
+        FROM c
+    ) c
 ), ok AS (
-    SELECT * FROM (
-        SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at ORDER BY c.ord) AS rank
-        FROM c WHERE c.refusal IS NULL
-    ) ranked WHERE rank <= room
+    SELECT ok.*, ", pass_body!("$10", "1"), " AS b FROM ranked ok WHERE ok.made
 ), n AS (
     SELECT zone, start_at, count(*)::int AS n FROM ok GROUP BY zone, start_at
 ), s AS (
@@ -227,17 +239,16 @@ WITH r AS (
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
            ok.price_cents, ok.discount_cents, 'active', NULL, ok.tx_id, $10, 1
     FROM ok
-    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents
-),
-", pass_body_cte!(), ",
- k AS (
+), k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
-    SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $10 FROM ok JOIN body ON body.id = ok.pass_id
+    SELECT ok.user_id, ok.key, ok.request_hash, 201, ok.b, $10 FROM ok
 )
-SELECT c.ord, coalesce(CASE WHEN body.b IS NOT NULL THEN 'made' END, c.refusal, 'sold_out') AS outcome,
-       c.plate, c.price_cents, body.b, c.stored_hash, c.stored_status, c.stored_body
-FROM c LEFT JOIN body ON body.id = c.pass_id
-ORDER BY c.ord");
+-- Every request's answer from `ranked` itself (no join back to the inserts, see pass_body!).
+SELECT ok.ord, coalesce(CASE WHEN ok.made THEN 'made' END, ok.refusal, 'sold_out') AS outcome,
+       ok.plate, ok.price_cents, CASE WHEN ok.made THEN ", pass_body!("$10", "1"), " END AS b,
+       ok.stored_hash, ok.stored_status, ok.stored_body
+FROM ranked ok
+ORDER BY ok.ord");
 
 type Row = (
     i64,

@@ -299,14 +299,15 @@ WITH r AS MATERIALIZED (
     -- The wallets' cached balances (CHECK wallet_not_negative is the overdraft guard).
     UPDATE accounts SET balance = balance - debit.amount
     FROM debit WHERE accounts.user_id = debit.user_id AND accounts.kind = 'driver_wallet'
-    RETURNING accounts.id, accounts.user_id
 ), e AS (
     -- Two entries per purchase, summing to zero, side by side (the deferred balance check then
-    -- sums each transaction once). Were a wallet missing, its entry's account would be NULL and
-    -- the statement refused (NOT NULL).
+    -- sums each transaction once). Each wallet found by its key (not by joining `w`: a join of
+    -- two CTEs is planned as a nested loop, quadratic in the batch). Were a wallet missing, its
+    -- entry's account would be NULL and the statement refused (NOT NULL).
     INSERT INTO ledger_entries (transaction_id, account_id, amount_cents)
-    SELECT ok.tx_id, x.account_id, x.amount FROM ok LEFT JOIN w ON w.user_id = ok.user_id
-    CROSS JOIN LATERAL (VALUES (1, w.id, -ok.price_cents), (2, (SELECT a.id FROM accounts a WHERE a.kind = 'city_revenue' AND a.user_id IS NULL), ok.price_cents)) x(n, account_id, amount)
+    SELECT ok.tx_id, x.account_id, x.amount FROM ok
+    CROSS JOIN LATERAL (VALUES (1, (SELECT a.id FROM accounts a WHERE a.user_id = ok.user_id AND a.kind = 'driver_wallet'), -ok.price_cents),
+                               (2, (SELECT a.id FROM accounts a WHERE a.kind = 'city_revenue' AND a.user_id IS NULL), ok.price_cents)) x(n, account_id, amount)
     WHERE ok.price_cents > 0
     ORDER BY ok.tx_id, x.n
 ), p AS (
@@ -314,14 +315,14 @@ WITH r AS MATERIALIZED (
     SELECT ok.pass_id, ok.user_id, ok.vehicle_id, ok.plate, ok.zone, ok.start_at, ok.start_at + interval '1 hour',
            ok.price_cents, ok.discount_cents, 'active', ok.quote_id, ok.tx_id, $7, ok.level
     FROM ok
-    RETURNING id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, created_at, cancelled_at, level, discount_cents
-),
-", crate::domain::one_step::pass_body_cte!(), ",
- k AS (
+), made AS MATERIALIZED (
+    -- Each new pass's response body (see pass_body!), for the key and for the answer.
+    SELECT ok.user_id, ok.key, ok.request_hash, ok.pass_id, ", crate::domain::one_step::pass_body!("$7", "ok.level"), " AS b FROM ok
+), k AS (
     INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
-    SELECT ok.user_id, ok.key, ok.request_hash, 201, body.b, $7 FROM ok JOIN body ON body.id = ok.pass_id
+    SELECT user_id, key, request_hash, 201, b, $7 FROM made
 )
-SELECT id, b FROM body");
+SELECT pass_id, b FROM made");
 
 /// One purchase request: the driver, the Idempotency-Key and the quote.
 #[derive(Debug, Clone)]

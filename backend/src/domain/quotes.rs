@@ -107,14 +107,22 @@ WITH r AS (
     WHERE zone = $4 AND start_at = $5 AND status = 'published' AND end_at > $6
       AND EXISTS (SELECT 1 FROM pick) AND sold + held + (SELECT count(*) FROM pick) <= capacity - granted
     RETURNING price_cents
+), priced AS MATERIALIZED (
+    -- The discount once per quote. Most drivers are not verified low-income: that test (the
+    -- rule's own first one) is an index probe here, so they skip the call.
+    SELECT pick.*, s.price_cents AS list_cents,
+           CASE WHEN u.low_income_verified_at IS NULL THEN 0
+                ELSE low_income_discount_cents(pick.user_id, $4, s.price_cents) END AS discount_cents
+    FROM pick CROSS JOIN s
+    LEFT JOIN LATERAL (SELECT u.low_income_verified_at FROM users u WHERE u.id = pick.user_id LIMIT 1) u ON true
 ), i AS (
     INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, discount_cents, status, created_at, expires_at)
-    SELECT pick.quote_id, pick.user_id, pick.vehicle_id, $4, $5, s.price_cents - d.cents, d.cents, 'open', $6, $7
-    FROM pick, s, LATERAL (SELECT low_income_discount_cents(pick.user_id, $4, s.price_cents) AS cents) d
+    SELECT quote_id, user_id, vehicle_id, $4, $5, list_cents - discount_cents, discount_cents, 'open', $6, $7
+    FROM priced
 )
-SELECT pick.ord, pick.plate, s.price_cents, low_income_discount_cents(pick.user_id, $4, s.price_cents) AS discount_cents,
+SELECT ord, plate, list_cents AS price_cents, discount_cents,
        set_config('synchronous_commit', 'off', true) AS async_commit
-FROM pick, s";
+FROM priced";
 
 /// Hold one unit of a slot for each of many (driver, vehicle) requests, first come first served,
 /// in one statement (the simulated day's drivers of a zone-hour, or one driver through
