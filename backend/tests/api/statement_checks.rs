@@ -1,6 +1,7 @@
 //! The foreign keys that the database checks once per statement (migrations 0016 and 0017:
 //! detections -> zones, ledger entries -> transactions and accounts, rebates -> settlements and
-//! users). Whatever code writes, the database refuses what the per-row foreign keys refused,
+//! users; migration 0018: a rebate's user by the user's wallet, each ledger transaction's balance
+//! once at commit, a committed ledger transaction closed). Whatever code writes, the database refuses what the per-row foreign keys refused,
 //! with their SQLSTATE (23503) and constraint names, and a refused statement leaves nothing.
 
 use crate::helpers::*;
@@ -98,6 +99,67 @@ async fn ledger_entries_name_existing_transactions_and_accounts_and_accounts_sta
         app.count("SELECT count(*) FROM ledger_entries").await,
         before
     );
+    // A committed transaction is closed: no entry joins it later, not even a balanced pair.
+    // (The pairs here are on one account, so that its cached balance stays right.)
+    let mut tx = pool.begin().await.unwrap();
+    let t = Uuid::now_v7();
+    sqlx::query(header).bind(t).execute(&mut *tx).await.unwrap();
+    sqlx::query(entries)
+        .bind(t)
+        .bind(vec![wallet, wallet])
+        .bind(vec![5i64, -5])
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    tx.commit().await.unwrap();
+    let r = sqlx::query(entries)
+        .bind(t)
+        .bind(vec![wallet, wallet])
+        .bind(vec![7i64, -7])
+        .execute(pool)
+        .await;
+    assert_eq!(
+        refusal(r),
+        (
+            "23514".to_string(),
+            Some("ledger_transactions_closed".to_string())
+        )
+    );
+    assert_eq!(
+        app.count(&format!(
+            "SELECT count(*) FROM ledger_entries WHERE transaction_id = '{t}'"
+        ))
+        .await,
+        2
+    );
+    // A transaction that does not balance is refused at commit, under the check's name.
+    let mut tx = pool.begin().await.unwrap();
+    let t = Uuid::now_v7();
+    sqlx::query(header).bind(t).execute(&mut *tx).await.unwrap();
+    sqlx::query(entries)
+        .bind(t)
+        .bind(vec![wallet, wallet])
+        .bind(vec![5i64, -4])
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    let err = tx
+        .commit()
+        .await
+        .expect_err("an unbalanced transaction commits");
+    let db = err.as_database_error().expect("a database error");
+    assert_eq!(
+        (db.code().unwrap().as_ref(), db.constraint()),
+        ("23514", Some("ledger_transactions_balance"))
+    );
+    // Accounts never change owner.
+    let (_, other) = app.quick_user(Role::Driver).await;
+    let r = sqlx::query("UPDATE accounts SET user_id = $2 WHERE id = $1")
+        .bind(wallet)
+        .bind(other)
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
     // Accounts are never deleted nor re-keyed, with or without entries.
     for sql in [
         "DELETE FROM accounts WHERE id = $1",
@@ -164,6 +226,21 @@ async fn rebates_name_existing_settlements_and_users() {
         .execute(pool)
         .await;
     assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
+    // A user without a wallet cannot be paid a rebate.
+    let walletless = Uuid::now_v7();
+    sqlx::query("INSERT INTO users (id, email, name, role, password_hash, created_at) VALUES ($1, $2, 'No wallet', 'admin', 'x', now())")
+        .bind(walletless)
+        .bind(format!("{}@test.example", walletless.simple()))
+        .execute(pool)
+        .await
+        .unwrap();
+    let r = sqlx::query(insert)
+        .bind(vec![settlement])
+        .bind(vec!["AAA111"])
+        .bind(vec![Some(walletless)])
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
     assert_eq!(app.count("SELECT count(*) FROM rebates").await, 0);
     // Good rows go in, an unclaimed one (no user) among them.
     sqlx::query(insert)
@@ -176,8 +253,10 @@ async fn rebates_name_existing_settlements_and_users() {
     assert_eq!(app.count("SELECT count(*) FROM rebates").await, 2);
     // Claimed later: by a user who exists, never by one who does not.
     let claim = "UPDATE rebates SET user_id = $1, status = 'claimed' WHERE plate = 'BBB222'";
-    let r = sqlx::query(claim).bind(Uuid::now_v7()).execute(pool).await;
-    assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
+    for who in [Uuid::now_v7(), walletless] {
+        let r = sqlx::query(claim).bind(who).execute(pool).await;
+        assert_eq!(refusal(r), fk("rebates_user_id_fkey"));
+    }
     sqlx::query(claim).bind(user).execute(pool).await.unwrap();
     // Parents with rebates can be neither deleted nor re-keyed.
     for (sql, name) in [
