@@ -1,7 +1,8 @@
 //! The foreign keys that the database checks once per statement (migrations 0016 and 0017:
 //! detections -> zones, ledger entries -> transactions and accounts, rebates -> settlements and
 //! users; migration 0018: a rebate's user by the user's wallet, each ledger transaction's balance
-//! once at commit, a committed ledger transaction closed). Whatever code writes, the database refuses what the per-row foreign keys refused,
+//! once at commit, a committed ledger transaction closed; migration 0019: quotes, passes and
+//! Idempotency-Keys -> their vehicles, users, slots, quotes and ledger transactions). Whatever code writes, the database refuses what the per-row foreign keys refused,
 //! with their SQLSTATE (23503) and constraint names, and a refused statement leaves nothing.
 
 use crate::helpers::*;
@@ -286,4 +287,209 @@ async fn rebates_name_existing_settlements_and_users() {
             .await,
         2
     );
+}
+
+/// Quotes, passes and Idempotency-Keys (migration 0019): a statement naming a missing parent is
+/// refused whole under the foreign key's name; an update of a referencing column is checked; a
+/// parent with such children can be neither deleted, re-keyed nor truncated.
+#[tokio::test]
+async fn purchase_rows_name_existing_parents() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    app.zone(&admin, "Z1").await;
+    let start = hour_from_now(&app, 1);
+    app.slot(&admin, "Z1", start, 100, 10).await;
+    let (token, user) = app.quick_user(Role::Driver).await;
+    let (_, other) = app.quick_user(Role::Driver).await;
+    let vehicle: Uuid = app.vehicle(&token, "AAA111").await.parse().unwrap();
+    let pool = &app.state.pool;
+    let missing = Uuid::now_v7();
+
+    // Quotes: (user, vehicle, zone) per row, the second of each pair wrong.
+    let quote = "INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
+                 SELECT gen_random_uuid(), u, v, z, $4, 100, 'expired', now(), now()
+                 FROM UNNEST($1::uuid[], $2::uuid[], $3::text[]) AS t(u, v, z)";
+    for (users, vehicles, zones, name) in [
+        (
+            vec![user, user],
+            vec![vehicle, missing],
+            vec!["Z1", "Z1"],
+            "quotes_vehicle_id_fkey",
+        ),
+        (
+            vec![user, missing],
+            vec![vehicle, vehicle],
+            vec!["Z1", "Z1"],
+            "quotes_user_id_fkey",
+        ),
+        (
+            vec![user, user],
+            vec![vehicle, vehicle],
+            vec!["Z1", "Z9"],
+            "quotes_zone_start_at_fkey",
+        ),
+    ] {
+        let r = sqlx::query(quote)
+            .bind(users)
+            .bind(vehicles)
+            .bind(zones)
+            .bind(start)
+            .execute(pool)
+            .await;
+        assert_eq!(refusal(r), fk(name), "{name}");
+    }
+    assert_eq!(app.count("SELECT count(*) FROM quotes").await, 0);
+
+    // A real purchase: quote, pass, ledger transaction and key all go in.
+    app.top_up(&token, 1_000).await;
+    let q = app.quote(&token, "Z1", start, &vehicle.to_string()).await;
+    assert_eq!(q.status, 201, "{:?}", q.body);
+    let quote_id: Uuid = q.body["id"].as_str().unwrap().parse().unwrap();
+    let bought = app.buy(&token, &quote_id.to_string(), "k1").await;
+    assert_eq!(bought.status, 201, "{:?}", bought.body);
+    let pass: Uuid = bought.body["id"].as_str().unwrap().parse().unwrap();
+    let tx: Uuid = sqlx::query_scalar("SELECT purchase_transaction FROM passes WHERE id = $1")
+        .bind(pass)
+        .fetch_one(pool)
+        .await
+        .unwrap();
+
+    // Passes: each reference wrong in turn (the copy is of the real pass, cancelled so that the
+    // one-active-pass rule does not refuse it first, without a quote unless the quote is wrong:
+    // a quote buys one pass).
+    let copy = "INSERT INTO passes (id, user_id, vehicle_id, plate, zone, start_at, end_at, price_cents, status, quote_id, purchase_transaction, created_at, cancelled_at)
+                SELECT gen_random_uuid(), $1, $2, plate, $3, $4, $4 + interval '1 hour', price_cents, 'cancelled', $5, $6, now(), now()
+                FROM passes WHERE id = $7";
+    for (u, v, z, q, t, name) in [
+        (other, vehicle, "Z1", None, tx, "passes_vehicle_owner_fkey"),
+        (
+            user,
+            vehicle,
+            "Z1",
+            Some(missing),
+            tx,
+            "passes_quote_id_fkey",
+        ),
+        (
+            user,
+            vehicle,
+            "Z1",
+            None,
+            missing,
+            "passes_purchase_transaction_fkey",
+        ),
+        (user, vehicle, "Z9", None, tx, "passes_zone_start_at_fkey"),
+    ] {
+        let r = sqlx::query(copy)
+            .bind(u)
+            .bind(v)
+            .bind(z)
+            .bind(start)
+            .bind(q)
+            .bind(t)
+            .bind(pass)
+            .execute(pool)
+            .await;
+        assert_eq!(refusal(r), fk(name), "{name}");
+    }
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 1);
+
+    // Idempotency-Keys of a user who does not exist.
+    let r = sqlx::query(
+        "INSERT INTO idempotency_keys (user_id, key, request_hash, status_code, response_body, created_at)
+         VALUES ($1, 'k2', '\\x00', 201, '{}', now())",
+    )
+    .bind(missing)
+    .execute(pool)
+    .await;
+    assert_eq!(refusal(r), fk("idempotency_keys_user_id_fkey"));
+
+    // Updates of referencing columns.
+    for (sql, name) in [
+        (
+            "UPDATE quotes SET vehicle_id = $1",
+            "quotes_vehicle_id_fkey",
+        ),
+        ("UPDATE quotes SET user_id = $1", "quotes_user_id_fkey"),
+        ("UPDATE passes SET quote_id = $1", "passes_quote_id_fkey"),
+        (
+            "UPDATE passes SET user_id = $1",
+            "passes_vehicle_owner_fkey",
+        ),
+        (
+            "UPDATE passes SET purchase_transaction = $1",
+            "passes_purchase_transaction_fkey",
+        ),
+        (
+            "UPDATE idempotency_keys SET user_id = $1",
+            "idempotency_keys_user_id_fkey",
+        ),
+    ] {
+        let r = sqlx::query(sql).bind(missing).execute(pool).await;
+        assert_eq!(refusal(r), fk(name), "{sql}");
+    }
+    let r = sqlx::query("UPDATE passes SET zone = 'Z9'")
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("passes_zone_start_at_fkey"));
+    // An update that keeps the references passes (a cancellation's columns).
+    sqlx::query("UPDATE quotes SET expires_at = expires_at WHERE id = $1")
+        .bind(quote_id)
+        .execute(pool)
+        .await
+        .unwrap();
+
+    // Parents with children stay.
+    for (sql, id, name) in [
+        (
+            "DELETE FROM quotes WHERE id = $1",
+            quote_id,
+            "passes_quote_id_fkey",
+        ),
+        (
+            "UPDATE quotes SET id = gen_random_uuid() WHERE id = $1",
+            quote_id,
+            "passes_quote_id_fkey",
+        ),
+        (
+            "DELETE FROM vehicles WHERE id = $1",
+            vehicle,
+            "passes_vehicle_owner_fkey",
+        ),
+        (
+            "UPDATE vehicles SET user_id = $2 WHERE id = $1",
+            vehicle,
+            "passes_vehicle_owner_fkey",
+        ),
+        (
+            "DELETE FROM users WHERE id = $1",
+            user,
+            "idempotency_keys_user_id_fkey",
+        ),
+    ] {
+        let r = sqlx::query(sql).bind(id).bind(other).execute(pool).await;
+        assert_eq!(refusal(r), fk(name), "{sql}");
+    }
+    let r = sqlx::query("DELETE FROM slots WHERE zone = 'Z1'")
+        .execute(pool)
+        .await;
+    assert_eq!(refusal(r), fk("passes_zone_start_at_fkey"));
+    for t in ["quotes", "vehicles", "slots"] {
+        // Refused by the trigger (23503), or first by a foreign key still on the table (0A000).
+        let r = sqlx::query(&format!("TRUNCATE {t}")).execute(pool).await;
+        let code = refusal(r).0;
+        assert!(code == "23503" || code == "0A000", "{t}: {code}");
+    }
+    // Nothing moved: the pass, its quote, vehicle, slot and key are as bought.
+    assert_eq!(
+        app.count(&format!(
+            "SELECT count(*) FROM passes p JOIN quotes q ON q.id = p.quote_id JOIN vehicles v ON v.id = p.vehicle_id AND v.user_id = p.user_id
+              JOIN slots s ON s.zone = p.zone AND s.start_at = p.start_at JOIN idempotency_keys k ON k.user_id = p.user_id AND k.key = 'k1'
+              WHERE p.id = '{pass}' AND p.status = 'active'"
+        ))
+        .await,
+        1
+    );
+    let (audit_unbalanced, audit_off) = app.ledger_audit().await;
+    assert_eq!((audit_unbalanced, audit_off), (0, 0));
 }
