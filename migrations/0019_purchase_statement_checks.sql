@@ -159,7 +159,13 @@ CREATE TRIGGER idempotency_keys_user_exists BEFORE UPDATE OF user_id ON idempote
     FOR EACH ROW EXECUTE FUNCTION reference_exists('user_id', 'users', 'id', 'idempotency_keys_user_id_fkey');
 
 -- keep_referenced (0016) for keys of several columns: arguments are the parent's key columns and
--- the child's referencing columns, comma-separated, in the same order.
+-- the child's referencing columns, comma-separated, in the same order. A parent goes only in a
+-- READ COMMITTED transaction: the search for children sees what is committed when it runs, and a
+-- child being written holds its parent FOR KEY SHARE, so the delete waits for it (and the child's
+-- check, run after a delete that committed, finds no parent). Under REPEATABLE READ or
+-- SERIALIZABLE the search would see the transaction's snapshot and miss children committed
+-- since, where a foreign key's check looks past it: such a delete is refused (the service deletes
+-- none of these parents).
 CREATE OR REPLACE FUNCTION keep_referenced() RETURNS trigger LANGUAGE plpgsql AS $$
 DECLARE
     keys text[] := string_to_array(TG_ARGV[0], ',');
@@ -170,6 +176,11 @@ BEGIN
     IF NOT gone THEN
         EXECUTE 'SELECT ' || (SELECT string_agg(format('($1).%1$I IS DISTINCT FROM ($2).%1$I', k), ' OR ') FROM unnest(keys) k)
             INTO gone USING NEW, OLD;
+    END IF;
+    IF gone AND current_setting('transaction_isolation') <> 'read committed' THEN
+        RAISE EXCEPTION '% %: rows that % references are deleted or re-keyed only under READ COMMITTED', TG_TABLE_NAME,
+            (SELECT string_agg(to_jsonb(OLD) ->> k, ' ') FROM unnest(keys) k), TG_ARGV[1]
+            USING ERRCODE = 'foreign_key_violation', CONSTRAINT = TG_ARGV[3];
     END IF;
     IF gone THEN
         EXECUTE format('SELECT EXISTS (SELECT 1 FROM %I c WHERE %s)', TG_ARGV[1],

@@ -1,7 +1,7 @@
 //! The foreign keys that the database checks once per statement (migrations 0016 and 0017:
 //! detections -> zones, ledger entries -> transactions and accounts, rebates -> settlements and
-//! users; migration 0018: a rebate's user by the user's wallet, each ledger transaction's balance
-//! once at commit, a committed ledger transaction closed; migration 0019: quotes, passes and
+//! users; migration 0018: a rebate's user by the user's wallet, accounts never change owner;
+//! migration 0019: quotes, passes and
 //! Idempotency-Keys -> their vehicles, users, slots, quotes and ledger transactions). Whatever code writes, the database refuses what the per-row foreign keys refused,
 //! with their SQLSTATE (23503) and constraint names, and a refused statement leaves nothing.
 
@@ -99,59 +99,6 @@ async fn ledger_entries_name_existing_transactions_and_accounts_and_accounts_sta
     assert_eq!(
         app.count("SELECT count(*) FROM ledger_entries").await,
         before
-    );
-    // A committed transaction is closed: no entry joins it later, not even a balanced pair.
-    // (The pairs here are on one account, so that its cached balance stays right.)
-    let mut tx = pool.begin().await.unwrap();
-    let t = Uuid::now_v7();
-    sqlx::query(header).bind(t).execute(&mut *tx).await.unwrap();
-    sqlx::query(entries)
-        .bind(t)
-        .bind(vec![wallet, wallet])
-        .bind(vec![5i64, -5])
-        .execute(&mut *tx)
-        .await
-        .unwrap();
-    tx.commit().await.unwrap();
-    let r = sqlx::query(entries)
-        .bind(t)
-        .bind(vec![wallet, wallet])
-        .bind(vec![7i64, -7])
-        .execute(pool)
-        .await;
-    assert_eq!(
-        refusal(r),
-        (
-            "23514".to_string(),
-            Some("ledger_transactions_closed".to_string())
-        )
-    );
-    assert_eq!(
-        app.count(&format!(
-            "SELECT count(*) FROM ledger_entries WHERE transaction_id = '{t}'"
-        ))
-        .await,
-        2
-    );
-    // A transaction that does not balance is refused at commit, under the check's name.
-    let mut tx = pool.begin().await.unwrap();
-    let t = Uuid::now_v7();
-    sqlx::query(header).bind(t).execute(&mut *tx).await.unwrap();
-    sqlx::query(entries)
-        .bind(t)
-        .bind(vec![wallet, wallet])
-        .bind(vec![5i64, -4])
-        .execute(&mut *tx)
-        .await
-        .unwrap();
-    let err = tx
-        .commit()
-        .await
-        .expect_err("an unbalanced transaction commits");
-    let db = err.as_database_error().expect("a database error");
-    assert_eq!(
-        (db.code().unwrap().as_ref(), db.constraint()),
-        ("23514", Some("ledger_transactions_balance"))
     );
     // Accounts never change owner.
     let (_, other) = app.quick_user(Role::Driver).await;
@@ -474,6 +421,33 @@ async fn purchase_rows_name_existing_parents() {
         .execute(pool)
         .await;
     assert_eq!(refusal(r), fk("passes_zone_start_at_fkey"));
+    // A parent goes only under READ COMMITTED (in a snapshot, the search for its children could
+    // miss those committed since): refused under REPEATABLE READ even without children.
+    let (_, lone) = app.quick_user(Role::Driver).await;
+    let lone_vehicle: Uuid = sqlx::query_scalar(
+        "INSERT INTO vehicles (id, user_id, plate, label, created_at) VALUES (gen_random_uuid(), $1, 'ZZZ999', '', now()) RETURNING id",
+    )
+    .bind(lone)
+    .fetch_one(pool)
+    .await
+    .unwrap();
+    let mut tx = pool.begin().await.unwrap();
+    sqlx::query("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ")
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    let r = sqlx::query("DELETE FROM vehicles WHERE id = $1")
+        .bind(lone_vehicle)
+        .execute(&mut *tx)
+        .await;
+    assert_eq!(refusal(r).0, "23503");
+    drop(tx);
+    // Under READ COMMITTED a vehicle without passes or quotes can go.
+    sqlx::query("DELETE FROM vehicles WHERE id = $1")
+        .bind(lone_vehicle)
+        .execute(pool)
+        .await
+        .unwrap();
     for t in ["quotes", "vehicles", "slots"] {
         // Refused by the trigger (23503), or first by a foreign key still on the table (0A000).
         let r = sqlx::query(&format!("TRUNCATE {t}")).execute(pool).await;

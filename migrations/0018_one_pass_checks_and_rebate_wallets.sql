@@ -1,18 +1,12 @@
--- Fewer trigger calls for the rows a city writes by the million (issue 17, item 2). Every rule
--- stays; two get stricter.
+-- Cheaper statement checks for the rows a city writes by the million (issue 17, item 2). Every
+-- rule stays; one gets stricter.
 --
--- 1. A ledger transaction balances at commit: checked once per transaction instead of once per
---    entry. The deferred check (0001, 0004) was a row trigger on ledger_entries: one call per
---    entry at commit, 1,615,642 calls (14.6 s) in a 2-hour window of the 318-zone day, where a
---    settlement's rebate transfer has ~1,900 entries. It is now a row trigger on
---    ledger_transactions (one call per transaction at commit, summing the transaction's entries
---    through the primary key (transaction_id, id)), and entries may only be added to a
---    transaction created in the same database transaction (checked once per statement, beside
---    the transaction's existence; outside savepoints, which the service does not use): so no
---    entry can be added to a transaction after the check that covered it, and a committed
---    transaction is closed for good, as TigerBeetle's transfers are (corrections are new
---    transfers). Like the check it replaces, it is deferred to the commit; were it made IMMEDIATE
---    with SET CONSTRAINTS it would run before the entries (nothing here does that).
+-- 1. Each statement check (0016-0017) is one pass over the statement's distinct keys, counting
+--    the keys and the parents found together (it was two: the probes, then a count of the keys).
+--    (The ledger's deferred balance check stays once per entry, with 0004's shortcut. Moving it to
+--    one check per transaction, deferred on ledger_transactions, was tried and dropped: were it
+--    made IMMEDIATE with SET CONSTRAINTS, it would run at the header's insert, before any entry,
+--    and an unbalanced transaction would commit. Per entry, it fails closed.)
 --
 -- 2. A rebate paid or claimed to a user is paid to that user's wallet: the statement check now
 --    finds the user's wallet (and so the user) instead of locking the user's row FOR KEY SHARE.
@@ -22,42 +16,17 @@
 --    17.5 s of the same 2-hour window (a multixact wherever a purchase's key checks held the same
 --    users). A user without a wallet is refused as a rebate's user.
 
-DROP TRIGGER ledger_entries_balance ON ledger_entries;
-DROP FUNCTION ledger_transaction_balances();
-
-CREATE FUNCTION ledger_transaction_balances() RETURNS trigger LANGUAGE plpgsql AS $$
-DECLARE total bigint;
-BEGIN
-    SELECT COALESCE(SUM(amount_cents), 0) INTO total FROM ledger_entries WHERE transaction_id = NEW.id;
-    IF total <> 0 THEN
-        RAISE EXCEPTION 'ledger transaction % does not balance (sum %)', NEW.id, total
-            USING ERRCODE = 'check_violation', CONSTRAINT = 'ledger_transactions_balance';
-    END IF;
-    RETURN NULL;
-END $$;
-
-CREATE CONSTRAINT TRIGGER ledger_transactions_balance AFTER INSERT ON ledger_transactions
-    DEFERRABLE INITIALLY DEFERRED
-    FOR EACH ROW EXECUTE FUNCTION ledger_transaction_balances();
-
 -- Each check is one pass over the statement's distinct keys (an index probe each, LATERAL with
 -- LIMIT 1), counting the keys and the parents found together.
 CREATE OR REPLACE FUNCTION ledger_entries_parents_exist() RETURNS trigger LANGUAGE plpgsql AS $$
-DECLARE keys bigint; found bigint; closed bigint;
+DECLARE keys bigint; found bigint;
 BEGIN
-    -- Each entry's transaction exists and was created by this database transaction (its row's
-    -- xmin is this transaction's id), so that its balance check at commit covers the entry.
-    SELECT count(*), count(t.xmin), count(*) FILTER (WHERE t.xmin <> pg_current_xact_id()::xid)
-      INTO keys, found, closed
+    SELECT count(*), count(t.found) INTO keys, found
       FROM (SELECT DISTINCT transaction_id AS id FROM new_entries) n
-      LEFT JOIN LATERAL (SELECT t.xmin FROM ledger_transactions t WHERE t.id = n.id LIMIT 1) t ON true;
+      LEFT JOIN LATERAL (SELECT true AS found FROM ledger_transactions t WHERE t.id = n.id LIMIT 1) t ON true;
     IF found <> keys THEN
         RAISE EXCEPTION 'ledger_entries: an entry names a transaction that does not exist'
             USING ERRCODE = 'foreign_key_violation', CONSTRAINT = 'ledger_entries_transaction_id_fkey';
-    END IF;
-    IF closed > 0 THEN
-        RAISE EXCEPTION 'ledger_entries: a committed ledger transaction is closed; corrections are new transactions'
-            USING ERRCODE = 'check_violation', CONSTRAINT = 'ledger_transactions_closed';
     END IF;
     SELECT count(*), count(a.found) INTO keys, found
       FROM (SELECT DISTINCT account_id AS id FROM new_entries ORDER BY 1) n
