@@ -414,7 +414,13 @@ async fn purchase_rows_name_existing_parents() {
             "idempotency_keys_user_id_fkey",
         ),
     ] {
-        let r = sqlx::query(sql).bind(id).bind(other).execute(pool).await;
+        // Bind exactly the statement's parameters: a prepared statement is cached per
+        // connection by its text, with the parameter count of its first use.
+        let mut q = sqlx::query(sql).bind(id);
+        if sql.contains("$2") {
+            q = q.bind(other);
+        }
+        let r = q.execute(pool).await;
         assert_eq!(refusal(r), fk(name), "{sql}");
     }
     let r = sqlx::query("DELETE FROM slots WHERE zone = 'Z1'")
