@@ -204,13 +204,16 @@ WITH r AS (
         LIMIT 1
     ) ent ON true
 ), ranked AS (
-    -- Each request marked made or not: the first `room` requests of a slot without a refusal.
-    SELECT c.*, (c.refusal IS NULL AND c.rank <= c.room) AS made FROM (
-        SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at, c.refusal IS NULL ORDER BY c.ord) AS rank
-        FROM c
-    ) c
+    -- Each request marked made or not (the first `room` requests of a slot without a refusal),
+    -- and each new pass's response body, built once.
+    SELECT ok.*, CASE WHEN ok.made THEN ", pass_body!("$10", "1"), " END AS b FROM (
+        SELECT c.*, (c.refusal IS NULL AND c.rank <= c.room) AS made FROM (
+            SELECT c.*, row_number() OVER (PARTITION BY c.zone, c.start_at, c.refusal IS NULL ORDER BY c.ord) AS rank
+            FROM c
+        ) c
+    ) ok
 ), ok AS (
-    SELECT ok.*, ", pass_body!("$10", "1"), " AS b FROM ranked ok WHERE ok.made
+    SELECT * FROM ranked WHERE made
 ), n AS (
     SELECT zone, start_at, count(*)::int AS n FROM ok GROUP BY zone, start_at
 ), s AS (
@@ -245,7 +248,7 @@ WITH r AS (
 )
 -- Every request's answer from `ranked` itself (no join back to the inserts, see pass_body!).
 SELECT ok.ord, coalesce(CASE WHEN ok.made THEN 'made' END, ok.refusal, 'sold_out') AS outcome,
-       ok.plate, ok.price_cents, CASE WHEN ok.made THEN ", pass_body!("$10", "1"), " END AS b,
+       ok.plate, ok.price_cents, ok.b,
        ok.stored_hash, ok.stored_status, ok.stored_body
 FROM ranked ok
 ORDER BY ok.ord");
