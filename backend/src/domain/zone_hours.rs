@@ -46,11 +46,15 @@ pub struct ZoneHourJob {
 }
 
 /// What the day needs of one simulated vehicle: `(spawn index, entitled, delay per km if the
-/// trip counts, inserted in the network)`, stored as a JSON array.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+/// trip counts, inserted in the network)`, stored in [`Trip::BYTES`] bytes (see [`encode`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Trip(pub u32, pub bool, pub Option<f64>, pub bool);
 
 impl Trip {
+    /// Bytes per trip: the spawn index (u32, little-endian), a flags byte (1: entitled, 2: has a
+    /// delay, 4: inserted) and the delay (f64, little-endian; 0 without one).
+    pub const BYTES: usize = 13;
+
     fn of(t: &grid_sim::TripRecord) -> Trip {
         Trip(
             t.vehicle,
@@ -59,6 +63,49 @@ impl Trip {
             t.insert_s.is_some(),
         )
     }
+}
+
+/// A zone-hour's trips as stored (`zone_hour_results.pp` / `.mp`, bytea): [`Trip::BYTES`] per
+/// trip, exact (the delays keep every bit), with nothing to parse. (As jsonb, the server's
+/// parsing of some 3,000 trips per zone-hour alone took 2.6 % of the machine's CPU in the
+/// 318-zone day, and the day's process built and read them as JSON values.)
+pub fn encode(trips: &[Trip]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(trips.len() * Trip::BYTES);
+    for t in trips {
+        out.extend_from_slice(&t.0.to_le_bytes());
+        let flags = u8::from(t.1) | (u8::from(t.2.is_some()) << 1) | (u8::from(t.3) << 2);
+        out.push(flags);
+        out.extend_from_slice(&t.2.unwrap_or(0.0).to_le_bytes());
+    }
+    out
+}
+
+/// The trips of [`encode`]; an error for bytes that are not whole trips or carry unknown flags.
+pub fn decode(bytes: &[u8]) -> Result<Vec<Trip>, String> {
+    if bytes.len() % Trip::BYTES != 0 {
+        return Err(format!(
+            "{} bytes are not whole trips of {} bytes",
+            bytes.len(),
+            Trip::BYTES
+        ));
+    }
+    bytes
+        .chunks_exact(Trip::BYTES)
+        .map(|c| {
+            let vehicle = u32::from_le_bytes(c[0..4].try_into().unwrap());
+            let flags = c[4];
+            if flags & !7 != 0 {
+                return Err(format!("unknown trip flags {flags:#x}"));
+            }
+            let delay = f64::from_le_bytes(c[5..13].try_into().unwrap());
+            Ok(Trip(
+                vehicle,
+                flags & 1 != 0,
+                (flags & 2 != 0).then_some(delay),
+                flags & 4 != 0,
+            ))
+        })
+        .collect()
 }
 
 /// Both simulations of a zone-hour.
@@ -105,7 +152,6 @@ pub async fn run_job(pool: &PgPool, payload: &serde_json::Value) -> Result<(), S
             .map_err(|e| format!("grid_sim: {e}"))
     };
     let (pp, mp) = (brief(pp)?, brief(mp)?);
-    let json = |v: &Vec<Trip>| serde_json::to_value(v).map_err(|e| e.to_string());
     sqlx::query(
         "INSERT INTO zone_hour_results (run_id, zone, start_at, worker, pp, mp, created_at)
          VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT DO NOTHING",
@@ -114,8 +160,8 @@ pub async fn run_job(pool: &PgPool, payload: &serde_json::Value) -> Result<(), S
     .bind(&zone)
     .bind(start)
     .bind(crate::infra::telemetry::worker_name())
-    .bind(json(&pp)?)
-    .bind(json(&mp)?)
+    .bind(encode(&pp))
+    .bind(encode(&mp))
     .bind(Utc::now())
     .execute(pool)
     .await
@@ -189,8 +235,8 @@ pub async fn collect(
     struct Row {
         zone: String,
         start_at: DateTime<Utc>,
-        pp: serde_json::Value,
-        mp: serde_json::Value,
+        pp: Vec<u8>,
+        mp: Vec<u8>,
     }
     let mut tx = pool.begin().await?;
     let rows = sqlx::query_as::<_, Row>(
@@ -213,9 +259,7 @@ pub async fn collect(
     .execute(&mut *tx)
     .await?;
     tx.commit().await?;
-    let parse = |v: serde_json::Value| {
-        serde_json::from_value::<Vec<Trip>>(v).map_err(|e| ZoneHourError::from(anyhow::anyhow!(e)))
-    };
+    let parse = |v: Vec<u8>| decode(&v).map_err(|e| ZoneHourError::from(anyhow::anyhow!(e)));
     let mut out = HashMap::new();
     for r in rows {
         out.insert(
@@ -285,4 +329,29 @@ pub async fn progress(pool: &PgPool, run: Uuid) -> Result<Progress, sqlx::Error>
         })
         .collect();
     Ok(Progress { workers, queued })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{decode, encode, Trip};
+
+    #[test]
+    fn trips_round_trip_exactly_and_bad_bytes_are_refused() {
+        let trips = vec![
+            Trip(0, false, None, false),
+            Trip(7, true, Some(-0.1 + 0.2), true),
+            Trip(u32::MAX, false, Some(f64::MIN_POSITIVE), true),
+            Trip(3, true, Some(0.0), false),
+        ];
+        let bytes = encode(&trips);
+        assert_eq!(bytes.len(), trips.len() * Trip::BYTES);
+        let back = decode(&bytes).unwrap();
+        assert_eq!(back, trips);
+        assert_eq!(back[1].2.unwrap().to_bits(), (-0.1f64 + 0.2).to_bits());
+        assert!(decode(&bytes[..bytes.len() - 1]).is_err());
+        let mut bad = bytes.clone();
+        bad[4] = 8;
+        assert!(decode(&bad).is_err());
+        assert_eq!(decode(&[]).unwrap(), vec![]);
+    }
 }
