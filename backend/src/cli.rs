@@ -515,7 +515,7 @@ fn print_summary(res: &crate::simulate::SimResult) {
         println!("  zone-hours by {worker:<20} {n:>9}");
     }
     let p = &res.phases;
-    println!("Time by phase [s] (settling and buying run beside the simulations):");
+    println!("Time by phase [s] (detections, settling and buying run beside the simulations):");
     for (name, v) in [
         ("plan (zones, prices, drivers, grants)", p.plan_s),
         ("buy (arrivals, decisions, quotes, purchases)", p.buy_s),
@@ -523,7 +523,7 @@ fn print_summary(res: &crate::simulate::SimResult) {
         ("simulate (grid_sim, all processes)", p.simulate_s),
         ("detections", p.detections_s),
         ("settle", p.settle_s),
-        ("simulating beside settling and buying", p.overlap_s),
+        ("simulating beside detections, settling, buying", p.overlap_s),
     ] {
         println!("  phase {name:<46} {v:>8.1}");
     }

@@ -198,8 +198,9 @@ pub struct SimResult {
     pub phases: PhaseTimes,
 }
 
-/// Wall time of the day's phases [s]. Settling an hour and buying the next run beside that hour's
-/// simulations (`overlap_s`: the time both ran), so the phases sum to more than the day.
+/// Wall time of the day's phases [s]. Hour h's simulations run beside the detections and the
+/// settlement of hour h - 1 and the purchases for hour h + 1 (`overlap_s`: the time both ran),
+/// so the phases sum to more than the day.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct PhaseTimes {
     /// Zones, prices (a pricing run when the day has none), synthetic drivers, grants.
@@ -215,7 +216,7 @@ pub struct PhaseTimes {
     pub detections_s: f64,
     /// Settlements (revenue split, rebates, ledger).
     pub settle_s: f64,
-    /// Time during which simulations ran beside settling and buying.
+    /// Time during which simulations ran beside detections, settling and buying.
     pub overlap_s: f64,
 }
 
@@ -746,11 +747,11 @@ async fn day(
         ..DayTally::default()
     };
     // The pipeline of hour h: its zone-hours are simulated (by this process and any worker)
-    // while the previous hour is settled and the next hour's drivers buy; then its detections
-    // are stored. A wallet sees, as in a day done hour by hour: the purchases of h + 1, then
+    // while the previous hour's detections are stored, it is settled and the next hour's
+    // drivers buy. A wallet sees, as in a day done hour by hour: the purchases of h + 1, then
     // the rebates of h - 1 ... in one fixed order (see [`MAX_DRIVER_GROUPS`]).
     let mut pending: Option<Vec<ZoneBuys>> = None;
-    let mut unsettled: Option<(DateTime<Utc>, Vec<SimulatedZoneHour>)> = None;
+    let mut unsettled: Option<SimulatedHour> = None;
     for (k, &h) in plan.run.iter().enumerate() {
         if cancelled() {
             break;
@@ -786,16 +787,18 @@ async fn day(
             tally.add(&plan, settled, progress);
         }
         pending = done.bought;
-        unsettled = Some((start, done.hour));
+        unsettled = Some(done.hour);
     }
-    if let Some((start, hour)) = unsettled.take() {
+    if let Some(last) = unsettled.take() {
         set_clock(
             state,
-            start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
+            last.start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
         )?;
         let t = std::time::Instant::now();
-        let settled = settle_hour(state, &plan, start, hour).await?;
-        phases.settle_s += t.elapsed().as_secs_f64();
+        let (hour, detections_s) = finish_hour(state, last).await?;
+        phases.detections_s += detections_s;
+        let settled = settle_hour(state, &plan, hour.0, hour.1).await?;
+        phases.settle_s += t.elapsed().as_secs_f64() - detections_s;
         tally.add(&plan, settled, progress);
     }
     let mut result = summarize(tally, t0.elapsed().as_secs_f64());
@@ -829,8 +832,8 @@ struct HourStep {
     start: DateTime<Utc>,
     /// This hour's buys (made during the previous hour, or just before this one).
     hour_data: Vec<ZoneBuys>,
-    /// The previous hour, simulated and waiting to be settled.
-    prev: Option<(DateTime<Utc>, Vec<SimulatedZoneHour>)>,
+    /// The previous hour, simulated, its detections not stored yet.
+    prev: Option<SimulatedHour>,
     /// The next hour to buy for, if any.
     next: Option<u32>,
 }
@@ -839,12 +842,21 @@ struct HourStep {
 struct HourDone {
     settled: Option<Vec<(SimulatedZoneHour, crate::domain::settlement::Settlement)>>,
     bought: Option<Vec<ZoneBuys>>,
-    hour: Vec<SimulatedZoneHour>,
+    hour: SimulatedHour,
+}
+
+/// An hour whose zone-hours grid_sim has run: its vehicles and their trips, before its
+/// detections are stored and it is settled.
+struct SimulatedHour {
+    start: DateTime<Utc>,
+    vehicles: Vec<ZoneVehicles>,
+    trips: HashMap<(String, DateTime<Utc>), crate::domain::zone_hours::ZoneHourTrips>,
 }
 
 /// Run one hour: queue its zone-hours (the controllers read the feed); while grid_sim runs them
-/// (here and in any worker), settle the previous hour and let the next hour's drivers buy; then
-/// store this hour's detections.
+/// (here and in any worker), store the previous hour's detections, settle it and let the next
+/// hour's drivers buy. (The detections of an hour are sent during the next one, within the
+/// service's detection age: none of the next hour's work reads them before its settlement.)
 async fn run_hour(
     state: &AppState,
     plan: &DayPlan,
@@ -866,8 +878,8 @@ async fn run_hour(
     crate::domain::zone_hours::submit(&state.pool, &jobs, state.config.zone_hour_lease_s).await?;
     drop(jobs);
     phases.feeds_s += t.elapsed().as_secs_f64();
-    // Five minutes before the next hour: while grid_sim runs, settle the previous hour and
-    // let the next hour's drivers decide and buy.
+    // Five minutes before the next hour: while grid_sim runs, finish the previous hour (its
+    // detections, its settlement) and let the next hour's drivers decide and buy.
     set_clock(state, start + chrono::Duration::minutes(55))?;
     let t = std::time::Instant::now();
     let simulate = async {
@@ -876,32 +888,37 @@ async fn run_hour(
     };
     let beside = async {
         let t = std::time::Instant::now();
-        let settled = match prev {
-            Some((s, hour)) => Some(settle_hour(state, plan, s, hour).await?),
-            None => None,
+        let (settled, detections_s) = match prev {
+            Some(p) => {
+                let ((s, hour), detections_s) = finish_hour(state, p).await?;
+                (Some(settle_hour(state, plan, s, hour).await?), detections_s)
+            }
+            None => (None, 0.0),
         };
-        let settle_s = t.elapsed().as_secs_f64();
+        let settle_s = t.elapsed().as_secs_f64() - detections_s;
         let t = std::time::Instant::now();
         let bought = match next {
             Some(n) => Some(buy_hour(state, plan, n).await?),
             None => None,
         };
-        anyhow::Ok((settled, bought, settle_s, t.elapsed().as_secs_f64()))
+        anyhow::Ok((settled, bought, detections_s, settle_s, t.elapsed().as_secs_f64()))
     };
     let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
-    let (settled, bought, settle_s, buy_s) = beside?;
+    let (settled, bought, detections_s, settle_s, buy_s) = beside?;
     let trips = trips?;
     phases.simulate_s += simulate_s;
+    phases.detections_s += detections_s;
     phases.settle_s += settle_s;
     phases.buy_s += buy_s;
-    phases.overlap_s += simulate_s.min(settle_s + buy_s);
-    let t = std::time::Instant::now();
-    let hour = finish_hour(state, start, vehicles, trips).await?;
-    phases.detections_s += t.elapsed().as_secs_f64();
+    phases.overlap_s += simulate_s.min(detections_s + settle_s + buy_s);
     Ok(HourDone {
         settled,
         bought,
-        hour,
+        hour: SimulatedHour {
+            start,
+            vehicles,
+            trips,
+        },
     })
 }
 
@@ -1218,14 +1235,18 @@ async fn prepare_hour(
 }
 
 /// The hour's simulations done: store each zone's detections (zones concurrently) and return the
-/// vehicles' outcomes, in zone order.
+/// hour's start and its vehicles' outcomes, in zone order, with the time it took [s].
 async fn finish_hour(
     state: &AppState,
-    start: DateTime<Utc>,
-    vehicles: Vec<ZoneVehicles>,
-    mut trips: HashMap<(String, DateTime<Utc>), crate::domain::zone_hours::ZoneHourTrips>,
-) -> anyhow::Result<Vec<SimulatedZoneHour>> {
+    hour: SimulatedHour,
+) -> anyhow::Result<((DateTime<Utc>, Vec<SimulatedZoneHour>), f64)> {
     use futures::{StreamExt, TryStreamExt};
+    let t = std::time::Instant::now();
+    let SimulatedHour {
+        start,
+        vehicles,
+        mut trips,
+    } = hour;
     let mut with_trips = Vec::with_capacity(vehicles.len());
     for v in vehicles {
         let t = trips
@@ -1233,11 +1254,12 @@ async fn finish_hour(
             .ok_or_else(|| anyhow::anyhow!("no simulation result for {} {start}", v.zone))?;
         with_trips.push((v, t));
     }
-    futures::stream::iter(with_trips)
+    let done: Vec<SimulatedZoneHour> = futures::stream::iter(with_trips)
         .map(|(v, t)| finish_zone_sim(state, start, v, t))
         .buffered(ZONES_AT_ONCE)
         .try_collect()
-        .await
+        .await?;
+    Ok(((start, done), t.elapsed().as_secs_f64()))
 }
 
 /// Read the zone's entitlement feed and prepare grid_sim's runs with and without Priority Pass.
