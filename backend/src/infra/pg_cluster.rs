@@ -56,6 +56,33 @@ pub fn find_bindir() -> Result<PathBuf, ClusterError> {
         .ok_or(ClusterError::NoBinaries)
 }
 
+/// The cluster's memory and WAL settings (`-c` options), for a service that writes all day.
+/// With PostgreSQL's defaults, the 318-zone simulated day forced a checkpoint about every 500 MB
+/// of WAL (49 in all, with 1.59 M full-page images: half of its 25 GB of WAL), its backends wrote
+/// 10.5 M evicted buffers themselves (128 MB of shared buffers against a day's 8.5 GB database)
+/// and filled the WAL buffers 410,560 times.
+/// - `shared_buffers`: an eighth of the machine's memory, between 128 MB and 4 GB;
+/// - `wal_buffers` 64 MB; `max_wal_size` 8 GB and `checkpoint_timeout` 30 min: a few
+///   checkpoints in that day; a crash replays at most that much WAL.
+pub fn server_settings(memory_bytes: Option<u64>) -> String {
+    const MB: u64 = 1 << 20;
+    let shared = memory_bytes
+        .map(|m| (m / 8).clamp(128 * MB, 4096 * MB))
+        .unwrap_or(128 * MB);
+    format!(
+        "-c shared_buffers={}MB -c wal_buffers=64MB -c max_wal_size=8GB -c min_wal_size=1GB -c checkpoint_timeout=30min",
+        shared / MB
+    )
+}
+
+/// The machine's memory, from `/proc/meminfo` (Linux); `None` elsewhere.
+fn total_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 fn is_root() -> bool {
     Command::new("id")
         .arg("-u")
@@ -236,7 +263,10 @@ impl PrivateCluster {
             .arg("-l")
             .arg(&log)
             .arg("-o")
-            .arg(format!("-p {port} -c listen_addresses=127.0.0.1 -c unix_socket_directories='' -c max_connections=200 -c fsync=on"))
+            .arg(format!(
+                "-p {port} -c listen_addresses=127.0.0.1 -c unix_socket_directories='' -c max_connections=200 -c fsync=on {}",
+                server_settings(total_memory_bytes())
+            ))
             .args(["-w", "-t", "60", "start"]);
         me.run("pg_ctl start", c).map_err(|e| match e {
             ClusterError::Step { step, detail } => {
@@ -361,5 +391,20 @@ impl PrivateCluster {
 impl Drop for PrivateCluster {
     fn drop(&mut self) {
         self.stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::server_settings;
+
+    #[test]
+    fn shared_buffers_are_an_eighth_of_memory_within_bounds() {
+        const GB: u64 = 1 << 30;
+        assert!(server_settings(Some(24 * GB)).contains("shared_buffers=3072MB"));
+        assert!(server_settings(Some(GB / 2)).contains("shared_buffers=128MB"));
+        assert!(server_settings(Some(256 * GB)).contains("shared_buffers=4096MB"));
+        assert!(server_settings(None).contains("shared_buffers=128MB"));
+        assert!(server_settings(None).contains("max_wal_size=8GB"));
     }
 }
