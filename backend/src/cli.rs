@@ -523,7 +523,10 @@ fn print_summary(res: &crate::simulate::SimResult) {
         ("simulate (grid_sim, all processes)", p.simulate_s),
         ("detections", p.detections_s),
         ("settle", p.settle_s),
-        ("simulating beside detections, settling, buying", p.overlap_s),
+        (
+            "simulating beside detections, settling, buying",
+            p.overlap_s,
+        ),
     ] {
         println!("  phase {name:<46} {v:>8.1}");
     }

@@ -901,7 +901,13 @@ async fn run_hour(
             Some(n) => Some(buy_hour(state, plan, n).await?),
             None => None,
         };
-        anyhow::Ok((settled, bought, detections_s, settle_s, t.elapsed().as_secs_f64()))
+        anyhow::Ok((
+            settled,
+            bought,
+            detections_s,
+            settle_s,
+            t.elapsed().as_secs_f64(),
+        ))
     };
     let ((trips, simulate_s), beside) = tokio::join!(simulate, beside);
     let (settled, bought, detections_s, settle_s, buy_s) = beside?;
