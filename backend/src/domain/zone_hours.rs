@@ -82,7 +82,7 @@ pub fn encode(trips: &[Trip]) -> Vec<u8> {
 
 /// The trips of [`encode`]; an error for bytes that are not whole trips or carry unknown flags.
 pub fn decode(bytes: &[u8]) -> Result<Vec<Trip>, String> {
-    if bytes.len() % Trip::BYTES != 0 {
+    if !bytes.len().is_multiple_of(Trip::BYTES) {
         return Err(format!(
             "{} bytes are not whole trips of {} bytes",
             bytes.len(),
