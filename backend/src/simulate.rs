@@ -795,9 +795,10 @@ async fn day(
             last.start + chrono::Duration::hours(1) + chrono::Duration::seconds(1),
         )?;
         let t = std::time::Instant::now();
+        let start = last.start;
         let (hour, detections_s) = finish_hour(state, last).await?;
         phases.detections_s += detections_s;
-        let settled = settle_hour(state, &plan, hour.0, hour.1).await?;
+        let settled = settle_hour(state, &plan, start, hour).await?;
         phases.settle_s += t.elapsed().as_secs_f64() - detections_s;
         tally.add(&plan, settled, progress);
     }
@@ -890,8 +891,12 @@ async fn run_hour(
         let t = std::time::Instant::now();
         let (settled, detections_s) = match prev {
             Some(p) => {
-                let ((s, hour), detections_s) = finish_hour(state, p).await?;
-                (Some(settle_hour(state, plan, s, hour).await?), detections_s)
+                let start = p.start;
+                let (hour, detections_s) = finish_hour(state, p).await?;
+                (
+                    Some(settle_hour(state, plan, start, hour).await?),
+                    detections_s,
+                )
             }
             None => (None, 0.0),
         };
@@ -1241,11 +1246,11 @@ async fn prepare_hour(
 }
 
 /// The hour's simulations done: store each zone's detections (zones concurrently) and return the
-/// hour's start and its vehicles' outcomes, in zone order, with the time it took [s].
+/// vehicles' outcomes, in zone order, with the time it took [s].
 async fn finish_hour(
     state: &AppState,
     hour: SimulatedHour,
-) -> anyhow::Result<((DateTime<Utc>, Vec<SimulatedZoneHour>), f64)> {
+) -> anyhow::Result<(Vec<SimulatedZoneHour>, f64)> {
     use futures::{StreamExt, TryStreamExt};
     let t = std::time::Instant::now();
     let SimulatedHour {
@@ -1265,7 +1270,7 @@ async fn finish_hour(
         .buffered(ZONES_AT_ONCE)
         .try_collect()
         .await?;
-    Ok(((start, done), t.elapsed().as_secs_f64()))
+    Ok((done, t.elapsed().as_secs_f64()))
 }
 
 /// Read the zone's entitlement feed and prepare grid_sim's runs with and without Priority Pass.
