@@ -258,16 +258,21 @@ WITH r AS MATERIALIZED (
     -- Each order's quote by its key, locked, then its vehicle: LATERAL lookups with LIMIT 1,
     -- which the planner cannot turn into joins (as a join, a cached plan read every open quote
     -- and unpacked the order arrays again for each of them: 0.5 s for a batch of 178).
+    -- The quote's state is tested outside the lookup, on the locked row: with `status = 'open'`
+    -- inside, the partial index of open quotes qualified, and once autovacuum had analyzed
+    -- `quotes` the cached plan scanned every open unexpired quote of the city for each order
+    -- (`expires_at > $7` as its index condition) instead of probing the primary key.
     SELECT r.*, q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents, v.plate
     FROM r
     CROSS JOIN LATERAL (
-        SELECT q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents FROM quotes q
-        WHERE q.id = r.quote_id AND q.user_id = r.user_id
-          -- A zone of a route is bought only with its route (see route_passes).
-          AND q.status = 'open' AND q.expires_at > $7 AND q.route_quote_id IS NULL
+        SELECT q.vehicle_id, q.zone, q.start_at, q.price_cents, q.level, q.discount_cents,
+               q.status, q.expires_at, q.route_quote_id
+        FROM quotes q WHERE q.id = r.quote_id AND q.user_id = r.user_id
         LIMIT 1 FOR UPDATE
     ) q
     CROSS JOIN LATERAL (SELECT v.plate FROM vehicles v WHERE v.id = q.vehicle_id AND v.removed_at IS NULL LIMIT 1) v
+    -- A zone of a route is bought only with its route (see route_passes).
+    WHERE q.status = 'open' AND q.expires_at > $7 AND q.route_quote_id IS NULL
 ), n AS (
     -- Level-1 units are the slot's own; other levels' units are their tier's (lv below).
     SELECT zone, start_at, (count(*) FILTER (WHERE level = 1))::int AS n FROM q GROUP BY zone, start_at
