@@ -679,3 +679,70 @@ pub async fn cancel(
     feed_cache.invalidate(&zone, start);
     Ok(pass)
 }
+
+#[cfg(test)]
+mod tests {
+    use sqlx::Executor;
+
+    /// Quotes as autovacuum may find them between two batches of a city's sales: 200,000 used
+    /// (a primary key of two levels) and none open when `quotes` is vacuumed and analyzed, then
+    /// four opened. The purchase statement's cached (generic) plan must find each order's quote
+    /// by its primary key. With the quote's state tested in the lookup, the partial indexes of
+    /// open quotes qualified, looked empty, and the plan scanned one of them whole for every
+    /// order (in the simulated Manhattan day, every open quote of the city: the day took
+    /// 1,039.8 s instead of 747.8 s, see docs/reliability.md).
+    #[tokio::test]
+    async fn the_cached_purchase_plan_finds_each_quote_by_its_key() {
+        let url = crate::testing::fresh_database().await;
+        let pool = crate::infra::db::pool(&url, 2).unwrap();
+        for sql in [
+            "INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at)
+             VALUES ('PLAN', 'plan', 0, 0, 9, now(), now())",
+            "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, sold, held, tau, status, updated_at)
+             VALUES ('PLAN', date_trunc('hour', now()) + interval '2 hours', date_trunc('hour', now()) + interval '3 hours',
+                     100, 300000, 200000, 4, 0.8, 'published', now())",
+            // One driver's 200,000 used quotes, and one quote each of four other drivers.
+            "WITH u AS (INSERT INTO users (id, email, name, role, password_hash, created_at)
+                        SELECT gen_random_uuid(), 'q' || i || '@plan.example', 'q', 'driver', 'x', now()
+                        FROM generate_series(1, 5) i RETURNING id),
+                  v AS (INSERT INTO vehicles (id, user_id, plate, created_at)
+                        SELECT gen_random_uuid(), u.id, upper('Q' || substr(md5(u.id::text), 1, 8)), now()
+                        FROM u RETURNING id, user_id),
+                  n AS (SELECT v.*, row_number() OVER (ORDER BY v.id) AS k FROM v)
+             INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
+             SELECT gen_random_uuid(), n.user_id, n.id, 'PLAN', date_trunc('hour', now()) + interval '2 hours', 100,
+                    'used', now(), now() + interval '5 minutes'
+             FROM n CROSS JOIN generate_series(1, 200000) i WHERE n.k = 1 OR i = 1",
+            "VACUUM ANALYZE quotes",
+            "UPDATE quotes SET status = 'open' WHERE vehicle_id IN
+                 (SELECT vehicle_id FROM quotes GROUP BY vehicle_id HAVING count(*) = 1)",
+        ] {
+            sqlx::query(sql).execute(&pool).await.unwrap();
+        }
+        let mut c = pool.acquire().await.unwrap();
+        c.execute("SET plan_cache_mode = force_generic_plan")
+            .await
+            .unwrap();
+        c.execute(
+            format!(
+                "PREPARE buy(uuid[], uuid[], text[], uuid[], uuid[], bytea[], timestamptz) AS {}",
+                super::PURCHASE_SQL
+            )
+            .as_str(),
+        )
+        .await
+        .unwrap();
+        let plan: Vec<String> =
+            sqlx::query_scalar("EXPLAIN EXECUTE buy('{}', '{}', '{}', '{}', '{}', '{}', now())")
+                .fetch_all(&mut *c)
+                .await
+                .unwrap();
+        let plan = plan.join("\n");
+        assert!(!plan.contains("quotes_open_idx"), "{plan}");
+        assert!(!plan.contains("quotes_one_open_per_vehicle_uq"), "{plan}");
+        assert!(
+            plan.contains("Index Scan using quotes_pkey on quotes q"),
+            "{plan}"
+        );
+    }
+}
