@@ -42,3 +42,25 @@ pub async fn fresh_database() -> String {
     pool.close().await;
     url
 }
+
+/// The generic plan (the one a connection caches from a statement's sixth execution) that a
+/// connection of `pool` makes for `sql`, whose parameters have the types `types` (as in
+/// `PREPARE`), explained with the arguments `args` (as in `EXECUTE`).
+pub async fn generic_plan(pool: &sqlx::PgPool, types: &str, sql: &str, args: &str) -> String {
+    use sqlx::Executor;
+    let mut c = pool.acquire().await.expect("a connection");
+    c.execute("SET plan_cache_mode = force_generic_plan")
+        .await
+        .expect("plan_cache_mode");
+    c.execute(format!("PREPARE planned({types}) AS {sql}").as_str())
+        .await
+        .expect("PREPARE");
+    let plan: Vec<String> = sqlx::query_scalar(&format!("EXPLAIN EXECUTE planned({args})"))
+        .fetch_all(&mut *c)
+        .await
+        .expect("EXPLAIN EXECUTE");
+    c.execute("DEALLOCATE planned; RESET plan_cache_mode")
+        .await
+        .expect("DEALLOCATE");
+    plan.join("\n")
+}

@@ -380,32 +380,17 @@ async fn run(
 
 #[cfg(test)]
 mod tests {
-    use sqlx::Executor;
 
     /// The plan of the batch statement that `pool`'s connection caches (generic), made while the
     /// tables are small: 64 drivers with three vehicles each, analyzed, as early in a bench run.
     async fn generic_plan(pool: &sqlx::PgPool) -> String {
-        let mut c = pool.acquire().await.unwrap();
-        c.execute("SET plan_cache_mode = force_generic_plan")
-            .await
-            .unwrap();
-        c.execute(
-            format!(
-                "PREPARE buy(uuid[], uuid[], text[], timestamptz[], bigint[], text[], uuid[], uuid[], bytea[], timestamptz) AS {}",
-                super::BUY_SQL
-            )
-            .as_str(),
+        crate::testing::generic_plan(
+            pool,
+            "uuid[], uuid[], text[], timestamptz[], bigint[], text[], uuid[], uuid[], bytea[], timestamptz",
+            super::BUY_SQL,
+            "'{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', now()",
         )
         .await
-        .unwrap();
-        let plan: Vec<String> = sqlx::query_scalar(
-            "EXPLAIN EXECUTE buy('{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', '{}', now())",
-        )
-        .fetch_all(&mut *c)
-        .await
-        .unwrap();
-        c.execute("DEALLOCATE buy").await.unwrap();
-        plan.join("\n")
     }
 
     /// On the batches' own connections the cached plan reads no table whole: each lookup probes

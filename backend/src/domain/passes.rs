@@ -682,7 +682,6 @@ pub async fn cancel(
 
 #[cfg(test)]
 mod tests {
-    use sqlx::Executor;
 
     /// Quotes as autovacuum may find them between two batches of a city's sales: 200,000 used
     /// (a primary key of two levels) and none open when `quotes` is vacuumed and analyzed, then
@@ -719,25 +718,13 @@ mod tests {
         ] {
             sqlx::query(sql).execute(&pool).await.unwrap();
         }
-        let mut c = pool.acquire().await.unwrap();
-        c.execute("SET plan_cache_mode = force_generic_plan")
-            .await
-            .unwrap();
-        c.execute(
-            format!(
-                "PREPARE buy(uuid[], uuid[], text[], uuid[], uuid[], bytea[], timestamptz) AS {}",
-                super::PURCHASE_SQL
-            )
-            .as_str(),
+        let plan = crate::testing::generic_plan(
+            &pool,
+            "uuid[], uuid[], text[], uuid[], uuid[], bytea[], timestamptz",
+            super::PURCHASE_SQL,
+            "'{}', '{}', '{}', '{}', '{}', '{}', now()",
         )
-        .await
-        .unwrap();
-        let plan: Vec<String> =
-            sqlx::query_scalar("EXPLAIN EXECUTE buy('{}', '{}', '{}', '{}', '{}', '{}', now())")
-                .fetch_all(&mut *c)
-                .await
-                .unwrap();
-        let plan = plan.join("\n");
+        .await;
         assert!(!plan.contains("quotes_open_idx"), "{plan}");
         assert!(!plan.contains("quotes_one_open_per_vehicle_uq"), "{plan}");
         assert!(
