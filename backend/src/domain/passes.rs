@@ -694,30 +694,7 @@ mod tests {
     async fn the_cached_purchase_plan_finds_each_quote_by_its_key() {
         let url = crate::testing::fresh_database().await;
         let pool = crate::infra::db::pool(&url, 2).unwrap();
-        for sql in [
-            "INSERT INTO zones (code, name, grid_row, grid_col, intersections, created_at, updated_at)
-             VALUES ('PLAN', 'plan', 0, 0, 9, now(), now())",
-            "INSERT INTO slots (zone, start_at, end_at, price_cents, capacity, sold, held, tau, status, updated_at)
-             VALUES ('PLAN', date_trunc('hour', now()) + interval '2 hours', date_trunc('hour', now()) + interval '3 hours',
-                     100, 300000, 200000, 4, 0.8, 'published', now())",
-            // One driver's 200,000 used quotes, and one quote each of four other drivers.
-            "WITH u AS (INSERT INTO users (id, email, name, role, password_hash, created_at)
-                        SELECT gen_random_uuid(), 'q' || i || '@plan.example', 'q', 'driver', 'x', now()
-                        FROM generate_series(1, 5) i RETURNING id),
-                  v AS (INSERT INTO vehicles (id, user_id, plate, created_at)
-                        SELECT gen_random_uuid(), u.id, upper('Q' || substr(md5(u.id::text), 1, 8)), now()
-                        FROM u RETURNING id, user_id),
-                  n AS (SELECT v.*, row_number() OVER (ORDER BY v.id) AS k FROM v)
-             INSERT INTO quotes (id, user_id, vehicle_id, zone, start_at, price_cents, status, created_at, expires_at)
-             SELECT gen_random_uuid(), n.user_id, n.id, 'PLAN', date_trunc('hour', now()) + interval '2 hours', 100,
-                    'used', now(), now() + interval '5 minutes'
-             FROM n CROSS JOIN generate_series(1, 200000) i WHERE n.k = 1 OR i = 1",
-            "VACUUM ANALYZE quotes",
-            "UPDATE quotes SET status = 'open' WHERE vehicle_id IN
-                 (SELECT vehicle_id FROM quotes GROUP BY vehicle_id HAVING count(*) = 1)",
-        ] {
-            sqlx::query(sql).execute(&pool).await.unwrap();
-        }
+        crate::testing::quotes_that_look_closed(&pool).await;
         let plan = crate::testing::generic_plan(
             &pool,
             "uuid[], uuid[], text[], uuid[], uuid[], bytea[], timestamptz",

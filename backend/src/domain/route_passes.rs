@@ -312,6 +312,53 @@ async fn release_units(
     Ok(())
 }
 
+/// The other zones' quotes of the route quote that `$1` (a zone quote) belongs to expire, and the
+/// route quote with them; returns the units to give back per (zone, level).
+///
+/// Every quote is found by a key, and its state is tested on the locked row, outside the lookup
+/// (as in [`crate::domain::passes`]'s purchase): a lookup that tests `status = 'open'` lets the
+/// partial indexes of open quotes qualify, and a cached generic plan made while they look empty
+/// scans one of them whole (every open quote of the city) instead of probing the key.
+const EXPIRE_REST_OF_ROUTE_SQL: &str = "WITH q AS (
+         SELECT route_quote_id FROM quotes WHERE id = $1
+     ), r AS (
+         UPDATE route_quotes SET status = 'expired'
+         WHERE id = (SELECT route_quote_id FROM q) AND status = 'open'
+     ), c AS (
+         SELECT x.id, x.status FROM quotes x
+         WHERE x.route_quote_id = (SELECT route_quote_id FROM q) AND x.id <> $1
+         FOR UPDATE
+     ), e AS (
+         UPDATE quotes SET status = 'expired' FROM c
+         WHERE quotes.id = c.id AND c.status = 'open'
+         RETURNING quotes.zone, quotes.level
+     )
+     SELECT zone, level, count(*)::int FROM e GROUP BY zone, level ORDER BY zone, level";
+
+/// The vehicle's open quotes of the zone-hours `$2` at `$3` expire, single quotes and route
+/// quotes as a whole (with all their zones' quotes); returns the units to give back per (zone,
+/// level). The route quotes' zone quotes are found by their route and their state tested on the
+/// locked rows (see [`EXPIRE_REST_OF_ROUTE_SQL`]).
+const REPLACE_OPEN_QUOTES_SQL: &str = "WITH hit AS (
+         SELECT id, status, route_quote_id FROM quotes
+         WHERE vehicle_id = $1 AND zone = ANY($2) AND start_at = $3 AND status = 'open'
+         FOR UPDATE
+     ), r AS (
+         UPDATE route_quotes SET status = 'expired'
+         WHERE id IN (SELECT route_quote_id FROM hit) AND status = 'open'
+     ), rq AS (
+         SELECT x.id, x.status FROM quotes x
+         WHERE x.route_quote_id IN (SELECT route_quote_id FROM hit)
+         FOR UPDATE
+     ), c AS (
+         SELECT id, status FROM hit UNION SELECT id, status FROM rq
+     ), e AS (
+         UPDATE quotes SET status = 'expired' FROM c
+         WHERE quotes.id = c.id AND c.status = 'open'
+         RETURNING quotes.zone, quotes.level
+     )
+     SELECT zone, level, count(*)::int FROM e GROUP BY zone, level ORDER BY zone, level";
+
 /// A single quote replaced `quote_id`, one zone of a route quote: the route can no longer be
 /// bought whole, so it expires and its other zones' units go back at once (not at its expiry).
 pub async fn expire_rest_of_route(
@@ -319,22 +366,10 @@ pub async fn expire_rest_of_route(
     quote_id: Uuid,
     start: DateTime<Utc>,
 ) -> Result<(), sqlx::Error> {
-    let rows: Vec<(String, i16, i32)> = sqlx::query_as(
-        "WITH q AS (
-             SELECT route_quote_id FROM quotes WHERE id = $1 AND route_quote_id IS NOT NULL
-         ), r AS (
-             UPDATE route_quotes SET status = 'expired'
-             WHERE id IN (SELECT route_quote_id FROM q) AND status = 'open'
-         ), e AS (
-             UPDATE quotes SET status = 'expired'
-             WHERE status = 'open' AND id <> $1 AND route_quote_id IN (SELECT route_quote_id FROM q)
-             RETURNING zone, level
-         )
-         SELECT zone, level, count(*)::int FROM e GROUP BY zone, level ORDER BY zone, level",
-    )
-    .bind(quote_id)
-    .fetch_all(&mut *conn)
-    .await?;
+    let rows: Vec<(String, i16, i32)> = sqlx::query_as(EXPIRE_REST_OF_ROUTE_SQL)
+        .bind(quote_id)
+        .fetch_all(&mut *conn)
+        .await?;
     release_units(conn, start, &rows).await
 }
 
@@ -346,26 +381,12 @@ async fn replace_open_quotes(
     zones: &[String],
     start: DateTime<Utc>,
 ) -> Result<(), sqlx::Error> {
-    let rows: Vec<(String, i16, i32)> = sqlx::query_as(
-        "WITH hit AS (
-             SELECT id, route_quote_id FROM quotes
-             WHERE vehicle_id = $1 AND zone = ANY($2) AND start_at = $3 AND status = 'open'
-         ), r AS (
-             UPDATE route_quotes SET status = 'expired'
-             WHERE id IN (SELECT route_quote_id FROM hit) AND status = 'open'
-         ), e AS (
-             UPDATE quotes SET status = 'expired'
-             WHERE status = 'open' AND (id IN (SELECT id FROM hit)
-                   OR route_quote_id IN (SELECT route_quote_id FROM hit WHERE route_quote_id IS NOT NULL))
-             RETURNING zone, level
-         )
-         SELECT zone, level, count(*)::int FROM e GROUP BY zone, level ORDER BY zone, level",
-    )
-    .bind(vehicle_id)
-    .bind(zones)
-    .bind(start)
-    .fetch_all(&mut *conn)
-    .await?;
+    let rows: Vec<(String, i16, i32)> = sqlx::query_as(REPLACE_OPEN_QUOTES_SQL)
+        .bind(vehicle_id)
+        .bind(zones)
+        .bind(start)
+        .fetch_all(&mut *conn)
+        .await?;
     release_units(conn, start, &rows).await
 }
 
@@ -1137,5 +1158,55 @@ pub async fn cancel_route_of_pass(
             Ok(true)
         }
         None => Ok(false),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Index scans of `quotes` in `plan` that have no index condition (they read the whole
+    /// index), and sequential scans of it.
+    fn whole_scans_of_quotes(plan: &str) -> Vec<String> {
+        let lines: Vec<&str> = plan.lines().collect();
+        let mut whole = Vec::new();
+        for (i, l) in lines.iter().enumerate() {
+            let scan = l.contains("Index Scan using") || l.contains("Index Only Scan using");
+            let of_quotes = l.contains(" on quotes ");
+            let cond = lines
+                .get(i + 1)
+                .is_some_and(|n| n.trim_start().starts_with("Index Cond:"));
+            if of_quotes && ((scan && !cond) || l.contains("Seq Scan on quotes")) {
+                whole.push(l.trim().to_string());
+            }
+        }
+        whole
+    }
+
+    /// The cached generic plans of the statements that expire a route's quotes find every quote
+    /// by a key: the route's other quotes by their route, the rest by their primary key, and
+    /// never a whole scan of a partial index of open quotes. (With the quotes' state tested in
+    /// the lookups, the plans made while open quotes look empty scanned
+    /// `quotes_one_open_per_vehicle_uq` whole, and found the replaced quote's route by scanning
+    /// `quotes_route_idx` whole.)
+    #[tokio::test]
+    async fn the_cached_route_expiry_plans_find_each_quote_by_a_key() {
+        let url = crate::testing::fresh_database().await;
+        let pool = crate::infra::db::pool(&url, 2).unwrap();
+        crate::testing::quotes_that_look_closed(&pool).await;
+        for (sql, types, args) in [
+            (super::EXPIRE_REST_OF_ROUTE_SQL, "uuid", "gen_random_uuid()"),
+            (
+                super::REPLACE_OPEN_QUOTES_SQL,
+                "uuid, text[], timestamptz",
+                "gen_random_uuid(), '{PLAN}', now()",
+            ),
+        ] {
+            let plan = crate::testing::generic_plan(&pool, types, sql, args).await;
+            assert_eq!(whole_scans_of_quotes(&plan), Vec::<String>::new(), "{plan}");
+            assert!(!plan.contains("quotes_open_idx"), "{plan}");
+            assert!(
+                plan.contains("Index Scan using quotes_pkey on quotes"),
+                "{plan}"
+            );
+        }
     }
 }

@@ -895,3 +895,38 @@ async fn a_single_quote_on_one_zone_of_a_route_releases_the_whole_route() {
     assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
     assert_eq!(app.balance(&token).await, 10_000);
 }
+
+/// A new route quote replaces the vehicle's open quotes of its zone-hours: a single quote, and
+/// an older route quote as a whole (its zones outside the new route are given back too). The
+/// replaced quotes cannot be bought; the new route can.
+#[tokio::test]
+async fn a_route_quote_replaces_a_single_quote_and_an_older_route_whole() {
+    let app = spawn_app().await;
+    let start = hour_from_now(&app, 1);
+    city(&app, start, 10).await;
+    let (token, v, _) = driver(&app, "RQ2", 10_000).await;
+    let single = app.quote(&token, ZONES[0], start, &v).await;
+    assert_eq!(single.status, 201, "{}", single.body);
+    assert_eq!(counters(&app, start).await, vec![(0, 1), (0, 0), (0, 0)]);
+    // The route over the single quote's zone replaces it: one unit held per zone of the route.
+    let first = route_quote(&app, &token, &ZONES[..2], start, &v).await;
+    assert_eq!(first.status, 201, "{}", first.body);
+    assert_eq!(counters(&app, start).await, vec![(0, 1), (0, 1), (0, 0)]);
+    // A route sharing one zone with it replaces it whole: its first zone is given back.
+    let second = route_quote(&app, &token, &ZONES[1..], start, &v).await;
+    assert_eq!(second.status, 201, "{}", second.body);
+    assert_eq!(counters(&app, start).await, vec![(0, 0), (0, 1), (0, 1)]);
+    for (q, key) in [(&single, "rq2-single"), (&first, "rq2-first")] {
+        let buy = app.buy(&token, q.body["id"].as_str().unwrap(), key).await;
+        assert!(matches!(buy.status, 409 | 410), "{}", buy.body);
+    }
+    assert_eq!(app.count("SELECT count(*) FROM passes").await, 0);
+    assert_eq!(app.balance(&token).await, 10_000);
+    let buy = app
+        .buy(&token, second.body["id"].as_str().unwrap(), "rq2-second")
+        .await;
+    assert_eq!(buy.status, 201, "{}", buy.body);
+    assert_eq!(counters(&app, start).await, vec![(0, 0), (1, 0), (1, 0)]);
+    assert_eq!(app.balance(&token).await, 10_000 - 400 - 500);
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
