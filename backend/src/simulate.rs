@@ -1471,24 +1471,34 @@ async fn settle_hour(
     for zh in hour {
         chains[zh.zi % plan.groups].push(zh);
     }
-    let chains = chains.into_iter().map(|chain| async move {
-        let mut out = Vec::with_capacity(chain.len());
-        for zh in chain {
-            let zc = ZoneCode::parse(&zh.zone).map_err(|e| anyhow::anyhow!(e))?;
-            let s = match crate::domain::settlement::settle_slot(
-                &state.pool,
-                state.clock.now(),
-                &zc,
-                st,
-                "simulated day",
-            )
-            .await?
-            {
+    // Each group's zones in one transaction and one wallet payout, in zone-code order (the
+    // worker's order too, so concurrent settlers lock the slots in one order).
+    let chains = chains.into_iter().map(|mut chain| async move {
+        chain.sort_by(|a, b| a.zone.cmp(&b.zone));
+        let slots = chain
+            .iter()
+            .map(|zh| {
+                Ok((
+                    ZoneCode::parse(&zh.zone).map_err(|e| anyhow::anyhow!(e))?,
+                    st,
+                ))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let settled = crate::domain::settlement::settle_slots(
+            &state.pool,
+            state.clock.now(),
+            &slots,
+            "simulated day",
+        )
+        .await?;
+        let out: Vec<_> = chain
+            .into_iter()
+            .zip(settled)
+            .map(|(zh, o)| match o {
                 crate::domain::settlement::Outcome::Settled(s)
-                | crate::domain::settlement::Outcome::AlreadySettled(s) => s,
-            };
-            out.push((zh, s));
-        }
+                | crate::domain::settlement::Outcome::AlreadySettled(s) => (zh, s),
+            })
+            .collect();
         anyhow::Ok(out)
     });
     let mut all: Vec<_> = futures::future::try_join_all(chains)

@@ -26,6 +26,9 @@ pub enum SystemAccount {
     UnclaimedRebates,
     /// The city's low-income discount expense: it funds the discounts at settlement (negative).
     LowIncomeDiscounts,
+    /// Rebates owed to verified owners between a zone-hour's settlement and the payout of its
+    /// batch (the same database transaction: zero at every commit).
+    RebatesPayable,
 }
 
 impl SystemAccount {
@@ -36,14 +39,16 @@ impl SystemAccount {
             SystemAccount::PaymentsClearing => "payments_clearing",
             SystemAccount::UnclaimedRebates => "unclaimed_rebates",
             SystemAccount::LowIncomeDiscounts => "low_income_discounts",
+            SystemAccount::RebatesPayable => "rebates_payable",
         }
     }
-    pub const ALL: [SystemAccount; 5] = [
+    pub const ALL: [SystemAccount; 6] = [
         SystemAccount::CityRevenue,
         SystemAccount::RebatePool,
         SystemAccount::PaymentsClearing,
         SystemAccount::UnclaimedRebates,
         SystemAccount::LowIncomeDiscounts,
+        SystemAccount::RebatesPayable,
     ];
 }
 
@@ -55,6 +60,9 @@ pub enum TxKind {
     SettlementCity,
     SettlementPool,
     SettlementDiscount,
+    /// A zone-hour's rebate pool to `rebates_payable` (verified owners) and `unclaimed_rebates`.
+    SettlementRebates,
+    /// A batch's payout: `rebates_payable` to the wallets, one entry per wallet.
     Rebate,
     RebateUnclaimed,
     RebateClaimed,
@@ -70,6 +78,7 @@ impl TxKind {
             TxKind::SettlementCity => "settlement_city",
             TxKind::SettlementPool => "settlement_pool",
             TxKind::SettlementDiscount => "settlement_discount",
+            TxKind::SettlementRebates => "settlement_rebates",
             TxKind::Rebate => "rebate",
             TxKind::RebateUnclaimed => "rebate_unclaimed",
             TxKind::RebateClaimed => "rebate_claimed",

@@ -38,12 +38,18 @@ pub struct PayoutTotals {
 pub struct LedgerCheck {
     /// Sum of the rebate-pool transfers of these settlements.
     pub pool_transfers_cents: i64,
-    /// Sum of wallet credits of the rebate transactions of these settlements.
+    /// What these settlements' rebate transactions owe the verified owners' wallets (their
+    /// credits to `rebates_payable`; wallet credits, for settlements made before payouts).
     pub wallet_rebates_cents: i64,
     /// Sum of unclaimed-rebate credits of these settlements.
     pub unclaimed_credits_cents: i64,
     /// Sum of the city's discount-funding transfers of these settlements.
     pub discount_transfers_cents: i64,
+    /// What the wallet payouts of these settlements credited to wallets, and what all the
+    /// settlements they paid (these, and any settled in the same batch) owed: equal when the
+    /// payouts paid exactly what was owed.
+    pub wallet_payouts_cents: i64,
+    pub payouts_owed_cents: i64,
     pub reconciles: bool,
 }
 
@@ -84,13 +90,25 @@ pub async fn payout_report(
     let (pool, wallets, unclaimed, discounts) = sqlx::query_as::<_, (i64, i64, i64, i64)>(
         "SELECT
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_pool' AND a.kind = 'rebate_pool'), 0)::bigint AS pool,
-           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'driver_wallet'), 0)::bigint AS wallets,
-           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'rebate' AND a.kind = 'unclaimed_rebates'), 0)::bigint AS unclaimed,
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE (t.kind = 'settlement_rebates' AND a.kind = 'rebates_payable')
+                                                  OR (t.kind = 'rebate' AND a.kind = 'driver_wallet')), 0)::bigint AS wallets,
+           COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind IN ('settlement_rebates', 'rebate') AND a.kind = 'unclaimed_rebates'), 0)::bigint AS unclaimed,
            COALESCE(SUM(e.amount_cents) FILTER (WHERE t.kind = 'settlement_discount' AND a.kind = 'city_revenue'), 0)::bigint AS discounts
          FROM ledger_transactions t JOIN ledger_entries e ON e.transaction_id = t.id JOIN accounts a ON a.id = e.account_id
          WHERE t.reference = ANY($1)",
     )
     .bind(&ids)
+    .fetch_one(db)
+    .await?;
+    // The payouts (a settlement made before payouts names none: its wallet credits are above).
+    let payouts: Vec<uuid::Uuid> = rows.iter().filter_map(|r| r.payout_transaction).collect();
+    let (wallet_payouts, payouts_owed) = sqlx::query_as::<_, (i64, i64)>(
+        "SELECT
+           (SELECT COALESCE(SUM(e.amount_cents), 0)::bigint FROM ledger_entries e JOIN accounts a ON a.id = e.account_id
+             WHERE e.transaction_id = ANY($1) AND a.kind = 'driver_wallet'),
+           (SELECT COALESCE(SUM(s.paid_cents), 0)::bigint FROM settlements s WHERE s.payout_transaction = ANY($1))",
+    )
+    .bind(&payouts)
     .fetch_one(db)
     .await?;
     let levels = crate::domain::tiers::passes_by_level(db, &ids)
@@ -100,6 +118,7 @@ pub async fn payout_report(
         && wallets == totals.paid_cents
         && unclaimed == totals.unclaimed_cents
         && discounts == totals.discount_cents
+        && wallet_payouts == payouts_owed
         && totals.city_cents + totals.pool_cents == totals.revenue_cents;
     Ok(PayoutReport {
         from,
@@ -112,6 +131,8 @@ pub async fn payout_report(
             wallet_rebates_cents: wallets,
             unclaimed_credits_cents: unclaimed,
             discount_transfers_cents: discounts,
+            wallet_payouts_cents: wallet_payouts,
+            payouts_owed_cents: payouts_owed,
             reconciles,
         },
         levels,

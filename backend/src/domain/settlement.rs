@@ -10,6 +10,13 @@
 //! non-entitled detections everything stays with the city, and the settlement says why.
 //! One settlement per slot (a unique constraint): settling twice changes nothing.
 //!
+//! Payouts: each settlement moves its pool to `rebates_payable` (the verified owners' shares)
+//! and `unclaimed_rebates` in its own `settlement_rebates` transaction, so it reconciles with the
+//! ledger on its own. The zone-hours settled together ([`settle_slots`]: one through the API, a
+//! driver group's zones of an hour in the simulated day, the due ones in the worker) pay
+//! `rebates_payable` to the wallets in one `rebate` transaction, one entry per wallet with the sum
+//! of its shares, in the same database transaction (`rebates_payable` is zero at every commit).
+//!
 //! Low-income discounts: the revenue is the passes' list price (what was paid + the discounts),
 //! so the pool and every rebate are those of the full price; the city's part funds the
 //! discounts with one `settlement_discount` transfer (`low_income_discounts` -> `city_revenue`).
@@ -43,6 +50,18 @@ pub enum SettlementError {
     /// A stored zone or hour that does not parse.
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
+}
+
+impl SettlementError {
+    /// A unique violation or a deadlock: the batch's transaction rolled back, and running it
+    /// again settles what is left.
+    fn is_retryable(&self) -> bool {
+        let db = match self {
+            SettlementError::Db(e) | SettlementError::Ledger(LedgerError::Db(e)) => e,
+            _ => return false,
+        };
+        is_unique_violation(db, None) || crate::infra::db::is_deadlock(db)
+    }
 }
 
 /// Days an unclaimed rebate waits for its plate to be registered.
@@ -91,6 +110,9 @@ pub struct Settlement {
     pub discount_cents: i64,
     /// Passes bought at a low-income discount.
     pub discounted_passes: i32,
+    /// The `rebate` ledger transaction that paid its verified owners' shares to their wallets,
+    /// with those of the zone-hours settled together (none when it paid no wallet).
+    pub payout_transaction: Option<Uuid>,
 }
 
 pub enum Outcome {
@@ -98,7 +120,8 @@ pub enum Outcome {
     AlreadySettled(Settlement),
 }
 
-/// Settle one slot (it must have ended by the service clock, `now`).
+/// Settle one slot (it must have ended by the service clock, `now`); its rebates are paid to
+/// the wallets in the same database transaction.
 pub async fn settle_slot(
     pool: &PgPool,
     now: DateTime<Utc>,
@@ -106,60 +129,181 @@ pub async fn settle_slot(
     start: SlotStart,
     by: &str,
 ) -> Result<Outcome, SettlementError> {
-    ensure_ended(start, now)?;
+    let mut out = settle_slots(pool, now, &[(zone.clone(), start)], by).await?;
+    Ok(out.pop().expect("one outcome per slot"))
+}
+
+/// Settle slots that have ended (by the service clock, `now`) in one database transaction, in
+/// the given order, and pay their rebates to the wallets in one payout: one `rebate`
+/// transaction with one entry per wallet (the sum of its shares in all these slots). Callers
+/// give the slots in one fixed order (start, then zone), so that concurrent settlers lock them in
+/// that order. One outcome per slot, in order; a slot settled before (or by a concurrent
+/// settler) is `AlreadySettled`.
+pub async fn settle_slots(
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    slots: &[(ZoneCode, SlotStart)],
+    by: &str,
+) -> Result<Vec<Outcome>, SettlementError> {
+    for (_, start) in slots {
+        ensure_ended(*start, now)?;
+    }
+    let mut attempt = 1;
+    loop {
+        match settle_together(pool, now, slots, by).await {
+            // Nothing of ours stays: another settler inserted one of these settlements first
+            // (once more finds it settled), or PostgreSQL broke a lock cycle with a concurrent
+            // transaction (a worker's batch and another over shared wallets).
+            Err(e) if attempt < 3 && e.is_retryable() => attempt += 1,
+            r => return r,
+        }
+    }
+}
+
+/// [`settle_slots`], once.
+async fn settle_together(
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    slots: &[(ZoneCode, SlotStart)],
+    by: &str,
+) -> Result<Vec<Outcome>, SettlementError> {
     let mut tx = pool.begin().await?;
-    let sales = match load_zone_hour(&mut tx, zone, start).await? {
-        ZoneHourState::Open(sales) => sales,
-        ZoneHourState::Settled(existing) => return Ok(Outcome::AlreadySettled(existing)),
-    };
+    // Each slot: settled before (its settlement), or settled now (its id).
+    let mut done: Vec<Result<Settlement, Uuid>> = Vec::with_capacity(slots.len());
+    let mut payout = Payout::default();
+    for (zone, start) in slots {
+        let sales = match load_zone_hour(&mut tx, zone, *start).await? {
+            ZoneHourState::Open(sales) => sales,
+            ZoneHourState::Settled(existing) => {
+                done.push(Ok(existing));
+                continue;
+            }
+        };
+        let id = settle_in(&mut tx, now, zone, *start, by, &sales, &mut payout).await?;
+        done.push(Err(id));
+    }
+    pay_out(&mut tx, now, slots, &payout).await?;
+    let ids: Vec<Uuid> = done
+        .iter()
+        .filter_map(|d| d.as_ref().err().copied())
+        .collect();
+    let mut made: HashMap<Uuid, Settlement> =
+        sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = ANY($1)")
+            .bind(&ids)
+            .fetch_all(&mut *tx)
+            .await?
+            .into_iter()
+            .map(|s| (s.id, s))
+            .collect();
+    tx.commit().await?;
+    let mut out = Vec::with_capacity(done.len());
+    for d in done {
+        match d {
+            Ok(existing) => out.push(Outcome::AlreadySettled(existing)),
+            Err(id) => {
+                let s = made
+                    .remove(&id)
+                    .ok_or_else(|| anyhow::anyhow!("settlement {id} not read back"))?;
+                let end = s.start + Duration::hours(1);
+                crate::infra::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
+                out.push(Outcome::Settled(s));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// What the wallets are owed by the settlements of one batch.
+#[derive(Default)]
+struct Payout {
+    /// Per wallet's user, the sum of its shares [cents].
+    credits: std::collections::BTreeMap<Uuid, i64>,
+    /// The settlements that owe any wallet anything.
+    settlements: Vec<Uuid>,
+}
+
+/// Settle one open slot inside the batch's transaction: the settlement, its rebates, its ledger
+/// transactions (the pool moves to `rebates_payable` and `unclaimed_rebates`); what it owes the
+/// wallets is added to `payout`. Returns the settlement's id.
+async fn settle_in(
+    tx: &mut PgConnection,
+    now: DateTime<Utc>,
+    zone: &ZoneCode,
+    start: SlotStart,
+    by: &str,
+    sales: &ZoneHourSales,
+    payout: &mut Payout,
+) -> Result<Uuid, SettlementError> {
     let mut split = split_revenue(sales.revenue, sales.share, sales.plates.len());
     if let Some(n) = discount_note(split.city, sales.discount) {
         split.note = format!("{}; {n}", split.note);
     }
-    let owners = verified_owners(&mut tx, &sales.plates).await?;
+    let owners = verified_owners(&mut *tx, &sales.plates).await?;
     let rebates = assign_rebates(&sales.plates, &split.shares, &owners);
     let id = Uuid::now_v7();
     let row = SettlementRow {
         id,
         zone,
         start,
-        sales: &sales,
+        sales,
         split: &split,
         rebates: &rebates,
         by,
         now,
     };
-    if let Err(e) = insert_settlement(&mut tx, &row).await {
-        if is_unique_violation(&e, None) {
-            drop(tx);
-            let existing = sqlx::query_as::<_, Settlement>(
-                "SELECT * FROM settlements WHERE zone = $1 AND start_at = $2",
-            )
-            .bind(zone.as_str())
-            .bind(start.at())
-            .fetch_one(pool)
-            .await?;
-            return Ok(Outcome::AlreadySettled(existing));
-        }
-        return Err(e.into());
-    }
+    insert_settlement(&mut *tx, &row).await?;
     let memo = format!("settlement {zone} {}", start.at().format("%Y-%m-%d %H:00"));
-    post_discount_funding(&mut tx, id, &memo, now, sales.discount).await?;
-    post_settlement_ledger(&mut tx, id, &memo, now, split.pool, &rebates).await?;
-    insert_rebates(&mut tx, id, &rebates.rows, now).await?;
+    post_discount_funding(&mut *tx, id, &memo, now, sales.discount).await?;
+    post_settlement_ledger(&mut *tx, id, &memo, now, split.pool, &rebates).await?;
+    insert_rebates(&mut *tx, id, &rebates.rows, now).await?;
     sqlx::query("UPDATE slots SET status = 'closed' WHERE zone = $1 AND start_at = $2")
         .bind(zone.as_str())
         .bind(start.at())
         .execute(&mut *tx)
         .await?;
-    let s = sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = $1")
-        .bind(id)
-        .fetch_one(&mut *tx)
+    if !rebates.credits.is_empty() {
+        payout.settlements.push(id);
+        for (u, amount) in &rebates.credits {
+            *payout.credits.entry(*u).or_default() += amount;
+        }
+    }
+    Ok(id)
+}
+
+/// Pay the batch's `rebates_payable` to the wallets: one `rebate` transaction, one entry per
+/// wallet; the settlements it pays name it.
+async fn pay_out(
+    tx: &mut PgConnection,
+    now: DateTime<Utc>,
+    slots: &[(ZoneCode, SlotStart)],
+    payout: &Payout,
+) -> Result<(), SettlementError> {
+    if payout.credits.is_empty() {
+        return Ok(());
+    }
+    let memo = match slots {
+        [(zone, start)] => format!(
+            "settlement {zone} {}: rebates",
+            start.at().format("%Y-%m-%d %H:00")
+        ),
+        _ => format!("rebates of {} settled zone-hours", payout.settlements.len()),
+    };
+    let credits: Vec<(Uuid, i64)> = payout.credits.iter().map(|(u, a)| (*u, *a)).collect();
+    let tx_id = ledger::post_wallet_credits(
+        &mut *tx,
+        TxKind::Rebate,
+        &memo,
+        SystemAccount::RebatesPayable,
+        &credits,
+        now,
+    )
+    .await?;
+    sqlx::query("UPDATE settlements SET payout_transaction = $1 WHERE id = ANY($2)")
+        .bind(tx_id)
+        .bind(&payout.settlements)
+        .execute(&mut *tx)
         .await?;
-    tx.commit().await?;
-    let end = start.at() + Duration::hours(1);
-    crate::infra::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
-    Ok(Outcome::Settled(s))
+    Ok(())
 }
 
 /// A slot is settled only after it ends by the service clock.
@@ -441,7 +585,8 @@ async fn insert_settlement(
     Ok(())
 }
 
-/// Post the pool (city revenue -> rebate pool) and the rebates (pool -> wallets and unclaimed).
+/// Post the pool (city revenue -> rebate pool) and its shares (pool -> rebates payable and
+/// unclaimed).
 async fn post_settlement_ledger(
     tx: &mut PgConnection,
     id: Uuid,
@@ -465,17 +610,21 @@ async fn post_settlement_ledger(
         ],
     )
     .await?;
-    // One transaction for all the rebates, set-based (a zone-hour has thousands of plates).
-    ledger::post_bulk(
+    // Its shares: the verified owners' to `rebates_payable` (paid out to their wallets with the
+    // batch's, see `pay_out`), the others' to `unclaimed_rebates`.
+    ledger::post(
         &mut *tx,
-        TxKind::Rebate,
+        TxKind::SettlementRebates,
         &format!("{memo}: rebates"),
         Some(&id.to_string()),
         now,
-        &rebates.credits,
         &[
-            (SystemAccount::RebatePool, -pool),
-            (SystemAccount::UnclaimedRebates, rebates.unclaimed),
+            (Account::System(SystemAccount::RebatePool), -pool),
+            (Account::System(SystemAccount::RebatesPayable), rebates.paid),
+            (
+                Account::System(SystemAccount::UnclaimedRebates),
+                rebates.unclaimed,
+            ),
         ],
     )
     .await?;
@@ -513,20 +662,32 @@ async fn insert_rebates(
 /// settled yet. The worker settles them; `/metrics` reports how many wait and for how long.
 pub const DUE_SQL: &str = "s.end_at <= $1 AND (s.status <> 'draft' OR s.sold > 0) AND NOT EXISTS (SELECT 1 FROM settlements x WHERE x.zone = s.zone AND x.start_at = s.start_at)";
 
+/// Zone-hours the worker settles in one transaction (and pays out in one payout).
+const SETTLE_BATCH: usize = 50;
+
 /// Settle every slot that has ended and is not settled yet (the worker's job).
 pub async fn settle_due(pool: &PgPool, now: DateTime<Utc>) -> Result<usize, SettlementError> {
     let due = sqlx::query_as::<_, (String, DateTime<Utc>)>(&format!(
-        "SELECT s.zone, s.start_at FROM slots s WHERE {DUE_SQL} ORDER BY s.start_at LIMIT 500"
+        "SELECT s.zone, s.start_at FROM slots s WHERE {DUE_SQL} ORDER BY s.start_at, s.zone LIMIT 500"
     ))
     .bind(now)
     .fetch_all(pool)
     .await?;
+    let slots = due
+        .into_iter()
+        .map(|(zone, start_at)| {
+            let zone = ZoneCode::parse(&zone).map_err(|e| anyhow::anyhow!(e))?;
+            let start = SlotStart::from_datetime(start_at).map_err(|e| anyhow::anyhow!(e))?;
+            Ok((zone, start))
+        })
+        .collect::<Result<Vec<_>, anyhow::Error>>()?;
     let mut n = 0;
-    for (zone, start_at) in due {
-        let zone = ZoneCode::parse(&zone).map_err(|e| anyhow::anyhow!(e))?;
-        let start = SlotStart::from_datetime(start_at).map_err(|e| anyhow::anyhow!(e))?;
-        if let Outcome::Settled(_) = settle_slot(pool, now, &zone, start, "worker").await? {
-            n += 1;
+    // The due zone-hours in batches: one transaction and one wallet payout per batch.
+    for batch in slots.chunks(SETTLE_BATCH) {
+        for o in settle_slots(pool, now, batch, "worker").await? {
+            if let Outcome::Settled(_) = o {
+                n += 1;
+            }
         }
     }
     Ok(n)

@@ -110,6 +110,11 @@ pub fn is_unique_violation(e: &sqlx::Error, constraint: Option<&str>) -> bool {
     }
 }
 
+/// True when PostgreSQL broke a lock cycle by failing this transaction (`40P01`).
+pub fn is_deadlock(e: &sqlx::Error) -> bool {
+    matches!(e, sqlx::Error::Database(db) if db.code().as_deref() == Some("40P01"))
+}
+
 /// True when a database error is a CHECK violation of `constraint`.
 pub fn is_check_violation(e: &sqlx::Error, constraint: &str) -> bool {
     match e {

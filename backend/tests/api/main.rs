@@ -9,6 +9,7 @@ mod grants;
 mod ledger_props;
 mod low_income_and_statements;
 mod one_step;
+mod payouts;
 mod pricing_cycle;
 mod private_cluster;
 pub mod purchases;
