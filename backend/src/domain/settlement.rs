@@ -148,9 +148,24 @@ pub async fn settle_slots(
     for (_, start) in slots {
         ensure_ended(*start, now)?;
     }
+    let out = settle_retrying(pool, now, slots, by, SlotLock::Wait).await?;
+    Ok(out
+        .into_iter()
+        .map(|o| o.expect("a slot whose lock is waited for is never skipped"))
+        .collect())
+}
+
+/// [`settle_together`], once more after a retryable failure (at most 3 attempts).
+async fn settle_retrying(
+    pool: &PgPool,
+    now: DateTime<Utc>,
+    slots: &[(ZoneCode, SlotStart)],
+    by: &str,
+    lock: SlotLock,
+) -> Result<Vec<Option<Outcome>>, SettlementError> {
     let mut attempt = 1;
     loop {
-        match settle_together(pool, now, slots, by).await {
+        match settle_together(pool, now, slots, by, lock).await {
             // Nothing of ours stays: another settler inserted one of these settlements first
             // (once more finds it settled), or PostgreSQL broke a lock cycle with a concurrent
             // transaction (a worker's batch and another over shared wallets).
@@ -160,32 +175,40 @@ pub async fn settle_slots(
     }
 }
 
-/// [`settle_slots`], once.
+/// [`settle_slots`], once; a slot skipped (locked elsewhere, with `SlotLock::SkipLocked`) has no
+/// outcome.
 async fn settle_together(
     pool: &PgPool,
     now: DateTime<Utc>,
     slots: &[(ZoneCode, SlotStart)],
     by: &str,
-) -> Result<Vec<Outcome>, SettlementError> {
+    lock: SlotLock,
+) -> Result<Vec<Option<Outcome>>, SettlementError> {
     let mut tx = pool.begin().await?;
-    // Each slot: settled before (its settlement), or settled now (its id).
-    let mut done: Vec<Result<Settlement, Uuid>> = Vec::with_capacity(slots.len());
+    let mut done: Vec<Done> = Vec::with_capacity(slots.len());
     let mut payout = Payout::default();
     for (zone, start) in slots {
-        let sales = match load_zone_hour(&mut tx, zone, *start).await? {
+        let sales = match load_zone_hour(&mut tx, zone, *start, lock).await? {
             ZoneHourState::Open(sales) => sales,
             ZoneHourState::Settled(existing) => {
-                done.push(Ok(existing));
+                done.push(Done::Before(existing));
+                continue;
+            }
+            ZoneHourState::Busy => {
+                done.push(Done::Skipped);
                 continue;
             }
         };
         let id = settle_in(&mut tx, now, zone, *start, by, &sales, &mut payout).await?;
-        done.push(Err(id));
+        done.push(Done::Now(id));
     }
     pay_out(&mut tx, now, slots, &payout).await?;
     let ids: Vec<Uuid> = done
         .iter()
-        .filter_map(|d| d.as_ref().err().copied())
+        .filter_map(|d| match d {
+            Done::Now(id) => Some(*id),
+            Done::Before(_) | Done::Skipped => None,
+        })
         .collect();
     let mut made: HashMap<Uuid, Settlement> =
         sqlx::query_as::<_, Settlement>("SELECT * FROM settlements WHERE id = ANY($1)")
@@ -199,18 +222,26 @@ async fn settle_together(
     let mut out = Vec::with_capacity(done.len());
     for d in done {
         match d {
-            Ok(existing) => out.push(Outcome::AlreadySettled(existing)),
-            Err(id) => {
+            Done::Skipped => out.push(None),
+            Done::Before(existing) => out.push(Some(Outcome::AlreadySettled(existing))),
+            Done::Now(id) => {
                 let s = made
                     .remove(&id)
                     .ok_or_else(|| anyhow::anyhow!("settlement {id} not read back"))?;
                 let end = s.start + Duration::hours(1);
                 crate::infra::telemetry::settled((now - end).num_milliseconds() as f64 / 1000.0);
-                out.push(Outcome::Settled(s));
+                out.push(Some(Outcome::Settled(s)));
             }
         }
     }
     Ok(out)
+}
+
+/// A slot of a batch: settled before (its settlement), settled now (its id), or skipped.
+enum Done {
+    Before(Settlement),
+    Now(Uuid),
+    Skipped,
 }
 
 /// What the wallets are owed by the settlements of one batch.
@@ -333,6 +364,18 @@ struct ZoneHourSales {
 enum ZoneHourState {
     Open(ZoneHourSales),
     Settled(Settlement),
+    /// Locked by another transaction (only when skipping locked slots).
+    Busy,
+}
+
+/// How a batch takes each slot's lock: waiting for it (the API, the simulated day), or skipping
+/// a slot another transaction holds (the worker, which settles it at a later tick). A worker's
+/// batch holds many slot locks, so it never waits for one: it can then be in no lock cycle over
+/// slots with a transaction that writes several slots in another order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SlotLock {
+    Wait,
+    SkipLocked,
 }
 
 /// Lock the slot and read what its settlement needs (or the settlement it already has).
@@ -340,15 +383,25 @@ async fn load_zone_hour(
     tx: &mut PgConnection,
     zone: &ZoneCode,
     start: SlotStart,
+    lock: SlotLock,
 ) -> Result<ZoneHourState, SettlementError> {
-    let share = sqlx::query_scalar::<_, f64>(
-        "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE",
-    )
-    .bind(zone.as_str())
-    .bind(start.at())
-    .fetch_optional(&mut *tx)
-    .await?;
+    let sql = match lock {
+        SlotLock::Wait => {
+            "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE"
+        }
+        SlotLock::SkipLocked => {
+            "SELECT city_share FROM slots WHERE zone = $1 AND start_at = $2 FOR UPDATE SKIP LOCKED"
+        }
+    };
+    let share = sqlx::query_scalar::<_, f64>(sql)
+        .bind(zone.as_str())
+        .bind(start.at())
+        .fetch_optional(&mut *tx)
+        .await?;
     let Some(share) = share else {
+        if lock == SlotLock::SkipLocked {
+            return Ok(ZoneHourState::Busy);
+        }
         return Err(SettlementError::UnknownSlot);
     };
     if let Some(existing) = sqlx::query_as::<_, Settlement>(
@@ -682,10 +735,11 @@ pub async fn settle_due(pool: &PgPool, now: DateTime<Utc>) -> Result<usize, Sett
         })
         .collect::<Result<Vec<_>, anyhow::Error>>()?;
     let mut n = 0;
-    // The due zone-hours in batches: one transaction and one wallet payout per batch.
+    // The due zone-hours in batches: one transaction and one wallet payout per batch; a slot
+    // another transaction holds is left for a later tick.
     for batch in slots.chunks(SETTLE_BATCH) {
-        for o in settle_slots(pool, now, batch, "worker").await? {
-            if let Outcome::Settled(_) = o {
+        for o in settle_retrying(pool, now, batch, "worker", SlotLock::SkipLocked).await? {
+            if let Some(Outcome::Settled(_)) = o {
                 n += 1;
             }
         }

@@ -163,3 +163,54 @@ async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() 
         before + a.paid_cents + b.paid_cents
     );
 }
+
+/// The worker's batches skip a slot another transaction holds instead of waiting for it (a batch
+/// holds many slot locks, so waiting could close a lock cycle with a transaction that writes
+/// several slots in another order), and settle it at a later tick.
+#[tokio::test]
+async fn the_worker_skips_a_slot_another_transaction_holds_and_settles_it_later() {
+    let app = spawn_app().await;
+    let admin = app.admin().await;
+    let start = hour_from_now(&app, 1);
+    for z in ["PC", "PD"] {
+        app.zone(&admin, z).await;
+        app.slot(&admin, z, start, 300, 10).await;
+    }
+    app.set_clock(start + chrono::Duration::minutes(61));
+    let settled = |zone: &'static str| {
+        let pool = app.state.pool.clone();
+        async move {
+            sqlx::query_scalar::<_, i64>(
+                "SELECT count(*) FROM settlements WHERE zone = $1 AND start_at = $2",
+            )
+            .bind(zone)
+            .bind(start)
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+        }
+    };
+    let mut holder = app.state.pool.begin().await.unwrap();
+    sqlx::query("SELECT 1 FROM slots WHERE zone = 'PC' AND start_at = $1 FOR UPDATE")
+        .bind(start)
+        .execute(&mut *holder)
+        .await
+        .unwrap();
+    let now = app.state.clock.now();
+    let n = tokio::time::timeout(
+        std::time::Duration::from_secs(30),
+        backend::domain::settlement::settle_due(&app.state.pool, now),
+    )
+    .await
+    .expect("the worker does not wait for the held slot")
+    .unwrap();
+    assert_eq!(n, 1);
+    assert_eq!((settled("PC").await, settled("PD").await), (0, 1));
+    holder.rollback().await.unwrap();
+    let n = backend::domain::settlement::settle_due(&app.state.pool, now)
+        .await
+        .unwrap();
+    assert_eq!(n, 1);
+    assert_eq!((settled("PC").await, settled("PD").await), (1, 1));
+    assert_eq!(app.ledger_audit().await, (0, 0));
+}
