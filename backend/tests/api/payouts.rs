@@ -5,6 +5,16 @@ use crate::helpers::*;
 use backend::domain::{Role, SlotStart, ZoneCode};
 use serde_json::{json, Value};
 
+/// Settle `slots` together at the service clock's now.
+async fn settle_now(
+    app: &TestApp,
+    slots: &[(ZoneCode, SlotStart)],
+) -> Vec<backend::domain::settlement::Outcome> {
+    backend::domain::settlement::settle_slots(&app.state.pool, app.state.clock.now(), slots, "test")
+        .await
+        .unwrap()
+}
+
 #[tokio::test]
 async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() {
     let app = spawn_app().await;
@@ -71,14 +81,7 @@ async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() 
         })
         .collect();
     let txs_before = app.count("SELECT count(*) FROM ledger_transactions").await;
-    let out = backend::domain::settlement::settle_slots(
-        &app.state.pool,
-        app.state.clock.now(),
-        &slots,
-        "test",
-    )
-    .await
-    .unwrap();
+    let out = settle_now(&app, &slots).await;
     let settled: Vec<_> = out
         .into_iter()
         .map(|o| match o {
@@ -143,14 +146,7 @@ async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() 
 
     // Settling them again changes nothing.
     let txs = app.count("SELECT count(*) FROM ledger_transactions").await;
-    let again = backend::domain::settlement::settle_slots(
-        &app.state.pool,
-        app.state.clock.now(),
-        &slots,
-        "test",
-    )
-    .await
-    .unwrap();
+    let again = settle_now(&app, &slots).await;
     assert!(again
         .iter()
         .all(|o| matches!(o, backend::domain::settlement::Outcome::AlreadySettled(_))));
