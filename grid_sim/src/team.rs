@@ -7,7 +7,9 @@
 //! A [`Team`]'s helpers instead spin between phases for up to [`SPIN`], and only then sleep, so
 //! they start a phase within a fraction of a microsecond while the run keeps them busy.
 //!
-//! Work is split into chunks claimed from a shared counter, and results come back indexed by
+//! Work is split into chunks, claimed by the caller from the first on and by the helpers from the
+//! last back ([`Claims`]: each thread mostly gets the same part of the data every second, which
+//! stays in its core's caches), and results come back indexed by
 //! chunk, so what a phase computes does not depend on the number of threads or on which thread
 //! ran which chunk.
 
@@ -20,7 +22,7 @@ use std::time::{Duration, Instant};
 /// How long a helper waits for the next phase (spinning, then yielding) before it sleeps.
 pub const SPIN: Duration = Duration::from_millis(2);
 
-type Job = *const (dyn Fn() + Sync);
+type Job = *const (dyn Fn(bool) + Sync);
 
 struct Shared {
     /// Bumped by [`Team::run`] for each phase; helpers join a phase when it changes.
@@ -86,22 +88,22 @@ impl Team {
     /// returns, then wait for the helpers inside it. `f` must claim its work (a shared counter),
     /// so that the caller alone does it all if no helper comes (a busy machine: the caller never
     /// waits for a helper that is not running). A panic in a helper is raised again here.
-    fn run(&self, f: &(dyn Fn() + Sync)) {
+    fn run(&self, f: &(dyn Fn(bool) + Sync)) {
         if self.threads == 1 {
-            f();
+            f(false);
             return;
         }
         let sh = &*self.shared;
         // SAFETY (of the lifetime erased here): helpers call the job only after joining this
         // epoch before it closed, and this function returns only when none is inside it.
-        let job: Job = unsafe { std::mem::transmute::<&(dyn Fn() + Sync), Job>(f) };
+        let job: Job = unsafe { std::mem::transmute::<&(dyn Fn(bool) + Sync), Job>(f) };
         *sh.job.lock().unwrap() = Some(SendJob(job));
         let e = sh.epoch.fetch_add(1, Ordering::SeqCst) + 1;
         if sh.sleepers.load(Ordering::SeqCst) > 0 {
             let _g = sh.lock.lock().unwrap();
             sh.wake.notify_all();
         }
-        let mine = catch_unwind(AssertUnwindSafe(f));
+        let mine = catch_unwind(AssertUnwindSafe(|| f(false)));
         sh.closed.store(e, Ordering::SeqCst);
         let t0 = Instant::now();
         while sh.active.load(Ordering::SeqCst) > 0 {
@@ -126,14 +128,12 @@ impl Team {
     ) -> Vec<R> {
         let n = data.len().div_ceil(ch);
         let slots: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
-        let next = AtomicUsize::new(0);
-        self.run(&|| loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            if i >= n {
-                break;
+        let claims = Claims::new(n);
+        self.run(&|helper| {
+            while let Some(i) = claims.next(helper) {
+                let r = f(i, &data[i * ch..((i + 1) * ch).min(data.len())]);
+                *slots[i].lock().unwrap() = Some(r);
             }
-            let r = f(i, &data[i * ch..((i + 1) * ch).min(data.len())]);
-            *slots[i].lock().unwrap() = Some(r);
         });
         slots
             .into_iter()
@@ -150,20 +150,52 @@ impl Team {
     ) -> Vec<R> {
         let chunks: Vec<Mutex<(&mut [T], Option<R>)>> =
             data.chunks_mut(ch).map(|c| Mutex::new((c, None))).collect();
-        let next = AtomicUsize::new(0);
-        self.run(&|| loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            if i >= chunks.len() {
-                break;
+        let claims = Claims::new(chunks.len());
+        self.run(&|helper| {
+            while let Some(i) = claims.next(helper) {
+                let mut g = chunks[i].lock().unwrap();
+                let r = f(i, g.0);
+                g.1 = Some(r);
             }
-            let mut g = chunks[i].lock().unwrap();
-            let r = f(i, g.0);
-            g.1 = Some(r);
         });
         chunks
             .into_iter()
             .map(|c| c.into_inner().unwrap().1.expect("every chunk ran"))
             .collect()
+    }
+}
+
+/// The chunks of one phase, claimed by the caller from the first on and by the helpers from the
+/// last back: on two threads each one mostly gets the same part of the data every second (it
+/// stays in its core's caches), and neither waits for the other at the end.
+struct Claims {
+    n: usize,
+    taken: AtomicUsize,
+    front: AtomicUsize,
+    back: AtomicUsize,
+}
+
+impl Claims {
+    fn new(n: usize) -> Self {
+        Claims {
+            n,
+            taken: AtomicUsize::new(0),
+            front: AtomicUsize::new(0),
+            back: AtomicUsize::new(0),
+        }
+    }
+
+    /// The next chunk for the caller (`helper` false) or a helper, or `None` when all are
+    /// claimed. At most `n` claims succeed, so the front's and the back's never meet.
+    fn next(&self, helper: bool) -> Option<usize> {
+        if self.taken.fetch_add(1, Ordering::Relaxed) >= self.n {
+            return None;
+        }
+        Some(if helper {
+            self.n - 1 - self.back.fetch_add(1, Ordering::Relaxed)
+        } else {
+            self.front.fetch_add(1, Ordering::Relaxed)
+        })
     }
 }
 
@@ -228,7 +260,7 @@ fn helper(sh: &Shared) {
         let job = sh.job.lock().unwrap().expect("a job for an open phase");
         // SAFETY: `Team::run` keeps the job alive while a helper that joined is inside it.
         let f = unsafe { &*job.0 };
-        if catch_unwind(AssertUnwindSafe(f)).is_err() {
+        if catch_unwind(AssertUnwindSafe(|| f(true))).is_err() {
             sh.panicked.store(true, Ordering::SeqCst);
         }
         sh.active.fetch_sub(1, Ordering::SeqCst);
@@ -252,6 +284,31 @@ mod tests {
         }
         assert_eq!(one.len(), 10_000usize.div_ceil(37));
         assert_eq!(one.iter().map(|r| r.1).sum::<u64>(), 10_000 * 9_999 / 2);
+    }
+
+    #[test]
+    fn claims_from_both_ends_give_every_chunk_once_the_caller_the_first() {
+        for n in [0usize, 1, 2, 7, 64] {
+            let c = Claims::new(n);
+            let mut got = Vec::new();
+            // the caller twice, then a helper, and so on, until both are refused
+            for k in 0.. {
+                match c.next(k % 3 == 2) {
+                    Some(i) => got.push((k % 3 == 2, i)),
+                    None if c.next(false).is_none() && c.next(true).is_none() => break,
+                    None => unreachable!("a claim was refused before all were taken"),
+                }
+            }
+            let mut idx: Vec<usize> = got.iter().map(|g| g.1).collect();
+            idx.sort_unstable();
+            assert_eq!(idx, (0..n).collect::<Vec<_>>(), "n = {n}");
+            if n > 0 {
+                assert_eq!(got[0], (false, 0));
+            }
+            if n > 2 {
+                assert_eq!(got[2], (true, n - 1), "the helper starts at the last chunk");
+            }
+        }
     }
 
     #[test]

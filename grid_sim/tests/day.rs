@@ -183,3 +183,30 @@ fn the_jam_time_out_frees_a_locked_grid() {
     let done = |o: &grid_sim::engine::PlanOutcome| o.leave_s.iter().filter(|&&l| l >= 0).count();
     assert!(done(&freed) > done(&locked));
 }
+
+/// A busy day's figures as the code before the incremental snapshot of the lanes' rear vehicles
+/// and the two-ended chunk claims gave them (c4b49d9's engine; both are speed-ups only): any
+/// change to what a day computes shows here, which the thread-count test cannot see.
+#[test]
+fn a_busy_day_gives_the_figures_of_the_code_before_its_speed_ups() {
+    let r = day(16, 16, 8.0, 3.0, 2);
+    let m = &r.metrics;
+    let on_road: u64 = r.on_road_300s.iter().map(|p| p.vehicles as u64).sum();
+    let got = format!(
+        "updates {} spawned {} completed {} reroutes {} jams {} mean_trip {:?} passages {:?} on_road {}",
+        m.vehicle_updates,
+        m.vehicles_spawned,
+        m.vehicles_completed,
+        m.wrong_lane_reroutes,
+        m.jam_removals,
+        m.mean_trip_s,
+        m.passages_per_h,
+        on_road
+    );
+    println!("{got}");
+    assert_eq!(
+        got,
+        "updates 71426447 spawned 320075 completed 312271 reroutes 13630 jams 6 \
+         mean_trip 218.70749765428107 passages 294713.75 on_road 239838"
+    );
+}
