@@ -29,10 +29,73 @@ pub fn admin_url() -> String {
     }
 }
 
-/// Create a fresh, migrated database and return its URL.
+/// Test databases older than this are dropped by the next test process that starts (unless a
+/// connection still uses one). No test runs for an hour; every suite run leaves its databases
+/// behind (a session's runs once left 347 of them, 4.1 GB), and on a shared server they fill the disk.
+pub const STALE_TEST_DATABASE_SECS: i64 = 3600;
+
+static SWEPT: tokio::sync::OnceCell<()> = tokio::sync::OnceCell::const_new();
+
+/// The name of a fresh test database created at `unix_secs`: `pp_test_<secs>_<uuid>`.
+fn test_database_name(unix_secs: i64) -> String {
+    format!("pp_test_{unix_secs}_{}", uuid::Uuid::new_v4().simple())
+}
+
+/// Whether the test database `name` is stale at `now_secs`: created more than
+/// [`STALE_TEST_DATABASE_SECS`] before, or named without its creation time (the names before
+/// `pp_test_<secs>_<uuid>`). Databases not named `pp_test_...` never are.
+pub fn is_stale_test_database(name: &str, now_secs: i64) -> bool {
+    let Some(rest) = name.strip_prefix("pp_test_") else {
+        return false;
+    };
+    match rest.split_once('_').map(|(t, _)| t.parse::<i64>()) {
+        Some(Ok(created)) => now_secs - created > STALE_TEST_DATABASE_SECS,
+        _ => true,
+    }
+}
+
+/// Drop the stale test databases of the server at `admin` (see [`is_stale_test_database`]);
+/// returns how many were dropped. A database with a connection is left alone (`DROP DATABASE`
+/// without `FORCE` refuses it), so another test process's databases are safe.
+pub async fn drop_stale_test_databases(admin: &str) -> anyhow::Result<usize> {
+    use sqlx::{Connection, Executor};
+    let mut conn = sqlx::PgConnection::connect(admin).await?;
+    let now: i64 = sqlx::query_scalar("SELECT extract(epoch FROM now())::bigint")
+        .fetch_one(&mut conn)
+        .await?;
+    let names: Vec<String> =
+        sqlx::query_scalar("SELECT datname FROM pg_database WHERE datname LIKE 'pp\\_test\\_%'")
+            .fetch_all(&mut conn)
+            .await?;
+    let mut dropped = 0;
+    for name in names.iter().filter(|n| is_stale_test_database(n, now)) {
+        if !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+            continue;
+        }
+        if conn
+            .execute(format!("DROP DATABASE IF EXISTS {name}").as_str())
+            .await
+            .is_ok()
+        {
+            dropped += 1;
+        }
+    }
+    conn.close().await?;
+    Ok(dropped)
+}
+
+/// Create a fresh, migrated database and return its URL. The first call of a test process
+/// drops the server's stale test databases first.
 pub async fn fresh_database() -> String {
     let admin = admin_url();
-    let name = format!("pp_test_{}", uuid::Uuid::new_v4().simple());
+    SWEPT
+        .get_or_init(|| async {
+            if let Err(e) = drop_stale_test_databases(&admin).await {
+                eprintln!("stale test databases not dropped: {e}");
+            }
+        })
+        .await;
+    let name = test_database_name(chrono::Utc::now().timestamp());
     crate::infra::db::ensure_database(&admin, &name)
         .await
         .expect("create test database");
@@ -93,5 +156,33 @@ pub async fn quotes_that_look_closed(pool: &sqlx::PgPool) {
              (SELECT vehicle_id FROM quotes GROUP BY vehicle_id HAVING count(*) = 1)",
     ] {
         sqlx::query(sql).execute(pool).await.expect("quotes that look closed");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_test_databases_past_the_hour_or_without_a_time_are_stale() {
+        let now = 1_800_000_000;
+        let fresh = test_database_name(now - 10);
+        assert!(fresh.len() <= 63, "{fresh}: longer than PostgreSQL's names");
+        assert!(!is_stale_test_database(&fresh, now));
+        assert!(!is_stale_test_database(
+            &test_database_name(now - STALE_TEST_DATABASE_SECS),
+            now
+        ));
+        assert!(is_stale_test_database(
+            &test_database_name(now - STALE_TEST_DATABASE_SECS - 1),
+            now
+        ));
+        assert!(is_stale_test_database(
+            "pp_test_0f3a9c2e6b1d4e7f8a9b0c1d2e3f4a5b",
+            now
+        ));
+        for kept in ["postgres", "priority_pass", "pp_testing", "pp_demo_1"] {
+            assert!(!is_stale_test_database(kept, now), "{kept}");
+        }
     }
 }

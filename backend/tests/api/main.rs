@@ -16,5 +16,6 @@ pub mod purchases;
 mod routes;
 mod simulation_page;
 mod statement_checks;
+mod test_databases;
 mod tiers;
 mod trust;
