@@ -442,12 +442,6 @@ struct Sim<'a> {
     /// Position and speed of each active lane's rear vehicle as of the previous second (one pair
     /// per lane: a leader across a lane end costs one cache line).
     back: Vec<[f64; 2]>,
-    /// With `par_lanes`: the lanes whose vehicles changed after the position update (transfers,
-    /// lane changes, insertions, jam removals: every call of [`Sim::lane_count`]). The parallel
-    /// pass hands back each lane's rear vehicle as it moved (nothing reads `back` after the
-    /// pass), so the next second's snapshot re-reads only these lanes instead of every active
-    /// lane's rear vehicle (mostly cache misses on a large grid).
-    changed: Vec<u32>,
     /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
     /// junction tests of the position update instead of a `Ctl` each.
     sig_s: Vec<u8>,
@@ -824,9 +818,6 @@ impl<'a> Sim<'a> {
     /// [`Sim::phase_e`] and [`Sim::phase_pre`].
     #[inline]
     fn lane_count(&mut self, s: u32, v: u32, d: i32) {
-        if self.par_lanes {
-            self.changed.push(s);
-        }
         let sg = &self.net.segs[s as usize];
         if sg.kind == SegKind::Approach {
             let k = sg.sig as usize * 4 + sg.phase as usize;
@@ -1319,38 +1310,6 @@ impl<'a> Sim<'a> {
         // header, its rear vehicle's id and that vehicle's state a few lanes ahead (prefetches:
         // the three loads depend on each other and mostly miss the caches on a large grid)
         let mut ids = std::mem::take(&mut self.act_ids);
-        if self.par_lanes {
-            // the lanes moved in the last pass are still active with their rear as it moved;
-            // lanes changed since are re-read (and dropped when empty)
-            let changed = std::mem::take(&mut self.changed);
-            for &s in &changed {
-                let s = s as usize;
-                match self.lanes[s].back() {
-                    Some(&v) => {
-                        let h = self.hot[v as usize];
-                        self.back[s] = [h.pos, h.spd];
-                    }
-                    None => {
-                        if self.active[s >> 6] & (1u64 << (s & 63)) != 0 {
-                            self.active[s >> 6] &= !(1u64 << (s & 63));
-                            self.halt_next[s] = self.halt[s];
-                        }
-                    }
-                }
-            }
-            self.changed = changed;
-            self.changed.clear();
-            ids.clear();
-            for wi in 0..self.active.len() {
-                let mut w = self.active[wi];
-                while w != 0 {
-                    ids.push((wi * 64 + w.trailing_zeros() as usize) as u32);
-                    w &= w - 1;
-                }
-            }
-            self.act_ids = ids;
-            return;
-        }
         ids.clear();
         for wi in 0..self.active.len() {
             let mut w = self.active[wi];
@@ -1502,15 +1461,7 @@ impl<'a> Sim<'a> {
         let me: &Sim = self;
         let team = me.team.as_ref().expect("a team for the parallel dynamics");
         let done = team.map_chunks(&lanes, CH, |_, ch| {
-            // sized up front: growing five vectors per chunk and second costs more than the
-            // moves of a quiet chunk
-            let mut out = ChunkMoves {
-                halts: Vec::with_capacity(ch.len()),
-                rears: Vec::with_capacity(ch.len()),
-                pending: Vec::with_capacity(ch.len()),
-                lc_cand: Vec::with_capacity(64),
-                ..ChunkMoves::default()
-            };
+            let mut out = ChunkMoves::default();
             let mut steps = Vec::with_capacity(16);
             for (k, &s) in ch.iter().enumerate() {
                 if me.pf {
@@ -1528,10 +1479,6 @@ impl<'a> Sim<'a> {
             self.vehicle_updates += out.updates;
             for (&s, &h) in ch.iter().zip(&out.halts) {
                 self.halt_next[s as usize] = h;
-            }
-            // the rear as it moved: the next second's snapshot (see `changed`)
-            for (&s, &r) in ch.iter().zip(&out.rears) {
-                self.back[s as usize] = r;
             }
             for &s in &out.pending {
                 self.pending[(s >> 6) as usize] |= 1u64 << (s & 63);
@@ -1602,10 +1549,6 @@ impl<'a> Sim<'a> {
             }
         }
         out.halts.push(h);
-        if let Some(l) = steps.last() {
-            let hv = self.hot[l.v as usize];
-            out.rears.push([hv.pos, hv.spd]);
-        }
         if let Some(f) = steps.first() {
             if self.hot[f.v as usize].pos > self.net.segs[s].len {
                 out.pending.push(s as u32);
@@ -2561,8 +2504,6 @@ struct ChunkMoves {
     halts: Vec<u16>,
     /// Lanes whose front vehicle ended past the lane end.
     pending: Vec<u32>,
-    /// The rear vehicle's position and speed after the update, one per lane of the chunk.
-    rears: Vec<[f64; 2]>,
     lc_cand: Vec<u32>,
     /// (vehicle, detour, early exit) of the vehicles rerouted.
     reroutes: Vec<(u32, u16, bool)>,
@@ -3016,7 +2957,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
         back: vec![[0.0; 2]; net.segs.len()],
-        changed: Vec::new(),
         sig_s: vec![0; net.n_signals()],
     };
     sim.push_vehicles(spawns, &labels);

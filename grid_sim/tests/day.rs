@@ -184,9 +184,10 @@ fn the_jam_time_out_frees_a_locked_grid() {
     assert!(done(&freed) > done(&locked));
 }
 
-/// A busy day's figures as the code before the incremental snapshot of the lanes' rear vehicles
-/// and the two-ended chunk claims gave them (c4b49d9's engine; both are speed-ups only): any
-/// change to what a day computes shows here, which the thread-count test cannot see.
+/// A busy day's figures (16 x 16, 8 h at 3 times the demand: 13,630 reroutes, 6 jam removals)
+/// as the engine of 1e4b91e gave them. A change meant only for speed (the team's two-ended chunk
+/// claims, say) must keep them; the thread-count test above cannot see a change that every
+/// thread count makes alike.
 #[test]
 fn a_busy_day_gives_the_figures_of_the_code_before_its_speed_ups() {
     let r = day(16, 16, 8.0, 3.0, 2);
