@@ -337,8 +337,9 @@
 //! vehicle, second) and the demand is drawn up front, so the result does not depend on the
 //! number of threads (`tests/day.rs`: 16 x 16, 2 h, 1 / 2 / 3 threads give the same JSON).
 //! Threads ([`team`]: helpers that spin between the phases of a second instead of sleeping, as
-//! rayon's workers do after a few microseconds; work claimed by chunks, results handed back in
-//! chunk order): the signals' controllers are updated in parallel (each reads only lane state
+//! rayon's workers do after a few microseconds; work claimed by chunks, the caller's from the
+//! first on and the helpers' from the last back, so each core mostly keeps its part of the lanes
+//! from one second to the next; results handed back in chunk order): the signals' controllers are updated in parallel (each reads only lane state
 //! and its own controller); the speed and position update runs in parallel over chunks of
 //! lanes, each lane planned from the previous second's state and its own vehicles written by
 //! the thread that owns the lane, with what crosses lanes (halting counts, lane-change
@@ -359,6 +360,24 @@
 //! 1.3 s (the signals' statistics per chunk on the team: integer-valued sums, the same in any
 //! order), lane changes 2.2-2.4 s, insertions 0.8 s. Tried and dropped: the rear snapshots written by the team
 //! through shared cells (slower: 5.0 s, and the pass after it too).
+//!
+//! On another machine of the same kind (2026-12-17, nothing else running), whose speed drifted by
+//! nearly half from one run to the next (1e4b91e's binary took 197.9, 263.3 and 370.4 s for the
+//! day at 07:10, 07:18 and 08:05 UTC), the day took 369.2 s (07:56) and 322.5 s (08:10) with the
+//! two-ended chunk claims, the same JSON: no change on the whole day can be told from the drift.
+//! The first 9 h on 2 threads, the claims against the front-only claims one run after the other:
+//! 41.7 / 52.8, 44.8 / 54.9 and 53.9 / 62.6 s (user 71 / 91, 77 / 93, 91 / 106 s). The claims stay;
+//! `tests/day.rs` pins a busy 16 x 16 day's figures to 1e4b91e's. Tried and dropped there: the
+//! rear snapshot handed back by the parallel pass (only the lanes changed after it re-read):
+//! 209.1 / 197.9 s and 277.5 / 263.3 s for the day against 1e4b91e, one after the other; skipping
+//! a lane's frozen queue (vehicles at rest with a bound of exactly 0 behind one at rest, which
+//! stay at rest whatever their dawdle): 1.6% of the vehicle-updates qualify (6.2 M of 386 M in the
+//! first 9 h; a queue creeps up for tens of seconds first); a deeper prefetch pipeline in the
+//! transfers (one load of each chain per pending lane ahead): no difference beside the drift.
+//! Timed per phase there (1e4b91e, the first 9 h on 2 threads, 55.5 s): the parallel pass 41%,
+//! the rear snapshots 14% (read in parallel, applied in order), signals 10%, and the sequential
+//! transfers 22%, lane changes 7% and insertions 2%. The next step is the transfers in parallel by
+//! signal: each signal's internal lanes feed only its own exit lanes.
 //!
 //! ## No-pass figure and forecasts
 //!
