@@ -59,7 +59,8 @@ pub fn is_stale_test_database(name: &str, now_secs: i64) -> bool {
 /// without `FORCE` refuses it), so another test process's databases are safe.
 pub async fn drop_stale_test_databases(admin: &str) -> anyhow::Result<usize> {
     use sqlx::{Connection, Executor};
-    let mut conn = sqlx::PgConnection::connect(admin).await?;
+    let mut conn =
+        sqlx::PgConnection::connect_with(&crate::infra::db::connect_options(admin)?).await?;
     let now: i64 = sqlx::query_scalar("SELECT extract(epoch FROM now())::bigint")
         .fetch_one(&mut conn)
         .await?;
