@@ -70,7 +70,7 @@ pub async fn drop_stale_test_databases(admin: &str) -> anyhow::Result<usize> {
             .await?;
     let mut dropped = 0;
     for name in names.iter().filter(|n| is_stale_test_database(n, now)) {
-        if !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+        if !crate::infra::db::is_plain_database_name(name) {
             continue;
         }
         if conn

@@ -63,11 +63,14 @@ pub async fn migrate(pool: &PgPool) -> anyhow::Result<()> {
 }
 
 /// Create database `name` on the server of `admin_url` unless it exists.
+/// Whether `name` may stand unquoted in a `CREATE` or `DROP DATABASE` statement (letters,
+/// digits and `_` only).
+pub fn is_plain_database_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
 pub async fn ensure_database(admin_url: &str, name: &str) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
-        "bad database name {name:?}"
-    );
+    anyhow::ensure!(is_plain_database_name(name), "bad database name {name:?}");
     let mut conn = sqlx::PgConnection::connect_with(&connect_options(admin_url)?).await?;
     let exists: bool =
         sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM pg_database WHERE datname = $1)")

@@ -3,6 +3,7 @@
 
 use crate::helpers::*;
 use backend::domain::{Role, SlotStart, ZoneCode};
+use chrono::{DateTime, Utc};
 use serde_json::{json, Value};
 
 /// Settle `slots` together at the service clock's now.
@@ -15,15 +16,22 @@ async fn settle_now(
         .unwrap()
 }
 
-#[tokio::test]
-async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() {
-    let app = spawn_app().await;
+/// Zones `zones`, each with a slot an hour from now (300 cents, 10 passes); the admin's token and
+/// the slots' start.
+async fn two_zone_hours(app: &TestApp, zones: [&str; 2]) -> (String, DateTime<Utc>) {
     let admin = app.admin().await;
-    let start = hour_from_now(&app, 1);
-    for z in ["PA", "PB"] {
+    let start = hour_from_now(app, 1);
+    for z in zones {
         app.zone(&admin, z).await;
         app.slot(&admin, z, start, 300, 10).await;
     }
+    (admin, start)
+}
+
+#[tokio::test]
+async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() {
+    let app = spawn_app().await;
+    let (admin, start) = two_zone_hours(&app, ["PA", "PB"]).await;
     // A buyer in each zone; a verified driver who buys nothing, seen in both; an unregistered
     // plate seen in PB.
     let (buyer, _) = app.quick_user(Role::Driver).await;
@@ -166,12 +174,7 @@ async fn zone_hours_settled_together_pay_each_wallet_once_and_each_reconciles() 
 #[tokio::test]
 async fn the_worker_skips_a_slot_another_transaction_holds_and_settles_it_later() {
     let app = spawn_app().await;
-    let admin = app.admin().await;
-    let start = hour_from_now(&app, 1);
-    for z in ["PC", "PD"] {
-        app.zone(&admin, z).await;
-        app.slot(&admin, z, start, 300, 10).await;
-    }
+    let (_admin, start) = two_zone_hours(&app, ["PC", "PD"]).await;
     app.set_clock(start + chrono::Duration::minutes(61));
     let settled = |zone: &'static str| {
         let pool = app.state.pool.clone();
