@@ -6,6 +6,27 @@ use grid_sim::{ControllerKind, MetricDefs, Rules, SimConfig};
 use std::process::ExitCode;
 use std::time::Instant;
 
+/// mimalloc, asked in [`use_huge_pages`] to back its memory with the kernel's transparent huge
+/// pages (2 MiB). A whole Manhattan day touches its few hundred MB of vehicles, lanes and routing
+/// tables all over every second: with 4-KiB pages most of those accesses also miss the TLB, and
+/// on a virtual machine each such miss walks two levels of page tables. The results do not
+/// depend on the allocator.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Let mimalloc take its memory from the OS in huge pages where the kernel allows them (with the
+/// usual `madvise` setting of transparent huge pages; without them it falls back to small pages).
+/// `MIMALLOC_ALLOW_LARGE_OS_PAGES` in the environment, if set, decides instead.
+fn use_huge_pages() {
+    if std::env::var_os("MIMALLOC_ALLOW_LARGE_OS_PAGES").is_none()
+        && std::env::var_os("MIMALLOC_LARGE_OS_PAGES").is_none()
+    {
+        // SAFETY: sets one of mimalloc's integer options; it applies to the memory mimalloc asks
+        // the OS for from now on.
+        unsafe { libmimalloc_sys::mi_option_set(libmimalloc_sys::mi_option_large_os_pages, 1) };
+    }
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "grid_sim",
@@ -722,6 +743,7 @@ fn cmd_bench(a: BenchArgs) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    use_huge_pages();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
