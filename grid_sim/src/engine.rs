@@ -1,6 +1,7 @@
 //! The simulation engine: demand, Krauss dynamics, lane changes, junctions, controllers, recording.
 
 use crate::config::{ControllerKind, Entitlement, MetricDefs, Rules, SimConfig};
+use crate::lane_queue::LaneQueue;
 use crate::metrics::{mean_median, GroupDelays, Metrics, RunResult, TripRecord};
 use crate::network::{
     lane_for_turn, CostToGo, Network, Route, Seg, SegKind, COST_INF, LEFT, NONE, RIGHT, STRAIGHT,
@@ -330,7 +331,7 @@ struct Sim<'a> {
     cfg: &'a SimConfig,
     net: &'a Network,
     // per segment vehicle lists, front first
-    lanes: Vec<VecDeque<u32>>,
+    lanes: Vec<LaneQueue>,
     // per vehicle
     /// Hot per-vehicle state (front position on its segment, speed, speed factor).
     hot: HotCells,
@@ -2876,7 +2877,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         lanes: net
             .segs
             .iter()
-            .map(|sg| VecDeque::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
+            .map(|sg| LaneQueue::with_capacity((sg.len / (VEH_LEN + MIN_GAP)) as usize + 2))
             .collect(),
         // per vehicle: filled by `push_vehicles` below
         hot: HotCells::with_capacity(nv),

@@ -411,6 +411,7 @@ pub mod config;
 pub mod day;
 pub mod engine;
 pub mod krauss;
+pub mod lane_queue;
 pub mod metrics;
 pub mod network;
 pub mod rng;
