@@ -379,6 +379,17 @@
 //! transfers 22%, lane changes 7% and insertions 2%. The next step is the transfers in parallel by
 //! signal: each signal's internal lanes feed only its own exit lanes.
 //!
+//! Two changes of memory layout came after (2026-12-17, the same machine, nothing else running,
+//! the same JSON in every run): the CLI allocates with mimalloc on transparent huge pages (the
+//! day's few hundred MB are touched all over every second, and with 4-KiB pages most accesses
+//! also missed the TLB; the allocator lives in `main.rs`, the library does not choose one), and a
+//! lane's vehicle ids sit in its own 64-byte record ([`lane_queue::LaneQueue`], 14 inline; every
+//! lane inside the grid holds at most 11 at jam density) instead of a `VecDeque`'s header and
+//! separate buffer. Whole day, one run after the other: **251.8 s and 229.1 s** (user 426 / 390 s,
+//! peak RSS 546 / 551 MiB) against 293.0 s (user 487 s, 457 MiB) for the code before (a66aebd)
+//! between them. The first 9 h on 2 threads: huge pages alone 71.1 / 68.6 s against 74.9 /
+//! 80.9 s; the lane records 69.4 / 49.3 s against 71.6 / 57.0 s. The 60-s goal is 3.8x off here.
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
