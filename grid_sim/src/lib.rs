@@ -389,6 +389,9 @@
 //! peak RSS 546 / 551 MiB) against 293.0 s (user 487 s, 457 MiB) for the code before (a66aebd)
 //! between them. The first 9 h on 2 threads: huge pages alone 71.1 / 68.6 s against 74.9 /
 //! 80.9 s; the lane records 69.4 / 49.3 s against 71.6 / 57.0 s. The 60-s goal is 3.8x off here.
+//! Tried and dropped after them: the vehicles' states prefetched 6 lanes ahead instead of 3, now
+//! that the ids sit in the lane's record (the pass: four pairs of the first 9 h, 251.4 s against
+//! 256.5 s in all, within the drift; the transfers as well: slower in both of two pairs).
 //!
 //! ## No-pass figure and forecasts
 //!
