@@ -1463,14 +1463,11 @@ impl<'a> Sim<'a> {
         let team = me.team.as_ref().expect("a team for the parallel dynamics");
         let done = team.map_chunks(&lanes, CH, |_, ch| {
             let mut out = ChunkMoves::default();
-            let mut steps = Vec::with_capacity(16);
             for (k, &s) in ch.iter().enumerate() {
                 if me.pf {
                     me.prefetch_move(ch, k);
                 }
-                steps.clear();
-                out.halting += me.plan_lane(s as usize, &mut steps);
-                me.apply_lane_shared(s as usize, &steps, &mut out);
+                out.halting += me.move_lane_shared(s as usize, &mut out);
             }
             out
         });
@@ -1499,34 +1496,29 @@ impl<'a> Sim<'a> {
         halting
     }
 
-    /// Phase A on lane `s` (previous state only): one [`Step`] per vehicle, front to back,
-    /// appended to `out`; returns the vehicles halting on `s` before the update if it is an
-    /// approach lane.
-    fn plan_lane(&self, s: usize, out: &mut Vec<Step>) -> usize {
+    /// Phases A and B on lane `s` from a shared borrow (the day mode's parallel pass), vehicle by
+    /// vehicle front to back: its speed bound planned from the previous second's state (its own
+    /// and its leader's, kept from the step before: a plan never reads what its leader's update
+    /// wrote), then the dawdled speed (the hash of (seed, vehicle, second)), the new position and
+    /// lane-choice state written to the vehicle; what crosses lanes is noted in `out`. Returns the
+    /// vehicles halting on `s` before the update if it is an approach lane.
+    fn move_lane_shared(&self, s: usize, out: &mut ChunkMoves) -> usize {
+        debug_assert!(self.hash_dyn);
         let sg = &self.net.segs[s];
+        let approach_lane = sg.kind == SegKind::Approach;
         let mut halting = 0usize;
+        let mut h = 0u16;
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
-        for (i, &vid) in self.lanes[s].iter().enumerate() {
-            let st = self.plan_vehicle(sg, s, i, vid as usize, prev_x, prev_sp);
-            if sg.kind == SegKind::Approach && st.sp < HALT_SPEED {
+        let q = &self.lanes[s];
+        out.updates += q.len() as u64;
+        for (i, &vid) in q.iter().enumerate() {
+            let v = vid as usize;
+            let st = self.plan_vehicle(sg, s, i, v, prev_x, prev_sp);
+            if approach_lane && st.sp < HALT_SPEED {
                 halting += 1;
             }
             prev_x = st.x;
             prev_sp = st.sp;
-            out.push(st);
-        }
-        halting
-    }
-
-    /// Phase B on lane `s` for the steps planned by [`Sim::plan_lane`], from a shared borrow:
-    /// the dawdled speed (the hash of (seed, vehicle, second)), the new position and lane-choice
-    /// state are written to the lane's own vehicles; the rest is noted in `out`.
-    fn apply_lane_shared(&self, s: usize, steps: &[Step], out: &mut ChunkMoves) {
-        debug_assert!(self.hash_dyn);
-        out.updates += steps.len() as u64;
-        let mut h = 0u16;
-        for st in steps {
-            let v = st.v as usize;
             let u = crate::rng::hash_uniform(self.dyn_key, v as u64, self.t_now as u64);
             let nv = krauss(u, st.sp, st.vmax);
             let mut hv = self.hot[v];
@@ -1542,7 +1534,7 @@ impl<'a> Sim<'a> {
             }
             // SAFETY: vehicle `v` is on lane `s` only, and this pass visits each lane once
             // (`act_ids` holds distinct lanes), so no other thread reads or writes it; this
-            // thread holds no reference into it (plan and this loop copy the state).
+            // thread holds no reference into it (the plan copied the state).
             unsafe { self.hot.write_shared(v, hv) };
             h += (nv < HALT_SPEED) as u16;
             if st.lc_cand {
@@ -1550,11 +1542,12 @@ impl<'a> Sim<'a> {
             }
         }
         out.halts.push(h);
-        if let Some(f) = steps.first() {
-            if self.hot[f.v as usize].pos > self.net.segs[s].len {
+        if let Some(&f) = q.front() {
+            if self.hot[f as usize].pos > sg.len {
                 out.pending.push(s as u32);
             }
         }
+        halting
     }
 
     /// Phase C will have work on lane `s` if its front vehicle is past the lane end.
@@ -2029,7 +2022,10 @@ impl<'a> Sim<'a> {
     /// same step, as in SUMO).
     fn strategic_lane_changes(&mut self, t: i64) {
         let cands = std::mem::take(&mut self.lc_cand);
-        for &v in cands.iter() {
+        for (k, &v) in cands.iter().enumerate() {
+            if self.pf {
+                self.prefetch_lane_change(&cands, k);
+            }
             self.try_lane_change(v, t);
         }
         self.lc_cand = cands;
@@ -2353,6 +2349,40 @@ impl<'a> Sim<'a> {
             }
             net.exit_via(st, t).map(|x| (t, x))
         })
+    }
+
+    /// Prefetches for the lane-change candidate `k + ...` of `cands` (hints only, no effect on
+    /// results): its state and trip record, then its lane pair, then the other lane's vehicles.
+    fn prefetch_lane_change(&self, cands: &[u32], k: usize) {
+        if let Some(&v) = cands.get(k + PF_FAR) {
+            prefetch(&self.hot[v as usize]);
+            prefetch(&self.trip[v as usize]);
+        }
+        if let Some(&v) = cands.get(k + PF_MID) {
+            let s = self.trip[v as usize].seg;
+            if let Some(sg) = self.net.segs.get(s as usize) {
+                prefetch_seg(sg);
+                prefetch(&self.lanes[s as usize]);
+            }
+        }
+        if let Some(&v) = cands.get(k + PF_NEAR) {
+            let s = self.trip[v as usize].seg;
+            if let Some(sg) = self.net.segs.get(s as usize) {
+                if let Some(q) = self.lanes.get(sg.sibling as usize) {
+                    prefetch(q);
+                }
+            }
+        }
+        if let Some(&v) = cands.get(k + 1) {
+            let s = self.trip[v as usize].seg;
+            if let Some(sg) = self.net.segs.get(s as usize) {
+                if let Some(q) = self.lanes.get(sg.sibling as usize) {
+                    for &w in q.iter().take(PF_VEH) {
+                        prefetch(&self.hot[w as usize]);
+                    }
+                }
+            }
+        }
     }
 
     fn try_lane_change(&mut self, v: u32, t: i64) {
