@@ -350,6 +350,8 @@ struct Sim<'a> {
     seen_exit: Vec<bool>,
     // insertion queues per entrance
     waiting: Vec<VecDeque<u32>>,
+    /// Bitset of the non-empty insertion queues (the only ones [`Sim::insert_waiting`] visits).
+    waiting_bits: Vec<u64>,
     n_waiting: usize,
     n_in_net: usize,
     /// Vehicles that left the road.
@@ -1320,35 +1322,37 @@ impl<'a> Sim<'a> {
             }
         }
         if let Some(team) = self.team.as_ref().filter(|_| self.par_lanes) {
-            // the rear vehicles read in parallel (the loads miss the caches), applied in order
+            // the rear vehicles read and written in parallel (the loads miss the caches; each
+            // chunk writes its own lanes' snapshots), the emptied lanes dropped in order
             const CH: usize = 512;
+            let back = SharedSlice(self.back.as_mut_ptr());
             let me: &Sim = self;
-            let rears = team.map_chunks(&ids, CH, |_, ch| {
-                ch.iter()
-                    .map(|&s| {
-                        me.lanes[s as usize].back().map(|&v| {
+            let parts = team.map_chunks(&ids, CH, |_, ch| {
+                let mut kept = Vec::with_capacity(ch.len());
+                let mut emptied = Vec::new();
+                for &s in ch {
+                    match me.lanes[s as usize].back() {
+                        Some(&v) => {
                             let h = me.hot[v as usize];
-                            [h.pos, h.spd]
-                        })
-                    })
-                    .collect::<Vec<_>>()
-            });
-            let mut kept = 0usize;
-            for (k, rear) in rears.into_iter().flatten().enumerate() {
-                let s = ids[k] as usize;
-                match rear {
-                    None => {
-                        self.active[s >> 6] &= !(1u64 << (s & 63));
-                        self.halt_next[s] = self.halt[s];
-                    }
-                    Some(b) => {
-                        self.back[s] = b;
-                        ids[kept] = s as u32;
-                        kept += 1;
+                            // SAFETY: lane `s` is in this chunk only (`ids` holds distinct
+                            // lanes) and nothing else reads `back` during this pass.
+                            unsafe { *back.at(s as usize) = [h.pos, h.spd] };
+                            kept.push(s);
+                        }
+                        None => emptied.push(s),
                     }
                 }
+                (kept, emptied)
+            });
+            ids.clear();
+            for (kept, emptied) in parts {
+                ids.extend_from_slice(&kept);
+                for s in emptied {
+                    let s = s as usize;
+                    self.active[s >> 6] &= !(1u64 << (s & 63));
+                    self.halt_next[s] = self.halt[s];
+                }
             }
-            ids.truncate(kept);
             self.act_ids = ids;
             return;
         }
@@ -2050,18 +2054,27 @@ impl<'a> Sim<'a> {
     /// Phase E: the first waiting vehicle of each entrance is inserted, at rest, if its entry
     /// lane has room behind the last vehicle.
     fn insert_waiting(&mut self, t: i64) {
-        for e in 0..self.waiting.len() {
-            let Some(&v) = self.waiting[e].front() else {
-                continue;
-            };
-            let lane = self.origin_lane[e];
-            let ok = match self.lanes[lane as usize].back() {
-                Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
-                None => true,
-            };
-            if ok {
-                self.waiting[e].pop_front();
-                self.insert(v, lane, t);
+        // the non-empty queues in index order (`waiting_bits`; an empty queue has nothing to do)
+        for wi in 0..self.waiting_bits.len() {
+            let mut w = self.waiting_bits[wi];
+            while w != 0 {
+                let e = wi * 64 + w.trailing_zeros() as usize;
+                w &= w - 1;
+                let Some(&v) = self.waiting[e].front() else {
+                    continue;
+                };
+                let lane = self.origin_lane[e];
+                let ok = match self.lanes[lane as usize].back() {
+                    Some(&l) => self.hot[l as usize].pos - VEH_LEN - VEH_LEN - MIN_GAP >= 0.0,
+                    None => true,
+                };
+                if ok {
+                    self.waiting[e].pop_front();
+                    if self.waiting[e].is_empty() {
+                        self.waiting_bits[wi] &= !(1u64 << (e & 63));
+                    }
+                    self.insert(v, lane, t);
+                }
             }
         }
     }
@@ -2527,6 +2540,22 @@ impl SigTally {
 }
 
 /// What one chunk of [`Sim::move_vehicles_par`] hands back, in lane order.
+/// A pointer into a vector whose elements the team's threads write disjointly (each the
+/// elements of its own chunk).
+#[derive(Clone, Copy)]
+struct SharedSlice<T>(*mut T);
+// SAFETY: used only where every element is written by one thread and read by none meanwhile.
+unsafe impl<T> Send for SharedSlice<T> {}
+unsafe impl<T> Sync for SharedSlice<T> {}
+
+impl<T> SharedSlice<T> {
+    /// The element `i` (a method, so closures capture the whole `SharedSlice`).
+    #[inline(always)]
+    fn at(&self, i: usize) -> *mut T {
+        self.0.wrapping_add(i)
+    }
+}
+
 #[derive(Default)]
 struct ChunkMoves {
     halting: usize,
@@ -2849,6 +2878,7 @@ fn plan_sim<'a>(
     sim.detour_tables = vec![DestTable::default(); n_dest];
     sim.origin_lane = origin_lanes.to_vec();
     sim.waiting = vec![VecDeque::new(); origin_lanes.len()];
+    sim.waiting_bits = vec![0; origin_lanes.len().div_ceil(64)];
     sim.hash_dyn = true;
     // the same code path whatever the number of threads (a team of one runs it in order)
     sim.par_signals = true;
@@ -2922,6 +2952,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         start_t: Vec::with_capacity(nv),
         seen_exit: Vec::with_capacity(nv),
         waiting: vec![VecDeque::new(); net.entrances.len()],
+        waiting_bits: vec![0; net.entrances.len().div_ceil(64)],
         n_waiting: 0,
         n_in_net: 0,
         ended: 0,
@@ -3031,6 +3062,7 @@ impl Sim<'_> {
         while *next_spawn < spawns.len() && spawns[*next_spawn].t as i64 == t {
             let e = queue[*next_spawn] as usize;
             self.waiting[e].push_back(*next_spawn as u32);
+            self.waiting_bits[e >> 6] |= 1u64 << (e & 63);
             self.n_waiting += 1;
             *next_spawn += 1;
         }
