@@ -411,6 +411,10 @@ struct Sim<'a> {
     vehicle_updates: u64,
     /// Routing tables per destination (computed on the first reroute towards it).
     detour_tables: Vec<DestTable>,
+    /// Every computed destination's best turns side by side (destination x, state st at
+    /// `x * states + st`, states = signals x 4 headings): a crossing on a detour reads one byte
+    /// without loading its table's header first ([`Sim::set_table`]).
+    best: Vec<u8>,
     wrong_lane_timeout: u32,
     reroutes: u64,
     /// How many vehicles left the grid by another exit (the spill-back time-outs in a row are
@@ -463,6 +467,24 @@ fn light_of(s: u8, phase: u8) -> Light {
 }
 
 impl<'a> Sim<'a> {
+    /// The best turn towards destination `x` from state `st` (its table computed).
+    #[inline(always)]
+    fn best_turn(&self, x: usize, st: usize) -> u8 {
+        self.best[x * self.net.rows * self.net.cols * 4 + st]
+    }
+
+    /// Keep destination `x`'s table, its best turns in [`Sim::best`].
+    fn set_table(&mut self, x: usize, mut tb: DestTable) {
+        let n_state = self.net.rows * self.net.cols * 4;
+        debug_assert_eq!(tb.best.len(), n_state);
+        if self.best.is_empty() {
+            self.best = vec![0; self.detour_tables.len() * n_state];
+        }
+        self.best[x * n_state..(x + 1) * n_state].copy_from_slice(&tb.best);
+        tb.best = Vec::new();
+        self.detour_tables[x] = tb;
+    }
+
     #[inline]
     fn in_window(&self, t: i64) -> bool {
         t >= self.warmup && t <= self.horizon
@@ -1492,7 +1514,7 @@ impl<'a> Sim<'a> {
                 self.early_exits += early_exit as u64;
                 let x = detour as usize - 1;
                 if self.detour_tables[x].is_empty() {
-                    self.detour_tables[x] = DestTable::new(self.net, x);
+                    self.set_table(x, DestTable::new(self.net, x));
                 }
             }
         }
@@ -1966,24 +1988,20 @@ impl<'a> Sim<'a> {
             prefetch(&self.lanes[s as usize]);
             prefetch_seg(&self.net.segs[s as usize]);
         }
+        // the lane's record holds its first ids: the front vehicle's records come next
         if let Some(&s) = ahead.get(j + PF_MID) {
-            if let Some(f) = self.lanes[s as usize].front() {
-                prefetch(f);
-            }
-        }
-        if let Some(&s) = ahead.get(j + PF_NEAR) {
             if let Some(&v) = self.lanes[s as usize].front() {
                 prefetch(&self.hot[v as usize]);
                 prefetch(&self.trip[v as usize]);
             }
         }
-        if let Some(&s) = ahead.get(j + 2) {
+        if let Some(&s) = ahead.get(j + PF_NEAR) {
             if let Some((_, nx)) = self.front_next(s) {
                 prefetch(&self.lanes[nx as usize]);
                 prefetch_seg(&self.net.segs[nx as usize]);
             }
         }
-        if let Some(&s) = ahead.get(j + 1) {
+        if let Some(&s) = ahead.get(j + 2) {
             if let Some((v, nx)) = self.front_next(s) {
                 let tr = &self.trip[v as usize];
                 if let Some(t) = self
@@ -2000,7 +2018,8 @@ impl<'a> Sim<'a> {
                     let tg = &net.segs[net.segs[nx as usize].next as usize];
                     if tg.kind == SegKind::Approach {
                         let st = tg.sig as usize * 4 + tg.heading as usize;
-                        if let Some(b) = self.detour_tables[tr.detour as usize - 1].best.get(st) {
+                        let x = tr.detour as usize - 1;
+                        if let Some(b) = self.best.get(x * self.net.rows * self.net.cols * 4 + st) {
                             prefetch(b);
                         }
                     }
@@ -2143,7 +2162,7 @@ impl<'a> Sim<'a> {
                         if matches!(tg.kind, SegKind::Approach) {
                             let st = tg.sig as usize * 4 + tg.heading as usize;
                             let x = self.trip[vi].detour as usize - 1;
-                            self.detour_tables[x].best[st]
+                            self.best_turn(x, st)
                         } else {
                             1
                         }
@@ -2298,7 +2317,7 @@ impl<'a> Sim<'a> {
             net.routes[self.trip[vi].route as usize].exit as usize
         };
         if self.detour_tables[x].is_empty() {
-            self.detour_tables[x] = DestTable::new(net, x);
+            self.set_table(x, DestTable::new(net, x));
         }
         let st = sg.sig as usize * 4 + sg.heading as usize;
         let cur = self.hot[vi].nturn;
@@ -2720,7 +2739,8 @@ pub fn dest_table(net: &Network, x: usize) -> CostToGo {
 /// The routing towards one destination: its cost-to-go table and, per state (`sig * 4 +
 /// heading`), the turn [`Network::best_turn`] chooses from it. A vehicle crossing a junction reads
 /// one byte of `best` instead of the costs of three neighbouring states (three cache lines of a
-/// table of 46 KB on Manhattan's grid, one table per destination).
+/// table of 46 KB on Manhattan's grid, one table per destination); a [`Sim`] keeps the bytes of
+/// all destinations in one array ([`Sim::set_table`]).
 #[derive(Clone, Default)]
 struct DestTable {
     cost: CostToGo,
@@ -2997,6 +3017,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         sig_tally: SigTally::default(),
         vehicle_updates: 0,
         detour_tables: vec![DestTable::default(); net.entrances.len()],
+        best: Vec::new(),
         wrong_lane_timeout: cfg
             .wrong_lane_timeout_s
             .map(|w| w.round().clamp(1.0, u32::MAX as f64) as u32)
@@ -3161,7 +3182,7 @@ impl Sim<'_> {
         let net = self.net;
         let tables: Vec<DestTable> = new.par_iter().map(|&x| DestTable::new(net, x)).collect();
         for (x, tb) in new.into_iter().zip(tables) {
-            self.detour_tables[x] = tb;
+            self.set_table(x, tb);
         }
     }
 
@@ -3170,7 +3191,7 @@ impl Sim<'_> {
         let n_ent = self.net.entrances.len();
         let st = lane_state(self.net, origin);
         self.trip[v].detour = x as u16 + 1;
-        self.hot[v].nturn = self.detour_tables[x].best[st];
+        self.hot[v].nturn = self.best_turn(x, st);
         if x >= n_ent {
             self.trip[v].park = (x - n_ent) as u32;
         }
