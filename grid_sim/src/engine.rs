@@ -1352,7 +1352,17 @@ impl<'a> Sim<'a> {
             let parts = team.map_chunks(&ids, CH, |_, ch| {
                 let mut kept = Vec::with_capacity(ch.len());
                 let mut emptied = Vec::new();
-                for &s in ch {
+                for (k, &s) in ch.iter().enumerate() {
+                    if me.pf {
+                        if let Some(&a) = ch.get(k + PF_FAR) {
+                            prefetch(&me.lanes[a as usize]);
+                        }
+                        if let Some(&a) = ch.get(k + PF_MID) {
+                            if let Some(&v) = me.lanes[a as usize].back() {
+                                prefetch(&me.hot[v as usize]);
+                            }
+                        }
+                    }
                     match me.lanes[s as usize].back() {
                         Some(&v) => {
                             let h = me.hot[v as usize];
