@@ -393,6 +393,30 @@
 //! that the ids sit in the lane's record (the pass: four pairs of the first 9 h, 251.4 s against
 //! 256.5 s in all, within the drift; the transfers as well: slower in both of two pairs).
 //!
+//! Then (2026-12-17, 11:35-13:06 UTC, another machine of the same kind, nothing else running; the
+//! same JSON in every run, and `scripts/identity.sh`'s 27 runs and the first 9 h identical to
+//! 0e934c1's), timed per phase first (an uncommitted `Instant` around each phase of the whole
+//! day: the parallel pass 65.1 s, the sequential lane changes 22.3 s, transfers 18.5 s, rear
+//! snapshots 14.4 s, signals 12.2 s, insertions 3.8 s, recording 2.9 s of a 143.9-s day):
+//! (1) phase D prefetches its candidates' states and trip records, their lanes and the other
+//! lane's vehicles a few candidates ahead (nearly all of its 20 M candidates in the first 9 h
+//! are blocked vehicles trying again every second; the phase went from 1.2 to 0.76 times the
+//! transfers' time on the whole day); (2) the parallel pass plans and moves a lane's vehicles in
+//! one loop instead of planning them all into a buffer of steps first; (3) the team's chunks
+//! write the rear snapshots themselves (only the emptied lanes are handled after, in order) and
+//! prefetch each lane's record and rear vehicle ahead (the snapshots -30 % in two pairs of the
+//! first 9 h); (4) insertions visit the non-empty queues through a bitset (the day has one
+//! queue per block start: ~11,000, nearly all empty; -35 %); (5) all destinations' best turns
+//! sit in one array (a crossing on a detour reads one byte without its table's header) and the
+//! transfers' prefetches start one stage earlier (the lane's record holds its ids; -12 %).
+//! Whole day, alternated: **172.5 s and 173.1 s** (user 305 / 308 s, peak RSS 529-534 MiB)
+//! against 230.9 s and 218.5 s for 0e934c1 (user 394 / 376 s, 545-550 MiB); an earlier pair with (1) and
+//! (2) only: 151.1 / 190.1 s against 186.6 / 195.3 s. The 60-s goal is 2.9x off. Tried and
+//! dropped: phase D on the team, its candidates grouped by edge into 32 ranges of lanes (a lane
+//! change touches only its edge's two lanes; what it writes beyond, in candidate order after):
+//! the same JSON, but no gain on the whole day beside the prefetches alone (the phase 0.65 and
+//! 0.85 times the transfers' time against 0.76 and 0.74), so the unsafe code was not kept.
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
