@@ -467,20 +467,33 @@ fn light_of(s: u8, phase: u8) -> Light {
 }
 
 impl<'a> Sim<'a> {
+    /// States of a routing table (signals x 4 headings).
+    #[inline(always)]
+    fn n_states(&self) -> usize {
+        self.net.rows * self.net.cols * 4
+    }
+
+    /// Where [`Sim::best`] holds the best turn towards destination `x` from state `st`.
+    #[inline(always)]
+    fn best_index(&self, x: usize, st: usize) -> usize {
+        x * self.n_states() + st
+    }
+
     /// The best turn towards destination `x` from state `st` (its table computed).
     #[inline(always)]
     fn best_turn(&self, x: usize, st: usize) -> u8 {
-        self.best[x * self.net.rows * self.net.cols * 4 + st]
+        self.best[self.best_index(x, st)]
     }
 
-    /// Keep destination `x`'s table, its best turns in [`Sim::best`].
+    /// Keep destination `x`'s table, its best turns moved into [`Sim::best`].
     fn set_table(&mut self, x: usize, mut tb: DestTable) {
-        let n_state = self.net.rows * self.net.cols * 4;
+        let n_state = self.n_states();
         debug_assert_eq!(tb.best.len(), n_state);
         if self.best.is_empty() {
             self.best = vec![0; self.detour_tables.len() * n_state];
         }
-        self.best[x * n_state..(x + 1) * n_state].copy_from_slice(&tb.best);
+        let at = self.best_index(x, 0);
+        self.best[at..at + n_state].copy_from_slice(&tb.best);
         tb.best = Vec::new();
         self.detour_tables[x] = tb;
     }
@@ -2029,7 +2042,7 @@ impl<'a> Sim<'a> {
                     if tg.kind == SegKind::Approach {
                         let st = tg.sig as usize * 4 + tg.heading as usize;
                         let x = tr.detour as usize - 1;
-                        if let Some(b) = self.best.get(x * self.net.rows * self.net.cols * 4 + st) {
+                        if let Some(b) = self.best.get(self.best_index(x, st)) {
                             prefetch(b);
                         }
                     }
@@ -2568,7 +2581,6 @@ impl SigTally {
     }
 }
 
-/// What one chunk of [`Sim::move_vehicles_par`] hands back, in lane order.
 /// A pointer into a vector whose elements the team's threads write disjointly (each the
 /// elements of its own chunk).
 #[derive(Clone, Copy)]
@@ -2585,6 +2597,7 @@ impl<T> SharedSlice<T> {
     }
 }
 
+/// What one chunk of [`Sim::move_vehicles_par`] hands back, in lane order.
 #[derive(Default)]
 struct ChunkMoves {
     halting: usize,
@@ -2754,6 +2767,8 @@ pub fn dest_table(net: &Network, x: usize) -> CostToGo {
 #[derive(Clone, Default)]
 struct DestTable {
     cost: CostToGo,
+    /// The best turn per state, computed with the table (in parallel in [`Sim::add_tables`])
+    /// and moved into [`Sim::best`] by [`Sim::set_table`] (empty after).
     best: Vec<u8>,
 }
 
