@@ -449,6 +449,13 @@ struct Sim<'a> {
     /// Position and speed of each active lane's rear vehicle as of the previous second (one pair
     /// per lane: a leader across a lane end costs one cache line).
     back: Vec<[f64; 2]>,
+    /// The same for the next second, kept as the lanes change: the position update writes each
+    /// lane's rear vehicle after it moved, and every later change of a lane's vehicles writes it
+    /// again ([`Sim::set_rear`]); [`Sim::prune_and_snapshot`] swaps it with `back`.
+    back_next: Vec<[f64; 2]>,
+    /// Lanes that lost their last vehicle since the last [`Sim::prune_and_snapshot`] (they may
+    /// have gained one again since).
+    emptied: Vec<u32>,
     /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
     /// junction tests of the position update instead of a `Ctl` each.
     sig_s: Vec<u8>,
@@ -930,8 +937,11 @@ impl<'a> Sim<'a> {
             const CH: usize = 64;
             let bits = team.map_chunks_mut(&mut ctl, CH, |k, cs| {
                 let mut bits = [0u8; CH];
-                for (j, c) in cs.iter_mut().enumerate() {
-                    bits[j] = me.paper_signal(c, k * CH + j, t);
+                for j in 0..cs.len() {
+                    if me.pf {
+                        me.prefetch_signal(cs, k * CH, j);
+                    }
+                    bits[j] = me.paper_signal(&mut cs[j], k * CH + j, t);
                 }
                 bits
             });
@@ -946,6 +956,29 @@ impl<'a> Sim<'a> {
         self.ctl = ctl;
         self.occ_bits = occ;
         self.occ_bits_t = t;
+    }
+
+    /// Prefetches for the paper rules at the signals of a chunk `cs` (the first is signal
+    /// `first`), a few signals ahead of its `j`-th: the movements of every phase of one (read
+    /// by the test of an unusable green, the most missed load of the signals' pass), then the
+    /// halting counts that test reads for the green phase of a nearer one.
+    #[inline(always)]
+    fn prefetch_signal(&self, cs: &[Ctl], first: usize, j: usize) {
+        let far = (first + j + PF_FAR) * 4;
+        if far + 3 < self.phase_moves.len() {
+            prefetch(&self.phase_moves[far]);
+            prefetch(&self.phase_moves[far + 3]);
+        }
+        if let Some(c) = cs.get(j + PF_NEAR) {
+            let k = (first + j + PF_NEAR) * 4 + c.p as usize;
+            for &(int, tgt) in &self.phase_moves[k] {
+                if int != NONE {
+                    prefetch(&self.halt[int as usize]);
+                    prefetch(&self.halt[tgt as usize]);
+                    prefetch(&self.room_halts[tgt as usize]);
+                }
+            }
+        }
     }
 
     /// Paper rules at signal `i` in second `t` (controller `c`, taken out of `self.ctl`): end of
@@ -1312,9 +1345,15 @@ impl<'a> Sim<'a> {
         let q = &mut self.lanes[s as usize];
         q.push_back(v);
         let mut i = q.len() - 1;
+        let last = i;
         while i > 0 && self.hot[q[i - 1] as usize].pos < self.hot[v as usize].pos {
             q.swap(i - 1, i);
             i -= 1;
+        }
+        if i == last {
+            // the new rear (behind any other, its lane's rear is unchanged)
+            let h = self.hot[v as usize];
+            self.back_next[s as usize] = [h.pos, h.spd];
         }
     }
 
@@ -1340,13 +1379,22 @@ impl<'a> Sim<'a> {
         self.insert_waiting(t);
     }
 
-    /// Drop empty segments from the active set, and note the rear vehicle of every other one as
-    /// of the previous second (leaders across segment boundaries read these, so positions can be
-    /// updated in the same pass).
+    /// Drop the lanes emptied since the last second from the active set, take the rear vehicles'
+    /// states kept since the last position update as this second's (leaders across segment
+    /// boundaries read these, so positions can be updated in the same pass), and list the active
+    /// lanes in index order.
     fn prune_and_snapshot(&mut self) {
-        // the active lanes in index order, then a pass over them that loads each lane's deque
-        // header, its rear vehicle's id and that vehicle's state a few lanes ahead (prefetches:
-        // the three loads depend on each other and mostly miss the caches on a large grid)
+        std::mem::swap(&mut self.back, &mut self.back_next);
+        for k in 0..self.emptied.len() {
+            let s = self.emptied[k] as usize;
+            if self.lanes[s].is_empty() && self.active[s >> 6] >> (s & 63) & 1 != 0 {
+                self.active[s >> 6] &= !(1u64 << (s & 63));
+                // inactive from now on: both halting buffers hold its count (see
+                // `commit_halts`)
+                self.halt_next[s] = self.halt[s];
+            }
+        }
+        self.emptied.clear();
         let mut ids = std::mem::take(&mut self.act_ids);
         ids.clear();
         for wi in 0..self.active.len() {
@@ -1356,86 +1404,28 @@ impl<'a> Sim<'a> {
                 w &= w - 1;
             }
         }
-        if let Some(team) = self.team.as_ref().filter(|_| self.par_lanes) {
-            // the rear vehicles read and written in parallel (the loads miss the caches; each
-            // chunk writes its own lanes' snapshots), the emptied lanes dropped in order
-            const CH: usize = 512;
-            let back = SharedSlice(self.back.as_mut_ptr());
-            let me: &Sim = self;
-            let parts = team.map_chunks(&ids, CH, |_, ch| {
-                let mut kept = Vec::with_capacity(ch.len());
-                let mut emptied = Vec::new();
-                for (k, &s) in ch.iter().enumerate() {
-                    if me.pf {
-                        if let Some(&a) = ch.get(k + PF_FAR) {
-                            prefetch(&me.lanes[a as usize]);
-                        }
-                        if let Some(&a) = ch.get(k + PF_MID) {
-                            if let Some(&v) = me.lanes[a as usize].back() {
-                                prefetch(&me.hot[v as usize]);
-                            }
-                        }
-                    }
-                    match me.lanes[s as usize].back() {
-                        Some(&v) => {
-                            let h = me.hot[v as usize];
-                            // SAFETY: lane `s` is in this chunk only (`ids` holds distinct
-                            // lanes) and nothing else reads `back` during this pass.
-                            unsafe { *back.at(s as usize) = [h.pos, h.spd] };
-                            kept.push(s);
-                        }
-                        None => emptied.push(s),
-                    }
-                }
-                (kept, emptied)
-            });
-            ids.clear();
-            for (kept, emptied) in parts {
-                ids.extend_from_slice(&kept);
-                for s in emptied {
-                    let s = s as usize;
-                    self.active[s >> 6] &= !(1u64 << (s & 63));
-                    self.halt_next[s] = self.halt[s];
-                }
-            }
-            self.act_ids = ids;
-            return;
-        }
-        let n = ids.len();
-        let mut kept = 0usize;
-        let pf = self.pf;
-        for k in 0..n {
-            if pf && k + PF_FAR < n {
-                prefetch(&self.lanes[ids[k + PF_FAR] as usize]);
-            }
-            if pf && k + PF_MID < n {
-                if let Some(b) = self.lanes[ids[k + PF_MID] as usize].back() {
-                    prefetch(b);
-                }
-            }
-            if pf && k + PF_NEAR < n {
-                if let Some(&v) = self.lanes[ids[k + PF_NEAR] as usize].back() {
-                    prefetch(&self.hot[v as usize]);
-                }
-            }
-            let s = ids[k] as usize;
-            match self.lanes[s].back() {
-                None => {
-                    self.active[s >> 6] &= !(1u64 << (s & 63));
-                    // inactive from now on: both halting buffers hold its count (see
-                    // `commit_halts`)
-                    self.halt_next[s] = self.halt[s];
-                }
-                Some(&v) => {
-                    let h = self.hot[v as usize];
-                    self.back[s] = [h.pos, h.spd];
-                    ids[kept] = s as u32;
-                    kept += 1;
-                }
-            }
-        }
-        ids.truncate(kept);
         self.act_ids = ids;
+    }
+
+    /// Lane `s`'s vehicles changed after the position update: its rear vehicle's state for the
+    /// next second, or, if it has none left, a note for [`Sim::prune_and_snapshot`].
+    #[inline]
+    fn set_rear(&mut self, s: u32) {
+        match self.lanes[s as usize].back() {
+            Some(&b) => {
+                let h = self.hot[b as usize];
+                self.back_next[s as usize] = [h.pos, h.spd];
+            }
+            None => self.emptied.push(s),
+        }
+    }
+
+    /// Lane `s` lost its front vehicle: its rear is the same unless it has none left.
+    #[inline]
+    fn note_pop(&mut self, s: u32) {
+        if self.lanes[s as usize].is_empty() {
+            self.emptied.push(s);
+        }
     }
 
     /// Phase A+B on every active lane; returns the vehicles halting on approach lanes (speeds of
@@ -1508,6 +1498,7 @@ impl<'a> Sim<'a> {
     fn move_vehicles_par(&mut self) -> usize {
         const CH: usize = 256;
         let lanes = std::mem::take(&mut self.act_ids);
+        let rear = SharedSlice(self.back_next.as_mut_ptr());
         let me: &Sim = self;
         let team = me.team.as_ref().expect("a team for the parallel dynamics");
         let done = team.map_chunks(&lanes, CH, |_, ch| {
@@ -1516,7 +1507,7 @@ impl<'a> Sim<'a> {
                 if me.pf {
                     me.prefetch_move(ch, k);
                 }
-                out.halting += me.move_lane_shared(s as usize, &mut out);
+                out.halting += me.move_lane_shared(s as usize, &mut out, rear);
             }
             out
         });
@@ -1551,13 +1542,19 @@ impl<'a> Sim<'a> {
     /// wrote), then the dawdled speed (the hash of (seed, vehicle, second)), the new position and
     /// lane-choice state written to the vehicle; what crosses lanes is noted in `out`. Returns the
     /// vehicles halting on `s` before the update if it is an approach lane.
-    fn move_lane_shared(&self, s: usize, out: &mut ChunkMoves) -> usize {
+    fn move_lane_shared(
+        &self,
+        s: usize,
+        out: &mut ChunkMoves,
+        rear: SharedSlice<[f64; 2]>,
+    ) -> usize {
         debug_assert!(self.hash_dyn);
         let sg = &self.net.segs[s];
         let approach_lane = sg.kind == SegKind::Approach;
         let mut halting = 0usize;
         let mut h = 0u16;
         let (mut prev_x, mut prev_sp) = (0.0f64, 0.0f64);
+        let mut last = [0.0f64; 2];
         let q = &self.lanes[s];
         out.updates += q.len() as u64;
         for (i, &vid) in q.iter().enumerate() {
@@ -1585,12 +1582,16 @@ impl<'a> Sim<'a> {
             // (`act_ids` holds distinct lanes), so no other thread reads or writes it; this
             // thread holds no reference into it (the plan copied the state).
             unsafe { self.hot.write_shared(v, hv) };
+            last = [hv.pos, hv.spd];
             h += (nv < HALT_SPEED) as u16;
             if st.lc_cand {
                 out.lc_cand.push(st.v);
             }
         }
         out.halts.push(h);
+        // SAFETY: lane `s` is visited once in this pass (`act_ids` holds distinct lanes), and
+        // nothing reads `back_next` during it.
+        unsafe { *rear.at(s) = last };
         if let Some(&f) = q.front() {
             if self.hot[f as usize].pos > sg.len {
                 out.pending.push(s as u32);
@@ -1822,6 +1823,10 @@ impl<'a> Sim<'a> {
             h += (nv < HALT_SPEED) as u16;
         }
         self.halt_next[s] = h;
+        if let Some(&b) = q.back() {
+            let r = self.hot[b as usize];
+            self.back_next[s] = [r.pos, r.spd];
+        }
         if q.front()
             .is_some_and(|&f| self.hot[f as usize].pos > sg.len)
         {
@@ -1988,6 +1993,7 @@ impl<'a> Sim<'a> {
                         break;
                     }
                     self.lanes[s].pop_front();
+                    self.note_pop(s as u32);
                     self.lane_count(s as u32, v, -1);
                     self.advance(v, s as u32, t);
                 }
@@ -2143,6 +2149,8 @@ impl<'a> Sim<'a> {
         }
         self.lanes[lane as usize].push_back(v);
         self.lane_count(lane, v, 1);
+        let h = self.hot[vi];
+        self.back_next[lane as usize] = [h.pos, h.spd];
     }
 
     /// Move vehicle `v` (already popped from `from`) past the end of `from`.
@@ -2169,6 +2177,7 @@ impl<'a> Sim<'a> {
                         self.hot[vi].pos = sg.len - 0.01;
                         self.hot[vi].spd = 0.0;
                         self.lanes[cur as usize].push_front(v);
+                        self.set_rear(cur);
                         self.lane_count(cur, v, 1);
                         self.halt[cur as usize] += 1;
                         self.mark(cur);
@@ -2500,6 +2509,9 @@ impl<'a> Sim<'a> {
                     self.lane_count(tgt, v, 1);
                     self.lane_count(tgt, w, -1);
                     self.lane_count(s, w, 1);
+                    // (the two lanes' rear states are the same values: they swapped places)
+                    self.set_rear(s);
+                    self.set_rear(tgt);
                     if self.in_window(t + 1) {
                         self.count_passage(v, tgt);
                         self.count_passage(w, s);
@@ -2516,6 +2528,8 @@ impl<'a> Sim<'a> {
             return;
         }
         self.lanes[tgt as usize].insert(i, v);
+        self.set_rear(s);
+        self.set_rear(tgt);
         self.lane_count(s, v, -1);
         self.lane_count(tgt, v, 1);
         self.mark(tgt);
@@ -3065,6 +3079,8 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         halt: vec![0; net.segs.len()],
         halt_next: vec![0; net.segs.len()],
         back: vec![[0.0; 2]; net.segs.len()],
+        back_next: vec![[0.0; 2]; net.segs.len()],
+        emptied: Vec::new(),
         sig_s: vec![0; net.n_signals()],
     };
     sim.push_vehicles(spawns, &labels);
@@ -3184,6 +3200,7 @@ impl Sim<'_> {
             }
             *seen = (NONE, 0);
             self.lanes[s].pop_front();
+            self.note_pop(s as u32);
             self.lane_count(s as u32, front, -1);
             self.halt[s] = self.halt[s].saturating_sub(1);
             if self.net.segs[s].kind == SegKind::Approach {
