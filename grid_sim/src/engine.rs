@@ -371,6 +371,9 @@ struct Sim<'a> {
     /// in second `occ_bits_t`.
     occ_bits: Vec<u8>,
     occ_bits_t: i64,
+    /// The second whose signal statistics the signals' pass recorded itself (see
+    /// [`Sim::control_paper`]).
+    sig_recorded_t: i64,
     /// Vehicles on the bidder lanes of each phase (`sig * 4 + p`), kept up to date whenever a
     /// vehicle enters or leaves an approach lane (occupancy without scanning lanes).
     phase_n: Vec<u32>,
@@ -527,12 +530,7 @@ impl<'a> Sim<'a> {
         }
     }
 
-    #[inline]
-    fn light(&self, sig: u32, phase: u8) -> Light {
-        light_of(self.ctl[sig as usize].s, phase)
-    }
-
-    /// [`Sim::light`] during the dynamics (from `sig_s`).
+    /// The light of `phase` at signal `sig` during the dynamics (from `sig_s`).
     #[inline]
     fn light_dyn(&self, sig: u32, phase: u8) -> Light {
         light_of(self.sig_s[sig as usize], phase)
@@ -932,21 +930,41 @@ impl<'a> Sim<'a> {
         // large grids update them in parallel (same result as in order)
         let mut ctl = std::mem::take(&mut self.ctl);
         let mut occ = std::mem::take(&mut self.occ_bits);
+        // in a recorded second the team's chunks also record their signals' statistics (what
+        // `record` would do next from the same state), while the signals are in the cache
+        let rec = self.in_window(t);
+        let recs = SharedSlice(self.sig_rec.as_mut_ptr());
         let me: &Sim = self;
         if let Some(team) = me.team.as_ref().filter(|_| me.par_signals) {
             const CH: usize = 64;
-            let bits = team.map_chunks_mut(&mut ctl, CH, |k, cs| {
+            let parts = team.map_chunks_mut(&mut ctl, CH, |k, cs| {
                 let mut bits = [0u8; CH];
+                let mut ty = SigTally::default();
                 for j in 0..cs.len() {
                     if me.pf {
                         me.prefetch_signal(cs, k * CH, j);
                     }
-                    bits[j] = me.paper_signal(&mut cs[j], k * CH + j, t);
+                    let i = k * CH + j;
+                    bits[j] = me.paper_signal(&mut cs[j], i, t);
+                    if rec {
+                        // SAFETY: signal `i` is in this chunk only, and nothing else reads
+                        // `sig_rec` during this pass.
+                        let r = unsafe { &mut *recs.at(i) };
+                        me.record_signal(r, i, cs[j].s, Some(bits[j]), t, &mut ty);
+                    }
                 }
-                bits
+                (bits, ty)
             });
-            for (o, b) in occ.iter_mut().zip(bits.iter().flatten()) {
+            let mut tally = SigTally::default();
+            for (o, b) in occ.iter_mut().zip(parts.iter().flat_map(|p| p.0.iter())) {
                 *o = *b;
+            }
+            for (_, ty) in parts {
+                tally = tally.add(ty);
+            }
+            if rec {
+                self.sig_tally = std::mem::take(&mut self.sig_tally).add(tally);
+                self.sig_recorded_t = t;
             }
         } else {
             for (i, (c, o)) in ctl.iter_mut().zip(occ.iter_mut()).enumerate() {
@@ -1218,7 +1236,11 @@ impl<'a> Sim<'a> {
         self.veh_sec += (self.n_in_net + self.n_waiting) as f64;
         self.net_veh_sum += self.n_in_net as f64;
         // signal statistics: each signal's own state, then sums that are exact in any order
-        // (integer-valued), so the team's chunks give the sequential result
+        // (integer-valued), so the team's chunks give the sequential result (the signals' pass
+        // may have recorded them already)
+        if self.sig_recorded_t == t {
+            return;
+        }
         let paper_bits = self.occ_bits_t == t;
         let mut recs = std::mem::take(&mut self.sig_rec);
         let me: &Sim = self;
@@ -1228,7 +1250,9 @@ impl<'a> Sim<'a> {
                 team.map_chunks_mut(&mut recs, CH, |k, rs| {
                     let mut ty = SigTally::default();
                     for (j, r) in rs.iter_mut().enumerate() {
-                        me.record_signal(r, k * CH + j, t, paper_bits, &mut ty);
+                        let i = k * CH + j;
+                        let bits = paper_bits.then(|| me.occ_bits[i]);
+                        me.record_signal(r, i, me.ctl[i].s, bits, t, &mut ty);
                     }
                     ty
                 })
@@ -1238,7 +1262,8 @@ impl<'a> Sim<'a> {
             None => {
                 let mut ty = SigTally::default();
                 for (i, r) in recs.iter_mut().enumerate() {
-                    me.record_signal(r, i, t, paper_bits, &mut ty);
+                    let bits = paper_bits.then(|| me.occ_bits[i]);
+                    me.record_signal(r, i, me.ctl[i].s, bits, t, &mut ty);
                 }
                 ty
             }
@@ -1248,9 +1273,17 @@ impl<'a> Sim<'a> {
     }
 
     /// Signal `i`'s statistics in recorded second `t` (its recording state `r`, taken out of
-    /// `self.sig_rec`), added to `ty`.
-    fn record_signal(&self, r: &mut SigRec, i: usize, t: i64, paper_bits: bool, ty: &mut SigTally) {
-        let s = self.ctl[i].s;
+    /// `self.sig_rec`; its displayed state `s`, and the occupancy bits of its non-green phases if
+    /// the paper rules' pass computed them this second), added to `ty`.
+    fn record_signal(
+        &self,
+        r: &mut SigRec,
+        i: usize,
+        s: u8,
+        paper_bits: Option<u8>,
+        t: i64,
+        ty: &mut SigTally,
+    ) {
         if t != self.warmup && s == r.prev_s {
             // same signal state as in the last recorded second: no run ends, and the green
             // phase's wait was closed then; only the waits of the other phases move on
@@ -1259,10 +1292,9 @@ impl<'a> Sim<'a> {
                 if p == green {
                     continue;
                 }
-                let occ = if paper_bits {
-                    self.occ_bits[i] >> p & 1 != 0
-                } else {
-                    self.occupied(i, p)
+                let occ = match paper_bits {
+                    Some(b) => b >> p & 1 != 0,
+                    None => self.occupied(i, p),
                 };
                 if !occ {
                     r.occ_since[p] = -1;
@@ -1275,7 +1307,7 @@ impl<'a> Sim<'a> {
         ty.state_changes += 1;
         r.prev_s = s;
         for p in 0..4u8 {
-            let k = self.light(i as u32, p);
+            let k = light_of(s, p);
             let j = p as usize;
             // longest wait of an occupied phase for its green (yellow counts as red)
             if k == Light::G {
@@ -1287,10 +1319,9 @@ impl<'a> Sim<'a> {
                     r.occ_since[j] = -1;
                 }
             } else {
-                let occ = if paper_bits {
-                    self.occ_bits[i] >> p & 1 != 0
-                } else {
-                    self.occupied(i, p as usize)
+                let occ = match paper_bits {
+                    Some(b) => b >> p & 1 != 0,
+                    None => self.occupied(i, p as usize),
                 };
                 if !occ {
                     r.occ_since[j] = -1;
@@ -3026,6 +3057,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         max_red: cfg.max_red_s.round() as i64,
         occ_bits: vec![0; n_sig],
         occ_bits_t: -1,
+        sig_recorded_t: -1,
         phase_n: vec![0; n_sig * 4],
         phase_e: vec![0.0; n_sig * 4],
         phase_pre: vec![0; n_sig * 4],
