@@ -1373,18 +1373,22 @@ impl<'a> Sim<'a> {
     fn push_sorted(&mut self, s: u32, v: u32) {
         self.mark(s);
         self.lane_count(s, v, 1);
+        let h = self.hot[v as usize];
         let q = &mut self.lanes[s as usize];
+        let n = q.len();
         q.push_back(v);
-        let mut i = q.len() - 1;
-        let last = i;
-        while i > 0 && self.hot[q[i - 1] as usize].pos < self.hot[v as usize].pos {
+        // the rear's position is `back_next`'s (one load instead of the rear's id, then its
+        // state): behind it or level with it, `v` is the new rear
+        debug_assert!(n == 0 || self.back_next[s as usize][0] == self.hot[q[n - 1] as usize].pos);
+        if n == 0 || self.back_next[s as usize][0] >= h.pos {
+            self.back_next[s as usize] = [h.pos, h.spd];
+            return;
+        }
+        // ahead of the rear (its lane's rear is unchanged)
+        let mut i = n;
+        while i > 0 && self.hot[q[i - 1] as usize].pos < h.pos {
             q.swap(i - 1, i);
             i -= 1;
-        }
-        if i == last {
-            // the new rear (behind any other, its lane's rear is unchanged)
-            let h = self.hot[v as usize];
-            self.back_next[s as usize] = [h.pos, h.spd];
         }
     }
 
@@ -2059,6 +2063,7 @@ impl<'a> Sim<'a> {
             if let Some((_, nx)) = self.front_next(s) {
                 prefetch(&self.lanes[nx as usize]);
                 prefetch_seg(&self.net.segs[nx as usize]);
+                prefetch(&self.back_next[nx as usize]);
             }
         }
         if let Some(&s) = ahead.get(j + 2) {
