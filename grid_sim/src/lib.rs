@@ -417,6 +417,29 @@
 //! the same JSON, but no gain on the whole day beside the prefetches alone (the phase 0.65 and
 //! 0.85 times the transfers' time against 0.76 and 0.74), so the unsafe code was not kept.
 //!
+//! Then (2026-12-17, 14:07-15:35 UTC, another machine of the same kind, nothing else running; the
+//! same JSON in every run, `scripts/identity.sh`'s 27 runs and the first 9 h identical to
+//! 47e9fbd's): (1) no pass over the active lanes for their rear snapshots any more: the position
+//! update writes each lane's rear after it moved into `back_next`, every later change of a lane
+//! writes its new rear there (a vehicle entering a lane compares itself with that rear instead of
+//! loading the rear vehicle; debug builds assert the two agree), lanes that lost their last
+//! vehicle are noted, and the next second swaps the two buffers (the snapshots' phase -70 % in the
+//! first 9 h; part of it comes back in the position update, which that pass had warmed); (2) the
+//! signals' pass prefetches each signal's movements and the halting counts its test of an unusable
+//! green reads (the most missed load there); (3) in a recorded second that pass also records each
+//! signal's statistics from the state it just set, instead of a second pass (signals and
+//! recording together -18 % on one pinned core, two pairs of the first 9 h). Whole day, in three
+//! alternated pairs: **136.6, 112.1 and 146.6 s** (user 239 / 198 / 256 s, peak RSS 529-538 MiB)
+//! against 154.6, 135.6 and 158.3 s for 47e9fbd (user 273 / 240 / 281 s) run beside them: -12 %
+//! on the means; the same binaries took 112-158 s within the hour. The 60-s goal is 1.9-2.4x off.
+//! Timing on one core pinned per binary (`taskset`, `--threads 1`, the two binaries at once, then
+//! swapped) gave comparisons within about 5 %, where alternated runs drifted by 40 %. Tried and
+//! dropped (no gain beyond that): the position update's chunks listing their lanes from the
+//! active set's words (no list of active lanes; halting counts and pending bits written by the
+//! chunks); prefetching the halting counts an approach lane's first vehicle reads; phase C
+//! setting a lane pending only when the vehicle it receives becomes its front (exact, but no
+//! measurable gain); a longer prefetch chain for phase C (five stages up to 16 lanes ahead).
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
