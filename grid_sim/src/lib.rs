@@ -441,7 +441,7 @@
 //! measurable gain); a longer prefetch chain for phase C (five stages up to 16 lanes ahead).
 //! Where the whole day's time goes now (51d7afe with an uncommitted `Instant` around each phase,
 //! a 148.5-s day at 15:56 UTC): the parallel pass 74.5 s, transfers 23.9 s, lane changes 19.7 s
-//! (nearly all in the evening peak: 2.1 s in the first 9 h), signals with their statistics
+//! (2.1 s of it in the first 9 h, before the evening peak), signals with their statistics
 //! 17.3 s, insertions and passages 4.7 s, the emptied lanes and the active list 4.5 s. The
 //! sequential phases are a third of the day.
 //!
