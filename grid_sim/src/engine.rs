@@ -955,14 +955,13 @@ impl<'a> Sim<'a> {
                 }
                 (bits, ty)
             });
-            let mut tally = SigTally::default();
             for (o, b) in occ.iter_mut().zip(parts.iter().flat_map(|p| p.0.iter())) {
                 *o = *b;
             }
-            for (_, ty) in parts {
-                tally = tally.add(ty);
-            }
             if rec {
+                let tally = parts
+                    .into_iter()
+                    .fold(SigTally::default(), |a, (_, ty)| a.add(ty));
                 self.sig_tally = std::mem::take(&mut self.sig_tally).add(tally);
                 self.sig_recorded_t = t;
             }
@@ -1422,6 +1421,8 @@ impl<'a> Sim<'a> {
         std::mem::swap(&mut self.back, &mut self.back_next);
         for k in 0..self.emptied.len() {
             let s = self.emptied[k] as usize;
+            // (the bit itself: `lane_active` asserts that it matches the lane, which is what
+            // this loop restores)
             if self.lanes[s].is_empty() && self.active[s >> 6] >> (s & 63) & 1 != 0 {
                 self.active[s >> 6] &= !(1u64 << (s & 63));
                 // inactive from now on: both halting buffers hold its count (see
@@ -2545,9 +2546,8 @@ impl<'a> Sim<'a> {
                     self.lane_count(tgt, v, 1);
                     self.lane_count(tgt, w, -1);
                     self.lane_count(s, w, 1);
-                    // (the two lanes' rear states are the same values: they swapped places)
-                    self.set_rear(s);
-                    self.set_rear(tgt);
+                    // (`back_next` needs no update: the two swapped places and states, so each
+                    // lane's rear state is the same values)
                     if self.in_window(t + 1) {
                         self.count_passage(v, tgt);
                         self.count_passage(w, s);
