@@ -22,7 +22,9 @@ pub(crate) fn ffloor(x: f64) -> f64 {
 /// SUMO's Euler brake gap (headway 0).
 #[inline]
 pub(crate) fn brake_gap(v: f64) -> f64 {
-    if v <= 0.0 {
+    // below 4.4 m/s one step stops it: `steps` is 0 and the gap 0 (the same value as the
+    // formula's, without its conversions)
+    if v < 4.4 {
         return 0.0;
     }
     let steps = ffloor(v * (1.0 / DECEL));
@@ -38,6 +40,11 @@ pub(crate) fn max_safe_stop(gap: f64, headway: f64) -> f64 {
     }
     let b = DECEL;
     let t = headway;
+    if t == 1.0 && g < 4.0 {
+        // `n` below is 0 here (the root is under 2.9 < 3), so `h` is 0 and the speed `g / 1`:
+        // the same value without the root and the division (most gaps in a queue)
+        return g;
+    }
     let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
     let n = n.max(0.0);
     let h = 0.5 * n * (n - 1.0) * b + n * b * t;
