@@ -114,3 +114,64 @@ pub fn lone_vehicle_time(path: &[(f64, f64)]) -> f64 {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The formulas without their fast paths (as before them).
+    fn brake_gap_formula(v: f64) -> f64 {
+        if v <= 0.0 {
+            return 0.0;
+        }
+        let steps = ffloor(v * (1.0 / DECEL));
+        steps * v - DECEL * steps * (steps + 1.0) * 0.5
+    }
+
+    fn max_safe_stop_formula(gap: f64, t: f64) -> f64 {
+        let g = gap - 1e-6;
+        if g <= 0.0 {
+            return 0.0;
+        }
+        let b = DECEL;
+        let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
+        let n = n.max(0.0);
+        let h = 0.5 * n * (n - 1.0) * b + n * b * t;
+        let r = (g - h) / (n + t);
+        (n * b + r).max(0.0)
+    }
+
+    /// The fast paths give the formulas' values bit for bit, on a fine sweep across their
+    /// thresholds and beyond, and at the representable neighbours of the thresholds.
+    #[test]
+    fn fast_paths_are_the_formulas() {
+        let mut xs: Vec<f64> = (0..=200_000).map(|i| i as f64 * 5e-5).collect();
+        for &c in &[4.0 + 1e-6, 4.4, 4.5, 1e-6] {
+            let mut x = c;
+            for _ in 0..64 {
+                xs.push(x);
+                x = f64::from_bits(x.to_bits() - 1);
+            }
+            let mut x = c;
+            for _ in 0..64 {
+                xs.push(x);
+                x = f64::from_bits(x.to_bits() + 1);
+            }
+        }
+        xs.extend([-1.0, -0.0, f64::MIN_POSITIVE, 1e-300]);
+        for &x in &xs {
+            assert_eq!(
+                brake_gap(x).to_bits(),
+                brake_gap_formula(x).to_bits(),
+                "brake_gap({x})"
+            );
+            for t in [1.0, TAU, 0.5, 2.0] {
+                assert_eq!(
+                    max_safe_stop(x, t).to_bits(),
+                    max_safe_stop_formula(x, t).to_bits(),
+                    "max_safe_stop({x}, {t})"
+                );
+            }
+        }
+    }
+}
