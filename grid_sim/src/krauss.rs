@@ -40,10 +40,17 @@ pub(crate) fn max_safe_stop(gap: f64, headway: f64) -> f64 {
     }
     let b = DECEL;
     let t = headway;
-    if t == 1.0 && g < 4.0 {
-        // `n` below is 0 here (the root is under 2.9 < 3), so `h` is 0 and the speed `g / 1`:
-        // the same value without the root and the division (most gaps in a queue)
-        return g;
+    if t == 1.0 {
+        // the same values without the root (and for n = 0 the division): most gaps in a queue,
+        // then those of traffic closing up
+        if g < 4.0 {
+            // `n` below is 0 here (the root is under 2.9 < 3), so `h` is 0 and the speed `g / 1`
+            return g;
+        }
+        if (4.6..13.4).contains(&g) {
+            // `n` is 1 (the root is in [3.02, 4.99), inside [3, 5)), so `h` is 4.5
+            return b + (g - b) / 2.0;
+        }
     }
     let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
     let n = n.max(0.0);
@@ -145,8 +152,8 @@ mod tests {
     /// thresholds and beyond, and at the representable neighbours of the thresholds.
     #[test]
     fn fast_paths_are_the_formulas() {
-        let mut xs: Vec<f64> = (0..=200_000).map(|i| i as f64 * 5e-5).collect();
-        for &c in &[4.0 + 1e-6, 4.4, 4.5, 1e-6] {
+        let mut xs: Vec<f64> = (0..=400_000).map(|i| i as f64 * 5e-5).collect();
+        for &c in &[4.0 + 1e-6, 4.4, 4.5, 1e-6, 4.6 + 1e-6, 13.4 + 1e-6] {
             let mut x = c;
             for _ in 0..64 {
                 xs.push(x);
