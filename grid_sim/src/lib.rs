@@ -445,6 +445,31 @@
 //! 17.3 s, insertions and passages 4.7 s, the emptied lanes and the active list 4.5 s. The
 //! sequential phases are a third of the day.
 //!
+//! Then (2026-12-17, 17:00-18:45 UTC, another machine of the same kind: an Intel Xeon at 2.0 GHz,
+//! 2 MiB of L2 per core, on which 767c6c7 takes 236.6-237.2 s for the day, user 424 s; nothing
+//! else running; the same JSON in every run, `scripts/identity.sh`'s 27 runs and the first 9 h
+//! identical to 767c6c7's): Krauss's safe-stop speed without its root where the number of whole
+//! braking steps is known from the gap alone ([`krauss`]): under 4 m it is 0 and the speed is the
+//! gap; from 4.6 to 13.4 m it is 1 and the speed 4.5 + (g - 4.5) / 2; a leader under 4.4 m/s has
+//! a brake gap of 0. These are the formulas' values bit for bit: a unit test sweeps across the
+//! thresholds and their neighbouring doubles, and fails if a threshold moves past the gap where
+//! the step count changes. The first 9 h on one pinned core, two swapped pairs each: -4.3 % and
+//! -2.5 % (under 4 m and the brake gap), then -5.6 % and -5.1 % (4.6-13.4 m). Whole day, runs
+//! alternated (18:14-18:35 UTC): **214.1 s and 207.3 s** (user 382 / 371 s, peak RSS 530-532 MiB)
+//! against 236.6 s and 228.6 s for 767c6c7 (user 424 / 412 s), -10 % on the means; the 60-s goal
+//! is 3.5x off on this machine. Timed per phase on this machine (767c6c7 with an
+//! uncommitted `Instant` around each phase, a 247.3-s day): the parallel pass 139.2 s, signals
+//! with their statistics 30.9 s, lane changes 30.1 s, transfers 28.5 s, insertions and passages
+//! 6.4 s, the emptied lanes and the active list 5.7 s (188 M lane-change candidates). Tried and dropped: phase D skipping a
+//! candidate whose last attempt failed while neither of its edge's lanes has changed since (per
+//! lane, the clock of failed attempts at its last change; exact, the same JSON), because lane
+//! changes took 29.1 s against 30.1 s: nearly every such lane has a vehicle that moved (only 20 %
+//! of the vehicle-updates of the day leave a vehicle at rest); the step counts 2 to 4 read off
+//! the gap as well (no further gain: 93.9 / 104.8 s against 93.5 / 104.6 s for the first
+//! 9 h); no dawdling hash for a vehicle whose bound is 0 (exact; 96.4 / 93.6 s against 92.7 /
+//! 92.2 s); `-C target-cpu=x86-64-v3` (the same JSON; 113.6 / 107.1 s against 111.9 / 106.1 s);
+//! one codegen unit (the same JSON; 110.4 / 103.9 s against 104.6 / 93.3 s).
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
