@@ -468,7 +468,9 @@
 //! the gap as well (no further gain: 93.9 / 104.8 s against 93.5 / 104.6 s for the first
 //! 9 h); no dawdling hash for a vehicle whose bound is 0 (exact; 96.4 / 93.6 s against 92.7 /
 //! 92.2 s); `-C target-cpu=x86-64-v3` (the same JSON; 113.6 / 107.1 s against 111.9 / 106.1 s);
-//! one codegen unit (the same JSON; 110.4 / 103.9 s against 104.6 / 93.3 s).
+//! one codegen unit (the same JSON; 110.4 / 103.9 s against 104.6 / 93.3 s); the prefetch
+//! distances for this machine's caches, longer (16 / 8 / 4 lanes: 100.8 / 100.6 s against 88.7 /
+//! 100.6 s) and shorter (8 / 4 / 2: 93.4 / 88.2 s against 91.9 / 90.1 s).
 //!
 //! ## No-pass figure and forecasts
 //!
