@@ -27,6 +27,15 @@ pub(crate) fn brake_gap(v: f64) -> f64 {
     if v < 4.4 {
         return 0.0;
     }
+    brake_gap_formula(v)
+}
+
+/// [`brake_gap`] without its fast path.
+#[inline(always)]
+fn brake_gap_formula(v: f64) -> f64 {
+    if v <= 0.0 {
+        return 0.0;
+    }
     let steps = ffloor(v * (1.0 / DECEL));
     steps * v - DECEL * steps * (steps + 1.0) * 0.5
 }
@@ -38,13 +47,12 @@ pub(crate) fn max_safe_stop(gap: f64, headway: f64) -> f64 {
     if g <= 0.0 {
         return 0.0;
     }
-    let b = DECEL;
-    let t = headway;
-    if t == 1.0 {
+    if headway == 1.0 {
+        let b = DECEL;
         // the same values without the root (and for n = 0 the division): most gaps in a queue,
         // then those of traffic closing up
         if g < 4.0 {
-            // `n` below is 0 here (the root is under 2.9 < 3), so `h` is 0 and the speed `g / 1`
+            // the formula's `n` is 0 here (the root is under 2.9 < 3), so `h` is 0 and the speed `g / 1`
             return g;
         }
         if (4.6..13.4).contains(&g) {
@@ -52,6 +60,18 @@ pub(crate) fn max_safe_stop(gap: f64, headway: f64) -> f64 {
             return b + (g - b) / 2.0;
         }
     }
+    max_safe_stop_formula(gap, headway)
+}
+
+/// [`max_safe_stop`] without its fast paths.
+#[inline(always)]
+fn max_safe_stop_formula(gap: f64, headway: f64) -> f64 {
+    let g = gap - 1e-6;
+    if g <= 0.0 {
+        return 0.0;
+    }
+    let b = DECEL;
+    let t = headway;
     let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
     let n = n.max(0.0);
     let h = 0.5 * n * (n - 1.0) * b + n * b * t;
@@ -126,43 +146,15 @@ pub fn lone_vehicle_time(path: &[(f64, f64)]) -> f64 {
 mod tests {
     use super::*;
 
-    /// The formulas without their fast paths (as before them).
-    fn brake_gap_formula(v: f64) -> f64 {
-        if v <= 0.0 {
-            return 0.0;
-        }
-        let steps = ffloor(v * (1.0 / DECEL));
-        steps * v - DECEL * steps * (steps + 1.0) * 0.5
-    }
-
-    fn max_safe_stop_formula(gap: f64, t: f64) -> f64 {
-        let g = gap - 1e-6;
-        if g <= 0.0 {
-            return 0.0;
-        }
-        let b = DECEL;
-        let n = ffloor(0.5 - (t + (1.0 + 4.0 * ((g * (2.0 / DECEL) - t) + t * t)).sqrt() * -0.5));
-        let n = n.max(0.0);
-        let h = 0.5 * n * (n - 1.0) * b + n * b * t;
-        let r = (g - h) / (n + t);
-        (n * b + r).max(0.0)
-    }
-
     /// The fast paths give the formulas' values bit for bit, on a fine sweep across their
     /// thresholds and beyond, and at the representable neighbours of the thresholds.
     #[test]
     fn fast_paths_are_the_formulas() {
         let mut xs: Vec<f64> = (0..=400_000).map(|i| i as f64 * 5e-5).collect();
-        for &c in &[4.0 + 1e-6, 4.4, 4.5, 1e-6, 4.6 + 1e-6, 13.4 + 1e-6] {
-            let mut x = c;
-            for _ in 0..64 {
-                xs.push(x);
-                x = f64::from_bits(x.to_bits() - 1);
-            }
-            let mut x = c;
-            for _ in 0..64 {
-                xs.push(x);
-                x = f64::from_bits(x.to_bits() + 1);
+        for c in [4.0 + 1e-6, 4.4, 4.5, 1e-6, 4.6 + 1e-6, 13.4 + 1e-6f64] {
+            for k in 0..64u64 {
+                xs.push(f64::from_bits(c.to_bits() - k));
+                xs.push(f64::from_bits(c.to_bits() + k));
             }
         }
         xs.extend([-1.0, -0.0, f64::MIN_POSITIVE, 1e-300]);
