@@ -472,6 +472,38 @@
 //! distances for this machine's caches, longer (16 / 8 / 4 lanes: 100.8 / 100.6 s against 88.7 /
 //! 100.6 s) and shorter (8 / 4 / 2: 93.4 / 88.2 s against 91.9 / 90.1 s).
 //!
+//! Then (2026-12-17, 19:40-20:55 UTC, another machine of the same kind: an AMD EPYC, 512 KiB of L2
+//! per core and 16 MiB of L3 shared; nothing else running), with the code of 801421d: the whole day
+//! in **138.8, 134.6, 132.8 and 120.8 s** (user 212-241 s, sys 26-32 s, peak RSS 525-539 MiB),
+//! 193.9 s on one thread (with the timers below); the 60-s goal is 2.0-2.3x off. Timed per phase
+//! (an uncommitted `Instant` around each, a 121.3-s day; one thread in brackets): signals with
+//! their statistics 15.1 s (29.6), the emptied lanes and the active list 3.5 s (3.3), the parallel
+//! pass 62.5 s (116.8), transfers 16.5 s (18.2), lane changes 16.3 s (16.6), insertions and
+//! passages 3.9 s (4.7). The parallel phases scale by 1.87 and 1.96 on the second core, and the
+//! sequential ones lose nothing to it (their data do not cost more for having been moved on the
+//! other core). The pass visits 596 M lanes for 1.78 G vehicle-updates (3 vehicles per active
+//! lane): about 65 ns of one core per vehicle-update, of which the prefetches hide much (the first
+//! 9 h on one pinned core without any: 71.0 / 72.8 s against 46.9 / 45.3 s). Tried and dropped:
+//! phase D's decisions made on the team from the state before the phase and carried out in
+//! candidate order (a candidate whose lane pair an earlier one had changed decided again; the same
+//! JSON): lane changes 11.3-15.1 s against 16.3-20.0 s, but the day slower, 146.0, 146.6 and 153.5
+//! s against 120.8-138.8 s alternated with it (the other phases slower by more than it gained); the
+//! network's lane descriptions (`Seg`, 48 bytes) aligned to 64 bytes (one line each instead of 1.5;
+//! the first 9 h 54.7 / 57.7 s against 51.2 / 54.6 s: the larger array costs more); the movement
+//! prefetch of an approach lane's first vehicle for its own turn only instead of all three (the
+//! first 9 h -4.3 %, the first 18 h no gain: 110.8 / 118.1 s against 111.7 / 114.5 s), with the
+//! target lane's counts as well, or with the transfers' next-lane front vehicle (the first 18 h
+//! 128.1 / 128.3 s against 125.6 / 122.9 s); the halting counts written by the team's chunks
+//! instead of in lane order after (the first 18 h 116.0 / 99.2 s against 115.5 / 99.0 s). What the
+//! goal needs is now clearer: even with the sequential phases (40 s) split perfectly over both
+//! cores, the day would take about 100 s here, so a vehicle-update has to cost about half of what
+//! it does. Both steps are larger than a session: each thread owning a block of the grid for every
+//! phase (transfers and lane changes in a fixed order per block, so the result depends on the
+//! blocks, not on the threads; this changes the day's figures, which the code has kept so far), and
+//! each lane's vehicles' positions and speeds stored side by side in the lane, updated four at a
+//! time (the vehicles behind the first of a lane depend only on the previous second, and a vector
+//! root and division give the same doubles as scalar ones).
+//!
 //! ## No-pass figure and forecasts
 //!
 //! Because arrivals are common random numbers, "without pass" for one zone-hour is the same seeds
