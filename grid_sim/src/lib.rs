@@ -472,7 +472,7 @@
 //! distances for this machine's caches, longer (16 / 8 / 4 lanes: 100.8 / 100.6 s against 88.7 /
 //! 100.6 s) and shorter (8 / 4 / 2: 93.4 / 88.2 s against 91.9 / 90.1 s).
 //!
-//! Then (2026-12-17, 19:40-20:55 UTC, another machine of the same kind: an AMD EPYC, 512 KiB of L2
+//! Then (2026-12-17, 19:40-21:16 UTC, another machine of the same kind: an AMD EPYC, 512 KiB of L2
 //! per core and 16 MiB of L3 shared; nothing else running), with the code of 801421d: the whole day
 //! in **138.8, 134.6, 132.8 and 120.8 s** (user 212-241 s, sys 26-32 s, peak RSS 525-539 MiB),
 //! 193.9 s on one thread (with the timers below); the 60-s goal is 2.0-2.3x off. Timed per phase
@@ -494,15 +494,18 @@
 //! first 9 h -4.3 %, the first 18 h no gain: 110.8 / 118.1 s against 111.7 / 114.5 s), with the
 //! target lane's counts as well, or with the transfers' next-lane front vehicle (the first 18 h
 //! 128.1 / 128.3 s against 125.6 / 122.9 s); the halting counts written by the team's chunks
-//! instead of in lane order after (the first 18 h 116.0 / 99.2 s against 115.5 / 99.0 s). What the
-//! goal needs is now clearer: even with the sequential phases (40 s) split perfectly over both
-//! cores, the day would take about 100 s here, so a vehicle-update has to cost about half of what
-//! it does. Both steps are larger than a session: each thread owning a block of the grid for every
-//! phase (transfers and lane changes in a fixed order per block, so the result depends on the
-//! blocks, not on the threads; this changes the day's figures, which the code has kept so far), and
-//! each lane's vehicles' positions and speeds stored side by side in the lane, updated four at a
-//! time (the vehicles behind the first of a lane depend only on the previous second, and a vector
-//! root and division give the same doubles as scalar ones).
+//! instead of in lane order after (the first 18 h 116.0 / 99.2 s against 115.5 / 99.0 s); the
+//! signals' displayed states written by the signals' pass instead of copied from all 2,862
+//! controllers at the start of the dynamics (two pairs of the first 18 h: 97.3 / 97.7 s against
+//! 99.6 / 99.4 s, then 102.3 / 111.6 s against 103.8 / 107.8 s). What the goal needs is now
+//! clearer: even with the sequential phases (40 s) split perfectly over both cores, the day would
+//! take about 100 s here, so a vehicle-update has to cost about half of what it does. Both steps
+//! are larger than a session: each thread owning a block of the grid for every phase (transfers and
+//! lane changes in a fixed order per block, so the result depends on the blocks, not on the
+//! threads; this changes the day's figures, which the code has kept so far), and each lane's
+//! vehicles' positions and speeds stored side by side in the lane, updated four at a time (the
+//! vehicles behind the first of a lane depend only on the previous second, and a vector root and
+//! division give the same doubles as scalar ones).
 //!
 //! ## No-pass figure and forecasts
 //!
