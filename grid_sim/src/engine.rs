@@ -443,6 +443,11 @@ struct Sim<'a> {
     pf: bool,
     t_now: i64,
     lc_cand: Vec<u32>,
+    /// Phase D on the team: each lane's band ([`lc_band`]), and this second's candidates' bands
+    /// and the candidates by band.
+    lc_part: Vec<u8>,
+    lc_band: Vec<u8>,
+    lc_order: Vec<u32>,
     entered: Vec<u32>,
     /// Bitset of segments that may hold vehicles.
     active: Vec<u64>,
@@ -2108,15 +2113,81 @@ impl<'a> Sim<'a> {
     }
 
     /// Phase D: strategic lane changes (vehicles that just entered an edge may change in the
-    /// same step, as in SUMO).
+    /// same step, as in SUMO), in candidate order per signal.
+    ///
+    /// A candidate's change (or swap) reads and writes only its lane and that lane's sibling, the
+    /// vehicles on them and the phase counters of the signal they lead to ([`LcView`]), so the
+    /// candidates of different signals commute: on the team, the grid's signals are split into
+    /// bands of rows ([`LC_BANDS`]), each band's candidates are taken in their order by one
+    /// thread, and what crosses bands (lanes to mark active, lanes emptied, passages) is applied
+    /// after. The result is the sequential loop's whatever the number of threads.
     fn strategic_lane_changes(&mut self, t: i64) {
         let cands = std::mem::take(&mut self.lc_cand);
-        for (k, &v) in cands.iter().enumerate() {
-            if self.pf {
-                self.prefetch_lane_change(&cands, k);
+        let window = self.in_window(t + 1);
+        let use_team = self.team.is_some()
+            && self.par_lanes
+            && cands.len() >= LC_PAR_MIN_NOW.load(std::sync::atomic::Ordering::Relaxed);
+        let mut order = std::mem::take(&mut self.lc_order);
+        let mut bounds = [0u32; LC_BANDS + 1];
+        if use_team {
+            // the candidates by band (a stable counting sort: each band keeps their order)
+            let mut count = [0u32; LC_BANDS];
+            let mut band = std::mem::take(&mut self.lc_band);
+            band.clear();
+            for &v in &cands {
+                let b = self.lc_part[self.trip[v as usize].seg as usize];
+                band.push(b);
+                count[b as usize] += 1;
             }
-            self.try_lane_change(v, t);
+            for b in 0..LC_BANDS {
+                bounds[b + 1] = bounds[b] + count[b];
+            }
+            let mut at = bounds;
+            order.clear();
+            order.resize(cands.len(), 0);
+            for (&v, &b) in cands.iter().zip(&band) {
+                order[at[b as usize] as usize] = v;
+                at[b as usize] += 1;
+            }
+            self.lc_band = band;
         }
+        let view = LcView {
+            lanes: SharedSlice(self.lanes.as_mut_ptr()),
+            trip: SharedSlice(self.trip.as_mut_ptr()),
+            halt: SharedSlice(self.halt.as_mut_ptr()),
+            back_next: SharedSlice(self.back_next.as_mut_ptr()),
+            phase_n: SharedSlice(self.phase_n.as_mut_ptr()),
+            phase_e: SharedSlice(self.phase_e.as_mut_ptr()),
+            phase_pre: SharedSlice(self.phase_pre.as_mut_ptr()),
+            window,
+            pf: self.pf,
+            sim: &*self,
+        };
+        let outs: Vec<LcOut> = if use_team {
+            let team = view.sim.team.as_ref().expect("a team");
+            let (order, bounds) = (&order, &bounds);
+            team.map_chunks(&LC_BAND_IDS, 1, |b, _| {
+                let mut out = LcOut::default();
+                let list = &order[bounds[b] as usize..bounds[b + 1] as usize];
+                // SAFETY: the candidates of band `b` are taken by this thread alone, and each
+                // one touches only lanes, vehicles and counters of band `b` (see `LcView`)
+                unsafe { view.run(list, &mut out) };
+                out
+            })
+        } else {
+            let mut out = LcOut::default();
+            // SAFETY: one thread, and `self` is not used otherwise meanwhile
+            unsafe { view.run(&cands, &mut out) };
+            vec![out]
+        };
+        for out in outs {
+            for &s in &out.marks {
+                self.mark(s);
+            }
+            self.emptied.extend_from_slice(&out.emptied);
+            self.ref_passages += out.passages;
+        }
+        self.lc_order = order;
         self.lc_cand = cands;
     }
 
@@ -2451,45 +2522,211 @@ impl<'a> Sim<'a> {
             net.exit_via(st, t).map(|x| (t, x))
         })
     }
+}
 
-    /// Prefetches for the lane-change candidate `k + ...` of `cands` (hints only, no effect on
-    /// results): its state and trip record, then its lane pair, then the other lane's vehicles.
-    fn prefetch_lane_change(&self, cands: &[u32], k: usize) {
-        if let Some(&v) = cands.get(k + PF_FAR) {
-            prefetch(&self.hot[v as usize]);
-            prefetch(&self.trip[v as usize]);
+/// Bands of signal rows for phase D on the team ([`Sim::strategic_lane_changes`]): enough for the
+/// two ends of the claims to meet near the middle whatever the congestion's shape.
+const LC_BANDS: usize = 16;
+/// One item per band, for [`Team::map_chunks`] to hand out the bands one by one.
+const LC_BAND_IDS: [u8; LC_BANDS] = [0; LC_BANDS];
+/// Fewer candidates than this in a second are changed in order on the calling thread.
+const LC_PAR_MIN: usize = 256;
+static LC_PAR_MIN_NOW: std::sync::atomic::AtomicUsize =
+    std::sync::atomic::AtomicUsize::new(LC_PAR_MIN);
+
+/// Let the team take phase D from `n` candidates in a second on (256 unless changed), for tests
+/// that make small grids take the team's way; results do not depend on it.
+#[doc(hidden)]
+pub fn set_lane_change_team_min(n: usize) {
+    LC_PAR_MIN_NOW.store(n, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Phase D's band of lane `s` (`rows` signal rows): the band of the signal its lanes lead to
+/// (an approach lane's own signal, an entry lane's first), so that a lane and its sibling, and
+/// every approach lane of one signal (they share its phase counters), are in one band.
+fn lc_band(net: &Network, s: usize) -> u8 {
+    let sg = &net.segs[s];
+    let sig = match sg.kind {
+        SegKind::Approach => sg.sig,
+        SegKind::Entry => net.segs[sg.next as usize].sig,
+        _ => NONE,
+    };
+    if sig == NONE {
+        return 0;
+    }
+    let row = sig as usize / net.cols;
+    (row * LC_BANDS / net.rows.max(1)).min(LC_BANDS - 1) as u8
+}
+
+/// What a band of phase D changes outside its own lanes, applied after the bands in their order
+/// (the same as in candidate order: marks and emptied lanes are sets, passages a count).
+#[derive(Default)]
+struct LcOut {
+    /// Lanes a vehicle changed into (to mark active).
+    marks: Vec<u32>,
+    /// Lanes left without a vehicle ([`Sim::emptied`]).
+    emptied: Vec<u32>,
+    /// Reference passages counted.
+    passages: u64,
+}
+
+/// Phase D's access to the state it changes, through raw pointers taken from `&mut Sim`, so that
+/// each of the team's threads can change the lanes of its own band while sharing the rest
+/// (`sim`: the network, the vehicles' [`HotCells`], level weights and the like, only read here
+/// except through [`HotCells::write_shared`]).
+///
+/// A lane change or swap of candidate `v` on lane `s` reads and writes: lanes `s` and its
+/// sibling, the vehicles on them (their `hot` and `trip` records), the two lanes' halting counts
+/// and rear states, and the phase counters (`phase_n`, `phase_e`, `phase_pre`) of the signal the
+/// two lanes lead to. All of these belong to `s`'s band ([`lc_band`]), and the vehicles stay on
+/// the two lanes, so a band's candidates never touch another band's.
+struct LcView<'s, 'a> {
+    sim: &'s Sim<'a>,
+    lanes: SharedSlice<LaneQueue>,
+    trip: SharedSlice<Trip>,
+    halt: SharedSlice<u16>,
+    back_next: SharedSlice<[f64; 2]>,
+    phase_n: SharedSlice<u32>,
+    phase_e: SharedSlice<f64>,
+    phase_pre: SharedSlice<u32>,
+    /// Second t + 1 is recorded (passages are counted).
+    window: bool,
+    pf: bool,
+}
+
+impl LcView<'_, '_> {
+    /// Lane `s`.
+    ///
+    /// # Safety (of this and every method below)
+    /// The lanes, vehicles and counters reached belong to the calling thread's band (see
+    /// [`LcView`]), and no reference into them obtained otherwise is alive.
+    // (a `&mut` from `&self` is this view's purpose: the pointee is reached through a raw pointer
+    // taken from `&mut Sim`, and the contract above keeps it unaliased)
+    #[allow(clippy::mut_from_ref)]
+    #[inline(always)]
+    unsafe fn lane(&self, s: u32) -> &mut LaneQueue {
+        &mut *self.lanes.at(s as usize)
+    }
+
+    #[allow(clippy::mut_from_ref)]
+    #[inline(always)]
+    unsafe fn trip(&self, v: usize) -> &mut Trip {
+        &mut *self.trip.at(v)
+    }
+
+    #[inline(always)]
+    fn hot(&self, v: usize) -> Hot {
+        self.sim.hot[v]
+    }
+
+    #[inline(always)]
+    fn next_turn(&self, v: u32) -> u8 {
+        self.sim.hot[v as usize].nturn
+    }
+
+    /// The candidates `list` in their order.
+    unsafe fn run(&self, list: &[u32], out: &mut LcOut) {
+        for (k, &v) in list.iter().enumerate() {
+            if self.pf {
+                self.prefetch(list, k);
+            }
+            self.change(v, out);
         }
-        if let Some(&v) = cands.get(k + PF_MID) {
-            let s = self.trip[v as usize].seg;
-            if let Some(sg) = self.net.segs.get(s as usize) {
+    }
+
+    /// Prefetches for the candidate `k + ...` of `list` (hints only, no effect on results): its
+    /// state and trip record, then its lane pair, then the other lane's vehicles.
+    unsafe fn prefetch(&self, list: &[u32], k: usize) {
+        let net = self.sim.net;
+        if let Some(&v) = list.get(k + PF_FAR) {
+            prefetch(&self.sim.hot[v as usize]);
+            prefetch(&*self.trip.at(v as usize));
+        }
+        if let Some(&v) = list.get(k + PF_MID) {
+            let s = (*self.trip.at(v as usize)).seg;
+            if let Some(sg) = net.segs.get(s as usize) {
                 prefetch_seg(sg);
-                prefetch(&self.lanes[s as usize]);
+                prefetch(&*self.lanes.at(s as usize));
             }
         }
-        if let Some(&v) = cands.get(k + PF_NEAR) {
-            let s = self.trip[v as usize].seg;
-            if let Some(sg) = self.net.segs.get(s as usize) {
-                if let Some(q) = self.lanes.get(sg.sibling as usize) {
-                    prefetch(q);
+        if let Some(&v) = list.get(k + PF_NEAR) {
+            let s = (*self.trip.at(v as usize)).seg;
+            if let Some(sg) = net.segs.get(s as usize) {
+                if sg.sibling != NONE {
+                    prefetch(&*self.lanes.at(sg.sibling as usize));
                 }
             }
         }
-        if let Some(&v) = cands.get(k + 1) {
-            let s = self.trip[v as usize].seg;
-            if let Some(sg) = self.net.segs.get(s as usize) {
-                if let Some(q) = self.lanes.get(sg.sibling as usize) {
-                    for &w in q.iter().take(PF_VEH) {
-                        prefetch(&self.hot[w as usize]);
+        if let Some(&v) = list.get(k + 1) {
+            let s = (*self.trip.at(v as usize)).seg;
+            if let Some(sg) = net.segs.get(s as usize) {
+                if sg.sibling != NONE {
+                    for &w in (*self.lanes.at(sg.sibling as usize)).iter().take(PF_VEH) {
+                        prefetch(&self.sim.hot[w as usize]);
                     }
                 }
             }
         }
     }
 
-    fn try_lane_change(&mut self, v: u32, t: i64) {
-        let net = self.net;
+    /// [`Sim::count_passage`], counted in `out`.
+    #[inline]
+    unsafe fn count_passage(&self, v: u32, seg: u32, out: &mut LcOut) {
+        let k = self.sim.net.segs[seg as usize].exit_key;
+        if k == NONE {
+            return;
+        }
+        let sig = k / 3;
+        let bit = 1u8 << (k % 3);
+        let tr = self.trip(v as usize);
+        if tr.pass_sig != sig {
+            tr.pass_sig = sig;
+            tr.pass_mask = 0;
+        }
+        if tr.pass_mask & bit == 0 {
+            tr.pass_mask |= bit;
+            out.passages += 1;
+        }
+    }
+
+    /// [`Sim::lane_count`].
+    #[inline]
+    unsafe fn lane_count(&self, s: u32, v: u32, d: i32) {
+        let sg = &self.sim.net.segs[s as usize];
+        if sg.kind == SegKind::Approach {
+            let k = sg.sig as usize * 4 + sg.phase as usize;
+            let n = &mut *self.phase_n.at(k);
+            *n = n.wrapping_add_signed(d);
+            let l = self.trip(v as usize).level;
+            if l > 0 {
+                *self.phase_e.at(k) += d as f64 * self.sim.lw[l as usize];
+                if l as u16 >= self.sim.preempt {
+                    let p = &mut *self.phase_pre.at(k);
+                    *p = p.wrapping_add_signed(d);
+                }
+            }
+        }
+    }
+
+    /// [`Sim::set_rear`], an emptied lane noted in `out`.
+    #[inline]
+    unsafe fn set_rear(&self, s: u32, out: &mut LcOut) {
+        match self.lane(s).back().copied() {
+            Some(b) => {
+                let h = self.hot(b as usize);
+                *self.back_next.at(s as usize) = [h.pos, h.spd];
+            }
+            None => out.emptied.push(s),
+        }
+    }
+
+    /// Candidate `v` changes to the sibling lane if the gaps to its new leader and follower are
+    /// safe, or swaps with a nearly stopped neighbour there that wants `v`'s lane (SUMO's lane
+    /// changer swaps two vehicles blocking each other); otherwise it stays.
+    unsafe fn change(&self, v: u32, out: &mut LcOut) {
+        let net = self.sim.net;
         let vi = v as usize;
-        let s = self.trip[vi].seg;
+        let s = self.trip(vi).seg;
         let sg = &net.segs[s as usize];
         if !matches!(sg.kind, SegKind::Entry | SegKind::Approach) || sg.sibling == NONE {
             return;
@@ -2499,83 +2736,85 @@ impl<'a> Sim<'a> {
             return;
         }
         let tgt = sg.sibling;
-        let x = self.hot[vi].pos;
-        let sp = self.hot[vi].spd;
-        let q = &self.lanes[tgt as usize];
+        let me = self.hot(vi);
+        let (x, sp) = (me.pos, me.spd);
+        let q = self.lane(tgt);
         let mut i = 0;
-        while i < q.len() && self.hot[q[i] as usize].pos >= x {
+        while i < q.len() && self.hot(q[i] as usize).pos >= x {
             i += 1;
         }
         let mut blocker: Option<usize> = None;
         if i > 0 {
-            let l = q[i - 1] as usize;
-            let gap = self.hot[l].pos - VEH_LEN - MIN_GAP - x;
-            if gap < 0.0 || follow_speed(gap, self.hot[l].spd) < sp - DECEL {
+            let l = self.hot(q[i - 1] as usize);
+            let gap = l.pos - VEH_LEN - MIN_GAP - x;
+            if gap < 0.0 || follow_speed(gap, l.spd) < sp - DECEL {
                 blocker = Some(i - 1);
             }
         }
         if blocker.is_none() && i < q.len() {
-            let f = q[i] as usize;
-            let gap = x - VEH_LEN - MIN_GAP - self.hot[f].pos;
-            if gap < 0.0 || follow_speed(gap, sp) < self.hot[f].spd - DECEL {
+            let f = self.hot(q[i] as usize);
+            let gap = x - VEH_LEN - MIN_GAP - f.pos;
+            if gap < 0.0 || follow_speed(gap, sp) < f.spd - DECEL {
                 blocker = Some(i);
             }
         }
         if let Some(bi) = blocker {
-            // Swap with a nearly stopped neighbour that wants this lane (SUMO's lane changer swaps
-            // two vehicles blocking each other); otherwise stay.
             let w = q[bi];
             let wi = w as usize;
+            let b = self.hot(wi);
             if sp < 1.0
-                && self.hot[wi].spd < 1.0
-                && (self.hot[wi].pos - x).abs() < VEH_LEN + MIN_GAP
+                && b.spd < 1.0
+                && (b.pos - x).abs() < VEH_LEN + MIN_GAP
                 && lane_for_turn(self.next_turn(w)) == sg.lane
             {
-                let cq = &mut self.lanes[s as usize];
+                let cq = self.lane(s);
                 if let Some(j) = cq.iter().position(|&u| u == v) {
                     cq[j] = w;
-                    self.lanes[tgt as usize][bi] = v;
-                    let (a, b) = (self.hot[vi], self.hot[wi]);
-                    self.hot[vi].pos = b.pos;
-                    self.hot[vi].spd = b.spd;
-                    self.hot[wi].pos = a.pos;
-                    self.hot[wi].spd = a.spd;
-                    self.trip[vi].seg = tgt;
-                    self.trip[wi].seg = s;
+                    self.lane(tgt)[bi] = v;
+                    let (mut ha, mut hb) = (me, b);
+                    ha.pos = b.pos;
+                    ha.spd = b.spd;
+                    hb.pos = me.pos;
+                    hb.spd = me.spd;
+                    self.sim.hot.write_shared(vi, ha);
+                    self.sim.hot.write_shared(wi, hb);
+                    self.trip(vi).seg = tgt;
+                    self.trip(wi).seg = s;
                     self.lane_count(s, v, -1);
                     self.lane_count(tgt, v, 1);
                     self.lane_count(tgt, w, -1);
                     self.lane_count(s, w, 1);
                     // (`back_next` needs no update: the two swapped places and states, so each
                     // lane's rear state is the same values)
-                    if self.in_window(t + 1) {
-                        self.count_passage(v, tgt);
-                        self.count_passage(w, s);
+                    if self.window {
+                        self.count_passage(v, tgt, out);
+                        self.count_passage(w, s, out);
                     }
                 }
             }
             return;
         }
         // perform the change
-        let cq = &mut self.lanes[s as usize];
+        let cq = self.lane(s);
         if let Some(j) = cq.iter().position(|&w| w == v) {
             cq.remove(j);
         } else {
             return;
         }
-        self.lanes[tgt as usize].insert(i, v);
-        self.set_rear(s);
-        self.set_rear(tgt);
+        self.lane(tgt).insert(i, v);
+        self.set_rear(s, out);
+        self.set_rear(tgt, out);
         self.lane_count(s, v, -1);
         self.lane_count(tgt, v, 1);
-        self.mark(tgt);
+        out.marks.push(tgt);
         if sp < HALT_SPEED {
-            self.halt[s as usize] = self.halt[s as usize].saturating_sub(1);
-            self.halt[tgt as usize] += 1;
+            let h = &mut *self.halt.at(s as usize);
+            *h = h.saturating_sub(1);
+            *self.halt.at(tgt as usize) += 1;
         }
-        self.trip[vi].seg = tgt;
-        if self.in_window(t + 1) {
-            self.count_passage(v, tgt);
+        self.trip(vi).seg = tgt;
+        if self.window {
+            self.count_passage(v, tgt, out);
         }
     }
 }
@@ -3110,6 +3349,9 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
+        lc_part: (0..net.segs.len()).map(|s| lc_band(net, s)).collect(),
+        lc_band: Vec::new(),
+        lc_order: Vec::new(),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
 

@@ -190,7 +190,25 @@ fn the_jam_time_out_frees_a_locked_grid() {
 /// thread count makes alike.
 #[test]
 fn a_busy_day_gives_the_figures_of_the_code_before_its_speed_ups() {
-    let r = day(16, 16, 8.0, 3.0, 2);
+    assert_eq!(busy_day_figures(2), BUSY_DAY);
+}
+
+/// The same busy day with phase D (lane changes) taken by the team's bands in every second with
+/// a candidate (a 16 x 16 grid rarely has the 256 a second from which a run takes that way), on
+/// two and three threads.
+#[test]
+fn lane_changes_taken_by_bands_give_the_same_figures() {
+    grid_sim::engine::set_lane_change_team_min(1);
+    for threads in [2, 3] {
+        assert_eq!(busy_day_figures(threads), BUSY_DAY, "{threads} threads");
+    }
+}
+
+const BUSY_DAY: &str = "updates 71426447 spawned 320075 completed 312271 reroutes 13630 jams 6 \
+     mean_trip 218.70749765428107 passages 294713.75 on_road 239838";
+
+fn busy_day_figures(threads: usize) -> String {
+    let r = day(16, 16, 8.0, 3.0, threads);
     let m = &r.metrics;
     let on_road: u64 = r.on_road_300s.iter().map(|p| p.vehicles as u64).sum();
     let got = format!(
@@ -205,9 +223,5 @@ fn a_busy_day_gives_the_figures_of_the_code_before_its_speed_ups() {
         on_road
     );
     println!("{got}");
-    assert_eq!(
-        got,
-        "updates 71426447 spawned 320075 completed 312271 reroutes 13630 jams 6 \
-         mean_trip 218.70749765428107 passages 294713.75 on_road 239838"
-    );
+    got
 }
