@@ -443,6 +443,9 @@ struct Sim<'a> {
     pf: bool,
     t_now: i64,
     lc_cand: Vec<u32>,
+    /// The band of each candidate's lane where it was listed ([`LC_UNKNOWN`] if its vehicle may
+    /// still cross a lane end before phase D).
+    lc_cand_band: Vec<u8>,
     /// Phase D on the team: each lane's band ([`lc_band`]), and this second's candidates' bands
     /// and the candidates by band.
     lc_part: Vec<u8>,
@@ -1399,6 +1402,7 @@ impl<'a> Sim<'a> {
     /// Step 5: vehicle dynamics for second t, one method per phase of the synchronous update.
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
+        self.lc_cand_band.clear();
         for (d, c) in self.sig_s.iter_mut().zip(self.ctl.iter()) {
             *d = c.s;
         }
@@ -1563,6 +1567,7 @@ impl<'a> Sim<'a> {
                 self.pending[(s >> 6) as usize] |= 1u64 << (s & 63);
             }
             self.lc_cand.extend_from_slice(&out.lc_cand);
+            self.lc_cand_band.extend_from_slice(&out.lc_band);
             for &(v, detour, early_exit) in &out.reroutes {
                 self.trip[v as usize].detour = detour;
                 self.reroutes += 1;
@@ -1627,6 +1632,12 @@ impl<'a> Sim<'a> {
             h += (nv < HALT_SPEED) as u16;
             if st.lc_cand {
                 out.lc_cand.push(st.v);
+                // (past the lane end it may cross it in phase C: its band is looked up then)
+                out.lc_band.push(if hv.pos > sg.len {
+                    LC_UNKNOWN
+                } else {
+                    self.lc_part[s]
+                });
             }
         }
         out.halts.push(h);
@@ -1900,6 +1911,7 @@ impl<'a> Sim<'a> {
                 }
                 if e.sg.lane != lane_for_turn(turn) {
                     self.lc_cand.push(v as u32);
+                    self.lc_cand_band.push(LC_UNKNOWN);
                     return (turn, false);
                 }
             }
@@ -1907,6 +1919,7 @@ impl<'a> Sim<'a> {
                 turn = self.next_turn(v as u32);
                 if e.sg.lane != lane_for_turn(turn) {
                     self.lc_cand.push(v as u32);
+                    self.lc_cand_band.push(LC_UNKNOWN);
                 }
             }
             _ => {}
@@ -2134,8 +2147,14 @@ impl<'a> Sim<'a> {
             let mut count = [0u32; LC_BANDS];
             let mut band = std::mem::take(&mut self.lc_band);
             band.clear();
-            for &v in &cands {
-                let b = self.lc_part[self.trip[v as usize].seg as usize];
+            debug_assert_eq!(self.lc_cand_band.len(), cands.len());
+            for (&v, &b) in cands.iter().zip(&self.lc_cand_band) {
+                let b = if b == LC_UNKNOWN {
+                    self.lc_part[self.trip[v as usize].seg as usize]
+                } else {
+                    debug_assert_eq!(b, self.lc_part[self.trip[v as usize].seg as usize]);
+                    b
+                };
                 band.push(b);
                 count[b as usize] += 1;
             }
@@ -2338,6 +2357,11 @@ impl<'a> Sim<'a> {
             if matches!(nsg.kind, SegKind::Approach) && nsg.lane != lane_for_turn(self.next_turn(v))
             {
                 self.lc_cand.push(v);
+                self.lc_cand_band.push(if self.hot[vi].pos > nsg.len {
+                    LC_UNKNOWN
+                } else {
+                    self.lc_part[next as usize]
+                });
             }
             if self.hot[vi].pos > nsg.len && self.lanes[next as usize].is_empty() {
                 cur = next;
@@ -2527,6 +2551,8 @@ impl<'a> Sim<'a> {
 /// Bands of signal rows for phase D on the team ([`Sim::strategic_lane_changes`]): enough for the
 /// two ends of the claims to meet near the middle whatever the congestion's shape.
 const LC_BANDS: usize = 16;
+/// A candidate's band not known when it was listed ([`Sim::lc_cand_band`]).
+const LC_UNKNOWN: u8 = u8::MAX;
 /// One item per band, for [`Team::map_chunks`] to hand out the bands one by one.
 const LC_BAND_IDS: [u8; LC_BANDS] = [0; LC_BANDS];
 /// Fewer candidates than this in a second are changed in order on the calling thread.
@@ -2896,6 +2922,8 @@ struct ChunkMoves {
     /// Lanes whose front vehicle ended past the lane end.
     pending: Vec<u32>,
     lc_cand: Vec<u32>,
+    /// Their bands (see [`Sim::lc_cand_band`]).
+    lc_band: Vec<u8>,
     /// (vehicle, detour, early exit) of the vehicles rerouted.
     reroutes: Vec<(u32, u16, bool)>,
 }
@@ -3349,6 +3377,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         dyn_key: Rng::new(cfg.seed, STREAM_DYNAMICS).next_u64(),
         t_now: 0,
         lc_cand: Vec::with_capacity(1024),
+        lc_cand_band: Vec::with_capacity(1024),
         lc_part: (0..net.segs.len()).map(|s| lc_band(net, s)).collect(),
         lc_band: Vec::new(),
         lc_order: Vec::new(),
