@@ -431,7 +431,11 @@ fn run_feedback(cfg: &SimConfig, dc: &DayConfig, net: &Network) -> (TripPlan, Pl
     let horizon = (dc.hours * 3600.0).round() as usize;
     let curve = reference_curve(net.rows, net.cols);
     let target = smoothed_target(dc, &curve, horizon);
-    let mut fb = Feedback::new(target, dc.feedback_s, mean_trip_s(dc, net, cfg.seed));
+    let mean_trip = mean_trip_s(dc, net, cfg.seed);
+    // trips of the day if the road follows the target (vehicle-seconds over the mean trip), with
+    // a margin: the per-vehicle arrays are reserved for them once (no effect on results)
+    let expected = (target.iter().sum::<f64>() / mean_trip.max(1.0) * 1.5).min(2e7) as usize;
+    let mut fb = Feedback::new(target, dc.feedback_s, mean_trip);
     let mut rng = Rng::new(cfg.seed, STREAM_DAY_DEMAND);
     let origins = origin_lanes(net);
     let r = radius(dc, net);
@@ -444,6 +448,9 @@ fn run_feedback(cfg: &SimConfig, dc: &DayConfig, net: &Network) -> (TripPlan, Pl
         |st: &RoadState| {
             let mut chunk = TripChunk::default();
             let t0 = st.t_s as usize;
+            if t0 == 0 {
+                chunk.reserve = expected;
+            }
             let t1 = (t0 + FEEDBACK_WINDOW_S as usize).min(horizon);
             if t0 < t1 {
                 let m = fb.rate(st, FEEDBACK_WINDOW_S);

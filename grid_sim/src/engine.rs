@@ -3150,6 +3150,10 @@ pub struct TripChunk {
     pub spawns: Vec<Spawn>,
     pub origin: Vec<u32>,
     pub dest: Vec<u32>,
+    /// How many vehicles the whole run is expected to have (0: no idea): room for them is
+    /// reserved at once, so the per-vehicle arrays are not copied as they grow (address space
+    /// only: the pages are touched when vehicles are added). A hint, with no effect on results.
+    pub reserve: usize,
 }
 
 /// A [`TripPlan`] run whose trips are drawn while it runs: every `window_s` seconds `demand`
@@ -3202,6 +3206,13 @@ pub fn run_online(
                 let st = s.t as i64;
                 st >= t && st < t + window
             }));
+            if chunk.reserve > plan.spawns.len() {
+                let more = chunk.reserve - plan.spawns.len();
+                sim.reserve_vehicles(more);
+                plan.spawns.reserve(more);
+                plan.origin.reserve(more);
+                plan.dest.reserve(more);
+            }
             let labels = entitlement_labels(cfg, &chunk.spawns);
             sim.push_vehicles(&chunk.spawns, &labels);
             sim.add_tables(&chunk.dest);
@@ -3456,6 +3467,18 @@ impl Sim<'_> {
 
     /// Append vehicles (the run's spawns, or a [`TripChunk`]'s before they are handed over) with
     /// their entitlement levels.
+    /// Room for `n` more vehicles in the per-vehicle arrays ([`TripChunk::reserve`]).
+    fn reserve_vehicles(&mut self, n: usize) {
+        self.hot.0.reserve(n);
+        self.trip.reserve(n);
+        self.ent.reserve(n);
+        self.ins_t.reserve(n);
+        self.leave_entry_t.reserve(n);
+        self.leave_t.reserve(n);
+        self.start_t.reserve(n);
+        self.seen_exit.reserve(n);
+    }
+
     fn push_vehicles(&mut self, spawns: &[Spawn], labels: &[u8]) {
         let net = self.net;
         for (s, &l) in spawns.iter().zip(labels) {
