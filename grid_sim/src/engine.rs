@@ -1537,13 +1537,16 @@ impl<'a> Sim<'a> {
     /// lane is planned from the previous state (its own vehicles, and the snapshots of other
     /// lanes' rear vehicles, signals and halting counts that no lane writes in this pass), then
     /// its vehicles' speeds and positions are written at once ([`HotCells::write_shared`]: a
-    /// vehicle is on one lane, so each is written by one thread). What crosses lanes (halting
-    /// counts, pending lanes, lane-change candidates, reroutes) comes back per chunk and is
-    /// applied in lane order, so the result is the same whatever the number of threads.
+    /// vehicle is on one lane, so each is written by one thread). Each lane's halting count
+    /// after the update is written by its chunk too (into `halt_next`, which nothing reads until
+    /// `commit_halts`); what crosses lanes (pending lanes, lane-change candidates, reroutes)
+    /// comes back per chunk and is applied in lane order, so the result is the same whatever the
+    /// number of threads.
     fn move_vehicles_par(&mut self) -> usize {
         const CH: usize = 256;
         let lanes = std::mem::take(&mut self.act_ids);
         let rear = SharedSlice(self.back_next.as_mut_ptr());
+        let halts = SharedSlice(self.halt_next.as_mut_ptr());
         let me: &Sim = self;
         let team = me.team.as_ref().expect("a team for the parallel dynamics");
         let done = team.map_chunks(&lanes, CH, |_, ch| {
@@ -1552,17 +1555,14 @@ impl<'a> Sim<'a> {
                 if me.pf {
                     me.prefetch_move(ch, k);
                 }
-                out.halting += me.move_lane_shared(s as usize, &mut out, rear);
+                out.halting += me.move_lane_shared(s as usize, &mut out, rear, halts);
             }
             out
         });
         let mut halting = 0usize;
-        for (ch, out) in lanes.chunks(CH).zip(done) {
+        for out in done {
             halting += out.halting;
             self.vehicle_updates += out.updates;
-            for (&s, &h) in ch.iter().zip(&out.halts) {
-                self.halt_next[s as usize] = h;
-            }
             for &s in &out.pending {
                 self.pending[(s >> 6) as usize] |= 1u64 << (s & 63);
             }
@@ -1593,6 +1593,7 @@ impl<'a> Sim<'a> {
         s: usize,
         out: &mut ChunkMoves,
         rear: SharedSlice<[f64; 2]>,
+        halts: SharedSlice<u16>,
     ) -> usize {
         debug_assert!(self.hash_dyn);
         let sg = &self.net.segs[s];
@@ -1640,7 +1641,8 @@ impl<'a> Sim<'a> {
                 });
             }
         }
-        out.halts.push(h);
+        // SAFETY: as for `rear` below; nothing reads `halt_next` during the pass
+        unsafe { *halts.at(s) = h };
         // SAFETY: lane `s` is visited once in this pass (`act_ids` holds distinct lanes), and
         // nothing reads `back_next` during it.
         unsafe { *rear.at(s) = last };
@@ -2917,8 +2919,6 @@ impl<T> SharedSlice<T> {
 struct ChunkMoves {
     halting: usize,
     updates: u64,
-    /// Halting vehicles after the update, one per lane of the chunk.
-    halts: Vec<u16>,
     /// Lanes whose front vehicle ended past the lane end.
     pending: Vec<u32>,
     lc_cand: Vec<u32>,
