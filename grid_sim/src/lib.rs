@@ -342,9 +342,13 @@
 //! from one second to the next; results handed back in chunk order): the signals' controllers are updated in parallel (each reads only lane state
 //! and its own controller); the speed and position update runs in parallel over chunks of
 //! lanes, each lane planned from the previous second's state and its own vehicles written by
-//! the thread that owns the lane, with what crosses lanes (halting counts, lane-change
-//! candidates, reroutes) applied in lane order; the lanes' rear vehicles are read in parallel.
-//! Transfers across lane ends, lane changes and insertions stay sequential (their lane order
+//! the thread that owns the lane (its halting count too), with what crosses lanes
+//! (lane-change candidates, reroutes) applied in lane order; the lanes' rear vehicles are read in
+//! parallel. The strategic lane changes (phase D) run on the team by bands of signal rows: a
+//! change touches only its lane, that lane's sibling, their vehicles and their signal's phase
+//! counters, so each band's candidates are taken in their order by one thread and what crosses
+//! bands (lanes to mark active, emptied lanes, passages) is applied after, with the sequential
+//! loop's result. Transfers across lane ends and insertions stay sequential (their lane order
 //! decides ties). Normal runs keep the fused sequential loop and their results.
 //!
 //! Measured (idle 2-core machine, `/usr/bin/time -v grid_sim run --grid 54x53 --day
@@ -506,6 +510,38 @@
 //! vehicles' positions and speeds stored side by side in the lane, updated four at a time (the
 //! vehicles behind the first of a lane depend only on the previous second, and a vector root and
 //! division give the same doubles as scalar ones).
+//!
+//! Then (2026-12-17, 21:45-23:07 UTC, another machine of the same kind: an Intel Xeon at 2.6 GHz,
+//! 2 MiB of L2 per core and a large shared L3; nothing else running, load 2.0 from the run
+//! itself; the same JSON in every run, identical to 801421d's, `scripts/identity.sh`'s 27 runs
+//! identical too): 801421d took 65.6, 62.2 and 62.1 s for the day at 21:45-21:49, and 73.0-82.3 s
+//! an hour later (the machine drifts). Three changes, each exact: (1) phase D (the strategic lane
+//! changes) on the team by bands of signal rows ([`engine`]'s `LcView`: a change touches only its
+//! lane and that lane's sibling, their vehicles and their signal's phase counters, so each band's
+//! candidates are taken in their order by one thread, and what crosses bands is applied after;
+//! each candidate's band is noted when it is listed, and looked up in phase D only for a vehicle
+//! past its lane end, which the transfers may move): lane changes 6.3-6.6 s of the day against
+//! 9.8-10.8 s in alternated runs with an `Instant` around each phase; a test takes the team's way
+//! on a 16 x 16 busy day from one candidate on and checks its figures (reversing a band's order
+//! fails it); (2) the position update's chunks write their lanes' halting counts themselves
+//! instead of the caller after the pass (the pass 30.7 / 32.5 s against 32.2 / 34.2 s); (3) the
+//! day's per-vehicle arrays reserved once for its expected trips ([`engine::TripChunk`]'s
+//! `reserve`, a hint): the windows' vehicle additions 0.52 s against 0.94 s (no copies into fresh
+//! pages as the arrays double). Whole day, alternated (22:56-23:02 UTC): **60.2, 64.7 and 61.8 s**
+//! for 4b3adc9 (user 111-119 s, sys 6.7-7.3 s, peak RSS 550-552 MiB) against 66.9, 69.3 and
+//! 68.1 s for 801421d (user 115-120 s, sys 15.0-15.2 s): -8.7 % on the means; 102.6 s on one
+//! thread. The 60-s goal is 1.00-1.08x off on this machine. Where the day goes now (4b3adc9 with
+//! the timers): the parallel pass 30.7-32.5 s, transfers 10.0-10.8 s, signals with their
+//! statistics 8.7-9.2 s, lane changes 6.3-6.5 s, the emptied lanes and the active list 2.2-2.4 s,
+//! insertions and passages 1.7-1.8 s, and between the seconds about 2.4 s every 60 s window (the
+//! jam time-out's scan of every lane 0.6 s, the window's trips 0.3 s, adding the vehicles 0.5 s,
+//! the new destinations' tables 0.7 s, aiming the trips 0.3 s). Tried and dropped here:
+//! `-C target-cpu=x86-64-v3` (the same JSON; the first 9 h on one pinned core 39.4 / 34.4 s
+//! against 36.5 / 31.1 s); the team's waits spinning without `sched_yield` (the first 14 h 35.6 /
+//! 33.6 s against 32.9 / 34.1 s: no difference; the yields cost system time on a core that
+//! would idle); mimalloc never returning memory (`MIMALLOC_PURGE_DELAY=-1`: within the noise).
+//! What is left sequential is the transfers (a sixth of the day), which keep the index order's
+//! cascades, and the small phases; the next step there is the transfers by region, as above.
 //!
 //! ## No-pass figure and forecasts
 //!
