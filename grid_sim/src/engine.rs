@@ -470,6 +470,8 @@ struct Sim<'a> {
     /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
     /// junction tests of the position update instead of a `Ctl` each.
     sig_s: Vec<u8>,
+    /// The second whose signal states the team's signals' pass wrote into `sig_s` itself.
+    sig_s_t: i64,
 }
 
 /// The light of `phase` under the displayed state `s` (2p green, 2p+1 yellow).
@@ -942,6 +944,7 @@ impl<'a> Sim<'a> {
         // `record` would do next from the same state), while the signals are in the cache
         let rec = self.in_window(t);
         let recs = SharedSlice(self.sig_rec.as_mut_ptr());
+        let shown = SharedSlice(self.sig_s.as_mut_ptr());
         let me: &Sim = self;
         if let Some(team) = me.team.as_ref().filter(|_| me.par_signals) {
             const CH: usize = 64;
@@ -954,6 +957,9 @@ impl<'a> Sim<'a> {
                     }
                     let i = k * CH + j;
                     bits[j] = me.paper_signal(&mut cs[j], i, t);
+                    // SAFETY: signal `i` is in this chunk only, and nothing reads `sig_s`
+                    // during this pass (the dynamics read it after)
+                    unsafe { *shown.at(i) = cs[j].s };
                     if rec {
                         // SAFETY: signal `i` is in this chunk only, and nothing else reads
                         // `sig_rec` during this pass.
@@ -966,6 +972,7 @@ impl<'a> Sim<'a> {
             for (o, b) in occ.iter_mut().zip(parts.iter().flat_map(|p| p.0.iter())) {
                 *o = *b;
             }
+            self.sig_s_t = t;
             if rec {
                 let tally = parts
                     .into_iter()
@@ -1403,8 +1410,10 @@ impl<'a> Sim<'a> {
     fn dynamics(&mut self, t: i64, rec: bool) {
         self.lc_cand.clear();
         self.lc_cand_band.clear();
-        for (d, c) in self.sig_s.iter_mut().zip(self.ctl.iter()) {
-            *d = c.s;
+        if self.sig_s_t != t {
+            for (d, c) in self.sig_s.iter_mut().zip(self.ctl.iter()) {
+                *d = c.s;
+            }
         }
         self.prune_and_snapshot();
         // Phase A+B: new speeds from the previous state (synchronous update), then positions.
@@ -3401,6 +3410,7 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         back_next: vec![[0.0; 2]; net.segs.len()],
         emptied: Vec::new(),
         sig_s: vec![0; net.n_signals()],
+        sig_s_t: -1,
     };
     sim.push_vehicles(spawns, &labels);
     // sensing from the per-phase counters: every approach lane within sensor range (positions
@@ -3515,21 +3525,46 @@ impl Sim<'_> {
     /// The jam time-out of [`run_online`] at second `t`: every non-empty lane whose front
     /// vehicle is halted is compared with the last check; a vehicle seen there `checks` times
     /// in a row leaves the road and is appended to `removed`. Lanes are visited in index order.
+    ///
+    /// The checks only read the lanes (a removal changes only its own lane), so the team makes
+    /// them by chunks of lanes and the removals follow in lane order.
     fn clear_jams(&mut self, t: i64, seen: &mut [(u32, u32)], checks: u32, removed: &mut Vec<u32>) {
-        for (s, seen) in seen.iter_mut().enumerate() {
-            let front = match self.lanes[s].front() {
-                Some(&v) if self.hot[v as usize].spd < HALT_SPEED => v,
-                _ => {
-                    *seen = (NONE, 0);
+        const CH: usize = 4096;
+        let me: &Sim = self;
+        let check = |k: usize, seen: &mut [(u32, u32)]| {
+            let mut due = Vec::new();
+            for (j, seen) in seen.iter_mut().enumerate() {
+                let s = k * CH + j;
+                let front = match me.lanes[s].front() {
+                    Some(&v) if me.hot[v as usize].spd < HALT_SPEED => v,
+                    _ => {
+                        *seen = (NONE, 0);
+                        continue;
+                    }
+                };
+                let n = if seen.0 == front { seen.1 + 1 } else { 1 };
+                if n < checks {
+                    *seen = (front, n);
                     continue;
                 }
-            };
-            let n = if seen.0 == front { seen.1 + 1 } else { 1 };
-            if n < checks {
-                *seen = (front, n);
-                continue;
+                *seen = (NONE, 0);
+                due.push(s as u32);
             }
-            *seen = (NONE, 0);
+            due
+        };
+        let due: Vec<Vec<u32>> = match me.team.as_ref() {
+            Some(team) => team.map_chunks_mut(seen, CH, check),
+            None => seen
+                .chunks_mut(CH)
+                .enumerate()
+                .map(|(k, c)| check(k, c))
+                .collect(),
+        };
+        for s in due.into_iter().flatten() {
+            let s = s as usize;
+            let front = *self.lanes[s]
+                .front()
+                .expect("a jammed lane has a front vehicle");
             self.lanes[s].pop_front();
             self.note_pop(s as u32);
             self.lane_count(s as u32, front, -1);
