@@ -527,15 +527,26 @@
 //! instead of the caller after the pass (the pass 30.7 / 32.5 s against 32.2 / 34.2 s); (3) the
 //! day's per-vehicle arrays reserved once for its expected trips ([`engine::TripChunk`]'s
 //! `reserve`, a hint): the windows' vehicle additions 0.52 s against 0.94 s (no copies into fresh
-//! pages as the arrays double). Whole day, alternated (22:56-23:02 UTC): **60.2, 64.7 and 61.8 s**
-//! for 4b3adc9 (user 111-119 s, sys 6.7-7.3 s, peak RSS 550-552 MiB) against 66.9, 69.3 and
-//! 68.1 s for 801421d (user 115-120 s, sys 15.0-15.2 s): -8.7 % on the means; 102.6 s on one
-//! thread. The 60-s goal is 1.00-1.08x off on this machine. Where the day goes now (4b3adc9 with
-//! the timers): the parallel pass 30.7-32.5 s, transfers 10.0-10.8 s, signals with their
-//! statistics 8.7-9.2 s, lane changes 6.3-6.5 s, the emptied lanes and the active list 2.2-2.4 s,
-//! insertions and passages 1.7-1.8 s, and between the seconds about 2.4 s every 60 s window (the
-//! jam time-out's scan of every lane 0.6 s, the window's trips 0.3 s, adding the vehicles 0.5 s,
-//! the new destinations' tables 0.7 s, aiming the trips 0.3 s). Tried and dropped here:
+//! pages as the arrays double); (4) the team's signals' pass writes the signals' displayed states
+//! for the dynamics itself (no copy from all 2,862 controllers after it: the emptied lanes and
+//! the active list 1.6 s against 2.2-2.4 s), and the jam time-out's checks of every lane run on
+//! the team by chunks of lanes, the removals after in lane order (0.30 s against 0.59 s). Whole
+//! day, alternated (22:56-23:02 UTC): 60.2, 64.7 and 61.8 s for 4b3adc9 (changes 1-3; user
+//! 111-119 s, sys 6.7-7.3 s) against 66.9, 69.3 and 68.1 s for 801421d (user 115-120 s, sys
+//! 15.0-15.2 s), -8.7 % on the means; then c6c73c3 (1-4) in ten runs at 23:20-23:40 UTC, each
+//! pair alternated with another binary: **58.97-65.33 s, median 59.8 s, six of the ten under
+//! 60 s** (61.35, 61.48, 59.41, 59.65, 59.94, 60.01, 59.03, 65.33, 58.97, 59.31 s; user 109-119 s,
+//! peak RSS 551-552 MiB), against 64.96, 64.38 and 63.34 s for 4b3adc9 alternated with its first
+//! three; 102.6 s on one thread (4b3adc9). The 60-s goal is met in the median on this machine, not
+//! in every run (up to 1.09x off), and not on the machines of the paragraphs above, which ran the
+//! same code up to twice as slowly. Where the day goes now (c6c73c3 with the timers, a 60-s day):
+//! the parallel pass 29.9 s, transfers 10.1 s, signals with their statistics 8.4 s, lane changes
+//! 6.1 s, the emptied lanes and the active list 1.6 s, insertions and passages 1.7 s, and between
+//! the seconds about 2.1 s in the 60-s windows (the jam time-out 0.30 s, the window's trips
+//! 0.26 s, adding the vehicles 0.47 s, the new destinations' tables 0.73 s, aiming the trips
+//! 0.29 s). Tried and dropped here: the insertions' room tests made first on the team (each queue
+//! has its own lane; exact): 59.5-66.8 s against 59.0-60.0 s alternated; the active lanes listed
+//! by the team in chunks of words (exact): 60.0-62.3 s against 59.0-65.3 s;
 //! `-C target-cpu=x86-64-v3` (the same JSON; the first 9 h on one pinned core 39.4 / 34.4 s
 //! against 36.5 / 31.1 s); the team's waits spinning without `sched_yield` (the first 14 h 35.6 /
 //! 33.6 s against 32.9 / 34.1 s: no difference; the yields cost system time on a core that
