@@ -511,11 +511,11 @@
 //! vehicles behind the first of a lane depend only on the previous second, and a vector root and
 //! division give the same doubles as scalar ones).
 //!
-//! Then (2026-12-17, 21:45-23:07 UTC, another machine of the same kind: an Intel Xeon at 2.6 GHz,
+//! Then (2026-12-17, 21:45-23:42 UTC, another machine of the same kind: an Intel Xeon at 2.6 GHz,
 //! 2 MiB of L2 per core and a large shared L3; nothing else running, load 2.0 from the run
 //! itself; the same JSON in every run, identical to 801421d's, `scripts/identity.sh`'s 27 runs
 //! identical too): 801421d took 65.6, 62.2 and 62.1 s for the day at 21:45-21:49, and 73.0-82.3 s
-//! an hour later (the machine drifts). Three changes, each exact: (1) phase D (the strategic lane
+//! an hour later (the machine drifts). Four changes, each exact: (1) phase D (the strategic lane
 //! changes) on the team by bands of signal rows ([`engine`]'s `LcView`: a change touches only its
 //! lane and that lane's sibling, their vehicles and their signal's phase counters, so each band's
 //! candidates are taken in their order by one thread, and what crosses bands is applied after;
