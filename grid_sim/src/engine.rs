@@ -444,12 +444,10 @@ struct Sim<'a> {
     t_now: i64,
     lc_cand: Vec<u32>,
     /// The band of each candidate's lane where it was listed ([`LC_UNKNOWN`] if its vehicle may
-    /// still cross a lane end before phase D).
+    /// still cross a lane end before phase D, which then looks it up).
     lc_cand_band: Vec<u8>,
-    /// Phase D on the team: each lane's band ([`lc_band`]), and this second's candidates' bands
-    /// and the candidates by band.
+    /// Phase D on the team: each lane's band ([`lc_band`]), and this second's candidates by band.
     lc_part: Vec<u8>,
-    lc_band: Vec<u8>,
     lc_order: Vec<u32>,
     entered: Vec<u32>,
     /// Bitset of segments that may hold vehicles.
@@ -467,8 +465,9 @@ struct Sim<'a> {
     /// Lanes that lost their last vehicle since the last [`Sim::prune_and_snapshot`] (they may
     /// have gained one again since).
     emptied: Vec<u32>,
-    /// Signal states (`Ctl::s`) copied at the start of the dynamics: one byte per signal for the
-    /// junction tests of the position update instead of a `Ctl` each.
+    /// Signal states (`Ctl::s`) for the dynamics: one byte per signal for the junction tests of
+    /// the position update instead of a `Ctl` each (written by the team's signals' pass, or
+    /// copied at the start of the dynamics).
     sig_s: Vec<u8>,
     /// The second whose signal states the team's signals' pass wrote into `sig_s` itself.
     sig_s_t: i64,
@@ -2156,18 +2155,15 @@ impl<'a> Sim<'a> {
         if use_team {
             // the candidates by band (a stable counting sort: each band keeps their order)
             let mut count = [0u32; LC_BANDS];
-            let mut band = std::mem::take(&mut self.lc_band);
-            band.clear();
-            debug_assert_eq!(self.lc_cand_band.len(), cands.len());
-            for (&v, &b) in cands.iter().zip(&self.lc_cand_band) {
-                let b = if b == LC_UNKNOWN {
-                    self.lc_part[self.trip[v as usize].seg as usize]
-                } else {
-                    debug_assert_eq!(b, self.lc_part[self.trip[v as usize].seg as usize]);
-                    b
-                };
-                band.push(b);
-                count[b as usize] += 1;
+            let mut band = std::mem::take(&mut self.lc_cand_band);
+            debug_assert_eq!(band.len(), cands.len());
+            for (&v, b) in cands.iter().zip(band.iter_mut()) {
+                let lane_band = || self.lc_part[self.trip[v as usize].seg as usize];
+                if *b == LC_UNKNOWN {
+                    *b = lane_band();
+                }
+                debug_assert_eq!(*b, lane_band());
+                count[*b as usize] += 1;
             }
             for b in 0..LC_BANDS {
                 bounds[b + 1] = bounds[b] + count[b];
@@ -2179,7 +2175,7 @@ impl<'a> Sim<'a> {
                 order[at[b as usize] as usize] = v;
                 at[b as usize] += 1;
             }
-            self.lc_band = band;
+            self.lc_cand_band = band;
         }
         let view = LcView {
             lanes: SharedSlice(self.lanes.as_mut_ptr()),
@@ -3399,7 +3395,6 @@ fn new_sim<'a>(cfg: &'a SimConfig, net: &'a Network, spawns: &[Spawn], labels: V
         lc_cand: Vec::with_capacity(1024),
         lc_cand_band: Vec::with_capacity(1024),
         lc_part: (0..net.segs.len()).map(|s| lc_band(net, s)).collect(),
-        lc_band: Vec::new(),
         lc_order: Vec::new(),
         entered: Vec::with_capacity(1024),
         active: vec![0; net.segs.len().div_ceil(64)],
