@@ -2192,7 +2192,7 @@ impl<'a> Sim<'a> {
         let outs: Vec<LcOut> = if use_team {
             let team = view.sim.team.as_ref().expect("a team");
             let (order, bounds) = (&order, &bounds);
-            team.map_chunks(&LC_BAND_IDS, 1, |b, _| {
+            team.map_indices(LC_BANDS, |b| {
                 let mut out = LcOut::default();
                 let list = &order[bounds[b] as usize..bounds[b + 1] as usize];
                 // SAFETY: the candidates of band `b` are taken by this thread alone, and each
@@ -2560,8 +2560,6 @@ impl<'a> Sim<'a> {
 const LC_BANDS: usize = 16;
 /// A candidate's band not known when it was listed ([`Sim::lc_cand_band`]).
 const LC_UNKNOWN: u8 = u8::MAX;
-/// One item per band, for [`Team::map_chunks`] to hand out the bands one by one.
-const LC_BAND_IDS: [u8; LC_BANDS] = [0; LC_BANDS];
 /// Fewer candidates than this in a second are changed in order on the calling thread.
 const LC_PAR_MIN: usize = 256;
 static LC_PAR_MIN_NOW: std::sync::atomic::AtomicUsize =

@@ -118,6 +118,22 @@ impl Team {
         }
     }
 
+    /// `f(i)` for `i` in `0..n`, on the whole team; the results in index order.
+    pub fn map_indices<R: Send>(&self, n: usize, f: impl Fn(usize) -> R + Sync) -> Vec<R> {
+        let slots: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
+        let claims = Claims::new(n);
+        self.run(&|helper| {
+            while let Some(i) = claims.next(helper) {
+                let r = f(i);
+                *slots[i].lock().unwrap() = Some(r);
+            }
+        });
+        slots
+            .into_iter()
+            .map(|s| s.into_inner().unwrap().expect("every index ran"))
+            .collect()
+    }
+
     /// `f(i, chunk)` for the chunks of `ch` items of `data`, on the whole team; the results in
     /// chunk order.
     pub fn map_chunks<T: Sync, R: Send>(
@@ -126,19 +142,9 @@ impl Team {
         ch: usize,
         f: impl Fn(usize, &[T]) -> R + Sync,
     ) -> Vec<R> {
-        let n = data.len().div_ceil(ch);
-        let slots: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
-        let claims = Claims::new(n);
-        self.run(&|helper| {
-            while let Some(i) = claims.next(helper) {
-                let r = f(i, &data[i * ch..((i + 1) * ch).min(data.len())]);
-                *slots[i].lock().unwrap() = Some(r);
-            }
-        });
-        slots
-            .into_iter()
-            .map(|s| s.into_inner().unwrap().expect("every chunk ran"))
-            .collect()
+        self.map_indices(data.len().div_ceil(ch), |i| {
+            f(i, &data[i * ch..((i + 1) * ch).min(data.len())])
+        })
     }
 
     /// [`Team::map_chunks`] with each chunk borrowed mutably by the one member that claims it.
@@ -283,6 +289,10 @@ mod tests {
             }
         }
         assert_eq!(one.len(), 10_000usize.div_ceil(37));
+        assert_eq!(
+            Team::new(2).map_indices(16, |i| i * i),
+            (0..16).map(|i| i * i).collect::<Vec<_>>()
+        );
         assert_eq!(one.iter().map(|r| r.1).sum::<u64>(), 10_000 * 9_999 / 2);
     }
 
