@@ -351,7 +351,7 @@
 //! loop's result. Transfers across lane ends and insertions stay sequential (their lane order
 //! decides ties). Normal runs keep the fused sequential loop and their results.
 //!
-//! The figures (a whole day took a median 59.8 s on a 2.6-GHz Intel Xeon, 175.7 s on a 2.0-GHz
+//! The figures (a whole day took a median 59.8 s on a 2.6-GHz Intel Xeon, 175.7-231.9 s on a 2.0-GHz
 //! Skylake-SP, for the same code and the same JSON), where the day's time goes, what the issue's
 //! 60-s goal still needs, and the log of every change that made the day faster (with what was
 //! tried and dropped) are in `docs/grid-sim-whole-day.md`.
